@@ -1,0 +1,1 @@
+"""Formation service, control law and offline simulator for multi-UAV consensus formation flight."""

@@ -1,0 +1,109 @@
+"""Formation metrics and realised-limit violations (NOTES S11), vectorised over steps.
+
+Inputs are blocks of T consecutive fleet states, shape (T, n, 6), so the simulator
+computes metrics once per block instead of once per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.core.projection import wrap
+
+LIMIT_NAMES = ("speed", "accel", "heading_rate", "climb_rate", "climb_accel")
+PAIRWISE_MAX_N = 400
+
+
+def formation_error(pos: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """e_f (T,) = max over pairs i<j of |(ξ_j − ξ_i) − r_ji|, m.
+
+    ``pos`` (T, n, 3); ``offsets`` (T, n, 3) or (n, 3). For n > 400 the upper bound
+    2·max_i |d_i − mean(d)| with d = ξ − r is used (scaling runs only, NOTES S11).
+    """
+    d = pos - offsets
+    n = d.shape[1]
+    if n > PAIRWISE_MAX_N:
+        c = d - d.mean(axis=1, keepdims=True)
+        return 2.0 * np.sqrt((c * c).sum(axis=2)).max(axis=1)
+    diff = d[:, :, None, :] - d[:, None, :, :]
+    return np.sqrt((diff * diff).sum(axis=3)).max(axis=(1, 2))
+
+
+def velocity_error(vel: np.ndarray, zeta_ref: np.ndarray | None) -> np.ndarray:
+    """e_v (T,) = max_i |ζ_i − ζ*| (m/s); with ``zeta_ref`` None the consensus spread
+    max_i |ζ_i − mean ζ| (Eq. 8 has no reference velocity). ``zeta_ref`` (T, 3) or (3,)."""
+    if zeta_ref is None:
+        dv = vel - vel.mean(axis=1, keepdims=True)
+    else:
+        dv = vel - np.asarray(zeta_ref).reshape(-1, 1, 3)
+    return np.sqrt((dv * dv).sum(axis=2)).max(axis=1)
+
+
+def altitude_error(z: np.ndarray, altitude: np.ndarray, offsets_z: np.ndarray) -> np.ndarray:
+    """e_z (T,) = max_i |z_i − (z* + r_zi)|, m. ``z`` (T, n), ``altitude`` (T,) or scalar."""
+    target = np.asarray(altitude).reshape(-1, 1) + offsets_z
+    return np.abs(z - target).max(axis=1)
+
+
+@dataclass
+class ViolationCounter:
+    """Counts (vehicle, step) pairs whose realised state exceeds a limit by > tol·|limit|.
+
+    Realised quantities between consecutive samples k → k+1 (NOTES S11): speed and ż
+    at k+1; a_t = (|v_{k+1}| − |v_k|)/Δt; ω = wrap(θ_{k+1} − θ_k)/Δt; z̈ = Δż/Δt.
+    Also tracks |a| = |Δv|/Δt against max(|a_min|, |a_max|) and the worst relative
+    exceedance per limit.
+    """
+
+    limits: object
+    dt: float
+    tol: float = 0.01
+    min_speed_for_heading: float = 0.1
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LIMIT_NAMES, 0))
+    worst: dict[str, float] = field(default_factory=lambda: dict.fromkeys(LIMIT_NAMES, 0.0))
+    total_accel_over: int = 0
+
+    def _check(self, name: str, x: np.ndarray, lo: float, hi: float) -> None:
+        tol_hi = self.tol * abs(hi) if np.isfinite(hi) else 0.0
+        tol_lo = self.tol * abs(lo) if np.isfinite(lo) else 0.0
+        over = x - hi
+        under = lo - x
+        bad = (over > tol_hi) | (under > tol_lo)
+        self.counts[name] += int(np.count_nonzero(bad))
+        rel = 0.0
+        if np.isfinite(hi) and hi != 0:
+            rel = max(rel, float(np.max(over, initial=-np.inf)) / abs(hi))
+        if np.isfinite(lo) and lo != 0:
+            rel = max(rel, float(np.max(under, initial=-np.inf)) / abs(lo))
+        self.worst[name] = max(self.worst[name], rel)
+
+    def update(self, states: np.ndarray) -> None:
+        """Add the transitions of a block of consecutive states (T, n, 6), T ≥ 2."""
+        lim = self.limits
+        dt = self.dt
+        v = states[:, :, 3:5]
+        speed = np.hypot(v[..., 0], v[..., 1])
+        self._check("speed", speed[1:], lim.v_min, lim.v_max)
+        self._check("climb_rate", states[1:, :, 5], lim.zdot_min, lim.zdot_max)
+        self._check("accel", np.diff(speed, axis=0) / dt, lim.a_min, lim.a_max)
+        course = np.arctan2(v[..., 1], v[..., 0])
+        omega = wrap(np.diff(course, axis=0)) / dt
+        moving = (speed[1:] > self.min_speed_for_heading) & (speed[:-1] > self.min_speed_for_heading)
+        self._check("heading_rate", np.where(moving, omega, 0.0), lim.omega_min, lim.omega_max)
+        self._check("climb_accel", np.diff(states[:, :, 5], axis=0) / dt, lim.zddot_min, lim.zddot_max)
+        a_abs = np.sqrt((np.diff(v, axis=0) ** 2).sum(axis=2)) / dt
+        a_lim = max(abs(lim.a_min), abs(lim.a_max))
+        self.total_accel_over += int(np.count_nonzero(a_abs > a_lim * (1 + self.tol)))
+
+
+def convergence_time(times: np.ndarray, error: np.ndarray, threshold: float) -> float | None:
+    """First time after which ``error`` stays below ``threshold``; None if it never does."""
+    above = np.nonzero(error >= threshold)[0]
+    if above.size == 0:
+        return float(times[0])
+    last = above[-1]
+    if last + 1 >= len(times):
+        return None
+    return float(times[last + 1])

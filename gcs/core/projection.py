@@ -1,0 +1,169 @@
+"""The "minimum adjustment" constraint projection, Eq. 15–25 (NOTES S5, S6).
+
+Every function works on the whole fleet at once and returns the adjusted command
+plus a boolean mask of the vehicles it changed. The velocity one step ahead is
+predicted as ``v⁺ = v + g·u``: ``g = Δt`` is the paper's Euler prediction, and
+``g = τ_v(1 − e^{−Δt/τ_v})`` is the exact prediction of the discretised autopilot
+(vehicle_sim.model). Realised rates are measured over Δt: a_t = (|v⁺| − |v|)/Δt,
+ω = wrap(θ⁺ − θ)/Δt.
+
+Horizontal variants:
+
+* :func:`project_tangential` (default of the corrected mode): the exact Euclidean
+  projection of the predicted velocity onto the *polar rectangle* of admissible
+  velocities — speeds in [V_lo, V_hi] with V_lo = max(v_min, v + a_min Δt),
+  V_hi = min(v_max, v + a_max Δt), and headings within θ + [ω_min Δt, ω_max Δt].
+  NOTES S5 suggests clipping the tangential and normal components one after the
+  other; to first order in Δt that is the same point, but the normal component also
+  adds (g a_n)²/2v of speed, which exceeds the 5 g limit by ~1 % at 50 m/s. Projecting
+  onto the exact set is both minimal and exact, so that is what we do.
+* :func:`project_paper`: Eq. 15–22 as printed, repaired (radial scaling of |u|, then
+  the heading correction that keeps |u| and turns it the least).
+
+Vertical: :func:`project_vertical`, Eq. 23–25 with an affine climb-rate prediction
+``ż⁺ = A ż + B u_z``: A = 1, B = Δt as printed, or the exact discretised altitude
+autopilot (the corrected mode; the printed one-step prediction lets the realised
+climb acceleration overshoot by up to 8 %).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+TWO_PI = 2.0 * math.pi
+
+
+def wrap(a: np.ndarray) -> np.ndarray:
+    """Wrap angles (rad) to (−π, π]."""
+    return np.pi - np.mod(np.pi - a, TWO_PI)
+
+
+def speed_band(speed: np.ndarray, v_min, v_max, a_min, a_max, dt: float):
+    """Admissible next-step speed [V_lo, V_hi] (m/s), Eq. 16–17; V_hi wins if they cross."""
+    hi = np.minimum(v_max, speed + a_max * dt)
+    lo = np.minimum(np.maximum(v_min, speed + a_min * dt), hi)
+    return lo, hi
+
+
+_TO_COMPLEX = np.array([1.0, 1.0j])
+
+
+def project_tangential(
+    v: np.ndarray, u: np.ndarray, lim, g, dt: float, eps: float = 1e-9
+) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum-norm adjustment of horizontal commands u (n, 2) m/s² at velocities v (n, 2).
+
+    ``lim`` has v_min, v_max, a_min, a_max, omega_min, omega_max (SI); ``g`` is the
+    prediction gain (scalar or (n,)). Returns (u', changed (n,)).
+
+    Works in complex form, ``v = v_x + i v_y``: the predicted velocity is w = v + g·u,
+    its heading relative to v is δ = arg(w·v̄) ∈ (−π, π]. Inside the sector the nearest
+    admissible point is the radial clip of |w|; outside it, the nearest point of the
+    nearer boundary ray, at radius |w|·cos(δ − β) clipped to the speed band.
+    Below ``eps`` m/s the heading is undefined and only the speed band applies.
+    """
+    g = np.asarray(g, dtype=float) if np.ndim(g) else float(g)
+    vz = v @ _TO_COMPLEX
+    wz = vz + g * (u @ _TO_COMPLEX)
+    speed = np.abs(vz)
+    rho = np.abs(wz)
+    hi = np.minimum(speed + lim.a_max * dt, lim.v_max)
+    lo = np.maximum(speed + lim.a_min * dt, lim.v_min)
+    ang_lo = lim.omega_min * dt
+    ang_hi = lim.omega_max * dt
+    free_heading = ang_hi - ang_lo >= TWO_PI
+    delta = np.angle(wz * vz.conj())
+    ok = (rho <= hi) & (rho >= lo)
+    if not free_heading:
+        ok &= (delta <= ang_hi) & (delta >= ang_lo)
+    if ok.all():
+        return u, ~ok
+    lo = np.minimum(lo, hi)  # the upper bound wins when the band is empty
+    if free_heading:
+        beta = delta
+    else:
+        d_hi = np.mod(delta - ang_hi, TWO_PI)  # angular distance to each boundary ray
+        d_lo = np.mod(ang_lo - delta, TWO_PI)
+        inside = (delta >= ang_lo) & (delta <= ang_hi)
+        beta = np.where(inside, delta, np.where(d_hi <= d_lo, ang_hi, ang_lo))
+    undefined = speed < eps  # no heading: keep w's own direction (or +x at rest)
+    beta = np.where(undefined, 0.0, beta)
+    base = np.where(undefined, np.where(rho > 0, wz, 1.0), vz)
+    base = base / np.abs(base)
+    radial = rho * np.cos(delta - beta)
+    radial = np.where(undefined, rho, radial)
+    r_new = np.minimum(np.maximum(radial, lo), hi)
+    w_new = r_new * base * np.exp(1j * beta)
+    u_c = (w_new - vz) / g
+    u_new = np.where(ok[:, None], u, np.stack([u_c.real, u_c.imag], axis=1))
+    changed = ~ok & np.any(u_new != u, axis=1)
+    return u_new, changed
+
+
+def project_paper(
+    v: np.ndarray, u: np.ndarray, lim, dt: float
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Eq. 15–22 as printed, repaired (NOTES S5 ``paper`` mode).
+
+    Returns (u' (n, 2), changed (n,), fallbacks): ``fallbacks`` counts vehicles where
+    the heading equation had no real root and the tangent point was used.
+    """
+    alpha = np.hypot(u[:, 0], u[:, 1])
+    speed = np.hypot(v[:, 0], v[:, 1])
+    safe_speed = np.where(speed > 0, speed, 1.0)
+    lo = np.maximum(lim.a_min, (lim.v_min - speed) / dt)
+    hi = np.minimum(lim.a_max, (lim.v_max - speed) / dt)
+    a_new = np.minimum(np.maximum(alpha, np.maximum(lo, 0.0)), np.maximum(hi, 0.0))
+    vhat = np.where((speed > 0)[:, None], v / safe_speed[:, None], np.array([1.0, 0.0]))
+    scaled = np.where(
+        (alpha > 0)[:, None], u * (a_new / np.where(alpha > 0, alpha, 1.0))[:, None],
+        vhat * a_new[:, None],
+    )
+    changed = a_new != alpha
+    # Eq. 19–22: heading
+    theta = np.arctan2(v[:, 1], v[:, 0])
+    w = v + scaled * dt
+    delta = wrap(np.arctan2(w[:, 1], w[:, 0]) - theta)
+    over = delta > lim.omega_max * dt
+    under = delta < lim.omega_min * dt
+    turn = (over | under) & (speed > 0)
+    fallbacks = 0
+    out = scaled
+    if turn.any():
+        tb = theta + np.where(over, lim.omega_max * dt, lim.omega_min * dt)
+        eb = np.stack([np.cos(tb), np.sin(tb)], axis=1)
+        along = np.einsum("ij,ij->i", eb, v)
+        cross = eb[:, 0] * v[:, 1] - eb[:, 1] * v[:, 0]
+        disc = (a_new * dt) ** 2 - cross**2
+        fallbacks = int(np.count_nonzero(turn & (disc < 0)))
+        root = np.sqrt(np.maximum(disc, 0.0))
+        sig = np.stack([along + root, along - root], axis=1)  # (n, 2)
+        cand = (sig[:, :, None] * eb[:, None, :] - v[:, None, :]) / dt  # (n, 2, 2)
+        ref_dir = np.arctan2(scaled[:, 1], scaled[:, 0])
+        gap = np.abs(wrap(np.arctan2(cand[:, :, 1], cand[:, :, 0]) - ref_dir[:, None]))
+        gap = np.where(sig > 0, gap, np.inf)
+        pick = np.argmin(gap, axis=1)
+        chosen = cand[np.arange(len(pick)), pick]
+        ok = turn & np.isfinite(gap.min(axis=1))
+        out = np.where(ok[:, None], chosen, scaled)
+        changed = changed | ok
+    return out, changed, fallbacks
+
+
+def project_vertical(
+    zdot: np.ndarray, uz: np.ndarray, lim, A, B, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 23–25: clip u_z (n,) so the predicted ż⁺ = A ż + B u_z keeps ż and z̈ in bounds.
+
+    ``lim`` has zdot_min/max (m/s) and zddot_min/max (m/s²); realised z̈ = (ż⁺ − ż)/Δt.
+    The upper bound wins when the bounds cross. Returns (u_z', changed).
+    """
+    hi = np.minimum(lim.zdot_max, zdot + lim.zddot_max * dt)
+    lo = np.minimum(np.maximum(lim.zdot_min, zdot + lim.zddot_min * dt), hi)
+    base = A * zdot
+    u_hi = (hi - base) / B
+    u_lo = (lo - base) / B
+    out = np.minimum(np.maximum(uz, u_lo), u_hi)
+    return out, out != uz

@@ -1,0 +1,218 @@
+"""Offline simulation of a scenario: controller + exact plant + delayed history.
+
+One step (Δt = scenario.dt) is: evaluate the delays, read every row's delayed state
+from the history, compute the command, advance the plant, push the new state. No
+Python loop over vehicles or edges. Metrics are computed per block of steps.
+Sim time comes from the integer step count; the wall clock only measures run time.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.core.controller import FormationController
+from gcs.core.history import History
+from gcs.core.metrics import (
+    ViolationCounter,
+    altitude_error,
+    convergence_time,
+    formation_error,
+    velocity_error,
+)
+from gcs.scenario import Autopilot, Mode, Projection, Scenario
+from vehicle_sim.model import discretise, step
+
+CONVERGENCE_THRESHOLD_M = 0.5
+
+
+@dataclass
+class RunResult:
+    """Everything a run produced. Series are at the full control rate (steps + 1 samples)."""
+
+    scenario: Scenario
+    mode: Mode
+    projection: Projection
+    times: np.ndarray
+    formation_error: np.ndarray
+    velocity_error: np.ndarray
+    altitude_error: np.ndarray
+    record_times: np.ndarray
+    record_states: np.ndarray | None
+    violations: ViolationCounter
+    final_state: np.ndarray
+    wall_time_s: float
+    projection_active_xy: int = 0
+    projection_active_z: int = 0
+    head_fallback: int = 0
+    max_ref_speed: float = 0.0
+    backward_refs: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return len(self.times) - 1
+
+    def summary(self) -> dict:
+        """The ``summary.json`` record (exactly the documented keys, SI units)."""
+        return {
+            "formation_error_m": float(self.formation_error[-1]),
+            "velocity_error_mps": float(self.velocity_error[-1]),
+            "altitude_error_m": float(self.altitude_error[-1]),
+            "convergence_time_s": convergence_time(
+                self.times, self.formation_error, CONVERGENCE_THRESHOLD_M
+            ),
+            "violations": dict(self.violations.counts),
+            "sim_time_s": float(self.times[-1]),
+            "wall_time_s": float(self.wall_time_s),
+            "steps": int(self.steps),
+            "vehicles": int(self.scenario.n),
+            "mode": self.mode,
+            "projection": self.projection,
+        }
+
+    def details(self) -> dict:
+        """Diagnostics beyond the summary (NOTES S11 "also reported")."""
+        n_steps = max(self.steps, 1)
+        return {
+            "worst_relative_exceedance": dict(self.violations.worst),
+            "total_accel_over_limit": self.violations.total_accel_over,
+            "projection_active_fraction_xy": self.projection_active_xy / (n_steps * self.scenario.n),
+            "projection_active_fraction_z": self.projection_active_z / (n_steps * self.scenario.n),
+            "head_fallback": self.head_fallback,
+            "max_reference_speed_mps": self.max_ref_speed,
+            "backward_speed_references": self.backward_refs,
+            "wall_time_per_sim_second": self.wall_time_s / max(float(self.times[-1]), 1e-12),
+            "convergence_time_1pct_s": convergence_time(
+                self.times, self.formation_error, 0.01 * float(self.formation_error[0])
+            ),
+            "velocity_convergence_time_s": convergence_time(
+                self.times, self.velocity_error, 0.5
+            ),
+            **self.extra,
+        }
+
+
+def simulate(
+    scenario: Scenario,
+    mode: Mode | None = None,
+    projection: Projection | None = None,
+    *,
+    plant_autopilot: Autopilot | None = None,
+    record_every: float = 0.1,
+    record_states: bool = True,
+    block: int = 100,
+    progress: Callable[[int], None] | None = None,
+) -> RunResult:
+    """Fly ``scenario`` offline and return its series and metrics.
+
+    Args:
+        mode, projection: override the scenario's (see FormationController).
+        plant_autopilot: time constants of the simulated plant when they differ from
+            the ones the controller assumes (a model-mismatch study, NOTES S2).
+        record_every: period (s) of the stored per-vehicle states (plots, CSV).
+        record_states: keep per-vehicle states at all (off for large benchmarks).
+        block: steps per metrics block.
+        progress: called with the number of steps just completed, once per block.
+    """
+    ctl = FormationController(scenario, mode, projection)
+    sc = scenario
+    n, dt = sc.n, sc.dt
+    steps = int(round(sc.duration / dt))
+    ap = plant_autopilot or sc.autopilot
+    plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
+    horizon = ctl.delays.max_delay + 2 * dt
+    hist = History(sc.initial_state, dt, horizon)
+    state = np.array(sc.initial_state, dtype=float)
+    rec_stride = max(1, int(round(record_every / dt)))
+    # per-step formation offsets and references, for the metrics
+    formations = list(sc.formations)
+    offsets_stack = np.stack([sc.formations[f] for f in formations])
+    viol = ViolationCounter(sc.limits, dt)
+    blk = np.empty((block + 1, n, 6))
+    blk[0] = state
+    blk_refs = np.empty((block, n, 3))
+    blk_pxy = np.empty((block, n), dtype=bool)
+    blk_pz = np.empty((block, n), dtype=bool)
+    times = np.arange(steps + 1) * dt
+    e_f = np.empty(steps + 1)
+    e_v = np.empty(steps + 1)
+    e_z = np.empty(steps + 1)
+    rec_t: list[float] = []
+    rec_s: list[np.ndarray] = []
+    src = ctl.edges.src
+    stats = {"act_xy": 0, "act_z": 0, "backward": 0, "max_ref": 0.0}
+    fallbacks = 0
+    fill = 0
+    wall0 = time.perf_counter()
+
+    def flush(k_end: int, m: int) -> None:
+        """Metrics for the states blk[0..m] covering steps k_end−m .. k_end."""
+        seg = blk[: m + 1]
+        ks = np.arange(k_end - m, k_end + 1)
+        ph_idx = np.array([formations.index(sc.phase_at(t).formation) for t in times[ks]])
+        offs = offsets_stack[ph_idx]
+        zeta = np.stack([ctl.reference.velocity(t) for t in times[ks]])
+        alt = np.array([ctl.reference.altitude(t) for t in times[ks]])
+        e_f[ks] = formation_error(seg[:, :, :3], offs)
+        e_v[ks] = velocity_error(seg[:, :, 3:], None if ctl.mode == "basic" else zeta)
+        e_z[ks] = altitude_error(seg[:, :, 2], alt, offs[:, :, 2])
+        viol.update(seg)
+        if m:
+            vc = blk_refs[:m, :, :2]
+            stats["max_ref"] = max(stats["max_ref"], float(np.hypot(vc[..., 0], vc[..., 1]).max()))
+            stats["backward"] += int(np.count_nonzero((vc * seg[:-1, :, 3:5]).sum(axis=2) < 0))
+            stats["act_xy"] += int(np.count_nonzero(blk_pxy[:m]))
+            stats["act_z"] += int(np.count_nonzero(blk_pz[:m]))
+
+    if record_states:
+        rec_t.append(0.0)
+        rec_s.append(state.copy())
+    for k in range(steps):
+        t = k * dt
+        w, deg = ctl.weights(t)
+        ages = ctl.row_ages(t)
+        reads = hist.read(ages, src)
+        cmd = ctl.command(t, state, reads, t - ages, w, deg)
+        state = step(state, cmd.refs, plant)
+        hist.push(state)
+        blk_refs[fill] = cmd.refs
+        blk_pxy[fill] = cmd.projected_xy
+        blk_pz[fill] = cmd.projected_z
+        fill += 1
+        blk[fill] = state
+        fallbacks += cmd.fallbacks
+        if fill == block or k == steps - 1:
+            flush(k + 1, fill)
+            blk[0] = state
+            fill = 0
+            if progress is not None:
+                progress(block if k < steps - 1 else (steps % block or block))
+        if record_states and (k + 1) % rec_stride == 0:
+            rec_t.append((k + 1) * dt)
+            rec_s.append(state.copy())
+    if steps == 0:
+        flush(0, 0)
+    wall = time.perf_counter() - wall0
+    return RunResult(
+        scenario=sc,
+        mode=ctl.mode,
+        projection=ctl.projection,
+        times=times,
+        formation_error=e_f,
+        velocity_error=e_v,
+        altitude_error=e_z,
+        record_times=np.array(rec_t),
+        record_states=np.stack(rec_s) if record_states else None,
+        violations=viol,
+        final_state=state,
+        wall_time_s=wall,
+        projection_active_xy=stats["act_xy"],
+        projection_active_z=stats["act_z"],
+        head_fallback=fallbacks,
+        max_ref_speed=stats["max_ref"],
+        backward_refs=stats["backward"],
+    )

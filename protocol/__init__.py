@@ -1,0 +1,1 @@
+"""MAVLink codec, UDP transports and the link emulator."""

@@ -1,0 +1,1 @@
+"""Simulated vehicles: the paper's autopilot model and (SITL) MAVLink autopilots."""
