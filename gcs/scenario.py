@@ -48,7 +48,7 @@ class Gains:
 
     @property
     def c(self) -> float:
-        """Weight of the relative-velocity term: 2/k2 (Eq. 12–14, default) or k2 (Eq. 11 as printed)."""
+        """Relative-velocity weight: 2/k2 (Eq. 12–14, default) or k2 (Eq. 11 as printed)."""
         return 2.0 / self.k2 if self.velocity_gain == "2/k2" else self.k2
 
 
@@ -111,8 +111,13 @@ class DelayClass:
     def scaled(self, factor: float) -> DelayClass:
         """The same process with every delay multiplied by ``factor``."""
         return DelayClass(
-            self.name, self.model, self.bound * factor, self.frequency, self.phase,
-            self.knot_spacing, self.seed,
+            self.name,
+            self.model,
+            self.bound * factor,
+            self.frequency,
+            self.phase,
+            self.knot_spacing,
+            self.seed,
         )
 
 
@@ -195,9 +200,7 @@ class Scenario:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "initial_state", _frozen(self.initial_state))
-        object.__setattr__(
-            self, "formations", {k: _frozen(v) for k, v in self.formations.items()}
-        )
+        object.__setattr__(self, "formations", {k: _frozen(v) for k, v in self.formations.items()})
 
     @property
     def n(self) -> int:
@@ -219,6 +222,7 @@ def with_overrides(
     *,
     delay_scale: float | None = None,
     uniform_delay: float | None = None,
+    constant_delays: bool = False,
     no_switch: bool = False,
     duration: float | None = None,
     mode: Mode | None = None,
@@ -227,12 +231,15 @@ def with_overrides(
     """A copy of ``sc`` with command-line overrides applied (NOTES S7, S10 options).
 
     ``uniform_delay`` T sets every class, the self delay included, to the constant T;
+    ``constant_delays`` holds every class at its bound, τ_m = h_m (NOTES S7 ``const``);
     ``delay_scale`` c multiplies every delay by c; ``no_switch`` flies the union of each
     phase's switching sequence as one fixed graph.
     """
     from dataclasses import replace
 
     classes = sc.delay_classes
+    if constant_delays:
+        classes = tuple(DelayClass(c.name, "constant", c.bound) for c in classes)
     if uniform_delay is not None:
         classes = tuple(DelayClass(c.name, "constant", float(uniform_delay)) for c in classes)
     if delay_scale is not None:

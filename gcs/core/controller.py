@@ -63,9 +63,7 @@ class FormationController:
     ) -> None:
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
-        self.projection: Projection = projection or sc.projection or default_projection(
-            self.mode
-        )
+        self.projection: Projection = projection or sc.projection or default_projection(self.mode)
         self.n = n = sc.n
         self.dt = sc.dt
         self.edges = EdgeSet.build(n, dict(sc.links), sc.self_delay)
@@ -169,8 +167,18 @@ class FormationController:
             else:
                 pin_leader = self.reference.leader(self_s)
         u_raw = consensus_command(
-            self.edges, reads, offsets, weights, degree, state[:, 3:], zeta,
-            self.k1, self.c, self.k3, self.pin_mask, pin_leader,
+            self.edges,
+            reads,
+            offsets,
+            weights,
+            degree,
+            state[:, 3:],
+            zeta,
+            self.k1,
+            self.c,
+            self.k3,
+            self.pin_mask,
+            pin_leader,
         )
         u, pxy, pz, fb = self.project(state, u_raw)
         return Command(self.invert(u, state), u_raw, u, pxy, pz, fb)

@@ -78,7 +78,8 @@ class EdgeSet:
 
     @staticmethod
     def build(
-        n: int, links: dict[tuple[int, int], int] | Sequence[tuple[int, int, int]],
+        n: int,
+        links: dict[tuple[int, int], int] | Sequence[tuple[int, int, int]],
         self_class: int,
     ) -> EdgeSet:
         """Build from links ``{(src, dst): delay_class}`` (or (src, dst, class) triples)."""
@@ -110,8 +111,9 @@ class EdgeSet:
                 pending = next(it, None)
         if pending is not None:
             raise ValueError(f"link {pending[0]} names a vehicle outside 0..{n - 1}")
-        link_index = {(s, d): r for r, (s, d, f) in enumerate(zip(src, dst, is_self, strict=True))
-                      if not f}
+        link_index = {
+            (s, d): r for r, (s, d, f) in enumerate(zip(src, dst, is_self, strict=True)) if not f
+        }
         return EdgeSet(
             n=n,
             src=np.asarray(src, dtype=np.intp),

@@ -28,7 +28,7 @@ class Inversion:
         U[:, 0, 0] = U[:, 1, 1] = tv
         U[:, 2, 2] = tz
         self.S, self.U = S, U
-        self.shared = (S[0], U[0]) if n and np.all(S == S[0]) and np.all(U == U[0]) else None
+        self.shared = (S[0], U[0]) if n and np.all(S[0] == S) and np.all(U[0] == U) else None
 
     def __call__(self, u: np.ndarray, state: np.ndarray) -> np.ndarray:
         """References (n, 3) ``v_xc, v_yc, z_c`` from u (n, 3) m/s² and state (n, 6)."""

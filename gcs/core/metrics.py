@@ -90,9 +90,13 @@ class ViolationCounter:
         self._check("accel", np.diff(speed, axis=0) / dt, lim.a_min, lim.a_max)
         course = np.arctan2(v[..., 1], v[..., 0])
         omega = wrap(np.diff(course, axis=0)) / dt
-        moving = (speed[1:] > self.min_speed_for_heading) & (speed[:-1] > self.min_speed_for_heading)
+        moving = (speed[1:] > self.min_speed_for_heading) & (
+            speed[:-1] > self.min_speed_for_heading
+        )
         self._check("heading_rate", np.where(moving, omega, 0.0), lim.omega_min, lim.omega_max)
-        self._check("climb_accel", np.diff(states[:, :, 5], axis=0) / dt, lim.zddot_min, lim.zddot_max)
+        self._check(
+            "climb_accel", np.diff(states[:, :, 5], axis=0) / dt, lim.zddot_min, lim.zddot_max
+        )
         a_abs = np.sqrt((np.diff(v, axis=0) ** 2).sum(axis=2)) / dt
         a_lim = max(abs(lim.a_min), abs(lim.a_max))
         self.total_accel_over += int(np.count_nonzero(a_abs > a_lim * (1 + self.tol)))

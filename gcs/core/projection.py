@@ -118,7 +118,8 @@ def project_paper(
     a_new = np.minimum(np.maximum(alpha, np.maximum(lo, 0.0)), np.maximum(hi, 0.0))
     vhat = np.where((speed > 0)[:, None], v / safe_speed[:, None], np.array([1.0, 0.0]))
     scaled = np.where(
-        (alpha > 0)[:, None], u * (a_new / np.where(alpha > 0, alpha, 1.0))[:, None],
+        (alpha > 0)[:, None],
+        u * (a_new / np.where(alpha > 0, alpha, 1.0))[:, None],
         vhat * a_new[:, None],
     )
     changed = a_new != alpha

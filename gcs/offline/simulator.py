@@ -80,7 +80,8 @@ class RunResult:
         return {
             "worst_relative_exceedance": dict(self.violations.worst),
             "total_accel_over_limit": self.violations.total_accel_over,
-            "projection_active_fraction_xy": self.projection_active_xy / (n_steps * self.scenario.n),
+            "projection_active_fraction_xy": self.projection_active_xy
+            / (n_steps * self.scenario.n),
             "projection_active_fraction_z": self.projection_active_z / (n_steps * self.scenario.n),
             "head_fallback": self.head_fallback,
             "max_reference_speed_mps": self.max_ref_speed,
@@ -89,9 +90,7 @@ class RunResult:
             "convergence_time_1pct_s": convergence_time(
                 self.times, self.formation_error, 0.01 * float(self.formation_error[0])
             ),
-            "velocity_convergence_time_s": convergence_time(
-                self.times, self.velocity_error, 0.5
-            ),
+            "velocity_convergence_time_s": convergence_time(self.times, self.velocity_error, 0.5),
             **self.extra,
         }
 
@@ -121,13 +120,13 @@ def simulate(
     ctl = FormationController(scenario, mode, projection)
     sc = scenario
     n, dt = sc.n, sc.dt
-    steps = int(round(sc.duration / dt))
+    steps = round(sc.duration / dt)
     ap = plant_autopilot or sc.autopilot
     plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
     horizon = ctl.delays.max_delay + 2 * dt
     hist = History(sc.initial_state, dt, horizon)
     state = np.array(sc.initial_state, dtype=float)
-    rec_stride = max(1, int(round(record_every / dt)))
+    rec_stride = max(1, round(record_every / dt))
     # per-step formation offsets and references, for the metrics
     formations = list(sc.formations)
     offsets_stack = np.stack([sc.formations[f] for f in formations])

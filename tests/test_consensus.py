@@ -1,0 +1,75 @@
+"""Eq. 11–14 and Eq. 8 on hand-computed examples."""
+
+import numpy as np
+import pytest
+
+from gcs.core.consensus import consensus_command
+from gcs.core.graph import EdgeSet
+
+
+def three_vehicle_chain():
+    # 0 hears 1 (class 1), 1 hears 0 (class 2), 2 hears 1 (class 1)
+    return EdgeSet.build(3, {(1, 0): 1, (0, 1): 2, (1, 2): 1}, self_class=0)
+
+
+def test_edge_rows_start_with_self_reads():
+    es = three_vehicle_chain()
+    assert es.src.tolist() == [0, 1, 1, 0, 2, 1]
+    assert es.dst.tolist() == [0, 0, 1, 1, 2, 2]
+    assert es.is_self.tolist() == [True, False, True, False, True, False]
+    assert es.starts.tolist() == [0, 2, 4]
+    assert es.delay_class.tolist() == [0, 1, 0, 2, 0, 1]
+
+
+def test_eq11_hand_computed():
+    es = three_vehicle_chain()
+    k1, c, k3 = 0.6, 2 / 1.1, 0.66
+    # reads per row: (ξ, ζ) as seen by the receiver
+    xi = {0: np.array([0.0, 0, 100]), 1: np.array([10.0, 5, 110]), 2: np.array([-20.0, 0, 90])}
+    ze = {0: np.array([50.0, 0, 0]), 1: np.array([52.0, 1, 0]), 2: np.array([48.0, 0, 1])}
+    reads = np.array([np.r_[xi[s], ze[s]] for s in es.src.tolist()])
+    r = np.array([[0.0, 0, 0], [-40, 40, 0], [-80, 80, 0]])
+    w = np.array([0, 1, 0, 1, 0, 1.0])[:, None]
+    deg = es.degree(w[:, 0])[:, None]
+    vnow = np.array([[50.0, 0, 0], [51, 1, 0], [49, 0, 0]])
+    zeta = np.array([50.0, 0, 0])
+    u = consensus_command(es, reads, r[es.src], w, deg, vnow, zeta, k1, c, k3)
+    # by hand, vehicle 0 hears 1: k1[(ξ1 − ξ0) − (r1 − r0)] + c(ζ1 − ζ0) − k3(ζ0(t) − ζ*)
+    exp0 = k1 * ((xi[1] - xi[0]) - (r[1] - r[0])) + c * (ze[1] - ze[0]) - k3 * (vnow[0] - zeta)
+    exp1 = k1 * ((xi[0] - xi[1]) - (r[0] - r[1])) + c * (ze[0] - ze[1]) - k3 * (vnow[1] - zeta)
+    exp2 = k1 * ((xi[1] - xi[2]) - (r[1] - r[2])) + c * (ze[1] - ze[2]) - k3 * (vnow[2] - zeta)
+    np.testing.assert_allclose(u, [exp0, exp1, exp2], atol=1e-12)
+    # first component of vehicle 0, fully by hand
+    assert u[0, 0] == pytest.approx(0.6 * (10 + 40) + (2 / 1.1) * 2 - 0)
+
+
+def test_inactive_link_contributes_nothing_and_pinning_adds_leader_term():
+    es = three_vehicle_chain()
+    reads = np.arange(36, dtype=float).reshape(6, 6)
+    r = np.zeros((3, 3))
+    w = np.zeros((6, 1))
+    deg = np.zeros((3, 1))
+    vnow = np.zeros((3, 3))
+    zeta = np.zeros(3)
+    leader = np.full((3, 3), 5.0)
+    mask = np.array([0.0, 0.0, 1.0])
+    u = consensus_command(es, reads, r[es.src], w, deg, vnow, zeta, 0.6, 2.0, 0.66, mask, leader)
+    self_reads = reads[es.starts]
+    exp_z = -(0.6 * (self_reads[:, 2] - 5.0) + 2.0 * (self_reads[:, 5] - 0.0))
+    np.testing.assert_allclose(u[:, 2], exp_z)
+    np.testing.assert_allclose(u[:, :2], 0.0)
+
+
+def test_eq8_is_the_special_case_k1_1_c_alpha_no_k3():
+    es = EdgeSet.build(2, {(1, 0): 0, (0, 1): 0}, self_class=0)
+    x = np.array([[0.0, 0, 0, 1, 0, 0], [3.0, 0, 0, 2, 0, 0]])
+    reads = x[es.src]
+    w = np.array([0, 1, 0, 1.0])[:, None]
+    deg = np.ones((2, 1))
+    alpha = 1.5
+    u = consensus_command(
+        es, reads, np.zeros((4, 3)), w, deg, x[:, 3:], np.zeros(3), 1.0, alpha, 0.0
+    )
+    # Eq. 8: u_i = −Σ a_ij [(ξ_i − ξ_j) + α(ζ_i − ζ_j)]
+    assert u[0, 0] == pytest.approx(-((0 - 3) + alpha * (1 - 2)))
+    assert u[1, 0] == pytest.approx(-((3 - 0) + alpha * (2 - 1)))

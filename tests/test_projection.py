@@ -1,0 +1,191 @@
+"""Minimum-adjustment projection (Eq. 15–25): limits hold, feasible input is untouched,
+and the adjustment is minimal against a brute-force search."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from gcs.core.projection import project_paper, project_tangential, project_vertical, wrap
+from gcs.scenario import G0, Limits
+
+PAPER = Limits(10, 600, -5 * G0, 5 * G0, -math.pi / 2, math.pi / 2, -30, 30, -5, 5)
+# a limits set where the bands bind often at moderate numbers
+TIGHT = Limits(5, 30, -3, 2, -0.5, 0.8, -3, 2, -2, 1)
+DT = 0.01
+G = 0.00999500166  # τ_v (1 − e^{−Δt/τ_v}) for τ_v = 10
+
+comp = st.floats(-120, 120, allow_nan=False)
+acc = st.floats(-400, 400, allow_nan=False)
+limits = st.sampled_from([PAPER, TIGHT])
+
+
+def predicted(v, u, g):
+    w = v + g * u
+    speed = np.hypot(*v)
+    rho = np.hypot(*w)
+    dtheta = wrap(np.arctan2(w[1], w[0]) - np.arctan2(v[1], v[0]))
+    return speed, rho, dtheta
+
+
+def band(speed, lim):
+    hi = min(lim.v_max, speed + lim.a_max * DT)
+    lo = min(max(lim.v_min, speed + lim.a_min * DT), hi)
+    return lo, hi
+
+
+def admissible(v, u, lim, g, tol=1e-9):
+    speed, rho, dth = predicted(v, u, g)
+    lo, hi = band(speed, lim)
+    return (lo - tol <= rho <= hi + tol) and (
+        lim.omega_min * DT - tol <= dth <= lim.omega_max * DT + tol
+    )
+
+
+@settings(max_examples=400, deadline=None)
+@given(comp, comp, acc, acc, limits, st.sampled_from([DT, G]))
+def test_tangential_output_satisfies_every_limit(vx, vy, ux, uy, lim, g):
+    v = np.array([vx, vy])
+    assume(np.hypot(vx, vy) > 1e-3)
+    speed = np.hypot(vx, vy)
+    _, hi = band(speed, lim)
+    assume(max(lim.v_min, speed + lim.a_min * DT) <= hi)  # a feasible command exists
+    out, _ = project_tangential(v[None], np.array([[ux, uy]]), lim, g, DT)
+    assert admissible(v, out[0], lim, g, tol=1e-7)
+
+
+@settings(max_examples=300, deadline=None)
+@given(comp, comp, acc, acc, limits)
+def test_tangential_feasible_input_is_returned_unchanged(vx, vy, ux, uy, lim):
+    v = np.array([vx, vy])
+    u = np.array([ux, uy])
+    assume(np.hypot(vx, vy) > 1e-3)
+    assume(admissible(v, u, lim, DT, tol=-1e-9))  # strictly inside
+    out, changed = project_tangential(v[None], u[None], lim, DT, DT)
+    assert out[0].tolist() == u.tolist()
+    assert not changed[0]
+
+
+@settings(max_examples=150, deadline=None)
+@given(comp, comp, acc, acc, limits)
+def test_tangential_adjustment_is_minimal(vx, vy, ux, uy, lim):
+    v = np.array([vx, vy])
+    u = np.array([ux, uy])
+    speed = np.hypot(vx, vy)
+    assume(speed > 1e-2)
+    lo, hi = band(speed, lim)
+    assume(max(lim.v_min, speed + lim.a_min * DT) <= hi)
+    out, _ = project_tangential(v[None], u[None], lim, DT, DT)
+    # brute force: a dense polar grid of admissible predicted velocities
+    th = math.atan2(vy, vx)
+    rs = np.linspace(lo, hi, 401)
+    angs = th + np.linspace(lim.omega_min * DT, lim.omega_max * DT, 401)
+    R, A = np.meshgrid(rs, angs)
+    cand_u = (np.stack([R * np.cos(A), R * np.sin(A)], -1) - v) / DT
+    best = np.min(np.hypot(*(cand_u - u).transpose(2, 0, 1)))
+    got = np.hypot(*(out[0] - u))
+    # grid spacing in u-space bounds how much better the grid can look
+    step = max((hi - lo) / 400, hi * (lim.omega_max - lim.omega_min) * DT / 400) / DT
+    assert got <= best + 1e-6
+    assert got >= best - step - 1e-6  # and the grid finds nothing clearly better
+
+
+def test_tangential_hand_case_speed_limit():
+    # at 600 m/s heading +x, asking to accelerate: the speed stays at v_max
+    v = np.array([[600.0, 0.0]])
+    out, changed = project_tangential(v, np.array([[30.0, 0.0]]), PAPER, DT, DT)
+    assert changed[0]
+    assert out[0].tolist() == pytest.approx([0.0, 0.0], abs=1e-9)
+
+
+def test_tangential_hand_case_heading_rate():
+    # at 50 m/s, a pure sideways 100 m/s² demand turns at exactly ω_max
+    v = np.array([[50.0, 0.0]])
+    out, _ = project_tangential(v, np.array([[0.0, 100.0]]), PAPER, DT, DT)
+    w = v[0] + DT * out[0]
+    assert math.atan2(w[1], w[0]) == pytest.approx(math.pi / 2 * DT, abs=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(comp, comp, acc, acc, limits)
+def test_paper_projection_limits_and_identity(vx, vy, ux, uy, lim):
+    v = np.array([vx, vy])
+    u = np.array([ux, uy])
+    assume(np.hypot(vx, vy) > 1e-2)
+    out, changed, fb = project_paper(v[None], u[None], lim, DT)
+    o = out[0]
+    assert np.hypot(*o) <= max(lim.a_max, 0) + 1e-9 or np.hypot(*o) <= np.hypot(*u) + 1e-9
+    _, _, dth = predicted(v, o, DT)
+    assert lim.omega_min * DT - 1e-9 <= dth <= lim.omega_max * DT + 1e-9
+    assert fb == 0
+    speed = np.hypot(vx, vy)
+    lo = max(lim.a_min, (lim.v_min - speed) / DT)
+    hi = min(lim.a_max, (lim.v_max - speed) / DT)
+    alpha = np.hypot(ux, uy)
+    _, _, d0 = predicted(v, u, DT)
+    feasible = max(lo, 0) < alpha < max(hi, 0) and (lim.omega_min * DT < d0 < lim.omega_max * DT)
+    if feasible:
+        assert o.tolist() == u.tolist() and not changed[0]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(10.5, 60),
+    st.floats(-math.pi, math.pi),
+    st.floats(0.01, 0.99),
+    st.floats(-math.pi, math.pi),
+    limits,
+)
+def test_paper_heading_step_keeps_magnitude_and_turns_least(speed, hv, frac, hu, lim):
+    v = speed * np.array([math.cos(hv), math.sin(hv)])
+    # isolate the heading step: an input whose magnitude already fits the band
+    hi = min(lim.a_max, (lim.v_max - speed) / DT)
+    lo = max(lim.a_min, (lim.v_min - speed) / DT)
+    assume(max(hi, 0) - max(lo, 0) > 1e-3)
+    alpha = max(lo, 0) + frac * (max(hi, 0) - max(lo, 0))
+    u = alpha * np.array([math.cos(hu), math.sin(hu)])
+    out, _, _ = project_paper(v[None], u[None], lim, DT)
+    o = out[0]
+    assert np.hypot(*o) == pytest.approx(alpha, rel=1e-9)
+    # brute force over directions of the same magnitude that satisfy the heading limit
+    ang = np.linspace(-math.pi, math.pi, 20001)
+    cand = alpha * np.stack([np.cos(ang), np.sin(ang)], 1)
+    w = v + DT * cand
+    dth = wrap(np.arctan2(w[:, 1], w[:, 0]) - hv)
+    ok = (dth >= lim.omega_min * DT) & (dth <= lim.omega_max * DT)
+    assert ok.any()
+    gaps = np.abs(wrap(ang[ok] - hu))
+    got = abs(wrap(math.atan2(o[1], o[0]) - hu))
+    assert got <= gaps.min() + 2 * math.pi / 20000 + 1e-9
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(-40, 40), st.floats(-500, 500), limits, st.sampled_from([(1.0, DT), (0.99, 0.0095)])
+)
+def test_vertical_projection_is_the_minimal_clip(zdot, uz, lim, ab):
+    A, B = ab
+    out, changed = project_vertical(np.array([zdot]), np.array([uz]), lim, A, B, DT)
+    hi = min(lim.zdot_max, zdot + lim.zddot_max * DT)
+    lo = min(max(lim.zdot_min, zdot + lim.zddot_min * DT), hi)
+    pred = A * zdot + B * out[0]
+    assert lo - 1e-9 <= pred <= hi + 1e-9
+    grid = np.linspace(-600, 600, 240001)
+    ok = (A * zdot + B * grid >= lo) & (A * zdot + B * grid <= hi)
+    if ok.any():
+        best = np.min(np.abs(grid[ok] - uz))
+        assert abs(out[0] - uz) <= best + 1e-9
+    if lo < A * zdot + B * uz < hi:
+        assert out[0] == uz and not changed[0]
+
+
+def test_vectorised_over_fleet_equals_one_by_one():
+    rng = np.random.default_rng(7)
+    v = rng.uniform(-80, 80, (50, 2))
+    u = rng.uniform(-300, 300, (50, 2))
+    all_at_once, _ = project_tangential(v, u, PAPER, G, DT)
+    for i in range(50):
+        one, _ = project_tangential(v[i : i + 1], u[i : i + 1], PAPER, G, DT)
+        np.testing.assert_allclose(all_at_once[i], one[0])
