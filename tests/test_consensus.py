@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gcs.core.consensus import consensus_command
+from gcs.core.consensus import consensus_command, coupling, reference_bias, row_values
 from gcs.core.graph import EdgeSet
 
 
@@ -33,7 +33,8 @@ def test_eq11_hand_computed():
     deg = es.degree(w[:, 0])[:, None]
     vnow = np.array([[50.0, 0, 0], [51, 1, 0], [49, 0, 0]])
     zeta = np.array([50.0, 0, 0])
-    u = consensus_command(es, reads, r[es.src], w, deg, vnow, zeta, k1, c, k3)
+    y = row_values(reads, r[es.src], k1, c)
+    u = consensus_command(es, y, w, coupling(deg[:, 0], None, None), vnow, k3, k3 * zeta)
     # by hand, vehicle 0 hears 1: k1[(ξ1 − ξ0) − (r1 − r0)] + c(ζ1 − ζ0) − k3(ζ0(t) − ζ*)
     exp0 = k1 * ((xi[1] - xi[0]) - (r[1] - r[0])) + c * (ze[1] - ze[0]) - k3 * (vnow[0] - zeta)
     exp1 = k1 * ((xi[0] - xi[1]) - (r[0] - r[1])) + c * (ze[0] - ze[1]) - k3 * (vnow[1] - zeta)
@@ -53,7 +54,10 @@ def test_inactive_link_contributes_nothing_and_pinning_adds_leader_term():
     zeta = np.zeros(3)
     leader = np.full((3, 3), 5.0)
     mask = np.array([0.0, 0.0, 1.0])
-    u = consensus_command(es, reads, r[es.src], w, deg, vnow, zeta, 0.6, 2.0, 0.66, mask, leader)
+    b = np.ones(3)
+    y = row_values(reads, r[es.src], 0.6, 2.0)
+    bias = reference_bias(zeta, 0.6, 2.0, 0.66, b, mask, leader)
+    u = consensus_command(es, y, w, coupling(deg[:, 0], b, mask), vnow, 0.66, bias)
     self_reads = reads[es.starts]
     exp_z = -(0.6 * (self_reads[:, 2] - 5.0) + 2.0 * (self_reads[:, 5] - 0.0))
     np.testing.assert_allclose(u[:, 2], exp_z)
@@ -67,9 +71,8 @@ def test_eq8_is_the_special_case_k1_1_c_alpha_no_k3():
     w = np.array([0, 1, 0, 1.0])[:, None]
     deg = np.ones((2, 1))
     alpha = 1.5
-    u = consensus_command(
-        es, reads, np.zeros((4, 3)), w, deg, x[:, 3:], np.zeros(3), 1.0, alpha, 0.0
-    )
+    y = row_values(reads, np.zeros((4, 3)), 1.0, alpha)
+    u = consensus_command(es, y, w, coupling(deg[:, 0], None, None), x[:, 3:], 0.0, np.zeros(3))
     # Eq. 8: u_i = −Σ a_ij [(ξ_i − ξ_j) + α(ζ_i − ζ_j)]
     assert u[0, 0] == pytest.approx(-((0 - 3) + alpha * (1 - 2)))
     assert u[1, 0] == pytest.approx(-((3 - 0) + alpha * (2 - 1)))

@@ -8,8 +8,18 @@ Per receiver i, with delayed reads of itself (τ_ii) and of its neighbours (τ_i
 
 with c = 2/k2 (NOTES S3) or k2 (Eq. 11 as printed) and r_ji = r_j − r_i. The pinning
 line is NOTES S4 (mask m, b_i = 1). Eq. 8 is the special case k1 = 1, c = α, k3 = 0,
-no pinning. The reads' positions may be expressed in a moving frame (ξ − P0(s)); the
-law is the same, only the caller's frame differs (NOTES S3b).
+no pinning.
+
+Computation. With the per-row value y = k1 (ξ − r_src − F(s)) + c ζ, where F(s) is the
+exchange frame (0 as printed, P0(s) in the moving frame of NOTES S3b), the law is the
+linear form
+
+    u_i = Σ_j a_ij y_j − D_i ⊙ y_i − k3 ζ_i(t) + β_i,
+    D_i = (Σ_j a_ij) 1 + b_i m,     β_i = k3 ζ* + b_i m ⊙ (k1 ξ_0(s_i) + c ζ*) + ζ̇*
+
+(ξ_0 in the same frame as the reads). :func:`row_values` builds y, :func:`coupling` D,
+:func:`reference_bias` β, and :func:`consensus_command` the sum, so the controller can
+cache D per topology and β per reference segment.
 """
 
 from __future__ import annotations
@@ -31,48 +41,64 @@ def _gain_matrix(k1: float, c: float) -> np.ndarray:
     return K
 
 
-def consensus_command(
-    edges: EdgeSet,
-    reads: np.ndarray,
-    row_offsets: np.ndarray,
-    weights: np.ndarray,
-    degree: np.ndarray,
-    velocity_now: np.ndarray,
+def row_values(reads: np.ndarray, offsets: np.ndarray, k1: float, c: float) -> np.ndarray:
+    """y (E, 3) = k1 (ξ − offsets) + c ζ for reads (E, 6) and offsets (E, 3) in metres.
+
+    ``offsets`` is the sender's formation offset r_src, plus the frame F(s) if any.
+    """
+    return reads @ _gain_matrix(k1, c) - k1 * offsets
+
+
+def coupling(degree: np.ndarray, pin_b: np.ndarray | None, pin_mask: np.ndarray | None):
+    """D (n, 3) = in-degree (n,) on every axis plus b_i·m on the pinned axes."""
+    d = np.repeat(np.asarray(degree, dtype=float).reshape(-1, 1), 3, axis=1)
+    if pin_mask is not None and pin_b is not None:
+        d += np.asarray(pin_b, dtype=float).reshape(-1, 1) * pin_mask
+    return d
+
+
+def reference_bias(
     zeta_ref: np.ndarray,
     k1: float,
     c: float,
     k3: float,
+    pin_b: np.ndarray | None = None,
     pin_mask: np.ndarray | None = None,
-    pin_leader: np.ndarray | None = None,
+    leader: np.ndarray | None = None,
     zeta_ref_dot: np.ndarray | None = None,
+) -> np.ndarray:
+    """β (n, 3) or (3,) = k3 ζ* + b m ⊙ (k1 ξ_0 + c ζ*) + ζ̇*; ``leader`` (n, 3) is ξ_0(s_i)."""
+    beta = k3 * np.asarray(zeta_ref, dtype=float)
+    if pin_mask is not None and leader is not None:
+        b = 1.0 if pin_b is None else np.asarray(pin_b, dtype=float).reshape(-1, 1)
+        beta = beta + b * pin_mask * (k1 * leader + c * zeta_ref)
+    if zeta_ref_dot is not None:
+        beta = beta + zeta_ref_dot
+    return beta
+
+
+def consensus_command(
+    edges: EdgeSet,
+    y: np.ndarray,
+    weights: np.ndarray,
+    coupling_d: np.ndarray,
+    velocity_now: np.ndarray,
+    k3: float,
+    bias: np.ndarray,
 ) -> np.ndarray:
     """Commanded acceleration u (n, 3), m/s², of the whole fleet (Eq. 11 with pinning).
 
     Args:
-        edges: the read rows (self read first in each receiver's segment).
-        reads: (E, 6) delayed states ξ, ζ per row.
-        row_offsets: (E, 3) what to subtract from each row's position: the formation
-            offset of the row's *sender*, r_src, plus P0(s) when the exchange is in the
-            moving frame (NOTES S3b).
+        edges: the read rows (each receiver's segment starts with its self read).
+        y: (E, 3) :func:`row_values` of the reads.
         weights: (E, 1) a_ij(t) per row (0 on self rows and on inactive links).
-        degree: (n, 1) Σ_j a_ij(t).
+        coupling_d: (n, 3) :func:`coupling` of the in-degrees and the pinning.
         velocity_now: (n, 3) ζ_i(t), undelayed (the k3 term).
-        zeta_ref: (3,) ζ*.
-        k1, c, k3: gains (c is the relative-velocity weight).
-        pin_mask: (3,) m; None for no pinning.
-        pin_leader: (n, 3) ξ_0(t − τ_ii) in the same frame as the reads (with pin_mask).
-        zeta_ref_dot: (3,) ζ̇*, zero when omitted.
+        k3: velocity-tracking gain.
+        bias: (n, 3) or (3,) :func:`reference_bias`.
     """
-    # y = k1 (ξ − r_src) + c ζ per row; the law is Σ_j a_ij (y_j − y_i)
-    y = reads @ _gain_matrix(k1, c) - k1 * row_offsets
     total = np.add.reduceat(weights * y, edges.starts, axis=0)
-    y_self = y[edges.starts]
-    u = total - degree * y_self
-    if k3:
-        u -= k3 * (velocity_now - zeta_ref)
-    if pin_mask is not None and pin_leader is not None:
-        # k1(ξ_i − r_i − ξ_0) + c(ζ_i − ζ*) = y_self − k1·ξ_0 − c·ζ*
-        u -= pin_mask * (y_self - k1 * pin_leader - c * zeta_ref)
-    if zeta_ref_dot is not None:
-        u += zeta_ref_dot
+    u = total - coupling_d * y[edges.starts]
+    u -= k3 * velocity_now
+    u += bias
     return u

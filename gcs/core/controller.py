@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gcs.core.consensus import consensus_command
+from gcs.core.consensus import consensus_command, coupling, reference_bias, row_values
 from gcs.core.delays import DelayBank
 from gcs.core.graph import EdgeSet
 from gcs.core.inversion import Inversion
@@ -35,6 +35,16 @@ PIN_MASKS = {"altitude": (0.0, 0.0, 1.0), "all": (1.0, 1.0, 1.0), "none": None}
 
 def default_projection(mode: Mode) -> Projection:
     return "paper" if mode == "paper" else "tangential"
+
+
+@dataclass(frozen=True)
+class Links:
+    """The active links at one instant: row weights a_ij (E, 1), in-degrees (n, 1) and the
+    coupling D (n, 3) of :func:`gcs.core.consensus.coupling`."""
+
+    weights: np.ndarray
+    degree: np.ndarray
+    coupling: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -91,14 +101,15 @@ class FormationController:
             pm = PIN_MASKS[sc.pinning]
             self.pin_mask = None if pm is None else np.asarray(pm)
         self.use_frame = self.mode == "corrected"
-        # topology weights (E,) and in-degrees (n,) per topology name, plus unions
-        self._weights: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.pin_b = np.ones(n)
+        # active links per topology name (unions are added on first use)
+        self._links: dict[str, Links] = {}
         for name, topo in sc.topologies.items():
-            w = self.edges.weights(topo.edges)
-            self._weights[name] = (w[:, None], self.edges.degree(w)[:, None])
+            self._links[name] = self.links_from_weights(self.edges.weights(topo.edges))
         # formation offsets of each row's sender, per formation
         self._row_offsets = {k: v[self.edges.src] for k, v in sc.formations.items()}
         self.reference = self._reference()
+        self._bias_cache: dict[int, np.ndarray] = {}
 
     # --- scenario-derived schedules -------------------------------------------------
     def _reference(self) -> ReferenceTrajectory:
@@ -119,15 +130,21 @@ class FormationController:
             return "+".join(sw.sequence)
         return sw.sequence[int(np.floor(t / sw.dwell + 1e-9)) % len(sw.sequence)]
 
-    def weights(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Row weights a_ij(t) (E, 1) and in-degrees (n, 1) of the topology in force at t."""
+    def links_from_weights(self, w: np.ndarray) -> Links:
+        """Links for row weights ``w`` (E,) — e.g. a topology masked by link health."""
+        w = np.asarray(w, dtype=float).reshape(-1)
+        deg = self.edges.degree(w)
+        return Links(w[:, None], deg[:, None], coupling(deg, self.pin_b, self.pin_mask))
+
+    def links(self, t: float) -> Links:
+        """The links of the topology in force at t."""
         name = self.topology_at(t)
-        got = self._weights.get(name)
-        if got is None:  # a union: build once
-            w = np.zeros((self.edges.rows, 1))
+        got = self._links.get(name)
+        if got is None:  # a union of the cycle: build once
+            w = np.zeros(self.edges.rows)
             for part in name.split("+"):
-                w = np.maximum(w, self._weights[part][0])
-            got = self._weights[name] = (w, self.edges.degree(w[:, 0])[:, None])
+                w = np.maximum(w, self._links[part].weights[:, 0])
+            got = self._links[name] = self.links_from_weights(w)
         return got
 
     def row_ages(self, t: float) -> np.ndarray:
@@ -141,8 +158,7 @@ class FormationController:
         state: np.ndarray,
         reads: np.ndarray,
         sample_times: np.ndarray,
-        weights: np.ndarray,
-        degree: np.ndarray,
+        links: Links,
     ) -> Command:
         """Autopilot references for the fleet at time t (s).
 
@@ -151,37 +167,43 @@ class FormationController:
                 and the inversion.
             reads: (E, 6) delayed states per row of ``self.edges``, in the common frame.
             sample_times: (E,) the time (s) each read describes (t − its age).
-            weights, degree: (E, 1) and (n, 1) from :meth:`weights` (possibly masked by
-                link health).
+            links: from :meth:`links` (or :meth:`links_from_weights` for masked links).
         """
         phase = self.scenario.phase_at(t)
-        zeta = self.reference.velocity(t)
+        ref = self.reference
         offsets = self._row_offsets[phase.formation]
-        pin_leader = None
         if self.use_frame:
-            offsets = offsets + self.reference.frame(sample_times)
-        if self.pin_mask is not None:
-            self_s = sample_times[self.edges.starts]
-            if self.use_frame:
-                pin_leader = self.reference.leader_in_frame(self_s)
-            else:
-                pin_leader = self.reference.leader(self_s)
+            offsets = offsets + ref.frame(sample_times)
+        y = row_values(reads, offsets, self.k1, self.c)
         u_raw = consensus_command(
-            self.edges,
-            reads,
-            offsets,
-            weights,
-            degree,
-            state[:, 3:],
-            zeta,
-            self.k1,
-            self.c,
-            self.k3,
-            self.pin_mask,
-            pin_leader,
+            self.edges, y, links.weights, links.coupling, state[:, 3:], self.k3,
+            self._bias(t, sample_times),
         )
         u, pxy, pz, fb = self.project(state, u_raw)
         return Command(self.invert(u, state), u_raw, u, pxy, pz, fb)
+
+    def _bias(self, t: float, sample_times: np.ndarray) -> np.ndarray:
+        """β of the reference and the pinning at t (NOTES S4): ξ_0 at the self-read times."""
+        ref = self.reference
+        zeta = ref.velocity(t)
+        if self.pin_mask is None:
+            return self.k3 * zeta
+        self_s = sample_times[self.edges.starts]
+        if self.use_frame:
+            # ξ_0 − P0 is constant within a reference segment: cache it per segment
+            seg = ref.segment(t)
+            if ref.segment(float(self_s.min())) == seg:
+                got = self._bias_cache.get(seg)
+                if got is None:
+                    got = self._bias_cache[seg] = reference_bias(
+                        zeta, self.k1, self.c, self.k3, self.pin_b, self.pin_mask,
+                        ref.leader_in_frame(self_s),
+                    )
+                return got
+            leader = ref.leader_in_frame(self_s)
+        else:
+            leader = ref.leader(self_s)
+        return reference_bias(zeta, self.k1, self.c, self.k3, self.pin_b, self.pin_mask, leader)
 
     def project(self, state: np.ndarray, u: np.ndarray):
         """Apply the configured projection; returns (u', changed_xy, changed_z, fallbacks)."""

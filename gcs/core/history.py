@@ -21,6 +21,9 @@ class History:
         initial: (n, 6) state at step 0.
         dt: grid spacing (s).
         horizon: the oldest age (s) that will be read; the buffer keeps enough rows.
+
+    Layout: ``size`` ring rows plus one extra row that mirrors row 0, so the sample
+    after any ring row r is always at flat row r + 1 (no second modulo on reads).
     """
 
     def __init__(self, initial: np.ndarray, dt: float, horizon: float) -> None:
@@ -28,7 +31,10 @@ class History:
         self.dt = float(dt)
         self.size = int(np.ceil(horizon / dt)) + 3
         self.n = initial.shape[0]
-        self.buf = np.empty((self.size, self.n, 6))
+        self.buf = np.empty((self.size + 1, self.n, 6))
+        self._flat = self.buf.reshape(-1, 6)
+        self._pair_offsets = np.array([0.0, self.n])
+        self._poly = hermite_poly(self.dt)
         self.k = 0
         self.max_age = (self.size - 3) * self.dt
         # initial function for t < 0: straight-line flight (rows k = -size+1 .. 0)
@@ -36,6 +42,7 @@ class History:
             row = (-back) % self.size
             self.buf[row, :, :3] = initial[:, :3] - back * dt * initial[:, 3:]
             self.buf[row, :, 3:] = initial[:, 3:]
+        self.buf[self.size] = self.buf[0]
 
     @property
     def now(self) -> float:
@@ -44,7 +51,10 @@ class History:
     def push(self, state: np.ndarray) -> None:
         """Append the (n, 6) state at step k + 1."""
         self.k += 1
-        self.buf[self.k % self.size] = state
+        row = self.k % self.size
+        self.buf[row] = state
+        if row == 0:
+            self.buf[self.size] = state
 
     def read(self, ages: np.ndarray, who: np.ndarray) -> np.ndarray:
         """States of vehicles ``who`` (E,) as of ``ages`` (E,) seconds before now.
@@ -57,25 +67,35 @@ class History:
         # θ is the fraction past k0. At age 0, θ = 0 and row k0 + 1 (not yet written)
         # gets weight 0; every row holds finite values, so it contributes nothing.
         theta = back - steps
-        k0 = self.k - back.astype(np.intp)
-        flat = self.buf.reshape(-1, 6)
-        i0 = (k0 % self.size) * self.n + who
-        i1 = ((k0 + 1) % self.size) * self.n + who
-        return hermite(flat.take(i0, axis=0), flat.take(i1, axis=0), theta, self.dt)
+        i0 = ((self.k - back) % self.size) * self.n + who
+        idx = (i0[:, None] + self._pair_offsets).astype(np.intp)  # rows k0 and k0 + 1
+        pair = self._flat.take(idx, axis=0)  # (E, 2, 6)
+        return hermite_pairs(pair, theta, self._poly)
 
 
-def hermite(s0: np.ndarray, s1: np.ndarray, theta: np.ndarray, dt: float) -> np.ndarray:
-    """Interpolate (E, 6) states between two samples dt apart at fraction θ ∈ [0, 1] (E,).
+_POWERS = np.arange(4.0)
 
-    Positions: cubic Hermite with the sampled velocities as tangents. Velocities: linear.
+
+def hermite_poly(dt: float) -> np.ndarray:
+    """(4, 8) map of [1, θ, θ², θ³] to the weights of [p0, v0, p1, v1] for the position
+    (cubic Hermite, tangents v·dt) and for the velocity (linear)."""
+    return np.array(
+        [
+            # position: h00, h10·dt, h01, h11·dt   | velocity: 0, 1 − θ, 0, θ
+            [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+            [0.0, dt, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0],
+            [-3.0, -2.0 * dt, 3.0, -dt, 0.0, 0.0, 0.0, 0.0],
+            [2.0, dt, -2.0, dt, 0.0, 0.0, 0.0, 0.0],
+        ]
+    )
+
+
+def hermite_pairs(pair: np.ndarray, theta: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Interpolate between sample pairs (E, 2, 6) at fractions θ (E,); returns (E, 6).
+
+    ``poly`` is :func:`hermite_poly` of the pair spacing. Written as one batched product
+    W(θ) @ [p0, v0, p1, v1], so the cost does not grow with the number of terms.
     """
-    th = theta[:, None]
-    th2 = th * th
-    w = np.empty_like(s0)
-    w[:, :3] = th2 * (3.0 - 2.0 * th)  # h01 for positions (h00 = 1 − h01)
-    w[:, 3:] = th  # linear weight for velocities
-    out = s0 + w * (s1 - s0)
-    h11 = (th2 * dt) * (th - 1.0)
-    h10 = h11 + (th - th2) * dt
-    out[:, :3] += h10 * s0[:, 3:] + h11 * s1[:, 3:]
-    return out
+    e = theta.shape[0]
+    w = ((theta[:, None] ** _POWERS) @ poly).reshape(e, 2, 4)
+    return np.matmul(w, pair.reshape(e, 4, 3)).reshape(e, 6)

@@ -117,11 +117,11 @@ def project_paper(
     hi = np.minimum(lim.a_max, (lim.v_max - speed) / dt)
     a_new = np.minimum(np.maximum(alpha, np.maximum(lo, 0.0)), np.maximum(hi, 0.0))
     vhat = np.where((speed > 0)[:, None], v / safe_speed[:, None], np.array([1.0, 0.0]))
-    scaled = np.where(
-        (alpha > 0)[:, None],
-        u * (a_new / np.where(alpha > 0, alpha, 1.0))[:, None],
-        vhat * a_new[:, None],
-    )
+    resize = a_new != alpha
+    # a vanishing |u| has no usable direction to scale along: push along v̂ instead
+    along_v = resize & (alpha < 1e-12)
+    scale = np.divide(a_new, alpha, out=np.ones_like(alpha), where=resize & ~along_v)
+    scaled = np.where(along_v[:, None], vhat * a_new[:, None], u * scale[:, None])
     changed = a_new != alpha
     # Eq. 19–22: heading
     theta = np.arctan2(v[:, 1], v[:, 0])

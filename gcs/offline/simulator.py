@@ -172,10 +172,9 @@ def simulate(
         rec_s.append(state.copy())
     for k in range(steps):
         t = k * dt
-        w, deg = ctl.weights(t)
         ages = ctl.row_ages(t)
         reads = hist.read(ages, src)
-        cmd = ctl.command(t, state, reads, t - ages, w, deg)
+        cmd = ctl.command(t, state, reads, t - ages, ctl.links(t))
         state = step(state, cmd.refs, plant)
         hist.push(state)
         blk_refs[fill] = cmd.refs

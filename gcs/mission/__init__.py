@@ -1,0 +1,10 @@
+"""Mission files: YAML -> validated, frozen -> compiled :class:`gcs.scenario.Scenario`.
+
+The format is described in ``missions/README.md``. Every problem in a file is reported
+in one :class:`MissionError` whose ``issues`` read ``file:line: key.path: message``.
+"""
+
+from gcs.errors import MissionError
+from gcs.mission.compile import load_mission, load_mission_text
+
+__all__ = ["MissionError", "load_mission", "load_mission_text"]
