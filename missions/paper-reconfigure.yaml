@@ -1,6 +1,8 @@
 # Fig. 4 of the paper: the Section 4 mission (paper-section4.yaml) with a reconfiguration.
-# At t = 50 s the six UAVs change from the arrowhead to a stepped line-abreast and the
-# reference speed rises from 50 to 60 m/s. Everything else is as in paper-section4.yaml.
+# At t = 75 s, once the arrowhead has settled (to under 10 cm), the six UAVs change to a
+# stepped line-abreast and the reference speed rises from 50 to 60 m/s. The paper gives no
+# time for the change; 75 s leaves the first formation settled and 125 s for the second.
+# Everything else is as in paper-section4.yaml.
 # Frame: x east, y north, z up (metres); heading counter-clockwise from +x (degrees here).
 name: paper-reconfigure
 description: Arrowhead, then at 50 s a stepped line-abreast at 60 m/s (Fig. 4).
@@ -71,10 +73,10 @@ delays:                          # NOTES S7, default 'sin' processes
     tau3: {model: sinusoid, bound: 0.08, frequency: 0.5, phase: 2.0}
 
 events:
-  - at: 50                       # s
+  - at: 75                       # s
     formation: line-abreast
     reference: {speed: 60}       # m/s; heading and altitude are kept
 
 simulation:
-  duration: 150                  # s
+  duration: 200                  # s
   dt: 0.01                       # s, controller period and the projection's delta-t (NOTES S8)

@@ -114,14 +114,14 @@ def test_section4_topologies_and_delays(section4: Scenario) -> None:
 
 def test_reconfigure_phases() -> None:
     sc = load_mission(RECONFIGURE)
-    assert sc.name == "paper-reconfigure" and sc.duration == 150.0
+    assert sc.name == "paper-reconfigure" and sc.duration == 200.0
     first, second = sc.phases
     assert (first.start, first.formation) == (0.0, "arrowhead")
     assert first.reference.velocity == (50.0, 0.0, 0.0)
-    assert (second.start, second.formation) == (50.0, "line-abreast")
+    assert (second.start, second.formation) == (75.0, "line-abreast")
     assert second.reference.velocity == (60.0, 0.0, 0.0) and second.reference.altitude == 300.0
     assert second.switching == first.switching
-    assert sc.phase_at(49.99) is first and sc.phase_at(50.0) is second
+    assert sc.phase_at(74.99) is first and sc.phase_at(75.0) is second
     line = sc.formations["line-abreast"]
     assert line.shape == (6, 3)
     assert not np.allclose(line, sc.formations["arrowhead"])

@@ -176,7 +176,12 @@ class FormationController:
             offsets = offsets + ref.frame(sample_times)
         y = row_values(reads, offsets, self.k1, self.c)
         u_raw = consensus_command(
-            self.edges, y, links.weights, links.coupling, state[:, 3:], self.k3,
+            self.edges,
+            y,
+            links.weights,
+            links.coupling,
+            state[:, 3:],
+            self.k3,
             self._bias(t, sample_times),
         )
         u, pxy, pz, fb = self.project(state, u_raw)
@@ -196,7 +201,12 @@ class FormationController:
                 got = self._bias_cache.get(seg)
                 if got is None:
                     got = self._bias_cache[seg] = reference_bias(
-                        zeta, self.k1, self.c, self.k3, self.pin_b, self.pin_mask,
+                        zeta,
+                        self.k1,
+                        self.c,
+                        self.k3,
+                        self.pin_b,
+                        self.pin_mask,
                         ref.leader_in_frame(self_s),
                     )
                 return got

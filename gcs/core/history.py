@@ -22,8 +22,10 @@ class History:
         dt: grid spacing (s).
         horizon: the oldest age (s) that will be read; the buffer keeps enough rows.
 
-    Layout: ``size`` ring rows plus one extra row that mirrors row 0, so the sample
-    after any ring row r is always at flat row r + 1 (no second modulo on reads).
+    Layout: component-major, (6, size + 1, n), so a read gathers (6, E) arrays whose
+    long axis is the row axis; per-row interpolation weights then broadcast along the
+    fast axis (about 3× faster than (E, 6) for thousands of rows). Row ``size``
+    mirrors row 0, so the sample after any ring row r is at r + 1 with no second modulo.
     """
 
     def __init__(self, initial: np.ndarray, dt: float, horizon: float) -> None:
@@ -31,18 +33,16 @@ class History:
         self.dt = float(dt)
         self.size = int(np.ceil(horizon / dt)) + 3
         self.n = initial.shape[0]
-        self.buf = np.empty((self.size + 1, self.n, 6))
-        self._flat = self.buf.reshape(-1, 6)
-        self._pair_offsets = np.array([0.0, self.n])
-        self._poly = hermite_poly(self.dt)
+        self.buf = np.empty((6, self.size + 1, self.n))
+        self._flat = self.buf.reshape(6, -1)
         self.k = 0
         self.max_age = (self.size - 3) * self.dt
         # initial function for t < 0: straight-line flight (rows k = -size+1 .. 0)
         for back in range(self.size):
             row = (-back) % self.size
-            self.buf[row, :, :3] = initial[:, :3] - back * dt * initial[:, 3:]
-            self.buf[row, :, 3:] = initial[:, 3:]
-        self.buf[self.size] = self.buf[0]
+            self.buf[:3, row] = (initial[:, :3] - back * dt * initial[:, 3:]).T
+            self.buf[3:, row] = initial[:, 3:].T
+        self.buf[:, self.size] = self.buf[:, 0]
 
     @property
     def now(self) -> float:
@@ -52,14 +52,15 @@ class History:
         """Append the (n, 6) state at step k + 1."""
         self.k += 1
         row = self.k % self.size
-        self.buf[row] = state
+        self.buf[:, row] = state.T
         if row == 0:
-            self.buf[self.size] = state
+            self.buf[:, self.size] = state.T
 
     def read(self, ages: np.ndarray, who: np.ndarray) -> np.ndarray:
         """States of vehicles ``who`` (E,) as of ``ages`` (E,) seconds before now.
 
-        Returns (E, 6). Ages must be ≥ 0; ages beyond the horizon are clipped to it.
+        Returns (E, 6) (a transposed view of a (6, E) array). Ages must be ≥ 0; ages
+        beyond the horizon are clipped to it.
         """
         steps = np.minimum(ages, self.max_age) / self.dt
         back = np.ceil(steps)
@@ -67,35 +68,24 @@ class History:
         # θ is the fraction past k0. At age 0, θ = 0 and row k0 + 1 (not yet written)
         # gets weight 0; every row holds finite values, so it contributes nothing.
         theta = back - steps
-        i0 = ((self.k - back) % self.size) * self.n + who
-        idx = (i0[:, None] + self._pair_offsets).astype(np.intp)  # rows k0 and k0 + 1
-        pair = self._flat.take(idx, axis=0)  # (E, 2, 6)
-        return hermite_pairs(pair, theta, self._poly)
+        i0 = (((self.k - back) % self.size) * self.n + who).astype(np.intp)
+        s0 = self._flat.take(i0, axis=1)
+        s1 = self._flat.take(i0 + self.n, axis=1)
+        return hermite(s0, s1, theta, self.dt).T
 
 
-_POWERS = np.arange(4.0)
+def hermite(s0: np.ndarray, s1: np.ndarray, theta: np.ndarray, dt: float) -> np.ndarray:
+    """Interpolate component-major samples (6, E) dt apart at fractions θ ∈ [0, 1] (E,).
 
-
-def hermite_poly(dt: float) -> np.ndarray:
-    """(4, 8) map of [1, θ, θ², θ³] to the weights of [p0, v0, p1, v1] for the position
-    (cubic Hermite, tangents v·dt) and for the velocity (linear)."""
-    return np.array(
-        [
-            # position: h00, h10·dt, h01, h11·dt   | velocity: 0, 1 − θ, 0, θ
-            [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0],
-            [0.0, dt, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0],
-            [-3.0, -2.0 * dt, 3.0, -dt, 0.0, 0.0, 0.0, 0.0],
-            [2.0, dt, -2.0, dt, 0.0, 0.0, 0.0, 0.0],
-        ]
-    )
-
-
-def hermite_pairs(pair: np.ndarray, theta: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Interpolate between sample pairs (E, 2, 6) at fractions θ (E,); returns (E, 6).
-
-    ``poly`` is :func:`hermite_poly` of the pair spacing. Written as one batched product
-    W(θ) @ [p0, v0, p1, v1], so the cost does not grow with the number of terms.
+    Positions (rows 0–2): cubic Hermite with the sampled velocities as tangents;
+    velocities (rows 3–5): linear. Returns (6, E).
     """
-    e = theta.shape[0]
-    w = ((theta[:, None] ** _POWERS) @ poly).reshape(e, 2, 4)
-    return np.matmul(w, pair.reshape(e, 4, 3)).reshape(e, 6)
+    th2 = theta * theta
+    h01 = th2 * (3.0 - 2.0 * theta)  # h00 = 1 − h01
+    h11 = (th2 * dt) * (theta - 1.0)
+    h10 = h11 + (theta - th2) * dt
+    out = s1 - s0
+    out *= np.where(np.arange(6)[:, None] < 3, h01, theta)
+    out += s0
+    out[:3] += h10 * s0[3:] + h11 * s1[3:]
+    return out

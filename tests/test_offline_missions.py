@@ -1,0 +1,197 @@
+"""The shipped missions flown offline: the issue's acceptance figures, and the CLI outputs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.cli import main
+from gcs.mission import load_mission
+from gcs.offline import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+SECTION4 = ROOT / "missions" / "paper-section4.yaml"
+RECONFIGURE = ROOT / "missions" / "paper-reconfigure.yaml"
+SUMMARY_KEYS = {
+    "formation_error_m",
+    "velocity_error_mps",
+    "altitude_error_m",
+    "convergence_time_s",
+    "violations",
+    "sim_time_s",
+    "wall_time_s",
+    "steps",
+    "vehicles",
+    "mode",
+    "projection",
+}
+LIMITS = {"speed", "accel", "heading_rate", "climb_rate", "climb_accel"}
+
+
+@pytest.fixture(scope="module")
+def section4():
+    return load_mission(SECTION4)
+
+
+@pytest.fixture(scope="module")
+def corrected(section4):
+    return simulate(section4, "corrected")
+
+
+@pytest.fixture(scope="module")
+def paper(section4):
+    return simulate(section4, "paper")
+
+
+def test_corrected_mode_reaches_the_formation_within_every_limit(corrected):
+    s = corrected.summary()
+    assert s["formation_error_m"] < 1e-3
+    assert s["velocity_error_mps"] < 1e-3
+    assert s["altitude_error_m"] < 1e-2
+    assert s["violations"] == dict.fromkeys(LIMITS, 0)
+    assert s["convergence_time_s"] is not None and s["convergence_time_s"] < 100
+    assert (s["mode"], s["projection"], s["steps"], s["vehicles"]) == (
+        "corrected",
+        "tangential",
+        15000,
+        6,
+    )
+
+
+def test_the_final_formation_is_the_arrowhead(corrected, section4):
+    pos = corrected.final_state[:, :3]
+    r = section4.formations["arrowhead"]
+    d = (pos - pos[0]) - (r - r[0])
+    assert np.abs(d).max() < 1e-3
+    assert np.allclose(pos[:, 2], 300.0, atol=1e-2)
+    np.testing.assert_allclose(corrected.final_state[:, 3:], [[50.0, 0, 0]] * 6, atol=1e-3)
+
+
+def test_paper_mode_shows_the_printed_protocols_delay_bias(paper):
+    s = paper.summary()
+    assert 0.5 < s["formation_error_m"] < 2.0
+    assert 0.5 < s["velocity_error_mps"] < 2.0
+    assert s["convergence_time_s"] is None
+    # the printed one-step climb prediction overshoots the climb-acceleration limit (S6)
+    assert s["violations"]["climb_accel"] > 0
+    assert paper.violations.worst["climb_accel"] == pytest.approx(0.082, abs=0.005)
+    for k in ("speed", "accel", "heading_rate", "climb_rate"):
+        assert s["violations"][k] == 0
+
+
+def test_reconfiguration_converges_to_the_second_formation():
+    sc = load_mission(RECONFIGURE)
+    event = sc.phases[1]
+    r = simulate(sc)
+    k_event = round(event.start / sc.dt)
+    assert r.formation_error[k_event - 1] < 0.1  # flying the first formation at the change
+    assert r.formation_error[k_event + 1] > 10  # the new offsets are far away
+    assert r.formation_error[-1] < 1e-2
+    second = sc.formations[event.formation]
+    pos = r.final_state[:, :3]
+    assert np.abs((pos - pos[0]) - (second - second[0])).max() < 1e-2
+    speed = np.hypot(r.final_state[:, 3], r.final_state[:, 4])
+    np.testing.assert_allclose(speed, np.hypot(*event.reference.velocity[:2]), atol=1e-2)
+    assert sum(r.violations.counts.values()) == 0
+
+
+def test_offline_cli_writes_the_documented_files(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["offline", str(SECTION4), "--out", str(out), "--duration", "5", "--no-progress"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == SUMMARY_KEYS
+    assert set(summary["violations"]) == LIMITS
+    assert summary["steps"] == 500 and summary["sim_time_s"] == pytest.approx(5.0)
+    header = (out / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert header[:5] == [
+        "t_s",
+        "formation_error_m",
+        "velocity_error_mps",
+        "altitude_error_m",
+        "topology",
+    ]
+    assert "vz_6" in header
+    assert len((out / "timeseries.csv").read_text().splitlines()) == 1 + 51  # 10 Hz + t=0
+    png = (out / "figure3.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20000
+    assert "formation error" in capsys.readouterr().out
+
+
+def test_compare_prints_both_modes_side_by_side(tmp_path, capsys):
+    code = main(
+        [
+            "compare",
+            str(SECTION4),
+            "--out",
+            str(tmp_path),
+            "--duration",
+            "3",
+            "--no-progress",
+            "--no-plots",
+        ]
+    )
+    assert code == 0
+    out = capsys.readouterr().out
+    header = next(line for line in out.splitlines() if "corrected/tangential" in line)
+    assert "paper/paper" in header
+    both = json.loads((tmp_path / "comparison.json").read_text())
+    assert set(both) == {"corrected", "paper"}
+
+
+def test_check_reports_tree_eigenvalues_and_margin(capsys):
+    assert main(["check", str(SECTION4)]) == 0
+    out = capsys.readouterr().out
+    assert "union over a cycle has a directed spanning tree" in out
+    assert "0.5858" in out and "3.414" in out
+    assert "uniform-delay margin: 0.2013 s" in out
+    assert "39.7 % of the margin" in out
+    assert out.strip().endswith("OK")
+
+
+def test_check_warns_when_delays_approach_the_margin(tmp_path, capsys):
+    text = SECTION4.read_text().replace("bound: 0.08,", "bound: 0.15,")
+    bad = tmp_path / "slow.yaml"
+    bad.write_text(text)
+    assert main(["check", str(bad)]) == 0
+    assert "WARNING: the largest delay exceeds 50 % of the margin" in capsys.readouterr().out
+
+
+def test_a_bad_mission_is_an_error_naming_file_line_and_key(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(SECTION4.read_text().replace("k2: 1.1", "k2: -1.1"))
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs", "check", str(bad)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=False,
+    )
+    assert proc.returncode == 2
+    line = next(i for i, t in enumerate(bad.read_text().splitlines(), 1) if "k2: -1.1" in t)
+    assert f"{bad}:{line}: gains.k2" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_pure_core_imports_only_numpy_and_the_standard_library():
+    import ast
+
+    allowed_roots = {"numpy", "gcs", "vehicle_sim"} | set(sys.stdlib_module_names)
+    pure = [*sorted((ROOT / "gcs" / "core").glob("*.py")), ROOT / "vehicle_sim" / "model.py"]
+    for path in pure:
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for name in names:
+                root = name.split(".")[0]
+                assert root in allowed_roots, f"{path.name} imports {name}"
+                if root == "gcs":
+                    assert name.startswith(("gcs.core", "gcs.scenario")), f"{path.name}: {name}"
+                assert root not in {"asyncio", "socket", "time", "io", "os", "pathlib"}, name
