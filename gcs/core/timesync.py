@@ -1,0 +1,49 @@
+"""Clock offset from MAVLink TIMESYNC exchanges (pure; times in seconds).
+
+We send TIMESYNC(tc1 = 0, ts1 = our time). The vehicle answers tc1 = its time, ts1 echoed.
+On the answer at our time t_r: round trip rtt = t_r − ts1 and, assuming a symmetric path,
+offset = tc1 − (ts1 + t_r)/2 (vehicle time minus ours). Exchanges with the smallest round
+trips are the least disturbed by queueing, so the estimate is the offset of the
+minimum-RTT exchange among the last ``window`` ones.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+
+class OffsetEstimator:
+    """Offset (vehicle clock − local clock, s) and round trip of one vehicle link."""
+
+    def __init__(self, window: int = 16) -> None:
+        self._samples: deque[tuple[float, float]] = deque(maxlen=window)  # (rtt, offset)
+
+    def add(self, sent: float, remote: float, received: float) -> None:
+        """One exchange: our send time, the vehicle's time, our receive time (s)."""
+        rtt = received - sent
+        if rtt < 0:
+            return
+        self._samples.append((rtt, remote - 0.5 * (sent + received)))
+
+    @property
+    def ready(self) -> bool:
+        return bool(self._samples)
+
+    @property
+    def offset(self) -> float:
+        if not self._samples:
+            raise LookupError("no TIMESYNC exchange yet")
+        return min(self._samples)[1]
+
+    @property
+    def rtt(self) -> float:
+        if not self._samples:
+            raise LookupError("no TIMESYNC exchange yet")
+        return min(self._samples)[0]
+
+    def to_local(self, remote_time: float) -> float:
+        """A vehicle time stamp expressed on the local clock."""
+        return remote_time - self.offset
+
+    def reset(self) -> None:
+        self._samples.clear()

@@ -1,0 +1,108 @@
+"""Received state samples per vehicle, at irregular times, read at arbitrary times.
+
+The formation service gets each vehicle's state as timestamped telemetry: irregular,
+possibly lost, late or reordered. :class:`TrackStore` keeps the newest ``depth`` samples of
+every vehicle sorted by time, and :meth:`TrackStore.read` returns, for many (vehicle, time)
+rows at once, the state at that time: cubic Hermite between the bracketing samples (using
+their velocities), constant-velocity extrapolation past the newest sample, straight-line
+flight before the oldest. Pure numpy; times are seconds on the service clock.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class TrackStore:
+    """Per-vehicle sorted sample buffers, newest at the right.
+
+    Arrays: ``times`` (n, depth) with −inf where no sample was stored yet, ``states``
+    (n, depth, 6) ξ, ζ in the common frame (m, m/s).
+    """
+
+    def __init__(self, n: int, depth: int = 64) -> None:
+        self.n = n
+        self.depth = depth
+        self.times = np.full((n, depth), -np.inf)
+        self.states = np.zeros((n, depth, 6))
+        self.count = np.zeros(n, dtype=np.intp)
+        self.late = 0  # samples that arrived after a newer one (inserted in order)
+        self.duplicates = 0  # samples with a time already stored (dropped)
+
+    @property
+    def latest_time(self) -> np.ndarray:
+        """Time of every vehicle's newest sample (n,); −inf if none."""
+        return self.times[:, -1]
+
+    def latest_state(self) -> np.ndarray:
+        return self.states[:, -1]
+
+    def add(self, i: int, t: float, state: np.ndarray) -> bool:
+        """Store vehicle i's (6,) state at time t. Returns False for a duplicate time."""
+        times = self.times[i]
+        if t > times[-1]:
+            times[:-1] = times[1:]
+            self.states[i, :-1] = self.states[i, 1:]
+            times[-1] = t
+            self.states[i, -1] = state
+        else:
+            pos = int(np.searchsorted(times, t))
+            if pos < self.depth and times[pos] == t:
+                self.duplicates += 1
+                return False
+            if pos == 0:  # older than everything kept: no room for it
+                self.late += 1
+                return True
+            self.late += 1
+            # shift the older part left by one and insert at pos − 1
+            times[: pos - 1] = times[1:pos]
+            self.states[i, : pos - 1] = self.states[i, 1:pos]
+            times[pos - 1] = t
+            self.states[i, pos - 1] = state
+        self.count[i] = min(self.count[i] + 1, self.depth)
+        return True
+
+    def reset(self, i: int) -> None:
+        """Forget vehicle i's samples (e.g. after its clock restarted)."""
+        self.times[i] = -np.inf
+        self.count[i] = 0
+
+    def read(self, who: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (E, 6) of vehicles ``who`` (E,) at times ``at`` (E,) and, per row, the
+        time (E,) of the newest sample the read used (≤ at unless it extrapolated back).
+
+        Vehicles without any sample give NaN states.
+        """
+        T = self.times[who]  # (E, depth)
+        k = (at[:, None] >= T).sum(axis=1)  # samples at or before `at` (−inf counts)
+        e = np.arange(who.shape[0])
+        newest = k == self.depth
+        i1 = np.minimum(k, self.depth - 1)
+        i0 = np.maximum(i1 - 1, 0)
+        t0 = T[e, i0]
+        t1 = T[e, i1]
+        s0 = self.states[who, i0]
+        s1 = self.states[who, i1]
+        before = (k == 0) | ~np.isfinite(t0)  # `at` precedes the oldest sample
+        # extrapolation anchor: newest sample when past it, oldest when before it
+        none = self.count[who] == 0
+        anchor_t = np.where(none, at, np.where(newest | before, t1, t0))
+        anchor_s = np.where((newest | before)[:, None], s1, s0)
+        out = anchor_s.copy()
+        out[:, :3] += (at - anchor_t)[:, None] * anchor_s[:, 3:]
+        inner = ~(newest | before)
+        if inner.any():
+            h = t1[inner] - t0[inner]
+            th = (at[inner] - t0[inner]) / h
+            th2 = th * th
+            h01 = th2 * (3.0 - 2.0 * th)
+            h11 = (th2 * (th - 1.0) * h)[:, None]
+            h10 = h11 + ((th - th2) * h)[:, None]
+            a, b = s0[inner], s1[inner]
+            pos = a[:, :3] + h01[:, None] * (b[:, :3] - a[:, :3]) + h10 * a[:, 3:] + h11 * b[:, 3:]
+            vel = a[:, 3:] + th[:, None] * (b[:, 3:] - a[:, 3:])
+            out[inner] = np.concatenate([pos, vel], axis=1)
+        used = np.where(newest | before, t1, t0)
+        if none.any():
+            out[none] = np.nan
+        return out, used
