@@ -76,3 +76,19 @@ def test_eq8_is_the_special_case_k1_1_c_alpha_no_k3():
     # Eq. 8: u_i = −Σ a_ij [(ξ_i − ξ_j) + α(ζ_i − ζ_j)]
     assert u[0, 0] == pytest.approx(-((0 - 3) + alpha * (1 - 2)))
     assert u[1, 0] == pytest.approx(-((3 - 0) + alpha * (2 - 1)))
+
+
+def test_speed_references_are_clamped_into_the_speed_range():
+    from gcs.core.controller import saturate_reference
+    from gcs.scenario import Limits
+
+    lim = Limits(10, 600, -49, 49, -1.5, 1.5, -30, 30, -5, 5)
+    state = np.array([[0, 0, 0, 50.0, 0, 0]] * 4)
+    refs = np.array([[900.0, 1200, 300], [3.0, 4, 300], [0.0, 0, 300], [100.0, 0, 300]])
+    out, sat = saturate_reference(refs, state, lim)
+    assert sat.tolist() == [True, True, True, False]
+    np.testing.assert_allclose(out[0, :2], [360.0, 480.0])  # 600 along the same direction
+    np.testing.assert_allclose(out[1, :2], [6.0, 8.0])  # raised to 10
+    np.testing.assert_allclose(out[2, :2], [10.0, 0.0])  # along the current velocity
+    np.testing.assert_allclose(out[3], refs[3])
+    np.testing.assert_allclose(out[:, 2], 300.0)  # altitude references untouched

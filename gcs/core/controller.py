@@ -57,6 +57,36 @@ class Command:
     projected_xy: np.ndarray
     projected_z: np.ndarray
     fallbacks: int
+    saturated: np.ndarray
+    """(n,) vehicles whose speed reference was clamped into [v_min, v_max]."""
+
+
+def saturate_reference(refs: np.ndarray, state: np.ndarray, lim) -> tuple[np.ndarray, np.ndarray]:
+    """Clamp the speed references |v_c| (n,) into [v_min, v_max], keeping their direction.
+
+    The inversion asks the slow Eq. 5 autopilot (τ_v = 10 s) for references far beyond the
+    vehicle's speed range while it manoeuvres (v_c = v + τ_v u); a real autopilot would
+    refuse or clip those, and the service must never send a setpoint outside the vehicle
+    limits. The same clamp runs offline, so both fly the same law. A zero reference with
+    v_min > 0 is pushed along the current velocity. Returns (refs, clamped mask).
+    """
+    vc = refs[:, :2]
+    speed = np.hypot(vc[:, 0], vc[:, 1])
+    low = speed < lim.v_min
+    high = speed > lim.v_max
+    sat = low | high
+    if not sat.any():
+        return refs, sat
+    out = refs.copy()
+    target = np.where(high, lim.v_max, lim.v_min)
+    zero = speed <= 1e-12
+    along = np.where(zero[:, None], state[:, 3:5], vc)
+    norm = np.hypot(along[:, 0], along[:, 1])
+    norm = np.where(norm > 0, norm, 1.0)
+    scaled = along * (target / norm)[:, None]
+    scaled[zero & (np.hypot(state[:, 3], state[:, 4]) == 0)] = (lim.v_min, 0.0)
+    out[:, :2] = np.where(sat[:, None], scaled, vc)
+    return out, sat
 
 
 class FormationController:
@@ -185,7 +215,8 @@ class FormationController:
             self._bias(t, sample_times),
         )
         u, pxy, pz, fb = self.project(state, u_raw)
-        return Command(self.invert(u, state), u_raw, u, pxy, pz, fb)
+        refs, sat = saturate_reference(self.invert(u, state), state, self.limits)
+        return Command(refs, u_raw, u, pxy, pz, fb, sat)
 
     def _bias(self, t: float, sample_times: np.ndarray) -> np.ndarray:
         """β of the reference and the pinning at t (NOTES S4): ξ_0 at the self-read times."""

@@ -136,6 +136,7 @@ def simulate(
     blk_refs = np.empty((block, n, 3))
     blk_pxy = np.empty((block, n), dtype=bool)
     blk_pz = np.empty((block, n), dtype=bool)
+    blk_sat = np.empty((block, n), dtype=bool)
     times = np.arange(steps + 1) * dt
     e_f = np.empty(steps + 1)
     e_v = np.empty(steps + 1)
@@ -143,7 +144,7 @@ def simulate(
     rec_t: list[float] = []
     rec_s: list[np.ndarray] = []
     src = ctl.edges.src
-    stats = {"act_xy": 0, "act_z": 0, "backward": 0, "max_ref": 0.0}
+    stats = {"act_xy": 0, "act_z": 0, "backward": 0, "max_ref": 0.0, "sat": 0}
     fallbacks = 0
     fill = 0
     wall0 = time.perf_counter()
@@ -166,6 +167,7 @@ def simulate(
             stats["backward"] += int(np.count_nonzero((vc * seg[:-1, :, 3:5]).sum(axis=2) < 0))
             stats["act_xy"] += int(np.count_nonzero(blk_pxy[:m]))
             stats["act_z"] += int(np.count_nonzero(blk_pz[:m]))
+            stats["sat"] += int(np.count_nonzero(blk_sat[:m]))
 
     if record_states:
         rec_t.append(0.0)
@@ -180,6 +182,7 @@ def simulate(
         blk_refs[fill] = cmd.refs
         blk_pxy[fill] = cmd.projected_xy
         blk_pz[fill] = cmd.projected_z
+        blk_sat[fill] = cmd.saturated
         fill += 1
         blk[fill] = state
         fallbacks += cmd.fallbacks
@@ -213,4 +216,5 @@ def simulate(
         head_fallback=fallbacks,
         max_ref_speed=stats["max_ref"],
         backward_refs=stats["backward"],
+        extra={"reference_saturations": stats["sat"]},
     )
