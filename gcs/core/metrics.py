@@ -79,6 +79,26 @@ class ViolationCounter:
             rel = max(rel, float(np.max(under, initial=-np.inf)) / abs(lo))
         self.worst[name] = max(self.worst[name], rel)
 
+    def update_pairs(self, prev: np.ndarray, nxt: np.ndarray, dt: np.ndarray) -> None:
+        """Add transitions between pairs of states (m, 6) that are ``dt`` (m,) apart.
+
+        For irregular telemetry; a pair's rates are averages over its own interval.
+        """
+        lim = self.limits
+        v0, v1 = prev[:, 3:5], nxt[:, 3:5]
+        s0 = np.hypot(v0[:, 0], v0[:, 1])
+        s1 = np.hypot(v1[:, 0], v1[:, 1])
+        self._check("speed", s1, lim.v_min, lim.v_max)
+        self._check("climb_rate", nxt[:, 5], lim.zdot_min, lim.zdot_max)
+        self._check("accel", (s1 - s0) / dt, lim.a_min, lim.a_max)
+        omega = wrap(np.arctan2(v1[:, 1], v1[:, 0]) - np.arctan2(v0[:, 1], v0[:, 0])) / dt
+        moving = (s0 > self.min_speed_for_heading) & (s1 > self.min_speed_for_heading)
+        self._check("heading_rate", np.where(moving, omega, 0.0), lim.omega_min, lim.omega_max)
+        self._check("climb_accel", (nxt[:, 5] - prev[:, 5]) / dt, lim.zddot_min, lim.zddot_max)
+        a_abs = np.hypot(*(v1 - v0).T) / dt
+        a_lim = max(abs(lim.a_min), abs(lim.a_max))
+        self.total_accel_over += int(np.count_nonzero(a_abs > a_lim * (1 + self.tol)))
+
     def update(self, states: np.ndarray) -> None:
         """Add the transitions of a block of consecutive states (T, n, 6), T ≥ 2."""
         lim = self.limits

@@ -1,0 +1,229 @@
+"""One vehicle's MAVLink link as the formation service sees it.
+
+Owns the UDP endpoint (``udpin``: it binds a port and answers whoever talks to it), the
+decoder of that link, the vehicle's reported state (mode, armed, home), its TIMESYNC
+offset, and the command protocol (COMMAND_LONG with retries, matched COMMAND_ACK).
+It turns LOCAL_POSITION_NED samples into states in the service's common frame and hands
+them to a callback; it keeps no control logic.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.core.timesync import OffsetEstimator
+from gcs.errors import LinkTimeoutError
+from protocol.clock import Clock
+from protocol.codec import Decoder, Encoder
+from protocol.enums import MavCmd, MavResult
+from protocol.geo import LocalFrame, ned_to_enu
+from protocol.messages import (
+    CommandAck,
+    CommandLong,
+    Heartbeat,
+    HomePosition,
+    LocalPositionNed,
+    Message,
+    Statustext,
+    Timesync,
+)
+from protocol.px4 import Px4Mode, decode_custom_mode
+from protocol.tlog import TlogWriter
+from protocol.udp import Datagram, UdpEndpoint
+
+log = logging.getLogger("gcs.link")
+
+GCS_SYSID = 255
+GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
+ARMED_FLAG = 128
+
+
+@dataclass
+class VehicleStatus:
+    """What the vehicle last told us (times on the service clock, s)."""
+
+    sysid: int | None = None
+    last_heartbeat: float = -math.inf
+    last_position: float = -math.inf
+    mode: Px4Mode | None = None
+    armed: bool = False
+    home_lla: tuple[float, float, float] | None = None
+    home_enu: np.ndarray | None = None  # home in the common frame, (3,) ENU metres
+    texts: list[str] = field(default_factory=list)
+
+
+class VehicleLink:
+    """The service's side of vehicle ``index``'s link.
+
+    Args:
+        index: 0-based position of the vehicle in the scenario.
+        expected_sysid: the sysid to accept (others on this port are ignored).
+        endpoint: an open UDP endpoint bound to this link's port.
+        encoder: the service's shared MAVLink encoder (sysid 255, compid 190).
+        frame: the common local frame (its origin fixes the service's ENU axes).
+        clock: the service clock.
+        on_sample: called with (index, time on the service clock, (6,) ENU state).
+        tlog: where every frame in and out is logged (optional).
+    """
+
+    def __init__(
+        self,
+        index: int,
+        expected_sysid: int,
+        endpoint: UdpEndpoint,
+        encoder: Encoder,
+        frame: LocalFrame,
+        clock: Clock,
+        on_sample: Callable[[int, float, np.ndarray], None],
+        tlog: TlogWriter | None = None,
+        unix_time: Callable[[], float] | None = None,
+    ) -> None:
+        self.index = index
+        self.expected_sysid = expected_sysid
+        self.endpoint = endpoint
+        self.encoder = encoder
+        self.frame = frame
+        self.clock = clock
+        self.on_sample = on_sample
+        self.tlog = tlog
+        self.unix_time = unix_time
+        self.decoder = Decoder()
+        self.status = VehicleStatus()
+        self.timesync = OffsetEstimator()
+        self._acks: dict[int, asyncio.Future[CommandAck]] = {}
+        self._ts_pending: dict[int, float] = {}
+        self.other_sysid = 0
+        self.samples = 0
+        self.lost = 0  # estimated from gaps in the vehicle's sequence numbers
+        self._last_seq: int | None = None
+
+    # -- receiving -------------------------------------------------------------------
+    def handle(self, dg: Datagram) -> None:
+        """Process one received datagram (never raises on its content)."""
+        now = self.clock.now()
+        if self.tlog is not None and self.unix_time is not None:
+            self.tlog.write_datagram(dg.data, self.unix_time())
+        for msg in self.decoder.decode(dg.data):
+            if msg.src_system != self.expected_sysid:
+                self.other_sysid += 1
+                continue
+            if msg.src_component == 1:
+                if self._last_seq is not None:
+                    gap = (msg.packet_seq - self._last_seq - 1) & 0xFF
+                    if 0 < gap < 128:  # a larger jump is a reordered or repeated frame
+                        self.lost += gap
+                self._last_seq = msg.packet_seq
+            self._dispatch(msg, now)
+
+    def _dispatch(self, msg: Message, now: float) -> None:
+        st = self.status
+        if isinstance(msg, Heartbeat):
+            if msg.src_component != 1:
+                return
+            st.sysid = msg.src_system
+            st.last_heartbeat = now
+            st.mode = decode_custom_mode(msg.custom_mode)
+            st.armed = bool(msg.base_mode & ARMED_FLAG)
+        elif isinstance(msg, LocalPositionNed):
+            self._position(msg, now)
+        elif isinstance(msg, HomePosition):
+            lla = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+            if st.home_lla != lla:
+                st.home_lla = lla
+                st.home_enu = np.asarray(self.frame.to_enu(*lla), dtype=float)
+                log.info("vehicle %d home %.7f, %.7f, %.3f m -> ENU %s", self.expected_sysid,
+                         *lla, np.round(st.home_enu, 3))
+        elif isinstance(msg, Timesync):
+            if msg.tc1 != 0:
+                sent = self._ts_pending.pop(msg.ts1, None)
+                if sent is not None:
+                    self.timesync.add(sent, msg.tc1 * 1e-9, now)
+        elif isinstance(msg, CommandAck):
+            fut = self._acks.get(msg.command)
+            if fut is not None and not fut.done() and msg.result != MavResult.IN_PROGRESS:
+                fut.set_result(msg)
+        elif isinstance(msg, Statustext):
+            text = msg.text if isinstance(msg.text, str) else str(msg.text)
+            st.texts.append(text)
+            del st.texts[:-20]
+            log.info("vehicle %d says: %s", self.expected_sysid, text)
+
+    def _position(self, msg: LocalPositionNed, now: float) -> None:
+        st = self.status
+        if st.home_enu is None or not self.timesync.ready:
+            return  # not yet placeable in the common frame or on the service clock
+        t = self.timesync.to_local(msg.time_boot_ms * 1e-3)
+        ned = np.array([[msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz]], dtype=float)
+        enu = ned_to_enu(ned)
+        state = np.concatenate([st.home_enu + enu[0], enu[1]])
+        st.last_position = now
+        self.samples += 1
+        self.on_sample(self.index, t, state)
+
+    # -- sending ---------------------------------------------------------------------
+    def send(self, msg: Message) -> None:
+        data = self.encoder.encode(msg)
+        if self.tlog is not None and self.unix_time is not None:
+            self.tlog.write_frame(data, self.unix_time())
+        self.endpoint.send(data)
+
+    def send_timesync(self) -> None:
+        now = self.clock.now()
+        ts1 = int(now * 1e9)
+        self._ts_pending[ts1] = now
+        if len(self._ts_pending) > 32:
+            for k in sorted(self._ts_pending)[:-16]:
+                del self._ts_pending[k]
+        self.send(Timesync(tc1=0, ts1=ts1))
+
+    async def command(
+        self, command: int, params: tuple[float, ...] = (), *, timeout: float = 0.5,
+        retries: int = 3,
+    ) -> CommandAck:
+        """COMMAND_LONG with the MAVLink command protocol: resend on no ACK.
+
+        Raises:
+            LinkTimeoutError: no ACK after ``retries`` attempts of ``timeout`` seconds.
+        """
+        p = (list(params) + [math.nan] * 7)[:7]
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[CommandAck] = loop.create_future()
+        self._acks[command] = fut
+        try:
+            for attempt in range(retries + 1):
+                self.send(CommandLong(
+                    target_system=self.expected_sysid, target_component=1, command=command,
+                    confirmation=attempt, param1=p[0], param2=p[1], param3=p[2], param4=p[3],
+                    param5=p[4], param6=p[5], param7=p[6],
+                ))
+                try:
+                    async with asyncio.timeout(timeout):
+                        return await asyncio.shield(fut)
+                except TimeoutError:
+                    continue
+            raise LinkTimeoutError(
+                f"vehicle {self.expected_sysid}: no ACK for command {command} after "
+                f"{retries + 1} attempts of {timeout} s"
+            )
+        finally:
+            self._acks.pop(command, None)
+
+    async def set_mode(self, mode: Px4Mode, **kw) -> bool:
+        """DO_SET_MODE to a PX4 mode; True when the vehicle accepted it."""
+        base = 1 | (ARMED_FLAG if self.status.armed else 0)
+        ack = await self.command(MavCmd.DO_SET_MODE, (base, mode.main, mode.sub), **kw)
+        return ack.result == MavResult.ACCEPTED
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float, **kw) -> bool:
+        ack = await self.command(MavCmd.SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate_hz), **kw)
+        return ack.result == MavResult.ACCEPTED
+
+    async def request_message(self, msg_id: int, **kw) -> bool:
+        ack = await self.command(MavCmd.REQUEST_MESSAGE, (msg_id,), **kw)
+        return ack.result == MavResult.ACCEPTED

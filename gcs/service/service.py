@@ -1,0 +1,504 @@
+"""The formation service daemon: reads every vehicle's telemetry, flies the consensus law.
+
+One asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat, the
+TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position), and
+the control task. Each control tick (Δt of the mission) it
+
+1. reads every row of the network (self reads and neighbour links) from the telemetry
+   tracks at ``t − τ_ij(t)``, where τ_ij is the mission's inter-vehicle delay model: the
+   service *is* the inter-vehicle network, so vehicle i's law sees neighbour j's state as
+   of t − τ_ij, on top of whatever age the telemetry itself had;
+2. drops vehicles whose telemetry is older than ``link_timeout`` from their neighbours'
+   sets (a topology switch, logged), and warns when the union of the graphs loses its
+   spanning tree;
+3. computes the commands with the same pure controller as the offline simulator and
+   sends SET_POSITION_TARGET_LOCAL_NED (vx, vy, z; type_mask 0xDE3) to every engaged
+   vehicle, in that vehicle's own LOCAL_NED frame.
+
+Ticks follow the vehicles' own step grid (its phase is measured from the sample times):
+a tick runs shortly after step k, with step k's telemetry in hand, and its setpoint is
+applied over the vehicle's step k → k+1, as in the offline simulator. The state at step k
+comes from the newest sample propagated with the Eq. 5 model under the references in
+force, so an older sample still gives the exact state.
+
+Sample times are on the service clock, mapped from each vehicle's clock through its
+TIMESYNC offset. Positions go into one common ENU frame (origin ``options.origin``)
+through each vehicle's HOME_POSITION, so vehicles with different homes agree.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from gcs.core.controller import FormationController, Links
+from gcs.core.graph import has_spanning_tree
+from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
+from gcs.core.predict import Predictor, steady_refs
+from gcs.core.tracks import TrackStore
+from gcs.errors import LinkTimeoutError
+from gcs.offline.simulator import RunResult
+from gcs.scenario import Mode, Projection, Scenario
+from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
+from protocol.clock import Clock, SimClock
+from protocol.codec import Encoder
+from protocol.enums import MavAutopilot, MavState, MavType
+from protocol.geo import LocalFrame
+from protocol.messages import Heartbeat, HomePosition, LocalPositionNed
+from protocol.px4 import Px4Mode
+from protocol.setpoint import velocity_altitude_setpoint
+from protocol.tlog import TlogWriter
+from protocol.udp import Inbox, UdpEndpoint
+
+log = logging.getLogger("gcs.service")
+
+DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
+"""The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    """How the service connects and flies. Times in seconds on the service clock."""
+
+    mode: Mode | None = None
+    projection: Projection | None = None
+    bind_host: str = "0.0.0.0"
+    base_port: int = 14540
+    ports: tuple[int, ...] | None = None
+    origin: tuple[float, float, float] = DEFAULT_ORIGIN
+    link_timeout: float = 0.5
+    telemetry_hz: float = 100.0
+    connect_timeout: float = 60.0
+    duration: float | None = None
+    """Mission time to fly; None: the scenario's duration; inf: until stopped."""
+    tick_offset: float | None = None
+    """When a tick runs after the vehicles' step it commands, as a fraction of Δt: late
+    enough for that step's telemetry to be in, early enough for the setpoint to reach the
+    vehicle before its next step. None: 0 on a stepped :class:`SimClock` shared with the
+    vehicles (it wakes exactly at their steps), 0.3 on any other clock."""
+    inject_delays: bool = True
+    reengage: bool = True
+    run_dir: Path | None = None
+    record_every: float = 0.1
+
+
+@dataclass
+class LinkStats:
+    """Measured per-link figures (ages: arrival time − sample time, s)."""
+
+    samples: int = 0
+    ages: list[float] = field(default_factory=list)
+
+    def as_dict(self, link: VehicleLink) -> dict:
+        a = np.array(self.ages[-5000:]) if self.ages else np.array([math.nan])
+        received = link.decoder.counters.as_dict().get("messages", 0)
+        total = received + link.lost
+        return {
+            "sysid": link.expected_sysid,
+            "position_samples": self.samples,
+            "lost_estimate": link.lost,
+            "loss_fraction": link.lost / total if total else 0.0,
+            "age_mean_s": float(np.nanmean(a)),
+            "age_p50_s": float(np.nanpercentile(a, 50)),
+            "age_p99_s": float(np.nanpercentile(a, 99)),
+            "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
+            "decode": link.decoder.counters.as_dict(),
+        }
+
+
+class FormationService:
+    """Flies ``scenario``'s fleet over MAVLink. ``run()`` returns the flight's RunResult."""
+
+    def __init__(
+        self, scenario: Scenario, options: ServiceOptions, clock: Clock,
+        unix_time=time.time,
+    ) -> None:
+        self.scenario = scenario
+        self.opt = options
+        self.clock = clock
+        self.unix_time = unix_time
+        n = scenario.n
+        self.n = n
+        ports = options.ports or tuple(options.base_port + k for k in range(n))
+        if len(ports) != n:
+            raise ValueError(f"{len(ports)} ports for {n} vehicles")
+        self.ports = ports
+        self.frame = LocalFrame(*options.origin)
+        self.tracks = TrackStore(n)
+        self.links: list[VehicleLink] = []
+        self.stats = [LinkStats() for _ in range(n)]
+        self.encoder = Encoder(GCS_SYSID, GCS_COMPID)
+        self.viol = ViolationCounter(scenario.limits, scenario.dt)
+        self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
+        self.t0: float | None = None
+        self.ctl: FormationController | None = None
+        self.engaged = np.zeros(n, dtype=bool)
+        self.events: list[dict] = []
+        self._alive_prev: np.ndarray | None = None
+        self._links_cache: dict[tuple[str, bytes], Links] = {}
+        self._engaging: dict[int, asyncio.Task] = {}
+        self.tlog: TlogWriter | None = None
+        self.ticks = 0
+        self.overruns = 0
+        # series (mission time)
+        self._t: list[float] = []
+        self._ef: list[float] = []
+        self._ev: list[float] = []
+        self._ez: list[float] = []
+        self._rec_t: list[float] = []
+        self._rec_s: list[np.ndarray] = []
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
+        st = self.stats[i]
+        st.samples += 1
+        st.ages.append(self.clock.now() - t)
+        if len(st.ages) > 20000:
+            del st.ages[:10000]
+        self.tracks.add(i, t, state)
+        prev = self._last_sample[i]
+        if prev is not None and t > prev[0] and self.t0 is not None and prev[0] >= self.t0:
+            self._pairs.append((prev[1], state, t - prev[0]))
+        if prev is None or t > prev[0]:
+            self._last_sample[i] = (t, state)
+
+    # ------------------------------------------------------------------ tasks
+    async def _receive(self, inbox: Inbox) -> None:
+        while True:
+            try:
+                async with asyncio.timeout(1.0):
+                    batch = await inbox.get()
+            except TimeoutError:
+                continue
+            for dg in batch:
+                link = self.links[dg.source]
+                link.handle(dg)
+
+    async def _heartbeats(self) -> None:
+        hb = Heartbeat(type=MavType.GCS, autopilot=MavAutopilot.INVALID, base_mode=0,
+                       custom_mode=0, system_status=MavState.ACTIVE, mavlink_version=3)
+        while True:
+            for link in self.links:
+                link.send(hb)
+            await self.clock.sleep(1.0)
+
+    async def _timesync(self) -> None:
+        while True:
+            for link in self.links:
+                link.send_timesync()
+            fast = any(not lk.timesync.ready for lk in self.links)
+            await self.clock.sleep(0.2 if fast else 2.0)
+
+    async def _acquire(self, link: VehicleLink) -> None:
+        """Ask a vehicle for its position stream and home, until it provides both."""
+        while link.status.home_enu is None or link.samples == 0:
+            if link.status.last_heartbeat > -math.inf:
+                try:
+                    await link.set_message_interval(LocalPositionNed.msg_id, self.opt.telemetry_hz)
+                    if link.status.home_enu is None:
+                        await link.request_message(HomePosition.msg_id)
+                except LinkTimeoutError as err:
+                    log.warning("%s", err)
+            await self.clock.sleep(0.5)
+
+    def ready(self) -> np.ndarray:
+        now = self.clock.now()
+        return np.array([
+            lk.status.home_enu is not None and lk.timesync.ready
+            and now - self.tracks.latest_time[i] < self.opt.link_timeout
+            for i, lk in enumerate(self.links)
+        ])
+
+    async def _engage(self, i: int) -> None:
+        link = self.links[i]
+        try:
+            ok = await link.set_mode(Px4Mode.OFFBOARD)
+            if not ok:
+                log.warning("vehicle %d refused OFFBOARD", link.expected_sysid)
+        except LinkTimeoutError as err:
+            log.warning("%s", err)
+
+    # ------------------------------------------------------------------ control
+    def _links_now(self, tau: float, alive: np.ndarray) -> Links:
+        ctl = self.ctl
+        assert ctl is not None
+        name = ctl.topology_at(tau)
+        key = (name, alive.tobytes())
+        got = self._links_cache.get(key)
+        if got is None:
+            base = ctl.links(tau).weights[:, 0]
+            e = ctl.edges
+            w = base * alive[e.src] * alive[e.dst]
+            got = ctl.links_from_weights(w)
+            if len(self._links_cache) > 256:
+                self._links_cache.clear()
+            self._links_cache[key] = got
+        return got
+
+    def _health_changed(self, tau: float, alive: np.ndarray) -> None:
+        prev = self._alive_prev
+        self._alive_prev = alive.copy()
+        if prev is None or np.array_equal(prev, alive):
+            return
+        sc = self.scenario
+        for i in np.nonzero(prev != alive)[0]:
+            what = "rejoined" if alive[i] else "lost (telemetry timeout)"
+            log.warning("topology switch: vehicle %d %s at t=%.2f s", sc.vehicle_ids[i], what, tau)
+            self.events.append({"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i],
+                                "alive": bool(alive[i])})
+        seq = sc.phase_at(tau).switching.sequence
+        edges = {e for name in seq for e in sc.topologies[name].edges if alive[e[0]] and alive[e[1]]}
+        live = [i for i in range(self.n) if alive[i]]
+        idx = {v: k for k, v in enumerate(live)}
+        sub = [(idx[a], idx[b]) for a, b in edges]
+        if live and not has_spanning_tree(len(live), sub):
+            log.warning("the union of the live graphs has no directed spanning tree at t=%.2f s",
+                        tau)
+            self.events.append({"t": tau, "event": "no-spanning-tree"})
+
+    def _tick(self, t: float) -> None:
+        ctl = self.ctl
+        assert ctl is not None and self.t0 is not None
+        opt = self.opt
+        tau = t - self.t0
+        t_cmd = t
+        tau_cmd = tau
+        alive = (t - self.tracks.latest_time) < opt.link_timeout
+        self._health_changed(tau, alive)
+        e = ctl.edges
+        ages = ctl.row_ages(tau_cmd) if opt.inject_delays else np.zeros(e.rows)
+        s = t_cmd - ages
+        reads, _ = self.tracks.read(e.src, s)
+        reads = np.nan_to_num(reads)
+        state = self._predict(t_cmd)
+        cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self._links_now(tau_cmd, alive))
+        self._refs = cmd.refs
+        self._send_refs(t, cmd.refs, alive)
+        self._metrics(t, tau)
+        self.ticks += 1
+
+    def _predict(self, t_cmd: float) -> np.ndarray:
+        """Every vehicle's state at t_cmd: its newest sample propagated with the model under
+        the references last sent (or, before any, the ones that keep its velocity)."""
+        ap = self.scenario.autopilot
+        newest = self.tracks.latest_state()
+        t_s = self.tracks.latest_time
+        # a vehicle not (yet) in OFFBOARD ignores our setpoints: it keeps its velocity
+        refs = steady_refs(newest, ap.tau_z, ap.tau_zdot)
+        if self._refs is not None:
+            refs = np.where(self.engaged[:, None], self._refs, refs)
+        horizon = np.where(np.isfinite(t_s), t_cmd - t_s, 0.0)
+        return self._predictor.propagate(newest, refs, horizon)
+
+    def _metrics(self, t: float, tau: float) -> None:
+        sc = self.scenario
+        latest = self.tracks.latest_time
+        t_eval = float(np.min(latest))
+        if not np.isfinite(t_eval) or t_eval < self.t0:
+            return
+        tau_e = t_eval - self.t0
+        st, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t_eval))
+        phase = sc.phase_at(tau_e)
+        r = sc.formations[phase.formation]
+        ref = self.ctl.reference
+        if not self._t or tau_e > self._t[-1]:
+            self._t.append(tau_e)
+            self._ef.append(float(formation_error(st[None, :, :3], r)[0]))
+            zeta = None if self.ctl.mode == "basic" else ref.velocity(tau_e)
+            self._ev.append(float(velocity_error(st[None, :, 3:], zeta)[0]))
+            self._ez.append(float(altitude_error(st[None, :, 2], ref.altitude(tau_e), r[:, 2])[0]))
+            if not self._rec_t or tau_e - self._rec_t[-1] >= self.opt.record_every - 1e-9:
+                self._rec_t.append(tau_e)
+                self._rec_s.append(st.copy())
+        if self._pairs:
+            prev = np.array([p[0] for p in self._pairs])
+            nxt = np.array([p[1] for p in self._pairs])
+            dt = np.array([p[2] for p in self._pairs])
+            self._pairs.clear()
+            self.viol.update_pairs(prev, nxt, dt)
+
+    def _send_refs(self, t: float, refs: np.ndarray, alive: np.ndarray) -> None:
+        """Send references (n, 3) ENU as velocity + altitude setpoints; ask for OFFBOARD
+        where a live vehicle is not in it yet."""
+        opt = self.opt
+        for i, link in enumerate(self.links):
+            home = link.status.home_enu
+            if not alive[i] or home is None:
+                continue
+            vx_e, vy_e, z_c = refs[i]
+            link.send(velocity_altitude_setpoint(
+                link.expected_sysid, vx=float(vy_e), vy=float(vx_e), z=float(home[2] - z_c),
+                time_boot_ms=int(t * 1000) & 0xFFFFFFFF,
+            ))
+            offboard = link.status.mode == Px4Mode.OFFBOARD
+            self.engaged[i] = offboard
+            busy = i in self._engaging and not self._engaging[i].done()
+            if not offboard and not busy and (opt.reengage or self.t0 is None):
+                self._engaging[i] = self._tg.create_task(self._engage(i), name=f"engage-{i}")
+
+    async def _fly(self) -> None:
+        opt = self.opt
+        sc = self.scenario
+        dt = sc.dt
+        ap = sc.autopilot
+        self._predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n)
+        self._refs: np.ndarray | None = None
+        deadline = self.clock.now() + opt.connect_timeout
+        while not self.ready().all():
+            if self.clock.now() > deadline:
+                missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.ready())[0]]
+                raise LinkTimeoutError(f"vehicles {missing} not ready after "
+                                       f"{opt.connect_timeout} s")
+            await self.clock.sleep(0.05)
+        self._phi = self._grid_phase()
+        # take control: stream setpoints that keep every vehicle on its course, switch
+        # them all to OFFBOARD, and start the mission once the whole fleet follows
+        log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n,
+                 self._phi)
+        t = await self._next_tick(self.clock.now())
+        while not self.engaged.all():
+            if self.clock.now() > deadline:
+                missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.engaged)[0]]
+                raise LinkTimeoutError(f"vehicles {missing} did not enter OFFBOARD")
+            hold = self._predict(t)
+            self._refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
+            self._send_refs(t, self._refs, np.ones(self.n, dtype=bool))
+            t = await self._next_tick(t + dt)
+        t0 = t
+        state0 = self._predict(t0)
+        self.t0 = t0
+        self.takeover_state = state0
+        flown = replace(sc, initial_state=state0)
+        self.ctl = FormationController(flown, opt.mode, opt.projection)
+        log.info("flying %s from t=%.2f s (mode %s, projection %s)", sc.name, t0,
+                 self.ctl.mode, self.ctl.projection)
+        duration = sc.duration if opt.duration is None else opt.duration
+        self._wall0 = time.perf_counter()
+        while t - t0 <= duration + 1e-9:
+            self._tick(t)
+            nxt = await self._next_tick(t + dt)
+            skipped = round((nxt - t) / dt) - 1
+            if skipped > 0:  # fell behind: continue from the present, do not burst
+                self.overruns += skipped
+            t = nxt
+
+    def _grid_phase(self) -> float:
+        """Where the vehicles' steps fall on the service clock: φ with samples at φ + kΔt.
+
+        A circular mean of the sample times modulo Δt (the simulated vehicles step on
+        one grid; a real autopilot's samples give the phase of its estimator).
+        """
+        dt = self.scenario.dt
+        t = self.tracks.times[np.isfinite(self.tracks.times)]
+        if t.size == 0:
+            return 0.0
+        ang = np.angle(np.mean(np.exp(2j * np.pi * t / dt)))
+        return float((ang / (2 * np.pi) * dt) % dt)
+
+    async def _next_tick(self, t_cmd: float) -> float:
+        """Wait for the tick of step time ``t_cmd`` (a little after it, once its telemetry
+        is in) and return the step time the wake-up belongs to (later if we fell behind).
+
+        A setpoint computed then applies from that step on: the vehicle uses the newest
+        setpoint it has when it integrates its next step.
+        """
+        dt = self.scenario.dt
+        offset = self.opt.tick_offset
+        if offset is None:
+            offset = 0.0 if isinstance(self.clock, SimClock) else 0.3
+        await self.clock.sleep_until(t_cmd + offset * dt)
+        k = math.floor((self.clock.now() - self._phi) / dt + 1e-6)
+        return max(t_cmd, self._phi + k * dt)
+
+    async def hold_all(self, timeout: float = 2.0) -> None:
+        """Command HOLD (loiter for fixed-wing) on every vehicle, bounded by ``timeout``."""
+        async def one(link: VehicleLink) -> None:
+            with contextlib.suppress(LinkTimeoutError):
+                await link.set_mode(Px4Mode.HOLD, timeout=0.3, retries=2)
+
+        try:
+            async with asyncio.timeout(timeout):
+                await asyncio.gather(*(one(lk) for lk in self.links))
+        except TimeoutError:
+            log.warning("HOLD not confirmed by every vehicle within %.1f s", timeout)
+
+    async def run(self) -> RunResult:
+        """Connect, fly the mission, command HOLD, and return the flight's record."""
+        opt = self.opt
+        inbox = Inbox(1024)
+        if opt.run_dir is not None:
+            self.tlog = TlogWriter(Path(opt.run_dir) / "flight.tlog")
+        endpoints: list[UdpEndpoint] = []
+        try:
+            for k, port in enumerate(self.ports):
+                ep = await UdpEndpoint.open(bind=(opt.bind_host, port), inbox=inbox, source=k,
+                                            clock=self.clock)
+                endpoints.append(ep)
+                self.links.append(VehicleLink(
+                    k, self.scenario.vehicle_ids[k], ep, self.encoder, self.frame, self.clock,
+                    self._on_sample, self.tlog, self.unix_time,
+                ))
+            log.info("listening for %d vehicles on ports %s", self.n,
+                     f"{self.ports[0]}..{self.ports[-1]}")
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    self._tg = tg
+                    background = [
+                        tg.create_task(self._receive(inbox), name="receive"),
+                        tg.create_task(self._heartbeats(), name="gcs-heartbeat"),
+                        tg.create_task(self._timesync(), name="timesync"),
+                    ]
+                    background += [tg.create_task(self._acquire(lk), name=f"acquire-{k}")
+                                   for k, lk in enumerate(self.links)]
+                    fly = tg.create_task(self._fly(), name="control")
+                    await fly
+                    for task in (*background, *self._engaging.values()):
+                        task.cancel()
+                    await self.hold_all()
+            except asyncio.CancelledError:
+                log.warning("stopping: commanding HOLD")
+                await asyncio.shield(self.hold_all())
+                raise
+        finally:
+            for ep in endpoints:
+                ep.close()
+            if self.tlog is not None:
+                self.tlog.close()
+        return self.result()
+
+    def result(self) -> RunResult:
+        sc = self.scenario
+        ctl = self.ctl
+        times = np.array(self._t) if self._t else np.zeros(1)
+        rec = np.stack(self._rec_s) if self._rec_s else None
+        return RunResult(
+            scenario=sc,
+            mode=ctl.mode if ctl else (self.opt.mode or sc.mode),
+            projection=ctl.projection if ctl else "tangential",
+            times=times,
+            formation_error=np.array(self._ef) if self._ef else np.full(1, np.nan),
+            velocity_error=np.array(self._ev) if self._ev else np.full(1, np.nan),
+            altitude_error=np.array(self._ez) if self._ez else np.full(1, np.nan),
+            record_times=np.array(self._rec_t),
+            record_states=rec,
+            violations=self.viol,
+            final_state=rec[-1] if rec is not None else np.full((self.n, 6), np.nan),
+            wall_time_s=time.perf_counter() - getattr(self, "_wall0", time.perf_counter()),
+            extra={
+                "links": [s.as_dict(lk) for s, lk in zip(self.stats, self.links, strict=True)],
+                "events": self.events,
+                "control_ticks": self.ticks,
+                "control_overruns": self.overruns,
+                "late_samples": self.tracks.late,
+                "takeover_time_s": self.t0,
+                "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
+            },
+        )
