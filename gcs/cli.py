@@ -131,6 +131,53 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def _link_table(links: list[dict]) -> str:
+    rows = [f"{'vehicle':>8} {'samples':>8} {'lost':>6} {'loss %':>7} {'age p50 ms':>11} "
+            f"{'age p99 ms':>11} {'bad in':>7}"]
+    for lk in links:
+        bad = sum(lk["decode"][k] for k in ("bad_crc", "malformed", "unknown_msgid"))
+        rows.append(
+            f"{lk['sysid']:>8} {lk['position_samples']:>8} {lk['lost_estimate']:>6} "
+            f"{100 * lk['loss_fraction']:>7.2f} {1e3 * lk['age_p50_s']:>11.1f} "
+            f"{1e3 * lk['age_p99_s']:>11.1f} {bad:>7}"
+        )
+    return "\n".join(rows)
+
+
+def cmd_demo(args) -> int:
+    """SITL fleet + link emulator + formation service, end to end on loopback."""
+    import asyncio
+
+    from gcs.mission import load_mission
+    from gcs.offline.outputs import write_run
+    from gcs.offline.plots import figure3
+    from gcs.service.demo import DemoOptions, fly
+
+    sc = load_mission(args.mission)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    opt = DemoOptions(
+        mode=args.mode, delay_scale=args.delay_scale, loss=args.loss, speed=args.speed,
+        vehicle_port=args.vehicle_port, gcs_port=args.gcs_port, run_dir=out,
+        duration=args.duration, progress=not args.no_progress,
+    )
+    print(f"flying {sc.name}: {sc.n} SITL vehicles, link emulator (delays x{args.delay_scale:g}, "
+          f"loss {100 * args.loss:g} %), service in {args.mode or sc.mode} mode, "
+          f"{args.speed:g}x real time")
+    result, emu = asyncio.run(fly(sc, opt))
+    result.extra["link_emulator"] = emu
+    paths = write_run(result, out)
+    if result.record_states is not None:
+        paths["figure3"] = figure3(result, out / "figure3.png")
+    s = result.summary()
+    print(format_summaries([s], [f"{s['mode']}/{s['projection']} (network)"]))
+    print("per-link telemetry measured by the service:")
+    print(_link_table(result.extra["links"]))
+    print(f"report: {paths['summary']}, tlog: {out / 'flight.tlog'}"
+          + (f", plots: {paths['figure3']}" if "figure3" in paths else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m gcs", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -163,6 +210,19 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--no-plots", action="store_true")
     _add_override_args(m)
     m.set_defaults(func=cmd_compare)
+    d = sub.add_parser("demo", help="fly a mission end to end: SITL fleet, link emulator, service")
+    d.add_argument("--mission", default="missions/paper-section4.yaml")
+    d.add_argument("--out", required=True)
+    d.add_argument("--mode", choices=("corrected", "paper", "basic"))
+    d.add_argument("--delay-scale", type=float, default=1.0,
+                   help="multiply the emulated link delays by C")
+    d.add_argument("--loss", type=float, default=0.0, help="packet loss P on every link")
+    d.add_argument("--speed", type=float, default=3.0, help="sim seconds per wall second")
+    d.add_argument("--duration", type=float, help="mission seconds to fly")
+    d.add_argument("--vehicle-port", type=int, default=14540)
+    d.add_argument("--gcs-port", type=int, default=14640)
+    d.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=cmd_demo)
     return p
 
 

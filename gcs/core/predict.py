@@ -31,10 +31,15 @@ class Predictor:
             phi[m] = d.phi_t
             gam[m] = d.gam_t
         self.phi_t, self.gam_t = phi, gam
+        # (Φ^j Γ)ᵀ in row-vector form: r @ pg_t[j] is what references held for one step,
+        # j steps ago, contribute to the state now
+        pg = np.empty((max_steps + 1, n, 3, 6))
+        pg[0] = gam[1]
+        for j in range(1, max_steps + 1):
+            pg[j] = pg[j - 1] @ phi[1]
+        self.pg_t = pg
 
-    def propagate(
-        self, state: np.ndarray, refs: np.ndarray, horizon: np.ndarray
-    ) -> np.ndarray:
+    def propagate(self, state: np.ndarray, refs: np.ndarray, horizon: np.ndarray) -> np.ndarray:
         """States (n, 6) ``horizon`` (n,) seconds after ``state`` (n, 6) under ``refs`` (n, 3).
 
         Horizons are rounded to whole steps; beyond ``max_steps`` (or negative) the state
@@ -61,3 +66,79 @@ def steady_refs(state: np.ndarray, tau_z, tau_zdot) -> np.ndarray:
     refs[:, :2] = state[:, 3:5]
     refs[:, 2] = state[:, 2] + (np.asarray(tau_z) / np.asarray(tau_zdot)) * state[:, 5]
     return refs
+
+
+class RefsHistory:
+    """The references sent at each control tick, to replay what a vehicle flew.
+
+    A tick at grid time σ sends references that the vehicle applies over its step
+    σ → σ + Δt (the simulated vehicles do exactly that; an uplink delay shifts it).
+    Holds the last ``depth`` ticks: ``times`` (depth,), ``refs`` (depth, n, 3).
+    """
+
+    def __init__(self, n: int, depth: int = 128) -> None:
+        self.times = np.full(depth, -np.inf)
+        self.refs = np.zeros((depth, n, 3))
+        self.n = n
+
+    def push(self, t: float, refs: np.ndarray) -> None:
+        self.times[:-1] = self.times[1:]
+        self.refs[:-1] = self.refs[1:]
+        self.times[-1] = t
+        self.refs[-1] = refs
+
+    def at(self, t: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+        """References in force for steps starting at t (n, ...) — one time per vehicle
+        along axis 0, any trailing shape — : the last tick at or before each time;
+        ``fallback`` (n, 3) where no tick is that old. Returns t.shape + (3,)."""
+        k = np.searchsorted(self.times, t + 1e-9, side="right") - 1
+        kk = np.maximum(k, 0)
+        known = (k >= 0) & np.isfinite(self.times[kk])
+        veh = np.arange(self.n).reshape((-1,) + (1,) * (t.ndim - 1))
+        got = self.refs[kk, veh]
+        fb = fallback.reshape((self.n,) + (1,) * (t.ndim - 1) + (3,))
+        return np.where(known[..., None], got, fb)
+
+
+def replay(
+    predictor: Predictor,
+    state: np.ndarray,
+    t_state: np.ndarray,
+    t_target: float,
+    history: RefsHistory,
+    fallback: np.ndarray,
+    follows: np.ndarray,
+) -> np.ndarray:
+    """States (n, 6) at ``t_target``: each vehicle's ``state`` at ``t_state`` (n,) stepped
+    forward under the references it was sent at each step (``history``), or under
+    ``fallback`` (n, 3) for vehicles that do not follow setpoints (``follows`` False) and
+    for steps older than the history. Horizons are whole steps (samples lie on the grid).
+
+    x_m = x_0 Φ^m + Σ_q r_q Γ Φ^{m−1−q}, evaluated for all steps at once.
+    """
+    dt = predictor.dt
+    n = state.shape[0]
+    m = np.rint((t_target - t_state) / dt)
+    m = np.where(np.isfinite(m), m, 0).astype(np.intp)
+    ok = (m >= 0) & (m <= predictor.max_steps)
+    m_ok = np.where(ok, m, 0)
+    veh = np.arange(n)
+    out = np.einsum("ni,nij->nj", state, predictor.phi_t[m_ok, veh])
+    steps = int(m_ok.max(initial=0))
+    if steps:
+        q = np.arange(steps)
+        t_q = np.where(np.isfinite(t_state), t_state, 0.0)[:, None] + q * dt  # (n, Q)
+        refs = history.at(t_q, fallback)  # (n, Q, 3)
+        refs = np.where(follows[:, None, None], refs, fallback[:, None, :])
+        j = m_ok[:, None] - 1 - q[None, :]
+        live = j >= 0
+        pg = predictor.pg_t[np.maximum(j, 0), veh[:, None]]  # (n, Q, 3, 6)
+        out += np.einsum("nqi,nqij->nj", refs * live[..., None], pg)
+    bad = ~ok
+    if bad.any():
+        out[bad] = state[bad]
+        out[bad, :3] += (
+            np.where(np.isfinite(t_state[bad]), t_target - t_state[bad], 0.0)[:, None]
+            * state[bad, 3:]
+        )
+    return out

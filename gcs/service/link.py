@@ -22,7 +22,7 @@ from gcs.errors import LinkTimeoutError
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
 from protocol.enums import MavCmd, MavResult
-from protocol.geo import LocalFrame, ned_to_enu
+from protocol.geo import LocalFrame
 from protocol.messages import (
     CommandAck,
     CommandLong,
@@ -100,8 +100,12 @@ class VehicleLink:
         self._ts_pending: dict[int, float] = {}
         self.other_sysid = 0
         self.samples = 0
-        self.lost = 0  # estimated from gaps in the vehicle's sequence numbers
-        self._last_seq: int | None = None
+        # loss estimate from the vehicle's 8-bit sequence numbers, unwrapped; robust to
+        # reordering and duplicates (a late frame fills its gap instead of opening one)
+        self._seq_max: int | None = None
+        self._seq_first = 0
+        self._seq_recent: set[int] = set()
+        self.unique_frames = 0
 
     # -- receiving -------------------------------------------------------------------
     def handle(self, dg: Datagram) -> None:
@@ -114,12 +118,33 @@ class VehicleLink:
                 self.other_sysid += 1
                 continue
             if msg.src_component == 1:
-                if self._last_seq is not None:
-                    gap = (msg.packet_seq - self._last_seq - 1) & 0xFF
-                    if 0 < gap < 128:  # a larger jump is a reordered or repeated frame
-                        self.lost += gap
-                self._last_seq = msg.packet_seq
+                self._count_seq(msg.packet_seq)
             self._dispatch(msg, now)
+
+    def _count_seq(self, seq: int) -> None:
+        if self._seq_max is None:
+            self._seq_max = self._seq_first = seq
+            self._seq_recent = {seq}
+            self.unique_frames = 1
+            return
+        delta = ((seq - self._seq_max + 128) & 0xFF) - 128  # in [-128, 127]
+        ext = self._seq_max + delta
+        if ext in self._seq_recent or ext < self._seq_max - 200:
+            return  # a duplicate, or too late to tell
+        self._seq_recent.add(ext)
+        self.unique_frames += 1
+        if ext > self._seq_max:
+            self._seq_max = ext
+            if len(self._seq_recent) > 512:
+                floor = ext - 256
+                self._seq_recent = {e for e in self._seq_recent if e >= floor}
+
+    @property
+    def lost(self) -> int:
+        """Frames the vehicle sent on this link that never arrived (estimate)."""
+        if self._seq_max is None:
+            return 0
+        return max(0, self._seq_max - self._seq_first + 1 - self.unique_frames)
 
     def _dispatch(self, msg: Message, now: float) -> None:
         st = self.status
@@ -137,8 +162,12 @@ class VehicleLink:
             if st.home_lla != lla:
                 st.home_lla = lla
                 st.home_enu = np.asarray(self.frame.to_enu(*lla), dtype=float)
-                log.info("vehicle %d home %.7f, %.7f, %.3f m -> ENU %s", self.expected_sysid,
-                         *lla, np.round(st.home_enu, 3))
+                log.info(
+                    "vehicle %d home %.7f, %.7f, %.3f m -> ENU %s",
+                    self.expected_sysid,
+                    *lla,
+                    np.round(st.home_enu, 3),
+                )
         elif isinstance(msg, Timesync):
             if msg.tc1 != 0:
                 sent = self._ts_pending.pop(msg.ts1, None)
@@ -159,16 +188,19 @@ class VehicleLink:
         if st.home_enu is None or not self.timesync.ready:
             return  # not yet placeable in the common frame or on the service clock
         t = self.timesync.to_local(msg.time_boot_ms * 1e-3)
-        ned = np.array([[msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz]], dtype=float)
-        enu = ned_to_enu(ned)
-        state = np.concatenate([st.home_enu + enu[0], enu[1]])
+        h = st.home_enu
+        # NED (north, east, down) about the home -> ENU (east, north, up) common frame
+        state = np.array([h[0] + msg.y, h[1] + msg.x, h[2] - msg.z, msg.vy, msg.vx, -msg.vz])
         st.last_position = now
         self.samples += 1
         self.on_sample(self.index, t, state)
 
     # -- sending ---------------------------------------------------------------------
     def send(self, msg: Message) -> None:
-        data = self.encoder.encode(msg)
+        self.send_frame(self.encoder.encode(msg))
+
+    def send_frame(self, data: bytes) -> None:
+        """Send an already encoded frame (and log it)."""
         if self.tlog is not None and self.unix_time is not None:
             self.tlog.write_frame(data, self.unix_time())
         self.endpoint.send(data)
@@ -183,7 +215,11 @@ class VehicleLink:
         self.send(Timesync(tc1=0, ts1=ts1))
 
     async def command(
-        self, command: int, params: tuple[float, ...] = (), *, timeout: float = 0.5,
+        self,
+        command: int,
+        params: tuple[float, ...] = (),
+        *,
+        timeout: float = 0.5,
         retries: int = 3,
     ) -> CommandAck:
         """COMMAND_LONG with the MAVLink command protocol: resend on no ACK.
@@ -197,11 +233,21 @@ class VehicleLink:
         self._acks[command] = fut
         try:
             for attempt in range(retries + 1):
-                self.send(CommandLong(
-                    target_system=self.expected_sysid, target_component=1, command=command,
-                    confirmation=attempt, param1=p[0], param2=p[1], param3=p[2], param4=p[3],
-                    param5=p[4], param6=p[5], param7=p[6],
-                ))
+                self.send(
+                    CommandLong(
+                        target_system=self.expected_sysid,
+                        target_component=1,
+                        command=command,
+                        confirmation=attempt,
+                        param1=p[0],
+                        param2=p[1],
+                        param3=p[2],
+                        param4=p[3],
+                        param5=p[4],
+                        param6=p[5],
+                        param7=p[6],
+                    )
+                )
                 try:
                     async with asyncio.timeout(timeout):
                         return await asyncio.shield(fut)

@@ -41,19 +41,19 @@ import numpy as np
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
-from gcs.core.predict import Predictor, steady_refs
+from gcs.core.predict import Predictor, RefsHistory, replay, steady_refs
 from gcs.core.tracks import TrackStore
 from gcs.errors import LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from protocol.clock import Clock, SimClock
-from protocol.codec import Encoder
-from protocol.enums import MavAutopilot, MavState, MavType
+from protocol.codec import BatchEncoder, Encoder
+from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
 from protocol.geo import LocalFrame
-from protocol.messages import Heartbeat, HomePosition, LocalPositionNed
+from protocol.messages import Heartbeat, HomePosition, LocalPositionNed, SetPositionTargetLocalNed
 from protocol.px4 import Px4Mode
-from protocol.setpoint import velocity_altitude_setpoint
+from protocol.setpoint import SetpointKind
 from protocol.tlog import TlogWriter
 from protocol.udp import Inbox, UdpEndpoint
 
@@ -73,7 +73,7 @@ class ServiceOptions:
     base_port: int = 14540
     ports: tuple[int, ...] | None = None
     origin: tuple[float, float, float] = DEFAULT_ORIGIN
-    link_timeout: float = 0.5
+    link_timeout: float = 2.0
     telemetry_hz: float = 100.0
     connect_timeout: float = 60.0
     duration: float | None = None
@@ -87,6 +87,8 @@ class ServiceOptions:
     reengage: bool = True
     run_dir: Path | None = None
     record_every: float = 0.1
+    metrics_every: float = 0.05
+    """Period (s) of the formation-error series computed from telemetry."""
 
 
 @dataclass
@@ -98,8 +100,7 @@ class LinkStats:
 
     def as_dict(self, link: VehicleLink) -> dict:
         a = np.array(self.ages[-5000:]) if self.ages else np.array([math.nan])
-        received = link.decoder.counters.as_dict().get("messages", 0)
-        total = received + link.lost
+        total = link.unique_frames + link.lost
         return {
             "sysid": link.expected_sysid,
             "position_samples": self.samples,
@@ -117,7 +118,10 @@ class FormationService:
     """Flies ``scenario``'s fleet over MAVLink. ``run()`` returns the flight's RunResult."""
 
     def __init__(
-        self, scenario: Scenario, options: ServiceOptions, clock: Clock,
+        self,
+        scenario: Scenario,
+        options: ServiceOptions,
+        clock: Clock,
         unix_time=time.time,
     ) -> None:
         self.scenario = scenario
@@ -135,6 +139,8 @@ class FormationService:
         self.links: list[VehicleLink] = []
         self.stats = [LinkStats() for _ in range(n)]
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID)
+        self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed)
+        self._sysids = np.array(scenario.vehicle_ids)
         self.viol = ViolationCounter(scenario.limits, scenario.dt)
         self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
@@ -183,8 +189,14 @@ class FormationService:
                 link.handle(dg)
 
     async def _heartbeats(self) -> None:
-        hb = Heartbeat(type=MavType.GCS, autopilot=MavAutopilot.INVALID, base_mode=0,
-                       custom_mode=0, system_status=MavState.ACTIVE, mavlink_version=3)
+        hb = Heartbeat(
+            type=MavType.GCS,
+            autopilot=MavAutopilot.INVALID,
+            base_mode=0,
+            custom_mode=0,
+            system_status=MavState.ACTIVE,
+            mavlink_version=3,
+        )
         while True:
             for link in self.links:
                 link.send(hb)
@@ -211,11 +223,14 @@ class FormationService:
 
     def ready(self) -> np.ndarray:
         now = self.clock.now()
-        return np.array([
-            lk.status.home_enu is not None and lk.timesync.ready
-            and now - self.tracks.latest_time[i] < self.opt.link_timeout
-            for i, lk in enumerate(self.links)
-        ])
+        return np.array(
+            [
+                lk.status.home_enu is not None
+                and lk.timesync.ready
+                and now - self.tracks.latest_time[i] < self.opt.link_timeout
+                for i, lk in enumerate(self.links)
+            ]
+        )
 
     async def _engage(self, i: int) -> None:
         link = self.links[i]
@@ -252,16 +267,20 @@ class FormationService:
         for i in np.nonzero(prev != alive)[0]:
             what = "rejoined" if alive[i] else "lost (telemetry timeout)"
             log.warning("topology switch: vehicle %d %s at t=%.2f s", sc.vehicle_ids[i], what, tau)
-            self.events.append({"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i],
-                                "alive": bool(alive[i])})
+            self.events.append(
+                {"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i], "alive": bool(alive[i])}
+            )
         seq = sc.phase_at(tau).switching.sequence
-        edges = {e for name in seq for e in sc.topologies[name].edges if alive[e[0]] and alive[e[1]]}
+        edges = {
+            e for name in seq for e in sc.topologies[name].edges if alive[e[0]] and alive[e[1]]
+        }
         live = [i for i in range(self.n) if alive[i]]
         idx = {v: k for k, v in enumerate(live)}
         sub = [(idx[a], idx[b]) for a, b in edges]
         if live and not has_spanning_tree(len(live), sub):
-            log.warning("the union of the live graphs has no directed spanning tree at t=%.2f s",
-                        tau)
+            log.warning(
+                "the union of the live graphs has no directed spanning tree at t=%.2f s", tau
+            )
             self.events.append({"t": tau, "event": "no-spanning-tree"})
 
     def _tick(self, t: float) -> None:
@@ -280,23 +299,21 @@ class FormationService:
         reads = np.nan_to_num(reads)
         state = self._predict(t_cmd)
         cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self._links_now(tau_cmd, alive))
-        self._refs = cmd.refs
+        self._sent.push(t, cmd.refs)
         self._send_refs(t, cmd.refs, alive)
-        self._metrics(t, tau)
+        if self.ticks % self._metrics_stride == 0:
+            self._metrics(t, tau)
         self.ticks += 1
 
     def _predict(self, t_cmd: float) -> np.ndarray:
-        """Every vehicle's state at t_cmd: its newest sample propagated with the model under
-        the references last sent (or, before any, the ones that keep its velocity)."""
+        """Every vehicle's state at step time t_cmd: its newest sample stepped forward with
+        the Eq. 5 model under the references it was sent for each step since (a vehicle not
+        in OFFBOARD ignores them and keeps its velocity)."""
         ap = self.scenario.autopilot
         newest = self.tracks.latest_state()
         t_s = self.tracks.latest_time
-        # a vehicle not (yet) in OFFBOARD ignores our setpoints: it keeps its velocity
-        refs = steady_refs(newest, ap.tau_z, ap.tau_zdot)
-        if self._refs is not None:
-            refs = np.where(self.engaged[:, None], self._refs, refs)
-        horizon = np.where(np.isfinite(t_s), t_cmd - t_s, 0.0)
-        return self._predictor.propagate(newest, refs, horizon)
+        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
+        return replay(self._predictor, newest, t_s, t_cmd, self._sent, steady, self.engaged)
 
     def _metrics(self, t: float, tau: float) -> None:
         sc = self.scenario
@@ -326,51 +343,77 @@ class FormationService:
             self.viol.update_pairs(prev, nxt, dt)
 
     def _send_refs(self, t: float, refs: np.ndarray, alive: np.ndarray) -> None:
-        """Send references (n, 3) ENU as velocity + altitude setpoints; ask for OFFBOARD
-        where a live vehicle is not in it yet."""
+        """Send references (n, 3) ENU as velocity + altitude setpoints (one vectorised
+        encode for the fleet); ask for OFFBOARD where a live vehicle is not in it yet."""
         opt = self.opt
-        for i, link in enumerate(self.links):
-            home = link.status.home_enu
-            if not alive[i] or home is None:
-                continue
-            vx_e, vy_e, z_c = refs[i]
-            link.send(velocity_altitude_setpoint(
-                link.expected_sysid, vx=float(vy_e), vy=float(vx_e), z=float(home[2] - z_c),
-                time_boot_ms=int(t * 1000) & 0xFFFFFFFF,
-            ))
-            offboard = link.status.mode == Px4Mode.OFFBOARD
+        home_up = self._home_up()
+        send = alive & np.isfinite(home_up)
+        idx = np.nonzero(send)[0]
+        if idx.size:
+            enc = self.encoder
+            seq = (enc.seq + np.arange(idx.size)) & 0xFF
+            enc.seq = enc.seq + idx.size
+            batch = self._sp_encoder.encode(
+                {
+                    "time_boot_ms": int(t * 1000) & 0xFFFFFFFF,
+                    "target_system": self._sysids[idx],
+                    "target_component": 1,
+                    "coordinate_frame": MavFrame.LOCAL_NED,
+                    "type_mask": SetpointKind.VELOCITY_ALTITUDE.mask,
+                    # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
+                    "vx": refs[idx, 1],
+                    "vy": refs[idx, 0],
+                    "z": home_up[idx] - refs[idx, 2],
+                },
+                system=GCS_SYSID,
+                component=GCS_COMPID,
+                seq=seq,
+                n=idx.size,
+            )
+            for j, i in enumerate(idx.tolist()):
+                self.links[i].send_frame(batch.frame(j))
+        for i in idx.tolist():
+            offboard = self.links[i].status.mode == Px4Mode.OFFBOARD
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
             if not offboard and not busy and (opt.reengage or self.t0 is None):
                 self._engaging[i] = self._tg.create_task(self._engage(i), name=f"engage-{i}")
+
+    def _home_up(self) -> np.ndarray:
+        """Each vehicle's home height in the common frame (n,), NaN where unknown."""
+        return np.array(
+            [np.nan if lk.status.home_enu is None else lk.status.home_enu[2] for lk in self.links]
+        )
 
     async def _fly(self) -> None:
         opt = self.opt
         sc = self.scenario
         dt = sc.dt
         ap = sc.autopilot
-        self._predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n)
-        self._refs: np.ndarray | None = None
+        self._predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=100)
+        self._sent = RefsHistory(self.n)
+        self._metrics_stride = max(1, round(opt.metrics_every / dt))
         deadline = self.clock.now() + opt.connect_timeout
         while not self.ready().all():
             if self.clock.now() > deadline:
                 missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.ready())[0]]
-                raise LinkTimeoutError(f"vehicles {missing} not ready after "
-                                       f"{opt.connect_timeout} s")
+                raise LinkTimeoutError(
+                    f"vehicles {missing} not ready after {opt.connect_timeout} s"
+                )
             await self.clock.sleep(0.05)
         self._phi = self._grid_phase()
         # take control: stream setpoints that keep every vehicle on its course, switch
         # them all to OFFBOARD, and start the mission once the whole fleet follows
-        log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n,
-                 self._phi)
+        log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n, self._phi)
         t = await self._next_tick(self.clock.now())
         while not self.engaged.all():
             if self.clock.now() > deadline:
                 missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.engaged)[0]]
                 raise LinkTimeoutError(f"vehicles {missing} did not enter OFFBOARD")
             hold = self._predict(t)
-            self._refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._send_refs(t, self._refs, np.ones(self.n, dtype=bool))
+            refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
+            self._sent.push(t, refs)
+            self._send_refs(t, refs, np.ones(self.n, dtype=bool))
             t = await self._next_tick(t + dt)
         t0 = t
         state0 = self._predict(t0)
@@ -378,8 +421,13 @@ class FormationService:
         self.takeover_state = state0
         flown = replace(sc, initial_state=state0)
         self.ctl = FormationController(flown, opt.mode, opt.projection)
-        log.info("flying %s from t=%.2f s (mode %s, projection %s)", sc.name, t0,
-                 self.ctl.mode, self.ctl.projection)
+        log.info(
+            "flying %s from t=%.2f s (mode %s, projection %s)",
+            sc.name,
+            t0,
+            self.ctl.mode,
+            self.ctl.projection,
+        )
         duration = sc.duration if opt.duration is None else opt.duration
         self._wall0 = time.perf_counter()
         while t - t0 <= duration + 1e-9:
@@ -420,6 +468,7 @@ class FormationService:
 
     async def hold_all(self, timeout: float = 2.0) -> None:
         """Command HOLD (loiter for fixed-wing) on every vehicle, bounded by ``timeout``."""
+
         async def one(link: VehicleLink) -> None:
             with contextlib.suppress(LinkTimeoutError):
                 await link.set_mode(Px4Mode.HOLD, timeout=0.3, retries=2)
@@ -439,15 +488,28 @@ class FormationService:
         endpoints: list[UdpEndpoint] = []
         try:
             for k, port in enumerate(self.ports):
-                ep = await UdpEndpoint.open(bind=(opt.bind_host, port), inbox=inbox, source=k,
-                                            clock=self.clock)
+                ep = await UdpEndpoint.open(
+                    bind=(opt.bind_host, port), inbox=inbox, source=k, clock=self.clock
+                )
                 endpoints.append(ep)
-                self.links.append(VehicleLink(
-                    k, self.scenario.vehicle_ids[k], ep, self.encoder, self.frame, self.clock,
-                    self._on_sample, self.tlog, self.unix_time,
-                ))
-            log.info("listening for %d vehicles on ports %s", self.n,
-                     f"{self.ports[0]}..{self.ports[-1]}")
+                self.links.append(
+                    VehicleLink(
+                        k,
+                        self.scenario.vehicle_ids[k],
+                        ep,
+                        self.encoder,
+                        self.frame,
+                        self.clock,
+                        self._on_sample,
+                        self.tlog,
+                        self.unix_time,
+                    )
+                )
+            log.info(
+                "listening for %d vehicles on ports %s",
+                self.n,
+                f"{self.ports[0]}..{self.ports[-1]}",
+            )
             try:
                 async with asyncio.TaskGroup() as tg:
                     self._tg = tg
@@ -456,8 +518,10 @@ class FormationService:
                         tg.create_task(self._heartbeats(), name="gcs-heartbeat"),
                         tg.create_task(self._timesync(), name="timesync"),
                     ]
-                    background += [tg.create_task(self._acquire(lk), name=f"acquire-{k}")
-                                   for k, lk in enumerate(self.links)]
+                    background += [
+                        tg.create_task(self._acquire(lk), name=f"acquire-{k}")
+                        for k, lk in enumerate(self.links)
+                    ]
                     fly = tg.create_task(self._fly(), name="control")
                     await fly
                     for task in (*background, *self._engaging.values()):

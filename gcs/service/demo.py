@@ -1,0 +1,147 @@
+"""The end-to-end demo: SITL fleet + link emulator + formation service on loopback UDP.
+
+Everything runs in one asyncio loop on one :class:`SimClock`, paced at ``speed`` × wall
+time: the fleet owns the clock (it advances it step by step), the link emulator keeps its
+delays in that sim time, and the service ticks on it. The three still talk only through
+real UDP sockets and MAVLink, exactly as separate processes would; sharing the clock
+stands for the common time base (GPS time) the moving-frame correction assumes.
+
+Addressing: vehicle k sends to ``vehicle_port + k − 1`` (the emulator), which forwards to
+the service at ``gcs_port + k − 1``. The emulator delays telemetry (downlink) with the
+mission's first link delay class and setpoints (uplink) with its self-delay class, both
+multiplied by ``delay_scale``, and drops ``loss`` of the packets in each direction.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from gcs.offline.simulator import RunResult
+from gcs.scenario import DelayClass, Mode, Scenario
+from gcs.service.service import FormationService, ServiceOptions
+from protocol.clock import SimClock
+from protocol.linkemu import LinkEmulator
+from vehicle_sim.engine import FleetConfig, SitlEngine
+from vehicle_sim.server import SitlServer
+
+log = logging.getLogger("gcs.demo")
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    mode: Mode | None = None
+    delay_scale: float = 1.0
+    loss: float = 0.0
+    speed: float = 3.0
+    vehicle_port: int = 14540
+    gcs_port: int = 14640
+    emulate: bool = True
+    outages: dict[int, tuple[tuple[float, float], ...]] = field(default_factory=dict)
+    """Per vehicle id: outage windows (sim s) cutting both directions of its link."""
+    duration: float | None = None
+    progress: bool = True
+    run_dir: Path | None = None
+
+
+def _delay_spec(c: DelayClass) -> dict:
+    if c.model == "constant":
+        return {"model": "constant", "value": c.bound}
+    if c.model == "sinusoid":
+        return {"model": "sinusoid", "bound": c.bound, "frequency": c.frequency, "phase": c.phase}
+    return {"model": "random", "bound": c.bound, "knot_spacing": c.knot_spacing, "seed": c.seed}
+
+
+def emulator_config(sc: Scenario, opt: DemoOptions) -> dict:
+    """The link emulator's configuration for a mission (see the module docstring)."""
+    classes = sc.delay_classes
+    down = classes[1] if len(classes) > 1 else classes[sc.self_delay]
+    up = classes[sc.self_delay]
+    overrides = {}
+    for vid, windows in opt.outages.items():
+        k = sc.vehicle_ids.index(vid) + 1
+        spec = {"outages": [list(w) for w in windows]}
+        overrides[k] = {"downlink": spec, "uplink": spec}
+    return {
+        "links": sc.n,
+        "vehicle_port": opt.vehicle_port,
+        "gcs_port": opt.gcs_port,
+        "seed": sc.seed,
+        "delay_scale": opt.delay_scale,
+        "default": {
+            "downlink": {"delay": _delay_spec(down), "loss": opt.loss},
+            "uplink": {"delay": _delay_spec(up), "loss": opt.loss},
+        },
+        "overrides": overrides,
+    }
+
+
+async def _progress(svc: FormationService, clock: SimClock, every: float) -> None:
+    tty = sys.stderr.isatty()
+    while True:
+        await clock.wall.sleep(every)
+        if svc.t0 is None or not svc._t:
+            line = f"connecting… t={clock.now():6.2f} s"
+        else:
+            ages = svc.clock.now() - svc.tracks.latest_time
+            age_txt = " ".join(
+                f"{vid}:{1e3 * a:4.0f}" if math.isfinite(a) else f"{vid}:  --"
+                for vid, a in zip(svc.scenario.vehicle_ids, ages, strict=True)
+            )
+            line = (
+                f"t={svc._t[-1]:6.1f} s  formation {svc._ef[-1]:9.3f} m  "
+                f"velocity {svc._ev[-1]:7.3f} m/s  link age ms {age_txt}"
+            )
+        print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+
+async def fly(sc: Scenario, opt: DemoOptions) -> tuple[RunResult, dict]:
+    """Fly ``sc`` end to end; returns the service's RunResult and the emulator stats."""
+    clock = SimClock(sc.dt, speed=opt.speed)
+    engine = SitlEngine(FleetConfig.from_scenario(sc), clock)
+    sitl_target = opt.vehicle_port if opt.emulate else opt.gcs_port
+    server = SitlServer(engine, target=("127.0.0.1", sitl_target))
+    svc = FormationService(
+        sc,
+        ServiceOptions(
+            mode=opt.mode, base_port=opt.gcs_port, run_dir=opt.run_dir, duration=opt.duration
+        ),
+        clock,
+    )
+    emu_stats: dict = {}
+    emu = LinkEmulator(emulator_config(sc, opt), clock=clock, epoch=0.0) if opt.emulate else None
+    async with asyncio.TaskGroup() as tg:
+        if emu is not None:
+            await emu.__aenter__()
+        try:
+            tg.create_task(server.run(), name="sitl")
+            prog = (
+                tg.create_task(_progress(svc, clock, 1.0), name="progress")
+                if opt.progress
+                else None
+            )
+            try:
+                result = await svc.run()
+            finally:
+                server.stop()
+                if prog is not None:
+                    prog.cancel()
+        finally:
+            if emu is not None:
+                emu_stats = _emu_stats(emu)
+                await emu.__aexit__(None, None, None)
+    if opt.progress:
+        print(file=sys.stderr)
+    return result, emu_stats
+
+
+def _emu_stats(emu: LinkEmulator) -> dict:
+    st = emu.stats()
+    try:
+        return st.as_dict()  # type: ignore[attr-defined]
+    except AttributeError:
+        return {"text": str(st)}

@@ -1,0 +1,70 @@
+"""Shared pieces of the UDP integration tests of the formation service."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+from dataclasses import replace
+
+import numpy as np
+
+from gcs.mission import load_mission
+from gcs.scenario import Scenario
+from gcs.service.demo import DemoOptions, fly
+
+MISSIONS = __import__("pathlib").Path(__file__).resolve().parents[1] / "missions"
+
+
+def free_port_block(count: int) -> int:
+    """A base port with ``count`` consecutive free UDP ports (best effort)."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + count > 65000:
+            continue
+        ok = True
+        socks = []
+        try:
+            for k in range(count):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("0.0.0.0", base + k))
+        except OSError:
+            ok = False
+        finally:
+            for t in socks:
+                t.close()
+        if ok:
+            return base
+    raise RuntimeError("no free port block")
+
+
+def section4() -> Scenario:
+    return load_mission(MISSIONS / "paper-section4.yaml")
+
+
+def near_formation(sc: Scenario, spread: float = 15.0, seed: int = 1) -> Scenario:
+    """The mission started near its first formation: offsets ± ``spread`` m, altitude
+    ± spread around z*, speeds within ±10 % of ζ*, headings within ±10°. Converges in
+    tens of seconds instead of the paper's 60 s, which keeps the UDP tests short."""
+    rng = np.random.default_rng(seed)
+    ph = sc.phases[0]
+    r = sc.formations[ph.formation]
+    n = sc.n
+    zeta = np.array(ph.reference.velocity)
+    speed = np.hypot(*zeta[:2]) * rng.uniform(0.9, 1.1, n)
+    head = np.arctan2(zeta[1], zeta[0]) + np.radians(rng.uniform(-10, 10, n))
+    init = np.zeros((n, 6))
+    init[:, :2] = r[:, :2] + rng.uniform(-spread, spread, (n, 2))
+    init[:, 2] = ph.reference.altitude + r[:, 2] + rng.uniform(-spread, spread, n)
+    init[:, 3] = speed * np.cos(head)
+    init[:, 4] = speed * np.sin(head)
+    return replace(sc, initial_state=init)
+
+
+def run(sc: Scenario, **kw):
+    """Fly ``sc`` through SITL + emulator + service on fresh ports; (result, emu stats)."""
+    base = free_port_block(2 * sc.n)
+    opt = DemoOptions(vehicle_port=base, gcs_port=base + sc.n, progress=False, **kw)
+    return asyncio.run(fly(sc, opt))
