@@ -27,6 +27,9 @@ def test_paper_delays_corrected_mode_converges():
     ages = [lk["age_p50_s"] for lk in res.extra["links"]]
     assert min(ages) > 0.01, ages
     assert all(lk["position_samples"] > 1000 for lk in res.extra["links"])
+    down = [d for d in emu["directions"] if d["direction"] == "downlink"]
+    assert len(down) == 6 and all(d["forwarded"] > 1000 for d in down)
+    assert all(d["dropped_loss"] == 0 for d in down)
 
 
 def test_zero_injected_delay_matches_the_offline_simulator():
@@ -49,6 +52,9 @@ def test_ten_times_the_delays_and_twenty_percent_loss_still_converge():
     assert s["velocity_error_mps"] < 0.5, s
     loss = [lk["loss_fraction"] for lk in res.extra["links"]]
     assert 0.1 < np.mean(loss) < 0.3, loss
+    dropped = sum(d["dropped_loss"] for d in emu["directions"])
+    received = sum(d["received"] for d in emu["directions"])
+    assert dropped / received == pytest.approx(0.2, abs=0.02)
 
 
 def test_paper_mode_over_the_network_shows_the_offline_bias():
