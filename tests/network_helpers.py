@@ -63,8 +63,15 @@ def near_formation(sc: Scenario, spread: float = 15.0, seed: int = 1) -> Scenari
     return replace(sc, initial_state=init)
 
 
-def run(sc: Scenario, **kw):
+def run(sc: Scenario, probe=None, **kw):
     """Fly ``sc`` through SITL + emulator + service on fresh ports; (result, emu stats)."""
     base = free_port_block(2 * sc.n)
     opt = DemoOptions(vehicle_port=base, gcs_port=base + sc.n, progress=False, **kw)
-    return asyncio.run(fly(sc, opt))
+    return asyncio.run(fly(sc, opt, probe))
+
+
+def subset_formation_error(pos: np.ndarray, offsets: np.ndarray, keep) -> float:
+    """Max pairwise formation error (m) among the vehicles ``keep`` (indices)."""
+    d = pos[list(keep)] - offsets[list(keep)]
+    diff = d[:, None, :] - d[None, :, :]
+    return float(np.sqrt((diff**2).sum(axis=2)).max())

@@ -66,3 +66,78 @@ def test_paper_mode_over_the_network_shows_the_offline_bias():
     assert off_final > 0.5  # the printed protocol's bias
     assert net_final == pytest.approx(off_final, rel=0.2)
     assert res.velocity_error[-1] == pytest.approx(off.velocity_error[-1], rel=0.2)
+
+
+def test_a_cut_link_fails_safe_the_others_keep_formation_and_it_rejoins():
+    from network_helpers import subset_formation_error
+
+    from vehicle_sim.modes import Mode
+
+    sc = with_overrides(near_formation(section4()), duration=90.0)
+    r = sc.formations["arrowhead"]
+    cut = 3  # vehicle id; its link is cut both ways for 10 s of sim time
+    k = sc.vehicle_ids.index(cut)
+    others = [i for i in range(sc.n) if i != k]
+    seen = {}
+
+    async def probe(engine, svc, clock):
+        await clock.sleep_until(25.0)  # 5 s into the outage [20, 30)
+        seen["mode_in_outage"] = Mode(int(engine.fleet.mode[k]))
+        seen["others_in_outage"] = subset_formation_error(engine.fleet.state[:, :3], r, others)
+        seen["cut_in_outage"] = subset_formation_error(engine.fleet.state[:, :3], r, range(6))
+        await clock.sleep_until(45.0)
+        seen["mode_after"] = Mode(int(engine.fleet.mode[k]))
+
+    res, emu = run(sc, probe=probe, speed=SPEED, outages={cut: ((20.0, 30.0),)})
+    assert seen["mode_in_outage"] == Mode.HOLD  # offboard loss: the fixed-wing loiters
+    assert seen["others_in_outage"] < 1.0, seen
+    assert seen["cut_in_outage"] > 20.0, seen  # it really left the formation
+    assert seen["mode_after"] == Mode.OFFBOARD  # re-engaged once its link came back
+    events = [e for e in res.extra["events"] if e.get("vehicle") == cut]
+    assert [e["alive"] for e in events][:2] == [False, True]
+    assert res.formation_error[-1] < 0.1 * seen["cut_in_outage"]
+    dropped = [d["dropped_outage"] for d in emu["directions"] if d["link"] == k + 1]
+    assert min(dropped) > 0
+
+
+def test_the_service_restarted_mid_mission_reacquires_the_fleet_and_converges():
+    import asyncio
+
+    from network_helpers import free_port_block
+
+    from gcs.service.service import FormationService, ServiceOptions
+    from protocol.clock import SimClock
+    from vehicle_sim.engine import FleetConfig, SitlEngine
+    from vehicle_sim.modes import Mode
+    from vehicle_sim.server import SitlServer
+
+    sc = with_overrides(near_formation(section4()), duration=60.0)
+    base = free_port_block(sc.n)
+    out = {}
+
+    async def main():
+        clock = SimClock(sc.dt, speed=SPEED)
+        engine = SitlEngine(FleetConfig.from_scenario(sc), clock)
+        server = SitlServer(engine, target=("127.0.0.1", base))
+        opts = ServiceOptions(base_port=base, hold_on_exit=False)
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(server.run(), name="sitl")
+            first = FormationService(sc, opts, clock)
+            task = tg.create_task(first.run(), name="service-1")
+            await clock.sleep_until(15.0)
+            task.cancel()  # a crash: no HOLD is sent
+            with __import__("contextlib").suppress(asyncio.CancelledError):
+                await task
+            out["error_at_crash"] = first._ef[-1]
+            await clock.sleep(2.0)  # the fleet fails safe on its own
+            out["modes_after_crash"] = {Mode(int(m)) for m in engine.fleet.mode}
+            second = FormationService(sc, opts, clock)
+            out["result"] = await second.run()
+            server.stop()
+
+    asyncio.run(main())
+    assert out["modes_after_crash"] == {Mode.HOLD}
+    res = out["result"]
+    assert res.extra["takeover_time_s"] > 17.0  # the second service took over afresh
+    assert res.summary()["formation_error_m"] < 0.5
+    assert res.formation_error.max() > res.formation_error[-1] * 5  # it had work to do

@@ -99,8 +99,13 @@ async def _progress(svc: FormationService, clock: SimClock, every: float) -> Non
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
 
-async def fly(sc: Scenario, opt: DemoOptions) -> tuple[RunResult, dict]:
-    """Fly ``sc`` end to end; returns the service's RunResult and the emulator stats."""
+async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, dict]:
+    """Fly ``sc`` end to end; returns the service's RunResult and the emulator stats.
+
+    ``probe``, if given, is an ``async f(engine, service, clock)`` run beside the flight
+    (tests use it to look at the simulated vehicles' true state); it is cancelled when
+    the flight ends.
+    """
     clock = SimClock(sc.dt, speed=opt.speed)
     engine = SitlEngine(FleetConfig.from_scenario(sc), clock)
     sitl_target = opt.vehicle_port if opt.emulate else opt.gcs_port
@@ -119,17 +124,17 @@ async def fly(sc: Scenario, opt: DemoOptions) -> tuple[RunResult, dict]:
             await emu.__aenter__()
         try:
             tg.create_task(server.run(), name="sitl")
-            prog = (
-                tg.create_task(_progress(svc, clock, 1.0), name="progress")
-                if opt.progress
-                else None
-            )
+            side = []
+            if opt.progress:
+                side.append(tg.create_task(_progress(svc, clock, 1.0), name="progress"))
+            if probe is not None:
+                side.append(tg.create_task(probe(engine, svc, clock), name="probe"))
             try:
                 result = await svc.run()
             finally:
                 server.stop()
-                if prog is not None:
-                    prog.cancel()
+                for task in side:
+                    task.cancel()
         finally:
             if emu is not None:
                 emu_stats = _emu_stats(emu)

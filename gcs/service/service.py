@@ -85,6 +85,9 @@ class ServiceOptions:
     vehicles (it wakes exactly at their steps), 0.3 on any other clock."""
     inject_delays: bool = True
     reengage: bool = True
+    hold_on_exit: bool = True
+    """Command HOLD on every vehicle when the service stops (off: leave them to their
+    offboard-loss failsafe, as after a crash)."""
     run_dir: Path | None = None
     record_every: float = 0.1
     metrics_every: float = 0.05
@@ -526,10 +529,12 @@ class FormationService:
                     await fly
                     for task in (*background, *self._engaging.values()):
                         task.cancel()
-                    await self.hold_all()
+                    if opt.hold_on_exit:
+                        await self.hold_all()
             except asyncio.CancelledError:
-                log.warning("stopping: commanding HOLD")
-                await asyncio.shield(self.hold_all())
+                if opt.hold_on_exit:
+                    log.warning("stopping: commanding HOLD")
+                    await asyncio.shield(self.hold_all())
                 raise
         finally:
             for ep in endpoints:
