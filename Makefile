@@ -19,7 +19,8 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(BIN)/python -m gcs compare missions/paper-section4.yaml --out $(OUT)
+	$(BIN)/python -m gcs compare missions/paper-section4.yaml --out $(OUT)/offline
+	$(BIN)/python -m gcs demo --mission missions/paper-section4.yaml --out $(OUT)/network
 
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .

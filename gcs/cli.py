@@ -132,8 +132,10 @@ def cmd_compare(args) -> int:
 
 
 def _link_table(links: list[dict]) -> str:
-    rows = [f"{'vehicle':>8} {'samples':>8} {'lost':>6} {'loss %':>7} {'age p50 ms':>11} "
-            f"{'age p99 ms':>11} {'bad in':>7}"]
+    rows = [
+        f"{'vehicle':>8} {'samples':>8} {'lost':>6} {'loss %':>7} {'age p50 ms':>11} "
+        f"{'age p99 ms':>11} {'bad in':>7}"
+    ]
     for lk in links:
         bad = sum(lk["decode"][k] for k in ("bad_crc", "malformed", "unknown_msgid"))
         rows.append(
@@ -157,13 +159,21 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     opt = DemoOptions(
-        mode=args.mode, delay_scale=args.delay_scale, loss=args.loss, speed=args.speed,
-        vehicle_port=args.vehicle_port, gcs_port=args.gcs_port, run_dir=out,
-        duration=args.duration, progress=not args.no_progress,
+        mode=args.mode,
+        delay_scale=args.delay_scale,
+        loss=args.loss,
+        speed=args.speed,
+        vehicle_port=args.vehicle_port,
+        gcs_port=args.gcs_port,
+        run_dir=out,
+        duration=args.duration,
+        progress=not args.no_progress,
     )
-    print(f"flying {sc.name}: {sc.n} SITL vehicles, link emulator (delays x{args.delay_scale:g}, "
-          f"loss {100 * args.loss:g} %), service in {args.mode or sc.mode} mode, "
-          f"{args.speed:g}x real time")
+    print(
+        f"flying {sc.name}: {sc.n} SITL vehicles, link emulator (delays x{args.delay_scale:g}, "
+        f"loss {100 * args.loss:g} %), service in {args.mode or sc.mode} mode, "
+        f"{args.speed:g}x real time"
+    )
     result, emu = asyncio.run(fly(sc, opt))
     result.extra["link_emulator"] = emu
     paths = write_run(result, out)
@@ -173,8 +183,92 @@ def cmd_demo(args) -> int:
     print(format_summaries([s], [f"{s['mode']}/{s['projection']} (network)"]))
     print("per-link telemetry measured by the service:")
     print(_link_table(result.extra["links"]))
-    print(f"report: {paths['summary']}, tlog: {out / 'flight.tlog'}"
-          + (f", plots: {paths['figure3']}" if "figure3" in paths else ""))
+    print(
+        f"report: {paths['summary']}, tlog: {out / 'flight.tlog'}"
+        + (f", plots: {paths['figure3']}" if "figure3" in paths else "")
+    )
+    return 0
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT, got {text!r}") from None
+    return lat, lon, alt
+
+
+async def _run_cancellable(coro_factory):
+    """Run a service coroutine; SIGINT/SIGTERM cancel it (it then commands HOLD)."""
+    import asyncio
+    import contextlib
+    import signal
+
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, task.cancel)
+    return await coro_factory()
+
+
+def cmd_serve(args) -> int:
+    """The formation service daemon against real (or simulated) MAVLink vehicles."""
+    import asyncio
+    import math
+
+    from gcs.mission import load_mission
+    from gcs.offline.outputs import write_run
+    from gcs.offline.plots import figure3
+    from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
+    from protocol.clock import WallClock
+    from protocol.linkemu import ScaledClock
+
+    sc = load_mission(args.mission)
+    run_dir = Path(args.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    clock = WallClock() if args.speed == 1 else ScaledClock(args.speed)
+    duration = math.inf if args.forever else args.duration
+    opts = ServiceOptions(
+        mode=args.mode,
+        projection=args.projection,
+        vehicles=tuple(args.vehicles) if args.vehicles else None,
+        base_port=args.base_port,
+        origin=args.origin or DEFAULT_ORIGIN,
+        run_dir=run_dir,
+        duration=duration,
+        connect_timeout=args.connect_timeout,
+    )
+    svc = FormationService(sc, opts, clock)
+    code = 0
+    try:
+        result = asyncio.run(_run_cancellable(svc.run))
+    except KeyboardInterrupt:
+        result = svc.result()
+        code = 130
+    except asyncio.CancelledError:
+        result = svc.result()
+        code = 130
+    paths = write_run(result, run_dir)
+    if result.record_states is not None:
+        figure3(result, run_dir / "figure3.png")
+    print(format_summaries([result.summary()], ["network"]))
+    print(f"run directory: {run_dir} ({paths['summary'].name}, flight.tlog, figure3.png)")
+    return code
+
+
+def cmd_report(args) -> int:
+    """Draw the Fig. 3 panels of a run directory (offline or networked)."""
+    from gcs.offline.outputs import read_series
+    from gcs.offline.plots import figure3
+
+    run_dir = Path(args.run_dir)
+    series = run_dir / "series.npz"
+    if not series.exists():
+        raise FormationError(f"{series} not found: not a run directory")
+    result = read_series(series)
+    out = figure3(result, run_dir / "figure3.png")
+    print(f"wrote {out}")
     return 0
 
 
@@ -210,12 +304,42 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--no-plots", action="store_true")
     _add_override_args(m)
     m.set_defaults(func=cmd_compare)
+    sv = sub.add_parser("serve", help="run the formation service against MAVLink vehicles")
+    sv.add_argument("--mission", required=True)
+    sv.add_argument(
+        "--vehicles",
+        nargs="+",
+        metavar="URL",
+        help="one udpin://HOST:PORT or udpout://HOST:PORT per vehicle, fleet order "
+        "(default udpin://0.0.0.0:BASE+k-1)",
+    )
+    sv.add_argument("--base-port", type=int, default=14540)
+    sv.add_argument("--run-dir", default="runs/latest")
+    sv.add_argument("--mode", choices=("corrected", "paper", "basic"))
+    sv.add_argument("--projection", choices=("tangential", "paper", "off"))
+    sv.add_argument("--origin", type=_origin, help="common frame origin LAT,LON,ALT")
+    sv.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="sim seconds per wall second (for sped-up simulated fleets)",
+    )
+    sv.add_argument("--duration", type=float, help="mission seconds to fly (default: mission)")
+    sv.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
+    sv.add_argument("--connect-timeout", type=float, default=60.0)
+    sv.set_defaults(func=cmd_serve)
+
+    rp = sub.add_parser("report", help="draw the Fig. 3 panels of a run directory")
+    rp.add_argument("run_dir")
+    rp.set_defaults(func=cmd_report)
+
     d = sub.add_parser("demo", help="fly a mission end to end: SITL fleet, link emulator, service")
     d.add_argument("--mission", default="missions/paper-section4.yaml")
     d.add_argument("--out", required=True)
     d.add_argument("--mode", choices=("corrected", "paper", "basic"))
-    d.add_argument("--delay-scale", type=float, default=1.0,
-                   help="multiply the emulated link delays by C")
+    d.add_argument(
+        "--delay-scale", type=float, default=1.0, help="multiply the emulated link delays by C"
+    )
     d.add_argument("--loss", type=float, default=0.0, help="packet loss P on every link")
     d.add_argument("--speed", type=float, default=3.0, help="sim seconds per wall second")
     d.add_argument("--duration", type=float, help="mission seconds to fly")

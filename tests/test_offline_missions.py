@@ -121,6 +121,30 @@ def test_offline_cli_writes_the_documented_files(tmp_path, capsys):
     assert "formation error" in capsys.readouterr().out
 
 
+def test_report_redraws_the_figure_from_a_run_directory(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert (
+        main(
+            [
+                "offline",
+                str(SECTION4),
+                "--out",
+                str(out),
+                "--duration",
+                "3",
+                "--no-progress",
+                "--no-plots",
+            ]
+        )
+        == 0
+    )
+    assert not (out / "figure3.png").exists()
+    assert main(["report", str(out)]) == 0
+    assert (out / "figure3.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["report", str(tmp_path)]) == 2  # not a run directory: a clear error
+    assert "not a run directory" in capsys.readouterr().err
+
+
 def test_compare_prints_both_modes_side_by_side(tmp_path, capsys):
     code = main(
         [

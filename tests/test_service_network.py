@@ -16,9 +16,9 @@ pytestmark = pytest.mark.slow
 SPEED = 3.0
 
 
-def test_paper_delays_corrected_mode_converges():
+def test_paper_delays_corrected_mode_converges(tmp_path):
     sc = with_overrides(near_formation(section4()), duration=60.0)
-    res, emu = run(sc, speed=SPEED)
+    res, emu = run(sc, speed=SPEED, run_dir=tmp_path)
     s = res.summary()
     assert s["formation_error_m"] < 0.05, s
     assert s["velocity_error_mps"] < 0.05, s
@@ -30,6 +30,16 @@ def test_paper_delays_corrected_mode_converges():
     down = [d for d in emu["directions"] if d["direction"] == "downlink"]
     assert len(down) == 6 and all(d["forwarded"] > 1000 for d in down)
     assert all(d["dropped_loss"] == 0 for d in down)
+    # every frame in and out went to a .tlog that pymavlink reads
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
+    kinds: dict[str, int] = {}
+    while (m := log.recv_match()) is not None:
+        kinds[m.get_type()] = kinds.get(m.get_type(), 0) + 1
+    assert kinds["LOCAL_POSITION_NED"] > 6 * 1000
+    assert kinds["SET_POSITION_TARGET_LOCAL_NED"] > 6 * 1000
+    assert kinds["HEARTBEAT"] > 6 * 50
 
 
 def test_zero_injected_delay_matches_the_offline_simulator():

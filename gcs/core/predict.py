@@ -108,11 +108,13 @@ def replay(
     history: RefsHistory,
     fallback: np.ndarray,
     follows: np.ndarray,
+    lag: np.ndarray | None = None,
 ) -> np.ndarray:
     """States (n, 6) at ``t_target``: each vehicle's ``state`` at ``t_state`` (n,) stepped
     forward under the references it was sent at each step (``history``), or under
     ``fallback`` (n, 3) for vehicles that do not follow setpoints (``follows`` False) and
     for steps older than the history. Horizons are whole steps (samples lie on the grid).
+    ``lag`` (n,) steps: a vehicle applies at step σ the references of tick σ − lag·Δt.
 
     x_m = x_0 Φ^m + Σ_q r_q Γ Φ^{m−1−q}, evaluated for all steps at once.
     """
@@ -128,6 +130,8 @@ def replay(
     if steps:
         q = np.arange(steps)
         t_q = np.where(np.isfinite(t_state), t_state, 0.0)[:, None] + q * dt  # (n, Q)
+        if lag is not None:
+            t_q = t_q - (lag * dt)[:, None]
         refs = history.at(t_q, fallback)  # (n, Q, 3)
         refs = np.where(follows[:, None, None], refs, fallback[:, None, :])
         j = m_ok[:, None] - 1 - q[None, :]
@@ -142,3 +146,54 @@ def replay(
             * state[bad, 3:]
         )
     return out
+
+
+class LagEstimator:
+    """How many steps late each vehicle applies the references it is sent (NOTES S6).
+
+    On a network, a setpoint sent at tick σ may take effect only from step σ + LΔt. For
+    every new sample that directly follows a stored one, the step between them is
+    replayed under the references of each candidate lag L = 0..max_lag; the lag whose
+    prediction matches the sample best (an exponentially weighted error) wins. Only the
+    velocity components are compared: they respond to the references within one step.
+    """
+
+    def __init__(self, n: int, max_lag: int = 5, memory: float = 0.9) -> None:
+        self.max_lag = max_lag
+        self.memory = memory
+        self.score = np.zeros((n, max_lag + 1))
+        self.seen = np.zeros(n, dtype=np.intp)
+
+    @property
+    def lag(self) -> np.ndarray:
+        """Estimated lag (n,) in steps; 0 until a vehicle has been observed."""
+        return np.where(self.seen > 0, np.argmin(self.score, axis=1), 0)
+
+    def update(
+        self,
+        predictor: Predictor,
+        prev: np.ndarray,
+        t_prev: np.ndarray,
+        new: np.ndarray,
+        history: RefsHistory,
+        fallback: np.ndarray,
+        mask: np.ndarray,
+    ) -> None:
+        """Score the step prev (n, 6) at t_prev (n,) → new (n, 6) for vehicles in ``mask``."""
+        if not mask.any():
+            return
+        dt = predictor.dt
+        lags = np.arange(self.max_lag + 1)
+        t_ref = t_prev[:, None] - lags[None, :] * dt  # (n, L)
+        refs = history.at(np.where(np.isfinite(t_ref), t_ref, 0.0), fallback)  # (n, L, 3)
+        veh = np.arange(prev.shape[0])
+        phi1 = predictor.phi_t[1][veh]  # (n, 6, 6)
+        gam1 = predictor.gam_t[1][veh]  # (n, 3, 6)
+        pred = np.einsum("ni,nij->nj", prev, phi1)[:, None, :] + np.einsum(
+            "nli,nij->nlj", refs, gam1
+        )
+        err = np.abs(pred[:, :, 3:] - new[:, None, 3:]).sum(axis=2)  # (n, L)
+        m = self.memory
+        upd = m * self.score + (1 - m) * err
+        self.score = np.where(mask[:, None], upd, self.score)
+        self.seen += mask

@@ -20,9 +20,68 @@ def write_run(result: RunResult, out: Path) -> dict[str, Path]:
         "timeseries": out / "timeseries.csv",
     }
     paths["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
-    paths["details"].write_text(json.dumps(result.details(), indent=2) + "\n")
+    paths["details"].write_text(json.dumps(result.details(), indent=2, default=_plain) + "\n")
     write_timeseries(result, paths["timeseries"])
+    paths["series"] = out / "series.npz"
+    write_series(result, paths["series"])
     return paths
+
+
+def _plain(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+def write_series(result: RunResult, path: Path) -> None:
+    """The run's series in one ``.npz`` (what ``python -m gcs report`` plots from)."""
+    np.savez_compressed(
+        path,
+        times=result.times,
+        formation_error=result.formation_error,
+        velocity_error=result.velocity_error,
+        altitude_error=result.altitude_error,
+        record_times=result.record_times,
+        record_states=(
+            result.record_states if result.record_states is not None else np.zeros((0, 0, 6))
+        ),
+        final_state=result.final_state,
+        mode=result.mode,
+        projection=result.projection,
+        mission=_mission_path(result.scenario.source),
+        wall_time_s=result.wall_time_s,
+    )
+
+
+def _mission_path(source: str) -> str:
+    p = Path(source)
+    return str(p.resolve()) if p.exists() else source
+
+
+def read_series(path: Path) -> RunResult:
+    """A RunResult from ``series.npz`` (and its mission file, for names and limits)."""
+    from gcs.core.metrics import ViolationCounter
+    from gcs.mission import load_mission
+
+    data = np.load(path, allow_pickle=False)
+    sc = load_mission(str(data["mission"]))
+    states = data["record_states"]
+    return RunResult(
+        scenario=sc,
+        mode=str(data["mode"]),
+        projection=str(data["projection"]),
+        times=data["times"],
+        formation_error=data["formation_error"],
+        velocity_error=data["velocity_error"],
+        altitude_error=data["altitude_error"],
+        record_times=data["record_times"],
+        record_states=states if states.size else None,
+        violations=ViolationCounter(sc.limits, sc.dt),
+        final_state=data["final_state"],
+        wall_time_s=float(data["wall_time_s"]),
+    )
 
 
 def write_timeseries(result: RunResult, path: Path) -> None:

@@ -41,9 +41,9 @@ import numpy as np
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
-from gcs.core.predict import Predictor, RefsHistory, replay, steady_refs
+from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
 from gcs.core.tracks import TrackStore
-from gcs.errors import LinkTimeoutError
+from gcs.errors import ConfigError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
@@ -63,6 +63,19 @@ DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
 
 
+def parse_url(url: str) -> tuple[str, str, int]:
+    """``udpin://HOST:PORT`` or ``udpout://HOST:PORT`` -> (kind, host, port)."""
+    kind, sep, rest = url.partition("://")
+    host, _, port = rest.rpartition(":")
+    if not sep or kind not in ("udpin", "udpout") or not host or not port.isdigit():
+        raise ConfigError(
+            f"bad vehicle URL {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT"
+        )
+    if not 0 < int(port) < 65536:
+        raise ConfigError(f"bad port in {url!r}")
+    return kind, host, int(port)
+
+
 @dataclass(frozen=True)
 class ServiceOptions:
     """How the service connects and flies. Times in seconds on the service clock."""
@@ -72,6 +85,10 @@ class ServiceOptions:
     bind_host: str = "0.0.0.0"
     base_port: int = 14540
     ports: tuple[int, ...] | None = None
+    vehicles: tuple[str, ...] | None = None
+    """One MAVLink URL per vehicle, in fleet order: ``udpin://HOST:PORT`` (bind and answer
+    whoever sends, PX4 SITL style) or ``udpout://HOST:PORT`` (send to a vehicle that
+    listens). Default: ``udpin://bind_host:base_port + k − 1``."""
     origin: tuple[float, float, float] = DEFAULT_ORIGIN
     link_timeout: float = 2.0
     telemetry_hz: float = 100.0
@@ -133,10 +150,13 @@ class FormationService:
         self.unix_time = unix_time
         n = scenario.n
         self.n = n
-        ports = options.ports or tuple(options.base_port + k for k in range(n))
-        if len(ports) != n:
-            raise ValueError(f"{len(ports)} ports for {n} vehicles")
-        self.ports = ports
+        if options.vehicles is not None:
+            self.urls = tuple(parse_url(u) for u in options.vehicles)
+        else:
+            ports = options.ports or tuple(options.base_port + k for k in range(n))
+            self.urls = tuple(("udpin", options.bind_host, p) for p in ports)
+        if len(self.urls) != n:
+            raise ConfigError(f"{len(self.urls)} vehicle links given for {n} vehicles")
         self.frame = LocalFrame(*options.origin)
         self.tracks = TrackStore(n)
         self.links: list[VehicleLink] = []
@@ -290,9 +310,13 @@ class FormationService:
         ctl = self.ctl
         assert ctl is not None and self.t0 is not None
         opt = self.opt
+        self._observe_lag()
+        # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
+        # lag): command the state the vehicles will be in then
+        lead = int(np.median(self._lag.lag)) * self.scenario.dt
         tau = t - self.t0
-        t_cmd = t
-        tau_cmd = tau
+        t_cmd = t + lead
+        tau_cmd = tau + lead
         alive = (t - self.tracks.latest_time) < opt.link_timeout
         self._health_changed(tau, alive)
         e = ctl.edges
@@ -310,13 +334,32 @@ class FormationService:
 
     def _predict(self, t_cmd: float) -> np.ndarray:
         """Every vehicle's state at step time t_cmd: its newest sample stepped forward with
-        the Eq. 5 model under the references it was sent for each step since (a vehicle not
-        in OFFBOARD ignores them and keeps its velocity)."""
+        the Eq. 5 model under the references it was sent for each step since, shifted by
+        its measured uplink lag (a vehicle not in OFFBOARD ignores them and keeps its
+        velocity)."""
         ap = self.scenario.autopilot
         newest = self.tracks.latest_state()
         t_s = self.tracks.latest_time
         steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
-        return replay(self._predictor, newest, t_s, t_cmd, self._sent, steady, self.engaged)
+        return replay(
+            self._predictor, newest, t_s, t_cmd, self._sent, steady, self.engaged, self._lag.lag
+        )
+
+    def _observe_lag(self) -> None:
+        """Feed every vehicle's newest step (two consecutive samples) to the lag estimator."""
+        dt = self.scenario.dt
+        T = self.tracks.times
+        t_new, t_prev = T[:, -1], T[:, -2]
+        fresh = (t_new > self._lag_last) & np.isclose(t_new - t_prev, dt) & self.engaged
+        self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
+        if not fresh.any():
+            return
+        ap = self.scenario.autopilot
+        prev = self.tracks.states[:, -2]
+        steady = steady_refs(prev, ap.tau_z, ap.tau_zdot)
+        self._lag.update(
+            self._predictor, prev, t_prev, self.tracks.states[:, -1], self._sent, steady, fresh
+        )
 
     def _metrics(self, t: float, tau: float) -> None:
         sc = self.scenario
@@ -395,6 +438,8 @@ class FormationService:
         ap = sc.autopilot
         self._predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=100)
         self._sent = RefsHistory(self.n)
+        self._lag = LagEstimator(self.n)
+        self._lag_last = np.full(self.n, -np.inf)
         self._metrics_stride = max(1, round(opt.metrics_every / dt))
         deadline = self.clock.now() + opt.connect_timeout
         while not self.ready().all():
@@ -490,10 +535,19 @@ class FormationService:
             self.tlog = TlogWriter(Path(opt.run_dir) / "flight.tlog")
         endpoints: list[UdpEndpoint] = []
         try:
-            for k, port in enumerate(self.ports):
-                ep = await UdpEndpoint.open(
-                    bind=(opt.bind_host, port), inbox=inbox, source=k, clock=self.clock
-                )
+            for k, (kind, host, port) in enumerate(self.urls):
+                if kind == "udpin":
+                    ep = await UdpEndpoint.open(
+                        bind=(host, port), inbox=inbox, source=k, clock=self.clock
+                    )
+                else:
+                    ep = await UdpEndpoint.open(
+                        bind=("0.0.0.0", 0),
+                        target=(host, port),
+                        inbox=inbox,
+                        source=k,
+                        clock=self.clock,
+                    )
                 endpoints.append(ep)
                 self.links.append(
                     VehicleLink(
@@ -508,11 +562,7 @@ class FormationService:
                         self.unix_time,
                     )
                 )
-            log.info(
-                "listening for %d vehicles on ports %s",
-                self.n,
-                f"{self.ports[0]}..{self.ports[-1]}",
-            )
+            log.info("links: %s", ", ".join(f"{k}://{h}:{p}" for k, h, p in self.urls))
             try:
                 async with asyncio.TaskGroup() as tg:
                     self._tg = tg
