@@ -112,3 +112,84 @@ def synthetic(
         dt,
         "corrected",
     )
+
+
+def to_mission_yaml(sc: Scenario, rows: range | None = None, ids: list[int] | None = None) -> str:
+    """A mission file for (a slice of) a scenario, e.g. to spawn it with ``vehicle_sim``.
+
+    ``rows`` selects vehicles (default all) and ``ids`` renumbers them (MAVLink sysids
+    must be 1..255 per link, so large fleets are split over several files). Topologies
+    keep only the links inside the slice.
+    """
+    import math as _m
+
+    import yaml
+
+    rows = rows if rows is not None else range(sc.n)
+    ids = ids if ids is not None else [sc.vehicle_ids[i] for i in rows]
+    index = {r: vid for r, vid in zip(rows, ids, strict=True)}
+    st = sc.initial_state
+    ph = sc.phases[0]
+    vel = ph.reference.velocity
+    lim = sc.limits
+    cls = {k: c.name for k, c in enumerate(sc.delay_classes)}
+
+    def proc(c: DelayClass) -> dict:
+        if c.model == "constant":
+            return {"model": "constant", "value": c.bound}
+        if c.model == "sinusoid":
+            return {"model": "sinusoid", "bound": c.bound, "frequency": c.frequency,
+                    "phase": c.phase}
+        return {"model": "random", "bound": c.bound, "knot_spacing": c.knot_spacing}
+
+    doc = {
+        "name": f"{sc.name}-{rows.start}-{rows.stop}",
+        "fleet": {
+            "profile": sc.profile,
+            "vehicles": [
+                {
+                    "id": index[r],
+                    "position": [float(x) for x in st[r, :3]],
+                    "speed": float(_m.hypot(st[r, 3], st[r, 4])),
+                    "heading_deg": float(_m.degrees(_m.atan2(st[r, 4], st[r, 3]))),
+                    "climb_rate": float(st[r, 5]),
+                }
+                for r in rows
+            ],
+        },
+        "formations": {
+            name: {index[r]: [float(x) for x in off[r]] for r in rows}
+            for name, off in sc.formations.items()
+        },
+        "reference": {
+            "speed": float(_m.hypot(vel[0], vel[1])),
+            "heading_deg": float(_m.degrees(_m.atan2(vel[1], vel[0]))),
+            "altitude": ph.reference.altitude,
+        },
+        "gains": {"k1": sc.gains.k1, "k2": sc.gains.k2, "k3": sc.gains.k3},
+        "autopilot": {"tau_v": sc.autopilot.tau_v, "tau_z": sc.autopilot.tau_z,
+                      "tau_zdot": sc.autopilot.tau_zdot},
+        "limits": {
+            "speed": [lim.v_min, lim.v_max],
+            "accel": [lim.a_min, lim.a_max],
+            "heading_rate": [lim.omega_min, lim.omega_max],
+            "climb_rate": [lim.zdot_min, lim.zdot_max],
+            "climb_accel": [lim.zddot_min, lim.zddot_max],
+        },
+        "pinning": sc.pinning,
+        "topologies": {
+            name: {"edges": [
+                [index[a], index[b], cls[sc.links[(a, b)]]]
+                for a, b in topo.edges if a in index and b in index
+            ] or [[ids[0], ids[1], cls[1]]] if len(ids) > 1 else []}
+            for name, topo in sc.topologies.items()
+        },
+        "switching": {"sequence": list(ph.switching.sequence), "dwell": ph.switching.dwell},
+        "delays": {
+            "self": proc(sc.delay_classes[sc.self_delay]),
+            "links": {c.name: proc(c) for k, c in enumerate(sc.delay_classes)
+                      if k != sc.self_delay},
+        },
+        "simulation": {"duration": sc.duration, "dt": sc.dt},
+    }
+    return yaml.safe_dump(doc, sort_keys=False)

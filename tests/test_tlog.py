@@ -35,8 +35,16 @@ def test_tlog_round_trip_with_pymavlink(tmp_path):
     assert [x for t, _, x in got if t == "LOCAL_POSITION_NED"] == [0.0, 1.0, 2.0, 3.0, 4.0]
     # and the stock command-line tool reads it
     dump = subprocess.run(
-        [sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "LOCAL_POSITION_NED",
-         str(path)],
-        capture_output=True, text=True, check=False,
+        [
+            sys.executable,
+            "-m",
+            "pymavlink.tools.mavlogdump",
+            "--types",
+            "LOCAL_POSITION_NED",
+            str(path),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert dump.stdout.count("LOCAL_POSITION_NED") == 5, dump.stderr

@@ -51,10 +51,12 @@ class RunResult:
     max_ref_speed: float = 0.0
     backward_refs: int = 0
     extra: dict = field(default_factory=dict)
+    control_steps: int | None = None
+    """Control steps flown, when the series is sampled more coarsely (the service)."""
 
     @property
     def steps(self) -> int:
-        return len(self.times) - 1
+        return self.control_steps if self.control_steps is not None else len(self.times) - 1
 
     def summary(self) -> dict:
         """The ``summary.json`` record (exactly the documented keys, SI units)."""

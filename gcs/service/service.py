@@ -134,6 +134,10 @@ class LinkStats:
         }
 
 
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
 class FormationService:
     """Flies ``scenario``'s fleet over MAVLink. ``run()`` returns the flight's RunResult."""
 
@@ -177,6 +181,8 @@ class FormationService:
         self.tlog: TlogWriter | None = None
         self.ticks = 0
         self.overruns = 0
+        self.tick_seconds: list[float] = []
+        self._inbox: Inbox | None = None
         # series (mission time)
         self._t: list[float] = []
         self._ef: list[float] = []
@@ -479,7 +485,11 @@ class FormationService:
         duration = sc.duration if opt.duration is None else opt.duration
         self._wall0 = time.perf_counter()
         while t - t0 <= duration + 1e-9:
+            w0 = time.perf_counter()
             self._tick(t)
+            self.tick_seconds.append(time.perf_counter() - w0)
+            if len(self.tick_seconds) > 100_000:
+                del self.tick_seconds[:50_000]
             nxt = await self._next_tick(t + dt)
             skipped = round((nxt - t) / dt) - 1
             if skipped > 0:  # fell behind: continue from the present, do not burst
@@ -530,7 +540,7 @@ class FormationService:
     async def run(self) -> RunResult:
         """Connect, fly the mission, command HOLD, and return the flight's record."""
         opt = self.opt
-        inbox = Inbox(1024)
+        inbox = self._inbox = Inbox(4096)
         if opt.run_dir is not None:
             self.tlog = TlogWriter(Path(opt.run_dir) / "flight.tlog")
         endpoints: list[UdpEndpoint] = []
@@ -611,10 +621,14 @@ class FormationService:
             violations=self.viol,
             final_state=rec[-1] if rec is not None else np.full((self.n, 6), np.nan),
             wall_time_s=time.perf_counter() - getattr(self, "_wall0", time.perf_counter()),
+            control_steps=self.ticks,
             extra={
                 "links": [s.as_dict(lk) for s, lk in zip(self.stats, self.links, strict=True)],
                 "events": self.events,
                 "control_ticks": self.ticks,
+                "tick_latency_p50_s": _pct(self.tick_seconds, 50),
+                "tick_latency_p99_s": _pct(self.tick_seconds, 99),
+                "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
                 "control_overruns": self.overruns,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t0,

@@ -1,0 +1,339 @@
+"""Asyncio UDP endpoints for MAVLink links: bind or target, remember peers, bounded queues.
+
+No protocol logic here: datagrams in, datagrams out, counters.
+
+* :class:`UdpEndpoint` owns one socket. It sends from the socket it receives on (MAVSDK
+  replies to the source address it heard from), to its fixed ``target`` if it has one
+  and to every peer heard within ``peer_timeout`` seconds (like MAVSDK's ``udpin``).
+* Received datagrams go into an :class:`Inbox`: bounded per source, so a flood on one
+  endpoint cannot crowd out another; what does not fit is dropped and counted. Many
+  endpoints can share one inbox so that a single task serves a whole fleet.
+* Optionally a token bucket (``rx_rate`` datagrams/s, ``rx_burst``) drops and counts a
+  flood before it costs any decoding.
+* The socket is drained up to ``read_budget`` datagrams per wake-up (asyncio's own
+  datagram transport reads one, so a flood overflows the kernel buffer instead), and on
+  Linux the kernel's own overflow count (``SO_RXQ_OVFL``) is read too, so datagrams the
+  kernel dropped are counted as well (``rx_overflow``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+import struct
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from protocol.clock import Clock, WallClock
+
+__all__ = ["Address", "Datagram", "EndpointStats", "Inbox", "UdpEndpoint", "parse_host_port"]
+
+Address = tuple[str, int]
+
+_SO_RXQ_OVFL: int | None = getattr(
+    socket, "SO_RXQ_OVFL", 40 if hasattr(socket, "AF_NETLINK") else None
+)
+_CMSG_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def parse_host_port(text: str, *, default_host: str = "127.0.0.1") -> Address:
+    """``"HOST:PORT"`` or ``"PORT"`` → ``(host, port)``; raises ValueError if malformed."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = default_host, text
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"not a HOST:PORT: {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise ValueError(f"port out of range in {text!r}")
+    return (host or default_host, p)
+
+
+@dataclass(frozen=True, slots=True)
+class Datagram:
+    """One received datagram: which inbox source it came in on, its bytes and sender."""
+
+    source: int
+    data: bytes
+    addr: Address
+
+
+@dataclass(slots=True)
+class EndpointStats:
+    """Counters of one endpoint (mutable; read them, do not write them)."""
+
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+    rx_dropped: int = 0
+    """Datagrams dropped because the inbox queue was full or the rate limit hit (a flood)."""
+    rx_overflow: int = 0
+    """Datagrams the kernel dropped because the socket buffer was full (Linux only)."""
+    rx_errors: int = 0
+    tx_datagrams: int = 0
+    tx_bytes: int = 0
+    tx_errors: int = 0
+    """Sends that failed (no route, buffer full, ...): the datagram is lost, as UDP allows."""
+
+    @property
+    def rx_lost(self) -> int:
+        """Everything received but not delivered: ``rx_dropped + rx_overflow``."""
+        return self.rx_dropped + self.rx_overflow
+
+
+class Inbox:
+    """Bounded per-source FIFO queues drained round-robin by one consumer.
+
+    Args:
+        limit: most datagrams held per source; more are dropped (``put`` returns False).
+    """
+
+    def __init__(self, limit: int = 256) -> None:
+        if limit < 1:
+            raise ValueError("limit must be >= 1")
+        self.limit = limit
+        self._queues: dict[int, deque[Datagram]] = {}
+        self._ready: deque[int] = deque()
+        self._event = asyncio.Event()
+        self.dropped = 0
+
+    def put(self, item: Datagram) -> bool:
+        """Queue ``item``; False (and counted in ``dropped``) if its source's queue is full."""
+        q = self._queues.get(item.source)
+        if q is None:
+            q = self._queues[item.source] = deque()
+        if len(q) >= self.limit:
+            self.dropped += 1
+            return False
+        if not q:
+            self._ready.append(item.source)
+        q.append(item)
+        self._event.set()
+        return True
+
+    def pending(self) -> int:
+        """Datagrams waiting."""
+        return sum(len(q) for q in self._queues.values())
+
+    def get_nowait(self, max_items: int = 256, per_source: int = 16) -> list[Datagram]:
+        """Up to ``max_items`` waiting datagrams, at most ``per_source`` per source per round."""
+        out: list[Datagram] = []
+        ready = self._ready
+        while ready and len(out) < max_items:
+            src = ready.popleft()
+            q = self._queues[src]
+            for _ in range(min(per_source, len(q), max_items - len(out))):
+                out.append(q.popleft())
+            if q:
+                ready.append(src)
+        if not ready:
+            self._event.clear()
+        return out
+
+    async def get(self, max_items: int = 256, per_source: int = 16) -> list[Datagram]:
+        """Wait for datagrams and return a non-empty batch (bound it with ``asyncio.timeout``)."""
+        while not self._ready:
+            await self._event.wait()
+        return self.get_nowait(max_items, per_source)
+
+
+class UdpEndpoint:
+    """One UDP socket: receive into an :class:`Inbox`, send to the target and live peers.
+
+    Use :meth:`open`. ``source`` tags this endpoint's datagrams in a shared inbox.
+    ``clock`` times peer expiry (``peer_timeout``) and the receive rate limit, in its own
+    seconds: pass a wall clock unless those should follow sim time.
+    """
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        *,
+        target: Address | None,
+        inbox: Inbox,
+        source: int,
+        clock: Clock,
+        peer_timeout: float,
+        rx_rate: float | None = None,
+        rx_burst: float = 100.0,
+        read_budget: int = 256,
+    ) -> None:
+        self._sock = sock
+        self._loop = asyncio.get_running_loop()
+        self.read_budget = read_budget
+        self.target = target
+        self.inbox = inbox
+        self.source = source
+        self.clock = clock
+        self.peer_timeout = peer_timeout
+        self.stats = EndpointStats()
+        self._peers: dict[Address, float] = {}
+        self._dests: tuple[Address, ...] = (target,) if target else ()
+        self._dests_valid_until = -float("inf")
+        self.rx_rate = rx_rate
+        self.rx_burst = float(rx_burst)
+        self._tokens = float(rx_burst)
+        self._tokens_at = clock.now()
+        self._ovfl = False
+        if _SO_RXQ_OVFL is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+                self._ovfl = True
+            except OSError:
+                pass
+        self._closed = False
+        self._loop.add_reader(sock.fileno(), self._readable)
+
+    @classmethod
+    async def open(
+        cls,
+        *,
+        bind: Address = ("0.0.0.0", 0),
+        target: Address | None = None,
+        inbox: Inbox | None = None,
+        source: int = 0,
+        clock: Clock | None = None,
+        peer_timeout: float = 10.0,
+        queue_limit: int = 256,
+        buffer_bytes: int | None = None,
+        rx_rate: float | None = None,
+        rx_burst: float = 100.0,
+    ) -> UdpEndpoint:
+        """Bind a socket (``bind``), optionally with a fixed ``target`` to send to.
+
+        ``target`` host names are resolved once here. ``buffer_bytes`` sets SO_RCVBUF
+        and SO_SNDBUF when given. ``rx_rate`` (datagrams/s, None = unlimited) and
+        ``rx_burst`` bound what is accepted; the rest is dropped and counted.
+        """
+        loop = asyncio.get_running_loop()
+        if target is not None:
+            infos = await loop.getaddrinfo(target[0], target[1], family=socket.AF_INET)
+            target = (infos[0][4][0], infos[0][4][1])
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if buffer_bytes:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, buffer_bytes)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, buffer_bytes)
+            sock.bind(bind)
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        ep = cls(
+            sock,
+            target=target,
+            inbox=inbox if inbox is not None else Inbox(queue_limit),
+            source=source,
+            clock=clock if clock is not None else WallClock(),
+            peer_timeout=peer_timeout,
+            rx_rate=rx_rate,
+            rx_burst=rx_burst,
+        )
+        return ep
+
+    # -- receiving ------------------------------------------------------------------
+    def _readable(self) -> None:
+        sock = self._sock
+        st = self.stats
+        for _ in range(self.read_budget):
+            try:
+                if self._ovfl:
+                    data, anc, _flags, addr = sock.recvmsg(65536, _CMSG_SPACE)
+                    for level, kind, cdata in anc:
+                        if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(cdata) >= 4:
+                            st.rx_overflow = struct.unpack("I", cdata[:4])[0]
+                else:
+                    data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                st.rx_errors += 1  # e.g. an ICMP error reported on the socket
+                continue
+            self._received(data, (addr[0], addr[1]))
+
+    def _received(self, data: bytes, addr: Address) -> None:
+        st = self.stats
+        st.rx_datagrams += 1
+        st.rx_bytes += len(data)
+        now = self.clock.now()
+        if addr not in self._peers:
+            self._dests_valid_until = -float("inf")
+        self._peers[addr] = now
+        if self.rx_rate is not None:
+            self._tokens = min(self.rx_burst, self._tokens + (now - self._tokens_at) * self.rx_rate)
+            self._tokens_at = now
+            if self._tokens < 1.0:
+                st.rx_dropped += 1
+                return
+            self._tokens -= 1.0
+        if not self.inbox.put(Datagram(self.source, data, addr)):
+            st.rx_dropped += 1
+
+    async def recv(self) -> Datagram:
+        """The next datagram of this endpoint's inbox (bound the wait with ``asyncio.timeout``)."""
+        return (await self.inbox.get(max_items=1))[0]
+
+    # -- sending --------------------------------------------------------------------
+    @property
+    def local_address(self) -> Address:
+        host, port = self._sock.getsockname()[:2]
+        return (host, port)
+
+    def peers(self) -> list[Address]:
+        """Addresses heard from within ``peer_timeout`` seconds."""
+        cutoff = self.clock.now() - self.peer_timeout
+        return [a for a, t in self._peers.items() if t >= cutoff]
+
+    def destinations(self) -> tuple[Address, ...]:
+        """Where :meth:`send` goes: the target (if any) and the live peers, deduplicated."""
+        now = self.clock.now()
+        if now < self._dests_valid_until:
+            return self._dests
+        cutoff = now - self.peer_timeout
+        for a in [a for a, t in self._peers.items() if t < cutoff]:
+            del self._peers[a]
+        dests = [self.target] if self.target else []
+        dests += [a for a in self._peers if a != self.target]
+        self._dests = tuple(dests)
+        # Recompute at most every second, or at once when a new peer appears.
+        self._dests_valid_until = now + min(1.0, self.peer_timeout)
+        return self._dests
+
+    def send(self, data: bytes | memoryview) -> int:
+        """Send ``data`` to every destination; returns how many it went to."""
+        dests = self.destinations()
+        for addr in dests:
+            self._sendto(data, addr)
+        return len(dests)
+
+    def send_to(self, data: bytes | memoryview, addr: Address) -> None:
+        """Send ``data`` to ``addr`` only."""
+        self._sendto(data, addr)
+
+    def send_many(self, datagrams: Iterable[bytes | memoryview]) -> None:
+        """Send each datagram to every destination."""
+        dests = self.destinations()
+        for d in datagrams:
+            for addr in dests:
+                self._sendto(d, addr)
+
+    def _sendto(self, data: bytes | memoryview, addr: Address) -> None:
+        st = self.stats
+        try:
+            self._sock.sendto(data, addr)
+        except OSError:  # includes a full send buffer: UDP may lose a datagram
+            st.tx_errors += 1
+            return
+        st.tx_datagrams += 1
+        st.tx_bytes += len(data)
+
+    def close(self) -> None:
+        """Stop reading and close the socket (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(ValueError, RuntimeError):  # the loop is already closed
+            self._loop.remove_reader(self._sock.fileno())
+        self._sock.close()

@@ -1,0 +1,183 @@
+"""``python -m vehicle_sim``: a fleet of simulated PX4-like autopilots on UDP.
+
+Examples::
+
+    python -m vehicle_sim --count 3 --profile multicopter              # → 127.0.0.1:14540..14542
+    python -m vehicle_sim --mission missions/paper-section4.yaml --speed 10
+    python -m vehicle_sim --count 1 --listen 14580                     # MAVSDK udpout://…:14580
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import sys
+from collections.abc import Sequence
+
+from gcs.errors import FormationError
+from protocol.clock import SimClock
+from protocol.udp import parse_host_port
+from vehicle_sim.engine import PX4_DEFAULT_HOME, FleetConfig, SitlEngine
+from vehicle_sim.profiles import PROFILES
+from vehicle_sim.server import SitlServer
+from vehicle_sim.telemetry import DEFAULT_RATES_HZ
+
+__all__ = ["build_parser", "main"]
+
+log = logging.getLogger("vehicle_sim")
+
+
+def _speed(text: str) -> float:
+    if text.lower() in ("inf", "max", "free"):
+        return math.inf
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError("speed must be > 0 (or 'inf')")
+    return v
+
+
+def _home(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected LAT,LON,ALT (degrees, degrees, m)") from None
+    if not (-90 < lat < 90 and -180 <= lon <= 180):
+        raise argparse.ArgumentTypeError("latitude/longitude out of range")
+    return (lat, lon, alt)
+
+
+def _pair(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number in {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m vehicle_sim",
+        description="Simulate a fleet of PX4-compatible MAVLink 2 autopilots over UDP.",
+    )
+    p.add_argument("--count", type=int, help="number of vehicles (default 1, or the mission's)")
+    p.add_argument("--profile", choices=sorted(PROFILES), help="vehicle kind (default multicopter)")
+    p.add_argument("--mission", help="mission YAML: spawn its fleet at its initial states")
+    addr = p.add_mutually_exclusive_group()
+    addr.add_argument(
+        "--target",
+        default=None,
+        help="send vehicle k to HOST:PORT+k-1 (default 127.0.0.1:14540)",
+    )
+    addr.add_argument("--listen", help="vehicle k binds [HOST:]PORT+k-1 and answers its peers")
+    p.add_argument("--speed", type=_speed, default=1.0, help="sim time / wall time ('inf': free)")
+    p.add_argument(
+        "--home",
+        type=_home,
+        default=PX4_DEFAULT_HOME,
+        help=f"fleet origin LAT,LON,ALT (default PX4's {','.join(map(str, PX4_DEFAULT_HOME))})",
+    )
+    p.add_argument("--dt", type=float, help="physics step, s (default 0.01, or the mission's)")
+    p.add_argument(
+        "--rate",
+        type=_pair,
+        action="append",
+        default=[],
+        metavar="MSG=HZ",
+        help=f"stream rate, e.g. GLOBAL_POSITION_INT=10; streams: {', '.join(DEFAULT_RATES_HZ)}",
+    )
+    p.add_argument(
+        "--param",
+        type=_pair,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="initial parameter value for every vehicle, e.g. COM_OF_LOSS_T=1",
+    )
+    p.add_argument("--duration", type=float, help="stop after this many sim seconds")
+    p.add_argument("--bind", default="0.0.0.0", help="local address of the sockets (target mode)")
+    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> FleetConfig:
+    """The fleet described by parsed arguments; raises FormationError on bad input."""
+    rates = dict(args.rate)
+    params = dict(args.param)
+    if args.mission:
+        from gcs.mission import load_mission
+
+        sc = load_mission(args.mission)
+        if args.count is not None and args.count != sc.n:
+            raise FormationError(f"--count {args.count} but the mission has {sc.n} vehicles")
+        if args.profile is not None and args.profile != sc.profile:
+            raise FormationError(f"--profile {args.profile} but the mission is {sc.profile}")
+        cfg = FleetConfig.from_scenario(sc, origin=args.home, rates_hz=rates, params=params)
+        if args.dt is not None:
+            raise FormationError("--dt cannot override a mission's dt")
+        return cfg
+    return FleetConfig(
+        count=args.count if args.count is not None else 1,
+        profile=PROFILES[args.profile or "multicopter"],
+        origin=args.home,
+        dt=args.dt if args.dt is not None else 0.01,
+        rates_hz=rates,
+        params=params,
+    )
+
+
+async def serve(engine: SitlEngine, server: SitlServer, duration: float | None = None) -> None:
+    """Run ``server`` until SIGINT/SIGTERM, or until sim time reaches ``duration``."""
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, server.stop)
+
+    async def stop_after() -> None:
+        assert duration is not None
+        await engine.clock.sleep_until(duration)
+        server.stop()
+
+    async with asyncio.TaskGroup() as tg:
+        tg.create_task(server.run(), name="sitl-server")
+        if duration is not None:
+            tg.create_task(stop_after(), name="sitl-duration")
+    st = server.stats()
+    log.info(
+        "stopped at sim t=%.2f s after %.2f s wall (x%.2f), %d overruns",
+        st.sim_time,
+        st.wall_time,
+        st.real_time_factor,
+        st.overruns,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        cfg = config_from_args(args)
+        if args.listen is not None:
+            target, listen = None, parse_host_port(args.listen, default_host="0.0.0.0")
+        else:
+            target, listen = parse_host_port(args.target or "127.0.0.1:14540"), None
+        engine = SitlEngine(cfg, SimClock(cfg.dt, speed=args.speed))
+        server = SitlServer(engine, target=target, listen=listen, bind_host=args.bind)
+    except (FormationError, ValueError, OSError) as e:
+        print(f"vehicle_sim: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        asyncio.run(serve(engine, server, args.duration))
+    except OSError as e:
+        print(f"vehicle_sim: error: {e}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,346 @@
+"""The SITL engine: a whole simulated fleet with no I/O (bytes in, bytes out).
+
+:class:`SitlEngine` composes the fleet physics, autopilot, telemetry, parameters,
+missions and the MAVLink surface. It is driven from outside:
+
+* ``receive(k, datagram) -> list[bytes]``: a datagram arrived at vehicle k's socket;
+  returns vehicle k's replies (each a datagram of one or more frames);
+* ``step() -> StepOutput``: advance the fleet by one physics step (the step's sim time
+  comes from the :class:`protocol.clock.SimClock`, which the engine advances) and return
+  every datagram due (telemetry and event messages).
+
+Tests drive it directly (no sockets, exact sim time); :mod:`vehicle_sim.server` drives
+it from UDP and the wall clock.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.errors import ConfigError
+from gcs.scenario import Scenario
+from protocol.clock import SimClock
+from protocol.codec import Decoder, Encoder
+from protocol.enums import MavSeverity
+from protocol.geo import LocalFrame
+from protocol.messages import Message, Statustext
+from vehicle_sim.autopilot import Autopilot
+from vehicle_sim.fleet import Fleet
+from vehicle_sim.mavlink_surface import Counter, MavlinkSurface, Reply
+from vehicle_sim.missions import MissionExecutor, MissionProtocol, MissionStore
+from vehicle_sim.modes import Guidance, Mode
+from vehicle_sim.params import COUNTER_PARAMS, ParamTable, default_specs
+from vehicle_sim.profiles import Profile, profile_for_scenario
+from vehicle_sim.telemetry import Telemetry
+
+__all__ = ["PX4_DEFAULT_HOME", "FleetConfig", "SitlEngine", "StepOutput"]
+
+log = logging.getLogger("vehicle_sim")
+
+PX4_DEFAULT_HOME = (47.397742, 8.545594, 488.0)
+"""PX4 SITL's default home (Zurich), lat°, lon°, m AMSL: the default fleet origin."""
+
+_MAX_DATAGRAM = 1200
+_REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one vehicle
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """What to simulate. Positions are ENU metres about ``origin`` (lat°, lon°, m AMSL).
+
+    Without ``initial_state`` the vehicles start landed and disarmed at their homes,
+    which are spread ``home_spacing`` m apart along east. With it (a mission), they
+    start armed and airborne, flying straight at their initial velocities (POSCTL), and
+    vehicle k's home is the ground point below its initial position.
+    """
+
+    count: int
+    profile: Profile
+    origin: tuple[float, float, float] = PX4_DEFAULT_HOME
+    dt: float = 0.01
+    sysids: tuple[int, ...] | None = None
+    initial_state: np.ndarray | None = None
+    home_spacing: float = 5.0
+    rates_hz: Mapping[str, float] = field(default_factory=dict)
+    params: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.count <= 10_000:
+            raise ConfigError(f"count must be 1..10000, got {self.count}")
+        ids = self.ids
+        if len(ids) != self.count:
+            raise ConfigError("sysids must give one id per vehicle")
+        if self.sysids is not None and len(set(ids)) != self.count:
+            raise ConfigError("sysids must be distinct")
+        if not all(1 <= i <= 255 for i in ids):
+            raise ConfigError("sysids must be 1..255 (MAVLink system ids)")
+        if self.initial_state is not None and np.shape(self.initial_state) != (self.count, 6):
+            raise ConfigError(f"initial_state must be ({self.count}, 6)")
+        if not self.dt > 0:
+            raise ConfigError("dt must be > 0")
+
+    @classmethod
+    def from_scenario(
+        cls, sc: Scenario, *, origin: tuple[float, float, float] = PX4_DEFAULT_HOME, **kw: object
+    ) -> FleetConfig:
+        """The fleet of a compiled mission: its ids, initial states, limits and dt."""
+        return cls(
+            count=sc.n,
+            profile=profile_for_scenario(sc),
+            origin=origin,
+            dt=sc.dt,
+            sysids=tuple(sc.vehicle_ids),
+            initial_state=np.array(sc.initial_state),
+            **kw,  # type: ignore[arg-type]
+        )
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        """MAVLink system ids: ``sysids``, or 1..N (repeating 1..255 beyond 255 vehicles,
+        where MAVLink runs out of ids; each vehicle still has its own port)."""
+        return self.sysids or tuple(i % 255 + 1 for i in range(self.count))
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """Datagrams of one step: telemetry (``vehicles``/``data``/``offsets``) and events."""
+
+    vehicles: np.ndarray
+    data: bytes
+    offsets: np.ndarray
+    events: tuple[tuple[int, bytes], ...] = ()
+
+    def datagrams(self) -> Iterator[tuple[int, memoryview | bytes]]:
+        """(vehicle index, datagram) pairs, telemetry first."""
+        mv = memoryview(self.data)
+        off = self.offsets.tolist()
+        for j, k in enumerate(self.vehicles.tolist()):
+            yield k, mv[off[j] : off[j + 1]]
+        yield from self.events
+
+
+class SitlEngine:
+    """A simulated fleet, I/O-free (see the module docstring).
+
+    Args:
+        config: the fleet.
+        clock: sim clock with ``dt == config.dt`` (a new one if None).
+    """
+
+    def __init__(self, config: FleetConfig, clock: SimClock | None = None) -> None:
+        self.config = config
+        n = config.count
+        self.n = n
+        self.clock = clock if clock is not None else SimClock(config.dt)
+        if abs(self.clock.dt - config.dt) > 1e-12:
+            raise ConfigError(f"clock dt {self.clock.dt} != fleet dt {config.dt}")
+        prof = config.profile
+        self.profile = prof
+        self.sysids = np.array(config.ids, dtype=np.int64)
+        if n > 255 and config.sysids is None:
+            log.warning("%d vehicles: MAVLink system ids repeat (1..255); use one port each", n)
+        self.frame = LocalFrame(*config.origin)
+        self.params = ParamTable(n, default_specs(prof), config.params)
+        self.seq = np.zeros(n, dtype=np.uint8)
+        self.counts = np.zeros((n, len(Counter.NAMES)), dtype=np.int64)
+        self.decoders = [Decoder() for _ in range(n)]
+        self._encoder = Encoder(1, 1)  # re-addressed per vehicle; sequence numbers in self.seq
+        self._handler_errors = np.zeros(n, dtype=np.int64)
+        self._outbox: dict[int, list[Reply]] = {}
+
+        if config.initial_state is None:
+            home = np.zeros((n, 3))
+            home[:, 0] = config.home_spacing * np.arange(n)
+            state = np.zeros((n, 6))
+            state[:, 0:3] = home
+            airborne = np.zeros(n, dtype=bool)
+        else:
+            state = np.array(config.initial_state, dtype=float)
+            home = state[:, 0:3].copy()
+            home[:, 2] = 0.0
+            airborne = state[:, 2] > 0.0
+        self.fleet = Fleet(
+            params=self.params,
+            dt=config.dt,
+            can_hover=prof.can_hover,
+            home=home,
+            state=state,
+            on_ground=~airborne,
+            armed=airborne,
+        )
+        store = MissionStore(n)
+        self.executor = MissionExecutor(store, self.fleet, self.frame, self._emit, self.now)
+        self.missions = MissionProtocol(store, self.executor.changed, self.notify)
+        self.autopilot = Autopilot(self.fleet, self.executor, self.now, self.notify)
+        for k in np.flatnonzero(airborne).tolist():
+            self.fleet.mode[k] = Mode.POSCTL
+            self.fleet.guidance[k] = Guidance.CRUISE
+            self.fleet.target_vel[k] = state[k, 3:6]
+        rates = dict(config.rates_hz)
+        if "HEARTBEAT" not in rates and self.clock.speed < 1.0:
+            # Slow motion: keep heartbeats at >= 1 Hz of wall time, or MAVSDK (3 s
+            # heartbeat timeout) would drop the link below speed ~0.35.
+            rates["HEARTBEAT"] = 1.0 / self.clock.speed
+        self.telemetry = Telemetry(
+            fleet=self.fleet,
+            frame=self.frame,
+            sysids=self.sysids,
+            mav_type=prof.mav_type,
+            now=self.now,
+            mission_state=self._mission_state,
+            rx_counts=self.counts,
+            rates_hz=rates,
+        )
+        self.surface = MavlinkSurface(
+            sysids=self.sysids,
+            autopilot=self.autopilot,
+            telemetry=self.telemetry,
+            params=self.params,
+            missions=self.missions,
+            frame=self.frame,
+            now=self.now,
+            seq=self.seq,
+            counts=self.counts,
+            notify=self.notify,
+        )
+        self.params.getters["MAV_SYS_ID"] = lambda k: float(self.sysids[k])
+        for name, key in COUNTER_PARAMS.items():
+            col = Counter.NAMES.index(key)
+            self.params.getters[name] = lambda k, c=col: float(self.counts[k, c])
+        self.params.listeners.append(self._param_changed)
+        self._reported = self.counts.copy()
+        self._reported_at = np.full(n, -np.inf)
+        self._next_report = 0.0
+
+    # -- time ----------------------------------------------------------------------------
+    def now(self) -> float:
+        """Sim time, s."""
+        return self.clock.now()
+
+    # -- outgoing messages ---------------------------------------------------------------
+    def notify(self, k: int, severity: int, text: str) -> None:
+        """Queue a STATUSTEXT from vehicle k (sent with its next replies or step)."""
+        log.log(
+            logging.WARNING if severity <= MavSeverity.WARNING else logging.INFO,
+            "vehicle %d: %s",
+            int(self.sysids[k]),
+            text,
+        )
+        self._emit(k, Statustext(severity=int(severity), text=text[:50]))
+
+    def _emit(self, k: int, msg: Reply) -> None:
+        self._outbox.setdefault(k, []).append(msg)
+
+    def _pack(self, k: int, replies: list[Reply]) -> list[bytes]:
+        """Encode vehicle k's replies into as few datagrams as fit ~1200 bytes."""
+        frames = []
+        enc = self._encoder
+        enc.system = int(self.sysids[k])
+        for r in replies:
+            if isinstance(r, bytes):
+                frames.append(r)
+            else:
+                enc.seq = int(self.seq[k])
+                frames.append(enc.encode(r))
+                self.seq[k] = enc.seq
+        out: list[bytes] = []
+        cur = b""
+        for fr in frames:
+            if cur and len(cur) + len(fr) > _MAX_DATAGRAM:
+                out.append(cur)
+                cur = b""
+            cur += fr
+        if cur:
+            out.append(cur)
+        return out
+
+    # -- receive -------------------------------------------------------------------------
+    def receive(self, k: int, datagram: bytes) -> list[bytes]:
+        """Vehicle k received ``datagram``; returns its reply datagrams."""
+        dec = self.decoders[k]
+        c = dec.counters
+        msgs = dec.decode(datagram)
+        cnt = self.counts[k]
+        replies: list[Reply] = []
+        for m in msgs:
+            try:
+                replies.extend(self.surface.handle(k, m))
+            except Exception:  # a bad message must never take the vehicle down
+                log.exception("vehicle %d: error handling %s", int(self.sysids[k]), m)
+                self._handler_errors[k] += 1
+        cnt[Counter.BAD_CRC] = c.bad_crc + c.bad_signature
+        cnt[Counter.MALFORMED] = c.malformed + self._handler_errors[k]
+        cnt[Counter.UNKNOWN] = c.unknown_msgid
+        pending = self._outbox.pop(k, None)
+        if pending:
+            replies.extend(pending)
+        return self._pack(k, replies) if replies else []
+
+    def set_dropped(self, k: int, dropped: int) -> None:
+        """Record the transport's count of datagrams dropped for vehicle k (floods)."""
+        self.counts[k, Counter.DROPPED] = dropped
+
+    # -- step ----------------------------------------------------------------------------
+    def step(self) -> StepOutput:
+        """Advance the fleet by one dt; return every datagram due at the new time."""
+        clock = self.clock
+        t = clock.now()
+        self.autopilot.before_step(t)
+        ev = self.fleet.integrate(t)
+        clock.advance()
+        self.autopilot.after_step(t, ev)
+        if clock.now() >= self._next_report:
+            self._next_report = clock.now() + 1.0
+            self._report_counters()
+        vehicles, data, offsets = self.telemetry.collect(clock.step, self.seq)
+        events: tuple[tuple[int, bytes], ...] = ()
+        if self._outbox:
+            box, self._outbox = self._outbox, {}
+            events = tuple((k, d) for k, msgs in box.items() for d in self._pack(k, msgs))
+        return StepOutput(vehicles, data, offsets, events)
+
+    def _report_counters(self) -> None:
+        """A STATUSTEXT and a log line when a vehicle's receive error counters changed."""
+        t = self.now()
+        changed = np.flatnonzero(
+            (self.counts != self._reported).any(axis=1) & (t - self._reported_at >= _REPORT_EVERY)
+        )
+        for k in changed.tolist():
+            c = self.counts[k]
+            self._reported[k] = c
+            self._reported_at[k] = t
+            if not c[: Counter.REFUSED].any():
+                continue
+            text = f"RX drop: crc {c[0]} bad {c[1]} sys {c[2]} unk {c[3]} flood {c[4]}"
+            log.warning("vehicle %d: %s (refused setpoints %d)", int(self.sysids[k]), text, c[5])
+            self._emit(k, Statustext(severity=int(MavSeverity.NOTICE), text=text[:50]))
+
+    # -- helpers -------------------------------------------------------------------------
+    def _mission_state(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:
+        ex = self.executor
+        msgs = [ex.current_message(k) for k in idx.tolist()]
+        return (
+            np.array([m.seq for m in msgs]),
+            np.array([m.total for m in msgs]),
+            np.array([m.mission_state for m in msgs]),
+            np.array([m.mission_mode for m in msgs]),
+        )
+
+    def _param_changed(self, name: str, k: int, value: float) -> None:
+        if name.startswith("SIM_TAU"):
+            self.fleet.rediscretise()
+
+    def index_of(self, sysid: int) -> int:
+        """Vehicle index of MAVLink system id ``sysid``."""
+        hits = np.flatnonzero(self.sysids == sysid)
+        if not len(hits):
+            raise KeyError(sysid)
+        return int(hits[0])
+
+    def send_now(self, k: int, msg: Message) -> list[bytes]:
+        """Encode ``msg`` from vehicle k now (for tools and tests)."""
+        return self._pack(k, [msg])

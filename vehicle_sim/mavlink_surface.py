@@ -1,0 +1,465 @@
+"""What a simulated vehicle answers to each MAVLink message (PX4-compatible), I/O-free.
+
+``MavlinkSurface.handle(k, msg)`` takes one decoded message for vehicle k and returns
+its replies (typed messages, or already-encoded frames for telemetry on request). It
+implements:
+
+* the command protocol (COMMAND_LONG and COMMAND_INT → COMMAND_ACK from compid 1 to the
+  sender; NaN parameters never turned into values; unknown commands UNSUPPORTED);
+* offboard setpoints (SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT) by type_mask, refused
+  whole (with a STATUSTEXT, rate-limited) when the mask, frame or a used field is bad;
+* the parameter protocol, TIMESYNC, PING, legacy SET_MODE; missions go to
+  :class:`vehicle_sim.missions.MissionProtocol`.
+
+Messages addressed to another system or component are counted and dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from protocol.enums import (
+    MavCmd,
+    MavFrame,
+    MavModeFlag,
+    MavProtocolCapability,
+    MavResult,
+    MavSeverity,
+)
+from protocol.geo import LocalFrame, ned_to_enu
+from protocol.messages import (
+    AutopilotVersion,
+    CommandAck,
+    CommandInt,
+    CommandLong,
+    GenericMessage,
+    Message,
+    MessageInterval,
+    MissionAck,
+    MissionClearAll,
+    MissionCount,
+    MissionItem,
+    MissionItemInt,
+    MissionRequest,
+    MissionRequestInt,
+    MissionRequestList,
+    MissionSetCurrent,
+    ParamRequestList,
+    ParamRequestRead,
+    ParamSet,
+    ParamValue,
+    Ping,
+    SetMode,
+    SetPositionTargetGlobalInt,
+    SetPositionTargetLocalNed,
+    Timesync,
+)
+from protocol.px4 import decode_custom_mode, mode_from_main_sub
+from protocol.setpoint import SetpointKind, classify_type_mask, yaw_used
+from vehicle_sim.autopilot import FORCE_MAGIC, Autopilot, Setpoint
+from vehicle_sim.missions import MissionProtocol
+from vehicle_sim.modes import Mode, SpKind, mode_of
+from vehicle_sim.params import ParamTable, wire_to_value
+from vehicle_sim.telemetry import Telemetry
+
+__all__ = ["CAPABILITIES", "Counter", "MavlinkSurface", "Reply"]
+
+Reply = Message | bytes
+
+CAPABILITIES = int(
+    MavProtocolCapability.MISSION_INT
+    | MavProtocolCapability.COMMAND_INT
+    | MavProtocolCapability.PARAM_ENCODE_BYTEWISE
+    | MavProtocolCapability.SET_POSITION_TARGET_LOCAL_NED
+    | MavProtocolCapability.SET_POSITION_TARGET_GLOBAL_INT
+    | MavProtocolCapability.MAVLINK2
+)
+"""AUTOPILOT_VERSION.capabilities: MISSION_INT is what MAVSDK needs for missions."""
+
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "1.15.0 official", PX4 style
+
+_KIND = {
+    SetpointKind.VELOCITY: SpKind.VELOCITY,
+    SetpointKind.POSITION: SpKind.POSITION,
+    SetpointKind.POSITION_VELOCITY: SpKind.POSITION_VELOCITY,
+    SetpointKind.VELOCITY_ALTITUDE: SpKind.VELOCITY_ALTITUDE,
+}
+_USES_POS = {SpKind.POSITION, SpKind.POSITION_VELOCITY}
+_USES_VEL = {SpKind.VELOCITY, SpKind.POSITION_VELOCITY, SpKind.VELOCITY_ALTITUDE}
+_GLOBAL_FRAMES = {
+    MavFrame.GLOBAL,
+    MavFrame.GLOBAL_INT,
+    MavFrame.GLOBAL_RELATIVE_ALT,
+    MavFrame.GLOBAL_RELATIVE_ALT_INT,
+}
+_RELATIVE = {MavFrame.GLOBAL_RELATIVE_ALT, MavFrame.GLOBAL_RELATIVE_ALT_INT}
+_LOCAL_FRAMES = {
+    MavFrame.LOCAL_NED,
+    MavFrame.LOCAL_OFFSET_NED,
+    MavFrame.BODY_NED,
+    MavFrame.BODY_OFFSET_NED,
+}
+
+
+class Counter:
+    """Column indices of the engine's (n, 6) receive-counter array."""
+
+    BAD_CRC = 0
+    MALFORMED = 1
+    OTHER_SYS = 2
+    UNKNOWN = 3
+    DROPPED = 4
+    REFUSED = 5
+    NAMES = ("bad_crc", "malformed", "other_sys", "unknown_msgid", "dropped", "refused")
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _int_param(v: float) -> int | None:
+    """An integral command parameter as int, or None (NaN, inf, fractional)."""
+    if math.isfinite(v) and float(v).is_integer():
+        return int(v)
+    return None
+
+
+class MavlinkSurface:
+    """Message handling for every vehicle of a fleet (see the module docstring).
+
+    Args:
+        sysids: (n,) system ids.
+        autopilot, telemetry, params, missions: the vehicle's subsystems.
+        frame: the fleet's ENU frame (for global coordinates).
+        now: sim-time source, s.
+        seq: (n,) next sequence numbers (advanced when a telemetry frame is built here).
+        counts: (n, 6) receive counters (see :class:`Counter`), updated in place.
+        notify: ``notify(k, severity, text)`` queues a STATUSTEXT.
+    """
+
+    def __init__(
+        self,
+        *,
+        sysids: np.ndarray,
+        autopilot: Autopilot,
+        telemetry: Telemetry,
+        params: ParamTable,
+        missions: MissionProtocol,
+        frame: LocalFrame,
+        now: Callable[[], float],
+        seq: np.ndarray,
+        counts: np.ndarray,
+        notify: Callable[[int, int, str], None],
+    ) -> None:
+        self.sysids = sysids
+        self.ap = autopilot
+        self.fleet = autopilot.fleet
+        self.telemetry = telemetry
+        self.params = params
+        self.missions = missions
+        self.frame = frame
+        self.now = now
+        self.seq = seq
+        self.counts = counts
+        self.notify = notify
+        self._refused_at = np.full(len(sysids), -np.inf)
+        self._handlers: dict[type, Callable[[int, Message], list[Reply]]] = {
+            CommandLong: self._command,
+            CommandInt: self._command,
+            SetPositionTargetLocalNed: self._setpoint_local,
+            SetPositionTargetGlobalInt: self._setpoint_global,
+            ParamRequestList: self._param_list,
+            ParamRequestRead: self._param_read,
+            ParamSet: self._param_set,
+            Timesync: self._timesync,
+            Ping: self._ping,
+            SetMode: self._set_mode,
+        }
+        for cls in (
+            MissionCount,
+            MissionItemInt,
+            MissionItem,
+            MissionRequestList,
+            MissionRequestInt,
+            MissionRequest,
+            MissionClearAll,
+            MissionSetCurrent,
+            MissionAck,
+        ):
+            self._handlers[cls] = self._mission
+
+    # -- dispatch ------------------------------------------------------------------------
+    def addressed_to_us(self, k: int, msg: Message) -> bool:
+        """False for a message whose target system/component is someone else."""
+        if isinstance(msg, GenericMessage):
+            ts = msg.values.get("target_system", 0)
+            tc = msg.values.get("target_component", 0)
+        else:
+            ts = getattr(msg, "target_system", 0)
+            tc = getattr(msg, "target_component", 0)
+        return ts in (0, int(self.sysids[k])) and tc in (0, 1)
+
+    def handle(self, k: int, msg: Message) -> list[Reply]:
+        """Replies of vehicle k to ``msg`` (ACKs, values, requested messages)."""
+        if not self.addressed_to_us(k, msg):
+            self.counts[k, Counter.OTHER_SYS] += 1
+            return []
+        h = self._handlers.get(type(msg))
+        return h(k, msg) if h is not None else []
+
+    # -- commands ------------------------------------------------------------------------
+    def _command(self, k: int, msg: Message) -> list[Reply]:
+        if isinstance(msg, CommandInt):
+            xy_scale = 1e-7 if msg.frame in _GLOBAL_FRAMES else 1.0
+            p = (
+                msg.param1,
+                msg.param2,
+                msg.param3,
+                msg.param4,
+                msg.x * xy_scale,
+                msg.y * xy_scale,
+                msg.z,
+            )
+            command = msg.command
+        else:
+            assert isinstance(msg, CommandLong)
+            p = (
+                msg.param1,
+                msg.param2,
+                msg.param3,
+                msg.param4,
+                msg.param5,
+                msg.param6,
+                msg.param7,
+            )
+            command = msg.command
+        result, extra = self.command(k, command, p)
+        ack = CommandAck(
+            command=command,
+            result=int(result),
+            target_system=msg.src_system,
+            target_component=msg.src_component,
+        )
+        return [ack, *extra]
+
+    def command(  # noqa: PLR0911
+        self, k: int, command: int, p: tuple[float, ...]
+    ) -> tuple[MavResult, list[Reply]]:
+        """Execute one command; (result, messages to send after the ACK)."""
+        ap = self.ap
+        if command == MavCmd.COMPONENT_ARM_DISARM:
+            force = p[1] == FORCE_MAGIC
+            if p[0] == 1.0:
+                return ap.arm(k, force), []
+            if p[0] == 0.0:
+                return ap.disarm(k, force), []
+            return MavResult.DENIED, []
+        if command == MavCmd.NAV_TAKEOFF:
+            z = p[6] - self.frame.alt0 if math.isfinite(p[6]) else None
+            return ap.takeoff(k, z), []
+        if command == MavCmd.NAV_LAND:
+            return ap.land(k), []
+        if command == MavCmd.NAV_RETURN_TO_LAUNCH:
+            return ap.set_mode(k, Mode.RTL), []
+        if command == MavCmd.DO_SET_MODE:
+            base = _int_param(p[0])
+            if base is None or not base & MavModeFlag.CUSTOM_MODE_ENABLED:
+                return MavResult.DENIED, []
+            px4 = mode_from_main_sub(p[1], p[2])
+            mode = mode_of(px4) if px4 is not None else None
+            if mode is None:
+                self.notify(k, MavSeverity.WARNING, "Mode not supported by the simulator")
+                return MavResult.DENIED, []
+            return ap.set_mode(k, mode), []
+        if command == MavCmd.MISSION_START:
+            first = _int_param(p[0])
+            if first is not None and first > 0 and not self.missions.set_current(k, first):
+                return MavResult.DENIED, []
+            return ap.set_mode(k, Mode.MISSION), []
+        if command == MavCmd.DO_SET_MISSION_CURRENT:
+            seq = _int_param(p[0])
+            ok = seq is not None and self.missions.set_current(k, seq)
+            return (MavResult.ACCEPTED if ok else MavResult.DENIED), []
+        if command == MavCmd.DO_CHANGE_SPEED:
+            return ap.change_speed(k, p[1]), []
+        if command == MavCmd.SET_MESSAGE_INTERVAL:
+            mid = _int_param(p[0])
+            if mid is None:
+                return MavResult.DENIED, []
+            return self.telemetry.set_interval(k, mid, p[1]), []
+        if command == MavCmd.GET_MESSAGE_INTERVAL:
+            mid = _int_param(p[0])
+            if mid is None:
+                return MavResult.DENIED, []
+            iv = self.telemetry.get_interval_us(k, mid)
+            return MavResult.ACCEPTED, [MessageInterval(message_id=mid, interval_us=iv)]
+        if command == MavCmd.REQUEST_MESSAGE:
+            mid = _int_param(p[0])
+            msg = self.requested(k, mid) if mid is not None else None
+            if msg is None:
+                return MavResult.DENIED, []
+            return MavResult.ACCEPTED, [msg]
+        if command == MavCmd.REQUEST_AUTOPILOT_CAPABILITIES:
+            if p[0] != 1.0:
+                return MavResult.DENIED, []
+            return MavResult.ACCEPTED, [self.autopilot_version(k)]
+        return MavResult.UNSUPPORTED, []
+
+    def requested(self, k: int, msgid: int) -> Reply | None:
+        """The message MAV_CMD_REQUEST_MESSAGE asks for, or None if not available."""
+        if msgid == AutopilotVersion.msg_id:
+            return self.autopilot_version(k)
+        return self.telemetry.one(k, msgid, self.seq)
+
+    def autopilot_version(self, k: int) -> AutopilotVersion:
+        sysid = int(self.sysids[k])
+        return AutopilotVersion(
+            capabilities=CAPABILITIES,
+            flight_sw_version=FLIGHT_SW_VERSION,
+            middleware_sw_version=FLIGHT_SW_VERSION,
+            uid=0x5349_4D00_0000_0000 | sysid,  # "SIM" + sysid: unique per vehicle
+        )
+
+    # -- setpoints -----------------------------------------------------------------------
+    def _refuse(self, k: int, why: str) -> list[Reply]:
+        self.counts[k, Counter.REFUSED] += 1
+        t = self.now()
+        if t - self._refused_at[k] >= 1.0:
+            self._refused_at[k] = t
+            self.notify(k, MavSeverity.WARNING, f"Setpoint refused: {why}"[:50])
+        return []
+
+    def _kind(self, type_mask: int) -> SpKind | None:
+        sk = classify_type_mask(type_mask)
+        return _KIND[sk] if sk is not None else None
+
+    def _setpoint_local(self, k: int, msg: Message) -> list[Reply]:  # noqa: PLR0911
+        assert isinstance(msg, SetPositionTargetLocalNed)
+        kind = self._kind(msg.type_mask)
+        if kind is None:
+            return self._refuse(k, f"type_mask 0x{msg.type_mask:X}")
+        frame = msg.coordinate_frame
+        if frame not in _LOCAL_FRAMES:
+            return self._refuse(k, f"frame {frame}")
+        pos_ned = (msg.x, msg.y, msg.z)
+        vel_ned = (msg.vx, msg.vy, msg.vz)
+        if kind in _USES_POS and not _finite(*pos_ned):
+            return self._refuse(k, "position not finite")
+        if kind in _USES_VEL and not _finite(msg.vx, msg.vy):
+            return self._refuse(k, "velocity not finite")
+        if kind in (SpKind.VELOCITY, SpKind.POSITION_VELOCITY) and not _finite(msg.vz):
+            return self._refuse(k, "velocity not finite")
+        if kind == SpKind.VELOCITY_ALTITUDE and not _finite(msg.z):
+            return self._refuse(k, "altitude not finite")
+        f = self.fleet
+        if frame in (MavFrame.BODY_NED, MavFrame.BODY_OFFSET_NED):
+            c, s = math.cos(float(f.yaw[k])), math.sin(float(f.yaw[k]))
+            pos_ned = (c * msg.x - s * msg.y, s * msg.x + c * msg.y, msg.z)
+            vel_ned = (c * msg.vx - s * msg.vy, s * msg.vx + c * msg.vy, msg.vz)
+        origin = f.home[k] if frame == MavFrame.LOCAL_NED else f.state[k, 0:3]
+        pos = origin + ned_to_enu(np.nan_to_num(np.array(pos_ned)))
+        if kind == SpKind.VELOCITY_ALTITUDE:
+            # z is an altitude in the vehicle's local frame (relative to home), even in
+            # the offset/body frames where x and y would be relative.
+            pos[2] = f.home[k, 2] - msg.z if frame == MavFrame.LOCAL_NED else f.state[k, 2] - msg.z
+        vel = ned_to_enu(np.nan_to_num(np.array(vel_ned)))
+        yaw = msg.yaw if yaw_used(msg.type_mask) and _finite(msg.yaw) else math.nan
+        self.ap.apply_setpoint(k, Setpoint(kind, tuple(pos), tuple(vel), yaw))
+        return []
+
+    def _setpoint_global(self, k: int, msg: Message) -> list[Reply]:  # noqa: PLR0911
+        assert isinstance(msg, SetPositionTargetGlobalInt)
+        kind = self._kind(msg.type_mask)
+        if kind is None:
+            return self._refuse(k, f"type_mask 0x{msg.type_mask:X}")
+        frame = msg.coordinate_frame
+        if frame not in _GLOBAL_FRAMES:
+            return self._refuse(k, f"frame {frame}")
+        if kind in _USES_POS and not (_finite(msg.alt) and abs(msg.lat_int) <= 900_000_000):
+            return self._refuse(k, "position invalid")
+        if kind in _USES_VEL and not _finite(msg.vx, msg.vy):
+            return self._refuse(k, "velocity not finite")
+        if kind in (SpKind.VELOCITY, SpKind.POSITION_VELOCITY) and not _finite(msg.vz):
+            return self._refuse(k, "velocity not finite")
+        if kind == SpKind.VELOCITY_ALTITUDE and not _finite(msg.alt):
+            return self._refuse(k, "altitude not finite")
+        f = self.fleet
+        pos = f.state[k, 0:3].copy()
+        if kind in _USES_POS:
+            pos[0:2] = self.frame.to_enu(msg.lat_int * 1e-7, msg.lon_int * 1e-7, self.frame.alt0)[
+                0:2
+            ]
+        if kind in _USES_POS or kind == SpKind.VELOCITY_ALTITUDE:
+            pos[2] = f.home[k, 2] + msg.alt if frame in _RELATIVE else msg.alt - self.frame.alt0
+        vel = ned_to_enu(np.nan_to_num(np.array((msg.vx, msg.vy, msg.vz))))
+        yaw = msg.yaw if yaw_used(msg.type_mask) and _finite(msg.yaw) else math.nan
+        self.ap.apply_setpoint(k, Setpoint(kind, tuple(pos), tuple(vel), yaw))
+        return []
+
+    # -- parameters ----------------------------------------------------------------------
+    def param_value(self, k: int, name: str) -> ParamValue:
+        pt = self.params
+        return ParamValue(
+            param_id=name,
+            param_value=pt.wire_value(k, name),
+            param_type=int(pt.by_name[name].type),
+            param_count=len(pt),
+            param_index=pt.index[name],
+        )
+
+    def _param_list(self, k: int, msg: Message) -> list[Reply]:
+        return [self.param_value(k, s.name) for s in self.params.specs]
+
+    def _param_read(self, k: int, msg: Message) -> list[Reply]:
+        assert isinstance(msg, ParamRequestRead)
+        pt = self.params
+        if msg.param_index >= 0:
+            if msg.param_index >= len(pt):
+                return []
+            return [self.param_value(k, pt.specs[msg.param_index].name)]
+        if msg.param_id not in pt.by_name:
+            return []
+        return [self.param_value(k, msg.param_id)]
+
+    def _param_set(self, k: int, msg: Message) -> list[Reply]:
+        assert isinstance(msg, ParamSet)
+        pt = self.params
+        spec = pt.by_name.get(msg.param_id)
+        if spec is None:
+            return []
+        value = wire_to_value(spec.type, msg.param_value)
+        why = pt.set(k, msg.param_id, value)
+        if why is not None:
+            self.notify(k, MavSeverity.WARNING, f"Param refused: {why}"[:50])
+        return [self.param_value(k, msg.param_id)]
+
+    # -- misc ----------------------------------------------------------------------------
+    def _timesync(self, k: int, msg: Message) -> list[Reply]:
+        assert isinstance(msg, Timesync)
+        if msg.tc1 != 0:
+            return []  # an answer to a request we did not send
+        return [Timesync(tc1=round(self.now() * 1e9), ts1=msg.ts1)]
+
+    def _ping(self, k: int, msg: Message) -> list[Reply]:
+        assert isinstance(msg, Ping)
+        if msg.target_system != 0 or msg.target_component != 0:
+            return []  # a ping reply
+        return [Ping(msg.time_usec, msg.seq, msg.src_system, msg.src_component)]
+
+    def _set_mode(self, k: int, msg: Message) -> list[Reply]:
+        assert isinstance(msg, SetMode)
+        if msg.target_system != int(self.sysids[k]):
+            return []
+        if not msg.base_mode & MavModeFlag.CUSTOM_MODE_ENABLED:
+            return []
+        px4 = decode_custom_mode(msg.custom_mode)
+        mode = mode_of(px4) if px4 is not None else None
+        if mode is not None:
+            self.ap.set_mode(k, mode)
+        return []
+
+    def _mission(self, k: int, msg: Message) -> list[Reply]:
+        return list(self.missions.handle(k, msg))

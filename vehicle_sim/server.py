@@ -1,0 +1,228 @@
+"""Serve a :class:`vehicle_sim.engine.SitlEngine` over UDP: one socket per vehicle, one loop.
+
+Addressing (PX4 SITL style), vehicle index i (sysid i + 1 by default):
+
+* target mode: the socket binds an ephemeral port and sends to ``(host, port + i)``;
+  replies come back to that socket (MAVSDK ``udpin://0.0.0.0:port+i``).
+* listen mode: the socket binds ``port + i`` and answers whoever talks to it (MAVSDK
+  ``udpout://127.0.0.1:port+i``).
+
+Either way the vehicle also sends to every address it heard from in the last 10 s.
+
+One :class:`asyncio.TaskGroup` runs two named tasks: ``sitl-physics`` steps the engine
+at its fixed dt, paced by the :class:`protocol.clock.SimClock` (``speed`` × wall time,
+or free-running), and sends what each step produces; ``sitl-rx`` drains the shared
+inbox and answers. :meth:`SitlServer.stop` (or cancelling ``run``) ends both.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass
+
+from protocol.clock import WallClock
+from protocol.udp import Address, Inbox, UdpEndpoint
+from vehicle_sim.engine import SitlEngine, StepOutput
+
+__all__ = ["ServerStats", "SitlServer"]
+
+log = logging.getLogger("vehicle_sim")
+
+
+def _ensure_fd_limit(needed: int) -> None:
+    """Raise the soft open-files limit towards ``needed`` (one socket per vehicle)."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not a Unix
+        return
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < needed:
+        new = needed if hard == resource.RLIM_INFINITY else min(needed, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+        if new < needed:
+            log.warning("open-files limit %d is below the %d sockets needed", new, needed)
+
+
+class _StopError(Exception):
+    """Raised inside the task group to end it on :meth:`SitlServer.stop`."""
+
+
+@dataclass(frozen=True)
+class ServerStats:
+    """Pacing figures of a run (wall seconds, sim seconds)."""
+
+    steps: int
+    sim_time: float
+    wall_time: float
+    overruns: int
+    lag: float
+
+    @property
+    def real_time_factor(self) -> float:
+        """Sim seconds per wall second achieved."""
+        return self.sim_time / self.wall_time if self.wall_time > 0 else 0.0
+
+
+class SitlServer:
+    """UDP front end of an engine (see the module docstring).
+
+    Args:
+        engine: the fleet.
+        target: ``(host, base_port)`` for target mode (default 127.0.0.1:14540).
+        listen: ``(bind_host, base_port)`` for listen mode instead.
+        bind_host: local address of the sockets in target mode.
+        wall: the wall clock (pacing, peer expiry).
+        queue_limit: datagrams held per vehicle before a flood is dropped.
+        rx_rate, rx_burst: per-vehicle receive rate limit (datagrams per wall second and
+            burst); beyond it datagrams are dropped and counted (SIM_RX_DROPPED).
+    """
+
+    def __init__(
+        self,
+        engine: SitlEngine,
+        *,
+        target: Address | None = None,
+        listen: Address | None = None,
+        bind_host: str = "0.0.0.0",
+        wall: WallClock | None = None,
+        queue_limit: int = 256,
+        rx_rate: float | None = 2000.0,
+        rx_burst: float = 200.0,
+    ) -> None:
+        if target is not None and listen is not None:
+            raise ValueError("give target or listen, not both")
+        if target is None and listen is None:
+            target = ("127.0.0.1", 14540)
+        self.engine = engine
+        self.target = target
+        self.listen = listen
+        self.bind_host = bind_host
+        self.wall = wall if wall is not None else engine.clock.wall
+        self.inbox = Inbox(queue_limit)
+        self._rx = {"rx_rate": rx_rate, "rx_burst": rx_burst}
+        self.endpoints: list[UdpEndpoint] = []
+        self._stop = asyncio.Event()
+        self._t0_wall = 0.0
+        self._t0_step = 0
+        self.ready = asyncio.Event()
+
+    # -- lifecycle -----------------------------------------------------------------------
+    async def open(self) -> None:
+        """Open one socket per vehicle (idempotent)."""
+        if self.endpoints:
+            return
+        _ensure_fd_limit(self.engine.n + 64)
+        try:
+            for i in range(self.engine.n):
+                if self.target is not None:
+                    ep = await UdpEndpoint.open(
+                        bind=(self.bind_host, 0),
+                        target=(self.target[0], self.target[1] + i),
+                        inbox=self.inbox,
+                        source=i,
+                        clock=self.wall,
+                        **self._rx,
+                    )
+                else:
+                    assert self.listen is not None
+                    ep = await UdpEndpoint.open(
+                        bind=(self.listen[0], self.listen[1] + i),
+                        inbox=self.inbox,
+                        source=i,
+                        clock=self.wall,
+                        **self._rx,
+                    )
+                self.endpoints.append(ep)
+        except OSError:
+            self.close()
+            raise
+        mode = (
+            f"target {self.target[0]}:{self.target[1]}+i"
+            if self.target
+            else (
+                f"listen {self.listen[0]}:{self.listen[1]}+i"  # type: ignore[index]
+            )
+        )
+        log.info("%d vehicles, %s", self.engine.n, mode)
+
+    def close(self) -> None:
+        for ep in self.endpoints:
+            ep.close()
+        self.endpoints = []
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return."""
+        self._stop.set()
+
+    async def run(self) -> None:
+        """Serve until :meth:`stop` is called (or the task is cancelled)."""
+        await self.open()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._physics(), name="sitl-physics")
+                tg.create_task(self._receive(), name="sitl-rx")
+                tg.create_task(self._wait_stop(), name="sitl-stop")
+        except* _StopError:
+            pass
+        finally:
+            self.close()
+
+    async def _wait_stop(self) -> None:
+        await self._stop.wait()
+        raise _StopError
+
+    # -- tasks ---------------------------------------------------------------------------
+    def _send(self, out: StepOutput) -> None:
+        eps = self.endpoints
+        for k, d in out.datagrams():
+            eps[k].send(d)
+
+    async def _physics(self) -> None:
+        eng = self.engine
+        clock = eng.clock
+        clock.anchor()
+        self._t0_wall = self.wall.now()
+        self._t0_step = clock.step
+        next_sync = clock.step
+        self.ready.set()
+        while True:
+            due = clock.steps_due(max_steps=50)
+            if due == 0:
+                await clock.pace()
+                continue
+            for _ in range(due):
+                self._send(eng.step())
+                if clock.step >= next_sync:
+                    next_sync = clock.step + max(1, round(1.0 / clock.dt))
+                    for i, ep in enumerate(self.endpoints):
+                        eng.set_dropped(i, ep.stats.rx_lost)
+                await asyncio.sleep(0)  # serve the receive task between catch-up steps
+
+    async def _receive(self) -> None:
+        eng = self.engine
+        eps = self.endpoints
+        while True:
+            try:
+                async with asyncio.timeout(1.0):
+                    batch = await self.inbox.get(max_items=256)
+            except TimeoutError:
+                continue  # nothing received for a second: fine, keep serving
+            for d in batch:
+                ep = eps[d.source]
+                for reply in eng.receive(d.source, d.data):
+                    ep.send(reply)
+                    if d.addr not in ep.destinations():
+                        ep.send_to(reply, d.addr)
+
+    # -- figures -------------------------------------------------------------------------
+    def stats(self) -> ServerStats:
+        clock = self.engine.clock
+        steps = clock.step - self._t0_step
+        return ServerStats(
+            steps=steps,
+            sim_time=steps * clock.dt,
+            wall_time=self.wall.now() - self._t0_wall,
+            overruns=clock.overruns,
+            lag=clock.lag(),
+        )
