@@ -91,7 +91,8 @@ class ServiceOptions:
     listens). Default: ``udpin://bind_host:base_port + k − 1``."""
     origin: tuple[float, float, float] = DEFAULT_ORIGIN
     link_timeout: float = 2.0
-    telemetry_hz: float = 100.0
+    telemetry_hz: float | None = None
+    """Position stream rate to request; None: the control rate (1/Δt)."""
     connect_timeout: float = 60.0
     duration: float | None = None
     """Mission time to fly; None: the scenario's duration; inf: until stopped."""
@@ -239,11 +240,18 @@ class FormationService:
             await self.clock.sleep(0.2 if fast else 2.0)
 
     async def _acquire(self, link: VehicleLink) -> None:
-        """Ask a vehicle for its position stream and home, until it provides both."""
-        while link.status.home_enu is None or link.samples == 0:
+        """Ask a vehicle for its position stream at the control rate and for its home."""
+        hz = self.opt.telemetry_hz or 1.0 / self.scenario.dt
+        rate_ok = False
+        while not rate_ok or link.status.home_enu is None:
             if link.status.last_heartbeat > -math.inf:
                 try:
-                    await link.set_message_interval(LocalPositionNed.msg_id, self.opt.telemetry_hz)
+                    if not rate_ok:
+                        rate_ok = await link.set_message_interval(LocalPositionNed.msg_id, hz)
+                        if not rate_ok:
+                            log.warning("vehicle %d refused a %g Hz position stream",
+                                        link.expected_sysid, hz)
+                            rate_ok = True  # fly with what it streams
                     if link.status.home_enu is None:
                         await link.request_message(HomePosition.msg_id)
                 except LinkTimeoutError as err:
