@@ -224,9 +224,35 @@ def cmd_serve(args) -> int:
     from protocol.clock import WallClock
     from protocol.linkemu import ScaledClock
 
-    sc = load_mission(args.mission)
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    start = 0.0
+    if args.resume:
+        import json as _json
+
+        persisted = run_dir / "mission.yaml"
+        if not persisted.exists():
+            raise FormationError(f"--resume: no {persisted} to resume")
+        sc = load_mission(persisted)
+        progress = run_dir / "progress.json"
+        if progress.exists():
+            start = float(_json.loads(progress.read_text())["mission_time_s"])
+        print(f"resuming {sc.name} at mission time {start:.2f} s")
+    elif args.mission:
+        sc = load_mission(args.mission)
+    else:
+        raise FormationError("give --mission FILE (or --resume with a run directory)")
+    mqtt = None
+    if args.mqtt:
+        from gcs.service.mqtt import MqttSettings
+
+        mqtt = MqttSettings.from_url(
+            args.mqtt,
+            args.fleet,
+            username=args.mqtt_username,
+            password=args.mqtt_password,
+            ca_file=args.mqtt_ca,
+        )
     clock = WallClock() if args.speed == 1 else ScaledClock(args.speed)
     duration = math.inf if args.forever else args.duration
     opts = ServiceOptions(
@@ -238,6 +264,8 @@ def cmd_serve(args) -> int:
         run_dir=run_dir,
         duration=duration,
         connect_timeout=args.connect_timeout,
+        mqtt=mqtt,
+        start_mission_time=start,
     )
     svc = FormationService(sc, opts, clock)
     code = 0
@@ -270,6 +298,33 @@ def cmd_report(args) -> int:
     out = figure3(result, run_dir / "figure3.png")
     print(f"wrote {out}")
     return 0
+
+
+def cmd_upload(args) -> int:
+    """Validate a mission locally, publish it, wait for the daemon's ack."""
+    import asyncio
+
+    from gcs.mission import load_mission
+    from gcs.service.upload import upload
+
+    try:
+        load_mission(args.mission)
+    except FormationError as err:
+        print(f"rejected locally:\n{err}", file=sys.stderr)
+        return 1
+    ack = asyncio.run(
+        upload(Path(args.mission).read_bytes(), args.mqtt, args.fleet, timeout=args.timeout)
+    )
+    if ack is None:
+        print(f"no ack from fleet {args.fleet!r} within {args.timeout:g} s", file=sys.stderr)
+        return 1
+    if ack["accepted"]:
+        print(f"accepted: {ack['mission']} (fleet {args.fleet})")
+        return 0
+    print("rejected by the daemon:", file=sys.stderr)
+    for e in ack["errors"]:
+        print(f"  {e}", file=sys.stderr)
+    return 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -305,7 +360,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_override_args(m)
     m.set_defaults(func=cmd_compare)
     sv = sub.add_parser("serve", help="run the formation service against MAVLink vehicles")
-    sv.add_argument("--mission", required=True)
+    sv.add_argument("--mission", help="mission YAML (optional with --resume)")
+    sv.add_argument(
+        "--resume",
+        action="store_true",
+        help="fly the mission persisted in --run-dir from where it was",
+    )
+    sv.add_argument("--mqtt", metavar="URL", help="mqtt://[user:pass@]HOST[:PORT] control plane")
+    sv.add_argument("--fleet", default="default", help="fleet name in the MQTT topics")
+    sv.add_argument("--mqtt-username")
+    sv.add_argument("--mqtt-password")
+    sv.add_argument("--mqtt-ca", help="CA file for mqtts:// (TLS)")
     sv.add_argument(
         "--vehicles",
         nargs="+",
@@ -328,6 +393,13 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
     sv.add_argument("--connect-timeout", type=float, default=60.0)
     sv.set_defaults(func=cmd_serve)
+
+    up = sub.add_parser("upload", help="upload a mission to a running daemon over MQTT")
+    up.add_argument("mission")
+    up.add_argument("--mqtt", required=True, metavar="URL")
+    up.add_argument("--fleet", default="default")
+    up.add_argument("--timeout", type=float, default=10.0)
+    up.set_defaults(func=cmd_upload)
 
     rp = sub.add_parser("report", help="draw the Fig. 3 panels of a run directory")
     rp.add_argument("run_dir")

@@ -138,8 +138,12 @@ def to_mission_yaml(sc: Scenario, rows: range | None = None, ids: list[int] | No
         if c.model == "constant":
             return {"model": "constant", "value": c.bound}
         if c.model == "sinusoid":
-            return {"model": "sinusoid", "bound": c.bound, "frequency": c.frequency,
-                    "phase": c.phase}
+            return {
+                "model": "sinusoid",
+                "bound": c.bound,
+                "frequency": c.frequency,
+                "phase": c.phase,
+            }
         return {"model": "random", "bound": c.bound, "knot_spacing": c.knot_spacing}
 
     doc = {
@@ -167,8 +171,11 @@ def to_mission_yaml(sc: Scenario, rows: range | None = None, ids: list[int] | No
             "altitude": ph.reference.altitude,
         },
         "gains": {"k1": sc.gains.k1, "k2": sc.gains.k2, "k3": sc.gains.k3},
-        "autopilot": {"tau_v": sc.autopilot.tau_v, "tau_z": sc.autopilot.tau_z,
-                      "tau_zdot": sc.autopilot.tau_zdot},
+        "autopilot": {
+            "tau_v": sc.autopilot.tau_v,
+            "tau_z": sc.autopilot.tau_z,
+            "tau_zdot": sc.autopilot.tau_zdot,
+        },
         "limits": {
             "speed": [lim.v_min, lim.v_max],
             "accel": [lim.a_min, lim.a_max],
@@ -178,17 +185,24 @@ def to_mission_yaml(sc: Scenario, rows: range | None = None, ids: list[int] | No
         },
         "pinning": sc.pinning,
         "topologies": {
-            name: {"edges": [
-                [index[a], index[b], cls[sc.links[(a, b)]]]
-                for a, b in topo.edges if a in index and b in index
-            ] or [[ids[0], ids[1], cls[1]]] if len(ids) > 1 else []}
+            name: {
+                "edges": [
+                    [index[a], index[b], cls[sc.links[(a, b)]]]
+                    for a, b in topo.edges
+                    if a in index and b in index
+                ]
+                or [[ids[0], ids[1], cls[1]]]
+                if len(ids) > 1
+                else []
+            }
             for name, topo in sc.topologies.items()
         },
         "switching": {"sequence": list(ph.switching.sequence), "dwell": ph.switching.dwell},
         "delays": {
             "self": proc(sc.delay_classes[sc.self_delay]),
-            "links": {c.name: proc(c) for k, c in enumerate(sc.delay_classes)
-                      if k != sc.self_delay},
+            "links": {
+                c.name: proc(c) for k, c in enumerate(sc.delay_classes) if k != sc.self_delay
+            },
         },
         "simulation": {"duration": sc.duration, "dt": sc.dt},
     }

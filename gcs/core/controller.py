@@ -99,7 +99,11 @@ class FormationController:
     """
 
     def __init__(
-        self, scenario: Scenario, mode: Mode | None = None, projection: Projection | None = None
+        self,
+        scenario: Scenario,
+        mode: Mode | None = None,
+        projection: Projection | None = None,
+        start_time: float = 0.0,
     ) -> None:
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
@@ -138,19 +142,29 @@ class FormationController:
             self._links[name] = self.links_from_weights(self.edges.weights(topo.edges))
         # formation offsets of each row's sender, per formation
         self._row_offsets = {k: v[self.edges.src] for k, v in sc.formations.items()}
+        self.start_time = float(start_time)
         self.reference = self._reference()
         self._bias_cache: dict[int, np.ndarray] = {}
 
     # --- scenario-derived schedules -------------------------------------------------
     def _reference(self) -> ReferenceTrajectory:
+        """The virtual leader, centred on the fleet as it is at ``start_time`` (the state
+        in ``scenario.initial_state``): c0 = mean(ξ − r) − P0(start_time) horizontally."""
         sc = self.scenario
-        r0 = sc.formations[sc.phases[0].formation]
-        c0 = (sc.initial_state[:, :2] - r0[:, :2]).mean(axis=0)
+        r0 = sc.formations[sc.phase_at(self.start_time).formation]
+        centre = (sc.initial_state[:, :2] - r0[:, :2]).mean(axis=0)
+        ref = ReferenceTrajectory(
+            [p.start for p in sc.phases],
+            np.array([p.reference.velocity for p in sc.phases]),
+            [p.reference.altitude for p in sc.phases],
+            np.zeros(2),
+        )
+        p_start = ref.frame(np.array([self.start_time]))[0, :2]
         return ReferenceTrajectory(
             [p.start for p in sc.phases],
             np.array([p.reference.velocity for p in sc.phases]),
             [p.reference.altitude for p in sc.phases],
-            c0,
+            centre - p_start,
         )
 
     def topology_at(self, t: float) -> str:

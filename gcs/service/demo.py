@@ -46,6 +46,8 @@ class DemoOptions:
     duration: float | None = None
     progress: bool = True
     run_dir: Path | None = None
+    mqtt: object | None = None
+    """:class:`gcs.service.mqtt.MqttSettings` for the service's MQTT control plane."""
 
 
 def _delay_spec(c: DelayClass) -> dict:
@@ -113,7 +115,11 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
     svc = FormationService(
         sc,
         ServiceOptions(
-            mode=opt.mode, base_port=opt.gcs_port, run_dir=opt.run_dir, duration=opt.duration
+            mode=opt.mode,
+            base_port=opt.gcs_port,
+            run_dir=opt.run_dir,
+            duration=opt.duration,
+            mqtt=opt.mqtt,
         ),
         clock,
     )

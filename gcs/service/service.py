@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 import time
@@ -108,6 +109,10 @@ class ServiceOptions:
     offboard-loss failsafe, as after a crash)."""
     run_dir: Path | None = None
     record_every: float = 0.1
+    start_mission_time: float = 0.0
+    """Mission time (s) at takeover: resume a persisted mission where it was."""
+    mqtt: object | None = None
+    """:class:`gcs.service.mqtt.MqttSettings` to run the MQTT control plane, or None."""
     metrics_every: float = 0.05
     """Period (s) of the formation-error series computed from telemetry."""
 
@@ -184,6 +189,12 @@ class FormationService:
         self.overruns = 0
         self.tick_seconds: list[float] = []
         self._inbox: Inbox | None = None
+        self.t_first: float | None = None
+        self.tau0 = 0.0
+        self._pending: tuple[Scenario, str | None] | None = None
+        self._mission_text: str | None = None
+        self._next_persist = -math.inf
+        self.switches: list[dict] = []
         # series (mission time)
         self._t: list[float] = []
         self._ef: list[float] = []
@@ -249,8 +260,11 @@ class FormationService:
                     if not rate_ok:
                         rate_ok = await link.set_message_interval(LocalPositionNed.msg_id, hz)
                         if not rate_ok:
-                            log.warning("vehicle %d refused a %g Hz position stream",
-                                        link.expected_sysid, hz)
+                            log.warning(
+                                "vehicle %d refused a %g Hz position stream",
+                                link.expected_sysid,
+                                hz,
+                            )
                             rate_ok = True  # fly with what it streams
                     if link.status.home_enu is None:
                         await link.request_message(HomePosition.msg_id)
@@ -328,7 +342,9 @@ class FormationService:
         # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
         # lag): command the state the vehicles will be in then
         lead = int(np.median(self._lag.lag)) * self.scenario.dt
-        tau = t - self.t0
+        if self._pending is not None:
+            self._apply_switch(t)
+        tau = t - self.t0 + self.tau0
         t_cmd = t + lead
         tau_cmd = tau + lead
         alive = (t - self.tracks.latest_time) < opt.link_timeout
@@ -381,19 +397,20 @@ class FormationService:
         t_eval = float(np.min(latest))
         if not np.isfinite(t_eval) or t_eval < self.t0:
             return
-        tau_e = t_eval - self.t0
+        tau_e = t_eval - self.t0 + self.tau0  # mission time, for the mission's references
+        flight = t_eval - self.t_first  # the series' time axis
         st, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t_eval))
         phase = sc.phase_at(tau_e)
         r = sc.formations[phase.formation]
         ref = self.ctl.reference
-        if not self._t or tau_e > self._t[-1]:
-            self._t.append(tau_e)
+        if not self._t or flight > self._t[-1]:
+            self._t.append(flight)
             self._ef.append(float(formation_error(st[None, :, :3], r)[0]))
             zeta = None if self.ctl.mode == "basic" else ref.velocity(tau_e)
             self._ev.append(float(velocity_error(st[None, :, 3:], zeta)[0]))
             self._ez.append(float(altitude_error(st[None, :, 2], ref.altitude(tau_e), r[:, 2])[0]))
-            if not self._rec_t or tau_e - self._rec_t[-1] >= self.opt.record_every - 1e-9:
-                self._rec_t.append(tau_e)
+            if not self._rec_t or flight - self._rec_t[-1] >= self.opt.record_every - 1e-9:
+                self._rec_t.append(flight)
                 self._rec_s.append(st.copy())
         if self._pairs:
             prev = np.array([p[0] for p in self._pairs])
@@ -479,10 +496,12 @@ class FormationService:
             t = await self._next_tick(t + dt)
         t0 = t
         state0 = self._predict(t0)
-        self.t0 = t0
+        self.t0 = self.t_first = t0
+        self.tau0 = opt.start_mission_time
         self.takeover_state = state0
         flown = replace(sc, initial_state=state0)
-        self.ctl = FormationController(flown, opt.mode, opt.projection)
+        self.ctl = FormationController(flown, opt.mode, opt.projection, self.tau0)
+        self._persist_mission(sc)
         log.info(
             "flying %s from t=%.2f s (mode %s, projection %s)",
             sc.name,
@@ -490,14 +509,18 @@ class FormationService:
             self.ctl.mode,
             self.ctl.projection,
         )
-        duration = sc.duration if opt.duration is None else opt.duration
         self._wall0 = time.perf_counter()
-        while t - t0 <= duration + 1e-9:
+        while True:
+            duration = self.scenario.duration if opt.duration is None else opt.duration
+            if t - self.t0 + self.tau0 > duration + 1e-9:
+                break
             w0 = time.perf_counter()
             self._tick(t)
             self.tick_seconds.append(time.perf_counter() - w0)
             if len(self.tick_seconds) > 100_000:
                 del self.tick_seconds[:50_000]
+            if t >= self._next_persist:
+                self._persist_progress(t)
             nxt = await self._next_tick(t + dt)
             skipped = round((nxt - t) / dt) - 1
             if skipped > 0:  # fell behind: continue from the present, do not burst
@@ -531,6 +554,92 @@ class FormationService:
         await self.clock.sleep_until(t_cmd + offset * dt)
         k = math.floor((self.clock.now() - self._phi) / dt + 1e-6)
         return max(t_cmd, self._phi + k * dt)
+
+    # ------------------------------------------------------------------ missions
+    def mission_time(self) -> float | None:
+        """Time (s) in the current mission, or None before takeover."""
+        if self.t0 is None:
+            return None
+        return self.clock.now() - self.t0 + self.tau0
+
+    def alive_mask(self) -> np.ndarray:
+        return (self.clock.now() - self.tracks.latest_time) < self.opt.link_timeout
+
+    def switch_mission(self, sc: Scenario, text: str | None = None) -> float | None:
+        """Fly ``sc`` from the next control tick on, without re-engaging any vehicle.
+
+        The fleet (ids, order) and Δt must be those being flown. The new mission starts at
+        its own t = 0 from the state the fleet is in, with the virtual leader centred on
+        it, so formation, reference and topology change smoothly (the law converges to
+        the new targets; no vehicle is re-armed or restarted). Returns the flight time
+        at which it is requested.
+
+        Raises:
+            ConfigError: the mission does not fit the fleet in flight.
+        """
+        cur = self.scenario
+        if tuple(sc.vehicle_ids) != tuple(cur.vehicle_ids):
+            raise ConfigError(
+                f"the uploaded fleet {list(sc.vehicle_ids)} is not the fleet in flight "
+                f"{list(cur.vehicle_ids)}"
+            )
+        if abs(sc.dt - cur.dt) > 1e-12:
+            raise ConfigError(f"simulation.dt {sc.dt} differs from the {cur.dt} s in flight")
+        self._pending = (sc, text)
+        return None if self.t_first is None else self.clock.now() - self.t_first
+
+    def _apply_switch(self, t: float) -> None:
+        sc, text = self._pending  # type: ignore[misc]
+        self._pending = None
+        if self.t0 is None:  # not flying yet: fly it from the start
+            self.scenario = sc
+            self._mission_text = text
+            return
+        state = self._predict(t)
+        self.scenario = sc
+        self.viol.limits = sc.limits
+        self.t0 = t
+        self.tau0 = 0.0
+        self.ctl = FormationController(
+            replace(sc, initial_state=state), self.opt.mode, self.opt.projection
+        )
+        self._links_cache.clear()
+        self.switches.append({"t": t - self.t_first, "mission": sc.name})
+        self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
+        log.info(
+            "now flying mission %s (switched at flight time %.2f s)", sc.name, t - self.t_first
+        )
+        self._persist_mission(sc, text)
+
+    def _persist_mission(self, sc: Scenario, text: str | None = None) -> None:
+        """Keep the mission in force in the run directory, for a restarted daemon."""
+        if self.opt.run_dir is None:
+            return
+        if text is None:
+            src = Path(sc.source)
+            text = src.read_text() if src.is_file() else None
+        if text is None:
+            return
+        self._mission_text = text
+        run = Path(self.opt.run_dir)
+        tmp = run / "mission.yaml.tmp"
+        tmp.write_text(text)
+        tmp.replace(run / "mission.yaml")
+
+    def _persist_progress(self, t: float) -> None:
+        self._next_persist = t + 1.0
+        if self.opt.run_dir is None:
+            return
+        run = Path(self.opt.run_dir)
+        doc = {
+            "mission": self.scenario.name,
+            "mission_time_s": t - self.t0 + self.tau0,
+            "flight_time_s": t - self.t_first,
+            "unix_time": self.unix_time(),
+        }
+        tmp = run / "progress.json.tmp"
+        tmp.write_text(json.dumps(doc) + "\n")
+        tmp.replace(run / "progress.json")
 
     async def hold_all(self, timeout: float = 2.0) -> None:
         """Command HOLD (loiter for fixed-wing) on every vehicle, bounded by ``timeout``."""
@@ -593,6 +702,11 @@ class FormationService:
                         tg.create_task(self._acquire(lk), name=f"acquire-{k}")
                         for k, lk in enumerate(self.links)
                     ]
+                    if opt.mqtt is not None:
+                        from gcs.service.mqtt import MqttBridge
+
+                        self.mqtt = MqttBridge(opt.mqtt, self)
+                        background.append(tg.create_task(self.mqtt.run(), name="mqtt"))
                     fly = tg.create_task(self._fly(), name="control")
                     await fly
                     for task in (*background, *self._engaging.values()):
@@ -639,7 +753,8 @@ class FormationService:
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
                 "control_overruns": self.overruns,
                 "late_samples": self.tracks.late,
-                "takeover_time_s": self.t0,
+                "takeover_time_s": self.t_first,
+                "mission_switches": self.switches,
                 "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
             },
         )
