@@ -156,11 +156,11 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
     if exe is None:
         pytest.fail("mosquitto is not installed (.ci/run installs it)")
     port = free_port()
-    start = lambda: subprocess.Popen(
-        [exe, "-p", str(port)],
-        stdout=subprocess.DEVNULL,  # noqa: E731
-        stderr=subprocess.DEVNULL,
-    )
+    def start():
+        return subprocess.Popen(
+            [exe, "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+
     broker = start()
     for _ in range(50):
         if broker_up(port):
