@@ -168,6 +168,7 @@ def cmd_demo(args) -> int:
         run_dir=out,
         duration=args.duration,
         progress=not args.no_progress,
+        signing_key=Path(args.signing_key) if args.signing_key else None,
     )
     print(
         f"flying {sc.name}: {sc.n} SITL vehicles, link emulator (delays x{args.delay_scale:g}, "
@@ -266,6 +267,7 @@ def cmd_serve(args) -> int:
         connect_timeout=args.connect_timeout,
         mqtt=mqtt,
         start_mission_time=start,
+        signing_key=args.signing_key,
     )
     svc = FormationService(sc, opts, clock)
     code = 0
@@ -371,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--mqtt-username")
     sv.add_argument("--mqtt-password")
     sv.add_argument("--mqtt-ca", help="CA file for mqtts:// (TLS)")
+    sv.add_argument("--signing-key", metavar="FILE",
+                    help="MAVLink 2 signing key file: sign all, reject unsigned/replayed input")
     sv.add_argument(
         "--vehicles",
         nargs="+",
@@ -417,6 +421,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=float, help="mission seconds to fly")
     d.add_argument("--vehicle-port", type=int, default=14540)
     d.add_argument("--gcs-port", type=int, default=14640)
+    d.add_argument("--signing-key", metavar="FILE",
+                   help="sign every MAVLink frame between the vehicles and the service")
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=cmd_demo)
     return p

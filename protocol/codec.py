@@ -2,8 +2,7 @@
 
 pymavlink is used as a codec only: its generated dialect (``pymavlink.dialects.v20.common``)
 provides the message definitions (wire layout, ``crc_extra``) and its ``MAVLink`` class
-packs single messages (and will sign them once signing is switched on, issue 5).
-``mavutil`` is never used.
+packs single messages. ``mavutil`` is never used.
 
 * :class:`Decoder` parses whole UDP datagrams. Framing is done here rather than with
   pymavlink's ``parse_buffer`` state machine because a datagram is self-contained: a
@@ -17,10 +16,12 @@ packs single messages (and will sign them once signing is switched on, issue 5).
   hundreds of vehicles affordable. :func:`concat_rows` joins several batches into one
   datagram per sender.
 
-Signing (issue 5): frames with the MAVLink 2 signed flag are parsed and their 13-byte
-signature is skipped; ``Decoder(verify_signature=...)`` is the hook that will check it
-(a frame it rejects is counted in ``bad_signature`` and dropped). :class:`Encoder`
-exposes the pymavlink ``MAVLink`` object whose ``signing`` state signs outgoing frames.
+Signing (issue 5, :mod:`protocol.signing`): ``Decoder(signing=verifier)`` makes signing
+required on a link: signed frames are verified (bad signature, replay) and unsigned ones
+rejected unless the policy allows them, each rejection counted by kind. Without a
+policy, signed frames are parsed and their 13-byte signature skipped (or handed to the
+plain ``verify_signature`` hook). ``Encoder(..., signer=)`` and
+``BatchEncoder(..., signer=)`` produce signed frames.
 """
 
 from __future__ import annotations
@@ -30,13 +31,14 @@ import re
 import struct
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from pymavlink.dialects.v20 import common as _dialect
 
 from gcs.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, GenericMessage, Message
+from protocol.signing import SignatureResult, Signer
 
 __all__ = [
     "MAVLINK_SIGNATURE_LEN",
@@ -45,6 +47,7 @@ __all__ = [
     "Decoder",
     "Encoder",
     "PacketBatch",
+    "SigningPolicy",
     "concat_rows",
     "crc_extra",
     "encode",
@@ -109,7 +112,13 @@ class DecodeCounters:
       cut short by the end of the datagram, unknown incompatibility flags);
     * ``unknown_msgid``: a complete frame whose message id this dialect does not know
       (its CRC cannot be checked);
-    * ``bad_signature``: a signed frame the signature hook rejected.
+    * ``bad_signature``: a signed frame whose signature the policy (or hook) rejected;
+    * ``replayed``: a correctly signed frame refused by replay protection (timestamp not
+      newer than its stream's last, or a new stream too far in the past);
+    * ``unsigned_rejected``: an unsigned frame (MAVLink 1 included) on a link that
+      requires signing.
+
+    ``signed`` counts signed frames seen (accepted or not); it is not an error.
     """
 
     datagrams: int = 0
@@ -121,11 +130,20 @@ class DecodeCounters:
     bad_signature: int = 0
     signed: int = 0
     mavlink1: int = 0
+    replayed: int = 0
+    unsigned_rejected: int = 0
 
     @property
     def errors(self) -> int:
         """Total dropped inputs."""
-        return self.bad_crc + self.malformed + self.unknown_msgid + self.bad_signature
+        return (
+            self.bad_crc
+            + self.malformed
+            + self.unknown_msgid
+            + self.bad_signature
+            + self.replayed
+            + self.unsigned_rejected
+        )
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -246,13 +264,31 @@ def _plan(msgid: int) -> _Plan | None:
         return p
 
 
+class SigningPolicy(Protocol):
+    """What a :class:`Decoder` asks a signing link (:class:`protocol.signing.Verifier`)."""
+
+    def check(self, frame: bytes, src_system: int, src_component: int) -> int:
+        """A :class:`protocol.signing.SignatureResult` for one complete signed frame."""
+        ...
+
+    def accept_unsigned(self, msgid: int, src_system: int, src_component: int) -> bool:
+        """Whether an unsigned frame of ``msgid`` may pass."""
+        ...
+
+
 class Decoder:
     """Parses datagrams into messages; counts and drops everything else.
 
     Args:
         accept_mavlink1: also parse MAVLink 1 frames (``0xFE``); counted in ``mavlink1``.
         verify_signature: hook for signed frames, ``f(frame_bytes, src_system,
-            src_component) -> bool``; None accepts signed frames unverified.
+            src_component) -> bool``; None accepts signed frames unverified. Unsigned
+            frames are not shown to it.
+        signing: the link's signing policy (a :class:`protocol.signing.Verifier`):
+            signing is then required: every signed frame is verified and every unsigned
+            one (MAVLink 1 included) is dropped unless the policy allows it, each
+            rejection counted (``bad_signature``, ``replayed``, ``unsigned_rejected``).
+            None (the default) leaves decoding as without signing.
 
     One decoder per link keeps the counters per link. ``decode`` never raises.
     """
@@ -262,10 +298,14 @@ class Decoder:
         *,
         accept_mavlink1: bool = True,
         verify_signature: Callable[[bytes, int, int], bool] | None = None,
+        signing: SigningPolicy | None = None,
     ) -> None:
+        if signing is not None and verify_signature is not None:
+            raise ValueError("give signing or verify_signature, not both")
         self.counters = DecodeCounters()
         self.accept_mavlink1 = accept_mavlink1
         self.verify_signature = verify_signature
+        self.signing = signing
 
     def decode(self, datagram: bytes | bytearray | memoryview) -> list[Message]:
         """All valid messages in ``datagram``, in order. Never raises on bad input."""
@@ -327,13 +367,25 @@ class Decoder:
         if crc != (buf[body_end] | (buf[body_end + 1] << 8)):
             c.bad_crc += 1
             return end
+        policy = self.signing
         if sig:
             c.signed += 1
-            if self.verify_signature is not None and not self.verify_signature(
+            if policy is not None:
+                verdict = policy.check(buf[i:end], sysid, compid)
+                if verdict:
+                    if verdict == SignatureResult.BAD_SIGNATURE:
+                        c.bad_signature += 1
+                    else:
+                        c.replayed += 1
+                    return end
+            elif self.verify_signature is not None and not self.verify_signature(
                 buf[i:end], sysid, compid
             ):
                 c.bad_signature += 1
                 return end
+        elif policy is not None and not policy.accept_unsigned(msgid, sysid, compid):
+            c.unsigned_rejected += 1
+            return end
         if not v2:
             c.mavlink1 += 1
         payload = buf[i + hdr : body_end]
@@ -393,13 +445,22 @@ def _pm_args(msg: Message) -> tuple[Any, list[Any]]:
 class Encoder:
     """Packs messages as one MAVLink 2 sender ``(system, component)``; owns the sequence number.
 
-    ``mav`` is the underlying pymavlink ``MAVLink(None, system, component)``; its
-    ``signing`` state is where outgoing signing will be switched on.
+    Args:
+        system, component: the sender.
+        seq: the first sequence number.
+        signer: sign every frame (:class:`protocol.signing.Signer`); None: unsigned.
+            The ``signer`` attribute may be set or cleared later.
+
+    ``mav`` is the underlying pymavlink ``MAVLink(None, system, component)``; it packs
+    unsigned frames and ``signer`` signs them (pymavlink's own ``signing`` is unused).
     """
 
-    def __init__(self, system: int, component: int, *, seq: int = 0) -> None:
+    def __init__(
+        self, system: int, component: int, *, seq: int = 0, signer: Signer | None = None
+    ) -> None:
         self.mav = _dialect.MAVLink(None, system, component)
         self.mav.seq = seq & 0xFF
+        self.signer = signer
 
     @property
     def system(self) -> int:
@@ -438,15 +499,19 @@ class Encoder:
         except (struct.error, TypeError, ValueError) as e:
             raise ProtocolError(f"cannot encode {cls.msgname}: {e}") from e
         self.mav.seq = (self.mav.seq + 1) & 0xFF
+        if self.signer is not None:
+            return self.signer.sign(frame)
         return bytes(frame)
 
 
-def encode(msg: Message, *, system: int, component: int, seq: int = 0) -> bytes:
+def encode(
+    msg: Message, *, system: int, component: int, seq: int = 0, signer: Signer | None = None
+) -> bytes:
     """One MAVLink 2 frame for ``msg`` from ``(system, component)`` with sequence ``seq``.
 
     Stateless convenience; a link that sends many messages keeps an :class:`Encoder`.
     """
-    return Encoder(system, component, seq=seq).encode(msg)
+    return Encoder(system, component, seq=seq, signer=signer).encode(msg)
 
 
 # --------------------------------------------------------------------------- batches
@@ -472,9 +537,9 @@ class PacketBatch:
     """``len(length)`` frames of one message type: frame i is ``data[i, :length[i]]``."""
 
     data: np.ndarray
-    """(n, W) uint8, W = header + full payload + checksum."""
+    """(n, W) uint8, W = header + full payload + checksum (+ 13 when signed)."""
     length: np.ndarray
-    """(n,) int64 frame lengths after MAVLink 2 zero-truncation."""
+    """(n,) int64 frame lengths after MAVLink 2 zero-truncation (signature included)."""
 
     def __len__(self) -> int:
         return int(self.length.shape[0])
@@ -489,13 +554,16 @@ class BatchEncoder:
 
     Args:
         msg: the message type (typed class) or its MAVLink name.
+        signer: sign every frame (:class:`protocol.signing.Signer`, a vectorised
+            post-pass); None: unsigned. The ``signer`` attribute may be set later.
 
     Field values are arrays of shape (n,) (or (n, k) for array fields; scalars
     broadcast), in MAVLink units; missing fields are zero. Out-of-range integers wrap
     as numpy casts do, so callers clip where it matters.
     """
 
-    def __init__(self, msg: type[Message] | str) -> None:
+    def __init__(self, msg: type[Message] | str, *, signer: Signer | None = None) -> None:
+        self.signer = signer
         msgid = message_id(msg) if isinstance(msg, str) else msg.msg_id  # type: ignore[attr-defined]
         cls = _MAP[msgid]
         self.msgid = msgid
@@ -527,10 +595,13 @@ class BatchEncoder:
         component: np.ndarray | int,
         seq: np.ndarray | int,
         n: int | None = None,
+        channels: np.ndarray | None = None,
     ) -> PacketBatch:
         """Frames for n senders: ``values[field][i]`` from ``(system[i], component[i])``.
 
         ``n`` defaults to the length of ``system`` (or ``seq``) when that is an array.
+        ``channels`` only matters when signing: see :meth:`protocol.signing.Signer.sign_rows`
+        (pass the destination of each row when the rows go to different receivers).
         """
         if n is None:
             for a in (system, seq, component):
@@ -582,6 +653,8 @@ class BatchEncoder:
         rows = np.arange(n)
         buf[rows, end] = crc & 0xFF
         buf[rows, end + 1] = crc >> 8
+        if self.signer is not None:
+            return PacketBatch(*self.signer.sign_rows(buf, end + 2, channels))
         return PacketBatch(buf, end + 2)
 
 

@@ -151,3 +151,48 @@ def test_the_service_restarted_mid_mission_reacquires_the_fleet_and_converges():
     assert res.extra["takeover_time_s"] > 17.0  # the second service took over afresh
     assert res.summary()["formation_error_m"] < 0.5
     assert res.formation_error.max() > res.formation_error[-1] * 5  # it had work to do
+
+
+def test_signed_links_fly_and_unsigned_vehicles_are_refused(tmp_path):
+    import os
+
+    key = tmp_path / "fleet.key"
+    key.write_bytes(os.urandom(32))
+    key.chmod(0o600)
+    sc = with_overrides(near_formation(section4()), duration=15.0)
+    res, _ = run(sc, speed=SPEED, signing_key=key)
+    assert res.summary()["formation_error_m"] < res.formation_error.max()
+    for lk in res.extra["links"]:
+        assert lk["decode"]["signed"] > 1000, lk["decode"]
+        assert lk["decode"]["bad_signature"] == 0 and lk["decode"]["unsigned_rejected"] == 0
+
+    # a service that requires signing does not take unsigned vehicles
+    import asyncio
+
+    from network_helpers import free_port_block
+
+    from gcs.errors import LinkTimeoutError
+    from gcs.service.service import FormationService, ServiceOptions
+    from protocol.clock import SimClock
+    from vehicle_sim.engine import FleetConfig, SitlEngine
+    from vehicle_sim.server import SitlServer
+
+    base = free_port_block(sc.n)
+
+    async def unsigned_fleet():
+        clock = SimClock(sc.dt, speed=SPEED)
+        server = SitlServer(SitlEngine(FleetConfig.from_scenario(sc), clock),
+                            target=("127.0.0.1", base))
+        svc = FormationService(
+            sc, ServiceOptions(base_port=base, signing_key=key, connect_timeout=3.0), clock)
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(server.run(), name="sitl")
+            try:
+                await svc.run()
+            finally:
+                server.stop()
+        return svc
+
+    with pytest.raises(ExceptionGroup) as info:
+        asyncio.run(unsigned_fleet())
+    assert info.group_contains(LinkTimeoutError, match="not ready")

@@ -5,6 +5,7 @@ Examples::
     python -m vehicle_sim --count 3 --profile multicopter              # → 127.0.0.1:14540..14542
     python -m vehicle_sim --mission missions/paper-section4.yaml --speed 10
     python -m vehicle_sim --count 1 --listen 14580                     # MAVSDK udpout://…:14580
+    python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from collections.abc import Sequence
 
 from gcs.errors import FormationError
 from protocol.clock import SimClock
+from protocol.signing import load_key
 from protocol.udp import parse_host_port
 from vehicle_sim.engine import PX4_DEFAULT_HOME, FleetConfig, SitlEngine
 from vehicle_sim.profiles import PROFILES
@@ -99,6 +101,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=VALUE",
         help="initial parameter value for every vehicle, e.g. COM_OF_LOSS_T=1",
     )
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing key file (32 raw bytes, 64 hex characters or a passphrase "
+        "line): every vehicle signs what it sends and rejects unsigned or replayed frames",
+    )
+    p.add_argument(
+        "--signing-link-id",
+        type=int,
+        default=0,
+        metavar="ID",
+        help="link id (0..255) in the vehicles' signatures (default 0)",
+    )
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--bind", default="0.0.0.0", help="local address of the sockets (target mode)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -109,6 +124,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     """The fleet described by parsed arguments; raises FormationError on bad input."""
     rates = dict(args.rate)
     params = dict(args.param)
+    key = load_key(args.signing_key) if args.signing_key else None
+    signing = {"signing_key": key, "signing_link_id": args.signing_link_id}
     if args.mission:
         from gcs.mission import load_mission
 
@@ -117,7 +134,9 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             raise FormationError(f"--count {args.count} but the mission has {sc.n} vehicles")
         if args.profile is not None and args.profile != sc.profile:
             raise FormationError(f"--profile {args.profile} but the mission is {sc.profile}")
-        cfg = FleetConfig.from_scenario(sc, origin=args.home, rates_hz=rates, params=params)
+        cfg = FleetConfig.from_scenario(
+            sc, origin=args.home, rates_hz=rates, params=params, **signing
+        )
         if args.dt is not None:
             raise FormationError("--dt cannot override a mission's dt")
         return cfg
@@ -128,6 +147,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         dt=args.dt if args.dt is not None else 0.01,
         rates_hz=rates,
         params=params,
+        signing_key=key,
+        signing_link_id=args.signing_link_id,
     )
 
 

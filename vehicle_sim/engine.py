@@ -11,12 +11,19 @@ missions and the MAVLink surface. It is driven from outside:
 
 Tests drive it directly (no sockets, exact sim time); :mod:`vehicle_sim.server` drives
 it from UDP and the wall clock.
+
+With ``FleetConfig.signing_key`` every vehicle signs all it sends (MAVLink 2 signing,
+:mod:`protocol.signing`) and requires signatures on all it receives: unsigned, badly
+signed and replayed frames are dropped before any handler sees them, and counted
+(SIM_RX_UNSIGNED, SIM_RX_BAD_SIG, SIM_RX_REPLAY, SYS_STATUS errors_comm, a log line and
+a STATUSTEXT). Signing timestamps come from the wall clock's UNIX time, not sim time:
+they must be comparable with the peer's.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +35,7 @@ from protocol.codec import Decoder, Encoder
 from protocol.enums import MavSeverity
 from protocol.geo import LocalFrame
 from protocol.messages import Message, Statustext
+from protocol.signing import Signer, SigningKey, Verifier
 from vehicle_sim.autopilot import Autopilot
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.mavlink_surface import Counter, MavlinkSurface, Reply
@@ -56,6 +64,9 @@ class FleetConfig:
     which are spread ``home_spacing`` m apart along east. With it (a mission), they
     start armed and airborne, flying straight at their initial velocities (POSCTL), and
     vehicle k's home is the ground point below its initial position.
+
+    ``signing_key`` switches MAVLink 2 signing on for every vehicle (see the module
+    docstring); ``signing_link_id`` is the link id the vehicles sign with.
     """
 
     count: int
@@ -67,6 +78,8 @@ class FleetConfig:
     home_spacing: float = 5.0
     rates_hz: Mapping[str, float] = field(default_factory=dict)
     params: Mapping[str, float] = field(default_factory=dict)
+    signing_key: SigningKey | None = None
+    signing_link_id: int = 0
 
     def __post_init__(self) -> None:
         if not 1 <= self.count <= 10_000:
@@ -82,6 +95,10 @@ class FleetConfig:
             raise ConfigError(f"initial_state must be ({self.count}, 6)")
         if not self.dt > 0:
             raise ConfigError("dt must be > 0")
+        if self.signing_key is not None and not isinstance(self.signing_key, SigningKey):
+            raise ConfigError("signing_key must be a protocol.signing.SigningKey (load_key)")
+        if not 0 <= self.signing_link_id <= 255:
+            raise ConfigError("signing_link_id must be 0..255")
 
     @classmethod
     def from_scenario(
@@ -129,9 +146,17 @@ class SitlEngine:
     Args:
         config: the fleet.
         clock: sim clock with ``dt == config.dt`` (a new one if None).
+        unix_time: UNIX time source for signing timestamps, s (the sim clock's wall
+            clock by default); only used when signing is on.
     """
 
-    def __init__(self, config: FleetConfig, clock: SimClock | None = None) -> None:
+    def __init__(
+        self,
+        config: FleetConfig,
+        clock: SimClock | None = None,
+        *,
+        unix_time: Callable[[], float] | None = None,
+    ) -> None:
         self.config = config
         n = config.count
         self.n = n
@@ -147,8 +172,27 @@ class SitlEngine:
         self.params = ParamTable(n, default_specs(prof), config.params)
         self.seq = np.zeros(n, dtype=np.uint8)
         self.counts = np.zeros((n, len(Counter.NAMES)), dtype=np.int64)
-        self.decoders = [Decoder() for _ in range(n)]
-        self._encoder = Encoder(1, 1)  # re-addressed per vehicle; sequence numbers in self.seq
+        key = config.signing_key
+        self.signer: Signer | None = None
+        self.verifiers: list[Verifier] = []
+        if key is not None:
+            self.signer = Signer(
+                key, config.signing_link_id, unix_time if unix_time else self.clock.wall.unix
+            )
+            # One verifier per vehicle (its own replay state and counters); all follow
+            # the fleet's signing time, as the spec asks of an accepted timestamp.
+            self.verifiers = [Verifier(key, signer=self.signer) for _ in range(n)]
+            self.decoders = [Decoder(signing=v) for v in self.verifiers]
+            log.info(
+                "MAVLink 2 signing on: key %s, link id %d; unsigned and replayed frames "
+                "are rejected",
+                key.fingerprint,
+                config.signing_link_id,
+            )
+        else:
+            self.decoders = [Decoder() for _ in range(n)]
+        # re-addressed per vehicle; sequence numbers in self.seq
+        self._encoder = Encoder(1, 1, signer=self.signer)
         self._handler_errors = np.zeros(n, dtype=np.int64)
         self._outbox: dict[int, list[Reply]] = {}
 
@@ -194,6 +238,7 @@ class SitlEngine:
             mission_state=self._mission_state,
             rx_counts=self.counts,
             rates_hz=rates,
+            signer=self.signer,
         )
         self.surface = MavlinkSurface(
             sysids=self.sysids,
@@ -272,9 +317,12 @@ class SitlEngine:
             except Exception:  # a bad message must never take the vehicle down
                 log.exception("vehicle %d: error handling %s", int(self.sysids[k]), m)
                 self._handler_errors[k] += 1
-        cnt[Counter.BAD_CRC] = c.bad_crc + c.bad_signature
+        cnt[Counter.BAD_CRC] = c.bad_crc
         cnt[Counter.MALFORMED] = c.malformed + self._handler_errors[k]
         cnt[Counter.UNKNOWN] = c.unknown_msgid
+        cnt[Counter.BAD_SIG] = c.bad_signature
+        cnt[Counter.UNSIGNED] = c.unsigned_rejected
+        cnt[Counter.REPLAYED] = c.replayed
         pending = self._outbox.pop(k, None)
         if pending:
             replies.extend(pending)
@@ -313,11 +361,18 @@ class SitlEngine:
             c = self.counts[k]
             self._reported[k] = c
             self._reported_at[k] = t
-            if not c[: Counter.REFUSED].any():
-                continue
-            text = f"RX drop: crc {c[0]} bad {c[1]} sys {c[2]} unk {c[3]} flood {c[4]}"
-            log.warning("vehicle %d: %s (refused setpoints %d)", int(self.sysids[k]), text, c[5])
-            self._emit(k, Statustext(severity=int(MavSeverity.NOTICE), text=text[:50]))
+            sysid = int(self.sysids[k])
+            if c[: Counter.REFUSED].any():
+                text = f"RX drop: crc {c[0]} bad {c[1]} sys {c[2]} unk {c[3]} flood {c[4]}"
+                log.warning("vehicle %d: %s (refused setpoints %d)", sysid, text, c[5])
+                self._emit(k, Statustext(severity=int(MavSeverity.NOTICE), text=text[:50]))
+            if c[Counter.BAD_SIG :].any():
+                text = (
+                    f"RX signing: bad {c[Counter.BAD_SIG]} unsigned {c[Counter.UNSIGNED]}"
+                    f" replay {c[Counter.REPLAYED]}"
+                )
+                log.warning("vehicle %d: %s (frames rejected, not acted on)", sysid, text)
+                self._emit(k, Statustext(severity=int(MavSeverity.WARNING), text=text[:50]))
 
     # -- helpers -------------------------------------------------------------------------
     def _mission_state(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:

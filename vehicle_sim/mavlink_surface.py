@@ -105,7 +105,10 @@ _LOCAL_FRAMES = {
 
 
 class Counter:
-    """Column indices of the engine's (n, 6) receive-counter array."""
+    """Column indices of the engine's (n, 9) receive-counter array.
+
+    The last three count frames refused by MAVLink 2 signing (zero when it is off).
+    """
 
     BAD_CRC = 0
     MALFORMED = 1
@@ -113,7 +116,20 @@ class Counter:
     UNKNOWN = 3
     DROPPED = 4
     REFUSED = 5
-    NAMES = ("bad_crc", "malformed", "other_sys", "unknown_msgid", "dropped", "refused")
+    BAD_SIG = 6
+    UNSIGNED = 7
+    REPLAYED = 8
+    NAMES = (
+        "bad_crc",
+        "malformed",
+        "other_sys",
+        "unknown_msgid",
+        "dropped",
+        "refused",
+        "bad_signature",
+        "unsigned",
+        "replayed",
+    )
 
 
 def _finite(*values: float) -> bool:
@@ -136,7 +152,7 @@ class MavlinkSurface:
         frame: the fleet's ENU frame (for global coordinates).
         now: sim-time source, s.
         seq: (n,) next sequence numbers (advanced when a telemetry frame is built here).
-        counts: (n, 6) receive counters (see :class:`Counter`), updated in place.
+        counts: (n, 9) receive counters (see :class:`Counter`), updated in place.
         notify: ``notify(k, severity, text)`` queues a STATUSTEXT.
     """
 

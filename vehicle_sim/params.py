@@ -50,6 +50,9 @@ COUNTER_PARAMS = {
     "SIM_RX_OTHER_SYS": "other_sys",
     "SIM_RX_DROPPED": "dropped",
     "SIM_RX_REFUSED": "refused",
+    "SIM_RX_BAD_SIG": "bad_signature",
+    "SIM_RX_UNSIGNED": "unsigned",
+    "SIM_RX_REPLAY": "replayed",
 }
 """Read-only receive counters exposed as parameters: name → counter key."""
 

@@ -33,6 +33,7 @@ from protocol.enums import (
     MavSysStatusSensor,
 )
 from protocol.geo import LocalFrame
+from protocol.signing import Signer
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.modes import BASE_MODE_FLAGS, CUSTOM_MODE, Mode
 
@@ -132,9 +133,11 @@ class Telemetry:
         mav_type: HEARTBEAT type (MAV_TYPE).
         now: sim-time source, s.
         mission_state: ``f(idx) -> (seq, total, state, mode)`` arrays for MISSION_CURRENT.
-        rx_counts: (n, 4) receive error counts (bad CRC, malformed, other system,
-            unknown), shown in SYS_STATUS errors_count1..4 and errors_comm (their sum).
+        rx_counts: (n, m) receive counters (:class:`vehicle_sim.mavlink_surface.Counter`):
+            bad CRC, malformed, other system and unknown are SYS_STATUS
+            errors_count1..4, and errors_comm is the sum of all m.
         rates_hz: stream rates overriding :data:`DEFAULT_RATES_HZ`.
+        signer: sign every frame (MAVLink 2 signing); None: unsigned.
     """
 
     def __init__(
@@ -148,6 +151,7 @@ class Telemetry:
         mission_state: Callable[[np.ndarray], tuple[np.ndarray, ...]],
         rx_counts: np.ndarray,
         rates_hz: dict[str, float] | None = None,
+        signer: Signer | None = None,
     ) -> None:
         self.fleet = fleet
         self.frame = frame
@@ -186,7 +190,12 @@ class Telemetry:
             iv = self.interval_for(rates[name])
             mid = message_id(name)
             self.streams[mid] = _Stream(
-                mid, name, BatchEncoder(name), build, iv, np.full(n, iv, dtype=np.int64)
+                mid,
+                name,
+                BatchEncoder(name, signer=signer),
+                build,
+                iv,
+                np.full(n, iv, dtype=np.int64),
             )
 
     def interval_for(self, hz: float) -> int:

@@ -48,6 +48,9 @@ class DemoOptions:
     run_dir: Path | None = None
     mqtt: object | None = None
     """:class:`gcs.service.mqtt.MqttSettings` for the service's MQTT control plane."""
+    signing_key: Path | None = None
+    """A key file: the vehicles and the service sign everything (MAVLink 2 signing)."""
+    connect_timeout: float = 60.0
 
 
 def _delay_spec(c: DelayClass) -> dict:
@@ -109,7 +112,12 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
     the flight ends.
     """
     clock = SimClock(sc.dt, speed=opt.speed)
-    engine = SitlEngine(FleetConfig.from_scenario(sc), clock)
+    fleet_kw = {}
+    if opt.signing_key is not None:
+        from protocol.signing import load_key
+
+        fleet_kw["signing_key"] = load_key(opt.signing_key)
+    engine = SitlEngine(FleetConfig.from_scenario(sc, **fleet_kw), clock)
     sitl_target = opt.vehicle_port if opt.emulate else opt.gcs_port
     server = SitlServer(engine, target=("127.0.0.1", sitl_target))
     svc = FormationService(
@@ -120,6 +128,8 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
             run_dir=opt.run_dir,
             duration=opt.duration,
             mqtt=opt.mqtt,
+            signing_key=opt.signing_key,
+            connect_timeout=opt.connect_timeout,
         ),
         clock,
     )

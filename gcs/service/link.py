@@ -70,6 +70,7 @@ class VehicleLink:
         clock: the service clock.
         on_sample: called with (index, time on the service clock, (6,) ENU state).
         tlog: where every frame in and out is logged (optional).
+        decoder: this link's decoder (one with a signature ``Verifier`` when signing is on).
     """
 
     def __init__(
@@ -83,6 +84,7 @@ class VehicleLink:
         on_sample: Callable[[int, float, np.ndarray], None],
         tlog: TlogWriter | None = None,
         unix_time: Callable[[], float] | None = None,
+        decoder: Decoder | None = None,
     ) -> None:
         self.index = index
         self.expected_sysid = expected_sysid
@@ -93,7 +95,7 @@ class VehicleLink:
         self.on_sample = on_sample
         self.tlog = tlog
         self.unix_time = unix_time
-        self.decoder = Decoder()
+        self.decoder = decoder if decoder is not None else Decoder()
         self.status = VehicleStatus()
         self.timesync = OffsetEstimator()
         self._acks: dict[int, asyncio.Future[CommandAck]] = {}

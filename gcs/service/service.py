@@ -44,12 +44,12 @@ from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
 from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
 from gcs.core.tracks import TrackStore
-from gcs.errors import ConfigError, LinkTimeoutError
+from gcs.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from protocol.clock import Clock, SimClock
-from protocol.codec import BatchEncoder, Encoder
+from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
 from protocol.geo import LocalFrame
 from protocol.messages import Heartbeat, HomePosition, LocalPositionNed, SetPositionTargetLocalNed
@@ -109,6 +109,9 @@ class ServiceOptions:
     offboard-loss failsafe, as after a crash)."""
     run_dir: Path | None = None
     record_every: float = 0.1
+    signing_key: Path | str | None = None
+    """A MAVLink 2 signing key file: sign everything, reject unsigned or replayed input."""
+    signing_link_id: int = 0
     start_mission_time: float = 0.0
     """Mission time (s) at takeover: resume a persisted mission where it was."""
     mqtt: object | None = None
@@ -171,8 +174,19 @@ class FormationService:
         self.tracks = TrackStore(n)
         self.links: list[VehicleLink] = []
         self.stats = [LinkStats() for _ in range(n)]
-        self.encoder = Encoder(GCS_SYSID, GCS_COMPID)
-        self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed)
+        self.signer = None
+        self._key = None
+        if options.signing_key is not None:
+            from protocol.signing import Signer, load_key
+
+            self._key = load_key(options.signing_key)
+            # one signer for everything we send, so timestamps to a vehicle always rise
+            self.signer = Signer(self._key, link_id=options.signing_link_id,
+                                 clock_unix=unix_time)
+            log.info("MAVLink 2 signing on (key %s, link id %d); unsigned input is rejected",
+                     self._key.fingerprint, options.signing_link_id)
+        self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
+        self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
         self._sysids = np.array(scenario.vehicle_ids)
         self.viol = ViolationCounter(scenario.limits, scenario.dt)
         self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
@@ -308,6 +322,13 @@ class FormationService:
                 self._links_cache.clear()
             self._links_cache[key] = got
         return got
+
+    def _decoder(self) -> Decoder:
+        if self._key is None:
+            return Decoder()
+        from protocol.signing import Verifier
+
+        return Decoder(signing=Verifier(self._key, signer=self.signer))
 
     def _health_changed(self, tau: float, alive: np.ndarray) -> None:
         prev = self._alive_prev
@@ -446,6 +467,7 @@ class FormationService:
                 component=GCS_COMPID,
                 seq=seq,
                 n=idx.size,
+                channels=idx,
             )
             for j, i in enumerate(idx.tolist()):
                 self.links[i].send_frame(batch.frame(j))
@@ -687,6 +709,7 @@ class FormationService:
                         self._on_sample,
                         self.tlog,
                         self.unix_time,
+                        self._decoder(),
                     )
                 )
             log.info("links: %s", ", ".join(f"{k}://{h}:{p}" for k, h, p in self.urls))
@@ -717,6 +740,13 @@ class FormationService:
                 if opt.hold_on_exit:
                     log.warning("stopping: commanding HOLD")
                     await asyncio.shield(self.hold_all())
+                raise
+            except BaseExceptionGroup as group:
+                # surface the project's own error (e.g. vehicles that never became ready)
+                # as itself, so callers and the CLI can report it plainly
+                mine = [e for e in group.exceptions if isinstance(e, FormationError)]
+                if mine and len(mine) == len(group.exceptions):
+                    raise mine[0] from group
                 raise
         finally:
             for ep in endpoints:

@@ -1,0 +1,534 @@
+"""MAVLink 2 message signing: the key, signing outgoing frames, verifying incoming ones.
+
+The wire format (mavlink.io, "Message Signing"): a signed frame has bit 0x01 of the
+incompatibility flags set and 13 bytes appended after the checksum,
+
+    link_id (1) | timestamp (6, little-endian) | signature (6)
+
+    signature = SHA-256(secret_key + header + payload + checksum + link_id + timestamp)[:6]
+
+where ``header`` starts at the 0xFD marker and already has the signed flag set (the
+checksum covers the header, so it is computed with the flag set). The timestamp counts
+10 µs ticks since 2015-01-01 00:00:00 UTC.
+
+* :class:`SigningKey` is the 32-byte shared secret; :func:`load_key` reads it from a file.
+* :class:`Signer` signs frames (:meth:`Signer.sign`) and whole rows of a
+  :class:`protocol.codec.PacketBatch` at once (:meth:`Signer.sign_rows`). Its timestamp is
+  monotonic: each frame gets ``max(last + 1, now)``. ``Encoder(..., signer=)`` and
+  ``BatchEncoder(..., signer=)`` in :mod:`protocol.codec` use it.
+* :class:`Verifier` checks signatures and replay protection per stream
+  ``(src_system, src_component, link_id)`` and is the signing policy of a
+  ``Decoder(signing=verifier)``: with it, unsigned frames are rejected (unless allowed)
+  and every rejection is counted by kind.
+
+The only I/O here is :func:`load_key` reading the key file; time comes from an injected
+UNIX-time callable (:meth:`protocol.clock.WallClock.unix` by default).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import logging
+import os
+import re
+import struct
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, fields
+from enum import IntEnum
+from pathlib import Path
+
+import numpy as np
+
+from gcs.errors import ConfigError, ProtocolError
+from protocol.clock import WallClock
+
+__all__ = [
+    "MAVLINK_EPOCH_UNIX",
+    "RADIO_STATUS_ID",
+    "TICKS_PER_SECOND",
+    "SignatureResult",
+    "Signer",
+    "SigningCounters",
+    "SigningKey",
+    "Verifier",
+    "load_key",
+    "timestamp_at",
+]
+
+log = logging.getLogger("protocol.signing")
+
+MAVLINK_EPOCH_UNIX = 1_420_070_400
+"""2015-01-01 00:00:00 UTC as a UNIX time, s: the origin of signing timestamps."""
+TICKS_PER_SECOND = 100_000
+"""Signing timestamps count 10 µs ticks."""
+RADIO_STATUS_ID = 109
+"""RADIO_STATUS: the message the spec suggests accepting unsigned (radios cannot sign)."""
+
+_SIG_LEN = 13
+_HDR = 10
+_STX_V2 = 0xFD
+_IFLAG_SIGNED = 0x01
+_MAX_TS = (1 << 48) - 1
+_HEX_KEY = re.compile(rb"[0-9a-fA-F]{64}")
+_TS = struct.Struct("<Q")
+
+
+def timestamp_at(unix: float) -> int:
+    """The signing timestamp (10 µs ticks since 2015-01-01 UTC) of UNIX time ``unix`` (s)."""
+    return max(0, int((unix - MAVLINK_EPOCH_UNIX) * TICKS_PER_SECOND))
+
+
+# --------------------------------------------------------------------------- the key
+
+
+@dataclass(frozen=True, slots=True)
+class SigningKey:
+    """The 32-byte MAVLink 2 secret key. Its ``repr`` never shows the secret.
+
+    Raises:
+        ConfigError: not 32 bytes, or all zero (which SETUP_SIGNING uses to mean "off").
+    """
+
+    secret: bytes = field(repr=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.secret, bytes | bytearray) or len(self.secret) != 32:
+            raise ConfigError("a MAVLink signing key is exactly 32 bytes")
+        if not any(self.secret):
+            raise ConfigError("an all-zero signing key means 'signing off' in MAVLink; refused")
+        object.__setattr__(self, "secret", bytes(self.secret))
+
+    @classmethod
+    def from_hex(cls, text: str) -> SigningKey:
+        """A key from 64 hexadecimal characters."""
+        t = text.strip()
+        if not _HEX_KEY.fullmatch(t.encode("ascii", errors="replace")):
+            raise ConfigError("a hexadecimal signing key is 64 hex characters")
+        return cls(bytes.fromhex(t))
+
+    @classmethod
+    def from_passphrase(cls, passphrase: str) -> SigningKey:
+        """SHA-256 of the UTF-8 passphrase, as MAVProxy's ``signing setup`` and QGC do."""
+        if not passphrase:
+            raise ConfigError("empty signing passphrase")
+        return cls(hashlib.sha256(passphrase.encode("utf-8")).digest())
+
+    @property
+    def fingerprint(self) -> str:
+        """8 hex characters identifying the key in logs (SHA-256 of the key; not the key)."""
+        return hashlib.sha256(self.secret).hexdigest()[:8]
+
+    def __repr__(self) -> str:
+        return f"SigningKey(fingerprint={self.fingerprint!r})"
+
+
+def load_key(path: str | os.PathLike[str]) -> SigningKey:
+    """Read a signing key file. Three forms, tried in this order:
+
+    1. exactly 32 bytes: the raw key;
+    2. 64 hexadecimal characters (surrounding whitespace and a newline allowed);
+    3. otherwise one line of UTF-8 text, a passphrase: the key is SHA-256 of it (the
+       line ending is not part of it), as MAVProxy's ``signing setup <passphrase>``.
+
+    So a 32-character passphrase must end with a newline, or it is read as a raw key.
+    A key file readable by group or others is logged as a warning.
+
+    Raises:
+        ConfigError: the file cannot be read or holds none of the three forms (the
+            message names the file and never shows its content).
+    """
+    p = Path(path).expanduser()
+    try:
+        raw = p.read_bytes()
+        mode = p.stat().st_mode
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read the signing key: {e.strerror or e}") from None
+    if mode & 0o077:
+        log.warning("%s: signing key file is readable by group/others (chmod 600 it)", p)
+    try:
+        if len(raw) == 32:
+            return SigningKey(raw)
+        if _HEX_KEY.fullmatch(raw.strip()):
+            return SigningKey(bytes.fromhex(raw.strip().decode("ascii")))
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ConfigError(
+                "expected 32 raw bytes, 64 hex characters or a passphrase line "
+                f"(UTF-8), got {len(raw)} bytes that are none of these"
+            ) from None
+        lines = text.splitlines()
+        if not lines or not lines[0]:
+            raise ConfigError("empty key file (expected a key or a passphrase line)")
+        if any(line.strip() for line in lines[1:]):
+            raise ConfigError("a passphrase key file holds one line only")
+        return SigningKey.from_passphrase(lines[0])
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from None
+
+
+# --------------------------------------------------------------------------- CRC fix-up
+
+
+def _crc_flag_corrections() -> np.ndarray:
+    """XOR to apply to a frame's CRC when its signed flag is set, by payload length.
+
+    The MAVLink CRC (MCRF4XX) is affine over GF(2): for inputs of equal length,
+    crc(a ^ d) = crc(a) ^ crc₀(d), crc₀ being the CRC with a zero seed. Setting the flag
+    flips bit 0 of input byte 1 (the CRC input starts after the 0xFD marker and ends with
+    the CRC_EXTRA byte, 9 + plen + 1 bytes), so the correction depends on plen only.
+    """
+    out = np.zeros(256, dtype=np.uint16)
+    crc = 0
+    for byte in (0x00, 0x01):
+        crc = _crc_step(crc, byte)
+    for _ in range(7):  # the rest of the header: compat flags, seq, sysid, compid, msgid
+        crc = _crc_step(crc, 0)
+    for plen in range(256):
+        out[plen] = _crc_step(crc, 0)  # + the CRC_EXTRA position
+        crc = _crc_step(crc, 0)  # one more payload byte for the next length
+    return out
+
+
+def _crc_step(crc: int, byte: int) -> int:
+    tmp = byte ^ (crc & 0xFF)
+    tmp = (tmp ^ (tmp << 4)) & 0xFF
+    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+
+
+_CRC_FIX = _crc_flag_corrections()
+_CRC_FIX_LIST: list[int] = _CRC_FIX.tolist()
+_SMALL_ROWS = 24  # below this many rows, per-row bytes work beats numpy's fixed costs
+
+
+def _group_ranks(keys: np.ndarray) -> np.ndarray:
+    """For each row, how many earlier rows have the same key (0 for the first)."""
+    n = len(keys)
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+    starts = np.ones(n, dtype=bool)
+    starts[1:] = sk[1:] != sk[:-1]
+    pos = np.arange(n)
+    first = np.maximum.accumulate(np.where(starts, pos, 0))
+    ranks = np.empty(n, dtype=np.int64)
+    ranks[order] = pos - first
+    return ranks
+
+
+# --------------------------------------------------------------------------- signing
+
+
+class Signer:
+    """Signs outgoing MAVLink 2 frames with ``key`` on link ``link_id``.
+
+    Args:
+        key: the shared secret.
+        link_id: the signature's link id (0..255), identifying this link to receivers.
+        clock_unix: UNIX time source, s (``WallClock().unix`` by default).
+
+    The timestamp of every frame is ``max(last + 1, now)``, so it increases strictly even
+    when frames are signed faster than the 10 µs tick; :meth:`observe` moves it forward
+    to a timestamp accepted from a peer (the spec's rule for systems without a clock).
+    """
+
+    def __init__(
+        self,
+        key: SigningKey,
+        link_id: int = 0,
+        clock_unix: Callable[[], float] | None = None,
+    ) -> None:
+        if not 0 <= link_id <= 255:
+            raise ConfigError(f"signing link id must be 0..255, got {link_id}")
+        self.key = key
+        self.link_id = int(link_id)
+        self.clock_unix = clock_unix if clock_unix is not None else WallClock().unix
+        self.timestamp = 0
+        """The last timestamp used (or observed); the next frame gets a larger one."""
+        self.signed = 0
+        """Frames signed so far."""
+        self._secret = key.secret
+
+    def now(self) -> int:
+        """The current time as a signing timestamp (10 µs ticks since 2015)."""
+        return timestamp_at(self.clock_unix())
+
+    def local_timestamp(self) -> int:
+        """This side's idea of the current signing time: ``max(now, last used)``."""
+        return max(self.now(), self.timestamp)
+
+    def observe(self, timestamp: int) -> None:
+        """Never sign with a timestamp at or below ``timestamp`` (a peer's, accepted)."""
+        if timestamp > self.timestamp:
+            self.timestamp = min(int(timestamp), _MAX_TS)
+
+    def _take(self, count: int) -> int:
+        """Reserve ``count`` consecutive timestamps; return the first."""
+        first = max(self.timestamp + 1, self.now())
+        if first + count - 1 > _MAX_TS:  # pragma: no cover - the year 2104
+            raise ProtocolError("MAVLink signing timestamp exhausted")
+        self.timestamp = first + count - 1
+        return first
+
+    def sign(self, frame: bytes | bytearray | memoryview) -> bytes:
+        """The signed version of one unsigned MAVLink 2 ``frame`` (flag set, CRC fixed,
+        13 bytes appended).
+
+        Raises:
+            ProtocolError: not a single complete, unsigned MAVLink 2 frame.
+        """
+        buf = bytearray(frame)
+        n = len(buf)
+        if n < _HDR + 2 or buf[0] != _STX_V2:
+            raise ProtocolError("only MAVLink 2 frames can be signed")
+        plen = buf[1]
+        if buf[2] & _IFLAG_SIGNED:
+            raise ProtocolError("frame is already signed")
+        if n != _HDR + plen + 2:
+            raise ProtocolError(f"not one frame: {n} bytes for a {plen}-byte payload")
+        self.signed += 1
+        return self._sign_checked(buf, self._take(1))
+
+    def _sign_checked(self, buf: bytearray, ts: int) -> bytes:
+        """Sign ``buf`` (one whole unsigned MAVLink 2 frame, already validated) with ``ts``."""
+        n = len(buf)
+        buf[2] |= _IFLAG_SIGNED
+        crc = (buf[n - 2] | (buf[n - 1] << 8)) ^ _CRC_FIX_LIST[buf[1]]
+        buf[n - 2] = crc & 0xFF
+        buf[n - 1] = crc >> 8
+        buf.append(self.link_id)
+        buf += _TS.pack(ts)[:6]
+        buf += hashlib.sha256(self._secret + buf).digest()[:6]
+        return bytes(buf)
+
+    def sign_rows(
+        self,
+        data: np.ndarray,
+        length: np.ndarray,
+        channels: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sign n unsigned MAVLink 2 frames held as rows (frame i is ``data[i, :length[i]]``).
+
+        Args:
+            data: (n, W) uint8 frames, as in :class:`protocol.codec.PacketBatch`.
+            length: (n,) frame lengths.
+            channels: (n,) integer key of the receiver-side stream of each row. Rows with
+                equal keys get successive timestamps, distinct keys may share one. The
+                default, each row's sender ``(system, component)``, is always safe; pass
+                e.g. the destination vehicle index when every row goes to a different
+                receiver, so that one batch costs one timestamp tick, not n.
+
+        Returns:
+            ``(data, length)``: (n, W + 13) signed frames and their lengths (+ 13).
+
+        The header and CRC fix-up are vectorised; SHA-256 runs once per row.
+        """
+        n = data.shape[0]
+        length = np.asarray(length, dtype=np.int64)
+        if 0 < n <= _SMALL_ROWS:
+            return self._sign_few(data, length, channels), length + _SIG_LEN
+        out = np.zeros((n, data.shape[1] + _SIG_LEN), dtype=np.uint8)
+        out[:, : data.shape[1]] = data
+        if n == 0:
+            return out, length + _SIG_LEN
+        if np.any(out[:, 0] != _STX_V2) or np.any(out[:, 2] & _IFLAG_SIGNED):
+            raise ProtocolError("sign_rows needs unsigned MAVLink 2 frames")
+        plen = out[:, 1].astype(np.int64)
+        if np.any(length != _HDR + plen + 2):
+            raise ProtocolError("sign_rows: a row's length does not match its payload length")
+        rows = np.arange(n)
+        out[:, 2] |= _IFLAG_SIGNED
+        c0, c1 = length - 2, length - 1
+        crc = (out[rows, c0].astype(np.uint16) | (out[rows, c1].astype(np.uint16) << 8)) ^ (
+            _CRC_FIX[plen]
+        )
+        out[rows, c0] = (crc & 0xFF).astype(np.uint8)
+        out[rows, c1] = (crc >> 8).astype(np.uint8)
+        if channels is None:
+            keys = out[:, 5].astype(np.int64) << 8 | out[:, 6]
+        else:
+            keys = np.broadcast_to(np.asarray(channels, dtype=np.int64), (n,))
+        ranks = _group_ranks(keys)
+        ts = self._take(int(ranks.max()) + 1) + ranks
+        out[rows, length] = self.link_id
+        tsb = ts.astype("<u8").view(np.uint8).reshape(n, 8)[:, :6]
+        for j in range(6):
+            out[rows, length + 1 + j] = tsb[:, j]
+        signed_len = length + 7
+        secret = self._secret
+        flat = out.tobytes()
+        w = out.shape[1]
+        sigs = b"".join(
+            hashlib.sha256(secret + flat[i * w : i * w + e]).digest()[:6]
+            for i, e in enumerate(signed_len.tolist())
+        )
+        sig = np.frombuffer(sigs, dtype=np.uint8).reshape(n, 6)
+        for j in range(6):
+            out[rows, signed_len + j] = sig[:, j]
+        self.signed += n
+        return out, length + _SIG_LEN
+
+    def _sign_few(
+        self, data: np.ndarray, length: np.ndarray, channels: np.ndarray | None
+    ) -> np.ndarray:
+        """:meth:`sign_rows` for a few rows: plain bytes, one row at a time."""
+        n, w = data.shape
+        flat = data.tobytes()
+        lens = length.tolist()
+        frames = [bytearray(flat[i * w : i * w + e]) for i, e in enumerate(lens)]
+        for f, e in zip(frames, lens, strict=True):
+            if e < _HDR + 2 or f[0] != _STX_V2 or f[2] & _IFLAG_SIGNED or e != _HDR + f[1] + 2:
+                raise ProtocolError("sign_rows needs whole unsigned MAVLink 2 frames")
+        if channels is None:
+            keys = [(f[5] << 8) | f[6] for f in frames]
+        else:
+            keys = np.broadcast_to(np.asarray(channels, dtype=np.int64), (n,)).tolist()
+        seen: dict[int, int] = {}
+        ranks = []
+        for key in keys:
+            r = seen.get(key, 0)
+            seen[key] = r + 1
+            ranks.append(r)
+        first = self._take(max(seen.values()))
+        out = np.zeros((n, w + _SIG_LEN), dtype=np.uint8)
+        for i, (f, e, r) in enumerate(zip(frames, lens, ranks, strict=True)):
+            out[i, : e + _SIG_LEN] = np.frombuffer(self._sign_checked(f, first + r), np.uint8)
+        self.signed += n
+        return out
+
+
+# --------------------------------------------------------------------------- verifying
+
+
+class SignatureResult(IntEnum):
+    """What :meth:`Verifier.check` found in a signed frame."""
+
+    ACCEPTED = 0
+    BAD_SIGNATURE = 1
+    """Wrong key, a tampered frame, or not a signed frame at all."""
+    REPLAYED = 2
+    """Timestamp not above the last one accepted on its stream (a replay or a reorder)."""
+    STALE = 3
+    """A new stream whose timestamp is further behind the local time than ``max_age``."""
+
+
+@dataclass(slots=True)
+class SigningCounters:
+    """What a :class:`Verifier` has decided. Every frame it saw is counted exactly once."""
+
+    accepted: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
+    stale: int = 0
+    unsigned_accepted: int = 0
+    """Unsigned frames let through (``allow_unsigned`` or an allowed message id)."""
+    unsigned_rejected: int = 0
+
+    @property
+    def rejected(self) -> int:
+        return self.bad_signature + self.replayed + self.stale + self.unsigned_rejected
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class Verifier:
+    """Checks MAVLink 2 signatures and replay protection; the policy of a signing link.
+
+    Args:
+        key: the shared secret.
+        allow_unsigned: accept unsigned frames too (counted in ``unsigned_accepted``);
+            a migration aid, off by default.
+        allow_unsigned_ids: message ids accepted unsigned even so, e.g.
+            ``{RADIO_STATUS_ID}`` for a radio that injects its own status.
+        signer: this side's :class:`Signer`: its timestamp is the local time that a new
+            stream is compared with, and every accepted timestamp advances it (the spec's
+            rule). Without one, ``clock_unix`` and the highest accepted timestamp are.
+        clock_unix: UNIX time source, s, when there is no ``signer``.
+        max_age: how far behind the local time a new stream's first timestamp may be, s.
+
+    Use it as ``Decoder(signing=verifier)``. It is also a plain hook,
+    ``verifier(frame, src_system, src_component) -> bool``, for
+    ``Decoder(verify_signature=verifier)`` (signed frames only; unsigned pass). Stream
+    state is per verifier: one per link. A stream's timestamp is only updated by a frame
+    whose signature is good, so forged frames cannot lock a stream out.
+    """
+
+    def __init__(
+        self,
+        key: SigningKey,
+        *,
+        allow_unsigned: bool = False,
+        allow_unsigned_ids: Iterable[int] = (),
+        signer: Signer | None = None,
+        clock_unix: Callable[[], float] | None = None,
+        max_age: float = 60.0,
+    ) -> None:
+        if signer is not None and signer.key != key:
+            raise ConfigError("the verifier's signer uses a different key")
+        self.key = key
+        self.allow_unsigned = bool(allow_unsigned)
+        self.allow_unsigned_ids = frozenset(int(i) for i in allow_unsigned_ids)
+        self.signer = signer
+        self.clock_unix = clock_unix if clock_unix is not None else WallClock().unix
+        self.max_age_ticks = int(max_age * TICKS_PER_SECOND)
+        self.counters = SigningCounters()
+        self.streams: dict[tuple[int, int, int], int] = {}
+        """Last accepted timestamp per (src_system, src_component, link_id)."""
+        self._highest = 0
+        self._secret = key.secret
+
+    def local_timestamp(self) -> int:
+        """The local signing time that new streams are compared with."""
+        if self.signer is not None:
+            return self.signer.local_timestamp()
+        return max(timestamp_at(self.clock_unix()), self._highest)
+
+    def check(
+        self, frame: bytes | bytearray | memoryview, src_system: int, src_component: int
+    ) -> SignatureResult:
+        """Verify one complete signed frame (from its 0xFD through its 13-byte signature)."""
+        c = self.counters
+        b = bytes(frame)
+        if len(b) < _HDR + 2 + _SIG_LEN or not b[2] & _IFLAG_SIGNED:
+            c.bad_signature += 1
+            return SignatureResult.BAD_SIGNATURE
+        expect = hashlib.sha256(self._secret + b[:-6]).digest()[:6]
+        if not hmac.compare_digest(expect, b[-6:]):
+            c.bad_signature += 1
+            return SignatureResult.BAD_SIGNATURE
+        link_id = b[-13]
+        ts = int.from_bytes(b[-12:-6], "little")
+        stream = (src_system, src_component, link_id)
+        last = self.streams.get(stream)
+        if last is not None:
+            if ts <= last:
+                c.replayed += 1
+                return SignatureResult.REPLAYED
+        elif ts + self.max_age_ticks < self.local_timestamp():
+            c.stale += 1
+            return SignatureResult.STALE
+        self.streams[stream] = ts
+        if self.signer is not None:
+            self.signer.observe(ts)
+        elif ts > self._highest:
+            self._highest = ts
+        c.accepted += 1
+        return SignatureResult.ACCEPTED
+
+    def accept_unsigned(self, msgid: int, src_system: int, src_component: int) -> bool:
+        """Whether an unsigned frame of ``msgid`` is let through (and count it)."""
+        if self.allow_unsigned or msgid in self.allow_unsigned_ids:
+            self.counters.unsigned_accepted += 1
+            return True
+        self.counters.unsigned_rejected += 1
+        return False
+
+    def __call__(
+        self, frame: bytes | bytearray | memoryview, src_system: int, src_component: int
+    ) -> bool:
+        return self.check(frame, src_system, src_component) is SignatureResult.ACCEPTED
+
+    def forget_streams(self) -> None:
+        """Drop the replay state (e.g. after a deliberate key or peer change)."""
+        self.streams.clear()
