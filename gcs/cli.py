@@ -373,8 +373,11 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--mqtt-username")
     sv.add_argument("--mqtt-password")
     sv.add_argument("--mqtt-ca", help="CA file for mqtts:// (TLS)")
-    sv.add_argument("--signing-key", metavar="FILE",
-                    help="MAVLink 2 signing key file: sign all, reject unsigned/replayed input")
+    sv.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing key file: sign all, reject unsigned/replayed input",
+    )
     sv.add_argument(
         "--vehicles",
         nargs="+",
@@ -421,8 +424,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=float, help="mission seconds to fly")
     d.add_argument("--vehicle-port", type=int, default=14540)
     d.add_argument("--gcs-port", type=int, default=14640)
-    d.add_argument("--signing-key", metavar="FILE",
-                   help="sign every MAVLink frame between the vehicles and the service")
+    d.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="sign every MAVLink frame between the vehicles and the service",
+    )
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=cmd_demo)
     return p

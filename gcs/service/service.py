@@ -181,10 +181,12 @@ class FormationService:
 
             self._key = load_key(options.signing_key)
             # one signer for everything we send, so timestamps to a vehicle always rise
-            self.signer = Signer(self._key, link_id=options.signing_link_id,
-                                 clock_unix=unix_time)
-            log.info("MAVLink 2 signing on (key %s, link id %d); unsigned input is rejected",
-                     self._key.fingerprint, options.signing_link_id)
+            self.signer = Signer(self._key, link_id=options.signing_link_id, clock_unix=unix_time)
+            log.info(
+                "MAVLink 2 signing on (key %s, link id %d); unsigned input is rejected",
+                self._key.fingerprint,
+                options.signing_link_id,
+            )
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
         self._sysids = np.array(scenario.vehicle_ids)
@@ -209,6 +211,8 @@ class FormationService:
         self._mission_text: str | None = None
         self._next_persist = -math.inf
         self.switches: list[dict] = []
+        self._topology: str | None = None
+        self.topology_switches = 0
         # series (mission time)
         self._t: list[float] = []
         self._ef: list[float] = []
@@ -370,6 +374,13 @@ class FormationService:
         tau_cmd = tau + lead
         alive = (t - self.tracks.latest_time) < opt.link_timeout
         self._health_changed(tau, alive)
+        topo = ctl.topology_at(tau)
+        if topo != self._topology:
+            # scheduled switches are frequent (every dwell): logged at debug level and
+            # counted; link-health switches are warnings (see _health_changed)
+            log.debug("topology switch: %s -> %s at t=%.2f s", self._topology, topo, tau)
+            self._topology = topo
+            self.topology_switches += 1
         e = ctl.edges
         ages = ctl.row_ages(tau_cmd) if opt.inject_delays else np.zeros(e.rows)
         s = t_cmd - ages
@@ -663,6 +674,16 @@ class FormationService:
         tmp.write_text(json.dumps(doc) + "\n")
         tmp.replace(run / "progress.json")
 
+    async def _hold_with_receiver(self, inbox: Inbox) -> None:
+        """HOLD after the task group is gone: a receiver of its own collects the ACKs."""
+        rx = asyncio.create_task(self._receive(inbox), name="receive-hold")
+        try:
+            await self.hold_all()
+        finally:
+            rx.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await rx
+
     async def hold_all(self, timeout: float = 2.0) -> None:
         """Command HOLD (loiter for fixed-wing) on every vehicle, bounded by ``timeout``."""
 
@@ -732,14 +753,15 @@ class FormationService:
                         background.append(tg.create_task(self.mqtt.run(), name="mqtt"))
                     fly = tg.create_task(self._fly(), name="control")
                     await fly
-                    for task in (*background, *self._engaging.values()):
-                        task.cancel()
+                    for task in (*background[1:], *self._engaging.values()):
+                        task.cancel()  # keep receiving (background[0]) for the HOLD acks
                     if opt.hold_on_exit:
                         await self.hold_all()
+                    background[0].cancel()
             except asyncio.CancelledError:
                 if opt.hold_on_exit:
                     log.warning("stopping: commanding HOLD")
-                    await asyncio.shield(self.hold_all())
+                    await asyncio.shield(self._hold_with_receiver(inbox))
                 raise
             except BaseExceptionGroup as group:
                 # surface the project's own error (e.g. vehicles that never became ready)
@@ -785,6 +807,7 @@ class FormationService:
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
                 "mission_switches": self.switches,
+                "topology_switches": self.topology_switches,
                 "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
             },
         )
