@@ -108,6 +108,24 @@ class DelayClass:
             return math.pi * self.bound * self.frequency
         return self.bound / self.knot_spacing
 
+    def as_spec(self) -> dict:
+        """The process as a mission/emulator delay spec (``{model: ..., ...}``)."""
+        if self.model == "constant":
+            return {"model": "constant", "value": self.bound}
+        if self.model == "sinusoid":
+            return {
+                "model": "sinusoid",
+                "bound": self.bound,
+                "frequency": self.frequency,
+                "phase": self.phase,
+            }
+        return {
+            "model": "random",
+            "bound": self.bound,
+            "knot_spacing": self.knot_spacing,
+            "seed": self.seed,
+        }
+
     def scaled(self, factor: float) -> DelayClass:
         """The same process with every delay multiplied by ``factor``."""
         return DelayClass(

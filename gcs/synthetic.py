@@ -134,18 +134,6 @@ def to_mission_yaml(sc: Scenario, rows: range | None = None, ids: list[int] | No
     lim = sc.limits
     cls = {k: c.name for k, c in enumerate(sc.delay_classes)}
 
-    def proc(c: DelayClass) -> dict:
-        if c.model == "constant":
-            return {"model": "constant", "value": c.bound}
-        if c.model == "sinusoid":
-            return {
-                "model": "sinusoid",
-                "bound": c.bound,
-                "frequency": c.frequency,
-                "phase": c.phase,
-            }
-        return {"model": "random", "bound": c.bound, "knot_spacing": c.knot_spacing}
-
     doc = {
         "name": f"{sc.name}-{rows.start}-{rows.stop}",
         "fleet": {
@@ -199,9 +187,9 @@ def to_mission_yaml(sc: Scenario, rows: range | None = None, ids: list[int] | No
         },
         "switching": {"sequence": list(ph.switching.sequence), "dwell": ph.switching.dwell},
         "delays": {
-            "self": proc(sc.delay_classes[sc.self_delay]),
+            "self": sc.delay_classes[sc.self_delay].as_spec(),
             "links": {
-                c.name: proc(c) for k, c in enumerate(sc.delay_classes) if k != sc.self_delay
+                c.name: c.as_spec() for k, c in enumerate(sc.delay_classes) if k != sc.self_delay
             },
         },
         "simulation": {"duration": sc.duration, "dt": sc.dt},

@@ -7,19 +7,17 @@ import math
 import numpy as np
 
 from gcs.scenario import (
-    G0,
     Autopilot,
     DelayClass,
     Gains,
-    Limits,
     Phase,
     Reference,
     Scenario,
     Switching,
     Topology,
 )
+from gcs.synthetic import PAPER_DELAYS, PAPER_LIMITS
 
-PAPER_LIMITS = Limits(10, 600, -5 * G0, 5 * G0, -math.pi / 2, math.pi / 2, -30, 30, -5, 5)
 ARROWHEAD = np.array(
     [(0, 0, 0), (-40, 40, 0), (-80, 80, 0), (-80, 0, 0), (-80, -80, 0), (-40, -40, 0)], float
 )
@@ -49,11 +47,7 @@ def paper_like(mode="corrected", duration=150.0, delays="sin", pinning="altitude
         "G3": Topology("G3", ((2, 3), (5, 0))),
     }
     if delays == "sin":
-        dc = (
-            DelayClass("self", "sinusoid", 0.01, 1.0, 0.0),
-            DelayClass("tau2", "sinusoid", 0.07, 0.7, 1.0),
-            DelayClass("tau3", "sinusoid", 0.08, 0.5, 2.0),
-        )
+        dc = PAPER_DELAYS
     else:
         dc = (
             DelayClass("self", "constant", 0.01),

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from gcs.offline.simulator import RunResult
-from gcs.scenario import DelayClass, Mode, Scenario
+from gcs.scenario import Mode, Scenario
 from gcs.service.service import FormationService, ServiceOptions
 from protocol.clock import SimClock
 from protocol.linkemu import LinkEmulator
@@ -53,14 +53,6 @@ class DemoOptions:
     connect_timeout: float = 60.0
 
 
-def _delay_spec(c: DelayClass) -> dict:
-    if c.model == "constant":
-        return {"model": "constant", "value": c.bound}
-    if c.model == "sinusoid":
-        return {"model": "sinusoid", "bound": c.bound, "frequency": c.frequency, "phase": c.phase}
-    return {"model": "random", "bound": c.bound, "knot_spacing": c.knot_spacing, "seed": c.seed}
-
-
 def emulator_config(sc: Scenario, opt: DemoOptions) -> dict:
     """The link emulator's configuration for a mission (see the module docstring)."""
     classes = sc.delay_classes
@@ -78,8 +70,8 @@ def emulator_config(sc: Scenario, opt: DemoOptions) -> dict:
         "seed": sc.seed,
         "delay_scale": opt.delay_scale,
         "default": {
-            "downlink": {"delay": _delay_spec(down), "loss": opt.loss},
-            "uplink": {"delay": _delay_spec(up), "loss": opt.loss},
+            "downlink": {"delay": down.as_spec(), "loss": opt.loss},
+            "uplink": {"delay": up.as_spec(), "loss": opt.loss},
         },
         "overrides": overrides,
     }
