@@ -47,6 +47,7 @@ services:
       dockerfile: docker/Dockerfile
     command: ["gcs", "serve",
               "--mission", "/missions/paper-section4.yaml",
+              "--resume",                 # a restarted container carries on the persisted mission
               "--base-port", "14640",
               "--run-dir", "/runs/paper-section4",
               "--speed", "${SPEED:-1}",

@@ -228,10 +228,12 @@ def cmd_serve(args) -> int:
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     start = 0.0
-    if args.resume:
+    persisted = run_dir / "mission.yaml"
+    if args.resume and not persisted.exists() and args.mission:
+        print(f"--resume: nothing persisted in {run_dir} yet; flying {args.mission}")
+    if args.resume and (persisted.exists() or not args.mission):
         import json as _json
 
-        persisted = run_dir / "mission.yaml"
         if not persisted.exists():
             raise FormationError(f"--resume: no {persisted} to resume")
         sc = load_mission(persisted)
