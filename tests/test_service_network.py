@@ -91,7 +91,9 @@ def test_a_cut_link_fails_safe_the_others_keep_formation_and_it_rejoins():
     seen = {}
 
     async def probe(engine, svc, clock):
-        await clock.sleep_until(25.0)  # 5 s into the outage [20, 30)
+        await clock.sleep_until(19.5)  # just before the outage [20, 30)
+        seen["others_before"] = subset_formation_error(engine.fleet.state[:, :3], r, others)
+        await clock.sleep_until(25.0)  # 5 s into it
         seen["mode_in_outage"] = Mode(int(engine.fleet.mode[k]))
         seen["others_in_outage"] = subset_formation_error(engine.fleet.state[:, :3], r, others)
         seen["cut_in_outage"] = subset_formation_error(engine.fleet.state[:, :3], r, range(6))
@@ -100,7 +102,8 @@ def test_a_cut_link_fails_safe_the_others_keep_formation_and_it_rejoins():
 
     res, emu = run(sc, probe=probe, speed=SPEED, outages={cut: ((20.0, 30.0),)})
     assert seen["mode_in_outage"] == Mode.HOLD  # offboard loss: the fixed-wing loiters
-    assert seen["others_in_outage"] < 1.0, seen
+    # the other five keep their formation on the remaining graph (still converging)
+    assert seen["others_in_outage"] < min(2.0, seen["others_before"] + 0.2), seen
     assert seen["cut_in_outage"] > 20.0, seen  # it really left the formation
     assert seen["mode_after"] == Mode.OFFBOARD  # re-engaged once its link came back
     events = [e for e in res.extra["events"] if e.get("vehicle") == cut]

@@ -158,7 +158,7 @@ class LagEstimator:
     velocity components are compared: they respond to the references within one step.
     """
 
-    def __init__(self, n: int, max_lag: int = 5, memory: float = 0.9) -> None:
+    def __init__(self, n: int, max_lag: int = 5, memory: float = 0.8) -> None:
         self.max_lag = max_lag
         self.memory = memory
         self.score = np.zeros((n, max_lag + 1))

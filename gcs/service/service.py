@@ -109,6 +109,8 @@ class ServiceOptions:
     offboard-loss failsafe, as after a crash)."""
     run_dir: Path | None = None
     record_every: float = 0.1
+    settle_time: float = 1.0
+    """Course-keeping time (s) after every vehicle is in OFFBOARD, to measure uplink lags."""
     signing_key: Path | str | None = None
     """A MAVLink 2 signing key file: sign everything, reject unsigned or replayed input."""
     signing_link_id: int = 0
@@ -518,15 +520,22 @@ class FormationService:
         # them all to OFFBOARD, and start the mission once the whole fleet follows
         log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n, self._phi)
         t = await self._next_tick(self.clock.now())
-        while not self.engaged.all():
+        settle_until = math.inf
+        while not self.engaged.all() or t < settle_until:
             if self.clock.now() > deadline:
                 missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.engaged)[0]]
                 raise LinkTimeoutError(f"vehicles {missing} did not enter OFFBOARD")
+            if self.engaged.all() and settle_until == math.inf:
+                # keep course a little longer so the uplink lag is measured before the
+                # first real command (a wrong lag there costs one step of the limits)
+                settle_until = t + opt.settle_time
+            self._observe_lag()
             hold = self._predict(t)
             refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
             self._sent.push(t, refs)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))
             t = await self._next_tick(t + dt)
+        log.info("uplink lag per vehicle (steps): %s", self._lag.lag.tolist())
         t0 = t
         state0 = self._predict(t0)
         self.t0 = self.t_first = t0
