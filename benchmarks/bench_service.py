@@ -49,12 +49,26 @@ def one(n: int, seconds: float, base: int, tmp: Path) -> dict:
         ids += chunk_ids
         path = tmp / f"fleet-{n}-{c}.yaml"
         path.write_text(to_mission_yaml(sc, rows, chunk_ids))
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "vehicle_sim", "--mission", str(path), "--target",
-             f"127.0.0.1:{base + start}", "--rate", "LOCAL_POSITION_NED=50",
-             "--log-level", "WARNING"],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        ))
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "vehicle_sim",
+                    "--mission",
+                    str(path),
+                    "--target",
+                    f"127.0.0.1:{base + start}",
+                    "--rate",
+                    "LOCAL_POSITION_NED=50",
+                    "--log-level",
+                    "WARNING",
+                ],
+                cwd=ROOT,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
     sc = replace(sc, vehicle_ids=tuple(ids))
     svc = FormationService(
         sc, ServiceOptions(base_port=base, telemetry_hz=50, connect_timeout=60), WallClock()
@@ -92,14 +106,19 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--base-port", type=int, default=30000)
     args = ap.parse_args()
-    print(f"{'N':>5} {'ticks':>6} {'skipped':>8} {'tick p50 ms':>12} {'tick p99 ms':>12} "
-          f"{'rx dropped':>11} {'samples/s/veh':>14} {'service CPU':>12}")
+    print(
+        f"{'N':>5} {'ticks':>6} {'skipped':>8} {'tick p50 ms':>12} {'tick p99 ms':>12} "
+        f"{'rx dropped':>11} {'samples/s/veh':>14} {'service CPU':>12}"
+    )
     with tempfile.TemporaryDirectory() as d:
         for n in args.sizes:
             r = one(n, args.seconds, args.base_port, Path(d))
-            print(f"{r['n']:>5} {r['ticks']:>6} {r['skipped']:>8} {r['p50_ms']:>12.2f} "
-                  f"{r['p99_ms']:>12.2f} {r['dropped']:>11} {r['rate_hz']:>14.1f} "
-                  f"{100 * r['cpu']:>11.0f}%", flush=True)
+            print(
+                f"{r['n']:>5} {r['ticks']:>6} {r['skipped']:>8} {r['p50_ms']:>12.2f} "
+                f"{r['p99_ms']:>12.2f} {r['dropped']:>11} {r['rate_hz']:>14.1f} "
+                f"{100 * r['cpu']:>11.0f}%",
+                flush=True,
+            )
     return 0
 
 

@@ -156,6 +156,7 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
     if exe is None:
         pytest.fail("mosquitto is not installed (.ci/run installs it)")
     port = free_port()
+
     def start():
         return subprocess.Popen(
             [exe, "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL

@@ -184,10 +184,12 @@ def test_signed_links_fly_and_unsigned_vehicles_are_refused(tmp_path):
 
     async def unsigned_fleet():
         clock = SimClock(sc.dt, speed=SPEED)
-        server = SitlServer(SitlEngine(FleetConfig.from_scenario(sc), clock),
-                            target=("127.0.0.1", base))
+        server = SitlServer(
+            SitlEngine(FleetConfig.from_scenario(sc), clock), target=("127.0.0.1", base)
+        )
         svc = FormationService(
-            sc, ServiceOptions(base_port=base, signing_key=key, connect_timeout=3.0), clock)
+            sc, ServiceOptions(base_port=base, signing_key=key, connect_timeout=3.0), clock
+        )
         async with asyncio.TaskGroup() as tg:
             tg.create_task(server.run(), name="sitl")
             try:
