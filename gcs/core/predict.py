@@ -39,25 +39,6 @@ class Predictor:
             pg[j] = pg[j - 1] @ phi[1]
         self.pg_t = pg
 
-    def propagate(self, state: np.ndarray, refs: np.ndarray, horizon: np.ndarray) -> np.ndarray:
-        """States (n, 6) ``horizon`` (n,) seconds after ``state`` (n, 6) under ``refs`` (n, 3).
-
-        Horizons are rounded to whole steps; beyond ``max_steps`` (or negative) the state
-        is extrapolated at constant velocity instead.
-        """
-        m = np.rint(horizon / self.dt).astype(np.intp)
-        ok = (m >= 0) & (m <= self.max_steps)
-        mm = np.where(ok, m, 0)
-        idx = np.arange(self.n)
-        out = np.einsum("ni,nij->nj", state, self.phi_t[mm, idx]) + np.einsum(
-            "ni,nij->nj", refs, self.gam_t[mm, idx]
-        )
-        if not ok.all():
-            bad = ~ok
-            out[bad] = state[bad]
-            out[bad, :3] += horizon[bad, None] * state[bad, 3:]
-        return out
-
 
 def steady_refs(state: np.ndarray, tau_z, tau_zdot) -> np.ndarray:
     """References under which the model keeps flying at its current velocity (n, 3):
@@ -138,7 +119,9 @@ def replay(
         live = j >= 0
         pg = predictor.pg_t[np.maximum(j, 0), veh[:, None]]  # (n, Q, 3, 6)
         out += np.einsum("nqi,nqij->nj", refs * live[..., None], pg)
-    bad = ~ok
+    # a vehicle that ignores our setpoints keeps its velocity; so does one whose horizon
+    # is out of range
+    bad = ~ok | ~follows
     if bad.any():
         out[bad] = state[bad]
         out[bad, :3] += (

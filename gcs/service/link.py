@@ -50,7 +50,6 @@ class VehicleStatus:
 
     sysid: int | None = None
     last_heartbeat: float = -math.inf
-    last_position: float = -math.inf
     mode: Px4Mode | None = None
     armed: bool = False
     home_lla: tuple[float, float, float] | None = None
@@ -193,7 +192,6 @@ class VehicleLink:
         h = st.home_enu
         # NED (north, east, down) about the home -> ENU (east, north, up) common frame
         state = np.array([h[0] + msg.y, h[1] + msg.x, h[2] - msg.z, msg.vy, msg.vx, -msg.vz])
-        st.last_position = now
         self.samples += 1
         self.on_sample(self.index, t, state)
 
