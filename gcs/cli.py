@@ -275,10 +275,7 @@ def cmd_serve(args) -> int:
     code = 0
     try:
         result = asyncio.run(_run_cancellable(svc.run))
-    except KeyboardInterrupt:
-        result = svc.result()
-        code = 130
-    except asyncio.CancelledError:
+    except (KeyboardInterrupt, asyncio.CancelledError):
         result = svc.result()
         code = 130
     paths = write_run(result, run_dir)

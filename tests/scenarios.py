@@ -8,7 +8,6 @@ import numpy as np
 
 from gcs.scenario import (
     Autopilot,
-    DelayClass,
     Gains,
     Phase,
     Reference,
@@ -23,7 +22,7 @@ ARROWHEAD = np.array(
 )
 
 
-def paper_like(mode="corrected", duration=150.0, delays="sin", pinning="altitude") -> Scenario:
+def paper_like(mode="corrected", duration=150.0, pinning="altitude") -> Scenario:
     """Section 4 of the paper built directly as a Scenario (mirrors paper-section4.yaml)."""
     pos = [(20, 66, 50), (60, 56, 10), (10, 96, 40), (90, 56, 330), (43, 86, 350), (60, 86, 240)]
     spd = [15, 35, 55, 75, 65, 90]
@@ -46,14 +45,6 @@ def paper_like(mode="corrected", duration=150.0, delays="sin", pinning="altitude
         "G2": Topology("G2", ((2, 1), (1, 2), (5, 4), (4, 5))),
         "G3": Topology("G3", ((2, 3), (5, 0))),
     }
-    if delays == "sin":
-        dc = PAPER_DELAYS
-    else:
-        dc = (
-            DelayClass("self", "constant", 0.01),
-            DelayClass("tau2", "constant", 0.07),
-            DelayClass("tau3", "constant", 0.08),
-        )
     phases = (
         Phase(
             0.0,
@@ -71,7 +62,7 @@ def paper_like(mode="corrected", duration=150.0, delays="sin", pinning="altitude
         {"arrowhead": ARROWHEAD},
         topo,
         links,
-        dc,
+        PAPER_DELAYS,
         0,
         Gains(0.6, 1.1, 0.66),
         Autopilot(10, 0.3, 0.3),

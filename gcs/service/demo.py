@@ -15,6 +15,7 @@ multiplied by ``delay_scale``, and drops ``loss`` of the packets in each directi
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import sys
@@ -125,12 +126,11 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
         ),
         clock,
     )
-    emu_stats: dict = {}
     emu = LinkEmulator(emulator_config(sc, opt), clock=clock, epoch=0.0) if opt.emulate else None
-    async with asyncio.TaskGroup() as tg:
+    async with contextlib.AsyncExitStack() as stack:
         if emu is not None:
-            await emu.__aenter__()
-        try:
+            await stack.enter_async_context(emu)
+        async with asyncio.TaskGroup() as tg:
             tg.create_task(server.run(), name="sitl")
             side = []
             if opt.progress:
@@ -143,18 +143,7 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
                 server.stop()
                 for task in side:
                     task.cancel()
-        finally:
-            if emu is not None:
-                emu_stats = _emu_stats(emu)
-                await emu.__aexit__(None, None, None)
+        emu_stats = emu.stats().as_dict() if emu is not None else {}
     if opt.progress:
         print(file=sys.stderr)
     return result, emu_stats
-
-
-def _emu_stats(emu: LinkEmulator) -> dict:
-    st = emu.stats()
-    try:
-        return st.as_dict()  # type: ignore[attr-defined]
-    except AttributeError:
-        return {"text": str(st)}
