@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 OUT    ?= out/demo
 
-.PHONY: demo test lint bench clean
+.PHONY: demo demo-install demo-offline demo-network measure test lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -18,9 +18,29 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -e '.[test]'
 	touch $@ $(VENV)/.installed
 
-demo: $(VENV)/.installed
+# `make demo` = the three steps below, in order. Measured on this project's 2-core machine
+# (benchmarks/measure_readme.py, figures and conditions in docs/benchmarks.md): about
+# 5 minutes on a fresh clone, of which the install is about 1:40.
+demo:
+	@echo "make demo: three steps, about 5 minutes on a fresh 2-core machine (less once installed)"
+	@$(MAKE) --no-print-directory demo-install demo-offline demo-network
+	@echo "make demo: done; offline results in $(OUT)/offline, network results in $(OUT)/network"
+
+demo-install:
+	@test -f $(VENV)/.installed || echo "[1/3] creating $(VENV) and installing the package and its dependencies (about 2 minutes, once)"
+	@$(MAKE) --no-print-directory $(VENV)/.installed
+
+demo-offline: $(VENV)/.installed
+	@echo "[2/3] offline: flying missions/paper-section4.yaml (150 s) in corrected and paper mode, side by side (about 30 s)"
 	$(BIN)/python -m gcs compare missions/paper-section4.yaml --out $(OUT)/offline
+
+demo-network: $(VENV)/.installed
+	@echo "[3/3] network: six SITL vehicles, link emulator and formation service over loopback UDP, 150 s of mission asked at 3x real time (about 3 minutes)"
 	$(BIN)/python -m gcs demo --mission missions/paper-section4.yaml --out $(OUT)/network
+
+# Re-measure every figure README.md quotes (fresh clone, fresh venv, make demo split in steps).
+measure:
+	python3 benchmarks/measure_readme.py --fresh-clone
 
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
