@@ -91,6 +91,8 @@ def measure(args) -> dict:
     load_before = os.getloadavg()
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)  # the clone (or this checkout) must import its own code
+    if args.no_pip_cache:
+        env["PIP_NO_CACHE_DIR"] = "1"
     tmp = None
     if args.fresh_clone:
         tmp = Path(tempfile.mkdtemp(prefix="measure-readme-"))
@@ -156,6 +158,7 @@ def measure(args) -> dict:
             "date_utc": started.strftime("%Y-%m-%d %H:%M"),
             "commit": commit,
             "fresh_clone": bool(args.fresh_clone),
+            "pip_cache": not args.no_pip_cache,
             "nproc": os.cpu_count(),
             "machine": platform.machine(),
             "processor": _cpu_model(),
@@ -212,7 +215,9 @@ def format_tables(r: dict) -> str:
     lines = [
         "conditions",
         f"  date (UTC)        {c['date_utc']}",
-        f"  commit            {c['commit']}" + (" (fresh clone, fresh venv)" * c["fresh_clone"]),
+        f"  commit            {c['commit']}"
+        + (" (fresh clone, fresh venv)" * c["fresh_clone"])
+        + ("" if c["pip_cache"] else ", pip cache off"),
         f"  machine           {c['nproc']} cores, {c['processor']} ({c['machine']})",
         f"  python / numpy    {c['python']} / {c['numpy']}",
         f"  load average      before {c['load_before']}, 1-min during "
@@ -222,7 +227,7 @@ def format_tables(r: dict) -> str:
     ]
     for step, v in r["wall_time_s"].items():
         lines.append(f"  {step:<17} {'not measured' if v is None else mmss(v)}")
-    lines += ["", "offline (gcs compare)"]
+    lines += ["", "limits in the order " + ", ".join(LIMITS), "", "offline (gcs compare)"]
     modes = list(r["offline"])
     lines.append(_rows([r["offline"][m] for m in modes], modes))
     lines += ["", "network (gcs demo, corrected mode, the mission's delays on every link)"]
@@ -241,12 +246,12 @@ def _rows(figs: list[dict], titles: list[str]) -> str:
         ("altitude error (m)", lambda f: _fmt(f["altitude_error_m"], ".1g")),
         ("converged (< 0.5 m) at (s)", lambda f: _fmt(f["convergence_time_s"], ".1f")),
         (
-            "exceedances > 1 % (" + ", ".join(LIMITS) + ")",
+            "exceedances > 1 %",
             lambda f: ", ".join(str(f["violations"][k]) for k in LIMITS),
         ),
         (
             "worst relative exceedance",
-            lambda f: ", ".join(f"{f['worst_relative_exceedance'][k]:.3g}" for k in LIMITS),
+            lambda f: ", ".join(f"{f['worst_relative_exceedance'][k]:.2g}" for k in LIMITS),
         ),
         ("vehicle-steps", lambda f: str(f["vehicle_steps"])),
         ("mission s / wall s", lambda f: f"{f['sim_time_s']:g} / {f['wall_time_s']:.1f}"),
@@ -274,6 +279,12 @@ def main(argv: list[str] | None = None) -> int:
         "--out",
         default="out/measure",
         help="output directory of the flights without --fresh-clone (default: out/measure)",
+    )
+    p.add_argument(
+        "--no-pip-cache",
+        action="store_true",
+        help="install without pip's cache (PIP_NO_CACHE_DIR=1): every wheel from PyPI, as on a "
+        "new machine",
     )
     p.add_argument("--keep", action="store_true", help="keep the temporary clone and its logs")
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON to FILE")

@@ -9,12 +9,16 @@ import argparse
 import json
 import logging
 import sys
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
 from gcs.errors import FormationError
 
 log = logging.getLogger("gcs")
+
+RUN_DIR = "runs/latest"
+"""Where ``serve`` writes its run directory unless ``--run-dir`` says otherwise."""
 
 SUMMARY_ROWS = (
     ("formation error (m)", "formation_error_m", "{:.3g}"),
@@ -56,15 +60,30 @@ def format_summaries(summaries: list[dict], titles: list[str]) -> str:
 
 
 def _add_override_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--delay-scale", type=float, help="multiply every delay by C")
+    p.add_argument(
+        "--delay-scale",
+        type=float,
+        metavar="C",
+        help="multiply every delay of the mission by C (e.g. 10 for a harsh network)",
+    )
     p.add_argument(
         "--uniform-delay",
         type=float,
         metavar="T",
-        help="every delay (self included) constant T seconds",
+        help="replace every delay (the self delay included) by a constant T seconds, "
+        "for stability-margin scans",
     )
-    p.add_argument("--no-switch", action="store_true", help="fly the union graph, no switching")
-    p.add_argument("--duration", type=float, help="override the mission duration (s)")
+    p.add_argument(
+        "--no-switch",
+        action="store_true",
+        help="fly the union of each switching cycle as one fixed graph",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="simulate S seconds instead of the mission's simulation.duration",
+    )
 
 
 def _load(args):
@@ -227,6 +246,8 @@ def cmd_serve(args) -> int:
 
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    default_dir = " (the default; --run-dir DIR to change)" if args.run_dir == RUN_DIR else ""
+    print(f"run directory: {run_dir.resolve()}{default_dir}", flush=True)
     start = 0.0
     persisted = run_dir / "mission.yaml"
     if args.resume and not persisted.exists() and args.mission:
@@ -328,50 +349,148 @@ def cmd_upload(args) -> int:
     return 1
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m gcs", description=__doc__)
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = p.add_subparsers(dest="command", required=True)
+EPILOGS = {
+    "gcs": """examples:
+  python -m gcs check missions/paper-section4.yaml
+  python -m gcs compare missions/paper-section4.yaml --out out/compare
+  python -m gcs demo --out out/demo
+  python -m gcs serve --mission missions/paper-section4.yaml --mqtt mqtt://localhost
 
-    c = sub.add_parser("check", help="validate a mission and analyse its graphs and delays")
-    c.add_argument("mission")
+python -m gcs COMMAND --help describes each command; missions/README.md the mission format.""",
+    "check": """example:
+  python -m gcs check missions/paper-section4.yaml""",
+    "offline": """examples:
+  python -m gcs offline missions/paper-section4.yaml --out out/offline
+  python -m gcs offline missions/paper-section4.yaml --out out/paper --mode paper
+  python -m gcs offline missions/paper-section4.yaml --out out/harsh --delay-scale 10""",
+    "compare": """examples:
+  python -m gcs compare missions/paper-section4.yaml --out out/compare
+  python -m gcs compare missions/paper-section4.yaml --out out/all --modes corrected paper basic""",
+    "serve": """examples:
+  python -m vehicle_sim --mission missions/paper-section4.yaml &     # six SITL vehicles
+  python -m gcs serve --mission missions/paper-section4.yaml
+  python -m gcs serve --mission m.yaml --vehicles udpin://0.0.0.0:14540 udpout://10.0.0.2:14550
+  python -m gcs serve --resume --run-dir runs/latest --mqtt mqtt://localhost --fleet demo""",
+    "upload": """example:
+  python -m gcs upload missions/paper-reconfigure.yaml --mqtt mqtt://localhost --fleet demo""",
+    "report": """example:
+  python -m gcs report out/demo/network""",
+    "demo": """examples:
+  python -m gcs demo --out out/demo                  # the paper's mission, about 3 minutes
+  python -m gcs demo --out out/harsh --delay-scale 10 --loss 0.2
+  python -m gcs demo --out out/short --duration 30 --speed 1""",
+}
+"""The examples shown at the end of each command's --help."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m gcs",
+        description=textwrap.fill(
+            "Formation control of UAV fleets over MAVLink: validate missions, simulate them "
+            "offline, fly them with the formation service, upload new ones in flight.",
+            79,
+        ),
+        epilog=EPILOGS["gcs"],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages too")
+    sub = p.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", help="one of (COMMAND --help for more):"
+    )
+
+    def command(name: str, summary: str, description: str) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name,
+            help=summary,
+            description=textwrap.fill(description, 79),
+            epilog=EPILOGS[name],
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+
+    c = command(
+        "check",
+        "validate a mission and analyse its graphs and delays",
+        "Validate a mission file and report whether each switching cycle's union graph has a "
+        "directed spanning tree, its Laplacian eigenvalues and the delay margin.",
+    )
+    c.add_argument("mission", help="mission YAML file (format: missions/README.md)")
     c.set_defaults(func=cmd_check)
 
-    o = sub.add_parser("offline", help="simulate a mission offline and write a report")
-    o.add_argument("mission")
-    o.add_argument("--out", required=True, help="output directory")
-    o.add_argument("--mode", choices=("corrected", "paper", "basic"))
-    o.add_argument("--projection", choices=("tangential", "paper", "off"))
-    o.add_argument("--no-progress", action="store_true")
-    o.add_argument("--no-plots", action="store_true")
+    o = command(
+        "offline",
+        "simulate a mission offline and write a report",
+        "Simulate a mission offline (no network) with a progress bar, print a summary and "
+        "write summary.json, details.json, timeseries.csv, series.npz and figure3.png.",
+    )
+    o.add_argument("mission", help="mission YAML file (format: missions/README.md)")
+    o.add_argument("--out", required=True, metavar="DIR", help="directory for the report files")
+    o.add_argument(
+        "--mode",
+        choices=("corrected", "paper", "basic"),
+        help="control law: corrected (the paper repaired), paper (as printed) or basic "
+        "(Eq. 8); default: the mission's mode, corrected unless it names one",
+    )
+    o.add_argument(
+        "--projection",
+        choices=("tangential", "paper", "off"),
+        help="constraint projection: tangential (exact, corrected mode's default), paper "
+        "(Eq. 15-22) or off; default: the mode's",
+    )
+    o.add_argument("--no-progress", action="store_true", help="do not draw the progress bar")
+    o.add_argument("--no-plots", action="store_true", help="do not draw figure3.png")
     _add_override_args(o)
     o.set_defaults(func=cmd_offline)
 
-    m = sub.add_parser("compare", help="simulate a mission offline in several modes, side by side")
-    m.add_argument("mission")
-    m.add_argument("--out", required=True)
+    m = command(
+        "compare",
+        "simulate a mission offline in several modes, side by side",
+        "Simulate a mission offline once per mode, print the summaries side by side and write "
+        "each mode's report to DIR/MODE plus comparison.json and comparison.png in DIR.",
+    )
+    m.add_argument("mission", help="mission YAML file (format: missions/README.md)")
+    m.add_argument(
+        "--out", required=True, metavar="DIR", help="directory for the reports (one per mode)"
+    )
     m.add_argument(
         "--modes",
         nargs="+",
         default=["corrected", "paper"],
         choices=("corrected", "paper", "basic"),
+        metavar="MODE",
+        help="control laws to fly, of corrected, paper, basic (default: corrected paper)",
     )
-    m.add_argument("--no-progress", action="store_true")
-    m.add_argument("--no-plots", action="store_true")
+    m.add_argument("--no-progress", action="store_true", help="do not draw the progress bars")
+    m.add_argument("--no-plots", action="store_true", help="do not draw the figures")
     _add_override_args(m)
     m.set_defaults(func=cmd_compare)
-    sv = sub.add_parser("serve", help="run the formation service against MAVLink vehicles")
-    sv.add_argument("--mission", help="mission YAML (optional with --resume)")
+    sv = command(
+        "serve",
+        "run the formation service against MAVLink vehicles",
+        "Fly a mission with real or simulated MAVLink vehicles: connect, engage OFFBOARD, "
+        "close the formation loop, command HOLD on SIGINT/SIGTERM. Writes summary.json, "
+        f"flight.tlog and figure3.png to the run directory ({RUN_DIR} unless --run-dir).",
+    )
+    sv.add_argument("--mission", metavar="FILE", help="mission YAML (optional with --resume)")
     sv.add_argument(
         "--resume",
         action="store_true",
         help="fly the mission persisted in --run-dir from where it was",
     )
-    sv.add_argument("--mqtt", metavar="URL", help="mqtt://[user:pass@]HOST[:PORT] control plane")
-    sv.add_argument("--fleet", default="default", help="fleet name in the MQTT topics")
-    sv.add_argument("--mqtt-username")
-    sv.add_argument("--mqtt-password")
-    sv.add_argument("--mqtt-ca", help="CA file for mqtts:// (TLS)")
+    sv.add_argument(
+        "--mqtt",
+        metavar="URL",
+        help="MQTT broker for uploads and metrics, mqtt://[user:pass@]HOST[:PORT] or mqtts://",
+    )
+    sv.add_argument(
+        "--fleet",
+        default="default",
+        metavar="NAME",
+        help="fleet name in the MQTT topics formation/NAME/... (default: default)",
+    )
+    sv.add_argument("--mqtt-username", metavar="USER", help="MQTT user name (or in the URL)")
+    sv.add_argument("--mqtt-password", metavar="PASSWORD", help="MQTT password (or in the URL)")
+    sv.add_argument("--mqtt-ca", metavar="FILE", help="CA certificate file for mqtts:// (TLS)")
     sv.add_argument(
         "--signing-key",
         metavar="FILE",
@@ -384,51 +503,173 @@ def build_parser() -> argparse.ArgumentParser:
         help="one udpin://HOST:PORT or udpout://HOST:PORT per vehicle, fleet order "
         "(default udpin://0.0.0.0:BASE+k-1)",
     )
-    sv.add_argument("--base-port", type=int, default=14540)
-    sv.add_argument("--run-dir", default="runs/latest")
-    sv.add_argument("--mode", choices=("corrected", "paper", "basic"))
-    sv.add_argument("--projection", choices=("tangential", "paper", "off"))
-    sv.add_argument("--origin", type=_origin, help="common frame origin LAT,LON,ALT")
+    sv.add_argument(
+        "--base-port",
+        type=int,
+        default=14540,
+        metavar="PORT",
+        help="without --vehicles, vehicle k is udpin://0.0.0.0:PORT+k-1 (default: 14540, "
+        "PX4 SITL's convention)",
+    )
+    sv.add_argument(
+        "--run-dir",
+        default=RUN_DIR,
+        metavar="DIR",
+        help=f"where summary.json, flight.tlog, figure3.png and the accepted mission go "
+        f"(default: {RUN_DIR}, printed at start)",
+    )
+    sv.add_argument(
+        "--mode",
+        choices=("corrected", "paper", "basic"),
+        help="control law: corrected (the paper repaired), paper (as printed) or basic "
+        "(Eq. 8); default: the mission's mode, corrected unless it names one",
+    )
+    sv.add_argument(
+        "--projection",
+        choices=("tangential", "paper", "off"),
+        help="constraint projection: tangential (exact, corrected mode's default), paper "
+        "(Eq. 15-22) or off; default: the mode's",
+    )
+    sv.add_argument(
+        "--origin",
+        type=_origin,
+        metavar="LAT,LON,ALT",
+        help="origin of the common ENU frame (default: PX4 SITL's home)",
+    )
     sv.add_argument(
         "--speed",
         type=float,
         default=1.0,
-        help="sim seconds per wall second (for sped-up simulated fleets)",
+        metavar="X",
+        help="mission seconds per wall second, for sped-up simulated fleets (default: 1)",
     )
-    sv.add_argument("--duration", type=float, help="mission seconds to fly (default: mission)")
-    sv.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
-    sv.add_argument("--connect-timeout", type=float, default=60.0)
+    sv.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="mission seconds to fly (default: the mission's simulation.duration)",
+    )
+    sv.add_argument(
+        "--forever", action="store_true", help="fly until SIGINT/SIGTERM, ignoring the duration"
+    )
+    sv.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="give up if a vehicle is not ready (heartbeat, home, position) after S wall "
+        "seconds (default: 60)",
+    )
     sv.set_defaults(func=cmd_serve)
 
-    up = sub.add_parser("upload", help="upload a mission to a running daemon over MQTT")
-    up.add_argument("mission")
-    up.add_argument("--mqtt", required=True, metavar="URL")
-    up.add_argument("--fleet", default="default")
-    up.add_argument("--timeout", type=float, default=10.0)
+    up = command(
+        "upload",
+        "upload a mission to a running daemon over MQTT",
+        "Validate a mission locally, publish it to a running gcs serve over MQTT and print the "
+        "daemon's answer: accepted, or rejected with every error. Exit 1 unless accepted.",
+    )
+    up.add_argument("mission", help="mission YAML file to upload")
+    up.add_argument(
+        "--mqtt",
+        required=True,
+        metavar="URL",
+        help="MQTT broker the daemon listens on, mqtt://[user:pass@]HOST[:PORT]",
+    )
+    up.add_argument(
+        "--fleet",
+        default="default",
+        metavar="NAME",
+        help="fleet name the daemon was started with (serve --fleet; default: default)",
+    )
+    up.add_argument(
+        "--timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="seconds to wait for the daemon's acknowledgement (default: 10)",
+    )
     up.set_defaults(func=cmd_upload)
 
-    rp = sub.add_parser("report", help="draw the Fig. 3 panels of a run directory")
-    rp.add_argument("run_dir")
+    rp = command(
+        "report",
+        "draw the Fig. 3 panels of a run directory",
+        "Redraw figure3.png from the series.npz of a run directory (offline, demo or serve).",
+    )
+    rp.add_argument("run_dir", help="run directory holding series.npz")
     rp.set_defaults(func=cmd_report)
 
-    d = sub.add_parser("demo", help="fly a mission end to end: SITL fleet, link emulator, service")
-    d.add_argument("--mission", default="missions/paper-section4.yaml")
-    d.add_argument("--out", required=True)
-    d.add_argument("--mode", choices=("corrected", "paper", "basic"))
-    d.add_argument(
-        "--delay-scale", type=float, default=1.0, help="multiply the emulated link delays by C"
+    d = command(
+        "demo",
+        "fly a mission end to end: SITL fleet, link emulator, service",
+        "Fly a mission end to end on loopback UDP: simulated PX4-style vehicles, a link "
+        "emulator injecting the mission's delays (and optional loss), and the formation "
+        "service. Shows live progress, prints the summary and per-link figures.",
     )
-    d.add_argument("--loss", type=float, default=0.0, help="packet loss P on every link")
-    d.add_argument("--speed", type=float, default=3.0, help="sim seconds per wall second")
-    d.add_argument("--duration", type=float, help="mission seconds to fly")
-    d.add_argument("--vehicle-port", type=int, default=14540)
-    d.add_argument("--gcs-port", type=int, default=14640)
+    d.add_argument(
+        "--mission",
+        default="missions/paper-section4.yaml",
+        metavar="FILE",
+        help="mission YAML (default: missions/paper-section4.yaml)",
+    )
+    d.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="directory for summary.json, flight.tlog, the time series and figure3.png",
+    )
+    d.add_argument(
+        "--mode",
+        choices=("corrected", "paper", "basic"),
+        help="control law: corrected (the paper repaired), paper (as printed) or basic "
+        "(Eq. 8); default: the mission's mode, corrected unless it names one",
+    )
+    d.add_argument(
+        "--delay-scale",
+        type=float,
+        default=1.0,
+        metavar="C",
+        help="multiply the emulated link delays by C (default: 1)",
+    )
+    d.add_argument(
+        "--loss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="drop each packet on every link with probability P (default: 0)",
+    )
+    d.add_argument(
+        "--speed",
+        type=float,
+        default=3.0,
+        metavar="X",
+        help="mission seconds per wall second asked for (default: 3)",
+    )
+    d.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="mission seconds to fly (default: the mission's simulation.duration)",
+    )
+    d.add_argument(
+        "--vehicle-port",
+        type=int,
+        default=14540,
+        metavar="PORT",
+        help="first UDP port of the simulated vehicles (default: 14540)",
+    )
+    d.add_argument(
+        "--gcs-port",
+        type=int,
+        default=14640,
+        metavar="PORT",
+        help="first UDP port of the service, behind the link emulator (default: 14640)",
+    )
     d.add_argument(
         "--signing-key",
         metavar="FILE",
         help="sign every MAVLink frame between the vehicles and the service",
     )
-    d.add_argument("--no-progress", action="store_true")
+    d.add_argument("--no-progress", action="store_true", help="do not draw the live progress")
     d.set_defaults(func=cmd_demo)
     return p
 

@@ -17,6 +17,7 @@ import logging
 import math
 import signal
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from gcs.errors import FormationError
@@ -62,10 +63,24 @@ def _pair(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"not a number in {text!r}") from None
 
 
+EPILOG = """examples:
+  python -m vehicle_sim --count 3 --profile multicopter       # to 127.0.0.1:14540..14542
+  python -m vehicle_sim --mission missions/paper-section4.yaml --speed 3
+  python -m vehicle_sim --count 1 --listen 14580              # for MAVSDK udpout://:14580
+  python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key"""
+"""The examples at the end of --help."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m vehicle_sim",
-        description="Simulate a fleet of PX4-compatible MAVLink 2 autopilots over UDP.",
+        description=textwrap.fill(
+            "Simulate a fleet of PX4-compatible MAVLink 2 autopilots over UDP (docs/sitl.md). "
+            "Stops on SIGINT/SIGTERM or after --duration.",
+            79,
+        ),
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--count", type=int, help="number of vehicles (default 1, or the mission's)")
     p.add_argument("--profile", choices=sorted(PROFILES), help="vehicle kind (default multicopter)")
@@ -77,7 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="send vehicle k to HOST:PORT+k-1 (default 127.0.0.1:14540)",
     )
     addr.add_argument("--listen", help="vehicle k binds [HOST:]PORT+k-1 and answers its peers")
-    p.add_argument("--speed", type=_speed, default=1.0, help="sim time / wall time ('inf': free)")
+    p.add_argument(
+        "--speed",
+        type=_speed,
+        default=1.0,
+        metavar="X",
+        help="sim seconds per wall second (default 1; 'inf': as fast as possible)",
+    )
     p.add_argument(
         "--home",
         type=_home,
@@ -114,9 +135,17 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ID",
         help="link id (0..255) in the vehicles' signatures (default 0)",
     )
-    p.add_argument("--duration", type=float, help="stop after this many sim seconds")
-    p.add_argument("--bind", default="0.0.0.0", help="local address of the sockets (target mode)")
-    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S sim seconds (default: run on)"
+    )
+    p.add_argument(
+        "--bind",
+        default="0.0.0.0",
+        help="local address of the sockets with --target (default 0.0.0.0)",
+    )
+    p.add_argument(
+        "--log-level", default="INFO", help="DEBUG, INFO, WARNING or ERROR (default INFO)"
+    )
     return p
 
 

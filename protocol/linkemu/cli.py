@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import sys
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -54,38 +55,73 @@ def _outage(text: str) -> tuple[int | None, float, float]:
     return link, start, end
 
 
+EPILOG = """examples:
+  python -m protocol.linkemu --links 6 --delay-ms 80 --jitter-ms 20 --loss 0.05
+  python -m protocol.linkemu --config docker/linkemu.yaml --speed 3
+  python -m protocol.linkemu --links 6 --outage all:30:35 --json stats.json
+  python -m protocol.linkemu --config my.yaml --check       # validate and print, then exit"""
+"""The examples at the end of --help."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m protocol.linkemu",
-        description="UDP link emulator between simulated vehicles and the ground station: "
-        "per-direction delay, jitter, loss, duplication, reordering and outages.",
+        description=textwrap.fill(
+            "UDP link emulator between simulated vehicles and the ground station: "
+            "per-direction delay, jitter, loss, duplication, reordering and outages "
+            "(docs/linkemu.md). Options override the --config file.",
+            79,
+        ),
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", metavar="FILE", help="YAML configuration (docs/linkemu.md)")
     add = p.add_argument
-    add("--links", metavar="N", type=_number("a link count", 1, 1000, integer=True), help="links")
-    add("--vehicle-host", metavar="HOST", help="address the vehicle-side sockets bind")
+    add(
+        "--links",
+        metavar="N",
+        type=_number("a link count", 1, 1000, integer=True),
+        help="number of links, one per vehicle (default 1)",
+    )
+    add(
+        "--vehicle-host",
+        metavar="HOST",
+        help="address the vehicle-side sockets bind (default 127.0.0.1)",
+    )
     add(
         "--vehicle-port",
         metavar="P",
         type=_number("a port", 0, 65535, integer=True),
-        help="vehicle k sends to P + k - 1 (0: a free port per link)",
+        help="vehicle k sends to P + k - 1 (default 14540; 0: a free port per link)",
     )
-    add("--gcs-host", metavar="HOST", help="ground station host")
+    add("--gcs-host", metavar="HOST", help="ground station host (default 127.0.0.1)")
     add(
         "--gcs-port",
         metavar="Q",
         type=_number("a port", 1, 65535, integer=True),
-        help="link k forwards to Q + k - 1",
+        help="link k forwards to Q + k - 1 (default 14640)",
     )
-    add("--delay-ms", metavar="D", type=_number("a delay", 0), help="constant delay, both ways")
+    add(
+        "--delay-ms", metavar="D", type=_number("a delay", 0), help="constant delay D ms, both ways"
+    )
     add(
         "--uplink-delay-ms",
         metavar="D",
         type=_number("a delay", 0),
         help="constant uplink delay (GCS → vehicle), ms",
     )
-    add("--jitter-ms", metavar="J", type=_number("a jitter", 0), help="U[0, J] ms, both ways")
-    add("--loss", metavar="P", type=_number("a probability", 0, 1), help="loss, both ways")
+    add(
+        "--jitter-ms",
+        metavar="J",
+        type=_number("a jitter", 0),
+        help="extra delay drawn from U[0, J] ms, both ways",
+    )
+    add(
+        "--loss",
+        metavar="P",
+        type=_number("a probability", 0, 1),
+        help="drop each packet with probability P, both ways",
+    )
     add(
         "--outage",
         type=_outage,
@@ -94,10 +130,30 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K:START:END",
         help="drop everything on link K (or 'all') during [START, END) sim seconds; repeatable",
     )
-    add("--speed", metavar="X", type=_number("a speed", 1e-6), help="sim s per wall s")
-    add("--seed", metavar="S", type=_number("a seed", 0, integer=True), help="the seed")
-    add("--delay-scale", metavar="C", type=_number("a scale", 0), help="multiply every delay")
-    add("--duration", metavar="S", type=_number("a duration", 0), help="stop after S sim s")
+    add(
+        "--speed",
+        metavar="X",
+        type=_number("a speed", 1e-6),
+        help="sim seconds per wall second (default 1)",
+    )
+    add(
+        "--seed",
+        metavar="S",
+        type=_number("a seed", 0, integer=True),
+        help="seed of the random faults (default 0)",
+    )
+    add(
+        "--delay-scale",
+        metavar="C",
+        type=_number("a scale", 0),
+        help="multiply every delay by C (default 1)",
+    )
+    add(
+        "--duration",
+        metavar="S",
+        type=_number("a duration", 0),
+        help="stop after S sim seconds (default: run until SIGINT/SIGTERM)",
+    )
     add(
         "--stats-interval",
         metavar="S",
@@ -105,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="log totals every S sim seconds",
     )
     add("--json", metavar="FILE", help="write the final statistics as JSON")
-    add("--check", action="store_true", help="validate, print the effective configuration, exit")
+    add("--check", action="store_true", help="validate, print the effective configuration and exit")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
