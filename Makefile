@@ -18,24 +18,24 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -e '.[test]'
 	touch $@ $(VENV)/.installed
 
-# `make demo` = the three steps below, in order. Measured on this project's 2-core machine
-# (benchmarks/measure_readme.py, figures and conditions in docs/benchmarks.md): about
-# 5 minutes on a fresh clone, of which the install is about 1:40.
+# `make demo` = the three steps below, in order. Measured on a fresh clone on this project's
+# 2-core machine (`make measure`; figures and conditions in docs/benchmarks.md): 1:44 to 2:49
+# with other work running, up to 5 minutes when the machine is busy.
 demo:
-	@echo "make demo: three steps, about 5 minutes on a fresh 2-core machine (less once installed)"
+	@echo "make demo: three steps, about 3 minutes on a fresh 2-core machine (up to 5 when it is busy; the install runs once)"
 	@$(MAKE) --no-print-directory demo-install demo-offline demo-network
 	@echo "make demo: done; offline results in $(OUT)/offline, network results in $(OUT)/network"
 
 demo-install:
-	@test -f $(VENV)/.installed || echo "[1/3] creating $(VENV) and installing the package and its dependencies (about 2 minutes, once)"
+	@test -f $(VENV)/.installed || echo "[1/3] creating $(VENV) and installing the package and its dependencies (about 1 minute, once)"
 	@$(MAKE) --no-print-directory $(VENV)/.installed
 
 demo-offline: $(VENV)/.installed
-	@echo "[2/3] offline: flying missions/paper-section4.yaml (150 s) in corrected and paper mode, side by side (about 30 s)"
+	@echo "[2/3] offline: flying missions/paper-section4.yaml (150 s) in corrected and paper mode, side by side (10 to 30 s)"
 	$(BIN)/python -m gcs compare missions/paper-section4.yaml --out $(OUT)/offline
 
 demo-network: $(VENV)/.installed
-	@echo "[3/3] network: six SITL vehicles, link emulator and formation service over loopback UDP, 150 s of mission asked at 3x real time (about 3 minutes)"
+	@echo "[3/3] network: six SITL vehicles, link emulator and formation service over loopback UDP, 150 s of mission asked at 3x real time (1 to 3 minutes)"
 	$(BIN)/python -m gcs demo --mission missions/paper-section4.yaml --out $(OUT)/network
 
 # Re-measure every figure README.md quotes (fresh clone, fresh venv, make demo split in steps).
