@@ -54,7 +54,7 @@ def check_scenario(sc: Scenario) -> CheckReport:
 
     The margin uses the union graph of the cycle (what the switching averages towards is
     L/len(sequence); the union is the stiffer, more delay-sensitive bound). Pinned
-    channels use L + I (b_i = 1), floating ones L (NOTES S4).
+    channels use L + I (b_i = 1), floating ones L (docs/paper.md S4).
     """
     g = sc.gains
     n = sc.n

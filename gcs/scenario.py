@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 
 G0 = 9.81
-"""Standard gravity used to convert limits written in g (NOTES: g = 9.81 m/s²)."""
+"""Standard gravity used to convert limits written in g (docs/paper.md: g = 9.81 m/s²)."""
 
 Mode = Literal["corrected", "paper", "basic"]
 Projection = Literal["tangential", "paper", "off"]
@@ -83,7 +83,7 @@ class Limits:
 
 @dataclass(frozen=True)
 class DelayClass:
-    """One delay process τ_m(t) (NOTES S7), shared by every link of its class.
+    """One delay process τ_m(t) (docs/paper.md S7), shared by every link of its class.
 
     * ``constant``: τ = bound.
     * ``sinusoid``: τ = (bound/2)(1 + sin(2π·frequency·t + phase)).
@@ -152,7 +152,7 @@ class Switching:
     """A periodic switching schedule: ``sequence`` of topology names, each held ``dwell`` s.
 
     A one-element sequence is a fixed topology. ``union=True`` flies the union of the
-    sequence as one fixed graph (the ``--no-switch`` option of NOTES S10).
+    sequence as one fixed graph (the ``--no-switch`` option of docs/paper.md S10).
     """
 
     sequence: tuple[str, ...]
@@ -246,10 +246,10 @@ def with_overrides(
     mode: Mode | None = None,
     projection: Projection | None = None,
 ) -> Scenario:
-    """A copy of ``sc`` with command-line overrides applied (NOTES S7, S10 options).
+    """A copy of ``sc`` with command-line overrides applied (docs/paper.md S7, S10 options).
 
     ``uniform_delay`` T sets every class, the self delay included, to the constant T;
-    ``constant_delays`` holds every class at its bound, τ_m = h_m (NOTES S7 ``const``);
+    ``constant_delays`` holds every class at its bound, τ_m = h_m (docs/paper.md S7);
     ``delay_scale`` c multiplies every delay by c; ``no_switch`` flies the union of each
     phase's switching sequence as one fixed graph.
     """

@@ -1,4 +1,4 @@
-"""Synthetic scenarios of any size (NOTES S10 ``ring`` and ``random``), for benchmarks and tests.
+"""Synthetic scenarios of any size (docs/paper.md S10 ``ring``, ``random``), for benchmarks, tests.
 
 Both keep the paper's gains, limits, autopilot and delay classes (τ1 self, τ2 = i hears
 i+1, τ3 = i+1 hears i). Offsets form a 50 m grid; initial states are random but seeded.

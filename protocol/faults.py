@@ -105,7 +105,7 @@ class ConstantDelay:
 
 @dataclass(frozen=True, slots=True)
 class SinusoidDelay:
-    """τ(t) = bound/2 · (1 + sin(2π·frequency·t + phase)), in [0, bound] s (NOTES S7)."""
+    """τ(t) = bound/2 · (1 + sin(2π·frequency·t + phase)), in [0, bound] s (docs/paper.md S7)."""
 
     bound: float
     frequency: float

@@ -1,4 +1,4 @@
-"""Graphs (Eq. 9, NOTES S10), delay processes (Assumption 1, S7) and the history reads."""
+"""Graphs (Eq. 9, docs/paper.md S10), delay processes (Assumption 1, S7) and the history reads."""
 
 import math
 

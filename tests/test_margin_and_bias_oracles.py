@@ -1,4 +1,4 @@
-"""Oracle tests against closed forms: the delay bias of the printed protocol (NOTES S3b)
+"""Oracle tests against closed forms: the delay bias of the printed protocol (docs/paper.md S3b)
 and the uniform-delay margin of the characteristic equation (S3, S12)."""
 
 import math
@@ -17,7 +17,7 @@ C = 2 / K2
 
 
 def closed_form_bias(sc):
-    """Steady state of Eq. 11 on a fixed graph with constant delays (NOTES S3b)."""
+    """Steady state of Eq. 11 on a fixed graph with constant delays (docs/paper.md S3b)."""
     n = sc.n
     L = laplacian(n, UNION_EDGES)
     h = [c.bound for c in sc.delay_classes]

@@ -7,7 +7,7 @@ m/s, (m,) scalars). Two families:
   gain ``1/(4 τ_v)`` by default: with the first-order velocity response of Eq. 5 the
   closed loop ``τ_v s² + s + K`` is then critically damped);
 * fixed-wing laws (loiter, go-to) compute a desired acceleration and invert the
-  velocity loop exactly as the consensus controller does (NOTES S2):
+  velocity loop exactly as the consensus controller does (docs/paper.md S2):
   ``v_c = v + τ_v·u``, with ``u`` limited in its tangential and normal parts by the
   acceleration and heading-rate limits (Eq. 6).
 
@@ -79,7 +79,7 @@ def _limit_accel(
 def invert_velocity_loop(v: np.ndarray, u: np.ndarray, tau_v: np.ndarray | float) -> np.ndarray:
     """The velocity reference that makes Eq. 5 accelerate at ``u``: ``v_c = v + τ_v u``.
 
-    This is the autopilot inversion of NOTES S2.
+    This is the autopilot inversion of docs/paper.md S2.
     """
     return v + u * np.reshape(tau_v, (-1, 1))
 

@@ -1,4 +1,4 @@
-"""The paper's decoupled autopilot model, Eq. 5 with its typos fixed (NOTES S1, S6).
+"""The paper's decoupled autopilot model, Eq. 5 with its typos fixed (docs/paper.md S1, S6).
 
 Pure numpy, no I/O. State of a fleet: an (n, 6) array ``x, y, z, v_x, v_y, v_z`` in the
 scenario frame (ENU, m and m/s). References: an (n, 3) array ``v_xc, v_yc, z_c``

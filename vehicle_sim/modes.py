@@ -20,7 +20,7 @@ __all__ = ["BASE_MODE_FLAGS", "CUSTOM_MODE", "PX4_MODE", "Guidance", "Mode", "Sp
 class Mode(IntEnum):
     POSCTL = 0
     """Fixed-wing: straight flight at the current velocity vector (the mission spawn mode,
-    NOTES S7's initial function); multicopter: hold position."""
+    docs/paper.md S7's initial function); multicopter: hold position."""
     HOLD = 1
     TAKEOFF = 2
     LAND = 3

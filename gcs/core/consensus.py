@@ -6,12 +6,12 @@ Per receiver i, with delayed reads of itself (τ_ii) and of its neighbours (τ_i
           − b_i m ⊙ { k1 [ξ_i(t−τ_ii) − r_i − ξ_0(t−τ_ii)] + c [ζ_i(t−τ_ii) − ζ*] }
           + ζ̇* − k3 (ζ_i(t) − ζ*)
 
-with c = 2/k2 (NOTES S3) or k2 (Eq. 11 as printed) and r_ji = r_j − r_i. The pinning
-line is NOTES S4 (mask m, b_i = 1). Eq. 8 is the special case k1 = 1, c = α, k3 = 0,
+with c = 2/k2 (docs/paper.md S3) or k2 (Eq. 11 as printed) and r_ji = r_j − r_i. The pinning
+line is docs/paper.md S4 (mask m, b_i = 1). Eq. 8 is the special case k1 = 1, c = α, k3 = 0,
 no pinning.
 
 Computation. With the per-row value y = k1 (ξ − r_src − F(s)) + c ζ, where F(s) is the
-exchange frame (0 as printed, P0(s) in the moving frame of NOTES S3b), the law is the
+exchange frame (0 as printed, P0(s) in the moving frame of docs/paper.md S3b), the law is the
 linear form
 
     u_i = Σ_j a_ij y_j − D_i ⊙ y_i − k3 ζ_i(t) + β_i,

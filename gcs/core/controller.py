@@ -4,7 +4,7 @@ Pure: it is given the delayed reads (from the offline history or from received
 telemetry) and returns autopilot references. The offline simulator and the
 formation service use this same object, so both fly the same law.
 
-Modes (NOTES S3, S3b, S5, S6):
+Modes (docs/paper.md S3, S3b, S5, S6):
 
 * ``corrected`` (default): Eq. 11–14 with 2/k2, exchanged states expressed in the
   moving frame ξ − P0(s) (removes the delay bias of S3b), the ``tangential``
@@ -233,7 +233,7 @@ class FormationController:
         return Command(refs, u_raw, u, pxy, pz, fb, sat)
 
     def _bias(self, t: float, sample_times: np.ndarray) -> np.ndarray:
-        """β of the reference and the pinning at t (NOTES S4): ξ_0 at the self-read times."""
+        """β of the reference and the pinning at t (docs/paper.md S4): ξ_0 at self-read times."""
         ref = self.reference
         zeta = ref.velocity(t)
         if self.pin_mask is None:

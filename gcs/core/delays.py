@@ -1,4 +1,4 @@
-"""Time-varying delay processes τ_m(t) (Assumption 1, NOTES S7).
+"""Time-varying delay processes τ_m(t) (Assumption 1, docs/paper.md S7).
 
 A :class:`DelayBank` evaluates every delay class at once: ``bank.at(t)`` returns
 an (M,) array of delays in seconds. Random classes are seeded and reproducible;

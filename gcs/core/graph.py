@@ -1,4 +1,4 @@
-"""Communication graphs: edge sets, Laplacians, spanning trees (Eq. 9, NOTES S10).
+"""Communication graphs: edge sets, Laplacians, spanning trees (Eq. 9, docs/paper.md S10).
 
 An edge (src, dst) means dst receives src's state: a_{dst,src} = 1 in the paper's
 notation. Vehicles are 0-based indices.

@@ -1,8 +1,8 @@
-"""State history on a uniform time grid, read at arbitrary past times (NOTES S7).
+"""State history on a uniform time grid, read at arbitrary past times (docs/paper.md S7).
 
 A ring buffer of exact plant samples (positions and velocities). Positions are
 read by cubic Hermite interpolation using the stored velocities, velocities
-linearly. Before the first sample the initial function of NOTES S7 applies:
+linearly. Before the first sample the initial function of docs/paper.md S7 applies:
 straight-line flight, ξ(s) = ξ(0) + s·ζ(0), ζ(s) = ζ(0).
 
 Time is kept as an integer step count k (t = k·dt), so grid lookups never suffer

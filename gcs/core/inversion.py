@@ -1,4 +1,4 @@
-"""Autopilot inversion, the first lines of Eq. 12–14 (NOTES S2).
+"""Autopilot inversion, the first lines of Eq. 12–14 (docs/paper.md S2).
 
 Turns a commanded acceleration into the references of the Eq. 5 autopilot::
 

@@ -1,4 +1,4 @@
-"""Uniform-delay stability margin of the linearised formation loop (NOTES S3, S12).
+"""Uniform-delay stability margin of the linearised formation loop (docs/paper.md S3, S12).
 
 With every delay equal to T (self delays included) and no saturation, each
 eigenvalue μ of the coupling matrix (L for the floating channels, L + B for the

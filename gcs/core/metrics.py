@@ -1,4 +1,4 @@
-"""Formation metrics and realised-limit violations (NOTES S11), vectorised over steps.
+"""Formation metrics and realised-limit violations (docs/paper.md S11), vectorised over steps.
 
 Inputs are blocks of T consecutive fleet states, shape (T, n, 6), so the simulator
 computes metrics once per block instead of once per step.
@@ -20,7 +20,7 @@ def formation_error(pos: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """e_f (T,) = max over pairs i<j of |(ξ_j − ξ_i) − r_ji|, m.
 
     ``pos`` (T, n, 3); ``offsets`` (T, n, 3) or (n, 3). For n > 400 the upper bound
-    2·max_i |d_i − mean(d)| with d = ξ − r is used (scaling runs only, NOTES S11).
+    2·max_i |d_i − mean(d)| with d = ξ − r is used (scaling runs only, docs/paper.md S11).
     """
     d = pos - offsets
     n = d.shape[1]
@@ -51,7 +51,7 @@ def altitude_error(z: np.ndarray, altitude: np.ndarray, offsets_z: np.ndarray) -
 class ViolationCounter:
     """Counts (vehicle, step) pairs whose realised state exceeds a limit by > tol·|limit|.
 
-    Realised quantities between consecutive samples k → k+1 (NOTES S11): speed and ż
+    Realised quantities between consecutive samples k → k+1 (docs/paper.md S11): speed and ż
     at k+1; a_t = (|v_{k+1}| − |v_k|)/Δt; ω = wrap(θ_{k+1} − θ_k)/Δt; z̈ = Δż/Δt.
     Also tracks |a| = |Δv|/Δt against max(|a_min|, |a_max|) and the worst relative
     exceedance per limit.

@@ -1,4 +1,4 @@
-"""Predicting a vehicle's state forward with its own autopilot model (NOTES S2, S6).
+"""Predicting a vehicle's state forward with its own autopilot model (docs/paper.md S2, S6).
 
 The service computes a command for the time it will take effect, from telemetry that is
 a step or two old. Extrapolating at constant velocity is not good enough for the
@@ -132,7 +132,7 @@ def replay(
 
 
 class LagEstimator:
-    """How many steps late each vehicle applies the references it is sent (NOTES S6).
+    """How many steps late each vehicle applies the references it is sent (docs/paper.md S6).
 
     On a network, a setpoint sent at tick σ may take effect only from step σ + LΔt. For
     every new sample that directly follows a stored one, the step between them is

@@ -1,4 +1,4 @@
-"""The "minimum adjustment" constraint projection, Eq. 15–25 (NOTES S5, S6).
+"""The "minimum adjustment" constraint projection, Eq. 15–25 (docs/paper.md S5, S6).
 
 Every function works on the whole fleet at once and returns the adjusted command
 plus a boolean mask of the vehicles it changed. The velocity one step ahead is
@@ -13,8 +13,8 @@ Horizontal variants:
   projection of the predicted velocity onto the *polar rectangle* of admissible
   velocities — speeds in [V_lo, V_hi] with V_lo = max(v_min, v + a_min Δt),
   V_hi = min(v_max, v + a_max Δt), and headings within θ + [ω_min Δt, ω_max Δt].
-  NOTES S5 suggests clipping the tangential and normal components one after the
-  other; to first order in Δt that is the same point, but the normal component also
+  Clipping the tangential and normal components one after the other (docs/paper.md S5)
+  is the plain repair; to first order in Δt that is the same point, but the normal component also
   adds (g a_n)²/2v of speed, which exceeds the 5 g limit by ~1 % at 50 m/s. Projecting
   onto the exact set is both minimal and exact, so that is what we do.
 * :func:`project_paper`: Eq. 15–22 as printed, repaired (radial scaling of |u|, then
@@ -105,7 +105,7 @@ def project_tangential(
 def project_paper(
     v: np.ndarray, u: np.ndarray, lim, dt: float
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Eq. 15–22 as printed, repaired (NOTES S5 ``paper`` mode).
+    """Eq. 15–22 as printed, repaired (docs/paper.md S5 ``paper`` mode).
 
     Returns (u' (n, 2), changed (n,), fallbacks): ``fallbacks`` counts vehicles where
     the heading equation had no real root and the tangent point was used.

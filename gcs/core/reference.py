@@ -1,4 +1,4 @@
-"""The virtual leader ξ_0(t) and the moving frame (NOTES S3b, S4).
+"""The virtual leader ξ_0(t) and the moving frame (docs/paper.md S3b, S4).
 
 ξ_0(t) = c0 + P0(t) with P0(t) = ∫_0^t ζ*(s) ds. ζ* and z* are piecewise constant
 (they change at mission events). Horizontally c0 = mean_i(ξ_i(0) − r_i); vertically the

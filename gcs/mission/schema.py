@@ -108,7 +108,7 @@ class FleetSpec(_Model):
 
 
 class ReferenceSpec(_Model):
-    """ζ* as a horizontal speed and heading, and the altitude z* (NOTES S4)."""
+    """ζ* as a horizontal speed and heading, and the altitude z* (docs/paper.md S4)."""
 
     speed: NonNegativeSpeed
     heading_deg: Finite = 0.0

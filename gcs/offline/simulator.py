@@ -77,7 +77,7 @@ class RunResult:
         }
 
     def details(self) -> dict:
-        """Diagnostics beyond the summary (NOTES S11 "also reported")."""
+        """Diagnostics beyond the summary (docs/paper.md S11 "also reported")."""
         n_steps = max(self.steps, 1)
         return {
             "worst_relative_exceedance": dict(self.violations.worst),
@@ -113,7 +113,7 @@ def simulate(
     Args:
         mode, projection: override the scenario's (see FormationController).
         plant_autopilot: time constants of the simulated plant when they differ from
-            the ones the controller assumes (a model-mismatch study, NOTES S2).
+            the ones the controller assumes (a model-mismatch study, docs/paper.md S2).
         record_every: period (s) of the stored per-vehicle states (plots, CSV).
         record_states: keep per-vehicle states at all (off for large benchmarks).
         block: steps per metrics block.
