@@ -19,10 +19,10 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	touch $@ $(VENV)/.installed
 
 # `make demo` = the three steps below, in order. Measured on a fresh clone on this project's
-# 2-core machine (`make measure`; figures and conditions in docs/benchmarks.md): 1:44 to 2:49
-# with other work running, up to 5 minutes when the machine is busy.
+# 2-core machine (`make measure`; figures and conditions in docs/benchmarks.md): 1:44, 2:49
+# and 3:50 with other work running (1-minute load 1 to 9); 4:57 was seen on a busier day.
 demo:
-	@echo "make demo: three steps, about 3 minutes on a fresh 2-core machine (up to 5 when it is busy; the install runs once)"
+	@echo "make demo: three steps, about 3 minutes on a fresh 2-core machine (2 to 5 depending on load; the install runs once)"
 	@$(MAKE) --no-print-directory demo-install demo-offline demo-network
 	@echo "make demo: done; offline results in $(OUT)/offline, network results in $(OUT)/network"
 
@@ -31,7 +31,7 @@ demo-install:
 	@$(MAKE) --no-print-directory $(VENV)/.installed
 
 demo-offline: $(VENV)/.installed
-	@echo "[2/3] offline: flying missions/paper-section4.yaml (150 s) in corrected and paper mode, side by side (10 to 30 s)"
+	@echo "[2/3] offline: flying missions/paper-section4.yaml (150 s) in corrected and paper mode, side by side (10 to 40 s)"
 	$(BIN)/python -m gcs compare missions/paper-section4.yaml --out $(OUT)/offline
 
 demo-network: $(VENV)/.installed
