@@ -30,6 +30,9 @@ def test_figure3_has_every_panel_labelled(result, tmp_path):
     for letter in "abcdefghi":
         assert any(t.startswith(f"({letter})") for t in titled), letter
     assert len(fig.axes) == 10  # nine panels and the caption
+    caption = next(a for a in fig.axes if not a.get_title())
+    legend = caption.get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == [f"UAV{i}" for i in range(1, 7)]
     three_d = _by_title(fig, "(c)")
     assert three_d.name == "3d"
     assert (three_d.get_xlabel(), three_d.get_ylabel(), three_d.get_zlabel()) == (

@@ -108,8 +108,6 @@ def draw_figure3(
     track.set_xlabel("x / m")
     track.set_ylabel("y / m")
     track.grid(True, alpha=0.3)
-    if sc.n <= 12:
-        track.legend(fontsize=7, ncols=2)
 
     ax = fig.add_subplot(grid[0, 2:], projection="3d")
     for i in range(sc.n):
@@ -118,7 +116,7 @@ def draw_figure3(
     ax.set_xlabel("x / m", labelpad=12)
     ax.set_ylabel("y / m", labelpad=8)
     ax.set_zlabel("z / m", labelpad=6)
-    ax.set_box_aspect((3, 1, 0.8), zoom=1.15)
+    ax.set_box_aspect((3, 1, 0.8), zoom=1.3)
     ax.tick_params(labelsize=7)
     ax.yaxis.set_major_locator(MaxNLocator(4))
 
@@ -144,6 +142,7 @@ def draw_figure3(
     ax.semilogy(result.times, np.maximum(result.altitude_error, floor), label="altitude / m")
     ax.set_title("(f) errors")
     ax.set_xlabel("t / s")
+    ax.set_ylabel("error (units in the legend)")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
 
@@ -160,6 +159,8 @@ def draw_figure3(
     info = fig.add_subplot(grid[2, 3])
     info.axis("off")
     info.text(0.0, 1.0, _caption(result, kind), va="top", fontsize=9, family="monospace")
+    if sc.n <= 12:
+        info.legend(*track.get_legend_handles_labels(), loc="lower left", ncols=3, fontsize=8)
 
     fig.tight_layout()
     fig.canvas.draw()
