@@ -13,12 +13,15 @@ step is not measured.
 Printed (and with ``--json FILE`` written as JSON): the conditions (date, commit, nproc, load
 average before, during and after, Python and numpy versions), the wall time of each step, the
 offline comparison table (corrected vs paper mode) and the network demo's figures (errors,
-convergence, limit exceedances with the worst relative one, mission seconds per wall second).
+convergence, limit exceedances with the worst relative one, mission seconds per wall second),
+and the figures docs/paper.md quotes (the delay margin from ``gcs check``, the Fig. 4
+reconfiguration mission flown offline).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import platform
@@ -33,6 +36,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = "missions/paper-section4.yaml"
+RECONFIGURE = "missions/paper-reconfigure.yaml"
 LIMITS = ("speed", "accel", "heading_rate", "climb_rate", "climb_accel")
 
 
@@ -147,6 +151,7 @@ def measure(args) -> dict:
                 log_dir,
                 env,
             )
+    paper_md = paper_figures(python, work, out, env)
     offline = json.loads((out / "offline" / "comparison.json").read_text())
     details = {
         mode: json.loads((out / "offline" / mode / "details.json").read_text()) for mode in offline
@@ -170,12 +175,58 @@ def measure(args) -> dict:
         "wall_time_s": {**steps, "total": sum(v for v in steps.values() if v is not None)},
         "offline": {m: _figures(s, details[m]) for m, s in offline.items()},
         "network": _figures(network, network_details),
+        "paper_md": paper_md,
     }
     if tmp is not None and not args.keep:
         shutil.rmtree(tmp, ignore_errors=True)
     elif tmp is not None:
         print(f"kept {tmp}")
     return result
+
+
+def paper_figures(python: str, work: Path, out: Path, env: dict) -> dict:
+    """The figures docs/paper.md quotes: the delay margin (``gcs check``) and Fig. 4."""
+    check = subprocess.run(
+        [python, "-m", "gcs", "check", MISSION],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    margin = [ln.strip() for ln in check.splitlines() if "margin" in ln]
+    run = out / "reconfigure"
+    subprocess.run(
+        [python, "-m", "gcs", "offline", RECONFIGURE, "--out", str(run), "--no-progress"],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        check=True,
+    )
+    summary = json.loads((run / "summary.json").read_text())
+    with (run / "timeseries.csv").open() as fh:
+        rows = [(float(r["t_s"]), float(r["formation_error_m"])) for r in csv.DictReader(fh)]
+    event = _event_time(work / RECONFIGURE)
+    before = [e for t, e in rows if t < event - 1e-9][-1]
+    return {
+        "margin": margin,
+        "reconfigure_at_s": event,
+        "formation_error_before_event_m": before,
+        "formation_error_end_m": summary["formation_error_m"],
+        "convergence_time_s": summary["convergence_time_s"],
+        "sim_time_s": summary["sim_time_s"],
+    }
+
+
+def _event_time(mission: Path) -> float:
+    """The first ``at:`` of the mission's events (a plain scan: this script needs no YAML)."""
+    in_events = False
+    for line in mission.read_text().splitlines():
+        if line.startswith("events:"):
+            in_events = True
+        elif in_events and line.strip().startswith("- at:"):
+            return float(line.split(":", 1)[1].split("#")[0])
+    raise SystemExit(f"{mission}: no events")
 
 
 def _cpu_model() -> str:
@@ -232,6 +283,16 @@ def format_tables(r: dict) -> str:
     lines.append(_rows([r["offline"][m] for m in modes], modes))
     lines += ["", "network (gcs demo, corrected mode, the mission's delays on every link)"]
     lines.append(_rows([r["network"]], ["network"]))
+    pm = r["paper_md"]
+    lines += [
+        "",
+        "docs/paper.md",
+        *(f"  {m}" for m in pm["margin"]),
+        f"  {RECONFIGURE}: change at {pm['reconfigure_at_s']:g} s, formation error just before "
+        f"it {pm['formation_error_before_event_m']:.3g} m, at {pm['sim_time_s']:g} s "
+        f"{pm['formation_error_end_m']:.2g} m, converged (< 0.5 m) at "
+        f"{_fmt(pm['convergence_time_s'], '.1f')} s",
+    ]
     return "\n".join(lines)
 
 
