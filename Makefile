@@ -23,7 +23,9 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 # and 3:50 with other work running (1-minute load 1 to 9); 4:57 was seen on a busier day.
 demo:
 	@echo "make demo: three steps, about 3 minutes on a fresh 2-core machine (2 to 5 depending on load; the install runs once)"
-	@$(MAKE) --no-print-directory demo-install demo-offline demo-network
+	@$(MAKE) --no-print-directory demo-install
+	@$(MAKE) --no-print-directory demo-offline
+	@$(MAKE) --no-print-directory demo-network
 	@echo "make demo: done; offline results in $(OUT)/offline, network results in $(OUT)/network"
 
 demo-install:
