@@ -82,16 +82,25 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--count", type=int, help="number of vehicles (default 1, or the mission's)")
+    p.add_argument(
+        "--count", type=int, metavar="N", help="number of vehicles (default 1, or the mission's)"
+    )
     p.add_argument("--profile", choices=sorted(PROFILES), help="vehicle kind (default multicopter)")
-    p.add_argument("--mission", help="mission YAML: spawn its fleet at its initial states")
+    p.add_argument(
+        "--mission", metavar="FILE", help="mission YAML: spawn its fleet at its initial states"
+    )
     addr = p.add_mutually_exclusive_group()
     addr.add_argument(
         "--target",
         default=None,
+        metavar="HOST:PORT",
         help="send vehicle k to HOST:PORT+k-1 (default 127.0.0.1:14540)",
     )
-    addr.add_argument("--listen", help="vehicle k binds [HOST:]PORT+k-1 and answers its peers")
+    addr.add_argument(
+        "--listen",
+        metavar="PORT",
+        help="vehicle k binds [HOST:]PORT+k-1 and answers its peers",
+    )
     p.add_argument(
         "--speed",
         type=_speed,
@@ -103,9 +112,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--home",
         type=_home,
         default=PX4_DEFAULT_HOME,
+        metavar="LAT,LON,ALT",
         help=f"fleet origin LAT,LON,ALT (default PX4's {','.join(map(str, PX4_DEFAULT_HOME))})",
     )
-    p.add_argument("--dt", type=float, help="physics step, s (default 0.01, or the mission's)")
+    p.add_argument(
+        "--dt", type=float, metavar="S", help="physics step, s (default 0.01, or the mission's)"
+    )
     p.add_argument(
         "--rate",
         type=_pair,
@@ -141,10 +153,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--bind",
         default="0.0.0.0",
+        metavar="HOST",
         help="local address of the sockets with --target (default 0.0.0.0)",
     )
     p.add_argument(
-        "--log-level", default="INFO", help="DEBUG, INFO, WARNING or ERROR (default INFO)"
+        "--log-level",
+        default="INFO",
+        metavar="LEVEL",
+        help="DEBUG, INFO, WARNING or ERROR (default INFO)",
     )
     return p
 
