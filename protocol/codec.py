@@ -22,6 +22,20 @@ rejected unless the policy allows them, each rejection counted by kind. Without 
 policy, signed frames are parsed and their 13-byte signature skipped (or handed to the
 plain ``verify_signature`` hook). ``Encoder(..., signer=)`` and
 ``BatchEncoder(..., signer=)`` produce signed frames.
+
+What the codec guarantees, and what it leaves to its callers (tested by
+``tests/test_codec_fuzz.py`` on more than 10^5 hostile datagrams):
+
+* ``Decoder.decode`` never raises, whatever the bytes; every input it drops is counted
+  in exactly one :class:`DecodeCounters` field (``errors`` is their sum).
+* The encoders raise only :class:`gcs.errors.ProtocolError` (a ``ValueError``) for a
+  message that does not fit the wire (a caller's bug), and the signer only
+  ``ProtocolError`` for bytes that are not one unsigned MAVLink 2 frame.
+* It does **not** validate semantics. A float field decodes to whatever the sender put
+  there, NaN, ±inf and 3e38 included; an integer to any value of its wire type
+  (``time_boot_ms = 0xFFFFFF00`` is a valid frame). Every caller that acts on a value
+  (the vehicles' handlers, the service's telemetry intake) checks it for finiteness,
+  range and plausibility itself, at the point where it knows what is plausible.
 """
 
 from __future__ import annotations
@@ -115,6 +129,8 @@ class DecodeCounters:
     * ``bad_signature``: a signed frame whose signature the policy (or hook) rejected;
     * ``replayed``: a correctly signed frame refused by replay protection (timestamp not
       newer than its stream's last, or a new stream too far in the past);
+    * ``future``: a correctly signed frame dated beyond the policy's forward limit
+      (``Verifier(max_ahead=)``);
     * ``unsigned_rejected``: an unsigned frame (MAVLink 1 included) on a link that
       requires signing.
 
@@ -132,6 +148,7 @@ class DecodeCounters:
     mavlink1: int = 0
     replayed: int = 0
     unsigned_rejected: int = 0
+    future: int = 0
 
     @property
     def errors(self) -> int:
@@ -143,6 +160,7 @@ class DecodeCounters:
             + self.bad_signature
             + self.replayed
             + self.unsigned_rejected
+            + self.future
         )
 
     def as_dict(self) -> dict[str, int]:
@@ -275,6 +293,10 @@ class SigningPolicy(Protocol):
         """Whether an unsigned frame of ``msgid`` may pass."""
         ...
 
+    def explain(self, src_system: int, who: str | None = None) -> str | None:
+        """Why frames from ``src_system`` are refused, as a sentence (None: they are not)."""
+        ...
+
 
 class Decoder:
     """Parses datagrams into messages; counts and drops everything else.
@@ -287,7 +309,8 @@ class Decoder:
         signing: the link's signing policy (a :class:`protocol.signing.Verifier`):
             signing is then required: every signed frame is verified and every unsigned
             one (MAVLink 1 included) is dropped unless the policy allows it, each
-            rejection counted (``bad_signature``, ``replayed``, ``unsigned_rejected``).
+            rejection counted (``bad_signature``, ``replayed``, ``future``,
+            ``unsigned_rejected``).
             None (the default) leaves decoding as without signing.
 
     One decoder per link keeps the counters per link. ``decode`` never raises.
@@ -375,6 +398,8 @@ class Decoder:
                 if verdict:
                     if verdict == SignatureResult.BAD_SIGNATURE:
                         c.bad_signature += 1
+                    elif verdict == SignatureResult.FUTURE:
+                        c.future += 1
                     else:
                         c.replayed += 1
                     return end

@@ -19,20 +19,33 @@ checksum covers the header, so it is computed with the flag set). The timestamp 
 * :class:`Verifier` checks signatures and replay protection per stream
   ``(src_system, src_component, link_id)`` and is the signing policy of a
   ``Decoder(signing=verifier)``: with it, unsigned frames are rejected (unless allowed)
-  and every rejection is counted by kind.
+  and every rejection is counted by kind. A good signature dated more than
+  ``max_ahead`` (60 s) beyond the local clock is refused too (``FUTURE``), so that no
+  single frame can drag a link's signing clock far ahead. :meth:`Verifier.explain`
+  turns the counts per sender into a sentence ("frames from vehicle 3 fail the
+  signature check: wrong key?").
+* :class:`SigningState` keeps the timestamps that must survive a restart (the signer's
+  last, each stream's last accepted) in a small JSON file, written atomically and at
+  most once per ``save_every`` seconds, so that a restart does not reopen a replay window.
 
-The only I/O here is :func:`load_key` reading the key file; time comes from an injected
-UNIX-time callable (:meth:`protocol.clock.WallClock.unix` by default).
+The only I/O here is :func:`load_key` reading the key file and :class:`SigningState`
+reading and writing its state file; time comes from injected callables
+(:meth:`protocol.clock.WallClock.unix` / ``now`` by default).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
+import json
 import logging
+import math
 import os
 import re
+import stat
 import struct
+import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
@@ -44,14 +57,19 @@ from gcs.errors import ConfigError, ProtocolError
 from protocol.clock import WallClock
 
 __all__ = [
+    "DEFAULT_MAX_AGE_S",
+    "DEFAULT_MAX_AHEAD_S",
     "MAVLINK_EPOCH_UNIX",
+    "MIN_PASSPHRASE_LEN",
     "RADIO_STATUS_ID",
     "TICKS_PER_SECOND",
     "SignatureResult",
     "Signer",
     "SigningCounters",
     "SigningKey",
+    "SigningState",
     "Verifier",
+    "default_state_path",
     "load_key",
     "timestamp_at",
 ]
@@ -64,6 +82,16 @@ TICKS_PER_SECOND = 100_000
 """Signing timestamps count 10 µs ticks."""
 RADIO_STATUS_ID = 109
 """RADIO_STATUS: the message the spec suggests accepting unsigned (radios cannot sign)."""
+MIN_PASSPHRASE_LEN = 16
+"""Shortest passphrase accepted, characters. The key is plain SHA-256 of it (as MAVProxy
+and QGC derive it, so it cannot be stretched), and one captured signed frame lets an
+attacker test guesses offline at GPU speed: short passphrases fall in minutes."""
+DEFAULT_MAX_AGE_S = 60.0
+"""How far behind the local signing time a new stream may start, s (the spec's minute)."""
+DEFAULT_MAX_AHEAD_S = 60.0
+"""How far ahead of the local clock a signed timestamp may be, s (this project's limit:
+the spec sets none, and one frame dated a day ahead would otherwise move the receiver's
+signing clock by a day and lock out every peer whose clock is right)."""
 
 _SIG_LEN = 13
 _HDR = 10
@@ -112,6 +140,11 @@ class SigningKey:
         """SHA-256 of the UTF-8 passphrase, as MAVProxy's ``signing setup`` and QGC do."""
         if not passphrase:
             raise ConfigError("empty signing passphrase")
+        if len(passphrase) < MIN_PASSPHRASE_LEN:
+            raise ConfigError(
+                f"signing passphrase too short: {len(passphrase)} characters, at least "
+                f"{MIN_PASSPHRASE_LEN} needed (better: a random key, `openssl rand -hex 32`)"
+            )
         return cls(hashlib.sha256(passphrase.encode("utf-8")).digest())
 
     @property
@@ -132,11 +165,14 @@ def load_key(path: str | os.PathLike[str]) -> SigningKey:
        line ending is not part of it), as MAVProxy's ``signing setup <passphrase>``.
 
     So a 32-character passphrase must end with a newline, or it is read as a raw key.
-    A key file readable by group or others is logged as a warning.
+    A passphrase shorter than :data:`MIN_PASSPHRASE_LEN` characters is refused, and so is
+    a key file that group or others may access in any way (mode bits 0o077): a key
+    others can read is no secret.
 
     Raises:
-        ConfigError: the file cannot be read or holds none of the three forms (the
-            message names the file and never shows its content).
+        ConfigError: the file cannot be read, is accessible to group/others (the message
+            says ``chmod 600 FILE``), or holds none of the three forms (the message names
+            the file and never shows its content).
     """
     p = Path(path).expanduser()
     try:
@@ -145,7 +181,10 @@ def load_key(path: str | os.PathLike[str]) -> SigningKey:
     except OSError as e:
         raise ConfigError(f"{p}: cannot read the signing key: {e.strerror or e}") from None
     if mode & 0o077:
-        log.warning("%s: signing key file is readable by group/others (chmod 600 it)", p)
+        raise ConfigError(
+            f"{p}: signing key file is accessible by group/others "
+            f"(mode {stat.S_IMODE(mode):04o}); make it private: chmod 600 {p}"
+        )
     try:
         if len(raw) == 32:
             return SigningKey(raw)
@@ -226,6 +265,9 @@ class Signer:
         key: the shared secret.
         link_id: the signature's link id (0..255), identifying this link to receivers.
         clock_unix: UNIX time source, s (``WallClock().unix`` by default).
+        state: where the last timestamp is persisted (:class:`SigningState`); the signer
+            starts above the timestamp saved there, so that after a restart its frames
+            are newer than every frame it signed before, even if the clock went back.
 
     The timestamp of every frame is ``max(last + 1, now)``, so it increases strictly even
     when frames are signed faster than the 10 µs tick; :meth:`observe` moves it forward
@@ -237,13 +279,18 @@ class Signer:
         key: SigningKey,
         link_id: int = 0,
         clock_unix: Callable[[], float] | None = None,
+        *,
+        state: SigningState | None = None,
     ) -> None:
         if not 0 <= link_id <= 255:
             raise ConfigError(f"signing link id must be 0..255, got {link_id}")
+        if state is not None and state.fingerprint != key.fingerprint:
+            raise ConfigError("the signing state belongs to a different key")
         self.key = key
         self.link_id = int(link_id)
         self.clock_unix = clock_unix if clock_unix is not None else WallClock().unix
-        self.timestamp = 0
+        self.state = state
+        self.timestamp = state.signer_timestamp if state is not None else 0
         """The last timestamp used (or observed); the next frame gets a larger one."""
         self.signed = 0
         """Frames signed so far."""
@@ -261,6 +308,8 @@ class Signer:
         """Never sign with a timestamp at or below ``timestamp`` (a peer's, accepted)."""
         if timestamp > self.timestamp:
             self.timestamp = min(int(timestamp), _MAX_TS)
+            if self.state is not None:
+                self.state.note_signer(self.timestamp)
 
     def _take(self, count: int) -> int:
         """Reserve ``count`` consecutive timestamps; return the first."""
@@ -268,6 +317,8 @@ class Signer:
         if first + count - 1 > _MAX_TS:  # pragma: no cover - the year 2104
             raise ProtocolError("MAVLink signing timestamp exhausted")
         self.timestamp = first + count - 1
+        if self.state is not None:
+            self.state.note_signer(self.timestamp)
         return first
 
     def sign(self, frame: bytes | bytearray | memoryview) -> bytes:
@@ -410,6 +461,8 @@ class SignatureResult(IntEnum):
     """Timestamp not above the last one accepted on its stream (a replay or a reorder)."""
     STALE = 3
     """A new stream whose timestamp is further behind the local time than ``max_age``."""
+    FUTURE = 4
+    """Dated more than ``max_ahead`` beyond the local clock (refused, stream unchanged)."""
 
 
 @dataclass(slots=True)
@@ -420,13 +473,17 @@ class SigningCounters:
     bad_signature: int = 0
     replayed: int = 0
     stale: int = 0
+    future: int = 0
+    """Good signatures dated more than ``max_ahead`` beyond the local clock."""
     unsigned_accepted: int = 0
     """Unsigned frames let through (``allow_unsigned`` or an allowed message id)."""
     unsigned_rejected: int = 0
 
     @property
     def rejected(self) -> int:
-        return self.bad_signature + self.replayed + self.stale + self.unsigned_rejected
+        return (
+            self.bad_signature + self.replayed + self.stale + self.future + self.unsigned_rejected
+        )
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -446,12 +503,26 @@ class Verifier:
             rule). Without one, ``clock_unix`` and the highest accepted timestamp are.
         clock_unix: UNIX time source, s, when there is no ``signer``.
         max_age: how far behind the local time a new stream's first timestamp may be, s.
+        max_ahead: how far a signed timestamp may be ahead of the local *clock* (not of
+            the followed signing time, so repeated frames cannot ratchet it), s. Frames
+            beyond are refused as ``FUTURE`` and change nothing; so an accepted frame
+            moves the local signing time by at most ``max_ahead`` past the clock. None
+            disables the limit (only for a node with no clock at all, which must follow
+            its peers' timestamps).
+        state: a :class:`SigningState` that restores each stream's last accepted
+            timestamp at start and records every accepted one, so that frames accepted
+            before a restart are replays after it.
 
     Use it as ``Decoder(signing=verifier)``. It is also a plain hook,
     ``verifier(frame, src_system, src_component) -> bool``, for
     ``Decoder(verify_signature=verifier)`` (signed frames only; unsigned pass). Stream
     state is per verifier: one per link. A stream's timestamp is only updated by a frame
-    whose signature is good, so forged frames cannot lock a stream out.
+    whose signature is good and whose timestamp is within the limits, so forged frames
+    cannot lock a stream out. (pymavlink updates the stream before it checks the
+    signature, and has no forward limit.)
+
+    What each sender (system id) had rejected and accepted is kept in ``by_source``
+    (at most 256 entries) for :meth:`explain`.
     """
 
     def __init__(
@@ -462,19 +533,34 @@ class Verifier:
         allow_unsigned_ids: Iterable[int] = (),
         signer: Signer | None = None,
         clock_unix: Callable[[], float] | None = None,
-        max_age: float = 60.0,
+        max_age: float = DEFAULT_MAX_AGE_S,
+        max_ahead: float | None = DEFAULT_MAX_AHEAD_S,
+        state: SigningState | None = None,
     ) -> None:
         if signer is not None and signer.key != key:
             raise ConfigError("the verifier's signer uses a different key")
+        if state is not None and state.fingerprint != key.fingerprint:
+            raise ConfigError("the signing state belongs to a different key")
+        for name, value in (("max_age", max_age), ("max_ahead", max_ahead)):
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"signing {name} must be a finite number >= 0 s, got {value}")
         self.key = key
         self.allow_unsigned = bool(allow_unsigned)
         self.allow_unsigned_ids = frozenset(int(i) for i in allow_unsigned_ids)
         self.signer = signer
         self.clock_unix = clock_unix if clock_unix is not None else WallClock().unix
         self.max_age_ticks = int(max_age * TICKS_PER_SECOND)
+        self.max_ahead = max_ahead
+        self.max_ahead_ticks = None if max_ahead is None else int(max_ahead * TICKS_PER_SECOND)
+        self.state = state
         self.counters = SigningCounters()
-        self.streams: dict[tuple[int, int, int], int] = {}
+        self.streams: dict[tuple[int, int, int], int] = (
+            dict(state.streams) if state is not None else {}
+        )
         """Last accepted timestamp per (src_system, src_component, link_id)."""
+        self.by_source: dict[int, list[int]] = {}
+        """Per sender system id: counts [accepted, bad signature, replayed or stale,
+        future, unsigned rejected]."""
         self._highest = 0
         self._secret = key.secret
 
@@ -484,6 +570,18 @@ class Verifier:
             return self.signer.local_timestamp()
         return max(timestamp_at(self.clock_unix()), self._highest)
 
+    def clock_timestamp(self) -> int:
+        """The local *clock* as a signing timestamp (what ``max_ahead`` is measured from)."""
+        if self.signer is not None:
+            return self.signer.now()
+        return timestamp_at(self.clock_unix())
+
+    def _source(self, src_system: int, kind: int) -> None:
+        counts = self.by_source.get(src_system)
+        if counts is None:
+            counts = self.by_source[src_system] = [0, 0, 0, 0, 0]
+        counts[kind] += 1
+
     def check(
         self, frame: bytes | bytearray | memoryview, src_system: int, src_component: int
     ) -> SignatureResult:
@@ -492,10 +590,12 @@ class Verifier:
         b = bytes(frame)
         if len(b) < _HDR + 2 + _SIG_LEN or not b[2] & _IFLAG_SIGNED:
             c.bad_signature += 1
+            self._source(src_system, 1)
             return SignatureResult.BAD_SIGNATURE
         expect = hashlib.sha256(self._secret + b[:-6]).digest()[:6]
         if not hmac.compare_digest(expect, b[-6:]):
             c.bad_signature += 1
+            self._source(src_system, 1)
             return SignatureResult.BAD_SIGNATURE
         link_id = b[-13]
         ts = int.from_bytes(b[-12:-6], "little")
@@ -504,16 +604,26 @@ class Verifier:
         if last is not None:
             if ts <= last:
                 c.replayed += 1
+                self._source(src_system, 2)
                 return SignatureResult.REPLAYED
         elif ts + self.max_age_ticks < self.local_timestamp():
             c.stale += 1
+            self._source(src_system, 2)
             return SignatureResult.STALE
+        ahead = self.max_ahead_ticks
+        if ahead is not None and ts > self.clock_timestamp() + ahead:
+            c.future += 1
+            self._source(src_system, 3)
+            return SignatureResult.FUTURE
         self.streams[stream] = ts
         if self.signer is not None:
             self.signer.observe(ts)
         elif ts > self._highest:
             self._highest = ts
+        if self.state is not None:
+            self.state.note_stream(stream, ts)
         c.accepted += 1
+        self._source(src_system, 0)
         return SignatureResult.ACCEPTED
 
     def accept_unsigned(self, msgid: int, src_system: int, src_component: int) -> bool:
@@ -522,7 +632,43 @@ class Verifier:
             self.counters.unsigned_accepted += 1
             return True
         self.counters.unsigned_rejected += 1
+        self._source(src_system, 4)
         return False
+
+    def explain(self, src_system: int, who: str | None = None) -> str | None:
+        """Why frames from ``src_system`` are being refused, as one sentence, or None.
+
+        ``who`` names the sender in the sentence (default ``"system N"``), e.g.
+        ``"frames from vehicle 3 fail the signature check: wrong key?"``. Only the
+        largest kind of rejection is named; None when nothing from it was refused.
+        """
+        counts = self.by_source.get(src_system)
+        if counts is None or not any(counts[1:]):
+            return None
+        name = who if who is not None else f"system {src_system}"
+        kind = max(range(1, 5), key=lambda i: counts[i])
+        if kind == 1:
+            return f"frames from {name} fail the signature check: wrong key?"
+        if kind == 4:
+            return (
+                f"frames from {name} are unsigned but signing is required here: "
+                f"signing off on {name}?"
+            )
+        if kind == 3:
+            return (
+                f"signed frames from {name} are dated more than {self.max_ahead:g} s ahead of "
+                f"this clock and refused: its clock is ahead (or the frames are forged "
+                f"by a key holder)?"
+            )
+        return (
+            f"signed frames from {name} are not newer than frames already accepted "
+            f"(replays, or its signing clock went back)?"
+        )
+
+    def explanations(self) -> list[str]:
+        """:meth:`explain` for every sender that had frames refused, by system id."""
+        out = [self.explain(sysid) for sysid in sorted(self.by_source)]
+        return [t for t in out if t is not None]
 
     def __call__(
         self, frame: bytes | bytearray | memoryview, src_system: int, src_component: int
@@ -532,3 +678,172 @@ class Verifier:
     def forget_streams(self) -> None:
         """Drop the replay state (e.g. after a deliberate key or peer change)."""
         self.streams.clear()
+        if self.state is not None:
+            self.state.forget_streams()
+
+
+# --------------------------------------------------------------------------- persistence
+
+
+def default_state_path(key_path: str | os.PathLike[str], role: str) -> Path:
+    """Where a process of ``role`` (e.g. ``"gcs"``, ``"sitl"``) keeps the signing state of
+    the key in ``key_path``: beside the key, ``<key file>.<role>-state.json``. One file
+    per role, so that two processes sharing a key never overwrite each other's state."""
+    if not re.fullmatch(r"[A-Za-z0-9_-]{1,32}", role):
+        raise ConfigError(f"signing state role must be 1-32 of [A-Za-z0-9_-], got {role!r}")
+    p = Path(key_path).expanduser()
+    return p.with_name(f"{p.name}.{role}-state.json")
+
+
+_STATE_VERSION = 1
+_MAX_STREAMS = 4096
+
+
+class SigningState:
+    """The signing timestamps of one key that must survive a restart, in a JSON file.
+
+    It holds the signer's last timestamp and, per stream ``(system, component, link)``,
+    the last timestamp accepted from it (merged over all the process's verifiers of this
+    key with ``max``: one stream is one sender's monotonic clock). :class:`Signer` and
+    :class:`Verifier` given ``state=`` restore from it and record into it.
+
+    Args:
+        path: the state file (see :func:`default_state_path`). A missing file is a
+            fresh start; one written for another key is ignored with a warning.
+        key: the key the state belongs to (its fingerprint is stored, not the key).
+        save_every: at most one write per this many seconds of ``clock`` (the spec asks
+            for at least one a minute), s; :meth:`save` writes at once (call it at exit).
+        clock: monotonic time source, s (``WallClock().now`` by default).
+
+    Writes are atomic (a temporary file in the same directory, fsync, rename), mode 0600.
+    A write that fails is logged once and counted in ``save_errors``; it never raises
+    into the receive or send path.
+
+    Raises:
+        ConfigError: the file exists but cannot be read or is not a valid state file
+            (the message names it and says to delete it to start fresh).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        key: SigningKey,
+        *,
+        save_every: float = 1.0,
+        clock: Callable[[], float] | None = None,
+    ) -> None:
+        if not (math.isfinite(save_every) and save_every >= 0):
+            raise ConfigError(f"save_every must be a finite number >= 0 s, got {save_every}")
+        self.path = Path(path).expanduser()
+        self.fingerprint = key.fingerprint
+        self.save_every = float(save_every)
+        self._clock = clock if clock is not None else WallClock().now
+        self.signer_timestamp = 0
+        self.streams: dict[tuple[int, int, int], int] = {}
+        self.saves = 0
+        self.save_errors = 0
+        self._dirty = False
+        self._last_save = -math.inf
+        self._load()
+
+    def _load(self) -> None:
+        p = self.path
+        try:
+            text = p.read_text("utf-8")
+        except FileNotFoundError:
+            return
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(f"{p}: cannot read the signing state: {e}") from None
+        fix = f"delete {p} to start without it (reopens the replay window once)"
+        try:
+            doc = json.loads(text)
+            if not isinstance(doc, dict) or doc.get("version") != _STATE_VERSION:
+                raise ValueError("not a version-1 signing state")
+            if doc.get("key") != self.fingerprint:
+                log.warning("%s: signing state of another key (%s), ignored", p, doc.get("key"))
+                return
+            signer = doc["timestamp"]
+            streams = doc["streams"]
+            if not isinstance(signer, int) or not 0 <= signer <= _MAX_TS:
+                raise ValueError("bad timestamp")
+            if not isinstance(streams, dict):
+                raise ValueError("bad streams")
+            out: dict[tuple[int, int, int], int] = {}
+            for k, ts in streams.items():
+                parts = tuple(int(x) for x in k.split(","))
+                if len(parts) != 3 or not all(0 <= x <= 255 for x in parts):
+                    raise ValueError(f"bad stream {k!r}")
+                if not isinstance(ts, int) or not 0 <= ts <= _MAX_TS:
+                    raise ValueError(f"bad timestamp of stream {k!r}")
+                out[parts] = ts  # type: ignore[index]
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{p}: invalid signing state ({e}); {fix}") from None
+        self.signer_timestamp = signer
+        self.streams = out
+
+    def note_signer(self, timestamp: int) -> None:
+        """Record the signer's last timestamp (saved within ``save_every``)."""
+        if timestamp > self.signer_timestamp:
+            self.signer_timestamp = timestamp
+            self._dirty = True
+            self.maybe_save()
+
+    def note_stream(self, stream: tuple[int, int, int], timestamp: int) -> None:
+        """Record a timestamp accepted on ``stream`` (saved within ``save_every``)."""
+        if timestamp > self.streams.get(stream, -1):
+            self.streams[stream] = timestamp
+            if len(self.streams) > _MAX_STREAMS:  # drop the oldest: it falls back to max_age
+                del self.streams[min(self.streams, key=self.streams.__getitem__)]
+            self._dirty = True
+            self.maybe_save()
+
+    def forget_streams(self) -> None:
+        self.streams.clear()
+        self._dirty = True
+
+    def maybe_save(self) -> None:
+        """Write the file if something changed and the last write is ``save_every`` old."""
+        if self._dirty and self._clock() - self._last_save >= self.save_every:
+            self.save()
+
+    def save(self) -> bool:
+        """Write the state now (atomically). False if the write failed (logged, counted)."""
+        self._last_save = self._clock()
+        doc = {
+            "version": _STATE_VERSION,
+            "key": self.fingerprint,
+            "timestamp": self.signer_timestamp,
+            "streams": {f"{s},{c},{k}": ts for (s, c, k), ts in sorted(self.streams.items())},
+        }
+        data = (json.dumps(doc, separators=(",", ":")) + "\n").encode()
+        tmp: str | None = None
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=self.path.parent)
+            with os.fdopen(fd, "wb") as f:  # mkstemp creates it 0600
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+            tmp = None
+        except OSError as e:
+            self.save_errors += 1
+            if self.save_errors == 1:
+                log.warning(
+                    "%s: cannot save the signing state (%s): a restart would reopen the "
+                    "replay window",
+                    self.path,
+                    e.strerror or e,
+                )
+            return False
+        finally:
+            if tmp is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
+        self._dirty = False
+        self.saves += 1
+        return True
+
+    def close(self) -> None:
+        """Save what has not been saved yet (call when the process stops)."""
+        if self._dirty:
+            self.save()

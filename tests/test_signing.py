@@ -49,7 +49,7 @@ from vehicle_sim.telemetry import DEFAULT_RATES_HZ
 
 NAN = math.nan
 KEY = SigningKey.from_passphrase("formation test key")
-OTHER = SigningKey.from_passphrase("not the key")
+OTHER = SigningKey.from_passphrase("not the formation key")
 T0 = 1_750_000_000.0  # a UNIX time in 2025
 QUIET = dict.fromkeys(DEFAULT_RATES_HZ, 0.0)
 
@@ -96,12 +96,20 @@ def cmd_long(target: int = 1, command: int = MavCmd.COMPONENT_ARM_DISARM, p1: fl
 # ----------------------------------------------------------------------------- keys
 
 
+def private_file(path, content: bytes | str):
+    """Write a key file readable by its owner only (load_key refuses anything else)."""
+    data = content.encode() if isinstance(content, str) else content
+    path.write_bytes(data)
+    path.chmod(0o600)
+    return path
+
+
 def test_key_files_raw_hex_and_passphrase(tmp_path):
     raw = bytes(range(1, 33))
-    (tmp_path / "raw").write_bytes(raw)
-    (tmp_path / "hex").write_text(raw.hex().upper() + "\n")
-    (tmp_path / "pass").write_text("correct horse battery staple\n")
-    (tmp_path / "pass32").write_text("p" * 32 + "\n")  # 33 bytes: a passphrase, not raw
+    private_file(tmp_path / "raw", raw)
+    private_file(tmp_path / "hex", raw.hex().upper() + "\n")
+    private_file(tmp_path / "pass", "correct horse battery staple\n")
+    private_file(tmp_path / "pass32", "p" * 32 + "\n")  # 33 bytes: a passphrase, not raw
     assert load_key(tmp_path / "raw").secret == raw
     assert load_key(tmp_path / "hex").secret == raw
     # MAVProxy's "signing setup <passphrase>": the key is SHA-256 of the passphrase.
@@ -118,11 +126,11 @@ def test_key_files_raw_hex_and_passphrase(tmp_path):
         (b"line one\nline two\n", "one line"),
         (b"\xff\xfe" * 20, "none of these"),
         (bytes(32), "all-zero"),
+        (b"short pass\n", "too short: 10 characters, at least 16"),
     ],
 )
 def test_bad_key_files_name_the_file_and_never_show_the_key(tmp_path, content, why):
-    p = tmp_path / "signing.key"
-    p.write_bytes(content)
+    p = private_file(tmp_path / "signing.key", content)
     with pytest.raises(ConfigError, match=why) as e:
         load_key(p)
     assert str(p) in str(e.value)
@@ -131,14 +139,31 @@ def test_bad_key_files_name_the_file_and_never_show_the_key(tmp_path, content, w
         load_key(tmp_path / "missing.key")
 
 
-def test_key_repr_hides_the_secret_and_loose_permissions_warn(tmp_path, caplog):
-    assert KEY.secret.hex() not in repr(KEY) and "fingerprint" in repr(KEY)
-    p = tmp_path / "k"
-    p.write_text("a passphrase\n")
-    p.chmod(0o644)
-    with caplog.at_level(logging.WARNING, "protocol.signing"):
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o620, 0o660, 0o666, 0o601])
+def test_key_files_that_others_can_access_are_refused_with_the_fix(tmp_path, mode):
+    p = private_file(tmp_path / "k", "a long enough passphrase\n")
+    p.chmod(mode)
+    with pytest.raises(ConfigError) as e:
         load_key(p)
-    assert "readable by group/others" in caplog.text
+    msg = str(e.value)
+    assert str(p) in msg and f"chmod 600 {p}" in msg and f"{mode:04o}" in msg
+    assert "passphrase" not in msg  # never the content
+    p.chmod(0o600)
+    assert load_key(p) == SigningKey.from_passphrase("a long enough passphrase")
+    p.chmod(0o400)  # read-only for the owner is fine too
+    assert load_key(p) == SigningKey.from_passphrase("a long enough passphrase")
+
+
+def test_short_passphrases_are_refused():
+    for short in ["x", "p" * (signing_mod.MIN_PASSPHRASE_LEN - 1)]:
+        with pytest.raises(ConfigError, match=f"at least {signing_mod.MIN_PASSPHRASE_LEN}"):
+            SigningKey.from_passphrase(short)
+    ok = "p" * signing_mod.MIN_PASSPHRASE_LEN
+    assert SigningKey.from_passphrase(ok).secret == hashlib.sha256(ok.encode()).digest()
+
+
+def test_key_repr_hides_the_secret():
+    assert KEY.secret.hex() not in repr(KEY) and "fingerprint" in repr(KEY)
     with pytest.raises(ConfigError):
         SigningKey(b"short")
 
@@ -291,6 +316,7 @@ def test_verifier_accepts_pymavlink_signed_frames_and_rejects_replays():
         "bad_signature": 0,
         "replayed": 2,
         "stale": 0,
+        "future": 0,
         "unsigned_accepted": 0,
         "unsigned_rejected": 0,
     }
@@ -360,7 +386,7 @@ def test_replay_protection_is_per_stream(events):
 def test_new_streams_far_in_the_past_are_stale_and_timestamps_are_followed():
     unix = FakeUnix()
     local = Signer(KEY, 0, unix)
-    v = Verifier(KEY, signer=local)
+    v = Verifier(KEY, signer=local, max_ahead=600.0)  # a peer 500 s ahead is allowed here
     now = timestamp_at(T0)
     old = _signed(signer_at(now - 61 * TICKS_PER_SECOND), sysid=7)
     ok = _signed(signer_at(now - 59 * TICKS_PER_SECOND), sysid=8)

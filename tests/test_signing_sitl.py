@@ -25,7 +25,7 @@ from vehicle_sim.params import wire_to_value
 from vehicle_sim.profiles import MULTICOPTER
 
 KEY = SigningKey.from_passphrase("sitl signing test")
-WRONG = SigningKey.from_passphrase("some other key")
+WRONG = SigningKey.from_passphrase("some other signing key")
 SPEED = 4.0
 ARMED = 128
 NO_ACK = 0.5  # wall s: loopback answers take milliseconds
@@ -205,12 +205,12 @@ async def _cli(key_file: str, *extra: str) -> tuple[int, str, list[bytes]]:
 
 def test_cli_signing_key_file_signs_every_frame(tmp_path):
     key_file = tmp_path / "signing.key"
-    key_file.write_text("cli passphrase\n")
+    key_file.write_text("cli signing passphrase\n")
     key_file.chmod(0o600)
     code, err, datagrams = asyncio.run(_cli(str(key_file), "--signing-link-id", "7"))
     assert code == 0, err
     assert "signing on" in err and load_key(key_file).fingerprint in err
-    assert "cli passphrase" not in err
+    assert "cli signing passphrase" not in err
     assert datagrams
     rx = pm_signing(pm.MAVLink(None, 1, 1), load_key(key_file), link_id=0, sign=False)
     rx.robust_parsing = True
