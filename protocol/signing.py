@@ -292,6 +292,10 @@ class Signer:
         self.state = state
         self.timestamp = state.signer_timestamp if state is not None else 0
         """The last timestamp used (or observed); the next frame gets a larger one."""
+        self.floor = state.clock_timestamp if state is not None else 0
+        """The clock reading restored at start: time is known to be at least this, even
+        if the clock says less now (its own readings only, never a peer's timestamp, so
+        a key holder cannot ratchet it forward across restarts)."""
         self.signed = 0
         """Frames signed so far."""
         self._secret = key.secret
@@ -299,6 +303,11 @@ class Signer:
     def now(self) -> int:
         """The current time as a signing timestamp (10 µs ticks since 2015)."""
         return timestamp_at(self.clock_unix())
+
+    def trusted_now(self) -> int:
+        """The clock, but never below the restored :attr:`floor` (what limits are measured
+        from: unlike :meth:`local_timestamp`, peers' timestamps do not move it)."""
+        return max(self.now(), self.floor)
 
     def local_timestamp(self) -> int:
         """This side's idea of the current signing time: ``max(now, last used)``."""
@@ -309,16 +318,17 @@ class Signer:
         if timestamp > self.timestamp:
             self.timestamp = min(int(timestamp), _MAX_TS)
             if self.state is not None:
-                self.state.note_signer(self.timestamp)
+                self.state.note_signer(self.timestamp, self.trusted_now())
 
     def _take(self, count: int) -> int:
         """Reserve ``count`` consecutive timestamps; return the first."""
-        first = max(self.timestamp + 1, self.now())
+        now = self.now()
+        first = max(self.timestamp + 1, now)
         if first + count - 1 > _MAX_TS:  # pragma: no cover - the year 2104
             raise ProtocolError("MAVLink signing timestamp exhausted")
         self.timestamp = first + count - 1
         if self.state is not None:
-            self.state.note_signer(self.timestamp)
+            self.state.note_signer(self.timestamp, max(now, self.floor))
         return first
 
     def sign(self, frame: bytes | bytearray | memoryview) -> bytes:
@@ -558,6 +568,7 @@ class Verifier:
             dict(state.streams) if state is not None else {}
         )
         """Last accepted timestamp per (src_system, src_component, link_id)."""
+        self._floor = state.clock_timestamp if state is not None else 0
         self.by_source: dict[int, list[int]] = {}
         """Per sender system id: counts [accepted, bad signature, replayed or stale,
         future, unsigned rejected]."""
@@ -571,10 +582,11 @@ class Verifier:
         return max(timestamp_at(self.clock_unix()), self._highest)
 
     def clock_timestamp(self) -> int:
-        """The local *clock* as a signing timestamp (what ``max_ahead`` is measured from)."""
+        """The local *clock* as a signing timestamp (what ``max_ahead`` is measured from),
+        never below the timestamp restored from a :class:`SigningState`."""
         if self.signer is not None:
-            return self.signer.now()
-        return timestamp_at(self.clock_unix())
+            return self.signer.trusted_now()
+        return max(timestamp_at(self.clock_unix()), self._floor)
 
     def _source(self, src_system: int, kind: int) -> None:
         counts = self.by_source.get(src_system)
@@ -702,7 +714,9 @@ _MAX_STREAMS = 4096
 class SigningState:
     """The signing timestamps of one key that must survive a restart, in a JSON file.
 
-    It holds the signer's last timestamp and, per stream ``(system, component, link)``,
+    It holds the signer's last timestamp, the last reading of the local clock (a floor
+    for the forward limit when the clock comes back wrong), and, per stream
+    ``(system, component, link)``,
     the last timestamp accepted from it (merged over all the process's verifiers of this
     key with ``max``: one stream is one sender's monotonic clock). :class:`Signer` and
     :class:`Verifier` given ``state=`` restore from it and record into it.
@@ -739,6 +753,7 @@ class SigningState:
         self.save_every = float(save_every)
         self._clock = clock if clock is not None else WallClock().now
         self.signer_timestamp = 0
+        self.clock_timestamp = 0
         self.streams: dict[tuple[int, int, int], int] = {}
         self.saves = 0
         self.save_errors = 0
@@ -763,9 +778,11 @@ class SigningState:
                 log.warning("%s: signing state of another key (%s), ignored", p, doc.get("key"))
                 return
             signer = doc["timestamp"]
+            clock = doc["clock"]
             streams = doc["streams"]
-            if not isinstance(signer, int) or not 0 <= signer <= _MAX_TS:
-                raise ValueError("bad timestamp")
+            for v in (signer, clock):
+                if not isinstance(v, int) or not 0 <= v <= _MAX_TS:
+                    raise ValueError("bad timestamp")
             if not isinstance(streams, dict):
                 raise ValueError("bad streams")
             out: dict[tuple[int, int, int], int] = {}
@@ -779,10 +796,13 @@ class SigningState:
         except (ValueError, KeyError, TypeError) as e:
             raise ConfigError(f"{p}: invalid signing state ({e}); {fix}") from None
         self.signer_timestamp = signer
+        self.clock_timestamp = clock
         self.streams = out
 
-    def note_signer(self, timestamp: int) -> None:
-        """Record the signer's last timestamp (saved within ``save_every``)."""
+    def note_signer(self, timestamp: int, clock: int = 0) -> None:
+        """Record the signer's last timestamp and the clock reading (as a signing
+        timestamp) that went with it (saved within ``save_every``)."""
+        self.clock_timestamp = max(self.clock_timestamp, clock)
         if timestamp > self.signer_timestamp:
             self.signer_timestamp = timestamp
             self._dirty = True
@@ -813,6 +833,7 @@ class SigningState:
             "version": _STATE_VERSION,
             "key": self.fingerprint,
             "timestamp": self.signer_timestamp,
+            "clock": self.clock_timestamp,
             "streams": {f"{s},{c},{k}": ts for (s, c, k), ts in sorted(self.streams.items())},
         }
         data = (json.dumps(doc, separators=(",", ":")) + "\n").encode()

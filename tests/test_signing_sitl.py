@@ -225,3 +225,33 @@ def test_cli_refuses_an_unreadable_key_file(tmp_path):
     missing = tmp_path / "nope.key"
     code, err, _ = asyncio.run(_cli(str(missing)))
     assert code == 2 and str(missing) in err and "signing key" in err
+
+
+def test_cli_persists_its_signing_state_beside_the_key(tmp_path):
+    import json
+    import stat
+
+    key_file = tmp_path / "signing.key"
+    key_file.write_text("cli signing passphrase\n")
+    key_file.chmod(0o600)
+    state = tmp_path / "signing.key.sitl-state.json"
+    stamps = []
+    for _ in range(2):  # a restart
+        code, err, datagrams = asyncio.run(_cli(str(key_file)))
+        assert code == 0, err
+        rx = pm_signing(pm.MAVLink(None, 1, 1), load_key(key_file), link_id=0, sign=False)
+        rx.robust_parsing = True
+        msgs = [m for d in datagrams for m in rx.parse_buffer(d) or []]
+        assert msgs and all(m.get_type() != "BAD_DATA" for m in msgs)
+        stamps.append([int.from_bytes(bytes(m.get_msgbuf())[-12:-6], "little") for m in msgs])
+        assert stat.S_IMODE(state.stat().st_mode) == 0o600
+        assert json.loads(state.read_text())["timestamp"] >= max(stamps[-1])
+    assert min(stamps[1]) > max(stamps[0])  # after the restart, newer than all before
+
+
+def test_cli_refuses_a_key_file_others_can_read(tmp_path):
+    key_file = tmp_path / "signing.key"
+    key_file.write_text("cli signing passphrase\n")
+    key_file.chmod(0o644)
+    code, err, _ = asyncio.run(_cli(str(key_file)))
+    assert code == 2 and f"chmod 600 {key_file}" in err

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 
 from gcs.errors import FormationError
 from protocol.clock import SimClock
-from protocol.signing import load_key
+from protocol.signing import default_state_path, load_key
 from protocol.udp import parse_host_port
 from vehicle_sim.engine import PX4_DEFAULT_HOME, FleetConfig, SitlEngine
 from vehicle_sim.profiles import PROFILES
@@ -114,6 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ID",
         help="link id (0..255) in the vehicles' signatures (default 0)",
     )
+    p.add_argument(
+        "--signing-state",
+        metavar="FILE",
+        help="where the vehicles' signing timestamps persist across restarts, so that "
+        "frames accepted before a restart stay replays after it (default: beside the key, "
+        "KEYFILE.sitl-state.json)",
+    )
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--bind", default="0.0.0.0", help="local address of the sockets (target mode)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -125,7 +132,10 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     rates = dict(args.rate)
     params = dict(args.param)
     key = load_key(args.signing_key) if args.signing_key else None
-    signing = {"signing_key": key, "signing_link_id": args.signing_link_id}
+    state = None
+    if key is not None:
+        state = args.signing_state or default_state_path(args.signing_key, "sitl")
+    signing = {"signing_key": key, "signing_link_id": args.signing_link_id, "signing_state": state}
     if args.mission:
         from gcs.mission import load_mission
 
@@ -149,6 +159,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         params=params,
         signing_key=key,
         signing_link_id=args.signing_link_id,
+        signing_state=state,
     )
 
 
@@ -201,4 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         print(f"vehicle_sim: error: {e}", file=sys.stderr)
         return 1
+    finally:
+        if engine.signing_state is not None:
+            engine.signing_state.close()
     return 0

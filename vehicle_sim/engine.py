@@ -23,6 +23,7 @@ they must be comparable with the peer's.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 
@@ -35,7 +36,7 @@ from protocol.codec import Decoder, Encoder
 from protocol.enums import MavSeverity
 from protocol.geo import LocalFrame
 from protocol.messages import Message, Statustext
-from protocol.signing import Signer, SigningKey, Verifier
+from protocol.signing import Signer, SigningKey, SigningState, Verifier
 from vehicle_sim.autopilot import Autopilot
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.mavlink_surface import Counter, MavlinkSurface, Reply
@@ -66,7 +67,9 @@ class FleetConfig:
     vehicle k's home is the ground point below its initial position.
 
     ``signing_key`` switches MAVLink 2 signing on for every vehicle (see the module
-    docstring); ``signing_link_id`` is the link id the vehicles sign with.
+    docstring); ``signing_link_id`` is the link id the vehicles sign with;
+    ``signing_state`` is a file where the fleet's signing timestamps persist across
+    restarts (:class:`protocol.signing.SigningState`; None: not persisted).
     """
 
     count: int
@@ -80,6 +83,7 @@ class FleetConfig:
     params: Mapping[str, float] = field(default_factory=dict)
     signing_key: SigningKey | None = None
     signing_link_id: int = 0
+    signing_state: str | os.PathLike[str] | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.count <= 10_000:
@@ -175,13 +179,21 @@ class SitlEngine:
         key = config.signing_key
         self.signer: Signer | None = None
         self.verifiers: list[Verifier] = []
+        self.signing_state: SigningState | None = None
+        self._explained: set[tuple[int, str]] = set()
         if key is not None:
+            st = None
+            if config.signing_state is not None:
+                st = self.signing_state = SigningState(config.signing_state, key)
             self.signer = Signer(
-                key, config.signing_link_id, unix_time if unix_time else self.clock.wall.unix
+                key,
+                config.signing_link_id,
+                unix_time if unix_time else self.clock.wall.unix,
+                state=st,
             )
             # One verifier per vehicle (its own replay state and counters); all follow
             # the fleet's signing time, as the spec asks of an accepted timestamp.
-            self.verifiers = [Verifier(key, signer=self.signer) for _ in range(n)]
+            self.verifiers = [Verifier(key, signer=self.signer, state=st) for _ in range(n)]
             self.decoders = [Decoder(signing=v) for v in self.verifiers]
             log.info(
                 "MAVLink 2 signing on: key %s, link id %d; unsigned and replayed frames "
@@ -322,7 +334,7 @@ class SitlEngine:
         cnt[Counter.UNKNOWN] = c.unknown_msgid
         cnt[Counter.BAD_SIG] = c.bad_signature
         cnt[Counter.UNSIGNED] = c.unsigned_rejected
-        cnt[Counter.REPLAYED] = c.replayed
+        cnt[Counter.REPLAYED] = c.replayed + c.future  # not fresh: replayed, stale, too new
         pending = self._outbox.pop(k, None)
         if pending:
             replies.extend(pending)
@@ -372,6 +384,10 @@ class SitlEngine:
                     f" replay {c[Counter.REPLAYED]}"
                 )
                 log.warning("vehicle %d: %s (frames rejected, not acted on)", sysid, text)
+                for why in self.verifiers[k].explanations() if self.verifiers else ():
+                    if (k, why) not in self._explained and len(self._explained) < 1024:
+                        self._explained.add((k, why))  # each explanation once per vehicle
+                        log.warning("vehicle %d: %s", sysid, why)
                 self._emit(k, Statustext(severity=int(MavSeverity.WARNING), text=text[:50]))
 
     # -- helpers -------------------------------------------------------------------------

@@ -114,6 +114,9 @@ class ServiceOptions:
     signing_key: Path | str | None = None
     """A MAVLink 2 signing key file: sign everything, reject unsigned or replayed input."""
     signing_link_id: int = 0
+    signing_state: Path | str | None = None
+    """Where the signing timestamps persist across restarts; None: beside the key
+    (``KEYFILE.gcs-state.json``)."""
     start_mission_time: float = 0.0
     """Mission time (s) at takeover: resume a persisted mission where it was."""
     mqtt: object | None = None
@@ -178,12 +181,21 @@ class FormationService:
         self.stats = [LinkStats() for _ in range(n)]
         self.signer = None
         self._key = None
+        self._signing_state = None
         if options.signing_key is not None:
-            from protocol.signing import Signer, load_key
+            from protocol.signing import Signer, SigningState, default_state_path, load_key
 
             self._key = load_key(options.signing_key)
+            self._signing_state = SigningState(
+                options.signing_state or default_state_path(options.signing_key, "gcs"), self._key
+            )
             # one signer for everything we send, so timestamps to a vehicle always rise
-            self.signer = Signer(self._key, link_id=options.signing_link_id, clock_unix=unix_time)
+            self.signer = Signer(
+                self._key,
+                link_id=options.signing_link_id,
+                clock_unix=unix_time,
+                state=self._signing_state,
+            )
             log.info(
                 "MAVLink 2 signing on (key %s, link id %d); unsigned input is rejected",
                 self._key.fingerprint,
@@ -334,7 +346,13 @@ class FormationService:
             return Decoder()
         from protocol.signing import Verifier
 
-        return Decoder(signing=Verifier(self._key, signer=self.signer))
+        return Decoder(signing=Verifier(self._key, signer=self.signer, state=self._signing_state))
+
+    def _signing_problem(self, i: int) -> str | None:
+        """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
+        policy = self.links[i].decoder.signing
+        sysid = self.scenario.vehicle_ids[i]
+        return None if policy is None else policy.explain(sysid, f"vehicle {sysid}")
 
     def _health_changed(self, tau: float, alive: np.ndarray) -> None:
         prev = self._alive_prev
@@ -511,8 +529,12 @@ class FormationService:
         while not self.ready().all():
             if self.clock.now() > deadline:
                 missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.ready())[0]]
+                why = [self._signing_problem(i) for i in np.nonzero(~self.ready())[0]]
                 raise LinkTimeoutError(
-                    f"vehicles {missing} not ready after {opt.connect_timeout} s"
+                    "; ".join(
+                        [f"vehicles {missing} not ready after {opt.connect_timeout} s"]
+                        + [w for w in why if w]
+                    )
                 )
             await self.clock.sleep(0.05)
         self._phi = self._grid_phase()
@@ -784,6 +806,8 @@ class FormationService:
                 ep.close()
             if self.tlog is not None:
                 self.tlog.close()
+            if self._signing_state is not None:
+                self._signing_state.close()
         return self.result()
 
     def result(self) -> RunResult:
