@@ -458,7 +458,14 @@ def _pm_args(msg: Message) -> tuple[Any, list[Any]]:
         count, code = layout[name]
         v = values.get(name, 0)
         if code == "s":
-            v = v.encode("ascii", errors="replace") if isinstance(v, str) else bytes(v)
+            if isinstance(v, str):
+                v = v.encode("ascii", errors="replace")
+            elif isinstance(v, bytes | bytearray | memoryview):
+                v = bytes(v)
+            elif isinstance(v, int) and not isinstance(v, bool) and v == 0:
+                v = b""  # a field left at its default
+            else:
+                raise ProtocolError(f"{cls.msgname}.{name} is text, got {type(v).__name__}")
         elif count > 1:
             v = list(v) if isinstance(v, Iterable) else [v] * count
             if len(v) != count:
@@ -516,12 +523,13 @@ class Encoder:
         """One MAVLink 2 frame for ``msg``; advances the sequence number.
 
         Raises:
-            ProtocolError: a field does not fit its MAVLink type (a bug in the caller).
+            ProtocolError: a field does not fit its MAVLink type (a bug in the caller),
+                e.g. an integer out of its range or a float beyond float32 (3.4e38).
         """
         cls, args = _pm_args(msg)
         try:
             frame = cls(*args).pack(self.mav)
-        except (struct.error, TypeError, ValueError) as e:
+        except (struct.error, TypeError, ValueError, OverflowError) as e:
             raise ProtocolError(f"cannot encode {cls.msgname}: {e}") from e
         self.mav.seq = (self.mav.seq + 1) & 0xFF
         if self.signer is not None:
@@ -583,8 +591,10 @@ class BatchEncoder:
             post-pass); None: unsigned. The ``signer`` attribute may be set later.
 
     Field values are arrays of shape (n,) (or (n, k) for array fields; scalars
-    broadcast), in MAVLink units; missing fields are zero. Out-of-range integers wrap
-    as numpy casts do, so callers clip where it matters.
+    broadcast), in MAVLink units; missing fields are zero. Out-of-range integers in
+    integer arrays wrap as numpy casts do, so callers clip where it matters; a value
+    numpy refuses to cast (a Python int out of range, NaN into an integer field, a wrong
+    shape, an unknown field) raises :class:`gcs.errors.ProtocolError`.
     """
 
     def __init__(self, msg: type[Message] | str, *, signer: Signer | None = None) -> None:
@@ -637,7 +647,10 @@ class BatchEncoder:
                 n = 1
         rec = np.zeros(n, dtype=self.dtype)
         for name, v in values.items():
-            rec[name] = v
+            try:
+                rec[name] = v
+            except (ValueError, TypeError, OverflowError, KeyError) as e:
+                raise ProtocolError(f"cannot encode {self.name}.{name}: {e}") from e
         payload = rec.view(np.uint8).reshape(n, self.size)
         size = self.size
         nz = payload != 0
