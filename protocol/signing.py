@@ -728,8 +728,12 @@ class SigningState:
         save_every: at most one write per this many seconds of ``clock`` (the spec asks
             for at least one a minute), s; :meth:`save` writes at once (call it at exit).
         clock: monotonic time source, s (``WallClock().now`` by default).
+        fsync: also flush each write to the disk before the rename. Off by default: it
+            cost 8-16 ms per write on this project's CI machine, a stall of the receive
+            loop; without it a crash of the process never loses a write (the rename is
+            atomic), a power cut may lose the last few seconds.
 
-    Writes are atomic (a temporary file in the same directory, fsync, rename), mode 0600.
+    Writes are atomic (a temporary file in the same directory, rename), mode 0600.
     A write that fails is logged once and counted in ``save_errors``; it never raises
     into the receive or send path.
 
@@ -745,12 +749,14 @@ class SigningState:
         *,
         save_every: float = 1.0,
         clock: Callable[[], float] | None = None,
+        fsync: bool = False,
     ) -> None:
         if not (math.isfinite(save_every) and save_every >= 0):
             raise ConfigError(f"save_every must be a finite number >= 0 s, got {save_every}")
         self.path = Path(path).expanduser()
         self.fingerprint = key.fingerprint
         self.save_every = float(save_every)
+        self.fsync = bool(fsync)
         self._clock = clock if clock is not None else WallClock().now
         self.signer_timestamp = 0
         self.clock_timestamp = 0
@@ -842,8 +848,9 @@ class SigningState:
             fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=self.path.parent)
             with os.fdopen(fd, "wb") as f:  # mkstemp creates it 0600
                 f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
+                if self.fsync:
+                    f.flush()
+                    os.fsync(f.fileno())
             os.replace(tmp, self.path)
             tmp = None
         except OSError as e:
