@@ -196,10 +196,11 @@ class SitlEngine:
             self.verifiers = [Verifier(key, signer=self.signer, state=st) for _ in range(n)]
             self.decoders = [Decoder(signing=v) for v in self.verifiers]
             log.info(
-                "MAVLink 2 signing on: key %s, link id %d; unsigned and replayed frames "
-                "are rejected",
+                "MAVLink 2 signing on: key %s, link id %d, state %s; unsigned and replayed "
+                "frames are rejected",
                 key.fingerprint,
                 config.signing_link_id,
+                st.path if st is not None else "not persisted",
             )
         else:
             self.decoders = [Decoder() for _ in range(n)]

@@ -197,9 +197,10 @@ class FormationService:
                 state=self._signing_state,
             )
             log.info(
-                "MAVLink 2 signing on (key %s, link id %d); unsigned input is rejected",
+                "MAVLink 2 signing on (key %s, link id %d, state %s); unsigned input is rejected",
                 self._key.fingerprint,
                 options.signing_link_id,
+                self._signing_state.path,
             )
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
