@@ -652,11 +652,13 @@ class Verifier:
 
         ``who`` names the sender in the sentence (default ``"system N"``), e.g.
         ``"frames from vehicle 3 fail the signature check: wrong key?"``. Only the
-        largest kind of rejection is named; None when nothing from it was refused.
+        largest kind of rejection is named; None when nothing from it was refused, or
+        when more of its frames were accepted than refused (then signing is not what
+        keeps it out: a link that reorders frames makes a few replays, for instance).
         """
         counts = self.by_source.get(src_system)
-        if counts is None or not any(counts[1:]):
-            return None
+        if counts is None or not any(counts[1:]) or counts[0] > sum(counts[1:]):
+            return None  # nothing refused, or mostly accepted (e.g. a few reordered frames)
         name = who if who is not None else f"system {src_system}"
         kind = max(range(1, 5), key=lambda i: counts[i])
         if kind == 1:

@@ -307,6 +307,14 @@ def test_explanations_name_the_sender_and_the_likely_cause():
     v.check(frame_at(now + int(DAY * TICKS_PER_SECOND), sysid=6), 6, 190)
     assert "ahead of this clock" in v.explain(6)
     assert len(v.explanations()) == 4
+    # Mostly accepted (a link that reorders a little): signing is not the problem.
+    w = Verifier(KEY, clock_unix=FakeUnix())
+    s = signer_at(now)
+    frames = [Encoder(7, 1, signer=s).encode(arm()) for _ in range(10)]
+    for f in frames:
+        w.check(f, 7, 1)
+    w.check(frames[3], 7, 1)
+    assert w.counters.replayed == 1 and w.explain(7) is None
 
 
 def test_the_vehicle_explains_a_wrong_gcs_key_once(caplog):
