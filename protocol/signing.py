@@ -518,7 +518,8 @@ class Verifier:
             beyond are refused as ``FUTURE`` and change nothing; so an accepted frame
             moves the local signing time by at most ``max_ahead`` past the clock. None
             disables the limit (only for a node with no clock at all, which must follow
-            its peers' timestamps).
+            its peers' timestamps). Keep it at most ``max_age``: then a peer on the right
+            clock never looks stale, however far ahead the local time was followed.
         state: a :class:`SigningState` that restores each stream's last accepted
             timestamp at start and records every accepted one, so that frames accepted
             before a restart are replays after it.
