@@ -417,3 +417,16 @@ def test_restarts_cannot_ratchet_the_forward_limit(tmp_path):
         signer.sign(encode(Heartbeat(2, 12, 0, 0, 0, 3), system=1, component=1))
         st.close()
         assert signer.local_timestamp() <= now + step + 10  # one step, not one per restart
+
+
+def test_a_peer_on_the_right_clock_is_never_stale_after_the_time_was_followed_ahead():
+    unix = FakeUnix()
+    local = Signer(KEY, 0, unix)
+    v = Verifier(KEY, signer=local)  # max_ahead == max_age == 60 s
+    now = timestamp_at(T0)
+    assert v.check(frame_at(now + 59 * TICKS_PER_SECOND, sysid=9), 9, 190) is (
+        SignatureResult.ACCEPTED
+    )
+    assert local.local_timestamp() == now + 59 * TICKS_PER_SECOND  # followed ahead
+    # A new stream from a peer whose clock is right: within max_age of the followed time.
+    assert v.check(frame_at(now, sysid=10), 10, 190) is SignatureResult.ACCEPTED
