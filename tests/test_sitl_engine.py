@@ -518,7 +518,12 @@ def test_parameter_protocol():
     v = next(m for m in out if isinstance(m, ParamValue))
     assert wire_to_value(6, v.param_value) == 0
     assert any(isinstance(m, Statustext) and "read-only" in m.text for m in out)
-    assert g.send(0, ParamRequestRead(1, 1, "NO_SUCH_PARAM", -1)) == []
+    (e,) = g.send(0, ParamRequestRead(1, 1, "NO_SUCH_PARAM", -1))  # PARAM_ERROR
+    assert (e.msg_name, e.values["param_id"], e.values["error"]) == (
+        "PARAM_ERROR",
+        "NO_SUCH_PARAM",
+        1,
+    )
     out = g.send(0, ParamSet(1, 1, "COM_OF_LOSS_T", NAN, 9))
     v = next(m for m in out if isinstance(m, ParamValue))
     assert v.param_value == pytest.approx(0.5)  # NaN refused

@@ -23,7 +23,7 @@ they must be comparable with the peer's.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Hashable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +37,7 @@ from protocol.geo import LocalFrame
 from protocol.messages import Message, Statustext
 from protocol.signing import Signer, SigningKey, Verifier
 from vehicle_sim.autopilot import Autopilot
+from vehicle_sim.budget import Rejections, RxBudget, WorkBudget
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.mavlink_surface import Counter, MavlinkSurface, Reply
 from vehicle_sim.missions import MissionExecutor, MissionProtocol, MissionStore
@@ -45,7 +46,7 @@ from vehicle_sim.params import COUNTER_PARAMS, ParamTable, default_specs
 from vehicle_sim.profiles import Profile, profile_for_scenario
 from vehicle_sim.telemetry import Telemetry
 
-__all__ = ["PX4_DEFAULT_HOME", "FleetConfig", "SitlEngine", "StepOutput"]
+__all__ = ["PX4_DEFAULT_HOME", "FleetConfig", "RxResult", "SitlEngine", "StepOutput"]
 
 log = logging.getLogger("vehicle_sim")
 
@@ -67,6 +68,8 @@ class FleetConfig:
 
     ``signing_key`` switches MAVLink 2 signing on for every vehicle (see the module
     docstring); ``signing_link_id`` is the link id the vehicles sign with.
+    ``rx_budget`` bounds the work each sender can cause (:mod:`vehicle_sim.budget`;
+    None: unbounded).
     """
 
     count: int
@@ -80,6 +83,7 @@ class FleetConfig:
     params: Mapping[str, float] = field(default_factory=dict)
     signing_key: SigningKey | None = None
     signing_link_id: int = 0
+    rx_budget: RxBudget | None = field(default_factory=RxBudget)
 
     def __post_init__(self) -> None:
         if not 1 <= self.count <= 10_000:
@@ -140,6 +144,14 @@ class StepOutput:
         yield from self.events
 
 
+@dataclass(frozen=True)
+class RxResult:
+    """What one received datagram produced: reply datagrams and valid messages decoded."""
+
+    replies: tuple[bytes, ...]
+    messages: int
+
+
 class SitlEngine:
     """A simulated fleet, I/O-free (see the module docstring).
 
@@ -194,6 +206,8 @@ class SitlEngine:
         # re-addressed per vehicle; sequence numbers in self.seq
         self._encoder = Encoder(1, 1, signer=self.signer)
         self._handler_errors = np.zeros(n, dtype=np.int64)
+        self.rejections = Rejections(n)
+        self.budget = WorkBudget(n, config.rx_budget) if config.rx_budget is not None else None
         self._outbox: dict[int, list[Reply]] = {}
 
         if config.initial_state is None:
@@ -218,7 +232,13 @@ class SitlEngine:
         )
         store = MissionStore(n)
         self.executor = MissionExecutor(store, self.fleet, self.frame, self._emit, self.now)
-        self.missions = MissionProtocol(store, self.executor.changed, self.notify)
+        self.missions = MissionProtocol(
+            store,
+            self.executor.changed,
+            self.notify,
+            alt0=self.frame.alt0,
+            rejections=self.rejections,
+        )
         self.autopilot = Autopilot(self.fleet, self.executor, self.now, self.notify)
         for k in np.flatnonzero(airborne).tolist():
             self.fleet.mode[k] = Mode.POSCTL
@@ -251,6 +271,7 @@ class SitlEngine:
             seq=self.seq,
             counts=self.counts,
             notify=self.notify,
+            rejections=self.rejections,
         )
         self.params.getters["MAV_SYS_ID"] = lambda k: float(self.sysids[k])
         for name, key in COUNTER_PARAMS.items():
@@ -280,8 +301,8 @@ class SitlEngine:
     def _emit(self, k: int, msg: Reply) -> None:
         self._outbox.setdefault(k, []).append(msg)
 
-    def _pack(self, k: int, replies: list[Reply]) -> list[bytes]:
-        """Encode vehicle k's replies into as few datagrams as fit ~1200 bytes."""
+    def _encode(self, k: int, replies: list[Reply]) -> list[bytes]:
+        """Vehicle k's replies as frames (raises ProtocolError if one does not encode)."""
         frames = []
         enc = self._encoder
         enc.system = int(self.sysids[k])
@@ -292,6 +313,11 @@ class SitlEngine:
                 enc.seq = int(self.seq[k])
                 frames.append(enc.encode(r))
                 self.seq[k] = enc.seq
+        return frames
+
+    @staticmethod
+    def _group(frames: list[bytes]) -> list[bytes]:
+        """Frames packed into as few datagrams as fit ~1200 bytes."""
         out: list[bytes] = []
         cur = b""
         for fr in frames:
@@ -303,20 +329,87 @@ class SitlEngine:
             out.append(cur)
         return out
 
+    def _pack(self, k: int, replies: list[Reply]) -> list[bytes]:
+        """Encode vehicle k's replies into as few datagrams as fit ~1200 bytes; a reply
+        that does not encode is dropped, logged and counted (``encode_error``)."""
+        frames: list[bytes] = []
+        for r in replies:
+            frames.extend(self._encode_or_refuse(k, [r], None))
+        return self._group(frames)
+
+    def _log_error(self, k: int, what: str, m: object) -> None:
+        n = int(self.rejections.counts[k].sum())
+        if n <= 10 or n & (n - 1) == 0:  # the first ten, then ever more rarely
+            log.exception("vehicle %d: %s %s", int(self.sysids[k]), what, m)
+
+    def _encode_or_refuse(self, k: int, replies: list[Reply], msg: Message | None) -> list[bytes]:
+        """Encode the replies to ``msg`` all or none: if one fails, the surface's refusal
+        of ``msg`` (e.g. COMMAND_ACK FAILED) is sent instead, and counted."""
+        seq = int(self.seq[k])
+        try:
+            return self._encode(k, replies)
+        except Exception:  # an unforeseen field value: refuse, never raise
+            self.seq[k] = seq
+            self.rejections.add(k, "encode_error")
+            self._log_error(k, "cannot encode the reply to", msg)
+        if msg is None:
+            return []
+        try:
+            return self._encode(k, self.surface.refusal(k, msg))
+        except Exception:  # pragma: no cover - the refusals are fixed-format messages
+            self.seq[k] = seq
+            return []
+
+    def _answer(self, k: int, m: Message) -> list[bytes]:
+        """The encoded replies of vehicle k to one message; never raises."""
+        try:
+            replies = self.surface.handle(k, m)
+        except Exception:  # a bad message must never take the vehicle down
+            self._handler_errors[k] += 1
+            self.rejections.add(k, "handler_error")
+            self._log_error(k, "error handling", m)
+            replies = self.surface.refusal(k, m)
+        return self._encode_or_refuse(k, replies, m)
+
     # -- receive -------------------------------------------------------------------------
-    def receive(self, k: int, datagram: bytes) -> list[bytes]:
-        """Vehicle k received ``datagram``; returns its reply datagrams."""
+    def receive(self, k: int, datagram: bytes, peer: Hashable = None) -> list[bytes]:
+        """Vehicle k received ``datagram`` (from ``peer``); returns its reply datagrams."""
+        return list(self.receive_from(k, datagram, peer).replies)
+
+    def receive_from(self, k: int, datagram: bytes, peer: Hashable = None) -> RxResult:
+        """Vehicle k received ``datagram`` from ``peer`` (any hashable, e.g. the source
+        address): its replies and how many valid messages it held. Never raises.
+
+        With a work budget (``FleetConfig.rx_budget``) an oversize datagram, or one that
+        the peer's byte budget cannot pay for, is dropped undecoded; messages beyond the
+        message budget are dropped unhandled; replies are charged to the byte budget.
+        Every drop is counted by kind (:attr:`rejections`).
+        """
+        rej = self.rejections
+        budget = self.budget
+        now = self.now()
+        size = len(datagram)
+        if budget is not None:
+            if size > budget.config.max_datagram:
+                rej.add(k, "oversize")
+                return RxResult((), 0)
+            if not budget.admit_bytes(k, peer, size, now):
+                rej.add(k, "budget_bytes")
+                return RxResult((), 0)
         dec = self.decoders[k]
         c = dec.counters
-        msgs = dec.decode(datagram)
+        try:
+            msgs = dec.decode(datagram)
+        except Exception:  # pragma: no cover - decode never raises on bad input
+            rej.add(k, "handler_error")
+            msgs = []
+        frames: list[bytes] = []
+        for i, m in enumerate(msgs):
+            if budget is not None and not budget.admit_message(k, peer, now):
+                rej.add(k, "budget_messages", len(msgs) - i)
+                break
+            frames.extend(self._answer(k, m))
         cnt = self.counts[k]
-        replies: list[Reply] = []
-        for m in msgs:
-            try:
-                replies.extend(self.surface.handle(k, m))
-            except Exception:  # a bad message must never take the vehicle down
-                log.exception("vehicle %d: error handling %s", int(self.sysids[k]), m)
-                self._handler_errors[k] += 1
         cnt[Counter.BAD_CRC] = c.bad_crc
         cnt[Counter.MALFORMED] = c.malformed + self._handler_errors[k]
         cnt[Counter.UNKNOWN] = c.unknown_msgid
@@ -325,8 +418,21 @@ class SitlEngine:
         cnt[Counter.REPLAYED] = c.replayed
         pending = self._outbox.pop(k, None)
         if pending:
-            replies.extend(pending)
-        return self._pack(k, replies) if replies else []
+            for r in pending:
+                frames.extend(self._encode_or_refuse(k, [r], None))
+        out = self._group(frames) if frames else []
+        if budget is not None and frames:
+            budget.charge_reply(k, peer, sum(len(f) for f in frames), now)
+        return RxResult(tuple(out), len(msgs))
+
+    def rx_stats(self) -> dict[str, int]:
+        """Fleet totals of refused and dropped input by kind: the receive counters
+        (:class:`vehicle_sim.mavlink_surface.Counter`) and the refusals
+        (:data:`vehicle_sim.budget.KINDS`)."""
+        tot = self.counts.sum(axis=0)
+        out = {name: int(v) for name, v in zip(Counter.NAMES, tot, strict=True)}
+        out.update(self.rejections.totals())
+        return out
 
     def set_dropped(self, k: int, dropped: int) -> None:
         """Record the transport's count of datagrams dropped for vehicle k (floods)."""

@@ -12,6 +12,17 @@ implements:
   :class:`vehicle_sim.missions.MissionProtocol`.
 
 Messages addressed to another system or component are counted and dropped.
+
+Refusals are MAVLink's own (common.xml): COMMAND_ACK DENIED for a command whose
+parameters are invalid or whose preconditions do not hold, UNSUPPORTED for a command
+the vehicle does not know, FAILED when executing or answering it failed (see
+:meth:`MavlinkSurface.refusal`); a refused PARAM_SET is answered with PARAM_ERROR
+(the common dialect has it; ArduPilot sends it) followed by the unchanged PARAM_VALUE
+(what PX4 sends, and what MAVSDK waits for), an unknown PARAM_REQUEST_READ with
+PARAM_ERROR DOES_NOT_EXIST. Setpoints and command arguments are checked for
+finiteness and plausible magnitude (:data:`MAX_POSITION`, :data:`MAX_ALTITUDE`,
+:data:`MAX_SPEED`) before they reach the autopilot. Every refusal is counted by kind
+(:class:`vehicle_sim.budget.Rejections`).
 """
 
 from __future__ import annotations
@@ -24,6 +35,7 @@ import numpy as np
 from protocol.enums import (
     MavCmd,
     MavFrame,
+    MavMissionResult,
     MavModeFlag,
     MavProtocolCapability,
     MavResult,
@@ -60,12 +72,22 @@ from protocol.messages import (
 from protocol.px4 import decode_custom_mode, mode_from_main_sub
 from protocol.setpoint import SetpointKind, classify_type_mask, yaw_used
 from vehicle_sim.autopilot import FORCE_MAGIC, Autopilot, Setpoint
+from vehicle_sim.budget import Rejections
 from vehicle_sim.missions import MissionProtocol
 from vehicle_sim.modes import Mode, SpKind, mode_of
-from vehicle_sim.params import ParamTable, wire_to_value
+from vehicle_sim.params import MavParamError, ParamTable, wire_to_value
 from vehicle_sim.telemetry import Telemetry
 
-__all__ = ["CAPABILITIES", "Counter", "MavlinkSurface", "Reply"]
+__all__ = [
+    "CAPABILITIES",
+    "MAX_ALTITUDE",
+    "MAX_POSITION",
+    "MAX_SPEED",
+    "Counter",
+    "MavlinkSurface",
+    "Reply",
+    "param_error",
+]
 
 Reply = Message | bytes
 
@@ -78,6 +100,15 @@ CAPABILITIES = int(
     | MavProtocolCapability.MAVLINK2
 )
 """AUTOPILOT_VERSION.capabilities: MISSION_INT is what MAVSDK needs for missions."""
+
+MAX_POSITION = 1e6
+"""Largest horizontal distance from the fleet origin a setpoint may ask for, m."""
+MAX_ALTITUDE = 1e4
+"""Largest |altitude| relative to the fleet origin a setpoint or takeoff may ask for, m."""
+MAX_SPEED = 1000.0
+"""Largest velocity component a setpoint may ask for, m/s (SIM_V_MAX's upper bound)."""
+_UINT16_MAX = 65535
+PARAM_ERROR_ID = 345
 
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "1.15.0 official", PX4 style
 
@@ -136,6 +167,23 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def param_error(
+    target: tuple[int, int], param_id: str, param_index: int, error: int
+) -> GenericMessage:
+    """PARAM_ERROR (#345, common.xml) to ``target`` (system, component)."""
+    return GenericMessage(
+        "PARAM_ERROR",
+        PARAM_ERROR_ID,
+        {
+            "target_system": target[0],
+            "target_component": target[1],
+            "param_id": param_id[:16],
+            "param_index": param_index if -1 <= param_index <= 32767 else -1,
+            "error": int(error),
+        },
+    )
+
+
 def _int_param(v: float) -> int | None:
     """An integral command parameter as int, or None (NaN, inf, fractional)."""
     if math.isfinite(v) and float(v).is_integer():
@@ -154,6 +202,7 @@ class MavlinkSurface:
         seq: (n,) next sequence numbers (advanced when a telemetry frame is built here).
         counts: (n, 9) receive counters (see :class:`Counter`), updated in place.
         notify: ``notify(k, severity, text)`` queues a STATUSTEXT.
+        rejections: refusal counters by kind (a private one if None).
     """
 
     def __init__(
@@ -169,8 +218,10 @@ class MavlinkSurface:
         seq: np.ndarray,
         counts: np.ndarray,
         notify: Callable[[int, int, str], None],
+        rejections: Rejections | None = None,
     ) -> None:
         self.sysids = sysids
+        self.rejections = rejections if rejections is not None else Rejections(len(sysids))
         self.ap = autopilot
         self.fleet = autopilot.fleet
         self.telemetry = telemetry
@@ -226,6 +277,26 @@ class MavlinkSurface:
         h = self._handlers.get(type(msg))
         return h(k, msg) if h is not None else []
 
+    def refusal(self, k: int, msg: Message) -> list[Reply]:
+        """What to answer ``msg`` with when handling it or encoding its reply failed:
+        COMMAND_ACK FAILED for a command, MISSION_ACK ERROR for a mission upload item or
+        count, PARAM_ERROR for a parameter set or read, nothing otherwise."""
+        to = (msg.src_system, msg.src_component)
+        if isinstance(msg, CommandLong | CommandInt):
+            return [
+                CommandAck(
+                    command=msg.command if 0 <= msg.command <= _UINT16_MAX else 0,
+                    result=int(MavResult.FAILED),
+                    target_system=to[0],
+                    target_component=to[1],
+                )
+            ]
+        if isinstance(msg, MissionCount | MissionItemInt):
+            return [MissionAck(to[0], to[1], int(MavMissionResult.ERROR), 0)]
+        if isinstance(msg, ParamSet | ParamRequestRead):
+            return [param_error(to, msg.param_id, -1, MavParamError.VALUE_OUT_OF_RANGE)]
+        return []
+
     # -- commands ------------------------------------------------------------------------
     def _command(self, k: int, msg: Message) -> list[Reply]:
         if isinstance(msg, CommandInt):
@@ -253,6 +324,10 @@ class MavlinkSurface:
             )
             command = msg.command
         result, extra = self.command(k, command, p)
+        if result == MavResult.UNSUPPORTED:
+            self.rejections.add(k, "command_unsupported")
+        elif result != MavResult.ACCEPTED:
+            self.rejections.add(k, "command_refused")
         ack = CommandAck(
             command=command,
             result=int(result),
@@ -275,6 +350,8 @@ class MavlinkSurface:
             return MavResult.DENIED, []
         if command == MavCmd.NAV_TAKEOFF:
             z = p[6] - self.frame.alt0 if math.isfinite(p[6]) else None
+            if z is not None and not abs(z) <= MAX_ALTITUDE:
+                return MavResult.DENIED, []
             return ap.takeoff(k, z), []
         if command == MavCmd.NAV_LAND:
             return ap.land(k), []
@@ -303,12 +380,12 @@ class MavlinkSurface:
             return ap.change_speed(k, p[1]), []
         if command == MavCmd.SET_MESSAGE_INTERVAL:
             mid = _int_param(p[0])
-            if mid is None:
+            if mid is None or not 0 <= mid <= _UINT16_MAX:
                 return MavResult.DENIED, []
             return self.telemetry.set_interval(k, mid, p[1]), []
         if command == MavCmd.GET_MESSAGE_INTERVAL:
             mid = _int_param(p[0])
-            if mid is None:
+            if mid is None or not 0 <= mid <= _UINT16_MAX:  # MESSAGE_INTERVAL.message_id
                 return MavResult.DENIED, []
             iv = self.telemetry.get_interval_us(k, mid)
             return MavResult.ACCEPTED, [MessageInterval(message_id=mid, interval_us=iv)]
@@ -342,11 +419,27 @@ class MavlinkSurface:
     # -- setpoints -----------------------------------------------------------------------
     def _refuse(self, k: int, why: str) -> list[Reply]:
         self.counts[k, Counter.REFUSED] += 1
+        self.rejections.add(k, "setpoint_refused")
         t = self.now()
         if t - self._refused_at[k] >= 1.0:
             self._refused_at[k] = t
             self.notify(k, MavSeverity.WARNING, f"Setpoint refused: {why}"[:50])
         return []
+
+    @staticmethod
+    def _implausible(kind: SpKind, pos: np.ndarray, vel: np.ndarray) -> str | None:
+        """Why the used fields of an ENU setpoint are out of any plausible range, or None."""
+        if kind in _USES_POS and not (abs(pos[0]) <= MAX_POSITION and abs(pos[1]) <= MAX_POSITION):
+            return "position out of range"
+        if (kind in _USES_POS or kind == SpKind.VELOCITY_ALTITUDE) and not abs(
+            pos[2]
+        ) <= MAX_ALTITUDE:
+            return "altitude out of range"
+        if kind in _USES_VEL and not (abs(vel[0]) <= MAX_SPEED and abs(vel[1]) <= MAX_SPEED):
+            return "velocity out of range"
+        if kind in (SpKind.VELOCITY, SpKind.POSITION_VELOCITY) and not abs(vel[2]) <= MAX_SPEED:
+            return "velocity out of range"
+        return None
 
     def _kind(self, type_mask: int) -> SpKind | None:
         sk = classify_type_mask(type_mask)
@@ -382,6 +475,9 @@ class MavlinkSurface:
             # the offset/body frames where x and y would be relative.
             pos[2] = f.home[k, 2] - msg.z if frame == MavFrame.LOCAL_NED else f.state[k, 2] - msg.z
         vel = ned_to_enu(np.nan_to_num(np.array(vel_ned)))
+        why = self._implausible(kind, pos, vel)
+        if why is not None:
+            return self._refuse(k, why)
         yaw = msg.yaw if yaw_used(msg.type_mask) and _finite(msg.yaw) else math.nan
         self.ap.apply_setpoint(k, Setpoint(kind, tuple(pos), tuple(vel), yaw))
         return []
@@ -411,6 +507,9 @@ class MavlinkSurface:
         if kind in _USES_POS or kind == SpKind.VELOCITY_ALTITUDE:
             pos[2] = f.home[k, 2] + msg.alt if frame in _RELATIVE else msg.alt - self.frame.alt0
         vel = ned_to_enu(np.nan_to_num(np.array((msg.vx, msg.vy, msg.vz))))
+        why = self._implausible(kind, pos, vel)
+        if why is not None:
+            return self._refuse(k, why)
         yaw = msg.yaw if yaw_used(msg.type_mask) and _finite(msg.yaw) else math.nan
         self.ap.apply_setpoint(k, Setpoint(kind, tuple(pos), tuple(vel), yaw))
         return []
@@ -432,25 +531,38 @@ class MavlinkSurface:
     def _param_read(self, k: int, msg: Message) -> list[Reply]:
         assert isinstance(msg, ParamRequestRead)
         pt = self.params
+        to = (msg.src_system, msg.src_component)
         if msg.param_index >= 0:
             if msg.param_index >= len(pt):
-                return []
+                self.rejections.add(k, "param_refused")
+                return [param_error(to, "", msg.param_index, MavParamError.DOES_NOT_EXIST)]
             return [self.param_value(k, pt.specs[msg.param_index].name)]
         if msg.param_id not in pt.by_name:
-            return []
+            self.rejections.add(k, "param_refused")
+            return [param_error(to, msg.param_id, -1, MavParamError.DOES_NOT_EXIST)]
         return [self.param_value(k, msg.param_id)]
 
     def _param_set(self, k: int, msg: Message) -> list[Reply]:
+        """PARAM_SET: the new PARAM_VALUE, or PARAM_ERROR and the unchanged PARAM_VALUE."""
         assert isinstance(msg, ParamSet)
         pt = self.params
+        to = (msg.src_system, msg.src_component)
         spec = pt.by_name.get(msg.param_id)
         if spec is None:
-            return []
+            self.rejections.add(k, "param_refused")
+            return [param_error(to, msg.param_id, -1, MavParamError.DOES_NOT_EXIST)]
         value = wire_to_value(spec.type, msg.param_value)
-        why = pt.set(k, msg.param_id, value)
-        if why is not None:
-            self.notify(k, MavSeverity.WARNING, f"Param refused: {why}"[:50])
-        return [self.param_value(k, msg.param_id)]
+        refusal = pt.check(k, msg.param_id, value)
+        if refusal is None:
+            why = pt.set(k, msg.param_id, value)
+            assert why is None, why
+            return [self.param_value(k, msg.param_id)]
+        self.rejections.add(k, "param_refused")
+        self.notify(k, MavSeverity.WARNING, f"Param refused: {refusal.why}"[:50])
+        return [
+            param_error(to, msg.param_id, pt.index[msg.param_id], refusal.error),
+            self.param_value(k, msg.param_id),
+        ]
 
     # -- misc ----------------------------------------------------------------------------
     def _timesync(self, k: int, msg: Message) -> list[Reply]:

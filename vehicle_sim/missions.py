@@ -16,7 +16,11 @@ Items: NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TIME, NAV_TAKEOFF, NAV_LAND an
 NAV_RETURN_TO_LAUNCH are flown; DO_CHANGE_SPEED is applied; every other non-NAV item
 (id ≥ 100, e.g. camera or gimbal actions MAVSDK adds) is accepted and skipped, except
 DO_JUMP, which is refused. Any other NAV command, or a position frame other than
-GLOBAL(_INT) / GLOBAL_RELATIVE_ALT(_INT), rejects the upload.
+GLOBAL(_INT) / GLOBAL_RELATIVE_ALT(_INT), rejects the upload, and so does an item whose
+altitude is infinite or more than :data:`MAX_ITEM_ALTITUDE` m from the origin's
+(INVALID_PARAM7; NaN still means "the current altitude") or whose hold time, acceptance
+radius or speed is infinite (INVALID_PARAM1/2). Every refusal (an ACK other than
+ACCEPTED) is counted (``mission_refused``).
 """
 
 from __future__ import annotations
@@ -51,16 +55,19 @@ from protocol.messages import (
     MissionRequestList,
     MissionSetCurrent,
 )
+from vehicle_sim.budget import Rejections
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.modes import Guidance, Mode
 
 if TYPE_CHECKING:
     from vehicle_sim.autopilot import Autopilot
 
-__all__ = ["MAX_ITEMS", "MissionExecutor", "MissionProtocol", "MissionStore"]
+__all__ = ["MAX_ITEMS", "MAX_ITEM_ALTITUDE", "MissionExecutor", "MissionProtocol", "MissionStore"]
 
 MAX_ITEMS = 2000
 """Largest mission accepted (MISSION_ACK NO_SPACE above)."""
+MAX_ITEM_ALTITUDE = 1e4
+"""Largest |altitude| of a flown item, m (relative to home or to the origin's AMSL)."""
 
 _FLOWN = {
     MavCmd.NAV_WAYPOINT,
@@ -97,8 +104,13 @@ class MissionStore:
         self.set(k, ())
 
 
-def validate(items: tuple[MissionItemInt, ...]) -> tuple[MavMissionResult, str]:
-    """Whether a complete upload can be flown: (result, reason)."""
+def validate(  # noqa: PLR0911 - one refusal per check
+    items: tuple[MissionItemInt, ...], alt0: float = 0.0
+) -> tuple[MavMissionResult, str]:
+    """Whether a complete upload can be flown: (result, reason).
+
+    ``alt0`` is the fleet origin's altitude AMSL (m), to bound absolute altitudes.
+    """
     for it in items:
         cmd = it.command
         if cmd == MavCmd.DO_JUMP:
@@ -112,6 +124,13 @@ def validate(items: tuple[MissionItemInt, ...]) -> tuple[MavMissionResult, str]:
                 return MavMissionResult.UNSUPPORTED_FRAME, f"item {it.seq}: frame {it.frame}"
             if abs(it.x) > 900_000_000 or abs(it.y) > 1_800_000_000:
                 return MavMissionResult.INVALID, f"item {it.seq}: lat/lon out of range"
+            z = it.z if it.frame in _RELATIVE else it.z - alt0
+            if not math.isnan(z) and not abs(z) <= MAX_ITEM_ALTITUDE:
+                return MavMissionResult.INVALID_PARAM7, f"item {it.seq}: altitude {it.z:g}"
+        if math.isinf(it.param1):
+            return MavMissionResult.INVALID_PARAM1, f"item {it.seq}: param1 infinite"
+        if math.isinf(it.param2):
+            return MavMissionResult.INVALID_PARAM2, f"item {it.seq}: param2 infinite"
     return MavMissionResult.ACCEPTED, ""
 
 
@@ -126,7 +145,9 @@ class MissionProtocol:
     """Vehicle side of the mission protocol for every vehicle of a fleet.
 
     ``handle(k, msg)`` returns the replies (addressed to the sender). ``on_change(k)``
-    is called when vehicle k's stored mission is replaced or cleared.
+    is called when vehicle k's stored mission is replaced or cleared. ``alt0`` is the
+    fleet origin's altitude AMSL (m); ``rejections`` counts refusals (kind
+    ``mission_refused``).
     """
 
     def __init__(
@@ -134,7 +155,12 @@ class MissionProtocol:
         store: MissionStore,
         on_change: Callable[[int], None],
         notify: Callable[[int, int, str], None],
+        *,
+        alt0: float = 0.0,
+        rejections: Rejections | None = None,
     ) -> None:
+        self.alt0 = alt0
+        self.rejections = rejections
         self.store = store
         self.on_change = on_change
         self.notify = notify
@@ -145,7 +171,17 @@ class MissionProtocol:
     def _ack(msg: Message, result: int, mission_type: int = 0) -> MissionAck:
         return MissionAck(msg.src_system, msg.src_component, int(result), mission_type)
 
-    def handle(self, k: int, msg: Message) -> list[Message]:  # noqa: PLR0911
+    def handle(self, k: int, msg: Message) -> list[Message]:
+        """Vehicle k's replies to one mission-protocol message."""
+        out = self._handle(k, msg)
+        rej = self.rejections
+        if rej is not None:
+            for r in out:
+                if isinstance(r, MissionAck) and r.type != MavMissionResult.ACCEPTED:
+                    rej.add(k, "mission_refused")
+        return out
+
+    def _handle(self, k: int, msg: Message) -> list[Message]:  # noqa: PLR0911
         st = self.store
         partner = (msg.src_system, msg.src_component)
         if isinstance(msg, MissionCount):
@@ -229,7 +265,7 @@ class MissionProtocol:
             return [MissionRequestInt(partner[0], partner[1], len(up.items), 0)]
         del self._uploads[k]
         items = tuple(up.items)
-        result, why = validate(items)
+        result, why = validate(items, self.alt0)
         if result != MavMissionResult.ACCEPTED:
             self.notify(k, MavSeverity.WARNING, f"Mission rejected: {why}"[:50])
             return [self._ack(msg, result)]

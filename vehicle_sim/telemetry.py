@@ -18,6 +18,7 @@ is the same point through :class:`protocol.geo.LocalFrame` about the fleet origi
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -68,6 +69,9 @@ SENSORS = int(
 
 _G = 9.81
 _UINT16_MAX = 65535
+_INT32_MAX = 2**31 - 1
+MAX_INTERVAL_US = 1_800_000_000
+"""Longest stream interval accepted, µs (30 min: below MESSAGE_INTERVAL's int32 limit)."""
 _TWO_PI = 2.0 * np.pi
 BATCH = 64
 """Target number of vehicles per stream batch when a fleet is spread over an interval."""
@@ -206,9 +210,14 @@ class Telemetry:
 
     # -- control -------------------------------------------------------------------------
     def set_interval(self, k: int, msgid: int, interval_us: float) -> MavResult:
-        """MAV_CMD_SET_MESSAGE_INTERVAL for vehicle k: −1 off, 0 default, > 0 µs."""
+        """MAV_CMD_SET_MESSAGE_INTERVAL for vehicle k: < 0 off (−1 in the spec, any negative
+        in PX4), 0 default, > 0 µs up to :data:`MAX_INTERVAL_US`.
+
+        DENIED (nothing changed) for a stream this vehicle does not have, a non-finite
+        interval or one above MAX_INTERVAL_US (it would not fit MESSAGE_INTERVAL's int32).
+        """
         s = self.streams.get(msgid)
-        if s is None or not np.isfinite(interval_us):
+        if s is None or not math.isfinite(interval_us) or interval_us > MAX_INTERVAL_US:
             return MavResult.DENIED
         if interval_us < 0:
             iv = 0
@@ -222,12 +231,12 @@ class Telemetry:
         return MavResult.ACCEPTED
 
     def get_interval_us(self, k: int, msgid: int) -> int:
-        """MESSAGE_INTERVAL.interval_us: −1 off, 0 not available, else µs."""
+        """MESSAGE_INTERVAL.interval_us: −1 off, 0 not available, else µs (≤ int32)."""
         s = self.streams.get(msgid)
         if s is None:
             return 0
         iv = int(s.interval[k])
-        return -1 if iv == 0 else round(iv * self.fleet.dt * 1e6)
+        return -1 if iv == 0 else min(round(iv * self.fleet.dt * 1e6), _INT32_MAX)
 
     # -- output --------------------------------------------------------------------------
     def collect(self, step: int, seq: np.ndarray) -> tuple[np.ndarray, bytes, np.ndarray]:
