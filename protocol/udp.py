@@ -14,6 +14,10 @@ No protocol logic here: datagrams in, datagrams out, counters.
   datagram transport reads one, so a flood overflows the kernel buffer instead), and on
   Linux the kernel's own overflow count (``SO_RXQ_OVFL``) is read too, so datagrams the
   kernel dropped are counted as well (``rx_overflow``).
+* With ``learn_peers=False`` a sender becomes a peer only when the owner says so
+  (:meth:`UdpEndpoint.add_peer`, e.g. after a valid MAVLink frame), and ``max_peers``
+  bounds the peer table (a new peer is refused, and counted, while it is full of live
+  ones).
 """
 
 from __future__ import annotations
@@ -76,6 +80,8 @@ class EndpointStats:
     tx_bytes: int = 0
     tx_errors: int = 0
     """Sends that failed (no route, buffer full, ...): the datagram is lost, as UDP allows."""
+    peers_refused: int = 0
+    """Would-be peers refused because the peer table was full (``max_peers``)."""
 
     @property
     def rx_lost(self) -> int:
@@ -159,8 +165,12 @@ class UdpEndpoint:
         rx_rate: float | None = None,
         rx_burst: float = 100.0,
         read_budget: int = 256,
+        learn_peers: bool = True,
+        max_peers: int | None = None,
     ) -> None:
         self._sock = sock
+        self.learn_peers = learn_peers
+        self.max_peers = max_peers
         self._loop = asyncio.get_running_loop()
         self.read_budget = read_budget
         self.target = target
@@ -200,12 +210,15 @@ class UdpEndpoint:
         buffer_bytes: int | None = None,
         rx_rate: float | None = None,
         rx_burst: float = 100.0,
+        learn_peers: bool = True,
+        max_peers: int | None = None,
     ) -> UdpEndpoint:
         """Bind a socket (``bind``), optionally with a fixed ``target`` to send to.
 
         ``target`` host names are resolved once here. ``buffer_bytes`` sets SO_RCVBUF
         and SO_SNDBUF when given. ``rx_rate`` (datagrams/s, None = unlimited) and
         ``rx_burst`` bound what is accepted; the rest is dropped and counted.
+        ``learn_peers`` and ``max_peers``: see the module docstring.
         """
         loop = asyncio.get_running_loop()
         if target is not None:
@@ -230,6 +243,8 @@ class UdpEndpoint:
             peer_timeout=peer_timeout,
             rx_rate=rx_rate,
             rx_burst=rx_burst,
+            learn_peers=learn_peers,
+            max_peers=max_peers,
         )
         return ep
 
@@ -258,9 +273,8 @@ class UdpEndpoint:
         st.rx_datagrams += 1
         st.rx_bytes += len(data)
         now = self.clock.now()
-        if addr not in self._peers:
-            self._dests_valid_until = -float("inf")
-        self._peers[addr] = now
+        if self.learn_peers:
+            self._add_peer(addr, now)
         if self.rx_rate is not None:
             self._tokens = min(self.rx_burst, self._tokens + (now - self._tokens_at) * self.rx_rate)
             self._tokens_at = now
@@ -280,6 +294,25 @@ class UdpEndpoint:
     def local_address(self) -> Address:
         host, port = self._sock.getsockname()[:2]
         return (host, port)
+
+    def add_peer(self, addr: Address) -> bool:
+        """Make ``addr`` a peer (or refresh it); False if the peer table is full."""
+        return self._add_peer(addr, self.clock.now())
+
+    def _add_peer(self, addr: Address, now: float) -> bool:
+        peers = self._peers
+        if addr not in peers:
+            cap = self.max_peers
+            if cap is not None and len(peers) >= cap:
+                cutoff = now - self.peer_timeout
+                for a in [a for a, t in peers.items() if t < cutoff]:
+                    del peers[a]
+                if len(peers) >= cap:
+                    self.stats.peers_refused += 1
+                    return False
+            self._dests_valid_until = -float("inf")
+        peers[addr] = now
+        return True
 
     def peers(self) -> list[Address]:
         """Addresses heard from within ``peer_timeout`` seconds."""

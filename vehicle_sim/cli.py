@@ -176,6 +176,8 @@ async def serve(engine: SitlEngine, server: SitlServer, duration: float | None =
         st.real_time_factor,
         st.overruns,
     )
+    refused = {k: v for k, v in st.rejected.items() if v}
+    log.info("refused/dropped input: %s", refused or "none")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

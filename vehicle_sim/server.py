@@ -7,7 +7,15 @@ Addressing (PX4 SITL style), vehicle index i (sysid i + 1 by default):
 * listen mode: the socket binds ``port + i`` and answers whoever talks to it (MAVSDK
   ``udpout://127.0.0.1:port+i``).
 
-Either way the vehicle also sends to every address it heard from in the last 10 s.
+Either way the vehicle also sends to its peers: a sender becomes a peer only once one
+of its datagrams held a valid MAVLink frame (CRC, and signature when signing is on; one
+garbage byte earns nothing), at most ``max_peers`` per vehicle, and it is forgotten
+after ``peer_timeout`` (10 s) of silence.
+
+The receive task handles at most ``rx_batch`` datagrams, or ``rx_slice`` wall seconds
+of work, before it yields to the physics task, so a flood can delay replies but not the
+physics step or the telemetry streams; the engine's per-peer work budget
+(:class:`vehicle_sim.budget.WorkBudget`) bounds what each sender costs.
 
 One :class:`asyncio.TaskGroup` runs two named tasks: ``sitl-physics`` steps the engine
 at its fixed dt, paced by the :class:`protocol.clock.SimClock` (``speed`` × wall time,
@@ -19,7 +27,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 from protocol.clock import WallClock
 from protocol.udp import Address, Inbox, UdpEndpoint
@@ -57,6 +66,9 @@ class ServerStats:
     wall_time: float
     overruns: int
     lag: float
+    rejected: Mapping[str, int] = field(default_factory=dict)
+    """Refused/dropped input by kind: the engine's :meth:`rx_stats`, the transport's
+    floods (``transport_dropped``) and refused would-be peers (``peers_refused``)."""
 
     @property
     def real_time_factor(self) -> float:
@@ -76,6 +88,10 @@ class SitlServer:
         queue_limit: datagrams held per vehicle before a flood is dropped.
         rx_rate, rx_burst: per-vehicle receive rate limit (datagrams per wall second and
             burst); beyond it datagrams are dropped and counted (SIM_RX_DROPPED).
+        peer_timeout: s of silence after which a peer stops receiving streams.
+        max_peers: peers per vehicle.
+        rx_batch: datagrams handled per receive-loop iteration before yielding.
+        rx_slice: wall seconds of receive work per iteration before yielding.
     """
 
     def __init__(
@@ -89,6 +105,10 @@ class SitlServer:
         queue_limit: int = 256,
         rx_rate: float | None = 2000.0,
         rx_burst: float = 200.0,
+        peer_timeout: float = 10.0,
+        max_peers: int = 8,
+        rx_batch: int = 64,
+        rx_slice: float = 0.005,
     ) -> None:
         if target is not None and listen is not None:
             raise ValueError("give target or listen, not both")
@@ -100,7 +120,18 @@ class SitlServer:
         self.bind_host = bind_host
         self.wall = wall if wall is not None else engine.clock.wall
         self.inbox = Inbox(queue_limit)
-        self._rx = {"rx_rate": rx_rate, "rx_burst": rx_burst}
+        if max_peers < 1 or rx_batch < 1 or not rx_slice > 0 or not peer_timeout > 0:
+            raise ValueError("max_peers, rx_batch, rx_slice and peer_timeout must be > 0")
+        self._rx = {
+            "rx_rate": rx_rate,
+            "rx_burst": rx_burst,
+            "learn_peers": False,
+            "max_peers": max_peers,
+            "peer_timeout": peer_timeout,
+        }
+        self.rx_batch = rx_batch
+        self._closed_counts = [0, 0]  # transport drops, refused peers of closed endpoints
+        self.rx_slice = rx_slice
         self.endpoints: list[UdpEndpoint] = []
         self._stop = asyncio.Event()
         self._t0_wall = 0.0
@@ -148,6 +179,8 @@ class SitlServer:
 
     def close(self) -> None:
         for ep in self.endpoints:
+            self._closed_counts[0] += ep.stats.rx_lost
+            self._closed_counts[1] += ep.stats.peers_refused
             ep.close()
         self.endpoints = []
 
@@ -202,18 +235,28 @@ class SitlServer:
     async def _receive(self) -> None:
         eng = self.engine
         eps = self.endpoints
+        wall = self.wall
         while True:
             try:
                 async with asyncio.timeout(1.0):
-                    batch = await self.inbox.get(max_items=256)
+                    batch = await self.inbox.get(max_items=self.rx_batch, per_source=8)
             except TimeoutError:
                 continue  # nothing received for a second: fine, keep serving
-            for d in batch:
+            deadline = wall.now() + self.rx_slice
+            for i, d in enumerate(batch):
                 ep = eps[d.source]
-                for reply in eng.receive(d.source, d.data):
+                res = eng.receive_from(d.source, d.data, d.addr)
+                known = d.addr in ep.destinations()
+                if res.messages and not known:
+                    known = ep.add_peer(d.addr)
+                for reply in res.replies:
                     ep.send(reply)
-                    if d.addr not in ep.destinations():
+                    if not known:
                         ep.send_to(reply, d.addr)
+                if i % 8 == 7 and wall.now() > deadline:
+                    await asyncio.sleep(0)  # out of time: let the physics task run
+                    deadline = wall.now() + self.rx_slice
+            await asyncio.sleep(0)  # let the physics task keep its schedule
 
     # -- figures -------------------------------------------------------------------------
     def stats(self) -> ServerStats:
@@ -225,4 +268,11 @@ class SitlServer:
             wall_time=self.wall.now() - self._t0_wall,
             overruns=clock.overruns,
             lag=clock.lag(),
+            rejected={
+                **self.engine.rx_stats(),
+                "transport_dropped": self._closed_counts[0]
+                + sum(ep.stats.rx_lost for ep in self.endpoints),
+                "peers_refused": self._closed_counts[1]
+                + sum(ep.stats.peers_refused for ep in self.endpoints),
+            },
         )
