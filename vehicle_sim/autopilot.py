@@ -226,13 +226,18 @@ class Autopilot:
         return MavResult.ACCEPTED
 
     def change_speed(self, k: int, speed: float) -> MavResult:
-        """DO_CHANGE_SPEED: the cruise speed of missions, returns and loiters (m/s)."""
+        """DO_CHANGE_SPEED: the cruise speed of missions, returns and loiters (m/s).
+
+        Capped at SIM_V_MAX; DENIED (nothing changed) if not finite or outside
+        MPC_XY_CRUISE's range.
+        """
         if not (math.isfinite(speed) and speed > 0):
             return MavResult.DENIED
         f = self.fleet
         p = f.params
         speed = min(speed, float(p.values["SIM_V_MAX"][k]))
-        p.values["MPC_XY_CRUISE"][k] = speed
+        if p.set(k, "MPC_XY_CRUISE", speed) is not None:
+            return MavResult.DENIED
         if f.guidance[k] == Guidance.GOTO:
             f.target_speed[k] = speed
         return MavResult.ACCEPTED

@@ -233,6 +233,7 @@ class MavlinkSurface:
         self.counts = counts
         self.notify = notify
         self._refused_at = np.full(len(sysids), -np.inf)
+        self._param_refused_at = np.full(len(sysids), -np.inf)
         self._handlers: dict[type, Callable[[int, Message], list[Reply]]] = {
             CommandLong: self._command,
             CommandInt: self._command,
@@ -558,7 +559,10 @@ class MavlinkSurface:
             assert why is None, why
             return [self.param_value(k, msg.param_id)]
         self.rejections.add(k, "param_refused")
-        self.notify(k, MavSeverity.WARNING, f"Param refused: {refusal.why}"[:50])
+        t = self.now()
+        if t - self._param_refused_at[k] >= 1.0:  # a flood of refusals is not a log flood
+            self._param_refused_at[k] = t
+            self.notify(k, MavSeverity.WARNING, f"Param refused: {refusal.why}"[:50])
         return [
             param_error(to, msg.param_id, pt.index[msg.param_id], refusal.error),
             self.param_value(k, msg.param_id),

@@ -141,9 +141,9 @@ def default_specs(profile: Profile) -> list[ParamSpec]:
             "SIM_ACC_MIN", R, lim.a_min, "minimum tangential acceleration, m/s^2", -1000.0, 0.0
         ),
         ParamSpec(
-            "SIM_ACC_MAX", R, lim.a_max, "maximum tangential acceleration, m/s^2", 0.0, 1000.0
+            "SIM_ACC_MAX", R, lim.a_max, "maximum tangential acceleration, m/s^2", 0.1, 1000.0
         ),
-        ParamSpec("SIM_OMEGA_MAX", R, lim.omega_max, "maximum heading rate, rad/s", 0.0, 100.0),
+        ParamSpec("SIM_OMEGA_MAX", R, lim.omega_max, "maximum heading rate, rad/s", 0.01, 100.0),
         ParamSpec("SIM_VZ_MIN", R, lim.zdot_min, "minimum climb rate (descent), m/s", -500.0, 0.0),
         ParamSpec("SIM_VZ_MAX", R, lim.zdot_max, "maximum climb rate, m/s", 0.0, 500.0),
         ParamSpec(
