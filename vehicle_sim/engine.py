@@ -238,6 +238,7 @@ class SitlEngine:
             self.notify,
             alt0=self.frame.alt0,
             rejections=self.rejections,
+            now=self.now,
         )
         self.autopilot = Autopilot(self.fleet, self.executor, self.now, self.notify)
         for k in np.flatnonzero(airborne).tolist():

@@ -7,8 +7,11 @@ Protocol (``MISSION_*``, INT items only, mission type 0):
   replaces the stored one (MISSION_ACK ACCEPTED) or is rejected entirely with an error
   code; a partial mission is never kept. Duplicate or out-of-order items are answered by
   re-requesting the expected one; a repeated COUNT restarts the upload; a repeated last
-  item after completion is acknowledged again. Legacy MISSION_ITEM / MISSION_REQUEST are
-  refused with MISSION_ACK UNSUPPORTED.
+  item after completion is acknowledged again. While an upload is in progress (an item
+  within :data:`UPLOAD_TIMEOUT` s) a MISSION_COUNT from another partner is refused with
+  MISSION_ACK DENIED, as PX4 ignores it while busy, so a third party cannot keep
+  restarting someone else's upload; items from anyone but the partner are ignored.
+  Legacy MISSION_ITEM / MISSION_REQUEST are refused with MISSION_ACK UNSUPPORTED.
 * download: MISSION_REQUEST_LIST → MISSION_COUNT, MISSION_REQUEST_INT → MISSION_ITEM_INT.
 * MISSION_CLEAR_ALL, MISSION_SET_CURRENT (and MAV_CMD_DO_SET_MISSION_CURRENT).
 
@@ -62,10 +65,19 @@ from vehicle_sim.modes import Guidance, Mode
 if TYPE_CHECKING:
     from vehicle_sim.autopilot import Autopilot
 
-__all__ = ["MAX_ITEMS", "MAX_ITEM_ALTITUDE", "MissionExecutor", "MissionProtocol", "MissionStore"]
+__all__ = [
+    "MAX_ITEMS",
+    "MAX_ITEM_ALTITUDE",
+    "UPLOAD_TIMEOUT",
+    "MissionExecutor",
+    "MissionProtocol",
+    "MissionStore",
+]
 
 MAX_ITEMS = 2000
 """Largest mission accepted (MISSION_ACK NO_SPACE above)."""
+UPLOAD_TIMEOUT = 5.0
+"""s of silence after which an upload in progress may be taken over (PX4's 5 s)."""
 MAX_ITEM_ALTITUDE = 1e4
 """Largest |altitude| of a flown item, m (relative to home or to the origin's AMSL)."""
 
@@ -139,6 +151,7 @@ class _Upload:
     partner: tuple[int, int]
     count: int
     items: list[MissionItemInt]
+    active_at: float = 0.0
 
 
 class MissionProtocol:
@@ -147,7 +160,7 @@ class MissionProtocol:
     ``handle(k, msg)`` returns the replies (addressed to the sender). ``on_change(k)``
     is called when vehicle k's stored mission is replaced or cleared. ``alt0`` is the
     fleet origin's altitude AMSL (m); ``rejections`` counts refusals (kind
-    ``mission_refused``).
+    ``mission_refused``); ``now`` is the sim-time source (s) that times uploads out.
     """
 
     def __init__(
@@ -158,8 +171,10 @@ class MissionProtocol:
         *,
         alt0: float = 0.0,
         rejections: Rejections | None = None,
+        now: Callable[[], float] | None = None,
     ) -> None:
         self.alt0 = alt0
+        self.now = now if now is not None else (lambda: 0.0)
         self.rejections = rejections
         self.store = store
         self.on_change = on_change
@@ -187,6 +202,13 @@ class MissionProtocol:
         if isinstance(msg, MissionCount):
             if msg.mission_type != MavMissionType.MISSION:
                 return [self._ack(msg, MavMissionResult.UNSUPPORTED, msg.mission_type)]
+            up = self._uploads.get(k)
+            if (
+                up is not None
+                and up.partner != partner
+                and self.now() - up.active_at < UPLOAD_TIMEOUT
+            ):
+                return [self._ack(msg, MavMissionResult.DENIED)]  # busy with someone else
             self._done.pop(k, None)
             if msg.count == 0:
                 self._uploads.pop(k, None)
@@ -195,7 +217,7 @@ class MissionProtocol:
                 return [self._ack(msg, MavMissionResult.ACCEPTED)]
             if msg.count > MAX_ITEMS:
                 return [self._ack(msg, MavMissionResult.NO_SPACE)]
-            self._uploads[k] = _Upload(partner, msg.count, [])
+            self._uploads[k] = _Upload(partner, msg.count, [], self.now())
             return [MissionRequestInt(msg.src_system, msg.src_component, 0, 0)]
         if isinstance(msg, MissionItemInt):
             return self._item(k, msg, partner)
@@ -257,6 +279,7 @@ class MissionProtocol:
         if msg.mission_type != MavMissionType.MISSION:
             self._uploads.pop(k, None)
             return [self._ack(msg, MavMissionResult.UNSUPPORTED, msg.mission_type)]
+        up.active_at = self.now()
         expected = len(up.items)
         if msg.seq != expected:
             return [MissionRequestInt(partner[0], partner[1], expected, 0)]
