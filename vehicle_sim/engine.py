@@ -386,6 +386,14 @@ class SitlEngine:
         message budget are dropped unhandled; replies are charged to the byte budget.
         Every drop is counted by kind (:attr:`rejections`).
         """
+        try:
+            return self._receive(k, datagram, peer)
+        except Exception:  # pragma: no cover - the last guard: one datagram, not the fleet
+            self.rejections.add(k, "handler_error")
+            self._log_error(k, "error receiving a datagram", type(datagram).__name__)
+            return RxResult((), 0)
+
+    def _receive(self, k: int, datagram: bytes, peer: Hashable) -> RxResult:
         rej = self.rejections
         budget = self.budget
         now = self.now()
