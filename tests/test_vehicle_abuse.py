@@ -381,6 +381,7 @@ class _Client:
         self.dest = ("127.0.0.1", port)
         self.dec = Decoder()
         self.received: list[tuple[float, Message]] = []
+        self.changed = asyncio.Event()
         loop = asyncio.get_running_loop()
         loop.add_reader(self.sock.fileno(), self._read)
         self.loop = loop
@@ -393,6 +394,7 @@ class _Client:
                 return
             t = self.loop.time()
             self.received += [(t, m) for m in self.dec.decode(data)]
+            self.changed.set()
 
     def send(self, data: bytes) -> None:
         with contextlib.suppress(BlockingIOError):
@@ -441,30 +443,45 @@ def test_a_sender_becomes_a_peer_only_after_a_valid_frame() -> None:
     asyncio.run(main())
 
 
+async def _until(c: _Client, pred, timeout: float = 5.0) -> None:
+    """Wait (bounded) until ``pred()`` holds, re-checking whenever ``c`` receives."""
+    async with asyncio.timeout(timeout):
+        while not pred():
+            c.changed.clear()
+            await c.changed.wait()
+
+
+def _has(c: _Client, what) -> int:
+    return sum(1 for _, m in c.received if what(m))
+
+
+def _is_lpn(m: Message) -> bool:
+    return m.msg_id == LPN
+
+
 def test_peers_are_bounded_and_expire() -> None:
     async def main() -> None:
         base = free_port_block(1)
         eng = SitlEngine(FleetConfig(count=1, profile=MULTICOPTER), SimClock(0.01, speed=1.0))
-        server, task = await _serve(eng, listen=("127.0.0.1", base), max_peers=2, peer_timeout=0.6)
+        server, task = await _serve(eng, listen=("127.0.0.1", base), max_peers=2, peer_timeout=2.0)
         a, b, c = (_Client(base) for _ in range(3))
         hb = encode(Heartbeat(6, 8, 0, 0, 4, 3), **GCS)
         try:
             a.send(hb)
             b.send(hb)
-            await asyncio.sleep(0.2)
+            await _until(a, lambda: _has(a, _is_lpn))
+            await _until(b, lambda: _has(b, _is_lpn))
             c.send(hb)  # the table is full of live peers: c is refused as a peer ...
             c.send(encode(CommandLong(1, 1, MavCmd.REQUEST_MESSAGE, 0, 0, *[0.0] * 6), **GCS))
-            await asyncio.sleep(0.3)
+            await _until(c, lambda: _has(c, lambda m: isinstance(m, CommandAck)))  # ... answered
             assert server.stats().rejected["peers_refused"] >= 1
-            assert not [m for _, m in c.received if m.msg_id == LPN]
-            assert [m for _, m in c.received if isinstance(m, CommandAck)]  # ... but answered
-            await asyncio.sleep(0.8)  # a and b fall silent past the expiry
+            assert not _has(c, _is_lpn)
+            await asyncio.sleep(2.2)  # a and b fall silent past the expiry
             c.send(hb)
-            await asyncio.sleep(0.3)
-            mark = asyncio.get_running_loop().time()
+            await _until(c, lambda: _has(c, _is_lpn))  # c is a peer now
+            n_a = _has(a, _is_lpn)
             await asyncio.sleep(0.5)
-            assert [m for t, m in c.received if m.msg_id == LPN and t > mark]
-            assert not [m for t, m in a.received if m.msg_id == LPN and t > mark]
+            assert _has(a, _is_lpn) == n_a  # and a, silent, was forgotten
         finally:
             for x in (a, b, c):
                 x.close()

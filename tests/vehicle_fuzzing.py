@@ -335,6 +335,7 @@ class Envelope:
     vz_min: np.ndarray
     vz_max: np.ndarray
     speed0: np.ndarray
+    climb0: np.ndarray
 
     @classmethod
     def of(cls, eng: SitlEngine) -> Envelope:
@@ -344,7 +345,8 @@ class Envelope:
             p.array("SIM_V_MAX").copy(),
             p.array("SIM_VZ_MIN").copy(),
             p.array("SIM_VZ_MAX").copy(),
-            np.hypot(s[:, 3], s[:, 4]) + np.abs(s[:, 5]),
+            np.hypot(s[:, 3], s[:, 4]),
+            np.abs(s[:, 5]),
         )
 
     def widen(self, eng: SitlEngine) -> None:
@@ -385,3 +387,9 @@ def check_invariants(eng: SitlEngine, env: Envelope | None = None) -> None:
         lim = np.maximum(env.vmax, env.speed0) * 1.0001 + 1e-6
         clamped = ~raw
         assert (speed[clamped] <= lim[clamped]).all(), (speed, lim)
+        # vertical: the climb clamp bounds the steady climb rate; the second-order
+        # altitude loop may overshoot it, by less than the limit itself
+        climb = np.abs(s[:, 5])
+        np.maximum(env.climb0, np.where(raw, climb, 0.0), out=env.climb0)
+        zlim = 2.0 * np.maximum(np.maximum(-env.vz_min, env.vz_max), env.climb0) + 1.0
+        assert (climb[clamped] <= zlim[clamped]).all(), (climb, zlim)
