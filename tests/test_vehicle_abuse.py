@@ -482,6 +482,17 @@ def test_peers_are_bounded_and_expire() -> None:
             n_a = _has(a, _is_lpn)
             await asyncio.sleep(0.5)
             assert _has(a, _is_lpn) == n_a  # and a, silent, was forgotten
+            # a peer that keeps talking stays a peer past the timeout (refreshed by every
+            # valid frame, not only by the first)
+            addr = c.sock.getsockname()
+            ep = server.endpoints[0]
+            always = True
+            for i in range(60):  # 3 s > peer_timeout, sampled every 50 ms
+                if i % 5 == 0:
+                    c.send(hb)
+                await asyncio.sleep(0.05)
+                always &= addr in ep.peers()
+            assert always
         finally:
             for x in (a, b, c):
                 x.close()

@@ -246,9 +246,8 @@ class SitlServer:
             for i, d in enumerate(batch):
                 ep = eps[d.source]
                 res = eng.receive_from(d.source, d.data, d.addr)
-                known = d.addr in ep.destinations()
-                if res.messages and not known:
-                    known = ep.add_peer(d.addr)
+                # a valid frame makes (or keeps) its sender a peer; anything else does not
+                known = ep.add_peer(d.addr) if res.messages else d.addr in ep.destinations()
                 for reply in res.replies:
                     ep.send(reply)
                     if not known:
