@@ -7,8 +7,11 @@ Protocol (``MISSION_*``, INT items only, mission type 0):
   replaces the stored one (MISSION_ACK ACCEPTED) or is rejected entirely with an error
   code; a partial mission is never kept. Duplicate or out-of-order items are answered by
   re-requesting the expected one; a repeated COUNT restarts the upload; a repeated last
-  item after completion is acknowledged again. Legacy MISSION_ITEM / MISSION_REQUEST are
-  refused with MISSION_ACK UNSUPPORTED.
+  item after completion is acknowledged again. While an upload is in progress (an item
+  within :data:`UPLOAD_TIMEOUT` s) a MISSION_COUNT from another partner is refused with
+  MISSION_ACK DENIED, as PX4 ignores it while busy, so a third party cannot keep
+  restarting someone else's upload; items from anyone but the partner are ignored.
+  Legacy MISSION_ITEM / MISSION_REQUEST are refused with MISSION_ACK UNSUPPORTED.
 * download: MISSION_REQUEST_LIST → MISSION_COUNT, MISSION_REQUEST_INT → MISSION_ITEM_INT.
 * MISSION_CLEAR_ALL, MISSION_SET_CURRENT (and MAV_CMD_DO_SET_MISSION_CURRENT).
 
@@ -16,7 +19,11 @@ Items: NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TIME, NAV_TAKEOFF, NAV_LAND an
 NAV_RETURN_TO_LAUNCH are flown; DO_CHANGE_SPEED is applied; every other non-NAV item
 (id ≥ 100, e.g. camera or gimbal actions MAVSDK adds) is accepted and skipped, except
 DO_JUMP, which is refused. Any other NAV command, or a position frame other than
-GLOBAL(_INT) / GLOBAL_RELATIVE_ALT(_INT), rejects the upload.
+GLOBAL(_INT) / GLOBAL_RELATIVE_ALT(_INT), rejects the upload, and so does an item whose
+altitude is infinite or more than :data:`MAX_ITEM_ALTITUDE` m from the origin's
+(INVALID_PARAM7; NaN still means "the current altitude") or whose hold time, acceptance
+radius or speed is infinite (INVALID_PARAM1/2). Every refusal (an ACK other than
+ACCEPTED) is counted (``mission_refused``).
 """
 
 from __future__ import annotations
@@ -51,16 +58,28 @@ from protocol.messages import (
     MissionRequestList,
     MissionSetCurrent,
 )
+from vehicle_sim.budget import Rejections
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.modes import Guidance, Mode
 
 if TYPE_CHECKING:
     from vehicle_sim.autopilot import Autopilot
 
-__all__ = ["MAX_ITEMS", "MissionExecutor", "MissionProtocol", "MissionStore"]
+__all__ = [
+    "MAX_ITEMS",
+    "MAX_ITEM_ALTITUDE",
+    "UPLOAD_TIMEOUT",
+    "MissionExecutor",
+    "MissionProtocol",
+    "MissionStore",
+]
 
 MAX_ITEMS = 2000
 """Largest mission accepted (MISSION_ACK NO_SPACE above)."""
+UPLOAD_TIMEOUT = 5.0
+"""s of silence after which an upload in progress may be taken over (PX4's 5 s)."""
+MAX_ITEM_ALTITUDE = 1e4
+"""Largest |altitude| of a flown item, m (relative to home or to the origin's AMSL)."""
 
 _FLOWN = {
     MavCmd.NAV_WAYPOINT,
@@ -97,8 +116,13 @@ class MissionStore:
         self.set(k, ())
 
 
-def validate(items: tuple[MissionItemInt, ...]) -> tuple[MavMissionResult, str]:
-    """Whether a complete upload can be flown: (result, reason)."""
+def validate(  # noqa: PLR0911 - one refusal per check
+    items: tuple[MissionItemInt, ...], alt0: float = 0.0
+) -> tuple[MavMissionResult, str]:
+    """Whether a complete upload can be flown: (result, reason).
+
+    ``alt0`` is the fleet origin's altitude AMSL (m), to bound absolute altitudes.
+    """
     for it in items:
         cmd = it.command
         if cmd == MavCmd.DO_JUMP:
@@ -112,6 +136,13 @@ def validate(items: tuple[MissionItemInt, ...]) -> tuple[MavMissionResult, str]:
                 return MavMissionResult.UNSUPPORTED_FRAME, f"item {it.seq}: frame {it.frame}"
             if abs(it.x) > 900_000_000 or abs(it.y) > 1_800_000_000:
                 return MavMissionResult.INVALID, f"item {it.seq}: lat/lon out of range"
+            z = it.z if it.frame in _RELATIVE else it.z - alt0
+            if not math.isnan(z) and not abs(z) <= MAX_ITEM_ALTITUDE:
+                return MavMissionResult.INVALID_PARAM7, f"item {it.seq}: altitude {it.z:g}"
+        if math.isinf(it.param1):
+            return MavMissionResult.INVALID_PARAM1, f"item {it.seq}: param1 infinite"
+        if math.isinf(it.param2):
+            return MavMissionResult.INVALID_PARAM2, f"item {it.seq}: param2 infinite"
     return MavMissionResult.ACCEPTED, ""
 
 
@@ -120,13 +151,16 @@ class _Upload:
     partner: tuple[int, int]
     count: int
     items: list[MissionItemInt]
+    active_at: float = 0.0
 
 
 class MissionProtocol:
     """Vehicle side of the mission protocol for every vehicle of a fleet.
 
     ``handle(k, msg)`` returns the replies (addressed to the sender). ``on_change(k)``
-    is called when vehicle k's stored mission is replaced or cleared.
+    is called when vehicle k's stored mission is replaced or cleared. ``alt0`` is the
+    fleet origin's altitude AMSL (m); ``rejections`` counts refusals (kind
+    ``mission_refused``); ``now`` is the sim-time source (s) that times uploads out.
     """
 
     def __init__(
@@ -134,7 +168,14 @@ class MissionProtocol:
         store: MissionStore,
         on_change: Callable[[int], None],
         notify: Callable[[int, int, str], None],
+        *,
+        alt0: float = 0.0,
+        rejections: Rejections | None = None,
+        now: Callable[[], float] | None = None,
     ) -> None:
+        self.alt0 = alt0
+        self.now = now if now is not None else (lambda: 0.0)
+        self.rejections = rejections
         self.store = store
         self.on_change = on_change
         self.notify = notify
@@ -145,12 +186,29 @@ class MissionProtocol:
     def _ack(msg: Message, result: int, mission_type: int = 0) -> MissionAck:
         return MissionAck(msg.src_system, msg.src_component, int(result), mission_type)
 
-    def handle(self, k: int, msg: Message) -> list[Message]:  # noqa: PLR0911
+    def handle(self, k: int, msg: Message) -> list[Message]:
+        """Vehicle k's replies to one mission-protocol message."""
+        out = self._handle(k, msg)
+        rej = self.rejections
+        if rej is not None:
+            for r in out:
+                if isinstance(r, MissionAck) and r.type != MavMissionResult.ACCEPTED:
+                    rej.add(k, "mission_refused")
+        return out
+
+    def _handle(self, k: int, msg: Message) -> list[Message]:  # noqa: PLR0911
         st = self.store
         partner = (msg.src_system, msg.src_component)
         if isinstance(msg, MissionCount):
             if msg.mission_type != MavMissionType.MISSION:
                 return [self._ack(msg, MavMissionResult.UNSUPPORTED, msg.mission_type)]
+            up = self._uploads.get(k)
+            if (
+                up is not None
+                and up.partner != partner
+                and self.now() - up.active_at < UPLOAD_TIMEOUT
+            ):
+                return [self._ack(msg, MavMissionResult.DENIED)]  # busy with someone else
             self._done.pop(k, None)
             if msg.count == 0:
                 self._uploads.pop(k, None)
@@ -159,7 +217,7 @@ class MissionProtocol:
                 return [self._ack(msg, MavMissionResult.ACCEPTED)]
             if msg.count > MAX_ITEMS:
                 return [self._ack(msg, MavMissionResult.NO_SPACE)]
-            self._uploads[k] = _Upload(partner, msg.count, [])
+            self._uploads[k] = _Upload(partner, msg.count, [], self.now())
             return [MissionRequestInt(msg.src_system, msg.src_component, 0, 0)]
         if isinstance(msg, MissionItemInt):
             return self._item(k, msg, partner)
@@ -221,6 +279,7 @@ class MissionProtocol:
         if msg.mission_type != MavMissionType.MISSION:
             self._uploads.pop(k, None)
             return [self._ack(msg, MavMissionResult.UNSUPPORTED, msg.mission_type)]
+        up.active_at = self.now()
         expected = len(up.items)
         if msg.seq != expected:
             return [MissionRequestInt(partner[0], partner[1], expected, 0)]
@@ -229,7 +288,7 @@ class MissionProtocol:
             return [MissionRequestInt(partner[0], partner[1], len(up.items), 0)]
         del self._uploads[k]
         items = tuple(up.items)
-        result, why = validate(items)
+        result, why = validate(items, self.alt0)
         if result != MavMissionResult.ACCEPTED:
             self.notify(k, MavSeverity.WARNING, f"Mission rejected: {why}"[:50])
             return [self._ack(msg, result)]
