@@ -25,8 +25,13 @@ _FLOAT_TAG = "tag:yaml.org,2002:float"
 _MAP_TAG = "tag:yaml.org,2002:map"
 _SEQ_TAG = "tag:yaml.org,2002:seq"
 _MERGE_TAG = "tag:yaml.org,2002:merge"
-_MAX_NODES = 200_000
-"""Bound on converted nodes, so a few nested aliases cannot expand into gigabytes."""
+MAX_NODES = 50_000
+"""Bound on the values of a document once its aliases are expanded (the paper's mission has
+about 300), so a few nested aliases cannot expand into gigabytes (a "billion laughs")."""
+MAX_ALIASES = 100
+"""Bound on alias references (``*name``) in a document."""
+MAX_DEPTH = 32
+"""Bound on the nesting of mappings and lists (a mission needs 5)."""
 
 
 class _Loader(yaml.SafeLoader):
@@ -55,6 +60,10 @@ _Loader.add_implicit_resolver(
     ),
     list("-+0123456789."),
 )
+
+
+_EventLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+"""libyaml's parser where PyYAML has it: the pre-scan is 10x faster and yields the same events."""
 
 
 class Index(int):
@@ -189,9 +198,9 @@ class _Converter:
 
     def convert(self, node: Node, path: KeyPath) -> object:
         self.count += 1
-        if self.count > _MAX_NODES:
-            if self.count == _MAX_NODES + 1:
-                self.fail(node, path, f"document too large (more than {_MAX_NODES} values)")
+        if self.count > MAX_NODES:
+            if self.count == MAX_NODES + 1:
+                self.fail(node, path, f"document too large (more than {MAX_NODES} values)")
             return None
         if id(node) in self.active:
             self.fail(node, path, "recursive alias: a node cannot contain itself")
@@ -247,12 +256,75 @@ class _Converter:
         return result
 
 
+def _prescan(text: str, source: str) -> None:
+    """:func:`_scan` with libyaml, or PyYAML's own parser where libyaml finds a syntax error
+    (so the message is PyYAML's, as for a file without the pre-scan)."""
+    if _EventLoader is yaml.SafeLoader:
+        _scan(text, source, _Loader)
+        return
+    try:
+        _scan(text, source, _EventLoader)
+    except yaml.YAMLError:
+        _scan(text, source, _Loader)
+
+
+def _scan(text: str, source: str, loader: type) -> None:
+    """Bound the work of a document before it is composed: nesting depth, alias count and
+    the number of values once aliases are expanded, all counted on the event stream.
+
+    The expanded size is exact and costs one pass: each anchored node records its expanded
+    size when it ends and an alias adds that size, so a 500-byte alias bomb is refused
+    after a few hundred events instead of being expanded.
+    """
+    stack: list[list] = []  # per open collection: [anchor, expanded size]
+    sizes: dict[str, int] = {}
+    total = aliases = 0
+
+    def refuse(event: yaml.Event, message: str) -> MissionError:
+        line = event.start_mark.line + 1 if event.start_mark else 1
+        return MissionError([format_issue(source, line, "(syntax)", message)])
+
+    def add(n: int) -> int:
+        if stack:
+            stack[-1][1] += n
+        return n
+
+    for event in yaml.parse(text, Loader=loader):
+        if isinstance(event, yaml.AliasEvent):
+            aliases += 1
+            if aliases > MAX_ALIASES:
+                raise refuse(event, f"too many aliases (more than {MAX_ALIASES})")
+            n = add(sizes.get(event.anchor, 1))
+            total += n
+        elif isinstance(event, yaml.ScalarEvent):
+            total += add(1)
+            if event.anchor is not None:
+                sizes[event.anchor] = 1
+        elif isinstance(event, yaml.CollectionStartEvent):
+            if len(stack) >= MAX_DEPTH:
+                raise refuse(event, f"nesting too deep (more than {MAX_DEPTH} levels)")
+            total += 1
+            stack.append([event.anchor, 1])
+        elif isinstance(event, yaml.CollectionEndEvent):
+            anchor, n = stack.pop()
+            if anchor is not None:
+                sizes[anchor] = n
+            add(n)
+        if total > MAX_NODES:
+            raise refuse(
+                event, f"document too large (more than {MAX_NODES} values with aliases expanded)"
+            )
+
+
 def parse_yaml(text: str, source: str = "<string>") -> Document:
     """Parse one YAML document into a :class:`Document`; any problem raises :class:`MissionError`.
 
-    An empty document gives ``data = None`` (the schema then reports what is missing).
+    An empty document gives ``data = None`` (the schema then reports what is missing). The
+    work is bounded before composing (:data:`MAX_DEPTH`, :data:`MAX_ALIASES`,
+    :data:`MAX_NODES`); only PyYAML's safe constructor builds values.
     """
     try:
+        _prescan(text, source)
         root = yaml.compose(text, Loader=_Loader)
         if root is None:
             return Document(source, None, {(): 1})
