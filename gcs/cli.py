@@ -55,7 +55,64 @@ def format_summaries(summaries: list[dict], titles: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _add_allow_disconnected(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-disconnected",
+        action="store_true",
+        help="accept a switching cycle whose union has no directed spanning tree "
+        "(an experiment: such a fleet cannot agree on a formation)",
+    )
+
+
+def _add_mqtt_args(p: argparse.ArgumentParser) -> None:
+    """Fleet, credentials and TLS of the MQTT control plane (serve and upload)."""
+    p.add_argument("--fleet", default="default", help="fleet name in the MQTT topics")
+    p.add_argument("--mqtt-username", help="MQTT user (or $FORMATION_MQTT_USERNAME)")
+    p.add_argument(
+        "--mqtt-password-file",
+        metavar="FILE",
+        help="file whose first line is the MQTT password (or $FORMATION_MQTT_PASSWORD)",
+    )
+    p.add_argument(
+        "--mqtt-password",
+        help="MQTT password on the command line (visible in ps: prefer the file or env)",
+    )
+    p.add_argument("--mqtt-ca", metavar="FILE", help="CA file for mqtts:// (TLS)")
+    p.add_argument("--mqtt-cert", metavar="FILE", help="TLS client certificate (PEM)")
+    p.add_argument("--mqtt-key", metavar="FILE", help="TLS client private key (PEM)")
+
+
+def _mqtt_settings(args, *, serve: bool = False):
+    from gcs.service.mqtt import MqttSettings
+
+    extra = {}
+    if serve:
+        extra = {
+            "max_upload_bytes": args.max_upload_bytes,
+            "upload_timeout": args.upload_timeout,
+            "allow_disconnected": args.allow_disconnected,
+        }
+        if args.upload_keys:
+            from gcs.service.signed import load_public_keys
+
+            extra["upload_keys"] = load_public_keys(args.upload_keys)
+    if args.mqtt_password:
+        log.warning("--mqtt-password is visible to every local user; use --mqtt-password-file")
+    return MqttSettings.from_url(
+        args.mqtt,
+        args.fleet,
+        username=args.mqtt_username,
+        password=args.mqtt_password,
+        password_file=args.mqtt_password_file,
+        ca_file=args.mqtt_ca,
+        cert_file=args.mqtt_cert,
+        key_file=args.mqtt_key,
+        **extra,
+    )
+
+
 def _add_override_args(p: argparse.ArgumentParser) -> None:
+    _add_allow_disconnected(p)
     p.add_argument("--delay-scale", type=float, help="multiply every delay by C")
     p.add_argument(
         "--uniform-delay",
@@ -71,7 +128,7 @@ def _load(args):
     from gcs.mission import load_mission
     from gcs.scenario import with_overrides
 
-    sc = load_mission(args.mission)
+    sc = load_mission(args.mission, allow_disconnected=args.allow_disconnected)
     return with_overrides(
         sc,
         delay_scale=args.delay_scale,
@@ -85,7 +142,7 @@ def cmd_check(args) -> int:
     from gcs.analysis import check_scenario, format_report
     from gcs.mission import load_mission
 
-    sc = load_mission(args.mission)
+    sc = load_mission(args.mission, allow_disconnected=args.allow_disconnected)
     rep = check_scenario(sc)
     print(format_report(sc, rep))
     return 0
@@ -236,26 +293,21 @@ def cmd_serve(args) -> int:
 
         if not persisted.exists():
             raise FormationError(f"--resume: no {persisted} to resume")
-        sc = load_mission(persisted)
+        sc = load_mission(persisted, allow_disconnected=args.allow_disconnected)
         progress = run_dir / "progress.json"
         if progress.exists():
             start = float(_json.loads(progress.read_text())["mission_time_s"])
         print(f"resuming {sc.name} at mission time {start:.2f} s")
     elif args.mission:
-        sc = load_mission(args.mission)
+        sc = load_mission(args.mission, allow_disconnected=args.allow_disconnected)
     else:
         raise FormationError("give --mission FILE (or --resume with a run directory)")
+    from gcs.service.mqtt import validate_fleet
+
+    validate_fleet(args.fleet)
     mqtt = None
     if args.mqtt:
-        from gcs.service.mqtt import MqttSettings
-
-        mqtt = MqttSettings.from_url(
-            args.mqtt,
-            args.fleet,
-            username=args.mqtt_username,
-            password=args.mqtt_password,
-            ca_file=args.mqtt_ca,
-        )
+        mqtt = _mqtt_settings(args, serve=True)
     clock = WallClock() if args.speed == 1 else ScaledClock(args.speed)
     duration = math.inf if args.forever else args.duration
     opts = ServiceOptions(
@@ -308,14 +360,18 @@ def cmd_upload(args) -> int:
     from gcs.mission import load_mission
     from gcs.service.upload import upload
 
+    settings = _mqtt_settings(args)  # a bad fleet name or credential fails before the mission
     try:
-        load_mission(args.mission)
+        load_mission(args.mission, allow_disconnected=args.allow_disconnected)
     except FormationError as err:
         print(f"rejected locally:\n{err}", file=sys.stderr)
         return 1
-    ack = asyncio.run(
-        upload(Path(args.mission).read_bytes(), args.mqtt, args.fleet, timeout=args.timeout)
-    )
+    data = Path(args.mission).read_bytes()
+    if args.sign_key:
+        from gcs.service.signed import load_private_key, sign_upload
+
+        data = sign_upload(data, load_private_key(args.sign_key))
+    ack = asyncio.run(upload(data, timeout=args.timeout, settings=settings))
     if ack is None:
         print(f"no ack from fleet {args.fleet!r} within {args.timeout:g} s", file=sys.stderr)
         return 1
@@ -335,6 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("check", help="validate a mission and analyse its graphs and delays")
     c.add_argument("mission")
+    _add_allow_disconnected(c)
     c.set_defaults(func=cmd_check)
 
     o = sub.add_parser("offline", help="simulate a mission offline and write a report")
@@ -367,11 +424,30 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fly the mission persisted in --run-dir from where it was",
     )
-    sv.add_argument("--mqtt", metavar="URL", help="mqtt://[user:pass@]HOST[:PORT] control plane")
-    sv.add_argument("--fleet", default="default", help="fleet name in the MQTT topics")
-    sv.add_argument("--mqtt-username")
-    sv.add_argument("--mqtt-password")
-    sv.add_argument("--mqtt-ca", help="CA file for mqtts:// (TLS)")
+    sv.add_argument(
+        "--mqtt", metavar="URL", help="mqtt://HOST[:PORT] control plane (mqtts:// for TLS)"
+    )
+    _add_mqtt_args(sv)
+    sv.add_argument(
+        "--max-upload-bytes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="largest mission upload accepted (default 256 KiB)",
+    )
+    sv.add_argument(
+        "--upload-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds an upload's validation may take (default 10)",
+    )
+    sv.add_argument(
+        "--upload-keys",
+        metavar="DIR",
+        help="accept only uploads signed by an Ed25519 public key (*.pub, PEM) in DIR",
+    )
+    _add_allow_disconnected(sv)
     sv.add_argument(
         "--signing-key",
         metavar="FILE",
@@ -402,9 +478,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     up = sub.add_parser("upload", help="upload a mission to a running daemon over MQTT")
     up.add_argument("mission")
-    up.add_argument("--mqtt", required=True, metavar="URL")
-    up.add_argument("--fleet", default="default")
+    up.add_argument("--mqtt", required=True, metavar="URL", help="mqtt://HOST[:PORT] or mqtts://")
+    _add_mqtt_args(up)
     up.add_argument("--timeout", type=float, default=10.0)
+    up.add_argument(
+        "--sign-key",
+        metavar="FILE",
+        help="sign the upload with this Ed25519 private key (PEM, mode 600)",
+    )
+    _add_allow_disconnected(up)
     up.set_defaults(func=cmd_upload)
 
     rp = sub.add_parser("report", help="draw the Fig. 3 panels of a run directory")

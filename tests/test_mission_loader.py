@@ -24,7 +24,8 @@ RECONFIGURE = MISSIONS / "paper-reconfigure.yaml"
 GOOD = SECTION4.read_text(encoding="utf-8")
 TOP_KEYS = (
     "name, description, fleet, formations, initial_formation, reference, gains, autopilot, "
-    "limits, pinning, topologies, switching, delays, events, simulation, mode, projection, seed"
+    "limits, pinning, topologies, switching, delays, events, simulation, mode, projection, seed, "
+    "safety"
 )
 
 
@@ -134,7 +135,7 @@ def test_load_mission_text_and_events_carry_forward() -> None:
         "simulation:",
         "events:\n"
         "  - {at: 10, reference: {heading_deg: 90}}\n"
-        "  - {at: 20, switching: {sequence: [G1], union: true}}\n"
+        "  - {at: 20, switching: {sequence: [G1, G2, G3], union: true}}\n"
         "  - {at: 30, reference: {altitude: 1000 ft}, switching: {dwell: 1 s}}\n"
         "simulation:",
     )
@@ -144,11 +145,16 @@ def test_load_mission_text_and_events_carry_forward() -> None:
     assert [p.start for p in sc.phases] == [0.0, 10.0, 20.0, 30.0]
     assert p1.reference.velocity == pytest.approx((0.0, 50.0, 0.0))
     assert p1.switching == p0.switching
-    assert (p2.switching.sequence, p2.switching.dwell, p2.switching.union) == (("G1",), 0.5, True)
+    assert p2.switching.sequence == ("G1", "G2", "G3")
+    assert (p2.switching.dwell, p2.switching.union) == (0.5, True)
     assert p2.reference == p1.reference
     assert p3.reference.altitude == pytest.approx(304.8)
     assert p3.reference.velocity == p1.reference.velocity
-    assert (p3.switching.sequence, p3.switching.dwell, p3.switching.union) == (("G1",), 1.0, True)
+    assert (p3.switching.sequence, p3.switching.dwell, p3.switching.union) == (
+        ("G1", "G2", "G3"),
+        1.0,
+        True,
+    )
     assert {p.formation for p in sc.phases} == {"arrowhead"}
 
 
@@ -158,7 +164,7 @@ def test_defaults_multicopter_partial_limits_and_delay_models() -> None:
         .replace("  speed: [10, 600]               # m/s\n", "")
         .replace("  accel: [-5 g, 5 g]             # tangential acceleration (Eq. 6 v-dot)\n", "")
         .replace("  heading_rate: [-90 deg/s, 90 deg/s]   # +-pi/2 rad/s\n", "")
-        .replace("climb_rate: [-30, 30]", "climb_rate: [-2, inf]")
+        .replace("climb_rate: [-30, 30]", "climb_rate: [-2, 4]")
         .replace(
             "    tau3: {model: sinusoid, bound: 0.08, frequency: 0.5, phase: 2.0}",
             "    tau3: {model: random, bound: 80 ms}\n    tau4: {model: constant, value: 0.05}\n"
@@ -171,7 +177,7 @@ def test_defaults_multicopter_partial_limits_and_delay_models() -> None:
     lim = sc.limits
     assert (lim.v_min, lim.v_max, lim.a_min, lim.a_max) == (0.0, 15.0, -5.0, 5.0)
     assert (lim.omega_min, lim.omega_max) == (-math.inf, math.inf)
-    assert (lim.zdot_min, lim.zdot_max) == (-2.0, math.inf)
+    assert (lim.zdot_min, lim.zdot_max) == (-2.0, 4.0)
     assert (lim.zddot_min, lim.zddot_max) == (-5.0, 5.0)
     rnd, const = sc.delay_classes[2], sc.delay_classes[3]
     assert (rnd.name, rnd.model, rnd.bound, rnd.knot_spacing, rnd.seed) == (
@@ -284,7 +290,7 @@ def test_missing_formation_offset(tmp_path: Path) -> None:
 
 def test_non_positive_gain(tmp_path: Path) -> None:
     path, text = edit(tmp_path, "k2: 1.1,", "k2: 0,")
-    assert issues_of(path) == (f"{path}:{line_of(text, 'gains:')}: gains.k2: must be > 0, got 0",)
+    assert issues_of(path) == (f"{path}:{line_of(text, 'gains:')}: gains.k2: must be >= 0.001, got 0",)
 
 
 def test_non_positive_time_with_unit(tmp_path: Path) -> None:
@@ -306,7 +312,7 @@ def test_limit_must_contain_zero(tmp_path: Path) -> None:
     path, text = edit(tmp_path, "accel: [-5 g, 5 g]", "accel: [1 g, 5 g]")
     line = line_of(text, "  accel:")
     assert issues_of(path) == (
-        f"{path}:{line}: limits.accel: must contain 0 (min <= 0 <= max), got [9.81, 49.05] m/s^2",
+        f"{path}:{line}: limits.accel: must contain 0 (min < 0 < max), got [9.81, 49.05] m/s^2",
     )
 
 
@@ -596,7 +602,7 @@ def test_quantity_infinity_only_where_allowed() -> None:
         (
             "3 furlong",
             Dimension.LENGTH,
-            "unknown unit 'furlong' in '3 furlong'; for a length use one of m, ft",
+            "unknown unit 'furlong' in '3 furlong'; for a length use one of m, ft, km",
         ),
         (
             "fast",

@@ -6,5 +6,6 @@ in one :class:`MissionError` whose ``issues`` read ``file:line: key.path: messag
 
 from gcs.errors import MissionError
 from gcs.mission.compile import load_mission, load_mission_text
+from gcs.mission.safety import FlightConstraints
 
-__all__ = ["MissionError", "load_mission", "load_mission_text"]
+__all__ = ["FlightConstraints", "MissionError", "load_mission", "load_mission_text"]

@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from gcs.errors import MissionError
+from gcs.mission.safety import FlightConstraints, in_flight_issues, safety_issues
 from gcs.mission.schema import (
     LimitsSpec,
     MissionSpec,
@@ -169,8 +170,19 @@ def compile_mission(spec: MissionSpec, source: str) -> Scenario:
     )
 
 
-def load_mission_text(text: str, source: str = "<string>") -> Scenario:
+def load_mission_text(
+    text: str,
+    source: str = "<string>",
+    *,
+    allow_disconnected: bool = False,
+    flying: FlightConstraints | None = None,
+) -> Scenario:
     """Parse, validate and compile mission YAML ``text``; ``source`` names it in messages.
+
+    After the schema and the cross-checks, the safety checks of :mod:`.safety` run on the
+    compiled mission (``allow_disconnected`` lets a switching cycle without a directed
+    spanning tree through, for experiments). ``flying``: the mission is an upload to a
+    fleet in the air, which it may not change (fleet, Δt, profile, autopilot, limits).
 
     Raises :class:`MissionError` (and nothing else) for bad content, listing every issue.
     """
@@ -179,10 +191,16 @@ def load_mission_text(text: str, source: str = "<string>") -> Scenario:
     issues = cross_check(spec, doc)
     if issues:
         raise MissionError(issues)
-    return compile_mission(spec, source)
+    sc = compile_mission(spec, source)
+    issues = safety_issues(spec, doc, sc, allow_disconnected=allow_disconnected)
+    if flying is not None:
+        issues = doc.by_line([*issues, *in_flight_issues(spec, doc, sc, flying)])
+    if issues:
+        raise MissionError(issues)
+    return sc
 
 
-def load_mission(path: str | os.PathLike[str]) -> Scenario:
+def load_mission(path: str | os.PathLike[str], *, allow_disconnected: bool = False) -> Scenario:
     """Load the mission file at ``path``; ``Scenario.source`` is the path as given."""
     source = os.fspath(path)
-    return load_mission_text(read_source(source), source)
+    return load_mission_text(read_source(source), source, allow_disconnected=allow_disconnected)

@@ -102,9 +102,13 @@ class VehicleSpec(_Model):
     climb_rate: Speed = 0.0
 
 
+MAX_VEHICLES = 255
+"""One MAVLink system id (1..255) per vehicle."""
+
+
 class FleetSpec(_Model):
     profile: Literal["fixed-wing", "multicopter"]
-    vehicles: tuple[VehicleSpec, ...] = Field(min_length=1)
+    vehicles: tuple[VehicleSpec, ...] = Field(min_length=1, max_length=MAX_VEHICLES)
 
 
 class ReferenceSpec(_Model):
@@ -123,18 +127,28 @@ class ReferenceChange(_Model):
     altitude: Length | None = None
 
 
+GAIN_MIN = 1e-3
+GAIN_MAX = 100.0
+"""Sane bounds of every consensus gain (the paper's are 0.6, 1.1, 0.66): a gain of 1e300
+turns the first tick's command into an overflow, one of 1e-9 into a fleet that never forms."""
+Gain = Annotated[float, Field(ge=GAIN_MIN, le=GAIN_MAX, allow_inf_nan=False)]
+TAU_MAX = 1000.0
+"""Bound (s) of the autopilot time constants (Table 2 has 10, 0.3, 0.3)."""
+TimeConstant = Annotated[Time, Field(gt=0, le=TAU_MAX)]
+
+
 class GainsSpec(_Model):
-    k1: PositiveNumber
-    k2: PositiveNumber
-    k3: PositiveNumber
+    k1: Gain
+    k2: Gain
+    k3: Gain
     velocity_gain: Literal["2/k2", "k2"] = "2/k2"
-    alpha: PositiveNumber = 1.0
+    alpha: Gain = 1.0
 
 
 class AutopilotSpec(_Model):
-    tau_v: PositiveTime
-    tau_z: PositiveTime
-    tau_zdot: PositiveTime
+    tau_v: TimeConstant
+    tau_z: TimeConstant
+    tau_zdot: TimeConstant
 
 
 class LimitsSpec(_Model):
@@ -224,6 +238,37 @@ class EventSpec(_Model):
         return self
 
 
+DEFAULT_MIN_ALTITUDE = 20.0
+"""m above the origin's ground: no commanded altitude (z* + r_i.z) may be lower."""
+DEFAULT_GEOFENCE_RADIUS = 20_000.0
+"""m about the origin, horizontally (the paper's mission flies 7.6 km)."""
+
+
+class GeofenceSpec(_Model):
+    """Where the fleet may fly, horizontally, about the origin: a radius or a polygon."""
+
+    radius: Annotated[Length, Field(gt=0)] | None = None
+    polygon: tuple[tuple[Length, Length], ...] | None = Field(default=None, min_length=3)
+    """Vertices [x, y] (m, x east, y north) in order; the origin need not be inside."""
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> GeofenceSpec:
+        if (self.radius is None) == (self.polygon is None):
+            raise _fail("geofence", "give exactly one of 'radius' or 'polygon'")
+        return self
+
+
+class SafetySpec(_Model):
+    """Semantic limits checked at load and at upload (missions/README.md, ``safety``)."""
+
+    min_altitude: Length = DEFAULT_MIN_ALTITUDE
+    geofence: GeofenceSpec = GeofenceSpec(radius=DEFAULT_GEOFENCE_RADIUS)
+    max_speed: Annotated[Speed, Field(gt=0)] | None = None
+    """None: no bound beyond ``limits.speed`` (the profile default: fixed-wing 600 m/s)."""
+    allow_beyond_margin: bool = False
+    """Fly delays beyond the uniform-delay margin (an experiment, not a flight)."""
+
+
 class SimulationSpec(_Model):
     duration: PositiveTime
     dt: PositiveTime = 0.01
@@ -250,6 +295,7 @@ class MissionSpec(_Model):
     mode: Literal["corrected", "paper", "basic"] = "corrected"
     projection: Literal["tangential", "paper", "off"] | None = None
     seed: int = Field(default=0, ge=0)
+    safety: SafetySpec = SafetySpec()
 
 
 # --- pydantic errors -> "file:line: key.path: message" ------------------------------------

@@ -37,6 +37,7 @@ _NOUN = {
 UNITS: dict[str, tuple[Dimension, float]] = {
     "m": (Dimension.LENGTH, 1.0),
     "ft": (Dimension.LENGTH, 0.3048),
+    "km": (Dimension.LENGTH, 1000.0),
     "m/s": (Dimension.SPEED, 1.0),
     "km/h": (Dimension.SPEED, 1.0 / 3.6),
     "kn": (Dimension.SPEED, 1852.0 / 3600.0),

@@ -7,6 +7,7 @@ the topology; the second duplicate, not the first) so the line points where to e
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -20,6 +21,9 @@ from gcs.mission.schema import (
     SwitchingSpec,
 )
 from gcs.mission.yamlsource import Document, Index, KeyPath, format_path
+
+UNBOUNDED_LIMITS = frozenset({"heading_rate"})
+"""Limits that may be infinite (a multicopter yaws freely); every other one must be finite."""
 
 SELF_CLASS = "self"
 """The compiled name of the ``delays.self`` process; not available to ``delays.links``."""
@@ -77,13 +81,19 @@ class _Checker:
                 continue
             lo, hi = bound
             path = ("limits", name)
-            if not lo < hi:
+            if name not in UNBOUNDED_LIMITS and not (math.isfinite(lo) and math.isfinite(hi)):
+                message = (
+                    f"must be finite, got [{lo:g}, {hi:g}] {unit} (only heading_rate may be "
+                    "unlimited)"
+                )
+                self.add(path, message)
+            elif not lo < hi:
                 message = f"inconsistent limits: min {lo:g} {unit} is not below max {hi:g} {unit}"
                 self.add(path, message)
             elif name == "speed" and lo < 0:
                 self.add(path, f"the minimum speed must be >= 0, got {lo:g} m/s")
-            elif name != "speed" and not lo <= 0 <= hi:
-                self.add(path, f"must contain 0 (min <= 0 <= max), got [{lo:g}, {hi:g}] {unit}")
+            elif name != "speed" and not lo < 0 < hi:
+                self.add(path, f"must contain 0 (min < 0 < max), got [{lo:g}, {hi:g}] {unit}")
 
     def delays(self) -> set[str]:
         """Check the delay processes; returns the usable link class names."""

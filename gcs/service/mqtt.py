@@ -20,7 +20,13 @@ control loop, every broker wait is bounded, and a lost broker is reconnected wit
 jittered exponential backoff (0.5 s doubling to 30 s). Policy while the broker is away:
 telemetry and metrics are *dropped*, not queued (counted in ``dropped``); the retained
 state is re-published on every reconnect, so a dashboard sees the present, not a backlog.
-An upload is acknowledged only once validated; an invalid one changes nothing.
+
+An upload is acknowledged only once validated; an invalid one changes nothing. It is
+checked for size (``max_upload_bytes``) and UTF-8 here, then parsed, checked and compiled
+in a worker process (:mod:`gcs.service.validator`) with a time bound, so the control tick
+never waits for it; the ack names the reason of a refusal. Credentials come from a file or
+the environment (:func:`resolve_password`), never from the log; TLS may carry a client
+certificate (docs/mqtt.md).
 """
 
 from __future__ import annotations
@@ -30,18 +36,78 @@ import hashlib
 import json
 import logging
 import math
+import os
 import random
+import re
 import ssl
-from dataclasses import dataclass
-from urllib.parse import urlparse
+import stat
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import unquote, urlparse
 
 import aiomqtt
 import numpy as np
 
 from gcs.errors import ConfigError, MissionError
-from gcs.mission import load_mission_text
+from gcs.mission import FlightConstraints
 
 log = logging.getLogger("gcs.mqtt")
+
+DEFAULT_MAX_UPLOAD_BYTES = 256 * 1024
+"""Largest mission upload accepted (bytes); the shipped missions are about 3 KB."""
+DEFAULT_UPLOAD_TIMEOUT = 10.0
+"""Seconds a validation may take before its worker is killed and the upload refused."""
+PASSWORD_ENV = "FORMATION_MQTT_PASSWORD"
+USERNAME_ENV = "FORMATION_MQTT_USERNAME"
+FLEET_NAME_MAX = 64
+_FLEET_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+
+
+def validate_fleet(name: str) -> str:
+    """A fleet name fit for one MQTT topic level: 1..64 of ``A-Z a-z 0-9 _ . -``.
+
+    ``+``, ``#`` and ``/`` would turn ``formation/<fleet>/...`` into a wildcard or another
+    topic; an empty name into ``formation//...``.
+    """
+    if not isinstance(name, str) or not name:
+        raise ConfigError("fleet name must not be empty")
+    if len(name) > FLEET_NAME_MAX:
+        raise ConfigError(f"fleet name is {len(name)} characters long; at most {FLEET_NAME_MAX}")
+    if not _FLEET_NAME.fullmatch(name):
+        bad = sorted({c for c in name if not _FLEET_NAME.fullmatch(c)})
+        raise ConfigError(
+            f"fleet name {name!r} has {' '.join(map(repr, bad))}: use letters, digits, "
+            "'_', '.' and '-' only (no MQTT wildcards '+' '#' or level separator '/')"
+        )
+    return name
+
+
+def resolve_password(
+    password_file: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] | None = None,
+) -> str | None:
+    """The MQTT password from ``password_file`` (its first line), else ``$FORMATION_MQTT_PASSWORD``.
+
+    A file others may read is used with a warning (``chmod 600`` it); the password itself
+    is never logged.
+    """
+    env = os.environ if env is None else env
+    if password_file is not None:
+        path = Path(password_file)
+        try:
+            mode = path.stat().st_mode
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"cannot read the MQTT password file {path}: {exc}") from None
+        if mode & (stat.S_IRGRP | stat.S_IROTH):
+            log.warning("MQTT password file %s is readable by others: chmod 600 it", path)
+        password = text.splitlines()[0] if text.strip() else ""
+        if not password:
+            raise ConfigError(f"the MQTT password file {path} is empty")
+        return password
+    return env.get(PASSWORD_ENV) or None
 
 
 @dataclass(frozen=True)
@@ -50,11 +116,31 @@ class MqttSettings:
     port: int = 1883
     fleet: str = "default"
     username: str | None = None
-    password: str | None = None
+    password: str | None = field(default=None, repr=False)
     tls: bool = False
     ca_file: str | None = None
+    cert_file: str | None = None
+    """Client certificate (PEM) for TLS client authentication; with ``key_file``."""
+    key_file: str | None = None
     telemetry_hz: float = 5.0
     metrics_hz: float = 2.0
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES
+    upload_timeout: float = DEFAULT_UPLOAD_TIMEOUT
+    allow_disconnected: bool = False
+    """Accept uploads whose switching cycle has no directed spanning tree (experiments)."""
+    upload_keys: tuple[bytes, ...] = field(default=(), repr=False)
+    """Raw Ed25519 public keys of the operators; non-empty: every upload must be signed."""
+
+    def __post_init__(self) -> None:
+        validate_fleet(self.fleet)
+        if not 0 < self.port < 65536:
+            raise ConfigError(f"MQTT port {self.port} is not in 1..65535")
+        if self.max_upload_bytes <= 0 or not self.upload_timeout > 0:
+            raise ConfigError("max_upload_bytes and upload_timeout must be positive")
+        if (self.cert_file is None) != (self.key_file is None):
+            raise ConfigError("a TLS client certificate needs both --mqtt-cert and --mqtt-key")
+        if self.cert_file is not None and not self.tls:
+            raise ConfigError("a TLS client certificate needs TLS: use an mqtts:// URL")
 
     @property
     def prefix(self) -> str:
@@ -62,18 +148,62 @@ class MqttSettings:
 
     @staticmethod
     def from_url(url: str, fleet: str = "default", **kw) -> MqttSettings:
-        """``mqtt://[user:pass@]host[:port]`` or ``mqtts://...`` (TLS, default port 8883)."""
+        """``mqtt://[user@]host[:port]`` or ``mqtts://...`` (TLS, default port 8883).
+
+        ``username``/``password`` keywords win over the URL's (which shows in ``ps``);
+        ``password_file`` and the environment (:func:`resolve_password`,
+        ``$FORMATION_MQTT_USERNAME``) fill in what neither gives. Keywords that are
+        ``None`` are ignored, so a CLI can pass its options through.
+        """
         u = urlparse(url)
         if u.scheme not in ("mqtt", "mqtts") or not u.hostname:
             raise ConfigError(f"bad MQTT URL {url!r}: expected mqtt://HOST[:PORT]")
+        try:
+            port = u.port
+        except ValueError:
+            raise ConfigError(f"bad MQTT URL {url!r}: the port is not a number") from None
         tls = u.scheme == "mqtts"
+        kw = {k: v for k, v in kw.items() if v is not None}
+        env = kw.pop("env", os.environ)
+        password_file = kw.pop("password_file", None)
+        username = kw.pop("username", None) or (unquote(u.username) if u.username else None)
+        password = kw.pop("password", None) or (unquote(u.password) if u.password else None)
+        if password is None:
+            password = resolve_password(password_file, env)
+        elif password_file is not None:
+            raise ConfigError("give the MQTT password once: in a file or in the URL, not both")
         return MqttSettings(
             host=u.hostname,
-            port=u.port or (8883 if tls else 1883),
+            port=port or (8883 if tls else 1883),
             fleet=fleet,
-            username=u.username or kw.pop("username", None),
-            password=u.password or kw.pop("password", None),
+            username=username or env.get(USERNAME_ENV) or None,
+            password=password,
             tls=tls,
+            **kw,
+        )
+
+    def tls_context(self) -> ssl.SSLContext | None:
+        """The client's TLS context (server verified against ``ca_file`` or the system
+        store; the client certificate if given), or None without TLS."""
+        if not self.tls:
+            return None
+        try:
+            ctx = ssl.create_default_context(cafile=self.ca_file)
+            if self.cert_file is not None:
+                ctx.load_cert_chain(self.cert_file, self.key_file)
+        except (OSError, ssl.SSLError) as exc:
+            raise ConfigError(f"MQTT TLS setup failed: {exc}") from None
+        return ctx
+
+    def client(self, identifier: str, **kw) -> aiomqtt.Client:
+        """An aiomqtt client with these credentials and TLS settings."""
+        return aiomqtt.Client(
+            self.host,
+            self.port,
+            username=self.username,
+            password=self.password,
+            tls_context=self.tls_context(),
+            identifier=identifier,
             **kw,
         )
 
@@ -83,6 +213,8 @@ class MqttBridge:
     its own; cancel it. ``service`` is a :class:`gcs.service.service.FormationService`."""
 
     def __init__(self, settings: MqttSettings, service, *, seed: int = 0) -> None:
+        from gcs.service.validator import UploadValidator
+
         self.s = settings
         self.svc = service
         self.rng = random.Random(seed)
@@ -91,28 +223,32 @@ class MqttBridge:
         self.dropped = 0
         self.published = 0
         self.acks: list[dict] = []
+        self.uploads: Counter[str] = Counter()
+        """Uploads by outcome: ``accepted`` or the kind of refusal (``too_large``,
+        ``not_utf8``, ``unsigned``, ``bad_signature``, ``invalid``, ``fleet``)."""
+        self.validator = UploadValidator(settings.upload_timeout)
 
     def _client(self) -> aiomqtt.Client:
         s = self.s
         will = aiomqtt.Will(
             f"{s.prefix}/state", json.dumps({"status": "offline"}), qos=1, retain=True
         )
-        tls_context = None
-        if s.tls:
-            tls_context = ssl.create_default_context(cafile=s.ca_file)
-        return aiomqtt.Client(
-            s.host,
-            s.port,
-            username=s.username,
-            password=s.password,
+        return s.client(
+            f"formation-service-{s.fleet}-{self.rng.randrange(1 << 30)}",
             will=will,
-            tls_context=tls_context,
             timeout=5.0,
             keepalive=10,
-            identifier=f"formation-service-{s.fleet}-{self.rng.randrange(1 << 30)}",
+            max_queued_incoming_messages=64,
         )
 
     async def run(self) -> None:
+        try:
+            await asyncio.to_thread(self.validator.start)
+            await self._run()
+        finally:
+            self.validator.close()
+
+    async def _run(self) -> None:
         backoff = 0.5
         while True:
             try:
@@ -255,26 +391,60 @@ class MqttBridge:
         async for message in client.messages:
             payload = message.payload
             data = payload if isinstance(payload, bytes | bytearray) else str(payload).encode()
-            ack = self.handle_upload(bytes(data), str(message.topic))
+            del payload, message  # a refused 10 MB upload is not kept while validating
+            ack = await self.handle_upload(bytes(data), f"{self.s.prefix}/mission/upload")
+            del data
             self.acks.append(ack)
+            del self.acks[:-100]
             await self._pub(client, f"{self.s.prefix}/mission/ack", ack, qos=1)
 
-    def handle_upload(self, data: bytes, topic: str) -> dict:
-        """Validate an uploaded mission and hand it to the service; the ack to publish."""
+    def _refuse(self, base: dict, kind: str, errors: list[str]) -> dict:
+        self.uploads[kind] += 1
+        log.warning("refused mission upload (%s): %s", kind, errors[0] if errors else "")
+        return base | {"errors": errors, "reason": kind}
+
+    async def handle_upload(self, data: bytes, topic: str) -> dict:
+        """Check an uploaded mission (size and encoding here, the rest in the worker) and
+        hand it to the service; the ack to publish. Never raises for bad content."""
         digest = hashlib.sha256(data).hexdigest()
         base = {"sha256": digest, "accepted": False, "mission": None, "errors": []}
+        cap = self.s.max_upload_bytes
+        if len(data) > cap:
+            return self._refuse(
+                base,
+                "too_large",
+                [f"{topic}:0: (file): the upload is {len(data)} bytes; at most {cap} are accepted"],
+            )
+        if self.s.upload_keys:
+            from gcs.service.signed import SignatureError, verify_upload
+
+            try:
+                data = verify_upload(data, self.s.upload_keys)
+            except SignatureError as err:
+                return self._refuse(base, err.kind, [f"{topic}:0: (file): {err}"])
         try:
             text = data.decode("utf-8")
-        except UnicodeDecodeError:
-            return base | {"errors": [f"{topic}:0: (file): the upload is not UTF-8 text"]}
+        except UnicodeDecodeError as exc:
+            line = data.count(b"\n", 0, exc.start) + 1
+            return self._refuse(
+                base,
+                "not_utf8",
+                [
+                    f"{topic}:{line}: (file): the upload is not UTF-8 text (byte "
+                    f"0x{data[exc.start]:02x} at offset {exc.start})"
+                ],
+            )
+        flying = FlightConstraints.of(self.svc.scenario)
         try:
-            sc = load_mission_text(text, source=topic)
+            sc = await self.validator.validate(
+                text, topic, allow_disconnected=self.s.allow_disconnected, flying=flying
+            )
         except MissionError as err:
-            log.warning("rejected mission upload: %d problem(s)", len(err.issues))
-            return base | {"errors": list(err.issues)}
+            return self._refuse(base, "invalid", list(err.issues))
         try:
             at = self.svc.switch_mission(sc, text)
         except ConfigError as err:
-            return base | {"mission": sc.name, "errors": [f"{topic}:0: fleet: {err}"]}
+            return self._refuse(base | {"mission": sc.name}, "fleet", [f"{topic}:0: fleet: {err}"])
+        self.uploads["accepted"] += 1
         log.info("accepted mission %s from MQTT", sc.name)
         return base | {"accepted": True, "mission": sc.name, "effective_at_s": at}

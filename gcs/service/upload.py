@@ -5,33 +5,52 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import uuid
 
 import aiomqtt
 
+from gcs.errors import FormationError
 from gcs.service.mqtt import MqttSettings
 
 
-async def upload(data: bytes, url: str, fleet: str, *, timeout: float = 10.0) -> dict | None:
-    """Publish ``data`` to ``formation/<fleet>/mission/upload``; the matching ack or None.
+class UploadError(FormationError, ConnectionError):
+    """The broker refused the connection (credentials, TLS) or could not be reached."""
 
-    The ack is matched by the SHA-256 of the upload, so concurrent uploads do not mix.
+
+async def upload(
+    data: bytes,
+    url: str | None = None,
+    fleet: str = "default",
+    *,
+    timeout: float = 10.0,
+    settings: MqttSettings | None = None,
+) -> dict | None:
+    """Publish ``data`` to ``formation/<fleet>/mission/upload``; the matching ack, or None
+    when none came within ``timeout``.
+
+    ``settings`` (credentials, TLS) wins over ``url`` and ``fleet``. The ack is matched by
+    the SHA-256 of the upload, so concurrent uploads do not mix. A broker that refuses the
+    connection raises :class:`UploadError`; one that accepts the connection but drops the
+    publish (an ACL without the operator role) gives no ack, so None.
     """
-    s = MqttSettings.from_url(url, fleet)
+    s = settings if settings is not None else MqttSettings.from_url(url, fleet)
     digest = hashlib.sha256(data).hexdigest()
     try:
         async with asyncio.timeout(timeout):
-            async with aiomqtt.Client(
-                s.host, s.port, username=s.username, password=s.password, timeout=timeout
-            ) as client:
-                await client.subscribe(f"{s.prefix}/mission/ack", qos=1)
-                await client.publish(f"{s.prefix}/mission/upload", data, qos=1)
-                async for msg in client.messages:
+            async with s.client(f"formation-upload-{uuid.uuid4().hex[:12]}", timeout=timeout) as c:
+                await c.subscribe(f"{s.prefix}/mission/ack", qos=1)
+                await c.publish(f"{s.prefix}/mission/upload", data, qos=1)
+                async for msg in c.messages:
                     try:
                         ack = json.loads(bytes(msg.payload))
                     except (TypeError, ValueError):
                         continue
                     if isinstance(ack, dict) and ack.get("sha256") == digest:
                         return ack
-    except (TimeoutError, aiomqtt.MqttError):
+    except TimeoutError:
         return None
+    except aiomqtt.MqttCodeError as err:
+        raise UploadError(f"the MQTT broker {s.host}:{s.port} refused the upload: {err}") from None
+    except (aiomqtt.MqttError, OSError) as err:
+        raise UploadError(f"MQTT broker {s.host}:{s.port}: {err}") from None
     return None
