@@ -23,16 +23,28 @@ x-formation-image: &formation-image
 services:
   mosquitto:
     image: eclipse-mosquitto:2
-    volumes:
+    volumes:                      # accounts and topic ACL: docs/mqtt.md
       - type: bind
         source: ./mosquitto.conf
         target: /mosquitto/config/mosquitto.conf
         read_only: true
+      - type: bind
+        source: ./mosquitto.passwd
+        target: /mosquitto/config/mosquitto.passwd
+        read_only: true
+      - type: bind
+        source: ./mosquitto.acl
+        target: /mosquitto/config/mosquitto.acl
+        read_only: true
+      - type: bind
+        source: ./health.acl
+        target: /mosquitto/config/health.acl
+        read_only: true
     ports:
-      - "${MQTT_PORT:-1883}:1883"   # mosquitto_sub from the host (docs/docker.md)
+      - "${MQTT_PORT:-1883}:1883"   # mosquitto_sub -u monitor from the host (docs/docker.md)
     networks: [formation]
-    healthcheck:
-      test: ["CMD", "mosquitto_sub", "-h", "127.0.0.1", "-p", "1883",
+    healthcheck:                  # the loopback-only anonymous $SYS listener
+      test: ["CMD", "mosquitto_sub", "-h", "127.0.0.1", "-p", "1884",
              "-t", "$$SYS/broker/version", "-C", "1", "-W", "3"]
       interval: 5s
       timeout: 5s
@@ -53,11 +65,17 @@ services:
               "--speed", "${SPEED:-1}",
               "--duration", "${DURATION:-150}",
               "--connect-timeout", "120",
-              "--mqtt", "mqtt://mosquitto:1883", "--fleet", "demo"]
+              "--mqtt", "mqtt://mosquitto:1883", "--fleet", "demo",
+              "--mqtt-username", "daemon",
+              "--mqtt-password-file", "/run/secrets/mqtt-daemon.password"]
     volumes:
       - type: bind
         source: ../missions/paper-section4.yaml
         target: /missions/paper-section4.yaml
+        read_only: true
+      - type: bind
+        source: ./mqtt/daemon.password
+        target: /run/secrets/mqtt-daemon.password
         read_only: true
       - type: volume
         source: runs

@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 COMPOSE_FILE = DOCKER / "compose.yaml"
 PYTHON_MODULES = ("gcs", "vehicle_sim", "protocol.linkemu")
-MQTT_FLAGS = ("--mqtt", "--fleet")
+MQTT_FLAGS = ("--mqtt", "--fleet", "--mqtt-username", "--mqtt-password-file")
 SERVICE_SECONDS = 5.0
 
 
@@ -524,10 +524,23 @@ def test_udp_bound_healthcheck_script():
 
 @pytest.mark.skipif(shutil.which("mosquitto") is None, reason="no mosquitto binary")
 def test_mosquitto_conf_starts_a_broker_that_passes_its_healthcheck(compose, tmp_path):
-    port = free_port_block(1)
-    with broker(tmp_path, port) as proc:
-        hc = healthcheck_argv(compose, "mosquitto", {1883: port}, {})
+    port = free_port_block(2)
+    with broker(tmp_path, port, port + 1) as proc:
+        hc = healthcheck_argv(compose, "mosquitto", {1883: port, 1884: port + 1}, {})
         wait_healthy("mosquitto", hc, proc, tmp_path, timeout=10)
+        # the control plane refuses anonymous clients; the daemon's shipped account logs in
+        anon = subprocess.run(
+            ["mosquitto_sub", "-h", "127.0.0.1", "-p", str(port), "-t", "x", "-C", "1", "-W", "2"],
+            check=False, capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+        assert anon.returncode != 0 and "not authorised" in (anon.stdout + anon.stderr).lower()
+        password = (DOCKER / "mqtt" / "daemon.password").read_text().strip()
+        daemon = subprocess.run(
+            ["mosquitto_pub", "-h", "127.0.0.1", "-p", str(port), "-u", "daemon", "-P", password,
+             "-t", "formation/demo/state", "-m", "{}"],
+            check=False, capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+        assert daemon.returncode == 0, daemon.stderr
 
 
 # ------------------------------------------------------------------ the stack on loopback
@@ -603,15 +616,27 @@ def tail(logs: Path, name: str, lines: int = 25) -> str:
     return "\n".join(text)
 
 
+def mosquitto_mounts(compose: dict) -> dict[str, Path]:
+    """Container path → host path of the broker's configuration files."""
+    return mount_paths(compose["services"]["mosquitto"])
+
+
 @contextlib.contextmanager
-def broker(tmp: Path, port: int):
-    """Mosquitto started from docker/mosquitto.conf, its listener moved to ``port``."""
+def broker(tmp: Path, port: int, health_port: int, passwd: Path | None = None):
+    """Mosquitto started from docker/mosquitto.conf: the control-plane listener moved to
+    ``port``, the healthcheck listener to ``health_port``, the container paths of its
+    password and ACL files to the files compose mounts there (``passwd`` replaces the
+    shipped password file)."""
+    conf = (DOCKER / "mosquitto.conf").read_text()
+    conf = re.sub(r"^listener\s+1883\b.*$", f"listener {port} 127.0.0.1", conf, flags=re.M)
     conf = re.sub(
-        r"^listener\s+1883\b.*$",
-        f"listener {port} 127.0.0.1",
-        (DOCKER / "mosquitto.conf").read_text(),
-        flags=re.M,
+        r"^listener\s+1884\b.*$", f"listener {health_port} 127.0.0.1", conf, flags=re.M
     )
+    mounts = mosquitto_mounts(yaml.safe_load(COMPOSE_FILE.read_text()))
+    if passwd is not None:
+        mounts["/mosquitto/config/mosquitto.passwd"] = passwd
+    for target, src in mounts.items():
+        conf = conf.replace(target, str(src))
     path = tmp / "mosquitto.conf"
     path.write_text(conf)
     with (tmp / "mosquitto.out").open("w") as out, (tmp / "mosquitto.err").open("w") as err:
@@ -632,12 +657,13 @@ def test_the_stack_runs_on_loopback(compose, tmp_path):
     ours = python_services(compose)
     dockerfile = dockerfile_of(compose, services["service"])[1]
     n = 6
-    base = free_port_block(2 * n + 1)
+    base = free_port_block(2 * n + 2)
     gcs_base = int(option(services["service"]["command"], "--base-port"))
     emu_cfg = yaml.safe_load((DOCKER / "linkemu.yaml").read_text())
     ports = {gcs_base + k: base + k for k in range(n)}
     ports |= {emu_cfg["vehicle_port"] + k: base + n + k for k in range(n)}
     ports[1883] = base + 2 * n
+    ports[1884] = base + 2 * n + 1
     hosts = set(services)
 
     # The link emulator's file, localized like the commands.
@@ -669,7 +695,7 @@ def test_the_stack_runs_on_loopback(compose, tmp_path):
                 assert name == "mosquitto"
                 if not use_mqtt:
                     continue
-                procs[name] = stack.enter_context(broker(tmp_path, ports[1883]))
+                procs[name] = stack.enter_context(broker(tmp_path, ports[1883], ports[1884]))
             else:
                 argv = localize(svc["command"], hosts, ports, paths)
                 if argv[0] == "gcs":
@@ -704,6 +730,7 @@ def test_the_stack_runs_on_loopback(compose, tmp_path):
             fleet = option(services["service"]["command"], "--fleet")
             r = subprocess.run(
                 ["mosquitto_sub", "-h", "127.0.0.1", "-p", str(ports[1883]),
+                 "-u", "monitor", "-P", (DOCKER / "mqtt" / "monitor.password").read_text().strip(),
                  "-t", f"formation/{fleet}/state", "-C", "1", "-W", "3"],
                 check=False, capture_output=True, text=True, timeout=10,
             )  # fmt: skip

@@ -200,7 +200,8 @@ class _Safety:
                 self.add(
                     where,
                     f"vehicle {self.sc.vehicle_ids[i]} leaves the geofence ({shape}) in the "
-                    f"phase from t = {ph.start:g} s (at ({p[0]:.0f}, {p[1]:.0f}) m, t = {t:g} s)",
+                    f"phase from t = {ph.start:g} s: it is at ({p[0]:.0f}, {p[1]:.0f}) m at "
+                    f"t = {t:g} s",
                 )
                 return
 
