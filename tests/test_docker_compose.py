@@ -629,9 +629,7 @@ def broker(tmp: Path, port: int, health_port: int, passwd: Path | None = None):
     shipped password file)."""
     conf = (DOCKER / "mosquitto.conf").read_text()
     conf = re.sub(r"^listener\s+1883\b.*$", f"listener {port} 127.0.0.1", conf, flags=re.M)
-    conf = re.sub(
-        r"^listener\s+1884\b.*$", f"listener {health_port} 127.0.0.1", conf, flags=re.M
-    )
+    conf = re.sub(r"^listener\s+1884\b.*$", f"listener {health_port} 127.0.0.1", conf, flags=re.M)
     mounts = mosquitto_mounts(yaml.safe_load(COMPOSE_FILE.read_text()))
     if passwd is not None:
         mounts["/mosquitto/config/mosquitto.passwd"] = passwd

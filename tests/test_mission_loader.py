@@ -290,7 +290,9 @@ def test_missing_formation_offset(tmp_path: Path) -> None:
 
 def test_non_positive_gain(tmp_path: Path) -> None:
     path, text = edit(tmp_path, "k2: 1.1,", "k2: 0,")
-    assert issues_of(path) == (f"{path}:{line_of(text, 'gains:')}: gains.k2: must be >= 0.001, got 0",)
+    assert issues_of(path) == (
+        f"{path}:{line_of(text, 'gains:')}: gains.k2: must be >= 0.001, got 0",
+    )
 
 
 def test_non_positive_time_with_unit(tmp_path: Path) -> None:

@@ -10,17 +10,21 @@ Why measured this way: the gaps are taken on the vehicle side (when the simulate
 receives a SET_POSITION_TARGET_LOCAL_NED) in *wall* time. Sim time would hide a stall of
 the whole process (the in-process fleet's clock pauses with it and re-anchors), and the
 service's own send times would not show a setpoint held up behind a blocked loop. The
-mission flies at dt = 50 ms at real-time speed, so 2 control periods are 100 ms of wall
-time: an order of magnitude above the scheduling noise of a loaded 2-core machine, and
-an order below the 1.8-21 s stalls the same uploads caused when validated on the loop.
+mission flies at dt = 100 ms at real-time speed, so 2 control periods are 200 ms of wall
+time: above the scheduling noise of a loaded 2-core machine (about 120 ms at worst with
+six other test runs beside it), and an order below the 1.8-21 s stalls the same uploads
+caused when validated on the loop. The attacker is a separate process (``mosquitto_pub``),
+as it would be, so its own publishing of 10 MB does not load the daemon's process.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import itertools
 import re
+import shutil
 import socket
 import time
 import uuid
@@ -34,7 +38,7 @@ from gcs.service.mqtt import DEFAULT_MAX_UPLOAD_BYTES, MqttSettings
 from gcs.service.upload import upload
 
 pytestmark = pytest.mark.slow
-DT = 0.05
+DT = 0.1
 SPEED = 1.0
 SETPOINT_MSGID = 84  # SET_POSITION_TARGET_LOCAL_NED
 
@@ -102,12 +106,37 @@ def rss_mb() -> float:
 
 @pytest.fixture(scope="module")
 def broker():
+    if shutil.which("mosquitto_pub") is None:
+        pytest.fail("mosquitto_pub is not installed (.ci/run installs the mosquitto clients)")
     if not broker_up(1883):
         pytest.fail("the Mosquitto broker on 127.0.0.1:1883 is not running (.ci/run starts it)")
     return "127.0.0.1"
 
 
-def test_hostile_uploads_do_not_stall_setpoints_and_are_refused_with_a_reason(broker):
+async def attack(bridge, data: bytes, fleet: str, tmp_path) -> dict | None:
+    """Publish ``data`` from another process; the daemon's ack for it (None after 30 s)."""
+    path = tmp_path / "payload"
+    path.write_bytes(data)
+    digest = hashlib.sha256(data).hexdigest()
+    proc = await asyncio.create_subprocess_exec(
+        "mosquitto_pub", "-h", "127.0.0.1", "-p", "1883", "-q", "1",
+        "-t", f"formation/{fleet}/mission/upload", "-f", str(path),
+    )  # fmt: skip
+    try:
+        async with asyncio.timeout(30):
+            await proc.wait()
+            while not any(a["sha256"] == digest for a in bridge.acks):  # noqa: ASYNC110
+                await asyncio.sleep(0.05)
+    except TimeoutError:
+        return None
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    return next(a for a in bridge.acks if a["sha256"] == digest)
+
+
+def test_hostile_uploads_do_not_stall_setpoints_and_are_refused_with_a_reason(broker, tmp_path):
     assert len(HOSTILE[0][1]) < 500
     assert len(HOSTILE[1][1]) > 100_000 and len(HOSTILE[3][1]) > 300_000
     assert len(HOSTILE[2][1]) < DEFAULT_MAX_UPLOAD_BYTES  # the 1000 vehicles reach the worker
@@ -147,7 +176,7 @@ def test_hostile_uploads_do_not_stall_setpoints_and_are_refused_with_a_reason(br
         out["rss_before"] = rss_mb()
         for name, data, _, _ in HOSTILE:
             t0 = time.monotonic()
-            acks[name] = await upload(data, url, fleet, timeout=30.0)
+            acks[name] = await attack(svc.mqtt, data, fleet, tmp_path)
             windows[name] = (t0, time.monotonic() + 0.2)
             await asyncio.sleep(0.3)
         out["rss_after"] = rss_mb()
@@ -155,10 +184,12 @@ def test_hostile_uploads_do_not_stall_setpoints_and_are_refused_with_a_reason(br
             **{"name: paper-section4": "name: after-the-attack", "duration: 150": "duration: 4"}
         )
         acks["good"] = await upload(good.encode(), url, fleet, timeout=30.0)
-        out["mission_after"] = svc.scenario.name
         out["connects"] = svc.mqtt.connects
+        out["upload_connects"] = svc.mqtt.receiver.connects
         out["uploads"] = dict(svc.mqtt.uploads)
-        await clock.sleep(2.0)
+        await clock.sleep(1.0)  # the switch takes effect at a control tick
+        out["mission_after"] = svc.scenario.name
+        await clock.sleep(1.0)
 
     res, _ = run(sc, probe=probe, speed=SPEED, mqtt=settings)
 
@@ -184,7 +215,8 @@ def test_hostile_uploads_do_not_stall_setpoints_and_are_refused_with_a_reason(br
         assert gaps[name] < 2 * period, (name, gaps)
     assert acks["good"] is not None and acks["good"]["accepted"], acks["good"]
     assert out["mission_after"] == "after-the-attack"
-    assert out["connects"] == 1  # the broker never dropped the daemon's session
+    assert out["connects"] == 1  # the broker never dropped the daemon's sessions
+    assert out["upload_connects"] == 1
     assert out["uploads"]["accepted"] == 1
     assert out["uploads"]["invalid"] == 4 and out["uploads"]["too_large"] == 2
     assert out["rss_after"] - out["rss_before"] < 64, out

@@ -32,6 +32,7 @@ certificate (docs/mqtt.md).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import json
 import logging
@@ -41,6 +42,7 @@ import random
 import re
 import ssl
 import stat
+import threading
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -59,6 +61,10 @@ DEFAULT_MAX_UPLOAD_BYTES = 256 * 1024
 """Largest mission upload accepted (bytes); the shipped missions are about 3 KB."""
 DEFAULT_UPLOAD_TIMEOUT = 10.0
 """Seconds a validation may take before its worker is killed and the upload refused."""
+UPLOAD_QUEUE = 8
+"""Uploads that may wait for validation; more are dropped and counted (``busy``)."""
+MAX_ACK_ERRORS = 50
+"""Errors listed in one ack (a 1000-vehicle upload has thousands)."""
 PASSWORD_ENV = "FORMATION_MQTT_PASSWORD"
 USERNAME_ENV = "FORMATION_MQTT_USERNAME"
 FLEET_NAME_MAX = 64
@@ -208,6 +214,108 @@ class MqttSettings:
         )
 
 
+@dataclass(frozen=True)
+class Upload:
+    """One upload as it reaches the daemon's loop: its hash and size, and its bytes when
+    they are within the size cap (``None`` otherwise: a 10 MB upload is not kept)."""
+
+    digest: str
+    size: int
+    data: bytes | None
+
+
+class UploadReceiver:
+    """The daemon's subscription to ``P/mission/upload``: its own MQTT session, in its own
+    thread with its own event loop.
+
+    paho reads a message on the event loop of the client that receives it, appending it
+    chunk by chunk with the GIL held: 70-130 ms of a blocked loop for a 10 MB message,
+    measured. In this thread the interpreter still switches to the control loop every few
+    milliseconds. Only :class:`Upload` (hash, size, the bytes if within the cap) crosses to
+    the daemon's loop, through ``deliver`` (called with ``call_soon_threadsafe``).
+    """
+
+    def __init__(self, settings: MqttSettings, deliver, loop: asyncio.AbstractEventLoop) -> None:
+        self.s = settings
+        self._deliver = deliver
+        self._main_loop = loop
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._rng = random.Random()
+        self.subscribed = False
+        self.connects = 0
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._main, name="mqtt-uploads", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Ask the thread to stop and wait for it (blocking: call from a worker thread)."""
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None:
+            with contextlib.suppress(RuntimeError):  # its loop already closed
+                loop.call_soon_threadsafe(stop.set)
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def _main(self) -> None:
+        asyncio.run(self._run())
+
+    async def _run(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = stop = asyncio.Event()
+        backoff = 0.5
+        while not stop.is_set():
+            session = asyncio.create_task(self._session(), name="mqtt-uploads-session")
+            stopped = asyncio.create_task(stop.wait(), name="mqtt-uploads-stop")
+            await asyncio.wait({session, stopped}, return_when=asyncio.FIRST_COMPLETED)
+            for task in (session, stopped):
+                task.cancel()
+            self.subscribed = False
+            with contextlib.suppress(asyncio.CancelledError):
+                await stopped
+            try:
+                await session
+                backoff = 0.5
+            except asyncio.CancelledError:
+                return
+            except (aiomqtt.MqttError, OSError, TimeoutError) as err:
+                delay = backoff * (0.5 + self._rng.random())
+                log.warning("MQTT upload session down (%s); retrying in %.1f s", err, delay)
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(delay):
+                        await stop.wait()
+                backoff = min(30.0, backoff * 2)
+
+    async def _session(self) -> None:
+        s = self.s
+        async with s.client(
+            f"formation-uploads-{s.fleet}-{self._rng.randrange(1 << 30)}",
+            timeout=5.0,
+            keepalive=10,
+            max_queued_incoming_messages=16,
+        ) as client:
+            await client.subscribe(f"{s.prefix}/mission/upload", qos=1)
+            self.subscribed = True
+            self.connects += 1
+            async for message in client.messages:
+                payload = message.payload
+                data = (
+                    bytes(payload)
+                    if isinstance(payload, bytes | bytearray)
+                    else str(payload).encode()
+                )
+                del payload, message
+                up = Upload(
+                    hashlib.sha256(data).hexdigest(),
+                    len(data),
+                    data if len(data) <= s.max_upload_bytes else None,
+                )
+                del data
+                self._main_loop.call_soon_threadsafe(self._deliver, up)
+
+
 class MqttBridge:
     """Publishes the service's state and takes mission uploads. ``run()`` never returns on
     its own; cancel it. ``service`` is a :class:`gcs.service.service.FormationService`."""
@@ -218,7 +326,7 @@ class MqttBridge:
         self.s = settings
         self.svc = service
         self.rng = random.Random(seed)
-        self.connected = False
+        self._connected = False
         self.connects = 0
         self.dropped = 0
         self.published = 0
@@ -227,6 +335,21 @@ class MqttBridge:
         """Uploads by outcome: ``accepted`` or the kind of refusal (``too_large``,
         ``not_utf8``, ``unsigned``, ``bad_signature``, ``invalid``, ``fleet``)."""
         self.validator = UploadValidator(settings.upload_timeout)
+        self.receiver: UploadReceiver | None = None
+        self._queue: asyncio.Queue[Upload] = asyncio.Queue(maxsize=UPLOAD_QUEUE)
+
+    @property
+    def connected(self) -> bool:
+        """Publishing and subscribed to uploads."""
+        return self._connected and self.receiver is not None and self.receiver.subscribed
+
+    def _offer(self, up: Upload) -> None:
+        """On the daemon's loop: queue an upload for validation (dropped, counted, if full)."""
+        try:
+            self._queue.put_nowait(up)
+        except asyncio.QueueFull:
+            self.uploads["busy"] += 1
+            log.warning("mission upload dropped: %d uploads already wait", UPLOAD_QUEUE)
 
     def _client(self) -> aiomqtt.Client:
         s = self.s
@@ -242,29 +365,31 @@ class MqttBridge:
         )
 
     async def run(self) -> None:
+        receiver = self.receiver = UploadReceiver(self.s, self._offer, asyncio.get_running_loop())
+        receiver.start()
         try:
             await asyncio.to_thread(self.validator.start)
             await self._run()
         finally:
             self.validator.close()
+            await asyncio.shield(asyncio.to_thread(receiver.stop))
 
     async def _run(self) -> None:
         backoff = 0.5
         while True:
             try:
                 async with self._client() as client:
-                    self.connected = True
+                    self._connected = True
                     self.connects += 1
                     backoff = 0.5
                     log.info(
                         "MQTT connected to %s:%d (fleet %s)", self.s.host, self.s.port, self.s.fleet
                     )
-                    await client.subscribe(f"{self.s.prefix}/mission/upload", qos=1)
                     async with asyncio.TaskGroup() as tg:
                         tg.create_task(self._publish_loop(client), name="mqtt-publish")
                         tg.create_task(self._receive_loop(client), name="mqtt-receive")
             except* (aiomqtt.MqttError, OSError, TimeoutError) as eg:
-                self.connected = False
+                self._connected = False
                 delay = backoff * (0.5 + self.rng.random())
                 log.warning("MQTT link down (%s); retrying in %.1f s", eg.exceptions[0], delay)
                 await asyncio.sleep(delay)
@@ -388,32 +513,43 @@ class MqttBridge:
 
     # -- incoming --------------------------------------------------------------------
     async def _receive_loop(self, client: aiomqtt.Client) -> None:
-        async for message in client.messages:
-            payload = message.payload
-            data = payload if isinstance(payload, bytes | bytearray) else str(payload).encode()
-            del payload, message  # a refused 10 MB upload is not kept while validating
-            ack = await self.handle_upload(bytes(data), f"{self.s.prefix}/mission/upload")
-            del data
+        """Validate the uploads :class:`UploadReceiver` hands over, one at a time; ack each."""
+        while True:
+            up = await self._queue.get()
+            ack = await self.handle_upload(
+                up.data, f"{self.s.prefix}/mission/upload", digest=up.digest, size=up.size
+            )
+            del up
             self.acks.append(ack)
             del self.acks[:-100]
             await self._pub(client, f"{self.s.prefix}/mission/ack", ack, qos=1)
 
     def _refuse(self, base: dict, kind: str, errors: list[str]) -> dict:
         self.uploads[kind] += 1
+        if len(errors) > MAX_ACK_ERRORS:  # the ack stays small whatever the upload was
+            more = len(errors) - MAX_ACK_ERRORS
+            errors = [*errors[:MAX_ACK_ERRORS], f"... and {more} more error(s)"]
         log.warning("refused mission upload (%s): %s", kind, errors[0] if errors else "")
         return base | {"errors": errors, "reason": kind}
 
-    async def handle_upload(self, data: bytes, topic: str) -> dict:
+    async def handle_upload(
+        self, data: bytes | None, topic: str, *, digest: str | None = None, size: int | None = None
+    ) -> dict:
         """Check an uploaded mission (size and encoding here, the rest in the worker) and
-        hand it to the service; the ack to publish. Never raises for bad content."""
-        digest = hashlib.sha256(data).hexdigest()
+        hand it to the service; the ack to publish. Never raises for bad content.
+
+        ``data`` None: the upload of ``size`` bytes (hash ``digest``) was over the cap and
+        not kept (:class:`UploadReceiver`)."""
+        size = len(data) if data is not None else size
+        if digest is None:
+            digest = hashlib.sha256(data).hexdigest()
         base = {"sha256": digest, "accepted": False, "mission": None, "errors": []}
         cap = self.s.max_upload_bytes
-        if len(data) > cap:
+        if data is None or size > cap:
             return self._refuse(
                 base,
                 "too_large",
-                [f"{topic}:0: (file): the upload is {len(data)} bytes; at most {cap} are accepted"],
+                [f"{topic}:0: (file): the upload is {size} bytes; at most {cap} are accepted"],
             )
         if self.s.upload_keys:
             from gcs.service.signed import SignatureError, verify_upload
