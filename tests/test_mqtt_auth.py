@@ -175,6 +175,13 @@ def test_roles_operator_uploads_daemon_publishes_others_cannot(broker, accounts)
             for who in ("intruder", "operator"):
                 async with settings(port, fleet, who, accounts).client(f"fake-{who}") as c:
                     await c.publish(f"formation/{fleet}/state", f'{{"fake": "{who}"}}', qos=1)
+            # over the broker's max_packet_size: the broker drops the client, not the daemon
+            op = settings(port, fleet, "operator", accounts)
+            try:
+                out["big"] = await upload(b"#" * 2_000_000, timeout=3, settings=op)
+            except UploadError as err:
+                out["big"] = err
+            out["uploads_after_big"] = dict(bridge.uploads)
             out["operator_ack"] = await upload(
                 text.encode(), timeout=10, settings=settings(port, fleet, "operator", accounts)
             )
@@ -184,6 +191,8 @@ def test_roles_operator_uploads_daemon_publishes_others_cannot(broker, accounts)
     asyncio.run(scenario())
     assert out["intruder_ack"] is None
     assert out["uploads_after_intruder"] == {}
+    assert not isinstance(out["big"], dict), out["big"]  # no ack: never relayed
+    assert out["uploads_after_big"] == {}
     ack = out["operator_ack"]
     assert ack is not None and ack["accepted"] and ack["mission"] == "operator-mission", ack
     states = [json.loads(p) for t, p in out["monitor"] if t.endswith("/state")]
