@@ -66,7 +66,8 @@ def read_series(path: Path) -> RunResult:
     from gcs.mission import load_mission
 
     data = np.load(path, allow_pickle=False)
-    sc = load_mission(str(data["mission"]))
+    # the run was flown: redraw it even if it needed --allow-disconnected
+    sc = load_mission(str(data["mission"]), allow_disconnected=True)
     states = data["record_states"]
     return RunResult(
         scenario=sc,
