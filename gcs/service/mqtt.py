@@ -37,6 +37,7 @@ import hashlib
 import json
 import logging
 import math
+import multiprocessing
 import os
 import random
 import re
@@ -46,6 +47,7 @@ import threading
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
@@ -224,81 +226,47 @@ class Upload:
     data: bytes | None
 
 
-class UploadReceiver:
-    """The daemon's subscription to ``P/mission/upload``: its own MQTT session, in its own
-    thread with its own event loop.
+def _receiver_process(settings: MqttSettings, conn: Connection) -> None:
+    """The receiving child: one MQTT session on the upload topic until the parent goes."""
+    # the daemon gone (or stopping us) leaves nothing to deliver to
+    with contextlib.suppress(BrokenPipeError, EOFError, KeyboardInterrupt):
+        asyncio.run(_UploadSession(settings, conn).run())
 
-    paho reads a message on the event loop of the client that receives it, appending it
-    chunk by chunk with the GIL held: 70-130 ms of a blocked loop for a 10 MB message,
-    measured. In this thread the interpreter still switches to the control loop every few
-    milliseconds. Only :class:`Upload` (hash, size, the bytes if within the cap) crosses to
-    the daemon's loop, through ``deliver`` (called with ``call_soon_threadsafe``).
-    """
 
-    def __init__(self, settings: MqttSettings, deliver, loop: asyncio.AbstractEventLoop) -> None:
+class _UploadSession:
+    """In the receiving child: subscribe to ``P/mission/upload``, reconnect with jittered
+    backoff, and send each :class:`Upload` (the bytes only within the cap) to the daemon."""
+
+    def __init__(self, settings: MqttSettings, conn: Connection) -> None:
         self.s = settings
-        self._deliver = deliver
-        self._main_loop = loop
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self._thread: threading.Thread | None = None
-        self._rng = random.Random()
-        self.subscribed = False
-        self.connects = 0
+        self.conn = conn
+        self.rng = random.Random()
 
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._main, name="mqtt-uploads", daemon=True)
-        self._thread.start()
-
-    def stop(self, timeout: float = 5.0) -> None:
-        """Ask the thread to stop and wait for it (blocking: call from a worker thread)."""
-        loop, stop = self._loop, self._stop
-        if loop is not None and stop is not None:
-            with contextlib.suppress(RuntimeError):  # its loop already closed
-                loop.call_soon_threadsafe(stop.set)
-        if self._thread is not None:
-            self._thread.join(timeout)
-
-    def _main(self) -> None:
-        asyncio.run(self._run())
-
-    async def _run(self) -> None:
-        self._loop = asyncio.get_running_loop()
-        self._stop = stop = asyncio.Event()
+    async def run(self) -> None:
         backoff = 0.5
-        while not stop.is_set():
-            session = asyncio.create_task(self._session(), name="mqtt-uploads-session")
-            stopped = asyncio.create_task(stop.wait(), name="mqtt-uploads-stop")
-            await asyncio.wait({session, stopped}, return_when=asyncio.FIRST_COMPLETED)
-            for task in (session, stopped):
-                task.cancel()
-            self.subscribed = False
-            with contextlib.suppress(asyncio.CancelledError):
-                await stopped
+        while True:
             try:
-                await session
+                await self._session()
                 backoff = 0.5
-            except asyncio.CancelledError:
-                return
-            except (aiomqtt.MqttError, OSError, TimeoutError) as err:
-                delay = backoff * (0.5 + self._rng.random())
+            except (aiomqtt.MqttError, TimeoutError, OSError) as err:
+                if isinstance(err, BrokenPipeError):
+                    raise  # the pipe to the daemon, not the broker
+                self.conn.send(("subscribed", False))
+                delay = backoff * (0.5 + self.rng.random())
                 log.warning("MQTT upload session down (%s); retrying in %.1f s", err, delay)
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(delay):
-                        await stop.wait()
+                await asyncio.sleep(delay)
                 backoff = min(30.0, backoff * 2)
 
     async def _session(self) -> None:
         s = self.s
         async with s.client(
-            f"formation-uploads-{s.fleet}-{self._rng.randrange(1 << 30)}",
+            f"formation-uploads-{s.fleet}-{self.rng.randrange(1 << 30)}",
             timeout=5.0,
             keepalive=10,
             max_queued_incoming_messages=16,
         ) as client:
             await client.subscribe(f"{s.prefix}/mission/upload", qos=1)
-            self.subscribed = True
-            self.connects += 1
+            self.conn.send(("subscribed", True))
             async for message in client.messages:
                 payload = message.payload
                 data = (
@@ -313,7 +281,71 @@ class UploadReceiver:
                     data if len(data) <= s.max_upload_bytes else None,
                 )
                 del data
-                self._main_loop.call_soon_threadsafe(self._deliver, up)
+                self.conn.send(("upload", up))
+
+
+class UploadReceiver:
+    """The daemon's subscription to ``P/mission/upload``: its own MQTT session, in a child
+    process (``spawn``), with a thread of the daemon reading what the child sends.
+
+    paho reads a message in the process that receives it, appending it chunk by chunk with
+    the GIL held: on the daemon's loop that blocked it 127-162 ms for a 10 MB message, and
+    in a thread of the daemon still up to 170 ms of setpoint gap under load (measured).
+    The child takes that work; only an :class:`Upload` (hash, size, and the bytes if within
+    the cap) crosses to the daemon, through ``deliver`` on the daemon's loop.
+    """
+
+    def __init__(self, settings: MqttSettings, deliver, loop: asyncio.AbstractEventLoop) -> None:
+        self.s = settings
+        self._deliver = deliver
+        self._main_loop = loop
+        self._proc: multiprocessing.process.BaseProcess | None = None
+        self._conn: Connection | None = None
+        self._thread: threading.Thread | None = None
+        self.subscribed = False
+        self.connects = 0
+
+    def start(self) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        reader, writer = ctx.Pipe(duplex=False)
+        proc = ctx.Process(
+            target=_receiver_process, args=(self.s, writer), name="mqtt-uploads", daemon=True
+        )
+        proc.start()
+        writer.close()
+        self._proc, self._conn = proc, reader
+        self._thread = threading.Thread(
+            target=self._read, args=(reader,), name="mqtt-uploads-reader", daemon=True
+        )
+        self._thread.start()
+
+    def _read(self, conn: Connection) -> None:
+        while True:
+            try:
+                kind, value = conn.recv()
+            except (EOFError, OSError):
+                self.subscribed = False
+                return
+            if kind == "upload":
+                try:
+                    self._main_loop.call_soon_threadsafe(self._deliver, value)
+                except RuntimeError:  # the daemon's loop is closed
+                    return
+            elif kind == "subscribed":
+                self.subscribed = bool(value)
+                self.connects += bool(value)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the child and the reader (blocking: call from a worker thread)."""
+        proc, conn = self._proc, self._conn
+        if proc is not None:
+            proc.kill()
+            proc.join(timeout)
+        if self._thread is not None:
+            self._thread.join(timeout)
+        if conn is not None:
+            conn.close()
+        self.subscribed = False
 
 
 class MqttBridge:
