@@ -32,7 +32,6 @@ certificate (docs/mqtt.md).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import hashlib
 import json
 import logging
@@ -56,6 +55,7 @@ import numpy as np
 
 from gcs.errors import ConfigError, MissionError
 from gcs.mission import FlightConstraints
+from gcs.service.receiver import Connect, Upload, receiver_main
 
 log = logging.getLogger("gcs.mqtt")
 
@@ -190,98 +190,29 @@ class MqttSettings:
             **kw,
         )
 
+    def connection(self) -> Connect:
+        """What a client needs to connect (picklable, for the receiving child process)."""
+        return Connect(
+            self.host,
+            self.port,
+            self.username,
+            self.password,
+            self.tls,
+            self.ca_file,
+            self.cert_file,
+            self.key_file,
+            self.prefix,
+            self.max_upload_bytes,
+        )
+
     def tls_context(self) -> ssl.SSLContext | None:
         """The client's TLS context (server verified against ``ca_file`` or the system
         store; the client certificate if given), or None without TLS."""
-        if not self.tls:
-            return None
-        try:
-            ctx = ssl.create_default_context(cafile=self.ca_file)
-            if self.cert_file is not None:
-                ctx.load_cert_chain(self.cert_file, self.key_file)
-        except (OSError, ssl.SSLError) as exc:
-            raise ConfigError(f"MQTT TLS setup failed: {exc}") from None
-        return ctx
+        return self.connection().tls_context()
 
     def client(self, identifier: str, **kw) -> aiomqtt.Client:
         """An aiomqtt client with these credentials and TLS settings."""
-        return aiomqtt.Client(
-            self.host,
-            self.port,
-            username=self.username,
-            password=self.password,
-            tls_context=self.tls_context(),
-            identifier=identifier,
-            **kw,
-        )
-
-
-@dataclass(frozen=True)
-class Upload:
-    """One upload as it reaches the daemon's loop: its hash and size, and its bytes when
-    they are within the size cap (``None`` otherwise: a 10 MB upload is not kept)."""
-
-    digest: str
-    size: int
-    data: bytes | None
-
-
-def _receiver_process(settings: MqttSettings, conn: Connection) -> None:
-    """The receiving child: one MQTT session on the upload topic until the parent goes."""
-    # the daemon gone (or stopping us) leaves nothing to deliver to
-    with contextlib.suppress(BrokenPipeError, EOFError, KeyboardInterrupt):
-        asyncio.run(_UploadSession(settings, conn).run())
-
-
-class _UploadSession:
-    """In the receiving child: subscribe to ``P/mission/upload``, reconnect with jittered
-    backoff, and send each :class:`Upload` (the bytes only within the cap) to the daemon."""
-
-    def __init__(self, settings: MqttSettings, conn: Connection) -> None:
-        self.s = settings
-        self.conn = conn
-        self.rng = random.Random()
-
-    async def run(self) -> None:
-        backoff = 0.5
-        while True:
-            try:
-                await self._session()
-                backoff = 0.5
-            except (aiomqtt.MqttError, TimeoutError, OSError) as err:
-                if isinstance(err, BrokenPipeError):
-                    raise  # the pipe to the daemon, not the broker
-                self.conn.send(("subscribed", False))
-                delay = backoff * (0.5 + self.rng.random())
-                log.warning("MQTT upload session down (%s); retrying in %.1f s", err, delay)
-                await asyncio.sleep(delay)
-                backoff = min(30.0, backoff * 2)
-
-    async def _session(self) -> None:
-        s = self.s
-        async with s.client(
-            f"formation-uploads-{s.fleet}-{self.rng.randrange(1 << 30)}",
-            timeout=5.0,
-            keepalive=10,
-            max_queued_incoming_messages=16,
-        ) as client:
-            await client.subscribe(f"{s.prefix}/mission/upload", qos=1)
-            self.conn.send(("subscribed", True))
-            async for message in client.messages:
-                payload = message.payload
-                data = (
-                    bytes(payload)
-                    if isinstance(payload, bytes | bytearray)
-                    else str(payload).encode()
-                )
-                del payload, message
-                up = Upload(
-                    hashlib.sha256(data).hexdigest(),
-                    len(data),
-                    data if len(data) <= s.max_upload_bytes else None,
-                )
-                del data
-                self.conn.send(("upload", up))
+        return self.connection().client(identifier, **kw)
 
 
 class UploadReceiver:
@@ -309,7 +240,10 @@ class UploadReceiver:
         ctx = multiprocessing.get_context("spawn")
         reader, writer = ctx.Pipe(duplex=False)
         proc = ctx.Process(
-            target=_receiver_process, args=(self.s, writer), name="mqtt-uploads", daemon=True
+            target=receiver_main,
+            args=(self.s.connection(), writer),
+            name="mqtt-uploads",
+            daemon=True,
         )
         proc.start()
         writer.close()

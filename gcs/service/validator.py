@@ -15,16 +15,21 @@ import asyncio
 import logging
 import multiprocessing
 from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING
 
 from gcs.errors import MissionError
-from gcs.mission import FlightConstraints
-from gcs.scenario import Scenario
+from gcs.service.receiver import lower_priority
+
+if TYPE_CHECKING:  # the child lowers its priority before it imports the mission stack
+    from gcs.mission import FlightConstraints
+    from gcs.scenario import Scenario
 
 log = logging.getLogger("gcs.upload")
 
 
 def _worker(conn: Connection) -> None:
     """The child: validate requests until the pipe closes."""
+    lower_priority()
     from gcs.mission import load_mission_text
 
     while True:
