@@ -10,11 +10,13 @@ Why measured this way: the gaps are taken on the vehicle side (when the simulate
 receives a SET_POSITION_TARGET_LOCAL_NED) in *wall* time. Sim time would hide a stall of
 the whole process (the in-process fleet's clock pauses with it and re-anchors), and the
 service's own send times would not show a setpoint held up behind a blocked loop. The
-mission flies at dt = 100 ms at real-time speed, so 2 control periods are 200 ms of wall
-time: above the scheduling noise of a loaded 2-core machine (about 120 ms at worst with
-six other test runs beside it), and an order below the 1.8-21 s stalls the same uploads
-caused when validated on the loop. The attacker is a separate process (``mosquitto_pub``),
-as it would be, so its own publishing of 10 MB does not load the daemon's process.
+mission flies at dt = 200 ms at real-time speed, so 2 control periods are 400 ms of wall
+time: above the scheduling noise of a loaded 2-core machine (the baseline gap with six
+other test runs beside it is 210-250 ms; at dt = 100 ms the 10 MB upload, which loads both
+cores through the broker, came within 20 ms of the bound), and an order below the
+1.8-21 s stalls the same uploads caused when validated on the loop. The attacker is a
+separate process (``mosquitto_pub``), as it would be, so its own publishing of 10 MB does
+not load the daemon's process.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from gcs.service.mqtt import DEFAULT_MAX_UPLOAD_BYTES, MqttSettings
 from gcs.service.upload import upload
 
 pytestmark = pytest.mark.slow
-DT = 0.1
+DT = 0.2
 SPEED = 1.0
 SETPOINT_MSGID = 84  # SET_POSITION_TARGET_LOCAL_NED
 
