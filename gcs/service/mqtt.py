@@ -22,9 +22,10 @@ telemetry and metrics are *dropped*, not queued (counted in ``dropped``); the re
 state is re-published on every reconnect, so a dashboard sees the present, not a backlog.
 
 An upload is acknowledged only once validated; an invalid one changes nothing. It is
-checked for size (``max_upload_bytes``) and UTF-8 here, then parsed, checked and compiled
-in a worker process (:mod:`gcs.service.validator`) with a time bound, so the control tick
-never waits for it; the ack names the reason of a refusal. Credentials come from a file or
+received on a second MQTT session in a child process (:class:`UploadReceiver`), checked
+for size (``max_upload_bytes``) and UTF-8, then parsed, checked and compiled in a worker
+process (:mod:`gcs.service.validator`) with a time bound, so the control tick never waits
+for it; the ack names the reason of a refusal. Credentials come from a file or
 the environment (:func:`resolve_password`), never from the log; TLS may carry a client
 certificate (docs/mqtt.md).
 """
@@ -221,7 +222,7 @@ class UploadReceiver:
 
     paho reads a message in the process that receives it, appending it chunk by chunk with
     the GIL held: on the daemon's loop that blocked it 127-162 ms for a 10 MB message, and
-    in a thread of the daemon still up to 170 ms of setpoint gap under load (measured).
+    in a thread of the daemon it still opened a 266 ms setpoint gap under load (measured).
     The child takes that work; only an :class:`Upload` (hash, size, and the bytes if within
     the cap) crosses to the daemon, through ``deliver`` on the daemon's loop.
     """
