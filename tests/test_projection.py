@@ -168,8 +168,10 @@ def test_paper_heading_step_keeps_magnitude_and_turns_least(speed, hv, frac, hu,
 def test_vertical_projection_is_the_minimal_clip(zdot, uz, lim, ab):
     A, B = ab
     out, changed = project_vertical(np.array([zdot]), np.array([uz]), lim, A, B, DT)
-    hi = min(lim.zdot_max, zdot + lim.zddot_max * DT)
-    lo = min(max(lim.zdot_min, zdot + lim.zddot_min * DT), hi)
+    # the band meets what one step can reach, or (outside it) the reachable end nearest it
+    hi = max(min(lim.zdot_max, zdot + lim.zddot_max * DT), zdot + lim.zddot_min * DT)
+    lo = min(max(lim.zdot_min, zdot + lim.zddot_min * DT), zdot + lim.zddot_max * DT)
+    assert lim.zddot_min * DT - 1e-9 <= A * zdot + B * out[0] - zdot <= lim.zddot_max * DT + 1e-9
     pred = A * zdot + B * out[0]
     assert lo - 1e-9 <= pred <= hi + 1e-9
     grid = np.linspace(-600, 600, 240001)
@@ -179,6 +181,44 @@ def test_vertical_projection_is_the_minimal_clip(zdot, uz, lim, ab):
         assert abs(out[0] - uz) <= best + 1e-9
     if lo < A * zdot + B * uz < hi:
         assert out[0] == uz and not changed[0]
+
+
+@pytest.mark.parametrize("start", [0.0, 3.0, 9.5, 40.0, 700.0, 1000.0])
+def test_a_speed_outside_the_band_returns_at_the_largest_admissible_rate(start):
+    # started below v_min or above v_max: every step changes the speed by exactly the
+    # acceleration limit towards the band, never more; once inside it stays inside
+    v = np.array([[start, 0.0]])
+    speeds = [start]
+    for _ in range(3000):
+        u, _ = project_tangential(v, np.array([[0.0, 0.0]]), PAPER, G, DT)
+        v = v + G * u
+        speeds.append(float(np.hypot(*v[0])))
+    rate = np.diff(speeds) / DT
+    assert np.all(rate >= PAPER.a_min * (1 + 1e-9)) and np.all(rate <= PAPER.a_max * (1 + 1e-9))
+    inside = [PAPER.v_min * (1 - 1e-12) <= s <= PAPER.v_max * (1 + 1e-12) for s in speeds]
+    first = inside.index(True)
+    assert all(inside[first:])
+    if start < PAPER.v_min:
+        assert rate[: first - 1] == pytest.approx(PAPER.a_max, rel=1e-9)
+    elif start > PAPER.v_max:
+        assert rate[: first - 1] == pytest.approx(PAPER.a_min, rel=1e-9)
+
+
+@pytest.mark.parametrize("start", [-45.0, -31.0, 35.0, 60.0])
+def test_a_climb_rate_outside_the_band_returns_at_the_largest_admissible_rate(start):
+    zd = np.array([start])
+    seq = [start]
+    for _ in range(2000):
+        uz, _ = project_vertical(zd, np.array([0.0]), PAPER, 1.0, DT, DT)
+        zd = zd + DT * uz
+        seq.append(float(zd[0]))
+    rate = np.diff(seq) / DT
+    assert np.all(rate >= PAPER.zddot_min - 1e-9) and np.all(rate <= PAPER.zddot_max + 1e-9)
+    inside = [PAPER.zdot_min - 1e-9 <= s <= PAPER.zdot_max + 1e-9 for s in seq]
+    first = inside.index(True)
+    assert all(inside[first:])
+    lim_rate = PAPER.zddot_max if start < 0 else PAPER.zddot_min
+    assert rate[: first - 1] == pytest.approx(lim_rate, rel=1e-9)
 
 
 def test_vectorised_over_fleet_equals_one_by_one():

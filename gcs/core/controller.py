@@ -12,7 +12,24 @@ Modes (NOTES S3, S3b, S5, S6):
 * ``paper``: Eq. 11–14 as printed (repaired), the ``paper`` projection with the
   one-step Euler prediction of Eq. 15–25.
 * ``basic``: Eq. 8 (k1 = 1, c = α, no reference velocity, no pinning) under the same
-  delays and constraints, as a baseline.
+  delays, plus the chosen projection, as a baseline.
+
+The prediction follows the projection, not the mode: ``tangential`` always predicts with
+the discretised autopilot itself (so its admissible set is the set of realised next
+states), ``paper`` with the printed Euler step. ``off`` is the unconstrained law.
+
+Nothing is changed after the projection: the references sent are exactly the inversion
+of the projected command, so (with the plant the controller assumes) the realised next
+state is the projected one. In particular the speed band [v_min, v_max] is enforced
+inside the projection, on the next state, and never by clamping the speed reference
+|v_c| = |v + τ_v u|, which with τ_v = 10 s lies far outside [v_min, v_max] whenever the
+vehicle turns or accelerates hard (a clamp there shortens u and breaks every limit the
+projection enforced). :func:`saturate_reference` is kept only as a tool for a last
+guard in front of real autopilots; the controller never calls it.
+
+``timing_robust`` (a controller parameter, off by default, on in the formation service):
+the setpoint must keep every limit whether it takes effect on time, one step early or
+one step late, or is held for two steps (:mod:`gcs.core.robust`).
 """
 
 from __future__ import annotations
@@ -58,17 +75,20 @@ class Command:
     projected_z: np.ndarray
     fallbacks: int
     saturated: np.ndarray
-    """(n,) vehicles whose speed reference was clamped into [v_min, v_max]."""
+    """(n,) vehicles whose speed reference |v_c| lies outside [v_min, v_max]. Nothing is
+    clamped (see the module doc); a real autopilot that clamps its references would
+    change these steps."""
 
 
 def saturate_reference(refs: np.ndarray, state: np.ndarray, lim) -> tuple[np.ndarray, np.ndarray]:
     """Clamp the speed references |v_c| (n,) into [v_min, v_max], keeping their direction.
 
-    The inversion asks the slow Eq. 5 autopilot (τ_v = 10 s) for references far beyond the
-    vehicle's speed range while it manoeuvres (v_c = v + τ_v u); a real autopilot would
-    refuse or clip those, and the service must never send a setpoint outside the vehicle
-    limits. The same clamp runs offline, so both fly the same law. A zero reference with
-    v_min > 0 is pushed along the current velocity. Returns (refs, clamped mask).
+    Not part of any control law (the controller never calls it): the inversion asks the
+    slow Eq. 5 autopilot (τ_v = 10 s) for references far beyond the vehicle's speed range
+    while it manoeuvres (v_c = v + τ_v u), and clamping those changes the realised step.
+    It is a tool for a last, counted guard in front of an autopilot that would refuse
+    such references. A zero reference with v_min > 0 is pushed along the current
+    velocity. Returns (refs, clamped mask).
     """
     vc = refs[:, :2]
     speed = np.hypot(vc[:, 0], vc[:, 1])
@@ -96,6 +116,11 @@ class FormationController:
         scenario: the compiled mission.
         mode: ``corrected`` | ``paper`` | ``basic``; default ``scenario.mode``.
         projection: ``tangential`` | ``paper`` | ``off``; default per mode.
+        start_time: mission time (s) of ``scenario.initial_state``.
+        timing_robust: make every setpoint feasible whether it takes effect one step
+            early, on time or one step late, or is held two steps (``tangential``
+            projection only; see :mod:`gcs.core.robust`). The controller then keeps the
+            previous step's state and reference between calls.
     """
 
     def __init__(
@@ -104,6 +129,7 @@ class FormationController:
         mode: Mode | None = None,
         projection: Projection | None = None,
         start_time: float = 0.0,
+        timing_robust: bool = False,
     ) -> None:
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
@@ -116,7 +142,8 @@ class FormationController:
         ap = sc.autopilot
         self.invert = Inversion(ap.tau_v, ap.tau_z, ap.tau_zdot, n)
         disc = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, sc.dt, n)
-        if self.mode == "corrected":
+        self.disc = disc
+        if self.projection != "paper":
             self.g_xy = disc.g  # exact: v⁺ = v + τ_v(1 − e^{−Δt/τ_v}) u
             phi = disc.phi
             r = ap.tau_z / ap.tau_zdot
@@ -135,6 +162,7 @@ class FormationController:
             pm = PIN_MASKS[sc.pinning]
             self.pin_mask = None if pm is None else np.asarray(pm)
         self.use_frame = self.mode == "corrected"
+        self.timing_robust = bool(timing_robust)
         self.pin_b = np.ones(n)
         # active links per topology name (unions are added on first use)
         self._links: dict[str, Links] = {}
@@ -229,8 +257,10 @@ class FormationController:
             self._bias(t, sample_times),
         )
         u, pxy, pz, fb = self.project(state, u_raw)
-        refs, sat = saturate_reference(self.invert(u, state), state, self.limits)
-        return Command(refs, u_raw, u, pxy, pz, fb, sat)
+        refs = self.invert(u, state)
+        vc = np.hypot(refs[:, 0], refs[:, 1])
+        outside = (vc < self.limits.v_min) | (vc > self.limits.v_max)
+        return Command(refs, u_raw, u, pxy, pz, fb, outside)
 
     def _bias(self, t: float, sample_times: np.ndarray) -> np.ndarray:
         """β of the reference and the pinning at t (NOTES S4): ξ_0 at the self-read times."""

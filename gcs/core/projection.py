@@ -40,11 +40,25 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return np.pi - np.mod(np.pi - a, TWO_PI)
 
 
-def speed_band(speed: np.ndarray, v_min, v_max, a_min, a_max, dt: float):
-    """Admissible next-step speed [V_lo, V_hi] (m/s), Eq. 16–17; V_hi wins if they cross."""
-    hi = np.minimum(v_max, speed + a_max * dt)
-    lo = np.minimum(np.maximum(v_min, speed + a_min * dt), hi)
+def rate_band(x: np.ndarray, x_min, x_max, r_min, r_max, dt: float):
+    """Admissible next value [lo, hi] of a state x whose rate is limited, Eq. 16–17 / 23–24.
+
+    The band [x_min, x_max] intersected with what the rate limits reach in one step,
+    [x + r_min·Δt, x + r_max·Δt]. When the two do not meet (x starts outside its band
+    and cannot return within one step) the rate limits win: the band is the end of the
+    reachable interval nearest [x_min, x_max], so x returns at the largest admissible
+    rate, and once inside it never leaves (r_min ≤ 0 ≤ r_max).
+    """
+    reach_lo = x + r_min * dt
+    reach_hi = x + r_max * dt
+    lo = np.minimum(np.maximum(x_min, reach_lo), reach_hi)
+    hi = np.maximum(np.minimum(x_max, reach_hi), reach_lo)
     return lo, hi
+
+
+def speed_band(speed: np.ndarray, v_min, v_max, a_min, a_max, dt: float):
+    """Admissible next-step speed [V_lo, V_hi] (m/s): :func:`rate_band` of the speed."""
+    return rate_band(speed, v_min, v_max, a_min, a_max, dt)
 
 
 _TO_COMPLEX = np.array([1.0, 1.0j])
@@ -69,8 +83,7 @@ def project_tangential(
     wz = vz + g * (u @ _TO_COMPLEX)
     speed = np.abs(vz)
     rho = np.abs(wz)
-    hi = np.minimum(speed + lim.a_max * dt, lim.v_max)
-    lo = np.maximum(speed + lim.a_min * dt, lim.v_min)
+    lo, hi = speed_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
     ang_lo = lim.omega_min * dt
     ang_hi = lim.omega_max * dt
     free_heading = ang_hi - ang_lo >= TWO_PI
@@ -80,7 +93,6 @@ def project_tangential(
         ok &= (delta <= ang_hi) & (delta >= ang_lo)
     if ok.all():
         return u, ~ok
-    lo = np.minimum(lo, hi)  # the upper bound wins when the band is empty
     if free_heading:
         beta = delta
     else:
@@ -159,10 +171,10 @@ def project_vertical(
     """Eq. 23–25: clip u_z (n,) so the predicted ż⁺ = A ż + B u_z keeps ż and z̈ in bounds.
 
     ``lim`` has zdot_min/max (m/s) and zddot_min/max (m/s²); realised z̈ = (ż⁺ − ż)/Δt.
-    The upper bound wins when the bounds cross. Returns (u_z', changed).
+    A climb rate outside its band returns at the largest admissible z̈ (:func:`rate_band`).
+    Returns (u_z', changed).
     """
-    hi = np.minimum(lim.zdot_max, zdot + lim.zddot_max * dt)
-    lo = np.minimum(np.maximum(lim.zdot_min, zdot + lim.zddot_min * dt), hi)
+    lo, hi = rate_band(zdot, lim.zdot_min, lim.zdot_max, lim.zddot_min, lim.zddot_max, dt)
     base = A * zdot
     u_hi = (hi - base) / B
     u_lo = (lo - base) / B

@@ -218,5 +218,5 @@ def simulate(
         head_fallback=fallbacks,
         max_ref_speed=stats["max_ref"],
         backward_refs=stats["backward"],
-        extra={"reference_saturations": stats["sat"]},
+        extra={"reference_speed_outside_band": stats["sat"]},
     )
