@@ -44,6 +44,7 @@ from gcs.core.graph import EdgeSet
 from gcs.core.inversion import Inversion
 from gcs.core.projection import project_paper, project_tangential, project_vertical
 from gcs.core.reference import ReferenceTrajectory
+from gcs.core.robust import project_robust
 from gcs.scenario import Mode, Projection, Scenario
 from vehicle_sim.model import discretise
 
@@ -163,6 +164,13 @@ class FormationController:
             self.pin_mask = None if pm is None else np.asarray(pm)
         self.use_frame = self.mode == "corrected"
         self.timing_robust = bool(timing_robust)
+        if self.timing_robust and self.projection != "tangential":
+            raise ValueError(
+                f"timing_robust needs the tangential projection, not {self.projection!r}"
+            )
+        self._last_refs: np.ndarray | None = None
+        self.robust_fallbacks = 0
+        """Vehicle-steps where the timing-robust set was empty (on-time limits still kept)."""
         self.pin_b = np.ones(n)
         # active links per topology name (unions are added on first use)
         self._links: dict[str, Links] = {}
@@ -258,6 +266,8 @@ class FormationController:
         )
         u, pxy, pz, fb = self.project(state, u_raw)
         refs = self.invert(u, state)
+        if self.timing_robust:
+            self._last_refs = refs.copy()
         vc = np.hypot(refs[:, 0], refs[:, 1])
         outside = (vc < self.limits.v_min) | (vc > self.limits.v_max)
         return Command(refs, u_raw, u, pxy, pz, fb, outside)
@@ -298,9 +308,20 @@ class FormationController:
         out = np.empty_like(u)
         lim = self.limits
         fb = 0
+        if self.timing_robust:
+            return self._project_robust(state, u)
         if self.projection == "tangential":
             out[:, :2], pxy = project_tangential(state[:, 3:5], u[:, :2], lim, self.g_xy, self.dt)
         else:
             out[:, :2], pxy, fb = project_paper(state[:, 3:5], u[:, :2], lim, self.dt)
         out[:, 2], pz = project_vertical(state[:, 5], u[:, 2], lim, self.z_A, self.z_B, self.dt)
         return out, pxy, pz, fb
+
+    def _project_robust(self, state: np.ndarray, u: np.ndarray):
+        """The timing-robust tangential projection (:mod:`gcs.core.robust`)."""
+        ap = self.scenario.autopilot
+        out, pxy, pz, fb = project_robust(
+            state, u, self._last_refs, self.limits, self.disc, ap.tau_z, ap.tau_zdot, self.dt
+        )
+        self.robust_fallbacks += int(np.count_nonzero(fb))
+        return out, pxy, pz, 0

@@ -81,25 +81,37 @@ def project_tangential(
     g = np.asarray(g, dtype=float) if np.ndim(g) else float(g)
     vz = v @ _TO_COMPLEX
     wz = vz + g * (u @ _TO_COMPLEX)
-    speed = np.abs(vz)
-    rho = np.abs(wz)
-    lo, hi = speed_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
-    ang_lo = lim.omega_min * dt
-    ang_hi = lim.omega_max * dt
-    free_heading = ang_hi - ang_lo >= TWO_PI
-    delta = np.angle(wz * vz.conj())
-    ok = (rho <= hi) & (rho >= lo)
-    if not free_heading:
-        ok &= (delta <= ang_hi) & (delta >= ang_lo)
+    lo, hi = speed_band(np.abs(vz), lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+    w_new, ok = project_polar(vz, wz, lo, hi, lim.omega_min * dt, lim.omega_max * dt, eps)
     if ok.all():
         return u, ~ok
-    if free_heading:
-        beta = delta
-    else:
-        d_hi = np.mod(delta - ang_hi, TWO_PI)  # angular distance to each boundary ray
-        d_lo = np.mod(ang_lo - delta, TWO_PI)
-        inside = (delta >= ang_lo) & (delta <= ang_hi)
-        beta = np.where(inside, delta, np.where(d_hi <= d_lo, ang_hi, ang_lo))
+    u_c = (w_new - vz) / g
+    u_new = np.where(ok[:, None], u, np.stack([u_c.real, u_c.imag], axis=1))
+    changed = ~ok & np.any(u_new != u, axis=1)
+    return u_new, changed
+
+
+def project_polar(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
+    """Nearest point to ``wz`` of the polar rectangle {ρ e^{iφ} v̂ : ρ ∈ [lo, hi],
+    φ ∈ [ang_lo, ang_hi]} around each velocity ``vz`` (complex (n,); bounds scalars or
+    (n,), ``lo ≤ hi``). Returns (w' complex (n,), ok (n,): w was inside, w' = w).
+
+    Inside the sector the nearest point is the radial clip of |w|; outside it, the
+    nearest point of the nearer boundary ray, at radius |w|·cos(δ − β) clipped to the
+    band. Below ``eps`` m/s the heading is undefined and only the speed band applies.
+    """
+    speed = np.abs(vz)
+    rho = np.abs(wz)
+    free_heading = np.asarray(ang_hi - ang_lo) >= TWO_PI
+    delta = np.angle(wz * vz.conj())
+    ok = (rho <= hi) & (rho >= lo)
+    ok &= free_heading | ((delta <= ang_hi) & (delta >= ang_lo))
+    if ok.all():
+        return wz, ok
+    d_hi = np.mod(delta - ang_hi, TWO_PI)  # angular distance to each boundary ray
+    d_lo = np.mod(ang_lo - delta, TWO_PI)
+    inside = free_heading | ((delta >= ang_lo) & (delta <= ang_hi))
+    beta = np.where(inside, delta, np.where(d_hi <= d_lo, ang_hi, ang_lo))
     undefined = speed < eps  # no heading: keep w's own direction (or +x at rest)
     beta = np.where(undefined, 0.0, beta)
     base = np.where(undefined, np.where(rho > 0, wz, 1.0), vz)
@@ -107,11 +119,8 @@ def project_tangential(
     radial = rho * np.cos(delta - beta)
     radial = np.where(undefined, rho, radial)
     r_new = np.minimum(np.maximum(radial, lo), hi)
-    w_new = r_new * base * np.exp(1j * beta)
-    u_c = (w_new - vz) / g
-    u_new = np.where(ok[:, None], u, np.stack([u_c.real, u_c.imag], axis=1))
-    changed = ~ok & np.any(u_new != u, axis=1)
-    return u_new, changed
+    w_new = np.where(ok, wz, r_new * base * np.exp(1j * beta))
+    return w_new, ok
 
 
 def project_paper(

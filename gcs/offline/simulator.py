@@ -107,6 +107,7 @@ def simulate(
     record_states: bool = True,
     block: int = 100,
     progress: Callable[[int], None] | None = None,
+    timing_robust: bool = False,
 ) -> RunResult:
     """Fly ``scenario`` offline and return its series and metrics.
 
@@ -118,8 +119,11 @@ def simulate(
         record_states: keep per-vehicle states at all (off for large benchmarks).
         block: steps per metrics block.
         progress: called with the number of steps just completed, once per block.
+        timing_robust: the controller's timing-robust option (off by default: offline
+            every setpoint takes effect exactly on time, so the default results are the
+            plain corrected law's; on, to measure what the service's robustness costs).
     """
-    ctl = FormationController(scenario, mode, projection)
+    ctl = FormationController(scenario, mode, projection, timing_robust=timing_robust)
     sc = scenario
     n, dt = sc.n, sc.dt
     steps = round(sc.duration / dt)
@@ -218,5 +222,9 @@ def simulate(
         head_fallback=fallbacks,
         max_ref_speed=stats["max_ref"],
         backward_refs=stats["backward"],
-        extra={"reference_speed_outside_band": stats["sat"]},
+        extra={
+            "reference_speed_outside_band": stats["sat"],
+            "timing_robust": ctl.timing_robust,
+            "timing_robust_fallbacks": ctl.robust_fallbacks,
+        },
     )
