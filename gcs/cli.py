@@ -21,6 +21,7 @@ SUMMARY_ROWS = (
     ("velocity error (m/s)", "velocity_error_mps", "{:.3g}"),
     ("altitude error (m)", "altitude_error_m", "{:.3g}"),
     ("converged (< 0.5 m) at (s)", "convergence_time_s", "{:.2f}"),
+    ("diverged", "diverged", "{}"),
     ("speed violations", "violations.speed", "{}"),
     ("accel violations", "violations.accel", "{}"),
     ("heading-rate violations", "violations.heading_rate", "{}"),
@@ -50,6 +51,8 @@ def format_summaries(summaries: list[dict], titles: list[str]) -> str:
         cells = []
         for s in summaries:
             v = _get(s, key)
+            if isinstance(v, bool):
+                v = "yes" if v else "no"
             cells.append(("never" if v is None else fmt.format(v)).rjust(colw))
         lines.append(label.ljust(width) + "".join(cells))
     return "\n".join(lines)
@@ -82,13 +85,20 @@ def _load(args):
 
 
 def cmd_check(args) -> int:
+    """Graphs, delays and stability verdicts; exit 1 when the verdict is unstable."""
     from gcs.analysis import check_scenario, format_report
     from gcs.mission import load_mission
+    from gcs.scenario import with_overrides
 
-    sc = load_mission(args.mission)
+    sc = with_overrides(
+        load_mission(args.mission),
+        delay_scale=args.delay_scale,
+        uniform_delay=args.uniform_delay,
+        no_switch=args.no_switch,
+    )
     rep = check_scenario(sc)
     print(format_report(sc, rep))
-    return 0
+    return 1 if rep.verdict == "unstable" else 0
 
 
 def cmd_offline(args) -> int:
@@ -335,6 +345,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("check", help="validate a mission and analyse its graphs and delays")
     c.add_argument("mission")
+    c.add_argument("--delay-scale", type=float, help="multiply every delay by C")
+    c.add_argument(
+        "--uniform-delay",
+        type=float,
+        metavar="T",
+        help="every delay (self included) constant T seconds",
+    )
+    c.add_argument("--no-switch", action="store_true", help="check the union graph, no switching")
     c.set_defaults(func=cmd_check)
 
     o = sub.add_parser("offline", help="simulate a mission offline and write a report")

@@ -93,3 +93,5 @@ def test_simulation_converges_below_and_diverges_above_the_margin(factor, stable
         assert late < 1e-2 and late < mid
     else:
         assert late > 100 and late > 5 * mid
+    assert r.diverged is not stable
+    assert r.summary()["diverged"] is not stable

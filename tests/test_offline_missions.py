@@ -15,12 +15,14 @@ from gcs.offline import simulate
 ROOT = Path(__file__).resolve().parents[1]
 SECTION4 = ROOT / "missions" / "paper-section4.yaml"
 RECONFIGURE = ROOT / "missions" / "paper-reconfigure.yaml"
+TIGHT = ROOT / "missions" / "tight-limits.yaml"
 SUMMARY_KEYS = {
     "formation_error_m",
     "velocity_error_mps",
     "altitude_error_m",
     "convergence_time_s",
     "violations",
+    "diverged",
     "sim_time_s",
     "wall_time_s",
     "steps",
@@ -98,6 +100,44 @@ def test_reconfiguration_converges_to_the_second_formation():
     assert sum(r.violations.counts.values()) == 0
 
 
+@pytest.fixture(scope="module")
+def tight():
+    return load_mission(TIGHT)
+
+
+def test_tight_limits_corrected_mode_keeps_every_limit_and_converges(tight):
+    r = simulate(tight, "corrected", record_states=False)
+    s = r.summary()
+    assert s["violations"] == dict.fromkeys(LIMITS, 0)
+    assert max(r.violations.worst.values()) < 1e-9  # on the realised states, to rounding
+    assert s["formation_error_m"] < 1e-4  # measured 4.4e-6 m at 200 s
+    assert s["velocity_error_mps"] < 1e-5
+    assert 80 < s["convergence_time_s"] < 110  # measured 93.0 s
+    assert s["diverged"] is False
+    # the speed references leave [v_min, v_max] while turning: nothing clamps them
+    assert r.extra["reference_speed_outside_band"] > 0
+
+
+def test_tight_limits_without_projection_is_the_unconstrained_law(tight):
+    free = simulate(tight, "corrected", "off", record_states=False)
+    s = free.summary()
+    assert s["formation_error_m"] < 1e-5  # the unconstrained law converges (4.7e-8 m) ...
+    v = s["violations"]
+    assert min(v.values()) > 100  # ... through every limit (measured 440/5388/571/270/832)
+    assert v["accel"] > 5000
+
+
+def test_tight_limits_paper_projection_reports_what_it_cannot_enforce(tight):
+    r = simulate(tight, "paper", record_states=False)
+    s = r.summary()
+    # |u| ≤ a_max stops the printed projection from turning the fleet: no formation
+    assert s["formation_error_m"] > 100
+    assert s["violations"]["climb_accel"] > 0  # the printed one-step climb prediction
+    cannot = r.details()["projection_cannot_enforce"]
+    assert any(c.startswith("speed below v_min") for c in cannot)
+    assert any(c.startswith("climb_accel") for c in cannot)
+
+
 def test_offline_cli_writes_the_documented_files(tmp_path, capsys):
     out = tmp_path / "run"
     code = main(["offline", str(SECTION4), "--out", str(out), "--duration", "5", "--no-progress"])
@@ -172,16 +212,59 @@ def test_check_reports_tree_eigenvalues_and_margin(capsys):
     assert "union over a cycle has a directed spanning tree" in out
     assert "0.5858" in out and "3.414" in out
     assert "uniform-delay margin: 0.2013 s" in out
+    assert "horizontal (floating): margin 0.2627 s, largest delay 0.08 s = 30.5 % of it" in out
+    assert "vertical (pinned to z*): margin 0.2013 s, largest delay 0.08 s = 39.7 % of it" in out
     assert "39.7 % of the margin" in out
-    assert out.strip().endswith("OK")
+    assert "verdict (union graph only): stable" in out
+    assert "G1: no directed spanning tree: does not converge alone" in out
+    assert "verdict (periodic switching): stable" in out
+    assert out.strip().splitlines()[-1] == "verdict: stable"
 
 
-def test_check_warns_when_delays_approach_the_margin(tmp_path, capsys):
-    text = SECTION4.read_text().replace("bound: 0.08,", "bound: 0.15,")
-    bad = tmp_path / "slow.yaml"
-    bad.write_text(text)
-    assert main(["check", str(bad)]) == 0
-    assert "WARNING: the largest delay exceeds 50 % of the margin" in capsys.readouterr().out
+@pytest.mark.parametrize(
+    ("args", "verdict", "code"),
+    [
+        # fixed union graph: 0.181 s is 89.9 % of the vertical (binding) margin 0.2013 s
+        (["--no-switch", "--uniform-delay", "0.181"], "marginal", 0),
+        (["--no-switch", "--uniform-delay", "0.25"], "unstable", 1),
+        (["--no-switch", "--delay-scale", "2"], "stable", 0),  # 0.16 s: 79.5 %
+        (["--no-switch", "--delay-scale", "2.1"], "marginal", 0),  # 0.168 s: 83.5 %
+    ],
+)
+def test_check_verdicts_follow_the_margin(capsys, args, verdict, code):
+    assert main(["check", str(SECTION4), *args]) == code
+    out = capsys.readouterr().out
+    assert out.strip().splitlines()[-1] == f"verdict: {verdict}"
+    assert "periodic switching" not in out
+
+
+def test_check_judges_a_switching_mission_by_its_switching_not_its_union(capsys):
+    # 0.181 s everywhere: marginal on the union graph, but the switching loop (each
+    # topology a few links, a third of the time) tolerates more than twice the delay
+    assert main(["check", str(SECTION4), "--uniform-delay", "0.181"]) == 0
+    out = capsys.readouterr().out
+    assert "verdict (union graph only): marginal" in out
+    assert "verdict (periodic switching): stable" in out
+    assert out.strip().splitlines()[-1] == "verdict: stable"
+
+
+def test_check_exits_non_zero_when_unstable_also_for_a_switching_mission(tmp_path, capsys):
+    # a fixed topology switched with itself is still the fixed graph: unstable above
+    # the margin, in both views
+    text = SECTION4.read_text().replace("sequence: [G1, G2, G3]", "sequence: [U, U]")
+    text = text.replace(
+        "  G3:\n",
+        "  U:\n    edges: [[2, 1, tau2], [1, 2, tau3], [5, 4, tau2], [4, 5, tau3],"
+        " [3, 2, tau2], [2, 3, tau3], [6, 5, tau2], [5, 6, tau3], [3, 4, tau3],"
+        " [6, 1, tau3]]\n  G3:\n",
+    )
+    mission = tmp_path / "same.yaml"
+    mission.write_text(text)
+    assert main(["check", str(mission), "--uniform-delay", "0.25"]) == 1
+    out = capsys.readouterr().out
+    assert "verdict (periodic switching): unstable" in out
+    assert out.strip().splitlines()[-1] == "verdict: unstable"
+    assert main(["check", str(mission), "--uniform-delay", "0.15"]) == 0
 
 
 def test_a_bad_mission_is_an_error_naming_file_line_and_key(tmp_path):

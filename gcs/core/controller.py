@@ -35,6 +35,7 @@ one step late, or is held for two steps (:mod:`gcs.core.robust`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -121,7 +122,8 @@ class FormationController:
         timing_robust: make every setpoint feasible whether it takes effect one step
             early, on time or one step late, or is held two steps (``tangential``
             projection only; see :mod:`gcs.core.robust`). The controller then keeps the
-            previous step's state and reference between calls.
+            previous step's reference between calls. ``"auto"``: on with the
+            tangential projection, off with ``paper`` (the printed one) and ``off``.
     """
 
     def __init__(
@@ -130,7 +132,7 @@ class FormationController:
         mode: Mode | None = None,
         projection: Projection | None = None,
         start_time: float = 0.0,
-        timing_robust: bool = False,
+        timing_robust: bool | Literal["auto"] = False,
     ) -> None:
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
@@ -163,6 +165,8 @@ class FormationController:
             pm = PIN_MASKS[sc.pinning]
             self.pin_mask = None if pm is None else np.asarray(pm)
         self.use_frame = self.mode == "corrected"
+        if timing_robust == "auto":
+            timing_robust = self.projection == "tangential"
         self.timing_robust = bool(timing_robust)
         if self.timing_robust and self.projection != "tangential":
             raise ValueError(

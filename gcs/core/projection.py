@@ -61,6 +61,18 @@ def speed_band(speed: np.ndarray, v_min, v_max, a_min, a_max, dt: float):
     return rate_band(speed, v_min, v_max, a_min, a_max, dt)
 
 
+CANNOT_ENFORCE = {
+    "tangential": (),
+    "paper": (
+        "speed below v_min (Eq. 15 predicts v + |u|Δt, which never decreases)",
+        "speed above v_max when it starts above (the band gives |u| = 0, which holds it)",
+        "accel below a_min (only |u| ≤ a_max bounds a deceleration)",
+        "climb_accel (the one-step Euler prediction overshoots, NOTES S6)",
+    ),
+    "off": ("speed", "accel", "heading_rate", "climb_rate", "climb_accel"),
+}
+"""What each projection cannot guarantee on the realised next state (details.json)."""
+
 _TO_COMPLEX = np.array([1.0, 1.0j])
 
 

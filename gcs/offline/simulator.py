@@ -23,10 +23,43 @@ from gcs.core.metrics import (
     formation_error,
     velocity_error,
 )
+from gcs.core.projection import CANNOT_ENFORCE
 from gcs.scenario import Autopilot, Mode, Projection, Scenario
 from vehicle_sim.model import discretise, step
 
 CONVERGENCE_THRESHOLD_M = 0.5
+DIVERGENCE_GROWTH = 10.0
+
+
+def diverged(times: np.ndarray, errors: list[np.ndarray], final_state, phase_start: float) -> bool:
+    """The documented divergence rule of ``summary.json``.
+
+    A run has diverged when any error series or the final state holds a non-finite
+    value, or when an error (formation, velocity or altitude) grows over the last third of
+    the last phase — from the mission time ``phase_start`` of its last event (0 without
+    events) to the end — by more than ``DIVERGENCE_GROWTH`` (10×) and ends above where
+    that phase started. A converging run shrinks over that window, a bounded oscillation
+    does not grow tenfold, an unstable loop grows exponentially.
+    """
+    if not np.all(np.isfinite(final_state)):
+        return True
+    t = np.asarray(times)
+    if t.size == 0:
+        return False
+    t_a = max(float(t[0]), min(float(phase_start), float(t[-1])))
+    k_a = int(np.searchsorted(t, t_a - 1e-9))
+    k_w = int(np.searchsorted(t, t_a + (2.0 / 3.0) * (float(t[-1]) - t_a) - 1e-9))
+    for series in errors:
+        e = np.asarray(series, dtype=float)
+        if e.size == 0:
+            continue
+        if not np.all(np.isfinite(e)):
+            return True
+        k_w_ = min(k_w, e.size - 1)
+        end, mid, start = e[-1], e[k_w_], e[min(k_a, e.size - 1)]
+        if end > DIVERGENCE_GROWTH * max(mid, 1e-12) and end > start:
+            return True
+    return False
 
 
 @dataclass
@@ -55,6 +88,18 @@ class RunResult:
     """Control steps flown, when the series is sampled more coarsely (the service)."""
 
     @property
+    def diverged(self) -> bool:
+        """See :func:`diverged` (the rule documented in the README)."""
+        t_end = float(self.times[-1]) if len(self.times) else 0.0
+        starts = [p.start for p in self.scenario.phases if p.start <= t_end]
+        return diverged(
+            self.times,
+            [self.formation_error, self.velocity_error, self.altitude_error],
+            self.final_state,
+            max(starts, default=0.0),
+        )
+
+    @property
     def steps(self) -> int:
         return self.control_steps if self.control_steps is not None else len(self.times) - 1
 
@@ -68,6 +113,7 @@ class RunResult:
                 self.times, self.formation_error, CONVERGENCE_THRESHOLD_M
             ),
             "violations": dict(self.violations.counts),
+            "diverged": bool(self.diverged),
             "sim_time_s": float(self.times[-1]),
             "wall_time_s": float(self.wall_time_s),
             "steps": int(self.steps),
@@ -86,6 +132,7 @@ class RunResult:
             / (n_steps * self.scenario.n),
             "projection_active_fraction_z": self.projection_active_z / (n_steps * self.scenario.n),
             "head_fallback": self.head_fallback,
+            "projection_cannot_enforce": list(CANNOT_ENFORCE.get(self.projection, ())),
             "max_reference_speed_mps": self.max_ref_speed,
             "backward_speed_references": self.backward_refs,
             "wall_time_per_sim_second": self.wall_time_s / max(float(self.times[-1]), 1e-12),
