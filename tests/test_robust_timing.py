@@ -45,15 +45,24 @@ def check_transition(s0, s1, lim, rel=REL):
     return worst
 
 
-def timing_cases(prev_state, state, prev_refs, refs, disc):
-    """The six transitions under ``refs``: from x_k, x_{k−1} and the late start, one and
-    two held steps."""
-    late = step(state, prev_refs, disc)
+def timing_cases(past_states, state, prev_refs, refs, disc, slack=1):
+    """Every transition under ``refs``: from x_k, from x_{k−1} … x_{k−slack} (early) and
+    from x_k held under r_{k−1} for 1 … slack steps (late), each held 1 … slack + 1 steps.
+    ``past_states`` newest first (None where the flight had not started)."""
+    starts = [state, *past_states[:slack]]
+    late = state
+    for _ in range(slack):
+        late = step(late, prev_refs, disc)
+        starts.append(late)
     out = []
-    for s in (state, prev_state, late):
-        s1 = step(s, refs, disc)
-        s2 = step(s1, refs, disc)
-        out += [(s, s1), (s1, s2)]
+    for start in starts:
+        if start is None:
+            continue
+        s = start
+        for _ in range(slack + 1):
+            s1 = step(s, refs, disc)
+            out.append((s, s1))
+            s = s1
     return out
 
 
@@ -86,14 +95,23 @@ def test_robust_setpoints_keep_every_limit_in_every_timing_case(lim, seed, taus)
     assert fallbacks <= 0.05 * steps
 
 
+PAPER = Limits(10, 600, -5 * G0, 5 * G0, -math.pi / 2, math.pi / 2, -30, 30, -5, 5)
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_with_the_paper_limits_the_robust_set_is_never_empty(seed):
-    lim = Limits(10, 600, -5 * G0, 5 * G0, -math.pi / 2, math.pi / 2, -30, 30, -5, 5)
-    fallbacks, _ = fly_robust(lim, seed, (10.0, 0.3, 0.3), steps=100)
+    fallbacks, _ = fly_robust(PAPER, seed, (10.0, 0.3, 0.3), steps=100)
     assert fallbacks == 0
 
 
-def fly_robust(lim, seed, taus, n=8, steps=60):
+@pytest.mark.parametrize("seed", [4, 5])
+def test_two_steps_of_slack_keep_every_limit_in_every_timing_case(seed):
+    # what the service uses: up to two steps early or late, held up to three steps
+    fallbacks, steps = fly_robust(PAPER, seed, (10.0, 0.3, 0.3), steps=100, slack=2)
+    assert fallbacks <= 0.02 * steps
+
+
+def fly_robust(lim, seed, taus, n=8, steps=60, slack=1):
     """Fly n vehicles under random commands through the robust projection; check all six
     timing cases of every setpoint (except where it reports a fallback)."""
     tau_v, tau_z, tau_zd = taus
@@ -112,22 +130,24 @@ def fly_robust(lim, seed, taus, n=8, steps=60):
         ]
     )
     prev_refs = hold_refs(state, tau_z, tau_zd)
-    prev_state = state  # k = 0: the early case is the model stepped back (skipped here)
+    past = [None] * slack  # before the flight: the early cases are skipped
+    refs_hist = []
     fallbacks = 0
     checked = 0
-    for k in range(steps):
+    for _ in range(steps):
         scale = rng.choice([0.1, 1.0, 10.0])
         u = rng.normal(0, scale * max(lim.a_max, 1.0), (n, 3))
-        out, _, _, fb = project_robust(state, u, prev_refs, lim, disc, tau_z, tau_zd, DT)
+        hist = np.stack(refs_hist[:slack]) if refs_hist else None
+        out, _, _, fb = project_robust(state, u, hist, lim, disc, tau_z, tau_zd, DT, slack)
         refs = inv(out, state)
         fallbacks += int(fb.sum())
         good = ~fb
-        for j, (s0, s1) in enumerate(timing_cases(prev_state, state, prev_refs, refs, disc)):
-            if k == 0 and j in (2, 3):
-                continue
+        for s0, s1 in timing_cases(past, state, prev_refs, refs, disc, slack):
             assert check_transition(s0[good], s1[good], lim) <= REL
             checked += int(good.sum())
-        prev_state, prev_refs = state, refs
+        past = [state, *past][:slack]
+        refs_hist = [refs, *refs_hist][:slack]
+        prev_refs = refs
         state = step(state, refs, disc)
     assert checked > 0
     return fallbacks, steps * n

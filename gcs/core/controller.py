@@ -124,6 +124,8 @@ class FormationController:
             projection only; see :mod:`gcs.core.robust`). The controller then keeps the
             previous step's reference between calls. ``"auto"``: on with the
             tangential projection, off with ``paper`` (the printed one) and ``off``.
+        timing_slack: with ``timing_robust``, how many steps early or late a setpoint
+            may take effect (it is then held up to ``timing_slack + 1`` steps).
     """
 
     def __init__(
@@ -133,6 +135,7 @@ class FormationController:
         projection: Projection | None = None,
         start_time: float = 0.0,
         timing_robust: bool | Literal["auto"] = False,
+        timing_slack: int = 1,
     ) -> None:
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
@@ -172,7 +175,11 @@ class FormationController:
             raise ValueError(
                 f"timing_robust needs the tangential projection, not {self.projection!r}"
             )
+        if int(timing_slack) not in (1, 2):  # 3 steps is too much slip for τ_z = 0.3 s
+            raise ValueError(f"timing_slack must be 1 or 2, got {timing_slack}")
+        self.timing_slack = int(timing_slack)
         self._last_refs: np.ndarray | None = None
+        """(m, n, 3) the references of the last m ≤ timing_slack steps, newest first."""
         self.robust_fallbacks = 0
         """Vehicle-steps where the timing-robust set was empty (on-time limits still kept)."""
         self.pin_b = np.ones(n)
@@ -271,7 +278,9 @@ class FormationController:
         u, pxy, pz, fb = self.project(state, u_raw)
         refs = self.invert(u, state)
         if self.timing_robust:
-            self._last_refs = refs.copy()
+            old = self._last_refs
+            keep = [] if old is None or old.shape[1:] != refs.shape else list(old)
+            self._last_refs = np.stack([refs, *keep][: self.timing_slack])
         vc = np.hypot(refs[:, 0], refs[:, 1])
         outside = (vc < self.limits.v_min) | (vc > self.limits.v_max)
         return Command(refs, u_raw, u, pxy, pz, fb, outside)
@@ -325,7 +334,15 @@ class FormationController:
         """The timing-robust tangential projection (:mod:`gcs.core.robust`)."""
         ap = self.scenario.autopilot
         out, pxy, pz, fb = project_robust(
-            state, u, self._last_refs, self.limits, self.disc, ap.tau_z, ap.tau_zdot, self.dt
+            state,
+            u,
+            self._last_refs,
+            self.limits,
+            self.disc,
+            ap.tau_z,
+            ap.tau_zdot,
+            self.dt,
+            self.timing_slack,
         )
         self.robust_fallbacks += int(np.count_nonzero(fb))
         return out, pxy, pz, 0

@@ -27,9 +27,10 @@ the Eq. 5 model (``vehicle_sim.model``).
 
 When the intersection is empty (a state outside its band returning at the largest rate,
 or limits too tight for a step of timing slip, e.g. a climb acceleration band narrower
-than what one step of climb moves the Eq. 5 altitude loop) the on-time constraint is
-kept exactly and the others are met as well as a compromise allows (the midpoint of the
-crossed bounds); those vehicle-steps are counted as ``fallbacks``.
+than what one step of climb moves the Eq. 5 altitude loop: at ż = 30 m/s and τ_z = 0.3 s
+one step of slip moves z̈ by about ż·Δt/τ_z = 1 m/s²) that vehicle's channel falls back
+to the plain on-time projection (the law then flies exactly as without the option);
+those vehicle-steps are counted as ``fallbacks``.
 """
 
 from __future__ import annotations
@@ -44,22 +45,34 @@ MIN_SPEED_FOR_HEADING = 0.1
 ROUNDS = 8
 
 
-def timing_starts(state: np.ndarray, prev_refs: np.ndarray, disc) -> np.ndarray:
-    """(3, n, 6): x_k, x_{k−1} = Φ⁻¹(x_k − Γ r_{k−1}) and Φ x_k + Γ r_{k−1}.
+def _apply(x: np.ndarray, M: np.ndarray) -> np.ndarray:
+    return x @ M if M.ndim == 2 else np.einsum("ni,nij->nj", x, M)
 
-    ``disc`` is a ``vehicle_sim.model.Discretisation``; ``prev_refs`` (n, 3) the reference
-    in force during step k−1.
+
+def timing_starts(state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1) -> np.ndarray:
+    """(1 + 2·slack, n, 6) start states: x_k; x_{k−1}, …, x_{k−slack} (each recovered by
+    stepping the model back under the reference then in force); and x_k held under
+    r_{k−1} for 1 … slack steps (the reference arriving late).
+
+    ``disc`` is a ``vehicle_sim.model.Discretisation``; ``prev_refs`` the references in
+    force during the previous steps, (n, 3) for r_{k−1} or (m, n, 3) newest first (the
+    oldest one repeats when m < slack).
     """
     phi_t, gam_t, inv_t = _maps(disc)
-    if disc.shared is not None:
-        forced = prev_refs @ gam_t
-        late = state @ phi_t + forced
-        early = (state - forced) @ inv_t
-    else:
-        forced = np.einsum("ni,nij->nj", prev_refs, gam_t)
-        late = np.einsum("ni,nij->nj", state, phi_t) + forced
-        early = np.einsum("ni,nij->nj", state - forced, inv_t)
-    return np.stack([state, early, late])
+    prev = np.asarray(prev_refs, dtype=float)
+    if prev.ndim == 2:
+        prev = prev[None]
+    out = [state]
+    x = state
+    for j in range(slack):
+        x = _apply(x - _apply(prev[min(j, len(prev) - 1)], gam_t), inv_t)
+        out.append(x)
+    x = state
+    forced = _apply(prev[0], gam_t)
+    for _ in range(slack):
+        x = _apply(x, phi_t) + forced
+        out.append(x)
+    return np.stack(out)
 
 
 _INVERSES: dict[int, tuple[object, np.ndarray]] = {}
@@ -77,45 +90,56 @@ def _maps(disc):
 
 
 def robust_vertical(
-    starts: np.ndarray, zc: np.ndarray, lim, disc, dt: float
+    starts: np.ndarray, zc: np.ndarray, lim, disc, dt: float, hold: int = 2
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The nearest z_c (n,) to ``zc`` that keeps ż and z̈ of all six transitions in bounds.
+    """The nearest z_c (n,) to ``zc`` that keeps ż and z̈ of every transition in bounds:
+    from each start (:func:`timing_starts`), r_k held for 1 … ``hold`` steps.
 
-    ``starts`` from :func:`timing_starts`. Returns (z_c', changed, fallback) masks (n,).
-    The first step from each start uses :func:`rate_band` (a climb rate outside its band
-    returns at the largest rate); a second held step keeps its rate limits and the band
-    widened to include the on-time start value (it cannot do better than the first step).
+    Returns (z_c', changed, fallback) masks (n,). The first step from each start uses
+    :func:`rate_band` (a climb rate outside its band returns at the largest rate); later
+    held steps keep their rate limits and the band widened to include the on-time start
+    value (they cannot do better than the first step).
     """
     phi = disc.phi  # (n, 2, 2) propagates (z − z_c, ż)
-    phi2 = phi @ phi
-    z, zd = starts[..., 2], starts[..., 5]  # (3, n)
-    # ż after one and two held steps: α + β z_c, with β > 0 (the altitude loop's gain)
-    a1 = phi[:, 1, 0] * z + phi[:, 1, 1] * zd
-    b1 = -phi[:, 1, 0]
-    a2 = phi2[:, 1, 0] * z + phi2[:, 1, 1] * zd
-    b2 = -phi2[:, 1, 0]
-    lo1, hi1 = rate_band(zd, lim.zdot_min, lim.zdot_max, lim.zddot_min, lim.zddot_max, dt)
+    z, zd = starts[..., 2], starts[..., 5]  # (S, n)
     band_lo = np.minimum(lim.zdot_min, zd[0])
     band_hi = np.maximum(lim.zdot_max, zd[0])
-    da, db = a2 - a1, b2 - b1
-    lows = np.concatenate([(lo1 - a1) / b1, (lim.zddot_min * dt - da) / db, (band_lo - a2) / b2])
-    highs = np.concatenate([(hi1 - a1) / b1, (lim.zddot_max * dt - da) / db, (band_hi - a2) / b2])
+    lows, highs = [], []
+    P = np.broadcast_to(np.eye(2), phi.shape)
+    a_prev = zd
+    b_prev = np.zeros_like(zd)
+    for m in range(1, hold + 1):
+        P = phi @ P
+        # ż after m held steps: α + β z_c, with β > 0 (the altitude loop's gain)
+        a_m = P[:, 1, 0] * z + P[:, 1, 1] * zd
+        b_m = np.broadcast_to(-P[:, 1, 0], a_m.shape)
+        if m == 1:
+            lo1, hi1 = rate_band(zd, lim.zdot_min, lim.zdot_max, lim.zddot_min, lim.zddot_max, dt)
+            lows.append((lo1 - a_m) / b_m)
+            highs.append((hi1 - a_m) / b_m)
+        else:
+            da, db = a_m - a_prev, b_m - b_prev
+            lows += [(lim.zddot_min * dt - da) / db, (band_lo - a_m) / b_m]
+            highs += [(lim.zddot_max * dt - da) / db, (band_hi - a_m) / b_m]
+        a_prev, b_prev = a_m, b_m
+    lows = np.concatenate(lows)
+    highs = np.concatenate(highs)
     on_lo, on_hi = lows[0], highs[0]
     lo_all, hi_all = lows.max(axis=0), highs.min(axis=0)
     empty = lo_all > hi_all
-    if empty.any():
-        mid = np.clip(0.5 * (lo_all + hi_all), on_lo, on_hi)
-        lo_all = np.where(empty, mid, lo_all)
-        hi_all = np.where(empty, mid, hi_all)
+    if empty.any():  # an empty robust set: the on-time interval
+        lo_all = np.where(empty, on_lo, lo_all)
+        hi_all = np.where(empty, on_hi, hi_all)
     out = np.minimum(np.maximum(zc, lo_all), hi_all)
     return out, out != zc, empty
 
 
-def _transitions(starts_v: np.ndarray, vc: np.ndarray, e: np.ndarray):
-    """(start, end) complex velocities (6, n) of the six transitions under v_c (n,)."""
-    end1 = e * starts_v + (1.0 - e) * vc
-    end2 = e * end1 + (1.0 - e) * vc
-    return np.concatenate([starts_v, end1]), np.concatenate([end1, end2])
+def _transitions(starts_v: np.ndarray, vc: np.ndarray, e: np.ndarray, hold: int = 2):
+    """(start, end) complex velocities (S·hold, n) of every transition under v_c (n,)."""
+    seq = [starts_v]
+    for _ in range(hold):
+        seq.append(e * seq[-1] + (1.0 - e) * vc)
+    return np.concatenate(seq[:-1]), np.concatenate(seq[1:])
 
 
 def _excess(start, end, lim, dt: float):
@@ -134,7 +158,7 @@ def _excess(start, end, lim, dt: float):
 
 
 def robust_horizontal(
-    starts: np.ndarray, w_des: np.ndarray, lim, disc, dt: float
+    starts: np.ndarray, w_des: np.ndarray, lim, disc, dt: float, hold: int = 2
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The predicted on-time next velocity w (complex (n,)) nearest ``w_des`` for which the
     reference keeps all six transitions inside the speed, acceleration and heading-rate
@@ -154,9 +178,9 @@ def robust_horizontal(
     for _ in range(ROUNDS):
         w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
         vc = (w - e * vk) / (1.0 - e)
-        start, end = _transitions(sv, vc, e)
+        start, end = _transitions(sv, vc, e, hold)
         over, under, h_over, h_under = _excess(start, end, lim, dt)
-        bad = (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+        bad = ((over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)) & ~fallback
         if not bad.any():
             return w, w == w_des, fallback
         # tighten each violated bound to where the on-time point is now, minus the excess
@@ -167,23 +191,22 @@ def robust_horizontal(
         lo = np.where(under > 0, np.maximum(lo, rho + under + tiny), lo)
         a_hi = np.where(h_over > 0, np.minimum(a_hi, ang - h_over - 1e-13), a_hi)
         a_lo = np.where(h_under > 0, np.maximum(a_lo, ang + h_under + 1e-13), a_lo)
-        crossed = lo > hi
+        # an empty robust set: that vehicle falls back to the on-time rectangle
+        crossed = (lo > hi) | (a_lo > a_hi)
         if crossed.any():
-            m = np.clip(0.5 * (lo + hi), on_lo, on_hi)
-            lo = np.where(crossed, m, lo)
-            hi = np.where(crossed, m, hi)
             fallback |= crossed
-        crossed = a_lo > a_hi
-        if crossed.any():
-            m = np.clip(0.5 * (a_lo + a_hi), on_alo, on_ahi)
-            a_lo = np.where(crossed, m, a_lo)
-            a_hi = np.where(crossed, m, a_hi)
-            fallback |= crossed
+            lo = np.where(fallback, on_lo, lo)
+            hi = np.where(fallback, on_hi, hi)
+            a_lo = np.where(fallback, on_alo, a_lo)
+            a_hi = np.where(fallback, on_ahi, a_hi)
     w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
     vc = (w - e * vk) / (1.0 - e)
-    start, end = _transitions(sv, vc, e)
+    start, end = _transitions(sv, vc, e, hold)
     over, under, h_over, h_under = _excess(start, end, lim, dt)
-    fallback |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+    stuck = (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+    if (stuck & ~fallback).any():  # not converged in ROUNDS: the on-time point instead
+        fallback |= stuck
+        w, _ = project_polar(vk, w_des, on_lo, on_hi, on_alo, on_ahi)
     return w, w == w_des, fallback
 
 
@@ -196,28 +219,34 @@ def project_robust(
     tau_z: float,
     tau_zdot: float,
     dt: float,
+    slack: int = 1,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
-    ``prev_refs`` (n, 3) is the reference in force during the previous step (None: the
-    vehicle was holding, v_c = v and z_c = z + (τ_z/τ_ż) ż). ``disc`` is the model the
-    references are computed for (its ``g = τ_v(1 − e)`` is the velocity prediction
-    gain). Returns (u', changed_xy, changed_z, fallback) with (n,) masks.
+    ``prev_refs`` are the references in force during the previous steps, (n, 3) or
+    (m, n, 3) newest first (None: the vehicle was holding, v_c = v and
+    z_c = z + (τ_z/τ_ż) ż). ``disc`` is the model the references are computed for (its
+    ``g = τ_v(1 − e)`` is the velocity prediction gain). ``slack``: the setpoint may take
+    effect up to that many steps early or late and is then held up to slack + 1 steps
+    (1: the cases of the module doc). Returns (u', changed_xy, changed_z, fallback),
+    (n,) masks.
     """
     r = tau_z / tau_zdot
-    if prev_refs is None or np.shape(prev_refs) != (state.shape[0], 3):
+    n = state.shape[0]
+    if prev_refs is None or np.shape(prev_refs)[-2:] != (n, 3):
         prev_refs = np.column_stack([state[:, 3], state[:, 4], state[:, 2] + r * state[:, 5]])
-    starts = timing_starts(state, prev_refs, disc)
+    starts = timing_starts(state, prev_refs, disc, slack)
+    hold = slack + 1
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]
     w_des = v + g * (u[:, 0] + 1j * u[:, 1])
-    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt)
+    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold)
     out = np.array(u, dtype=float)
     uc = (w - v) / g
     out[:, 0] = np.where(ok, u[:, 0], uc.real)
     out[:, 1] = np.where(ok, u[:, 1], uc.imag)
     base = state[:, 2] + r * state[:, 5]
-    zc, pz, fb_z = robust_vertical(starts, base + tau_z * u[:, 2], lim, disc, dt)
+    zc, pz, fb_z = robust_vertical(starts, base + tau_z * u[:, 2], lim, disc, dt, hold)
     out[:, 2] = np.where(pz, (zc - base) / tau_z, u[:, 2])
     return out, ~ok, pz, fb_xy | fb_z
 

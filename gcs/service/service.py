@@ -542,7 +542,7 @@ class FormationService:
         self.tau0 = opt.start_mission_time
         self.takeover_state = state0
         flown = replace(sc, initial_state=state0)
-        self.ctl = FormationController(flown, opt.mode, opt.projection, self.tau0, "auto")
+        self.ctl = FormationController(flown, opt.mode, opt.projection, self.tau0, "auto", 2)
         self._persist_mission(sc)
         log.info(
             "flying %s from t=%.2f s (mode %s, projection %s)",
@@ -643,7 +643,7 @@ class FormationService:
         self.t0 = t
         self.tau0 = 0.0
         self.ctl = FormationController(
-            replace(sc, initial_state=state), self.opt.mode, self.opt.projection, 0.0, "auto"
+            replace(sc, initial_state=state), self.opt.mode, self.opt.projection, 0.0, "auto", 2
         )
         self._links_cache.clear()
         self.switches.append({"t": t - self.t_first, "mission": sc.name})
