@@ -28,8 +28,9 @@ projection enforced). :func:`saturate_reference` is kept only as a tool for a la
 guard in front of real autopilots; the controller never calls it.
 
 ``timing_robust`` (a controller parameter, off by default, on in the formation service):
-the setpoint must keep every limit whether it takes effect on time, one step early or
-one step late, or is held for two steps (:mod:`gcs.core.robust`).
+the setpoint must keep every limit whether it takes effect on time, up to
+``timing_slack`` steps early or late, or is held up to ``timing_slack + 1`` steps
+(:mod:`gcs.core.robust`).
 """
 
 from __future__ import annotations
