@@ -10,6 +10,7 @@ from network_helpers import near_formation, run, section4
 
 from gcs.offline import simulate
 from gcs.scenario import with_overrides
+from gcs.service.service import CONTROLLER_OPTIONS
 
 pytestmark = pytest.mark.slow
 
@@ -44,9 +45,10 @@ def test_paper_delays_corrected_mode_converges(tmp_path):
 
 def test_zero_injected_delay_matches_the_offline_simulator():
     sc = with_overrides(section4(), duration=30.0)
-    res, _ = run(sc, speed=2.0, emulate=False)
+    # the same plant (no SITL setpoint clamp) and the same law (the service's options)
+    res, _ = run(sc, speed=2.0, emulate=False, fleet_params={"SIM_CLAMP_SP": 0})
     takeover = np.array(res.extra["takeover_state"])
-    off = simulate(replace(sc, initial_state=takeover))
+    off = simulate(replace(sc, initial_state=takeover), **CONTROLLER_OPTIONS)
     keep = res.times >= 0
     e_off = np.interp(res.times[keep], off.times, off.formation_error)
     gap = np.abs(res.formation_error[keep] - e_off)

@@ -154,7 +154,8 @@ def simulate(
     record_states: bool = True,
     block: int = 100,
     progress: Callable[[int], None] | None = None,
-    timing_robust: bool = False,
+    timing_robust: bool | str = False,
+    timing_slack: int = 1,
 ) -> RunResult:
     """Fly ``scenario`` offline and return its series and metrics.
 
@@ -168,9 +169,14 @@ def simulate(
         progress: called with the number of steps just completed, once per block.
         timing_robust: the controller's timing-robust option (off by default: offline
             every setpoint takes effect exactly on time, so the default results are the
-            plain corrected law's; on, to measure what the service's robustness costs).
+            plain corrected law's; on, to measure what the service's robustness costs, or
+            to fly offline exactly the law the service flies: ``simulate(sc,
+            **gcs.service.service.CONTROLLER_OPTIONS)``).
+        timing_slack: steps of slip the timing-robust option covers (1 or 2).
     """
-    ctl = FormationController(scenario, mode, projection, timing_robust=timing_robust)
+    ctl = FormationController(
+        scenario, mode, projection, timing_robust=timing_robust, timing_slack=timing_slack
+    )
     sc = scenario
     n, dt = sc.n, sc.dt
     steps = round(sc.duration / dt)

@@ -52,6 +52,9 @@ class DemoOptions:
     signing_key: Path | None = None
     """A key file: the vehicles and the service sign everything (MAVLink 2 signing)."""
     connect_timeout: float = 60.0
+    fleet_params: dict[str, float] = field(default_factory=dict)
+    """SITL parameters for every vehicle, e.g. ``{"SIM_CLAMP_SP": 0}``: pass setpoints to
+    Eq. 5 unclamped, so the fleet is exactly the offline simulator's plant."""
 
 
 def emulator_config(sc: Scenario, opt: DemoOptions) -> dict:
@@ -105,7 +108,7 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
     the flight ends.
     """
     clock = SimClock(sc.dt, speed=opt.speed)
-    fleet_kw = {}
+    fleet_kw: dict = {"params": dict(opt.fleet_params)} if opt.fleet_params else {}
     if opt.signing_key is not None:
         from protocol.signing import load_key
 

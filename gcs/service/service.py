@@ -60,6 +60,11 @@ from protocol.udp import Inbox, UdpEndpoint
 
 log = logging.getLogger("gcs.service")
 
+CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": 1}
+"""How the service builds its controller: setpoints that keep every limit also when they
+take effect one step early or late or are held two steps (tangential projection;
+gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law offline."""
+
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
 
@@ -542,7 +547,9 @@ class FormationService:
         self.tau0 = opt.start_mission_time
         self.takeover_state = state0
         flown = replace(sc, initial_state=state0)
-        self.ctl = FormationController(flown, opt.mode, opt.projection, self.tau0, "auto", 2)
+        self.ctl = FormationController(
+            flown, opt.mode, opt.projection, self.tau0, **CONTROLLER_OPTIONS
+        )
         self._persist_mission(sc)
         log.info(
             "flying %s from t=%.2f s (mode %s, projection %s)",
@@ -643,7 +650,11 @@ class FormationService:
         self.t0 = t
         self.tau0 = 0.0
         self.ctl = FormationController(
-            replace(sc, initial_state=state), self.opt.mode, self.opt.projection, 0.0, "auto", 2
+            replace(sc, initial_state=state),
+            self.opt.mode,
+            self.opt.projection,
+            0.0,
+            **CONTROLLER_OPTIONS,
         )
         self._links_cache.clear()
         self.switches.append({"t": t - self.t_first, "mission": sc.name})
