@@ -161,10 +161,11 @@ def robust_horizontal(
     starts: np.ndarray, w_des: np.ndarray, lim, disc, dt: float, hold: int = 2
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The predicted on-time next velocity w (complex (n,)) nearest ``w_des`` for which the
-    reference keeps all six transitions inside the speed, acceleration and heading-rate
-    limits. Returns (w', unchanged (n,): w' is w_des, fallback (n,))."""
+    reference keeps every transition (each start held 1 … ``hold`` steps) inside the
+    speed, acceleration and heading-rate limits; where that set is empty, the plain
+    on-time projection. Returns (w', unchanged (n,): w' is w_des, fallback (n,))."""
     to_c = np.array([1.0, 1.0j])
-    sv = starts[..., 3:5] @ to_c  # (3, n)
+    sv = starts[..., 3:5] @ to_c  # (S, n)
     vk = sv[0]
     e = disc.e
     speed = np.abs(vk)
@@ -182,15 +183,16 @@ def robust_horizontal(
         over, under, h_over, h_under = _excess(start, end, lim, dt)
         bad = ((over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)) & ~fallback
         if not bad.any():
-            return w, w == w_des, fallback
+            break
         # tighten each violated bound to where the on-time point is now, minus the excess
         tiny = 1e-12 * scale
         rho = np.abs(w)
         ang = np.angle(w * vk.conj())
-        hi = np.where(over > 0, np.minimum(hi, rho - over - tiny), hi)
-        lo = np.where(under > 0, np.maximum(lo, rho + under + tiny), lo)
-        a_hi = np.where(h_over > 0, np.minimum(a_hi, ang - h_over - 1e-13), a_hi)
-        a_lo = np.where(h_under > 0, np.maximum(a_lo, ang + h_under + 1e-13), a_lo)
+        act = ~fallback
+        hi = np.where(act & (over > 0), np.minimum(hi, rho - over - tiny), hi)
+        lo = np.where(act & (under > 0), np.maximum(lo, rho + under + tiny), lo)
+        a_hi = np.where(act & (h_over > 0), np.minimum(a_hi, ang - h_over - 1e-13), a_hi)
+        a_lo = np.where(act & (h_under > 0), np.maximum(a_lo, ang + h_under + 1e-13), a_lo)
         # an empty robust set: that vehicle falls back to the on-time rectangle
         crossed = (lo > hi) | (a_lo > a_hi)
         if crossed.any():
@@ -199,14 +201,15 @@ def robust_horizontal(
             hi = np.where(fallback, on_hi, hi)
             a_lo = np.where(fallback, on_alo, a_lo)
             a_hi = np.where(fallback, on_ahi, a_hi)
-    w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
-    vc = (w - e * vk) / (1.0 - e)
-    start, end = _transitions(sv, vc, e, hold)
-    over, under, h_over, h_under = _excess(start, end, lim, dt)
-    stuck = (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
-    if (stuck & ~fallback).any():  # not converged in ROUNDS: the on-time point instead
-        fallback |= stuck
-        w, _ = project_polar(vk, w_des, on_lo, on_hi, on_alo, on_ahi)
+    else:  # not converged in ROUNDS: those vehicles fall back too
+        w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
+        vc = (w - e * vk) / (1.0 - e)
+        start, end = _transitions(sv, vc, e, hold)
+        over, under, h_over, h_under = _excess(start, end, lim, dt)
+        fallback |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+    if fallback.any():  # exactly the plain on-time projection
+        w_on, _ = project_polar(vk, w_des, on_lo, on_hi, on_alo, on_ahi)
+        w = np.where(fallback, w_on, w)
     return w, w == w_des, fallback
 
 
