@@ -25,6 +25,7 @@ SUMMARY_ROWS = (
     ("velocity error (m/s)", "velocity_error_mps", "{:.3g}"),
     ("altitude error (m)", "altitude_error_m", "{:.3g}"),
     ("converged (< 0.5 m) at (s)", "convergence_time_s", "{:.2f}"),
+    ("diverged", "diverged", "{}"),
     ("speed violations", "violations.speed", "{}"),
     ("accel violations", "violations.accel", "{}"),
     ("heading-rate violations", "violations.heading_rate", "{}"),
@@ -54,6 +55,8 @@ def format_summaries(summaries: list[dict], titles: list[str]) -> str:
         cells = []
         for s in summaries:
             v = _get(s, key)
+            if isinstance(v, bool):
+                v = "yes" if v else "no"
             cells.append(("never" if v is None else fmt.format(v)).rjust(colw))
         lines.append(label.ljust(width) + "".join(cells))
     return "\n".join(lines)
@@ -167,13 +170,20 @@ def _load(args):
 
 
 def cmd_check(args) -> int:
+    """Graphs, delays and stability verdicts; exit 1 when the verdict is unstable."""
     from gcs.analysis import check_scenario, format_report
     from gcs.mission import load_mission
+    from gcs.scenario import with_overrides
 
-    sc = load_mission(args.mission, allow_disconnected=args.allow_disconnected)
+    sc = with_overrides(
+        load_mission(args.mission, allow_disconnected=args.allow_disconnected),
+        delay_scale=args.delay_scale,
+        uniform_delay=args.uniform_delay,
+        no_switch=args.no_switch,
+    )
     rep = check_scenario(sc)
     print(format_report(sc, rep))
-    return 0
+    return 1 if rep.verdict == "unstable" else 0
 
 
 def cmd_offline(args) -> int:
@@ -422,8 +432,9 @@ EPILOGS = {
   python -m gcs serve --mission missions/paper-section4.yaml --mqtt mqtt://localhost
 
 python -m gcs COMMAND --help describes each command; missions/README.md the mission format.""",
-    "check": """example:
-  python -m gcs check missions/paper-section4.yaml""",
+    "check": """examples:
+  python -m gcs check missions/paper-section4.yaml
+  python -m gcs check missions/paper-section4.yaml --delay-scale 5""",
     "offline": """examples:
   python -m gcs offline missions/paper-section4.yaml --out out/offline
   python -m gcs offline missions/paper-section4.yaml --out out/paper --mode paper
@@ -477,10 +488,26 @@ def build_parser() -> argparse.ArgumentParser:
         "check",
         "validate a mission and analyse its graphs and delays",
         "Validate a mission file and report whether each switching cycle's union graph has a "
-        "directed spanning tree, its Laplacian eigenvalues and the delay margin.",
+        "directed spanning tree, its Laplacian eigenvalues, each channel's delay margin, and a "
+        "stability verdict (stable, marginal or unstable; exit status 1 when unstable).",
     )
     c.add_argument("mission", help="mission YAML file (format: missions/README.md)")
     _add_allow_disconnected(c)
+    c.add_argument(
+        "--delay-scale",
+        type=float,
+        metavar="C",
+        help="multiply every delay of the mission by C before the analysis",
+    )
+    c.add_argument(
+        "--uniform-delay",
+        type=float,
+        metavar="T",
+        help="analyse with every delay (the self delay included) constant T seconds",
+    )
+    c.add_argument(
+        "--no-switch", action="store_true", help="analyse the union graph, without switching"
+    )
     c.set_defaults(func=cmd_check)
 
     o = command(

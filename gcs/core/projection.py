@@ -40,12 +40,38 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return np.pi - np.mod(np.pi - a, TWO_PI)
 
 
-def speed_band(speed: np.ndarray, v_min, v_max, a_min, a_max, dt: float):
-    """Admissible next-step speed [V_lo, V_hi] (m/s), Eq. 16–17; V_hi wins if they cross."""
-    hi = np.minimum(v_max, speed + a_max * dt)
-    lo = np.minimum(np.maximum(v_min, speed + a_min * dt), hi)
+def rate_band(x: np.ndarray, x_min, x_max, r_min, r_max, dt: float):
+    """Admissible next value [lo, hi] of a state x whose rate is limited, Eq. 16–17 / 23–24.
+
+    The band [x_min, x_max] intersected with what the rate limits reach in one step,
+    [x + r_min·Δt, x + r_max·Δt]. When the two do not meet (x starts outside its band
+    and cannot return within one step) the rate limits win: the band is the end of the
+    reachable interval nearest [x_min, x_max], so x returns at the largest admissible
+    rate, and once inside it never leaves (r_min ≤ 0 ≤ r_max).
+    """
+    reach_lo = x + r_min * dt
+    reach_hi = x + r_max * dt
+    lo = np.minimum(np.maximum(x_min, reach_lo), reach_hi)
+    hi = np.maximum(np.minimum(x_max, reach_hi), reach_lo)
     return lo, hi
 
+
+def speed_band(speed: np.ndarray, v_min, v_max, a_min, a_max, dt: float):
+    """Admissible next-step speed [V_lo, V_hi] (m/s): :func:`rate_band` of the speed."""
+    return rate_band(speed, v_min, v_max, a_min, a_max, dt)
+
+
+CANNOT_ENFORCE = {
+    "tangential": (),
+    "paper": (
+        "speed below v_min (Eq. 15 predicts v + |u|Δt, which never decreases)",
+        "speed above v_max when it starts above (the band gives |u| = 0, which holds it)",
+        "accel below a_min (only |u| ≤ a_max bounds a deceleration)",
+        "climb_accel (the one-step Euler prediction overshoots, NOTES S6)",
+    ),
+    "off": ("speed", "accel", "heading_rate", "climb_rate", "climb_accel"),
+}
+"""What each projection cannot guarantee on the realised next state (details.json)."""
 
 _TO_COMPLEX = np.array([1.0, 1.0j])
 
@@ -67,27 +93,37 @@ def project_tangential(
     g = np.asarray(g, dtype=float) if np.ndim(g) else float(g)
     vz = v @ _TO_COMPLEX
     wz = vz + g * (u @ _TO_COMPLEX)
-    speed = np.abs(vz)
-    rho = np.abs(wz)
-    hi = np.minimum(speed + lim.a_max * dt, lim.v_max)
-    lo = np.maximum(speed + lim.a_min * dt, lim.v_min)
-    ang_lo = lim.omega_min * dt
-    ang_hi = lim.omega_max * dt
-    free_heading = ang_hi - ang_lo >= TWO_PI
-    delta = np.angle(wz * vz.conj())
-    ok = (rho <= hi) & (rho >= lo)
-    if not free_heading:
-        ok &= (delta <= ang_hi) & (delta >= ang_lo)
+    lo, hi = speed_band(np.abs(vz), lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+    w_new, ok = project_polar(vz, wz, lo, hi, lim.omega_min * dt, lim.omega_max * dt, eps)
     if ok.all():
         return u, ~ok
-    lo = np.minimum(lo, hi)  # the upper bound wins when the band is empty
-    if free_heading:
-        beta = delta
-    else:
-        d_hi = np.mod(delta - ang_hi, TWO_PI)  # angular distance to each boundary ray
-        d_lo = np.mod(ang_lo - delta, TWO_PI)
-        inside = (delta >= ang_lo) & (delta <= ang_hi)
-        beta = np.where(inside, delta, np.where(d_hi <= d_lo, ang_hi, ang_lo))
+    u_c = (w_new - vz) / g
+    u_new = np.where(ok[:, None], u, np.stack([u_c.real, u_c.imag], axis=1))
+    changed = ~ok & np.any(u_new != u, axis=1)
+    return u_new, changed
+
+
+def project_polar(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
+    """Nearest point to ``wz`` of the polar rectangle {ρ e^{iφ} v̂ : ρ ∈ [lo, hi],
+    φ ∈ [ang_lo, ang_hi]} around each velocity ``vz`` (complex (n,); bounds scalars or
+    (n,), ``lo ≤ hi``). Returns (w' complex (n,), ok (n,): w was inside, w' = w).
+
+    Inside the sector the nearest point is the radial clip of |w|; outside it, the
+    nearest point of the nearer boundary ray, at radius |w|·cos(δ − β) clipped to the
+    band. Below ``eps`` m/s the heading is undefined and only the speed band applies.
+    """
+    speed = np.abs(vz)
+    rho = np.abs(wz)
+    free_heading = np.asarray(ang_hi - ang_lo) >= TWO_PI
+    delta = np.angle(wz * vz.conj())
+    ok = (rho <= hi) & (rho >= lo)
+    ok &= free_heading | ((delta <= ang_hi) & (delta >= ang_lo))
+    if ok.all():
+        return wz, ok
+    d_hi = np.mod(delta - ang_hi, TWO_PI)  # angular distance to each boundary ray
+    d_lo = np.mod(ang_lo - delta, TWO_PI)
+    inside = free_heading | ((delta >= ang_lo) & (delta <= ang_hi))
+    beta = np.where(inside, delta, np.where(d_hi <= d_lo, ang_hi, ang_lo))
     undefined = speed < eps  # no heading: keep w's own direction (or +x at rest)
     beta = np.where(undefined, 0.0, beta)
     base = np.where(undefined, np.where(rho > 0, wz, 1.0), vz)
@@ -95,11 +131,8 @@ def project_tangential(
     radial = rho * np.cos(delta - beta)
     radial = np.where(undefined, rho, radial)
     r_new = np.minimum(np.maximum(radial, lo), hi)
-    w_new = r_new * base * np.exp(1j * beta)
-    u_c = (w_new - vz) / g
-    u_new = np.where(ok[:, None], u, np.stack([u_c.real, u_c.imag], axis=1))
-    changed = ~ok & np.any(u_new != u, axis=1)
-    return u_new, changed
+    w_new = np.where(ok, wz, r_new * base * np.exp(1j * beta))
+    return w_new, ok
 
 
 def project_paper(
@@ -159,10 +192,10 @@ def project_vertical(
     """Eq. 23–25: clip u_z (n,) so the predicted ż⁺ = A ż + B u_z keeps ż and z̈ in bounds.
 
     ``lim`` has zdot_min/max (m/s) and zddot_min/max (m/s²); realised z̈ = (ż⁺ − ż)/Δt.
-    The upper bound wins when the bounds cross. Returns (u_z', changed).
+    A climb rate outside its band returns at the largest admissible z̈ (:func:`rate_band`).
+    Returns (u_z', changed).
     """
-    hi = np.minimum(lim.zdot_max, zdot + lim.zddot_max * dt)
-    lo = np.minimum(np.maximum(lim.zdot_min, zdot + lim.zddot_min * dt), hi)
+    lo, hi = rate_band(zdot, lim.zdot_min, lim.zdot_max, lim.zddot_min, lim.zddot_max, dt)
     base = A * zdot
     u_hi = (hi - base) / B
     u_lo = (lo - base) / B
