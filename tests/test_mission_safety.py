@@ -141,11 +141,15 @@ def test_initial_positions_outside_the_geofence():
     assert issue.startswith(f"{SRC}:{line_of(text, '{id: 4')}: fleet.vehicles[3].position:")
 
 
-def test_delays_beyond_the_uniform_delay_margin_are_an_error_unless_allowed():
-    text = edited("bound: 0.08,", "bound: 0.3,")
+def test_delays_that_make_the_check_verdict_unstable_are_an_error_unless_allowed():
+    # 0.3 s is 149 % of the union's margin, but the periodic-switching view (the verdict
+    # `gcs check` prints) finds the switching cycle stable: not an error.
+    load_mission_text(edited("bound: 0.08,", "bound: 0.3,"), SRC)
+    text = edited("bound: 0.08, frequency: 0.5", "bound: 1.2, frequency: 0.1")
     (issue,) = issues(text)
     assert issue.startswith(f"{SRC}:{line_of(text, 'tau3:')}: delays.links.tau3.bound:")
-    assert "exceeds the uniform-delay margin 0.2013 s" in issue
+    assert "make the formation unstable" in issue
+    assert "of the uniform-delay margin 0.2013 s" in issue
     load_mission_text(
         text.replace("simulation:\n", "safety: {allow_beyond_margin: true}\nsimulation:\n"), SRC
     )
@@ -178,8 +182,11 @@ def test_check_offline_and_upload_refuse_a_disconnected_mission_without_the_esca
     path.write_text(DISCONNECTED)
     assert main(["check", str(path)]) == 2
     assert "switching.sequence: the union" in capsys.readouterr().err
-    assert main(["check", str(path), "--allow-disconnected"]) == 0
-    assert "does NOT have a directed spanning tree" in capsys.readouterr().out
+    # let through, analysed, and judged: a cycle without a spanning tree cannot converge
+    assert main(["check", str(path), "--allow-disconnected"]) == 1
+    printed = capsys.readouterr().out
+    assert "does NOT have a directed spanning tree" in printed
+    assert "verdict (union graph only): unstable" in printed
     out = tmp_path / "off"
     assert (
         main(

@@ -56,7 +56,7 @@ def uniform_delay_margin(
 
 def _channel_plant(channel: str, dt: float, tau_v: float, tau_z: float, tau_zdot: float):
     """(A (2, 2), b (2,)) of one axis in deviation coordinates (position, velocity),
-    s⁺ = A s + b u, for the inverted Eq. 5 autopilot held over a step (NOTES S2, S6)."""
+    s⁺ = A s + b u, for the inverted Eq. 5 autopilot held over a step (docs/paper.md S2, S6)."""
     if channel == "xy":
         e = math.exp(-dt / tau_v)
         g = tau_v * (1.0 - e)
@@ -108,7 +108,7 @@ def feedback_row(
     """K (n, D): u = K X for the history state X_k = [x_k, x_{k−1}, …] (``slots``
     samples of n agents' (p, v) on one axis, D = 2·n·slots), one topology with constant
     delays. ``edges`` are (src, dst, age_s): dst reads src ``age_s`` old; ``self_age`` is
-    τ_ii. The law is Eq. 11 in deviation coordinates (the moving frame of NOTES S3b):
+    τ_ii. The law is Eq. 11 in deviation coordinates (the moving frame of docs/paper.md S3b):
     u_i = Σ_j a_ij [k1 Δp + c Δv] − pin (k1 p_i + c v_i)(t − τ_ii) − k3 v_i(t).
     """
     k1, c, k3 = gains

@@ -67,7 +67,7 @@ CANNOT_ENFORCE = {
         "speed below v_min (Eq. 15 predicts v + |u|Δt, which never decreases)",
         "speed above v_max when it starts above (the band gives |u| = 0, which holds it)",
         "accel below a_min (only |u| ≤ a_max bounds a deceleration)",
-        "climb_accel (the one-step Euler prediction overshoots, NOTES S6)",
+        "climb_accel (the one-step Euler prediction overshoots, docs/paper.md S6)",
     ),
     "off": ("speed", "accel", "heading_rate", "climb_rate", "climb_accel"),
 }

@@ -10,8 +10,10 @@ names ``file:line: key.path`` of the value to edit, like the other mission error
   linear, so checking its vertices and edge crossings is exact);
 * reference speeds, initial speeds and the speed limit at or below ``safety.max_speed``;
 * a directed spanning tree in the union of every switching cycle (unless
-  ``allow_disconnected``), and the largest delay within the uniform-delay margin of
-  :mod:`gcs.core.margin` (unless ``safety.allow_beyond_margin``).
+  ``allow_disconnected``), and delays whose stability verdict (:func:`gcs.analysis.
+  check_scenario`, the one ``gcs check`` prints: the periodic-switching view where it
+  applies, else the union graph's uniform-delay margin) is not *unstable* (unless
+  ``safety.allow_beyond_margin``).
 """
 
 from __future__ import annotations
@@ -233,8 +235,9 @@ class _Safety:
         if self.spec.safety.allow_beyond_margin:
             return
         rep = check_scenario(self.sc)
-        margin = rep.margin
-        if rep.max_delay <= margin:
+        # the verdict `gcs check` prints (switching view first); a cycle with no spanning
+        # tree is unstable too, but that has its own error (spanning_trees)
+        if not any(p.verdict == "unstable" and p.union_has_tree for p in rep.phases):
             return
         delays = self.spec.delays
         processes = [(("delays", "self"), delays.self)] + [
@@ -247,9 +250,10 @@ class _Safety:
         key = "value" if isinstance(process, ConstantDelay) else "bound"
         self.add(
             (*path, key),
-            f"the largest delay {rep.max_delay:g} s exceeds the uniform-delay margin "
-            f"{margin:.4f} s of the graphs flown (gcs check shows it); set "
-            "safety.allow_beyond_margin: true to fly it anyway",
+            f"the delays make the formation unstable: the largest, {rep.max_delay:g} s, is "
+            f"{100 * rep.ratio:.0f} % of the uniform-delay margin {rep.margin:.4f} s "
+            "and the switching cycle does not save it; set safety.allow_beyond_margin: true to "
+            "fly it anyway (then `gcs check` prints the verdict of each channel)",
         )
 
 
