@@ -151,8 +151,6 @@ def cmd_demo(args) -> int:
     import asyncio
 
     from gcs.mission import load_mission
-    from gcs.offline.outputs import write_run
-    from gcs.offline.plots import figure3
     from gcs.service.demo import DemoOptions, fly
 
     sc = load_mission(args.mission)
@@ -175,11 +173,30 @@ def cmd_demo(args) -> int:
         f"loss {100 * args.loss:g} %), service in {args.mode or sc.mode} mode, "
         f"{args.speed:g}x real time"
     )
-    result, emu = asyncio.run(fly(sc, opt))
+    held: list = []
+
+    def on_stop(name: str) -> bool:
+        if not held:
+            return False
+        held[0].request_stop(name)
+        return True
+
+    result, emu = None, {}
+    try:
+        result, emu = asyncio.run(
+            _run_until_signalled(lambda: fly(sc, opt, on_service=held.append), on_stop)
+        )
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        if held and held[0].stopped_by is None:
+            held[0].stopped_by = "SIGINT"
+        if not held:
+            return 130
+    svc = held[0]
+    code = _signal_exit_code(svc.stopped_by)
+    if result is None:
+        result = svc.result()
     result.extra["link_emulator"] = emu
-    paths = write_run(result, out)
-    if result.record_states is not None:
-        paths["figure3"] = figure3(result, out / "figure3.png")
+    paths = _write_outputs(result, out, figure=not code)
     s = result.summary()
     print(format_summaries([s], [f"{s['mode']}/{s['projection']} (network)"]))
     print("per-link telemetry measured by the service:")
@@ -188,7 +205,9 @@ def cmd_demo(args) -> int:
         f"report: {paths['summary']}, tlog: {out / 'flight.tlog'}"
         + (f", plots: {paths['figure3']}" if "figure3" in paths else "")
     )
-    return 0
+    if svc.stopped_by:
+        print(f"stopped by {svc.stopped_by} at {svc.when()}")
+    return code
 
 
 def _origin(text: str) -> tuple[float, float, float]:
@@ -199,18 +218,65 @@ def _origin(text: str) -> tuple[float, float, float]:
     return lat, lon, alt
 
 
-async def _run_cancellable(coro_factory):
-    """Run a service coroutine; SIGINT/SIGTERM cancel it (it then commands HOLD)."""
+async def _run_until_signalled(coro_factory, on_stop, grace: float = 5.0):
+    """Run ``coro_factory()``; SIGINT/SIGTERM stop it in every state.
+
+    The first signal calls ``on_stop(signal name)`` (the service commands HOLD, returns
+    what it flew and the caller writes the run directory); a second signal, ``grace``
+    wall seconds without the run ending, or ``on_stop`` returning False cancels it
+    outright.
+    """
     import asyncio
     import contextlib
     import signal
 
     task = asyncio.current_task()
     loop = asyncio.get_running_loop()
+    hard: list[asyncio.TimerHandle] = []
+
+    def on_signal(sig: signal.Signals) -> None:
+        if hard:
+            log.warning("%s again: stopping now", sig.name)
+            task.cancel()
+            return
+        log.warning("%s: stopping (HOLD, then exit)", sig.name)
+        hard.append(loop.call_later(grace, task.cancel))
+        if on_stop(sig.name) is False:  # nothing to stop gracefully yet
+            task.cancel()
+
+    installed = []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, task.cancel)
-    return await coro_factory()
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, on_signal, sig)
+            installed.append(sig)
+    try:
+        return await coro_factory()
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+        for h in hard:
+            h.cancel()
+
+
+def _signal_exit_code(stopped_by: str | None) -> int:
+    """128 + the signal's number when a signal stopped the run (130 SIGINT, 143 SIGTERM)."""
+    import signal
+
+    if stopped_by in ("SIGINT", "SIGTERM"):
+        return 128 + int(getattr(signal, stopped_by))
+    return 130 if stopped_by else 0
+
+
+def _write_outputs(result, run_dir: Path, *, figure: bool) -> dict:
+    """summary.json, details.json, series and (when asked) figure3.png of a run."""
+    from gcs.offline.outputs import write_run
+
+    paths = write_run(result, run_dir)
+    if figure and result.record_states is not None:
+        from gcs.offline.plots import figure3
+
+        paths["figure3"] = figure3(result, run_dir / "figure3.png")
+    return paths
 
 
 def cmd_serve(args) -> int:
@@ -219,8 +285,6 @@ def cmd_serve(args) -> int:
     import math
 
     from gcs.mission import load_mission
-    from gcs.offline.outputs import write_run
-    from gcs.offline.plots import figure3
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
     from protocol.clock import WallClock
     from protocol.linkemu import ScaledClock
@@ -272,17 +336,26 @@ def cmd_serve(args) -> int:
         signing_key=args.signing_key,
     )
     svc = FormationService(sc, opts, clock)
-    code = 0
+    result = None
     try:
-        result = asyncio.run(_run_cancellable(svc.run))
+        result = asyncio.run(_run_until_signalled(svc.run, svc.request_stop))
     except (KeyboardInterrupt, asyncio.CancelledError):
+        if svc.stopped_by is None:
+            svc.stopped_by = "SIGINT"
+    except FormationError:
+        # e.g. vehicles that never became ready: keep what was measured, then report
+        _write_outputs(svc.result(), run_dir, figure=False)
+        raise
+    code = _signal_exit_code(svc.stopped_by)
+    if result is None:
         result = svc.result()
-        code = 130
-    paths = write_run(result, run_dir)
-    if result.record_states is not None:
-        figure3(result, run_dir / "figure3.png")
+    # after a signal, exit promptly: the figure can be drawn later with `gcs report`
+    paths = _write_outputs(result, run_dir, figure=not code)
     print(format_summaries([result.summary()], ["network"]))
-    print(f"run directory: {run_dir} ({paths['summary'].name}, flight.tlog, figure3.png)")
+    extra = ", figure3.png" if "figure3" in paths else f"; figure: gcs report {run_dir}"
+    print(f"run directory: {run_dir} ({paths['summary'].name}, details.json, flight.tlog{extra})")
+    if svc.stopped_by:
+        print(f"stopped by {svc.stopped_by} at {svc.when()}")
     return code
 
 

@@ -152,22 +152,53 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     )
 
 
-async def serve(engine: SitlEngine, server: SitlServer, duration: float | None = None) -> None:
-    """Run ``server`` until SIGINT/SIGTERM, or until sim time reaches ``duration``."""
+async def serve(
+    engine: SitlEngine, server: SitlServer, duration: float | None = None, *, grace: float = 2.0
+) -> None:
+    """Run ``server`` until SIGINT/SIGTERM, or until sim time reaches ``duration``.
+
+    The first signal stops the server; whatever still runs ``grace`` wall seconds later
+    is cancelled, so the process ends within a few seconds of one signal in any state.
+    """
     loop = asyncio.get_running_loop()
+    stopping = asyncio.Event()
+    installed = []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, server.stop)
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, stopping.set)
+            installed.append(sig)
 
     async def stop_after() -> None:
         assert duration is not None
         await engine.clock.sleep_until(duration)
+        log.info("reached --duration %g s of sim time", duration)
+        stopping.set()
+
+    async def watch() -> None:
+        await stopping.wait()
         server.stop()
 
-    async with asyncio.TaskGroup() as tg:
-        tg.create_task(server.run(), name="sitl-server")
-        if duration is not None:
-            tg.create_task(stop_after(), name="sitl-duration")
+    try:
+        await server.open()  # a bind error surfaces here as itself
+        async with asyncio.TaskGroup() as tg:
+            run = tg.create_task(server.run(), name="sitl-server")
+            run.add_done_callback(lambda _: stopping.set())
+            side = [tg.create_task(watch(), name="sitl-signals")]
+            if duration is not None:
+                side.append(tg.create_task(stop_after(), name="sitl-duration"))
+            await stopping.wait()
+            # the server ends its own task group on stop(); bound the wait, then cancel
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(grace):
+                    await asyncio.wait({run})
+            if not run.done():
+                log.warning("the server did not stop within %.1f s: cancelling it", grace)
+                run.cancel()
+            for task in side:
+                task.cancel()  # the sim-time wait never returns once the physics has stopped
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
     st = server.stats()
     log.info(
         "stopped at sim t=%.2f s after %.2f s wall (x%.2f), %d overruns",
@@ -201,4 +232,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         print(f"vehicle_sim: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # a signal before the handlers were installed
+        return 130
     return 0

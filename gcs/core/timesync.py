@@ -15,15 +15,32 @@ from collections import deque
 class OffsetEstimator:
     """Offset (vehicle clock − local clock, s) and round trip of one vehicle link."""
 
-    def __init__(self, window: int = 16) -> None:
+    def __init__(self, window: int = 16, jump_margin: float = 0.05) -> None:
         self._samples: deque[tuple[float, float]] = deque(maxlen=window)  # (rtt, offset)
+        self.jump_margin = jump_margin
+        self.jumps = 0
+        """Exchanges that showed the vehicle's clock had jumped (the window restarted)."""
 
     def add(self, sent: float, remote: float, received: float) -> None:
-        """One exchange: our send time, the vehicle's time, our receive time (s)."""
+        """One exchange: our send time, the vehicle's time, our receive time (s).
+
+        Each exchange bounds the true offset to ``offset ± rtt/2``. When the new bound
+        and the current estimate's cannot both hold (they are further apart than the two
+        half round trips plus ``jump_margin``, which covers a remote clock that ticks in
+        steps), the vehicle's clock has jumped (a simulator that lost time under load, a
+        reboot): the older exchanges describe a clock that no longer exists and are
+        dropped, instead of holding a wrong offset for up to ``window`` exchanges.
+        """
         rtt = received - sent
         if rtt < 0:
             return
-        self._samples.append((rtt, remote - 0.5 * (sent + received)))
+        offset = remote - 0.5 * (sent + received)
+        if self._samples:
+            best_rtt, best = min(self._samples)
+            if abs(offset - best) > 0.5 * (rtt + best_rtt) + self.jump_margin:
+                self._samples.clear()
+                self.jumps += 1
+        self._samples.append((rtt, offset))
 
     @property
     def ready(self) -> bool:

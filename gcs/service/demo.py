@@ -97,8 +97,13 @@ async def _progress(svc: FormationService, clock: SimClock, every: float) -> Non
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
 
-async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, dict]:
+async def fly(
+    sc: Scenario, opt: DemoOptions, probe=None, on_service=None
+) -> tuple[RunResult, dict]:
     """Fly ``sc`` end to end; returns the service's RunResult and the emulator stats.
+
+    ``on_service``, if given, is called with the :class:`FormationService` once it
+    exists (the CLI keeps it to stop the flight on a signal and to write what was flown).
 
     ``probe``, if given, is an ``async f(engine, service, clock)`` run beside the flight
     (tests use it to look at the simulated vehicles' true state); it is cancelled when
@@ -126,6 +131,8 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
         ),
         clock,
     )
+    if on_service is not None:
+        on_service(svc)
     emu = LinkEmulator(emulator_config(sc, opt), clock=clock, epoch=0.0) if opt.emulate else None
     async with contextlib.AsyncExitStack() as stack:
         if emu is not None:

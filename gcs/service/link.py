@@ -97,7 +97,10 @@ class VehicleLink:
         self.decoder = decoder if decoder is not None else Decoder()
         self.status = VehicleStatus()
         self.timesync = OffsetEstimator()
-        self._acks: dict[int, asyncio.Future[CommandAck]] = {}
+        self._acks: dict[tuple[int, int, int], asyncio.Future[CommandAck]] = {}
+        self._busy: dict[tuple[int, int, int], asyncio.Lock] = {}
+        self.unmatched_acks = 0
+        """COMMAND_ACKs for no command outstanding under their (command, sysid, compid)."""
         self._ts_pending: dict[int, float] = {}
         self.other_sysid = 0
         self.samples = 0
@@ -175,8 +178,11 @@ class VehicleLink:
                 if sent is not None:
                     self.timesync.add(sent, msg.tc1 * 1e-9, now)
         elif isinstance(msg, CommandAck):
-            fut = self._acks.get(msg.command)
-            if fut is not None and not fut.done() and msg.result != MavResult.IN_PROGRESS:
+            # the ACK's source is the command's target: that triple names the command
+            fut = self._acks.get((msg.command, msg.src_system, msg.src_component))
+            if fut is None or fut.done():
+                self.unmatched_acks += 1
+            elif msg.result != MavResult.IN_PROGRESS:
                 fut.set_result(msg)
         elif isinstance(msg, Statustext):
             text = msg.text if isinstance(msg.text, str) else str(msg.text)
@@ -221,44 +227,66 @@ class VehicleLink:
         *,
         timeout: float = 0.5,
         retries: int = 3,
+        target_component: int = 1,
     ) -> CommandAck:
         """COMMAND_LONG with the MAVLink command protocol: resend on no ACK.
 
+        A command is keyed by (command, target system, target component): one is
+        outstanding per key (a second caller waits for the first to end) and an ACK
+        resolves only the command of its key, so e.g. DO_SET_MODE and
+        SET_MESSAGE_INTERVAL to one vehicle run side by side, and two DO_SET_MODE calls
+        (OFFBOARD, then HOLD) run one after the other instead of taking each other's ACK.
+        ``timeout`` is per attempt, in seconds of the service clock (sim seconds under a
+        scaled or stepped clock, like the vehicles' own turnaround).
+
         Raises:
-            LinkTimeoutError: no ACK after ``retries`` attempts of ``timeout`` seconds.
+            LinkTimeoutError: no ACK after ``retries + 1`` attempts of ``timeout`` seconds.
         """
         p = (list(params) + [math.nan] * 7)[:7]
-        loop = asyncio.get_running_loop()
-        fut: asyncio.Future[CommandAck] = loop.create_future()
-        self._acks[command] = fut
-        try:
-            for attempt in range(retries + 1):
-                self.send(
-                    CommandLong(
-                        target_system=self.expected_sysid,
-                        target_component=1,
-                        command=command,
-                        confirmation=attempt,
-                        param1=p[0],
-                        param2=p[1],
-                        param3=p[2],
-                        param4=p[3],
-                        param5=p[4],
-                        param6=p[5],
-                        param7=p[6],
+        key = (int(command), self.expected_sysid, int(target_component))
+        lock = self._busy.setdefault(key, asyncio.Lock())
+        async with lock:
+            loop = asyncio.get_running_loop()
+            fut: asyncio.Future[CommandAck] = loop.create_future()
+            self._acks[key] = fut
+            try:
+                for attempt in range(retries + 1):
+                    self.send(
+                        CommandLong(
+                            target_system=self.expected_sysid,
+                            target_component=target_component,
+                            command=command,
+                            confirmation=attempt,
+                            param1=p[0],
+                            param2=p[1],
+                            param3=p[2],
+                            param4=p[3],
+                            param5=p[4],
+                            param6=p[5],
+                            param7=p[6],
+                        )
                     )
+                    if await self._settled(fut, timeout):
+                        return fut.result()
+                raise LinkTimeoutError(
+                    f"vehicle {self.expected_sysid}: no ACK for command {command} after "
+                    f"{retries + 1} attempts of {timeout} s"
                 )
-                try:
-                    async with asyncio.timeout(timeout):
-                        return await asyncio.shield(fut)
-                except TimeoutError:
-                    continue
-            raise LinkTimeoutError(
-                f"vehicle {self.expected_sysid}: no ACK for command {command} after "
-                f"{retries + 1} attempts of {timeout} s"
-            )
+            finally:
+                if self._acks.get(key) is fut:
+                    del self._acks[key]
+                fut.cancel()
+
+    async def _settled(self, fut: asyncio.Future, timeout: float) -> bool:
+        """Wait up to ``timeout`` seconds of the service clock for ``fut``; True if done."""
+        if fut.done():
+            return True
+        timer = asyncio.ensure_future(self.clock.sleep(timeout))
+        try:
+            await asyncio.wait((fut, timer), return_when=asyncio.FIRST_COMPLETED)
         finally:
-            self._acks.pop(command, None)
+            timer.cancel()
+        return fut.done()
 
     async def set_mode(self, mode: Px4Mode, **kw) -> bool:
         """DO_SET_MODE to a PX4 mode; True when the vehicle accepted it."""
@@ -273,3 +301,66 @@ class VehicleLink:
     async def request_message(self, msg_id: int, **kw) -> bool:
         ack = await self.command(MavCmd.REQUEST_MESSAGE, (msg_id,), **kw)
         return ack.result == MavResult.ACCEPTED
+
+
+class LinkHealth:
+    """Every vehicle's link health with hysteresis, on the service clock (s).
+
+    A vehicle is *lost* once ``lost_after`` seconds pass with no sample arriving, and
+    *rejoins* only after samples have arrived steadily (no gap longer than ``gap``) for
+    ``rejoin_after`` seconds; its first join needs no such wait. Health is judged on
+    arrival times (the service clock when a sample is received), not on the samples'
+    own time stamps, so an error in a vehicle's TIMESYNC offset (a vehicle clock that
+    jumps, drifts or restarts) cannot make its link look lost, and a link whose samples
+    trickle in around the timeout cannot flap: between a loss and a rejoin lie at least
+    ``rejoin_after`` seconds.
+
+    Args:
+        n: vehicles.
+        lost_after: seconds without a sample before a vehicle is lost (> 0).
+        rejoin_after: seconds of steady samples before a lost vehicle rejoins (>= 0).
+        gap: the longest pause between arrivals that still counts as steady (default
+            ``lost_after / 4``).
+    """
+
+    def __init__(
+        self, n: int, lost_after: float, rejoin_after: float = 1.0, gap: float | None = None
+    ) -> None:
+        if not (math.isfinite(lost_after) and lost_after > 0):
+            raise ValueError(f"lost_after must be a positive number of seconds, got {lost_after}")
+        if not (math.isfinite(rejoin_after) and rejoin_after >= 0):
+            raise ValueError(f"rejoin_after must be >= 0 s, got {rejoin_after}")
+        self.lost_after = float(lost_after)
+        self.rejoin_after = float(rejoin_after)
+        self.gap = float(gap) if gap is not None else self.lost_after / 4
+        self.last = np.full(n, -np.inf)
+        """Arrival time of each vehicle's newest sample (service clock, s)."""
+        self._streak = np.full(n, np.nan)
+        self._ever = np.zeros(n, dtype=bool)
+        self.alive = np.zeros(n, dtype=bool)
+        self.switches = 0
+
+    def arrived(self, i: int, now: float) -> None:
+        """A sample of vehicle ``i`` arrived at ``now``."""
+        if not now - self.last[i] <= self.gap or math.isnan(self._streak[i]):
+            self._streak[i] = now  # a new run of steady samples starts here
+        self.last[i] = max(self.last[i], now)
+
+    def fresh(self, now: float) -> np.ndarray:
+        """(n,) True where a sample arrived within ``lost_after`` of ``now``."""
+        return (now - self.last) < self.lost_after
+
+    def update(self, now: float) -> np.ndarray:
+        """Apply the hysteresis at ``now``; returns a copy of the (n,) alive mask."""
+        since = now - self.last
+        self._streak[since > self.gap] = np.nan  # a pause ends the steady run
+        stale = since >= self.lost_after
+        lost = self.alive & stale
+        steady = np.nan_to_num(now - self._streak, nan=-1.0)
+        join = ~self.alive & ~stale & ~np.isnan(self._streak)
+        join &= (steady >= self.rejoin_after) | ~self._ever
+        self.alive[lost] = False
+        self.alive[join] = True
+        self._ever |= join
+        self.switches += int(lost.sum() + join.sum())
+        return self.alive.copy()

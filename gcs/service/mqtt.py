@@ -78,6 +78,19 @@ class MqttSettings:
         )
 
 
+def _raise_if_cancelled() -> None:
+    """Re-raise a cancellation that an inner ``asyncio.wait_for`` swallowed.
+
+    On Python 3.11, ``asyncio.wait_for`` returns the result instead of raising
+    CancelledError when its future completes in the same loop iteration as the
+    cancellation (CPython gh-86296); aiomqtt waits for every publish that way. The
+    cancellation request is still counted on the task, so it is honoured here.
+    """
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
+
+
 class MqttBridge:
     """Publishes the service's state and takes mission uploads. ``run()`` never returns on
     its own; cancel it. ``service`` is a :class:`gcs.service.service.FormationService`."""
@@ -136,33 +149,40 @@ class MqttBridge:
 
     # -- outgoing --------------------------------------------------------------------
     async def _publish_loop(self, client: aiomqtt.Client) -> None:
+        """Publish state (1 Hz), telemetry and metrics, paced on the service's clock.
+
+        The rates are per second of the service clock (sim seconds under a scaled or
+        stepped clock); broker waits are bounded in wall seconds (see :meth:`_pub`).
+        """
         tele_dt = 1.0 / self.s.telemetry_hz
         metr_dt = 1.0 / self.s.metrics_hz
-        loop = asyncio.get_running_loop()
-        next_t = next_m = next_s = loop.time()
+        clock = self.svc.clock
+        next_t = next_m = next_s = clock.now()
         while True:
-            now = loop.time()
+            now = clock.now()
             if now >= next_s:
                 await self._pub(client, f"{self.s.prefix}/state", self.state(), qos=1, retain=True)
                 next_s = now + 1.0
             if now >= next_t:
                 for sysid, msg in self.telemetry():
                     await self._pub(client, f"{self.s.prefix}/telemetry/{sysid}", msg)
-                next_t += tele_dt
+                next_t = max(next_t + tele_dt, now)  # behind: continue from now, no burst
             if now >= next_m:
                 m = self.metrics()
                 if m is not None:
                     await self._pub(client, f"{self.s.prefix}/metrics", m)
-                next_m += metr_dt
-            await asyncio.sleep(max(0.0, min(next_t, next_m, next_s) - loop.time()))
+                next_m = max(next_m + metr_dt, now)
+            await clock.sleep_until(min(next_t, next_m, next_s))
 
     async def _pub(
         self, client, topic: str, payload: dict, qos: int = 0, retain: bool = False
     ) -> None:
+        """Publish one message, bounded by 5 wall seconds (a broker is not simulated)."""
         async with asyncio.timeout(5.0):
             await client.publish(
                 topic, json.dumps(payload, allow_nan=False), qos=qos, retain=retain
             )
+        _raise_if_cancelled()
         self.published += 1
 
     def state(self) -> dict:
@@ -203,7 +223,8 @@ class MqttBridge:
                         "velocity_mps": [round(float(v), 3) for v in x[3:]],
                         "heading_deg": round(math.degrees(math.atan2(x[4], x[3])), 2),
                         "speed_mps": round(math.hypot(x[3], x[4]), 3),
-                        "link_age_s": round(float(now - times[i]), 4),
+                        # never negative: see docs/service.md, "Clocks"
+                        "link_age_s": round(max(0.0, float(now - times[i])), 4),
                     },
                 )
             )
@@ -217,7 +238,7 @@ class MqttBridge:
         links = [
             {
                 "sysid": lk.expected_sysid,
-                "age_s": round(float(a), 4),
+                "age_s": round(max(0.0, float(a)), 4),
                 "loss_fraction": round(lk.lost / max(1, lk.unique_frames + lk.lost), 4),
             }
             for lk, a in zip(svc.links, svc.clock.now() - svc.tracks.latest_time, strict=True)
@@ -253,6 +274,7 @@ class MqttBridge:
     # -- incoming --------------------------------------------------------------------
     async def _receive_loop(self, client: aiomqtt.Client) -> None:
         async for message in client.messages:
+            _raise_if_cancelled()
             payload = message.payload
             data = payload if isinstance(payload, bytes | bytearray) else str(payload).encode()
             ack = self.handle_upload(bytes(data), str(message.topic))

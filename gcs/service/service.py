@@ -47,8 +47,8 @@ from gcs.core.tracks import TrackStore
 from gcs.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
-from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
-from protocol.clock import Clock, SimClock
+from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
+from protocol.clock import Clock, SimClock, WallClock
 from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
 from protocol.geo import LocalFrame
@@ -92,6 +92,10 @@ class ServiceOptions:
     listens). Default: ``udpin://bind_host:base_port + k − 1``."""
     origin: tuple[float, float, float] = DEFAULT_ORIGIN
     link_timeout: float = 2.0
+    """A vehicle is lost (leaves its neighbours' sets, gets no setpoints) once this long
+    passes with no telemetry arriving."""
+    rejoin_after: float = 1.0
+    """A lost vehicle rejoins only after this long of steady telemetry (hysteresis)."""
     telemetry_hz: float | None = None
     """Position stream rate to request; None: the control rate (1/Δt)."""
     connect_timeout: float = 60.0
@@ -128,6 +132,10 @@ class LinkStats:
 
     samples: int = 0
     ages: list[float] = field(default_factory=list)
+    ahead: int = 0
+    """Samples whose mapped time was after their arrival (a TIMESYNC offset error)."""
+    ahead_max_s: float = 0.0
+    """The largest such excess, s: a lower bound on the offset error."""
 
     def as_dict(self, link: VehicleLink) -> dict:
         a = np.array(self.ages[-5000:]) if self.ages else np.array([math.nan])
@@ -140,6 +148,8 @@ class LinkStats:
             "age_mean_s": float(np.nanmean(a)),
             "age_p50_s": float(np.nanpercentile(a, 50)),
             "age_p99_s": float(np.nanpercentile(a, 99)),
+            "samples_ahead_of_arrival": self.ahead,
+            "clock_offset_error_min_s": self.ahead_max_s,
             "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
             "decode": link.decoder.counters.as_dict(),
         }
@@ -157,11 +167,16 @@ class FormationService:
         scenario: Scenario,
         options: ServiceOptions,
         clock: Clock,
-        unix_time=time.time,
+        unix_time=None,
     ) -> None:
         self.scenario = scenario
         self.opt = options
         self.clock = clock
+        # UNIX time (tlog stamps, signing, progress.json) comes from the injected clock's
+        # wall clock: WallClock.unix, or the wall a scaled or stepped clock paces on
+        if unix_time is None:
+            wall = clock if hasattr(clock, "unix") else getattr(clock, "wall", None)
+            unix_time = wall.unix if hasattr(wall, "unix") else WallClock().unix
         self.unix_time = unix_time
         n = scenario.n
         self.n = n
@@ -174,6 +189,10 @@ class FormationService:
             raise ConfigError(f"{len(self.urls)} vehicle links given for {n} vehicles")
         self.frame = LocalFrame(*options.origin)
         self.tracks = TrackStore(n)
+        self.health = LinkHealth(n, options.link_timeout, options.rejoin_after)
+        self._stop = asyncio.Event()
+        self.stopped_by: str | None = None
+        """Why the flight ended early (a signal's name, "cancelled"), None if it did not."""
         self.links: list[VehicleLink] = []
         self.stats = [LinkStats() for _ in range(n)]
         self.signer = None
@@ -227,7 +246,16 @@ class FormationService:
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
         st = self.stats[i]
         st.samples += 1
-        st.ages.append(self.clock.now() - t)
+        now = self.clock.now()
+        self.health.arrived(i, now)
+        age = now - t
+        if age < 0:
+            # mapped after its own arrival: the TIMESYNC offset is off by at least -age
+            # (docs/service.md, "Clocks"); the age of a sample is never negative
+            st.ahead += 1
+            st.ahead_max_s = max(st.ahead_max_s, -age)
+            age = 0.0
+        st.ages.append(age)
         if len(st.ages) > 20000:
             del st.ages[:10000]
         self.tracks.add(i, t, state)
@@ -293,12 +321,10 @@ class FormationService:
             await self.clock.sleep(0.5)
 
     def ready(self) -> np.ndarray:
-        now = self.clock.now()
+        fresh = self.health.fresh(self.clock.now())
         return np.array(
             [
-                lk.status.home_enu is not None
-                and lk.timesync.ready
-                and now - self.tracks.latest_time[i] < self.opt.link_timeout
+                lk.status.home_enu is not None and lk.timesync.ready and bool(fresh[i])
                 for i, lk in enumerate(self.links)
             ]
         )
@@ -343,8 +369,18 @@ class FormationService:
             return
         sc = self.scenario
         for i in np.nonzero(prev != alive)[0]:
-            what = "rejoined" if alive[i] else "lost (telemetry timeout)"
-            log.warning("topology switch: vehicle %d %s at t=%.2f s", sc.vehicle_ids[i], what, tau)
+            h = self.health
+            what = (
+                f"rejoined (after {h.rejoin_after:g} s of steady telemetry)"
+                if alive[i]
+                else f"lost (no telemetry for {h.lost_after:g} s)"
+            )
+            log.warning(
+                "topology switch: vehicle %d %s at mission time %.2f s",
+                sc.vehicle_ids[i],
+                what,
+                tau,
+            )
             self.events.append(
                 {"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i], "alive": bool(alive[i])}
             )
@@ -357,7 +393,8 @@ class FormationService:
         sub = [(idx[a], idx[b]) for a, b in edges]
         if live and not has_spanning_tree(len(live), sub):
             log.warning(
-                "the union of the live graphs has no directed spanning tree at t=%.2f s", tau
+                "the union of the live graphs has no directed spanning tree at mission time %.2f s",
+                tau,
             )
             self.events.append({"t": tau, "event": "no-spanning-tree"})
 
@@ -374,13 +411,13 @@ class FormationService:
         tau = t - self.t0 + self.tau0
         t_cmd = t + lead
         tau_cmd = tau + lead
-        alive = (t - self.tracks.latest_time) < opt.link_timeout
+        alive = self.health.update(self.clock.now())
         self._health_changed(tau, alive)
         topo = ctl.topology_at(tau)
         if topo != self._topology:
             # scheduled switches are frequent (every dwell): logged at debug level and
             # counted; link-health switches are warnings (see _health_changed)
-            log.debug("topology switch: %s -> %s at t=%.2f s", self._topology, topo, tau)
+            log.debug("topology switch: %s -> %s at mission time %.2f s", self._topology, topo, tau)
             self._topology = topo
             self.topology_switches += 1
         e = ctl.edges
@@ -545,9 +582,9 @@ class FormationService:
         self.ctl = FormationController(flown, opt.mode, opt.projection, self.tau0)
         self._persist_mission(sc)
         log.info(
-            "flying %s from t=%.2f s (mode %s, projection %s)",
+            "flying %s from mission time %.2f s (mode %s, projection %s)",
             sc.name,
-            t0,
+            self.tau0,
             self.ctl.mode,
             self.ctl.projection,
         )
@@ -605,7 +642,8 @@ class FormationService:
         return self.clock.now() - self.t0 + self.tau0
 
     def alive_mask(self) -> np.ndarray:
-        return (self.clock.now() - self.tracks.latest_time) < self.opt.link_timeout
+        """(n,) link health now (see :class:`gcs.service.link.LinkHealth`)."""
+        return self.health.update(self.clock.now())
 
     def switch_mission(self, sc: Scenario, text: str | None = None) -> float | None:
         """Fly ``sc`` from the next control tick on, without re-engaging any vehicle.
@@ -683,6 +721,21 @@ class FormationService:
         tmp.write_text(json.dumps(doc) + "\n")
         tmp.replace(run / "progress.json")
 
+    def request_stop(self, why: str = "stop requested") -> None:
+        """End the flight now: :meth:`run` commands HOLD and returns the record so far.
+
+        Safe from a signal handler (``loop.add_signal_handler``) and in any state
+        (connecting, engaging, flying); calling it again changes nothing.
+        """
+        if self.stopped_by is None:
+            self.stopped_by = why
+        self._stop.set()
+
+    def when(self) -> str:
+        """Where the flight is, for log lines: "mission time 12.34 s" or "before takeover"."""
+        tau = self.mission_time()
+        return "before takeover" if tau is None else f"mission time {tau:.2f} s"
+
     async def _hold_with_receiver(self, inbox: Inbox) -> None:
         """HOLD after the task group is gone: a receiver of its own collects the ACKs."""
         rx = asyncio.create_task(self._receive(inbox), name="receive-hold")
@@ -693,21 +746,57 @@ class FormationService:
             with contextlib.suppress(asyncio.CancelledError):
                 await rx
 
-    async def hold_all(self, timeout: float = 2.0) -> None:
-        """Command HOLD (loiter for fixed-wing) on every vehicle, bounded by ``timeout``."""
+    async def hold_all(self, timeout: float = 1.5) -> None:
+        """Command HOLD (loiter for fixed-wing) on every vehicle that was ever heard,
+        bounded by ``timeout`` wall seconds (the per-attempt ACK waits are on the service
+        clock; the bound holds even if that clock stops, e.g. a stepped clock whose fleet
+        is gone)."""
+        heard = [lk for lk in self.links if lk.status.last_heartbeat > -math.inf]
+        if not heard:
+            return
 
         async def one(link: VehicleLink) -> None:
             with contextlib.suppress(LinkTimeoutError):
-                await link.set_mode(Px4Mode.HOLD, timeout=0.3, retries=2)
+                if not await link.set_mode(Px4Mode.HOLD, timeout=0.3, retries=2):
+                    log.warning("vehicle %d refused HOLD", link.expected_sysid)
 
         try:
             async with asyncio.timeout(timeout):
-                await asyncio.gather(*(one(lk) for lk in self.links))
+                await asyncio.gather(*(one(lk) for lk in heard))
         except TimeoutError:
             log.warning("HOLD not confirmed by every vehicle within %.1f s", timeout)
 
+    @staticmethod
+    async def _end_tasks(tasks, grace: float = 1.0) -> None:
+        """Cancel ``tasks`` and wait until every one has ended.
+
+        A task that ignores one cancellation (Python 3.11's ``asyncio.wait_for`` can
+        swallow one when its inner future completes at the same moment, CPython
+        gh-86296; aiomqtt's publish runs in one) is cancelled again every 0.1 s, so a
+        shutdown never waits on a single lost cancellation; after ``grace`` seconds the
+        stragglers are named in the log.
+        """
+        loop = asyncio.get_running_loop()
+        pending = {t for t in tasks if not t.done()}
+        deadline = loop.time() + grace
+        warned = False
+        while pending:
+            for t in pending:
+                t.cancel()
+            _, pending = await asyncio.wait(pending, timeout=0.1)
+            if pending and not warned and loop.time() > deadline:
+                warned = True
+                names = ", ".join(sorted(t.get_name() for t in pending))
+                log.warning("still waiting for task(s) %s to end", names)
+
     async def run(self) -> RunResult:
-        """Connect, fly the mission, command HOLD, and return the flight's record."""
+        """Connect, fly the mission, command HOLD, and return the flight's record.
+
+        Ends when the mission is flown, on :meth:`request_stop` (in any state), or on
+        cancellation; HOLD is commanded on every path (``hold_on_exit``), bounded in wall
+        time, and the sockets and the tlog are closed. A stop request returns the record
+        so far; a cancellation propagates (the record is then in :meth:`result`).
+        """
         opt = self.opt
         inbox = self._inbox = Inbox(4096)
         if opt.run_dir is not None:
@@ -761,16 +850,17 @@ class FormationService:
                         self.mqtt = MqttBridge(opt.mqtt, self)
                         background.append(tg.create_task(self.mqtt.run(), name="mqtt"))
                     fly = tg.create_task(self._fly(), name="control")
-                    await fly
-                    for task in (*background[1:], *self._engaging.values()):
-                        task.cancel()  # keep receiving (background[0]) for the HOLD acks
-                    if opt.hold_on_exit:
-                        await self.hold_all()
-                    background[0].cancel()
+                    stop = tg.create_task(self._stop.wait(), name="stop-request")
+                    await asyncio.wait((fly, stop), return_when=asyncio.FIRST_COMPLETED)
+                    if not fly.done():
+                        log.warning(
+                            "stopping (%s) %s: commanding HOLD", self.stopped_by, self.when()
+                        )
+                    await self._end_tasks([fly, stop, *background, *self._engaging.values()])
             except asyncio.CancelledError:
-                if opt.hold_on_exit:
-                    log.warning("stopping: commanding HOLD")
-                    await asyncio.shield(self._hold_with_receiver(inbox))
+                if self.stopped_by is None:
+                    self.stopped_by = "cancelled"
+                log.warning("cancelled %s", self.when())
                 raise
             except BaseExceptionGroup as group:
                 # surface the project's own error (e.g. vehicles that never became ready)
@@ -779,6 +869,10 @@ class FormationService:
                 if mine and len(mine) == len(group.exceptions):
                     raise mine[0] from group
                 raise
+            finally:
+                if opt.hold_on_exit:
+                    # shielded: a second cancellation does not cut the (bounded) HOLD short
+                    await asyncio.shield(self._hold_with_receiver(inbox))
         finally:
             for ep in endpoints:
                 ep.close()
@@ -818,5 +912,11 @@ class FormationService:
                 "mission_switches": self.switches,
                 "topology_switches": self.topology_switches,
                 "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
+                "stopped_by": self.stopped_by,
+                "mission_time_s": self.mission_time(),
+                "link_health_switches": self.health.switches,
+                "link_lost_after_s": self.health.lost_after,
+                "link_rejoin_after_s": self.health.rejoin_after,
+                "unmatched_acks": sum(lk.unmatched_acks for lk in self.links),
             },
         )
