@@ -206,7 +206,7 @@ def cmd_demo(args) -> int:
         + (f", plots: {paths['figure3']}" if "figure3" in paths else "")
     )
     if svc.stopped_by:
-        print(f"stopped by {svc.stopped_by} at {svc.when()}")
+        print(f"stopped by {svc.stopped_by} {svc.when()}")
     return code
 
 
@@ -355,7 +355,7 @@ def cmd_serve(args) -> int:
     extra = ", figure3.png" if "figure3" in paths else f"; figure: gcs report {run_dir}"
     print(f"run directory: {run_dir} ({paths['summary'].name}, details.json, flight.tlog{extra})")
     if svc.stopped_by:
-        print(f"stopped by {svc.stopped_by} at {svc.when()}")
+        print(f"stopped by {svc.stopped_by} {svc.when()}")
     return code
 
 

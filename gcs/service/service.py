@@ -151,6 +151,7 @@ class LinkStats:
             "samples_ahead_of_arrival": self.ahead,
             "clock_offset_error_min_s": self.ahead_max_s,
             "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
+            "timesync_jumps": link.timesync.jumps,
             "decode": link.decoder.counters.as_dict(),
         }
 
@@ -732,9 +733,9 @@ class FormationService:
         self._stop.set()
 
     def when(self) -> str:
-        """Where the flight is, for log lines: "mission time 12.34 s" or "before takeover"."""
+        """Where the flight is, for log lines: "at mission time 12.34 s" or "before takeover"."""
         tau = self.mission_time()
-        return "before takeover" if tau is None else f"mission time {tau:.2f} s"
+        return "before takeover" if tau is None else f"at mission time {tau:.2f} s"
 
     async def _hold_with_receiver(self, inbox: Inbox) -> None:
         """HOLD after the task group is gone: a receiver of its own collects the ACKs."""
