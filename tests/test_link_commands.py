@@ -306,3 +306,58 @@ def test_the_service_takes_unix_time_from_its_injected_clock():
     assert svc.unix_time() == 1.7e9
     svc = FormationService(sc, ServiceOptions(), SimClock(0.01, wall=Wall()))  # type: ignore[arg-type]
     assert svc.unix_time() == 1.7e9
+
+
+class RecordingClient:
+    def __init__(self, clock) -> None:
+        self.clock = clock
+        self.times: list[float] = []
+
+    async def publish(self, topic, payload, qos=0, retain=False):
+        self.times.append(self.clock.now())
+
+
+class SpinGuardClock(SimClock):
+    """A SimClock that refuses a wait for a time already reached (a poll: in a loop that
+    does not yield otherwise, a busy loop that never lets the clock advance)."""
+
+    async def sleep_until(self, t: float) -> None:
+        if self.step_at(t) <= self.step:
+            raise RuntimeError(f"polled for t={t!r} at step {self.step}")
+        await super().sleep_until(t)
+
+
+def test_the_publish_loop_paces_on_a_stepped_clock_without_spinning():
+    import math
+
+    from gcs.mission import load_mission
+    from gcs.service.mqtt import MqttBridge, MqttSettings
+    from gcs.service.service import FormationService, ServiceOptions
+
+    # a start step where t + 1 s falls a rounding error after the step it wakes at
+    k0 = next(
+        k for k in range(100_000) if math.ceil((k * 0.01 + 1.0) / 0.01 - 1e-9) * 0.01 < k * 0.01 + 1
+    )
+    clock = SpinGuardClock(0.01, step=k0)
+    sc = load_mission("missions/paper-section4.yaml")
+    svc = FormationService(sc, ServiceOptions(), clock)
+    client = RecordingClient(clock)
+    bridge = MqttBridge(MqttSettings("127.0.0.1"), svc)
+
+    async def main():
+        task = asyncio.create_task(bridge._publish_loop(client))
+        for _ in range(2000):  # 20 s of sim time
+            await asyncio.sleep(0)
+            await asyncio.sleep(0)
+            clock.advance()
+            if task.done():
+                break
+        task.cancel()
+        await asyncio.wait({task})
+        if not task.cancelled():
+            raise task.exception()
+
+    run(main())
+    # the retained state once per second of the service clock (no telemetry yet)
+    assert 19 <= len(client.times) <= 21
+    assert np.all(np.diff(client.times) > 0.99 - 1e-9)

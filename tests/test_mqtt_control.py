@@ -84,11 +84,9 @@ def test_uploads_acks_telemetry_and_metrics_in_flight(broker):
                         continue  # YAML, not JSON
                     body = json.loads(bytes(m.payload))
                     if "/telemetry/" in topic:
-                        got["telemetry"].setdefault(body["sysid"], []).append(
-                            (time.monotonic(), body)
-                        )
+                        got["telemetry"].setdefault(body["sysid"], []).append((clock.now(), body))
                     elif topic.endswith("/metrics"):
-                        got["metrics"].append((time.monotonic(), body))
+                        got["metrics"].append((clock.now(), body))
                     elif topic.endswith("/state"):
                         got["state"].append(body)
 
@@ -130,7 +128,8 @@ def test_uploads_acks_telemetry_and_metrics_in_flight(broker):
     err_after = res.formation_error[res.times > switch_t]
     assert err_after.max() > 10  # the new offsets were far from the old formation
     assert err_after[-1] < 0.05 * err_after.max()
-    # telemetry ~5 Hz per vehicle, metrics ~2 Hz (wall time at 3x: 15 Hz and 6 Hz of wall)
+    # telemetry ~5 Hz per vehicle, metrics ~2 Hz, per second of the service's (sim) clock,
+    # which paces the publish loop (at 3x: 15 Hz and 6 Hz of wall time)
     assert set(got["telemetry"]) == set(sc.vehicle_ids)
     for vid, rows in got["telemetry"].items():
         assert set(rows[-1][1]) == TELEMETRY_KEYS

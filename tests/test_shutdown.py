@@ -64,7 +64,9 @@ def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[float, str,
         proc.kill()
         out, err = proc.communicate()
         pytest.fail(f"still running 60 s after {signal.Signals(sig).name}:\n{err[-3000:]}")
-    return time.monotonic() - t0, out, err
+    took = time.monotonic() - t0
+    print(f"[{proc.args[2]}] exited {took:.2f} s after {signal.Signals(sig).name}")
+    return took, out, err
 
 
 def kill(*procs: subprocess.Popen | None) -> None:

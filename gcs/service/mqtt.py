@@ -159,7 +159,10 @@ class MqttBridge:
         clock = self.svc.clock
         next_t = next_m = next_s = clock.now()
         while True:
-            now = clock.now()
+            # a stepped clock wakes at the step whose time is nearest the target, which
+            # may be a rounding error short of it: compare with a tolerance, or the loop
+            # would spin without ever waiting
+            now = clock.now() + 1e-6
             if now >= next_s:
                 await self._pub(client, f"{self.s.prefix}/state", self.state(), qos=1, retain=True)
                 next_s = now + 1.0
@@ -173,6 +176,7 @@ class MqttBridge:
                     await self._pub(client, f"{self.s.prefix}/metrics", m)
                 next_m = max(next_m + metr_dt, now)
             await clock.sleep_until(min(next_t, next_m, next_s))
+            await asyncio.sleep(0)  # always yield, whatever the clock's sleep did
 
     async def _pub(
         self, client, topic: str, payload: dict, qos: int = 0, retain: bool = False
