@@ -54,12 +54,34 @@ def start(*args: str) -> subprocess.Popen:
     )
 
 
-def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[float, str, str]:
+def wait_line(proc: subprocess.Popen, text: str, timeout: float = 60.0) -> str:
+    """Read stderr until a line containing ``text`` (the process is then past its start-up:
+    a signal during the imports would only meet Python's default handlers)."""
+    import select
+
+    seen = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stderr], [], [], 0.2)
+        if ready:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            seen.append(line)
+            if text in line:
+                return "".join(seen)
+    pytest.fail(f"no {text!r} on stderr within {timeout} s:\n{''.join(seen)[-3000:]}")
+
+
+def stop(
+    proc: subprocess.Popen, sig: int = signal.SIGTERM, seen: str = ""
+) -> tuple[float, str, str]:
     """Send one signal; the seconds until the process exited, its stdout and stderr."""
     t0 = time.monotonic()
     proc.send_signal(sig)
     try:
         out, err = proc.communicate(timeout=60)
+        err = seen + err
     except subprocess.TimeoutExpired:
         proc.kill()
         out, err = proc.communicate()
@@ -280,8 +302,9 @@ def test_vehicle_sim_stops_on_the_first_signal_even_with_a_duration(sig):
     # reached, so the fleet ignored every signal (issue 16)
     vehicles = fleet(base, "--duration", "600", "--log-level", "INFO")
     try:
-        time.sleep(2.0)
-        took, _, err = stop(vehicles, sig)
+        seen = wait_line(vehicles, "6 vehicles, target")
+        time.sleep(1.0)
+        took, _, err = stop(vehicles, sig, seen)
     finally:
         kill(vehicles)
     assert took < EXIT_BOUND, err[-3000:]
@@ -339,8 +362,9 @@ def linkemu(*extra: str) -> subprocess.Popen:
 def test_linkemu_stops_on_the_first_signal(sig):
     emu = linkemu("--duration", "600")
     try:
-        time.sleep(2.0)
-        took, out, err = stop(emu, sig)
+        seen = wait_line(emu, "linkemu ready")
+        time.sleep(1.0)
+        took, out, err = stop(emu, sig, seen)
     finally:
         kill(emu)
     assert took < EXIT_BOUND, err[-3000:]

@@ -167,14 +167,21 @@ class MqttBridge:
                 await self._pub(client, f"{self.s.prefix}/state", self.state(), qos=1, retain=True)
                 next_s = now + 1.0
             if now >= next_t:
-                for sysid, msg in self.telemetry():
-                    await self._pub(client, f"{self.s.prefix}/telemetry/{sysid}", msg)
-                next_t = max(next_t + tele_dt, now)  # behind: continue from now, no burst
+                # one message per vehicle, all in flight together: sequential waits for
+                # the broker's confirmations cost a loop turn each, which under a sped-up
+                # clock on a busy loop is more than the telemetry period
+                async with asyncio.TaskGroup() as tg:
+                    for sysid, msg in self.telemetry():
+                        topic = f"{self.s.prefix}/telemetry/{sysid}"
+                        tg.create_task(self._pub(client, topic, msg), name=f"mqtt-tele-{sysid}")
+                # keep the average rate through a slow publish; over 1 s behind (a
+                # stalled broker), continue from now instead of publishing a backlog
+                next_t = next_t + tele_dt if next_t + tele_dt > now - 1.0 else now
             if now >= next_m:
                 m = self.metrics()
                 if m is not None:
                     await self._pub(client, f"{self.s.prefix}/metrics", m)
-                next_m = max(next_m + metr_dt, now)
+                next_m = next_m + metr_dt if next_m + metr_dt > now - 1.0 else now
             await clock.sleep_until(min(next_t, next_m, next_s))
             await asyncio.sleep(0)  # always yield, whatever the clock's sleep did
 
