@@ -175,6 +175,10 @@ def cmd_demo(args) -> int:
     )
     held: list = []
 
+    def keep(svc) -> None:
+        held.append(svc)
+        _log_mission_time(svc)
+
     def on_stop(name: str) -> bool:
         if not held:
             return False
@@ -184,7 +188,7 @@ def cmd_demo(args) -> int:
     result, emu = None, {}
     try:
         result, emu = asyncio.run(
-            _run_until_signalled(lambda: fly(sc, opt, on_service=held.append), on_stop)
+            _run_until_signalled(lambda: fly(sc, opt, on_service=keep), on_stop)
         )
     except (KeyboardInterrupt, asyncio.CancelledError):
         if held and held[0].stopped_by is None:
@@ -267,6 +271,18 @@ def _signal_exit_code(stopped_by: str | None) -> int:
     return 130 if stopped_by else 0
 
 
+def _log_mission_time(svc) -> None:
+    """Prefix every log line with the service's mission time (``T+12.34`` or ``T-``)."""
+    from gcs.service.service import MissionTimeFilter
+
+    flt = MissionTimeFilter(svc)
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(flt)
+        handler.setFormatter(
+            logging.Formatter("%(asctime)s %(mission_time)s %(levelname)s %(name)s: %(message)s")
+        )
+
+
 def _write_outputs(result, run_dir: Path, *, figure: bool) -> dict:
     """summary.json, details.json, series and (when asked) figure3.png of a run."""
     from gcs.offline.outputs import write_run
@@ -336,6 +352,7 @@ def cmd_serve(args) -> int:
         signing_key=args.signing_key,
     )
     svc = FormationService(sc, opts, clock)
+    _log_mission_time(svc)
     result = None
     try:
         result = asyncio.run(_run_until_signalled(svc.run, svc.request_stop))

@@ -361,3 +361,21 @@ def test_the_publish_loop_paces_on_a_stepped_clock_without_spinning():
     # the retained state once per second of the service clock (no telemetry yet)
     assert 19 <= len(client.times) <= 21
     assert np.all(np.diff(client.times) > 0.99 - 1e-9)
+
+
+def test_log_lines_carry_mission_time():
+    import logging
+
+    from gcs.mission import load_mission
+    from gcs.service.service import FormationService, MissionTimeFilter, ServiceOptions
+
+    clock = SimClock(0.01, step=832_974)  # a clock reading far from any mission time
+    svc = FormationService(load_mission("missions/paper-section4.yaml"), ServiceOptions(), clock)
+    flt = MissionTimeFilter(svc)
+    rec = logging.LogRecord("gcs", logging.INFO, __file__, 1, "x", None, None)
+    flt.filter(rec)
+    assert rec.mission_time == "T-"  # before takeover
+    svc.t0, svc.tau0 = clock.now(), 5.0  # taken over now, resuming at mission time 5 s
+    clock.advance(1234)
+    flt.filter(rec)
+    assert rec.mission_time == "T+17.34"

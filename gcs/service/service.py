@@ -60,6 +60,10 @@ from protocol.udp import Inbox, UdpEndpoint
 
 log = logging.getLogger("gcs.service")
 
+STALL_WARNING = 0.25
+"""A gap between two control ticks (s, service clock) worth a warning: half of PX4's
+default offboard-loss timeout."""
+
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
 
@@ -124,6 +128,21 @@ class ServiceOptions:
     """:class:`gcs.service.mqtt.MqttSettings` to run the MQTT control plane, or None."""
     metrics_every: float = 0.05
     """Period (s) of the formation-error series computed from telemetry."""
+
+
+class MissionTimeFilter(logging.Filter):
+    """Gives every log record a ``mission_time`` field from ``service``: ``T+12.34`` (s
+    of mission time) once it flies, ``T-`` before takeover. Attach it to a handler whose
+    format uses ``%(mission_time)s``, so every line of the daemon speaks mission time."""
+
+    def __init__(self, service: FormationService) -> None:
+        super().__init__()
+        self.service = service
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        tau = self.service.mission_time()
+        record.mission_time = "T-" if tau is None else f"T+{tau:.2f}"
+        return True
 
 
 @dataclass
@@ -225,6 +244,8 @@ class FormationService:
         self.tlog: TlogWriter | None = None
         self.ticks = 0
         self.overruns = 0
+        self.stalls = 0
+        self.longest_tick_gap = 0.0
         self.tick_seconds: list[float] = []
         self._inbox: Inbox | None = None
         self.t_first: float | None = None
@@ -583,9 +604,10 @@ class FormationService:
         self.ctl = FormationController(flown, opt.mode, opt.projection, self.tau0)
         self._persist_mission(sc)
         log.info(
-            "flying %s from mission time %.2f s (mode %s, projection %s)",
+            "flying %s from mission time %.2f s, a tick every %g s (mode %s, projection %s)",
             sc.name,
             self.tau0,
+            dt,
             self.ctl.mode,
             self.ctl.projection,
         )
@@ -605,6 +627,18 @@ class FormationService:
             skipped = round((nxt - t) / dt) - 1
             if skipped > 0:  # fell behind: continue from the present, do not burst
                 self.overruns += skipped
+            gap = nxt - t
+            self.longest_tick_gap = max(self.longest_tick_gap, gap)
+            if gap > STALL_WARNING:
+                # the vehicles hold the last setpoint meanwhile; past their offboard-loss
+                # timeout (PX4 COM_OF_LOSS_T, 0.5 s by default) they would fail safe
+                self.stalls += 1
+                log.warning(
+                    "control stalled for %.2f s before mission time %.2f s "
+                    "(vehicles hold their last setpoint; they fail safe after COM_OF_LOSS_T)",
+                    gap,
+                    nxt - self.t0 + self.tau0,
+                )
             t = nxt
 
     def _grid_phase(self) -> float:
@@ -908,6 +942,8 @@ class FormationService:
                 "tick_latency_p99_s": _pct(self.tick_seconds, 99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
                 "control_overruns": self.overruns,
+                "control_stalls": self.stalls,
+                "longest_tick_gap_s": self.longest_tick_gap,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
                 "mission_switches": self.switches,
