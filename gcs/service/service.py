@@ -8,9 +8,10 @@ the control task. Each control tick (Δt of the mission) it
    tracks at ``t − τ_ij(t)``, where τ_ij is the mission's inter-vehicle delay model: the
    service *is* the inter-vehicle network, so vehicle i's law sees neighbour j's state as
    of t − τ_ij, on top of whatever age the telemetry itself had;
-2. drops vehicles whose telemetry is older than ``link_timeout`` from their neighbours'
-   sets (a topology switch, logged), and warns when the union of the graphs loses its
-   spanning tree;
+2. drops vehicles from which no telemetry has arrived for ``link_timeout`` from their
+   neighbours' sets, and takes them back after ``rejoin_after`` of steady telemetry
+   (:class:`gcs.service.link.LinkHealth`; a topology switch, logged in mission time), and
+   warns when the union of the graphs loses its spanning tree;
 3. computes the commands with the same pure controller as the offline simulator and
    sends SET_POSITION_TARGET_LOCAL_NED (vx, vy, z; type_mask 0xDE3) to every engaged
    vehicle, in that vehicle's own LOCAL_NED frame.
