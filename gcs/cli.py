@@ -534,3 +534,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FormationError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # e.g. a port already in use
+        print(f"error: {err}", file=sys.stderr)
+        return 1

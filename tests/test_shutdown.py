@@ -142,6 +142,14 @@ def wait_for(pred, timeout: float, what: str, proc: subprocess.Popen) -> None:
         time.sleep(0.1)
 
 
+def fleet_after(svc: subprocess.Popen, base: int, run_dir: Path, *extra: str) -> subprocess.Popen:
+    """Start the fleet once the service has bound its ports: in target mode the fleet binds
+    ephemeral ports, which could otherwise take one of the service's."""
+    wait_for((run_dir / "flight.tlog").exists, 60, "started", svc)
+    time.sleep(0.5)
+    return fleet(base, *extra)
+
+
 def wait_flying(run_dir: Path, proc: subprocess.Popen) -> None:
     # progress.json is written once a second from the first control tick on
     wait_for((run_dir / "progress.json").exists, 90, "flying", proc)
@@ -227,9 +235,10 @@ def test_serve_with_the_broker_gone_stops_on_sigint(tmp_path):
 def test_serve_with_mqtt_stops_on_sigterm_while_flying_and_holds_the_fleet(tmp_path):
     base = free_port_block(6)
     run_dir = tmp_path / "run"
-    vehicles = fleet(base)
     svc = serve(base, run_dir, "--mqtt", "mqtt://127.0.0.1:1883", "--fleet", uuid.uuid4().hex)
+    vehicles = None
     try:
+        vehicles = fleet_after(svc, base, run_dir)
         wait_flying(run_dir, svc)
         took, out, err = stop(svc, signal.SIGTERM)
     finally:
@@ -246,9 +255,10 @@ def test_serve_with_mqtt_stops_on_sigterm_while_flying_and_holds_the_fleet(tmp_p
 def test_serve_stops_on_sigint_with_the_vehicles_gone(tmp_path):
     base = free_port_block(6)
     run_dir = tmp_path / "run"
-    vehicles = fleet(base)
     svc = serve(base, run_dir)
+    vehicles = None
     try:
+        vehicles = fleet_after(svc, base, run_dir)
         wait_flying(run_dir, svc)
         vehicles.kill()  # the fleet vanishes mid-flight (no HOLD can be acknowledged)
         vehicles.communicate()
@@ -314,10 +324,11 @@ def test_vehicle_sim_stops_on_the_first_signal_even_with_a_duration(sig):
 
 def test_vehicle_sim_stops_on_sigint_after_a_service_has_gone(tmp_path):
     base = free_port_block(6)
-    vehicles = fleet(base, "--log-level", "INFO")
     run_dir = tmp_path / "run"
     svc = serve(base, run_dir)
+    vehicles = None
     try:
+        vehicles = fleet_after(svc, base, run_dir, "--log-level", "INFO")
         wait_flying(run_dir, svc)
         stop(svc, signal.SIGINT)
         time.sleep(3.0)  # the fleet now sends into a closed port (ICMP errors)
