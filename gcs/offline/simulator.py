@@ -59,7 +59,14 @@ class RunResult:
         return self.control_steps if self.control_steps is not None else len(self.times) - 1
 
     def summary(self) -> dict:
-        """The ``summary.json`` record (exactly the documented keys, SI units)."""
+        """The ``summary.json`` record (exactly the documented keys, SI units; a service
+        run adds its counts of refused telemetry and guarded setpoints)."""
+        service = {}
+        if "telemetry_rejected" in self.extra:
+            service = {
+                "telemetry_rejected": self.extra["telemetry_rejected"],
+                "setpoints_guarded": sum(self.extra["setpoint_guard"]["total"].values()),
+            }
         return {
             "formation_error_m": float(self.formation_error[-1]),
             "velocity_error_mps": float(self.velocity_error[-1]),
@@ -74,6 +81,7 @@ class RunResult:
             "vehicles": int(self.scenario.n),
             "mode": self.mode,
             "projection": self.projection,
+            **service,
         }
 
     def details(self) -> dict:

@@ -5,6 +5,13 @@ decoder of that link, the vehicle's reported state (mode, armed, home), its TIME
 offset, and the command protocol (COMMAND_LONG with retries, matched COMMAND_ACK).
 It turns LOCAL_POSITION_NED samples into states in the service's common frame and hands
 them to a callback; it keeps no control logic.
+
+Nothing that arrives is trusted (see :mod:`gcs.service.plausibility` and docs/service.md):
+the link locks onto the UDP address its vehicle first spoke from, takes positions and home
+only from the expected system id's autopilot component, passes every position sample
+through a :class:`~gcs.service.plausibility.TelemetryGate`, accepts a changed home only
+after a detected reboot, and re-synchronises (TIMESYNC offset, track) when the vehicle's
+boot clock restarts. Refusals are counted per kind in ``rejected``.
 """
 
 from __future__ import annotations
@@ -19,6 +26,13 @@ import numpy as np
 
 from gcs.core.timesync import OffsetEstimator
 from gcs.errors import LinkTimeoutError
+from gcs.service.plausibility import (
+    GateBounds,
+    RebootDetector,
+    StreamWatchdog,
+    TelemetryGate,
+    home_plausible,
+)
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
 from protocol.enums import MavCmd, MavResult
@@ -42,6 +56,10 @@ log = logging.getLogger("gcs.link")
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
 ARMED_FLAG = 128
+AUTOPILOT_COMPID = 1
+PEER_RELOCK_S = 3.0
+"""A link locked onto its vehicle's address moves to a new one only after the old one was
+silent this long (s) and the new one sent the vehicle's autopilot heartbeat."""
 
 
 @dataclass
@@ -70,6 +88,9 @@ class VehicleLink:
         on_sample: called with (index, time on the service clock, (6,) ENU state).
         tlog: where every frame in and out is logged (optional).
         decoder: this link's decoder (one with a signature ``Verifier`` when signing is on).
+        bounds: the plausibility bounds of this vehicle (default: no speed limit known,
+            the fallback bounds of :mod:`gcs.service.plausibility`).
+        on_reset: called with ``index`` when the vehicle rebooted (its track must go).
     """
 
     def __init__(
@@ -84,6 +105,8 @@ class VehicleLink:
         tlog: TlogWriter | None = None,
         unix_time: Callable[[], float] | None = None,
         decoder: Decoder | None = None,
+        bounds: GateBounds | None = None,
+        on_reset: Callable[[int], None] | None = None,
     ) -> None:
         self.index = index
         self.expected_sysid = expected_sysid
@@ -107,6 +130,35 @@ class VehicleLink:
         self._seq_first = 0
         self._seq_recent: set[int] = set()
         self.unique_frames = 0
+        b = bounds if bounds is not None else GateBounds(v_max=150.0, vz_max=50.0)
+        self.gate = TelemetryGate(b)
+        self.reboot = RebootDetector(b)
+        self.watchdog = StreamWatchdog()
+        self.on_reset = on_reset
+        self.peer: tuple | None = None  # the vehicle's UDP address, once it spoke
+        self._peer_seen = -math.inf
+        self.last_position_rx = -math.inf  # service time the last sample was accepted
+        self.home_open = False  # a new home is accepted (after a reboot)
+        self.home_wanted = False  # HOME_POSITION to be requested again
+        self.resync_wanted = False  # TIMESYNC at the fast rate until the clock agrees
+        self.reboot_times: list[float] = []
+        self._told: set[str] = set()
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Refused input of this link by kind (see ``plausibility.REJECT_KINDS``)."""
+        return dict(self.gate.counts)
+
+    def _refuse(self, kind: str, detail: str = "") -> None:
+        self.gate.refuse(kind)
+        if kind not in self._told:  # once per link and kind; the counter says the rest
+            self._told.add(kind)
+            log.warning(
+                "vehicle %d: refused %s input%s (counted; further ones silently)",
+                self.expected_sysid,
+                kind,
+                f": {detail}" if detail else "",
+            )
 
     # -- receiving -------------------------------------------------------------------
     def handle(self, dg: Datagram) -> None:
@@ -114,13 +166,53 @@ class VehicleLink:
         now = self.clock.now()
         if self.tlog is not None and self.unix_time is not None:
             self.tlog.write_datagram(dg.data, self.unix_time())
-        for msg in self.decoder.decode(dg.data):
+        msgs = self.decoder.decode(dg.data)
+        if not self._from_peer(dg, msgs, now):
+            return
+        for msg in msgs:
             if msg.src_system != self.expected_sysid:
                 self.other_sysid += 1
+                self._refuse("sysid", f"system id {msg.src_system}")
                 continue
-            if msg.src_component == 1:
+            if msg.src_component == AUTOPILOT_COMPID:
                 self._count_seq(msg.packet_seq)
-            self._dispatch(msg, now)
+            try:
+                self._dispatch(msg, now)
+            except (ValueError, ArithmeticError) as err:  # never die of a frame's content
+                self._refuse("range", f"{type(msg).__name__}: {err}")
+
+    def _from_peer(self, dg: Datagram, msgs: list[Message], now: float) -> bool:
+        """Is ``dg`` from the vehicle's address? Locks onto the first address that sends
+        the vehicle's frames; moves only after PEER_RELOCK_S of silence from it, to an
+        address that sends the vehicle's autopilot heartbeat."""
+        mine = any(m.src_system == self.expected_sysid for m in msgs)
+        if self.peer is None or dg.addr == self.peer:
+            if mine:
+                if self.peer is None:
+                    log.info("vehicle %d speaks from %s", self.expected_sysid, dg.addr)
+                self.peer = dg.addr
+                self._peer_seen = now
+            return True
+        hb = any(
+            isinstance(m, Heartbeat)
+            and m.src_system == self.expected_sysid
+            and m.src_component == AUTOPILOT_COMPID
+            for m in msgs
+        )
+        if hb and now - self._peer_seen > PEER_RELOCK_S:
+            log.warning(
+                "vehicle %d: now speaks from %s (%s silent %.1f s)",
+                self.expected_sysid,
+                dg.addr,
+                self.peer,
+                now - self._peer_seen,
+            )
+            self.peer = dg.addr
+            self._peer_seen = now
+            return True
+        if msgs:
+            self._refuse("peer", f"frames from {dg.addr}, the vehicle is at {self.peer}")
+        return False
 
     def _count_seq(self, seq: int) -> None:
         if self._seq_max is None:
@@ -157,23 +249,20 @@ class VehicleLink:
             st.mode = decode_custom_mode(msg.custom_mode)
             st.armed = bool(msg.base_mode & ARMED_FLAG)
         elif isinstance(msg, LocalPositionNed):
+            if msg.src_component != AUTOPILOT_COMPID:
+                self._refuse("compid", f"position from component {msg.src_component}")
+                return
             self._position(msg, now)
         elif isinstance(msg, HomePosition):
-            lla = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
-            if st.home_lla != lla:
-                st.home_lla = lla
-                st.home_enu = np.asarray(self.frame.to_enu(*lla), dtype=float)
-                log.info(
-                    "vehicle %d home %.7f, %.7f, %.3f m -> ENU %s",
-                    self.expected_sysid,
-                    *lla,
-                    np.round(st.home_enu, 3),
-                )
+            if msg.src_component != AUTOPILOT_COMPID:
+                self._refuse("compid", f"home from component {msg.src_component}")
+                return
+            self._home(msg)
         elif isinstance(msg, Timesync):
             if msg.tc1 != 0:
                 sent = self._ts_pending.pop(msg.ts1, None)
                 if sent is not None:
-                    self.timesync.add(sent, msg.tc1 * 1e-9, now)
+                    self._timesync_answer(sent, msg.tc1 * 1e-9, now)
         elif isinstance(msg, CommandAck):
             fut = self._acks.get(msg.command)
             if fut is not None and not fut.done() and msg.result != MavResult.IN_PROGRESS:
@@ -184,6 +273,61 @@ class VehicleLink:
             del st.texts[:-20]
             log.info("vehicle %d says: %s", self.expected_sysid, text)
 
+    def _home(self, msg: HomePosition) -> None:
+        st = self.status
+        lla = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        if st.home_lla == lla:
+            self.home_open = self.home_wanted = False
+            return
+        enu = np.asarray(self.frame.to_enu(*lla), dtype=float)
+        kind = home_plausible(*lla, enu, self.gate.bounds.max_range_m)
+        if kind:
+            self._refuse(kind, f"home {lla}")
+            return
+        if st.home_lla is not None and not self.home_open:
+            self._refuse("home_change", f"home moved to {lla} without a reboot")
+            return
+        st.home_lla = lla
+        st.home_enu = enu
+        self.home_open = self.home_wanted = False
+        log.info(
+            "vehicle %d home %.7f, %.7f, %.3f m -> ENU %s",
+            self.expected_sysid,
+            *lla,
+            np.round(st.home_enu, 3),
+        )
+
+    def _timesync_answer(self, sent: float, remote: float, now: float) -> None:
+        """One TIMESYNC answer: feed the estimator, refuse an outlier, or detect a reboot."""
+        if not math.isfinite(remote) or now < sent:
+            return
+        offset = remote - 0.5 * (sent + now)
+        est = self.timesync.offset if self.timesync.ready else None
+        verdict = self.reboot.exchange(offset, est)
+        if verdict == "ok":
+            self.timesync.add(sent, remote, now)
+        elif verdict == "outlier":
+            self.resync_wanted = True  # confirm or refute it quickly
+            self._refuse("timesync", f"offset {offset:.3f} s against {est:.3f} s")
+        else:
+            self._rebooted(sent, remote, now, offset - (est if est is not None else offset))
+
+    def _rebooted(self, sent: float, remote: float, now: float, jump: float) -> None:
+        """The vehicle's boot clock restarted: new offset, new track, a new home allowed."""
+        log.warning(
+            "vehicle %d rebooted (boot clock %.3f s back): re-synchronising",
+            self.expected_sysid,
+            -jump,
+        )
+        self.timesync.reset()
+        self.timesync.add(sent, remote, now)
+        self.gate.reset()
+        self.home_open = self.home_wanted = True
+        self.resync_wanted = False
+        self.reboot_times.append(now)
+        if self.on_reset is not None:
+            self.on_reset(self.index)
+
     def _position(self, msg: LocalPositionNed, now: float) -> None:
         st = self.status
         if st.home_enu is None or not self.timesync.ready:
@@ -192,8 +336,29 @@ class VehicleLink:
         h = st.home_enu
         # NED (north, east, down) about the home -> ENU (east, north, up) common frame
         state = np.array([h[0] + msg.y, h[1] + msg.x, h[2] - msg.z, msg.vy, msg.vx, -msg.vz])
+        kind = self.gate.check(t, state, now)
+        if kind is not None:
+            self._told_once(kind, msg, t, now)
+            if kind in ("past", "future"):
+                self.resync_wanted = True  # a clock that disagrees: check it at once
+            return
+        self.resync_wanted = False
+        self.last_position_rx = now
         self.samples += 1
         self.on_sample(self.index, t, state)
+
+    def _told_once(self, kind: str, msg: LocalPositionNed, t: float, now: float) -> None:
+        if kind not in self._told:
+            self._told.add(kind)
+            log.warning(
+                "vehicle %d: refused %s position (time_boot_ms %d -> t %.3f s at %.3f s; "
+                "counted, further ones silently)",
+                self.expected_sysid,
+                kind,
+                msg.time_boot_ms,
+                t,
+                now,
+            )
 
     # -- sending ---------------------------------------------------------------------
     def send(self, msg: Message) -> None:

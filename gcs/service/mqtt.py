@@ -13,7 +13,8 @@ docs/mqtt.md):
   ``velocity_mps`` (ENU), ``heading_deg``, ``speed_mps``, ``link_age_s``.
 * ``P/metrics`` (out, QoS 0, 2 Hz): ``t_s``, ``formation_error_m``,
   ``velocity_error_mps``, ``altitude_error_m``, ``topology``, ``links`` (per vehicle
-  ``sysid``, ``age_s``, ``loss_fraction``), ``edges`` (``from``, ``to``, ``delay_s``).
+  ``sysid``, ``age_s``, ``loss_fraction``, ``rejected``, ``reboots``), ``edges``
+  (``from``, ``to``, ``delay_s``), ``telemetry_rejected`` (per kind), ``setpoints_guarded``.
 
 MQTT is optional and never on the flight's critical path: the bridge runs beside the
 control loop, every broker wait is bounded, and a lost broker is reconnected with
@@ -219,6 +220,8 @@ class MqttBridge:
                 "sysid": lk.expected_sysid,
                 "age_s": round(float(a), 4),
                 "loss_fraction": round(lk.lost / max(1, lk.unique_frames + lk.lost), 4),
+                "rejected": sum(lk.rejected.values()),
+                "reboots": len(lk.reboot_times),
             }
             for lk, a in zip(svc.links, svc.clock.now() - svc.tracks.latest_time, strict=True)
             if math.isfinite(a)
@@ -248,6 +251,8 @@ class MqttBridge:
             "topology": svc.ctl.topology_at(tau) if svc.ctl is not None else None,
             "links": links,
             "edges": edges,
+            "telemetry_rejected": svc.rejected_totals(),
+            "setpoints_guarded": svc.guard.total(),
         }
 
     # -- incoming --------------------------------------------------------------------

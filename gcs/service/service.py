@@ -48,6 +48,7 @@ from gcs.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
+from gcs.service.plausibility import GateBounds, SetpointGuard
 from protocol.clock import Clock, SimClock
 from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
@@ -142,6 +143,9 @@ class LinkStats:
             "age_p99_s": float(np.nanpercentile(a, 99)),
             "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
             "decode": link.decoder.counters.as_dict(),
+            "rejected": link.rejected,
+            "stream_rerequests": link.watchdog.requests,
+            "reboots": len(link.reboot_times),
         }
 
 
@@ -192,6 +196,7 @@ class FormationService:
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
         self._sysids = np.array(scenario.vehicle_ids)
+        self.guard = SetpointGuard(scenario, log)
         self.viol = ViolationCounter(scenario.limits, scenario.dt)
         self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
@@ -237,6 +242,13 @@ class FormationService:
         if prev is None or t > prev[0]:
             self._last_sample[i] = (t, state)
 
+    def _on_reset(self, i: int) -> None:
+        """Vehicle i rebooted: its samples are on a clock that no longer exists."""
+        self.tracks.reset(i)
+        self._last_sample[i] = None
+        tau = self.mission_time()
+        self.events.append({"t": tau, "event": "reboot", "vehicle": self.scenario.vehicle_ids[i]})
+
     # ------------------------------------------------------------------ tasks
     async def _receive(self, inbox: Inbox) -> None:
         while True:
@@ -264,11 +276,16 @@ class FormationService:
             await self.clock.sleep(1.0)
 
     async def _timesync(self) -> None:
+        """TIMESYNC every 2 s per link; every 0.2 s on a link not (or no longer) in sync."""
+        due = [-math.inf] * len(self.links)
         while True:
-            for link in self.links:
-                link.send_timesync()
-            fast = any(not lk.timesync.ready for lk in self.links)
-            await self.clock.sleep(0.2 if fast else 2.0)
+            now = self.clock.now()
+            for k, link in enumerate(self.links):
+                if now >= due[k] or (link.resync_wanted and now >= due[k] - 1.8):
+                    link.send_timesync()
+                    fast = not link.timesync.ready or link.resync_wanted
+                    due[k] = now + (0.2 if fast else 2.0)
+            await self.clock.sleep(0.2)
 
     async def _acquire(self, link: VehicleLink) -> None:
         """Ask a vehicle for its position stream at the control rate and for its home."""
@@ -291,6 +308,35 @@ class FormationService:
                 except LinkTimeoutError as err:
                     log.warning("%s", err)
             await self.clock.sleep(0.5)
+        await self._keep_streaming(link, hz)
+
+    async def _keep_streaming(self, link: VehicleLink, hz: float) -> None:
+        """Re-request a position stream that stopped while heartbeats continue (e.g. a
+        third party sent the vehicle SET_MESSAGE_INTERVAL(-1)), with backoff, and the home
+        after a reboot."""
+        while True:
+            await self.clock.sleep(0.1)
+            st = link.status
+            now = self.clock.now()
+            try:
+                if link.watchdog.due(
+                    now, st.last_heartbeat, link.last_position_rx, self.opt.link_timeout
+                ):
+                    log.warning(
+                        "vehicle %d: position stream silent %.1f s, heartbeats flowing: "
+                        "re-requesting it (%d)",
+                        link.expected_sysid,
+                        now - link.last_position_rx,
+                        link.watchdog.requests,
+                    )
+                    await link.set_message_interval(
+                        LocalPositionNed.msg_id, hz, timeout=0.3, retries=1
+                    )
+                if link.home_wanted:
+                    await link.request_message(HomePosition.msg_id, timeout=0.3, retries=1)
+                    await self.clock.sleep(0.5)
+            except LinkTimeoutError as err:
+                log.warning("%s", err)
 
     def ready(self) -> np.ndarray:
         now = self.clock.now()
@@ -459,6 +505,10 @@ class FormationService:
         opt = self.opt
         home_up = self._home_up()
         send = alive & np.isfinite(home_up)
+        # the last guard: nothing non-finite or outside the mission's limits goes out
+        now_state, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t))
+        refs, ok = self.guard.check(refs, now_state, home_up, send)
+        send &= ok
         idx = np.nonzero(send)[0]
         if idx.size:
             enc = self.encoder
@@ -740,6 +790,8 @@ class FormationService:
                         self.tlog,
                         self.unix_time,
                         self._decoder(),
+                        bounds=GateBounds.from_limits(self.scenario.limits),
+                        on_reset=self._on_reset,
                     )
                 )
             log.info("links: %s", ", ".join(f"{k}://{h}:{p}" for k, h, p in self.urls))
@@ -786,6 +838,14 @@ class FormationService:
                 self.tlog.close()
         return self.result()
 
+    def rejected_totals(self) -> dict[str, int]:
+        """Refused telemetry of all links by kind (per link: ``links[k]["rejected"]``)."""
+        out: dict[str, int] = {}
+        for lk in self.links:
+            for kind, c in lk.rejected.items():
+                out[kind] = out.get(kind, 0) + c
+        return out
+
     def result(self) -> RunResult:
         sc = self.scenario
         ctl = self.ctl
@@ -818,5 +878,7 @@ class FormationService:
                 "mission_switches": self.switches,
                 "topology_switches": self.topology_switches,
                 "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
+                "telemetry_rejected": self.rejected_totals(),
+                "setpoint_guard": self.guard.as_dict(self.scenario.vehicle_ids),
             },
         )

@@ -1,0 +1,265 @@
+"""The formation service's input checks: the pure gate, reboot detector, stream watchdog
+and setpoint guard, and one link driven without sockets with each spoofed kind."""
+
+import math
+
+import numpy as np
+import pytest
+from spoof_helpers import OFFSET, LinkBench
+
+from gcs.service.plausibility import (
+    GUARD_KINDS,
+    GateBounds,
+    RebootDetector,
+    SetpointBounds,
+    StreamWatchdog,
+    TelemetryGate,
+    guard_setpoints,
+)
+from protocol.codec import Encoder
+from protocol.messages import Timesync
+
+B = GateBounds(v_max=30.0, vz_max=5.0)
+
+
+def s(x=0.0, y=0.0, z=100.0, vx=20.0, vy=0.0, vz=0.0):
+    return np.array([x, y, z, vx, vy, vz])
+
+
+# ------------------------------------------------------------------ gate
+def test_the_gate_accepts_an_honest_track_and_refuses_each_kind():
+    g = TelemetryGate(B)
+    assert g.check(1.0, s(), now=1.01) is None
+    assert g.check(1.02, s(x=0.4), now=1.03) is None
+    assert g.check(1.04, s(x=np.nan), now=1.05) == "non_finite"
+    assert g.check(math.inf, s(), now=1.05) == "non_finite"
+    assert g.check(1.04, s(x=2e5), now=1.05) == "range"
+    assert g.check(1.04 + 0.6, s(x=0.8), now=1.05) == "future"
+    assert g.check(1.04 - 10.5, s(x=0.8), now=1.05) == "past"
+    assert g.check(1.04, s(x=0.8, vx=36.0), now=1.05) == "velocity"
+    assert g.check(1.04, s(x=0.8, vz=10.1), now=1.05) == "velocity"
+    # reachable: 30 m/s · 0.02 s + 5 m; not: 1e6 m, or 6 m up in 0.02 s at 5 m/s
+    assert g.check(1.04, s(x=6.0), now=1.05) is None
+    assert g.check(1.06, s(x=1e6 / 20), now=1.07) == "teleport"
+    assert g.check(1.06, s(x=6.4, z=106.2), now=1.07) == "teleport"
+    assert g.check(1.06, s(x=6.4), now=1.07) is None
+    assert dict(g.counts) == {
+        "non_finite": 2,
+        "range": 1,
+        "future": 1,
+        "past": 1,
+        "velocity": 2,
+        "teleport": 2,
+    }
+    assert g.accepted == 4
+
+
+def test_the_gate_bounds_come_from_the_mission_limits_with_fallbacks():
+    from gcs.scenario import Limits
+
+    lim = Limits(10, 600, -5, 5, -1, 1, -30, 20, -5, 5)
+    b = GateBounds.from_limits(lim)
+    assert (b.v_max, b.vz_max) == (600.0, 30.0)
+    inf = Limits(0, math.inf, -5, 5, -1, 1, -math.inf, 20, -5, 5)
+    b = GateBounds.from_limits(inf)
+    assert (b.v_max, b.vz_max) == (150.0, 50.0)
+
+
+def test_a_consistent_new_track_is_taken_only_when_nothing_else_flows():
+    g = TelemetryGate(B)
+    assert g.check(0.0, s(), now=0.0) is None
+    t = 0.0
+    # a spoofer 1 km away interleaved with the honest stream: never taken
+    for _ in range(200):
+        t += 0.02
+        assert g.check(t, s(x=1000 + 20 * t), now=t) == "teleport"
+        assert g.check(t + 0.01, s(x=20 * (t + 0.01)), now=t + 0.01) is None
+    assert g.reanchored == 0
+    # the vehicle really is elsewhere (its estimator reset): after reanchor_after samples
+    verdicts = []
+    for _ in range(B.reanchor_after):
+        t += 0.02
+        verdicts.append(g.check(t, s(x=5000 + 20 * t), now=t))
+    assert verdicts[:-1] == ["teleport"] * (B.reanchor_after - 1)
+    assert verdicts[-1] is None and g.reanchored == 1
+    assert g.check(t + 0.02, s(x=5000 + 20 * (t + 0.02)), now=t + 0.02) is None
+
+
+# ------------------------------------------------------------------ reboot, watchdog
+def test_reboot_needs_two_agreeing_backward_jumps_and_forward_jumps_are_outliers():
+    r = RebootDetector(B)
+    assert r.exchange(5.0, None) == "ok"
+    assert r.exchange(5.3, 5.0) == "ok"
+    assert r.exchange(4.2e6, 5.0) == "outlier"  # the clock never jumps forward
+    assert r.exchange(math.nan, 5.0) == "outlier"
+    assert r.exchange(-20.0, 5.0) == "outlier"  # one backwards exchange: not yet
+    assert r.exchange(-50.0, 5.0) == "outlier"  # disagrees with the first
+    assert r.exchange(-50.02, 5.0) == "reboot"
+    assert r.reboots == 1
+
+
+def test_the_watchdog_re_requests_with_backoff_only_while_heartbeats_flow():
+    w = StreamWatchdog(timeout=0.5, first=0.5, longest=2.0)
+    assert not w.due(1.0, last_heartbeat=1.0, last_sample=0.8, hb_timeout=2.0)
+    times = [t / 10 for t in range(10, 80) if w.due(t / 10, t / 10, 0.4, 2.0)]
+    assert times == [1.0, 1.5, 2.5, 4.5, 6.5]  # 0.5, 1, 2, 2 s apart
+    assert w.requests == 5
+    assert not w.due(9.0, last_heartbeat=6.0, last_sample=0.4, hb_timeout=2.0)  # silent
+    assert not w.due(9.0, last_heartbeat=9.0, last_sample=8.9, hb_timeout=2.0)  # flowing
+    assert w.due(9.6, last_heartbeat=9.6, last_sample=8.9, hb_timeout=2.0)  # backoff reset
+
+
+# ------------------------------------------------------------------ setpoint guard
+SB = SetpointBounds(v_min=10.0, v_max=60.0, zdot_min=-10.0, zdot_max=5.0, alt_min=20.0)
+
+
+def test_the_guard_passes_feasible_rows_unchanged_and_fixes_every_kind():
+    state = np.tile(s(z=120.0), (6, 1))
+    home = np.full(6, 20.0)
+    last = np.tile([20.0, 0.0, 125.0], (6, 1))
+    refs = np.array(
+        [
+            [30.0, 10.0, 125.0],  # fine
+            [np.nan, 10.0, 125.0],  # non-finite -> the last feasible
+            [300.0, 400.0, 125.0],  # 500 m/s -> 60 m/s, same direction
+            [0.0, 0.0, 125.0],  # 0 m/s -> 10 m/s along the velocity
+            [30.0, 0.0, -634812.0],  # below the floor
+            [30.0, 0.0, 200.0],  # a climb of 80 m: more than 2 s at 5 m/s + 5 m
+        ]
+    )
+    out, ok, flags = guard_setpoints(refs, state, home, last, SB)
+    assert ok.all() and np.isfinite(out).all()
+    np.testing.assert_array_equal(out[0], refs[0])
+    np.testing.assert_array_equal(out[1], last[1])
+    np.testing.assert_allclose(out[2, :2], [36.0, 48.0])
+    np.testing.assert_allclose(out[3, :2], [10.0, 0.0])
+    assert out[4, 2] >= home[4] + SB.alt_min
+    assert out[4, 2] - state[4, 2] >= -10.0 * 2 - 5 - 1e-9
+    assert out[5, 2] == pytest.approx(120.0 + 5 * 2 + 5)
+    assert flags["non_finite"].tolist() == [0, 1, 0, 0, 0, 0]
+    assert flags["speed"].tolist() == [0, 0, 1, 1, 0, 0]
+    assert flags["altitude"].tolist() == [0, 0, 0, 0, 1, 0]
+    assert flags["climb"].tolist() == [0, 0, 0, 0, 1, 1]
+
+
+def test_the_guard_holds_without_history_and_sends_nothing_without_a_finite_option():
+    state = np.array([s(z=120.0), s(z=np.nan, vx=np.nan)])
+    refs = np.full((2, 3), np.inf)
+    out, ok, flags = guard_setpoints(refs, state, np.zeros(2), np.full((2, 3), np.nan), SB)
+    assert ok.tolist() == [True, False]
+    np.testing.assert_allclose(out[0], [20.0, 0.0, 120.0])  # hold: own velocity, altitude
+    assert flags["non_finite"].tolist() == [True, True]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_whatever_goes_in_what_may_be_sent_is_finite_and_within_limits(seed):
+    rng = np.random.default_rng(seed)
+    n = 2000
+    pool = np.array([np.nan, np.inf, -np.inf, 0.0, 1e300, -1e300, 3.4e38, 1e-300])
+    refs = rng.normal(0, 1e3, (n, 3))
+    hit = rng.random((n, 3)) < 0.2
+    refs[hit] = rng.choice(pool, int(hit.sum()))
+    state = np.column_stack([rng.normal(0, 100, (n, 3)), rng.normal(0, 30, (n, 3))])
+    state[rng.random((n, 6)) < 0.05] = np.nan
+    home = rng.normal(0, 10, n)
+    last = np.where(rng.random((n, 1)) < 0.5, np.nan, [[20.0, 0.0, 50.0]])
+    out, ok, _ = guard_setpoints(refs, state, home, last, SB)
+    o = out[ok]
+    assert np.isfinite(o).all()
+    sp = np.hypot(o[:, 0], o[:, 1])
+    assert (sp >= SB.v_min * (1 - 1e-6)).all() and (sp <= SB.v_max * (1 + 1e-6)).all()
+    agl = o[:, 2] - home[ok]
+    assert (agl >= SB.alt_min - 1e-6).all() and (agl <= SB.alt_max + 1e-6).all()
+    assert ok.sum() > 0.8 * n
+
+
+def test_guard_kinds_are_documented():
+    text = (__import__("pathlib").Path(__file__).parents[1] / "docs" / "service.md").read_text()
+    for kind in GUARD_KINDS:
+        assert f"`{kind}`" in text
+
+
+# ------------------------------------------------------------------ one link, each kind
+def test_an_honest_vehicle_is_accepted():
+    b = LinkBench()
+    b.connect()
+    assert b.fly(2.0) == 100
+    assert b.link.rejected == {}
+    t, st = b.samples[-1]
+    assert t == pytest.approx(b.clock.now(), abs=0.01)
+    assert np.isfinite(st).all()
+
+
+def test_spoofed_positions_are_refused_and_counted_by_kind():
+    b = LinkBench()
+    b.connect()
+    b.fly(1.0)
+    n0 = len(b.samples)
+    b.feed(b.position(boot_ms=0xFFFFFF00), b.position(boot_ms=0xFFFFFF00))  # far future
+    b.feed(b.position(boot_ms=1000))  # far past
+    b.feed(b.position(x=math.nan), b.position(vz=math.inf))
+    b.feed(b.position(x=1e6))  # 1e6 m jump (and out of range)
+    b.feed(b.position(x=b.position().x + 2000))  # 2 km jump
+    b.feed(b.position(vx=400.0))
+    other = Encoder(b.sysid, 191)  # a component that is not the autopilot
+    b.feed(b.position(), enc=other)
+    b.feed(b.position(), enc=Encoder(77, 1))  # another system id
+    b.feed(b.position(), addr=("127.0.0.1", 50000))  # another sender
+    assert len(b.samples) == n0  # nothing of that reached the track
+    assert b.link.rejected == {
+        "future": 2,
+        "past": 1,
+        "non_finite": 2,
+        "range": 1,
+        "teleport": 1,
+        "velocity": 1,
+        "compid": 1,
+        "sysid": 1,
+        "peer": 1,
+    }
+    assert b.fly(1.0) == 50  # the honest stream goes on undisturbed
+    assert b.tracks.late == 0
+
+
+def test_a_home_change_is_refused_unless_the_vehicle_rebooted():
+    b = LinkBench()
+    b.connect()
+    home = b.link.status.home_enu.copy()
+    b.feed(b.home_msg((b.home[0] + 0.01, b.home[1], b.home[2])))
+    b.feed(b.home_msg((91.0, 0.0, 0.0)))
+    np.testing.assert_array_equal(b.link.status.home_enu, home)
+    assert b.link.rejected == {"home_change": 1, "range": 1}
+
+
+def test_a_rebooted_vehicle_is_resynchronised_and_may_report_a_new_home():
+    b = LinkBench()
+    b.connect()
+    b.fly(1.0)
+    t_reboot = b.clock.now()
+    b.offset = -t_reboot  # its boot clock restarts at 0 now
+    b.fly(0.3)  # rejected as far past: the link asks for fast TIMESYNC
+    assert b.link.rejected.get("past", 0) == 15 and b.link.resync_wanted
+    b.timesync_round()
+    b.timesync_round()
+    assert b.resets == 1 and b.link.reboot_times and b.link.home_open
+    assert b.link.timesync.offset == pytest.approx(-t_reboot, abs=0.01)
+    assert b.fly(0.5) == 25  # positions flow again on the new clock
+    new_home = (b.home[0] + 0.002, b.home[1], b.home[2])
+    b.feed(b.home_msg(new_home))
+    assert b.link.status.home_lla == pytest.approx(new_home)
+    assert not b.link.home_open
+    assert b.clock.now() - t_reboot < 3.0
+
+
+def test_spoofed_timesync_answers_do_not_move_the_offset():
+    b = LinkBench()
+    b.connect()
+    est = b.link.timesync.offset
+    for ts1 in range(10):  # answers to requests never sent: ignored
+        b.feed(Timesync(tc1=123, ts1=ts1))
+    b.link.send_timesync()
+    req = __import__("protocol.codec").codec.Decoder().decode(b.ep.sent[-1])[0]
+    b.feed(Timesync(tc1=round((b.clock.now() + OFFSET + 3600) * 1e9), ts1=req.ts1))
+    assert b.link.timesync.offset == est
+    assert b.link.rejected == {"timesync": 1}
+    assert b.resets == 0
