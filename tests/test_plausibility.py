@@ -86,16 +86,24 @@ def test_a_consistent_new_track_is_taken_only_when_nothing_else_flows():
 
 
 # ------------------------------------------------------------------ reboot, watchdog
-def test_reboot_needs_two_agreeing_backward_jumps_and_forward_jumps_are_outliers():
+def test_reboot_needs_two_agreeing_backward_jumps_and_the_positions_agreeing():
     r = RebootDetector(B)
     assert r.exchange(5.0, None) == "ok"
     assert r.exchange(5.3, 5.0) == "ok"
-    assert r.exchange(4.2e6, 5.0) == "outlier"  # the clock never jumps forward
-    assert r.exchange(math.nan, 5.0) == "outlier"
-    assert r.exchange(-20.0, 5.0) == "outlier"  # one backwards exchange: not yet
-    assert r.exchange(-50.0, 5.0) == "outlier"  # disagrees with the first
-    assert r.exchange(-50.02, 5.0) == "reboot"
+    assert r.exchange(math.nan, 5.0, True) == "outlier"
+    assert r.exchange(-20.0, 5.0, True) == "outlier"  # one backwards exchange: not yet
+    assert r.exchange(-50.0, 5.0, True) == "outlier"  # disagrees with the first
+    assert r.exchange(-50.02, 5.0, False) == "outlier"  # the positions don't say so
+    assert r.exchange(-50.03, 5.0, True) == "reboot"
     assert r.reboots == 1
+    # forward: never a reboot; a re-sync only with the same evidence
+    assert r.exchange(4.2e6, 5.0, True) == "outlier"
+    assert r.exchange(4.2e6 + 0.01, 5.0, False) == "outlier"
+    assert r.exchange(4.2e6 + 0.02, 5.0, True) == "resync"
+    assert r.reboots == 1
+    # the evidence: a sample stamped on the vehicle's clock fits an offset
+    assert r.fits(boot_s=12.0, arrival=20.05, offset=-8.0)
+    assert not r.fits(boot_s=12.0, arrival=20.05, offset=5.0)
 
 
 def test_the_watchdog_re_requests_with_backoff_only_while_heartbeats_flow():
@@ -260,6 +268,13 @@ def test_spoofed_timesync_answers_do_not_move_the_offset():
     b.link.send_timesync()
     req = __import__("protocol.codec").codec.Decoder().decode(b.ep.sent[-1])[0]
     b.feed(Timesync(tc1=round((b.clock.now() + OFFSET + 3600) * 1e9), ts1=req.ts1))
+    # an injector that sees our requests answers two of them alike, 100 s back: the
+    # honest positions still fit the estimate, so it is not a reboot
+    for _ in range(2):
+        b.fly(0.1)
+        b.link.send_timesync()
+        req = __import__("protocol.codec").codec.Decoder().decode(b.ep.sent[-1])[0]
+        b.feed(Timesync(tc1=round((b.clock.now() + OFFSET - 100) * 1e9), ts1=req.ts1))
     assert b.link.timesync.offset == est
-    assert b.link.rejected == {"timesync": 1}
-    assert b.resets == 0
+    assert b.link.rejected == {"timesync": 3}
+    assert b.resets == 0 and not b.link.reboot_times

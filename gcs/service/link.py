@@ -142,6 +142,11 @@ class VehicleLink:
         self.home_wanted = False  # HOME_POSITION to be requested again
         self.resync_wanted = False  # TIMESYNC at the fast rate until the clock agrees
         self.reboot_times: list[float] = []
+        self.resyncs = 0
+        # position samples refused for their time since the last accepted one: the
+        # evidence a re-synchronisation needs (count, newest (boot time s, arrival))
+        self._clock_run = 0
+        self._clock_last: tuple[float, float] | None = None
         self._told: set[str] = set()
 
     @property
@@ -303,28 +308,44 @@ class VehicleLink:
             return
         offset = remote - 0.5 * (sent + now)
         est = self.timesync.offset if self.timesync.ready else None
-        verdict = self.reboot.exchange(offset, est)
+        last = self._clock_last
+        evidence = (
+            self._clock_run >= self.reboot.evidence_samples
+            and last is not None
+            and self.reboot.fits(last[0], last[1], offset)
+        )
+        verdict = self.reboot.exchange(offset, est, evidence)
         if verdict == "ok":
             self.timesync.add(sent, remote, now)
         elif verdict == "outlier":
             self.resync_wanted = True  # confirm or refute it quickly
             self._refuse("timesync", f"offset {offset:.3f} s against {est:.3f} s")
         else:
-            self._rebooted(sent, remote, now, offset - (est if est is not None else offset))
+            self._resynchronise(sent, remote, now, offset - (est or 0.0), verdict == "reboot")
 
-    def _rebooted(self, sent: float, remote: float, now: float, jump: float) -> None:
-        """The vehicle's boot clock restarted: new offset, new track, a new home allowed."""
+    def _resynchronise(
+        self, sent: float, remote: float, now: float, jump: float, reboot: bool
+    ) -> None:
+        """The vehicle's clock is not where the estimate says: after a reboot (its boot
+        clock restarted) new offset, new track, a new home allowed; otherwise (the
+        estimate was wrong) new offset and track only."""
         log.warning(
-            "vehicle %d rebooted (boot clock %.3f s back): re-synchronising",
+            "vehicle %d %s (clock %+.3f s against the estimate): re-synchronising",
             self.expected_sysid,
-            -jump,
+            "rebooted" if reboot else "clock estimate was wrong",
+            jump,
         )
         self.timesync.reset()
         self.timesync.add(sent, remote, now)
         self.gate.reset()
-        self.home_open = self.home_wanted = True
+        self._clock_run = 0
+        self._clock_last = None
         self.resync_wanted = False
-        self.reboot_times.append(now)
+        if reboot:
+            self.home_open = self.home_wanted = True
+            self.reboot_times.append(now)
+        else:
+            self.resyncs += 1
         if self.on_reset is not None:
             self.on_reset(self.index)
 
@@ -341,8 +362,12 @@ class VehicleLink:
             self._told_once(kind, msg, t, now)
             if kind in ("past", "future"):
                 self.resync_wanted = True  # a clock that disagrees: check it at once
+                self._clock_run += 1
+                self._clock_last = (msg.time_boot_ms * 1e-3, now)
             return
         self.resync_wanted = False
+        self._clock_run = 0
+        self._clock_last = None
         self.last_position_rx = now
         self.samples += 1
         self.on_sample(self.index, t, state)

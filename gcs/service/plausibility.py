@@ -193,9 +193,15 @@ def home_plausible(lat: float, lon: float, alt: float, enu: np.ndarray, max_rang
 class RebootDetector:
     """Tells TIMESYNC outliers from a vehicle reboot (its boot clock restarting).
 
-    :meth:`exchange` gets each exchange's offset (vehicle − service, s) and the current
-    estimate (None before the first). Returns ``"ok"`` (feed it to the estimator),
-    ``"outlier"`` (refuse it) or ``"reboot"`` (re-synchronise from this exchange).
+    :meth:`exchange` gets each exchange's offset (vehicle − service, s), the current
+    estimate (None before the first) and ``evidence``: whether the vehicle's own position
+    stream agrees that the estimate is wrong (its last ``evidence_samples`` samples were
+    all refused as far past/future and the newest fits the new offset; see
+    :meth:`fits`). Returns ``"ok"`` (feed it to the estimator), ``"outlier"`` (refuse it),
+    ``"reboot"`` (the boot clock went backwards: re-synchronise, a new home is allowed) or
+    ``"resync"`` (the estimate was wrong the other way: re-synchronise, nothing else).
+    Two exchanges and the position stream must agree, so neither spoofed TIMESYNC
+    answers nor spoofed positions alone can move the clock while the honest stream flows.
     """
 
     def __init__(self, bounds: GateBounds) -> None:
@@ -203,22 +209,30 @@ class RebootDetector:
         self._pending: float | None = None  # offset of a backwards jump awaiting a second
         self.reboots = 0
 
-    def exchange(self, offset: float, estimate: float | None) -> str:
+    evidence_samples = 3
+
+    def fits(self, boot_s: float, arrival: float, offset: float) -> bool:
+        """Would a sample stamped ``boot_s`` (vehicle clock) that arrived at ``arrival``
+        be neither far future nor far past under ``offset``?"""
+        age = arrival - (boot_s - offset)
+        return -self.bounds.future_s <= age <= self.bounds.past_s
+
+    def exchange(self, offset: float, estimate: float | None, evidence: bool = False) -> str:
         b = self.bounds
         if not math.isfinite(offset):
             return "outlier"
         if estimate is None or abs(offset - estimate) <= b.reboot_jump_s:
             self._pending = None
             return "ok"
-        if offset > estimate:
-            return "outlier"  # the boot clock never jumps forward
         pending = self._pending
-        if pending is not None and abs(offset - pending) <= b.reboot_agree_s:
-            self._pending = None
-            self.reboots += 1
-            return "reboot"
         self._pending = offset
-        return "outlier"
+        if pending is None or abs(offset - pending) > b.reboot_agree_s or not evidence:
+            return "outlier"
+        self._pending = None
+        if offset > estimate:
+            return "resync"  # a boot clock never jumps forward: our estimate was wrong
+        self.reboots += 1
+        return "reboot"
 
 
 class StreamWatchdog:
