@@ -78,9 +78,9 @@ class LinkBench:
         self.tracks.add(i, t, state)
         self.samples.append((t, state.copy()))
 
-    def _on_reset(self, i: int) -> None:
+    def _on_reset(self, i: int, keep_until: float) -> None:
         self.resets += 1
-        self.tracks.reset(i)
+        self.tracks.drop_after(i, keep_until)
 
     # -- what the vehicle sends
     def datagram(self, *msgs, addr=VEHICLE_ADDR, enc: Encoder | None = None) -> Datagram:

@@ -85,6 +85,22 @@ def test_a_consistent_new_track_is_taken_only_when_nothing_else_flows():
     assert g.check(t + 0.02, s(x=5000 + 20 * (t + 0.02)), now=t + 0.02) is None
 
 
+def test_drop_after_keeps_the_history_before_a_time():
+    from gcs.core.tracks import TrackStore
+
+    ts = TrackStore(2, depth=8)
+    for t in range(6):
+        ts.add(0, float(t), np.full(6, float(t)))
+        ts.add(1, float(t), np.full(6, float(t)))
+    assert ts.drop_after(0, 3.5) == 2
+    assert ts.times[0].tolist() == [-np.inf] * 4 + [0.0, 1.0, 2.0, 3.0]
+    assert ts.states[0, -1, 0] == 3.0 and ts.count[0] == 4
+    assert ts.drop_after(0, 10.0) == 0
+    assert ts.drop_after(1, -np.inf) == 6 and ts.count[1] == 0
+    out, _ = ts.read(np.array([0, 1]), np.array([3.0, 3.0]))
+    assert out[0, 0] == 3.0 and np.isnan(out[1]).all()
+
+
 # ------------------------------------------------------------------ reboot, watchdog
 def test_reboot_needs_two_agreeing_backward_jumps_and_the_positions_agreeing():
     r = RebootDetector(B)

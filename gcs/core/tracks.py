@@ -67,6 +67,24 @@ class TrackStore:
         self.times[i] = -np.inf
         self.count[i] = 0
 
+    def drop_after(self, i: int, t: float) -> int:
+        """Forget vehicle i's samples stamped later than t (s); returns how many.
+
+        After a vehicle's clock restarted, samples taken before it keep their (then
+        valid) times and the history the delayed reads need; any stamped through the
+        stale offset since are dropped."""
+        times = self.times[i]
+        keep = times <= t
+        dropped = int((~keep & np.isfinite(times)).sum())
+        if dropped == 0:
+            return 0
+        k = int(keep.sum())
+        self.times[i, self.depth - k :] = times[keep]
+        self.states[i, self.depth - k :] = self.states[i][keep]
+        self.times[i, : self.depth - k] = -np.inf
+        self.count[i] = int(np.isfinite(self.times[i]).sum())
+        return dropped
+
     def read(self, who: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (E, 6) of vehicles ``who`` (E,) at times ``at`` (E,) and, per row, the
         time (E,) of the newest sample the read used (≤ at unless it extrapolated back).

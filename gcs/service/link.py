@@ -90,7 +90,9 @@ class VehicleLink:
         decoder: this link's decoder (one with a signature ``Verifier`` when signing is on).
         bounds: the plausibility bounds of this vehicle (default: no speed limit known,
             the fallback bounds of :mod:`gcs.service.plausibility`).
-        on_reset: called with ``index`` when the vehicle rebooted (its track must go).
+        on_reset: called with ``index`` and a time t (s, service clock) when the vehicle's
+            clock was re-synchronised (e.g. it rebooted): its samples later than t, if any,
+            were stamped through the stale offset and must go.
     """
 
     def __init__(
@@ -106,7 +108,7 @@ class VehicleLink:
         unix_time: Callable[[], float] | None = None,
         decoder: Decoder | None = None,
         bounds: GateBounds | None = None,
-        on_reset: Callable[[int], None] | None = None,
+        on_reset: Callable[[int, float], None] | None = None,
     ) -> None:
         self.index = index
         self.expected_sysid = expected_sysid
@@ -138,6 +140,7 @@ class VehicleLink:
         self.peer: tuple | None = None  # the vehicle's UDP address, once it spoke
         self._peer_seen = -math.inf
         self.last_position_rx = -math.inf  # service time the last sample was accepted
+        self._last_good_t = -math.inf  # its sample time
         self.home_open = False  # a new home is accepted (after a reboot)
         self.home_wanted = False  # HOME_POSITION to be requested again
         self.resync_wanted = False  # TIMESYNC at the fast rate until the clock agrees
@@ -346,8 +349,12 @@ class VehicleLink:
             self.reboot_times.append(now)
         else:
             self.resyncs += 1
+        keep = self._last_good_t
+        self._last_good_t = -math.inf
         if self.on_reset is not None:
-            self.on_reset(self.index)
+            # after a reboot the samples before it were stamped right; after a wrong
+            # estimate none were
+            self.on_reset(self.index, keep if reboot else -math.inf)
 
     def _position(self, msg: LocalPositionNed, now: float) -> None:
         st = self.status
@@ -369,6 +376,7 @@ class VehicleLink:
         self._clock_run = 0
         self._clock_last = None
         self.last_position_rx = now
+        self._last_good_t = max(self._last_good_t, t)
         self.samples += 1
         self.on_sample(self.index, t, state)
 

@@ -242,9 +242,10 @@ class FormationService:
         if prev is None or t > prev[0]:
             self._last_sample[i] = (t, state)
 
-    def _on_reset(self, i: int) -> None:
-        """Vehicle i rebooted: its samples are on a clock that no longer exists."""
-        self.tracks.reset(i)
+    def _on_reset(self, i: int, keep_until: float) -> None:
+        """Vehicle i's clock was re-synchronised (it rebooted): samples stamped through
+        the stale offset (later than ``keep_until``) go, the history before stays."""
+        self.tracks.drop_after(i, keep_until)
         self._last_sample[i] = None
         tau = self.mission_time()
         self.events.append({"t": tau, "event": "reboot", "vehicle": self.scenario.vehicle_ids[i]})
