@@ -294,3 +294,41 @@ def test_spoofed_timesync_answers_do_not_move_the_offset():
     assert b.link.timesync.offset == est
     assert b.link.rejected == {"timesync": 3}
     assert b.resets == 0 and not b.link.reboot_times
+
+
+def test_the_setpoint_guard_counts_per_vehicle_and_kind_and_warns_once(caplog):
+    import logging
+
+    from network_helpers import section4
+
+    from gcs.service.plausibility import SetpointGuard
+
+    sc = section4()
+    log = logging.getLogger("test.guard")
+    g = SetpointGuard(sc, log)
+    n = sc.n
+    state = np.tile(s(z=300.0, vx=50.0), (n, 1))
+    home = np.zeros(n)
+    good = np.tile([50.0, 0.0, 300.0], (n, 1))
+    send = np.ones(n, dtype=bool)
+    out, ok = g.check(good, state, home, send)
+    assert ok.all() and np.array_equal(out, good) and g.total() == 0
+    bad = good.copy()
+    bad[1] = np.nan
+    bad[4, 2] = -634812.0
+    with caplog.at_level(logging.WARNING, logger="test.guard"):
+        for _ in range(10):
+            out, ok = g.check(bad, state, home, send)
+    assert ok.all()
+    np.testing.assert_array_equal(out[1], good[1])  # the last feasible one, not NaN
+    assert out[4, 2] >= 300.0 - 2 * 30 - 5 - 1e-9
+    d = g.as_dict(sc.vehicle_ids)
+    ids = sc.vehicle_ids
+    assert d["per_vehicle"][str(ids[1])]["non_finite"] == 10
+    assert d["per_vehicle"][str(ids[4])]["altitude"] == 10
+    assert d["total"]["non_finite"] == 10 and g.total() == 30  # altitude + climb on 4
+    # one warning per vehicle and kind, however often it happens
+    assert len(caplog.records) == 3, [r.getMessage() for r in caplog.records]
+    # a vehicle that is not being sent to is neither counted nor sent
+    out, ok = g.check(bad, state, home, np.arange(n) != 1)
+    assert not ok[1] and g.as_dict(ids)["per_vehicle"][str(ids[1])]["non_finite"] == 10

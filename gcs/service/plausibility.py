@@ -384,6 +384,10 @@ class SetpointGuard:
         self._warn = warn
         self._told: set[tuple[int, str]] = set()
 
+    def retarget(self, scenario, **bounds_kw) -> None:
+        """Guard the limits of a new mission (same fleet) from now on."""
+        self.bounds = SetpointBounds.from_scenario(scenario, **bounds_kw)
+
     def check(
         self, refs: np.ndarray, state: np.ndarray, home_up: np.ndarray, send: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:

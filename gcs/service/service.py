@@ -691,6 +691,7 @@ class FormationService:
         state = self._predict(t)
         self.scenario = sc
         self.viol.limits = sc.limits
+        self.guard.retarget(sc)
         self.t0 = t
         self.tau0 = 0.0
         self.ctl = FormationController(
