@@ -37,6 +37,8 @@ METRICS_KEYS = {
     "topology",
     "links",
     "edges",
+    "telemetry_rejected",
+    "setpoints_guarded",
 }
 
 

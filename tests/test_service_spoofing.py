@@ -131,6 +131,14 @@ async def _attack(engine, svc, clock, seen):
         await clock.sleep(3.0)
         seen["victim_samples_after"] = victim.samples
         seen["victim_rx_age"] = clock.now() - victim.last_position_rx
+        # what the MQTT bridge would publish on P/metrics now (no broker needed)
+        from uuid import uuid4
+
+        from gcs.service.mqtt import MqttBridge, MqttSettings
+
+        url = "mqtt://127.0.0.1:1883"
+        bridge = MqttBridge(MqttSettings.from_url(url, fleet=f"spoof-{uuid4().hex}"), svc)
+        seen["metrics"] = bridge.metrics()
     finally:
         third.close()
 
@@ -189,6 +197,9 @@ def test_spoofed_telemetry_is_refused_and_the_honest_fleet_keeps_its_formation(b
     assert mine["range"] + mine["teleport"] >= 6 and mine["home_change"] >= 3, mine
     assert res.summary()["telemetry_rejected"] == rej
     assert res.summary()["setpoints_guarded"] == 0  # the law itself never needed the guard
+    m = seen["metrics"]
+    assert m["telemetry_rejected"]["peer"] > 0 and m["setpoints_guarded"] == 0
+    assert m["links"][TARGET_LINK]["rejected"] >= 24, m["links"]
     # the stream that was turned off came back: re-requested while heartbeats flowed
     victim = links[STREAM_VICTIM]
     assert victim["stream_rerequests"] >= 1
