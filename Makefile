@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 OUT    ?= out/demo
 
-.PHONY: demo test lint bench clean
+.PHONY: demo demo-install demo-offline demo-network measure test lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -18,9 +18,31 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -e '.[test]'
 	touch $@ $(VENV)/.installed
 
-demo: $(VENV)/.installed
+# `make demo` = the three steps below, in order. Measured on a fresh clone on this project's
+# 2-core machine (`make measure`; figures and conditions in docs/benchmarks.md): 1:44, 2:49
+# and 3:50 with other work running (1-minute load 1 to 9); 4:57 was seen on a busier day.
+demo:
+	@echo "make demo: three steps, about 3 minutes on a fresh 2-core machine (2 to 5 depending on load; the install runs once)"
+	@$(MAKE) --no-print-directory demo-install
+	@$(MAKE) --no-print-directory demo-offline
+	@$(MAKE) --no-print-directory demo-network
+	@echo "make demo: done; offline results in $(OUT)/offline, network results in $(OUT)/network"
+
+demo-install:
+	@test -f $(VENV)/.installed || echo "[1/3] creating $(VENV) and installing the package and its dependencies (about 1 minute, once)"
+	@$(MAKE) --no-print-directory $(VENV)/.installed
+
+demo-offline: $(VENV)/.installed
+	@echo "[2/3] offline: flying missions/paper-section4.yaml (150 s) in corrected and paper mode, side by side (10 to 40 s)"
 	$(BIN)/python -m gcs compare missions/paper-section4.yaml --out $(OUT)/offline
+
+demo-network: $(VENV)/.installed
+	@echo "[3/3] network: six SITL vehicles, link emulator and formation service over loopback UDP, 150 s of mission asked at 3x real time (1 to 3 minutes)"
 	$(BIN)/python -m gcs demo --mission missions/paper-section4.yaml --out $(OUT)/network
+
+# Re-measure every figure README.md quotes (fresh clone, fresh venv, make demo split in steps).
+measure:
+	python3 benchmarks/measure_readme.py --fresh-clone
 
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .

@@ -22,6 +22,20 @@ rejected unless the policy allows them, each rejection counted by kind. Without 
 policy, signed frames are parsed and their 13-byte signature skipped (or handed to the
 plain ``verify_signature`` hook). ``Encoder(..., signer=)`` and
 ``BatchEncoder(..., signer=)`` produce signed frames.
+
+What the codec guarantees, and what it leaves to its callers (tested by
+``tests/test_codec_fuzz.py`` on more than 10^5 hostile datagrams):
+
+* ``Decoder.decode`` never raises, whatever the bytes; every input it drops is counted
+  in exactly one :class:`DecodeCounters` field (``errors`` is their sum).
+* The encoders raise only :class:`gcs.errors.ProtocolError` (a ``ValueError``) for a
+  message that does not fit the wire (a caller's bug), and the signer only
+  ``ProtocolError`` for bytes that are not one unsigned MAVLink 2 frame.
+* It does **not** validate semantics. A float field decodes to whatever the sender put
+  there, NaN, ±inf and 3e38 included; an integer to any value of its wire type
+  (``time_boot_ms = 0xFFFFFF00`` is a valid frame). Every caller that acts on a value
+  (the vehicles' handlers, the service's telemetry intake) checks it for finiteness,
+  range and plausibility itself, at the point where it knows what is plausible.
 """
 
 from __future__ import annotations
@@ -115,6 +129,8 @@ class DecodeCounters:
     * ``bad_signature``: a signed frame whose signature the policy (or hook) rejected;
     * ``replayed``: a correctly signed frame refused by replay protection (timestamp not
       newer than its stream's last, or a new stream too far in the past);
+    * ``future``: a correctly signed frame dated beyond the policy's forward limit
+      (``Verifier(max_ahead=)``);
     * ``unsigned_rejected``: an unsigned frame (MAVLink 1 included) on a link that
       requires signing.
 
@@ -132,6 +148,7 @@ class DecodeCounters:
     mavlink1: int = 0
     replayed: int = 0
     unsigned_rejected: int = 0
+    future: int = 0
 
     @property
     def errors(self) -> int:
@@ -143,6 +160,7 @@ class DecodeCounters:
             + self.bad_signature
             + self.replayed
             + self.unsigned_rejected
+            + self.future
         )
 
     def as_dict(self) -> dict[str, int]:
@@ -275,6 +293,10 @@ class SigningPolicy(Protocol):
         """Whether an unsigned frame of ``msgid`` may pass."""
         ...
 
+    def explain(self, src_system: int, who: str | None = None) -> str | None:
+        """Why frames from ``src_system`` are refused, as a sentence (None: they are not)."""
+        ...
+
 
 class Decoder:
     """Parses datagrams into messages; counts and drops everything else.
@@ -287,7 +309,8 @@ class Decoder:
         signing: the link's signing policy (a :class:`protocol.signing.Verifier`):
             signing is then required: every signed frame is verified and every unsigned
             one (MAVLink 1 included) is dropped unless the policy allows it, each
-            rejection counted (``bad_signature``, ``replayed``, ``unsigned_rejected``).
+            rejection counted (``bad_signature``, ``replayed``, ``future``,
+            ``unsigned_rejected``).
             None (the default) leaves decoding as without signing.
 
     One decoder per link keeps the counters per link. ``decode`` never raises.
@@ -375,6 +398,8 @@ class Decoder:
                 if verdict:
                     if verdict == SignatureResult.BAD_SIGNATURE:
                         c.bad_signature += 1
+                    elif verdict == SignatureResult.FUTURE:
+                        c.future += 1
                     else:
                         c.replayed += 1
                     return end
@@ -433,7 +458,14 @@ def _pm_args(msg: Message) -> tuple[Any, list[Any]]:
         count, code = layout[name]
         v = values.get(name, 0)
         if code == "s":
-            v = v.encode("ascii", errors="replace") if isinstance(v, str) else bytes(v)
+            if isinstance(v, str):
+                v = v.encode("ascii", errors="replace")
+            elif isinstance(v, bytes | bytearray | memoryview):
+                v = bytes(v)
+            elif isinstance(v, int) and not isinstance(v, bool) and v == 0:
+                v = b""  # a field left at its default
+            else:
+                raise ProtocolError(f"{cls.msgname}.{name} is text, got {type(v).__name__}")
         elif count > 1:
             v = list(v) if isinstance(v, Iterable) else [v] * count
             if len(v) != count:
@@ -491,12 +523,13 @@ class Encoder:
         """One MAVLink 2 frame for ``msg``; advances the sequence number.
 
         Raises:
-            ProtocolError: a field does not fit its MAVLink type (a bug in the caller).
+            ProtocolError: a field does not fit its MAVLink type (a bug in the caller),
+                e.g. an integer out of its range or a float beyond float32 (3.4e38).
         """
         cls, args = _pm_args(msg)
         try:
             frame = cls(*args).pack(self.mav)
-        except (struct.error, TypeError, ValueError) as e:
+        except (struct.error, TypeError, ValueError, OverflowError) as e:
             raise ProtocolError(f"cannot encode {cls.msgname}: {e}") from e
         self.mav.seq = (self.mav.seq + 1) & 0xFF
         if self.signer is not None:
@@ -558,8 +591,10 @@ class BatchEncoder:
             post-pass); None: unsigned. The ``signer`` attribute may be set later.
 
     Field values are arrays of shape (n,) (or (n, k) for array fields; scalars
-    broadcast), in MAVLink units; missing fields are zero. Out-of-range integers wrap
-    as numpy casts do, so callers clip where it matters.
+    broadcast), in MAVLink units; missing fields are zero. Out-of-range integers in
+    integer arrays wrap as numpy casts do, so callers clip where it matters; a value
+    numpy refuses to cast (a Python int out of range, NaN into an integer field, a wrong
+    shape, an unknown field) raises :class:`gcs.errors.ProtocolError`.
     """
 
     def __init__(self, msg: type[Message] | str, *, signer: Signer | None = None) -> None:
@@ -612,7 +647,10 @@ class BatchEncoder:
                 n = 1
         rec = np.zeros(n, dtype=self.dtype)
         for name, v in values.items():
-            rec[name] = v
+            try:
+                rec[name] = v
+            except (ValueError, TypeError, OverflowError, KeyError) as e:
+                raise ProtocolError(f"cannot encode {self.name}.{name}: {e}") from e
         payload = rec.view(np.uint8).reshape(n, self.size)
         size = self.size
         nz = payload != 0

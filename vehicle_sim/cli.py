@@ -17,11 +17,12 @@ import logging
 import math
 import signal
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from gcs.errors import FormationError
 from protocol.clock import SimClock
-from protocol.signing import load_key
+from protocol.signing import default_state_path, load_key
 from protocol.udp import parse_host_port
 from vehicle_sim.engine import PX4_DEFAULT_HOME, FleetConfig, SitlEngine
 from vehicle_sim.profiles import PROFILES
@@ -62,29 +63,61 @@ def _pair(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"not a number in {text!r}") from None
 
 
+EPILOG = """examples:
+  python -m vehicle_sim --count 3 --profile multicopter       # to 127.0.0.1:14540..14542
+  python -m vehicle_sim --mission missions/paper-section4.yaml --speed 3
+  python -m vehicle_sim --count 1 --listen 14580              # for MAVSDK udpout://:14580
+  python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key"""
+"""The examples at the end of --help."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m vehicle_sim",
-        description="Simulate a fleet of PX4-compatible MAVLink 2 autopilots over UDP.",
+        description=textwrap.fill(
+            "Simulate a fleet of PX4-compatible MAVLink 2 autopilots over UDP (docs/sitl.md). "
+            "Stops on SIGINT/SIGTERM or after --duration.",
+            79,
+        ),
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--count", type=int, help="number of vehicles (default 1, or the mission's)")
+    p.add_argument(
+        "--count", type=int, metavar="N", help="number of vehicles (default 1, or the mission's)"
+    )
     p.add_argument("--profile", choices=sorted(PROFILES), help="vehicle kind (default multicopter)")
-    p.add_argument("--mission", help="mission YAML: spawn its fleet at its initial states")
+    p.add_argument(
+        "--mission", metavar="FILE", help="mission YAML: spawn its fleet at its initial states"
+    )
     addr = p.add_mutually_exclusive_group()
     addr.add_argument(
         "--target",
         default=None,
+        metavar="HOST:PORT",
         help="send vehicle k to HOST:PORT+k-1 (default 127.0.0.1:14540)",
     )
-    addr.add_argument("--listen", help="vehicle k binds [HOST:]PORT+k-1 and answers its peers")
-    p.add_argument("--speed", type=_speed, default=1.0, help="sim time / wall time ('inf': free)")
+    addr.add_argument(
+        "--listen",
+        metavar="PORT",
+        help="vehicle k binds [HOST:]PORT+k-1 and answers its peers",
+    )
+    p.add_argument(
+        "--speed",
+        type=_speed,
+        default=1.0,
+        metavar="X",
+        help="sim seconds per wall second (default 1; 'inf': as fast as possible)",
+    )
     p.add_argument(
         "--home",
         type=_home,
         default=PX4_DEFAULT_HOME,
+        metavar="LAT,LON,ALT",
         help=f"fleet origin LAT,LON,ALT (default PX4's {','.join(map(str, PX4_DEFAULT_HOME))})",
     )
-    p.add_argument("--dt", type=float, help="physics step, s (default 0.01, or the mission's)")
+    p.add_argument(
+        "--dt", type=float, metavar="S", help="physics step, s (default 0.01, or the mission's)"
+    )
     p.add_argument(
         "--rate",
         type=_pair,
@@ -114,9 +147,28 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ID",
         help="link id (0..255) in the vehicles' signatures (default 0)",
     )
-    p.add_argument("--duration", type=float, help="stop after this many sim seconds")
-    p.add_argument("--bind", default="0.0.0.0", help="local address of the sockets (target mode)")
-    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.add_argument(
+        "--signing-state",
+        metavar="FILE",
+        help="where the vehicles' signing timestamps persist across restarts, so that "
+        "frames accepted before a restart stay replays after it (default: beside the key, "
+        "KEYFILE.sitl-state.json)",
+    )
+    p.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S sim seconds (default: run on)"
+    )
+    p.add_argument(
+        "--bind",
+        default="0.0.0.0",
+        metavar="HOST",
+        help="local address of the sockets with --target (default 0.0.0.0)",
+    )
+    p.add_argument(
+        "--log-level",
+        default="INFO",
+        metavar="LEVEL",
+        help="DEBUG, INFO, WARNING or ERROR (default INFO)",
+    )
     return p
 
 
@@ -125,7 +177,10 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     rates = dict(args.rate)
     params = dict(args.param)
     key = load_key(args.signing_key) if args.signing_key else None
-    signing = {"signing_key": key, "signing_link_id": args.signing_link_id}
+    state = None
+    if key is not None:
+        state = args.signing_state or default_state_path(args.signing_key, "sitl")
+    signing = {"signing_key": key, "signing_link_id": args.signing_link_id, "signing_state": state}
     if args.mission:
         from gcs.mission import load_mission
 
@@ -149,6 +204,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         params=params,
         signing_key=key,
         signing_link_id=args.signing_link_id,
+        signing_state=state,
     )
 
 
@@ -176,6 +232,8 @@ async def serve(engine: SitlEngine, server: SitlServer, duration: float | None =
         st.real_time_factor,
         st.overruns,
     )
+    refused = {k: v for k, v in st.rejected.items() if v}
+    log.info("refused/dropped input: %s", refused or "none")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -201,4 +259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         print(f"vehicle_sim: error: {e}", file=sys.stderr)
         return 1
+    finally:
+        if engine.signing_state is not None:
+            engine.signing_state.close()
     return 0
