@@ -53,15 +53,18 @@ class SetpointAudit:
     def __init__(self, engine):
         self.sp: list[SetPositionTargetLocalNed] = []
         self._dec = Decoder()
-        inner = engine.receive
+        # the server's entry point into the engine (receive_from with per-peer budgets
+        # where the engine has it): every datagram a vehicle got passes here
+        name = "receive_from" if hasattr(engine, "receive_from") else "receive"
+        inner = getattr(engine, name)
 
-        def receive(k, datagram):
+        def receive(k, datagram, *args, **kw):
             for m in self._dec.decode(datagram):
                 if isinstance(m, SetPositionTargetLocalNed):
                     self.sp.append(m)
-            return inner(k, datagram)
+            return inner(k, datagram, *args, **kw)
 
-        engine.receive = receive
+        setattr(engine, name, receive)
 
     def check(self, sc) -> int:
         lim = sc.limits
