@@ -137,7 +137,9 @@ class VehicleLink:
         self.reboot = RebootDetector(b)
         self.watchdog = StreamWatchdog()
         self.on_reset = on_reset
-        self.peer: tuple | None = None  # the vehicle's UDP address, once it spoke
+        # the vehicle's UDP address: a udpout link's target, else whoever first sends the
+        # vehicle's frames
+        self.peer: tuple | None = getattr(endpoint, "target", None)
         self._peer_seen = -math.inf
         self.last_position_rx = -math.inf  # service time the last sample was accepted
         self._last_good_t = -math.inf  # its sample time
