@@ -329,7 +329,7 @@ class FormationService:
         third party sent the vehicle SET_MESSAGE_INTERVAL(-1)), with backoff, and the home
         after a reboot."""
         while True:
-            await self.clock.sleep(0.1)
+            await self.clock.sleep(0.25)  # a few wake-ups per second: the loop is shared
             st = link.status
             now = self.clock.now()
             try:
