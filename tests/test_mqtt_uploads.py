@@ -161,14 +161,14 @@ def test_hostile_uploads_do_not_stall_setpoints_and_are_refused_with_a_reason(br
         return False
 
     async def probe(engine, svc, clock):
-        receive = engine.receive
+        receive = engine.receive_from  # the UDP server's entry point
 
-        def spy(k: int, datagram: bytes):
+        def spy(k: int, datagram: bytes, peer=None):
             if setpoint_in(bytes(datagram)):
                 arrivals.append((time.monotonic(), k))
-            return receive(k, datagram)
+            return receive(k, datagram, peer)
 
-        engine.receive = spy
+        engine.receive_from = spy
         while svc.t0 is None:
             await clock.sleep(0.2)
         await clock.sleep(3.0)
