@@ -27,8 +27,12 @@ from gcs.errors import ConfigError
 
 log = logging.getLogger("gcs.mqtt")
 
-NICE = 10
-"""CPU niceness of the child processes: their work never outweighs the control loop."""
+NICE = 5
+"""CPU niceness of the child processes: their work never outweighs the control loop. Not
+more: on a machine whose cores are busy with other work at niceness 0, a child at 10 gets
+about a tenth of a core, and validating the paper's mission (0.35-0.5 s of CPU: the
+switching-stability check) then outlasts the upload's 10 s ack timeout; at 5 it gets
+about a quarter (the daemon still outweighs it threefold)."""
 
 
 @dataclass(frozen=True)
