@@ -543,9 +543,13 @@ def test_a_flood_under_the_rate_limit_keeps_the_position_stream() -> None:
             for c in honest + attackers:
                 c.close()
             await _stop(server, task)
-        decoded = [d.counters.messages for d in eng.decoders]
-        assert stats.rejected["oversize"] > 0 and min(decoded) >= 200, (decoded, stats)
-        if max(decoded) >= 2000:  # the flood got through at full strength: it hit the budget
+        rej = eng.rejections
+        delivered = [  # datagrams that reached the engine: decoded or dropped by it
+            eng.decoders[k].counters.datagrams + rej.get("budget_bytes", k) + rej.get("oversize", k)
+            for k in range(n)
+        ]
+        assert stats.rejected["oversize"] > 0 and min(delivered) >= 300, (delivered, stats)
+        if min(delivered) >= 600:  # the flood got through at full strength: it hit the budget
             assert stats.rejected["budget_messages"] + stats.rejected["budget_bytes"] > 0, stats
         for c in honest:
             pos = [(t, m) for t, m in c.received if m.msg_id == LPN and t0 <= t <= t1]

@@ -63,8 +63,8 @@ class RxBudget:
 
     messages_per_s: float = 400.0
     messages_burst: float = 200.0
-    bytes_per_s: float = 48_000.0
-    bytes_burst: float = 24_000.0
+    bytes_per_s: float = 24_000.0
+    bytes_burst: float = 16_384.0
     vehicle_factor: float = 2.0
     """The vehicle's aggregate bucket allows this many peers' worth of work."""
     max_datagram: int = 8192
