@@ -133,7 +133,7 @@ class UploadValidator:
                 ) from None
             if reply is None:
                 await self._restart()
-                log.warning("upload validation exceeded %.1f s: worker restarted", self.timeout)
+                log.warning("upload validation exceeded %g s: worker restarted", self.timeout)
                 raise MissionError(
                     [f"{source}:0: (file): validation took longer than {self.timeout:g} s; refused"]
                 )
