@@ -373,7 +373,11 @@ def cmd_upload(args) -> int:
         data = sign_upload(data, load_private_key(args.sign_key))
     ack = asyncio.run(upload(data, timeout=args.timeout, settings=settings))
     if ack is None:
-        print(f"no ack from fleet {args.fleet!r} within {args.timeout:g} s", file=sys.stderr)
+        print(
+            f"no ack from fleet {args.fleet!r} within {args.timeout:g} s (no daemon serves "
+            "this fleet, or the broker's ACL does not let this account publish uploads)",
+            file=sys.stderr,
+        )
         return 1
     if ack["accepted"]:
         print(f"accepted: {ack['mission']} (fleet {args.fleet})")
