@@ -22,6 +22,7 @@ they must be comparable with the peer's.
 
 from __future__ import annotations
 
+import heapq
 import logging
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ from protocol.clock import SimClock
 from protocol.codec import Decoder, Encoder
 from protocol.enums import MavSeverity
 from protocol.geo import LocalFrame
-from protocol.messages import Message, Statustext
+from protocol.messages import Message, SetPositionTargetLocalNed, Statustext
 from protocol.signing import Signer, SigningKey, Verifier
 from vehicle_sim.autopilot import Autopilot
 from vehicle_sim.fleet import Fleet
@@ -45,7 +46,7 @@ from vehicle_sim.params import COUNTER_PARAMS, ParamTable, default_specs
 from vehicle_sim.profiles import Profile, profile_for_scenario
 from vehicle_sim.telemetry import Telemetry
 
-__all__ = ["PX4_DEFAULT_HOME", "FleetConfig", "SitlEngine", "StepOutput"]
+__all__ = ["PX4_DEFAULT_HOME", "FleetConfig", "Lockstep", "SitlEngine", "StepOutput"]
 
 log = logging.getLogger("vehicle_sim")
 
@@ -140,6 +141,44 @@ class StepOutput:
         yield from self.events
 
 
+class Lockstep:
+    """Which vehicles wait for the service's setpoints before their next step (pure state).
+
+    The coupling is carried by SET_POSITION_TARGET_LOCAL_NED alone: its ``time_boot_ms``
+    names the step the setpoint is *for* (sim time, ms). A vehicle is coupled from the
+    first such setpoint on; before integrating step j → j+1 a coupled vehicle needs a
+    setpoint for step ≥ j (:meth:`missing`). A setpoint for a later step is held and
+    applied when its step comes (so an emulated uplink delay below the service's lead
+    costs nothing). If the wait for one expires, the vehicle decouples (:meth:`expire`,
+    counted) and runs on its own until the next setpoint arrives: a service that stops
+    sending never stalls the fleet for longer than one bounded wait.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.coupled = np.zeros(n, dtype=bool)
+        self.newest = np.full(n, -1, dtype=np.int64)
+        """Newest step a setpoint was received for, per vehicle (-1: none)."""
+        self.timeouts = 0
+        """Waits that expired (vehicle-steps taken without the service's setpoint)."""
+        self.late = 0
+        """Setpoints that arrived after the step they were for (applied at once)."""
+
+    def received(self, k: int, step_for: int, now_step: int) -> None:
+        self.coupled[k] = True
+        self.newest[k] = max(self.newest[k], step_for)
+        if step_for < now_step:
+            self.late += 1
+
+    def missing(self, step: int) -> np.ndarray:
+        """Indices of coupled vehicles without a setpoint for ``step`` yet."""
+        return np.flatnonzero(self.coupled & (self.newest < step))
+
+    def expire(self, idx: np.ndarray) -> None:
+        """The wait for ``idx`` expired: count it and let them run uncoupled."""
+        self.timeouts += len(idx)
+        self.coupled[idx] = False
+
+
 class SitlEngine:
     """A simulated fleet, I/O-free (see the module docstring).
 
@@ -148,6 +187,8 @@ class SitlEngine:
         clock: sim clock with ``dt == config.dt`` (a new one if None).
         unix_time: UNIX time source for signing timestamps, s (the sim clock's wall
             clock by default); only used when signing is on.
+        lockstep: couple the steps to the service's setpoints (see :class:`Lockstep`);
+            whoever drives :meth:`step` waits while :meth:`lockstep_missing` is non-empty.
     """
 
     def __init__(
@@ -156,6 +197,7 @@ class SitlEngine:
         clock: SimClock | None = None,
         *,
         unix_time: Callable[[], float] | None = None,
+        lockstep: bool = False,
     ) -> None:
         self.config = config
         n = config.count
@@ -195,6 +237,9 @@ class SitlEngine:
         self._encoder = Encoder(1, 1, signer=self.signer)
         self._handler_errors = np.zeros(n, dtype=np.int64)
         self._outbox: dict[int, list[Reply]] = {}
+        self.lockstep: Lockstep | None = Lockstep(n) if lockstep else None
+        self._held: list[tuple[int, int, int, Message]] = []  # (step, order, k, setpoint)
+        self._held_order = 0
 
         if config.initial_state is None:
             home = np.zeros((n, 3))
@@ -311,7 +356,19 @@ class SitlEngine:
         msgs = dec.decode(datagram)
         cnt = self.counts[k]
         replies: list[Reply] = []
+        ls = self.lockstep
         for m in msgs:
+            if (
+                ls is not None
+                and isinstance(m, SetPositionTargetLocalNed)
+                and m.target_system in (0, int(self.sysids[k]))
+            ):
+                step_for = self._step_of_ms(m.time_boot_ms)
+                ls.received(k, step_for, self.clock.step)
+                if step_for > self.clock.step:  # for a later step: hold it till then
+                    self._held_order += 1
+                    heapq.heappush(self._held, (step_for, self._held_order, k, m))
+                    continue
             try:
                 replies.extend(self.surface.handle(k, m))
             except Exception:  # a bad message must never take the vehicle down
@@ -332,10 +389,42 @@ class SitlEngine:
         """Record the transport's count of datagrams dropped for vehicle k (floods)."""
         self.counts[k, Counter.DROPPED] = dropped
 
+    # -- lockstep ------------------------------------------------------------------------
+    def _step_of_ms(self, time_boot_ms: int) -> int:
+        """The step a ``time_boot_ms`` stamp names (nearest step; the field wraps at 2^32 ms,
+        ~49.7 days, which is unwrapped against the current step)."""
+        now_ms = round(self.clock.now() * 1000)
+        ms = int(time_boot_ms) & 0xFFFFFFFF
+        ms += (now_ms - ms + 0x80000000) // 0x100000000 * 0x100000000
+        return round(ms * 1e-3 / self.clock.dt)
+
+    def lockstep_missing(self) -> np.ndarray:
+        """Vehicles whose setpoint for the coming step has not arrived (empty: step now)."""
+        if self.lockstep is None:
+            return np.zeros(0, dtype=np.int64)
+        return self.lockstep.missing(self.clock.step)
+
+    def _release_held(self) -> None:
+        """Apply the held setpoints whose step has come (in arrival order per step)."""
+        held = self._held
+        step = self.clock.step
+        while held and held[0][0] <= step:
+            _, _, k, m = heapq.heappop(held)
+            try:
+                replies = self.surface.handle(k, m)
+            except Exception:  # a bad message must never take the vehicle down
+                log.exception("vehicle %d: error handling %s", int(self.sysids[k]), m)
+                self._handler_errors[k] += 1
+                continue
+            for r in replies:
+                self._emit(k, r)
+
     # -- step ----------------------------------------------------------------------------
     def step(self) -> StepOutput:
         """Advance the fleet by one dt; return every datagram due at the new time."""
         clock = self.clock
+        if self._held:
+            self._release_held()
         t = clock.now()
         self.autopilot.before_step(t)
         ev = self.fleet.integrate(t)

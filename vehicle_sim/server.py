@@ -13,6 +13,13 @@ One :class:`asyncio.TaskGroup` runs two named tasks: ``sitl-physics`` steps the 
 at its fixed dt, paced by the :class:`protocol.clock.SimClock` (``speed`` × wall time,
 or free-running), and sends what each step produces; ``sitl-rx`` drains the shared
 inbox and answers. :meth:`SitlServer.stop` (or cancelling ``run``) ends both.
+
+In lockstep (an engine built with ``lockstep=True``) the physics task additionally waits,
+before every step, until each coupled vehicle has the service's setpoint for that step
+(:class:`vehicle_sim.engine.Lockstep`), at most ``lockstep_timeout`` wall seconds; an
+expired wait is counted and that vehicle runs on uncoupled until its next setpoint. Sim
+time then only moves when the service has answered, so a loaded machine makes the run
+slower, never different. Pacing at ``speed`` still applies as an upper bound.
 """
 
 from __future__ import annotations
@@ -44,6 +51,10 @@ def _ensure_fd_limit(needed: int) -> None:
             log.warning("open-files limit %d is below the %d sockets needed", new, needed)
 
 
+_SETTLE_ITERATIONS = 32
+"""Lockstep: event-loop turns given to in-flight datagrams before each step."""
+
+
 class _StopError(Exception):
     """Raised inside the task group to end it on :meth:`SitlServer.stop`."""
 
@@ -57,6 +68,8 @@ class ServerStats:
     wall_time: float
     overruns: int
     lag: float
+    lockstep_timeouts: int = 0
+    lockstep_late: int = 0
 
     @property
     def real_time_factor(self) -> float:
@@ -76,6 +89,7 @@ class SitlServer:
         queue_limit: datagrams held per vehicle before a flood is dropped.
         rx_rate, rx_burst: per-vehicle receive rate limit (datagrams per wall second and
             burst); beyond it datagrams are dropped and counted (SIM_RX_DROPPED).
+        lockstep_timeout: in lockstep, the longest wait (wall s) for a step's setpoints.
     """
 
     def __init__(
@@ -89,6 +103,7 @@ class SitlServer:
         queue_limit: int = 256,
         rx_rate: float | None = 2000.0,
         rx_burst: float = 200.0,
+        lockstep_timeout: float = 1.0,
     ) -> None:
         if target is not None and listen is not None:
             raise ValueError("give target or listen, not both")
@@ -106,6 +121,10 @@ class SitlServer:
         self._t0_wall = 0.0
         self._t0_step = 0
         self.ready = asyncio.Event()
+        if not lockstep_timeout > 0:
+            raise ValueError("lockstep_timeout must be > 0 s")
+        self.lockstep_timeout = float(lockstep_timeout)
+        self._received = asyncio.Event()  # set by the receive task after every batch
 
     # -- lifecycle -----------------------------------------------------------------------
     async def open(self) -> None:
@@ -186,18 +205,63 @@ class SitlServer:
         self._t0_step = clock.step
         next_sync = clock.step
         self.ready.set()
+        ls = eng.lockstep
+        speed = clock.speed
         while True:
+            if ls is not None:
+                # lockstep: at most real time while nobody drives the fleet (the service
+                # connects on its timeouts in sim time), `speed` once one vehicle is coupled
+                want = speed if ls.coupled.any() else min(speed, 1.0)
+                if want != clock.speed:
+                    clock.speed = want
+                    clock.anchor()
             due = clock.steps_due(max_steps=50)
             if due == 0:
                 await clock.pace()
                 continue
             for _ in range(due):
+                if eng.lockstep is not None:
+                    await self._await_setpoints()
                 self._send(eng.step())
                 if clock.step >= next_sync:
                     next_sync = clock.step + max(1, round(1.0 / clock.dt))
                     for i, ep in enumerate(self.endpoints):
                         eng.set_dropped(i, ep.stats.rx_lost)
                 await asyncio.sleep(0)  # serve the receive task between catch-up steps
+
+    async def _await_setpoints(self) -> None:
+        """Lockstep: wait until every coupled vehicle has its setpoint for the coming step,
+        at most ``lockstep_timeout`` wall seconds (then the laggards are decoupled)."""
+        eng = self.engine
+        # let datagrams already sent on loopback (the service's next setpoints, passing
+        # through an in-process link emulator) be read before sim time moves on, so the
+        # emulator stamps them with the step they were sent in
+        for _ in range(_SETTLE_ITERATIONS):
+            await asyncio.sleep(0)
+        missing = eng.lockstep_missing()
+        if not missing.size:
+            return
+        deadline = self.wall.now() + self.lockstep_timeout
+        while missing.size:
+            left = deadline - self.wall.now()
+            if left <= 0:
+                assert eng.lockstep is not None
+                eng.lockstep.expire(missing)
+                log.warning(
+                    "lockstep: no setpoint for step %d from the service within %.2f s for "
+                    "vehicles %s; they run uncoupled until their next setpoint",
+                    eng.clock.step,
+                    self.lockstep_timeout,
+                    eng.sysids[missing].tolist(),
+                )
+                return
+            self._received.clear()
+            try:
+                async with asyncio.timeout(left):
+                    await self._received.wait()
+            except TimeoutError:
+                pass
+            missing = eng.lockstep_missing()
 
     async def _receive(self) -> None:
         eng = self.engine
@@ -214,6 +278,7 @@ class SitlServer:
                     ep.send(reply)
                     if d.addr not in ep.destinations():
                         ep.send_to(reply, d.addr)
+            self._received.set()
 
     # -- figures -------------------------------------------------------------------------
     def stats(self) -> ServerStats:
@@ -225,4 +290,6 @@ class SitlServer:
             wall_time=self.wall.now() - self._t0_wall,
             overruns=clock.overruns,
             lag=clock.lag(),
+            lockstep_timeouts=0 if self.engine.lockstep is None else self.engine.lockstep.timeouts,
+            lockstep_late=0 if self.engine.lockstep is None else self.engine.lockstep.late,
         )

@@ -74,6 +74,8 @@ class RunResult:
             "vehicles": int(self.scenario.n),
             "mode": self.mode,
             "projection": self.projection,
+            # a networked run (serve, demo) adds its pacing figures
+            **{k: self.extra[k] for k in NETWORK_SUMMARY_KEYS if k in self.extra},
         }
 
     def details(self) -> dict:
@@ -95,6 +97,11 @@ class RunResult:
             "velocity_convergence_time_s": convergence_time(self.times, self.velocity_error, 0.5),
             **self.extra,
         }
+
+
+NETWORK_SUMMARY_KEYS = ("overruns", "achieved_speed", "requested_speed", "lockstep")
+"""Extra summary.json keys of a networked run: control ticks that overran their deadline,
+sim seconds per wall second achieved and requested, and whether it ran in lockstep."""
 
 
 def simulate(

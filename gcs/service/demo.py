@@ -1,8 +1,16 @@
 """The end-to-end demo: SITL fleet + link emulator + formation service on loopback UDP.
 
-Everything runs in one asyncio loop on one :class:`SimClock`, paced at ``speed`` × wall
-time: the fleet owns the clock (it advances it step by step), the link emulator keeps its
-delays in that sim time, and the service ticks on it. The three still talk only through
+Everything runs in one asyncio loop on one :class:`SimClock`: the fleet owns the clock (it
+advances it step by step), the link emulator keeps its delays in that sim time, and the
+service ticks on it.
+
+By default the demo runs in **lockstep** (``DemoOptions.lockstep``): the fleet integrates a
+step only once the service's setpoints for it have arrived, and the service ticks only
+once the telemetry it needs is in, so the flight is a function of the mission alone:
+reproducible run to run, and a loaded machine only makes it slower. It then runs as fast
+as the machine allows (``speed`` None or inf) or at most ``speed`` × wall time. With
+``lockstep=False`` it is paced at ``speed`` (default 3) × wall time and every tick has to
+keep up with the wall clock, as against real vehicles. The three still talk only through
 real UDP sockets and MAVLink, exactly as separate processes would; sharing the clock
 stands for the common time base (GPS time) the moving-frame correction assumes.
 
@@ -38,7 +46,9 @@ class DemoOptions:
     mode: Mode | None = None
     delay_scale: float = 1.0
     loss: float = 0.0
-    speed: float = 3.0
+    speed: float | None = None
+    """Sim seconds per wall second; None: as fast as possible in lockstep, 3 otherwise."""
+    lockstep: bool = True
     vehicle_port: int = 14540
     gcs_port: int = 14640
     emulate: bool = True
@@ -52,6 +62,37 @@ class DemoOptions:
     signing_key: Path | None = None
     """A key file: the vehicles and the service sign everything (MAVLink 2 signing)."""
     connect_timeout: float = 60.0
+    fleet_params: dict[str, float] = field(default_factory=dict)
+    """Initial parameter values for every simulated vehicle (e.g. SIM_CLAMP_SP=0)."""
+    lockstep_timeout: float = 1.0
+    """Lockstep: longest wall-time wait of the fleet for a step's setpoints (and of the
+    service for a tick's telemetry) before going on without them (counted)."""
+
+    @property
+    def pace(self) -> float:
+        """The speed the clock is paced at (inf: free-running)."""
+        if self.speed is None:
+            return math.inf if self.lockstep else 3.0
+        return self.speed
+
+
+_LOSS_MARGIN = 6
+"""Lockstep with packet loss: extra steps of lead and horizon, so a step only waits out a
+lost packet when 7 in a row are lost (20 % loss: once in ~80,000 packets)."""
+
+
+def lockstep_margins(sc: Scenario, opt: DemoOptions) -> tuple[int, int]:
+    """(lead, horizon) in steps for a lockstep demo: the emulated uplink and downlink delay
+    bounds in steps (zero without the emulator), plus a margin against lost packets."""
+    if not opt.emulate:
+        return 0, 0
+    classes = sc.delay_classes
+    down = classes[1] if len(classes) > 1 else classes[sc.self_delay]
+    up = classes[sc.self_delay]
+    margin = _LOSS_MARGIN if opt.loss > 0 else 0
+    lead = math.ceil(up.bound * opt.delay_scale / sc.dt - 1e-9) + margin
+    horizon = math.ceil(down.bound * opt.delay_scale / sc.dt - 1e-9) + margin
+    return lead, horizon
 
 
 def emulator_config(sc: Scenario, opt: DemoOptions) -> dict:
@@ -104,15 +145,18 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
     (tests use it to look at the simulated vehicles' true state); it is cancelled when
     the flight ends.
     """
-    clock = SimClock(sc.dt, speed=opt.speed)
-    fleet_kw = {}
+    clock = SimClock(sc.dt, speed=opt.pace)
+    fleet_kw: dict = {"params": dict(opt.fleet_params)}
     if opt.signing_key is not None:
         from protocol.signing import load_key
 
         fleet_kw["signing_key"] = load_key(opt.signing_key)
-    engine = SitlEngine(FleetConfig.from_scenario(sc, **fleet_kw), clock)
+    engine = SitlEngine(FleetConfig.from_scenario(sc, **fleet_kw), clock, lockstep=opt.lockstep)
     sitl_target = opt.vehicle_port if opt.emulate else opt.gcs_port
-    server = SitlServer(engine, target=("127.0.0.1", sitl_target))
+    server = SitlServer(
+        engine, target=("127.0.0.1", sitl_target), lockstep_timeout=opt.lockstep_timeout
+    )
+    lead, horizon = lockstep_margins(sc, opt)
     svc = FormationService(
         sc,
         ServiceOptions(
@@ -123,6 +167,11 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
             mqtt=opt.mqtt,
             signing_key=opt.signing_key,
             connect_timeout=opt.connect_timeout,
+            lockstep=opt.lockstep,
+            lockstep_lead=lead,
+            lockstep_horizon=horizon,
+            lockstep_timeout=opt.lockstep_timeout,
+            requested_speed=opt.pace,
         ),
         clock,
     )
@@ -144,6 +193,9 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
                 for task in side:
                     task.cancel()
         emu_stats = emu.stats().as_dict() if emu is not None else {}
+    st = server.stats()
+    result.extra["fleet_lockstep_timeouts"] = st.lockstep_timeouts
+    result.extra["fleet_lockstep_late_setpoints"] = st.lockstep_late
     if opt.progress:
         print(file=sys.stderr)
     return result, emu_stats

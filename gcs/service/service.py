@@ -21,6 +21,15 @@ applied over the vehicle's step k → k+1, as in the offline simulator. The stat
 comes from the newest sample propagated with the Eq. 5 model under the references in
 force, so an older sample still gives the exact state.
 
+In lockstep (``ServiceOptions.lockstep``, simulated fleets only) time is the fleet's sim
+time end to end: a tick for step k waits (bounded) until every live vehicle's telemetry of
+step k − ``lockstep_horizon`` is in, stamps its setpoints with the step they are for
+(``time_boot_ms`` = (k + ``lockstep_lead``)·Δt in ms), and the vehicles do not integrate
+step k until that setpoint has arrived (:class:`vehicle_sim.engine.Lockstep`). Across
+processes the service's :class:`SimClock` follows the vehicles' telemetry time
+(``follow_vehicle_time``). The vehicle and service clocks are then one clock, so the
+TIMESYNC offset is zero by construction (the exchanges still run and measure the RTT).
+
 Sample times are on the service clock, mapped from each vehicle's clock through its
 TIMESYNC offset. Positions go into one common ENU frame (origin ``options.origin``)
 through each vehicle's HOME_POSITION, so vehicles with different homes agree.
@@ -30,6 +39,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import heapq
 import json
 import logging
 import math
@@ -43,6 +53,7 @@ from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
 from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
+from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
 from gcs.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
@@ -120,6 +131,22 @@ class ServiceOptions:
     """:class:`gcs.service.mqtt.MqttSettings` to run the MQTT control plane, or None."""
     metrics_every: float = 0.05
     """Period (s) of the formation-error series computed from telemetry."""
+    lockstep: bool = False
+    """Couple the control ticks to a lockstep simulated fleet (see the module docstring);
+    needs a :class:`SimClock` (shared with an in-process fleet, or followed)."""
+    follow_vehicle_time: bool = False
+    """Lockstep across processes: the service's SimClock is advanced by the telemetry
+    time of the vehicles (it has no other driver)."""
+    lockstep_lead: int = 0
+    """Lockstep: steps between the tick that computes a setpoint and the step it is for
+    (≥ the uplink delay in steps, e.g. an emulated one)."""
+    lockstep_horizon: int = 0
+    """Lockstep: a tick for step k waits for telemetry of step k − horizon (≥ the
+    downlink delay in steps)."""
+    lockstep_timeout: float = 1.0
+    """Lockstep: longest wait (wall s) for a tick's telemetry; an expiry is an overrun."""
+    requested_speed: float | None = None
+    """The sim/wall speed asked for (for the achieved-speed warning); None: no check."""
 
 
 @dataclass
@@ -147,6 +174,31 @@ class LinkStats:
 
 def _pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
+
+
+class _SharedTimeOffset(OffsetEstimator):
+    """Lockstep: the vehicles' clock is the service's, so the offset is zero by
+    construction (the exchanges still measure the round trip)."""
+
+    @property
+    def offset(self) -> float:
+        if not self.ready:
+            raise LookupError("no TIMESYNC exchange yet")
+        return 0.0
+
+
+_LOCKSTEP_TAKEOVER_GRID = 2.0
+"""Lockstep: the mission starts at a multiple of this many seconds of sim time."""
+
+
+class _KnownLag:
+    """Lockstep's uplink lag: ``lead`` steps for every vehicle, by construction."""
+
+    def __init__(self, n: int, lead: int) -> None:
+        self.lag = np.full(n, int(lead), dtype=np.intp)
+
+    def update(self, *args: object) -> None:
+        """Nothing to learn (same signature as :meth:`LagEstimator.update`)."""
 
 
 class FormationService:
@@ -205,6 +257,22 @@ class FormationService:
         self.tlog: TlogWriter | None = None
         self.ticks = 0
         self.overruns = 0
+        """Control ticks that missed their deadline: skipped because the service fell
+        behind, or (lockstep) run after their telemetry wait expired."""
+        self.lockstep_waits_expired = 0
+        self._speed_warned = False
+        self._wall0: float | None = None
+        self._flight_wall_s = 0.0
+        self._sample_event = asyncio.Event()
+        self._newest_sample = -math.inf
+        self._ls_gave_up = np.zeros(n, dtype=bool)  # lockstep: waited out, until it sends
+        self._arrived = np.full(n, -np.inf)  # newest sample time received, per vehicle
+        self._buffering = options.lockstep and options.lockstep_horizon > 0
+        self._held: list[tuple[float, int, int, np.ndarray]] = []
+        self._held_seq = 0
+        self._ticking = False
+        if options.lockstep and not isinstance(clock, SimClock):
+            raise ConfigError("lockstep needs a SimClock (sim time shared with the fleet)")
         self.tick_seconds: list[float] = []
         self._inbox: Inbox | None = None
         self.t_first: float | None = None
@@ -230,6 +298,26 @@ class FormationService:
         st.ages.append(self.clock.now() - t)
         if len(st.ages) > 20000:
             del st.ages[:10000]
+        self._newest_sample = max(self._newest_sample, t)
+        self._arrived[i] = max(self._arrived[i], t)
+        self._sample_event.set()
+        self._ls_gave_up[i] = False
+        if self._buffering:
+            # lockstep with a delayed downlink: a sample is used from tick t + horizon on,
+            # never earlier, whenever it happened to arrive (a jitter buffer of the bound)
+            self._held_seq += 1
+            heapq.heappush(self._held, (t, self._held_seq, i, state))
+        else:
+            self._ingest(i, t, state)
+
+    def _release_samples(self, upto: float) -> None:
+        """Lockstep: hand the held samples taken at or before ``upto`` to the tracks."""
+        held = self._held
+        while held and held[0][0] <= upto + 1e-9:
+            t, _, i, state = heapq.heappop(held)
+            self._ingest(i, t, state)
+
+    def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
         prev = self._last_sample[i]
         if prev is not None and t > prev[0] and self.t0 is not None and prev[0] >= self.t0:
@@ -248,6 +336,30 @@ class FormationService:
             for dg in batch:
                 link = self.links[dg.source]
                 link.handle(dg)
+            if self.opt.follow_vehicle_time:
+                self._follow()
+
+    def _follow(self) -> None:
+        """Lockstep across processes: move the service clock to the newest telemetry time."""
+        clock = self.clock
+        assert isinstance(clock, SimClock)
+        if math.isfinite(self._newest_sample):
+            ahead = clock.step_at(self._newest_sample - 0.5 * clock.dt) - clock.step
+            if ahead > 0:
+                self._followed_at = clock.wall.now()
+                clock.advance(ahead)
+
+    async def _follow_idle(self) -> None:
+        """Lockstep across processes: with no telemetry for ``lockstep_timeout`` wall
+        seconds (no fleet yet, or it is gone) the service clock runs on at wall speed, so
+        connect and link timeouts still expire."""
+        clock = self.clock
+        assert isinstance(clock, SimClock)
+        period = 0.1
+        while True:
+            await clock.wall.sleep(period)
+            if clock.wall.now() - self._followed_at > self.opt.lockstep_timeout:
+                clock.advance(max(1, round(period / clock.dt)))
 
     async def _heartbeats(self) -> None:
         hb = Heartbeat(
@@ -294,6 +406,8 @@ class FormationService:
 
     def ready(self) -> np.ndarray:
         now = self.clock.now()
+        if self._buffering and not self._ticking:
+            self._release_samples(now - self.opt.lockstep_horizon * self.scenario.dt)
         return np.array(
             [
                 lk.status.home_enu is not None
@@ -466,7 +580,8 @@ class FormationService:
             enc.seq = enc.seq + idx.size
             batch = self._sp_encoder.encode(
                 {
-                    "time_boot_ms": int(t * 1000) & 0xFFFFFFFF,
+                    # the step the setpoint is for (lockstep: t + lead; else: sent at t)
+                    "time_boot_ms": round((t + self._stamp_lead) * 1000) & 0xFFFFFFFF,
                     "target_system": self._sysids[idx],
                     "target_component": 1,
                     "coordinate_frame": MavFrame.LOCAL_NED,
@@ -504,7 +619,9 @@ class FormationService:
         ap = sc.autopilot
         self._predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=100)
         self._sent = RefsHistory(self.n)
-        self._lag = LagEstimator(self.n)
+        # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
+        # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
+        self._lag = _KnownLag(self.n, opt.lockstep_lead) if opt.lockstep else LagEstimator(self.n)
         self._lag_last = np.full(self.n, -np.inf)
         self._metrics_stride = max(1, round(opt.metrics_every / dt))
         deadline = self.clock.now() + opt.connect_timeout
@@ -529,6 +646,12 @@ class FormationService:
                 # keep course a little longer so the uplink lag is measured before the
                 # first real command (a wrong lag there costs one step of the limits)
                 settle_until = t + opt.settle_time
+                if opt.lockstep:
+                    # start the mission on a coarse sim-time grid: the instant of
+                    # readiness rests on command round trips in wall time, the grid
+                    # makes the takeover (and so the whole flight) repeatable
+                    g = _LOCKSTEP_TAKEOVER_GRID
+                    settle_until = math.ceil(settle_until / g - 1e-9) * g
             self._observe_lag()
             hold = self._predict(t)
             refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
@@ -552,6 +675,7 @@ class FormationService:
             self.ctl.projection,
         )
         self._wall0 = time.perf_counter()
+        self._flight_wall_s = 0.0
         while True:
             duration = self.scenario.duration if opt.duration is None else opt.duration
             if t - self.t0 + self.tau0 > duration + 1e-9:
@@ -563,6 +687,7 @@ class FormationService:
                 del self.tick_seconds[:50_000]
             if t >= self._next_persist:
                 self._persist_progress(t)
+                self._check_speed(t)
             nxt = await self._next_tick(t + dt)
             skipped = round((nxt - t) / dt) - 1
             if skipped > 0:  # fell behind: continue from the present, do not burst
@@ -595,7 +720,82 @@ class FormationService:
             offset = 0.0 if isinstance(self.clock, SimClock) else 0.3
         await self.clock.sleep_until(t_cmd + offset * dt)
         k = math.floor((self.clock.now() - self._phi) / dt + 1e-6)
-        return max(t_cmd, self._phi + k * dt)
+        t = max(t_cmd, self._phi + k * dt)
+        if self.opt.lockstep:
+            await self._await_telemetry(t)
+        return t
+
+    async def _await_telemetry(self, t: float) -> None:
+        """Lockstep: wait until every live vehicle's telemetry of step t − horizon is in,
+        at most ``lockstep_timeout`` wall seconds (an expiry counts as an overrun)."""
+        dt = self.scenario.dt
+        # a vehicle that streams slower than every step (its rate not yet raised) is
+        # waited for up to its own sample interval
+        self._ticking = True
+        T = self.tracks.times
+        interval = np.clip(np.nan_to_num(T[:, -1] - T[:, -2], nan=dt), dt, 1.0)
+        upto = t - self.opt.lockstep_horizon * dt
+        need = upto - (interval - dt) - 1e-9
+        wall = self.clock.wall  # type: ignore[attr-defined]
+        deadline = None
+        while True:
+            latest = self._arrived
+            live = ((t - latest) < self.opt.link_timeout) & ~self._ls_gave_up
+            late = live & (latest < need)
+            if not late.any():
+                self._release_samples(upto)
+                return
+            if deadline is None:
+                deadline = wall.now() + self.opt.lockstep_timeout
+            left = deadline - wall.now()
+            if left <= 0:
+                # go on without them, and do not wait for them again until they send
+                self._ls_gave_up |= late
+                self.lockstep_waits_expired += 1
+                log.warning(
+                    "lockstep: no telemetry for the tick at %.2f s from vehicles %s within %.2f s",
+                    t,
+                    self._sysids[late].tolist(),
+                    self.opt.lockstep_timeout,
+                )
+                if self.t0 is not None:
+                    self.overruns += 1
+                self._release_samples(upto)
+                return
+            self._sample_event.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(left):
+                    await self._sample_event.wait()
+
+    @property
+    def _stamp_lead(self) -> float:
+        return self.opt.lockstep_lead * self.scenario.dt if self.opt.lockstep else 0.0
+
+    def achieved_speed(self) -> float | None:
+        """Flight (sim) seconds per wall second since takeover, or None before it."""
+        if self._wall0 is None or self.t_first is None or not self._t:
+            return None
+        wall = time.perf_counter() - self._wall0
+        return self._t[-1] / wall if wall > 0 else None
+
+    def _check_speed(self, t: float) -> None:
+        """Warn (once) when the flight runs below 90 % of the requested speed."""
+        want = self.opt.requested_speed
+        got = self.achieved_speed()
+        if self._speed_warned or want is None or got is None or not math.isfinite(want):
+            return
+        if t - self.t_first >= 5.0 and got < 0.9 * want:
+            self._speed_warned = True
+            log.warning(
+                "running at x%.2f of the requested x%.2f (%d control ticks overran): the "
+                "machine cannot keep up%s",
+                got,
+                want,
+                self.overruns,
+                "; lockstep keeps the result exact, only slower"
+                if self.opt.lockstep
+                else "; try a lower --speed (or lockstep for a simulated fleet)",
+            )
 
     # ------------------------------------------------------------------ missions
     def mission_time(self) -> float | None:
@@ -742,6 +942,9 @@ class FormationService:
                         self._decoder(),
                     )
                 )
+            if opt.lockstep:
+                for lk in self.links:
+                    lk.timesync = _SharedTimeOffset()
             log.info("links: %s", ", ".join(f"{k}://{h}:{p}" for k, h, p in self.urls))
             try:
                 async with asyncio.TaskGroup() as tg:
@@ -755,6 +958,11 @@ class FormationService:
                         tg.create_task(self._acquire(lk), name=f"acquire-{k}")
                         for k, lk in enumerate(self.links)
                     ]
+                    if opt.follow_vehicle_time:
+                        self._followed_at = self.clock.wall.now()  # type: ignore[attr-defined]
+                        background.append(
+                            tg.create_task(self._follow_idle(), name="lockstep-follow")
+                        )
                     if opt.mqtt is not None:
                         from gcs.service.mqtt import MqttBridge
 
@@ -803,7 +1011,7 @@ class FormationService:
             record_states=rec,
             violations=self.viol,
             final_state=rec[-1] if rec is not None else np.full((self.n, 6), np.nan),
-            wall_time_s=time.perf_counter() - getattr(self, "_wall0", time.perf_counter()),
+            wall_time_s=0.0 if self._wall0 is None else time.perf_counter() - self._wall0,
             control_steps=self.ticks,
             extra={
                 "links": [s.as_dict(lk) for s, lk in zip(self.stats, self.links, strict=True)],
@@ -813,6 +1021,15 @@ class FormationService:
                 "tick_latency_p99_s": _pct(self.tick_seconds, 99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
                 "control_overruns": self.overruns,
+                # summary.json keys of a networked run (see RunResult.summary)
+                "overruns": self.overruns,
+                "achieved_speed": self.achieved_speed(),
+                # None: not given, or as fast as possible (JSON has no infinity)
+                "requested_speed": self.opt.requested_speed
+                if self.opt.requested_speed is not None and math.isfinite(self.opt.requested_speed)
+                else None,
+                "lockstep": self.opt.lockstep,
+                "lockstep_waits_expired": self.lockstep_waits_expired,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
                 "mission_switches": self.switches,
