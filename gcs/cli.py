@@ -29,6 +29,8 @@ SUMMARY_ROWS = (
     ("steps", "steps", "{}"),
     ("wall time (s)", "wall_time_s", "{:.2f}"),
     ("x real time", None, "{:.0f}"),
+    ("control ticks overrun", "overruns", "{}"),
+    ("achieved speed (x)", "achieved_speed", "{:.2f}"),
 )
 
 
@@ -37,8 +39,13 @@ def _get(summary: dict, key: str | None):
         return summary["sim_time_s"] / max(summary["wall_time_s"], 1e-12)
     cur = summary
     for part in key.split("."):
+        if part not in cur:
+            return _ABSENT  # e.g. overruns of an offline run
         cur = cur[part]
     return cur
+
+
+_ABSENT = object()
 
 
 def format_summaries(summaries: list[dict], titles: list[str]) -> str:
@@ -50,7 +57,8 @@ def format_summaries(summaries: list[dict], titles: list[str]) -> str:
         cells = []
         for s in summaries:
             v = _get(s, key)
-            cells.append(("never" if v is None else fmt.format(v)).rjust(colw))
+            text = "-" if v is _ABSENT else "never" if v is None else fmt.format(v)
+            cells.append(text.rjust(colw))
         lines.append(label.ljust(width) + "".join(cells))
     return "\n".join(lines)
 
@@ -163,6 +171,7 @@ def cmd_demo(args) -> int:
         delay_scale=args.delay_scale,
         loss=args.loss,
         speed=args.speed,
+        lockstep=not args.no_lockstep,
         vehicle_port=args.vehicle_port,
         gcs_port=args.gcs_port,
         run_dir=out,
@@ -173,7 +182,16 @@ def cmd_demo(args) -> int:
     print(
         f"flying {sc.name}: {sc.n} SITL vehicles, link emulator (delays x{args.delay_scale:g}, "
         f"loss {100 * args.loss:g} %), service in {args.mode or sc.mode} mode, "
-        f"{args.speed:g}x real time"
+        + (
+            f"wall clock at {opt.pace:g}x real time"
+            if not opt.lockstep
+            else "lockstep (sim time; "
+            + (
+                "as fast as the machine allows)"
+                if opt.pace == float("inf")
+                else f"at most {opt.pace:g}x)"
+            )
+        )
     )
     result, emu = asyncio.run(fly(sc, opt))
     result.extra["link_emulator"] = emu
@@ -256,7 +274,20 @@ def cmd_serve(args) -> int:
             password=args.mqtt_password,
             ca_file=args.mqtt_ca,
         )
-    clock = WallClock() if args.speed == 1 else ScaledClock(args.speed)
+    lockstep = {}
+    if args.lockstep:
+        from protocol.clock import SimClock
+
+        # sim time of the fleet, followed from its telemetry (vehicle_sim --lockstep)
+        clock = SimClock(sc.dt, speed=math.inf)
+        lockstep = {
+            "lockstep": True,
+            "follow_vehicle_time": True,
+            "lockstep_lead": args.lockstep_lead,
+            "lockstep_horizon": args.lockstep_horizon,
+        }
+    else:
+        clock = WallClock() if args.speed == 1 else ScaledClock(args.speed)
     duration = math.inf if args.forever else args.duration
     opts = ServiceOptions(
         mode=args.mode,
@@ -270,6 +301,8 @@ def cmd_serve(args) -> int:
         mqtt=mqtt,
         start_mission_time=start,
         signing_key=args.signing_key,
+        requested_speed=None if args.lockstep else args.speed,
+        **lockstep,
     )
     svc = FormationService(sc, opts, clock)
     code = 0
@@ -398,6 +431,26 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--duration", type=float, help="mission seconds to fly (default: mission)")
     sv.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
     sv.add_argument("--connect-timeout", type=float, default=60.0)
+    sv.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="simulated fleets only (vehicle_sim --lockstep): run on the fleet's sim time, "
+        "followed from its telemetry; the fleet steps only when the setpoints are in",
+    )
+    sv.add_argument(
+        "--lockstep-lead",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="lockstep: setpoints are for this many steps ahead (>= the uplink delay)",
+    )
+    sv.add_argument(
+        "--lockstep-horizon",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="lockstep: a tick waits for telemetry this many steps old (>= downlink delay)",
+    )
     sv.set_defaults(func=cmd_serve)
 
     up = sub.add_parser("upload", help="upload a mission to a running daemon over MQTT")
@@ -419,7 +472,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--delay-scale", type=float, default=1.0, help="multiply the emulated link delays by C"
     )
     d.add_argument("--loss", type=float, default=0.0, help="packet loss P on every link")
-    d.add_argument("--speed", type=float, default=3.0, help="sim seconds per wall second")
+    d.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        help="sim seconds per wall second (default: as fast as possible in lockstep, 3 "
+        "with --no-lockstep)",
+    )
+    d.add_argument(
+        "--no-lockstep",
+        action="store_true",
+        help="pace the demo on the wall clock instead of lockstep (every tick must keep up; "
+        "results then depend on the machine's load)",
+    )
     d.add_argument("--duration", type=float, help="mission seconds to fly")
     d.add_argument("--vehicle-port", type=int, default=14540)
     d.add_argument("--gcs-port", type=int, default=14640)

@@ -1,6 +1,11 @@
 """The formation service over real UDP on loopback, with delays injected by the link
 emulator: the issue's integration tests. Each flies SITL vehicles in the same process
-(one sim clock, sped up) through the emulator to the service and back."""
+through the emulator to the service and back.
+
+The tests that compare numbers run in lockstep (the demo's default): the fleet steps only
+when the service's setpoints for the step are in, so the result does not depend on the
+machine's load, only the wall time does. The tests that fly against the wall clock
+(``lockstep=False``, the service restart) assert only what holds on a loaded machine."""
 
 from dataclasses import replace
 
@@ -11,14 +16,14 @@ from network_helpers import near_formation, run, section4
 from gcs.offline import simulate
 from gcs.scenario import with_overrides
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 SPEED = 3.0
 
 
 def test_paper_delays_corrected_mode_converges(tmp_path):
     sc = with_overrides(near_formation(section4()), duration=60.0)
-    res, emu = run(sc, speed=SPEED, run_dir=tmp_path)
+    res, emu = run(sc, run_dir=tmp_path)
     s = res.summary()
     assert s["formation_error_m"] < 0.05, s
     assert s["velocity_error_mps"] < 0.05, s
@@ -43,20 +48,44 @@ def test_paper_delays_corrected_mode_converges(tmp_path):
 
 
 def test_zero_injected_delay_matches_the_offline_simulator():
+    """Lockstep, no emulator: the networked flight is the offline one. What is left is
+    LOCAL_POSITION_NED's float32 resolution (positions of hundreds of metres: ~3e-5 m).
+    The SITL's own setpoint clamp (SIM_CLAMP_SP) is off: the offline plant has none."""
     sc = with_overrides(section4(), duration=30.0)
-    res, _ = run(sc, speed=2.0, emulate=False)
+    res, _ = run(sc, emulate=False, fleet_params={"SIM_CLAMP_SP": 0})
+    assert res.extra["lockstep"] and res.extra["lockstep_waits_expired"] == 0
+    assert res.extra["fleet_lockstep_timeouts"] == 0
     takeover = np.array(res.extra["takeover_state"])
     off = simulate(replace(sc, initial_state=takeover))
     keep = res.times >= 0
     e_off = np.interp(res.times[keep], off.times, off.formation_error)
     gap = np.abs(res.formation_error[keep] - e_off)
     assert res.times[keep][-1] > 29.0
-    assert gap.max() < 0.5, (gap.max(), res.times[keep][gap.argmax()])
+    assert gap.max() < 1e-4, (gap.max(), res.times[keep][gap.argmax()])
+    assert res.summary()["overruns"] == 0
+
+
+def test_two_lockstep_runs_with_emulated_delays_give_the_same_summary():
+    """Delays (the mission's, in sim time) and all: the summary is a function of the
+    mission, not of the machine (wall-time fields aside)."""
+    sc = with_overrides(near_formation(section4()), duration=15.0)
+    runs = []
+    for _ in range(2):
+        res, emu = run(sc)
+        s = res.summary()
+        assert s["lockstep"] is True and s["achieved_speed"] > 0
+        s.pop("wall_time_s"), s.pop("achieved_speed")
+        runs.append((s, res.formation_error, emu))
+    (s1, e1, emu1), (s2, e2, _) = runs
+    assert s1 == s2
+    np.testing.assert_array_equal(e1, e2)
+    down = [d for d in emu1["directions"] if d["direction"] == "downlink"]
+    assert all(d["forwarded"] > 1000 for d in down)  # it really went through the emulator
 
 
 def test_ten_times_the_delays_and_twenty_percent_loss_still_converge():
     sc = with_overrides(near_formation(section4()), duration=60.0)
-    res, emu = run(sc, speed=SPEED, delay_scale=10.0, loss=0.2)
+    res, emu = run(sc, delay_scale=10.0, loss=0.2)
     s = res.summary()
     assert s["formation_error_m"] < 0.5, s
     assert s["velocity_error_mps"] < 0.5, s
@@ -69,7 +98,7 @@ def test_ten_times_the_delays_and_twenty_percent_loss_still_converge():
 
 def test_paper_mode_over_the_network_shows_the_offline_bias():
     sc = with_overrides(near_formation(section4()), duration=60.0, mode="paper")
-    res, _ = run(sc, speed=SPEED, emulate=False)
+    res, _ = run(sc, emulate=False)
     takeover = np.array(res.extra["takeover_state"])
     off = simulate(replace(sc, initial_state=takeover), "paper")
     net_final, off_final = res.formation_error[-1], off.formation_error[-1]
@@ -100,7 +129,7 @@ def test_a_cut_link_fails_safe_the_others_keep_formation_and_it_rejoins():
         await clock.sleep_until(45.0)
         seen["mode_after"] = Mode(int(engine.fleet.mode[k]))
 
-    res, emu = run(sc, probe=probe, speed=SPEED, outages={cut: ((20.0, 30.0),)})
+    res, emu = run(sc, probe=probe, outages={cut: ((20.0, 30.0),)})
     assert seen["mode_in_outage"] == Mode.HOLD  # offboard loss: the fixed-wing loiters
     # the other five keep their formation on the remaining graph (still converging)
     assert seen["others_in_outage"] < min(2.0, seen["others_before"] + 0.2), seen
@@ -163,7 +192,7 @@ def test_signed_links_fly_and_unsigned_vehicles_are_refused(tmp_path):
     key.write_bytes(os.urandom(32))
     key.chmod(0o600)
     sc = with_overrides(near_formation(section4()), duration=15.0)
-    res, _ = run(sc, speed=SPEED, signing_key=key)
+    res, _ = run(sc, signing_key=key)
     assert res.summary()["formation_error_m"] < res.formation_error.max()
     for lk in res.extra["links"]:
         assert lk["decode"]["signed"] > 1000, lk["decode"]

@@ -114,6 +114,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ID",
         help="link id (0..255) in the vehicles' signatures (default 0)",
     )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="step each vehicle only once the service's setpoint for that step has arrived "
+        "(SET_POSITION_TARGET_LOCAL_NED time_boot_ms names the step; use with "
+        "`gcs serve --lockstep`); --speed is then an upper bound",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: longest wait (wall s) for a step's setpoint before that vehicle "
+        "runs on uncoupled (counted; default 1)",
+    )
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--bind", default="0.0.0.0", help="local address of the sockets (target mode)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -170,11 +185,12 @@ async def serve(engine: SitlEngine, server: SitlServer, duration: float | None =
             tg.create_task(stop_after(), name="sitl-duration")
     st = server.stats()
     log.info(
-        "stopped at sim t=%.2f s after %.2f s wall (x%.2f), %d overruns",
+        "stopped at sim t=%.2f s after %.2f s wall (x%.2f), %d overruns, %d lockstep waits expired",
         st.sim_time,
         st.wall_time,
         st.real_time_factor,
         st.overruns,
+        st.lockstep_timeouts,
     )
 
 
@@ -191,8 +207,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             target, listen = None, parse_host_port(args.listen, default_host="0.0.0.0")
         else:
             target, listen = parse_host_port(args.target or "127.0.0.1:14540"), None
-        engine = SitlEngine(cfg, SimClock(cfg.dt, speed=args.speed))
-        server = SitlServer(engine, target=target, listen=listen, bind_host=args.bind)
+        engine = SitlEngine(cfg, SimClock(cfg.dt, speed=args.speed), lockstep=args.lockstep)
+        server = SitlServer(
+            engine,
+            target=target,
+            listen=listen,
+            bind_host=args.bind,
+            lockstep_timeout=args.lockstep_timeout,
+        )
     except (FormationError, ValueError, OSError) as e:
         print(f"vehicle_sim: error: {e}", file=sys.stderr)
         return 2
