@@ -230,3 +230,54 @@ def test_signed_links_fly_and_unsigned_vehicles_are_refused(tmp_path):
     with pytest.raises(ExceptionGroup) as info:
         asyncio.run(unsigned_fleet())
     assert info.group_contains(LinkTimeoutError, match="not ready")
+
+
+def test_cross_process_lockstep_matches_the_offline_simulator(tmp_path):
+    """vehicle_sim --lockstep and gcs serve --lockstep as two processes: the service runs
+    on the fleet's sim time (followed from its telemetry), so the result is the offline
+    one whatever the load (float32 telemetry resolution aside)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from network_helpers import MISSIONS, free_port_block
+
+    mission = MISSIONS / "paper-section4.yaml"
+    base = free_port_block(6)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    fleet_cmd = [sys.executable, "-m", "vehicle_sim", "--mission", str(mission), "--lockstep"]
+    fleet_cmd += ["--speed", "inf", "--target", f"127.0.0.1:{base}", "--param", "SIM_CLAMP_SP=0"]
+    serve_cmd = [sys.executable, "-m", "gcs", "serve", "--mission", str(mission), "--lockstep"]
+    serve_cmd += ["--base-port", str(base), "--duration", "10", "--run-dir", str(tmp_path)]
+    fleet = subprocess.Popen(
+        fleet_cmd,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        serve = subprocess.run(
+            serve_cmd,
+            check=False,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    finally:
+        fleet.terminate()
+        try:
+            fleet.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            fleet.kill()
+            fleet.wait()
+    assert serve.returncode == 0, serve.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["lockstep"] is True and summary["overruns"] == 0
+    assert "achieved speed" in serve.stdout
+    details = json.loads((tmp_path / "details.json").read_text())
+    sc = with_overrides(section4(), duration=10.0)
+    off = simulate(replace(sc, initial_state=np.array(details["takeover_state"])))
+    assert summary["formation_error_m"] == pytest.approx(off.formation_error[-1], abs=1e-4)
+    assert summary["velocity_error_mps"] == pytest.approx(off.velocity_error[-1], abs=1e-4)

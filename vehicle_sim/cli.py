@@ -124,10 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lockstep-timeout",
         type=float,
-        default=1.0,
+        default=5.0,
         metavar="S",
         help="lockstep: longest wait (wall s) for a step's setpoint before that vehicle "
-        "runs on uncoupled (counted; default 1)",
+        "runs on uncoupled (counted; default 5)",
     )
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
     p.add_argument("--bind", default="0.0.0.0", help="local address of the sockets (target mode)")

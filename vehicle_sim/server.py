@@ -103,7 +103,7 @@ class SitlServer:
         queue_limit: int = 256,
         rx_rate: float | None = 2000.0,
         rx_burst: float = 200.0,
-        lockstep_timeout: float = 1.0,
+        lockstep_timeout: float = 5.0,
     ) -> None:
         if target is not None and listen is not None:
             raise ValueError("give target or listen, not both")

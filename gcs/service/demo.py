@@ -64,7 +64,7 @@ class DemoOptions:
     connect_timeout: float = 60.0
     fleet_params: dict[str, float] = field(default_factory=dict)
     """Initial parameter values for every simulated vehicle (e.g. SIM_CLAMP_SP=0)."""
-    lockstep_timeout: float = 1.0
+    lockstep_timeout: float = 5.0
     """Lockstep: longest wall-time wait of the fleet for a step's setpoints (and of the
     service for a tick's telemetry) before going on without them (counted)."""
 

@@ -143,7 +143,7 @@ class ServiceOptions:
     lockstep_horizon: int = 0
     """Lockstep: a tick for step k waits for telemetry of step k − horizon (≥ the
     downlink delay in steps)."""
-    lockstep_timeout: float = 1.0
+    lockstep_timeout: float = 5.0
     """Lockstep: longest wait (wall s) for a tick's telemetry; an expiry is an overrun."""
     requested_speed: float | None = None
     """The sim/wall speed asked for (for the achieved-speed warning); None: no check."""
