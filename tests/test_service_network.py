@@ -49,7 +49,7 @@ def test_paper_delays_corrected_mode_converges(tmp_path):
 
 def test_zero_injected_delay_matches_the_offline_simulator():
     """Lockstep, no emulator: the networked flight is the offline one. What is left is
-    LOCAL_POSITION_NED's float32 resolution (positions of hundreds of metres: ~3e-5 m).
+    LOCAL_POSITION_NED's float32 resolution (8e-6 m at 64 m, 2.4e-4 m at 2 km).
     The SITL's own setpoint clamp (SIM_CLAMP_SP) is off: the offline plant has none."""
     sc = with_overrides(section4(), duration=30.0)
     res, _ = run(sc, emulate=False, fleet_params={"SIM_CLAMP_SP": 0})
@@ -61,7 +61,10 @@ def test_zero_injected_delay_matches_the_offline_simulator():
     e_off = np.interp(res.times[keep], off.times, off.formation_error)
     gap = np.abs(res.formation_error[keep] - e_off)
     assert res.times[keep][-1] > 29.0
-    assert gap.max() < 1e-4, (gap.max(), res.times[keep][gap.argmax()])
+    # LOCAL_POSITION_NED is float32: its resolution at the distances flown bounds the gap
+    reach = float(np.abs(res.record_states[:, :, :3]).max()) + 200.0  # + the homes' spread
+    resolution = float(np.finfo(np.float32).eps) * reach
+    assert gap.max() < 4 * resolution, (gap.max(), resolution, res.times[keep][gap.argmax()])
     assert res.summary()["overruns"] == 0
 
 
@@ -85,7 +88,9 @@ def test_two_lockstep_runs_with_emulated_delays_give_the_same_summary():
 
 def test_ten_times_the_delays_and_twenty_percent_loss_still_converge():
     sc = with_overrides(near_formation(section4()), duration=60.0)
-    res, emu = run(sc, delay_scale=10.0, loss=0.2)
+    # lockstep, but samples used as they arrive: held to the 0.7 s delay bound, every
+    # neighbour read would be 0.7 s old and the formation would not hold
+    res, emu = run(sc, delay_scale=10.0, loss=0.2, lockstep_hold=False)
     s = res.summary()
     assert s["formation_error_m"] < 0.5, s
     assert s["velocity_error_mps"] < 0.5, s
@@ -279,5 +284,6 @@ def test_cross_process_lockstep_matches_the_offline_simulator(tmp_path):
     details = json.loads((tmp_path / "details.json").read_text())
     sc = with_overrides(section4(), duration=10.0)
     off = simulate(replace(sc, initial_state=np.array(details["takeover_state"])))
+    # float32 telemetry: its resolution at the distances flown in 10 s
     assert summary["formation_error_m"] == pytest.approx(off.formation_error[-1], abs=1e-4)
     assert summary["velocity_error_mps"] == pytest.approx(off.velocity_error[-1], abs=1e-4)

@@ -64,6 +64,8 @@ class DemoOptions:
     connect_timeout: float = 60.0
     fleet_params: dict[str, float] = field(default_factory=dict)
     """Initial parameter values for every simulated vehicle (e.g. SIM_CLAMP_SP=0)."""
+    lockstep_hold: bool = True
+    """See :attr:`ServiceOptions.lockstep_hold` (off for long emulated delays)."""
     lockstep_timeout: float = 5.0
     """Lockstep: longest wall-time wait of the fleet for a step's setpoints (and of the
     service for a tick's telemetry) before going on without them (counted)."""
@@ -76,9 +78,10 @@ class DemoOptions:
         return self.speed
 
 
-_LOSS_MARGIN = 6
-"""Lockstep with packet loss: extra steps of lead and horizon, so a step only waits out a
-lost packet when 7 in a row are lost (20 % loss: once in ~80,000 packets)."""
+_LOSS_MARGIN = 2
+"""Lockstep with packet loss: extra steps of lead and horizon, so a step waits out a lost
+packet only when 3 in a row are lost (more margin lengthens the control loop: at 10x the
+paper's delays a margin of 6 no longer converged)."""
 
 
 def lockstep_margins(sc: Scenario, opt: DemoOptions) -> tuple[int, int]:
@@ -171,6 +174,7 @@ async def fly(sc: Scenario, opt: DemoOptions, probe=None) -> tuple[RunResult, di
             lockstep_lead=lead,
             lockstep_horizon=horizon,
             lockstep_timeout=opt.lockstep_timeout,
+            lockstep_hold=opt.lockstep_hold,
             requested_speed=opt.pace,
         ),
         clock,

@@ -143,6 +143,10 @@ class ServiceOptions:
     lockstep_horizon: int = 0
     """Lockstep: a tick for step k waits for telemetry of step k − horizon (≥ the
     downlink delay in steps)."""
+    lockstep_hold: bool = True
+    """Lockstep with a horizon: use a sample only from tick (its time + horizon) on, so what
+    a tick sees does not depend on arrival races (bit-reproducible runs). Off: use every
+    sample as it arrives (fresher data under long delays, reproducible only statistically)."""
     lockstep_timeout: float = 5.0
     """Lockstep: longest wait (wall s) for a tick's telemetry; an expiry is an overrun."""
     requested_speed: float | None = None
@@ -267,7 +271,9 @@ class FormationService:
         self._newest_sample = -math.inf
         self._ls_gave_up = np.zeros(n, dtype=bool)  # lockstep: waited out, until it sends
         self._arrived = np.full(n, -np.inf)  # newest sample time received, per vehicle
-        self._buffering = options.lockstep and options.lockstep_horizon > 0
+        self._buffering = (
+            options.lockstep and options.lockstep_horizon > 0 and options.lockstep_hold
+        )
         self._held: list[tuple[float, int, int, np.ndarray]] = []
         self._held_seq = 0
         self._ticking = False
@@ -617,8 +623,13 @@ class FormationService:
         sc = self.scenario
         dt = sc.dt
         ap = sc.autopilot
-        self._predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=100)
-        self._sent = RefsHistory(self.n)
+        # lockstep replays from a sample `horizon` (+ lost ones) steps old to `lead` ahead
+        reach = opt.lockstep_lead + opt.lockstep_horizon + 50 if opt.lockstep else 0
+        horizon_steps = max(100, reach)
+        self._predictor = Predictor(
+            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=horizon_steps
+        )
+        self._sent = RefsHistory(self.n, depth=max(128, horizon_steps + opt.lockstep_lead + 10))
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
         # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
         self._lag = _KnownLag(self.n, opt.lockstep_lead) if opt.lockstep else LagEstimator(self.n)
