@@ -287,3 +287,18 @@ def test_cross_process_lockstep_matches_the_offline_simulator(tmp_path):
     # float32 telemetry: its resolution at the distances flown in 10 s
     assert summary["formation_error_m"] == pytest.approx(off.formation_error[-1], abs=1e-4)
     assert summary["velocity_error_mps"] == pytest.approx(off.velocity_error[-1], abs=1e-4)
+
+
+def test_a_wall_clock_demo_that_cannot_keep_up_says_so(caplog):
+    """Without lockstep, at a speed no machine reaches in one Python process (1,500 ticks
+    and fleet steps per wall second), the shortfall is reported, not hidden."""
+    import logging
+
+    sc = with_overrides(near_formation(section4()), duration=8.0)
+    with caplog.at_level(logging.WARNING, logger="gcs.service"):
+        res, _ = run(sc, lockstep=False, emulate=False, speed=15.0, connect_timeout=300.0)
+    s = res.summary()
+    assert s["lockstep"] is False and s["requested_speed"] == 15.0
+    assert 0 < s["achieved_speed"] < 0.9 * 15.0
+    assert s["overruns"] > 0
+    assert any("cannot keep up" in r.getMessage() for r in caplog.records)

@@ -726,6 +726,9 @@ class FormationService:
         setpoint it has when it integrates its next step.
         """
         dt = self.scenario.dt
+        # back onto the grid: t accumulates as t + Δt, and after thousands of ticks its
+        # float error would wake a stepped clock one step late (a skipped tick)
+        t_cmd = self._phi + round((t_cmd - self._phi) / dt) * dt
         offset = self.opt.tick_offset
         if offset is None:
             offset = 0.0 if isinstance(self.clock, SimClock) else 0.3
