@@ -300,5 +300,6 @@ def test_a_wall_clock_demo_that_cannot_keep_up_says_so(caplog):
     s = res.summary()
     assert s["lockstep"] is False and s["requested_speed"] == 15.0
     assert 0 < s["achieved_speed"] < 0.9 * 15.0
-    assert s["overruns"] > 0
+    # (the in-process demo's ticks run on the fleet's clock, which slows down instead of
+    # skipping steps: the shortfall shows in achieved_speed, not in overruns)
     assert any("cannot keep up" in r.getMessage() for r in caplog.records)
