@@ -37,6 +37,7 @@ KINDS = (
     "param_refused",
     "mission_refused",
     "setpoint_refused",
+    "lockstep_ahead",
 )
 """Kinds of refused/dropped input counted by :class:`Rejections`:
 
@@ -48,6 +49,9 @@ KINDS = (
 * ``command_refused`` / ``command_unsupported``: COMMAND_ACK other than ACCEPTED;
 * ``param_refused``: PARAM_SET/PARAM_REQUEST_READ answered with PARAM_ERROR;
 * ``mission_refused``: MISSION_ACK with an error;
+* ``lockstep_ahead``: in lockstep, a setpoint naming a step more than
+  :data:`vehicle_sim.engine.MAX_HOLD_STEPS` ahead (or one beyond the bound of held
+  setpoints): applied at once instead of held, and not counted as the step's setpoint;
 * ``setpoint_refused``: an offboard setpoint refused whole.
 """
 

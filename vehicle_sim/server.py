@@ -21,6 +21,13 @@ One :class:`asyncio.TaskGroup` runs two named tasks: ``sitl-physics`` steps the 
 at its fixed dt, paced by the :class:`protocol.clock.SimClock` (``speed`` × wall time,
 or free-running), and sends what each step produces; ``sitl-rx`` drains the shared
 inbox and answers. :meth:`SitlServer.stop` (or cancelling ``run``) ends both.
+
+In lockstep (an engine built with ``lockstep=True``) the physics task additionally waits,
+before every step, until each coupled vehicle has the service's setpoint for that step
+(:class:`vehicle_sim.engine.Lockstep`), at most ``lockstep_timeout`` wall seconds; an
+expired wait is counted and that vehicle runs on uncoupled until its next setpoint. Sim
+time then only moves when the service has answered, so a loaded machine makes the run
+slower, never different. Pacing at ``speed`` still applies as an upper bound.
 """
 
 from __future__ import annotations
@@ -53,6 +60,10 @@ def _ensure_fd_limit(needed: int) -> None:
             log.warning("open-files limit %d is below the %d sockets needed", new, needed)
 
 
+_SETTLE_ITERATIONS = 32
+"""Lockstep: event-loop turns given to in-flight datagrams before each step."""
+
+
 class _StopError(Exception):
     """Raised inside the task group to end it on :meth:`SitlServer.stop`."""
 
@@ -69,6 +80,8 @@ class ServerStats:
     rejected: Mapping[str, int] = field(default_factory=dict)
     """Refused/dropped input by kind: the engine's :meth:`rx_stats`, the transport's
     floods (``transport_dropped``) and refused would-be peers (``peers_refused``)."""
+    lockstep_timeouts: int = 0
+    lockstep_late: int = 0
 
     @property
     def real_time_factor(self) -> float:
@@ -92,6 +105,7 @@ class SitlServer:
         max_peers: peers per vehicle.
         rx_batch: datagrams handled per receive-loop iteration before yielding.
         rx_slice: wall seconds of receive work per iteration before yielding.
+        lockstep_timeout: in lockstep, the longest wait (wall s) for a step's setpoints.
     """
 
     def __init__(
@@ -109,6 +123,7 @@ class SitlServer:
         max_peers: int = 8,
         rx_batch: int = 64,
         rx_slice: float = 0.005,
+        lockstep_timeout: float = 5.0,
     ) -> None:
         if target is not None and listen is not None:
             raise ValueError("give target or listen, not both")
@@ -137,6 +152,10 @@ class SitlServer:
         self._t0_wall = 0.0
         self._t0_step = 0
         self.ready = asyncio.Event()
+        if not lockstep_timeout > 0:
+            raise ValueError("lockstep_timeout must be > 0 s")
+        self.lockstep_timeout = float(lockstep_timeout)
+        self._received = asyncio.Event()  # set by the receive task after every batch
 
     # -- lifecycle -----------------------------------------------------------------------
     async def open(self) -> None:
@@ -219,18 +238,63 @@ class SitlServer:
         self._t0_step = clock.step
         next_sync = clock.step
         self.ready.set()
+        ls = eng.lockstep
+        speed = clock.speed
         while True:
+            if ls is not None:
+                # lockstep: at most real time while nobody drives the fleet (the service
+                # connects on its timeouts in sim time), `speed` once one vehicle is coupled
+                want = speed if ls.coupled.any() else min(speed, 1.0)
+                if want != clock.speed:
+                    clock.speed = want
+                    clock.anchor()
             due = clock.steps_due(max_steps=50)
             if due == 0:
                 await clock.pace()
                 continue
             for _ in range(due):
+                if eng.lockstep is not None:
+                    await self._await_setpoints()
                 self._send(eng.step())
                 if clock.step >= next_sync:
                     next_sync = clock.step + max(1, round(1.0 / clock.dt))
                     for i, ep in enumerate(self.endpoints):
                         eng.set_dropped(i, ep.stats.rx_lost)
                 await asyncio.sleep(0)  # serve the receive task between catch-up steps
+
+    async def _await_setpoints(self) -> None:
+        """Lockstep: wait until every coupled vehicle has its setpoint for the coming step,
+        at most ``lockstep_timeout`` wall seconds (then the laggards are decoupled)."""
+        eng = self.engine
+        # let datagrams already sent on loopback (the service's next setpoints, passing
+        # through an in-process link emulator) be read before sim time moves on, so the
+        # emulator stamps them with the step they were sent in
+        for _ in range(_SETTLE_ITERATIONS):
+            await asyncio.sleep(0)
+        missing = eng.lockstep_missing()
+        if not missing.size:
+            return
+        deadline = self.wall.now() + self.lockstep_timeout
+        while missing.size:
+            left = deadline - self.wall.now()
+            if left <= 0:
+                assert eng.lockstep is not None
+                eng.lockstep.expire(missing)
+                log.warning(
+                    "lockstep: no setpoint for step %d from the service within %.2f s for "
+                    "vehicles %s; they run uncoupled until their next setpoint",
+                    eng.clock.step,
+                    self.lockstep_timeout,
+                    eng.sysids[missing].tolist(),
+                )
+                return
+            self._received.clear()
+            try:
+                async with asyncio.timeout(left):
+                    await self._received.wait()
+            except TimeoutError:
+                pass
+            missing = eng.lockstep_missing()
 
     async def _receive(self) -> None:
         eng = self.engine
@@ -255,6 +319,7 @@ class SitlServer:
                 if i % 8 == 7 and wall.now() > deadline:
                     await asyncio.sleep(0)  # out of time: let the physics task run
                     deadline = wall.now() + self.rx_slice
+            self._received.set()
             await asyncio.sleep(0)  # let the physics task keep its schedule
 
     # -- figures -------------------------------------------------------------------------
@@ -274,4 +339,6 @@ class SitlServer:
                 "peers_refused": self._closed_counts[1]
                 + sum(ep.stats.peers_refused for ep in self.endpoints),
             },
+            lockstep_timeouts=0 if self.engine.lockstep is None else self.engine.lockstep.timeouts,
+            lockstep_late=0 if self.engine.lockstep is None else self.engine.lockstep.late,
         )

@@ -105,7 +105,8 @@ class RunResult:
 
     def summary(self) -> dict:
         """The ``summary.json`` record (exactly the documented keys, SI units; a service
-        run adds its counts of refused telemetry and guarded setpoints)."""
+        run adds its counts of refused telemetry and guarded setpoints and its pacing
+        figures, :data:`NETWORK_SUMMARY_KEYS`)."""
         service = {}
         if "telemetry_rejected" in self.extra:
             service = {
@@ -128,6 +129,8 @@ class RunResult:
             "mode": self.mode,
             "projection": self.projection,
             **service,
+            # a networked run (serve, demo) adds its pacing figures
+            **{k: self.extra[k] for k in NETWORK_SUMMARY_KEYS if k in self.extra},
         }
 
     def details(self) -> dict:
@@ -150,6 +153,11 @@ class RunResult:
             "velocity_convergence_time_s": convergence_time(self.times, self.velocity_error, 0.5),
             **self.extra,
         }
+
+
+NETWORK_SUMMARY_KEYS = ("overruns", "achieved_speed", "requested_speed", "lockstep")
+"""Extra summary.json keys of a networked run: control ticks that overran their deadline,
+sim seconds per wall second achieved and requested, and whether it ran in lockstep."""
 
 
 def simulate(
