@@ -215,6 +215,9 @@ class Scenario:
     """None means the mode's default (tangential for corrected, paper for paper mode)."""
     seed: int = 0
     description: str = ""
+    min_altitude: float = 0.0
+    """The mission's altitude floor (``safety.min_altitude``, m above the ground of each
+    vehicle's home): the service never sends an altitude setpoint below it."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "initial_state", _frozen(self.initial_state))

@@ -332,3 +332,30 @@ def test_the_setpoint_guard_counts_per_vehicle_and_kind_and_warns_once(caplog):
     # a vehicle that is not being sent to is neither counted nor sent
     out, ok = g.check(bad, state, home, np.arange(n) != 1)
     assert not ok[1] and g.as_dict(ids)["per_vehicle"][str(ids[1])]["non_finite"] == 10
+
+
+def test_the_guard_keeps_the_missions_altitude_floor():
+    """safety.min_altitude of the mission is the guard's floor: a setpoint below it (the
+    vehicle low, the law asking lower still) is raised to it and counted."""
+    from network_helpers import MISSIONS
+
+    from gcs.mission import load_mission_text
+    from gcs.service.plausibility import SetpointGuard
+
+    text = (MISSIONS / "paper-section4.yaml").read_text()
+    sc = load_mission_text(
+        text.replace("simulation:\n", "safety: {min_altitude: 150}\nsimulation:\n"), "m.yaml"
+    )
+    assert sc.min_altitude == 150.0
+    g = SetpointGuard(sc)
+    assert g.bounds.alt_min == 150.0
+    n = sc.n
+    state = np.tile(s(z=160.0, vx=50.0), (n, 1))
+    home = np.full(n, 10.0)
+    refs = np.tile([50.0, 0.0, 170.0], (n, 1))
+    refs[2, 2] = 150.0  # 140 m above its home: below the floor
+    out, ok = g.check(refs, state, home, np.ones(n, dtype=bool))
+    assert ok.all()
+    assert out[2, 2] == 160.0  # home + floor
+    np.testing.assert_array_equal(np.delete(out, 2, axis=0), np.delete(refs, 2, axis=0))
+    assert g.as_dict(sc.vehicle_ids)["total"]["altitude"] == 1

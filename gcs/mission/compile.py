@@ -167,6 +167,7 @@ def compile_mission(spec: MissionSpec, source: str) -> Scenario:
         projection=spec.projection,
         seed=spec.seed,
         description=spec.description,
+        min_altitude=float(spec.safety.min_altitude),
     )
 
 

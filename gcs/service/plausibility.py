@@ -292,7 +292,10 @@ class SetpointBounds:
 
     @classmethod
     def from_scenario(cls, sc, **kw) -> SetpointBounds:
+        """The bounds of mission ``sc``: its speed and climb-rate limits, and its altitude
+        floor (``safety.min_altitude``) as ``alt_min`` unless given."""
         lim = sc.limits
+        kw.setdefault("alt_min", max(0.0, sc.min_altitude))
         return cls(
             v_min=float(lim.v_min),
             v_max=float(lim.v_max),
