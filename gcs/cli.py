@@ -474,6 +474,7 @@ def cmd_serve(args) -> int:
         start_mission_time=start,
         signing_key=args.signing_key,
         requested_speed=None if args.lockstep else args.speed,
+        guard_speed_band=not args.no_speed_guard,
         **lockstep,
     )
     svc = FormationService(sc, opts, clock)
@@ -811,6 +812,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         metavar="STEPS",
         help="lockstep: a tick waits for telemetry this many steps old (>= downlink delay)",
+    )
+    sv.add_argument(
+        "--no-speed-guard",
+        action="store_true",
+        help="send the law's speed references even outside the mission's speed band (the "
+        "realised speed stays inside it); only for simulated vehicles without a setpoint "
+        "clamp (vehicle_sim --param SIM_CLAMP_SP=0), to reproduce the offline simulator",
     )
     sv.set_defaults(func=cmd_serve)
 

@@ -15,7 +15,7 @@ from network_helpers import near_formation, run, section4
 
 from gcs.offline import simulate
 from gcs.scenario import with_overrides
-from gcs.service.service import CONTROLLER_OPTIONS
+from gcs.service.service import controller_options
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -58,7 +58,7 @@ def test_zero_injected_delay_matches_the_offline_simulator():
     assert res.extra["lockstep"] and res.extra["lockstep_waits_expired"] == 0
     assert res.extra["fleet_lockstep_timeouts"] == 0
     takeover = np.array(res.extra["takeover_state"])
-    off = simulate(replace(sc, initial_state=takeover), **CONTROLLER_OPTIONS)
+    off = simulate(replace(sc, initial_state=takeover), **controller_options(lockstep=True))
     keep = res.times >= 0
     e_off = np.interp(res.times[keep], off.times, off.formation_error)
     gap = np.abs(res.formation_error[keep] - e_off)
@@ -257,6 +257,7 @@ def test_cross_process_lockstep_matches_the_offline_simulator(tmp_path):
     fleet_cmd += ["--speed", "inf", "--target", f"127.0.0.1:{base}", "--param", "SIM_CLAMP_SP=0"]
     serve_cmd = [sys.executable, "-m", "gcs", "serve", "--mission", str(mission), "--lockstep"]
     serve_cmd += ["--base-port", str(base), "--duration", "10", "--run-dir", str(tmp_path)]
+    serve_cmd += ["--no-speed-guard"]  # the plant has no setpoint clamp: the offline one
     fleet = subprocess.Popen(
         fleet_cmd,
         env=env,

@@ -182,6 +182,9 @@ async def fly(
             lockstep_timeout=opt.lockstep_timeout,
             lockstep_hold=opt.lockstep_hold,
             requested_speed=opt.pace,
+            # a fleet without its setpoint clamp is the offline plant: the service's guard
+            # then passes the law's out-of-band speed references too (ServiceOptions)
+            guard_speed_band=bool(opt.fleet_params.get("SIM_CLAMP_SP", 1)),
         ),
         clock,
     )

@@ -289,6 +289,13 @@ class SetpointBounds:
     """s of maximum climb rate an altitude setpoint may be away from the vehicle."""
     climb_margin: float = 5.0
     """m added on either side of the climb window."""
+    speed_band: bool = True
+    """Keep the horizontal speed reference |v_c| in [v_min, v_max] (what PX4 and the SITL
+    vehicles do with an out-of-band setpoint anyway). The consensus law itself asks for
+    references outside the band in hard turns and accelerations (|v_c| = |v + τ_v u|, the
+    realised state stays inside it: docs/paper.md); False sends them unchanged, for a
+    simulated plant without a setpoint clamp (SIM_CLAMP_SP=0) that is to reproduce the
+    offline simulator exactly."""
 
     @classmethod
     def from_scenario(cls, sc, **kw) -> SetpointBounds:
@@ -342,8 +349,8 @@ def guard_setpoints(
     sendable = np.isfinite(out).all(axis=1) & np.isfinite(home_up)
     # speed band, keeping direction; a zero speed goes along the vehicle's velocity, or east
     sp = np.hypot(out[:, 0], out[:, 1])
-    lo = sendable & (sp < b.v_min * (1 - b.tol))
-    hi = sendable & (sp > b.v_max * (1 + b.tol))
+    lo = sendable & (sp < b.v_min * (1 - b.tol)) & b.speed_band
+    hi = sendable & (sp > b.v_max * (1 + b.tol)) & b.speed_band
     if (lo | hi).any():
         flags["speed"] = lo | hi
         target = np.where(hi, b.v_max, b.v_min)

@@ -74,9 +74,17 @@ from protocol.udp import Inbox, UdpEndpoint
 log = logging.getLogger("gcs.service")
 
 CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": 1}
-"""How the service builds its controller: setpoints that keep every limit also when they
-take effect one step early or late or are held two steps (tangential projection;
-gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law offline."""
+"""How the service builds its controller on the wall clock: setpoints that keep every limit
+also when they take effect one step early or late or are held two steps (tangential
+projection; gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law
+offline. In lockstep a setpoint takes effect exactly at the step it is for, so the service
+flies the plain law there (:func:`controller_options`), the offline simulator's default."""
+
+
+def controller_options(lockstep: bool) -> dict:
+    """The controller options of a service run (:data:`CONTROLLER_OPTIONS` unless lockstep)."""
+    return {} if lockstep else dict(CONTROLLER_OPTIONS)
+
 
 STALL_WARNING = 0.25
 """A gap between two control ticks (s, service clock) worth a warning: half of PX4's
@@ -149,6 +157,10 @@ class ServiceOptions:
     """:class:`gcs.service.mqtt.MqttSettings` to run the MQTT control plane, or None."""
     metrics_every: float = 0.05
     """Period (s) of the formation-error series computed from telemetry."""
+    guard_speed_band: bool = True
+    """The last guard keeps speed references in the mission's band
+    (:attr:`gcs.service.plausibility.SetpointBounds.speed_band`); off only for simulated
+    plants without a setpoint clamp."""
     lockstep: bool = False
     """Couple the control ticks to a lockstep simulated fleet (see the module docstring);
     needs a :class:`SimClock` (shared with an in-process fleet, or followed)."""
@@ -310,7 +322,7 @@ class FormationService:
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
         self._sysids = np.array(scenario.vehicle_ids)
-        self.guard = SetpointGuard(scenario, log)
+        self.guard = SetpointGuard(scenario, log, speed_band=options.guard_speed_band)
         self.viol = ViolationCounter(scenario.limits, scenario.dt)
         self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
@@ -817,7 +829,7 @@ class FormationService:
         self.takeover_state = state0
         flown = replace(sc, initial_state=state0)
         self.ctl = FormationController(
-            flown, opt.mode, opt.projection, self.tau0, **CONTROLLER_OPTIONS
+            flown, opt.mode, opt.projection, self.tau0, **controller_options(opt.lockstep)
         )
         self._persist_mission(sc)
         log.info(
@@ -1010,7 +1022,7 @@ class FormationService:
         state = self._predict(t)
         self.scenario = sc
         self.viol.limits = sc.limits
-        self.guard.retarget(sc)
+        self.guard.retarget(sc, speed_band=self.opt.guard_speed_band)
         self.t0 = t
         self.tau0 = 0.0
         self.ctl = FormationController(
@@ -1018,7 +1030,7 @@ class FormationService:
             self.opt.mode,
             self.opt.projection,
             0.0,
-            **CONTROLLER_OPTIONS,
+            **controller_options(self.opt.lockstep),
         )
         self._links_cache.clear()
         self.switches.append({"t": t - self.t_first, "mission": sc.name})
