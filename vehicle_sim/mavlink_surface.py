@@ -105,8 +105,11 @@ MAX_POSITION = 1e6
 """Largest horizontal distance from the fleet origin a setpoint may ask for, m."""
 MAX_ALTITUDE = 1e4
 """Largest |altitude| relative to the fleet origin a setpoint or takeoff may ask for, m."""
-MAX_SPEED = 1000.0
-"""Largest velocity component a setpoint may ask for, m/s (SIM_V_MAX's upper bound)."""
+MAX_SPEED = 1e4
+"""Largest velocity component a setpoint may ask for, m/s: a bound on garbage, not on
+physics (SIM_V_MAX, at most 1000 m/s, caps what the plant flies; with SIM_CLAMP_SP 0 the
+plant takes the reference raw, and the paper's law asks for ~1300 m/s in its first
+seconds from Table 1's start, which a 1000 m/s bound refused)."""
 _UINT16_MAX = 65535
 PARAM_ERROR_ID = 345
 
