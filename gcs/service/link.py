@@ -109,6 +109,7 @@ class VehicleLink:
         decoder: Decoder | None = None,
         bounds: GateBounds | None = None,
         on_reset: Callable[[int, float], None] | None = None,
+        on_stamp: Callable[[float], None] | None = None,
     ) -> None:
         self.index = index
         self.expected_sysid = expected_sysid
@@ -140,6 +141,9 @@ class VehicleLink:
         self.reboot = RebootDetector(b)
         self.watchdog = StreamWatchdog()
         self.on_reset = on_reset
+        # lockstep across processes: every position stamp (service clock) before it is
+        # judged, so the service clock that follows the fleet's sim time catches up first
+        self.on_stamp = on_stamp
         # the vehicle's UDP address: a udpout link's target, else whoever first sends the
         # vehicle's frames
         self.peer: tuple | None = getattr(endpoint, "target", None)
@@ -317,6 +321,11 @@ class VehicleLink:
         """One TIMESYNC answer: feed the estimator, refuse an outlier, or detect a reboot."""
         if not math.isfinite(remote) or now < sent:
             return
+        if getattr(self.timesync, "fixed", False):
+            # one clock by construction (lockstep): nothing to estimate or re-synchronise;
+            # a raw offset only says how far the followed clock lagged the fleet then
+            self.timesync.add(sent, remote, now)
+            return
         offset = remote - 0.5 * (sent + now)
         est = self.timesync.offset if self.timesync.ready else None
         last = self._clock_last
@@ -372,6 +381,9 @@ class VehicleLink:
         h = st.home_enu
         # NED (north, east, down) about the home -> ENU (east, north, up) common frame
         state = np.array([h[0] + msg.y, h[1] + msg.x, h[2] - msg.z, msg.vy, msg.vx, -msg.vz])
+        if self.on_stamp is not None and math.isfinite(t):
+            self.on_stamp(t)
+            now = max(now, self.clock.now())
         kind = self.gate.check(t, state, now)
         if kind is not None:
             self._told_once(kind, msg, t, now)

@@ -237,7 +237,12 @@ def _pct(values: list[float], q: float) -> float | None:
 
 class _SharedTimeOffset(OffsetEstimator):
     """Lockstep: the vehicles' clock is the service's, so the offset is zero by
-    construction (the exchanges still measure the round trip)."""
+    construction (the exchanges still measure the round trip; the link neither refuses
+    nor re-synchronises on them: in ``gcs serve --lockstep`` the followed clock lags the
+    fleet by up to seconds before the fleet is coupled, and a raw offset that size was
+    taken for a wrong estimate, a re-sync every 0.4 s that never converged)."""
+
+    fixed = True
 
     @property
     def offset(self) -> float:
@@ -438,6 +443,14 @@ class FormationService:
                 link.handle(dg)
             if self.opt.follow_vehicle_time:
                 self._follow()
+
+    def _on_stamp(self, t: float) -> None:
+        """Lockstep across processes: a position stamp, before the gate judges it. The
+        clock follows it at once, so the fleet's telemetry is never "future" to the
+        clock that is meant to be the fleet's (before it is coupled the fleet runs at
+        real time while the service clock waits for telemetry)."""
+        self._newest_sample = max(self._newest_sample, t)
+        self._follow()
 
     def _follow(self) -> None:
         """Lockstep across processes: move the service clock to the newest telemetry time."""
@@ -1180,6 +1193,7 @@ class FormationService:
                         self._decoder(),
                         bounds=GateBounds.from_limits(self.scenario.limits),
                         on_reset=self._on_reset,
+                        on_stamp=self._on_stamp if opt.follow_vehicle_time else None,
                     )
                 )
             if opt.lockstep:
