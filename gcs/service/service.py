@@ -730,9 +730,12 @@ class FormationService:
             self._pairs.clear()
             self.viol.update_pairs(prev, nxt, dt)
 
-    def _send_refs(self, t: float, refs: np.ndarray, alive: np.ndarray) -> None:
+    def _send_refs(
+        self, t: float, refs: np.ndarray, alive: np.ndarray, engage: bool = True
+    ) -> None:
         """Send references (n, 3) ENU as velocity + altitude setpoints (one vectorised
-        encode for the fleet); ask for OFFBOARD where a live vehicle is not in it yet."""
+        encode for the fleet); ask for OFFBOARD where a live vehicle is not in it yet
+        (unless ``engage`` is False: while stopping)."""
         opt = self.opt
         home_up = self._home_up()
         send = alive & np.isfinite(home_up)
@@ -766,7 +769,7 @@ class FormationService:
             )
             for j, i in enumerate(idx.tolist()):
                 self.links[i].send_frame(batch.frame(j))
-        for i in idx.tolist():
+        for i in idx.tolist() if engage else ():
             offboard = self.links[i].status.mode == Px4Mode.OFFBOARD
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
@@ -842,7 +845,11 @@ class FormationService:
         self.takeover_state = state0
         flown = replace(sc, initial_state=state0)
         self.ctl = FormationController(
-            flown, opt.mode, opt.projection, self.tau0, **controller_options(opt.lockstep)
+            flown,
+            opt.mode,
+            opt.projection,
+            self.tau0,
+            **controller_options(opt.lockstep),
         )
         self._persist_mission(sc)
         log.info(
@@ -1101,12 +1108,32 @@ class FormationService:
     async def _hold_with_receiver(self, inbox: Inbox) -> None:
         """HOLD after the task group is gone: a receiver of its own collects the ACKs."""
         rx = asyncio.create_task(self._receive(inbox), name="receive-hold")
+        keep = None
+        if self.opt.lockstep and hasattr(self, "_phi"):
+            keep = asyncio.create_task(self._lockstep_keepalive(), name="lockstep-keepalive")
         try:
             await self.hold_all()
         finally:
-            rx.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await rx
+            for task in (rx, keep):
+                if task is not None:
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await task
+
+    async def _lockstep_keepalive(self) -> None:
+        """Lockstep, while commanding HOLD: keep sending course-keeping setpoints every
+        step. The fleet steps only on the service's setpoints, and the sim clock (with the
+        in-process link emulator's sim-time delays, and the ACK waits) stood still for the
+        fleet's whole lockstep wait once the control loop stopped: the HOLD commands were
+        never delivered within the bound (gcs demo stopped by a signal held no vehicle)."""
+        ap = self.scenario.autopilot
+        t = await self._next_tick(self.clock.now())
+        while True:
+            hold = self._predict(t)
+            refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
+            self._sent.push(t, refs)
+            self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False)
+            t = await self._next_tick(t + self.scenario.dt)
 
     async def hold_all(self, timeout: float = 1.5) -> None:
         """Command HOLD (loiter for fixed-wing) on every vehicle that was ever heard,
