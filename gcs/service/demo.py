@@ -67,9 +67,17 @@ class DemoOptions:
     Eq. 5 unclamped, so the fleet is exactly the offline simulator's plant."""
     lockstep_hold: bool = True
     """See :attr:`ServiceOptions.lockstep_hold` (off for long emulated delays)."""
-    lockstep_timeout: float = 5.0
+    lockstep_timeout: float | None = None
     """Lockstep: longest wall-time wait of the fleet for a step's setpoints (and of the
-    service for a tick's telemetry) before going on without them (counted)."""
+    service for a tick's telemetry) before going on without them (counted). None:
+    :data:`LOCKSTEP_TIMEOUT`, or :data:`LOSSY_LOCKSTEP_TIMEOUT` with emulated loss."""
+
+    @property
+    def wait_bound(self) -> float:
+        """The lockstep wait bound in force (see :attr:`lockstep_timeout`)."""
+        if self.lockstep_timeout is not None:
+            return self.lockstep_timeout
+        return LOSSY_LOCKSTEP_TIMEOUT if self.emulate and self.loss > 0 else LOCKSTEP_TIMEOUT
 
     @property
     def pace(self) -> float:
@@ -78,6 +86,18 @@ class DemoOptions:
             return math.inf if self.lockstep else 3.0
         return self.speed
 
+
+LOCKSTEP_TIMEOUT = 5.0
+"""The demo's lockstep wait bound, wall s (a stalled disk write on a loaded machine took
+more than 1 s: only a real stall should end a wait)."""
+
+LOSSY_LOCKSTEP_TIMEOUT = 0.5
+"""The wait bound with emulated packet loss, wall s. There a wait that expires is almost
+always not a stall but a deadlock the loss made: more packets lost in a row than the loss
+margin covers, so the fleet waits for a setpoint the service cannot compute without the
+telemetry the fleet will only send once it steps. Nothing arrives however long one waits;
+at 20 % loss such runs lasted 5 s each, 270 s of wall time for 60 s of flight. A wait
+that expires spuriously under load only lets that step run uncoupled (counted)."""
 
 _LOSS_MARGIN = 2
 """Lockstep with packet loss: extra steps of lead and horizon, so a step waits out a lost
@@ -162,9 +182,7 @@ async def fly(
         fleet_kw["signing_key"] = load_key(opt.signing_key)
     engine = SitlEngine(FleetConfig.from_scenario(sc, **fleet_kw), clock, lockstep=opt.lockstep)
     sitl_target = opt.vehicle_port if opt.emulate else opt.gcs_port
-    server = SitlServer(
-        engine, target=("127.0.0.1", sitl_target), lockstep_timeout=opt.lockstep_timeout
-    )
+    server = SitlServer(engine, target=("127.0.0.1", sitl_target), lockstep_timeout=opt.wait_bound)
     lead, horizon = lockstep_margins(sc, opt)
     svc = FormationService(
         sc,
@@ -179,7 +197,7 @@ async def fly(
             lockstep=opt.lockstep,
             lockstep_lead=lead,
             lockstep_horizon=horizon,
-            lockstep_timeout=opt.lockstep_timeout,
+            lockstep_timeout=opt.wait_bound,
             lockstep_hold=opt.lockstep_hold,
             requested_speed=opt.pace,
             # a fleet without its setpoint clamp is the offline plant: the service's guard
