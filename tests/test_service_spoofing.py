@@ -199,9 +199,16 @@ def test_spoofed_telemetry_is_refused_and_the_honest_fleet_keeps_its_formation(b
     assert mine["future"] >= 9 and mine["non_finite"] >= 6, mine
     assert mine["range"] + mine["teleport"] >= 6 and mine["home_change"] >= 3, mine
     assert res.summary()["telemetry_rejected"] == rej
-    assert res.summary()["setpoints_guarded"] == 0  # the law itself never needed the guard
+    # the attack made the guard change no setpoint: only the speed band fires, as in the
+    # flight without the attack (the law's hard turns right after the lockstep takeover ask
+    # for a few speed references beyond v_max, which the guard scales into the band)
+    guard, guard_b = res.extra["setpoint_guard"]["total"], base.extra["setpoint_guard"]["total"]
+    assert all(v == 0 for k, v in guard.items() if k != "speed"), guard
+    assert all(v == 0 for k, v in guard_b.items() if k != "speed"), guard_b
+    assert guard["speed"] <= guard_b["speed"] + sc.n, (guard, guard_b)
     m = seen["metrics"]
-    assert m["telemetry_rejected"]["peer"] > 0 and m["setpoints_guarded"] == 0
+    assert m["telemetry_rejected"]["peer"] > 0
+    assert m["setpoints_guarded"] <= res.summary()["setpoints_guarded"]
     assert m["links"][TARGET_LINK]["rejected"] >= 24, m["links"]
     # the stream that was turned off came back: re-requested while heartbeats flowed
     victim = links[STREAM_VICTIM]
