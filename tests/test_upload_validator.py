@@ -47,7 +47,9 @@ def test_valid_invalid_timeout_and_a_dead_worker():
             out["after"] = (await v.validate(GOOD, "up", flying=flying)).name
             # a worker killed from outside (OOM killer, a bug) in the middle of a validation
             task = asyncio.create_task(v.validate(slow_mission(), "up", flying=flying))
-            await asyncio.sleep(0.3)
+            async with asyncio.timeout(20.0):  # until the worker has it in hand
+                while not v.started:  # noqa: ASYNC110 - a flag set by the exchange thread
+                    await asyncio.sleep(0.005)
             v._proc.kill()
             with pytest.raises(MissionError) as dead:
                 await task
@@ -57,6 +59,10 @@ def test_valid_invalid_timeout_and_a_dead_worker():
             v._proc.kill()
             v._proc.join(5)
             out["restarted"] = (await v.validate(GOOD, "up", flying=flying)).name
+            # killed and at once asked again, before its death is seen: a fresh worker
+            # serves it (the old pipe is never reused)
+            v._proc.kill()
+            out["unreaped"] = (await v.validate(GOOD, "up", flying=flying)).name
         finally:
             v.close()
 
@@ -67,4 +73,4 @@ def test_valid_invalid_timeout_and_a_dead_worker():
     assert out["restarts"] == 1
     assert out["after"] == "paper-section4"
     assert "the validation worker died" in out["dead"][0]
-    assert out["again"] == out["restarted"] == "paper-section4"
+    assert out["again"] == out["restarted"] == out["unreaped"] == "paper-section4"

@@ -15,6 +15,7 @@ import asyncio
 import logging
 import multiprocessing
 from multiprocessing.connection import Connection
+from time import monotonic as _monotonic
 from typing import TYPE_CHECKING
 
 from gcs.errors import MissionError
@@ -39,6 +40,10 @@ def _worker(conn: Connection) -> None:
             return
         if request is None:
             return
+        try:  # the daemon knows from here on that this request is being validated
+            conn.send(("started", None))
+        except (OSError, ValueError):
+            return
         text, source, allow_disconnected, flying = request
         try:
             sc = load_mission_text(
@@ -55,6 +60,14 @@ def _worker(conn: Connection) -> None:
             return
 
 
+class _NotStartedError(Exception):
+    """The worker ended before it took a request in hand."""
+
+    def __init__(self, cause: BaseException) -> None:
+        super().__init__(repr(cause))
+        self.cause = cause
+
+
 class UploadValidator:
     """One validation worker process; ``await validate(...)`` never blocks the event loop."""
 
@@ -65,11 +78,29 @@ class UploadValidator:
         self._proc: multiprocessing.process.BaseProcess | None = None
         self._conn: Connection | None = None
         self._lock = asyncio.Lock()
+        self.started = False
+        """The worker has taken the request in hand (a death from here on refuses it)."""
+
+    def _usable(self) -> bool:
+        """The worker is alive and idle: nothing (no EOF, no stale reply) on its pipe."""
+        proc, conn = self._proc, self._conn
+        if proc is None or conn is None or not proc.is_alive():
+            return False
+        try:
+            return not conn.poll(0)
+        except (OSError, ValueError):
+            return False
 
     def start(self) -> None:
-        """Start the worker now (it takes about a second to import the mission stack)."""
-        if self._proc is not None and self._proc.is_alive():
+        """Start the worker now (it takes about a second to import the mission stack).
+
+        A worker that died, was killed (even if not yet reaped), or left anything on its
+        pipe is replaced: its pipe is never used again."""
+        if self._usable():
             return
+        old = self._kill()
+        if old is not None:
+            old.join(timeout=5)
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(target=_worker, args=(child,), name="upload-validator")
         proc.daemon = True
@@ -99,12 +130,23 @@ class UploadValidator:
         if proc is not None:
             proc.join(timeout=5)
 
-    def _exchange(self, request: tuple, timeout: float) -> tuple[str, object] | None:
-        """Blocking: send, wait at most ``timeout``, receive (run in a thread)."""
-        conn = self._conn
-        assert conn is not None
-        conn.send(request)
-        if not conn.poll(timeout):
+    def _exchange(self, conn: Connection, request: tuple, timeout: float):
+        """Blocking: send, wait at most ``timeout`` in all, receive (run in a thread).
+
+        None on a timeout. A worker that dies before it took the request in hand (killed
+        between two uploads, its death not yet seen) raises :class:`_NotStartedError`."""
+        deadline = _monotonic() + timeout
+        try:
+            conn.send(request)
+            if not conn.poll(timeout):
+                return None
+            kind, _ = conn.recv()
+        except (EOFError, OSError) as err:
+            raise _NotStartedError(err) from None
+        if kind != "started":
+            raise _NotStartedError(RuntimeError(f"unexpected {kind!r} from the worker"))
+        self.started = True
+        if not conn.poll(max(0.0, deadline - _monotonic())):
             return None
         return conn.recv()
 
@@ -118,15 +160,34 @@ class UploadValidator:
     ) -> Scenario:
         """The compiled mission, or :class:`MissionError` with its issues (a timeout and a
         dead worker are issues too)."""
+        try:
+            return await self._validate(text, source, allow_disconnected, flying)
+        finally:
+            self.started = False
+
+    async def _validate(self, text, source, allow_disconnected, flying) -> Scenario:
         async with self._lock:
-            self.start()
             request = (text, source, allow_disconnected, flying)
+            self.started = False
             try:
-                reply = await asyncio.to_thread(self._exchange, request, self.timeout)
+                for attempt in range(2):
+                    # a worker found dead before it took the request in hand is replaced
+                    # and the request sent once more, to a fresh worker
+                    await asyncio.to_thread(self.start)
+                    conn = self._conn
+                    assert conn is not None
+                    try:
+                        reply = await asyncio.to_thread(self._exchange, conn, request, self.timeout)
+                        break
+                    except _NotStartedError as err:
+                        if attempt:
+                            raise err.cause from None
+                        log.warning("validation worker gone (%r): restarting it", err.cause)
+                        await self._restart()
             except asyncio.CancelledError:
                 self._kill()  # its reply must not answer the next upload
                 raise
-            except (EOFError, OSError) as err:
+            except (EOFError, OSError, RuntimeError) as err:
                 await self._restart()
                 raise MissionError(
                     [f"{source}:0: (file): the validation worker died ({err!r}); refused"]
