@@ -168,9 +168,11 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
         if broker_up(port):
             break
         time.sleep(0.1)
-    fleet = "restart"
+    fleet = f"restart-{uuid.uuid4().hex[:8]}"
     seen = {"before": 0, "after": 0}
-    sc = with_overrides(near_formation(section4()), duration=45.0)
+    # long enough for the bridge's jittered backoff (0.5 s doubling) to reach the
+    # restarted broker on a loaded machine: its retry may come several wall seconds late
+    sc = with_overrides(near_formation(section4()), duration=75.0)
 
     async def probe(engine, svc, clock):
         nonlocal broker
@@ -183,19 +185,27 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
                         async for _ in c.messages:
                             seen[key] += 1
 
+        async def wait_up():
+            for _ in range(100):
+                if await asyncio.to_thread(broker_up, port):
+                    return
+                await asyncio.sleep(0.1)
+
         while svc.t0 is None:
             await clock.sleep(0.2)
         await count("before", 1.0)
         broker.terminate()
-        broker.wait(timeout=5)
+        await asyncio.to_thread(broker.wait, 5)  # not on the loop: the flight goes on
         seen["down_at"] = svc.mission_time()
         await clock.sleep(6.0)  # the flight goes on without a broker
+        assert not svc.mqtt.connected  # the bridge noticed the lost broker
         broker = start()
-        for _ in range(50):
-            if broker_up(port):
-                break
-            await asyncio.sleep(0.1)
-        await clock.sleep(6.0)  # reconnect with backoff
+        await wait_up()
+        # the bridge reconnects on its own (bounded: the flight is 25 wall s long)
+        async with asyncio.timeout(12.0):
+            while svc.mqtt.connects < 2 or not svc.mqtt.connected:  # noqa: ASYNC110
+                await asyncio.sleep(0.1)
+        seen["reconnected_at"] = svc.mission_time()
         await count("after", 1.5)
         seen["connects"] = svc.mqtt.connects
 
