@@ -289,9 +289,12 @@ def test_a_vehicle_rebooted_mid_flight_is_resynchronised_within_3_s():
     assert [e["vehicle"] for e in res.extra["events"] if e["event"] == "reboot"] == [who + 1]
     out["audit"].check(sc)
     assert res.times[-1] > DURATION - 1.0
-    # the fleet flies as the same flight (same proxy) without the reboot
-    gap_base = twin_gap(sc, base["result"], after=REBOOT_AT)
-    gap = twin_gap(sc, res, after=REBOOT_AT)
+    # once re-synchronised (< 3 s, asserted above) and settled, the fleet flies as the
+    # same flight (same proxy) without the reboot; the transient while the vehicle's
+    # samples are refused as stale is load-dependent on the wall clock (0.4-3 m measured)
+    settled = REBOOT_AT + 5.0
+    gap_base = twin_gap(sc, base["result"], after=settled)
+    gap = twin_gap(sc, res, after=settled)
     print(
         f"re-synchronised {took:.2f} s after the reboot; formation gap to the offline "
         f"twin: rebooted {gap:.3f} m, baseline {gap_base:.3f} m"

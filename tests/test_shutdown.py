@@ -56,21 +56,29 @@ def start(*args: str) -> subprocess.Popen:
 
 def wait_line(proc: subprocess.Popen, text: str, timeout: float = 60.0) -> str:
     """Read stderr until a line containing ``text`` (the process is then past its start-up:
-    a signal during the imports would only meet Python's default handlers)."""
+    a signal during the imports would only meet Python's default handlers).
+
+    Reads the raw descriptor: a buffered ``readline`` may pull the wanted line into
+    Python's buffer together with the one before it, after which ``select`` on the
+    descriptor never fires again for it."""
+    import os
     import select
 
-    seen = []
+    fd = proc.stderr.fileno()
+    seen = b""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        ready, _, _ = select.select([proc.stderr], [], [], 0.2)
+        ready, _, _ = select.select([fd], [], [], 0.2)
         if ready:
-            line = proc.stderr.readline()
-            if not line:
+            chunk = os.read(fd, 65536)
+            if not chunk:
                 break
-            seen.append(line)
-            if text in line:
-                return "".join(seen)
-    pytest.fail(f"no {text!r} on stderr within {timeout} s:\n{''.join(seen)[-3000:]}")
+            seen += chunk
+            if text.encode() in seen:
+                return seen.decode(errors="replace")
+    pytest.fail(
+        f"no {text!r} on stderr within {timeout} s:\n{seen.decode(errors='replace')[-3000:]}"
+    )
 
 
 def stop(

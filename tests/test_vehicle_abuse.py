@@ -268,7 +268,7 @@ def test_implausible_setpoints_and_takeoff_altitudes_are_refused() -> None:
     eng = mc()
     assert ack_of(send(eng, 0, CommandLong(1, 1, MavCmd.NAV_TAKEOFF, 0, *[NAN] * 6, 3e38)))
     assert eng.rx_stats()["command_refused"] == 1
-    for x, vx in ((1e7, 0.0), (0.0, 3e38), (0.0, 1e4)):
+    for x, vx in ((1e7, 0.0), (0.0, 3e38), (0.0, 1e5)):  # beyond MAX_SPEED (1e4 m/s)
         mask = 0x0DF8 if vx == 0.0 else 0x0DC7
         send(
             eng, 0, SetPositionTargetLocalNed(0, 1, 1, 1, mask, x, 0, -10, vx, 0, 0, 0, 0, 0, 0, 0)
