@@ -180,3 +180,79 @@ class LagEstimator:
         upd = m * self.score + (1 - m) * err
         self.score = np.where(mask[:, None], upd, self.score)
         self.seen += mask
+
+
+def predict_path(
+    predictor: Predictor,
+    state: np.ndarray,
+    t_state: np.ndarray,
+    steps: int,
+    history: RefsHistory,
+    fallback: np.ndarray,
+    follows: np.ndarray,
+    lag: np.ndarray | None = None,
+) -> np.ndarray:
+    """Every vehicle's predicted states on its own step grid (n, steps + 1, 6): row q is
+    the state at ``t_state + q·Δt``, stepped one Eq. 5 step at a time under the
+    references it was sent (as :func:`replay`; ``fallback`` where it does not follow them
+    or the history is too short, ``lag`` steps of uplink lag). Vehicles without a sample
+    (``t_state`` not finite) give NaN."""
+    dt = predictor.dt
+    n = state.shape[0]
+    veh = np.arange(n)
+    phi1 = predictor.phi_t[1][veh]
+    gam1 = predictor.gam_t[1][veh]
+    known = np.isfinite(t_state)
+    t0 = np.where(known, t_state, 0.0)
+    shift = 0.0 if lag is None else lag * dt
+    path = np.empty((n, steps + 1, 6))
+    x = np.where(known[:, None], state, np.nan)
+    path[:, 0] = x
+    for q in range(steps):
+        refs = history.at(t0 + q * dt - shift, fallback)
+        refs = np.where(follows[:, None], refs, fallback)
+        x = np.einsum("ni,nij->nj", x, phi1) + np.einsum("ni,nij->nj", refs, gam1)
+        path[:, q + 1] = x
+    return path
+
+
+def read_ahead(tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """States (E, 6) of vehicles ``who`` at times ``at``: the received samples where
+    ``at`` lies within them (:meth:`gcs.core.tracks.TrackStore.read`), the predicted
+    ``path`` (:func:`predict_path` from each vehicle's newest sample) past the newest
+    one, instead of extrapolating at constant velocity.
+
+    Why: the formation service reads neighbour j at t − τ_ij(t), later than j's newest
+    sample whenever the downlink delay exceeds τ_ij (10× the paper's delays put 0.7 s
+    on the downlink, τ_ij stays the mission's). A constant-velocity extrapolation over
+    0.7 s misses metres in a turn; the service knows every reference j was sent, so j's
+    own model predicts it as exactly as the service predicts each vehicle's own state.
+    Between two path points the read is cubic Hermite, as between samples.
+    """
+    out, _ = tracks.read(who, at)
+    t_n = tracks.latest_time[who]
+    past = np.isfinite(t_n) & (at > t_n)
+    if not past.any():
+        return out
+    w = who[past]
+    rel = (at[past] - t_n[past]) / dt
+    steps = path.shape[1] - 1
+    q0 = np.clip(np.floor(rel).astype(np.intp), 0, max(steps - 1, 0))
+    a = path[w, q0]
+    if steps == 0:
+        b = a.copy()
+        b[:, :3] += dt * a[:, 3:]
+    else:
+        b = path[w, q0 + 1]
+    th = (rel - q0)[:, None]
+    beyond = th > 1.0  # past the path's end: constant velocity from its last point
+    th_c = np.minimum(th, 1.0)
+    th2 = th_c * th_c
+    h01 = th2 * (3.0 - 2.0 * th_c)
+    h11 = th2 * (th_c - 1.0) * dt
+    h10 = h11 + (th_c - th2) * dt
+    pos = a[:, :3] + h01 * (b[:, :3] - a[:, :3]) + h10 * a[:, 3:] + h11 * b[:, 3:]
+    vel = a[:, 3:] + th_c * (b[:, 3:] - a[:, 3:])
+    pos = np.where(beyond, pos + (th - 1.0) * dt * vel, pos)
+    out[past] = np.concatenate([pos, vel], axis=1)
+    return out

@@ -53,7 +53,15 @@ import numpy as np
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
-from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
+from gcs.core.predict import (
+    LagEstimator,
+    Predictor,
+    RefsHistory,
+    predict_path,
+    read_ahead,
+    replay,
+    steady_refs,
+)
 from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
 from gcs.errors import ConfigError, FormationError, LinkTimeoutError
@@ -663,12 +671,10 @@ class FormationService:
         e = ctl.edges
         ages = ctl.row_ages(tau_cmd) if opt.inject_delays else np.zeros(e.rows)
         s = t_cmd - ages
-        reads, _ = self.tracks.read(e.src, s)
-        reads = np.nan_to_num(reads)
+        reads = np.nan_to_num(self._read_tracks(e.src, s, t_cmd))
         state = self._predict(t_cmd)
         cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self._links_now(tau_cmd, alive))
-        self._sent.push(t, cmd.refs)
-        self._send_refs(t, cmd.refs, alive)
+        self._sent.push(t, self._send_refs(t, cmd.refs, alive))
         if self.ticks % self._metrics_stride == 0:
             self._metrics(t, tau)
         self.ticks += 1
@@ -685,6 +691,25 @@ class FormationService:
         return replay(
             self._predictor, newest, t_s, t_cmd, self._sent, steady, self.engaged, self._lag.lag
         )
+
+    def _read_tracks(self, who: np.ndarray, at: np.ndarray, t_cmd: float) -> np.ndarray:
+        """States of ``who`` at ``at``: the samples, and past each vehicle's newest one its
+        model prediction under the references it was sent (``gcs.core.predict.read_ahead``),
+        not a constant-velocity extrapolation."""
+        t_n = self.tracks.latest_time
+        fin = np.isfinite(t_n)
+        if not fin.any():
+            return self.tracks.read(who, at)[0]
+        dt = self.scenario.dt
+        reach = math.ceil((t_cmd - float(t_n[fin].min())) / dt - 1e-9) + 1
+        steps = min(max(reach, 1), self._predictor.max_steps)
+        ap = self.scenario.autopilot
+        newest = self.tracks.latest_state()
+        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
+        path = predict_path(
+            self._predictor, newest, t_n, steps, self._sent, steady, self.engaged, self._lag.lag
+        )
+        return read_ahead(self.tracks, path, dt, who, at)
 
     def _observe_lag(self) -> None:
         """Feed every vehicle's newest step (two consecutive samples) to the lag estimator."""
@@ -732,17 +757,27 @@ class FormationService:
 
     def _send_refs(
         self, t: float, refs: np.ndarray, alive: np.ndarray, engage: bool = True
-    ) -> None:
+    ) -> np.ndarray:
         """Send references (n, 3) ENU as velocity + altitude setpoints (one vectorised
         encode for the fleet); ask for OFFBOARD where a live vehicle is not in it yet
-        (unless ``engage`` is False: while stopping)."""
+        (unless ``engage`` is False: while stopping).
+
+        Returns the references the vehicles fly from now on (n, 3), which the replay
+        must use: what was sent, after the last guard, and the last ones sent where
+        nothing went out (a vehicle holds its setpoint). Recording the law's output
+        instead made every guarded speed reference a prediction error that grew over
+        the replay horizon (10x the paper's delays: 80 steps, and acceleration
+        exceedances)."""
         opt = self.opt
         home_up = self._home_up()
         send = alive & np.isfinite(home_up)
         # the last guard: nothing non-finite or outside the mission's limits goes out
         now_state, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t))
+        wanted = refs
         refs, ok = self.guard.check(refs, now_state, home_up, send)
         send &= ok
+        held = self._sent.refs[-1] if np.isfinite(self._sent.times[-1]) else wanted
+        flown = np.where(send[:, None], refs, held)
         idx = np.nonzero(send)[0]
         if idx.size:
             enc = self.encoder
@@ -775,6 +810,7 @@ class FormationService:
             busy = i in self._engaging and not self._engaging[i].done()
             if not offboard and not busy and (opt.reengage or self.t0 is None):
                 self._engaging[i] = self._tg.create_task(self._engage(i), name=f"engage-{i}")
+        return flown
 
     def _home_up(self) -> np.ndarray:
         """Each vehicle's home height in the common frame (n,), NaN where unknown."""
@@ -834,8 +870,7 @@ class FormationService:
             self._observe_lag()
             hold = self._predict(t)
             refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._sent.push(t, refs)
-            self._send_refs(t, refs, np.ones(self.n, dtype=bool))
+            self._sent.push(t, self._send_refs(t, refs, np.ones(self.n, dtype=bool)))
             t = await self._next_tick(t + dt)
         log.info("uplink lag per vehicle (steps): %s", self._lag.lag.tolist())
         t0 = t
@@ -1131,8 +1166,7 @@ class FormationService:
         while True:
             hold = self._predict(t)
             refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._sent.push(t, refs)
-            self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False)
+            self._sent.push(t, self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False))
             t = await self._next_tick(t + self.scenario.dt)
 
     async def hold_all(self, timeout: float = 1.5) -> None:
