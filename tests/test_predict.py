@@ -71,3 +71,79 @@ def test_lag_estimator_recovers_each_vehicles_lag():
         est.update(p, x, np.full(n, t), nxt, h, np.zeros((n, 3)), np.ones(n, bool))
         x = nxt
     assert est.lag.tolist() == true_lag.tolist()
+
+
+def test_predict_path_is_the_replay_at_every_step():
+    from gcs.core.predict import predict_path
+
+    rng = np.random.default_rng(5)
+    n = 4
+    p = Predictor(*TAUS, DT, n, max_steps=60)
+    h = history_of(n, 120, rng)
+    x0 = rng.normal(0, 10, (n, 6))
+    t0 = np.array([1.0, 1.02, 0.95, 1.1])
+    lag = np.array([0, 1, 2, 0])
+    follows = np.array([True, True, False, True])
+    fb = rng.normal(0, 5, (n, 3))
+    path = predict_path(p, x0, t0, 50, h, fb, follows, lag)
+    assert path.shape == (n, 51, 6)
+    for m in (0, 1, 7, 50):
+        for i in range(n):
+            target = t0[i] + m * DT
+            want = replay(p, x0, t0, target, h, fb, follows, lag)
+            if follows[i]:
+                np.testing.assert_allclose(path[i, m], want[i], atol=1e-9)
+    # a vehicle not following flies its fallback references under the model (not the
+    # constant-velocity shortcut replay uses): stepping the plant gives the same
+    d = discretise(*TAUS, DT, 1)
+    x = x0[2][None].copy()
+    for _ in range(50):
+        x = step(x, fb[2][None], d)
+    np.testing.assert_allclose(path[2, 50], x[0], atol=1e-9)
+    # no sample: NaN
+    t_none = t0.copy()
+    t_none[1] = -np.inf
+    assert np.isnan(predict_path(p, x0, t_none, 5, h, fb, follows, lag)[1]).all()
+
+
+def test_reads_past_the_newest_sample_follow_the_model_not_a_straight_line():
+    """A vehicle in a turn, its samples 0.7 s old (10x the paper's downlink delay): reading
+    it at 'now' from the predicted path is the true state, a constant-velocity
+    extrapolation is metres off."""
+    from gcs.core.predict import predict_path, read_ahead
+    from gcs.core.tracks import TrackStore
+
+    n = 1
+    taus = (1.0, 0.3, 0.5)
+    d = discretise(*taus, DT, 1)
+    p = Predictor(*taus, DT, n, max_steps=100)
+    h = RefsHistory(n, depth=200)
+    tracks = TrackStore(n)
+    x = np.array([[0.0, 0.0, 100.0, 50.0, 0.0, 0.0]])
+    truth = []
+    for k in range(150):  # a coordinated turn at 0.3 rad/s, climbing
+        t = k * DT
+        psi = 0.3 * t
+        r = np.array([[50 * np.cos(psi), 50 * np.sin(psi), 100.0 + 5 * t]])
+        h.push(t, r)
+        truth.append((t, x[0].copy()))
+        if k <= 80:
+            tracks.add(0, t, x[0])
+        x = step(x, r, d)
+    t_n = float(tracks.latest_time[0])
+    assert t_n == 80 * DT
+    path = predict_path(
+        p, tracks.latest_state(), tracks.latest_time, 70, h, np.zeros((1, 3)), np.ones(1, bool)
+    )
+    who = np.zeros(4, dtype=np.intp)
+    at = np.array([0.5, 0.8, 1.2, 1.485])  # within the samples, at the newest, ahead
+    got = read_ahead(tracks, path, DT, who, at)
+    inside, _ = tracks.read(who[:2], at[:2])
+    np.testing.assert_array_equal(got[:2], inside)
+    true_12 = truth[120][1]
+    np.testing.assert_allclose(got[2], true_12, atol=1e-9)
+    # between two grid points: cubic Hermite of the predicted path, mm-close to the truth
+    mid = 0.5 * (truth[148][1][:3] + truth[149][1][:3])
+    assert np.linalg.norm(got[3, :3] - mid) < 1e-3
+    straight, _ = tracks.read(who[2:3], at[2:3])
+    assert np.linalg.norm(straight[0, :3] - true_12[:3]) > 0.5  # what the old read missed (0.4 s)

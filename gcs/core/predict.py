@@ -200,19 +200,22 @@ def predict_path(
     dt = predictor.dt
     n = state.shape[0]
     veh = np.arange(n)
-    phi1 = predictor.phi_t[1][veh]
-    gam1 = predictor.gam_t[1][veh]
     known = np.isfinite(t_state)
     t0 = np.where(known, t_state, 0.0)
-    shift = 0.0 if lag is None else lag * dt
+    if lag is not None:
+        t0 = t0 - lag * dt
+    # every step's references at once (n, steps, 3), then their input to the state
+    refs = history.at(t0[:, None] + np.arange(steps) * dt, fallback)
+    refs = np.where(follows[:, None, None], refs, fallback[:, None, :])
+    drive = np.matmul(refs, predictor.gam_t[1][veh])  # (n, steps, 6)
+    phi1 = predictor.phi_t[1][veh]  # (n, 6, 6)
     path = np.empty((n, steps + 1, 6))
-    x = np.where(known[:, None], state, np.nan)
-    path[:, 0] = x
+    x = np.where(known[:, None], state, np.nan)[:, None, :]  # (n, 1, 6)
+    path[:, 0] = x[:, 0]
     for q in range(steps):
-        refs = history.at(t0 + q * dt - shift, fallback)
-        refs = np.where(follows[:, None], refs, fallback)
-        x = np.einsum("ni,nij->nj", x, phi1) + np.einsum("ni,nij->nj", refs, gam1)
-        path[:, q + 1] = x
+        x = np.matmul(x, phi1)
+        x += drive[:, q : q + 1]
+        path[:, q + 1] = x[:, 0]
     return path
 
 

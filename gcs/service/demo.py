@@ -99,10 +99,14 @@ telemetry the fleet will only send once it steps. Nothing arrives however long o
 at 20 % loss such runs lasted 5 s each, 270 s of wall time for 60 s of flight. A wait
 that expires spuriously under load only lets that step run uncoupled (counted)."""
 
-_LOSS_MARGIN = 2
-"""Lockstep with packet loss: extra steps of lead and horizon, so a step waits out a lost
-packet only when 3 in a row are lost (more margin lengthens the control loop: at 10x the
-paper's delays a margin of 6 no longer converged)."""
+_LOSS_MARGIN = 6
+"""Lockstep with packet loss: extra steps of lead and horizon, so a tick waits (bounded,
+:data:`LOSSY_LOCKSTEP_TIMEOUT`) only when a vehicle's telemetry is lost 7 times in a row
+(0.2^7: about one wait per 80,000 vehicle-steps at 20 % loss). With a margin of 2 (3 in a
+row, 0.8 %) 20 % loss cost ~700 such waits and 364 s of wall time for 150 s of flight. A
+longer loop costs nothing since neighbour reads past the newest sample follow the model
+(gcs.core.predict.read_ahead); before that, a margin of 6 no longer converged at 10x the
+paper's delays."""
 
 
 def lockstep_margins(sc: Scenario, opt: DemoOptions) -> tuple[int, int]:
@@ -199,6 +203,8 @@ async def fly(
             lockstep_horizon=horizon,
             lockstep_timeout=opt.wait_bound,
             lockstep_hold=opt.lockstep_hold,
+            # a lost setpoint leaves the previous one in force for a second step
+            timing_robust=True if opt.emulate and opt.loss > 0 else None,
             requested_speed=opt.pace,
             # a fleet without its setpoint clamp is the offline plant: the service's guard
             # then passes the law's out-of-band speed references too (ServiceOptions)

@@ -89,9 +89,13 @@ offline. In lockstep a setpoint takes effect exactly at the step it is for, so t
 flies the plain law there (:func:`controller_options`), the offline simulator's default."""
 
 
-def controller_options(lockstep: bool) -> dict:
-    """The controller options of a service run (:data:`CONTROLLER_OPTIONS` unless lockstep)."""
-    return {} if lockstep else dict(CONTROLLER_OPTIONS)
+def controller_options(lockstep: bool, timing_robust: bool | None = None) -> dict:
+    """The controller options of a service run: :data:`CONTROLLER_OPTIONS` on the wall
+    clock, the plain law in lockstep; ``timing_robust`` True or False says so explicitly
+    (lockstep over lossy links: a lost setpoint leaves the previous one in force a second
+    step, which is the robust set's held case)."""
+    robust = (not lockstep) if timing_robust is None else timing_robust
+    return dict(CONTROLLER_OPTIONS) if robust else {}
 
 
 STALL_WARNING = 0.25
@@ -189,6 +193,10 @@ class ServiceOptions:
     """Lockstep: longest wait (wall s) for a tick's telemetry; an expiry is an overrun."""
     requested_speed: float | None = None
     """The sim/wall speed asked for (for the achieved-speed warning); None: no check."""
+    timing_robust: bool | None = None
+    """Setpoints feasible also one step early or late or held two steps
+    (:data:`CONTROLLER_OPTIONS`); None: on the wall clock, not in lockstep. ``gcs demo``
+    turns it on in lockstep with emulated loss."""
 
 
 class MissionTimeFilter(logging.Filter):
@@ -884,7 +892,7 @@ class FormationService:
             opt.mode,
             opt.projection,
             self.tau0,
-            **controller_options(opt.lockstep),
+            **controller_options(opt.lockstep, opt.timing_robust),
         )
         self._persist_mission(sc)
         log.info(
@@ -1085,7 +1093,7 @@ class FormationService:
             self.opt.mode,
             self.opt.projection,
             0.0,
-            **controller_options(self.opt.lockstep),
+            **controller_options(self.opt.lockstep, self.opt.timing_robust),
         )
         self._links_cache.clear()
         self.switches.append({"t": t - self.t_first, "mission": sc.name})
