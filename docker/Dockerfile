@@ -19,6 +19,7 @@ ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY fcbase ./fcbase
 COPY gcs ./gcs
 COPY protocol ./protocol
 COPY vehicle_sim ./vehicle_sim

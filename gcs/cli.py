@@ -13,7 +13,7 @@ import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
-from gcs.errors import FormationError
+from fcbase.errors import FormationError
 
 log = logging.getLogger("gcs")
 

@@ -21,9 +21,6 @@ from typing import Literal
 
 import numpy as np
 
-G0 = 9.81
-"""Standard gravity used to convert limits written in g (docs/paper.md: g = 9.81 m/s²)."""
-
 Mode = Literal["corrected", "paper", "basic"]
 Projection = Literal["tangential", "paper", "off"]
 Pinning = Literal["altitude", "all", "none"]

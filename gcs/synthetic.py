@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
+from fcbase.units import G0
 from gcs.scenario import (
-    G0,
     Autopilot,
     DelayClass,
     Gains,

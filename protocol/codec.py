@@ -28,7 +28,7 @@ What the codec guarantees, and what it leaves to its callers (tested by
 
 * ``Decoder.decode`` never raises, whatever the bytes; every input it drops is counted
   in exactly one :class:`DecodeCounters` field (``errors`` is their sum).
-* The encoders raise only :class:`gcs.errors.ProtocolError` (a ``ValueError``) for a
+* The encoders raise only :class:`fcbase.errors.ProtocolError` (a ``ValueError``) for a
   message that does not fit the wire (a caller's bug), and the signer only
   ``ProtocolError`` for bytes that are not one unsigned MAVLink 2 frame.
 * It does **not** validate semantics. A float field decodes to whatever the sender put
@@ -50,7 +50,7 @@ from typing import Any, Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as _dialect
 
-from gcs.errors import ProtocolError
+from fcbase.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, GenericMessage, Message
 from protocol.signing import SignatureResult, Signer
 
@@ -594,7 +594,7 @@ class BatchEncoder:
     broadcast), in MAVLink units; missing fields are zero. Out-of-range integers in
     integer arrays wrap as numpy casts do, so callers clip where it matters; a value
     numpy refuses to cast (a Python int out of range, NaN into an integer field, a wrong
-    shape, an unknown field) raises :class:`gcs.errors.ProtocolError`.
+    shape, an unknown field) raises :class:`fcbase.errors.ProtocolError`.
     """
 
     def __init__(self, msg: type[Message] | str, *, signer: Signer | None = None) -> None:

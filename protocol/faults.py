@@ -33,7 +33,7 @@ from typing import Literal
 
 import numpy as np
 
-from gcs.errors import ConfigError
+from fcbase.errors import ConfigError
 
 __all__ = [
     "DOWNLINK",

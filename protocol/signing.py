@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.errors import ConfigError, ProtocolError
+from fcbase.errors import ConfigError, ProtocolError
 from protocol.clock import WallClock
 
 __all__ = [

@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as pm
 
-from gcs.errors import ProtocolError
+from fcbase.errors import ProtocolError
 from protocol import codec
 from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.messages import MESSAGE_TYPES, GenericMessage, LocalPositionNed, Message

@@ -412,7 +412,7 @@ def test_dockerfile_is_a_python_m_image_run_by_a_non_root_user(compose):
 def test_the_ignore_file_keeps_the_packages_and_drops_the_rest(compose):
     for dockerfile in _dockerfiles(compose):
         patterns = ignore_patterns(dockerfile)
-        for pkg in ("gcs", "protocol", "vehicle_sim"):
+        for pkg in ("fcbase", "gcs", "protocol", "vehicle_sim"):
             for f in (ROOT / pkg).rglob("*"):
                 rel = f.relative_to(ROOT).as_posix()
                 if f.is_file() and "__pycache__" not in rel:

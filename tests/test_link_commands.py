@@ -12,8 +12,8 @@ import asyncio
 import numpy as np
 import pytest
 
+from fcbase.errors import LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
-from gcs.errors import LinkTimeoutError
 from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
 from protocol.clock import SimClock
 from protocol.codec import Decoder, Encoder

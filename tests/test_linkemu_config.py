@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from gcs.errors import ConfigError
+from fcbase.errors import ConfigError
 from protocol import faults as fm
 from protocol.linkemu import LinkEmulator, config_from_mapping, load_config, parse_config
 from protocol.linkemu.cli import apply_flags, build_parser, load_from_args, main

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs.errors import ConfigError, FormationError
+from fcbase.errors import ConfigError, FormationError
 from protocol import faults as fm
 from protocol.faults import Channel, DirectionFaults, FaultModel, GilbertElliott, Jitter
 
@@ -64,7 +64,7 @@ def test_faults_module_is_pure():
         "dataclasses",
         "typing",
         "numpy",
-        "gcs.errors",
+        "fcbase.errors",
     }
 
 

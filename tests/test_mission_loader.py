@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.errors import FormationError
+from fcbase.errors import FormationError
+from fcbase.units import G0, Dimension, QuantityError, parse_quantity
 from gcs.mission import MissionError, load_mission, load_mission_text
-from gcs.mission.units import Dimension, QuantityError, parse_quantity
-from gcs.scenario import G0, Scenario
+from gcs.scenario import Scenario
 
 MISSIONS = Path(__file__).resolve().parent.parent / "missions"
 SECTION4 = MISSIONS / "paper-section4.yaml"

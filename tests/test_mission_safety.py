@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from fcbase.errors import MissionError
+from fcbase.yamlsource import MAX_ALIASES, MAX_DEPTH, MAX_NODES
 from gcs.cli import main
-from gcs.errors import MissionError
 from gcs.mission import FlightConstraints, load_mission, load_mission_text
-from gcs.mission.yamlsource import MAX_ALIASES, MAX_DEPTH, MAX_NODES
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 GOOD = (MISSIONS / "paper-section4.yaml").read_text(encoding="utf-8")

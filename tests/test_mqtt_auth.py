@@ -24,8 +24,8 @@ from pathlib import Path
 
 import pytest
 
+from fcbase.errors import ConfigError
 from gcs.cli import main
-from gcs.errors import ConfigError
 from gcs.mission import load_mission
 from gcs.service.mqtt import MqttBridge, MqttSettings, validate_fleet
 from gcs.service.service import FormationService, ServiceOptions

@@ -9,10 +9,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fcbase.units import G0
 from gcs.core.controller import FormationController
 from gcs.core.inversion import Inversion
 from gcs.core.robust import project_robust
-from gcs.scenario import G0, Limits
+from gcs.scenario import Limits
 from vehicle_sim.model import discretise, step
 
 DT = 0.01

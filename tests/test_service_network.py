@@ -210,7 +210,7 @@ def test_signed_links_fly_and_unsigned_vehicles_are_refused(tmp_path):
 
     from network_helpers import free_port_block
 
-    from gcs.errors import LinkTimeoutError
+    from fcbase.errors import LinkTimeoutError
     from gcs.service.service import FormationService, ServiceOptions
     from protocol.clock import SimClock
     from vehicle_sim.engine import FleetConfig, SitlEngine

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as pm
 
-from gcs.errors import ConfigError, ProtocolError
+from fcbase.errors import ConfigError, ProtocolError
 from protocol import codec
 from protocol import signing as signing_mod
 from protocol.codec import BatchEncoder, Decoder, Encoder, encode

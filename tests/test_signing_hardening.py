@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as pm
 
-from gcs.errors import ConfigError
+from fcbase.errors import ConfigError
 from protocol.codec import Decoder, Encoder, encode
 from protocol.enums import MavCmd, MavResult
 from protocol.messages import CommandAck, CommandLong, Heartbeat
@@ -337,7 +337,7 @@ def test_the_vehicle_explains_a_wrong_gcs_key_once(caplog):
 def _service_error(tmp_path, fleet_key: SigningKey | None, service_key: bytes) -> str:
     from network_helpers import free_port_block, section4
 
-    from gcs.errors import LinkTimeoutError
+    from fcbase.errors import LinkTimeoutError
     from gcs.service.service import FormationService, ServiceOptions
     from protocol.clock import SimClock
     from vehicle_sim.server import SitlServer

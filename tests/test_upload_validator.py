@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs.errors import MissionError
+from fcbase.errors import MissionError
 from gcs.mission import FlightConstraints, load_mission
 from gcs.service.validator import UploadValidator
 

@@ -20,7 +20,7 @@ import sys
 import textwrap
 from collections.abc import Sequence
 
-from gcs.errors import FormationError
+from fcbase.errors import FormationError
 from protocol.clock import SimClock
 from protocol.signing import default_state_path, load_key
 from protocol.udp import parse_host_port

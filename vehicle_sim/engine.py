@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.errors import ConfigError
+from fcbase.errors import ConfigError
 from gcs.scenario import Scenario
 from protocol.clock import SimClock
 from protocol.codec import Decoder, Encoder

@@ -17,7 +17,8 @@ import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from gcs.scenario import G0, Autopilot, Limits, Scenario
+from fcbase.units import G0
+from gcs.scenario import Autopilot, Limits, Scenario
 from protocol.enums import MavType
 
 __all__ = ["FIXED_WING", "MULTICOPTER", "PROFILES", "Profile", "profile_for_scenario"]

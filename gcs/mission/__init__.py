@@ -4,7 +4,7 @@ The format is described in ``missions/README.md``. Every problem in a file is re
 in one :class:`MissionError` whose ``issues`` read ``file:line: key.path: message``.
 """
 
-from gcs.errors import MissionError
+from fcbase.errors import MissionError
 from gcs.mission.compile import load_mission, load_mission_text
 from gcs.mission.safety import FlightConstraints
 

@@ -13,7 +13,9 @@ import os
 
 import numpy as np
 
-from gcs.errors import MissionError
+from fcbase.errors import MissionError
+from fcbase.units import G0
+from fcbase.yamlsource import parse_yaml, read_source
 from gcs.mission.safety import FlightConstraints, in_flight_issues, safety_issues
 from gcs.mission.schema import (
     LimitsSpec,
@@ -26,9 +28,7 @@ from gcs.mission.schema import (
     check_schema,
 )
 from gcs.mission.validate import SELF_CLASS, cross_check
-from gcs.mission.yamlsource import parse_yaml, read_source
 from gcs.scenario import (
-    G0,
     Autopilot,
     Gains,
     Limits,

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fcbase.yamlsource import Document, Index, KeyPath
 from gcs.analysis import check_scenario
 from gcs.core.graph import has_spanning_tree
 from gcs.mission.schema import ConstantDelay, GeofenceSpec, MissionSpec
-from gcs.mission.yamlsource import Document, Index, KeyPath
 from gcs.scenario import Autopilot, Limits, Scenario
 
 _EPS = 1e-9

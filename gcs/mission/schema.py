@@ -1,7 +1,7 @@
 """Pydantic models of a mission file as written: one model per mapping, nothing coerced.
 
 Every model forbids unknown keys, is frozen and strict (``"5"`` is not a number, ``1`` is
-not ``true``). Physical values go through :mod:`gcs.mission.units`, so after validation
+not ``true``). Physical values go through :mod:`fcbase.units`, so after validation
 every float is SI. Checks that need more than one value (vehicle ids in edges, names that
 must exist, limits that must be ordered) are in :mod:`gcs.mission.validate`.
 """
@@ -23,9 +23,9 @@ from pydantic import (
 )
 from pydantic_core import ErrorDetails, PydanticCustomError
 
-from gcs.errors import MissionError
-from gcs.mission.units import Dimension, QuantityError, parse_quantity
-from gcs.mission.yamlsource import Document, Index, KeyPath, show
+from fcbase.errors import MissionError
+from fcbase.units import Dimension, QuantityError, parse_quantity
+from fcbase.yamlsource import Document, Index, KeyPath, show
 from gcs.scenario import DelayClass
 
 

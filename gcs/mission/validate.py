@@ -11,6 +11,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
+from fcbase.yamlsource import Document, Index, KeyPath, format_path
 from gcs.mission.schema import (
     ConstantDelay,
     DelayProcess,
@@ -20,7 +21,6 @@ from gcs.mission.schema import (
     SwitchingChange,
     SwitchingSpec,
 )
-from gcs.mission.yamlsource import Document, Index, KeyPath, format_path
 
 UNBOUNDED_LIMITS = frozenset({"heading_rate"})
 """Limits that may be infinite (a multicopter yaws freely); every other one must be finite."""

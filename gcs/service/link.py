@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fcbase.errors import LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
-from gcs.errors import LinkTimeoutError
 from gcs.service.plausibility import (
     GateBounds,
     RebootDetector,

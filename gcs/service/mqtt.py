@@ -55,7 +55,7 @@ from urllib.parse import unquote, urlparse
 import aiomqtt
 import numpy as np
 
-from gcs.errors import ConfigError, MissionError
+from fcbase.errors import ConfigError, MissionError
 from gcs.mission import FlightConstraints
 from gcs.service.receiver import Connect, Upload, receiver_main
 

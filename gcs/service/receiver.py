@@ -23,7 +23,7 @@ from multiprocessing.connection import Connection
 
 import aiomqtt
 
-from gcs.errors import ConfigError
+from fcbase.errors import ConfigError
 
 log = logging.getLogger("gcs.mqtt")
 

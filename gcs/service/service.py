@@ -50,13 +50,13 @@ from pathlib import Path
 
 import numpy as np
 
+from fcbase.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
 from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
 from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
-from gcs.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink

@@ -27,7 +27,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from gcs.errors import ConfigError, FormationError
+from fcbase.errors import ConfigError, FormationError
 
 MARKER = b"# formation-signature: ed25519 "
 _TRAILER = re.compile(

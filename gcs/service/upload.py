@@ -9,7 +9,7 @@ import uuid
 
 import aiomqtt
 
-from gcs.errors import FormationError
+from fcbase.errors import FormationError
 from gcs.service.mqtt import MqttSettings
 
 

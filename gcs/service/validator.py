@@ -18,7 +18,7 @@ from multiprocessing.connection import Connection
 from time import monotonic as _monotonic
 from typing import TYPE_CHECKING
 
-from gcs.errors import MissionError
+from fcbase.errors import MissionError
 from gcs.service.receiver import lower_priority
 
 if TYPE_CHECKING:  # the child lowers its priority before it imports the mission stack

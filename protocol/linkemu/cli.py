@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from gcs.errors import ConfigError, FormationError
+from fcbase.errors import ConfigError, FormationError
 
 log = logging.getLogger("protocol.linkemu")
 

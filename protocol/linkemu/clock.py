@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from gcs.errors import ConfigError
+from fcbase.errors import ConfigError
 from protocol.clock import Clock, WallClock
 
 __all__ = ["ScaledClock"]

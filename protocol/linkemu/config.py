@@ -28,9 +28,9 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from gcs.errors import ConfigError, FormationError
-from gcs.mission.units import Dimension, QuantityError, parse_quantity
-from gcs.mission.yamlsource import Document, Index, KeyPath, format_path, parse_yaml, show
+from fcbase.errors import ConfigError, FormationError
+from fcbase.units import Dimension, QuantityError, parse_quantity
+from fcbase.yamlsource import Document, Index, KeyPath, format_path, parse_yaml, show
 from protocol import faults as fm
 
 __all__ = [

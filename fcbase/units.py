@@ -11,7 +11,8 @@ import math
 import re
 from enum import StrEnum
 
-from gcs.scenario import G0
+G0 = 9.81
+"""Standard gravity used to convert limits written in g (docs/paper.md: g = 9.81 m/s²)."""
 
 
 class Dimension(StrEnum):
