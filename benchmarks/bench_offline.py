@@ -25,8 +25,8 @@ sys.path.insert(0, str(ROOT))
 from gcs.core.controller import FormationController  # noqa: E402
 from gcs.core.history import History  # noqa: E402
 from gcs.mission import load_mission  # noqa: E402
+from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.offline import simulate  # noqa: E402
-from gcs.synthetic import synthetic  # noqa: E402
 
 
 def control_step_us(sc, repeats: int) -> float:

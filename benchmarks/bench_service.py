@@ -27,8 +27,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from gcs.mission.synthetic import synthetic, to_mission_yaml  # noqa: E402
 from gcs.service.service import FormationService, ServiceOptions  # noqa: E402
-from gcs.synthetic import synthetic, to_mission_yaml  # noqa: E402
 from protocol.clock import WallClock  # noqa: E402
 
 CHUNK = 250

@@ -164,8 +164,8 @@ def _add_override_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load(args):
+    from gcs.core.scenario import with_overrides
     from gcs.mission import load_mission
-    from gcs.scenario import with_overrides
 
     sc = load_mission(args.mission, allow_disconnected=args.allow_disconnected)
     return with_overrides(
@@ -179,9 +179,9 @@ def _load(args):
 
 def cmd_check(args) -> int:
     """Graphs, delays and stability verdicts; exit 1 when the verdict is unstable."""
-    from gcs.analysis import check_scenario, format_report
+    from gcs.core.analysis import check_scenario, format_report
+    from gcs.core.scenario import with_overrides
     from gcs.mission import load_mission
-    from gcs.scenario import with_overrides
 
     sc = with_overrides(
         load_mission(args.mission, allow_disconnected=args.allow_disconnected),

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from gcs.scenario import (
+from gcs.core.scenario import (
     Autopilot,
     Gains,
     Phase,
@@ -15,7 +15,7 @@ from gcs.scenario import (
     Switching,
     Topology,
 )
-from gcs.synthetic import PAPER_DELAYS, PAPER_LIMITS
+from gcs.mission.synthetic import PAPER_DELAYS, PAPER_LIMITS
 
 ARROWHEAD = np.array(
     [(0, 0, 0), (-40, 40, 0), (-80, 80, 0), (-80, 0, 0), (-80, -80, 0), (-40, -40, 0)], float

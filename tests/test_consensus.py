@@ -80,7 +80,7 @@ def test_eq8_is_the_special_case_k1_1_c_alpha_no_k3():
 
 def test_speed_references_are_clamped_into_the_speed_range():
     from gcs.core.controller import saturate_reference
-    from gcs.scenario import Limits
+    from gcs.core.scenario import Limits
 
     lim = Limits(10, 600, -49, 49, -1.5, 1.5, -30, 30, -5, 5)
     state = np.array([[0, 0, 0, 50.0, 0, 0]] * 4)

@@ -12,9 +12,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, note, settings
 from hypothesis import strategies as st
 
-from gcs.analysis import check_scenario
-from gcs.offline import simulate
-from gcs.scenario import (
+from gcs.core.analysis import check_scenario
+from gcs.core.scenario import (
     Autopilot,
     DelayClass,
     Gains,
@@ -25,6 +24,7 @@ from gcs.scenario import (
     Switching,
     Topology,
 )
+from gcs.offline import simulate
 
 LIMIT_NAMES = ("speed", "accel", "heading_rate", "climb_rate", "climb_accel")
 REL = 1e-9

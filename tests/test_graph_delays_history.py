@@ -8,7 +8,7 @@ from scenarios import UNION_EDGES, paper_like
 from gcs.core.delays import DelayBank
 from gcs.core.graph import has_spanning_tree, laplacian, laplacian_eigenvalues
 from gcs.core.history import History
-from gcs.scenario import DelayClass
+from gcs.core.scenario import DelayClass
 
 
 def test_union_of_the_paper_graphs_has_the_documented_spectrum():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gcs.core.inversion import Inversion, invert
-from vehicle_sim.model import derivatives
+from gcs.core.model import derivatives
 
 
 def test_inversion_gives_commanded_acceleration():

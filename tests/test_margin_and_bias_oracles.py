@@ -9,8 +9,8 @@ from scenarios import UNION_EDGES, paper_like
 
 from gcs.core.graph import laplacian
 from gcs.core.margin import eigen_margin, uniform_delay_margin
+from gcs.core.scenario import with_overrides
 from gcs.offline import simulate
-from gcs.scenario import with_overrides
 
 K1, K2, K3 = 0.6, 1.1, 0.66
 C = 2 / K2

@@ -15,8 +15,8 @@ import pytest
 
 from fcbase.errors import FormationError
 from fcbase.units import G0, Dimension, QuantityError, parse_quantity
+from gcs.core.scenario import Scenario
 from gcs.mission import MissionError, load_mission, load_mission_text
-from gcs.scenario import Scenario
 
 MISSIONS = Path(__file__).resolve().parent.parent / "missions"
 SECTION4 = MISSIONS / "paper-section4.yaml"

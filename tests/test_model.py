@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from vehicle_sim.model import derivatives, discretise, expm_2x2, step
+from gcs.core.model import derivatives, discretise, expm_2x2, step
 
 
 def rk4(state, refs, taus, dt, substeps=2000):

@@ -14,7 +14,7 @@ import aiomqtt
 import pytest
 from network_helpers import MISSIONS, near_formation, run, section4
 
-from gcs.scenario import with_overrides
+from gcs.core.scenario import with_overrides
 from gcs.service.mqtt import MqttSettings
 from gcs.service.upload import upload
 

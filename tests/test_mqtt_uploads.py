@@ -35,7 +35,7 @@ from dataclasses import replace
 import pytest
 from network_helpers import MISSIONS, near_formation, run, section4
 
-from gcs.scenario import with_overrides
+from gcs.core.scenario import with_overrides
 from gcs.service.mqtt import DEFAULT_MAX_UPLOAD_BYTES, MqttSettings
 from gcs.service.upload import upload
 

@@ -55,7 +55,7 @@ def test_the_gate_accepts_an_honest_track_and_refuses_each_kind():
 
 
 def test_the_gate_bounds_come_from_the_mission_limits_with_fallbacks():
-    from gcs.scenario import Limits
+    from gcs.core.scenario import Limits
 
     lim = Limits(10, 600, -5, 5, -1, 1, -30, 20, -5, 5)
     b = GateBounds.from_limits(lim)

@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs.core.scenario import with_overrides
 from gcs.mission import load_mission
 from gcs.offline import simulate
 from gcs.offline.plots import draw_figure3, figure3, run_kind
-from gcs.scenario import with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -2,8 +2,8 @@
 
 import numpy as np
 
+from gcs.core.model import discretise, step
 from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
-from vehicle_sim.model import discretise, step
 
 DT = 0.01
 TAUS = (10.0, 0.3, 0.3)

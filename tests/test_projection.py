@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from fcbase.units import G0
 from gcs.core.projection import project_paper, project_tangential, project_vertical, wrap
-from gcs.scenario import Limits
+from gcs.core.scenario import Limits
 
 PAPER = Limits(10, 600, -5 * G0, 5 * G0, -math.pi / 2, math.pi / 2, -30, 30, -5, 5)
 # a limits set where the bands bind often at moderate numbers

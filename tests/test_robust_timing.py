@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 from fcbase.units import G0
 from gcs.core.controller import FormationController
 from gcs.core.inversion import Inversion
+from gcs.core.model import discretise, step
 from gcs.core.robust import project_robust
-from gcs.scenario import Limits
-from vehicle_sim.model import discretise, step
+from gcs.core.scenario import Limits
 
 DT = 0.01
 REL = 1e-9

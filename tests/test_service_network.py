@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from network_helpers import near_formation, run, section4
 
+from gcs.core.scenario import with_overrides
 from gcs.offline import simulate
-from gcs.scenario import with_overrides
 from gcs.service.service import controller_options
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]

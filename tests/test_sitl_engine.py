@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from gcs.core import model
 from protocol.codec import Decoder, encode
 from protocol.enums import MavCmd, MavFrame, MavLandedState, MavMissionResult, MavResult
 from protocol.geo import LocalFrame
@@ -40,7 +41,6 @@ from protocol.messages import (
     Timesync,
 )
 from protocol.px4 import Px4Mode
-from vehicle_sim import model
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.modes import Mode
 from vehicle_sim.params import wire_to_value

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fcbase.errors import ConfigError
-from gcs.scenario import Scenario
+from gcs.core.scenario import Scenario
 from protocol.clock import SimClock
 from protocol.codec import Decoder, Encoder
 from protocol.enums import MavSeverity

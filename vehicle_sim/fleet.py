@@ -4,7 +4,7 @@ Frame: the fleet's ENU frame about the fleet origin (x east, y north, z up, metr
 the same frame as the mission's initial states. ``state`` is (n, 6) = x, y, z, v_x, v_y,
 v_z. Each :meth:`Fleet.integrate` computes the autopilot references (v_xc, v_yc, z_c) of
 every vehicle from its guidance law and targets, applies the limits, and advances the
-whole fleet with **one** call of :func:`vehicle_sim.model.step` (Eq. 5, exact under
+whole fleet with **one** call of :func:`gcs.core.model.step` (Eq. 5, exact under
 zero-order hold). Setpoints written into ``sp_*`` between steps are therefore applied
 at the next step and held until replaced.
 
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gcs.core import model
 from vehicle_sim import guidance as gd
-from vehicle_sim import model
 from vehicle_sim.modes import Guidance, Mode, SpKind
 from vehicle_sim.params import ParamTable
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 from fcbase.units import G0
-from gcs.scenario import Autopilot, Limits, Scenario
+from gcs.core.scenario import Autopilot, Limits, Scenario
 from protocol.enums import MavType
 
 __all__ = ["FIXED_WING", "MULTICOPTER", "PROFILES", "Profile", "profile_for_scenario"]

@@ -44,11 +44,11 @@ from gcs.core.consensus import consensus_command, coupling, reference_bias, row_
 from gcs.core.delays import DelayBank
 from gcs.core.graph import EdgeSet
 from gcs.core.inversion import Inversion
+from gcs.core.model import discretise
 from gcs.core.projection import project_paper, project_tangential, project_vertical
 from gcs.core.reference import ReferenceTrajectory
 from gcs.core.robust import project_robust
-from gcs.scenario import Mode, Projection, Scenario
-from vehicle_sim.model import discretise
+from gcs.core.scenario import Mode, Projection, Scenario
 
 PIN_MASKS = {"altitude": (0.0, 0.0, 1.0), "all": (1.0, 1.0, 1.0), "none": None}
 

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gcs.scenario import DelayClass
+from gcs.core.scenario import DelayClass
 
 _BLOCK = 1024
 

@@ -62,7 +62,7 @@ def _channel_plant(channel: str, dt: float, tau_v: float, tau_z: float, tau_zdot
         g = tau_v * (1.0 - e)
         return np.array([[1.0, dt], [0.0, 1.0]]), np.array([tau_v * (dt - g), g])
     # z: z_c = z + r ż + τ_z u; (z − z_c, ż) is propagated by Φ = exp(A dt)
-    from vehicle_sim.model import expm_2x2
+    from gcs.core.model import expm_2x2
 
     Ac = np.array([[0.0, 1.0], [-1.0 / tau_z, -1.0 / tau_zdot]])
     phi = expm_2x2(Ac * dt)

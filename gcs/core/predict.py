@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vehicle_sim.model import discretise
+from gcs.core.model import discretise
 
 
 class Predictor:

@@ -4,7 +4,7 @@ Every function works on the whole fleet at once and returns the adjusted command
 plus a boolean mask of the vehicles it changed. The velocity one step ahead is
 predicted as ``v⁺ = v + g·u``: ``g = Δt`` is the paper's Euler prediction, and
 ``g = τ_v(1 − e^{−Δt/τ_v})`` is the exact prediction of the discretised autopilot
-(vehicle_sim.model). Realised rates are measured over Δt: a_t = (|v⁺| − |v|)/Δt,
+(gcs.core.model). Realised rates are measured over Δt: a_t = (|v⁺| − |v|)/Δt,
 ω = wrap(θ⁺ − θ)/Δt.
 
 Horizontal variants:

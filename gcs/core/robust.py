@@ -13,7 +13,7 @@ second step when r_{k+1} is late. The start states from which r_k can be applied
 and from each, r_k may be held a second step. The timing-robust admissible set is the
 intersection over these six transitions of the five limits (speed, tangential
 acceleration, heading rate, climb rate, climb acceleration) on the realised state of
-the Eq. 5 model (``vehicle_sim.model``).
+the Eq. 5 model (``gcs.core.model``).
 
 * **Vertical** (z_c): every transition's ż and z̈ are affine in z_c, so the set is an
   interval, computed exactly; the command is the nearest point of it.
@@ -54,7 +54,7 @@ def timing_starts(state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1
     stepping the model back under the reference then in force); and x_k held under
     r_{k−1} for 1 … slack steps (the reference arriving late).
 
-    ``disc`` is a ``vehicle_sim.model.Discretisation``; ``prev_refs`` the references in
+    ``disc`` is a ``gcs.core.model.Discretisation``; ``prev_refs`` the references in
     force during the previous steps, (n, 3) for r_{k−1} or (m, n, 3) newest first (the
     oldest one repeats when m < slack).
     """

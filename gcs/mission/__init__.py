@@ -1,4 +1,4 @@
-"""Mission files: YAML -> validated, frozen -> compiled :class:`gcs.scenario.Scenario`.
+"""Mission files: YAML -> validated, frozen -> compiled :class:`gcs.core.scenario.Scenario`.
 
 The format is described in ``missions/README.md``. Every problem in a file is reported
 in one :class:`MissionError` whose ``issues`` read ``file:line: key.path: message``.

@@ -1,4 +1,4 @@
-"""A validated mission -> :class:`gcs.scenario.Scenario`, and the loader pipeline.
+"""A validated mission -> :class:`gcs.core.scenario.Scenario`, and the loader pipeline.
 
 ``load_mission`` = read -> parse with lines (:mod:`.yamlsource`) -> schema
 (:mod:`.schema`) -> cross-references (:mod:`.validate`) -> compile (here). Each stage
@@ -16,6 +16,16 @@ import numpy as np
 from fcbase.errors import MissionError
 from fcbase.units import G0
 from fcbase.yamlsource import parse_yaml, read_source
+from gcs.core.scenario import (
+    Autopilot,
+    Gains,
+    Limits,
+    Phase,
+    Reference,
+    Scenario,
+    Switching,
+    Topology,
+)
 from gcs.mission.safety import FlightConstraints, in_flight_issues, safety_issues
 from gcs.mission.schema import (
     LimitsSpec,
@@ -28,16 +38,6 @@ from gcs.mission.schema import (
     check_schema,
 )
 from gcs.mission.validate import SELF_CLASS, cross_check
-from gcs.scenario import (
-    Autopilot,
-    Gains,
-    Limits,
-    Phase,
-    Reference,
-    Scenario,
-    Switching,
-    Topology,
-)
 
 Bound = tuple[float, float]
 

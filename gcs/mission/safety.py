@@ -1,7 +1,7 @@
 """Semantic safety checks of a compiled mission, and what an in-flight upload may not change.
 
 Run on a mission that passed the schema and the cross-checks, with its compiled
-:class:`gcs.scenario.Scenario` (the same numbers the controller will fly). Every refusal
+:class:`gcs.core.scenario.Scenario` (the same numbers the controller will fly). Every refusal
 names ``file:line: key.path`` of the value to edit, like the other mission errors:
 
 * commanded altitudes (z* + r_i.z of every phase) at or above ``safety.min_altitude``;
@@ -10,7 +10,7 @@ names ``file:line: key.path`` of the value to edit, like the other mission error
   linear, so checking its vertices and edge crossings is exact);
 * reference speeds, initial speeds and the speed limit at or below ``safety.max_speed``;
 * a directed spanning tree in the union of every switching cycle (unless
-  ``allow_disconnected``), and delays whose stability verdict (:func:`gcs.analysis.
+  ``allow_disconnected``), and delays whose stability verdict (:func:`gcs.core.analysis.
   check_scenario`, the one ``gcs check`` prints: the periodic-switching view where it
   applies, else the union graph's uniform-delay margin) is not *unstable* (unless
   ``safety.allow_beyond_margin``).
@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from fcbase.yamlsource import Document, Index, KeyPath
-from gcs.analysis import check_scenario
+from gcs.core.analysis import check_scenario
 from gcs.core.graph import has_spanning_tree
+from gcs.core.scenario import Autopilot, Limits, Scenario
 from gcs.mission.schema import ConstantDelay, GeofenceSpec, MissionSpec
-from gcs.scenario import Autopilot, Limits, Scenario
 
 _EPS = 1e-9
 

@@ -26,7 +26,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 from fcbase.errors import MissionError
 from fcbase.units import Dimension, QuantityError, parse_quantity
 from fcbase.yamlsource import Document, Index, KeyPath, show
-from gcs.scenario import DelayClass
+from gcs.core.scenario import DelayClass
 
 
 def _fail(kind: str, message: str) -> PydanticCustomError:
@@ -58,7 +58,7 @@ NonNegativeSpeed = Annotated[Speed, Field(ge=0)]
 PositiveNumber = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Length, Length, Length]
-"""(x, y, z) in metres, ground frame of :mod:`gcs.scenario` (x east, y north, z up)."""
+"""(x, y, z) in metres, ground frame of :mod:`gcs.core.scenario` (x east, y north, z up)."""
 
 
 SpeedLimit = Annotated[float, _quantity(Dimension.SPEED, allow_inf=True)]

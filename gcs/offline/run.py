@@ -6,10 +6,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.offline.outputs import write_run
 from gcs.offline.plots import comparison, figure3
 from gcs.offline.simulator import RunResult, simulate
-from gcs.scenario import Mode, Projection, Scenario
 
 
 def run_and_write(

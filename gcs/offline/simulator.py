@@ -23,9 +23,9 @@ from gcs.core.metrics import (
     formation_error,
     velocity_error,
 )
+from gcs.core.model import discretise, step
 from gcs.core.projection import CANNOT_ENFORCE
-from gcs.scenario import Autopilot, Mode, Projection, Scenario
-from vehicle_sim.model import discretise, step
+from gcs.core.scenario import Autopilot, Mode, Projection, Scenario
 
 CONVERGENCE_THRESHOLD_M = 0.5
 DIVERGENCE_GROWTH = 10.0

@@ -88,7 +88,7 @@ class GateBounds:
 
     @classmethod
     def from_limits(cls, limits, **kw) -> GateBounds:
-        """Bounds from a mission's :class:`gcs.scenario.Limits` (the vehicles' limits)."""
+        """Bounds from a mission's :class:`gcs.core.scenario.Limits` (the vehicles' limits)."""
         v = float(limits.v_max)
         vz = max(abs(float(limits.zdot_min)), abs(float(limits.zdot_max)))
         return cls(

@@ -22,8 +22,8 @@ from fcbase.errors import MissionError
 from gcs.service.receiver import lower_priority
 
 if TYPE_CHECKING:  # the child lowers its priority before it imports the mission stack
+    from gcs.core.scenario import Scenario
     from gcs.mission import FlightConstraints
-    from gcs.scenario import Scenario
 
 log = logging.getLogger("gcs.upload")
 

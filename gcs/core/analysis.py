@@ -30,7 +30,7 @@ import numpy as np
 
 from gcs.core.graph import has_spanning_tree, laplacian, laplacian_eigenvalues
 from gcs.core.margin import _channel_plant, cycle_radius, uniform_delay_margin
-from gcs.scenario import Scenario
+from gcs.core.scenario import Scenario
 
 MARGINAL_RATIO = 0.8
 VERDICTS = ("stable", "marginal", "unstable")

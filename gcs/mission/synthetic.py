@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from fcbase.units import G0
-from gcs.scenario import (
+from gcs.core.scenario import (
     Autopilot,
     DelayClass,
     Gains,
