@@ -1,6 +1,6 @@
 # Link emulator of the compose stack (python -m protocol.linkemu --config ...).
 # Six links, one per vehicle of missions/paper-section4.yaml, with the delays the
-# networked demo (`gcs demo`, gcs/service/demo.py) derives from that mission:
+# networked demo (`gcs demo`, gcs/demo.py) derives from that mission:
 #   downlink (telemetry, vehicle -> service): the paper's tau2 = 70 ms/2 (1 + sin(2 pi 0.7 t + 1))
 #   uplink   (setpoints, service -> vehicle): the paper's tau1 = 10 ms/2 (1 + sin(2 pi t))
 # The inter-vehicle delays tau2/tau3 of the consensus law are applied by the service

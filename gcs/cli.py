@@ -253,8 +253,8 @@ def cmd_demo(args) -> int:
     """SITL fleet + link emulator + formation service, end to end on loopback."""
     import asyncio
 
+    from gcs.demo import DemoOptions, fly
     from gcs.mission import load_mission
-    from gcs.service.demo import DemoOptions, fly
 
     sc = load_mission(args.mission)
     out = Path(args.out)

@@ -9,8 +9,8 @@ from dataclasses import replace
 import numpy as np
 
 from gcs.core.scenario import Scenario
+from gcs.demo import DemoOptions, fly
 from gcs.mission import load_mission
-from gcs.service.demo import DemoOptions, fly
 
 MISSIONS = __import__("pathlib").Path(__file__).resolve().parents[1] / "missions"
 

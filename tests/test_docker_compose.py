@@ -486,8 +486,8 @@ def test_the_mounted_mission_is_valid_and_is_the_fleet_the_fleet_flies(compose):
 
 
 def test_linkemu_config_wires_the_fleet_to_the_service_with_the_demo_delays(compose):
+    from gcs.demo import DemoOptions, emulator_config
     from gcs.mission import load_mission
-    from gcs.service.demo import DemoOptions, emulator_config
     from protocol.linkemu import config_from_mapping, load_config
 
     services = compose["services"]

@@ -22,8 +22,8 @@ from network_helpers import free_port_block, near_formation, section4
 from spoof_helpers import RebootProxy
 
 from gcs.core.scenario import with_overrides
+from gcs.demo import DemoOptions, fly
 from gcs.offline import simulate
-from gcs.service.demo import DemoOptions, fly
 from protocol.codec import Decoder, Encoder
 from protocol.enums import MavCmd
 from protocol.messages import (
