@@ -30,8 +30,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Scenario
-from gcs.offline.simulator import RunResult
 from gcs.service.service import FormationService, ServiceOptions
 from protocol.clock import SimClock
 from protocol.linkemu import LinkEmulator

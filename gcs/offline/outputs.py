@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.offline.simulator import RunResult
+from gcs.core.result import RunResult
 
 
 def write_run(result: RunResult, out: Path) -> dict[str, Path]:

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.ticker import MaxNLocator
 
-from gcs.offline.simulator import RunResult
+from gcs.core.result import RunResult
 
 
 def _wanted_at(result: RunResult, t: float) -> np.ndarray:

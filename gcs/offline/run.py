@@ -6,10 +6,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.offline.outputs import write_run
 from gcs.offline.plots import comparison, figure3
-from gcs.offline.simulator import RunResult, simulate
+from gcs.offline.simulator import simulate
 
 
 def run_and_write(

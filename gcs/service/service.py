@@ -55,10 +55,10 @@ from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
 from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
+from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
-from gcs.offline.simulator import RunResult
 from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
 from gcs.service.plausibility import GateBounds, SetpointGuard
 from protocol.clock import Clock, SimClock, WallClock
