@@ -415,8 +415,7 @@ def cmd_serve(args) -> int:
 
     from gcs.mission import load_mission
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
-    from protocol.clock import WallClock
-    from protocol.linkemu import ScaledClock
+    from protocol.clock import ScaledClock, WallClock
 
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

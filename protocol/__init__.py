@@ -8,7 +8,8 @@ not load pymavlink):
 * :mod:`protocol.messages`: the frozen message dataclasses (``Heartbeat``, ...,
   ``GenericMessage``);
 * :mod:`protocol.udp`: :class:`UdpEndpoint`, :class:`Inbox`;
-* :mod:`protocol.clock`: :class:`Clock`, :class:`WallClock`, :class:`SimClock`;
+* :mod:`protocol.clock`: :class:`Clock`, :class:`WallClock`, :class:`ScaledClock`,
+  :class:`SimClock`;
 * :mod:`protocol.geo`: :class:`LocalFrame`, ``enu_to_ned`` / ``ned_to_enu``;
 * :mod:`protocol.px4`, :mod:`protocol.setpoint`, :mod:`protocol.enums`: PX4 modes,
   SET_POSITION_TARGET type masks, MAVLink enums.
@@ -28,6 +29,7 @@ _EXPORTS = {
     "concat_rows": "protocol.codec",
     "encode": "protocol.codec",
     "Clock": "protocol.clock",
+    "ScaledClock": "protocol.clock",
     "SimClock": "protocol.clock",
     "WallClock": "protocol.clock",
     "LocalFrame": "protocol.geo",
@@ -59,6 +61,7 @@ __all__ = [
     "Message",
     "PacketBatch",
     "Px4Mode",
+    "ScaledClock",
     "SetpointKind",
     "SimClock",
     "UdpEndpoint",

@@ -1,9 +1,12 @@
 """The one clock interface, injected everywhere that needs time.
 
-Two implementations:
+Three implementations:
 
 * :class:`WallClock` reads the monotonic wall clock (and, for the rare field that needs
   it, UNIX time). It is the only place in the project that calls :mod:`time`.
+* :class:`ScaledClock` is ``speed`` × wall time, for a process that runs beside a
+  simulation without owning it (the link emulator, ``gcs serve --speed X``): an 80 ms
+  delay at ``speed = 4`` then waits 20 ms of wall time.
 * :class:`SimClock` is simulated time derived from an integer step count,
   ``now() == step * dt`` exactly, so runs are reproducible and timestamps never drift.
   Whoever owns the simulation calls :meth:`SimClock.advance`; other coroutines wait on
@@ -21,7 +24,9 @@ import math
 import time
 from typing import Protocol, runtime_checkable
 
-__all__ = ["Clock", "SimClock", "WallClock"]
+from fcbase.errors import ConfigError
+
+__all__ = ["Clock", "ScaledClock", "SimClock", "WallClock"]
 
 
 @runtime_checkable
@@ -57,6 +62,42 @@ class WallClock:
 
     async def sleep(self, duration: float) -> None:
         await asyncio.sleep(duration if duration > 0 else 0)
+
+
+class ScaledClock:
+    """``speed`` × wall time, seconds; satisfies :class:`Clock`.
+
+    Args:
+        speed: sim seconds per wall second (finite, > 0).
+        wall: the wall clock (injected for tests; a :class:`WallClock` by default).
+        start: sim time at construction, s.
+    """
+
+    def __init__(
+        self, speed: float = 1.0, *, wall: Clock | None = None, start: float = 0.0
+    ) -> None:
+        if not (math.isfinite(speed) and speed > 0):
+            raise ConfigError(f"speed must be a finite number > 0, got {speed!r}")
+        self.speed = float(speed)
+        self.wall = wall if wall is not None else WallClock()
+        self._wall0 = self.wall.now()
+        self._start = float(start)
+
+    def now(self) -> float:
+        """Sim time, s."""
+        return self._start + (self.wall.now() - self._wall0) * self.speed
+
+    def wall_at(self, t: float) -> float:
+        """Wall-clock time at which sim time reaches ``t``."""
+        return self._wall0 + (t - self._start) / self.speed
+
+    async def sleep_until(self, t: float) -> None:
+        """Return once sim time reaches ``t``."""
+        await self.wall.sleep_until(self.wall_at(t))
+
+    async def sleep(self, duration: float) -> None:
+        """Return once ``duration`` sim seconds have passed."""
+        await self.sleep_until(self.now() + duration)
 
 
 class SimClock:

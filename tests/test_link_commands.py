@@ -286,7 +286,7 @@ def test_a_swallowed_cancellation_still_ends_the_publish_loop():
 def test_the_service_takes_unix_time_from_its_injected_clock():
     from gcs.mission import load_mission
     from gcs.service.service import FormationService, ServiceOptions
-    from protocol.linkemu import ScaledClock
+    from protocol.clock import ScaledClock
 
     class Wall:
         def now(self) -> float:

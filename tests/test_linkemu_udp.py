@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from protocol.clock import SimClock, WallClock
+from protocol.clock import ScaledClock, SimClock, WallClock
 from protocol.faults import Channel, DirectionFaults
-from protocol.linkemu import LinkEmulator, ScaledClock, run
+from protocol.linkemu import LinkEmulator, run
 from protocol.linkemu.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]

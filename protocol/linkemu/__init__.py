@@ -10,7 +10,6 @@ As a daemon: ``python -m protocol.linkemu --config FILE`` (or :func:`run`). The 
 themselves are pure models in :mod:`protocol.faults`; the format is in ``docs/linkemu.md``.
 """
 
-from protocol.linkemu.clock import ScaledClock
 from protocol.linkemu.config import (
     DirectionSpec,
     EmulatorConfig,
@@ -32,7 +31,6 @@ __all__ = [
     "LinkEmulator",
     "LinkFaults",
     "LinkSpec",
-    "ScaledClock",
     "config_from_mapping",
     "format_stats",
     "load_config",

@@ -7,7 +7,7 @@ so the ground station sees one stable source per link and replies to it. Those r
 are the uplink: they go through the uplink fault model and out of the vehicle-side socket
 to the vehicle's address, learned from its datagrams.
 
-Time: the emulator runs on one injected clock (a :class:`ScaledClock` at ``speed`` by
+Time: the emulator runs on one injected clock (a :class:`protocol.clock.ScaledClock` at ``speed`` by
 default) and measures everything in sim seconds since its epoch, so at ``speed = 4`` an
 80 ms delay takes 20 ms of wall time and outage windows line up with the fleet's sim time.
 
@@ -29,9 +29,8 @@ from collections.abc import Callable, Mapping
 from types import TracebackType
 from typing import Any
 
-from protocol.clock import Clock, WallClock
+from protocol.clock import Clock, ScaledClock, WallClock
 from protocol.faults import DOWNLINK, UPLINK, Channel
-from protocol.linkemu.clock import ScaledClock
 from protocol.linkemu.config import DIRECTIONS, EmulatorConfig, LinkFaults, config_from_mapping
 from protocol.linkemu.stats import DirectionStats, EmulatorStats
 from protocol.udp import Address, Datagram, Inbox, UdpEndpoint
