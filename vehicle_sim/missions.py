@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
@@ -40,6 +40,7 @@ from protocol.enums import (
     MavFrame,
     MavMissionResult,
     MavMissionType,
+    MavResult,
     MavSeverity,
     MissionState,
 )
@@ -62,9 +63,6 @@ from vehicle_sim.budget import Rejections
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.modes import Guidance, Mode
 
-if TYPE_CHECKING:
-    from vehicle_sim.autopilot import Autopilot
-
 __all__ = [
     "MAX_ITEMS",
     "MAX_ITEM_ALTITUDE",
@@ -72,6 +70,7 @@ __all__ = [
     "MissionExecutor",
     "MissionProtocol",
     "MissionStore",
+    "Steering",
 ]
 
 MAX_ITEMS = 2000
@@ -298,6 +297,29 @@ class MissionProtocol:
         return [self._ack(msg, MavMissionResult.ACCEPTED)]
 
 
+class Steering(Protocol):
+    """What the executor asks of the autopilot, per vehicle k (ENU points in m, speeds in m/s).
+
+    :class:`vehicle_sim.autopilot.Autopilot` provides it and binds itself with
+    :meth:`MissionExecutor.bind`; typing against this protocol keeps the import one-way
+    (autopilot imports missions, not back).
+    """
+
+    def hold_here(self, k: int) -> None: ...
+
+    def hold_at(self, k: int, point: np.ndarray) -> None: ...
+
+    def goto(self, k: int, point: np.ndarray, speed: float, accept: float) -> None: ...
+
+    def start_takeoff(self, k: int, z_target: float) -> None: ...
+
+    def start_landing(self, k: int, xy: np.ndarray | None = None) -> None: ...
+
+    def set_mode(self, k: int, mode: Mode) -> MavResult: ...
+
+    def change_speed(self, k: int, speed: float) -> MavResult: ...
+
+
 class MissionExecutor:
     """Flies the stored mission of vehicles in MISSION mode (see the module docstring).
 
@@ -322,10 +344,10 @@ class MissionExecutor:
         self.frame = frame
         self.emit = emit
         self.now = now
-        self.ap: Autopilot | None = None
+        self.ap: Steering | None = None
         self.land_pending = np.zeros(fleet.n, dtype=bool)
 
-    def bind(self, autopilot: Autopilot) -> None:
+    def bind(self, autopilot: Steering) -> None:
         self.ap = autopilot
 
     def has_mission(self, k: int) -> bool:
