@@ -44,13 +44,16 @@ demo-network: $(VENV)/.installed
 measure:
 	python3 benchmarks/measure_readme.py --fresh-clone
 
+# lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
 
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/bench_offline.py
