@@ -13,7 +13,7 @@ import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
-from gcs.errors import FormationError
+from fcbase.errors import FormationError
 
 log = logging.getLogger("gcs")
 
@@ -164,8 +164,8 @@ def _add_override_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load(args):
+    from gcs.core.scenario import with_overrides
     from gcs.mission import load_mission
-    from gcs.scenario import with_overrides
 
     sc = load_mission(args.mission, allow_disconnected=args.allow_disconnected)
     return with_overrides(
@@ -179,9 +179,9 @@ def _load(args):
 
 def cmd_check(args) -> int:
     """Graphs, delays and stability verdicts; exit 1 when the verdict is unstable."""
-    from gcs.analysis import check_scenario, format_report
+    from gcs.core.analysis import check_scenario, format_report
+    from gcs.core.scenario import with_overrides
     from gcs.mission import load_mission
-    from gcs.scenario import with_overrides
 
     sc = with_overrides(
         load_mission(args.mission, allow_disconnected=args.allow_disconnected),
@@ -253,8 +253,8 @@ def cmd_demo(args) -> int:
     """SITL fleet + link emulator + formation service, end to end on loopback."""
     import asyncio
 
+    from gcs.demo import DemoOptions, fly
     from gcs.mission import load_mission
-    from gcs.service.demo import DemoOptions, fly
 
     sc = load_mission(args.mission)
     out = Path(args.out)
@@ -415,8 +415,7 @@ def cmd_serve(args) -> int:
 
     from gcs.mission import load_mission
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
-    from protocol.clock import WallClock
-    from protocol.linkemu import ScaledClock
+    from protocol.clock import ScaledClock, WallClock
 
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

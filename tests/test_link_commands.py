@@ -12,8 +12,8 @@ import asyncio
 import numpy as np
 import pytest
 
+from fcbase.errors import LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
-from gcs.errors import LinkTimeoutError
 from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
 from protocol.clock import SimClock
 from protocol.codec import Decoder, Encoder
@@ -286,7 +286,7 @@ def test_a_swallowed_cancellation_still_ends_the_publish_loop():
 def test_the_service_takes_unix_time_from_its_injected_clock():
     from gcs.mission import load_mission
     from gcs.service.service import FormationService, ServiceOptions
-    from protocol.linkemu import ScaledClock
+    from protocol.clock import ScaledClock
 
     class Wall:
         def now(self) -> float:

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.errors import ConfigError
-from gcs.scenario import Scenario
+from fcbase.errors import ConfigError
+from gcs.core.scenario import Scenario
 from protocol.clock import SimClock
 from protocol.codec import Decoder, Encoder
 from protocol.enums import MavSeverity

@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from gcs.scenario import (
-    G0,
+from fcbase.units import G0
+from gcs.core.scenario import (
     Autopilot,
     DelayClass,
     Gains,
