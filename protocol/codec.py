@@ -8,10 +8,14 @@ packs single messages. ``mavutil`` is never used.
   pymavlink's ``parse_buffer`` state machine because a datagram is self-contained: a
   truncated frame must not poison the next datagram, every fault must be counted by
   kind, and the hot receive path must be cheap (a few µs per message). Payload layouts
-  and CRC extras still come from pymavlink's tables. ``decode`` never raises on input.
+  and CRC extras still come from pymavlink's tables (the typed classes of
+  :mod:`protocol.messages`, generated from the same XML, are checked against them) and
+  the checksum is pymavlink's (:func:`protocol.crc.mcrf4xx`). ``decode`` never raises
+  on input.
 * :class:`Encoder` / :func:`encode` pack one message with pymavlink's ``MAVLink``.
 * :class:`BatchEncoder` packs one message type for many senders at once with numpy
-  (payloads, MAVLink 2 zero-truncation and the CRC vectorised over rows); it produces
+  (payloads, MAVLink 2 zero-truncation and the CRC, :func:`protocol.crc.mcrf4xx_rows`,
+  vectorised over rows); it produces
   byte-for-byte what pymavlink produces (tested) and is what makes telemetry for
   hundreds of vehicles affordable. :func:`concat_rows` joins several batches into one
   datagram per sender.
@@ -51,6 +55,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as _dialect
 
 from gcs.errors import ProtocolError
+from protocol.crc import mcrf4xx as _mcrf4xx
+from protocol.crc import mcrf4xx_rows
 from protocol.messages import MESSAGE_TYPES, GenericMessage, Message
 from protocol.signing import SignatureResult, Signer
 
@@ -79,16 +85,6 @@ MAVLINK_SIGNATURE_LEN = 13
 
 _MAP: Mapping[int, Any] = _dialect.mavlink_map
 
-
-def _crc_fallback(data: bytes, crc: int = 0xFFFF) -> int:
-    for b in data:
-        tmp = b ^ (crc & 0xFF)
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
-    return crc & 0xFFFF
-
-
-_mcrf4xx: Callable[..., int] = _dialect.mcrf4xx or _crc_fallback  # fastcrc when installed
 
 _BY_NAME: dict[str, int] = {cls.msgname: mid for mid, cls in _MAP.items()}
 
@@ -258,6 +254,8 @@ def _make_plan(msgid: int) -> _Plan | None:
         typed_names = tuple(f.name for f in fields(typed) if not f.kw_only)
         if typed_names != names:
             raise ProtocolError(f"{typed.__name__} fields {typed_names} != MAVLink {names}")
+        if typed.crc_extra != cls.crc_extra:  # type: ignore[attr-defined]
+            raise ProtocolError(f"{typed.__name__} CRC_EXTRA differs from pymavlink's")
     return _Plan(
         msgid,
         cls.msgname,
@@ -550,21 +548,6 @@ def encode(
 # --------------------------------------------------------------------------- batches
 
 
-def _crc_table_exact() -> np.ndarray:
-    # crc' = (crc >> 8) ^ T[(crc ^ byte) & 0xFF] for the reflected CCITT (MCRF4XX) CRC.
-    t = np.zeros(256, dtype=np.uint32)
-    for b in range(256):
-        crc = b
-        for _ in range(8):
-            crc = (crc >> 1) ^ 0x8408 if crc & 1 else crc >> 1
-        t[b] = crc
-    return t
-
-
-_CRC_T = _crc_table_exact()
-_SMALL_BATCH = 24
-
-
 @dataclass(frozen=True, slots=True)
 class PacketBatch:
     """``len(length)`` frames of one message type: frame i is ``data[i, :length[i]]``."""
@@ -620,7 +603,6 @@ class BatchEncoder:
         self.field_names = tuple(cls.fieldnames)
         self.width = _HDR_V2 + self.size + 2
         self._id_bytes = (msgid & 0xFF, (msgid >> 8) & 0xFF, (msgid >> 16) & 0xFF)
-        self._extra_byte = bytes((self.crc_extra,))
 
     def encode(
         self,
@@ -666,28 +648,7 @@ class BatchEncoder:
         buf[:, 7], buf[:, 8], buf[:, 9] = self._id_bytes
         buf[:, _HDR_V2 : _HDR_V2 + size] = payload
         end = _HDR_V2 + plen  # checksum position
-        if n <= _SMALL_BATCH:
-            # A few rows: the C CRC per row beats a column-by-column numpy loop.
-            flat = buf.tobytes()
-            extra = self._extra_byte
-            crc = np.array(
-                [
-                    _mcrf4xx(extra, _mcrf4xx(flat[i * w + 1 : i * w + e]))
-                    for i, e in enumerate(end.tolist())
-                ],
-                dtype=np.uint32,
-            )
-        else:
-            crc = np.full(n, 0xFFFF, dtype=np.uint32)
-            t = _CRC_T
-            always = _HDR_V2 + int(plen.min())
-            cols = buf.astype(np.uint32)
-            for j in range(1, always):
-                crc = (crc >> 8) ^ t[(crc ^ cols[:, j]) & 0xFF]
-            for j in range(always, _HDR_V2 + size):
-                nxt = (crc >> 8) ^ t[(crc ^ cols[:, j]) & 0xFF]
-                crc = np.where(j < end, nxt, crc)
-            crc = (crc >> 8) ^ t[(crc ^ self.crc_extra) & 0xFF]
+        crc = mcrf4xx_rows(buf, end, self.crc_extra)
         rows = np.arange(n)
         buf[rows, end] = crc & 0xFF
         buf[rows, end + 1] = crc >> 8

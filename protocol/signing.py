@@ -55,6 +55,7 @@ import numpy as np
 
 from gcs.errors import ConfigError, ProtocolError
 from protocol.clock import WallClock
+from protocol.crc import mcrf4xx
 
 __all__ = [
     "DEFAULT_MAX_AGE_S",
@@ -216,24 +217,17 @@ def _crc_flag_corrections() -> np.ndarray:
     The MAVLink CRC (MCRF4XX) is affine over GF(2): for inputs of equal length,
     crc(a ^ d) = crc(a) ^ crc₀(d), crc₀ being the CRC with a zero seed. Setting the flag
     flips bit 0 of input byte 1 (the CRC input starts after the 0xFD marker and ends with
-    the CRC_EXTRA byte, 9 + plen + 1 bytes), so the correction depends on plen only.
+    the CRC_EXTRA byte, 9 + plen + 1 bytes), so the correction depends on plen only:
+    crc₀ of d = 0x00 0x01 followed by 7 + plen + 1 zero bytes.
     """
     out = np.zeros(256, dtype=np.uint16)
-    crc = 0
-    for byte in (0x00, 0x01):
-        crc = _crc_step(crc, byte)
-    for _ in range(7):  # the rest of the header: compat flags, seq, sysid, compid, msgid
-        crc = _crc_step(crc, 0)
+    # payload length (unchanged), incompatibility flags (bit 0 flips), then the rest of
+    # the header unchanged: compat flags, seq, sysid, compid, msgid (3 bytes)
+    crc = mcrf4xx(bytes((0x00, 0x01)) + bytes(7), 0)
     for plen in range(256):
-        out[plen] = _crc_step(crc, 0)  # + the CRC_EXTRA position
-        crc = _crc_step(crc, 0)  # one more payload byte for the next length
+        out[plen] = mcrf4xx(b"\x00", crc)  # + the CRC_EXTRA position
+        crc = mcrf4xx(b"\x00", crc)  # one more payload byte for the next length
     return out
-
-
-def _crc_step(crc: int, byte: int) -> int:
-    tmp = byte ^ (crc & 0xFF)
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
 
 
 _CRC_FIX = _crc_flag_corrections()

@@ -23,6 +23,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol.codec import encode
+from protocol.crc import mcrf4xx
 from protocol.enums import MavCmd
 from protocol.messages import (
     CommandInt,
@@ -85,16 +86,8 @@ _HOSTILE_FLOATS = (
 )
 
 
-def _x25_py(data: bytes, crc: int = 0xFFFF) -> int:
-    for b in data:
-        tmp = b ^ (crc & 0xFF)
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    return crc
-
-
-x25 = getattr(mavlink, "mcrf4xx", None) or _x25_py
-"""MAVLink's CRC-16/MCRF4XX (X.25): ``x25(data, crc=0xFFFF)`` (fastcrc when installed)."""
+x25 = mcrf4xx
+"""MAVLink's CRC-16/MCRF4XX (X.25): ``x25(data, crc=0xFFFF)`` (:func:`protocol.crc.mcrf4xx`)."""
 
 
 _MSGIDS = sorted(mavlink.mavlink_map)
