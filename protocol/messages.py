@@ -4,29 +4,28 @@
 # fails when this file is not what the generator writes.
 """Typed, frozen MAVLink messages: what the project sees past the codec.
 
-One small frozen dataclass per message the project handles, generated from pymavlink's
-XML definitions (field names and order are MAVLink's definition order, extensions last,
-so a message reads like its XML definition), and :class:`GenericMessage` for every other
-message. Integers are ints, floats floats, ``char[]`` fields ``str``, arrays tuples.
-Units are MAVLink's (given in the comments); conversions to SI and to the ENU frame
-happen in the code that uses them.
+One frozen dataclass per message the project handles, with MAVLink's field names in
+MAVLink's definition order (extensions last), so a message reads like its XML
+definition; :class:`GenericMessage` for every other message. Integers are ints, floats
+floats, ``char[]`` fields ``str``, arrays tuples. Units are MAVLink's (in the comments);
+conversions to SI and to the ENU frame happen in the code that uses them.
 
 Every message carries the header of the frame it came in (``src_system``,
-``src_component``, ``packet_seq``, ``signed``) as keyword-only fields; when sending,
-these are ignored (the encoder stamps its own). ``msg_id``, ``msg_name`` and
-``crc_extra`` are class attributes of the typed messages (the codec checks them and the
-fields against pymavlink's dialect); ``msg_id`` and ``msg_name`` are fields of
-:class:`GenericMessage`.
-
-This module has no pymavlink import: it is pure data.
+``src_component``, ``packet_seq``, ``signed``: :class:`Message`, in
+:mod:`protocol.message_base`) as keyword-only fields; when sending, these are ignored
+(the encoder stamps its own). ``msg_id``, ``msg_name`` and ``crc_extra`` are class
+attributes of the typed messages; the codec checks them and the fields against
+pymavlink's dialect. This module has no pymavlink import: it is pure data.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, ClassVar
+from typing import ClassVar
+
+from protocol.message_base import GenericMessage, Message
 
 __all__ = [
     "MESSAGE_TYPES",
@@ -73,36 +72,6 @@ __all__ = [
     "Timesync",
     "VfrHud",
 ]
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class Message:
-    """Base of every decoded or to-be-encoded message: the frame header fields."""
-
-    src_system: int = 0
-    src_component: int = 0
-    packet_seq: int = 0
-    signed: bool = False
-
-    def fields_dict(self) -> dict[str, Any]:
-        """The MAVLink fields (header fields excluded), in definition order."""
-        return {f.name: getattr(self, f.name) for f in fields(self) if not f.kw_only}
-
-
-@dataclass(frozen=True, slots=True)
-class GenericMessage(Message):
-    """Any message without a typed class: its name, id and a read-only field mapping."""
-
-    msg_name: str = ""
-    msg_id: int = -1
-    values: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.values, MappingProxyType):
-            object.__setattr__(self, "values", MappingProxyType(dict(self.values)))
-
-    def fields_dict(self) -> dict[str, Any]:
-        return dict(self.values)
 
 
 @dataclass(frozen=True, slots=True)
