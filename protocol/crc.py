@@ -47,19 +47,18 @@ def mcrf4xx_rows(data: np.ndarray, stop: np.ndarray, extra: int, start: int = 1)
     Returns:
         (n,) uint32 CRCs, as :func:`mcrf4xx` computes them.
     """
-    n = data.shape[0]
-    stops = np.asarray(stop, dtype=np.int64)
+    n, w = data.shape
     if n <= _SMALL_ROWS:
-        w = data.shape[1]
-        flat = np.ascontiguousarray(data, dtype=np.uint8).tobytes()
+        flat = data.tobytes()
         tail = bytes((extra,))
         return np.array(
             [
                 mcrf4xx(tail, mcrf4xx(flat[i * w + start : i * w + e]))
-                for i, e in enumerate(stops.tolist())
+                for i, e in enumerate(np.asarray(stop).tolist())
             ],
             dtype=np.uint32,
         )
+    stops = np.asarray(stop, dtype=np.int64)
     crc = np.full(n, 0xFFFF, dtype=np.uint32)
     t = _TABLE
     always = int(stops.min())
