@@ -4,7 +4,8 @@ The public surface, re-exported here (imported lazily, so ``import protocol.geo`
 not load pymavlink):
 
 * :mod:`protocol.codec`: :class:`Decoder`, :class:`Encoder`, :func:`encode`,
-  :class:`BatchEncoder`, :func:`concat_rows` — the only pymavlink user;
+  :class:`BatchEncoder`, :func:`concat_rows` — with :mod:`protocol.crc` (MAVLink's
+  checksum, pymavlink's), the only pymavlink user;
 * :mod:`protocol.messages`: the frozen message dataclasses (``Heartbeat``, ...,
   ``GenericMessage``);
 * :mod:`protocol.udp`: :class:`UdpEndpoint`, :class:`Inbox`;

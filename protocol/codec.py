@@ -1,6 +1,7 @@
 """MAVLink 2 codec: datagram bytes <-> frozen messages. No I/O; the only pymavlink user.
 
-pymavlink is used as a codec only: its generated dialect (``pymavlink.dialects.v20.common``)
+(:mod:`protocol.crc`, MAVLink's checksum, takes pymavlink's too.) pymavlink is used as
+a codec only: its generated dialect (``pymavlink.dialects.v20.common``)
 provides the message definitions (wire layout, ``crc_extra``) and its ``MAVLink`` class
 packs single messages. ``mavutil`` is never used.
 
