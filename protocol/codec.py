@@ -1,9 +1,9 @@
 """MAVLink 2 codec: datagram bytes <-> frozen messages. No I/O; the only pymavlink user.
 
-(:mod:`protocol.crc`, MAVLink's checksum, takes pymavlink's too.) pymavlink is used as
-a codec only: its generated dialect (``pymavlink.dialects.v20.common``)
+pymavlink is used as a codec only: its generated dialect (``pymavlink.dialects.v20.common``)
 provides the message definitions (wire layout, ``crc_extra``) and its ``MAVLink`` class
-packs single messages. ``mavutil`` is never used.
+packs single messages; :mod:`protocol.crc` takes pymavlink's checksum. ``mavutil`` is
+never used.
 
 * :class:`Decoder` parses whole UDP datagrams. Framing is done here rather than with
   pymavlink's ``parse_buffer`` state machine because a datagram is self-contained: a
