@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 
 from gcs.errors import ConfigError
+from protocol.delays import RandomKnots, knots_key
 
 __all__ = [
     "DOWNLINK",
@@ -65,8 +66,7 @@ UPLINK = 1
 """Direction index of ground station → vehicle traffic."""
 
 # Feature numbers in the seed: one Generator per feature, see the module docstring.
-_LOSS, _BURST, _DUPLICATE, _JITTER, _REORDER, _DELAY, _KNOTS = range(1, 8)
-_KNOT_BLOCK = 1024
+_LOSS, _BURST, _DUPLICATE, _JITTER, _REORDER, _DELAY = range(1, 7)  # 7: protocol.delays.KNOTS
 _DRAW_BLOCK = 1024
 
 
@@ -126,7 +126,8 @@ class RandomDelay:
 
     Knots are ``knot_spacing`` seconds apart, so τ is continuous with |dτ/dt| ≤
     bound/knot_spacing. With ``seed`` given the process depends on that seed only (the
-    same delay wherever it is used); without, on the emulator's (seed, link, direction).
+    same delay wherever it is used, a mission's delay model included: both draw with
+    :class:`protocol.delays.RandomKnots`); without, on the emulator's (seed, link, direction).
     """
 
     bound: float
@@ -487,37 +488,6 @@ def _rng(*key: int) -> np.random.Generator:
     return np.random.default_rng(list(key))
 
 
-class _Knots:
-    """Knots of a :class:`RandomDelay`, generated in seeded blocks as time goes on."""
-
-    def __init__(self, spec: RandomDelay, key: tuple[int, ...]) -> None:
-        self.bound = spec.bound
-        self.spacing = spec.knot_spacing
-        self.key = (spec.seed, _KNOTS) if spec.seed is not None else (*key, _KNOTS)
-        self._blocks: dict[int, list[float]] = {}
-
-    def _block(self, b: int) -> list[float]:
-        arr = self._blocks.get(b)
-        if arr is None:
-            # Knot i of block b is knot b·BLOCK + i; each block draws BLOCK + 1 knots so it
-            # can interpolate up to its end without its neighbour.
-            arr = _rng(*self.key, b).uniform(0.0, self.bound, _KNOT_BLOCK + 1).tolist()
-            if b > 0:
-                arr[0] = self._block(b - 1)[-1]
-            if len(self._blocks) >= 4:  # time moves forward: keep memory bounded
-                del self._blocks[min(k for k in self._blocks if k != b - 1)]
-            self._blocks[b] = arr
-        return arr
-
-    def at(self, t: float) -> float:
-        pos = max(t, 0.0) / self.spacing
-        idx = int(pos)
-        frac = pos - idx
-        block, off = divmod(idx, _KNOT_BLOCK)
-        kn = self._block(block)
-        return kn[off] * (1.0 - frac) + kn[off + 1] * frac
-
-
 def _delay_function(spec: DelayModel, key: tuple[int, ...]) -> Callable[[float], float]:
     """τ(t) for ``spec``; random per-packet models draw from their own stream."""
     if isinstance(spec, ConstantDelay):
@@ -527,7 +497,7 @@ def _delay_function(spec: DelayModel, key: tuple[int, ...]) -> Callable[[float],
         half, omega, phase = spec.bound / 2.0, 2.0 * math.pi * spec.frequency, spec.phase
         return lambda t: half * (1.0 + math.sin(omega * t + phase))
     if isinstance(spec, RandomDelay):
-        return _Knots(spec, key).at
+        return RandomKnots(spec.bound, spec.knot_spacing, knots_key(spec.seed, key)).at
     if isinstance(spec, UniformDelay):
         lo, width, draws = spec.lo, spec.hi - spec.lo, _Draws(_rng(*key, _DELAY))
         return lambda t: lo + width * draws.next()

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gcs.errors import ConfigError, FormationError
+from protocol import delays
 from protocol import faults as fm
 from protocol.faults import Channel, DirectionFaults, FaultModel, GilbertElliott, Jitter
 
@@ -45,8 +46,9 @@ def binomial_ok(k: int, n: int, p: float, sigmas: float = 5.0) -> bool:
 
 
 # -- purity ------------------------------------------------------------------------------
-def test_faults_module_is_pure():
-    tree = ast.parse(Path(fm.__file__).read_text())
+@pytest.mark.parametrize("module", [fm, delays])
+def test_faults_module_is_pure(module):
+    tree = ast.parse(Path(module.__file__).read_text())
     imported = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -65,6 +67,7 @@ def test_faults_module_is_pure():
         "typing",
         "numpy",
         "gcs.errors",
+        "protocol.delays",
     }
 
 

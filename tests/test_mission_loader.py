@@ -17,6 +17,7 @@ from gcs.errors import FormationError
 from gcs.mission import MissionError, load_mission, load_mission_text
 from gcs.mission.units import Dimension, QuantityError, parse_quantity
 from gcs.scenario import G0, Scenario
+from protocol.delays import derive_seed
 
 MISSIONS = Path(__file__).resolve().parent.parent / "missions"
 SECTION4 = MISSIONS / "paper-section4.yaml"
@@ -180,12 +181,13 @@ def test_defaults_multicopter_partial_limits_and_delay_models() -> None:
     assert (lim.zdot_min, lim.zdot_max) == (-2.0, 4.0)
     assert (lim.zddot_min, lim.zddot_max) == (-5.0, 5.0)
     rnd, const = sc.delay_classes[2], sc.delay_classes[3]
+    # no seed of its own: one derived from the mission's seed and the class's position
     assert (rnd.name, rnd.model, rnd.bound, rnd.knot_spacing, rnd.seed) == (
         "tau3",
         "random",
         0.08,
         0.1,
-        7,
+        derive_seed(7, 2),
     )
     assert rnd.derivative_bound == pytest.approx(0.8)
     assert (const.name, const.model, const.bound, const.derivative_bound) == (

@@ -286,7 +286,7 @@ def test_a_bad_mission_is_an_error_naming_file_line_and_key(tmp_path):
 def test_pure_core_imports_only_numpy_and_the_standard_library():
     import ast
 
-    allowed_roots = {"numpy", "gcs", "vehicle_sim"} | set(sys.stdlib_module_names)
+    allowed_roots = {"numpy", "gcs", "vehicle_sim", "protocol"} | set(sys.stdlib_module_names)
     pure = [*sorted((ROOT / "gcs" / "core").glob("*.py")), ROOT / "vehicle_sim" / "model.py"]
     for path in pure:
         tree = ast.parse(path.read_text())
@@ -301,4 +301,6 @@ def test_pure_core_imports_only_numpy_and_the_standard_library():
                 assert root in allowed_roots, f"{path.name} imports {name}"
                 if root == "gcs":
                     assert name.startswith(("gcs.core", "gcs.scenario")), f"{path.name}: {name}"
+                if root == "protocol":  # the seeded delay generator shared with the emulator
+                    assert name == "protocol.delays", f"{path.name}: {name}"
                 assert root not in {"asyncio", "socket", "time", "io", "os", "pathlib"}, name

@@ -24,6 +24,7 @@ from gcs.mission.schema import (
     SwitchingSpec,
     VehicleSpec,
     check_schema,
+    delay_class,
 )
 from gcs.mission.validate import SELF_CLASS, cross_check
 from gcs.mission.yamlsource import parse_yaml, read_source
@@ -131,8 +132,11 @@ def compile_mission(spec: MissionSpec, source: str) -> Scenario:
         name: np.array([offsets[vid] for vid in ids]) for name, offsets in spec.formations.items()
     }
     delays = spec.delays
-    link_classes = [process.compile(name, spec.seed) for name, process in delays.links.items()]
-    classes = (delays.self.compile(SELF_CLASS, spec.seed), *link_classes)
+    link_classes = [
+        delay_class(name, process, spec.seed, k + 1)
+        for k, (name, process) in enumerate(delays.links.items())
+    ]
+    classes = (delay_class(SELF_CLASS, delays.self, spec.seed, 0), *link_classes)
     class_index = {name: k + 1 for k, name in enumerate(delays.links)}
     topologies: dict[str, Topology] = {}
     links: dict[tuple[int, int], int] = {}

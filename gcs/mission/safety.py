@@ -25,9 +25,10 @@ import numpy as np
 
 from gcs.analysis import check_scenario
 from gcs.core.graph import has_spanning_tree
-from gcs.mission.schema import ConstantDelay, GeofenceSpec, MissionSpec
+from gcs.mission.schema import GeofenceSpec, MissionSpec
 from gcs.mission.yamlsource import Document, Index, KeyPath
 from gcs.scenario import Autopilot, Limits, Scenario
+from protocol.faultspec import ConstantSpec
 
 _EPS = 1e-9
 
@@ -245,9 +246,9 @@ class _Safety:
         ]
         path, process = max(
             processes,
-            key=lambda item: item[1].value if isinstance(item[1], ConstantDelay) else item[1].bound,
+            key=lambda item: item[1].value if isinstance(item[1], ConstantSpec) else item[1].bound,
         )
-        key = "value" if isinstance(process, ConstantDelay) else "bound"
+        key = "value" if isinstance(process, ConstantSpec) else "bound"
         self.add(
             (*path, key),
             f"the delays make the formation unstable: the largest, {rep.max_delay:g} s, is "

@@ -8,50 +8,22 @@ must exist, limits that must be ordered) are in :mod:`gcs.mission.validate`.
 
 from __future__ import annotations
 
-import difflib
-from dataclasses import dataclass
-from types import UnionType
-from typing import Annotated, Literal, Union, get_args, get_origin
+from typing import Annotated, Literal
 
-from pydantic import (
-    BaseModel,
-    BeforeValidator,
-    ConfigDict,
-    Field,
-    ValidationError,
-    model_validator,
-)
-from pydantic_core import ErrorDetails, PydanticCustomError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from gcs.errors import MissionError
-from gcs.mission.units import Dimension, QuantityError, parse_quantity
-from gcs.mission.yamlsource import Document, Index, KeyPath, show
+from gcs.mission.units import Dimension
+from gcs.mission.yamlsource import Document, show
 from gcs.scenario import DelayClass
+from protocol.delays import derive_seed
+from protocol.faultspec import ConstantSpec, SinusoidSpec, TimeVaryingDelay
+from specerrors import fail, quantity, schema_issues
 
-
-def _fail(kind: str, message: str) -> PydanticCustomError:
-    """An error whose ``message`` is kept verbatim (pydantic would format braces in it)."""
-    return PydanticCustomError(kind, "{message}", {"message": message})
-
-
-def _quantity(dimension: Dimension, *, allow_inf: bool = False) -> BeforeValidator:
-    """A validator reading ``dimension`` in SI or with a unit; ``None`` passes (optional keys)."""
-
-    def parse(value: object) -> object:
-        if value is None:
-            return None
-        try:
-            return parse_quantity(value, dimension, allow_inf=allow_inf)
-        except QuantityError as exc:
-            raise _fail("quantity", str(exc)) from None
-
-    return BeforeValidator(parse)
-
-
-Length = Annotated[float, _quantity(Dimension.LENGTH)]
-Speed = Annotated[float, _quantity(Dimension.SPEED)]
-Angle = Annotated[float, _quantity(Dimension.ANGLE)]
-Time = Annotated[float, _quantity(Dimension.TIME)]
+Length = Annotated[float, quantity(Dimension.LENGTH)]
+Speed = Annotated[float, quantity(Dimension.SPEED)]
+Angle = Annotated[float, quantity(Dimension.ANGLE)]
+Time = Annotated[float, quantity(Dimension.TIME)]
 PositiveTime = Annotated[Time, Field(gt=0)]
 NonNegativeTime = Annotated[Time, Field(ge=0)]
 NonNegativeSpeed = Annotated[Speed, Field(ge=0)]
@@ -61,9 +33,9 @@ Vec3 = tuple[Length, Length, Length]
 """(x, y, z) in metres, ground frame of :mod:`gcs.scenario` (x east, y north, z up)."""
 
 
-SpeedLimit = Annotated[float, _quantity(Dimension.SPEED, allow_inf=True)]
-AccelLimit = Annotated[float, _quantity(Dimension.ACCELERATION, allow_inf=True)]
-RateLimit = Annotated[float, _quantity(Dimension.ANGULAR_RATE, allow_inf=True)]
+SpeedLimit = Annotated[float, quantity(Dimension.SPEED, allow_inf=True)]
+AccelLimit = Annotated[float, quantity(Dimension.ACCELERATION, allow_inf=True)]
+RateLimit = Annotated[float, quantity(Dimension.ANGULAR_RATE, allow_inf=True)]
 SpeedBound = tuple[SpeedLimit, SpeedLimit]
 """A ``[min, max]`` limit pair; ``inf`` is allowed and means "no limit"."""
 AccelBound = tuple[AccelLimit, AccelLimit]
@@ -78,10 +50,10 @@ def _edge(value: object) -> tuple[int, int, str | None]:
         src, dst = value[0], value[1]
         cls = value[2] if len(value) == 3 else None
         if len(value) == 3 and not isinstance(cls, str):
-            raise _fail("edge", f"the delay class (third item) must be a name, got {show(cls)}")
+            raise fail("edge", f"the delay class (third item) must be a name, got {show(cls)}")
         if all(isinstance(i, int) and not isinstance(i, bool) for i in (src, dst)):
             return (src, dst, cls)
-    raise _fail("edge", f"expected an edge {EDGE_FORM} with integer vehicle ids, got {show(value)}")
+    raise fail("edge", f"expected an edge {EDGE_FORM} with integer vehicle ids, got {show(value)}")
 
 
 Edge = Annotated[tuple[int, int, str | None], BeforeValidator(_edge)]
@@ -179,46 +151,27 @@ class SwitchingChange(_Model):
     union: bool | None = None
 
 
-class ConstantDelay(_Model):
-    model: Literal["constant"]
-    value: NonNegativeTime
+def delay_class(name: str, process: TimeVaryingDelay, default_seed: int, index: int) -> DelayClass:
+    """A ``delays`` process compiled as the :class:`DelayClass` at position ``index``.
 
-    def compile(self, name: str, default_seed: int) -> DelayClass:
-        """The process as a :class:`DelayClass`; ``value`` is stored as its bound."""
-        return DelayClass(name, "constant", self.value)
-
-
-class SinusoidDelay(_Model):
-    model: Literal["sinusoid"]
-    bound: NonNegativeTime
-    frequency: Annotated[float, Field(ge=0, allow_inf_nan=False)]
-    """Hz."""
-    phase: Angle = 0.0
-
-    def compile(self, name: str, default_seed: int) -> DelayClass:
-        return DelayClass(name, "sinusoid", self.bound, self.frequency, self.phase)
-
-
-class RandomDelay(_Model):
-    model: Literal["random"]
-    bound: NonNegativeTime
-    knot_spacing: PositiveTime = 0.1
-    seed: int | None = Field(default=None, ge=0)
-    """None: the mission's seed."""
-
-    def compile(self, name: str, default_seed: int) -> DelayClass:
-        seed = default_seed if self.seed is None else self.seed
-        return DelayClass(name, "random", self.bound, knot_spacing=self.knot_spacing, seed=seed)
-
-
-DelayProcess = Annotated[ConstantDelay | SinusoidDelay | RandomDelay, Field(discriminator="model")]
-DELAY_MODELS = ("constant", "sinusoid", "random")
+    A constant's ``value`` is stored as its bound. A random process without a seed gets
+    one derived from the mission's seed and ``index``, so such classes stay independent;
+    as a plain seed it drives an emulated link the same way (:mod:`protocol.delays`).
+    """
+    if isinstance(process, ConstantSpec):
+        return DelayClass(name, "constant", process.value)
+    if isinstance(process, SinusoidSpec):
+        return DelayClass(name, "sinusoid", process.bound, process.frequency, process.phase)
+    seed = derive_seed(default_seed, index) if process.seed is None else process.seed
+    return DelayClass(name, "random", process.bound, knot_spacing=process.knot_spacing, seed=seed)
 
 
 class DelaysSpec(_Model):
-    self: DelayProcess
+    """The delay processes of :mod:`protocol.faultspec` (the emulator's too)."""
+
+    self: TimeVaryingDelay
     """τ_ii, the self (measurement/computation) latency."""
-    links: dict[str, DelayProcess]
+    links: dict[str, TimeVaryingDelay]
     default: str | None = None
     """The class of edges that name none."""
 
@@ -234,7 +187,7 @@ class EventSpec(_Model):
     @model_validator(mode="after")
     def _changes_something(self) -> EventSpec:
         if self.formation is None and self.reference is None and self.switching is None:
-            raise _fail("event", "an event must change formation, reference or switching")
+            raise fail("event", "an event must change formation, reference or switching")
         return self
 
 
@@ -254,7 +207,7 @@ class GeofenceSpec(_Model):
     @model_validator(mode="after")
     def _one_shape(self) -> GeofenceSpec:
         if (self.radius is None) == (self.polygon is None):
-            raise _fail("geofence", "give exactly one of 'radius' or 'polygon'")
+            raise fail("geofence", "give exactly one of 'radius' or 'polygon'")
         return self
 
 
@@ -298,184 +251,6 @@ class MissionSpec(_Model):
     safety: SafetySpec = SafetySpec()
 
 
-# --- pydantic errors -> "file:line: key.path: message" ------------------------------------
-
-_MISSING = object()
-_DISCRIMINATOR = "model"
-_NOUNS = {
-    "float_type": "a number",
-    "int_type": "an integer",
-    "int_from_float": "an integer",
-    "string_type": "a string",
-    "bool_type": "true or false",
-    "tuple_type": "a list",
-    "list_type": "a list",
-    "dict_type": "a mapping",
-    "model_type": "a mapping",
-    "model_attributes_type": "a mapping",
-}
-_COMPARISONS = {
-    "greater_than": ("gt", ">"),
-    "greater_than_equal": ("ge", ">="),
-    "less_than": ("lt", "<"),
-    "less_than_equal": ("le", "<="),
-}
-
-
-@dataclass
-class _Where:
-    """Where a pydantic ``loc`` lands in the document, and what the schema expected there."""
-
-    path: KeyPath
-    value: object
-    parent_type: object
-    parent_value: object
-    key_error: bool
-
-
-def _unwrap(tp: object) -> object:
-    """Strip ``Annotated`` and ``X | None`` down to the type that validates a present value."""
-    while True:
-        if get_origin(tp) is Annotated:
-            tp = get_args(tp)[0]
-        elif get_origin(tp) in (Union, UnionType) and type(None) in get_args(tp):
-            rest = [a for a in get_args(tp) if a is not type(None)]
-            tp = rest[0] if len(rest) == 1 else Union[tuple(rest)]  # noqa: UP007
-        else:
-            return tp
-
-
-def _union_member(tp: object, tag: object) -> object | None:
-    """The member of a discriminated union of models selected by ``tag``, if ``tp`` is one."""
-    if get_origin(tp) not in (Union, UnionType):
-        return None
-    for member in get_args(tp):
-        field = getattr(member, "model_fields", {}).get(_DISCRIMINATOR)
-        if field is not None and tag in get_args(field.annotation):
-            return member
-    return None
-
-
-def _child_type(tp: object, part: object) -> object:
-    if isinstance(tp, type) and issubclass(tp, BaseModel):
-        field = tp.model_fields.get(part) if isinstance(part, str) else None
-        return field.annotation if field is not None else None
-    if get_origin(tp) is dict:
-        return get_args(tp)[1]
-    if get_origin(tp) is tuple:
-        args = get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return args[0]
-        return args[part] if isinstance(part, int) and part < len(args) else None
-    return None
-
-
-def _original_key(data: dict[object, object], part: int | str) -> object:
-    """The data key pydantic stringified into ``part`` (a ``null`` or date key), else ``part``."""
-    if part in data:
-        return part
-    for key in data:
-        if not isinstance(key, str) and part in (str(key), repr(key)):
-            return key
-    return part
-
-
-def _locate(data: object, loc: tuple[int | str, ...]) -> _Where:
-    """Walk ``loc`` through the data and the schema together.
-
-    pydantic's ``loc`` mixes data keys with its own labels (a union's tag, ``[key]``); only
-    the parts present in the data become the key path. A final part that is absent is a
-    missing key (or list item).
-    """
-    path: list[object] = []
-    tp: object = MissionSpec
-    parent_type: object = None
-    parent_value: object = _MISSING
-    key_error = False
-    for i, label in enumerate(loc):
-        tp = _unwrap(tp)
-        member = _union_member(tp, label)
-        if member is not None:
-            tp = member
-            continue
-        if label == "[key]":
-            key_error = True
-            continue
-        part = _original_key(data, label) if isinstance(data, dict) else label
-        present = (isinstance(data, dict) and part in data) or (
-            isinstance(data, tuple) and isinstance(part, int) and 0 <= part < len(data)
-        )
-        if not present and i < len(loc) - 1:
-            continue
-        parent_type, parent_value = tp, data
-        path.append(Index(part) if isinstance(data, tuple) else part)
-        data = data[part] if present else _MISSING  # type: ignore[index]
-        tp = _child_type(tp, part)
-    return _Where(tuple(path), data, _unwrap(parent_type), parent_value, key_error)
-
-
-def _expected_keys(model: object) -> list[str]:
-    if isinstance(model, type) and issubclass(model, BaseModel):
-        return list(model.model_fields)
-    return []
-
-
-def _unknown_key(key: object, model: object) -> str:
-    expected = _expected_keys(model)
-    hint = ""
-    if isinstance(key, str):
-        close = difflib.get_close_matches(key, expected, n=1)
-        hint = f"did you mean '{close[0]}'? " if close else ""
-    return f"unknown key {show(key)} ({hint}expected one of: {', '.join(expected)})"
-
-
-def _message(err: ErrorDetails, where: _Where) -> tuple[KeyPath, str]:  # noqa: PLR0911
-    """A plain-language message for one pydantic error, and the key path it belongs to."""
-    kind, ctx = err["type"], err.get("ctx") or {}
-    value = err["input"] if where.value is _MISSING else where.value
-    path, key = where.path, where.path[-1] if where.path else None
-    if kind in ("extra_forbidden", "invalid_key"):
-        return path, _unknown_key(key, where.parent_type)
-    if where.key_error:
-        noun = _NOUNS.get(kind)
-        detail = f"expected {noun} as key" if noun else err["msg"]
-        return path, f"invalid key {show(key)}: {detail}"
-    if kind == "missing" and isinstance(where.parent_value, tuple):
-        want = len(get_args(where.parent_type)) or "more"
-        return path[:-1], f"expected {want} items, got {len(where.parent_value)}"
-    if kind == "missing":
-        return path, f"missing required key '{key}'"
-    if kind == "union_tag_not_found":
-        return (*path, _DISCRIMINATOR), (
-            f"missing required key '{_DISCRIMINATOR}' (one of: {', '.join(DELAY_MODELS)})"
-        )
-    if kind == "union_tag_invalid":
-        return (*path, _DISCRIMINATOR), (
-            f"unknown {_DISCRIMINATOR} {show(ctx.get('tag'))} (expected one of: "
-            f"{', '.join(DELAY_MODELS)})"
-        )
-    if kind in _NOUNS:
-        return path, f"expected {_NOUNS[kind]}, got {show(value)}"
-    if kind == "literal_error":
-        return path, f"expected {ctx.get('expected')}, got {show(value)}"
-    if kind in _COMPARISONS:
-        name, symbol = _COMPARISONS[kind]
-        limit = ctx.get(name)
-        limit_text = f"{limit:g}" if isinstance(limit, int | float) else show(limit)
-        return path, f"must be {symbol} {limit_text}, got {show(value)}"
-    if kind == "too_long" and ctx.get("field_type") == "Tuple":
-        return path, f"expected {ctx.get('max_length')} items, got {ctx.get('actual_length')}"
-    if kind in ("too_short", "too_long"):
-        bound = "at least" if kind == "too_short" else "at most"
-        limit = ctx.get("min_length", ctx.get("max_length"))
-        return path, f"must have {bound} {limit} item(s), got {ctx.get('actual_length')}"
-    if kind == "string_too_short":
-        return path, "must not be empty"
-    if kind == "finite_number":
-        return path, f"must be a finite number, got {show(value)}"
-    return path, err["msg"].removeprefix("Value error, ")
-
-
 def check_schema(doc: Document) -> MissionSpec:
     """Validate a parsed document against :class:`MissionSpec`.
 
@@ -487,8 +262,5 @@ def check_schema(doc: Document) -> MissionSpec:
     try:
         return MissionSpec.model_validate(doc.data)
     except ValidationError as exc:
-        issues: dict[str, None] = {}
-        for err in exc.errors():
-            path, message = _message(err, _locate(doc.data, err["loc"]))
-            issues[doc.issue(path, message)] = None
+        issues = schema_issues(exc, doc.data, MissionSpec, doc.issue)
         raise MissionError(doc.by_line(issues)) from None

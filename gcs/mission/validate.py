@@ -12,15 +12,15 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from gcs.mission.schema import (
-    ConstantDelay,
-    DelayProcess,
     EventSpec,
     LimitsSpec,
     MissionSpec,
     SwitchingChange,
     SwitchingSpec,
+    delay_class,
 )
 from gcs.mission.yamlsource import Document, Index, KeyPath, format_path
+from protocol.faultspec import ConstantSpec, TimeVaryingDelay
 
 UNBOUNDED_LIMITS = frozenset({"heading_rate"})
 """Limits that may be infinite (a multicopter yaws freely); every other one must be finite."""
@@ -98,7 +98,7 @@ class _Checker:
     def delays(self) -> set[str]:
         """Check the delay processes; returns the usable link class names."""
         delays, duration = self.spec.delays, self.spec.simulation.duration
-        processes: list[tuple[KeyPath, str, DelayProcess]] = [
+        processes: list[tuple[KeyPath, str, TimeVaryingDelay]] = [
             (("delays", "self"), SELF_CLASS, delays.self)
         ]
         for name, process in delays.links.items():
@@ -107,13 +107,13 @@ class _Checker:
                 self.add(path, f"the class name '{SELF_CLASS}' is reserved for delays.self")
             processes.append((path, name, process))
         for path, name, process in processes:
-            d = process.compile(name, self.spec.seed).derivative_bound
+            d = delay_class(name, process, self.spec.seed, 0).derivative_bound
             if d >= 1:
                 message = (
                     f"derivative bound d = {d:.2f} >= 1 breaks Assumption 1 (tau-dot <= d < 1)"
                 )
                 self.add(path, message)
-            if isinstance(process, ConstantDelay):
+            if isinstance(process, ConstantSpec):
                 key, bound = "value", process.value
             else:
                 key, bound = "bound", process.bound

@@ -3,35 +3,27 @@
 Unknown keys are errors; every problem is reported at once in one :class:`ConfigError`
 whose lines read ``file:line: key.path: message``. Times are seconds, or a string with a
 unit (``"80 ms"``). A per-link override replaces only the keys it gives; the rest of the
-link's directions come from ``default``. The format is described in ``docs/linkemu.md``.
+link's directions come from ``default``. The faults of a link are the one description of
+:mod:`protocol.faultspec` (a mission's delays use it too); the format is described in
+``docs/linkemu.md``.
 """
 
 from __future__ import annotations
 
-import csv
-import difflib
-import io
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated
 
-from pydantic import (
-    BaseModel,
-    BeforeValidator,
-    ConfigDict,
-    Field,
-    ValidationError,
-    ValidationInfo,
-    model_validator,
-)
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
 from gcs.errors import ConfigError, FormationError
-from gcs.mission.units import Dimension, QuantityError, parse_quantity
-from gcs.mission.yamlsource import Document, Index, KeyPath, format_path, parse_yaml, show
+from gcs.mission.yamlsource import Document, KeyPath, format_path, parse_yaml, show
 from protocol import faults as fm
+from protocol.faultspec import DirectionSpec, LinkSpec, NonNegative, read_trace_csv
+from specerrors import fail, schema_issues
 
 __all__ = [
     "DirectionSpec",
@@ -48,201 +40,14 @@ DIRECTIONS = ("downlink", "uplink")
 
 
 def _fail(message: str) -> PydanticCustomError:
-    return PydanticCustomError("linkemu", "{message}", {"message": message})
+    return fail("linkemu", message)
 
 
-def _quantity(dimension: Dimension) -> BeforeValidator:
-    def parse(value: object) -> object:
-        if value is None:
-            return None
-        try:
-            return parse_quantity(value, dimension)
-        except QuantityError as exc:
-            raise _fail(str(exc)) from None
-
-    return BeforeValidator(parse)
-
-
-Seconds = Annotated[float, _quantity(Dimension.TIME), Field(ge=0, allow_inf_nan=False)]
-PositiveSeconds = Annotated[float, _quantity(Dimension.TIME), Field(gt=0, allow_inf_nan=False)]
-Angle = Annotated[float, _quantity(Dimension.ANGLE), Field(allow_inf_nan=False)]
-Probability = Annotated[float, Field(ge=0, le=1)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Port = Annotated[int, Field(ge=0, le=65535)]
 
 
 class _Spec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-
-# -- delay models ------------------------------------------------------------------------
-class ConstantSpec(_Spec):
-    model: Literal["constant"]
-    value: Seconds
-
-
-class SinusoidSpec(_Spec):
-    """bound/2 · (1 + sin(2π·frequency·t + phase))."""
-
-    model: Literal["sinusoid"]
-    bound: Seconds
-    frequency: NonNegative
-    """Hz."""
-    phase: Angle = 0.0
-
-
-class RandomSpec(_Spec):
-    model: Literal["random"]
-    bound: Seconds
-    knot_spacing: PositiveSeconds = 0.1
-    seed: Annotated[int, Field(ge=0)] | None = None
-
-
-class UniformSpec(_Spec):
-    model: Literal["uniform"]
-    lo: Seconds = 0.0
-    hi: Seconds
-
-
-class TraceSpec(_Spec):
-    """A recorded trace: ``file`` (CSV with columns t_s,delay_s) or inline ``points``."""
-
-    model: Literal["trace"]
-    file: str | None = None
-    """Relative paths are relative to the configuration file."""
-    points: tuple[tuple[Annotated[float, Field(allow_inf_nan=False)], Seconds], ...] | None = None
-    loop: bool = False
-
-    @model_validator(mode="before")
-    @classmethod
-    def _read_file(cls, data: Any, info: ValidationInfo) -> Any:
-        if not isinstance(data, dict):
-            return data
-        has_file, has_points = data.get("file") is not None, data.get("points") is not None
-        if has_file == has_points:
-            raise _fail("a trace needs either 'file' (a CSV of t_s,delay_s) or 'points'")
-        if has_file and isinstance(data["file"], str):
-            base = (info.context or {}).get("base_dir") or Path.cwd()
-            times, delays = read_trace_csv(Path(base) / data["file"])
-            data = {**data, "points": tuple(zip(times, delays, strict=True))}
-        return data
-
-
-def _delay_shorthand(value: object) -> object:
-    """A bare time is a constant delay: ``delay: 0.01`` or ``delay: 10 ms``."""
-    if isinstance(value, int | float | str) and not isinstance(value, bool):
-        return {"model": "constant", "value": value}
-    return value
-
-
-DelaySpec = Annotated[
-    ConstantSpec | SinusoidSpec | RandomSpec | UniformSpec | TraceSpec,
-    Field(discriminator="model"),
-    BeforeValidator(_delay_shorthand),
-]
-
-
-# -- the other faults --------------------------------------------------------------------
-class UniformJitterSpec(_Spec):
-    model: Literal["uniform"]
-    bound: Seconds
-
-
-class NormalJitterSpec(_Spec):
-    model: Literal["normal"]
-    std: Seconds
-    mean: Seconds = 0.0
-
-
-def _jitter_shorthand(value: object) -> object:
-    """``jitter: 0.002`` is U[0, 2 ms]; a mapping without ``model`` is uniform."""
-    if isinstance(value, int | float | str) and not isinstance(value, bool):
-        return {"model": "uniform", "bound": value}
-    if isinstance(value, dict) and "model" not in value:
-        return {"model": "uniform", **value}
-    return value
-
-
-JitterSpec = Annotated[
-    UniformJitterSpec | NormalJitterSpec,
-    Field(discriminator="model"),
-    BeforeValidator(_jitter_shorthand),
-]
-
-
-class BurstSpec(_Spec):
-    """Gilbert–Elliott burst loss (one transition per packet)."""
-
-    p_good_to_bad: Probability
-    p_bad_to_good: Annotated[float, Field(gt=0, le=1)]
-    loss_bad: Probability = 1.0
-
-
-class DirectionSpec(_Spec):
-    """The faults of one direction; the defaults make a transparent link."""
-
-    delay: DelaySpec = ConstantSpec(model="constant", value=0.0)
-    jitter: JitterSpec | None = None
-    loss: Probability = 0.0
-    burst: BurstSpec | None = None
-    duplicate: Probability = 0.0
-    reorder: Probability = 0.0
-    reorder_extra: Seconds = 0.0
-    fifo: bool = False
-    outages: tuple[tuple[Seconds, Seconds], ...] = ()
-    """``[start, end)`` windows, sim seconds since the emulator's epoch."""
-    scale: NonNegative = 1.0
-
-    def faults(self, delay_scale: float = 1.0) -> fm.DirectionFaults:
-        """The pure model's configuration (raises :class:`ConfigError` if inconsistent)."""
-        return fm.DirectionFaults(
-            delay=_delay_model(self.delay),
-            jitter=_jitter_model(self.jitter),
-            loss=self.loss,
-            burst=(
-                fm.GilbertElliott(
-                    self.burst.p_good_to_bad, self.burst.p_bad_to_good, self.burst.loss_bad
-                )
-                if self.burst is not None
-                else None
-            ),
-            duplicate=self.duplicate,
-            reorder=self.reorder,
-            reorder_extra=self.reorder_extra,
-            fifo=self.fifo,
-            outages=self.outages,
-            scale=self.scale * delay_scale,
-        )
-
-
-def _delay_model(spec: object) -> fm.DelayModel:
-    if isinstance(spec, ConstantSpec):
-        return fm.constant(spec.value)
-    if isinstance(spec, SinusoidSpec):
-        return fm.sinusoid(spec.bound, spec.frequency, spec.phase)
-    if isinstance(spec, RandomSpec):
-        return fm.random(spec.bound, spec.knot_spacing, spec.seed)
-    if isinstance(spec, UniformSpec):
-        return fm.uniform(spec.lo, spec.hi)
-    assert isinstance(spec, TraceSpec) and spec.points is not None
-    return fm.trace([p[0] for p in spec.points], [p[1] for p in spec.points], spec.loop)
-
-
-def _jitter_model(spec: object) -> fm.Jitter | None:
-    if isinstance(spec, UniformJitterSpec):
-        return fm.Jitter("uniform", bound=spec.bound)
-    if isinstance(spec, NormalJitterSpec):
-        return fm.Jitter("normal", std=spec.std, mean=spec.mean)
-    return None
-
-
-class LinkSpec(_Spec):
-    """Both directions of a link. As an override, only the keys given replace the default."""
-
-    downlink: DirectionSpec = DirectionSpec()
-    """Vehicle → ground station."""
-    uplink: DirectionSpec = DirectionSpec()
-    """Ground station → vehicle."""
 
 
 class EmulatorConfig(_Spec):
@@ -307,48 +112,6 @@ class LinkFaults:
 
 
 # -- loading -----------------------------------------------------------------------------
-def read_trace_csv(path: str | os.PathLike[str]) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Read a delay trace: a CSV with a header naming columns ``t_s`` and ``delay_s``.
-
-    Blank lines and lines starting with ``#`` are skipped; other columns are ignored.
-    Raises ValueError naming the file and line.
-    """
-    name = os.fspath(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise ValueError(f"{name}: cannot read trace: {exc.strerror or exc}") from None
-    rows = [
-        (n, row)
-        for n, row in enumerate(csv.reader(io.StringIO(text)), start=1)
-        if row and not row[0].lstrip().startswith("#")
-    ]
-    if not rows:
-        raise ValueError(f"{name}: empty trace (expected a header t_s,delay_s)")
-    header = [h.strip() for h in rows[0][1]]
-    try:
-        ti, di = header.index("t_s"), header.index("delay_s")
-    except ValueError:
-        raise ValueError(
-            f"{name}:{rows[0][0]}: expected a header with columns t_s,delay_s, got {header}"
-        ) from None
-    times: list[float] = []
-    delays: list[float] = []
-    for n, row in rows[1:]:
-        try:
-            times.append(float(row[ti]))
-            delays.append(float(row[di]))
-        except (IndexError, ValueError):
-            raise ValueError(f"{name}:{n}: expected numbers t_s,delay_s, got {row}") from None
-    if not times:
-        raise ValueError(f"{name}: the trace has a header but no points")
-    try:
-        fm.trace(times, delays)
-    except ConfigError as exc:
-        raise ValueError(f"{name}: {exc}") from None
-    return tuple(times), tuple(delays)
-
-
 def _freeze(value: object) -> object:
     """Lists → tuples, recursively: the schema is strict, and YAML gives tuples too."""
     if isinstance(value, list | tuple):
@@ -356,91 +119,6 @@ def _freeze(value: object) -> object:
     if isinstance(value, Mapping):
         return {k: _freeze(v) for k, v in value.items()}
     return value
-
-
-_DELAY_MODELS: dict[object, type[BaseModel]] = {
-    "constant": ConstantSpec,
-    "sinusoid": SinusoidSpec,
-    "random": RandomSpec,
-    "uniform": UniformSpec,
-    "trace": TraceSpec,
-}
-_BY_KEY: dict[object, type[BaseModel]] = {
-    "default": LinkSpec,
-    "downlink": DirectionSpec,
-    "uplink": DirectionSpec,
-    "burst": BurstSpec,
-}
-
-
-def _model_at(path: KeyPath, node: object) -> type[BaseModel] | None:
-    """The schema model a mapping at ``path`` is validated against (for error hints)."""
-    if not path:
-        return EmulatorConfig
-    last = path[-1]
-    tag = node.get("model") if isinstance(node, dict) else None
-    if len(path) == 2 and path[0] == "overrides":
-        return LinkSpec
-    if last == "delay":
-        return _DELAY_MODELS.get(tag)
-    if last == "jitter":
-        return NormalJitterSpec if tag == "normal" else UniformJitterSpec
-    return _BY_KEY.get(last)
-
-
-def _locate(data: object, loc: tuple[int | str, ...]) -> tuple[KeyPath, object, object]:
-    """pydantic's ``loc`` → (key path in the data, the value there, its parent).
-
-    ``loc`` mixes data keys with pydantic's own labels (a union's tag, ``[key]``,
-    ``function-before[...]``); only parts present in the data are kept, except a final
-    missing key.
-    """
-    path: list[object] = []
-    node, parent = data, None
-    for i, label in enumerate(loc):
-        if isinstance(node, dict):
-            key = label
-            if label not in node:
-                key = next((k for k in node if str(k) == str(label)), label)
-            if key in node:
-                path.append(key)
-                node, parent = node[key], node
-                continue
-            if i == len(loc) - 1 and isinstance(label, str) and not label.startswith("["):
-                path.append(label)
-                node, parent = None, node
-        elif isinstance(node, tuple) and isinstance(label, int) and 0 <= label < len(node):
-            path.append(Index(label))
-            node, parent = node[label], node
-    return tuple(path), node, parent
-
-
-def _message(err: Any, data: object) -> tuple[KeyPath, str]:
-    path, value, parent = _locate(data, err["loc"])
-    kind = err["type"]
-    if kind == "extra_forbidden":
-        model = _model_at(path[:-1], parent)
-        expected = [k for k in model.model_fields if k != "model"] if model else []
-        key = str(path[-1]) if path else ""
-        close = difflib.get_close_matches(key, expected, n=1)
-        hint = f"did you mean '{close[0]}'? " if close else ""
-        listing = f" ({hint}expected one of: {', '.join(expected)})" if expected else ""
-        return path, f"unknown key {show(path[-1] if path else key)}{listing}"
-    if kind == "missing":
-        return path, f"missing required key {show(path[-1]) if path else ''}"
-    if "[key]" in err["loc"]:
-        return path, f"expected a link number as key, got {show(path[-1] if path else None)}"
-    if kind in ("union_tag_invalid", "union_tag_not_found"):
-        models = _DELAY_MODELS if path and path[-1] == "delay" else ("uniform", "normal")
-        expected = ", ".join(str(m) for m in models)
-        if kind == "union_tag_not_found":
-            return path, f"missing key 'model' (one of: {expected})"
-        tag = (err.get("ctx") or {}).get("tag")
-        return path, f"unknown model {show(tag)} (expected one of: {expected})"
-    msg = err["msg"].removeprefix("Value error, ")
-    if kind != "linkemu" and value is not None:
-        msg = f"{msg[:1].lower()}{msg[1:]}, got {show(value)}"
-    return path, msg
 
 
 def _validate(
@@ -460,8 +138,8 @@ def _validate(
     try:
         config = EmulatorConfig.model_validate(data, context=context)
     except ValidationError as exc:
-        issues = dict.fromkeys(issue(*_message(err, data)) for err in exc.errors())
-        lines = doc.by_line(issues) if doc is not None else list(issues)
+        issues = schema_issues(exc, data, EmulatorConfig, issue)
+        lines = doc.by_line(issues) if doc is not None else issues
         raise ConfigError("\n".join(lines)) from None
     problems: list[str] = []
     for k in range(1, config.links + 1):
