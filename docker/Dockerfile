@@ -22,6 +22,7 @@ COPY pyproject.toml README.md ./
 COPY gcs ./gcs
 COPY protocol ./protocol
 COPY vehicle_sim ./vehicle_sim
+COPY specerrors ./specerrors
 # `pip install .` in two steps: build every wheel here (runtime dependencies only, no
 # test extra), install them in the runtime stage, so no source tree, build directory or
 # wheel file ends up in the final image.

@@ -132,8 +132,8 @@ def _locate(data: object, loc: tuple[int | str, ...], root: object) -> _Where:
     """Walk ``loc`` through the data and the schema together.
 
     pydantic's ``loc`` mixes data keys with its own labels (a union's tag, ``[key]``); only
-    the parts present in the data become the key path. A final part that is absent is a
-    missing key (or list item).
+    the parts present in the data become the key path. A final part that is absent from a
+    mapping or list is a missing key (or list item).
     """
     path: list[object] = []
     tp: object = root
@@ -153,8 +153,8 @@ def _locate(data: object, loc: tuple[int | str, ...], root: object) -> _Where:
         present = (isinstance(data, dict) and part in data) or (
             isinstance(data, tuple) and isinstance(part, int) and 0 <= part < len(data)
         )
-        if not present and i < len(loc) - 1:
-            continue
+        if not present and (i < len(loc) - 1 or not isinstance(data, dict | tuple)):
+            continue  # pydantic's own label, or a key of what a shorthand (``10 ms``) became
         parent_type, parent_value = tp, data
         path.append(Index(part) if isinstance(data, tuple) else part)
         data = data[part] if present else _MISSING  # type: ignore[index]
