@@ -151,3 +151,33 @@ def test_a_mission_refuses_the_per_packet_models_of_an_emulated_link():
             r"\(expected one of: constant, sinusoid, random\)",
         ):
             mission_with(block)
+
+
+def _yaml_blocks(path: Path) -> list[str]:
+    parts = path.read_text().split("```yaml\n")[1:]
+    return [p.split("```")[0] for p in parts]
+
+
+def _with_delays(delays_text: str) -> str:
+    start = MISSION.index("\ndelays:")
+    end = MISSION.index("\nsimulation:")
+    return MISSION[:start] + "\n" + delays_text.rstrip() + "\n" + MISSION[end:]
+
+
+def test_the_example_of_the_docs_drives_both():
+    root = Path(__file__).parents[1]
+    (example,) = _yaml_blocks(root / "docs" / "delays.md")
+    mission_part, emulator_part = example.split("\n\n# ... and an emulated link")
+    sc = load_mission_text(_with_delays(mission_part), "delays.md")
+    emu = parse_config(emulator_part.partition("\n")[2], "delays.md")
+    faults = emu.link_faults(1)
+    names = [c.name for c in sc.delay_classes]
+    np.testing.assert_allclose(
+        bank_delays(sc, names.index("tau2")), link_delays(FaultModel(faults.downlink)), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        bank_delays(sc, names.index("self")), link_delays(FaultModel(faults.uplink)), atol=1e-12
+    )
+    # the mission reference shows the same delays block
+    readme = next(b for b in _yaml_blocks(root / "missions" / "README.md") if "tau2" in b)
+    assert readme.strip() in mission_part
