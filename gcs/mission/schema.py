@@ -18,12 +18,14 @@ from gcs.mission.yamlsource import Document, show
 from gcs.scenario import DelayClass
 from protocol.delays import derive_seed
 from protocol.faultspec import ConstantSpec, SinusoidSpec, TimeVaryingDelay
-from specerrors import fail, quantity, schema_issues
+from specerrors import fail as _fail
+from specerrors import quantity as _quantity
+from specerrors import schema_issues
 
-Length = Annotated[float, quantity(Dimension.LENGTH)]
-Speed = Annotated[float, quantity(Dimension.SPEED)]
-Angle = Annotated[float, quantity(Dimension.ANGLE)]
-Time = Annotated[float, quantity(Dimension.TIME)]
+Length = Annotated[float, _quantity(Dimension.LENGTH)]
+Speed = Annotated[float, _quantity(Dimension.SPEED)]
+Angle = Annotated[float, _quantity(Dimension.ANGLE)]
+Time = Annotated[float, _quantity(Dimension.TIME)]
 PositiveTime = Annotated[Time, Field(gt=0)]
 NonNegativeTime = Annotated[Time, Field(ge=0)]
 NonNegativeSpeed = Annotated[Speed, Field(ge=0)]
@@ -33,9 +35,9 @@ Vec3 = tuple[Length, Length, Length]
 """(x, y, z) in metres, ground frame of :mod:`gcs.scenario` (x east, y north, z up)."""
 
 
-SpeedLimit = Annotated[float, quantity(Dimension.SPEED, allow_inf=True)]
-AccelLimit = Annotated[float, quantity(Dimension.ACCELERATION, allow_inf=True)]
-RateLimit = Annotated[float, quantity(Dimension.ANGULAR_RATE, allow_inf=True)]
+SpeedLimit = Annotated[float, _quantity(Dimension.SPEED, allow_inf=True)]
+AccelLimit = Annotated[float, _quantity(Dimension.ACCELERATION, allow_inf=True)]
+RateLimit = Annotated[float, _quantity(Dimension.ANGULAR_RATE, allow_inf=True)]
 SpeedBound = tuple[SpeedLimit, SpeedLimit]
 """A ``[min, max]`` limit pair; ``inf`` is allowed and means "no limit"."""
 AccelBound = tuple[AccelLimit, AccelLimit]
@@ -50,10 +52,10 @@ def _edge(value: object) -> tuple[int, int, str | None]:
         src, dst = value[0], value[1]
         cls = value[2] if len(value) == 3 else None
         if len(value) == 3 and not isinstance(cls, str):
-            raise fail("edge", f"the delay class (third item) must be a name, got {show(cls)}")
+            raise _fail("edge", f"the delay class (third item) must be a name, got {show(cls)}")
         if all(isinstance(i, int) and not isinstance(i, bool) for i in (src, dst)):
             return (src, dst, cls)
-    raise fail("edge", f"expected an edge {EDGE_FORM} with integer vehicle ids, got {show(value)}")
+    raise _fail("edge", f"expected an edge {EDGE_FORM} with integer vehicle ids, got {show(value)}")
 
 
 Edge = Annotated[tuple[int, int, str | None], BeforeValidator(_edge)]
@@ -187,7 +189,7 @@ class EventSpec(_Model):
     @model_validator(mode="after")
     def _changes_something(self) -> EventSpec:
         if self.formation is None and self.reference is None and self.switching is None:
-            raise fail("event", "an event must change formation, reference or switching")
+            raise _fail("event", "an event must change formation, reference or switching")
         return self
 
 
@@ -207,7 +209,7 @@ class GeofenceSpec(_Model):
     @model_validator(mode="after")
     def _one_shape(self) -> GeofenceSpec:
         if (self.radius is None) == (self.polygon is None):
-            raise fail("geofence", "give exactly one of 'radius' or 'polygon'")
+            raise _fail("geofence", "give exactly one of 'radius' or 'polygon'")
         return self
 
 
