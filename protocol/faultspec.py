@@ -16,7 +16,7 @@ frozen and strict; times are seconds or a string with a unit. The models compile
 pure fault models of :mod:`protocol.faults` (:meth:`DirectionSpec.faults`,
 :func:`delay_model`); a random process with a ``seed`` gives the same τ(t) in a mission's
 delay bank and on an emulated link (:mod:`protocol.delays`). The field table is in
-``docs/linkemu.md`` and ``missions/README.md``.
+``docs/delays.md``; errors are reported by :func:`specerrors.schema_issues`.
 """
 
 from __future__ import annotations
