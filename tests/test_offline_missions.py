@@ -286,7 +286,7 @@ def test_a_bad_mission_is_an_error_naming_file_line_and_key(tmp_path):
 def test_pure_core_imports_only_numpy_and_the_standard_library():
     import ast
 
-    allowed_roots = {"numpy", "gcs"} | set(sys.stdlib_module_names)
+    allowed_roots = {"numpy", "gcs", "fcbase"} | set(sys.stdlib_module_names)
     pure = sorted((ROOT / "gcs" / "core").glob("*.py"))
     for path in pure:
         tree = ast.parse(path.read_text())
@@ -301,4 +301,6 @@ def test_pure_core_imports_only_numpy_and_the_standard_library():
                 assert root in allowed_roots, f"{path.name} imports {name}"
                 if root == "gcs":
                     assert name.startswith("gcs.core"), f"{path.name}: {name}"
+                if root == "fcbase":  # the seeded delay generator shared with the emulator
+                    assert name == "fcbase.delays", f"{path.name}: {name}"
                 assert root not in {"asyncio", "socket", "time", "io", "os", "pathlib"}, name
