@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 OUT    ?= out/demo
 
-.PHONY: demo demo-install demo-offline demo-network measure test lint bench clean
+.PHONY: demo demo-install demo-offline demo-network measure test test-slow test-all lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -45,10 +45,18 @@ measure:
 	python3 benchmarks/measure_readme.py --fresh-clone
 
 # lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
+# `make test`: ruff, the layer contracts and every test not marked slow (about 4 minutes on
+# a quiet 2-core machine); `make test-slow`: the long network flights, MQTT and daemon
+# tests (about 6 minutes); CI (.ci/run) runs both, so every test runs on every change.
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-slow: $(VENV)/.installed-test
+	$(BIN)/python -m pytest -q -m slow
+
+test-all: test test-slow
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .

@@ -26,6 +26,7 @@ def slow_mission() -> str:
     return head + "  vehicles:\n" + rows + rest[rest.index("\nformations:") :] * 40
 
 
+@pytest.mark.slow
 def test_valid_invalid_timeout_and_a_dead_worker():
     flying = FlightConstraints.of(load_mission(MISSION))
     out = {}
