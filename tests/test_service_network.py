@@ -177,7 +177,7 @@ def test_the_service_restarted_mid_mission_reacquires_the_fleet_and_converges():
             task.cancel()  # a crash: no HOLD is sent
             with __import__("contextlib").suppress(asyncio.CancelledError):
                 await task
-            out["error_at_crash"] = first._ef[-1]
+            out["error_at_crash"] = first.rec.latest().formation_error_m
             await clock.sleep(2.0)  # the fleet fails safe on its own
             out["modes_after_crash"] = {Mode(int(m)) for m in engine.fleet.mode}
             second = FormationService(sc, opts, clock)

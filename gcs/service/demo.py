@@ -147,7 +147,8 @@ async def _progress(svc: FormationService, clock: SimClock, every: float) -> Non
     tty = sys.stderr.isatty()
     while True:
         await clock.wall.sleep(every)
-        if svc.t0 is None or not svc._t:
+        m = svc.rec.latest()
+        if svc.t0 is None or m is None:
             line = f"connecting… t={clock.now():6.2f} s"
         else:
             ages = svc.clock.now() - svc.tracks.latest_time
@@ -156,8 +157,8 @@ async def _progress(svc: FormationService, clock: SimClock, every: float) -> Non
                 for vid, a in zip(svc.scenario.vehicle_ids, ages, strict=True)
             )
             line = (
-                f"t={svc._t[-1]:6.1f} s  formation {svc._ef[-1]:9.3f} m  "
-                f"velocity {svc._ev[-1]:7.3f} m/s  link age ms {age_txt}"
+                f"t={m.t_s:6.1f} s  formation {m.formation_error_m:9.3f} m  "
+                f"velocity {m.velocity_error_mps:7.3f} m/s  link age ms {age_txt}"
             )
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 

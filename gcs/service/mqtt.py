@@ -472,7 +472,8 @@ class MqttBridge:
 
     def metrics(self) -> dict | None:
         svc = self.svc
-        if not svc._t:
+        m = svc.rec.latest()
+        if m is None:
             return None
         tau = svc.mission_time()
         links = [
@@ -504,10 +505,10 @@ class MqttBridge:
                     }
                 )
         return {
-            "t_s": svc._t[-1],
-            "formation_error_m": svc._ef[-1],
-            "velocity_error_mps": svc._ev[-1],
-            "altitude_error_m": svc._ez[-1],
+            "t_s": m.t_s,
+            "formation_error_m": m.formation_error_m,
+            "velocity_error_mps": m.velocity_error_mps,
+            "altitude_error_m": m.altitude_error_m,
             "topology": svc.ctl.topology_at(tau) if svc.ctl is not None else None,
             "links": links,
             "edges": edges,

@@ -44,15 +44,13 @@ import heapq
 import json
 import logging
 import math
-import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
-from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
 from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
 from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
@@ -61,6 +59,7 @@ from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
 from gcs.service.plausibility import GateBounds, SetpointGuard
+from gcs.service.recorder import Recorder
 from protocol.clock import Clock, SimClock, WallClock
 from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
@@ -85,10 +84,6 @@ def controller_options(lockstep: bool) -> dict:
     """The controller options of a service run (:data:`CONTROLLER_OPTIONS` unless lockstep)."""
     return {} if lockstep else dict(CONTROLLER_OPTIONS)
 
-
-STALL_WARNING = 0.25
-"""A gap between two control ticks (s, service clock) worth a warning: half of PX4's
-default offboard-loss timeout."""
 
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
@@ -198,43 +193,6 @@ class MissionTimeFilter(logging.Filter):
         return True
 
 
-@dataclass
-class LinkStats:
-    """Measured per-link figures (ages: arrival time − sample time, s)."""
-
-    samples: int = 0
-    ages: list[float] = field(default_factory=list)
-    ahead: int = 0
-    """Samples whose mapped time was after their arrival (a TIMESYNC offset error)."""
-    ahead_max_s: float = 0.0
-    """The largest such excess, s: a lower bound on the offset error."""
-
-    def as_dict(self, link: VehicleLink) -> dict:
-        a = np.array(self.ages[-5000:]) if self.ages else np.array([math.nan])
-        total = link.unique_frames + link.lost
-        return {
-            "sysid": link.expected_sysid,
-            "position_samples": self.samples,
-            "lost_estimate": link.lost,
-            "loss_fraction": link.lost / total if total else 0.0,
-            "age_mean_s": float(np.nanmean(a)),
-            "age_p50_s": float(np.nanpercentile(a, 50)),
-            "age_p99_s": float(np.nanpercentile(a, 99)),
-            "samples_ahead_of_arrival": self.ahead,
-            "clock_offset_error_min_s": self.ahead_max_s,
-            "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
-            "timesync_jumps": link.timesync.jumps,
-            "decode": link.decoder.counters.as_dict(),
-            "rejected": link.rejected,
-            "stream_rerequests": link.watchdog.requests,
-            "reboots": len(link.reboot_times),
-        }
-
-
-def _pct(values: list[float], q: float) -> float | None:
-    return float(np.percentile(values, q)) if values else None
-
-
 class _SharedTimeOffset(OffsetEstimator):
     """Lockstep: the vehicles' clock is the service's, so the offset is zero by
     construction (the exchanges still measure the round trip; the link neither refuses
@@ -300,7 +258,6 @@ class FormationService:
         self.stopped_by: str | None = None
         """Why the flight ended early (a signal's name, "cancelled"), None if it did not."""
         self.links: list[VehicleLink] = []
-        self.stats = [LinkStats() for _ in range(n)]
         self.signer = None
         self._key = None
         self._signing_state = None
@@ -328,27 +285,16 @@ class FormationService:
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
         self._sysids = np.array(scenario.vehicle_ids)
         self.guard = SetpointGuard(scenario, log, speed_band=options.guard_speed_band)
-        self.viol = ViolationCounter(scenario.limits, scenario.dt)
-        self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
-        self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
+        self.rec = Recorder(scenario.limits, scenario.dt, n, options.record_every)
+        """The flight's series, counters and events (:meth:`result` builds the record)."""
         self.t0: float | None = None
         self.ctl: FormationController | None = None
         self.engaged = np.zeros(n, dtype=bool)
-        self.events: list[dict] = []
         self._alive_prev: np.ndarray | None = None
         self._links_cache: dict[tuple[str, bytes], Links] = {}
         self._engaging: dict[int, asyncio.Task] = {}
         self.tlog: TlogWriter | None = None
-        self.ticks = 0
-        self.overruns = 0
-        self.stalls = 0
-        self.longest_tick_gap = 0.0
-        """Control ticks that missed their deadline: skipped because the service fell
-        behind, or (lockstep) run after their telemetry wait expired."""
-        self.lockstep_waits_expired = 0
         self._speed_warned = False
-        self._wall0: float | None = None
-        self._flight_wall_s = 0.0
         self._sample_event = asyncio.Event()
         self._newest_sample = -math.inf
         self._ls_gave_up = np.zeros(n, dtype=bool)  # lockstep: waited out, until it sends
@@ -361,40 +307,20 @@ class FormationService:
         self._ticking = False
         if options.lockstep and not isinstance(clock, SimClock):
             raise ConfigError("lockstep needs a SimClock (sim time shared with the fleet)")
-        self.tick_seconds: list[float] = []
         self._inbox: Inbox | None = None
         self.t_first: float | None = None
         self.tau0 = 0.0
         self._pending: tuple[Scenario, str | None] | None = None
         self._mission_text: str | None = None
         self._next_persist = -math.inf
-        self.switches: list[dict] = []
         self._topology: str | None = None
         self.topology_switches = 0
-        # series (mission time)
-        self._t: list[float] = []
-        self._ef: list[float] = []
-        self._ev: list[float] = []
-        self._ez: list[float] = []
-        self._rec_t: list[float] = []
-        self._rec_s: list[np.ndarray] = []
 
     # ------------------------------------------------------------------ callbacks
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
-        st = self.stats[i]
-        st.samples += 1
         now = self.clock.now()
         self.health.arrived(i, now)
-        age = now - t
-        if age < 0:
-            # mapped after its own arrival: the TIMESYNC offset is off by at least -age
-            # (docs/service.md, "Clocks"); the age of a sample is never negative
-            st.ahead += 1
-            st.ahead_max_s = max(st.ahead_max_s, -age)
-            age = 0.0
-        st.ages.append(age)
-        if len(st.ages) > 20000:
-            del st.ages[:10000]
+        self.rec.stats[i].arrived(t, now)
         self._newest_sample = max(self._newest_sample, t)
         self._arrived[i] = max(self._arrived[i], t)
         self._sample_event.set()
@@ -416,19 +342,16 @@ class FormationService:
 
     def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
-        prev = self._last_sample[i]
-        if prev is not None and t > prev[0] and self.t0 is not None and prev[0] >= self.t0:
-            self._pairs.append((prev[1], state, t - prev[0]))
-        if prev is None or t > prev[0]:
-            self._last_sample[i] = (t, state)
+        self.rec.sample(i, t, state, self.t0)
 
     def _on_reset(self, i: int, keep_until: float) -> None:
         """Vehicle i's clock was re-synchronised (it rebooted): samples stamped through
         the stale offset (later than ``keep_until``) go, the history before stays."""
         self.tracks.drop_after(i, keep_until)
-        self._last_sample[i] = None
+        self.rec.forget(i)
         tau = self.mission_time()
-        self.events.append({"t": tau, "event": "reboot", "vehicle": self.scenario.vehicle_ids[i]})
+        vid = self.scenario.vehicle_ids[i]
+        self.rec.events.append({"t": tau, "event": "reboot", "vehicle": vid})
 
     # ------------------------------------------------------------------ tasks
     async def _receive(self, inbox: Inbox) -> None:
@@ -621,7 +544,7 @@ class FormationService:
                 what,
                 tau,
             )
-            self.events.append(
+            self.rec.events.append(
                 {"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i], "alive": bool(alive[i])}
             )
         seq = sc.phase_at(tau).switching.sequence
@@ -636,7 +559,7 @@ class FormationService:
                 "the union of the live graphs has no directed spanning tree at mission time %.2f s",
                 tau,
             )
-            self.events.append({"t": tau, "event": "no-spanning-tree"})
+            self.rec.events.append({"t": tau, "event": "no-spanning-tree"})
 
     def _tick(self, t: float) -> None:
         ctl = self.ctl
@@ -669,9 +592,9 @@ class FormationService:
         cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self._links_now(tau_cmd, alive))
         self._sent.push(t, cmd.refs)
         self._send_refs(t, cmd.refs, alive)
-        if self.ticks % self._metrics_stride == 0:
-            self._metrics(t, tau)
-        self.ticks += 1
+        if self.rec.ticks % self._metrics_stride == 0:
+            self.rec.metrics(self.tracks, self.scenario, ctl, self.t0, self.tau0, self.t_first)
+        self.rec.ticks += 1
 
     def _predict(self, t_cmd: float) -> np.ndarray:
         """Every vehicle's state at step time t_cmd: its newest sample stepped forward with
@@ -701,34 +624,6 @@ class FormationService:
         self._lag.update(
             self._predictor, prev, t_prev, self.tracks.states[:, -1], self._sent, steady, fresh
         )
-
-    def _metrics(self, t: float, tau: float) -> None:
-        sc = self.scenario
-        latest = self.tracks.latest_time
-        t_eval = float(np.min(latest))
-        if not np.isfinite(t_eval) or t_eval < self.t0:
-            return
-        tau_e = t_eval - self.t0 + self.tau0  # mission time, for the mission's references
-        flight = t_eval - self.t_first  # the series' time axis
-        st, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t_eval))
-        phase = sc.phase_at(tau_e)
-        r = sc.formations[phase.formation]
-        ref = self.ctl.reference
-        if not self._t or flight > self._t[-1]:
-            self._t.append(flight)
-            self._ef.append(float(formation_error(st[None, :, :3], r)[0]))
-            zeta = None if self.ctl.mode == "basic" else ref.velocity(tau_e)
-            self._ev.append(float(velocity_error(st[None, :, 3:], zeta)[0]))
-            self._ez.append(float(altitude_error(st[None, :, 2], ref.altitude(tau_e), r[:, 2])[0]))
-            if not self._rec_t or flight - self._rec_t[-1] >= self.opt.record_every - 1e-9:
-                self._rec_t.append(flight)
-                self._rec_s.append(st.copy())
-        if self._pairs:
-            prev = np.array([p[0] for p in self._pairs])
-            nxt = np.array([p[1] for p in self._pairs])
-            dt = np.array([p[2] for p in self._pairs])
-            self._pairs.clear()
-            self.viol.update_pairs(prev, nxt, dt)
 
     def _send_refs(
         self, t: float, refs: np.ndarray, alive: np.ndarray, engage: bool = True
@@ -860,30 +755,22 @@ class FormationService:
             self.ctl.mode,
             self.ctl.projection,
         )
-        self._wall0 = time.perf_counter()
-        self._flight_wall_s = 0.0
+        self.rec.start_flight()
         while True:
             duration = self.scenario.duration if opt.duration is None else opt.duration
             if t - self.t0 + self.tau0 > duration + 1e-9:
                 break
-            w0 = time.perf_counter()
+            w0 = self.rec.perf_counter()
             self._tick(t)
-            self.tick_seconds.append(time.perf_counter() - w0)
-            if len(self.tick_seconds) > 100_000:
-                del self.tick_seconds[:50_000]
+            self.rec.tick_took(self.rec.perf_counter() - w0)
             if t >= self._next_persist:
                 self._persist_progress(t)
                 self._check_speed(t)
             nxt = await self._next_tick(t + dt)
-            skipped = round((nxt - t) / dt) - 1
-            if skipped > 0:  # fell behind: continue from the present, do not burst
-                self.overruns += skipped
             gap = nxt - t
-            self.longest_tick_gap = max(self.longest_tick_gap, gap)
-            if gap > STALL_WARNING:
+            if self.rec.tick_gap(gap, round((nxt - t) / dt) - 1):
                 # the vehicles hold the last setpoint meanwhile; past their offboard-loss
                 # timeout (PX4 COM_OF_LOSS_T, 0.5 s by default) they would fail safe
-                self.stalls += 1
                 log.warning(
                     "control stalled for %.2f s before mission time %.2f s "
                     "(vehicles hold their last setpoint; they fail safe after COM_OF_LOSS_T)",
@@ -952,7 +839,7 @@ class FormationService:
             if left <= 0:
                 # go on without them, and do not wait for them again until they send
                 self._ls_gave_up |= late
-                self.lockstep_waits_expired += 1
+                self.rec.lockstep_waits_expired += 1
                 log.warning(
                     "lockstep: no telemetry for the tick at %.2f s from vehicles %s within %.2f s",
                     t,
@@ -960,7 +847,7 @@ class FormationService:
                     self.opt.lockstep_timeout,
                 )
                 if self.t0 is not None:
-                    self.overruns += 1
+                    self.rec.overruns += 1
                 self._release_samples(upto)
                 return
             self._sample_event.clear()
@@ -974,10 +861,7 @@ class FormationService:
 
     def achieved_speed(self) -> float | None:
         """Flight (sim) seconds per wall second since takeover, or None before it."""
-        if self._wall0 is None or self.t_first is None or not self._t:
-            return None
-        wall = time.perf_counter() - self._wall0
-        return self._t[-1] / wall if wall > 0 else None
+        return self.rec.achieved_speed()
 
     def _check_speed(self, t: float) -> None:
         """Warn (once) when the flight runs below 90 % of the requested speed."""
@@ -992,7 +876,7 @@ class FormationService:
                 "machine cannot keep up%s",
                 got,
                 want,
-                self.overruns,
+                self.rec.overruns,
                 "; lockstep keeps the result exact, only slower"
                 if self.opt.lockstep
                 else "; try a lower --speed (or lockstep for a simulated fleet)",
@@ -1041,7 +925,7 @@ class FormationService:
             return
         state = self._predict(t)
         self.scenario = sc
-        self.viol.limits = sc.limits
+        self.rec.viol.limits = sc.limits
         self.guard.retarget(sc, speed_band=self.opt.guard_speed_band)
         self.t0 = t
         self.tau0 = 0.0
@@ -1053,7 +937,7 @@ class FormationService:
             **controller_options(self.opt.lockstep),
         )
         self._links_cache.clear()
-        self.switches.append({"t": t - self.t_first, "mission": sc.name})
+        self.rec.switches.append({"t": t - self.t_first, "mission": sc.name})
         self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
         log.info(
             "now flying mission %s (switched at flight time %.2f s)", sc.name, t - self.t_first
@@ -1291,46 +1175,36 @@ class FormationService:
         return out
 
     def result(self) -> RunResult:
+        """The flight's record so far (complete once :meth:`run` has returned)."""
         sc = self.scenario
         ctl = self.ctl
-        times = np.array(self._t) if self._t else np.zeros(1)
-        rec = np.stack(self._rec_s) if self._rec_s else None
-        return RunResult(
-            scenario=sc,
-            mode=ctl.mode if ctl else (self.opt.mode or sc.mode),
-            projection=ctl.projection if ctl else "tangential",
-            times=times,
-            formation_error=np.array(self._ef) if self._ef else np.full(1, np.nan),
-            velocity_error=np.array(self._ev) if self._ev else np.full(1, np.nan),
-            altitude_error=np.array(self._ez) if self._ez else np.full(1, np.nan),
-            record_times=np.array(self._rec_t),
-            record_states=rec,
-            violations=self.viol,
-            final_state=rec[-1] if rec is not None else np.full((self.n, 6), np.nan),
-            wall_time_s=0.0 if self._wall0 is None else time.perf_counter() - self._wall0,
-            control_steps=self.ticks,
-            extra={
-                "links": [s.as_dict(lk) for s, lk in zip(self.stats, self.links, strict=True)],
-                "events": self.events,
-                "control_ticks": self.ticks,
-                "tick_latency_p50_s": _pct(self.tick_seconds, 50),
-                "tick_latency_p99_s": _pct(self.tick_seconds, 99),
+        rec = self.rec
+        return rec.result(
+            sc,
+            ctl.mode if ctl else (self.opt.mode or sc.mode),
+            ctl.projection if ctl else "tangential",
+            {
+                "links": [s.as_dict(lk) for s, lk in zip(rec.stats, self.links, strict=True)],
+                "events": rec.events,
+                "control_ticks": rec.ticks,
+                "tick_latency_p50_s": rec.tick_latency(50),
+                "tick_latency_p99_s": rec.tick_latency(99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
-                "control_overruns": self.overruns,
-                "control_stalls": self.stalls,
-                "longest_tick_gap_s": self.longest_tick_gap,
+                "control_overruns": rec.overruns,
+                "control_stalls": rec.stalls,
+                "longest_tick_gap_s": rec.longest_tick_gap,
                 # summary.json keys of a networked run (see RunResult.summary)
-                "overruns": self.overruns,
+                "overruns": rec.overruns,
                 "achieved_speed": self.achieved_speed(),
                 # None: not given, or as fast as possible (JSON has no infinity)
                 "requested_speed": self.opt.requested_speed
                 if self.opt.requested_speed is not None and math.isfinite(self.opt.requested_speed)
                 else None,
                 "lockstep": self.opt.lockstep,
-                "lockstep_waits_expired": self.lockstep_waits_expired,
+                "lockstep_waits_expired": rec.lockstep_waits_expired,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
-                "mission_switches": self.switches,
+                "mission_switches": rec.switches,
                 "topology_switches": self.topology_switches,
                 "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
                 "stopped_by": self.stopped_by,

@@ -1,0 +1,248 @@
+"""What a flight leaves behind: its series, counters, events and the RunResult (no I/O).
+
+:class:`Recorder` is fed by the service (a sample arrived, a tick ran, a metric instant
+came) and builds the :class:`RunResult` at the end or at any moment. It reads no socket
+and no clock of its own: times are handed in (service clock, s); the wall time of ticks
+and of the flight is measured with the injected ``perf_counter`` (a monotonic wall
+clock, s), only for the figures about speed and latency.
+
+The series are on the flight's time axis (s since takeover, ``flight``); the mission's
+references are read at mission time (``tau``). Positions ENU in the common frame (m).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
+from gcs.offline.simulator import RunResult
+
+STALL_WARNING = 0.25
+"""A gap between two control ticks (s, service clock) worth a warning: half of PX4's
+default offboard-loss timeout."""
+
+
+@dataclass
+class LinkStats:
+    """Measured per-link figures (ages: arrival time − sample time, s)."""
+
+    samples: int = 0
+    ages: list[float] = field(default_factory=list)
+    ahead: int = 0
+    """Samples whose mapped time was after their arrival (a TIMESYNC offset error)."""
+    ahead_max_s: float = 0.0
+    """The largest such excess, s: a lower bound on the offset error."""
+
+    def arrived(self, t: float, now: float) -> None:
+        """A sample of time ``t`` arrived at ``now`` (service clock, s)."""
+        self.samples += 1
+        age = now - t
+        if age < 0:
+            # mapped after its own arrival: the TIMESYNC offset is off by at least -age
+            # (docs/service.md, "Clocks"); the age of a sample is never negative
+            self.ahead += 1
+            self.ahead_max_s = max(self.ahead_max_s, -age)
+            age = 0.0
+        self.ages.append(age)
+        if len(self.ages) > 20000:
+            del self.ages[:10000]
+
+    def as_dict(self, link) -> dict:
+        """The figures with ``link``'s (a :class:`gcs.service.link.VehicleLink`)."""
+        a = np.array(self.ages[-5000:]) if self.ages else np.array([math.nan])
+        total = link.unique_frames + link.lost
+        return {
+            "sysid": link.expected_sysid,
+            "position_samples": self.samples,
+            "lost_estimate": link.lost,
+            "loss_fraction": link.lost / total if total else 0.0,
+            "age_mean_s": float(np.nanmean(a)),
+            "age_p50_s": float(np.nanpercentile(a, 50)),
+            "age_p99_s": float(np.nanpercentile(a, 99)),
+            "samples_ahead_of_arrival": self.ahead,
+            "clock_offset_error_min_s": self.ahead_max_s,
+            "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
+            "timesync_jumps": link.timesync.jumps,
+            "decode": link.decoder.counters.as_dict(),
+            "rejected": link.rejected,
+            "stream_rerequests": link.watchdog.requests,
+            "reboots": len(link.reboot_times),
+        }
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+@dataclass(frozen=True)
+class MetricSample:
+    """The newest point of the metric series."""
+
+    t_s: float
+    """Flight time (s since takeover) of the telemetry it was computed from."""
+    formation_error_m: float
+    velocity_error_mps: float
+    altitude_error_m: float
+
+
+class Recorder:
+    """Series (formation, velocity, altitude errors; recorded states), limit violations
+    between consecutive samples, per-link figures, tick counters and events of one flight,
+    for ``n`` vehicles flying ``limits`` at step ``dt`` s."""
+
+    def __init__(
+        self,
+        limits,
+        dt: float,
+        n: int,
+        record_every: float,
+        perf_counter: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.n = n
+        self.record_every = record_every
+        self.perf_counter = perf_counter
+        self.viol = ViolationCounter(limits, dt)
+        self.stats = [LinkStats() for _ in range(n)]
+        self.events: list[dict] = []
+        """Link-health changes, reboots, mission switches, lost spanning trees (mission
+        or flight time ``t``)."""
+        self.switches: list[dict] = []
+        """Mission switches: flight time and the mission flown from then on."""
+        self.ticks = 0
+        self.overruns = 0
+        """Control ticks that missed their deadline: skipped because the service fell
+        behind, or (lockstep) run after their telemetry wait expired."""
+        self.stalls = 0
+        self.longest_tick_gap = 0.0
+        self.lockstep_waits_expired = 0
+        self.tick_seconds: list[float] = []
+        self.wall0: float | None = None
+        """perf_counter at takeover (None before)."""
+        self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
+        self._t: list[float] = []
+        self._ef: list[float] = []
+        self._ev: list[float] = []
+        self._ez: list[float] = []
+        self._rec_t: list[float] = []
+        self._rec_s: list[np.ndarray] = []
+
+    # -- samples -----------------------------------------------------------------------
+    def sample(self, i: int, t: float, state: np.ndarray, t0: float | None) -> None:
+        """Vehicle i's sample of time ``t`` went into the tracks: from takeover ``t0`` on,
+        each step between two consecutive samples is checked against the limits."""
+        prev = self._last_sample[i]
+        if prev is not None and t > prev[0] and t0 is not None and prev[0] >= t0:
+            self._pairs.append((prev[1], state, t - prev[0]))
+        if prev is None or t > prev[0]:
+            self._last_sample[i] = (t, state)
+
+    def forget(self, i: int) -> None:
+        """Vehicle i's samples so far no longer pair with the next (its clock was reset)."""
+        self._last_sample[i] = None
+
+    # -- ticks -------------------------------------------------------------------------
+    def start_flight(self) -> None:
+        """Takeover: the wall time of the flight is measured from now."""
+        self.wall0 = self.perf_counter()
+
+    def tick_took(self, seconds: float) -> None:
+        """One control tick's wall time (s)."""
+        self.tick_seconds.append(seconds)
+        if len(self.tick_seconds) > 100_000:
+            del self.tick_seconds[:50_000]
+
+    def tick_gap(self, gap: float, skipped: int) -> bool:
+        """The gap (s, service clock) to the next tick, with ``skipped`` ticks missed;
+        True if it is a stall worth a warning (:data:`STALL_WARNING`)."""
+        if skipped > 0:  # fell behind: continue from the present, do not burst
+            self.overruns += skipped
+        self.longest_tick_gap = max(self.longest_tick_gap, gap)
+        if gap > STALL_WARNING:
+            self.stalls += 1
+            return True
+        return False
+
+    # -- metrics -----------------------------------------------------------------------
+    def metrics(
+        self,
+        tracks,
+        scenario,
+        ctl,
+        t0: float,
+        tau0: float,
+        t_first: float,
+    ) -> None:
+        """One point of the series from the tracks (a :class:`gcs.core.tracks.TrackStore`),
+        at the newest time every vehicle has a sample for; and the violation check of the
+        sample pairs since the last point. ``ctl`` gives the references flown; ``t0`` is
+        the service time of mission time ``tau0``, ``t_first`` that of takeover."""
+        latest = tracks.latest_time
+        t_eval = float(np.min(latest))
+        if not np.isfinite(t_eval) or t_eval < t0:
+            return
+        tau_e = t_eval - t0 + tau0  # mission time, for the mission's references
+        flight = t_eval - t_first  # the series' time axis
+        st, _ = tracks.read(np.arange(self.n), np.full(self.n, t_eval))
+        phase = scenario.phase_at(tau_e)
+        r = scenario.formations[phase.formation]
+        ref = ctl.reference
+        if not self._t or flight > self._t[-1]:
+            self._t.append(flight)
+            self._ef.append(float(formation_error(st[None, :, :3], r)[0]))
+            zeta = None if ctl.mode == "basic" else ref.velocity(tau_e)
+            self._ev.append(float(velocity_error(st[None, :, 3:], zeta)[0]))
+            self._ez.append(float(altitude_error(st[None, :, 2], ref.altitude(tau_e), r[:, 2])[0]))
+            if not self._rec_t or flight - self._rec_t[-1] >= self.record_every - 1e-9:
+                self._rec_t.append(flight)
+                self._rec_s.append(st.copy())
+        if self._pairs:
+            prev = np.array([p[0] for p in self._pairs])
+            nxt = np.array([p[1] for p in self._pairs])
+            dt = np.array([p[2] for p in self._pairs])
+            self._pairs.clear()
+            self.viol.update_pairs(prev, nxt, dt)
+
+    def latest(self) -> MetricSample | None:
+        """The newest point of the series, or None before the first."""
+        if not self._t:
+            return None
+        return MetricSample(self._t[-1], self._ef[-1], self._ev[-1], self._ez[-1])
+
+    def achieved_speed(self) -> float | None:
+        """Flight (sim) seconds per wall second since takeover, or None before it."""
+        if self.wall0 is None or not self._t:
+            return None
+        wall = self.perf_counter() - self.wall0
+        return self._t[-1] / wall if wall > 0 else None
+
+    # -- the record --------------------------------------------------------------------
+    def tick_latency(self, q: float) -> float | None:
+        """The q-th percentile of the ticks' wall time (s), None before the first tick."""
+        return _pct(self.tick_seconds, q)
+
+    def result(self, scenario, mode: str, projection: str, extra: dict) -> RunResult:
+        """The flight's record so far; ``extra`` as :attr:`RunResult.extra`."""
+        times = np.array(self._t) if self._t else np.zeros(1)
+        rec = np.stack(self._rec_s) if self._rec_s else None
+        return RunResult(
+            scenario=scenario,
+            mode=mode,
+            projection=projection,
+            times=times,
+            formation_error=np.array(self._ef) if self._ef else np.full(1, np.nan),
+            velocity_error=np.array(self._ev) if self._ev else np.full(1, np.nan),
+            altitude_error=np.array(self._ez) if self._ez else np.full(1, np.nan),
+            record_times=np.array(self._rec_t),
+            record_states=rec,
+            violations=self.viol,
+            final_state=rec[-1] if rec is not None else np.full((self.n, 6), np.nan),
+            wall_time_s=0.0 if self.wall0 is None else self.perf_counter() - self.wall0,
+            control_steps=self.ticks,
+            extra=extra,
+        )
