@@ -422,19 +422,17 @@ def cmd_serve(args) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     default_dir = " (the default; --run-dir DIR to change)" if args.run_dir == RUN_DIR else ""
     print(f"run directory: {run_dir.resolve()}{default_dir}", flush=True)
-    start = 0.0
-    persisted = run_dir / "mission.yaml"
-    if args.resume and not persisted.exists() and args.mission:
-        print(f"--resume: nothing persisted in {run_dir} yet; flying {args.mission}")
-    if args.resume and (persisted.exists() or not args.mission):
-        import json as _json
+    from gcs.service.persistence import MISSION_FILE, resume_point
 
-        if not persisted.exists():
-            raise FormationError(f"--resume: no {persisted} to resume")
-        sc = load_mission(persisted, allow_disconnected=args.allow_disconnected)
-        progress = run_dir / "progress.json"
-        if progress.exists():
-            start = float(_json.loads(progress.read_text())["mission_time_s"])
+    start = 0.0
+    point = resume_point(run_dir) if args.resume else None
+    if args.resume and point is None and args.mission:
+        print(f"--resume: nothing persisted in {run_dir} yet; flying {args.mission}")
+    if args.resume and (point is not None or not args.mission):
+        if point is None:
+            raise FormationError(f"--resume: no {run_dir / MISSION_FILE} to resume")
+        sc = load_mission(point.mission, allow_disconnected=args.allow_disconnected)
+        start = point.mission_time_s
         print(f"resuming {sc.name} at mission time {start:.2f} s")
     elif args.mission:
         sc = load_mission(args.mission, allow_disconnected=args.allow_disconnected)

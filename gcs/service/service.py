@@ -41,7 +41,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import heapq
-import json
 import logging
 import math
 from dataclasses import dataclass, replace
@@ -58,8 +57,10 @@ from gcs.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
+from gcs.service.persistence import RunFiles
 from gcs.service.plausibility import GateBounds, SetpointGuard
 from gcs.service.recorder import Recorder
+from gcs.service.switching import MissionSwitch
 from protocol.clock import Clock, SimClock, WallClock
 from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
@@ -310,8 +311,11 @@ class FormationService:
         self._inbox: Inbox | None = None
         self.t_first: float | None = None
         self.tau0 = 0.0
-        self._pending: tuple[Scenario, str | None] | None = None
-        self._mission_text: str | None = None
+        self.switch = MissionSwitch()
+        self._takeover_text: str | None = None
+        """A mission's text switched to before takeover (None: the file it came from)."""
+        self.files = RunFiles(options.run_dir, self.unix_time)
+        """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
         self._topology: str | None = None
         self.topology_switches = 0
@@ -569,7 +573,7 @@ class FormationService:
         # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
         # lag): command the state the vehicles will be in then
         lead = int(np.median(self._lag.lag)) * self.scenario.dt
-        if self._pending is not None:
+        if self.switch.pending is not None:
             self._apply_switch(t)
         tau = t - self.t0 + self.tau0
         t_cmd = t + lead
@@ -746,7 +750,7 @@ class FormationService:
             self.tau0,
             **controller_options(opt.lockstep),
         )
-        self._persist_mission(sc)
+        self.files.keep_mission(sc.source, self._takeover_text)
         log.info(
             "flying %s from mission time %.2f s, a tick every %g s (mode %s, projection %s)",
             sc.name,
@@ -764,7 +768,10 @@ class FormationService:
             self._tick(t)
             self.rec.tick_took(self.rec.perf_counter() - w0)
             if t >= self._next_persist:
-                self._persist_progress(t)
+                self._next_persist = t + 1.0
+                self.files.keep_progress(
+                    self.scenario.name, t - self.t0 + self.tau0, t - self.t_first
+                )
                 self._check_speed(t)
             nxt = await self._next_tick(t + dt)
             gap = nxt - t
@@ -905,23 +912,17 @@ class FormationService:
         Raises:
             ConfigError: the mission does not fit the fleet in flight.
         """
-        cur = self.scenario
-        if tuple(sc.vehicle_ids) != tuple(cur.vehicle_ids):
-            raise ConfigError(
-                f"the uploaded fleet {list(sc.vehicle_ids)} is not the fleet in flight "
-                f"{list(cur.vehicle_ids)}"
-            )
-        if abs(sc.dt - cur.dt) > 1e-12:
-            raise ConfigError(f"simulation.dt {sc.dt} differs from the {cur.dt} s in flight")
-        self._pending = (sc, text)
+        self.switch.request(self.scenario, sc, text)
         return None if self.t_first is None else self.clock.now() - self.t_first
 
     def _apply_switch(self, t: float) -> None:
-        sc, text = self._pending  # type: ignore[misc]
-        self._pending = None
+        got = self.switch.take()
+        if got is None:
+            return
+        sc, text = got.scenario, got.text
         if self.t0 is None:  # not flying yet: fly it from the start
             self.scenario = sc
-            self._mission_text = text
+            self._takeover_text = text
             return
         state = self._predict(t)
         self.scenario = sc
@@ -938,41 +939,11 @@ class FormationService:
         )
         self._links_cache.clear()
         self.rec.switches.append({"t": t - self.t_first, "mission": sc.name})
-        self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
+        self.rec.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
         log.info(
             "now flying mission %s (switched at flight time %.2f s)", sc.name, t - self.t_first
         )
-        self._persist_mission(sc, text)
-
-    def _persist_mission(self, sc: Scenario, text: str | None = None) -> None:
-        """Keep the mission in force in the run directory, for a restarted daemon."""
-        if self.opt.run_dir is None:
-            return
-        if text is None:
-            src = Path(sc.source)
-            text = src.read_text() if src.is_file() else None
-        if text is None:
-            return
-        self._mission_text = text
-        run = Path(self.opt.run_dir)
-        tmp = run / "mission.yaml.tmp"
-        tmp.write_text(text)
-        tmp.replace(run / "mission.yaml")
-
-    def _persist_progress(self, t: float) -> None:
-        self._next_persist = t + 1.0
-        if self.opt.run_dir is None:
-            return
-        run = Path(self.opt.run_dir)
-        doc = {
-            "mission": self.scenario.name,
-            "mission_time_s": t - self.t0 + self.tau0,
-            "flight_time_s": t - self.t_first,
-            "unix_time": self.unix_time(),
-        }
-        tmp = run / "progress.json.tmp"
-        tmp.write_text(json.dumps(doc) + "\n")
-        tmp.replace(run / "progress.json")
+        self.files.keep_mission(sc.source, text)
 
     def request_stop(self, why: str = "stop requested") -> None:
         """End the flight now: :meth:`run` commands HOLD and returns the record so far.
