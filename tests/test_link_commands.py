@@ -375,7 +375,7 @@ def test_log_lines_carry_mission_time():
     rec = logging.LogRecord("gcs", logging.INFO, __file__, 1, "x", None, None)
     flt.filter(rec)
     assert rec.mission_time == "T-"  # before takeover
-    svc.t0, svc.tau0 = clock.now(), 5.0  # taken over now, resuming at mission time 5 s
+    svc.tick.t0, svc.tick.tau0 = clock.now(), 5.0  # taken over now, resuming at mission time 5 s
     clock.advance(1234)
     flt.filter(rec)
     assert rec.mission_time == "T+17.34"

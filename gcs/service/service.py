@@ -43,14 +43,12 @@ import contextlib
 import heapq
 import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from gcs.core.controller import FormationController, Links
-from gcs.core.graph import has_spanning_tree
-from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
+from gcs.core.controller import FormationController
 from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
 from gcs.errors import ConfigError, FormationError, LinkTimeoutError
@@ -58,9 +56,10 @@ from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
 from gcs.service.persistence import RunFiles
-from gcs.service.plausibility import GateBounds, SetpointGuard
+from gcs.service.plausibility import GateBounds
 from gcs.service.recorder import Recorder
 from gcs.service.switching import MissionSwitch
+from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
 from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
@@ -73,18 +72,15 @@ from protocol.udp import Inbox, UdpEndpoint
 
 log = logging.getLogger("gcs.service")
 
-CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": 1}
-"""How the service builds its controller on the wall clock: setpoints that keep every limit
-also when they take effect one step early or late or are held two steps (tangential
-projection; gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law
-offline. In lockstep a setpoint takes effect exactly at the step it is for, so the service
-flies the plain law there (:func:`controller_options`), the offline simulator's default."""
-
-
-def controller_options(lockstep: bool) -> dict:
-    """The controller options of a service run (:data:`CONTROLLER_OPTIONS` unless lockstep)."""
-    return {} if lockstep else dict(CONTROLLER_OPTIONS)
-
+__all__ = [
+    "CONTROLLER_OPTIONS",
+    "DEFAULT_ORIGIN",
+    "FormationService",
+    "MissionTimeFilter",
+    "ServiceOptions",
+    "controller_options",
+    "parse_url",
+]
 
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
@@ -214,16 +210,6 @@ _LOCKSTEP_TAKEOVER_GRID = 2.0
 """Lockstep: the mission starts at a multiple of this many seconds of sim time."""
 
 
-class _KnownLag:
-    """Lockstep's uplink lag: ``lead`` steps for every vehicle, by construction."""
-
-    def __init__(self, n: int, lead: int) -> None:
-        self.lag = np.full(n, int(lead), dtype=np.intp)
-
-    def update(self, *args: object) -> None:
-        """Nothing to learn (same signature as :meth:`LagEstimator.update`)."""
-
-
 class FormationService:
     """Flies ``scenario``'s fleet over MAVLink. ``run()`` returns the flight's RunResult."""
 
@@ -234,7 +220,6 @@ class FormationService:
         clock: Clock,
         unix_time=None,
     ) -> None:
-        self.scenario = scenario
         self.opt = options
         self.clock = clock
         # UNIX time (tlog stamps, signing, progress.json) comes from the injected clock's
@@ -285,14 +270,30 @@ class FormationService:
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
         self._sysids = np.array(scenario.vehicle_ids)
-        self.guard = SetpointGuard(scenario, log, speed_band=options.guard_speed_band)
         self.rec = Recorder(scenario.limits, scenario.dt, n, options.record_every)
         """The flight's series, counters and events (:meth:`result` builds the record)."""
-        self.t0: float | None = None
-        self.ctl: FormationController | None = None
-        self.engaged = np.zeros(n, dtype=bool)
-        self._alive_prev: np.ndarray | None = None
-        self._links_cache: dict[tuple[str, bytes], Links] = {}
+        self.tick = ControlTick(
+            scenario,
+            self.tracks,
+            self.rec.events,
+            mode=options.mode,
+            projection=options.projection,
+            lockstep=options.lockstep,
+            lockstep_lead=options.lockstep_lead,
+            lockstep_horizon=options.lockstep_horizon,
+            inject_delays=options.inject_delays,
+            guard_speed_band=options.guard_speed_band,
+            lost_after=self.health.lost_after,
+            rejoin_after=self.health.rejoin_after,
+        )
+        """The control law over the tracks: prediction, controller, last guard (no I/O)."""
+        self._metrics_stride = max(1, round(options.metrics_every / scenario.dt))
+        self._phi: float | None = None
+        """Where the vehicles' steps fall on the service clock (s), once measured."""
+        self._tg: asyncio.TaskGroup | None = None
+        self._followed_at = -math.inf
+        self.mqtt = None
+        """The :class:`gcs.service.mqtt.MqttBridge` while it runs (``options.mqtt``)."""
         self._engaging: dict[int, asyncio.Task] = {}
         self.tlog: TlogWriter | None = None
         self._speed_warned = False
@@ -309,16 +310,47 @@ class FormationService:
         if options.lockstep and not isinstance(clock, SimClock):
             raise ConfigError("lockstep needs a SimClock (sim time shared with the fleet)")
         self._inbox: Inbox | None = None
-        self.t_first: float | None = None
-        self.tau0 = 0.0
         self.switch = MissionSwitch()
         self._takeover_text: str | None = None
         """A mission's text switched to before takeover (None: the file it came from)."""
         self.files = RunFiles(options.run_dir, self.unix_time)
         """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
-        self._topology: str | None = None
-        self.topology_switches = 0
+
+    # ------------------------------------------------------------------ read-only views
+    @property
+    def scenario(self) -> Scenario:
+        """The mission in force (it changes on a mission switch)."""
+        return self.tick.scenario
+
+    @property
+    def ctl(self) -> FormationController | None:
+        """The controller flown, None before takeover."""
+        return self.tick.ctl
+
+    @property
+    def t0(self) -> float | None:
+        """Service time (s) of mission time :attr:`tau0`; None before takeover."""
+        return self.tick.t0
+
+    @property
+    def tau0(self) -> float:
+        return self.tick.tau0
+
+    @property
+    def t_first(self) -> float | None:
+        """Service time (s) of the takeover; None before it."""
+        return self.tick.t_first
+
+    @property
+    def engaged(self) -> np.ndarray:
+        """(n,) vehicles in OFFBOARD."""
+        return self.tick.engaged
+
+    @property
+    def guard(self):
+        """The last setpoint guard (:class:`gcs.service.plausibility.SetpointGuard`)."""
+        return self.tick.guard
 
     # ------------------------------------------------------------------ callbacks
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
@@ -500,22 +532,6 @@ class FormationService:
             log.warning("%s", err)
 
     # ------------------------------------------------------------------ control
-    def _links_now(self, tau: float, alive: np.ndarray) -> Links:
-        ctl = self.ctl
-        assert ctl is not None
-        name = ctl.topology_at(tau)
-        key = (name, alive.tobytes())
-        got = self._links_cache.get(key)
-        if got is None:
-            base = ctl.links(tau).weights[:, 0]
-            e = ctl.edges
-            w = base * alive[e.src] * alive[e.dst]
-            got = ctl.links_from_weights(w)
-            if len(self._links_cache) > 256:
-                self._links_cache.clear()
-            self._links_cache[key] = got
-        return got
-
     def _decoder(self) -> Decoder:
         if self._key is None:
             return Decoder()
@@ -529,105 +545,19 @@ class FormationService:
         sysid = self.scenario.vehicle_ids[i]
         return None if policy is None else policy.explain(sysid, f"vehicle {sysid}")
 
-    def _health_changed(self, tau: float, alive: np.ndarray) -> None:
-        prev = self._alive_prev
-        self._alive_prev = alive.copy()
-        if prev is None or np.array_equal(prev, alive):
-            return
-        sc = self.scenario
-        for i in np.nonzero(prev != alive)[0]:
-            h = self.health
-            what = (
-                f"rejoined (after {h.rejoin_after:g} s of steady telemetry)"
-                if alive[i]
-                else f"lost (no telemetry for {h.lost_after:g} s)"
-            )
-            log.warning(
-                "topology switch: vehicle %d %s at mission time %.2f s",
-                sc.vehicle_ids[i],
-                what,
-                tau,
-            )
-            self.rec.events.append(
-                {"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i], "alive": bool(alive[i])}
-            )
-        seq = sc.phase_at(tau).switching.sequence
-        edges = {
-            e for name in seq for e in sc.topologies[name].edges if alive[e[0]] and alive[e[1]]
-        }
-        live = [i for i in range(self.n) if alive[i]]
-        idx = {v: k for k, v in enumerate(live)}
-        sub = [(idx[a], idx[b]) for a, b in edges]
-        if live and not has_spanning_tree(len(live), sub):
-            log.warning(
-                "the union of the live graphs has no directed spanning tree at mission time %.2f s",
-                tau,
-            )
-            self.rec.events.append({"t": tau, "event": "no-spanning-tree"})
-
     def _tick(self, t: float) -> None:
-        ctl = self.ctl
-        assert ctl is not None and self.t0 is not None
-        opt = self.opt
-        self._observe_lag()
-        # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
-        # lag): command the state the vehicles will be in then
-        lead = int(np.median(self._lag.lag)) * self.scenario.dt
-        if self.switch.pending is not None:
-            self._apply_switch(t)
-        tau = t - self.t0 + self.tau0
-        t_cmd = t + lead
-        tau_cmd = tau + lead
+        """One control tick at step time ``t``: the law's references out, a metric point
+        every ``metrics_every``."""
+        pending = self.switch.take()
         alive = self.health.update(self.clock.now())
-        self._health_changed(tau, alive)
-        topo = ctl.topology_at(tau)
-        if topo != self._topology:
-            # scheduled switches are frequent (every dwell): logged at debug level and
-            # counted; link-health switches are warnings (see _health_changed)
-            log.debug("topology switch: %s -> %s at mission time %.2f s", self._topology, topo, tau)
-            self._topology = topo
-            self.topology_switches += 1
-        e = ctl.edges
-        ages = ctl.row_ages(tau_cmd) if opt.inject_delays else np.zeros(e.rows)
-        s = t_cmd - ages
-        reads, _ = self.tracks.read(e.src, s)
-        reads = np.nan_to_num(reads)
-        state = self._predict(t_cmd)
-        cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self._links_now(tau_cmd, alive))
-        self._sent.push(t, cmd.refs)
-        self._send_refs(t, cmd.refs, alive)
+        refs = self.tick.step(t, alive, None if pending is None else pending.scenario)
+        if pending is not None:
+            self._switched(t, pending.scenario, pending.text)
+        self._send_refs(t, refs, alive)
+        tk = self.tick
         if self.rec.ticks % self._metrics_stride == 0:
-            self.rec.metrics(self.tracks, self.scenario, ctl, self.t0, self.tau0, self.t_first)
+            self.rec.metrics(self.tracks, tk.scenario, tk.ctl, tk.t0, tk.tau0, tk.t_first)
         self.rec.ticks += 1
-
-    def _predict(self, t_cmd: float) -> np.ndarray:
-        """Every vehicle's state at step time t_cmd: its newest sample stepped forward with
-        the Eq. 5 model under the references it was sent for each step since, shifted by
-        its measured uplink lag (a vehicle not in OFFBOARD ignores them and keeps its
-        velocity)."""
-        ap = self.scenario.autopilot
-        newest = self.tracks.latest_state()
-        t_s = self.tracks.latest_time
-        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
-        return replay(
-            self._predictor, newest, t_s, t_cmd, self._sent, steady, self.engaged, self._lag.lag
-        )
-
-    def _observe_lag(self) -> None:
-        """Feed every vehicle's newest step (two consecutive samples) to the lag estimator."""
-        dt = self.scenario.dt
-        T = self.tracks.times
-        t_new, t_prev = T[:, -1], T[:, -2]
-        fresh = (t_new > self._lag_last) & np.isclose(t_new - t_prev, dt) & self.engaged
-        self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
-        if not fresh.any():
-            return
-        ap = self.scenario.autopilot
-        prev = self.tracks.states[:, -2]
-        steady = steady_refs(prev, ap.tau_z, ap.tau_zdot)
-        self._lag.update(
-            self._predictor, prev, t_prev, self.tracks.states[:, -1], self._sent, steady, fresh
-        )
 
     def _send_refs(
         self, t: float, refs: np.ndarray, alive: np.ndarray, engage: bool = True
@@ -639,8 +569,7 @@ class FormationService:
         home_up = self._home_up()
         send = alive & np.isfinite(home_up)
         # the last guard: nothing non-finite or outside the mission's limits goes out
-        now_state, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t))
-        refs, ok = self.guard.check(refs, now_state, home_up, send)
+        refs, ok = self.tick.guarded(t, refs, home_up, send)
         send &= ok
         idx = np.nonzero(send)[0]
         if idx.size:
@@ -685,19 +614,6 @@ class FormationService:
         opt = self.opt
         sc = self.scenario
         dt = sc.dt
-        ap = sc.autopilot
-        # lockstep replays from a sample `horizon` (+ lost ones) steps old to `lead` ahead
-        reach = opt.lockstep_lead + opt.lockstep_horizon + 50 if opt.lockstep else 0
-        horizon_steps = max(100, reach)
-        self._predictor = Predictor(
-            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=horizon_steps
-        )
-        self._sent = RefsHistory(self.n, depth=max(128, horizon_steps + opt.lockstep_lead + 10))
-        # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
-        # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
-        self._lag = _KnownLag(self.n, opt.lockstep_lead) if opt.lockstep else LagEstimator(self.n)
-        self._lag_last = np.full(self.n, -np.inf)
-        self._metrics_stride = max(1, round(opt.metrics_every / dt))
         deadline = self.clock.now() + opt.connect_timeout
         while not self.ready().all():
             if self.clock.now() > deadline:
@@ -730,26 +646,12 @@ class FormationService:
                     # makes the takeover (and so the whole flight) repeatable
                     g = _LOCKSTEP_TAKEOVER_GRID
                     settle_until = math.ceil(settle_until / g - 1e-9) * g
-            self._observe_lag()
-            hold = self._predict(t)
-            refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._sent.push(t, refs)
+            self.tick.observe_lag()
+            refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))
             t = await self._next_tick(t + dt)
-        log.info("uplink lag per vehicle (steps): %s", self._lag.lag.tolist())
-        t0 = t
-        state0 = self._predict(t0)
-        self.t0 = self.t_first = t0
-        self.tau0 = opt.start_mission_time
-        self.takeover_state = state0
-        flown = replace(sc, initial_state=state0)
-        self.ctl = FormationController(
-            flown,
-            opt.mode,
-            opt.projection,
-            self.tau0,
-            **controller_options(opt.lockstep),
-        )
+        log.info("uplink lag per vehicle (steps): %s", self.tick.lag.lag.tolist())
+        self.tick.take_over(t, opt.start_mission_time)
         self.files.keep_mission(sc.source, self._takeover_text)
         log.info(
             "flying %s from mission time %.2f s, a tick every %g s (mode %s, projection %s)",
@@ -892,9 +794,7 @@ class FormationService:
     # ------------------------------------------------------------------ missions
     def mission_time(self) -> float | None:
         """Time (s) in the current mission, or None before takeover."""
-        if self.t0 is None:
-            return None
-        return self.clock.now() - self.t0 + self.tau0
+        return self.tick.mission_time(self.clock.now())
 
     def alive_mask(self) -> np.ndarray:
         """(n,) link health now (see :class:`gcs.service.link.LinkHealth`)."""
@@ -915,31 +815,13 @@ class FormationService:
         self.switch.request(self.scenario, sc, text)
         return None if self.t_first is None else self.clock.now() - self.t_first
 
-    def _apply_switch(self, t: float) -> None:
-        got = self.switch.take()
-        if got is None:
-            return
-        sc, text = got.scenario, got.text
-        if self.t0 is None:  # not flying yet: fly it from the start
-            self.scenario = sc
+    def _switched(self, t: float, sc: Scenario, text: str | None) -> None:
+        """The tick at step time ``t`` switched to ``sc``: recorded, logged, persisted."""
+        if self.t_first is None:  # not flying yet: it is the mission from the start
             self._takeover_text = text
             return
-        state = self._predict(t)
-        self.scenario = sc
         self.rec.viol.limits = sc.limits
-        self.guard.retarget(sc, speed_band=self.opt.guard_speed_band)
-        self.t0 = t
-        self.tau0 = 0.0
-        self.ctl = FormationController(
-            replace(sc, initial_state=state),
-            self.opt.mode,
-            self.opt.projection,
-            0.0,
-            **controller_options(self.opt.lockstep),
-        )
-        self._links_cache.clear()
         self.rec.switches.append({"t": t - self.t_first, "mission": sc.name})
-        self.rec.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
         log.info(
             "now flying mission %s (switched at flight time %.2f s)", sc.name, t - self.t_first
         )
@@ -964,7 +846,7 @@ class FormationService:
         """HOLD after the task group is gone: a receiver of its own collects the ACKs."""
         rx = asyncio.create_task(self._receive(inbox), name="receive-hold")
         keep = None
-        if self.opt.lockstep and hasattr(self, "_phi"):
+        if self.opt.lockstep and self._phi is not None:
             keep = asyncio.create_task(self._lockstep_keepalive(), name="lockstep-keepalive")
         try:
             await self.hold_all()
@@ -981,12 +863,9 @@ class FormationService:
         in-process link emulator's sim-time delays, and the ACK waits) stood still for the
         fleet's whole lockstep wait once the control loop stopped: the HOLD commands were
         never delivered within the bound (gcs demo stopped by a signal held no vehicle)."""
-        ap = self.scenario.autopilot
         t = await self._next_tick(self.clock.now())
         while True:
-            hold = self._predict(t)
-            refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._sent.push(t, refs)
+            refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False)
             t = await self._next_tick(t + self.scenario.dt)
 
@@ -1176,8 +1055,10 @@ class FormationService:
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
                 "mission_switches": rec.switches,
-                "topology_switches": self.topology_switches,
-                "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
+                "topology_switches": self.tick.topology_switches,
+                "takeover_state": None
+                if self.tick.takeover_state is None
+                else self.tick.takeover_state.tolist(),
                 "stopped_by": self.stopped_by,
                 "mission_time_s": self.mission_time(),
                 "link_health_switches": self.health.switches,

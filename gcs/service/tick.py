@@ -1,0 +1,315 @@
+"""The control tick: prediction, the consensus controller and the last setpoint guard.
+
+:class:`ControlTick` turns the telemetry tracks into the fleet's references for one step,
+with no socket, task or clock of its own: the service calls it at the tick's step time
+``t`` (service clock, s) with the link-health mask, and sends what it returns. In order:
+
+1. :meth:`ControlTick.observe_lag`: every vehicle's newest step (two consecutive samples)
+   teaches the uplink-lag estimator (:class:`gcs.core.predict.LagEstimator`; in lockstep
+   the lag is known, :class:`KnownLag`);
+2. a pending mission switch restarts the controller from the predicted fleet state
+   (:meth:`ControlTick.retarget`);
+3. the neighbour sets follow link health (:class:`NeighbourWatch`: topology switches,
+   lost spanning trees);
+4. the network's rows are read from the tracks at ``t − τ_ij`` (the mission's
+   inter-vehicle delays, injected), every vehicle's own state is predicted to the step
+   the setpoint takes effect (:meth:`ControlTick.predict`: the Eq. 5 model replayed over
+   the references sent, :func:`gcs.core.predict.replay`), and the pure controller
+   (:class:`gcs.core.controller.FormationController`, projection and wall-clock
+   feasibility included) computes the references;
+5. :meth:`ControlTick.guard`: the last check before encoding
+   (:class:`gcs.service.plausibility.SetpointGuard`).
+
+References are (n, 3) ENU: vx, vy (m/s) and altitude z (m) in the common frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+
+from gcs.core.controller import FormationController, Links
+from gcs.core.graph import has_spanning_tree
+from gcs.core.predict import LagEstimator, Predictor, RefsHistory, replay, steady_refs
+from gcs.core.tracks import TrackStore
+from gcs.scenario import Mode, Projection, Scenario
+from gcs.service.plausibility import SetpointGuard
+
+log = logging.getLogger("gcs.service")
+
+CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": 1}
+"""How the service builds its controller on the wall clock: setpoints that keep every limit
+also when they take effect one step early or late or are held two steps (tangential
+projection; gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law
+offline. In lockstep a setpoint takes effect exactly at the step it is for, so the service
+flies the plain law there (:func:`controller_options`), the offline simulator's default."""
+
+
+def controller_options(lockstep: bool) -> dict:
+    """The controller options of a service run (:data:`CONTROLLER_OPTIONS` unless lockstep)."""
+    return {} if lockstep else dict(CONTROLLER_OPTIONS)
+
+
+class KnownLag:
+    """Lockstep's uplink lag: ``lead`` steps for every vehicle, by construction."""
+
+    def __init__(self, n: int, lead: int) -> None:
+        self.lag = np.full(n, int(lead), dtype=np.intp)
+
+    def update(self, *args: object) -> None:
+        """Nothing to learn (same signature as :meth:`LagEstimator.update`)."""
+
+
+class NeighbourWatch:
+    """Notices link-health changes of the fleet (vehicles lost or rejoined) and warns
+    when the union of the live graphs loses its directed spanning tree; each is logged
+    and appended to ``events`` with its mission time."""
+
+    def __init__(self, n: int, lost_after: float, rejoin_after: float, events: list) -> None:
+        self.n = n
+        self.lost_after = lost_after
+        self.rejoin_after = rejoin_after
+        self.events = events
+        self._alive_prev: np.ndarray | None = None
+
+    def update(self, sc: Scenario, tau: float, alive: np.ndarray) -> None:
+        """The health mask ``alive`` (n,) at mission time ``tau`` (s) of mission ``sc``."""
+        prev = self._alive_prev
+        self._alive_prev = alive.copy()
+        if prev is None or np.array_equal(prev, alive):
+            return
+        for i in np.nonzero(prev != alive)[0]:
+            what = (
+                f"rejoined (after {self.rejoin_after:g} s of steady telemetry)"
+                if alive[i]
+                else f"lost (no telemetry for {self.lost_after:g} s)"
+            )
+            log.warning(
+                "topology switch: vehicle %d %s at mission time %.2f s",
+                sc.vehicle_ids[i],
+                what,
+                tau,
+            )
+            self.events.append(
+                {"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i], "alive": bool(alive[i])}
+            )
+        seq = sc.phase_at(tau).switching.sequence
+        edges = {
+            e for name in seq for e in sc.topologies[name].edges if alive[e[0]] and alive[e[1]]
+        }
+        live = [i for i in range(self.n) if alive[i]]
+        idx = {v: k for k, v in enumerate(live)}
+        sub = [(idx[a], idx[b]) for a, b in edges]
+        if live and not has_spanning_tree(len(live), sub):
+            log.warning(
+                "the union of the live graphs has no directed spanning tree at mission time %.2f s",
+                tau,
+            )
+            self.events.append({"t": tau, "event": "no-spanning-tree"})
+
+
+class ControlTick:
+    """The formation law over the telemetry tracks, one step at a time (no I/O).
+
+    Owns the controller and the mission timeline (``t0``: service time of mission time
+    ``tau0``; ``t_first``: takeover), the predictor and the history of references sent,
+    the uplink-lag estimate, the per-vehicle OFFBOARD flags (``engaged``, set by the
+    service from the links) and the last guard. ``tracks`` is shared with the links that
+    fill it; ``events`` is the recorder's event list.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        tracks: TrackStore,
+        events: list,
+        *,
+        mode: Mode | None = None,
+        projection: Projection | None = None,
+        lockstep: bool = False,
+        lockstep_lead: int = 0,
+        lockstep_horizon: int = 0,
+        inject_delays: bool = True,
+        guard_speed_band: bool = True,
+        lost_after: float = 2.0,
+        rejoin_after: float = 1.0,
+    ) -> None:
+        n = scenario.n
+        self.n = n
+        self.scenario = scenario
+        self.tracks = tracks
+        self.events = events
+        self.mode = mode
+        self.projection = projection
+        self.lockstep = lockstep
+        self.inject_delays = inject_delays
+        self.guard_speed_band = guard_speed_band
+        dt = scenario.dt
+        ap = scenario.autopilot
+        # lockstep replays from a sample `horizon` (+ lost ones) steps old to `lead` ahead
+        reach = lockstep_lead + lockstep_horizon + 50 if lockstep else 0
+        horizon_steps = max(100, reach)
+        self.predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n, max_steps=horizon_steps)
+        self.sent = RefsHistory(n, depth=max(128, horizon_steps + lockstep_lead + 10))
+        """The references sent, per step: what the vehicles fly between samples."""
+        # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
+        # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
+        self.lag: KnownLag | LagEstimator = (
+            KnownLag(n, lockstep_lead) if lockstep else LagEstimator(n)
+        )
+        self._lag_last = np.full(n, -np.inf)
+        self.engaged = np.zeros(n, dtype=bool)
+        """(n,) vehicles in OFFBOARD (they fly the references; the others keep course)."""
+        self.guard = SetpointGuard(scenario, log, speed_band=guard_speed_band)
+        self.watch = NeighbourWatch(n, lost_after, rejoin_after, events)
+        self.ctl: FormationController | None = None
+        self.t0: float | None = None
+        self.tau0 = 0.0
+        self.t_first: float | None = None
+        self.takeover_state: np.ndarray | None = None
+        self.topology: str | None = None
+        self.topology_switches = 0
+        self._links_cache: dict[tuple[str, bytes], Links] = {}
+
+    # -- timeline ----------------------------------------------------------------------
+    def mission_time(self, t: float) -> float | None:
+        """Mission time (s) at service time ``t``, or None before takeover."""
+        if self.t0 is None:
+            return None
+        return t - self.t0 + self.tau0
+
+    def take_over(self, t0: float, tau0: float) -> np.ndarray:
+        """Start the mission at step time ``t0``, at mission time ``tau0``, from the fleet's
+        predicted state (returned, (n, 6) ENU)."""
+        state0 = self.predict(t0)
+        self.t0 = self.t_first = t0
+        self.tau0 = tau0
+        self.takeover_state = state0
+        self.ctl = FormationController(
+            replace(self.scenario, initial_state=state0),
+            self.mode,
+            self.projection,
+            self.tau0,
+            **controller_options(self.lockstep),
+        )
+        return state0
+
+    def retarget(self, sc: Scenario, t: float) -> None:
+        """Fly ``sc`` from step time ``t`` on, from its own mission time 0 and the fleet's
+        predicted state (a mission switch; before takeover ``sc`` is simply the mission)."""
+        if self.t0 is None or self.t_first is None:
+            self.scenario = sc
+            return
+        state = self.predict(t)
+        self.scenario = sc
+        self.guard.retarget(sc, speed_band=self.guard_speed_band)
+        self.t0 = t
+        self.tau0 = 0.0
+        self.ctl = FormationController(
+            replace(sc, initial_state=state),
+            self.mode,
+            self.projection,
+            0.0,
+            **controller_options(self.lockstep),
+        )
+        self._links_cache.clear()
+        self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
+
+    # -- prediction --------------------------------------------------------------------
+    def predict(self, t_cmd: float) -> np.ndarray:
+        """Every vehicle's state (n, 6) at step time t_cmd: its newest sample stepped
+        forward with the Eq. 5 model under the references it was sent for each step
+        since, shifted by its measured uplink lag (a vehicle not in OFFBOARD ignores them
+        and keeps its velocity)."""
+        ap = self.scenario.autopilot
+        newest = self.tracks.latest_state()
+        t_s = self.tracks.latest_time
+        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
+        return replay(
+            self.predictor, newest, t_s, t_cmd, self.sent, steady, self.engaged, self.lag.lag
+        )
+
+    def observe_lag(self) -> None:
+        """Feed every vehicle's newest step (two consecutive samples) to the lag estimator."""
+        dt = self.scenario.dt
+        T = self.tracks.times
+        t_new, t_prev = T[:, -1], T[:, -2]
+        fresh = (t_new > self._lag_last) & np.isclose(t_new - t_prev, dt) & self.engaged
+        self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
+        if not fresh.any():
+            return
+        ap = self.scenario.autopilot
+        prev = self.tracks.states[:, -2]
+        steady = steady_refs(prev, ap.tau_z, ap.tau_zdot)
+        self.lag.update(
+            self.predictor, prev, t_prev, self.tracks.states[:, -1], self.sent, steady, fresh
+        )
+
+    def hold(self, t: float) -> np.ndarray:
+        """Course-keeping references (n, 3) for step time ``t`` (recorded as sent): every
+        vehicle keeps its predicted velocity and altitude (while engaging or stopping)."""
+        ap = self.scenario.autopilot
+        refs = steady_refs(self.predict(t), ap.tau_z, ap.tau_zdot)
+        self.sent.push(t, refs)
+        return refs
+
+    # -- the law -----------------------------------------------------------------------
+    def links_now(self, tau: float, alive: np.ndarray) -> Links:
+        """The controller's link weights at mission time ``tau`` with the lost vehicles'
+        edges cut (cached per topology and health mask)."""
+        ctl = self.ctl
+        assert ctl is not None
+        name = ctl.topology_at(tau)
+        key = (name, alive.tobytes())
+        got = self._links_cache.get(key)
+        if got is None:
+            base = ctl.links(tau).weights[:, 0]
+            e = ctl.edges
+            w = base * alive[e.src] * alive[e.dst]
+            got = ctl.links_from_weights(w)
+            if len(self._links_cache) > 256:
+                self._links_cache.clear()
+            self._links_cache[key] = got
+        return got
+
+    def step(self, t: float, alive: np.ndarray, switch_to: Scenario | None = None) -> np.ndarray:
+        """The references (n, 3) the law commands at step time ``t`` (recorded as sent),
+        with the link-health mask ``alive`` (n,); ``switch_to``: fly that mission from
+        this tick on. Needs :meth:`take_over` first."""
+        assert self.ctl is not None and self.t0 is not None
+        self.observe_lag()
+        # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
+        # lag): command the state the vehicles will be in then
+        lead = int(np.median(self.lag.lag)) * self.scenario.dt
+        if switch_to is not None:
+            self.retarget(switch_to, t)
+        ctl = self.ctl
+        tau = t - self.t0 + self.tau0
+        t_cmd = t + lead
+        tau_cmd = tau + lead
+        self.watch.update(self.scenario, tau, alive)
+        topo = ctl.topology_at(tau)
+        if topo != self.topology:
+            # scheduled switches are frequent (every dwell): logged at debug level and
+            # counted; link-health switches are warnings (see NeighbourWatch)
+            log.debug("topology switch: %s -> %s at mission time %.2f s", self.topology, topo, tau)
+            self.topology = topo
+            self.topology_switches += 1
+        e = ctl.edges
+        ages = ctl.row_ages(tau_cmd) if self.inject_delays else np.zeros(e.rows)
+        s = t_cmd - ages
+        reads, _ = self.tracks.read(e.src, s)
+        reads = np.nan_to_num(reads)
+        state = self.predict(t_cmd)
+        cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive))
+        self.sent.push(t, cmd.refs)
+        return cmd.refs
+
+    def guarded(self, t: float, refs: np.ndarray, home_up: np.ndarray, send: np.ndarray):
+        """The last guard: ``refs`` (n, 3) made safe to send to the vehicles ``send`` (n,)
+        whose home heights are ``home_up`` (n,, m): (refs, ok), ok (n,) False where a row
+        must not go out (:meth:`gcs.service.plausibility.SetpointGuard.check`)."""
+        now_state, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t))
+        return self.guard.check(refs, now_state, home_up, send)
