@@ -49,26 +49,18 @@ from pathlib import Path
 import numpy as np
 
 from gcs.core.controller import FormationController
-from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
 from gcs.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
-from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
+from gcs.service.fleet_links import FleetLinks, parse_url
+from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.persistence import RunFiles
-from gcs.service.plausibility import GateBounds
 from gcs.service.recorder import Recorder
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
-from protocol.codec import BatchEncoder, Decoder, Encoder
-from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
-from protocol.geo import LocalFrame
-from protocol.messages import Heartbeat, HomePosition, LocalPositionNed, SetPositionTargetLocalNed
-from protocol.px4 import Px4Mode
-from protocol.setpoint import SetpointKind
-from protocol.tlog import TlogWriter
-from protocol.udp import Inbox, UdpEndpoint
+from protocol.udp import Inbox
 
 log = logging.getLogger("gcs.service")
 
@@ -84,19 +76,6 @@ __all__ = [
 
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
-
-
-def parse_url(url: str) -> tuple[str, str, int]:
-    """``udpin://HOST:PORT`` or ``udpout://HOST:PORT`` -> (kind, host, port)."""
-    kind, sep, rest = url.partition("://")
-    host, _, port = rest.rpartition(":")
-    if not sep or kind not in ("udpin", "udpout") or not host or not port.isdigit():
-        raise ConfigError(
-            f"bad vehicle URL {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT"
-        )
-    if not 0 < int(port) < 65536:
-        raise ConfigError(f"bad port in {url!r}")
-    return kind, host, int(port)
 
 
 @dataclass(frozen=True)
@@ -190,22 +169,6 @@ class MissionTimeFilter(logging.Filter):
         return True
 
 
-class _SharedTimeOffset(OffsetEstimator):
-    """Lockstep: the vehicles' clock is the service's, so the offset is zero by
-    construction (the exchanges still measure the round trip; the link neither refuses
-    nor re-synchronises on them: in ``gcs serve --lockstep`` the followed clock lags the
-    fleet by up to seconds before the fleet is coupled, and a raw offset that size was
-    taken for a wrong estimate, a re-sync every 0.4 s that never converged)."""
-
-    fixed = True
-
-    @property
-    def offset(self) -> float:
-        if not self.ready:
-            raise LookupError("no TIMESYNC exchange yet")
-        return 0.0
-
-
 _LOCKSTEP_TAKEOVER_GRID = 2.0
 """Lockstep: the mission starts at a multiple of this many seconds of sim time."""
 
@@ -231,45 +194,26 @@ class FormationService:
         n = scenario.n
         self.n = n
         if options.vehicles is not None:
-            self.urls = tuple(parse_url(u) for u in options.vehicles)
+            urls = tuple(parse_url(u) for u in options.vehicles)
         else:
             ports = options.ports or tuple(options.base_port + k for k in range(n))
-            self.urls = tuple(("udpin", options.bind_host, p) for p in ports)
-        if len(self.urls) != n:
-            raise ConfigError(f"{len(self.urls)} vehicle links given for {n} vehicles")
-        self.frame = LocalFrame(*options.origin)
+            urls = tuple(("udpin", options.bind_host, p) for p in ports)
+        self.fleet = FleetLinks(
+            scenario.vehicle_ids,
+            urls,
+            clock,
+            unix_time,
+            options.origin,
+            signing_key=options.signing_key,
+            signing_link_id=options.signing_link_id,
+            signing_state=options.signing_state,
+        )
+        """The vehicles' MAVLink links: set-up, exchanges, setpoints out."""
         self.tracks = TrackStore(n)
         self.health = LinkHealth(n, options.link_timeout, options.rejoin_after)
         self._stop = asyncio.Event()
         self.stopped_by: str | None = None
         """Why the flight ended early (a signal's name, "cancelled"), None if it did not."""
-        self.links: list[VehicleLink] = []
-        self.signer = None
-        self._key = None
-        self._signing_state = None
-        if options.signing_key is not None:
-            from protocol.signing import Signer, SigningState, default_state_path, load_key
-
-            self._key = load_key(options.signing_key)
-            self._signing_state = SigningState(
-                options.signing_state or default_state_path(options.signing_key, "gcs"), self._key
-            )
-            # one signer for everything we send, so timestamps to a vehicle always rise
-            self.signer = Signer(
-                self._key,
-                link_id=options.signing_link_id,
-                clock_unix=unix_time,
-                state=self._signing_state,
-            )
-            log.info(
-                "MAVLink 2 signing on (key %s, link id %d, state %s); unsigned input is rejected",
-                self._key.fingerprint,
-                options.signing_link_id,
-                self._signing_state.path,
-            )
-        self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
-        self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
-        self._sysids = np.array(scenario.vehicle_ids)
         self.rec = Recorder(scenario.limits, scenario.dt, n, options.record_every)
         """The flight's series, counters and events (:meth:`result` builds the record)."""
         self.tick = ControlTick(
@@ -295,7 +239,6 @@ class FormationService:
         self.mqtt = None
         """The :class:`gcs.service.mqtt.MqttBridge` while it runs (``options.mqtt``)."""
         self._engaging: dict[int, asyncio.Task] = {}
-        self.tlog: TlogWriter | None = None
         self._speed_warned = False
         self._sample_event = asyncio.Event()
         self._newest_sample = -math.inf
@@ -318,6 +261,16 @@ class FormationService:
         self._next_persist = -math.inf
 
     # ------------------------------------------------------------------ read-only views
+    @property
+    def links(self) -> list[VehicleLink]:
+        """The vehicles' links, in fleet order (empty until :meth:`run` opens them)."""
+        return self.fleet.links
+
+    @property
+    def urls(self) -> tuple[tuple[str, str, int], ...]:
+        """(kind, host, port) of every vehicle's link, in fleet order."""
+        return self.fleet.urls
+
     @property
     def scenario(self) -> Scenario:
         """The mission in force (it changes on a mission switch)."""
@@ -397,9 +350,7 @@ class FormationService:
                     batch = await inbox.get()
             except TimeoutError:
                 continue
-            for dg in batch:
-                link = self.links[dg.source]
-                link.handle(dg)
+            self.fleet.dispatch(batch)
             if self.opt.follow_vehicle_time:
                 self._follow()
 
@@ -433,117 +384,11 @@ class FormationService:
             if clock.wall.now() - self._followed_at > self.opt.lockstep_timeout:
                 clock.advance(max(1, round(period / clock.dt)))
 
-    async def _heartbeats(self) -> None:
-        hb = Heartbeat(
-            type=MavType.GCS,
-            autopilot=MavAutopilot.INVALID,
-            base_mode=0,
-            custom_mode=0,
-            system_status=MavState.ACTIVE,
-            mavlink_version=3,
-        )
-        while True:
-            for link in self.links:
-                link.send(hb)
-            await self.clock.sleep(1.0)
-
-    async def _timesync(self) -> None:
-        """TIMESYNC every 2 s per link; every 0.2 s on a link not (or no longer) in sync."""
-        due = [-math.inf] * len(self.links)
-        while True:
-            now = self.clock.now()
-            for k, link in enumerate(self.links):
-                if now >= due[k] or (link.resync_wanted and now >= due[k] - 1.8):
-                    link.send_timesync()
-                    fast = not link.timesync.ready or link.resync_wanted
-                    due[k] = now + (0.2 if fast else 2.0)
-            await self.clock.sleep(0.2)
-
-    async def _acquire(self, link: VehicleLink) -> None:
-        """Ask a vehicle for its position stream at the control rate and for its home."""
-        hz = self.opt.telemetry_hz or 1.0 / self.scenario.dt
-        rate_ok = False
-        while not rate_ok or link.status.home_enu is None:
-            if link.status.last_heartbeat > -math.inf:
-                try:
-                    if not rate_ok:
-                        rate_ok = await link.set_message_interval(LocalPositionNed.msg_id, hz)
-                        if not rate_ok:
-                            log.warning(
-                                "vehicle %d refused a %g Hz position stream",
-                                link.expected_sysid,
-                                hz,
-                            )
-                            rate_ok = True  # fly with what it streams
-                    if link.status.home_enu is None:
-                        await link.request_message(HomePosition.msg_id)
-                except LinkTimeoutError as err:
-                    log.warning("%s", err)
-            await self.clock.sleep(0.5)
-        await self._keep_streaming(link, hz)
-
-    async def _keep_streaming(self, link: VehicleLink, hz: float) -> None:
-        """Re-request a position stream that stopped while heartbeats continue (e.g. a
-        third party sent the vehicle SET_MESSAGE_INTERVAL(-1)), with backoff, and the home
-        after a reboot."""
-        while True:
-            await self.clock.sleep(0.25)  # a few wake-ups per second: the loop is shared
-            st = link.status
-            now = self.clock.now()
-            try:
-                if link.watchdog.due(
-                    now, st.last_heartbeat, link.last_position_rx, self.opt.link_timeout
-                ):
-                    log.warning(
-                        "vehicle %d: position stream silent %.1f s, heartbeats flowing: "
-                        "re-requesting it (%d)",
-                        link.expected_sysid,
-                        now - link.last_position_rx,
-                        link.watchdog.requests,
-                    )
-                    await link.set_message_interval(
-                        LocalPositionNed.msg_id, hz, timeout=0.3, retries=1
-                    )
-                if link.home_wanted:
-                    await link.request_message(HomePosition.msg_id, timeout=0.3, retries=1)
-                    await self.clock.sleep(0.5)
-            except LinkTimeoutError as err:
-                log.warning("%s", err)
-
     def ready(self) -> np.ndarray:
         now = self.clock.now()
         if self._buffering and not self._ticking:
             self._release_samples(now - self.opt.lockstep_horizon * self.scenario.dt)
-        fresh = self.health.fresh(now)
-        return np.array(
-            [
-                lk.status.home_enu is not None and lk.timesync.ready and bool(fresh[i])
-                for i, lk in enumerate(self.links)
-            ]
-        )
-
-    async def _engage(self, i: int) -> None:
-        link = self.links[i]
-        try:
-            ok = await link.set_mode(Px4Mode.OFFBOARD)
-            if not ok:
-                log.warning("vehicle %d refused OFFBOARD", link.expected_sysid)
-        except LinkTimeoutError as err:
-            log.warning("%s", err)
-
-    # ------------------------------------------------------------------ control
-    def _decoder(self) -> Decoder:
-        if self._key is None:
-            return Decoder()
-        from protocol.signing import Verifier
-
-        return Decoder(signing=Verifier(self._key, signer=self.signer, state=self._signing_state))
-
-    def _signing_problem(self, i: int) -> str | None:
-        """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
-        policy = self.links[i].decoder.signing
-        sysid = self.scenario.vehicle_ids[i]
-        return None if policy is None else policy.explain(sysid, f"vehicle {sysid}")
+        return self.fleet.ready(self.health.fresh(now))
 
     def _tick(self, t: float) -> None:
         """One control tick at step time ``t``: the law's references out, a metric point
@@ -566,49 +411,21 @@ class FormationService:
         encode for the fleet); ask for OFFBOARD where a live vehicle is not in it yet
         (unless ``engage`` is False: while stopping)."""
         opt = self.opt
-        home_up = self._home_up()
+        home_up = self.fleet.home_up()
         send = alive & np.isfinite(home_up)
         # the last guard: nothing non-finite or outside the mission's limits goes out
         refs, ok = self.tick.guarded(t, refs, home_up, send)
         send &= ok
         idx = np.nonzero(send)[0]
-        if idx.size:
-            enc = self.encoder
-            seq = (enc.seq + np.arange(idx.size)) & 0xFF
-            enc.seq = enc.seq + idx.size
-            batch = self._sp_encoder.encode(
-                {
-                    # the step the setpoint is for (lockstep: t + lead; else: sent at t)
-                    "time_boot_ms": round((t + self._stamp_lead) * 1000) & 0xFFFFFFFF,
-                    "target_system": self._sysids[idx],
-                    "target_component": 1,
-                    "coordinate_frame": MavFrame.LOCAL_NED,
-                    "type_mask": SetpointKind.VELOCITY_ALTITUDE.mask,
-                    # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
-                    "vx": refs[idx, 1],
-                    "vy": refs[idx, 0],
-                    "z": home_up[idx] - refs[idx, 2],
-                },
-                system=GCS_SYSID,
-                component=GCS_COMPID,
-                seq=seq,
-                n=idx.size,
-                channels=idx,
-            )
-            for j, i in enumerate(idx.tolist()):
-                self.links[i].send_frame(batch.frame(j))
+        # stamped with the step the setpoint is for (lockstep: t + lead; else: sent at t)
+        self.fleet.send_setpoints(t + self._stamp_lead, refs, idx, home_up)
         for i in idx.tolist() if engage else ():
-            offboard = self.links[i].status.mode == Px4Mode.OFFBOARD
+            offboard = self.fleet.offboard(i)
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
             if not offboard and not busy and (opt.reengage or self.t0 is None):
-                self._engaging[i] = self._tg.create_task(self._engage(i), name=f"engage-{i}")
-
-    def _home_up(self) -> np.ndarray:
-        """Each vehicle's home height in the common frame (n,), NaN where unknown."""
-        return np.array(
-            [np.nan if lk.status.home_enu is None else lk.status.home_enu[2] for lk in self.links]
-        )
+                assert self._tg is not None
+                self._engaging[i] = self._tg.create_task(self.fleet.engage(i), name=f"engage-{i}")
 
     async def _fly(self) -> None:
         opt = self.opt
@@ -618,7 +435,7 @@ class FormationService:
         while not self.ready().all():
             if self.clock.now() > deadline:
                 missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.ready())[0]]
-                why = [self._signing_problem(i) for i in np.nonzero(~self.ready())[0]]
+                why = [self.fleet.signing_problem(i) for i in np.nonzero(~self.ready())[0]]
                 raise LinkTimeoutError(
                     "; ".join(
                         [f"vehicles {missing} not ready after {opt.connect_timeout} s"]
@@ -752,7 +569,7 @@ class FormationService:
                 log.warning(
                     "lockstep: no telemetry for the tick at %.2f s from vehicles %s within %.2f s",
                     t,
-                    self._sysids[late].tolist(),
+                    [v for v, w in zip(self.scenario.vehicle_ids, late, strict=True) if w],
                     self.opt.lockstep_timeout,
                 )
                 if self.t0 is not None:
@@ -849,7 +666,7 @@ class FormationService:
         if self.opt.lockstep and self._phi is not None:
             keep = asyncio.create_task(self._lockstep_keepalive(), name="lockstep-keepalive")
         try:
-            await self.hold_all()
+            await self.fleet.hold_all()
         finally:
             for task in (rx, keep):
                 if task is not None:
@@ -868,26 +685,6 @@ class FormationService:
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False)
             t = await self._next_tick(t + self.scenario.dt)
-
-    async def hold_all(self, timeout: float = 1.5) -> None:
-        """Command HOLD (loiter for fixed-wing) on every vehicle that was ever heard,
-        bounded by ``timeout`` wall seconds (the per-attempt ACK waits are on the service
-        clock; the bound holds even if that clock stops, e.g. a stepped clock whose fleet
-        is gone)."""
-        heard = [lk for lk in self.links if lk.status.last_heartbeat > -math.inf]
-        if not heard:
-            return
-
-        async def one(link: VehicleLink) -> None:
-            with contextlib.suppress(LinkTimeoutError):
-                if not await link.set_mode(Px4Mode.HOLD, timeout=0.3, retries=2):
-                    log.warning("vehicle %d refused HOLD", link.expected_sysid)
-
-        try:
-            async with asyncio.timeout(timeout):
-                await asyncio.gather(*(one(lk) for lk in heard))
-        except TimeoutError:
-            log.warning("HOLD not confirmed by every vehicle within %.1f s", timeout)
 
     @staticmethod
     async def _end_tasks(tasks, grace: float = 1.0) -> None:
@@ -922,55 +719,29 @@ class FormationService:
         """
         opt = self.opt
         inbox = self._inbox = Inbox(4096)
-        if opt.run_dir is not None:
-            self.tlog = TlogWriter(Path(opt.run_dir) / "flight.tlog")
-        endpoints: list[UdpEndpoint] = []
         try:
-            for k, (kind, host, port) in enumerate(self.urls):
-                if kind == "udpin":
-                    ep = await UdpEndpoint.open(
-                        bind=(host, port), inbox=inbox, source=k, clock=self.clock
-                    )
-                else:
-                    ep = await UdpEndpoint.open(
-                        bind=("0.0.0.0", 0),
-                        target=(host, port),
-                        inbox=inbox,
-                        source=k,
-                        clock=self.clock,
-                    )
-                endpoints.append(ep)
-                self.links.append(
-                    VehicleLink(
-                        k,
-                        self.scenario.vehicle_ids[k],
-                        ep,
-                        self.encoder,
-                        self.frame,
-                        self.clock,
-                        self._on_sample,
-                        self.tlog,
-                        self.unix_time,
-                        self._decoder(),
-                        bounds=GateBounds.from_limits(self.scenario.limits),
-                        on_reset=self._on_reset,
-                        on_stamp=self._on_stamp if opt.follow_vehicle_time else None,
-                    )
-                )
-            if opt.lockstep:
-                for lk in self.links:
-                    lk.timesync = _SharedTimeOffset()
-            log.info("links: %s", ", ".join(f"{k}://{h}:{p}" for k, h, p in self.urls))
+            await self.fleet.open(
+                inbox,
+                self.scenario.limits,
+                self._on_sample,
+                self._on_reset,
+                self._on_stamp if opt.follow_vehicle_time else None,
+                tlog_path=None if opt.run_dir is None else Path(opt.run_dir) / "flight.tlog",
+                shared_clock=opt.lockstep,
+            )
             try:
                 async with asyncio.TaskGroup() as tg:
                     self._tg = tg
                     background = [
                         tg.create_task(self._receive(inbox), name="receive"),
-                        tg.create_task(self._heartbeats(), name="gcs-heartbeat"),
-                        tg.create_task(self._timesync(), name="timesync"),
+                        tg.create_task(self.fleet.heartbeats(), name="gcs-heartbeat"),
+                        tg.create_task(self.fleet.timesync(), name="timesync"),
                     ]
+                    hz = opt.telemetry_hz or 1.0 / self.scenario.dt
                     background += [
-                        tg.create_task(self._acquire(lk), name=f"acquire-{k}")
+                        tg.create_task(
+                            self.fleet.acquire(lk, hz, opt.link_timeout), name=f"acquire-{k}"
+                        )
                         for k, lk in enumerate(self.links)
                     ]
                     if opt.follow_vehicle_time:
@@ -1008,21 +779,12 @@ class FormationService:
                     # shielded: a second cancellation does not cut the (bounded) HOLD short
                     await asyncio.shield(self._hold_with_receiver(inbox))
         finally:
-            for ep in endpoints:
-                ep.close()
-            if self.tlog is not None:
-                self.tlog.close()
-            if self._signing_state is not None:
-                self._signing_state.close()
+            self.fleet.close()
         return self.result()
 
     def rejected_totals(self) -> dict[str, int]:
         """Refused telemetry of all links by kind (per link: ``links[k]["rejected"]``)."""
-        out: dict[str, int] = {}
-        for lk in self.links:
-            for kind, c in lk.rejected.items():
-                out[kind] = out.get(kind, 0) + c
-        return out
+        return self.fleet.rejected_totals()
 
     def result(self) -> RunResult:
         """The flight's record so far (complete once :meth:`run` has returned)."""
