@@ -33,6 +33,7 @@ from pathlib import Path
 from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Scenario
 from gcs.service.service import FormationService, ServiceOptions
+from gcs.service.status import ServiceStatus
 from protocol.clock import SimClock
 from protocol.linkemu import LinkEmulator
 from vehicle_sim.engine import FleetConfig, SitlEngine
@@ -143,23 +144,26 @@ def emulator_config(sc: Scenario, opt: DemoOptions) -> dict:
     }
 
 
+def progress_line(st: ServiceStatus, clock_now: float) -> str:
+    """The demo's one-line progress report from a service snapshot."""
+    m = st.metrics
+    if not st.flying or m is None:
+        return f"connecting… t={clock_now:6.2f} s"
+    age_txt = " ".join(
+        f"{v.sysid}:{1e3 * v.link_age_s:4.0f}" if math.isfinite(v.link_age_s) else f"{v.sysid}:  --"
+        for v in st.vehicles
+    )
+    return (
+        f"t={m.t_s:6.1f} s  formation {m.formation_error_m:9.3f} m  "
+        f"velocity {m.velocity_error_mps:7.3f} m/s  link age ms {age_txt}"
+    )
+
+
 async def _progress(svc: FormationService, clock: SimClock, every: float) -> None:
     tty = sys.stderr.isatty()
     while True:
         await clock.wall.sleep(every)
-        m = svc.rec.latest()
-        if svc.t0 is None or m is None:
-            line = f"connecting… t={clock.now():6.2f} s"
-        else:
-            ages = svc.clock.now() - svc.tracks.latest_time
-            age_txt = " ".join(
-                f"{vid}:{1e3 * a:4.0f}" if math.isfinite(a) else f"{vid}:  --"
-                for vid, a in zip(svc.scenario.vehicle_ids, ages, strict=True)
-            )
-            line = (
-                f"t={m.t_s:6.1f} s  formation {m.formation_error_m:9.3f} m  "
-                f"velocity {m.velocity_error_mps:7.3f} m/s  link age ms {age_txt}"
-            )
+        line = progress_line(svc.status(), clock.now())
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
 

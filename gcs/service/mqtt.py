@@ -53,7 +53,6 @@ from pathlib import Path
 from urllib.parse import unquote, urlparse
 
 import aiomqtt
-import numpy as np
 
 from gcs.errors import ConfigError, MissionError
 from gcs.mission import FlightConstraints
@@ -426,94 +425,77 @@ class MqttBridge:
         self.published += 1
 
     def state(self) -> dict:
-        svc = self.svc
-        sc = svc.scenario
-        tau = svc.mission_time()
-        alive = svc.alive_mask()
+        st = self.svc.status()
         return {
             "status": "online",
-            "mission": sc.name,
-            "phase": "flying" if svc.t0 is not None else "connecting",
-            "phase_index": sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
-            "topology": svc.ctl.topology_at(tau)
-            if svc.ctl is not None and tau is not None
-            else None,
-            "vehicles": list(sc.vehicle_ids),
-            "vehicles_online": [v for v, a in zip(sc.vehicle_ids, alive, strict=True) if a],
-            "mission_time_s": tau,
+            "mission": st.mission,
+            "phase": "flying" if st.flying else "connecting",
+            "phase_index": st.phase_index,
+            "topology": st.topology,
+            "vehicles": [v.sysid for v in st.vehicles],
+            "vehicles_online": st.vehicles_online,
+            "mission_time_s": st.mission_time_s,
         }
 
     def telemetry(self) -> list[tuple[int, dict]]:
-        svc = self.svc
-        now = svc.clock.now()
-        times = svc.tracks.latest_time
-        states = svc.tracks.latest_state()
         out = []
-        for i, vid in enumerate(svc.scenario.vehicle_ids):
-            if not math.isfinite(times[i]):
+        for v in self.svc.status().vehicles:
+            if not v.heard:
                 continue
-            x = states[i]
+            p, vel = v.position_m, v.velocity_mps
             out.append(
                 (
-                    vid,
+                    v.sysid,
                     {
-                        "t_s": float(times[i]),
-                        "sysid": vid,
-                        "position_m": [round(float(v), 3) for v in x[:3]],
-                        "velocity_mps": [round(float(v), 3) for v in x[3:]],
-                        "heading_deg": round(math.degrees(math.atan2(x[4], x[3])), 2),
-                        "speed_mps": round(math.hypot(x[3], x[4]), 3),
+                        "t_s": v.sample_time_s,
+                        "sysid": v.sysid,
+                        "position_m": [round(x, 3) for x in p],
+                        "velocity_mps": [round(x, 3) for x in vel],
+                        "heading_deg": round(math.degrees(math.atan2(vel[1], vel[0])), 2),
+                        "speed_mps": round(math.hypot(vel[0], vel[1]), 3),
                         # never negative: see docs/service.md, "Clocks"
-                        "link_age_s": round(max(0.0, float(now - times[i])), 4),
+                        "link_age_s": round(max(0.0, v.link_age_s), 4),
                     },
                 )
             )
         return out
 
     def metrics(self) -> dict | None:
-        svc = self.svc
-        m = svc.rec.latest()
+        st = self.svc.status()
+        m = st.metrics
         if m is None:
             return None
-        tau = svc.mission_time()
         links = [
             {
-                "sysid": lk.expected_sysid,
-                "age_s": round(max(0.0, float(a)), 4),
-                "loss_fraction": round(lk.lost / max(1, lk.unique_frames + lk.lost), 4),
-                "rejected": sum(lk.rejected.values()),
-                "reboots": len(lk.reboot_times),
+                "sysid": v.sysid,
+                "age_s": round(max(0.0, v.link_age_s), 4),
+                "loss_fraction": round(v.loss_fraction, 4),
+                "rejected": v.rejected,
+                "reboots": v.reboots,
             }
-            for lk, a in zip(svc.links, svc.clock.now() - svc.tracks.latest_time, strict=True)
-            if math.isfinite(a)
+            for v in st.vehicles
+            if math.isfinite(v.link_age_s)
         ]
-        edges = []
-        if svc.ctl is not None and tau is not None:
-            e = svc.ctl.edges
-            ages = svc.ctl.row_ages(tau)
-            ids = svc.scenario.vehicle_ids
-            link_age = {lk["sysid"]: lk["age_s"] for lk in links}
-            w = svc.ctl.links(tau).weights[:, 0]
-            for r in np.nonzero((w > 0) & ~e.is_self)[0]:
-                src, dst = int(e.src[r]), int(e.dst[r])
-                # what the receiver's law sees: the emulated τ_ij, or older telemetry
-                edges.append(
-                    {
-                        "from": ids[src],
-                        "to": ids[dst],
-                        "delay_s": round(max(float(ages[r]), link_age.get(ids[src], 0)), 4),
-                    }
-                )
+        link_age = {lk["sysid"]: lk["age_s"] for lk in links}
+        # what the receiver's law sees: the emulated τ_ij, or older telemetry
+        edges = [
+            {
+                "from": e.src,
+                "to": e.dst,
+                "delay_s": round(max(e.delay_s, link_age.get(e.src, 0)), 4),
+            }
+            for e in st.edges
+        ]
         return {
             "t_s": m.t_s,
             "formation_error_m": m.formation_error_m,
             "velocity_error_mps": m.velocity_error_mps,
             "altitude_error_m": m.altitude_error_m,
-            "topology": svc.ctl.topology_at(tau) if svc.ctl is not None else None,
+            "topology": st.topology,
             "links": links,
             "edges": edges,
-            "telemetry_rejected": svc.rejected_totals(),
-            "setpoints_guarded": svc.guard.total(),
+            "telemetry_rejected": dict(st.telemetry_rejected),
+            "setpoints_guarded": st.setpoints_guarded,
         }
 
     # -- incoming --------------------------------------------------------------------

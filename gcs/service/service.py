@@ -57,6 +57,7 @@ from gcs.service.fleet_links import FleetLinks, parse_url
 from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
+from gcs.service.status import EdgeDelay, ServiceStatus, VehicleHealth
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
@@ -612,6 +613,62 @@ class FormationService:
     def mission_time(self) -> float | None:
         """Time (s) in the current mission, or None before takeover."""
         return self.tick.mission_time(self.clock.now())
+
+    def status(self) -> ServiceStatus:
+        """A frozen snapshot of the service now (mission, health, errors, counters): the
+        one interface of the MQTT bridge and of the demo's progress line."""
+        now = self.clock.now()
+        sc = self.scenario
+        ctl = self.ctl
+        tau = self.mission_time()
+        alive = self.alive_mask()
+        times = self.tracks.latest_time
+        states = self.tracks.latest_state()
+        links = self.links
+        vehicles = []
+        for i, vid in enumerate(sc.vehicle_ids):
+            heard = bool(math.isfinite(times[i]))
+            x = states[i]
+            lk = links[i] if i < len(links) else None
+            vehicles.append(
+                VehicleHealth(
+                    sysid=vid,
+                    alive=bool(alive[i]),
+                    sample_time_s=float(times[i]),
+                    position_m=tuple(float(v) for v in x[:3]) if heard else None,
+                    velocity_mps=tuple(float(v) for v in x[3:]) if heard else None,
+                    link_age_s=float(now - times[i]),
+                    loss_fraction=0.0
+                    if lk is None
+                    else lk.lost / max(1, lk.unique_frames + lk.lost),
+                    rejected=0 if lk is None else sum(lk.rejected.values()),
+                    reboots=0 if lk is None else len(lk.reboot_times),
+                )
+            )
+        edges = []
+        if ctl is not None and tau is not None:
+            e = ctl.edges
+            ages = ctl.row_ages(tau)
+            w = ctl.links(tau).weights[:, 0]
+            for r in np.nonzero((w > 0) & ~e.is_self)[0]:
+                src, dst = int(e.src[r]), int(e.dst[r])
+                edges.append(EdgeDelay(sc.vehicle_ids[src], sc.vehicle_ids[dst], float(ages[r])))
+        return ServiceStatus(
+            now_s=now,
+            mission=sc.name,
+            flying=self.t0 is not None,
+            mission_time_s=tau,
+            phase_index=sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
+            topology=ctl.topology_at(tau) if ctl is not None and tau is not None else None,
+            vehicles=tuple(vehicles),
+            metrics=self.rec.latest(),
+            edges=tuple(edges),
+            telemetry_rejected=tuple(self.rejected_totals().items()),
+            setpoints_guarded=self.guard.total(),
+            control_ticks=self.rec.ticks,
+            overruns=self.rec.overruns,
+            stopped_by=self.stopped_by,
+        )
 
     def alive_mask(self) -> np.ndarray:
         """(n,) link health now (see :class:`gcs.service.link.LinkHealth`)."""

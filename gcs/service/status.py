@@ -1,0 +1,79 @@
+"""A read-only snapshot of the formation service, for the MQTT bridge and the demo.
+
+:meth:`gcs.service.service.FormationService.status` returns a :class:`ServiceStatus`:
+frozen, plain numbers and tuples, taken at one instant of the service clock. Whoever
+reports on the service (the MQTT bridge's state, telemetry and metrics topics, the demo's
+live progress line) reads this and nothing else of it.
+
+Times in seconds on the service clock; positions (m) and velocities (m/s) ENU in the
+common frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from gcs.service.recorder import MetricSample
+
+
+@dataclass(frozen=True)
+class VehicleHealth:
+    """One vehicle as the service sees it."""
+
+    sysid: int
+    alive: bool
+    """In its neighbours' sets (link health with hysteresis)."""
+    sample_time_s: float
+    """Time of its newest sample (NaN or -inf: none yet)."""
+    position_m: tuple[float, float, float] | None
+    velocity_mps: tuple[float, float, float] | None
+    link_age_s: float
+    """Now − the newest sample's time (not clipped: a negative age is a clock error)."""
+    loss_fraction: float
+    rejected: int
+    """Telemetry refused by the plausibility gate, all kinds."""
+    reboots: int
+
+    @property
+    def heard(self) -> bool:
+        """A sample of it is in hand."""
+        return math.isfinite(self.sample_time_s)
+
+
+@dataclass(frozen=True)
+class EdgeDelay:
+    """A live link of the network: ``dst``'s law reads ``src`` (sysids) ``delay_s`` old
+    (the mission's τ_ij injected now; the telemetry's own age comes on top)."""
+
+    src: int
+    dst: int
+    delay_s: float
+
+
+@dataclass(frozen=True)
+class ServiceStatus:
+    """The service at service time ``now_s``."""
+
+    now_s: float
+    mission: str
+    flying: bool
+    """Taken over (flying the mission), not still connecting or engaging."""
+    mission_time_s: float | None
+    phase_index: int | None
+    topology: str | None
+    vehicles: tuple[VehicleHealth, ...]
+    metrics: MetricSample | None
+    """The newest point of the formation/velocity/altitude error series."""
+    edges: tuple[EdgeDelay, ...]
+    telemetry_rejected: tuple[tuple[str, int], ...]
+    """Refused telemetry by kind, all links."""
+    setpoints_guarded: int
+    control_ticks: int
+    overruns: int
+    stopped_by: str | None
+
+    @property
+    def vehicles_online(self) -> list[int]:
+        """Sysids of the vehicles in their neighbours' sets."""
+        return [v.sysid for v in self.vehicles if v.alive]
