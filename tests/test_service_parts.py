@@ -1,0 +1,251 @@
+"""The formation service's parts, each without sockets: the control tick against the
+offline simulator, the recorder, persistence, mission switching, the status snapshot."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from network_helpers import near_formation, section4
+
+from gcs.core.tracks import TrackStore
+from gcs.errors import ConfigError
+from gcs.offline import simulate
+from gcs.scenario import with_overrides
+from gcs.service.demo import progress_line
+from gcs.service.fleet_links import FleetLinks, parse_url
+from gcs.service.persistence import RunFiles, resume_point
+from gcs.service.recorder import Recorder
+from gcs.service.service import FormationService, ServiceOptions
+from gcs.service.switching import MissionSwitch, check_fits
+from gcs.service.tick import ControlTick, NeighbourWatch, controller_options
+from protocol.clock import SimClock
+from vehicle_sim.model import discretise, step
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def _closed_loop(sc, steps: int):
+    """Fly ``sc`` for ``steps`` with the ControlTick in the loop: each step's plant state
+    goes into the tracks as a sample at its step time (no network, no delay of its own),
+    the tick's references drive the Eq. 5 plant. Returns (states (steps+1, n, 6), refs)."""
+    n, dt = sc.n, sc.dt
+    tracks = TrackStore(n)
+    init = np.array(sc.initial_state, dtype=float)
+    # before its first sample a track extrapolates straight-line flight: the offline
+    # history's initial function (docs/paper.md S7)
+    for i in range(n):
+        tracks.add(i, 0.0, init[i])
+    events: list = []
+    tick = ControlTick(sc, tracks, events, lockstep=True, guard_speed_band=False)
+    tick.engaged[:] = True
+    tick.take_over(0.0, 0.0)
+    ap = sc.autopilot
+    plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
+    alive = np.ones(n, dtype=bool)
+    state = init.copy()
+    states, refs = [state.copy()], []
+    for k in range(steps):
+        r = tick.step(k * dt, alive)
+        refs.append(r.copy())
+        state = step(state, r, plant)
+        for i in range(n):
+            tracks.add(i, (k + 1) * dt, state[i])
+        states.append(state.copy())
+    return np.stack(states), np.stack(refs), tick, events
+
+
+def test_the_tick_fed_with_synthetic_tracks_flies_the_offline_controller():
+    """With the mission's delays injected: the tick's reads of the tracks at t − τ_ij, its
+    prediction and its controller give the offline simulator's trajectory."""
+    sc = with_overrides(near_formation(section4()), duration=3.0)
+    steps = round(sc.duration / sc.dt)
+    states, refs, tick, _ = _closed_loop(sc, steps)
+    off = simulate(sc, **controller_options(lockstep=True))
+    np.testing.assert_allclose(states[-1], off.final_state, rtol=0, atol=1e-9)
+    rec = round(0.1 / sc.dt)
+    np.testing.assert_allclose(states[::rec], off.record_states, rtol=0, atol=1e-9)
+    assert tick.topology_switches >= 1 and tick.t_first == 0.0
+    # every reference went into the history the prediction replays
+    assert np.all(np.isfinite(refs))
+
+
+def test_the_tick_on_the_wall_clock_options_builds_the_timing_robust_law():
+    sc = section4()
+    tick = ControlTick(sc, TrackStore(sc.n), [], lockstep=False)
+    for i in range(sc.n):
+        tick.tracks.add(i, 0.0, sc.initial_state[i])
+    tick.take_over(0.0, 5.0)
+    assert tick.ctl.timing_robust  # the wall clock's law (CONTROLLER_OPTIONS)
+    assert tick.mission_time(2.0) == pytest.approx(7.0)  # resumed at mission time 5 s
+    assert ControlTick(sc, TrackStore(sc.n), []).mission_time(1.0) is None  # not yet
+
+
+def test_a_mission_switch_restarts_the_law_from_the_predicted_state():
+    sc = with_overrides(near_formation(section4()), duration=3.0)
+    _, _, tick, events = _closed_loop(sc, 50)
+    other = replace(sc, name="other")
+    t = 50 * sc.dt
+    tick.step(t, np.ones(sc.n, dtype=bool), switch_to=other)
+    assert tick.scenario is other and tick.t0 == t and tick.tau0 == 0.0
+    assert events[-1] == {"t": pytest.approx(t), "event": "mission", "mission": "other"}
+    assert tick.mission_time(t + 1.0) == pytest.approx(1.0)
+
+
+def test_the_neighbour_watch_logs_a_lost_vehicle_and_a_lost_spanning_tree(caplog):
+    sc = section4()
+    events: list = []
+    watch = NeighbourWatch(sc.n, 2.0, 1.0, events)
+    alive = np.ones(sc.n, dtype=bool)
+    watch.update(sc, 0.0, alive)
+    assert events == []  # the first mask is no change
+    alive[0] = False
+    with caplog.at_level(logging.WARNING, logger="gcs.service"):
+        watch.update(sc, 1.5, alive)
+    assert events[0] == {"t": 1.5, "event": "link", "vehicle": sc.vehicle_ids[0], "alive": False}
+    assert "lost (no telemetry for 2 s)" in caplog.text
+    watch.update(sc, 1.6, alive)  # unchanged: nothing more
+    assert len(events) == len([e for e in events if e["t"] == 1.5])
+
+
+def test_the_recorder_series_violations_and_result():
+    sc = section4()
+    n = sc.n
+    ticks = iter(np.arange(0.0, 100.0, 0.5))
+    rec = Recorder(sc.limits, sc.dt, n, record_every=0.1, perf_counter=lambda: next(ticks))
+    tracks = TrackStore(n)
+    r = sc.formations[sc.phases[0].formation]
+    tick = ControlTick(sc, tracks, rec.events)
+    state = np.zeros((n, 6))
+    state[:, :3] = r  # exactly in formation
+    for i in range(n):
+        tracks.add(i, 0.0, state[i])
+        rec.sample(i, 0.0, state[i], None)
+    tick.take_over(0.0, 0.0)
+    rec.start_flight()
+    for k in (1, 2):
+        for i in range(n):
+            tracks.add(i, k * sc.dt, state[i])
+            rec.sample(i, k * sc.dt, state[i], 0.0)
+        rec.metrics(tracks, sc, tick.ctl, 0.0, 0.0, 0.0)
+        rec.ticks += 1
+    m = rec.latest()
+    assert m.t_s == pytest.approx(2 * sc.dt) and m.formation_error_m == pytest.approx(0.0)
+    assert rec.tick_gap(0.01, 0) is False and rec.tick_gap(0.3, 2) is True
+    assert (rec.overruns, rec.stalls, rec.longest_tick_gap) == (2, 1, 0.3)
+    res = rec.result(sc, "corrected", "tangential", {"k": 1})
+    assert res.control_steps == 2 and res.extra == {"k": 1}
+    assert res.times.tolist() == pytest.approx([sc.dt, 2 * sc.dt])
+    assert res.record_states.shape == (1, n, 6)  # record_every 0.1 s: one record
+    assert res.wall_time_s > 0 and rec.achieved_speed() > 0
+    # at rest, in formation: no speed band violation counted between the two samples
+    assert res.summary()["formation_error_m"] == pytest.approx(0.0)
+
+
+def test_link_stats_never_count_a_negative_age():
+    from gcs.service.recorder import LinkStats
+
+    st = LinkStats()
+    st.arrived(t=10.0, now=10.25)
+    st.arrived(t=11.0, now=10.5)  # mapped after its arrival: an offset error of 0.5 s
+    assert st.ages == [0.25, 0.0] and st.ahead == 1 and st.ahead_max_s == 0.5
+
+
+def test_persistence_round_trip(tmp_path):
+    files = RunFiles(tmp_path, unix_time=lambda: 1.7e9)
+    src = tmp_path / "source.yaml"
+    src.write_text("name: a\n")
+    files.keep_mission(src)
+    assert (tmp_path / "mission.yaml").read_text() == "name: a\n"
+    files.keep_mission("mqtt", "name: b\n")  # an upload: its text, no file
+    files.keep_progress("b", 12.5, 40.0)
+    doc = json.loads((tmp_path / "progress.json").read_text())
+    assert doc == {
+        "mission": "b",
+        "mission_time_s": 12.5,
+        "flight_time_s": 40.0,
+        "unix_time": 1.7e9,
+    }
+    point = resume_point(tmp_path)
+    assert point.mission.read_text() == "name: b\n" and point.mission_time_s == 12.5
+    assert not list(tmp_path.glob("*.tmp"))  # replaced atomically
+
+
+def test_persistence_without_a_run_directory_writes_nothing(tmp_path):
+    files = RunFiles(None, unix_time=lambda: 0.0)
+    files.keep_mission(tmp_path / "missing.yaml", "x: 1\n")
+    files.keep_progress("m", 1.0, 1.0)
+    assert resume_point(tmp_path) is None
+    (tmp_path / "mission.yaml").write_text("x: 1\n")
+    assert resume_point(tmp_path).mission_time_s == 0.0  # no progress yet: from the start
+
+
+def test_switching_refuses_another_fleet_or_another_dt_and_the_last_request_wins():
+    sc = section4()
+    with pytest.raises(ConfigError, match="is not the fleet in flight"):
+        check_fits(sc, replace(sc, vehicle_ids=tuple(reversed(sc.vehicle_ids))))
+    with pytest.raises(ConfigError, match=r"simulation\.dt 0\.02 differs"):
+        check_fits(sc, replace(sc, dt=0.02))
+    sw = MissionSwitch()
+    with pytest.raises(ConfigError):
+        sw.request(sc, replace(sc, dt=0.02))
+    assert sw.pending is None  # a refused mission does not wait
+    a, b = replace(sc, name="a"), replace(sc, name="b")
+    sw.request(sc, a, "text a")
+    sw.request(sc, b)
+    got = sw.take()
+    assert got.scenario is b and got.text is None and sw.take() is None
+
+
+def test_fleet_links_check_their_urls():
+    assert parse_url("udpout://10.0.0.2:14550") == ("udpout", "10.0.0.2", 14550)
+    for bad in ("udp://h:1", "udpin://h:0", "udpin://:14540", "udpin://h:x"):
+        with pytest.raises(ConfigError):
+            parse_url(bad)
+    with pytest.raises(ConfigError, match="2 vehicle links given for 3 vehicles"):
+        FleetLinks(
+            (1, 2, 3),
+            (("udpin", "h", 1), ("udpin", "h", 2)),
+            SimClock(0.01),
+            lambda: 0.0,
+            (0, 0, 0),
+        )
+
+
+def test_the_status_of_a_service_before_it_flies():
+    sc = section4()
+    clock = SimClock(sc.dt)
+    svc = FormationService(sc, ServiceOptions(), clock)
+    st = svc.status()
+    assert st.mission == sc.name and not st.flying and st.mission_time_s is None
+    assert st.metrics is None and st.edges == () and st.vehicles_online == []
+    assert [v.sysid for v in st.vehicles] == list(sc.vehicle_ids)
+    assert not any(v.heard for v in st.vehicles)
+    with pytest.raises(AttributeError):
+        st.mission = "other"  # frozen
+    assert progress_line(st, 0.0).startswith("connecting")
+
+
+def test_the_status_follows_the_tracks_and_the_takeover():
+    sc = section4()
+    clock = SimClock(sc.dt)
+    svc = FormationService(sc, ServiceOptions(), clock)
+    for i in range(sc.n):
+        svc.tracks.add(i, 0.0, sc.initial_state[i])
+        svc.health.arrived(i, 0.0)
+    clock.advance(10)
+    svc.tick.take_over(0.0, 0.0)
+    svc.rec.metrics(svc.tracks, sc, svc.ctl, 0.0, 0.0, 0.0)
+    st = svc.status()
+    assert st.flying and st.mission_time_s == pytest.approx(0.1)
+    assert st.topology == svc.ctl.topology_at(0.1) and st.phase_index == 0
+    assert st.vehicles_online == list(sc.vehicle_ids)
+    v = st.vehicles[0]
+    assert v.heard and v.link_age_s == pytest.approx(0.1)
+    assert v.position_m == tuple(sc.initial_state[0, :3])
+    assert st.edges and all(e.src in sc.vehicle_ids and e.delay_s >= 0 for e in st.edges)
+    line = progress_line(st, clock.now())
+    assert line.startswith("t=   0.0 s  formation") and f"{sc.vehicle_ids[0]}: 100" in line
