@@ -249,3 +249,56 @@ def test_the_status_follows_the_tracks_and_the_takeover():
     assert st.edges and all(e.src in sc.vehicle_ids and e.delay_s >= 0 for e in st.edges)
     line = progress_line(st, clock.now())
     assert line.startswith("t=   0.0 s  formation") and f"{sc.vehicle_ids[0]}: 100" in line
+
+
+def test_the_pacer_holds_samples_until_their_tick_and_reports_an_expired_wait():
+    import asyncio
+
+    from gcs.service.pacing import TickPacer
+
+    dt = 0.01
+    clock = SimClock(dt)
+    tracks = TrackStore(2)
+    got, expired = [], []
+
+    def ingest(i, t, state):
+        got.append((i, round(t, 6)))
+        tracks.add(i, t, state)
+
+    pacer = TickPacer(
+        clock,
+        tracks,
+        dt,
+        ingest,
+        lambda t, late: expired.append((t, late.tolist())),
+        lockstep=True,
+        lead=1,
+        horizon=2,
+        lockstep_timeout=0.05,
+    )
+    assert pacer.buffering and pacer.stamp_lead == pytest.approx(dt)
+    x = np.zeros(6)
+    for t in (-dt, 0.0):
+        for i in (0, 1):
+            pacer.sample(i, t, x)
+    assert got == []  # held: the jitter buffer of the downlink bound
+    pacer.release(0.0)
+    assert sorted(got) == [(0, -0.01), (0, 0.0), (1, -0.01), (1, 0.0)]
+    pacer.sample(0, dt, x)
+    # the tick at 3 dt needs step 1's telemetry (horizon 2): vehicle 2 never sends it
+    asyncio.run(pacer.await_telemetry(3 * dt))
+    assert expired == [(3 * dt, [False, True])]
+    assert got[-1] == (0, 0.01)  # released for the tick all the same
+
+
+def test_the_pacer_finds_the_vehicles_step_phase():
+    from gcs.service.pacing import TickPacer
+
+    dt = 0.01
+    tracks = TrackStore(3)
+    for k in range(5):
+        for i in range(3):
+            tracks.add(i, 100.0 + 0.003 + k * dt, np.zeros(6))
+    pacer = TickPacer(SimClock(dt), tracks, dt, lambda *a: None, lambda *a: None)
+    assert pacer.measure_phase() == pytest.approx(0.003, abs=1e-9)
+    assert pacer.phi == pacer.measure_phase() and pacer.tick_offset == 0.0

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import heapq
 import logging
 import math
 from dataclasses import dataclass
@@ -55,6 +54,7 @@ from gcs.offline.simulator import RunResult
 from gcs.scenario import Mode, Projection, Scenario
 from gcs.service.fleet_links import FleetLinks, parse_url
 from gcs.service.link import LinkHealth, VehicleLink
+from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
 from gcs.service.status import EdgeDelay, ServiceStatus, VehicleHealth
@@ -170,10 +170,6 @@ class MissionTimeFilter(logging.Filter):
         return True
 
 
-_LOCKSTEP_TAKEOVER_GRID = 2.0
-"""Lockstep: the mission starts at a multiple of this many seconds of sim time."""
-
-
 class FormationService:
     """Flies ``scenario``'s fleet over MAVLink. ``run()`` returns the flight's RunResult."""
 
@@ -233,24 +229,27 @@ class FormationService:
         )
         """The control law over the tracks: prediction, controller, last guard (no I/O)."""
         self._metrics_stride = max(1, round(options.metrics_every / scenario.dt))
-        self._phi: float | None = None
-        """Where the vehicles' steps fall on the service clock (s), once measured."""
         self._tg: asyncio.TaskGroup | None = None
-        self._followed_at = -math.inf
         self.mqtt = None
         """The :class:`gcs.service.mqtt.MqttBridge` while it runs (``options.mqtt``)."""
         self._engaging: dict[int, asyncio.Task] = {}
         self._speed_warned = False
-        self._sample_event = asyncio.Event()
-        self._newest_sample = -math.inf
-        self._ls_gave_up = np.zeros(n, dtype=bool)  # lockstep: waited out, until it sends
-        self._arrived = np.full(n, -np.inf)  # newest sample time received, per vehicle
-        self._buffering = (
-            options.lockstep and options.lockstep_horizon > 0 and options.lockstep_hold
+        self.pacer = TickPacer(
+            clock,
+            self.tracks,
+            scenario.dt,
+            self._ingest,
+            self._wait_expired,
+            lockstep=options.lockstep,
+            lead=options.lockstep_lead,
+            horizon=options.lockstep_horizon,
+            hold=options.lockstep_hold,
+            follow=options.follow_vehicle_time,
+            link_timeout=options.link_timeout,
+            lockstep_timeout=options.lockstep_timeout,
+            tick_offset=options.tick_offset,
         )
-        self._held: list[tuple[float, int, int, np.ndarray]] = []
-        self._held_seq = 0
-        self._ticking = False
+        """When ticks run: the step grid, lockstep's waits and jitter buffer."""
         if options.lockstep and not isinstance(clock, SimClock):
             raise ConfigError("lockstep needs a SimClock (sim time shared with the fleet)")
         self._inbox: Inbox | None = None
@@ -311,24 +310,7 @@ class FormationService:
         now = self.clock.now()
         self.health.arrived(i, now)
         self.rec.stats[i].arrived(t, now)
-        self._newest_sample = max(self._newest_sample, t)
-        self._arrived[i] = max(self._arrived[i], t)
-        self._sample_event.set()
-        self._ls_gave_up[i] = False
-        if self._buffering:
-            # lockstep with a delayed downlink: a sample is used from tick t + horizon on,
-            # never earlier, whenever it happened to arrive (a jitter buffer of the bound)
-            self._held_seq += 1
-            heapq.heappush(self._held, (t, self._held_seq, i, state))
-        else:
-            self._ingest(i, t, state)
-
-    def _release_samples(self, upto: float) -> None:
-        """Lockstep: hand the held samples taken at or before ``upto`` to the tracks."""
-        held = self._held
-        while held and held[0][0] <= upto + 1e-9:
-            t, _, i, state = heapq.heappop(held)
-            self._ingest(i, t, state)
+        self.pacer.sample(i, t, state)
 
     def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
@@ -353,42 +335,11 @@ class FormationService:
                 continue
             self.fleet.dispatch(batch)
             if self.opt.follow_vehicle_time:
-                self._follow()
-
-    def _on_stamp(self, t: float) -> None:
-        """Lockstep across processes: a position stamp, before the gate judges it. The
-        clock follows it at once, so the fleet's telemetry is never "future" to the
-        clock that is meant to be the fleet's (before it is coupled the fleet runs at
-        real time while the service clock waits for telemetry)."""
-        self._newest_sample = max(self._newest_sample, t)
-        self._follow()
-
-    def _follow(self) -> None:
-        """Lockstep across processes: move the service clock to the newest telemetry time."""
-        clock = self.clock
-        assert isinstance(clock, SimClock)
-        if math.isfinite(self._newest_sample):
-            ahead = clock.step_at(self._newest_sample - 0.5 * clock.dt) - clock.step
-            if ahead > 0:
-                self._followed_at = clock.wall.now()
-                clock.advance(ahead)
-
-    async def _follow_idle(self) -> None:
-        """Lockstep across processes: with no telemetry for ``lockstep_timeout`` wall
-        seconds (no fleet yet, or it is gone) the service clock runs on at wall speed, so
-        connect and link timeouts still expire."""
-        clock = self.clock
-        assert isinstance(clock, SimClock)
-        period = 0.1
-        while True:
-            await clock.wall.sleep(period)
-            if clock.wall.now() - self._followed_at > self.opt.lockstep_timeout:
-                clock.advance(max(1, round(period / clock.dt)))
+                self.pacer.follow()
 
     def ready(self) -> np.ndarray:
         now = self.clock.now()
-        if self._buffering and not self._ticking:
-            self._release_samples(now - self.opt.lockstep_horizon * self.scenario.dt)
+        self.pacer.release_before_ticking(now)
         return self.fleet.ready(self.health.fresh(now))
 
     def _tick(self, t: float) -> None:
@@ -419,7 +370,7 @@ class FormationService:
         send &= ok
         idx = np.nonzero(send)[0]
         # stamped with the step the setpoint is for (lockstep: t + lead; else: sent at t)
-        self.fleet.send_setpoints(t + self._stamp_lead, refs, idx, home_up)
+        self.fleet.send_setpoints(t + self.pacer.stamp_lead, refs, idx, home_up)
         for i in idx.tolist() if engage else ():
             offboard = self.fleet.offboard(i)
             self.engaged[i] = offboard
@@ -444,11 +395,11 @@ class FormationService:
                     )
                 )
             await self.clock.sleep(0.05)
-        self._phi = self._grid_phase()
+        phi = self.pacer.measure_phase()
         # take control: stream setpoints that keep every vehicle on its course, switch
         # them all to OFFBOARD, and start the mission once the whole fleet follows
-        log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n, self._phi)
-        t = await self._next_tick(self.clock.now())
+        log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n, phi)
+        t = await self.pacer.next_tick(self.clock.now())
         settle_until = math.inf
         while not self.engaged.all() or t < settle_until:
             if self.clock.now() > deadline:
@@ -462,12 +413,12 @@ class FormationService:
                     # start the mission on a coarse sim-time grid: the instant of
                     # readiness rests on command round trips in wall time, the grid
                     # makes the takeover (and so the whole flight) repeatable
-                    g = _LOCKSTEP_TAKEOVER_GRID
+                    g = LOCKSTEP_TAKEOVER_GRID
                     settle_until = math.ceil(settle_until / g - 1e-9) * g
             self.tick.observe_lag()
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))
-            t = await self._next_tick(t + dt)
+            t = await self.pacer.next_tick(t + dt)
         log.info("uplink lag per vehicle (steps): %s", self.tick.lag.lag.tolist())
         self.tick.take_over(t, opt.start_mission_time)
         self.files.keep_mission(sc.source, self._takeover_text)
@@ -493,7 +444,7 @@ class FormationService:
                     self.scenario.name, t - self.t0 + self.tau0, t - self.t_first
                 )
                 self._check_speed(t)
-            nxt = await self._next_tick(t + dt)
+            nxt = await self.pacer.next_tick(t + dt)
             gap = nxt - t
             if self.rec.tick_gap(gap, round((nxt - t) / dt) - 1):
                 # the vehicles hold the last setpoint meanwhile; past their offboard-loss
@@ -506,85 +457,17 @@ class FormationService:
                 )
             t = nxt
 
-    def _grid_phase(self) -> float:
-        """Where the vehicles' steps fall on the service clock: φ with samples at φ + kΔt.
-
-        A circular mean of the sample times modulo Δt (the simulated vehicles step on
-        one grid; a real autopilot's samples give the phase of its estimator).
-        """
-        dt = self.scenario.dt
-        t = self.tracks.times[np.isfinite(self.tracks.times)]
-        if t.size == 0:
-            return 0.0
-        ang = np.angle(np.mean(np.exp(2j * np.pi * t / dt)))
-        return float((ang / (2 * np.pi) * dt) % dt)
-
-    async def _next_tick(self, t_cmd: float) -> float:
-        """Wait for the tick of step time ``t_cmd`` (a little after it, once its telemetry
-        is in) and return the step time the wake-up belongs to (later if we fell behind).
-
-        A setpoint computed then applies from that step on: the vehicle uses the newest
-        setpoint it has when it integrates its next step.
-        """
-        dt = self.scenario.dt
-        # back onto the grid: t accumulates as t + Δt, and after thousands of ticks its
-        # float error would wake a stepped clock one step late (a skipped tick)
-        t_cmd = self._phi + round((t_cmd - self._phi) / dt) * dt
-        offset = self.opt.tick_offset
-        if offset is None:
-            offset = 0.0 if isinstance(self.clock, SimClock) else 0.3
-        await self.clock.sleep_until(t_cmd + offset * dt)
-        k = math.floor((self.clock.now() - self._phi) / dt + 1e-6)
-        t = max(t_cmd, self._phi + k * dt)
-        if self.opt.lockstep:
-            await self._await_telemetry(t)
-        return t
-
-    async def _await_telemetry(self, t: float) -> None:
-        """Lockstep: wait until every live vehicle's telemetry of step t − horizon is in,
-        at most ``lockstep_timeout`` wall seconds (an expiry counts as an overrun)."""
-        dt = self.scenario.dt
-        # a vehicle that streams slower than every step (its rate not yet raised) is
-        # waited for up to its own sample interval
-        self._ticking = True
-        T = self.tracks.times
-        interval = np.clip(np.nan_to_num(T[:, -1] - T[:, -2], nan=dt), dt, 1.0)
-        upto = t - self.opt.lockstep_horizon * dt
-        need = upto - (interval - dt) - 1e-9
-        wall = self.clock.wall  # type: ignore[attr-defined]
-        deadline = None
-        while True:
-            latest = self._arrived
-            live = ((t - latest) < self.opt.link_timeout) & ~self._ls_gave_up
-            late = live & (latest < need)
-            if not late.any():
-                self._release_samples(upto)
-                return
-            if deadline is None:
-                deadline = wall.now() + self.opt.lockstep_timeout
-            left = deadline - wall.now()
-            if left <= 0:
-                # go on without them, and do not wait for them again until they send
-                self._ls_gave_up |= late
-                self.rec.lockstep_waits_expired += 1
-                log.warning(
-                    "lockstep: no telemetry for the tick at %.2f s from vehicles %s within %.2f s",
-                    t,
-                    [v for v, w in zip(self.scenario.vehicle_ids, late, strict=True) if w],
-                    self.opt.lockstep_timeout,
-                )
-                if self.t0 is not None:
-                    self.rec.overruns += 1
-                self._release_samples(upto)
-                return
-            self._sample_event.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(left):
-                    await self._sample_event.wait()
-
-    @property
-    def _stamp_lead(self) -> float:
-        return self.opt.lockstep_lead * self.scenario.dt if self.opt.lockstep else 0.0
+    def _wait_expired(self, t: float, late: np.ndarray) -> None:
+        """A lockstep wait for the tick at ``t`` expired without the ``late`` vehicles."""
+        self.rec.lockstep_waits_expired += 1
+        log.warning(
+            "lockstep: no telemetry for the tick at %.2f s from vehicles %s within %.2f s",
+            t,
+            [v for v, w in zip(self.scenario.vehicle_ids, late, strict=True) if w],
+            self.opt.lockstep_timeout,
+        )
+        if self.t0 is not None:
+            self.rec.overruns += 1
 
     def achieved_speed(self) -> float | None:
         """Flight (sim) seconds per wall second since takeover, or None before it."""
@@ -720,7 +603,7 @@ class FormationService:
         """HOLD after the task group is gone: a receiver of its own collects the ACKs."""
         rx = asyncio.create_task(self._receive(inbox), name="receive-hold")
         keep = None
-        if self.opt.lockstep and self._phi is not None:
+        if self.opt.lockstep and self.pacer.phi is not None:
             keep = asyncio.create_task(self._lockstep_keepalive(), name="lockstep-keepalive")
         try:
             await self.fleet.hold_all()
@@ -737,11 +620,11 @@ class FormationService:
         in-process link emulator's sim-time delays, and the ACK waits) stood still for the
         fleet's whole lockstep wait once the control loop stopped: the HOLD commands were
         never delivered within the bound (gcs demo stopped by a signal held no vehicle)."""
-        t = await self._next_tick(self.clock.now())
+        t = await self.pacer.next_tick(self.clock.now())
         while True:
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False)
-            t = await self._next_tick(t + self.scenario.dt)
+            t = await self.pacer.next_tick(t + self.scenario.dt)
 
     @staticmethod
     async def _end_tasks(tasks, grace: float = 1.0) -> None:
@@ -782,7 +665,7 @@ class FormationService:
                 self.scenario.limits,
                 self._on_sample,
                 self._on_reset,
-                self._on_stamp if opt.follow_vehicle_time else None,
+                self.pacer.stamp if opt.follow_vehicle_time else None,
                 tlog_path=None if opt.run_dir is None else Path(opt.run_dir) / "flight.tlog",
                 shared_clock=opt.lockstep,
             )
@@ -802,9 +685,8 @@ class FormationService:
                         for k, lk in enumerate(self.links)
                     ]
                     if opt.follow_vehicle_time:
-                        self._followed_at = self.clock.wall.now()  # type: ignore[attr-defined]
                         background.append(
-                            tg.create_task(self._follow_idle(), name="lockstep-follow")
+                            tg.create_task(self.pacer.follow_idle(), name="lockstep-follow")
                         )
                     if opt.mqtt is not None:
                         from gcs.service.mqtt import MqttBridge
