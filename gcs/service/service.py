@@ -1,8 +1,17 @@
 """The formation service daemon: reads every vehicle's telemetry, flies the consensus law.
 
-One asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat, the
-TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position), and
-the control task. Each control tick (Δt of the mission) it
+:class:`FormationService` is a composition of parts with one job each, every one
+testable without sockets (docs/architecture.md walks one setpoint through them):
+:class:`~gcs.service.fleet_links.FleetLinks` (links and transport),
+:class:`~gcs.service.pacing.TickPacer` (when a tick runs),
+:class:`~gcs.service.tick.ControlTick` (prediction, controller, last guard),
+:class:`~gcs.service.recorder.Recorder` (series, metrics, the RunResult),
+:class:`~gcs.service.persistence.RunFiles` (mission and progress for a restart) and
+:class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight). The service
+owns one asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat,
+the TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position),
+and the control task; :meth:`FormationService.status` is its read-only face (the MQTT
+bridge, the demo). Each control tick (Δt of the mission) it
 
 1. reads every row of the network (self reads and neighbour links) from the telemetry
    tracks at ``t − τ_ij(t)``, where τ_ij is the mission's inter-vehicle delay model: the
@@ -254,8 +263,6 @@ class FormationService:
             raise ConfigError("lockstep needs a SimClock (sim time shared with the fleet)")
         self._inbox: Inbox | None = None
         self.switch = MissionSwitch()
-        self._takeover_text: str | None = None
-        """A mission's text switched to before takeover (None: the file it came from)."""
         self.files = RunFiles(options.run_dir, self.unix_time)
         """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
@@ -421,7 +428,7 @@ class FormationService:
             t = await self.pacer.next_tick(t + dt)
         log.info("uplink lag per vehicle (steps): %s", self.tick.lag.lag.tolist())
         self.tick.take_over(t, opt.start_mission_time)
-        self.files.keep_mission(sc.source, self._takeover_text)
+        self.files.keep_mission(sc.source)
         log.info(
             "flying %s from mission time %.2f s, a tick every %g s (mode %s, projection %s)",
             sc.name,
@@ -574,9 +581,7 @@ class FormationService:
 
     def _switched(self, t: float, sc: Scenario, text: str | None) -> None:
         """The tick at step time ``t`` switched to ``sc``: recorded, logged, persisted."""
-        if self.t_first is None:  # not flying yet: it is the mission from the start
-            self._takeover_text = text
-            return
+        assert self.t_first is not None  # ticks run from takeover on
         self.rec.viol.limits = sc.limits
         self.rec.switches.append({"t": t - self.t_first, "mission": sc.name})
         log.info(
