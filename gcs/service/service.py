@@ -611,7 +611,7 @@ class FormationService:
         if self.opt.lockstep and self.pacer.phi is not None:
             keep = asyncio.create_task(self._lockstep_keepalive(), name="lockstep-keepalive")
         try:
-            await self.fleet.hold_all()
+            await self.hold_all()
         finally:
             for task in (rx, keep):
                 if task is not None:
@@ -630,6 +630,11 @@ class FormationService:
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False)
             t = await self.pacer.next_tick(t + self.scenario.dt)
+
+    async def hold_all(self, timeout: float = 1.5) -> None:
+        """Command HOLD on every vehicle ever heard, bounded by ``timeout`` wall seconds
+        (:meth:`gcs.service.fleet_links.FleetLinks.hold_all`)."""
+        await self.fleet.hold_all(timeout)
 
     @staticmethod
     async def _end_tasks(tasks, grace: float = 1.0) -> None:
