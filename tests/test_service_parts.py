@@ -302,3 +302,20 @@ def test_the_pacer_finds_the_vehicles_step_phase():
     pacer = TickPacer(SimClock(dt), tracks, dt, lambda *a: None, lambda *a: None)
     assert pacer.measure_phase() == pytest.approx(0.003, abs=1e-9)
     assert pacer.phi == pacer.measure_phase() and pacer.tick_offset == 0.0
+
+
+def test_a_status_read_of_link_health_does_not_move_its_hysteresis():
+    from gcs.service.link import LinkHealth
+
+    rng = np.random.default_rng(3)
+    a, b = LinkHealth(4, 2.0, 1.0), LinkHealth(4, 2.0, 1.0)
+    now = 0.0
+    for _ in range(400):
+        now += float(rng.uniform(0.0, 0.4))
+        for i in np.nonzero(rng.random(4) < 0.5)[0]:
+            a.arrived(int(i), now)
+            b.arrived(int(i), now)
+        peeked = a.peek(now)  # as often as a reader likes: b is never peeked at
+        np.testing.assert_array_equal(peeked, a.update(now))
+        np.testing.assert_array_equal(peeked, b.update(now))
+    assert a.switches == b.switches > 0

@@ -562,6 +562,20 @@ class LinkHealth:
         """(n,) True where a sample arrived within ``lost_after`` of ``now``."""
         return (now - self.last) < self.lost_after
 
+    def peek(self, now: float) -> np.ndarray:
+        """The (n,) mask :meth:`update` would return at ``now``, without applying it (a
+        reader, e.g. a status report, must not move the hysteresis the control sees)."""
+        since = now - self.last
+        streak = np.where(since > self.gap, np.nan, self._streak)
+        stale = since >= self.lost_after
+        steady = np.nan_to_num(now - streak, nan=-1.0)
+        join = ~self.alive & ~stale & ~np.isnan(streak)
+        join &= (steady >= self.rejoin_after) | ~self._ever
+        alive = self.alive.copy()
+        alive[self.alive & stale] = False
+        alive[join] = True
+        return alive
+
     def update(self, now: float) -> np.ndarray:
         """Apply the hysteresis at ``now``; returns a copy of the (n,) alive mask."""
         since = now - self.last

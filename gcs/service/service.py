@@ -511,7 +511,7 @@ class FormationService:
         sc = self.scenario
         ctl = self.ctl
         tau = self.mission_time()
-        alive = self.alive_mask()
+        alive = self.health.peek(now)  # read only: the ticks apply the hysteresis
         times = self.tracks.latest_time
         states = self.tracks.latest_state()
         links = self.links
