@@ -1,8 +1,17 @@
 """The formation service daemon: reads every vehicle's telemetry, flies the consensus law.
 
-One asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat, the
-TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position), and
-the control task. Each control tick (Δt of the mission) it
+:class:`FormationService` is a composition of parts with one job each, every one
+testable without sockets (docs/architecture.md walks one setpoint through them):
+:class:`~gcs.service.fleet_links.FleetLinks` (links and transport),
+:class:`~gcs.service.pacing.TickPacer` (when a tick runs),
+:class:`~gcs.service.tick.ControlTick` (prediction, controller, last guard),
+:class:`~gcs.service.recorder.Recorder` (series, metrics, the RunResult),
+:class:`~gcs.service.persistence.RunFiles` (mission and progress for a restart) and
+:class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight). The service
+owns one asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat,
+the TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position),
+and the control task; :meth:`FormationService.status` is its read-only face (the MQTT
+bridge, the demo). Each control tick (Δt of the mission) it
 
 1. reads every row of the network (self reads and neighbour links) from the telemetry
    tracks at ``t − τ_ij(t)``, where τ_ij is the mission's inter-vehicle delay model: the
@@ -40,83 +49,43 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import heapq
-import json
 import logging
 import math
-import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from fcbase.errors import ConfigError, FormationError, LinkTimeoutError
-from gcs.core.controller import FormationController, Links
-from gcs.core.graph import has_spanning_tree
-from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
-from gcs.core.predict import (
-    LagEstimator,
-    Predictor,
-    RefsHistory,
-    predict_path,
-    read_ahead,
-    replay,
-    steady_refs,
-)
+from gcs.core.controller import FormationController
 from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Projection, Scenario
-from gcs.core.timesync import OffsetEstimator
 from gcs.core.tracks import TrackStore
-from gcs.service.link import GCS_COMPID, GCS_SYSID, LinkHealth, VehicleLink
-from gcs.service.plausibility import GateBounds, SetpointGuard
+from gcs.service.fleet_links import FleetLinks, parse_url
+from gcs.service.link import LinkHealth, VehicleLink
+from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
+from gcs.service.persistence import RunFiles
+from gcs.service.recorder import Recorder
+from gcs.service.status import EdgeDelay, ServiceStatus, VehicleHealth
+from gcs.service.switching import MissionSwitch
+from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
-from protocol.codec import BatchEncoder, Decoder, Encoder
-from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
-from protocol.geo import LocalFrame
-from protocol.messages import Heartbeat, HomePosition, LocalPositionNed, SetPositionTargetLocalNed
-from protocol.px4 import Px4Mode
-from protocol.setpoint import SetpointKind
-from protocol.tlog import TlogWriter
-from protocol.udp import Inbox, UdpEndpoint
+from protocol.udp import Inbox
 
 log = logging.getLogger("gcs.service")
 
-CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": 1}
-"""How the service builds its controller on the wall clock: setpoints that keep every limit
-also when they take effect one step early or late or are held two steps (tangential
-projection; gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law
-offline. In lockstep a setpoint takes effect exactly at the step it is for, so the service
-flies the plain law there (:func:`controller_options`), the offline simulator's default."""
-
-
-def controller_options(lockstep: bool, timing_robust: bool | None = None) -> dict:
-    """The controller options of a service run: :data:`CONTROLLER_OPTIONS` on the wall
-    clock, the plain law in lockstep; ``timing_robust`` True or False says so explicitly
-    (lockstep over lossy links: a lost setpoint leaves the previous one in force a second
-    step, which is the robust set's held case)."""
-    robust = (not lockstep) if timing_robust is None else timing_robust
-    return dict(CONTROLLER_OPTIONS) if robust else {}
-
-
-STALL_WARNING = 0.25
-"""A gap between two control ticks (s, service clock) worth a warning: half of PX4's
-default offboard-loss timeout."""
+__all__ = [
+    "CONTROLLER_OPTIONS",
+    "DEFAULT_ORIGIN",
+    "FormationService",
+    "MissionTimeFilter",
+    "ServiceOptions",
+    "controller_options",
+    "parse_url",
+]
 
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
-
-
-def parse_url(url: str) -> tuple[str, str, int]:
-    """``udpin://HOST:PORT`` or ``udpout://HOST:PORT`` -> (kind, host, port)."""
-    kind, sep, rest = url.partition("://")
-    host, _, port = rest.rpartition(":")
-    if not sep or kind not in ("udpin", "udpout") or not host or not port.isdigit():
-        raise ConfigError(
-            f"bad vehicle URL {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT"
-        )
-    if not 0 < int(port) < 65536:
-        raise ConfigError(f"bad port in {url!r}")
-    return kind, host, int(port)
 
 
 @dataclass(frozen=True)
@@ -214,73 +183,6 @@ class MissionTimeFilter(logging.Filter):
         return True
 
 
-@dataclass
-class LinkStats:
-    """Measured per-link figures (ages: arrival time − sample time, s)."""
-
-    samples: int = 0
-    ages: list[float] = field(default_factory=list)
-    ahead: int = 0
-    """Samples whose mapped time was after their arrival (a TIMESYNC offset error)."""
-    ahead_max_s: float = 0.0
-    """The largest such excess, s: a lower bound on the offset error."""
-
-    def as_dict(self, link: VehicleLink) -> dict:
-        a = np.array(self.ages[-5000:]) if self.ages else np.array([math.nan])
-        total = link.unique_frames + link.lost
-        return {
-            "sysid": link.expected_sysid,
-            "position_samples": self.samples,
-            "lost_estimate": link.lost,
-            "loss_fraction": link.lost / total if total else 0.0,
-            "age_mean_s": float(np.nanmean(a)),
-            "age_p50_s": float(np.nanpercentile(a, 50)),
-            "age_p99_s": float(np.nanpercentile(a, 99)),
-            "samples_ahead_of_arrival": self.ahead,
-            "clock_offset_error_min_s": self.ahead_max_s,
-            "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
-            "timesync_jumps": link.timesync.jumps,
-            "decode": link.decoder.counters.as_dict(),
-            "rejected": link.rejected,
-            "stream_rerequests": link.watchdog.requests,
-            "reboots": len(link.reboot_times),
-        }
-
-
-def _pct(values: list[float], q: float) -> float | None:
-    return float(np.percentile(values, q)) if values else None
-
-
-class _SharedTimeOffset(OffsetEstimator):
-    """Lockstep: the vehicles' clock is the service's, so the offset is zero by
-    construction (the exchanges still measure the round trip; the link neither refuses
-    nor re-synchronises on them: in ``gcs serve --lockstep`` the followed clock lags the
-    fleet by up to seconds before the fleet is coupled, and a raw offset that size was
-    taken for a wrong estimate, a re-sync every 0.4 s that never converged)."""
-
-    fixed = True
-
-    @property
-    def offset(self) -> float:
-        if not self.ready:
-            raise LookupError("no TIMESYNC exchange yet")
-        return 0.0
-
-
-_LOCKSTEP_TAKEOVER_GRID = 2.0
-"""Lockstep: the mission starts at a multiple of this many seconds of sim time."""
-
-
-class _KnownLag:
-    """Lockstep's uplink lag: ``lead`` steps for every vehicle, by construction."""
-
-    def __init__(self, n: int, lead: int) -> None:
-        self.lag = np.full(n, int(lead), dtype=np.intp)
-
-    def update(self, *args: object) -> None:
-        """Nothing to learn (same signature as :meth:`LagEstimator.update`)."""
-
-
 class FormationService:
     """Flies ``scenario``'s fleet over MAVLink. ``run()`` returns the flight's RunResult."""
 
@@ -291,7 +193,6 @@ class FormationService:
         clock: Clock,
         unix_time=None,
     ) -> None:
-        self.scenario = scenario
         self.opt = options
         self.clock = clock
         # UNIX time (tlog stamps, signing, progress.json) comes from the injected clock's
@@ -303,148 +204,138 @@ class FormationService:
         n = scenario.n
         self.n = n
         if options.vehicles is not None:
-            self.urls = tuple(parse_url(u) for u in options.vehicles)
+            urls = tuple(parse_url(u) for u in options.vehicles)
         else:
             ports = options.ports or tuple(options.base_port + k for k in range(n))
-            self.urls = tuple(("udpin", options.bind_host, p) for p in ports)
-        if len(self.urls) != n:
-            raise ConfigError(f"{len(self.urls)} vehicle links given for {n} vehicles")
-        self.frame = LocalFrame(*options.origin)
+            urls = tuple(("udpin", options.bind_host, p) for p in ports)
+        self.fleet = FleetLinks(
+            scenario.vehicle_ids,
+            urls,
+            clock,
+            unix_time,
+            options.origin,
+            signing_key=options.signing_key,
+            signing_link_id=options.signing_link_id,
+            signing_state=options.signing_state,
+        )
+        """The vehicles' MAVLink links: set-up, exchanges, setpoints out."""
         self.tracks = TrackStore(n)
         self.health = LinkHealth(n, options.link_timeout, options.rejoin_after)
         self._stop = asyncio.Event()
         self.stopped_by: str | None = None
         """Why the flight ended early (a signal's name, "cancelled"), None if it did not."""
-        self.links: list[VehicleLink] = []
-        self.stats = [LinkStats() for _ in range(n)]
-        self.signer = None
-        self._key = None
-        self._signing_state = None
-        if options.signing_key is not None:
-            from protocol.signing import Signer, SigningState, default_state_path, load_key
-
-            self._key = load_key(options.signing_key)
-            self._signing_state = SigningState(
-                options.signing_state or default_state_path(options.signing_key, "gcs"), self._key
-            )
-            # one signer for everything we send, so timestamps to a vehicle always rise
-            self.signer = Signer(
-                self._key,
-                link_id=options.signing_link_id,
-                clock_unix=unix_time,
-                state=self._signing_state,
-            )
-            log.info(
-                "MAVLink 2 signing on (key %s, link id %d, state %s); unsigned input is rejected",
-                self._key.fingerprint,
-                options.signing_link_id,
-                self._signing_state.path,
-            )
-        self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
-        self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
-        self._sysids = np.array(scenario.vehicle_ids)
-        self.guard = SetpointGuard(scenario, log, speed_band=options.guard_speed_band)
-        self.viol = ViolationCounter(scenario.limits, scenario.dt)
-        self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
-        self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
-        self.t0: float | None = None
-        self.ctl: FormationController | None = None
-        self.engaged = np.zeros(n, dtype=bool)
-        self.events: list[dict] = []
-        self._alive_prev: np.ndarray | None = None
-        self._links_cache: dict[tuple[str, bytes], Links] = {}
-        self._engaging: dict[int, asyncio.Task] = {}
-        self.tlog: TlogWriter | None = None
-        self.ticks = 0
-        self.overruns = 0
-        self.stalls = 0
-        self.longest_tick_gap = 0.0
-        """Control ticks that missed their deadline: skipped because the service fell
-        behind, or (lockstep) run after their telemetry wait expired."""
-        self.lockstep_waits_expired = 0
-        self._speed_warned = False
-        self._wall0: float | None = None
-        self._flight_wall_s = 0.0
-        self._sample_event = asyncio.Event()
-        self._newest_sample = -math.inf
-        self._ls_gave_up = np.zeros(n, dtype=bool)  # lockstep: waited out, until it sends
-        self._arrived = np.full(n, -np.inf)  # newest sample time received, per vehicle
-        self._buffering = (
-            options.lockstep and options.lockstep_horizon > 0 and options.lockstep_hold
+        self.rec = Recorder(scenario.limits, scenario.dt, n, options.record_every)
+        """The flight's series, counters and events (:meth:`result` builds the record)."""
+        self.tick = ControlTick(
+            scenario,
+            self.tracks,
+            self.rec.events,
+            mode=options.mode,
+            projection=options.projection,
+            lockstep=options.lockstep,
+            lockstep_lead=options.lockstep_lead,
+            lockstep_horizon=options.lockstep_horizon,
+            inject_delays=options.inject_delays,
+            guard_speed_band=options.guard_speed_band,
+            lost_after=self.health.lost_after,
+            rejoin_after=self.health.rejoin_after,
+            timing_robust=options.timing_robust,
         )
-        self._held: list[tuple[float, int, int, np.ndarray]] = []
-        self._held_seq = 0
-        self._ticking = False
+        """The control law over the tracks: prediction, controller, last guard (no I/O)."""
+        self._metrics_stride = max(1, round(options.metrics_every / scenario.dt))
+        self._tg: asyncio.TaskGroup | None = None
+        self.mqtt = None
+        """The :class:`gcs.service.mqtt.MqttBridge` while it runs (``options.mqtt``)."""
+        self._engaging: dict[int, asyncio.Task] = {}
+        self._speed_warned = False
+        self.pacer = TickPacer(
+            clock,
+            self.tracks,
+            scenario.dt,
+            self._ingest,
+            self._wait_expired,
+            lockstep=options.lockstep,
+            lead=options.lockstep_lead,
+            horizon=options.lockstep_horizon,
+            hold=options.lockstep_hold,
+            follow=options.follow_vehicle_time,
+            link_timeout=options.link_timeout,
+            lockstep_timeout=options.lockstep_timeout,
+            tick_offset=options.tick_offset,
+        )
+        """When ticks run: the step grid, lockstep's waits and jitter buffer."""
         if options.lockstep and not isinstance(clock, SimClock):
             raise ConfigError("lockstep needs a SimClock (sim time shared with the fleet)")
-        self.tick_seconds: list[float] = []
         self._inbox: Inbox | None = None
-        self.t_first: float | None = None
-        self.tau0 = 0.0
-        self._pending: tuple[Scenario, str | None] | None = None
-        self._mission_text: str | None = None
+        self.switch = MissionSwitch()
+        self.files = RunFiles(options.run_dir, self.unix_time)
+        """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
-        self.switches: list[dict] = []
-        self._topology: str | None = None
-        self.topology_switches = 0
-        # series (mission time)
-        self._t: list[float] = []
-        self._ef: list[float] = []
-        self._ev: list[float] = []
-        self._ez: list[float] = []
-        self._rec_t: list[float] = []
-        self._rec_s: list[np.ndarray] = []
+
+    # ------------------------------------------------------------------ read-only views
+    @property
+    def links(self) -> list[VehicleLink]:
+        """The vehicles' links, in fleet order (empty until :meth:`run` opens them)."""
+        return self.fleet.links
+
+    @property
+    def urls(self) -> tuple[tuple[str, str, int], ...]:
+        """(kind, host, port) of every vehicle's link, in fleet order."""
+        return self.fleet.urls
+
+    @property
+    def scenario(self) -> Scenario:
+        """The mission in force (it changes on a mission switch)."""
+        return self.tick.scenario
+
+    @property
+    def ctl(self) -> FormationController | None:
+        """The controller flown, None before takeover."""
+        return self.tick.ctl
+
+    @property
+    def t0(self) -> float | None:
+        """Service time (s) of mission time :attr:`tau0`; None before takeover."""
+        return self.tick.t0
+
+    @property
+    def tau0(self) -> float:
+        return self.tick.tau0
+
+    @property
+    def t_first(self) -> float | None:
+        """Service time (s) of the takeover; None before it."""
+        return self.tick.t_first
+
+    @property
+    def engaged(self) -> np.ndarray:
+        """(n,) vehicles in OFFBOARD."""
+        return self.tick.engaged
+
+    @property
+    def guard(self):
+        """The last setpoint guard (:class:`gcs.service.plausibility.SetpointGuard`)."""
+        return self.tick.guard
 
     # ------------------------------------------------------------------ callbacks
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
-        st = self.stats[i]
-        st.samples += 1
         now = self.clock.now()
         self.health.arrived(i, now)
-        age = now - t
-        if age < 0:
-            # mapped after its own arrival: the TIMESYNC offset is off by at least -age
-            # (docs/service.md, "Clocks"); the age of a sample is never negative
-            st.ahead += 1
-            st.ahead_max_s = max(st.ahead_max_s, -age)
-            age = 0.0
-        st.ages.append(age)
-        if len(st.ages) > 20000:
-            del st.ages[:10000]
-        self._newest_sample = max(self._newest_sample, t)
-        self._arrived[i] = max(self._arrived[i], t)
-        self._sample_event.set()
-        self._ls_gave_up[i] = False
-        if self._buffering:
-            # lockstep with a delayed downlink: a sample is used from tick t + horizon on,
-            # never earlier, whenever it happened to arrive (a jitter buffer of the bound)
-            self._held_seq += 1
-            heapq.heappush(self._held, (t, self._held_seq, i, state))
-        else:
-            self._ingest(i, t, state)
-
-    def _release_samples(self, upto: float) -> None:
-        """Lockstep: hand the held samples taken at or before ``upto`` to the tracks."""
-        held = self._held
-        while held and held[0][0] <= upto + 1e-9:
-            t, _, i, state = heapq.heappop(held)
-            self._ingest(i, t, state)
+        self.rec.stats[i].arrived(t, now)
+        self.pacer.sample(i, t, state)
 
     def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
-        prev = self._last_sample[i]
-        if prev is not None and t > prev[0] and self.t0 is not None and prev[0] >= self.t0:
-            self._pairs.append((prev[1], state, t - prev[0]))
-        if prev is None or t > prev[0]:
-            self._last_sample[i] = (t, state)
+        self.rec.sample(i, t, state, self.t0)
 
     def _on_reset(self, i: int, keep_until: float) -> None:
         """Vehicle i's clock was re-synchronised (it rebooted): samples stamped through
         the stale offset (later than ``keep_until``) go, the history before stays."""
         self.tracks.drop_after(i, keep_until)
-        self._last_sample[i] = None
+        self.rec.forget(i)
         tau = self.mission_time()
-        self.events.append({"t": tau, "event": "reboot", "vehicle": self.scenario.vehicle_ids[i]})
+        vid = self.scenario.vehicle_ids[i]
+        self.rec.events.append({"t": tau, "event": "reboot", "vehicle": vid})
 
     # ------------------------------------------------------------------ tasks
     async def _receive(self, inbox: Inbox) -> None:
@@ -454,400 +345,61 @@ class FormationService:
                     batch = await inbox.get()
             except TimeoutError:
                 continue
-            for dg in batch:
-                link = self.links[dg.source]
-                link.handle(dg)
+            self.fleet.dispatch(batch)
             if self.opt.follow_vehicle_time:
-                self._follow()
-
-    def _on_stamp(self, t: float) -> None:
-        """Lockstep across processes: a position stamp, before the gate judges it. The
-        clock follows it at once, so the fleet's telemetry is never "future" to the
-        clock that is meant to be the fleet's (before it is coupled the fleet runs at
-        real time while the service clock waits for telemetry)."""
-        self._newest_sample = max(self._newest_sample, t)
-        self._follow()
-
-    def _follow(self) -> None:
-        """Lockstep across processes: move the service clock to the newest telemetry time."""
-        clock = self.clock
-        assert isinstance(clock, SimClock)
-        if math.isfinite(self._newest_sample):
-            ahead = clock.step_at(self._newest_sample - 0.5 * clock.dt) - clock.step
-            if ahead > 0:
-                self._followed_at = clock.wall.now()
-                clock.advance(ahead)
-
-    async def _follow_idle(self) -> None:
-        """Lockstep across processes: with no telemetry for ``lockstep_timeout`` wall
-        seconds (no fleet yet, or it is gone) the service clock runs on at wall speed, so
-        connect and link timeouts still expire."""
-        clock = self.clock
-        assert isinstance(clock, SimClock)
-        period = 0.1
-        while True:
-            await clock.wall.sleep(period)
-            if clock.wall.now() - self._followed_at > self.opt.lockstep_timeout:
-                clock.advance(max(1, round(period / clock.dt)))
-
-    async def _heartbeats(self) -> None:
-        hb = Heartbeat(
-            type=MavType.GCS,
-            autopilot=MavAutopilot.INVALID,
-            base_mode=0,
-            custom_mode=0,
-            system_status=MavState.ACTIVE,
-            mavlink_version=3,
-        )
-        while True:
-            for link in self.links:
-                link.send(hb)
-            await self.clock.sleep(1.0)
-
-    async def _timesync(self) -> None:
-        """TIMESYNC every 2 s per link; every 0.2 s on a link not (or no longer) in sync."""
-        due = [-math.inf] * len(self.links)
-        while True:
-            now = self.clock.now()
-            for k, link in enumerate(self.links):
-                if now >= due[k] or (link.resync_wanted and now >= due[k] - 1.8):
-                    link.send_timesync()
-                    fast = not link.timesync.ready or link.resync_wanted
-                    due[k] = now + (0.2 if fast else 2.0)
-            await self.clock.sleep(0.2)
-
-    async def _acquire(self, link: VehicleLink) -> None:
-        """Ask a vehicle for its position stream at the control rate and for its home."""
-        hz = self.opt.telemetry_hz or 1.0 / self.scenario.dt
-        rate_ok = False
-        while not rate_ok or link.status.home_enu is None:
-            if link.status.last_heartbeat > -math.inf:
-                try:
-                    if not rate_ok:
-                        rate_ok = await link.set_message_interval(LocalPositionNed.msg_id, hz)
-                        if not rate_ok:
-                            log.warning(
-                                "vehicle %d refused a %g Hz position stream",
-                                link.expected_sysid,
-                                hz,
-                            )
-                            rate_ok = True  # fly with what it streams
-                    if link.status.home_enu is None:
-                        await link.request_message(HomePosition.msg_id)
-                except LinkTimeoutError as err:
-                    log.warning("%s", err)
-            await self.clock.sleep(0.5)
-        await self._keep_streaming(link, hz)
-
-    async def _keep_streaming(self, link: VehicleLink, hz: float) -> None:
-        """Re-request a position stream that stopped while heartbeats continue (e.g. a
-        third party sent the vehicle SET_MESSAGE_INTERVAL(-1)), with backoff, and the home
-        after a reboot."""
-        while True:
-            await self.clock.sleep(0.25)  # a few wake-ups per second: the loop is shared
-            st = link.status
-            now = self.clock.now()
-            try:
-                if link.watchdog.due(
-                    now, st.last_heartbeat, link.last_position_rx, self.opt.link_timeout
-                ):
-                    log.warning(
-                        "vehicle %d: position stream silent %.1f s, heartbeats flowing: "
-                        "re-requesting it (%d)",
-                        link.expected_sysid,
-                        now - link.last_position_rx,
-                        link.watchdog.requests,
-                    )
-                    await link.set_message_interval(
-                        LocalPositionNed.msg_id, hz, timeout=0.3, retries=1
-                    )
-                if link.home_wanted:
-                    await link.request_message(HomePosition.msg_id, timeout=0.3, retries=1)
-                    await self.clock.sleep(0.5)
-            except LinkTimeoutError as err:
-                log.warning("%s", err)
+                self.pacer.follow()
 
     def ready(self) -> np.ndarray:
         now = self.clock.now()
-        if self._buffering and not self._ticking:
-            self._release_samples(now - self.opt.lockstep_horizon * self.scenario.dt)
-        fresh = self.health.fresh(now)
-        return np.array(
-            [
-                lk.status.home_enu is not None and lk.timesync.ready and bool(fresh[i])
-                for i, lk in enumerate(self.links)
-            ]
-        )
-
-    async def _engage(self, i: int) -> None:
-        link = self.links[i]
-        try:
-            ok = await link.set_mode(Px4Mode.OFFBOARD)
-            if not ok:
-                log.warning("vehicle %d refused OFFBOARD", link.expected_sysid)
-        except LinkTimeoutError as err:
-            log.warning("%s", err)
-
-    # ------------------------------------------------------------------ control
-    def _links_now(self, tau: float, alive: np.ndarray) -> Links:
-        ctl = self.ctl
-        assert ctl is not None
-        name = ctl.topology_at(tau)
-        key = (name, alive.tobytes())
-        got = self._links_cache.get(key)
-        if got is None:
-            base = ctl.links(tau).weights[:, 0]
-            e = ctl.edges
-            w = base * alive[e.src] * alive[e.dst]
-            got = ctl.links_from_weights(w)
-            if len(self._links_cache) > 256:
-                self._links_cache.clear()
-            self._links_cache[key] = got
-        return got
-
-    def _decoder(self) -> Decoder:
-        if self._key is None:
-            return Decoder()
-        from protocol.signing import Verifier
-
-        return Decoder(signing=Verifier(self._key, signer=self.signer, state=self._signing_state))
-
-    def _signing_problem(self, i: int) -> str | None:
-        """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
-        policy = self.links[i].decoder.signing
-        sysid = self.scenario.vehicle_ids[i]
-        return None if policy is None else policy.explain(sysid, f"vehicle {sysid}")
-
-    def _health_changed(self, tau: float, alive: np.ndarray) -> None:
-        prev = self._alive_prev
-        self._alive_prev = alive.copy()
-        if prev is None or np.array_equal(prev, alive):
-            return
-        sc = self.scenario
-        for i in np.nonzero(prev != alive)[0]:
-            h = self.health
-            what = (
-                f"rejoined (after {h.rejoin_after:g} s of steady telemetry)"
-                if alive[i]
-                else f"lost (no telemetry for {h.lost_after:g} s)"
-            )
-            log.warning(
-                "topology switch: vehicle %d %s at mission time %.2f s",
-                sc.vehicle_ids[i],
-                what,
-                tau,
-            )
-            self.events.append(
-                {"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i], "alive": bool(alive[i])}
-            )
-        seq = sc.phase_at(tau).switching.sequence
-        edges = {
-            e for name in seq for e in sc.topologies[name].edges if alive[e[0]] and alive[e[1]]
-        }
-        live = [i for i in range(self.n) if alive[i]]
-        idx = {v: k for k, v in enumerate(live)}
-        sub = [(idx[a], idx[b]) for a, b in edges]
-        if live and not has_spanning_tree(len(live), sub):
-            log.warning(
-                "the union of the live graphs has no directed spanning tree at mission time %.2f s",
-                tau,
-            )
-            self.events.append({"t": tau, "event": "no-spanning-tree"})
+        self.pacer.release_before_ticking(now)
+        return self.fleet.ready(self.health.fresh(now))
 
     def _tick(self, t: float) -> None:
-        ctl = self.ctl
-        assert ctl is not None and self.t0 is not None
-        opt = self.opt
-        self._observe_lag()
-        # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
-        # lag): command the state the vehicles will be in then
-        lead = int(np.median(self._lag.lag)) * self.scenario.dt
-        if self._pending is not None:
-            self._apply_switch(t)
-        tau = t - self.t0 + self.tau0
-        t_cmd = t + lead
-        tau_cmd = tau + lead
+        """One control tick at step time ``t``: the law's references out, a metric point
+        every ``metrics_every``."""
+        pending = self.switch.take()
         alive = self.health.update(self.clock.now())
-        self._health_changed(tau, alive)
-        topo = ctl.topology_at(tau)
-        if topo != self._topology:
-            # scheduled switches are frequent (every dwell): logged at debug level and
-            # counted; link-health switches are warnings (see _health_changed)
-            log.debug("topology switch: %s -> %s at mission time %.2f s", self._topology, topo, tau)
-            self._topology = topo
-            self.topology_switches += 1
-        e = ctl.edges
-        ages = ctl.row_ages(tau_cmd) if opt.inject_delays else np.zeros(e.rows)
-        s = t_cmd - ages
-        reads = np.nan_to_num(self._read_tracks(e.src, s, t_cmd))
-        state = self._predict(t_cmd)
-        cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self._links_now(tau_cmd, alive))
-        self._sent.push(t, self._send_refs(t, cmd.refs, alive))
-        if self.ticks % self._metrics_stride == 0:
-            self._metrics(t, tau)
-        self.ticks += 1
-
-    def _predict(self, t_cmd: float) -> np.ndarray:
-        """Every vehicle's state at step time t_cmd: its newest sample stepped forward with
-        the Eq. 5 model under the references it was sent for each step since, shifted by
-        its measured uplink lag (a vehicle not in OFFBOARD ignores them and keeps its
-        velocity)."""
-        ap = self.scenario.autopilot
-        newest = self.tracks.latest_state()
-        t_s = self.tracks.latest_time
-        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
-        return replay(
-            self._predictor, newest, t_s, t_cmd, self._sent, steady, self.engaged, self._lag.lag
-        )
-
-    def _read_tracks(self, who: np.ndarray, at: np.ndarray, t_cmd: float) -> np.ndarray:
-        """States of ``who`` at ``at``: the samples, and past each vehicle's newest one its
-        model prediction under the references it was sent (``gcs.core.predict.read_ahead``),
-        not a constant-velocity extrapolation."""
-        t_n = self.tracks.latest_time
-        fin = np.isfinite(t_n)
-        if not fin.any():
-            return self.tracks.read(who, at)[0]
-        dt = self.scenario.dt
-        reach = math.ceil((t_cmd - float(t_n[fin].min())) / dt - 1e-9) + 1
-        steps = min(max(reach, 1), self._predictor.max_steps)
-        ap = self.scenario.autopilot
-        newest = self.tracks.latest_state()
-        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
-        path = predict_path(
-            self._predictor, newest, t_n, steps, self._sent, steady, self.engaged, self._lag.lag
-        )
-        return read_ahead(self.tracks, path, dt, who, at)
-
-    def _observe_lag(self) -> None:
-        """Feed every vehicle's newest step (two consecutive samples) to the lag estimator."""
-        dt = self.scenario.dt
-        T = self.tracks.times
-        t_new, t_prev = T[:, -1], T[:, -2]
-        fresh = (t_new > self._lag_last) & np.isclose(t_new - t_prev, dt) & self.engaged
-        self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
-        if not fresh.any():
-            return
-        ap = self.scenario.autopilot
-        prev = self.tracks.states[:, -2]
-        steady = steady_refs(prev, ap.tau_z, ap.tau_zdot)
-        self._lag.update(
-            self._predictor, prev, t_prev, self.tracks.states[:, -1], self._sent, steady, fresh
-        )
-
-    def _metrics(self, t: float, tau: float) -> None:
-        sc = self.scenario
-        latest = self.tracks.latest_time
-        t_eval = float(np.min(latest))
-        if not np.isfinite(t_eval) or t_eval < self.t0:
-            return
-        tau_e = t_eval - self.t0 + self.tau0  # mission time, for the mission's references
-        flight = t_eval - self.t_first  # the series' time axis
-        st, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t_eval))
-        phase = sc.phase_at(tau_e)
-        r = sc.formations[phase.formation]
-        ref = self.ctl.reference
-        if not self._t or flight > self._t[-1]:
-            self._t.append(flight)
-            self._ef.append(float(formation_error(st[None, :, :3], r)[0]))
-            zeta = None if self.ctl.mode == "basic" else ref.velocity(tau_e)
-            self._ev.append(float(velocity_error(st[None, :, 3:], zeta)[0]))
-            self._ez.append(float(altitude_error(st[None, :, 2], ref.altitude(tau_e), r[:, 2])[0]))
-            if not self._rec_t or flight - self._rec_t[-1] >= self.opt.record_every - 1e-9:
-                self._rec_t.append(flight)
-                self._rec_s.append(st.copy())
-        if self._pairs:
-            prev = np.array([p[0] for p in self._pairs])
-            nxt = np.array([p[1] for p in self._pairs])
-            dt = np.array([p[2] for p in self._pairs])
-            self._pairs.clear()
-            self.viol.update_pairs(prev, nxt, dt)
+        refs = self.tick.step(t, alive, None if pending is None else pending.scenario)
+        if pending is not None:
+            self._switched(t, pending.scenario, pending.text)
+        self._send_refs(t, refs, alive)
+        tk = self.tick
+        if self.rec.ticks % self._metrics_stride == 0:
+            self.rec.metrics(self.tracks, tk.scenario, tk.ctl, tk.t0, tk.tau0, tk.t_first)
+        self.rec.ticks += 1
 
     def _send_refs(
         self, t: float, refs: np.ndarray, alive: np.ndarray, engage: bool = True
-    ) -> np.ndarray:
+    ) -> None:
         """Send references (n, 3) ENU as velocity + altitude setpoints (one vectorised
         encode for the fleet); ask for OFFBOARD where a live vehicle is not in it yet
-        (unless ``engage`` is False: while stopping).
-
-        Returns the references the vehicles fly from now on (n, 3), which the replay
-        must use: what was sent, after the last guard, and the last ones sent where
-        nothing went out (a vehicle holds its setpoint). Recording the law's output
-        instead made every guarded speed reference a prediction error that grew over
-        the replay horizon (10x the paper's delays: 80 steps, and acceleration
-        exceedances)."""
+        (unless ``engage`` is False: while stopping)."""
         opt = self.opt
-        home_up = self._home_up()
+        home_up = self.fleet.home_up()
         send = alive & np.isfinite(home_up)
         # the last guard: nothing non-finite or outside the mission's limits goes out
-        now_state, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t))
-        wanted = refs
-        refs, ok = self.guard.check(refs, now_state, home_up, send)
+        refs, ok = self.tick.guarded(t, refs, home_up, send)
         send &= ok
-        held = self._sent.refs[-1] if np.isfinite(self._sent.times[-1]) else wanted
-        flown = np.where(send[:, None], refs, held)
         idx = np.nonzero(send)[0]
-        if idx.size:
-            enc = self.encoder
-            seq = (enc.seq + np.arange(idx.size)) & 0xFF
-            enc.seq = enc.seq + idx.size
-            batch = self._sp_encoder.encode(
-                {
-                    # the step the setpoint is for (lockstep: t + lead; else: sent at t)
-                    "time_boot_ms": round((t + self._stamp_lead) * 1000) & 0xFFFFFFFF,
-                    "target_system": self._sysids[idx],
-                    "target_component": 1,
-                    "coordinate_frame": MavFrame.LOCAL_NED,
-                    "type_mask": SetpointKind.VELOCITY_ALTITUDE.mask,
-                    # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
-                    "vx": refs[idx, 1],
-                    "vy": refs[idx, 0],
-                    "z": home_up[idx] - refs[idx, 2],
-                },
-                system=GCS_SYSID,
-                component=GCS_COMPID,
-                seq=seq,
-                n=idx.size,
-                channels=idx,
-            )
-            for j, i in enumerate(idx.tolist()):
-                self.links[i].send_frame(batch.frame(j))
+        # stamped with the step the setpoint is for (lockstep: t + lead; else: sent at t)
+        self.fleet.send_setpoints(t + self.pacer.stamp_lead, refs, idx, home_up)
         for i in idx.tolist() if engage else ():
-            offboard = self.links[i].status.mode == Px4Mode.OFFBOARD
+            offboard = self.fleet.offboard(i)
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
             if not offboard and not busy and (opt.reengage or self.t0 is None):
-                self._engaging[i] = self._tg.create_task(self._engage(i), name=f"engage-{i}")
-        return flown
-
-    def _home_up(self) -> np.ndarray:
-        """Each vehicle's home height in the common frame (n,), NaN where unknown."""
-        return np.array(
-            [np.nan if lk.status.home_enu is None else lk.status.home_enu[2] for lk in self.links]
-        )
+                assert self._tg is not None
+                self._engaging[i] = self._tg.create_task(self.fleet.engage(i), name=f"engage-{i}")
 
     async def _fly(self) -> None:
         opt = self.opt
         sc = self.scenario
         dt = sc.dt
-        ap = sc.autopilot
-        # lockstep replays from a sample `horizon` (+ lost ones) steps old to `lead` ahead
-        reach = opt.lockstep_lead + opt.lockstep_horizon + 50 if opt.lockstep else 0
-        horizon_steps = max(100, reach)
-        self._predictor = Predictor(
-            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=horizon_steps
-        )
-        self._sent = RefsHistory(self.n, depth=max(128, horizon_steps + opt.lockstep_lead + 10))
-        # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
-        # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
-        self._lag = _KnownLag(self.n, opt.lockstep_lead) if opt.lockstep else LagEstimator(self.n)
-        self._lag_last = np.full(self.n, -np.inf)
-        self._metrics_stride = max(1, round(opt.metrics_every / dt))
         deadline = self.clock.now() + opt.connect_timeout
         while not self.ready().all():
             if self.clock.now() > deadline:
                 missing = [sc.vehicle_ids[i] for i in np.nonzero(~self.ready())[0]]
-                why = [self._signing_problem(i) for i in np.nonzero(~self.ready())[0]]
+                why = [self.fleet.signing_problem(i) for i in np.nonzero(~self.ready())[0]]
                 raise LinkTimeoutError(
                     "; ".join(
                         [f"vehicles {missing} not ready after {opt.connect_timeout} s"]
@@ -855,11 +407,11 @@ class FormationService:
                     )
                 )
             await self.clock.sleep(0.05)
-        self._phi = self._grid_phase()
+        phi = self.pacer.measure_phase()
         # take control: stream setpoints that keep every vehicle on its course, switch
         # them all to OFFBOARD, and start the mission once the whole fleet follows
-        log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n, self._phi)
-        t = await self._next_tick(self.clock.now())
+        log.info("all %d vehicles ready (step phase %.4f s); engaging OFFBOARD", self.n, phi)
+        t = await self.pacer.next_tick(self.clock.now())
         settle_until = math.inf
         while not self.engaged.all() or t < settle_until:
             if self.clock.now() > deadline:
@@ -873,28 +425,15 @@ class FormationService:
                     # start the mission on a coarse sim-time grid: the instant of
                     # readiness rests on command round trips in wall time, the grid
                     # makes the takeover (and so the whole flight) repeatable
-                    g = _LOCKSTEP_TAKEOVER_GRID
+                    g = LOCKSTEP_TAKEOVER_GRID
                     settle_until = math.ceil(settle_until / g - 1e-9) * g
-            self._observe_lag()
-            hold = self._predict(t)
-            refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._sent.push(t, self._send_refs(t, refs, np.ones(self.n, dtype=bool)))
-            t = await self._next_tick(t + dt)
-        log.info("uplink lag per vehicle (steps): %s", self._lag.lag.tolist())
-        t0 = t
-        state0 = self._predict(t0)
-        self.t0 = self.t_first = t0
-        self.tau0 = opt.start_mission_time
-        self.takeover_state = state0
-        flown = replace(sc, initial_state=state0)
-        self.ctl = FormationController(
-            flown,
-            opt.mode,
-            opt.projection,
-            self.tau0,
-            **controller_options(opt.lockstep, opt.timing_robust),
-        )
-        self._persist_mission(sc)
+            self.tick.observe_lag()
+            refs = self.tick.hold(t)
+            self._send_refs(t, refs, np.ones(self.n, dtype=bool))
+            t = await self.pacer.next_tick(t + dt)
+        log.info("uplink lag per vehicle (steps): %s", self.tick.lag.lag.tolist())
+        self.tick.take_over(t, opt.start_mission_time)
+        self.files.keep_mission(sc.source)
         log.info(
             "flying %s from mission time %.2f s, a tick every %g s (mode %s, projection %s)",
             sc.name,
@@ -903,30 +442,25 @@ class FormationService:
             self.ctl.mode,
             self.ctl.projection,
         )
-        self._wall0 = time.perf_counter()
-        self._flight_wall_s = 0.0
+        self.rec.start_flight()
         while True:
             duration = self.scenario.duration if opt.duration is None else opt.duration
             if t - self.t0 + self.tau0 > duration + 1e-9:
                 break
-            w0 = time.perf_counter()
+            w0 = self.rec.perf_counter()
             self._tick(t)
-            self.tick_seconds.append(time.perf_counter() - w0)
-            if len(self.tick_seconds) > 100_000:
-                del self.tick_seconds[:50_000]
+            self.rec.tick_took(self.rec.perf_counter() - w0)
             if t >= self._next_persist:
-                self._persist_progress(t)
+                self._next_persist = t + 1.0
+                self.files.keep_progress(
+                    self.scenario.name, t - self.t0 + self.tau0, t - self.t_first
+                )
                 self._check_speed(t)
-            nxt = await self._next_tick(t + dt)
-            skipped = round((nxt - t) / dt) - 1
-            if skipped > 0:  # fell behind: continue from the present, do not burst
-                self.overruns += skipped
+            nxt = await self.pacer.next_tick(t + dt)
             gap = nxt - t
-            self.longest_tick_gap = max(self.longest_tick_gap, gap)
-            if gap > STALL_WARNING:
+            if self.rec.tick_gap(gap, round((nxt - t) / dt) - 1):
                 # the vehicles hold the last setpoint meanwhile; past their offboard-loss
                 # timeout (PX4 COM_OF_LOSS_T, 0.5 s by default) they would fail safe
-                self.stalls += 1
                 log.warning(
                     "control stalled for %.2f s before mission time %.2f s "
                     "(vehicles hold their last setpoint; they fail safe after COM_OF_LOSS_T)",
@@ -935,92 +469,21 @@ class FormationService:
                 )
             t = nxt
 
-    def _grid_phase(self) -> float:
-        """Where the vehicles' steps fall on the service clock: φ with samples at φ + kΔt.
-
-        A circular mean of the sample times modulo Δt (the simulated vehicles step on
-        one grid; a real autopilot's samples give the phase of its estimator).
-        """
-        dt = self.scenario.dt
-        t = self.tracks.times[np.isfinite(self.tracks.times)]
-        if t.size == 0:
-            return 0.0
-        ang = np.angle(np.mean(np.exp(2j * np.pi * t / dt)))
-        return float((ang / (2 * np.pi) * dt) % dt)
-
-    async def _next_tick(self, t_cmd: float) -> float:
-        """Wait for the tick of step time ``t_cmd`` (a little after it, once its telemetry
-        is in) and return the step time the wake-up belongs to (later if we fell behind).
-
-        A setpoint computed then applies from that step on: the vehicle uses the newest
-        setpoint it has when it integrates its next step.
-        """
-        dt = self.scenario.dt
-        # back onto the grid: t accumulates as t + Δt, and after thousands of ticks its
-        # float error would wake a stepped clock one step late (a skipped tick)
-        t_cmd = self._phi + round((t_cmd - self._phi) / dt) * dt
-        offset = self.opt.tick_offset
-        if offset is None:
-            offset = 0.0 if isinstance(self.clock, SimClock) else 0.3
-        await self.clock.sleep_until(t_cmd + offset * dt)
-        k = math.floor((self.clock.now() - self._phi) / dt + 1e-6)
-        t = max(t_cmd, self._phi + k * dt)
-        if self.opt.lockstep:
-            await self._await_telemetry(t)
-        return t
-
-    async def _await_telemetry(self, t: float) -> None:
-        """Lockstep: wait until every live vehicle's telemetry of step t − horizon is in,
-        at most ``lockstep_timeout`` wall seconds (an expiry counts as an overrun)."""
-        dt = self.scenario.dt
-        # a vehicle that streams slower than every step (its rate not yet raised) is
-        # waited for up to its own sample interval
-        self._ticking = True
-        T = self.tracks.times
-        interval = np.clip(np.nan_to_num(T[:, -1] - T[:, -2], nan=dt), dt, 1.0)
-        upto = t - self.opt.lockstep_horizon * dt
-        need = upto - (interval - dt) - 1e-9
-        wall = self.clock.wall  # type: ignore[attr-defined]
-        deadline = None
-        while True:
-            latest = self._arrived
-            live = ((t - latest) < self.opt.link_timeout) & ~self._ls_gave_up
-            late = live & (latest < need)
-            if not late.any():
-                self._release_samples(upto)
-                return
-            if deadline is None:
-                deadline = wall.now() + self.opt.lockstep_timeout
-            left = deadline - wall.now()
-            if left <= 0:
-                # go on without them, and do not wait for them again until they send
-                self._ls_gave_up |= late
-                self.lockstep_waits_expired += 1
-                log.warning(
-                    "lockstep: no telemetry for the tick at %.2f s from vehicles %s within %.2f s",
-                    t,
-                    self._sysids[late].tolist(),
-                    self.opt.lockstep_timeout,
-                )
-                if self.t0 is not None:
-                    self.overruns += 1
-                self._release_samples(upto)
-                return
-            self._sample_event.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(left):
-                    await self._sample_event.wait()
-
-    @property
-    def _stamp_lead(self) -> float:
-        return self.opt.lockstep_lead * self.scenario.dt if self.opt.lockstep else 0.0
+    def _wait_expired(self, t: float, late: np.ndarray) -> None:
+        """A lockstep wait for the tick at ``t`` expired without the ``late`` vehicles."""
+        self.rec.lockstep_waits_expired += 1
+        log.warning(
+            "lockstep: no telemetry for the tick at %.2f s from vehicles %s within %.2f s",
+            t,
+            [v for v, w in zip(self.scenario.vehicle_ids, late, strict=True) if w],
+            self.opt.lockstep_timeout,
+        )
+        if self.t0 is not None:
+            self.rec.overruns += 1
 
     def achieved_speed(self) -> float | None:
         """Flight (sim) seconds per wall second since takeover, or None before it."""
-        if self._wall0 is None or self.t_first is None or not self._t:
-            return None
-        wall = time.perf_counter() - self._wall0
-        return self._t[-1] / wall if wall > 0 else None
+        return self.rec.achieved_speed()
 
     def _check_speed(self, t: float) -> None:
         """Warn (once) when the flight runs below 90 % of the requested speed."""
@@ -1035,7 +498,7 @@ class FormationService:
                 "machine cannot keep up%s",
                 got,
                 want,
-                self.overruns,
+                self.rec.overruns,
                 "; lockstep keeps the result exact, only slower"
                 if self.opt.lockstep
                 else "; try a lower --speed (or lockstep for a simulated fleet)",
@@ -1044,9 +507,63 @@ class FormationService:
     # ------------------------------------------------------------------ missions
     def mission_time(self) -> float | None:
         """Time (s) in the current mission, or None before takeover."""
-        if self.t0 is None:
-            return None
-        return self.clock.now() - self.t0 + self.tau0
+        return self.tick.mission_time(self.clock.now())
+
+    def status(self) -> ServiceStatus:
+        """A frozen snapshot of the service now (mission, health, errors, counters): the
+        one interface of the MQTT bridge and of the demo's progress line."""
+        now = self.clock.now()
+        sc = self.scenario
+        ctl = self.ctl
+        tau = self.mission_time()
+        alive = self.health.peek(now)  # read only: the ticks apply the hysteresis
+        times = self.tracks.latest_time
+        states = self.tracks.latest_state()
+        links = self.links
+        vehicles = []
+        for i, vid in enumerate(sc.vehicle_ids):
+            heard = bool(math.isfinite(times[i]))
+            x = states[i]
+            lk = links[i] if i < len(links) else None
+            vehicles.append(
+                VehicleHealth(
+                    sysid=vid,
+                    alive=bool(alive[i]),
+                    sample_time_s=float(times[i]),
+                    position_m=tuple(float(v) for v in x[:3]) if heard else None,
+                    velocity_mps=tuple(float(v) for v in x[3:]) if heard else None,
+                    link_age_s=float(now - times[i]),
+                    loss_fraction=0.0
+                    if lk is None
+                    else lk.lost / max(1, lk.unique_frames + lk.lost),
+                    rejected=0 if lk is None else sum(lk.rejected.values()),
+                    reboots=0 if lk is None else len(lk.reboot_times),
+                )
+            )
+        edges = []
+        if ctl is not None and tau is not None:
+            e = ctl.edges
+            ages = ctl.row_ages(tau)
+            w = ctl.links(tau).weights[:, 0]
+            for r in np.nonzero((w > 0) & ~e.is_self)[0]:
+                src, dst = int(e.src[r]), int(e.dst[r])
+                edges.append(EdgeDelay(sc.vehicle_ids[src], sc.vehicle_ids[dst], float(ages[r])))
+        return ServiceStatus(
+            now_s=now,
+            mission=sc.name,
+            flying=self.t0 is not None,
+            mission_time_s=tau,
+            phase_index=sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
+            topology=ctl.topology_at(tau) if ctl is not None and tau is not None else None,
+            vehicles=tuple(vehicles),
+            metrics=self.rec.latest(),
+            edges=tuple(edges),
+            telemetry_rejected=tuple(self.rejected_totals().items()),
+            setpoints_guarded=self.guard.total(),
+            control_ticks=self.rec.ticks,
+            overruns=self.rec.overruns,
+            stopped_by=self.stopped_by,
+        )
 
     def alive_mask(self) -> np.ndarray:
         """(n,) link health now (see :class:`gcs.service.link.LinkHealth`)."""
@@ -1064,74 +581,18 @@ class FormationService:
         Raises:
             ConfigError: the mission does not fit the fleet in flight.
         """
-        cur = self.scenario
-        if tuple(sc.vehicle_ids) != tuple(cur.vehicle_ids):
-            raise ConfigError(
-                f"the uploaded fleet {list(sc.vehicle_ids)} is not the fleet in flight "
-                f"{list(cur.vehicle_ids)}"
-            )
-        if abs(sc.dt - cur.dt) > 1e-12:
-            raise ConfigError(f"simulation.dt {sc.dt} differs from the {cur.dt} s in flight")
-        self._pending = (sc, text)
+        self.switch.request(self.scenario, sc, text)
         return None if self.t_first is None else self.clock.now() - self.t_first
 
-    def _apply_switch(self, t: float) -> None:
-        sc, text = self._pending  # type: ignore[misc]
-        self._pending = None
-        if self.t0 is None:  # not flying yet: fly it from the start
-            self.scenario = sc
-            self._mission_text = text
-            return
-        state = self._predict(t)
-        self.scenario = sc
-        self.viol.limits = sc.limits
-        self.guard.retarget(sc, speed_band=self.opt.guard_speed_band)
-        self.t0 = t
-        self.tau0 = 0.0
-        self.ctl = FormationController(
-            replace(sc, initial_state=state),
-            self.opt.mode,
-            self.opt.projection,
-            0.0,
-            **controller_options(self.opt.lockstep, self.opt.timing_robust),
-        )
-        self._links_cache.clear()
-        self.switches.append({"t": t - self.t_first, "mission": sc.name})
-        self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
+    def _switched(self, t: float, sc: Scenario, text: str | None) -> None:
+        """The tick at step time ``t`` switched to ``sc``: recorded, logged, persisted."""
+        assert self.t_first is not None  # ticks run from takeover on
+        self.rec.viol.limits = sc.limits
+        self.rec.switches.append({"t": t - self.t_first, "mission": sc.name})
         log.info(
             "now flying mission %s (switched at flight time %.2f s)", sc.name, t - self.t_first
         )
-        self._persist_mission(sc, text)
-
-    def _persist_mission(self, sc: Scenario, text: str | None = None) -> None:
-        """Keep the mission in force in the run directory, for a restarted daemon."""
-        if self.opt.run_dir is None:
-            return
-        if text is None:
-            src = Path(sc.source)
-            text = src.read_text() if src.is_file() else None
-        if text is None:
-            return
-        self._mission_text = text
-        run = Path(self.opt.run_dir)
-        tmp = run / "mission.yaml.tmp"
-        tmp.write_text(text)
-        tmp.replace(run / "mission.yaml")
-
-    def _persist_progress(self, t: float) -> None:
-        self._next_persist = t + 1.0
-        if self.opt.run_dir is None:
-            return
-        run = Path(self.opt.run_dir)
-        doc = {
-            "mission": self.scenario.name,
-            "mission_time_s": t - self.t0 + self.tau0,
-            "flight_time_s": t - self.t_first,
-            "unix_time": self.unix_time(),
-        }
-        tmp = run / "progress.json.tmp"
-        tmp.write_text(json.dumps(doc) + "\n")
-        tmp.replace(run / "progress.json")
+        self.files.keep_mission(sc.source, text)
 
     def request_stop(self, why: str = "stop requested") -> None:
         """End the flight now: :meth:`run` commands HOLD and returns the record so far.
@@ -1152,7 +613,7 @@ class FormationService:
         """HOLD after the task group is gone: a receiver of its own collects the ACKs."""
         rx = asyncio.create_task(self._receive(inbox), name="receive-hold")
         keep = None
-        if self.opt.lockstep and hasattr(self, "_phi"):
+        if self.opt.lockstep and self.pacer.phi is not None:
             keep = asyncio.create_task(self._lockstep_keepalive(), name="lockstep-keepalive")
         try:
             await self.hold_all()
@@ -1169,33 +630,16 @@ class FormationService:
         in-process link emulator's sim-time delays, and the ACK waits) stood still for the
         fleet's whole lockstep wait once the control loop stopped: the HOLD commands were
         never delivered within the bound (gcs demo stopped by a signal held no vehicle)."""
-        ap = self.scenario.autopilot
-        t = await self._next_tick(self.clock.now())
+        t = await self.pacer.next_tick(self.clock.now())
         while True:
-            hold = self._predict(t)
-            refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._sent.push(t, self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False))
-            t = await self._next_tick(t + self.scenario.dt)
+            refs = self.tick.hold(t)
+            self._send_refs(t, refs, np.ones(self.n, dtype=bool), engage=False)
+            t = await self.pacer.next_tick(t + self.scenario.dt)
 
     async def hold_all(self, timeout: float = 1.5) -> None:
-        """Command HOLD (loiter for fixed-wing) on every vehicle that was ever heard,
-        bounded by ``timeout`` wall seconds (the per-attempt ACK waits are on the service
-        clock; the bound holds even if that clock stops, e.g. a stepped clock whose fleet
-        is gone)."""
-        heard = [lk for lk in self.links if lk.status.last_heartbeat > -math.inf]
-        if not heard:
-            return
-
-        async def one(link: VehicleLink) -> None:
-            with contextlib.suppress(LinkTimeoutError):
-                if not await link.set_mode(Px4Mode.HOLD, timeout=0.3, retries=2):
-                    log.warning("vehicle %d refused HOLD", link.expected_sysid)
-
-        try:
-            async with asyncio.timeout(timeout):
-                await asyncio.gather(*(one(lk) for lk in heard))
-        except TimeoutError:
-            log.warning("HOLD not confirmed by every vehicle within %.1f s", timeout)
+        """Command HOLD on every vehicle ever heard, bounded by ``timeout`` wall seconds
+        (:meth:`gcs.service.fleet_links.FleetLinks.hold_all`)."""
+        await self.fleet.hold_all(timeout)
 
     @staticmethod
     async def _end_tasks(tasks, grace: float = 1.0) -> None:
@@ -1230,61 +674,34 @@ class FormationService:
         """
         opt = self.opt
         inbox = self._inbox = Inbox(4096)
-        if opt.run_dir is not None:
-            self.tlog = TlogWriter(Path(opt.run_dir) / "flight.tlog")
-        endpoints: list[UdpEndpoint] = []
         try:
-            for k, (kind, host, port) in enumerate(self.urls):
-                if kind == "udpin":
-                    ep = await UdpEndpoint.open(
-                        bind=(host, port), inbox=inbox, source=k, clock=self.clock
-                    )
-                else:
-                    ep = await UdpEndpoint.open(
-                        bind=("0.0.0.0", 0),
-                        target=(host, port),
-                        inbox=inbox,
-                        source=k,
-                        clock=self.clock,
-                    )
-                endpoints.append(ep)
-                self.links.append(
-                    VehicleLink(
-                        k,
-                        self.scenario.vehicle_ids[k],
-                        ep,
-                        self.encoder,
-                        self.frame,
-                        self.clock,
-                        self._on_sample,
-                        self.tlog,
-                        self.unix_time,
-                        self._decoder(),
-                        bounds=GateBounds.from_limits(self.scenario.limits),
-                        on_reset=self._on_reset,
-                        on_stamp=self._on_stamp if opt.follow_vehicle_time else None,
-                    )
-                )
-            if opt.lockstep:
-                for lk in self.links:
-                    lk.timesync = _SharedTimeOffset()
-            log.info("links: %s", ", ".join(f"{k}://{h}:{p}" for k, h, p in self.urls))
+            await self.fleet.open(
+                inbox,
+                self.scenario.limits,
+                self._on_sample,
+                self._on_reset,
+                self.pacer.stamp if opt.follow_vehicle_time else None,
+                tlog_path=None if opt.run_dir is None else Path(opt.run_dir) / "flight.tlog",
+                shared_clock=opt.lockstep,
+            )
             try:
                 async with asyncio.TaskGroup() as tg:
                     self._tg = tg
                     background = [
                         tg.create_task(self._receive(inbox), name="receive"),
-                        tg.create_task(self._heartbeats(), name="gcs-heartbeat"),
-                        tg.create_task(self._timesync(), name="timesync"),
+                        tg.create_task(self.fleet.heartbeats(), name="gcs-heartbeat"),
+                        tg.create_task(self.fleet.timesync(), name="timesync"),
                     ]
+                    hz = opt.telemetry_hz or 1.0 / self.scenario.dt
                     background += [
-                        tg.create_task(self._acquire(lk), name=f"acquire-{k}")
+                        tg.create_task(
+                            self.fleet.acquire(lk, hz, opt.link_timeout), name=f"acquire-{k}"
+                        )
                         for k, lk in enumerate(self.links)
                     ]
                     if opt.follow_vehicle_time:
-                        self._followed_at = self.clock.wall.now()  # type: ignore[attr-defined]
                         background.append(
-                            tg.create_task(self._follow_idle(), name="lockstep-follow")
+                            tg.create_task(self.pacer.follow_idle(), name="lockstep-follow")
                         )
                     if opt.mqtt is not None:
                         from gcs.service.mqtt import MqttBridge
@@ -1316,65 +733,48 @@ class FormationService:
                     # shielded: a second cancellation does not cut the (bounded) HOLD short
                     await asyncio.shield(self._hold_with_receiver(inbox))
         finally:
-            for ep in endpoints:
-                ep.close()
-            if self.tlog is not None:
-                self.tlog.close()
-            if self._signing_state is not None:
-                self._signing_state.close()
+            self.fleet.close()
         return self.result()
 
     def rejected_totals(self) -> dict[str, int]:
         """Refused telemetry of all links by kind (per link: ``links[k]["rejected"]``)."""
-        out: dict[str, int] = {}
-        for lk in self.links:
-            for kind, c in lk.rejected.items():
-                out[kind] = out.get(kind, 0) + c
-        return out
+        return self.fleet.rejected_totals()
 
     def result(self) -> RunResult:
+        """The flight's record so far (complete once :meth:`run` has returned)."""
         sc = self.scenario
         ctl = self.ctl
-        times = np.array(self._t) if self._t else np.zeros(1)
-        rec = np.stack(self._rec_s) if self._rec_s else None
-        return RunResult(
-            scenario=sc,
-            mode=ctl.mode if ctl else (self.opt.mode or sc.mode),
-            projection=ctl.projection if ctl else "tangential",
-            times=times,
-            formation_error=np.array(self._ef) if self._ef else np.full(1, np.nan),
-            velocity_error=np.array(self._ev) if self._ev else np.full(1, np.nan),
-            altitude_error=np.array(self._ez) if self._ez else np.full(1, np.nan),
-            record_times=np.array(self._rec_t),
-            record_states=rec,
-            violations=self.viol,
-            final_state=rec[-1] if rec is not None else np.full((self.n, 6), np.nan),
-            wall_time_s=0.0 if self._wall0 is None else time.perf_counter() - self._wall0,
-            control_steps=self.ticks,
-            extra={
-                "links": [s.as_dict(lk) for s, lk in zip(self.stats, self.links, strict=True)],
-                "events": self.events,
-                "control_ticks": self.ticks,
-                "tick_latency_p50_s": _pct(self.tick_seconds, 50),
-                "tick_latency_p99_s": _pct(self.tick_seconds, 99),
+        rec = self.rec
+        return rec.result(
+            sc,
+            ctl.mode if ctl else (self.opt.mode or sc.mode),
+            ctl.projection if ctl else "tangential",
+            {
+                "links": [s.as_dict(lk) for s, lk in zip(rec.stats, self.links, strict=True)],
+                "events": rec.events,
+                "control_ticks": rec.ticks,
+                "tick_latency_p50_s": rec.tick_latency(50),
+                "tick_latency_p99_s": rec.tick_latency(99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
-                "control_overruns": self.overruns,
-                "control_stalls": self.stalls,
-                "longest_tick_gap_s": self.longest_tick_gap,
+                "control_overruns": rec.overruns,
+                "control_stalls": rec.stalls,
+                "longest_tick_gap_s": rec.longest_tick_gap,
                 # summary.json keys of a networked run (see RunResult.summary)
-                "overruns": self.overruns,
+                "overruns": rec.overruns,
                 "achieved_speed": self.achieved_speed(),
                 # None: not given, or as fast as possible (JSON has no infinity)
                 "requested_speed": self.opt.requested_speed
                 if self.opt.requested_speed is not None and math.isfinite(self.opt.requested_speed)
                 else None,
                 "lockstep": self.opt.lockstep,
-                "lockstep_waits_expired": self.lockstep_waits_expired,
+                "lockstep_waits_expired": rec.lockstep_waits_expired,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
-                "mission_switches": self.switches,
-                "topology_switches": self.topology_switches,
-                "takeover_state": None if self.t0 is None else self.takeover_state.tolist(),
+                "mission_switches": rec.switches,
+                "topology_switches": self.tick.topology_switches,
+                "takeover_state": None
+                if self.tick.takeover_state is None
+                else self.tick.takeover_state.tolist(),
                 "stopped_by": self.stopped_by,
                 "mission_time_s": self.mission_time(),
                 "link_health_switches": self.health.switches,
