@@ -112,6 +112,11 @@ def saturate_reference(refs: np.ndarray, state: np.ndarray, lim) -> tuple[np.nda
     return out, sat
 
 
+MAX_CLIMB_RATE_SLACK = 25
+"""Steps of timing slip the climb-rate form may be asked to cover (a quarter second; the
+horizontal robust set then checks 51 starts held 26 steps each)."""
+
+
 class FormationController:
     """The control law of one scenario in one mode.
 
@@ -127,6 +132,11 @@ class FormationController:
             tangential projection, off with ``paper`` (the printed one) and ``off``.
         timing_slack: with ``timing_robust``, how many steps early or late a setpoint
             may take effect (it is then held up to ``timing_slack + 1`` steps).
+        climb_rate: the vertical reference goes out as a climb-rate setpoint, feasible
+            however long it is held (:mod:`gcs.core.climbrate`); with ``timing_robust``
+            its start may slip ``timing_slack`` ≤ :data:`MAX_CLIMB_RATE_SLACK` steps.
+            Without ``timing_robust`` it changes nothing here. The returned references
+            are (v_xc, v_yc, z_c) either way, z_c the on-time equivalent.
     """
 
     def __init__(
@@ -137,6 +147,7 @@ class FormationController:
         start_time: float = 0.0,
         timing_robust: bool | Literal["auto"] = False,
         timing_slack: int = 1,
+        climb_rate: bool = False,
     ) -> None:
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
@@ -176,8 +187,10 @@ class FormationController:
             raise ValueError(
                 f"timing_robust needs the tangential projection, not {self.projection!r}"
             )
-        if int(timing_slack) not in (1, 2):  # 3 steps is too much slip for τ_z = 0.3 s
-            raise ValueError(f"timing_slack must be 1 or 2, got {timing_slack}")
+        self.climb_rate = bool(climb_rate)
+        top = MAX_CLIMB_RATE_SLACK if self.climb_rate else 2
+        if not 1 <= int(timing_slack) <= top:  # z_c held: 3 steps is too much for τ_z = 0.3 s
+            raise ValueError(f"timing_slack must be 1 … {top}, got {timing_slack}")
         self.timing_slack = int(timing_slack)
         self._last_refs: np.ndarray | None = None
         """(m, n, 3) the references of the last m ≤ timing_slack steps, newest first."""
@@ -344,6 +357,7 @@ class FormationController:
             ap.tau_zdot,
             self.dt,
             self.timing_slack,
+            self.climb_rate,
         )
         self.robust_fallbacks += int(np.count_nonzero(fb))
         return out, pxy, pz, 0

@@ -12,24 +12,47 @@ from __future__ import annotations
 
 import numpy as np
 
+from gcs.core.climbrate import climb_step_matrices
 from vehicle_sim.model import discretise
 
 
 class Predictor:
-    """Exact m-step propagation (m = 0..max_steps) for n vehicles with the given constants."""
+    """Exact m-step propagation (m = 0..max_steps) for n vehicles with the given constants.
 
-    def __init__(self, tau_v, tau_z, tau_zdot, dt: float, n: int, max_steps: int = 25) -> None:
+    ``climb_rate``: the references' third component is the offset d = z_c − z that the
+    autopilot re-applies from its own altitude every step (a climb-rate setpoint,
+    :mod:`gcs.core.climbrate`) instead of a held z_c.
+    """
+
+    def __init__(
+        self,
+        tau_v,
+        tau_z,
+        tau_zdot,
+        dt: float,
+        n: int,
+        max_steps: int = 25,
+        climb_rate: bool = False,
+    ) -> None:
         self.dt = dt
         self.n = n
         self.max_steps = max_steps
+        self.climb_rate = climb_rate
         phi = np.empty((max_steps + 1, n, 6, 6))
         gam = np.empty((max_steps + 1, n, 3, 6))
         phi[0] = np.eye(6)
         gam[0] = 0.0
-        for m in range(1, max_steps + 1):
-            d = discretise(tau_v, tau_z, tau_zdot, m * dt, n)
-            phi[m] = d.phi_t
-            gam[m] = d.gam_t
+        if climb_rate:  # z_c moves with z: powers of the one-step map
+            d = discretise(tau_v, tau_z, tau_zdot, dt, n)
+            phi1, gam1 = climb_step_matrices(d.phi_t, d.gam_t)
+            for m in range(1, max_steps + 1):
+                phi[m] = phi[m - 1] @ phi1
+                gam[m] = gam[m - 1] @ phi1 + gam1
+        else:
+            for m in range(1, max_steps + 1):
+                d = discretise(tau_v, tau_z, tau_zdot, m * dt, n)
+                phi[m] = d.phi_t
+                gam[m] = d.gam_t
         self.phi_t, self.gam_t = phi, gam
         # (Φ^j Γ)ᵀ in row-vector form: r @ pg_t[j] is what references held for one step,
         # j steps ago, contribute to the state now

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gcs.core.climbrate import robust_climb
 from gcs.core.projection import project_polar, rate_band
 
 MIN_SPEED_FOR_HEADING = 0.1
@@ -207,10 +208,43 @@ def robust_horizontal(
         start, end = _transitions(sv, vc, e, hold)
         over, under, h_over, h_under = _excess(start, end, lim, dt)
         fallback |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
-    if fallback.any():  # exactly the plain on-time projection
+    if fallback.any():
         w_on, _ = project_polar(vk, w_des, on_lo, on_hi, on_alo, on_ahi)
         w = np.where(fallback, w_on, w)
+        idx = np.flatnonzero(fallback)
+        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on[idx], e[idx], lim, dt, hold)
+        w[idx] = w_bo
+        fallback[idx] = ~ok
     return w, w == w_des, fallback
+
+
+BACKOFF_ITERATIONS = 30
+
+
+def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
+    """Where the shrinking rounds failed: the point of the segment from the keep-course
+    point w = v_k (v_c = v_k, feasible from every start whose velocity is near v_k) to the
+    on-time projection ``w_on`` that is furthest along it and keeps every transition inside
+    the limits (bisection). The shrinking moves one bound at a time and can cross two
+    bounds (a heading bound from slow late starts, the other from their held steps) where
+    a smaller deceleration would satisfy both; the segment finds such a point. Returns
+    (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``)."""
+
+    def feasible(w):
+        vc = (w - e * vk) / (1.0 - e)
+        start, end = _transitions(sv, vc, e, hold)
+        over, under, h_over, h_under = _excess(start, end, lim, dt)
+        return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
+
+    ok = feasible(vk)
+    lo = np.zeros(vk.shape)
+    hi = np.ones(vk.shape)
+    for _ in range(BACKOFF_ITERATIONS):
+        mid = 0.5 * (lo + hi)
+        good = feasible(vk + mid * (w_on - vk))
+        lo = np.where(good, mid, lo)
+        hi = np.where(good, hi, mid)
+    return np.where(ok, vk + lo * (w_on - vk), w_on), ok
 
 
 def project_robust(
@@ -223,6 +257,7 @@ def project_robust(
     tau_zdot: float,
     dt: float,
     slack: int = 1,
+    climb_rate: bool = False,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -231,8 +266,10 @@ def project_robust(
     z_c = z + (τ_z/τ_ż) ż). ``disc`` is the model the references are computed for (its
     ``g = τ_v(1 − e)`` is the velocity prediction gain). ``slack``: the setpoint may take
     effect up to that many steps early or late and is then held up to slack + 1 steps
-    (1: the cases of the module doc). Returns (u', changed_xy, changed_z, fallback),
-    (n,) masks.
+    (1: the cases of the module doc). ``climb_rate``: the vertical reference goes out as a
+    climb-rate setpoint, hold-safe for any number of steps; its start may slip by
+    ``slack`` steps (:func:`gcs.core.climbrate.robust_climb`). Returns (u', changed_xy,
+    changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
@@ -249,6 +286,11 @@ def project_robust(
     out[:, 0] = np.where(ok, u[:, 0], uc.real)
     out[:, 1] = np.where(ok, u[:, 1], uc.imag)
     base = state[:, 2] + r * state[:, 5]
+    if climb_rate:
+        d_des = r * state[:, 5] + tau_z * u[:, 2]
+        d, pz, fb_z = robust_climb(state[:, 5], d_des, lim, disc, dt, slack, r)
+        out[:, 2] = np.where(pz, (d - r * state[:, 5]) / tau_z, u[:, 2])
+        return out, ~ok, pz, fb_xy | fb_z
     zc, pz, fb_z = robust_vertical(starts, base + tau_z * u[:, 2], lim, disc, dt, hold)
     out[:, 2] = np.where(pz, (zc - base) / tau_z, u[:, 2])
     return out, ~ok, pz, fb_xy | fb_z

@@ -172,6 +172,7 @@ def simulate(
     progress: Callable[[int], None] | None = None,
     timing_robust: bool | str = False,
     timing_slack: int = 1,
+    climb_rate: bool = False,
 ) -> RunResult:
     """Fly ``scenario`` offline and return its series and metrics.
 
@@ -188,10 +189,18 @@ def simulate(
             plain corrected law's; on, to measure what the service's robustness costs, or
             to fly offline exactly the law the service flies: ``simulate(sc,
             **gcs.service.service.CONTROLLER_OPTIONS)``).
-        timing_slack: steps of slip the timing-robust option covers (1 or 2).
+        timing_slack: steps of slip the timing-robust option covers (1 or 2; up to
+            ``MAX_CLIMB_RATE_SLACK`` with ``climb_rate``).
+        climb_rate: the controller's climb-rate form (:mod:`gcs.core.climbrate`); offline
+            every setpoint acts on time, so only its feasibility margins show.
     """
     ctl = FormationController(
-        scenario, mode, projection, timing_robust=timing_robust, timing_slack=timing_slack
+        scenario,
+        mode,
+        projection,
+        timing_robust=timing_robust,
+        timing_slack=timing_slack,
+        climb_rate=climb_rate,
     )
     sc = scenario
     n, dt = sc.n, sc.dt

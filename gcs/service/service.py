@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.core.climbrate import WALL_CLOCK_SLIP, SetpointForm
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
@@ -73,12 +74,13 @@ from protocol.udp import Inbox, UdpEndpoint
 
 log = logging.getLogger("gcs.service")
 
-CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": 1}
-"""How the service builds its controller on the wall clock: setpoints that keep every limit
-also when they take effect one step early or late or are held two steps (tangential
-projection; gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law
-offline. In lockstep a setpoint takes effect exactly at the step it is for, so the service
-flies the plain law there (:func:`controller_options`), the offline simulator's default."""
+CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": WALL_CLOCK_SLIP, "climb_rate": True}
+"""How the service builds its controller on the wall clock: hold-safe climb-rate setpoints
+whose every limit also holds when they take effect up to WALL_CLOCK_SLIP steps early or
+late (tangential projection; gcs.core.robust, gcs.core.climbrate).
+``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law offline. In lockstep a setpoint
+takes effect exactly at the step it is for, so the service flies the plain law there
+(:func:`controller_options`), the offline simulator's default."""
 
 
 def controller_options(lockstep: bool) -> dict:
@@ -346,6 +348,7 @@ class FormationService:
         """Control ticks that missed their deadline: skipped because the service fell
         behind, or (lockstep) run after their telemetry wait expired."""
         self.lockstep_waits_expired = 0
+        self.offboard_losses = 0  # vehicles that left OFFBOARD during the mission (failsafes)
         self._speed_warned = False
         self._wall0: float | None = None
         self._flight_wall_s = 0.0
@@ -667,8 +670,8 @@ class FormationService:
         reads = np.nan_to_num(reads)
         state = self._predict(t_cmd)
         cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self._links_now(tau_cmd, alive))
-        self._sent.push(t, cmd.refs)
-        self._send_refs(t, cmd.refs, alive)
+        self._sent.push(t, self._form.history(cmd.refs, state))
+        self._send_refs(t, cmd.refs, alive, at=state)
         if self.ticks % self._metrics_stride == 0:
             self._metrics(t, tau)
         self.ticks += 1
@@ -678,10 +681,9 @@ class FormationService:
         the Eq. 5 model under the references it was sent for each step since, shifted by
         its measured uplink lag (a vehicle not in OFFBOARD ignores them and keeps its
         velocity)."""
-        ap = self.scenario.autopilot
         newest = self.tracks.latest_state()
         t_s = self.tracks.latest_time
-        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
+        steady = self._form.steady(newest)
         return replay(
             self._predictor, newest, t_s, t_cmd, self._sent, steady, self.engaged, self._lag.lag
         )
@@ -695,9 +697,8 @@ class FormationService:
         self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
         if not fresh.any():
             return
-        ap = self.scenario.autopilot
         prev = self.tracks.states[:, -2]
-        steady = steady_refs(prev, ap.tau_z, ap.tau_zdot)
+        steady = self._form.steady(prev)
         self._lag.update(
             self._predictor, prev, t_prev, self.tracks.states[:, -1], self._sent, steady, fresh
         )
@@ -731,7 +732,7 @@ class FormationService:
             self.viol.update_pairs(prev, nxt, dt)
 
     def _send_refs(
-        self, t: float, refs: np.ndarray, alive: np.ndarray, engage: bool = True
+        self, t: float, refs: np.ndarray, alive: np.ndarray, engage: bool = True, at=None
     ) -> None:
         """Send references (n, 3) ENU as velocity + altitude setpoints (one vectorised
         encode for the fleet); ask for OFFBOARD where a live vehicle is not in it yet
@@ -755,11 +756,17 @@ class FormationService:
                     "target_system": self._sysids[idx],
                     "target_component": 1,
                     "coordinate_frame": MavFrame.LOCAL_NED,
-                    "type_mask": SetpointKind.VELOCITY_ALTITUDE.mask,
+                    "type_mask": (
+                        SetpointKind.VELOCITY
+                        if self._form.climb_rate
+                        else SetpointKind.VELOCITY_ALTITUDE
+                    ).mask,
                     # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
                     "vx": refs[idx, 1],
                     "vy": refs[idx, 0],
-                    "z": home_up[idx] - refs[idx, 2],
+                    **self._form.wire(
+                        refs[idx], (now_state if at is None else at)[idx], home_up[idx]
+                    ),
                 },
                 system=GCS_SYSID,
                 component=GCS_COMPID,
@@ -771,6 +778,7 @@ class FormationService:
                 self.links[i].send_frame(batch.frame(j))
         for i in idx.tolist() if engage else ():
             offboard = self.links[i].status.mode == Px4Mode.OFFBOARD
+            self.offboard_losses += int(self.engaged[i] and not offboard and self.t0 is not None)
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
             if not offboard and not busy and (opt.reengage or self.t0 is None):
@@ -790,8 +798,9 @@ class FormationService:
         # lockstep replays from a sample `horizon` (+ lost ones) steps old to `lead` ahead
         reach = opt.lockstep_lead + opt.lockstep_horizon + 50 if opt.lockstep else 0
         horizon_steps = max(100, reach)
+        self._form = SetpointForm(not opt.lockstep, ap.tau_z, ap.tau_zdot, dt, self.n)
         self._predictor = Predictor(
-            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, max_steps=horizon_steps
+            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, self.n, horizon_steps, self._form.climb_rate
         )
         self._sent = RefsHistory(self.n, depth=max(128, horizon_steps + opt.lockstep_lead + 10))
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
@@ -834,8 +843,8 @@ class FormationService:
             self._observe_lag()
             hold = self._predict(t)
             refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
-            self._sent.push(t, refs)
-            self._send_refs(t, refs, np.ones(self.n, dtype=bool))
+            self._sent.push(t, self._form.history(refs, hold))
+            self._send_refs(t, refs, np.ones(self.n, dtype=bool), at=hold)
             t = await self._next_tick(t + dt)
         log.info("uplink lag per vehicle (steps): %s", self._lag.lag.tolist())
         t0 = t
@@ -1328,6 +1337,8 @@ class FormationService:
                 else None,
                 "lockstep": self.opt.lockstep,
                 "lockstep_waits_expired": self.lockstep_waits_expired,
+                "offboard_losses": self.offboard_losses,
+                "timing_robust_fallbacks": ctl.robust_fallbacks if ctl else 0,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
                 "mission_switches": self.switches,
