@@ -43,11 +43,14 @@ import numpy as np
 from gcs.core.projection import rate_band
 from vehicle_sim.model import discretise
 
-WALL_CLOCK_SLIP = 10
-"""Steps (0.1 s) of timing slip the service's wall-clock setpoints are made feasible for.
-Measured in the wall-clock demo at load 4–5 on 2 cores: setpoints in force up to 14 steps
-after their step, mostly ≤ 10 (docs/benchmarks.md, issue 9); a hold of any length is
-covered by the climb-rate form itself."""
+WALL_CLOCK_SLIP = 20
+"""Steps (0.2 s) of timing slip the service's wall-clock setpoints are made feasible for.
+Measured on 2 cores at load 5–9 (docs/benchmarks.md, issue 9): in the wall-clock demo
+setpoints in force up to 14 steps after their step; across processes, with the vehicle
+process integrating 63 % of its steps in catch-up bursts, from 16 steps early (the
+service's lag estimate too high) to 16 late. Offline it costs nothing measurable (the
+paper mission converges at 59.2 s instead of 58.1 s). A hold of any length is covered by
+the climb-rate form itself."""
 
 SLIP_TOL = 0.01
 """Relative tolerance on the climb-acceleration limits when bounding how far ż can have
