@@ -81,3 +81,23 @@ def test_offset_estimator_picks_the_least_queued_exchange():
 def test_offset_estimator_needs_an_exchange():
     with pytest.raises(LookupError):
         _ = OffsetEstimator().offset
+
+
+def test_the_offset_does_not_jump_when_its_best_exchange_leaves_the_window():
+    """Hysteresis (issue 9.2): under load the least queued exchange expires and the next
+    best is 60 ms round trip, asymmetric; the estimate stays while that exchange still
+    admits it, instead of jumping by 25 ms (1.25 m of apparent track at 50 m/s)."""
+    est = OffsetEstimator(window=4)
+    true_offset = 3.0
+    est.add(0.0, 0.001 + true_offset, 0.002)  # the best: 2 ms, symmetric
+    for k in range(1, 8):  # 60 ms round trips, 55 ms of it on the way out
+        sent = float(k)
+        est.add(sent, sent + 0.055 + true_offset, sent + 0.060)
+        assert est.offset == pytest.approx(true_offset, abs=1e-12)
+    # the vehicle clock slews by 40 ms: an exchange whose bound (3.04 ± 0.035) excludes the
+    # estimate moves it to the nearest value every exchange in the window admits
+    est.add(9.0, 9.0 + 0.035 + true_offset + 0.040, 9.0 + 0.070)
+    assert est.offset == pytest.approx(true_offset + 0.005, abs=1e-9)
+    # a less queued exchange than any in the window takes over
+    est.add(10.0, 10.0 + 0.001 + true_offset + 0.040, 10.0 + 0.002)
+    assert est.offset == pytest.approx(true_offset + 0.040, abs=1e-12)

@@ -4,7 +4,14 @@ We send TIMESYNC(tc1 = 0, ts1 = our time). The vehicle answers tc1 = its time, t
 On the answer at our time t_r: round trip rtt = t_r − ts1 and, assuming a symmetric path,
 offset = tc1 − (ts1 + t_r)/2 (vehicle time minus ours). Exchanges with the smallest round
 trips are the least disturbed by queueing, so the estimate is the offset of the
-minimum-RTT exchange among the last ``window`` ones.
+minimum-RTT exchange among the last ``window`` ones, with hysteresis: each exchange bounds
+the offset to offset ± rtt/2, and once the best exchange leaves the window the estimate
+stays where it is as long as every exchange in the window still admits it (it moves to
+the nearest admitted value otherwise). Without it, under load (round trips of 50–100 ms)
+the estimate jumped by tens of ms whenever its exchange expired: a vehicle at 50 m/s
+then appeared 1.5 m off its track and the law steered it there (measured: the wall-clock
+demo's formation error went from 4e-4 m to 1.5 m at 130 s, 0.155 m at the end), and
+consecutive samples mapped through two offsets gave rates over near-zero intervals.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ class OffsetEstimator:
         self.jump_margin = jump_margin
         self.jumps = 0
         """Exchanges that showed the vehicle's clock had jumped (the window restarted)."""
+        self._est: float | None = None
 
     def add(self, sent: float, remote: float, received: float) -> None:
         """One exchange: our send time, the vehicle's time, our receive time (s).
@@ -40,7 +48,17 @@ class OffsetEstimator:
             if abs(offset - best) > 0.5 * (rtt + best_rtt) + self.jump_margin:
                 self._samples.clear()
                 self.jumps += 1
+        better = not self._samples or rtt < min(self._samples)[0]
         self._samples.append((rtt, offset))
+        if better or self._est is None:
+            self._est = offset
+            return
+        lo = max(o - 0.5 * r for r, o in self._samples)
+        hi = min(o + 0.5 * r for r, o in self._samples)
+        if lo <= hi:  # keep the estimate while every exchange admits it
+            self._est = min(max(self._est, lo), hi)
+        else:  # the bounds disagree (a drifting clock): the least queued exchange
+            self._est = min(self._samples)[1]
 
     @property
     def ready(self) -> bool:
@@ -48,9 +66,9 @@ class OffsetEstimator:
 
     @property
     def offset(self) -> float:
-        if not self._samples:
+        if not self._samples or self._est is None:
             raise LookupError("no TIMESYNC exchange yet")
-        return min(self._samples)[1]
+        return self._est
 
     @property
     def rtt(self) -> float:
@@ -64,3 +82,4 @@ class OffsetEstimator:
 
     def reset(self) -> None:
         self._samples.clear()
+        self._est = None
