@@ -332,7 +332,7 @@ class FormationService:
         self.guard = SetpointGuard(scenario, log, speed_band=options.guard_speed_band)
         self.viol = ViolationCounter(scenario.limits, scenario.dt)
         self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
-        self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
+        self._last_sample: list[tuple[float, np.ndarray, float] | None] = [None] * n
         self.t0: float | None = None
         self.ctl: FormationController | None = None
         self.engaged = np.zeros(n, dtype=bool)
@@ -420,10 +420,14 @@ class FormationService:
     def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
         prev = self._last_sample[i]
-        if prev is not None and t > prev[0] and self.t0 is not None and prev[0] >= self.t0:
-            self._pairs.append((prev[1], state, t - prev[0]))
+        # realised rates over the vehicle's own sample interval (its clock, t + offset):
+        # two samples mapped through different TIMESYNC offsets are not dt apart
+        own = t + self.links[i].timesync.offset if self.links[i].timesync.ready else t
+        started = self.t0 is not None and prev is not None and prev[0] >= self.t0
+        if started and t > prev[0] and own > prev[2]:
+            self._pairs.append((prev[1], state, own - prev[2]))
         if prev is None or t > prev[0]:
-            self._last_sample[i] = (t, state)
+            self._last_sample[i] = (t, state, own)
 
     def _on_reset(self, i: int, keep_until: float) -> None:
         """Vehicle i's clock was re-synchronised (it rebooted): samples stamped through
