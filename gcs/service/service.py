@@ -809,7 +809,11 @@ class FormationService:
         self._sent = RefsHistory(self.n, depth=max(128, horizon_steps + opt.lockstep_lead + 10))
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
         # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
-        self._lag = _KnownLag(self.n, opt.lockstep_lead) if opt.lockstep else LagEstimator(self.n)
+        self._lag = (
+            _KnownLag(self.n, opt.lockstep_lead)
+            if opt.lockstep
+            else LagEstimator(self.n, WALL_CLOCK_SLIP)
+        )
         self._lag_last = np.full(self.n, -np.inf)
         self._metrics_stride = max(1, round(opt.metrics_every / dt))
         deadline = self.clock.now() + opt.connect_timeout
