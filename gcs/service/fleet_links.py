@@ -237,12 +237,20 @@ class FleetLinks:
 
     # -- setpoints out -----------------------------------------------------------------
     def send_setpoints(
-        self, stamp_s: float, refs: np.ndarray, idx: np.ndarray, home_up: np.ndarray
+        self,
+        stamp_s: float,
+        refs: np.ndarray,
+        idx: np.ndarray,
+        home_up: np.ndarray,
+        vertical: dict | None = None,
+        climb_rate: bool = False,
     ) -> None:
         """Send vehicles ``idx`` their references (rows of ``refs``, (n, 3) ENU: vx, vy m/s,
         altitude m) as SET_POSITION_TARGET_LOCAL_NED velocity + altitude setpoints in their
         own LOCAL_NED frame (home heights ``home_up``), stamped ``stamp_s`` (the step the
-        setpoint is for, s): one vectorised encode for all of them."""
+        setpoint is for, s): one vectorised encode for all of them. ``vertical``: the
+        vertical field of the rows ``idx`` instead (``{"vz": ...}`` with ``climb_rate``: a
+        VELOCITY setpoint, gcs.core.climbrate)."""
         if not idx.size:
             return
         enc = self.encoder
@@ -254,11 +262,13 @@ class FleetLinks:
                 "target_system": self._sysids[idx],
                 "target_component": 1,
                 "coordinate_frame": MavFrame.LOCAL_NED,
-                "type_mask": SetpointKind.VELOCITY_ALTITUDE.mask,
+                "type_mask": (
+                    SetpointKind.VELOCITY if climb_rate else SetpointKind.VELOCITY_ALTITUDE
+                ).mask,
                 # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
                 "vx": refs[idx, 1],
                 "vy": refs[idx, 0],
-                "z": home_up[idx] - refs[idx, 2],
+                **(vertical if vertical is not None else {"z": home_up[idx] - refs[idx, 2]}),
             },
             system=GCS_SYSID,
             component=GCS_COMPID,

@@ -120,11 +120,13 @@ class Recorder:
         self.stalls = 0
         self.longest_tick_gap = 0.0
         self.lockstep_waits_expired = 0
+        self.offboard_losses = 0
+        """Vehicles that left OFFBOARD during the mission (failsafe trips)."""
         self.tick_seconds: list[float] = []
         self.wall0: float | None = None
         """perf_counter at takeover (None before)."""
         self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
-        self._last_sample: list[tuple[float, np.ndarray] | None] = [None] * n
+        self._last_sample: list[tuple[float, np.ndarray, float] | None] = [None] * n
         self._t: list[float] = []
         self._ef: list[float] = []
         self._ev: list[float] = []
@@ -133,14 +135,20 @@ class Recorder:
         self._rec_s: list[np.ndarray] = []
 
     # -- samples -----------------------------------------------------------------------
-    def sample(self, i: int, t: float, state: np.ndarray, t0: float | None) -> None:
+    def sample(
+        self, i: int, t: float, state: np.ndarray, t0: float | None, own: float | None = None
+    ) -> None:
         """Vehicle i's sample of time ``t`` went into the tracks: from takeover ``t0`` on,
-        each step between two consecutive samples is checked against the limits."""
+        each step between two consecutive samples is checked against the limits, over the
+        interval of the vehicle's own clock (``own``: t + its TIMESYNC offset; two samples
+        mapped through different offsets are not dt apart on the service clock)."""
+        own = t if own is None else own
         prev = self._last_sample[i]
-        if prev is not None and t > prev[0] and t0 is not None and prev[0] >= t0:
-            self._pairs.append((prev[1], state, t - prev[0]))
+        started = t0 is not None and prev is not None and prev[0] >= t0
+        if started and t > prev[0] and own > prev[2]:
+            self._pairs.append((prev[1], state, own - prev[2]))
         if prev is None or t > prev[0]:
-            self._last_sample[i] = (t, state)
+            self._last_sample[i] = (t, state, own)
 
     def forget(self, i: int) -> None:
         """Vehicle i's samples so far no longer pair with the next (its clock was reset)."""

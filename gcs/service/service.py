@@ -326,7 +326,10 @@ class FormationService:
 
     def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
-        self.rec.sample(i, t, state, self.t0)
+        # realised rates over the vehicle's own sample interval (its clock, t + offset):
+        # two samples mapped through different TIMESYNC offsets are not dt apart
+        ts = self.fleet.links[i].timesync
+        self.rec.sample(i, t, state, self.t0, t + ts.offset if ts.ready else t)
 
     def _on_reset(self, i: int, keep_until: float) -> None:
         """Vehicle i's clock was re-synchronised (it rebooted): samples stamped through
@@ -382,9 +385,16 @@ class FormationService:
         send &= ok
         idx = np.nonzero(send)[0]
         # stamped with the step the setpoint is for (lockstep: t + lead; else: sent at t)
-        self.fleet.send_setpoints(t + self.pacer.stamp_lead, refs, idx, home_up)
+        climb_rate, vertical = self.tick.wire(refs, idx, home_up)
+        self.fleet.send_setpoints(
+            t + self.pacer.stamp_lead, refs, idx, home_up, vertical, climb_rate
+        )
         for i in idx.tolist() if engage else ():
             offboard = self.fleet.offboard(i)
+            # a vehicle that left OFFBOARD during the mission: a failsafe
+            self.rec.offboard_losses += int(
+                self.engaged[i] and not offboard and self.t0 is not None
+            )
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
             if not offboard and not busy and (opt.reengage or self.t0 is None):
@@ -768,6 +778,8 @@ class FormationService:
                 else None,
                 "lockstep": self.opt.lockstep,
                 "lockstep_waits_expired": rec.lockstep_waits_expired,
+                "offboard_losses": rec.offboard_losses,
+                "timing_robust_fallbacks": self.tick.ctl.robust_fallbacks if self.tick.ctl else 0,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,
                 "mission_switches": rec.switches,

@@ -32,6 +32,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from gcs.core.climbrate import WALL_CLOCK_SLIP, SetpointForm
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.predict import (
@@ -49,12 +50,13 @@ from gcs.service.plausibility import SetpointGuard
 
 log = logging.getLogger("gcs.service")
 
-CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": 1}
-"""How the service builds its controller on the wall clock: setpoints that keep every limit
-also when they take effect one step early or late or are held two steps (tangential
-projection; gcs.core.robust). ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law
-offline. In lockstep a setpoint takes effect exactly at the step it is for, so the service
-flies the plain law there (:func:`controller_options`), the offline simulator's default."""
+CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": WALL_CLOCK_SLIP, "climb_rate": True}
+"""How the service builds its controller on the wall clock: hold-safe climb-rate setpoints
+whose every limit also holds when they take effect up to WALL_CLOCK_SLIP steps early or
+late (tangential projection; gcs.core.robust, gcs.core.climbrate).
+``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law offline. In lockstep a setpoint
+takes effect exactly at the step it is for, so the service flies the plain law there
+(:func:`controller_options`), the offline simulator's default."""
 
 
 def controller_options(lockstep: bool, timing_robust: bool | None = None) -> dict:
@@ -167,14 +169,23 @@ class ControlTick:
         # lockstep replays from a sample `horizon` (+ lost ones) steps old to `lead` ahead
         reach = lockstep_lead + lockstep_horizon + 50 if lockstep else 0
         horizon_steps = max(100, reach)
-        self.predictor = Predictor(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n, max_steps=horizon_steps)
+        robust = controller_options(lockstep, timing_robust)
+        self.form = SetpointForm(bool(robust.get("climb_rate")), ap.tau_z, ap.tau_zdot, dt, n)
+        """How references go on the wire and into the replay history (altitude setpoints,
+        or hold-safe climb-rate ones on the wall clock: gcs.core.climbrate)."""
+        self.predictor = Predictor(
+            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n, horizon_steps, self.form.climb_rate
+        )
         self.sent = RefsHistory(n, depth=max(128, horizon_steps + lockstep_lead + 10))
         """The references sent, per step: what the vehicles fly between samples."""
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
         # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
         self.lag: KnownLag | LagEstimator = (
-            KnownLag(n, lockstep_lead) if lockstep else LagEstimator(n)
+            KnownLag(n, lockstep_lead) if lockstep else LagEstimator(n, WALL_CLOCK_SLIP)
         )
+        self.at = np.full((n, 6), np.nan)
+        """The predicted states (n, 6) the newest references were computed at (their
+        climb rates on the wire and their replay entries are relative to these)."""
         self._lag_last = np.full(n, -np.inf)
         self.engaged = np.zeros(n, dtype=bool)
         """(n,) vehicles in OFFBOARD (they fly the references; the others keep course)."""
@@ -239,10 +250,9 @@ class ControlTick:
         forward with the Eq. 5 model under the references it was sent for each step
         since, shifted by its measured uplink lag (a vehicle not in OFFBOARD ignores them
         and keeps its velocity)."""
-        ap = self.scenario.autopilot
         newest = self.tracks.latest_state()
         t_s = self.tracks.latest_time
-        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
+        steady = self.form.steady(newest)
         return replay(
             self.predictor, newest, t_s, t_cmd, self.sent, steady, self.engaged, self.lag.lag
         )
@@ -258,9 +268,8 @@ class ControlTick:
         dt = self.scenario.dt
         reach = int(np.ceil((t_cmd - float(t_n[fin].min())) / dt - 1e-9)) + 1
         steps = min(max(reach, 1), self.predictor.max_steps)
-        ap = self.scenario.autopilot
         newest = self.tracks.latest_state()
-        steady = steady_refs(newest, ap.tau_z, ap.tau_zdot)
+        steady = self.form.steady(newest)
         path = predict_path(
             self.predictor, newest, t_n, steps, self.sent, steady, self.engaged, self.lag.lag
         )
@@ -275,9 +284,8 @@ class ControlTick:
         self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
         if not fresh.any():
             return
-        ap = self.scenario.autopilot
         prev = self.tracks.states[:, -2]
-        steady = steady_refs(prev, ap.tau_z, ap.tau_zdot)
+        steady = self.form.steady(prev)
         self.lag.update(
             self.predictor, prev, t_prev, self.tracks.states[:, -1], self.sent, steady, fresh
         )
@@ -286,8 +294,10 @@ class ControlTick:
         """Course-keeping references (n, 3) for step time ``t`` (recorded as sent): every
         vehicle keeps its predicted velocity and altitude (while engaging or stopping)."""
         ap = self.scenario.autopilot
-        refs = steady_refs(self.predict(t), ap.tau_z, ap.tau_zdot)
-        self.sent.push(t, refs)
+        hold = self.predict(t)
+        refs = steady_refs(hold, ap.tau_z, ap.tau_zdot)
+        self.sent.push(t, self.form.history(refs, hold))
+        self.at = hold
         return refs
 
     # -- the law -----------------------------------------------------------------------
@@ -338,7 +348,8 @@ class ControlTick:
         reads = np.nan_to_num(self.read_tracks(e.src, s, t_cmd))
         state = self.predict(t_cmd)
         cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive))
-        self.sent.push(t, cmd.refs)
+        self.sent.push(t, self.form.history(cmd.refs, state))
+        self.at = state
         return cmd.refs
 
     def guarded(self, t: float, refs: np.ndarray, home_up: np.ndarray, send: np.ndarray):
@@ -348,8 +359,14 @@ class ControlTick:
         of references sent then holds what went out (:meth:`record_flown`)."""
         now_state, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t))
         out, ok = self.guard.check(refs, now_state, home_up, send)
-        self.record_flown(t, out, send & ok)
+        self.record_flown(t, self.form.history(out, self.at), send & ok)
         return out, ok
+
+    def wire(self, refs: np.ndarray, idx: np.ndarray, home_up: np.ndarray):
+        """(setpoint kind, vertical fields) of the rows ``idx`` of ``refs`` on the wire:
+        an altitude (``z``) or, on the wall clock, a hold-safe climb rate (``vz``)
+        relative to the state they were computed at (:class:`SetpointForm`)."""
+        return self.form.climb_rate, self.form.wire(refs[idx], self.at[idx], home_up[idx])
 
     def record_flown(self, t: float, refs: np.ndarray, went: np.ndarray) -> None:
         """Correct the history entry of step time ``t`` to what the vehicles fly from
