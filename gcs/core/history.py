@@ -62,16 +62,50 @@ class History:
         Returns (E, 6) (a transposed view of a (6, E) array). Ages must be ≥ 0; ages
         beyond the horizon are clipped to it.
         """
+        theta, base = self._grid(ages)
+        i0 = base + who
+        return self._gather(i0, theta, *hermite_weights(theta, self.dt)).T
+
+    def read_classes(self, ages: np.ndarray, row_class: np.ndarray, who: np.ndarray) -> np.ndarray:
+        """:meth:`read` with ages given per delay class: row r is vehicle ``who[r]`` as of
+        ``ages[row_class[r]]`` s before now (ages (M,), row_class and who (E,)).
+
+        The same values as ``read(ages[row_class], who)``; the grid position and the
+        interpolation weights are computed once per class instead of once per row.
+        """
+        theta, base = self._grid(np.asarray(ages, dtype=float))
+        h01, h10, h11 = hermite_weights(theta, self.dt)
+        i0 = base.take(row_class)
+        i0 += who
+        return self._gather(
+            i0, theta.take(row_class), h01.take(row_class), h10.take(row_class),
+            h11.take(row_class),
+        ).T
+
+    def _grid(self, ages: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """θ and the flat index of vehicle 0 at grid row k0 for each age (docs in read)."""
         steps = np.minimum(ages, self.max_age) / self.dt
         back = np.ceil(steps)
         # the sample time (k − steps)·dt lies between grid rows k0 = k − back and k0 + 1;
         # θ is the fraction past k0. At age 0, θ = 0 and row k0 + 1 (not yet written)
         # gets weight 0; every row holds finite values, so it contributes nothing.
         theta = back - steps
-        i0 = (((self.k - back) % self.size) * self.n + who).astype(np.intp)
+        base = (((self.k - back) % self.size) * self.n).astype(np.intp)
+        return theta, base
+
+    def _gather(self, i0, theta, h01, h10, h11) -> np.ndarray:
         s0 = self._flat.take(i0, axis=1)
         s1 = self._flat.take(i0 + self.n, axis=1)
-        return hermite(s0, s1, theta, self.dt).T
+        return _hermite_apply(s0, s1, theta, h01, h10, h11)
+
+
+def hermite_weights(theta: np.ndarray, dt: float):
+    """(h01, h10, h11) of :func:`hermite` at fractions θ (h00 = 1 − h01)."""
+    th2 = theta * theta
+    h01 = th2 * (3.0 - 2.0 * theta)
+    h11 = (th2 * dt) * (theta - 1.0)
+    h10 = h11 + (theta - th2) * dt
+    return h01, h10, h11
 
 
 def hermite(s0: np.ndarray, s1: np.ndarray, theta: np.ndarray, dt: float) -> np.ndarray:
@@ -80,12 +114,15 @@ def hermite(s0: np.ndarray, s1: np.ndarray, theta: np.ndarray, dt: float) -> np.
     Positions (rows 0–2): cubic Hermite with the sampled velocities as tangents;
     velocities (rows 3–5): linear. Returns (6, E).
     """
-    th2 = theta * theta
-    h01 = th2 * (3.0 - 2.0 * theta)  # h00 = 1 − h01
-    h11 = (th2 * dt) * (theta - 1.0)
-    h10 = h11 + (theta - th2) * dt
+    return _hermite_apply(s0, s1, theta, *hermite_weights(theta, dt))
+
+
+def _hermite_apply(s0, s1, theta, h01, h10, h11) -> np.ndarray:
     out = s1 - s0
-    out *= np.where(np.arange(6)[:, None] < 3, h01, theta)
+    out[:3] *= h01
+    out[3:] *= theta
     out += s0
-    out[:3] += h10 * s0[3:] + h11 * s1[3:]
+    tan = np.multiply(h10, s0[3:])
+    tan += h11 * s1[3:]
+    out[:3] += tan
     return out

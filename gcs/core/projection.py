@@ -28,7 +28,9 @@ climb acceleration overshoot by up to 8 %).
 
 from __future__ import annotations
 
+import cmath
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -111,7 +113,55 @@ def project_polar(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
     Inside the sector the nearest point is the radial clip of |w|; outside it, the
     nearest point of the nearer boundary ray, at radius |w|·cos(δ − β) clipped to the
     band. Below ``eps`` m/s the heading is undefined and only the speed band applies.
+
+    With scalar angle bounds around 0 spanning less than π (every mission: ±ω Δt) the sector is
+    tested and projected on without trigonometry (:func:`_project_wedge`), the same
+    point up to rounding; otherwise by angles.
     """
+    if np.ndim(ang_lo) == 0 and np.ndim(ang_hi) == 0 and ang_lo <= 0.0 <= ang_hi and ang_hi - ang_lo < math.pi:
+        return _project_wedge(vz, wz, lo, hi, float(ang_lo), float(ang_hi), eps)
+    return _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps)
+
+
+@lru_cache(maxsize=64)
+def _wedge_rays(ang_lo: float, ang_hi: float) -> tuple[complex, complex, complex]:
+    """e^{iβ} of the two boundary rays and e^{−iμ} of the sector's mid-line μ."""
+    mid = 0.5 * (ang_lo + ang_hi)
+    return cmath.exp(1j * ang_lo), cmath.exp(1j * ang_hi), cmath.exp(-1j * mid)
+
+
+def _project_wedge(vz, wz, lo, hi, ang_lo: float, ang_hi: float, eps: float):
+    """:func:`project_polar` for scalar bounds ang_lo ≤ 0 ≤ ang_hi, ang_hi − ang_lo < π.
+
+    With q = w·v̄ (w relative to v's heading, δ = arg q), the sector test is the one of
+    :func:`_project_angles` (so both classify every w alike). Outside, the nearer ray is
+    the one on q's side of the mid-line, and the radius along the ray direction d is
+    Re(w d̄) = |w| cos(δ − β): no mod, cos or exp.
+    """
+    e_lo, e_hi, e_mid = _wedge_rays(ang_lo, ang_hi)
+    speed = np.abs(vz)
+    rho = np.abs(wz)
+    q = wz * vz.conj()
+    delta = np.arctan2(q.imag, q.real)  # = np.angle(q); the sector test of _project_angles
+    in_sector = (delta <= ang_hi) & (delta >= ang_lo)
+    ok = (rho <= hi) & (rho >= lo) & in_sector
+    if ok.all():
+        return wz, ok
+    undefined = speed < eps  # no heading: keep w's own direction (or +x at rest)
+    ray = np.where((q * e_mid).imag >= 0.0, e_hi, e_lo)
+    vhat = vz / np.where(undefined, 1.0, speed)
+    # inside the sector (or with no heading) the direction is w's own
+    keep_dir = in_sector | undefined
+    w_dir = np.where(rho > 0, wz / np.where(rho > 0, rho, 1.0), np.where(undefined, 1.0, vhat))
+    direction = np.where(keep_dir, w_dir, vhat * ray)
+    radial = np.where(keep_dir, rho, (wz * direction.conj()).real)
+    r_new = np.minimum(np.maximum(radial, lo), hi)
+    w_new = np.where(ok, wz, r_new * direction)
+    return w_new, ok
+
+
+def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
+    """The general :func:`project_polar`, by angles (any bounds)."""
     speed = np.abs(vz)
     rho = np.abs(wz)
     free_heading = np.asarray(ang_hi - ang_lo) >= TWO_PI

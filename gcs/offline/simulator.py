@@ -85,6 +85,7 @@ def simulate(
     rec_t: list[float] = []
     rec_s: list[np.ndarray] = []
     src = ctl.edges.src
+    row_class = ctl.edges.delay_class
     stats = {"act_xy": 0, "act_z": 0, "backward": 0, "max_ref": 0.0, "sat": 0}
     fallbacks = 0
     fill = 0
@@ -115,8 +116,9 @@ def simulate(
         rec_s.append(state.copy())
     for k in range(steps):
         t = k * dt
-        ages = ctl.row_ages(t)
-        reads = hist.read(ages, src)
+        tau = ctl.delays.at(t)
+        ages = tau.take(row_class)
+        reads = hist.read_classes(tau, row_class, src)
         cmd = ctl.command(t, state, reads, t - ages, ctl.links(t))
         state = step(state, cmd.refs, plant)
         hist.push(state)
