@@ -11,6 +11,8 @@ from floating-point drift.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -73,14 +75,23 @@ class History:
         The same values as ``read(ages[row_class], who)``; the grid position and the
         interpolation weights are computed once per class instead of once per row.
         """
-        theta, base = self._grid(np.asarray(ages, dtype=float))
-        h01, h10, h11 = hermite_weights(theta, self.dt)
-        i0 = base.take(row_class)
+        # a handful of classes: scalar arithmetic (the same IEEE operations as _grid and
+        # hermite_weights, so the same values) beats a dozen numpy calls on tiny arrays
+        dt, max_age, k, size, n = self.dt, self.max_age, self.k, self.size, self.n
+        weights = []
+        bases = []
+        for age in np.asarray(ages, dtype=float).tolist():
+            steps = min(age, max_age) / dt
+            back = math.ceil(steps)
+            theta = back - steps
+            th2 = theta * theta
+            h11 = (th2 * dt) * (theta - 1.0)
+            weights.append((theta, th2 * (3.0 - 2.0 * theta), h11 + (theta - th2) * dt, h11))
+            bases.append(((k - back) % size) * n)
+        w = np.array(weights).T.take(row_class, axis=1)  # (4, E): θ, h01, h10, h11
+        i0 = np.array(bases, dtype=np.intp).take(row_class)
         i0 += who
-        return self._gather(
-            i0, theta.take(row_class), h01.take(row_class), h10.take(row_class),
-            h11.take(row_class),
-        ).T
+        return self._gather(i0, w[0], w[1], w[2], w[3]).T
 
     def _grid(self, ages: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """θ and the flat index of vehicle 0 at grid row k0 for each age (docs in read)."""

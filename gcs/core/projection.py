@@ -75,7 +75,15 @@ CANNOT_ENFORCE = {
 }
 """What each projection cannot guarantee on the realised next state (details.json)."""
 
-_TO_COMPLEX = np.array([1.0, 1.0j])
+
+
+def as_complex(xy: np.ndarray) -> np.ndarray:
+    """x + iy (n,) of an (n, 2) array (built in place: a complex matmul would reach
+    for a threaded BLAS, whose spinning workers slow every later call on a loaded host)."""
+    out = np.empty(xy.shape[0], dtype=complex)
+    out.real = xy[:, 0]
+    out.imag = xy[:, 1]
+    return out
 
 
 def project_tangential(
@@ -93,15 +101,21 @@ def project_tangential(
     Below ``eps`` m/s the heading is undefined and only the speed band applies.
     """
     g = np.asarray(g, dtype=float) if np.ndim(g) else float(g)
-    vz = v @ _TO_COMPLEX
-    wz = vz + g * (u @ _TO_COMPLEX)
+    vz = as_complex(v)
+    wz = as_complex(u)
+    wz *= g
+    wz += vz
     lo, hi = speed_band(np.abs(vz), lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
     w_new, ok = project_polar(vz, wz, lo, hi, lim.omega_min * dt, lim.omega_max * dt, eps)
     if ok.all():
         return u, ~ok
-    u_c = (w_new - vz) / g
-    u_new = np.where(ok[:, None], u, np.stack([u_c.real, u_c.imag], axis=1))
-    changed = ~ok & np.any(u_new != u, axis=1)
+    u_c = w_new - vz
+    u_c /= g
+    u_new = u_c.view(np.float64).reshape(-1, 2)  # (re, im) pairs, no copy
+    np.copyto(u_new, u, where=ok[:, None])
+    ne = u_new != u
+    changed = ne[:, 0] | ne[:, 1]
+    changed &= ~ok
     return u_new, changed
 
 
