@@ -1,17 +1,30 @@
 """Offline simulator and control-step speed (prints a table; not a timed test).
 
-    .venv/bin/python benchmarks/bench_offline.py [--quick]
+    .venv/bin/python benchmarks/bench_offline.py [--quick] [--json FILE] [--repeats N]
 
 Rows: simulated seconds per wall second of a whole offline run (controller, plant,
 history, metrics) for the paper mission and for ring / random sparse fleets with per-link
 delays, and the time of one control step (delayed reads + consensus + projection +
-inversion) at each size. Goals (issue 2): paper scenario >= 100x real time, n = 10 000
-faster than real time, control step < 0.2 ms at n = 1000.
+inversion) at each size. Goals (issue 12): control step < 0.2 ms at n = 1000 and < 2 ms at
+n = 10 000, paper scenario >= 100x real time, n = 10 000 >= 2x real time.
+
+The control step is timed from the initial state, where vehicles are outside their
+admissible sets, so every step takes the projection's full branch (the worst case: once
+one vehicle is projected, the whole fleet goes through it). Each run is repeated
+``--repeats`` times; the table and the JSON give the best run and the median, since on a
+shared machine the load only ever adds time.
+
+``--json FILE`` writes a list with one object per scenario: ``name``, ``n``, ``rows``,
+``sim_s``, ``wall_s`` (best run), ``wall_s_median``, ``step_us`` (whole simulator step, best
+run), ``control_step_us`` (median over the timed steps of the best repeat),
+``control_step_min_us``, and the machine's ``load`` (1-minute load average at the start).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import platform
 import sys
 import time
@@ -29,50 +42,84 @@ from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.offline import simulate  # noqa: E402
 
 
-def control_step_us(sc, repeats: int) -> float:
-    """Median wall time (µs) of reads + command at a steady mid-run state."""
+def control_step_times(sc, repeats: int) -> np.ndarray:
+    """Wall times (µs) of ``repeats`` control steps (reads + command), as the simulator
+    makes them, from the initial state (every step takes the full projection)."""
     ctl = FormationController(sc)
     hist = History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt)
     state = np.array(sc.initial_state)
-    times = []
+    row_class, src = ctl.edges.delay_class, ctl.edges.src
+    times = np.empty(repeats)
     for k in range(repeats):
         t = k * sc.dt
         t0 = time.perf_counter()
-        ages = ctl.row_ages(t)
-        reads = hist.read(ages, ctl.edges.src)
+        tau = ctl.delays.at(t)
+        ages = tau.take(row_class)
+        if hasattr(hist, "read_classes"):
+            reads = hist.read_classes(tau, row_class, src)
+        else:  # the History before read_classes (to time older trees with this script)
+            reads = hist.read(ages, src)
         ctl.command(t, state, reads, t - ages, ctl.links(t))
-        times.append(time.perf_counter() - t0)
+        times[k] = time.perf_counter() - t0
         hist.push(state)
-    return float(np.median(times) * 1e6)
+    return times * 1e6
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer sizes, shorter runs")
+    ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
+    ap.add_argument("--repeats", type=int, default=3, help="whole runs per scenario")
     args = ap.parse_args()
     cases = [("paper-section4", None, 150.0)]
     sizes = [100, 1000] if args.quick else [100, 1000, 10000]
     for n in sizes:
         dur = 20.0 if n <= 1000 else 3.0
         cases += [(f"ring-{n}", ("ring", n), dur), (f"random-{n}", ("random", n), dur)]
-    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}")
+    load = os.getloadavg()[0]
     print(
-        f"{'scenario':>16} {'n':>6} {'rows':>7} {'sim s':>6} {'wall s':>7} "
-        f"{'x real time':>11} {'step ms':>8} {'control step us':>16}"
+        f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
+        f"{os.cpu_count()} cpus, load {load:.1f}"
     )
+    print(
+        f"{'scenario':>16} {'n':>6} {'rows':>7} {'sim s':>6} {'wall s':>11} "
+        f"{'x real time':>11} {'step us':>8} {'ctl step us':>15}"
+    )
+    print(f"{'':>51} {'best':>11} {'best':>8} {'min / median':>15}")
+    rows = []
     for name, kind, dur in cases:
         if kind is None:
             sc = load_mission(ROOT / "missions" / "paper-section4.yaml")
         else:
             sc = synthetic(kind[1], kind[0], duration=dur)
-        r = simulate(sc, record_states=False)
+        walls = []
+        for _ in range(max(1, args.repeats)):
+            r = simulate(sc, record_states=False)
+            walls.append(r.wall_time_s)
         ctl = FormationController(sc)
-        us = control_step_us(sc, 200 if sc.n <= 1000 else 30)
-        wall = r.wall_time_s
+        us = control_step_times(sc, 300 if sc.n <= 1000 else 40)
+        wall = min(walls)
+        row = {
+            "name": name,
+            "n": sc.n,
+            "rows": ctl.edges.rows,
+            "sim_s": dur,
+            "wall_s": round(wall, 4),
+            "wall_s_median": round(float(np.median(walls)), 4),
+            "step_us": round(1e6 * wall / r.steps, 2),
+            "control_step_us": round(float(np.median(us)), 2),
+            "control_step_min_us": round(float(us.min()), 2),
+            "load": round(load, 2),
+        }
+        rows.append(row)
         print(
-            f"{name:>16} {sc.n:>6} {ctl.edges.rows:>7} {dur:>6.0f} {wall:>7.2f} "
-            f"{dur / wall:>11.1f} {1e3 * wall / r.steps:>8.3f} {us:>16.1f}"
+            f"{name:>16} {sc.n:>6} {row['rows']:>7} {dur:>6.0f} {wall:>11.2f} "
+            f"{dur / wall:>11.1f} {row['step_us']:>8.1f} "
+            f"{row['control_step_min_us']:>7.0f} / {row['control_step_us']:<7.0f}",
+            flush=True,
         )
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows, indent=1) + "\n")
     return 0
 
 

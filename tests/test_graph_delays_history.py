@@ -94,3 +94,17 @@ def test_history_clips_ages_beyond_its_horizon():
     oldest = h.read(np.array([h.max_age]), np.array([0]))
     assert far.tolist() == oldest.tolist()
     assert h.max_age >= 0.05
+
+
+def test_per_class_reads_equal_per_row_reads_bit_for_bit():
+    rng = np.random.default_rng(3)
+    h = History(rng.normal(size=(40, 6)), 0.01, 0.2)
+    for _ in range(57):
+        h.push(rng.normal(size=(40, 6)))
+    row_class = rng.integers(0, 3, 400)
+    who = rng.integers(0, 40, 400)
+    for ages in ([0.0, 0.0337, 0.08], [0.01, 0.02, 5.0], [1e-9, 0.07, 0.2]):
+        ages = np.array(ages)
+        want = h.read(ages[row_class], who)
+        got = h.read_classes(ages, row_class, who)
+        assert np.array_equal(got, want)

@@ -230,3 +230,25 @@ def test_vectorised_over_fleet_equals_one_by_one():
     for i in range(50):
         one, _ = project_tangential(v[i : i + 1], u[i : i + 1], PAPER, G, DT)
         np.testing.assert_allclose(all_at_once[i], one[0])
+
+
+def test_wedge_projection_is_the_angle_projection_up_to_rounding():
+    """The trig-free path of project_polar (scalar sector around 0) against the general one."""
+    from gcs.core.projection import _project_angles, _project_wedge
+
+    rng = np.random.default_rng(1)
+    n = 2000
+    for _ in range(30):
+        scale = rng.choice([1e-12, 1.0, 50.0], size=n)
+        vz = (rng.normal(size=n) + 1j * rng.normal(size=n)) * scale
+        kick = rng.choice([0.0, 0.01, 1.0, 100.0], size=n)
+        wz = vz + (rng.normal(size=n) + 1j * rng.normal(size=n)) * kick
+        speed = np.abs(vz)
+        lo = np.maximum(10.0, speed - 0.5)
+        hi = np.maximum(np.minimum(600.0, speed + 0.5), lo)
+        a_hi = rng.uniform(0.0, 1.5)
+        a_lo = -rng.uniform(0.0, min(1.5, math.pi - a_hi - 1e-3))
+        w_fast, ok_fast = _project_wedge(vz, wz, lo, hi, a_lo, a_hi, 1e-9)
+        w_ref, ok_ref = _project_angles(vz, wz, lo, hi, a_lo, a_hi, 1e-9)
+        assert np.array_equal(ok_fast, ok_ref)
+        np.testing.assert_allclose(w_fast, w_ref, rtol=1e-13, atol=1e-12)

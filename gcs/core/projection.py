@@ -76,7 +76,6 @@ CANNOT_ENFORCE = {
 """What each projection cannot guarantee on the realised next state (details.json)."""
 
 
-
 def as_complex(xy: np.ndarray) -> np.ndarray:
     """x + iy (n,) of an (n, 2) array (built in place: a complex matmul would reach
     for a threaded BLAS, whose spinning workers slow every later call on a loaded host)."""
@@ -128,13 +127,18 @@ def project_polar(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
     nearest point of the nearer boundary ray, at radius |w|·cos(δ − β) clipped to the
     band. Below ``eps`` m/s the heading is undefined and only the speed band applies.
 
-    With scalar angle bounds around 0 spanning less than π (every mission: ±ω Δt) the sector is
-    tested and projected on without trigonometry (:func:`_project_wedge`), the same
-    point up to rounding; otherwise by angles.
+    With scalar angle bounds around 0 spanning less than π (every mission: ±ω Δt) the
+    nearest point is found without mod, cos or exp (:func:`_project_wedge`; the same
+    point up to rounding); otherwise by angles (:func:`_project_angles`).
     """
-    if np.ndim(ang_lo) == 0 and np.ndim(ang_hi) == 0 and ang_lo <= 0.0 <= ang_hi and ang_hi - ang_lo < math.pi:
+    scalar = _scalar(ang_lo) and _scalar(ang_hi)
+    if scalar and ang_lo <= 0.0 <= ang_hi and ang_hi - ang_lo < math.pi:
         return _project_wedge(vz, wz, lo, hi, float(ang_lo), float(ang_hi), eps)
     return _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps)
+
+
+def _scalar(x) -> bool:
+    return isinstance(x, float | int) or np.ndim(x) == 0
 
 
 @lru_cache(maxsize=64)
