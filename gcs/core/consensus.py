@@ -102,3 +102,51 @@ def consensus_command(
     u -= k3 * velocity_now
     u += bias
     return u
+
+
+def row_values_t(reads_t: np.ndarray, offsets_t: np.ndarray, k1: float, c: float) -> np.ndarray:
+    """:func:`row_values` component-major: y (3, E) from reads (6, E) and offsets (3, E).
+
+    The same per-row value (k1 ξ + c ζ) − k1·offsets, with every operation running along
+    the row axis: an (E, 3) array makes numpy loop over E inner loops of length 3,
+    several times slower for thousands of rows. ``offsets_t`` is overwritten.
+    """
+    y = k1 * reads_t[:3]
+    y += c * reads_t[3:]
+    offsets_t *= k1
+    y -= offsets_t
+    return y
+
+
+def consensus_command_t(
+    edges: EdgeSet,
+    y_t: np.ndarray,
+    weights: np.ndarray,
+    coupling_d: np.ndarray,
+    velocity_now: np.ndarray,
+    k3: float,
+    bias: np.ndarray,
+) -> np.ndarray:
+    """:func:`consensus_command` for component-major row values y (3, E): u (n, 3).
+
+    The per-receiver sums Σ_j a_ij y_j are sparse products done as one ``bincount`` per
+    axis over the rows (sorted by receiver, so each sum adds its rows in the same order
+    as ``np.add.reduceat``). Other arguments as in :func:`consensus_command`.
+    """
+    n = edges.n
+    w = np.asarray(weights, dtype=float).reshape(-1)
+    wy = y_t * w
+    u = np.empty((n, 3))
+    u_t = u.T
+    if wy.shape[1] < 2048:  # one call beats three on small fleets; the same sums
+        u_t[...] = np.add.reduceat(wy, edges.starts, axis=1)
+    else:  # reduceat slows with many short segments
+        for j in range(3):
+            u_t[j] = np.bincount(edges.dst, weights=wy[j], minlength=n)
+    own = y_t.take(edges.starts, axis=1)
+    own *= coupling_d.T
+    u_t -= own
+    u_t -= k3 * velocity_now.T
+    bias = np.asarray(bias, dtype=float)
+    u_t += bias.T if bias.ndim == 2 else bias[:, None]
+    return u

@@ -40,7 +40,7 @@ from typing import Literal
 
 import numpy as np
 
-from gcs.core.consensus import consensus_command, coupling, reference_bias, row_values
+from gcs.core.consensus import consensus_command_t, coupling, reference_bias, row_values_t
 from gcs.core.delays import DelayBank
 from gcs.core.graph import EdgeSet
 from gcs.core.inversion import Inversion
@@ -190,6 +190,7 @@ class FormationController:
             self._links[name] = self.links_from_weights(self.edges.weights(topo.edges))
         # formation offsets of each row's sender, per formation
         self._row_offsets = {k: v[self.edges.src] for k, v in sc.formations.items()}
+        self._row_offsets_t = {k: np.ascontiguousarray(v.T) for k, v in self._row_offsets.items()}
         self.start_time = float(start_time)
         self.reference = self._reference()
         self._bias_cache: dict[int, np.ndarray] = {}
@@ -263,11 +264,11 @@ class FormationController:
         """
         phase = self.scenario.phase_at(t)
         ref = self.reference
-        offsets = self._row_offsets[phase.formation]
-        if self.use_frame:
-            offsets = offsets + ref.frame(sample_times)
-        y = row_values(reads, offsets, self.k1, self.c)
-        u_raw = consensus_command(
+        # component-major (3, E) rows: numpy runs along the row axis (consensus.py)
+        offsets = self._row_offsets_t[phase.formation]
+        offsets = offsets + ref.frame_t(sample_times) if self.use_frame else offsets.copy()
+        y = row_values_t(reads.T, offsets, self.k1, self.c)
+        u_raw = consensus_command_t(
             self.edges,
             y,
             links.weights,

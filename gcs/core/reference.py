@@ -55,6 +55,13 @@ class ReferenceTrajectory:
         k = np.clip(np.searchsorted(self.starts, s, side="right") - 1, 0, None)
         return self._p_start[k] + (s - self.starts[k])[:, None] * self.velocities[k]
 
+    def frame_t(self, s: np.ndarray) -> np.ndarray:
+        """:meth:`frame` component-major, shape (3, E) (the same values)."""
+        if self._single:
+            return self.velocities[0][:, None] * s
+        k = np.clip(np.searchsorted(self.starts, s, side="right") - 1, 0, None)
+        return self._p_start.T[:, k] + self.velocities.T[:, k] * (s - self.starts[k])
+
     def leader(self, s: np.ndarray) -> np.ndarray:
         """ξ_0(s) for sample times s (E,), shape (E, 3)."""
         out = self.frame(s)
