@@ -92,3 +92,35 @@ def test_speed_references_are_clamped_into_the_speed_range():
     np.testing.assert_allclose(out[2, :2], [10.0, 0.0])  # along the current velocity
     np.testing.assert_allclose(out[3], refs[3])
     np.testing.assert_allclose(out[:, 2], 300.0)  # altitude references untouched
+
+
+@pytest.mark.parametrize("n", [7, 3000])  # the reduceat and the bincount sums
+def test_component_major_law_equals_the_row_major_one(n):
+    from gcs.core.consensus import consensus_command_t, row_values_t
+
+    rng = np.random.default_rng(n)
+    links = {}
+    for dst in range(n):
+        for src in rng.choice(n, size=2, replace=False):
+            if src != dst:
+                links[(int(src), dst)] = int(rng.integers(1, 3))
+    es = EdgeSet.build(n, links, self_class=0)
+    reads = rng.normal(scale=100.0, size=(es.rows, 6))
+    offsets = rng.normal(scale=50.0, size=(es.rows, 3))
+    weights = (rng.random(es.rows) < 0.7).astype(float) * ~es.is_self
+    d = coupling(es.degree(weights), np.ones(n), np.array([0.0, 0.0, 1.0]))
+    vel = rng.normal(scale=40.0, size=(n, 3))
+    bias = rng.normal(size=(n, 3))
+    k1, c, k3 = 0.6, 2 / 1.1, 0.66
+    want = consensus_command(
+        es, row_values(reads, offsets, k1, c), weights[:, None], d, vel, k3, bias
+    )
+    y_t = row_values_t(np.ascontiguousarray(reads.T), offsets.T.copy(), k1, c)
+    got = consensus_command_t(es, y_t, weights[:, None], d, vel, k3, bias)
+    # k1 ξ + c ζ by two products instead of a matmul: equal up to rounding
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-10)
+    got3 = consensus_command_t(es, y_t, weights, d, vel, k3, bias[0])
+    want3 = consensus_command(
+        es, row_values(reads, offsets, k1, c), weights[:, None], d, vel, k3, bias[0]
+    )
+    np.testing.assert_allclose(got3, want3, rtol=1e-13, atol=1e-10)

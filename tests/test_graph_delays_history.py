@@ -103,8 +103,8 @@ def test_per_class_reads_equal_per_row_reads_bit_for_bit():
         h.push(rng.normal(size=(40, 6)))
     row_class = rng.integers(0, 3, 400)
     who = rng.integers(0, 40, 400)
-    for ages in ([0.0, 0.0337, 0.08], [0.01, 0.02, 5.0], [1e-9, 0.07, 0.2]):
-        ages = np.array(ages)
+    for per_class in ([0.0, 0.0337, 0.08], [0.01, 0.02, 5.0], [1e-9, 0.07, 0.2]):
+        ages = np.array(per_class)
         want = h.read(ages[row_class], who)
         got = h.read_classes(ages, row_class, who)
         assert np.array_equal(got, want)
