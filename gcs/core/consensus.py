@@ -20,6 +20,10 @@ linear form
 (ξ_0 in the same frame as the reads). :func:`row_values` builds y, :func:`coupling` D,
 :func:`reference_bias` β, and :func:`consensus_command` the sum, so the controller can
 cache D per topology and β per reference segment.
+
+:func:`row_values_t` and :func:`consensus_command_t` are the same law on component-major
+rows (3, E), the layout the controller uses: numpy then loops along the row axis, several
+times faster for thousands of rows than over E inner loops of length 3.
 """
 
 from __future__ import annotations

@@ -25,10 +25,25 @@ def formation_error(pos: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     d = pos - offsets
     n = d.shape[1]
     if n > PAIRWISE_MAX_N:
-        c = d - d.mean(axis=1, keepdims=True)
-        return 2.0 * np.sqrt((c * c).sum(axis=2)).max(axis=1)
-    diff = d[:, :, None, :] - d[:, None, :, :]
-    return np.sqrt((diff * diff).sum(axis=3)).max(axis=(1, 2))
+        mean = d.mean(axis=1)  # (T, 3)
+        sq = None
+        for k in range(3):  # per axis, the squares in the order of a sum over axis 2
+            c = d[:, :, k] - mean[:, k, None]
+            c *= c
+            sq = c if sq is None else np.add(sq, c, out=sq)
+        return 2.0 * np.sqrt(sq.max(axis=1))
+    # per axis on (T, n, n) arrays (an (T, n, n, 3) one makes numpy run n² inner loops
+    # of length 3); the squares add in the order a sum over the last axis would, and
+    # sqrt is monotone, so this is the max of the pairwise distances to the last bit
+    comp = np.moveaxis(d, 2, 0).copy()  # (3, T, n)
+    sq = np.subtract(comp[0][:, :, None], comp[0][:, None, :])
+    sq *= sq
+    tmp = np.empty_like(sq)
+    for k in (1, 2):
+        np.subtract(comp[k][:, :, None], comp[k][:, None, :], out=tmp)
+        tmp *= tmp
+        sq += tmp
+    return np.sqrt(sq.max(axis=(1, 2)))
 
 
 def velocity_error(vel: np.ndarray, zeta_ref: np.ndarray | None) -> np.ndarray:

@@ -72,9 +72,14 @@ def simulate(
     formations = list(sc.formations)
     offsets_stack = np.stack([sc.formations[f] for f in formations])
     viol = ViolationCounter(sc.limits, dt)
-    blk = np.empty((block + 1, n, 6))
-    blk[0] = state
-    blk_refs = np.empty((block, n, 3))
+    # (T, n, 6) views of component-major buffers: the metrics then run along the fleet
+    # axis instead of over T·n inner loops of length 3 or 6. Written as blk_c[:, k] = x.T,
+    # which numpy copies row by row (assigning to blk[k] would scatter every element)
+    blk_c = np.empty((6, block + 1, n))
+    blk = blk_c.transpose(1, 2, 0)
+    blk_c[:, 0] = state.T
+    refs_c = np.empty((3, block, n))
+    blk_refs = refs_c.transpose(1, 2, 0)
     blk_pxy = np.empty((block, n), dtype=bool)
     blk_pz = np.empty((block, n), dtype=bool)
     blk_sat = np.empty((block, n), dtype=bool)
@@ -96,12 +101,13 @@ def simulate(
         seg = blk[: m + 1]
         ks = np.arange(k_end - m, k_end + 1)
         ph_idx = np.array([formations.index(sc.phase_at(t).formation) for t in times[ks]])
-        offs = offsets_stack[ph_idx]
+        # one formation over the block (the usual case): (n, 3), broadcast by the metrics
+        offs = offsets_stack[ph_idx[0]] if (ph_idx == ph_idx[0]).all() else offsets_stack[ph_idx]
         zeta = np.stack([ctl.reference.velocity(t) for t in times[ks]])
         alt = np.array([ctl.reference.altitude(t) for t in times[ks]])
         e_f[ks] = formation_error(seg[:, :, :3], offs)
         e_v[ks] = velocity_error(seg[:, :, 3:], None if ctl.mode == "basic" else zeta)
-        e_z[ks] = altitude_error(seg[:, :, 2], alt, offs[:, :, 2])
+        e_z[ks] = altitude_error(seg[:, :, 2], alt, offs[..., 2])
         viol.update(seg)
         if m:
             vc = blk_refs[:m, :, :2]
@@ -122,16 +128,16 @@ def simulate(
         cmd = ctl.command(t, state, reads, t - ages, ctl.links(t))
         state = step(state, cmd.refs, plant)
         hist.push(state)
-        blk_refs[fill] = cmd.refs
+        refs_c[:, fill] = cmd.refs.T
         blk_pxy[fill] = cmd.projected_xy
         blk_pz[fill] = cmd.projected_z
         blk_sat[fill] = cmd.saturated
         fill += 1
-        blk[fill] = state
+        blk_c[:, fill] = state.T
         fallbacks += cmd.fallbacks
         if fill == block or k == steps - 1:
             flush(k + 1, fill)
-            blk[0] = state
+            blk_c[:, 0] = state.T
             fill = 0
             if progress is not None:
                 progress(block if k < steps - 1 else (steps % block or block))
