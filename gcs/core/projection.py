@@ -28,7 +28,9 @@ climb acceleration overshoot by up to 8 %).
 
 from __future__ import annotations
 
+import cmath
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -73,7 +75,14 @@ CANNOT_ENFORCE = {
 }
 """What each projection cannot guarantee on the realised next state (details.json)."""
 
-_TO_COMPLEX = np.array([1.0, 1.0j])
+
+def as_complex(xy: np.ndarray) -> np.ndarray:
+    """x + iy (n,) of an (n, 2) array (built in place: a complex matmul would reach
+    for a threaded BLAS, whose spinning workers slow every later call on a loaded host)."""
+    out = np.empty(xy.shape[0], dtype=complex)
+    out.real = xy[:, 0]
+    out.imag = xy[:, 1]
+    return out
 
 
 def project_tangential(
@@ -91,15 +100,21 @@ def project_tangential(
     Below ``eps`` m/s the heading is undefined and only the speed band applies.
     """
     g = np.asarray(g, dtype=float) if np.ndim(g) else float(g)
-    vz = v @ _TO_COMPLEX
-    wz = vz + g * (u @ _TO_COMPLEX)
+    vz = as_complex(v)
+    wz = as_complex(u)
+    wz *= g
+    wz += vz
     lo, hi = speed_band(np.abs(vz), lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
     w_new, ok = project_polar(vz, wz, lo, hi, lim.omega_min * dt, lim.omega_max * dt, eps)
     if ok.all():
         return u, ~ok
-    u_c = (w_new - vz) / g
-    u_new = np.where(ok[:, None], u, np.stack([u_c.real, u_c.imag], axis=1))
-    changed = ~ok & np.any(u_new != u, axis=1)
+    u_c = w_new - vz
+    u_c /= g
+    u_new = u_c.view(np.float64).reshape(-1, 2)  # (re, im) pairs, no copy
+    np.copyto(u_new, u, where=ok[:, None])
+    ne = u_new != u
+    changed = ne[:, 0] | ne[:, 1]
+    changed &= ~ok
     return u_new, changed
 
 
@@ -111,7 +126,60 @@ def project_polar(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
     Inside the sector the nearest point is the radial clip of |w|; outside it, the
     nearest point of the nearer boundary ray, at radius |w|·cos(δ − β) clipped to the
     band. Below ``eps`` m/s the heading is undefined and only the speed band applies.
+
+    With scalar angle bounds around 0 spanning less than π (every mission: ±ω Δt) the
+    nearest point is found without mod, cos or exp (:func:`_project_wedge`; the same
+    point up to rounding); otherwise by angles (:func:`_project_angles`).
     """
+    scalar = _scalar(ang_lo) and _scalar(ang_hi)
+    if scalar and ang_lo <= 0.0 <= ang_hi and ang_hi - ang_lo < math.pi:
+        return _project_wedge(vz, wz, lo, hi, float(ang_lo), float(ang_hi), eps)
+    return _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps)
+
+
+def _scalar(x) -> bool:
+    return isinstance(x, float | int) or np.ndim(x) == 0
+
+
+@lru_cache(maxsize=64)
+def _wedge_rays(ang_lo: float, ang_hi: float) -> tuple[complex, complex, complex]:
+    """e^{iβ} of the two boundary rays and e^{−iμ} of the sector's mid-line μ."""
+    mid = 0.5 * (ang_lo + ang_hi)
+    return cmath.exp(1j * ang_lo), cmath.exp(1j * ang_hi), cmath.exp(-1j * mid)
+
+
+def _project_wedge(vz, wz, lo, hi, ang_lo: float, ang_hi: float, eps: float):
+    """:func:`project_polar` for scalar bounds ang_lo ≤ 0 ≤ ang_hi, ang_hi − ang_lo < π.
+
+    With q = w·v̄ (w relative to v's heading, δ = arg q), the sector test is the one of
+    :func:`_project_angles` (so both classify every w alike). Outside, the nearer ray is
+    the one on q's side of the mid-line, and the radius along the ray direction d is
+    Re(w d̄) = |w| cos(δ − β): no mod, cos or exp.
+    """
+    e_lo, e_hi, e_mid = _wedge_rays(ang_lo, ang_hi)
+    speed = np.abs(vz)
+    rho = np.abs(wz)
+    q = wz * vz.conj()
+    delta = np.arctan2(q.imag, q.real)  # = np.angle(q); the sector test of _project_angles
+    in_sector = (delta <= ang_hi) & (delta >= ang_lo)
+    ok = (rho <= hi) & (rho >= lo) & in_sector
+    if ok.all():
+        return wz, ok
+    undefined = speed < eps  # no heading: keep w's own direction (or +x at rest)
+    ray = np.where((q * e_mid).imag >= 0.0, e_hi, e_lo)
+    vhat = vz / np.where(undefined, 1.0, speed)
+    # inside the sector (or with no heading) the direction is w's own
+    keep_dir = in_sector | undefined
+    w_dir = np.where(rho > 0, wz / np.where(rho > 0, rho, 1.0), np.where(undefined, 1.0, vhat))
+    direction = np.where(keep_dir, w_dir, vhat * ray)
+    radial = np.where(keep_dir, rho, (wz * direction.conj()).real)
+    r_new = np.minimum(np.maximum(radial, lo), hi)
+    w_new = np.where(ok, wz, r_new * direction)
+    return w_new, ok
+
+
+def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
+    """The general :func:`project_polar`, by angles (any bounds)."""
     speed = np.abs(vz)
     rho = np.abs(wz)
     free_heading = np.asarray(ang_hi - ang_lo) >= TWO_PI
