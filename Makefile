@@ -45,16 +45,19 @@ measure:
 	python3 benchmarks/measure_readme.py --fresh-clone
 
 # lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
-# `make test`: ruff, the layer contracts and every test not marked slow (about 4 minutes on
-# a quiet 2-core machine); `make test-slow`: the long network flights, MQTT and daemon
-# tests (about 6 minutes); CI (.ci/run) runs both, so every test runs on every change.
+# `make test`: ruff, the layer contracts and every test not marked slow, one pytest worker
+# per core (pytest-xdist; 2:32 on a quiet 2-core machine, 4:33 with one worker);
+# `make test-slow`: the long network flights, MQTT and daemon tests (3:45 quiet, 2
+# workers). CI (.ci/run) runs both, so every test runs on every change. PYTEST_WORKERS=0
+# runs in one process.
+PYTEST_WORKERS ?= auto
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n $(PYTEST_WORKERS)
 
 test-slow: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow -n $(PYTEST_WORKERS)
 
 test-all: test test-slow
 
