@@ -135,8 +135,12 @@ async def until_connected(bridge: MqttBridge) -> None:
             await asyncio.sleep(0.05)
 
 
-async def collect(s: MqttSettings, topic: str, seconds: float) -> list[tuple[str, bytes]]:
-    got = []
+async def collect(
+    s: MqttSettings, topic: str, seconds: float, got: list | None = None
+) -> list[tuple[str, bytes]]:
+    """Messages on ``topic`` for at most ``seconds``, appended to ``got`` as they come (so a
+    caller may stop the collection, by cancelling it, once it has what it waits for)."""
+    got = [] if got is None else got
     async with s.client(f"probe-{uuid.uuid4().hex[:8]}") as c:
         await c.subscribe(topic, qos=1)
         with contextlib.suppress(TimeoutError):
@@ -159,7 +163,10 @@ def test_roles_operator_uploads_daemon_publishes_others_cannot(broker, accounts)
         async with asyncio.TaskGroup() as tg:
             task = tg.create_task(bridge.run(), name="bridge")
             await until_connected(bridge)
-            watch = tg.create_task(collect(monitor, f"formation/{fleet}/#", 8.0))
+            # collected until the daemon's ack of the operator's upload has come (a fixed
+            # window lost it on a loaded machine, where the refusals before took longer)
+            seen: list[tuple[str, bytes]] = []
+            watch = tg.create_task(collect(monitor, f"formation/{fleet}/#", 120.0, seen))
             await asyncio.sleep(0.5)
             # anonymous and a wrong password are refused at login
             with pytest.raises(UploadError, match=r"(?i)not authori[sz]ed|refused"):
@@ -185,7 +192,14 @@ def test_roles_operator_uploads_daemon_publishes_others_cannot(broker, accounts)
             out["operator_ack"] = await upload(
                 text.encode(), timeout=10, settings=settings(port, fleet, "operator", accounts)
             )
-            out["monitor"] = await watch
+            async with asyncio.timeout(30):
+                while not any(  # noqa: ASYNC110 - the collector's list, polled briefly
+                    t.endswith("/mission/ack") and b"operator-mission" in p for t, p in seen
+                ):
+                    await asyncio.sleep(0.05)
+            await asyncio.sleep(0.5)  # anything else still in flight (none expected)
+            watch.cancel()
+            out["monitor"] = seen
             task.cancel()
 
     asyncio.run(scenario())
