@@ -18,7 +18,9 @@ from gcs.core.scenario import with_overrides
 from gcs.service.mqtt import MqttSettings
 from gcs.service.upload import upload
 
-pytestmark = pytest.mark.slow
+# wall-clock flights against a real broker: under busy 2 with two pytest workers one took
+# longer than the 120 s default (the thread timeout then ends the whole worker)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(360)]
 SPEED = 3.0
 TELEMETRY_KEYS = {
     "t_s",

@@ -39,7 +39,8 @@ from gcs.core.scenario import with_overrides
 from gcs.service.mqtt import DEFAULT_MAX_UPLOAD_BYTES, MqttSettings
 from gcs.service.upload import upload
 
-pytestmark = pytest.mark.slow
+# long wall-clock flights: bounded above the 120 s default for a loaded machine
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 DT = 0.2
 SPEED = 1.0
 SETPOINT_MSGID = 84  # SET_POSITION_TARGET_LOCAL_NED

@@ -13,7 +13,8 @@ from pymavlink import mavutil
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "missions" / "paper-section4.yaml"
 
-pytestmark = pytest.mark.slow
+# long wall-clock flights: bounded above the 120 s default for a loaded machine
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 
 def test_sigint_commands_hold_before_the_service_exits(tmp_path):

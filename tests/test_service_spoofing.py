@@ -34,7 +34,8 @@ from protocol.messages import (
 )
 from protocol.udp import Datagram
 
-pytestmark = pytest.mark.slow
+# long wall-clock flights: bounded above the 120 s default for a loaded machine
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 SPEED = 3.0
 DURATION = 22.0
