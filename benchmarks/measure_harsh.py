@@ -26,7 +26,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from measure_readme import LoadSampler
+from measure_readme import LoadSampler, short_commit
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = "missions/paper-section4.yaml"
@@ -82,13 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="also write the runs as JSON")
     args = ap.parse_args(argv)
     runs = args.runs or [parse_run(r) for r in README_RUNS]
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=False,
-    ).stdout.strip()
+    commit = short_commit(ROOT, check=False)
     print(
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, commit {commit}, nproc {os.cpu_count()}, "
         f"Python {platform.python_version()}, load before {os.getloadavg()[0]:.1f}, "

@@ -40,6 +40,17 @@ RECONFIGURE = "missions/paper-reconfigure.yaml"
 LIMITS = ("speed", "accel", "heading_rate", "climb_rate", "climb_accel")
 
 
+def short_commit(cwd: Path, check: bool = True) -> str:
+    """The short hash of HEAD in ``cwd``."""
+    return subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        check=check,
+    ).stdout.strip()
+
+
 class LoadSampler:
     """Samples the 1-minute load average every ``period`` seconds in a daemon thread."""
 
@@ -110,13 +121,7 @@ def measure(args) -> dict:
         log_dir = out
         env["PYTHONPATH"] = str(ROOT)
     log_dir.mkdir(parents=True, exist_ok=True)
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"],
-        cwd=work,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout.strip()
+    commit = short_commit(work)
     print(f"measuring in {work} (commit {commit})", flush=True)
     steps: dict[str, float | None] = {}
     with LoadSampler() as load:
