@@ -144,6 +144,9 @@ ENUMS: tuple[EnumSpec, ...] = (
             "SET_MESSAGE_INTERVAL",
             "REQUEST_MESSAGE",
             "REQUEST_AUTOPILOT_CAPABILITIES",
+            "GUIDED_CHANGE_SPEED",
+            "GUIDED_CHANGE_ALTITUDE",
+            "GUIDED_CHANGE_HEADING",
         ),
     ),
     EnumSpec(

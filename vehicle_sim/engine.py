@@ -34,10 +34,11 @@ from fcbase.errors import ConfigError
 from gcs.core.scenario import Scenario
 from protocol.clock import SimClock
 from protocol.codec import Decoder, Encoder
-from protocol.enums import MavSeverity
+from protocol.enums import MavCmd, MavSeverity
 from protocol.geo import LocalFrame
-from protocol.messages import Message, SetPositionTargetLocalNed, Statustext
+from protocol.messages import CommandInt, Message, SetPositionTargetLocalNed, Statustext
 from protocol.signing import Signer, SigningKey, SigningState, Verifier
+from vehicle_sim.ardupilot import ArduPilotPersonality, parse_autopilots
 from vehicle_sim.autopilot import Autopilot
 from vehicle_sim.budget import Rejections, RxBudget, WorkBudget
 from vehicle_sim.fleet import Fleet
@@ -70,6 +71,11 @@ MAX_HELD_PER_VEHICLE = 64
 PX4_DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (Zurich), lat°, lon°, m AMSL: the default fleet origin."""
 
+_PLANE_REFERENCE_COMMANDS = (
+    MavCmd.GUIDED_CHANGE_SPEED,
+    MavCmd.GUIDED_CHANGE_HEADING,
+    MavCmd.GUIDED_CHANGE_ALTITUDE,
+)
 _MAX_DATAGRAM = 1200
 _REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one vehicle
 
@@ -104,6 +110,8 @@ class FleetConfig:
     signing_link_id: int = 0
     signing_state: str | os.PathLike[str] | None = None
     rx_budget: RxBudget | None = field(default_factory=RxBudget)
+    autopilots: tuple[str, ...] = ()
+    """Per vehicle ``px4`` or ``ardupilot`` (:mod:`vehicle_sim.ardupilot`); empty: all PX4."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.count <= 10_000:
@@ -123,6 +131,11 @@ class FleetConfig:
             raise ConfigError("signing_key must be a protocol.signing.SigningKey (load_key)")
         if not 0 <= self.signing_link_id <= 255:
             raise ConfigError("signing_link_id must be 0..255")
+        if self.autopilots:
+            try:
+                parse_autopilots(self.autopilots, self.count)
+            except ValueError as err:
+                raise ConfigError(str(err)) from None
 
     @classmethod
     def from_scenario(
@@ -136,6 +149,7 @@ class FleetConfig:
             dt=sc.dt,
             sysids=tuple(sc.vehicle_ids),
             initial_state=np.array(sc.initial_state),
+            **({"autopilots": sc.autopilots} if sc.autopilots and "autopilots" not in kw else {}),
             **kw,  # type: ignore[arg-type]
         )
 
@@ -347,6 +361,11 @@ class SitlEngine:
             notify=self.notify,
             rejections=self.rejections,
         )
+        self.personality: ArduPilotPersonality | None = None
+        ardupilot = np.array([a == "ardupilot" for a in config.autopilots or ("px4",) * n])
+        if ardupilot.any():
+            self.personality = ArduPilotPersonality(ardupilot, prof.can_hover, self.surface)
+            self.surface.personality = self.telemetry.personality = self.personality
         self.params.getters["MAV_SYS_ID"] = lambda k: float(self.sysids[k])
         for name, key in COUNTER_PARAMS.items():
             col = Counter.NAMES.index(key)
@@ -491,12 +510,9 @@ class SitlEngine:
             if budget is not None and not budget.admit_message(k, peer, now):
                 rej.add(k, "budget_messages", len(msgs) - i)
                 break
-            if (
-                ls is not None
-                and isinstance(m, SetPositionTargetLocalNed)
-                and m.target_system in (0, int(self.sysids[k]))
-            ):
-                step_for = self._step_of_ms(m.time_boot_ms)
+            stamp = self._lockstep_stamp(k, m) if ls is not None else None
+            if ls is not None and stamp is not None:
+                step_for = self._step_of_ms(stamp)
                 ahead = step_for - self.clock.step
                 if 0 < ahead <= MAX_HOLD_STEPS and len(self._held) < MAX_HELD_PER_VEHICLE * self.n:
                     ls.received(k, step_for, self.clock.step)
@@ -546,6 +562,25 @@ class SitlEngine:
         ms += (now_ms - ms + 0x80000000) // 0x100000000 * 0x100000000
         return round(ms * 1e-3 / self.clock.dt)
 
+    def _lockstep_stamp(self, k: int, m: Message) -> int | None:
+        """The step stamp (ms) of a reference to vehicle k that lockstep waits for, or None:
+        SET_POSITION_TARGET_LOCAL_NED's ``time_boot_ms``; for an ArduPilot Plane also an
+        ArduPlane GUIDED_CHANGE_* COMMAND_INT's ``x`` (:mod:`protocol.dialect`)."""
+        ours = (0, int(self.sysids[k]))
+        if isinstance(m, SetPositionTargetLocalNed):
+            return m.time_boot_ms if m.target_system in ours else None
+        p = self.personality
+        if (
+            isinstance(m, CommandInt)
+            and p is not None
+            and p.on[k]
+            and not p.copter
+            and m.command in _PLANE_REFERENCE_COMMANDS
+            and m.target_system in ours
+        ):
+            return m.x
+        return None
+
     def lockstep_missing(self) -> np.ndarray:
         """Vehicles whose setpoint for the coming step has not arrived (empty: step now)."""
         if self.lockstep is None:
@@ -575,6 +610,8 @@ class SitlEngine:
         if self._held:
             self._release_held()
         t = clock.now()
+        if self.personality is not None:
+            self.personality.before_step(t)
         self.autopilot.before_step(t)
         ev = self.fleet.integrate(t)
         clock.advance()

@@ -101,6 +101,9 @@ class Fleet:
         self.sp_pos = np.zeros((n, 3))
         self.sp_vel = np.zeros((n, 3))
         self.sp_time = np.full(n, -np.inf)
+        self.px4_failsafe = np.ones(n, dtype=bool)
+        """PX4's offboard-loss failsafe applies (False: an ArduPilot vehicle, which has its
+        own guided timeout, :mod:`vehicle_sim.ardupilot`)."""
         v = self.state[:, 3:5]
         self.yaw = np.where(np.hypot(v[:, 0], v[:, 1]) > 0.1, np.arctan2(v[:, 0], v[:, 1]), 0.0)
         self.yaw_target = self.yaw.copy()
@@ -147,7 +150,7 @@ class Fleet:
     # -- events before a step --------------------------------------------------------
     def offboard_lost(self, t: float) -> np.ndarray:
         """Vehicles in OFFBOARD whose last setpoint is older than COM_OF_LOSS_T at time t."""
-        off = self.mode == _M_OFFBOARD
+        off = (self.mode == _M_OFFBOARD) & self.px4_failsafe
         if not off.any():
             return _EMPTY
         late = (t - self.sp_time) > self.params.array("COM_OF_LOSS_T")

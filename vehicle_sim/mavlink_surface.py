@@ -236,6 +236,9 @@ class MavlinkSurface:
         self.counts = counts
         self.notify = notify
         self._refused_at = np.full(len(sysids), -np.inf)
+        self.personality = None
+        """An :class:`vehicle_sim.ardupilot.ArduPilotPersonality` when some vehicles are
+        ArduPilot: it answers first for them (None from it: the handling below)."""
         self._param_refused_at = np.full(len(sysids), -np.inf)
         self._handlers: dict[type, Callable[[int, Message], list[Reply]]] = {
             CommandLong: self._command,
@@ -278,6 +281,11 @@ class MavlinkSurface:
         if not self.addressed_to_us(k, msg):
             self.counts[k, Counter.OTHER_SYS] += 1
             return []
+        p = self.personality
+        if p is not None and p.on[k]:
+            replies = p.handle(k, msg)
+            if replies is not None:
+                return replies
         h = self._handlers.get(type(msg))
         return h(k, msg) if h is not None else []
 

@@ -161,6 +161,9 @@ class Telemetry:
         self.frame = frame
         self.sysids = np.asarray(sysids, dtype=np.int64)
         self.mav_type = mav_type
+        self.personality = None
+        """Set to a :class:`vehicle_sim.ardupilot.ArduPilotPersonality` when some vehicles
+        are ArduPilot: their HEARTBEAT says so."""
         self.now = now
         self.mission_state = mission_state
         self.rx_counts = rx_counts
@@ -278,11 +281,15 @@ class Telemetry:
         base = BASE_MODE_FLAGS[mode].astype(np.int64) | np.where(
             armed, int(MavModeFlag.SAFETY_ARMED), 0
         )
+        autopilot: object = int(MavAutopilot.PX4)
+        custom = CUSTOM_MODE[mode]
+        if self.personality is not None:
+            autopilot, custom = self.personality.heartbeat(idx, mode, custom)
         return {
             "type": self.mav_type,
-            "autopilot": int(MavAutopilot.PX4),
+            "autopilot": autopilot,
             "base_mode": base,
-            "custom_mode": CUSTOM_MODE[mode],
+            "custom_mode": custom,
             "system_status": np.where(armed, int(MavState.ACTIVE), int(MavState.STANDBY)),
             "mavlink_version": 3,
         }

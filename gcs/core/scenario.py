@@ -212,6 +212,9 @@ class Scenario:
     """None means the mode's default (tangential for corrected, paper for paper mode)."""
     seed: int = 0
     description: str = ""
+    autopilots: tuple[str, ...] = ()
+    """Per vehicle ``px4`` or ``ardupilot``: the firmware the simulated vehicles behave as
+    (empty: all PX4). Only the simulator reads it; the service detects each vehicle's."""
     min_altitude: float = 0.0
     """The mission's altitude floor (``safety.min_altitude``, m above the ground of each
     vehicle's home): the service never sends an altitude setpoint below it."""

@@ -153,6 +153,7 @@ def compile_mission(spec: MissionSpec, source: str) -> Scenario:
         name=spec.name,
         source=source,
         vehicle_ids=ids,
+        autopilots=tuple(v.autopilot for v in spec.fleet.vehicles),
         profile=spec.fleet.profile,
         initial_state=initial_state,
         formations=formations,

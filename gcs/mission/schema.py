@@ -74,6 +74,9 @@ class VehicleSpec(_Model):
     heading_deg: Finite
     """Degrees, counter-clockwise from +x."""
     climb_rate: Speed = 0.0
+    autopilot: Literal["px4", "ardupilot"] = "px4"
+    """The firmware the simulated vehicle behaves as (vehicle_sim); the service detects it
+    from the HEARTBEAT, whatever the mission says."""
 
 
 MAX_VEHICLES = 255
