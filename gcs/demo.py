@@ -36,6 +36,7 @@ from gcs.service.service import FormationService, ServiceOptions
 from gcs.service.status import ServiceStatus
 from protocol.clock import SimClock
 from protocol.linkemu import LinkEmulator
+from vehicle_sim.ardupilot import parse_autopilots
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.server import SitlServer
 
@@ -66,6 +67,9 @@ class DemoOptions:
     fleet_params: dict[str, float] = field(default_factory=dict)
     """SITL parameters for every vehicle, e.g. ``{"SIM_CLAMP_SP": 0}``: pass setpoints to
     Eq. 5 unclamped, so the fleet is exactly the offline simulator's plant."""
+    autopilot: str | None = None
+    """Firmware of the simulated vehicles: ``px4``, ``ardupilot``, ``mixed`` (alternating,
+    PX4 first); None: what the mission says per vehicle (PX4 by default)."""
     lockstep_hold: bool = True
     """See :attr:`ServiceOptions.lockstep_hold` (off for long emulated delays)."""
     lockstep_timeout: float | None = None
@@ -185,6 +189,8 @@ async def fly(
     """
     clock = SimClock(sc.dt, speed=opt.pace)
     fleet_kw: dict = {"params": dict(opt.fleet_params)}
+    if opt.autopilot is not None:
+        fleet_kw["autopilots"] = parse_autopilots(opt.autopilot, sc.n)
     if opt.signing_key is not None:
         from protocol.signing import load_key
 

@@ -121,19 +121,37 @@ def dialect_of(autopilot: int | None, mav_type: int | None) -> Dialect | None:
 
 
 def heading_deg(v_east: np.ndarray, v_north: np.ndarray) -> np.ndarray:
-    """Course over ground (degrees clockwise from north, in [0, 360)) of ENU velocities."""
+    """Course over ground (degrees clockwise from north) of ENU velocities, in [0, 360)
+    also after the float32 rounding of the wire (359.99999 would round to 360: refused)."""
     h = np.degrees(np.arctan2(v_east, v_north)) % 360.0
-    return np.where(h >= 360.0, 0.0, h)  # -1e-17 % 360 is 360.0 in floating point
+    return np.where(np.asarray(h, dtype=np.float32) >= np.float32(360.0), 0.0, h)
+
+
+def float32_band(lo: float, hi: float) -> tuple[float, float]:
+    """[lo, hi] shrunk to the float32 values inside it: a value clipped into it stays
+    inside after the wire's float32 rounding."""
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    if float(lo32) < lo:
+        lo32 = np.nextafter(lo32, np.float32(np.inf))
+    if float(hi32) > hi:
+        hi32 = np.nextafter(hi32, np.float32(-np.inf))
+    return float(lo32), float(hi32)
 
 
 def plane_reference_fields(
-    refs: np.ndarray, home_up: np.ndarray, stamp_ms: int, accel_limit: np.ndarray
+    refs: np.ndarray,
+    home_up: np.ndarray,
+    stamp_ms: int,
+    accel_limit: np.ndarray,
+    speed_band: tuple[float, float],
 ) -> dict[MavCmd, dict[str, object]]:
     """COMMAND_INT fields of the three GUIDED_CHANGE_* commands for references (m, 3) ENU
     (v_xc east, v_yc north m/s, z_c m in the common frame), home heights ``home_up`` (m,)
     and centripetal acceleration limits ``accel_limit`` (m,) m/s²; ``stamp_ms`` is the
-    lockstep step stamp (goes in ``x``)."""
-    speed = np.hypot(refs[:, 0], refs[:, 1])
+    lockstep step stamp (goes in ``x``). The speed is sent inside ``speed_band`` (the
+    mission's [v_min, v_max]): ArduPlane refuses one outside its airspeed band and keeps
+    flying the old one, where PX4 (and the simulated vehicles' SIM_CLAMP_SP) clamp."""
+    speed = np.clip(np.hypot(refs[:, 0], refs[:, 1]), *float32_band(*speed_band))
     common = {"x": int(stamp_ms) & 0x7FFFFFFF, "frame": int(MavFrame.GLOBAL_RELATIVE_ALT)}
     return {
         MavCmd.GUIDED_CHANGE_SPEED: {

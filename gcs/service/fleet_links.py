@@ -16,7 +16,6 @@ no clock but the injected one.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
 from pathlib import Path
@@ -25,14 +24,21 @@ import numpy as np
 
 from fcbase.errors import ConfigError, LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
+from gcs.service import dialect as dialects
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from gcs.service.plausibility import GateBounds
 from protocol.clock import Clock
 from protocol.codec import BatchEncoder, Decoder, Encoder
+from protocol.dialect import Dialect, plane_reference_fields
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
 from protocol.geo import LocalFrame
-from protocol.messages import Heartbeat, HomePosition, LocalPositionNed, SetPositionTargetLocalNed
-from protocol.px4 import Px4Mode
+from protocol.messages import (
+    CommandInt,
+    Heartbeat,
+    HomePosition,
+    LocalPositionNed,
+    SetPositionTargetLocalNed,
+)
 from protocol.setpoint import SetpointKind
 from protocol.tlog import TlogWriter
 from protocol.udp import Inbox, UdpEndpoint
@@ -124,6 +130,13 @@ class FleetLinks:
             )
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
+        self._cmd_encoder = BatchEncoder(CommandInt, signer=self.signer)
+        self.lateral_accel = np.full(n, 50.0)
+        """ArduPlane GUIDED_CHANGE_HEADING param3, m/s² per vehicle (the service sets the
+        mission's v_max·ω_max)."""
+        self.speed_band = (0.0, math.inf)
+        """ArduPlane GUIDED_CHANGE_SPEED is sent inside it (the service sets the mission's
+        [v_min, v_max]; ArduPlane refuses a speed outside its airspeed band)."""
         self._sysids = np.array(self.vehicle_ids)
 
     # -- set-up ------------------------------------------------------------------------
@@ -218,8 +231,9 @@ class FleetLinks:
         )
 
     def offboard(self, i: int) -> bool:
-        """Vehicle i reports OFFBOARD mode."""
-        return self.links[i].status.mode == Px4Mode.OFFBOARD
+        """Vehicle i reports the mode it follows the service in (PX4 OFFBOARD, ArduPilot
+        GUIDED; :mod:`gcs.service.dialect`)."""
+        return dialects.engaged(self.links[i].status)
 
     def signing_problem(self, i: int) -> str | None:
         """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
@@ -244,15 +258,28 @@ class FleetLinks:
         home_up: np.ndarray,
         vertical: dict | None = None,
         climb_rate: bool = False,
+        climb_up: np.ndarray | None = None,
     ) -> None:
         """Send vehicles ``idx`` their references (rows of ``refs``, (n, 3) ENU: vx, vy m/s,
         altitude m) as SET_POSITION_TARGET_LOCAL_NED velocity + altitude setpoints in their
         own LOCAL_NED frame (home heights ``home_up``), stamped ``stamp_s`` (the step the
         setpoint is for, s): one vectorised encode for all of them. ``vertical``: the
         vertical field of the rows ``idx`` instead (``{"vz": ...}`` with ``climb_rate``: a
-        VELOCITY setpoint, gcs.core.climbrate)."""
+        VELOCITY setpoint, gcs.core.climbrate). ArduPilot vehicles get their own dialect's
+        form of the same references (:meth:`_send_ardupilot`; ``climb_up``: the rows'
+        climb rates, m/s up, for ArduCopter)."""
         if not idx.size:
             return
+        groups = dialects.split(self.links, idx)
+        px4 = groups.pop(Dialect.PX4, None)
+        if groups:
+            self._send_ardupilot(stamp_s, refs, idx, home_up, climb_up, groups)
+            if px4 is None:
+                return
+            keep = np.isin(idx, px4)
+            if vertical is not None:
+                vertical = {k: np.asarray(v)[keep] for k, v in vertical.items()}
+            idx = px4
         enc = self.encoder
         seq = (enc.seq + np.arange(idx.size)) & 0xFF
         enc.seq = enc.seq + idx.size
@@ -278,6 +305,65 @@ class FleetLinks:
         )
         for j, i in enumerate(idx.tolist()):
             self.links[i].send_frame(batch.frame(j))
+
+    def _send_ardupilot(self, stamp_s, refs, idx, home_up, climb_up, groups) -> None:
+        """ArduCopter velocity setpoints and ArduPlane GUIDED_CHANGE_* commands for the
+        ArduPilot ``groups`` (dialect -> vehicle indices, a subset of ``idx``)."""
+        stamp_ms = round(stamp_s * 1000) & 0xFFFFFFFF
+        enc = self.encoder
+        copters = groups.get(Dialect.ARDUCOPTER)
+        if copters is not None:
+            if climb_up is None:
+                raise ValueError("ArduCopter setpoints need the climb rates (climb_up)")
+            row = {i: j for j, i in enumerate(idx.tolist())}
+            up = np.asarray(climb_up)[[row[i] for i in copters.tolist()]]
+            seq = (enc.seq + np.arange(copters.size)) & 0xFF
+            enc.seq = enc.seq + copters.size
+            batch = self._sp_encoder.encode(
+                {
+                    "time_boot_ms": stamp_ms,
+                    "target_system": self._sysids[copters],
+                    "target_component": 1,
+                    **dialects.copter_fields(refs[copters], up),
+                },
+                system=GCS_SYSID,
+                component=GCS_COMPID,
+                seq=seq,
+                n=copters.size,
+                channels=copters,
+            )
+            for j, i in enumerate(copters.tolist()):
+                self.links[i].send_frame(batch.frame(j))
+        planes = groups.get(Dialect.ARDUPLANE)
+        if planes is not None:
+            fields = plane_reference_fields(
+                refs[planes],
+                home_up[planes],
+                stamp_ms,
+                self.lateral_accel[planes],
+                self.speed_band,
+            )
+            frames: list[list[bytes]] = [[] for _ in range(planes.size)]
+            for cmd in dialects.PLANE_ORDER:
+                seq = (enc.seq + np.arange(planes.size)) & 0xFF
+                enc.seq = enc.seq + planes.size
+                batch = self._cmd_encoder.encode(
+                    {
+                        "target_system": self._sysids[planes],
+                        "target_component": 1,
+                        "command": int(cmd),
+                        **fields[cmd],
+                    },
+                    system=GCS_SYSID,
+                    component=GCS_COMPID,
+                    seq=seq,
+                    n=planes.size,
+                    channels=planes,
+                )
+                for j in range(planes.size):
+                    frames[j].append(batch.frame(j))
+            for j, i in enumerate(planes.tolist()):
+                self.links[i].send_frames(frames[j])  # the three in one datagram
 
     # -- exchanges (tasks) -------------------------------------------------------------
     async def heartbeats(self) -> None:
@@ -360,9 +446,7 @@ class FleetLinks:
         """Ask vehicle i for OFFBOARD (a refusal or a timeout is logged, not raised)."""
         link = self.links[i]
         try:
-            ok = await link.set_mode(Px4Mode.OFFBOARD)
-            if not ok:
-                log.warning("vehicle %d refused OFFBOARD", link.expected_sysid)
+            await dialects.engage(link)
         except LinkTimeoutError as err:
             log.warning("%s", err)
 
@@ -376,9 +460,7 @@ class FleetLinks:
             return
 
         async def one(link: VehicleLink) -> None:
-            with contextlib.suppress(LinkTimeoutError):
-                if not await link.set_mode(Px4Mode.HOLD, timeout=0.3, retries=2):
-                    log.warning("vehicle %d refused HOLD", link.expected_sysid)
+            await dialects.hold(link, timeout=0.3, retries=2)
 
         try:
             async with asyncio.timeout(timeout):

@@ -26,6 +26,7 @@ import numpy as np
 
 from fcbase.errors import LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
+from gcs.service.dialect import ReferenceAcks
 from gcs.service.plausibility import (
     GateBounds,
     RebootDetector,
@@ -35,6 +36,7 @@ from gcs.service.plausibility import (
 )
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
+from protocol.dialect import PLANE_COMMANDS
 from protocol.enums import MavCmd, MavResult
 from protocol.geo import LocalFrame
 from protocol.messages import (
@@ -69,6 +71,11 @@ class VehicleStatus:
     sysid: int | None = None
     last_heartbeat: float = -math.inf
     mode: Px4Mode | None = None
+    autopilot: int | None = None
+    """HEARTBEAT ``autopilot`` and ``type`` and ``custom_mode``: the vehicle's dialect
+    (:mod:`gcs.service.dialect`) and its mode in that dialect."""
+    mav_type: int | None = None
+    custom_mode: int | None = None
     armed: bool = False
     home_lla: tuple[float, float, float] | None = None
     home_enu: np.ndarray | None = None  # home in the common frame, (3,) ENU metres
@@ -126,6 +133,8 @@ class VehicleLink:
         self._acks: dict[tuple[int, int, int], asyncio.Future[CommandAck]] = {}
         self._busy: dict[tuple[int, int, int], asyncio.Lock] = {}
         self.unmatched_acks = 0
+        self.reference_acks = ReferenceAcks()
+        """ACKs of the ArduPlane reference commands (sent without waiting for them)."""
         """COMMAND_ACKs for no command outstanding under their (command, sysid, compid)."""
         self._ts_pending: dict[int, float] = {}
         self.other_sysid = 0
@@ -264,6 +273,7 @@ class VehicleLink:
             st.sysid = msg.src_system
             st.last_heartbeat = now
             st.mode = decode_custom_mode(msg.custom_mode)
+            st.autopilot, st.mav_type, st.custom_mode = msg.autopilot, msg.type, msg.custom_mode
             st.armed = bool(msg.base_mode & ARMED_FLAG)
         elif isinstance(msg, LocalPositionNed):
             if msg.src_component != AUTOPILOT_COMPID:
@@ -283,7 +293,9 @@ class VehicleLink:
         elif isinstance(msg, CommandAck):
             # the ACK's source is the command's target: that triple names the command
             fut = self._acks.get((msg.command, msg.src_system, msg.src_component))
-            if fut is None or fut.done():
+            if fut is None and msg.command in PLANE_COMMANDS:
+                self.reference_acks.add(msg.result)  # fire-and-forget references
+            elif fut is None or fut.done():
                 self.unmatched_acks += 1
             elif msg.result != MavResult.IN_PROGRESS:
                 fut.set_result(msg)
@@ -422,6 +434,15 @@ class VehicleLink:
         if self.tlog is not None and self.unix_time is not None:
             self.tlog.write_frame(data, self.unix_time())
         self.endpoint.send(data)
+
+    def send_frames(self, frames: list[bytes]) -> None:
+        """Send already encoded frames in one datagram (each logged as its own frame): a
+        reference that takes several messages (ArduPlane's three GUIDED_CHANGE_*) arrives
+        whole, so a lockstep vehicle never steps on part of it."""
+        if self.tlog is not None and self.unix_time is not None:
+            for data in frames:
+                self.tlog.write_frame(data, self.unix_time())
+        self.endpoint.send(b"".join(frames))
 
     def send_timesync(self) -> None:
         now = self.clock.now()

@@ -21,6 +21,7 @@ import numpy as np
 
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
 from gcs.core.result import RunResult
+from gcs.service.dialect import dialect
 
 STALL_WARNING = 0.25
 """A gap between two control ticks (s, service clock) worth a warning: half of PX4's
@@ -58,6 +59,11 @@ class LinkStats:
         total = link.unique_frames + link.lost
         return {
             "sysid": link.expected_sysid,
+            "dialect": dialect(link.status).value,
+            "reference_acks": {
+                "accepted": link.reference_acks.accepted,
+                "refused": dict(link.reference_acks.refused),
+            },
             "position_samples": self.samples,
             "lost_estimate": link.lost,
             "loss_fraction": link.lost / total if total else 0.0,

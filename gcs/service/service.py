@@ -219,6 +219,14 @@ class FormationService:
             signing_state=options.signing_state,
         )
         """The vehicles' MAVLink links: set-up, exchanges, setpoints out."""
+        lim = scenario.limits
+        # ArduPlane's GUIDED_CHANGE_HEADING centripetal limit: the mission's at full speed
+        self.fleet.lateral_accel[:] = lim.v_max * max(abs(lim.omega_min), abs(lim.omega_max))
+        # ArduPlane refuses a speed outside its airspeed band: send the guard's band (none
+        # without the speed guard, for simulated planes whose band is set wide)
+        self.fleet.speed_band = (
+            (lim.v_min, lim.v_max) if options.guard_speed_band else (0.0, math.inf)
+        )
         self.tracks = TrackStore(n)
         self.health = LinkHealth(n, options.link_timeout, options.rejoin_after)
         self._stop = asyncio.Event()
@@ -386,8 +394,10 @@ class FormationService:
         idx = np.nonzero(send)[0]
         # stamped with the step the setpoint is for (lockstep: t + lead; else: sent at t)
         climb_rate, vertical = self.tick.wire(refs, idx, home_up)
+        # ArduCopter takes the altitude reference as the climb rate that reproduces it
+        climb_up = self.tick.form.climb_rates(refs[idx], self.tick.at[idx])
         self.fleet.send_setpoints(
-            t + self.pacer.stamp_lead, refs, idx, home_up, vertical, climb_rate
+            t + self.pacer.stamp_lead, refs, idx, home_up, vertical, climb_rate, climb_up
         )
         for i in idx.tolist() if engage else ():
             offboard = self.fleet.offboard(i)
