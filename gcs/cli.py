@@ -271,9 +271,13 @@ def cmd_demo(args) -> int:
         duration=args.duration,
         progress=not args.no_progress,
         signing_key=Path(args.signing_key) if args.signing_key else None,
+        autopilot=args.autopilot,
     )
     print(
-        f"flying {sc.name}: {sc.n} SITL vehicles, link emulator (delays x{args.delay_scale:g}, "
+        f"flying {sc.name}: {sc.n} SITL vehicles"
+        + (f" ({args.autopilot})" if args.autopilot else "")
+        + ",",
+        f"link emulator (delays x{args.delay_scale:g}, "
         f"loss {100 * args.loss:g} %), service in {args.mode or sc.mode} mode, "
         + (
             f"wall clock at {opt.pace:g}x real time"
@@ -284,7 +288,7 @@ def cmd_demo(args) -> int:
                 if opt.pace == float("inf")
                 else f"at most {opt.pace:g}x)"
             )
-        )
+        ),
     )
     held: list = []
 
@@ -922,6 +926,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=14640,
         metavar="PORT",
         help="first UDP port of the service, behind the link emulator (default: 14640)",
+    )
+    d.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot", "mixed"),
+        help="firmware the simulated vehicles behave as: PX4, ArduPilot (Copter or Plane by "
+        "the mission's profile) or mixed (alternating, PX4 first); default: what the "
+        "mission's vehicles say (PX4)",
     )
     d.add_argument(
         "--no-lockstep",
