@@ -24,6 +24,7 @@ from fcbase.errors import FormationError
 from protocol.clock import SimClock
 from protocol.signing import default_state_path, load_key
 from protocol.udp import parse_host_port
+from vehicle_sim.ardupilot import parse_autopilots
 from vehicle_sim.engine import PX4_DEFAULT_HOME, FleetConfig, SitlEngine
 from vehicle_sim.profiles import PROFILES
 from vehicle_sim.server import SitlServer
@@ -86,6 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--count", type=int, metavar="N", help="number of vehicles (default 1, or the mission's)"
     )
     p.add_argument("--profile", choices=sorted(PROFILES), help="vehicle kind (default multicopter)")
+    p.add_argument(
+        "--autopilot",
+        help="px4 (default), ardupilot (Copter or Plane by the profile; docs/sitl.md), mixed "
+        "(alternating, PX4 first) or one name per vehicle, comma-separated; with --mission "
+        "it overrides the mission's per-vehicle autopilot",
+    )
     p.add_argument(
         "--mission", metavar="FILE", help="mission YAML: spawn its fleet at its initial states"
     )
@@ -187,6 +194,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _autopilots(spec: str, n: int) -> tuple[str, ...]:
+    try:
+        return parse_autopilots(spec, n)
+    except ValueError as err:
+        raise FormationError(str(err)) from None
+
+
 def config_from_args(args: argparse.Namespace) -> FleetConfig:
     """The fleet described by parsed arguments; raises FormationError on bad input."""
     rates = dict(args.rate)
@@ -195,7 +209,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     state = None
     if key is not None:
         state = args.signing_state or default_state_path(args.signing_key, "sitl")
-    signing = {"signing_key": key, "signing_link_id": args.signing_link_id, "signing_state": state}
+    signing: dict = {
+        "signing_key": key,
+        "signing_link_id": args.signing_link_id,
+        "signing_state": state,
+    }
     if args.mission:
         from gcs.mission import load_mission
 
@@ -204,14 +222,18 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             raise FormationError(f"--count {args.count} but the mission has {sc.n} vehicles")
         if args.profile is not None and args.profile != sc.profile:
             raise FormationError(f"--profile {args.profile} but the mission is {sc.profile}")
+        if args.autopilot:
+            signing["autopilots"] = _autopilots(args.autopilot, sc.n)
         cfg = FleetConfig.from_scenario(
             sc, origin=args.home, rates_hz=rates, params=params, **signing
         )
         if args.dt is not None:
             raise FormationError("--dt cannot override a mission's dt")
         return cfg
+    count = args.count if args.count is not None else 1
     return FleetConfig(
-        count=args.count if args.count is not None else 1,
+        autopilots=_autopilots(args.autopilot, count) if args.autopilot else (),
+        count=count,
         profile=PROFILES[args.profile or "multicopter"],
         origin=args.home,
         dt=args.dt if args.dt is not None else 0.01,
