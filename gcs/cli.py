@@ -255,6 +255,7 @@ def cmd_demo(args) -> int:
 
     from gcs.demo import DemoOptions, fly
     from gcs.mission import load_mission
+    from gcs.web.options import http_companions
 
     sc = load_mission(args.mission)
     out = Path(args.out)
@@ -271,6 +272,7 @@ def cmd_demo(args) -> int:
         duration=args.duration,
         progress=not args.no_progress,
         signing_key=Path(args.signing_key) if args.signing_key else None,
+        companions=http_companions(args, out),
     )
     print(
         f"flying {sc.name}: {sc.n} SITL vehicles, link emulator (delays x{args.delay_scale:g}, "
@@ -415,6 +417,7 @@ def cmd_serve(args) -> int:
 
     from gcs.mission import load_mission
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
+    from gcs.web.options import http_companions
     from protocol.clock import ScaledClock, WallClock
 
     run_dir = Path(args.run_dir)
@@ -472,6 +475,7 @@ def cmd_serve(args) -> int:
         signing_key=args.signing_key,
         requested_speed=None if args.lockstep else args.speed,
         guard_speed_band=not args.no_speed_guard,
+        companions=http_companions(args, run_dir),
         **lockstep,
     )
     svc = FormationService(sc, opts, clock)
@@ -585,6 +589,8 @@ python -m gcs COMMAND --help describes each command; missions/README.md the miss
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from gcs.web.options import add_http_args
+
     p = argparse.ArgumentParser(
         prog="python -m gcs",
         description=textwrap.fill(
@@ -817,6 +823,7 @@ def build_parser() -> argparse.ArgumentParser:
         "realised speed stays inside it); only for simulated vehicles without a setpoint "
         "clamp (vehicle_sim --param SIM_CLAMP_SP=0), to reproduce the offline simulator",
     )
+    add_http_args(sv)
     sv.set_defaults(func=cmd_serve)
 
     up = command(
@@ -935,6 +942,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="sign every MAVLink frame between the vehicles and the service",
     )
     d.add_argument("--no-progress", action="store_true", help="do not draw the live progress")
+    add_http_args(d)
     d.set_defaults(func=cmd_demo)
     return p
 

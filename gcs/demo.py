@@ -66,6 +66,8 @@ class DemoOptions:
     fleet_params: dict[str, float] = field(default_factory=dict)
     """SITL parameters for every vehicle, e.g. ``{"SIM_CLAMP_SP": 0}``: pass setpoints to
     Eq. 5 unclamped, so the fleet is exactly the offline simulator's plant."""
+    companions: tuple = ()
+    """See :attr:`ServiceOptions.companions` (``gcs demo --http``: the live view)."""
     lockstep_hold: bool = True
     """See :attr:`ServiceOptions.lockstep_hold` (off for long emulated delays)."""
     lockstep_timeout: float | None = None
@@ -208,6 +210,7 @@ async def fly(
             lockstep_horizon=horizon,
             lockstep_timeout=opt.wait_bound,
             lockstep_hold=opt.lockstep_hold,
+            companions=opt.companions,
             # a lost setpoint leaves the previous one in force for a second step
             timing_robust=True if opt.emulate and opt.loss > 0 else None,
             requested_speed=opt.pace,

@@ -34,7 +34,6 @@ certificate (docs/mqtt.md).
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import json
 import logging
 import math
@@ -54,8 +53,7 @@ from urllib.parse import unquote, urlparse
 
 import aiomqtt
 
-from fcbase.errors import ConfigError, MissionError
-from gcs.mission import FlightConstraints
+from fcbase.errors import ConfigError
 from gcs.service.receiver import Connect, Upload, receiver_main
 
 log = logging.getLogger("gcs.mqtt")
@@ -66,8 +64,6 @@ DEFAULT_UPLOAD_TIMEOUT = 10.0
 """Seconds a validation may take before its worker is killed and the upload refused."""
 UPLOAD_QUEUE = 8
 """Uploads that may wait for validation; more are dropped and counted (``busy``)."""
-MAX_ACK_ERRORS = 50
-"""Errors listed in one ack (a 1000-vehicle upload has thousands)."""
 PASSWORD_ENV = "FORMATION_MQTT_PASSWORD"
 USERNAME_ENV = "FORMATION_MQTT_USERNAME"
 FLEET_NAME_MAX = 64
@@ -301,7 +297,7 @@ class MqttBridge:
     its own; cancel it. ``service`` is a :class:`gcs.service.service.FormationService`."""
 
     def __init__(self, settings: MqttSettings, service, *, seed: int = 0) -> None:
-        from gcs.service.validator import UploadValidator
+        from gcs.service.intake import MissionIntake
 
         self.s = settings
         self.svc = service
@@ -311,10 +307,17 @@ class MqttBridge:
         self.dropped = 0
         self.published = 0
         self.acks: list[dict] = []
-        self.uploads: Counter[str] = Counter()
+        self.intake = MissionIntake(
+            service,
+            max_upload_bytes=settings.max_upload_bytes,
+            upload_timeout=settings.upload_timeout,
+            allow_disconnected=settings.allow_disconnected,
+            upload_keys=settings.upload_keys,
+        )
+        self.uploads: Counter[str] = self.intake.uploads
         """Uploads by outcome: ``accepted`` or the kind of refusal (``too_large``,
         ``not_utf8``, ``unsigned``, ``bad_signature``, ``invalid``, ``fleet``)."""
-        self.validator = UploadValidator(settings.upload_timeout)
+        self.validator = self.intake.validator
         self.receiver: UploadReceiver | None = None
         self._queue: asyncio.Queue[Upload] = asyncio.Queue(maxsize=UPLOAD_QUEUE)
 
@@ -512,63 +515,9 @@ class MqttBridge:
             del self.acks[:-100]
             await self._pub(client, f"{self.s.prefix}/mission/ack", ack, qos=1)
 
-    def _refuse(self, base: dict, kind: str, errors: list[str]) -> dict:
-        self.uploads[kind] += 1
-        if len(errors) > MAX_ACK_ERRORS:  # the ack stays small whatever the upload was
-            more = len(errors) - MAX_ACK_ERRORS
-            errors = [*errors[:MAX_ACK_ERRORS], f"... and {more} more error(s)"]
-        log.warning("refused mission upload (%s): %s", kind, errors[0] if errors else "")
-        return base | {"errors": errors, "reason": kind}
-
     async def handle_upload(
         self, data: bytes | None, topic: str, *, digest: str | None = None, size: int | None = None
     ) -> dict:
-        """Check an uploaded mission (size and encoding here, the rest in the worker) and
-        hand it to the service; the ack to publish. Never raises for bad content.
-
-        ``data`` None: the upload of ``size`` bytes (hash ``digest``) was over the cap and
-        not kept (:class:`UploadReceiver`)."""
-        size = len(data) if data is not None else size
-        if digest is None:
-            digest = hashlib.sha256(data).hexdigest()
-        base = {"sha256": digest, "accepted": False, "mission": None, "errors": []}
-        cap = self.s.max_upload_bytes
-        if data is None or size > cap:
-            return self._refuse(
-                base,
-                "too_large",
-                [f"{topic}:0: (file): the upload is {size} bytes; at most {cap} are accepted"],
-            )
-        if self.s.upload_keys:
-            from gcs.service.signed import SignatureError, verify_upload
-
-            try:
-                data = verify_upload(data, self.s.upload_keys)
-            except SignatureError as err:
-                return self._refuse(base, err.kind, [f"{topic}:0: (file): {err}"])
-        try:
-            text = data.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            line = data.count(b"\n", 0, exc.start) + 1
-            return self._refuse(
-                base,
-                "not_utf8",
-                [
-                    f"{topic}:{line}: (file): the upload is not UTF-8 text (byte "
-                    f"0x{data[exc.start]:02x} at offset {exc.start})"
-                ],
-            )
-        flying = FlightConstraints.of(self.svc.scenario)
-        try:
-            sc = await self.validator.validate(
-                text, topic, allow_disconnected=self.s.allow_disconnected, flying=flying
-            )
-        except MissionError as err:
-            return self._refuse(base, "invalid", list(err.issues))
-        try:
-            at = self.svc.switch_mission(sc, text)
-        except ConfigError as err:
-            return self._refuse(base | {"mission": sc.name}, "fleet", [f"{topic}:0: fleet: {err}"])
-        self.uploads["accepted"] += 1
-        log.info("accepted mission %s from MQTT", sc.name)
-        return base | {"accepted": True, "mission": sc.name, "effective_at_s": at}
+        """Check an uploaded mission and hand it to the service
+        (:meth:`gcs.service.intake.MissionIntake.handle`); the ack to publish."""
+        return await self.intake.handle(data, topic, digest=digest, size=size)

@@ -66,7 +66,7 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
-from gcs.service.status import EdgeDelay, ServiceStatus, VehicleHealth
+from gcs.service.status import EVENTS_KEPT, EdgeDelay, ServiceStatus, VehicleHealth
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
@@ -162,6 +162,9 @@ class ServiceOptions:
     """Lockstep: longest wait (wall s) for a tick's telemetry; an expiry is an overrun."""
     requested_speed: float | None = None
     """The sim/wall speed asked for (for the achieved-speed warning); None: no check."""
+    companions: tuple = ()
+    """(name, factory) pairs: ``factory(service)`` is a coroutine run as task ``name`` in
+    the service's task group and cancelled when it stops (e.g. :mod:`gcs.web`)."""
     timing_robust: bool | None = None
     """Setpoints feasible also one step early or late or held two steps
     (:data:`CONTROLLER_OPTIONS`); None: on the wall clock, not in lockstep. ``gcs demo``
@@ -271,6 +274,8 @@ class FormationService:
         self.files = RunFiles(options.run_dir, self.unix_time)
         """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
+        self.held = False
+        """An operator's HOLD is in force: no vehicle is (re-)engaged until resumed."""
 
     # ------------------------------------------------------------------ read-only views
     @property
@@ -393,11 +398,11 @@ class FormationService:
             offboard = self.fleet.offboard(i)
             # a vehicle that left OFFBOARD during the mission: a failsafe
             self.rec.offboard_losses += int(
-                self.engaged[i] and not offboard and self.t0 is not None
+                self.engaged[i] and not offboard and self.t0 is not None and not self.held
             )
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
-            if not offboard and not busy and (opt.reengage or self.t0 is None):
+            if not offboard and not busy and not self.held and (opt.reengage or self.t0 is None):
                 assert self._tg is not None
                 self._engaging[i] = self._tg.create_task(self.fleet.engage(i), name=f"engage-{i}")
 
@@ -548,10 +553,16 @@ class FormationService:
                     else lk.lost / max(1, lk.unique_frames + lk.lost),
                     rejected=0 if lk is None else sum(lk.rejected.values()),
                     reboots=0 if lk is None else len(lk.reboot_times),
+                    mode=None if lk is None or lk.status.mode is None else lk.status.mode.name,
                 )
             )
         edges = []
+        leader, targets = None, ()
         if ctl is not None and tau is not None:
+            xi0 = ctl.reference.leader(np.array([tau]))[0]
+            leader = (float(xi0[0]), float(xi0[1]), float(xi0[2]))
+            tg = xi0 + sc.formations[sc.phase_at(tau).formation]
+            targets = tuple(map(tuple, tg.tolist()))
             e = ctl.edges
             ages = ctl.row_ages(tau)
             w = ctl.links(tau).weights[:, 0]
@@ -573,7 +584,29 @@ class FormationService:
             control_ticks=self.rec.ticks,
             overruns=self.rec.overruns,
             stopped_by=self.stopped_by,
+            operator_hold=self.held,
+            leader_m=leader,
+            targets_m=targets,
+            events=tuple(dict(e) for e in self.rec.events[-EVENTS_KEPT:]),
+            events_total=len(self.rec.events),
+            offboard_losses=self.rec.offboard_losses,
         )
+
+    async def operator_hold(self) -> None:
+        """HOLD every vehicle on an operator's request (bounded, :meth:`hold_all`); the
+        control loop goes on (lockstep fleets keep stepping) but engages no vehicle until
+        :meth:`operator_resume`. Leaving OFFBOARD is then not counted as a failsafe."""
+        self.held = True
+        self.rec.events.append({"t": self.mission_time(), "event": "operator-hold"})
+        log.warning("operator HOLD %s", self.when())
+        await self.hold_all()
+
+    def operator_resume(self) -> None:
+        """End an operator's HOLD: the next ticks engage OFFBOARD and fly the mission on."""
+        if self.held:
+            self.held = False
+            self.rec.events.append({"t": self.mission_time(), "event": "operator-resume"})
+            log.warning("operator resume %s", self.when())
 
     def alive_mask(self) -> np.ndarray:
         """(n,) link health now (see :class:`gcs.service.link.LinkHealth`)."""
@@ -718,6 +751,9 @@ class FormationService:
 
                         self.mqtt = MqttBridge(opt.mqtt, self)
                         background.append(tg.create_task(self.mqtt.run(), name="mqtt"))
+                    background += [
+                        tg.create_task(factory(self), name=name) for name, factory in opt.companions
+                    ]
                     fly = tg.create_task(self._fly(), name="control")
                     stop = tg.create_task(self._stop.wait(), name="stop-request")
                     await asyncio.wait((fly, stop), return_when=asyncio.FIRST_COMPLETED)

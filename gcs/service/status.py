@@ -16,6 +16,9 @@ from dataclasses import dataclass
 
 from gcs.service.recorder import MetricSample
 
+EVENTS_KEPT = 64
+"""Events a snapshot carries (:attr:`ServiceStatus.events`)."""
+
 
 @dataclass(frozen=True)
 class VehicleHealth:
@@ -34,6 +37,8 @@ class VehicleHealth:
     rejected: int
     """Telemetry refused by the plausibility gate, all kinds."""
     reboots: int
+    mode: str | None = None
+    """The flight mode its newest HEARTBEAT reports (``OFFBOARD``, ``HOLD``, ...), or None."""
 
     @property
     def heard(self) -> bool:
@@ -72,6 +77,20 @@ class ServiceStatus:
     control_ticks: int
     overruns: int
     stopped_by: str | None
+    operator_hold: bool = False
+    """An operator's HOLD is in force (:meth:`FormationService.operator_hold`)."""
+    leader_m: tuple[float, float, float] | None = None
+    """The virtual leader ξ_0 at mission time (None before takeover)."""
+    targets_m: tuple[tuple[float, float, float], ...] = ()
+    """Every vehicle's target ξ_0 + r_i in the formation in force, fleet order (empty
+    before takeover)."""
+    events: tuple[dict, ...] = ()
+    """The newest :data:`EVENTS_KEPT` events of the flight (link lost or rejoined, no
+    spanning tree, reboot, operator HOLD/resume), oldest first; ``t`` in mission time."""
+    events_total: int = 0
+    """Events so far (the index of ``events[-1]`` is ``events_total - 1``)."""
+    offboard_losses: int = 0
+    """Vehicles that left OFFBOARD during the mission without an operator's HOLD."""
 
     @property
     def vehicles_online(self) -> list[int]:

@@ -1,0 +1,205 @@
+"""What the page is sent: service snapshots cut to a bounded size (no I/O, no clock).
+
+:func:`frame` turns one :class:`~gcs.service.status.ServiceStatus` into the JSON-ready
+dict of an SSE ``frame`` event. Whatever the fleet's size it carries at most
+:data:`MAX_VEHICLES` vehicles (a fleet-order stride), :data:`MAX_EDGES` edges (those
+between the vehicles sent first), :data:`MAX_LINK_ROWS` links (the oldest first) and
+:data:`MAX_EVENTS` events; counts (modes, stale links, refusals) are of the whole fleet.
+Positions rounded to cm, so a 1000-vehicle frame stays under :data:`FRAME_BYTES_BOUND`.
+
+:class:`ErrorHistory` keeps the error series for a page opened mid-flight: at most
+``capacity`` points over the whole flight (halved, every other point dropped, when full).
+:class:`EventLog` turns consecutive snapshots into the operator's events (topology,
+phases (a new switching cycle), mission changes, failsafes, the service's own events, uploads).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, deque
+
+from gcs.service.status import ServiceStatus
+
+MAX_VEHICLES = 400
+MAX_EDGES = 800
+MAX_LINK_ROWS = 40
+MAX_EVENTS = 40
+FRAME_BYTES_BOUND = 64 * 1024
+"""A frame's JSON is below this at any fleet size (tests/test_web_http.py checks 1000)."""
+STALE_AGE_S = 0.5
+"""A link whose newest sample is older than this (s), or whose vehicle is out of its
+neighbours' sets, is drawn stale."""
+CONVERGED_M = 0.5
+"""The convergence line of the error plot: the summary's ``convergence_time_s`` is the
+first time the formation error stays below it."""
+
+
+def _r(x: float | None, k: int = 2) -> float | None:
+    """Rounded, JSON-safe (NaN and inf become None)."""
+    if x is None or not math.isfinite(x):
+        return None
+    return round(x, k)
+
+
+def _stride(n: int, cap: int) -> int:
+    return max(1, math.ceil(n / cap))
+
+
+def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> dict:
+    """The page's view of ``st`` (see the module docstring). ``events``: the newest
+    operator events (:class:`EventLog`); ``counters``: refused input by kind beyond the
+    snapshot's own (uploads)."""
+    vs = st.vehicles
+    n = len(vs)
+    step = _stride(n, MAX_VEHICLES)
+    shown = range(0, n, step)
+    targets = st.targets_m
+    vehicles = []
+    for i in shown:
+        v = vs[i]
+        p, u = v.position_m, v.velocity_mps
+        row = [v.sysid, int(v.alive), v.mode or ""]
+        if p is not None and u is not None:
+            row += [_r(p[0]), _r(p[1]), _r(p[2]), _r(u[0]), _r(u[1])]
+        else:
+            row += [None] * 5
+        if i < len(targets):
+            row += [_r(targets[i][0]), _r(targets[i][1]), _r(targets[i][2])]
+        else:
+            row += [None] * 3
+        vehicles.append(row)
+    age = {v.sysid: v.link_age_s for v in vs}
+    alive = {v.sysid: v.alive for v in vs}
+
+    def stale(sysid: int) -> bool:
+        a = age.get(sysid, math.inf)
+        return not alive.get(sysid, False) or not (a <= STALE_AGE_S)
+
+    sent = {vs[i].sysid for i in shown}
+    inner = [e for e in st.edges if e.src in sent and e.dst in sent]
+    edges = []
+    for e in inner[:: _stride(len(inner), MAX_EDGES)][:MAX_EDGES]:
+        # what the receiver's law sees: the emulated τ_ij, or older telemetry (as MQTT)
+        delay = max(e.delay_s, 0.0, age.get(e.src, 0.0))
+        edges.append([e.src, e.dst, _r(1e3 * delay, 1), int(stale(e.src))])
+    heard = [v for v in vs if math.isfinite(v.link_age_s)]
+    heard.sort(key=lambda v: (v.alive, -v.link_age_s))
+    links = [
+        [
+            v.sysid,
+            _r(1e3 * max(0.0, v.link_age_s), 1),
+            _r(100 * v.loss_fraction, 2),
+            v.rejected,
+            v.reboots,
+            int(stale(v.sysid)),
+        ]
+        for v in heard[:MAX_LINK_ROWS]
+    ]
+    m = st.metrics
+    refused = dict(st.telemetry_rejected)
+    refused["setpoints_guarded"] = st.setpoints_guarded
+    refused.update(counters)
+    return {
+        "now_s": _r(st.now_s, 3),
+        "mission": st.mission,
+        "flying": st.flying,
+        "mission_time_s": _r(st.mission_time_s, 2),
+        "phase_index": st.phase_index,
+        "topology": st.topology,
+        "hold": st.operator_hold,
+        "stopped_by": st.stopped_by,
+        "n": n,
+        "stride": step,
+        "vehicles": vehicles,
+        "leader": None if st.leader_m is None else [_r(x) for x in st.leader_m],
+        "edges": edges,
+        "edges_total": len(st.edges),
+        "links": links,
+        "stale_links": sum(stale(v.sysid) for v in vs),
+        "online": sum(v.alive for v in vs),
+        "modes": dict(Counter(v.mode or "unknown" for v in vs)),
+        "metrics": None
+        if m is None
+        else [_r(m.t_s, 3), _r(m.formation_error_m, 4), _r(m.velocity_error_mps, 4),
+              _r(m.altitude_error_m, 4)],
+        "refused": refused,
+        "control_ticks": st.control_ticks,
+        "overruns": st.overruns,
+        "offboard_losses": st.offboard_losses,
+        "events": events[-MAX_EVENTS:],
+    }  # fmt: skip
+
+
+class ErrorHistory:
+    """The error series at most ``capacity`` points long, covering the whole flight."""
+
+    def __init__(self, capacity: int = 1200) -> None:
+        self.capacity = capacity
+        self.points: list[list] = []
+        self._keep_every = 1
+        self._seen = 0
+
+    def add(self, point: list | None) -> None:
+        """A metrics point ``[t, ef, ev, ez]`` of a frame (ignored if None or not newer)."""
+        if point is None or point[0] is None:
+            return
+        if self.points and point[0] <= self.points[-1][0]:
+            return
+        self._seen += 1
+        if self._seen % self._keep_every:
+            return
+        self.points.append(point)
+        if len(self.points) > self.capacity:
+            self.points = self.points[::2]
+            self._keep_every *= 2
+
+
+class EventLog:
+    """The operator's events from consecutive snapshots, the newest ``keep`` of them."""
+
+    def __init__(self, keep: int = 200) -> None:
+        self.items: deque[dict] = deque(maxlen=keep)
+        self._prev: ServiceStatus | None = None
+        self._seen_total = 0
+
+    def add(self, t: float | None, kind: str, text: str) -> None:
+        self.items.append({"t": _r(t, 2), "kind": kind, "text": text})
+
+    def observe(self, st: ServiceStatus) -> None:
+        """Note what changed since the previous snapshot."""
+        prev, tau = self._prev, st.mission_time_s
+        self._prev = st
+        if prev is not None:
+            if st.mission != prev.mission:
+                self.add(tau, "mission", f"now flying mission {st.mission}")
+            if st.flying and not prev.flying:
+                self.add(tau, "phase", f"took over: flying {st.mission}")
+            # a phase brings its own switching cycle; the cycle's own switches (every
+            # dwell, often under a second) show in the header, not as events
+            if st.phase_index is not None and st.phase_index != prev.phase_index:
+                self.add(tau, "topology", f"phase {st.phase_index}: topology {st.topology}")
+            lost = st.offboard_losses - prev.offboard_losses
+            if lost > 0:
+                self.add(tau, "failsafe", f"{lost} vehicle(s) left OFFBOARD (failsafe)")
+        first = max(self._seen_total, st.events_total - len(st.events))
+        for k in range(first, st.events_total):
+            self.add(*_describe(st.events[k - (st.events_total - len(st.events))]))
+        self._seen_total = st.events_total
+
+
+def _describe(e: dict) -> tuple[float | None, str, str]:
+    """(t, kind, text) of one of the service's events."""
+    kind = str(e.get("event", "event"))
+    t = e.get("t")
+    t = t if isinstance(t, int | float) else None
+    if kind == "link":
+        state = "rejoined" if e.get("alive") else "lost"
+        return t, "topology", f"vehicle {e.get('vehicle')} {state}: neighbour sets changed"
+    if kind == "no-spanning-tree":
+        return t, "failsafe", "the live graphs lost their directed spanning tree"
+    if kind == "reboot":
+        return t, "failsafe", f"vehicle {e.get('vehicle')} rebooted"
+    if kind in ("operator-hold", "operator-resume"):
+        return t, "operator", "HOLD all" if kind == "operator-hold" else "resume"
+    rest = ", ".join(f"{k}={v}" for k, v in e.items() if k not in ("t", "event"))
+    return t, kind, f"{kind} {rest}".strip()
