@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 from collections import Counter, deque
 
+import numpy as np
+
 from gcs.service.status import ServiceStatus
 
 MAX_VEHICLES = 400
@@ -41,6 +43,10 @@ def _r(x: float | None, k: int = 2) -> float | None:
     return round(x, k)
 
 
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
 def _stride(n: int, cap: int) -> int:
     return max(1, math.ceil(n / cap))
 
@@ -54,20 +60,24 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
     step = _stride(n, MAX_VEHICLES)
     shown = range(0, n, step)
     targets = st.targets_m
-    vehicles = []
-    for i in shown:
-        v = vs[i]
-        p, u = v.position_m, v.velocity_mps
-        row = [v.sysid, int(v.alive), v.mode or ""]
-        if p is not None and u is not None:
-            row += [_r(p[0]), _r(p[1]), _r(p[2]), _r(u[0]), _r(u[1])]
-        else:
-            row += [None] * 5
-        if i < len(targets):
-            row += [_r(targets[i][0]), _r(targets[i][1]), _r(targets[i][2])]
-        else:
-            row += [None] * 3
-        vehicles.append(row)
+    nan3 = (math.nan, math.nan, math.nan)
+    rows = np.array(
+        [
+            (*(vs[i].position_m or nan3), *(vs[i].velocity_mps or nan3)[:2],
+             *(targets[i] if i < len(targets) else nan3))
+            for i in shown
+        ],
+        dtype=float,
+    ).reshape(-1, 8).round(2)  # fmt: skip
+    vehicles = [
+        [
+            vs[i].sysid,
+            int(vs[i].alive),
+            vs[i].mode or "",
+            *(x if math.isfinite(x) else None for x in row),
+        ]
+        for i, row in zip(shown, rows.tolist(), strict=True)
+    ]
     age = {v.sysid: v.link_age_s for v in vs}
     alive = {v.sysid: v.alive for v in vs}
 
@@ -83,7 +93,7 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
         delay = max(e.delay_s, 0.0, age.get(e.src, 0.0))
         edges.append([e.src, e.dst, _r(1e3 * delay, 1), int(stale(e.src))])
     heard = [v for v in vs if math.isfinite(v.link_age_s)]
-    heard.sort(key=lambda v: (v.alive, -v.link_age_s))
+    heard.sort(key=lambda v: (not stale(v.sysid), -v.link_age_s))  # stale, then oldest first
     links = [
         [
             v.sysid,

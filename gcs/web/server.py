@@ -127,8 +127,8 @@ class WebView:
         async def headers(request: web.Request, handler):
             try:
                 resp = await handler(request)
-            except web.HTTPException as exc:
-                resp = exc
+            except web.HTTPException as exc:  # aiohttp's own 404, 405, 413
+                resp = web.Response(status=exc.status, text=exc.text, headers=exc.headers)
             except (asyncio.CancelledError, ConnectionError):
                 raise
             except Exception:
