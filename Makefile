@@ -3,6 +3,8 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 OUT    ?= out/demo
+# the live view of `make demo`'s network step (docs/web.md); HTTP= turns it off
+HTTP   ?= 127.0.0.1:8765
 
 .PHONY: demo demo-install demo-offline demo-network measure test test-slow test-all lint bench clean
 
@@ -38,7 +40,7 @@ demo-offline: $(VENV)/.installed
 
 demo-network: $(VENV)/.installed
 	@echo "[3/3] network: six SITL vehicles, link emulator and formation service over loopback UDP, 150 s of mission asked at 3x real time (1 to 3 minutes)"
-	$(BIN)/python -m gcs demo --mission missions/paper-section4.yaml --out $(OUT)/network
+	$(BIN)/python -m gcs demo --mission missions/paper-section4.yaml --out $(OUT)/network $(if $(HTTP),--http $(HTTP))
 
 # Re-measure every figure README.md quotes (fresh clone, fresh venv, make demo split in steps).
 measure:

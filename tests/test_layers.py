@@ -103,3 +103,18 @@ def test_every_top_level_package_is_under_the_contracts_and_in_the_wheel():
     assert packages == layered
     included = cfg["tool"]["setuptools"]["packages"]["find"]["include"]
     assert {f"{p}*" for p in packages} <= set(included)
+
+
+def test_the_live_view_sits_above_the_service_and_ships_its_page():
+    """gcs.web reads the service; the service never imports it (it runs through
+    ServiceOptions.companions), and its static files are package data of the wheel."""
+    cfg = _config()
+    layers = next(c for c in cfg["tool"]["importlinter"]["contracts"] if c["id"] == "layers")
+    names = [layer.replace(" ", "") for layer in layers["layers"]]
+    assert names.index("gcs.demo|gcs.web") < names.index("vehicle_sim|gcs.offline|gcs.service")
+    graph = grimp.build_graph("gcs")
+    assert not graph.chain_exists(importer="gcs.service", imported="gcs.web", as_packages=True)
+    data = cfg["tool"]["setuptools"]["package-data"]["gcs.web"]
+    static = sorted(p.name for p in (ROOT / "gcs" / "web" / "static").iterdir())
+    assert static == ["app.js", "index.html", "style.css"]
+    assert {f"static/*{Path(n).suffix}" for n in static} <= set(data)

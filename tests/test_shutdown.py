@@ -220,6 +220,34 @@ def test_serve_with_mqtt_stops_on_sigterm_while_connecting(tmp_path):
     assert_run_written(run_dir, "SIGTERM")
 
 
+def test_serve_with_the_live_view_and_a_page_open_stops_on_sigterm(tmp_path):
+    """--http: the view is a task of the service; an open event stream does not hold the
+    exit up (the server closes within its own bound)."""
+    import urllib.request
+
+    base = free_port_block(6)
+    run_dir = tmp_path / "run"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    svc = serve(base, run_dir, "--http", f"127.0.0.1:{port}")
+    stream = None
+    try:
+        wait_for((run_dir / "flight.tlog").exists, 30, "started", svc)
+        stream = urllib.request.urlopen(f"http://127.0.0.1:{port}/api/stream", timeout=30)
+        assert stream.readline() == b"event: hello\n"
+        took, out, err = stop(svc, signal.SIGTERM)
+    finally:
+        kill(svc)
+        if stream is not None:
+            stream.close()
+    assert f"live view: http://127.0.0.1:{port}/ (operator token in {run_dir}/http-token)" in out
+    assert took < EXIT_BOUND, err[-3000:]
+    assert svc.returncode == 143, err[-3000:]
+    assert "stopped by SIGTERM before takeover" in out
+    assert_run_written(run_dir, "SIGTERM")
+
+
 def test_serve_with_the_broker_gone_stops_on_sigint(tmp_path):
     base = free_port_block(6)
     run_dir = tmp_path / "run"

@@ -221,7 +221,7 @@ function drawErrors() {
     ctx.fillText(`1e${d}`, 4, Y(10 ** d) + 4);
   }
   const ts = niceStep(t1 - t0, 6);
-  for (let t = Math.ceil(t0 / ts) * ts; t <= t1; t += ts) ctx.fillText(`${Math.round(t)} s`, X(t) - 8, c.height - 6);
+  for (let t = Math.ceil(t0 / ts) * ts; t <= t1; t += ts) ctx.fillText(`${fmt(t, ts < 1 ? 1 : 0)} s`, X(t) - 8, c.height - 6);
   ctx.strokeStyle = COLOURS.conv; ctx.setLineDash([5, 4]);
   ctx.beginPath(); ctx.moveTo(L, Y(view.conv)); ctx.lineTo(c.width - R, Y(view.conv)); ctx.stroke();
   ctx.setLineDash([]);
@@ -324,7 +324,7 @@ async function act(path, body) {
 
 async function hold() {
   const r = await act("/api/hold");
-  if (r && r.status === 200) say(`HOLD commanded: ${Object.entries(r.data.modes).map(([k, n]) => `${k} ${n}`).join(", ")}`);
+  if (r && r.status === 200) say("HOLD commanded to every vehicle (their modes: in the header)");
   else if (r && r.status !== 401) say(`HOLD refused (${r.status}): ${r.data.error || ""}`, true);
 }
 
