@@ -329,13 +329,14 @@ def test_the_event_log_takes_each_service_event_once_and_notes_changes():
         "vehicle 3 lost: neighbour sets changed",
     ]
     log.observe(st(200, mission="reconfigure", phase_index=2, offboard_losses=5))
-    texts = [e["text"] for e in log.items]
-    assert len(texts) == 3 + 64  # 197 events passed unseen: the 64 newest are taken once
-    assert texts[-1].startswith("vehicle 4 rejoined")
+    items = list(log.items)
+    # the changes first, then the 64 newest service events (136 passed unseen), each once
+    assert [e["kind"] for e in items[3:6]] == ["mission", "topology", "failsafe"]
+    assert items[5]["text"] == "2 vehicle(s) left OFFBOARD (failsafe)"
+    assert len(items) == 3 + 3 + 64
+    assert items[-1]["text"].startswith("vehicle 4 rejoined")
     log.observe(st(200, mission="reconfigure", phase_index=2, offboard_losses=5))
-    assert len(log.items) == 3 + 64 + 3
-    kinds = [e["kind"] for e in log.items][-3:]
-    assert kinds == ["mission", "topology", "failsafe"]
+    assert len(log.items) == 3 + 3 + 64  # nothing new
 
 
 def test_the_operator_token_comes_from_a_file_the_environment_or_is_made(tmp_path, caplog):
