@@ -10,6 +10,7 @@ for) is minutes, not seconds. Every process a test starts is killed in its ``fin
 from __future__ import annotations
 
 import signal
+import socket
 import subprocess
 import time
 import uuid
