@@ -119,7 +119,7 @@ def test_uploads_are_checked_with_errors_in_file_line_key_path_form():
     bad, big, binary, name, counts, events = asyncio.run(go())
     assert bad[0] == 422 and not bad[1]["accepted"] and bad[1]["reason"] == "invalid"
     errors = bad[1]["errors"]
-    assert any(e.startswith("bad.yaml:27: reference.speed: expected a speed") for e in errors)
+    assert any(e.startswith("bad.yaml:27: reference.speed: expected a speed") for e in errors), errors
     assert any(e.startswith("bad.yaml:31: gains.k1: must be >= 0.001") for e in errors)
     assert big[0] == 413 and big[1]["reason"] == "too_large"
     assert "at most 20000 are accepted" in big[1]["errors"][0]
