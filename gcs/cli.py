@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from fcbase.errors import FormationError
+from gcs.agent import cli as agent_cli
 
 log = logging.getLogger("gcs")
 
@@ -576,6 +577,7 @@ python -m gcs COMMAND --help describes each command; missions/README.md the miss
   python -m gcs upload missions/paper-reconfigure.yaml --mqtt mqtt://localhost --fleet demo""",
     "report": """example:
   python -m gcs report out/demo/network""",
+    "agent": agent_cli.EPILOG,
     "demo": """examples:
   python -m gcs demo --out out/demo                  # the paper's mission, about 3 minutes
   python -m gcs demo --out out/harsh --delay-scale 10 --loss 0.2
@@ -936,6 +938,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--no-progress", action="store_true", help="do not draw the live progress")
     d.set_defaults(func=cmd_demo)
+    a = command("agent", "fly one vehicle as a formation agent over MQTT", agent_cli.__doc__)
+    agent_cli.add_arguments(a)
+    _add_mqtt_args(a)
+    a.set_defaults(func=lambda args: agent_cli.cmd_agent(args, _mqtt_settings(args)))
     return p
 
 

@@ -229,6 +229,13 @@ class FormationController:
             centre - p_start,
         )
 
+    def use_reference(self, reference: ReferenceTrajectory) -> None:
+        """Fly ``reference`` as the virtual leader instead of the one centred on this
+        controller's own fleet (a formation agent flies one row of a larger fleet with
+        the fleet's leader, not one centred on its neighbourhood: gcs.agent)."""
+        self.reference = reference
+        self._bias_cache.clear()
+
     def topology_at(self, t: float) -> str:
         """Name of the topology in force at t (``A+B+C`` for a union schedule)."""
         sw = self.scenario.phase_at(t).switching

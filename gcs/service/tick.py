@@ -342,15 +342,25 @@ class ControlTick:
             log.debug("topology switch: %s -> %s at mission time %.2f s", self.topology, topo, tau)
             self.topology = topo
             self.topology_switches += 1
-        e = ctl.edges
-        ages = ctl.row_ages(tau_cmd) if self.inject_delays else np.zeros(e.rows)
-        s = t_cmd - ages
-        reads = np.nan_to_num(self.read_tracks(e.src, s, t_cmd))
+        reads, s = self.row_reads(t_cmd, tau_cmd)
         state = self.predict(t_cmd)
         cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive))
         self.sent.push(t, self.form.history(cmd.refs, state))
         self.at = state
         return cmd.refs
+
+    def row_reads(self, t_cmd: float, tau_cmd: float) -> tuple[np.ndarray, np.ndarray]:
+        """The network's rows (E, 6) and the times (E,) they describe, for the command
+        at step time ``t_cmd`` (mission time ``tau_cmd``): every row read at
+        ``t_cmd − τ_ij`` (the mission's delays, injected: the service *is* the network).
+        A formation agent reads its neighbours at their measured delays instead
+        (gcs.agent.law)."""
+        ctl = self.ctl
+        assert ctl is not None
+        e = ctl.edges
+        ages = ctl.row_ages(tau_cmd) if self.inject_delays else np.zeros(e.rows)
+        s = t_cmd - ages
+        return np.nan_to_num(self.read_tracks(e.src, s, t_cmd)), s
 
     def guarded(self, t: float, refs: np.ndarray, home_up: np.ndarray, send: np.ndarray):
         """The last guard: ``refs`` (n, 3) made safe to send to the vehicles ``send`` (n,)

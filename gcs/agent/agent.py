@@ -1,0 +1,474 @@
+"""One formation agent: its vehicle's link, the broker, and the control loop.
+
+:class:`FormationAgent` runs as named tasks of one asyncio TaskGroup:
+
+* the vehicle's MAVLink link, exactly the service's (:class:`gcs.service.fleet_links.
+  FleetLinks` over one vehicle: decoding, peer lock, plausibility gate, TIMESYNC, the
+  GCS heartbeat, stream and home acquisition, OFFBOARD and HOLD commands, the batch
+  setpoint encoder);
+* the broker session (aiomqtt): it subscribes to the in-neighbours' state topics (and,
+  without ``start_at``, to the retained start message), publishes every accepted own
+  sample as a state payload (QoS 0, :mod:`gcs.agent.payload`), and the agent's status
+  once a second (retained; the last will says ``offline``); a lost broker is reconnected
+  with backoff (0.5 s doubling to 5 s);
+* the control loop: a tick every Δt of the mission (``tick_offset``·Δt after the step
+  grid, as the service), :class:`gcs.agent.law.AgentTick` computes the own row of the
+  law, the service's last guard checks it and the link sends it.
+
+What it does when things go (docs/agents.md): a neighbour silent for ``lost_after`` drops
+out of the law (its edges' weights cut, as the service's live-link switching) and
+rejoins after ``rejoin_after`` of steady states; with *no* live in-neighbour, or the
+broker lost, the agent holds: it sends course-keeping setpoints at once (the vehicle
+keeps its velocity and altitude) and commands the autopilot's HOLD after ``hold_after``
+s; once neighbours and broker are back it re-engages OFFBOARD and flies the law again,
+on the same mission time. On exit it commands HOLD.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import random
+from dataclasses import dataclass
+
+import aiomqtt
+import numpy as np
+
+from fcbase.errors import ConfigError, LinkTimeoutError
+from gcs.agent.law import AgentTick
+from gcs.agent.local import fleet_reference, neighbourhood
+from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
+from gcs.agent.payload import AgentState, encode, mission_tag
+from gcs.core.scenario import Mode, Projection, Scenario
+from gcs.core.tracks import TrackStore
+from gcs.service.fleet_links import FleetLinks, parse_url
+from gcs.service.link import LinkHealth
+from gcs.service.mqtt import MqttSettings
+from gcs.service.plausibility import GUARD_KINDS
+from gcs.service.service import DEFAULT_ORIGIN
+from protocol.clock import Clock, WallClock
+from protocol.udp import Inbox
+
+log = logging.getLogger("gcs.agent")
+
+
+def start_topic(fleet: str) -> str:
+    return f"formation/{fleet}/agents/start"
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """How one agent connects and flies. Times in seconds."""
+
+    vehicle: int
+    mqtt: MqttSettings
+    mavlink: str = "udpin://0.0.0.0:14540"
+    origin: tuple[float, float, float] = DEFAULT_ORIGIN
+    mode: Mode | None = None
+    projection: Projection | None = None
+    start_at: float | None = None
+    """UNIX time of mission time 0 (every agent the same); None: from the retained start
+    message on ``formation/<fleet>/agents/start``."""
+    inject_delays: bool = False
+    """Read neighbours at least the mission's τ_ij old (a fast network flies the
+    mission's delays); off: exactly the measured delays."""
+    lost_after: float = 1.0
+    rejoin_after: float = 1.0
+    link_timeout: float = 2.0
+    """The own vehicle is lost after this long without telemetry."""
+    hold_after: float = 2.0
+    """After this long without live neighbours or broker, command the autopilot's HOLD."""
+    tick_offset: float = 0.3
+    settle_time: float = 1.0
+    duration: float | None = None
+    """Mission time to fly; None: the mission's duration; inf: until stopped."""
+    connect_timeout: float = 60.0
+    status_every: float = 1.0
+
+
+class TimeBase:
+    """The shared time base of the wire stamps: UNIX time (the host's NTP- or
+    GPS-disciplined clock), mapped onto the agent's monotonic clock by one offset sampled
+    at start (docs/agents.md, clocks)."""
+
+    def __init__(self, clock: Clock, unix) -> None:
+        self.offset = float(unix()) - clock.now()
+
+    def to_wire(self, t: float) -> float:
+        return t + self.offset
+
+    def to_local(self, stamp: float) -> float:
+        return stamp - self.offset
+
+
+class FormationAgent:
+    """Flies vehicle ``options.vehicle`` of ``scenario`` as one agent of the fleet."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        options: AgentOptions,
+        clock: Clock | None = None,
+        unix=None,
+        *,
+        tag: int | None = None,
+    ) -> None:
+        self.opt = options
+        self.clock = clock = clock if clock is not None else WallClock()
+        if unix is None:
+            unix = clock.unix if hasattr(clock, "unix") else WallClock().unix
+        self.unix = unix
+        self.fleet_scenario = scenario
+        self.local = neighbourhood(scenario, options.vehicle)
+        sc = self.local.scenario
+        self.m = m = sc.n
+        self.tag = mission_tag(scenario.source) if tag is None else int(tag)
+        """The mission tag of the payloads (:func:`gcs.agent.payload.mission_tag` of the
+        mission's text: every agent of the fleet must fly the same file)."""
+        self.timebase = TimeBase(clock, unix)
+        self.links = FleetLinks(
+            (options.vehicle,), (parse_url(options.mavlink),), clock, unix, options.origin
+        )
+        self.tracks = TrackStore(m)
+        self.health = LinkHealth(m, options.lost_after, options.rejoin_after)
+        self.events: list = []
+        self.tick = AgentTick(
+            sc,
+            self.tracks,
+            self.events,
+            fleet_reference(scenario),
+            mode=options.mode,
+            projection=options.projection,
+            inject_delays=options.inject_delays,
+            lost_after=options.lost_after,
+            rejoin_after=options.rejoin_after,
+        )
+        self.table = NeighbourTable(
+            options.mqtt.fleet,
+            options.vehicle,
+            self.local.in_neighbours,
+            self.tracks,
+            self.health,
+            sc.limits,
+            (self.tag,),
+            self.timebase.to_local,
+        )
+        self.start_local: float | None = (
+            None if options.start_at is None else self.timebase.to_local(options.start_at)
+        )
+        self.broker_up = False
+        self.mode = "connecting"
+        self.hold_reason: str | None = None
+        self._hold_since: float | None = None
+        self._hold_commanded = False
+        self._own_last = -math.inf
+        self._seq = 0
+        self._outbox: bytes | None = None
+        self._out_event = asyncio.Event()
+        self._engaging: asyncio.Task | None = None
+        self._tg: asyncio.TaskGroup | None = None
+        self._settle_until = math.inf
+        self._stop = asyncio.Event()
+        self.ticks = 0
+        self.overruns = 0
+        self.published = 0
+        self.publish_dropped = 0
+        self.broker_losses = 0
+        self.start_refused = 0
+
+    # -- own vehicle ------------------------------------------------------------------
+    def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
+        now = self.clock.now()
+        self.health.arrived(0, now)
+        if not self.tracks.add(0, t, state) or t <= self._own_last:
+            return
+        self._own_last = t
+        holding = self._hold_since is not None
+        msg = AgentState(
+            self.opt.vehicle,
+            self.tag,
+            self._seq,
+            self.timebase.to_wire(t),
+            state,
+            flying=self.tick.t0 is not None and not holding,
+            holding=holding,
+        )
+        self._seq += 1
+        if self._outbox is not None:
+            self.publish_dropped += 1  # not yet sent: the newer state replaces it
+        self._outbox = encode(msg)
+        self._out_event.set()
+
+    def _on_reset(self, i: int, keep_until: float) -> None:
+        self.tracks.drop_after(0, keep_until)
+        self._own_last = min(self._own_last, keep_until)
+
+    async def _receive(self, inbox: Inbox) -> None:
+        while True:
+            try:
+                async with asyncio.timeout(1.0):
+                    batch = await inbox.get()
+            except TimeoutError:
+                continue
+            self.links.dispatch(batch)
+
+    # -- broker -------------------------------------------------------------------------
+    async def _broker(self) -> None:
+        s = self.opt.mqtt
+        backoff = 0.5
+        status = status_topic(s.fleet, self.opt.vehicle)
+        while True:
+            will = aiomqtt.Will(status, json.dumps({"status": "offline"}), qos=1, retain=True)
+            ident = f"agent-{s.fleet}-{self.opt.vehicle}-{os.getpid()}"
+            try:
+                async with s.client(ident, will=will, keepalive=2, timeout=2.0) as client:
+                    for topic in self.table.topics():
+                        await client.subscribe(topic, qos=0)
+                    if self.start_local is None:
+                        await client.subscribe(start_topic(s.fleet), qos=1)
+                    self.broker_up = True
+                    backoff = 0.5
+                    log.info("agent %d: broker %s:%d up", self.opt.vehicle, s.host, s.port)
+                    async with asyncio.TaskGroup() as tg:
+                        tg.create_task(self._publish(client))
+                        tg.create_task(self._status(client, status))
+                        await self._listen(client)
+            except* (aiomqtt.MqttError, OSError) as group:
+                err = group.exceptions[0]
+                if self.broker_up:
+                    self.broker_losses += 1
+                    log.warning("agent %d: broker lost (%s)", self.opt.vehicle, err)
+            self.broker_up = False
+            await asyncio.sleep(backoff * (0.5 + random.random()))
+            backoff = min(2 * backoff, 5.0)
+
+    async def _listen(self, client: aiomqtt.Client) -> None:
+        start = start_topic(self.opt.mqtt.fleet)
+        async for message in client.messages:
+            topic = str(message.topic)
+            payload = message.payload
+            if not isinstance(payload, bytes | bytearray):
+                payload = b""
+            if topic == start:
+                self._start_message(bytes(payload))
+                continue
+            now = self.clock.now()
+            self.table.receive(topic, payload, now, self.timebase.to_wire(now))
+        raise aiomqtt.MqttError("the message stream ended")
+
+    def _start_message(self, payload: bytes) -> None:
+        """The retained start message: ``{"t0_unix": S, "mission_tag": "xxxxxxxx"}``."""
+        try:
+            d = json.loads(payload.decode())
+            t0 = float(d["t0_unix"])
+            tag = int(str(d["mission_tag"]), 16)
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError, AttributeError):
+            self.start_refused += 1
+            log.warning("agent %d: refused a malformed start message", self.opt.vehicle)
+            return
+        if not math.isfinite(t0) or tag != self.tag:
+            self.start_refused += 1
+            log.warning("agent %d: refused a start message for another mission", self.opt.vehicle)
+            return
+        if self.start_local is None:
+            self.start_local = self.timebase.to_local(t0)
+            log.info("agent %d: mission time 0 at UNIX %.3f", self.opt.vehicle, t0)
+
+    async def _publish(self, client: aiomqtt.Client) -> None:
+        topic = state_topic(self.opt.mqtt.fleet, self.opt.vehicle)
+        while True:
+            await self._out_event.wait()
+            self._out_event.clear()
+            data, self._outbox = self._outbox, None
+            if data is not None:
+                await client.publish(topic, data, qos=0)
+                self.published += 1
+
+    async def _status(self, client: aiomqtt.Client, topic: str) -> None:
+        while True:
+            await client.publish(topic, json.dumps(self.status()), qos=0, retain=True)
+            await self.clock.sleep(self.opt.status_every)
+
+    def status(self) -> dict:
+        """The agent's status (the retained ``.../status`` payload, docs/agents.md)."""
+        now = self.clock.now()
+        alive = self.health.peek(now)
+        tau = self.tick.mission_time(now)
+        return {
+            "status": "online",
+            "vehicle": self.opt.vehicle,
+            "mission": self.fleet_scenario.name,
+            "mission_tag": f"{self.tag:08x}",
+            "mode": self.mode,
+            "hold_reason": self.hold_reason,
+            "mission_time_s": tau,
+            "t_unix": self.timebase.to_wire(now),
+            "engaged": bool(self.tick.engaged[0]),
+            "neighbours_alive": self.table.live(alive),
+            "edges": self.table.delays(),
+            "rejected": self.table.rejected_totals(),
+            "own_rejected": self.links.rejected_totals(),
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "published": self.published,
+            "publish_dropped": self.publish_dropped,
+            "broker_losses": self.broker_losses,
+            "guarded": dict(zip(GUARD_KINDS, self.tick.guard.counts[0].tolist(), strict=True)),
+        }
+
+    # -- control ------------------------------------------------------------------------
+    def _send(self, t: float, refs: np.ndarray, engage: bool = True) -> None:
+        home = self.links.home_up()
+        hu = np.full(self.m, np.nan)
+        hu[0] = home[0]
+        send = np.zeros(self.m, dtype=bool)
+        send[0] = bool(np.isfinite(home[0]))
+        out, ok = self.tick.guarded(t, refs, hu, send)
+        if not (send[0] and ok[0]):
+            return
+        idx = np.array([0])
+        climb_rate, vertical = self.tick.wire(out, idx, hu)
+        self.links.send_setpoints(t, out[:1], idx, home, vertical, climb_rate)
+        offboard = self.links.offboard(0)
+        self.tick.engaged[0] = offboard
+        busy = self._engaging is not None and not self._engaging.done()
+        if engage and not offboard and not busy and self._tg is not None:
+            self._engaging = self._tg.create_task(self.links.engage(0), name="engage")
+
+    def _tick(self, t: float) -> None:
+        now = self.clock.now()
+        alive = self.health.update(now)
+        own_ready = bool(self.links.ready(self.health.fresh(now)[:1])[0])
+        alive[0] = own_ready
+        self.ticks += 1
+        if not own_ready:
+            self.mode = "waiting"
+            return
+        tk = self.tick
+        if tk.t0 is None:
+            tk.observe_lag()
+            self._send(t, tk.hold(t))
+            self.mode = "engaging"
+            if tk.engaged[0] and self._settle_until == math.inf:
+                self._settle_until = t + self.opt.settle_time
+            start = self.start_local
+            if start is not None and t >= max(start, self._settle_until):
+                tk.take_over(t, t - start)
+                log.info(
+                    "agent %d: flying %s from mission time %.2f s (in-neighbours %s)",
+                    self.opt.vehicle,
+                    self.fleet_scenario.name,
+                    t - start,
+                    list(self.local.in_neighbours),
+                )
+            return
+        why = None
+        if not self.broker_up:
+            why = "broker"
+        elif self.m > 1 and not alive[1:].any():
+            why = "neighbours"
+        if why is not None:
+            self._hold(t, now, why)
+            return
+        if self._hold_since is not None:
+            log.warning(
+                "agent %d: %s back, flying the law again", self.opt.vehicle, self.hold_reason
+            )
+            self._hold_since = None
+            self.hold_reason = None
+            self._hold_commanded = False
+        self.mode = "flying"
+        self._send(t, tk.step(t, alive))
+
+    def _hold(self, t: float, now: float, why: str) -> None:
+        tk = self.tick
+        if self._hold_since is None:
+            self._hold_since = now
+            self.hold_reason = why
+            log.warning(
+                "agent %d: %s lost: keeping course, HOLD in %.1f s",
+                self.opt.vehicle,
+                "all neighbours" if why == "neighbours" else "the broker",
+                self.opt.hold_after,
+            )
+            self.events.append({"t": tk.mission_time(t), "event": "hold", "why": why})
+        self.mode = "holding"
+        if self._hold_commanded:
+            tk.observe_lag()
+            tk.hold(t)  # keeps the history of what the vehicle flies going
+            return
+        tk.observe_lag()
+        self._send(t, tk.hold(t), engage=False)
+        if now - self._hold_since >= self.opt.hold_after and self._tg is not None:
+            self._hold_commanded = True
+            log.warning("agent %d: commanding HOLD", self.opt.vehicle)
+            self._tg.create_task(self.links.hold_all(), name="hold")
+
+    async def _control(self) -> None:
+        sc = self.local.scenario
+        dt = sc.dt
+        opt = self.opt
+        deadline = self.clock.now() + opt.connect_timeout
+        t = math.ceil(self.clock.now() / dt) * dt
+        while True:
+            await self.clock.sleep_until(t + opt.tick_offset * dt)
+            now = self.clock.now()
+            late = int((now - t) / dt - opt.tick_offset)
+            if late >= 1:  # fell behind: skip to the newest step, counted
+                self.overruns += late
+                t += late * dt
+            if self.tick.t0 is None and now > deadline and self.mode in ("waiting", "connecting"):
+                raise LinkTimeoutError(
+                    f"vehicle {opt.vehicle} not ready after {opt.connect_timeout} s"
+                )
+            self._tick(t)
+            tau = self.tick.mission_time(t)
+            duration = sc.duration if opt.duration is None else opt.duration
+            if tau is not None and tau > duration + 1e-9:
+                log.info("agent %d: mission time %.1f s flown", opt.vehicle, tau)
+                return
+            if self._stop.is_set():
+                return
+            t += dt
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    async def run(self) -> None:
+        """Connect, fly until the mission's end (or :meth:`request_stop`), command HOLD."""
+        if self.opt.tick_offset < 0 or self.opt.tick_offset >= 1:
+            raise ConfigError("tick_offset must be in [0, 1)")
+        inbox = Inbox(4096)
+        try:
+            await self.links.open(
+                inbox, self.local.scenario.limits, self._on_sample, self._on_reset
+            )
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    self._tg = tg
+                    hz = 1.0 / self.local.scenario.dt
+                    background = [
+                        tg.create_task(self._receive(inbox), name="receive"),
+                        tg.create_task(self.links.heartbeats(), name="gcs-heartbeat"),
+                        tg.create_task(self.links.timesync(), name="timesync"),
+                        tg.create_task(
+                            self.links.acquire(self.links.links[0], hz, self.opt.link_timeout),
+                            name="acquire",
+                        ),
+                        tg.create_task(self._broker(), name="broker"),
+                    ]
+                    control = tg.create_task(self._control(), name="control")
+                    stop = tg.create_task(self._stop.wait(), name="stop")
+                    await asyncio.wait((control, stop), return_when=asyncio.FIRST_COMPLETED)
+                    for task in (control, stop, *background):
+                        task.cancel()
+            finally:
+                self._tg = None
+                with contextlib.suppress(Exception):
+                    await asyncio.shield(self.links.hold_all())
+        finally:
+            self.links.close()

@@ -1,0 +1,99 @@
+"""``python -m gcs agent``: the options of one formation agent and its run."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+
+log = logging.getLogger("gcs.agent")
+
+EPILOG = """examples:
+  python -m vehicle_sim --mission missions/paper-section4.yaml &      # six SITL vehicles
+  T0=$(python -c 'import time; print(time.time() + 15)')
+  for k in 1 2 3 4 5 6; do
+    python -m gcs agent --mission missions/paper-section4.yaml --vehicle $k \\
+      --mavlink udpin://0.0.0.0:$((14539 + k)) --mqtt mqtt://127.0.0.1 --start-at $T0 &
+  done
+
+docs/agents.md: payload, topics, clocks, what an agent does on loss."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mission", required=True, metavar="FILE", help="mission YAML file")
+    p.add_argument("--vehicle", required=True, type=int, metavar="ID", help="vehicle id (sysid)")
+    p.add_argument(
+        "--mavlink",
+        default="udpin://0.0.0.0:14540",
+        metavar="URL",
+        help="the vehicle's link, udpin://HOST:PORT or udpout://HOST:PORT "
+        "(default udpin://0.0.0.0:14540)",
+    )
+    p.add_argument("--mqtt", required=True, metavar="URL", help="broker, mqtt://HOST[:PORT]")
+    p.add_argument(
+        "--start-at",
+        type=float,
+        metavar="UNIX_S",
+        help="UNIX time of mission time 0, the same for every agent (default: the retained "
+        "start message on formation/FLEET/agents/start, as `gcs serve --agents` sends it)",
+    )
+    p.add_argument("--mode", choices=("corrected", "paper", "basic"), help="control law")
+    p.add_argument("--projection", choices=("tangential", "paper", "off"))
+    p.add_argument(
+        "--inject-delays",
+        action="store_true",
+        help="read neighbours at least the mission's delay old (default: the measured delay)",
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="mission seconds to fly")
+    p.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
+    p.add_argument(
+        "--lost-after",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="a neighbour silent this long leaves the law (default 1)",
+    )
+    p.add_argument(
+        "--hold-after",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="without neighbours or broker this long, command HOLD (default 2)",
+    )
+    p.add_argument("--connect-timeout", type=float, default=60.0, metavar="S")
+
+
+def cmd_agent(args, mqtt_settings) -> int:
+    from fcbase.yamlsource import read_source
+    from gcs.agent.agent import AgentOptions, FormationAgent
+    from gcs.agent.payload import mission_tag
+    from gcs.mission.compile import load_mission_text
+
+    text = read_source(args.mission)
+    sc = load_mission_text(text, args.mission)
+    opt = AgentOptions(
+        vehicle=args.vehicle,
+        mqtt=mqtt_settings,
+        mavlink=args.mavlink,
+        mode=args.mode,
+        projection=args.projection,
+        start_at=args.start_at,
+        inject_delays=args.inject_delays,
+        duration=math.inf if args.forever else args.duration,
+        lost_after=args.lost_after,
+        hold_after=args.hold_after,
+        connect_timeout=args.connect_timeout,
+    )
+    agent = FormationAgent(sc, opt, tag=mission_tag(text))
+
+    async def main() -> None:
+        import signal
+
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, agent.request_stop)
+        await agent.run()
+
+    asyncio.run(main())
+    return 0

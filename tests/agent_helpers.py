@@ -1,0 +1,225 @@
+"""Processes for the agent tests: a simulated fleet, one `gcs agent` per vehicle, and an
+MQTT observer of their states and statuses (the real broker on 127.0.0.1:1883 unless a
+test starts its own)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import aiomqtt
+import numpy as np
+
+from gcs.agent.payload import PayloadError, decode
+from gcs.core.metrics import formation_error
+from gcs.core.scenario import Scenario
+from gcs.core.tracks import TrackStore
+
+MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+
+
+def env() -> dict:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+
+
+class Processes:
+    """Children started by a test, all ended (TERM, then KILL) on exit."""
+
+    def __init__(self, logs: Path) -> None:
+        self.logs = logs
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        out = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
+        p = subprocess.Popen(cmd, env=env(), stdout=out, stderr=subprocess.STDOUT)
+        out.close()
+        self.procs[name] = p
+        return p
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+        p = self.procs.pop(name)
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        return p.returncode
+
+    def log(self, name: str) -> str:
+        return (self.logs / f"{name}.log").read_text(errors="replace")
+
+    def __enter__(self) -> Processes:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for name in list(self.procs):
+            self.stop(name, timeout=5.0)
+
+
+def agent_cmd(mission: Path, vehicle: int, port: int, fleet: str, *extra):
+    return [
+        sys.executable,
+        "-m",
+        "gcs",
+        "agent",
+        "--mission",
+        str(mission),
+        "--vehicle",
+        str(vehicle),
+        "--mavlink",
+        f"udpin://127.0.0.1:{port}",
+        "--mqtt",
+        os.environ.get("FORMATION_TEST_MQTT", "mqtt://127.0.0.1:1883"),
+        "--fleet",
+        fleet,
+        *extra,
+    ]
+
+
+def fleet_cmd(mission: Path, base: int, *extra) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "vehicle_sim",
+        "--mission",
+        str(mission),
+        "--target",
+        f"127.0.0.1:{base}",
+        "--log-level",
+        "WARNING",
+        *extra,
+    ]
+
+
+def fleet_name() -> str:
+    return "agents-" + uuid.uuid4().hex[:10]
+
+
+class Observer:
+    """Subscribes to every agent's state and status of ``fleet`` (a thread with its own
+    event loop) and keeps the states in a track store by fleet index, times UNIX s."""
+
+    def __init__(self, sc: Scenario, fleet: str, host: str = "127.0.0.1", port: int = 1883):
+        self.sc = sc
+        self.fleet = fleet
+        self.host, self.port = host, port
+        self.tracks = TrackStore(sc.n, depth=256)
+        self.status: dict[int, dict] = {}
+        self.flags: dict[int, tuple[bool, bool]] = {}
+        self.bad = 0
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+        self.connected = threading.Event()
+
+    async def _run(self) -> None:
+        index = {v: k for k, v in enumerate(self.sc.vehicle_ids)}
+        while not self._stop.is_set():
+            try:
+                async with aiomqtt.Client(self.host, self.port, keepalive=5) as c:
+                    await c.subscribe(f"formation/{self.fleet}/agents/+/state")
+                    await c.subscribe(f"formation/{self.fleet}/agents/+/status")
+                    self.connected.set()
+                    async for m in c.messages:
+                        if self._stop.is_set():
+                            return
+                        parts = str(m.topic).split("/")
+                        vid = int(parts[3])
+                        payload = bytes(m.payload)
+                        with self.lock:
+                            if parts[4] == "status":
+                                if payload:
+                                    self.status[vid] = json.loads(payload)
+                                continue
+                            try:
+                                s = decode(payload)
+                            except PayloadError:
+                                self.bad += 1
+                                continue
+                            self.tracks.add(index[vid], s.stamp, s.state)
+                            self.flags[vid] = (s.flying, s.holding)
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.5)
+
+    def start(self) -> Observer:
+        self._thread.start()
+        assert self.connected.wait(20), "the observer could not reach the broker"
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+
+    def formation_error(self, back: float = 0.3) -> float:
+        """The formation error (m) of the newest common instant (``back`` s before the
+        stalest vehicle's newest state), from the published states."""
+        with self.lock:
+            t = float(self.tracks.latest_time.min()) - back
+            who = np.arange(self.sc.n)
+            states, _ = self.tracks.read(who, np.full(self.sc.n, t))
+        offsets = self.sc.formations[self.sc.phase_at(0.0).formation]
+        return float(formation_error(states[None, :, :3], offsets)[0])
+
+    def newest_age(self) -> np.ndarray:
+        with self.lock:
+            return time.time() - self.tracks.latest_time
+
+
+def start_broker(port: int, logs: Path, procs: Processes) -> subprocess.Popen:
+    """A private Mosquitto on ``port`` (a test that stops its broker must not stop the
+    shared one)."""
+    conf = logs / f"mosquitto-{port}.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
+    p = procs.start(f"mosquitto-{port}", [MOSQUITTO, "-c", str(conf)])
+    deadline = time.monotonic() + 10
+    import socket
+
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return p
+        time.sleep(0.1)
+    raise RuntimeError("mosquitto did not start")
+
+
+def publish_start(fleet: str, t0_unix: float, tag: int, host="127.0.0.1", port=1883) -> None:
+    """The retained start message (what `gcs serve --agents` sends): mission time 0 at
+    ``t0_unix``."""
+
+    async def go() -> None:
+        async with aiomqtt.Client(host, port) as c:
+            body = json.dumps({"t0_unix": t0_unix, "mission_tag": f"{tag:08x}"})
+            await c.publish(f"formation/{fleet}/agents/start", body, qos=1, retain=True)
+
+    asyncio.run(go())
+
+
+def clear_retained(fleet: str, ids, host="127.0.0.1", port=1883) -> None:
+    """Remove the fleet's retained messages from the broker (start and statuses)."""
+
+    async def go() -> None:
+        async with aiomqtt.Client(host, port) as c:
+            await c.publish(f"formation/{fleet}/agents/start", b"", qos=1, retain=True)
+            for v in ids:
+                await c.publish(f"formation/{fleet}/agents/{v}/status", b"", qos=1, retain=True)
+
+    asyncio.run(go())
+
+
+def wait_for(pred, timeout: float, every: float = 0.5) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(every)
+    return False

@@ -1,0 +1,161 @@
+"""The agent's parts without sockets: the state payload, the neighbour table's checks,
+and that an agent's row of the law is the central controller's row for the same reads."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from network_helpers import section4
+
+from gcs.agent.law import AgentTick
+from gcs.agent.local import fleet_reference, neighbourhood
+from gcs.agent.neighbours import NeighbourTable, state_topic
+from gcs.agent.payload import SIZE, AgentState, PayloadError, decode, encode, mission_tag
+from gcs.core.controller import FormationController
+from gcs.core.tracks import TrackStore
+from gcs.service.link import LinkHealth
+from gcs.service.tick import CONTROLLER_OPTIONS
+
+STATE = np.array([10.0, -20.0, 300.0, 50.0, 1.0, -0.5])
+
+
+def test_a_payload_round_trips_in_68_bytes():
+    s = AgentState(7, 0xDEADBEEF, 2**32 + 5, 1.8e9 + 0.125, STATE, flying=True, holding=True)
+    data = encode(s)
+    assert len(data) == SIZE == 68
+    got = decode(data)
+    assert (got.vehicle, got.mission, got.seq, got.stamp) == (7, 0xDEADBEEF, 5, 1.8e9 + 0.125)
+    assert got.flying and got.holding
+    np.testing.assert_array_equal(got.state, STATE)
+
+
+@pytest.mark.parametrize(
+    ("data", "kind"),
+    [
+        (b"", "size"),
+        (encode(AgentState(1, 0, 0, 1.0, STATE)) + b"x", "size"),
+        (b"\x02" + encode(AgentState(1, 0, 0, 1.0, STATE))[1:], "version"),
+        (b"\x01\x80" + encode(AgentState(1, 0, 0, 1.0, STATE))[2:], "flags"),
+        (struct.pack("<BBHIId6d", 1, 0, 0, 0, 0, 1.0, *STATE), "vehicle"),
+        (struct.pack("<BBHIId6d", 1, 0, 256, 0, 0, 1.0, *STATE), "vehicle"),
+        (struct.pack("<BBHIId6d", 1, 0, 3, 0, 0, math.nan, *STATE), "non_finite"),
+        (struct.pack("<BBHIId6d", 1, 0, 3, 0, 0, 1.0, *STATE[:5], math.inf), "non_finite"),
+    ],
+)
+def test_a_malformed_payload_is_refused_with_its_kind(data, kind):
+    with pytest.raises(PayloadError) as err:
+        decode(data)
+    assert err.value.kind == kind
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(min_size=0, max_size=80))
+def test_random_bytes_only_ever_give_a_state_or_a_payload_error(data):
+    try:
+        s = decode(data)
+    except PayloadError:
+        return
+    assert 1 <= s.vehicle <= 255 and math.isfinite(s.stamp) and np.isfinite(s.state).all()
+
+
+def test_the_mission_tag_is_of_the_text():
+    assert mission_tag("a: 1\n") == mission_tag("a: 1\n") != mission_tag("a: 2\n")
+
+
+def _table(now_offset: float = 0.0):
+    sc = section4()
+    nb = neighbourhood(sc, 1)  # vehicle 1 hears 2 (G1) and 6 (G3)
+    tracks = TrackStore(nb.scenario.n)
+    health = LinkHealth(nb.scenario.n, 1.0, 1.0)
+    table = NeighbourTable(
+        "f1", 1, nb.in_neighbours, tracks, health, sc.limits, (42,), lambda s: s - now_offset
+    )
+    return nb, tracks, health, table
+
+
+def test_the_neighbour_table_takes_only_plausible_states_of_its_in_neighbours():
+    nb, tracks, health, table = _table()
+    assert nb.in_neighbours == (2, 6)
+    now = 100.0
+
+    def msg(vid=2, mission=42, stamp=99.98, state=STATE, topic_vid=None, fleet="f1"):
+        data = encode(AgentState(vid, mission, 1, stamp, state))
+        return state_topic(fleet, vid if topic_vid is None else topic_vid), data
+
+    assert table.receive(*msg(), now, now) is None
+    assert tracks.latest_time[1] == pytest.approx(99.98)
+    assert table.by_id[2].delay.last == pytest.approx(0.02)
+    assert health.last[1] == now
+    assert table.receive(*msg(vid=3), now, now) == "topic"  # 3 is no in-neighbour of 1
+    assert table.receive(*msg(fleet="other"), now, now) == "topic"
+    assert table.receive("formation/f1/agents/2/status", b"x", now, now) == "topic"
+    assert table.receive(*msg(vid=6, topic_vid=2), now, now) == "vehicle"
+    assert table.receive(*msg(mission=43), now, now) == "mission"
+    assert table.receive(*msg(stamp=now + 5), now, now) == "future"
+    assert table.receive(*msg(stamp=now - 60), now, now) == "past"
+    fast = STATE.copy()
+    fast[3] = 900.0
+    assert table.receive(*msg(stamp=99.99, state=fast), now, now) == "velocity"
+    far = STATE.copy()
+    far[0] += 5000.0
+    assert table.receive(*msg(stamp=99.99, state=far), now, now) == "teleport"
+    assert table.receive(state_topic("f1", 2), b"\x00" * 10, now, now) == "size"
+    totals = table.rejected_totals()
+    assert totals["topic"] == 3 and totals["future"] == 1 and totals["teleport"] == 1
+    assert table.accepted == 1
+
+
+def test_an_agents_row_is_the_central_controllers_row_for_the_same_reads():
+    sc = section4()
+    rng = np.random.default_rng(3)
+    full = FormationController(sc, **CONTROLLER_OPTIONS)
+    e = full.edges
+    state = sc.initial_state + rng.normal(0, 1, (sc.n, 6))
+    reads = state[e.src] + rng.normal(0, 2, (e.rows, 6))
+    t = 3.2
+    sample_times = t - rng.uniform(0, 0.08, e.rows)
+    for vid in sc.vehicle_ids:
+        i = sc.vehicle_ids.index(vid)
+        ref_ctl = FormationController(sc, **CONTROLLER_OPTIONS)
+        want = ref_ctl.command(t, state, reads, sample_times, ref_ctl.links(t)).refs[i]
+        nb = neighbourhood(sc, vid)
+        local = FormationController(nb.scenario, **CONTROLLER_OPTIONS)
+        local.use_reference(fleet_reference(sc))
+        le = local.edges
+        glob = np.array(nb.fleet_index)
+        rows = [
+            e.starts[glob[d]] if le.is_self[r] else e.link_index[(glob[le.src[r]], glob[d])]
+            for r, d in enumerate(le.dst)
+        ]
+        got = local.command(t, state[glob], reads[rows], sample_times[rows], local.links(t)).refs[0]
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+
+
+def test_the_agent_reads_a_neighbour_at_its_measured_delay():
+    sc = section4()
+    nb = neighbourhood(sc, 1)
+    tracks = TrackStore(nb.scenario.n)
+    tick = AgentTick(nb.scenario, tracks, [], fleet_reference(sc))
+    dt = sc.dt
+    for k in range(40):
+        for i in range(nb.scenario.n):
+            s = nb.scenario.initial_state[i].copy()
+            s[:3] += s[3:] * k * dt
+            tracks.add(i, k * dt - (0.05 if i else 0.0), s)
+    tick.take_over(40 * dt, 0.0)
+    tick.row_reads(40 * dt, 0.0)
+    e = tick.ctl.edges
+    others = e.src != 0
+    # neighbours' rows: exactly as old as their newest state (0.01 + 0.05 s here)
+    np.testing.assert_allclose(tick.ages[others], 0.06, atol=1e-12)
+    assert np.all(tick.ages[~others] == 0.0)
+    inject = AgentTick(nb.scenario, tracks, [], fleet_reference(sc), inject_delays=True)
+    inject.take_over(40 * dt, 0.0)
+    inject.row_reads(40 * dt, 0.0)
+    tau = inject.ctl.row_ages(0.0)
+    np.testing.assert_allclose(inject.ages[others], np.maximum(tau[others], 0.06))
