@@ -50,7 +50,7 @@ from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GUARD_KINDS
 from gcs.service.service import DEFAULT_ORIGIN
-from protocol.clock import Clock, WallClock
+from protocol.clock import Clock, ScaledClock, WallClock
 from protocol.udp import Inbox
 
 log = logging.getLogger("gcs.agent")
@@ -88,6 +88,27 @@ class AgentOptions:
     """Mission time to fly; None: the mission's duration; inf: until stopped."""
     connect_timeout: float = 60.0
     status_every: float = 1.0
+    timing_slip: float = 0.2
+    """Seconds a setpoint may take effect early or late, or be held, and still keep every
+    limit (the timing-robust projection, :mod:`gcs.core.robust`; in steps: at most the
+    service's ``WALL_CLOCK_SLIP``)."""
+
+
+SCALED_EPOCH = 1.7e9
+"""UNIX time at which the scaled time base of sped-up (or slowed) simulated fleets meets
+UNIX time: at ``--speed X`` every agent's clock reads E + (UNIX − E)·X (:func:`agent_clock`),
+so agents started at different moments share it without any exchange."""
+
+
+def agent_clock(speed: float = 1.0, unix=None):
+    """The agent's clock and its UNIX-time function: the wall clock at speed 1, else the
+    scaled time base of :data:`SCALED_EPOCH` (for simulated fleets run at ``speed``)."""
+    wall = WallClock()
+    if speed == 1.0:
+        return wall, wall.unix
+    now_unix = (unix or wall.unix)()
+    clock = ScaledClock(speed, wall=wall, start=SCALED_EPOCH + (now_unix - SCALED_EPOCH) * speed)
+    return clock, clock.now
 
 
 class TimeBase:
@@ -146,6 +167,7 @@ class FormationAgent:
             inject_delays=options.inject_delays,
             lost_after=options.lost_after,
             rejoin_after=options.rejoin_after,
+            slip_steps=max(1, round(options.timing_slip / sc.dt)),
         )
         self.table = NeighbourTable(
             options.mqtt.fleet,

@@ -62,11 +62,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="without neighbours or broker this long, command HOLD (default 2)",
     )
     p.add_argument("--connect-timeout", type=float, default=60.0, metavar="S")
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="mission seconds per wall second, for simulated fleets run at vehicle_sim "
+        "--speed X (every agent and --start-at then use the scaled time base, docs/agents.md)",
+    )
 
 
 def cmd_agent(args, mqtt_settings) -> int:
     from fcbase.yamlsource import read_source
-    from gcs.agent.agent import AgentOptions, FormationAgent
+    from gcs.agent.agent import AgentOptions, FormationAgent, agent_clock
     from gcs.agent.payload import mission_tag
     from gcs.mission.compile import load_mission_text
 
@@ -85,7 +93,10 @@ def cmd_agent(args, mqtt_settings) -> int:
         hold_after=args.hold_after,
         connect_timeout=args.connect_timeout,
     )
-    agent = FormationAgent(sc, opt, tag=mission_tag(text))
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise SystemExit("--speed must be a finite number > 0")
+    clock, unix = agent_clock(args.speed)
+    agent = FormationAgent(sc, opt, clock, unix, tag=mission_tag(text))
 
     async def main() -> None:
         import signal

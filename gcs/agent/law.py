@@ -72,18 +72,27 @@ class AgentTick(ControlTick):
         reference: ReferenceTrajectory,
         *,
         inject_delays: bool = False,
+        slip_steps: int | None = None,
         **kw,
     ) -> None:
         super().__init__(scenario, tracks, events, inject_delays=inject_delays, **kw)
+        self.slip_steps = slip_steps
+        """Timing slack (steps) of the robust projection, when less than the service's."""
         self.reference = reference
         self.watch = NeighbourLog(events)  # type: ignore[assignment]
         self.ages = np.zeros(0)
         """The delay (s) of every row in the last command (E,)."""
 
+    def _adapt(self) -> None:
+        ctl = self.ctl
+        assert ctl is not None
+        ctl.use_reference(self.reference)
+        if self.slip_steps is not None and ctl.timing_robust:
+            ctl.timing_slack = max(1, min(ctl.timing_slack, int(self.slip_steps)))
+
     def take_over(self, t0: float, tau0: float) -> np.ndarray:
         state = super().take_over(t0, tau0)
-        assert self.ctl is not None
-        self.ctl.use_reference(self.reference)
+        self._adapt()
         return state
 
     def retarget(self, sc: Scenario, t: float, reference: ReferenceTrajectory | None = None):
@@ -91,7 +100,7 @@ class AgentTick(ControlTick):
         if reference is not None:
             self.reference = reference
         if self.ctl is not None:
-            self.ctl.use_reference(self.reference)
+            self._adapt()
 
     def observe_lag(self) -> None:
         super().observe_lag()
