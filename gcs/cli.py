@@ -938,7 +938,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--no-progress", action="store_true", help="do not draw the live progress")
     d.set_defaults(func=cmd_demo)
-    a = command("agent", "fly one vehicle as a formation agent over MQTT", agent_cli.__doc__)
+    a = command("agent", "fly one vehicle as a formation agent over MQTT", agent_cli.DESCRIPTION)
     agent_cli.add_arguments(a)
     _add_mqtt_args(a)
     a.set_defaults(func=lambda args: agent_cli.cmd_agent(args, _mqtt_settings(args)))

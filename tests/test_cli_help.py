@@ -39,8 +39,8 @@ PARSERS = all_parsers()
 
 def test_every_gcs_command_is_found():
     names = {name.split()[-1] for name, _ in PARSERS}
-    assert {"check", "offline", "compare", "serve", "upload", "report", "demo"} <= names
-    assert len(PARSERS) == 10
+    assert {"check", "offline", "compare", "serve", "upload", "report", "demo", "agent"} <= names
+    assert len(PARSERS) == 11
 
 
 @pytest.mark.parametrize(("name", "parser"), PARSERS, ids=[n for n, _ in PARSERS])

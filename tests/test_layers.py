@@ -70,6 +70,7 @@ def test_no_import_cycles_between_any_of_our_modules():
         "protocol.codec",
         "gcs.core.model",
         "vehicle_sim.missions",
+        "gcs.agent.payload",
     } <= graph.modules
     assert _strongly_connected(graph) == []
 
@@ -103,3 +104,13 @@ def test_every_top_level_package_is_under_the_contracts_and_in_the_wheel():
     assert packages == layered
     included = cfg["tool"]["setuptools"]["packages"]["find"]["include"]
     assert {f"{p}*" for p in packages} <= set(included)
+
+
+def test_the_agents_sit_between_the_service_and_the_demo():
+    layers = next(c for c in _config()["tool"]["importlinter"]["contracts"] if c["id"] == "layers")
+    order = layers["layers"]
+    assert (
+        order.index("gcs.demo")
+        < order.index("gcs.agent")
+        < order.index("vehicle_sim | gcs.offline | gcs.service")
+    )

@@ -9,6 +9,13 @@ import math
 
 log = logging.getLogger("gcs.agent")
 
+DESCRIPTION = (
+    "Fly one vehicle as a formation agent: read its autopilot over MAVLink, publish its "
+    "time-stamped state on MQTT, hear its in-neighbours' states and send it its own row of "
+    "the formation law, computed at the delays measured from the time stamps. Holds when it "
+    "loses every neighbour or the broker; commands HOLD on SIGINT/SIGTERM."
+)
+
 EPILOG = """examples:
   python -m vehicle_sim --mission missions/paper-section4.yaml &      # six SITL vehicles
   T0=$(python -c 'import time; print(time.time() + 15)')
@@ -38,8 +45,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="UNIX time of mission time 0, the same for every agent (default: the retained "
         "start message on formation/FLEET/agents/start, as `gcs serve --agents` sends it)",
     )
-    p.add_argument("--mode", choices=("corrected", "paper", "basic"), help="control law")
-    p.add_argument("--projection", choices=("tangential", "paper", "off"))
+    p.add_argument(
+        "--mode",
+        choices=("corrected", "paper", "basic"),
+        help="control law (default: the mission's mode, corrected unless it names one)",
+    )
+    p.add_argument(
+        "--projection",
+        choices=("tangential", "paper", "off"),
+        help="constraint projection (default: the mode's)",
+    )
     p.add_argument(
         "--inject-delays",
         action="store_true",
@@ -61,7 +76,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="without neighbours or broker this long, command HOLD (default 2)",
     )
-    p.add_argument("--connect-timeout", type=float, default=60.0, metavar="S")
+    p.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="give up if the vehicle is not ready after S seconds (default 60)",
+    )
     p.add_argument(
         "--speed",
         type=float,
