@@ -70,6 +70,7 @@ def test_no_import_cycles_between_any_of_our_modules():
         "protocol.codec",
         "gcs.core.model",
         "vehicle_sim.missions",
+        "gcs.agent.payload",
     } <= graph.modules
     assert _strongly_connected(graph) == []
 
@@ -118,3 +119,13 @@ def test_the_live_view_sits_above_the_service_and_ships_its_page():
     static = sorted(p.name for p in (ROOT / "gcs" / "web" / "static").iterdir())
     assert static == ["app.js", "index.html", "style.css"]
     assert {f"static/*{Path(n).suffix}" for n in static} <= set(data)
+
+
+def test_the_agents_sit_between_the_service_and_the_demo():
+    layers = next(c for c in _config()["tool"]["importlinter"]["contracts"] if c["id"] == "layers")
+    order = layers["layers"]
+    assert (
+        order.index("gcs.demo | gcs.web")
+        < order.index("gcs.agent")
+        < order.index("vehicle_sim | gcs.offline | gcs.service")
+    )
