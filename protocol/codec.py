@@ -67,13 +67,16 @@ __all__ = [
     "DecodeCounters",
     "Decoder",
     "Encoder",
+    "FrameSpan",
     "PacketBatch",
     "SigningPolicy",
     "concat_rows",
     "crc_extra",
     "encode",
+    "frame_spans",
     "message_id",
     "message_name",
+    "target_offset",
 ]
 
 _STX_V2 = 0xFD
@@ -696,3 +699,84 @@ def concat_rows(
     offsets = np.zeros(len(senders) + 1, dtype=np.int64)
     np.cumsum(keep.sum(axis=1), out=offsets[1:])
     return senders, data, offsets
+
+
+# --------------------------------------------------------------------------- routing
+
+_SIZES = {"B": 1, "b": 1, "c": 1, "H": 2, "h": 2, "I": 4, "i": 4, "f": 4, "Q": 8, "q": 8, "d": 8}
+_TARGET_OFFSETS: dict[int, int | None] = {}
+
+
+def target_offset(msgid: int) -> int | None:
+    """Byte offset of ``target_system`` in message ``msgid``'s payload (wire order), or
+    None when the message has no target (broadcast: HEARTBEAT, TIMESYNC, ...) or its id is
+    unknown to this dialect."""
+    try:
+        return _TARGET_OFFSETS[msgid]
+    except KeyError:
+        pass
+    cls = _MAP.get(msgid)
+    off: int | None = None
+    if cls is not None:
+        pos = 0
+        for name, count, code in _wire_layout(cls):
+            if name == "target_system":
+                off = pos
+                break
+            pos += count * _SIZES.get(code, 1)
+    _TARGET_OFFSETS[msgid] = off
+    return off
+
+
+@dataclass(frozen=True, slots=True)
+class FrameSpan:
+    """One frame of a datagram as its header says (nothing verified: no CRC, no signature)."""
+
+    start: int
+    end: int
+    sysid: int
+    msgid: int
+    target: int
+    """The frame's ``target_system`` (0: broadcast, or the message has no target)."""
+
+
+def frame_spans(buf: bytes) -> tuple[list[FrameSpan], int]:
+    """Split ``buf`` into its MAVLink frames by their headers, for routing a datagram of
+    several systems (one UDP port for a fleet, a MAVLink router) before each system's own
+    :class:`Decoder` checks them. Returns the spans and the count of bytes that belong to
+    no frame (garbage, a frame cut short). Never raises."""
+    spans: list[FrameSpan] = []
+    n = len(buf)
+    i = 0
+    junk = 0
+    while i < n:
+        stx = buf[i]
+        if stx == _STX_V2:
+            hdr = _HDR_V2
+        elif stx == _STX_V1:
+            hdr = _HDR_V1
+        else:
+            i += 1
+            junk += 1
+            continue
+        if i + hdr + 2 > n:
+            junk += n - i
+            break
+        plen = buf[i + 1]
+        if hdr == _HDR_V2:
+            sig = MAVLINK_SIGNATURE_LEN if buf[i + 2] & _IFLAG_SIGNED else 0
+            sysid = buf[i + 5]
+            msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+        else:
+            sig = 0
+            sysid, msgid = buf[i + 3], buf[i + 5]
+        end = i + hdr + plen + 2 + sig
+        if end > n:
+            i += 1  # cut short, or a start byte inside garbage: resync on the next one
+            junk += 1
+            continue
+        off = target_offset(msgid)
+        target = buf[i + hdr + off] if off is not None and off < plen else 0
+        spans.append(FrameSpan(i, end, sysid, msgid, target))
+        i = end
+    return spans, junk

@@ -104,13 +104,21 @@ class Inbox:
         self._ready: deque[int] = deque()
         self._event = asyncio.Event()
         self.dropped = 0
+        self._limits: dict[int, int] = {}
+
+    def set_limit(self, source: int, limit: int) -> None:
+        """Hold up to ``limit`` datagrams of ``source`` instead of :attr:`limit` (a port
+        that carries a whole fleet needs a queue in proportion)."""
+        if limit < 1:
+            raise ValueError("limit must be >= 1")
+        self._limits[source] = limit
 
     def put(self, item: Datagram) -> bool:
         """Queue ``item``; False (and counted in ``dropped``) if its source's queue is full."""
         q = self._queues.get(item.source)
         if q is None:
             q = self._queues[item.source] = deque()
-        if len(q) >= self.limit:
+        if len(q) >= self._limits.get(item.source, self.limit):
             self.dropped += 1
             return False
         if not q:
@@ -212,13 +220,15 @@ class UdpEndpoint:
         rx_burst: float = 100.0,
         learn_peers: bool = True,
         max_peers: int | None = None,
+        read_budget: int = 256,
     ) -> UdpEndpoint:
         """Bind a socket (``bind``), optionally with a fixed ``target`` to send to.
 
         ``target`` host names are resolved once here. ``buffer_bytes`` sets SO_RCVBUF
         and SO_SNDBUF when given. ``rx_rate`` (datagrams/s, None = unlimited) and
         ``rx_burst`` bound what is accepted; the rest is dropped and counted.
-        ``learn_peers`` and ``max_peers``: see the module docstring.
+        ``learn_peers`` and ``max_peers``: see the module docstring. ``read_budget``:
+        datagrams read per wake-up.
         """
         loop = asyncio.get_running_loop()
         if target is not None:
@@ -245,6 +255,7 @@ class UdpEndpoint:
             rx_burst=rx_burst,
             learn_peers=learn_peers,
             max_peers=max_peers,
+            read_budget=read_budget,
         )
         return ep
 

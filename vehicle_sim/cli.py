@@ -5,6 +5,7 @@ Examples::
     python -m vehicle_sim --count 3 --profile multicopter              # → 127.0.0.1:14540..14542
     python -m vehicle_sim --mission missions/paper-section4.yaml --speed 10
     python -m vehicle_sim --count 1 --listen 14580                     # MAVSDK udpout://…:14580
+    python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550  # the fleet on one port
     python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key
 """
 
@@ -67,6 +68,7 @@ EPILOG = """examples:
   python -m vehicle_sim --count 3 --profile multicopter       # to 127.0.0.1:14540..14542
   python -m vehicle_sim --mission missions/paper-section4.yaml --speed 3
   python -m vehicle_sim --count 1 --listen 14580              # for MAVSDK udpout://:14580
+  python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550   # one port, whole fleet
   python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key"""
 """The examples at the end of --help."""
 
@@ -94,12 +96,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--target",
         default=None,
         metavar="HOST:PORT",
-        help="send vehicle k to HOST:PORT+k-1 (default 127.0.0.1:14540)",
+        help="send vehicle k to HOST:PORT+k-1 (default 127.0.0.1:14540); "
+        "udpout://HOST:PORT: the whole fleet to that one port from one socket, answering "
+        "on it (for `gcs serve --vehicles udpin://0.0.0.0:PORT`)",
     )
     addr.add_argument(
         "--listen",
         metavar="PORT",
-        help="vehicle k binds [HOST:]PORT+k-1 and answers its peers",
+        help="vehicle k binds [HOST:]PORT+k-1 and answers its peers; udpin://HOST:PORT: "
+        "the whole fleet on that one port",
+    )
+    p.add_argument(
+        "--link",
+        metavar="NAME",
+        help="with a mission mapped onto several links (fleet.links): fly only the "
+        "vehicles of link NAME",
     )
     p.add_argument(
         "--speed",
@@ -200,6 +211,13 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         from gcs.mission import load_mission
 
         sc = load_mission(args.mission)
+        if args.link is not None:
+            sc = link_subset(sc, args.link)
+        elif len(set(sc.sysids)) != sc.n:
+            raise FormationError(
+                f"{args.mission} maps its fleet onto links {sorted(set(sc.vehicle_link_names))} "
+                "with repeated system ids: choose one with --link NAME"
+            )
         if args.count is not None and args.count != sc.n:
             raise FormationError(f"--count {args.count} but the mission has {sc.n} vehicles")
         if args.profile is not None and args.profile != sc.profile:
@@ -210,6 +228,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         if args.dt is not None:
             raise FormationError("--dt cannot override a mission's dt")
         return cfg
+    if args.link is not None:
+        raise FormationError("--link needs --mission")
     return FleetConfig(
         count=args.count if args.count is not None else 1,
         profile=PROFILES[args.profile or "multicopter"],
@@ -221,6 +241,46 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         signing_link_id=args.signing_link_id,
         signing_state=state,
     )
+
+
+def link_subset(sc, name: str):
+    """The vehicles of ``sc`` on its link ``name`` (a mission's ``fleet.links``), as a
+    scenario of their own (ids, system ids, initial states; the rest unchanged)."""
+    import dataclasses
+
+    import numpy as np
+
+    names = sc.vehicle_link_names
+    if not names:
+        raise FormationError(f"--link {name}: the mission maps no links (fleet.links)")
+    rows = [i for i, ln in enumerate(names) if ln == name]
+    if not rows:
+        raise FormationError(f"--link {name}: no such link (links: {sorted(set(names))})")
+    return dataclasses.replace(
+        sc,
+        vehicle_ids=tuple(sc.vehicle_ids[i] for i in rows),
+        vehicle_sysids=tuple(sc.sysids[i] for i in rows),
+        vehicle_links=tuple(sc.vehicle_links[i] for i in rows),
+        vehicle_link_names=tuple(names[i] for i in rows),
+        initial_state=np.asarray(sc.initial_state)[rows],
+        formations={k: np.asarray(v)[rows] for k, v in sc.formations.items()},
+        topologies={},
+        links={},
+    )
+
+
+def endpoints_from_args(args: argparse.Namespace):
+    """(target, listen, shared) of the parsed --target / --listen."""
+    if args.listen is not None:
+        if args.listen.startswith("udpin://"):
+            return None, parse_host_port(args.listen[8:], default_host="0.0.0.0"), True
+        return None, parse_host_port(args.listen, default_host="0.0.0.0"), False
+    text = args.target or "127.0.0.1:14540"
+    if text.startswith("udpout://"):
+        return parse_host_port(text[9:]), None, True
+    if "://" in text:
+        raise ValueError(f"--target {text!r}: expected HOST:PORT or udpout://HOST:PORT")
+    return parse_host_port(text), None, False
 
 
 async def serve(
@@ -292,10 +352,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         cfg = config_from_args(args)
-        if args.listen is not None:
-            target, listen = None, parse_host_port(args.listen, default_host="0.0.0.0")
-        else:
-            target, listen = parse_host_port(args.target or "127.0.0.1:14540"), None
+        target, listen, shared = endpoints_from_args(args)
         engine = SitlEngine(cfg, SimClock(cfg.dt, speed=args.speed), lockstep=args.lockstep)
         server = SitlServer(
             engine,
@@ -303,6 +360,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             listen=listen,
             bind_host=args.bind,
             lockstep_timeout=args.lockstep_timeout,
+            shared=shared,
         )
     except (FormationError, ValueError, OSError) as e:
         print(f"vehicle_sim: error: {e}", file=sys.stderr)

@@ -134,7 +134,7 @@ class FleetConfig:
             profile=profile_for_scenario(sc),
             origin=origin,
             dt=sc.dt,
-            sysids=tuple(sc.vehicle_ids),
+            sysids=tuple(sc.sysids),
             initial_state=np.array(sc.initial_state),
             **kw,  # type: ignore[arg-type]
         )

@@ -7,6 +7,13 @@ Addressing (PX4 SITL style), vehicle index i (sysid i + 1 by default):
 * listen mode: the socket binds ``port + i`` and answers whoever talks to it (MAVSDK
   ``udpout://127.0.0.1:port+i``).
 
+* one port for the fleet (``shared=True``, ``--target udpout://HOST:PORT``): one socket
+  sends every vehicle's frames to ``target`` (or, with ``listen``, binds that port) and
+  answers on it, the way a fleet behind one radio or MAVLink router reaches
+  QGroundControl's 14550. A received frame goes to the vehicle its ``target_system``
+  names, to every vehicle when it names none (HEARTBEAT, TIMESYNC) or 0; frames for a
+  system not in the fleet are counted (``foreign``) and dropped.
+
 Either way the vehicle also sends to its peers: a sender becomes a peer only once one
 of its datagrams held a valid MAVLink frame (CRC, and signature when signing is on; one
 garbage byte earns nothing), at most ``max_peers`` per vehicle, and it is forgotten
@@ -38,6 +45,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from protocol.clock import WallClock
+from protocol.codec import frame_spans, target_offset
 from protocol.udp import Address, Inbox, UdpEndpoint
 from vehicle_sim.engine import SitlEngine, StepOutput
 
@@ -106,6 +114,8 @@ class SitlServer:
         rx_batch: datagrams handled per receive-loop iteration before yielding.
         rx_slice: wall seconds of receive work per iteration before yielding.
         lockstep_timeout: in lockstep, the longest wait (wall s) for a step's setpoints.
+        shared: one socket for the whole fleet (see the module docstring); its queue, rate
+            limit and burst are those of a vehicle times the fleet size.
     """
 
     def __init__(
@@ -124,6 +134,7 @@ class SitlServer:
         rx_batch: int = 64,
         rx_slice: float = 0.005,
         lockstep_timeout: float = 5.0,
+        shared: bool = False,
     ) -> None:
         if target is not None and listen is not None:
             raise ValueError("give target or listen, not both")
@@ -134,7 +145,16 @@ class SitlServer:
         self.listen = listen
         self.bind_host = bind_host
         self.wall = wall if wall is not None else engine.clock.wall
-        self.inbox = Inbox(queue_limit)
+        self.shared = bool(shared)
+        n = engine.n if self.shared else 1
+        self.inbox = Inbox(queue_limit * n)
+        if rx_rate is not None:
+            rx_rate *= n
+        rx_burst *= n
+        self.foreign = 0
+        """Shared port: frames for a system id not in the fleet (dropped)."""
+        self._index = {int(s): k for k, s in enumerate(engine.sysids)}
+        self._everyone = list(range(engine.n))
         if max_peers < 1 or rx_batch < 1 or not rx_slice > 0 or not peer_timeout > 0:
             raise ValueError("max_peers, rx_batch, rx_slice and peer_timeout must be > 0")
         self._rx = {
@@ -164,6 +184,26 @@ class SitlServer:
             return
         _ensure_fd_limit(self.engine.n + 64)
         try:
+            if self.shared:
+                ep = await UdpEndpoint.open(
+                    bind=self.listen if self.listen is not None else (self.bind_host, 0),
+                    target=self.target,
+                    inbox=self.inbox,
+                    source=0,
+                    clock=self.wall,
+                    buffer_bytes=4 << 20,
+                    read_budget=1024,
+                    **self._rx,
+                )
+                self.endpoints = [ep] * self.engine.n
+                log.info(
+                    "%d vehicles on one port, %s",
+                    self.engine.n,
+                    f"target {self.target[0]}:{self.target[1]}"
+                    if self.target
+                    else f"listen {self.listen[0]}:{self.listen[1]}",  # type: ignore[index]
+                )
+                return
             for i in range(self.engine.n):
                 if self.target is not None:
                     ep = await UdpEndpoint.open(
@@ -197,7 +237,7 @@ class SitlServer:
         log.info("%d vehicles, %s", self.engine.n, mode)
 
     def close(self) -> None:
-        for ep in self.endpoints:
+        for ep in dict.fromkeys(self.endpoints):  # a shared port once
             self._closed_counts[0] += ep.stats.rx_lost
             self._closed_counts[1] += ep.stats.peers_refused
             ep.close()
@@ -308,19 +348,49 @@ class SitlServer:
                 continue  # nothing received for a second: fine, keep serving
             deadline = wall.now() + self.rx_slice
             for i, d in enumerate(batch):
-                ep = eps[d.source]
-                res = eng.receive_from(d.source, d.data, d.addr)
-                # a valid frame makes (or keeps) its sender a peer; anything else does not
-                known = ep.add_peer(d.addr) if res.messages else d.addr in ep.destinations()
-                for reply in res.replies:
-                    ep.send(reply)
-                    if not known:
-                        ep.send_to(reply, d.addr)
+                for k, data in self._route(d.source, d.data):
+                    ep = eps[k]
+                    res = eng.receive_from(k, data, d.addr)
+                    # a valid frame makes (or keeps) its sender a peer; nothing else does
+                    known = ep.add_peer(d.addr) if res.messages else d.addr in ep.destinations()
+                    for reply in res.replies:
+                        ep.send(reply)
+                        if not known:
+                            ep.send_to(reply, d.addr)
                 if i % 8 == 7 and wall.now() > deadline:
                     await asyncio.sleep(0)  # out of time: let the physics task run
                     deadline = wall.now() + self.rx_slice
             self._received.set()
             await asyncio.sleep(0)  # let the physics task keep its schedule
+
+    def _route(self, source: int, data: bytes) -> list[tuple[int, bytes]]:
+        """(vehicle, bytes) pairs a datagram of ``source`` is for: its own vehicle on a
+        port of its own; on a shared port, by each frame's target system."""
+        if not self.shared:
+            return [(source, data)]
+        n = len(data)
+        if n >= 12 and data[0] == 0xFD and n == 12 + data[1] + (13 if data[2] & 1 else 0):
+            # one MAVLink 2 frame: read its target from the header and payload
+            off = target_offset(data[7] | (data[8] << 8) | (data[9] << 16))
+            target = data[10 + off] if off is not None and off < data[1] else 0
+            return self._to(target, data, 1)
+        spans, junk = frame_spans(data)
+        if junk and not spans:
+            return [(k, data) for k in self._everyone]  # each vehicle counts it malformed
+        out: dict[int, list[bytes]] = {}
+        for sp in spans:
+            for k, frame in self._to(sp.target, data[sp.start : sp.end], 1):
+                out.setdefault(k, []).append(frame)
+        return [(k, b"".join(frames)) for k, frames in out.items()]
+
+    def _to(self, target: int, data: bytes, frames: int) -> list[tuple[int, bytes]]:
+        if target == 0:
+            return [(k, data) for k in self._everyone]
+        k = self._index.get(target)
+        if k is None:
+            self.foreign += frames
+            return []
+        return [(k, data)]
 
     # -- figures -------------------------------------------------------------------------
     def stats(self) -> ServerStats:
@@ -335,9 +405,10 @@ class SitlServer:
             rejected={
                 **self.engine.rx_stats(),
                 "transport_dropped": self._closed_counts[0]
-                + sum(ep.stats.rx_lost for ep in self.endpoints),
+                + sum(ep.stats.rx_lost for ep in dict.fromkeys(self.endpoints)),
                 "peers_refused": self._closed_counts[1]
-                + sum(ep.stats.peers_refused for ep in self.endpoints),
+                + sum(ep.stats.peers_refused for ep in dict.fromkeys(self.endpoints)),
+                "foreign": self.foreign,
             },
             lockstep_timeouts=0 if self.engine.lockstep is None else self.engine.lockstep.timeouts,
             lockstep_late=0 if self.engine.lockstep is None else self.engine.lockstep.late,

@@ -215,6 +215,17 @@ class Scenario:
     min_altitude: float = 0.0
     """The mission's altitude floor (``safety.min_altitude``, m above the ground of each
     vehicle's home): the service never sends an altitude setpoint below it."""
+    vehicle_sysids: tuple[int, ...] = ()
+    """Each vehicle's MAVLink system id on its link; empty: ``vehicle_ids`` (one link)."""
+    vehicle_links: tuple[str, ...] = ()
+    """Each vehicle's link URL (the mission's ``fleet.links``); empty: not mapped."""
+    vehicle_link_names: tuple[str, ...] = ()
+    """Each vehicle's link by its name in the mission (empty: not mapped)."""
+
+    @property
+    def sysids(self) -> tuple[int, ...]:
+        """Each vehicle's MAVLink system id."""
+        return self.vehicle_sysids or self.vehicle_ids
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "initial_state", _frozen(self.initial_state))

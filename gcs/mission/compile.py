@@ -126,6 +126,12 @@ def compile_mission(spec: MissionSpec, source: str) -> Scenario:
     ``delays.self``; link classes follow in file order.
     """
     ids = tuple(v.id for v in spec.fleet.vehicles)
+    links = spec.fleet.links
+    sysids: tuple[int, ...] = ()
+    vehicle_links: tuple[str, ...] = ()
+    if links is not None:
+        sysids = tuple(v.sysid if v.sysid is not None else v.id for v in spec.fleet.vehicles)
+        vehicle_links = tuple(links[v.link] for v in spec.fleet.vehicles)  # type: ignore[index]
     index = {vid: i for i, vid in enumerate(ids)}
     initial_state = np.array([_state_row(v) for v in spec.fleet.vehicles])
     formations = {
@@ -172,6 +178,9 @@ def compile_mission(spec: MissionSpec, source: str) -> Scenario:
         seed=spec.seed,
         description=spec.description,
         min_altitude=float(spec.safety.min_altitude),
+        vehicle_sysids=sysids,
+        vehicle_links=vehicle_links,
+        vehicle_link_names=tuple(v.link for v in spec.fleet.vehicles) if links else (),  # type: ignore[misc]
     )
 
 

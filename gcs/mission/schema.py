@@ -68,21 +68,34 @@ class _Model(BaseModel):
 class VehicleSpec(_Model):
     """One row of Table 1: the initial state of a vehicle."""
 
-    id: int = Field(ge=1, le=255)
+    id: int = Field(ge=1, le=65535)
+    """The vehicle's name in the mission; also its MAVLink system id (then 1..255) unless
+    the fleet is mapped onto links (``fleet.links``) and ``sysid`` says otherwise."""
     position: Vec3
     speed: NonNegativeSpeed
     heading_deg: Finite
     """Degrees, counter-clockwise from +x."""
     climb_rate: Speed = 0.0
+    link: str | None = None
+    """The name of the vehicle's MAVLink link in ``fleet.links``."""
+    sysid: int | None = Field(default=None, ge=1, le=254)
+    """The vehicle's MAVLink system id on its link (default: its id)."""
 
 
-MAX_VEHICLES = 255
-"""One MAVLink system id (1..255) per vehicle."""
+MAX_VEHICLES = 10_000
+"""Vehicles in one mission: up to 255 on one MAVLink link (one system id each), more over
+several links (``fleet.links``)."""
+MAX_SYSID = 255
+"""System ids of a fleet on one link without ``fleet.links`` (the mission's ids)."""
 
 
 class FleetSpec(_Model):
     profile: Literal["fixed-wing", "multicopter"]
     vehicles: tuple[VehicleSpec, ...] = Field(min_length=1, max_length=MAX_VEHICLES)
+    links: dict[str, str] | None = None
+    """Named MAVLink links, ``udpin://HOST:PORT`` or ``udpout://HOST:PORT`` each (several
+    ports, or MAVLink routers); each vehicle names its own (``link``), and system ids
+    (1..254) are unique per link. Without it the fleet is one link of up to 255 ids."""
 
 
 class ReferenceSpec(_Model):

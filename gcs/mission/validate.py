@@ -8,11 +8,13 @@ the topology; the second duplicate, not the first) so the line points where to e
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from fcbase.yamlsource import Document, Index, KeyPath, format_path
 from gcs.mission.schema import (
+    MAX_SYSID,
     EventSpec,
     LimitsSpec,
     MissionSpec,
@@ -21,6 +23,9 @@ from gcs.mission.schema import (
     delay_class,
 )
 from protocol.faultspec import ConstantSpec, TimeVaryingDelay
+
+_URL = re.compile(r"^(udpin|udpout)://([^\s:]+):(\d{1,5})$")
+"""A vehicle link URL, as ``gcs serve --vehicles`` takes them."""
 
 UNBOUNDED_LIMITS = frozenset({"heading_rate"})
 """Limits that may be infinite (a multicopter yaws freely); every other one must be finite."""
@@ -60,6 +65,59 @@ class _Checker:
                 self.add(path, f"duplicate vehicle id {vehicle.id} (also {where})")
             else:
                 first[vehicle.id] = i
+        self.fleet_links()
+
+    def fleet_links(self) -> None:
+        """Which vehicle flies on which MAVLink link, and its system id there."""
+        fleet = self.spec.fleet
+        links = fleet.links
+        if links is None:
+            for i, vehicle in enumerate(fleet.vehicles):
+                path = ("fleet", "vehicles", Index(i))
+                if vehicle.id > MAX_SYSID:
+                    message = (
+                        f"must be <= {MAX_SYSID}, got {vehicle.id} (the id is the vehicle's "
+                        "MAVLink system id; a larger fleet maps its vehicles onto several "
+                        "links: fleet.links and each vehicle's link and sysid)"
+                    )
+                    self.add((*path, "id"), message)
+                for key in ("link", "sysid"):
+                    if getattr(vehicle, key) is not None:
+                        self.add((*path, key), f"{key} needs fleet.links (the named links)")
+            return
+        urls: dict[str, str] = {}
+        for name, url in links.items():
+            path = ("fleet", "links", name)
+            m = _URL.match(url)
+            if m is None or not 0 < int(m.group(3)) < 65536:
+                self.add(path, f"expected udpin://HOST:PORT or udpout://HOST:PORT, got {url!r}")
+            elif url in urls:
+                self.add(path, f"{url} is also link '{urls[url]}'; name each link once")
+            else:
+                urls[url] = name
+        used: dict[tuple[str, int], int] = {}
+        for i, vehicle in enumerate(fleet.vehicles):
+            path = ("fleet", "vehicles", Index(i))
+            if vehicle.link is None:
+                self.add(path, f"no link: name one of fleet.links {_names(links)}")
+                continue
+            if vehicle.link not in links:
+                self.add((*path, "link"), f"unknown link '{vehicle.link}' {_names(links)}")
+                continue
+            sysid = vehicle.sysid if vehicle.sysid is not None else vehicle.id
+            if vehicle.sysid is None and sysid > MAX_SYSID - 1:
+                message = (
+                    f"vehicle {vehicle.id} needs a sysid (1..{MAX_SYSID - 1}) on link "
+                    f"'{vehicle.link}': its id is no MAVLink system id"
+                )
+                self.add((*path, "id"), message)
+                continue
+            other = used.setdefault((vehicle.link, sysid), i)
+            if other != i:
+                where = format_path(("fleet", "vehicles", Index(other)))
+                key = "sysid" if vehicle.sysid is not None else "id"
+                message = f"system id {sysid} is already used on link '{vehicle.link}' by {where}"
+                self.add((*path, key), message)
 
     def formations(self, ids: set[int]) -> None:
         for name, offsets in self.spec.formations.items():

@@ -1,8 +1,12 @@
 """The fleet's MAVLink links: set-up, signing, the periodic exchanges, setpoints out.
 
-:class:`FleetLinks` opens one UDP endpoint and one :class:`gcs.service.link.VehicleLink`
-per vehicle (``udpin://`` binds and answers whoever sends, ``udpout://`` sends to a
-vehicle that listens), holds the signing key and state shared by all links, hands every
+:class:`FleetLinks` opens one :class:`gcs.service.link.VehicleLink` per vehicle and one UDP
+endpoint per distinct URL (``udpin://`` binds and answers whoever sends, ``udpout://``
+sends to a vehicle that listens). Vehicles that share a URL share its endpoint, the way
+QGroundControl and MAVProxy take every vehicle on 14550: a :class:`SharedPort` routes each
+received frame to its vehicle's link by the frame's system id (a system not in the fleet
+is counted and dropped), and each link keeps its own address lock, decoder and gate. It
+holds the signing key and state shared by all links, hands every
 received datagram to its link (which decodes it, gates it through
 :mod:`gcs.service.plausibility` and maps it into the common ENU frame), and runs the
 exchanges every link needs: the GCS heartbeat, TIMESYNC, the position stream rate and the
@@ -28,14 +32,20 @@ from gcs.core.timesync import OffsetEstimator
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from gcs.service.plausibility import GateBounds
 from protocol.clock import Clock
-from protocol.codec import BatchEncoder, Decoder, Encoder
+from protocol.codec import BatchEncoder, Decoder, Encoder, frame_spans
 from protocol.enums import MavAutopilot, MavFrame, MavState, MavType
 from protocol.geo import LocalFrame
-from protocol.messages import Heartbeat, HomePosition, LocalPositionNed, SetPositionTargetLocalNed
+from protocol.messages import (
+    Heartbeat,
+    HomePosition,
+    LocalPositionNed,
+    SetPositionTargetLocalNed,
+    Timesync,
+)
 from protocol.px4 import Px4Mode
 from protocol.setpoint import SetpointKind
 from protocol.tlog import TlogWriter
-from protocol.udp import Inbox, UdpEndpoint
+from protocol.udp import Address, Datagram, Inbox, UdpEndpoint
 
 log = logging.getLogger("gcs.service")
 
@@ -69,11 +79,126 @@ class SharedTimeOffset(OffsetEstimator):
         return 0.0
 
 
-class FleetLinks:
-    """The links to ``vehicle_ids`` (fleet order) at ``urls`` ((kind, host, port) each).
+SHARED_QUEUE_PER_VEHICLE = 64
+"""Datagrams held per vehicle of a shared port in the service's inbox (a per-vehicle
+endpoint holds the inbox's own limit)."""
+SHARED_RCVBUF = 4 << 20
+"""SO_RCVBUF asked for a shared port (the kernel caps it at net.core.rmem_max)."""
+MAX_TOLD_SYSIDS = 32
+"""Foreign system ids logged by name on one port; the rest are only counted."""
 
-    ``unix_time`` stamps the tlog and the signatures; ``signing_key`` (a key file, None:
-    unsigned) signs everything sent and refuses unsigned or replayed input.
+
+def format_url(url: tuple[str, str, int]) -> str:
+    kind, host, port = url
+    return f"{kind}://{host}:{port}"
+
+
+class SharedPort:
+    """One UDP endpoint carrying several vehicles' links, demultiplexed by system id.
+
+    Every frame goes to the link of its header's system id, in its datagram's order (a
+    datagram of one system, the usual case, goes whole); the link then applies the
+    rules it applies on a port of its own (its address lock, signature check, component
+    and plausibility rules: docs/security.md). Frames of a system id not in ``links`` are
+    counted in ``foreign`` and dropped, bytes that are no frame in ``junk``.
+    """
+
+    def __init__(self, url: tuple[str, str, int], endpoint: UdpEndpoint, links) -> None:
+        self.url = url
+        self.endpoint = endpoint
+        self.links: list[VehicleLink] = list(links)
+        self.by_sysid: dict[int, VehicleLink] = {}
+        for lk in self.links:
+            other = self.by_sysid.get(lk.expected_sysid)
+            if other is not None:
+                raise ConfigError(
+                    f"vehicles {other.index + 1} and {lk.index + 1} (fleet order) both have "
+                    f"system id {lk.expected_sysid} on {format_url(url)}: one port carries "
+                    "each system id once"
+                )
+            self.by_sysid[lk.expected_sysid] = lk
+            lk.shared = True
+        self.foreign = 0
+        """Frames of a system id that is not in the fleet (dropped)."""
+        self.foreign_by_sysid: dict[int, int] = {}
+        self.junk = 0
+        """Datagrams with bytes that belong to no frame (those bytes dropped)."""
+
+    def dispatch(self, dg: Datagram) -> None:
+        """Route one datagram's frames to their vehicles' links."""
+        data = dg.data
+        n = len(data)
+        # the usual datagram: one MAVLink 2 frame of one system
+        if n >= 12 and data[0] == 0xFD:
+            size = 12 + data[1] + (13 if data[2] & 1 else 0)
+            if size == n:
+                lk = self.by_sysid.get(data[5])
+                if lk is None:
+                    self._foreign(data[5])
+                else:
+                    lk.handle(dg)
+                return
+        spans, junk = frame_spans(data)
+        if junk:
+            self.junk += 1
+        parts: dict[int, list[bytes]] = {}
+        for sp in spans:
+            parts.setdefault(sp.sysid, []).append(data[sp.start : sp.end])
+        for sysid, frames in parts.items():
+            lk = self.by_sysid.get(sysid)
+            if lk is None:
+                self._foreign(sysid, len(frames))
+            else:
+                lk.handle(Datagram(dg.source, b"".join(frames), dg.addr))
+
+    def _foreign(self, sysid: int, frames: int = 1) -> None:
+        self.foreign += frames
+        seen = self.foreign_by_sysid
+        if sysid in seen or len(seen) < MAX_TOLD_SYSIDS:
+            if sysid not in seen:
+                log.warning(
+                    "%s: frames of system id %d, not in the fleet: dropped (counted; "
+                    "further ones silently)",
+                    format_url(self.url),
+                    sysid,
+                )
+            seen[sysid] = seen.get(sysid, 0) + frames
+
+    def addresses(self) -> dict[Address, list[VehicleLink]]:
+        """The links behind each known vehicle address (vehicles not heard yet: none)."""
+        out: dict[Address, list[VehicleLink]] = {}
+        for lk in self.links:
+            if lk.peer is not None:
+                out.setdefault(lk.peer, []).append(lk)
+        return out
+
+    def send_to(self, frame: bytes, addr: Address, tlog: TlogWriter | None, unix_time) -> None:
+        if tlog is not None and unix_time is not None:
+            tlog.write_frame(frame, unix_time())
+        self.endpoint.send_to(frame, addr)
+
+    def counters(self) -> dict:
+        return {
+            "url": format_url(self.url),
+            "vehicles": len(self.links),
+            "foreign_frames": self.foreign,
+            "foreign_by_sysid": dict(self.foreign_by_sysid),
+            "junk_datagrams": self.junk,
+            "rx_datagrams": self.endpoint.stats.rx_datagrams,
+            "rx_dropped": self.endpoint.stats.rx_dropped,
+            "rx_overflow": self.endpoint.stats.rx_overflow,
+        }
+
+
+class FleetLinks:
+    """The links to ``vehicle_ids`` (fleet order) at ``urls`` ((kind, host, port) per
+    vehicle; one URL for a fleet of several: the whole fleet on that one port).
+
+    Vehicles with the same URL share one endpoint (:class:`SharedPort`). ``sysids``: the
+    vehicles' MAVLink system ids (default ``vehicle_ids``; a fleet above 254 vehicles
+    repeats system ids on different links). ``unix_time`` stamps the tlog and the
+    signatures; ``signing_key`` (a key file, None: unsigned) signs everything sent and
+    refuses unsigned or replayed input.
     """
 
     def __init__(
@@ -87,12 +212,26 @@ class FleetLinks:
         signing_key: Path | str | None = None,
         signing_link_id: int = 0,
         signing_state: Path | str | None = None,
+        sysids=None,
     ) -> None:
         self.vehicle_ids = tuple(vehicle_ids)
         n = len(self.vehicle_ids)
+        if len(urls) == 1 and n > 1:
+            urls = tuple(urls) * n  # one port for the whole fleet
         if len(urls) != n:
-            raise ConfigError(f"{len(urls)} vehicle links given for {n} vehicles")
-        self.urls = urls
+            raise ConfigError(
+                f"{len(urls)} vehicle links given for {n} vehicles (give one URL per "
+                "vehicle, or one URL for the whole fleet)"
+            )
+        self.urls = tuple(urls)
+        self.sysids = tuple(sysids) if sysids is not None else self.vehicle_ids
+        if len(self.sysids) != n:
+            raise ConfigError(f"{len(self.sysids)} system ids given for {n} vehicles")
+        bad = [s for s in self.sysids if not 1 <= s <= 255]
+        if bad:
+            raise ConfigError(f"system ids must be 1..255, got {bad[0]}")
+        self.ports: list[SharedPort] = []
+        self._handlers: list = []
         self.clock = clock
         self.unix_time = unix_time
         self.frame = LocalFrame(*origin)
@@ -124,7 +263,7 @@ class FleetLinks:
             )
         self.encoder = Encoder(GCS_SYSID, GCS_COMPID, signer=self.signer)
         self._sp_encoder = BatchEncoder(SetPositionTargetLocalNed, signer=self.signer)
-        self._sysids = np.array(self.vehicle_ids)
+        self._sysids = np.array(self.sysids)
 
     # -- set-up ------------------------------------------------------------------------
     def _decoder(self) -> Decoder:
@@ -151,24 +290,31 @@ class FleetLinks:
         What was opened before a failure is closed by :meth:`close`."""
         if tlog_path is not None:
             self.tlog = TlogWriter(tlog_path)
-        for k, (kind, host, port) in enumerate(self.urls):
+        groups: dict[tuple[str, str, int], list[int]] = {}
+        for k, url in enumerate(self.urls):
+            groups.setdefault(url, []).append(k)
+        links: list[VehicleLink | None] = [None] * len(self.urls)
+        for src, ((kind, host, port), members) in enumerate(groups.items()):
+            shared = len(members) > 1
+            extra = {"buffer_bytes": SHARED_RCVBUF, "read_budget": 1024} if shared else {}
             if kind == "udpin":
                 ep = await UdpEndpoint.open(
-                    bind=(host, port), inbox=inbox, source=k, clock=self.clock
+                    bind=(host, port), inbox=inbox, source=src, clock=self.clock, **extra
                 )
             else:
                 ep = await UdpEndpoint.open(
                     bind=("0.0.0.0", 0),
                     target=(host, port),
                     inbox=inbox,
-                    source=k,
+                    source=src,
                     clock=self.clock,
+                    **extra,
                 )
             self.endpoints.append(ep)
-            self.links.append(
-                VehicleLink(
+            for k in members:
+                links[k] = VehicleLink(
                     k,
-                    self.vehicle_ids[k],
+                    self.sysids[k],
                     ep,
                     self.encoder,
                     self.frame,
@@ -181,11 +327,24 @@ class FleetLinks:
                     on_reset=on_reset,
                     on_stamp=on_stamp,
                 )
-            )
+            if shared:
+                inbox.set_limit(src, max(inbox.limit, SHARED_QUEUE_PER_VEHICLE * len(members)))
+                sp = SharedPort((kind, host, port), ep, [links[k] for k in members])
+                self.ports.append(sp)
+                self._handlers.append(sp.dispatch)
+            else:
+                self._handlers.append(links[members[0]].handle)  # type: ignore[union-attr]
+        self.links = [lk for lk in links if lk is not None]
         if shared_clock:
             for lk in self.links:
                 lk.timesync = SharedTimeOffset()
-        log.info("links: %s", ", ".join(f"{k}://{h}:{p}" for k, h, p in self.urls))
+        log.info(
+            "links: %s",
+            ", ".join(
+                f"{format_url(url)}" + (f" ({len(m)} vehicles)" if len(m) > 1 else "")
+                for url, m in groups.items()
+            ),
+        )
 
     def close(self) -> None:
         """Close the sockets, the tlog and the signing state."""
@@ -198,8 +357,9 @@ class FleetLinks:
 
     def dispatch(self, batch) -> None:
         """Hand each received datagram to its vehicle's link."""
+        handlers = self._handlers
         for dg in batch:
-            self.links[dg.source].handle(dg)
+            handlers[dg.source](dg)
 
     # -- what the links know -----------------------------------------------------------
     def home_up(self) -> np.ndarray:
@@ -224,8 +384,12 @@ class FleetLinks:
     def signing_problem(self, i: int) -> str | None:
         """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
         policy = self.links[i].decoder.signing
-        sysid = self.vehicle_ids[i]
+        sysid = self.sysids[i]
         return None if policy is None else policy.explain(sysid, f"vehicle {sysid}")
+
+    def port_counters(self) -> list[dict]:
+        """Each shared port's figures (URL, vehicles, foreign frames, drops)."""
+        return [p.counters() for p in self.ports]
 
     def rejected_totals(self) -> dict[str, int]:
         """Refused telemetry of all links by kind (per link: ``links[k]["rejected"]``)."""
@@ -292,19 +456,42 @@ class FleetLinks:
         )
         while True:
             for link in self.links:
-                link.send(hb)
+                if not link.shared:
+                    link.send(hb)
+            for port in self.ports:  # once per vehicle address, not once per vehicle
+                frame = self.encoder.encode(hb)
+                for addr in port.addresses():
+                    port.send_to(frame, addr, self.tlog, self.unix_time)
             await self.clock.sleep(1.0)
 
     async def timesync(self) -> None:
         """TIMESYNC every 2 s per link; every 0.2 s on a link not (or no longer) in sync."""
         due = [-math.inf] * len(self.links)
+
+        def wanted(link: VehicleLink, now: float) -> bool:
+            k = link.index
+            return now >= due[k] or (link.resync_wanted and now >= due[k] - 1.8)
+
+        def schedule(link: VehicleLink, now: float) -> None:
+            fast = not link.timesync.ready or link.resync_wanted
+            due[link.index] = now + (0.2 if fast else 2.0)
+
         while True:
             now = self.clock.now()
-            for k, link in enumerate(self.links):
-                if now >= due[k] or (link.resync_wanted and now >= due[k] - 1.8):
+            for link in self.links:
+                if not link.shared and wanted(link, now):
                     link.send_timesync()
-                    fast = not link.timesync.ready or link.resync_wanted
-                    due[k] = now + (0.2 if fast else 2.0)
+                    schedule(link, now)
+            for port in self.ports:
+                # one request per vehicle address; every vehicle behind it answers
+                for addr, behind in port.addresses().items():
+                    if any(wanted(lk, now) for lk in behind):
+                        ts1 = int(now * 1e9)
+                        for lk in behind:
+                            lk.expect_timesync(ts1, now)
+                            schedule(lk, now)
+                        frame = self.encoder.encode(Timesync(tc1=0, ts1=ts1))
+                        port.send_to(frame, addr, self.tlog, self.unix_time)
             await self.clock.sleep(0.2)
 
     async def acquire(self, link: VehicleLink, hz: float, link_timeout: float) -> None:

@@ -147,6 +147,9 @@ class VehicleLink:
         # the vehicle's UDP address: a udpout link's target, else whoever first sends the
         # vehicle's frames
         self.peer: tuple | None = getattr(endpoint, "target", None)
+        self.shared = False
+        """The endpoint carries other vehicles too (one UDP port for the fleet,
+        :class:`gcs.service.fleet_links.SharedPort`): send to :attr:`peer` only."""
         self._peer_seen = -math.inf
         self.last_position_rx = -math.inf  # service time the last sample was accepted
         self._last_good_t = -math.inf  # its sample time
@@ -418,19 +421,31 @@ class VehicleLink:
         self.send_frame(self.encoder.encode(msg))
 
     def send_frame(self, data: bytes) -> None:
-        """Send an already encoded frame (and log it)."""
+        """Send an already encoded frame (and log it). On a shared port
+        (:attr:`shared`) it goes to this vehicle's address only, and nowhere while that
+        is unknown."""
         if self.tlog is not None and self.unix_time is not None:
             self.tlog.write_frame(data, self.unix_time())
+        if self.shared:
+            if self.peer is not None:
+                self.endpoint.send_to(data, self.peer)
+            return
         self.endpoint.send(data)
 
     def send_timesync(self) -> None:
         now = self.clock.now()
         ts1 = int(now * 1e9)
+        self.expect_timesync(ts1, now)
+        self.send(Timesync(tc1=0, ts1=ts1))
+
+    def expect_timesync(self, ts1: int, now: float) -> None:
+        """A TIMESYNC request ``ts1`` went to this vehicle at ``now`` (service clock): its
+        answer is awaited (on a shared port one request goes to every vehicle behind an
+        address, and each answers it)."""
         self._ts_pending[ts1] = now
         if len(self._ts_pending) > 32:
             for k in sorted(self._ts_pending)[:-16]:
                 del self._ts_pending[k]
-        self.send(Timesync(tc1=0, ts1=ts1))
 
     async def command(
         self,

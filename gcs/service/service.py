@@ -100,7 +100,9 @@ class ServiceOptions:
     vehicles: tuple[str, ...] | None = None
     """One MAVLink URL per vehicle, in fleet order: ``udpin://HOST:PORT`` (bind and answer
     whoever sends, PX4 SITL style) or ``udpout://HOST:PORT`` (send to a vehicle that
-    listens). Default: ``udpin://bind_host:base_port + k − 1``."""
+    listens); one URL for the whole fleet on that port (demultiplexed by system id);
+    vehicles with the same URL share its port. Default: the mission's ``fleet.links``
+    mapping if it has one, else ``udpin://bind_host:base_port + k − 1``."""
     origin: tuple[float, float, float] = DEFAULT_ORIGIN
     link_timeout: float = 2.0
     """A vehicle is lost (leaves its neighbours' sets, gets no setpoints) once this long
@@ -205,6 +207,8 @@ class FormationService:
         self.n = n
         if options.vehicles is not None:
             urls = tuple(parse_url(u) for u in options.vehicles)
+        elif scenario.vehicle_links:
+            urls = tuple(parse_url(u) for u in scenario.vehicle_links)
         else:
             ports = options.ports or tuple(options.base_port + k for k in range(n))
             urls = tuple(("udpin", options.bind_host, p) for p in ports)
@@ -217,6 +221,7 @@ class FormationService:
             signing_key=options.signing_key,
             signing_link_id=options.signing_link_id,
             signing_state=options.signing_state,
+            sysids=scenario.sysids,
         )
         """The vehicles' MAVLink links: set-up, exchanges, setpoints out."""
         self.tracks = TrackStore(n)
@@ -766,6 +771,8 @@ class FormationService:
                 "tick_latency_p50_s": rec.tick_latency(50),
                 "tick_latency_p99_s": rec.tick_latency(99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
+                "rx_lost": sum(ep.stats.rx_lost for ep in self.fleet.endpoints),
+                "shared_ports": self.fleet.port_counters(),
                 "control_overruns": rec.overruns,
                 "control_stalls": rec.stalls,
                 "longest_tick_gap_s": rec.longest_tick_gap,
