@@ -1,37 +1,63 @@
-"""How many vehicles one formation-service process flies at 50 Hz (prints a table).
+"""How many vehicles one formation-service process flies at 50 Hz, against a stock
+pymavlink service doing the transport part of the same job, in the same run.
 
-    .venv/bin/python benchmarks/bench_service.py [--sizes 50 100 200 300] [--seconds 20]
+    .venv/bin/python benchmarks/bench_service.py --sizes 300 600 1000 --seconds 10 \
+        --json service.json
 
-For each fleet size N, ``vehicle_sim`` subprocesses (at most 250 vehicles each: MAVLink
-sysids are 1..255 per link) fly a synthetic ring fleet in real time with a 50 Hz physics
-step and 50 Hz position telemetry; the service runs in this process on the wall clock
-with a 50 Hz control tick (telemetry in, setpoints out). Reported: control ticks, ticks
-skipped because the process fell behind, the tick's latency (p50/p99, ms), datagrams
-dropped at the service's receive queue, position samples received per vehicle per
-second, and the service's CPU use. Goal (issue 4): 300 vehicles, p99 < 5 ms, no drops.
+For each fleet size N, ``vehicle_sim`` subprocesses (up to 250 vehicles each: MAVLink
+system ids are 1..254 per link) fly a synthetic ring fleet in real time with a 50 Hz
+physics step and 50 Hz LOCAL_POSITION_NED, each process sending its whole fleet from one
+socket to one UDP port of the service (``--target udpout://127.0.0.1:PORT``; the service
+takes each port with ``udpin://``, demultiplexing by system id; N > 250 runs over
+ceil(N / 250) such links, mapped like a mission's ``fleet.links``).
+
+* **ours**: :class:`gcs.service.service.FormationService` in this process on the wall
+  clock, 50 Hz control tick, the full pipeline (decode, plausibility gate, tracks, lag
+  estimation, model replay, consensus, projection, inversion, the last guard, one batched
+  setpoint encode, metrics).
+* **baseline_pymavlink**: a fresh fleet of the same size against a service built on stock
+  pymavlink (``pymavlink.dialects.v20.common.MAVLink.parse_buffer`` on every datagram,
+  ``set_position_target_local_ned_encode(...).pack`` per vehicle; no ``mavutil``) on the
+  same asyncio loop: it receives every vehicle's LOCAL_POSITION_NED into per-vehicle arrays
+  and every 20 ms sends each vehicle a SET_POSITION_TARGET_LOCAL_NED (its own velocity and
+  altitude back: no control law, no gate, no tracks).
+
+Reported per size (``--json FILE``: a list, one object per size): ``ticks``,
+``skipped`` (control ticks missed because the process fell behind), ``tick_p50_ms`` /
+``tick_p99_ms`` (wall time of one tick's work), ``rx_dropped`` (datagrams dropped at the
+service's queue plus those the kernel dropped on its sockets), ``samples_hz`` (position
+samples received per vehicle per second of the measured window), ``cpu`` (the service
+process's CPU share) and the same figures for ``baseline_pymavlink``.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import json
+import math
 import os
 import resource
+import socket
+import struct
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gcs.mission.synthetic import synthetic, to_mission_yaml  # noqa: E402
+from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.service.service import FormationService, ServiceOptions  # noqa: E402
 from protocol.clock import WallClock  # noqa: E402
 
 CHUNK = 250
+DT = 0.02
 
 
 def cpu_seconds() -> float:
@@ -39,86 +65,287 @@ def cpu_seconds() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def one(n: int, seconds: float, base: int, tmp: Path) -> dict:
-    sc = synthetic(n, "ring", duration=seconds, dt=0.02)
-    ids: list[int] = []
+def chunks(n: int) -> list[range]:
+    return [range(s, min(n, s + CHUNK)) for s in range(0, n, CHUNK)]
+
+
+def start_fleet(n: int, base: int) -> list[subprocess.Popen]:
+    """One ``vehicle_sim`` process per chunk of 250, each on one port (``--target
+    udpout://``). The processes build the synthetic fleet in code (this script's
+    ``--fleet-worker``) rather than from a mission file: loading a 100-vehicle synthetic
+    mission took 222 s here (its safety checks), the fleet itself well under a second."""
     procs = []
-    for c, start in enumerate(range(0, n, CHUNK)):
-        rows = range(start, min(n, start + CHUNK))
-        chunk_ids = [k + 1 for k in range(len(rows))]
-        ids += chunk_ids
-        path = tmp / f"fleet-{n}-{c}.yaml"
-        path.write_text(to_mission_yaml(sc, rows, chunk_ids))
+    for c, rows in enumerate(chunks(n)):
         procs.append(
             subprocess.Popen(
                 [
                     sys.executable,
-                    "-m",
-                    "vehicle_sim",
-                    "--mission",
-                    str(path),
-                    "--target",
-                    f"127.0.0.1:{base + start}",
-                    "--rate",
-                    "LOCAL_POSITION_NED=50",
-                    "--log-level",
-                    "WARNING",
+                    __file__,
+                    "--fleet-worker",
+                    str(n),
+                    str(rows.start),
+                    str(rows.stop),
+                    f"udpout://127.0.0.1:{base + c}",
                 ],
                 cwd=ROOT,
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
             )
         )
-    sc = replace(sc, vehicle_ids=tuple(ids))
-    svc = FormationService(
-        sc, ServiceOptions(base_port=base, telemetry_hz=50, connect_timeout=60), WallClock()
+    return procs
+
+
+def fleet_worker(n: int, start: int, stop: int, url: str) -> int:
+    """Fly rows [start, stop) of the synthetic n-vehicle fleet as ``python -m vehicle_sim
+    --target URL --rate LOCAL_POSITION_NED=50`` does (the same engine, server and run)."""
+    import logging
+
+    from protocol.clock import SimClock
+    from vehicle_sim.cli import build_parser, endpoints_from_args, serve
+    from vehicle_sim.engine import FleetConfig, SitlEngine
+    from vehicle_sim.server import SitlServer
+
+    logging.basicConfig(level=logging.WARNING)
+    sc = synthetic(n, "ring", duration=60.0, dt=DT)
+    rows = list(range(start, stop))
+    sc = replace(
+        sc,
+        vehicle_ids=tuple(k + 1 for k in range(len(rows))),
+        initial_state=sc.initial_state[rows],
+        formations={k: v[rows] for k, v in sc.formations.items()},
     )
+    args = build_parser().parse_args(["--target", url])
+    target, listen, shared = endpoints_from_args(args)
+    cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0})
+    engine = SitlEngine(cfg, SimClock(cfg.dt, speed=1.0))
+    server = SitlServer(engine, target=target, listen=listen, shared=shared)
+    asyncio.run(serve(engine, server))
+    return 0
+
+
+def stop_fleet(procs) -> None:
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
+    sc = synthetic(n, "ring", duration=seconds, dt=DT)
+    parts = chunks(n)
+    sysids = tuple(k + 1 for rows in parts for k in range(len(rows)))
+    urls = tuple(f"udpin://127.0.0.1:{base + c}" for c, rows in enumerate(parts) for _ in rows)
+    sc = replace(sc, vehicle_sysids=sysids, vehicle_links=urls)
+    procs = start_fleet(n, base)
+    svc = FormationService(sc, ServiceOptions(telemetry_hz=50, connect_timeout=90), WallClock())
     try:
         cpu0 = cpu_seconds()
         wall0 = time.perf_counter()
-        res = asyncio.run(svc.run())
+        if profile:
+            import cProfile
+
+            prof = cProfile.Profile()
+            try:
+                res = prof.runcall(asyncio.run, svc.run())
+            finally:
+                prof.dump_stats(profile)
+        else:
+            res = asyncio.run(svc.run())
         cpu = cpu_seconds() - cpu0
         wall = time.perf_counter() - wall0
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=10)
+        stop_fleet(procs)
     ex = res.extra
     flown = max(res.record_times[-1] if res.record_times.size else 0.0, 1e-9)
     samples = sum(lk["position_samples"] for lk in ex["links"]) / n
     return {
         "n": n,
+        "links": len(parts),
         "ticks": ex["control_ticks"],
         "skipped": ex["control_overruns"],
-        "p50_ms": 1e3 * (ex["tick_latency_p50_s"] or 0),
-        "p99_ms": 1e3 * (ex["tick_latency_p99_s"] or 0),
-        "dropped": ex["inbox_dropped"],
-        "rate_hz": samples / (flown + 5.0),  # samples also arrive while connecting
+        "tick_p50_ms": 1e3 * (ex["tick_latency_p50_s"] or 0),
+        "tick_p99_ms": 1e3 * (ex["tick_latency_p99_s"] or 0),
+        "rx_dropped": ex["inbox_dropped"] + ex["rx_lost"],
+        "samples_hz": samples / wall,  # connect phase included: reads low
+        "flown_s": flown,
         "cpu": cpu / wall,
         "formation_m": res.summary()["formation_error_m"],
+        "telemetry_rejected": ex["telemetry_rejected"],
     }
 
 
+# ------------------------------------------------------------------ the pymavlink baseline
+
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+
+
+async def _baseline_loop(n: int, seconds: float, base: int) -> dict:
+    from pymavlink.dialects.v20 import common as mavlink
+
+    loop = asyncio.get_running_loop()
+    parts = chunks(n)
+    state = np.zeros((n, 6))
+    heard = np.zeros(n, dtype=bool)
+    samples = np.zeros(n, dtype=np.int64)
+    addr_of: list[tuple | None] = [None] * n
+    socks = []
+    overflow = [0] * len(parts)
+    parsers = []
+    for c, rows in enumerate(parts):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        s.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+        s.bind(("127.0.0.1", base + c))
+        s.setblocking(False)
+        socks.append(s)
+        parsers.append(mavlink.MAVLink(None, 255, 190))
+        first = rows.start
+
+        def readable(s=s, c=c, first=first, last=rows.stop, mav=parsers[-1]) -> None:
+            for _ in range(1024):
+                try:
+                    data, anc, _f, addr = s.recvmsg(65536, socket.CMSG_SPACE(4))
+                except (BlockingIOError, InterruptedError):
+                    return
+                for level, kind, cdata in anc:
+                    if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL:
+                        overflow[c] = struct.unpack("I", cdata[:4])[0]
+                try:
+                    msgs = mav.parse_buffer(data)
+                except Exception:  # a bad frame: pymavlink raises; count nothing, go on
+                    continue
+                for m in msgs or ():
+                    if m.get_msgId() == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                        i = first + m.get_srcSystem() - 1
+                        if first <= i < last:
+                            state[i] = (m.x, m.y, m.z, m.vx, m.vy, m.vz)
+                            heard[i] = True
+                            samples[i] += 1
+                            addr_of[i] = addr
+
+        loop.add_reader(s.fileno(), readable)
+    encoders = [mavlink.MAVLink(None, 255, 190) for _ in parts]
+    chunk_of = np.concatenate([np.full(len(r), c) for c, r in enumerate(parts)])
+    # wait for the fleet (bounded), then measure `seconds` of 50 Hz ticks
+    deadline = loop.time() + 60
+    while not heard.all() and loop.time() < deadline:  # noqa: ASYNC110 (a poll, bounded)
+        await asyncio.sleep(0.05)
+    samples[:] = 0
+    ticks = skipped = 0
+    took = []
+    cpu0 = cpu_seconds()
+    wall0 = time.perf_counter()
+    nxt = loop.time()
+    end = nxt + seconds
+    while nxt < end:
+        w0 = time.perf_counter()
+        stamp = int(loop.time() * 1000) & 0xFFFFFFFF
+        for i in range(n):
+            a = addr_of[i]
+            if a is None:
+                continue
+            c = chunk_of[i]
+            x = state[i]
+            frame = (
+                encoders[c]
+                .set_position_target_local_ned_encode(
+                    stamp,
+                    i - parts[c].start + 1,
+                    1,
+                    1,
+                    0xDE3,
+                    0.0,
+                    0.0,
+                    float(x[2]),
+                    float(x[3]),
+                    float(x[4]),
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                )
+                .pack(encoders[c])
+            )
+            with contextlib.suppress(OSError):
+                socks[c].sendto(frame, a)
+        took.append(time.perf_counter() - w0)
+        ticks += 1
+        nxt += DT
+        late = loop.time() - nxt
+        if late > 0:
+            miss = math.floor(late / DT) + 1
+            skipped += miss
+            nxt += miss * DT
+        await asyncio.sleep(max(0.0, nxt - loop.time()))
+    wall = time.perf_counter() - wall0
+    cpu = cpu_seconds() - cpu0
+    for s in socks:
+        loop.remove_reader(s.fileno())
+        s.close()
+    t = np.array(took) * 1e3
+    return {
+        "ticks": ticks,
+        "skipped": skipped,
+        "tick_p50_ms": float(np.percentile(t, 50)),
+        "tick_p99_ms": float(np.percentile(t, 99)),
+        "rx_dropped": int(sum(overflow)),
+        "samples_hz": float(samples.sum() / n / wall),
+        "cpu": cpu / wall,
+        "heard": int(heard.sum()),
+    }
+
+
+def baseline(n: int, seconds: float, base: int) -> dict:
+    procs = start_fleet(n, base)
+    try:
+        return asyncio.run(_baseline_loop(n, seconds, base))
+    finally:
+        stop_fleet(procs)
+
+
 def main() -> int:
+    if sys.argv[1:2] == ["--fleet-worker"]:
+        n, start, stop, url = sys.argv[2:6]
+        return fleet_worker(int(n), int(start), int(stop), url)
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 100, 200, 300])
-    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 600, 1000])
+    ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--base-port", type=int, default=30000)
+    ap.add_argument("--json", metavar="FILE", help="write the figures as a JSON list")
+    ap.add_argument("--no-baseline", action="store_true", help="measure ours only")
+    ap.add_argument("--profile", metavar="PREFIX", help="cProfile ours to PREFIX-N.prof")
     args = ap.parse_args()
     print(
-        f"{'N':>5} {'ticks':>6} {'skipped':>8} {'tick p50 ms':>12} {'tick p99 ms':>12} "
-        f"{'rx dropped':>11} {'samples/s/veh':>14} {'service CPU':>12}"
+        f"{'N':>5} {'who':>9} {'ticks':>6} {'skipped':>8} {'p50 ms':>7} {'p99 ms':>7} "
+        f"{'rx dropped':>10} {'samples/s/veh':>13} {'CPU':>5}",
+        flush=True,
     )
-    with tempfile.TemporaryDirectory() as d:
-        for n in args.sizes:
-            r = one(n, args.seconds, args.base_port, Path(d))
+    out = []
+    for n in args.sizes:
+        r = ours(
+            n, args.seconds, args.base_port, f"{args.profile}-{n}.prof" if args.profile else None
+        )
+        rows = [("ours", r)]
+        if not args.no_baseline:
+            r["baseline_pymavlink"] = baseline(n, args.seconds, args.base_port + 50)
+            rows.append(("pymavlink", r["baseline_pymavlink"]))
+        r["load"] = os.getloadavg()
+        for who, x in rows:
             print(
-                f"{r['n']:>5} {r['ticks']:>6} {r['skipped']:>8} {r['p50_ms']:>12.2f} "
-                f"{r['p99_ms']:>12.2f} {r['dropped']:>11} {r['rate_hz']:>14.1f} "
-                f"{100 * r['cpu']:>11.0f}%",
+                f"{n:>5} {who:>9} {x['ticks']:>6} {x['skipped']:>8} {x['tick_p50_ms']:>7.2f} "
+                f"{x['tick_p99_ms']:>7.2f} {x['rx_dropped']:>10} {x['samples_hz']:>13.1f} "
+                f"{100 * x['cpu']:>4.0f}%",
                 flush=True,
             )
+        out.append(r)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
 

@@ -730,8 +730,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--vehicles",
         nargs="+",
         metavar="URL",
-        help="one udpin://HOST:PORT or udpout://HOST:PORT per vehicle, fleet order "
-        "(default udpin://0.0.0.0:BASE+k-1)",
+        help="one udpin://HOST:PORT or udpout://HOST:PORT per vehicle, fleet order, or one "
+        "for the whole fleet on that port (demultiplexed by system id) (default: the "
+        "mission's fleet.links, else udpin://0.0.0.0:BASE+k-1)",
     )
     sv.add_argument(
         "--base-port",

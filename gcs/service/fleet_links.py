@@ -93,6 +93,22 @@ def format_url(url: tuple[str, str, int]) -> str:
     return f"{kind}://{host}:{port}"
 
 
+def _one_system(data: bytes) -> int | None:
+    """The system id of a datagram made of whole MAVLink 2 frames of one system (a
+    vehicle's own datagram), else None (then :func:`protocol.codec.frame_spans` splits
+    it). Reads only the headers' length, flags and system id bytes."""
+    n = len(data)
+    if n < 12 or data[0] != 0xFD:
+        return None
+    sysid = data[5]
+    i = 0
+    while i + 12 <= n:
+        if data[i] != 0xFD or data[i + 5] != sysid:
+            return None
+        i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+    return sysid if i == n else None
+
+
 class SharedPort:
     """One UDP endpoint carrying several vehicles' links, demultiplexed by system id.
 
@@ -127,17 +143,14 @@ class SharedPort:
     def dispatch(self, dg: Datagram) -> None:
         """Route one datagram's frames to their vehicles' links."""
         data = dg.data
-        n = len(data)
-        # the usual datagram: one MAVLink 2 frame of one system
-        if n >= 12 and data[0] == 0xFD:
-            size = 12 + data[1] + (13 if data[2] & 1 else 0)
-            if size == n:
-                lk = self.by_sysid.get(data[5])
-                if lk is None:
-                    self._foreign(data[5])
-                else:
-                    lk.handle(dg)
-                return
+        sysid = _one_system(data)
+        if sysid is not None:  # the usual datagram: MAVLink 2 frames of one system
+            lk = self.by_sysid.get(sysid)
+            if lk is None:
+                self._foreign(sysid)
+            else:
+                lk.handle(dg)
+            return
         spans, junk = frame_spans(data)
         if junk:
             self.junk += 1
