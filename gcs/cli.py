@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from fcbase.errors import FormationError
+from gcs.agent import cli as agent_cli
 
 log = logging.getLogger("gcs")
 
@@ -255,6 +256,7 @@ def cmd_demo(args) -> int:
 
     from gcs.demo import DemoOptions, fly
     from gcs.mission import load_mission
+    from gcs.web.options import http_companions
 
     sc = load_mission(args.mission)
     out = Path(args.out)
@@ -272,6 +274,7 @@ def cmd_demo(args) -> int:
         progress=not args.no_progress,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         autopilot=args.autopilot,
+        companions=http_companions(args, out),
     )
     print(
         f"flying {sc.name}: {sc.n} SITL vehicles"
@@ -419,6 +422,7 @@ def cmd_serve(args) -> int:
 
     from gcs.mission import load_mission
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
+    from gcs.web.options import http_companions
     from protocol.clock import ScaledClock, WallClock
 
     run_dir = Path(args.run_dir)
@@ -476,6 +480,7 @@ def cmd_serve(args) -> int:
         signing_key=args.signing_key,
         requested_speed=None if args.lockstep else args.speed,
         guard_speed_band=not args.no_speed_guard,
+        companions=http_companions(args, run_dir),
         **lockstep,
     )
     svc = FormationService(sc, opts, clock)
@@ -580,6 +585,7 @@ python -m gcs COMMAND --help describes each command; missions/README.md the miss
   python -m gcs upload missions/paper-reconfigure.yaml --mqtt mqtt://localhost --fleet demo""",
     "report": """example:
   python -m gcs report out/demo/network""",
+    "agent": agent_cli.EPILOG,
     "demo": """examples:
   python -m gcs demo --out out/demo                  # the paper's mission, about 3 minutes
   python -m gcs demo --out out/harsh --delay-scale 10 --loss 0.2
@@ -589,6 +595,8 @@ python -m gcs COMMAND --help describes each command; missions/README.md the miss
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from gcs.web.options import add_http_args
+
     p = argparse.ArgumentParser(
         prog="python -m gcs",
         description=textwrap.fill(
@@ -734,8 +742,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--vehicles",
         nargs="+",
         metavar="URL",
-        help="one udpin://HOST:PORT or udpout://HOST:PORT per vehicle, fleet order "
-        "(default udpin://0.0.0.0:BASE+k-1)",
+        help="one udpin://HOST:PORT or udpout://HOST:PORT per vehicle, fleet order, or one "
+        "for the whole fleet on that port (demultiplexed by system id) (default: the "
+        "mission's fleet.links, else udpin://0.0.0.0:BASE+k-1)",
     )
     sv.add_argument(
         "--base-port",
@@ -821,6 +830,7 @@ def build_parser() -> argparse.ArgumentParser:
         "realised speed stays inside it); only for simulated vehicles without a setpoint "
         "clamp (vehicle_sim --param SIM_CLAMP_SP=0), to reproduce the offline simulator",
     )
+    add_http_args(sv)
     sv.set_defaults(func=cmd_serve)
 
     up = command(
@@ -946,7 +956,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="sign every MAVLink frame between the vehicles and the service",
     )
     d.add_argument("--no-progress", action="store_true", help="do not draw the live progress")
+    add_http_args(d)
     d.set_defaults(func=cmd_demo)
+    a = command("agent", "fly one vehicle as a formation agent over MQTT", agent_cli.DESCRIPTION)
+    agent_cli.add_arguments(a)
+    _add_mqtt_args(a)
+    a.set_defaults(func=lambda args: agent_cli.cmd_agent(args, _mqtt_settings(args)))
     return p
 
 

@@ -70,6 +70,8 @@ class DemoOptions:
     autopilot: str | None = None
     """Firmware of the simulated vehicles: ``px4``, ``ardupilot``, ``mixed`` (alternating,
     PX4 first); None: what the mission says per vehicle (PX4 by default)."""
+    companions: tuple = ()
+    """See :attr:`ServiceOptions.companions` (``gcs demo --http``: the live view)."""
     lockstep_hold: bool = True
     """See :attr:`ServiceOptions.lockstep_hold` (off for long emulated delays)."""
     lockstep_timeout: float | None = None
@@ -214,6 +216,7 @@ async def fly(
             lockstep_horizon=horizon,
             lockstep_timeout=opt.wait_bound,
             lockstep_hold=opt.lockstep_hold,
+            companions=opt.companions,
             # a lost setpoint leaves the previous one in force for a second step
             timing_robust=True if opt.emulate and opt.loss > 0 else None,
             requested_speed=opt.pace,

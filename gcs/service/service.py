@@ -66,7 +66,7 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
-from gcs.service.status import EdgeDelay, ServiceStatus, VehicleHealth
+from gcs.service.status import EVENTS_KEPT, EdgeDelay, ServiceStatus, VehicleHealth
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
@@ -100,7 +100,9 @@ class ServiceOptions:
     vehicles: tuple[str, ...] | None = None
     """One MAVLink URL per vehicle, in fleet order: ``udpin://HOST:PORT`` (bind and answer
     whoever sends, PX4 SITL style) or ``udpout://HOST:PORT`` (send to a vehicle that
-    listens). Default: ``udpin://bind_host:base_port + k − 1``."""
+    listens); one URL for the whole fleet on that port (demultiplexed by system id);
+    vehicles with the same URL share its port. Default: the mission's ``fleet.links``
+    mapping if it has one, else ``udpin://bind_host:base_port + k − 1``."""
     origin: tuple[float, float, float] = DEFAULT_ORIGIN
     link_timeout: float = 2.0
     """A vehicle is lost (leaves its neighbours' sets, gets no setpoints) once this long
@@ -162,6 +164,9 @@ class ServiceOptions:
     """Lockstep: longest wait (wall s) for a tick's telemetry; an expiry is an overrun."""
     requested_speed: float | None = None
     """The sim/wall speed asked for (for the achieved-speed warning); None: no check."""
+    companions: tuple = ()
+    """(name, factory) pairs: ``factory(service)`` is a coroutine run as task ``name`` in
+    the service's task group and cancelled when it stops (e.g. :mod:`gcs.web`)."""
     timing_robust: bool | None = None
     """Setpoints feasible also one step early or late or held two steps
     (:data:`CONTROLLER_OPTIONS`); None: on the wall clock, not in lockstep. ``gcs demo``
@@ -205,6 +210,8 @@ class FormationService:
         self.n = n
         if options.vehicles is not None:
             urls = tuple(parse_url(u) for u in options.vehicles)
+        elif scenario.vehicle_links:
+            urls = tuple(parse_url(u) for u in scenario.vehicle_links)
         else:
             ports = options.ports or tuple(options.base_port + k for k in range(n))
             urls = tuple(("udpin", options.bind_host, p) for p in ports)
@@ -217,6 +224,7 @@ class FormationService:
             signing_key=options.signing_key,
             signing_link_id=options.signing_link_id,
             signing_state=options.signing_state,
+            sysids=scenario.sysids,
         )
         """The vehicles' MAVLink links: set-up, exchanges, setpoints out."""
         lim = scenario.limits
@@ -279,6 +287,8 @@ class FormationService:
         self.files = RunFiles(options.run_dir, self.unix_time)
         """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
+        self.held = False
+        """An operator's HOLD is in force: no vehicle is (re-)engaged until resumed."""
 
     # ------------------------------------------------------------------ read-only views
     @property
@@ -403,11 +413,11 @@ class FormationService:
             offboard = self.fleet.offboard(i)
             # a vehicle that left OFFBOARD during the mission: a failsafe
             self.rec.offboard_losses += int(
-                self.engaged[i] and not offboard and self.t0 is not None
+                self.engaged[i] and not offboard and self.t0 is not None and not self.held
             )
             self.engaged[i] = offboard
             busy = i in self._engaging and not self._engaging[i].done()
-            if not offboard and not busy and (opt.reengage or self.t0 is None):
+            if not offboard and not busy and not self.held and (opt.reengage or self.t0 is None):
                 assert self._tg is not None
                 self._engaging[i] = self._tg.create_task(self.fleet.engage(i), name=f"engage-{i}")
 
@@ -558,10 +568,16 @@ class FormationService:
                     else lk.lost / max(1, lk.unique_frames + lk.lost),
                     rejected=0 if lk is None else sum(lk.rejected.values()),
                     reboots=0 if lk is None else len(lk.reboot_times),
+                    mode=None if lk is None or lk.status.mode is None else lk.status.mode.name,
                 )
             )
         edges = []
+        leader, targets = None, ()
         if ctl is not None and tau is not None:
+            xi0 = ctl.reference.leader(np.array([tau]))[0]
+            leader = (float(xi0[0]), float(xi0[1]), float(xi0[2]))
+            tg = xi0 + sc.formations[sc.phase_at(tau).formation]
+            targets = tuple(map(tuple, tg.tolist()))
             e = ctl.edges
             ages = ctl.row_ages(tau)
             w = ctl.links(tau).weights[:, 0]
@@ -583,7 +599,29 @@ class FormationService:
             control_ticks=self.rec.ticks,
             overruns=self.rec.overruns,
             stopped_by=self.stopped_by,
+            operator_hold=self.held,
+            leader_m=leader,
+            targets_m=targets,
+            events=tuple(dict(e) for e in self.rec.events[-EVENTS_KEPT:]),
+            events_total=len(self.rec.events),
+            offboard_losses=self.rec.offboard_losses,
         )
+
+    async def operator_hold(self) -> None:
+        """HOLD every vehicle on an operator's request (bounded, :meth:`hold_all`); the
+        control loop goes on (lockstep fleets keep stepping) but engages no vehicle until
+        :meth:`operator_resume`. Leaving OFFBOARD is then not counted as a failsafe."""
+        self.held = True
+        self.rec.events.append({"t": self.mission_time(), "event": "operator-hold"})
+        log.warning("operator HOLD %s", self.when())
+        await self.hold_all()
+
+    def operator_resume(self) -> None:
+        """End an operator's HOLD: the next ticks engage OFFBOARD and fly the mission on."""
+        if self.held:
+            self.held = False
+            self.rec.events.append({"t": self.mission_time(), "event": "operator-resume"})
+            log.warning("operator resume %s", self.when())
 
     def alive_mask(self) -> np.ndarray:
         """(n,) link health now (see :class:`gcs.service.link.LinkHealth`)."""
@@ -728,6 +766,9 @@ class FormationService:
 
                         self.mqtt = MqttBridge(opt.mqtt, self)
                         background.append(tg.create_task(self.mqtt.run(), name="mqtt"))
+                    background += [
+                        tg.create_task(factory(self), name=name) for name, factory in opt.companions
+                    ]
                     fly = tg.create_task(self._fly(), name="control")
                     stop = tg.create_task(self._stop.wait(), name="stop-request")
                     await asyncio.wait((fly, stop), return_when=asyncio.FIRST_COMPLETED)
@@ -776,6 +817,8 @@ class FormationService:
                 "tick_latency_p50_s": rec.tick_latency(50),
                 "tick_latency_p99_s": rec.tick_latency(99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
+                "rx_lost": sum(ep.stats.rx_lost for ep in self.fleet.endpoints),
+                "shared_ports": self.fleet.port_counters(),
                 "control_overruns": rec.overruns,
                 "control_stalls": rec.stalls,
                 "longest_tick_gap_s": rec.longest_tick_gap,
