@@ -16,8 +16,12 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -e .
 	touch $@
 
+# MAVProxy (tests/test_mavproxy.py: a real mavproxy.py router and its log tools) without
+# its declared GUI dependencies: vtk and opencv are 850 MB that its map and camera modules
+# use, and a headless router (--default-modules=) needs only pymavlink, pyserial, numpy.
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -e '.[test]'
+	$(BIN)/pip install --no-deps 'MAVProxy>=1.8.70'
 	touch $@ $(VENV)/.installed
 
 # `make demo` = the three steps below, in order. Measured on a fresh clone on this project's

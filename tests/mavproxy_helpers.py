@@ -43,7 +43,7 @@ a Python MAVProxy forwards on a loaded machine without dropping datagrams (at th
 
 def need_mavproxy() -> None:
     if not MAVPROXY.exists():
-        pytest.skip("MAVProxy is not installed (pip install '.[test]')")
+        pytest.skip("MAVProxy is not installed (make .venv/.installed-test installs it)")
 
 
 def small_mission(path: Path) -> Path:
