@@ -6,7 +6,7 @@ always uses yaw, the formation service never does).
 
 | kind | canonical mask | fields used |
 |---|---|---|
-| VELOCITY | 0x9C7 | vx, vy, vz (+ yaw) |
+| VELOCITY | 0x9C7 | vx, vy, vz (+ yaw); the service sends 0xDC7 (yaw ignored) |
 | POSITION | 0x9F8 | x, y, z (+ yaw) |
 | POSITION_VELOCITY | 0x9C0 | x, y, z, vx, vy, vz (+ yaw) |
 | VELOCITY_ALTITUDE | 0xDE3 | vx, vy, z: the formation service's setpoint |
@@ -38,6 +38,15 @@ class SetpointKind(Enum):
     @property
     def mask(self) -> int:
         return int(self.value)
+
+    @property
+    def heading_free_mask(self) -> int:
+        """The mask with yaw and yaw rate ignored, as the formation service sends it: it
+        never commands a heading (with the yaw bit clear and yaw 0, PX4 would turn a
+        multicopter to face north)."""
+        return (
+            self.mask | PositionTargetTypemask.YAW_IGNORE | PositionTargetTypemask.YAW_RATE_IGNORE
+        )
 
 
 _KIND_BITS = 0x3FF  # x..az ignore bits and FORCE_SET; yaw (0x400) and yaw rate (0x800) aside

@@ -124,9 +124,9 @@ def test_mavproxy_log_tools_read_the_service_tlog(flight: Flight):
     targets = {int(re.search(r"target_system : (\d+)", f)[1]) for f in sent}
     assert targets == SYSIDS
     if flight.autopilot == "px4":
-        # velocity + altitude (0xDE3), or velocity + climb rate (0x9C7, gcs.core.climbrate)
+        # velocity + altitude (0xDE3), or velocity + climb rate (0xDC7, gcs.core.climbrate)
         masks = {int(re.search(r"type_mask : (\d+)", f)[1]) for f in sent}
-        assert masks and masks <= {0xDE3, 0x9C7}, masks
+        assert masks and masks <= {0xDE3, 0xDC7}, masks
     else:
         cmds = {int(re.search(r"command : (\d+)", f)[1]) for f in sent}
         assert cmds == PLANE_COMMANDS

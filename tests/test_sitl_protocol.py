@@ -28,7 +28,12 @@ from protocol.messages import (
     Statustext,
 )
 from protocol.px4 import Px4Mode, custom_mode, decode_custom_mode, mode_from_main_sub
-from protocol.setpoint import SetpointKind, classify_type_mask, velocity_altitude_setpoint
+from protocol.setpoint import (
+    SetpointKind,
+    classify_type_mask,
+    velocity_altitude_setpoint,
+    yaw_used,
+)
 from protocol.udp import Datagram, Inbox, UdpEndpoint, parse_host_port
 
 # ----------------------------------------------------------------------------- codec
@@ -424,6 +429,17 @@ def test_sim_clock_pacing_follows_speed_and_reanchors_when_far_behind():
 
 
 # ----------------------------------------------------------------------------- setpoints, PX4
+
+
+def test_the_service_setpoint_masks_never_command_a_heading():
+    """Both forms the service sends leave yaw and yaw rate ignored (0xDE3, 0xDC7) and keep
+    their kind: with the yaw bit clear and yaw 0, PX4 would turn a multicopter north."""
+    for kind in (SetpointKind.VELOCITY_ALTITUDE, SetpointKind.VELOCITY):
+        mask = kind.heading_free_mask
+        assert classify_type_mask(mask) is kind and not yaw_used(mask)
+        assert mask & 0x800
+    assert SetpointKind.VELOCITY.heading_free_mask == 0xDC7
+    assert SetpointKind.VELOCITY_ALTITUDE.heading_free_mask == 0xDE3
 
 
 def test_type_mask_classification():

@@ -463,7 +463,7 @@ class FleetLinks:
                 "coordinate_frame": MavFrame.LOCAL_NED,
                 "type_mask": (
                     SetpointKind.VELOCITY if climb_rate else SetpointKind.VELOCITY_ALTITUDE
-                ).mask,
+                ).heading_free_mask,
                 # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
                 "vx": refs[idx, 1],
                 "vy": refs[idx, 0],
