@@ -14,6 +14,7 @@ import pytest
 from network_helpers import near_formation, run, section4
 
 from gcs.core.scenario import with_overrides
+from gcs.core.wire import MavlinkWire
 from gcs.offline import simulate
 from gcs.service.service import controller_options
 
@@ -48,42 +49,115 @@ def test_paper_delays_corrected_mode_converges(tmp_path):
     assert kinds["HEARTBEAT"] > 6 * 50
 
 
-def test_zero_injected_delay_matches_the_offline_simulator():
-    """Lockstep, no emulator: the networked flight is the offline one. What is left is
-    LOCAL_POSITION_NED's float32 resolution (8e-6 m at 64 m, 2.4e-4 m at 2 km).
-    The SITL's own setpoint clamp (SIM_CLAMP_SP) is off: the offline plant has none."""
-    sc = with_overrides(section4(), duration=30.0)
-    # the same plant (no SITL setpoint clamp) and the same law (the service's options)
-    res, _ = run(sc, emulate=False, fleet_params={"SIM_CLAMP_SP": 0})
+def _recording_fleet(states: dict, box: dict):
+    """A probe that records the simulated fleet's true state after every step (keyed by
+    the step) and keeps the engine and the service in ``box``."""
+    import asyncio
+
+    async def probe(engine, svc, clock):
+        step = engine.step
+
+        def recorded():
+            out = step()
+            states[engine.clock.step] = engine.fleet.state.copy()
+            return out
+
+        engine.step = recorded
+        states[engine.clock.step] = engine.fleet.state.copy()
+        box.update(engine=engine, service=svc)
+        await asyncio.Event().wait()
+
+    return probe
+
+
+def test_zero_injected_delay_equals_the_offline_simulator_with_the_wire_modelled():
+    """Lockstep, no emulator: the networked flight is the offline one to 1e-6 m once the
+    offline run models the MAVLink path (float32 LOCAL_POSITION_NED and setpoints,
+    gcs.core.wire) and starts where the fleet really was: its true state at takeover and
+    its true past (the steps before it, which the first delayed reads see). The SITL's
+    setpoint clamp (SIM_CLAMP_SP) and the service's altitude floor are off: the offline
+    plant and law have neither. Measured: the series are equal bit for bit."""
+    sc = replace(with_overrides(section4(), duration=20.0), min_altitude=0.0)
+    states: dict[int, np.ndarray] = {}
+    box: dict = {}
+    res, _ = run(sc, _recording_fleet(states, box), emulate=False, fleet_params={"SIM_CLAMP_SP": 0})
     assert res.extra["lockstep"] and res.extra["lockstep_waits_expired"] == 0
     assert res.extra["fleet_lockstep_timeouts"] == 0
-    takeover = np.array(res.extra["takeover_state"])
-    off = simulate(replace(sc, initial_state=takeover), **controller_options(lockstep=True))
-    keep = res.times >= 0
-    e_off = np.interp(res.times[keep], off.times, off.formation_error)
-    gap = np.abs(res.formation_error[keep] - e_off)
-    assert res.times[keep][-1] > 29.0
-    # LOCAL_POSITION_NED is float32: its resolution at the distances flown bounds the gap
+    assert res.extra["setpoint_guard"]["total"] == dict.fromkeys(
+        ("non_finite", "speed", "climb", "altitude"), 0
+    )
+    assert res.summary()["overruns"] == 0
+    dt = sc.dt
+    k0 = round(res.extra["takeover_time_s"] / dt)
+    homes = np.array(res.extra["homes_enu"])
+    # the service's frame is the fleet's shifted by the homes as HOME_POSITION gives them
+    shift = homes - box["engine"].fleet.home
+
+    def true_state(k: int) -> np.ndarray:
+        s = states[k].copy()
+        s[:, :3] += shift
+        return s
+
+    past = np.stack([true_state(k0 - b) for b in range(12, 0, -1)])
+    opts = controller_options(lockstep=True)
+    wire = MavlinkWire(homes)
+    off = simulate(replace(sc, initial_state=true_state(k0)), wire=wire, past=past, **opts)
+    step = np.rint(res.times / dt).astype(int)
+    keep = (step >= 0) & (step < off.times.size)
+    assert res.times[keep][-1] > 19.0
+    gap = np.abs(res.formation_error[keep] - off.formation_error[step[keep]])
+    assert gap.max() < 1e-6, (gap.max(), res.times[keep][gap.argmax()])
+    # every recorded telemetry state, and the fleet's true state at the end
+    rec_step = np.rint(res.record_times / dt).astype(int)
+    off_step = np.rint(off.record_times / dt).astype(int)
+    both = np.intersect1d(rec_step, off_step)
+    assert both.size > 150
+    a = res.record_states[np.searchsorted(rec_step, both)]
+    b = off.record_states[np.searchsorted(off_step, both)]
+    assert np.abs(a - b).max() < 1e-6
+    end = k0 + round(sc.duration / dt)
+    plant = np.array(off.extra["plant_final_state"])
+    assert np.abs(true_state(end) - plant).max() < 1e-6
+    # what the run directory gives (takeover_state, takeover_past, homes_enu: telemetry,
+    # not the truth) differs only by the float32 rounding of the takeover state itself
+    told = simulate(
+        replace(sc, initial_state=np.array(res.extra["takeover_state"])),
+        wire=wire,
+        past=np.array(res.extra["takeover_past"]),
+        **opts,
+    )
+    told_gap = np.abs(res.formation_error[keep] - told.formation_error[step[keep]]).max()
     reach = float(np.abs(res.record_states[:, :, :3]).max()) + 200.0  # + the homes' spread
     resolution = float(np.finfo(np.float32).eps) * reach
-    assert gap.max() < 4 * resolution, (gap.max(), resolution, res.times[keep][gap.argmax()])
-    assert res.summary()["overruns"] == 0
+    assert told_gap < 4 * resolution, (told_gap, resolution)
+    # and the plain offline run (float64, straight-line past) is not within 1e-6 m: the
+    # wire model is what makes the comparison exact
+    plain = simulate(replace(sc, initial_state=np.array(res.extra["takeover_state"])), **opts)
+    plain_gap = np.abs(res.formation_error[keep] - plain.formation_error[step[keep]]).max()
+    assert 1e-6 < plain_gap < 4 * resolution, (plain_gap, resolution)
 
 
-def test_two_lockstep_runs_with_emulated_delays_give_the_same_summary():
-    """Delays (the mission's, in sim time) and all: the summary is a function of the
-    mission, not of the machine (wall-time fields aside)."""
+def test_two_lockstep_runs_with_emulated_delays_give_the_same_summary(tmp_path):
+    """Delays (the mission's, in sim time) and all: summary.json is a function of the
+    mission, not of the machine (wall-time fields aside), and so is every series."""
+    import json
+
+    from gcs.offline.outputs import write_run
+
     sc = with_overrides(near_formation(section4()), duration=15.0)
     runs = []
-    for _ in range(2):
-        res, emu = run(sc)
-        s = res.summary()
+    for name in ("a", "b"):
+        res, emu = run(sc, run_dir=tmp_path / name)
+        write_run(res, tmp_path / name)  # what `gcs demo --out` writes
+        s = json.loads((tmp_path / name / "summary.json").read_text())
         assert s["lockstep"] is True and s["achieved_speed"] > 0
         s.pop("wall_time_s"), s.pop("achieved_speed")
-        runs.append((s, res.formation_error, emu))
-    (s1, e1, emu1), (s2, e2, _) = runs
+        runs.append((s, res, emu))
+    (s1, r1, emu1), (s2, r2, _) = runs
     assert s1 == s2
-    np.testing.assert_array_equal(e1, e2)
+    np.testing.assert_array_equal(r1.formation_error, r2.formation_error)
+    np.testing.assert_array_equal(r1.record_states, r2.record_states)
+    assert r1.extra["takeover_past"] == r2.extra["takeover_past"]
     down = [d for d in emu1["directions"] if d["direction"] == "downlink"]
     assert all(d["forwarded"] > 1000 for d in down)  # it really went through the emulator
 

@@ -3,7 +3,8 @@
 A ring buffer of exact plant samples (positions and velocities). Positions are
 read by cubic Hermite interpolation using the stored velocities, velocities
 linearly. Before the first sample the initial function of docs/paper.md S7 applies:
-straight-line flight, ξ(s) = ξ(0) + s·ζ(0), ζ(s) = ζ(0).
+straight-line flight, ξ(s) = ξ(0) + s·ζ(0), ζ(s) = ζ(0), unless the states of the steps
+before it are given (``past``: a flight taken over in the air has a real past).
 
 Time is kept as an integer step count k (t = k·dt), so grid lookups never suffer
 from floating-point drift.
@@ -30,7 +31,9 @@ class History:
     mirrors row 0, so the sample after any ring row r is at r + 1 with no second modulo.
     """
 
-    def __init__(self, initial: np.ndarray, dt: float, horizon: float) -> None:
+    def __init__(
+        self, initial: np.ndarray, dt: float, horizon: float, past: np.ndarray | None = None
+    ) -> None:
         initial = np.asarray(initial, dtype=float)
         self.dt = float(dt)
         self.size = int(np.ceil(horizon / dt)) + 3
@@ -40,10 +43,23 @@ class History:
         self.k = 0
         self.max_age = (self.size - 3) * self.dt
         # initial function for t < 0: straight-line flight (rows k = -size+1 .. 0)
+        # or, with ``past`` (m, n, 6) the states at steps −m … −1 (oldest first), those,
+        # and straight-line flight back from the oldest of them
+        m = 0 if past is None else int(np.shape(past)[0])
+        if m:
+            past = np.asarray(past, dtype=float)
+            if past.shape[1:] != initial.shape or not np.isfinite(past).all():
+                raise ValueError(f"past must be finite (m, {self.n}, 6), got {past.shape}")
         for back in range(self.size):
             row = (-back) % self.size
-            self.buf[:3, row] = (initial[:, :3] - back * dt * initial[:, 3:]).T
-            self.buf[3:, row] = initial[:, 3:].T
+            if back == 0:
+                s = initial
+            elif back <= m:
+                s = past[m - back]
+            else:
+                s = past[0] if m else initial
+                s = np.concatenate([s[:, :3] - (back - m) * dt * s[:, 3:], s[:, 3:]], axis=1)
+            self.buf[:, row] = s.T
         self.buf[:, self.size] = self.buf[:, 0]
 
     @property

@@ -24,6 +24,7 @@ from gcs.core.metrics import (
 from gcs.core.model import discretise, step
 from gcs.core.result import RunResult
 from gcs.core.scenario import Autopilot, Mode, Projection, Scenario
+from gcs.core.wire import MavlinkWire
 
 
 def simulate(
@@ -39,6 +40,8 @@ def simulate(
     timing_robust: bool | str = False,
     timing_slack: int = 1,
     climb_rate: bool = False,
+    wire: MavlinkWire | None = None,
+    past: np.ndarray | None = None,
 ) -> RunResult:
     """Fly ``scenario`` offline and return its series and metrics.
 
@@ -59,7 +62,22 @@ def simulate(
             ``MAX_CLIMB_RATE_SLACK`` with ``climb_rate``).
         climb_rate: the controller's climb-rate form (:mod:`gcs.core.climbrate`); offline
             every setpoint acts on time, so only its feasibility margins show.
+        wire: model the MAVLink path (:mod:`gcs.core.wire`): the controller sees the
+            float32 telemetry (its own state and the delayed reads, before t = 0 too)
+            and the plant flies the float32 setpoints, exactly where a networked
+            lockstep run rounds them. The series, metrics, recorded and final states are
+            then those of the telemetry, as the service computes its own; the plant's
+            true final state is ``extra["plant_final_state"]`` (a list). Not with
+            ``climb_rate``.
+        past: (m, n, 6) the fleet's states at the m steps before t = 0, oldest first (a
+            flight taken over in the air, e.g. a service run's ``takeover_past``): the
+            delayed reads of the first steps see them instead of the straight-line
+            initial function (docs/paper.md S7).
     """
+    if wire is not None and climb_rate:
+        raise ValueError("the wire model covers altitude setpoints only (not climb_rate)")
+    if wire is not None and wire.n != scenario.n:
+        raise ValueError(f"wire has {wire.n} homes for {scenario.n} vehicles")
     ctl = FormationController(
         scenario,
         mode,
@@ -74,8 +92,15 @@ def simulate(
     ap = plant_autopilot or sc.autopilot
     plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
     horizon = ctl.delays.max_delay + 2 * dt
-    hist = History(sc.initial_state, dt, horizon)
+    hist = History(sc.initial_state, dt, horizon, past)
     state = np.array(sc.initial_state, dtype=float)
+    seen = state
+    if wire is not None:
+        # the initial function as the telemetry shows it, sample by sample
+        buf = hist.buf
+        for row in range(buf.shape[1]):
+            buf[:, row] = wire.observe(buf[:, row].T).T
+        seen = wire.observe(state)
     rec_stride = max(1, round(record_every / dt))
     # per-step formation offsets and references, for the metrics
     formations = list(sc.formations)
@@ -86,7 +111,7 @@ def simulate(
     # which numpy copies row by row (assigning to blk[k] would scatter every element)
     blk_c = np.empty((6, block + 1, n))
     blk = blk_c.transpose(1, 2, 0)
-    blk_c[:, 0] = state.T
+    blk_c[:, 0] = seen.T
     refs_c = np.empty((3, block, n))
     blk_refs = refs_c.transpose(1, 2, 0)
     blk_pxy = np.empty((block, n), dtype=bool)
@@ -128,31 +153,35 @@ def simulate(
 
     if record_states:
         rec_t.append(0.0)
-        rec_s.append(state.copy())
+        rec_s.append(seen.copy())
     for k in range(steps):
         t = k * dt
         tau = ctl.delays.at(t)
         ages = tau.take(row_class)
         reads = hist.read_classes(tau, row_class, src)
-        cmd = ctl.command(t, state, reads, t - ages, ctl.links(t))
-        state = step(state, cmd.refs, plant)
-        hist.push(state)
+        cmd = ctl.command(t, seen, reads, t - ages, ctl.links(t))
+        if wire is None:
+            state = seen = step(state, cmd.refs, plant)
+        else:
+            state = step(state, wire.command(cmd.refs), plant)
+            seen = wire.observe(state)
+        hist.push(seen)
         refs_c[:, fill] = cmd.refs.T
         blk_pxy[fill] = cmd.projected_xy
         blk_pz[fill] = cmd.projected_z
         blk_sat[fill] = cmd.saturated
         fill += 1
-        blk_c[:, fill] = state.T
+        blk_c[:, fill] = seen.T
         fallbacks += cmd.fallbacks
         if fill == block or k == steps - 1:
             flush(k + 1, fill)
-            blk_c[:, 0] = state.T
+            blk_c[:, 0] = seen.T
             fill = 0
             if progress is not None:
                 progress(block if k < steps - 1 else (steps % block or block))
         if record_states and (k + 1) % rec_stride == 0:
             rec_t.append((k + 1) * dt)
-            rec_s.append(state.copy())
+            rec_s.append(seen.copy())
     if steps == 0:
         flush(0, 0)
     wall = time.perf_counter() - wall0
@@ -167,7 +196,7 @@ def simulate(
         record_times=np.array(rec_t),
         record_states=np.stack(rec_s) if record_states else None,
         violations=viol,
-        final_state=state,
+        final_state=seen,
         wall_time_s=wall,
         projection_active_xy=stats["act_xy"],
         projection_active_z=stats["act_z"],
@@ -178,5 +207,10 @@ def simulate(
             "reference_speed_outside_band": stats["sat"],
             "timing_robust": ctl.timing_robust,
             "timing_robust_fallbacks": ctl.robust_fallbacks,
+            **(
+                {}
+                if wire is None
+                else {"wire": "mavlink-float32", "plant_final_state": state.tolist()}
+            ),
         },
     )

@@ -787,6 +787,13 @@ class FormationService:
                 "takeover_state": None
                 if self.tick.takeover_state is None
                 else self.tick.takeover_state.tolist(),
+                "takeover_past": None
+                if self.tick.takeover_past is None
+                else self.tick.takeover_past.tolist(),
+                "homes_enu": [
+                    None if lk.status.home_enu is None else lk.status.home_enu.tolist()
+                    for lk in self.links
+                ],
                 "stopped_by": self.stopped_by,
                 "mission_time_s": self.mission_time(),
                 "link_health_switches": self.health.switches,

@@ -196,6 +196,10 @@ class ControlTick:
         self.tau0 = 0.0
         self.t_first: float | None = None
         self.takeover_state: np.ndarray | None = None
+        self.takeover_past: np.ndarray | None = None
+        """(m, n, 6) the fleet's states as the tracks had them at the m steps before
+        takeover, oldest first, m covering the mission's longest delay: the initial
+        function of the flight (``simulate(..., past=...)`` starts from it)."""
         self.topology: str | None = None
         self.topology_switches = 0
         self._links_cache: dict[tuple[str, bytes], Links] = {}
@@ -220,6 +224,12 @@ class ControlTick:
             self.projection,
             self.tau0,
             **controller_options(self.lockstep, self.timing_robust),
+        )
+        dt = self.scenario.dt
+        m = int(np.ceil(self.ctl.delays.max_delay / dt - 1e-9)) + 2
+        every = np.arange(self.n)
+        self.takeover_past = np.stack(
+            [self.tracks.read(every, np.full(self.n, t0 - b * dt))[0] for b in range(m, 0, -1)]
         )
         return state0
 
