@@ -18,7 +18,7 @@ from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.profiles import MULTICOPTER
 from vehicle_sim.server import SitlServer
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.filterwarnings("error::RuntimeWarning:gcs")]
 
 GCS = {"system": 245, "component": 190}
 

@@ -70,6 +70,12 @@ def _recording_fleet(states: dict, box: dict):
     return probe
 
 
+NO_RUNTIME_WARNINGS = pytest.mark.filterwarnings("error::RuntimeWarning:gcs")
+"""NaN arithmetic in the service (e.g. on the tracks' -inf times before the first samples)
+fails the lockstep comparisons."""
+
+
+@NO_RUNTIME_WARNINGS
 def test_zero_injected_delay_equals_the_offline_simulator_with_the_wire_modelled():
     """Lockstep, no emulator: the networked flight is the offline one to 1e-6 m once the
     offline run models the MAVLink path (float32 LOCAL_POSITION_NED and setpoints,
@@ -137,6 +143,7 @@ def test_zero_injected_delay_equals_the_offline_simulator_with_the_wire_modelled
     assert 1e-6 < plain_gap < 4 * resolution, (plain_gap, resolution)
 
 
+@NO_RUNTIME_WARNINGS
 def test_two_lockstep_runs_with_emulated_delays_give_the_same_summary(tmp_path):
     """Delays (the mission's, in sim time) and all: summary.json is a function of the
     mission, not of the machine (wall-time fields aside), and so is every series."""

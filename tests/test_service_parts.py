@@ -25,7 +25,11 @@ from gcs.service.switching import MissionSwitch, check_fits
 from gcs.service.tick import ControlTick, NeighbourWatch, controller_options
 from protocol.clock import SimClock
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [
+    pytest.mark.timeout(60),
+    # arithmetic on the tracks' -inf times before the first samples is a bug here
+    pytest.mark.filterwarnings("error::RuntimeWarning:gcs"),
+]
 
 
 def _closed_loop(sc, steps: int):
@@ -289,6 +293,38 @@ def test_the_pacer_holds_samples_until_their_tick_and_reports_an_expired_wait():
     asyncio.run(pacer.await_telemetry(3 * dt))
     assert expired == [(3 * dt, [False, True])]
     assert got[-1] == (0, 0.01)  # released for the tick all the same
+
+
+def test_no_arithmetic_on_missing_samples_before_the_first_ones():
+    """Before a vehicle has two samples (its track times are -inf) the lag estimator and
+    the lockstep wait neither warn nor count it: the RuntimeWarnings of NaN subtractions
+    are errors in this file."""
+    import asyncio
+
+    from gcs.service.pacing import TickPacer
+
+    sc = with_overrides(near_formation(section4()), duration=1.0)
+    dt = sc.dt
+    tracks = TrackStore(sc.n)
+    tick = ControlTick(sc, tracks, [], lockstep=False)
+    tick.engaged[:] = True
+    tick.observe_lag()  # no samples at all
+    tracks.add(0, 0.0, np.array(sc.initial_state[0]))
+    tick.observe_lag()  # one vehicle with one sample
+    assert np.isfinite(tick._lag_last).sum() == 1
+    expired = []
+    pacer = TickPacer(
+        SimClock(dt),
+        tracks,
+        dt,
+        tracks.add,
+        lambda t, late: expired.append(late.tolist()),
+        lockstep=True,
+        lockstep_timeout=0.02,
+    )
+    pacer.sample(1, 0.0, np.zeros(6))
+    asyncio.run(pacer.await_telemetry(0.0))
+    assert expired == []  # vehicle 1's one sample is the tick's; nobody else is live
 
 
 def test_the_pacer_finds_the_vehicles_step_phase():

@@ -194,7 +194,14 @@ class TickPacer:
         # waited for up to its own sample interval
         self._ticking = True
         T = self.tracks.times
-        interval = np.clip(np.nan_to_num(T[:, -1] - T[:, -2], nan=dt), dt, 1.0)
+        t_new, t_prev = T[:, -1], T[:, -2]
+        both = np.isfinite(t_new) & np.isfinite(t_prev)
+        # one sample only: up to 1 s (its rate unknown); none: one step
+        interval = np.where(
+            both,
+            np.clip(np.where(both, t_new, 0.0) - np.where(both, t_prev, 0.0), dt, 1.0),
+            np.where(np.isfinite(t_new), 1.0, dt),
+        )
         upto = t - self.horizon * dt
         need = upto - (interval - dt) - 1e-9
         wall = self.clock.wall  # type: ignore[attr-defined]

@@ -290,7 +290,11 @@ class ControlTick:
         dt = self.scenario.dt
         T = self.tracks.times
         t_new, t_prev = T[:, -1], T[:, -2]
-        fresh = (t_new > self._lag_last) & np.isclose(t_new - t_prev, dt) & self.engaged
+        # a vehicle with fewer than two samples has no step yet (its times are -inf: no
+        # arithmetic on them, which would only make NaNs and RuntimeWarnings)
+        both = np.isfinite(t_new) & np.isfinite(t_prev)
+        step = np.where(both, t_new, 0.0) - np.where(both, t_prev, 0.0)
+        fresh = both & (t_new > self._lag_last) & np.isclose(step, dt) & self.engaged
         self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
         if not fresh.any():
             return
