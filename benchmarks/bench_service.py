@@ -90,7 +90,7 @@ def one(n: int, seconds: float, base: int, tmp: Path) -> dict:
     return {
         "n": n,
         "ticks": ex["control_ticks"],
-        "skipped": ex["control_overruns"],
+        "skipped": ex["skipped_ticks"],
         "p50_ms": 1e3 * (ex["tick_latency_p50_s"] or 0),
         "p99_ms": 1e3 * (ex["tick_latency_p99_s"] or 0),
         "dropped": ex["inbox_dropped"],

@@ -34,7 +34,9 @@ SUMMARY_ROWS = (
     ("steps", "steps", "{}"),
     ("wall time (s)", "wall_time_s", "{:.2f}"),
     ("x real time", None, "{:.0f}"),
-    ("control ticks overrun", "overruns", "{}"),
+    ("control ticks", "control_ticks", "{}"),
+    ("step slots skipped (setpoint held)", "skipped_ticks", "{}"),
+    ("lockstep waits expired", "lockstep_waits_expired", "{}"),
     ("achieved speed (x)", "achieved_speed", "{:.2f}"),
 )
 
@@ -45,7 +47,7 @@ def _get(summary: dict, key: str | None):
     cur = summary
     for part in key.split("."):
         if part not in cur:
-            return _ABSENT  # e.g. overruns of an offline run
+            return _ABSENT  # e.g. skipped ticks of an offline run
         cur = cur[part]
     return cur
 

@@ -219,7 +219,7 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
     assert seen["before"] > 10 and seen["after"] > 10, seen
     assert seen["connects"] >= 2
     assert res.summary()["formation_error_m"] < 0.5  # the flight was not disturbed
-    assert res.extra["control_overruns"] < 20
+    assert res.extra["skipped_ticks"] < 20
 
 
 def test_a_restarted_daemon_resumes_the_persisted_mission(tmp_path):

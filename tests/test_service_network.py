@@ -92,7 +92,7 @@ def test_zero_injected_delay_equals_the_offline_simulator_with_the_wire_modelled
     assert res.extra["setpoint_guard"]["total"] == dict.fromkeys(
         ("non_finite", "speed", "climb", "altitude"), 0
     )
-    assert res.summary()["overruns"] == 0
+    assert res.summary()["skipped_ticks"] == 0
     dt = sc.dt
     k0 = round(res.extra["takeover_time_s"] / dt)
     homes = np.array(res.extra["homes_enu"])
@@ -363,7 +363,8 @@ def test_cross_process_lockstep_matches_the_offline_simulator(tmp_path):
             fleet.wait()
     assert serve.returncode == 0, serve.stderr[-2000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["lockstep"] is True and summary["overruns"] == 0
+    assert summary["lockstep"] is True and summary["skipped_ticks"] == 0
+    assert summary["lockstep_waits_expired"] == 0
     assert "achieved speed" in serve.stdout
     details = json.loads((tmp_path / "details.json").read_text())
     sc = with_overrides(section4(), duration=10.0)

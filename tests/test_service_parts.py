@@ -139,7 +139,7 @@ def test_the_recorder_series_violations_and_result():
     m = rec.latest()
     assert m.t_s == pytest.approx(2 * sc.dt) and m.formation_error_m == pytest.approx(0.0)
     assert rec.tick_gap(0.01, 0) is False and rec.tick_gap(0.3, 2) is True
-    assert (rec.overruns, rec.stalls, rec.longest_tick_gap) == (2, 1, 0.3)
+    assert (rec.skipped_ticks, rec.stalls, rec.longest_tick_gap) == (2, 1, 0.3)
     res = rec.result(sc, "corrected", "tangential", {"k": 1})
     assert res.control_steps == 2 and res.extra == {"k": 1}
     assert res.times.tolist() == pytest.approx([sc.dt, 2 * sc.dt])
@@ -231,6 +231,28 @@ def test_the_status_of_a_service_before_it_flies():
     with pytest.raises(AttributeError):
         st.mission = "other"  # frozen
     assert progress_line(st, 0.0).startswith("connecting")
+    assert st.skipped_ticks == st.overruns == 0  # (the former name still reads)
+
+
+def test_skipped_ticks_are_step_slots_without_a_tick_not_slow_ticks_or_lockstep_waits():
+    """What summary.json's skipped_ticks counts: a tick that wakes k steps after the
+    previous one skips k - 1 slots (the vehicles fly the previous setpoint that much
+    longer); a slow tick or an expired lockstep wait is not one."""
+    sc = section4()
+    rec = Recorder(sc.limits, sc.dt, sc.n, record_every=0.1)
+    dt = sc.dt
+    for gap in (dt, dt, 4 * dt, dt, 2 * dt):
+        rec.tick_gap(gap, round(gap / dt) - 1)
+    rec.tick_took(0.5)  # half a second in one tick: slow, but nothing skipped by it
+    assert rec.skipped_ticks == 3 + 1
+    svc = FormationService(sc, ServiceOptions(), SimClock(dt))
+    svc._wait_expired(1.0, np.ones(sc.n, dtype=bool))
+    assert svc.rec.skipped_ticks == 0 and svc.rec.lockstep_waits_expired == 1
+    from gcs.core.result import NETWORK_SUMMARY_KEYS
+
+    s = rec.result(sc, "corrected", "tangential", {"skipped_ticks": 4, "overruns": 9}).summary()
+    assert s["skipped_ticks"] == 4 and "overruns" not in s  # what summary.json carries
+    assert {"control_ticks", "skipped_ticks", "lockstep_waits_expired"} <= set(NETWORK_SUMMARY_KEYS)
 
 
 def test_the_status_follows_the_tracks_and_the_takeover():

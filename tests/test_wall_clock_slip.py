@@ -187,3 +187,71 @@ def test_the_services_wall_clock_law_keeps_every_limit_when_setpoints_slip_20_st
     # the same slips break the altitude-setpoint law with one step of slack: the test has teeth
     old = fly_with_slip(sc, SLIPS[slip], 4.0, timing_robust=True, timing_slack=1)
     assert sum(old.counts.values()) > 0, old.counts
+
+
+class _StuckLag:
+    """An uplink-lag estimate that is wrong and stays so (under load the estimate flips
+    by up to its range: 11 steps estimated against 3 seen, in the demo at 0.16x)."""
+
+    def __init__(self, n: int, lag: int) -> None:
+        self.lag = np.full(n, lag, dtype=np.intp)
+
+    def update(self, *args) -> None:
+        pass
+
+
+def fly_the_tick_with_a_wrong_lag(believed: int, actual: int, steps: int):
+    """The service's ControlTick (wall-clock law, last guard, climb-rate wire form) in a
+    closed loop with a plant that applies each setpoint ``actual`` steps after its tick
+    and whose telemetry arrives 4 steps late, while the tick believes ``believed``.
+    Returns the violation counter of the plant's true states."""
+    from dataclasses import replace
+
+    from network_helpers import section4
+
+    from gcs.core.tracks import TrackStore
+    from gcs.service.tick import ControlTick
+
+    sc = replace(section4(), min_altitude=0.0)  # its first seconds: 5 g turns at 17 m/s
+    n, dt, ap = sc.n, sc.dt, sc.autopilot
+    plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
+    x = np.array(sc.initial_state, dtype=float)
+    tracks = TrackStore(n)
+    for b in range(30, -1, -1):  # straight-line flight before takeover
+        for i in range(n):
+            tracks.add(i, -b * dt, np.r_[x[i, :3] - b * dt * x[i, 3:], x[i, 3:]])
+    tick = ControlTick(sc, tracks, [], lockstep=False)
+    tick.engaged[:] = True
+    tick.lag = _StuckLag(n, believed)
+    tick.take_over(0.0, 0.0)
+    every, home = np.ones(n, dtype=bool), np.zeros(n)
+    sent, inbox, truth = {}, [], [x.copy()]
+    for k in range(steps):
+        refs, _ = tick.guarded(k * dt, tick.step(k * dt, every), home, every)
+        _, vertical = tick.wire(refs, np.arange(n), home)
+        sent[k] = (refs[:, :2].copy(), -vertical["vz"])
+        vc, vz = sent[k - actual] if k >= actual else (x[:, 3:5].copy(), x[:, 5].copy())
+        zc = climb_ref(x[:, 2], vz, ap.tau_z, ap.tau_zdot, dt)
+        x = step(x, np.column_stack([vc, zc]), plant)
+        truth.append(x.copy())
+        inbox.append((k + 5, (k + 1) * dt, x.copy()))
+        while inbox and inbox[0][0] <= k + 1:
+            _, ts, s = inbox.pop(0)
+            for i in range(n):
+                tracks.add(i, ts, s[i])
+    viol = ViolationCounter(sc.limits, dt)
+    viol.update(np.array(truth))
+    return viol
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.filterwarnings("error::RuntimeWarning:gcs")
+@pytest.mark.parametrize(("believed", "actual"), [(3, 11), (11, 3)])
+def test_every_setpoint_keeps_the_heading_rate_when_the_lag_estimate_is_wrong(believed, actual):
+    """With a lag estimate 8 steps off, every earlier setpoint also took effect at another
+    time and the vehicle is off the predicted path, not on it earlier or later: the
+    robust set then also holds from where it is under the other lags (OTHER_LAGS).
+    Before, (3, 11) flew 3 heading-rate steps over the limit (worst 7 %)."""
+    viol = fly_the_tick_with_a_wrong_lag(believed, actual, 300)
+    assert viol.counts == dict.fromkeys(viol.counts, 0), viol.worst

@@ -265,6 +265,7 @@ class FormationController:
         reads: np.ndarray,
         sample_times: np.ndarray,
         links: Links,
+        starts: np.ndarray | None = None,
     ) -> Command:
         """Autopilot references for the fleet at time t (s).
 
@@ -274,6 +275,9 @@ class FormationController:
             reads: (E, 6) delayed states per row of ``self.edges``, in the common frame.
             sample_times: (E,) the time (s) each read describes (t − its age).
             links: from :meth:`links` (or :meth:`links_from_weights` for masked links).
+            starts: with ``timing_robust``, further (m, n, 6) states the references
+                may take effect from (:func:`gcs.core.robust.project_robust`
+                ``extra_starts``).
         """
         phase = self.scenario.phase_at(t)
         ref = self.reference
@@ -290,7 +294,7 @@ class FormationController:
             self.k3,
             self._bias(t, sample_times),
         )
-        u, pxy, pz, fb = self.project(state, u_raw)
+        u, pxy, pz, fb = self.project(state, u_raw, starts)
         refs = self.invert(u, state)
         if self.timing_robust:
             old = self._last_refs
@@ -328,8 +332,9 @@ class FormationController:
             leader = ref.leader(self_s)
         return reference_bias(zeta, self.k1, self.c, self.k3, self.pin_b, self.pin_mask, leader)
 
-    def project(self, state: np.ndarray, u: np.ndarray):
-        """Apply the configured projection; returns (u', changed_xy, changed_z, fallbacks)."""
+    def project(self, state: np.ndarray, u: np.ndarray, starts: np.ndarray | None = None):
+        """Apply the configured projection; returns (u', changed_xy, changed_z, fallbacks).
+        ``starts``: see :meth:`command` (timing-robust only)."""
         if self.projection == "off":
             none = np.zeros(self.n, dtype=bool)
             return u, none, none, 0
@@ -337,7 +342,7 @@ class FormationController:
         lim = self.limits
         fb = 0
         if self.timing_robust:
-            return self._project_robust(state, u)
+            return self._project_robust(state, u, starts)
         if self.projection == "tangential":
             out[:, :2], pxy = project_tangential(state[:, 3:5], u[:, :2], lim, self.g_xy, self.dt)
         else:
@@ -345,7 +350,7 @@ class FormationController:
         out[:, 2], pz = project_vertical(state[:, 5], u[:, 2], lim, self.z_A, self.z_B, self.dt)
         return out, pxy, pz, fb
 
-    def _project_robust(self, state: np.ndarray, u: np.ndarray):
+    def _project_robust(self, state: np.ndarray, u: np.ndarray, starts=None):
         """The timing-robust tangential projection (:mod:`gcs.core.robust`)."""
         ap = self.scenario.autopilot
         out, pxy, pz, fb = project_robust(
@@ -359,6 +364,7 @@ class FormationController:
             self.dt,
             self.timing_slack,
             self.climb_rate,
+            starts,
         )
         self.robust_fallbacks += int(np.count_nonzero(fb))
         return out, pxy, pz, 0

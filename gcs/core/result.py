@@ -143,6 +143,15 @@ class RunResult:
         }
 
 
-NETWORK_SUMMARY_KEYS = ("overruns", "achieved_speed", "requested_speed", "lockstep")
-"""Extra summary.json keys of a networked run: control ticks that overran their deadline,
-sim seconds per wall second achieved and requested, and whether it ran in lockstep."""
+NETWORK_SUMMARY_KEYS = (
+    "control_ticks",
+    "skipped_ticks",
+    "lockstep_waits_expired",
+    "achieved_speed",
+    "requested_speed",
+    "lockstep",
+)
+"""Extra summary.json keys of a networked run: control ticks run and step slots skipped
+(the service woke too late for them; the vehicles held the previous setpoint one step
+more), lockstep waits that expired, sim seconds per wall second achieved and requested,
+and whether it ran in lockstep (docs/service.md, "Pacing figures")."""

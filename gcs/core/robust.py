@@ -258,6 +258,7 @@ def project_robust(
     dt: float,
     slack: int = 1,
     climb_rate: bool = False,
+    extra_starts: np.ndarray | None = None,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -268,14 +269,20 @@ def project_robust(
     effect up to that many steps early or late and is then held up to slack + 1 steps
     (1: the cases of the module doc). ``climb_rate``: the vertical reference goes out as a
     climb-rate setpoint, hold-safe for any number of steps; its start may slip by
-    ``slack`` steps (:func:`gcs.core.climbrate.robust_climb`). Returns (u', changed_xy,
-    changed_z, fallback), (n,) masks.
+    ``slack`` steps (:func:`gcs.core.climbrate.robust_climb`). ``extra_starts`` (m, n, 6):
+    further states the reference may start from (each then held as the others), e.g.
+    where the vehicle is when its uplink lag is not the one the state was predicted with:
+    a slip of the setpoint is then also a slip of every setpoint before it, and the
+    vehicle is off the predicted path, not on it earlier or later. Returns (u',
+    changed_xy, changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
     if prev_refs is None or np.shape(prev_refs)[-2:] != (n, 3):
         prev_refs = np.column_stack([state[:, 3], state[:, 4], state[:, 2] + r * state[:, 5]])
     starts = timing_starts(state, prev_refs, disc, slack)
+    if extra_starts is not None and len(extra_starts):
+        starts = np.concatenate([starts, np.asarray(extra_starts, dtype=float)])
     hold = slack + 1
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]

@@ -114,9 +114,11 @@ class Recorder:
         self.switches: list[dict] = []
         """Mission switches: flight time and the mission flown from then on."""
         self.ticks = 0
-        self.overruns = 0
-        """Control ticks that missed their deadline: skipped because the service fell
-        behind, or (lockstep) run after their telemetry wait expired."""
+        self.skipped_ticks = 0
+        """Step slots with no control tick: the service woke too late for them and went
+        on from the present step (no burst to catch up); each is one step more of the
+        previous setpoint at every vehicle. Not a tick that ran late or long (those are
+        ``tick_seconds``, ``stalls``), not a lockstep wait (``lockstep_waits_expired``)."""
         self.stalls = 0
         self.longest_tick_gap = 0.0
         self.lockstep_waits_expired = 0
@@ -169,7 +171,7 @@ class Recorder:
         """The gap (s, service clock) to the next tick, with ``skipped`` ticks missed;
         True if it is a stall worth a warning (:data:`STALL_WARNING`)."""
         if skipped > 0:  # fell behind: continue from the present, do not burst
-            self.overruns += skipped
+            self.skipped_ticks += skipped
         self.longest_tick_gap = max(self.longest_tick_gap, gap)
         if gap > STALL_WARNING:
             self.stalls += 1

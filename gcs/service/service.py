@@ -488,8 +488,6 @@ class FormationService:
             [v for v, w in zip(self.scenario.vehicle_ids, late, strict=True) if w],
             self.opt.lockstep_timeout,
         )
-        if self.t0 is not None:
-            self.rec.overruns += 1
 
     def achieved_speed(self) -> float | None:
         """Flight (sim) seconds per wall second since takeover, or None before it."""
@@ -504,11 +502,11 @@ class FormationService:
         if t - self.t_first >= 5.0 and got < 0.9 * want:
             self._speed_warned = True
             log.warning(
-                "running at x%.2f of the requested x%.2f (%d control ticks overran): the "
+                "running at x%.2f of the requested x%.2f (%d step slots skipped): the "
                 "machine cannot keep up%s",
                 got,
                 want,
-                self.rec.overruns,
+                self.rec.skipped_ticks,
                 "; lockstep keeps the result exact, only slower"
                 if self.opt.lockstep
                 else "; try a lower --speed (or lockstep for a simulated fleet)",
@@ -571,7 +569,7 @@ class FormationService:
             telemetry_rejected=tuple(self.rejected_totals().items()),
             setpoints_guarded=self.guard.total(),
             control_ticks=self.rec.ticks,
-            overruns=self.rec.overruns,
+            skipped_ticks=self.rec.skipped_ticks,
             stopped_by=self.stopped_by,
         )
 
@@ -766,11 +764,10 @@ class FormationService:
                 "tick_latency_p50_s": rec.tick_latency(50),
                 "tick_latency_p99_s": rec.tick_latency(99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
-                "control_overruns": rec.overruns,
                 "control_stalls": rec.stalls,
                 "longest_tick_gap_s": rec.longest_tick_gap,
                 # summary.json keys of a networked run (see RunResult.summary)
-                "overruns": rec.overruns,
+                "skipped_ticks": rec.skipped_ticks,
                 "achieved_speed": self.achieved_speed(),
                 # None: not given, or as fast as possible (JSON has no infinity)
                 "requested_speed": self.opt.requested_speed

@@ -70,8 +70,14 @@ class ServiceStatus:
     """Refused telemetry by kind, all links."""
     setpoints_guarded: int
     control_ticks: int
-    overruns: int
+    skipped_ticks: int
+    """Step slots with no control tick (the vehicles held the previous setpoint)."""
     stopped_by: str | None
+
+    @property
+    def overruns(self) -> int:
+        """The former name of :attr:`skipped_ticks`."""
+        return self.skipped_ticks
 
     @property
     def vehicles_online(self) -> list[int]:

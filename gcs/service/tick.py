@@ -68,6 +68,15 @@ def controller_options(lockstep: bool, timing_robust: bool | None = None) -> dic
     return dict(CONTROLLER_OPTIONS) if robust else {}
 
 
+OTHER_LAGS = (0, 4, 8, 12, 16, WALL_CLOCK_SLIP)
+"""Wall clock: uplink lags (steps) other than the estimated one that every setpoint is made
+feasible for too (:meth:`ControlTick.lag_starts`). Under load the lag a vehicle shows
+flips by up to the estimator's range (11 steps estimated against 3 seen in the demo at
+0.16x real time); the robust set's own slip keeps the vehicle on the predicted path, but
+with another lag every earlier setpoint took effect differently too and the vehicle is
+off that path: up to 1.5 m/s slower in a 5 g turn, 9 % over the heading-rate limit."""
+
+
 class KnownLag:
     """Lockstep's uplink lag: ``lead`` steps for every vehicle, by construction."""
 
@@ -267,6 +276,30 @@ class ControlTick:
             self.predictor, newest, t_s, t_cmd, self.sent, steady, self.engaged, self.lag.lag
         )
 
+    def lag_starts(self, t: float) -> np.ndarray | None:
+        """(m, n, 6) where each vehicle is when the setpoint of the tick at ``t`` takes
+        effect, if its uplink lag is L for every setpoint (L in :data:`OTHER_LAGS`, the
+        estimated one aside): its newest sample replayed to t + L·Δt under the
+        references sent, each applied L steps late. None in lockstep (the lag is known)."""
+        if self.lockstep:
+            return None
+        newest = self.tracks.latest_state()
+        t_s = self.tracks.latest_time
+        steady = self.form.steady(newest)
+        dt = self.scenario.dt
+        est = self.lag.lag
+        out = []
+        for L in OTHER_LAGS:
+            if np.all(est == L):
+                continue
+            lag = np.full(self.n, L, dtype=np.intp)
+            out.append(
+                replay(
+                    self.predictor, newest, t_s, t + L * dt, self.sent, steady, self.engaged, lag
+                )
+            )
+        return np.stack(out) if out else None
+
     def read_tracks(self, who: np.ndarray, at: np.ndarray, t_cmd: float) -> np.ndarray:
         """States (E, 6) of vehicles ``who`` at times ``at``: the samples, and past each
         vehicle's newest one its model prediction under the references it was sent
@@ -361,7 +394,10 @@ class ControlTick:
         s = t_cmd - ages
         reads = np.nan_to_num(self.read_tracks(e.src, s, t_cmd))
         state = self.predict(t_cmd)
-        cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive))
+        starts = self.lag_starts(t) if ctl.timing_robust else None
+        cmd = ctl.command(
+            tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive), starts
+        )
         self.sent.push(t, self.form.history(cmd.refs, state))
         self.at = state
         return cmd.refs
