@@ -166,7 +166,7 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         "n": n,
         "links": len(parts),
         "ticks": ex["control_ticks"],
-        "skipped": ex["control_overruns"],
+        "skipped": ex["skipped_ticks"],
         "tick_p50_ms": 1e3 * (ex["tick_latency_p50_s"] or 0),
         "tick_p99_ms": 1e3 * (ex["tick_latency_p99_s"] or 0),
         "rx_dropped": ex["inbox_dropped"] + ex["rx_lost"],

@@ -44,4 +44,4 @@ def test_a_mixed_fleet_in_lockstep_matches_the_offline_simulator(profile):
         planes = acks[1::2]
         assert all(a["accepted"] > 3 * 700 for a in planes), planes
         assert all(set(a["refused"]) <= {4} for a in planes), planes  # FAILED before GUIDED
-    assert res.summary()["overruns"] == 0
+    assert res.summary()["skipped_ticks"] == 0

@@ -211,7 +211,7 @@ def test_the_stream_sends_hello_then_frames_of_the_documented_shape():
     assert f["mission"] == "paper-section4" and f["n"] == 6 and f["flying"] is False
     assert {
         "mission_time_s", "phase_index", "topology", "hold", "vehicles", "leader", "edges",
-        "links", "stale_links", "modes", "metrics", "refused", "events", "overruns",
+        "links", "stale_links", "modes", "metrics", "refused", "events", "skipped_ticks",
     } <= set(f)  # fmt: skip
     # not heard yet: ids in fleet order, no position, every link stale
     assert [v[0] for v in f["vehicles"]] == [1, 2, 3, 4, 5, 6]
@@ -255,7 +255,7 @@ def big_status(n: int = 1000, edges_per_vehicle: int = 6) -> ServiceStatus:
         telemetry_rejected=(("speed", 12), ("jump", 3)),
         setpoints_guarded=7,
         control_ticks=9876,
-        overruns=2,
+        skipped_ticks=2,
         stopped_by=None,
         leader_m=(5000.0, 20.0, 300.0),
         targets_m=tuple((5000.0 + k, 20.0 - k, 300.0) for k in range(n)),

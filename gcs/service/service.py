@@ -508,8 +508,6 @@ class FormationService:
             [v for v, w in zip(self.scenario.vehicle_ids, late, strict=True) if w],
             self.opt.lockstep_timeout,
         )
-        if self.t0 is not None:
-            self.rec.overruns += 1
 
     def achieved_speed(self) -> float | None:
         """Flight (sim) seconds per wall second since takeover, or None before it."""
@@ -524,11 +522,11 @@ class FormationService:
         if t - self.t_first >= 5.0 and got < 0.9 * want:
             self._speed_warned = True
             log.warning(
-                "running at x%.2f of the requested x%.2f (%d control ticks overran): the "
+                "running at x%.2f of the requested x%.2f (%d step slots skipped): the "
                 "machine cannot keep up%s",
                 got,
                 want,
-                self.rec.overruns,
+                self.rec.skipped_ticks,
                 "; lockstep keeps the result exact, only slower"
                 if self.opt.lockstep
                 else "; try a lower --speed (or lockstep for a simulated fleet)",
@@ -597,7 +595,7 @@ class FormationService:
             telemetry_rejected=tuple(self.rejected_totals().items()),
             setpoints_guarded=self.guard.total(),
             control_ticks=self.rec.ticks,
-            overruns=self.rec.overruns,
+            skipped_ticks=self.rec.skipped_ticks,
             stopped_by=self.stopped_by,
             operator_hold=self.held,
             leader_m=leader,
@@ -819,11 +817,10 @@ class FormationService:
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
                 "rx_lost": sum(ep.stats.rx_lost for ep in self.fleet.endpoints),
                 "shared_ports": self.fleet.port_counters(),
-                "control_overruns": rec.overruns,
                 "control_stalls": rec.stalls,
                 "longest_tick_gap_s": rec.longest_tick_gap,
                 # summary.json keys of a networked run (see RunResult.summary)
-                "overruns": rec.overruns,
+                "skipped_ticks": rec.skipped_ticks,
                 "achieved_speed": self.achieved_speed(),
                 # None: not given, or as fast as possible (JSON has no infinity)
                 "requested_speed": self.opt.requested_speed
@@ -840,6 +837,13 @@ class FormationService:
                 "takeover_state": None
                 if self.tick.takeover_state is None
                 else self.tick.takeover_state.tolist(),
+                "takeover_past": None
+                if self.tick.takeover_past is None
+                else self.tick.takeover_past.tolist(),
+                "homes_enu": [
+                    None if lk.status.home_enu is None else lk.status.home_enu.tolist()
+                    for lk in self.links
+                ],
                 "stopped_by": self.stopped_by,
                 "mission_time_s": self.mission_time(),
                 "link_health_switches": self.health.switches,

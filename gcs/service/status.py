@@ -75,7 +75,8 @@ class ServiceStatus:
     """Refused telemetry by kind, all links."""
     setpoints_guarded: int
     control_ticks: int
-    overruns: int
+    skipped_ticks: int
+    """Step slots with no control tick (the vehicles held the previous setpoint)."""
     stopped_by: str | None
     operator_hold: bool = False
     """An operator's HOLD is in force (:meth:`FormationService.operator_hold`)."""
@@ -91,6 +92,11 @@ class ServiceStatus:
     """Events so far (the index of ``events[-1]`` is ``events_total - 1``)."""
     offboard_losses: int = 0
     """Vehicles that left OFFBOARD during the mission without an operator's HOLD."""
+
+    @property
+    def overruns(self) -> int:
+        """The former name of :attr:`skipped_ticks`."""
+        return self.skipped_ticks
 
     @property
     def vehicles_online(self) -> list[int]:

@@ -68,6 +68,15 @@ def controller_options(lockstep: bool, timing_robust: bool | None = None) -> dic
     return dict(CONTROLLER_OPTIONS) if robust else {}
 
 
+OTHER_LAGS = (0, 4, 8, 12, 16, WALL_CLOCK_SLIP)
+"""Wall clock: uplink lags (steps) other than the estimated one that every setpoint is made
+feasible for too (:meth:`ControlTick.lag_starts`). Under load the lag a vehicle shows
+flips by up to the estimator's range (11 steps estimated against 3 seen in the demo at
+0.16x real time); the robust set's own slip keeps the vehicle on the predicted path, but
+with another lag every earlier setpoint took effect differently too and the vehicle is
+off that path: up to 1.5 m/s slower in a 5 g turn, 9 % over the heading-rate limit."""
+
+
 class KnownLag:
     """Lockstep's uplink lag: ``lead`` steps for every vehicle, by construction."""
 
@@ -196,6 +205,10 @@ class ControlTick:
         self.tau0 = 0.0
         self.t_first: float | None = None
         self.takeover_state: np.ndarray | None = None
+        self.takeover_past: np.ndarray | None = None
+        """(m, n, 6) the fleet's states as the tracks had them at the m steps before
+        takeover, oldest first, m covering the mission's longest delay: the initial
+        function of the flight (``simulate(..., past=...)`` starts from it)."""
         self.topology: str | None = None
         self.topology_switches = 0
         self._links_cache: dict[tuple[str, bytes], Links] = {}
@@ -220,6 +233,12 @@ class ControlTick:
             self.projection,
             self.tau0,
             **controller_options(self.lockstep, self.timing_robust),
+        )
+        dt = self.scenario.dt
+        m = int(np.ceil(self.ctl.delays.max_delay / dt - 1e-9)) + 2
+        every = np.arange(self.n)
+        self.takeover_past = np.stack(
+            [self.tracks.read(every, np.full(self.n, t0 - b * dt))[0] for b in range(m, 0, -1)]
         )
         return state0
 
@@ -257,6 +276,30 @@ class ControlTick:
             self.predictor, newest, t_s, t_cmd, self.sent, steady, self.engaged, self.lag.lag
         )
 
+    def lag_starts(self, t: float) -> np.ndarray | None:
+        """(m, n, 6) where each vehicle is when the setpoint of the tick at ``t`` takes
+        effect, if its uplink lag is L for every setpoint (L in :data:`OTHER_LAGS`, the
+        estimated one aside): its newest sample replayed to t + L·Δt under the
+        references sent, each applied L steps late. None in lockstep (the lag is known)."""
+        if self.lockstep:
+            return None
+        newest = self.tracks.latest_state()
+        t_s = self.tracks.latest_time
+        steady = self.form.steady(newest)
+        dt = self.scenario.dt
+        est = self.lag.lag
+        out = []
+        for L in OTHER_LAGS:
+            if np.all(est == L):
+                continue
+            lag = np.full(self.n, L, dtype=np.intp)
+            out.append(
+                replay(
+                    self.predictor, newest, t_s, t + L * dt, self.sent, steady, self.engaged, lag
+                )
+            )
+        return np.stack(out) if out else None
+
     def read_tracks(self, who: np.ndarray, at: np.ndarray, t_cmd: float) -> np.ndarray:
         """States (E, 6) of vehicles ``who`` at times ``at``: the samples, and past each
         vehicle's newest one its model prediction under the references it was sent
@@ -280,7 +323,11 @@ class ControlTick:
         dt = self.scenario.dt
         T = self.tracks.times
         t_new, t_prev = T[:, -1], T[:, -2]
-        fresh = (t_new > self._lag_last) & np.isclose(t_new - t_prev, dt) & self.engaged
+        # a vehicle with fewer than two samples has no step yet (its times are -inf: no
+        # arithmetic on them, which would only make NaNs and RuntimeWarnings)
+        both = np.isfinite(t_new) & np.isfinite(t_prev)
+        step = np.where(both, t_new, 0.0) - np.where(both, t_prev, 0.0)
+        fresh = both & (t_new > self._lag_last) & np.isclose(step, dt) & self.engaged
         self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
         if not fresh.any():
             return
@@ -344,7 +391,10 @@ class ControlTick:
             self.topology_switches += 1
         reads, s = self.row_reads(t_cmd, tau_cmd)
         state = self.predict(t_cmd)
-        cmd = ctl.command(tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive))
+        starts = self.lag_starts(t) if ctl.timing_robust else None
+        cmd = ctl.command(
+            tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive), starts
+        )
         self.sent.push(t, self.form.history(cmd.refs, state))
         self.at = state
         return cmd.refs

@@ -134,7 +134,7 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
               _r(m.altitude_error_m, 4)],
         "refused": refused,
         "control_ticks": st.control_ticks,
-        "overruns": st.overruns,
+        "skipped_ticks": st.skipped_ticks,
         "offboard_losses": st.offboard_losses,
         "events": events[-MAX_EVENTS:],
     }  # fmt: skip

@@ -80,7 +80,7 @@ function row(cells, cls) {
 function tables(f) {
   const lb = $("links").tBodies[0];
   lb.replaceChildren(...f.links.map((l) => row([l[0], fmt(l[1], 0), fmt(l[2], 1), l[3], l[4]], l[5] ? "stale" : "")));
-  const counters = { ...f.refused, control_overruns: f.overruns, offboard_losses: f.offboard_losses };
+  const counters = { ...f.refused, skipped_ticks: f.skipped_ticks, offboard_losses: f.offboard_losses };
   $("counters").tBodies[0].replaceChildren(...Object.entries(counters).map(([k, v]) => row([k.replaceAll("_", " "), v])));
   const ol = $("events");
   ol.replaceChildren(...f.events.slice().reverse().map((e) => {
