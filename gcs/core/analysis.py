@@ -65,11 +65,26 @@ class SwitchingChannel:
     name: str
     pinned: bool
     radius: float  # spectral radius per cycle at the mission's delays
-    critical_scale: float  # delays × this reach radius 1 (inf: beyond the search cap)
+    radius_marginal: float | None  # at the delays / MARGINAL_RATIO (None: r ≥ 1 already)
+    critical_scale: float | None = None
+    """Delays × this reach radius 1 (inf: beyond the search cap; None: not searched)."""
 
     @property
-    def ratio(self) -> float:
+    def ratio(self) -> float | None:
+        """Largest delay / switching margin (None when the critical scale was not searched)."""
+        if self.critical_scale is None:
+            return None
         return 1.0 / self.critical_scale if self.critical_scale > 0 else math.inf
+
+    @property
+    def verdict(self) -> str:
+        """unstable: radius ≥ 1 at the mission's delays; marginal: ≥ 1 at the delays /
+        MARGINAL_RATIO (the critical scale within 1/0.8); else stable. The same verdict as
+        :func:`verdict_of` of the ratio, which is bracketed by those two radii."""
+        if not self.radius < 1.0:
+            return "unstable"
+        assert self.radius_marginal is not None
+        return "stable" if self.radius_marginal < 1.0 else "marginal"
 
 
 @dataclass(frozen=True)
@@ -112,7 +127,7 @@ class PhaseCheck:
             return None
         if not self.union_has_tree:
             return "unstable"
-        return verdict_of(max(c.ratio for c in self.cycle))
+        return worst(c.verdict for c in self.cycle)
 
     @property
     def verdict(self) -> str:
@@ -188,8 +203,13 @@ def _state_size(sc: Scenario, scale: float) -> int:
     return 2 * sc.n * max(2, math.ceil(h / sc.dt - 1e-12) + 1)
 
 
-def switching_channels(sc: Scenario, names, dwell: float) -> tuple[SwitchingChannel, ...]:
-    """Spectral radius per cycle and the critical delay scale, per channel."""
+def switching_channels(
+    sc: Scenario, names, dwell: float, critical_scale: bool = True
+) -> tuple[SwitchingChannel, ...]:
+    """Spectral radius per cycle, per channel, at the mission's delays and at the delays /
+    MARGINAL_RATIO (the verdict: 2 radii, 1 when the first is ≥ 1), and with
+    ``critical_scale`` the delay scale at which the radius reaches 1 (a bisection, up to 7
+    more radii: the report's switching margin)."""
     g = sc.gains
     ap = sc.autopilot
     gains = (g.k1, g.c, g.k3)
@@ -204,15 +224,19 @@ def switching_channels(sc: Scenario, names, dwell: float) -> tuple[SwitchingChan
             return cycle_radius(sc.n, cyc, self_age, gains, _pinned, _plant, sc.dt)
 
         r1 = radius(1.0)
-        if r1 >= 1.0:
+        r_marg = None if not r1 < 1.0 else radius(1.0 / MARGINAL_RATIO)
+        if not critical_scale:
+            out.append(SwitchingChannel(name, pinned, r1, r_marg))
+            continue
+        if r_marg is None:
             if radius(0.0) >= 1.0:  # unstable even without delay
-                out.append(SwitchingChannel(name, pinned, r1, 0.0))
+                out.append(SwitchingChannel(name, pinned, r1, r_marg, 0.0))
                 continue
             lo, hi = 0.0, 1.0
-        elif radius(1.0 / MARGINAL_RATIO) >= 1.0:
+        elif r_marg >= 1.0:
             lo, hi = 1.0, 1.0 / MARGINAL_RATIO
         elif radius(SWITCH_SCALE_CAP) < 1.0:
-            out.append(SwitchingChannel(name, pinned, r1, math.inf))
+            out.append(SwitchingChannel(name, pinned, r1, r_marg, math.inf))
             continue
         else:
             lo, hi = 1.0 / MARGINAL_RATIO, SWITCH_SCALE_CAP
@@ -222,12 +246,16 @@ def switching_channels(sc: Scenario, names, dwell: float) -> tuple[SwitchingChan
                 lo = mid
             else:
                 hi = mid
-        out.append(SwitchingChannel(name, pinned, r1, 0.5 * (lo + hi)))
+        out.append(SwitchingChannel(name, pinned, r1, r_marg, 0.5 * (lo + hi)))
     return tuple(out)
 
 
-def check_scenario(sc: Scenario) -> CheckReport:
-    """Spanning trees, Laplacian eigenvalues, margins and verdicts of every phase."""
+def check_scenario(sc: Scenario, *, critical_scale: bool = True) -> CheckReport:
+    """Spanning trees, Laplacian eigenvalues, margins and verdicts of every phase.
+
+    ``critical_scale=False`` skips the search of each switching channel's critical delay
+    scale (the switching margin ``gcs check`` prints) and computes only the two radii the
+    verdict needs; the verdicts, and which phases are analysed, are the same."""
     n = sc.n
     max_delay = max(c.bound for c in sc.delay_classes)
     checks = []
@@ -252,7 +280,7 @@ def check_scenario(sc: Scenario) -> CheckReport:
             elif size > MAX_STATE:
                 skipped = f"too large to analyse ({size} states > {MAX_STATE})"
             else:
-                cycle = switching_channels(sc, names, sw.dwell)
+                cycle = switching_channels(sc, names, sw.dwell, critical_scale)
         checks.append(
             PhaseCheck(
                 start=ph.start,
@@ -330,6 +358,13 @@ def format_report(sc: Scenario, rep: CheckReport) -> str:
             if p.cycle_skipped:
                 lines.append(f"    not analysed: {p.cycle_skipped}")
             for c in p.cycle:
+                if c.critical_scale is None:
+                    at = f"{c.radius_marginal:.6f}" if c.radius_marginal is not None else "-"
+                    lines.append(
+                        f"    {c.name}: spectral radius {c.radius:.6f} per cycle, {at} at the "
+                        f"delays / {MARGINAL_RATIO:g} (switching margin not searched)"
+                    )
+                    continue
                 grow = (
                     f"x{c.critical_scale:.3g}"
                     if math.isfinite(c.critical_scale)

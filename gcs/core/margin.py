@@ -132,6 +132,97 @@ def feedback_row(
     return K
 
 
+def _gathered(K: np.ndarray, n: int, slots: int):
+    """K's nonzeros as padded gather arrays (w, slot, rest), each (n, t) for the largest
+    row count t: u[i] = Σ_r w[i, r] × the state row of sample ``slot[i, r]`` (0 newest),
+    agent·2 + component ``rest[i, r]`` (padding: weight 0 on sample 0, row 0)."""
+    rows, cols = np.nonzero(K)
+    m = 2 * n
+    counts = np.bincount(rows, minlength=n)
+    rank = np.arange(len(rows)) - np.repeat(np.cumsum(counts) - counts, counts)
+    t = int(counts.max())
+    w = np.zeros((n, t))
+    slot = np.zeros((n, t), dtype=np.intp)
+    rest = np.zeros((n, t), dtype=np.intp)
+    w[rows, rank] = K[rows, cols]
+    slot[rows, rank] = cols // m
+    rest[rows, rank] = cols % m
+    return w, slot, rest
+
+
+def cycle_monodromy(
+    n: int,
+    cycle: list[tuple[list[tuple[int, int, float]], int]],
+    self_age: float,
+    gains: tuple[float, float, float],
+    pinned: bool,
+    plant: tuple[np.ndarray, np.ndarray],
+    dt: float,
+) -> np.ndarray | None:
+    """The map (D, D) of one switching cycle on the history state X = [x_k, x_{k−1}, …]
+    (docs/paper.md S12), or None when it grows without bound (certainly unstable).
+
+    The identity is propagated step by step. K's rows have only the few (slot, neighbour)
+    terms of :func:`feedback_row`, so u = K X is a gather of those rows times their
+    weights, summed per agent (rows padded to the longest), and the shift register is a
+    ring of ``slots`` sample blocks whose head moves back one block a step instead of
+    copying the whole state: n·t·D per step for t terms per row (about 10) instead of
+    2n·D² + D²."""
+    ages = [self_age] + [a for edges, _ in cycle for *_, a in edges]
+    slots = max(2, math.ceil(max(ages) / dt - 1e-12) + 1)
+    with np.errstate(over="ignore", invalid="ignore"):  # growth is caught per topology
+        return _propagate(n, cycle, self_age, gains, pinned, plant, dt, slots)
+
+
+def _propagate(n, cycle, self_age, gains, pinned, plant, dt, slots) -> np.ndarray | None:
+    m = 2 * n
+    D = m * slots
+    A, b = plant
+    ring = np.eye(D).reshape(slots, m, D)  # ring[(head + s) % slots] = sample s (0 newest)
+    head = 0
+    for edges, steps in cycle:
+        K = feedback_row(n, edges, self_age, gains, pinned, dt, slots)
+        w, slot, rest = _gathered(K, n, slots)
+        # the state row of each term for every head position of the ring: (slots, n, t)
+        where = ((np.arange(slots)[:, None, None] + slot) % slots) * m + rest
+        w3 = w[:, :, None]
+        flat = ring.reshape(slots * m, D)
+        terms = np.empty((*w.shape, D))
+        u = np.empty((n, D))
+        for _ in range(steps):
+            np.take(flat, where[head], axis=0, out=terms)
+            np.multiply(terms, w3, out=terms)
+            np.sum(terms, axis=1, out=u)
+            cur = ring[head].reshape(n, 2, D)
+            p, v = cur[:, 0], cur[:, 1]
+            head = (head - 1) % slots  # the oldest sample's block takes the new one
+            new = ring[head].reshape(n, 2, D)
+            new[:, 0] = A[0, 0] * p + A[0, 1] * v + b[0] * u
+            new[:, 1] = A[1, 0] * p + A[1, 1] * v + b[1] * u
+        norm = np.abs(ring).max()
+        if not np.isfinite(norm) or norm > 1e100:
+            return None
+    return ring[(head + np.arange(slots)) % slots].reshape(D, D)
+
+
+def _without_common(X: np.ndarray) -> np.ndarray:
+    """X (D, D) restricted to the orthogonal complement of the floating common position
+    (every position equal, velocities zero: an exact eigenvector of eigenvalue 1 of an
+    unpinned axis). A Householder reflector H maps e_0 to that direction, so (H X H)[1:, 1:]
+    is Qᵀ X Q for an orthonormal basis Q of the complement, in O(D²)."""
+    D = X.shape[0]
+    c = np.zeros(D)
+    c[0::2] = 1.0 / math.sqrt(D / 2)
+    v = c.copy()
+    v[0] += 1.0  # c[0] > 0: H = I − 2vvᵀ/vᵀv maps e_0 to −c
+    v /= np.linalg.norm(v)
+    # H X H = X − 2v(vᵀX) − 2(Xv)vᵀ + 4(vᵀXv) vvᵀ
+    vX = v @ X
+    Xv = X @ v
+    HXH = X - 2.0 * np.outer(v, vX) - 2.0 * np.outer(Xv, v) + 4.0 * (vX @ v) * np.outer(v, v)
+    return HXH[1:, 1:]
+
+
 def cycle_radius(
     n: int,
     cycle: list[tuple[list[tuple[int, int, float]], int]],
@@ -143,37 +234,10 @@ def cycle_radius(
 ) -> float:
     """Spectral radius of the monodromy of one switching cycle, [(edges, steps), …],
     excluding the floating common position of an unpinned axis (an exact eigenvalue 1).
-    < 1: the disagreement decays over every cycle (stable); ≥ 1: it does not.
-
-    The map is applied step by step to the identity (a shift register plus one new
-    sample), 2n·D² per step instead of D³ per matrix product.
-    """
-    ages = [self_age] + [a for edges, _ in cycle for *_, a in edges]
-    slots = max(2, math.ceil(max(ages) / dt - 1e-12) + 1)
-    D = 2 * n * slots
-    A, b = plant
-    X = np.eye(D)
-    m = 2 * n
-    for edges, steps in cycle:
-        K = feedback_row(n, edges, self_age, gains, pinned, dt, slots)
-        for _ in range(steps):
-            u = K @ X  # (n, D)
-            new = np.empty((m, D))
-            cur = X[:m].reshape(n, 2, D)
-            new3 = new.reshape(n, 2, D)
-            new3[:, 0] = A[0, 0] * cur[:, 0] + A[0, 1] * cur[:, 1] + b[0] * u
-            new3[:, 1] = A[1, 0] * cur[:, 0] + A[1, 1] * cur[:, 1] + b[1] * u
-            X[m:] = X[:-m].copy()
-            X[:m] = new
-        norm = np.abs(X).max()
-        if not np.isfinite(norm):
-            return math.inf
-        if norm > 1e100:  # growing without bound: certainly unstable
-            return math.inf
+    < 1: the disagreement decays over every cycle (stable); ≥ 1: it does not."""
+    X = cycle_monodromy(n, cycle, self_age, gains, pinned, plant, dt)
+    if X is None:
+        return math.inf
     if not pinned:
-        common = np.zeros(D)
-        common[0::2] = 1.0  # every position in every slot equal, velocities zero
-        q, _ = np.linalg.qr(np.column_stack([common, np.eye(D)[:, 1:]]))
-        Q = q[:, 1:]
-        X = Q.T @ X @ Q
+        X = _without_common(X)
     return float(np.max(np.abs(np.linalg.eigvals(X))))

@@ -235,7 +235,7 @@ class _Safety:
     def margin(self) -> None:
         if self.spec.safety.allow_beyond_margin:
             return
-        rep = check_scenario(self.sc)
+        rep = check_scenario(self.sc, critical_scale=False)  # the verdict, not the margin
         # the verdict `gcs check` prints (switching view first); a cycle with no spanning
         # tree is unstable too, but that has its own error (spanning_trees)
         if not any(p.verdict == "unstable" and p.union_has_tree for p in rep.phases):

@@ -1,0 +1,86 @@
+"""check_scenario(critical_scale=False), the safety check's verdict-only analysis, gives the
+verdicts of the full analysis ``gcs check`` prints, without the switching margin's search."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gcs.core.analysis import check_scenario, format_report, verdict_of
+from gcs.core.scenario import with_overrides
+from gcs.mission import load_mission, load_mission_text
+
+SECTION4 = Path(__file__).resolve().parents[1] / "missions" / "paper-section4.yaml"
+
+
+def fixed_cycle_text() -> str:
+    """The paper mission with one fixed topology switched with itself (the union graph)."""
+    text = SECTION4.read_text().replace("sequence: [G1, G2, G3]", "sequence: [U, U]")
+    return text.replace(
+        "  G3:\n",
+        "  U:\n    edges: [[2, 1, tau2], [1, 2, tau3], [5, 4, tau2], [4, 5, tau3],"
+        " [3, 2, tau2], [2, 3, tau3], [6, 5, tau2], [5, 6, tau3], [3, 4, tau3],"
+        " [6, 1, tau3]]\n  G3:\n",
+    )
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize(
+    ("uniform", "verdict"),
+    # the fixed graph's vertical margin is 0.2013 s: marginal from 0.161 s
+    [(0.15, "stable"), (0.18, "marginal"), (0.25, "unstable")],
+)
+def test_verdict_only_matches_the_full_check(uniform: float, verdict: str) -> None:
+    sc = load_mission_text(fixed_cycle_text(), "<fixed>")
+    sc = with_overrides(sc, uniform_delay=uniform)
+    quick = check_scenario(sc, critical_scale=False)
+    full = check_scenario(sc)
+    assert full.verdict == quick.verdict == verdict
+    (pq,), (pf,) = quick.phases, full.phases
+    assert pq.switching_verdict == pf.switching_verdict == verdict
+    for cq, cf in zip(pq.cycle, pf.cycle, strict=True):
+        assert cq.critical_scale is None and cq.ratio is None
+        assert cq.radius == cf.radius and cq.radius_marginal == cf.radius_marginal
+        assert cq.verdict == cf.verdict == verdict_of(cf.ratio)
+    printed = format_report(sc, quick)
+    assert "switching margin not searched" in printed
+    assert printed.strip().splitlines()[-1] == f"verdict: {verdict}"
+
+
+def test_the_paper_mission_is_stable_in_both_and_only_the_full_check_has_a_margin() -> None:
+    sc = load_mission(SECTION4)
+    quick = check_scenario(sc, critical_scale=False)
+    full = check_scenario(sc)
+    assert quick.verdict == full.verdict == "stable"
+    for cq, cf in zip(quick.phases[0].cycle, full.phases[0].cycle, strict=True):
+        assert cq.radius == cf.radius < 1.0
+        assert cq.critical_scale is None
+        assert cf.critical_scale is not None and cf.critical_scale > 1.0 / 0.8
+    assert "can grow more than x2" in format_report(sc, full)
+
+
+def test_loading_refuses_a_switching_cycle_unstable_at_its_delays() -> None:
+    """The safety check (verdict only) refuses what `gcs check` calls unstable in the
+    periodic-switching view, and lets the marginal one through."""
+    from gcs.mission import MissionError
+
+    def with_delays(value: float) -> str:
+        text = fixed_cycle_text()
+        for name, bound in (("self", "0.01"), ("tau2", "0.07"), ("tau3", "0.08")):
+            old = text[text.index(f"  {name}: {{model: sinusoid, bound: {bound}") :]
+            old = old[: old.index("}") + 1]
+            text = text.replace(old, f"  {name}: {{model: constant, value: {value}}}")
+        return text
+
+    load_mission_text(with_delays(0.18), "<fixed>")
+    with pytest.raises(MissionError) as err:
+        load_mission_text(with_delays(0.25), "<fixed>")
+    assert "make the formation unstable" in str(err.value)
+    sc = load_mission_text(
+        with_delays(0.25).replace(
+            "simulation:\n", "safety: {allow_beyond_margin: true}\nsimulation:\n"
+        ),
+        "<fixed>",
+    )
+    assert check_scenario(sc).phases[0].switching_verdict == "unstable"
