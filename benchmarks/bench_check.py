@@ -1,14 +1,16 @@
 """Time of a mission's stability check (prints a table; not a timed test).
 
     .venv/bin/python benchmarks/bench_check.py [--sizes 12,24,48,100] [--kinds ring,random]
-        [--no-full] [--no-paper] [--repeats N]
+        [--no-full] [--no-paper] [--repeats N] [--dt S]
 
 Rows: the paper mission (missions/paper-section4.yaml) and synthetic ring / random fleets
 (gcs.mission.synthetic, written out with to_mission_yaml and loaded like a file). Columns:
 ``load`` = load_mission_text (schema, compile, safety checks: the verdict-only stability
 check), ``verdict`` = check_scenario(critical_scale=False) alone, ``full`` =
 check_scenario() (what ``gcs check`` prints, with the switching margin's bisection), the
-largest switching-cycle state D evaluated (2·n·slots at the search cap) and the verdict.
+largest switching-cycle state D evaluated (2·n·slots at the search cap; above
+gcs.core.analysis.MAX_STATE the switching view is skipped) and the verdict. ``--dt`` sets
+the synthetic fleets' step: the history has ceil(delay/dt) + 1 slots, so dt 0.02 halves D.
 Each time is the best of ``--repeats`` runs (on a shared machine the load only adds time).
 The environment (OPENBLAS_NUM_THREADS) is whatever the caller set; the table prints it
 with the 1-minute load average.
@@ -50,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-full", action="store_true", help="skip the full check_scenario()")
     ap.add_argument("--no-paper", action="store_true")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--dt", type=float, default=0.01, help="the synthetic fleets' step (s)")
     args = ap.parse_args(argv)
 
     cases: list[tuple[str, str, str]] = []
@@ -58,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         cases.append(("paper-section4", path.read_text(), str(path)))
     for n in (int(x) for x in args.sizes.split(",") if x):
         for kind in args.kinds.split(","):
-            cases.append((f"{kind}-{n}", to_mission_yaml(synthetic(n, kind)), f"<{kind}-{n}>"))
+            cases.append(
+                (f"{kind}-{n}", to_mission_yaml(synthetic(n, kind, dt=args.dt)), f"<{kind}-{n}>")
+            )
 
     print(
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', '(unset)')}, "

@@ -185,14 +185,20 @@ def _propagate(n, cycle, self_age, gains, pinned, plant, dt, slots) -> np.ndarra
         w, slot, rest = _gathered(K, n, slots)
         # the state row of each term for every head position of the ring: (slots, n, t)
         where = ((np.arange(slots)[:, None, None] + slot) % slots) * m + rest
-        w3 = w[:, :, None]
+        w3 = w.T[:, :, None].copy()  # (t, n, 1)
+        where = where.transpose(0, 2, 1).copy()  # (slots, t, n)
         flat = ring.reshape(slots * m, D)
-        terms = np.empty((*w.shape, D))
+        term = np.empty((n, D))
         u = np.empty((n, D))
         for _ in range(steps):
-            np.take(flat, where[head], axis=0, out=terms)
-            np.multiply(terms, w3, out=terms)
-            np.sum(terms, axis=1, out=u)
+            # term by term (t gathers of n rows each, cache-sized) rather than one (n, t, D)
+            rows = where[head]
+            np.take(flat, rows[0], axis=0, out=u)
+            u *= w3[0]
+            for r in range(1, len(w3)):
+                np.take(flat, rows[r], axis=0, out=term)
+                term *= w3[r]
+                u += term
             cur = ring[head].reshape(n, 2, D)
             p, v = cur[:, 0], cur[:, 1]
             head = (head - 1) % slots  # the oldest sample's block takes the new one
