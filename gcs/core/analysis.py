@@ -18,7 +18,10 @@ z* unless ``pinning: none``), for every phase:
 
 Verdict: *unstable* when the largest delay is at or above the binding margin (or the
 union of a cycle has no directed spanning tree), *marginal* from 80 % of it, else
-*stable*. The mission's verdict is the worst phase's.
+*stable*. The mission's verdict is the worst phase's. For a switching phase that needs
+two radii per channel (at the delays and at the delays / 80 %); ``check_scenario(sc,
+critical_scale=False)`` (the mission loader's safety check) computes only those and skips
+the bisection for the switching margin.
 """
 
 from __future__ import annotations
@@ -38,7 +41,11 @@ SWITCH_SCALE_CAP = 2.0
 """The switching margin is searched up to this multiple of the delays (smaller delays
 than 50 % of it are reported as "< 50 %")."""
 MAX_STATE = 2500
-"""Largest history state (2·n·slots) the switching analysis builds; larger is skipped."""
+"""Largest history state (2·n·slots, at the search cap) the switching analysis builds;
+larger is skipped ("too large to analyse"), in both the full and the verdict-only check.
+The map's dense eigenvalues cost ~10·D³ (26 s at D = 2500 on a 2-core machine); an
+iterative estimate was rejected because the large fleets' leading eigenvalues cluster
+within 1e-3 of 1 (docs/benchmarks.md, "Mission check")."""
 
 
 def verdict_of(ratio: float) -> str:
