@@ -132,7 +132,7 @@ def feedback_row(
     return K
 
 
-def _gathered(K: np.ndarray, n: int, slots: int):
+def _gathered(K: np.ndarray, n: int):
     """K's nonzeros as padded gather arrays (w, slot, rest), each (n, t) for the largest
     row count t: u[i] = Σ_r w[i, r] × the state row of sample ``slot[i, r]`` (0 newest),
     agent·2 + component ``rest[i, r]`` (padding: weight 0 on sample 0, row 0)."""
@@ -182,7 +182,7 @@ def _propagate(n, cycle, self_age, gains, pinned, plant, dt, slots) -> np.ndarra
     head = 0
     for edges, steps in cycle:
         K = feedback_row(n, edges, self_age, gains, pinned, dt, slots)
-        w, slot, rest = _gathered(K, n, slots)
+        w, slot, rest = _gathered(K, n)
         # the state row of each term for every head position of the ring: (slots, n, t)
         where = ((np.arange(slots)[:, None, None] + slot) % slots) * m + rest
         w3 = w.T[:, :, None].copy()  # (t, n, 1)
