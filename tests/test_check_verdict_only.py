@@ -25,6 +25,7 @@ def fixed_cycle_text() -> str:
     )
 
 
+@pytest.mark.slow  # three full switching analyses of a 6-vehicle cycle: ~40 s each loaded
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize(
     ("uniform", "verdict"),
@@ -60,6 +61,8 @@ def test_the_paper_mission_is_stable_in_both_and_only_the_full_check_has_a_margi
     assert "can grow more than x2" in format_report(sc, full)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(240)
 def test_loading_refuses_a_switching_cycle_unstable_at_its_delays() -> None:
     """The safety check (verdict only) refuses what `gcs check` calls unstable in the
     periodic-switching view, and lets the marginal one through."""

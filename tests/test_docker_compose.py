@@ -650,6 +650,7 @@ def broker(tmp: Path, port: int, health_port: int, passwd: Path | None = None):
             proc.wait()
 
 
+@pytest.mark.timeout(300)
 def test_the_stack_runs_on_loopback(compose, tmp_path):
     services = compose["services"]
     ours = python_services(compose)
@@ -715,7 +716,10 @@ def test_the_stack_runs_on_loopback(compose, tmp_path):
 
         svc_proc = procs["service"]
         try:
-            code = svc_proc.wait(timeout=SERVICE_SECONDS + 25)
+            # flying is SERVICE_SECONDS; writing the run then builds matplotlib's font cache
+            # in a fresh MPLCONFIGDIR (as in the image) and draws the figures: tens of
+            # seconds on a loaded machine. A hang is what this bound is for.
+            code = svc_proc.wait(timeout=SERVICE_SECONDS + 120)
         except subprocess.TimeoutExpired:
             pytest.fail("the service did not finish\n" + tail(tmp_path, "service"))
         assert code == 0, tail(tmp_path, "service")
