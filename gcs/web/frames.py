@@ -79,11 +79,11 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
         for i, row in zip(shown, rows.tolist(), strict=True)
     ]
     age = {v.sysid: v.link_age_s for v in vs}
-    alive = {v.sysid: v.alive for v in vs}
+    # one pass, then set lookups (stale() is asked ~30 times per vehicle at 1000 vehicles)
+    fresh = {v.sysid for v in vs if v.alive and v.link_age_s <= STALE_AGE_S}
 
     def stale(sysid: int) -> bool:
-        a = age.get(sysid, math.inf)
-        return not alive.get(sysid, False) or not (a <= STALE_AGE_S)
+        return sysid not in fresh
 
     sent = {vs[i].sysid for i in shown}
     inner = [e for e in st.edges if e.src in sent and e.dst in sent]
