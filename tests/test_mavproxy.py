@@ -74,7 +74,8 @@ def _holds_accepted(path, autopilot: str) -> set[int]:
 def test_mavproxy_routes_the_fleet_and_the_service_flies_it(flight: Flight):
     assert flight.serve_rc == 143, flight.serve_err[-3000:]
     s = flight.summary
-    assert s["vehicles"] == VEHICLES and not s["diverged"] and s["sim_time_s"] >= 6.0
+    # 6 s flown by progress.json; the summary's clock may read a tick less (5.9996 s seen)
+    assert s["vehicles"] == VEHICLES and not s["diverged"] and s["sim_time_s"] >= 6.0 - 0.05
     links = flight.details["links"]
     assert [lk["dialect"] for lk in links] == [DIALECT[flight.autopilot]] * VEHICLES
     assert all(lk["position_samples"] > 60 for lk in links), links  # 20 Hz for >= 6 s
