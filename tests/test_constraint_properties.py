@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, note, settings
 from hypothesis import strategies as st
 
@@ -117,6 +118,9 @@ def random_scenario(seed: int, tightness: float, delay_frac: float, switching: b
     return build(delay_frac * margin)
 
 
+# 15 random fleets flown to convergence: ~50 s of CPU, in `make test-slow` (CI runs both)
+@pytest.mark.slow
+@pytest.mark.timeout(600)
 @settings(
     max_examples=15,
     deadline=None,

@@ -84,6 +84,7 @@ def test_paper_mode_shows_the_printed_protocols_delay_bias(paper):
         assert s["violations"][k] == 0
 
 
+@pytest.mark.slow  # two formations flown to convergence offline: ~15-30 s
 def test_reconfiguration_converges_to_the_second_formation():
     sc = load_mission(RECONFIGURE)
     event = sc.phases[1]

@@ -62,6 +62,8 @@ def _refusals(eng: SitlEngine, k: int, *kinds: str) -> int:
     return sum(eng.rejections.get(kind, k) for kind in kinds)
 
 
+@pytest.mark.slow  # ~25 s of CPU per profile; the quick hostile-input tests stay in make test
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize("profile", ["multicopter", "fixed-wing"])
 def test_fuzz_engine_bytes_in(profile: str) -> None:
     """FUZZ_N/2 hostile datagrams per profile (no work budget: every message handled)."""
