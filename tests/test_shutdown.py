@@ -75,6 +75,7 @@ def test_serve_with_mqtt_stops_on_sigterm_while_connecting(tmp_path):
 def test_serve_with_the_live_view_and_a_page_open_stops_on_sigterm(tmp_path):
     """--http: the view is a task of the service; an open event stream does not hold the
     exit up (the server closes within its own bound)."""
+    import urllib.error
     import urllib.request
 
     base = free_port_block(6)
@@ -86,7 +87,15 @@ def test_serve_with_the_live_view_and_a_page_open_stops_on_sigterm(tmp_path):
     stream = None
     try:
         wait_for((run_dir / "flight.tlog").exists, 30, "started", svc)
-        stream = urllib.request.urlopen(f"http://127.0.0.1:{port}/api/stream", timeout=30)
+        # the view binds its port a moment after the run directory is made (seconds, loaded)
+        deadline = time.monotonic() + 60
+        while stream is None:
+            try:
+                stream = urllib.request.urlopen(f"http://127.0.0.1:{port}/api/stream", timeout=30)
+            except urllib.error.URLError:
+                if time.monotonic() > deadline or svc.poll() is not None:
+                    raise
+                time.sleep(0.2)
         assert stream.readline() == b"event: hello\n"
         took, out, err = stop(svc, signal.SIGTERM)
     finally:

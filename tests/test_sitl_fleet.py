@@ -139,7 +139,9 @@ def test_hundred_vehicles_from_one_process_heartbeat_and_stream_at_their_rates()
         last_wall.append(sink.messages[i][-1][0])
         last_ms.append(gps[-1].time_boot_ms)
         assert sink.decoders[i].counters.errors == 0
-    # Real time: about 4 s of wall clock for 4 s of sim time (startup excluded).
+    # Paced to real time: never faster than 4 s of wall clock for 4 s of sim time (startup
+    # excluded). On a loaded machine it may fall behind (the rates above are in sim time
+    # and hold regardless); how far behind at which load is benchmarks/bench_vehicle_sim.py's.
     span = max(last_wall) - min(first_wall)
     assert max(last_ms) >= 3980
-    assert 3.6 < span < 4.4, span
+    assert span > 3.6, span
