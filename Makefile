@@ -52,9 +52,10 @@ measure:
 
 # lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
 # `make test`: ruff, the layer contracts and every test not marked slow, one pytest worker
-# per core (pytest-xdist; 2:32 on a quiet 2-core machine, 4:33 with one worker);
-# `make test-slow`: the long network flights, MQTT and daemon tests (3:45 quiet, 2
-# workers). CI (.ci/run) runs both, so every test runs on every change. PYTEST_WORKERS=0
+# per core (pytest-xdist; 6:29 on a quiet 2-core machine for 812 tests, before the four
+# heaviest CPU tests moved to test-slow: docs/benchmarks.md);
+# `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
+# tests (13:23 at load 4-8, 2 workers). CI (.ci/run) runs both, so every test runs on every change. PYTEST_WORKERS=0
 # runs in one process.
 PYTEST_WORKERS ?= auto
 test: $(VENV)/.installed-test
