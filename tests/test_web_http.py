@@ -10,8 +10,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import math
 import os
+import socket
 import stat
 import time
 
@@ -434,3 +436,22 @@ def test_an_operator_hold_in_flight_holds_every_vehicle_and_resume_reengages_the
     kinds = [e["event"] for e in result.extra["events"]]
     assert kinds.count("operator-hold") == 1 and kinds.count("operator-resume") == 1
     assert math.isfinite(result.summary()["formation_error_m"])
+
+
+def test_a_taken_port_is_logged_and_the_view_ends_without_ending_the_flight(caplog):
+    """`make demo` asks for 127.0.0.1:8765: if another program holds it, the view says so
+    and ends on its own; its task returning does not cancel the service's TaskGroup."""
+    svc = grounded_service()
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        view = WebView(WebSettings("127.0.0.1", port, TOKEN), svc)
+
+        async def go():
+            await asyncio.wait_for(view.run(), 10)
+
+        with caplog.at_level(logging.ERROR, logger="gcs.web"):
+            asyncio.run(go())
+    assert view.port is None and "cannot listen on 127.0.0.1:" in view.bind_error
+    assert "flying without it" in caplog.text

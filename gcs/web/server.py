@@ -108,6 +108,8 @@ class WebView:
         self.latest: str | None = None
         self.frames = 0
         self.port: int | None = None
+        self.bind_error: str | None = None
+        """Why the view could not listen (it then ends; the service flies on)."""
         self._clients: set[asyncio.Queue[str]] = set()
         self._closing = asyncio.Event()
         self._action = asyncio.Lock()
@@ -158,7 +160,12 @@ class WebView:
         await runner.setup()
         try:
             site = web.TCPSite(runner, self.s.host, self.s.port)
-            await site.start()
+            try:
+                await site.start()
+            except OSError as exc:  # port taken, address not ours: the flight goes on
+                self.bind_error = f"cannot listen on {self.s.host}:{self.s.port}: {exc.strerror}"
+                log.error("live view: %s; flying without it", self.bind_error)
+                return
             sockets = getattr(site._server, "sockets", None) or ()
             if sockets:
                 self.port = sockets[0].getsockname()[1]
