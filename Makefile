@@ -55,8 +55,8 @@ measure:
 # per core (pytest-xdist; 6:29 on a quiet 2-core machine for 812 tests, before the four
 # heaviest CPU tests moved to test-slow: docs/benchmarks.md);
 # `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
-# tests (41 tests, 13:48 on a quiet machine, 2 workers). CI (.ci/run) runs both, so every test runs on every change. PYTEST_WORKERS=0
-# runs in one process.
+# tests (41 tests, 13:48 on a quiet machine, 2 workers). CI (.ci/run) runs both, so
+# every test runs on every change. PYTEST_WORKERS=0 runs in one process.
 PYTEST_WORKERS ?= auto
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
