@@ -152,6 +152,17 @@ class Inbox:
             await self._event.wait()
         return self.get_nowait(max_items, per_source)
 
+    async def pump(self, handle, wake: float = 1.0) -> None:
+        """Forever: hand every batch to ``handle`` (the consumer loop of the service and
+        of an agent); the wait is re-armed every ``wake`` s of wall time."""
+        while True:
+            try:
+                async with asyncio.timeout(wake):
+                    batch = await self.get()
+            except TimeoutError:
+                continue
+            handle(batch)
+
 
 class UdpEndpoint:
     """One UDP socket: receive into an :class:`Inbox`, send to the target and live peers.

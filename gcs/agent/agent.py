@@ -230,13 +230,7 @@ class FormationAgent:
         self._own_last = min(self._own_last, keep_until)
 
     async def _receive(self, inbox: Inbox) -> None:
-        while True:
-            try:
-                async with asyncio.timeout(1.0):
-                    batch = await inbox.get()
-            except TimeoutError:
-                continue
-            self.links.dispatch(batch)
+        await inbox.pump(self.links.dispatch)
 
     # -- broker -------------------------------------------------------------------------
     async def _broker(self) -> None:

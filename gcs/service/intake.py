@@ -32,6 +32,19 @@ class MissionIntake:
     worker and ``close()`` stops it; ``await handle(...)`` never raises for bad content.
     """
 
+    @classmethod
+    def from_settings(cls, service, settings, via: str) -> MissionIntake:
+        """The intake of a front end whose ``settings`` carry the upload fields
+        (max_upload_bytes, upload_timeout, allow_disconnected, upload_keys)."""
+        return cls(
+            service,
+            max_upload_bytes=settings.max_upload_bytes,
+            upload_timeout=settings.upload_timeout,
+            allow_disconnected=settings.allow_disconnected,
+            upload_keys=settings.upload_keys,
+            via=via,
+        )
+
     def __init__(
         self,
         service,

@@ -307,13 +307,7 @@ class MqttBridge:
         self.dropped = 0
         self.published = 0
         self.acks: list[dict] = []
-        self.intake = MissionIntake(
-            service,
-            max_upload_bytes=settings.max_upload_bytes,
-            upload_timeout=settings.upload_timeout,
-            allow_disconnected=settings.allow_disconnected,
-            upload_keys=settings.upload_keys,
-        )
+        self.intake = MissionIntake.from_settings(service, settings, via="MQTT")
         self.uploads: Counter[str] = self.intake.uploads
         """Uploads by outcome: ``accepted`` or the kind of refusal (``too_large``,
         ``not_utf8``, ``unsigned``, ``bad_signature``, ``invalid``, ``fleet``)."""

@@ -360,15 +360,12 @@ class FormationService:
 
     # ------------------------------------------------------------------ tasks
     async def _receive(self, inbox: Inbox) -> None:
-        while True:
-            try:
-                async with asyncio.timeout(1.0):
-                    batch = await inbox.get()
-            except TimeoutError:
-                continue
-            self.fleet.dispatch(batch)
-            if self.opt.follow_vehicle_time:
-                self.pacer.follow()
+        await inbox.pump(self._received)
+
+    def _received(self, batch) -> None:
+        self.fleet.dispatch(batch)
+        if self.opt.follow_vehicle_time:
+            self.pacer.follow()
 
     def ready(self) -> np.ndarray:
         now = self.clock.now()

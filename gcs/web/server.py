@@ -95,14 +95,7 @@ class WebView:
         self.s = settings
         self.svc = service
         self._sleep = sleep
-        self.intake = MissionIntake(
-            service,
-            max_upload_bytes=settings.max_upload_bytes,
-            upload_timeout=settings.upload_timeout,
-            allow_disconnected=settings.allow_disconnected,
-            upload_keys=settings.upload_keys,
-            via="HTTP",
-        )
+        self.intake = MissionIntake.from_settings(service, settings, via="HTTP")
         self.history = ErrorHistory()
         self.events = EventLog()
         self.latest: str | None = None
