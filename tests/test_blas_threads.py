@@ -45,3 +45,34 @@ def probe(module: str, env_value: str | None) -> list[str]:
 def test_main_defaults_blas_to_one_thread_and_keeps_the_users_choice(module: str) -> None:
     assert probe(module, None) == ["1"]
     assert probe(module, "3") == ["3"]
+
+
+CONSOLE_PROBE = """
+import os, sys
+from {module}.console import main
+try:
+    main(['--help'])
+except SystemExit:
+    pass
+print('BLAS', os.environ.get('OPENBLAS_NUM_THREADS'))
+"""
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("module", ["gcs", "vehicle_sim"])
+def test_the_installed_scripts_default_blas_to_one_thread(module: str) -> None:
+    # formation-gcs / vehicle-sim (pyproject's [project.scripts]) call <module>.console:main,
+    # which sets the default before anything has imported numpy
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    env["PYTHONPATH"] = str(ROOT)
+    out = subprocess.run(
+        [sys.executable, "-c", CONSOLE_PROBE.format(module=module)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    assert [ln for ln in out.splitlines() if ln.startswith("BLAS ")] == ["BLAS 1"]
+    scripts = (ROOT / "pyproject.toml").read_text()
+    assert f'"{module}.console:main"' in scripts

@@ -1,12 +1,8 @@
-"""``python -m vehicle_sim``: see :mod:`vehicle_sim.cli`."""
+"""``python -m vehicle_sim``: see :mod:`vehicle_sim.cli` (one BLAS thread by default:
+:mod:`vehicle_sim.console`)."""
 
-import os
 import sys
 
-# One BLAS thread unless the user chose otherwise, before numpy loads OpenBLAS (as in
-# gcs/__main__.py: small matrices, one event loop; docs/benchmarks.md, "Mission check").
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-from vehicle_sim.cli import main
+from vehicle_sim.console import main
 
 sys.exit(main())
