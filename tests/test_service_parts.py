@@ -377,3 +377,30 @@ def test_a_status_read_of_link_health_does_not_move_its_hysteresis():
         np.testing.assert_array_equal(peeked, a.update(now))
         np.testing.assert_array_equal(peeked, b.update(now))
     assert a.switches == b.switches > 0
+
+
+def test_a_resumed_tick_gives_the_controller_its_reads_in_mission_time():
+    """Taken over at mission time τ0 ≠ 0 (a resumed run, an agent joining late), the tick
+    hands the controller each read's sample time in mission time (τ − its age), as it does
+    the command time: the reference frame and its segment boundaries are mission-time
+    functions, and service time minus t0 alone is τ0 behind."""
+    sc = with_overrides(near_formation(section4()), duration=3.0)
+    tracks = TrackStore(sc.n)
+    for i in range(sc.n):
+        tracks.add(i, 0.0, np.array(sc.initial_state[i], dtype=float))
+    tick = ControlTick(sc, tracks, [], lockstep=True, guard_speed_band=False)
+    tick.engaged[:] = True
+    tau0, t = 40.0, 0.5
+    tick.take_over(0.0, tau0)
+    seen = {}
+    command = tick.ctl.command
+
+    def spy(tau, state, reads, sample_times, links, starts=None):
+        seen.update(tau=tau, s=np.array(sample_times))
+        return command(tau, state, reads, sample_times, links, starts)
+
+    tick.ctl.command = spy
+    tick.step(t, np.ones(sc.n, dtype=bool))
+    ages = tick.ctl.row_ages(seen["tau"])
+    assert seen["tau"] == pytest.approx(tau0 + t)  # lockstep: no uplink lead
+    np.testing.assert_allclose(seen["s"], seen["tau"] - ages, rtol=0, atol=1e-12)

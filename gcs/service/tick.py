@@ -392,8 +392,10 @@ class ControlTick:
         reads, s = self.row_reads(t_cmd, tau_cmd)
         state = self.predict(t_cmd)
         starts = self.lag_starts(t) if ctl.timing_robust else None
+        # the reads' sample times in mission time, as tau_cmd is: the reference frame and
+        # its segment boundaries are functions of mission time (s - t0 alone is tau0 behind)
         cmd = ctl.command(
-            tau_cmd, state, reads, s - self.t0, self.links_now(tau_cmd, alive), starts
+            tau_cmd, state, reads, s - self.t0 + self.tau0, self.links_now(tau_cmd, alive), starts
         )
         self.sent.push(t, self.form.history(cmd.refs, state))
         self.at = state
