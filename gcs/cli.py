@@ -252,9 +252,70 @@ def _link_table(links: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def _demo_agents(args) -> int:
+    """``gcs demo --agents``: simulated fleet, one agent per vehicle, the supervisor."""
+    import asyncio
+
+    from fcbase.yamlsource import read_source
+    from gcs.demo_agents import AGENTS_DT, AgentsDemoOptions, fly_agents, with_dt
+    from gcs.service.mqtt import MqttSettings, validate_fleet
+    from gcs.web.options import http_companions
+
+    validate_fleet(args.fleet)
+    dt = AGENTS_DT if args.dt is None else args.dt
+    text, sc = with_dt(read_source(args.mission), dt, args.mission)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    speed = 1.0 if args.speed is None else args.speed
+    opt = AgentsDemoOptions(
+        mqtt=MqttSettings.from_url(args.mqtt, args.fleet),
+        speed=speed,
+        vehicle_port=args.vehicle_port,
+        mode=args.mode,
+        duration=args.duration,
+        run_dir=out,
+        companions=http_companions(args, out),
+    )
+    print(
+        f"flying {sc.name}: {sc.n} SITL vehicles, one gcs agent each (dt {dt:g} s, the "
+        f"mission's delays injected), broker {args.mqtt} fleet {args.fleet}, supervisor "
+        f"here; wall clock at {speed:g}x (logs: {out / 'logs'})"
+    )
+    held: list = []
+
+    def on_stop(name: str) -> bool:
+        if not held:
+            return False
+        held[0].request_stop(name)
+        return True
+
+    result = None
+    try:
+        result = asyncio.run(
+            _run_until_signalled(lambda: fly_agents(sc, text, opt, held.append), on_stop)
+        )
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        if held and held[0].stopped_by is None:
+            held[0].stopped_by = "SIGINT"
+        if not held:
+            return 130
+    sup = held[0]
+    code = _signal_exit_code(sup.stopped_by)
+    result = result if result is not None else sup.result()
+    paths = _write_outputs(result, out, figure=not code)
+    _print_agents_run(result, out, paths, "agents")
+    if sup.stopped_by:
+        print(f"stopped by {sup.stopped_by} {sup.when()}")
+        return code or 1
+    return 0
+
+
 def cmd_demo(args) -> int:
     """SITL fleet + link emulator + formation service, end to end on loopback."""
     import asyncio
+
+    if args.agents:
+        return _demo_agents(args)
 
     from gcs.demo import DemoOptions, fly
     from gcs.mission import load_mission
@@ -417,10 +478,105 @@ def _write_outputs(result, run_dir: Path, *, figure: bool) -> dict:
     return paths
 
 
+def _agents_table(agents: dict) -> str:
+    """One line per agent from its last status: mode, ticks, measured in-edge delays."""
+    rows = [
+        f"{'vehicle':>8} {'mode':>9} {'ticks':>7} {'skipped':>8} {'in-edge delay mean/min s':>26} "
+        f"{'refused':>8}  mission"
+    ]
+    for vid, st in agents.items():
+        if not st:
+            rows.append(f"{vid:>8} {'(silent)':>9}")
+            continue
+        edges = [e for e in st.get("edges", []) if e.get("count")]
+        delay = " ".join(f"{e['from']}:{e['mean_s']:.2f}/{e['min_s']:.2f}" for e in edges)
+        refused = sum(st.get("rejected", {}).values())
+        rows.append(
+            f"{vid:>8} {st.get('mode', '?'):>9} {st.get('ticks', 0):>7} "
+            f"{st.get('overruns', 0):>8} {delay:>26} {refused:>8}  "
+            f"{st.get('mission_error') or 'taken'}"
+        )
+    return "\n".join(rows)
+
+
+def _print_agents_run(result, run_dir: Path, paths: dict, title: str) -> None:
+    print(format_summaries([result.summary()], [title]))
+    print("agents (their last status, as the supervisor heard it):")
+    print(_agents_table(result.extra["agents"]))
+    extra = ", figure3.png" if "figure3" in paths else f"; figure: gcs report {run_dir}"
+    print(f"run directory: {run_dir} (summary.json, details.json, flight.tlog{extra})")
+
+
+def _serve_agents(args) -> int:
+    """``gcs serve --agents``: supervise formation agents (gcs.agent.supervisor)."""
+    import asyncio
+
+    from fcbase.yamlsource import read_source
+    from gcs.agent.agent import agent_clock
+    from gcs.agent.supervisor import AgentSupervisor, SupervisorOptions
+    from gcs.mission import load_mission_text
+    from gcs.service.mqtt import validate_fleet
+    from gcs.web.options import http_companions
+
+    if not args.mqtt:
+        raise FormationError("--agents needs --mqtt URL: the broker the agents talk through")
+    for flag, given in (("--resume", args.resume), ("--lockstep", args.lockstep)):
+        if given:
+            raise FormationError(f"{flag} does not apply to --agents (the agents fly)")
+    if args.vehicles:
+        raise FormationError("--vehicles does not apply to --agents (each agent has its link)")
+    if not (args.speed > 0 and args.speed < float("inf")):
+        raise FormationError("--speed must be a finite number > 0")
+    validate_fleet(args.fleet)
+    run_dir = Path(args.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    print(f"run directory: {run_dir.resolve()}", flush=True)
+    sc = text = None
+    if args.mission:
+        text = read_source(args.mission)
+        sc = load_mission_text(text, args.mission, allow_disconnected=args.allow_disconnected)
+    else:
+        print(f"no --mission: waiting for an upload (gcs upload ... --fleet {args.fleet})")
+    clock, unix = agent_clock(args.speed)
+    sup = AgentSupervisor(
+        sc,
+        SupervisorOptions(
+            mqtt=_mqtt_settings(args, serve=True),
+            run_dir=run_dir,
+            duration=float("inf") if args.forever else args.duration,
+            agents_timeout=args.connect_timeout * args.speed,
+            companions=http_companions(args, run_dir),
+            requested_speed=args.speed,
+        ),
+        clock,
+        unix,
+        text=text,
+    )
+    result = None
+    try:
+        result = asyncio.run(_run_until_signalled(sup.run, sup.request_stop))
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        if sup.stopped_by is None:
+            sup.stopped_by = "SIGINT"
+    code = _signal_exit_code(sup.stopped_by)
+    result = result if result is not None else sup.result()
+    if result is None:
+        print("no mission was given: nothing recorded")
+        return code
+    paths = _write_outputs(result, run_dir, figure=not code)
+    _print_agents_run(result, run_dir, paths, "agents")
+    if sup.stopped_by:
+        print(f"stopped by {sup.stopped_by} {sup.when()} (the agents fly on)")
+    return code
+
+
 def cmd_serve(args) -> int:
     """The formation service daemon against real (or simulated) MAVLink vehicles."""
     import asyncio
     import math
+
+    if args.agents:
+        return _serve_agents(args)
 
     from gcs.mission import load_mission
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
@@ -582,7 +738,8 @@ python -m gcs COMMAND --help describes each command; missions/README.md the miss
   python -m vehicle_sim --mission missions/paper-section4.yaml &     # six SITL vehicles
   python -m gcs serve --mission missions/paper-section4.yaml
   python -m gcs serve --mission m.yaml --vehicles udpin://0.0.0.0:14540 udpout://10.0.0.2:14550
-  python -m gcs serve --resume --run-dir runs/latest --mqtt mqtt://localhost --fleet demo""",
+  python -m gcs serve --resume --run-dir runs/latest --mqtt mqtt://localhost --fleet demo
+  python -m gcs serve --agents --mission m.yaml --mqtt mqtt://localhost --fleet demo""",
     "upload": """example:
   python -m gcs upload missions/paper-reconfigure.yaml --mqtt mqtt://localhost --fleet demo""",
     "report": """example:
@@ -591,7 +748,8 @@ python -m gcs COMMAND --help describes each command; missions/README.md the miss
     "demo": """examples:
   python -m gcs demo --out out/demo                  # the paper's mission, about 3 minutes
   python -m gcs demo --out out/harsh --delay-scale 10 --loss 0.2
-  python -m gcs demo --out out/short --duration 30 --speed 1""",
+  python -m gcs demo --out out/short --duration 30 --speed 1
+  python -m gcs demo --agents --out out/agents --mqtt mqtt://127.0.0.1:1883""",
 }
 """The examples shown at the end of each command's --help."""
 
@@ -832,6 +990,13 @@ def build_parser() -> argparse.ArgumentParser:
         "realised speed stays inside it); only for simulated vehicles without a setpoint "
         "clamp (vehicle_sim --param SIM_CLAMP_SP=0), to reproduce the offline simulator",
     )
+    sv.add_argument(
+        "--agents",
+        action="store_true",
+        help="supervise formation agents (gcs agent, one per vehicle) instead of flying the "
+        "vehicles: give them the mission (--mission or an upload) at one mission time, "
+        "record their states; needs --mqtt; commands no vehicle (docs/agents.md)",
+    )
     add_http_args(sv)
     sv.set_defaults(func=cmd_serve)
 
@@ -958,6 +1123,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="sign every MAVLink frame between the vehicles and the service",
     )
     d.add_argument("--no-progress", action="store_true", help="do not draw the live progress")
+    d.add_argument(
+        "--agents",
+        action="store_true",
+        help="fly with one gcs agent process per simulated vehicle through an MQTT broker, "
+        "supervised as by gcs serve --agents, instead of the central service",
+    )
+    d.add_argument(
+        "--dt",
+        type=float,
+        metavar="S",
+        help="--agents: the control period flown (default 0.05; the paper's 0.01 needs "
+        "about 3 cores for six agents)",
+    )
+    d.add_argument(
+        "--mqtt",
+        default="mqtt://127.0.0.1:1883",
+        metavar="URL",
+        help="--agents: the broker (default mqtt://127.0.0.1:1883)",
+    )
+    d.add_argument(
+        "--fleet",
+        default="demo-agents",
+        metavar="NAME",
+        help="--agents: fleet name in the topics formation/NAME/... (default demo-agents)",
+    )
     add_http_args(d)
     d.set_defaults(func=cmd_demo)
     a = command("agent", "fly one vehicle as a formation agent over MQTT", agent_cli.DESCRIPTION)

@@ -39,8 +39,10 @@ import aiomqtt
 import numpy as np
 
 from fcbase.errors import ConfigError, LinkTimeoutError
+from fcbase.yamlsource import read_source
 from gcs.agent.law import AgentTick
 from gcs.agent.local import fleet_reference, neighbourhood
+from gcs.agent.mission_msg import MissionGate, MissionRefusedError, mission_topic
 from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
 from gcs.agent.payload import AgentState, encode, mission_tag
 from gcs.core.scenario import Mode, Projection, Scenario
@@ -72,7 +74,10 @@ class AgentOptions:
     projection: Projection | None = None
     start_at: float | None = None
     """UNIX time of mission time 0 (every agent the same); None: from the retained start
-    message on ``formation/<fleet>/agents/start``."""
+    message on ``formation/<fleet>/agents/start`` or the supervisor's retained mission
+    message (:mod:`gcs.agent.mission_msg`, ``gcs serve --agents``)."""
+    mission_keys: tuple[bytes, ...] = ()
+    """Raw Ed25519 operator keys: take the supervisor's mission only when signed by one."""
     inject_delays: bool = False
     """Read neighbours at least the mission's τ_ij old (a fast network flies the
     mission's delays); off: exactly the measured delays."""
@@ -137,6 +142,7 @@ class FormationAgent:
         unix=None,
         *,
         tag: int | None = None,
+        text: str | None = None,
     ) -> None:
         self.opt = options
         self.clock = clock = clock if clock is not None else WallClock()
@@ -201,6 +207,13 @@ class FormationAgent:
         self.publish_dropped = 0
         self.broker_losses = 0
         self.start_refused = 0
+        self.mission_gate = MissionGate(
+            options.vehicle,
+            read_source(scenario.source) if text is None else text,
+            options.mission_keys,
+        )
+        """The check of the supervisor's mission messages against ``text``, the mission
+        this agent flies (None: the file ``scenario.source``)."""
 
     # -- own vehicle ------------------------------------------------------------------
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
@@ -246,6 +259,7 @@ class FormationAgent:
                         await client.subscribe(topic, qos=0)
                     if self.start_local is None:
                         await client.subscribe(start_topic(s.fleet), qos=1)
+                        await client.subscribe(mission_topic(s.fleet), qos=1)
                     self.broker_up = True
                     backoff = 0.5
                     log.info("agent %d: broker %s:%d up", self.opt.vehicle, s.host, s.port)
@@ -264,6 +278,7 @@ class FormationAgent:
 
     async def _listen(self, client: aiomqtt.Client) -> None:
         start = start_topic(self.opt.mqtt.fleet)
+        mission = mission_topic(self.opt.mqtt.fleet)
         async for message in client.messages:
             topic = str(message.topic)
             payload = message.payload
@@ -271,6 +286,9 @@ class FormationAgent:
                 payload = b""
             if topic == start:
                 self._start_message(bytes(payload))
+                continue
+            if topic == mission:
+                self._mission_message(bytes(payload))
                 continue
             now = self.clock.now()
             self.table.receive(topic, payload, now, self.timebase.to_wire(now))
@@ -293,6 +311,25 @@ class FormationAgent:
         if self.start_local is None:
             self.start_local = self.timebase.to_local(t0)
             log.info("agent %d: mission time 0 at UNIX %.3f", self.opt.vehicle, t0)
+
+    def _mission_message(self, payload: bytes) -> None:
+        """The supervisor's retained mission message: applied only if it is the mission
+        this agent flies (:class:`gcs.agent.mission_msg.MissionGate`); an empty payload
+        is a cleared retained message."""
+        if not payload:
+            return
+        try:
+            msg = self.mission_gate.check(payload)
+        except MissionRefusedError:
+            return
+        if self.start_local is None:
+            self.start_local = self.timebase.to_local(msg.t0_unix)
+            log.info(
+                "agent %d: the supervisor's mission %s, mission time 0 at %.3f",
+                self.opt.vehicle,
+                msg.name,
+                msg.t0_unix,
+            )
 
     async def _publish(self, client: aiomqtt.Client) -> None:
         topic = state_topic(self.opt.mqtt.fleet, self.opt.vehicle)
@@ -333,6 +370,8 @@ class FormationAgent:
             "published": self.published,
             "publish_dropped": self.publish_dropped,
             "broker_losses": self.broker_losses,
+            "mission_refused": dict(self.mission_gate.refused),
+            "mission_error": self.mission_gate.last_error,
             "guarded": dict(zip(GUARD_KINDS, self.tick.guard.counts[0].tolist(), strict=True)),
         }
 

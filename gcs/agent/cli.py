@@ -60,6 +60,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="read neighbours at least the mission's delay old (default: the measured delay)",
     )
+    p.add_argument(
+        "--mission-keys",
+        metavar="DIR",
+        help="take the supervisor's mission (gcs serve --agents) only when signed by an "
+        "operator's Ed25519 public key (*.pub, PEM) in DIR",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="mission seconds to fly")
     p.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
     p.add_argument(
@@ -96,8 +102,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def cmd_agent(args, mqtt_settings) -> int:
     from fcbase.yamlsource import read_source
     from gcs.agent.agent import AgentOptions, FormationAgent, agent_clock
-    from gcs.agent.payload import mission_tag
+    from gcs.agent.mission_msg import body_tag
     from gcs.mission.compile import load_mission_text
+    from gcs.service.signed import load_public_keys
 
     text = read_source(args.mission)
     sc = load_mission_text(text, args.mission)
@@ -113,11 +120,14 @@ def cmd_agent(args, mqtt_settings) -> int:
         lost_after=args.lost_after,
         hold_after=args.hold_after,
         connect_timeout=args.connect_timeout,
+        mission_keys=load_public_keys(args.mission_keys) if args.mission_keys else (),
     )
     if not (math.isfinite(args.speed) and args.speed > 0):
         raise SystemExit("--speed must be a finite number > 0")
     clock, unix = agent_clock(args.speed)
-    agent = FormationAgent(sc, opt, clock, unix, tag=mission_tag(text))
+    # the tag of the text without an operator's signature line: the same for an agent
+    # given the signed file and one given the unsigned one (gcs.agent.mission_msg)
+    agent = FormationAgent(sc, opt, clock, unix, tag=body_tag(text), text=text)
 
     async def main() -> None:
         import signal

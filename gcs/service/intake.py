@@ -119,7 +119,8 @@ class MissionIntake:
                     f"0x{data[exc.start]:02x} at offset {exc.start})"
                 ],
             )
-        flying = FlightConstraints.of(self.svc.scenario)
+        # None: a supervisor of agents still waiting for its first mission
+        flying = None if self.svc.scenario is None else FlightConstraints.of(self.svc.scenario)
         try:
             sc = await self.validator.validate(
                 text, source, allow_disconnected=self.allow_disconnected, flying=flying

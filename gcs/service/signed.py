@@ -94,6 +94,12 @@ def sign_upload(data: bytes, key: Ed25519PrivateKey) -> bytes:
     return body + MARKER + kid + b" " + signature + b"\n"
 
 
+def unsigned_body(data: bytes) -> bytes:
+    """``data`` without its signature line, if it has one (what the signature covers)."""
+    m = _TRAILER.search(data)
+    return data if m is None else data[: m.start() + 1]
+
+
 def verify_upload(data: bytes, keys: tuple[bytes, ...]) -> bytes:
     """``data`` if its signature line verifies against one of ``keys``; else SignatureError."""
     m = _TRAILER.search(data)

@@ -1,0 +1,167 @@
+"""The supervisor's mission message to the agents, and the agents' check of it.
+
+``gcs serve --agents`` (:mod:`gcs.agent.supervisor`) publishes, retained and at QoS 1 on
+``formation/<fleet>/agents/mission``, one JSON object::
+
+    {"version": 1, "mission": NAME, "mission_tag": "xxxxxxxx", "sha256": HEX,
+     "t0_unix": S, "text": YAML}
+
+``text`` is the mission exactly as it was accepted (an operator's signature line, if the
+upload carried one, included); ``sha256`` and ``mission_tag`` are of its *body*, the text
+without that line (:func:`gcs.service.signed.unsigned_body`), so an agent started with the
+unsigned file and one given the signed upload fly the same tag. ``t0_unix`` is mission
+time 0 on the agents' shared time base (docs/agents.md, clocks): every agent applies the
+mission at the same mission time, whenever it hears the message.
+
+An agent checks what it hears (:class:`MissionGate`), in order: size, JSON and field types
+(``malformed``), the hashes against the text (``hash``: a message altered on the way), the
+operator's signature when the agent was given keys (``unsigned``, ``bad_signature``), and
+that the mission is the one it flies (``other_mission``: same body, byte for byte). A
+refusal is counted by kind, logged with what to do, and kept in the agent's status
+(``mission_error``); nothing else changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from fcbase.errors import FormationError
+from gcs.agent.payload import mission_tag
+from gcs.service.signed import SignatureError, unsigned_body, verify_upload
+
+log = logging.getLogger("gcs.agent")
+
+VERSION = 1
+MAX_MESSAGE_BYTES = 1 << 20
+"""Largest mission message taken (a 256 KiB upload as JSON text, with room)."""
+
+_FIELDS = {
+    "version": int,
+    "mission": str,
+    "mission_tag": str,
+    "sha256": str,
+    "t0_unix": float,
+    "text": str,
+}
+
+
+def mission_topic(fleet: str) -> str:
+    return f"formation/{fleet}/agents/mission"
+
+
+class MissionRefusedError(FormationError, ValueError):
+    """A mission message an agent does not apply; ``kind`` names why."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+def body_sha256(text: str) -> str:
+    """SHA-256 (hex) of a mission text without its signature line."""
+    return hashlib.sha256(unsigned_body(text.encode())).hexdigest()
+
+
+def body_tag(text: str) -> int:
+    """The payloads' mission tag of a mission text, signature line or not."""
+    return mission_tag(unsigned_body(text.encode()).decode())
+
+
+@dataclass(frozen=True)
+class MissionMessage:
+    name: str
+    text: str
+    t0_unix: float
+
+    @property
+    def sha256(self) -> str:
+        return body_sha256(self.text)
+
+    @property
+    def tag(self) -> int:
+        return body_tag(self.text)
+
+    def encode(self) -> bytes:
+        return json.dumps(
+            {
+                "version": VERSION,
+                "mission": self.name,
+                "mission_tag": f"{self.tag:08x}",
+                "sha256": self.sha256,
+                "t0_unix": self.t0_unix,
+                "text": self.text,
+            },
+            allow_nan=False,
+        ).encode()
+
+
+def decode_mission(data: bytes) -> MissionMessage:
+    """The message in ``data``; :class:`MissionRefusedError` (``malformed``, ``hash``) if it is
+    not one, or its hashes do not match its text."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_MESSAGE_BYTES}")
+    try:
+        d = json.loads(data.decode())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise MissionRefusedError("malformed", f"not JSON ({err})") from None
+    if not isinstance(d, dict) or set(d) != set(_FIELDS):
+        got = sorted(d) if isinstance(d, dict) else type(d).__name__
+        raise MissionRefusedError("malformed", f"expected the keys {sorted(_FIELDS)}, got {got}")
+    for key, kind in _FIELDS.items():
+        v = d[key]
+        want = (int, float) if kind is float else (kind,)
+        if isinstance(v, bool) or not isinstance(v, want):
+            raise MissionRefusedError(
+                "malformed", f"{key}: expected {kind.__name__}, got {v!r:.40}"
+            )
+    if d["version"] != VERSION:
+        raise MissionRefusedError("malformed", f"version {d['version']}, expected {VERSION}")
+    if not math.isfinite(float(d["t0_unix"])):
+        raise MissionRefusedError("malformed", "t0_unix is not finite")
+    msg = MissionMessage(d["mission"], d["text"], float(d["t0_unix"]))
+    if d["sha256"] != msg.sha256 or d["mission_tag"] != f"{msg.tag:08x}":
+        raise MissionRefusedError("hash", "its sha256 or mission_tag is not of its text")
+    return msg
+
+
+class MissionGate:
+    """An agent's check of the mission messages it hears, for the mission ``own_text``
+    it flies; ``keys`` (raw Ed25519 operator keys): only signed missions are taken."""
+
+    def __init__(self, vehicle: int, own_text: str, keys: tuple[bytes, ...] = ()) -> None:
+        self.vehicle = vehicle
+        self.own_sha = body_sha256(own_text)
+        self.keys = keys
+        self.refused: Counter[str] = Counter()
+        self.accepted = 0
+        self.last_error: str | None = None
+
+    def check(self, data: bytes) -> MissionMessage:
+        """The message if the agent applies it, else :class:`MissionRefusedError` (counted)."""
+        try:
+            msg = decode_mission(data)
+            if self.keys:
+                try:
+                    verify_upload(msg.text.encode(), self.keys)
+                except SignatureError as err:
+                    raise MissionRefusedError(err.kind, str(err)) from None
+            if msg.sha256 != self.own_sha:
+                raise MissionRefusedError(
+                    "other_mission",
+                    f"the supervisor's mission {msg.name!r} (sha256 {msg.sha256[:16]}…) is "
+                    f"not the one this agent flies (sha256 {self.own_sha[:16]}…): start the "
+                    "agent with the same mission file as the supervisor",
+                )
+        except MissionRefusedError as err:
+            self.refused[err.kind] += 1
+            self.last_error = f"{err.kind}: {err}"
+            log.error("agent %d: refused the supervisor's mission (%s)", self.vehicle, err)
+            raise
+        self.accepted += 1
+        self.last_error = None
+        return msg

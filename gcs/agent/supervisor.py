@@ -1,0 +1,547 @@
+"""``gcs serve --agents``: the daemon as supervisor of formation agents.
+
+The agents (:mod:`gcs.agent.agent`) fly; the supervisor never commands a vehicle: it opens
+no MAVLink socket at all, only its MQTT sessions (and the live view's HTTP port). It
+
+* takes the mission the agents are to fly: the ``--mission`` file or an operator's upload,
+  both through the service's :class:`gcs.service.intake.MissionIntake` (size, signature,
+  UTF-8, parsing, checks and compiling in the time-bounded validation worker), over the
+  service's own MQTT control plane (:class:`gcs.service.mqtt.MqttBridge`: uploads and
+  acks, ``state`` and ``metrics`` topics);
+* waits until every agent of the mission reports (its retained status), then publishes
+  the mission with mission time 0 at ``start_lead`` seconds from now, retained, on
+  ``formation/<fleet>/agents/mission`` (:mod:`gcs.agent.mission_msg`): every agent, also
+  one (re)started later, applies it at the same mission time; an agent that flies another
+  mission refuses it with a clear error, and the supervisor logs that from its status;
+* gathers the agents' published states (checked as an agent checks its neighbours': topic,
+  format, id, mission tag, the service's plausibility gate) into the service's
+  :class:`gcs.service.recorder.Recorder`: the formation, velocity and altitude error
+  series, limit violations between consecutive states, summary.json, details.json (with
+  every agent's last status: its measured per-edge delays, refusals, holds) and plots;
+* logs every accepted state as a MAVLink LOCAL_POSITION_NED frame (system id = the
+  vehicle's, NED in the common frame at the origin, not each vehicle's home) into
+  ``flight.tlog``, which ``mavlogdump.py`` and QGroundControl read.
+
+In flight a different mission cannot be uploaded (the agents fly the one they were
+started with); the ack says so. Stopping the supervisor (SIGINT/SIGTERM) ends the record
+and leaves the agents flying: they are autonomous, and hold on their own when they lose
+their neighbours or the broker. After a mission flown to its end, the retained mission
+message is cleared.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import random
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import aiomqtt
+import numpy as np
+
+from fcbase.errors import ConfigError
+from fcbase.yamlsource import read_source
+from gcs.agent.agent import TimeBase
+from gcs.agent.local import fleet_reference
+from gcs.agent.mission_msg import MissionMessage, MissionRefusedError, body_sha256, decode_mission
+from gcs.agent.mission_msg import mission_topic as agents_mission_topic
+from gcs.agent.neighbours import EdgeDelay
+from gcs.agent.payload import PayloadError, decode
+from gcs.core.result import RunResult
+from gcs.core.scenario import Scenario
+from gcs.core.tracks import TrackStore
+from gcs.service.link import LinkHealth
+from gcs.service.mqtt import MqttSettings
+from gcs.service.plausibility import GateBounds, TelemetryGate
+from gcs.service.recorder import Recorder
+from gcs.service.status import ServiceStatus, VehicleHealth
+from protocol.clock import Clock
+from protocol.codec import Encoder
+from protocol.messages import LocalPositionNed
+from protocol.tlog import TlogWriter
+
+log = logging.getLogger("gcs.supervisor")
+
+MAX_STATUS_BYTES = 64 * 1024
+"""Largest agent status taken (one with every refusal kind and 255 edges is ~20 KiB)."""
+
+
+@dataclass(frozen=True)
+class SupervisorOptions:
+    """How the supervisor runs. Times in seconds of its clock (the agents' time base)."""
+
+    mqtt: MqttSettings
+    run_dir: Path | None = None
+    duration: float | None = None
+    """Mission time to supervise; None: the mission's duration; inf: until stopped."""
+    start_lead: float = 3.0
+    """Mission time 0 is this long after the mission message is published (every agent
+    must hear it before then)."""
+    agents_timeout: float = 60.0
+    """Publish the mission anyway when not every agent has reported within this long."""
+    lost_after: float = 1.0
+    rejoin_after: float = 1.0
+    metrics_every: float = 0.05
+    record_every: float = 0.1
+    companions: tuple = ()
+    """(name, factory) pairs run as tasks beside it (the live view, :mod:`gcs.web`)."""
+    requested_speed: float | None = None
+
+
+@dataclass(frozen=True)
+class _Flown:
+    """What :meth:`Recorder.metrics` reads of a controller: the leader and the mode."""
+
+    reference: object
+    mode: str
+
+
+@dataclass
+class _Vehicle:
+    vehicle: int
+    index: int
+    gate: TelemetryGate
+    delay: EdgeDelay = field(default_factory=EdgeDelay)
+    encoder: Encoder | None = None
+
+
+async def _end_tasks(tasks) -> None:
+    """Cancel ``tasks`` and wait for every one: a task that swallowed one cancellation
+    (CPython gh-86296, in aiomqtt's publish) is cancelled again every 0.1 s, as the
+    service does (:meth:`gcs.service.service.FormationService._end_tasks`)."""
+    pending = {t for t in tasks if not t.done()}
+    while pending:
+        for t in pending:
+            t.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.1)
+
+
+class AgentSupervisor:
+    """Supervises the agents of ``options.mqtt.fleet`` flying ``scenario`` (or the first
+    accepted upload, when None). ``run()`` returns the record of the flight."""
+
+    def __init__(
+        self,
+        scenario: Scenario | None,
+        options: SupervisorOptions,
+        clock: Clock,
+        unix=None,
+        *,
+        text: str | None = None,
+    ) -> None:
+        """``text``: the mission's text (None: read from the file ``scenario.source``)."""
+        self.opt = options
+        self.clock = clock
+        self.unix = unix if unix is not None else clock.unix  # type: ignore[attr-defined]
+        self.timebase = TimeBase(clock, self.unix)
+        self.fleet = options.mqtt.fleet
+        self._stop = asyncio.Event()
+        self._changed = asyncio.Event()
+        self.stopped_by: str | None = None
+        self.t0: float | None = None
+        """Supervisor clock time of mission time 0 (None until published)."""
+        self.flown: MissionMessage | None = None
+        self.retained: MissionMessage | None = None
+        """The mission message the broker held when the supervisor connected."""
+        self.agent_status: dict[int, dict] = {}
+        self.refused: Counter[str] = Counter()
+        self.accepted = 0
+        self.early = 0
+        """States heard before the mission was published (not recorded, not refusals)."""
+        self.mqtt = None
+        self._sc: Scenario | None = None
+        self._told: set[tuple[str, int]] = set()
+        self._t_start = clock.now()
+        self._tlog: TlogWriter | None = None
+        self._connected = asyncio.Event()
+        self._publish = asyncio.Event()
+        if scenario is not None:
+            self._set_mission(scenario, read_source(scenario.source) if text is None else text)
+
+    # -- the mission --------------------------------------------------------------------
+    def _set_mission(self, sc: Scenario, text: str) -> None:
+        self._sc = sc
+        self._text = text
+        n = sc.n
+        self.tracks = TrackStore(n)
+        self.health = LinkHealth(n, self.opt.lost_after, self.opt.rejoin_after)
+        self.rec = Recorder(sc.limits, sc.dt, n, self.opt.record_every)
+        bounds = GateBounds.from_limits(sc.limits)
+        self.by_id = {
+            v: _Vehicle(v, k, TelemetryGate(bounds), encoder=Encoder(v, 1))
+            for k, v in enumerate(sc.vehicle_ids)
+        }
+        self._ref = _Flown(fleet_reference(sc), sc.mode)
+        self._changed.set()
+
+    @property
+    def scenario(self) -> Scenario | None:
+        """The mission flown or to fly (None: waiting for an upload)."""
+        return self._sc
+
+    def switch_mission(self, sc: Scenario, text: str | None = None) -> float | None:
+        """An accepted upload (:class:`gcs.service.intake.MissionIntake`): before the
+        mission is published it replaces the one to fly; in flight only the same mission
+        is taken (the agents fly the file they were started with).
+
+        Raises:
+            ConfigError: another mission while the agents fly one.
+        """
+        text = read_source(sc.source) if text is None else text
+        if self.flown is None:
+            self._set_mission(sc, text)
+            log.info("mission %s to fly: waiting for its agents", sc.name)
+            return None
+        if body_sha256(text) != self.flown.sha256:
+            raise ConfigError(
+                f"the agents fly {self.flown.name} (since mission time 0 at "
+                f"{self.flown.t0_unix:.3f}): agents cannot switch missions in flight; stop "
+                "them and this supervisor, then start them with the new mission"
+            )
+        return self.flight_time()
+
+    def mission_time(self) -> float | None:
+        if self.t0 is None or self.clock.now() < self.t0:
+            return None
+        return self.clock.now() - self.t0
+
+    def flight_time(self) -> float | None:
+        return self.mission_time()
+
+    def when(self) -> str:
+        tau = self.mission_time()
+        return "before mission time 0" if tau is None else f"at mission time {tau:.2f} s"
+
+    def request_stop(self, why: str = "stop requested") -> None:
+        if self.stopped_by is None:
+            self.stopped_by = why
+        self._stop.set()
+
+    # -- what the agents send -------------------------------------------------------------
+    def _refuse(self, kind: str, who: int, detail: str, count: bool = True) -> str:
+        if count:
+            self.refused[kind] += 1
+        if (kind, who) not in self._told:
+            self._told.add((kind, who))
+            log.warning("refused a state from agent %s (%s): %s", who, kind, detail)
+        return kind
+
+    def receive(self, topic: str, data: bytes, now: float) -> str | None:
+        """One message of an agent's topic at ``now`` (supervisor clock): a state, a
+        status or the retained mission; None when taken, else the refusal kind."""
+        parts = topic.split("/")
+        if len(parts) == 4 and topic == agents_mission_topic(self.fleet):
+            return self._retained_mission(data)
+        vid = int(parts[3]) if len(parts) == 5 and parts[3].isdigit() else -1
+        if (
+            len(parts) != 5
+            or parts[:3] != ["formation", self.fleet, "agents"]
+            or parts[4] not in ("state", "status")
+        ):
+            return self._refuse("topic", vid, f"not an agent's topic: {topic!r}")
+        if parts[4] == "status":
+            return self._status(vid, data)
+        return self._state(vid, data, now)
+
+    def _state(self, vid: int, data: bytes, now: float) -> str | None:
+        v = self.by_id.get(vid) if self._sc is not None else None
+        if v is None:
+            return self._refuse("topic", vid, "not a vehicle of the mission")
+        try:
+            msg = decode(bytes(data))
+            if msg.vehicle != vid:
+                raise PayloadError("vehicle", f"payload says vehicle {msg.vehicle}")
+            if self.flown is not None and msg.mission != self.flown.tag:
+                raise PayloadError("mission", f"mission tag {msg.mission:08x}")
+        except PayloadError as err:
+            return self._refuse(err.kind, vid, str(err))
+        if self.flown is None:  # engaging agents publish before the mission is given
+            self.early += 1
+            return "early"
+        t = self.timebase.to_local(msg.stamp)
+        kind = v.gate.check(t, msg.state, now)
+        if kind is not None:
+            return self._refuse(kind, vid, f"stamp {msg.stamp:.3f}", False)
+        if self.tracks.add(v.index, t, msg.state):
+            v.delay.add(self.timebase.to_wire(now) - msg.stamp)
+            self.rec.stats[v.index].arrived(t, now)
+            self.rec.sample(v.index, t, msg.state, self.t0)
+            self._log_state(v, t, msg.stamp, msg.state)
+        self.health.arrived(v.index, now)
+        self.accepted += 1
+        return None
+
+    def _status(self, vid: int, data: bytes) -> str | None:
+        if not data:  # a cleared retained status
+            self.agent_status.pop(vid, None)
+            return None
+        if len(data) > MAX_STATUS_BYTES:
+            return self._refuse("status", vid, f"{len(data)} bytes")
+        try:
+            st = json.loads(bytes(data).decode())
+        except (UnicodeDecodeError, ValueError):
+            return self._refuse("status", vid, "not JSON")
+        if not isinstance(st, dict):
+            return self._refuse("status", vid, "not a JSON object")
+        before = self.agent_status.get(vid, {}).get("mission_error")
+        self.agent_status[vid] = st
+        err = st.get("mission_error")
+        if err and err != before:
+            log.error("agent %d refused the mission: %s", vid, err)
+        self._changed.set()
+        return None
+
+    def _retained_mission(self, data: bytes) -> str | None:
+        if not data:
+            return None
+        try:
+            self.retained = decode_mission(bytes(data))
+        except MissionRefusedError as err:
+            return self._refuse(err.kind, 0, f"the retained mission message: {err}")
+        self._changed.set()
+        return None
+
+    def _log_state(self, v: _Vehicle, t: float, stamp: float, state: np.ndarray) -> None:
+        """One accepted state into flight.tlog: LOCAL_POSITION_NED of the common frame."""
+        if self._tlog is None or v.encoder is None:
+            return
+        x, y, z, vx, vy, vz = (float(a) for a in state)
+        boot_ms = int(max(0.0, t - self._t_start) * 1000) & 0xFFFFFFFF
+        frame = v.encoder.encode(
+            LocalPositionNed(time_boot_ms=boot_ms, x=y, y=x, z=-z, vx=vy, vy=vx, vz=-vz)
+        )
+        self._tlog.write_frame(frame, stamp)
+
+    # -- the faces the MQTT bridge and the live view read ---------------------------------
+    def status(self) -> ServiceStatus:
+        now = self.clock.now()
+        sc = self._sc
+        tau = self.mission_time()
+        vehicles = []
+        if sc is not None:
+            alive = self.health.peek(now)
+            times = self.tracks.latest_time
+            latest = self.tracks.latest_state()
+            for i, vid in enumerate(sc.vehicle_ids):
+                heard = math.isfinite(times[i])
+                x = latest[i] if heard else None
+                st = self.agent_status.get(vid, {})
+                vehicles.append(
+                    VehicleHealth(
+                        sysid=vid,
+                        alive=bool(alive[i]),
+                        sample_time_s=float(times[i]),
+                        position_m=tuple(float(a) for a in x[:3]) if heard else None,
+                        velocity_mps=tuple(float(a) for a in x[3:]) if heard else None,
+                        link_age_s=float(now - times[i]),
+                        loss_fraction=0.0,
+                        rejected=sum(self.by_id[vid].gate.counts.values()),
+                        reboots=0,
+                        mode=st.get("mode") if isinstance(st.get("mode"), str) else None,
+                    )
+                )
+        return ServiceStatus(
+            now_s=now,
+            mission="" if sc is None else sc.name,
+            flying=tau is not None,
+            mission_time_s=tau,
+            phase_index=sc.phases.index(sc.phase_at(tau)) if sc and tau is not None else None,
+            topology=None,
+            vehicles=tuple(vehicles),
+            metrics=None if sc is None else self.rec.latest(),
+            edges=(),
+            telemetry_rejected=tuple(self.rejected_totals().items()),
+            setpoints_guarded=0,
+            control_ticks=0,
+            skipped_ticks=0,
+            stopped_by=self.stopped_by,
+            events=tuple(self.rec.events[-16:]) if sc is not None else (),
+            events_total=len(self.rec.events) if sc is not None else 0,
+        )
+
+    async def operator_hold(self) -> None:
+        """The live view's HOLD: not the supervisor's to give (it commands no vehicle)."""
+        log.warning("operator HOLD refused: the agents fly on their own (stop them to hold)")
+
+    def operator_resume(self) -> None:
+        pass
+
+    def rejected_totals(self) -> dict[str, int]:
+        out = dict(self.refused)
+        for v in getattr(self, "by_id", {}).values():
+            for k, c in v.gate.counts.items():
+                out[k] = out.get(k, 0) + c
+        return out
+
+    # -- tasks ----------------------------------------------------------------------------
+    async def _broker(self) -> None:
+        """The supervisor's session with the agents: their states and statuses in, the
+        retained mission message out (again after every reconnect)."""
+        s = self.opt.mqtt
+        backoff = 0.5
+        while True:
+            ident = f"supervisor-{s.fleet}-{random.randrange(1 << 30)}"
+            try:
+                async with s.client(ident, keepalive=2, timeout=2.0) as client:
+                    await client.subscribe(f"formation/{s.fleet}/agents/+/state", qos=0)
+                    await client.subscribe(f"formation/{s.fleet}/agents/+/status", qos=1)
+                    await client.subscribe(agents_mission_topic(s.fleet), qos=1)
+                    backoff = 0.5
+                    self._connected.set()
+                    log.info("supervising fleet %s on %s:%d", s.fleet, s.host, s.port)
+                    async with asyncio.TaskGroup() as tg:
+                        tg.create_task(self._announce(client), name="announce")
+                        async for m in client.messages:
+                            payload = m.payload if isinstance(m.payload, bytes) else b""
+                            self.receive(str(m.topic), payload, self.clock.now())
+                        raise aiomqtt.MqttError("the message stream ended")
+            except* (aiomqtt.MqttError, OSError) as group:
+                log.warning("broker lost (%s)", group.exceptions[0])
+            self._connected.clear()
+            await asyncio.sleep(backoff * (0.5 + random.random()))
+            backoff = min(2 * backoff, 5.0)
+
+    async def _announce(self, client: aiomqtt.Client) -> None:
+        topic = agents_mission_topic(self.fleet)
+        while True:
+            if self.flown is not None:
+                async with asyncio.timeout(5.0):
+                    await client.publish(topic, self.flown.encode(), qos=1, retain=True)
+            await self._publish.wait()
+            self._publish.clear()
+
+    async def _start(self) -> None:
+        """Publish the mission once every agent reports (or ``agents_timeout`` passed)."""
+        await self._connected.wait()
+        await self.clock.sleep(0.5)  # retained statuses and mission message come first
+        while True:
+            while self._sc is None:
+                self._changed.clear()
+                await self._changed.wait()
+            sc = self._sc
+            deadline = self.clock.now() + self.opt.agents_timeout
+            told = False
+            while self._sc is sc:
+                missing = [
+                    v
+                    for v in sc.vehicle_ids
+                    if self.agent_status.get(v, {}).get("status") != "online"
+                ]
+                if not missing or self.clock.now() > deadline:
+                    break
+                if not told:
+                    told = True
+                    log.info("mission %s: waiting for agents %s", sc.name, missing)
+                self._changed.clear()
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(0.5):
+                        await self._changed.wait()
+            if self._sc is sc:
+                break
+        if missing:
+            log.warning("agents %s have not reported: publishing the mission anyway", missing)
+        old = self.retained
+        if old is not None and old.sha256 == body_sha256(self._text):
+            t0 = old.t0_unix  # a restarted supervisor: the mission time in force
+            log.info("resuming %s: mission time 0 was at %.3f", sc.name, t0)
+            msg = old
+        else:
+            t0 = self.timebase.to_wire(self.clock.now()) + self.opt.start_lead
+            msg = MissionMessage(sc.name, self._text, t0)
+        self.flown = msg
+        self.t0 = self.timebase.to_local(t0)
+        self._publish.set()
+        log.info(
+            "published %s to the agents: mission time 0 at %.3f (in %.1f s)",
+            sc.name,
+            t0,
+            self.t0 - self.clock.now(),
+        )
+
+    async def _metrics(self) -> None:
+        """The error series from the gathered states, every ``metrics_every``, until the
+        mission's duration is flown."""
+        while self.t0 is None:
+            await self.clock.sleep(0.05)
+        sc = self._sc
+        assert sc is not None
+        await self.clock.sleep_until(self.t0)
+        self.rec.start_flight()
+        duration = sc.duration if self.opt.duration is None else self.opt.duration
+        t = self.t0
+        while True:
+            t += self.opt.metrics_every
+            await self.clock.sleep_until(t)
+            self.rec.metrics(self.tracks, sc, self._ref, self.t0, 0.0, self.t0)
+            self.rec.ticks = round((self.clock.now() - self.t0) / sc.dt)
+            if self.clock.now() - self.t0 > duration + 1e-9:
+                log.info("mission time %.1f s supervised", self.clock.now() - self.t0)
+                return
+
+    async def _clear_retained(self) -> None:
+        """After a mission flown to its end: remove the retained mission message."""
+        s = self.opt.mqtt
+        with contextlib.suppress(aiomqtt.MqttError, OSError, TimeoutError):
+            async with s.client(f"supervisor-clear-{random.randrange(1 << 30)}", timeout=2.0) as c:
+                async with asyncio.timeout(2.0):
+                    await c.publish(agents_mission_topic(s.fleet), b"", qos=1, retain=True)
+
+    async def run(self) -> RunResult | None:
+        """Supervise until the mission is flown or :meth:`request_stop`; the record (None
+        if no mission was ever given)."""
+        from gcs.service.mqtt import MqttBridge
+
+        if self.opt.run_dir is not None:
+            self._tlog = TlogWriter(Path(self.opt.run_dir) / "flight.tlog")
+        try:
+            async with asyncio.TaskGroup() as tg:
+                self.mqtt = MqttBridge(self.opt.mqtt, self)
+                background = [
+                    tg.create_task(self.mqtt.run(), name="mqtt"),
+                    tg.create_task(self._broker(), name="agents-broker"),
+                    tg.create_task(self._start(), name="start"),
+                    *(tg.create_task(f(self), name=name) for name, f in self.opt.companions),
+                ]
+                done = tg.create_task(self._metrics(), name="metrics")
+                stop = tg.create_task(self._stop.wait(), name="stop-request")
+                await asyncio.wait((done, stop), return_when=asyncio.FIRST_COMPLETED)
+                finished = done.done() and not done.cancelled() and done.exception() is None
+                await _end_tasks([done, stop, *background])
+            if finished:
+                await self._clear_retained()
+        finally:
+            if self._tlog is not None:
+                self._tlog.close()
+        return self.result()
+
+    def result(self) -> RunResult | None:
+        sc = self._sc
+        if sc is None:
+            return None
+        extra = {
+            "agents": {str(v): self.agent_status.get(v) for v in sc.vehicle_ids},
+            "states_accepted": self.accepted,
+            "states_before_start": self.early,
+            "states_rejected": self.rejected_totals(),
+            "telemetry_rejected": self.rejected_totals(),
+            "setpoint_guard": {"total": {}},
+            "state_delays_to_supervisor": {
+                str(v.vehicle): v.delay.as_dict() for v in self.by_id.values()
+            },
+            "links": [],
+            "events": self.rec.events,
+            "supervisor": True,
+            "mission_t0_unix": None if self.flown is None else self.flown.t0_unix,
+            "mission_sha256": None if self.flown is None else self.flown.sha256,
+            "mission_time_s": self.mission_time(),
+            "stopped_by": self.stopped_by,
+            "achieved_speed": self.rec.achieved_speed(),
+            "requested_speed": self.opt.requested_speed,
+            "uploads": {} if self.mqtt is None else dict(self.mqtt.uploads),
+        }
+        return self.rec.result(sc, sc.mode, "tangential", extra)

@@ -1,0 +1,182 @@
+"""``gcs demo --agents``: the paper's distributed protocol end to end on one machine.
+
+A simulated fleet (``python -m vehicle_sim``, vehicle k sending to ``vehicle_port + k − 1``),
+one ``python -m gcs agent`` process per vehicle, and in this process the supervisor
+(:class:`gcs.agent.supervisor.AgentSupervisor`, what ``gcs serve --agents`` runs), all
+talking through a real MQTT broker: the agents hear each other only through it; the
+supervisor gives them the mission and writes the record from their published states. It
+commands no vehicle. Every process runs on the scaled time base at ``speed``
+(:func:`gcs.agent.agent.agent_clock`).
+
+Why processes and not one event loop: aiomqtt hands paho one socket read per wake-up of
+the loop, and paho reads one QoS 0 packet per read (paho-mqtt 2.1 ``loop_read``). With six
+agents ticking in one loop a wake-up took tens of ms, so the supervisor could read only a
+few dozen of the 120 states per second it is sent, and the agents fell seconds behind
+their neighbours (measured: states reached the supervisor 10 s late, and vehicles went
+into their offboard-loss failsafe). One loop per agent, as on real companion computers,
+does not have that problem.
+
+The paper's mission is flown at Δt = 0.05 s by default (:func:`with_dt`): six agents at
+its 100 Hz need ~5 ms a tick each, 3 cores (docs/agents.md).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import re
+import signal
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from fcbase.errors import ConfigError
+from gcs.agent.agent import agent_clock
+from gcs.agent.supervisor import AgentSupervisor, SupervisorOptions
+from gcs.core.result import RunResult
+from gcs.core.scenario import Mode, Scenario
+from gcs.mission import load_mission_text
+from gcs.service.mqtt import MqttSettings
+
+log = logging.getLogger("gcs.demo")
+
+AGENTS_DT = 0.05
+"""The demo's default control period with agents (s); the paper's is 0.01."""
+
+_DT_LINE = re.compile(r"^(\s+dt:\s*)([0-9.eE+-]+)(.*)$", re.MULTILINE)
+
+
+def with_dt(text: str, dt: float, source: str = "<mission>") -> tuple[str, Scenario]:
+    """The mission ``text`` with its ``simulation.dt`` set to ``dt`` s, and compiled: the
+    text itself is changed (one ``dt:`` line), so what the supervisor publishes is what
+    every agent flies."""
+    lines = _DT_LINE.findall(text)
+    if len(lines) != 1:
+        raise ConfigError(f"{source}: expected one 'dt:' line to set, found {len(lines)}")
+    new = _DT_LINE.sub(lambda m: f"{m.group(1)}{dt:g}{m.group(3)}", text)
+    sc = load_mission_text(new, source)
+    if not math.isclose(sc.dt, dt):
+        raise ConfigError(f"{source}: dt {dt:g} did not take (the mission has dt {sc.dt:g})")
+    return new, sc
+
+
+@dataclass(frozen=True)
+class AgentsDemoOptions:
+    mqtt: MqttSettings
+    speed: float = 1.0
+    """Sim seconds per wall second (at most: a loaded machine runs slower)."""
+    vehicle_port: int = 14540
+    mode: Mode | None = None
+    duration: float | None = None
+    run_dir: Path | None = None
+    inject_delays: bool = True
+    """Agents read neighbours at least the mission's τ_ij old (the paper's delays on a
+    fast loopback broker)."""
+    start_lead: float = 2.0
+    connect_timeout: float = 60.0
+    companions: tuple = ()
+    python: str = sys.executable
+
+
+def commands(mission: Path, sc: Scenario, opt: AgentsDemoOptions) -> dict[str, list[str]]:
+    """The fleet's and every agent's command line, by name."""
+    speed = ["--speed", repr(opt.speed)]
+    s = opt.mqtt
+    url = f"{'mqtts' if s.tls else 'mqtt'}://{s.host}:{s.port}"
+    out = {
+        "fleet": [
+            opt.python, "-m", "vehicle_sim", "--mission", str(mission),
+            "--target", f"127.0.0.1:{opt.vehicle_port}", "--log-level", "WARNING", *speed,
+        ]
+    }  # fmt: skip
+    for k, vid in enumerate(sc.vehicle_ids):
+        cmd = [
+            opt.python, "-m", "gcs", "agent", "--mission", str(mission), "--vehicle", str(vid),
+            "--mavlink", f"udpin://127.0.0.1:{opt.vehicle_port + k}", "--mqtt", url,
+            "--fleet", s.fleet, "--connect-timeout", repr(opt.connect_timeout), *speed,
+        ]  # fmt: skip
+        if opt.mode:
+            cmd += ["--mode", opt.mode]
+        if opt.inject_delays:
+            cmd.append("--inject-delays")
+        if opt.duration is not None:
+            cmd += ["--duration", repr(opt.duration)]
+        out[f"agent{vid}"] = cmd
+    return out
+
+
+async def _watch(name: str, proc, sup: AgentSupervisor) -> None:
+    """A child that ends before the flight does stops it (its log says why)."""
+    code = await proc.wait()
+    if sup.stopped_by is None and sup.mission_time() is None:
+        sup.request_stop(f"{name} exited with code {code} before the mission started")
+
+
+async def _end(proc, grace: float = 5.0) -> None:
+    """SIGTERM (an agent commands HOLD and exits), then SIGKILL after ``grace`` s."""
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            await asyncio.wait_for(proc.wait(), grace)
+        except TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
+
+
+async def fly_agents(
+    sc: Scenario, text: str, opt: AgentsDemoOptions, on_supervisor=None
+) -> RunResult:
+    """Fly ``sc`` (compiled from ``text``) with one agent process per simulated vehicle
+    and the supervisor here; the supervisor's record (``extra["agents"]``: every agent's
+    last status). Children's logs go to ``run_dir/logs``."""
+    if opt.run_dir is None:
+        raise ConfigError("the agents demo needs a run directory")
+    run = Path(opt.run_dir)
+    logs = run / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    mission = run / "agents-mission.yaml"
+    mission.write_text(text)
+    clock, unix = agent_clock(opt.speed)
+    sup = AgentSupervisor(
+        sc,
+        SupervisorOptions(
+            mqtt=opt.mqtt,
+            run_dir=run,
+            duration=opt.duration,
+            start_lead=opt.start_lead * opt.speed,
+            agents_timeout=opt.connect_timeout * opt.speed,
+            companions=opt.companions,
+            requested_speed=opt.speed,
+        ),
+        clock,
+        unix,
+        text=text,
+    )
+    if on_supervisor is not None:
+        on_supervisor(sup)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    procs = {}
+    try:
+        for name, cmd in commands(mission, sc, opt).items():
+            fd = os.open(logs / f"{name}.log", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            try:
+                procs[name] = await asyncio.create_subprocess_exec(
+                    *cmd, stdout=fd, stderr=asyncio.subprocess.STDOUT, env=env
+                )
+            finally:
+                os.close(fd)
+        watchers = [asyncio.create_task(_watch(n, p, sup)) for n, p in procs.items()]
+        try:
+            result = await sup.run()
+        finally:
+            for w in watchers:
+                w.cancel()
+    finally:
+        await asyncio.shield(asyncio.gather(*(_end(p) for p in procs.values())))
+    assert result is not None
+    return result
