@@ -415,6 +415,13 @@ class AgentSupervisor:
             await self._publish.wait()
             self._publish.clear()
 
+    async def _uploads_ready(self) -> None:
+        """Say once when uploads are taken (the bridge's child session is subscribed)."""
+        # the bridge has no event for it: polled, 0.1 s
+        while self.mqtt is None or not self.mqtt.connected:  # noqa: ASYNC110
+            await asyncio.sleep(0.1)
+        log.info("taking mission uploads on formation/%s/mission/upload", self.fleet)
+
     async def _start(self) -> None:
         """Publish the mission once every agent reports (or ``agents_timeout`` passed)."""
         await self._connected.wait()
@@ -505,6 +512,7 @@ class AgentSupervisor:
                     tg.create_task(self.mqtt.run(), name="mqtt"),
                     tg.create_task(self._broker(), name="agents-broker"),
                     tg.create_task(self._start(), name="start"),
+                    tg.create_task(self._uploads_ready(), name="uploads-ready"),
                     *(tg.create_task(f(self), name=name) for name, f in self.opt.companions),
                 ]
                 done = tg.create_task(self._metrics(), name="metrics")
