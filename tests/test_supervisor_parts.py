@@ -210,3 +210,21 @@ def test_an_upload_before_the_start_replaces_the_mission_and_in_flight_only_the_
     with pytest.raises(ConfigError, match="cannot switch missions in flight"):
         sup.switch_mission(other, OTHER)
     assert sup.scenario is sc
+
+
+def test_an_agent_applies_the_supervisors_mission_time_and_reports_a_refusal():
+    from gcs.agent.agent import AgentOptions, FormationAgent
+
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Manual(50.0)
+    opt = AgentOptions(vehicle=4, mqtt=MqttSettings.from_url("mqtt://127.0.0.1", "f1"))
+    agent = FormationAgent(sc, opt, clock, lambda: clock.now() + 1.7e9, text=TEXT)
+    agent._mission_message(MissionMessage("other", OTHER, 1.7e9 + 60).encode())
+    assert agent.start_local is None
+    st = agent.status()
+    assert st["mission_refused"] == {"other_mission": 1}
+    assert "same mission file as the supervisor" in st["mission_error"]
+    agent._mission_message(MissionMessage(sc.name, TEXT, 1.7e9 + 60).encode())
+    assert agent.start_local == pytest.approx(60.0)  # mission time 0 on its own clock
+    assert agent.status()["mission_error"] is None
+    agent.links.close()

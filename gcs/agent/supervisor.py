@@ -345,7 +345,14 @@ class AgentSupervisor:
                         mode=st.get("mode") if isinstance(st.get("mode"), str) else None,
                     )
                 )
+        leader, targets = None, ()
+        if sc is not None and tau is not None:
+            xi0 = self._ref.reference.leader(np.array([tau]))[0]
+            leader = (float(xi0[0]), float(xi0[1]), float(xi0[2]))
+            targets = tuple(map(tuple, (xi0 + sc.formations[sc.phase_at(tau).formation]).tolist()))
         return ServiceStatus(
+            leader_m=leader,
+            targets_m=targets,
             now_s=now,
             mission="" if sc is None else sc.name,
             flying=tau is not None,
