@@ -257,7 +257,7 @@ def _demo_agents(args) -> int:
     import asyncio
 
     from fcbase.yamlsource import read_source
-    from gcs.demo_agents import AGENTS_DT, AgentsDemoOptions, fly_agents, with_dt
+    from gcs.agent.demo import AGENTS_DT, AgentsDemoOptions, fly_agents, with_dt
     from gcs.service.mqtt import MqttSettings, validate_fleet
     from gcs.web.options import http_companions
 

@@ -22,8 +22,8 @@ from agent_helpers import Processes, fleet_name, start_broker
 from network_helpers import MISSIONS, free_port_block
 from test_serve_agents import udp_sockets
 
+from gcs.agent.demo import AgentsDemoOptions, fly_agents, with_dt
 from gcs.demo import DemoOptions, fly
-from gcs.demo_agents import AgentsDemoOptions, fly_agents, with_dt
 from gcs.service.mqtt import MqttSettings
 
 DURATION = 8.0
