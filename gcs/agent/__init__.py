@@ -8,4 +8,9 @@ in-neighbours' states (:mod:`gcs.agent.neighbours`), computes its own row of the
 and sends its own setpoints (:mod:`gcs.agent.agent`). docs/agents.md describes the wire
 format, the topics, the clocks and what an agent does when it loses its neighbours or
 the broker.
+
+``gcs serve --agents`` is :mod:`gcs.agent.supervisor`: it gives the agents their mission
+(:mod:`gcs.agent.mission_msg`, checked again by each agent) at one mission time and
+records their states, commanding no vehicle; ``gcs demo --agents`` is
+:mod:`gcs.agent.demo`.
 """
