@@ -228,3 +228,23 @@ def test_an_agent_applies_the_supervisors_mission_time_and_reports_a_refusal():
     assert agent.start_local == pytest.approx(60.0)  # mission time 0 on its own clock
     assert agent.status()["mission_error"] is None
     agent.links.close()
+
+
+def test_a_restarted_supervisor_keeps_the_mission_time_in_force_but_not_a_flown_one(tmp_path):
+    sc, clock, sup = _supervisor(tmp_path)  # clock 100 s, wire = clock + 1.7e9
+    assert sup.start_message(sc).t0_unix == pytest.approx(1.7e9 + 100 + 3.0)  # start lead
+    sup.retained = MissionMessage(sc.name, TEXT, 1.7e9 + 40.0)  # 60 s into its 150 s
+    assert sup.start_message(sc).t0_unix == 1.7e9 + 40.0
+    sup.retained = MissionMessage(sc.name, TEXT, 1.7e9 - 60.0)  # flown to its end
+    assert sup.start_message(sc).t0_unix == pytest.approx(1.7e9 + 103.0)
+    sup.retained = MissionMessage("other", OTHER, 1.7e9 + 40.0)  # another mission
+    assert sup.start_message(sc).t0_unix == pytest.approx(1.7e9 + 103.0)
+    fresh = AgentSupervisor(
+        sc,
+        SupervisorOptions(sup.opt.mqtt, resume=False),
+        clock,
+        lambda: clock.now() + 1.7e9,
+        text=TEXT,
+    )
+    fresh.retained = MissionMessage(sc.name, TEXT, 1.7e9 + 40.0)
+    assert fresh.start_message(sc).t0_unix == pytest.approx(1.7e9 + 103.0)

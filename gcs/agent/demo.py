@@ -152,6 +152,7 @@ async def fly_agents(
             agents_timeout=opt.connect_timeout * opt.speed,
             companions=opt.companions,
             requested_speed=opt.speed,
+            resume=False,  # its agents are new: a message left by an earlier run is not theirs
         ),
         clock,
         unix,

@@ -91,6 +91,10 @@ class SupervisorOptions:
     companions: tuple = ()
     """(name, factory) pairs run as tasks beside it (the live view, :mod:`gcs.web`)."""
     requested_speed: float | None = None
+    resume: bool = True
+    """The broker holds this mission, not yet flown to its end, retained: keep its mission
+    time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
+    whose agents are new)."""
 
 
 @dataclass(frozen=True)
@@ -459,14 +463,8 @@ class AgentSupervisor:
                 break
         if missing:
             log.warning("agents %s have not reported: publishing the mission anyway", missing)
-        old = self.retained
-        if old is not None and old.sha256 == body_sha256(self._text):
-            t0 = old.t0_unix  # a restarted supervisor: the mission time in force
-            log.info("resuming %s: mission time 0 was at %.3f", sc.name, t0)
-            msg = old
-        else:
-            t0 = self.timebase.to_wire(self.clock.now()) + self.opt.start_lead
-            msg = MissionMessage(sc.name, self._text, t0)
+        msg = self.start_message(sc)
+        t0 = msg.t0_unix
         self.flown = msg
         self.t0 = self.timebase.to_local(t0)
         self._publish.set()
@@ -476,6 +474,22 @@ class AgentSupervisor:
             t0,
             self.t0 - self.clock.now(),
         )
+
+    def start_message(self, sc: Scenario) -> MissionMessage:
+        """The mission message to publish now: mission time 0 ``start_lead`` from now, or
+        (``resume``) that of the same mission retained and not yet flown to its end."""
+        old = self.retained
+        duration = sc.duration if self.opt.duration is None else self.opt.duration
+        if (
+            self.opt.resume
+            and old is not None
+            and old.sha256 == body_sha256(self._text)
+            and self.timebase.to_local(old.t0_unix) + duration > self.clock.now()
+        ):
+            log.info("resuming %s: mission time 0 was at %.3f", sc.name, old.t0_unix)
+            return old  # a restarted supervisor: the mission time in force
+        t0 = self.timebase.to_wire(self.clock.now()) + self.opt.start_lead
+        return MissionMessage(sc.name, self._text, t0)
 
     async def _metrics(self) -> None:
         """The error series from the gathered states, every ``metrics_every``, until the
