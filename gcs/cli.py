@@ -275,6 +275,7 @@ def _demo_agents(args) -> int:
         duration=args.duration,
         run_dir=out,
         companions=http_companions(args, out),
+        progress=not args.no_progress,
     )
     print(
         f"flying {sc.name}: {sc.n} SITL vehicles, one gcs agent each (dt {dt:g} s, the "
@@ -302,6 +303,8 @@ def _demo_agents(args) -> int:
     sup = held[0]
     code = _signal_exit_code(sup.stopped_by)
     result = result if result is not None else sup.result()
+    if opt.progress:
+        print(file=sys.stderr)
     paths = _write_outputs(result, out, figure=not code)
     _print_agents_run(result, out, paths, "agents")
     if sup.stopped_by:

@@ -45,6 +45,7 @@ from gcs.agent.local import fleet_reference, neighbourhood
 from gcs.agent.mission_msg import MissionGate, MissionRefusedError, mission_topic
 from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
 from gcs.agent.payload import AgentState, encode, mission_tag
+from gcs.agent.tasks import end_tasks
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
 from gcs.service.fleet_links import FleetLinks, parse_url
@@ -519,8 +520,8 @@ class FormationAgent:
                     control = tg.create_task(self._control(), name="control")
                     stop = tg.create_task(self._stop.wait(), name="stop")
                     await asyncio.wait((control, stop), return_when=asyncio.FIRST_COMPLETED)
-                    for task in (control, stop, *background):
-                        task.cancel()
+                    engaging = [] if self._engaging is None else [self._engaging]
+                    await end_tasks((control, stop, *background, *engaging))
             finally:
                 self._tg = None
                 with contextlib.suppress(Exception):

@@ -79,6 +79,8 @@ class AgentsDemoOptions:
     connect_timeout: float = 60.0
     companions: tuple = ()
     python: str = sys.executable
+    progress: bool = True
+    """A line a second on stderr: mission time, formation error, agents flying."""
 
 
 def commands(mission: Path, sc: Scenario, opt: AgentsDemoOptions) -> dict[str, list[str]]:
@@ -115,17 +117,36 @@ async def _watch(name: str, proc, sup: AgentSupervisor) -> None:
         sup.request_stop(f"{name} exited with code {code} before the mission started")
 
 
-async def _end(proc, grace: float = 5.0) -> None:
-    """SIGTERM (an agent commands HOLD and exits), then SIGKILL after ``grace`` s."""
-    if proc.returncode is None:
+async def _progress(sup: AgentSupervisor) -> None:
+    tty = sys.stderr.isatty()
+    while True:
+        await asyncio.sleep(1.0)  # wall seconds: a line a second whatever the speed
+        st = sup.status()
+        modes = [a.get("mode") for a in sup.agent_status.values() if isinstance(a, dict)]
+        m = st.metrics
+        line = (
+            f"t={m.t_s:6.1f} s  formation {m.formation_error_m:9.3f} m  "
+            if m is not None
+            else f"waiting for the agents ({len(modes)} reported)  "
+        ) + f"agents flying {modes.count('flying')}/{len(st.vehicles)}"
+        print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+
+async def _end_all(procs, grace: float = 3.0) -> None:
+    """SIGTERM every child (an agent commands HOLD and exits), SIGKILL whoever is left
+    after ``grace`` s, or at once if this is cancelled: no child outlives the demo."""
+    alive = [p for p in procs if p.returncode is None]
+    for p in alive:
         with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(signal.SIGTERM)
-        try:
-            await asyncio.wait_for(proc.wait(), grace)
-        except TimeoutError:
-            with contextlib.suppress(ProcessLookupError):
-                proc.kill()
-            await proc.wait()
+            p.send_signal(signal.SIGTERM)
+    try:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(asyncio.gather(*(p.wait() for p in alive)), grace)
+    finally:
+        for p in alive:
+            if p.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
 
 
 async def fly_agents(
@@ -172,12 +193,16 @@ async def fly_agents(
             finally:
                 os.close(fd)
         watchers = [asyncio.create_task(_watch(n, p, sup)) for n, p in procs.items()]
+        if opt.progress:
+            watchers.append(asyncio.create_task(_progress(sup)))
         try:
             result = await sup.run()
         finally:
             for w in watchers:
                 w.cancel()
     finally:
-        await asyncio.shield(asyncio.gather(*(_end(p) for p in procs.values())))
+        # the agents first, so their HOLD reaches vehicles that still run; then the fleet
+        await _end_all([p for n, p in procs.items() if n != "fleet"], 2.5)
+        await _end_all([p for n, p in procs.items() if n == "fleet"], 1.0)
     assert result is not None
     return result

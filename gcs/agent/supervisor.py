@@ -52,6 +52,7 @@ from gcs.agent.mission_msg import MissionMessage, MissionRefusedError, body_sha2
 from gcs.agent.mission_msg import mission_topic as agents_mission_topic
 from gcs.agent.neighbours import EdgeDelay
 from gcs.agent.payload import PayloadError, decode
+from gcs.agent.tasks import end_tasks
 from gcs.core.result import RunResult
 from gcs.core.scenario import Scenario
 from gcs.core.tracks import TrackStore
@@ -112,17 +113,6 @@ class _Vehicle:
     gate: TelemetryGate
     delay: EdgeDelay = field(default_factory=EdgeDelay)
     encoder: Encoder | None = None
-
-
-async def _end_tasks(tasks) -> None:
-    """Cancel ``tasks`` and wait for every one: a task that swallowed one cancellation
-    (CPython gh-86296, in aiomqtt's publish) is cancelled again every 0.1 s, as the
-    service does (:meth:`gcs.service.service.FormationService._end_tasks`)."""
-    pending = {t for t in tasks if not t.done()}
-    while pending:
-        for t in pending:
-            t.cancel()
-        _, pending = await asyncio.wait(pending, timeout=0.1)
 
 
 class AgentSupervisor:
@@ -540,7 +530,7 @@ class AgentSupervisor:
                 stop = tg.create_task(self._stop.wait(), name="stop-request")
                 await asyncio.wait((done, stop), return_when=asyncio.FIRST_COMPLETED)
                 finished = done.done() and not done.cancelled() and done.exception() is None
-                await _end_tasks([done, stop, *background])
+                await end_tasks([done, stop, *background])
             if finished:
                 await self._clear_retained()
         finally:
