@@ -4,7 +4,7 @@ in this process, through a private Mosquitto; and the central service (`gcs demo
 lockstep) on the same mission for comparison.
 
 What must hold on a loaded machine: every agent takes the supervisor's mission and flies
-it; the supervisor's record spans the flight, is finite and does not blow up; flight.tlog
+it; the supervisor's record spans the flight, is finite and has not diverged; flight.tlog
 holds every recorded state as LOCAL_POSITION_NED of its vehicle; this process (the
 supervisor's) opens no UDP socket during the flight. The figures (both errors) are
 printed; convergence itself is asserted over 60 s of mission in test_agents_flight.py.
