@@ -1,6 +1,7 @@
 """Offline simulator and control-step speed (prints a table; not a timed test).
 
     .venv/bin/python benchmarks/bench_offline.py [--quick] [--json FILE] [--repeats N]
+        [--kernels auto|numpy|numba] [--sizes 1000,10000] [--no-paper]
 
 Rows: simulated seconds per wall second of a whole offline run (controller, plant,
 history, metrics) for the paper mission and for ring / random sparse fleets with per-link
@@ -17,7 +18,10 @@ shared machine the load only ever adds time.
 ``--json FILE`` writes a list with one object per scenario: ``name``, ``n``, ``rows``,
 ``sim_s``, ``wall_s`` (best run), ``wall_s_median``, ``step_us`` (whole simulator step, best
 run), ``control_step_us`` (median over the timed steps of the best repeat),
-``control_step_min_us``, and the machine's ``load`` (1-minute load average at the start).
+``control_step_min_us``, the machine's ``load`` (1-minute load average at the start) and
+``kernels`` (the backend that ran, :mod:`gcs.core.kernels`). ``--kernels`` picks it (default:
+the ``GCS_KERNELS`` environment variable, else numba when it imports); with numba the
+kernels are compiled (or loaded from numba's cache) before anything is timed.
 """
 
 from __future__ import annotations
@@ -42,11 +46,12 @@ from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.offline import simulate  # noqa: E402
 
 
-def control_step_times(sc, repeats: int) -> np.ndarray:
+def control_step_times(sc, repeats: int, kernels=None) -> np.ndarray:
     """Wall times (µs) of ``repeats`` control steps (reads + command), as the simulator
     makes them, from the initial state (every step takes the full projection)."""
-    ctl = FormationController(sc)
-    hist = History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt)
+    kw = {} if kernels is None else {"kernels": kernels}  # none: an older tree, numpy only
+    ctl = FormationController(sc, **kw)
+    hist = History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt, **kw)
     state = np.array(sc.initial_state)
     row_class, src = ctl.edges.delay_class, ctl.edges.src
     times = np.empty(repeats)
@@ -70,16 +75,32 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="fewer sizes, shorter runs")
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     ap.add_argument("--repeats", type=int, default=3, help="whole runs per scenario")
+    ap.add_argument("--kernels", choices=["auto", "numpy", "numba"], help="control-step backend")
+    ap.add_argument("--sizes", help="comma-separated fleet sizes (default 100,1000,10000)")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper scenario")
     args = ap.parse_args()
-    cases = [("paper-section4", None, 150.0)]
+    kernels = None
+    try:
+        from gcs.core.kernels import select
+    except ImportError:  # an older tree: numpy only
+        kname = "numpy"
+    else:
+        kernels = select(args.kernels)
+        kname = kernels.name
+        warm = synthetic(20, "random", duration=0.1)  # compile or load the kernels untimed
+        simulate(warm, record_states=False, kernels=kernels.name)
+        control_step_times(warm, 2, kernels)
+    cases = [] if args.no_paper else [("paper-section4", None, 150.0)]
     sizes = [100, 1000] if args.quick else [100, 1000, 10000]
+    if args.sizes:
+        sizes = [int(x) for x in args.sizes.split(",")]
     for n in sizes:
         dur = 20.0 if n <= 1000 else 3.0
         cases += [(f"ring-{n}", ("ring", n), dur), (f"random-{n}", ("random", n), dur)]
     load = os.getloadavg()[0]
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
-        f"{os.cpu_count()} cpus, load {load:.1f}"
+        f"{os.cpu_count()} cpus, load {load:.1f}, kernels {kname}"
     )
     print(
         f"{'scenario':>16} {'n':>6} {'rows':>7} {'sim s':>6} {'wall s':>11} "
@@ -94,10 +115,10 @@ def main() -> int:
             sc = synthetic(kind[1], kind[0], duration=dur)
         walls = []
         for _ in range(max(1, args.repeats)):
-            r = simulate(sc, record_states=False)
+            r = simulate(sc, record_states=False, **({"kernels": kname} if kernels else {}))
             walls.append(r.wall_time_s)
         ctl = FormationController(sc)
-        us = control_step_times(sc, 300 if sc.n <= 1000 else 40)
+        us = control_step_times(sc, 300 if sc.n <= 1000 else 40, kernels)
         wall = min(walls)
         row = {
             "name": name,
@@ -110,6 +131,7 @@ def main() -> int:
             "control_step_us": round(float(np.median(us)), 2),
             "control_step_min_us": round(float(us.min()), 2),
             "load": round(load, 2),
+            "kernels": kname,
         }
         rows.append(row)
         print(

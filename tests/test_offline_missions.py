@@ -288,8 +288,13 @@ def test_pure_core_imports_only_numpy_and_the_standard_library():
     import ast
 
     allowed_roots = {"numpy", "gcs", "fcbase"} | set(sys.stdlib_module_names)
-    pure = sorted((ROOT / "gcs" / "core").glob("*.py"))
+    pure = sorted((ROOT / "gcs" / "core").rglob("*.py"))
+    # the optional compiled kernels import numba, and the backend choice reads GCS_KERNELS
+    # (docs/architecture.md, "The pure core and its optional kernels")
+    extra = {"jit.py": {"numba"}, "__init__.py": {"os"}}
     for path in pure:
+        rel = path.relative_to(ROOT / "gcs" / "core")
+        also = extra.get(path.name, set()) if rel.parts[0] == "kernels" else set()
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             names = []
@@ -299,9 +304,10 @@ def test_pure_core_imports_only_numpy_and_the_standard_library():
                 names = [node.module]
             for name in names:
                 root = name.split(".")[0]
-                assert root in allowed_roots, f"{path.name} imports {name}"
+                assert root in allowed_roots | also, f"{path.name} imports {name}"
                 if root == "gcs":
                     assert name.startswith("gcs.core"), f"{path.name}: {name}"
                 if root == "fcbase":  # the seeded delay generator shared with the emulator
                     assert name == "fcbase.delays", f"{path.name}: {name}"
-                assert root not in {"asyncio", "socket", "time", "io", "os", "pathlib"}, name
+                banned = {"asyncio", "socket", "time", "io", "os", "pathlib"} - also
+                assert root not in banned, name

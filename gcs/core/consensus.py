@@ -134,19 +134,19 @@ def consensus_command_t(
     """:func:`consensus_command` for component-major row values y (3, E): u (n, 3).
 
     The per-receiver sums Σ_j a_ij y_j are sparse products done as one ``bincount`` per
-    axis over the rows (sorted by receiver, so each sum adds its rows in the same order
-    as ``np.add.reduceat``). Other arguments as in :func:`consensus_command`.
+    axis over the rows (sorted by receiver: each sum adds its rows in row order, from
+    0.0). Other arguments as in :func:`consensus_command`.
     """
     n = edges.n
     w = np.asarray(weights, dtype=float).reshape(-1)
     wy = y_t * w
     u = np.empty((n, 3))
     u_t = u.T
-    if wy.shape[1] < 2048:  # one call beats three on small fleets; the same sums
-        u_t[...] = np.add.reduceat(wy, edges.starts, axis=1)
-    else:  # reduceat slows with many short segments
-        for j in range(3):
-            u_t[j] = np.bincount(edges.dst, weights=wy[j], minlength=n)
+    # bincount adds the rows in order from 0.0, as gcs.core.kernels.jit.consensus does
+    # (reduceat would be faster below ~2000 rows, but it sums segments of 9 or more rows
+    # pairwise, in another order: not the kernel's bits)
+    for j in range(3):
+        u_t[j] = np.bincount(edges.dst, weights=wy[j], minlength=n)
     own = y_t.take(edges.starts, axis=1)
     own *= coupling_d.T
     u_t -= own

@@ -44,12 +44,21 @@ from gcs.core.consensus import consensus_command_t, coupling, reference_bias, ro
 from gcs.core.delays import DelayBank
 from gcs.core.graph import EdgeSet
 from gcs.core.inversion import Inversion
+from gcs.core.kernels import Kernels, select
 from gcs.core.model import discretise
-from gcs.core.projection import project_paper, project_tangential, project_vertical
+from gcs.core.projection import (
+    project_paper,
+    project_tangential,
+    project_vertical,
+    wedge_applies,
+    wedge_rays,
+)
 from gcs.core.reference import ReferenceTrajectory
 from gcs.core.robust import project_robust
 from gcs.core.scenario import Mode, Projection, Scenario
 
+_NO_VEL = np.zeros(3)
+_NO_FRAME = np.zeros((3, 0))
 PIN_MASKS = {"altitude": (0.0, 0.0, 1.0), "all": (1.0, 1.0, 1.0), "none": None}
 
 
@@ -137,6 +146,12 @@ class FormationController:
             its start may slip ``timing_slack`` ≤ :data:`MAX_CLIMB_RATE_SLACK` steps.
             Without ``timing_robust`` it changes nothing here. The returned references
             are (v_xc, v_yc, z_c) either way, z_c the on-time equivalent.
+        kernels: ``numpy`` | ``numba`` | ``auto`` or a resolved
+            :class:`gcs.core.kernels.Kernels`; default :func:`gcs.core.kernels.select`
+            (the ``GCS_KERNELS`` environment variable, else numba when it imports). The
+            same results either way; numba runs the consensus sums, the tangential and
+            vertical projection and the inversion as compiled loops (the paper and the
+            timing-robust projections stay numpy).
     """
 
     def __init__(
@@ -148,7 +163,9 @@ class FormationController:
         timing_robust: bool | Literal["auto"] = False,
         timing_slack: int = 1,
         climb_rate: bool = False,
+        kernels: str | Kernels | None = None,
     ) -> None:
+        self.kernels = kernels if isinstance(kernels, Kernels) else select(kernels)
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
         self.projection: Projection = projection or sc.projection or default_projection(self.mode)
@@ -207,6 +224,15 @@ class FormationController:
         self.start_time = float(start_time)
         self.reference = self._reference()
         self._bias_cache: dict[int, np.ndarray] = {}
+        lim = self.limits
+        ang = (lim.omega_min * self.dt, lim.omega_max * self.dt)
+        self._wedge = None
+        """(cos, sin) of the tangential projection's rays e^{iβ_lo}, e^{iβ_hi} and of
+        e^{−iμ}, when the compiled kernel applies (kernels.jit.tangential_step)."""
+        if wedge_applies(*ang):
+            rays = wedge_rays(float(ang[0]), float(ang[1]))
+            self._wedge = tuple(x for e in rays for x in (e.real, e.imag))
+        self._g_xy = np.atleast_1d(np.asarray(self.g_xy, dtype=float))
 
     # --- scenario-derived schedules -------------------------------------------------
     def _reference(self) -> ReferenceTrajectory:
@@ -288,6 +314,18 @@ class FormationController:
         """
         phase = self.scenario.phase_at(t)
         ref = self.reference
+        jit = self.kernels.jit
+        if jit is not None:
+            u_raw = self._consensus_jit(jit, t, state, reads, sample_times, links, phase)
+            u, pxy, pz, fb = self.project(state, u_raw, starts)
+            refs = np.empty((self.n, 3))
+            outside = np.empty(self.n, dtype=bool)
+            inv, lim = self.invert, self.limits
+            jit.invert(
+                u, state, inv.tau_v, inv.ratio, inv.tau_z, lim.v_min, lim.v_max, refs, outside
+            )
+            self._keep_refs(refs)
+            return Command(refs, u_raw, u, pxy, pz, fb, outside)
         # component-major (3, E) rows: numpy runs along the row axis (consensus.py)
         offsets = self._row_offsets_t[phase.formation]
         offsets = offsets + ref.frame_t(sample_times) if self.use_frame else offsets.copy()
@@ -303,13 +341,49 @@ class FormationController:
         )
         u, pxy, pz, fb = self.project(state, u_raw, starts)
         refs = self.invert(u, state)
+        self._keep_refs(refs)
+        vc = np.hypot(refs[:, 0], refs[:, 1])
+        outside = (vc < self.limits.v_min) | (vc > self.limits.v_max)
+        return Command(refs, u_raw, u, pxy, pz, fb, outside)
+
+    def _keep_refs(self, refs: np.ndarray) -> None:
+        """With ``timing_robust``, remember the references of the last steps."""
         if self.timing_robust:
             old = self._last_refs
             keep = [] if old is None or old.shape[1:] != refs.shape else list(old)
             self._last_refs = np.stack([refs, *keep][: self.timing_slack])
-        vc = np.hypot(refs[:, 0], refs[:, 1])
-        outside = (vc < self.limits.v_min) | (vc > self.limits.v_max)
-        return Command(refs, u_raw, u, pxy, pz, fb, outside)
+
+    def _consensus_jit(self, jit, t, state, reads, sample_times, links, phase) -> np.ndarray:
+        """u (n, 3) of :func:`row_values_t` + :func:`consensus_command_t` in one compiled
+        pass (kernels.jit.consensus): the same operations in the same order."""
+        ref = self.reference
+        times = np.ascontiguousarray(sample_times, dtype=float)
+        frame_mode, fvel, frame_t = 0, _NO_VEL, _NO_FRAME
+        if self.use_frame:
+            if ref.single_segment:
+                frame_mode, fvel = 1, ref.velocities[0]
+            else:
+                frame_mode, frame_t = 2, ref.frame_t(times)
+        bias = np.asarray(self._bias(t, times), dtype=float).reshape(-1, 3)
+        u = np.empty((self.n, 3))
+        jit.consensus(
+            np.ascontiguousarray(reads.T, dtype=float),
+            self._row_offsets_t[phase.formation],
+            frame_mode,
+            fvel,
+            times,
+            frame_t,
+            float(self.k1),
+            float(self.c),
+            self.edges.starts,
+            links.weights.reshape(-1),
+            links.coupling,
+            state[:, 3:],
+            float(self.k3),
+            bias,
+            u,
+        )
+        return u
 
     def _bias(self, t: float, sample_times: np.ndarray) -> np.ndarray:
         """β of the reference and the pinning at t (docs/paper.md S4): ξ_0 at self-read times."""
@@ -350,11 +424,26 @@ class FormationController:
         fb = 0
         if self.timing_robust:
             return self._project_robust(state, u, starts)
-        if self.projection == "tangential":
+        jit = self.kernels.jit
+        if self.projection == "tangential" and jit is not None and self._wedge is not None:
+            pxy = np.empty(self.n, dtype=bool)
+            g = self._g_xy
+            jit.tangential_step(
+                state[:, 3:5], u[:, :2], g, g.shape[0] == 1, lim.v_min, lim.v_max,
+                lim.a_min, lim.a_max, *self._wedge, 1e-9, self.dt, out[:, :2], pxy,
+            )  # fmt: skip
+        elif self.projection == "tangential":
             out[:, :2], pxy = project_tangential(state[:, 3:5], u[:, :2], lim, self.g_xy, self.dt)
         else:
             out[:, :2], pxy, fb = project_paper(state[:, 3:5], u[:, :2], lim, self.dt)
-        out[:, 2], pz = project_vertical(state[:, 5], u[:, 2], lim, self.z_A, self.z_B, self.dt)
+        if jit is not None:
+            pz = np.empty(self.n, dtype=bool)
+            jit.vertical_step(
+                state[:, 5], u[:, 2], lim.zdot_min, lim.zdot_max, lim.zddot_min,
+                lim.zddot_max, self.z_A, self.z_B, self.dt, out[:, 2], pz,
+            )  # fmt: skip
+        else:
+            out[:, 2], pz = project_vertical(state[:, 5], u[:, 2], lim, self.z_A, self.z_B, self.dt)
         return out, pxy, pz, fb
 
     def _project_robust(self, state: np.ndarray, u: np.ndarray, starts=None):

@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from gcs.core.kernels import Kernels, select
+
 
 class History:
     """Ring buffer of the fleet's (n, 6) states x, y, z, v_x, v_y, v_z on the grid k·dt.
@@ -24,6 +26,8 @@ class History:
         initial: (n, 6) state at step 0.
         dt: grid spacing (s).
         horizon: the oldest age (s) that will be read; the buffer keeps enough rows.
+        kernels: the backend of :meth:`read_classes` (:mod:`gcs.core.kernels`; default
+            :func:`gcs.core.kernels.select`): the same values either way.
 
     Layout: component-major, (6, size + 1, n), so a read gathers (6, E) arrays whose
     long axis is the row axis; per-row interpolation weights then broadcast along the
@@ -32,8 +36,14 @@ class History:
     """
 
     def __init__(
-        self, initial: np.ndarray, dt: float, horizon: float, past: np.ndarray | None = None
+        self,
+        initial: np.ndarray,
+        dt: float,
+        horizon: float,
+        past: np.ndarray | None = None,
+        kernels: Kernels | None = None,
     ) -> None:
+        self.kernels = kernels or select()
         initial = np.asarray(initial, dtype=float)
         self.dt = float(dt)
         self.size = int(np.ceil(horizon / dt)) + 3
@@ -104,6 +114,12 @@ class History:
             h11 = (th2 * dt) * (theta - 1.0)
             weights.append((theta, th2 * (3.0 - 2.0 * theta), h11 + (theta - th2) * dt, h11))
             bases.append(((k - back) % size) * n)
+        jit = self.kernels.jit
+        if jit is not None:  # one pass over the rows, the same operations (kernels.jit)
+            out = np.empty((6, len(who)))
+            wcls = np.array(weights).T.copy()
+            jit.read_rows(self._flat, n, np.array(bases, dtype=np.intp), wcls, row_class, who, out)
+            return out.T
         w = np.array(weights).T.take(row_class, axis=1)  # (4, E): θ, h01, h10, h11
         i0 = np.array(bases, dtype=np.intp).take(row_class)
         i0 += who

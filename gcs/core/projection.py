@@ -100,6 +100,9 @@ def project_tangential(
     Below ``eps`` m/s the heading is undefined and only the speed band applies.
     """
     g = np.asarray(g, dtype=float) if np.ndim(g) else float(g)
+    ang_lo, ang_hi = lim.omega_min * dt, lim.omega_max * dt
+    if wedge_applies(ang_lo, ang_hi):
+        return _tangential_wedge(v, u, lim, g, dt, float(ang_lo), float(ang_hi), eps)
     vz = as_complex(v)
     wz = as_complex(u)
     wz *= g
@@ -142,7 +145,7 @@ def _scalar(x) -> bool:
 
 
 @lru_cache(maxsize=64)
-def _wedge_rays(ang_lo: float, ang_hi: float) -> tuple[complex, complex, complex]:
+def wedge_rays(ang_lo: float, ang_hi: float) -> tuple[complex, complex, complex]:
     """e^{iβ} of the two boundary rays and e^{−iμ} of the sector's mid-line μ."""
     mid = 0.5 * (ang_lo + ang_hi)
     return cmath.exp(1j * ang_lo), cmath.exp(1j * ang_hi), cmath.exp(-1j * mid)
@@ -156,7 +159,7 @@ def _project_wedge(vz, wz, lo, hi, ang_lo: float, ang_hi: float, eps: float):
     the one on q's side of the mid-line, and the radius along the ray direction d is
     Re(w d̄) = |w| cos(δ − β): no mod, cos or exp.
     """
-    e_lo, e_hi, e_mid = _wedge_rays(ang_lo, ang_hi)
+    e_lo, e_hi, e_mid = wedge_rays(ang_lo, ang_hi)
     speed = np.abs(vz)
     rho = np.abs(wz)
     q = wz * vz.conj()
@@ -176,6 +179,70 @@ def _project_wedge(vz, wz, lo, hi, ang_lo: float, ang_hi: float, eps: float):
     r_new = np.minimum(np.maximum(radial, lo), hi)
     w_new = np.where(ok, wz, r_new * direction)
     return w_new, ok
+
+
+def wedge_applies(ang_lo, ang_hi) -> bool:
+    """Whether a sector [ang_lo, ang_hi] (rad) is a scalar band around 0 spanning less
+    than π (every mission: ±ω Δt), the case of :func:`_project_wedge`."""
+    return (
+        _scalar(ang_lo)
+        and _scalar(ang_hi)
+        and ang_lo <= 0.0 <= ang_hi
+        and (ang_hi - ang_lo < math.pi)
+    )
+
+
+def _tangential_wedge(v, u, lim, g, dt: float, ang_lo: float, ang_hi: float, eps: float):
+    """:func:`project_tangential` for a wedge sector, in real arithmetic.
+
+    The same nearest point as :func:`_project_wedge`, computed with only +, −, ×, ÷ and
+    ``hypot`` (no complex abs, complex division or arctan2, whose numpy versions are SIMD
+    code that libm does not reproduce), so that the compiled kernel
+    :func:`gcs.core.kernels.jit.tangential_step`, which performs these operations in this
+    order, gives the same bits. The sector test is the convex-cone test on q = w·v̄:
+    cross(e_lo, q) ≥ 0, cross(q, e_hi) ≥ 0 and Re(q e^{−iμ}) ≥ 0 (equal to ang_lo ≤ arg q ≤
+    ang_hi up to rounding at the boundary rays).
+    """
+    e_lo, e_hi, e_mid = wedge_rays(ang_lo, ang_hi)
+    vx, vy = v[:, 0], v[:, 1]
+    wx = u[:, 0] * g + vx
+    wy = u[:, 1] * g + vy
+    speed = np.hypot(vx, vy)
+    rho = np.hypot(wx, wy)
+    lo, hi = speed_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+    qx = wx * vx + wy * vy
+    qy = wy * vx - wx * vy
+    in_sector = (e_lo.real * qy - e_lo.imag * qx >= 0.0) & (qx * e_hi.imag - qy * e_hi.real >= 0.0)
+    in_sector &= qx * e_mid.real - qy * e_mid.imag >= 0.0
+    ok = (rho <= hi) & (rho >= lo) & in_sector
+    if ok.all():
+        return u, ~ok
+    undefined = speed < eps  # no heading: keep w's own direction (or +x at rest)
+    sp = np.where(undefined, 1.0, speed)
+    hx = vx / sp
+    hy = vy / sp
+    upper = qx * e_mid.imag + qy * e_mid.real >= 0.0  # q on the upper ray's side of μ
+    rx = np.where(upper, e_hi.real, e_lo.real)
+    ry = np.where(upper, e_hi.imag, e_lo.imag)
+    keep_dir = in_sector | undefined
+    pos = rho > 0
+    rho_safe = np.where(pos, rho, 1.0)
+    dx = np.where(
+        keep_dir, np.where(pos, wx / rho_safe, np.where(undefined, 1.0, hx)), hx * rx - hy * ry
+    )
+    dy = np.where(
+        keep_dir, np.where(pos, wy / rho_safe, np.where(undefined, 0.0, hy)), hx * ry + hy * rx
+    )
+    radial = np.where(keep_dir, rho, wx * dx + wy * dy)
+    r_new = np.minimum(np.maximum(radial, lo), hi)
+    u_new = np.empty_like(u)
+    u_new[:, 0] = (r_new * dx - vx) / g
+    u_new[:, 1] = (r_new * dy - vy) / g
+    np.copyto(u_new, u, where=ok[:, None])
+    ne = u_new != u
+    changed = ne[:, 0] | ne[:, 1]
+    changed &= ~ok
+    return u_new, changed
 
 
 def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):

@@ -38,6 +38,11 @@ class ReferenceTrajectory:
         self._p_start = np.vstack([np.zeros((1, 3)), np.cumsum(seg, axis=0)])
         self._single = len(self.starts) == 1
 
+    @property
+    def single_segment(self) -> bool:
+        """One segment: ζ* constant, :meth:`frame_t` is ζ*·s."""
+        return self._single
+
     def segment(self, t: float) -> int:
         return int(np.searchsorted(self.starts, t, side="right") - 1) if not self._single else 0
 

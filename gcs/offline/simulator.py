@@ -42,6 +42,7 @@ def simulate(
     climb_rate: bool = False,
     wire: MavlinkWire | None = None,
     past: np.ndarray | None = None,
+    kernels: str | None = None,
 ) -> RunResult:
     """Fly ``scenario`` offline and return its series and metrics.
 
@@ -73,6 +74,10 @@ def simulate(
             flight taken over in the air, e.g. a service run's ``takeover_past``): the
             delayed reads of the first steps see them instead of the straight-line
             initial function (docs/paper.md S7).
+        kernels: ``numpy`` | ``numba`` | ``auto`` (:mod:`gcs.core.kernels`; default the
+            ``GCS_KERNELS`` environment variable, else numba when it imports): the same
+            results, at different speeds. The backend is in ``extra["kernels"]``
+            (details.json).
     """
     if wire is not None and climb_rate:
         raise ValueError("the wire model covers altitude setpoints only (not climb_rate)")
@@ -85,6 +90,7 @@ def simulate(
         timing_robust=timing_robust,
         timing_slack=timing_slack,
         climb_rate=climb_rate,
+        kernels=kernels,
     )
     sc = scenario
     n, dt = sc.n, sc.dt
@@ -92,7 +98,7 @@ def simulate(
     ap = plant_autopilot or sc.autopilot
     plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
     horizon = ctl.delays.max_delay + 2 * dt
-    hist = History(sc.initial_state, dt, horizon, past)
+    hist = History(sc.initial_state, dt, horizon, past, kernels=ctl.kernels)
     state = np.array(sc.initial_state, dtype=float)
     seen = state
     if wire is not None:
@@ -207,6 +213,7 @@ def simulate(
             "reference_speed_outside_band": stats["sat"],
             "timing_robust": ctl.timing_robust,
             "timing_robust_fallbacks": ctl.robust_fallbacks,
+            "kernels": ctl.kernels.describe(),
             **(
                 {}
                 if wire is None

@@ -1,0 +1,75 @@
+"""Which implementation runs the control step's hot loops: numpy, or numba kernels.
+
+Two backends compute the same numbers (bit for bit, ``tests/test_kernels.py``):
+
+* ``numpy``: the whole-array code of :mod:`gcs.core.history`, :mod:`gcs.core.consensus`,
+  :mod:`gcs.core.projection` and :mod:`gcs.core.inversion`, the reference; always there.
+* ``numba``: :mod:`gcs.core.kernels.jit`, the same operations compiled into one loop per
+  stage (delayed reads; row values and consensus sums; tangential and vertical projection;
+  inversion). Needs the optional ``fast`` extra (``pip install '.[fast]'``).
+
+The choice: ``select(name)`` with ``name`` one of :data:`NAMES`; ``None`` reads the
+environment variable :data:`ENV` (``GCS_KERNELS``), and when that is unset or ``auto``,
+numba is used if it imports, numpy otherwise. Asking for ``numba`` explicitly when it
+does not import is an error. The choice changes speed, never results, which is why it may
+be process-wide configuration: the one place the pure core reads the environment (the
+``pure-core`` contract allows ``gcs.core.kernels -> os`` and nothing else;
+docs/architecture.md).
+
+numba is imported only here, lazily, when the first controller or history is built, so
+importing the package (``gcs --help``, ``gcs check``) does not pay its start-up.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from types import ModuleType
+
+ENV = "GCS_KERNELS"
+NAMES = ("auto", "numpy", "numba")
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """A resolved backend: ``name`` (``numpy`` | ``numba``), ``jit`` (the compiled kernels
+    module, or None for numpy) and ``why`` (how it was chosen, for logs and summaries)."""
+
+    name: str
+    jit: ModuleType | None
+    why: str
+
+    def describe(self) -> dict:
+        """``{"backend": ..., "why": ...}`` for details.json and logs."""
+        return {"backend": self.name, "why": self.why}
+
+
+_resolved: dict[str, Kernels] = {}
+
+
+def select(name: str | None = None) -> Kernels:
+    """The backend for ``name`` (see the module doc); resolved once per name and process."""
+    source = "argument"
+    if name is None:
+        name = os.environ.get(ENV, "").strip().lower() or "auto"
+        source = ENV
+    if name not in NAMES:
+        raise ValueError(f"{source}: kernels must be one of {', '.join(NAMES)}, got {name!r}")
+    got = _resolved.get(name)
+    if got is None:
+        got = _resolved[name] = _resolve(name, source)
+    return got
+
+
+def _resolve(name: str, source: str) -> Kernels:
+    if name == "numpy":
+        return Kernels("numpy", None, f"{source}=numpy")
+    try:
+        from gcs.core.kernels import jit
+    except ImportError as exc:  # numba not installed, or its llvmlite broken
+        if name == "numba":
+            raise ValueError(
+                f"{source}=numba but numba does not import ({exc}); install the 'fast' extra"
+            ) from exc
+        return Kernels("numpy", None, f"auto: numba not importable ({exc.__class__.__name__})")
+    return Kernels("numba", jit, f"{source}=numba" if name == "numba" else "auto: numba found")

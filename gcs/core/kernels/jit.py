@@ -1,0 +1,243 @@
+"""The control step's hot loops compiled with numba (optional: ``pip install '.[fast]'``).
+
+Each kernel is one pass over rows or vehicles that does what several whole-array numpy
+calls do in :mod:`gcs.core.history`, :mod:`gcs.core.consensus`,
+:mod:`gcs.core.projection` and :mod:`gcs.core.inversion`, without their temporaries and
+their per-call cost (2–5 µs each, 30–40 calls per step). Those numpy functions are the
+reference; every kernel performs the *same* IEEE operations in the same order, so the
+results are identical to the last bit (``tests/test_kernels.py``). What makes that hold:
+
+* only +, −, ×, ÷ and sqrt (correctly rounded on both sides) and ``hypot`` (libm on both
+  sides); no ``arctan2``, ``abs(complex)`` or complex division, whose numpy versions use
+  SIMD code (SVML on AVX-512) or Smith's reciprocal that libm and numba do not
+  reproduce: the numpy references are written with the same real operations;
+* no fused multiply-add: numba emits separate ``fmul``/``fadd`` without ``fastmath``
+  (not set here), as numpy's element-wise ufuncs compute;
+* sums in row order, starting from 0.0: the numpy reference sums with ``bincount``.
+
+Only the sign of a zero may differ (0.0 + (−0.0)); ``==`` does not see it.
+
+``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
+back to a user cache directory when that is not writable), so only the first process on a
+machine compiles (about 3 s for the whole set); later processes load it in milliseconds.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "nogil": True}
+
+
+@numba.njit(**_JIT)
+def _max(a, b):
+    """np.maximum for two floats (NaN propagates)."""
+    return a if (a > b or math.isnan(a)) else b
+
+
+@numba.njit(**_JIT)
+def _min(a, b):
+    """np.minimum for two floats (NaN propagates)."""
+    return a if (a < b or math.isnan(a)) else b
+
+
+@numba.njit(**_JIT)
+def read_rows(flat, n, base, wcls, row_class, who, out):
+    """:meth:`gcs.core.history.History.read_classes` (its ``_gather``): out (6, E).
+
+    ``flat`` (6, M) the history ring, ``base`` (C,) flat index of vehicle 0 at each
+    class's grid row, ``wcls`` (4, C) θ, h01, h10, h11 per class, ``row_class`` and
+    ``who`` (E,) each row's class and vehicle.
+    """
+    for r in range(who.shape[0]):
+        k = row_class[r]
+        a = base[k] + who[r]
+        b = a + n
+        th = wcls[0, k]
+        h01 = wcls[1, k]
+        h10 = wcls[2, k]
+        h11 = wcls[3, k]
+        for j in range(3):
+            p0 = flat[j, a]
+            v0 = flat[j + 3, a]
+            v1 = flat[j + 3, b]
+            pos = (flat[j, b] - p0) * h01 + p0
+            tan = h10 * v0
+            tan += h11 * v1
+            out[j, r] = pos + tan
+            out[j + 3, r] = (v1 - v0) * th + v0
+
+
+@numba.njit(**_JIT)
+def consensus(
+    reads_t,
+    row_off_t,
+    frame_mode,
+    fvel,
+    times,
+    frame_t,
+    k1,
+    c,
+    starts,
+    weights,
+    coupling_d,
+    vnow,
+    k3,
+    bias,
+    u,
+):
+    """:func:`gcs.core.consensus.row_values_t` + :func:`consensus_command_t`: u (n, 3).
+
+    ``reads_t`` (6, E); ``row_off_t`` (3, E) the senders' formation offsets; the frame
+    added to them: ``frame_mode`` 0 none, 1 ``fvel[j]·times[r]`` (one reference segment:
+    :meth:`ReferenceTrajectory.frame_t`), 2 ``frame_t[j, r]`` (precomputed). ``starts``
+    (n,) each receiver's first row, ``weights`` (E,), ``coupling_d``, ``vnow`` (n, 3),
+    ``bias`` (1 or n, 3).
+    """
+    n = starts.shape[0]
+    rows = reads_t.shape[1]
+    one_bias = bias.shape[0] == 1
+    for i in range(n):
+        r0 = starts[i]
+        r1 = starts[i + 1] if i + 1 < n else rows
+        bi = 0 if one_bias else i
+        for j in range(3):
+            acc = 0.0
+            own = 0.0
+            for r in range(r0, r1):
+                off = row_off_t[j, r]
+                if frame_mode == 1:
+                    off = off + fvel[j] * times[r]
+                elif frame_mode == 2:
+                    off = off + frame_t[j, r]
+                y = k1 * reads_t[j, r]
+                y += c * reads_t[j + 3, r]
+                y -= off * k1
+                if r == r0:
+                    own = y
+                acc += y * weights[r]
+            val = acc - own * coupling_d[i, j]
+            val -= k3 * vnow[i, j]
+            val += bias[bi, j]
+            u[i, j] = val
+
+
+@numba.njit(**_JIT)
+def tangential_step(
+    v,
+    u,
+    g,
+    g_scalar,
+    v_min,
+    v_max,
+    a_min,
+    a_max,
+    cos_lo,
+    sin_lo,
+    cos_hi,
+    sin_hi,
+    cos_mid,
+    sin_mid,
+    eps,
+    dt,
+    out,
+    changed,
+):
+    """:func:`gcs.core.projection.project_tangential` with the wedge (scalar sector bounds
+    ang_lo ≤ 0 ≤ ang_hi, span < π), per vehicle: out (n, 2), changed (n,).
+
+    ``g`` (n,) or, with ``g_scalar``, ``g[0]`` for every vehicle; ``cos_*``/``sin_*`` the
+    real and imaginary parts of the rays e^{iβ} and of e^{−iμ}
+    (:func:`gcs.core.projection._wedge_rays`). The operations of
+    :func:`gcs.core.projection._tangential_wedge`, in its order.
+    """
+    for i in range(v.shape[0]):
+        gi = g[0] if g_scalar else g[i]
+        vx = v[i, 0]
+        vy = v[i, 1]
+        ux = u[i, 0]
+        uy = u[i, 1]
+        wx = ux * gi + vx
+        wy = uy * gi + vy
+        speed = np.hypot(vx, vy)
+        rho = np.hypot(wx, wy)
+        reach_lo = speed + a_min * dt
+        reach_hi = speed + a_max * dt
+        lo = _min(_max(v_min, reach_lo), reach_hi)
+        hi = _max(_min(v_max, reach_hi), reach_lo)
+        qx = wx * vx + wy * vy
+        qy = wy * vx - wx * vy
+        in_sector = (
+            (cos_lo * qy - sin_lo * qx >= 0.0)
+            and (qx * sin_hi - qy * cos_hi >= 0.0)
+            and (qx * cos_mid - qy * sin_mid >= 0.0)
+        )
+        if rho <= hi and rho >= lo and in_sector:
+            out[i, 0] = ux
+            out[i, 1] = uy
+            changed[i] = False
+            continue
+        undefined = speed < eps
+        sp = 1.0 if undefined else speed
+        hx = vx / sp
+        hy = vy / sp
+        if in_sector or undefined:
+            if rho > 0:
+                dx = wx / rho
+                dy = wy / rho
+            elif undefined:
+                dx = 1.0
+                dy = 0.0
+            else:
+                dx = hx
+                dy = hy
+            radial = rho
+        else:
+            if qx * sin_mid + qy * cos_mid >= 0.0:
+                rx, ry = cos_hi, sin_hi
+            else:
+                rx, ry = cos_lo, sin_lo
+            dx = hx * rx - hy * ry
+            dy = hx * ry + hy * rx
+            radial = wx * dx + wy * dy
+        r_new = _min(_max(radial, lo), hi)
+        nx = (r_new * dx - vx) / gi
+        ny = (r_new * dy - vy) / gi
+        out[i, 0] = nx
+        out[i, 1] = ny
+        changed[i] = nx != ux or ny != uy
+
+
+@numba.njit(**_JIT)
+def vertical_step(zdot, uz, zd_min, zd_max, zdd_min, zdd_max, A, B, dt, out, changed):
+    """:func:`gcs.core.projection.project_vertical` per vehicle: out (n,), changed (n,)."""
+    for i in range(zdot.shape[0]):
+        x = zdot[i]
+        reach_lo = x + zdd_min * dt
+        reach_hi = x + zdd_max * dt
+        lo = _min(_max(zd_min, reach_lo), reach_hi)
+        hi = _max(_min(zd_max, reach_hi), reach_lo)
+        base = A[i] * x
+        u_hi = (hi - base) / B[i]
+        u_lo = (lo - base) / B[i]
+        o = _min(_max(uz[i], u_lo), u_hi)
+        out[i] = o
+        changed[i] = o != uz[i]
+
+
+@numba.njit(**_JIT)
+def invert(u, state, tv, ratio, tz, v_min, v_max, refs, outside):
+    """:class:`gcs.core.inversion.Inversion` and the controller's speed-band flag:
+    refs (n, 3) = (v_x + τ_v u_x, v_y + τ_v u_y, (z + (τ_z/τ_ż) ż) + τ_z u_z), outside (n,)
+    = |v_c| ∉ [v_min, v_max]. ``tv``, ``ratio``, ``tz`` (n,)."""
+    for i in range(u.shape[0]):
+        a = state[i, 3] + tv[i] * u[i, 0]
+        b = state[i, 4] + tv[i] * u[i, 1]
+        refs[i, 0] = a
+        refs[i, 1] = b
+        refs[i, 2] = (state[i, 2] + ratio[i] * state[i, 5]) + tz[i] * u[i, 2]
+        vc = np.hypot(a, b)
+        outside[i] = vc < v_min or vc > v_max

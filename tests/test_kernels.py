@@ -1,0 +1,184 @@
+"""The numba kernels (gcs.core.kernels.jit) give the numpy code's results, bit for bit.
+
+Bitwise, not within a tolerance: both backends perform the same IEEE operations in the same
+order (the kernels' module doc says how), so any difference is a bug. ``np.array_equal``
+treats 0.0 and −0.0 as equal, the one thing the two may differ in.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from gcs.core import kernels as kern
+from gcs.core.controller import FormationController
+from gcs.core.history import History
+from gcs.core.projection import project_tangential, project_vertical
+from gcs.mission import load_mission
+from gcs.mission.synthetic import synthetic
+from gcs.offline import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+NUMPY = kern.select("numpy")
+NUMBA = kern.select("numba")
+
+
+def test_selection_by_name_and_environment(monkeypatch):
+    assert NUMPY.name == "numpy" and NUMPY.jit is None
+    assert NUMBA.name == "numba" and NUMBA.jit is not None
+    monkeypatch.setattr(kern, "_resolved", {})
+    monkeypatch.setenv(kern.ENV, "numpy")
+    assert kern.select().name == "numpy"
+    assert kern.select().why == "GCS_KERNELS=numpy"
+    monkeypatch.setattr(kern, "_resolved", {})
+    monkeypatch.delenv(kern.ENV)
+    assert kern.select().name == "numba"  # auto: numba imports here
+    assert FormationController(synthetic(4, duration=0.1)).kernels.name == "numba"
+    monkeypatch.setenv(kern.ENV, "fortran")
+    with pytest.raises(ValueError, match="GCS_KERNELS: kernels must be one of auto, numpy"):
+        kern.select()
+
+
+def test_without_numba_auto_falls_back_and_an_explicit_request_fails(monkeypatch):
+    monkeypatch.setattr(kern, "_resolved", {})
+    monkeypatch.setitem(sys.modules, "gcs.core.kernels.jit", None)  # import → ImportError
+    monkeypatch.delattr(kern, "jit", raising=False)  # (the package's attribute would answer)
+    got = kern.select("auto")
+    assert got.name == "numpy" and got.jit is None and "not importable" in got.why
+    with pytest.raises(ValueError, match="numba does not import"):
+        kern.select("numba")
+
+
+def _limits():
+    return synthetic(4, duration=0.1).limits
+
+
+@pytest.mark.parametrize("g_scalar", [True, False])
+def test_tangential_kernel_is_the_numpy_projection(g_scalar):
+    """Random fleets with every branch: inside, outside the band, outside the sector on
+    either side, at rest (no heading), a zero predicted velocity, speeds far outside the
+    band, and exact boundary points."""
+    lim = _limits()
+    dt = 0.01
+    rng = np.random.default_rng(3)
+    ctl = FormationController(synthetic(4, duration=0.1), kernels=NUMBA)
+    for _ in range(40):
+        n = 500
+        scale = rng.choice([0.0, 1e-12, 1.0, 30.0, 60.0, 300.0], size=n)
+        ang = rng.uniform(-np.pi, np.pi, n)
+        v = np.stack([np.cos(ang), np.sin(ang)], axis=1) * scale[:, None]
+        kick = rng.choice([0.0, 0.01, 1.0, 50.0, 500.0], size=n)
+        u = rng.normal(size=(n, 2)) * kick[:, None]
+        g = 0.01 if g_scalar else rng.uniform(0.005, 0.01, n)
+        u[:20] = -v[:20] / g if g_scalar else -v[:20] / g[:20, None]  # w = 0
+        want, want_changed = project_tangential(v, u, lim, g, dt)
+        out = np.empty((n, 2))
+        changed = np.empty(n, dtype=bool)
+        ga = np.atleast_1d(np.asarray(g, dtype=float))
+        NUMBA.jit.tangential_step(
+            v, u, ga, g_scalar, lim.v_min, lim.v_max, lim.a_min, lim.a_max,
+            *ctl._wedge, 1e-9, dt, out, changed,
+        )  # fmt: skip
+        assert np.array_equal(out, want)
+        assert np.array_equal(changed, want_changed)
+        assert changed.any() and not changed.all()
+
+
+def test_vertical_kernel_is_the_numpy_projection():
+    lim = _limits()
+    rng = np.random.default_rng(4)
+    n = 3000
+    zdot = rng.normal(scale=20.0, size=n)
+    uz = rng.normal(scale=5.0, size=n) * rng.choice([0.0, 0.1, 1.0, 100.0], size=n)
+    A = rng.uniform(0.9, 1.0, n)
+    B = rng.uniform(0.001, 0.01, n)
+    want, want_changed = project_vertical(zdot, uz, lim, A, B, 0.01)
+    out = np.empty(n)
+    changed = np.empty(n, dtype=bool)
+    NUMBA.jit.vertical_step(
+        zdot, uz, lim.zdot_min, lim.zdot_max, lim.zddot_min, lim.zddot_max, A, B, 0.01, out,
+        changed,
+    )  # fmt: skip
+    assert np.array_equal(out, want) and np.array_equal(changed, want_changed)
+    assert changed.any() and not changed.all()
+
+
+@pytest.mark.parametrize("kind", ["ring", "random"])
+def test_history_reads_are_the_same(kind):
+    sc = synthetic(300, kind, duration=1.0)
+    ctl = FormationController(sc, kernels=NUMPY)
+    rng = np.random.default_rng(5)
+    hs = [History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt, kernels=k)
+          for k in (NUMPY, NUMBA)]  # fmt: skip
+    for k in range(60):
+        state = sc.initial_state + rng.normal(size=sc.initial_state.shape)
+        for h in hs:
+            h.push(state)
+        tau = ctl.delays.at(k * sc.dt) * rng.uniform(0.0, 1.5)  # beyond the horizon too
+        a, b = (h.read_classes(tau, ctl.edges.delay_class, ctl.edges.src) for h in hs)
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize(
+    ("mode", "projection"),
+    [("corrected", None), ("paper", None), ("basic", None), ("corrected", "off")],
+)
+def test_controller_steps_are_the_same_for_random_states(mode, projection):
+    """One step of each backend from random states and reads, most vehicles projected."""
+    sc = synthetic(200, "random", duration=1.0)
+    rng = np.random.default_rng(6)
+    a, b = (FormationController(sc, mode, projection, kernels=k) for k in (NUMPY, NUMBA))
+    for k in range(20):
+        t = k * 0.37
+        state = sc.initial_state + rng.normal(scale=[30, 30, 5, 15, 15, 3], size=(sc.n, 6))
+        reads = state[a.edges.src] + rng.normal(size=(a.edges.rows, 6))
+        times = t - a.row_ages(t)
+        ca, cb = (c.command(t, state, reads, times, c.links(t)) for c in (a, b))
+        for f in ("refs", "u_raw", "u", "projected_xy", "projected_z", "saturated"):
+            assert np.array_equal(getattr(ca, f), getattr(cb, f)), f
+        assert ca.fallbacks == cb.fallbacks
+        if projection is None:
+            assert ca.projected_xy.any() and ca.projected_z.any()
+
+
+def _same_run(sc, **kw):
+    ra, rb = (simulate(sc, kernels=k, **kw) for k in ("numpy", "numba"))
+    assert ra.extra["kernels"]["backend"] == "numpy"
+    assert rb.extra["kernels"]["backend"] == "numba"
+    assert np.array_equal(ra.final_state, rb.final_state)
+    assert np.array_equal(ra.record_states, rb.record_states)
+    for f in ("formation_error", "velocity_error", "altitude_error"):
+        assert np.array_equal(getattr(ra, f), getattr(rb, f)), f
+    assert ra.violations.counts == rb.violations.counts
+    for f in ("projection_active_xy", "projection_active_z", "head_fallback", "backward_refs"):
+        assert getattr(ra, f) == getattr(rb, f), f
+    return ra
+
+
+@pytest.mark.parametrize("mode", ["corrected", "paper", "basic"])
+def test_the_paper_mission_flies_the_same(mode):
+    sc = load_mission(ROOT / "missions" / "paper-section4.yaml")
+    r = _same_run(replace(sc, duration=15.0), mode=mode)
+    assert r.projection_active_xy > 0 and r.projection_active_z > 0
+
+
+@pytest.mark.parametrize("name", ["tight-limits", "paper-reconfigure"])
+def test_the_other_missions_fly_the_same(name):
+    sc = load_mission(ROOT / "missions" / f"{name}.yaml")
+    if len(sc.phases) > 1:  # the switch at 8 s instead of 75 s: reads across it, frame_t
+        sc = replace(sc, phases=(sc.phases[0], replace(sc.phases[1], start=8.0)))
+    r = _same_run(replace(sc, duration=min(sc.duration, 15.0)))
+    assert r.projection_active_xy > 0
+
+
+def test_timing_robust_and_random_fleets_fly_the_same():
+    """The timing-robust projection stays numpy; the kernels around it must not change it."""
+    sc = load_mission(ROOT / "missions" / "paper-section4.yaml")
+    _same_run(replace(sc, duration=10.0), timing_robust=True)
+    _same_run(synthetic(150, "random", duration=3.0), record_states=True)
