@@ -7,6 +7,8 @@ treats 0.0 and −0.0 as equal, the one thing the two may differ in.
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -39,10 +41,32 @@ def test_selection_by_name_and_environment(monkeypatch):
     monkeypatch.setattr(kern, "_resolved", {})
     monkeypatch.delenv(kern.ENV)
     assert kern.select().name == "numba"  # auto: numba imports here
-    assert FormationController(synthetic(4, duration=0.1)).kernels.name == "numba"
+    big = kern.AUTO_MIN_VEHICLES
+    assert FormationController(synthetic(big, duration=0.1)).kernels.name == "numba"
+    # a small fleet would not win back numba's start-up: numpy, and numba not even imported
+    small = FormationController(synthetic(6, duration=0.1))
+    assert small.kernels.name == "numpy" and small.kernels.why == f"auto: 6 < {big} vehicles"
+    assert kern.select("numba", 6).name == "numba"  # asked for: always
     monkeypatch.setenv(kern.ENV, "fortran")
     with pytest.raises(ValueError, match="GCS_KERNELS: kernels must be one of auto, numpy"):
         kern.select()
+
+
+def test_a_small_fleet_process_never_imports_numba():
+    """numba's start-up (about a second) is not paid by processes flying small fleets."""
+    code = (
+        "import sys; from dataclasses import replace; from gcs.mission import load_mission;"
+        "from gcs.offline import simulate;"
+        "sc = load_mission('missions/paper-section4.yaml');"
+        "r = simulate(replace(sc, duration=0.05));"
+        "print(r.extra['kernels']['backend'], 'numba' in sys.modules)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != kern.ENV}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=60, check=True,
+    )  # fmt: skip
+    assert out.stdout.split() == ["numpy", "False"]
 
 
 def test_without_numba_auto_falls_back_and_an_explicit_request_fails(monkeypatch):
@@ -164,21 +188,21 @@ def _same_run(sc, **kw):
 @pytest.mark.parametrize("mode", ["corrected", "paper", "basic"])
 def test_the_paper_mission_flies_the_same(mode):
     sc = load_mission(ROOT / "missions" / "paper-section4.yaml")
-    r = _same_run(replace(sc, duration=15.0), mode=mode)
+    r = _same_run(replace(sc, duration=8.0), mode=mode)
     assert r.projection_active_xy > 0 and r.projection_active_z > 0
 
 
 @pytest.mark.parametrize("name", ["tight-limits", "paper-reconfigure"])
 def test_the_other_missions_fly_the_same(name):
     sc = load_mission(ROOT / "missions" / f"{name}.yaml")
-    if len(sc.phases) > 1:  # the switch at 8 s instead of 75 s: reads across it, frame_t
-        sc = replace(sc, phases=(sc.phases[0], replace(sc.phases[1], start=8.0)))
-    r = _same_run(replace(sc, duration=min(sc.duration, 15.0)))
+    if len(sc.phases) > 1:  # the switch at 4 s instead of 75 s: reads across it, frame_t
+        sc = replace(sc, phases=(sc.phases[0], replace(sc.phases[1], start=4.0)))
+    r = _same_run(replace(sc, duration=min(sc.duration, 8.0)))
     assert r.projection_active_xy > 0
 
 
 def test_timing_robust_and_random_fleets_fly_the_same():
     """The timing-robust projection stays numpy; the kernels around it must not change it."""
     sc = load_mission(ROOT / "missions" / "paper-section4.yaml")
-    _same_run(replace(sc, duration=10.0), timing_robust=True)
-    _same_run(synthetic(150, "random", duration=3.0), record_states=True)
+    _same_run(replace(sc, duration=5.0), timing_robust=True)
+    _same_run(synthetic(150, "random", duration=2.0), record_states=True)

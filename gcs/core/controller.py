@@ -148,7 +148,8 @@ class FormationController:
             are (v_xc, v_yc, z_c) either way, z_c the on-time equivalent.
         kernels: ``numpy`` | ``numba`` | ``auto`` or a resolved
             :class:`gcs.core.kernels.Kernels`; default :func:`gcs.core.kernels.select`
-            (the ``GCS_KERNELS`` environment variable, else numba when it imports). The
+            (the ``GCS_KERNELS`` environment variable, else numba when it imports and the
+            fleet has at least ``AUTO_MIN_VEHICLES``). The
             same results either way; numba runs the consensus sums, the tangential and
             vertical projection and the inversion as compiled loops (the paper and the
             timing-robust projections stay numpy).
@@ -165,7 +166,7 @@ class FormationController:
         climb_rate: bool = False,
         kernels: str | Kernels | None = None,
     ) -> None:
-        self.kernels = kernels if isinstance(kernels, Kernels) else select(kernels)
+        self.kernels = kernels if isinstance(kernels, Kernels) else select(kernels, scenario.n)
         self.scenario = sc = scenario
         self.mode: Mode = mode or sc.mode
         self.projection: Projection = projection or sc.projection or default_projection(self.mode)

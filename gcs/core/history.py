@@ -43,8 +43,8 @@ class History:
         past: np.ndarray | None = None,
         kernels: Kernels | None = None,
     ) -> None:
-        self.kernels = kernels or select()
         initial = np.asarray(initial, dtype=float)
+        self.kernels = kernels or select(None, initial.shape[0])
         self.dt = float(dt)
         self.size = int(np.ceil(horizon / dt)) + 3
         self.n = initial.shape[0]

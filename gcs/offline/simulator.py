@@ -75,9 +75,9 @@ def simulate(
             delayed reads of the first steps see them instead of the straight-line
             initial function (docs/paper.md S7).
         kernels: ``numpy`` | ``numba`` | ``auto`` (:mod:`gcs.core.kernels`; default the
-            ``GCS_KERNELS`` environment variable, else numba when it imports): the same
-            results, at different speeds. The backend is in ``extra["kernels"]``
-            (details.json).
+            ``GCS_KERNELS`` environment variable, else numba when it imports and the fleet
+            is large enough to repay its start-up): the same results, at different
+            speeds. The backend is in ``extra["kernels"]`` (details.json).
     """
     if wire is not None and climb_rate:
         raise ValueError("the wire model covers altitude setpoints only (not climb_rate)")

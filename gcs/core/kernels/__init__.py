@@ -8,13 +8,23 @@ Two backends compute the same numbers (bit for bit, ``tests/test_kernels.py``):
   stage (delayed reads; row values and consensus sums; tangential and vertical projection;
   inversion). Needs the optional ``fast`` extra (``pip install '.[fast]'``).
 
-The choice: ``select(name)`` with ``name`` one of :data:`NAMES`; ``None`` reads the
-environment variable :data:`ENV` (``GCS_KERNELS``), and when that is unset or ``auto``,
-numba is used if it imports, numpy otherwise. Asking for ``numba`` explicitly when it
-does not import is an error. The choice changes speed, never results, which is why it may
-be process-wide configuration: the one place the pure core reads the environment (the
-``pure-core`` contract allows ``gcs.core.kernels -> os`` and nothing else;
-docs/architecture.md).
+The choice: ``select(name, n)`` with ``name`` one of :data:`NAMES`; ``None`` reads the
+environment variable :data:`ENV` (``GCS_KERNELS``). ``auto`` (also when it is unset) uses
+numba for fleets of at least :data:`AUTO_MIN_VEHICLES` when it imports, numpy otherwise.
+Asking for ``numba`` explicitly when it does not import is an error.
+
+Why a size threshold: numba costs every process that uses it about a second before the
+first step, even with its compiled code cached (importing numba and llvmlite, and the
+first dispatch initialising its compiler context: 0.5–1 s each, measured on this project's
+2-core machine under load 6; docs/benchmarks.md). A small fleet's step gains some tens of
+µs, so a 6-vehicle mission would need over 10 000 steps to win that back; the test suite,
+the paper's missions and ``make demo`` fly 6 vehicles and should not start slower. From a
+few hundred vehicles on, a step gains hundreds of µs and a service tick every 20 ms, so
+the second pays within the first minute.
+
+The choice changes speed, never results, which is why it may be process-wide
+configuration: the one place the pure core reads the environment (the ``pure-core``
+contract allows ``gcs.core.kernels -> os`` and nothing else; docs/architecture.md).
 
 numba is imported only here, lazily, when the first controller or history is built, so
 importing the package (``gcs --help``, ``gcs check``) does not pay its start-up.
@@ -28,6 +38,8 @@ from types import ModuleType
 
 ENV = "GCS_KERNELS"
 NAMES = ("auto", "numpy", "numba")
+AUTO_MIN_VEHICLES = 256
+"""Smallest fleet for which ``auto`` picks numba (see the module doc)."""
 
 
 @dataclass(frozen=True)
@@ -47,14 +59,17 @@ class Kernels:
 _resolved: dict[str, Kernels] = {}
 
 
-def select(name: str | None = None) -> Kernels:
-    """The backend for ``name`` (see the module doc); resolved once per name and process."""
+def select(name: str | None = None, n: int | None = None) -> Kernels:
+    """The backend for ``name`` and a fleet of ``n`` vehicles (None: any size; see the
+    module doc); resolved once per name and process."""
     source = "argument"
     if name is None:
         name = os.environ.get(ENV, "").strip().lower() or "auto"
         source = ENV
     if name not in NAMES:
         raise ValueError(f"{source}: kernels must be one of {', '.join(NAMES)}, got {name!r}")
+    if name == "auto" and n is not None and n < AUTO_MIN_VEHICLES:
+        return Kernels("numpy", None, f"auto: {n} < {AUTO_MIN_VEHICLES} vehicles")
     got = _resolved.get(name)
     if got is None:
         got = _resolved[name] = _resolve(name, source)
