@@ -16,12 +16,15 @@ one vehicle is projected, the whole fleet goes through it). Each run is repeated
 shared machine the load only ever adds time.
 
 ``--json FILE`` writes a list with one object per scenario: ``name``, ``n``, ``rows``,
-``sim_s``, ``wall_s`` (best run), ``wall_s_median``, ``step_us`` (whole simulator step, best
-run), ``control_step_us`` (median over the timed steps of the best repeat),
-``control_step_min_us``, the machine's ``load`` (1-minute load average at the start) and
-``kernels`` (the backend that ran, :mod:`gcs.core.kernels`). ``--kernels`` picks it (default:
-the ``GCS_KERNELS`` environment variable, else numba when it imports); with numba the
-kernels are compiled (or loaded from numba's cache) before anything is timed.
+``sim_s``, ``wall_s`` (best run), ``wall_s_median``, ``cpu_s`` (CPU time of the best-CPU
+run), ``step_us`` (whole simulator step, best run), ``control_step_us`` (median over the
+timed steps of the best repeat), ``control_step_min_us``, ``control_step_cpu_us`` (median
+thread CPU time of a control step), the machine's ``load`` (1-minute load average at the
+start) and ``kernels`` (the backend that ran, :mod:`gcs.core.kernels`). On a shared machine
+the load lengthens wall times much more than CPU times. ``--kernels`` picks the backend
+(default: the ``GCS_KERNELS`` environment variable, else numba when it imports and the fleet
+is large enough); with numba the kernels are compiled (or loaded from numba's cache) before
+anything is timed.
 """
 
 from __future__ import annotations
@@ -47,16 +50,19 @@ from gcs.offline import simulate  # noqa: E402
 
 
 def control_step_times(sc, repeats: int, kernels=None) -> np.ndarray:
-    """Wall times (µs) of ``repeats`` control steps (reads + command), as the simulator
-    makes them, from the initial state (every step takes the full projection)."""
+    """Wall and CPU times (µs), (2, repeats), of ``repeats`` control steps (reads +
+    command), as the simulator makes them, from the initial state (every step takes the
+    full projection). The CPU time is the thread's (``time.thread_time``): on a shared
+    machine the load lengthens the wall time of a step, much less its CPU time."""
     kw = {} if kernels is None else {"kernels": kernels}  # none: an older tree, numpy only
     ctl = FormationController(sc, **kw)
     hist = History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt, **kw)
     state = np.array(sc.initial_state)
     row_class, src = ctl.edges.delay_class, ctl.edges.src
-    times = np.empty(repeats)
+    times = np.empty((2, repeats))
     for k in range(repeats):
         t = k * sc.dt
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         tau = ctl.delays.at(t)
         ages = tau.take(row_class)
@@ -65,7 +71,8 @@ def control_step_times(sc, repeats: int, kernels=None) -> np.ndarray:
         else:  # the History before read_classes (to time older trees with this script)
             reads = hist.read(ages, src)
         ctl.command(t, state, reads, t - ages, ctl.links(t))
-        times[k] = time.perf_counter() - t0
+        times[0, k] = time.perf_counter() - t0
+        times[1, k] = time.thread_time() - c0
         hist.push(state)
     return times * 1e6
 
@@ -104,9 +111,9 @@ def main() -> int:
     )
     print(
         f"{'scenario':>16} {'n':>6} {'rows':>7} {'sim s':>6} {'wall s':>11} "
-        f"{'x real time':>11} {'step us':>8} {'ctl step us':>15}"
+        f"{'x real time':>11} {'x cpu':>6} {'step us':>8} {'ctl step us':>15} {'cpu us':>7}"
     )
-    print(f"{'':>51} {'best':>11} {'best':>8} {'min / median':>15}")
+    print(f"{'':>51} {'best':>11} {'best':>6} {'best':>8} {'min / median':>15} {'median':>7}")
     rows = []
     for name, kind, dur in cases:
         if kind is None:
@@ -114,11 +121,14 @@ def main() -> int:
         else:
             sc = synthetic(kind[1], kind[0], duration=dur)
         walls = []
+        cpus = []
         for _ in range(max(1, args.repeats)):
+            c0 = time.process_time()
             r = simulate(sc, record_states=False, **({"kernels": kname} if kernels else {}))
+            cpus.append(time.process_time() - c0)
             walls.append(r.wall_time_s)
         ctl = FormationController(sc)
-        us = control_step_times(sc, 300 if sc.n <= 1000 else 40, kernels)
+        us, cpu = control_step_times(sc, 300 if sc.n <= 1000 else 40, kernels)
         wall = min(walls)
         row = {
             "name": name,
@@ -127,17 +137,20 @@ def main() -> int:
             "sim_s": dur,
             "wall_s": round(wall, 4),
             "wall_s_median": round(float(np.median(walls)), 4),
+            "cpu_s": round(min(cpus), 4),
             "step_us": round(1e6 * wall / r.steps, 2),
             "control_step_us": round(float(np.median(us)), 2),
             "control_step_min_us": round(float(us.min()), 2),
+            "control_step_cpu_us": round(float(np.median(cpu)), 2),
             "load": round(load, 2),
             "kernels": kname,
         }
         rows.append(row)
         print(
             f"{name:>16} {sc.n:>6} {row['rows']:>7} {dur:>6.0f} {wall:>11.2f} "
-            f"{dur / wall:>11.1f} {row['step_us']:>8.1f} "
-            f"{row['control_step_min_us']:>7.0f} / {row['control_step_us']:<7.0f}",
+            f"{dur / wall:>11.1f} {dur / min(cpus):>6.1f} {row['step_us']:>8.1f} "
+            f"{row['control_step_min_us']:>7.0f} / {row['control_step_us']:<7.0f} "
+            f"{row['control_step_cpu_us']:>7.0f}",
             flush=True,
         )
     if args.json is not None:

@@ -150,14 +150,23 @@ def test_history_reads_are_the_same(kind):
 
 
 @pytest.mark.parametrize(
-    ("mode", "projection"),
-    [("corrected", None), ("paper", None), ("basic", None), ("corrected", "off")],
+    ("mode", "projection", "robust"),
+    [
+        ("corrected", None, False),
+        ("paper", None, False),
+        ("basic", None, False),
+        ("corrected", "off", False),
+        ("corrected", None, True),  # the service's law: timing-robust projection (numpy)
+    ],
 )
-def test_controller_steps_are_the_same_for_random_states(mode, projection):
-    """One step of each backend from random states and reads, most vehicles projected."""
+def test_controller_steps_are_the_same_for_random_states(mode, projection, robust):
+    """Steps of each backend from random states and reads, most vehicles projected."""
     sc = synthetic(200, "random", duration=1.0)
     rng = np.random.default_rng(6)
-    a, b = (FormationController(sc, mode, projection, kernels=k) for k in (NUMPY, NUMBA))
+    a, b = (
+        FormationController(sc, mode, projection, timing_robust=robust, kernels=k)
+        for k in (NUMPY, NUMBA)
+    )
     for k in range(20):
         t = k * 0.37
         state = sc.initial_state + rng.normal(scale=[30, 30, 5, 15, 15, 3], size=(sc.n, 6))
