@@ -58,7 +58,7 @@ from gcs.core.robust import project_robust
 from gcs.core.scenario import Mode, Projection, Scenario
 
 _NO_VEL = np.zeros(3)
-_NO_FRAME = np.zeros((3, 0))
+_NO_FRAME = np.zeros((0, 3))
 PIN_MASKS = {"altitude": (0.0, 0.0, 1.0), "all": (1.0, 1.0, 1.0), "none": None}
 
 
@@ -359,21 +359,21 @@ class FormationController:
         pass (kernels.jit.consensus): the same operations in the same order."""
         ref = self.reference
         times = np.ascontiguousarray(sample_times, dtype=float)
-        frame_mode, fvel, frame_t = 0, _NO_VEL, _NO_FRAME
+        frame_mode, fvel, frame = 0, _NO_VEL, _NO_FRAME
         if self.use_frame:
             if ref.single_segment:
                 frame_mode, fvel = 1, ref.velocities[0]
-            else:
-                frame_mode, frame_t = 2, ref.frame_t(times)
+            else:  # frame() and frame_t() compute the same values
+                frame_mode, frame = 2, ref.frame(times)
         bias = np.asarray(self._bias(t, times), dtype=float).reshape(-1, 3)
         u = np.empty((self.n, 3))
         jit.consensus(
-            np.ascontiguousarray(reads.T, dtype=float),
-            self._row_offsets_t[phase.formation],
+            np.asarray(reads, dtype=float),
+            self._row_offsets[phase.formation],
             frame_mode,
             fvel,
             times,
-            frame_t,
+            frame,
             float(self.k1),
             float(self.c),
             self.edges.starts,

@@ -33,6 +33,9 @@ class History:
     long axis is the row axis; per-row interpolation weights then broadcast along the
     fast axis (about 3× faster than (E, 6) for thousands of rows). Row ``size``
     mirrors row 0, so the sample after any ring row r is at r + 1 with no second modulo.
+    With the numba backend the storage is vehicle-major, (size + 1, n, 6), and ``buf`` the
+    same component-major view of it: a compiled read of one row then touches two
+    48-byte records instead of twelve scattered values.
     """
 
     def __init__(
@@ -48,8 +51,15 @@ class History:
         self.dt = float(dt)
         self.size = int(np.ceil(horizon / dt)) + 3
         self.n = initial.shape[0]
-        self.buf = np.empty((6, self.size + 1, self.n))
-        self._flat = self.buf.reshape(6, -1)
+        if self.kernels.jit is None:
+            self.buf = np.empty((6, self.size + 1, self.n))
+            self._flat = self.buf.reshape(6, -1)
+            self._rows = None
+        else:  # vehicle-major storage: a compiled read gathers 2 × 48 contiguous bytes
+            store = np.empty((self.size + 1, self.n, 6))
+            self.buf = store.transpose(2, 0, 1)  # the same (6, size + 1, n) view
+            self._rows = store.reshape(-1, 6)
+            self._flat = None
         self.k = 0
         self.max_age = (self.size - 3) * self.dt
         # initial function for t < 0: straight-line flight (rows k = -size+1 .. 0)
@@ -116,10 +126,10 @@ class History:
             bases.append(((k - back) % size) * n)
         jit = self.kernels.jit
         if jit is not None:  # one pass over the rows, the same operations (kernels.jit)
-            out = np.empty((6, len(who)))
+            out = np.empty((len(who), 6))
             wcls = np.array(weights).T.copy()
-            jit.read_rows(self._flat, n, np.array(bases, dtype=np.intp), wcls, row_class, who, out)
-            return out.T
+            jit.read_rows(self._rows, n, np.array(bases, dtype=np.intp), wcls, row_class, who, out)
+            return out
         w = np.array(weights).T.take(row_class, axis=1)  # (4, E): θ, h01, h10, h11
         i0 = np.array(bases, dtype=np.intp).take(row_class)
         i0 += who
@@ -137,8 +147,12 @@ class History:
         return theta, base
 
     def _gather(self, i0, theta, h01, h10, h11) -> np.ndarray:
-        s0 = self._flat.take(i0, axis=1)
-        s1 = self._flat.take(i0 + self.n, axis=1)
+        if self._flat is None:  # vehicle-major storage (numba backend)
+            s0 = self._rows.take(i0, axis=0).T
+            s1 = self._rows.take(i0 + self.n, axis=0).T
+        else:
+            s0 = self._flat.take(i0, axis=1)
+            s1 = self._flat.take(i0 + self.n, axis=1)
         return _hermite_apply(s0, s1, theta, h01, h10, h11)
 
 

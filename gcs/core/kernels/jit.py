@@ -45,12 +45,13 @@ def _min(a, b):
 
 
 @numba.njit(**_JIT)
-def read_rows(flat, n, base, wcls, row_class, who, out):
-    """:meth:`gcs.core.history.History.read_classes` (its ``_gather``): out (6, E).
+def read_rows(rows, n, base, wcls, row_class, who, out):
+    """:meth:`gcs.core.history.History.read_classes` (its ``_gather``): out (E, 6).
 
-    ``flat`` (6, M) the history ring, ``base`` (C,) flat index of vehicle 0 at each
-    class's grid row, ``wcls`` (4, C) θ, h01, h10, h11 per class, ``row_class`` and
-    ``who`` (E,) each row's class and vehicle.
+    ``rows`` (M, 6) the history ring, vehicle-major (record ``k·n + i`` is vehicle i at
+    ring row k), ``base`` (C,) the record of vehicle 0 at each class's grid row, ``wcls``
+    (4, C) θ, h01, h10, h11 per class, ``row_class`` and ``who`` (E,) each row's class and
+    vehicle.
     """
     for r in range(who.shape[0]):
         k = row_class[r]
@@ -61,65 +62,55 @@ def read_rows(flat, n, base, wcls, row_class, who, out):
         h10 = wcls[2, k]
         h11 = wcls[3, k]
         for j in range(3):
-            p0 = flat[j, a]
-            v0 = flat[j + 3, a]
-            v1 = flat[j + 3, b]
-            pos = (flat[j, b] - p0) * h01 + p0
+            p0 = rows[a, j]
+            v0 = rows[a, j + 3]
+            v1 = rows[b, j + 3]
+            pos = (rows[b, j] - p0) * h01 + p0
             tan = h10 * v0
             tan += h11 * v1
-            out[j, r] = pos + tan
-            out[j + 3, r] = (v1 - v0) * th + v0
+            out[r, j] = pos + tan
+            out[r, j + 3] = (v1 - v0) * th + v0
 
 
 @numba.njit(**_JIT)
 def consensus(
-    reads_t,
-    row_off_t,
-    frame_mode,
-    fvel,
-    times,
-    frame_t,
-    k1,
-    c,
-    starts,
-    weights,
-    coupling_d,
-    vnow,
-    k3,
-    bias,
-    u,
-):
+    reads, row_off, frame_mode, fvel, times, frame, k1, c, starts, weights, coupling_d, vnow,
+    k3, bias, u,
+):  # fmt: skip
     """:func:`gcs.core.consensus.row_values_t` + :func:`consensus_command_t`: u (n, 3).
 
-    ``reads_t`` (6, E); ``row_off_t`` (3, E) the senders' formation offsets; the frame
-    added to them: ``frame_mode`` 0 none, 1 ``fvel[j]·times[r]`` (one reference segment:
-    :meth:`ReferenceTrajectory.frame_t`), 2 ``frame_t[j, r]`` (precomputed). ``starts``
-    (n,) each receiver's first row, ``weights`` (E,), ``coupling_d``, ``vnow`` (n, 3),
-    ``bias`` (1 or n, 3).
+    ``reads`` (E, 6); ``row_off`` (E, 3) the senders' formation offsets; the frame added
+    to them: ``frame_mode`` 0 none, 1 ``fvel[j]·times[r]`` (one reference segment:
+    :meth:`ReferenceTrajectory.frame`), 2 ``frame[r, j]`` (precomputed). ``starts`` (n,)
+    each receiver's first row, ``weights`` (E,), ``coupling_d``, ``vnow`` (n, 3), ``bias``
+    (1 or n, 3). Each receiver's three sums run over its rows in order, from 0.0.
     """
     n = starts.shape[0]
-    rows = reads_t.shape[1]
+    total = reads.shape[0]
     one_bias = bias.shape[0] == 1
+    acc = np.empty(3)
+    own = np.empty(3)
     for i in range(n):
         r0 = starts[i]
-        r1 = starts[i + 1] if i + 1 < n else rows
+        r1 = starts[i + 1] if i + 1 < n else total
         bi = 0 if one_bias else i
-        for j in range(3):
-            acc = 0.0
-            own = 0.0
-            for r in range(r0, r1):
-                off = row_off_t[j, r]
+        acc[:] = 0.0
+        for r in range(r0, r1):
+            w = weights[r]
+            for j in range(3):
+                off = row_off[r, j]
                 if frame_mode == 1:
                     off = off + fvel[j] * times[r]
                 elif frame_mode == 2:
-                    off = off + frame_t[j, r]
-                y = k1 * reads_t[j, r]
-                y += c * reads_t[j + 3, r]
+                    off = off + frame[r, j]
+                y = k1 * reads[r, j]
+                y += c * reads[r, j + 3]
                 y -= off * k1
                 if r == r0:
-                    own = y
-                acc += y * weights[r]
-            val = acc - own * coupling_d[i, j]
+                    own[j] = y
+                acc[j] += y * w
+        for j in range(3):
+            val = acc[j] - own[j] * coupling_d[i, j]
             val -= k3 * vnow[i, j]
             val += bias[bi, j]
             u[i, j] = val
