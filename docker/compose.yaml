@@ -13,6 +13,20 @@
 # programs (default 1, real time; they must agree, so it is one variable); DURATION,
 # mission seconds the service flies (default 150, the mission's; `inf` flies until
 # `docker compose stop`); MQTT_PORT, the broker's port on the host (default 1883).
+#
+# Profile `agents` (docs/agents.md, docs/scaling.md): the paper's protocol distributed, one
+# `gcs agent` per vehicle, the fleet split across two bridged Mosquitto brokers:
+#
+#   agents-fleet (6 SITL) ─MAVLink/UDP on its loopback─ agent-1..3 ─MQTT─ broker-a
+#                                                      agent-4..6 ─MQTT─ broker-b ═bridge═ broker-a
+#   agents-start: the retained start message (mission time 0 ten seconds ahead)
+#
+#   docker compose -f docker/compose.yaml --profile agents up --build \
+#       agents-fleet agent-1 agent-2 agent-3 agent-4 agent-5 agent-6 agents-start
+#
+# (`--profile agents up` alone also starts the central stack above, which is independent.)
+# Each agent shares the fleet container's network namespace (network_mode: service:...),
+# as a companion computer sits next to its autopilot: vehicle k is on 127.0.0.1:14540+k-1.
 name: formation
 
 x-formation-image: &formation-image
@@ -137,8 +151,120 @@ services:
         restart: true
     restart: unless-stopped
 
+  # -- profile `agents` ---------------------------------------------------------------
+  broker-a:
+    image: eclipse-mosquitto:2
+    profiles: [agents]
+    volumes:
+      - type: bind
+        source: ./agents/broker-a.conf
+        target: /mosquitto/config/mosquitto.conf
+        read_only: true
+    networks: [agents]
+    healthcheck: &broker-health
+      test: ["CMD", "mosquitto_sub", "-h", "127.0.0.1", "-p", "1883",
+             "-t", "$$SYS/broker/version", "-C", "1", "-W", "3"]
+      interval: 5s
+      timeout: 5s
+      retries: 10
+      start_period: 5s
+    restart: unless-stopped
+
+  broker-b:
+    image: eclipse-mosquitto:2
+    profiles: [agents]
+    volumes:
+      - type: bind
+        source: ./agents/broker-b.conf
+        target: /mosquitto/config/mosquitto.conf
+        read_only: true
+    networks: [agents]
+    healthcheck: *broker-health
+    depends_on:
+      broker-a:
+        condition: service_healthy
+    restart: unless-stopped
+
+  agents-fleet:
+    <<: *formation-image
+    profiles: [agents]
+    networks: [agents]
+    command: ["vehicle_sim",
+              "--mission", "/missions/paper-section4.yaml",
+              "--target", "127.0.0.1:14540",
+              "--speed", "${SPEED:-1}"]
+    volumes: &agents-mission
+      - type: bind
+        source: ../missions/paper-section4.yaml
+        target: /missions/paper-section4.yaml
+        read_only: true
+    restart: unless-stopped
+
+  agent-1: &agent
+    image: formation-consensus:local  # the project's image, without the anchor's networks:
+    init: true                        # a shared namespace (network_mode) excludes them
+    profiles: [agents]
+    network_mode: "service:agents-fleet"
+    command: ["gcs", "agent", "--mission", "/missions/paper-section4.yaml", "--vehicle", "1",
+              "--mavlink", "udpin://127.0.0.1:14540", "--mqtt", "mqtt://broker-a:1883",
+              "--fleet", "agents", "--speed", "${SPEED:-1}", "--forever"]
+    volumes: *agents-mission
+    depends_on:
+      agents-fleet:
+        condition: service_started
+      broker-a:
+        condition: service_healthy
+      broker-b:
+        condition: service_healthy
+    restart: unless-stopped
+
+  agent-2:
+    <<: *agent
+    command: ["gcs", "agent", "--mission", "/missions/paper-section4.yaml", "--vehicle", "2",
+              "--mavlink", "udpin://127.0.0.1:14541", "--mqtt", "mqtt://broker-a:1883",
+              "--fleet", "agents", "--speed", "${SPEED:-1}", "--forever"]
+
+  agent-3:
+    <<: *agent
+    command: ["gcs", "agent", "--mission", "/missions/paper-section4.yaml", "--vehicle", "3",
+              "--mavlink", "udpin://127.0.0.1:14542", "--mqtt", "mqtt://broker-a:1883",
+              "--fleet", "agents", "--speed", "${SPEED:-1}", "--forever"]
+
+  agent-4:
+    <<: *agent
+    command: ["gcs", "agent", "--mission", "/missions/paper-section4.yaml", "--vehicle", "4",
+              "--mavlink", "udpin://127.0.0.1:14543", "--mqtt", "mqtt://broker-b:1883",
+              "--fleet", "agents", "--speed", "${SPEED:-1}", "--forever"]
+
+  agent-5:
+    <<: *agent
+    command: ["gcs", "agent", "--mission", "/missions/paper-section4.yaml", "--vehicle", "5",
+              "--mavlink", "udpin://127.0.0.1:14544", "--mqtt", "mqtt://broker-b:1883",
+              "--fleet", "agents", "--speed", "${SPEED:-1}", "--forever"]
+
+  agent-6:
+    <<: *agent
+    command: ["gcs", "agent", "--mission", "/missions/paper-section4.yaml", "--vehicle", "6",
+              "--mavlink", "udpin://127.0.0.1:14545", "--mqtt", "mqtt://broker-b:1883",
+              "--fleet", "agents", "--speed", "${SPEED:-1}", "--forever"]
+
+  agents-start:                   # what `gcs serve --agents` does for a supervised fleet
+    <<: *formation-image
+    profiles: [agents]
+    networks: [agents]
+    command: ["gcs.agent.start", "--mission", "/missions/paper-section4.yaml",
+              "--mqtt", "mqtt://broker-a:1883", "--fleet", "agents",
+              "--in", "10", "--speed", "${SPEED:-1}"]
+    volumes: *agents-mission
+    depends_on:
+      broker-a:
+        condition: service_healthy
+    restart: "no"
+
 networks:
   formation:
+    driver: bridge
+  agents:                         # profile `agents`
     driver: bridge
 
 volumes:

@@ -223,3 +223,61 @@ def wait_for(pred, timeout: float, every: float = 0.5) -> bool:
             return True
         time.sleep(every)
     return False
+
+
+def near_formation_text(text: str, spread: float = 5.0, seed: int = 1, **sim) -> str:
+    """The paper's mission text started near its arrowhead: positions ± ``spread`` m
+    around the offsets at z* = 300 m, every vehicle at ζ* (50 m/s along +x, level).
+
+    Why exact velocities: the agents keep their vehicles' course until the start message
+    (seconds of process start-up under load); with one common velocity the fleet keeps its
+    shape meanwhile, so the error at takeover is the spread, whatever the start-up took.
+    ``sim`` replaces keys of ``simulation`` (``dt``, ``duration``)."""
+    import re
+
+    rng = np.random.default_rng(seed)
+    offsets = {1: (0, 0), 2: (-40, 40), 3: (-80, 80), 4: (-80, 0), 5: (-80, -80), 6: (-40, -40)}
+    rows = []
+    for k, (x, y) in offsets.items():
+        dx, dy, dz = rng.uniform(-spread, spread, 3)
+        rows.append(
+            f"    - {{id: {k}, position: [{x + dx:.2f}, {y + dy:.2f}, {300 + dz:.2f}], "
+            "speed: 50, heading_deg: 0, climb_rate: 0}"
+        )
+    block = "  vehicles:\n" + "\n".join(rows) + "\n\n"
+    text, n = re.subn(r"  vehicles:.*?\n\n", block, text, count=1, flags=re.S)
+    assert n == 1
+    for key, value in sim.items():
+        text, n = re.subn(rf"(\n  {key}: )\S+", rf"\g<1>{value}", text, count=1)
+        assert n == 1, key
+    return text
+
+
+def netem_cmd(mission: Path, fleet: str, broker_port: int, listen_port: int, *extra) -> list[str]:
+    """The agents' per-edge delays between them and the broker (gcs.agent.netem)."""
+    return [
+        sys.executable,
+        "-m",
+        "gcs.agent.netem",
+        "--mission",
+        str(mission),
+        "--fleet",
+        fleet,
+        "--broker",
+        f"127.0.0.1:{broker_port}",
+        "--listen-port",
+        str(listen_port),
+        *extra,
+    ]
+
+
+def wait_port(port: int, timeout: float = 20.0) -> bool:
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False

@@ -78,8 +78,17 @@ def interpolate(value, env: dict[str, str] | None = None):
     return _VAR.sub(sub, value)
 
 
-def load_compose() -> dict:
-    return interpolate(yaml.safe_load(COMPOSE_FILE.read_text()))
+def load_compose(profiles: tuple[str, ...] = ()) -> dict:
+    """The compose file as ``docker compose [--profile P ...]`` sees it: a service with
+    ``profiles`` is in only when one of them is given (the ``agents`` profile is checked
+    in tests/test_docker_agents.py)."""
+    data = interpolate(yaml.safe_load(COMPOSE_FILE.read_text()))
+    data["services"] = {
+        k: v
+        for k, v in data["services"].items()
+        if not v.get("profiles") or set(v["profiles"]) & set(profiles)
+    }
+    return data
 
 
 @pytest.fixture(scope="module")

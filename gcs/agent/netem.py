@@ -31,8 +31,9 @@ import sys
 from collections.abc import Hashable
 
 from fcbase.errors import FormationError
-from gcs.agent.agent import agent_clock
+from gcs.agent.agent import SCALED_EPOCH
 from gcs.core.scenario import Scenario
+from protocol.clock import ScaledClock, WallClock
 from protocol.faults import DirectionFaults
 from protocol.faultspec import DirectionSpec
 from protocol.linkemu.mqttframes import PUBLISH, Packet
@@ -101,7 +102,7 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, p
 
 
-def parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m gcs.agent.netem",
         description="Hold the agents' MQTT state messages for their mission's per-edge "
@@ -135,7 +136,11 @@ def parser() -> argparse.ArgumentParser:
 
 
 async def _run(args, sc: Scenario) -> dict:
-    clock, _ = agent_clock(args.speed)
+    # the agents' time base (UNIX s, scaled about SCALED_EPOCH at --speed X), so that
+    # --epoch-unix is a reading of it, as the agents' --start-at
+    wall = WallClock()
+    start = SCALED_EPOCH + (wall.unix() - SCALED_EPOCH) * args.speed
+    clock = ScaledClock(args.speed, wall=wall, start=start)
     proxy = mission_proxy(
         sc,
         args.fleet,
@@ -169,7 +174,7 @@ async def _run(args, sc: Scenario) -> dict:
 def main(argv: list[str] | None = None) -> int:
     from gcs.mission import load_mission
 
-    args = parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if not (math.isfinite(args.speed) and args.speed > 0):
         raise SystemExit("--speed must be a finite number > 0")

@@ -1,0 +1,87 @@
+"""``python -m gcs.agent.start``: publish a fleet's retained start message (mission time 0
+``--in`` seconds ahead on the agents' time base), for fleets of agents without a supervisor
+(the compose profile ``agents``; ``gcs serve --agents`` sends the same message).
+
+The message is ``{"t0_unix": S, "mission_tag": "xxxxxxxx"}`` on
+``formation/<fleet>/agents/start`` (retained, QoS 1; docs/agents.md); the tag is that of the
+mission file given, which must be the agents' file byte for byte.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import sys
+
+import aiomqtt
+
+from fcbase.errors import FormationError
+from fcbase.yamlsource import read_source
+from gcs.agent.agent import SCALED_EPOCH, start_topic
+from gcs.agent.payload import mission_tag
+from gcs.mission.compile import load_mission_text
+from gcs.service.mqtt import MqttSettings
+
+log = logging.getLogger("gcs.agent.start")
+
+
+def start_payload(text: str, t0: float) -> bytes:
+    return json.dumps({"t0_unix": t0, "mission_tag": f"{mission_tag(text):08x}"}).encode()
+
+
+def time_base(unix: float, speed: float) -> float:
+    """The agents' time base at UNIX time ``unix`` (scaled about SCALED_EPOCH at ``speed``)."""
+    return unix if speed == 1.0 else SCALED_EPOCH + (unix - SCALED_EPOCH) * speed
+
+
+async def publish(settings: MqttSettings, payload: bytes, attempts: int = 30) -> None:
+    """Publish the start message, retrying while the broker is not up yet (1 s apart)."""
+    for k in range(attempts):
+        try:
+            async with settings.client(f"start-{settings.fleet}", timeout=5.0) as c:
+                await c.publish(start_topic(settings.fleet), payload, qos=1, retain=True)
+                return
+        except aiomqtt.MqttError as exc:
+            if k == attempts - 1:
+                raise
+            log.warning("broker %s:%d: %s; again in 1 s", settings.host, settings.port, exc)
+            await asyncio.sleep(1.0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m gcs.agent.start", description=__doc__)
+    p.add_argument("--mission", required=True, metavar="FILE")
+    p.add_argument("--mqtt", required=True, metavar="URL")
+    p.add_argument("--fleet", default="demo", metavar="NAME")
+    p.add_argument("--in", dest="ahead", type=float, default=10.0, metavar="S")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X", help="as the agents'")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    import time
+
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if not (math.isfinite(args.ahead) and args.ahead >= 0):
+        raise SystemExit("--in must be a finite number >= 0")
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise SystemExit("--speed must be a finite number > 0")
+    try:
+        text = read_source(args.mission)
+        load_mission_text(text, args.mission)  # the agents refuse a bad file; so do we
+        settings = MqttSettings.from_url(args.mqtt, args.fleet)
+        t0 = time_base(time.time(), args.speed) + args.ahead
+        asyncio.run(publish(settings, start_payload(text, t0)))
+    except (FormationError, OSError, aiomqtt.MqttError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    log.info("fleet %s: mission time 0 at %.3f (time base)", args.fleet, t0)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
