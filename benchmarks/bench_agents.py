@@ -12,7 +12,7 @@ hosted ``--per-worker`` to a process (one asyncio loop each; N processes of a fu
 each would measure the interpreter, not the agent).
 
 The whole run goes at ``--speed X`` (sim seconds per wall second; ``auto``: what the
-machine can carry, ``min(1, budget / (N · 20 ms · rate))`` from a first guess of 20 ms of
+machine can carry, ``min(1, cores / (N · 5 ms · rate))`` from a first guess of 5 ms of
 CPU per tick, which the run then measures). Reported per size (``--json``: one object per
 size):
 
@@ -55,7 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
-GUESS_MS = 20.0
+GUESS_MS = 5.0
 
 
 def free_port_block(count: int) -> int:
@@ -364,6 +364,65 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def broker_capacity(pubs: int, subs: int, messages: int, tmp: Path) -> dict:
+    """How fast one Mosquitto relays 68-byte QoS 0 messages on this machine, driven by its
+    own C clients (``mosquitto_pub -l``, ``mosquitto_sub``) so the clients are not the
+    bottleneck a Python client would be: ``pubs`` publishers each send ``messages`` on
+    their own topic as fast as they can; ``subs`` subscribers each take every topic
+    (fan-out ``subs``). Rates are over the wall time from the first publisher's start to
+    the last subscriber's last message."""
+    port = free_port_block(1)
+    conf = tmp / "cap.conf"
+    conf.write_text(
+        f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
+        "max_queued_messages 0\nlog_type error\n"
+    )
+    broker = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stdout=subprocess.DEVNULL)
+    total = pubs * messages
+    try:
+        time.sleep(0.5)
+        sub_cmd = ["mosquitto_sub", "-p", str(port), "-t", "cap/+/state", "-C", str(total)]
+        readers = [subprocess.Popen(sub_cmd, stdout=subprocess.DEVNULL) for _ in range(subs)]
+        time.sleep(1.0)
+        line = b"x" * 67 + b"\n"  # 68 bytes on the wire, as an agent's state
+        body = line * messages
+        t0 = time.monotonic()
+        writers = [
+            subprocess.Popen(
+                ["mosquitto_pub", "-p", str(port), "-t", f"cap/{k}/state", "-l", "-q", "0"],
+                stdin=subprocess.PIPE,
+            )
+            for k in range(pubs)
+        ]
+        for w in writers:
+            w.stdin.write(body)
+            w.stdin.close()
+        for w in writers:
+            w.wait(300)
+        t_pub = time.monotonic() - t0
+        complete = 0
+        for r in readers:
+            try:
+                r.wait(max(5.0, 3 * t_pub))
+                complete += 1
+            except subprocess.TimeoutExpired:
+                r.kill()
+        wall = time.monotonic() - t0
+    finally:
+        broker.terminate()
+        broker.wait(10)
+    return {
+        "publishers": pubs,
+        "subscribers": subs,
+        "messages": total,
+        "complete_subscribers": complete,
+        "in_per_s": round(total / wall),
+        "out_per_s": round(total * complete / wall),
+        "wall_s": round(wall, 2),
+        "load_1min": round(os.getloadavg()[0], 2),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[10, 50, 100])
@@ -375,10 +434,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--startup", type=float, default=180.0, help="wall s to get flying")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--keep", metavar="DIR", help="keep the run's files (logs) in DIR")
+    p.add_argument(
+        "--broker-capacity",
+        type=int,
+        nargs=3,
+        metavar=("PUBS", "SUBS", "MSGS"),
+        help="instead: the broker's relay rate (C clients; e.g. 10 4 20000)",
+    )
     p.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         return worker_main(args.worker)
+    if args.broker_capacity:
+        with tempfile.TemporaryDirectory() as d:
+            row = broker_capacity(*args.broker_capacity, Path(d))
+        print(json.dumps(row))
+        if args.json:
+            Path(args.json).write_text(json.dumps(row, indent=1))
+        return 0
     rows = []
     d = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench-agents-"))
     d.mkdir(parents=True, exist_ok=True)

@@ -63,6 +63,11 @@ class Processes:
         return self
 
     def __exit__(self, *exc) -> None:
+        # every child told at once, then waited for: agents command HOLD on SIGTERM (a
+        # second or two each), which one after another cost a test ten seconds
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
         for name in list(self.procs):
             self.stop(name, timeout=5.0)
 
