@@ -271,7 +271,8 @@ def run_size(n: int, args, tmp: Path) -> dict:
         deadline = time.monotonic() + args.startup
         while time.monotonic() < deadline:
             st = asyncio.run(statuses(port, fleet, n, 5.0))
-            if len(st) == n and all(s.get("mode") == "flying" for s in st.values()):
+            # took the start: flying the law, or holding for a starved neighbour
+            if len(st) == n and all(s.get("mode") in ("flying", "holding") for s in st.values()):
                 break
         flying = sum(s.get("mode") == "flying" for s in st.values())
         for p, _ in workers:

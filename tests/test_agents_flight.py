@@ -77,6 +77,16 @@ def _all(obs, sc, mode):
     return len(obs.status) == sc.n and all(s.get("mode") == mode for s in obs.status.values())
 
 
+def _took_over(obs, sc):
+    """Every agent took the start and flies the mission (the law, or holding: under load a
+    starved neighbour makes an agent hold for a moment, so "all flying at once" is not
+    what to wait for)."""
+    return len(obs.status) == sc.n and all(
+        s.get("mode") in ("flying", "holding") and s.get("mission_time_s") is not None
+        for s in obs.status.values()
+    )
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path):
@@ -99,7 +109,7 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
             assert wait_for(lambda: _all(obs, sc, "engaging"), 60), obs.status
             t0 = time.time() + 1.0
             publish_start(fleet, t0, tag)
-            assert wait_for(lambda: _all(obs, sc, "flying"), 30), obs.status
+            assert wait_for(lambda: _took_over(obs, sc), 30), obs.status
             while time.time() < t0 + FLY:
                 time.sleep(1.0)
                 errors.append((time.time() - t0, obs.formation_error()))
@@ -159,7 +169,7 @@ def test_a_restarted_agent_rejoins_and_a_lost_broker_makes_every_agent_hold(tmp_
             procs.start(f"agent{k}", _agent(mission, k, base, fleet, mqtt, "--forever"))
         assert wait_for(lambda: _all(obs, sc, "engaging"), 60), obs.status
         publish_start(fleet, time.time() + 1.0, tag, port=port)
-        assert wait_for(lambda: _all(obs, sc, "flying"), 30), obs.status
+        assert wait_for(lambda: _took_over(obs, sc), 30), obs.status
 
         # vehicle 4 hears 3 (G3) and 5 (G1): 3 killed drops out of its law ...
         procs.stop("agent3", signal.SIGKILL)
@@ -167,7 +177,8 @@ def test_a_restarted_agent_rejoins_and_a_lost_broker_makes_every_agent_hold(tmp_
         # ... and the restarted agent takes over at the mission time in force, rejoins
         procs.start("agent3", _agent(mission, 3, base, fleet, mqtt, "--forever"))
         assert wait_for(lambda: 3 in obs.status[4]["neighbours_alive"], 60), obs.status[4]
-        assert wait_for(lambda: obs.status[3].get("mode") == "flying", 30), obs.status[3]
+        again = lambda: obs.status[3].get("mode") in ("flying", "holding")  # noqa: E731
+        assert wait_for(again, 30), obs.status[3]
         assert obs.status[3]["mission_time_s"] > 3.0
         assert "neighbour 3 lost" in procs.log("agent4")
         assert "neighbour 3 rejoined" in procs.log("agent4")
