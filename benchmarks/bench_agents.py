@@ -365,13 +365,23 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of process ``pid`` so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def broker_capacity(pubs: int, subs: int, messages: int, tmp: Path) -> dict:
     """How fast one Mosquitto relays 68-byte QoS 0 messages on this machine, driven by its
     own C clients (``mosquitto_pub -l``, ``mosquitto_sub``) so the clients are not the
     bottleneck a Python client would be: ``pubs`` publishers each send ``messages`` on
     their own topic as fast as they can; ``subs`` subscribers each take every topic
-    (fan-out ``subs``). Rates are over the wall time from the first publisher's start to
-    the last subscriber's last message."""
+    (fan-out ``subs``). Rates are what the subscribers received over the wall time from
+    the first publisher's start to the last subscriber's last message; QoS 0 messages the
+    publishers or the broker dropped show as ``delivered_fraction`` < 1. The C publishers
+    are slow on a loaded machine, so the rate is a floor; ``relayed_per_broker_cpu_s`` —
+    messages delivered per CPU second of the broker process — is the broker's own cost,
+    what a core of it can carry whatever drives it."""
     port = free_port_block(1)
     conf = tmp / "cap.conf"
     conf.write_text(
@@ -382,12 +392,16 @@ def broker_capacity(pubs: int, subs: int, messages: int, tmp: Path) -> dict:
     total = pubs * messages
     try:
         time.sleep(0.5)
-        sub_cmd = ["mosquitto_sub", "-p", str(port), "-t", "cap/+/state", "-C", str(total)]
-        readers = [subprocess.Popen(sub_cmd, stdout=subprocess.DEVNULL) for _ in range(subs)]
+        sub_cmd = ["mosquitto_sub", "-p", str(port), "-t", "cap/+/state"]
+        outs = [tmp / f"sub{k}.txt" for k in range(subs)]
+        readers = []
+        for f in outs:
+            with f.open("wb") as fh:
+                readers.append(subprocess.Popen(sub_cmd, stdout=fh))
         time.sleep(1.0)
         line = b"x" * 67 + b"\n"  # 68 bytes on the wire, as an agent's state
         body = line * messages
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), _proc_cpu(broker.pid)
         writers = [
             subprocess.Popen(
                 ["mosquitto_pub", "-p", str(port), "-t", f"cap/{k}/state", "-l", "-q", "0"],
@@ -400,15 +414,19 @@ def broker_capacity(pubs: int, subs: int, messages: int, tmp: Path) -> dict:
             w.stdin.close()
         for w in writers:
             w.wait(300)
-        t_pub = time.monotonic() - t0
-        complete = 0
+        # the relay is done when no subscriber's output grows for 1 s
+        sizes, t_end = None, time.monotonic()
+        while time.monotonic() - t_end < 1.0:
+            now = [f.stat().st_size for f in outs]
+            if now != sizes:
+                sizes, t_end = now, time.monotonic()
+            time.sleep(0.1)
+        broker_cpu = _proc_cpu(broker.pid) - cpu0
         for r in readers:
-            try:
-                r.wait(max(5.0, 3 * t_pub))
-                complete += 1
-            except subprocess.TimeoutExpired:
-                r.kill()
-        wall = time.monotonic() - t0
+            r.terminate()
+            r.wait(10)
+        got = [f.stat().st_size // len(line) for f in outs]
+        wall = t_end - t0
     finally:
         broker.terminate()
         broker.wait(10)
@@ -416,9 +434,11 @@ def broker_capacity(pubs: int, subs: int, messages: int, tmp: Path) -> dict:
         "publishers": pubs,
         "subscribers": subs,
         "messages": total,
-        "complete_subscribers": complete,
-        "in_per_s": round(total / wall),
-        "out_per_s": round(total * complete / wall),
+        "delivered_fraction": round(min(got) / total, 4),
+        "in_per_s": round(max(got) / wall),
+        "out_per_s": round(sum(got) / wall),
+        "broker_cpu_s": round(broker_cpu, 2),
+        "relayed_per_broker_cpu_s": round(sum(got) / broker_cpu) if broker_cpu else None,
         "wall_s": round(wall, 2),
         "load_1min": round(os.getloadavg()[0], 2),
     }
