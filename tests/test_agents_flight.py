@@ -184,16 +184,29 @@ def test_a_restarted_agent_rejoins_and_a_lost_broker_makes_every_agent_hold(tmp_
         assert "neighbour 3 rejoined" in procs.log("agent4")
         obs.close()
 
-        # the broker gone: every agent keeps course, then commands HOLD
+        # the broker gone: every agent notices, keeps course, then commands HOLD (or was
+        # holding already: under load a starved neighbour can have made it hold before)
+        logs = lambda k: procs.log(f"agent{k}")  # noqa: E731
+        mark = {k: len(logs(k)) for k in sc.vehicle_ids}
         procs.stop(f"mosquitto-{port}")
-        held = lambda: all(  # noqa: E731
-            "commanding HOLD" in procs.log(f"agent{k}") for k in sc.vehicle_ids
-        )
-        assert wait_for(held, 30), [procs.log(f"agent{k}")[-500:] for k in sc.vehicle_ids]
-        assert all("the broker lost" in procs.log(f"agent{k}") for k in sc.vehicle_ids)
+
+        def holding(k: int) -> bool:
+            after = logs(k)[mark[k] :]
+            before = logs(k)[: mark[k]]
+            return "commanding HOLD" in after or (
+                before.rfind("commanding HOLD") > before.rfind("flying the law again")
+            )
+
+        noticed = lambda: all("broker lost (" in logs(k)[mark[k] :] for k in sc.vehicle_ids)  # noqa: E731
+        assert wait_for(noticed, 30), [logs(k)[-500:] for k in sc.vehicle_ids]
+        assert wait_for(lambda: all(holding(k) for k in sc.vehicle_ids), 30), [
+            logs(k)[-500:] for k in sc.vehicle_ids
+        ]
         # back: they reconnect and fly the law again
+        mark = {k: len(logs(k)) for k in sc.vehicle_ids}
         start_broker(port, tmp_path, procs)
-        back = lambda: all(  # noqa: E731
-            "flying the law again" in procs.log(f"agent{k}") for k in sc.vehicle_ids
-        )
-        assert wait_for(back, 40), [procs.log(f"agent{k}")[-500:] for k in sc.vehicle_ids]
+
+        def back() -> bool:
+            return all("flying the law again" in logs(k)[mark[k] :] for k in sc.vehicle_ids)
+
+        assert wait_for(back, 40), [logs(k)[-500:] for k in sc.vehicle_ids]
