@@ -62,6 +62,22 @@ class TrackStore:
         self.count[i] = min(self.count[i] + 1, self.depth)
         return True
 
+    def add_many(self, rows: np.ndarray, t: np.ndarray, states: np.ndarray) -> None:
+        """Store samples of the distinct vehicles ``rows`` (k,) at times ``t`` (k,),
+        states (k, 6): as :meth:`add` one by one, with the usual case (each newer than
+        the vehicle's newest) in one vectorised shift."""
+        rows = np.asarray(rows, dtype=np.intp)
+        newer = t > self.times[rows, -1]
+        r = rows[newer]
+        if r.size:
+            self.times[r, :-1] = self.times[r, 1:]
+            self.states[r, :-1] = self.states[r, 1:]
+            self.times[r, -1] = t[newer]
+            self.states[r, -1] = states[newer]
+            self.count[r] = np.minimum(self.count[r] + 1, self.depth)
+        for k in np.flatnonzero(~newer).tolist():  # late or duplicate: rare
+            self.add(int(rows[k]), float(t[k]), states[k])
+
     def reset(self, i: int) -> None:
         """Forget vehicle i's samples (e.g. after its clock restarted)."""
         self.times[i] = -np.inf

@@ -31,6 +31,8 @@ from gcs.core.timesync import OffsetEstimator
 from gcs.service import dialect as dialects
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from gcs.service.plausibility import GateBounds
+from gcs.service.rxbatch import BatchReceiver, OnSamples
+from gcs.service.rxtable import LinkTable
 from protocol.clock import Clock
 from protocol.codec import BatchEncoder, Decoder, Encoder, frame_spans
 from protocol.dialect import Dialect, plane_reference_fields
@@ -246,6 +248,10 @@ class FleetLinks:
             raise ConfigError(f"system ids must be 1..255, got {bad[0]}")
         self.ports: list[SharedPort] = []
         self._handlers: list = []
+        self.table: LinkTable | None = None
+        self.rx: BatchReceiver | None = None
+        """The batched receive path (:mod:`gcs.service.rxbatch`), when ``open`` was given
+        ``on_samples``; None: every datagram takes the per-frame path."""
         self.clock = clock
         self.unix_time = unix_time
         self.frame = LocalFrame(*origin)
@@ -304,10 +310,14 @@ class FleetLinks:
         *,
         tlog_path: Path | None = None,
         shared_clock: bool = False,
+        on_samples: OnSamples | None = None,
     ) -> None:
         """Open every endpoint into ``inbox`` and make its link (samples gated with the
         mission's ``limits``; callbacks as :class:`VehicleLink`'s). ``shared_clock``: the
         vehicles' clock is the service's (lockstep), so their TIMESYNC offset is zero.
+        ``on_samples``: take received batches through the batched path
+        (:class:`gcs.service.rxbatch.BatchReceiver`), whose accepted samples go there
+        (``on_sample`` still gets those of the per-frame path).
         What was opened before a failure is closed by :meth:`close`."""
         if tlog_path is not None:
             self.tlog = TlogWriter(tlog_path)
@@ -315,6 +325,9 @@ class FleetLinks:
         for k, url in enumerate(self.urls):
             groups.setdefault(url, []).append(k)
         links: list[VehicleLink | None] = [None] * len(self.urls)
+        bounds = GateBounds.from_limits(limits)
+        self.table = table = LinkTable([bounds] * len(self.urls))
+        owners: list[VehicleLink | None] = []
         for src, ((kind, host, port), members) in enumerate(groups.items()):
             shared = len(members) > 1
             extra = {"buffer_bytes": SHARED_RCVBUF, "read_budget": 1024} if shared else {}
@@ -344,21 +357,36 @@ class FleetLinks:
                     self.tlog,
                     self.unix_time,
                     self._decoder(),
-                    bounds=GateBounds.from_limits(limits),
+                    bounds=bounds,
                     on_reset=on_reset,
                     on_stamp=on_stamp,
+                    table=table,
+                    row=k,
                 )
             if shared:
                 inbox.set_limit(src, max(inbox.limit, SHARED_QUEUE_PER_VEHICLE * len(members)))
                 sp = SharedPort((kind, host, port), ep, [links[k] for k in members])
                 self.ports.append(sp)
                 self._handlers.append(sp.dispatch)
+                owners.append(None)
             else:
                 self._handlers.append(links[members[0]].handle)  # type: ignore[union-attr]
+                owners.append(links[members[0]])
         self.links = [lk for lk in links if lk is not None]
         if shared_clock:
             for lk in self.links:
                 lk.timesync = SharedTimeOffset()
+        if on_samples is not None:
+            port_of: dict[int, SharedPort] = {id(p.endpoint): p for p in self.ports}
+            self.rx = BatchReceiver(
+                self.links,
+                table,
+                self._handlers,
+                [port_of.get(id(ep)) for ep in self.endpoints],
+                owners,
+                self.clock,
+                on_samples,
+            )
         log.info(
             "links: %s",
             ", ".join(
@@ -377,7 +405,11 @@ class FleetLinks:
             self._signing_state.close()
 
     def dispatch(self, batch) -> None:
-        """Hand each received datagram to its vehicle's link."""
+        """Hand each received datagram to its vehicle's link (through the batched path
+        when there is one)."""
+        if self.rx is not None:
+            self.rx.receive(batch)
+            return
         handlers = self._handlers
         for dg in batch:
             handlers[dg.source](dg)

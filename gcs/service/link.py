@@ -27,13 +27,14 @@ import numpy as np
 from fcbase.errors import LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
 from gcs.service.dialect import ReferenceAcks
+from gcs.service.gatebatch import GateRow
 from gcs.service.plausibility import (
     GateBounds,
     RebootDetector,
     StreamWatchdog,
-    TelemetryGate,
     home_plausible,
 )
+from gcs.service.rxtable import FAST_COUNTERS, LinkTable
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
 from protocol.dialect import PLANE_COMMANDS
@@ -82,6 +83,18 @@ class VehicleStatus:
     texts: list[str] = field(default_factory=list)
 
 
+def _get(name: str, kind: Callable = float) -> property:
+    """A link attribute kept in its table row: ``table.<name>[row]``."""
+
+    def get(self):
+        return kind(getattr(self.table, name)[self.row])
+
+    def put(self, value) -> None:
+        getattr(self.table, name)[self.row] = value
+
+    return property(get, put)
+
+
 class VehicleLink:
     """The service's side of vehicle ``index``'s link.
 
@@ -100,6 +113,9 @@ class VehicleLink:
         on_reset: called with ``index`` and a time t (s, service clock) when the vehicle's
             clock was re-synchronised (e.g. it rebooted): its samples later than t, if any,
             were stamped through the stale offset and must go.
+        table, row: the fleet's :class:`gcs.service.rxtable.LinkTable` and this link's
+            row in it (default: a table of its own); the batched receive path
+            (:mod:`gcs.service.rxbatch`) works on the same rows.
     """
 
     def __init__(
@@ -117,7 +133,14 @@ class VehicleLink:
         bounds: GateBounds | None = None,
         on_reset: Callable[[int, float], None] | None = None,
         on_stamp: Callable[[float], None] | None = None,
+        table: LinkTable | None = None,
+        row: int | None = None,
     ) -> None:
+        b = bounds if bounds is not None else GateBounds(v_max=150.0, vz_max=50.0)
+        if table is None:
+            table, row = LinkTable([b]), 0
+        self.table = table
+        self.row = int(index if row is None else row)
         self.index = index
         self.expected_sysid = expected_sysid
         self.endpoint = endpoint
@@ -138,15 +161,8 @@ class VehicleLink:
         """COMMAND_ACKs for no command outstanding under their (command, sysid, compid)."""
         self._ts_pending: dict[int, float] = {}
         self.other_sysid = 0
-        self.samples = 0
-        # loss estimate from the vehicle's 8-bit sequence numbers, unwrapped; robust to
-        # reordering and duplicates (a late frame fills its gap instead of opening one)
-        self._seq_max: int | None = None
-        self._seq_first = 0
-        self._seq_recent: set[int] = set()
-        self.unique_frames = 0
-        b = bounds if bounds is not None else GateBounds(v_max=150.0, vz_max=50.0)
-        self.gate = TelemetryGate(b)
+        # loss estimate from the vehicle's 8-bit sequence numbers: table.seq
+        self.gate = GateRow(table.gate, self.row)
         self.reboot = RebootDetector(b)
         self.watchdog = StreamWatchdog()
         self.on_reset = on_reset
@@ -159,19 +175,56 @@ class VehicleLink:
         self.shared = False
         """The endpoint carries other vehicles too (one UDP port for the fleet,
         :class:`gcs.service.fleet_links.SharedPort`): send to :attr:`peer` only."""
-        self._peer_seen = -math.inf
-        self.last_position_rx = -math.inf  # service time the last sample was accepted
-        self._last_good_t = -math.inf  # its sample time
         self.home_open = False  # a new home is accepted (after a reboot)
         self.home_wanted = False  # HOME_POSITION to be requested again
-        self.resync_wanted = False  # TIMESYNC at the fast rate until the clock agrees
         self.reboot_times: list[float] = []
         self.resyncs = 0
-        # position samples refused for their time since the last accepted one: the
-        # evidence a re-synchronisation needs (count, newest (boot time s, arrival))
-        self._clock_run = 0
-        self._clock_last: tuple[float, float] | None = None
         self._told: set[str] = set()
+
+    # -- the state kept in the fleet's table (row ``self.row``) -----------------------
+    samples = _get("samples", int)
+    """Position samples accepted."""
+    last_position_rx = _get("last_position_rx")
+    """Service time the last sample was accepted (s)."""
+    _last_good_t = _get("last_good_t")
+    """Its sample time (s)."""
+    _peer_seen = _get("peer_seen")
+    resync_wanted = _get("resync_wanted", bool)
+    """TIMESYNC at the fast rate until the clock agrees."""
+    _clock_run = _get("clock_run", int)
+    """Position samples refused for their time since the last accepted one: the evidence
+    a re-synchronisation needs (with ``_clock_last``, the newest (boot time s, arrival))."""
+
+    @property
+    def _clock_last(self) -> tuple[float, float] | None:
+        boot = float(self.table.clock_last_boot[self.row])
+        return None if math.isnan(boot) else (boot, float(self.table.clock_last_at[self.row]))
+
+    @_clock_last.setter
+    def _clock_last(self, value: tuple[float, float] | None) -> None:
+        self.table.clock_last_boot[self.row] = math.nan if value is None else value[0]
+        self.table.clock_last_at[self.row] = math.nan if value is None else value[1]
+
+    @property
+    def unique_frames(self) -> int:
+        """Distinct autopilot frames received (by sequence number)."""
+        return int(self.table.seq.unique[self.row])
+
+    def decode_counts(self) -> dict[str, int]:
+        """This link's decoder counters, with what the batched path decoded for it."""
+        out = self.decoder.counters.as_dict()
+        fast = self.table.counters[self.row]
+        for k, name in enumerate(FAST_COUNTERS):
+            out[name] += int(fast[k])
+        return out
+
+    def publish_placement(self) -> None:
+        """Write this link's home and clock offset into its table row (after either
+        changed), where the batched path reads them."""
+        h = self.status.home_enu
+        self.table.home_enu[self.row] = math.nan if h is None else h
+        ts = self.timesync
+        self.table.offset[self.row] = ts.offset if ts.ready else math.nan
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -244,29 +297,16 @@ class VehicleLink:
         return False
 
     def _count_seq(self, seq: int) -> None:
-        if self._seq_max is None:
-            self._seq_max = self._seq_first = seq
-            self._seq_recent = {seq}
-            self.unique_frames = 1
-            return
-        delta = ((seq - self._seq_max + 128) & 0xFF) - 128  # in [-128, 127]
-        ext = self._seq_max + delta
-        if ext in self._seq_recent or ext < self._seq_max - 200:
-            return  # a duplicate, or too late to tell
-        self._seq_recent.add(ext)
-        self.unique_frames += 1
-        if ext > self._seq_max:
-            self._seq_max = ext
-            if len(self._seq_recent) > 512:
-                floor = ext - 256
-                self._seq_recent = {e for e in self._seq_recent if e >= floor}
+        self.table.seq.count_one(self.row, seq)
 
     @property
     def lost(self) -> int:
         """Frames the vehicle sent on this link that never arrived (estimate)."""
-        if self._seq_max is None:
+        sq = self.table.seq
+        r = self.row
+        if not sq.has[r]:
             return 0
-        return max(0, self._seq_max - self._seq_first + 1 - self.unique_frames)
+        return max(0, int(sq.newest[r] - sq.first[r] + 1 - sq.unique[r]))
 
     def _dispatch(self, msg: Message, now: float) -> None:
         st = self.status
@@ -292,7 +332,10 @@ class VehicleLink:
             if msg.tc1 != 0:
                 sent = self._ts_pending.pop(msg.ts1, None)
                 if sent is not None:
-                    self._timesync_answer(sent, msg.tc1 * 1e-9, now)
+                    try:
+                        self._timesync_answer(sent, msg.tc1 * 1e-9, now)
+                    finally:
+                        self.publish_placement()
         elif isinstance(msg, CommandAck):
             # the ACK's source is the command's target: that triple names the command
             fut = self._acks.get((msg.command, msg.src_system, msg.src_component))
@@ -324,6 +367,7 @@ class VehicleLink:
             return
         st.home_lla = lla
         st.home_enu = enu
+        self.publish_placement()
         self.home_open = self.home_wanted = False
         log.info(
             "vehicle %d home %.7f, %.7f, %.3f m -> ENU %s",
@@ -390,6 +434,7 @@ class VehicleLink:
 
     def _position(self, msg: LocalPositionNed, now: float) -> None:
         st = self.status
+        self.publish_placement()
         if st.home_enu is None or not self.timesync.ready:
             return  # not yet placeable in the common frame or on the service clock
         t = self.timesync.to_local(msg.time_boot_ms * 1e-3)
@@ -401,7 +446,7 @@ class VehicleLink:
             now = max(now, self.clock.now())
         kind = self.gate.check(t, state, now)
         if kind is not None:
-            self._told_once(kind, msg, t, now)
+            self.warn_refused(kind, msg.time_boot_ms, t, now)
             if kind in ("past", "future"):
                 self.resync_wanted = True  # a clock that disagrees: check it at once
                 self._clock_run += 1
@@ -415,7 +460,8 @@ class VehicleLink:
         self.samples += 1
         self.on_sample(self.index, t, state)
 
-    def _told_once(self, kind: str, msg: LocalPositionNed, t: float, now: float) -> None:
+    def warn_refused(self, kind: str, time_boot_ms: int, t: float, now: float) -> None:
+        """Log a refused position sample, once per link and kind (the counter says the rest)."""
         if kind not in self._told:
             self._told.add(kind)
             log.warning(
@@ -423,7 +469,7 @@ class VehicleLink:
                 "counted, further ones silently)",
                 self.expected_sysid,
                 kind,
-                msg.time_boot_ms,
+                time_boot_ms,
                 t,
                 now,
             )
@@ -597,6 +643,12 @@ class LinkHealth:
         if not now - self.last[i] <= self.gap or math.isnan(self._streak[i]):
             self._streak[i] = now  # a new run of steady samples starts here
         self.last[i] = max(self.last[i], now)
+
+    def arrived_many(self, rows: np.ndarray, now: float) -> None:
+        """Samples of the distinct vehicles ``rows`` arrived at ``now``."""
+        restart = ~(now - self.last[rows] <= self.gap) | np.isnan(self._streak[rows])
+        self._streak[rows[restart]] = now
+        self.last[rows] = np.maximum(self.last[rows], now)
 
     def fresh(self, now: float) -> np.ndarray:
         """(n,) True where a sample arrived within ``lost_after`` of ``now``."""

@@ -55,8 +55,10 @@ class TickPacer:
         link_timeout: float = 2.0,
         lockstep_timeout: float = 5.0,
         tick_offset: float | None = None,
+        ingest_many: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None,
     ) -> None:
         n = tracks.n
+        self.ingest_many = ingest_many
         self.clock = clock
         self.tracks = tracks
         self.dt = dt
@@ -103,6 +105,22 @@ class TickPacer:
             heapq.heappush(self._held, (t, self._held_seq, i, state))
         else:
             self.ingest(i, t, state)
+
+    def sample_many(self, rows: np.ndarray, t: np.ndarray, states: np.ndarray) -> None:
+        """Samples of the distinct vehicles ``rows`` (k,) at times ``t``: :meth:`sample`
+        for all of them (``ingest_many(rows, t, states)`` takes them to the tracks)."""
+        if not rows.size:
+            return
+        if self.buffering:
+            for k in range(rows.size):
+                self.sample(int(rows[k]), float(t[k]), states[k])
+            return
+        self._newest_sample = max(self._newest_sample, float(t.max()))
+        self._arrived[rows] = np.maximum(self._arrived[rows], t)
+        self._sample_event.set()
+        self._gave_up[rows] = False
+        assert self.ingest_many is not None
+        self.ingest_many(rows, t, states)
 
     def release(self, upto: float) -> None:
         """Lockstep: hand the held samples taken at or before ``upto`` to the tracks."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,34 +28,76 @@ STALL_WARNING = 0.25
 default offboard-loss timeout."""
 
 
-@dataclass
-class LinkStats:
-    """Measured per-link figures (ages: arrival time − sample time, s)."""
+AGE_DEPTH = 1024
+"""Sample ages kept per link for the record's age percentiles (the newest ones)."""
 
-    samples: int = 0
-    ages: list[float] = field(default_factory=list)
-    ahead: int = 0
-    """Samples whose mapped time was after their arrival (a TIMESYNC offset error)."""
-    ahead_max_s: float = 0.0
-    """The largest such excess, s: a lower bound on the offset error."""
+
+class Arrivals:
+    """Per-link arrival figures of ``n`` links as arrays (ages: arrival − sample time, s)."""
+
+    def __init__(self, n: int, depth: int = AGE_DEPTH) -> None:
+        self.depth = depth
+        self.samples = np.zeros(n, dtype=np.int64)
+        self.ahead = np.zeros(n, dtype=np.int64)
+        """Samples whose mapped time was after their arrival (a TIMESYNC offset error)."""
+        self.ahead_max = np.zeros(n)
+        """The largest such excess, s: a lower bound on the offset error."""
+        self.ring = np.zeros((n, depth))
+
+    def arrived(self, rows: np.ndarray, t: np.ndarray, now: float) -> None:
+        """Samples of times ``t`` (k,) of the distinct links ``rows`` arrived at ``now``."""
+        age = now - np.asarray(t, dtype=float)
+        ahead = age < 0
+        if ahead.any():
+            # mapped after its own arrival: the TIMESYNC offset is off by at least -age
+            # (docs/service.md, "Clocks"); the age of a sample is never negative
+            r = rows[ahead]
+            self.ahead[r] += 1
+            self.ahead_max[r] = np.maximum(self.ahead_max[r], -age[ahead])
+            age = np.maximum(age, 0.0)
+        self.ring[rows, self.samples[rows] % self.depth] = age
+        self.samples[rows] += 1
+
+    def ages(self, row: int) -> np.ndarray:
+        """Row's newest ages (up to ``depth``), oldest first."""
+        k = int(self.samples[row])
+        if k <= self.depth:
+            return self.ring[row, :k].copy()
+        return np.roll(self.ring[row], -(k % self.depth))
+
+
+class LinkStats:
+    """Measured figures of one link: row ``row`` of ``arrivals`` (default: its own)."""
+
+    def __init__(self, arrivals: Arrivals | None = None, row: int = 0) -> None:
+        self.arrivals = arrivals if arrivals is not None else Arrivals(1)
+        self.row = row
+
+    @property
+    def samples(self) -> int:
+        return int(self.arrivals.samples[self.row])
+
+    @property
+    def ahead(self) -> int:
+        return int(self.arrivals.ahead[self.row])
+
+    @property
+    def ahead_max_s(self) -> float:
+        return float(self.arrivals.ahead_max[self.row])
+
+    @property
+    def ages(self) -> list[float]:
+        return self.arrivals.ages(self.row).tolist()
 
     def arrived(self, t: float, now: float) -> None:
         """A sample of time ``t`` arrived at ``now`` (service clock, s)."""
-        self.samples += 1
-        age = now - t
-        if age < 0:
-            # mapped after its own arrival: the TIMESYNC offset is off by at least -age
-            # (docs/service.md, "Clocks"); the age of a sample is never negative
-            self.ahead += 1
-            self.ahead_max_s = max(self.ahead_max_s, -age)
-            age = 0.0
-        self.ages.append(age)
-        if len(self.ages) > 20000:
-            del self.ages[:10000]
+        self.arrivals.arrived(np.array([self.row]), np.array([t]), now)
 
     def as_dict(self, link) -> dict:
         """The figures with ``link``'s (a :class:`gcs.service.link.VehicleLink`)."""
-        a = np.array(self.ages[-5000:]) if self.ages else np.array([math.nan])
+        a = self.arrivals.ages(self.row)
+        if not a.size:
+            a = np.array([math.nan])
         total = link.unique_frames + link.lost
         return {
             "sysid": link.expected_sysid,
@@ -74,7 +116,7 @@ class LinkStats:
             "clock_offset_error_min_s": self.ahead_max_s,
             "timesync_rtt_s": link.timesync.rtt if link.timesync.ready else None,
             "timesync_jumps": link.timesync.jumps,
-            "decode": link.decoder.counters.as_dict(),
+            "decode": link.decode_counts(),
             "rejected": link.rejected,
             "stream_rerequests": link.watchdog.requests,
             "reboots": len(link.reboot_times),
@@ -113,7 +155,8 @@ class Recorder:
         self.record_every = record_every
         self.perf_counter = perf_counter
         self.viol = ViolationCounter(limits, dt)
-        self.stats = [LinkStats() for _ in range(n)]
+        self.arrivals = Arrivals(n)
+        self.stats = [LinkStats(self.arrivals, i) for i in range(n)]
         self.events: list[dict] = []
         """Link-health changes, reboots, mission switches, lost spanning trees (mission
         or flight time ``t``)."""
@@ -133,8 +176,11 @@ class Recorder:
         self.tick_seconds: list[float] = []
         self.wall0: float | None = None
         """perf_counter at takeover (None before)."""
-        self._pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
-        self._last_sample: list[tuple[float, np.ndarray, float] | None] = [None] * n
+        self._pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        # each vehicle's newest sample in the tracks: time, state, own-clock time (NaN: none)
+        self._last_t = np.full(n, np.nan)
+        self._last_s = np.zeros((n, 6))
+        self._last_own = np.full(n, np.nan)
         self._t: list[float] = []
         self._ef: list[float] = []
         self._ev: list[float] = []
@@ -151,16 +197,36 @@ class Recorder:
         interval of the vehicle's own clock (``own``: t + its TIMESYNC offset; two samples
         mapped through different offsets are not dt apart on the service clock)."""
         own = t if own is None else own
-        prev = self._last_sample[i]
-        started = t0 is not None and prev is not None and prev[0] >= t0
-        if started and t > prev[0] and own > prev[2]:
-            self._pairs.append((prev[1], state, own - prev[2]))
-        if prev is None or t > prev[0]:
-            self._last_sample[i] = (t, state, own)
+        self.sample_many(np.array([i]), np.array([t]), np.asarray(state)[None], t0, np.array([own]))
+
+    def sample_many(
+        self,
+        rows: np.ndarray,
+        t: np.ndarray,
+        states: np.ndarray,
+        t0: float | None,
+        own: np.ndarray | None = None,
+    ) -> None:
+        """:meth:`sample` for the distinct vehicles ``rows`` (k,) at once."""
+        own = t if own is None else own
+        prev_t = self._last_t[rows]
+        if t0 is not None:
+            pair = (prev_t >= t0) & (t > prev_t) & (own > self._last_own[rows])
+            if pair.any():
+                r = rows[pair]
+                self._pairs.append(
+                    (self._last_s[r].copy(), states[pair].copy(), own[pair] - self._last_own[r])
+                )
+        newer = np.isnan(prev_t) | (t > prev_t)
+        r = rows[newer]
+        self._last_t[r] = t[newer]
+        self._last_s[r] = states[newer]
+        self._last_own[r] = own[newer]
 
     def forget(self, i: int) -> None:
         """Vehicle i's samples so far no longer pair with the next (its clock was reset)."""
-        self._last_sample[i] = None
+        self._last_t[i] = np.nan
+        self._last_own[i] = np.nan
 
     # -- ticks -------------------------------------------------------------------------
     def start_flight(self) -> None:
@@ -218,9 +284,9 @@ class Recorder:
                 self._rec_t.append(flight)
                 self._rec_s.append(st.copy())
         if self._pairs:
-            prev = np.array([p[0] for p in self._pairs])
-            nxt = np.array([p[1] for p in self._pairs])
-            dt = np.array([p[2] for p in self._pairs])
+            prev = np.concatenate([p[0] for p in self._pairs])
+            nxt = np.concatenate([p[1] for p in self._pairs])
+            dt = np.concatenate([p[2] for p in self._pairs])
             self._pairs.clear()
             self.viol.update_pairs(prev, nxt, dt)
 

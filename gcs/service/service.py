@@ -278,6 +278,7 @@ class FormationService:
             link_timeout=options.link_timeout,
             lockstep_timeout=options.lockstep_timeout,
             tick_offset=options.tick_offset,
+            ingest_many=self._ingest_many,
         )
         """When ticks run: the step grid, lockstep's waits and jitter buffer."""
         if options.lockstep and not isinstance(clock, SimClock):
@@ -341,6 +342,19 @@ class FormationService:
         self.health.arrived(i, now)
         self.rec.stats[i].arrived(t, now)
         self.pacer.sample(i, t, state)
+
+    def _on_samples(self, rows: np.ndarray, t: np.ndarray, states: np.ndarray, now: float) -> None:
+        """Accepted samples of distinct vehicles from the batched receive path
+        (:mod:`gcs.service.rxbatch`): :meth:`_on_sample` for all of them."""
+        self.health.arrived_many(rows, now)
+        self.rec.arrivals.arrived(rows, t, now)
+        self.pacer.sample_many(rows, t, states)
+
+    def _ingest_many(self, rows: np.ndarray, t: np.ndarray, states: np.ndarray) -> None:
+        self.tracks.add_many(rows, t, states)
+        off = self.fleet.table.offset[rows]  # NaN where no offset (then its own t)
+        own = np.where(np.isfinite(off), t + off, t)
+        self.rec.sample_many(rows, t, states, self.t0, own)
 
     def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
@@ -736,6 +750,7 @@ class FormationService:
                 self.pacer.stamp if opt.follow_vehicle_time else None,
                 tlog_path=None if opt.run_dir is None else Path(opt.run_dir) / "flight.tlog",
                 shared_clock=opt.lockstep,
+                on_samples=self._on_samples,
             )
             try:
                 async with asyncio.TaskGroup() as tg:

@@ -1,0 +1,253 @@
+"""The batched receive path: a drained batch of datagrams in a few numpy passes.
+
+:class:`BatchReceiver` takes what the service's inbox hands over at once and splits it:
+
+* **fast**: a datagram of one known vehicle, from the address its link is locked onto,
+  made of whole unsigned MAVLink 2 frames of that vehicle's system id, none of them a
+  message the link acts on one by one (HEARTBEAT, HOME_POSITION, TIMESYNC, COMMAND_ACK,
+  STATUSTEXT) and every LOCAL_POSITION_NED from the autopilot component. All fast
+  datagrams of a batch are framed (:func:`protocol.framebatch.walk`), CRC-checked
+  (a bad frame is counted in ``bad_crc`` and dropped, an unknown message id in
+  ``unknown_msgid``), counted for sequence-number loss (:class:`gcs.service.seqloss.SeqLoss`),
+  and their LOCAL_POSITION_NED payloads decoded into one structured array, mapped into
+  the common frame and judged by the vectorised gate (:class:`gcs.service.gatebatch.GateArray`);
+  the accepted samples go to ``on_samples`` in one call per pass.
+* **slow**: everything else goes, in arrival order, to the per-frame path
+  (:meth:`gcs.service.link.VehicleLink.handle`,
+  :meth:`gcs.service.fleet_links.SharedPort.dispatch`),
+  which applies every hostile-input rule and counts its faults by kind. So do all
+  datagrams of a vehicle that has a slow one in the same flush, so that each vehicle's
+  datagrams are still taken in their order (a HEARTBEAT that moves the address lock, a
+  HOME_POSITION or a TIMESYNC answer that changes how its next sample is placed).
+
+The two paths share each link's state (:class:`gcs.service.rxtable.LinkTable`), and give
+the same accepted samples and counters (tests/test_rxbatch.py runs both on random and
+hostile batches). Links with MAVLink signing, a tlog or a lockstep stamp hook
+(``on_stamp``) stay on the per-frame path: signature checks and replay windows are per
+frame, the tlog writes per datagram, and a stamp moves the clock between samples.
+
+Vehicles are independent here: only a vehicle's own datagrams are ordered against each
+other. The arrival time of a whole flush is one reading of the clock.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from gcs.service.plausibility import REJECT_KINDS
+from gcs.service.rxtable import FAST_COUNTERS, LinkTable
+from protocol import framebatch as fb
+from protocol.codec import BatchEncoder
+from protocol.messages import (
+    CommandAck,
+    Heartbeat,
+    HomePosition,
+    LocalPositionNed,
+    Statustext,
+    Timesync,
+)
+from protocol.udp import Datagram
+
+log = logging.getLogger("gcs.link")
+
+SLOW_IDS = np.array([m.msg_id for m in (Heartbeat, HomePosition, Timesync, CommandAck, Statustext)])
+"""Messages a link acts on one by one (the rest of the fast set it only counts)."""
+LPN_ID = LocalPositionNed.msg_id
+LPN_DTYPE = BatchEncoder(LocalPositionNed).dtype
+AUTOPILOT = 1
+_PAST, _FUTURE = REJECT_KINDS.index("past") + 1, REJECT_KINDS.index("future") + 1
+_COL = {k: i for i, k in enumerate(FAST_COUNTERS)}
+
+OnSamples = Callable[[np.ndarray, np.ndarray, np.ndarray, float], None]
+"""``on_samples(rows (k,), t (k,), states (k, 6), now)``: accepted samples of distinct
+vehicles (service clock s, ENU common frame), arrived at ``now``."""
+
+
+def _passes(rows: np.ndarray) -> list[np.ndarray]:
+    """Index sets of ``rows`` such that set j holds each row's j-th occurrence."""
+    order = np.argsort(rows, kind="stable")
+    r = rows[order]
+    firsts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+    rank = np.empty(rows.size, dtype=np.int64)
+    rank[order] = np.arange(rows.size) - np.repeat(firsts, np.diff(np.r_[firsts, rows.size]))
+    return [np.flatnonzero(rank == j) for j in range(int(rank.max()) + 1)] if rows.size else []
+
+
+class BatchReceiver:
+    """The fast path of ``links`` (fleet order; ``links[k].row == k`` in ``table``).
+
+    Args:
+        links: the fleet's links.
+        table: their shared state.
+        handlers: per inbox source, the per-frame handler of that endpoint.
+        ports: per inbox source, the :class:`gcs.service.fleet_links.SharedPort` on it,
+            or None where the source is one vehicle's own endpoint (``owners``).
+        owners: per inbox source, the link of a per-vehicle endpoint (None: shared).
+        clock: the service clock.
+        on_samples: where accepted samples go (:data:`OnSamples`).
+    """
+
+    def __init__(
+        self,
+        links: Sequence,
+        table: LinkTable,
+        handlers: Sequence[Callable[[Datagram], None]],
+        ports: Sequence,
+        owners: Sequence,
+        clock,
+        on_samples: OnSamples,
+    ) -> None:
+        self.links = list(links)
+        self.table = table
+        self.handlers = list(handlers)
+        self.ports = list(ports)
+        self.owners = list(owners)
+        self.clock = clock
+        self.on_samples = on_samples
+        self.sysids = np.array([lk.expected_sysid for lk in self.links], dtype=np.int64)
+        self.fast = [
+            lk.decoder.signing is None
+            and lk.decoder.verify_signature is None
+            and lk.tlog is None
+            and lk.on_stamp is None
+            for lk in self.links
+        ]
+        self.fast_datagrams = 0
+        self.slow_datagrams = 0
+
+    def receive(self, batch: Sequence[Datagram]) -> None:
+        """Process ``batch`` (datagrams in arrival order)."""
+        pending: list[Datagram] = []
+        rows: list[int] = []
+        mine: set[int] = set()
+        ports, owners, fast, handlers = self.ports, self.owners, self.fast, self.handlers
+        for dg in batch:
+            d = dg.data
+            lk = None
+            if len(d) >= 12 and d[0] == 0xFD:
+                port = ports[dg.source]
+                if port is not None:
+                    lk = port.by_sysid.get(d[5])
+                else:
+                    lk = owners[dg.source]
+                    if lk is not None and d[5] != lk.expected_sysid:
+                        lk = None
+            if lk is not None and fast[lk.row] and dg.addr == lk.peer:
+                pending.append(dg)
+                rows.append(lk.row)
+                mine.add(lk.row)
+                continue
+            if pending and (lk is None or lk.row in mine):
+                self._flush(pending, rows)
+                pending, rows, mine = [], [], set()
+            self.slow_datagrams += 1
+            handlers[dg.source](dg)
+        if pending:
+            self._flush(pending, rows)
+
+    def _flush(self, pending: list[Datagram], row_list: list[int]) -> None:
+        tab = self.table
+        rows = np.array(row_list, dtype=np.int64)
+        buf, starts, ends = fb.pack([dg.data for dg in pending])
+        w = fb.walk(buf, starts, ends)
+        frow = rows[w.dg]
+        other = w.sysid != self.sysids[frow]
+        # a shared port's datagram that is not whole frames of its first system may carry
+        # frames of any vehicle: the datagrams before it go first, then it, then the rest
+        mixed = ~w.ok
+        mixed[w.dg[other]] = True
+        mixed &= np.array([self.ports[dg.source] is not None for dg in pending])
+        if mixed.any():
+            k = int(np.argmax(mixed))
+            if k:
+                self._flush(pending[:k], row_list[:k])
+            self.slow_datagrams += 1
+            self.handlers[pending[k].source](pending[k])
+            if k + 1 < len(pending):
+                self._flush(pending[k + 1 :], row_list[k + 1 :])
+            return
+        now = self.clock.now()
+        n = tab.n
+        odd = other | np.isin(w.msgid, SLOW_IDS) | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+        slow = ~w.ok
+        slow[w.dg[odd]] = True
+        if slow.any():
+            slow |= np.isin(rows, rows[slow])
+            keep = ~slow[w.dg]
+            start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
+            msgid, seq, compid = w.msgid[keep], w.seq[keep], w.compid[keep]
+        else:
+            start, dgi, plen, msgid, seq, compid = w.start, w.dg, w.plen, w.msgid, w.seq, w.compid
+        frow = rows[dgi]
+        fast_dg = ~slow
+        if fast_dg.any():
+            self.fast_datagrams += int(fast_dg.sum())
+            extra = fb.crc_extras(msgid)
+            known = extra >= 0
+            good = known.copy()
+            good[known] = fb.crc_ok(buf, start[known], plen[known], extra[known])
+            cnt = tab.counters
+            cnt[:, _COL["datagrams"]] += np.bincount(rows[fast_dg], minlength=n)
+            cnt[:, _COL["bytes"]] += np.bincount(
+                rows[fast_dg], weights=(ends - starts)[fast_dg], minlength=n
+            ).astype(np.int64)
+            cnt[:, _COL["messages"]] += np.bincount(frow[good], minlength=n)
+            cnt[:, _COL["bad_crc"]] += np.bincount(frow[known & ~good], minlength=n)
+            cnt[:, _COL["unknown_msgid"]] += np.bincount(frow[~known], minlength=n)
+            tab.peer_seen[np.unique(frow[good])] = now
+            ap = good & (compid == AUTOPILOT)
+            tab.seq.count(frow[ap], seq[ap])
+            lpn = good & (msgid == LPN_ID)
+            if lpn.any():
+                rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE)
+                prow = frow[lpn]
+                for sel in _passes(prow):
+                    self._positions(prow[sel], rec[sel], now)
+        for k in np.flatnonzero(slow).tolist():
+            self.slow_datagrams += 1
+            dg = pending[k]
+            self.handlers[dg.source](dg)
+
+    def _positions(self, rows: np.ndarray, rec: np.ndarray, now: float) -> None:
+        """LOCAL_POSITION_NED samples of distinct vehicles: what
+        :meth:`gcs.service.link.VehicleLink._position` does, for all at once."""
+        tab = self.table
+        place = tab.placeable(rows)
+        if not place.all():  # not yet placeable in the common frame or on the clock
+            rows, rec = rows[place], rec[place]
+            if not rows.size:
+                return
+        boot_ms = rec["time_boot_ms"]
+        t = boot_ms.astype(np.float64) * 1e-3 - tab.offset[rows]
+        h = tab.home_enu[rows]
+        f = {k: rec[k].astype(np.float64) for k in ("x", "y", "z", "vx", "vy", "vz")}
+        # NED (north, east, down) about the home -> ENU (east, north, up) common frame
+        state = np.column_stack(
+            [h[:, 0] + f["y"], h[:, 1] + f["x"], h[:, 2] - f["z"], f["vy"], f["vx"], -f["vz"]]
+        )
+        code = tab.gate.check(rows, t, state, now)
+        ok = code == 0
+        if not ok.all():
+            bad = np.flatnonzero(~ok)
+            clock = bad[(code[bad] == _PAST) | (code[bad] == _FUTURE)]
+            rc = rows[clock]
+            tab.resync_wanted[rc] = True  # a clock that disagrees: check it at once
+            tab.clock_run[rc] += 1
+            tab.clock_last_boot[rc] = boot_ms[clock].astype(np.float64) * 1e-3
+            tab.clock_last_at[rc] = now
+            for k in bad.tolist():
+                kind = REJECT_KINDS[int(code[k]) - 1]
+                self.links[int(rows[k])].warn_refused(kind, int(boot_ms[k]), float(t[k]), now)
+            rows, t, state = rows[ok], t[ok], state[ok]
+        tab.resync_wanted[rows] = False
+        tab.clock_run[rows] = 0
+        tab.clock_last_boot[rows] = np.nan
+        tab.clock_last_at[rows] = np.nan
+        tab.last_position_rx[rows] = now
+        tab.last_good_t[rows] = np.maximum(tab.last_good_t[rows], t)
+        tab.samples[rows] += 1
+        if rows.size:
+            self.on_samples(rows, t, state, now)

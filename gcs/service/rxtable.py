@@ -1,0 +1,50 @@
+"""The receive state of a fleet's links as arrays, one row per link (pure: no I/O).
+
+Each :class:`gcs.service.link.VehicleLink` keeps the state its position intake needs
+(sequence-number loss, the telemetry gate, its clock-evidence run, the times of its last
+accepted sample, its placement in the common frame, its receive counters) in one row of
+a :class:`LinkTable` shared by the fleet. The per-frame path reads and writes its row; the
+batched path (:mod:`gcs.service.rxbatch`) works on many rows at once; both see one state,
+so a vehicle can move between them from one datagram to the next.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gcs.service.gatebatch import GateArray
+from gcs.service.plausibility import GateBounds
+from gcs.service.seqloss import SeqLoss
+
+FAST_COUNTERS = ("datagrams", "bytes", "messages", "bad_crc", "unknown_msgid")
+""":class:`protocol.codec.DecodeCounters` fields the batched path counts (per row)."""
+
+
+class LinkTable:
+    """Receive state of ``len(bounds)`` links (row k: the link of vehicle k)."""
+
+    def __init__(self, bounds: list[GateBounds]) -> None:
+        n = len(bounds)
+        self.n = n
+        self.seq = SeqLoss(n)
+        self.gate = GateArray(bounds)
+        self.resync_wanted = np.zeros(n, dtype=bool)
+        self.clock_run = np.zeros(n, dtype=np.int64)
+        self.clock_last_boot = np.full(n, np.nan)
+        """Newest position refused as far past/future: its boot time (s), NaN if none."""
+        self.clock_last_at = np.full(n, np.nan)
+        """... and its arrival (service clock, s)."""
+        self.last_position_rx = np.full(n, -np.inf)
+        self.last_good_t = np.full(n, -np.inf)
+        self.samples = np.zeros(n, dtype=np.int64)
+        self.peer_seen = np.full(n, -np.inf)
+        self.home_enu = np.full((n, 3), np.nan)
+        """Each link's home in the common frame (m), NaN until known."""
+        self.offset = np.full(n, np.nan)
+        """Each link's TIMESYNC offset (vehicle − service clock, s), NaN until known."""
+        self.counters = np.zeros((n, len(FAST_COUNTERS)), dtype=np.int64)
+        """What the batched path decoded, per row and :data:`FAST_COUNTERS` field."""
+
+    def placeable(self, rows: np.ndarray) -> np.ndarray:
+        """(k,) rows with a home and a clock offset (their samples can be mapped)."""
+        return np.isfinite(self.home_enu[rows, 0]) & np.isfinite(self.offset[rows])

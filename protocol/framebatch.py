@@ -1,0 +1,217 @@
+"""MAVLink 2 frames of many datagrams at once, with numpy (no I/O, no per-frame Python).
+
+The receive fast path of the formation service (:mod:`gcs.service.rxbatch`) hands a
+drained batch of datagrams here as one byte string and gets back arrays:
+
+* :func:`walk` follows every datagram's chain of MAVLink 2 headers in lockstep (one numpy
+  step per frame *position*, vectorised over the datagrams: a datagram of three frames
+  costs three steps for the whole batch). A datagram qualifies only if it is made of
+  whole unsigned MAVLink 2 frames end to end; anything else (garbage, a cut frame,
+  MAVLink 1, a signature or unknown incompatibility flags) is reported not ``ok``, for
+  the caller's per-frame :class:`protocol.codec.Decoder`, which counts its faults by
+  kind.
+* :func:`crc_ok` checks the CRC of all frames in one pass (see :func:`crc_rows`).
+* :func:`payload_rows` cuts the payloads of one message type into a structured array,
+  zero-extending MAVLink 2's truncated payloads (trailing zero bytes are not sent) and
+  dropping extension bytes this dialect does not know, as :class:`protocol.codec.Decoder`
+  does frame by frame.
+
+The CRC (:func:`crc_rows`) is CRC-16/MCRF4XX fed two bytes per numpy step through a
+65,536-entry table derived from :data:`protocol.crc.mcrf4xx` (a test checks it against
+pymavlink's on random frames). Rows of different lengths run in one pass: the CRC is
+linear, so each row is right-aligned behind zero bytes (which leave a zero register
+unchanged), checksummed from register 0, and the effect of the 0xFFFF seed over the
+row's own length added back from a table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as _dialect
+
+from protocol.crc import mcrf4xx
+
+__all__ = ["FrameWalk", "crc_extras", "crc_ok", "crc_rows", "payload_rows", "walk"]
+
+_STX_V2 = 0xFD
+_HDR = 10
+_PAD = _HDR + 255 + 2 + 16
+"""Zero bytes appended to a batch so that any header or payload read stays in bounds."""
+
+# one byte through the register from 0: r' = (r >> 8) ^ T8[(r ^ b) & 0xFF]
+_T8 = np.array([mcrf4xx(bytes((b,)), 0) for b in range(256)], dtype=np.uint32)
+
+
+def _table16() -> np.ndarray:
+    # two zero bytes through register x: feeding bytes (b0, b1) into register r is
+    # feeding zeros into r ^ (b0 | b1 << 8) (the CRC is linear and 16 bits wide)
+    x = np.arange(65536, dtype=np.uint32)
+    r = (x >> 8) ^ _T8[x & 0xFF]
+    r = (r >> 8) ^ _T8[r & 0xFF]
+    return r.astype(np.uint16)
+
+
+_T16 = _table16()
+_MAX_CRC_LEN = 1 + 9 + 255 + 1
+# the register that 0xFFFF becomes after k zero bytes (the seed's share of a k-byte CRC)
+_SEED = np.zeros(_MAX_CRC_LEN + 1, dtype=np.uint16)
+_r = 0xFFFF
+for _k in range(_MAX_CRC_LEN + 1):
+    _SEED[_k] = _r
+    _r = (_r >> 8) ^ int(_T8[_r & 0xFF])
+del _r, _k
+
+
+def crc_rows(rows: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """CRC-16/MCRF4XX (seed 0xFFFF) of each row's last ``length[i]`` bytes.
+
+    Args:
+        rows: (n, W) uint8, W even; row i holds its ``length[i]`` bytes right-aligned,
+            every byte before them zero.
+        length: (n,) bytes per row (<= W).
+
+    Returns:
+        (n,) uint16 checksums, as :data:`protocol.crc.mcrf4xx` computes them.
+    """
+    n, w = rows.shape
+    words = np.ascontiguousarray(rows).view("<u2")
+    r = np.zeros(n, dtype=np.uint16)
+    t = _T16
+    for j in range(w // 2):
+        r = t[r ^ words[:, j]]
+    return r ^ _SEED[length]
+
+
+@dataclass(frozen=True, slots=True)
+class FrameWalk:
+    """The frames of the ``ok`` datagrams of a batch, in batch order.
+
+    Offsets index the batch buffer (:func:`walk`'s ``buf``). ``msgid`` etc. come from the
+    headers only: nothing is verified but the framing.
+    """
+
+    ok: np.ndarray
+    """(D,) bool: the datagram is whole unsigned MAVLink 2 frames end to end."""
+    start: np.ndarray
+    """(F,) offset of each frame of an ``ok`` datagram (ordered by offset)."""
+    dg: np.ndarray
+    """(F,) index of the frame's datagram."""
+    plen: np.ndarray
+    seq: np.ndarray
+    sysid: np.ndarray
+    compid: np.ndarray
+    msgid: np.ndarray
+
+
+def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int = 64) -> FrameWalk:
+    """Follow the MAVLink 2 headers of datagrams ``buf[starts[d]:ends[d]]``.
+
+    ``buf`` must carry at least :data:`_PAD` zero bytes after the last datagram
+    (:func:`pack`). A datagram of more than ``max_frames`` frames is reported not ``ok``.
+    """
+    d = starts.shape[0]
+    pos = starts.astype(np.int64)
+    ends = ends.astype(np.int64)
+    ok = np.ones(d, dtype=bool)
+    active = pos < ends
+    ok &= active  # an empty datagram is none of ours
+    got_pos: list[np.ndarray] = []
+    got_dg: list[np.ndarray] = []
+    idx = np.arange(d)
+    for _ in range(max_frames):
+        a = idx[active]
+        if not a.size:
+            break
+        p = pos[a]
+        good = (buf[p] == _STX_V2) & (buf[p + 2] == 0) & (p + _HDR + 2 <= ends[a])
+        nxt = p + _HDR + 2 + buf[p + 1]
+        good &= nxt <= ends[a]
+        ok[a[~good]] = False
+        got_pos.append(p[good])
+        got_dg.append(a[good])
+        pos[a] = nxt
+        active[a] = good & (nxt < ends[a])
+    ok &= ~active  # more frames than max_frames
+    start = np.concatenate(got_pos) if got_pos else np.zeros(0, dtype=np.int64)
+    dgs = np.concatenate(got_dg) if got_dg else np.zeros(0, dtype=np.int64)
+    keep = ok[dgs]
+    start, dgs = start[keep], dgs[keep]
+    order = np.argsort(start, kind="stable")
+    start, dgs = start[order], dgs[order]
+    msgid = (
+        buf[start + 7].astype(np.int64)
+        | (buf[start + 8].astype(np.int64) << 8)
+        | (buf[start + 9].astype(np.int64) << 16)
+    )
+    return FrameWalk(
+        ok,
+        start,
+        dgs,
+        buf[start + 1].astype(np.int64),
+        buf[start + 4].astype(np.int64),
+        buf[start + 5].astype(np.int64),
+        buf[start + 6].astype(np.int64),
+        msgid,
+    )
+
+
+def pack(datagrams: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One padded uint8 buffer of ``datagrams`` and each one's (start, end) offsets."""
+    lens = np.fromiter((len(x) for x in datagrams), dtype=np.int64, count=len(datagrams))
+    ends = np.cumsum(lens)
+    starts = ends - lens
+    buf = np.frombuffer(b"".join(datagrams) + bytes(_PAD), dtype=np.uint8)
+    return buf, starts, ends
+
+
+_EXTRA: dict[int, int] = {}
+
+
+def crc_extras(msgid: np.ndarray) -> np.ndarray:
+    """(F,) CRC_EXTRA of each message id, -1 where this dialect does not know the id."""
+    uniq, inv = np.unique(msgid, return_inverse=True)
+    vals = []
+    for m in uniq.tolist():
+        e = _EXTRA.get(m)
+        if e is None:
+            cls = _dialect.mavlink_map.get(m)
+            e = _EXTRA[m] = -1 if cls is None else int(cls.crc_extra)
+        vals.append(e)
+    return np.asarray(vals, dtype=np.int64)[inv.reshape(-1)]
+
+
+def crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray, extra: np.ndarray) -> np.ndarray:
+    """(F,) True where the frame at ``start`` (payload ``plen`` bytes, CRC_EXTRA
+    ``extra`` >= 0) carries the right checksum."""
+    f = start.shape[0]
+    if not f:
+        return np.zeros(0, dtype=bool)
+    length = _HDR - 1 + plen + 1  # bytes 1 .. header + payload, then CRC_EXTRA
+    w = int(length.max())
+    w += w & 1
+    last = start + _HDR + plen - 1  # the last payload (or header) byte
+    col = np.arange(w - 1)
+    src = last[:, None] - (w - 2) + col[None, :]
+    keep = col[None, :] >= (w - 1 - (length - 1))[:, None]
+    rows = np.zeros((f, w), dtype=np.uint8)
+    rows[:, : w - 1] = np.where(keep, buf[np.maximum(src, 0)], 0)
+    rows[:, w - 1] = extra
+    crc = crc_rows(rows, length)
+    end = start + _HDR + plen
+    wire = buf[end].astype(np.uint16) | (buf[end + 1].astype(np.uint16) << 8)
+    return crc == wire
+
+
+def payload_rows(
+    buf: np.ndarray, start: np.ndarray, plen: np.ndarray, dtype: np.dtype
+) -> np.ndarray:
+    """The payloads of frames ``start`` as a structured array of ``dtype`` (the wire
+    layout, :meth:`protocol.codec.BatchEncoder` ``.dtype``): short payloads zero-extended,
+    extension bytes beyond ``dtype`` dropped."""
+    size = dtype.itemsize
+    col = np.arange(size)
+    raw = buf[(start + _HDR)[:, None] + col[None, :]]
+    raw[col[None, :] >= plen[:, None]] = 0
+    return np.ascontiguousarray(raw).view(dtype).reshape(-1)

@@ -1,0 +1,434 @@
+"""The batched receive path (gcs/service/rxbatch.py) against the per-frame path.
+
+Oracles: pymavlink's checksum for the batched CRC, the per-frame Decoder for framing and
+payload zero-extension, the set-based sequence estimator the links used before for
+SeqLoss, TelemetryGate for GateArray, and the whole per-frame path (VehicleLink.handle,
+SharedPort.dispatch) for BatchReceiver: the same accepted samples, in each vehicle's
+order, and the same counters, on random honest and hostile batches.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gcs.service.fleet_links import SharedPort
+from gcs.service.gatebatch import KIND_INDEX, GateArray
+from gcs.service.link import VehicleLink
+from gcs.service.plausibility import REJECT_KINDS, GateBounds, TelemetryGate
+from gcs.service.rxbatch import BatchReceiver
+from gcs.service.rxtable import LinkTable
+from gcs.service.seqloss import SeqLoss
+from protocol import framebatch as fb
+from protocol.codec import BatchEncoder, Decoder, Encoder
+from protocol.crc import mcrf4xx
+from protocol.geo import LocalFrame
+from protocol.messages import (
+    Attitude,
+    GlobalPositionInt,
+    Heartbeat,
+    HomePosition,
+    LocalPositionNed,
+    SysStatus,
+)
+from protocol.udp import Datagram
+
+# --- the batched codec ----------------------------------------------------------------
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.binary(min_size=1, max_size=300), min_size=1, max_size=40))
+def test_crc_rows_is_pymavlinks_checksum(chunks):
+    w = max(len(c) for c in chunks)
+    w += w & 1
+    rows = np.zeros((len(chunks), w), dtype=np.uint8)
+    for i, c in enumerate(chunks):
+        rows[i, w - len(c) :] = np.frombuffer(c, dtype=np.uint8)
+    got = fb.crc_rows(rows, np.array([len(c) for c in chunks]))
+    assert got.tolist() == [mcrf4xx(c) for c in chunks]
+
+
+def _frames(rng, n):
+    enc = Encoder(7, 1)
+    out = []
+    for k in range(n):
+        kind = rng.integers(4)
+        if kind == 0:  # zeros at the end: MAVLink 2 truncates the payload
+            m = LocalPositionNed(time_boot_ms=k, x=float(rng.normal()), vz=0.0)
+        elif kind == 1:
+            m = LocalPositionNed(k, *(float(v) for v in rng.normal(size=6)))
+        elif kind == 2:
+            m = Attitude(time_boot_ms=k, roll=float(rng.normal()))
+        else:
+            m = LocalPositionNed(time_boot_ms=0)  # all zeros: one payload byte
+        out.append(enc.encode(m))
+    return out
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_walk_crc_and_payloads_match_the_decoder(seed):
+    rng = np.random.default_rng(seed)
+    frames = _frames(rng, 40)
+    dgs = []
+    for _ in range(25):
+        d = b"".join(frames[j] for j in rng.integers(0, len(frames), rng.integers(1, 4)))
+        fault = rng.integers(6)
+        if fault == 1:  # a flipped byte (bad CRC, or a header that no longer frames)
+            i = int(rng.integers(len(d)))
+            d = d[:i] + bytes([d[i] ^ 0x41]) + d[i + 1 :]
+        elif fault == 2:
+            d = d[: int(rng.integers(len(d)))]
+        elif fault == 3:
+            d = d + b"\x00junk"
+        dgs.append(d)
+    buf, starts, ends = fb.pack(dgs)
+    w = fb.walk(buf, starts, ends)
+    extra = fb.crc_extras(w.msgid)
+    known = extra >= 0
+    good = known & fb.crc_ok(buf, w.start, w.plen, extra)
+    lpn = good & (w.msgid == LocalPositionNed.msg_id)
+    rec = fb.payload_rows(buf, w.start[lpn], w.plen[lpn], BatchEncoder(LocalPositionNed).dtype)
+    got = iter(rec.tolist())
+    for d, (ok, s, e) in enumerate(zip(w.ok, starts, ends, strict=True)):
+        dec = Decoder()
+        msgs = dec.decode(bytes(buf[s:e]))
+        if not ok:
+            continue  # the per-frame decoder's business
+        frames_here = w.dg == d
+        assert int((good & frames_here).sum()) == len(msgs) == dec.counters.messages
+        assert int((known & ~good & frames_here).sum()) == dec.counters.bad_crc
+        assert int((~known & frames_here).sum()) == dec.counters.unknown_msgid
+        for m in msgs:
+            if isinstance(m, LocalPositionNed):
+                want = (m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz)
+                assert next(got) == want
+
+
+def test_walk_leaves_signed_mavlink1_and_cut_datagrams_to_the_decoder():
+    f = Encoder(7, 1).encode(LocalPositionNed(time_boot_ms=1, x=1.0))
+    signed = f[:2] + b"\x01" + f[3:] + bytes(13)
+    v1 = b"\xfe" + f[1:]
+    w = fb.walk(*fb.pack([f, signed, v1, f[:-1], f + f, b""])[0:3])
+    assert w.ok.tolist() == [True, False, False, False, True, False]
+    assert w.dg.tolist() == [0, 4, 4]
+
+
+# --- sequence numbers -----------------------------------------------------------------
+
+
+class _SetOracle:
+    """The links' sequence estimator before SeqLoss (a set of unwrapped numbers)."""
+
+    def __init__(self):
+        self.max = None
+        self.first = 0
+        self.recent: set[int] = set()
+        self.unique = 0
+
+    def count(self, seq):
+        if self.max is None:
+            self.max = self.first = seq
+            self.recent = {seq}
+            self.unique = 1
+            return
+        ext = self.max + ((seq - self.max + 128) & 0xFF) - 128
+        if ext in self.recent or ext < self.max - 200:
+            return
+        self.recent.add(ext)
+        self.unique += 1
+        self.max = max(self.max, ext)
+
+    @property
+    def lost(self):
+        return 0 if self.max is None else max(0, self.max - self.first + 1 - self.unique)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_seqloss_batches_count_as_the_set_oracle(seed):
+    rng = np.random.default_rng(seed)
+    n = 4
+    oracle = [_SetOracle() for _ in range(n)]
+    batch, one = SeqLoss(n), SeqLoss(n)
+    nxt = rng.integers(0, 256, n)
+    for _ in range(30):
+        rows, seqs = [], []
+        for _ in range(int(rng.integers(1, 25))):
+            r = int(rng.integers(n))
+            mode = rng.integers(10)
+            if mode < 6:
+                nxt[r] += rng.integers(1, 4)  # in order, with gaps
+                s = nxt[r]
+            elif mode < 8:
+                s = nxt[r] - rng.integers(0, 260)  # late, duplicate or far behind
+            else:
+                s = rng.integers(0, 256)  # anything
+            rows.append(r)
+            seqs.append(int(s) & 0xFF)
+        batch.count(np.array(rows), np.array(seqs))
+        for r, s in zip(rows, seqs, strict=True):
+            oracle[r].count(s)
+            one.count_one(r, s)
+        want = [o.lost for o in oracle]
+        assert batch.lost().tolist() == want == one.lost().tolist()
+        assert batch.unique.tolist() == [o.unique for o in oracle]
+
+
+# --- the gate -------------------------------------------------------------------------
+
+B = GateBounds(v_max=30.0, vz_max=5.0, reanchor_after=4)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_gate_array_gives_telemetry_gates_verdicts(seed):
+    rng = np.random.default_rng(seed)
+    n = 5
+    ref = [TelemetryGate(B) for _ in range(n)]
+    arr = GateArray([B] * n)
+    pos = rng.normal(0, 100, (n, 3))
+    t = np.zeros(n)
+    for step in range(60):
+        now = step * 0.02
+        rows = rng.choice(n, int(rng.integers(1, n + 1)), replace=False)
+        ts = np.empty(rows.size)
+        ss = np.empty((rows.size, 6))
+        for j, r in enumerate(rows):
+            t[r] += 0.02
+            pos[r] += rng.normal(0, 0.3, 3)
+            s = np.r_[pos[r], rng.normal(0, 3, 3)]
+            tt = t[r]
+            fault = rng.integers(12)
+            if fault == 0:
+                s[rng.integers(6)] = rng.choice([np.nan, np.inf, -np.inf])
+            elif fault == 1:
+                s[:3] += rng.normal(0, 500, 3)  # a teleport (or a new track, repeated)
+            elif fault == 2:
+                s[:3] = 2e5
+            elif fault == 3:
+                tt = now + rng.choice([5.0, -50.0])  # far future or past
+            elif fault == 4:
+                s[3:] *= 100  # too fast
+            elif fault == 5:
+                tt = t[r] - 0.04  # older than the last accepted
+            elif fault == 6:
+                s = np.full(6, 3.4e38)
+            ts[j], ss[j] = tt, s
+        code = arr.check(rows, ts, ss, now)
+        for j, r in enumerate(rows):
+            want = ref[r].check(ts[j], ss[j], now)
+            assert code[j] == (0 if want is None else KIND_INDEX[want])
+        if rng.integers(20) == 0:
+            r = int(rng.integers(n))
+            ref[r].reset()
+            arr.reset(r)
+    for r in range(n):
+        assert arr.accepted[r] == ref[r].accepted and arr.reanchored[r] == ref[r].reanchored
+        for kind in REJECT_KINDS:
+            assert arr.counts[r, KIND_INDEX[kind]] == ref[r].counts[kind]
+
+
+# --- the whole path: BatchReceiver against VehicleLink.handle / SharedPort.dispatch ----
+
+
+class _Endpoint:
+    target = None
+
+    def send(self, data):
+        pass
+
+    def send_to(self, data, addr):
+        pass
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def now(self):
+        return self.t
+
+
+ORIGIN = (47.39, 8.54, 488.0)
+ADDR = ("10.0.0.1", 5000)
+OTHER = ("10.0.0.2", 5000)
+
+
+class _Fleet:
+    """Links of vehicles 1..n on one shared port, placed (home, clock offset)."""
+
+    def __init__(self, n, clock, batched):
+        self.table = LinkTable([B] * n)
+        self.got: list[tuple[int, float, tuple]] = []
+        self.links = [
+            VehicleLink(
+                k,
+                k + 1,
+                _Endpoint(),
+                Encoder(255, 190),
+                LocalFrame(*ORIGIN),
+                clock,
+                self._one,
+                table=self.table,
+                row=k,
+            )
+            for k in range(n)
+        ]
+        self.port = SharedPort(("udpin", "0.0.0.0", 1), _Endpoint(), self.links)
+        self.rx = (
+            BatchReceiver(
+                self.links, self.table, [self.port.dispatch], [self.port], [None], clock, self._many
+            )
+            if batched
+            else None
+        )
+        for lk in self.links:
+            lk.timesync.add(99.0, 99.0 + 7.0 + 0.005, 99.01)  # offset ~7 s
+            lk.publish_placement()
+            home = HomePosition(latitude=473900000 + lk.index * 100, longitude=85400000)
+            self.receive([Datagram(0, Encoder(lk.expected_sysid, 1).encode(home), ADDR)])
+
+    def _one(self, i, t, s):
+        self.got.append((i, t, tuple(s.tolist())))
+
+    def _many(self, rows, t, states, now):
+        for i, tt, s in zip(rows.tolist(), t.tolist(), states, strict=True):
+            self._one(i, tt, s)
+
+    def receive(self, batch):
+        if self.rx is None:
+            for dg in batch:
+                self.port.dispatch(dg)
+        else:
+            self.rx.receive(batch)
+
+    def figures(self):
+        per = []
+        for lk in self.links:
+            per.append(
+                (
+                    lk.samples,
+                    dict(lk.rejected),
+                    lk.gate.accepted,
+                    lk.lost,
+                    lk.unique_frames,
+                    lk.decode_counts(),
+                    lk.last_position_rx,
+                    lk.resync_wanted,
+                    lk._clock_last,
+                    lk.peer,
+                    lk.status.last_heartbeat,
+                )
+            )
+        by_vehicle = sorted(self.got, key=lambda g: g[0])  # stable: each vehicle's order
+        return per, self.port.foreign, self.port.junk, by_vehicle
+
+
+def _batches(seed, n, hostile):
+    rng = np.random.default_rng(seed)
+    enc = [Encoder(k + 1, 1) for k in range(n)]
+    pos = rng.normal(0, 50, (n, 3))
+    boot = np.full(n, 107_000)  # ~ the service clock + the offset (7 s)
+    batches = []
+    for _ in range(12):
+        batch = []
+        for _ in range(int(rng.integers(1, 3 * n))):
+            k = int(rng.integers(n))
+            boot[k] += 20
+            pos[k] += rng.normal(0, 0.2, 3)
+            lpn = dict(
+                time_boot_ms=int(boot[k]),
+                x=float(pos[k, 0]),
+                y=float(pos[k, 1]),
+                z=float(pos[k, 2]),
+                vx=float(rng.normal()),
+                vy=float(rng.normal()),
+                vz=0.0 if rng.integers(2) else float(rng.normal()),
+            )
+            addr = ADDR
+            extra = [Attitude(time_boot_ms=int(boot[k]), roll=0.1)]
+            if rng.integers(3) == 0:
+                extra.append(GlobalPositionInt(time_boot_ms=int(boot[k]), lat=1, lon=2))
+            if rng.integers(15) == 0:
+                extra.append(SysStatus())
+            if rng.integers(20) == 0:
+                extra.append(Heartbeat(type=2, autopilot=12, base_mode=129, custom_mode=6 << 16))
+            fault = int(rng.integers(20)) if hostile else 99
+            if fault == 0:
+                lpn["x"] = float(rng.choice([np.nan, np.inf, 3.4e38]))
+            elif fault == 1:
+                lpn["y"] += 5000.0  # a teleport
+            elif fault == 2:
+                lpn["time_boot_ms"] = int(boot[k]) + 60_000  # far future
+            elif fault == 3:
+                lpn["time_boot_ms"] = max(0, int(boot[k]) - 30_000)  # far past
+            elif fault == 4:
+                lpn["vx"] = 900.0
+            frames = [enc[k].encode(LocalPositionNed(**lpn))]
+            frames += [enc[k].encode(m) for m in extra]
+            rng.shuffle(frames)
+            d = b"".join(frames)
+            if fault == 5:  # a flipped payload byte: bad CRC
+                i = 10 + int(rng.integers(5))
+                d = d[:i] + bytes([d[i] ^ 0xFF]) + d[i + 1 :]
+            elif fault == 6:
+                d = d[: int(rng.integers(1, len(d)))]
+            elif fault == 7:
+                d = b"\x13\x37" + d
+            elif fault == 8:
+                addr = OTHER  # an injector on another address
+            elif fault == 9:  # another system's frame inside the vehicle's datagram
+                d += Encoder((k + 1) % n + 1, 1).encode(LocalPositionNed(time_boot_ms=5))
+            elif fault == 10:  # a position from another component
+                d += Encoder(k + 1, 42).encode(LocalPositionNed(time_boot_ms=int(boot[k])))
+            elif fault == 11:  # a system not in the fleet
+                d = Encoder(200, 1).encode(LocalPositionNed(time_boot_ms=1))
+            elif fault == 12:  # an unknown message id
+                f = bytearray(enc[k].encode(Attitude(time_boot_ms=1)))
+                f[7:10] = b"\xaa\xaa\x0f"
+                d += bytes(f)
+            elif fault == 13 and batch:  # a replayed datagram
+                batch.append(batch[int(rng.integers(len(batch)))])
+                continue
+            elif fault == 14:  # a signed-looking frame (no verifier: skipped unverified)
+                f = enc[k].encode(Attitude(time_boot_ms=1))
+                d += f[:2] + b"\x01" + f[3:] + bytes(13)
+            batch.append(Datagram(0, d, addr))
+        batches.append((batch, float(rng.uniform(0.01, 0.05))))
+    return batches
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.booleans())
+def test_batched_path_accepts_and_counts_as_the_per_frame_path(seed, hostile):
+    n = 5
+    ca, cb = _Clock(), _Clock()
+    a, b = _Fleet(n, ca, batched=False), _Fleet(n, cb, batched=True)
+    for batch, dt in _batches(seed, n, hostile):
+        ca.t += dt
+        cb.t += dt
+        a.receive(batch)
+        b.receive(batch)
+        assert a.figures() == b.figures()
+    assert b.rx.fast_datagrams > 0
+    assert sum(s[0] for s in b.figures()[0]) > 0
+
+
+def test_batched_path_sends_odd_datagrams_to_the_per_frame_path():
+    clock = _Clock()
+    f = _Fleet(3, clock, batched=True)
+    e = Encoder(2, 1)
+    f.rx.slow_datagrams = f.rx.fast_datagrams = 0
+    good = e.encode(LocalPositionNed(time_boot_ms=107_020, x=1.0))
+    hb = e.encode(Heartbeat(type=2, autopilot=12))
+    f.receive([Datagram(0, good, ADDR), Datagram(0, good + hb, ADDR)])
+    # a HEARTBEAT in the vehicle's second datagram: both of its datagrams per frame
+    assert (f.rx.fast_datagrams, f.rx.slow_datagrams) == (0, 2)
+    f.receive([Datagram(0, e.encode(LocalPositionNed(time_boot_ms=107_040, x=1.1)), ADDR)])
+    assert f.rx.fast_datagrams == 1
+    assert [g[0] for g in f.got] == [1, 1, 1]  # a repeated time: the tracks drop it
+    assert math.isclose(f.got[-1][1], 107.04 - f.links[1].timesync.offset)
