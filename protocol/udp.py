@@ -152,13 +152,16 @@ class Inbox:
             await self._event.wait()
         return self.get_nowait(max_items, per_source)
 
-    async def pump(self, handle, wake: float = 1.0) -> None:
+    async def pump(
+        self, handle, wake: float = 1.0, max_items: int = 256, per_source: int = 16
+    ) -> None:
         """Forever: hand every batch to ``handle`` (the consumer loop of the service and
-        of an agent); the wait is re-armed every ``wake`` s of wall time."""
+        of an agent); the wait is re-armed every ``wake`` s of wall time. ``max_items``,
+        ``per_source``: the batch bounds of :meth:`get`."""
         while True:
             try:
                 async with asyncio.timeout(wake):
-                    batch = await self.get()
+                    batch = await self.get(max_items, per_source)
             except TimeoutError:
                 continue
             handle(batch)

@@ -190,6 +190,7 @@ def test_gate_array_gives_telemetry_gates_verdicts(seed):
     n = 5
     ref = [TelemetryGate(B) for _ in range(n)]
     arr = GateArray([B] * n)
+    one = GateArray([B] * n)  # the per-frame path's scalar form
     pos = rng.normal(0, 100, (n, 3))
     t = np.zeros(n)
     for step in range(60):
@@ -222,14 +223,17 @@ def test_gate_array_gives_telemetry_gates_verdicts(seed):
         for j, r in enumerate(rows):
             want = ref[r].check(ts[j], ss[j], now)
             assert code[j] == (0 if want is None else KIND_INDEX[want])
+            assert one.check_one(int(r), float(ts[j]), ss[j], now) == code[j]
         if rng.integers(20) == 0:
             r = int(rng.integers(n))
             ref[r].reset()
             arr.reset(r)
+            one.reset(r)
     for r in range(n):
         assert arr.accepted[r] == ref[r].accepted and arr.reanchored[r] == ref[r].reanchored
         for kind in REJECT_KINDS:
             assert arr.counts[r, KIND_INDEX[kind]] == ref[r].counts[kind]
+    assert np.array_equal(one.counts, arr.counts) and np.array_equal(one.last_s, arr.last_s)
 
 
 # --- the whole path: BatchReceiver against VehicleLink.handle / SharedPort.dispatch ----

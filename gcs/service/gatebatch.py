@@ -9,13 +9,15 @@ runs both on random and hostile sample streams). Its state is one row per link; 
 per-frame path of :class:`gcs.service.link.VehicleLink` uses it), so both paths share
 one state.
 
-One difference in principle: horizontal norms are ``numpy.hypot`` here and ``math.hypot``
-there; the two may differ in the last bit, which decides a verdict only for a sample
-exactly on a bound (to 1e-16 relative).
+One difference in principle: horizontal norms are ``numpy.hypot`` in :meth:`GateArray.check`
+and ``math.hypot`` in ``TelemetryGate`` and :meth:`GateArray.check_one`; the two may differ
+in the last bit, which decides a verdict only for a sample exactly on a bound (to 1e-16
+relative).
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 import numpy as np
@@ -135,6 +137,56 @@ class GateArray:
         np.add.at(self.counts, (rows[bad], code[bad]), 1)
         return code
 
+    def check_one(self, row: int, t: float, state, now: float) -> int:
+        """:meth:`check` for one sample, in Python floats (the per-frame path: no numpy
+        call per sample; ``math.hypot`` as :class:`TelemetryGate`)."""
+        b = self.bounds[row]
+        x, y, z, vx, vy, vz = (float(v) for v in state)
+        code = 0
+        if not all(math.isfinite(v) for v in (t, x, y, z, vx, vy, vz)):
+            code = _NON_FINITE
+        elif math.sqrt(x * x + y * y + z * z) > b.max_range_m:
+            code = _RANGE
+        elif now - t < -b.future_s:
+            code = _FUTURE
+        elif now - t > b.past_s:
+            code = _PAST
+        elif math.hypot(vx, vy) > b.v_max + b.speed_margin or abs(vz) > b.vz_max + b.speed_margin:
+            code = _VELOCITY
+        if code:
+            self.counts[row, code] += 1
+            return code
+        s = np.array((x, y, z, vx, vy, vz))
+
+        def reach(t0: float, s0: np.ndarray) -> bool:
+            dt = abs(t - t0)
+            return (
+                math.hypot(x - s0[0], y - s0[1]) <= b.v_max * dt + b.position_margin
+                and abs(z - s0[2]) <= b.vz_max * dt + b.position_margin
+            )
+
+        last_t = float(self.last_t[row])
+        if self.has_last[row] and not reach(last_t, self.last_s[row]):
+            if self.has_cand[row] and reach(float(self.cand_t[row]), self.cand_s[row]):
+                self.chain[row] += 1
+            else:
+                self.chain[row] = 1
+            self.has_cand[row] = True
+            self.cand_t[row] = t
+            self.cand_s[row] = s
+            if self.chain[row] < b.reanchor_after:
+                self.counts[row, _TELEPORT] += 1
+                return _TELEPORT
+            self.reanchored[row] += 1
+        self.chain[row] = 0
+        self.has_cand[row] = False
+        if not self.has_last[row] or t > last_t:
+            self.has_last[row] = True
+            self.last_t[row] = t
+            self.last_s[row] = s
+        self.accepted[row] += 1
+        return 0
+
 
 class GateRow:
     """Row ``row`` of a :class:`GateArray` with :class:`TelemetryGate`'s interface."""
@@ -165,8 +217,5 @@ class GateRow:
         self.gates.reset(self.row)
 
     def check(self, t: float, state: np.ndarray, now: float) -> str | None:
-        code = self.gates.check(
-            np.array([self.row]), np.array([float(t)]), np.asarray(state, float)[None], now
-        )
-        c = int(code[0])
+        c = self.gates.check_one(self.row, float(t), state, now)
         return None if c == 0 else REJECT_KINDS[c - 1]

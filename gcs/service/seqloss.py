@@ -8,8 +8,9 @@ The rule is the one the links always used: a sequence number is unwrapped agains
 link's newest one (``delta`` in [-128, 127]); one seen before, or more than 200 behind
 the newest, is not counted (a duplicate, or too late to tell), so a late frame fills its
 gap instead of opening one, and ``lost = newest − first + 1 − unique``. The set of seen
-numbers is kept as a 512-slot ring per link: only numbers in [newest − 200, newest] are
-ever looked up, and advancing the newest clears the slots it moves over.
+numbers is kept as a 512-slot ring per link holding the unwrapped number that last took
+each slot: only numbers in [newest − 200, newest] are ever looked up, and a number is
+seen iff its slot holds it (a slot's older occupant differs from it by 512 or more).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 RING = 512
 TOO_LATE = 200
+_EMPTY = np.iinfo(np.int64).min
 
 
 class SeqLoss:
@@ -29,7 +31,7 @@ class SeqLoss:
         self.newest = np.zeros(n, dtype=np.int64)
         self.first = np.zeros(n, dtype=np.int64)
         self.unique = np.zeros(n, dtype=np.int64)
-        self.seen = np.zeros((n, RING), dtype=bool)
+        self.ring = np.full((n, RING), _EMPTY, dtype=np.int64)
 
     def lost(self) -> np.ndarray:
         """(n,) frames sent but never received (estimate; 0 before the first frame)."""
@@ -42,22 +44,19 @@ class SeqLoss:
             return
         top = int(self.newest[row])
         ext = top + ((seq - top + 128) & 0xFF) - 128
-        if ext < top - TOO_LATE or (ext <= top and self.seen[row, ext % RING]):
+        if ext < top - TOO_LATE or self.ring[row, ext % RING] == ext:
             return
         self.unique[row] += 1
-        if ext > top:
-            for e in range(top + 1, ext + 1):
-                self.seen[row, e % RING] = False
-            self.newest[row] = ext
-        self.seen[row, ext % RING] = True
+        self.newest[row] = max(top, ext)
+        self.ring[row, ext % RING] = ext
 
     def _start(self, rows: np.ndarray, seq: np.ndarray) -> None:
         self.has[rows] = True
         self.newest[rows] = seq
         self.first[rows] = seq
         self.unique[rows] = 1
-        self.seen[rows] = False
-        self.seen[rows, seq % RING] = True
+        self.ring[rows] = _EMPTY
+        self.ring[rows, seq % RING] = seq
 
     def count(self, rows: np.ndarray, seq: np.ndarray) -> None:
         """Frames in arrival order: frame k on link ``rows[k]`` with number ``seq[k]``.
@@ -85,19 +84,10 @@ class SeqLoss:
             self._start(rows[new], seq[new])
             rows, seq = rows[~new], seq[~new]
         top = self.newest[rows]
-        delta = ((seq - top + 128) & 0xFF) - 128
-        ext = top + delta
+        ext = top + ((seq - top + 128) & 0xFF) - 128
         slot = ext % RING
-        fresh = (ext >= top - TOO_LATE) & ((ext > top) | ~self.seen[rows, slot])
-        rows, ext, top, slot, delta = rows[fresh], ext[fresh], top[fresh], slot[fresh], delta[fresh]
+        fresh = (ext >= top - TOO_LATE) & (self.ring[rows, slot] != ext)
+        rows, ext, top, slot = rows[fresh], ext[fresh], top[fresh], slot[fresh]
         self.unique[rows] += 1
-        ahead = delta > 0
-        if ahead.any():
-            ra, ta, da = rows[ahead], top[ahead], delta[ahead]
-            step = np.arange(1, 128)
-            clear = step[None, :] <= da[:, None]
-            r2 = np.broadcast_to(ra[:, None], clear.shape)[clear]
-            s2 = ((ta[:, None] + step[None, :]) % RING)[clear]
-            self.seen[r2, s2] = False
-            self.newest[ra] = ext[ahead]
-        self.seen[rows, slot] = True
+        self.newest[rows] = np.maximum(top, ext)
+        self.ring[rows, slot] = ext

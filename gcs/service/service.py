@@ -374,7 +374,9 @@ class FormationService:
 
     # ------------------------------------------------------------------ tasks
     async def _receive(self, inbox: Inbox) -> None:
-        await inbox.pump(self._received)
+        # large batches: the batched receive path's fixed cost per batch is spread wider
+        # (one vehicle_sim datagram per vehicle and step: 1000 vehicles, 50,000 a second)
+        await inbox.pump(self._received, max_items=2048, per_source=512)
 
     def _received(self, batch) -> None:
         self.fleet.dispatch(batch)
