@@ -52,6 +52,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fcbase.errors import LinkTimeoutError  # noqa: E402
 from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.service.service import FormationService, ServiceOptions  # noqa: E402
 from protocol.clock import WallClock  # noqa: E402
@@ -328,9 +329,17 @@ def main() -> int:
     )
     out = []
     for n in args.sizes:
-        r = ours(
-            n, args.seconds, args.base_port, f"{args.profile}-{n}.prof" if args.profile else None
-        )
+        try:
+            r = ours(
+                n,
+                args.seconds,
+                args.base_port,
+                f"{args.profile}-{n}.prof" if args.profile else None,
+            )
+        except LinkTimeoutError as err:  # the fleet never came up (e.g. a loaded machine)
+            print(f"{n:>5}      ours failed: {str(err)[:120]}", flush=True)
+            out.append({"n": n, "error": str(err)[:500], "load": os.getloadavg()})
+            continue
         rows = [("ours", r)]
         if not args.no_baseline:
             r["baseline_pymavlink"] = baseline(n, args.seconds, args.base_port + 50)

@@ -436,3 +436,16 @@ def test_batched_path_sends_odd_datagrams_to_the_per_frame_path():
     assert f.rx.fast_datagrams == 1
     assert [g[0] for g in f.got] == [1, 1, 1]  # a repeated time: the tracks drop it
     assert math.isclose(f.got[-1][1], 107.04 - f.links[1].timesync.offset)
+
+
+def test_a_signing_link_keeps_the_per_frame_path():
+    clock = _Clock()
+    f = _Fleet(2, clock, batched=True)
+    f.links[1].decoder = Decoder(verify_signature=lambda frame, sysid, compid: True)
+    rx = BatchReceiver(
+        f.links, f.table, [f.port.dispatch], [f.port], [None], clock, f._many
+    )  # built after the decoder changed: the link's signing policy is read at set-up
+    lpn = [Encoder(k + 1, 1).encode(LocalPositionNed(time_boot_ms=107_020, x=1.0)) for k in (0, 1)]
+    rx.receive([Datagram(0, lpn[0], ADDR), Datagram(0, lpn[1], ADDR)])
+    assert (rx.fast_datagrams, rx.slow_datagrams) == (1, 1)
+    assert sorted(g[0] for g in f.got) == [0, 1]

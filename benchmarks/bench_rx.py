@@ -1,0 +1,211 @@
+"""The formation service's receive path alone, per-frame against batched, in one process.
+
+    .venv/bin/python benchmarks/bench_rx.py --sizes 250 1000 --steps 100 --json rx.json
+
+No sockets and no fleet processes (so the figure does not depend on the fleet keeping
+real time on a loaded machine): for N vehicles on ceil(N / 250) shared ports the script
+encodes what a ``vehicle_sim`` vehicle sends per 50 Hz step (LOCAL_POSITION_NED and
+GLOBAL_POSITION_INT every step, ATTITUDE at 20 Hz, HEARTBEAT and SYS_STATUS at 1 Hz, one
+datagram per vehicle and step) and feeds the same datagrams, in batches of ``--batch``,
+through
+
+* **per_frame**: :meth:`gcs.service.fleet_links.SharedPort.dispatch` per datagram (the
+  per-frame decoder, :meth:`gcs.service.link.VehicleLink.handle`, the gate per sample),
+  each accepted sample into a :class:`gcs.core.tracks.TrackStore` and the link health;
+* **batched**: :class:`gcs.service.rxbatch.BatchReceiver` per batch, the accepted samples
+  into the same stores with ``add_many`` / ``arrived_many``.
+
+The two runs alternate ``--repeats`` times; the best of each is reported as µs per
+datagram and as the share of one core that N vehicles at 50 Hz cost
+(``core_share_at_50hz``). Both runs must accept the same number of samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gcs.core.tracks import TrackStore  # noqa: E402
+from gcs.service.fleet_links import SharedPort  # noqa: E402
+from gcs.service.link import LinkHealth, VehicleLink  # noqa: E402
+from gcs.service.plausibility import GateBounds  # noqa: E402
+from gcs.service.rxbatch import BatchReceiver  # noqa: E402
+from gcs.service.rxtable import LinkTable  # noqa: E402
+from protocol.codec import Encoder  # noqa: E402
+from protocol.geo import LocalFrame  # noqa: E402
+from protocol.messages import (  # noqa: E402
+    Attitude,
+    GlobalPositionInt,
+    Heartbeat,
+    HomePosition,
+    LocalPositionNed,
+    SysStatus,
+)
+from protocol.udp import Datagram  # noqa: E402
+
+CHUNK = 250
+ADDR = ("127.0.0.1", 40000)
+BOUNDS = GateBounds(v_max=30.0, vz_max=5.0)
+
+
+class _Endpoint:
+    target = None
+
+    def send(self, data) -> None:
+        pass
+
+    def send_to(self, data, addr) -> None:
+        pass
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def now(self) -> float:
+        return self.t
+
+
+class Fleet:
+    """N links on shared ports, placed (home, clock offset 7 s), with their stores."""
+
+    def __init__(self, n: int, clock: _Clock) -> None:
+        self.table = LinkTable([BOUNDS] * n)
+        self.tracks = TrackStore(n)
+        self.health = LinkHealth(n, lost_after=2.0)
+        self.links = [
+            VehicleLink(
+                k,
+                k % CHUNK + 1,
+                _Endpoint(),
+                Encoder(255, 190),
+                LocalFrame(47.39, 8.54, 488.0),
+                clock,
+                self._one,
+                table=self.table,
+                row=k,
+            )
+            for k in range(n)
+        ]
+        chunks = [self.links[s : s + CHUNK] for s in range(0, n, CHUNK)]
+        self.ports = [
+            SharedPort(("udpin", "0.0.0.0", c), _Endpoint(), ls) for c, ls in enumerate(chunks)
+        ]
+        handlers = [p.dispatch for p in self.ports]
+        self.rx = BatchReceiver(
+            self.links,
+            self.table,
+            handlers,
+            self.ports,
+            [None] * len(self.ports),
+            clock,
+            self._many,
+        )
+        self.clock = clock
+        for lk in self.links:
+            lk.timesync.add(99.0, 106.005, 99.01)
+            lk.publish_placement()
+            home = HomePosition(latitude=473900000 + lk.index, longitude=85400000)
+            data = Encoder(lk.expected_sysid, 1).encode(home)
+            self.ports[lk.index // CHUNK].dispatch(Datagram(lk.index // CHUNK, data, ADDR))
+
+    def _one(self, i: int, t: float, s: np.ndarray) -> None:
+        self.health.arrived(i, self.clock.now())
+        self.tracks.add(i, t, s)
+
+    def _many(self, rows, t, states, now) -> None:
+        self.health.arrived_many(rows, now)
+        self.tracks.add_many(rows, t, states)
+
+
+def datagrams(n: int, steps: int) -> list[list[Datagram]]:
+    """Per step, one datagram per vehicle, as vehicle_sim sends them (module docstring)."""
+    enc = [Encoder(k % CHUNK + 1, 1) for k in range(n)]
+    rng = np.random.default_rng(1)
+    pos = rng.normal(0, 100, (n, 3))
+    out = []
+    for step in range(steps):
+        ms = 107_000 + 20 * (step + 1)
+        row = []
+        for k in range(n):
+            pos[k, 0] += 0.2
+            x, y, z = (float(v) for v in pos[k])
+            frames = [
+                enc[k].encode(LocalPositionNed(ms, x, y, z, 10.0, 0.1, 0.0)),
+                enc[k].encode(GlobalPositionInt(ms, 473900000, 85400000, 500000, 12000)),
+            ]
+            if step % 5 in (0, 2):
+                frames.append(enc[k].encode(Attitude(ms, 0.01, 0.02, 1.5)))
+            if (step + k) % 50 == 0:
+                frames.append(enc[k].encode(Heartbeat(type=2, autopilot=12, base_mode=129)))
+            if (step + k) % 50 == 25:
+                frames.append(enc[k].encode(SysStatus()))
+            row.append(Datagram(k // CHUNK, b"".join(frames), ADDR))
+        out.append(row)
+    return out
+
+
+def run(n: int, steps: list[list[Datagram]], batch: int, batched: bool) -> tuple[float, int]:
+    clock = _Clock()
+    fleet = Fleet(n, clock)
+    flat = [dg for step in steps for dg in step]
+    per_step = len(steps[0])
+    t0 = time.perf_counter()
+    for s in range(0, len(flat), batch):
+        clock.t = 100.0 + 0.02 * (s // per_step + 1)
+        chunk = flat[s : s + batch]
+        if batched:
+            fleet.rx.receive(chunk)
+        else:
+            for dg in chunk:
+                fleet.ports[dg.source].dispatch(dg)
+    took = time.perf_counter() - t0
+    return took / len(flat), int(fleet.table.samples.sum())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[250, 1000])
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--batch", type=int, default=512)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    out = []
+    print(f"{'N':>5} {'path':>9} {'us/datagram':>11} {'core share at 50 Hz':>19} {'samples':>8}")
+    for n in args.sizes:
+        steps = datagrams(n, args.steps)
+        best = {"per_frame": np.inf, "batched": np.inf}
+        got = {}
+        for _ in range(args.repeats):
+            for name in ("per_frame", "batched"):
+                us, samples = run(n, steps, args.batch, name == "batched")
+                best[name] = min(best[name], us)
+                got[name] = samples
+        if got["per_frame"] != got["batched"]:
+            raise SystemExit(f"the paths accepted different samples: {got}")
+        r = {"n": n, "batch": args.batch, "samples": got["batched"], "load": os.getloadavg()}
+        for name, us in best.items():
+            r[name] = {"us_per_datagram": 1e6 * us, "core_share_at_50hz": us * n * 50}
+            print(f"{n:>5} {name:>9} {1e6 * us:>11.1f} {100 * us * n * 50:>18.0f}% {got[name]:>8}")
+        r["speedup"] = best["per_frame"] / best["batched"]
+        print(f"{n:>5} speed-up {r['speedup']:.1f}x (1-minute load {r['load'][0]:.1f})")
+        out.append(r)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
