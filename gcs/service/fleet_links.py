@@ -32,7 +32,7 @@ from gcs.service import dialect as dialects
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from gcs.service.plausibility import GateBounds
 from gcs.service.rxbatch import BatchReceiver, OnSamples
-from gcs.service.rxtable import LinkTable
+from gcs.service.rxtable import DIALECTS, LinkTable
 from protocol.clock import Clock
 from protocol.codec import BatchEncoder, Decoder, Encoder, frame_spans
 from protocol.dialect import Dialect, plane_reference_fields
@@ -417,9 +417,8 @@ class FleetLinks:
     # -- what the links know -----------------------------------------------------------
     def home_up(self) -> np.ndarray:
         """Each vehicle's home height in the common frame (n,), NaN where unknown."""
-        return np.array(
-            [np.nan if lk.status.home_enu is None else lk.status.home_enu[2] for lk in self.links]
-        )
+        assert self.table is not None
+        return self.table.home_enu[:, 2].copy()  # published by each link on a new home
 
     def ready(self, fresh: np.ndarray) -> np.ndarray:
         """(n,) links with a home, a clock offset and (``fresh``) steady telemetry."""
@@ -434,6 +433,25 @@ class FleetLinks:
         """Vehicle i reports the mode it follows the service in (PX4 OFFBOARD, ArduPilot
         GUIDED; :mod:`gcs.service.dialect`)."""
         return dialects.engaged(self.links[i].status)
+
+    def offboard_mask(self) -> np.ndarray:
+        """(n,) :meth:`offboard` of every vehicle (as their last HEARTBEATs say)."""
+        assert self.table is not None
+        return self.table.engaged.copy()
+
+    def _split(self, idx: np.ndarray) -> dict[Dialect, np.ndarray]:
+        """:func:`gcs.service.dialect.split` from the links' table (no per-vehicle call)."""
+        assert self.table is not None
+        by = self.table.dialect[idx]
+        return {d: idx[by == j] for j, d in enumerate(DIALECTS) if (by == j).any()}
+
+    def _send_rows(self, batch, rows: np.ndarray) -> None:
+        """Frame j of ``batch`` to vehicle ``rows[j]`` (one bytes slice per vehicle)."""
+        blob = batch.data.tobytes()
+        w = batch.data.shape[1]
+        links = self.links
+        for j, (i, n) in enumerate(zip(rows.tolist(), batch.length.tolist(), strict=True)):
+            links[i].send_frame(blob[j * w : j * w + n])
 
     def signing_problem(self, i: int) -> str | None:
         """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
@@ -474,7 +492,7 @@ class FleetLinks:
         climb rates, m/s up, for ArduCopter)."""
         if not idx.size:
             return
-        groups = dialects.split(self.links, idx)
+        groups = self._split(idx)
         px4 = groups.pop(Dialect.PX4, None)
         if groups:
             self._send_ardupilot(stamp_s, refs, idx, home_up, climb_up, groups)
@@ -507,8 +525,7 @@ class FleetLinks:
             n=idx.size,
             channels=idx,
         )
-        for j, i in enumerate(idx.tolist()):
-            self.links[i].send_frame(batch.frame(j))
+        self._send_rows(batch, idx)
 
     def _send_ardupilot(self, stamp_s, refs, idx, home_up, climb_up, groups) -> None:
         """ArduCopter velocity setpoints and ArduPlane GUIDED_CHANGE_* commands for the
@@ -536,8 +553,7 @@ class FleetLinks:
                 n=copters.size,
                 channels=copters,
             )
-            for j, i in enumerate(copters.tolist()):
-                self.links[i].send_frame(batch.frame(j))
+            self._send_rows(batch, copters)
         planes = groups.get(Dialect.ARDUPLANE)
         if planes is not None:
             fields = plane_reference_fields(

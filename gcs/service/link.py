@@ -26,6 +26,7 @@ import numpy as np
 
 from fcbase.errors import LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
+from gcs.service import dialect as dialects
 from gcs.service.dialect import ReferenceAcks
 from gcs.service.gatebatch import GateRow
 from gcs.service.plausibility import (
@@ -34,7 +35,7 @@ from gcs.service.plausibility import (
     StreamWatchdog,
     home_plausible,
 )
-from gcs.service.rxtable import FAST_COUNTERS, LinkTable
+from gcs.service.rxtable import DIALECTS, FAST_COUNTERS, LinkTable
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
 from protocol.dialect import PLANE_COMMANDS
@@ -318,6 +319,9 @@ class VehicleLink:
             st.mode = decode_custom_mode(msg.custom_mode)
             st.autopilot, st.mav_type, st.custom_mode = msg.autopilot, msg.type, msg.custom_mode
             st.armed = bool(msg.base_mode & ARMED_FLAG)
+            # for the tick's vectorised dialect split and engage check (FleetLinks)
+            self.table.dialect[self.row] = DIALECTS.index(dialects.dialect(st))
+            self.table.engaged[self.row] = dialects.engaged(st)
         elif isinstance(msg, LocalPositionNed):
             if msg.src_component != AUTOPILOT_COMPID:
                 self._refuse("compid", f"position from component {msg.src_component}")

@@ -15,6 +15,10 @@ import numpy as np
 from gcs.service.gatebatch import GateArray
 from gcs.service.plausibility import GateBounds
 from gcs.service.seqloss import SeqLoss
+from protocol.dialect import Dialect
+
+DIALECTS = tuple(Dialect)
+"""Dialect codes of :attr:`LinkTable.dialect` (index into this tuple)."""
 
 FAST_COUNTERS = ("datagrams", "bytes", "messages", "bad_crc", "unknown_msgid")
 """:class:`protocol.codec.DecodeCounters` fields the batched path counts (per row)."""
@@ -42,6 +46,10 @@ class LinkTable:
         """Each link's home in the common frame (m), NaN until known."""
         self.offset = np.full(n, np.nan)
         """Each link's TIMESYNC offset (vehicle − service clock, s), NaN until known."""
+        self.dialect = np.full(n, DIALECTS.index(Dialect.PX4), dtype=np.int64)
+        """Each vehicle's dialect as its last autopilot HEARTBEAT says (PX4 before one)."""
+        self.engaged = np.zeros(n, dtype=bool)
+        """... and whether it reports the mode it follows the service in."""
         self.counters = np.zeros((n, len(FAST_COUNTERS)), dtype=np.int64)
         """What the batched path decoded, per row and :data:`FAST_COUNTERS` field."""
 

@@ -422,15 +422,18 @@ class FormationService:
         self.fleet.send_setpoints(
             t + self.pacer.stamp_lead, refs, idx, home_up, vertical, climb_rate, climb_up
         )
-        for i in idx.tolist() if engage else ():
-            offboard = self.fleet.offboard(i)
-            # a vehicle that left OFFBOARD during the mission: a failsafe
-            self.rec.offboard_losses += int(
-                self.engaged[i] and not offboard and self.t0 is not None and not self.held
-            )
-            self.engaged[i] = offboard
+        if not engage:
+            return
+        offboard = self.fleet.offboard_mask()[idx]
+        # a vehicle that left OFFBOARD during the mission: a failsafe
+        if self.t0 is not None and not self.held:
+            self.rec.offboard_losses += int((self.engaged[idx] & ~offboard).sum())
+        self.engaged[idx] = offboard
+        if self.held or not (opt.reengage or self.t0 is None):
+            return
+        for i in idx[~offboard].tolist():
             busy = i in self._engaging and not self._engaging[i].done()
-            if not offboard and not busy and not self.held and (opt.reengage or self.t0 is None):
+            if not busy:
                 assert self._tg is not None
                 self._engaging[i] = self._tg.create_task(self.fleet.engage(i), name=f"engage-{i}")
 
