@@ -12,6 +12,12 @@ only from the expected system id's autopilot component, passes every position sa
 through a :class:`~gcs.service.plausibility.TelemetryGate`, accepts a changed home only
 after a detected reboot, and re-synchronises (TIMESYNC offset, track) when the vehicle's
 boot clock restarts. Refusals are counted per kind in ``rejected``.
+
+The receive state of the position intake (sequence loss, the gate, the clock-evidence run,
+the last accepted sample's times, home and clock offset) lives in the link's row of the
+fleet's :class:`gcs.service.rxtable.LinkTable`, which the batched path
+(:mod:`gcs.service.rxbatch`) works on for many links at once; :meth:`VehicleLink.handle` is
+the per-frame path, and the one every odd datagram takes.
 """
 
 from __future__ import annotations
