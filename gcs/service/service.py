@@ -278,6 +278,7 @@ class FormationService:
             link_timeout=options.link_timeout,
             lockstep_timeout=options.lockstep_timeout,
             tick_offset=options.tick_offset,
+            ingest_many=self._ingest_many,
         )
         """When ticks run: the step grid, lockstep's waits and jitter buffer."""
         if options.lockstep and not isinstance(clock, SimClock):
@@ -342,6 +343,19 @@ class FormationService:
         self.rec.stats[i].arrived(t, now)
         self.pacer.sample(i, t, state)
 
+    def _on_samples(self, rows: np.ndarray, t: np.ndarray, states: np.ndarray, now: float) -> None:
+        """Accepted samples of distinct vehicles from the batched receive path
+        (:mod:`gcs.service.rxbatch`): :meth:`_on_sample` for all of them."""
+        self.health.arrived_many(rows, now)
+        self.rec.arrivals.arrived(rows, t, now)
+        self.pacer.sample_many(rows, t, states)
+
+    def _ingest_many(self, rows: np.ndarray, t: np.ndarray, states: np.ndarray) -> None:
+        self.tracks.add_many(rows, t, states)
+        off = self.fleet.table.offset[rows]  # NaN where no offset (then its own t)
+        own = np.where(np.isfinite(off), t + off, t)
+        self.rec.sample_many(rows, t, states, self.t0, own)
+
     def _ingest(self, i: int, t: float, state: np.ndarray) -> None:
         self.tracks.add(i, t, state)
         # realised rates over the vehicle's own sample interval (its clock, t + offset):
@@ -360,7 +374,9 @@ class FormationService:
 
     # ------------------------------------------------------------------ tasks
     async def _receive(self, inbox: Inbox) -> None:
-        await inbox.pump(self._received)
+        # large batches: the batched receive path's fixed cost per batch is spread wider
+        # (one vehicle_sim datagram per vehicle and step: 1000 vehicles, 50,000 a second)
+        await inbox.pump(self._received, max_items=2048, per_source=512)
 
     def _received(self, batch) -> None:
         self.fleet.dispatch(batch)
@@ -406,15 +422,18 @@ class FormationService:
         self.fleet.send_setpoints(
             t + self.pacer.stamp_lead, refs, idx, home_up, vertical, climb_rate, climb_up
         )
-        for i in idx.tolist() if engage else ():
-            offboard = self.fleet.offboard(i)
-            # a vehicle that left OFFBOARD during the mission: a failsafe
-            self.rec.offboard_losses += int(
-                self.engaged[i] and not offboard and self.t0 is not None and not self.held
-            )
-            self.engaged[i] = offboard
+        if not engage:
+            return
+        offboard = self.fleet.offboard_mask()[idx]
+        # a vehicle that left OFFBOARD during the mission: a failsafe
+        if self.t0 is not None and not self.held:
+            self.rec.offboard_losses += int((self.engaged[idx] & ~offboard).sum())
+        self.engaged[idx] = offboard
+        if self.held or not (opt.reengage or self.t0 is None):
+            return
+        for i in idx[~offboard].tolist():
             busy = i in self._engaging and not self._engaging[i].done()
-            if not offboard and not busy and not self.held and (opt.reengage or self.t0 is None):
+            if not busy:
                 assert self._tg is not None
                 self._engaging[i] = self._tg.create_task(self.fleet.engage(i), name=f"engage-{i}")
 
@@ -736,6 +755,7 @@ class FormationService:
                 self.pacer.stamp if opt.follow_vehicle_time else None,
                 tlog_path=None if opt.run_dir is None else Path(opt.run_dir) / "flight.tlog",
                 shared_clock=opt.lockstep,
+                on_samples=self._on_samples,
             )
             try:
                 async with asyncio.TaskGroup() as tg:
