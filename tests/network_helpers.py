@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import copy
+import functools
 import socket
 from dataclasses import replace
 
@@ -40,8 +42,21 @@ def free_port_block(count: int) -> int:
     raise RuntimeError("no free port block")
 
 
-def section4() -> Scenario:
+@functools.cache
+def _section4_loaded() -> Scenario:
     return load_mission(MISSIONS / "paper-section4.yaml")
+
+
+def section4() -> Scenario:
+    """The paper's mission, loaded once per test process and handed out as a deep copy.
+
+    Loading runs the mission's safety checks, whose stability verdict (the switching
+    cycle's monodromy eigenvalues) costs about a second on a quiet machine and several on a
+    loaded one; some 40 tests per run fly this one file and none of them tests the loader
+    (tests/test_mission_loader.py and tests/test_mission_safety.py load the file
+    themselves). The copy keeps a test that changes an array in place from changing the
+    next test's mission."""
+    return copy.deepcopy(_section4_loaded())
 
 
 def near_formation(sc: Scenario, spread: float = 15.0, seed: int = 1) -> Scenario:

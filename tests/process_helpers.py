@@ -7,13 +7,17 @@ has its stdout and stderr piped (text); a test kills what it started in its ``fi
 
 from __future__ import annotations
 
+import atexit
+import functools
 import json
 import os
 import select
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,6 +27,26 @@ from pymavlink import mavutil
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "missions" / "paper-section4.yaml"
 BROKER = ("127.0.0.1", 1883)
+
+
+@functools.cache
+def unchecked_mission() -> Path:
+    """MISSION with ``safety: {allow_beyond_margin: true}``: the same flight, minus the
+    stability verdict at load (the switching cycle's eigenvalues, about 1 s of start-up on
+    a quiet machine and several on a loaded one, in every ``gcs serve`` and
+    ``vehicle_sim`` these tests start). No test here is about that check: it has its own
+    (tests/test_mission_safety.py, tests/test_check_verdict_only.py), and the paper's
+    mission passes it (test_every_shipped_mission_passes_the_safety_checks). One file per
+    test process, removed at its exit."""
+    text = MISSION.read_text()
+    assert "\nsimulation:\n" in text and "allow_beyond_margin" not in text
+    where = Path(tempfile.mkdtemp(prefix="gcs-tests-"))
+    atexit.register(shutil.rmtree, where, ignore_errors=True)
+    path = where / MISSION.name
+    path.write_text(
+        text.replace("\nsimulation:\n", "\nsafety: {allow_beyond_margin: true}\nsimulation:\n")
+    )
+    return path
 
 
 def broker_up() -> bool:
@@ -104,7 +128,7 @@ def fleet(base: int, *extra: str) -> subprocess.Popen:
         "-m",
         "vehicle_sim",
         "--mission",
-        str(MISSION),
+        str(unchecked_mission()),
         "--target",
         f"127.0.0.1:{base}",
         "--speed",
@@ -121,7 +145,7 @@ def serve(base: int, run_dir: Path, *extra: str) -> subprocess.Popen:
         "gcs",
         "serve",
         "--mission",
-        str(MISSION),
+        str(unchecked_mission()),
         "--base-port",
         str(base),
         "--speed",

@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 
 from gcs.core.analysis import check_scenario, format_report, verdict_of
-from gcs.core.scenario import with_overrides
 from gcs.mission import load_mission, load_mission_text
 
 SECTION4 = Path(__file__).resolve().parents[1] / "missions" / "paper-section4.yaml"
@@ -32,11 +31,38 @@ def fixed_cycle_text() -> str:
     # the fixed graph's vertical margin is 0.2013 s: marginal from 0.161 s
     [(0.15, "stable"), (0.18, "marginal"), (0.25, "unstable")],
 )
-def test_verdict_only_matches_the_full_check(uniform: float, verdict: str) -> None:
-    sc = load_mission_text(fixed_cycle_text(), "<fixed>")
-    sc = with_overrides(sc, uniform_delay=uniform)
-    quick = check_scenario(sc, critical_scale=False)
-    full = check_scenario(sc)
+def test_verdict_only_matches_the_full_check(
+    uniform: float, verdict: str, tmp_path, capsys, monkeypatch
+) -> None:
+    """The full analysis is the one ``gcs check`` runs and prints (captured from the CLI):
+    so this test also proves that a switching mission's unstable verdict makes ``gcs check``
+    exit 1 and the stable one exit 0. It absorbed the fast
+    test_check_exits_non_zero_when_unstable_also_for_a_switching_mission
+    (tests/test_offline_missions.py), which ran the same two full analyses of the same
+    mission a second time (about a minute of `make test` on a loaded machine)."""
+    from gcs.cli import main
+    from gcs.core import analysis
+
+    mission = tmp_path / "same.yaml"
+    mission.write_text(fixed_cycle_text())
+    full_check = analysis.check_scenario
+    seen: list = []
+
+    def recording(sc, *args, **kwargs):
+        rep = full_check(sc, *args, **kwargs)
+        if not args and not kwargs:  # the CLI's call (the loader's is verdict-only)
+            seen.append((sc, rep))
+        return rep
+
+    monkeypatch.setattr(analysis, "check_scenario", recording)
+    code = main(["check", str(mission), "--uniform-delay", str(uniform)])
+    out = capsys.readouterr().out
+    assert code == (1 if verdict == "unstable" else 0)
+    assert f"verdict (periodic switching): {verdict}" in out
+    assert out.strip().splitlines()[-1] == f"verdict: {verdict}"
+    ((sc, full),) = seen
+    assert {(d.model, d.bound) for d in sc.delay_classes} == {("constant", uniform)}
+    quick = full_check(sc, critical_scale=False)
     assert full.verdict == quick.verdict == verdict
     (pq,), (pf,) = quick.phases, full.phases
     assert pq.switching_verdict == pf.switching_verdict == verdict

@@ -745,7 +745,14 @@ def test_the_stack_runs_on_loopback(compose, tmp_path):
     summary = json.loads((Path(run_dir) / "summary.json").read_text())
     assert summary["vehicles"] == n
     assert summary["steps"] > 0
-    assert summary["sim_time_s"] == pytest.approx(SERVICE_SECONDS, abs=0.5)
+    # the service flew its --duration of mission time (progress.json: once a mission second)
+    progress = json.loads((Path(run_dir) / "progress.json").read_text())
+    assert progress["mission_time_s"] >= SERVICE_SECONDS - 1.0 - 1e-6, progress
+    # the series' time axis is the newest time all six vehicles have telemetry for: the
+    # fleet is a wall-clock process of its own, and on a loaded machine it falls behind
+    # (3.3 s of 5 seen at load 7, `make test` beside other work), so the series may end
+    # early, never late
+    assert 0 < summary["sim_time_s"] <= SERVICE_SECONDS + 0.5, summary
     emu_json = map_paths(
         [option(services["linkemu"]["command"], "--json")],
         {t: volumes[v] for v, t in named_mounts(services["linkemu"])},

@@ -35,6 +35,11 @@ DIALECT = {"px4": "px4", "ardupilot": "arduplane"}
 HOLD = {"px4": (4.0, 3.0), "ardupilot": (12.0, None)}  # DO_SET_MODE param2, param3
 
 
+# one worker runs every test of a module-scoped fixture (`--dist loadgroup`, pyproject):
+# split over two workers, each would build it
+SHARED_FIXTURE = pytest.mark.xdist_group("mavproxy-flights")
+
+
 @pytest.fixture(scope="module", params=["px4", "ardupilot"])
 def flight(request, tmp_path_factory) -> Flight:
     need_mavproxy()
@@ -71,6 +76,7 @@ def _holds_accepted(path, autopilot: str) -> set[int]:
     return accepted
 
 
+@SHARED_FIXTURE
 def test_mavproxy_routes_the_fleet_and_the_service_flies_it(flight: Flight):
     assert flight.serve_rc == 143, flight.serve_err[-3000:]
     s = flight.summary
@@ -108,6 +114,7 @@ def _modes(path) -> set[str]:
     return {ln.split()[0] for ln in table.splitlines() if ln.strip()}
 
 
+@SHARED_FIXTURE
 def test_mavproxy_log_tools_read_the_service_tlog(flight: Flight):
     kinds = "HEARTBEAT,LOCAL_POSITION_NED,SET_POSITION_TARGET_LOCAL_NED,COMMAND_INT,COMMAND_ACK"
     rows = _dump(flight.tlog, kinds)

@@ -33,6 +33,11 @@ SUMMARY_KEYS = {
 LIMITS = {"speed", "accel", "heading_rate", "climb_rate", "climb_accel"}
 
 
+# one worker runs every test of a module-scoped fixture (`--dist loadgroup`, pyproject):
+# split over two workers, each would build it
+SHARED_FIXTURE = pytest.mark.xdist_group("offline-section4")
+
+
 @pytest.fixture(scope="module")
 def section4():
     return load_mission(SECTION4)
@@ -48,6 +53,7 @@ def paper(section4):
     return simulate(section4, "paper")
 
 
+@SHARED_FIXTURE
 def test_corrected_mode_reaches_the_formation_within_every_limit(corrected):
     s = corrected.summary()
     assert s["formation_error_m"] < 1e-3
@@ -63,6 +69,7 @@ def test_corrected_mode_reaches_the_formation_within_every_limit(corrected):
     )
 
 
+@SHARED_FIXTURE
 def test_the_final_formation_is_the_arrowhead(corrected, section4):
     pos = corrected.final_state[:, :3]
     r = section4.formations["arrowhead"]
@@ -72,6 +79,7 @@ def test_the_final_formation_is_the_arrowhead(corrected, section4):
     np.testing.assert_allclose(corrected.final_state[:, 3:], [[50.0, 0, 0]] * 6, atol=1e-3)
 
 
+@SHARED_FIXTURE
 def test_paper_mode_shows_the_printed_protocols_delay_bias(paper):
     s = paper.summary()
     assert 0.5 < s["formation_error_m"] < 2.0
@@ -249,23 +257,11 @@ def test_check_judges_a_switching_mission_by_its_switching_not_its_union(capsys)
     assert out.strip().splitlines()[-1] == "verdict: stable"
 
 
-def test_check_exits_non_zero_when_unstable_also_for_a_switching_mission(tmp_path, capsys):
-    # a fixed topology switched with itself is still the fixed graph: unstable above
-    # the margin, in both views
-    text = SECTION4.read_text().replace("sequence: [G1, G2, G3]", "sequence: [U, U]")
-    text = text.replace(
-        "  G3:\n",
-        "  U:\n    edges: [[2, 1, tau2], [1, 2, tau3], [5, 4, tau2], [4, 5, tau3],"
-        " [3, 2, tau2], [2, 3, tau3], [6, 5, tau2], [5, 6, tau3], [3, 4, tau3],"
-        " [6, 1, tau3]]\n  G3:\n",
-    )
-    mission = tmp_path / "same.yaml"
-    mission.write_text(text)
-    assert main(["check", str(mission), "--uniform-delay", "0.25"]) == 1
-    out = capsys.readouterr().out
-    assert "verdict (periodic switching): unstable" in out
-    assert out.strip().splitlines()[-1] == "verdict: unstable"
-    assert main(["check", str(mission), "--uniform-delay", "0.15"]) == 0
+# `gcs check` on a fixed topology switched with itself (sequence [U, U]): exit 1 above the
+# margin and "verdict (periodic switching): unstable", exit 0 below it. Asserted by
+# tests/test_check_verdict_only.py::test_verdict_only_matches_the_full_check (slow), which
+# runs the same CLI on the same mission at 0.15/0.18/0.25 s; this file ran the two full
+# analyses again, a minute of `make test` on a loaded machine.
 
 
 def test_a_bad_mission_is_an_error_naming_file_line_and_key(tmp_path):

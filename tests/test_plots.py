@@ -13,6 +13,11 @@ from gcs.offline.plots import draw_figure3, figure3, run_kind
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# one worker runs every test of a module-scoped fixture (`--dist loadgroup`, pyproject):
+# split over two workers, each would build it
+SHARED_FIXTURE = pytest.mark.xdist_group("plots-result")
+
+
 @pytest.fixture(scope="module")
 def result():
     sc = with_overrides(load_mission(ROOT / "missions" / "paper-section4.yaml"), duration=20.0)
@@ -24,6 +29,7 @@ def _by_title(fig, prefix):
     return ax
 
 
+@SHARED_FIXTURE
 def test_figure3_has_every_panel_labelled(result, tmp_path):
     fig = draw_figure3(result, tmp_path, kind="offline")
     titled = [a.get_title() for a in fig.axes if a.get_title()]
@@ -45,6 +51,7 @@ def test_figure3_has_every_panel_labelled(result, tmp_path):
             assert (ax.get_xlabel() and ax.get_ylabel()) or ax.get_title().startswith("(f)")
 
 
+@SHARED_FIXTURE
 def test_formation_panels_have_equal_aspect_and_show_the_shape(result, tmp_path):
     fig = draw_figure3(result, tmp_path, kind="offline")
     for prefix in ("(g)", "(h)", "(i)"):
@@ -64,6 +71,7 @@ def test_formation_panels_have_equal_aspect_and_show_the_shape(result, tmp_path)
     assert x1 - x0 > 500  # 20 s at 50 m/s: the real distance, not a normalised one
 
 
+@SHARED_FIXTURE
 def test_titles_say_offline_or_network_mission_mode_and_run_directory(result, tmp_path):
     for kind in ("offline", "network"):
         fig = draw_figure3(result, tmp_path / "run", kind=kind)
@@ -73,6 +81,7 @@ def test_titles_say_offline_or_network_mission_mode_and_run_directory(result, tm
         assert str(tmp_path / "run") in title
 
 
+@SHARED_FIXTURE
 def test_figure3_writes_a_png_and_infers_network_runs(result, tmp_path):
     assert run_kind(result, tmp_path / "figure3.png") == "offline"
     (tmp_path / "flight.tlog").write_bytes(b"")

@@ -140,11 +140,17 @@ async def _session() -> dict:
     return facts
 
 
+# one worker runs every test of a module-scoped fixture (`--dist loadgroup`, pyproject):
+# split over two workers, each would build it
+SHARED_FIXTURE = pytest.mark.xdist_group("signing-session")
+
+
 @pytest.fixture(scope="module")
 def session():
     return asyncio.run(_session())
 
 
+@SHARED_FIXTURE
 def test_signed_commands_are_obeyed(session):
     assert session["arm"] == pm.MAV_RESULT_ACCEPTED and session["armed"]
     assert session["posctl"] == pm.MAV_RESULT_ACCEPTED
@@ -153,12 +159,14 @@ def test_signed_commands_are_obeyed(session):
     assert session["still_obeys"] == pm.MAV_RESULT_ACCEPTED
 
 
+@SHARED_FIXTURE
 def test_unsigned_commands_are_ignored_and_counted(session):
     assert session["unsigned_no_ack"]
     assert session["mode_after_unsigned"] == Px4Mode.POSCTL.custom_mode  # not HOLD
     assert session["counters"]["SIM_RX_UNSIGNED"] == 1
 
 
+@SHARED_FIXTURE
 def test_replayed_and_wrongly_signed_commands_are_ignored_and_counted(session):
     assert session["replay_no_ack"] and not session["armed_after_replay"]
     assert session["wrong_key_no_ack"] and not session["armed_after_wrong_key"]
@@ -171,6 +179,7 @@ def test_replayed_and_wrongly_signed_commands_are_ignored_and_counted(session):
     assert (d["unsigned_rejected"], d["replayed"], d["bad_signature"]) == (1, 1, 1)
 
 
+@SHARED_FIXTURE
 def test_everything_the_vehicle_sends_verifies_with_pymavlink(session):
     assert session["bad"] == 0
     good, bad = session["pm_signing"]

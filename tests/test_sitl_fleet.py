@@ -49,16 +49,23 @@ async def _paper() -> tuple[int, str, Sink]:
     return code, err, sink
 
 
+# one worker runs every test of a module-scoped fixture (`--dist loadgroup`, pyproject):
+# split over two workers, each would build it
+SHARED_FIXTURE = pytest.mark.xdist_group("sitl-fleet-paper")
+
+
 @pytest.fixture(scope="module")
 def paper():
     return asyncio.run(_paper())
 
 
+@SHARED_FIXTURE
 def test_cli_paper_mission_exits_cleanly(paper):
     code, err, _ = paper
     assert code == 0, err
 
 
+@SHARED_FIXTURE
 def test_six_fixed_wing_vehicles_with_distinct_sysids_on_their_ports(paper):
     _, _, sink = paper
     for i in range(6):
@@ -75,6 +82,7 @@ def test_six_fixed_wing_vehicles_with_distinct_sysids_on_their_ports(paper):
         assert es and all(m.landed_state == MavLandedState.IN_AIR for m in es)
 
 
+@SHARED_FIXTURE
 def test_six_fixed_wing_vehicles_stream_at_their_rates(paper):
     _, _, sink = paper
     for i in range(6):
@@ -83,6 +91,7 @@ def test_six_fixed_wing_vehicles_stream_at_their_rates(paper):
         assert _in_window(sink.of(i, Attitude), 1000, 3000) == 40  # 20 Hz
 
 
+@SHARED_FIXTURE
 def test_six_fixed_wing_vehicles_fly_the_missions_initial_states(paper):
     _, _, sink = paper
     sc = load_mission(MISSION)

@@ -143,11 +143,17 @@ async def _flight() -> dict[str, Any]:
     return facts
 
 
+# one worker runs every test of a module-scoped fixture (`--dist loadgroup`, pyproject):
+# split over two workers, each would build it
+SHARED_FIXTURE = pytest.mark.xdist_group("mavsdk-flight")
+
+
 @pytest.fixture(scope="module")
 def flight() -> dict[str, Any]:
     return asyncio.run(_flight())
 
 
+@SHARED_FIXTURE
 def test_mavsdk_discovers_a_px4_autopilot_with_healthy_telemetry(flight):
     assert flight["sysid"] == 1
     assert flight["autopilot"] == Autopilot.PX4
@@ -163,10 +169,12 @@ def test_mavsdk_discovers_a_px4_autopilot_with_healthy_telemetry(flight):
     assert flight["battery"].remaining_percent > 50
 
 
+@SHARED_FIXTURE
 def test_mavsdk_takes_off_to_the_takeoff_altitude(flight):
     assert flight["takeoff_alt"] == pytest.approx(2.5, abs=0.15)
 
 
+@SHARED_FIXTURE
 def test_mavsdk_offboard_velocity_leg_moves_as_commanded(flight):
     pv1, pv2, dt = flight["leg"]
     for pv in (pv1, pv2):
@@ -181,11 +189,13 @@ def test_mavsdk_offboard_velocity_leg_moves_as_commanded(flight):
     assert pv2.position.down_m == pytest.approx(-2.5, abs=0.15)  # altitude held
 
 
+@SHARED_FIXTURE
 def test_mavsdk_changes_altitude_leaves_offboard_and_lands(flight):
     assert flight["climbed"].relative_altitude_m == pytest.approx(6.0, abs=0.1)
     assert flight["mode_after_offboard"] == Mode.HOLD
 
 
+@SHARED_FIXTURE
 def test_mavsdk_uploads_downloads_and_flies_a_mission(flight):
     assert flight["stored_items"] == 4  # 3 waypoints + DO_CHANGE_SPEED
     down = flight["downloaded"].mission_items

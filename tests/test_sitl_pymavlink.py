@@ -103,11 +103,17 @@ async def _raw_flight() -> dict:
     return facts
 
 
+# one worker runs every test of a module-scoped fixture (`--dist loadgroup`, pyproject):
+# split over two workers, each would build it
+SHARED_FIXTURE = pytest.mark.xdist_group("pymavlink-flight")
+
+
 @pytest.fixture(scope="module")
 def raw_flight() -> dict:
     return asyncio.run(_raw_flight())
 
 
+@SHARED_FIXTURE
 def test_raw_client_sees_a_px4_multicopter(raw_flight):
     hb = raw_flight["heartbeat"]
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
@@ -116,6 +122,7 @@ def test_raw_client_sees_a_px4_multicopter(raw_flight):
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
+@SHARED_FIXTURE
 def test_raw_client_flies_with_the_velocity_altitude_mask(raw_flight):
     f = raw_flight
     assert (f["arm"], f["takeoff"], f["offboard"], f["hold"], f["land"]) == (0, 0, 0, 0, 0)
@@ -131,6 +138,7 @@ def test_raw_client_flies_with_the_velocity_altitude_mask(raw_flight):
     assert f["landed"].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
 
 
+@SHARED_FIXTURE
 def test_raw_client_offboard_loss_fails_safe_and_says_so(raw_flight):
     f = raw_flight
     assert f["failsafe_text"].severity == mavlink.MAV_SEVERITY_WARNING
