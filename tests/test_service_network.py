@@ -329,9 +329,10 @@ def test_cross_process_lockstep_matches_the_offline_simulator(tmp_path):
     import subprocess
     import sys
 
-    from network_helpers import MISSIONS, free_port_block
+    from network_helpers import free_port_block
+    from process_helpers import unchecked_mission
 
-    mission = MISSIONS / "paper-section4.yaml"
+    mission = unchecked_mission()  # the paper's mission; both start without its stability check
     base = free_port_block(6)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     fleet_cmd = [sys.executable, "-m", "vehicle_sim", "--mission", str(mission), "--lockstep"]

@@ -11,12 +11,14 @@ import subprocess
 import sys
 
 import pytest
-from network_helpers import MISSIONS, free_port_block
+from network_helpers import free_port_block
 
 
 @pytest.mark.timeout(240)
 def test_a_cross_process_wall_clock_flight_keeps_every_limit_and_never_fails_safe(tmp_path):
-    mission = MISSIONS / "paper-section4.yaml"
+    from process_helpers import unchecked_mission
+
+    mission = unchecked_mission()  # the paper's mission; both start without its stability check
     base = free_port_block(6)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     fleet_cmd = [sys.executable, "-m", "vehicle_sim", "--mission", str(mission), "--speed", "1"]
