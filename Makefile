@@ -52,11 +52,14 @@ measure:
 
 # lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
 # `make test`: ruff, the layer contracts and every test not marked slow, one pytest worker
-# per core (pytest-xdist; 6:29 on a quiet 2-core machine for 812 tests, before the four
-# heaviest CPU tests moved to test-slow: docs/benchmarks.md);
+# per core (pytest-xdist, `--dist loadgroup` from pyproject: longest time bound first,
+# tests sharing a module-scoped fixture on one worker; tests/conftest.py). Measured on
+# this 2-core machine: 6:29 quiet for 812 tests before the four heaviest CPU tests moved
+# to test-slow; 10:10 for 809 at load 3-7 (other sessions' work) before the suite-speed
+# changes; goal < 5 min quiet (docs/benchmarks.md, "The test suite").
 # `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
-# tests (41 tests, 13:48 on a quiet machine, 2 workers). CI (.ci/run) runs both, so
-# every test runs on every change. PYTEST_WORKERS=0 runs in one process.
+# tests (41 tests, 13:48 quiet, 2 workers; 38:22 at load 3-22). CI (.ci/run) runs both,
+# so every test runs on every change. PYTEST_WORKERS=0 runs in one process.
 PYTEST_WORKERS ?= auto
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
