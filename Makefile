@@ -52,8 +52,8 @@ measure:
 
 # lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
 # `make test`: ruff, the layer contracts and every test not marked slow, one pytest worker
-# per core (pytest-xdist, `--dist loadgroup` from pyproject: longest time bound first,
-# tests sharing a module-scoped fixture on one worker; tests/conftest.py). Measured on
+# per core (pytest-xdist, `--dist loadgroup` from pyproject: slow tests longest time bound
+# first, tests sharing a module-scoped fixture on one worker; tests/conftest.py). Measured on
 # this 2-core machine: 6:29 quiet for 812 tests before the four heaviest CPU tests moved
 # to test-slow; 10:10 for 809 at load 3-7 (other sessions' work) before the suite-speed
 # changes; goal < 5 min quiet (docs/benchmarks.md, "The test suite").

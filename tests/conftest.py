@@ -1,4 +1,4 @@
-"""Suite-wide collection order: the tests with the longest time bound first.
+"""Collection order of the slow tests: the longest time bound first.
 
 pytest-xdist hands tests to its workers in collection order (``--dist loadgroup``,
 pyproject.toml), so a long test collected last keeps one worker busy after the other has
@@ -23,5 +23,9 @@ def _bound(item: pytest.Item, default: float) -> float:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Only the slow tests are sorted (`make test-slow`: 41 tests of 20 s to 10 min). The
+    800 short tests of `make test` balance over the workers on their own, and sorted they
+    put the cross-process wall-clock flight (240 s bound) beside the heaviest CPU tests at
+    the start: it failed so once at load 5-9 (exceedances), where it passes in file order."""
     default = float(config.getini("timeout") or 0)
-    items.sort(key=lambda item: -_bound(item, default))
+    items.sort(key=lambda item: -_bound(item, default) if item.get_closest_marker("slow") else 0)

@@ -701,7 +701,9 @@ def test_the_stack_runs_on_loopback(compose, tmp_path):
                     if not use_mqtt:
                         argv = without_mqtt(argv)
                     argv = [a for a in argv if a != "--forever"]
-                    argv += ["--duration", str(SERVICE_SECONDS), "--connect-timeout", "20"]
+                    # 90 s to connect: at load 5-9 the fleet process took 18 s to start
+                    # and 20 s ran out while engaging; a hang is still caught
+                    argv += ["--duration", str(SERVICE_SECONDS), "--connect-timeout", "90"]
                 work = tmp_path / "work" / name
                 work.mkdir(parents=True)
                 out = stack.enter_context((tmp_path / f"{name}.out").open("w"))
