@@ -11,7 +11,17 @@ order, so a module's tests (and its module-scoped fixtures) stay together.
 
 from __future__ import annotations
 
+import os
+import sys
+
 import pytest
+
+if "numpy" not in sys.modules:
+    # one OpenBLAS thread per test process, as `python -m gcs` and `python -m vehicle_sim`
+    # set for themselves (gcs/__main__.py): xdist runs a process per core already, and
+    # OpenBLAS's spinning helper threads on a loaded 2-core machine made the in-process
+    # stability analyses (eigenvalues) tens of times slower. A value the caller set wins.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def _bound(item: pytest.Item, default: float) -> float:
