@@ -54,11 +54,10 @@ measure:
 # `make test`: ruff, the layer contracts and every test not marked slow, one pytest worker
 # per core (pytest-xdist, `--dist loadgroup` from pyproject: slow tests longest time bound
 # first, tests sharing a module-scoped fixture on one worker; tests/conftest.py). Measured on
-# this 2-core machine: 6:29 quiet for 812 tests before the four heaviest CPU tests moved
-# to test-slow; 10:10 for 809 at load 3-7 (other sessions' work) before the suite-speed
-# changes; goal < 5 min quiet (docs/benchmarks.md, "The test suite").
+# this 2-core machine at e71f768: 867 tests in 5:01 quiet, 8:18-8:35 with both cores pinned
+# by shared/tools/busy 2 (docs/benchmarks.md, "The test suite").
 # `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
-# tests (41 tests, 13:48 quiet, 2 workers; 38:22 at load 3-22). CI (.ci/run) runs both,
+# tests (42 tests, 12:40 quiet, 2 workers). CI (.ci/run) runs both,
 # so every test runs on every change. PYTEST_WORKERS=0 runs in one process.
 PYTEST_WORKERS ?= auto
 test: $(VENV)/.installed-test
