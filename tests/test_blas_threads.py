@@ -23,13 +23,15 @@ print('BLAS', os.environ.get('OPENBLAS_NUM_THREADS'))
 """
 
 
-def probe(module: str, env_value: str | None) -> list[str]:
+def probe(module: str, env_value: str | None, template: str = PROBE) -> list[str]:
+    """What OPENBLAS_NUM_THREADS reads after ``template`` ran ``module``'s entry point in a
+    fresh interpreter whose environment sets it to ``env_value`` (None: unset)."""
     env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
     env["PYTHONPATH"] = str(ROOT)
     if env_value is not None:
         env["OPENBLAS_NUM_THREADS"] = env_value
     out = subprocess.run(
-        [sys.executable, "-c", PROBE.format(module=module)],
+        [sys.executable, "-c", template.format(module=module)],
         env=env,
         capture_output=True,
         text=True,
@@ -63,16 +65,7 @@ print('BLAS', os.environ.get('OPENBLAS_NUM_THREADS'))
 def test_the_installed_scripts_default_blas_to_one_thread(module: str) -> None:
     # formation-gcs / vehicle-sim (pyproject's [project.scripts]) call <module>.console:main,
     # which sets the default before anything has imported numpy
-    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
-    env["PYTHONPATH"] = str(ROOT)
-    out = subprocess.run(
-        [sys.executable, "-c", CONSOLE_PROBE.format(module=module)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=True,
-    ).stdout
-    assert [ln for ln in out.splitlines() if ln.startswith("BLAS ")] == ["BLAS 1"]
+    assert probe(module, None, CONSOLE_PROBE) == ["1"]
+    assert probe(module, "3", CONSOLE_PROBE) == ["3"]
     scripts = (ROOT / "pyproject.toml").read_text()
     assert f'"{module}.console:main"' in scripts
