@@ -35,6 +35,8 @@ those vehicle-steps are counted as ``fallbacks``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
@@ -135,27 +137,143 @@ def robust_vertical(
     return out, out != zc, empty
 
 
-def _transitions(starts_v: np.ndarray, vc: np.ndarray, e: np.ndarray, hold: int = 2):
-    """(start, end) complex velocities (S·hold, n) of every transition under v_c (n,)."""
-    seq = [starts_v]
-    for _ in range(hold):
-        seq.append(e * seq[-1] + (1.0 - e) * vc)
-    return np.concatenate(seq[:-1]), np.concatenate(seq[1:])
+ELIDE_BYTES = 256 * 1024
+"""numpy evaluates ``a * b.conj()`` in place in the temporary ``b.conj()`` when it has at
+least this many bytes (temporary elision), as ``multiply(b.conj(), a)``: the operands
+swapped. Its complex multiply fuses one product of each part into an FMA, so the swap
+changes the last bits of end·conj(start) (of 38 000 transitions, 99 % differ in one or
+two ulp). What the plain evaluation computed therefore depends on the size of the array
+it was computed on (every vehicle's transitions at once); :func:`_conj_product`
+reproduces that for any subset."""
 
 
-def _excess(start, end, lim, dt: float):
-    """Worst excess per bound over the transitions (6, n) -> four (n,) arrays ≥ −inf:
-    speed/acceleration above (m/s), below (m/s), heading above, below (rad)."""
-    s0 = np.abs(start)
-    s1 = np.abs(end)
-    lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
-    over = (s1 - hi).max(axis=0)
-    under = (lo - s1).max(axis=0)
-    moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
-    d = np.angle(end * start.conj())
-    h_over = np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0)
-    h_under = np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0)
-    return over, under, h_over, h_under
+def _elision_swaps() -> bool:
+    """Whether this numpy computes a large ``a * b.conj()`` as ``multiply(b.conj(), a)``
+    (a probe on one array at the threshold, with products that cancel)."""
+    k = ELIDE_BYTES // 16
+    x = np.linspace(1.0, 2.0, k) * (1.0 + 1.0j) * 33.3
+    y = x * (1.0 + 1e-3j) + 1e-7
+    got = x * y.conj()
+    swapped = np.multiply(y.conj(), x)
+    return bool(
+        np.array_equal(got, swapped) and not np.array_equal(swapped, np.multiply(x, y.conj()))
+    )
+
+
+_SWAPS = _elision_swaps()
+
+
+def _conj_product(a: np.ndarray, b: np.ndarray, ref_bytes: int) -> np.ndarray:
+    """``a * b.conj()`` as numpy computes it for an array of ``ref_bytes`` bytes (see
+    :data:`ELIDE_BYTES`), whatever the size of ``a``. Into a new array: a product written
+    over one of its operands takes other code paths for one-element arrays."""
+    if _SWAPS and ref_bytes >= ELIDE_BYTES:
+        return np.multiply(b.conj(), a)
+    return np.multiply(a, b.conj())
+
+
+HEADING_TOL = 1e-12
+"""Relative margin of the heading pre-test (:class:`_Transitions`): a transition whose
+turn is below a heading bound by more than this (times |start|·|end|, in the cross
+product) cannot exceed it, so its angle is not computed. Rounding moves the computed
+cross product by a few 1e-16 of that scale and the computed angle by a few ulp, so every
+transition whose computed angle exceeds a bound passes the pre-test."""
+
+
+class _Transitions:
+    """The transitions of a fleet's starts (S, n) under references v_c, evaluated for any
+    subset of its vehicles: each start held 1 … ``hold`` steps (``hold`` transitions a
+    start, S·hold a vehicle).
+
+    What the rounds and the bisection evaluate again and again is computed once here:
+    the starts' speeds and their rate bands (the first step of every start does not
+    depend on v_c). Every value is computed by the same numpy operations, element by
+    element, as the plain evaluation (start and end velocities, ``np.abs`` of both, the
+    rate bands, ``np.angle`` of end·conj(start)), so the worst excesses are the same to
+    the bit; only which elements are computed differs: the heading angle only where a
+    cheap cross-product test (with a margin, :data:`HEADING_TOL`) cannot rule out an
+    excess, and nothing for vehicles not asked for.
+    """
+
+    def __init__(self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int) -> None:
+        self.sv = sv
+        self.e = e
+        self.lim = lim
+        self.dt = dt
+        self.hold = hold
+        self.s0 = np.abs(sv)
+        self.band0 = rate_band(self.s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        b_hi = lim.omega_max * dt
+        b_lo = lim.omega_min * dt
+        # the pre-test is a superset of "angle above b_hi" for 0 ≤ b_hi < π, of "below
+        # b_lo" for −π < b_lo ≤ 0; other bounds take the plain test
+        self.pre_hi = (math.cos(b_hi), math.sin(b_hi)) if 0.0 <= b_hi < math.pi else None
+        self.pre_lo = (math.cos(b_lo), math.sin(b_lo)) if -math.pi < b_lo <= 0.0 else None
+
+    def excess(self, rows: np.ndarray | None, vc: np.ndarray):
+        """Worst excess of every bound over the transitions of vehicles ``rows`` (index
+        array; None: all) under v_c (complex (k,)): four (k,) arrays (speed above, below,
+        heading above, below), each a value ≤ 0 (or −inf, or NaN) where no transition
+        exceeds that bound, else the exact worst excess."""
+        lim, dt, hold = self.lim, self.dt, self.hold
+        if rows is None:
+            sv, e, s_first = self.sv, self.e, self.s0
+            lo0, hi0 = self.band0
+        else:
+            sv, e, s_first = self.sv[:, rows], self.e[rows], self.s0[:, rows]
+            lo0, hi0 = self.band0[0][:, rows], self.band0[1][:, rows]
+        S, k = sv.shape
+        seq = np.empty((hold + 1, S, k), dtype=complex)
+        seq[0] = sv
+        forced = (1.0 - e) * vc
+        for m in range(1, hold + 1):
+            np.add(e * seq[m - 1], forced, out=seq[m])
+        start, end = seq[:-1], seq[1:]
+        sp = np.empty((hold + 1, S, k))
+        sp[0] = s_first
+        np.abs(end, out=sp[1:])
+        s0, s1 = sp[:-1], sp[1:]
+        lo = np.empty((hold, S, k))
+        hi = np.empty((hold, S, k))
+        lo[0], hi[0] = lo0, hi0
+        if hold > 1:
+            lo[1:], hi[1:] = rate_band(s0[1:], lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        over = (s1 - hi).max(axis=(0, 1))
+        under = (lo - s1).max(axis=(0, 1))
+        moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
+        # the plain evaluation's product, computed over all S·hold·n transitions at once
+        z = _conj_product(end, start, 16 * start.shape[0] * S * self.sv.shape[1])
+        if self.pre_hi is None or self.pre_lo is None:
+            d = np.angle(z)
+            h_over = np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=(0, 1))
+            h_under = np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=(0, 1))
+            return over, under, h_over, h_under
+        x, y = z.real, z.imag
+        thr = s0 * s1
+        thr *= -HEADING_TOL
+        c_hi, s_hi = self.pre_hi
+        c_lo, s_lo = self.pre_lo
+        # sin(angle − b)·|z| > −tol·|z| (above b_hi); sin(b − angle)·|z| (below b_lo)
+        cand_hi = ~(y * c_hi - x * s_hi <= thr)
+        cand_hi &= moving
+        cand_lo = ~(x * s_lo - y * c_lo <= thr)
+        cand_lo &= moving
+        h_over = self._worst(z, cand_hi, k, lim.omega_max * dt, True)
+        h_under = self._worst(z, cand_lo, k, lim.omega_min * dt, False)
+        return over, under, h_over, h_under
+
+    @staticmethod
+    def _worst(z, cand, k: int, bound: float, above: bool) -> np.ndarray:
+        """Per vehicle, the max over its candidate transitions of angle(z) − ``bound``
+        (``above``) or ``bound`` − angle(z) (−inf where it has none): the plain
+        ``np.where(moving, d − b, −inf).max()`` restricted to the transitions that can
+        make it positive."""
+        out = np.full(k, -np.inf)
+        flat = np.flatnonzero(cand)
+        if flat.size:
+            d = np.angle(z.reshape(-1)[flat])
+            np.maximum.at(out, flat % k, d - bound if above else bound - d)
+        return out
 
 
 def robust_horizontal(
@@ -164,7 +282,11 @@ def robust_horizontal(
     """The predicted on-time next velocity w (complex (n,)) nearest ``w_des`` for which the
     reference keeps every transition (each start held 1 … ``hold`` steps) inside the
     speed, acceleration and heading-rate limits; where that set is empty, the plain
-    on-time projection. Returns (w', unchanged (n,): w' is w_des, fallback (n,))."""
+    on-time projection. Returns (w', unchanged (n,): w' is w_des, fallback (n,)).
+
+    Each round evaluates only the vehicles still violating a bound: a vehicle whose
+    transitions all keep the limits (or that fell back) keeps its bounds, hence its point,
+    in every later round, so evaluating it again would give the same result."""
     to_c = np.array([1.0, 1.0j])
     sv = starts[..., 3:5] @ to_c  # (S, n)
     vk = sv[0]
@@ -177,23 +299,30 @@ def robust_horizontal(
     on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
     scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+    tr = _Transitions(sv, e, lim, dt, hold)
+    w = np.empty(vk.shape, dtype=complex)
+    rows = None  # all vehicles in the first round, then those still violating
     for _ in range(ROUNDS):
-        w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
-        vc = (w - e * vk) / (1.0 - e)
-        start, end = _transitions(sv, vc, e, hold)
-        over, under, h_over, h_under = _excess(start, end, lim, dt)
-        bad = ((over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)) & ~fallback
+        w_r, vc = _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows)
+        if rows is None:
+            w[:] = w_r
+        else:
+            w[rows] = w_r
+        over, under, h_over, h_under = tr.excess(rows, vc)
+        bad = (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
         if not bad.any():
             break
         # tighten each violated bound to where the on-time point is now, minus the excess
-        tiny = 1e-12 * scale
-        rho = np.abs(w)
-        ang = np.angle(w * vk.conj())
-        act = ~fallback
-        hi = np.where(act & (over > 0), np.minimum(hi, rho - over - tiny), hi)
-        lo = np.where(act & (under > 0), np.maximum(lo, rho + under + tiny), lo)
-        a_hi = np.where(act & (h_over > 0), np.minimum(a_hi, ang - h_over - 1e-13), a_hi)
-        a_lo = np.where(act & (h_under > 0), np.maximum(a_lo, ang + h_under + 1e-13), a_lo)
+        sel = np.flatnonzero(bad) if rows is None else rows[bad]
+        over, under, h_over, h_under = over[bad], under[bad], h_over[bad], h_under[bad]
+        wb = w_r[bad]
+        tiny = 1e-12 * scale[sel]
+        rho = np.abs(wb)
+        ang = np.angle(_conj_product(wb, vk[sel], 16 * vk.size))
+        hi[sel] = np.where(over > 0, np.minimum(hi[sel], rho - over - tiny), hi[sel])
+        lo[sel] = np.where(under > 0, np.maximum(lo[sel], rho + under + tiny), lo[sel])
+        a_hi[sel] = np.where(h_over > 0, np.minimum(a_hi[sel], ang - h_over - 1e-13), a_hi[sel])
+        a_lo[sel] = np.where(h_under > 0, np.maximum(a_lo[sel], ang + h_under + 1e-13), a_lo[sel])
         # an empty robust set: that vehicle falls back to the on-time rectangle
         crossed = (lo > hi) | (a_lo > a_hi)
         if crossed.any():
@@ -202,20 +331,38 @@ def robust_horizontal(
             hi = np.where(fallback, on_hi, hi)
             a_lo = np.where(fallback, on_alo, a_lo)
             a_hi = np.where(fallback, on_ahi, a_hi)
+        rows = sel[~fallback[sel]]
+        if not rows.size:
+            break
     else:  # not converged in ROUNDS: those vehicles fall back too
-        w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
-        vc = (w - e * vk) / (1.0 - e)
-        start, end = _transitions(sv, vc, e, hold)
-        over, under, h_over, h_under = _excess(start, end, lim, dt)
-        fallback |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+        w_r, vc = _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows)
+        w[rows] = w_r
+        over, under, h_over, h_under = tr.excess(rows, vc)
+        fallback[rows] |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
     if fallback.any():
-        w_on, _ = project_polar(vk, w_des, on_lo, on_hi, on_alo, on_ahi)
-        w = np.where(fallback, w_on, w)
         idx = np.flatnonzero(fallback)
-        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on[idx], e[idx], lim, dt, hold)
+        w_on, _ = project_polar(
+            vk[idx], w_des[idx], on_lo[idx], on_hi[idx], on_alo[idx], on_ahi[idx]
+        )
+        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold)
         w[idx] = w_bo
         fallback[idx] = ~ok
     return w, w == w_des, fallback
+
+
+def _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows):
+    """The on-time point w (complex) of the rectangle [lo, hi] × [a_lo, a_hi] nearest
+    ``w_des`` and its v_c, for vehicles ``rows`` (None: all)."""
+    if rows is not None and 16 * vk.size >= ELIDE_BYTES:
+        # a fleet this large: project_polar's products depend on the array's size (see
+        # ELIDE_BYTES); compute it for all vehicles, as the plain evaluation did
+        w, vc = _point(vk, w_des, lo, hi, a_lo, a_hi, e, None)
+        return w[rows], vc[rows]
+    if rows is not None:
+        vk, w_des, e = vk[rows], w_des[rows], e[rows]
+        lo, hi, a_lo, a_hi = lo[rows], hi[rows], a_lo[rows], a_hi[rows]
+    w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
+    return w, (w - e * vk) / (1.0 - e)
 
 
 BACKOFF_ITERATIONS = 30
@@ -228,23 +375,32 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
     the limits (bisection). The shrinking moves one bound at a time and can cross two
     bounds (a heading bound from slow late starts, the other from their held steps) where
     a smaller deceleration would satisfy both; the segment finds such a point. Returns
-    (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``)."""
+    (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``); only the
+    ok vehicles are bisected (the others' result does not depend on it)."""
+    tr = _Transitions(sv, e, lim, dt, hold)
 
-    def feasible(w):
-        vc = (w - e * vk) / (1.0 - e)
-        start, end = _transitions(sv, vc, e, hold)
-        over, under, h_over, h_under = _excess(start, end, lim, dt)
+    def feasible(w, rows):
+        ee = e if rows is None else e[rows]
+        vv = vk if rows is None else vk[rows]
+        vc = (w - ee * vv) / (1.0 - ee)
+        over, under, h_over, h_under = tr.excess(rows, vc)
         return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
 
-    ok = feasible(vk)
-    lo = np.zeros(vk.shape)
-    hi = np.ones(vk.shape)
+    ok = feasible(vk, None)
+    out = w_on.copy()
+    rows = np.flatnonzero(ok)
+    if not rows.size:
+        return out, ok
+    v0, d = vk[rows], w_on[rows] - vk[rows]
+    lo = np.zeros(rows.shape)
+    hi = np.ones(rows.shape)
     for _ in range(BACKOFF_ITERATIONS):
         mid = 0.5 * (lo + hi)
-        good = feasible(vk + mid * (w_on - vk))
+        good = feasible(v0 + mid * d, rows)
         lo = np.where(good, mid, lo)
         hi = np.where(good, hi, mid)
-    return np.where(ok, vk + lo * (w_on - vk), w_on), ok
+    out[rows] = v0 + lo * d
+    return out, ok
 
 
 def project_robust(

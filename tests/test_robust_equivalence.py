@@ -1,0 +1,249 @@
+"""The optimised timing-robust horizontal projection (gcs.core.robust, issue 12) computes
+exactly what the plain one did: the reference below is the implementation it replaced
+(every round and every bisection step over every vehicle and every transition, np.angle
+of every transition), kept verbatim. Results must be equal to the bit, on the service's
+options (20 steps of slip, extra starts) and on random and hostile states and limits."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fcbase.units import G0
+from gcs.core import robust
+from gcs.core.model import discretise
+from gcs.core.projection import project_polar, rate_band
+from gcs.core.robust import project_robust, timing_starts
+from gcs.core.scenario import Limits
+
+DT = 0.01
+PAPER = Limits(10, 600, -5 * G0, 5 * G0, -math.pi / 2, math.pi / 2, -30, 30, -5, 5)
+
+# --- the previous implementation, verbatim (slow reference) -----------------------------
+MIN_SPEED_FOR_HEADING = 0.1
+ROUNDS = 8
+BACKOFF_ITERATIONS = 30
+calls = {"back_off": 0}
+
+
+def _transitions(starts_v, vc, e, hold=2):
+    seq = [starts_v]
+    for _ in range(hold):
+        seq.append(e * seq[-1] + (1.0 - e) * vc)
+    return np.concatenate(seq[:-1]), np.concatenate(seq[1:])
+
+
+def _excess(start, end, lim, dt):
+    s0 = np.abs(start)
+    s1 = np.abs(end)
+    lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+    over = (s1 - hi).max(axis=0)
+    under = (lo - s1).max(axis=0)
+    moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
+    d = np.angle(end * start.conj())
+    h_over = np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0)
+    h_under = np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0)
+    return over, under, h_over, h_under
+
+
+def reference_horizontal(starts, w_des, lim, disc, dt, hold=2):
+    to_c = np.array([1.0, 1.0j])
+    sv = starts[..., 3:5] @ to_c
+    vk = sv[0]
+    e = disc.e
+    speed = np.abs(vk)
+    lo, hi = rate_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+    on_lo, on_hi = lo.copy(), hi.copy()
+    a_lo = np.full(speed.shape, lim.omega_min * dt)
+    a_hi = np.full(speed.shape, lim.omega_max * dt)
+    on_alo, on_ahi = a_lo.copy(), a_hi.copy()
+    fallback = np.zeros(speed.shape, dtype=bool)
+    scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+    for _ in range(ROUNDS):
+        w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
+        vc = (w - e * vk) / (1.0 - e)
+        start, end = _transitions(sv, vc, e, hold)
+        over, under, h_over, h_under = _excess(start, end, lim, dt)
+        bad = ((over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)) & ~fallback
+        if not bad.any():
+            break
+        tiny = 1e-12 * scale
+        rho = np.abs(w)
+        ang = np.angle(w * vk.conj())
+        act = ~fallback
+        hi = np.where(act & (over > 0), np.minimum(hi, rho - over - tiny), hi)
+        lo = np.where(act & (under > 0), np.maximum(lo, rho + under + tiny), lo)
+        a_hi = np.where(act & (h_over > 0), np.minimum(a_hi, ang - h_over - 1e-13), a_hi)
+        a_lo = np.where(act & (h_under > 0), np.maximum(a_lo, ang + h_under + 1e-13), a_lo)
+        crossed = (lo > hi) | (a_lo > a_hi)
+        if crossed.any():
+            fallback |= crossed
+            lo = np.where(fallback, on_lo, lo)
+            hi = np.where(fallback, on_hi, hi)
+            a_lo = np.where(fallback, on_alo, a_lo)
+            a_hi = np.where(fallback, on_ahi, a_hi)
+    else:
+        w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
+        vc = (w - e * vk) / (1.0 - e)
+        start, end = _transitions(sv, vc, e, hold)
+        over, under, h_over, h_under = _excess(start, end, lim, dt)
+        fallback |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+    if fallback.any():
+        w_on, _ = project_polar(vk, w_des, on_lo, on_hi, on_alo, on_ahi)
+        w = np.where(fallback, w_on, w)
+        idx = np.flatnonzero(fallback)
+        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on[idx], e[idx], lim, dt, hold)
+        w[idx] = w_bo
+        fallback[idx] = ~ok
+    return w, w == w_des, fallback
+
+
+def _back_off(sv, vk, w_on, e, lim, dt, hold):
+    calls["back_off"] += vk.size
+
+    def feasible(w):
+        vc = (w - e * vk) / (1.0 - e)
+        start, end = _transitions(sv, vc, e, hold)
+        over, under, h_over, h_under = _excess(start, end, lim, dt)
+        return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
+
+    ok = feasible(vk)
+    lo = np.zeros(vk.shape)
+    hi = np.ones(vk.shape)
+    for _ in range(BACKOFF_ITERATIONS):
+        mid = 0.5 * (lo + hi)
+        good = feasible(vk + mid * (w_on - vk))
+        lo = np.where(good, mid, lo)
+        hi = np.where(good, hi, mid)
+    return np.where(ok, vk + lo * (w_on - vk), w_on), ok
+
+
+# --- cases --------------------------------------------------------------------------------
+
+
+def fleet_case(rng, n, lim, slack, extra, hostile=False):
+    """(starts (S, n, 6), w_des (n,), disc, hold): a fleet turning and braking hard, with
+    previous references that differ from its velocity (so early and late starts differ)
+    and extra starts off the predicted path."""
+    tau_v = rng.choice([3.0, 10.0, 20.0])
+    disc = discretise(tau_v, 0.3, 0.3, DT, n)
+    lo_v = 0.0 if hostile else 0.5 * lim.v_min
+    hi_v = 1.2 * lim.v_max if hostile else min(1.1 * lim.v_max, 200.0)
+    speed = rng.uniform(lo_v, hi_v, n)
+    if hostile:  # at rest, at the heading threshold, at the band's edges
+        pick = rng.integers(0, 6, n)
+        speed = np.select(
+            [pick == 0, pick == 1, pick == 2, pick == 3],
+            [0.0, MIN_SPEED_FOR_HEADING * (1 + rng.normal(0, 1e-9, n)), lim.v_min, lim.v_max],
+            speed,
+        )
+    hdg = rng.uniform(-math.pi, math.pi, n)
+    state = np.column_stack(
+        [
+            rng.uniform(-100, 100, (n, 2)),
+            rng.uniform(0, 300, n),
+            speed * np.cos(hdg),
+            speed * np.sin(hdg),
+            rng.uniform(-20, 20, n),
+        ]
+    )
+    turn = rng.normal(0, 0.4, (slack, n))
+    gain = rng.uniform(0.5, 1.5, (slack, n))
+    prev = np.empty((slack, n, 3))
+    for j in range(slack):
+        rot = np.exp(1j * turn[j]) * gain[j] * (state[:, 3] + 1j * state[:, 4])
+        prev[j] = np.column_stack([rot.real, rot.imag, state[:, 2] + state[:, 5]])
+    starts = timing_starts(state, prev, disc, slack)
+    if extra:
+        ex = np.repeat(state[None], extra, axis=0)
+        rot = np.exp(1j * rng.normal(0, 0.2, (extra, n))) * rng.uniform(0.8, 1.2, (extra, n))
+        v = (state[:, 3] + 1j * state[:, 4]) * rot
+        ex[..., 3], ex[..., 4] = v.real, v.imag
+        starts = np.concatenate([starts, ex])
+    scale = rng.choice([0.01, 0.3, 3.0, 100.0]) * abs(lim.a_max) * DT
+    w_des = state[:, 3] + 1j * state[:, 4]
+    w_des = w_des + disc.g * rng.normal(0, scale / DT, n) * np.exp(1j * rng.uniform(-4, 4, n))
+    if hostile:  # opposite to the velocity, zero, exactly the velocity
+        pick = rng.integers(0, 5, n)
+        v = state[:, 3] + 1j * state[:, 4]
+        w_des = np.select([pick == 0, pick == 1, pick == 2], [-v, 0.0 * v, v], w_des)
+    return starts, w_des, disc, slack + 1
+
+
+def random_limits(rng):
+    v_min = rng.uniform(0, 30)
+    a = rng.uniform(0.5, 6 * G0)
+    w_lo, w_hi = rng.uniform(0.05, 3.0), rng.uniform(0.05, 3.0)
+    return Limits(v_min, v_min + rng.uniform(5, 400), -a, a * rng.uniform(0.3, 1.5),
+                  -w_lo, w_hi, -30, 30, -5, 5)  # fmt: skip
+
+
+def assert_same(starts, w_des, lim, disc, hold):
+    want = reference_horizontal(starts, w_des, lim, disc, DT, hold)
+    got = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold)
+    for a, b in zip(want, got, strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert np.array_equal(a, b), (a[a != b], b[a != b])
+    return want
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_service_options_give_the_same_setpoints(seed):
+    """What a wall-clock tick passes: 20 steps of slip, 5 extra starts, paper limits."""
+    rng = np.random.default_rng(seed)
+    for _ in range(3):
+        starts, w_des, disc, hold = fleet_case(rng, 40, PAPER, 20, 5)
+        assert_same(starts, w_des, PAPER, disc, hold)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_random_and_hostile_states_and_limits_give_the_same_result(seed):
+    rng = np.random.default_rng(1000 + seed)
+    lim = PAPER if seed % 3 == 0 else random_limits(rng)
+    slack = int(rng.choice([1, 2, 5, 20]))
+    extra = int(rng.choice([0, 1, 5]))
+    starts, w_des, disc, hold = fleet_case(rng, 30, lim, slack, extra, hostile=seed % 2 == 1)
+    assert_same(starts, w_des, lim, disc, hold)
+
+
+def test_the_cases_reach_every_path():
+    """The cases above are not all easy ones: shrinking rounds, the back-off bisection
+    and the fallback all occur (else equality would prove little)."""
+    rng = np.random.default_rng(7)
+    before = calls["back_off"]
+    fallback = changed = 0
+    for seed in range(12):
+        lim = PAPER if seed % 3 == 0 else random_limits(rng)
+        starts, w_des, disc, hold = fleet_case(rng, 30, lim, 20, 5, hostile=seed % 2 == 1)
+        _, same, fb = assert_same(starts, w_des, lim, disc, hold)
+        fallback += int(fb.sum())
+        changed += int((~same).sum())
+    assert calls["back_off"] > before
+    assert fallback > 0
+    assert changed > 0
+
+
+def test_wide_heading_bounds_take_the_plain_heading_test():
+    """ω·Δt ≥ π: the cross-product pre-test does not apply; the plain test gives the same."""
+    rng = np.random.default_rng(3)
+    lim = Limits(10, 600, -5 * G0, 5 * G0, -400.0, 400.0, -30, 30, -5, 5)
+    starts, w_des, disc, hold = fleet_case(rng, 20, lim, 5, 2)
+    assert_same(starts, w_des, lim, disc, hold)
+
+
+def test_project_robust_with_the_service_options_is_unchanged(monkeypatch):
+    """End to end (vertical climb-rate form included): the module's projection with its
+    horizontal part replaced by the reference gives the same commands."""
+    rng = np.random.default_rng(11)
+    n = 24
+    starts, _, disc, _ = fleet_case(rng, n, PAPER, 20, 5)
+    state = starts[0]
+    prev = rng.normal(0, 1, (20, n, 3)) + state[None, :, 3:6]
+    u = rng.normal(0, 30, (n, 3))
+    args = (state, u, prev, PAPER, disc, 0.3, 0.3, DT)
+    kw = {"slack": 20, "climb_rate": True, "extra_starts": starts[41:]}
+    got = project_robust(*args, **kw)
+    monkeypatch.setattr(robust, "robust_horizontal", reference_horizontal)
+    want = project_robust(*args, **kw)
+    for a, b in zip(want, got, strict=True):
+        assert np.array_equal(a, b)
