@@ -2,7 +2,8 @@
 exactly what the plain one did: the reference below is the implementation it replaced
 (every round and every bisection step over every vehicle and every transition, np.angle
 of every transition), kept verbatim. Results must be equal to the bit, on the service's
-options (20 steps of slip, extra starts) and on random and hostile states and limits."""
+options (20 steps of slip, extra starts) and on random and hostile states and limits,
+with the numpy backend and (where numba imports) with the compiled pre-test."""
 
 import math
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from fcbase.units import G0
+from gcs.core import kernels as kern
 from gcs.core import robust
 from gcs.core.model import discretise
 from gcs.core.projection import project_polar, rate_band
@@ -18,6 +20,23 @@ from gcs.core.scenario import Limits
 
 DT = 0.01
 PAPER = Limits(10, 600, -5 * G0, 5 * G0, -math.pi / 2, math.pi / 2, -30, 30, -5, 5)
+
+
+def _backends():
+    out = [pytest.param(kern.select("numpy"), id="numpy")]
+    try:
+        numba = kern.select("numba")
+    except ValueError:  # numba is optional: the numpy backend is tested alone then
+        numba = None
+    mark = pytest.mark.skipif(numba is None, reason="numba does not import")
+    out.append(pytest.param(numba, id="numba", marks=mark))
+    return out
+
+
+@pytest.fixture(params=_backends())
+def backend(request):
+    return request.param
+
 
 # --- the previous implementation, verbatim (slow reference) -----------------------------
 MIN_SPEED_FOR_HEADING = 0.1
@@ -178,9 +197,9 @@ def random_limits(rng):
                   -w_lo, w_hi, -30, 30, -5, 5)  # fmt: skip
 
 
-def assert_same(starts, w_des, lim, disc, hold):
+def assert_same(starts, w_des, lim, disc, hold, backend):
     want = reference_horizontal(starts, w_des, lim, disc, DT, hold)
-    got = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold)
+    got = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold, backend)
     for a, b in zip(want, got, strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape
         assert np.array_equal(a, b), (a[a != b], b[a != b])
@@ -188,25 +207,25 @@ def assert_same(starts, w_des, lim, disc, hold):
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_service_options_give_the_same_setpoints(seed):
+def test_service_options_give_the_same_setpoints(seed, backend):
     """What a wall-clock tick passes: 20 steps of slip, 5 extra starts, paper limits."""
     rng = np.random.default_rng(seed)
     for _ in range(3):
         starts, w_des, disc, hold = fleet_case(rng, 40, PAPER, 20, 5)
-        assert_same(starts, w_des, PAPER, disc, hold)
+        assert_same(starts, w_des, PAPER, disc, hold, backend)
 
 
 @pytest.mark.parametrize("seed", range(40))
-def test_random_and_hostile_states_and_limits_give_the_same_result(seed):
+def test_random_and_hostile_states_and_limits_give_the_same_result(seed, backend):
     rng = np.random.default_rng(1000 + seed)
     lim = PAPER if seed % 3 == 0 else random_limits(rng)
     slack = int(rng.choice([1, 2, 5, 20]))
     extra = int(rng.choice([0, 1, 5]))
     starts, w_des, disc, hold = fleet_case(rng, 30, lim, slack, extra, hostile=seed % 2 == 1)
-    assert_same(starts, w_des, lim, disc, hold)
+    assert_same(starts, w_des, lim, disc, hold, backend)
 
 
-def test_the_cases_reach_every_path():
+def test_the_cases_reach_every_path(backend):
     """The cases above are not all easy ones: shrinking rounds, the back-off bisection
     and the fallback all occur (else equality would prove little)."""
     rng = np.random.default_rng(7)
@@ -215,7 +234,7 @@ def test_the_cases_reach_every_path():
     for seed in range(12):
         lim = PAPER if seed % 3 == 0 else random_limits(rng)
         starts, w_des, disc, hold = fleet_case(rng, 30, lim, 20, 5, hostile=seed % 2 == 1)
-        _, same, fb = assert_same(starts, w_des, lim, disc, hold)
+        _, same, fb = assert_same(starts, w_des, lim, disc, hold, backend)
         fallback += int(fb.sum())
         changed += int((~same).sum())
     assert calls["back_off"] > before
@@ -223,15 +242,15 @@ def test_the_cases_reach_every_path():
     assert changed > 0
 
 
-def test_wide_heading_bounds_take_the_plain_heading_test():
+def test_wide_heading_bounds_take_the_plain_heading_test(backend):
     """ω·Δt ≥ π: the cross-product pre-test does not apply; the plain test gives the same."""
     rng = np.random.default_rng(3)
     lim = Limits(10, 600, -5 * G0, 5 * G0, -400.0, 400.0, -30, 30, -5, 5)
     starts, w_des, disc, hold = fleet_case(rng, 20, lim, 5, 2)
-    assert_same(starts, w_des, lim, disc, hold)
+    assert_same(starts, w_des, lim, disc, hold, backend)
 
 
-def test_project_robust_with_the_service_options_is_unchanged(monkeypatch):
+def test_project_robust_with_the_service_options_is_unchanged(monkeypatch, backend):
     """End to end (vertical climb-rate form included): the module's projection with its
     horizontal part replaced by the reference gives the same commands."""
     rng = np.random.default_rng(11)
@@ -242,8 +261,8 @@ def test_project_robust_with_the_service_options_is_unchanged(monkeypatch):
     u = rng.normal(0, 30, (n, 3))
     args = (state, u, prev, PAPER, disc, 0.3, 0.3, DT)
     kw = {"slack": 20, "climb_rate": True, "extra_starts": starts[41:]}
-    got = project_robust(*args, **kw)
-    monkeypatch.setattr(robust, "robust_horizontal", reference_horizontal)
+    got = project_robust(*args, **kw, kernels=backend)
+    monkeypatch.setattr(robust, "robust_horizontal", lambda *a: reference_horizontal(*a[:-1]))
     want = project_robust(*args, **kw)
     for a, b in zip(want, got, strict=True):
         assert np.array_equal(a, b)

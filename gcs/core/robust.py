@@ -40,6 +40,7 @@ import math
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
+from gcs.core.kernels import Kernels, select
 from gcs.core.projection import project_polar, rate_band
 
 MIN_SPEED_FOR_HEADING = 0.1
@@ -172,6 +173,12 @@ def _conj_product(a: np.ndarray, b: np.ndarray, ref_bytes: int) -> np.ndarray:
     return np.multiply(a, b.conj())
 
 
+SPEED_TOL = 1e-12
+"""Relative margin of the compiled pre-test on the speed and acceleration bounds (of the
+speeds and the speed change a step may make): its speeds (sqrt of the sum of squares)
+are within an ulp or two of numpy's, so every transition whose numpy excess is positive
+is flagged."""
+
 HEADING_TOL = 1e-12
 """Relative margin of the heading pre-test (:class:`_Transitions`): a transition whose
 turn is below a heading bound by more than this (times |start|·|end|, in the cross
@@ -195,9 +202,10 @@ class _Transitions:
     excess, and nothing for vehicles not asked for.
     """
 
-    def __init__(self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int) -> None:
+    def __init__(self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int, jit=None) -> None:
         self.sv = sv
         self.e = e
+        self.jit = jit
         self.lim = lim
         self.dt = dt
         self.hold = hold
@@ -209,12 +217,18 @@ class _Transitions:
         # b_lo" for −π < b_lo ≤ 0; other bounds take the plain test
         self.pre_hi = (math.cos(b_hi), math.sin(b_hi)) if 0.0 <= b_hi < math.pi else None
         self.pre_lo = (math.cos(b_lo), math.sin(b_lo)) if -math.pi < b_lo <= 0.0 else None
+        self._e_c = np.ascontiguousarray(e, dtype=float)
+        if jit is not None:
+            self._sv_re = np.ascontiguousarray(sv.real)
+            self._sv_im = np.ascontiguousarray(sv.imag)
 
     def excess(self, rows: np.ndarray | None, vc: np.ndarray):
         """Worst excess of every bound over the transitions of vehicles ``rows`` (index
         array; None: all) under v_c (complex (k,)): four (k,) arrays (speed above, below,
         heading above, below), each a value ≤ 0 (or −inf, or NaN) where no transition
         exceeds that bound, else the exact worst excess."""
+        if self.jit is not None:
+            return self._excess_jit(rows, vc)
         lim, dt, hold = self.lim, self.dt, self.hold
         if rows is None:
             sv, e, s_first = self.sv, self.e, self.s0
@@ -262,6 +276,59 @@ class _Transitions:
         h_under = self._worst(z, cand_lo, k, lim.omega_min * dt, False)
         return over, under, h_over, h_under
 
+    def _excess_jit(self, rows: np.ndarray | None, vc: np.ndarray):
+        """:meth:`excess` with the compiled pre-test (``kernels.jit.robust_scan``): it
+        flags the starts of each vehicle that can have a transition exceeding a bound;
+        numpy evaluates every transition of the flagged starts exactly as the plain code
+        does, and a vehicle's worst excess, when positive, is one of them."""
+        lim, dt, hold, sv = self.lim, self.dt, self.hold, self.sv
+        n_all = sv.shape[1]
+        if rows is None:
+            idx, e, re, im = np.arange(n_all), self._e_c, self._sv_re, self._sv_im
+        else:
+            idx, e, re, im = rows, self._e_c[rows], self._sv_re[:, rows], self._sv_im[:, rows]
+        forced = (1.0 - self.e[idx]) * vc
+        k = idx.size
+        flags = np.empty((sv.shape[0], k), dtype=np.uint8)
+        heading = self.pre_hi is not None and self.pre_lo is not None
+        c_hi, s_hi = self.pre_hi if heading else (1.0, 0.0)
+        c_lo, s_lo = self.pre_lo if heading else (1.0, 0.0)
+        self.jit.robust_scan(
+            re, im, e, np.ascontiguousarray(forced.real), np.ascontiguousarray(forced.imag),
+            hold, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+            float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, SPEED_TOL, heading, c_hi, s_hi,
+            c_lo, s_lo, float(lim.omega_max * dt), float(lim.omega_min * dt), HEADING_TOL,
+            flags,
+        )  # fmt: skip
+        out = [np.full(k, -np.inf) for _ in range(4)]
+        j_idx, r_idx = np.nonzero(flags)
+        if not r_idx.size:
+            return tuple(out)
+        cols = idx[r_idx]
+        seq = np.empty((hold + 1, r_idx.size), dtype=complex)
+        seq[0] = sv[j_idx, cols]
+        e_p = self.e[cols]
+        f_p = forced[r_idx]
+        for m in range(1, hold + 1):
+            np.add(e_p * seq[m - 1], f_p, out=seq[m])
+        start, end = seq[:-1], seq[1:]
+        sp = np.empty((hold + 1, r_idx.size))
+        sp[0] = self.s0[j_idx, cols]
+        np.abs(end, out=sp[1:])
+        s0, s1 = sp[:-1], sp[1:]
+        lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
+        d = np.angle(_conj_product(end, start, 16 * hold * sv.shape[0] * n_all))
+        pair = (
+            (s1 - hi).max(axis=0),
+            (lo - s1).max(axis=0),
+            np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0),
+            np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0),
+        )
+        for o, p in zip(out, pair, strict=True):
+            np.maximum.at(o, r_idx, p)
+        return tuple(out)
+
     @staticmethod
     def _worst(z, cand, k: int, bound: float, above: bool) -> np.ndarray:
         """Per vehicle, the max over its candidate transitions of angle(z) − ``bound``
@@ -277,7 +344,13 @@ class _Transitions:
 
 
 def robust_horizontal(
-    starts: np.ndarray, w_des: np.ndarray, lim, disc, dt: float, hold: int = 2
+    starts: np.ndarray,
+    w_des: np.ndarray,
+    lim,
+    disc,
+    dt: float,
+    hold: int = 2,
+    kernels: Kernels | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The predicted on-time next velocity w (complex (n,)) nearest ``w_des`` for which the
     reference keeps every transition (each start held 1 … ``hold`` steps) inside the
@@ -286,7 +359,14 @@ def robust_horizontal(
 
     Each round evaluates only the vehicles still violating a bound: a vehicle whose
     transitions all keep the limits (or that fell back) keeps its bounds, hence its point,
-    in every later round, so evaluating it again would give the same result."""
+    in every later round, so evaluating it again would give the same result.
+
+    ``kernels``: :func:`gcs.core.kernels.select` (default: by ``GCS_KERNELS`` and the
+    fleet's size); with numba the transitions are pre-tested by a compiled scan
+    (``kernels.jit.robust_scan``), with the same results."""
+    if kernels is None:
+        kernels = select(None, w_des.shape[0])
+    jit = kernels.jit
     to_c = np.array([1.0, 1.0j])
     sv = starts[..., 3:5] @ to_c  # (S, n)
     vk = sv[0]
@@ -299,7 +379,7 @@ def robust_horizontal(
     on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
     scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
-    tr = _Transitions(sv, e, lim, dt, hold)
+    tr = _Transitions(sv, e, lim, dt, hold, jit)
     w = np.empty(vk.shape, dtype=complex)
     rows = None  # all vehicles in the first round, then those still violating
     for _ in range(ROUNDS):
@@ -344,7 +424,7 @@ def robust_horizontal(
         w_on, _ = project_polar(
             vk[idx], w_des[idx], on_lo[idx], on_hi[idx], on_alo[idx], on_ahi[idx]
         )
-        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold)
+        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold, jit)
         w[idx] = w_bo
         fallback[idx] = ~ok
     return w, w == w_des, fallback
@@ -368,7 +448,7 @@ def _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows):
 BACKOFF_ITERATIONS = 30
 
 
-def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
+def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     """Where the shrinking rounds failed: the point of the segment from the keep-course
     point w = v_k (v_c = v_k, feasible from every start whose velocity is near v_k) to the
     on-time projection ``w_on`` that is furthest along it and keeps every transition inside
@@ -377,7 +457,7 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
     a smaller deceleration would satisfy both; the segment finds such a point. Returns
     (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``); only the
     ok vehicles are bisected (the others' result does not depend on it)."""
-    tr = _Transitions(sv, e, lim, dt, hold)
+    tr = _Transitions(sv, e, lim, dt, hold, jit)
 
     def feasible(w, rows):
         ee = e if rows is None else e[rows]
@@ -415,6 +495,7 @@ def project_robust(
     slack: int = 1,
     climb_rate: bool = False,
     extra_starts: np.ndarray | None = None,
+    kernels: Kernels | None = None,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -429,8 +510,9 @@ def project_robust(
     further states the reference may start from (each then held as the others), e.g.
     where the vehicle is when its uplink lag is not the one the state was predicted with:
     a slip of the setpoint is then also a slip of every setpoint before it, and the
-    vehicle is off the predicted path, not on it earlier or later. Returns (u',
-    changed_xy, changed_z, fallback), (n,) masks.
+    vehicle is off the predicted path, not on it earlier or later. ``kernels``: see
+    :func:`robust_horizontal` (the same results either way). Returns (u', changed_xy,
+    changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
@@ -443,7 +525,7 @@ def project_robust(
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]
     w_des = v + g * (u[:, 0] + 1j * u[:, 1])
-    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold)
+    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold, kernels)
     out = np.array(u, dtype=float)
     uc = (w - v) / g
     out[:, 0] = np.where(ok, u[:, 0], uc.real)

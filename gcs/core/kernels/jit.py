@@ -232,3 +232,125 @@ def invert(u, state, tv, ratio, tz, v_min, v_max, refs, outside):
         refs[i, 2] = (state[i, 2] + ratio[i] * state[i, 5]) + tz[i] * u[i, 2]
         vc = np.hypot(a, b)
         outside[i] = vc < v_min or vc > v_max
+
+
+@numba.njit(**_JIT)
+def robust_scan(
+    sv_re, sv_im, e, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+    heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+):  # fmt: skip
+    """The pre-test of :meth:`gcs.core.robust._Transitions.excess`: which starts of which
+    vehicles can hold a vehicle's worst excess of a bound, if it is positive: flags (S, k)
+    uint8 (bit 1 speed above, 2 below, 4 heading above, 8 below).
+
+    Not bit for bit, on purpose: numpy's complex abs and angle are SIMD code that libm
+    does not reproduce, so this only selects, with margins far above rounding, and the
+    selected starts are evaluated exactly by numpy. A start is selected for a bound when
+    its approximate worst excess (over its ``hold`` transitions) is above minus its
+    margin and within two margins of the vehicle's approximate worst over all starts.
+
+    ``sv_re``, ``sv_im`` (S, k) the starts' velocities, ``e`` (k,), ``f_re``, ``f_im``
+    (k,) (1 − e)·v_c; ``a_*_dt`` the acceleration limits times Δt; ``margin`` relative
+    (of the speeds) on the speed bounds; ``heading``: test the heading bounds by cross
+    products (else select every start that moves); (c, s) cos and sin of the heading
+    bounds ``b_hi``, ``b_lo`` (rad a step); ``heading_tol`` the relative margin of
+    :data:`gcs.core.robust.HEADING_TOL`, also the margin (rad) on the angles, computed
+    (atan2) only where the cross product cannot rule out an excess; a transition turning
+    by about π (either side of atan2's cut) selects its start. NaN selects. The
+    inner loops run over the vehicles, branch-free where it matters, so they vectorise.
+    """
+    S, k = sv_re.shape
+    slow = min_speed * (1.0 - 1e-9)
+    da = abs(a_min_dt) + abs(a_max_dt) + 1.0
+    x0 = np.empty(k)
+    y0 = np.empty(k)
+    s0 = np.empty(k)
+    ex = np.full((4, S, k), -np.inf)
+    tl = np.zeros((S, k))
+    force = np.zeros((S, k), dtype=np.uint8)  # selected whatever the others are
+    turn = np.zeros((S, k), dtype=np.uint8)  # may exceed a heading bound: angles below
+    # pass 1, vectorised over the vehicles: speeds, and the heading bounds' cross test
+    for j in range(S):
+        for i in range(k):
+            x0[i] = sv_re[j, i]
+            y0[i] = sv_im[j, i]
+            s0[i] = math.sqrt(x0[i] * x0[i] + y0[i] * y0[i])
+        for _ in range(hold):
+            for i in range(k):
+                xa = x0[i]
+                ya = y0[i]
+                sa = s0[i]
+                x1 = e[i] * xa + f_re[i]
+                y1 = e[i] * ya + f_im[i]
+                s1 = math.sqrt(x1 * x1 + y1 * y1)
+                reach_lo = sa + a_min_dt
+                reach_hi = sa + a_max_dt
+                lo = min(max(v_min, reach_lo), reach_hi)
+                hi = max(min(v_max, reach_hi), reach_lo)
+                tol = margin * (sa + s1 + da)
+                tl[j, i] = tol if tol > tl[j, i] else tl[j, i]
+                over = s1 - hi
+                under = lo - s1
+                ex[0, j, i] = over if over > ex[0, j, i] else ex[0, j, i]
+                ex[1, j, i] = under if under > ex[1, j, i] else ex[1, j, i]
+                nan = math.isnan(over) or math.isnan(under) or math.isnan(tol)
+                force[j, i] |= np.uint8(3 * nan)
+                moving = not (sa <= slow or s1 <= slow)
+                zx = x1 * xa + y1 * ya
+                zy = y1 * xa - x1 * ya
+                thr = -heading_tol * (sa * s1)
+                up = not (zy * c_hi - zx * s_hi <= thr) or not heading
+                down = not (zx * s_lo - zy * c_lo <= thr) or not heading
+                turn[j, i] |= np.uint8(4 * (moving and up)) | np.uint8(8 * (moving and down))
+                x0[i] = x1
+                y0[i] = y1
+                s0[i] = s1
+    # pass 2, the few starts whose turns may exceed a heading bound: their angles
+    for j in range(S):
+        for i in range(k):
+            if turn[j, i] == 0:
+                continue
+            xa = sv_re[j, i]
+            ya = sv_im[j, i]
+            sa = math.sqrt(xa * xa + ya * ya)
+            for _ in range(hold):
+                x1 = e[i] * xa + f_re[i]
+                y1 = e[i] * ya + f_im[i]
+                s1 = math.sqrt(x1 * x1 + y1 * y1)
+                if not (sa <= slow or s1 <= slow):
+                    zx = x1 * xa + y1 * ya
+                    zy = y1 * xa - x1 * ya
+                    thr = -heading_tol * (sa * s1)
+                    up = not (zy * c_hi - zx * s_hi <= thr) or not heading
+                    down = not (zx * s_lo - zy * c_lo <= thr) or not heading
+                    if up or down:
+                        d = math.atan2(zy, zx)
+                        if math.isnan(d) or (zx < 0.0 and not (abs(zy) > -thr)):
+                            # NaN, or a half turn: numpy's angle may be +π or −π; the
+                            # start is selected, and kept out of the others' maximum
+                            force[j, i] |= np.uint8(4 * up) | np.uint8(8 * down)
+                        else:
+                            if up and d - b_hi > ex[2, j, i]:
+                                ex[2, j, i] = d - b_hi
+                            if down and b_lo - d > ex[3, j, i]:
+                                ex[3, j, i] = b_lo - d
+                xa = x1
+                ya = y1
+                sa = s1
+    # pass 3: per vehicle and bound, the starts near its approximate worst
+    for i in range(k):
+        t_row = 0.0
+        for j in range(S):
+            t_row = _max(t_row, tl[j, i])
+        for j in range(S):
+            flags[j, i] = force[j, i]
+        for b in range(4):
+            tb = t_row if b < 2 else heading_tol
+            top = -np.inf
+            for j in range(S):
+                top = _max(top, ex[b, j, i])
+            for j in range(S):
+                x = ex[b, j, i]
+                t = tl[j, i] if b < 2 else heading_tol
+                if not (x <= -t) and not (x < top - 2.0 * tb):
+                    flags[j, i] |= np.uint8(1 << b)
