@@ -22,13 +22,14 @@ projection is per vehicle; only the discretisation is per fleet).
 
 Columns: µs per call (median and best wall time over ``--repeats`` calls on each of
 several fleets; the median of the thread's CPU time, which a loaded machine lengthens
-much less), and per call on average the vehicles whose shrinking rounds failed (they go
-through the back-off bisection, ``_back_off``) and those left on the plain on-time
-projection (``fallback``). ``--save`` writes the outputs of every timed call;
-``--check`` compares against such a file (bit for bit): an optimised projection must
-compute what the saved one did. ``--tree DIR`` imports ``gcs`` from another source tree
-(e.g. a checkout of the previous commit, to time the implementation this one replaced on
-the same inputs).
+much less; and its worst, the tick that pays for a back-off), and per call on average
+the vehicles whose shrinking rounds failed (they go through the back-off bisection,
+``_back_off``) and those left on the plain on-time projection (``fallback``). ``--save``
+writes the outputs of every timed call; ``--check`` compares against such a file (bit
+for bit; the same ``--sizes`` and ``--fleets``): an optimised projection must compute
+what the saved one did. ``--tree DIR`` imports ``gcs`` from another source tree (e.g. a
+checkout of the previous commit, to time the implementation this one replaced on the
+same inputs).
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ from gcs.offline import simulate  # noqa: E402
 from gcs.service.tick import CONTROLLER_OPTIONS, OTHER_LAGS  # noqa: E402
 
 FLEETS = 4
-"""Different fleets (sets of recorded steps) timed at each size."""
+"""Different fleets (sets of recorded steps) timed at each size (``--fleets``)."""
 EST_LAG = 8
 """The uplink lag (steps) the service estimated; the state it predicts is for that lag."""
 
@@ -81,14 +82,14 @@ def record(duration: float):
     return sc, calls
 
 
-def fleet(sc, calls, n: int, offset: int):
+def fleet(sc, calls, n: int, offset: int, fleets: int = FLEETS):
     """Arguments of one service-like project_robust call for n vehicles."""
     shifts = [L - EST_LAG for L in OTHER_LAGS if L != EST_LAG]
     # steps with a full reference history and every extra start recorded, spread out
     first = max(WALL_CLOCK_SLIP, -min(shifts))
     last = len(calls) - 1 - max(shifts)
     k_count = -(-n // 6)
-    ks = np.linspace(first, last, k_count + FLEETS).astype(int)[offset : offset + k_count]
+    ks = np.linspace(first, last, k_count + fleets).astype(int)[offset : offset + k_count]
     state = np.concatenate([calls[k][0] for k in ks])[:n]
     u = np.concatenate([calls[k][1] for k in ks])[:n]
     prev = np.concatenate([calls[k][2] for k in ks], axis=1)[:, :n]
@@ -122,6 +123,7 @@ def main() -> None:
     ap.add_argument("--sizes", default="6,50,200,1000")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--duration", type=float, default=4.0)
+    ap.add_argument("--fleets", type=int, default=FLEETS)
     ap.add_argument("--save", type=Path)
     ap.add_argument("--check", type=Path)
     ap.add_argument("--tree", type=Path, help="import gcs from this source tree")
@@ -136,14 +138,15 @@ def main() -> None:
     )
     saved = {}
     expected = dict(np.load(a.check)) if a.check else None
-    mismatches = 0
+    mismatches = checked = 0
     print(
-        f"{'n':>6} {'median us':>11} {'best us':>10} {'cpu us':>10} {'back-off':>9} {'fallback':>9}"
+        f"{'n':>6} {'median us':>11} {'best us':>10} {'cpu us':>10} {'worst cpu':>10} "
+        f"{'back-off':>9} {'fallback':>9}"
     )
     for n in sizes:
         times, cpu, backoff, fallback = [], [], 0, 0
-        for f in range(FLEETS):
-            args, kw = fleet(sc, calls, n, f)
+        for f in range(a.fleets):
+            args, kw = fleet(sc, calls, n, f, a.fleets)
             bo, fb = count_paths(args, kw)
             backoff += bo
             fallback += fb
@@ -153,26 +156,26 @@ def main() -> None:
                 times.append(time.perf_counter() - t)
                 cpu.append(time.thread_time() - c)
             for j, part in enumerate(out):
-                key = f"n{n}_f{f}_{j}"
+                key = f"n{n}_f{f}of{a.fleets}_{j}"
                 saved[key] = np.asarray(part)
-                if expected is not None and not np.array_equal(
-                    expected[key], saved[key], equal_nan=True
-                ):
+                if expected is None or key not in expected:
+                    continue
+                checked += 1
+                if not np.array_equal(expected[key], saved[key], equal_nan=True):
                     mismatches += 1
                     print(f"  MISMATCH {key}", flush=True)
         us = np.array(times) * 1e6
         print(
             f"{n:>6} {np.median(us):>11.0f} {us.min():>10.0f} {np.median(cpu) * 1e6:>10.0f} "
-            f"{backoff / FLEETS:>9.1f} "
-            f"{fallback / FLEETS:>9.1f}",
+            f"{max(cpu) * 1e6:>10.0f} {backoff / a.fleets:>9.1f} {fallback / a.fleets:>9.1f}",
             flush=True,
         )
     print(f"# load {os.getloadavg()[0]:.2f} at the end")
     if a.save:
         np.savez(a.save, **saved)
     if expected is not None:
-        print(f"# check against {a.check.name}: {mismatches} mismatching outputs")
-        sys.exit(1 if mismatches else 0)
+        print(f"# check against {a.check.name}: {mismatches} of {checked} outputs differ")
+        sys.exit(1 if mismatches or not checked else 0)
 
 
 if __name__ == "__main__":

@@ -266,3 +266,42 @@ def test_project_robust_with_the_service_options_is_unchanged(monkeypatch, backe
     want = project_robust(*args, **kw)
     for a, b in zip(want, got, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_non_finite_velocities_give_the_same_result(backend):
+    """Garbage in (a NaN or infinite velocity, a NaN command): the same garbage out, and
+    the other vehicles' results unaffected by it."""
+    rng = np.random.default_rng(5)
+    starts, w_des, disc, hold = fleet_case(rng, 12, PAPER, 5, 2)
+    starts[:, 0, 3] = np.nan
+    starts[:, 1, 4] = np.inf
+    starts[3:, 2, 3] = -np.inf  # one start of one vehicle only
+    w_des[4] = complex(np.nan, 1.0)
+    with np.errstate(all="ignore"):
+        want = reference_horizontal(starts, w_des, PAPER, disc, DT, hold)
+        got = robust.robust_horizontal(starts, w_des, PAPER, disc, DT, hold, backend)
+    for a, b in zip(want, got, strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_the_compiled_pre_test_selects_few_starts(monkeypatch):
+    """What makes the numba backend fast: of a service tick's starts, numpy evaluates only
+    those the scan selects (here under 5 % of them; every one of them, unselected, would be
+    evaluated by the numpy backend)."""
+    pytest.importorskip("numba")
+    numba = kern.select("numba")
+    rng = np.random.default_rng(2)
+    starts, w_des, disc, hold = fleet_case(rng, 200, PAPER, 20, 5)
+    seen = []
+    scan = numba.jit.robust_scan
+
+    def spy(*a):
+        scan(*a)
+        seen.append((a[-1].size, int(np.count_nonzero(a[-1]))))
+
+    monkeypatch.setattr(numba.jit, "robust_scan", spy)
+    assert_same(starts, w_des, PAPER, disc, hold, numba)
+    total = sum(s for s, _ in seen)
+    chosen = sum(c for _, c in seen)
+    print(f"{chosen} of {total} starts selected in {len(seen)} scans")
+    assert seen and 0 < chosen < 0.05 * total
