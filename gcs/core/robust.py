@@ -31,6 +31,13 @@ than what one step of climb moves the Eq. 5 altitude loop: at ż = 30 m/s and τ
 one step of slip moves z̈ by about ż·Δt/τ_z = 1 m/s²) that vehicle's channel falls back
 to the plain on-time projection (the law then flies exactly as without the option);
 those vehicle-steps are counted as ``fallbacks``.
+
+Cost (issue 12): with the service's 20 steps of slip a vehicle has some 1000 transitions.
+Each round evaluates only the vehicles still violating a bound, a heading angle only where
+a cross-product test cannot rule out an excess, and with the numba kernels a compiled scan
+selects the few starts numpy must evaluate; the results are those of evaluating every
+transition every round, to the bit (``tests/test_robust_equivalence.py`` keeps that
+implementation as its reference; figures in docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -142,10 +149,10 @@ ELIDE_BYTES = 256 * 1024
 """numpy evaluates ``a * b.conj()`` in place in the temporary ``b.conj()`` when it has at
 least this many bytes (temporary elision), as ``multiply(b.conj(), a)``: the operands
 swapped. Its complex multiply fuses one product of each part into an FMA, so the swap
-changes the last bits of end·conj(start) (of 38 000 transitions, 99 % differ in one or
-two ulp). What the plain evaluation computed therefore depends on the size of the array
-it was computed on (every vehicle's transitions at once); :func:`_conj_product`
-reproduces that for any subset."""
+changes the last bits of end·conj(start) (in a probe of 38 640 products of nearly
+parallel velocities, 99 % differed). What the plain evaluation computed therefore depends
+on the size of the array it was computed on (every vehicle's transitions at once);
+:func:`_conj_product` reproduces that for any subset."""
 
 
 def _elision_swaps() -> bool:

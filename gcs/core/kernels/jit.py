@@ -17,6 +17,11 @@ results are identical to the last bit (``tests/test_kernels.py``). What makes th
 
 Only the sign of a zero may differ (0.0 + (−0.0)); ``==`` does not see it.
 
+One kernel is not a reproduction: :func:`robust_scan` only *selects* which transitions of
+the timing-robust projection numpy must evaluate (it needs complex abs and angle, whose
+numpy bits libm does not give), with margins far above rounding; the results are numpy's
+(``tests/test_robust_equivalence.py``).
+
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
 machine compiles (about 3 s for the whole set); later processes load it in milliseconds.
