@@ -305,3 +305,14 @@ def test_the_compiled_pre_test_selects_few_starts(monkeypatch):
     chosen = sum(c for _, c in seen)
     print(f"{chosen} of {total} starts selected in {len(seen)} scans")
     assert seen and 0 < chosen < 0.05 * total
+
+
+def test_a_fleet_large_enough_for_numpy_to_elide_its_products(backend):
+    """From 16 384 vehicles even the on-time projection's own products (n complex values,
+    256 KiB) are evaluated with swapped operands by numpy; the rounds over a few vehicles
+    must still give what the plain code computed over all of them."""
+    rng = np.random.default_rng(9)
+    n = robust.ELIDE_BYTES // 16
+    starts, w_des, disc, hold = fleet_case(rng, n, PAPER, 1, 1)
+    _, same, _ = assert_same(starts, w_des, PAPER, disc, hold, backend)
+    assert (~same).sum() > 100  # many vehicles were projected, some over several rounds

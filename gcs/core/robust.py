@@ -428,9 +428,7 @@ def robust_horizontal(
         fallback[rows] |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
     if fallback.any():
         idx = np.flatnonzero(fallback)
-        w_on, _ = project_polar(
-            vk[idx], w_des[idx], on_lo[idx], on_hi[idx], on_alo[idx], on_ahi[idx]
-        )
+        w_on, _ = _point(vk, w_des, on_lo, on_hi, on_alo, on_ahi, e, idx)
         w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold, jit)
         w[idx] = w_bo
         fallback[idx] = ~ok
