@@ -31,13 +31,23 @@ than what one step of climb moves the Eq. 5 altitude loop: at ż = 30 m/s and τ
 one step of slip moves z̈ by about ż·Δt/τ_z = 1 m/s²) that vehicle's channel falls back
 to the plain on-time projection (the law then flies exactly as without the option);
 those vehicle-steps are counted as ``fallbacks``.
+
+Cost (issue 12): with the service's 20 steps of slip a vehicle has some 1000 transitions.
+Each round evaluates only the vehicles still violating a bound, a heading angle only where
+a cross-product test cannot rule out an excess, and with the numba kernels a compiled scan
+selects the few starts numpy must evaluate; the results are those of evaluating every
+transition every round, to the bit (``tests/test_robust_equivalence.py`` keeps that
+implementation as its reference; figures in docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
+from gcs.core.kernels import Kernels, select
 from gcs.core.projection import project_polar, rate_band
 
 MIN_SPEED_FOR_HEADING = 0.1
@@ -135,36 +145,235 @@ def robust_vertical(
     return out, out != zc, empty
 
 
-def _transitions(starts_v: np.ndarray, vc: np.ndarray, e: np.ndarray, hold: int = 2):
-    """(start, end) complex velocities (S·hold, n) of every transition under v_c (n,)."""
-    seq = [starts_v]
-    for _ in range(hold):
-        seq.append(e * seq[-1] + (1.0 - e) * vc)
-    return np.concatenate(seq[:-1]), np.concatenate(seq[1:])
+ELIDE_BYTES = 256 * 1024
+"""numpy evaluates ``a * b.conj()`` in place in the temporary ``b.conj()`` when it has at
+least this many bytes (temporary elision), as ``multiply(b.conj(), a)``: the operands
+swapped. Its complex multiply fuses one product of each part into an FMA, so the swap
+changes the last bits of end·conj(start) (in a probe of 38 640 products of nearly
+parallel velocities, 99 % differed). What the plain evaluation computed therefore depends
+on the size of the array it was computed on (every vehicle's transitions at once);
+:func:`_conj_product` reproduces that for any subset."""
 
 
-def _excess(start, end, lim, dt: float):
-    """Worst excess per bound over the transitions (6, n) -> four (n,) arrays ≥ −inf:
-    speed/acceleration above (m/s), below (m/s), heading above, below (rad)."""
-    s0 = np.abs(start)
-    s1 = np.abs(end)
-    lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
-    over = (s1 - hi).max(axis=0)
-    under = (lo - s1).max(axis=0)
-    moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
-    d = np.angle(end * start.conj())
-    h_over = np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0)
-    h_under = np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0)
-    return over, under, h_over, h_under
+def _elision_swaps() -> bool:
+    """Whether this numpy computes a large ``a * b.conj()`` as ``multiply(b.conj(), a)``
+    (a probe on one array at the threshold, with products that cancel)."""
+    k = ELIDE_BYTES // 16
+    x = np.linspace(1.0, 2.0, k) * (1.0 + 1.0j) * 33.3
+    y = x * (1.0 + 1e-3j) + 1e-7
+    got = x * y.conj()
+    swapped = np.multiply(y.conj(), x)
+    return bool(
+        np.array_equal(got, swapped) and not np.array_equal(swapped, np.multiply(x, y.conj()))
+    )
+
+
+_SWAPS = _elision_swaps()
+
+
+def _conj_product(a: np.ndarray, b: np.ndarray, ref_bytes: int) -> np.ndarray:
+    """``a * b.conj()`` as numpy computes it for an array of ``ref_bytes`` bytes (see
+    :data:`ELIDE_BYTES`), whatever the size of ``a``. Into a new array: a product written
+    over one of its operands takes other code paths for one-element arrays."""
+    if _SWAPS and ref_bytes >= ELIDE_BYTES:
+        return np.multiply(b.conj(), a)
+    return np.multiply(a, b.conj())
+
+
+SPEED_TOL = 1e-12
+"""Relative margin of the compiled pre-test on the speed and acceleration bounds (of the
+speeds and the speed change a step may make): its speeds (sqrt of the sum of squares)
+are within an ulp or two of numpy's, so every transition whose numpy excess is positive
+is flagged."""
+
+HEADING_TOL = 1e-12
+"""Relative margin of the heading pre-test (:class:`_Transitions`): a transition whose
+turn is below a heading bound by more than this (times |start|·|end|, in the cross
+product) cannot exceed it, so its angle is not computed. Rounding moves the computed
+cross product by a few 1e-16 of that scale and the computed angle by a few ulp, so every
+transition whose computed angle exceeds a bound passes the pre-test."""
+
+
+class _Transitions:
+    """The transitions of a fleet's starts (S, n) under references v_c, evaluated for any
+    subset of its vehicles: each start held 1 … ``hold`` steps (``hold`` transitions a
+    start, S·hold a vehicle).
+
+    What the rounds and the bisection evaluate again and again is computed once here:
+    the starts' speeds and their rate bands (the first step of every start does not
+    depend on v_c). Every value is computed by the same numpy operations, element by
+    element, as the plain evaluation (start and end velocities, ``np.abs`` of both, the
+    rate bands, ``np.angle`` of end·conj(start)), so the worst excesses are the same to
+    the bit; only which elements are computed differs: the heading angle only where a
+    cheap cross-product test (with a margin, :data:`HEADING_TOL`) cannot rule out an
+    excess, and nothing for vehicles not asked for.
+    """
+
+    def __init__(self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int, jit=None) -> None:
+        self.sv = sv
+        self.e = e
+        self.jit = jit
+        self.lim = lim
+        self.dt = dt
+        self.hold = hold
+        self.s0 = np.abs(sv)
+        self.band0 = rate_band(self.s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        b_hi = lim.omega_max * dt
+        b_lo = lim.omega_min * dt
+        # the pre-test is a superset of "angle above b_hi" for 0 ≤ b_hi < π, of "below
+        # b_lo" for −π < b_lo ≤ 0; other bounds take the plain test
+        self.pre_hi = (math.cos(b_hi), math.sin(b_hi)) if 0.0 <= b_hi < math.pi else None
+        self.pre_lo = (math.cos(b_lo), math.sin(b_lo)) if -math.pi < b_lo <= 0.0 else None
+        self._e_c = np.ascontiguousarray(e, dtype=float)
+        if jit is not None:
+            self._sv_re = np.ascontiguousarray(sv.real)
+            self._sv_im = np.ascontiguousarray(sv.imag)
+
+    def excess(self, rows: np.ndarray | None, vc: np.ndarray):
+        """Worst excess of every bound over the transitions of vehicles ``rows`` (index
+        array; None: all) under v_c (complex (k,)): four (k,) arrays (speed above, below,
+        heading above, below), each a value ≤ 0 (or −inf, or NaN) where no transition
+        exceeds that bound, else the exact worst excess."""
+        if self.jit is not None:
+            return self._excess_jit(rows, vc)
+        lim, dt, hold = self.lim, self.dt, self.hold
+        if rows is None:
+            sv, e, s_first = self.sv, self.e, self.s0
+            lo0, hi0 = self.band0
+        else:
+            sv, e, s_first = self.sv[:, rows], self.e[rows], self.s0[:, rows]
+            lo0, hi0 = self.band0[0][:, rows], self.band0[1][:, rows]
+        S, k = sv.shape
+        seq = np.empty((hold + 1, S, k), dtype=complex)
+        seq[0] = sv
+        forced = (1.0 - e) * vc
+        for m in range(1, hold + 1):
+            np.add(e * seq[m - 1], forced, out=seq[m])
+        start, end = seq[:-1], seq[1:]
+        sp = np.empty((hold + 1, S, k))
+        sp[0] = s_first
+        np.abs(end, out=sp[1:])
+        s0, s1 = sp[:-1], sp[1:]
+        lo = np.empty((hold, S, k))
+        hi = np.empty((hold, S, k))
+        lo[0], hi[0] = lo0, hi0
+        if hold > 1:
+            lo[1:], hi[1:] = rate_band(s0[1:], lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        over = (s1 - hi).max(axis=(0, 1))
+        under = (lo - s1).max(axis=(0, 1))
+        moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
+        # the plain evaluation's product, computed over all S·hold·n transitions at once
+        z = _conj_product(end, start, 16 * start.shape[0] * S * self.sv.shape[1])
+        if self.pre_hi is None or self.pre_lo is None:
+            d = np.angle(z)
+            h_over = np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=(0, 1))
+            h_under = np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=(0, 1))
+            return over, under, h_over, h_under
+        x, y = z.real, z.imag
+        thr = s0 * s1
+        thr *= -HEADING_TOL
+        c_hi, s_hi = self.pre_hi
+        c_lo, s_lo = self.pre_lo
+        # sin(angle − b)·|z| > −tol·|z| (above b_hi); sin(b − angle)·|z| (below b_lo)
+        cand_hi = ~(y * c_hi - x * s_hi <= thr)
+        cand_hi &= moving
+        cand_lo = ~(x * s_lo - y * c_lo <= thr)
+        cand_lo &= moving
+        h_over = self._worst(z, cand_hi, k, lim.omega_max * dt, True)
+        h_under = self._worst(z, cand_lo, k, lim.omega_min * dt, False)
+        return over, under, h_over, h_under
+
+    def _excess_jit(self, rows: np.ndarray | None, vc: np.ndarray):
+        """:meth:`excess` with the compiled pre-test (``kernels.jit.robust_scan``): it
+        flags the starts of each vehicle that can have a transition exceeding a bound;
+        numpy evaluates every transition of the flagged starts exactly as the plain code
+        does, and a vehicle's worst excess, when positive, is one of them."""
+        lim, dt, hold, sv = self.lim, self.dt, self.hold, self.sv
+        n_all = sv.shape[1]
+        if rows is None:
+            idx, e, re, im = np.arange(n_all), self._e_c, self._sv_re, self._sv_im
+        else:
+            idx, e, re, im = rows, self._e_c[rows], self._sv_re[:, rows], self._sv_im[:, rows]
+        forced = (1.0 - self.e[idx]) * vc
+        k = idx.size
+        flags = np.empty((sv.shape[0], k), dtype=np.uint8)
+        heading = self.pre_hi is not None and self.pre_lo is not None
+        c_hi, s_hi = self.pre_hi if heading else (1.0, 0.0)
+        c_lo, s_lo = self.pre_lo if heading else (1.0, 0.0)
+        self.jit.robust_scan(
+            re, im, e, np.ascontiguousarray(forced.real), np.ascontiguousarray(forced.imag),
+            hold, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+            float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, SPEED_TOL, heading, c_hi, s_hi,
+            c_lo, s_lo, float(lim.omega_max * dt), float(lim.omega_min * dt), HEADING_TOL,
+            flags,
+        )  # fmt: skip
+        out = [np.full(k, -np.inf) for _ in range(4)]
+        j_idx, r_idx = np.nonzero(flags)
+        if not r_idx.size:
+            return tuple(out)
+        cols = idx[r_idx]
+        seq = np.empty((hold + 1, r_idx.size), dtype=complex)
+        seq[0] = sv[j_idx, cols]
+        e_p = self.e[cols]
+        f_p = forced[r_idx]
+        for m in range(1, hold + 1):
+            np.add(e_p * seq[m - 1], f_p, out=seq[m])
+        start, end = seq[:-1], seq[1:]
+        sp = np.empty((hold + 1, r_idx.size))
+        sp[0] = self.s0[j_idx, cols]
+        np.abs(end, out=sp[1:])
+        s0, s1 = sp[:-1], sp[1:]
+        lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
+        d = np.angle(_conj_product(end, start, 16 * hold * sv.shape[0] * n_all))
+        pair = (
+            (s1 - hi).max(axis=0),
+            (lo - s1).max(axis=0),
+            np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0),
+            np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0),
+        )
+        for o, p in zip(out, pair, strict=True):
+            np.maximum.at(o, r_idx, p)
+        return tuple(out)
+
+    @staticmethod
+    def _worst(z, cand, k: int, bound: float, above: bool) -> np.ndarray:
+        """Per vehicle, the max over its candidate transitions of angle(z) − ``bound``
+        (``above``) or ``bound`` − angle(z) (−inf where it has none): the plain
+        ``np.where(moving, d − b, −inf).max()`` restricted to the transitions that can
+        make it positive."""
+        out = np.full(k, -np.inf)
+        flat = np.flatnonzero(cand)
+        if flat.size:
+            d = np.angle(z.reshape(-1)[flat])
+            np.maximum.at(out, flat % k, d - bound if above else bound - d)
+        return out
 
 
 def robust_horizontal(
-    starts: np.ndarray, w_des: np.ndarray, lim, disc, dt: float, hold: int = 2
+    starts: np.ndarray,
+    w_des: np.ndarray,
+    lim,
+    disc,
+    dt: float,
+    hold: int = 2,
+    kernels: Kernels | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The predicted on-time next velocity w (complex (n,)) nearest ``w_des`` for which the
     reference keeps every transition (each start held 1 … ``hold`` steps) inside the
     speed, acceleration and heading-rate limits; where that set is empty, the plain
-    on-time projection. Returns (w', unchanged (n,): w' is w_des, fallback (n,))."""
+    on-time projection. Returns (w', unchanged (n,): w' is w_des, fallback (n,)).
+
+    Each round evaluates only the vehicles still violating a bound: a vehicle whose
+    transitions all keep the limits (or that fell back) keeps its bounds, hence its point,
+    in every later round, so evaluating it again would give the same result.
+
+    ``kernels``: :func:`gcs.core.kernels.select` (default: by ``GCS_KERNELS`` and the
+    fleet's size); with numba the transitions are pre-tested by a compiled scan
+    (``kernels.jit.robust_scan``), with the same results."""
+    if kernels is None:
+        kernels = select(None, w_des.shape[0])
+    jit = kernels.jit
     to_c = np.array([1.0, 1.0j])
     sv = starts[..., 3:5] @ to_c  # (S, n)
     vk = sv[0]
@@ -177,23 +386,30 @@ def robust_horizontal(
     on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
     scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+    tr = _Transitions(sv, e, lim, dt, hold, jit)
+    w = np.empty(vk.shape, dtype=complex)
+    rows = None  # all vehicles in the first round, then those still violating
     for _ in range(ROUNDS):
-        w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
-        vc = (w - e * vk) / (1.0 - e)
-        start, end = _transitions(sv, vc, e, hold)
-        over, under, h_over, h_under = _excess(start, end, lim, dt)
-        bad = ((over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)) & ~fallback
+        w_r, vc = _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows)
+        if rows is None:
+            w[:] = w_r
+        else:
+            w[rows] = w_r
+        over, under, h_over, h_under = tr.excess(rows, vc)
+        bad = (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
         if not bad.any():
             break
         # tighten each violated bound to where the on-time point is now, minus the excess
-        tiny = 1e-12 * scale
-        rho = np.abs(w)
-        ang = np.angle(w * vk.conj())
-        act = ~fallback
-        hi = np.where(act & (over > 0), np.minimum(hi, rho - over - tiny), hi)
-        lo = np.where(act & (under > 0), np.maximum(lo, rho + under + tiny), lo)
-        a_hi = np.where(act & (h_over > 0), np.minimum(a_hi, ang - h_over - 1e-13), a_hi)
-        a_lo = np.where(act & (h_under > 0), np.maximum(a_lo, ang + h_under + 1e-13), a_lo)
+        sel = np.flatnonzero(bad) if rows is None else rows[bad]
+        over, under, h_over, h_under = over[bad], under[bad], h_over[bad], h_under[bad]
+        wb = w_r[bad]
+        tiny = 1e-12 * scale[sel]
+        rho = np.abs(wb)
+        ang = np.angle(_conj_product(wb, vk[sel], 16 * vk.size))
+        hi[sel] = np.where(over > 0, np.minimum(hi[sel], rho - over - tiny), hi[sel])
+        lo[sel] = np.where(under > 0, np.maximum(lo[sel], rho + under + tiny), lo[sel])
+        a_hi[sel] = np.where(h_over > 0, np.minimum(a_hi[sel], ang - h_over - 1e-13), a_hi[sel])
+        a_lo[sel] = np.where(h_under > 0, np.maximum(a_lo[sel], ang + h_under + 1e-13), a_lo[sel])
         # an empty robust set: that vehicle falls back to the on-time rectangle
         crossed = (lo > hi) | (a_lo > a_hi)
         if crossed.any():
@@ -202,49 +418,74 @@ def robust_horizontal(
             hi = np.where(fallback, on_hi, hi)
             a_lo = np.where(fallback, on_alo, a_lo)
             a_hi = np.where(fallback, on_ahi, a_hi)
+        rows = sel[~fallback[sel]]
+        if not rows.size:
+            break
     else:  # not converged in ROUNDS: those vehicles fall back too
-        w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
-        vc = (w - e * vk) / (1.0 - e)
-        start, end = _transitions(sv, vc, e, hold)
-        over, under, h_over, h_under = _excess(start, end, lim, dt)
-        fallback |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+        w_r, vc = _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows)
+        w[rows] = w_r
+        over, under, h_over, h_under = tr.excess(rows, vc)
+        fallback[rows] |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
     if fallback.any():
-        w_on, _ = project_polar(vk, w_des, on_lo, on_hi, on_alo, on_ahi)
-        w = np.where(fallback, w_on, w)
         idx = np.flatnonzero(fallback)
-        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on[idx], e[idx], lim, dt, hold)
+        w_on, _ = _point(vk, w_des, on_lo, on_hi, on_alo, on_ahi, e, idx)
+        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold, jit)
         w[idx] = w_bo
         fallback[idx] = ~ok
     return w, w == w_des, fallback
 
 
+def _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows):
+    """The on-time point w (complex) of the rectangle [lo, hi] × [a_lo, a_hi] nearest
+    ``w_des`` and its v_c, for vehicles ``rows`` (None: all)."""
+    if rows is not None and 16 * vk.size >= ELIDE_BYTES:
+        # a fleet this large: project_polar's products depend on the array's size (see
+        # ELIDE_BYTES); compute it for all vehicles, as the plain evaluation did
+        w, vc = _point(vk, w_des, lo, hi, a_lo, a_hi, e, None)
+        return w[rows], vc[rows]
+    if rows is not None:
+        vk, w_des, e = vk[rows], w_des[rows], e[rows]
+        lo, hi, a_lo, a_hi = lo[rows], hi[rows], a_lo[rows], a_hi[rows]
+    w, _ = project_polar(vk, w_des, lo, hi, a_lo, a_hi)
+    return w, (w - e * vk) / (1.0 - e)
+
+
 BACKOFF_ITERATIONS = 30
 
 
-def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
+def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     """Where the shrinking rounds failed: the point of the segment from the keep-course
     point w = v_k (v_c = v_k, feasible from every start whose velocity is near v_k) to the
     on-time projection ``w_on`` that is furthest along it and keeps every transition inside
     the limits (bisection). The shrinking moves one bound at a time and can cross two
     bounds (a heading bound from slow late starts, the other from their held steps) where
     a smaller deceleration would satisfy both; the segment finds such a point. Returns
-    (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``)."""
+    (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``); only the
+    ok vehicles are bisected (the others' result does not depend on it)."""
+    tr = _Transitions(sv, e, lim, dt, hold, jit)
 
-    def feasible(w):
-        vc = (w - e * vk) / (1.0 - e)
-        start, end = _transitions(sv, vc, e, hold)
-        over, under, h_over, h_under = _excess(start, end, lim, dt)
+    def feasible(w, rows):
+        ee = e if rows is None else e[rows]
+        vv = vk if rows is None else vk[rows]
+        vc = (w - ee * vv) / (1.0 - ee)
+        over, under, h_over, h_under = tr.excess(rows, vc)
         return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
 
-    ok = feasible(vk)
-    lo = np.zeros(vk.shape)
-    hi = np.ones(vk.shape)
+    ok = feasible(vk, None)
+    out = w_on.copy()
+    rows = np.flatnonzero(ok)
+    if not rows.size:
+        return out, ok
+    v0, d = vk[rows], w_on[rows] - vk[rows]
+    lo = np.zeros(rows.shape)
+    hi = np.ones(rows.shape)
     for _ in range(BACKOFF_ITERATIONS):
         mid = 0.5 * (lo + hi)
-        good = feasible(vk + mid * (w_on - vk))
+        good = feasible(v0 + mid * d, rows)
         lo = np.where(good, mid, lo)
         hi = np.where(good, hi, mid)
-    return np.where(ok, vk + lo * (w_on - vk), w_on), ok
+    out[rows] = v0 + lo * d
+    return out, ok
 
 
 def project_robust(
@@ -259,6 +500,7 @@ def project_robust(
     slack: int = 1,
     climb_rate: bool = False,
     extra_starts: np.ndarray | None = None,
+    kernels: Kernels | None = None,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -273,8 +515,9 @@ def project_robust(
     further states the reference may start from (each then held as the others), e.g.
     where the vehicle is when its uplink lag is not the one the state was predicted with:
     a slip of the setpoint is then also a slip of every setpoint before it, and the
-    vehicle is off the predicted path, not on it earlier or later. Returns (u',
-    changed_xy, changed_z, fallback), (n,) masks.
+    vehicle is off the predicted path, not on it earlier or later. ``kernels``: see
+    :func:`robust_horizontal` (the same results either way). Returns (u', changed_xy,
+    changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
@@ -287,7 +530,7 @@ def project_robust(
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]
     w_des = v + g * (u[:, 0] + 1j * u[:, 1])
-    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold)
+    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold, kernels)
     out = np.array(u, dtype=float)
     uc = (w - v) / g
     out[:, 0] = np.where(ok, u[:, 0], uc.real)
