@@ -159,3 +159,88 @@ def test_the_agent_reads_a_neighbour_at_its_measured_delay():
     inject.row_reads(40 * dt, 0.0)
     tau = inject.ctl.row_ages(0.0)
     np.testing.assert_allclose(inject.ages[others], np.maximum(tau[others], 0.06))
+
+
+def _stepped_vehicle(rng, seconds: float, dt: float = 0.1, offset: float = -1200.0):
+    """What an agent sees of ``vehicle_sim`` at Δt: a sample stamped k·Δt (vehicle time)
+    sent when the step is run, read ``latency`` later (a loaded machine: ms, now and then
+    tens of ms); TIMESYNC answered with the last step's time, so the link's estimate is
+    the true offset minus up to Δt, and another one every few exchanges.
+    Yields (vehicle time, TIMESYNC estimate, arrival, true agent time), agent clock s."""
+    est = offset - rng.uniform(0, dt)
+    for k in range(1, int(seconds / dt)):
+        remote = k * dt
+        true = remote - offset
+        latency = rng.exponential(0.004) + (rng.uniform(0.01, 0.05) if rng.random() < 0.1 else 0)
+        if k % 20 == 0:  # a new TIMESYNC estimate
+            est = offset - rng.uniform(0, dt)
+        yield remote, est, true + latency, true
+
+
+def test_own_stamps_hold_one_mapping_where_the_timesync_estimate_wanders():
+    from gcs.agent.stamps import OwnStamps
+
+    rng = np.random.default_rng(3)
+    own = OwnStamps()
+    rows = []
+    for remote, est, arrival, true in _stepped_vehicle(rng, 60.0):
+        rows.append((own.map(remote, est, arrival), remote - est, arrival, true))
+    got, raw, arrival, true = np.array(rows[100:]).T  # after the first 10 s
+    # the link's own mapping puts samples up to Δt after they arrived, never twice alike
+    assert (raw - arrival).max() > 0.05 and np.ptp(raw - true) > 0.05
+    # the agent's: never more than the deadband after arrival, and one steady mapping
+    assert (got - arrival).max() <= own.deadband + 1e-12
+    assert np.ptp(got - true) < 1e-3
+    assert abs(float(np.median(got - true))) < 2e-3
+    assert own.steps == 0
+
+
+def test_own_stamps_follow_a_vehicle_clock_that_steps_and_one_that_drifts():
+    from gcs.agent.stamps import OwnStamps
+
+    own = OwnStamps()
+    # a simulator that fell 0.5 s behind and re-anchored: its clock now reads 0.5 s less
+    for k in range(1, 600):
+        remote = k * 0.1 - (0.5 if k >= 300 else 0.0)
+        true = k * 0.1
+        got = own.map(remote, remote - true - 0.05, true + 0.001)
+    assert own.steps == 1
+    assert abs(got - (true + 0.001)) < 1e-9  # re-mapped onto its arrival, not 0.5 s early
+    # a crystal 100 ppm slow, 300 s: 30 ms of drift, followed to within the deadband plus
+    # the window's 3 ms of drift plus the 1 ms latency
+    own = OwnStamps()
+    worst = 0.0
+    for k in range(1, 3000):
+        true = k * 0.1
+        remote = true * (1 - 1e-4)
+        got = own.map(remote, -math.inf, true + 0.001)
+        worst = max(worst, abs(got - true))
+    assert worst < own.deadband + 0.003 + 0.001 + 0.001
+    assert own.lowered_s > 0.02 and own.steps == 0
+
+
+def test_own_stamps_refuse_settings_that_cannot_work():
+    from gcs.agent.stamps import OwnStamps
+
+    with pytest.raises(ValueError, match="step > deadband"):
+        OwnStamps(deadband=0.3, step=0.25)
+    with pytest.raises(ValueError):
+        OwnStamps(window=0)
+
+
+def test_the_time_base_takes_the_unix_reading_between_the_closest_clock_readings():
+    from gcs.agent.agent import TimeBase
+
+    class Preempted:  # a process preempted between its first two reads
+        def __init__(self) -> None:
+            self.t = 100.0
+            self.reads = 0
+
+        def now(self) -> float:
+            self.reads += 1
+            self.t += 0.5 if self.reads == 1 else 1e-6
+            return self.t
+
+    clock = Preempted()
+    base = TimeBase(clock, lambda: clock.t + 1.7e9)
+    assert abs(base.offset - 1.7e9) < 1e-5

@@ -15,14 +15,23 @@ instead of Table 1's.
   mission to fall below 0.05 m (plus minutes of start-up at the half speed this needed).
   From the near start the offline simulator with the service's controller options gives
   10.3 m → 0.10 m at 40 s → 0.034 m at 50 s → 0.011 m at 60 s at Δt = 0.1 (0.040 / 0.013 m
-  at 50 / 60 s at Δt = 0.05; the slow mode is the speed loop, τ_v = 10 s), so 60 s of
-  mission keeps each test near a minute and a half of wall time while the claim holds: the
-  agents converge to < 0.05 m with the paper's delays on the real path.
+  at 50 / 60 s at Δt = 0.05; the slow mode is the speed loop, τ_v = 10 s). The agents
+  converge more slowly than that on a loaded machine (their measured delays are 0.2-0.3 s
+  there, not the paper's ≤ 0.08 s: 0.09 m at 50 s, 0.037 m at 60 s at load 11), so the test
+  flies 75 s of mission (about 1 min 45 s of wall time) and the claim holds with a margin:
+  the agents converge to < 0.05 m with the paper's delays on the real path.
 
 Wall-clock assertions hold under load: the formation error is read from the agents' own
 time-stamped states (the median of the last samples, so one stalled sample does not decide);
 the measured edge delays are checked against the proxy's held times from below (no
 message arrives before its delay) and loosely from above.
+
+Why the fleet converges only since 2026-12-16: ``vehicle_sim`` answers TIMESYNC with its
+sim time, a multiple of Δt, so each agent's TIMESYNC offset was up to Δt = 0.1 s low and
+changed by tens of ms at a time; every change moved the agent's own stamps, so its vehicle
+appeared to jump metres along its track (50 m/s) and the law steered the jump out over
+τ_v = 10 s (0.23 m at 32 s, then 1-3 m). The agents now map their own vehicle's samples
+through one steady, causal offset (gcs.agent.stamps).
 """
 
 from __future__ import annotations
@@ -54,7 +63,7 @@ from gcs.agent.payload import mission_tag
 from gcs.mission import load_mission
 
 DT = 0.1
-FLY = 60.0
+FLY = 75.0
 """Mission seconds flown by the convergence test."""
 
 
@@ -95,15 +104,6 @@ def _lost_neighbours(log_text: str) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.timeout(240)
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "issue 14, known gap (docs/agents.md): the agents' measured in-edge delays come out "
-        "below the proxy's held delays, and the formation error reaches 0.2 m at 30 s, then "
-        "jumps back to 1-3 m (offline: 0.011 m at 60 s). Until 2026-12-16 a starvation check "
-        "that counted the broker's own loss at the end of the test skipped every run."
-    ),
-)
 def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path):
     mission, sc, tag = _mission(tmp_path)
     fleet = fleet_name()
@@ -144,7 +144,7 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
     if starved:
         # A neighbour silent for 2 s on loopback is a process starved of CPU (other work
         # on a shared 2-core machine), not the protocol: the agents then hold as designed
-        # and the formation cannot converge in the minute flown. Said, not asserted.
+        # and the formation cannot converge in the time flown. Said, not asserted.
         pytest.skip(
             f"agents {starved} lost neighbours (CPU starvation, load "
             f"{os.getloadavg()[0]:.1f}): formation error {last:.3f} m after {FLY:.0f} s"

@@ -45,6 +45,7 @@ from gcs.agent.local import fleet_reference, neighbourhood
 from gcs.agent.mission_msg import MissionGate, MissionRefusedError, mission_topic
 from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
 from gcs.agent.payload import AgentState, encode, mission_tag
+from gcs.agent.stamps import OwnStamps
 from gcs.agent.tasks import end_tasks
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
@@ -120,10 +121,18 @@ def agent_clock(speed: float = 1.0, unix=None):
 class TimeBase:
     """The shared time base of the wire stamps: UNIX time (the host's NTP- or
     GPS-disciplined clock), mapped onto the agent's monotonic clock by one offset sampled
-    at start (docs/agents.md, clocks)."""
+    at start (docs/agents.md, clocks): the UNIX reading between the two clock readings
+    closest together of ``tries``, so a process preempted between two reads does not
+    keep that preemption as a clock error for its life."""
 
-    def __init__(self, clock: Clock, unix) -> None:
-        self.offset = float(unix()) - clock.now()
+    def __init__(self, clock: Clock, unix, tries: int = 5) -> None:
+        best = (math.inf, 0.0)
+        for _ in range(max(1, tries)):
+            a = clock.now()
+            u = float(unix())
+            b = clock.now()
+            best = min(best, (b - a, u - 0.5 * (a + b)))
+        self.offset = best[1]
 
     def to_wire(self, t: float) -> float:
         return t + self.offset
@@ -162,6 +171,9 @@ class FormationAgent:
             (options.vehicle,), (parse_url(options.mavlink),), clock, unix, options.origin
         )
         self.tracks = TrackStore(m)
+        self.own_clock = OwnStamps()
+        """The own vehicle's samples on this agent's clock (:mod:`gcs.agent.stamps`)."""
+        self._own_shift = 0.0
         self.health = LinkHealth(m, options.lost_after, options.rejoin_after)
         self.events: list = []
         self.tick = AgentTick(
@@ -220,6 +232,12 @@ class FormationAgent:
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
         now = self.clock.now()
         self.health.arrived(0, now)
+        # the link mapped the vehicle's time through its TIMESYNC offset: map it again
+        # through the steady, causal one (gcs.agent.stamps)
+        est = self.links.links[0].timesync.offset
+        mapped = self.own_clock.map(t + est, est, now)
+        self._own_shift = mapped - t
+        t = mapped
         if not self.tracks.add(0, t, state) or t <= self._own_last:
             return
         self._own_last = t
@@ -240,6 +258,8 @@ class FormationAgent:
         self._out_event.set()
 
     def _on_reset(self, i: int, keep_until: float) -> None:
+        keep_until += self._own_shift  # the link's time line onto the agent's stamps
+        self.own_clock.reset()
         self.tracks.drop_after(0, keep_until)
         self._own_last = min(self._own_last, keep_until)
 
@@ -366,6 +386,7 @@ class FormationAgent:
             "edges": self.table.delays(),
             "rejected": self.table.rejected_totals(),
             "own_rejected": self.links.rejected_totals(),
+            "own_clock": {**self.own_clock.as_dict(), "timesync_offset_s": self._timesync()},
             "ticks": self.ticks,
             "overruns": self.overruns,
             "published": self.published,
@@ -375,6 +396,10 @@ class FormationAgent:
             "mission_error": self.mission_gate.last_error,
             "guarded": dict(zip(GUARD_KINDS, self.tick.guard.counts[0].tolist(), strict=True)),
         }
+
+    def _timesync(self) -> float | None:
+        ts = self.links.links[0].timesync if self.links.links else None
+        return ts.offset if ts is not None and ts.ready else None
 
     # -- control ------------------------------------------------------------------------
     def _send(self, t: float, refs: np.ndarray, engage: bool = True) -> None:
