@@ -206,17 +206,42 @@ def test_own_stamps_follow_a_vehicle_clock_that_steps_and_one_that_drifts():
         got = own.map(remote, remote - true - 0.05, true + 0.001)
     assert own.steps == 1
     assert abs(got - (true + 0.001)) < 1e-9  # re-mapped onto its arrival, not 0.5 s early
-    # a crystal 100 ppm slow, 300 s: 30 ms of drift, followed to within the deadband plus
-    # the window's 3 ms of drift plus the 1 ms latency
+    # a crystal 50 ppm slow, 1000 s: 50 ms of drift, followed to within the deadband plus
+    # the window's 1.5 ms of drift plus the 1 ms latency
     own = OwnStamps()
     worst = 0.0
-    for k in range(1, 3000):
+    for k in range(1, 10000):
         true = k * 0.1
-        remote = true * (1 - 1e-4)
+        remote = true * (1 - 5e-5)
         got = own.map(remote, -math.inf, true + 0.001)
         worst = max(worst, abs(got - true))
-    assert worst < own.deadband + 0.003 + 0.001 + 0.001
+    assert worst < own.deadband + 0.0015 + 0.001 + 0.001
     assert own.lowered_s > 0.02 and own.steps == 0
+
+
+def test_in_flight_a_better_bound_is_slewed_to_not_jumped_to():
+    from gcs.agent.stamps import OwnStamps
+
+    own = OwnStamps()
+    for k in range(1, 100):  # before the flight every sample was read 30 ms late
+        own.map(k * 0.1, -math.inf, k * 0.1 + 0.030)
+    assert abs(own.offset + 0.030) < 1e-12
+    own.hold_steady()
+    before = own.raised
+    got = []
+    for k in range(100, 400):  # in flight they come 1 ms late: 29 ms better
+        got.append(own.map(k * 0.1, -math.inf, k * 0.1 + 0.001) - k * 0.1)
+    moves = np.abs(np.diff(got))
+    assert moves.max() <= own.slew * 0.1 + 1e-12  # never more than the slew per sample
+    assert own.raised == before
+    # 30 s at the slew rate, no further than the deadband from the bound
+    assert abs(got[-1] - (0.030 - 30 * own.slew)) < 5e-5
+    for k in range(400, 2400):
+        last = own.map(k * 0.1, -math.inf, k * 0.1 + 0.001) - k * 0.1
+    assert abs(last - (0.001 + own.deadband)) < 1e-9
+    # a bound past the step is a changed clock, followed at once
+    own.map(2400 * 0.1 + 0.5, -math.inf, 2400 * 0.1 + 0.001)
+    assert own.raised == before + 1 and abs(own.offset - (0.5 - 0.001)) < 1e-9
 
 
 def test_own_stamps_refuse_settings_that_cannot_work():

@@ -24,7 +24,7 @@ instead of Table 1's.
 Wall-clock assertions hold under load: the formation error is read from the agents' own
 time-stamped states (the median of the last samples, so one stalled sample does not decide);
 the measured edge delays are checked against the proxy's held times from below (no
-message arrives before its delay) and loosely from above.
+message arrives before its delay) and, for the fastest message of each edge, from above.
 
 Why the fleet converges only since 2026-12-16: ``vehicle_sim`` answers TIMESYNC with its
 sim time, a multiple of Δt, so each agent's TIMESYNC offset was up to Δt = 0.1 s low and
@@ -102,6 +102,10 @@ def _lost_neighbours(log_text: str) -> bool:
     )
 
 
+def _held(log_text: str) -> bool:
+    return "all neighbours lost" in log_text
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path):
@@ -131,22 +135,28 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
             status = dict(obs.status)
             procs.stop("netem")
             held = json.loads(out.read_text())
-            # a neighbour dropped out of an agent's law during the flight (the broker's own
-            # loss when the proxy stops, just above, is not that and must not count)
-            starved = [k for k in sc.vehicle_ids if _lost_neighbours(procs.log(f"agent{k}"))]
+            # a neighbour dropped out of an agent's law during the flight, or all of them
+            # (the broker's own loss when the proxy stops, just above, is not that)
+            logs = {k: procs.log(f"agent{k}") for k in sc.vehicle_ids}
+            lost = [k for k in sc.vehicle_ids if _lost_neighbours(logs[k])]
+            starved = [k for k in sc.vehicle_ids if _held(logs[k])]
     finally:
         obs.close()
         clear_retained(fleet, sc.vehicle_ids)
     print("formation error (mission s, m):", [(round(t), round(e, 4)) for t, e in errors])
+    print("agents that lost a neighbour:", lost, "held:", starved, "load", os.getloadavg())
+    print("own clocks:", {v: st.get("own_clock") for v, st in status.items()})
     first = errors[0][1]
     last = statistics.median(e for _, e in errors[-5:])
     assert first > 1.0, errors  # the fleet started off its formation ...
     if starved:
-        # A neighbour silent for 2 s on loopback is a process starved of CPU (other work
-        # on a shared 2-core machine), not the protocol: the agents then hold as designed
-        # and the formation cannot converge in the time flown. Said, not asserted.
+        # Every neighbour silent for 2 s on loopback is a process starved of CPU (other
+        # work on a shared 2-core machine), not the protocol: the agent then holds as
+        # designed and the formation cannot converge in the time flown. Said, not
+        # asserted. One neighbour lost is asserted through: the law flies on with the
+        # links left (measured: agent 4 lost neighbour 3 for 3 s at 69 s, 0.011 m at 75 s).
         pytest.skip(
-            f"agents {starved} lost neighbours (CPU starvation, load "
+            f"agents {starved} lost all their neighbours (CPU starvation, load "
             f"{os.getloadavg()[0]:.1f}): formation error {last:.3f} m after {FLY:.0f} s"
         )
     held_mean = {
@@ -159,6 +169,10 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
         cls = sc.delay_classes[c]
         mean = held_mean[(sc.vehicle_ids[s], sc.vehicle_ids[d])]
         assert abs(mean - cls.bound / 2) < 0.2 * cls.bound, (s, d, mean)  # sinusoid's mean
+    bound = {
+        (sc.vehicle_ids[s], sc.vehicle_ids[d]): sc.delay_classes[c].bound
+        for (s, d), c in sc.links.items()
+    }
     for vid, st in status.items():
         assert st["ticks"] > 0 and st["mission_tag"] == f"{tag:08x}"
         edges = {e["from"]: e for e in st["edges"]}
@@ -166,8 +180,12 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
         for j, e in edges.items():
             # measured = held + broker + telemetry age ± the agents' clock residual (ms)
             assert e["count"] > 0 and e["mean_s"] > held_mean[(j, vid)] - 0.01, (vid, e)
-            assert e["mean_s"] < held_mean[(j, vid)] + 0.5, (vid, e)
-    assert last < 0.05, errors  # ... and the agents brought it to < 5 cm
+            # ... and the fastest one came within 0.25 s of its edge's largest delay (the
+            # mean does not say it: under load 15 it reached 0.6 s, queued in starved
+            # processes; a clock mapped wrong by more shows in every message, the fastest too)
+            assert e["min_s"] < bound[(j, vid)] + 0.25, (vid, e)
+    clocks = {v: (st["own_clock"], st["overruns"]) for v, st in status.items()}
+    assert last < 0.05, (errors, clocks)  # ... and the agents brought it to < 5 cm
 
 
 @pytest.mark.slow

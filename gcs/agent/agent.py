@@ -439,6 +439,7 @@ class FormationAgent:
             start = self.start_local
             if start is not None and t >= max(start, self._settle_until):
                 tk.take_over(t, t - start)
+                self.own_clock.hold_steady()
                 log.info(
                     "agent %d: flying %s from mission time %.2f s (in-neighbours %s)",
                     self.opt.vehicle,

@@ -25,21 +25,22 @@ two lower bounds, held steady:
 
 The offset follows the largest bound of the last ``window`` (30 s):
 
-* up at once to one more than ``deadband`` (5 ms) above it (the mapping was provably
-  wrong by that much); a nearer one is left alone: a stamp a few ms after its arrival
-  harms nothing, a mapping that moves does (a sample read more promptly than any before
-  it slewed agent 6's mapping up by 1.5 ms at 1 ms/s, and the formation error went
-  0.012 → 0.05 m);
-* down, slewed at ``slew`` (200 ppm, over the drift of an autopilot's crystal), only
-  to one more than ``deadband`` below it (clock drift);
-* down at once when the largest bound of the last ``step_window`` (5 s) is more than
-  ``step`` (0.25 s) below it: the vehicle's clock changed (``vehicle_sim`` re-anchors
+* up: at once before the mission flies (:meth:`OwnStamps.hold_steady`), and in flight
+  only past ``step`` (0.25 s); past ``deadband`` (20 ms) it is slewed at ``slew``
+  (100 ppm, 5 mm/s at 50 m/s); nearer, left alone: a stamp some ms after its arrival
+  harms nothing, a mapping that moves does;
+* down: slewed at ``slew`` past the deadband (an autopilot's crystal drifts well under
+  100 ppm); at once when the largest bound of the last ``step_window`` (5 s) is
+  more than ``step`` below it: the vehicle's clock changed (``vehicle_sim`` re-anchors
   its pacing when it falls 0.5 s behind).
 
 Why so slow: on a loaded machine the agent reads its own samples late by milliseconds
 for seconds at a time; a mapping that followed that (a 5 s window, a 2 ms deadband,
 1000 ppm, raised at once) slewed down and was raised again by the next prompt sample,
-±4 ms over a minute at load 20, and the formation error went 0.07 → 0.4 m with it.
+±4 ms over a minute at load 20, and the formation error went 0.07 → 0.4 m with it; one
+slewed up at 1 ms/s to every better bound moved agent 6's by 1.5 ms in 10 s, and the
+error went 0.012 → 0.05 m; with a 5 ms deadband and 200 ppm the error of one run stayed
+at 0.05 m for the last 20 s (1 cm/s of apparent speed while a mapping slewed).
 """
 
 from __future__ import annotations
@@ -75,15 +76,16 @@ class _SlidingMax:
 
 class OwnStamps:
     """Maps the own vehicle's clock readings onto the agent's clock (s). Times in s:
-    ``window`` of the bounds the offset follows (jumping up to one more than
-    ``deadband`` above it, slewing down at ``slew`` s/s to one more than ``deadband``
-    below it), ``step_window`` of those it steps down to (by ``step`` or more)."""
+    ``window`` of the bounds the offset follows (slewing at ``slew`` s/s to within
+    ``deadband`` of their largest, jumping to it before :meth:`hold_steady` and when it
+    is ``step`` above), ``step_window`` of those it steps down to (by ``step`` or
+    more)."""
 
     def __init__(
         self,
         window: float = 30.0,
-        deadband: float = 0.005,
-        slew: float = 2e-4,
+        deadband: float = 0.02,
+        slew: float = 1e-4,
         step: float = 0.25,
         step_window: float = 5.0,
     ) -> None:
@@ -99,14 +101,22 @@ class OwnStamps:
         self.offset: float | None = None
         """Vehicle clock − agent clock (s) in force; None before the first sample."""
         self._last = -math.inf
+        self.steady = False
+        """Set once the mapping must not jump (:meth:`hold_steady`: the mission flies)."""
         self.raised = 0
-        """Times the offset jumped up (a bound more than ``deadband`` above it)."""
+        """Times the offset jumped up."""
         self.raised_s = 0.0
-        """Total of those raises (s)."""
+        """Total the offset went up (s), jumped or slewed."""
         self.lowered_s = 0.0
         """Total the offset came down (s), slewed or stepped."""
         self.steps = 0
         """Times the offset followed a changed vehicle clock at once."""
+
+    def hold_steady(self) -> None:
+        """From now on raise the offset slewed (unless by more than ``step``): before
+        the mission flies a jump costs nothing and finds the best bound at once, in
+        flight it is a jump of the vehicle along its track."""
+        self.steady = True
 
     def reset(self) -> None:
         """Forget the mapping (the vehicle rebooted, or its link re-synchronised)."""
@@ -126,10 +136,14 @@ class OwnStamps:
         gap = max(0.0, arrival - self._last) if math.isfinite(self._last) else 0.0
         if off is None:
             off = bound
-        elif slow - off > self.deadband:  # provably wrong by more than the deadband
+        elif slow - off > (self.step if self.steady else 0.0):  # provably wrong: at once
             self.raised += 1
             self.raised_s += slow - off
             off = slow
+        elif slow - off > self.deadband:  # in flight: slewed, so the track does not jump
+            up = min(slow - off - self.deadband, self.slew * gap)
+            self.raised_s += up
+            off += up
         elif off - fast > self.step:
             self.steps += 1
             self.lowered_s += off - fast
