@@ -219,6 +219,24 @@ def test_own_stamps_follow_a_vehicle_clock_that_steps_and_one_that_drifts():
     assert own.lowered_s > 0.02 and own.steps == 0
 
 
+def test_an_agent_that_fell_behind_for_seconds_keeps_its_mapping():
+    from gcs.agent.stamps import OwnStamps
+
+    rng = np.random.default_rng(5)
+    own = OwnStamps()
+    for k in range(1, 300):
+        own.map(k * 0.1, -math.inf, k * 0.1 + 0.001)
+    own.hold_steady()
+    before = own.offset
+    # 8 s of a starved agent: every sample read 0.3-0.9 s late, a few at a time
+    for k in range(300, 380):
+        own.map(k * 0.1, -math.inf, (k - k % 4) * 0.1 + 0.6 + rng.uniform(0, 0.3))
+    for k in range(380, 500):
+        got = own.map(k * 0.1, -math.inf, k * 0.1 + 0.001)
+    assert own.steps == 0 and own.offset == before
+    assert abs(got - (k * 0.1 + 0.001)) < 1e-9
+
+
 def test_in_flight_a_better_bound_is_slewed_to_not_jumped_to():
     from gcs.agent.stamps import OwnStamps
 

@@ -30,9 +30,12 @@ The offset follows the largest bound of the last ``window`` (30 s):
   (100 ppm, 5 mm/s at 50 m/s); nearer, left alone: a stamp some ms after its arrival
   harms nothing, a mapping that moves does;
 * down: slewed at ``slew`` past the deadband (an autopilot's crystal drifts well under
-  100 ppm); at once when the largest bound of the last ``step_window`` (5 s) is
-  more than ``step`` below it: the vehicle's clock changed (``vehicle_sim`` re-anchors
-  its pacing when it falls 0.5 s behind).
+  100 ppm); at once when every sample of the last ``step_window`` (20 s) of arrivals
+  was more than ``step`` late: the vehicle's clock changed (``vehicle_sim`` re-anchors
+  its pacing when it falls 0.5 s behind; every agent of its fleet sees that at once).
+  Not when the agent itself fell behind for seconds: its reads are then late, not the
+  vehicle's clock (measured with a 5 s window: an agent that skipped 50 ticks at load 14
+  stepped its mapping 0.63 s down, and the fleet's error went from 0.05 m to 4.2 m).
 
 Why so slow: on a loaded machine the agent reads its own samples late by milliseconds
 for seconds at a time; a mapping that followed that (a 5 s window, a 2 ms deadband,
@@ -87,7 +90,7 @@ class OwnStamps:
         deadband: float = 0.02,
         slew: float = 1e-4,
         step: float = 0.25,
-        step_window: float = 5.0,
+        step_window: float = 20.0,
     ) -> None:
         if not (window > 0 and step_window > 0 and deadband >= 0 and slew >= 0 and step > deadband):
             raise ValueError(
@@ -101,6 +104,7 @@ class OwnStamps:
         self.offset: float | None = None
         """Vehicle clock − agent clock (s) in force; None before the first sample."""
         self._last = -math.inf
+        self._late_since: float | None = None
         self.steady = False
         """Set once the mapping must not jump (:meth:`hold_steady`: the mission flies)."""
         self.raised = 0
@@ -124,6 +128,7 @@ class OwnStamps:
         self._slow.clear()
         self._fast.clear()
         self._last = -math.inf
+        self._late_since = None
 
     def map(self, remote: float, timesync: float, arrival: float) -> float:
         """The agent-clock time of the sample taken at vehicle time ``remote`` (s) that
@@ -133,6 +138,13 @@ class OwnStamps:
         slow = self._slow.add(arrival, bound)
         fast = self._fast.add(arrival, bound)
         off = self.offset
+        if off is not None and bound < off - self.step:
+            # a run of late samples: the clock changed only if it lasts (a process that
+            # stalled reads its backlog late in one burst, then prompt samples again)
+            if self._late_since is None:
+                self._late_since = arrival
+        else:
+            self._late_since = None
         gap = max(0.0, arrival - self._last) if math.isfinite(self._last) else 0.0
         if off is None:
             off = bound
@@ -144,7 +156,12 @@ class OwnStamps:
             up = min(slow - off - self.deadband, self.slew * gap)
             self.raised_s += up
             off += up
-        elif off - fast > self.step:
+        elif (
+            self._late_since is not None
+            and arrival - self._late_since >= self._fast.window
+            and off - fast > self.step
+        ):
+            self._late_since = None
             self.steps += 1
             self.lowered_s += off - fast
             off = fast
