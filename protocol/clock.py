@@ -134,6 +134,7 @@ class SimClock:
         self._tiebreak = itertools.count()
         self._anchor_wall: float | None = None
         self._anchor_step = 0
+        self._stepped_at: float | None = None
         self.overruns = 0
         """How many times pacing gave up catching up and re-anchored (see :meth:`steps_due`)."""
 
@@ -147,6 +148,22 @@ class SimClock:
         """Sim time, s (``step × dt``)."""
         return self._step * self.dt
 
+    def reading(self) -> float:
+        """What a real autopilot's clock reads now, s: ``now()`` plus the wall time since the
+        last :meth:`advance` × ``speed``, capped at one step (the next step has not run).
+
+        ``now()`` moves in steps of dt; a clock answered between steps (TIMESYNC) would
+        read up to dt low, and a peer estimating its offset from such answers would see
+        the offset wander by up to dt as the answers fall at different points between
+        steps. Free-running (``speed = inf``), unpaced (never anchored: a test or a lockstep
+        owner stepping it), or before the first paced step: ``now()``.
+        """
+        t = self._step * self.dt
+        if self._stepped_at is None:
+            return t
+        since = (self.wall.now() - self._stepped_at) * self.speed
+        return t + min(max(since, 0.0), self.dt)
+
     def step_at(self, t: float) -> int:
         """The first step whose time is ``>= t`` (with a nanosecond tolerance)."""
         return max(0, math.ceil(t / self.dt - 1e-9))
@@ -154,6 +171,8 @@ class SimClock:
     def advance(self, n: int = 1) -> float:
         """Advance sim time by ``n`` steps, wake every waiter that is due; return ``now()``."""
         self._step += n
+        if self._anchor_wall is not None and not math.isinf(self.speed):
+            self._stepped_at = self.wall.now()  # paced: the wall time of this step
         w = self._waiters
         while w and w[0][0] <= self._step:
             _, _, fut = heapq.heappop(w)

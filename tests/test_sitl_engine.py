@@ -498,6 +498,44 @@ def test_timesync_and_ping():
     assert (p.time_usec, p.seq, p.target_system, p.target_component) == (42, 7, 245, 190)
 
 
+class _StepWall:
+    """A wall clock that moves only when told (for pacing without sleeping)."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def now(self) -> float:
+        return self.t
+
+    def unix(self) -> float:
+        return 1.7e9 + self.t
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_timesync_between_paced_steps_reads_the_clock_not_the_last_step(lockstep):
+    """A paced fleet answers TIMESYNC with its clock between steps (the last step's time
+    plus the wall time since, x speed, capped at one step); sim time alone moves in steps
+    of dt, so a peer's offset estimate would wander by up to dt. In lockstep the clock
+    stands still between steps, as a lockstep SITL autopilot's does."""
+    from protocol.clock import SimClock
+
+    wall = _StepWall()
+    clock = SimClock(0.01, speed=2.0, wall=wall)
+    eng = SitlEngine(
+        FleetConfig(count=1, profile=MULTICOPTER, rates_hz=QUIET), clock=clock, lockstep=lockstep
+    )
+    g = Gcs(eng)
+    clock.anchor()
+    g.step(5)
+    wall.t += 0.002  # 2 ms of wall time at speed 2: 4 ms of the vehicle's clock
+    (ts,) = g.send(0, Timesync(0, 1))
+    assert ts.tc1 == (round(0.05 * 1e9) if lockstep else round(0.054 * 1e9))
+    wall.t += 1.0  # the next step is late: the clock does not run past it
+    (ts,) = g.send(0, Timesync(0, 2))
+    assert ts.tc1 == (round(0.05 * 1e9) if lockstep else round(0.06 * 1e9))
+    assert eng.now() == pytest.approx(0.05)  # sim time itself is the step's
+
+
 # ----------------------------------------------------------------------------- parameters
 
 

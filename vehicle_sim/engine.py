@@ -356,6 +356,7 @@ class SitlEngine:
             missions=self.missions,
             frame=self.frame,
             now=self.now,
+            clock_reading=self.clock_reading,
             seq=self.seq,
             counts=self.counts,
             notify=self.notify,
@@ -379,6 +380,12 @@ class SitlEngine:
     def now(self) -> float:
         """Sim time, s."""
         return self.clock.now()
+
+    def clock_reading(self) -> float:
+        """What the vehicles' clock reads now (TIMESYNC answers), s: sim time between
+        steps on a paced clock (:meth:`protocol.clock.SimClock.reading`); in lockstep the
+        step's own time, as a lockstep SITL autopilot's clock stands still between steps."""
+        return self.clock.now() if self.lockstep is not None else self.clock.reading()
 
     # -- outgoing messages ---------------------------------------------------------------
     def notify(self, k: int, severity: int, text: str) -> None:

@@ -202,6 +202,8 @@ class MavlinkSurface:
         autopilot, telemetry, params, missions: the vehicle's subsystems.
         frame: the fleet's ENU frame (for global coordinates).
         now: sim-time source, s.
+        clock_reading: what the vehicles' clock reads between steps, s (TIMESYNC
+            answers; ``now`` if None).
         seq: (n,) next sequence numbers (advanced when a telemetry frame is built here).
         counts: (n, 9) receive counters (see :class:`Counter`), updated in place.
         notify: ``notify(k, severity, text)`` queues a STATUSTEXT.
@@ -222,8 +224,10 @@ class MavlinkSurface:
         counts: np.ndarray,
         notify: Callable[[int, int, str], None],
         rejections: Rejections | None = None,
+        clock_reading: Callable[[], float] | None = None,
     ) -> None:
         self.sysids = sysids
+        self.clock_reading = clock_reading if clock_reading is not None else now
         self.rejections = rejections if rejections is not None else Rejections(len(sysids))
         self.ap = autopilot
         self.fleet = autopilot.fleet
@@ -584,7 +588,7 @@ class MavlinkSurface:
         assert isinstance(msg, Timesync)
         if msg.tc1 != 0:
             return []  # an answer to a request we did not send
-        return [Timesync(tc1=round(self.now() * 1e9), ts1=msg.ts1)]
+        return [Timesync(tc1=round(self.clock_reading() * 1e9), ts1=msg.ts1)]
 
     def _ping(self, k: int, msg: Message) -> list[Reply]:
         assert isinstance(msg, Ping)
