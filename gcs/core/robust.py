@@ -38,6 +38,7 @@ from __future__ import annotations
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
+from gcs.core.holdsafe import held_excess
 from gcs.core.projection import project_polar, rate_band
 
 MIN_SPEED_FOR_HEADING = 0.1
@@ -247,6 +248,53 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
     return np.where(ok, vk + lo * (w_on - vk), w_on), ok
 
 
+HELD_ITERATIONS = 20
+"""Bisection steps of :func:`robust_horizontal_held` (the segment to 1e-6 of its length)."""
+
+
+def robust_horizontal_held(
+    starts: np.ndarray, w_des: np.ndarray, lim, disc, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`robust_horizontal` for references that may be held for any time: the
+    first step from every start step by step (``hold`` 1), then, where the reference
+    held forever from some start breaks a limit or |v_c| leaves [v_min, v_max]
+    (:func:`gcs.core.holdsafe.held_excess`), the point furthest along the segment from
+    the keep-course point w = v_k (v_c = v_k) to that w that keeps both (bisection).
+    Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping course
+    breaks a limit (w' is then the step-by-step result)."""
+    w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    e, tau_v = disc.e, disc.tau_v
+
+    def feasible(w, idx):
+        vc = (w - e[idx] * vk[idx]) / (1.0 - e[idx])
+        s = sv[:, idx]
+        bad = np.zeros(len(idx), dtype=bool)
+        step = _excess(*_transitions(s, vc, e[idx], 1), lim, dt)
+        for x in (*step, *held_excess(s, vc, tau_v[idx], e[idx], lim, dt)):
+            bad |= x > 0
+        return ~bad
+
+    every = np.arange(len(vk))
+    good = feasible(w, every)
+    idx = np.flatnonzero(~good)
+    if len(idx):
+        ok = feasible(vk[idx], idx)
+        seg = w[idx] - vk[idx]
+        lo = np.zeros(len(idx))
+        hi = np.ones(len(idx))
+        for _ in range(HELD_ITERATIONS):
+            mid = 0.5 * (lo + hi)
+            g = feasible(vk[idx] + mid * seg, idx)
+            lo = np.where(g, mid, lo)
+            hi = np.where(g, hi, mid)
+        w[idx] = np.where(ok, vk[idx] + lo * seg, w[idx])
+        fallback[idx] = ~ok
+    fallback[good] = False  # the step-by-step fallback point is then robust after all
+    return w, w == w_des, fallback
+
+
 def project_robust(
     state: np.ndarray,
     u: np.ndarray,
@@ -259,6 +307,7 @@ def project_robust(
     slack: int = 1,
     climb_rate: bool = False,
     extra_starts: np.ndarray | None = None,
+    hold_safe: bool = False,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -273,8 +322,10 @@ def project_robust(
     further states the reference may start from (each then held as the others), e.g.
     where the vehicle is when its uplink lag is not the one the state was predicted with:
     a slip of the setpoint is then also a slip of every setpoint before it, and the
-    vehicle is off the predicted path, not on it earlier or later. Returns (u',
-    changed_xy, changed_z, fallback), (n,) masks.
+    vehicle is off the predicted path, not on it earlier or later. ``hold_safe``: the
+    horizontal reference also keeps every limit from every start however long it is
+    held, and |v_c| stays inside [v_min, v_max] (:func:`robust_horizontal_held`).
+    Returns (u', changed_xy, changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
@@ -287,7 +338,10 @@ def project_robust(
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]
     w_des = v + g * (u[:, 0] + 1j * u[:, 1])
-    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold)
+    if hold_safe:
+        w, ok, fb_xy = robust_horizontal_held(starts, w_des, lim, disc, dt)
+    else:
+        w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold)
     out = np.array(u, dtype=float)
     uc = (w - v) / g
     out[:, 0] = np.where(ok, u[:, 0], uc.real)
@@ -303,4 +357,10 @@ def project_robust(
     return out, ~ok, pz, fb_xy | fb_z
 
 
-__all__ = ["project_robust", "robust_horizontal", "robust_vertical", "timing_starts"]
+__all__ = [
+    "project_robust",
+    "robust_horizontal",
+    "robust_horizontal_held",
+    "robust_vertical",
+    "timing_starts",
+]
