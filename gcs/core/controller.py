@@ -146,6 +146,11 @@ class FormationController:
             its start may slip ``timing_slack`` ≤ :data:`MAX_CLIMB_RATE_SLACK` steps.
             Without ``timing_robust`` it changes nothing here. The returned references
             are (v_xc, v_yc, z_c) either way, z_c the on-time equivalent.
+        hold_safe: with ``timing_robust``, the horizontal reference also keeps every
+            limit however long it is held, from every start, and its speed |v_c| stays
+            inside [v_min, v_max], so an autopilot's clamp of the speed setpoint never
+            changes it (:mod:`gcs.core.holdsafe`): a tick that cannot keep up leaves a
+            setpoint in force that is still feasible.
         kernels: ``numpy`` | ``numba`` | ``auto`` or a resolved
             :class:`gcs.core.kernels.Kernels`; default :func:`gcs.core.kernels.select`
             (the ``GCS_KERNELS`` environment variable, else numba when it imports and the
@@ -165,6 +170,7 @@ class FormationController:
         timing_slack: int = 1,
         climb_rate: bool = False,
         kernels: str | Kernels | None = None,
+        hold_safe: bool = False,
     ) -> None:
         self.kernels = kernels if isinstance(kernels, Kernels) else select(kernels, scenario.n)
         self.scenario = sc = scenario
@@ -210,6 +216,7 @@ class FormationController:
         if not 1 <= int(timing_slack) <= top:  # z_c held: 3 steps is too much for τ_z = 0.3 s
             raise ValueError(f"timing_slack must be 1 … {top}, got {timing_slack}")
         self.timing_slack = int(timing_slack)
+        self.hold_safe = bool(hold_safe) and self.timing_robust
         self._last_refs: np.ndarray | None = None
         """(m, n, 3) the references of the last m ≤ timing_slack steps, newest first."""
         self.robust_fallbacks = 0
@@ -462,6 +469,7 @@ class FormationController:
             self.timing_slack,
             self.climb_rate,
             starts,
+            self.hold_safe,
         )
         self.robust_fallbacks += int(np.count_nonzero(fb))
         return out, pxy, pz, 0

@@ -43,6 +43,7 @@ def simulate(
     wire: MavlinkWire | None = None,
     past: np.ndarray | None = None,
     kernels: str | None = None,
+    hold_safe: bool = False,
 ) -> RunResult:
     """Fly ``scenario`` offline and return its series and metrics.
 
@@ -78,6 +79,8 @@ def simulate(
             ``GCS_KERNELS`` environment variable, else numba when it imports and the fleet
             is large enough to repay its start-up): the same results, at different
             speeds. The backend is in ``extra["kernels"]`` (details.json).
+        hold_safe: the controller's hold-safe horizontal references (with
+            ``timing_robust``; :mod:`gcs.core.holdsafe`).
     """
     if wire is not None and climb_rate:
         raise ValueError("the wire model covers altitude setpoints only (not climb_rate)")
@@ -91,6 +94,7 @@ def simulate(
         timing_slack=timing_slack,
         climb_rate=climb_rate,
         kernels=kernels,
+        hold_safe=hold_safe,
     )
     sc = scenario
     n, dt = sc.n, sc.dt

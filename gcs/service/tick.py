@@ -50,10 +50,17 @@ from gcs.service.plausibility import SetpointGuard
 
 log = logging.getLogger("gcs.service")
 
-CONTROLLER_OPTIONS = {"timing_robust": "auto", "timing_slack": WALL_CLOCK_SLIP, "climb_rate": True}
+CONTROLLER_OPTIONS = {
+    "timing_robust": "auto",
+    "timing_slack": WALL_CLOCK_SLIP,
+    "climb_rate": True,
+    "hold_safe": True,
+}
 """How the service builds its controller on the wall clock: hold-safe climb-rate setpoints
-whose every limit also holds when they take effect up to WALL_CLOCK_SLIP steps early or
-late (tangential projection; gcs.core.robust, gcs.core.climbrate).
+and hold-safe horizontal velocity setpoints (every limit kept however long one is held,
+|v_c| inside the speed band so the autopilot's and the last guard's clamps never change
+it) whose every limit also holds when they take effect up to WALL_CLOCK_SLIP steps early
+or late (tangential projection; gcs.core.robust, gcs.core.climbrate, gcs.core.holdsafe).
 ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law offline. In lockstep a setpoint
 takes effect exactly at the step it is for, so the service flies the plain law there
 (:func:`controller_options`), the offline simulator's default."""
