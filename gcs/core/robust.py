@@ -248,8 +248,9 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
     return np.where(ok, vk + lo * (w_on - vk), w_on), ok
 
 
-HELD_ITERATIONS = 20
-"""Bisection steps of :func:`robust_horizontal_held` (the segment to 1e-6 of its length)."""
+HELD_ITERATIONS = 14
+"""Bisection steps of :func:`robust_horizontal_held`: the segment to 6e-5 of its length
+(at most ~1 m/s of Δv a step, so at most ~0.01 m/s² of the command given away)."""
 
 
 def robust_horizontal_held(
@@ -263,6 +264,7 @@ def robust_horizontal_held(
     Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping course
     breaks a limit (w' is then the step-by-step result)."""
     w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1)
+    w = w.copy()  # it may be w_des itself
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
