@@ -123,7 +123,7 @@ def held_excess(starts_v: np.ndarray, vc: np.ndarray, tau_v, e, lim, dt: float):
     g = 1.0 - np.asarray(e, dtype=float)
     over = np.maximum(over, g * (avc - lim.v_max))
     under = np.maximum(under, g * (lim.v_min - avc))
-    with np.errstate(invalid="ignore"):
-        h_over = ((x["omega_max"] - lim.omega_max) * dt).max(axis=0)
-        h_under = ((lim.omega_min - x["omega_min"]) * dt).max(axis=0)
-    return over, under, np.nan_to_num(h_over, nan=-np.inf), np.nan_to_num(h_under, nan=-np.inf)
+    # the extremes are finite (0 where undefined), so an infinite limit gives −inf, no NaN
+    h_over = ((x["omega_max"] - lim.omega_max) * dt).max(axis=0)
+    h_under = ((lim.omega_min - x["omega_min"]) * dt).max(axis=0)
+    return over, under, h_over, h_under
