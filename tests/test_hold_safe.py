@@ -121,8 +121,10 @@ def test_every_wall_clock_setpoint_keeps_the_limits_however_long_it_is_held(seed
     prev = np.column_stack([state[:, 3], state[:, 4], state[:, 2] + state[:, 5]])
     worst = {"speed": 0.0, "accel": 0.0, "heading_rate": 0.0}
     fallbacks = 0
-    for _ in range(6):
-        u = rng.normal(0, 3 * lim.a_max, (n, 3))
+    for _ in range(8):
+        # mild to 3x the 5 g scale, inside the on-time set and far outside it; with
+        # τ_v = 10 s a turn at 150 m/s asks |v_c| ≈ 215 m/s at 1.5 g, 520 at 5 g, 800 at 8 g
+        u = rng.normal(0, rng.choice([0.5, 1.5, 3.0]) * lim.a_max, (n, 3))
         u[:, 2] = 0.0  # the climb-rate channel has its own hold-safe tests (test_wall_clock_slip)
         out, _, _, fb = project_robust(
             state,
@@ -139,6 +141,10 @@ def test_every_wall_clock_setpoint_keeps_the_limits_however_long_it_is_held(seed
         )
         refs = inv(out, state)
         fallbacks += int(fb.sum())
+        # inside the speed band: the autopilot's clamp leaves the reference as computed
+        speed_ref = np.hypot(refs[:, 0], refs[:, 1])
+        assert np.all(speed_ref <= lim.v_max * (1 + 1e-9)), speed_ref.max()
+        assert np.all(speed_ref >= lim.v_min * (1 - 1e-9)), speed_ref.min()
         starts = timing_starts(state, prev, disc, WALL_CLOCK_SLIP)[:, ~fb]
         got = worst_held(starts[::4], refs[~fb], lim, disc, 400)
         worst = {k: max(worst[k], got[k]) for k in worst}
