@@ -248,9 +248,12 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int):
     return np.where(ok, vk + lo * (w_on - vk), w_on), ok
 
 
-HELD_ITERATIONS = 14
-"""Bisection steps of :func:`robust_horizontal_held`: the segment to 6e-5 of its length
-(at most ~1 m/s of Δv a step, so at most ~0.01 m/s² of the command given away)."""
+HELD_ROUNDS = 4
+HELD_POINTS = 7
+""":func:`robust_horizontal_held` searches the segment in HELD_ROUNDS rounds of HELD_POINTS
+points each, evaluated in one vectorised call: the segment to 8⁻⁴ = 2.4e-4 of its length
+(at most ~1 m/s of Δv a step, so at most ~0.03 m/s² of the command given away) for 4
+calls where a bisection needs 12."""
 
 
 def robust_horizontal_held(
@@ -260,9 +263,9 @@ def robust_horizontal_held(
     first step from every start step by step (``hold`` 1), then, where the reference
     held forever from some start breaks a limit or |v_c| leaves [v_min, v_max]
     (:func:`gcs.core.holdsafe.held_excess`), the point furthest along the segment from
-    the keep-course point w = v_k (v_c = v_k) to that w that keeps both (bisection).
-    Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping course
-    breaks a limit (w' is then the step-by-step result)."""
+    the keep-course point w = v_k (v_c = v_k) to that w up to which every searched point
+    keeps both. Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping
+    course breaks a limit (w' is then the step-by-step result)."""
     w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1)
     w = w.copy()  # it may be w_des itself
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
@@ -270,27 +273,36 @@ def robust_horizontal_held(
     e, tau_v = disc.e, disc.tau_v
 
     def feasible(w, idx):
-        vc = (w - e[idx] * vk[idx]) / (1.0 - e[idx])
-        s = sv[:, idx]
-        bad = np.zeros(len(idx), dtype=bool)
-        step = _excess(*_transitions(s, vc, e[idx], 1), lim, dt)
-        for x in (*step, *held_excess(s, vc, tau_v[idx], e[idx], lim, dt)):
+        """(…, m) candidate points w for the vehicles idx (m,): feasible masks."""
+        shape = w.shape
+        k = int(np.prod(shape[:-1], dtype=int))
+        ii = np.tile(idx, k)
+        wf = w.reshape(-1)
+        vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
+        s = sv[:, ii]
+        bad = np.zeros(len(ii), dtype=bool)
+        step = _excess(*_transitions(s, vc, e[ii], 1), lim, dt)
+        for x in (*step, *held_excess(s, vc, tau_v[ii], e[ii], lim, dt)):
             bad |= x > 0
-        return ~bad
+        return ~bad.reshape(shape)
 
     every = np.arange(len(vk))
-    good = feasible(w, every)
+    both = feasible(np.stack([w, vk]), every)
+    good, keep = both[0], both[1]
     idx = np.flatnonzero(~good)
     if len(idx):
-        ok = feasible(vk[idx], idx)
+        ok = keep[idx]
         seg = w[idx] - vk[idx]
         lo = np.zeros(len(idx))
-        hi = np.ones(len(idx))
-        for _ in range(HELD_ITERATIONS):
-            mid = 0.5 * (lo + hi)
-            g = feasible(vk[idx] + mid * seg, idx)
-            lo = np.where(g, mid, lo)
-            hi = np.where(g, hi, mid)
+        width = np.ones(len(idx))
+        frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        for _ in range(HELD_ROUNDS):
+            pts = lo + frac * width  # (K, m)
+            g = feasible(vk[idx] + pts * seg, idx)
+            # the longest run of feasible points from lo: lo stays feasible
+            run = np.cumprod(g, axis=0).sum(axis=0)
+            lo = lo + run * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
         w[idx] = np.where(ok, vk[idx] + lo * seg, w[idx])
         fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all
