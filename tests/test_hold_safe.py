@@ -98,9 +98,9 @@ def test_every_wall_clock_setpoint_keeps_the_limits_however_long_it_is_held(seed
     """The service's projection (CONTROLLER_OPTIONS: slack WALL_CLOCK_SLIP, climb-rate
     and hold-safe setpoints) on random 5 g-scale commands from random states inside the
     paper's band: each horizontal reference held 400 steps (4 s, far beyond slack + 1 =
-    21) from every start it was made for, through the vehicle's speed clamp, keeps every
-    limit (before hold-safe setpoints: heading rate and acceleration broke, the clamp of
-    |v_c| > v_max moved a reference out of the robust set)."""
+    21) from every fourth of the starts it was made for, through the vehicle's speed
+    clamp, keeps every limit (the old projection: up to 170x the heading-rate limit,
+    speeds down to 0.3 m/s, 1 % over the acceleration limit)."""
     assert CONTROLLER_OPTIONS.get("hold_safe") is True
     rng = np.random.default_rng(seed)
     n = 12
