@@ -98,6 +98,7 @@ def fleet(sc, calls, n: int, offset: int, fleets: int = FLEETS):
     disc = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, sc.dt, n)
     args = (state, u, prev, sc.limits, disc, ap.tau_z, ap.tau_zdot, sc.dt)
     kw = {"slack": WALL_CLOCK_SLIP, "climb_rate": True, "extra_starts": extra}
+    kw["hold_safe"] = bool(CONTROLLER_OPTIONS.get("hold_safe", False))  # as the service
     return args, kw
 
 

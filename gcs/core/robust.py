@@ -47,6 +47,7 @@ import math
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
+from gcs.core.holdsafe import held_excess
 from gcs.core.kernels import Kernels, select
 from gcs.core.projection import project_polar, rate_band
 
@@ -488,6 +489,70 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     return out, ok
 
 
+HELD_ROUNDS = 4
+HELD_POINTS = 7
+""":func:`robust_horizontal_held` searches the segment in HELD_ROUNDS rounds of HELD_POINTS
+points each, evaluated in one vectorised call: the segment to 8⁻⁴ = 2.4e-4 of its length
+(at most ~1 m/s of Δv a step, so at most ~0.03 m/s² of the command given away) for 4
+calls where a bisection needs 12."""
+
+
+def robust_horizontal_held(
+    starts: np.ndarray, w_des: np.ndarray, lim, disc, dt: float, kernels: Kernels | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`robust_horizontal` for references that may be held for any time: the
+    first step from every start step by step (``hold`` 1), then, where the reference
+    held forever from some start breaks a limit or |v_c| leaves [v_min, v_max]
+    (:func:`gcs.core.holdsafe.held_excess`), the point furthest along the segment from
+    the keep-course point w = v_k (v_c = v_k) to that w up to which every searched point
+    keeps both. Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping
+    course breaks a limit (w' is then the step-by-step result)."""
+    if kernels is None:
+        kernels = select(None, w_des.shape[0])
+    w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
+    w = w.copy()  # it may be w_des itself
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    e, tau_v = disc.e, disc.tau_v
+    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+
+    def feasible(w, idx):
+        """(…, m) candidate points w for the vehicles idx (m,): feasible masks."""
+        shape = w.shape
+        k = int(np.prod(shape[:-1], dtype=int))
+        ii = np.tile(idx, k)
+        wf = w.reshape(-1)
+        vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
+        s = sv[:, ii]
+        bad = np.zeros(len(ii), dtype=bool)
+        step = tr.excess(ii, vc)
+        for x in (*step, *held_excess(s, vc, tau_v[ii], e[ii], lim, dt)):
+            bad |= x > 0
+        return ~bad.reshape(shape)
+
+    every = np.arange(len(vk))
+    both = feasible(np.stack([w, vk]), every)
+    good, keep = both[0], both[1]
+    idx = np.flatnonzero(~good)
+    if len(idx):
+        ok = keep[idx]
+        seg = w[idx] - vk[idx]
+        lo = np.zeros(len(idx))
+        width = np.ones(len(idx))
+        frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        for _ in range(HELD_ROUNDS):
+            pts = lo + frac * width  # (K, m)
+            g = feasible(vk[idx] + pts * seg, idx)
+            # the longest run of feasible points from lo: lo stays feasible
+            run = np.cumprod(g, axis=0).sum(axis=0)
+            lo = lo + run * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
+        w[idx] = np.where(ok, vk[idx] + lo * seg, w[idx])
+        fallback[idx] = ~ok
+    fallback[good] = False  # the step-by-step fallback point is then robust after all
+    return w, w == w_des, fallback
+
+
 def project_robust(
     state: np.ndarray,
     u: np.ndarray,
@@ -501,6 +566,7 @@ def project_robust(
     climb_rate: bool = False,
     extra_starts: np.ndarray | None = None,
     kernels: Kernels | None = None,
+    hold_safe: bool = False,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -516,8 +582,10 @@ def project_robust(
     where the vehicle is when its uplink lag is not the one the state was predicted with:
     a slip of the setpoint is then also a slip of every setpoint before it, and the
     vehicle is off the predicted path, not on it earlier or later. ``kernels``: see
-    :func:`robust_horizontal` (the same results either way). Returns (u', changed_xy,
-    changed_z, fallback), (n,) masks.
+    :func:`robust_horizontal` (the same results either way). ``hold_safe``: the
+    horizontal reference also keeps every limit from every start however long it is
+    held, and |v_c| stays inside [v_min, v_max] (:func:`robust_horizontal_held`).
+    Returns (u', changed_xy, changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
@@ -530,7 +598,10 @@ def project_robust(
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]
     w_des = v + g * (u[:, 0] + 1j * u[:, 1])
-    w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold, kernels)
+    if hold_safe:
+        w, ok, fb_xy = robust_horizontal_held(starts, w_des, lim, disc, dt, kernels)
+    else:
+        w, ok, fb_xy = robust_horizontal(starts, w_des, lim, disc, dt, hold, kernels)
     out = np.array(u, dtype=float)
     uc = (w - v) / g
     out[:, 0] = np.where(ok, u[:, 0], uc.real)
@@ -546,4 +617,10 @@ def project_robust(
     return out, ~ok, pz, fb_xy | fb_z
 
 
-__all__ = ["project_robust", "robust_horizontal", "robust_vertical", "timing_starts"]
+__all__ = [
+    "project_robust",
+    "robust_horizontal",
+    "robust_horizontal_held",
+    "robust_vertical",
+    "timing_starts",
+]
