@@ -32,7 +32,9 @@ from protocol.messages import (
     Heartbeat,
     HomePosition,
     LocalPositionNed,
+    Statustext,
     SysStatus,
+    Timesync,
 )
 from protocol.udp import Datagram
 
@@ -265,7 +267,7 @@ OTHER = ("10.0.0.2", 5000)
 class _Fleet:
     """Links of vehicles 1..n on one shared port, placed (home, clock offset)."""
 
-    def __init__(self, n, clock, batched):
+    def __init__(self, n, clock, batched, homed=None):
         self.table = LinkTable([B] * n)
         self.got: list[tuple[int, float, tuple]] = []
         self.links = [
@@ -293,6 +295,8 @@ class _Fleet:
         for lk in self.links:
             lk.timesync.add(99.0, 99.0 + 7.0 + 0.005, 99.01)  # offset ~7 s
             lk.publish_placement()
+            if homed is not None and not homed[lk.index]:
+                continue  # its HOME_POSITION comes in the batches
             home = HomePosition(latitude=473900000 + lk.index * 100, longitude=85400000)
             self.receive([Datagram(0, Encoder(lk.expected_sysid, 1).encode(home), ADDR)])
 
@@ -326,6 +330,10 @@ class _Fleet:
                     lk._clock_last,
                     lk.peer,
                     lk.status.last_heartbeat,
+                    lk.timesync.offset if lk.timesync.ready else None,
+                    None if lk.status.home_enu is None else lk.status.home_enu.tolist(),
+                    lk.resyncs,
+                    len(lk.reboot_times),
                 )
             )
         by_vehicle = sorted(self.got, key=lambda g: g[0])  # stable: each vehicle's order
@@ -430,11 +438,12 @@ def test_batched_path_sends_odd_datagrams_to_the_per_frame_path():
     good = e.encode(LocalPositionNed(time_boot_ms=107_020, x=1.0))
     hb = e.encode(Heartbeat(type=2, autopilot=12))
     f.receive([Datagram(0, good, ADDR), Datagram(0, good + hb, ADDR)])
-    # a HEARTBEAT in the vehicle's second datagram: both of its datagrams per frame
-    assert (f.rx.fast_datagrams, f.rx.slow_datagrams) == (0, 2)
+    # a HEARTBEAT in the vehicle's second datagram: only that one goes per frame
+    assert (f.rx.fast_datagrams, f.rx.slow_datagrams) == (1, 1)
     f.receive([Datagram(0, e.encode(LocalPositionNed(time_boot_ms=107_040, x=1.1)), ADDR)])
-    assert f.rx.fast_datagrams == 1
+    assert f.rx.fast_datagrams == 2
     assert [g[0] for g in f.got] == [1, 1, 1]  # a repeated time: the tracks drop it
+    assert f.got[0][1:] == f.got[1][1:]  # the fast one first, then the slow one
     assert math.isclose(f.got[-1][1], 107.04 - f.links[1].timesync.offset)
 
 
@@ -449,3 +458,89 @@ def test_a_signing_link_keeps_the_per_frame_path():
     rx.receive([Datagram(0, lpn[0], ADDR), Datagram(0, lpn[1], ADDR)])
     assert (rx.fast_datagrams, rx.slow_datagrams) == (1, 1)
     assert sorted(g[0] for g in f.got) == [0, 1]
+
+
+def _mixed_batches(seed, n, links, heard):
+    """Batches where each vehicle's position samples come between its own HEARTBEATs,
+    HOME_POSITIONs (a vehicle's first home, a repeated one, a moved one), TIMESYNC answers
+    (in line, outliers, a jump) and STATUSTEXTs, several of them per vehicle and batch."""
+    rng = np.random.default_rng(seed)
+    enc = [Encoder(k + 1, 1) for k in range(n)]
+    pos = rng.normal(0, 50, (n, 3))
+    boot = np.full(n, 107_000)
+    ts_seq = 1
+    batches = []
+    for _ in range(10):
+        batch = []
+        for _ in range(int(rng.integers(n, 6 * n))):
+            k = int(rng.integers(n))
+            kind = int(rng.integers(12))
+            if kind < 6:
+                boot[k] += 20
+                pos[k] += rng.normal(0, 0.2, 3)
+                m = LocalPositionNed(int(boot[k]), *(float(v) for v in pos[k]), 0.5, -0.2, 0.0)
+                frames = [enc[k].encode(m), enc[k].encode(Attitude(time_boot_ms=int(boot[k])))]
+            elif kind == 6:
+                frames = [enc[k].encode(Heartbeat(type=2, autopilot=12, base_mode=129))]
+            elif kind == 7:
+                lat = 473900000 + k * 100 + int(rng.choice([0, 0, 50]))  # sometimes moved
+                frames = [enc[k].encode(HomePosition(latitude=lat, longitude=85400000))]
+            elif kind in (8, 9):
+                ts1 = ts_seq = ts_seq + 1
+                for lks in links:  # the request went out on both fleets
+                    lks[k].expect_timesync(ts1, 99.5)
+                off = 7.0 + float(rng.choice([0.0, 0.001, 0.8, 40.0]))
+                tc1 = int((99.5 + off + 0.005) * 1e9)
+                frames = [enc[k].encode(Timesync(tc1=tc1, ts1=ts1))]
+            elif kind == 10:
+                frames = [enc[k].encode(Statustext(severity=6, text="hello"))]
+            else:  # a position and a heartbeat in one datagram
+                boot[k] += 20
+                m = LocalPositionNed(int(boot[k]), *(float(v) for v in pos[k]), 0.0, 0.0, 0.0)
+                frames = [enc[k].encode(m), enc[k].encode(Heartbeat(type=2, autopilot=12))]
+            batch.append(Datagram(0, b"".join(frames), ADDR))
+        if not batches:  # every vehicle's first home among its positions of one batch
+            for k in range(n):
+                home = HomePosition(latitude=473900000 + k * 100, longitude=85400000)
+                batch.insert(
+                    int(rng.integers(len(batch) + 1)), Datagram(0, enc[k].encode(home), ADDR)
+                )
+        batches.append((batch, float(rng.uniform(0.01, 0.05))))
+    # the fast path's share: datagrams of positions only (LOCAL_POSITION_NED, ATTITUDE)
+    # from a locked address (a vehicle's first datagram locks it, per frame)
+    heard = list(heard)
+    plain = 0
+    for batch, _ in batches:
+        for dg in batch:
+            k = dg.data[5] - 1
+            ids = {m.msg_id for m in Decoder().decode(dg.data)}
+            plain += heard[k] and ids <= {LocalPositionNed.msg_id, Attitude.msg_id}
+            heard[k] = True
+    return batches, plain
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_mixed_batches_keep_each_vehicles_order(seed):
+    """Slow datagrams (HEARTBEAT, HOME_POSITION, TIMESYNC, STATUSTEXT) among a vehicle's
+    positions in one batch: only they go per frame, and every sample is accepted, placed
+    and stamped as the per-frame path does (samples before a vehicle's first home are
+    not placeable; a TIMESYNC answer moves the clock of the samples after it)."""
+    n = 6
+    homed = [k % 2 == 0 for k in range(n)]
+    ca, cb = _Clock(), _Clock()
+    a = _Fleet(n, ca, batched=False, homed=homed)
+    b = _Fleet(n, cb, batched=True, homed=homed)
+    b.rx.fast_datagrams = b.rx.slow_datagrams = 0
+    batches, plain = _mixed_batches(seed, n, (a.links, b.links), homed)
+    for batch, dt in batches:
+        ca.t += dt
+        cb.t += dt
+        a.receive(batch)
+        b.receive(batch)
+        assert a.figures() == b.figures()
+    # every datagram of positions only took the batched path, the rest went per frame
+    assert b.rx.fast_datagrams == plain
+    assert b.rx.slow_datagrams == sum(len(bt) for bt, _ in batches) - plain
+    assert all(lk.status.home_enu is not None for lk in b.links)
+    assert sum(s[0] for s in b.figures()[0]) > 0

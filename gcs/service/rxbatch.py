@@ -15,10 +15,13 @@
 * **slow**: everything else goes, in arrival order, to the per-frame path
   (:meth:`gcs.service.link.VehicleLink.handle`,
   :meth:`gcs.service.fleet_links.SharedPort.dispatch`),
-  which applies every hostile-input rule and counts its faults by kind. So do all
-  datagrams of a vehicle that has a slow one in the same flush, so that each vehicle's
-  datagrams are still taken in their order (a HEARTBEAT that moves the address lock, a
-  HOME_POSITION or a TIMESYNC answer that changes how its next sample is placed).
+  which applies every hostile-input rule and counts its faults by kind. A vehicle's
+  other datagrams in the same flush stay on the fast path, in rounds (:func:`_rounds`):
+  round j takes each vehicle's fast datagrams after its j-th slow one, then its
+  (j+1)-th slow one, so each vehicle's datagrams are still taken in their order (a
+  HOME_POSITION or a TIMESYNC answer changes how its next sample is placed). A datagram
+  from another address goes per frame at once, after the fast ones before it (a
+  HEARTBEAT there may move the address lock).
 
 The two paths share each link's state (:class:`gcs.service.rxtable.LinkTable`), and give
 the same accepted samples and counters (tests/test_rxbatch.py runs both on random and
@@ -74,6 +77,23 @@ def _passes(rows: np.ndarray) -> list[np.ndarray]:
     rank = np.empty(rows.size, dtype=np.int64)
     rank[order] = np.arange(rows.size) - np.repeat(firsts, np.diff(np.r_[firsts, rows.size]))
     return [np.flatnonzero(rank == j) for j in range(int(rank.max()) + 1)] if rows.size else []
+
+
+def _rounds(rows: np.ndarray, slow: np.ndarray) -> np.ndarray:
+    """(k,) the round of each datagram of a flush: how many slow datagrams of its
+    vehicle (``rows``) come before it. Round j takes each vehicle's fast datagrams
+    after its j-th slow one, then its (j+1)-th slow one, which keeps each vehicle's
+    order; vehicles are independent of each other."""
+    if not rows.size:
+        return np.zeros(0, dtype=np.int64)
+    order = np.argsort(rows, kind="stable")
+    r, s = rows[order], slow[order].astype(np.int64)
+    before = np.cumsum(s) - s  # slow ones before, over the sorted flush
+    firsts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+    lens = np.diff(np.r_[firsts, rows.size])
+    out = np.empty(rows.size, dtype=np.int64)
+    out[order] = before - np.repeat(before[firsts], lens)
+    return out
 
 
 class BatchReceiver:
@@ -174,15 +194,15 @@ class BatchReceiver:
         odd = other | np.isin(w.msgid, SLOW_IDS) | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
         slow = ~w.ok
         slow[w.dg[odd]] = True
-        if slow.any():
-            slow |= np.isin(rows, rows[slow])
-            keep = ~slow[w.dg]
-            start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
-            msgid, seq, compid = w.msgid[keep], w.seq[keep], w.compid[keep]
-        else:
-            start, dgi, plen, msgid, seq, compid = w.start, w.dg, w.plen, w.msgid, w.seq, w.compid
-        frow = rows[dgi]
         fast_dg = ~slow
+        # what depends on the bytes only (framing, CRC, payloads, counters) for the whole
+        # flush at once; what depends on a vehicle's state (sequence numbers, positions)
+        # in rounds, so that each vehicle's slow datagrams fall between its fast ones
+        keep = fast_dg[w.dg]
+        start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
+        msgid, seq, compid = w.msgid[keep], w.seq[keep], w.compid[keep]
+        frow = rows[dgi]
+        rounds = _rounds(rows, slow)
         if fast_dg.any():
             self.fast_datagrams += int(fast_dg.sum())
             extra = fb.crc_extras(msgid)
@@ -199,17 +219,22 @@ class BatchReceiver:
             cnt[:, _COL["unknown_msgid"]] += np.bincount(frow[~known], minlength=n)
             tab.peer_seen[np.unique(frow[good])] = now
             ap = good & (compid == AUTOPILOT)
-            tab.seq.count(frow[ap], seq[ap])
             lpn = good & (msgid == LPN_ID)
-            if lpn.any():
-                rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE)
-                prow = frow[lpn]
-                for sel in _passes(prow):
-                    self._positions(prow[sel], rec[sel], now)
-        for k in np.flatnonzero(slow).tolist():
-            self.slow_datagrams += 1
-            dg = pending[k]
-            self.handlers[dg.source](dg)
+            rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
+            fround = rounds[dgi]
+        for j in range(int(rounds.max()) + 1):
+            if fast_dg.any():
+                now_ap = ap & (fround == j)
+                tab.seq.count(frow[now_ap], seq[now_ap])
+                if rec is not None:
+                    mine = fround[lpn] == j
+                    prow, prec = frow[lpn][mine], rec[mine]
+                    for sel in _passes(prow):
+                        self._positions(prow[sel], prec[sel], now)
+            for k in np.flatnonzero(slow & (rounds == j)).tolist():
+                self.slow_datagrams += 1
+                dg = pending[k]
+                self.handlers[dg.source](dg)
 
     def _positions(self, rows: np.ndarray, rec: np.ndarray, now: float) -> None:
         """LOCAL_POSITION_NED samples of distinct vehicles: what
