@@ -149,7 +149,7 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         if profile:
             import cProfile
 
-            prof = cProfile.Profile()
+            prof = cProfile.Profile(time.process_time)  # CPU time: other load aside
             try:
                 res = prof.runcall(asyncio.run, svc.run())
             finally:
@@ -176,6 +176,8 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         "cpu": cpu / wall,
         "formation_m": res.summary()["formation_error_m"],
         "telemetry_rejected": ex["telemetry_rejected"],
+        "rx_batched": ex["rx_batched"],
+        "rx_per_frame": ex["rx_per_frame"],
     }
 
 

@@ -19,7 +19,7 @@ from network_helpers import MISSIONS, free_port_block, near_formation, section4
 from fcbase.errors import ConfigError
 from gcs.core.scenario import with_overrides
 from gcs.mission import MissionError, load_mission, load_mission_text
-from gcs.service.fleet_links import FleetLinks
+from gcs.service.fleet_links import PACK_BYTES, FleetLinks
 from gcs.service.service import FormationService, ServiceOptions
 from protocol.clock import SimClock, WallClock
 from protocol.codec import Decoder, Encoder, frame_spans
@@ -129,6 +129,54 @@ def test_one_port_routes_frames_by_sysid_and_keeps_each_vehicles_address_lock():
                 other.recv(2048)
             router.close()
             other.close()
+        finally:
+            fl.close()
+
+    asyncio.run(main())
+
+
+@pytest.mark.timeout(60)
+def test_setpoints_to_vehicles_behind_one_address_are_packed_into_few_datagrams():
+    """60 vehicles behind one router address, 3 behind another, one never heard: each
+    heard vehicle gets exactly its own setpoint, packed into datagrams within the MTU
+    (PACK_BYTES plus one frame), one address's frames never in the other's datagrams."""
+    port = free_port_block(1)
+    ids = tuple(range(1, 65))
+
+    async def main():
+        fl, inbox, _ = await _open(ids, ("udpin", "127.0.0.1", port))
+        try:
+            router, small = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in "ab")
+            for s in (router, small):
+                s.bind(("127.0.0.1", 0))
+                s.setblocking(False)
+            router.sendto(b"".join(hb(k) for k in range(1, 61)), ("127.0.0.1", port))
+            small.sendto(b"".join(hb(k) for k in range(61, 64)), ("127.0.0.1", port))
+            await _drain(fl, inbox)
+            n = len(ids)
+            refs = np.column_stack([np.arange(n) * 0.1, -np.arange(n) * 0.2, np.full(n, 30.0)])
+            fl.send_setpoints(12.34, refs, np.arange(n), np.zeros(n))
+            await asyncio.sleep(0.05)
+            for sock, want in ((router, range(1, 61)), (small, range(61, 64))):
+                dgs = []
+                while True:
+                    try:
+                        dgs.append(sock.recv(65536))
+                    except BlockingIOError:
+                        break
+                assert all(len(d) <= PACK_BYTES + 100 for d in dgs)
+                msgs = [m for d in dgs for m in Decoder().decode(d)]
+                assert [m.target_system for m in msgs] == list(want)
+                for m in msgs:
+                    i = m.target_system - 1
+                    assert m.time_boot_ms == 12340
+                    assert (m.vx, m.vy, m.z) == pytest.approx((refs[i, 1], refs[i, 0], -30.0))
+                # a new datagram at each frame that starts past a multiple of PACK_BYTES
+                spans, junk = frame_spans(b"".join(dgs))
+                assert junk == 0
+                assert len(dgs) == len({sp.start // PACK_BYTES for sp in spans})
+                assert len(dgs) < len(want) / 10 or len(want) < 10
+                sock.close()
         finally:
             fl.close()
 

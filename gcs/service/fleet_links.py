@@ -20,6 +20,7 @@ no clock but the injected one.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import math
 from pathlib import Path
@@ -204,6 +205,11 @@ class SharedPort:
             "rx_dropped": self.endpoint.stats.rx_dropped,
             "rx_overflow": self.endpoint.stats.rx_overflow,
         }
+
+
+PACK_BYTES = 1100
+"""Setpoint frames packed into one datagram for vehicles behind one address start below
+this offset (so a datagram stays under 1100 + one frame, within a 1500-byte MTU)."""
 
 
 class FleetLinks:
@@ -446,12 +452,48 @@ class FleetLinks:
         return {d: idx[by == j] for j, d in enumerate(DIALECTS) if (by == j).any()}
 
     def _send_rows(self, batch, rows: np.ndarray) -> None:
-        """Frame j of ``batch`` to vehicle ``rows[j]`` (one bytes slice per vehicle)."""
-        blob = batch.data.tobytes()
-        w = batch.data.shape[1]
+        """Frame j of ``batch`` to vehicle ``rows[j]``. Vehicles behind one address of a
+        shared port (one router, one simulated fleet) get their frames packed into
+        datagrams of up to :data:`PACK_BYTES` (MAVLink frames back to back, which every
+        MAVLink parser reads and a router splits by target system): 250 vehicles cost
+        about a dozen ``sendto`` calls instead of 250. The rest, or all with a tlog
+        (it logs frame by frame), get one datagram per frame."""
         links = self.links
-        for j, (i, n) in enumerate(zip(rows.tolist(), batch.length.tolist(), strict=True)):
-            links[i].send_frame(blob[j * w : j * w + n])
+        w = batch.data.shape[1]
+        lens = batch.length
+        keys = [links[i].peer if links[i].shared else None for i in rows.tolist()]
+        solo = [j for j, k in enumerate(keys) if k is None]
+        if self.tlog is not None:
+            solo = list(range(rows.size))
+        elif len(solo) < rows.size:
+            self._send_packed(batch, rows, keys)
+        if solo:
+            blob = batch.data.tobytes()
+            for j in solo:
+                links[int(rows[j])].send_frame(blob[j * w : j * w + int(lens[j])])
+
+    def _send_packed(self, batch, rows: np.ndarray, keys: list) -> None:
+        """The frames of the rows with an address (``keys[j]``, not None), packed per
+        (endpoint, address) into datagrams of about :data:`PACK_BYTES` at most."""
+        links = self.links
+        groups: dict[tuple, list[int]] = {}
+        for j, k in enumerate(keys):
+            if k is not None:
+                groups.setdefault((id(links[int(rows[j])].endpoint), k), []).append(j)
+        data, lens = batch.data, batch.length.astype(np.int64)
+        cols = np.arange(data.shape[1])
+        for (_, addr), js in groups.items():
+            sel = np.array(js, dtype=np.int64)
+            ln = lens[sel]
+            packed = data[sel][cols < ln[:, None]].tobytes()  # the frames back to back
+            ends = np.cumsum(ln)
+            starts = ends - ln
+            # a datagram starts at each frame that begins past a multiple of PACK_BYTES
+            cut = np.flatnonzero(np.diff(starts // PACK_BYTES, prepend=-1))
+            bounds = np.r_[starts[cut], ends[-1]].tolist()
+            ep = links[int(rows[js[0]])].endpoint
+            for a, b in itertools.pairwise(bounds):
+                ep.send_to(packed[a:b], addr)
 
     def signing_problem(self, i: int) -> str | None:
         """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""

@@ -833,6 +833,9 @@ class FormationService:
                 "tick_latency_p99_s": rec.tick_latency(99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
                 "rx_lost": sum(ep.stats.rx_lost for ep in self.fleet.endpoints),
+                # datagrams the batched receive path took, and those it left per frame
+                "rx_batched": self.fleet.rx.fast_datagrams if self.fleet.rx else 0,
+                "rx_per_frame": self.fleet.rx.slow_datagrams if self.fleet.rx else 0,
                 "shared_ports": self.fleet.port_counters(),
                 "control_stalls": rec.stalls,
                 "longest_tick_gap_s": rec.longest_tick_gap,
