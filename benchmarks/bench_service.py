@@ -27,7 +27,12 @@ Reported per size (``--json FILE``: a list, one object per size): ``ticks``,
 ``tick_p99_ms`` (wall time of one tick's work), ``rx_dropped`` (datagrams dropped at the
 service's queue plus those the kernel dropped on its sockets), ``samples_hz`` (position
 samples received per vehicle per second of the measured window), ``cpu`` (the service
-process's CPU share) and the same figures for ``baseline_pymavlink``.
+process's CPU share) and the same figures for ``baseline_pymavlink``. Ours also has
+``robust_p50_ms`` / ``robust_p99_ms`` (the timing-robust projection,
+:func:`gcs.core.robust.project_robust`, timed around each call while it runs as always)
+and ``tick_wo_robust_p50_ms`` / ``tick_wo_robust_p99_ms`` (each tick minus its
+projection: the rest of the pipeline), and ``rx_batched`` / ``rx_per_frame`` (datagrams
+the batched receive path took, and those it left to the per-frame path).
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import gcs.core.controller as controller_mod  # noqa: E402
 from fcbase.errors import LinkTimeoutError  # noqa: E402
 from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.service.service import FormationService, ServiceOptions  # noqa: E402
@@ -59,6 +65,21 @@ from protocol.clock import WallClock  # noqa: E402
 
 CHUNK = 250
 DT = 0.02
+
+
+class _Timed:
+    """A function with the wall time of each call kept in ``calls`` (s)."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+        self.calls: list[float] = []
+
+    def __call__(self, *a, **kw):
+        w0 = time.perf_counter()
+        try:
+            return self.fn(*a, **kw)
+        finally:
+            self.calls.append(time.perf_counter() - w0)
 
 
 def cpu_seconds() -> float:
@@ -143,6 +164,10 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
     sc = replace(sc, vehicle_sysids=sysids, vehicle_links=urls)
     procs = start_fleet(n, base)
     svc = FormationService(sc, ServiceOptions(telemetry_hz=50, connect_timeout=90), WallClock())
+    # the timing-robust projection's own wall time per call (it still runs: the figures
+    # are the full pipeline's; this only tells its share apart)
+    robust = _Timed(controller_mod.project_robust)
+    controller_mod.project_robust = robust
     try:
         cpu0 = cpu_seconds()
         wall0 = time.perf_counter()
@@ -159,8 +184,12 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         cpu = cpu_seconds() - cpu0
         wall = time.perf_counter() - wall0
     finally:
+        controller_mod.project_robust = robust.fn
         stop_fleet(procs)
     ex = res.extra
+    took = np.array(svc.rec.tick_seconds)
+    rob = np.array(robust.calls[-took.size :]) if took.size else np.zeros(0)
+    rest = took - rob if rob.size == took.size and took.size else None
     flown = max(res.record_times[-1] if res.record_times.size else 0.0, 1e-9)
     samples = sum(lk["position_samples"] for lk in ex["links"]) / n
     return {
@@ -176,6 +205,10 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         "cpu": cpu / wall,
         "formation_m": res.summary()["formation_error_m"],
         "telemetry_rejected": ex["telemetry_rejected"],
+        "robust_p50_ms": float(1e3 * np.percentile(rob, 50)) if rob.size else None,
+        "robust_p99_ms": float(1e3 * np.percentile(rob, 99)) if rob.size else None,
+        "tick_wo_robust_p50_ms": float(1e3 * np.percentile(rest, 50)) if rest is not None else None,
+        "tick_wo_robust_p99_ms": float(1e3 * np.percentile(rest, 99)) if rest is not None else None,
         "rx_batched": ex["rx_batched"],
         "rx_per_frame": ex["rx_per_frame"],
     }
@@ -347,6 +380,14 @@ def main() -> int:
             r["baseline_pymavlink"] = baseline(n, args.seconds, args.base_port + 50)
             rows.append(("pymavlink", r["baseline_pymavlink"]))
         r["load"] = os.getloadavg()
+        if r["robust_p50_ms"] is not None:
+            print(
+                f"{n:>5}   robust projection p50 {r['robust_p50_ms']:.2f} p99 "
+                f"{r['robust_p99_ms']:.2f} ms; the rest of the tick p50 "
+                f"{r['tick_wo_robust_p50_ms']:.2f} p99 {r['tick_wo_robust_p99_ms']:.2f} ms; "
+                f"datagrams batched {r['rx_batched']}, per frame {r['rx_per_frame']}",
+                flush=True,
+            )
         for who, x in rows:
             print(
                 f"{n:>5} {who:>9} {x['ticks']:>6} {x['skipped']:>8} {x['tick_p50_ms']:>7.2f} "

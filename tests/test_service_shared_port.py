@@ -176,7 +176,22 @@ def test_setpoints_to_vehicles_behind_one_address_are_packed_into_few_datagrams(
                 assert junk == 0
                 assert len(dgs) == len({sp.start // PACK_BYTES for sp in spans})
                 assert len(dgs) < len(want) / 10 or len(want) < 10
-                sock.close()
+            # vehicle 1 moves to the small router's address: its next setpoint goes there
+            fl.links[0].peer = small.getsockname()
+            fl.send_setpoints(12.36, refs, np.arange(n), np.zeros(n))
+            await asyncio.sleep(0.05)
+            got = {}
+            for sock in (router, small):
+                got[sock] = []
+                while True:
+                    try:
+                        got[sock] += [m.target_system for m in Decoder().decode(sock.recv(65536))]
+                    except BlockingIOError:
+                        break
+            assert got[router] == list(range(2, 61))
+            assert got[small] == [1, 61, 62, 63]
+            router.close()
+            small.close()
         finally:
             fl.close()
 

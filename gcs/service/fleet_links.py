@@ -256,6 +256,7 @@ class FleetLinks:
         self._handlers: list = []
         self.table: LinkTable | None = None
         self.rx: BatchReceiver | None = None
+        self._groups: tuple[int, np.ndarray, list] | None = None
         """The batched receive path (:mod:`gcs.service.rxbatch`), when ``open`` was given
         ``on_samples``; None: every datagram takes the per-frame path."""
         self.clock = clock
@@ -459,31 +460,51 @@ class FleetLinks:
         about a dozen ``sendto`` calls instead of 250. The rest, or all with a tlog
         (it logs frame by frame), get one datagram per frame."""
         links = self.links
-        w = batch.data.shape[1]
-        lens = batch.length
-        keys = [links[i].peer if links[i].shared else None for i in rows.tolist()]
-        solo = [j for j, k in enumerate(keys) if k is None]
         if self.tlog is not None:
-            solo = list(range(rows.size))
-        elif len(solo) < rows.size:
-            self._send_packed(batch, rows, keys)
-        if solo:
+            solo = np.arange(rows.size)
+        else:
+            key, dests = self._address_groups()
+            k = key[rows]
+            solo = np.flatnonzero(k < 0)
+            if solo.size < rows.size:
+                self._send_packed(batch, k, dests)
+        if solo.size:
+            w = batch.data.shape[1]
             blob = batch.data.tobytes()
-            for j in solo:
-                links[int(rows[j])].send_frame(blob[j * w : j * w + int(lens[j])])
+            for j, i, n in zip(
+                solo.tolist(), rows[solo].tolist(), batch.length[solo].tolist(), strict=True
+            ):
+                links[i].send_frame(blob[j * w : j * w + n])
 
-    def _send_packed(self, batch, rows: np.ndarray, keys: list) -> None:
-        """The frames of the rows with an address (``keys[j]``, not None), packed per
-        (endpoint, address) into datagrams of about :data:`PACK_BYTES` at most."""
-        links = self.links
-        groups: dict[tuple, list[int]] = {}
-        for j, k in enumerate(keys):
-            if k is not None:
-                groups.setdefault((id(links[int(rows[j])].endpoint), k), []).append(j)
+    def _address_groups(self) -> tuple[np.ndarray, list]:
+        """(group of each link (n,), -1 where it has no shared address; the (endpoint,
+        address) of each group), recomputed only after an address changed."""
+        assert self.table is not None
+        version = self.table.peer_changes
+        if self._groups is None or self._groups[0] != version:
+            ids: dict[tuple, int] = {}
+            key = np.full(len(self.links), -1, dtype=np.int64)
+            for i, lk in enumerate(self.links):
+                if lk.shared and lk.peer is not None:
+                    key[i] = ids.setdefault((id(lk.endpoint), lk.peer), len(ids))
+            dests = [None] * len(ids)
+            for i, lk in enumerate(self.links):
+                if key[i] >= 0:
+                    dests[key[i]] = (lk.endpoint, lk.peer)
+            self._groups = (version, key, dests)
+        return self._groups[1], self._groups[2]
+
+    def _send_packed(self, batch, key: np.ndarray, dests: list) -> None:
+        """The frames j with an address group (``key[j] >= 0``), packed per group into
+        datagrams of about :data:`PACK_BYTES` at most, each group's in frame order."""
         data, lens = batch.data, batch.length.astype(np.int64)
         cols = np.arange(data.shape[1])
-        for (_, addr), js in groups.items():
-            sel = np.array(js, dtype=np.int64)
+        have = np.flatnonzero(key >= 0)
+        order = have[np.argsort(key[have], kind="stable")]
+        ks = key[order]
+        firsts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        for a, b in zip(firsts.tolist(), np.r_[firsts[1:], ks.size].tolist(), strict=True):
+            sel = order[a:b]
             ln = lens[sel]
             packed = data[sel][cols < ln[:, None]].tobytes()  # the frames back to back
             ends = np.cumsum(ln)
@@ -491,9 +512,9 @@ class FleetLinks:
             # a datagram starts at each frame that begins past a multiple of PACK_BYTES
             cut = np.flatnonzero(np.diff(starts // PACK_BYTES, prepend=-1))
             bounds = np.r_[starts[cut], ends[-1]].tolist()
-            ep = links[int(rows[js[0]])].endpoint
-            for a, b in itertools.pairwise(bounds):
-                ep.send_to(packed[a:b], addr)
+            ep, addr = dests[int(ks[a])]
+            for x, y in itertools.pairwise(bounds):
+                ep.send_to(packed[x:y], addr)
 
     def signing_problem(self, i: int) -> str | None:
         """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""

@@ -178,7 +178,7 @@ class VehicleLink:
         self.on_stamp = on_stamp
         # the vehicle's UDP address: a udpout link's target, else whoever first sends the
         # vehicle's frames
-        self.peer: tuple | None = getattr(endpoint, "target", None)
+        self._peer: tuple | None = getattr(endpoint, "target", None)
         self.shared = False
         """The endpoint carries other vehicles too (one UDP port for the fleet,
         :class:`gcs.service.fleet_links.SharedPort`): send to :attr:`peer` only."""
@@ -187,6 +187,18 @@ class VehicleLink:
         self.reboot_times: list[float] = []
         self.resyncs = 0
         self._told: set[str] = set()
+
+    @property
+    def peer(self) -> tuple | None:
+        """The vehicle's UDP address: a udpout link's target, else whoever first sent the
+        vehicle's frames (moved only as :meth:`_from_peer` says)."""
+        return self._peer
+
+    @peer.setter
+    def peer(self, addr: tuple | None) -> None:
+        if addr != self._peer:
+            self._peer = addr
+            self.table.peer_changes += 1
 
     # -- the state kept in the fleet's table (row ``self.row``) -----------------------
     samples = _get("samples", int)

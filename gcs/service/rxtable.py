@@ -50,6 +50,9 @@ class LinkTable:
         """Each vehicle's dialect as its last autopilot HEARTBEAT says (PX4 before one)."""
         self.engaged = np.zeros(n, dtype=bool)
         """... and whether it reports the mode it follows the service in."""
+        self.peer_changes = 0
+        """Bumped whenever a link's address (:attr:`VehicleLink.peer`) changes: the send
+        path's grouping of vehicles by address is cached on it."""
         self.counters = np.zeros((n, len(FAST_COUNTERS)), dtype=np.int64)
         """What the batched path decoded, per row and :data:`FAST_COUNTERS` field."""
 
