@@ -11,8 +11,9 @@ batched setpoint encode), with the wall-clock options the service flies (timing-
 projection, climb-rate setpoints). Each tick first hands every vehicle's sample of the
 previous step to the tracks (``add_many``, the batched receive path's intake; the
 "plant" is the model's own prediction under the references sent, so the fleet flies
-what the law commands), then runs the tick. Reported per size, in ms per tick (median
-and 99th percentile of the per-tick wall times; CPU time of the whole loop alongside):
+what the law commands), then runs the tick. Reported per size, in CPU ms per tick (median
+and 99th percentile; this process's CPU time, which another process's load does not
+inflate the way it does wall time; the wall time per tick alongside):
 
 * ``robust_ms``: :func:`gcs.core.robust.project_robust` alone (timed around the call);
 * ``step_ms``: :meth:`ControlTick.step` without it (lag estimation, neighbour reads,
@@ -47,21 +48,24 @@ from protocol.messages import SetPositionTargetLocalNed  # noqa: E402
 from protocol.setpoint import SetpointKind  # noqa: E402
 
 DT = 0.02
+CLOCK = time.process_time
+"""Stages are timed in this process's CPU time: another process's load preempts this one
+(wall time grows with the load), CPU time only by what it shares (caches, memory)."""
 
 
 class _Timed:
-    """project_robust with its wall time summed into ``spent``."""
+    """project_robust with its CPU time summed into ``spent``."""
 
     def __init__(self, fn) -> None:
         self.fn = fn
         self.spent = 0.0
 
     def __call__(self, *a, **kw):
-        w0 = time.perf_counter()
+        w0 = CLOCK()
         try:
             return self.fn(*a, **kw)
         finally:
-            self.spent += time.perf_counter() - w0
+            self.spent += CLOCK() - w0
 
 
 def run(n: int, ticks: int, warm: int) -> dict:
@@ -89,28 +93,30 @@ def run(n: int, ticks: int, warm: int) -> dict:
     controller_mod.project_robust = timed
     stages = {k: [] for k in ("robust", "step", "guard", "encode", "metrics", "intake", "health")}
     home_up = np.zeros(n)
+    wall: list[float] = []
     cpu0 = time.process_time()
     try:
         for k in range(warm + ticks):
-            w0 = time.perf_counter()
+            p0 = time.perf_counter()
+            w0 = CLOCK()
             # the previous step's samples: the model's own prediction (a self-consistent plant)
             sample = tick.predict(t)
             tracks.add_many(rows, np.full(n, t), sample)
             rec.sample_many(rows, np.full(n, t), sample, tick.t0, np.full(n, t))
             health.arrived_many(rows, t)
-            w1 = time.perf_counter()
+            w1 = CLOCK()
             t += DT
             alive = health.update(t)
-            w2 = time.perf_counter()
+            w2 = CLOCK()
             timed.spent = 0.0
             refs = tick.step(t, alive)
-            w3 = time.perf_counter()
+            w3 = CLOCK()
             send = alive & np.isfinite(home_up)
             refs, ok = tick.guarded(t, refs, home_up, send)
             idx = np.nonzero(send & ok)[0]
             climb_rate, vertical = tick.wire(refs, idx, home_up)
             tick.form.climb_rates(refs[idx], tick.at[idx])
-            w4 = time.perf_counter()
+            w4 = CLOCK()
             batch = enc.encode(
                 {
                     "time_boot_ms": round(t * 1000) & 0xFFFFFFFF,
@@ -131,11 +137,12 @@ def run(n: int, ticks: int, warm: int) -> dict:
                 channels=idx,
             )
             batch.data.tobytes()
-            w5 = time.perf_counter()
+            w5 = CLOCK()
             if k % 2 == 0:  # the service's metrics stride at 50 Hz (every 0.05 s: 2-3 ticks)
                 rec.metrics(tracks, tick.scenario, tick.ctl, tick.t0, tick.tau0, tick.t_first)
-            w6 = time.perf_counter()
+            w6 = CLOCK()
             if k >= warm:
+                wall.append(time.perf_counter() - p0)
                 stages["intake"].append(w1 - w0)
                 stages["health"].append(w2 - w1)
                 stages["robust"].append(timed.spent)
@@ -158,6 +165,8 @@ def run(n: int, ticks: int, warm: int) -> dict:
     out["tick_p99_ms"] = float(np.percentile(total, 99))
     out["tick_wo_robust_ms"] = float(np.median(total - np.array(stages["robust"]) * 1e3))
     out["cpu_ms_per_tick"] = 1e3 * cpu / (warm + ticks)
+    out["wall_tick_p50_ms"] = float(1e3 * np.median(wall))  # intake included
+    out["wall_tick_p99_ms"] = float(1e3 * np.percentile(wall, 99))
     out["robust_fallbacks"] = tick.ctl.robust_fallbacks if tick.ctl else 0
     out["load"] = os.getloadavg()
     return out
@@ -174,14 +183,16 @@ def main() -> int:
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     cols = ("robust", "step", "guard", "encode", "metrics", "health", "intake")
-    print(f"{'N':>5} " + " ".join(f"{c:>8}" for c in cols) + f" {'tick':>8} {'p99':>8} {'load':>5}")
+    head = " ".join(f"{c:>8}" for c in (*cols, "tick", "p99", "wall"))
+    print(f"{'N':>5} {head} {'load':>5}")
     out = []
     for n in args.sizes:
         r = run(n, args.ticks, args.warm)
         print(
             f"{n:>5} "
             + " ".join(f"{r[c + '_ms']:>8.3f}" for c in cols)
-            + f" {r['tick_ms']:>8.3f} {r['tick_p99_ms']:>8.3f} {r['load'][0]:>5.1f}",
+            + f" {r['tick_ms']:>8.3f} {r['tick_p99_ms']:>8.3f} {r['wall_tick_p50_ms']:>8.3f}"
+            + f" {r['load'][0]:>5.1f}",
             flush=True,
         )
         out.append(r)

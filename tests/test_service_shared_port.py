@@ -23,7 +23,7 @@ from gcs.service.fleet_links import PACK_BYTES, FleetLinks
 from gcs.service.service import FormationService, ServiceOptions
 from protocol.clock import SimClock, WallClock
 from protocol.codec import Decoder, Encoder, frame_spans
-from protocol.messages import CommandLong, Heartbeat, LocalPositionNed, Timesync
+from protocol.messages import CommandLong, Heartbeat, HomePosition, LocalPositionNed, Timesync
 from protocol.udp import Inbox
 from vehicle_sim.cli import link_subset
 from vehicle_sim.engine import FleetConfig, SitlEngine
@@ -193,6 +193,58 @@ def test_setpoints_to_vehicles_behind_one_address_are_packed_into_few_datagrams(
             router.close()
             small.close()
         finally:
+            fl.close()
+
+    asyncio.run(main())
+
+
+@pytest.mark.timeout(60)
+def test_one_watcher_wakes_only_the_links_with_a_silent_stream_or_a_home_wanted():
+    """FleetLinks.watch_streams: vehicle 1's position stream is silent while its
+    heartbeats flow (re-requested), vehicle 2 streams but wants its home again (requested),
+    vehicle 3 is silent altogether (nothing asked); nothing else goes out."""
+    from protocol.enums import MavCmd
+
+    port = free_port_block(1)
+
+    async def main():
+        fl, inbox, _ = await _open((1, 2, 3), ("udpin", "127.0.0.1", port))
+        tasks = []
+        try:
+            router = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            router.bind(("127.0.0.1", 0))
+            router.setblocking(False)
+            router.sendto(hb(1) + hb(2) + hb(3), ("127.0.0.1", port))
+            await _drain(fl, inbox, 0.2)
+            lk1, lk2, lk3 = fl.links
+            lk2.table.last_position_rx[lk2.row] = math.inf  # streaming (never stale here)
+            lk2.home_wanted = True
+            lk3.status.last_heartbeat = -math.inf  # the vehicle itself is silent
+            tasks = [asyncio.create_task(fl.watch_streams(0.05))]
+            tasks += [asyncio.create_task(fl.keep_streaming(lk, 50.0, 2.0)) for lk in fl.links]
+            await asyncio.sleep(0.3)
+            cmds = []
+            while True:
+                try:
+                    cmds += [m for m in Decoder().decode(router.recv(65536))]
+                except BlockingIOError:
+                    break
+            got = {(m.target_system, m.command, int(m.param1)) for m in cmds}
+            lpn, home = LocalPositionNed.msg_id, HomePosition.msg_id
+            assert got == {
+                (1, MavCmd.SET_MESSAGE_INTERVAL, lpn),
+                (2, MavCmd.REQUEST_MESSAGE, home),
+            }
+            assert (lk1.watchdog.requests, lk2.watchdog.requests, lk3.watchdog.requests) == (
+                1,
+                0,
+                0,
+            )
+            router.close()
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
             fl.close()
 
     asyncio.run(main())

@@ -257,6 +257,8 @@ class FleetLinks:
         self.table: LinkTable | None = None
         self.rx: BatchReceiver | None = None
         self._groups: tuple[int, np.ndarray, list] | None = None
+        self._attention: list[asyncio.Event] | None = None
+        self._watch_busy: np.ndarray | None = None
         """The batched receive path (:mod:`gcs.service.rxbatch`), when ``open`` was given
         ``on_samples``; None: every datagram takes the per-frame path."""
         self.clock = clock
@@ -727,7 +729,12 @@ class FleetLinks:
         third party sent the vehicle SET_MESSAGE_INTERVAL(-1)), with backoff, and the home
         after a reboot."""
         while True:
-            await self.clock.sleep(0.25)  # a few wake-ups per second: the loop is shared
+            if self._attention is not None:  # woken by watch_streams when there is work
+                ev = self._attention[link.row]
+                await ev.wait()
+                ev.clear()
+            else:
+                await self.clock.sleep(0.25)  # a few wake-ups per second: the loop is shared
             st = link.status
             now = self.clock.now()
             try:
@@ -747,6 +754,33 @@ class FleetLinks:
                     await self.clock.sleep(0.5)
             except LinkTimeoutError as err:
                 log.warning("%s", err)
+            if self._watch_busy is not None:
+                self._watch_busy[link.row] = not link.watchdog.idle
+
+    async def watch_streams(self, period: float = 0.25) -> None:
+        """Forever, every ``period`` s: wake the :meth:`keep_streaming` of each link with
+        something to check (no sample for its watchdog's timeout, a home wanted, or a
+        re-request outstanding), found in one pass over the links' table. Without it each
+        link's task wakes every ``period`` itself: 4000 task wake-ups a second for 1000
+        vehicles, bunched in phase (the tasks start together), a burst of loop time
+        before some ticks."""
+        assert self.table is not None
+        tab = self.table
+        n = len(self.links)
+        timeout = np.array([lk.watchdog.timeout for lk in self.links])
+        self._watch_busy = np.zeros(n, dtype=bool)
+        self._attention = [asyncio.Event() for _ in range(n)]
+        try:
+            while True:
+                await self.clock.sleep(period)
+                now = self.clock.now()
+                wake = (now - tab.last_position_rx > timeout) | tab.home_wanted | self._watch_busy
+                for i in np.flatnonzero(wake).tolist():
+                    self._attention[i].set()
+        finally:
+            attention, self._attention, self._watch_busy = self._attention, None, None
+            for ev in attention:  # the links' tasks go back to their own wake-ups
+                ev.set()
 
     async def engage(self, i: int) -> None:
         """Ask vehicle i for OFFBOARD (a refusal or a timeout is logged, not raised)."""

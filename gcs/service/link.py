@@ -183,7 +183,7 @@ class VehicleLink:
         """The endpoint carries other vehicles too (one UDP port for the fleet,
         :class:`gcs.service.fleet_links.SharedPort`): send to :attr:`peer` only."""
         self.home_open = False  # a new home is accepted (after a reboot)
-        self.home_wanted = False  # HOME_POSITION to be requested again
+        self.home_wanted = False
         self.reboot_times: list[float] = []
         self.resyncs = 0
         self._told: set[str] = set()
@@ -208,6 +208,8 @@ class VehicleLink:
     _last_good_t = _get("last_good_t")
     """Its sample time (s)."""
     _peer_seen = _get("peer_seen")
+    home_wanted = _get("home_wanted", bool)
+    """HOME_POSITION to be requested again (after a reboot)."""
     resync_wanted = _get("resync_wanted", bool)
     """TIMESYNC at the fast rate until the clock agrees."""
     _clock_run = _get("clock_run", int)

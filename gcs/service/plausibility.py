@@ -250,6 +250,12 @@ class StreamWatchdog:
         self._next = -math.inf
         self.requests = 0
 
+    @property
+    def idle(self) -> bool:
+        """No re-request outstanding: nothing to reset when samples flow (``due`` would
+        change nothing while they do)."""
+        return self._next == -math.inf and self._backoff == self.first
+
     def due(self, now: float, last_heartbeat: float, last_sample: float, hb_timeout: float) -> bool:
         """True when a re-request should be sent now (and counts it)."""
         if now - last_sample <= self.timeout:

@@ -50,6 +50,8 @@ class LinkTable:
         """Each vehicle's dialect as its last autopilot HEARTBEAT says (PX4 before one)."""
         self.engaged = np.zeros(n, dtype=bool)
         """... and whether it reports the mode it follows the service in."""
+        self.home_wanted = np.zeros(n, dtype=bool)
+        """HOME_POSITION to be requested again (after a reboot)."""
         self.peer_changes = 0
         """Bumped whenever a link's address (:attr:`VehicleLink.peer`) changes: the send
         path's grouping of vehicles by address is cached on it."""

@@ -764,6 +764,7 @@ class FormationService:
                         tg.create_task(self._receive(inbox), name="receive"),
                         tg.create_task(self.fleet.heartbeats(), name="gcs-heartbeat"),
                         tg.create_task(self.fleet.timesync(), name="timesync"),
+                        tg.create_task(self.fleet.watch_streams(), name="stream-watch"),
                     ]
                     hz = opt.telemetry_hz or 1.0 / self.scenario.dt
                     background += [
