@@ -44,6 +44,37 @@ def test_replay_equals_stepping_the_plant_under_the_sent_references():
         )
 
 
+def test_replay_of_a_mixed_fleet_steps_each_vehicle_with_its_own_constants():
+    """Vehicles with different autopilot constants (the per-vehicle one-step maps), some
+    horizons out of range or negative, a vehicle without a sample: each as the plant
+    stepped alone with its own constants, at constant velocity where out of range, as it
+    is where it has no sample."""
+    rng = np.random.default_rng(3)
+    n = 5
+    tv = np.array([1.0, 2.5, 0.7, 1.0, 4.0])
+    tz = np.array([1.5, 0.9, 2.0, 1.5, 3.0])
+    tzd = np.array([0.6, 0.4, 1.1, 0.6, 0.8])
+    p = Predictor(tv, tz, tzd, DT, n, max_steps=12)
+    assert p.step[0].shape == (n, 6, 6)  # not one shared map
+    h = history_of(n, 80, rng)
+    x0 = rng.normal(0, 10, (n, 6))
+    # 10 steps, 4, 20 (beyond max_steps), -10 (behind the sample), no sample
+    t0 = np.array([1.0, 1.06, 0.9, 1.2, -np.inf])
+    got = replay(p, x0, t0, 1.1, h, np.zeros((n, 3)), np.ones(n, bool))
+    for i in range(2):
+        d = discretise(tv[i], tz[i], tzd[i], DT, 1)
+        x, t = x0[i][None].copy(), t0[i]
+        while t < 1.1 - 1e-9:
+            k = np.searchsorted(h.times, t + 1e-9, side="right") - 1
+            x = step(x, h.refs[k, i][None], d)
+            t += DT
+        np.testing.assert_allclose(got[i], x[0], atol=1e-10)
+    for i in (2, 3):  # out of range: constant velocity from the sample
+        np.testing.assert_allclose(got[i, :3], x0[i, :3] + (1.1 - t0[i]) * x0[i, 3:], atol=1e-12)
+        np.testing.assert_array_equal(got[i, 3:], x0[i, 3:])
+    np.testing.assert_array_equal(got[4], x0[4])
+
+
 def test_vehicles_not_following_keep_their_velocity():
     n = 2
     p = Predictor(*TAUS, DT, n)
