@@ -200,12 +200,9 @@ class LagEstimator:
         lags = np.arange(self.max_lag + 1)
         t_ref = t_prev[:, None] - lags[None, :] * dt  # (n, L)
         refs = history.at(np.where(np.isfinite(t_ref), t_ref, 0.0), fallback)  # (n, L, 3)
-        veh = np.arange(prev.shape[0])
-        phi1 = predictor.phi_t[1][veh]  # (n, 6, 6)
-        gam1 = predictor.gam_t[1][veh]  # (n, 3, 6)
-        pred = np.einsum("ni,nij->nj", prev, phi1)[:, None, :] + np.einsum(
-            "nli,nij->nlj", refs, gam1
-        )
+        phi1, gam1 = predictor.step  # shared (6, 6), (3, 6) or per vehicle
+        free = prev @ phi1 if phi1.ndim == 2 else np.matmul(prev[:, None, :], phi1)[:, 0]
+        pred = free[:, None, :] + np.matmul(refs, gam1)  # (n, L, 6)
         err = np.abs(pred[:, :, 3:] - new[:, None, 3:]).sum(axis=2)  # (n, L)
         m = self.memory
         upd = m * self.score + (1 - m) * err
