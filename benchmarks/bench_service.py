@@ -43,6 +43,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import resource
 import socket
 import struct
@@ -209,6 +210,8 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         "robust_p99_ms": float(1e3 * np.percentile(rob, 99)) if rob.size else None,
         "tick_wo_robust_p50_ms": float(1e3 * np.percentile(rest, 50)) if rest is not None else None,
         "tick_wo_robust_p99_ms": float(1e3 * np.percentile(rest, 99)) if rest is not None else None,
+        "robust_fallbacks": ex["timing_robust_fallbacks"],
+        "setpoints_guarded": res.summary().get("setpoints_guarded"),
         "rx_batched": ex["rx_batched"],
         "rx_per_frame": ex["rx_per_frame"],
     }
@@ -372,8 +375,10 @@ def main() -> int:
                 f"{args.profile}-{n}.prof" if args.profile else None,
             )
         except LinkTimeoutError as err:  # the fleet never came up (e.g. a loaded machine)
-            print(f"{n:>5}      ours failed: {str(err)[:120]}", flush=True)
-            out.append({"n": n, "error": str(err)[:500], "load": os.getloadavg()})
+            # the vehicle lists counted, so the reason is not cut off behind them
+            why = re.sub(r"\[[^\]]*\]", lambda m: f"[{m[0].count(',') + 1} vehicles]", str(err))
+            print(f"{n:>5}      ours failed: {why[:300]}", flush=True)
+            out.append({"n": n, "error": why[:1000], "load": os.getloadavg()})
             continue
         rows = [("ours", r)]
         if not args.no_baseline:
