@@ -10,8 +10,9 @@ testable without sockets (docs/architecture.md walks one setpoint through them):
 :class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight). The service
 owns one asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat,
 the TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position;
-woken by the stream watcher when a stream stops), and the control task; :meth:`FormationService.status` is its read-only face (the MQTT
-bridge, the demo). Each control tick (Δt of the mission) it
+woken by the stream watcher when a stream stops), and the control task;
+:meth:`FormationService.status` is its read-only face (the MQTT bridge, the demo).
+Each control tick (Δt of the mission) it
 
 1. reads every row of the network (self reads and neighbour links) from the telemetry
    tracks at ``t − τ_ij(t)``, where τ_ij is the mission's inter-vehicle delay model: the
