@@ -19,11 +19,11 @@ from network_helpers import MISSIONS, free_port_block, near_formation, section4
 from fcbase.errors import ConfigError
 from gcs.core.scenario import with_overrides
 from gcs.mission import MissionError, load_mission, load_mission_text
-from gcs.service.fleet_links import FleetLinks
+from gcs.service.fleet_links import PACK_BYTES, FleetLinks
 from gcs.service.service import FormationService, ServiceOptions
 from protocol.clock import SimClock, WallClock
 from protocol.codec import Decoder, Encoder, frame_spans
-from protocol.messages import CommandLong, Heartbeat, LocalPositionNed, Timesync
+from protocol.messages import CommandLong, Heartbeat, HomePosition, LocalPositionNed, Timesync
 from protocol.udp import Inbox
 from vehicle_sim.cli import link_subset
 from vehicle_sim.engine import FleetConfig, SitlEngine
@@ -130,6 +130,121 @@ def test_one_port_routes_frames_by_sysid_and_keeps_each_vehicles_address_lock():
             router.close()
             other.close()
         finally:
+            fl.close()
+
+    asyncio.run(main())
+
+
+@pytest.mark.timeout(60)
+def test_setpoints_to_vehicles_behind_one_address_are_packed_into_few_datagrams():
+    """60 vehicles behind one router address, 3 behind another, one never heard: each
+    heard vehicle gets exactly its own setpoint, packed into datagrams within the MTU
+    (PACK_BYTES plus one frame), one address's frames never in the other's datagrams."""
+    port = free_port_block(1)
+    ids = tuple(range(1, 65))
+
+    async def main():
+        fl, inbox, _ = await _open(ids, ("udpin", "127.0.0.1", port))
+        try:
+            router, small = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in "ab")
+            for s in (router, small):
+                s.bind(("127.0.0.1", 0))
+                s.setblocking(False)
+            router.sendto(b"".join(hb(k) for k in range(1, 61)), ("127.0.0.1", port))
+            small.sendto(b"".join(hb(k) for k in range(61, 64)), ("127.0.0.1", port))
+            await _drain(fl, inbox)
+            n = len(ids)
+            refs = np.column_stack([np.arange(n) * 0.1, -np.arange(n) * 0.2, np.full(n, 30.0)])
+            fl.send_setpoints(12.34, refs, np.arange(n), np.zeros(n))
+            await asyncio.sleep(0.05)
+            for sock, want in ((router, range(1, 61)), (small, range(61, 64))):
+                dgs = []
+                while True:
+                    try:
+                        dgs.append(sock.recv(65536))
+                    except BlockingIOError:
+                        break
+                assert all(len(d) <= PACK_BYTES + 100 for d in dgs)
+                msgs = [m for d in dgs for m in Decoder().decode(d)]
+                assert [m.target_system for m in msgs] == list(want)
+                for m in msgs:
+                    i = m.target_system - 1
+                    assert m.time_boot_ms == 12340
+                    assert (m.vx, m.vy, m.z) == pytest.approx((refs[i, 1], refs[i, 0], -30.0))
+                # a new datagram at each frame that starts past a multiple of PACK_BYTES
+                spans, junk = frame_spans(b"".join(dgs))
+                assert junk == 0
+                assert len(dgs) == len({sp.start // PACK_BYTES for sp in spans})
+                assert len(dgs) < len(want) / 10 or len(want) < 10
+            # vehicle 1 moves to the small router's address: its next setpoint goes there
+            fl.links[0].peer = small.getsockname()
+            fl.send_setpoints(12.36, refs, np.arange(n), np.zeros(n))
+            await asyncio.sleep(0.05)
+            got = {}
+            for sock in (router, small):
+                got[sock] = []
+                while True:
+                    try:
+                        got[sock] += [m.target_system for m in Decoder().decode(sock.recv(65536))]
+                    except BlockingIOError:
+                        break
+            assert got[router] == list(range(2, 61))
+            assert got[small] == [1, 61, 62, 63]
+            router.close()
+            small.close()
+        finally:
+            fl.close()
+
+    asyncio.run(main())
+
+
+@pytest.mark.timeout(60)
+def test_one_watcher_wakes_only_the_links_with_a_silent_stream_or_a_home_wanted():
+    """FleetLinks.watch_streams: vehicle 1's position stream is silent while its
+    heartbeats flow (re-requested), vehicle 2 streams but wants its home again (requested),
+    vehicle 3 is silent altogether (nothing asked); nothing else goes out."""
+    from protocol.enums import MavCmd
+
+    port = free_port_block(1)
+
+    async def main():
+        fl, inbox, _ = await _open((1, 2, 3), ("udpin", "127.0.0.1", port))
+        tasks = []
+        try:
+            router = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            router.bind(("127.0.0.1", 0))
+            router.setblocking(False)
+            router.sendto(hb(1) + hb(2) + hb(3), ("127.0.0.1", port))
+            await _drain(fl, inbox, 0.2)
+            lk1, lk2, lk3 = fl.links
+            lk2.table.last_position_rx[lk2.row] = math.inf  # streaming (never stale here)
+            lk2.home_wanted = True
+            lk3.status.last_heartbeat = -math.inf  # the vehicle itself is silent
+            tasks = [asyncio.create_task(fl.watch_streams(0.05))]
+            tasks += [asyncio.create_task(fl.keep_streaming(lk, 50.0, 2.0)) for lk in fl.links]
+            await asyncio.sleep(0.3)
+            cmds = []
+            while True:
+                try:
+                    cmds += [m for m in Decoder().decode(router.recv(65536))]
+                except BlockingIOError:
+                    break
+            got = {(m.target_system, m.command, int(m.param1)) for m in cmds}
+            lpn, home = LocalPositionNed.msg_id, HomePosition.msg_id
+            assert got == {
+                (1, MavCmd.SET_MESSAGE_INTERVAL, lpn),
+                (2, MavCmd.REQUEST_MESSAGE, home),
+            }
+            assert (lk1.watchdog.requests, lk2.watchdog.requests, lk3.watchdog.requests) == (
+                1,
+                0,
+                0,
+            )
+            router.close()
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
             fl.close()
 
     asyncio.run(main())

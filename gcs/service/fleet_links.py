@@ -20,6 +20,7 @@ no clock but the injected one.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import math
 from pathlib import Path
@@ -206,6 +207,11 @@ class SharedPort:
         }
 
 
+PACK_BYTES = 1100
+"""Setpoint frames packed into one datagram for vehicles behind one address start below
+this offset (so a datagram stays under 1100 + one frame, within a 1500-byte MTU)."""
+
+
 class FleetLinks:
     """The links to ``vehicle_ids`` (fleet order) at ``urls`` ((kind, host, port) per
     vehicle; one URL for a fleet of several: the whole fleet on that one port).
@@ -250,6 +256,9 @@ class FleetLinks:
         self._handlers: list = []
         self.table: LinkTable | None = None
         self.rx: BatchReceiver | None = None
+        self._groups: tuple[int, np.ndarray, list] | None = None
+        self._attention: list[asyncio.Event] | None = None
+        self._watch_busy: np.ndarray | None = None
         """The batched receive path (:mod:`gcs.service.rxbatch`), when ``open`` was given
         ``on_samples``; None: every datagram takes the per-frame path."""
         self.clock = clock
@@ -446,12 +455,68 @@ class FleetLinks:
         return {d: idx[by == j] for j, d in enumerate(DIALECTS) if (by == j).any()}
 
     def _send_rows(self, batch, rows: np.ndarray) -> None:
-        """Frame j of ``batch`` to vehicle ``rows[j]`` (one bytes slice per vehicle)."""
-        blob = batch.data.tobytes()
-        w = batch.data.shape[1]
+        """Frame j of ``batch`` to vehicle ``rows[j]``. Vehicles behind one address of a
+        shared port (one router, one simulated fleet) get their frames packed into
+        datagrams of up to :data:`PACK_BYTES` (MAVLink frames back to back, which every
+        MAVLink parser reads and a router splits by target system): 250 vehicles cost
+        about a dozen ``sendto`` calls instead of 250. The rest, or all with a tlog
+        (it logs frame by frame), get one datagram per frame."""
         links = self.links
-        for j, (i, n) in enumerate(zip(rows.tolist(), batch.length.tolist(), strict=True)):
-            links[i].send_frame(blob[j * w : j * w + n])
+        if self.tlog is not None:
+            solo = np.arange(rows.size)
+        else:
+            key, dests = self._address_groups()
+            k = key[rows]
+            solo = np.flatnonzero(k < 0)
+            if solo.size < rows.size:
+                self._send_packed(batch, k, dests)
+        if solo.size:
+            w = batch.data.shape[1]
+            blob = batch.data.tobytes()
+            for j, i, n in zip(
+                solo.tolist(), rows[solo].tolist(), batch.length[solo].tolist(), strict=True
+            ):
+                links[i].send_frame(blob[j * w : j * w + n])
+
+    def _address_groups(self) -> tuple[np.ndarray, list]:
+        """(group of each link (n,), -1 where it has no shared address; the (endpoint,
+        address) of each group), recomputed only after an address changed."""
+        assert self.table is not None
+        version = self.table.peer_changes
+        if self._groups is None or self._groups[0] != version:
+            ids: dict[tuple, int] = {}
+            key = np.full(len(self.links), -1, dtype=np.int64)
+            for i, lk in enumerate(self.links):
+                if lk.shared and lk.peer is not None:
+                    key[i] = ids.setdefault((id(lk.endpoint), lk.peer), len(ids))
+            dests = [None] * len(ids)
+            for i, lk in enumerate(self.links):
+                if key[i] >= 0:
+                    dests[key[i]] = (lk.endpoint, lk.peer)
+            self._groups = (version, key, dests)
+        return self._groups[1], self._groups[2]
+
+    def _send_packed(self, batch, key: np.ndarray, dests: list) -> None:
+        """The frames j with an address group (``key[j] >= 0``), packed per group into
+        datagrams of about :data:`PACK_BYTES` at most, each group's in frame order."""
+        data, lens = batch.data, batch.length.astype(np.int64)
+        cols = np.arange(data.shape[1])
+        have = np.flatnonzero(key >= 0)
+        order = have[np.argsort(key[have], kind="stable")]
+        ks = key[order]
+        firsts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        for a, b in zip(firsts.tolist(), np.r_[firsts[1:], ks.size].tolist(), strict=True):
+            sel = order[a:b]
+            ln = lens[sel]
+            packed = data[sel][cols < ln[:, None]].tobytes()  # the frames back to back
+            ends = np.cumsum(ln)
+            starts = ends - ln
+            # a datagram starts at each frame that begins past a multiple of PACK_BYTES
+            cut = np.flatnonzero(np.diff(starts // PACK_BYTES, prepend=-1))
+            bounds = np.r_[starts[cut], ends[-1]].tolist()
+            ep, addr = dests[int(ks[a])]
+            for x, y in itertools.pairwise(bounds):
+                ep.send_to(packed[x:y], addr)
 
     def signing_problem(self, i: int) -> str | None:
         """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
@@ -664,7 +729,12 @@ class FleetLinks:
         third party sent the vehicle SET_MESSAGE_INTERVAL(-1)), with backoff, and the home
         after a reboot."""
         while True:
-            await self.clock.sleep(0.25)  # a few wake-ups per second: the loop is shared
+            if self._attention is not None:  # woken by watch_streams when there is work
+                ev = self._attention[link.row]
+                await ev.wait()
+                ev.clear()
+            else:
+                await self.clock.sleep(0.25)  # a few wake-ups per second: the loop is shared
             st = link.status
             now = self.clock.now()
             try:
@@ -684,6 +754,33 @@ class FleetLinks:
                     await self.clock.sleep(0.5)
             except LinkTimeoutError as err:
                 log.warning("%s", err)
+            if self._watch_busy is not None:
+                self._watch_busy[link.row] = not link.watchdog.idle
+
+    async def watch_streams(self, period: float = 0.25) -> None:
+        """Forever, every ``period`` s: wake the :meth:`keep_streaming` of each link with
+        something to check (no sample for its watchdog's timeout, a home wanted, or a
+        re-request outstanding), found in one pass over the links' table. Without it each
+        link's task wakes every ``period`` itself: 4000 task wake-ups a second for 1000
+        vehicles, bunched in phase (the tasks start together), a burst of loop time
+        before some ticks."""
+        assert self.table is not None
+        tab = self.table
+        n = len(self.links)
+        timeout = np.array([lk.watchdog.timeout for lk in self.links])
+        self._watch_busy = np.zeros(n, dtype=bool)
+        self._attention = [asyncio.Event() for _ in range(n)]
+        try:
+            while True:
+                await self.clock.sleep(period)
+                now = self.clock.now()
+                wake = (now - tab.last_position_rx > timeout) | tab.home_wanted | self._watch_busy
+                for i in np.flatnonzero(wake).tolist():
+                    self._attention[i].set()
+        finally:
+            attention, self._attention, self._watch_busy = self._attention, None, None
+            for ev in attention:  # the links' tasks go back to their own wake-ups
+                ev.set()
 
     async def engage(self, i: int) -> None:
         """Ask vehicle i for OFFBOARD (a refusal or a timeout is logged, not raised)."""

@@ -9,9 +9,10 @@ testable without sockets (docs/architecture.md walks one setpoint through them):
 :class:`~gcs.service.persistence.RunFiles` (mission and progress for a restart) and
 :class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight). The service
 owns one asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat,
-the TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position),
-and the control task; :meth:`FormationService.status` is its read-only face (the MQTT
-bridge, the demo). Each control tick (Δt of the mission) it
+the TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position;
+woken by the stream watcher when a stream stops), and the control task;
+:meth:`FormationService.status` is its read-only face (the MQTT bridge, the demo).
+Each control tick (Δt of the mission) it
 
 1. reads every row of the network (self reads and neighbour links) from the telemetry
    tracks at ``t − τ_ij(t)``, where τ_ij is the mission's inter-vehicle delay model: the
@@ -764,6 +765,7 @@ class FormationService:
                         tg.create_task(self._receive(inbox), name="receive"),
                         tg.create_task(self.fleet.heartbeats(), name="gcs-heartbeat"),
                         tg.create_task(self.fleet.timesync(), name="timesync"),
+                        tg.create_task(self.fleet.watch_streams(), name="stream-watch"),
                     ]
                     hz = opt.telemetry_hz or 1.0 / self.scenario.dt
                     background += [
@@ -833,6 +835,9 @@ class FormationService:
                 "tick_latency_p99_s": rec.tick_latency(99),
                 "inbox_dropped": self._inbox.dropped if self._inbox is not None else 0,
                 "rx_lost": sum(ep.stats.rx_lost for ep in self.fleet.endpoints),
+                # datagrams the batched receive path took, and those it left per frame
+                "rx_batched": self.fleet.rx.fast_datagrams if self.fleet.rx else 0,
+                "rx_per_frame": self.fleet.rx.slow_datagrams if self.fleet.rx else 0,
                 "shared_ports": self.fleet.port_counters(),
                 "control_stalls": rec.stalls,
                 "longest_tick_gap_s": rec.longest_tick_gap,
