@@ -69,10 +69,10 @@ def record(duration: float):
     calls = []
     real = controller_mod.project_robust
 
-    def spy(state, u, prev_refs, *args):
+    def spy(state, u, prev_refs, *args, **kw):
         prev = None if prev_refs is None else np.array(prev_refs)
         calls.append((np.array(state), np.array(u), prev))
-        return real(state, u, prev_refs, *args)
+        return real(state, u, prev_refs, *args, **kw)
 
     controller_mod.project_robust = spy
     try:
