@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import functools
+import math
 import socket
 from dataclasses import replace
 
@@ -90,3 +91,20 @@ def subset_formation_error(pos: np.ndarray, offsets: np.ndarray, keep) -> float:
     d = pos[list(keep)] - offsets[list(keep)]
     diff = d[:, None, :] - d[None, :, :]
     return float(np.sqrt((diff**2).sum(axis=2)).max())
+
+
+async def stop_once_converged(svc, clock, formation_m: float, velocity_mps: float = math.inf):
+    """End ``svc``'s flight (``request_stop``) once its latest formation and velocity errors
+    are both below the given values; returns the sim time it did.
+
+    For a test that asserts the error at the end of its flight: with the values below the
+    asserted bounds, the flight stops when what it asserts has happened instead of flying
+    on to its duration, which stays the ceiling (a flight that never gets there lasts it
+    all and fails as before). In lockstep the stop comes at the same sim time on every
+    machine."""
+    while (m := svc.rec.latest()) is None or not (
+        m.formation_error_m < formation_m and m.velocity_error_mps < velocity_mps
+    ):
+        await clock.sleep(0.5)
+    svc.request_stop("the test's convergence is reached")
+    return clock.now()

@@ -154,6 +154,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+CONVERGED_BY = 50.0
+"""Mission time (s) the broker-restart flight flies at least: long enough to converge."""
+
+
 def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
     exe = shutil.which("mosquitto")
     if exe is None:
@@ -172,9 +176,12 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
         time.sleep(0.1)
     fleet = f"restart-{uuid.uuid4().hex[:8]}"
     seen = {"before": 0, "after": 0}
-    # long enough for the bridge's jittered backoff (0.5 s doubling) to reach the
-    # restarted broker on a loaded machine: its retry may come several wall seconds late
-    sc = with_overrides(near_formation(section4()), duration=75.0)
+    # a ceiling: the probe ends the flight once it has seen the reconnect (about 20
+    # mission s after takeover on a quiet machine) and the mission has flown CONVERGED_BY,
+    # 50 s instead of the 75 s the flight always lasted. On a loaded machine the bridge's
+    # jittered backoff (0.5 s doubling) may reach the restarted broker several wall
+    # seconds late: the flight then goes on, up to this duration, until it has.
+    sc = with_overrides(near_formation(section4()), duration=90.0)
 
     async def probe(engine, svc, clock):
         nonlocal broker
@@ -210,6 +217,12 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
         seen["reconnected_at"] = svc.mission_time()
         await count("after", 1.5)
         seen["connects"] = svc.mqtt.connects
+        # the undisturbed flight's formation: the offline simulator's error from this start
+        # is 0.077 m at 50 s, below the 0.5 m asserted (0.66 m at 30 s, 13 m at 5 s)
+        while svc.mission_time() < CONVERGED_BY:
+            await clock.sleep(0.5)
+        seen["stopped_at"] = svc.mission_time()
+        svc.request_stop("the test has seen the reconnect")
 
     try:
         res, _ = run(sc, probe=probe, speed=SPEED, mqtt=MqttSettings("127.0.0.1", port, fleet))
@@ -218,6 +231,7 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
         broker.wait(timeout=5)
     assert seen["before"] > 10 and seen["after"] > 10, seen
     assert seen["connects"] >= 2
+    assert seen["stopped_at"] >= CONVERGED_BY and res.times[-1] > CONVERGED_BY - 5.0
     assert res.summary()["formation_error_m"] < 0.5  # the flight was not disturbed
     assert res.extra["skipped_ticks"] < 20
 

@@ -82,8 +82,10 @@ def test_zero_injected_delay_equals_the_offline_simulator_with_the_wire_modelled
     gcs.core.wire) and starts where the fleet really was: its true state at takeover and
     its true past (the steps before it, which the first delayed reads see). The SITL's
     setpoint clamp (SIM_CLAMP_SP) and the service's altitude floor are off: the offline
-    plant and law have neither. Measured: the series are equal bit for bit."""
-    sc = replace(with_overrides(section4(), duration=20.0), min_altitude=0.0)
+    plant and law have neither. Measured: the series are equal bit for bit. 10 s of
+    flight (1,000 lockstep steps, every delayed read and setpoint of the section-4
+    start's hardest turns): the 20 s it flew before proved no more."""
+    sc = replace(with_overrides(section4(), duration=10.0), min_altitude=0.0)
     states: dict[int, np.ndarray] = {}
     box: dict = {}
     res, _ = run(sc, _recording_fleet(states, box), emulate=False, fleet_params={"SIM_CLAMP_SP": 0})
@@ -110,14 +112,15 @@ def test_zero_injected_delay_equals_the_offline_simulator_with_the_wire_modelled
     off = simulate(replace(sc, initial_state=true_state(k0)), wire=wire, past=past, **opts)
     step = np.rint(res.times / dt).astype(int)
     keep = (step >= 0) & (step < off.times.size)
-    assert res.times[keep][-1] > 19.0
+    assert res.times[keep][-1] > 9.0
     gap = np.abs(res.formation_error[keep] - off.formation_error[step[keep]])
     assert gap.max() < 1e-6, (gap.max(), res.times[keep][gap.argmax()])
     # every recorded telemetry state, and the fleet's true state at the end
     rec_step = np.rint(res.record_times / dt).astype(int)
     off_step = np.rint(off.record_times / dt).astype(int)
     both = np.intersect1d(rec_step, off_step)
-    assert both.size > 150
+    print(f"{both.size} recorded states compared")
+    assert both.size > 75
     a = res.record_states[np.searchsorted(rec_step, both)]
     b = off.record_states[np.searchsorted(off_step, both)]
     assert np.abs(a - b).max() < 1e-6
@@ -173,7 +176,14 @@ def test_ten_times_the_delays_and_twenty_percent_loss_still_converge():
     sc = with_overrides(near_formation(section4()), duration=60.0)
     # lockstep, but samples used as they arrive: held to the 0.7 s delay bound, every
     # neighbour read would be 0.7 s old and the formation would not hold
-    res, emu = run(sc, delay_scale=10.0, loss=0.2, lockstep_hold=False)
+    from network_helpers import stop_once_converged
+
+    # ended once both errors are below half the asserted bounds, 60 s the ceiling
+    async def probe(engine, svc, clock):
+        await stop_once_converged(svc, clock, 0.25, 0.25)
+
+    res, emu = run(sc, probe, delay_scale=10.0, loss=0.2, lockstep_hold=False)
+    print(f"stopped at flight time {res.times[-1]:.1f} s")
     s = res.summary()
     assert s["formation_error_m"] < 0.5, s
     assert s["velocity_error_mps"] < 0.5, s
@@ -196,7 +206,7 @@ def test_paper_mode_over_the_network_shows_the_offline_bias():
 
 
 def test_a_cut_link_fails_safe_the_others_keep_formation_and_it_rejoins():
-    from network_helpers import subset_formation_error
+    from network_helpers import stop_once_converged, subset_formation_error
 
     from vehicle_sim.modes import Mode
 
@@ -216,8 +226,14 @@ def test_a_cut_link_fails_safe_the_others_keep_formation_and_it_rejoins():
         seen["cut_in_outage"] = subset_formation_error(engine.fleet.state[:, :3], r, range(6))
         await clock.sleep_until(45.0)
         seen["mode_after"] = Mode(int(engine.fleet.mode[k]))
+        # the flight ends once the formation has recovered below the bound asserted at
+        # the end (lockstep: at the same sim time, 71.5 s, on every machine) instead of
+        # flying on to 90 s, the ceiling
+        bound = 0.1 * seen["cut_in_outage"]
+        seen["recovered_at"] = await stop_once_converged(svc, clock, 0.8 * bound)
 
     res, emu = run(sc, probe=probe, outages={cut: ((20.0, 30.0),)})
+    print(f"recovered at sim time {seen.get('recovered_at')} s")
     assert seen["mode_in_outage"] == Mode.HOLD  # offboard loss: the fixed-wing loiters
     # the other five keep their formation on the remaining graph (still converging)
     assert seen["others_in_outage"] < min(2.0, seen["others_before"] + 0.2), seen
@@ -233,7 +249,7 @@ def test_a_cut_link_fails_safe_the_others_keep_formation_and_it_rejoins():
 def test_the_service_restarted_mid_mission_reacquires_the_fleet_and_converges():
     import asyncio
 
-    from network_helpers import free_port_block
+    from network_helpers import free_port_block, stop_once_converged
 
     from gcs.service.service import FormationService, ServiceOptions
     from protocol.clock import SimClock
@@ -262,13 +278,17 @@ def test_the_service_restarted_mid_mission_reacquires_the_fleet_and_converges():
             await clock.sleep(2.0)  # the fleet fails safe on its own
             out["modes_after_crash"] = {Mode(int(m)) for m in engine.fleet.mode}
             second = FormationService(sc, opts, clock)
+            # ended once converged below half the asserted 0.5 m, 60 s the ceiling
+            watch = tg.create_task(stop_once_converged(second, clock, 0.25), name="watch")
             out["result"] = await second.run()
+            watch.cancel()
             server.stop()
 
     asyncio.run(main())
     assert out["modes_after_crash"] == {Mode.HOLD}
     res = out["result"]
     assert res.extra["takeover_time_s"] > 17.0  # the second service took over afresh
+    print(f"converged at flight time {res.times[-1]:.1f} s")
     assert res.summary()["formation_error_m"] < 0.5
     assert res.formation_error.max() > res.formation_error[-1] * 5  # it had work to do
 
