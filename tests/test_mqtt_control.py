@@ -109,6 +109,15 @@ def test_uploads_acks_telemetry_and_metrics_in_flight(broker):
                 await clock.sleep(3.0)
                 got["good_ack"] = await upload(new_mission_text(40.0).encode(), url, fleet)
                 await clock.sleep(5.0)
+                # the flight ends once the new formation is reached to half the bound
+                # asserted below (its largest error so far as sampled here is at most the
+                # largest recorded), instead of flying the new mission's 40 s to the end
+                worst = 0.0
+                while (m := svc.rec.latest()).formation_error_m >= 0.025 * worst or worst < 10:
+                    worst = max(worst, m.formation_error_m)
+                    await clock.sleep(0.5)
+                got["converged_at"] = m.t_s
+                svc.request_stop("the new formation is reached")
             finally:
                 task.cancel()
 
