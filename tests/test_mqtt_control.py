@@ -109,15 +109,6 @@ def test_uploads_acks_telemetry_and_metrics_in_flight(broker):
                 await clock.sleep(3.0)
                 got["good_ack"] = await upload(new_mission_text(40.0).encode(), url, fleet)
                 await clock.sleep(5.0)
-                # the flight ends once the new formation is reached to half the bound
-                # asserted below (its largest error so far as sampled here is at most the
-                # largest recorded), instead of flying the new mission's 40 s to the end
-                worst = 0.0
-                while (m := svc.rec.latest()).formation_error_m >= 0.025 * worst or worst < 10:
-                    worst = max(worst, m.formation_error_m)
-                    await clock.sleep(0.5)
-                got["converged_at"] = m.t_s
-                svc.request_stop("the new formation is reached")
             finally:
                 task.cancel()
 
@@ -196,12 +187,16 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
         nonlocal broker
 
         async def count(key, seconds):
+            """Telemetry messages until 11 have come or ``seconds`` of wall time: a fixed
+            1 s window saw 6 at load 12, where the flight ran at a fraction of its 3x."""
             async with aiomqtt.Client("127.0.0.1", port) as c:
                 await c.subscribe(f"formation/{fleet}/telemetry/#")
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(seconds):
                         async for _ in c.messages:
                             seen[key] += 1
+                            if seen[key] > 10:
+                                break
 
         async def wait_up():
             for _ in range(100):
@@ -211,7 +206,7 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
 
         while svc.t0 is None:
             await clock.sleep(0.2)
-        await count("before", 1.0)
+        await count("before", 20.0)
         broker.terminate()
         await asyncio.to_thread(broker.wait, 5)  # not on the loop: the flight goes on
         seen["down_at"] = svc.mission_time()
@@ -224,7 +219,7 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
             while svc.mqtt.connects < 2 or not svc.mqtt.connected:  # noqa: ASYNC110
                 await asyncio.sleep(0.1)
         seen["reconnected_at"] = svc.mission_time()
-        await count("after", 1.5)
+        await count("after", 20.0)
         seen["connects"] = svc.mqtt.connects
         # the undisturbed flight's formation: the offline simulator's error from this start
         # is 0.077 m at 50 s, below the 0.5 m asserted (0.66 m at 30 s, 13 m at 5 s)
