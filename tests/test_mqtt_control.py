@@ -154,6 +154,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+CONVERGED_BY = 50.0
+"""Mission time (s) the broker-restart flight flies at least: long enough to converge."""
+
+
 def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
     exe = shutil.which("mosquitto")
     if exe is None:
@@ -172,20 +176,27 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
         time.sleep(0.1)
     fleet = f"restart-{uuid.uuid4().hex[:8]}"
     seen = {"before": 0, "after": 0}
-    # long enough for the bridge's jittered backoff (0.5 s doubling) to reach the
-    # restarted broker on a loaded machine: its retry may come several wall seconds late
-    sc = with_overrides(near_formation(section4()), duration=75.0)
+    # a ceiling: the probe ends the flight once it has seen the reconnect (about 20
+    # mission s after takeover on a quiet machine) and the mission has flown CONVERGED_BY,
+    # 50 s instead of the 75 s the flight always lasted. On a loaded machine the bridge's
+    # jittered backoff (0.5 s doubling) may reach the restarted broker several wall
+    # seconds late: the flight then goes on, up to this duration, until it has.
+    sc = with_overrides(near_formation(section4()), duration=90.0)
 
     async def probe(engine, svc, clock):
         nonlocal broker
 
         async def count(key, seconds):
+            """Telemetry messages until 11 have come or ``seconds`` of wall time: a fixed
+            1 s window saw 6 at load 12, where the flight ran at a fraction of its 3x."""
             async with aiomqtt.Client("127.0.0.1", port) as c:
                 await c.subscribe(f"formation/{fleet}/telemetry/#")
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(seconds):
                         async for _ in c.messages:
                             seen[key] += 1
+                            if seen[key] > 10:
+                                break
 
         async def wait_up():
             for _ in range(100):
@@ -195,7 +206,7 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
 
         while svc.t0 is None:
             await clock.sleep(0.2)
-        await count("before", 1.0)
+        await count("before", 20.0)
         broker.terminate()
         await asyncio.to_thread(broker.wait, 5)  # not on the loop: the flight goes on
         seen["down_at"] = svc.mission_time()
@@ -208,8 +219,14 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
             while svc.mqtt.connects < 2 or not svc.mqtt.connected:  # noqa: ASYNC110
                 await asyncio.sleep(0.1)
         seen["reconnected_at"] = svc.mission_time()
-        await count("after", 1.5)
+        await count("after", 20.0)
         seen["connects"] = svc.mqtt.connects
+        # the undisturbed flight's formation: the offline simulator's error from this start
+        # is 0.077 m at 50 s, below the 0.5 m asserted (0.66 m at 30 s, 13 m at 5 s)
+        while svc.mission_time() < CONVERGED_BY:
+            await clock.sleep(0.5)
+        seen["stopped_at"] = svc.mission_time()
+        svc.request_stop("the test has seen the reconnect")
 
     try:
         res, _ = run(sc, probe=probe, speed=SPEED, mqtt=MqttSettings("127.0.0.1", port, fleet))
@@ -218,6 +235,7 @@ def test_broker_restart_mid_flight_reconnects_and_telemetry_resumes():
         broker.wait(timeout=5)
     assert seen["before"] > 10 and seen["after"] > 10, seen
     assert seen["connects"] >= 2
+    assert seen["stopped_at"] >= CONVERGED_BY and res.times[-1] > CONVERGED_BY - 5.0
     assert res.summary()["formation_error_m"] < 0.5  # the flight was not disturbed
     assert res.extra["skipped_ticks"] < 20
 
