@@ -10,20 +10,28 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.core.projection import wrap
+from gcs.core.projection import TWO_PI, wrap
 
 LIMIT_NAMES = ("speed", "accel", "heading_rate", "climb_rate", "climb_accel")
 PAIRWISE_MAX_N = 400
 
 
-def formation_error(pos: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def formation_error(pos: np.ndarray, offsets: np.ndarray, jit=None) -> np.ndarray:
     """e_f (T,) = max over pairs i<j of |(ξ_j − ξ_i) − r_ji|, m.
 
     ``pos`` (T, n, 3); ``offsets`` (T, n, 3) or (n, 3). For n > 400 the upper bound
-    2·max_i |d_i − mean(d)| with d = ξ − r is used (scaling runs only, docs/paper.md S11).
+    2·max_i |d_i − mean(d)| with d = ξ − r is used (scaling runs only, docs/paper.md S11);
+    ``jit`` (the ``jit`` of a :class:`gcs.core.kernels.Kernels`) computes it in one
+    compiled pass, with the same bits.
     """
+    n = pos.shape[1]
+    if n > PAIRWISE_MAX_N and jit is not None:
+        offsets = np.asarray(offsets, dtype=float)
+        off = offsets if offsets.ndim == 3 else offsets[None]
+        out = np.empty(pos.shape[0])
+        jit.formation_bound(np.asarray(pos, dtype=float), off, out)
+        return out
     d = pos - offsets
-    n = d.shape[1]
     if n > PAIRWISE_MAX_N:
         mean = d.mean(axis=1)  # (T, 3)
         sq = None
@@ -49,16 +57,30 @@ def formation_error(pos: np.ndarray, offsets: np.ndarray) -> np.ndarray:
 def velocity_error(vel: np.ndarray, zeta_ref: np.ndarray | None) -> np.ndarray:
     """e_v (T,) = max_i |ζ_i − ζ*| (m/s); with ``zeta_ref`` None the consensus spread
     max_i |ζ_i − mean ζ| (Eq. 8 has no reference velocity). ``zeta_ref`` (T, 3) or (3,)."""
-    if zeta_ref is None:
-        dv = vel - vel.mean(axis=1, keepdims=True)
-    else:
-        dv = vel - np.asarray(zeta_ref).reshape(-1, 1, 3)
-    return np.sqrt((dv * dv).sum(axis=2)).max(axis=1)
+    # per component on (T, n) arrays (the squares add in the order of a sum over the last
+    # axis; the max before the monotone sqrt): the same bits as the whole-array form
+    # ``sqrt(((vel - ref) ** 2).sum(axis=2)).max(axis=1)``, in fewer passes; with no
+    # reference the fleet mean (T, 3), reduced exactly as the whole-array form reduced it
+    ref = vel.mean(axis=1) if zeta_ref is None else np.asarray(zeta_ref).reshape(-1, 3)
+    sq = None
+    c = np.empty(vel.shape[:2])
+    for k in range(3):
+        v = vel[:, :, k]
+        r = ref[:, k]
+        np.subtract(v, r[:, None], out=c)
+        c *= c
+        if sq is None:
+            sq, c = c, np.empty_like(c)
+        else:
+            sq += c
+    return np.sqrt(sq.max(axis=1))
 
 
 def altitude_error(z: np.ndarray, altitude: np.ndarray, offsets_z: np.ndarray) -> np.ndarray:
     """e_z (T,) = max_i |z_i − (z* + r_zi)|, m. ``z`` (T, n), ``altitude`` (T,) or scalar."""
-    target = np.asarray(altitude).reshape(-1, 1) + offsets_z
+    target = np.asarray(altitude, dtype=float).reshape(-1, 1) + offsets_z
+    if target.shape == np.shape(z):  # reuse it (a broadcast target is smaller than z)
+        return np.abs(np.subtract(z, target, out=target), out=target).max(axis=1)
     return np.abs(z - target).max(axis=1)
 
 
@@ -83,15 +105,27 @@ class ViolationCounter:
     def _check(self, name: str, x: np.ndarray, lo: float, hi: float) -> None:
         tol_hi = self.tol * abs(hi) if np.isfinite(hi) else 0.0
         tol_lo = self.tol * abs(lo) if np.isfinite(lo) else 0.0
-        over = x - hi
-        under = lo - x
-        bad = (over > tol_hi) | (under > tol_lo)
-        self.counts[name] += int(np.count_nonzero(bad))
+        # x − hi and lo − x are monotone in x (rounding is), so their maxima are those
+        # of max(x) and min(x): two reductions decide, with the same bits, what the
+        # element-wise arrays would, and the arrays are formed only when some element
+        # may be out of band (or NaN is about)
+        if x.size:
+            over_max = float(np.max(x)) - hi
+            under_max = lo - float(np.min(x))
+            if not (over_max <= tol_hi and under_max <= tol_lo):
+                over = x - hi
+                under = lo - x
+                bad = (over > tol_hi) | (under > tol_lo)
+                self.counts[name] += int(np.count_nonzero(bad))
+                over_max = float(np.max(over))
+                under_max = float(np.max(under))
+        else:
+            over_max = under_max = -np.inf
         rel = 0.0
         if np.isfinite(hi) and hi != 0:
-            rel = max(rel, float(np.max(over, initial=-np.inf)) / abs(hi))
+            rel = max(rel, over_max / abs(hi))
         if np.isfinite(lo) and lo != 0:
-            rel = max(rel, float(np.max(under, initial=-np.inf)) / abs(lo))
+            rel = max(rel, under_max / abs(lo))
         self.worst[name] = max(self.worst[name], rel)
 
     def update_pairs(self, prev: np.ndarray, nxt: np.ndarray, dt: np.ndarray) -> None:
@@ -118,23 +152,41 @@ class ViolationCounter:
         """Add the transitions of a block of consecutive states (T, n, 6), T ≥ 2."""
         lim = self.limits
         dt = self.dt
-        v = states[:, :, 3:5]
-        speed = np.hypot(v[..., 0], v[..., 1])
+        vx, vy = states[:, :, 3], states[:, :, 4]
+        speed = np.hypot(vx, vy)
         self._check("speed", speed[1:], lim.v_min, lim.v_max)
         self._check("climb_rate", states[1:, :, 5], lim.zdot_min, lim.zdot_max)
-        self._check("accel", np.diff(speed, axis=0) / dt, lim.a_min, lim.a_max)
-        course = np.arctan2(v[..., 1], v[..., 0])
-        omega = wrap(np.diff(course, axis=0)) / dt
-        moving = (speed[1:] > self.min_speed_for_heading) & (
-            speed[:-1] > self.min_speed_for_heading
-        )
-        self._check("heading_rate", np.where(moving, omega, 0.0), lim.omega_min, lim.omega_max)
-        self._check(
-            "climb_accel", np.diff(states[:, :, 5], axis=0) / dt, lim.zddot_min, lim.zddot_max
-        )
-        a_abs = np.sqrt((np.diff(v, axis=0) ** 2).sum(axis=2)) / dt
-        a_lim = max(abs(lim.a_min), abs(lim.a_max))
-        self.total_accel_over += int(np.count_nonzero(a_abs > a_lim * (1 + self.tol)))
+        # the rates in one reused (T − 1, n) buffer, with the operations (and so the bits)
+        # of np.diff(...) / dt, wrap(...) and np.where(...)
+        buf = np.subtract(speed[1:], speed[:-1])
+        buf /= dt
+        self._check("accel", buf, lim.a_min, lim.a_max)
+        course = np.arctan2(vy, vx)
+        np.subtract(course[1:], course[:-1], out=buf)
+        np.subtract(np.pi, buf, out=buf)  # wrap: π − mod(π − a, 2π)
+        np.mod(buf, TWO_PI, out=buf)
+        np.subtract(np.pi, buf, out=buf)
+        buf /= dt
+        moving = speed[1:] > self.min_speed_for_heading
+        moving &= speed[:-1] > self.min_speed_for_heading
+        np.copyto(buf, 0.0, where=~moving)
+        self._check("heading_rate", buf, lim.omega_min, lim.omega_max)
+        vz = states[:, :, 5]
+        np.subtract(vz[1:], vz[:-1], out=buf)
+        buf /= dt
+        self._check("climb_accel", buf, lim.zddot_min, lim.zddot_max)
+        # |Δv|/Δt: the squares added as a sum over the last axis does; sqrt and /Δt are
+        # monotone, so the count needs the array only when its maximum exceeds the bound
+        np.subtract(vx[1:], vx[:-1], out=buf)
+        buf *= buf
+        dvy = np.subtract(vy[1:], vy[:-1])
+        dvy *= dvy
+        buf += dvy
+        a_lim = max(abs(lim.a_min), abs(lim.a_max)) * (1 + self.tol)
+        if buf.size and not np.sqrt(np.max(buf)) / dt <= a_lim:
+            np.sqrt(buf, out=buf)
+            buf /= dt
+            self.total_accel_over += int(np.count_nonzero(buf > a_lim))
 
 
 def convergence_time(times: np.ndarray, error: np.ndarray, threshold: float) -> float | None:

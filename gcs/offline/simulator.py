@@ -35,7 +35,7 @@ def simulate(
     plant_autopilot: Autopilot | None = None,
     record_every: float = 0.1,
     record_states: bool = True,
-    block: int = 100,
+    block: int | None = None,
     progress: Callable[[int], None] | None = None,
     timing_robust: bool | str = False,
     timing_slack: int = 1,
@@ -52,7 +52,8 @@ def simulate(
             the ones the controller assumes (a model-mismatch study, docs/paper.md S2).
         record_every: period (s) of the stored per-vehicle states (plots, CSV).
         record_states: keep per-vehicle states at all (off for large benchmarks).
-        block: steps per metrics block.
+        block: steps per metrics block (default: :func:`metrics_block` for the fleet's
+            size; the results do not depend on it).
         progress: called with the number of steps just completed, once per block.
         timing_robust: the controller's timing-robust option (off by default: offline
             every setpoint takes effect exactly on time, so the default results are the
@@ -108,9 +109,17 @@ def simulate(
             buf[:, row] = wire.observe(buf[:, row].T).T
         seen = wire.observe(state)
     rec_stride = max(1, round(record_every / dt))
-    # per-step formation offsets and references, for the metrics
+    if block is None:
+        block = metrics_block(n)
+    elif block < 1:
+        raise ValueError(f"block must be at least 1 step, got {block}")
+    times = np.arange(steps + 1) * dt
+    # per-step formation (index into offsets_stack) and references, for the metrics: the
+    # lookups of sc.phase_at and ctl.reference, for every step at once
     formations = list(sc.formations)
     offsets_stack = np.stack([sc.formations[f] for f in formations])
+    step_form = phase_formation_index(sc, formations, times)
+    zeta_all, alt_all = reference_series(ctl.reference, times)
     viol = ViolationCounter(sc.limits, dt)
     # (T, n, 6) views of component-major buffers: the metrics then run along the fleet
     # axis instead of over T·n inner loops of length 3 or 6. Written as blk_c[:, k] = x.T,
@@ -119,17 +128,16 @@ def simulate(
     blk = blk_c.transpose(1, 2, 0)
     blk_c[:, 0] = seen.T
     refs_c = np.empty((3, block, n))
-    blk_refs = refs_c.transpose(1, 2, 0)
     blk_pxy = np.empty((block, n), dtype=bool)
     blk_pz = np.empty((block, n), dtype=bool)
     blk_sat = np.empty((block, n), dtype=bool)
-    times = np.arange(steps + 1) * dt
     e_f = np.empty(steps + 1)
     e_v = np.empty(steps + 1)
     e_z = np.empty(steps + 1)
     rec_t: list[float] = []
     rec_s: list[np.ndarray] = []
     src = ctl.edges.src
+    jit = ctl.kernels.jit
     row_class = ctl.edges.delay_class
     stats = {"act_xy": 0, "act_z": 0, "backward": 0, "max_ref": 0.0, "sat": 0}
     fallbacks = 0
@@ -139,20 +147,24 @@ def simulate(
     def flush(k_end: int, m: int) -> None:
         """Metrics for the states blk[0..m] covering steps k_end−m .. k_end."""
         seg = blk[: m + 1]
-        ks = np.arange(k_end - m, k_end + 1)
-        ph_idx = np.array([formations.index(sc.phase_at(t).formation) for t in times[ks]])
+        ks = slice(k_end - m, k_end + 1)
+        ph_idx = step_form[ks]
         # one formation over the block (the usual case): (n, 3), broadcast by the metrics
         offs = offsets_stack[ph_idx[0]] if (ph_idx == ph_idx[0]).all() else offsets_stack[ph_idx]
-        zeta = np.stack([ctl.reference.velocity(t) for t in times[ks]])
-        alt = np.array([ctl.reference.altitude(t) for t in times[ks]])
-        e_f[ks] = formation_error(seg[:, :, :3], offs)
+        zeta = zeta_all[ks]
+        alt = alt_all[ks]
+        e_f[ks] = formation_error(seg[:, :, :3], offs, jit)
         e_v[ks] = velocity_error(seg[:, :, 3:], None if ctl.mode == "basic" else zeta)
         e_z[ks] = altitude_error(seg[:, :, 2], alt, offs[..., 2])
         viol.update(seg)
         if m:
-            vc = blk_refs[:m, :, :2]
-            stats["max_ref"] = max(stats["max_ref"], float(np.hypot(vc[..., 0], vc[..., 1]).max()))
-            stats["backward"] += int(np.count_nonzero((vc * seg[:-1, :, 3:5]).sum(axis=2) < 0))
+            # component-major (m, n) planes: ref · v as the sum over the two axes adds it
+            # (only the sign of a zero could differ, and < 0 does not see it)
+            rx, ry = refs_c[0, :m], refs_c[1, :m]
+            stats["max_ref"] = max(stats["max_ref"], float(np.hypot(rx, ry).max()))
+            dot = np.multiply(rx, blk_c[3, :m])
+            dot += np.multiply(ry, blk_c[4, :m])
+            stats["backward"] += int(np.count_nonzero(dot < 0))
             stats["act_xy"] += int(np.count_nonzero(blk_pxy[:m]))
             stats["act_z"] += int(np.count_nonzero(blk_pz[:m]))
             stats["sat"] += int(np.count_nonzero(blk_sat[:m]))
@@ -221,3 +233,37 @@ def simulate(
             ),
         },
     )
+
+
+METRICS_BLOCK_SAMPLES = 200_000
+"""Vehicle-steps per metrics block (:func:`metrics_block`)."""
+
+
+def metrics_block(n: int) -> int:
+    """Steps per metrics block for a fleet of n: at most 100, and about
+    :data:`METRICS_BLOCK_SAMPLES` vehicle-steps (a block of 10 000 vehicles' states is then
+    ~10 MB, which stays in cache between the steps that write it and the metrics that read
+    it; 100 steps of them, 48 MB, did not: measured in docs/benchmarks.md)."""
+    return max(1, min(100, METRICS_BLOCK_SAMPLES // max(n, 1)))
+
+
+def phase_formation_index(sc: Scenario, formations: list[str], times: np.ndarray) -> np.ndarray:
+    """Index into ``formations`` of the formation of ``sc.phase_at(t)`` for every t (T,):
+    the phase in force is the last of the leading run of phases[1:] with start <= t."""
+    idx = np.zeros(len(times), dtype=np.intp)
+    live = np.ones(len(times), dtype=bool)
+    for j, ph in enumerate(sc.phases[1:], start=1):
+        live &= ph.start <= times
+        idx[live] = j
+    per_phase = np.array([formations.index(ph.formation) for ph in sc.phases], dtype=np.intp)
+    return per_phase[idx]
+
+
+def reference_series(ref, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ζ*(t) (T, 3) and z*(t) (T,) of a :class:`~gcs.core.reference.ReferenceTrajectory`
+    at every t: the values of its ``velocity`` and ``altitude``, looked up at once."""
+    if ref.single_segment:
+        seg = np.zeros(len(times), dtype=np.intp)
+    else:
+        seg = np.maximum(np.searchsorted(ref.starts, times, side="right") - 1, 0)
+    return ref.velocities[seg], ref.altitudes[seg].astype(float)

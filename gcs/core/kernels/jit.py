@@ -359,3 +359,40 @@ def robust_scan(
                 t = tl[j, i] if b < 2 else heading_tol
                 if not (x <= -t) and not (x < top - 2.0 * tb):
                     flags[j, i] |= np.uint8(1 << b)
+
+
+@numba.njit(**_JIT)
+def formation_bound(pos, off, out):
+    """:func:`gcs.core.metrics.formation_error`'s bound for n > 400: out (T,).
+
+    ``pos`` (T, n, 3) any layout, ``off`` (1 or T, n, 3). As the numpy code computes it:
+    d = ξ − r, its mean over the fleet summed in vehicle order from 0.0 (numpy reduces the
+    C-ordered d's fleet axis in order, not pairwise), the squares of d − mean added x, y,
+    z, then 2·sqrt of their maximum (NaN propagates, as np.max does).
+    """
+    T, n = pos.shape[0], pos.shape[1]
+    one = off.shape[0] == 1
+    mean = np.empty(3)
+    for t in range(T):
+        o = 0 if one else t
+        for k in range(3):
+            mean[k] = 0.0
+        for i in range(n):
+            for k in range(3):
+                mean[k] += pos[t, i, k] - off[o, i, k]
+        for k in range(3):
+            mean[k] = mean[k] / n
+        best = -np.inf
+        nan = False
+        for i in range(n):
+            c = (pos[t, i, 0] - off[o, i, 0]) - mean[0]
+            sq = c * c
+            c = (pos[t, i, 1] - off[o, i, 1]) - mean[1]
+            sq = sq + c * c
+            c = (pos[t, i, 2] - off[o, i, 2]) - mean[2]
+            sq = sq + c * c
+            if sq > best:
+                best = sq
+            elif math.isnan(sq):
+                nan = True
+        out[t] = 2.0 * math.sqrt(best) if not nan else np.nan
