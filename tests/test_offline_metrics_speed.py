@@ -119,6 +119,24 @@ def test_violation_counter_matches_the_whole_array_form(scale):
             assert sum(counts.values()) == 0  # the shortcut decided
 
 
+def test_course_difference_wrap_matches_wrap():
+    """The in-place wrap of the violation counter: bit for bit np.mod's, over every
+    difference two arctan2 values can have, the edges included."""
+    from gcs.core.metrics import _wrap_course_diff
+
+    rng = np.random.default_rng(5)
+    c = np.arctan2(rng.normal(size=(2, 200_000)), rng.normal(size=(2, 200_000)))
+    edges = np.array([np.pi, -np.pi, 0.0, -0.0, np.nextafter(np.pi, 0), np.nan, 1e-300])
+    c0 = np.concatenate([c[0], np.repeat(edges, len(edges))])
+    c1 = np.concatenate([c[1], np.tile(edges, len(edges))])
+    a = c1 - c0
+    a = np.concatenate([a, [2 * np.pi, -2 * np.pi, np.pi, -np.pi, np.nextafter(np.pi, 4)]])
+    want = wrap(a)
+    got = _wrap_course_diff(a.copy())
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.array_equal(np.signbit(got), np.signbit(want))
+
+
 def test_velocity_and_altitude_errors_match_the_whole_array_form():
     rng = np.random.default_rng(3)
     for states in _blocks(rng, 9, 700, 0.5):

@@ -163,9 +163,7 @@ class ViolationCounter:
         self._check("accel", buf, lim.a_min, lim.a_max)
         course = np.arctan2(vy, vx)
         np.subtract(course[1:], course[:-1], out=buf)
-        np.subtract(np.pi, buf, out=buf)  # wrap: π − mod(π − a, 2π)
-        np.mod(buf, TWO_PI, out=buf)
-        np.subtract(np.pi, buf, out=buf)
+        _wrap_course_diff(buf)
         buf /= dt
         moving = speed[1:] > self.min_speed_for_heading
         moving &= speed[:-1] > self.min_speed_for_heading
@@ -187,6 +185,21 @@ class ViolationCounter:
             np.sqrt(buf, out=buf)
             buf /= dt
             self.total_accel_over += int(np.count_nonzero(buf > a_lim))
+
+
+def _wrap_course_diff(a: np.ndarray) -> np.ndarray:
+    """``wrap(a)`` in place for differences of two arctan2 values (a ∈ [−2π, 2π] or NaN).
+
+    wrap is π − mod(π − a, 2π), and x = π − a lies in [−π, 3π]: there numpy's float mod
+    (fmod, then the divisor's sign) is x + 2π for x < 0, x − 2π for x ≥ 2π (exact, by
+    Sterbenz's lemma, as fmod is) and x otherwise (−0.0 becomes +0.0 there, which π − x
+    does not see). So the same bits, without np.mod's slow per-element divmod.
+    """
+    np.subtract(np.pi, a, out=a)
+    np.subtract(a, TWO_PI, out=a, where=a >= TWO_PI)
+    np.add(a, TWO_PI, out=a, where=a < 0.0)
+    np.subtract(np.pi, a, out=a)
+    return a
 
 
 def convergence_time(times: np.ndarray, error: np.ndarray, threshold: float) -> float | None:
