@@ -194,10 +194,11 @@ def test_the_supervisor_records_the_agents_states_and_refuses_what_is_not_one(tm
     assert got[4] == pytest.approx((enu[1], enu[0], -enu[2]), abs=1e-3)  # NED
 
 
-def test_an_upload_before_the_start_replaces_the_mission_and_in_flight_only_the_same_is_taken(
+def test_an_upload_before_the_start_replaces_the_mission_and_in_flight_must_fit_the_fleet(
     tmp_path,
 ):
     from fcbase.errors import ConfigError
+    from gcs.agent.demo import with_dt
 
     sc, clock, sup = _supervisor(tmp_path)
     other = load_mission_text(OTHER, "other.yaml")
@@ -205,11 +206,13 @@ def test_an_upload_before_the_start_replaces_the_mission_and_in_flight_only_the_
     assert sup.scenario is other
     sup.switch_mission(sc, TEXT)
     _start(sup, clock, sc)
+    sup.t_first = sup.t0
     clock.set(clock.now() + 2.0)
     assert sup.switch_mission(sc, TEXT) == pytest.approx(2.0)  # the same: nothing changes
-    with pytest.raises(ConfigError, match="cannot switch missions in flight"):
-        sup.switch_mission(other, OTHER)
-    assert sup.scenario is sc
+    coarse_text, coarse = with_dt(OTHER, 0.05)
+    with pytest.raises(ConfigError, match=r"simulation\.dt"):  # the switch: test_supervisor_switch
+        sup.switch_mission(coarse, coarse_text)
+    assert sup.scenario is sc and sup.switching is None
 
 
 def test_an_agent_applies_the_supervisors_mission_time_and_reports_a_refusal():

@@ -41,8 +41,25 @@ import numpy as np
 from fcbase.errors import ConfigError, LinkTimeoutError
 from fcbase.yamlsource import read_source
 from gcs.agent.law import AgentTick
-from gcs.agent.local import fleet_reference, neighbourhood
-from gcs.agent.mission_msg import MissionGate, MissionRefusedError, mission_topic
+from gcs.agent.local import (
+    check_same_neighbours,
+    fleet_reference,
+    neighbourhood,
+    switched_reference,
+)
+from gcs.agent.mission_msg import (
+    CancelMessage,
+    MissionGate,
+    MissionRefusedError,
+    SwitchMessage,
+    body_sha256,
+    check_switch,
+    decode_switch,
+    encode_ack,
+    mission_topic,
+    switch_ack_topic,
+    switch_topic,
+)
 from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
 from gcs.agent.payload import AgentState, encode, mission_tag
 from gcs.agent.stamps import OwnStamps
@@ -54,6 +71,7 @@ from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GUARD_KINDS
 from gcs.service.service import DEFAULT_ORIGIN
+from gcs.service.switching import check_fits
 from protocol.clock import Clock, ScaledClock, WallClock
 from protocol.udp import Inbox
 
@@ -139,6 +157,14 @@ class TimeBase:
 
     def to_local(self, stamp: float) -> float:
         return stamp - self.offset
+
+
+@dataclass(frozen=True)
+class _PendingSwitch:
+    msg: SwitchMessage
+    scenario: Scenario
+    local: object
+    reference: object
 
 
 class FormationAgent:
@@ -227,6 +253,11 @@ class FormationAgent:
         )
         """The check of the supervisor's mission messages against ``text``, the mission
         this agent flies (None: the file ``scenario.source``)."""
+        self.pending: _PendingSwitch | None = None
+        """A switch acknowledged, to apply at its mission time unless cancelled."""
+        self.switches: list[dict] = []
+        """Switches applied: the mission time of the old mission and the mission flown."""
+        self.switches_cancelled = 0
 
     # -- own vehicle ------------------------------------------------------------------
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
@@ -281,6 +312,7 @@ class FormationAgent:
                     if self.start_local is None:
                         await client.subscribe(start_topic(s.fleet), qos=1)
                         await client.subscribe(mission_topic(s.fleet), qos=1)
+                    await client.subscribe(switch_topic(s.fleet), qos=1)
                     self.broker_up = True
                     backoff = 0.5
                     log.info("agent %d: broker %s:%d up", self.opt.vehicle, s.host, s.port)
@@ -300,6 +332,7 @@ class FormationAgent:
     async def _listen(self, client: aiomqtt.Client) -> None:
         start = start_topic(self.opt.mqtt.fleet)
         mission = mission_topic(self.opt.mqtt.fleet)
+        switch = switch_topic(self.opt.mqtt.fleet)
         async for message in client.messages:
             topic = str(message.topic)
             payload = message.payload
@@ -310,6 +343,12 @@ class FormationAgent:
                 continue
             if topic == mission:
                 self._mission_message(bytes(payload))
+                continue
+            if topic == switch:
+                ack = await self.switch_message(bytes(payload))
+                if ack is not None:
+                    ack_topic = switch_ack_topic(self.opt.mqtt.fleet, self.opt.vehicle)
+                    await client.publish(ack_topic, ack, qos=1)
                 continue
             now = self.clock.now()
             self.table.receive(topic, payload, now, self.timebase.to_wire(now))
@@ -351,6 +390,103 @@ class FormationAgent:
                 msg.name,
                 msg.t0_unix,
             )
+
+    async def switch_message(self, payload: bytes) -> bytes | None:
+        """A switch or cancel from the supervisor; the ack to publish (None: nothing to
+        answer: a cancel, or a message too malformed to name its switch)."""
+        try:
+            msg = decode_switch(payload)
+        except MissionRefusedError as err:
+            self.mission_gate.refused[err.kind] += 1
+            self.mission_gate.last_error = f"{err.kind}: {err}"
+            log.error("agent %d: refused a switch message (%s)", self.opt.vehicle, err)
+            return None
+        if isinstance(msg, CancelMessage):
+            p = self.pending
+            if p is not None and p.msg.switch_id == msg.switch_id:
+                self.pending = None
+                self.switches_cancelled += 1
+                log.warning(
+                    "agent %d: switch %s to %s cancelled by the supervisor",
+                    self.opt.vehicle,
+                    msg.switch_id,
+                    p.msg.name,
+                )
+            return None
+        try:
+            check_switch(self.mission_gate, msg)
+            pending = await asyncio.to_thread(self._prepare, msg)
+        except MissionRefusedError as err:
+            return encode_ack(msg.switch_id, self.opt.vehicle, f"{err.kind}: {err}")
+        tau = self.tick.mission_time(self.clock.now())
+        if tau is not None and tau >= msg.apply_at_s:
+            err = f"late: mission time {tau:.3f} s is past the switch's {msg.apply_at_s:.3f} s"
+            log.error("agent %d: refused switch %s (%s)", self.opt.vehicle, msg.switch_id, err)
+            return encode_ack(msg.switch_id, self.opt.vehicle, err)
+        self.pending = pending
+        log.info(
+            "agent %d: switch %s to %s at mission time %.3f s acknowledged",
+            self.opt.vehicle,
+            msg.switch_id,
+            msg.name,
+            msg.apply_at_s,
+        )
+        return encode_ack(msg.switch_id, self.opt.vehicle, None)
+
+    def _prepare(self, msg: SwitchMessage) -> _PendingSwitch:
+        """Parse and check the switch's mission (signature and hashes were checked):
+        ``invalid`` (it does not compile), ``fleet`` (it does not fit the flight)."""
+        from fcbase.errors import MissionError
+        from gcs.mission.compile import load_mission_text
+
+        try:
+            sc = load_mission_text(msg.text, f"switch {msg.switch_id}")
+        except MissionError as err:
+            raise MissionRefusedError("invalid", "; ".join(err.issues[:3])) from None
+        try:
+            check_fits(self.fleet_scenario, sc)
+            check_same_neighbours(self.fleet_scenario, sc)
+        except ConfigError as err:
+            raise MissionRefusedError("fleet", str(err)) from None
+        ref = switched_reference(self.tick.reference, msg.apply_at_s, sc)
+        return _PendingSwitch(msg, sc, neighbourhood(sc, self.opt.vehicle), ref)
+
+    def switch_due(self, t: float) -> bool:
+        """Apply the pending switch if the tick at step time ``t`` is at or after its
+        mission time (the first such tick does); whether it did."""
+        p, start = self.pending, self.start_local
+        if p is None or start is None or t - start < p.msg.apply_at_s - 1e-9:
+            return False
+        self._apply_switch(t)
+        return True
+
+    def _apply_switch(self, t: float) -> None:
+        """The tick at step time ``t`` is the first at or after the pending switch's
+        mission time: fly its mission from there (the service's retarget), with mission
+        time 0 at the switch time every agent shares."""
+        p, self.pending = self.pending, None
+        assert p is not None and self.start_local is not None
+        at = self.start_local + p.msg.apply_at_s
+        old = self.fleet_scenario.name
+        tau_old = t - self.start_local
+        self.tick.retarget(p.local.scenario, t, p.reference, tau0=t - at)
+        self.start_local = at
+        self.local = p.local
+        self.fleet_scenario = p.scenario
+        self.tag = p.msg.tag
+        self.table.tags = (*self.table.tags[-1:], self.tag)
+        self.mission_gate.own_sha = body_sha256(p.msg.text)
+        self.switches.append(
+            {"t": tau_old, "mission": p.scenario.name, "switch_id": p.msg.switch_id}
+        )
+        log.info(
+            "agent %d: switched from %s to %s at mission time %.3f s (tick %.3f s late)",
+            self.opt.vehicle,
+            old,
+            p.scenario.name,
+            p.msg.apply_at_s,
+            t - at,
+        )
 
     async def _publish(self, client: aiomqtt.Client) -> None:
         topic = state_topic(self.opt.mqtt.fleet, self.opt.vehicle)
@@ -394,6 +530,9 @@ class FormationAgent:
             "broker_losses": self.broker_losses,
             "mission_refused": dict(self.mission_gate.refused),
             "mission_error": self.mission_gate.last_error,
+            "switch_pending": None if self.pending is None else self.pending.msg.switch_id,
+            "switches": list(self.switches),
+            "switches_cancelled": self.switches_cancelled,
             "guarded": dict(zip(GUARD_KINDS, self.tick.guard.counts[0].tolist(), strict=True)),
         }
 
@@ -430,6 +569,7 @@ class FormationAgent:
             self.mode = "waiting"
             return
         tk = self.tick
+        self.switch_due(t)
         if tk.t0 is None:
             tk.observe_lag()
             self._send(t, tk.hold(t))
@@ -491,8 +631,7 @@ class FormationAgent:
             self._tg.create_task(self.links.hold_all(), name="hold")
 
     async def _control(self) -> None:
-        sc = self.local.scenario
-        dt = sc.dt
+        dt = self.local.scenario.dt
         opt = self.opt
         deadline = self.clock.now() + opt.connect_timeout
         t = math.ceil(self.clock.now() / dt) * dt
@@ -509,6 +648,7 @@ class FormationAgent:
                 )
             self._tick(t)
             tau = self.tick.mission_time(t)
+            sc = self.local.scenario  # a switch in flight changes it
             duration = sc.duration if opt.duration is None else opt.duration
             if tau is not None and tau > duration + 1e-9:
                 log.info("agent %d: mission time %.1f s flown", opt.vehicle, tau)

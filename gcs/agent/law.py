@@ -95,11 +95,21 @@ class AgentTick(ControlTick):
         self._adapt()
         return state
 
-    def retarget(self, sc: Scenario, t: float, reference: ReferenceTrajectory | None = None):
-        super().retarget(sc, t)
+    def retarget(
+        self,
+        sc: Scenario,
+        t: float,
+        reference: ReferenceTrajectory | None = None,
+        tau0: float = 0.0,
+    ):
+        """The service's mission switch at step time ``t``; ``reference``: the fleet's
+        new leader; ``tau0``: the new mission's time at ``t`` (an agent's tick falls up to
+        a Δt after the switch time every agent shares)."""
         if reference is not None:
             self.reference = reference
+        super().retarget(sc, t)
         if self.ctl is not None:
+            self.tau0 = float(tau0)
             self._adapt()
 
     def observe_lag(self) -> None:

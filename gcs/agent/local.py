@@ -16,6 +16,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numpy as np
+
+from fcbase.errors import ConfigError
 from gcs.core.controller import FormationController
 from gcs.core.reference import ReferenceTrajectory
 from gcs.core.scenario import Scenario, Topology
@@ -66,3 +69,46 @@ def fleet_reference(sc: Scenario) -> ReferenceTrajectory:
     """The fleet's virtual leader: centred on the mission's own initial fleet at mission
     time 0 (every agent computes the same one from the same file, with no exchange)."""
     return FormationController(sc).reference
+
+
+def switched_reference(
+    old: ReferenceTrajectory, apply_at: float, new: Scenario
+) -> ReferenceTrajectory:
+    """The fleet's virtual leader of ``new`` switched to at mission time ``apply_at`` of
+    the leader ``old``: it starts (its mission time 0) where the old leader is then,
+    horizontally, so the reference does not jump. The central service centres the new
+    leader on the fleet's predicted state at the switch (gcs.service.tick.ControlTick.
+    retarget); an agent does not know the whole fleet's state, but every agent knows the
+    old leader exactly: the two agree when the fleet flies its formation."""
+    centre = old.leader(np.array([float(apply_at)]))[0, :2]
+    zero = ReferenceTrajectory(
+        [p.start for p in new.phases],
+        np.array([p.reference.velocity for p in new.phases]),
+        [p.reference.altitude for p in new.phases],
+        np.zeros(2),
+    )
+    p_start = zero.frame(np.array([0.0]))[0, :2]
+    return ReferenceTrajectory(
+        [p.start for p in new.phases],
+        np.array([p.reference.velocity for p in new.phases]),
+        [p.reference.altitude for p in new.phases],
+        centre - p_start,
+    )
+
+
+def check_same_neighbours(flying: Scenario, new: Scenario) -> None:
+    """Refuse ``new`` in flight unless every vehicle hears the same in-neighbours (the
+    agents' subscriptions and local rows stay as they are).
+
+    Raises:
+        ConfigError: a vehicle whose in-neighbours (over every topology) change.
+    """
+    for v in flying.vehicle_ids:
+        before = neighbourhood(flying, v).in_neighbours
+        after = neighbourhood(new, v).in_neighbours
+        if before != after:
+            raise ConfigError(
+                f"vehicle {v} hears {list(before)} in flight and {list(after)} in the upload: "
+                "agents cannot change their in-neighbours in flight (keep the union of the "
+                "topologies' links into every vehicle)"
+            )

@@ -165,3 +165,172 @@ class MissionGate:
         self.accepted += 1
         self.last_error = None
         return msg
+
+
+# -- the in-flight mission switch ------------------------------------------------------
+#
+# The supervisor publishes, at QoS 1 and not retained, on ``formation/<fleet>/agents/switch``
+# either a *switch* (the mission to fly from mission time ``apply_at_s`` of the mission
+# flown, ``from_sha256``, on) or a *cancel* of one; every agent answers a switch on
+# ``formation/<fleet>/agents/<id>/switch_ack`` (QoS 1) with ``{"switch_id", "vehicle",
+# "ok", "error"}``. An agent that acknowledged applies the switch at ``apply_at_s`` unless
+# a cancel of that ``switch_id`` reached it first (docs/agents.md, switching in flight).
+
+SWITCH_FIELDS = {
+    "version": int,
+    "kind": str,
+    "switch_id": str,
+    "mission": str,
+    "mission_tag": str,
+    "sha256": str,
+    "from_sha256": str,
+    "apply_at_s": float,
+    "text": str,
+}
+CANCEL_FIELDS = {"version": int, "kind": str, "switch_id": str}
+MAX_ACK_BYTES = 4096
+
+
+def switch_topic(fleet: str) -> str:
+    return f"formation/{fleet}/agents/switch"
+
+
+def switch_ack_topic(fleet: str, vehicle: int | str) -> str:
+    return f"formation/{fleet}/agents/{vehicle}/switch_ack"
+
+
+@dataclass(frozen=True)
+class SwitchMessage:
+    """Fly ``text`` from mission time ``apply_at_s`` of the mission ``from_sha256`` on."""
+
+    switch_id: str
+    name: str
+    text: str
+    from_sha256: str
+    apply_at_s: float
+
+    @property
+    def sha256(self) -> str:
+        return body_sha256(self.text)
+
+    @property
+    def tag(self) -> int:
+        return body_tag(self.text)
+
+    def encode(self) -> bytes:
+        return json.dumps(
+            {
+                "version": VERSION,
+                "kind": "switch",
+                "switch_id": self.switch_id,
+                "mission": self.name,
+                "mission_tag": f"{self.tag:08x}",
+                "sha256": self.sha256,
+                "from_sha256": self.from_sha256,
+                "apply_at_s": self.apply_at_s,
+                "text": self.text,
+            },
+            allow_nan=False,
+        ).encode()
+
+
+@dataclass(frozen=True)
+class CancelMessage:
+    switch_id: str
+
+    def encode(self) -> bytes:
+        return json.dumps(
+            {"version": VERSION, "kind": "cancel", "switch_id": self.switch_id}
+        ).encode()
+
+
+def _fields(d: object, fields: dict) -> dict:
+    if not isinstance(d, dict) or set(d) != set(fields):
+        got = sorted(d) if isinstance(d, dict) else type(d).__name__
+        raise MissionRefusedError("malformed", f"expected the keys {sorted(fields)}, got {got}")
+    for key, kind in fields.items():
+        v = d[key]
+        want = (int, float) if kind is float else (kind,)
+        if isinstance(v, bool) or not isinstance(v, want):
+            raise MissionRefusedError(
+                "malformed", f"{key}: expected {kind.__name__}, got {v!r:.40}"
+            )
+    if d["version"] != VERSION:
+        raise MissionRefusedError("malformed", f"version {d['version']}, expected {VERSION}")
+    return d
+
+
+def decode_switch(data: bytes) -> SwitchMessage | CancelMessage:
+    """The switch or cancel in ``data``; :class:`MissionRefusedError` (``malformed``,
+    ``hash``) if it is neither, or a switch's hashes do not match its text."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_MESSAGE_BYTES}")
+    try:
+        d = json.loads(data.decode())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise MissionRefusedError("malformed", f"not JSON ({err})") from None
+    kind = d.get("kind") if isinstance(d, dict) else None
+    if kind == "cancel":
+        d = _fields(d, CANCEL_FIELDS)
+        return CancelMessage(d["switch_id"])
+    if kind != "switch":
+        raise MissionRefusedError("malformed", f"kind {kind!r:.40}: expected 'switch' or 'cancel'")
+    d = _fields(d, SWITCH_FIELDS)
+    apply_at = float(d["apply_at_s"])
+    if not math.isfinite(apply_at) or apply_at < 0:
+        raise MissionRefusedError("malformed", f"apply_at_s {apply_at!r} is not a mission time")
+    msg = SwitchMessage(d["switch_id"], d["mission"], d["text"], d["from_sha256"], apply_at)
+    if d["sha256"] != msg.sha256 or d["mission_tag"] != f"{msg.tag:08x}":
+        raise MissionRefusedError("hash", "its sha256 or mission_tag is not of its text")
+    return msg
+
+
+def check_switch(gate: MissionGate, msg: SwitchMessage) -> None:
+    """An agent's check of a switch against the mission it flies (``gate``): the
+    operator's signature when the agent has keys (``unsigned``, ``bad_signature``), and
+    that it switches *from* the agent's mission (``other_mission``). Counted as a refusal."""
+    try:
+        if gate.keys:
+            try:
+                verify_upload(msg.text.encode(), gate.keys)
+            except SignatureError as err:
+                raise MissionRefusedError(err.kind, str(err)) from None
+        if msg.from_sha256 != gate.own_sha:
+            raise MissionRefusedError(
+                "other_mission",
+                f"the switch {msg.switch_id} is from the mission sha256 {msg.from_sha256[:16]}…, "
+                f"not the one this agent flies (sha256 {gate.own_sha[:16]}…)",
+            )
+    except MissionRefusedError as err:
+        gate.refused[err.kind] += 1
+        gate.last_error = f"{err.kind}: {err}"
+        log.error("agent %d: refused the supervisor's switch (%s)", gate.vehicle, err)
+        raise
+
+
+def encode_ack(switch_id: str, vehicle: int, error: str | None) -> bytes:
+    return json.dumps(
+        {"switch_id": switch_id, "vehicle": vehicle, "ok": error is None, "error": error}
+    ).encode()
+
+
+def decode_ack(data: bytes) -> dict:
+    """An agent's switch ack; :class:`MissionRefusedError` (``malformed``) if not one."""
+    if len(data) > MAX_ACK_BYTES:
+        raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_ACK_BYTES}")
+    try:
+        d = json.loads(data.decode())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise MissionRefusedError("malformed", f"not JSON ({err})") from None
+    ok = (
+        isinstance(d, dict)
+        and set(d) == {"switch_id", "vehicle", "ok", "error"}
+        and isinstance(d["switch_id"], str)
+        and isinstance(d["vehicle"], int)
+        and not isinstance(d["vehicle"], bool)
+        and isinstance(d["ok"], bool)
+        and (d["error"] is None or isinstance(d["error"], str))
+    )
+    if not ok:
+        raise MissionRefusedError("malformed", f"not a switch ack: {str(d)[:80]}")
+    return d

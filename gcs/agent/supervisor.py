@@ -47,8 +47,17 @@ import numpy as np
 from fcbase.errors import ConfigError
 from fcbase.yamlsource import read_source
 from gcs.agent.agent import TimeBase
-from gcs.agent.local import fleet_reference
-from gcs.agent.mission_msg import MissionMessage, MissionRefusedError, body_sha256, decode_mission
+from gcs.agent.local import check_same_neighbours, fleet_reference, switched_reference
+from gcs.agent.mission_msg import (
+    CancelMessage,
+    MissionMessage,
+    MissionRefusedError,
+    SwitchMessage,
+    body_sha256,
+    decode_ack,
+    decode_mission,
+    switch_topic,
+)
 from gcs.agent.mission_msg import mission_topic as agents_mission_topic
 from gcs.agent.neighbours import EdgeDelay
 from gcs.agent.payload import PayloadError, decode
@@ -56,11 +65,13 @@ from gcs.agent.tasks import end_tasks
 from gcs.core.result import RunResult
 from gcs.core.scenario import Scenario
 from gcs.core.tracks import TrackStore
+from gcs.service.intake import MissionIntake
 from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GateBounds, TelemetryGate
 from gcs.service.recorder import Recorder
 from gcs.service.status import ServiceStatus, VehicleHealth
+from gcs.service.switching import check_fits
 from protocol.clock import Clock
 from protocol.codec import Encoder
 from protocol.messages import LocalPositionNed
@@ -92,6 +103,12 @@ class SupervisorOptions:
     companions: tuple = ()
     """(name, factory) pairs run as tasks beside it (the live view, :mod:`gcs.web`)."""
     requested_speed: float | None = None
+    switch_min_window: float = 0.5
+    """Shortest time (s) the agents are given to acknowledge a switch, and again to hear
+    a cancel, however fast the broker measured (docs/agents.md, switching in flight)."""
+    switch_delay_factor: float = 8.0
+    """The windows are at least this many times the largest mean one-way delay measured
+    from an agent's state stamps to the supervisor (a round trip, 4 times over)."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
@@ -107,12 +124,52 @@ class _Flown:
 
 
 @dataclass
+class _Switch:
+    """A switch published and waiting for the agents' acks (or, once all came, its time)."""
+
+    msg: SwitchMessage
+    scenario: Scenario
+    text: str
+    ack_by: float
+    """Supervisor clock time by which every agent must have acknowledged."""
+    at: float
+    """Supervisor clock time of the switch (the old mission's ``msg.apply_at_s``)."""
+    window: float
+    """The ack window (s)."""
+    acks: dict = field(default_factory=dict)
+    outcome: asyncio.Future | None = None
+
+
+class SwitchCancelledError(ConfigError):
+    """A switch the agents did not all acknowledge in time: cancelled for all of them."""
+
+
+@dataclass
 class _Vehicle:
     vehicle: int
     index: int
     gate: TelemetryGate
     delay: EdgeDelay = field(default_factory=EdgeDelay)
     encoder: Encoder | None = None
+
+
+class AgentsIntake(MissionIntake):
+    """The service's intake (the same checks, in the same validation worker) whose ack of
+    a switch in flight waits for the agents: accepted once every agent acknowledged it
+    (``effective_at_s``: the switch's flight time), else refused (``agents``) with why."""
+
+    async def handle(self, data, source, *, digest=None, size=None) -> dict:
+        before = self.svc.switching
+        ack = await super().handle(data, source, digest=digest, size=size)
+        sw = self.svc.switching
+        if not ack["accepted"] or sw is None or sw is before or sw.outcome is None:
+            return ack
+        try:
+            at = await asyncio.shield(sw.outcome)
+        except SwitchCancelledError as err:
+            self.uploads["accepted"] -= 1
+            return self._refuse(ack | {"accepted": False}, "agents", [f"{source}:0: agents: {err}"])
+        return ack | {"effective_at_s": at - self.svc.t_first, "switch_id": sw.msg.switch_id}
 
 
 class AgentSupervisor:
@@ -154,6 +211,16 @@ class AgentSupervisor:
         self._tlog: TlogWriter | None = None
         self._connected = asyncio.Event()
         self._publish = asyncio.Event()
+        self._client: aiomqtt.Client | None = None
+        self.switching: _Switch | None = None
+        """The switch in progress (published, not yet applied or cancelled)."""
+        self._switch_wake = asyncio.Event()
+        self.switch_log: list[dict] = []
+        """Every switch requested: its id, mission, outcome and the windows used."""
+        self.t_first: float | None = None
+        """Supervisor clock time of the first mission's time 0 (flight time 0)."""
+        self._prev_tag: int | None = None
+        """The mission tag flown before the last switch (states still in flight carry it)."""
         if scenario is not None:
             self._set_mission(scenario, read_source(scenario.source) if text is None else text)
 
@@ -179,25 +246,205 @@ class AgentSupervisor:
         return self._sc
 
     def switch_mission(self, sc: Scenario, text: str | None = None) -> float | None:
-        """An accepted upload (:class:`gcs.service.intake.MissionIntake`): before the
-        mission is published it replaces the one to fly; in flight only the same mission
-        is taken (the agents fly the file they were started with).
+        """An accepted upload (:class:`gcs.service.intake.MissionIntake`, which validated
+        it against the flight): before the mission is published it replaces the one to
+        fly; in flight the same mission changes nothing, another is published as a switch
+        (:meth:`request_switch`). Returns the flight time at which it takes effect.
 
         Raises:
-            ConfigError: another mission while the agents fly one.
+            ConfigError: it does not fit the flight, or a switch is in progress.
         """
         text = read_source(sc.source) if text is None else text
         if self.flown is None:
             self._set_mission(sc, text)
             log.info("mission %s to fly: waiting for its agents", sc.name)
             return None
-        if body_sha256(text) != self.flown.sha256:
+        if body_sha256(text) == self.flown.sha256:
+            return self.flight_time()
+        sw = self.request_switch(sc, text)
+        assert self.t_first is not None
+        return sw.at - self.t_first
+
+    def switch_windows(self) -> tuple[float, float]:
+        """(ack window, lead) in seconds: the agents have ``ack window`` to acknowledge
+        and as long again to hear a cancel; the switch is ``lead`` ahead (both windows and
+        two control steps). The window is ``switch_delay_factor`` times the largest mean
+        one-way delay measured from the agents' state stamps, at least
+        ``switch_min_window``."""
+        means = [v.delay.total / v.delay.count for v in self.by_id.values() if v.delay.count]
+        one_way = max([0.0, *means])
+        window = max(self.opt.switch_min_window, self.opt.switch_delay_factor * one_way)
+        assert self._sc is not None
+        return window, 2 * window + 2 * self._sc.dt
+
+    def request_switch(self, sc: Scenario, text: str) -> _Switch:
+        """Publish a switch of the agents to ``sc`` (the supervisor's broker task sends
+        it); its ``outcome`` resolves once every agent acknowledged (the switch time, in
+        flight time) or with :class:`SwitchCancelledError` (cancelled for all).
+
+        Raises:
+            ConfigError: another fleet or Δt (:func:`gcs.service.switching.check_fits`),
+                other in-neighbours, a switch already in progress, the mission not flying.
+        """
+        flying = self._sc
+        tau = self.mission_time()
+        if flying is None or self.flown is None or tau is None:
+            raise ConfigError("the agents do not fly yet: a switch needs mission time 0 passed")
+        if self.switching is not None:
             raise ConfigError(
-                f"the agents fly {self.flown.name} (since mission time 0 at "
-                f"{self.flown.t0_unix:.3f}): agents cannot switch missions in flight; stop "
-                "them and this supervisor, then start them with the new mission"
+                f"switch {self.switching.msg.switch_id} to {self.switching.scenario.name} is in "
+                "progress: upload again once it is applied or cancelled"
             )
-        return self.flight_time()
+        check_fits(flying, sc)
+        check_same_neighbours(flying, sc)
+        window, lead = self.switch_windows()
+        dt = flying.dt
+        apply_at = math.ceil((tau + lead) / dt - 1e-9) * dt
+        msg = SwitchMessage(
+            f"{random.randrange(1 << 48):012x}", sc.name, text, self.flown.sha256, apply_at
+        )
+        now = self.clock.now()
+        assert self.t0 is not None
+        sw = _Switch(msg, sc, text, now + window, self.t0 + apply_at, window)
+        sw.outcome = asyncio.get_running_loop().create_future()
+        self.switching = sw
+        self.switch_log.append(
+            {
+                "switch_id": msg.switch_id,
+                "mission": sc.name,
+                "requested_at_s": tau,
+                "apply_at_s": apply_at,
+                "ack_window_s": window,
+                "lead_s": apply_at - tau,
+                "outcome": "pending",
+            }
+        )
+        self._switch_wake.set()
+        log.info(
+            "switch %s to %s: at mission time %.2f s (in %.2f s), acks within %.2f s",
+            msg.switch_id,
+            sc.name,
+            apply_at,
+            apply_at - tau,
+            window,
+        )
+        return sw
+
+    def _switch_ack(self, vid: int, data: bytes) -> str | None:
+        sw = self.switching
+        try:
+            ack = decode_ack(bytes(data))
+        except MissionRefusedError as err:
+            return self._refuse("switch_ack", vid, str(err))
+        if ack["vehicle"] != vid:
+            return self._refuse("switch_ack", vid, f"the ack says vehicle {ack['vehicle']}")
+        if sw is None or ack["switch_id"] != sw.msg.switch_id:
+            return "stale"  # a late ack of a switch already decided
+        if vid not in self.by_id:
+            return self._refuse("switch_ack", vid, "not a vehicle of the mission")
+        sw.acks[vid] = ack
+        self._switch_wake.set()
+        return None
+
+    async def _switcher(self) -> None:
+        """Each switch requested: published, its acks awaited until ``ack_by``; all ok:
+        applied at its time; else a cancel published and the outcome an error."""
+        while True:
+            while self.switching is None or self.switching.outcome is None:
+                self._switch_wake.clear()
+                await self._switch_wake.wait()
+            sw = self.switching
+            error = await self._gather_acks(sw)
+            entry = next(e for e in self.switch_log if e["switch_id"] == sw.msg.switch_id)
+            entry["acks"] = {str(k): v["ok"] for k, v in sw.acks.items()}
+            if error is not None:
+                entry["outcome"] = "cancelled"
+                entry["error"] = error
+                await self._send(CancelMessage(sw.msg.switch_id).encode())
+                log.error("switch %s cancelled for every agent: %s", sw.msg.switch_id, error)
+                self.switching = None
+                if sw.outcome is not None and not sw.outcome.done():
+                    sw.outcome.set_exception(SwitchCancelledError(error))
+                continue
+            if sw.outcome is not None and not sw.outcome.done():
+                sw.outcome.set_result(sw.at)
+            await self.clock.sleep_until(sw.at)
+            self._apply_switch(sw)
+            entry["outcome"] = "applied"
+
+    async def _send(self, data: bytes) -> bool:
+        client = self._client
+        if client is None:
+            return False
+        try:
+            async with asyncio.timeout(2.0):
+                await client.publish(switch_topic(self.fleet), data, qos=1)
+        except (aiomqtt.MqttError, OSError, TimeoutError) as err:
+            log.warning("switch message not published: %s", err)
+            return False
+        return True
+
+    async def _gather_acks(self, sw: _Switch) -> str | None:
+        """None once every agent acknowledged ``sw`` by ``ack_by``, else why not."""
+        assert self._sc is not None
+        ids = self._sc.vehicle_ids
+        if not await self._send(sw.msg.encode()):
+            return "the broker is not connected: the switch was not published"
+        while True:
+            bad = {v: a["error"] for v, a in sw.acks.items() if not a["ok"]}
+            if bad:
+                return "; ".join(f"agent {v} refused it: {e}" for v, e in sorted(bad.items()))
+            missing = [v for v in ids if v not in sw.acks]
+            if not missing:
+                return None
+            left = sw.ack_by - self.clock.now()
+            if left <= 0:
+                return (
+                    f"agents {missing} did not acknowledge switch {sw.msg.switch_id} within "
+                    f"{sw.window:.2f} s: cancelled for every agent, the fleet flies "
+                    f"{self._sc.name} on"
+                )
+            self._switch_wake.clear()
+            await self._wake_or(sw.ack_by)
+
+    async def _wake_or(self, t: float) -> None:
+        """Until the switch is woken (an ack) or the supervisor's clock reads ``t``."""
+        waiter = asyncio.ensure_future(self._switch_wake.wait())
+        sleeper = asyncio.ensure_future(self.clock.sleep_until(t))
+        try:
+            await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            await end_tasks([waiter, sleeper])
+
+    def _apply_switch(self, sw: _Switch) -> None:
+        """At the switch time: the record goes on with the new mission (mission time 0
+        there, the leader as every agent switches it), and the retained mission message
+        says so (an agent reconnecting hears the mission in force)."""
+        assert self.flown is not None and self.t_first is not None and self._sc is not None
+        old = self._sc
+        ref = switched_reference(self._ref.reference, sw.msg.apply_at_s, sw.scenario)
+        self._sc = sw.scenario
+        self._text = sw.text
+        self._ref = _Flown(ref, sw.scenario.mode)
+        self._prev_tag = self.flown.tag
+        self.rec.viol.limits = sw.scenario.limits
+        self.rec.switches.append({"t": sw.at - self.t_first, "mission": sw.scenario.name})
+        self.rec.events.append(
+            {"t": sw.at - self.t_first, "event": "mission", "mission": sw.scenario.name}
+        )
+        self.flown = MissionMessage(
+            sw.scenario.name, sw.text, self.flown.t0_unix + sw.msg.apply_at_s
+        )
+        self.t0 = sw.at
+        self.switching = None
+        self._publish.set()
+        self._changed.set()
+        log.info(
+            "the agents fly %s from mission time %.2f s of %s on",
+            sw.scenario.name,
+            sw.msg.apply_at_s,
+            old.name,
+        )
 
     def mission_time(self) -> float | None:
         if self.t0 is None or self.clock.now() < self.t0:
@@ -205,7 +452,9 @@ class AgentSupervisor:
         return self.clock.now() - self.t0
 
     def flight_time(self) -> float | None:
-        return self.mission_time()
+        if self.t_first is None or self.clock.now() < self.t_first:
+            return None
+        return self.clock.now() - self.t_first
 
     def when(self) -> str:
         tau = self.mission_time()
@@ -235,11 +484,13 @@ class AgentSupervisor:
         if (
             len(parts) != 5
             or parts[:3] != ["formation", self.fleet, "agents"]
-            or parts[4] not in ("state", "status")
+            or parts[4] not in ("state", "status", "switch_ack")
         ):
             return self._refuse("topic", vid, f"not an agent's topic: {topic!r}")
         if parts[4] == "status":
             return self._status(vid, data)
+        if parts[4] == "switch_ack":
+            return self._switch_ack(vid, data)
         return self._state(vid, data, now)
 
     def _state(self, vid: int, data: bytes, now: float) -> str | None:
@@ -250,7 +501,7 @@ class AgentSupervisor:
             msg = decode(bytes(data))
             if msg.vehicle != vid:
                 raise PayloadError("vehicle", f"payload says vehicle {msg.vehicle}")
-            if self.flown is not None and msg.mission != self.flown.tag:
+            if self.flown is not None and msg.mission not in (self.flown.tag, self._prev_tag):
                 raise PayloadError("mission", f"mission tag {msg.mission:08x}")
         except PayloadError as err:
             return self._refuse(err.kind, vid, str(err))
@@ -392,7 +643,9 @@ class AgentSupervisor:
                     await client.subscribe(f"formation/{s.fleet}/agents/+/state", qos=0)
                     await client.subscribe(f"formation/{s.fleet}/agents/+/status", qos=1)
                     await client.subscribe(agents_mission_topic(s.fleet), qos=1)
+                    await client.subscribe(f"formation/{s.fleet}/agents/+/switch_ack", qos=1)
                     backoff = 0.5
+                    self._client = client
                     self._connected.set()
                     log.info("supervising fleet %s on %s:%d", s.fleet, s.host, s.port)
                     async with asyncio.TaskGroup() as tg:
@@ -403,6 +656,7 @@ class AgentSupervisor:
                         raise aiomqtt.MqttError("the message stream ended")
             except* (aiomqtt.MqttError, OSError) as group:
                 log.warning("broker lost (%s)", group.exceptions[0])
+            self._client = None
             self._connected.clear()
             await asyncio.sleep(backoff * (0.5 + random.random()))
             backoff = min(2 * backoff, 5.0)
@@ -456,7 +710,7 @@ class AgentSupervisor:
         msg = self.start_message(sc)
         t0 = msg.t0_unix
         self.flown = msg
-        self.t0 = self.timebase.to_local(t0)
+        self.t0 = self.t_first = self.timebase.to_local(t0)
         self._publish.set()
         log.info(
             "published %s to the agents: mission time 0 at %.3f (in %.1f s)",
@@ -486,18 +740,18 @@ class AgentSupervisor:
         mission's duration is flown."""
         while self.t0 is None:
             await self.clock.sleep(0.05)
-        sc = self._sc
-        assert sc is not None
+        assert self._sc is not None and self.t_first is not None
         await self.clock.sleep_until(self.t0)
         self.rec.start_flight()
-        duration = sc.duration if self.opt.duration is None else self.opt.duration
         t = self.t0
         while True:
             t += self.opt.metrics_every
             await self.clock.sleep_until(t)
-            self.rec.metrics(self.tracks, sc, self._ref, self.t0, 0.0, self.t0)
-            self.rec.ticks = round((self.clock.now() - self.t0) / sc.dt)
-            if self.clock.now() - self.t0 > duration + 1e-9:
+            sc = self._sc  # a switch in flight changes it (and t0: its mission time 0)
+            duration = sc.duration if self.opt.duration is None else self.opt.duration
+            self.rec.metrics(self.tracks, sc, self._ref, self.t0, 0.0, self.t_first)
+            self.rec.ticks = round((self.clock.now() - self.t_first) / sc.dt)
+            if self.switching is None and self.clock.now() - self.t0 > duration + 1e-9:
                 log.info("mission time %.1f s supervised", self.clock.now() - self.t0)
                 return
 
@@ -519,10 +773,14 @@ class AgentSupervisor:
         try:
             async with asyncio.TaskGroup() as tg:
                 self.mqtt = MqttBridge(self.opt.mqtt, self)
+                intake = AgentsIntake.from_settings(self, self.opt.mqtt, via="MQTT")
+                self.mqtt.intake, self.mqtt.uploads = intake, intake.uploads
+                self.mqtt.validator = intake.validator
                 background = [
                     tg.create_task(self.mqtt.run(), name="mqtt"),
                     tg.create_task(self._broker(), name="agents-broker"),
                     tg.create_task(self._start(), name="start"),
+                    tg.create_task(self._switcher(), name="switcher"),
                     tg.create_task(self._uploads_ready(), name="uploads-ready"),
                     *(tg.create_task(f(self), name=name) for name, f in self.opt.companions),
                 ]
@@ -562,5 +820,6 @@ class AgentSupervisor:
             "achieved_speed": self.rec.achieved_speed(),
             "requested_speed": self.opt.requested_speed,
             "uploads": {} if self.mqtt is None else dict(self.mqtt.uploads),
+            "switches": list(self.switch_log),
         }
         return self.rec.result(sc, sc.mode, "tangential", extra)

@@ -1,0 +1,186 @@
+"""An agent's side of the in-flight mission switch, without sockets: what it acknowledges
+and what it refuses (forged, altered, unsigned, from another mission, not compiling, not
+fitting the flight), a cancel, and the switch itself at the mission time every agent
+shares, on the service's retarget (mission time, leader and law continuous)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+import pytest
+from network_helpers import MISSIONS
+
+from gcs.agent.agent import AgentOptions, FormationAgent
+from gcs.agent.mission_msg import (
+    CancelMessage,
+    MissionMessage,
+    SwitchMessage,
+    body_sha256,
+    body_tag,
+)
+from gcs.mission import load_mission_text
+from gcs.service.mqtt import MqttSettings
+from gcs.service.signed import sign_upload
+
+TEXT = (MISSIONS / "paper-section4.yaml").read_text()
+OTHER = (MISSIONS / "paper-reconfigure.yaml").read_text()
+WIRE = 1.7e9
+
+
+class Manual:
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+
+def _agent(keys=()):
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Manual(50.0)
+    opt = AgentOptions(
+        vehicle=4, mqtt=MqttSettings.from_url("mqtt://127.0.0.1", "f1"), mission_keys=keys
+    )
+    agent = FormationAgent(
+        sc, opt, clock, lambda: clock.now() + WIRE, tag=body_tag(TEXT), text=TEXT
+    )  # as gcs agent makes it
+    agent.start_local = 40.0  # mission time 0 at clock 40 s
+    return sc, clock, agent
+
+
+def _answer(agent, data: bytes):
+    ack = asyncio.run(agent.switch_message(data))
+    return None if ack is None else json.loads(ack)
+
+
+def _switch(text=OTHER, at=20.0, sid="s1", frm=None):
+    return SwitchMessage(sid, "new", text, body_sha256(TEXT) if frm is None else frm, at)
+
+
+def test_an_agent_acknowledges_a_good_switch_and_a_cancel_withdraws_it():
+    _, _, agent = _agent()
+    try:
+        ack = _answer(agent, _switch().encode())
+        assert ack == {"switch_id": "s1", "vehicle": 4, "ok": True, "error": None}
+        assert agent.pending is not None and agent.status()["switch_pending"] == "s1"
+        assert _answer(agent, CancelMessage("other").encode()) is None
+        assert agent.pending is not None  # not its switch
+        assert _answer(agent, CancelMessage("s1").encode()) is None
+        assert agent.pending is None and agent.switches_cancelled == 1
+        assert not agent.switch_due(1e6)  # nothing left to apply
+    finally:
+        agent.links.close()
+
+
+@pytest.mark.parametrize(
+    ("message", "kind"),
+    [
+        (_switch(frm="0" * 64), "other_mission"),
+        (_switch(text=OTHER.replace("duration: 200", "duration: -5")), "invalid"),
+        (
+            _switch(text=OTHER.replace("edges: [[2, 1, tau2]", "edges: [[3, 4, tau3]", 1)),
+            "fleet",
+        ),
+    ],
+)
+def test_an_agent_refuses_a_switch_it_cannot_fly_and_says_why(message, kind):
+    _, _, agent = _agent()
+    try:
+        assert message.text != TEXT
+        ack = _answer(agent, message.encode())
+        assert ack["ok"] is False and ack["error"].startswith(kind), ack
+        assert agent.pending is None
+    finally:
+        agent.links.close()
+
+
+def test_a_forged_or_altered_switch_on_the_broker_is_refused():
+    _, _, agent = _agent()
+    try:
+        d = json.loads(_switch().encode())
+        forged = json.dumps({**d, "text": d["text"] + "# one more line\n"}).encode()
+        assert _answer(agent, forged) is None  # not answerable: its hashes are not of it
+        assert agent.status()["mission_refused"] == {"hash": 1}
+        assert _answer(agent, b"\xff\xfe") is None
+        assert agent.pending is None
+    finally:
+        agent.links.close()
+
+
+def test_an_agent_with_operator_keys_takes_only_signed_switches():
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    key = Ed25519PrivateKey.generate()
+    raw = key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    _, _, agent = _agent((raw,))
+    try:
+        ack = _answer(agent, _switch().encode())
+        assert ack["ok"] is False and ack["error"].startswith("unsigned")
+        signed = sign_upload(OTHER.encode(), key).decode()
+        tampered = signed.replace("duration: 200", "duration: 199")
+        ack = _answer(agent, _switch(text=tampered, sid="s2").encode())
+        assert ack["ok"] is False and ack["error"].startswith("bad_signature")
+        ack = _answer(agent, _switch(text=signed, sid="s3").encode())
+        assert ack["ok"] is True and agent.pending.msg.switch_id == "s3"
+    finally:
+        agent.links.close()
+
+
+def test_an_agent_refuses_a_switch_whose_time_has_passed():
+    _, _clock, agent = _agent()
+    try:
+        agent.tick.t0, agent.tick.tau0 = 40.0, 0.0  # flying, mission time 10 s
+        ack = _answer(agent, _switch(at=9.0).encode())
+        assert ack["ok"] is False and ack["error"].startswith("late")
+    finally:
+        agent.links.close()
+
+
+def _fly(agent, sc, t):
+    """Samples of the agent's own vehicle and its in-neighbours up to step time ``t``, then
+    the takeover there (what the control loop does once the vehicle is in OFFBOARD)."""
+    x = agent.local.scenario.initial_state
+    for k in range(5):
+        for i in range(agent.m):
+            s = x[i].copy()
+            s[:3] += s[3:] * (k - 4) * sc.dt
+            agent.tracks.add(i, t + (k - 4) * sc.dt, s)
+    agent.tick.take_over(t, t - agent.start_local)
+
+
+def test_the_switch_is_applied_at_its_mission_time_on_the_services_retarget():
+    sc, _, agent = _agent()
+    try:
+        old_ref = agent.tick.reference
+        _fly(agent, sc, 45.0)
+        alive = np.ones(agent.m, dtype=bool)
+        assert np.isfinite(agent.tick.step(45.01, alive)).all()
+        assert _answer(agent, _switch(at=20.0).encode())["ok"]
+        assert not agent.switch_due(59.995)  # mission time 19.995: not yet
+        assert agent.tick.scenario.name == sc.name
+        t = 60.004  # this agent's first tick at or after mission time 20 (its own grid)
+        assert agent.switch_due(t)
+        # the new mission's time is 0 at the switch time every agent shares
+        assert agent.tick.mission_time(t) == pytest.approx(0.004)
+        assert agent.start_local == pytest.approx(60.0)
+        assert agent.tick.scenario.duration == 200.0 and agent.fleet_scenario.name != sc.name
+        # the leader does not jump: the new one starts where the old one is then
+        new0 = agent.tick.reference.leader(np.array([0.0]))[0, :2]
+        np.testing.assert_allclose(new0, old_ref.leader(np.array([20.0]))[0, :2], atol=1e-9)
+        # the payloads carry the new tag, neighbours still on the old one are heard
+        assert agent.tag == body_tag(OTHER)
+        assert set(agent.table.tags) == {body_tag(TEXT), body_tag(OTHER)}
+        assert agent.status()["switches"] == [
+            {"t": pytest.approx(20.004), "mission": agent.fleet_scenario.name, "switch_id": "s1"}
+        ]
+        # the law flies on from there
+        assert np.isfinite(agent.tick.step(t + sc.dt, alive)).all()
+        # the retained mission message of the new mission (the supervisor's, after the
+        # switch) is the agent's own now
+        agent._mission_message(MissionMessage("new", OTHER, WIRE + 60.0).encode())
+        assert agent.status()["mission_error"] is None
+    finally:
+        agent.links.close()

@@ -1,0 +1,272 @@
+"""The in-flight mission switch of the supervisor of agents, without a broker: the switch
+and cancel messages, the ack window from measured delays, every agent acknowledging (the
+switch applied at its mission time), one silent or refusing agent (cancelled for all, the
+uploader told why), and uploads through the service's intake (a bad one refused with its
+file, line and key path, the flight not disturbed)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+import pytest
+from network_helpers import MISSIONS
+
+from fcbase.errors import ConfigError
+from gcs.agent.mission_msg import (
+    CancelMessage,
+    MissionMessage,
+    MissionRefusedError,
+    SwitchMessage,
+    body_sha256,
+    decode_switch,
+    encode_ack,
+)
+from gcs.agent.payload import AgentState, encode
+from gcs.agent.supervisor import AgentsIntake, AgentSupervisor, SupervisorOptions
+from gcs.mission import load_mission_text
+from gcs.service.mqtt import MqttSettings
+
+TEXT = (MISSIONS / "paper-section4.yaml").read_text()
+OTHER = (MISSIONS / "paper-reconfigure.yaml").read_text()
+WIRE = 1.7e9
+
+
+class Virtual:
+    """A clock the test moves; its sleeps end once it reads their time."""
+
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+    def set(self, t: float) -> None:
+        self.t = t
+
+    async def sleep_until(self, t: float) -> None:
+        while self.t < t:  # noqa: ASYNC110 (the test moves it: polled)
+            await asyncio.sleep(0.001)
+
+    async def sleep(self, d: float) -> None:
+        await self.sleep_until(self.t + d)
+
+
+def _flying(tmp_path=None):
+    """A supervisor whose agents fly paper-section4 since mission time 0 at clock 100 s,
+    now at mission time 10 s; what it would publish is kept in ``sent``."""
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Virtual(100.0)
+    opt = SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f1"), run_dir=tmp_path)
+    sup = AgentSupervisor(sc, opt, clock, lambda: clock.now() + WIRE, text=TEXT)
+    sup.flown = MissionMessage(sc.name, TEXT, sup.timebase.to_wire(100.0))
+    sup.t0 = sup.t_first = 100.0
+    clock.set(110.0)
+    sent: list[bytes] = []
+
+    async def send(data: bytes) -> bool:
+        sent.append(data)
+        return True
+
+    sup._send = send
+    return sc, clock, sup, sent
+
+
+def _ack(sup, vid, switch_id, error=None):
+    topic = f"formation/f1/agents/{vid}/switch_ack"
+    return sup.receive(topic, encode_ack(switch_id, vid, error), sup.clock.now())
+
+
+async def _until(cond, what: str, limit: float = 10.0) -> None:
+    async with asyncio.timeout(limit):
+        while not cond():  # noqa: ASYNC110 (a condition of the code under test: polled)
+            await asyncio.sleep(0.002)
+
+
+def test_switch_and_cancel_messages_round_trip():
+    msg = SwitchMessage("abc", "paper-reconfigure", OTHER, body_sha256(TEXT), 12.5)
+    assert decode_switch(msg.encode()) == msg
+    assert decode_switch(CancelMessage("abc").encode()) == CancelMessage("abc")
+
+
+@pytest.mark.parametrize(
+    ("edit", "kind"),
+    [
+        (lambda d: b"[1, 2]", "malformed"),
+        (lambda d: json.dumps({**d, "kind": "apply"}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "extra": 1}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "apply_at_s": "soon"}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "apply_at_s": -1.0}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "version": 2}).encode(), "malformed"),
+        (lambda d: json.dumps({"version": 1, "kind": "cancel"}).encode(), "malformed"),
+        # a message altered on the way, or forged without recomputing the hashes
+        (lambda d: json.dumps({**d, "text": d["text"] + "# x\n"}).encode(), "hash"),
+        (lambda d: json.dumps({**d, "mission_tag": "00000000"}).encode(), "hash"),
+    ],
+)
+def test_a_bad_switch_message_is_refused_with_its_kind(edit, kind):
+    d = json.loads(SwitchMessage("abc", "m", OTHER, body_sha256(TEXT), 12.5).encode())
+    with pytest.raises(MissionRefusedError) as err:
+        decode_switch(edit(d))
+    assert err.value.kind == kind
+
+
+def test_the_windows_follow_the_delays_measured_from_the_agents_states():
+    sc, _clock, sup, _ = _flying()
+    window, lead = sup.switch_windows()
+    assert window == sup.opt.switch_min_window  # nothing measured: the floor
+    assert lead == pytest.approx(2 * window + 2 * sc.dt)
+    for d in (0.1, 0.3):  # mean 0.2 s one way
+        sup.by_id[3].delay.add(d)
+    sup.by_id[5].delay.add(0.05)
+    window, lead = sup.switch_windows()
+    assert window == pytest.approx(sup.opt.switch_delay_factor * 0.2)
+    assert lead == pytest.approx(2 * window + 2 * sc.dt)
+
+
+def test_every_agent_acknowledges_and_the_record_switches_at_the_mission_time():
+    async def main():
+        sc, clock, sup, sent = _flying()
+        other = load_mission_text(OTHER, "other.yaml")
+        task = asyncio.create_task(sup._switcher())
+        try:
+            at_flight = sup.switch_mission(other, OTHER)
+            sw = sup.switching
+            _window, lead = sup.switch_windows()
+            # on the old mission's step grid, at least the lead ahead
+            assert sw.msg.apply_at_s >= 10.0 + lead - 1e-9
+            assert sw.msg.apply_at_s / sc.dt == pytest.approx(round(sw.msg.apply_at_s / sc.dt))
+            assert at_flight == pytest.approx(sw.msg.apply_at_s)
+            with pytest.raises(ConfigError, match="in progress"):
+                sup.switch_mission(other, OTHER)  # one switch at a time
+            await _until(lambda: sent, "the switch published")
+            got = decode_switch(sent[0])
+            assert got == sw.msg and got.from_sha256 == body_sha256(TEXT)
+            for vid in sc.vehicle_ids:
+                assert _ack(sup, vid, got.switch_id) is None
+            assert await sw.outcome == pytest.approx(100.0 + got.apply_at_s)
+            assert sup.scenario is sc  # not before its time
+            clock.set(100.0 + got.apply_at_s)
+            await _until(lambda: sup.scenario is other, "the switch applied")
+            assert sup.mission_time() == pytest.approx(0.0)
+            assert sup.flight_time() == pytest.approx(got.apply_at_s)
+            assert sup.flown.t0_unix == pytest.approx(WIRE + 100.0 + got.apply_at_s)
+            assert sup.flown.sha256 == body_sha256(OTHER)
+            assert sup.rec.switches == [{"t": pytest.approx(got.apply_at_s), "mission": other.name}]
+            assert sup.switch_log[-1]["outcome"] == "applied"
+            assert len(sent) == 1  # no cancel
+            # states of both missions' tags are taken around the switch
+            x = np.array(other.initial_state[0])
+            for k, tag in enumerate((body_tag_of(TEXT), body_tag_of(OTHER))):
+                t = clock.now() + 0.01 * (k + 1)
+                state = encode(AgentState(1, tag, k, WIRE + t - 0.005, x))
+                assert sup.receive("formation/f1/agents/1/state", state, t) is None
+        finally:
+            task.cancel()
+
+    asyncio.run(main())
+
+
+def body_tag_of(text: str) -> int:
+    return MissionMessage("x", text, 0.0).tag
+
+
+@pytest.mark.parametrize("refuse", [False, True])
+def test_one_agent_silent_or_refusing_cancels_the_switch_for_all(refuse):
+    async def main():
+        sc, clock, sup, sent = _flying()
+        other = load_mission_text(OTHER, "other.yaml")
+        task = asyncio.create_task(sup._switcher())
+        try:
+            sup.switch_mission(other, OTHER)
+            sw = sup.switching
+            await _until(lambda: sent, "the switch published")
+            for vid in sc.vehicle_ids[:-1]:
+                _ack(sup, vid, sw.msg.switch_id)
+            assert _ack(sup, 2, "not-this-one") == "stale"
+            if refuse:
+                _ack(sup, 6, sw.msg.switch_id, "bad_signature: not signed by an operator key")
+            else:
+                await asyncio.sleep(0.05)
+                assert not sw.outcome.done()  # waits the window out
+                clock.set(sw.ack_by + 1e-6)
+            with pytest.raises(ConfigError) as err:
+                await sw.outcome
+            if refuse:
+                assert "agent 6 refused it: bad_signature" in str(err.value)
+            else:
+                assert "agents [6] did not acknowledge" in str(err.value)
+                assert "cancelled for every agent" in str(err.value)
+            await _until(lambda: len(sent) == 2, "the cancel published")
+            assert decode_switch(sent[1]) == CancelMessage(sw.msg.switch_id)
+            assert sup.switching is None and sup.switch_log[-1]["outcome"] == "cancelled"
+            clock.set(100.0 + sw.msg.apply_at_s + 1.0)
+            await asyncio.sleep(0.05)
+            assert sup.scenario is sc and sup.flown.sha256 == body_sha256(TEXT)
+            assert sup.mission_time() == pytest.approx(sw.msg.apply_at_s + 1.0)
+            sup.switch_mission(other, OTHER)  # and the next upload may try again
+            assert sup.switching is not None
+        finally:
+            task.cancel()
+
+    asyncio.run(main())
+
+
+def test_a_switch_that_does_not_fit_the_agents_is_refused_before_anything_is_published():
+    _sc, _clock, sup, sent = _flying()
+    # vehicle 1 would hear 3 instead of 2: its agent is not subscribed to 3
+    moved = TEXT.replace("edges: [[2, 1, tau2]", "edges: [[3, 1, tau2]")
+    assert moved != TEXT
+    with pytest.raises(ConfigError, match="in-neighbours"):
+        sup.switch_mission(load_mission_text(moved, "moved.yaml"), moved)
+    assert sup.switching is None and not sent
+
+
+@pytest.mark.timeout(60)
+def test_uploads_through_the_intake_wait_for_the_agents_and_bad_ones_change_nothing():
+    async def main():
+        sc, clock, sup, sent = _flying()
+        intake = AgentsIntake(sup, max_upload_bytes=1 << 18, upload_timeout=20.0)
+        await asyncio.to_thread(intake.start)
+        task = asyncio.create_task(sup._switcher())
+        try:
+            # a bad upload: refused with its file, line and key path; nothing published
+            bad = OTHER.replace("duration: 200", "duration: -5")
+            assert bad != OTHER
+            ack = await intake.handle(bad.encode(), "formation/f1/mission/upload")
+            assert not ack["accepted"] and ack["reason"] == "invalid"
+            assert any(
+                e.startswith("formation/f1/mission/upload:") and "duration" in e
+                for e in ack["errors"]
+            ), ack["errors"]
+            assert not sent and sup.switching is None and sup.scenario is sc
+
+            # a good one: the ack waits for the agents; one silent agent refuses it
+            pending = asyncio.create_task(intake.handle(OTHER.encode(), "upload.yaml"))
+            await _until(lambda: sent, "the switch published", 30.0)
+            sw = sup.switching
+            for vid in sc.vehicle_ids[1:]:
+                _ack(sup, vid, sw.msg.switch_id)
+            clock.set(sw.ack_by + 1e-6)
+            ack = await pending
+            assert not ack["accepted"] and ack["reason"] == "agents"
+            assert "agents [1] did not acknowledge" in ack["errors"][0]
+            assert ack["errors"][0].startswith("upload.yaml:0: agents:")
+            assert intake.uploads["agents"] == 1 and intake.uploads["accepted"] == 0
+
+            # again, every agent acknowledges: accepted, effective at the switch time
+            pending = asyncio.create_task(intake.handle(OTHER.encode(), "upload.yaml"))
+            await _until(lambda: len(sent) == 3, "the second switch published", 30.0)
+            sw = sup.switching
+            for vid in sc.vehicle_ids:
+                _ack(sup, vid, sw.msg.switch_id)
+            ack = await pending
+            assert ack["accepted"] and ack["switch_id"] == sw.msg.switch_id
+            assert ack["effective_at_s"] == pytest.approx(sw.msg.apply_at_s)
+            assert intake.uploads["accepted"] == 1
+        finally:
+            task.cancel()
+            intake.close()
+
+    asyncio.run(main())
