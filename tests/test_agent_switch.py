@@ -55,8 +55,9 @@ def _answer(agent, data: bytes):
     return None if ack is None else json.loads(ack)
 
 
-def _switch(text=OTHER, at=20.0, sid="s1", frm=None):
-    return SwitchMessage(sid, "new", text, body_sha256(TEXT) if frm is None else frm, at)
+def _switch(text=OTHER, at=20.0, sid="s1", frm=None, ack_by=None):
+    frm = body_sha256(TEXT) if frm is None else frm
+    return SwitchMessage(sid, "new", text, frm, at, at - 2.0 if ack_by is None else ack_by)
 
 
 def test_an_agent_acknowledges_a_good_switch_and_a_cancel_withdraws_it():
@@ -129,12 +130,14 @@ def test_an_agent_with_operator_keys_takes_only_signed_switches():
         agent.links.close()
 
 
-def test_an_agent_refuses_a_switch_whose_time_has_passed():
-    _, _clock, agent = _agent()
+@pytest.mark.parametrize(("at", "ack_by"), [(9.0, 8.0), (20.0, 9.9)])
+def test_an_agent_ready_after_the_ack_deadline_refuses_the_switch(at, ack_by):
+    _, _clock, agent = _agent()  # mission time 10 s
     try:
-        agent.tick.t0, agent.tick.tau0 = 40.0, 0.0  # flying, mission time 10 s
-        ack = _answer(agent, _switch(at=9.0).encode())
-        assert ack["ok"] is False and ack["error"].startswith("late")
+        ack = _answer(agent, _switch(at=at, ack_by=ack_by).encode())
+        assert ack["ok"] is False and ack["error"].startswith("late"), ack
+        assert agent.pending is None  # the supervisor cancels it: not taken
+        assert _answer(agent, _switch(at=20.0, ack_by=10.1, sid="s2").encode())["ok"]
     finally:
         agent.links.close()
 
@@ -182,5 +185,21 @@ def test_the_switch_is_applied_at_its_mission_time_on_the_services_retarget():
         # switch) is the agent's own now
         agent._mission_message(MissionMessage("new", OTHER, WIRE + 60.0).encode())
         assert agent.status()["mission_error"] is None
+    finally:
+        agent.links.close()
+
+
+def test_a_switch_cancelled_while_it_is_checked_is_not_applied():
+    _, _, agent = _agent()
+
+    async def main():
+        checking = asyncio.create_task(agent.switch_message(_switch(sid="s9").encode()))
+        await asyncio.sleep(0)  # the check has started (its parse runs in a thread)
+        assert await agent.switch_message(CancelMessage("s9").encode()) is None
+        return await checking
+
+    try:
+        assert asyncio.run(main()) is None  # no ack: the supervisor decided already
+        assert agent.pending is None
     finally:
         agent.links.close()

@@ -85,7 +85,7 @@ async def _until(cond, what: str, limit: float = 10.0) -> None:
 
 
 def test_switch_and_cancel_messages_round_trip():
-    msg = SwitchMessage("abc", "paper-reconfigure", OTHER, body_sha256(TEXT), 12.5)
+    msg = SwitchMessage("abc", "paper-reconfigure", OTHER, body_sha256(TEXT), 12.5, 11.0)
     assert decode_switch(msg.encode()) == msg
     assert decode_switch(CancelMessage("abc").encode()) == CancelMessage("abc")
 
@@ -98,6 +98,7 @@ def test_switch_and_cancel_messages_round_trip():
         (lambda d: json.dumps({**d, "extra": 1}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "apply_at_s": "soon"}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "apply_at_s": -1.0}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "ack_by_s": 13.0}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "version": 2}).encode(), "malformed"),
         (lambda d: json.dumps({"version": 1, "kind": "cancel"}).encode(), "malformed"),
         # a message altered on the way, or forged without recomputing the hashes
@@ -106,7 +107,7 @@ def test_switch_and_cancel_messages_round_trip():
     ],
 )
 def test_a_bad_switch_message_is_refused_with_its_kind(edit, kind):
-    d = json.loads(SwitchMessage("abc", "m", OTHER, body_sha256(TEXT), 12.5).encode())
+    d = json.loads(SwitchMessage("abc", "m", OTHER, body_sha256(TEXT), 12.5, 11.0).encode())
     with pytest.raises(MissionRefusedError) as err:
         decode_switch(edit(d))
     assert err.value.kind == kind
@@ -123,6 +124,9 @@ def test_the_windows_follow_the_delays_measured_from_the_agents_states():
     window, lead = sup.switch_windows()
     assert window == pytest.approx(sup.opt.switch_delay_factor * 0.2)
     assert lead == pytest.approx(2 * window + 2 * sc.dt)
+    # and the agents' compile of the text: as long as the upload's validation took here
+    window, _ = sup.switch_windows(0.1)
+    assert window == pytest.approx(sup.opt.switch_delay_factor * 0.2 + 0.1 * 4.0)
 
 
 def test_every_agent_acknowledges_and_the_record_switches_at_the_mission_time():
@@ -133,7 +137,7 @@ def test_every_agent_acknowledges_and_the_record_switches_at_the_mission_time():
         try:
             at_flight = sup.switch_mission(other, OTHER)
             sw = sup.switching
-            _window, lead = sup.switch_windows()
+            window, lead = sup.switch_windows()
             # on the old mission's step grid, at least the lead ahead
             assert sw.msg.apply_at_s >= 10.0 + lead - 1e-9
             assert sw.msg.apply_at_s / sc.dt == pytest.approx(round(sw.msg.apply_at_s / sc.dt))
@@ -143,6 +147,8 @@ def test_every_agent_acknowledges_and_the_record_switches_at_the_mission_time():
             await _until(lambda: sent, "the switch published")
             got = decode_switch(sent[0])
             assert got == sw.msg and got.from_sha256 == body_sha256(TEXT)
+            assert got.ack_by_s == pytest.approx(10.0 + window)  # the agents are told
+            assert sw.ack_by == pytest.approx(100.0 + got.ack_by_s)
             for vid in sc.vehicle_ids:
                 assert _ack(sup, vid, got.switch_id) is None
             assert await sw.outcome == pytest.approx(100.0 + got.apply_at_s)

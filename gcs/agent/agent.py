@@ -258,6 +258,9 @@ class FormationAgent:
         self.switches: list[dict] = []
         """Switches applied: the mission time of the old mission and the mission flown."""
         self.switches_cancelled = 0
+        self._cancelled: dict[str, None] = {}
+        """Ids of the switches cancelled (the newest 64)."""
+        self._answering: set[asyncio.Task] = set()
 
     # -- own vehicle ------------------------------------------------------------------
     def _on_sample(self, i: int, t: float, state: np.ndarray) -> None:
@@ -345,10 +348,10 @@ class FormationAgent:
                 self._mission_message(bytes(payload))
                 continue
             if topic == switch:
-                ack = await self.switch_message(bytes(payload))
-                if ack is not None:
-                    ack_topic = switch_ack_topic(self.opt.mqtt.fleet, self.opt.vehicle)
-                    await client.publish(ack_topic, ack, qos=1)
+                # parsed off the listener: the neighbours' states keep flowing meanwhile
+                task = asyncio.create_task(self._answer_switch(client, bytes(payload)))
+                self._answering.add(task)
+                task.add_done_callback(self._answering.discard)
                 continue
             now = self.clock.now()
             self.table.receive(topic, payload, now, self.timebase.to_wire(now))
@@ -391,6 +394,14 @@ class FormationAgent:
                 msg.t0_unix,
             )
 
+    async def _answer_switch(self, client: aiomqtt.Client, payload: bytes) -> None:
+        ack = await self.switch_message(payload)
+        if ack is not None:
+            topic = switch_ack_topic(self.opt.mqtt.fleet, self.opt.vehicle)
+            with contextlib.suppress(aiomqtt.MqttError, OSError, TimeoutError):
+                async with asyncio.timeout(2.0):
+                    await client.publish(topic, ack, qos=1)
+
     async def switch_message(self, payload: bytes) -> bytes | None:
         """A switch or cancel from the supervisor; the ack to publish (None: nothing to
         answer: a cancel, or a message too malformed to name its switch)."""
@@ -402,6 +413,9 @@ class FormationAgent:
             log.error("agent %d: refused a switch message (%s)", self.opt.vehicle, err)
             return None
         if isinstance(msg, CancelMessage):
+            self._cancelled[msg.switch_id] = None  # also one still being checked
+            while len(self._cancelled) > 64:
+                del self._cancelled[next(iter(self._cancelled))]
             p = self.pending
             if p is not None and p.msg.switch_id == msg.switch_id:
                 self.pending = None
@@ -418,9 +432,16 @@ class FormationAgent:
             pending = await asyncio.to_thread(self._prepare, msg)
         except MissionRefusedError as err:
             return encode_ack(msg.switch_id, self.opt.vehicle, f"{err.kind}: {err}")
-        tau = self.tick.mission_time(self.clock.now())
-        if tau is not None and tau >= msg.apply_at_s:
-            err = f"late: mission time {tau:.3f} s is past the switch's {msg.apply_at_s:.3f} s"
+        if msg.switch_id in self._cancelled:
+            return None  # cancelled while it was checked
+        start = self.start_local
+        tau = None if start is None else self.clock.now() - start
+        if tau is not None and tau > msg.ack_by_s:
+            # the supervisor has cancelled it, or will: taking it could split the fleet
+            err = (
+                f"late: ready at mission time {tau:.3f} s, after the ack deadline "
+                f"{msg.ack_by_s:.3f} s"
+            )
             log.error("agent %d: refused switch %s (%s)", self.opt.vehicle, msg.switch_id, err)
             return encode_ack(msg.switch_id, self.opt.vehicle, err)
         self.pending = pending

@@ -173,8 +173,9 @@ class MissionGate:
 # either a *switch* (the mission to fly from mission time ``apply_at_s`` of the mission
 # flown, ``from_sha256``, on) or a *cancel* of one; every agent answers a switch on
 # ``formation/<fleet>/agents/<id>/switch_ack`` (QoS 1) with ``{"switch_id", "vehicle",
-# "ok", "error"}``. An agent that acknowledged applies the switch at ``apply_at_s`` unless
-# a cancel of that ``switch_id`` reached it first (docs/agents.md, switching in flight).
+# "ok", "error"}`` if it is ready by ``ack_by_s`` (else it does not take it). An agent
+# that acknowledged applies the switch at ``apply_at_s`` unless a cancel of that
+# ``switch_id`` reached it first (docs/agents.md, switching in flight).
 
 SWITCH_FIELDS = {
     "version": int,
@@ -185,6 +186,7 @@ SWITCH_FIELDS = {
     "sha256": str,
     "from_sha256": str,
     "apply_at_s": float,
+    "ack_by_s": float,
     "text": str,
 }
 CANCEL_FIELDS = {"version": int, "kind": str, "switch_id": str}
@@ -201,13 +203,15 @@ def switch_ack_topic(fleet: str, vehicle: int | str) -> str:
 
 @dataclass(frozen=True)
 class SwitchMessage:
-    """Fly ``text`` from mission time ``apply_at_s`` of the mission ``from_sha256`` on."""
+    """Fly ``text`` from mission time ``apply_at_s`` of the mission ``from_sha256`` on;
+    taken only by an agent ready to acknowledge it by mission time ``ack_by_s``."""
 
     switch_id: str
     name: str
     text: str
     from_sha256: str
     apply_at_s: float
+    ack_by_s: float
 
     @property
     def sha256(self) -> str:
@@ -228,6 +232,7 @@ class SwitchMessage:
                 "sha256": self.sha256,
                 "from_sha256": self.from_sha256,
                 "apply_at_s": self.apply_at_s,
+                "ack_by_s": self.ack_by_s,
                 "text": self.text,
             },
             allow_nan=False,
@@ -276,10 +281,12 @@ def decode_switch(data: bytes) -> SwitchMessage | CancelMessage:
     if kind != "switch":
         raise MissionRefusedError("malformed", f"kind {kind!r:.40}: expected 'switch' or 'cancel'")
     d = _fields(d, SWITCH_FIELDS)
-    apply_at = float(d["apply_at_s"])
+    apply_at, ack_by = float(d["apply_at_s"]), float(d["ack_by_s"])
     if not math.isfinite(apply_at) or apply_at < 0:
         raise MissionRefusedError("malformed", f"apply_at_s {apply_at!r} is not a mission time")
-    msg = SwitchMessage(d["switch_id"], d["mission"], d["text"], d["from_sha256"], apply_at)
+    if not math.isfinite(ack_by) or ack_by > apply_at:
+        raise MissionRefusedError("malformed", f"ack_by_s {ack_by!r} is not before apply_at_s")
+    msg = SwitchMessage(d["switch_id"], d["mission"], d["text"], d["from_sha256"], apply_at, ack_by)
     if d["sha256"] != msg.sha256 or d["mission_tag"] != f"{msg.tag:08x}":
         raise MissionRefusedError("hash", "its sha256 or mission_tag is not of its text")
     return msg

@@ -103,12 +103,15 @@ class SupervisorOptions:
     companions: tuple = ()
     """(name, factory) pairs run as tasks beside it (the live view, :mod:`gcs.web`)."""
     requested_speed: float | None = None
-    switch_min_window: float = 0.5
+    switch_min_window: float = 1.0
     """Shortest time (s) the agents are given to acknowledge a switch, and again to hear
     a cancel, however fast the broker measured (docs/agents.md, switching in flight)."""
     switch_delay_factor: float = 8.0
-    """The windows are at least this many times the largest mean one-way delay measured
-    from an agent's state stamps to the supervisor (a round trip, 4 times over)."""
+    """The window holds this many times the largest mean one-way delay measured from an
+    agent's state stamps to the supervisor (a round trip, 4 times over) ..."""
+    switch_check_factor: float = 4.0
+    """... plus this many times the time the supervisor took to validate the upload (an
+    agent compiles the same text before it acknowledges)."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
@@ -160,7 +163,11 @@ class AgentsIntake(MissionIntake):
 
     async def handle(self, data, source, *, digest=None, size=None) -> dict:
         before = self.svc.switching
-        ack = await super().handle(data, source, digest=digest, size=size)
+        self.svc.upload_began = self.svc.clock.now()
+        try:
+            ack = await super().handle(data, source, digest=digest, size=size)
+        finally:
+            self.svc.upload_began = None
         sw = self.svc.switching
         if not ack["accepted"] or sw is None or sw is before or sw.outcome is None:
             return ack
@@ -219,6 +226,9 @@ class AgentSupervisor:
         """Every switch requested: its id, mission, outcome and the windows used."""
         self.t_first: float | None = None
         """Supervisor clock time of the first mission's time 0 (flight time 0)."""
+        self.upload_began: float | None = None
+        """When the upload being handled came to the intake (its validation time sizes
+        the ack window)."""
         self._prev_tag: int | None = None
         """The mission tag flown before the last switch (states still in flight carry it)."""
         if scenario is not None:
@@ -265,15 +275,19 @@ class AgentSupervisor:
         assert self.t_first is not None
         return sw.at - self.t_first
 
-    def switch_windows(self) -> tuple[float, float]:
+    def switch_windows(self, check: float = 0.0) -> tuple[float, float]:
         """(ack window, lead) in seconds: the agents have ``ack window`` to acknowledge
         and as long again to hear a cancel; the switch is ``lead`` ahead (both windows and
         two control steps). The window is ``switch_delay_factor`` times the largest mean
-        one-way delay measured from the agents' state stamps, at least
+        one-way delay measured from the agents' state stamps plus ``switch_check_factor``
+        times ``check`` (s, the upload's validation here), at least
         ``switch_min_window``."""
         means = [v.delay.total / v.delay.count for v in self.by_id.values() if v.delay.count]
         one_way = max([0.0, *means])
-        window = max(self.opt.switch_min_window, self.opt.switch_delay_factor * one_way)
+        window = max(
+            self.opt.switch_min_window,
+            self.opt.switch_delay_factor * one_way + self.opt.switch_check_factor * check,
+        )
         assert self._sc is not None
         return window, 2 * window + 2 * self._sc.dt
 
@@ -297,15 +311,22 @@ class AgentSupervisor:
             )
         check_fits(flying, sc)
         check_same_neighbours(flying, sc)
-        window, lead = self.switch_windows()
+        now = self.clock.now()
+        began = self.upload_began
+        check = 0.0 if began is None else max(0.0, now - began)
+        window, lead = self.switch_windows(check)
         dt = flying.dt
         apply_at = math.ceil((tau + lead) / dt - 1e-9) * dt
         msg = SwitchMessage(
-            f"{random.randrange(1 << 48):012x}", sc.name, text, self.flown.sha256, apply_at
+            f"{random.randrange(1 << 48):012x}",
+            sc.name,
+            text,
+            self.flown.sha256,
+            apply_at,
+            tau + window,
         )
-        now = self.clock.now()
         assert self.t0 is not None
-        sw = _Switch(msg, sc, text, now + window, self.t0 + apply_at, window)
+        sw = _Switch(msg, sc, text, self.t0 + msg.ack_by_s, self.t0 + apply_at, window)
         sw.outcome = asyncio.get_running_loop().create_future()
         self.switching = sw
         self.switch_log.append(
@@ -315,6 +336,7 @@ class AgentSupervisor:
                 "requested_at_s": tau,
                 "apply_at_s": apply_at,
                 "ack_window_s": window,
+                "validation_s": check,
                 "lead_s": apply_at - tau,
                 "outcome": "pending",
             }

@@ -1,0 +1,86 @@
+"""A mission switch in flight, end to end (slow): six simulated vehicles, six `gcs agent`
+processes and the supervisor through a private Mosquitto, the paper's mission at
+Δt = 0.05 s and half speed; at mission time ~2 s an operator uploads the reconfiguration
+mission (`gcs upload`'s client).
+
+What must hold on a loaded machine: the upload's ack comes back accepted only after every
+agent acknowledged, with the switch's flight time; every agent switched, once, at its
+first tick at or after that mission time, and flies the new mission's tag; the
+supervisor's record switched at the same time and stayed finite. The windows used and
+the delays they came from are printed (docs/agents.md, switching in flight)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+from agent_helpers import Processes, fleet_name, start_broker
+from network_helpers import MISSIONS, free_port_block
+
+from gcs.agent.demo import AgentsDemoOptions, fly_agents, with_dt
+from gcs.agent.mission_msg import body_tag
+from gcs.service.mqtt import MqttSettings
+from gcs.service.upload import upload
+
+DURATION = 6.0
+SPEED = 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_the_agents_switch_missions_in_flight_at_one_mission_time(tmp_path):
+    text, sc = with_dt((MISSIONS / "paper-section4.yaml").read_text(), 0.05)
+    new_text, new = with_dt((MISSIONS / "paper-reconfigure.yaml").read_text(), 0.05)
+    base = free_port_block(sc.n + 1)
+    port = base + sc.n
+    held = []
+    acks = []
+
+    async def flight():
+        async def operator():
+            # polled: the supervisor has no event for "mission time 2 s passed"
+            while not held or (held[0].mission_time() or 0.0) < 2.0:  # noqa: ASYNC110
+                await asyncio.sleep(0.1)
+            acks.append(await upload(new_text.encode(), settings=opt.mqtt, timeout=60.0))
+
+        task = asyncio.create_task(operator())
+        try:
+            return await fly_agents(sc, text, opt, held.append)
+        finally:
+            task.cancel()
+
+    with Processes(tmp_path) as procs:
+        start_broker(port, tmp_path, procs)
+        opt = AgentsDemoOptions(
+            mqtt=MqttSettings.from_url(f"mqtt://127.0.0.1:{port}", fleet_name()),
+            speed=SPEED,
+            vehicle_port=base,
+            duration=DURATION,
+            run_dir=tmp_path / "agents",
+            connect_timeout=60.0,
+            progress=False,
+        )
+        res = asyncio.run(flight())
+    sup = held[0]
+    assert acks and acks[0] is not None, "no ack to the upload"
+    ack = acks[0]
+    switches = res.extra["switches"]
+    print(f"ack: {ack}\nswitches: {switches}")
+    print("state delays to the supervisor:", res.extra["state_delays_to_supervisor"])
+    assert ack["accepted"], ack
+    assert len(switches) == 1 and switches[0]["outcome"] == "applied", switches
+    sw = switches[0]
+    assert ack["effective_at_s"] == pytest.approx(sw["apply_at_s"])
+    assert sw["acks"] == {str(v): True for v in sc.vehicle_ids}
+    assert sw["lead_s"] >= 2 * sw["ack_window_s"]
+    for vid, st in res.extra["agents"].items():
+        assert st is not None and st["mission_error"] is None, (vid, st)
+        assert st["mission_tag"] == f"{body_tag(new_text):08x}", (vid, st)
+        (done,) = st["switches"]
+        # its first tick at or after the switch time; late only by skipped ticks
+        assert sw["apply_at_s"] - 1e-6 <= done["t"] < sw["apply_at_s"] + 2.0, (vid, done)
+        assert done["switch_id"] == ack["switch_id"]
+    assert sup.rec.switches == [{"t": pytest.approx(sw["apply_at_s"]), "mission": new.name}]
+    assert sup.scenario.name == new.name and sup.flown.tag == body_tag(new_text)
+    assert np.isfinite(res.formation_error).all() and not res.diverged
