@@ -162,6 +162,10 @@ def test_the_switch_is_applied_at_its_mission_time_on_the_services_retarget():
         alive = np.ones(agent.m, dtype=bool)
         assert np.isfinite(agent.tick.step(45.01, alive)).all()
         assert _answer(agent, _switch(at=20.0).encode())["ok"]
+        # the supervisor's retained message of the new mission, heard a tick early
+        agent._mission_message(MissionMessage("new", OTHER, WIRE + 60.0).encode())
+        assert agent.status()["mission_error"] is None
+        assert agent.start_local == 40.0  # the mission time in force is kept
         assert not agent.switch_due(59.995)  # mission time 19.995: not yet
         assert agent.tick.scenario.name == sc.name
         t = 60.004  # this agent's first tick at or after mission time 20 (its own grid)

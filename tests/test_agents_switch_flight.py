@@ -23,8 +23,12 @@ from gcs.agent.mission_msg import body_tag
 from gcs.service.mqtt import MqttSettings
 from gcs.service.upload import upload
 
-DURATION = 6.0
+DURATION = 8.0
 SPEED = 0.5
+
+
+def sw_before_end(switches, duration: float) -> bool:
+    return bool(switches) and switches[0]["apply_at_s"] < duration
 
 
 @pytest.mark.slow
@@ -63,11 +67,12 @@ def test_the_agents_switch_missions_in_flight_at_one_mission_time(tmp_path):
         )
         res = asyncio.run(flight())
     sup = held[0]
+    switches = res.extra["switches"]
+    print(f"acks: {acks}\nswitches: {switches}")
+    print("state delays to the supervisor:", res.extra["state_delays_to_supervisor"])
     assert acks and acks[0] is not None, "no ack to the upload"
     ack = acks[0]
-    switches = res.extra["switches"]
-    print(f"ack: {ack}\nswitches: {switches}")
-    print("state delays to the supervisor:", res.extra["state_delays_to_supervisor"])
+    assert sw_before_end(switches, DURATION), "the switch fell after the flight's end"
     assert ack["accepted"], ack
     assert len(switches) == 1 and switches[0]["outcome"] == "applied", switches
     sw = switches[0]

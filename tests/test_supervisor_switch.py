@@ -126,7 +126,9 @@ def test_the_windows_follow_the_delays_measured_from_the_agents_states():
     assert lead == pytest.approx(2 * window + 2 * sc.dt)
     # and the agents' compile of the text: as long as the upload's validation took here
     window, _ = sup.switch_windows(0.1)
-    assert window == pytest.approx(sup.opt.switch_delay_factor * 0.2 + 0.1 * 4.0)
+    assert window == pytest.approx(
+        sup.opt.switch_delay_factor * 0.2 + 0.1 * sup.opt.switch_check_factor
+    )
 
 
 def test_every_agent_acknowledges_and_the_record_switches_at_the_mission_time():

@@ -419,6 +419,7 @@ class FormationAgent:
             p = self.pending
             if p is not None and p.msg.switch_id == msg.switch_id:
                 self.pending = None
+                self.mission_gate.next_sha = None
                 self.switches_cancelled += 1
                 log.warning(
                     "agent %d: switch %s to %s cancelled by the supervisor",
@@ -445,6 +446,7 @@ class FormationAgent:
             log.error("agent %d: refused switch %s (%s)", self.opt.vehicle, msg.switch_id, err)
             return encode_ack(msg.switch_id, self.opt.vehicle, err)
         self.pending = pending
+        self.mission_gate.next_sha = msg.sha256
         log.info(
             "agent %d: switch %s to %s at mission time %.3f s acknowledged",
             self.opt.vehicle,
@@ -497,6 +499,7 @@ class FormationAgent:
         self.tag = p.msg.tag
         self.table.tags = (*self.table.tags[-1:], self.tag)
         self.mission_gate.own_sha = body_sha256(p.msg.text)
+        self.mission_gate.next_sha = None
         self.switches.append(
             {"t": tau_old, "mission": p.scenario.name, "switch_id": p.msg.switch_id}
         )

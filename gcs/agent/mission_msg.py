@@ -136,6 +136,9 @@ class MissionGate:
     def __init__(self, vehicle: int, own_text: str, keys: tuple[bytes, ...] = ()) -> None:
         self.vehicle = vehicle
         self.own_sha = body_sha256(own_text)
+        self.next_sha: str | None = None
+        """The mission of a switch acknowledged and not yet applied: its retained message
+        (the supervisor's, at the switch time) may come a tick before the agent's own."""
         self.keys = keys
         self.refused: Counter[str] = Counter()
         self.accepted = 0
@@ -150,7 +153,7 @@ class MissionGate:
                     verify_upload(msg.text.encode(), self.keys)
                 except SignatureError as err:
                     raise MissionRefusedError(err.kind, str(err)) from None
-            if msg.sha256 != self.own_sha:
+            if msg.sha256 not in (self.own_sha, self.next_sha):
                 raise MissionRefusedError(
                     "other_mission",
                     f"the supervisor's mission {msg.name!r} (sha256 {msg.sha256[:16]}…) is "

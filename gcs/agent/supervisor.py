@@ -109,9 +109,10 @@ class SupervisorOptions:
     switch_delay_factor: float = 8.0
     """The window holds this many times the largest mean one-way delay measured from an
     agent's state stamps to the supervisor (a round trip, 4 times over) ..."""
-    switch_check_factor: float = 4.0
+    switch_check_factor: float = 1.0
     """... plus this many times the time the supervisor took to validate the upload (an
-    agent compiles the same text before it acknowledges)."""
+    agent compiles the same text before it acknowledges; the supervisor's validation
+    worker runs at lowered priority, so it is the slower of the two)."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
