@@ -22,8 +22,11 @@ no MAVLink socket at all, only its MQTT sessions (and the live view's HTTP port)
   vehicle's, NED in the common frame at the origin, not each vehicle's home) into
   ``flight.tlog``, which ``mavlogdump.py`` and QGroundControl read.
 
-In flight a different mission cannot be uploaded (the agents fly the one they were
-started with); the ack says so. Stopping the supervisor (SIGINT/SIGTERM) ends the record
+In flight another mission, validated against the flight, is switched to by every agent
+at one mission time (:meth:`AgentSupervisor.request_switch`: published with its time,
+acknowledged by every agent within a window sized from the measured delays, else
+cancelled for all; the upload's ack waits for that, :class:`AgentsIntake`;
+docs/agents.md, switching in flight). Stopping the supervisor (SIGINT/SIGTERM) ends the record
 and leaves the agents flying: they are autonomous, and hold on their own when they lose
 their neighbours or the broker. After a mission flown to its end, the retained mission
 message is cleared.
