@@ -95,10 +95,12 @@ def test_serve_agents_takes_an_upload_gives_it_to_the_agents_and_commands_nothin
         assert MissionGate(1, TEXT).check(raw).t0_unix == msg.t0_unix
         with pytest.raises(MissionRefusedError, match="not the one this agent flies"):
             MissionGate(1, OTHER).check(raw)
-        # in flight only the same mission is taken: another is refused in the ack
+        # another mission is refused: before mission time 0 as not fitting the fleet in
+        # flight; after it as a switch these stand-in agents (no law, no acks) never
+        # acknowledge, cancelled for every agent (which one depends on the load)
         ack = asyncio.run(upload(OTHER.encode(), url, fleet, timeout=30))
         assert ack is not None and not ack["accepted"], ack
-        assert ack["reason"] == "fleet" or "cannot switch missions" in " ".join(ack["errors"])
+        assert ack["reason"] in ("fleet", "agents"), ack
 
         assert udp_sockets(sup.pid) == [], "the supervisor holds a UDP (MAVLink) socket"
         t = time.monotonic()
