@@ -278,3 +278,15 @@ def test_uploads_through_the_intake_wait_for_the_agents_and_bad_ones_change_noth
             intake.close()
 
     asyncio.run(main())
+
+
+def test_the_live_view_uploads_through_the_agents_intake():
+    """An upload over HTTP (the live view beside `serve --agents`) is acked as an MQTT one
+    is: accepted only once every agent acknowledged the switch."""
+    from gcs.agent.supervisor import AgentsIntake
+    from gcs.web.server import WebSettings, WebView
+
+    _, _, sup, _ = _flying()
+    view = WebView(WebSettings("127.0.0.1", 0, "t" * 32), sup)
+    assert type(view.intake) is AgentsIntake
+    view.intake.close()

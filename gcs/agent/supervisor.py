@@ -187,6 +187,10 @@ class AgentSupervisor:
     """Supervises the agents of ``options.mqtt.fleet`` flying ``scenario`` (or the first
     accepted upload, when None). ``run()`` returns the record of the flight."""
 
+    intake_class = AgentsIntake
+    """The intake every upload channel uses (MQTT here, HTTP in the live view, which asks
+    its service for it): an ack of a switch in flight waits for the agents."""
+
     def __init__(
         self,
         scenario: Scenario | None,
@@ -799,7 +803,7 @@ class AgentSupervisor:
         try:
             async with asyncio.TaskGroup() as tg:
                 self.mqtt = MqttBridge(self.opt.mqtt, self)
-                intake = AgentsIntake.from_settings(self, self.opt.mqtt, via="MQTT")
+                intake = self.intake_class.from_settings(self, self.opt.mqtt, via="MQTT")
                 self.mqtt.intake, self.mqtt.uploads = intake, intake.uploads
                 self.mqtt.validator = intake.validator
                 background = [

@@ -95,7 +95,9 @@ class WebView:
         self.s = settings
         self.svc = service
         self._sleep = sleep
-        self.intake = MissionIntake.from_settings(service, settings, via="HTTP")
+        # the service's own intake kind (the agents' supervisor's waits for their acks)
+        intake_class = getattr(service, "intake_class", MissionIntake)
+        self.intake = intake_class.from_settings(service, settings, via="HTTP")
         self.history = ErrorHistory()
         self.events = EventLog()
         self.latest: str | None = None
