@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["held_excess", "held_extremes"]
+__all__ = ["held_breaks", "held_excess", "held_extremes"]
 
 
 def _cubic_root(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -127,3 +127,74 @@ def held_excess(starts_v: np.ndarray, vc: np.ndarray, tau_v, e, lim, dt: float):
     h_over = ((x["omega_max"] - lim.omega_max) * dt).max(axis=0)
     h_under = ((lim.omega_min - x["omega_min"]) * dt).max(axis=0)
     return over, under, h_over, h_under
+
+
+HELD_TOL = 1e-9
+"""Relative margin of :func:`held_breaks`'s bounds on the acceleration and heading rate:
+a bound rules a start out only when it keeps the limit by more than this (and by this
+times the speeds involved, absolutely), far above the few ulps by which the computed
+extremes can exceed the exact ones they bound."""
+
+
+def held_breaks(starts_v: np.ndarray, vc: np.ndarray, tau_v, e, lim, dt: float) -> np.ndarray:
+    """Whether any of :func:`held_excess`'s four excesses is positive, (n,) bool: the same
+    answer (for finite inputs), evaluating the costly extremes only where they can break a
+    limit.
+
+    The speed extremes and the |v_c| test are computed exactly as :func:`held_extremes`
+    does (the same operations, so the same bits). The acceleration and heading rate are
+    bounded first: along the path |v̇| = |v_c − p(s)|/τ_v ≤ |d|/τ_v, so τ_v·|a| ≤ |d|, and
+    τ_v·|ω| = |cross(q, v_c)|·(1 − s)/|p|² ≤ |cross(q, v_c)|/speed_min². A start whose
+    bounds keep a limit by more than :data:`HELD_TOL` (relative, and absolutely in units
+    of the speeds: the computed values are within a few ulps of those, and speed_min
+    within a few ulps of |q| + |d|) cannot break it; :func:`held_extremes` runs on the
+    other (start, vehicle) pairs of the vehicles not already known to break a limit, the
+    same operations on the same numbers as the plain evaluation."""
+    starts_v = np.asarray(starts_v, dtype=complex)
+    vc = np.asarray(vc, dtype=complex)
+    tau = np.broadcast_to(np.asarray(tau_v, dtype=float), vc.shape)
+    avc1 = np.abs(vc)
+    g = 1.0 - np.asarray(e, dtype=float)
+    bad = (g * (avc1 - lim.v_max) > 0) | (g * (lim.v_min - avc1) > 0)
+    cols = np.flatnonzero(~bad)
+    if not cols.size:
+        return bad
+    qs = starts_v[:, cols]
+    q, v = np.broadcast_arrays(qs, vc[cols])
+    d = v - q
+    D = np.abs(d)
+    moving = D > 0
+    Ds = np.where(moving, D, 1.0)
+    aq = np.abs(q)
+    avc = np.abs(v)
+    sm = np.clip(-(q.conjugate() * d).real / (Ds * Ds), 0.0, 1.0)
+    speed_min = np.where(moving, np.abs(q + sm * d), aq)
+    speed = (np.minimum(lim.v_min, aq) - speed_min > 0) | (
+        np.maximum(aq, avc) - np.maximum(lim.v_max, aq) > 0
+    )
+    # bounds on τ·a and τ·ω, with margins (see the doc)
+    tc = tau[cols]
+    big = D * (1.0 + HELD_TOL) + HELD_TOL * aq
+    low = 1.0 - HELD_TOL
+    acc = (big >= lim.a_max * tc * low) | (big >= -lim.a_min * tc * low)
+    cross = np.abs((q.conjugate() * v).imag)
+    floor = speed_min - HELD_TOL * (aq + D + 1.0)
+    w_lim = np.minimum(lim.omega_max, -lim.omega_min)
+    turn = (floor <= 0) | (
+        cross * (1.0 + HELD_TOL) + HELD_TOL * aq * avc
+        >= w_lim * tc * low * np.where(floor > 0, floor, 0.0) ** 2
+    )
+    risky = acc | turn
+    j, k = np.nonzero(risky & ~speed.any(axis=0))
+    hit = speed.any(axis=0)
+    if k.size:
+        x = held_extremes(q[j, k], v[j, k], tc[k])
+        breaks = (
+            ((x["acc_max"] - lim.a_max) * dt > 0)
+            | ((lim.a_min - x["acc_min"]) * dt > 0)
+            | ((x["omega_max"] - lim.omega_max) * dt > 0)
+            | ((lim.omega_min - x["omega_min"]) * dt > 0)
+        )
+        np.logical_or.at(hit, k[breaks], True)
+    bad[cols] = hit
+    return bad

@@ -47,7 +47,7 @@ import math
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
-from gcs.core.holdsafe import held_excess
+from gcs.core.holdsafe import held_breaks
 from gcs.core.kernels import Kernels, select
 from gcs.core.projection import project_polar, rate_band
 
@@ -523,19 +523,20 @@ def robust_horizontal_held(
         ii = np.tile(idx, k)
         wf = w.reshape(-1)
         vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
-        s = sv[:, ii]
         bad = np.zeros(len(ii), dtype=bool)
-        step = tr.excess(ii, vc)
-        for x in (*step, *held_excess(s, vc, tau_v[ii], e[ii], lim, dt)):
+        for x in tr.excess(ii, vc):
             bad |= x > 0
+        # the held check only where the first steps keep every limit
+        rest = np.flatnonzero(~bad)
+        if rest.size:
+            jj = ii[rest]
+            bad[rest] = held_breaks(sv[:, jj], vc[rest], tau_v[jj], e[jj], lim, dt)
         return ~bad.reshape(shape)
 
-    every = np.arange(len(vk))
-    both = feasible(np.stack([w, vk]), every)
-    good, keep = both[0], both[1]
+    good = feasible(w[None], np.arange(len(vk)))[0]
     idx = np.flatnonzero(~good)
     if len(idx):
-        ok = keep[idx]
+        ok = feasible(vk[idx][None], idx)[0]  # keeping course: only where w is not robust
         seg = w[idx] - vk[idx]
         lo = np.zeros(len(idx))
         width = np.ones(len(idx))

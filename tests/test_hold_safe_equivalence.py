@@ -1,0 +1,199 @@
+"""The cheaper hold-safe search (gcs.core.robust.robust_horizontal_held with
+gcs.core.holdsafe.held_breaks, issue 12) computes exactly what the plain one did: the
+reference below is the implementation it replaced (every start's closed-form extremes
+for every candidate point, keeping course evaluated for every vehicle), kept verbatim.
+Results must be equal to the bit, on the service's options and on random and hostile
+states and limits, with the numpy backend and (where numba imports) the compiled one."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from test_robust_equivalence import PAPER, _backends, fleet_case, random_limits
+
+from gcs.core import holdsafe, robust
+from gcs.core.holdsafe import held_breaks, held_excess, held_extremes
+from gcs.core.robust import _Transitions, robust_horizontal
+from gcs.core.scenario import Limits
+
+DT = 0.01
+
+
+@pytest.fixture(params=_backends())
+def backend(request):
+    return request.param
+
+
+# --- the previous implementation, verbatim (slow reference) -----------------------------
+HELD_ROUNDS = 4
+HELD_POINTS = 7
+
+
+def reference_held(starts, w_des, lim, disc, dt, kernels):
+    w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
+    w = w.copy()  # it may be w_des itself
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    e, tau_v = disc.e, disc.tau_v
+    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+
+    def feasible(w, idx):
+        """(…, m) candidate points w for the vehicles idx (m,): feasible masks."""
+        shape = w.shape
+        k = int(np.prod(shape[:-1], dtype=int))
+        ii = np.tile(idx, k)
+        wf = w.reshape(-1)
+        vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
+        s = sv[:, ii]
+        bad = np.zeros(len(ii), dtype=bool)
+        step = tr.excess(ii, vc)
+        for x in (*step, *held_excess(s, vc, tau_v[ii], e[ii], lim, dt)):
+            bad |= x > 0
+        return ~bad.reshape(shape)
+
+    every = np.arange(len(vk))
+    both = feasible(np.stack([w, vk]), every)
+    good, keep = both[0], both[1]
+    idx = np.flatnonzero(~good)
+    if len(idx):
+        ok = keep[idx]
+        seg = w[idx] - vk[idx]
+        lo = np.zeros(len(idx))
+        width = np.ones(len(idx))
+        frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        for _ in range(HELD_ROUNDS):
+            pts = lo + frac * width  # (K, m)
+            g = feasible(vk[idx] + pts * seg, idx)
+            # the longest run of feasible points from lo: lo stays feasible
+            run = np.cumprod(g, axis=0).sum(axis=0)
+            lo = lo + run * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
+        w[idx] = np.where(ok, vk[idx] + lo * seg, w[idx])
+        fallback[idx] = ~ok
+    fallback[good] = False  # the step-by-step fallback point is then robust after all
+    return w, w == w_des, fallback
+
+
+# --- held_breaks against the plain held_excess --------------------------------------------
+
+
+def plain_breaks(s, vc, tau, e, lim):
+    return np.logical_or.reduce([x > 0 for x in held_excess(s, vc, tau, e, lim, DT)])
+
+
+def near_limit_case(rng, n, S):
+    """Starts and references whose extremes sit on the limits to the last bits: the
+    limits are set from the extremes of one start, nudged by a few ulps either way."""
+    tau = rng.choice([0.5, 3.0, 10.0], n)
+    q = (rng.uniform(5, 200, (S, n))) * np.exp(1j * rng.uniform(-4, 4, (S, n)))
+    vc = q[0] + rng.normal(0, 300, n) * np.exp(1j * rng.uniform(-4, 4, n))
+    k = int(rng.integers(0, n))
+    if rng.random() < 0.3:  # one start exactly at rest or on the reference
+        q[int(rng.integers(0, S)), k] = 0.0 if rng.random() < 0.5 else vc[k]
+    x = held_extremes(q[:, k], vc[k], tau[k])
+    nudge = 1.0 + rng.integers(-3, 4) * 2.0**-52
+    lim = Limits(
+        float(min(x["speed_min"].min() * nudge, np.abs(vc[k]))),
+        float(max(x["speed_max"].max() * nudge, np.abs(vc[k]))),
+        float(min(x["acc_min"].min() * nudge, -1e-3)),
+        float(max(x["acc_max"].max() * nudge, 1e-3)),
+        float(min(x["omega_min"].min() * nudge, -1e-3)),
+        float(max(x["omega_max"].max() * nudge, 1e-3)),
+        -30, 30, -5, 5,
+    )  # fmt: skip
+    return q, vc, tau, lim
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_held_breaks_is_the_plain_test(seed):
+    """held_breaks equals any(held_excess(...) > 0) on random starts, on extremes a few
+    ulps from the limits, on paths through 0 and under odd (negative, infinite) and wide limits."""
+    rng = np.random.default_rng(seed)
+    n, S = 200, 9
+    e = np.exp(-DT / rng.uniform(0.5, 20, n))
+    q, vc, tau, lim = near_limit_case(rng, n, S)
+    cases = [(q, vc, tau, lim)]
+    base = random_limits(rng)
+    cases.append((q, vc, tau, base))
+    cases.append((q, vc, tau, replace(base, a_max=math.inf, omega_min=-math.inf)))
+    cases.append((q, vc, tau, replace(base, a_max=-1.0, omega_max=-0.1)))
+    radial = q * rng.uniform(-2, 2, (S, n))  # segments through 0 and along the radius
+    cases.append((radial, q[0] * rng.uniform(-3, 3, n), tau, lim))
+    cases.append((q, vc, tau, Limits(0, 1e4, -1e4, 1e4, -1e3, 1e3, -30, 30, -5, 5)))
+    hits = 0
+    for s, v, t, lm in cases:
+        want = plain_breaks(s, v, t, e, lm)
+        got = held_breaks(s, v, t, e, lm, DT)
+        assert got.dtype == bool and got.shape == want.shape
+        assert np.array_equal(got, want), np.flatnonzero(got != want)
+        hits += int(want.sum())
+    assert 0 < hits < n * len(cases)  # both answers occur
+
+
+def test_held_breaks_evaluates_the_costly_extremes_for_few_starts(monkeypatch):
+    """The bounds do rule starts out on the service's inputs: held_extremes runs on a
+    fraction of the (start, vehicle) pairs (else the shortcut would cost, not save)."""
+    seen = []
+    real = holdsafe.held_extremes
+
+    def spy(q, vc, tau):
+        seen.append(np.size(q))
+        return real(q, vc, tau)
+
+    rng = np.random.default_rng(5)
+    n = 200
+    starts, w_des, disc, _ = fleet_case(rng, n, PAPER, 20, 5)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vc = (w_des - disc.e * sv[0]) / (1.0 - disc.e)
+    want = plain_breaks(sv, vc, disc.tau_v, disc.e, PAPER)
+    monkeypatch.setattr(holdsafe, "held_extremes", spy)
+    got = held_breaks(sv, vc, disc.tau_v, disc.e, PAPER, DT)
+    assert np.array_equal(got, want)
+    assert 0 < want.sum() < n
+    assert sum(seen) < 0.25 * sv.size, (sum(seen), sv.size)
+
+
+# --- the whole hold-safe projection against the reference ---------------------------------
+
+
+def assert_same(starts, w_des, lim, disc, backend):
+    want = reference_held(starts, w_des, lim, disc, DT, backend)
+    got = robust.robust_horizontal_held(starts, w_des, lim, disc, DT, backend)
+    for a, b in zip(want, got, strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert np.array_equal(a, b), (a[a != b], b[a != b])
+    return want
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_service_options_give_the_same_hold_safe_setpoints(seed, backend):
+    """What a wall-clock tick passes: 20 steps of slip, 5 extra starts, paper limits."""
+    rng = np.random.default_rng(seed)
+    searched = 0
+    for _ in range(2):
+        starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5)
+        w, _, _ = assert_same(starts, w_des, PAPER, disc, backend)
+        step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, backend)[0]
+        searched += int((w != step).sum())
+    assert searched > 0  # the held search moved some points
+
+
+@pytest.mark.parametrize("seed", range(16))
+def test_random_and_hostile_cases_give_the_same_hold_safe_result(seed, backend):
+    rng = np.random.default_rng(2000 + seed)
+    lim = PAPER if seed % 3 == 0 else random_limits(rng)
+    slack = int(rng.choice([1, 2, 5, 20]))
+    extra = int(rng.choice([0, 1, 5]))
+    starts, w_des, disc, _ = fleet_case(rng, 30, lim, slack, extra, hostile=seed % 2 == 1)
+    assert_same(starts, w_des, lim, disc, backend)
+
+
+def test_a_fleet_large_enough_for_numpy_to_elide_its_products(backend):
+    """Arrays of 256 KiB and more take numpy's in-place paths (robust.ELIDE_BYTES): the
+    plain evaluation's held extremes of 46 starts × 2 × 300 vehicles did; the subsets
+    evaluated now do not."""
+    rng = np.random.default_rng(77)
+    starts, w_des, disc, _ = fleet_case(rng, 300, PAPER, 20, 5)
+    assert 16 * starts.shape[0] * 2 * 300 >= robust.ELIDE_BYTES
+    assert_same(starts, w_des, PAPER, disc, backend)
