@@ -170,13 +170,24 @@ def assert_same(starts, w_des, lim, disc, backend):
 def test_service_options_give_the_same_hold_safe_setpoints(seed, backend):
     """What a wall-clock tick passes: 20 steps of slip, 5 extra starts, paper limits."""
     rng = np.random.default_rng(seed)
-    searched = 0
     for _ in range(2):
         starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5)
-        w, _, _ = assert_same(starts, w_des, PAPER, disc, backend)
-        step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, backend)[0]
-        searched += int((w != step).sum())
-    assert searched > 0  # the held search moved some points
+        assert_same(starts, w_des, PAPER, disc, backend)
+
+
+def test_the_cases_reach_the_held_search():
+    """The service-like cases are not all easy: the held search moves some points off
+    the step-by-step result (else equality would prove little)."""
+    kernels = robust.select("numpy")
+    moved = 0
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        for _ in range(2):
+            starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5)
+            w, _, _ = reference_held(starts, w_des, PAPER, disc, DT, kernels)
+            step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, kernels)[0]
+            moved += int((w != step).sum())
+    assert moved > 0
 
 
 @pytest.mark.parametrize("seed", range(16))
