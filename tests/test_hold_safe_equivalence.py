@@ -106,8 +106,9 @@ def near_limit_case(rng, n, S):
 
 
 @pytest.mark.parametrize("seed", range(30))
-def test_held_breaks_is_the_plain_test(seed):
-    """held_breaks equals any(held_excess(...) > 0) on random starts, on extremes a few
+def test_held_breaks_is_the_plain_test(seed, backend):
+    """held_breaks (with the compiled scan where numba imports) equals
+    any(held_excess(...) > 0) on random starts, on extremes a few
     ulps from the limits, on paths through 0 and under odd (negative, infinite) and wide limits."""
     rng = np.random.default_rng(seed)
     n, S = 200, 9
@@ -124,7 +125,7 @@ def test_held_breaks_is_the_plain_test(seed):
     hits = 0
     for s, v, t, lm in cases:
         want = plain_breaks(s, v, t, e, lm)
-        got = held_breaks(s, v, t, e, lm, DT)
+        got = held_breaks(s, v, t, e, lm, DT, backend.jit)
         assert got.dtype == bool and got.shape == want.shape
         assert np.array_equal(got, want), np.flatnonzero(got != want)
         hits += int(want.sum())
@@ -208,3 +209,51 @@ def test_a_fleet_large_enough_for_numpy_to_elide_its_products(backend):
     starts, w_des, disc, _ = fleet_case(rng, 300, PAPER, 20, 5)
     assert 16 * starts.shape[0] * 2 * 300 >= robust.ELIDE_BYTES
     assert_same(starts, w_des, PAPER, disc, backend)
+
+
+def _numba():
+    from gcs.core import kernels
+
+    try:
+        return kernels.select("numba").jit
+    except ValueError:
+        pytest.skip("numba does not import")
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_the_compiled_held_scan_is_never_wrong_when_it_decides(seed):
+    """held_scan's sure answers (1 breaks, 0 keeps) agree with the plain test on extremes
+    a few ulps from the limits; only its undecided candidates (2) go to numpy."""
+    jit = _numba()
+    rng = np.random.default_rng(100 + seed)
+    n, S = 300, 7
+    q, vc, tau, lim = near_limit_case(rng, n, S)
+    e = np.exp(-DT / tau)
+    want = plain_breaks(q, vc, tau, e, lim)
+    flags = np.empty(n, dtype=np.uint8)
+    cols = np.arange(n)
+    jit.held_scan(np.ascontiguousarray(q.real), np.ascontiguousarray(q.imag), cols,
+                  vc.real.copy(), vc.imag.copy(), tau, lim.v_min, lim.v_max, lim.a_min,
+                  lim.a_max, lim.omega_min, lim.omega_max, holdsafe.HELD_TOL, flags)  # fmt: skip
+    assert set(np.unique(flags)) <= {0, 1, 2}
+    assert np.all(want[flags == 1]) and not np.any(want[flags == 0])
+    assert (flags == 2).sum() <= 0.05 * n  # few left undecided
+
+
+def test_the_compiled_held_scan_decides_the_service_cases():
+    """On a service-like fleet the scan leaves few candidates to numpy."""
+    jit = _numba()
+    rng = np.random.default_rng(9)
+    starts, w_des, disc, _ = fleet_case(rng, 300, PAPER, 20, 5)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    flags = np.empty(300, dtype=np.uint8)
+    vc = (w_des - disc.e * vk) / (1.0 - disc.e)
+    jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag),
+                  np.arange(300), vc.real.copy(), vc.imag.copy(), disc.tau_v.copy(),
+                  PAPER.v_min, PAPER.v_max, PAPER.a_min, PAPER.a_max, PAPER.omega_min,
+                  PAPER.omega_max, holdsafe.HELD_TOL, flags)  # fmt: skip
+    want = plain_breaks(sv, vc, disc.tau_v, disc.e, PAPER)
+    assert np.all(want[flags == 1]) and not np.any(want[flags == 0])
+    assert 0 < (flags == 1).sum() and 0 < (flags == 0).sum()
+    assert (flags == 2).sum() <= 3

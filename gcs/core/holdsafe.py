@@ -136,7 +136,9 @@ times the speeds involved, absolutely), far above the few ulps by which the comp
 extremes can exceed the exact ones they bound."""
 
 
-def held_breaks(starts_v: np.ndarray, vc: np.ndarray, tau_v, e, lim, dt: float) -> np.ndarray:
+def held_breaks(
+    starts_v: np.ndarray, vc: np.ndarray, tau_v, e, lim, dt: float, jit=None
+) -> np.ndarray:
     """Whether any of :func:`held_excess`'s four excesses is positive, (n,) bool: the same
     answer (for finite inputs), evaluating the costly extremes only where they can break a
     limit.
@@ -149,7 +151,11 @@ def held_breaks(starts_v: np.ndarray, vc: np.ndarray, tau_v, e, lim, dt: float) 
     of the speeds: the computed values are within a few ulps of those, and speed_min
     within a few ulps of |q| + |d|) cannot break it; :func:`held_extremes` runs on the
     other (start, vehicle) pairs of the vehicles not already known to break a limit, the
-    same operations on the same numbers as the plain evaluation."""
+    same operations on the same numbers as the plain evaluation.
+
+    ``jit``: the compiled kernels module (:mod:`gcs.core.kernels.jit`) or None; with it a
+    compiled scan (``held_scan``, margins :data:`HELD_TOL`) decides first every
+    candidate it can decide for sure, and numpy evaluates the others as above."""
     starts_v = np.asarray(starts_v, dtype=complex)
     vc = np.asarray(vc, dtype=complex)
     tau = np.broadcast_to(np.asarray(tau_v, dtype=float), vc.shape)
@@ -157,6 +163,18 @@ def held_breaks(starts_v: np.ndarray, vc: np.ndarray, tau_v, e, lim, dt: float) 
     g = 1.0 - np.asarray(e, dtype=float)
     bad = (g * (avc1 - lim.v_max) > 0) | (g * (lim.v_min - avc1) > 0)
     cols = np.flatnonzero(~bad)
+    if jit is not None and cols.size:
+        flags = np.empty(cols.size, dtype=np.uint8)
+        v = vc[cols]
+        jit.held_scan(
+            np.ascontiguousarray(starts_v.real), np.ascontiguousarray(starts_v.imag), cols,
+            np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
+            np.ascontiguousarray(tau[cols]), float(lim.v_min), float(lim.v_max),
+            float(lim.a_min), float(lim.a_max), float(lim.omega_min), float(lim.omega_max),
+            HELD_TOL, flags,
+        )  # fmt: skip
+        bad[cols[flags == 1]] = True
+        cols = cols[flags == 2]
     if not cols.size:
         return bad
     qs = starts_v[:, cols]

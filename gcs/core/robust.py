@@ -530,7 +530,7 @@ def robust_horizontal_held(
         rest = np.flatnonzero(~bad)
         if rest.size:
             jj = ii[rest]
-            bad[rest] = held_breaks(sv[:, jj], vc[rest], tau_v[jj], e[jj], lim, dt)
+            bad[rest] = held_breaks(sv[:, jj], vc[rest], tau_v[jj], e[jj], lim, dt, tr.jit)
         return ~bad.reshape(shape)
 
     good = feasible(w[None], np.arange(len(vk)))[0]

@@ -359,3 +359,119 @@ def robust_scan(
                 t = tl[j, i] if b < 2 else heading_tol
                 if not (x <= -t) and not (x < top - 2.0 * tb):
                     flags[j, i] |= np.uint8(1 << b)
+
+
+@numba.njit(**_JIT)
+def _held_side(value, limit, margin):
+    """1 if value − limit > margin (breaks for sure), 0 if < −margin (keeps it for sure),
+    2 otherwise (NaN included): decide exactly."""
+    x = value - limit
+    if x > margin:
+        return 1
+    if x < -margin:
+        return 0
+    return 2
+
+
+@numba.njit(**_JIT)
+def held_scan(
+    q_re, q_im, cols, vc_re, vc_im, tau, v_min, v_max, a_min, a_max, w_min, w_max, tol, flags
+):  # fmt: skip
+    """The pre-test of :func:`gcs.core.holdsafe.held_breaks`: per candidate, whether the
+    reference ``vc`` (m,) held forever from the starts ``q[:, cols]`` (S, ·) breaks a
+    limit, from the closed-form extremes of :func:`gcs.core.holdsafe.held_extremes`
+    computed here with libm: flags (m,) uint8, 1 breaks for sure (some start's
+    approximate excess above its margin), 0 keeps every limit for sure (every excess
+    below minus its margin), 2 undecided (numpy then evaluates that candidate exactly).
+
+    Not bit for bit, on purpose (complex abs, division and cbrt are not numpy's bits):
+    the margins are ``tol`` (relative, :data:`gcs.core.holdsafe.HELD_TOL`) times the
+    speeds involved (|q| + |d| + |v_c| + 1 for the speeds, |q| + |d| + 1 over τ_v for
+    the accelerations, |ω| + |q|·|v_c|/(τ_v·|p|²) for the heading rate), millions of
+    ulps above the few by which either evaluation rounds. NaN is undecided."""
+    S = q_re.shape[0]
+    for t in range(cols.shape[0]):
+        col = cols[t]
+        vr = vc_re[t]
+        vi = vc_im[t]
+        tv = tau[t]
+        avc = math.sqrt(vr * vr + vi * vi)
+        undecided = False
+        broke = False
+        for j in range(S):
+            qr = q_re[j, col]
+            qi = q_im[j, col]
+            dr = vr - qr
+            di = vi - qi
+            aq = math.sqrt(qr * qr + qi * qi)
+            D = math.sqrt(dr * dr + di * di)
+            ms = tol * (aq + D + avc + 1.0)
+            if D == 0 and (dr != 0 or di != 0):  # |d| underflowed here: numpy decides
+                undecided = True
+                continue
+            # speed above max(v_max, |q|): max(|q|, |v_c|) − max(v_max, |q|) > 0 exactly
+            # when |v_c| > max(v_max, |q|) (else it is ≤ 0 in any rounding)
+            r = _held_side(avc, max(v_max, aq), ms)
+            # below min(v_min, |q|); a path leaving 0 for sure has its minimum at q, where
+            # numpy's |q + 0·d| is |q| itself: no excess
+            sm = -(qr * dr + qi * di) / (D * D) if D > 0 else -1.0
+            if D == 0 or sm < -tol * (1.0 + aq / D):
+                r_min = 0
+            else:
+                sm = min(max(sm, 0.0), 1.0)
+                pr = qr + sm * dr
+                pi = qi + sm * di
+                r_min = _held_side(min(v_min, aq), math.sqrt(pr * pr + pi * pi), ms)
+            if r == 1 or r_min == 1:
+                broke = True
+                break
+            if r == 2 or r_min == 2:
+                undecided = True
+            if D > 0:
+                ur = dr / D
+                ui = di / D
+                c = ur * qr + ui * qi
+                h = ur * qi - ui * qr
+                K = c + D
+                # τ·a at the start and at the real root of x³ + 2h²x − K·h² (clipped)
+                rr = math.sqrt(c * c + h * h)
+                a0 = (K - c) * c / rr if rr > 0 else 0.0
+                p3 = 2.0 * h * h
+                half = 0.5 * K * h * h
+                disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
+                a = np.cbrt(half + disc if half >= 0 else half - disc)
+                x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
+                fp = 3.0 * x * x + p3
+                if fp > 0:
+                    x = x - (x * x * x + p3 * x - 2.0 * half) / fp
+                x = min(max(x, c), K)
+                rx = math.sqrt(x * x + h * h)
+                ax = (K - x) * x / rx if rx > 0 else 0.0
+                ma = tol * (aq + D + 1.0) / tv
+                acc_max = max(max(a0, ax), 0.0) / tv
+                acc_min = min(a0, 0.0) / tv
+                ra = _held_side(acc_max, a_max, ma)
+                rb = _held_side(a_min, acc_min, ma)
+                # heading rate at s* = clip(1 − |v_c|/|d|, 0, 1)
+                cross = qr * vi - qi * vr
+                ss = min(max(1.0 - avc / D, 0.0), 1.0)
+                pr = qr + ss * dr
+                pi = qi + ss * di
+                r2 = pr * pr + pi * pi
+                if r2 > 0:
+                    ws = cross * (1.0 - ss) / (tv * r2)
+                    mw = tol * (abs(ws) + aq * avc / (tv * r2))
+                    rc = _held_side(max(ws, 0.0), w_max, mw)
+                    rd = _held_side(w_min, min(ws, 0.0), mw)
+                else:
+                    rc = 2
+                    rd = 2
+            else:  # no motion, no acceleration, no turn: only odd limits break (numpy says)
+                ra = 2 if a_max <= 0.0 or a_min >= 0.0 or w_max <= 0.0 or w_min >= 0.0 else 0
+                rb = rc = rd = ra
+            if ra == 1 or rb == 1 or rc == 1 or rd == 1:
+                broke = True
+                break
+            if ra == 2 or rb == 2 or rc == 2 or rd == 2:
+                undecided = True
+        flags[t] = 1 if broke else (2 if undecided else 0)
