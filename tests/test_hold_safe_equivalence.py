@@ -234,7 +234,8 @@ def test_the_compiled_held_scan_is_never_wrong_when_it_decides(seed):
     cols = np.arange(n)
     jit.held_scan(np.ascontiguousarray(q.real), np.ascontiguousarray(q.imag), cols,
                   vc.real.copy(), vc.imag.copy(), tau, lim.v_min, lim.v_max, lim.a_min,
-                  lim.a_max, lim.omega_min, lim.omega_max, holdsafe.HELD_TOL, flags)  # fmt: skip
+                  lim.a_max, lim.omega_min, lim.omega_max, holdsafe.HELD_TOL, flags,
+                  False, tau, 0.0, 0.0)  # fmt: skip
     assert set(np.unique(flags)) <= {0, 1, 2}
     assert np.all(want[flags == 1]) and not np.any(want[flags == 0])
     assert (flags == 2).sum() <= 0.05 * n  # few left undecided
@@ -252,8 +253,35 @@ def test_the_compiled_held_scan_decides_the_service_cases():
     jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag),
                   np.arange(300), vc.real.copy(), vc.imag.copy(), disc.tau_v.copy(),
                   PAPER.v_min, PAPER.v_max, PAPER.a_min, PAPER.a_max, PAPER.omega_min,
-                  PAPER.omega_max, holdsafe.HELD_TOL, flags)  # fmt: skip
+                  PAPER.omega_max, holdsafe.HELD_TOL, flags, False, disc.e, 0.0, 0.0)  # fmt: skip
     want = plain_breaks(sv, vc, disc.tau_v, disc.e, PAPER)
     assert np.all(want[flags == 1]) and not np.any(want[flags == 0])
-    assert 0 < (flags == 1).sum() and 0 < (flags == 0).sum()
+    assert (flags == 1).sum() > 0 and (flags == 0).sum() > 0
     assert (flags == 2).sum() <= 3
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_scan_with_the_first_step_is_never_wrong_when_it_decides(seed):
+    """held_scan with ``step`` (the first step of v_c from each start, as _Transitions
+    tests it with hold 1, and the held path): its sure answers agree with numpy's."""
+    jit = _numba()
+    rng = np.random.default_rng(300 + seed)
+    lim = PAPER if seed % 2 == 0 else random_limits(rng)
+    n = 200
+    starts, w_des, disc, _ = fleet_case(rng, n, lim, 20, 5, hostile=seed % 3 == 2)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    w = vk + (w_des - vk) * rng.uniform(0, 1, n)
+    vc = (w - disc.e * vk) / (1.0 - disc.e)
+    step = _Transitions(sv, disc.e, lim, DT, 1, None).excess(None, vc)
+    want = np.logical_or.reduce([x > 0 for x in step]) | plain_breaks(
+        sv, vc, disc.tau_v, disc.e, lim
+    )
+    flags = np.empty(n, dtype=np.uint8)
+    jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag),
+                  np.arange(n), vc.real.copy(), vc.imag.copy(), disc.tau_v.copy(),
+                  lim.v_min, lim.v_max, lim.a_min, lim.a_max, lim.omega_min, lim.omega_max,
+                  holdsafe.HELD_TOL, flags, True, disc.e.copy(), DT,
+                  robust.MIN_SPEED_FOR_HEADING)  # fmt: skip
+    assert np.all(want[flags == 1]) and not np.any(want[flags == 0])
+    assert (flags == 2).sum() <= 0.1 * n

@@ -166,12 +166,12 @@ def held_breaks(
     if jit is not None and cols.size:
         flags = np.empty(cols.size, dtype=np.uint8)
         v = vc[cols]
+        t_c = np.ascontiguousarray(tau[cols])
         jit.held_scan(
             np.ascontiguousarray(starts_v.real), np.ascontiguousarray(starts_v.imag), cols,
             np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
-            np.ascontiguousarray(tau[cols]), float(lim.v_min), float(lim.v_max),
-            float(lim.a_min), float(lim.a_max), float(lim.omega_min), float(lim.omega_max),
-            HELD_TOL, flags,
+            t_c, float(lim.v_min), float(lim.v_max), float(lim.a_min), float(lim.a_max),
+            float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, False, t_c, 0.0, 0.0,
         )  # fmt: skip
         bad[cols[flags == 1]] = True
         cols = cols[flags == 2]

@@ -47,7 +47,7 @@ import math
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
-from gcs.core.holdsafe import held_breaks
+from gcs.core.holdsafe import HELD_TOL, held_breaks
 from gcs.core.kernels import Kernels, select
 from gcs.core.projection import project_polar, rate_band
 
@@ -523,6 +523,8 @@ def robust_horizontal_held(
         ii = np.tile(idx, k)
         wf = w.reshape(-1)
         vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
+        if kernels.jit is not None:
+            return ~_held_bad_jit(kernels.jit, tr, sv, ii, vc, tau_v, e, lim, dt).reshape(shape)
         bad = np.zeros(len(ii), dtype=bool)
         for x in tr.excess(ii, vc):
             bad |= x > 0
@@ -552,6 +554,40 @@ def robust_horizontal_held(
         fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all
     return w, w == w_des, fallback
+
+
+def _held_bad_jit(jit, tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
+    """Whether each candidate v_c (k,) of the vehicles ``ii`` breaks a limit in its first
+    step from some start (``tr``, hold 1) or held forever (:func:`held_breaks`), the
+    compiled scan (``jit.held_scan`` with ``step``) deciding every candidate it can for
+    sure and numpy the others, exactly as without it."""
+    avc = np.abs(vc)
+    g = 1.0 - e[ii]
+    bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
+    cols = np.flatnonzero(~bad)
+    if not cols.size:
+        return bad
+    flags = np.empty(cols.size, dtype=np.uint8)
+    v = vc[cols]
+    jj = ii[cols]
+    jit.held_scan(
+        tr._sv_re, tr._sv_im, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
+        np.ascontiguousarray(tau_v[jj]), float(lim.v_min), float(lim.v_max), float(lim.a_min),
+        float(lim.a_max), float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, True,
+        np.ascontiguousarray(e[jj]), float(dt), MIN_SPEED_FOR_HEADING,
+    )  # fmt: skip
+    bad[cols[flags == 1]] = True
+    und = cols[flags == 2]
+    if und.size:
+        worse = np.zeros(und.size, dtype=bool)
+        for x in tr.excess(ii[und], vc[und]):
+            worse |= x > 0
+        rest = np.flatnonzero(~worse)
+        if rest.size:
+            c, j = und[rest], ii[und[rest]]
+            worse[rest] = held_breaks(sv[:, j], vc[c], tau_v[j], e[j], lim, dt)
+        bad[und] = worse
+    return bad
 
 
 def project_robust(

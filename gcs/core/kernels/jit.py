@@ -375,7 +375,8 @@ def _held_side(value, limit, margin):
 
 @numba.njit(**_JIT)
 def held_scan(
-    q_re, q_im, cols, vc_re, vc_im, tau, v_min, v_max, a_min, a_max, w_min, w_max, tol, flags
+    q_re, q_im, cols, vc_re, vc_im, tau, v_min, v_max, a_min, a_max, w_min, w_max, tol, flags,
+    step, e, dt, min_speed,
 ):  # fmt: skip
     """The pre-test of :func:`gcs.core.holdsafe.held_breaks`: per candidate, whether the
     reference ``vc`` (m,) held forever from the starts ``q[:, cols]`` (S, ·) breaks a
@@ -388,7 +389,15 @@ def held_scan(
     the margins are ``tol`` (relative, :data:`gcs.core.holdsafe.HELD_TOL`) times the
     speeds involved (|q| + |d| + |v_c| + 1 for the speeds, |q| + |d| + 1 over τ_v for
     the accelerations, |ω| + |q|·|v_c|/(τ_v·|p|²) for the heading rate), millions of
-    ulps above the few by which either evaluation rounds. NaN is undecided."""
+    ulps above the few by which either evaluation rounds. NaN is undecided.
+
+    ``step``: also the first step of ``vc`` from each start, as
+    :meth:`gcs.core.robust._Transitions.excess` tests it with ``hold`` 1 (``e`` (m,) the
+    candidates' exp(−Δt/τ_v), ``dt``, ``min_speed`` the heading threshold): its end speed
+    against the rate band of the start's speed (margin as the speeds'), its turn (atan2
+    of end·conj(start)) against the heading-rate limits times ``dt`` (margin ``tol``
+    rad; a turn within ``tol`` of ±π, or a speed within the margin of ``min_speed``, is
+    undecided)."""
     S = q_re.shape[0]
     for t in range(cols.shape[0]):
         col = cols[t]
@@ -427,28 +436,61 @@ def held_scan(
                 break
             if r == 2 or r_min == 2:
                 undecided = True
+            if step:
+                et = e[t]
+                g = 1.0 - et
+                er = et * qr + g * vr
+                ei = et * qi + g * vi
+                s1 = math.sqrt(er * er + ei * ei)
+                lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+                hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+                mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+                r = _held_side(s1, hi, mv)
+                r_min = _held_side(lo, s1, mv)
+                if r == 1 or r_min == 1:
+                    broke = True
+                    break
+                if r == 2 or r_min == 2:
+                    undecided = True
+                m_s = tol * (aq + 1.0)
+                m_e = tol * (s1 + 1.0)
+                if _held_side(aq, min_speed, m_s) == 2 or _held_side(s1, min_speed, m_e) == 2:
+                    undecided = True
+                elif aq > min_speed and s1 > min_speed:
+                    ang = math.atan2(ei * qr - er * qi, er * qr + ei * qi)
+                    if abs(ang) > math.pi - tol:
+                        undecided = True
+                    else:
+                        r = _held_side(ang, w_max * dt, tol)
+                        r_min = _held_side(w_min * dt, ang, tol)
+                        if r == 1 or r_min == 1:
+                            broke = True
+                            break
+                        if r == 2 or r_min == 2:
+                            undecided = True
             if D > 0:
-                ur = dr / D
-                ui = di / D
-                c = ur * qr + ui * qi
-                h = ur * qi - ui * qr
+                qd = qr * dr + qi * di
+                c = qd / D  # along d/|d|; τ·a(0) = |d|·c/|q|
                 K = c + D
-                # τ·a at the start and at the real root of x³ + 2h²x − K·h² (clipped)
-                rr = math.sqrt(c * c + h * h)
-                a0 = (K - c) * c / rr if rr > 0 else 0.0
-                p3 = 2.0 * h * h
-                half = 0.5 * K * h * h
-                disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
-                a = np.cbrt(half + disc if half >= 0 else half - disc)
-                x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
-                fp = 3.0 * x * x + p3
-                if fp > 0:
-                    x = x - (x * x * x + p3 * x - 2.0 * half) / fp
-                x = min(max(x, c), K)
-                rx = math.sqrt(x * x + h * h)
-                ax = (K - x) * x / rx if rx > 0 else 0.0
                 ma = tol * (aq + D + 1.0) / tv
-                acc_max = max(max(a0, ax), 0.0) / tv
+                a0 = D * c / aq if aq > 0 else 0.0
+                # τ·a ≤ max(0, min(K, |d|)) along the path: the root only where that can
+                # reach a_max
+                ax = 0.0
+                if _held_side(max(0.0, min(K, D)) / tv, a_max, ma) != 0:
+                    h = (dr * qi - di * qr) / D
+                    p3 = 2.0 * h * h
+                    half = 0.5 * K * h * h
+                    disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
+                    a = np.cbrt(half + disc if half >= 0 else half - disc)
+                    x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
+                    fp = 3.0 * x * x + p3
+                    if fp > 0:
+                        x = x - (x * x * x + p3 * x - 2.0 * half) / fp
+                    x = min(max(x, c), K)
+                    rx = math.sqrt(x * x + h * h)
+                    ax = (K - x) * x / rx if rx > 0 else 0.0
+                acc_max = max(a0, ax, 0.0) / tv
                 acc_min = min(a0, 0.0) / tv
                 ra = _held_side(acc_max, a_max, ma)
                 rb = _held_side(a_min, acc_min, ma)
