@@ -399,6 +399,13 @@ def held_scan(
     rad; a turn within ``tol`` of ±π, or a speed within the margin of ``min_speed``, is
     undecided)."""
     S = q_re.shape[0]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
     for t in range(cols.shape[0]):
         col = cols[t]
         vr = vc_re[t]
@@ -457,17 +464,29 @@ def held_scan(
                 if _held_side(aq, min_speed, m_s) == 2 or _held_side(s1, min_speed, m_e) == 2:
                     undecided = True
                 elif aq > min_speed and s1 > min_speed:
-                    ang = math.atan2(ei * qr - er * qi, er * qr + ei * qi)
-                    if abs(ang) > math.pi - tol:
-                        undecided = True
-                    else:
-                        r = _held_side(ang, w_max * dt, tol)
-                        r_min = _held_side(w_min * dt, ang, tol)
-                        if r == 1 or r_min == 1:
-                            broke = True
-                            break
-                        if r == 2 or r_min == 2:
+                    zx = er * qr + ei * qi
+                    zy = ei * qr - er * qi
+                    mz = tol * aq * s1
+                    # a turn in the right half-plane strictly between the bounds (cross
+                    # products: sin(angle − b)·|z|) needs no angle
+                    clear = (
+                        cross_ok
+                        and zx > mz
+                        and zy * c_hi - zx * s_hi < -mz
+                        and zx * s_lo - zy * c_lo < -mz
+                    )
+                    if not clear:
+                        ang = math.atan2(zy, zx)
+                        if abs(ang) > math.pi - tol:
                             undecided = True
+                        else:
+                            r = _held_side(ang, b_hi, tol)
+                            r_min = _held_side(b_lo, ang, tol)
+                            if r == 1 or r_min == 1:
+                                broke = True
+                                break
+                            if r == 2 or r_min == 2:
+                                undecided = True
             if D > 0:
                 qd = qr * dr + qi * di
                 c = qd / D  # along d/|d|; τ·a(0) = |d|·c/|q|
