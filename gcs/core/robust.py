@@ -538,14 +538,18 @@ def robust_horizontal_held(
     good = feasible(w[None], np.arange(len(vk)))[0]
     idx = np.flatnonzero(~good)
     if len(idx):
-        ok = feasible(vk[idx][None], idx)[0]  # keeping course: only where w is not robust
         seg = w[idx] - vk[idx]
         lo = np.zeros(len(idx))
         width = np.ones(len(idx))
         frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        ok = None
         for _ in range(HELD_ROUNDS):
             pts = lo + frac * width  # (K, m)
-            g = feasible(vk[idx] + pts * seg, idx)
+            if ok is None:  # keeping course (only where w is not robust) with the first round
+                g = feasible(np.concatenate([vk[idx][None], vk[idx] + pts * seg]), idx)
+                ok, g = g[0], g[1:]
+            else:
+                g = feasible(vk[idx] + pts * seg, idx)
             # the longest run of feasible points from lo: lo stays feasible
             run = np.cumprod(g, axis=0).sum(axis=0)
             lo = lo + run * width / (HELD_POINTS + 1.0)
