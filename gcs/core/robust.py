@@ -506,7 +506,14 @@ def robust_horizontal_held(
     (:func:`gcs.core.holdsafe.held_excess`), the point furthest along the segment from
     the keep-course point w = v_k (v_c = v_k) to that w up to which every searched point
     keeps both. Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping
-    course breaks a limit (w' is then the step-by-step result)."""
+    course breaks a limit (w' is then the step-by-step result).
+
+    Cost (issue 12): the held check runs only for candidates whose first step keeps the
+    limits, and costs only where bounds cannot rule a start out (:func:`held_breaks`);
+    keeping course is evaluated only for the vehicles that search, with the first
+    round's points; with numba one compiled scan (``held_scan``) decides the first step
+    and the held path of every candidate it can for sure. The results are the plain
+    search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
     w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)

@@ -20,7 +20,9 @@ Only the sign of a zero may differ (0.0 + (−0.0)); ``==`` does not see it.
 One kernel is not a reproduction: :func:`robust_scan` only *selects* which transitions of
 the timing-robust projection numpy must evaluate (it needs complex abs and angle, whose
 numpy bits libm does not give), with margins far above rounding; the results are numpy's
-(``tests/test_robust_equivalence.py``).
+(``tests/test_robust_equivalence.py``). :func:`held_scan` is another: it decides, with
+margins, the hold-safe search's candidates it can (:func:`gcs.core.holdsafe.held_breaks`),
+numpy the others (``tests/test_hold_safe_equivalence.py``).
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
