@@ -232,7 +232,7 @@ def test_the_compiled_held_scan_is_never_wrong_when_it_decides(seed):
     want = plain_breaks(q, vc, tau, e, lim)
     flags = np.empty(n, dtype=np.uint8)
     cols = np.arange(n)
-    jit.held_scan(np.ascontiguousarray(q.real), np.ascontiguousarray(q.imag), cols,
+    jit.held_scan(np.ascontiguousarray(q.real), np.ascontiguousarray(q.imag), np.abs(q), cols,
                   vc.real.copy(), vc.imag.copy(), tau, lim.v_min, lim.v_max, lim.a_min,
                   lim.a_max, lim.omega_min, lim.omega_max, holdsafe.HELD_TOL, flags,
                   False, tau, 0.0, 0.0)  # fmt: skip
@@ -250,7 +250,7 @@ def test_the_compiled_held_scan_decides_the_service_cases():
     vk = sv[0]
     flags = np.empty(300, dtype=np.uint8)
     vc = (w_des - disc.e * vk) / (1.0 - disc.e)
-    jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag),
+    jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag), np.abs(sv),
                   np.arange(300), vc.real.copy(), vc.imag.copy(), disc.tau_v.copy(),
                   PAPER.v_min, PAPER.v_max, PAPER.a_min, PAPER.a_max, PAPER.omega_min,
                   PAPER.omega_max, holdsafe.HELD_TOL, flags, False, disc.e, 0.0, 0.0)  # fmt: skip
@@ -278,7 +278,7 @@ def test_the_compiled_scan_with_the_first_step_is_never_wrong_when_it_decides(se
         sv, vc, disc.tau_v, disc.e, lim
     )
     flags = np.empty(n, dtype=np.uint8)
-    jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag),
+    jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag), np.abs(sv),
                   np.arange(n), vc.real.copy(), vc.imag.copy(), disc.tau_v.copy(),
                   lim.v_min, lim.v_max, lim.a_min, lim.a_max, lim.omega_min, lim.omega_max,
                   holdsafe.HELD_TOL, flags, True, disc.e.copy(), DT,

@@ -168,7 +168,8 @@ def held_breaks(
         v = vc[cols]
         t_c = np.ascontiguousarray(tau[cols])
         jit.held_scan(
-            np.ascontiguousarray(starts_v.real), np.ascontiguousarray(starts_v.imag), cols,
+            np.ascontiguousarray(starts_v.real), np.ascontiguousarray(starts_v.imag),
+            np.abs(starts_v), cols,
             np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
             t_c, float(lim.v_min), float(lim.v_max), float(lim.a_min), float(lim.a_max),
             float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, False, t_c, 0.0, 0.0,

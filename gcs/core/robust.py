@@ -582,7 +582,7 @@ def _held_bad_jit(jit, tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
     v = vc[cols]
     jj = ii[cols]
     jit.held_scan(
-        tr._sv_re, tr._sv_im, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
+        tr._sv_re, tr._sv_im, tr.s0, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
         np.ascontiguousarray(tau_v[jj]), float(lim.v_min), float(lim.v_max), float(lim.a_min),
         float(lim.a_max), float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, True,
         np.ascontiguousarray(e[jj]), float(dt), MIN_SPEED_FOR_HEADING,

@@ -377,11 +377,12 @@ def _held_side(value, limit, margin):
 
 @numba.njit(**_JIT)
 def held_scan(
-    q_re, q_im, cols, vc_re, vc_im, tau, v_min, v_max, a_min, a_max, w_min, w_max, tol, flags,
-    step, e, dt, min_speed,
+    q_re, q_im, q_abs, cols, vc_re, vc_im, tau, v_min, v_max, a_min, a_max, w_min, w_max, tol,
+    flags, step, e, dt, min_speed,
 ):  # fmt: skip
     """The pre-test of :func:`gcs.core.holdsafe.held_breaks`: per candidate, whether the
-    reference ``vc`` (m,) held forever from the starts ``q[:, cols]`` (S, ·) breaks a
+    reference ``vc`` (m,) held forever from the starts ``q[:, cols]`` (S, ·) (``q_abs``
+    their speeds, numpy's ``np.abs``) breaks a
     limit, from the closed-form extremes of :func:`gcs.core.holdsafe.held_extremes`
     computed here with libm: flags (m,) uint8, 1 breaks for sure (some start's
     approximate excess above its margin), 0 keeps every limit for sure (every excess
@@ -421,7 +422,7 @@ def held_scan(
             qi = q_im[j, col]
             dr = vr - qr
             di = vi - qi
-            aq = math.sqrt(qr * qr + qi * qi)
+            aq = q_abs[j, col]
             D = math.sqrt(dr * dr + di * di)
             ms = tol * (aq + D + avc + 1.0)
             if D == 0 and (dr != 0 or di != 0):  # |d| underflowed here: numpy decides
@@ -432,8 +433,10 @@ def held_scan(
             r = _held_side(avc, max(v_max, aq), ms)
             # below min(v_min, |q|); a path leaving 0 for sure has its minimum at q, where
             # numpy's |q + 0·d| is |q| itself: no excess
-            sm = -(qr * dr + qi * di) / (D * D) if D > 0 else -1.0
-            if D == 0 or sm < -tol * (1.0 + aq / D):
+            qd = qr * dr + qi * di
+            inv = 1.0 / D if D > 0 else 0.0
+            sm = -qd * inv * inv if D > 0 else -1.0
+            if D == 0 or sm < -tol * (1.0 + aq * inv):
                 r_min = 0
             else:
                 sm = min(max(sm, 0.0), 1.0)
@@ -490,16 +493,15 @@ def held_scan(
                             if r == 2 or r_min == 2:
                                 undecided = True
             if D > 0:
-                qd = qr * dr + qi * di
-                c = qd / D  # along d/|d|; τ·a(0) = |d|·c/|q|
+                c = qd * inv  # along d/|d|; τ·a(0) = |d|·c/|q|
                 K = c + D
                 ma = tol * (aq + D + 1.0) / tv
-                a0 = D * c / aq if aq > 0 else 0.0
+                a0 = qd / aq if aq > 0 else 0.0
                 # τ·a ≤ max(0, min(K, |d|)) along the path: the root only where that can
                 # reach a_max
                 ax = 0.0
                 if _held_side(max(0.0, min(K, D)) / tv, a_max, ma) != 0:
-                    h = (dr * qi - di * qr) / D
+                    h = (dr * qi - di * qr) * inv
                     p3 = 2.0 * h * h
                     half = 0.5 * K * h * h
                     disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
@@ -517,7 +519,7 @@ def held_scan(
                 rb = _held_side(a_min, acc_min, ma)
                 # heading rate at s* = clip(1 − |v_c|/|d|, 0, 1)
                 cross = qr * vi - qi * vr
-                ss = min(max(1.0 - avc / D, 0.0), 1.0)
+                ss = min(max(1.0 - avc * inv, 0.0), 1.0)
                 pr = qr + ss * dr
                 pi = qi + ss * di
                 r2 = pr * pr + pi * pi
