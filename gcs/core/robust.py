@@ -522,6 +522,8 @@ def robust_horizontal_held(
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
     tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+    if kernels.jit is not None:
+        starts_t = [np.asfortranarray(x) for x in (tr._sv_re, tr._sv_im, tr.s0)]
 
     def feasible(w, idx):
         """(…, m) candidate points w for the vehicles idx (m,): feasible masks."""
@@ -531,7 +533,8 @@ def robust_horizontal_held(
         wf = w.reshape(-1)
         vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
         if kernels.jit is not None:
-            return ~_held_bad_jit(kernels.jit, tr, sv, ii, vc, tau_v, e, lim, dt).reshape(shape)
+            bad = _held_bad_jit(kernels.jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt)
+            return ~bad.reshape(shape)
         bad = np.zeros(len(ii), dtype=bool)
         for x in tr.excess(ii, vc):
             bad |= x > 0
@@ -567,11 +570,13 @@ def robust_horizontal_held(
     return w, w == w_des, fallback
 
 
-def _held_bad_jit(jit, tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
+def _held_bad_jit(jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
     """Whether each candidate v_c (k,) of the vehicles ``ii`` breaks a limit in its first
     step from some start (``tr``, hold 1) or held forever (:func:`held_breaks`), the
     compiled scan (``jit.held_scan`` with ``step``) deciding every candidate it can for
-    sure and numpy the others, exactly as without it."""
+    sure and numpy the others, exactly as without it. ``starts_t``: the starts' real and
+    imaginary parts and speeds (S, n), vehicle-major in memory (a candidate's starts side
+    by side)."""
     avc = np.abs(vc)
     g = 1.0 - e[ii]
     bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
@@ -581,8 +586,9 @@ def _held_bad_jit(jit, tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
     flags = np.empty(cols.size, dtype=np.uint8)
     v = vc[cols]
     jj = ii[cols]
+    re_t, im_t, s0_t = starts_t
     jit.held_scan(
-        tr._sv_re, tr._sv_im, tr.s0, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
+        re_t, im_t, s0_t, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
         np.ascontiguousarray(tau_v[jj]), float(lim.v_min), float(lim.v_max), float(lim.a_min),
         float(lim.a_max), float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, True,
         np.ascontiguousarray(e[jj]), float(dt), MIN_SPEED_FOR_HEADING,
