@@ -47,7 +47,7 @@ import math
 import numpy as np
 
 from gcs.core.climbrate import robust_climb
-from gcs.core.holdsafe import held_excess
+from gcs.core.holdsafe import HELD_TOL, held_breaks
 from gcs.core.kernels import Kernels, select
 from gcs.core.projection import project_polar, rate_band
 
@@ -506,7 +506,14 @@ def robust_horizontal_held(
     (:func:`gcs.core.holdsafe.held_excess`), the point furthest along the segment from
     the keep-course point w = v_k (v_c = v_k) to that w up to which every searched point
     keeps both. Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping
-    course breaks a limit (w' is then the step-by-step result)."""
+    course breaks a limit (w' is then the step-by-step result).
+
+    Cost (issue 12): the held check runs only for candidates whose first step keeps the
+    limits, and costs only where bounds cannot rule a start out (:func:`held_breaks`);
+    keeping course is evaluated only for the vehicles that search, with the first
+    round's points; with numba one compiled scan (``held_scan``) decides the first step
+    and the held path of every candidate it can for sure. The results are the plain
+    search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
     w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
@@ -515,6 +522,8 @@ def robust_horizontal_held(
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
     tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+    if kernels.jit is not None:
+        starts_t = [np.asfortranarray(x) for x in (tr._sv_re, tr._sv_im, tr.s0)]
 
     def feasible(w, idx):
         """(…, m) candidate points w for the vehicles idx (m,): feasible masks."""
@@ -523,26 +532,34 @@ def robust_horizontal_held(
         ii = np.tile(idx, k)
         wf = w.reshape(-1)
         vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
-        s = sv[:, ii]
+        if kernels.jit is not None:
+            bad = _held_bad_jit(kernels.jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt)
+            return ~bad.reshape(shape)
         bad = np.zeros(len(ii), dtype=bool)
-        step = tr.excess(ii, vc)
-        for x in (*step, *held_excess(s, vc, tau_v[ii], e[ii], lim, dt)):
+        for x in tr.excess(ii, vc):
             bad |= x > 0
+        # the held check only where the first steps keep every limit
+        rest = np.flatnonzero(~bad)
+        if rest.size:
+            jj = ii[rest]
+            bad[rest] = held_breaks(sv[:, jj], vc[rest], tau_v[jj], e[jj], lim, dt, tr.jit)
         return ~bad.reshape(shape)
 
-    every = np.arange(len(vk))
-    both = feasible(np.stack([w, vk]), every)
-    good, keep = both[0], both[1]
+    good = feasible(w[None], np.arange(len(vk)))[0]
     idx = np.flatnonzero(~good)
     if len(idx):
-        ok = keep[idx]
         seg = w[idx] - vk[idx]
         lo = np.zeros(len(idx))
         width = np.ones(len(idx))
         frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        ok = None
         for _ in range(HELD_ROUNDS):
             pts = lo + frac * width  # (K, m)
-            g = feasible(vk[idx] + pts * seg, idx)
+            if ok is None:  # keeping course (only where w is not robust) with the first round
+                g = feasible(np.concatenate([vk[idx][None], vk[idx] + pts * seg]), idx)
+                ok, g = g[0], g[1:]
+            else:
+                g = feasible(vk[idx] + pts * seg, idx)
             # the longest run of feasible points from lo: lo stays feasible
             run = np.cumprod(g, axis=0).sum(axis=0)
             lo = lo + run * width / (HELD_POINTS + 1.0)
@@ -551,6 +568,43 @@ def robust_horizontal_held(
         fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all
     return w, w == w_des, fallback
+
+
+def _held_bad_jit(jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
+    """Whether each candidate v_c (k,) of the vehicles ``ii`` breaks a limit in its first
+    step from some start (``tr``, hold 1) or held forever (:func:`held_breaks`), the
+    compiled scan (``jit.held_scan`` with ``step``) deciding every candidate it can for
+    sure and numpy the others, exactly as without it. ``starts_t``: the starts' real and
+    imaginary parts and speeds (S, n), vehicle-major in memory (a candidate's starts side
+    by side)."""
+    avc = np.abs(vc)
+    g = 1.0 - e[ii]
+    bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
+    cols = np.flatnonzero(~bad)
+    if not cols.size:
+        return bad
+    flags = np.empty(cols.size, dtype=np.uint8)
+    v = vc[cols]
+    jj = ii[cols]
+    re_t, im_t, s0_t = starts_t
+    jit.held_scan(
+        re_t, im_t, s0_t, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
+        np.ascontiguousarray(tau_v[jj]), float(lim.v_min), float(lim.v_max), float(lim.a_min),
+        float(lim.a_max), float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, True,
+        np.ascontiguousarray(e[jj]), float(dt), MIN_SPEED_FOR_HEADING,
+    )  # fmt: skip
+    bad[cols[flags == 1]] = True
+    und = cols[flags == 2]
+    if und.size:
+        worse = np.zeros(und.size, dtype=bool)
+        for x in tr.excess(ii[und], vc[und]):
+            worse |= x > 0
+        rest = np.flatnonzero(~worse)
+        if rest.size:
+            c, j = und[rest], ii[und[rest]]
+            worse[rest] = held_breaks(sv[:, j], vc[c], tau_v[j], e[j], lim, dt)
+        bad[und] = worse
+    return bad
 
 
 def project_robust(

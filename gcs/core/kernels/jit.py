@@ -20,7 +20,9 @@ Only the sign of a zero may differ (0.0 + (−0.0)); ``==`` does not see it.
 One kernel is not a reproduction: :func:`robust_scan` only *selects* which transitions of
 the timing-robust projection numpy must evaluate (it needs complex abs and angle, whose
 numpy bits libm does not give), with margins far above rounding; the results are numpy's
-(``tests/test_robust_equivalence.py``).
+(``tests/test_robust_equivalence.py``). :func:`held_scan` is another: it decides, with
+margins, the hold-safe search's candidates it can (:func:`gcs.core.holdsafe.held_breaks`),
+numpy the others (``tests/test_hold_safe_equivalence.py``).
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
@@ -396,3 +398,182 @@ def formation_bound(pos, off, out):
             elif math.isnan(sq):
                 nan = True
         out[t] = 2.0 * math.sqrt(best) if not nan else np.nan
+
+
+@numba.njit(**_JIT)
+def _held_side(value, limit, margin):
+    """1 if value − limit > margin (breaks for sure), 0 if < −margin (keeps it for sure),
+    2 otherwise (NaN included): decide exactly."""
+    x = value - limit
+    if x > margin:
+        return 1
+    if x < -margin:
+        return 0
+    return 2
+
+
+@numba.njit(**_JIT)
+def held_scan(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, tau, v_min, v_max, a_min, a_max, w_min, w_max, tol,
+    flags, step, e, dt, min_speed,
+):  # fmt: skip
+    """The pre-test of :func:`gcs.core.holdsafe.held_breaks`: per candidate, whether the
+    reference ``vc`` (m,) held forever from the starts ``q[:, cols]`` (S, ·) (``q_abs``
+    their speeds, numpy's ``np.abs``) breaks a
+    limit, from the closed-form extremes of :func:`gcs.core.holdsafe.held_extremes`
+    computed here with libm: flags (m,) uint8, 1 breaks for sure (some start's
+    approximate excess above its margin), 0 keeps every limit for sure (every excess
+    below minus its margin), 2 undecided (numpy then evaluates that candidate exactly).
+
+    Not bit for bit, on purpose (complex abs, division and cbrt are not numpy's bits):
+    the margins are ``tol`` (relative, :data:`gcs.core.holdsafe.HELD_TOL`) times the
+    speeds involved (|q| + |d| + |v_c| + 1 for the speeds, |q| + |d| + 1 over τ_v for
+    the accelerations, |ω| + |q|·|v_c|/(τ_v·|p|²) for the heading rate), millions of
+    ulps above the few by which either evaluation rounds. NaN is undecided.
+
+    ``step``: also the first step of ``vc`` from each start, as
+    :meth:`gcs.core.robust._Transitions.excess` tests it with ``hold`` 1 (``e`` (m,) the
+    candidates' exp(−Δt/τ_v), ``dt``, ``min_speed`` the heading threshold): its end speed
+    against the rate band of the start's speed (margin as the speeds'), its turn (atan2
+    of end·conj(start)) against the heading-rate limits times ``dt`` (margin ``tol``
+    rad; a turn within ``tol`` of ±π, or a speed within the margin of ``min_speed``, is
+    undecided)."""
+    S = q_re.shape[0]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    for t in range(cols.shape[0]):
+        col = cols[t]
+        vr = vc_re[t]
+        vi = vc_im[t]
+        tv = tau[t]
+        avc = math.sqrt(vr * vr + vi * vi)
+        undecided = False
+        broke = False
+        for j in range(S):
+            qr = q_re[j, col]
+            qi = q_im[j, col]
+            dr = vr - qr
+            di = vi - qi
+            aq = q_abs[j, col]
+            D = math.sqrt(dr * dr + di * di)
+            ms = tol * (aq + D + avc + 1.0)
+            if D == 0 and (dr != 0 or di != 0):  # |d| underflowed here: numpy decides
+                undecided = True
+                continue
+            # speed above max(v_max, |q|): max(|q|, |v_c|) − max(v_max, |q|) > 0 exactly
+            # when |v_c| > max(v_max, |q|) (else it is ≤ 0 in any rounding)
+            r = _held_side(avc, max(v_max, aq), ms)
+            # below min(v_min, |q|); a path leaving 0 for sure has its minimum at q, where
+            # numpy's |q + 0·d| is |q| itself: no excess
+            qd = qr * dr + qi * di
+            inv = 1.0 / D if D > 0 else 0.0
+            sm = -qd * inv * inv if D > 0 else -1.0
+            if D == 0 or sm < -tol * (1.0 + aq * inv):
+                r_min = 0
+            else:
+                sm = min(max(sm, 0.0), 1.0)
+                pr = qr + sm * dr
+                pi = qi + sm * di
+                r_min = _held_side(min(v_min, aq), math.sqrt(pr * pr + pi * pi), ms)
+            if r == 1 or r_min == 1:
+                broke = True
+                break
+            if r == 2 or r_min == 2:
+                undecided = True
+            if step:
+                et = e[t]
+                g = 1.0 - et
+                er = et * qr + g * vr
+                ei = et * qi + g * vi
+                s1 = math.sqrt(er * er + ei * ei)
+                lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+                hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+                mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+                r = _held_side(s1, hi, mv)
+                r_min = _held_side(lo, s1, mv)
+                if r == 1 or r_min == 1:
+                    broke = True
+                    break
+                if r == 2 or r_min == 2:
+                    undecided = True
+                m_s = tol * (aq + 1.0)
+                m_e = tol * (s1 + 1.0)
+                if _held_side(aq, min_speed, m_s) == 2 or _held_side(s1, min_speed, m_e) == 2:
+                    undecided = True
+                elif aq > min_speed and s1 > min_speed:
+                    zx = er * qr + ei * qi
+                    zy = ei * qr - er * qi
+                    mz = tol * aq * s1
+                    # a turn in the right half-plane strictly between the bounds (cross
+                    # products: sin(angle − b)·|z|) needs no angle
+                    clear = (
+                        cross_ok
+                        and zx > mz
+                        and zy * c_hi - zx * s_hi < -mz
+                        and zx * s_lo - zy * c_lo < -mz
+                    )
+                    if not clear:
+                        ang = math.atan2(zy, zx)
+                        if abs(ang) > math.pi - tol:
+                            undecided = True
+                        else:
+                            r = _held_side(ang, b_hi, tol)
+                            r_min = _held_side(b_lo, ang, tol)
+                            if r == 1 or r_min == 1:
+                                broke = True
+                                break
+                            if r == 2 or r_min == 2:
+                                undecided = True
+            if D > 0:
+                c = qd * inv  # along d/|d|; τ·a(0) = |d|·c/|q|
+                K = c + D
+                ma = tol * (aq + D + 1.0) / tv
+                a0 = qd / aq if aq > 0 else 0.0
+                # τ·a ≤ max(0, min(K, |d|)) along the path: the root only where that can
+                # reach a_max
+                ax = 0.0
+                if _held_side(max(0.0, min(K, D)) / tv, a_max, ma) != 0:
+                    h = (dr * qi - di * qr) * inv
+                    p3 = 2.0 * h * h
+                    half = 0.5 * K * h * h
+                    disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
+                    a = np.cbrt(half + disc if half >= 0 else half - disc)
+                    x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
+                    fp = 3.0 * x * x + p3
+                    if fp > 0:
+                        x = x - (x * x * x + p3 * x - 2.0 * half) / fp
+                    x = min(max(x, c), K)
+                    rx = math.sqrt(x * x + h * h)
+                    ax = (K - x) * x / rx if rx > 0 else 0.0
+                acc_max = max(a0, ax, 0.0) / tv
+                acc_min = min(a0, 0.0) / tv
+                ra = _held_side(acc_max, a_max, ma)
+                rb = _held_side(a_min, acc_min, ma)
+                # heading rate at s* = clip(1 − |v_c|/|d|, 0, 1)
+                cross = qr * vi - qi * vr
+                ss = min(max(1.0 - avc * inv, 0.0), 1.0)
+                pr = qr + ss * dr
+                pi = qi + ss * di
+                r2 = pr * pr + pi * pi
+                if r2 > 0:
+                    ws = cross * (1.0 - ss) / (tv * r2)
+                    mw = tol * (abs(ws) + aq * avc / (tv * r2))
+                    rc = _held_side(max(ws, 0.0), w_max, mw)
+                    rd = _held_side(w_min, min(ws, 0.0), mw)
+                else:
+                    rc = 2
+                    rd = 2
+            else:  # no motion, no acceleration, no turn: only odd limits break (numpy says)
+                ra = 2 if a_max <= 0.0 or a_min >= 0.0 or w_max <= 0.0 or w_min >= 0.0 else 0
+                rb = rc = rd = ra
+            if ra == 1 or rb == 1 or rc == 1 or rd == 1:
+                broke = True
+                break
+            if ra == 2 or rb == 2 or rc == 2 or rd == 2:
+                undecided = True
+        flags[t] = 1 if broke else (2 if undecided else 0)
