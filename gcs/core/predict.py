@@ -108,6 +108,77 @@ class RefsHistory:
         return np.where(known[..., None], got, fb)
 
 
+class FollowLog:
+    """When each vehicle flew the references it was sent (docs/service.md, failsafe and
+    re-engagement), on its own step grid: the last switch into following (``on``, s) and
+    out of it (``off``, s) per vehicle. A vehicle that left OFFBOARD (an offboard-loss
+    failsafe, a mode switch) flies its own guidance (hold, loiter), not the references
+    sent meanwhile; once re-engaged it follows them again. Before the first switch in a
+    vehicle follows nothing (``on`` = +inf).
+    """
+
+    def __init__(self, n: int) -> None:
+        self.on = np.full(n, np.inf)
+        self.off = np.full(n, -np.inf)
+
+    @property
+    def now(self) -> np.ndarray:
+        """(n,) vehicles following the references now (their last switch was in)."""
+        return (self.on > self.off) & (self.on < np.inf)
+
+    def engage(self, who: np.ndarray, t: float | np.ndarray) -> None:
+        """Vehicles ``who`` (n,) follow the references from step time ``t`` on."""
+        who = who & ~self.now
+        self.on = np.where(who, t, self.on)
+
+    def disengage(self, who: np.ndarray, t: float | np.ndarray) -> None:
+        """Vehicles ``who`` (n,) fly their own guidance from step time ``t`` on."""
+        who = who & self.now
+        self.off = np.where(who, np.maximum(t, self.on), self.off)
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        """Whether each vehicle followed the references in its step starting at ``t``
+        (n, ...): one time per vehicle along axis 0. Returns t.shape, bool."""
+        shape = (self.on.shape[0],) + (1,) * (np.ndim(t) - 1)
+        on, off = self.on.reshape(shape), self.off.reshape(shape)
+        eps = 1e-9
+        in_now = t + eps >= on
+        before_off = t + eps < off
+        return np.where((on > off) & (on < np.inf), in_now | before_off, in_now & before_off)
+
+
+def _held(own: np.ndarray, hold: np.ndarray | None) -> np.ndarray | None:
+    """(n, Q) steps flown in HOLD at a known altitude, or None if there are none."""
+    if hold is None:
+        return None
+    held = ~own & np.isfinite(hold[:, 0])[:, None]
+    return held if held.any() else None
+
+
+def _hold_step(predictor, nxt, x, held, hold, ref) -> None:
+    """Correct one step x → nxt (n, 6), in place, where the vehicle ``held`` (n,): it
+    flew its own HOLD instead of the references ``ref`` (n, 3) (vertical: an offset from
+    its altitude with climb-rate references, else z_c). ``hold`` (n, 2): the altitude
+    it holds (z_c) and its turn rate (rad/s, a loiter: its velocity turns at that rate,
+    its speed kept)."""
+    if not held.any():
+        return
+    hold_z, omega = hold[:, 0], np.nan_to_num(hold[:, 1])
+    gam1 = predictor.step[1]
+    g = gam1 if gam1.ndim == 3 else gam1[None]  # (n or 1, 3, 6)
+    want_z = hold_z - x[:, 2] if predictor.climb_rate else hold_z
+    dz = np.where(held, np.nan_to_num(want_z - ref[:, 2]), 0.0)
+    # v_c that turns v by ω·Δt in one step: v + (R v − v)/gain
+    gain = g[:, 0, 3]
+    c, s_ = np.cos(omega * predictor.dt), np.sin(omega * predictor.dt)
+    vx, vy = x[:, 3], x[:, 4]
+    vcx = vx + (c * vx - s_ * vy - vx) / gain
+    vcy = vy + (s_ * vx + c * vy - vy) / gain
+    dx = np.where(held, vcx - ref[:, 0], 0.0)
+    dy = np.where(held, vcy - ref[:, 1], 0.0)
+    nxt += dx[:, None] * g[:, 0] + dy[:, None] * g[:, 1] + dz[:, None] * g[:, 2]
+
+
 def replay(
     predictor: Predictor,
     state: np.ndarray,
@@ -115,14 +186,20 @@ def replay(
     t_target: float,
     history: RefsHistory,
     fallback: np.ndarray,
-    follows: np.ndarray,
+    follows: np.ndarray | FollowLog,
     lag: np.ndarray | None = None,
+    hold: np.ndarray | None = None,
 ) -> np.ndarray:
     """States (n, 6) at ``t_target``: each vehicle's ``state`` at ``t_state`` (n,) stepped
     forward under the references it was sent at each step (``history``), or under
     ``fallback`` (n, 3) for vehicles that do not follow setpoints (``follows`` False) and
     for steps older than the history. Horizons are whole steps (samples lie on the grid).
     ``lag`` (n,) steps: a vehicle applies at step σ the references of tick σ − lag·Δt.
+    ``follows`` a :class:`FollowLog` instead: step by step, each vehicle flies the
+    references where it followed them and ``fallback`` where it did not (holding after
+    a failsafe, before re-engaging); ``hold`` (n, 2): what each vehicle flies there,
+    its HOLD's altitude z_c (m) and turn rate (rad/s) (NaN altitude or None: it keeps
+    its velocity and climb rate).
 
     x_m = x_0 Φ^m + Σ_q r_q Γ Φ^{m−1−q}, evaluated as m one-step updates
     x ← x Φ₁ + r Γ₁ for all vehicles at once (each vehicle stops at its own m): the
@@ -130,6 +207,9 @@ def replay(
     2.6 ms at n = 1000, m = 22; one shared Φ₁ for a fleet of one airframe).
     """
     dt = predictor.dt
+    log = follows if isinstance(follows, FollowLog) else None
+    if log is not None:
+        follows = np.ones(state.shape[0], dtype=bool)
     m = np.rint((t_target - t_state) / dt)
     m = np.where(np.isfinite(m), m, 0).astype(np.intp)
     ok = (m >= 0) & (m <= predictor.max_steps)
@@ -143,11 +223,19 @@ def replay(
             t_q = t_q - (lag * dt)[:, None]
         refs = history.at(t_q, fallback)  # (n, Q, 3)
         refs = np.where(follows[:, None, None], refs, fallback[:, None, :])
+        held = None
+        if log is not None:  # the vehicles' own steps, not lag-shifted
+            t_own = np.where(np.isfinite(t_state), t_state, 0.0)[:, None] + q * dt
+            own = log.at(t_own)
+            refs = np.where(own[..., None], refs, fallback[:, None, :])
+            held = _held(own, hold)
         phi1, gam1 = predictor.step
         drive = np.matmul(refs, gam1)  # (n, Q, 6): what each step's references add
         for k in range(steps):
             nxt = out @ phi1 if phi1.ndim == 2 else np.matmul(out[:, None, :], phi1)[:, 0]
             nxt += drive[:, k]
+            if held is not None:
+                _hold_step(predictor, nxt, out, held[:, k], hold, refs[:, k])
             live = k < m_ok
             out = nxt if live.all() else np.where(live[:, None], nxt, out)
     # a vehicle that ignores our setpoints keeps its velocity; so does one whose horizon
@@ -217,31 +305,43 @@ def predict_path(
     steps: int,
     history: RefsHistory,
     fallback: np.ndarray,
-    follows: np.ndarray,
+    follows: np.ndarray | FollowLog,
     lag: np.ndarray | None = None,
+    hold: np.ndarray | None = None,
 ) -> np.ndarray:
     """Every vehicle's predicted states on its own step grid (n, steps + 1, 6): row q is
     the state at ``t_state + q·Δt``, stepped one Eq. 5 step at a time under the
     references it was sent (as :func:`replay`; ``fallback`` where it does not follow them
     or the history is too short, ``lag`` steps of uplink lag). Vehicles without a sample
-    (``t_state`` not finite) give NaN."""
+    (``t_state`` not finite) give NaN. ``follows``: an (n,) mask or a :class:`FollowLog`
+    and ``hold`` as :func:`replay`)."""
     dt = predictor.dt
     n = state.shape[0]
     known = np.isfinite(t_state)
     t0 = np.where(known, t_state, 0.0)
+    q = np.arange(steps) * dt
+    own = np.ones((n, steps), dtype=bool)
+    held = None
+    if isinstance(follows, FollowLog):
+        own = follows.at(t0[:, None] + q)
+        follows = np.ones(n, dtype=bool)
+        held = _held(own, hold)
     if lag is not None:
         t0 = t0 - lag * dt
     # every step's references at once (n, steps, 3), then their input to the state
-    refs = history.at(t0[:, None] + np.arange(steps) * dt, fallback)
-    refs = np.where(follows[:, None, None], refs, fallback[:, None, :])
+    refs = history.at(t0[:, None] + q, fallback)
+    refs = np.where((follows[:, None] & own)[..., None], refs, fallback[:, None, :])
     phi1, gam1 = predictor.step  # shared (6, 6) or per vehicle (n, 6, 6)
     drive = np.matmul(refs, gam1)  # (n, steps, 6)
     path = np.empty((n, steps + 1, 6))
     x = np.where(known[:, None], state, np.nan)  # (n, 6)
     path[:, 0] = x
     for q in range(steps):
-        x = x @ phi1 if phi1.ndim == 2 else np.matmul(x[:, None, :], phi1)[:, 0]
-        x += drive[:, q]
+        nxt = x @ phi1 if phi1.ndim == 2 else np.matmul(x[:, None, :], phi1)[:, 0]
+        nxt += drive[:, q]
+        if held is not None:
+            _hold_step(predictor, nxt, x, held[:, q], hold, refs[:, q])
+        x = nxt
         path[:, q + 1] = x
     return path
 

@@ -782,13 +782,15 @@ class FleetLinks:
             for ev in attention:  # the links' tasks go back to their own wake-ups
                 ev.set()
 
-    async def engage(self, i: int) -> None:
-        """Ask vehicle i for OFFBOARD (a refusal or a timeout is logged, not raised)."""
+    async def engage(self, i: int) -> bool:
+        """Ask vehicle i for OFFBOARD; True if it accepted (a refusal or a timeout is
+        logged, not raised)."""
         link = self.links[i]
         try:
-            await dialects.engage(link)
+            return await dialects.engage(link)
         except LinkTimeoutError as err:
             log.warning("%s", err)
+            return False
 
     async def hold_all(self, timeout: float = 1.5) -> None:
         """Command HOLD (loiter for fixed-wing) on every vehicle that was ever heard,

@@ -394,6 +394,17 @@ class FormationService:
         every ``metrics_every``."""
         pending = self.switch.take()
         alive = self.health.update(self.clock.now())
+        # vehicles that got no setpoint for longer than their offboard-loss timeout (a
+        # stall) have failed safe, whatever their last HEARTBEAT says: predicted holding
+        lost = self.tick.offboard_timeouts(t)
+        if lost and not self.held:
+            self.rec.offboard_losses += lost
+            log.warning(
+                "%d vehicles got no setpoint for more than %g s: failed safe (HOLD); "
+                "re-engaging from where they hold",
+                lost,
+                self.tick.offboard_loss,
+            )
         refs = self.tick.step(t, alive, None if pending is None else pending.scenario)
         if pending is not None:
             self._switched(t, pending.scenario, pending.text)
@@ -425,18 +436,33 @@ class FormationService:
         )
         if not engage:
             return
-        offboard = self.fleet.offboard_mask()[idx]
-        # a vehicle that left OFFBOARD during the mission: a failsafe
+        # the modes of the vehicles' last HEARTBEATs (of those sent to): a vehicle that
+        # left OFFBOARD during the mission is a failsafe; the tick dates every switch so
+        # that its prediction knows which setpoints each vehicle flew (docs/service.md)
+        offboard = self.fleet.offboard_mask()
+        mine = np.zeros(self.n, dtype=bool)
+        mine[idx] = True
+        links = self.fleet.links
+        heard = np.array([lk.status.last_heartbeat for lk in links], dtype=float)
+        keep = self.engaged.copy()
+        lost = self.tick.note_modes(
+            t, np.where(mine, offboard, keep), np.where(mine, heard, -np.inf)
+        )
         if self.t0 is not None and not self.held:
-            self.rec.offboard_losses += int((self.engaged[idx] & ~offboard).sum())
-        self.engaged[idx] = offboard
+            self.rec.offboard_losses += lost
         if self.held or not (opt.reengage or self.t0 is None):
             return
-        for i in idx[~offboard].tolist():
+        for i in idx[~self.engaged[idx]].tolist():
             busy = i in self._engaging and not self._engaging[i].done()
             if not busy:
                 assert self._tg is not None
-                self._engaging[i] = self._tg.create_task(self.fleet.engage(i), name=f"engage-{i}")
+                self._engaging[i] = self._tg.create_task(self._engage(i), name=f"engage-{i}")
+
+    async def _engage(self, i: int) -> None:
+        """Ask vehicle i for OFFBOARD; once it accepts, it flies the setpoints from then on
+        (the tick's prediction follows it from its ACK's arrival)."""
+        if await self.fleet.engage(i) and not self.held:
+            self.tick.engage_accepted(i, self.clock.now())
 
     async def _fly(self) -> None:
         opt = self.opt
@@ -474,6 +500,7 @@ class FormationService:
                     # makes the takeover (and so the whole flight) repeatable
                     g = LOCKSTEP_TAKEOVER_GRID
                     settle_until = math.ceil(settle_until / g - 1e-9) * g
+            self.tick.offboard_timeouts(t)
             self.tick.observe_lag()
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))

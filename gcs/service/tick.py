@@ -36,6 +36,7 @@ from gcs.core.climbrate import WALL_CLOCK_SLIP, SetpointForm
 from gcs.core.controller import FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.predict import (
+    FollowLog,
     LagEstimator,
     Predictor,
     RefsHistory,
@@ -74,6 +75,13 @@ def controller_options(lockstep: bool, timing_robust: bool | None = None) -> dic
     robust = (not lockstep) if timing_robust is None else timing_robust
     return dict(CONTROLLER_OPTIONS) if robust else {}
 
+
+SINCE_EVER = -1e300
+"""A follow switch dated before any sample (a vehicle engaged by a direct write)."""
+
+OFFBOARD_LOSS_T = 0.5
+"""s: the vehicles' offboard-loss timeout (PX4 COM_OF_LOSS_T's default; the simulated
+vehicles' too): a vehicle that receives no setpoint for longer fails safe to HOLD."""
 
 OTHER_LAGS = (0, 4, 8, 12, 16, WALL_CLOCK_SLIP)
 """Wall clock: uplink lags (steps) other than the estimated one that every setpoint is made
@@ -168,6 +176,7 @@ class ControlTick:
         lost_after: float = 2.0,
         rejoin_after: float = 1.0,
         timing_robust: bool | None = None,
+        offboard_loss: float = OFFBOARD_LOSS_T,
     ) -> None:
         n = scenario.n
         self.n = n
@@ -204,7 +213,22 @@ class ControlTick:
         climb rates on the wire and their replay entries are relative to these)."""
         self._lag_last = np.full(n, -np.inf)
         self.engaged = np.zeros(n, dtype=bool)
-        """(n,) vehicles in OFFBOARD (they fly the references; the others keep course)."""
+        """(n,) vehicles in OFFBOARD (they fly the references; the others keep course).
+        Set through :meth:`note_modes`, :meth:`engage_accepted` and
+        :meth:`offboard_timeouts`, which also date each switch in :attr:`follow`; a
+        direct write is taken as a switch at the next prediction (or since ever, for a
+        vehicle never switched before)."""
+        self.follow = FollowLog(n)
+        """When each vehicle flew the references sent (the replay's step-by-step mask)."""
+        self.offboard_loss = offboard_loss
+        self.hold_z = np.full(n, np.nan)
+        """(n,) the altitude (m) each vehicle holds where it does not follow (its HOLD's
+        z_c: its altitude when it left OFFBOARD); NaN: unknown (keeps its climb rate)."""
+        self._hold = np.full((n, 2), np.nan)
+        self.last_sent = np.full(n, -np.inf)
+        """(n,) step time of the newest tick whose setpoint went out to each vehicle."""
+        self.offboard_lost = 0
+        """Vehicles found out of OFFBOARD while believed following (failsafes), so far."""
         self.guard = SetpointGuard(scenario, log, speed_band=guard_speed_band)
         self.watch = NeighbourWatch(n, lost_after, rejoin_after, events)
         self.ctl: FormationController | None = None
@@ -270,17 +294,117 @@ class ControlTick:
         self._links_cache.clear()
         self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
 
+    # -- which setpoints the vehicles follow ----------------------------------------------
+    def _sync_follow(self, t: float) -> FollowLog:
+        """:attr:`follow` after any direct write of :attr:`engaged` (dated ``t``, or since
+        ever for a vehicle never switched before)."""
+        log = self.follow
+        now = log.now
+        up = self.engaged & ~now
+        if up.any():
+            never = np.isinf(log.on) & np.isneginf(log.off)
+            log.engage(up & never, SINCE_EVER)
+            log.engage(up & ~never, t)
+        down = ~self.engaged & now
+        if down.any():
+            log.disengage(down, t)
+        return log
+
+    def offboard_timeouts(self, t: float) -> int:
+        """Before the tick at step time ``t``: vehicles that got no setpoint for longer than
+        their offboard-loss timeout (:attr:`offboard_loss`; the service stalled, or did not
+        send to them) have failed safe, whatever their last HEARTBEAT said: they fly
+        their own HOLD from the step the timeout ran out (the last setpoint's arrival,
+        ``lag`` steps after it went out, + the timeout). Returns how many were found so."""
+        self._sync_follow(t)
+        sent = np.isfinite(self.last_sent)
+        lost = self.follow.now & sent & (t - self.last_sent > self.offboard_loss + 1e-9)
+        if not lost.any():
+            return 0
+        dt = self.scenario.dt
+        t_f = self.last_sent + self.lag.lag * dt + self.offboard_loss
+        t_f = np.ceil(np.where(lost, t_f, 0.0) / dt - 1e-9) * dt
+        # where they were when their HOLD began: replayed under what they flew till then
+        for tf in np.unique(t_f[lost]).tolist():
+            at = lost & (t_f == tf)
+            self.hold_z[at] = self.predict(tf)[at, 2]
+        self.follow.disengage(lost, t_f)
+        self.engaged[lost] = False
+        k = int(lost.sum())
+        self.offboard_lost += k
+        for i in np.flatnonzero(lost).tolist():
+            self.events.append(
+                {"t": t, "event": "offboard-timeout", "vehicle": self.scenario.vehicle_ids[i]}
+            )
+        return k
+
+    def note_modes(self, t: float, offboard: np.ndarray, heard_at: np.ndarray | None = None) -> int:
+        """The modes (n,) of the vehicles' last HEARTBEATs, heard at ``heard_at`` (n,)
+        service time (None: now, ``t``): a vehicle out of OFFBOARD flies its own guidance
+        from then on, one back in it follows from then on. A HEARTBEAT older than the
+        last switch the service knows of (a failsafe it inferred, an accepted engage)
+        says nothing new. Returns how many vehicles left OFFBOARD while believed
+        following (failsafes seen)."""
+        log = self._sync_follow(t)
+        when = np.full(self.n, t) if heard_at is None else np.asarray(heard_at, dtype=float)
+        last = np.maximum(np.where(np.isfinite(log.on), log.on, -np.inf), log.off)
+        fresh = when > last + 1e-9 if heard_at is not None else np.ones(self.n, dtype=bool)
+        left = fresh & log.now & ~offboard
+        # after a failsafe only an accepted engage (:meth:`engage_accepted`) re-engages: a
+        # HEARTBEAT processed late (a stall's backlog) may predate the failsafe
+        came = fresh & ~log.now & offboard & ~np.isfinite(log.off)
+        if left.any():
+            z = self.tracks.read(np.arange(self.n), np.where(left, when, t))[0][:, 2]
+            self.hold_z[left] = z[left]
+        log.disengage(left, when)
+        log.engage(came, when)
+        self.engaged[:] = log.now
+        k = int(left.sum())
+        self.offboard_lost += k
+        return k
+
+    def engage_accepted(self, i: int, t: float) -> None:
+        """Vehicle i accepted OFFBOARD (its ACK arrived at service time ``t``): it flies
+        the setpoints it receives from then on."""
+        log = self._sync_follow(t)
+        who = np.zeros(self.n, dtype=bool)
+        who[i] = True
+        log.engage(who, t)
+        self.engaged[i] = True
+
+    def holding(self) -> np.ndarray:
+        """(n, 2) what each vehicle flies where it does not follow the references: the
+        altitude it holds (:attr:`hold_z`) and its turn rate (rad/s), the one its two
+        newest samples show if both were taken in its HOLD (a loiter turns steadily),
+        else 0 (:func:`gcs.core.predict.replay` ``hold``)."""
+        out = self._hold
+        out[:, 0] = self.hold_z
+        out[:, 1] = 0.0
+        T, S = self.tracks.times, self.tracks.states
+        t_new, t_prev = T[:, -1], T[:, -2]
+        both = np.isfinite(t_new) & np.isfinite(t_prev) & (t_new > t_prev)
+        log = self.follow
+        inhold = both & np.isfinite(log.off) & ~log.now & (np.where(both, t_prev, 0.0) >= log.off)
+        if inhold.any():
+            v1, v0 = S[inhold, -1, 3:5], S[inhold, -2, 3:5]
+            d = np.arctan2(v1[:, 1], v1[:, 0]) - np.arctan2(v0[:, 1], v0[:, 0])
+            d = (d + np.pi) % (2 * np.pi) - np.pi
+            out[inhold, 1] = d / (t_new[inhold] - t_prev[inhold])
+        return out
+
     # -- prediction --------------------------------------------------------------------
     def predict(self, t_cmd: float) -> np.ndarray:
         """Every vehicle's state (n, 6) at step time t_cmd: its newest sample stepped
         forward with the Eq. 5 model under the references it was sent for each step
-        since, shifted by its measured uplink lag (a vehicle not in OFFBOARD ignores them
-        and keeps its velocity)."""
+        since, shifted by its measured uplink lag; over the steps a vehicle was not in
+        OFFBOARD (:attr:`follow`: after a failsafe, before re-engaging) it ignored them
+        and kept its velocity (its HOLD), and a re-engaged one starts from there."""
         newest = self.tracks.latest_state()
         t_s = self.tracks.latest_time
         steady = self.form.steady(newest)
+        log = self._sync_follow(t_cmd)
         return replay(
-            self.predictor, newest, t_s, t_cmd, self.sent, steady, self.engaged, self.lag.lag
+            self.predictor, newest, t_s, t_cmd, self.sent, steady, log, self.lag.lag, self.holding()
         )
 
     def lag_starts(self, t: float) -> np.ndarray | None:
@@ -295,6 +419,7 @@ class ControlTick:
         steady = self.form.steady(newest)
         dt = self.scenario.dt
         est = self.lag.lag
+        hold = self.holding()
         out = []
         for L in OTHER_LAGS:
             if np.all(est == L):
@@ -302,7 +427,15 @@ class ControlTick:
             lag = np.full(self.n, L, dtype=np.intp)
             out.append(
                 replay(
-                    self.predictor, newest, t_s, t + L * dt, self.sent, steady, self.engaged, lag
+                    self.predictor,
+                    newest,
+                    t_s,
+                    t + L * dt,
+                    self.sent,
+                    steady,
+                    self.follow,
+                    lag,
+                    hold,
                 )
             )
         return np.stack(out) if out else None
@@ -321,7 +454,15 @@ class ControlTick:
         newest = self.tracks.latest_state()
         steady = self.form.steady(newest)
         path = predict_path(
-            self.predictor, newest, t_n, steps, self.sent, steady, self.engaged, self.lag.lag
+            self.predictor,
+            newest,
+            t_n,
+            steps,
+            self.sent,
+            steady,
+            self.follow,
+            self.lag.lag,
+            self.holding(),
         )
         return read_ahead(self.tracks, path, dt, who, at)
 
@@ -335,6 +476,10 @@ class ControlTick:
         both = np.isfinite(t_new) & np.isfinite(t_prev)
         step = np.where(both, t_new, 0.0) - np.where(both, t_prev, 0.0)
         fresh = both & (t_new > self._lag_last) & np.isclose(step, dt) & self.engaged
+        # a step the vehicle flew its own HOLD in says nothing about its lag
+        if both.any():
+            log = self._sync_follow(float(t_new[both].max()))
+            fresh &= log.at(np.where(both, t_prev, 0.0))
         self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
         if not fresh.any():
             return
@@ -445,6 +590,7 @@ class ControlTick:
         output: every speed reference the guard scaled was otherwise a prediction error
         growing over the replay horizon (10x the paper's delays: 80 steps, and
         acceleration exceedances)."""
+        self.last_sent = np.where(went, t, self.last_sent)
         h = self.sent
         if h.times[-1] == t:
             prev = h.refs[-2] if np.isfinite(h.times[-2]) else h.refs[-1]
