@@ -178,3 +178,48 @@ def test_reads_past_the_newest_sample_follow_the_model_not_a_straight_line():
     assert np.linalg.norm(got[3, :3] - mid) < 1e-3
     straight, _ = tracks.read(who[2:3], at[2:3])
     assert np.linalg.norm(straight[0, :3] - true_12[:3]) > 0.5  # what the old read missed (0.4 s)
+
+
+def test_a_vehicle_out_of_offboard_is_replayed_with_its_own_hold_then_its_setpoints_again():
+    """FollowLog: vehicle 0 followed until its failsafe at 1.05 s, held its altitude
+    (z_c = 120 m) and turned at 0.2 rad/s (a loiter) until it re-engaged at 1.12 s, then
+    flew the references sent again; vehicle 1 followed throughout. The replay equals
+    stepping the plant under exactly that, and differs from replaying the references
+    over the hold (what the service predicted before it knew which ones were flown)."""
+    from gcs.core.predict import FollowLog, predict_path
+
+    rng = np.random.default_rng(3)
+    n = 2
+    p = Predictor(*TAUS, DT, n, max_steps=40)
+    h = history_of(n, 80, rng)
+    log = FollowLog(n)
+    log.engage(np.ones(n, bool), 0.0)
+    log.disengage(np.array([True, False]), 1.05)
+    log.engage(np.array([True, False]), 1.12)
+    assert log.now.all() and log.at(np.array([[1.07], [1.07]]))[:, 0].tolist() == [False, True]
+    hold = np.array([[120.0, 0.2], [np.nan, np.nan]])
+    x0 = np.array([[0.0, 0.0, 110.0, 30.0, 5.0, 2.0], [5.0, 1.0, 90.0, 25.0, -3.0, -1.0]])
+    t0 = np.array([1.0, 1.0])
+    fallback = np.zeros((n, 3))
+    got = replay(p, x0, t0, 1.2, h, fallback, log, None, hold)
+    path = predict_path(p, x0, t0, 20, h, fallback, log, None, hold)
+    np.testing.assert_allclose(path[:, -1], got, rtol=0, atol=1e-9)
+    d = discretise(*TAUS, DT, 1)
+    g = d.phi_t[0, 3, 3]  # v_{k+1} = g v_k + (1 - g) v_c (row-vector maps)
+    for i in range(n):
+        x, t = x0[i][None].copy(), 1.0
+        while t < 1.2 - 1e-9:
+            k = np.searchsorted(h.times, t + 1e-9, side="right") - 1
+            r = h.refs[k, i].copy()
+            if i == 0 and 1.05 - 1e-9 <= t < 1.12 - 1e-9:
+                v = x[0, 3:5]
+                c, s = np.cos(0.2 * DT), np.sin(0.2 * DT)
+                turned = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+                r[:2] = v + (turned - v) / (1 - g)
+                r[2] = 120.0
+            x = step(x, r[None], d)
+            t += DT
+        np.testing.assert_allclose(got[i], x[0], rtol=0, atol=1e-9)
+    naive = replay(p, x0, t0, 1.2, h, fallback, np.ones(n, bool))
+    assert np.abs(naive[0] - got[0]).max() > 0.1
+    np.testing.assert_allclose(naive[1], got[1], rtol=0, atol=1e-9)
