@@ -332,10 +332,10 @@ class ControlTick:
         self.engaged[lost] = False
         k = int(lost.sum())
         self.offboard_lost += k
-        for i in np.flatnonzero(lost).tolist():
-            self.events.append(
-                {"t": t, "event": "offboard-timeout", "vehicle": self.scenario.vehicle_ids[i]}
-            )
+        tau = self.mission_time(t)
+        if tau is not None:
+            ids = [self.scenario.vehicle_ids[i] for i in np.flatnonzero(lost).tolist()]
+            self.events.append({"t": tau, "event": "offboard-timeout", "vehicles": ids})
         return k
 
     def note_modes(self, t: float, offboard: np.ndarray, heard_at: np.ndarray | None = None) -> int:
