@@ -448,6 +448,12 @@ class FleetLinks:
         assert self.table is not None
         return self.table.engaged.copy()
 
+    def heartbeat_times(self) -> np.ndarray:
+        """(n,) when each vehicle's last autopilot HEARTBEAT arrived (service clock, s;
+        −inf before one), as :meth:`offboard_mask`'s modes were read from it."""
+        assert self.table is not None
+        return self.table.last_heartbeat.copy()
+
     def _split(self, idx: np.ndarray) -> dict[Dialect, np.ndarray]:
         """:func:`gcs.service.dialect.split` from the links' table (no per-vehicle call)."""
         assert self.table is not None

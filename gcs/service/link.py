@@ -342,6 +342,7 @@ class VehicleLink:
             # for the tick's vectorised dialect split and engage check (FleetLinks)
             self.table.dialect[self.row] = DIALECTS.index(dialects.dialect(st))
             self.table.engaged[self.row] = dialects.engaged(st)
+            self.table.last_heartbeat[self.row] = now
         elif isinstance(msg, LocalPositionNed):
             if msg.src_component != AUTOPILOT_COMPID:
                 self._refuse("compid", f"position from component {msg.src_component}")

@@ -50,6 +50,8 @@ class LinkTable:
         """Each vehicle's dialect as its last autopilot HEARTBEAT says (PX4 before one)."""
         self.engaged = np.zeros(n, dtype=bool)
         """... and whether it reports the mode it follows the service in."""
+        self.last_heartbeat = np.full(n, -np.inf)
+        """... and when that HEARTBEAT arrived (service clock, s)."""
         self.home_wanted = np.zeros(n, dtype=bool)
         """HOME_POSITION to be requested again (after a reboot)."""
         self.peer_changes = 0

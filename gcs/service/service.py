@@ -442,8 +442,7 @@ class FormationService:
         offboard = self.fleet.offboard_mask()
         mine = np.zeros(self.n, dtype=bool)
         mine[idx] = True
-        links = self.fleet.links
-        heard = np.array([lk.status.last_heartbeat for lk in links], dtype=float)
+        heard = self.fleet.heartbeat_times()
         keep = self.engaged.copy()
         lost = self.tick.note_modes(
             t, np.where(mine, offboard, keep), np.where(mine, heard, -np.inf)
