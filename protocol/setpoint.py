@@ -44,11 +44,11 @@ class SetpointKind(Enum):
         """The mask with yaw and yaw rate ignored, as the formation service sends it: it
         never commands a heading (with the yaw bit clear and yaw 0, PX4 would turn a
         multicopter to face north)."""
-        return (
-            self.mask | PositionTargetTypemask.YAW_IGNORE | PositionTargetTypemask.YAW_RATE_IGNORE
-        )
+        return int(self.value) | _YAW_BITS
 
 
+_YAW_BITS = int(PositionTargetTypemask.YAW_IGNORE | PositionTargetTypemask.YAW_RATE_IGNORE)
+"""Yaw and yaw rate ignored, as a plain int (flag arithmetic costs microseconds a call)."""
 _KIND_BITS = 0x3FF  # x..az ignore bits and FORCE_SET; yaw (0x400) and yaw rate (0x800) aside
 _BY_CORE = {k.value & _KIND_BITS: k for k in SetpointKind}
 
@@ -58,9 +58,12 @@ def classify_type_mask(type_mask: int) -> SetpointKind | None:
     return _BY_CORE.get(int(type_mask) & _KIND_BITS)
 
 
+_YAW_IGNORE = int(PositionTargetTypemask.YAW_IGNORE)  # a plain int: no flag built per call
+
+
 def yaw_used(type_mask: int) -> bool:
     """True if the yaw field of the setpoint is to be used."""
-    return not int(type_mask) & PositionTargetTypemask.YAW_IGNORE
+    return not int(type_mask) & _YAW_IGNORE
 
 
 def velocity_altitude_setpoint(

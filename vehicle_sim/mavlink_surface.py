@@ -170,6 +170,20 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+_FLOAT_MAX = float(np.finfo(float).max)
+
+
+def _nan_to_num(v: float) -> float:
+    """``np.nan_to_num`` of one float: NaN -> 0, +-inf -> +-the largest float."""
+    if math.isnan(v):
+        return 0.0
+    if v == math.inf:
+        return _FLOAT_MAX
+    if v == -math.inf:
+        return -_FLOAT_MAX
+    return float(v)
+
+
 def param_error(
     target: tuple[int, int], param_id: str, param_index: int, error: int
 ) -> GenericMessage:
@@ -443,7 +457,9 @@ class MavlinkSurface:
         return []
 
     @staticmethod
-    def _implausible(kind: SpKind, pos: np.ndarray, vel: np.ndarray) -> str | None:
+    def _implausible(
+        kind: SpKind, pos: np.ndarray | list[float], vel: np.ndarray | list[float]
+    ) -> str | None:
         """Why the used fields of an ENU setpoint are out of any plausible range, or None."""
         if kind in _USES_POS and not (abs(pos[0]) <= MAX_POSITION and abs(pos[1]) <= MAX_POSITION):
             return "position out of range"
@@ -484,13 +500,17 @@ class MavlinkSurface:
             c, s = math.cos(float(f.yaw[k])), math.sin(float(f.yaw[k]))
             pos_ned = (c * msg.x - s * msg.y, s * msg.x + c * msg.y, msg.z)
             vel_ned = (c * msg.vx - s * msg.vy, s * msg.vx + c * msg.vy, msg.vz)
-        origin = f.home[k] if frame == MavFrame.LOCAL_NED else f.state[k, 0:3]
-        pos = origin + ned_to_enu(np.nan_to_num(np.array(pos_ned)))
+        # NED -> ENU on plain floats (np.nan_to_num and protocol.geo.ned_to_enu, element by
+        # element: the same numbers at a tenth of the cost, once per setpoint)
+        ox, oy, oz = (f.home[k] if frame == MavFrame.LOCAL_NED else f.state[k, 0:3]).tolist()
+        n, e, d = map(_nan_to_num, pos_ned)
+        pos = [ox + e, oy + n, oz - d]
         if kind == SpKind.VELOCITY_ALTITUDE:
             # z is an altitude in the vehicle's local frame (relative to home), even in
             # the offset/body frames where x and y would be relative.
-            pos[2] = f.home[k, 2] - msg.z if frame == MavFrame.LOCAL_NED else f.state[k, 2] - msg.z
-        vel = ned_to_enu(np.nan_to_num(np.array(vel_ned)))
+            pos[2] = float(f.home[k, 2] if frame == MavFrame.LOCAL_NED else f.state[k, 2]) - msg.z
+        vn, ve, vd = map(_nan_to_num, vel_ned)
+        vel = [ve, vn, -vd]
         why = self._implausible(kind, pos, vel)
         if why is not None:
             return self._refuse(k, why)

@@ -69,7 +69,24 @@ def _ensure_fd_limit(needed: int) -> None:
 
 
 _SETTLE_ITERATIONS = 32
-"""Lockstep: event-loop turns given to in-flight datagrams before each step."""
+"""Lockstep: at most this many event-loop turns given to in-flight datagrams before each
+step."""
+
+_SETTLE_IDLE_TURNS = 3
+"""Lockstep: the settle ends early after this many turns in a row in which the event loop
+had nothing else to run (no callback queued, no socket readable, no timer due): then no
+datagram is in flight inside the process, and further turns would run nothing. Each turn
+polls the sockets, so a datagram sent by a callback of one idle turn makes the next one
+busy. Ending there instead of always giving 32 turns took a lockstep step from ~40 loop
+turns to ~10 (docs/benchmarks.md, "Lockstep network demo")."""
+
+
+def _loop_idle(loop: asyncio.AbstractEventLoop) -> bool | None:
+    """Whether the running event loop has no callback queued besides the caller's (called
+    right after an ``asyncio.sleep(0)`` returns, its I/O and due timers of the turn are
+    queued behind the caller); None where the loop does not show its queue."""
+    ready = getattr(loop, "_ready", None)  # CPython's BaseEventLoop keeps a deque
+    return None if ready is None else not ready
 
 
 class _StopError(Exception):
@@ -309,8 +326,16 @@ class SitlServer:
         # let datagrams already sent on loopback (the service's next setpoints, passing
         # through an in-process link emulator) be read before sim time moves on, so the
         # emulator stamps them with the step they were sent in
+        loop = asyncio.get_running_loop()
+        idle = 0
         for _ in range(_SETTLE_ITERATIONS):
             await asyncio.sleep(0)
+            quiet = _loop_idle(loop)
+            if quiet is None:
+                continue  # a loop that hides its queue: all the turns
+            idle = idle + 1 if quiet else 0
+            if idle >= _SETTLE_IDLE_TURNS:
+                break
         missing = eng.lockstep_missing()
         if not missing.size:
             return
