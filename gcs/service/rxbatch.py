@@ -71,6 +71,8 @@ vehicles (service clock s, ENU common frame), arrived at ``now``."""
 
 def _passes(rows: np.ndarray) -> list[np.ndarray]:
     """Index sets of ``rows`` such that set j holds each row's j-th occurrence."""
+    if rows.size and len(set(rows.tolist())) == rows.size:
+        return [np.arange(rows.size)]  # distinct rows (one sample a vehicle): one pass
     order = np.argsort(rows, kind="stable")
     r = rows[order]
     firsts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
@@ -84,8 +86,8 @@ def _rounds(rows: np.ndarray, slow: np.ndarray) -> np.ndarray:
     vehicle (``rows``) come before it. Round j takes each vehicle's fast datagrams
     after its j-th slow one, then its (j+1)-th slow one, which keeps each vehicle's
     order; vehicles are independent of each other."""
-    if not rows.size:
-        return np.zeros(0, dtype=np.int64)
+    if not slow.any():  # no slow datagram (the usual flush): all in round 0
+        return np.zeros(rows.size, dtype=np.int64)
     order = np.argsort(rows, kind="stable")
     r, s = rows[order], slow[order].astype(np.int64)
     before = np.cumsum(s) - s  # slow ones before, over the sorted flush
@@ -191,7 +193,8 @@ class BatchReceiver:
             return
         now = self.clock.now()
         n = tab.n
-        odd = other | np.isin(w.msgid, SLOW_IDS) | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+        slow_id = (w.msgid[:, None] == SLOW_IDS).any(axis=1)  # np.isin costs ~50 us a call
+        odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
         slow = ~w.ok
         slow[w.dg[odd]] = True
         fast_dg = ~slow
