@@ -111,3 +111,44 @@ def test_the_server_waits_for_the_setpoint_then_times_out_and_runs_on():
     assert ran > stood + 10
     assert server.stats().lockstep_timeouts == 1
     assert np.isfinite(eng.fleet.state).all()
+
+
+def test_the_pre_step_settle_ends_early_only_once_in_flight_datagrams_are_through():
+    """The fleet's settle before each lockstep step (vehicle_sim.server.settle) must let a
+    datagram already sent travel a whole in-process relay chain (fleet -> emulator ->
+    service -> emulator -> fleet, each hop a socket read and a task woken through an
+    inbox) before it returns, and must end well before its cap once the loop is idle."""
+    from protocol.udp import UdpEndpoint
+    from vehicle_sim.server import _SETTLE_ITERATIONS, settle
+
+    hops = 4
+
+    async def relay(src, dst):  # a consumer task, as the emulator's and service's loops
+        while True:
+            for dg in await src.inbox.get():
+                dst.send(dg.data)
+
+    async def main():
+        eps = [await UdpEndpoint.open(bind=("127.0.0.1", 0)) for _ in range(hops + 1)]
+        out = [await UdpEndpoint.open(bind=("127.0.0.1", 0)) for _ in range(hops)]
+        for i in range(hops):  # out[i] sends to eps[i + 1]
+            out[i].target = eps[i + 1].local_address
+        tasks = [asyncio.create_task(relay(eps[i], out[i])) for i in range(hops)]
+        try:
+            idle_turns = await settle()  # nothing in flight: ends at once
+            turns = []
+            for k in range(20):
+                eps[0]._sock.sendto(bytes([k]), eps[0].local_address)
+                turns.append(await settle())
+                got = eps[hops].inbox.get_nowait()
+                assert [dg.data for dg in got] == [bytes([k])]  # through all hops
+        finally:
+            for t in tasks:
+                t.cancel()
+            for ep in eps + out:
+                ep.close()
+        return idle_turns, turns
+
+    idle_turns, turns = asyncio.run(main())
+    assert idle_turns <= 3
+    assert max(turns) < _SETTLE_ITERATIONS  # ended early, not at the cap

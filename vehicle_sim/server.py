@@ -89,6 +89,22 @@ def _loop_idle(loop: asyncio.AbstractEventLoop) -> bool | None:
     return None if ready is None else not ready
 
 
+async def settle() -> int:
+    """Give the event loop turns until it is idle (:data:`_SETTLE_IDLE_TURNS` in a row) or
+    :data:`_SETTLE_ITERATIONS` have passed; returns the turns given."""
+    loop = asyncio.get_running_loop()
+    idle = 0
+    for turn in range(1, _SETTLE_ITERATIONS + 1):
+        await asyncio.sleep(0)
+        quiet = _loop_idle(loop)
+        if quiet is None:
+            continue  # a loop that hides its queue: all the turns
+        idle = idle + 1 if quiet else 0
+        if idle >= _SETTLE_IDLE_TURNS:
+            return turn
+    return _SETTLE_ITERATIONS
+
+
 class _StopError(Exception):
     """Raised inside the task group to end it on :meth:`SitlServer.stop`."""
 
@@ -326,16 +342,7 @@ class SitlServer:
         # let datagrams already sent on loopback (the service's next setpoints, passing
         # through an in-process link emulator) be read before sim time moves on, so the
         # emulator stamps them with the step they were sent in
-        loop = asyncio.get_running_loop()
-        idle = 0
-        for _ in range(_SETTLE_ITERATIONS):
-            await asyncio.sleep(0)
-            quiet = _loop_idle(loop)
-            if quiet is None:
-                continue  # a loop that hides its queue: all the turns
-            idle = idle + 1 if quiet else 0
-            if idle >= _SETTLE_IDLE_TURNS:
-                break
+        await settle()
         missing = eng.lockstep_missing()
         if not missing.size:
             return
