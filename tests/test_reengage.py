@@ -152,3 +152,16 @@ def test_after_an_offboard_loss_failsafe_the_re_engagement_keeps_every_limit(
     assert tick.offboard_lost == n  # and the service knew at its first tick after it
     assert np.all(np.isfinite(back))  # every one was re-engaged
     assert after.counts == dict.fromkeys(after.counts, 0), after.worst
+
+
+def test_a_setpoint_gap_fails_safe_only_the_vehicles_with_an_offboard_loss_failsafe():
+    """PX4 leaves OFFBOARD when setpoints stop for COM_OF_LOSS_T; ArduPilot stays in GUIDED
+    (ArduCopter stops after GUID_TIMEOUT, ArduPlane flies on), so a gap must not make the
+    tick predict an ArduPilot vehicle as holding: only the vehicles ``applies`` names are
+    found failed safe (the service passes FleetLinks.offboard_loss_applies())."""
+    _, _, _, tick = fly_with_stall(stall_from=10.0, stall_for=0.0, until=6.0)
+    assert tick.engaged.all()
+    t = float(np.nanmax(tick.last_sent)) + 2 * tick.offboard_loss  # a long gap, all sent to
+    applies = np.arange(tick.n) % 2 == 0  # PX4 on even rows, ArduPilot on odd ones
+    assert tick.offboard_timeouts(t, applies) == int(applies.sum())
+    np.testing.assert_array_equal(tick.engaged, ~applies)

@@ -448,6 +448,12 @@ class FleetLinks:
         assert self.table is not None
         return self.table.engaged.copy()
 
+    def offboard_loss_applies(self) -> np.ndarray:
+        """(n,) the vehicles whose autopilot fails safe on a gap in the setpoints (PX4's
+        offboard loss; before a HEARTBEAT says otherwise, every vehicle)."""
+        assert self.table is not None
+        return self.table.dialect == DIALECTS.index(Dialect.PX4)
+
     def heartbeat_times(self) -> np.ndarray:
         """(n,) when each vehicle's last autopilot HEARTBEAT arrived (service clock, s;
         −inf before one), as :meth:`offboard_mask`'s modes were read from it."""

@@ -396,7 +396,7 @@ class FormationService:
         alive = self.health.update(self.clock.now())
         # vehicles that got no setpoint for longer than their offboard-loss timeout (a
         # stall) have failed safe, whatever their last HEARTBEAT says: predicted holding
-        lost = self.tick.offboard_timeouts(t)
+        lost = self.tick.offboard_timeouts(t, self.fleet.offboard_loss_applies())
         if lost and not self.held:
             self.rec.offboard_losses += lost
             log.warning(
@@ -499,7 +499,7 @@ class FormationService:
                     # makes the takeover (and so the whole flight) repeatable
                     g = LOCKSTEP_TAKEOVER_GRID
                     settle_until = math.ceil(settle_until / g - 1e-9) * g
-            self.tick.offboard_timeouts(t)
+            self.tick.offboard_timeouts(t, self.fleet.offboard_loss_applies())
             self.tick.observe_lag()
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))

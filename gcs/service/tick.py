@@ -310,15 +310,21 @@ class ControlTick:
             log.disengage(down, t)
         return log
 
-    def offboard_timeouts(self, t: float) -> int:
+    def offboard_timeouts(self, t: float, applies: np.ndarray | None = None) -> int:
         """Before the tick at step time ``t``: vehicles that got no setpoint for longer than
         their offboard-loss timeout (:attr:`offboard_loss`; the service stalled, or did not
         send to them) have failed safe, whatever their last HEARTBEAT said: they fly
         their own HOLD from the step the timeout ran out (the last setpoint's arrival,
-        ``lag`` steps after it went out, + the timeout). Returns how many were found so."""
+        ``lag`` steps after it went out, + the timeout). ``applies`` (n,): the vehicles
+        that have such a failsafe (PX4's COM_OF_LOSS_T; None: all). ArduPilot has none:
+        it stays in GUIDED (ArduCopter stops after GUID_TIMEOUT, 3 s by default, which the
+        prediction does not model; ArduPlane flies on), and a mode change it does make
+        shows in its HEARTBEAT (:meth:`note_modes`). Returns how many were found so."""
         self._sync_follow(t)
         sent = np.isfinite(self.last_sent)
         lost = self.follow.now & sent & (t - self.last_sent > self.offboard_loss + 1e-9)
+        if applies is not None:
+            lost &= applies
         if not lost.any():
             return 0
         dt = self.scenario.dt
