@@ -57,7 +57,7 @@ measure:
 # this 2-core machine at e71f768: 867 tests in 5:01 quiet, 8:18-8:35 with both cores pinned
 # by shared/tools/busy 2 (docs/benchmarks.md, "The test suite").
 # `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
-# tests (42 tests, 12:40 quiet, 2 workers). CI (.ci/run) runs both,
+# tests (43 tests, 6:07 quiet, 2 workers). CI (.ci/run) runs both,
 # so every test runs on every change. PYTEST_WORKERS=0 runs in one process.
 PYTEST_WORKERS ?= auto
 test: $(VENV)/.installed-test
