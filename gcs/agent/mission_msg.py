@@ -103,24 +103,7 @@ class MissionMessage:
 def decode_mission(data: bytes) -> MissionMessage:
     """The message in ``data``; :class:`MissionRefusedError` (``malformed``, ``hash``) if it is
     not one, or its hashes do not match its text."""
-    if len(data) > MAX_MESSAGE_BYTES:
-        raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_MESSAGE_BYTES}")
-    try:
-        d = json.loads(data.decode())
-    except (UnicodeDecodeError, ValueError) as err:
-        raise MissionRefusedError("malformed", f"not JSON ({err})") from None
-    if not isinstance(d, dict) or set(d) != set(_FIELDS):
-        got = sorted(d) if isinstance(d, dict) else type(d).__name__
-        raise MissionRefusedError("malformed", f"expected the keys {sorted(_FIELDS)}, got {got}")
-    for key, kind in _FIELDS.items():
-        v = d[key]
-        want = (int, float) if kind is float else (kind,)
-        if isinstance(v, bool) or not isinstance(v, want):
-            raise MissionRefusedError(
-                "malformed", f"{key}: expected {kind.__name__}, got {v!r:.40}"
-            )
-    if d["version"] != VERSION:
-        raise MissionRefusedError("malformed", f"version {d['version']}, expected {VERSION}")
+    d = _fields(_load(data), _FIELDS)
     if not math.isfinite(float(d["t0_unix"])):
         raise MissionRefusedError("malformed", "t0_unix is not finite")
     msg = MissionMessage(d["mission"], d["text"], float(d["t0_unix"]))
@@ -252,7 +235,18 @@ class CancelMessage:
         ).encode()
 
 
+def _load(data: bytes) -> object:
+    """The JSON value of a message of at most MAX_MESSAGE_BYTES (``malformed`` if not)."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_MESSAGE_BYTES}")
+    try:
+        return json.loads(data.decode())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise MissionRefusedError("malformed", f"not JSON ({err})") from None
+
+
 def _fields(d: object, fields: dict) -> dict:
+    """``d`` if it is a dict of exactly ``fields`` (name: type), of this VERSION."""
     if not isinstance(d, dict) or set(d) != set(fields):
         got = sorted(d) if isinstance(d, dict) else type(d).__name__
         raise MissionRefusedError("malformed", f"expected the keys {sorted(fields)}, got {got}")
@@ -271,12 +265,7 @@ def _fields(d: object, fields: dict) -> dict:
 def decode_switch(data: bytes) -> SwitchMessage | CancelMessage:
     """The switch or cancel in ``data``; :class:`MissionRefusedError` (``malformed``,
     ``hash``) if it is neither, or a switch's hashes do not match its text."""
-    if len(data) > MAX_MESSAGE_BYTES:
-        raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_MESSAGE_BYTES}")
-    try:
-        d = json.loads(data.decode())
-    except (UnicodeDecodeError, ValueError) as err:
-        raise MissionRefusedError("malformed", f"not JSON ({err})") from None
+    d = _load(data)
     kind = d.get("kind") if isinstance(d, dict) else None
     if kind == "cancel":
         d = _fields(d, CANCEL_FIELDS)
