@@ -39,13 +39,12 @@ sys.path.insert(0, str(ROOT))
 import gcs.core.controller as controller_mod  # noqa: E402
 from gcs.core.tracks import TrackStore  # noqa: E402
 from gcs.mission.synthetic import synthetic  # noqa: E402
+from gcs.service.fleet_links import px4_setpoint_fields  # noqa: E402
 from gcs.service.link import LinkHealth  # noqa: E402
 from gcs.service.recorder import Recorder  # noqa: E402
 from gcs.service.tick import ControlTick  # noqa: E402
 from protocol.codec import BatchEncoder  # noqa: E402
-from protocol.enums import MavFrame  # noqa: E402
 from protocol.messages import SetPositionTargetLocalNed  # noqa: E402
-from protocol.setpoint import SetpointKind  # noqa: E402
 
 DT = 0.02
 CLOCK = time.process_time
@@ -118,18 +117,7 @@ def run(n: int, ticks: int, warm: int) -> dict:
             tick.form.climb_rates(refs[idx], tick.at[idx])
             w4 = CLOCK()
             batch = enc.encode(
-                {
-                    "time_boot_ms": round(t * 1000) & 0xFFFFFFFF,
-                    "target_system": sysids[idx],
-                    "target_component": 1,
-                    "coordinate_frame": MavFrame.LOCAL_NED,
-                    "type_mask": (
-                        SetpointKind.VELOCITY if climb_rate else SetpointKind.VELOCITY_ALTITUDE
-                    ).heading_free_mask,
-                    "vx": refs[idx, 1],
-                    "vy": refs[idx, 0],
-                    **vertical,
-                },
+                px4_setpoint_fields(t, sysids, refs, idx, home_up, vertical, climb_rate),
                 system=255,
                 component=190,
                 seq=np.arange(idx.size) & 0xFF,

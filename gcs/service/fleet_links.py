@@ -212,6 +212,26 @@ PACK_BYTES = 1100
 this offset (so a datagram stays under 1100 + one frame, within a 1500-byte MTU)."""
 
 
+def px4_setpoint_fields(stamp_s, sysids, refs, idx, home_up, vertical, climb_rate) -> dict:
+    """The SET_POSITION_TARGET_LOCAL_NED fields (a batch encoder's columns) of the PX4
+    setpoints for rows ``idx`` of the ENU references ``refs`` (n, 3), stamped ``stamp_s``:
+    velocity + altitude, or with ``climb_rate`` the ``vertical`` field given (``{"vz":
+    ...}`` of the rows ``idx``)."""
+    return {
+        "time_boot_ms": round(stamp_s * 1000) & 0xFFFFFFFF,
+        "target_system": sysids[idx],
+        "target_component": 1,
+        "coordinate_frame": MavFrame.LOCAL_NED,
+        "type_mask": (
+            SetpointKind.VELOCITY if climb_rate else SetpointKind.VELOCITY_ALTITUDE
+        ).heading_free_mask,
+        # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
+        "vx": refs[idx, 1],
+        "vy": refs[idx, 0],
+        **(vertical if vertical is not None else {"z": home_up[idx] - refs[idx, 2]}),
+    }
+
+
 class FleetLinks:
     """The links to ``vehicle_ids`` (fleet order) at ``urls`` ((kind, host, port) per
     vehicle; one URL for a fleet of several: the whole fleet on that one port).
@@ -583,19 +603,7 @@ class FleetLinks:
         seq = (enc.seq + np.arange(idx.size)) & 0xFF
         enc.seq = enc.seq + idx.size
         batch = self._sp_encoder.encode(
-            {
-                "time_boot_ms": round(stamp_s * 1000) & 0xFFFFFFFF,
-                "target_system": self._sysids[idx],
-                "target_component": 1,
-                "coordinate_frame": MavFrame.LOCAL_NED,
-                "type_mask": (
-                    SetpointKind.VELOCITY if climb_rate else SetpointKind.VELOCITY_ALTITUDE
-                ).heading_free_mask,
-                # ENU (x east, y north, z up) -> the vehicle's LOCAL_NED
-                "vx": refs[idx, 1],
-                "vy": refs[idx, 0],
-                **(vertical if vertical is not None else {"z": home_up[idx] - refs[idx, 2]}),
-            },
+            px4_setpoint_fields(stamp_s, self._sysids, refs, idx, home_up, vertical, climb_rate),
             system=GCS_SYSID,
             component=GCS_COMPID,
             seq=seq,
