@@ -644,6 +644,11 @@ def broker(tmp: Path, port: int, health_port: int, passwd: Path | None = None):
         mounts["/mosquitto/config/mosquitto.passwd"] = passwd
     for target, src in mounts.items():
         conf = conf.replace(target, str(src))
+    if os.geteuid() == 0:
+        # as tests/test_mqtt_auth.py: mosquitto started as root drops to its own user
+        # before it reads the password and ACL files, which a checkout in a root-only
+        # directory (mktemp -d) then hides from it
+        conf = "user root\n" + conf
     path = tmp / "mosquitto.conf"
     path.write_text(conf)
     with (tmp / "mosquitto.out").open("w") as out, (tmp / "mosquitto.err").open("w") as err:
