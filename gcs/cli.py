@@ -73,6 +73,24 @@ def format_summaries(summaries: list[dict], titles: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _add_law_args(p: argparse.ArgumentParser, projection: bool = True) -> None:
+    """``--mode`` and (unless ``projection`` is False) ``--projection``: the control law
+    and the constraint projection, defaulting to the mission's (offline, serve, demo)."""
+    p.add_argument(
+        "--mode",
+        choices=("corrected", "paper", "basic"),
+        help="control law: corrected (the paper repaired), paper (as printed) or basic "
+        "(Eq. 8); default: the mission's mode, corrected unless it names one",
+    )
+    if projection:
+        p.add_argument(
+            "--projection",
+            choices=("tangential", "paper", "off"),
+            help="constraint projection: tangential (exact, corrected mode's default), "
+            "paper (Eq. 15-22) or off; default: the mode's",
+        )
+
+
 def _add_allow_disconnected(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--allow-disconnected",
@@ -818,18 +836,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     o.add_argument("mission", help="mission YAML file (format: missions/README.md)")
     o.add_argument("--out", required=True, metavar="DIR", help="directory for the report files")
-    o.add_argument(
-        "--mode",
-        choices=("corrected", "paper", "basic"),
-        help="control law: corrected (the paper repaired), paper (as printed) or basic "
-        "(Eq. 8); default: the mission's mode, corrected unless it names one",
-    )
-    o.add_argument(
-        "--projection",
-        choices=("tangential", "paper", "off"),
-        help="constraint projection: tangential (exact, corrected mode's default), paper "
-        "(Eq. 15-22) or off; default: the mode's",
-    )
+    _add_law_args(o)
     o.add_argument("--no-progress", action="store_true", help="do not draw the progress bar")
     o.add_argument("--no-plots", action="store_true", help="do not draw figure3.png")
     _add_override_args(o)
@@ -924,18 +931,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"where summary.json, flight.tlog, figure3.png and the accepted mission go "
         f"(default: {RUN_DIR}, printed at start)",
     )
-    sv.add_argument(
-        "--mode",
-        choices=("corrected", "paper", "basic"),
-        help="control law: corrected (the paper repaired), paper (as printed) or basic "
-        "(Eq. 8); default: the mission's mode, corrected unless it names one",
-    )
-    sv.add_argument(
-        "--projection",
-        choices=("tangential", "paper", "off"),
-        help="constraint projection: tangential (exact, corrected mode's default), paper "
-        "(Eq. 15-22) or off; default: the mode's",
-    )
+    _add_law_args(sv)
     sv.add_argument(
         "--origin",
         type=_origin,
@@ -1059,12 +1055,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="directory for summary.json, flight.tlog, the time series and figure3.png",
     )
-    d.add_argument(
-        "--mode",
-        choices=("corrected", "paper", "basic"),
-        help="control law: corrected (the paper repaired), paper (as printed) or basic "
-        "(Eq. 8); default: the mission's mode, corrected unless it names one",
-    )
+    _add_law_args(d, projection=False)
     d.add_argument(
         "--delay-scale",
         type=float,
