@@ -540,6 +540,11 @@ def _serve_agents(args) -> int:
         sc = load_mission_text(text, args.mission, allow_disconnected=args.allow_disconnected)
     else:
         print(f"no --mission: waiting for an upload (gcs upload ... --fleet {args.fleet})")
+    key = None
+    if args.supervisor_key:
+        from gcs.service.signed import load_private_key
+
+        key = load_private_key(args.supervisor_key)
     clock, unix = agent_clock(args.speed)
     sup = AgentSupervisor(
         sc,
@@ -550,6 +555,7 @@ def _serve_agents(args) -> int:
             agents_timeout=args.connect_timeout * args.speed,
             companions=http_companions(args, run_dir),
             requested_speed=args.speed,
+            supervisor_key=key,
         ),
         clock,
         unix,
@@ -580,6 +586,8 @@ def cmd_serve(args) -> int:
 
     if args.agents:
         return _serve_agents(args)
+    if args.supervisor_key:
+        raise FormationError("--supervisor-key applies only to --agents")
 
     from gcs.mission import load_mission
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
@@ -999,6 +1007,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="supervise formation agents (gcs agent, one per vehicle) instead of flying the "
         "vehicles: give them the mission (--mission or an upload) at one mission time, "
         "record their states; needs --mqtt; commands no vehicle (docs/agents.md)",
+    )
+    sv.add_argument(
+        "--supervisor-key",
+        metavar="FILE",
+        help="--agents: sign every in-flight switch and cancel with this Ed25519 private key "
+        "(PEM, mode 0600); agents given its public key (gcs agent --supervisor-keys DIR) "
+        "take only those",
     )
     add_http_args(sv)
     sv.set_defaults(func=cmd_serve)

@@ -55,9 +55,23 @@ def _answer(agent, data: bytes):
     return None if ack is None else json.loads(ack)
 
 
+_SENT = [WIRE + 49.0]
+
+
+def _sent() -> float:
+    """A ``sent_unix`` just before the agents' clock (50 s + WIRE), newer each call."""
+    _SENT[0] += 1e-3
+    return _SENT[0]
+
+
 def _switch(text=OTHER, at=20.0, sid="s1", frm=None, ack_by=None):
     frm = body_sha256(TEXT) if frm is None else frm
-    return SwitchMessage(sid, "new", text, frm, at, at - 2.0 if ack_by is None else ack_by)
+    ack_by = at - 2.0 if ack_by is None else ack_by
+    return SwitchMessage(sid, "new", text, frm, at, ack_by, _sent())
+
+
+def _cancel(sid: str) -> CancelMessage:
+    return CancelMessage(sid, _sent())
 
 
 def test_an_agent_acknowledges_a_good_switch_and_a_cancel_withdraws_it():
@@ -66,9 +80,9 @@ def test_an_agent_acknowledges_a_good_switch_and_a_cancel_withdraws_it():
         ack = _answer(agent, _switch().encode())
         assert ack == {"switch_id": "s1", "vehicle": 4, "ok": True, "error": None}
         assert agent.pending is not None and agent.status()["switch_pending"] == "s1"
-        assert _answer(agent, CancelMessage("other").encode()) is None
+        assert _answer(agent, _cancel("other").encode()) is None
         assert agent.pending is not None  # not its switch
-        assert _answer(agent, CancelMessage("s1").encode()) is None
+        assert _answer(agent, _cancel("s1").encode()) is None
         assert agent.pending is None and agent.switches_cancelled == 1
         assert not agent.switch_due(1e6)  # nothing left to apply
     finally:
@@ -199,11 +213,95 @@ def test_a_switch_cancelled_while_it_is_checked_is_not_applied():
     async def main():
         checking = asyncio.create_task(agent.switch_message(_switch(sid="s9").encode()))
         await asyncio.sleep(0)  # the check has started (its parse runs in a thread)
-        assert await agent.switch_message(CancelMessage("s9").encode()) is None
+        assert await agent.switch_message(_cancel("s9").encode()) is None
         return await checking
 
     try:
         assert asyncio.run(main()) is None  # no ack: the supervisor decided already
         assert agent.pending is None
+    finally:
+        agent.links.close()
+
+
+def _keypair():
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    key = Ed25519PrivateKey.generate()
+    raw = key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return key, raw
+
+
+def _supervised_agent(raw: bytes):
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Manual(50.0)
+    opt = AgentOptions(
+        vehicle=4, mqtt=MqttSettings.from_url("mqtt://127.0.0.1", "f1"), supervisor_keys=(raw,)
+    )
+    agent = FormationAgent(
+        sc, opt, clock, lambda: clock.now() + WIRE, tag=body_tag(TEXT), text=TEXT
+    )
+    agent.start_local = 40.0
+    return agent
+
+
+def test_with_supervisor_keys_forged_replayed_and_stale_switch_messages_are_refused():
+    key, raw = _keypair()
+    forger, _ = _keypair()
+    agent = _supervised_agent(raw)
+    try:
+        refused = agent.mission_gate.refused
+        # forged: unsigned, signed by another key, or altered after signing
+        assert _answer(agent, _switch(sid="f1").encode()) is None
+        assert _answer(agent, _switch(sid="f2").encode(forger)) is None
+        signed = _switch(sid="f3").encode(key)
+        assert b'"apply_at_s": 20.0' in signed
+        assert _answer(agent, signed.replace(b'"apply_at_s": 20.0', b'"apply_at_s": 21.0')) is None
+        assert dict(refused) == {"unsigned": 1, "bad_signature": 2}
+        assert agent.pending is None  # none answered, none taken
+        # stale: issued more than 10 s ago, or dated ahead of the agent's clock
+        old = SwitchMessage("o1", "new", OTHER, body_sha256(TEXT), 20.0, 18.0, WIRE + 39.0)
+        ahead = SwitchMessage("o2", "new", OTHER, body_sha256(TEXT), 20.0, 18.0, WIRE + 53.0)
+        assert _answer(agent, old.encode(key)) is None
+        assert _answer(agent, ahead.encode(key)) is None
+        assert refused["stale"] == 2 and agent.pending is None
+        # the supervisor's own: taken
+        earlier_cancel = _cancel("s1").encode(key)  # captured before the switch was sent
+        good = _switch(sid="s1").encode(key)
+        assert _answer(agent, good)["ok"] is True and agent.pending.msg.switch_id == "s1"
+        # replayed: the same switch again, or an older signed cancel of it
+        assert _answer(agent, good) is None
+        assert _answer(agent, earlier_cancel) is None
+        assert refused["replay"] == 2
+        assert agent.pending is not None  # still pending: neither changed anything
+        # a forged cancel does not withdraw it either; the supervisor's does
+        assert _answer(agent, _cancel("s1").encode()) is None
+        assert _answer(agent, _cancel("s1").encode(forger)) is None
+        assert agent.pending is not None and agent.switches_cancelled == 0
+        assert _answer(agent, _cancel("s1").encode(key)) is None
+        assert agent.pending is None and agent.switches_cancelled == 1
+        st = agent.status()
+        assert st["mission_refused"] == {
+            "unsigned": 2,
+            "bad_signature": 3,
+            "stale": 2,
+            "replay": 2,
+        }
+        assert agent.switch_gate.accepted == 2
+    finally:
+        agent.links.close()
+
+
+def test_without_supervisor_keys_replayed_and_stale_messages_are_still_refused():
+    _, _, agent = _agent()
+    try:
+        good = _switch(sid="s1").encode()
+        assert _answer(agent, good)["ok"] is True
+        assert _answer(agent, good) is None  # a duplicate or a replay changes nothing
+        stale = CancelMessage("s1", WIRE + 30.0).encode()
+        assert _answer(agent, stale) is None
+        assert agent.pending is not None
+        assert dict(agent.mission_gate.refused) == {"replay": 1, "stale": 1}
+        assert agent.status()["mission_error"].startswith("stale: ")
     finally:
         agent.links.close()

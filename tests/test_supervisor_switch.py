@@ -99,8 +99,12 @@ def test_switch_and_cancel_messages_round_trip():
         (lambda d: json.dumps({**d, "apply_at_s": "soon"}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "apply_at_s": -1.0}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "ack_by_s": 13.0}).encode(), "malformed"),
-        (lambda d: json.dumps({**d, "version": 2}).encode(), "malformed"),
-        (lambda d: json.dumps({"version": 1, "kind": "cancel"}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "version": 1}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "sent_unix": None}).encode(), "malformed"),
+        (
+            lambda d: json.dumps({"version": 2, "kind": "cancel", "switch_id": "a"}).encode(),
+            "malformed",
+        ),
         # a message altered on the way, or forged without recomputing the hashes
         (lambda d: json.dumps({**d, "text": d["text"] + "# x\n"}).encode(), "hash"),
         (lambda d: json.dumps({**d, "mission_tag": "00000000"}).encode(), "hash"),
@@ -207,7 +211,9 @@ def test_one_agent_silent_or_refusing_cancels_the_switch_for_all(refuse):
                 assert "agents [6] did not acknowledge" in str(err.value)
                 assert "cancelled for every agent" in str(err.value)
             await _until(lambda: len(sent) == 2, "the cancel published")
-            assert decode_switch(sent[1]) == CancelMessage(sw.msg.switch_id)
+            cancel = decode_switch(sent[1])
+            assert isinstance(cancel, CancelMessage) and cancel.switch_id == sw.msg.switch_id
+            assert cancel.sent_unix > sw.msg.sent_unix  # newer than the switch it cancels
             assert sup.switching is None and sup.switch_log[-1]["outcome"] == "cancelled"
             clock.set(100.0 + sw.msg.apply_at_s + 1.0)
             await asyncio.sleep(0.05)
@@ -217,6 +223,44 @@ def test_one_agent_silent_or_refusing_cancels_the_switch_for_all(refuse):
             assert sup.switching is not None
         finally:
             task.cancel()
+
+    asyncio.run(main())
+
+
+def test_with_a_supervisor_key_every_switch_and_cancel_is_signed_and_newer_than_the_last():
+    from dataclasses import replace
+
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from gcs.agent.mission_msg import MissionGate, SwitchGate
+    from gcs.service.signed import verify_upload
+
+    key = Ed25519PrivateKey.generate()
+    raw = key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+
+    async def main():
+        sc, clock, sup, sent = _flying()
+        sup.opt = replace(sup.opt, supervisor_key=key)
+        other = load_mission_text(OTHER, "other.yaml")
+        task = asyncio.create_task(sup._switcher())
+        try:
+            sup.switch_mission(other, OTHER)
+            sw = sup.switching
+            await _until(lambda: sent, "the switch published")
+            clock.set(sw.ack_by + 1e-6)  # nobody acknowledges: cancelled
+            await _until(lambda: len(sent) == 2, "the cancel published")
+        finally:
+            task.cancel()
+        # an agent with the supervisor's public key takes both, in order
+        gate = SwitchGate(MissionGate(1, TEXT), (raw,))
+        now = sup.timebase.to_wire(clock.now())
+        for data in sent:
+            verify_upload(data, (raw,))
+        got = [gate.check(data, now) for data in sent]
+        assert isinstance(got[0], SwitchMessage) and got[0].switch_id == sw.msg.switch_id
+        assert isinstance(got[1], CancelMessage) and got[1].switch_id == sw.msg.switch_id
+        assert sc.name == sup.scenario.name and not gate.gate.refused
 
     asyncio.run(main())
 

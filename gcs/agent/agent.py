@@ -51,10 +51,10 @@ from gcs.agent.mission_msg import (
     CancelMessage,
     MissionGate,
     MissionRefusedError,
+    SwitchGate,
     SwitchMessage,
     body_sha256,
     check_switch,
-    decode_switch,
     encode_ack,
     mission_topic,
     switch_ack_topic,
@@ -98,6 +98,9 @@ class AgentOptions:
     message (:mod:`gcs.agent.mission_msg`, ``gcs serve --agents``)."""
     mission_keys: tuple[bytes, ...] = ()
     """Raw Ed25519 operator keys: take the supervisor's mission only when signed by one."""
+    supervisor_keys: tuple[bytes, ...] = ()
+    """Raw Ed25519 keys of the supervisor: take a switch or cancel only when signed by one
+    (:class:`gcs.agent.mission_msg.SwitchGate`)."""
     inject_delays: bool = False
     """Read neighbours at least the mission's τ_ij old (a fast network flies the
     mission's delays); off: exactly the measured delays."""
@@ -253,6 +256,8 @@ class FormationAgent:
         )
         """The check of the supervisor's mission messages against ``text``, the mission
         this agent flies (None: the file ``scenario.source``)."""
+        self.switch_gate = SwitchGate(self.mission_gate, options.supervisor_keys)
+        """Who sent a switch or cancel, and when (signature, freshness, replay)."""
         self.pending: _PendingSwitch | None = None
         """A switch acknowledged, to apply at its mission time unless cancelled."""
         self.switches: list[dict] = []
@@ -406,12 +411,9 @@ class FormationAgent:
         """A switch or cancel from the supervisor; the ack to publish (None: nothing to
         answer: a cancel, or a message too malformed to name its switch)."""
         try:
-            msg = decode_switch(payload)
-        except MissionRefusedError as err:
-            self.mission_gate.refused[err.kind] += 1
-            self.mission_gate.last_error = f"{err.kind}: {err}"
-            log.error("agent %d: refused a switch message (%s)", self.opt.vehicle, err)
-            return None
+            msg = self.switch_gate.check(payload, self.timebase.to_wire(self.clock.now()))
+        except MissionRefusedError:
+            return None  # counted and logged; not answered: it may not be the supervisor's
         if isinstance(msg, CancelMessage):
             self._cancelled[msg.switch_id] = None  # also one still being checked
             while len(self._cancelled) > 64:

@@ -66,6 +66,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="take the supervisor's mission (gcs serve --agents) only when signed by an "
         "operator's Ed25519 public key (*.pub, PEM) in DIR",
     )
+    p.add_argument(
+        "--supervisor-keys",
+        metavar="DIR",
+        help="take an in-flight switch or cancel only when signed by the supervisor's "
+        "Ed25519 public key (*.pub, PEM) in DIR (gcs serve --agents --supervisor-key)",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="mission seconds to fly")
     p.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
     p.add_argument(
@@ -121,6 +127,7 @@ def cmd_agent(args, mqtt_settings) -> int:
         hold_after=args.hold_after,
         connect_timeout=args.connect_timeout,
         mission_keys=load_public_keys(args.mission_keys) if args.mission_keys else (),
+        supervisor_keys=load_public_keys(args.supervisor_keys) if args.supervisor_keys else (),
     )
     if not (math.isfinite(args.speed) and args.speed > 0):
         raise SystemExit("--speed must be a finite number > 0")

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 from fcbase.errors import FormationError
 from gcs.agent.payload import mission_tag
-from gcs.service.signed import SignatureError, unsigned_body, verify_upload
+from gcs.service.signed import SignatureError, sign_upload, unsigned_body, verify_upload
 
 log = logging.getLogger("gcs.agent")
 
@@ -162,11 +162,21 @@ class MissionGate:
 # "ok", "error"}`` if it is ready by ``ack_by_s`` (else it does not take it). An agent
 # that acknowledged applies the switch at ``apply_at_s`` unless a cancel of that
 # ``switch_id`` reached it first (docs/agents.md, switching in flight).
+#
+# Both carry ``sent_unix``, when the supervisor issued them on the shared time base
+# (strictly increasing over its messages), and with a supervisor key (``gcs serve
+# --agents --supervisor-key FILE``) the mission uploads' Ed25519 signature line
+# (:mod:`gcs.service.signed`) over the JSON. An agent (:class:`SwitchGate`) takes one only
+# if it verifies against ``--supervisor-keys`` (when given), is at most ``max_age`` old
+# and not ahead of its clock by more than ``max_ahead`` (``stale``), and is newer than
+# every switch message it took before (``replay``): the MAVLink signing's stream rule.
 
+SWITCH_VERSION = 2
 SWITCH_FIELDS = {
     "version": int,
     "kind": str,
     "switch_id": str,
+    "sent_unix": float,
     "mission": str,
     "mission_tag": str,
     "sha256": str,
@@ -175,8 +185,15 @@ SWITCH_FIELDS = {
     "ack_by_s": float,
     "text": str,
 }
-CANCEL_FIELDS = {"version": int, "kind": str, "switch_id": str}
+CANCEL_FIELDS = {"version": int, "kind": str, "switch_id": str, "sent_unix": float}
 MAX_ACK_BYTES = 4096
+SWITCH_MAX_AGE = 10.0
+"""Oldest switch message (s, by its ``sent_unix``) an agent takes: a switch's whole
+exchange (ack window, cancel window) fits in a few seconds."""
+SWITCH_MAX_AHEAD = 2.0
+"""A switch message dated further ahead of the agent's clock is refused (the clocks agree
+to milliseconds, docs/agents.md; one dated far ahead would lock out the supervisor's
+next ones under the replay rule)."""
 
 
 def switch_topic(fleet: str) -> str:
@@ -187,10 +204,17 @@ def switch_ack_topic(fleet: str, vehicle: int | str) -> str:
     return f"formation/{fleet}/agents/{vehicle}/switch_ack"
 
 
+def _seal(d: dict, key) -> bytes:
+    """The JSON of ``d``, signed with the Ed25519 private ``key`` (None: unsigned)."""
+    data = json.dumps(d, allow_nan=False).encode()
+    return data if key is None else sign_upload(data, key)
+
+
 @dataclass(frozen=True)
 class SwitchMessage:
     """Fly ``text`` from mission time ``apply_at_s`` of the mission ``from_sha256`` on;
-    taken only by an agent ready to acknowledge it by mission time ``ack_by_s``."""
+    taken only by an agent ready to acknowledge it by mission time ``ack_by_s``.
+    ``sent_unix``: when the supervisor issued it (shared time base)."""
 
     switch_id: str
     name: str
@@ -198,6 +222,7 @@ class SwitchMessage:
     from_sha256: str
     apply_at_s: float
     ack_by_s: float
+    sent_unix: float = 0.0
 
     @property
     def sha256(self) -> str:
@@ -207,12 +232,14 @@ class SwitchMessage:
     def tag(self) -> int:
         return body_tag(self.text)
 
-    def encode(self) -> bytes:
-        return json.dumps(
+    def encode(self, key=None) -> bytes:
+        """The wire message, signed with the supervisor's Ed25519 ``key`` if given."""
+        return _seal(
             {
-                "version": VERSION,
+                "version": SWITCH_VERSION,
                 "kind": "switch",
                 "switch_id": self.switch_id,
+                "sent_unix": self.sent_unix,
                 "mission": self.name,
                 "mission_tag": f"{self.tag:08x}",
                 "sha256": self.sha256,
@@ -221,18 +248,25 @@ class SwitchMessage:
                 "ack_by_s": self.ack_by_s,
                 "text": self.text,
             },
-            allow_nan=False,
-        ).encode()
+            key,
+        )
 
 
 @dataclass(frozen=True)
 class CancelMessage:
     switch_id: str
+    sent_unix: float = 0.0
 
-    def encode(self) -> bytes:
-        return json.dumps(
-            {"version": VERSION, "kind": "cancel", "switch_id": self.switch_id}
-        ).encode()
+    def encode(self, key=None) -> bytes:
+        return _seal(
+            {
+                "version": SWITCH_VERSION,
+                "kind": "cancel",
+                "switch_id": self.switch_id,
+                "sent_unix": self.sent_unix,
+            },
+            key,
+        )
 
 
 def _load(data: bytes) -> object:
@@ -245,8 +279,8 @@ def _load(data: bytes) -> object:
         raise MissionRefusedError("malformed", f"not JSON ({err})") from None
 
 
-def _fields(d: object, fields: dict) -> dict:
-    """``d`` if it is a dict of exactly ``fields`` (name: type), of this VERSION."""
+def _fields(d: object, fields: dict, version: int = VERSION) -> dict:
+    """``d`` if it is a dict of exactly ``fields`` (name: type), of ``version``."""
     if not isinstance(d, dict) or set(d) != set(fields):
         got = sorted(d) if isinstance(d, dict) else type(d).__name__
         raise MissionRefusedError("malformed", f"expected the keys {sorted(fields)}, got {got}")
@@ -257,31 +291,100 @@ def _fields(d: object, fields: dict) -> dict:
             raise MissionRefusedError(
                 "malformed", f"{key}: expected {kind.__name__}, got {v!r:.40}"
             )
-    if d["version"] != VERSION:
-        raise MissionRefusedError("malformed", f"version {d['version']}, expected {VERSION}")
+    if d["version"] != version:
+        raise MissionRefusedError("malformed", f"version {d['version']}, expected {version}")
     return d
 
 
 def decode_switch(data: bytes) -> SwitchMessage | CancelMessage:
-    """The switch or cancel in ``data``; :class:`MissionRefusedError` (``malformed``,
-    ``hash``) if it is neither, or a switch's hashes do not match its text."""
-    d = _load(data)
+    """The switch or cancel in ``data`` (a signature line, if any, set aside: see
+    :class:`SwitchGate`); :class:`MissionRefusedError` (``malformed``, ``hash``) if it is
+    neither, or a switch's hashes do not match its text."""
+    d = _load(unsigned_body(data) if len(data) <= MAX_MESSAGE_BYTES else data)
     kind = d.get("kind") if isinstance(d, dict) else None
     if kind == "cancel":
-        d = _fields(d, CANCEL_FIELDS)
-        return CancelMessage(d["switch_id"])
+        d = _fields(d, CANCEL_FIELDS, SWITCH_VERSION)
+        sent = float(d["sent_unix"])
+        if not math.isfinite(sent):
+            raise MissionRefusedError("malformed", "sent_unix is not finite")
+        return CancelMessage(d["switch_id"], sent)
     if kind != "switch":
         raise MissionRefusedError("malformed", f"kind {kind!r:.40}: expected 'switch' or 'cancel'")
-    d = _fields(d, SWITCH_FIELDS)
-    apply_at, ack_by = float(d["apply_at_s"]), float(d["ack_by_s"])
+    d = _fields(d, SWITCH_FIELDS, SWITCH_VERSION)
+    apply_at, ack_by, sent = float(d["apply_at_s"]), float(d["ack_by_s"]), float(d["sent_unix"])
+    if not math.isfinite(sent):
+        raise MissionRefusedError("malformed", "sent_unix is not finite")
     if not math.isfinite(apply_at) or apply_at < 0:
         raise MissionRefusedError("malformed", f"apply_at_s {apply_at!r} is not a mission time")
     if not math.isfinite(ack_by) or ack_by > apply_at:
         raise MissionRefusedError("malformed", f"ack_by_s {ack_by!r} is not before apply_at_s")
-    msg = SwitchMessage(d["switch_id"], d["mission"], d["text"], d["from_sha256"], apply_at, ack_by)
+    msg = SwitchMessage(
+        d["switch_id"], d["mission"], d["text"], d["from_sha256"], apply_at, ack_by, sent
+    )
     if d["sha256"] != msg.sha256 or d["mission_tag"] != f"{msg.tag:08x}":
         raise MissionRefusedError("hash", "its sha256 or mission_tag is not of its text")
     return msg
+
+
+class SwitchGate:
+    """An agent's check of the switch and cancel messages it hears, before their content:
+    decoded (``malformed``, ``hash``), signed by one of the supervisor's ``keys`` (raw
+    Ed25519 public keys; none: not asked, the broker's ACL alone protects the topic:
+    ``unsigned``, ``bad_signature``), fresh (``stale``: ``sent_unix`` more than
+    ``max_age`` behind the agent's clock or ``max_ahead`` ahead of it) and newer than
+    every one taken before (``replay``; only a message that passed the signature moves
+    that mark, so forgeries cannot lock the supervisor out). Refusals are counted by kind
+    in the agent's :class:`MissionGate` ``gate`` (its ``mission_refused``, and
+    ``mission_error`` the newest) and logged."""
+
+    def __init__(
+        self,
+        gate: MissionGate,
+        keys: tuple[bytes, ...] = (),
+        max_age: float = SWITCH_MAX_AGE,
+        max_ahead: float = SWITCH_MAX_AHEAD,
+    ) -> None:
+        self.gate = gate
+        self.keys = keys
+        self.max_age = max_age
+        self.max_ahead = max_ahead
+        self.newest = -math.inf
+        """``sent_unix`` of the newest message taken."""
+        self.accepted = 0
+
+    def check(self, data: bytes, now_unix: float) -> SwitchMessage | CancelMessage:
+        """The message if it is the supervisor's and fresh at ``now_unix`` (the agent's
+        clock on the shared time base), else :class:`MissionRefusedError` (counted)."""
+        try:
+            msg = decode_switch(data)
+            if self.keys:
+                try:
+                    verify_upload(data, self.keys)
+                except SignatureError as err:
+                    raise MissionRefusedError(
+                        err.kind, f"not signed by the supervisor's key: {err}"
+                    ) from None
+            age = now_unix - msg.sent_unix
+            if age > self.max_age or age < -self.max_ahead:
+                raise MissionRefusedError(
+                    "stale",
+                    f"{type(msg).__name__} {msg.switch_id} was sent {age:+.3f} s from now "
+                    f"(taken within {self.max_age:g} s, at most {self.max_ahead:g} s ahead)",
+                )
+            if msg.sent_unix <= self.newest:
+                raise MissionRefusedError(
+                    "replay",
+                    f"{type(msg).__name__} {msg.switch_id} (sent {msg.sent_unix:.6f}) is not "
+                    f"newer than one already taken ({self.newest:.6f})",
+                )
+        except MissionRefusedError as err:
+            self.gate.refused[err.kind] += 1
+            self.gate.last_error = f"{err.kind}: {err}"
+            log.error("agent %d: refused a switch message (%s)", self.gate.vehicle, err)
+            raise
+        self.newest = msg.sent_unix
+        self.accepted += 1
+        return msg
 
 
 def check_switch(gate: MissionGate, msg: SwitchMessage) -> None:

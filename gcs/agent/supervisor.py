@@ -116,6 +116,9 @@ class SupervisorOptions:
     """... plus this many times the time the supervisor took to validate the upload (an
     agent compiles the same text before it acknowledges; the supervisor's validation
     worker runs at lowered priority, so it is the slower of the two)."""
+    supervisor_key: object = field(default=None, repr=False)
+    """The supervisor's Ed25519 private key (``--supervisor-key FILE``): every switch and
+    cancel is signed with it (agents with ``--supervisor-keys`` take only those)."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
@@ -237,6 +240,8 @@ class AgentSupervisor:
         self.upload_began: float | None = None
         """When the upload being handled came to the intake (its validation time sizes
         the ack window)."""
+        self._sent_unix = -math.inf
+        """``sent_unix`` of the newest switch message issued (strictly increasing)."""
         self._prev_tag: int | None = None
         """The mission tag flown before the last switch (states still in flight carry it)."""
         if scenario is not None:
@@ -332,6 +337,7 @@ class AgentSupervisor:
             self.flown.sha256,
             apply_at,
             tau + window,
+            self._issue(),
         )
         assert self.t0 is not None
         sw = _Switch(msg, sc, text, self.t0 + msg.ack_by_s, self.t0 + apply_at, window)
@@ -390,7 +396,8 @@ class AgentSupervisor:
             if error is not None:
                 entry["outcome"] = "cancelled"
                 entry["error"] = error
-                await self._send(CancelMessage(sw.msg.switch_id).encode())
+                cancel = CancelMessage(sw.msg.switch_id, self._issue())
+                await self._send(cancel.encode(self.opt.supervisor_key))
                 log.error("switch %s cancelled for every agent: %s", sw.msg.switch_id, error)
                 self.switching = None
                 if sw.outcome is not None and not sw.outcome.done():
@@ -401,6 +408,12 @@ class AgentSupervisor:
             await self.clock.sleep_until(sw.at)
             self._apply_switch(sw)
             entry["outcome"] = "applied"
+
+    def _issue(self) -> float:
+        """``sent_unix`` of a new switch message: now on the shared time base, after every
+        one issued before (agents refuse one not newer than the last they took)."""
+        self._sent_unix = max(self.timebase.to_wire(self.clock.now()), self._sent_unix + 1e-6)
+        return self._sent_unix
 
     async def _send(self, data: bytes) -> bool:
         client = self._client
@@ -418,7 +431,7 @@ class AgentSupervisor:
         """None once every agent acknowledged ``sw`` by ``ack_by``, else why not."""
         assert self._sc is not None
         ids = self._sc.vehicle_ids
-        if not await self._send(sw.msg.encode()):
+        if not await self._send(sw.msg.encode(self.opt.supervisor_key)):
             return "the broker is not connected: the switch was not published"
         while True:
             bad = {v: a["error"] for v, a in sw.acks.items() if not a["ok"]}
