@@ -94,10 +94,7 @@ def test_an_agent_acknowledges_a_good_switch_and_a_cancel_withdraws_it():
     [
         (_switch(frm="0" * 64), "other_mission"),
         (_switch(text=OTHER.replace("duration: 200", "duration: -5")), "invalid"),
-        (
-            _switch(text=OTHER.replace("edges: [[2, 1, tau2]", "edges: [[3, 4, tau3]", 1)),
-            "fleet",
-        ),
+        (_switch(text=OTHER.replace("dt: 0.01", "dt: 0.02", 1)), "fleet"),
     ],
 )
 def test_an_agent_refuses_a_switch_it_cannot_fly_and_says_why(message, kind):

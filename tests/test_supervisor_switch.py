@@ -267,15 +267,35 @@ def test_with_a_supervisor_key_every_switch_and_cancel_is_signed_and_newer_than_
 
 def test_a_switch_that_does_not_fit_the_agents_is_refused_before_anything_is_published():
     _sc, _clock, sup, sent = _flying()
-    # vehicle 1 would hear 3 instead of 2: its agent is not subscribed to 3
-    moved = TEXT.replace("edges: [[2, 1, tau2]", "edges: [[3, 1, tau2]")
-    assert moved != TEXT
-    with pytest.raises(ConfigError, match="in-neighbours"):
-        sup.switch_mission(load_mission_text(moved, "moved.yaml"), moved)
+    other_dt = TEXT.replace("dt: 0.01", "dt: 0.02")
+    assert other_dt != TEXT
+    with pytest.raises(ConfigError, match="dt"):
+        sup.switch_mission(load_mission_text(other_dt, "dt.yaml"), other_dt)
     assert sup.switching is None and not sent
 
 
-@pytest.mark.timeout(60)
+def test_a_switch_that_changes_in_neighbours_waits_longer_for_the_acks():
+    from gcs.agent.supervisor import neighbour_changes
+
+    sc, _clock, sup, _sent = _flying()
+    # vehicle 1 hears 3 instead of 2 (G1's edge 2 -> 1 becomes 3 -> 1)
+    moved = TEXT.replace("edges: [[2, 1, tau2]", "edges: [[3, 1, tau2]")
+    assert moved != TEXT
+    new = load_mission_text(moved, "moved.yaml")
+    assert neighbour_changes(sc, new) == {1: (3, 6)}
+    assert neighbour_changes(sc, sc) == {}
+    window, _ = sup.switch_windows()
+
+    async def main():
+        sup.switch_mission(new, moved)
+        return sup.switching
+
+    sw = asyncio.run(main())
+    # the window holds an agent's wait for a new in-neighbour's first state
+    assert sw.window == pytest.approx(window + sup.opt.lost_after)
+    assert sup.switch_log[-1]["in_neighbours"] == {"1": [3, 6]}
+
+
 def test_uploads_through_the_intake_wait_for_the_agents_and_bad_ones_change_nothing():
     async def main():
         sc, clock, sup, sent = _flying()

@@ -41,12 +41,7 @@ import numpy as np
 from fcbase.errors import ConfigError, LinkTimeoutError
 from fcbase.yamlsource import read_source
 from gcs.agent.law import AgentTick
-from gcs.agent.local import (
-    check_same_neighbours,
-    fleet_reference,
-    neighbourhood,
-    switched_reference,
-)
+from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
     CancelMessage,
     MissionGate,
@@ -62,6 +57,7 @@ from gcs.agent.mission_msg import (
 )
 from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
 from gcs.agent.payload import AgentState, encode, mission_tag
+from gcs.agent.regroup import regroup_tick
 from gcs.agent.stamps import OwnStamps
 from gcs.agent.tasks import end_tasks
 from gcs.core.scenario import Mode, Projection, Scenario
@@ -315,8 +311,7 @@ class FormationAgent:
             ident = f"agent-{s.fleet}-{self.opt.vehicle}-{os.getpid()}"
             try:
                 async with s.client(ident, will=will, keepalive=2, timeout=2.0) as client:
-                    for topic in self.table.topics():
-                        await client.subscribe(topic, qos=0)
+                    await self.table.subscribe_all(client)
                     if self.start_local is None:
                         await client.subscribe(start_topic(s.fleet), qos=1)
                         await client.subscribe(mission_topic(s.fleet), qos=1)
@@ -327,6 +322,7 @@ class FormationAgent:
                     async with asyncio.TaskGroup() as tg:
                         tg.create_task(self._publish(client))
                         tg.create_task(self._status(client, status))
+                        tg.create_task(self.table.keep_subscribed(client))
                         await self._listen(client)
             except* (aiomqtt.MqttError, OSError) as group:
                 err = group.exceptions[0]
@@ -422,6 +418,7 @@ class FormationAgent:
             if p is not None and p.msg.switch_id == msg.switch_id:
                 self.pending = None
                 self.mission_gate.next_sha = None
+                self.table.drop_next()
                 self.switches_cancelled += 1
                 log.warning(
                     "agent %d: switch %s to %s cancelled by the supervisor",
@@ -435,16 +432,25 @@ class FormationAgent:
             pending = await asyncio.to_thread(self._prepare, msg)
         except MissionRefusedError as err:
             return encode_ack(msg.switch_id, self.opt.vehicle, f"{err.kind}: {err}")
-        if msg.switch_id in self._cancelled:
-            return None  # cancelled while it was checked
+        err = None
+        if msg.switch_id not in self._cancelled and (
+            pending.local.in_neighbours != self.local.in_neighbours
+        ):
+            # subscribed to the new in-neighbours, their states coming, before the ack
+            self.table.prepare(pending.local.in_neighbours, msg.tag)
+            err = await self._neighbours_ready(msg)
         start = self.start_local
         tau = None if start is None else self.clock.now() - start
-        if tau is not None and tau > msg.ack_by_s:
+        if err is None and tau is not None and tau > msg.ack_by_s:
             # the supervisor has cancelled it, or will: taking it could split the fleet
             err = (
                 f"late: ready at mission time {tau:.3f} s, after the ack deadline "
                 f"{msg.ack_by_s:.3f} s"
             )
+        if msg.switch_id in self._cancelled or err is not None:
+            self.table.drop_next()
+            if msg.switch_id in self._cancelled:
+                return None  # cancelled while it was checked: decided already
             log.error("agent %d: refused switch %s (%s)", self.opt.vehicle, msg.switch_id, err)
             return encode_ack(msg.switch_id, self.opt.vehicle, err)
         self.pending = pending
@@ -458,6 +464,15 @@ class FormationAgent:
         )
         return encode_ack(msg.switch_id, self.opt.vehicle, None)
 
+    async def _neighbours_ready(self, msg: SwitchMessage) -> str | None:
+        """Wait for the new in-neighbours of a switch (subscribed, a state from each or
+        declared stale) until its ack deadline; None when ready, else why not."""
+        start = self.start_local
+        deadline = math.inf if start is None else start + msg.ack_by_s
+        return await self.table.ready(
+            self.clock, deadline, lambda: msg.switch_id in self._cancelled
+        )
+
     def _prepare(self, msg: SwitchMessage) -> _PendingSwitch:
         """Parse and check the switch's mission (signature and hashes were checked):
         ``invalid`` (it does not compile), ``fleet`` (it does not fit the flight)."""
@@ -470,7 +485,6 @@ class FormationAgent:
             raise MissionRefusedError("invalid", "; ".join(err.issues[:3])) from None
         try:
             check_fits(self.fleet_scenario, sc)
-            check_same_neighbours(self.fleet_scenario, sc)
         except ConfigError as err:
             raise MissionRefusedError("fleet", str(err)) from None
         ref = switched_reference(self.tick.reference, msg.apply_at_s, sc)
@@ -494,6 +508,10 @@ class FormationAgent:
         at = self.start_local + p.msg.apply_at_s
         old = self.fleet_scenario.name
         tau_old = t - self.start_local
+        if self.table.next is not None:  # other in-neighbours: the rows laid out anew
+            self.tracks, self.health, rows = self.table.regroup()
+            self.tick = regroup_tick(self.tick, p.local.scenario, self.tracks, rows)
+            self.m = p.local.scenario.n
         self.tick.retarget(p.local.scenario, t, p.reference, tau0=t - at)
         self.start_local = at
         self.local = p.local
@@ -586,6 +604,7 @@ class FormationAgent:
             self._engaging = self._tg.create_task(self.links.engage(0), name="engage")
 
     def _tick(self, t: float) -> None:
+        self.switch_due(t)  # first: a switch may lay out the rows anew
         now = self.clock.now()
         alive = self.health.update(now)
         own_ready = bool(self.links.ready(self.health.fresh(now)[:1])[0])
@@ -595,7 +614,6 @@ class FormationAgent:
             self.mode = "waiting"
             return
         tk = self.tick
-        self.switch_due(t)
         if tk.t0 is None:
             tk.observe_lag()
             self._send(t, tk.hold(t))

@@ -5,7 +5,8 @@ it hears (its in-neighbours in the topologies of the mission) and the mission's
 references, gains and limits (gcs.core.consensus, Eq. 11–14). :func:`neighbourhood`
 cuts a mission down to those vehicles: local index 0 is the agent's own vehicle, 1 … m−1
 its in-neighbours over every topology of the mission (the union, so that a scheduled
-switch never needs a new subscription), and only the links into vehicle 0 are kept. The
+switch never needs a new subscription; a mission switch in flight that changes them lays
+the rows out anew, gcs.agent.regroup), and only the links into vehicle 0 are kept. The
 same :class:`gcs.core.controller.FormationController` then computes, in its row 0, exactly
 the row the central service computes for vehicle i from the same reads; the other rows
 (neighbours with no links) are computed and thrown away. The virtual leader is the whole
@@ -18,7 +19,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fcbase.errors import ConfigError
 from gcs.core.controller import FormationController
 from gcs.core.reference import ReferenceTrajectory
 from gcs.core.scenario import Scenario, Topology
@@ -94,21 +94,3 @@ def switched_reference(
         [p.reference.altitude for p in new.phases],
         centre - p_start,
     )
-
-
-def check_same_neighbours(flying: Scenario, new: Scenario) -> None:
-    """Refuse ``new`` in flight unless every vehicle hears the same in-neighbours (the
-    agents' subscriptions and local rows stay as they are).
-
-    Raises:
-        ConfigError: a vehicle whose in-neighbours (over every topology) change.
-    """
-    for v in flying.vehicle_ids:
-        before = neighbourhood(flying, v).in_neighbours
-        after = neighbourhood(new, v).in_neighbours
-        if before != after:
-            raise ConfigError(
-                f"vehicle {v} hears {list(before)} in flight and {list(after)} in the upload: "
-                "agents cannot change their in-neighbours in flight (keep the union of the "
-                "topologies' links into every vehicle)"
-            )

@@ -11,6 +11,13 @@ reachable from the neighbour's last accepted state). A refusal is counted by kin
 shared :class:`gcs.core.tracks.TrackStore` at its stamp mapped onto the agent's clock, and
 its arrival into the :class:`gcs.service.link.LinkHealth` that decides who is alive.
 
+A mission switch that changes the in-neighbours (:meth:`NeighbourTable.prepare`, then
+:meth:`NeighbourTable.regroup` at the switch time) subscribes to the new ones' topics
+before the switch and takes their states into tracks of their own, so the new law starts
+with their delayed states; at the switch the rows are laid out anew (own vehicle, then
+the new in-neighbours: kept ones with their samples, arrivals and health) and the
+topics no longer needed are unsubscribed (:meth:`NeighbourTable.keep_subscribed`).
+
 Each accepted state's *measured delay* (arrival − stamp, on the shared time base) is kept
 per neighbour (:class:`EdgeDelay`): it is the delay the law sees when it reads the
 neighbour's newest state, and the residual clock offset between two agents shows in it
@@ -19,6 +26,7 @@ neighbour's newest state, and the residual clock offset between two agents shows
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 from collections import Counter
@@ -43,6 +51,23 @@ def state_topic(fleet: str, vehicle: int) -> str:
 
 def status_topic(fleet: str, vehicle: int) -> str:
     return f"formation/{fleet}/agents/{vehicle}/status"
+
+
+def carry_rows(
+    old_tracks: TrackStore,
+    old_health: LinkHealth,
+    new_tracks: TrackStore,
+    new_health: LinkHealth,
+    src: int,
+    dst: int,
+) -> None:
+    """Row ``src`` of the old tracks and link health into row ``dst`` of the new ones
+    (the samples with their count, the arrivals and the loss/rejoin hysteresis)."""
+    new_tracks.times[dst] = old_tracks.times[src]
+    new_tracks.states[dst] = old_tracks.states[src]
+    new_tracks.count[dst] = old_tracks.count[src]
+    for name in ("last", "_streak", "_ever", "alive"):
+        getattr(new_health, name)[dst] = getattr(old_health, name)[src]
 
 
 @dataclass
@@ -84,6 +109,20 @@ class Neighbour:
     last_seq: int | None = None
 
 
+@dataclass
+class _Next:
+    """The in-neighbours of a switch acknowledged: ``ids`` in their new order, the new
+    ones' states kept in ``tracks``/``health`` (rows ``by_id[v].index``) until the switch."""
+
+    ids: tuple[int, ...]
+    by_id: dict[int, Neighbour]
+    tracks: TrackStore
+    health: LinkHealth
+    tag: int | None
+    since: float | None = None
+    """When every new topic was subscribed (agent clock; None: not yet)."""
+
+
 class NeighbourTable:
     """The in-neighbours ``ids`` (vehicle ids; local track rows 1, 2, …; row 0 is the
     agent's own vehicle) of agent ``own`` in ``fleet``, flying mission ``tags`` (the
@@ -109,14 +148,160 @@ class NeighbourTable:
         self.health = health
         self.tags = tuple(tags)
         self.to_local = to_local
-        bounds = GateBounds.from_limits(limits)
-        self.by_id = {v: Neighbour(v, k + 1, TelemetryGate(bounds)) for k, v in enumerate(ids)}
+        self.bounds = GateBounds.from_limits(limits)
+        self.by_id = {v: Neighbour(v, k + 1, TelemetryGate(self.bounds)) for k, v in enumerate(ids)}
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
         self._told: set[tuple[str, int]] = set()
+        self.next: _Next | None = None
+        """The in-neighbours of a switch acknowledged and not yet applied."""
+        self.former: set[int] = set()
+        """In-neighbours dropped by a switch: their states still in flight are ignored."""
+        self.subscribed: set[str] = set()
+        """The state topics the broker session holds (SUBACK received)."""
+        self._changed = asyncio.Event()
+        self.regroups = 0
 
     def topics(self) -> list[str]:
-        return [state_topic(self.fleet, v) for v in self.by_id]
+        """The state topics wanted: the in-neighbours', and those of a switch pending."""
+        ids = dict.fromkeys(self.by_id)
+        if self.next is not None:
+            ids.update(dict.fromkeys(self.next.ids))
+        return [state_topic(self.fleet, v) for v in ids]
+
+    # -- a switch that changes the in-neighbours -----------------------------------------
+    def prepare(self, ids: tuple[int, ...], tag: int | None = None) -> list[int]:
+        """Subscribe (through :meth:`keep_subscribed`) to the in-neighbours ``ids`` of a
+        switch acknowledged, taking their states (and, with ``tag``, the new mission's
+        tag) from now on; returns the new ones. Replaces any pending set."""
+        new = [v for v in ids if v not in self.by_id]
+        depth = self.tracks.depth
+        by_id = {v: Neighbour(v, k, TelemetryGate(self.bounds)) for k, v in enumerate(new)}
+        h = self.health
+        self.next = _Next(
+            tuple(ids),
+            by_id,
+            TrackStore(len(new), depth),
+            LinkHealth(len(new), h.lost_after, h.rejoin_after, h.gap),
+            tag,
+        )
+        self.former -= set(ids)
+        self._changed.set()
+        return new
+
+    def drop_next(self) -> None:
+        """Forget the pending set (its switch cancelled or refused); unsubscribes."""
+        if self.next is not None:
+            self.next = None
+            self._changed.set()
+
+    def unheard(self) -> list[int]:
+        """The pending set's new in-neighbours of which no state was accepted yet."""
+        nx = self.next
+        if nx is None:
+            return []
+        return [v for v, nb in nx.by_id.items() if nx.tracks.count[nb.index] == 0]
+
+    async def ready(self, clock, deadline: float, stop=None, poll: float = 0.005) -> str | None:
+        """Wait until the pending set's topics are subscribed and every new in-neighbour
+        has sent a state, or has been silent for ``lost_after`` since the subscription
+        (declared stale: its edges start cut and it joins once heard, as the live-link
+        switching does). None when ready; why not once ``clock`` reads ``deadline``, or
+        ``stop()`` is true (its switch cancelled), or the pending set was replaced."""
+        nx = self.next
+        assert nx is not None
+        wanted = {state_topic(self.fleet, v) for v in nx.ids}
+        while True:
+            if self.next is not nx or (stop is not None and stop()):
+                return "cancelled while waiting for the new in-neighbours"
+            now = clock.now()
+            if nx.since is None and wanted <= self.subscribed:
+                nx.since = now
+            if nx.since is not None:
+                silent = self.unheard()
+                if not silent:
+                    return None
+                if now - nx.since >= self.health.lost_after:
+                    log.warning(
+                        "agent %d: new in-neighbours %s silent for %.1f s: stale, their edges "
+                        "start cut (they join once heard)",
+                        self.own,
+                        silent,
+                        now - nx.since,
+                    )
+                    return None
+            if now >= deadline:
+                what = (
+                    "not subscribed to the new in-neighbours"
+                    if nx.since is None
+                    else f"no state yet from new in-neighbours {self.unheard()}"
+                )
+                return f"late: {what} by the ack deadline"
+            # polled: an arrival has no event, and the clock may be a scaled one
+            await asyncio.sleep(poll)
+
+    def regroup(self) -> tuple[TrackStore, LinkHealth, np.ndarray]:
+        """At the switch: the rows of the pending set (own vehicle, then its ``ids``),
+        with the samples, arrivals and health of every vehicle kept or new; the old
+        in-neighbours not in it are dropped (unsubscribed). Returns the new tracks, link
+        health and ``rows`` (the old row of each new row, −1 for a new in-neighbour)."""
+        nx = self.next
+        assert nx is not None
+        m = 1 + len(nx.ids)
+        h = self.health
+        tracks = TrackStore(m, self.tracks.depth)
+        health = LinkHealth(m, h.lost_after, h.rejoin_after, h.gap)
+        carry_rows(self.tracks, h, tracks, health, 0, 0)
+        rows = np.zeros(m, dtype=np.intp)
+        by_id: dict[int, Neighbour] = {}
+        for k, v in enumerate(nx.ids, start=1):
+            nb = self.by_id.get(v)
+            if nb is not None:
+                rows[k] = nb.index
+                carry_rows(self.tracks, h, tracks, health, nb.index, k)
+            else:
+                nb = nx.by_id[v]
+                rows[k] = -1
+                carry_rows(nx.tracks, nx.health, tracks, health, nb.index, k)
+            nb.index = k
+            by_id[v] = nb
+        dropped = [v for v in self.by_id if v not in by_id]
+        for v in dropped:  # their gates' refusals stay in the totals
+            for kind, c in self.by_id[v].gate.counts.items():
+                self.rejected[kind] += c
+        self.former |= set(dropped)
+        self.by_id, self.tracks, self.health = by_id, tracks, health
+        self.next = None
+        self.regroups += 1
+        self._changed.set()
+        log.info("agent %d: in-neighbours now %s (dropped %s)", self.own, list(by_id), dropped)
+        return tracks, health, rows
+
+    async def subscribe_all(self, client) -> None:
+        """Subscribe a new broker session to every topic wanted."""
+        self.subscribed = set()
+        for topic in self.topics():
+            await client.subscribe(topic, qos=0)
+            self.subscribed.add(topic)
+
+    async def keep_subscribed(self, client) -> None:
+        """For the life of a broker session: follow :meth:`topics` (subscribe to a switch's
+        new in-neighbours, unsubscribe the ones dropped). Its end (the session's) leaves
+        nothing subscribed."""
+        try:
+            while True:
+                self._changed.clear()
+                want = self.topics()
+                for topic in want:
+                    if topic not in self.subscribed:
+                        await client.subscribe(topic, qos=0)
+                        self.subscribed.add(topic)
+                for topic in sorted(self.subscribed - set(want)):
+                    await client.unsubscribe(topic)
+                    self.subscribed.discard(topic)
+                await self._changed.wait()
+        finally:
+            self.subscribed = set()
 
     def _refuse(self, kind: str, who: int, detail: str, count: bool = True) -> str:
         if count:  # the gate counts its own kinds
@@ -132,6 +317,10 @@ class NeighbourTable:
         parts = topic.split("/")
         vid = int(parts[3]) if len(parts) == 5 and parts[3].isdigit() else -1
         nb = self.by_id.get(vid)
+        tracks, health = self.tracks, self.health
+        nx = self.next
+        if nb is None and nx is not None and vid in nx.by_id:
+            nb, tracks, health = nx.by_id[vid], nx.tracks, nx.health
         if (
             len(parts) != 5
             or parts[0] != "formation"
@@ -140,23 +329,26 @@ class NeighbourTable:
             or parts[4] != "state"
             or nb is None
         ):
-            return self._refuse("topic", vid, f"not an in-neighbour's state topic: {topic!r}")
+            # a dropped in-neighbour's states sent before its unsubscription took: no refusal
+            former = vid in self.former and len(parts) == 5 and parts[4] == "state"
+            why = f"not an in-neighbour's state topic: {topic!r}"
+            return "former" if former else self._refuse("topic", vid, why)
         try:
             msg = decode(bytes(data))
         except PayloadError as err:
             return self._refuse(err.kind, vid, str(err))
         if msg.vehicle != vid:
             return self._refuse("vehicle", vid, f"payload says vehicle {msg.vehicle}")
-        if msg.mission not in self.tags:
+        if msg.mission not in self.tags and (nx is None or msg.mission != nx.tag):
             return self._refuse("mission", vid, f"mission tag {msg.mission:08x}")
         t = self.to_local(msg.stamp)
         kind = nb.gate.check(t, msg.state, now)
         if kind is not None:
             return self._refuse(kind, vid, f"stamp {msg.stamp:.3f}, state {msg.state}", False)
-        if self.tracks.add(nb.index, t, msg.state):
+        if tracks.add(nb.index, t, msg.state):
             nb.delay.add(now_wire - msg.stamp)
         nb.last_seq = msg.seq
-        self.health.arrived(nb.index, now)
+        health.arrived(nb.index, now)
         self.accepted += 1
         return None
 
@@ -166,7 +358,8 @@ class NeighbourTable:
 
     def rejected_totals(self) -> dict[str, int]:
         out = dict(self.rejected)
-        for nb in self.by_id.values():
+        pending = () if self.next is None else self.next.by_id.values()
+        for nb in (*self.by_id.values(), *pending):
             for k, c in nb.gate.counts.items():
                 out[k] = out.get(k, 0) + c
         return out

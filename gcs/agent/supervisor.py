@@ -50,7 +50,7 @@ import numpy as np
 from fcbase.errors import ConfigError
 from fcbase.yamlsource import read_source
 from gcs.agent.agent import TimeBase
-from gcs.agent.local import check_same_neighbours, fleet_reference, switched_reference
+from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
     CancelMessage,
     MissionMessage,
@@ -161,6 +161,17 @@ class _Vehicle:
     gate: TelemetryGate
     delay: EdgeDelay = field(default_factory=EdgeDelay)
     encoder: Encoder | None = None
+
+
+def neighbour_changes(flying: Scenario, new: Scenario) -> dict[int, tuple[int, ...]]:
+    """The vehicles whose in-neighbours (over every topology) differ in ``new``: their
+    new in-neighbours (those agents subscribe to them before the switch)."""
+    out = {}
+    for v in new.vehicle_ids:
+        after = neighbourhood(new, v).in_neighbours
+        if neighbourhood(flying, v).in_neighbours != after:
+            out[v] = after
+    return out
 
 
 class AgentsIntake(MissionIntake):
@@ -288,19 +299,21 @@ class AgentSupervisor:
         assert self.t_first is not None
         return sw.at - self.t_first
 
-    def switch_windows(self, check: float = 0.0) -> tuple[float, float]:
+    def switch_windows(self, check: float = 0.0, regroup: bool = False) -> tuple[float, float]:
         """(ack window, lead) in seconds: the agents have ``ack window`` to acknowledge
         and as long again to hear a cancel; the switch is ``lead`` ahead (both windows and
         two control steps). The window is ``switch_delay_factor`` times the largest mean
         one-way delay measured from the agents' state stamps plus ``switch_check_factor``
         times ``check`` (s, the upload's validation here), at least
-        ``switch_min_window``."""
+        ``switch_min_window``; with ``regroup`` (the switch changes some agent's
+        in-neighbours) plus ``lost_after``, the longest an agent waits for a new
+        in-neighbour's first state before it declares it stale and acknowledges."""
         means = [v.delay.total / v.delay.count for v in self.by_id.values() if v.delay.count]
         one_way = max([0.0, *means])
         window = max(
             self.opt.switch_min_window,
             self.opt.switch_delay_factor * one_way + self.opt.switch_check_factor * check,
-        )
+        ) + (self.opt.lost_after if regroup else 0.0)
         assert self._sc is not None
         return window, 2 * window + 2 * self._sc.dt
 
@@ -309,9 +322,13 @@ class AgentSupervisor:
         it); its ``outcome`` resolves once every agent acknowledged (the switch time, in
         flight time) or with :class:`SwitchCancelledError` (cancelled for all).
 
+        A switch that changes an agent's in-neighbours is acknowledged by that agent once
+        it is subscribed to the new ones and has a state from each (or declared it stale):
+        the ack window holds that wait (:meth:`switch_windows`).
+
         Raises:
             ConfigError: another fleet or Δt (:func:`gcs.service.switching.check_fits`),
-                other in-neighbours, a switch already in progress, the mission not flying.
+                a switch already in progress, the mission not flying.
         """
         flying = self._sc
         tau = self.mission_time()
@@ -323,11 +340,11 @@ class AgentSupervisor:
                 "progress: upload again once it is applied or cancelled"
             )
         check_fits(flying, sc)
-        check_same_neighbours(flying, sc)
+        changes = neighbour_changes(flying, sc)
         now = self.clock.now()
         began = self.upload_began
         check = 0.0 if began is None else max(0.0, now - began)
-        window, lead = self.switch_windows(check)
+        window, lead = self.switch_windows(check, regroup=bool(changes))
         dt = flying.dt
         apply_at = math.ceil((tau + lead) / dt - 1e-9) * dt
         msg = SwitchMessage(
@@ -352,17 +369,19 @@ class AgentSupervisor:
                 "ack_window_s": window,
                 "validation_s": check,
                 "lead_s": apply_at - tau,
+                "in_neighbours": {str(v): list(c) for v, c in changes.items()},
                 "outcome": "pending",
             }
         )
         self._switch_wake.set()
         log.info(
-            "switch %s to %s: at mission time %.2f s (in %.2f s), acks within %.2f s",
+            "switch %s to %s: at mission time %.2f s (in %.2f s), acks within %.2f s%s",
             msg.switch_id,
             sc.name,
             apply_at,
             apply_at - tau,
             window,
+            "".join(f"; agent {v} hears {list(c)}" for v, c in changes.items()),
         )
         return sw
 
