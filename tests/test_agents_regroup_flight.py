@@ -4,6 +4,9 @@ paper's mission started near its arrowhead at Δt = 0.1 s and speed 1; at missio
 ~4 s an operator uploads a narrower arrowhead flown over another graph: vehicle 1 hears 3
 instead of 2, vehicle 6 hears 4 instead of 5 (its only in-neighbour replaced).
 
+The supervisor signs its switch messages (``--supervisor-key``) and the agents take only
+signed ones (``--supervisor-keys``): the signed exchange over the real broker.
+
 What must hold on a loaded machine: the upload is accepted only after every agent
 acknowledged (agents 1 and 6 once subscribed to their new in-neighbours); every agent
 switched once; agents 1 and 6 fly with states from their new in-neighbours (measured
@@ -52,6 +55,31 @@ def narrow(text: str) -> str:
     return text
 
 
+def _supervisor_key(tmp_path):
+    """A supervisor's Ed25519 key file (mode 0600) and a directory with its public key."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    key = Ed25519PrivateKey.generate()
+    key_file = tmp_path / "supervisor.key"
+    key_file.write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption(),
+        )
+    )
+    key_file.chmod(0o600)
+    keys = tmp_path / "supervisor-keys"
+    keys.mkdir()
+    (keys / "supervisor.pub").write_bytes(
+        key.public_key().public_bytes(
+            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+        )
+    )
+    return key_file, keys
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_a_switch_to_another_graph_is_flown_and_the_formation_converges_to_the_new_shape(
@@ -78,6 +106,7 @@ def test_a_switch_to_another_graph_is_flown_and_the_formation_converges_to_the_n
         finally:
             task.cancel()
 
+    key_file, keys = _supervisor_key(tmp_path)
     with Processes(tmp_path) as procs:
         start_broker(port, tmp_path, procs)
         opt = AgentsDemoOptions(
@@ -88,6 +117,8 @@ def test_a_switch_to_another_graph_is_flown_and_the_formation_converges_to_the_n
             run_dir=tmp_path / "agents",
             connect_timeout=60.0,
             progress=False,
+            supervisor_key=key_file,
+            supervisor_keys=keys,
         )
         res = asyncio.run(flight())
     sup = held[0]
@@ -103,6 +134,7 @@ def test_a_switch_to_another_graph_is_flown_and_the_formation_converges_to_the_n
     assert sw["acks"] == {str(v): True for v in sc.vehicle_ids}
     for vid, st in agents.items():
         assert st is not None and st["mission_error"] is None, (vid, st)
+        assert st["mission_refused"] == {}, (vid, st)  # the signed switch taken
         assert st["mission_tag"] == f"{body_tag(new_text):08x}", (vid, st)
         assert len(st["switches"]) == 1, (vid, st["switches"])
     # the new graph is the one flown: states from the new in-neighbours, none kept from

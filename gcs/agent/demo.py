@@ -40,6 +40,7 @@ from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Scenario
 from gcs.mission import load_mission_text
 from gcs.service.mqtt import MqttSettings
+from gcs.service.signed import load_private_key
 
 log = logging.getLogger("gcs.demo")
 
@@ -81,6 +82,10 @@ class AgentsDemoOptions:
     python: str = sys.executable
     progress: bool = True
     """A line a second on stderr: mission time, formation error, agents flying."""
+    supervisor_key: Path | None = None
+    """The supervisor signs its switches and cancels with this Ed25519 private key (PEM),"""
+    supervisor_keys: Path | None = None
+    """... and the agents take only those signed by a public key in this directory."""
 
 
 def commands(mission: Path, sc: Scenario, opt: AgentsDemoOptions) -> dict[str, list[str]]:
@@ -106,6 +111,8 @@ def commands(mission: Path, sc: Scenario, opt: AgentsDemoOptions) -> dict[str, l
             cmd.append("--inject-delays")
         if opt.duration is not None:
             cmd += ["--duration", repr(opt.duration)]
+        if opt.supervisor_keys is not None:
+            cmd += ["--supervisor-keys", str(opt.supervisor_keys)]
         out[f"agent{vid}"] = cmd
     return out
 
@@ -163,6 +170,7 @@ async def fly_agents(
     mission = run / "agents-mission.yaml"
     mission.write_text(text)
     clock, unix = agent_clock(opt.speed)
+    key = None if opt.supervisor_key is None else load_private_key(opt.supervisor_key)
     sup = AgentSupervisor(
         sc,
         SupervisorOptions(
@@ -174,6 +182,7 @@ async def fly_agents(
             companions=opt.companions,
             requested_speed=opt.speed,
             resume=False,  # its agents are new: a message left by an earlier run is not theirs
+            supervisor_key=key,
         ),
         clock,
         unix,
