@@ -30,9 +30,9 @@ docs/agents.md, switching in flight), also one that changes who hears whom (the 
 concerned subscribe to their new in-neighbours before they acknowledge). Every switch and
 cancel carries its issue time and, with ``supervisor_key``, the supervisor's Ed25519
 signature (:class:`gcs.agent.mission_msg.SwitchGate` is the agents' check). Stopping
-the supervisor (SIGINT/SIGTERM) ends the record and leaves the agents flying: they are autonomous, and hold on their own when they lose
-their neighbours or the broker. After a mission flown to its end, the retained mission
-message is cleared.
+the supervisor (SIGINT/SIGTERM) ends the record and leaves the agents flying: they are
+autonomous, and hold on their own when they lose their neighbours or the broker. After a
+mission flown to its end, the retained mission message is cleared.
 """
 
 from __future__ import annotations
