@@ -335,3 +335,44 @@ def test_a_cancel_while_an_agent_waits_for_new_neighbours_drops_their_subscripti
         asyncio.run(main())
     finally:
         agent.links.close()
+
+
+def test_a_switch_whose_new_neighbours_set_was_dropped_still_lays_the_rows_out_at_its_time():
+    sc, _clock, agent = _agent()
+    client = FakeClient()
+    msg = SwitchMessage("s3", "moved", MOVED, body_sha256(TEXT), 20.0, 18.0, _sent())
+    topic3 = state_topic("f1", 3)
+
+    async def main():
+        await agent.table.subscribe_all(client)
+        keeper = asyncio.create_task(agent.table.keep_subscribed(client))
+        try:
+            answer = asyncio.create_task(agent.switch_message(msg.encode()))
+            await _until(lambda: ("sub", topic3) in client.calls, "subscribed")
+            stamp = WIRE + 50.0
+            data = encode(AgentState(3, body_tag(TEXT), 0, stamp, _sample(sc, 3, 50.0)))
+            agent.table.receive(topic3, data, 50.0, stamp)
+            assert json.loads(await asyncio.wait_for(answer, 5.0))["ok"] is True
+            agent.table.drop_next()  # e.g. taken by a later switch that then failed
+            await _until(lambda: ("unsub", topic3) in client.calls, "unsubscribed")
+            for k in range(20):
+                t = 59.0 + 0.05 * k
+                agent.tracks.add(0, t, _sample(sc, 1, t))
+                agent.tracks.add(2, t, _sample(sc, 6, t))
+            agent.tick.take_over(59.9, 19.9)
+            assert agent.switch_due(60.004)
+            # laid out all the same, 3 subscribed again and not heard yet: its edges cut
+            assert agent.local.in_neighbours == (3, 6) and agent.tick.n == 3
+            assert agent.tracks.count.tolist() == [20, 0, 20]
+            alive = agent.health.update(60.004)
+            assert not alive[1]
+            alive[0] = True
+            assert np.isfinite(agent.tick.step(60.01, alive)).all()
+            await _until(lambda: client.calls.count(("sub", topic3)) == 2, "subscribed again")
+        finally:
+            keeper.cancel()
+
+    try:
+        asyncio.run(main())
+    finally:
+        agent.links.close()

@@ -508,7 +508,12 @@ class FormationAgent:
         at = self.start_local + p.msg.apply_at_s
         old = self.fleet_scenario.name
         tau_old = t - self.start_local
-        if self.table.next is not None:  # other in-neighbours: the rows laid out anew
+        if p.local.in_neighbours != self.local.in_neighbours:
+            # other in-neighbours: the rows laid out anew (subscribed since the ack; if
+            # that set went, e.g. replaced by a later switch that failed, from now on)
+            nx = self.table.next
+            if nx is None or nx.ids != p.local.in_neighbours:
+                self.table.prepare(p.local.in_neighbours, p.msg.tag)
             self.tracks, self.health, rows = self.table.regroup()
             self.tick = regroup_tick(self.tick, p.local.scenario, self.tracks, rows)
             self.m = p.local.scenario.n
