@@ -354,3 +354,18 @@ def test_the_live_view_uploads_through_the_agents_intake():
     view = WebView(WebSettings("127.0.0.1", 0, "t" * 32), sup)
     assert type(view.intake) is AgentsIntake
     view.intake.close()
+
+
+def test_the_supervisor_key_is_an_agents_option_and_must_be_private(tmp_path, capsys):
+    from gcs.cli import main
+
+    mission = str(MISSIONS / "paper-section4.yaml")
+    assert main(["serve", "--mission", mission, "--supervisor-key", "k.pem"]) == 2
+    assert "--supervisor-key applies only to --agents" in capsys.readouterr().err
+    key = tmp_path / "supervisor.key"
+    key.write_text("not a key")
+    key.chmod(0o644)
+    argv = ["serve", "--agents", "--mqtt", "mqtt://127.0.0.1:1", "--fleet", "f1"]
+    argv += ["--run-dir", str(tmp_path / "run"), "--supervisor-key", str(key)]
+    assert main(argv) == 2
+    assert "readable by others: chmod 600" in capsys.readouterr().err
