@@ -99,8 +99,12 @@ def test_switch_and_cancel_messages_round_trip():
         (lambda d: json.dumps({**d, "apply_at_s": "soon"}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "apply_at_s": -1.0}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "ack_by_s": 13.0}).encode(), "malformed"),
-        (lambda d: json.dumps({**d, "version": 2}).encode(), "malformed"),
-        (lambda d: json.dumps({"version": 1, "kind": "cancel"}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "version": 1}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "sent_unix": None}).encode(), "malformed"),
+        (
+            lambda d: json.dumps({"version": 2, "kind": "cancel", "switch_id": "a"}).encode(),
+            "malformed",
+        ),
         # a message altered on the way, or forged without recomputing the hashes
         (lambda d: json.dumps({**d, "text": d["text"] + "# x\n"}).encode(), "hash"),
         (lambda d: json.dumps({**d, "mission_tag": "00000000"}).encode(), "hash"),
@@ -207,7 +211,9 @@ def test_one_agent_silent_or_refusing_cancels_the_switch_for_all(refuse):
                 assert "agents [6] did not acknowledge" in str(err.value)
                 assert "cancelled for every agent" in str(err.value)
             await _until(lambda: len(sent) == 2, "the cancel published")
-            assert decode_switch(sent[1]) == CancelMessage(sw.msg.switch_id)
+            cancel = decode_switch(sent[1])
+            assert isinstance(cancel, CancelMessage) and cancel.switch_id == sw.msg.switch_id
+            assert cancel.sent_unix > sw.msg.sent_unix  # newer than the switch it cancels
             assert sup.switching is None and sup.switch_log[-1]["outcome"] == "cancelled"
             clock.set(100.0 + sw.msg.apply_at_s + 1.0)
             await asyncio.sleep(0.05)
@@ -221,17 +227,75 @@ def test_one_agent_silent_or_refusing_cancels_the_switch_for_all(refuse):
     asyncio.run(main())
 
 
+def test_with_a_supervisor_key_every_switch_and_cancel_is_signed_and_newer_than_the_last():
+    from dataclasses import replace
+
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from gcs.agent.mission_msg import MissionGate, SwitchGate
+    from gcs.service.signed import verify_upload
+
+    key = Ed25519PrivateKey.generate()
+    raw = key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+
+    async def main():
+        sc, clock, sup, sent = _flying()
+        sup.opt = replace(sup.opt, supervisor_key=key)
+        other = load_mission_text(OTHER, "other.yaml")
+        task = asyncio.create_task(sup._switcher())
+        try:
+            sup.switch_mission(other, OTHER)
+            sw = sup.switching
+            await _until(lambda: sent, "the switch published")
+            clock.set(sw.ack_by + 1e-6)  # nobody acknowledges: cancelled
+            await _until(lambda: len(sent) == 2, "the cancel published")
+        finally:
+            task.cancel()
+        # an agent with the supervisor's public key takes both, in order
+        gate = SwitchGate(MissionGate(1, TEXT), (raw,))
+        now = sup.timebase.to_wire(clock.now())
+        for data in sent:
+            verify_upload(data, (raw,))
+        got = [gate.check(data, now) for data in sent]
+        assert isinstance(got[0], SwitchMessage) and got[0].switch_id == sw.msg.switch_id
+        assert isinstance(got[1], CancelMessage) and got[1].switch_id == sw.msg.switch_id
+        assert sc.name == sup.scenario.name and not gate.gate.refused
+
+    asyncio.run(main())
+
+
 def test_a_switch_that_does_not_fit_the_agents_is_refused_before_anything_is_published():
     _sc, _clock, sup, sent = _flying()
-    # vehicle 1 would hear 3 instead of 2: its agent is not subscribed to 3
-    moved = TEXT.replace("edges: [[2, 1, tau2]", "edges: [[3, 1, tau2]")
-    assert moved != TEXT
-    with pytest.raises(ConfigError, match="in-neighbours"):
-        sup.switch_mission(load_mission_text(moved, "moved.yaml"), moved)
+    other_dt = TEXT.replace("dt: 0.01", "dt: 0.02")
+    assert other_dt != TEXT
+    with pytest.raises(ConfigError, match="dt"):
+        sup.switch_mission(load_mission_text(other_dt, "dt.yaml"), other_dt)
     assert sup.switching is None and not sent
 
 
-@pytest.mark.timeout(60)
+def test_a_switch_that_changes_in_neighbours_waits_longer_for_the_acks():
+    from gcs.agent.supervisor import neighbour_changes
+
+    sc, _clock, sup, _sent = _flying()
+    # vehicle 1 hears 3 instead of 2 (G1's edge 2 -> 1 becomes 3 -> 1)
+    moved = TEXT.replace("edges: [[2, 1, tau2]", "edges: [[3, 1, tau2]")
+    assert moved != TEXT
+    new = load_mission_text(moved, "moved.yaml")
+    assert neighbour_changes(sc, new) == {1: (3, 6)}
+    assert neighbour_changes(sc, sc) == {}
+    window, _ = sup.switch_windows()
+
+    async def main():
+        sup.switch_mission(new, moved)
+        return sup.switching
+
+    sw = asyncio.run(main())
+    # the window holds an agent's wait for a new in-neighbour's first state
+    assert sw.window == pytest.approx(window + sup.opt.lost_after)
+    assert sup.switch_log[-1]["in_neighbours"] == {"1": [3, 6]}
+
+
 def test_uploads_through_the_intake_wait_for_the_agents_and_bad_ones_change_nothing():
     async def main():
         sc, clock, sup, sent = _flying()
@@ -290,3 +354,18 @@ def test_the_live_view_uploads_through_the_agents_intake():
     view = WebView(WebSettings("127.0.0.1", 0, "t" * 32), sup)
     assert type(view.intake) is AgentsIntake
     view.intake.close()
+
+
+def test_the_supervisor_key_is_an_agents_option_and_must_be_private(tmp_path, capsys):
+    from gcs.cli import main
+
+    mission = str(MISSIONS / "paper-section4.yaml")
+    assert main(["serve", "--mission", mission, "--supervisor-key", "k.pem"]) == 2
+    assert "--supervisor-key applies only to --agents" in capsys.readouterr().err
+    key = tmp_path / "supervisor.key"
+    key.write_text("not a key")
+    key.chmod(0o644)
+    argv = ["serve", "--agents", "--mqtt", "mqtt://127.0.0.1:1", "--fleet", "f1"]
+    argv += ["--run-dir", str(tmp_path / "run"), "--supervisor-key", str(key)]
+    assert main(argv) == 2
+    assert "readable by others: chmod 600" in capsys.readouterr().err

@@ -41,20 +41,15 @@ import numpy as np
 from fcbase.errors import ConfigError, LinkTimeoutError
 from fcbase.yamlsource import read_source
 from gcs.agent.law import AgentTick
-from gcs.agent.local import (
-    check_same_neighbours,
-    fleet_reference,
-    neighbourhood,
-    switched_reference,
-)
+from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
     CancelMessage,
     MissionGate,
     MissionRefusedError,
+    SwitchGate,
     SwitchMessage,
     body_sha256,
     check_switch,
-    decode_switch,
     encode_ack,
     mission_topic,
     switch_ack_topic,
@@ -62,6 +57,7 @@ from gcs.agent.mission_msg import (
 )
 from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
 from gcs.agent.payload import AgentState, encode, mission_tag
+from gcs.agent.regroup import regroup_tick
 from gcs.agent.stamps import OwnStamps
 from gcs.agent.tasks import end_tasks
 from gcs.core.scenario import Mode, Projection, Scenario
@@ -98,6 +94,9 @@ class AgentOptions:
     message (:mod:`gcs.agent.mission_msg`, ``gcs serve --agents``)."""
     mission_keys: tuple[bytes, ...] = ()
     """Raw Ed25519 operator keys: take the supervisor's mission only when signed by one."""
+    supervisor_keys: tuple[bytes, ...] = ()
+    """Raw Ed25519 keys of the supervisor: take a switch or cancel only when signed by one
+    (:class:`gcs.agent.mission_msg.SwitchGate`)."""
     inject_delays: bool = False
     """Read neighbours at least the mission's τ_ij old (a fast network flies the
     mission's delays); off: exactly the measured delays."""
@@ -253,6 +252,8 @@ class FormationAgent:
         )
         """The check of the supervisor's mission messages against ``text``, the mission
         this agent flies (None: the file ``scenario.source``)."""
+        self.switch_gate = SwitchGate(self.mission_gate, options.supervisor_keys)
+        """Who sent a switch or cancel, and when (signature, freshness, replay)."""
         self.pending: _PendingSwitch | None = None
         """A switch acknowledged, to apply at its mission time unless cancelled."""
         self.switches: list[dict] = []
@@ -310,8 +311,7 @@ class FormationAgent:
             ident = f"agent-{s.fleet}-{self.opt.vehicle}-{os.getpid()}"
             try:
                 async with s.client(ident, will=will, keepalive=2, timeout=2.0) as client:
-                    for topic in self.table.topics():
-                        await client.subscribe(topic, qos=0)
+                    await self.table.subscribe_all(client)
                     if self.start_local is None:
                         await client.subscribe(start_topic(s.fleet), qos=1)
                         await client.subscribe(mission_topic(s.fleet), qos=1)
@@ -322,6 +322,7 @@ class FormationAgent:
                     async with asyncio.TaskGroup() as tg:
                         tg.create_task(self._publish(client))
                         tg.create_task(self._status(client, status))
+                        tg.create_task(self.table.keep_subscribed(client))
                         await self._listen(client)
             except* (aiomqtt.MqttError, OSError) as group:
                 err = group.exceptions[0]
@@ -406,12 +407,9 @@ class FormationAgent:
         """A switch or cancel from the supervisor; the ack to publish (None: nothing to
         answer: a cancel, or a message too malformed to name its switch)."""
         try:
-            msg = decode_switch(payload)
-        except MissionRefusedError as err:
-            self.mission_gate.refused[err.kind] += 1
-            self.mission_gate.last_error = f"{err.kind}: {err}"
-            log.error("agent %d: refused a switch message (%s)", self.opt.vehicle, err)
-            return None
+            msg = self.switch_gate.check(payload, self.timebase.to_wire(self.clock.now()))
+        except MissionRefusedError:
+            return None  # counted and logged; not answered: it may not be the supervisor's
         if isinstance(msg, CancelMessage):
             self._cancelled[msg.switch_id] = None  # also one still being checked
             while len(self._cancelled) > 64:
@@ -420,6 +418,7 @@ class FormationAgent:
             if p is not None and p.msg.switch_id == msg.switch_id:
                 self.pending = None
                 self.mission_gate.next_sha = None
+                self.table.drop_next()
                 self.switches_cancelled += 1
                 log.warning(
                     "agent %d: switch %s to %s cancelled by the supervisor",
@@ -433,16 +432,25 @@ class FormationAgent:
             pending = await asyncio.to_thread(self._prepare, msg)
         except MissionRefusedError as err:
             return encode_ack(msg.switch_id, self.opt.vehicle, f"{err.kind}: {err}")
-        if msg.switch_id in self._cancelled:
-            return None  # cancelled while it was checked
+        err = None
+        if msg.switch_id not in self._cancelled and (
+            pending.local.in_neighbours != self.local.in_neighbours
+        ):
+            # subscribed to the new in-neighbours, their states coming, before the ack
+            self.table.prepare(pending.local.in_neighbours, msg.tag)
+            err = await self._neighbours_ready(msg)
         start = self.start_local
         tau = None if start is None else self.clock.now() - start
-        if tau is not None and tau > msg.ack_by_s:
+        if err is None and tau is not None and tau > msg.ack_by_s:
             # the supervisor has cancelled it, or will: taking it could split the fleet
             err = (
                 f"late: ready at mission time {tau:.3f} s, after the ack deadline "
                 f"{msg.ack_by_s:.3f} s"
             )
+        if msg.switch_id in self._cancelled or err is not None:
+            self.table.drop_next()
+            if msg.switch_id in self._cancelled:
+                return None  # cancelled while it was checked: decided already
             log.error("agent %d: refused switch %s (%s)", self.opt.vehicle, msg.switch_id, err)
             return encode_ack(msg.switch_id, self.opt.vehicle, err)
         self.pending = pending
@@ -456,6 +464,15 @@ class FormationAgent:
         )
         return encode_ack(msg.switch_id, self.opt.vehicle, None)
 
+    async def _neighbours_ready(self, msg: SwitchMessage) -> str | None:
+        """Wait for the new in-neighbours of a switch (subscribed, a state from each or
+        declared stale) until its ack deadline; None when ready, else why not."""
+        start = self.start_local
+        deadline = math.inf if start is None else start + msg.ack_by_s
+        return await self.table.ready(
+            self.clock, deadline, lambda: msg.switch_id in self._cancelled
+        )
+
     def _prepare(self, msg: SwitchMessage) -> _PendingSwitch:
         """Parse and check the switch's mission (signature and hashes were checked):
         ``invalid`` (it does not compile), ``fleet`` (it does not fit the flight)."""
@@ -468,7 +485,6 @@ class FormationAgent:
             raise MissionRefusedError("invalid", "; ".join(err.issues[:3])) from None
         try:
             check_fits(self.fleet_scenario, sc)
-            check_same_neighbours(self.fleet_scenario, sc)
         except ConfigError as err:
             raise MissionRefusedError("fleet", str(err)) from None
         ref = switched_reference(self.tick.reference, msg.apply_at_s, sc)
@@ -492,6 +508,15 @@ class FormationAgent:
         at = self.start_local + p.msg.apply_at_s
         old = self.fleet_scenario.name
         tau_old = t - self.start_local
+        if p.local.in_neighbours != self.local.in_neighbours:
+            # other in-neighbours: the rows laid out anew (subscribed since the ack; if
+            # that set went, e.g. replaced by a later switch that failed, from now on)
+            nx = self.table.next
+            if nx is None or nx.ids != p.local.in_neighbours:
+                self.table.prepare(p.local.in_neighbours, p.msg.tag)
+            self.tracks, self.health, rows = self.table.regroup()
+            self.tick = regroup_tick(self.tick, p.local.scenario, self.tracks, rows)
+            self.m = p.local.scenario.n
         self.tick.retarget(p.local.scenario, t, p.reference, tau0=t - at)
         self.start_local = at
         self.local = p.local
@@ -584,6 +609,7 @@ class FormationAgent:
             self._engaging = self._tg.create_task(self.links.engage(0), name="engage")
 
     def _tick(self, t: float) -> None:
+        self.switch_due(t)  # first: a switch may lay out the rows anew
         now = self.clock.now()
         alive = self.health.update(now)
         own_ready = bool(self.links.ready(self.health.fresh(now)[:1])[0])
@@ -593,7 +619,6 @@ class FormationAgent:
             self.mode = "waiting"
             return
         tk = self.tick
-        self.switch_due(t)
         if tk.t0 is None:
             tk.observe_lag()
             self._send(t, tk.hold(t))

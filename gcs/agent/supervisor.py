@@ -26,10 +26,13 @@ In flight another mission, validated against the flight, is switched to by every
 at one mission time (:meth:`AgentSupervisor.request_switch`: published with its time,
 acknowledged by every agent within a window sized from the measured delays, else
 cancelled for all; the upload's ack waits for that, :class:`AgentsIntake`;
-docs/agents.md, switching in flight). Stopping the supervisor (SIGINT/SIGTERM) ends the record
-and leaves the agents flying: they are autonomous, and hold on their own when they lose
-their neighbours or the broker. After a mission flown to its end, the retained mission
-message is cleared.
+docs/agents.md, switching in flight), also one that changes who hears whom (the agents
+concerned subscribe to their new in-neighbours before they acknowledge). Every switch and
+cancel carries its issue time and, with ``supervisor_key``, the supervisor's Ed25519
+signature (:class:`gcs.agent.mission_msg.SwitchGate` is the agents' check). Stopping
+the supervisor (SIGINT/SIGTERM) ends the record and leaves the agents flying: they are
+autonomous, and hold on their own when they lose their neighbours or the broker. After a
+mission flown to its end, the retained mission message is cleared.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ import numpy as np
 from fcbase.errors import ConfigError
 from fcbase.yamlsource import read_source
 from gcs.agent.agent import TimeBase
-from gcs.agent.local import check_same_neighbours, fleet_reference, switched_reference
+from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
     CancelMessage,
     MissionMessage,
@@ -116,6 +119,9 @@ class SupervisorOptions:
     """... plus this many times the time the supervisor took to validate the upload (an
     agent compiles the same text before it acknowledges; the supervisor's validation
     worker runs at lowered priority, so it is the slower of the two)."""
+    supervisor_key: object = field(default=None, repr=False)
+    """The supervisor's Ed25519 private key (``--supervisor-key FILE``): every switch and
+    cancel is signed with it (agents with ``--supervisor-keys`` take only those)."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
@@ -158,6 +164,17 @@ class _Vehicle:
     gate: TelemetryGate
     delay: EdgeDelay = field(default_factory=EdgeDelay)
     encoder: Encoder | None = None
+
+
+def neighbour_changes(flying: Scenario, new: Scenario) -> dict[int, tuple[int, ...]]:
+    """The vehicles whose in-neighbours (over every topology) differ in ``new``: their
+    new in-neighbours (those agents subscribe to them before the switch)."""
+    out = {}
+    for v in new.vehicle_ids:
+        after = neighbourhood(new, v).in_neighbours
+        if neighbourhood(flying, v).in_neighbours != after:
+            out[v] = after
+    return out
 
 
 class AgentsIntake(MissionIntake):
@@ -237,6 +254,8 @@ class AgentSupervisor:
         self.upload_began: float | None = None
         """When the upload being handled came to the intake (its validation time sizes
         the ack window)."""
+        self._sent_unix = -math.inf
+        """``sent_unix`` of the newest switch message issued (strictly increasing)."""
         self._prev_tag: int | None = None
         """The mission tag flown before the last switch (states still in flight carry it)."""
         if scenario is not None:
@@ -283,19 +302,21 @@ class AgentSupervisor:
         assert self.t_first is not None
         return sw.at - self.t_first
 
-    def switch_windows(self, check: float = 0.0) -> tuple[float, float]:
+    def switch_windows(self, check: float = 0.0, regroup: bool = False) -> tuple[float, float]:
         """(ack window, lead) in seconds: the agents have ``ack window`` to acknowledge
         and as long again to hear a cancel; the switch is ``lead`` ahead (both windows and
         two control steps). The window is ``switch_delay_factor`` times the largest mean
         one-way delay measured from the agents' state stamps plus ``switch_check_factor``
         times ``check`` (s, the upload's validation here), at least
-        ``switch_min_window``."""
+        ``switch_min_window``; with ``regroup`` (the switch changes some agent's
+        in-neighbours) plus ``lost_after``, the longest an agent waits for a new
+        in-neighbour's first state before it declares it stale and acknowledges."""
         means = [v.delay.total / v.delay.count for v in self.by_id.values() if v.delay.count]
         one_way = max([0.0, *means])
         window = max(
             self.opt.switch_min_window,
             self.opt.switch_delay_factor * one_way + self.opt.switch_check_factor * check,
-        )
+        ) + (self.opt.lost_after if regroup else 0.0)
         assert self._sc is not None
         return window, 2 * window + 2 * self._sc.dt
 
@@ -304,9 +325,13 @@ class AgentSupervisor:
         it); its ``outcome`` resolves once every agent acknowledged (the switch time, in
         flight time) or with :class:`SwitchCancelledError` (cancelled for all).
 
+        A switch that changes an agent's in-neighbours is acknowledged by that agent once
+        it is subscribed to the new ones and has a state from each (or declared it stale):
+        the ack window holds that wait (:meth:`switch_windows`).
+
         Raises:
             ConfigError: another fleet or Δt (:func:`gcs.service.switching.check_fits`),
-                other in-neighbours, a switch already in progress, the mission not flying.
+                a switch already in progress, the mission not flying.
         """
         flying = self._sc
         tau = self.mission_time()
@@ -318,11 +343,11 @@ class AgentSupervisor:
                 "progress: upload again once it is applied or cancelled"
             )
         check_fits(flying, sc)
-        check_same_neighbours(flying, sc)
+        changes = neighbour_changes(flying, sc)
         now = self.clock.now()
         began = self.upload_began
         check = 0.0 if began is None else max(0.0, now - began)
-        window, lead = self.switch_windows(check)
+        window, lead = self.switch_windows(check, regroup=bool(changes))
         dt = flying.dt
         apply_at = math.ceil((tau + lead) / dt - 1e-9) * dt
         msg = SwitchMessage(
@@ -332,6 +357,7 @@ class AgentSupervisor:
             self.flown.sha256,
             apply_at,
             tau + window,
+            self._issue(),
         )
         assert self.t0 is not None
         sw = _Switch(msg, sc, text, self.t0 + msg.ack_by_s, self.t0 + apply_at, window)
@@ -346,17 +372,19 @@ class AgentSupervisor:
                 "ack_window_s": window,
                 "validation_s": check,
                 "lead_s": apply_at - tau,
+                "in_neighbours": {str(v): list(c) for v, c in changes.items()},
                 "outcome": "pending",
             }
         )
         self._switch_wake.set()
         log.info(
-            "switch %s to %s: at mission time %.2f s (in %.2f s), acks within %.2f s",
+            "switch %s to %s: at mission time %.2f s (in %.2f s), acks within %.2f s%s",
             msg.switch_id,
             sc.name,
             apply_at,
             apply_at - tau,
             window,
+            "".join(f"; agent {v} hears {list(c)}" for v, c in changes.items()),
         )
         return sw
 
@@ -390,7 +418,8 @@ class AgentSupervisor:
             if error is not None:
                 entry["outcome"] = "cancelled"
                 entry["error"] = error
-                await self._send(CancelMessage(sw.msg.switch_id).encode())
+                cancel = CancelMessage(sw.msg.switch_id, self._issue())
+                await self._send(cancel.encode(self.opt.supervisor_key))
                 log.error("switch %s cancelled for every agent: %s", sw.msg.switch_id, error)
                 self.switching = None
                 if sw.outcome is not None and not sw.outcome.done():
@@ -401,6 +430,12 @@ class AgentSupervisor:
             await self.clock.sleep_until(sw.at)
             self._apply_switch(sw)
             entry["outcome"] = "applied"
+
+    def _issue(self) -> float:
+        """``sent_unix`` of a new switch message: now on the shared time base, after every
+        one issued before (agents refuse one not newer than the last they took)."""
+        self._sent_unix = max(self.timebase.to_wire(self.clock.now()), self._sent_unix + 1e-6)
+        return self._sent_unix
 
     async def _send(self, data: bytes) -> bool:
         client = self._client
@@ -418,7 +453,7 @@ class AgentSupervisor:
         """None once every agent acknowledged ``sw`` by ``ack_by``, else why not."""
         assert self._sc is not None
         ids = self._sc.vehicle_ids
-        if not await self._send(sw.msg.encode()):
+        if not await self._send(sw.msg.encode(self.opt.supervisor_key)):
             return "the broker is not connected: the switch was not published"
         while True:
             bad = {v: a["error"] for v, a in sw.acks.items() if not a["ok"]}
