@@ -563,6 +563,11 @@ def _serve_agents(args) -> int:
         from gcs.service.signed import load_private_key
 
         key = load_private_key(args.supervisor_key)
+    agent_keys = {}
+    if args.agent_keys:
+        from gcs.agent.auth import load_agent_keys
+
+        agent_keys = load_agent_keys(args.agent_keys)
     clock, unix = agent_clock(args.speed)
     sup = AgentSupervisor(
         sc,
@@ -574,6 +579,7 @@ def _serve_agents(args) -> int:
             companions=http_companions(args, run_dir),
             requested_speed=args.speed,
             supervisor_key=key,
+            agent_keys=agent_keys,
         ),
         clock,
         unix,
@@ -604,8 +610,12 @@ def cmd_serve(args) -> int:
 
     if args.agents:
         return _serve_agents(args)
-    if args.supervisor_key:
-        raise FormationError("--supervisor-key applies only to --agents")
+    for flag, given in (
+        ("--supervisor-key", args.supervisor_key),
+        ("--agent-keys", args.agent_keys),
+    ):
+        if given:
+            raise FormationError(f"{flag} applies only to --agents")
 
     from gcs.mission import load_mission
     from gcs.service.service import DEFAULT_ORIGIN, FormationService, ServiceOptions
@@ -1010,6 +1020,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="--agents: sign every in-flight switch and cancel with this Ed25519 private key "
         "(PEM, mode 0600); agents given its public key (gcs agent --supervisor-keys DIR) "
         "take only those",
+    )
+    sv.add_argument(
+        "--agent-keys",
+        metavar="DIR",
+        help="--agents: take a switch ack only when signed by its agent's Ed25519 key, the "
+        "public key (PEM) of vehicle ID in DIR/ID.pub (agents started with gcs agent "
+        "--agent-key FILE); unsigned, forged or replayed acks are ignored and counted",
     )
     add_http_args(sv)
     sv.set_defaults(func=cmd_serve)

@@ -71,7 +71,7 @@ def test_a_mission_message_round_trips_and_is_of_the_unsigned_body(tmp_path):
         (lambda d: json.dumps({**d, "extra": 1}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "t0_unix": "soon"}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "t0_unix": True}).encode(), "malformed"),
-        (lambda d: json.dumps({**d, "version": 2}).encode(), "malformed"),
+        (lambda d: json.dumps({**d, "version": 1}).encode(), "malformed"),
         (lambda d: json.dumps({**d, "text": d["text"] + "# x\n"}).encode(), "hash"),
         (lambda d: json.dumps({**d, "mission_tag": "00000000"}).encode(), "hash"),
         (lambda d: b"x" * (2 << 20), "malformed"),

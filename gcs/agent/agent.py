@@ -40,15 +40,18 @@ import numpy as np
 
 from fcbase.errors import ConfigError, LinkTimeoutError
 from fcbase.yamlsource import read_source
+from gcs.agent.auth import ReplayMarks
 from gcs.agent.law import AgentTick
 from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
+    SWITCH_MAX_AHEAD,
     CancelMessage,
     MissionGate,
     MissionRefusedError,
     SwitchGate,
     SwitchMessage,
     body_sha256,
+    check_start,
     check_switch,
     encode_ack,
     mission_topic,
@@ -95,8 +98,15 @@ class AgentOptions:
     mission_keys: tuple[bytes, ...] = ()
     """Raw Ed25519 operator keys: take the supervisor's mission only when signed by one."""
     supervisor_keys: tuple[bytes, ...] = ()
-    """Raw Ed25519 keys of the supervisor: take a switch or cancel only when signed by one
-    (:class:`gcs.agent.mission_msg.SwitchGate`)."""
+    """Raw Ed25519 keys of the supervisor: take a switch or cancel, the retained mission
+    message and the start message only when signed by one
+    (:class:`gcs.agent.mission_msg.SwitchGate`, :class:`~gcs.agent.mission_msg.MissionGate`,
+    :func:`~gcs.agent.mission_msg.check_start`)."""
+    agent_key: object = None
+    """The agent's own Ed25519 private key: its switch acks are signed with it."""
+    replay_state: str | None = None
+    """State file of the newest ``sent_unix`` taken per stream of the supervisor
+    (:class:`gcs.agent.auth.ReplayMarks`): kept across restarts; None: in memory only."""
     inject_delays: bool = False
     """Read neighbours at least the mission's τ_ij old (a fast network flies the
     mission's delays); off: exactly the measured delays."""
@@ -245,10 +255,17 @@ class FormationAgent:
         self.publish_dropped = 0
         self.broker_losses = 0
         self.start_refused = 0
+        self.start_error: str | None = None
+        self.marks = ReplayMarks(options.mqtt.fleet, options.replay_state)
+        """The replay marks of the supervisor's messages (a state file: kept on restart)."""
+        self._warn_marks_ahead()
+        self._ack_sent = -math.inf
         self.mission_gate = MissionGate(
             options.vehicle,
             read_source(scenario.source) if text is None else text,
             options.mission_keys,
+            options.supervisor_keys,
+            self.marks,
         )
         """The check of the supervisor's mission messages against ``text``, the mission
         this agent flies (None: the file ``scenario.source``)."""
@@ -359,18 +376,16 @@ class FormationAgent:
         raise aiomqtt.MqttError("the message stream ended")
 
     def _start_message(self, payload: bytes) -> None:
-        """The retained start message: ``{"t0_unix": S, "mission_tag": "xxxxxxxx"}``."""
+        """The retained start message: ``{"t0_unix": S, "mission_tag": "xxxxxxxx"}`` (with
+        ``--supervisor-keys``: signed, :func:`gcs.agent.mission_msg.check_start`)."""
+        if not payload:
+            return  # a cleared retained message
         try:
-            d = json.loads(payload.decode())
-            t0 = float(d["t0_unix"])
-            tag = int(str(d["mission_tag"]), 16)
-        except (ValueError, KeyError, TypeError, UnicodeDecodeError, AttributeError):
+            t0 = check_start(payload, self.tag, self.opt.supervisor_keys, self.marks)
+        except MissionRefusedError as err:
             self.start_refused += 1
-            log.warning("agent %d: refused a malformed start message", self.opt.vehicle)
-            return
-        if not math.isfinite(t0) or tag != self.tag:
-            self.start_refused += 1
-            log.warning("agent %d: refused a start message for another mission", self.opt.vehicle)
+            self.start_error = f"{err.kind}: {err}"
+            log.warning("agent %d: refused a start message (%s)", self.opt.vehicle, err)
             return
         if self.start_local is None:
             self.start_local = self.timebase.to_local(t0)
@@ -431,7 +446,7 @@ class FormationAgent:
             check_switch(self.mission_gate, msg)
             pending = await asyncio.to_thread(self._prepare, msg)
         except MissionRefusedError as err:
-            return encode_ack(msg.switch_id, self.opt.vehicle, f"{err.kind}: {err}")
+            return self._ack(msg.switch_id, f"{err.kind}: {err}")
         err = None
         if msg.switch_id not in self._cancelled and (
             pending.local.in_neighbours != self.local.in_neighbours
@@ -452,7 +467,7 @@ class FormationAgent:
             if msg.switch_id in self._cancelled:
                 return None  # cancelled while it was checked: decided already
             log.error("agent %d: refused switch %s (%s)", self.opt.vehicle, msg.switch_id, err)
-            return encode_ack(msg.switch_id, self.opt.vehicle, err)
+            return self._ack(msg.switch_id, err)
         self.pending = pending
         self.mission_gate.next_sha = msg.sha256
         log.info(
@@ -462,7 +477,31 @@ class FormationAgent:
             msg.name,
             msg.apply_at_s,
         )
-        return encode_ack(msg.switch_id, self.opt.vehicle, None)
+        return self._ack(msg.switch_id, None)
+
+    def _ack(self, switch_id: str, error: str | None) -> bytes:
+        """The ack, signed with ``agent_key`` if given (its ``sent_unix`` after the last)."""
+        if self.opt.agent_key is None:
+            return encode_ack(switch_id, self.opt.vehicle, error)
+        now = self.timebase.to_wire(self.clock.now())
+        self._ack_sent = max(now, self._ack_sent + 1e-6)
+        return encode_ack(switch_id, self.opt.vehicle, error, self.opt.agent_key, self._ack_sent)
+
+    def _warn_marks_ahead(self) -> None:
+        """A replay mark ahead of this clock (another time base, e.g. ``--speed``) refuses
+        the supervisor's messages until the clock passes it: say so."""
+        now = self.timebase.to_wire(self.clock.now())
+        for stream, mark in self.marks.marks.items():
+            if mark > now + SWITCH_MAX_AHEAD:
+                log.warning(
+                    "agent %d: replay state %s: the %s mark is %.1f s ahead of this clock: "
+                    "older messages are refused until then (remove the file if the time "
+                    "base changed)",
+                    self.opt.vehicle,
+                    self.opt.replay_state,
+                    stream,
+                    mark - now,
+                )
 
     async def _neighbours_ready(self, msg: SwitchMessage) -> str | None:
         """Wait for the new in-neighbours of a switch (subscribed, a state from each or
@@ -578,6 +617,7 @@ class FormationAgent:
             "publish_dropped": self.publish_dropped,
             "broker_losses": self.broker_losses,
             "mission_refused": dict(self.mission_gate.refused),
+            "start_refused": self.start_refused,
             "mission_error": self.mission_gate.last_error,
             "switch_pending": None if self.pending is None else self.pending.msg.switch_id,
             "switches": list(self.switches),

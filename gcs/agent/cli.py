@@ -72,6 +72,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="take an in-flight switch or cancel only when signed by the supervisor's "
         "Ed25519 public key (*.pub, PEM) in DIR (gcs serve --agents --supervisor-key)",
     )
+    p.add_argument(
+        "--agent-key",
+        metavar="FILE",
+        help="sign this agent's switch acks with its Ed25519 private key (PEM, mode 0600); "
+        "the supervisor takes them with --agent-keys DIR holding the public key as ID.pub",
+    )
+    p.add_argument(
+        "--replay-state",
+        metavar="FILE",
+        help="keep the newest supervisor message taken (per fleet) in FILE, written "
+        "atomically, so a restarted agent refuses replays of what it already took "
+        "(one file per agent; with --supervisor-keys)",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="mission seconds to fly")
     p.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
     p.add_argument(
@@ -110,7 +123,7 @@ def cmd_agent(args, mqtt_settings) -> int:
     from gcs.agent.agent import AgentOptions, FormationAgent, agent_clock
     from gcs.agent.mission_msg import body_tag
     from gcs.mission.compile import load_mission_text
-    from gcs.service.signed import load_public_keys
+    from gcs.service.signed import load_private_key, load_public_keys
 
     text = read_source(args.mission)
     sc = load_mission_text(text, args.mission)
@@ -128,7 +141,14 @@ def cmd_agent(args, mqtt_settings) -> int:
         connect_timeout=args.connect_timeout,
         mission_keys=load_public_keys(args.mission_keys) if args.mission_keys else (),
         supervisor_keys=load_public_keys(args.supervisor_keys) if args.supervisor_keys else (),
+        agent_key=load_private_key(args.agent_key) if args.agent_key else None,
+        replay_state=args.replay_state,
     )
+    if opt.supervisor_keys and opt.replay_state is None:
+        log.warning(
+            "--supervisor-keys without --replay-state: a restarted agent does not know what "
+            "it took, a signed message of the last 10 s could be replayed to it once"
+        )
     if not (math.isfinite(args.speed) and args.speed > 0):
         raise SystemExit("--speed must be a finite number > 0")
     clock, unix = agent_clock(args.speed)

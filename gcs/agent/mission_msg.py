@@ -3,19 +3,25 @@
 ``gcs serve --agents`` (:mod:`gcs.agent.supervisor`) publishes, retained and at QoS 1 on
 ``formation/<fleet>/agents/mission``, one JSON object::
 
-    {"version": 1, "mission": NAME, "mission_tag": "xxxxxxxx", "sha256": HEX,
-     "t0_unix": S, "text": YAML}
+    {"version": 2, "mission": NAME, "mission_tag": "xxxxxxxx", "sha256": HEX,
+     "t0_unix": S, "sent_unix": S, "text": YAML}
 
 ``text`` is the mission exactly as it was accepted (an operator's signature line, if the
 upload carried one, included); ``sha256`` and ``mission_tag`` are of its *body*, the text
 without that line (:func:`gcs.service.signed.unsigned_body`), so an agent started with the
 unsigned file and one given the signed upload fly the same tag. ``t0_unix`` is mission
 time 0 on the agents' shared time base (docs/agents.md, clocks): every agent applies the
-mission at the same mission time, whenever it hears the message.
+mission at the same mission time, whenever it hears the message. ``sent_unix`` is when
+the supervisor issued it (on the same time base, after every message it issued before).
+With a supervisor key (``gcs serve --agents --supervisor-key FILE``) the JSON is followed
+by the uploads' Ed25519 signature line (:mod:`gcs.service.signed`), as the switches are:
+``t0_unix`` is then the supervisor's word, not the broker's.
 
 An agent checks what it hears (:class:`MissionGate`), in order: size, JSON and field types
 (``malformed``), the hashes against the text (``hash``: a message altered on the way), the
-operator's signature when the agent was given keys (``unsigned``, ``bad_signature``), and
+supervisor's signature when the agent has ``--supervisor-keys`` (``unsigned``,
+``bad_signature``) and then that it is not older than the newest one it took (``replay``),
+the operator's signature when the agent was given keys (``unsigned``, ``bad_signature``), and
 that the mission is the one it flies (``other_mission``: same body, byte for byte). A
 refusal is counted by kind, logged with what to do, and kept in the agent's status
 (``mission_error``); nothing else changes.
@@ -31,12 +37,13 @@ from collections import Counter
 from dataclasses import dataclass
 
 from fcbase.errors import FormationError
+from gcs.agent.auth import ReplayMarks
 from gcs.agent.payload import mission_tag
 from gcs.service.signed import SignatureError, sign_upload, unsigned_body, verify_upload
 
 log = logging.getLogger("gcs.agent")
 
-VERSION = 1
+VERSION = 2
 MAX_MESSAGE_BYTES = 1 << 20
 """Largest mission message taken (a 256 KiB upload as JSON text, with room)."""
 
@@ -46,6 +53,7 @@ _FIELDS = {
     "mission_tag": str,
     "sha256": str,
     "t0_unix": float,
+    "sent_unix": float,
     "text": str,
 }
 
@@ -72,11 +80,22 @@ def body_tag(text: str) -> int:
     return mission_tag(unsigned_body(text.encode()).decode())
 
 
+def check_sealed(data: bytes, keys: tuple[bytes, ...], who: str = "the supervisor") -> None:
+    """:class:`MissionRefusedError` (``unsigned``, ``bad_signature``) unless ``data`` ends
+    with a signature line that verifies against one of ``keys`` (none: nothing asked)."""
+    if keys:
+        try:
+            verify_upload(data, keys)
+        except SignatureError as err:
+            raise MissionRefusedError(err.kind, f"not signed by {who}'s key: {err}") from None
+
+
 @dataclass(frozen=True)
 class MissionMessage:
     name: str
     text: str
     t0_unix: float
+    sent_unix: float = 0.0
 
     @property
     def sha256(self) -> str:
@@ -86,27 +105,30 @@ class MissionMessage:
     def tag(self) -> int:
         return body_tag(self.text)
 
-    def encode(self) -> bytes:
-        return json.dumps(
+    def encode(self, key=None) -> bytes:
+        """The retained message, signed with the supervisor's Ed25519 ``key`` if given."""
+        return _seal(
             {
                 "version": VERSION,
                 "mission": self.name,
                 "mission_tag": f"{self.tag:08x}",
                 "sha256": self.sha256,
                 "t0_unix": self.t0_unix,
+                "sent_unix": self.sent_unix,
                 "text": self.text,
             },
-            allow_nan=False,
-        ).encode()
+            key,
+        )
 
 
 def decode_mission(data: bytes) -> MissionMessage:
-    """The message in ``data``; :class:`MissionRefusedError` (``malformed``, ``hash``) if it is
-    not one, or its hashes do not match its text."""
-    d = _fields(_load(data), _FIELDS)
-    if not math.isfinite(float(d["t0_unix"])):
-        raise MissionRefusedError("malformed", "t0_unix is not finite")
-    msg = MissionMessage(d["mission"], d["text"], float(d["t0_unix"]))
+    """The message in ``data`` (a signature line, if any, set aside: :func:`check_sealed`);
+    :class:`MissionRefusedError` (``malformed``, ``hash``) if it is not one, or its hashes
+    do not match its text."""
+    d = _fields(_load(unsigned_body(data) if len(data) <= MAX_MESSAGE_BYTES else data), _FIELDS)
+    if not (math.isfinite(float(d["t0_unix"])) and math.isfinite(float(d["sent_unix"]))):
+        raise MissionRefusedError("malformed", "t0_unix or sent_unix is not finite")
+    msg = MissionMessage(d["mission"], d["text"], float(d["t0_unix"]), float(d["sent_unix"]))
     if d["sha256"] != msg.sha256 or d["mission_tag"] != f"{msg.tag:08x}":
         raise MissionRefusedError("hash", "its sha256 or mission_tag is not of its text")
     return msg
@@ -114,15 +136,26 @@ def decode_mission(data: bytes) -> MissionMessage:
 
 class MissionGate:
     """An agent's check of the mission messages it hears, for the mission ``own_text``
-    it flies; ``keys`` (raw Ed25519 operator keys): only signed missions are taken."""
+    it flies; ``keys`` (raw Ed25519 operator keys): only signed missions are taken;
+    ``supervisor_keys``: only messages the supervisor signed, none older than the newest
+    taken (``marks``, :class:`gcs.agent.auth.ReplayMarks`: its ``mission`` stream)."""
 
-    def __init__(self, vehicle: int, own_text: str, keys: tuple[bytes, ...] = ()) -> None:
+    def __init__(
+        self,
+        vehicle: int,
+        own_text: str,
+        keys: tuple[bytes, ...] = (),
+        supervisor_keys: tuple[bytes, ...] = (),
+        marks: ReplayMarks | None = None,
+    ) -> None:
         self.vehicle = vehicle
         self.own_sha = body_sha256(own_text)
         self.next_sha: str | None = None
         """The mission of a switch acknowledged and not yet applied: its retained message
         (the supervisor's, at the switch time) may come a tick before the agent's own."""
         self.keys = keys
+        self.supervisor_keys = supervisor_keys
+        self.marks = ReplayMarks("") if marks is None else marks
         self.refused: Counter[str] = Counter()
         self.accepted = 0
         self.last_error: str | None = None
@@ -131,6 +164,15 @@ class MissionGate:
         """The message if the agent applies it, else :class:`MissionRefusedError` (counted)."""
         try:
             msg = decode_mission(data)
+            check_sealed(data, self.supervisor_keys)
+            # the same retained message again (a reconnect) is taken; an older one is not
+            newest = self.marks.get("mission")
+            if self.supervisor_keys and msg.sent_unix < newest:
+                raise MissionRefusedError(
+                    "replay",
+                    f"the mission message {msg.name!r} sent {msg.sent_unix:.6f} is older than "
+                    f"one already taken ({newest:.6f})",
+                )
             if self.keys:
                 try:
                     verify_upload(msg.text.encode(), self.keys)
@@ -148,6 +190,8 @@ class MissionGate:
             self.last_error = f"{err.kind}: {err}"
             log.error("agent %d: refused the supervisor's mission (%s)", self.vehicle, err)
             raise
+        if self.supervisor_keys:
+            self.marks.advance("mission", msg.sent_unix)
         self.accepted += 1
         self.last_error = None
         return msg
@@ -348,22 +392,21 @@ class SwitchGate:
         self.keys = keys
         self.max_age = max_age
         self.max_ahead = max_ahead
-        self.newest = -math.inf
-        """``sent_unix`` of the newest message taken."""
+        self.marks = gate.marks
+        """``sent_unix`` of the newest message taken: its ``switch`` stream (kept across a
+        restart with a state file, :class:`gcs.agent.auth.ReplayMarks`)."""
         self.accepted = 0
+
+    @property
+    def newest(self) -> float:
+        return self.marks.get("switch")
 
     def check(self, data: bytes, now_unix: float) -> SwitchMessage | CancelMessage:
         """The message if it is the supervisor's and fresh at ``now_unix`` (the agent's
         clock on the shared time base), else :class:`MissionRefusedError` (counted)."""
         try:
             msg = decode_switch(data)
-            if self.keys:
-                try:
-                    verify_upload(data, self.keys)
-                except SignatureError as err:
-                    raise MissionRefusedError(
-                        err.kind, f"not signed by the supervisor's key: {err}"
-                    ) from None
+            check_sealed(data, self.keys)
             age = now_unix - msg.sent_unix
             if age > self.max_age or age < -self.max_ahead:
                 raise MissionRefusedError(
@@ -382,7 +425,7 @@ class SwitchGate:
             self.gate.last_error = f"{err.kind}: {err}"
             log.error("agent %d: refused a switch message (%s)", self.gate.vehicle, err)
             raise
-        self.newest = msg.sent_unix
+        self.marks.advance("switch", msg.sent_unix)
         self.accepted += 1
         return msg
 
@@ -410,29 +453,91 @@ def check_switch(gate: MissionGate, msg: SwitchMessage) -> None:
         raise
 
 
-def encode_ack(switch_id: str, vehicle: int, error: str | None) -> bytes:
-    return json.dumps(
-        {"switch_id": switch_id, "vehicle": vehicle, "ok": error is None, "error": error}
-    ).encode()
+def encode_ack(
+    switch_id: str, vehicle: int, error: str | None, key=None, sent_unix: float = 0.0
+) -> bytes:
+    """An agent's answer to a switch; with the agent's Ed25519 ``key`` (``gcs agent
+    --agent-key FILE``) it also carries ``sent_unix`` (strictly increasing per agent) and is
+    signed, so the supervisor (``--agent-keys DIR``) can tell it from a forgery."""
+    d = {"switch_id": switch_id, "vehicle": vehicle, "ok": error is None, "error": error}
+    if key is None:
+        return json.dumps(d).encode()
+    return _seal({**d, "sent_unix": sent_unix}, key)
+
+
+_ACK_KEYS = {"switch_id", "vehicle", "ok", "error"}
 
 
 def decode_ack(data: bytes) -> dict:
-    """An agent's switch ack; :class:`MissionRefusedError` (``malformed``) if not one."""
+    """An agent's switch ack (a signature line, if any, set aside: the supervisor checks
+    it); :class:`MissionRefusedError` (``malformed``) if not one."""
     if len(data) > MAX_ACK_BYTES:
         raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_ACK_BYTES}")
     try:
-        d = json.loads(data.decode())
+        d = json.loads(unsigned_body(data).decode())
     except (UnicodeDecodeError, ValueError) as err:
         raise MissionRefusedError("malformed", f"not JSON ({err})") from None
     ok = (
         isinstance(d, dict)
-        and set(d) == {"switch_id", "vehicle", "ok", "error"}
+        and set(d) in (_ACK_KEYS, _ACK_KEYS | {"sent_unix"})
         and isinstance(d["switch_id"], str)
         and isinstance(d["vehicle"], int)
         and not isinstance(d["vehicle"], bool)
         and isinstance(d["ok"], bool)
         and (d["error"] is None or isinstance(d["error"], str))
+        and _finite(d.get("sent_unix", 0.0))
     )
     if not ok:
         raise MissionRefusedError("malformed", f"not a switch ack: {str(d)[:80]}")
     return d
+
+
+def _finite(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# -- the retained start message (``python -m gcs.agent.start``) ---------------------------
+#
+# ``{"t0_unix": S, "mission_tag": "xxxxxxxx"}`` on ``formation/<fleet>/agents/start``; with
+# the supervisor's key (``--supervisor-key FILE``) also ``"sent_unix"`` and the signature
+# line, and an agent with ``--supervisor-keys`` takes only such a one, not older than the
+# newest it took (its ``start`` mark).
+
+MAX_START_BYTES = 4096
+
+
+def encode_start(t0_unix: float, tag: int, key=None, sent_unix: float = 0.0) -> bytes:
+    d = {"t0_unix": t0_unix, "mission_tag": f"{tag:08x}"}
+    if key is None:
+        return json.dumps(d, allow_nan=False).encode()
+    return _seal({**d, "sent_unix": sent_unix}, key)
+
+
+def check_start(
+    data: bytes, tag: int, keys: tuple[bytes, ...] = (), marks: ReplayMarks | None = None
+) -> float:
+    """``t0_unix`` of the start message ``data`` for the mission ``tag``, else
+    :class:`MissionRefusedError`: ``malformed``, ``unsigned``, ``bad_signature`` (with
+    ``keys``: the supervisor's), ``replay`` (with keys: older than ``marks``' ``start``),
+    ``other_mission``. Taken with keys, the mark moves up to its ``sent_unix``."""
+    if len(data) > MAX_START_BYTES:
+        raise MissionRefusedError("malformed", f"{len(data)} bytes, at most {MAX_START_BYTES}")
+    try:
+        d = json.loads(unsigned_body(data).decode())
+        t0 = float(d["t0_unix"])
+        got = int(str(d["mission_tag"]), 16)
+        sent = float(d.get("sent_unix", 0.0))
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError, AttributeError):
+        raise MissionRefusedError("malformed", "not a start message") from None
+    if not (math.isfinite(t0) and math.isfinite(sent)):
+        raise MissionRefusedError("malformed", "t0_unix or sent_unix is not finite")
+    check_sealed(data, keys)
+    if keys and marks is not None and sent < marks.get("start"):
+        raise MissionRefusedError(
+            "replay", f"sent {sent:.6f}, older than one already taken ({marks.get('start'):.6f})"
+        )
+    if got != tag:
+        raise MissionRefusedError("other_mission", f"mission tag {got:08x}, not {tag:08x}")
+    if keys and marks is not None:
+        marks.advance("start", sent)
+    return t0

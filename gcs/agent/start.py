@@ -4,14 +4,16 @@
 
 The message is ``{"t0_unix": S, "mission_tag": "xxxxxxxx"}`` on
 ``formation/<fleet>/agents/start`` (retained, QoS 1; docs/agents.md); the tag is that of the
-mission file given, which must be the agents' file byte for byte.
+mission file given, which must be the agents' file byte for byte. With
+``--supervisor-key FILE`` it also carries ``sent_unix`` and is signed with that Ed25519 key
+(agents with ``--supervisor-keys`` take only such a one: :func:`gcs.agent.mission_msg.
+check_start`).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import logging
 import math
 import sys
@@ -21,15 +23,18 @@ import aiomqtt
 from fcbase.errors import FormationError
 from fcbase.yamlsource import read_source
 from gcs.agent.agent import SCALED_EPOCH, start_topic
+from gcs.agent.mission_msg import encode_start
 from gcs.agent.payload import mission_tag
 from gcs.mission.compile import load_mission_text
 from gcs.service.mqtt import MqttSettings
+from gcs.service.signed import load_private_key
 
 log = logging.getLogger("gcs.agent.start")
 
 
-def start_payload(text: str, t0: float) -> bytes:
-    return json.dumps({"t0_unix": t0, "mission_tag": f"{mission_tag(text):08x}"}).encode()
+def start_payload(text: str, t0: float, key=None, sent_unix: float = 0.0) -> bytes:
+    """The start message; signed with the Ed25519 ``key`` (issued at ``sent_unix``) if given."""
+    return encode_start(t0, mission_tag(text), key, sent_unix)
 
 
 def time_base(unix: float, speed: float) -> float:
@@ -58,6 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet", default="demo", metavar="NAME")
     p.add_argument("--in", dest="ahead", type=float, default=10.0, metavar="S")
     p.add_argument("--speed", type=float, default=1.0, metavar="X", help="as the agents'")
+    p.add_argument(
+        "--supervisor-key",
+        metavar="FILE",
+        help="sign the message with this Ed25519 private key (PEM, mode 0600), for agents "
+        "started with --supervisor-keys",
+    )
     return p
 
 
@@ -74,8 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         text = read_source(args.mission)
         load_mission_text(text, args.mission)  # the agents refuse a bad file; so do we
         settings = MqttSettings.from_url(args.mqtt, args.fleet)
-        t0 = time_base(time.time(), args.speed) + args.ahead
-        asyncio.run(publish(settings, start_payload(text, t0)))
+        key = load_private_key(args.supervisor_key) if args.supervisor_key else None
+        now = time_base(time.time(), args.speed)
+        t0 = now + args.ahead
+        asyncio.run(publish(settings, start_payload(text, t0, key, now)))
     except (FormationError, OSError, aiomqtt.MqttError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -55,11 +55,14 @@ from fcbase.yamlsource import read_source
 from gcs.agent.agent import TimeBase
 from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
+    SWITCH_MAX_AGE,
+    SWITCH_MAX_AHEAD,
     CancelMessage,
     MissionMessage,
     MissionRefusedError,
     SwitchMessage,
     body_sha256,
+    check_sealed,
     decode_ack,
     decode_mission,
     switch_topic,
@@ -120,8 +123,14 @@ class SupervisorOptions:
     agent compiles the same text before it acknowledges; the supervisor's validation
     worker runs at lowered priority, so it is the slower of the two)."""
     supervisor_key: object = field(default=None, repr=False)
-    """The supervisor's Ed25519 private key (``--supervisor-key FILE``): every switch and
-    cancel is signed with it (agents with ``--supervisor-keys`` take only those)."""
+    """The supervisor's Ed25519 private key (``--supervisor-key FILE``): every switch,
+    cancel and retained mission message is signed with it (agents with
+    ``--supervisor-keys`` take only those), and a retained mission message found on the
+    broker is resumed only if it verifies against it."""
+    agent_keys: dict = field(default_factory=dict, repr=False)
+    """The agents' raw Ed25519 public keys by vehicle id (``--agent-keys DIR``,
+    :func:`gcs.agent.auth.load_agent_keys`): if any, a switch ack is taken only when signed
+    by its vehicle's key, fresh and newer than that agent's last (else ignored, counted)."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
@@ -164,6 +173,13 @@ class _Vehicle:
     gate: TelemetryGate
     delay: EdgeDelay = field(default_factory=EdgeDelay)
     encoder: Encoder | None = None
+
+
+def _raw_public(key) -> bytes:
+    """The raw public key of an Ed25519 private ``key``."""
+    from cryptography.hazmat.primitives import serialization
+
+    return key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
 
 
 def neighbour_changes(flying: Scenario, new: Scenario) -> dict[int, tuple[int, ...]]:
@@ -258,6 +274,10 @@ class AgentSupervisor:
         """``sent_unix`` of the newest switch message issued (strictly increasing)."""
         self._prev_tag: int | None = None
         """The mission tag flown before the last switch (states still in flight carry it)."""
+        self._ack_newest: dict[int, float] = {}
+        """``sent_unix`` of the newest signed ack taken per agent (with ``agent_keys``)."""
+        key = options.supervisor_key
+        self._own_keys: tuple[bytes, ...] = () if key is None else (_raw_public(key),)
         if scenario is not None:
             self._set_mission(scenario, read_source(scenario.source) if text is None else text)
 
@@ -396,12 +416,41 @@ class AgentSupervisor:
             return self._refuse("switch_ack", vid, str(err))
         if ack["vehicle"] != vid:
             return self._refuse("switch_ack", vid, f"the ack says vehicle {ack['vehicle']}")
+        if self.opt.agent_keys:
+            kind = self._ack_authentic(vid, bytes(data), ack)
+            if kind is not None:
+                return kind
         if sw is None or ack["switch_id"] != sw.msg.switch_id:
             return "stale"  # a late ack of a switch already decided
         if vid not in self.by_id:
             return self._refuse("switch_ack", vid, "not a vehicle of the mission")
         sw.acks[vid] = ack
         self._switch_wake.set()
+        return None
+
+    def _ack_authentic(self, vid: int, data: bytes, ack: dict) -> str | None:
+        """With ``agent_keys``: None if the ack is signed by agent ``vid``'s key, at most
+        SWITCH_MAX_AGE old and SWITCH_MAX_AHEAD ahead, newer than its last; else the kind
+        of refusal (``ack_unsigned``, ``ack_bad_signature``, ``ack_stale``, ``ack_replay``),
+        counted and logged: the ack is ignored, as if it never came."""
+        keys = self.opt.agent_keys.get(vid, ())
+        if not keys:
+            return self._refuse(
+                "ack_bad_signature", vid, f"--agent-keys has no {vid}.pub: its acks are not taken"
+            )
+        try:
+            check_sealed(data, keys, f"agent {vid}")
+        except MissionRefusedError as err:
+            return self._refuse(f"ack_{err.kind}", vid, f"switch ack: {err}")
+        sent = float(ack.get("sent_unix", -math.inf))
+        age = self.timebase.to_wire(self.clock.now()) - sent
+        if not -SWITCH_MAX_AHEAD <= age <= SWITCH_MAX_AGE:
+            return self._refuse("ack_stale", vid, f"switch ack sent {age:+.3f} s from now")
+        if sent <= self._ack_newest.get(vid, -math.inf):
+            return self._refuse(
+                "ack_replay", vid, f"switch ack sent {sent:.6f}, not newer than its last"
+            )
+        self._ack_newest[vid] = sent
         return None
 
     async def _switcher(self) -> None:
@@ -498,7 +547,7 @@ class AgentSupervisor:
             {"t": sw.at - self.t_first, "event": "mission", "mission": sw.scenario.name}
         )
         self.flown = MissionMessage(
-            sw.scenario.name, sw.text, self.flown.t0_unix + sw.msg.apply_at_s
+            sw.scenario.name, sw.text, self.flown.t0_unix + sw.msg.apply_at_s, self._issue()
         )
         self.t0 = sw.at
         self.switching = None
@@ -536,7 +585,7 @@ class AgentSupervisor:
             self.refused[kind] += 1
         if (kind, who) not in self._told:
             self._told.add((kind, who))
-            log.warning("refused a state from agent %s (%s): %s", who, kind, detail)
+            log.warning("refused a message from agent %s (%s): %s", who, kind, detail)
         return kind
 
     def receive(self, topic: str, data: bytes, now: float) -> str | None:
@@ -610,7 +659,10 @@ class AgentSupervisor:
         if not data:
             return None
         try:
-            self.retained = decode_mission(bytes(data))
+            msg = decode_mission(bytes(data))
+            # with a key: only its own message may set the mission time it resumes
+            check_sealed(bytes(data), self._own_keys, "this supervisor")
+            self.retained = msg
         except MissionRefusedError as err:
             return self._refuse(err.kind, 0, f"the retained mission message: {err}")
         self._changed.set()
@@ -731,7 +783,8 @@ class AgentSupervisor:
         while True:
             if self.flown is not None:
                 async with asyncio.timeout(5.0):
-                    await client.publish(topic, self.flown.encode(), qos=1, retain=True)
+                    data = self.flown.encode(self.opt.supervisor_key)
+                    await client.publish(topic, data, qos=1, retain=True)
             await self._publish.wait()
             self._publish.clear()
 
@@ -796,9 +849,10 @@ class AgentSupervisor:
             and self.timebase.to_local(old.t0_unix) + duration > self.clock.now()
         ):
             log.info("resuming %s: mission time 0 was at %.3f", sc.name, old.t0_unix)
-            return old  # a restarted supervisor: the mission time in force
+            # a restarted supervisor: the mission time in force, issued anew
+            return MissionMessage(old.name, old.text, old.t0_unix, self._issue())
         t0 = self.timebase.to_wire(self.clock.now()) + self.opt.start_lead
-        return MissionMessage(sc.name, self._text, t0)
+        return MissionMessage(sc.name, self._text, t0, self._issue())
 
     async def _metrics(self) -> None:
         """The error series from the gathered states, every ``metrics_every``, until the
