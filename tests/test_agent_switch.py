@@ -302,3 +302,184 @@ def test_without_supervisor_keys_replayed_and_stale_messages_are_still_refused()
         assert agent.status()["mission_error"].startswith("stale: ")
     finally:
         agent.links.close()
+
+
+def _supervised(raw: bytes, **kw):
+    """An agent with the supervisor's key that has not heard mission time 0 yet."""
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Manual(50.0)
+    opt = AgentOptions(
+        vehicle=4,
+        mqtt=MqttSettings.from_url("mqtt://127.0.0.1", "f1"),
+        supervisor_keys=(raw,),
+        **kw,
+    )
+    agent = FormationAgent(
+        sc, opt, clock, lambda: clock.now() + WIRE, tag=body_tag(TEXT), text=TEXT
+    )
+    return sc, agent
+
+
+def test_with_supervisor_keys_the_mission_time_comes_only_from_a_signed_message():
+    """t0_unix sets every agent's mission clock: a retained mission or start message
+    unsigned, forged, altered or older than one taken is refused, counted and logged,
+    and the flight in progress goes on as it was."""
+    from gcs.agent.mission_msg import encode_start
+
+    key, raw = _keypair()
+    forger, _ = _keypair()
+    sc, agent = _supervised(raw)
+    try:
+        refused = agent.mission_gate.refused
+        msg = MissionMessage(sc.name, TEXT, WIRE + 40.0, WIRE + 37.0)
+        split = MissionMessage(sc.name, TEXT, WIRE + 45.0, WIRE + 38.0)  # another clock
+        agent._mission_message(split.encode())  # unsigned
+        agent._mission_message(split.encode(forger))  # another key
+        good = msg.encode(key)
+        assert b'"t0_unix": 1700000040.0' in good
+        altered = good.replace(b'"t0_unix": 1700000040.0', b'"t0_unix": 1700000045.0')
+        agent._mission_message(altered)  # the time changed after signing
+        tag = body_tag(TEXT)
+        agent._start_message(encode_start(WIRE + 45.0, tag))  # unsigned start message
+        agent._start_message(encode_start(WIRE + 45.0, tag, forger, WIRE + 38.0))
+        assert agent.start_local is None  # none of them set the mission clock
+        assert dict(refused) == {"unsigned": 1, "bad_signature": 2}
+        assert agent.status()["start_refused"] == 2
+        assert agent.start_error.startswith("bad_signature: not signed by the supervisor")
+        agent._mission_message(good)
+        assert agent.start_local == pytest.approx(40.0)
+        assert agent.status()["mission_error"] is None
+        # flying: what comes later changes nothing, whatever it says
+        _fly(agent, sc, 45.0)
+        alive = np.ones(agent.m, dtype=bool)
+        before = agent.tick.step(45.01, alive).copy()
+        agent._mission_message(good)  # the same retained message again: taken, no change
+        agent._mission_message(split.encode(forger))
+        older = MissionMessage(sc.name, TEXT, WIRE + 45.0, WIRE + 36.0).encode(key)
+        agent._mission_message(older)  # the supervisor's, but older than the one taken
+        agent._start_message(encode_start(WIRE + 45.0, tag))
+        assert refused["replay"] == 1 and refused["bad_signature"] == 3
+        assert agent.mission_gate.accepted == 2
+        assert agent.start_local == pytest.approx(40.0)
+        assert agent.tick.mission_time(45.02) == pytest.approx(5.02)
+        twin = _supervised(raw)[1]
+        try:
+            twin._mission_message(good)
+            _fly(twin, sc, 45.0)
+            np.testing.assert_array_equal(twin.tick.step(45.01, alive), before)
+            np.testing.assert_array_equal(
+                agent.tick.step(45.02, alive), twin.tick.step(45.02, alive)
+            )
+        finally:
+            twin.links.close()
+    finally:
+        agent.links.close()
+
+
+def test_with_supervisor_keys_a_signed_start_message_sets_the_mission_time():
+    from gcs.agent.mission_msg import encode_start
+
+    key, raw = _keypair()
+    _, agent = _supervised(raw)
+    try:
+        tag = body_tag(TEXT)
+        agent._start_message(encode_start(WIRE + 42.0, tag, key, WIRE + 39.0))
+        assert agent.start_local == pytest.approx(42.0) and agent.start_refused == 0
+        agent._start_message(encode_start(WIRE + 44.0, tag, key, WIRE + 38.0))  # older
+        agent._start_message(encode_start(WIRE + 44.0, body_tag(OTHER), key, WIRE + 40.0))
+        assert agent.start_local == pytest.approx(42.0) and agent.start_refused == 2
+        assert agent.start_error.startswith("other_mission")
+    finally:
+        agent.links.close()
+
+
+def test_with_an_agent_key_every_ack_is_signed_and_newer_than_the_last():
+    from gcs.agent.mission_msg import decode_ack
+    from gcs.service.signed import verify_upload
+
+    key, raw = _keypair()
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Manual(50.0)
+    opt = AgentOptions(
+        vehicle=4, mqtt=MqttSettings.from_url("mqtt://127.0.0.1", "f1"), agent_key=key
+    )
+    agent = FormationAgent(
+        sc, opt, clock, lambda: clock.now() + WIRE, tag=body_tag(TEXT), text=TEXT
+    )
+    agent.start_local = 40.0
+    try:
+        acks = [
+            asyncio.run(agent.switch_message(_switch(sid="s1").encode())),
+            asyncio.run(agent.switch_message(_switch(sid="s2", frm="0" * 64).encode())),
+        ]
+        for data in acks:
+            verify_upload(data, (raw,))
+        got = [decode_ack(data) for data in acks]
+        assert got[0]["ok"] is True and got[1]["error"].startswith("other_mission")
+        assert got[0]["sent_unix"] == pytest.approx(WIRE + 50.0)
+        assert got[1]["sent_unix"] > got[0]["sent_unix"]  # the clock did not move: still newer
+    finally:
+        agent.links.close()
+
+
+def test_a_restarted_agent_with_a_replay_state_refuses_what_it_took_before(tmp_path):
+    """Without the state file a restarted agent would take a captured message of the
+    last 10 s again; with it, the marks survive the restart."""
+    key, raw = _keypair()
+    state = tmp_path / "agent4.replay.json"
+    sc, first = _supervised(raw, replay_state=str(state))
+    first.start_local = 40.0
+    try:
+        switch = _switch(sid="s1").encode(key)
+        mission = MissionMessage(sc.name, TEXT, WIRE + 40.0, WIRE + 45.0).encode(key)
+        first._mission_message(mission)
+        assert _answer(first, switch)["ok"] is True
+        cancel = _cancel("s1").encode(key)
+        assert _answer(first, cancel) is None and first.switches_cancelled == 1
+    finally:
+        first.links.close()
+    saved = json.loads(state.read_text())
+    assert set(saved["fleets"]["f1"]) == {"switch", "mission"}
+    assert [p.name for p in tmp_path.iterdir()] == [state.name]  # no temporary file left
+    _, again = _supervised(raw, replay_state=str(state))  # restarted
+    again.start_local = 40.0
+    try:
+        assert _answer(again, switch) is None  # the switch it took, replayed: refused
+        assert _answer(again, cancel) is None
+        older = MissionMessage(sc.name, TEXT, WIRE + 30.0, WIRE + 44.0).encode(key)
+        again._mission_message(older)
+        assert dict(again.mission_gate.refused) == {"replay": 3} and again.pending is None
+        again._mission_message(mission)  # the retained message in force: still taken
+        assert again.status()["mission_error"] is None
+        assert _answer(again, _switch(sid="s2").encode(key))["ok"] is True  # a new one is
+    finally:
+        again.links.close()
+    # without the file, the same restart takes the replayed switch
+    _, forgetful = _supervised(raw)
+    forgetful.start_local = 40.0
+    try:
+        assert _answer(forgetful, switch)["ok"] is True
+    finally:
+        forgetful.links.close()
+
+
+def test_the_replay_state_keeps_other_fleets_and_a_damaged_one_stops_the_agent(tmp_path):
+    from fcbase.errors import ConfigError
+    from gcs.agent.auth import ReplayMarks
+
+    state = tmp_path / "marks.json"
+    a = ReplayMarks("a", state)
+    a.advance("switch", 10.0)
+    a.advance("switch", 5.0)  # never back
+    b = ReplayMarks("b", state)
+    b.advance("start", 7.0)
+    assert ReplayMarks("a", state).get("switch") == 10.0
+    assert ReplayMarks("b", state).get("start") == 7.0
+    assert ReplayMarks("c", state).get("switch") == float("-inf")
+    assert state.stat().st_mode & 0o077 == 0  # only its owner reads it
+    state.write_text('{"version": 1, "fleets": {"a": {"switch": "soon"}}}')
+    with pytest.raises(ConfigError, match="remove it"):
+        ReplayMarks("a", state)
+    state.write_text("{trunc")
+    with pytest.raises(ConfigError, match="is not one"):
+        ReplayMarks("a", state)

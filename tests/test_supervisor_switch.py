@@ -369,3 +369,164 @@ def test_the_supervisor_key_is_an_agents_option_and_must_be_private(tmp_path, ca
     argv += ["--run-dir", str(tmp_path / "run"), "--supervisor-key", str(key)]
     assert main(argv) == 2
     assert "readable by others: chmod 600" in capsys.readouterr().err
+
+
+def _keys(n: int):
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    out = []
+    for _ in range(n):
+        key = Ed25519PrivateKey.generate()
+        raw = key.public_key().public_bytes(
+            serialization.Encoding.Raw, serialization.PublicFormat.Raw
+        )
+        out.append((key, raw))
+    return out
+
+
+def test_with_agent_keys_unsigned_forged_altered_stale_and_replayed_acks_are_ignored():
+    """A forged refusal would cancel the switch for all: with --agent-keys only an ack
+    signed by its own agent's key, fresh and newer than that agent's last, counts."""
+    from dataclasses import replace
+
+    pairs = _keys(7)
+    agent_keys = {vid: (pairs[vid - 1][1],) for vid in range(1, 7)}
+    forger = pairs[6][0]
+
+    async def main():
+        sc, clock, sup, sent = _flying()
+        sup.opt = replace(sup.opt, agent_keys=agent_keys)
+        other = load_mission_text(OTHER, "other.yaml")
+        task = asyncio.create_task(sup._switcher())
+        topic = "formation/f1/agents/{}/switch_ack".format
+        now_wire = WIRE + clock.now()
+
+        def signed(vid, error=None, sent=None, key=None):
+            key = pairs[vid - 1][0] if key is None else key
+            s = now_wire - 0.01 if sent is None else sent
+            return encode_ack(sw.msg.switch_id, vid, error, key, s)
+
+        try:
+            sup.switch_mission(other, OTHER)
+            sw = sup.switching
+            await _until(lambda: sent, "the switch published")
+            refusal = "bad_signature: forged"
+            # unsigned; signed by another key (another agent's, or nobody's); altered
+            assert _ack(sup, 3, sw.msg.switch_id, refusal) == "ack_unsigned"
+            assert sup.receive(topic(3), signed(3, refusal, key=pairs[1][0]), clock.now()) == (
+                "ack_bad_signature"
+            )
+            assert sup.receive(topic(3), signed(3, refusal, key=forger), clock.now()) == (
+                "ack_bad_signature"
+            )
+            good = signed(3, sent=now_wire - 0.02)
+            altered = good.replace(b'"ok": true, "error": null', b'"ok": false, "error": "x"')
+            assert altered != good
+            assert sup.receive(topic(3), altered, clock.now()) == "ack_bad_signature"
+            # stale: signed 20 s ago, or 5 s ahead of the supervisor's clock
+            old = signed(3, refusal, sent=now_wire - 20.0)
+            assert sup.receive(topic(3), old, clock.now()) == "ack_stale"
+            ahead = signed(3, refusal, sent=now_wire + 5.0)
+            assert sup.receive(topic(3), ahead, clock.now()) == "ack_stale"
+            assert sw.acks == {} and not sw.outcome.done()  # none of them counted
+            # agent 3's own: taken; sent again (a replay, or a QoS 1 duplicate): ignored
+            assert sup.receive(topic(3), good, clock.now()) is None
+            older = signed(3, refusal, sent=now_wire - 0.03)  # captured before, replayed
+            assert sup.receive(topic(3), good, clock.now()) == "ack_replay"
+            assert sup.receive(topic(3), older, clock.now()) == "ack_replay"
+            assert sw.acks[3]["ok"] is True
+            for vid in sc.vehicle_ids:
+                if vid != 3:
+                    assert sup.receive(topic(vid), signed(vid), clock.now()) is None
+            # the switch stands: the forged refusals cancelled nothing
+            assert await sw.outcome == pytest.approx(100.0 + sw.msg.apply_at_s)
+            assert len(sent) == 1
+            assert sup.rejected_totals() == {
+                "ack_unsigned": 1,
+                "ack_bad_signature": 3,
+                "ack_stale": 2,
+                "ack_replay": 2,
+            }
+        finally:
+            task.cancel()
+
+    asyncio.run(main())
+
+
+def test_with_agent_keys_an_agents_signed_refusal_still_cancels_the_switch():
+    from dataclasses import replace
+
+    pairs = _keys(6)
+
+    async def main():
+        _sc, clock, sup, sent = _flying()
+        sup.opt = replace(sup.opt, agent_keys={v: (pairs[v - 1][1],) for v in range(1, 7)})
+        task = asyncio.create_task(sup._switcher())
+        try:
+            sup.switch_mission(load_mission_text(OTHER, "other.yaml"), OTHER)
+            sw = sup.switching
+            await _until(lambda: sent, "the switch published")
+            ack = encode_ack(sw.msg.switch_id, 5, "late: x", pairs[4][0], WIRE + clock.now())
+            assert sup.receive("formation/f1/agents/5/switch_ack", ack, clock.now()) is None
+            with pytest.raises(ConfigError, match="agent 5 refused it: late"):
+                await sw.outcome
+            await _until(lambda: len(sent) == 2, "the cancel published")
+        finally:
+            task.cancel()
+
+    asyncio.run(main())
+
+
+def test_agent_keys_are_named_by_vehicle_id(tmp_path):
+    from cryptography.hazmat.primitives import serialization
+
+    from gcs.agent.auth import load_agent_keys
+
+    ((key, raw),) = _keys(1)
+    pem = key.public_key().public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
+    (tmp_path / "3.pub").write_bytes(pem)
+    assert load_agent_keys(tmp_path) == {3: (raw,)}
+    (tmp_path / "agent.pub").write_bytes(pem)
+    with pytest.raises(ConfigError, match="not named by a vehicle id"):
+        load_agent_keys(tmp_path)
+    (tmp_path / "agent.pub").unlink()
+    (tmp_path / "4.pem").write_text("not a key")
+    with pytest.raises(ConfigError, match="cannot load"):
+        load_agent_keys(tmp_path)
+    with pytest.raises(ConfigError, match=r"no <vehicle id>\.pub"):
+        load_agent_keys(_empty(tmp_path))
+
+
+def _empty(tmp_path):
+    d = tmp_path / "empty"
+    d.mkdir()
+    return d
+
+
+def test_with_a_supervisor_key_the_retained_mission_message_is_signed_and_resumed_only_if_own():
+    from dataclasses import replace
+
+    from gcs.agent.mission_msg import MissionGate, decode_mission
+
+    (key, raw), (forger, _) = _keys(2)
+    sc, clock, sup, _ = _flying()
+    sup.opt = replace(sup.opt, supervisor_key=key)
+    sup._own_keys = (raw,)
+    msg = sup.start_message(sc)
+    data = msg.encode(key)
+    gate = MissionGate(1, TEXT, supervisor_keys=(raw,))
+    assert gate.check(data).t0_unix == msg.t0_unix and msg.sent_unix > 0
+    topic = "formation/f1/agents/mission"
+    # a restarted supervisor resumes only its own message, not a forged mission time
+    forged = MissionMessage(sc.name, TEXT, WIRE + 60.0, WIRE + 109.0)
+    assert sup.receive(topic, forged.encode(), clock.now()) == "unsigned"
+    assert sup.receive(topic, forged.encode(forger), clock.now()) == "bad_signature"
+    assert sup.retained is None
+    own = MissionMessage(sc.name, TEXT, WIRE + 60.0, WIRE + 109.0)
+    assert sup.receive(topic, own.encode(key), clock.now()) is None
+    assert sup.retained == decode_mission(own.encode(key))
+    resumed = sup.start_message(sc)
+    assert resumed.t0_unix == WIRE + 60.0 and resumed.sent_unix > own.sent_unix
