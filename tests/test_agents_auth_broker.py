@@ -1,0 +1,197 @@
+"""The signed exchange between the supervisor and six agents over a real (private)
+Mosquitto, without vehicles: the agents' and the supervisor's broker sessions only. A
+forger who may publish on every topic retains an unsigned start message and mission
+message before the agents connect, then one signed with another key: no agent takes its
+mission time; every agent takes the supervisor's signed one, the same. In flight the
+forger answers the supervisor's switch with refusals in agent 3's name (unsigned, and
+signed with its own key) and replays the switch: ignored and counted; the agents' signed
+acks carry the switch."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+
+import aiomqtt
+import pytest
+from agent_helpers import Processes, fleet_name, start_broker
+from network_helpers import MISSIONS, free_port_block
+
+from gcs.agent.agent import AgentOptions, FormationAgent
+from gcs.agent.mission_msg import (
+    MissionMessage,
+    body_tag,
+    decode_switch,
+    encode_ack,
+    encode_start,
+    switch_ack_topic,
+    switch_topic,
+)
+from gcs.agent.supervisor import AgentSupervisor, SupervisorOptions
+from gcs.mission import load_mission_text
+from gcs.service.mqtt import MqttSettings
+from protocol.clock import WallClock
+
+TEXT = (MISSIONS / "paper-section4.yaml").read_text()
+OTHER = (MISSIONS / "paper-reconfigure.yaml").read_text()
+
+
+def _keypair():
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    key = Ed25519PrivateKey.generate()
+    raw = key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return key, raw
+
+
+async def _until(cond, what: str, limit: float) -> None:
+    deadline = time.monotonic() + limit
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {limit} s: {what}")
+        await asyncio.sleep(0.02)
+
+
+@pytest.mark.timeout(90)
+def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(tmp_path):
+    port = free_port_block(1)
+    fleet = fleet_name()
+    settings = MqttSettings.from_url(f"mqtt://127.0.0.1:{port}", fleet)
+    sc = load_mission_text(TEXT, "paper.yaml")
+    other = load_mission_text(OTHER, "other.yaml")
+    sup_key, sup_raw = _keypair()
+    forger, _ = _keypair()
+    agent_pairs = {v: _keypair() for v in sc.vehicle_ids}
+    clock = WallClock()
+
+    agents = {
+        v: FormationAgent(
+            sc,
+            AgentOptions(
+                vehicle=v,
+                mqtt=settings,
+                supervisor_keys=(sup_raw,),
+                agent_key=agent_pairs[v][0],
+                replay_state=str(tmp_path / f"agent{v}.replay.json"),
+            ),
+            clock,
+            clock.unix,
+            tag=body_tag(TEXT),
+            text=TEXT,
+        )
+        for v in sc.vehicle_ids
+    }
+    sup = AgentSupervisor(
+        sc,
+        SupervisorOptions(
+            settings,
+            run_dir=tmp_path / "run",
+            supervisor_key=sup_key,
+            agent_keys={v: (raw,) for v, (_, raw) in agent_pairs.items()},
+            switch_min_window=4.0,  # six compiles on a loaded 2-core machine
+        ),
+        clock,
+        clock.unix,
+        text=TEXT,
+    )
+    captured: list[bytes] = []
+
+    async def forger_session(c: aiomqtt.Client) -> None:
+        """Answer every switch with refusals in agent 3's name; keep what it heard."""
+        async for m in c.messages:
+            captured.append(bytes(m.payload))
+            if len(captured) > 1:
+                continue
+            sid = decode_switch(captured[0]).switch_id
+            now = clock.unix()
+            for data in (
+                encode_ack(sid, 3, "bad_signature: forged"),
+                encode_ack(sid, 3, "bad_signature: forged", forger, now),
+            ):
+                await c.publish(switch_ack_topic(fleet, 3), data, qos=1)
+
+    async def main() -> None:
+        async with aiomqtt.Client("127.0.0.1", port) as c:
+            # before any agent connects: the forger's retained start and mission messages
+            split = clock.unix() + 30.0
+            start_topic = f"formation/{fleet}/agents/start"
+            mission_topic = f"formation/{fleet}/agents/mission"
+            await c.publish(start_topic, encode_start(split, body_tag(TEXT)), qos=1, retain=True)
+            forged = MissionMessage(sc.name, TEXT, split, clock.unix())
+            await c.publish(mission_topic, forged.encode(), qos=1, retain=True)
+            tasks = [asyncio.create_task(a._broker()) for a in agents.values()]
+            try:
+                await _until(
+                    lambda: all(
+                        a.start_refused == 1 and a.mission_gate.refused["unsigned"] == 1
+                        for a in agents.values()
+                    ),
+                    "every agent refused the unsigned start and mission messages",
+                    30.0,
+                )
+                assert all(a.start_local is None for a in agents.values())
+                # the supervisor's, signed: mission time 5 s now
+                t0 = clock.unix() - 5.0
+                sup.flown = MissionMessage(sc.name, TEXT, t0, sup._issue())
+                sup.t0 = sup.t_first = sup.timebase.to_local(t0)
+                tasks += [asyncio.create_task(sup._broker()), asyncio.create_task(sup._switcher())]
+                await _until(
+                    lambda: all(a.start_local is not None for a in agents.values()),
+                    "every agent took the supervisor's mission time",
+                    30.0,
+                )
+                for a in agents.values():
+                    assert math.isclose(a.timebase.to_wire(a.start_local), t0, abs_tol=1e-3)
+                # a forged one signed with another key, retained: refused, nothing changes
+                kept = {v: a.start_local for v, a in agents.items()}
+                forged = MissionMessage(sc.name, TEXT, split, clock.unix() + 1.0)
+                await c.publish(mission_topic, forged.encode(forger), qos=1, retain=True)
+                await _until(
+                    lambda: all(
+                        a.mission_gate.refused["bad_signature"] == 1 for a in agents.values()
+                    ),
+                    "every agent refused the forged mission message",
+                    20.0,
+                )
+                assert {v: a.start_local for v, a in agents.items()} == kept
+                # in flight: a switch, the forger's refusals in agent 3's name, a replay
+                await c.subscribe(switch_topic(fleet), qos=1)
+                listening = asyncio.create_task(forger_session(c))
+                tasks.append(listening)
+                await asyncio.sleep(0.2)  # the forger's SUBACK
+                sw = sup.request_switch(other, OTHER)
+                at = await asyncio.wait_for(asyncio.shield(sw.outcome), 30.0)
+                assert at == pytest.approx(sup.t0 + sw.msg.apply_at_s)  # not cancelled
+                assert sup.refused["ack_unsigned"] == 1
+                assert sup.refused["ack_bad_signature"] == 1
+                assert all(a.pending is not None for a in agents.values())
+                assert {v: ack["ok"] for v, ack in sw.acks.items()} == dict.fromkeys(
+                    sc.vehicle_ids, True
+                )
+                await c.publish(switch_topic(fleet), captured[0], qos=1)  # replayed
+                await _until(
+                    lambda: all(a.mission_gate.refused["replay"] == 1 for a in agents.values()),
+                    "every agent refused the replayed switch",
+                    20.0,
+                )
+                assert all(a.pending.msg.switch_id == sw.msg.switch_id for a in agents.values())
+            finally:
+                for t in tasks:
+                    t.cancel()
+                for t in tasks:
+                    with contextlib.suppress(asyncio.CancelledError, Exception):
+                        await t
+
+    with Processes(tmp_path) as procs:
+        start_broker(port, tmp_path, procs)
+        try:
+            asyncio.run(asyncio.wait_for(main(), 80.0))
+        finally:
+            for a in agents.values():
+                a.links.close()
+    # the marks the agents took are on disk for their restart
+    for v in sc.vehicle_ids:
+        assert '"switch"' in (tmp_path / f"agent{v}.replay.json").read_text()
