@@ -378,12 +378,14 @@ def test_with_supervisor_keys_the_mission_time_comes_only_from_a_signed_message(
 
 def test_with_supervisor_keys_a_signed_start_message_sets_the_mission_time():
     from gcs.agent.mission_msg import encode_start
+    from gcs.agent.start import start_payload
 
     key, raw = _keypair()
     _, agent = _supervised(raw)
     try:
         tag = body_tag(TEXT)
-        agent._start_message(encode_start(WIRE + 42.0, tag, key, WIRE + 39.0))
+        # python -m gcs.agent.start --supervisor-key FILE
+        agent._start_message(start_payload(TEXT, WIRE + 42.0, key, WIRE + 39.0))
         assert agent.start_local == pytest.approx(42.0) and agent.start_refused == 0
         agent._start_message(encode_start(WIRE + 44.0, tag, key, WIRE + 38.0))  # older
         agent._start_message(encode_start(WIRE + 44.0, body_tag(OTHER), key, WIRE + 40.0))

@@ -362,6 +362,8 @@ def test_the_supervisor_key_is_an_agents_option_and_must_be_private(tmp_path, ca
     mission = str(MISSIONS / "paper-section4.yaml")
     assert main(["serve", "--mission", mission, "--supervisor-key", "k.pem"]) == 2
     assert "--supervisor-key applies only to --agents" in capsys.readouterr().err
+    assert main(["serve", "--mission", mission, "--agent-keys", str(tmp_path)]) == 2
+    assert "--agent-keys applies only to --agents" in capsys.readouterr().err
     key = tmp_path / "supervisor.key"
     key.write_text("not a key")
     key.chmod(0o644)
@@ -530,3 +532,15 @@ def test_with_a_supervisor_key_the_retained_mission_message_is_signed_and_resume
     assert sup.retained == decode_mission(own.encode(key))
     resumed = sup.start_message(sc)
     assert resumed.t0_unix == WIRE + 60.0 and resumed.sent_unix > own.sent_unix
+
+
+def test_agent_keys_misnamed_stop_the_supervisor_before_it_connects(tmp_path, capsys):
+    from gcs.cli import main
+
+    keys = tmp_path / "agent-keys"
+    keys.mkdir()
+    (keys / "agent3.pub").write_text("named by nothing")
+    argv = ["serve", "--agents", "--mqtt", "mqtt://127.0.0.1:1", "--fleet", "f1"]
+    argv += ["--run-dir", str(tmp_path / "run"), "--agent-keys", str(keys)]
+    assert main(argv) == 2
+    assert "not named by a vehicle id" in capsys.readouterr().err

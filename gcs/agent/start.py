@@ -5,9 +5,8 @@
 The message is ``{"t0_unix": S, "mission_tag": "xxxxxxxx"}`` on
 ``formation/<fleet>/agents/start`` (retained, QoS 1; docs/agents.md); the tag is that of the
 mission file given, which must be the agents' file byte for byte. With
-``--supervisor-key FILE`` it also carries ``sent_unix`` and is signed with that Ed25519 key
-(agents with ``--supervisor-keys`` take only such a one: :func:`gcs.agent.mission_msg.
-check_start`).
+``--supervisor-key FILE`` it also carries ``sent_unix`` and is signed with that Ed25519 key:
+agents with ``--supervisor-keys`` take only such a one (docs/agents.md).
 """
 
 from __future__ import annotations
