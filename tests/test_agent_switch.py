@@ -345,7 +345,11 @@ def test_with_supervisor_keys_the_mission_time_comes_only_from_a_signed_message(
         assert agent.start_local is None  # none of them set the mission clock
         assert dict(refused) == {"unsigned": 1, "bad_signature": 2}
         assert agent.status()["start_refused"] == 2
-        assert agent.start_error.startswith("bad_signature: not signed by the supervisor")
+        assert agent.status()["start_error"].startswith("bad_signature: not signed by the")
+        signed_start = encode_start(WIRE + 40.0, tag, key, WIRE + 38.5)
+        assert b'"t0_unix": 1700000040.0' in signed_start
+        agent._start_message(signed_start.replace(b"1700000040.0", b"1700000045.0"))  # altered
+        assert agent.start_refused == 3 and agent.start_local is None
         agent._mission_message(good)
         assert agent.start_local == pytest.approx(40.0)
         assert agent.status()["mission_error"] is None

@@ -544,3 +544,13 @@ def test_agent_keys_misnamed_stop_the_supervisor_before_it_connects(tmp_path, ca
     argv += ["--run-dir", str(tmp_path / "run"), "--agent-keys", str(keys)]
     assert main(argv) == 2
     assert "not named by a vehicle id" in capsys.readouterr().err
+
+
+def test_agents_without_a_key_are_named_when_the_mission_is_set(caplog):
+    ((_, raw),) = _keys(1)
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Virtual(100.0)
+    opt = SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f1"), agent_keys={1: (raw,)})
+    with caplog.at_level("WARNING", logger="gcs.supervisor"):
+        AgentSupervisor(sc, opt, clock, lambda: clock.now() + WIRE, text=TEXT)
+    assert "no key for agents [2, 3, 4, 5, 6]" in caplog.text

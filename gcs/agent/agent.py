@@ -618,6 +618,7 @@ class FormationAgent:
             "broker_losses": self.broker_losses,
             "mission_refused": dict(self.mission_gate.refused),
             "start_refused": self.start_refused,
+            "start_error": self.start_error,
             "mission_error": self.mission_gate.last_error,
             "switch_pending": None if self.pending is None else self.pending.msg.switch_id,
             "switches": list(self.switches),

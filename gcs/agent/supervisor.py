@@ -295,6 +295,14 @@ class AgentSupervisor:
             for k, v in enumerate(sc.vehicle_ids)
         }
         self._ref = _Flown(fleet_reference(sc), sc.mode)
+        unkeyed = [v for v in sc.vehicle_ids if v not in self.opt.agent_keys]
+        if self.opt.agent_keys and unkeyed:
+            log.warning(
+                "--agent-keys has no key for agents %s: their acks are not taken, so every "
+                "switch of %s will be cancelled",
+                unkeyed,
+                sc.name,
+            )
         self._changed.set()
 
     @property
