@@ -203,7 +203,9 @@ class MissionGate:
 # either a *switch* (the mission to fly from mission time ``apply_at_s`` of the mission
 # flown, ``from_sha256``, on) or a *cancel* of one; every agent answers a switch on
 # ``formation/<fleet>/agents/<id>/switch_ack`` (QoS 1) with ``{"switch_id", "vehicle",
-# "ok", "error"}`` if it is ready by ``ack_by_s`` (else it does not take it). An agent
+# "ok", "error"}`` if it is ready by ``ack_by_s`` (else it does not take it); with its own
+# key (``gcs agent --agent-key FILE``) also ``"sent_unix"``, signed (:func:`encode_ack`;
+# the supervisor's check is ``AgentSupervisor._ack_authentic``). An agent
 # that acknowledged applies the switch at ``apply_at_s`` unless a cancel of that
 # ``switch_id`` reached it first (docs/agents.md, switching in flight).
 #

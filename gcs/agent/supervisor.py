@@ -27,9 +27,11 @@ at one mission time (:meth:`AgentSupervisor.request_switch`: published with its 
 acknowledged by every agent within a window sized from the measured delays, else
 cancelled for all; the upload's ack waits for that, :class:`AgentsIntake`;
 docs/agents.md, switching in flight), also one that changes who hears whom (the agents
-concerned subscribe to their new in-neighbours before they acknowledge). Every switch and
-cancel carries its issue time and, with ``supervisor_key``, the supervisor's Ed25519
-signature (:class:`gcs.agent.mission_msg.SwitchGate` is the agents' check). Stopping
+concerned subscribe to their new in-neighbours before they acknowledge). Every switch,
+cancel and retained mission message carries its issue time and, with ``supervisor_key``,
+the supervisor's Ed25519 signature (:class:`gcs.agent.mission_msg.SwitchGate` and
+``MissionGate`` are the agents' checks); with ``agent_keys`` an ack counts only signed by
+its own agent's key, fresh and newer than that agent's last. Stopping
 the supervisor (SIGINT/SIGTERM) ends the record and leaves the agents flying: they are
 autonomous, and hold on their own when they lose their neighbours or the broker. After a
 mission flown to its end, the retained mission message is cleared.
