@@ -161,12 +161,14 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
                 await c.subscribe(switch_topic(fleet), qos=1)
                 listening = asyncio.create_task(forger_session(c))
                 tasks.append(listening)
-                await asyncio.sleep(0.2)  # the forger's SUBACK
                 sw = sup.request_switch(other, OTHER)
                 at = await asyncio.wait_for(asyncio.shield(sw.outcome), 30.0)
                 assert at == pytest.approx(sup.t0 + sw.msg.apply_at_s)  # not cancelled
-                assert sup.refused["ack_unsigned"] == 1
-                assert sup.refused["ack_bad_signature"] == 1
+                await _until(
+                    lambda: sup.refused["ack_unsigned"] == sup.refused["ack_bad_signature"] == 1,
+                    "the forger's acks refused",
+                    20.0,
+                )
                 assert all(a.pending is not None for a in agents.values())
                 assert {v: ack["ok"] for v, ack in sw.acks.items()} == dict.fromkeys(
                     sc.vehicle_ids, True
