@@ -489,3 +489,14 @@ def test_the_replay_state_keeps_other_fleets_and_a_damaged_one_stops_the_agent(t
     state.write_text("{trunc")
     with pytest.raises(ConfigError, match="is not one"):
         ReplayMarks("a", state)
+
+
+def test_a_replay_state_that_cannot_be_written_keeps_the_marks_in_memory(tmp_path):
+    from gcs.agent.auth import ReplayMarks
+
+    where = tmp_path / "gone"
+    where.mkdir()
+    marks = ReplayMarks("f1", where / "marks.json")
+    where.rmdir()  # its directory removed under the running agent
+    marks.advance("switch", 10.0)
+    assert marks.get("switch") == 10.0 and marks.save_errors == 1
