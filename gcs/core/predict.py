@@ -206,48 +206,9 @@ def replay(
     same sum, without gathering an (n, m, 3, 6) block of matrices per call (4.7 against
     2.6 ms at n = 1000, m = 22; one shared Φ₁ for a fleet of one airframe).
     """
-    dt = predictor.dt
-    log = follows if isinstance(follows, FollowLog) else None
-    if log is not None:
-        follows = np.ones(state.shape[0], dtype=bool)
-    m = np.rint((t_target - t_state) / dt)
-    m = np.where(np.isfinite(m), m, 0).astype(np.intp)
-    ok = (m >= 0) & (m <= predictor.max_steps)
-    m_ok = np.where(ok, m, 0)
-    out = np.array(state, dtype=float)
-    steps = int(m_ok.max(initial=0))
-    if steps:
-        q = np.arange(steps)
-        t_q = np.where(np.isfinite(t_state), t_state, 0.0)[:, None] + q * dt  # (n, Q)
-        if lag is not None:
-            t_q = t_q - (lag * dt)[:, None]
-        refs = history.at(t_q, fallback)  # (n, Q, 3)
-        refs = np.where(follows[:, None, None], refs, fallback[:, None, :])
-        held = None
-        if log is not None:  # the vehicles' own steps, not lag-shifted
-            t_own = np.where(np.isfinite(t_state), t_state, 0.0)[:, None] + q * dt
-            own = log.at(t_own)
-            refs = np.where(own[..., None], refs, fallback[:, None, :])
-            held = _held(own, hold)
-        phi1, gam1 = predictor.step
-        drive = np.matmul(refs, gam1)  # (n, Q, 6): what each step's references add
-        for k in range(steps):
-            nxt = out @ phi1 if phi1.ndim == 2 else np.matmul(out[:, None, :], phi1)[:, 0]
-            nxt += drive[:, k]
-            if held is not None:
-                _hold_step(predictor, nxt, out, held[:, k], hold, refs[:, k])
-            live = k < m_ok
-            out = nxt if live.all() else np.where(live[:, None], nxt, out)
-    # a vehicle that ignores our setpoints keeps its velocity; so does one whose horizon
-    # is out of range
-    bad = ~ok | ~follows
-    if bad.any():
-        out[bad] = state[bad]
-        out[bad, :3] += (
-            np.where(np.isfinite(t_state[bad]), t_target - t_state[bad], 0.0)[:, None]
-            * state[bad, 3:]
-        )
-    return out
+    return replay_many(
+        predictor, state, t_state, [t_target], history, fallback, follows, [lag], hold
+    )[0]
 
 
 class LagEstimator:
@@ -286,12 +247,29 @@ class LagEstimator:
             return
         dt = predictor.dt
         lags = np.arange(self.max_lag + 1)
-        t_ref = t_prev[:, None] - lags[None, :] * dt  # (n, L)
-        refs = history.at(np.where(np.isfinite(t_ref), t_ref, 0.0), fallback)  # (n, L, 3)
-        phi1, gam1 = predictor.step  # shared (6, 6), (3, 6) or per vehicle
+        # every vehicle with the same previous sample time reads the same history rows
+        g_t, _, ginv = _groups(t_prev, None)
+        t_ref = g_t[:, None] - lags[None, :] * dt  # (G, L)
+        kq, known = _index(history.times, np.where(np.isfinite(t_ref), t_ref, 0.0))
+        src = _Sources(kq, known, ginv, None, 0, 0)
+        nl = lags.size
+        buf = _scratch(predictor)
+        win = _Window(history, fallback, predictor.step[1], [src], nl >= 2, [src][: nl == 1], buf)
+        table = win.gemm if nl >= 2 else win.loop
+        phi1 = predictor.step[0]  # shared (6, 6) or per vehicle
         free = prev @ phi1 if phi1.ndim == 2 else np.matmul(prev[:, None, :], phi1)[:, 0]
-        pred = free[:, None, :] + np.matmul(refs, gam1)  # (n, L, 6)
-        err = np.abs(pred[:, :, 3:] - new[:, None, 3:]).sum(axis=2)  # (n, L)
+        if src.uniform:  # lag-major (L, n), a velocity component at a time
+            # the same element-wise operations; the sum over the three components in
+            # the order numpy's reduction of a length-3 axis adds them, (e₀ + e₁) + e₂
+            err = None
+            for c in range(3, 6):
+                e = np.abs((free[None, :, c] + table[src.src, :, c]) - new[None, :, c])
+                err = e if err is None else err + e
+            err = err.T
+        else:
+            table = table[:, :, 3:]
+            drive = table[src.src, np.arange(prev.shape[0])[:, None]]  # (n, L, 3)
+            err = np.abs(free[:, None, 3:] + drive - new[:, None, 3:]).sum(axis=2)
         m = self.memory
         upd = m * self.score + (1 - m) * err
         self.score = np.where(mask[:, None], upd, self.score)
@@ -320,29 +298,45 @@ def predict_path(
     known = np.isfinite(t_state)
     t0 = np.where(known, t_state, 0.0)
     q = np.arange(steps) * dt
-    own = np.ones((n, steps), dtype=bool)
+    use = np.ones((n, 1), dtype=bool)
     held = None
     if isinstance(follows, FollowLog):
         own = follows.at(t0[:, None] + q)
-        follows = np.ones(n, dtype=bool)
         held = _held(own, hold)
-    if lag is not None:
-        t0 = t0 - lag * dt
-    # every step's references at once (n, steps, 3), then their input to the state
-    refs = history.at(t0[:, None] + q, fallback)
-    refs = np.where((follows[:, None] & own)[..., None], refs, fallback[:, None, :])
-    phi1, gam1 = predictor.step  # shared (6, 6) or per vehicle (n, 6, 6)
-    drive = np.matmul(refs, gam1)  # (n, steps, 6)
+        use = own
+    else:
+        use = np.asarray(follows, dtype=bool)[:, None] & use
     path = np.empty((n, steps + 1, 6))
     x = np.where(known[:, None], state, np.nan)  # (n, 6)
     path[:, 0] = x
-    for q in range(steps):
+    if not steps:
+        return path
+    # vehicles with the same sample time and lag read the same history rows
+    g_t0, g_lag, ginv = _groups(t0, lag)
+    if g_lag is not None:
+        g_t0 = g_t0 - g_lag * dt
+    kq, kn = _index(history.times, g_t0[:, None] + q)
+    src = _Sources(kq, kn, ginv, np.broadcast_to(use, (n, steps)), 0, 0)
+    win = _Window(
+        history,
+        fallback,
+        predictor.step[1],
+        [src],
+        steps >= 2,
+        [src][: steps == 1],
+        _scratch(predictor),
+    )
+    table = win.gemm if steps >= 2 else win.loop  # each step's references' input
+    phi1 = predictor.step[0]  # shared (6, 6) or per vehicle (n, 6, 6)
+    for k in range(steps):
         nxt = x @ phi1 if phi1.ndim == 2 else np.matmul(x[:, None, :], phi1)[:, 0]
-        nxt += drive[:, q]
+        nxt += _take(table, src.src, k, src.uniform)
         if held is not None:
-            _hold_step(predictor, nxt, x, held[:, q], hold, refs[:, q])
+            _hold_step(
+                predictor, nxt, x, held[:, k], hold, _take(win.refs, src.src, k, src.uniform)
+            )
         x = nxt
-        path[:, q + 1] = x
+        path[:, k + 1] = x
     return path
 
 
@@ -386,3 +380,323 @@ def read_ahead(tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndar
     pos = np.where(beyond, pos + (th - 1.0) * dt * vel, pos)
     out[past] = np.concatenate([pos, vel], axis=1)
     return out
+
+
+# -- the fused replays ------------------------------------------------------------------
+# What the functions above and below compute, restated so that one tick's replays (the
+# prediction and every lag start) run as one loop over stacked rows, and every lookup of
+# the history is made once per distinct (sample time, lag) instead of once per vehicle.
+# Results are bit-identical to the per-call formulation (tests/test_replay_fused.py): the
+# same IEEE operations on the same operands, in the same order, through the same numpy
+# code paths. What that takes:
+#
+# * a query time depends on the vehicle only through its sample time and its lag, so
+#   vehicles sharing both (a whole fleet, usually) share its history index;
+# * ``refs @ Γ₁`` of a stack of (Q, 3) blocks, Q ≥ 2, goes through BLAS gemm, whose rows
+#   do not depend on the other rows of the call: the product of the history window (all
+#   the rows any query reads, and the fallback) is computed once and gathered. A block of
+#   one row (Q = 1) goes through numpy's own loop instead (another sum than gemm's fused
+#   one): those replays gather from the window multiplied the same way;
+# * ``x @ Φ₁`` likewise: the stacked rows (m·n, 6) in one gemm give each row the bits of
+#   its own (n, 6) call when n ≥ 2 (n = 1 is a vector product: computed row by row);
+# * the HOLD correction is element-wise (its cos/sin evaluated once on the same (n,)
+#   operand as each call did).
+
+
+class _Scratch:
+    """Work arrays kept between calls, one set per :class:`Predictor`: the replays' stacks
+    and history windows reuse memory instead of having fresh pages mapped (and faulted
+    in) for every call, which cost as much as the arithmetic at n = 1000. Not for
+    concurrent calls on one predictor from several threads."""
+
+    def __init__(self) -> None:
+        self._a: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple, dtype=float) -> np.ndarray:
+        size = int(np.prod(shape))
+        a = self._a.get(name)
+        if a is None or a.size < size or a.dtype != dtype:
+            a = self._a[name] = np.empty(size, dtype)
+        return a[:size].reshape(shape)
+
+
+def _scratch(predictor) -> _Scratch:
+    got = getattr(predictor, "_scratch", None)
+    if got is None:
+        got = predictor._scratch = _Scratch()
+    return got
+
+
+def _gemm_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a (M, k) @ b (k, c) through gemm for every M (one row alone would take the vector
+    path: it is computed beside a copy of itself)."""
+    if a.shape[0] == 1:
+        return (np.concatenate([a, a]) @ b)[:1]
+    return a @ b
+
+
+def _unique_times(t0: np.ndarray):
+    """(distinct values (G,), inverse (n,)) of sample times: one group when all are equal."""
+    if t0.size and (t0 == t0[0]).all():
+        return t0[:1], np.zeros(t0.shape[0], dtype=np.intp)
+    ut, inv = np.unique(t0, return_inverse=True)
+    return ut, inv.reshape(-1)
+
+
+def _groups(t0: np.ndarray, lag: np.ndarray | None, base=None):
+    """Vehicles grouped by (sample time, lag): (t0 (G,), lag (G,) or None, inverse (n,));
+    ``base``: :func:`_unique_times` of t0, if known."""
+    ut, inv = _unique_times(t0) if base is None else base
+    if lag is None:
+        return ut, None, inv
+    lag = np.asarray(lag)
+    if lag.dtype.kind not in "iu":  # not whole steps: one group per vehicle
+        return t0, lag, np.arange(t0.shape[0])
+    if ut.shape[0] == 1 and lag.size and (lag == lag[0]).all():
+        return ut, lag[:1], inv
+    lo = int(lag.min(initial=0))
+    span = int(lag.max(initial=0)) - lo + 1
+    key = inv * span + (lag - lo)
+    uk, ginv = np.unique(key, return_inverse=True)
+    return ut[uk // span], (uk % span + lo).astype(lag.dtype), ginv.reshape(-1)
+
+
+def _all_follow(log: FollowLog, t0: np.ndarray) -> bool:
+    """Whether :meth:`FollowLog.at` is True for every vehicle at every t0 + q·Δt (q ≥ 0):
+    all follow now, and switched in by t0 (t + ε ≥ on then holds for every later t)."""
+    on, off = log.on, log.off
+    return bool(((on > off) & (on < np.inf) & (t0 + 1e-9 >= on)).all())
+
+
+def _index(times: np.ndarray, tq: np.ndarray):
+    """:meth:`RefsHistory.at`'s lookup: (row, known) of the history for query times tq."""
+    k = np.searchsorted(times, tq + 1e-9, side="right") - 1
+    kk = np.maximum(k, 0)
+    known = (k >= 0) & np.isfinite(times[kk])
+    return kk, known
+
+
+class _Sources:
+    """Which history row (or the fallback) each vehicle's step q of one replay reads.
+
+    ``uniform``: one source per step for every vehicle, ``src`` (Q,); else ``src`` (n, Q).
+    Sources index a table of W + 1 rows per vehicle: the history window, then the
+    fallback (row W).
+    """
+
+    def __init__(self, kq, known, ginv, use, lo: int, fb: int) -> None:
+        self.kq, self.known, self.ginv, self.use, self.lo, self.fb = kq, known, ginv, use, lo, fb
+
+    def resolve(self, lo: int, fb: int) -> None:
+        kq, known, use = self.kq, self.known, self.use
+        if kq.shape[0] == 1 and (use is None or use.all()):
+            self.uniform = True
+            self.src = np.where(known[0], kq[0] - lo, fb)
+        else:
+            self.uniform = False
+            ok = known[self.ginv]
+            if use is not None:
+                ok = ok & use  # (n, Q) or (n, 1)
+            self.src = np.where(ok, kq[self.ginv] - lo, fb)
+
+
+class _Window:
+    """The history rows the queries read (``lo`` .. ``lo + W − 1``) and the fallback, as
+    references (W + 1, n, 3) and as their drive (W + 1, n, 6) the way gemm (``gemm``)
+    multiplies them by Γ₁, and numpy's own loop (``loop``, only the rows that the
+    ``loop_sources`` read: the replays of one step)."""
+
+    def __init__(
+        self, history, fallback, gam1, sources, need_gemm, loop_sources=(), scratch=None
+    ) -> None:
+        buf = scratch if scratch is not None else _Scratch()
+        ks = [s.kq[s.known] for s in sources]
+        ks = np.concatenate(ks) if ks else np.zeros(0, dtype=np.intp)
+        n = fallback.shape[0]
+        if ks.size:
+            lo, hi = int(ks.min()), int(ks.max())
+            win = history.refs[lo : hi + 1]
+        else:
+            lo = 0
+            win = np.zeros((0, n, 3))
+        self.lo = lo
+        self.fb = win.shape[0]
+        for s in sources:
+            s.resolve(lo, self.fb)
+        w1 = win.shape[0] + 1
+        refs = buf.get("win_refs", (w1, n, 3))  # (W+1, n, 3): the window, the fallback
+        refs[:-1] = win
+        refs[-1] = fallback
+        self.refs = refs
+        self.gemm = self.loop = None
+        if need_gemm:
+            if gam1.ndim == 2:
+                flat = refs.reshape(-1, 3)
+                if flat.shape[0] == 1:
+                    self.gemm = _gemm_rows(flat, gam1).reshape(w1, n, 6)
+                else:
+                    self.gemm = buf.get("win_gemm", (w1, n, 6))
+                    np.matmul(flat, gam1, out=self.gemm.reshape(-1, 6))
+            else:  # per vehicle: (W+1, 3) @ (3, 6) each, as (Q, 3) blocks are
+                per = np.ascontiguousarray(refs.transpose(1, 0, 2))
+                if w1 == 1:
+                    per = np.concatenate([per, per], axis=1)
+                d = np.matmul(per, gam1)[:, :w1]
+                self.gemm = np.ascontiguousarray(d.transpose(1, 0, 2))
+        if loop_sources:
+            used = np.zeros(w1, dtype=bool)
+            for s in loop_sources:
+                used[s.src] = True
+            rows = np.flatnonzero(used)
+            self.loop = buf.get("win_loop", (w1, n, 6))
+            sub = refs[rows]  # (r, n, 3)
+            if gam1.ndim == 2:
+                got = np.matmul(sub.reshape(-1, 1, 3), gam1).reshape(rows.size, n, 6)
+            else:
+                got = np.matmul(sub[:, :, None, :], gam1)[:, :, 0]
+            self.loop[rows] = got
+
+
+def _take(table: np.ndarray, src: np.ndarray, k: int, uniform: bool) -> np.ndarray:
+    """Rows (n, c) of ``table`` (W + 1, n, c) that step k reads."""
+    if uniform:
+        return table[src[k]]
+    s = src[:, k]
+    return table[s, np.arange(table.shape[1])]
+
+
+def _hold_block(predictor, nxt, x, held, hold, ref, cs) -> None:
+    """:func:`_hold_step` on a stack (a, n, 6) of replays of the same vehicles; ``cs``:
+    cos and sin of each vehicle's turn over one step, as _hold_step evaluates them."""
+    hold_z = hold[:, 0]
+    gam1 = predictor.step[1]
+    g = gam1 if gam1.ndim == 3 else gam1[None]  # (n or 1, 3, 6)
+    want_z = hold_z - x[:, :, 2] if predictor.climb_rate else hold_z
+    dz = np.where(held, np.nan_to_num(want_z - ref[:, :, 2]), 0.0)
+    gain = g[:, 0, 3]
+    c, s_ = cs
+    vx, vy = x[:, :, 3], x[:, :, 4]
+    vcx = vx + (c * vx - s_ * vy - vx) / gain
+    vcy = vy + (s_ * vx + c * vy - vy) / gain
+    dx = np.where(held, vcx - ref[:, :, 0], 0.0)
+    dy = np.where(held, vcy - ref[:, :, 1], 0.0)
+    nxt += dx[..., None] * g[:, 0] + dy[..., None] * g[:, 1] + dz[..., None] * g[:, 2]
+
+
+def replay_many(
+    predictor: Predictor,
+    state: np.ndarray,
+    t_state: np.ndarray,
+    targets,
+    history: RefsHistory,
+    fallback: np.ndarray,
+    follows: np.ndarray | FollowLog,
+    lags=None,
+    hold: np.ndarray | None = None,
+) -> np.ndarray:
+    """:func:`replay` to several targets at once (J, n, 6): row j is
+    ``replay(..., targets[j], ..., lags[j], hold)`` (``lags``: a sequence of J (n,) lag
+    arrays or None entries, or None), to the last bit, in one loop over the stacked
+    replays (see the comment above)."""
+    dt = predictor.dt
+    n = state.shape[0]
+    J = len(targets)
+    log = follows if isinstance(follows, FollowLog) else None
+    fol = np.ones(n, dtype=bool) if log is not None else np.asarray(follows, dtype=bool)
+    lags = [None] * J if lags is None else list(lags)
+    x0 = np.array(state, dtype=float)
+    ok = np.empty((J, n), dtype=bool)
+    m_ok = np.empty((J, n), dtype=np.intp)
+    for j, tt in enumerate(targets):
+        m = np.rint((tt - t_state) / dt)
+        m = np.where(np.isfinite(m), m, 0).astype(np.intp)
+        ok[j] = (m >= 0) & (m <= predictor.max_steps)
+        m_ok[j] = np.where(ok[j], m, 0)
+    steps = m_ok.max(axis=1, initial=0) if n else np.zeros(J, dtype=np.intp)
+    res = np.empty((J, n, 6))
+    res[:] = x0
+    q_max = int(steps.max(initial=0))
+    if q_max:
+        t0 = np.where(np.isfinite(t_state), t_state, 0.0)
+        qdt = np.arange(q_max) * dt
+        own = held = cs = None
+        if log is not None and not _all_follow(log, t0):  # own steps, not lag-shifted
+            own = log.at(t0[:, None] + qdt)
+            held = _held(own, hold)
+            if held is not None:
+                cs = (
+                    np.cos(np.nan_to_num(hold[:, 1]) * predictor.dt),
+                    np.sin(np.nan_to_num(hold[:, 1]) * predictor.dt),
+                )
+        fol_all = bool(fol.all())
+        use_all = fol[:, None] if own is None else fol[:, None] & own  # (n, Q) or (n, 1)
+        order = np.argsort(-steps, kind="stable")
+        base = _unique_times(t0)
+        srcs: list[_Sources | None] = [None] * J
+        for j in range(J):
+            sj = int(steps[j])
+            if not sj:
+                continue
+            g_t0, g_lag, ginv = _groups(t0, lags[j], base)
+            tq = g_t0[:, None] + qdt[:sj]
+            if g_lag is not None:
+                tq = tq - (g_lag * dt)[:, None]
+            kq, known = _index(history.times, tq)
+            use = (
+                None if fol_all and own is None else use_all[:, :sj] if own is not None else use_all
+            )
+            srcs[j] = _Sources(kq, known, ginv, use, 0, 0)
+        live_srcs = [s for s in srcs if s is not None]
+        ones = [srcs[j] for j in range(J) if steps[j] == 1]
+        buf = _scratch(predictor)
+        win = _Window(
+            history, fallback, predictor.step[1], live_srcs, bool((steps >= 2).any()), ones, buf
+        )
+        phi1 = predictor.step[0]
+        st_sorted = steps[order]
+        m_sorted = m_ok[order]
+        # replays in which some vehicle stops before the last step (the others run on)
+        ragged = (m_sorted != st_sorted[:, None]).any(axis=1)
+        cur = buf.get("stack_a", (J, n, 6))
+        cur[:] = x0
+        nxt = buf.get("stack_b", (J, n, 6))
+        flat_c, flat_n = cur.reshape(-1, 6), nxt.reshape(-1, 6)
+        a_prev = J
+        for k in range(q_max):
+            a = int((st_sorted > k).sum())
+            for jj in range(a, a_prev):  # replays done after step k − 1
+                res[order[jj]] = cur[jj]
+            a_prev = a
+            if phi1.ndim == 3:
+                nxt[:a] = np.matmul(cur[:a, :, None, :], phi1)[:, :, 0]
+            elif n == 1:
+                for jj in range(a):
+                    nxt[jj] = cur[jj] @ phi1
+            else:
+                np.matmul(flat_c[: a * n], phi1, out=flat_n[: a * n])
+            tables = [win.gemm if st_sorted[jj] >= 2 else win.loop for jj in range(a)]
+            ss = [srcs[order[jj]] for jj in range(a)]
+            for jj in range(a):
+                nxt[jj] += _take(tables[jj], ss[jj].src, k, ss[jj].uniform)
+            if held is not None and held[:, k].any():
+                ref = np.stack([_take(win.refs, s.src, k, s.uniform) for s in ss])
+                _hold_block(predictor, nxt[:a], cur[:a], held[:, k], hold, ref, cs)
+            if ragged[:a].any():
+                live = k < m_sorted[:a]
+                nxt[:a] = np.where(live[..., None], nxt[:a], cur[:a])
+            cur, nxt = nxt, cur
+            flat_c, flat_n = flat_n, flat_c
+        for jj in range(a_prev):
+            res[order[jj]] = cur[jj]
+    # a vehicle that ignores our setpoints keeps its velocity; so does one whose horizon
+    # is out of range
+    for j, tt in enumerate(targets):
+        bad = ~ok[j] | ~fol
+        if bad.any():
+            out = res[j]
+            out[bad] = state[bad]
+            out[bad, :3] += (
+                np.where(np.isfinite(t_state[bad]), tt - t_state[bad], 0.0)[:, None]
+                * state[bad, 3:]
+            )
+    return res

@@ -42,7 +42,7 @@ from gcs.core.predict import (
     RefsHistory,
     predict_path,
     read_ahead,
-    replay,
+    replay_many,
     steady_refs,
 )
 from gcs.core.scenario import Mode, Projection, Scenario
@@ -405,13 +405,7 @@ class ControlTick:
         since, shifted by its measured uplink lag; over the steps a vehicle was not in
         OFFBOARD (:attr:`follow`: after a failsafe, before re-engaging) it ignored them
         and kept its velocity (its HOLD), and a re-engaged one starts from there."""
-        newest = self.tracks.latest_state()
-        t_s = self.tracks.latest_time
-        steady = self.form.steady(newest)
-        log = self._sync_follow(t_cmd)
-        return replay(
-            self.predictor, newest, t_s, t_cmd, self.sent, steady, log, self.lag.lag, self.holding()
-        )
+        return self.predict_with_starts(t_cmd, None)[0]
 
     def lag_starts(self, t: float) -> np.ndarray | None:
         """(m, n, 6) where each vehicle is when the setpoint of the tick at ``t`` takes
@@ -420,31 +414,53 @@ class ControlTick:
         references sent, each applied L steps late. None in lockstep (the lag is known)."""
         if self.lockstep:
             return None
+        return self._replays(None, t)[1]
+
+    def predict_with_starts(self, t_cmd: float, t: float | None) -> tuple:
+        """(:meth:`predict` at ``t_cmd``, :meth:`lag_starts` at ``t``) in one pass: the
+        replays stacked (:func:`gcs.core.predict.replay_many`), the same numbers as the
+        two calls in turn. ``t`` None: no lag starts (None)."""
+        self._sync_follow(t_cmd)
+        state, starts = self._replays(t_cmd, None if self.lockstep else t)
+        return state, starts
+
+    def _replays(self, t_cmd: float | None, t: float | None) -> tuple:
+        """The prediction to ``t_cmd`` under the estimated lags (None: none) and the lag
+        starts of the tick at ``t`` (None: none; also when every vehicle's estimated lag
+        is each of OTHER_LAGS), from one :func:`gcs.core.predict.replay_many`."""
         newest = self.tracks.latest_state()
         t_s = self.tracks.latest_time
         steady = self.form.steady(newest)
-        dt = self.scenario.dt
         est = self.lag.lag
-        hold = self.holding()
-        out = []
-        for L in OTHER_LAGS:
-            if np.all(est == L):
-                continue
-            lag = np.full(self.n, L, dtype=np.intp)
-            out.append(
-                replay(
-                    self.predictor,
-                    newest,
-                    t_s,
-                    t + L * dt,
-                    self.sent,
-                    steady,
-                    self.follow,
-                    lag,
-                    hold,
-                )
-            )
-        return np.stack(out) if out else None
+        targets: list[float] = []
+        lags: list[np.ndarray] = []
+        if t_cmd is not None:
+            targets.append(t_cmd)
+            lags.append(est)
+        if t is not None:
+            dt = self.scenario.dt
+            for L in OTHER_LAGS:
+                if np.all(est == L):
+                    continue
+                targets.append(t + L * dt)
+                lags.append(np.full(self.n, L, dtype=np.intp))
+        if not targets:
+            return None, None
+        got = replay_many(
+            self.predictor,
+            newest,
+            t_s,
+            targets,
+            self.sent,
+            steady,
+            self.follow,
+            lags,
+            self.holding(),
+        )
+        k = 1 if t_cmd is not None else 0
+        state = got[0] if t_cmd is not None else None
+        starts = got[k:] if t is not None and got.shape[0] > k else None
+        return state, starts
 
     def read_tracks(self, who: np.ndarray, at: np.ndarray, t_cmd: float) -> np.ndarray:
         """States (E, 6) of vehicles ``who`` at times ``at``: the samples, and past each
@@ -548,8 +564,7 @@ class ControlTick:
             self.topology = topo
             self.topology_switches += 1
         reads, s = self.row_reads(t_cmd, tau_cmd)
-        state = self.predict(t_cmd)
-        starts = self.lag_starts(t) if ctl.timing_robust else None
+        state, starts = self.predict_with_starts(t_cmd, t if ctl.timing_robust else None)
         # the reads' sample times in mission time, as tau_cmd is: the reference frame and
         # its segment boundaries are functions of mission time (s - t0 alone is tau0 behind)
         cmd = ctl.command(
