@@ -193,6 +193,63 @@ def ref_predict_path(
     return path
 
 
+class RefHistory(RefsHistory):
+    """RefsHistory with its previous push (every row shifted)."""
+
+    def push(self, t: float, refs: np.ndarray) -> None:
+        self.times[:-1] = self.times[1:]
+        self.refs[:-1] = self.refs[1:]
+        self.times[-1] = t
+        self.refs[-1] = refs
+
+
+def ref_read(self, who: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """States (E, 6) of vehicles ``who`` (E,) at times ``at`` (E,) and, per row, the
+    time (E,) of the newest sample the read used (≤ at unless it extrapolated back).
+
+    Vehicles without any sample give NaN states.
+    """
+    T = self.times[who]  # (E, depth)
+    k = (at[:, None] >= T).sum(axis=1)  # samples at or before `at` (−inf counts)
+    e = np.arange(who.shape[0])
+    newest = k == self.depth
+    i1 = np.minimum(k, self.depth - 1)
+    i0 = np.maximum(i1 - 1, 0)
+    t0 = T[e, i0]
+    t1 = T[e, i1]
+    s0 = self.states[who, i0]
+    s1 = self.states[who, i1]
+    before = (k == 0) | ~np.isfinite(t0)  # `at` precedes the oldest sample
+    # extrapolation anchor: newest sample when past it, oldest when before it
+    none = self.count[who] == 0
+    anchor_t = np.where(none, at, np.where(newest | before, t1, t0))
+    anchor_s = np.where((newest | before)[:, None], s1, s0)
+    out = anchor_s.copy()
+    out[:, :3] += (at - anchor_t)[:, None] * anchor_s[:, 3:]
+    inner = ~(newest | before)
+    if inner.any():
+        h = t1[inner] - t0[inner]
+        th = (at[inner] - t0[inner]) / h
+        th2 = th * th
+        h01 = th2 * (3.0 - 2.0 * th)
+        h11 = (th2 * (th - 1.0) * h)[:, None]
+        h10 = h11 + ((th - th2) * h)[:, None]
+        a, b = s0[inner], s1[inner]
+        pos = a[:, :3] + h01[:, None] * (b[:, :3] - a[:, :3]) + h10 * a[:, 3:] + h11 * b[:, 3:]
+        vel = a[:, 3:] + th[:, None] * (b[:, 3:] - a[:, 3:])
+        out[inner] = np.concatenate([pos, vel], axis=1)
+    used = np.where(newest | before, t1, t0)
+    if none.any():
+        out[none] = np.nan
+    return out, used
+
+
+class RefTracks(TrackStore):
+    """TrackStore with its previous read."""
+
+    read = ref_read
+
+
 class RefLagEstimator(LagEstimator):
     """LagEstimator with its previous update."""
 
@@ -231,6 +288,7 @@ class RefTick(ControlTick):
         super().__init__(*a, **kw)
         if isinstance(self.lag, LagEstimator):
             self.lag = RefLagEstimator(self.n, self.lag.max_lag)
+        self.sent = RefHistory(self.n, self.sent.depth)
 
     def predict_with_starts(self, t_cmd, t):
         state = self.predict(t_cmd)
@@ -528,9 +586,41 @@ def test_the_tick_commands_predicts_and_estimates_what_it_did(lockstep):
     sc = synthetic(n, "ring", duration=60.0, dt=DT)
     kw = {"lockstep": lockstep, "lockstep_lead": 2} if lockstep else {}
     tick = ControlTick(sc, TrackStore(n), [], **kw)
-    ref = RefTick(sc, TrackStore(n), [], **kw)
+    ref = RefTick(sc, RefTracks(n), [], **kw)
     rng = np.random.default_rng(3)
     _fly(tick, ref, rng, n, 90, lockstep)
     assert tick.offboard_lost == ref.offboard_lost >= 1
     if not lockstep:  # the estimator saw different lags
         assert np.unique(ref.lag.lag).size > 1
+
+
+def test_history_and_track_reads_are_the_previous_ones():
+    rng = np.random.default_rng(5)
+    n, depth = 5, 16
+    new, ref = RefsHistory(n, depth), RefHistory(n, depth)
+    ref.times[:] = -np.inf  # as the previous constructor made them
+    ref.refs[:] = 0.0
+    for k in range(5 * depth):
+        refs = rng.normal(0, 5, (n, 3))
+        new.push(0.02 * k, refs)
+        ref.push(0.02 * k, refs)
+        assert same(new.times, ref.times) and same(new.refs, ref.refs), k
+    for nan_time in (False, True):
+        tr = TrackStore(n, depth=24)
+        t = 10.0
+        for k in range(40):
+            rows = np.flatnonzero(rng.random(n) < 0.8)
+            tt = np.full(rows.size, t) + rng.normal(0, 1e-3, rows.size) * (rng.random() < 0.2)
+            tr.add_many(rows, tt, rng.normal(0, 9, (rows.size, 6)))
+            if k % 7 == 3:  # a late sample, inserted in order
+                tr.add(int(rng.integers(n)), t - 0.05, rng.normal(0, 9, 6))
+            if nan_time and k == 20:
+                tr.add(1, np.nan, rng.normal(0, 9, 6))
+            t += 0.02
+            who = rng.integers(0, n, 60)
+            at = t - rng.uniform(-0.1, 1.0, 60)
+            at[::13] = np.nan
+            at[::17] = -np.inf
+            got, want = tr.read(who, at), ref_read(tr, who, at)
+            assert same(got[0], want[0]) and same(got[1], want[1]), (nan_time, k)
+        assert tr.unordered == nan_time

@@ -85,15 +85,30 @@ class RefsHistory:
     """
 
     def __init__(self, n: int, depth: int = 128) -> None:
-        self.times = np.full(depth, -np.inf)
-        self.refs = np.zeros((depth, n, 3))
+        # ``times`` and ``refs`` are views of a buffer twice as deep that slides by one
+        # row per push and is copied back to its start once per ``depth`` pushes (instead
+        # of shifting all n·depth references every tick: 0.4 ms at n = 1000)
+        self._times = np.full(2 * depth, -np.inf)
+        self._refs = np.zeros((2 * depth, n, 3))
+        self._start = 0
+        self.depth = depth
+        self.times = self._times[:depth]
+        self.refs = self._refs[:depth]
         self.n = n
 
     def push(self, t: float, refs: np.ndarray) -> None:
-        self.times[:-1] = self.times[1:]
-        self.refs[:-1] = self.refs[1:]
-        self.times[-1] = t
-        self.refs[-1] = refs
+        d, s = self.depth, self._start
+        if s + d < self._times.shape[0]:
+            s += 1
+        else:
+            self._times[: d - 1] = self._times[s + 1 : s + d]
+            self._refs[: d - 1] = self._refs[s + 1 : s + d]
+            s = 0
+        self._start = s
+        self._times[s + d - 1] = t
+        self._refs[s + d - 1] = refs
+        self.times = self._times[s : s + d]
+        self.refs = self._refs[s : s + d]
 
     def at(self, t: np.ndarray, fallback: np.ndarray) -> np.ndarray:
         """References in force for steps starting at t (n, ...) — one time per vehicle
@@ -251,7 +266,7 @@ class LagEstimator:
         g_t, _, ginv = _groups(t_prev, None)
         t_ref = g_t[:, None] - lags[None, :] * dt  # (G, L)
         kq, known = _index(history.times, np.where(np.isfinite(t_ref), t_ref, 0.0))
-        src = _Sources(kq, known, ginv, None, 0, 0)
+        src = _Sources(kq, known, ginv, None)
         nl = lags.size
         buf = _scratch(predictor)
         win = _Window(history, fallback, predictor.step[1], [src], nl >= 2, [src][: nl == 1], buf)
@@ -316,7 +331,7 @@ def predict_path(
     if g_lag is not None:
         g_t0 = g_t0 - g_lag * dt
     kq, kn = _index(history.times, g_t0[:, None] + q)
-    src = _Sources(kq, kn, ginv, np.broadcast_to(use, (n, steps)), 0, 0)
+    src = _Sources(kq, kn, ginv, np.broadcast_to(use, (n, steps)))
     win = _Window(
         history,
         fallback,
@@ -353,11 +368,14 @@ def read_ahead(tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndar
     own model predicts it as exactly as the service predicts each vehicle's own state.
     Between two path points the read is cubic Hermite, as between samples.
     """
-    out, _ = tracks.read(who, at)
     t_n = tracks.latest_time[who]
     past = np.isfinite(t_n) & (at > t_n)
     if not past.any():
-        return out
+        return tracks.read(who, at)[0]
+    out = np.empty((who.shape[0], 6))
+    within = ~past
+    if within.any():  # the reads are row by row: the rows past the newest sample need none
+        out[within] = tracks.read(who[within], at[within])[0]
     w = who[past]
     rel = (at[past] - t_n[past]) / dt
     steps = path.shape[1] - 1
@@ -484,10 +502,14 @@ class _Sources:
     fallback (row W).
     """
 
-    def __init__(self, kq, known, ginv, use, lo: int, fb: int) -> None:
-        self.kq, self.known, self.ginv, self.use, self.lo, self.fb = kq, known, ginv, use, lo, fb
+    def __init__(self, kq, known, ginv, use) -> None:
+        self.kq, self.known, self.ginv, self.use = kq, known, ginv, use
+        self.uniform = False
+        self.src = np.zeros(0, dtype=np.intp)
 
     def resolve(self, lo: int, fb: int) -> None:
+        """Sources as rows of the window starting at history row ``lo``, the fallback at
+        row ``fb``."""
         kq, known, use = self.kq, self.known, self.use
         if kq.shape[0] == 1 and (use is None or use.all()):
             self.uniform = True
@@ -645,7 +667,7 @@ def replay_many(
             use = (
                 None if fol_all and own is None else use_all[:, :sj] if own is not None else use_all
             )
-            srcs[j] = _Sources(kq, known, ginv, use, 0, 0)
+            srcs[j] = _Sources(kq, known, ginv, use)
         live_srcs = [s for s in srcs if s is not None]
         ones = [srcs[j] for j in range(J) if steps[j] == 1]
         buf = _scratch(predictor)

@@ -27,6 +27,9 @@ class TrackStore:
         self.states = np.zeros((n, depth, 6))
         self.count = np.zeros(n, dtype=np.intp)
         self.late = 0  # samples that arrived after a newer one (inserted in order)
+        self.unordered = False
+        """Whether a NaN time was ever stored (the rows are then not known to be sorted:
+        :meth:`read` counts every column)."""
         self.duplicates = 0  # samples with a time already stored (dropped)
 
     @property
@@ -40,6 +43,8 @@ class TrackStore:
     def add(self, i: int, t: float, state: np.ndarray) -> bool:
         """Store vehicle i's (6,) state at time t. Returns False for a duplicate time."""
         times = self.times[i]
+        if np.isnan(t):
+            self.unordered = True
         if t > times[-1]:
             times[:-1] = times[1:]
             self.states[i, :-1] = self.states[i, 1:]
@@ -101,20 +106,36 @@ class TrackStore:
         self.count[i] = int(np.isfinite(self.times[i]).sum())
         return dropped
 
+    TAIL = 8
+    """Newest columns :meth:`_count` compares first."""
+
+    def _count(self, who: np.ndarray, at: np.ndarray) -> np.ndarray:
+        """(E,) how many of vehicle ``who``'s stored times are ≤ ``at``. The rows are
+        sorted (−inf first), so where ``at`` is at or past the first of the newest
+        :data:`TAIL` the older ones all count: only rows reading further back compare
+        every column (all rows, if a NaN time was ever stored)."""
+        d = self.depth
+        if self.unordered or d <= self.TAIL:
+            return (at[:, None] >= self.times[who]).sum(axis=1)
+        tail = self.times[who, d - self.TAIL :]
+        k = (at[:, None] >= tail).sum(axis=1) + (d - self.TAIL)
+        back = ~(at >= tail[:, 0])
+        if back.any():
+            k[back] = (at[back, None] >= self.times[who[back]]).sum(axis=1)
+        return k
+
     def read(self, who: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (E, 6) of vehicles ``who`` (E,) at times ``at`` (E,) and, per row, the
         time (E,) of the newest sample the read used (≤ at unless it extrapolated back).
 
         Vehicles without any sample give NaN states.
         """
-        T = self.times[who]  # (E, depth)
-        k = (at[:, None] >= T).sum(axis=1)  # samples at or before `at` (−inf counts)
-        e = np.arange(who.shape[0])
+        k = self._count(who, at)  # samples at or before `at` (−inf counts)
         newest = k == self.depth
         i1 = np.minimum(k, self.depth - 1)
         i0 = np.maximum(i1 - 1, 0)
-        t0 = T[e, i0]
-        t1 = T[e, i1]
+        t0 = self.times[who, i0]
+        t1 = self.times[who, i1]
         s0 = self.states[who, i0]
         s1 = self.states[who, i1]
         before = (k == 0) | ~np.isfinite(t0)  # `at` precedes the oldest sample
