@@ -546,21 +546,19 @@ class _Window:
         for s in sources:
             s.resolve(lo, self.fb)
         w1 = win.shape[0] + 1
-        refs = buf.get("win_refs", (w1, n, 3))  # (W+1, n, 3): the window, the fallback
-        refs[:-1] = win
-        refs[-1] = fallback
-        self.refs = refs
+        fallback = np.ascontiguousarray(fallback, dtype=float)
+        self._win, self._fallback, self._buf, self._refs = win, fallback, buf, None
         self.gemm = self.loop = None
         if need_gemm:
             if gam1.ndim == 2:
-                flat = refs.reshape(-1, 3)
-                if flat.shape[0] == 1:
-                    self.gemm = _gemm_rows(flat, gam1).reshape(w1, n, 6)
-                else:
+                if n == 1 or w1 == 1:  # too few rows for gemm alone
+                    self.gemm = _gemm_rows(self.refs.reshape(-1, 3), gam1).reshape(w1, n, 6)
+                else:  # row by row the same as one call on the window and the fallback
                     self.gemm = buf.get("win_gemm", (w1, n, 6))
-                    np.matmul(flat, gam1, out=self.gemm.reshape(-1, 6))
+                    np.matmul(win.reshape(-1, 3), gam1, out=self.gemm[:-1].reshape(-1, 6))
+                    np.matmul(fallback, gam1, out=self.gemm[-1])
             else:  # per vehicle: (W+1, 3) @ (3, 6) each, as (Q, 3) blocks are
-                per = np.ascontiguousarray(refs.transpose(1, 0, 2))
+                per = np.ascontiguousarray(self.refs.transpose(1, 0, 2))
                 if w1 == 1:
                     per = np.concatenate([per, per], axis=1)
                 d = np.matmul(per, gam1)[:, :w1]
@@ -571,12 +569,23 @@ class _Window:
                 used[s.src] = True
             rows = np.flatnonzero(used)
             self.loop = buf.get("win_loop", (w1, n, 6))
-            sub = refs[rows]  # (r, n, 3)
+            sub = self.refs[rows]  # (r, n, 3)
             if gam1.ndim == 2:
                 got = np.matmul(sub.reshape(-1, 1, 3), gam1).reshape(rows.size, n, 6)
             else:
                 got = np.matmul(sub[:, :, None, :], gam1)[:, :, 0]
             self.loop[rows] = got
+
+    @property
+    def refs(self) -> np.ndarray:
+        """(W + 1, n, 3): the window's references, then the fallback."""
+        if self._refs is None:
+            win = self._win
+            refs = self._buf.get("win_refs", (win.shape[0] + 1, *win.shape[1:]))
+            refs[:-1] = win
+            refs[-1] = self._fallback
+            self._refs = refs
+        return self._refs
 
 
 def _take(table: np.ndarray, src: np.ndarray, k: int, uniform: bool) -> np.ndarray:
