@@ -10,6 +10,8 @@ Pure numpy.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from gcs.core.climbrate import climb_step_matrices
@@ -431,7 +433,7 @@ class _Scratch:
         self._a: dict[str, np.ndarray] = {}
 
     def get(self, name: str, shape: tuple, dtype=float) -> np.ndarray:
-        size = int(np.prod(shape))
+        size = math.prod(shape)
         a = self._a.get(name)
         if a is None or a.size < size or a.dtype != dtype:
             a = self._a[name] = np.empty(size, dtype)
@@ -569,7 +571,10 @@ class _Window:
                 used[s.src] = True
             rows = np.flatnonzero(used)
             self.loop = buf.get("win_loop", (w1, n, 6))
-            sub = self.refs[rows]  # (r, n, 3)
+            sub = np.empty((rows.size, n, 3))  # (r, n, 3): those rows' references
+            hist = rows < self.fb
+            sub[hist] = win[rows[hist]]
+            sub[~hist] = fallback
             if gam1.ndim == 2:
                 got = np.matmul(sub.reshape(-1, 1, 3), gam1).reshape(rows.size, n, 6)
             else:
