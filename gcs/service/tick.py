@@ -14,7 +14,8 @@ with no socket, task or clock of its own: the service calls it at the tick's ste
 4. the network's rows are read from the tracks at ``t − τ_ij`` (the mission's
    inter-vehicle delays, injected), every vehicle's own state is predicted to the step
    the setpoint takes effect (:meth:`ControlTick.predict`: the Eq. 5 model replayed over
-   the references sent, :func:`gcs.core.predict.replay`; neighbour reads past a
+   the references sent, :func:`gcs.core.predict.replay_many`: the prediction and the lag
+   starts of :meth:`ControlTick.lag_starts` stacked in one replay; neighbour reads past a
    vehicle's newest sample follow the same replay, :func:`gcs.core.predict.read_ahead`),
    and the pure controller
    (:class:`gcs.core.controller.FormationController`, projection and wall-clock
@@ -421,8 +422,7 @@ class ControlTick:
         replays stacked (:func:`gcs.core.predict.replay_many`), the same numbers as the
         two calls in turn. ``t`` None: no lag starts (None)."""
         self._sync_follow(t_cmd)
-        state, starts = self._replays(t_cmd, None if self.lockstep else t)
-        return state, starts
+        return self._replays(t_cmd, None if self.lockstep else t)
 
     def _replays(self, t_cmd: float | None, t: float | None) -> tuple:
         """The prediction to ``t_cmd`` under the estimated lags (None: none) and the lag
