@@ -41,6 +41,7 @@ import contextlib
 import json
 import math
 import os
+import random
 import resource
 import shutil
 import signal
@@ -59,12 +60,17 @@ GUESS_MS = 5.0
 
 
 def free_port_block(count: int) -> int:
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + count > 64000:
-            continue
+    """A block of ``count`` free UDP ports and one TCP port after them, below the
+    kernel's ephemeral range (``ip_local_port_range``): a block taken from that range
+    (a port 0 bind) is where the simulator's and the agents' own sockets get their
+    ephemeral ports, and an agent's bind then failed with EADDRINUSE at N = 100."""
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    rng = random.Random(os.getpid())
+    for _ in range(200):
+        base = rng.randrange(10000, max(10001, low - count - 1))
         socks = []
         try:
             for k in range(count):
@@ -118,7 +124,14 @@ async def _worker(spec: dict) -> dict:
         # the measured window starts when the parent says (SIGUSR1: every agent flies)
         mark = asyncio.Event()
         loop.add_signal_handler(signal.SIGUSR1, mark.set)
-        await mark.wait()
+        await asyncio.wait(
+            [asyncio.ensure_future(mark.wait()), asyncio.ensure_future(stop.wait())],
+            return_when=asyncio.FIRST_COMPLETED,
+        )
+        if not mark.is_set():  # stopped before the window: no figures
+            for a in agents:
+                a.request_stop()
+            return {}
         cpu0 = _cpu()
         wall0 = time.monotonic()
         ticks0 = {a.opt.vehicle: a.ticks for a in agents}
@@ -135,10 +148,18 @@ async def _worker(spec: dict) -> dict:
             "edges": [e for a in agents for e in a.status()["edges"]],
         }
         # written before the agents stop (their HOLD and exit are not measured)
+        if _PROFILE is not None:
+            _PROFILE.disable()
+            _PROFILE.dump_stats(f"{os.environ['BENCH_AGENTS_PROFILE']}.{os.getpid()}")
         await asyncio.to_thread(Path(spec["out"]).write_text, json.dumps(out))
         for a in agents:
             a.request_stop()
     return out
+
+
+_PROFILE = None
+"""A cProfile.Profile of the worker (``BENCH_AGENTS_PROFILE=PREFIX``: dumped to
+PREFIX.<pid> when the measured window ends)."""
 
 
 def _cpu() -> float:
@@ -152,7 +173,16 @@ def worker_main(path: str) -> int:
     logging.basicConfig(level=logging.ERROR)
     spec = json.loads(Path(path).read_text())
     spec["text"] = Path(spec["mission"]).read_text()
-    asyncio.run(_worker(spec))
+    prof = os.environ.get("BENCH_AGENTS_PROFILE")
+    if not prof:
+        asyncio.run(_worker(spec))
+        return 0
+    import cProfile
+
+    global _PROFILE
+    _PROFILE = cProfile.Profile(time.process_time)
+    _PROFILE.enable()
+    asyncio.run(_worker(spec), debug=bool(os.environ.get("BENCH_AGENTS_DEBUG")))
     return 0
 
 
@@ -203,6 +233,26 @@ async def publish_start(port: int, fleet: str, t0: float, tag: int) -> None:
         await c.publish(f"formation/{fleet}/agents/start", body, qos=1, retain=True)
 
 
+_TOLD: dict = {}
+
+
+def _progress(n: int, launched: float, st: dict[int, dict]) -> None:
+    """One line on stderr when the agents' modes change (how the start-up goes)."""
+    modes: dict[str, int] = {}
+    for v in st.values():
+        modes[v.get("mode", "?")] = modes.get(v.get("mode", "?"), 0) + 1
+    told = ", ".join(f"{k} {c}" for k, c in sorted(modes.items()))
+    if _TOLD.get(n) == (len(st), told):
+        time.sleep(0.5)  # retained statuses come at once: poll, do not spin
+        return
+    _TOLD[n] = (len(st), told)
+    print(
+        f"  N={n} +{time.monotonic() - launched:.0f} s: {len(st)} statuses ({told})",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def run_size(n: int, args, tmp: Path) -> dict:
     from gcs.agent.agent import SCALED_EPOCH
     from gcs.agent.payload import mission_tag
@@ -234,6 +284,7 @@ def run_size(n: int, args, tmp: Path) -> dict:
         procs.append(p)
         return p
 
+    launched = time.monotonic()
     try:
         start([MOSQUITTO, "-c", str(conf)])
         time.sleep(0.5)
@@ -261,6 +312,7 @@ def run_size(n: int, args, tmp: Path) -> dict:
         st: dict[int, dict] = {}
         while time.monotonic() < deadline:
             st = asyncio.run(statuses(port, fleet, n, 5.0))
+            _progress(n, launched, st)
             if len(st) == n and all(s.get("mode") == "engaging" for s in st.values()):
                 break
         else:
@@ -271,6 +323,7 @@ def run_size(n: int, args, tmp: Path) -> dict:
         deadline = time.monotonic() + args.startup
         while time.monotonic() < deadline:
             st = asyncio.run(statuses(port, fleet, n, 5.0))
+            _progress(n, launched, st)
             # took the start: flying the law, or holding for a starved neighbour
             if len(st) == n and all(s.get("mode") in ("flying", "holding") for s in st.values()):
                 break
@@ -466,6 +519,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.worker:
         return worker_main(args.worker)
+    # SIGTERM as SIGINT: the finally blocks stop the broker, simulator and workers
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.broker_capacity:
         with tempfile.TemporaryDirectory() as d:
             row = broker_capacity(*args.broker_capacity, Path(d))

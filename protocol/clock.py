@@ -218,14 +218,19 @@ class SimClock:
 
         The step from ``s`` to ``s + 1`` is due once the wall clock reaches
         ``wall_deadline(s + 1)``, so sim time never runs ahead of ``speed`` × wall time.
-        Free-running (``speed = inf``) always returns 1. If sim time has fallen more than
-        ``max_lag`` wall seconds behind (an overloaded machine), pacing re-anchors so it
+        Free-running (``speed = inf``) always returns 1. If the next step has been due for
+        more than ``max_lag`` wall seconds (an overloaded machine), pacing re-anchors so it
         does not try to catch up in a burst; each such event is counted in ``overruns``.
+        The lag is counted from the next step's deadline, not the current step's: in slow
+        motion a step lasts ``dt / speed`` of wall time (0.5 s at Δt = 0.05 s and speed 0.1),
+        and counted from the current step every due step was "behind" by that much, so
+        pacing re-anchored forever and sim time never moved (a 100-agent benchmark at speed
+        0.1 never got a vehicle's first packet).
         """
         if math.isinf(self.speed):
             return 1
         now = self.wall.now()
-        if now - self.wall_deadline(self._step) > max_lag:
+        if now - self.wall_deadline(self._step + 1) > max_lag:
             self.overruns += 1
             self._anchor_wall = now
             self._anchor_step = self._step

@@ -424,6 +424,16 @@ def test_sim_clock_pacing_follows_speed_and_reanchors_when_far_behind():
     assert c.steps_due(max_steps=1000, max_lag=0.5) == 0 and c.overruns == 1
     free = SimClock(0.01, speed=math.inf, wall=wall)
     assert free.steps_due() == 1
+    # slow motion: a step of 0.5 s of wall time (>= max_lag) still runs when it is due
+    slow = SimClock(0.05, speed=0.1, wall=wall)
+    slow.anchor()
+    for k in range(1, 4):
+        wall.t += 0.5 + 1e-6
+        assert slow.steps_due(max_lag=0.5) == 1 and slow.overruns == 0
+        slow.advance()
+        assert slow.step == k
+    wall.t += 0.5 + 0.6  # the next step due 0.6 s ago: re-anchored, no burst
+    assert slow.steps_due(max_lag=0.5) == 0 and slow.overruns == 1
     with pytest.raises(ValueError):
         SimClock(0.0)
 
