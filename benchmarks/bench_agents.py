@@ -19,16 +19,29 @@ size):
 * ``speed`` and ``tick_hz_wall``: control ticks per agent per wall second achieved
   (``rate × speed`` if nobody fell behind; ``overruns`` counts skipped ticks);
 * ``cpu_ms_per_tick``: CPU of the agent processes per agent tick (everything: MAVLink
-  decode, MQTT in and out, the law, the setpoint encode), and ``cores_per_agent_at_rate``:
-  that cost at the mission's full rate 1/Δt in real time, the figure that sizes hosts;
+  decode, MQTT in and out, the law, the setpoint encode), and ``cores_per_agent_at_rate``
+  (column ``cpu/sim_s``): CPU seconds per agent per simulated second, which is the cores
+  one agent needs at the mission's rate 1/Δt in real time and sizes hosts;
+* ``cpu_cores_used`` / ``sim_cores`` / ``broker_cores`` / ``total_cores``: cores (CPU s
+  per wall s over the window) of the agent processes, the ``vehicle_sim`` and Mosquitto
+  (their /proc counters), and their sum: what the whole fleet took of the machine;
 * ``broker_in_per_s`` / ``broker_out_per_s``: PUBLISH messages the broker received and sent
   per wall second (its ``$SYS/broker/publish/messages/{received,sent}``), and
   ``per_agent_in_hz`` / ``per_agent_out_hz`` the same per agent per tick rate (what a
   fleet of 10,000 scales by, docs/scaling.md);
 * ``latency_ms``: end-to-end state latency per edge, the agents' own measurement
   (arrival − the state's stamp, which includes the vehicle's telemetry age and the
-  broker), p50 / p99 over edges of each edge's mean, and the worst edge's max — in wall
-  ms (the measured sim seconds divided by ``speed``).
+  broker), p50 / p99 over edges of each edge's mean, and the worst edge's max, in
+  simulated ms (what the law sees; since the start, so the worst max includes start-up);
+* ``loop_stall_s_per_s``: wall seconds per second the agents' event loops woke a 10 ms
+  timer more than 50 ms late (summed over workers): every agent of a worker ticks on the
+  same step grid and the simulator steps every vehicle at once, so a worker's work comes
+  in bursts; a burst longer than Δt/speed skips ticks (``overruns``);
+* ``engaging_after_s`` / ``flying_after_s``: wall seconds from launch until every agent
+  had its vehicle (status ``engaging``) and until every agent had taken the start.
+
+``BENCH_AGENTS_PROFILE=PREFIX`` writes a cProfile (CPU time) of each worker's measured
+window to PREFIX.<pid>.
 
 Figures are only relative on a shared machine: the 1-minute load is printed with them.
 """
@@ -118,9 +131,22 @@ async def _worker(spec: dict) -> dict:
     loop.add_signal_handler(signal.SIGTERM, stop.set)
     cpu0 = None
     ticks0: dict[int, int] = {}
+    stalls: list[float] = []
+
+    async def watch_loop() -> None:
+        """The event loop's own lateness: a 10 ms wall sleep's overshoot, kept when it
+        exceeds 50 ms (a loop that cannot wake its tasks on time skips their ticks)."""
+        while True:
+            a = time.monotonic()
+            await asyncio.sleep(0.01)
+            late = time.monotonic() - a - 0.01
+            if late > 0.05:
+                stalls.append(late)
+
     async with asyncio.TaskGroup() as tg:
         for a in agents:
             tg.create_task(a.run(), name=f"agent{a.opt.vehicle}")
+        watcher = tg.create_task(watch_loop(), name="watch-loop")
         # the measured window starts when the parent says (SIGUSR1: every agent flies)
         mark = asyncio.Event()
         loop.add_signal_handler(signal.SIGUSR1, mark.set)
@@ -131,10 +157,12 @@ async def _worker(spec: dict) -> dict:
         if not mark.is_set():  # stopped before the window: no figures
             for a in agents:
                 a.request_stop()
+            watcher.cancel()
             return {}
         cpu0 = _cpu()
         wall0 = time.monotonic()
         ticks0 = {a.opt.vehicle: a.ticks for a in agents}
+        stalls.clear()
         over0 = sum(a.overruns for a in agents)
         await stop.wait()
         cpu1, wall1 = _cpu(), time.monotonic()
@@ -146,19 +174,23 @@ async def _worker(spec: dict) -> dict:
             "overruns": sum(a.overruns for a in agents) - over0,
             "modes": [a.mode for a in agents],
             "edges": [e for a in agents for e in a.status()["edges"]],
+            "loop_stalls": len(stalls),
+            "loop_stall_max_s": max(stalls, default=0.0),
+            "loop_stall_total_s": sum(stalls),
         }
         # written before the agents stop (their HOLD and exit are not measured)
-        if _PROFILE is not None:
-            _PROFILE.disable()
-            _PROFILE.dump_stats(f"{os.environ['BENCH_AGENTS_PROFILE']}.{os.getpid()}")
+        for prof in _PROFILE:
+            prof.disable()
+            prof.dump_stats(f"{os.environ['BENCH_AGENTS_PROFILE']}.{os.getpid()}")
         await asyncio.to_thread(Path(spec["out"]).write_text, json.dumps(out))
         for a in agents:
             a.request_stop()
+        watcher.cancel()
     return out
 
 
-_PROFILE = None
-"""A cProfile.Profile of the worker (``BENCH_AGENTS_PROFILE=PREFIX``: dumped to
+_PROFILE: list = []
+"""[a cProfile.Profile] of the worker (``BENCH_AGENTS_PROFILE=PREFIX``: dumped to
 PREFIX.<pid> when the measured window ends)."""
 
 
@@ -171,6 +203,8 @@ def worker_main(path: str) -> int:
     import logging
 
     logging.basicConfig(level=logging.ERROR)
+    if os.environ.get("BENCH_AGENTS_DEBUG"):  # asyncio's slow-callback warnings
+        logging.getLogger("asyncio").setLevel(logging.WARNING)
     spec = json.loads(Path(path).read_text())
     spec["text"] = Path(spec["mission"]).read_text()
     prof = os.environ.get("BENCH_AGENTS_PROFILE")
@@ -179,9 +213,8 @@ def worker_main(path: str) -> int:
         return 0
     import cProfile
 
-    global _PROFILE
-    _PROFILE = cProfile.Profile(time.process_time)
-    _PROFILE.enable()
+    _PROFILE.append(cProfile.Profile(time.process_time))
+    _PROFILE[0].enable()
     asyncio.run(_worker(spec), debug=bool(os.environ.get("BENCH_AGENTS_DEBUG")))
     return 0
 
@@ -286,9 +319,9 @@ def run_size(n: int, args, tmp: Path) -> dict:
 
     launched = time.monotonic()
     try:
-        start([MOSQUITTO, "-c", str(conf)])
+        broker = start([MOSQUITTO, "-c", str(conf)])
         time.sleep(0.5)
-        start(
+        sim = start(
             [sys.executable, "-m", "vehicle_sim", "--mission", str(mission), "--target",
              f"127.0.0.1:{base}", "--speed", str(speed), "--log-level", "WARNING"]
         )  # fmt: skip
@@ -314,6 +347,7 @@ def run_size(n: int, args, tmp: Path) -> dict:
             st = asyncio.run(statuses(port, fleet, n, 5.0))
             _progress(n, launched, st)
             if len(st) == n and all(s.get("mode") == "engaging" for s in st.values()):
+                engaging_s = time.monotonic() - launched
                 break
         else:
             tail = (tmp / f"logs{n}.txt").read_text(errors="replace")[-3000:]
@@ -328,10 +362,13 @@ def run_size(n: int, args, tmp: Path) -> dict:
             if len(st) == n and all(s.get("mode") in ("flying", "holding") for s in st.values()):
                 break
         flying = sum(s.get("mode") == "flying" for s in st.values())
+        started_s = time.monotonic() - launched
         for p, _ in workers:
             p.send_signal(signal.SIGUSR1)
         s0, t0 = asyncio.run(Sys.read(port)), time.monotonic()
+        others0 = _proc_cpu(broker.pid), _proc_cpu(sim.pid)
         time.sleep(args.seconds)
+        others1 = _proc_cpu(broker.pid), _proc_cpu(sim.pid)
         s1, t1 = asyncio.run(Sys.read(port)), time.monotonic()
         load = os.getloadavg()[0]
         for p, _ in workers:
@@ -363,7 +400,9 @@ def run_size(n: int, args, tmp: Path) -> dict:
     ticks = sum(r["ticks"] for r in results)
     wall = max(r["wall_s"] for r in results)
     edges = [e for r in results for e in r["edges"] if e["count"]]
-    means = sorted(e["mean_s"] / speed * 1000 for e in edges)
+    means = sorted(e["mean_s"] * 1000 for e in edges)
+    broker_cores = (others1[0] - others0[0]) / window
+    sim_cores = (others1[1] - others0[1]) / window
     tick_hz = ticks / n / wall
     q = lambda xs, p: xs[min(len(xs) - 1, int(p * len(xs)))] if xs else math.nan  # noqa: E731
     return {
@@ -377,6 +416,12 @@ def run_size(n: int, args, tmp: Path) -> dict:
         "cpu_ms_per_tick": round(1000 * cpu / ticks, 2) if ticks else math.nan,
         "cores_per_agent_at_rate": round(cpu / ticks * rate, 3) if ticks else math.nan,
         "cpu_cores_used": round(cpu / wall, 2),
+        "sim_cores": round(sim_cores, 3),
+        "broker_cores": round(broker_cores, 3),
+        "total_cores": round(cpu / wall + sim_cores + broker_cores, 2),
+        "loop_stall_s_per_s": round(sum(r["loop_stall_total_s"] for r in results) / wall, 3),
+        "engaging_after_s": round(engaging_s, 1),
+        "flying_after_s": round(started_s, 1),
         "broker_in_per_s": round(rx, 1),
         "broker_out_per_s": round(tx, 1),
         "per_agent_in_hz": round(rx / n / tick_hz, 2) if tick_hz else math.nan,
@@ -385,7 +430,7 @@ def run_size(n: int, args, tmp: Path) -> dict:
             "edges": len(edges),
             "p50_of_means": round(q(means, 0.5), 1),
             "p99_of_means": round(q(means, 0.99), 1),
-            "worst_max": round(max((e["max_s"] / speed * 1000 for e in edges), default=0), 1),
+            "worst_max": round(max((e["max_s"] * 1000 for e in edges), default=0), 1),
         },
         "load_1min": round(load, 2),
     }
@@ -398,17 +443,22 @@ COLUMNS = (
     ("tick_hz_wall", "tick/s"),
     ("overruns", "overrun"),
     ("cpu_ms_per_tick", "ms/tick"),
-    ("cores_per_agent_at_rate", "core@1/dt"),
+    ("cores_per_agent_at_rate", "cpu/sim_s"),
+    ("cpu_cores_used", "agents"),
+    ("sim_cores", "sim"),
+    ("broker_cores", "broker"),
+    ("total_cores", "cores"),
     ("broker_in_per_s", "in/s"),
     ("broker_out_per_s", "out/s"),
     ("per_agent_in_hz", "in/tick"),
     ("per_agent_out_hz", "out/tick"),
+    ("flying_after_s", "start s"),
     ("load_1min", "load"),
 )
 
 
 def table(rows: list[dict]) -> str:
-    head = [c[1] for c in COLUMNS] + ["lat p50/p99/max ms"]
+    head = [c[1] for c in COLUMNS] + ["lat p50/p99/max sim ms"]
     lines = ["  ".join(f"{h:>9}" for h in head)]
     for r in rows:
         lat = r["latency_ms"]
