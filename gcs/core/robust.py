@@ -523,7 +523,7 @@ def robust_horizontal_held(
     e, tau_v = disc.e, disc.tau_v
     tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
     if kernels.jit is not None:
-        starts_t = [np.asfortranarray(x) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+        return _held_search_jit(kernels.jit, tr, sv, w, fallback, w_des, tau_v, lim, dt)
 
     def feasible(w, idx):
         """(…, m) candidate points w for the vehicles idx (m,): feasible masks."""
@@ -532,9 +532,6 @@ def robust_horizontal_held(
         ii = np.tile(idx, k)
         wf = w.reshape(-1)
         vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
-        if kernels.jit is not None:
-            bad = _held_bad_jit(kernels.jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt)
-            return ~bad.reshape(shape)
         bad = np.zeros(len(ii), dtype=bool)
         for x in tr.excess(ii, vc):
             bad |= x > 0
@@ -570,41 +567,100 @@ def robust_horizontal_held(
     return w, w == w_des, fallback
 
 
-def _held_bad_jit(jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
+def _exact_bad(tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
     """Whether each candidate v_c (k,) of the vehicles ``ii`` breaks a limit in its first
-    step from some start (``tr``, hold 1) or held forever (:func:`held_breaks`), the
-    compiled scan (``jit.held_scan`` with ``step``) deciding every candidate it can for
-    sure and numpy the others, exactly as without it. ``starts_t``: the starts' real and
-    imaginary parts and speeds (S, n), vehicle-major in memory (a candidate's starts side
-    by side)."""
-    avc = np.abs(vc)
-    g = 1.0 - e[ii]
-    bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
-    cols = np.flatnonzero(~bad)
-    if not cols.size:
-        return bad
-    flags = np.empty(cols.size, dtype=np.uint8)
-    v = vc[cols]
-    jj = ii[cols]
-    re_t, im_t, s0_t = starts_t
-    jit.held_scan(
-        re_t, im_t, s0_t, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
-        np.ascontiguousarray(tau_v[jj]), float(lim.v_min), float(lim.v_max), float(lim.a_min),
-        float(lim.a_max), float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, True,
-        np.ascontiguousarray(e[jj]), float(dt), MIN_SPEED_FOR_HEADING,
-    )  # fmt: skip
-    bad[cols[flags == 1]] = True
-    und = cols[flags == 2]
-    if und.size:
-        worse = np.zeros(und.size, dtype=bool)
-        for x in tr.excess(ii[und], vc[und]):
-            worse |= x > 0
-        rest = np.flatnonzero(~worse)
-        if rest.size:
-            c, j = und[rest], ii[und[rest]]
-            worse[rest] = held_breaks(sv[:, j], vc[c], tau_v[j], e[j], lim, dt)
-        bad[und] = worse
+    step from some start (``tr``, hold 1) or held forever (:func:`held_breaks`): the
+    numpy evaluation of the plain search."""
+    bad = np.zeros(ii.size, dtype=bool)
+    for x in tr.excess(ii, vc):
+        bad |= x > 0
+    rest = np.flatnonzero(~bad)
+    if rest.size:
+        j = ii[rest]
+        bad[rest] = held_breaks(sv[:, j], vc[rest], tau_v[j], e[j], lim, dt)
     return bad
+
+
+class _HeldSearch:
+    """The compiled search (``jit.held_search``) for one fleet: the starts' real and
+    imaginary parts and speeds vehicle-major in memory (a candidate's starts side by
+    side), and per vehicle the start that broke its last candidate."""
+
+    def __init__(self, jit, tr, sv, tau_v, lim, dt: float) -> None:
+        self.jit, self.tr, self.sv, self.tau_v, self.lim, self.dt = jit, tr, sv, tau_v, lim, dt
+        self.e = tr.e
+        self.q = [np.asfortranarray(x) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+        self.hint = np.zeros(sv.shape[1], dtype=np.int64)
+
+    def run(self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None):
+        """For candidates v_c (K, m) of the vehicles ``cols`` (m,) (only the ``rows`` of
+        them; None: all): how many of each vehicle's points, in order, keep every limit
+        (the first step from every start and held forever, |v_c| inside the speed band)
+        before the first that does not, (m,) int (K: all of them). The compiled scan
+        decides what it can for sure; numpy decides the rest exactly, as the plain
+        search does."""
+        lim, e = self.lim, self.e
+        K, m = vc.shape
+        avc = np.abs(vc)
+        g = 1.0 - e[cols]
+        band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
+        re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
+        tau = np.ascontiguousarray(self.tau_v[cols], dtype=float)
+        e_c = np.ascontiguousarray(e[cols], dtype=float)
+        begin = np.zeros(m, dtype=np.int64)
+        stop = np.full(m, K, dtype=np.int64)
+        status = np.zeros(m, dtype=np.uint8)
+        rows = np.arange(m) if rows is None else rows
+        q_re, q_im, q_abs = self.q
+        while rows.size:
+            self.jit.held_search(
+                q_re, q_im, q_abs, cols, re, im, band_bad, tau, e_c, float(lim.v_min),
+                float(lim.v_max), float(lim.a_min), float(lim.a_max), float(lim.omega_min),
+                float(lim.omega_max), HELD_TOL, float(self.dt), MIN_SPEED_FOR_HEADING, rows,
+                begin, self.hint, stop, status,
+            )  # fmt: skip
+            pend = rows[status[rows] == 2]
+            if not pend.size:
+                break
+            at = stop[pend]
+            bad = _exact_bad(
+                self.tr, self.sv, cols[pend], vc[at, pend], self.tau_v, e, lim, self.dt
+            )
+            rows = pend[~bad]  # feasible after all: the search goes on after it
+            begin[rows] = at[~bad] + 1
+        return stop
+
+
+def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
+    """:func:`robust_horizontal_held`'s search with the compiled kernels: the same points
+    (computed by numpy, as the plain search does), each vehicle's evaluated in order until
+    the first that is not feasible (only the run of feasible points before it counts),
+    and only for the vehicles whose keep-course point is feasible (the others keep ``w``
+    whatever the search finds). The results are the plain search's to the bit."""
+    vk, e = sv[0], tr.e
+    hs = _HeldSearch(jit, tr, sv, tau_v, lim, dt)
+    every = np.arange(len(vk))
+    good = hs.run(((w - e * vk) / (1.0 - e))[None], every) > 0
+    idx = np.flatnonzero(~good)
+    if len(idx):
+        ek, vv = e[idx], vk[idx]
+        ok = hs.run(((vv - ek * vv) / (1.0 - ek))[None], idx) > 0
+        fallback[idx] = ~ok
+        idx = idx[ok]
+    if len(idx):
+        ek, vv = e[idx], vk[idx]
+        seg = w[idx] - vv
+        lo = np.zeros(len(idx))
+        width = np.ones(len(idx))
+        frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        for _ in range(HELD_ROUNDS):
+            pts = lo + frac * width  # (K, m)
+            run = hs.run(((vv + pts * seg) - ek * vv) / (1.0 - ek), idx)
+            lo = lo + run * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
+        w[idx] = vv + lo * seg
+    fallback[good] = False  # the step-by-step fallback point is then robust after all
+    return w, w == w_des, fallback
 
 
 def project_robust(

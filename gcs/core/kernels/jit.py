@@ -577,3 +577,6 @@ def held_scan(
             if ra == 2 or rb == 2 or rc == 2 or rd == 2:
                 undecided = True
         flags[t] = 1 if broke else (2 if undecided else 0)
+
+
+from gcs.core.kernels.held import held_candidate, held_search  # noqa: E402, F401

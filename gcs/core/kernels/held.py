@@ -1,0 +1,329 @@
+"""The hold-safe search's compiled kernels (issue 12): the per-candidate test of
+:func:`gcs.core.holdsafe.held_breaks` with the first step (``held_candidate``, also the
+body of :func:`gcs.core.kernels.jit.held_scan`) and the segment search of
+:func:`gcs.core.robust.robust_horizontal_held` run per vehicle (``held_search``).
+
+As ``held_scan``, not a reproduction of numpy's bits: a candidate is decided here only
+for sure (margins far above rounding, :data:`gcs.core.holdsafe.HELD_TOL`), and numpy
+decides the others exactly, so the search computes what the plain one does.
+
+What the search saves: within a round only the longest run of feasible points from the
+segment's known-good end counts (``run = cumprod(g).sum()``), so a vehicle's points are
+evaluated in order and the round stops at the first that is not feasible for sure; a
+candidate stops at the first start that breaks a limit, and the start that broke the
+vehicle's previous candidate is tried first (the next point along the segment usually
+breaks from the same start).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "nogil": True}
+
+
+@numba.njit(**_JIT)
+def _side(value, limit, margin):
+    """1 if value − limit > margin (breaks for sure), 0 if < −margin (keeps it for sure),
+    2 otherwise (NaN included): decide exactly."""
+    x = value - limit
+    if x > margin:
+        return 1
+    if x < -margin:
+        return 0
+    return 2
+
+
+@numba.njit(**_JIT)
+def held_candidate(
+    q_re, q_im, q_abs, col, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, step,
+    et, dt, min_speed, first, count, skip,
+):  # fmt: skip
+    """One candidate of :func:`gcs.core.kernels.jit.held_scan` (its doc says what is
+    tested and with which margins): the reference (vr, vi) held forever from the starts
+    ``q[:, col]`` (``q_abs`` their speeds), with ``step`` also its first step (``et`` the
+    vehicle's exp(−Δt/τ_v)). Returns (flag, start): flag 1 breaks for sure (``start``
+    the start that breaks), 0 keeps every limit for sure, 2 undecided. The ``count``
+    starts from ``first`` on (wrapping) are tried, but for those with ``skip[j]`` (known
+    to pass, :func:`_clear`); the flag does not depend on the order (each start's test
+    is its own, and any start breaking for sure makes it 1)."""
+    S = q_re.shape[0]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    avc = math.sqrt(vr * vr + vi * vi)
+    undecided = False
+    for jj in range(count):
+        j = first + jj
+        if j >= S:
+            j -= S
+        if skip[j]:
+            continue
+        qr = q_re[j, col]
+        qi = q_im[j, col]
+        dr = vr - qr
+        di = vi - qi
+        aq = q_abs[j, col]
+        D = math.sqrt(dr * dr + di * di)
+        ms = tol * (aq + D + avc + 1.0)
+        if D == 0 and (dr != 0 or di != 0):  # |d| underflowed here: numpy decides
+            undecided = True
+            continue
+        # speed above max(v_max, |q|): max(|q|, |v_c|) − max(v_max, |q|) > 0 exactly
+        # when |v_c| > max(v_max, |q|) (else it is ≤ 0 in any rounding)
+        r = _side(avc, max(v_max, aq), ms)
+        # below min(v_min, |q|); a path leaving 0 for sure has its minimum at q, where
+        # numpy's |q + 0·d| is |q| itself: no excess
+        qd = qr * dr + qi * di
+        inv = 1.0 / D if D > 0 else 0.0
+        sm = -qd * inv * inv if D > 0 else -1.0
+        if D == 0 or sm < -tol * (1.0 + aq * inv):
+            r_min = 0
+        else:
+            sm = min(max(sm, 0.0), 1.0)
+            pr = qr + sm * dr
+            pi = qi + sm * di
+            r_min = _side(min(v_min, aq), math.sqrt(pr * pr + pi * pi), ms)
+        if r == 1 or r_min == 1:
+            return 1, j
+        if r == 2 or r_min == 2:
+            undecided = True
+        if step:
+            g = 1.0 - et
+            er = et * qr + g * vr
+            ei = et * qi + g * vi
+            s1 = math.sqrt(er * er + ei * ei)
+            lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+            hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+            mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+            r = _side(s1, hi, mv)
+            r_min = _side(lo, s1, mv)
+            if r == 1 or r_min == 1:
+                return 1, j
+            if r == 2 or r_min == 2:
+                undecided = True
+            m_s = tol * (aq + 1.0)
+            m_e = tol * (s1 + 1.0)
+            if _side(aq, min_speed, m_s) == 2 or _side(s1, min_speed, m_e) == 2:
+                undecided = True
+            elif aq > min_speed and s1 > min_speed:
+                zx = er * qr + ei * qi
+                zy = ei * qr - er * qi
+                mz = tol * aq * s1
+                # a turn in the right half-plane strictly between the bounds (cross
+                # products: sin(angle − b)·|z|) needs no angle
+                clear = (
+                    cross_ok
+                    and zx > mz
+                    and zy * c_hi - zx * s_hi < -mz
+                    and zx * s_lo - zy * c_lo < -mz
+                )
+                if not clear:
+                    ang = math.atan2(zy, zx)
+                    if abs(ang) > math.pi - tol:
+                        undecided = True
+                    else:
+                        r = _side(ang, b_hi, tol)
+                        r_min = _side(b_lo, ang, tol)
+                        if r == 1 or r_min == 1:
+                            return 1, j
+                        if r == 2 or r_min == 2:
+                            undecided = True
+        if D > 0:
+            c = qd * inv  # along d/|d|; τ·a(0) = |d|·c/|q|
+            K = c + D
+            ma = tol * (aq + D + 1.0) / tv
+            a0 = qd / aq if aq > 0 else 0.0
+            # τ·a ≤ max(0, min(K, |d|)) along the path: the root only where that can
+            # reach a_max
+            ax = 0.0
+            if _side(max(0.0, min(K, D)) / tv, a_max, ma) != 0:
+                h = (dr * qi - di * qr) * inv
+                p3 = 2.0 * h * h
+                half = 0.5 * K * h * h
+                disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
+                a = np.cbrt(half + disc if half >= 0 else half - disc)
+                x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
+                fp = 3.0 * x * x + p3
+                if fp > 0:
+                    x = x - (x * x * x + p3 * x - 2.0 * half) / fp
+                x = min(max(x, c), K)
+                rx = math.sqrt(x * x + h * h)
+                ax = (K - x) * x / rx if rx > 0 else 0.0
+            acc_max = max(a0, ax, 0.0) / tv
+            acc_min = min(a0, 0.0) / tv
+            ra = _side(acc_max, a_max, ma)
+            rb = _side(a_min, acc_min, ma)
+            # heading rate at s* = clip(1 − |v_c|/|d|, 0, 1)
+            cross = qr * vi - qi * vr
+            ss = min(max(1.0 - avc * inv, 0.0), 1.0)
+            pr = qr + ss * dr
+            pi = qi + ss * di
+            r2 = pr * pr + pi * pi
+            if r2 > 0:
+                ws = cross * (1.0 - ss) / (tv * r2)
+                mw = tol * (abs(ws) + aq * avc / (tv * r2))
+                rc = _side(max(ws, 0.0), w_max, mw)
+                rd = _side(w_min, min(ws, 0.0), mw)
+            else:
+                rc = 2
+                rd = 2
+        else:  # no motion, no acceleration, no turn: only odd limits break (numpy says)
+            ra = 2 if a_max <= 0.0 or a_min >= 0.0 or w_max <= 0.0 or w_min >= 0.0 else 0
+            rb = rc = rd = ra
+        if ra == 1 or rb == 1 or rc == 1 or rd == 1:
+            return 1, j
+        if ra == 2 or rb == 2 or rc == 2 or rd == 2:
+            undecided = True
+    return (2 if undecided else 0), first
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _clear(
+    q_re, q_im, q_abs, col, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, et,
+    dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo, out,
+):  # fmt: skip
+    """Which starts certainly pass :func:`held_candidate`'s tests (with ``step``): out[j]
+    1 where every test of start j keeps its limit by more than its margin along the
+    paths that need neither an angle nor the cubic root (the heading test by cross
+    products, the acceleration by its bound ``min(K, |d|)``), else 0 (that start is then
+    tested in full). The same operations as :func:`held_candidate` on those paths, and
+    no branches, so the loop over the starts vectorises; returns how many are clear."""
+    S = q_re.shape[0]
+    avc = math.sqrt(vr * vr + vi * vi)
+    g = 1.0 - et
+    gr = g * vr
+    gi = g * vi
+    n = 0
+    for j in range(S):
+        qr = q_re[j, col]
+        qi = q_im[j, col]
+        aq = q_abs[j, col]
+        dr = vr - qr
+        di = vi - qi
+        D = math.sqrt(dr * dr + di * di)
+        ms = tol * (aq + D + avc + 1.0)
+        ok = D > 0.0
+        Ds = D if ok else 1.0
+        inv = 1.0 / Ds
+        ok &= avc - max(v_max, aq) < -ms
+        qd = qr * dr + qi * di
+        sm = -qd * inv * inv
+        smc = min(max(sm, 0.0), 1.0)
+        pr = qr + smc * dr
+        pi = qi + smc * di
+        ok &= (sm < -tol * (1.0 + aq * inv)) | (min(v_min, aq) - math.sqrt(pr * pr + pi * pi) < -ms)
+        # the first step
+        er = et * qr + gr
+        ei = et * qi + gi
+        s1 = math.sqrt(er * er + ei * ei)
+        lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+        hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+        mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+        ok &= (s1 - hi < -mv) & (lo - s1 < -mv)
+        m_s = tol * (aq + 1.0)
+        m_e = tol * (s1 + 1.0)
+        xs = aq - min_speed
+        xe = s1 - min_speed
+        ok &= ((xs > m_s) | (xs < -m_s)) & ((xe > m_e) | (xe < -m_e))
+        zx = er * qr + ei * qi
+        zy = ei * qr - er * qi
+        mz = tol * aq * s1
+        clear = cross_ok & (zx > mz) & (zy * c_hi - zx * s_hi < -mz) & (zx * s_lo - zy * c_lo < -mz)
+        ok &= clear | ~((aq > min_speed) & (s1 > min_speed))
+        # held: acceleration (the root only where the bound can reach a_max: not here)
+        c = qd * inv
+        K = c + D
+        ma = tol * (aq + D + 1.0) / tv
+        a0 = qd / aq if aq > 0 else 0.0
+        ok &= max(0.0, min(K, D)) / tv - a_max < -ma
+        ok &= (max(a0, 0.0, 0.0) / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
+        # heading rate at s*
+        cross = qr * vi - qi * vr
+        ss = min(max(1.0 - avc * inv, 0.0), 1.0)
+        pr = qr + ss * dr
+        pi = qi + ss * di
+        r2 = pr * pr + pi * pi
+        r2s = r2 if r2 > 0 else 1.0
+        ws = cross * (1.0 - ss) / (tv * r2s)
+        mw = tol * (abs(ws) + aq * avc / (tv * r2s))
+        ok &= (r2 > 0) & (max(ws, 0.0) - w_max < -mw) & (w_min - min(ws, 0.0) < -mw)
+        out[j] = np.uint8(ok)
+        n += np.int64(ok)
+    return n
+
+
+@numba.njit(**_JIT)
+def held_search(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
+    w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status,
+):  # fmt: skip
+    """One round of the hold-safe search for the vehicles ``rows`` (r,) (indices into the
+    round's m searching vehicles): each one's candidates ``vc`` (K, m) (``band_bad`` those
+    whose |v_c| is outside [v_min, v_max], numpy's test) evaluated in order from
+    ``begin[t]`` with :func:`held_candidate` (the first step and held forever, ``cols``
+    (m,) the vehicles' columns of the starts ``q`` (S, n), ``tau``, ``e`` (m,)) until
+    one is not feasible for sure: ``stop[t]`` its index (K: every point feasible),
+    ``status[t]`` 0 every point from ``begin`` on feasible, 1 point ``stop`` breaks a
+    limit, 2 it is undecided (numpy decides it, and the search resumes after it if it is
+    feasible). ``hint`` (n,): per vehicle the start tried first, the one that broke its
+    last candidate (updated)."""
+    K = vc_re.shape[0]
+    S = q_re.shape[0]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    none = np.zeros(S, dtype=np.uint8)
+    clear = np.empty(S, dtype=np.uint8)
+    for r in range(rows.shape[0]):
+        t = rows[r]
+        col = cols[t]
+        st = np.uint8(0)
+        k = begin[t]
+        while k < K:
+            if band_bad[k, t]:
+                st = np.uint8(1)
+                break
+            vr = vc_re[k, t]
+            vi = vc_im[k, t]
+            first = hint[col]
+            # the start that broke the last candidate first, then every start the
+            # branch-free pass cannot clear
+            flag, j = held_candidate(
+                q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max, w_min,
+                w_max, tol, True, e[t], dt, min_speed, first, 1, none,
+            )  # fmt: skip
+            if flag != 1:
+                n = _clear(
+                    q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
+                    w_min, w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo,
+                    clear,
+                )  # fmt: skip
+                if n < S:
+                    clear[first] = 1
+                    f2, j = held_candidate(
+                        q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
+                        w_min, w_max, tol, True, e[t], dt, min_speed, first, S, clear,
+                    )  # fmt: skip
+                    flag = f2 if f2 == 1 or flag == 0 else flag
+            if flag == 1:
+                hint[col] = j
+                st = np.uint8(1)
+                break
+            if flag == 2:
+                st = np.uint8(2)
+                break
+            k += 1
+        stop[t] = k
+        status[t] = st
