@@ -583,13 +583,13 @@ def _exact_bad(tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
 
 class _HeldSearch:
     """The compiled search (``jit.held_search``) for one fleet: the starts' real and
-    imaginary parts and speeds vehicle-major in memory (a candidate's starts side by
-    side), and per vehicle the start that broke its last candidate."""
+    imaginary parts and speeds (n, S) (a vehicle's starts side by side), and per vehicle
+    the start that broke its last candidate."""
 
     def __init__(self, jit, tr, sv, tau_v, lim, dt: float) -> None:
         self.jit, self.tr, self.sv, self.tau_v, self.lim, self.dt = jit, tr, sv, tau_v, lim, dt
         self.e = tr.e
-        self.q = [np.asfortranarray(x) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+        self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
 
     def run(self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None):

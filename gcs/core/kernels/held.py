@@ -38,19 +38,52 @@ def _side(value, limit, margin):
 
 
 @numba.njit(**_JIT)
+def _acc_sides(qr, qi, aq, dr, di, D, inv, qd, tv, a_min, a_max, tol):
+    """:func:`held_candidate`'s test of the held path's tangential acceleration from one
+    start (|d| = D > 0, inv = 1/D, qd = Re(conj(q)·d)): the sides (as :func:`_side`) of
+    its maximum against a_max and of its minimum against a_min."""
+    c = qd * inv  # along d/|d|; τ·a(0) = |d|·c/|q|
+    K = c + D
+    ma = tol * (aq + D + 1.0) / tv
+    a0 = qd / aq if aq > 0 else 0.0
+    # τ·a ≤ max(0, min(K, |d|)) along the path: the root only where that can
+    # reach a_max
+    ax = 0.0
+    if _side(max(0.0, min(K, D)) / tv, a_max, ma) != 0:
+        h = (dr * qi - di * qr) * inv
+        p3 = 2.0 * h * h
+        half = 0.5 * K * h * h
+        disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
+        a = np.cbrt(half + disc if half >= 0 else half - disc)
+        x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
+        fp = 3.0 * x * x + p3
+        if fp > 0:
+            x = x - (x * x * x + p3 * x - 2.0 * half) / fp
+        x = min(max(x, c), K)
+        rx = math.sqrt(x * x + h * h)
+        ax = (K - x) * x / rx if rx > 0 else 0.0
+    acc_max = max(a0, ax, 0.0) / tv
+    acc_min = min(a0, 0.0) / tv
+    ra = _side(acc_max, a_max, ma)
+    rb = _side(a_min, acc_min, ma)
+    return ra, rb
+
+
+@numba.njit(**_JIT)
 def held_candidate(
     q_re, q_im, q_abs, col, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, step,
     et, dt, min_speed, first, count, skip,
 ):  # fmt: skip
     """One candidate of :func:`gcs.core.kernels.jit.held_scan` (its doc says what is
     tested and with which margins): the reference (vr, vi) held forever from the starts
-    ``q[:, col]`` (``q_abs`` their speeds), with ``step`` also its first step (``et`` the
-    vehicle's exp(−Δt/τ_v)). Returns (flag, start): flag 1 breaks for sure (``start``
-    the start that breaks), 0 keeps every limit for sure, 2 undecided. The ``count``
-    starts from ``first`` on (wrapping) are tried, but for those with ``skip[j]`` (known
-    to pass, :func:`_clear`); the flag does not depend on the order (each start's test
-    is its own, and any start breaking for sure makes it 1)."""
-    S = q_re.shape[0]
+    ``q[col]`` (``q_*`` (n, S), ``q_abs`` their speeds), with ``step`` also its first
+    step (``et`` the vehicle's exp(−Δt/τ_v)). Returns (flag, start): flag 1 breaks for
+    sure (``start`` the start that breaks), 0 keeps every limit for sure, 2 undecided.
+    The ``count`` starts from ``first`` on (wrapping) are tried, but for those with
+    ``skip[j]`` 1 (known to pass, :func:`_clear`), and for those with 2 only the
+    acceleration. The flag does not depend on the order (each start's test is its own,
+    and any start breaking for sure makes it 1)."""
+    S = q_re.shape[1]
     b_hi = w_max * dt
     b_lo = w_min * dt
     cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
@@ -64,14 +97,22 @@ def held_candidate(
         j = first + jj
         if j >= S:
             j -= S
-        if skip[j]:
+        if skip[j] == 1:
             continue
-        qr = q_re[j, col]
-        qi = q_im[j, col]
+        qr = q_re[col, j]
+        qi = q_im[col, j]
         dr = vr - qr
         di = vi - qi
-        aq = q_abs[j, col]
+        aq = q_abs[col, j]
         D = math.sqrt(dr * dr + di * di)
+        if skip[j] == 2:  # only the acceleration is not known to keep its limits
+            qd = qr * dr + qi * di
+            ra, rb = _acc_sides(qr, qi, aq, dr, di, D, 1.0 / D, qd, tv, a_min, a_max, tol)
+            if ra == 1 or rb == 1:
+                return 1, j
+            if ra == 2 or rb == 2:
+                undecided = True
+            continue
         ms = tol * (aq + D + avc + 1.0)
         if D == 0 and (dr != 0 or di != 0):  # |d| underflowed here: numpy decides
             undecided = True
@@ -137,30 +178,7 @@ def held_candidate(
                         if r == 2 or r_min == 2:
                             undecided = True
         if D > 0:
-            c = qd * inv  # along d/|d|; τ·a(0) = |d|·c/|q|
-            K = c + D
-            ma = tol * (aq + D + 1.0) / tv
-            a0 = qd / aq if aq > 0 else 0.0
-            # τ·a ≤ max(0, min(K, |d|)) along the path: the root only where that can
-            # reach a_max
-            ax = 0.0
-            if _side(max(0.0, min(K, D)) / tv, a_max, ma) != 0:
-                h = (dr * qi - di * qr) * inv
-                p3 = 2.0 * h * h
-                half = 0.5 * K * h * h
-                disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
-                a = np.cbrt(half + disc if half >= 0 else half - disc)
-                x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
-                fp = 3.0 * x * x + p3
-                if fp > 0:
-                    x = x - (x * x * x + p3 * x - 2.0 * half) / fp
-                x = min(max(x, c), K)
-                rx = math.sqrt(x * x + h * h)
-                ax = (K - x) * x / rx if rx > 0 else 0.0
-            acc_max = max(a0, ax, 0.0) / tv
-            acc_min = min(a0, 0.0) / tv
-            ra = _side(acc_max, a_max, ma)
-            rb = _side(a_min, acc_min, ma)
+            ra, rb = _acc_sides(qr, qi, aq, dr, di, D, inv, qd, tv, a_min, a_max, tol)
             # heading rate at s* = clip(1 − |v_c|/|d|, 0, 1)
             cross = qr * vi - qi * vr
             ss = min(max(1.0 - avc * inv, 0.0), 1.0)
@@ -187,15 +205,17 @@ def held_candidate(
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _clear(
-    q_re, q_im, q_abs, col, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, et,
-    dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo, out,
+    q_re, q_im, q_abs, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, et, dt,
+    min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo, out,
 ):  # fmt: skip
-    """Which starts certainly pass :func:`held_candidate`'s tests (with ``step``): out[j]
-    1 where every test of start j keeps its limit by more than its margin along the
-    paths that need neither an angle nor the cubic root (the heading test by cross
-    products, the acceleration by its bound ``min(K, |d|)``), else 0 (that start is then
-    tested in full). The same operations as :func:`held_candidate` on those paths, and
-    no branches, so the loop over the starts vectorises; returns how many are clear."""
+    """Which of one vehicle's starts (``q_*`` (S,) contiguous) certainly pass
+    :func:`held_candidate`'s tests (with ``step``) for the reference (vr, vi): out[j] 1
+    where every test keeps its limit by more than its margin along the paths that need
+    neither an angle (the heading test by cross products) nor the cubic root (the
+    acceleration by its bound max(0, min(K, |d|))), 2 where only that bound fails (the
+    acceleration is then tested alone, :func:`_acc_sides`), else 0 (tested in full).
+    Each value is computed by :func:`held_candidate`'s operations, so a start it clears
+    gives 0 there too; without branches, so the loop vectorises. Returns how many are 1."""
     S = q_re.shape[0]
     avc = math.sqrt(vr * vr + vi * vi)
     g = 1.0 - et
@@ -203,23 +223,23 @@ def _clear(
     gi = g * vi
     n = 0
     for j in range(S):
-        qr = q_re[j, col]
-        qi = q_im[j, col]
-        aq = q_abs[j, col]
+        qr = q_re[j]
+        qi = q_im[j]
+        aq = q_abs[j]
         dr = vr - qr
         di = vi - qi
         D = math.sqrt(dr * dr + di * di)
         ms = tol * (aq + D + avc + 1.0)
         ok = D > 0.0
-        Ds = D if ok else 1.0
-        inv = 1.0 / Ds
+        inv = 1.0 / (D if ok else 1.0)
         ok &= avc - max(v_max, aq) < -ms
         qd = qr * dr + qi * di
         sm = -qd * inv * inv
         smc = min(max(sm, 0.0), 1.0)
         pr = qr + smc * dr
         pi = qi + smc * di
-        ok &= (sm < -tol * (1.0 + aq * inv)) | (min(v_min, aq) - math.sqrt(pr * pr + pi * pi) < -ms)
+        far = min(v_min, aq) - math.sqrt(pr * pr + pi * pi) < -ms
+        ok &= (sm < -tol * (1.0 + aq * inv)) | far
         # the first step
         er = et * qr + gr
         ei = et * qi + gi
@@ -236,15 +256,16 @@ def _clear(
         zx = er * qr + ei * qi
         zy = ei * qr - er * qi
         mz = tol * aq * s1
-        clear = cross_ok & (zx > mz) & (zy * c_hi - zx * s_hi < -mz) & (zx * s_lo - zy * c_lo < -mz)
-        ok &= clear | ~((aq > min_speed) & (s1 > min_speed))
-        # held: acceleration (the root only where the bound can reach a_max: not here)
+        clear = (zx > mz) & (zy * c_hi - zx * s_hi < -mz) & (zx * s_lo - zy * c_lo < -mz)
+        ok &= (cross_ok & clear) | ~((aq > min_speed) & (s1 > min_speed))
+        # held: the acceleration (the root only where the bound can reach a_max)
         c = qd * inv
         K = c + D
         ma = tol * (aq + D + 1.0) / tv
-        a0 = qd / aq if aq > 0 else 0.0
-        ok &= max(0.0, min(K, D)) / tv - a_max < -ma
-        ok &= (max(a0, 0.0, 0.0) / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
+        a0 = qd / (aq if aq > 0 else 1.0)
+        a0 = a0 if aq > 0 else 0.0
+        gate = max(0.0, min(K, D)) / tv - a_max < -ma
+        acc = (max(a0, 0.0) / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
         # heading rate at s*
         cross = qr * vi - qi * vr
         ss = min(max(1.0 - avc * inv, 0.0), 1.0)
@@ -255,8 +276,9 @@ def _clear(
         ws = cross * (1.0 - ss) / (tv * r2s)
         mw = tol * (abs(ws) + aq * avc / (tv * r2s))
         ok &= (r2 > 0) & (max(ws, 0.0) - w_max < -mw) & (w_min - min(ws, 0.0) < -mw)
-        out[j] = np.uint8(ok)
-        n += np.int64(ok)
+        full = ok & gate & acc
+        out[j] = np.uint8(full) + np.uint8(2) * np.uint8(ok & ~gate)
+        n += np.int64(full)
     return n
 
 
@@ -276,7 +298,7 @@ def held_search(
     feasible). ``hint`` (n,): per vehicle the start tried first, the one that broke its
     last candidate (updated)."""
     K = vc_re.shape[0]
-    S = q_re.shape[0]
+    S = q_re.shape[1]
     b_hi = w_max * dt
     b_lo = w_min * dt
     cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
@@ -306,9 +328,9 @@ def held_search(
             )  # fmt: skip
             if flag != 1:
                 n = _clear(
-                    q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
-                    w_min, w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo,
-                    clear,
+                    q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], v_min, v_max, a_min,
+                    a_max, w_min, w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo,
+                    s_lo, clear,
                 )  # fmt: skip
                 if n < S:
                     clear[first] = 1

@@ -1,0 +1,158 @@
+"""The compiled hold-safe search (gcs.core.kernels.held, issue 12) decides each candidate
+as the compiled scan it replaced (jit.held_scan with the first step, the |v_c| band
+tested by numpy) does, whatever the start it tries first and whichever starts its
+branch-free pass clears; and its sure answers agree with the plain numpy test (the first
+step from every start and the held extremes). The whole search against the plain one:
+tests/test_hold_safe_equivalence.py (both backends)."""
+
+import numpy as np
+import pytest
+from test_hold_safe_equivalence import DT, near_limit_case, plain_breaks
+from test_robust_equivalence import PAPER, fleet_case, random_limits
+
+from gcs.core import holdsafe, robust
+from gcs.core.robust import _Transitions
+
+pytest.importorskip("numba")
+from gcs.core.kernels import (
+    held,
+    jit,
+)
+
+K = 5
+
+
+def _case(seed):
+    """(sv (S, n) complex, vc (K, n) candidates, tau, e, lim): service-like fleets (paper
+    or random limits, some hostile) with candidates along each vehicle's segment from
+    keeping course to its desired point, or extremes a few ulps from the limits."""
+    rng = np.random.default_rng(700 + seed)
+    if seed % 4 == 3:
+        n, S = 120, 9
+        q, vc1, tau, lim = near_limit_case(rng, n, S)
+        e = np.exp(-DT / tau)
+        vc = vc1[None] * (1.0 + rng.integers(-2, 3, (K, n)) * 2.0**-52)
+        return q, vc, tau, e, lim
+    lim = PAPER if seed % 2 == 0 else random_limits(rng)
+    n = 120
+    starts, w_des, disc, _ = fleet_case(rng, n, lim, 20, 5, hostile=seed % 3 == 1)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    frac = np.sort(rng.uniform(0, 1, (K, n)), axis=0)
+    w = vk + frac * (w_des - vk)
+    vc = (w - disc.e * vk) / (1.0 - disc.e)
+    return sv, vc, disc.tau_v, disc.e, lim
+
+
+def _band_bad(vc, e, lim):
+    avc = np.abs(vc)
+    g = 1.0 - e
+    return (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
+
+
+def _search(sv, vc, tau, e, lim, hint):
+    n = sv.shape[1]
+    q = [np.ascontiguousarray(x.T) for x in (sv.real, sv.imag, np.abs(sv))]
+    stop = np.empty(n, dtype=np.int64)
+    status = np.empty(n, dtype=np.uint8)
+    jit.held_search(q[0], q[1], q[2], np.arange(n), np.ascontiguousarray(vc.real),
+                    np.ascontiguousarray(vc.imag), _band_bad(vc, e, lim), tau.astype(float),
+                    e.astype(float), lim.v_min, lim.v_max, lim.a_min, lim.a_max,
+                    lim.omega_min, lim.omega_max, holdsafe.HELD_TOL, DT,
+                    robust.MIN_SPEED_FOR_HEADING, np.arange(n), np.zeros(n, dtype=np.int64),
+                    hint, stop, status)  # fmt: skip
+    return stop, status
+
+
+def _scan_flags(sv, vc, tau, e, lim):
+    """The replaced path: the band by numpy, then held_scan with ``step`` (K, n)."""
+    n = sv.shape[1]
+    out = np.empty(vc.shape, dtype=np.uint8)
+    for k in range(vc.shape[0]):
+        flags = np.empty(n, dtype=np.uint8)
+        jit.held_scan(np.ascontiguousarray(sv.real), np.ascontiguousarray(sv.imag),
+                      np.abs(sv), np.arange(n), vc[k].real.copy(), vc[k].imag.copy(),
+                      tau.astype(float), lim.v_min, lim.v_max, lim.a_min, lim.a_max,
+                      lim.omega_min, lim.omega_max, holdsafe.HELD_TOL, flags, True,
+                      e.astype(float), DT, robust.MIN_SPEED_FOR_HEADING)  # fmt: skip
+        out[k] = np.where(_band_bad(vc[k], e, lim), 1, flags)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(16))
+def test_the_search_decides_each_candidate_as_the_scan_it_replaced(seed):
+    """Each vehicle's run of feasible points and the answer on the point after it are
+    those of held_scan on every point, from any start tried first."""
+    sv, vc, tau, e, lim = _case(seed)
+    n = sv.shape[1]
+    flags = _scan_flags(sv, vc, tau, e, lim)
+    not_good = flags != 0
+    want_stop = np.where(not_good.any(axis=0), not_good.argmax(axis=0), K)
+    want_status = np.where(want_stop < K, flags[np.minimum(want_stop, K - 1), np.arange(n)], 0)
+    rng = np.random.default_rng(seed)
+    for hint in (np.zeros(n, dtype=np.int64), rng.integers(0, sv.shape[0], n)):
+        stop, status = _search(sv, vc, tau, e, lim, hint.astype(np.int64))
+        assert np.array_equal(stop, want_stop), np.flatnonzero(stop != want_stop)
+        assert np.array_equal(status, want_status)
+    assert (want_status == 1).sum() > 0 and (want_stop > 0).sum() > 0  # both answers occur
+
+
+@pytest.mark.parametrize("seed", range(16))
+def test_the_search_is_never_wrong_when_it_decides(seed):
+    """Points before a vehicle's stop keep every limit by the plain test (the first
+    step from every start, as _Transitions evaluates it with hold 1, and the held
+    extremes); a stop with status 1 breaks one."""
+    sv, vc, tau, e, lim = _case(seed)
+    n = sv.shape[1]
+    stop, status = _search(sv, vc, tau, e, lim, np.zeros(n, dtype=np.int64))
+    tr = _Transitions(sv, e, lim, DT, 1, None)
+    plain_bad = np.empty(vc.shape, dtype=bool)
+    for k in range(K):
+        step = np.logical_or.reduce([x > 0 for x in tr.excess(None, vc[k])])
+        plain_bad[k] = step | plain_breaks(sv, vc[k], tau, e, lim)
+    for i in range(n):
+        assert not plain_bad[: stop[i], i].any(), i
+        if status[i] == 1:
+            assert plain_bad[stop[i], i], i
+    assert (status == 2).sum() <= 0.1 * n  # few left to numpy
+
+
+def test_the_branch_free_pass_clears_most_starts_of_the_service_cases():
+    """On service-like fleets the pass clears most (start, candidate) pairs (else it
+    would cost, not save), and a start it clears passes the full per-start test."""
+    rng = np.random.default_rng(11)
+    starts, w_des, disc, _ = fleet_case(rng, 200, PAPER, 20, 5)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    vc = (w_des - disc.e * vk) / (1.0 - disc.e)
+    lim = PAPER
+    b_hi, b_lo = lim.omega_max * DT, lim.omega_min * DT
+    rows = [np.ascontiguousarray(x.T) for x in (sv.real, sv.imag, np.abs(sv))]
+    S = sv.shape[0]
+    cleared = total = 0
+    none = np.zeros(S, dtype=np.uint8)
+    for i in range(200):
+        out = np.empty(S, dtype=np.uint8)
+        args = (
+            vc[i].real,
+            vc[i].imag,
+            float(disc.tau_v[i]),
+            lim.v_min,
+            lim.v_max,
+            lim.a_min,
+            lim.a_max,
+            lim.omega_min,
+            lim.omega_max,
+            holdsafe.HELD_TOL,
+        )
+        held._clear(rows[0][i], rows[1][i], rows[2][i], *args, float(disc.e[i]), DT,
+                    robust.MIN_SPEED_FOR_HEADING, True, np.cos(b_hi), np.sin(b_hi),
+                    np.cos(b_lo), np.sin(b_lo), out)  # fmt: skip
+        cleared += int((out == 1).sum())
+        total += S
+        for j in np.flatnonzero(out == 1):  # alone, in full: keeps every limit for sure
+            flag, _ = held.held_candidate(rows[0], rows[1], rows[2], i, *args, True,
+                                          float(disc.e[i]), DT, robust.MIN_SPEED_FOR_HEADING,
+                                          int(j), 1, none)  # fmt: skip
+            assert flag == 0, (i, j)
+    assert cleared > 0.5 * total, (cleared, total)
