@@ -61,10 +61,13 @@ def _apply(x: np.ndarray, M: np.ndarray) -> np.ndarray:
     return x @ M if M.ndim == 2 else np.einsum("ni,nij->nj", x, M)
 
 
-def timing_starts(state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1) -> np.ndarray:
-    """(1 + 2·slack, n, 6) start states: x_k; x_{k−1}, …, x_{k−slack} (each recovered by
-    stepping the model back under the reference then in force); and x_k held under
-    r_{k−1} for 1 … slack steps (the reference arriving late).
+def timing_starts(
+    state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1, extra=None
+) -> np.ndarray:
+    """(1 + 2·slack [+ m], n, 6) start states: x_k; x_{k−1}, …, x_{k−slack} (each recovered
+    by stepping the model back under the reference then in force); and x_k held under
+    r_{k−1} for 1 … slack steps (the reference arriving late); then ``extra`` (m, n, 6),
+    if given (written into the same array, not concatenated after it).
 
     ``disc`` is a ``gcs.core.model.Discretisation``; ``prev_refs`` the references in
     force during the previous steps, (n, 3) for r_{k−1} or (m, n, 3) newest first (the
@@ -74,17 +77,21 @@ def timing_starts(state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1
     prev = np.asarray(prev_refs, dtype=float)
     if prev.ndim == 2:
         prev = prev[None]
-    out = [state]
+    m = 0 if extra is None else len(extra)
+    out = np.empty((1 + 2 * slack + m, *np.shape(state)), dtype=np.result_type(state, float))
+    out[0] = state
     x = state
     for j in range(slack):
         x = _apply(x - _apply(prev[min(j, len(prev) - 1)], gam_t), inv_t)
-        out.append(x)
+        out[1 + j] = x
     x = state
     forced = _apply(prev[0], gam_t)
-    for _ in range(slack):
+    for j in range(slack):
         x = _apply(x, phi_t) + forced
-        out.append(x)
-    return np.stack(out)
+        out[1 + slack + j] = x
+    if m:
+        out[1 + 2 * slack :] = extra
+    return out
 
 
 _INVERSES: dict[int, tuple[object, np.ndarray]] = {}
@@ -374,9 +381,14 @@ def robust_horizontal(
     (``kernels.jit.robust_scan``), with the same results."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    jit = kernels.jit
-    to_c = np.array([1.0, 1.0j])
-    sv = starts[..., 3:5] @ to_c  # (S, n)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])  # (S, n)
+    tr = _Transitions(sv, disc.e, lim, dt, hold, kernels.jit)
+    return _horizontal(tr, w_des, disc, kernels.jit)
+
+
+def _horizontal(tr, w_des: np.ndarray, disc, jit):
+    """:func:`robust_horizontal` on the transitions ``tr`` of its starts."""
+    sv, lim, dt, hold = tr.sv, tr.lim, tr.dt, tr.hold
     vk = sv[0]
     e = disc.e
     speed = np.abs(vk)
@@ -387,7 +399,6 @@ def robust_horizontal(
     on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
     scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
-    tr = _Transitions(sv, e, lim, dt, hold, jit)
     w = np.empty(vk.shape, dtype=complex)
     rows = None  # all vehicles in the first round, then those still violating
     for _ in range(ROUNDS):
@@ -516,12 +527,12 @@ def robust_horizontal_held(
     search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
-    w = w.copy()  # it may be w_des itself
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
     tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+    w, _, fallback = _horizontal(tr, w_des, disc, kernels.jit)
+    w = w.copy()  # it may be w_des itself
     if kernels.jit is not None:
         return _held_search_jit(kernels.jit, tr, sv, w, fallback, w_des, tau_v, lim, dt)
 
@@ -701,9 +712,10 @@ def project_robust(
     n = state.shape[0]
     if prev_refs is None or np.shape(prev_refs)[-2:] != (n, 3):
         prev_refs = np.column_stack([state[:, 3], state[:, 4], state[:, 2] + r * state[:, 5]])
-    starts = timing_starts(state, prev_refs, disc, slack)
+    extra = None
     if extra_starts is not None and len(extra_starts):
-        starts = np.concatenate([starts, np.asarray(extra_starts, dtype=float)])
+        extra = np.asarray(extra_starts, dtype=float)
+    starts = timing_starts(state, prev_refs, disc, slack, extra)
     hold = slack + 1
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]
