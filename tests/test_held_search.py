@@ -118,41 +118,43 @@ def test_the_search_is_never_wrong_when_it_decides(seed):
 
 
 def test_the_branch_free_pass_clears_most_starts_of_the_service_cases():
-    """On service-like fleets the pass clears most (start, candidate) pairs (else it
-    would cost, not save), and a start it clears passes the full per-start test."""
-    rng = np.random.default_rng(11)
-    starts, w_des, disc, _ = fleet_case(rng, 200, PAPER, 20, 5)
-    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
-    vk = sv[0]
-    vc = (w_des - disc.e * vk) / (1.0 - disc.e)
+    """On service-like fleets the pass (with its second, on the acceleration alone)
+    clears most (start, candidate) pairs (else it would cost, not save), and a start it
+    clears passes the full per-start test alone. The second fleet (τ_v 10 s) has held
+    paths near the acceleration limit, points near keeping course as the rounds have."""
     lim = PAPER
     b_hi, b_lo = lim.omega_max * DT, lim.omega_min * DT
-    rows = [np.ascontiguousarray(x.T) for x in (sv.real, sv.imag, np.abs(sv))]
-    S = sv.shape[0]
-    cleared = total = 0
-    none = np.zeros(S, dtype=np.uint8)
-    for i in range(200):
-        out = np.empty(S, dtype=np.uint8)
-        args = (
-            vc[i].real,
-            vc[i].imag,
-            float(disc.tau_v[i]),
-            lim.v_min,
-            lim.v_max,
-            lim.a_min,
-            lim.a_max,
-            lim.omega_min,
-            lim.omega_max,
-            holdsafe.HELD_TOL,
-        )
-        held._clear(rows[0][i], rows[1][i], rows[2][i], *args, float(disc.e[i]), DT,
-                    robust.MIN_SPEED_FOR_HEADING, True, np.cos(b_hi), np.sin(b_hi),
-                    np.cos(b_lo), np.sin(b_lo), out)  # fmt: skip
-        cleared += int((out == 1).sum())
-        total += S
-        for j in np.flatnonzero(out == 1):  # alone, in full: keeps every limit for sure
-            flag, _ = held.held_candidate(rows[0], rows[1], rows[2], i, *args, True,
-                                          float(disc.e[i]), DT, robust.MIN_SPEED_FOR_HEADING,
-                                          int(j), 1, none)  # fmt: skip
-            assert flag == 0, (i, j)
+    cleared = total = by_root = 0
+    for seed, frac in ((11, 1.0), (1, 0.2)):
+        rng = np.random.default_rng(seed)
+        starts, w_des, disc, _ = fleet_case(rng, 200, PAPER, 20, 5)
+        sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+        vk = sv[0]
+        vc = (vk + frac * (w_des - vk) - disc.e * vk) / (1.0 - disc.e)
+        rows = [np.ascontiguousarray(x.T) for x in (sv.real, sv.imag, np.abs(sv))]
+        S = sv.shape[0]
+        none = np.zeros(S, dtype=np.uint8)
+        for i in range(200):
+            out = np.empty(S, dtype=np.uint8)
+            args = (vc[i].real, vc[i].imag, float(disc.tau_v[i]), lim.v_min, lim.v_max,
+                    lim.a_min, lim.a_max, lim.omega_min, lim.omega_max,
+                    holdsafe.HELD_TOL)  # fmt: skip
+            _, left = held._clear(rows[0][i], rows[1][i], rows[2][i], *args, float(disc.e[i]),
+                                  DT, robust.MIN_SPEED_FOR_HEADING, True, np.cos(b_hi),
+                                  np.sin(b_hi), np.cos(b_lo), np.sin(b_lo), out)  # fmt: skip
+            if left:  # the acceleration bound at an upper bound of the root
+                before = out.copy()
+                held._clear_acc(rows[0][i], rows[1][i], rows[2][i], *args[:3], lim.a_min,
+                                lim.a_max, holdsafe.HELD_TOL, out)  # fmt: skip
+                assert np.all((out == before) | ((before == 2) & (out == 1)))
+                by_root += int(((before == 2) & (out == 1)).sum())
+            cleared += int((out == 1).sum())
+            total += S
+            for j in np.flatnonzero(out == 1):  # alone, in full: keeps every limit for sure
+                flag, _ = held.held_candidate(rows[0], rows[1], rows[2], i, *args, True,
+                                              float(disc.e[i]), DT,
+                                              robust.MIN_SPEED_FOR_HEADING, int(j), 1,
+                                              none)  # fmt: skip
+                assert flag == 0, (seed, i, j)
     assert cleared > 0.5 * total, (cleared, total)
+    assert by_root > 0  # the root's bound clears starts the simple bound cannot

@@ -24,6 +24,11 @@ import numpy as np
 
 _JIT = {"cache": True, "nogil": True}
 
+ROOT_STEPS = 4
+"""Newton steps :func:`_clear` takes towards the root of the held path's acceleration
+maximum, from above: each iterate bounds the maximum from above, more tightly the closer
+it is (a start whose bound stays too loose is tested in full)."""
+
 
 @numba.njit(**_JIT)
 def _side(value, limit, margin):
@@ -222,6 +227,7 @@ def _clear(
     gr = g * vr
     gi = g * vi
     n = 0
+    n2 = 0
     for j in range(S):
         qr = q_re[j]
         qi = q_im[j]
@@ -265,7 +271,7 @@ def _clear(
         a0 = qd / (aq if aq > 0 else 1.0)
         a0 = a0 if aq > 0 else 0.0
         gate = max(0.0, min(K, D)) / tv - a_max < -ma
-        acc = (max(a0, 0.0) / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
+        acc = gate & (max(a0, 0.0) / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
         # heading rate at s*
         cross = qr * vi - qi * vr
         ss = min(max(1.0 - avc * inv, 0.0), 1.0)
@@ -276,9 +282,59 @@ def _clear(
         ws = cross * (1.0 - ss) / (tv * r2s)
         mw = tol * (abs(ws) + aq * avc / (tv * r2s))
         ok &= (r2 > 0) & (max(ws, 0.0) - w_max < -mw) & (w_min - min(ws, 0.0) < -mw)
-        full = ok & gate & acc
-        out[j] = np.uint8(full) + np.uint8(2) * np.uint8(ok & ~gate)
+        full = ok & acc
+        out[j] = np.uint8(full) + np.uint8(2) * np.uint8(ok & ~acc)
         n += np.int64(full)
+        n2 += np.int64(ok & ~acc)
+    return n, n2
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
+    """The starts :func:`_clear` left to the acceleration test alone (out[j] 2): 1 where
+    an upper bound of the held path's τ·a maximum keeps a_max by more than the margin
+    (and the minimum a_min), else they stay 2. Returns how many it cleared.
+
+    The maximum of (K − x)·x/√(x² + h²) over [c, K] is at most its maximum over [0, K]
+    (it is ≤ 0 for x ≤ 0), at the root x* of x³ + 2h²x − Kh² (increasing), where the
+    cubic gives K − x* = x*(x*² + h²)/h², so the maximum is |h|·y*²·√(y*² + 1) with
+    x* = |h|·y*, y*³ + 2y* = κ = K/|h|: increasing in y*, so any y ≥ y* bounds it.
+    Newton from y₀ = min(κ/2, √|κ|) (≥ y*) stays above y* (the cubic is convex there);
+    after :data:`ROOT_STEPS` steps y is raised by 1e-9 relative and kept only where the
+    cubic is positive there by far more than its rounding. Branch-free: vectorises."""
+    S = q_re.shape[0]
+    n = 0
+    for j in range(S):
+        qr = q_re[j]
+        qi = q_im[j]
+        aq = q_abs[j]
+        dr = vr - qr
+        di = vi - qi
+        D = math.sqrt(dr * dr + di * di)
+        inv = 1.0 / (D if D > 0.0 else 1.0)
+        qd = qr * dr + qi * di
+        c = qd * inv
+        K = c + D
+        ma = tol * (aq + D + 1.0) / tv
+        a0 = qd / (aq if aq > 0 else 1.0)
+        a0 = a0 if aq > 0 else 0.0
+        hh = abs((dr * qi - di * qr) * inv)
+        kap = K / (hh if hh > 0.0 else 1.0)
+        y = min(0.5 * kap, math.sqrt(abs(kap)))
+        for _ in range(ROOT_STEPS):
+            y2 = y * y
+            y = y - (y2 * y + 2.0 * y - kap) / (3.0 * y2 + 2.0)
+        y = y * (1.0 + 1e-9)
+        y2 = y * y
+        res = y2 * y + 2.0 * y - kap
+        above = (hh > 0.0) & (K > 0.0) & (res > 1e-12 * (abs(y2 * y) + 2.0 * abs(y) + abs(kap)))
+        top = hh * y2 * math.sqrt(y2 + 1.0) * (1.0 + 1e-12)
+        top = top if top > a0 else a0
+        top = top if top > 0.0 else 0.0
+        acc = above & (D > 0.0) & (top / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
+        yes = acc & (out[j] == 2)
+        out[j] = np.uint8(1) if yes else out[j]
+        n += np.int64(yes)
     return n
 
 
@@ -327,11 +383,16 @@ def held_search(
                 w_max, tol, True, e[t], dt, min_speed, first, 1, none,
             )  # fmt: skip
             if flag != 1:
-                n = _clear(
+                n, n2 = _clear(
                     q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], v_min, v_max, a_min,
                     a_max, w_min, w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo,
                     s_lo, clear,
                 )  # fmt: skip
+                if n2:
+                    n += _clear_acc(
+                        q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], a_min, a_max, tol,
+                        clear,
+                    )  # fmt: skip
                 if n < S:
                     clear[first] = 1
                     f2, j = held_candidate(
