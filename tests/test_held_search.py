@@ -158,3 +158,55 @@ def test_the_branch_free_pass_clears_most_starts_of_the_service_cases():
                 assert flag == 0, (seed, i, j)
     assert cleared > 0.5 * total, (cleared, total)
     assert by_root > 0  # the root's bound clears starts the simple bound cannot
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_first_step_scan_is_never_wrong_when_it_decides(seed):
+    """step_scan (the back-off bisection's question with hold 1): its sure answers agree
+    with _Transitions.excess (every excess ≤ 0), on service-like, random and hostile
+    fleets and limits, at points along each vehicle's segment."""
+    rng = np.random.default_rng(900 + seed)
+    lim = PAPER if seed % 2 == 0 else random_limits(rng)
+    n = 150
+    starts, w_des, disc, _ = fleet_case(rng, n, lim, 20, 5, hostile=seed % 3 == 1)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    w = vk + rng.uniform(0, 1, n) * (w_des - vk)
+    vc = (w - disc.e * vk) / (1.0 - disc.e)
+    tr = _Transitions(sv, disc.e, lim, DT, 1, None)
+    over, under, h_over, h_under = tr.excess(None, vc)
+    want = (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
+    q = [np.ascontiguousarray(x.T) for x in (sv.real, sv.imag, np.abs(sv))]
+    flags = np.empty(n, dtype=np.uint8)
+    jit.step_scan(q[0], q[1], q[2], np.arange(n), vc.real.copy(), vc.imag.copy(),
+                  disc.e.astype(float), lim.v_min, lim.v_max, lim.a_min, lim.a_max,
+                  lim.omega_min, lim.omega_max, holdsafe.HELD_TOL, DT,
+                  robust.MIN_SPEED_FOR_HEADING, flags)  # fmt: skip
+    assert set(np.unique(flags)) <= {0, 1, 2}
+    assert np.all(want[flags == 0]) and not np.any(want[flags == 1])
+    assert (flags == 2).sum() <= 0.1 * n
+    assert 0 < want.sum() < n  # both answers occur
+
+
+def test_the_hold_safe_cases_reach_the_compiled_back_off(monkeypatch):
+    """tests/test_hold_safe_equivalence.py's random and hostile cases take the back-off
+    bisection with hold 1 and numba (step_scan), so their equality to the plain search
+    covers it."""
+    seen = []
+    real = robust._back_off
+
+    def spy(sv, vk, w_on, e, lim, dt, hold, jit_=None):
+        if jit_ is not None and hold == 1:
+            seen.append(sv.shape[1])
+        return real(sv, vk, w_on, e, lim, dt, hold, jit_)
+
+    monkeypatch.setattr(robust, "_back_off", spy)
+    kernels = robust.select("numba")
+    for seed in range(16):  # test_random_and_hostile_cases_give_the_same_hold_safe_result
+        rng = np.random.default_rng(2000 + seed)
+        lim = PAPER if seed % 3 == 0 else random_limits(rng)
+        slack = int(rng.choice([1, 2, 5, 20]))
+        extra = int(rng.choice([0, 1, 5]))
+        starts, w_des, disc, _ = fleet_case(rng, 30, lim, slack, extra, hostile=seed % 2 == 1)
+        robust.robust_horizontal_held(starts, w_des, lim, disc, DT, kernels)
+    assert sum(seen) > 0

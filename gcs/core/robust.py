@@ -473,15 +473,40 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     bounds (a heading bound from slow late starts, the other from their held steps) where
     a smaller deceleration would satisfy both; the segment finds such a point. Returns
     (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``); only the
-    ok vehicles are bisected (the others' result does not depend on it)."""
+    ok vehicles are bisected (the others' result does not depend on it).
+
+    With numba and ``hold`` 1 (the hold-safe projection's step-by-step part) a compiled
+    scan of the first step (``jit.step_scan``, the margins of ``held_scan``) answers every
+    point it can for sure, and numpy evaluates the others as without it."""
     tr = _Transitions(sv, e, lim, dt, hold, jit)
+    scan = jit is not None and hold == 1
+    if scan:
+        q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+
+    def exact(rows, vc):
+        over, under, h_over, h_under = tr.excess(rows, vc)
+        return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
 
     def feasible(w, rows):
         ee = e if rows is None else e[rows]
         vv = vk if rows is None else vk[rows]
         vc = (w - ee * vv) / (1.0 - ee)
-        over, under, h_over, h_under = tr.excess(rows, vc)
-        return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
+        if not scan:
+            return exact(rows, vc)
+        cols = np.arange(vc.size) if rows is None else rows
+        flags = np.empty(vc.size, dtype=np.uint8)
+        jit.step_scan(
+            q[0], q[1], q[2], cols, np.ascontiguousarray(vc.real),
+            np.ascontiguousarray(vc.imag), np.ascontiguousarray(ee, dtype=float),
+            float(lim.v_min), float(lim.v_max), float(lim.a_min), float(lim.a_max),
+            float(lim.omega_min), float(lim.omega_max), HELD_TOL, float(dt),
+            MIN_SPEED_FOR_HEADING, flags,
+        )  # fmt: skip
+        good = flags == 0
+        und = np.flatnonzero(flags == 2)
+        if und.size:
+            good[und] = exact(cols[und], vc[und])
+        return good
 
     ok = feasible(vk, None)
     out = w_on.copy()

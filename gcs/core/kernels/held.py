@@ -75,6 +75,54 @@ def _acc_sides(qr, qi, aq, dr, di, D, inv, qd, tv, a_min, a_max, tol):
 
 
 @numba.njit(**_JIT)
+def _step_side(
+    qr, qi, aq, vr, vi, et, v_min, v_max, a_min, a_max, tol, dt, min_speed, cross_ok, c_hi,
+    s_hi, c_lo, s_lo, b_hi, b_lo,
+):  # fmt: skip
+    """The first step of the reference (vr, vi) from the start q (|q| = aq, numpy's), as
+    :meth:`gcs.core.robust._Transitions.excess` tests it with ``hold`` 1 (see
+    :func:`gcs.core.kernels.jit.held_scan`'s ``step``): 1 breaks a limit for sure, 0 keeps
+    them all for sure, 2 undecided."""
+    undecided = False
+    g = 1.0 - et
+    er = et * qr + g * vr
+    ei = et * qi + g * vi
+    s1 = math.sqrt(er * er + ei * ei)
+    lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+    hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+    mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+    r = _side(s1, hi, mv)
+    r_min = _side(lo, s1, mv)
+    if r == 1 or r_min == 1:
+        return 1
+    if r == 2 or r_min == 2:
+        undecided = True
+    m_s = tol * (aq + 1.0)
+    m_e = tol * (s1 + 1.0)
+    if _side(aq, min_speed, m_s) == 2 or _side(s1, min_speed, m_e) == 2:
+        undecided = True
+    elif aq > min_speed and s1 > min_speed:
+        zx = er * qr + ei * qi
+        zy = ei * qr - er * qi
+        mz = tol * aq * s1
+        # a turn in the right half-plane strictly between the bounds (cross
+        # products: sin(angle − b)·|z|) needs no angle
+        clear = cross_ok and zx > mz and zy * c_hi - zx * s_hi < -mz and zx * s_lo - zy * c_lo < -mz
+        if not clear:
+            ang = math.atan2(zy, zx)
+            if abs(ang) > math.pi - tol:
+                undecided = True
+            else:
+                r = _side(ang, b_hi, tol)
+                r_min = _side(b_lo, ang, tol)
+                if r == 1 or r_min == 1:
+                    return 1
+                if r == 2 or r_min == 2:
+                    undecided = True
+    return 2 if undecided else 0
+
+
+@numba.njit(**_JIT)
 def held_candidate(
     q_re, q_im, q_abs, col, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, step,
     et, dt, min_speed, first, count, skip,
@@ -142,46 +190,14 @@ def held_candidate(
         if r == 2 or r_min == 2:
             undecided = True
         if step:
-            g = 1.0 - et
-            er = et * qr + g * vr
-            ei = et * qi + g * vi
-            s1 = math.sqrt(er * er + ei * ei)
-            lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
-            hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
-            mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
-            r = _side(s1, hi, mv)
-            r_min = _side(lo, s1, mv)
-            if r == 1 or r_min == 1:
+            rs = _step_side(
+                qr, qi, aq, vr, vi, et, v_min, v_max, a_min, a_max, tol, dt, min_speed,
+                cross_ok, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo,
+            )  # fmt: skip
+            if rs == 1:
                 return 1, j
-            if r == 2 or r_min == 2:
+            if rs == 2:
                 undecided = True
-            m_s = tol * (aq + 1.0)
-            m_e = tol * (s1 + 1.0)
-            if _side(aq, min_speed, m_s) == 2 or _side(s1, min_speed, m_e) == 2:
-                undecided = True
-            elif aq > min_speed and s1 > min_speed:
-                zx = er * qr + ei * qi
-                zy = ei * qr - er * qi
-                mz = tol * aq * s1
-                # a turn in the right half-plane strictly between the bounds (cross
-                # products: sin(angle − b)·|z|) needs no angle
-                clear = (
-                    cross_ok
-                    and zx > mz
-                    and zy * c_hi - zx * s_hi < -mz
-                    and zx * s_lo - zy * c_lo < -mz
-                )
-                if not clear:
-                    ang = math.atan2(zy, zx)
-                    if abs(ang) > math.pi - tol:
-                        undecided = True
-                    else:
-                        r = _side(ang, b_hi, tol)
-                        r_min = _side(b_lo, ang, tol)
-                        if r == 1 or r_min == 1:
-                            return 1, j
-                        if r == 2 or r_min == 2:
-                            undecided = True
         if D > 0:
             ra, rb = _acc_sides(qr, qi, aq, dr, di, D, inv, qd, tv, a_min, a_max, tol)
             # heading rate at s* = clip(1 − |v_c|/|d|, 0, 1)
@@ -410,3 +426,38 @@ def held_search(
             k += 1
         stop[t] = k
         status[t] = st
+
+
+@numba.njit(**_JIT)
+def step_scan(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, e, v_min, v_max, a_min, a_max, w_min, w_max, tol,
+    dt, min_speed, flags,
+):  # fmt: skip
+    """Per candidate t, whether the reference ``vc[t]`` breaks a limit in its first step
+    from some start of vehicle ``cols[t]`` (``q_*`` (n, S)): flags (m,) 1 breaks for sure,
+    0 keeps every limit for sure, 2 undecided (numpy decides). The first-step tests of
+    :func:`held_candidate` (:func:`_step_side`) alone: the back-off bisection's question
+    (:func:`gcs.core.robust._back_off` with ``hold`` 1)."""
+    S = q_re.shape[1]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    for t in range(cols.shape[0]):
+        col = cols[t]
+        f = np.uint8(0)
+        for j in range(S):
+            rs = _step_side(
+                q_re[col, j], q_im[col, j], q_abs[col, j], vc_re[t], vc_im[t], e[t], v_min,
+                v_max, a_min, a_max, tol, dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo,
+                b_hi, b_lo,
+            )  # fmt: skip
+            if rs == 1:
+                f = np.uint8(1)
+                break
+            if rs == 2:
+                f = np.uint8(2)
+        flags[t] = f

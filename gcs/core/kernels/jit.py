@@ -579,4 +579,4 @@ def held_scan(
         flags[t] = 1 if broke else (2 if undecided else 0)
 
 
-from gcs.core.kernels.held import held_candidate, held_search  # noqa: E402, F401
+from gcs.core.kernels.held import held_candidate, held_search, step_scan  # noqa: E402, F401
