@@ -37,7 +37,9 @@ Each round evaluates only the vehicles still violating a bound, a heading angle 
 a cross-product test cannot rule out an excess, and with the numba kernels a compiled scan
 selects the few starts numpy must evaluate; the results are those of evaluating every
 transition every round, to the bit (``tests/test_robust_equivalence.py`` keeps that
-implementation as its reference; figures in docs/benchmarks.md).
+implementation as its reference; figures in docs/benchmarks.md). The hold-safe search
+(:func:`robust_horizontal_held`) runs, with numba, as one compiled search per vehicle
+(:mod:`gcs.core.kernels.held`), with the same results.
 """
 
 from __future__ import annotations
@@ -547,9 +549,11 @@ def robust_horizontal_held(
     Cost (issue 12): the held check runs only for candidates whose first step keeps the
     limits, and costs only where bounds cannot rule a start out (:func:`held_breaks`);
     keeping course is evaluated only for the vehicles that search, with the first
-    round's points; with numba one compiled scan (``held_scan``) decides the first step
-    and the held path of every candidate it can for sure. The results are the plain
-    search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
+    round's points. With numba the search is compiled per vehicle
+    (:func:`_held_search_jit`, :mod:`gcs.core.kernels.held`): each vehicle's points in
+    order up to the first that is not feasible (only the run before it counts), decided
+    for sure where the kernel can and by numpy where it cannot. The results are the
+    plain search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])

@@ -6,8 +6,9 @@ Two backends compute the same numbers (bit for bit, ``tests/test_kernels.py``):
   :mod:`gcs.core.projection` and :mod:`gcs.core.inversion`, the reference; always there.
 * ``numba``: :mod:`gcs.core.kernels.jit`, the same operations compiled into one loop per
   stage (delayed reads; row values and consensus sums; tangential and vertical projection;
-  inversion; the timing-robust projection's pre-test, :mod:`gcs.core.robust`). Needs the
-  optional ``fast`` extra (``pip install '.[fast]'``).
+  inversion; the timing-robust projection's pre-test, :mod:`gcs.core.robust`, and its
+  hold-safe search, :mod:`gcs.core.kernels.held`). Needs the optional ``fast`` extra
+  (``pip install '.[fast]'``).
 
 The choice: ``select(name, n)`` with ``name`` one of :data:`NAMES`; ``None`` reads the
 environment variable :data:`ENV` (``GCS_KERNELS``). ``auto`` (also when it is unset) uses

@@ -1,18 +1,24 @@
 """The hold-safe search's compiled kernels (issue 12): the per-candidate test of
-:func:`gcs.core.holdsafe.held_breaks` with the first step (``held_candidate``, also the
-body of :func:`gcs.core.kernels.jit.held_scan`) and the segment search of
-:func:`gcs.core.robust.robust_horizontal_held` run per vehicle (``held_search``).
+:func:`gcs.core.holdsafe.held_breaks` with the first step (:func:`held_candidate`, the
+tests of :func:`gcs.core.kernels.jit.held_scan`), the segment search of
+:func:`gcs.core.robust.robust_horizontal_held` run per vehicle (:func:`held_search`), and
+the first step alone for the back-off bisection (:func:`step_scan`).
 
 As ``held_scan``, not a reproduction of numpy's bits: a candidate is decided here only
 for sure (margins far above rounding, :data:`gcs.core.holdsafe.HELD_TOL`), and numpy
-decides the others exactly, so the search computes what the plain one does.
+decides the others exactly, so the search computes what the plain one does
+(``tests/test_held_search.py``, ``tests/test_hold_safe_equivalence.py``).
 
 What the search saves: within a round only the longest run of feasible points from the
 segment's known-good end counts (``run = cumprod(g).sum()``), so a vehicle's points are
 evaluated in order and the round stops at the first that is not feasible for sure; a
 candidate stops at the first start that breaks a limit, and the start that broke the
 vehicle's previous candidate is tried first (the next point along the segment usually
-breaks from the same start).
+breaks from the same start). A feasible candidate needs every start: a branch-free pass
+over the vehicle's starts (:func:`_clear`, vectorised) clears those that keep every limit
+by more than the margins without an angle or a cube root, a second (:func:`_clear_acc`)
+those whose only open test is the held path's acceleration, by an upper bound from the
+cubic's root approached from above; only the rest take the full test.
 """
 
 from __future__ import annotations

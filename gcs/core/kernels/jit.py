@@ -22,7 +22,9 @@ the timing-robust projection numpy must evaluate (it needs complex abs and angle
 numpy bits libm does not give), with margins far above rounding; the results are numpy's
 (``tests/test_robust_equivalence.py``). :func:`held_scan` is another: it decides, with
 margins, the hold-safe search's candidates it can (:func:`gcs.core.holdsafe.held_breaks`),
-numpy the others (``tests/test_hold_safe_equivalence.py``).
+numpy the others (``tests/test_hold_safe_equivalence.py``); the hold-safe search itself,
+one compiled search per vehicle on the same tests, is :mod:`gcs.core.kernels.held`
+(re-exported here: ``held_search``, ``held_candidate``, ``step_scan``).
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
