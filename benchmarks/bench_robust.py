@@ -20,7 +20,9 @@ step's). A fleet of n vehicles is
 the 6 vehicles of ⌈n/6⌉ recorded steps spread over the window, side by side (the
 projection is per vehicle; only the discretisation is per fleet).
 
-Columns: µs per call (median and best wall time over ``--repeats`` calls on each of
+Each size's calls share one ``work`` dict (the controller's work arrays, kept between
+ticks) where ``project_robust`` takes it. Columns: µs per call (median and best wall time
+over ``--repeats`` calls on each of
 several fleets; the median of the thread's CPU time, which a loaded machine lengthens
 much less; and its worst, the tick that pays for a back-off), and per call on average
 the vehicles whose shrinking rounds failed (they go through the back-off bisection,
@@ -35,6 +37,7 @@ same inputs).
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 import time
@@ -146,8 +149,11 @@ def main() -> None:
     )
     for n in sizes:
         times, cpu, backoff, fallback = [], [], 0, 0
+        work: dict = {}  # kept between calls, as the controller keeps it between ticks
         for f in range(a.fleets):
             args, kw = fleet(sc, calls, n, f, a.fleets)
+            if "work" in inspect.signature(robust.project_robust).parameters:  # not in --tree
+                kw["work"] = work
             bo, fb = count_paths(args, kw)
             backoff += bo
             fallback += fb

@@ -210,3 +210,28 @@ def test_the_hold_safe_cases_reach_the_compiled_back_off(monkeypatch):
         starts, w_des, disc, _ = fleet_case(rng, 30, lim, slack, extra, hostile=seed % 2 == 1)
         robust.robust_horizontal_held(starts, w_des, lim, disc, DT, kernels)
     assert sum(seen) > 0
+
+
+def test_the_callers_work_array_does_not_change_results():
+    """project_robust with a ``work`` dict kept between calls (as the controller keeps
+    it) returns what it returns without, for fleets of different sizes in turn and both
+    projections; the starts are written into the kept array."""
+    kernels = robust.select("numba")
+    work: dict = {}
+    for seed, n, hold_safe in ((1, 24, True), (2, 40, False), (3, 24, True)):
+        rng = np.random.default_rng(seed)
+        starts, _, disc, _ = fleet_case(rng, n, PAPER, 20, 5)
+        state = starts[0]
+        prev = rng.normal(0, 1, (20, n, 3)) + state[None, :, 3:6]
+        u = rng.normal(0, 30, (n, 3))
+        args = (state, u, prev, PAPER, disc, 0.3, 0.3, DT)
+        kw = {"slack": 20, "climb_rate": True, "extra_starts": starts[41:], "kernels": kernels,
+              "hold_safe": hold_safe}  # fmt: skip
+        want = robust.project_robust(*args, **kw)
+        got = robust.project_robust(*args, **kw, work=work)
+        for a, b in zip(want, got, strict=True):
+            assert np.array_equal(a, b)
+        assert work["starts"].shape == (46, n, 6)
+        assert np.array_equal(
+            work["starts"], robust.timing_starts(state, prev, disc, 20, starts[41:])
+        )

@@ -221,6 +221,8 @@ class FormationController:
         """(m, n, 3) the references of the last m ≤ timing_slack steps, newest first."""
         self.robust_fallbacks = 0
         """Vehicle-steps where the timing-robust set was empty (on-time limits still kept)."""
+        self._robust_work: dict = {}
+        """project_robust's work arrays, kept between steps (``work``: no page faults)."""
         self.pin_b = np.ones(n)
         # active links per topology name (unions are added on first use)
         self._links: dict[str, Links] = {}
@@ -471,6 +473,7 @@ class FormationController:
             starts,
             kernels=self.kernels,
             hold_safe=self.hold_safe,
+            work=self._robust_work,
         )
         self.robust_fallbacks += int(np.count_nonzero(fb))
         return out, pxy, pz, 0

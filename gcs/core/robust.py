@@ -64,12 +64,13 @@ def _apply(x: np.ndarray, M: np.ndarray) -> np.ndarray:
 
 
 def timing_starts(
-    state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1, extra=None
+    state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1, extra=None, out=None
 ) -> np.ndarray:
     """(1 + 2·slack [+ m], n, 6) start states: x_k; x_{k−1}, …, x_{k−slack} (each recovered
     by stepping the model back under the reference then in force); and x_k held under
     r_{k−1} for 1 … slack steps (the reference arriving late); then ``extra`` (m, n, 6),
-    if given (written into the same array, not concatenated after it).
+    if given (written into the same array, not concatenated after it). ``out``: a float
+    array of that shape to write them into (and return) instead of a new one.
 
     ``disc`` is a ``gcs.core.model.Discretisation``; ``prev_refs`` the references in
     force during the previous steps, (n, 3) for r_{k−1} or (m, n, 3) newest first (the
@@ -80,7 +81,8 @@ def timing_starts(
     if prev.ndim == 2:
         prev = prev[None]
     m = 0 if extra is None else len(extra)
-    out = np.empty((1 + 2 * slack + m, *np.shape(state)), dtype=np.result_type(state, float))
+    if out is None:
+        out = np.empty((1 + 2 * slack + m, *np.shape(state)), dtype=np.result_type(state, float))
     out[0] = state
     x = state
     for j in range(slack):
@@ -717,6 +719,7 @@ def project_robust(
     extra_starts: np.ndarray | None = None,
     kernels: Kernels | None = None,
     hold_safe: bool = False,
+    work: dict | None = None,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -735,6 +738,11 @@ def project_robust(
     :func:`robust_horizontal` (the same results either way). ``hold_safe``: the
     horizontal reference also keeps every limit from every start however long it is
     held, and |v_c| stays inside [v_min, v_max] (:func:`robust_horizontal_held`).
+    ``work``: a dict the caller keeps between calls (one per caller; not shared between
+    threads) in which the call keeps its largest work array, the starts (overwritten by
+    every call, referred to by no result): a fresh 46 x 1000 x 6 array every tick costs
+    ~480 page faults, as glibc returns blocks that large to the kernel when they are freed.
+    The results do not depend on it.
     Returns (u', changed_xy, changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
@@ -744,7 +752,13 @@ def project_robust(
     extra = None
     if extra_starts is not None and len(extra_starts):
         extra = np.asarray(extra_starts, dtype=float)
-    starts = timing_starts(state, prev_refs, disc, slack, extra)
+    buf = None
+    if work is not None:  # the caller's work array for the starts, kept between calls
+        shape = (1 + 2 * slack + (0 if extra is None else len(extra)), n, 6)
+        buf = work.get("starts")
+        if buf is None or buf.shape != shape:
+            buf = work["starts"] = np.empty(shape)
+    starts = timing_starts(state, prev_refs, disc, slack, extra, buf)
     hold = slack + 1
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]
