@@ -37,7 +37,9 @@ Each round evaluates only the vehicles still violating a bound, a heading angle 
 a cross-product test cannot rule out an excess, and with the numba kernels a compiled scan
 selects the few starts numpy must evaluate; the results are those of evaluating every
 transition every round, to the bit (``tests/test_robust_equivalence.py`` keeps that
-implementation as its reference; figures in docs/benchmarks.md).
+implementation as its reference; figures in docs/benchmarks.md). The hold-safe search
+(:func:`robust_horizontal_held`) runs, with numba, as one compiled search per vehicle
+(:mod:`gcs.core.kernels.held`), with the same results.
 """
 
 from __future__ import annotations
@@ -61,10 +63,14 @@ def _apply(x: np.ndarray, M: np.ndarray) -> np.ndarray:
     return x @ M if M.ndim == 2 else np.einsum("ni,nij->nj", x, M)
 
 
-def timing_starts(state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1) -> np.ndarray:
-    """(1 + 2·slack, n, 6) start states: x_k; x_{k−1}, …, x_{k−slack} (each recovered by
-    stepping the model back under the reference then in force); and x_k held under
-    r_{k−1} for 1 … slack steps (the reference arriving late).
+def timing_starts(
+    state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1, extra=None, out=None
+) -> np.ndarray:
+    """(1 + 2·slack [+ m], n, 6) start states: x_k; x_{k−1}, …, x_{k−slack} (each recovered
+    by stepping the model back under the reference then in force); and x_k held under
+    r_{k−1} for 1 … slack steps (the reference arriving late); then ``extra`` (m, n, 6),
+    if given (written into the same array, not concatenated after it). ``out``: a float
+    array of that shape to write them into (and return) instead of a new one.
 
     ``disc`` is a ``gcs.core.model.Discretisation``; ``prev_refs`` the references in
     force during the previous steps, (n, 3) for r_{k−1} or (m, n, 3) newest first (the
@@ -74,17 +80,22 @@ def timing_starts(state: np.ndarray, prev_refs: np.ndarray, disc, slack: int = 1
     prev = np.asarray(prev_refs, dtype=float)
     if prev.ndim == 2:
         prev = prev[None]
-    out = [state]
+    m = 0 if extra is None else len(extra)
+    if out is None:
+        out = np.empty((1 + 2 * slack + m, *np.shape(state)), dtype=np.result_type(state, float))
+    out[0] = state
     x = state
     for j in range(slack):
         x = _apply(x - _apply(prev[min(j, len(prev) - 1)], gam_t), inv_t)
-        out.append(x)
+        out[1 + j] = x
     x = state
     forced = _apply(prev[0], gam_t)
-    for _ in range(slack):
+    for j in range(slack):
         x = _apply(x, phi_t) + forced
-        out.append(x)
-    return np.stack(out)
+        out[1 + slack + j] = x
+    if m:
+        out[1 + 2 * slack :] = extra
+    return out
 
 
 _INVERSES: dict[int, tuple[object, np.ndarray]] = {}
@@ -374,9 +385,14 @@ def robust_horizontal(
     (``kernels.jit.robust_scan``), with the same results."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    jit = kernels.jit
-    to_c = np.array([1.0, 1.0j])
-    sv = starts[..., 3:5] @ to_c  # (S, n)
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])  # (S, n)
+    tr = _Transitions(sv, disc.e, lim, dt, hold, kernels.jit)
+    return _horizontal(tr, w_des, disc, kernels.jit)
+
+
+def _horizontal(tr, w_des: np.ndarray, disc, jit):
+    """:func:`robust_horizontal` on the transitions ``tr`` of its starts."""
+    sv, lim, dt, hold = tr.sv, tr.lim, tr.dt, tr.hold
     vk = sv[0]
     e = disc.e
     speed = np.abs(vk)
@@ -387,7 +403,6 @@ def robust_horizontal(
     on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
     scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
-    tr = _Transitions(sv, e, lim, dt, hold, jit)
     w = np.empty(vk.shape, dtype=complex)
     rows = None  # all vehicles in the first round, then those still violating
     for _ in range(ROUNDS):
@@ -462,15 +477,40 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     bounds (a heading bound from slow late starts, the other from their held steps) where
     a smaller deceleration would satisfy both; the segment finds such a point. Returns
     (w, ok): ok False where even v_c = v_k breaks a limit (w is then ``w_on``); only the
-    ok vehicles are bisected (the others' result does not depend on it)."""
+    ok vehicles are bisected (the others' result does not depend on it).
+
+    With numba and ``hold`` 1 (the hold-safe projection's step-by-step part) a compiled
+    scan of the first step (``jit.step_scan``, the margins of ``held_scan``) answers every
+    point it can for sure, and numpy evaluates the others as without it."""
     tr = _Transitions(sv, e, lim, dt, hold, jit)
+    scan = jit is not None and hold == 1
+    if scan:
+        q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+
+    def exact(rows, vc):
+        over, under, h_over, h_under = tr.excess(rows, vc)
+        return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
 
     def feasible(w, rows):
         ee = e if rows is None else e[rows]
         vv = vk if rows is None else vk[rows]
         vc = (w - ee * vv) / (1.0 - ee)
-        over, under, h_over, h_under = tr.excess(rows, vc)
-        return (over <= 0) & (under <= 0) & (h_over <= 0) & (h_under <= 0)
+        if not scan:
+            return exact(rows, vc)
+        cols = np.arange(vc.size) if rows is None else rows
+        flags = np.empty(vc.size, dtype=np.uint8)
+        jit.step_scan(
+            q[0], q[1], q[2], cols, np.ascontiguousarray(vc.real),
+            np.ascontiguousarray(vc.imag), np.ascontiguousarray(ee, dtype=float),
+            float(lim.v_min), float(lim.v_max), float(lim.a_min), float(lim.a_max),
+            float(lim.omega_min), float(lim.omega_max), HELD_TOL, float(dt),
+            MIN_SPEED_FOR_HEADING, flags,
+        )  # fmt: skip
+        good = flags == 0
+        und = np.flatnonzero(flags == 2)
+        if und.size:
+            good[und] = exact(cols[und], vc[und])
+        return good
 
     ok = feasible(vk, None)
     out = w_on.copy()
@@ -511,19 +551,21 @@ def robust_horizontal_held(
     Cost (issue 12): the held check runs only for candidates whose first step keeps the
     limits, and costs only where bounds cannot rule a start out (:func:`held_breaks`);
     keeping course is evaluated only for the vehicles that search, with the first
-    round's points; with numba one compiled scan (``held_scan``) decides the first step
-    and the held path of every candidate it can for sure. The results are the plain
-    search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
+    round's points. With numba the search is compiled per vehicle
+    (:func:`_held_search_jit`, :mod:`gcs.core.kernels.held`): each vehicle's points in
+    order up to the first that is not feasible (only the run before it counts), decided
+    for sure where the kernel can and by numpy where it cannot. The results are the
+    plain search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
-    w = w.copy()  # it may be w_des itself
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
     tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+    w, _, fallback = _horizontal(tr, w_des, disc, kernels.jit)
+    w = w.copy()  # it may be w_des itself
     if kernels.jit is not None:
-        starts_t = [np.asfortranarray(x) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+        return _held_search_jit(kernels.jit, tr, sv, w, fallback, w_des, tau_v, lim, dt)
 
     def feasible(w, idx):
         """(…, m) candidate points w for the vehicles idx (m,): feasible masks."""
@@ -532,9 +574,6 @@ def robust_horizontal_held(
         ii = np.tile(idx, k)
         wf = w.reshape(-1)
         vc = (wf - e[ii] * vk[ii]) / (1.0 - e[ii])
-        if kernels.jit is not None:
-            bad = _held_bad_jit(kernels.jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt)
-            return ~bad.reshape(shape)
         bad = np.zeros(len(ii), dtype=bool)
         for x in tr.excess(ii, vc):
             bad |= x > 0
@@ -570,41 +609,100 @@ def robust_horizontal_held(
     return w, w == w_des, fallback
 
 
-def _held_bad_jit(jit, tr, starts_t, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
+def _exact_bad(tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
     """Whether each candidate v_c (k,) of the vehicles ``ii`` breaks a limit in its first
-    step from some start (``tr``, hold 1) or held forever (:func:`held_breaks`), the
-    compiled scan (``jit.held_scan`` with ``step``) deciding every candidate it can for
-    sure and numpy the others, exactly as without it. ``starts_t``: the starts' real and
-    imaginary parts and speeds (S, n), vehicle-major in memory (a candidate's starts side
-    by side)."""
-    avc = np.abs(vc)
-    g = 1.0 - e[ii]
-    bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
-    cols = np.flatnonzero(~bad)
-    if not cols.size:
-        return bad
-    flags = np.empty(cols.size, dtype=np.uint8)
-    v = vc[cols]
-    jj = ii[cols]
-    re_t, im_t, s0_t = starts_t
-    jit.held_scan(
-        re_t, im_t, s0_t, jj, np.ascontiguousarray(v.real), np.ascontiguousarray(v.imag),
-        np.ascontiguousarray(tau_v[jj]), float(lim.v_min), float(lim.v_max), float(lim.a_min),
-        float(lim.a_max), float(lim.omega_min), float(lim.omega_max), HELD_TOL, flags, True,
-        np.ascontiguousarray(e[jj]), float(dt), MIN_SPEED_FOR_HEADING,
-    )  # fmt: skip
-    bad[cols[flags == 1]] = True
-    und = cols[flags == 2]
-    if und.size:
-        worse = np.zeros(und.size, dtype=bool)
-        for x in tr.excess(ii[und], vc[und]):
-            worse |= x > 0
-        rest = np.flatnonzero(~worse)
-        if rest.size:
-            c, j = und[rest], ii[und[rest]]
-            worse[rest] = held_breaks(sv[:, j], vc[c], tau_v[j], e[j], lim, dt)
-        bad[und] = worse
+    step from some start (``tr``, hold 1) or held forever (:func:`held_breaks`): the
+    numpy evaluation of the plain search."""
+    bad = np.zeros(ii.size, dtype=bool)
+    for x in tr.excess(ii, vc):
+        bad |= x > 0
+    rest = np.flatnonzero(~bad)
+    if rest.size:
+        j = ii[rest]
+        bad[rest] = held_breaks(sv[:, j], vc[rest], tau_v[j], e[j], lim, dt)
     return bad
+
+
+class _HeldSearch:
+    """The compiled search (``jit.held_search``) for one fleet: the starts' real and
+    imaginary parts and speeds (n, S) (a vehicle's starts side by side), and per vehicle
+    the start that broke its last candidate."""
+
+    def __init__(self, jit, tr, sv, tau_v, lim, dt: float) -> None:
+        self.jit, self.tr, self.sv, self.tau_v, self.lim, self.dt = jit, tr, sv, tau_v, lim, dt
+        self.e = tr.e
+        self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+        self.hint = np.zeros(sv.shape[1], dtype=np.int64)
+
+    def run(self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None):
+        """For candidates v_c (K, m) of the vehicles ``cols`` (m,) (only the ``rows`` of
+        them; None: all): how many of each vehicle's points, in order, keep every limit
+        (the first step from every start and held forever, |v_c| inside the speed band)
+        before the first that does not, (m,) int (K: all of them). The compiled scan
+        decides what it can for sure; numpy decides the rest exactly, as the plain
+        search does."""
+        lim, e = self.lim, self.e
+        K, m = vc.shape
+        avc = np.abs(vc)
+        g = 1.0 - e[cols]
+        band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
+        re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
+        tau = np.ascontiguousarray(self.tau_v[cols], dtype=float)
+        e_c = np.ascontiguousarray(e[cols], dtype=float)
+        begin = np.zeros(m, dtype=np.int64)
+        stop = np.full(m, K, dtype=np.int64)
+        status = np.zeros(m, dtype=np.uint8)
+        rows = np.arange(m) if rows is None else rows
+        q_re, q_im, q_abs = self.q
+        while rows.size:
+            self.jit.held_search(
+                q_re, q_im, q_abs, cols, re, im, band_bad, tau, e_c, float(lim.v_min),
+                float(lim.v_max), float(lim.a_min), float(lim.a_max), float(lim.omega_min),
+                float(lim.omega_max), HELD_TOL, float(self.dt), MIN_SPEED_FOR_HEADING, rows,
+                begin, self.hint, stop, status,
+            )  # fmt: skip
+            pend = rows[status[rows] == 2]
+            if not pend.size:
+                break
+            at = stop[pend]
+            bad = _exact_bad(
+                self.tr, self.sv, cols[pend], vc[at, pend], self.tau_v, e, lim, self.dt
+            )
+            rows = pend[~bad]  # feasible after all: the search goes on after it
+            begin[rows] = at[~bad] + 1
+        return stop
+
+
+def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
+    """:func:`robust_horizontal_held`'s search with the compiled kernels: the same points
+    (computed by numpy, as the plain search does), each vehicle's evaluated in order until
+    the first that is not feasible (only the run of feasible points before it counts),
+    and only for the vehicles whose keep-course point is feasible (the others keep ``w``
+    whatever the search finds). The results are the plain search's to the bit."""
+    vk, e = sv[0], tr.e
+    hs = _HeldSearch(jit, tr, sv, tau_v, lim, dt)
+    every = np.arange(len(vk))
+    good = hs.run(((w - e * vk) / (1.0 - e))[None], every) > 0
+    idx = np.flatnonzero(~good)
+    if len(idx):
+        ek, vv = e[idx], vk[idx]
+        ok = hs.run(((vv - ek * vv) / (1.0 - ek))[None], idx) > 0
+        fallback[idx] = ~ok
+        idx = idx[ok]
+    if len(idx):
+        ek, vv = e[idx], vk[idx]
+        seg = w[idx] - vv
+        lo = np.zeros(len(idx))
+        width = np.ones(len(idx))
+        frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        for _ in range(HELD_ROUNDS):
+            pts = lo + frac * width  # (K, m)
+            run = hs.run(((vv + pts * seg) - ek * vv) / (1.0 - ek), idx)
+            lo = lo + run * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
+        w[idx] = vv + lo * seg
+    fallback[good] = False  # the step-by-step fallback point is then robust after all
+    return w, w == w_des, fallback
 
 
 def project_robust(
@@ -621,6 +719,7 @@ def project_robust(
     extra_starts: np.ndarray | None = None,
     kernels: Kernels | None = None,
     hold_safe: bool = False,
+    work: dict | None = None,
 ):
     """Timing-robust minimum adjustment of commands u (n, 3) at states (n, 6).
 
@@ -639,15 +738,27 @@ def project_robust(
     :func:`robust_horizontal` (the same results either way). ``hold_safe``: the
     horizontal reference also keeps every limit from every start however long it is
     held, and |v_c| stays inside [v_min, v_max] (:func:`robust_horizontal_held`).
+    ``work``: a dict the caller keeps between calls (one per caller; not shared between
+    threads) in which the call keeps its largest work array, the starts (overwritten by
+    every call, referred to by no result): a fresh 46 x 1000 x 6 array every tick costs
+    ~480 page faults, as glibc returns blocks that large to the kernel when they are freed.
+    The results do not depend on it.
     Returns (u', changed_xy, changed_z, fallback), (n,) masks.
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
     if prev_refs is None or np.shape(prev_refs)[-2:] != (n, 3):
         prev_refs = np.column_stack([state[:, 3], state[:, 4], state[:, 2] + r * state[:, 5]])
-    starts = timing_starts(state, prev_refs, disc, slack)
+    extra = None
     if extra_starts is not None and len(extra_starts):
-        starts = np.concatenate([starts, np.asarray(extra_starts, dtype=float)])
+        extra = np.asarray(extra_starts, dtype=float)
+    buf = None
+    if work is not None:  # the caller's work array for the starts, kept between calls
+        shape = (1 + 2 * slack + (0 if extra is None else len(extra)), n, 6)
+        buf = work.get("starts")
+        if buf is None or buf.shape != shape:
+            buf = work["starts"] = np.empty(shape)
+    starts = timing_starts(state, prev_refs, disc, slack, extra, buf)
     hold = slack + 1
     g = disc.g
     v = state[:, 3] + 1j * state[:, 4]

@@ -1,0 +1,469 @@
+"""The hold-safe search's compiled kernels (issue 12): the per-candidate test of
+:func:`gcs.core.holdsafe.held_breaks` with the first step (:func:`held_candidate`, the
+tests of :func:`gcs.core.kernels.jit.held_scan`), the segment search of
+:func:`gcs.core.robust.robust_horizontal_held` run per vehicle (:func:`held_search`), and
+the first step alone for the back-off bisection (:func:`step_scan`).
+
+As ``held_scan``, not a reproduction of numpy's bits: a candidate is decided here only
+for sure (margins far above rounding, :data:`gcs.core.holdsafe.HELD_TOL`), and numpy
+decides the others exactly, so the search computes what the plain one does
+(``tests/test_held_search.py``, ``tests/test_hold_safe_equivalence.py``).
+
+What the search saves: within a round only the longest run of feasible points from the
+segment's known-good end counts (``run = cumprod(g).sum()``), so a vehicle's points are
+evaluated in order and the round stops at the first that is not feasible for sure; a
+candidate stops at the first start that breaks a limit, and the start that broke the
+vehicle's previous candidate is tried first (the next point along the segment usually
+breaks from the same start). A feasible candidate needs every start: a branch-free pass
+over the vehicle's starts (:func:`_clear`, vectorised) clears those that keep every limit
+by more than the margins without an angle or a cube root, a second (:func:`_clear_acc`)
+those whose only open test is the held path's acceleration, by an upper bound from the
+cubic's root approached from above; only the rest take the full test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "nogil": True}
+
+ROOT_STEPS = 4
+"""Newton steps :func:`_clear` takes towards the root of the held path's acceleration
+maximum, from above: each iterate bounds the maximum from above, more tightly the closer
+it is (a start whose bound stays too loose is tested in full)."""
+
+
+@numba.njit(**_JIT)
+def _side(value, limit, margin):
+    """1 if value − limit > margin (breaks for sure), 0 if < −margin (keeps it for sure),
+    2 otherwise (NaN included): decide exactly."""
+    x = value - limit
+    if x > margin:
+        return 1
+    if x < -margin:
+        return 0
+    return 2
+
+
+@numba.njit(**_JIT)
+def _acc_sides(qr, qi, aq, dr, di, D, inv, qd, tv, a_min, a_max, tol):
+    """:func:`held_candidate`'s test of the held path's tangential acceleration from one
+    start (|d| = D > 0, inv = 1/D, qd = Re(conj(q)·d)): the sides (as :func:`_side`) of
+    its maximum against a_max and of its minimum against a_min."""
+    c = qd * inv  # along d/|d|; τ·a(0) = |d|·c/|q|
+    K = c + D
+    ma = tol * (aq + D + 1.0) / tv
+    a0 = qd / aq if aq > 0 else 0.0
+    # τ·a ≤ max(0, min(K, |d|)) along the path: the root only where that can
+    # reach a_max
+    ax = 0.0
+    if _side(max(0.0, min(K, D)) / tv, a_max, ma) != 0:
+        h = (dr * qi - di * qr) * inv
+        p3 = 2.0 * h * h
+        half = 0.5 * K * h * h
+        disc = math.sqrt(half * half + (p3 / 3.0) ** 3)
+        a = np.cbrt(half + disc if half >= 0 else half - disc)
+        x = a - p3 / (3.0 * a) if abs(a) > 0 else 0.0
+        fp = 3.0 * x * x + p3
+        if fp > 0:
+            x = x - (x * x * x + p3 * x - 2.0 * half) / fp
+        x = min(max(x, c), K)
+        rx = math.sqrt(x * x + h * h)
+        ax = (K - x) * x / rx if rx > 0 else 0.0
+    acc_max = max(a0, ax, 0.0) / tv
+    acc_min = min(a0, 0.0) / tv
+    ra = _side(acc_max, a_max, ma)
+    rb = _side(a_min, acc_min, ma)
+    return ra, rb
+
+
+@numba.njit(**_JIT)
+def _step_side(
+    qr, qi, aq, vr, vi, et, v_min, v_max, a_min, a_max, tol, dt, min_speed, cross_ok, c_hi,
+    s_hi, c_lo, s_lo, b_hi, b_lo,
+):  # fmt: skip
+    """The first step of the reference (vr, vi) from the start q (|q| = aq, numpy's), as
+    :meth:`gcs.core.robust._Transitions.excess` tests it with ``hold`` 1 (see
+    :func:`gcs.core.kernels.jit.held_scan`'s ``step``): 1 breaks a limit for sure, 0 keeps
+    them all for sure, 2 undecided."""
+    undecided = False
+    g = 1.0 - et
+    er = et * qr + g * vr
+    ei = et * qi + g * vi
+    s1 = math.sqrt(er * er + ei * ei)
+    lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+    hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+    mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+    r = _side(s1, hi, mv)
+    r_min = _side(lo, s1, mv)
+    if r == 1 or r_min == 1:
+        return 1
+    if r == 2 or r_min == 2:
+        undecided = True
+    m_s = tol * (aq + 1.0)
+    m_e = tol * (s1 + 1.0)
+    if _side(aq, min_speed, m_s) == 2 or _side(s1, min_speed, m_e) == 2:
+        undecided = True
+    elif aq > min_speed and s1 > min_speed:
+        zx = er * qr + ei * qi
+        zy = ei * qr - er * qi
+        mz = tol * aq * s1
+        # a turn in the right half-plane strictly between the bounds (cross
+        # products: sin(angle − b)·|z|) needs no angle
+        clear = cross_ok and zx > mz and zy * c_hi - zx * s_hi < -mz and zx * s_lo - zy * c_lo < -mz
+        if not clear:
+            ang = math.atan2(zy, zx)
+            if abs(ang) > math.pi - tol:
+                undecided = True
+            else:
+                r = _side(ang, b_hi, tol)
+                r_min = _side(b_lo, ang, tol)
+                if r == 1 or r_min == 1:
+                    return 1
+                if r == 2 or r_min == 2:
+                    undecided = True
+    return 2 if undecided else 0
+
+
+@numba.njit(**_JIT)
+def held_candidate(
+    q_re, q_im, q_abs, col, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, step,
+    et, dt, min_speed, first, count, skip,
+):  # fmt: skip
+    """One candidate of :func:`gcs.core.kernels.jit.held_scan` (its doc says what is
+    tested and with which margins): the reference (vr, vi) held forever from the starts
+    ``q[col]`` (``q_*`` (n, S), ``q_abs`` their speeds), with ``step`` also its first
+    step (``et`` the vehicle's exp(−Δt/τ_v)). Returns (flag, start): flag 1 breaks for
+    sure (``start`` the start that breaks), 0 keeps every limit for sure, 2 undecided.
+    The ``count`` starts from ``first`` on (wrapping) are tried, but for those with
+    ``skip[j]`` 1 (known to pass, :func:`_clear`), and for those with 2 only the
+    acceleration. The flag does not depend on the order (each start's test is its own,
+    and any start breaking for sure makes it 1)."""
+    S = q_re.shape[1]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    avc = math.sqrt(vr * vr + vi * vi)
+    undecided = False
+    for jj in range(count):
+        j = first + jj
+        if j >= S:
+            j -= S
+        if skip[j] == 1:
+            continue
+        qr = q_re[col, j]
+        qi = q_im[col, j]
+        dr = vr - qr
+        di = vi - qi
+        aq = q_abs[col, j]
+        D = math.sqrt(dr * dr + di * di)
+        if skip[j] == 2:  # only the acceleration is not known to keep its limits
+            qd = qr * dr + qi * di
+            ra, rb = _acc_sides(qr, qi, aq, dr, di, D, 1.0 / D, qd, tv, a_min, a_max, tol)
+            if ra == 1 or rb == 1:
+                return 1, j
+            if ra == 2 or rb == 2:
+                undecided = True
+            continue
+        ms = tol * (aq + D + avc + 1.0)
+        if D == 0 and (dr != 0 or di != 0):  # |d| underflowed here: numpy decides
+            undecided = True
+            continue
+        # speed above max(v_max, |q|): max(|q|, |v_c|) − max(v_max, |q|) > 0 exactly
+        # when |v_c| > max(v_max, |q|) (else it is ≤ 0 in any rounding)
+        r = _side(avc, max(v_max, aq), ms)
+        # below min(v_min, |q|); a path leaving 0 for sure has its minimum at q, where
+        # numpy's |q + 0·d| is |q| itself: no excess
+        qd = qr * dr + qi * di
+        inv = 1.0 / D if D > 0 else 0.0
+        sm = -qd * inv * inv if D > 0 else -1.0
+        if D == 0 or sm < -tol * (1.0 + aq * inv):
+            r_min = 0
+        else:
+            sm = min(max(sm, 0.0), 1.0)
+            pr = qr + sm * dr
+            pi = qi + sm * di
+            r_min = _side(min(v_min, aq), math.sqrt(pr * pr + pi * pi), ms)
+        if r == 1 or r_min == 1:
+            return 1, j
+        if r == 2 or r_min == 2:
+            undecided = True
+        if step:
+            rs = _step_side(
+                qr, qi, aq, vr, vi, et, v_min, v_max, a_min, a_max, tol, dt, min_speed,
+                cross_ok, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo,
+            )  # fmt: skip
+            if rs == 1:
+                return 1, j
+            if rs == 2:
+                undecided = True
+        if D > 0:
+            ra, rb = _acc_sides(qr, qi, aq, dr, di, D, inv, qd, tv, a_min, a_max, tol)
+            # heading rate at s* = clip(1 − |v_c|/|d|, 0, 1)
+            cross = qr * vi - qi * vr
+            ss = min(max(1.0 - avc * inv, 0.0), 1.0)
+            pr = qr + ss * dr
+            pi = qi + ss * di
+            r2 = pr * pr + pi * pi
+            if r2 > 0:
+                ws = cross * (1.0 - ss) / (tv * r2)
+                mw = tol * (abs(ws) + aq * avc / (tv * r2))
+                rc = _side(max(ws, 0.0), w_max, mw)
+                rd = _side(w_min, min(ws, 0.0), mw)
+            else:
+                rc = 2
+                rd = 2
+        else:  # no motion, no acceleration, no turn: only odd limits break (numpy says)
+            ra = 2 if a_max <= 0.0 or a_min >= 0.0 or w_max <= 0.0 or w_min >= 0.0 else 0
+            rb = rc = rd = ra
+        if ra == 1 or rb == 1 or rc == 1 or rd == 1:
+            return 1, j
+        if ra == 2 or rb == 2 or rc == 2 or rd == 2:
+            undecided = True
+    return (2 if undecided else 0), first
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _clear(
+    q_re, q_im, q_abs, vr, vi, tv, v_min, v_max, a_min, a_max, w_min, w_max, tol, et, dt,
+    min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo, out,
+):  # fmt: skip
+    """Which of one vehicle's starts (``q_*`` (S,) contiguous) certainly pass
+    :func:`held_candidate`'s tests (with ``step``) for the reference (vr, vi): out[j] 1
+    where every test keeps its limit by more than its margin along the paths that need
+    neither an angle (the heading test by cross products) nor the cubic root (the
+    acceleration by its bound max(0, min(K, |d|))), 2 where only that bound fails (the
+    acceleration is then tested alone, :func:`_acc_sides`), else 0 (tested in full).
+    Each value is computed by :func:`held_candidate`'s operations, so a start it clears
+    gives 0 there too; without branches, so the loop vectorises. Returns how many are 1."""
+    S = q_re.shape[0]
+    avc = math.sqrt(vr * vr + vi * vi)
+    g = 1.0 - et
+    gr = g * vr
+    gi = g * vi
+    n = 0
+    n2 = 0
+    for j in range(S):
+        qr = q_re[j]
+        qi = q_im[j]
+        aq = q_abs[j]
+        dr = vr - qr
+        di = vi - qi
+        D = math.sqrt(dr * dr + di * di)
+        ms = tol * (aq + D + avc + 1.0)
+        ok = D > 0.0
+        inv = 1.0 / (D if ok else 1.0)
+        ok &= avc - max(v_max, aq) < -ms
+        qd = qr * dr + qi * di
+        sm = -qd * inv * inv
+        smc = min(max(sm, 0.0), 1.0)
+        pr = qr + smc * dr
+        pi = qi + smc * di
+        far = min(v_min, aq) - math.sqrt(pr * pr + pi * pi) < -ms
+        ok &= (sm < -tol * (1.0 + aq * inv)) | far
+        # the first step
+        er = et * qr + gr
+        ei = et * qi + gi
+        s1 = math.sqrt(er * er + ei * ei)
+        lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+        hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+        mv = tol * (aq + s1 + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+        ok &= (s1 - hi < -mv) & (lo - s1 < -mv)
+        m_s = tol * (aq + 1.0)
+        m_e = tol * (s1 + 1.0)
+        xs = aq - min_speed
+        xe = s1 - min_speed
+        ok &= ((xs > m_s) | (xs < -m_s)) & ((xe > m_e) | (xe < -m_e))
+        zx = er * qr + ei * qi
+        zy = ei * qr - er * qi
+        mz = tol * aq * s1
+        clear = (zx > mz) & (zy * c_hi - zx * s_hi < -mz) & (zx * s_lo - zy * c_lo < -mz)
+        ok &= (cross_ok & clear) | ~((aq > min_speed) & (s1 > min_speed))
+        # held: the acceleration (the root only where the bound can reach a_max)
+        c = qd * inv
+        K = c + D
+        ma = tol * (aq + D + 1.0) / tv
+        a0 = qd / (aq if aq > 0 else 1.0)
+        a0 = a0 if aq > 0 else 0.0
+        gate = max(0.0, min(K, D)) / tv - a_max < -ma
+        acc = gate & (max(a0, 0.0) / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
+        # heading rate at s*
+        cross = qr * vi - qi * vr
+        ss = min(max(1.0 - avc * inv, 0.0), 1.0)
+        pr = qr + ss * dr
+        pi = qi + ss * di
+        r2 = pr * pr + pi * pi
+        r2s = r2 if r2 > 0 else 1.0
+        ws = cross * (1.0 - ss) / (tv * r2s)
+        mw = tol * (abs(ws) + aq * avc / (tv * r2s))
+        ok &= (r2 > 0) & (max(ws, 0.0) - w_max < -mw) & (w_min - min(ws, 0.0) < -mw)
+        full = ok & acc
+        out[j] = np.uint8(full) + np.uint8(2) * np.uint8(ok & ~acc)
+        n += np.int64(full)
+        n2 += np.int64(ok & ~acc)
+    return n, n2
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
+    """The starts :func:`_clear` left to the acceleration test alone (out[j] 2): 1 where
+    an upper bound of the held path's τ·a maximum keeps a_max by more than the margin
+    (and the minimum a_min), else they stay 2. Returns how many it cleared.
+
+    The maximum of (K − x)·x/√(x² + h²) over [c, K] is at most its maximum over [0, K]
+    (it is ≤ 0 for x ≤ 0), at the root x* of x³ + 2h²x − Kh² (increasing), where the
+    cubic gives K − x* = x*(x*² + h²)/h², so the maximum is |h|·y*²·√(y*² + 1) with
+    x* = |h|·y*, y*³ + 2y* = κ = K/|h|: increasing in y*, so any y ≥ y* bounds it.
+    Newton from y₀ = min(κ/2, √|κ|) (≥ y*) stays above y* (the cubic is convex there);
+    after :data:`ROOT_STEPS` steps y is raised by 1e-9 relative and kept only where the
+    cubic is positive there by far more than its rounding. Branch-free: vectorises."""
+    S = q_re.shape[0]
+    n = 0
+    for j in range(S):
+        qr = q_re[j]
+        qi = q_im[j]
+        aq = q_abs[j]
+        dr = vr - qr
+        di = vi - qi
+        D = math.sqrt(dr * dr + di * di)
+        inv = 1.0 / (D if D > 0.0 else 1.0)
+        qd = qr * dr + qi * di
+        c = qd * inv
+        K = c + D
+        ma = tol * (aq + D + 1.0) / tv
+        a0 = qd / (aq if aq > 0 else 1.0)
+        a0 = a0 if aq > 0 else 0.0
+        hh = abs((dr * qi - di * qr) * inv)
+        kap = K / (hh if hh > 0.0 else 1.0)
+        y = min(0.5 * kap, math.sqrt(abs(kap)))
+        for _ in range(ROOT_STEPS):
+            y2 = y * y
+            y = y - (y2 * y + 2.0 * y - kap) / (3.0 * y2 + 2.0)
+        y = y * (1.0 + 1e-9)
+        y2 = y * y
+        res = y2 * y + 2.0 * y - kap
+        above = (hh > 0.0) & (K > 0.0) & (res > 1e-12 * (abs(y2 * y) + 2.0 * abs(y) + abs(kap)))
+        top = hh * y2 * math.sqrt(y2 + 1.0) * (1.0 + 1e-12)
+        top = top if top > a0 else a0
+        top = top if top > 0.0 else 0.0
+        acc = above & (D > 0.0) & (top / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
+        yes = acc & (out[j] == 2)
+        out[j] = np.uint8(1) if yes else out[j]
+        n += np.int64(yes)
+    return n
+
+
+@numba.njit(**_JIT)
+def held_search(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
+    w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status,
+):  # fmt: skip
+    """One round of the hold-safe search for the vehicles ``rows`` (r,) (indices into the
+    round's m searching vehicles): each one's candidates ``vc`` (K, m) (``band_bad`` those
+    whose |v_c| is outside [v_min, v_max], numpy's test) evaluated in order from
+    ``begin[t]`` with :func:`held_candidate` (the first step and held forever, ``cols``
+    (m,) the vehicles' columns of the starts ``q`` (S, n), ``tau``, ``e`` (m,)) until
+    one is not feasible for sure: ``stop[t]`` its index (K: every point feasible),
+    ``status[t]`` 0 every point from ``begin`` on feasible, 1 point ``stop`` breaks a
+    limit, 2 it is undecided (numpy decides it, and the search resumes after it if it is
+    feasible). ``hint`` (n,): per vehicle the start tried first, the one that broke its
+    last candidate (updated)."""
+    K = vc_re.shape[0]
+    S = q_re.shape[1]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    none = np.zeros(S, dtype=np.uint8)
+    clear = np.empty(S, dtype=np.uint8)
+    for r in range(rows.shape[0]):
+        t = rows[r]
+        col = cols[t]
+        st = np.uint8(0)
+        k = begin[t]
+        while k < K:
+            if band_bad[k, t]:
+                st = np.uint8(1)
+                break
+            vr = vc_re[k, t]
+            vi = vc_im[k, t]
+            first = hint[col]
+            # the start that broke the last candidate first, then every start the
+            # branch-free pass cannot clear
+            flag, j = held_candidate(
+                q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max, w_min,
+                w_max, tol, True, e[t], dt, min_speed, first, 1, none,
+            )  # fmt: skip
+            if flag != 1:
+                n, n2 = _clear(
+                    q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], v_min, v_max, a_min,
+                    a_max, w_min, w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo,
+                    s_lo, clear,
+                )  # fmt: skip
+                if n2:
+                    n += _clear_acc(
+                        q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], a_min, a_max, tol,
+                        clear,
+                    )  # fmt: skip
+                if n < S:
+                    clear[first] = 1
+                    f2, j = held_candidate(
+                        q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
+                        w_min, w_max, tol, True, e[t], dt, min_speed, first, S, clear,
+                    )  # fmt: skip
+                    flag = f2 if f2 == 1 or flag == 0 else flag
+            if flag == 1:
+                hint[col] = j
+                st = np.uint8(1)
+                break
+            if flag == 2:
+                st = np.uint8(2)
+                break
+            k += 1
+        stop[t] = k
+        status[t] = st
+
+
+@numba.njit(**_JIT)
+def step_scan(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, e, v_min, v_max, a_min, a_max, w_min, w_max, tol,
+    dt, min_speed, flags,
+):  # fmt: skip
+    """Per candidate t, whether the reference ``vc[t]`` breaks a limit in its first step
+    from some start of vehicle ``cols[t]`` (``q_*`` (n, S)): flags (m,) 1 breaks for sure,
+    0 keeps every limit for sure, 2 undecided (numpy decides). The first-step tests of
+    :func:`held_candidate` (:func:`_step_side`) alone: the back-off bisection's question
+    (:func:`gcs.core.robust._back_off` with ``hold`` 1)."""
+    S = q_re.shape[1]
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    for t in range(cols.shape[0]):
+        col = cols[t]
+        f = np.uint8(0)
+        for j in range(S):
+            rs = _step_side(
+                q_re[col, j], q_im[col, j], q_abs[col, j], vc_re[t], vc_im[t], e[t], v_min,
+                v_max, a_min, a_max, tol, dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo,
+                b_hi, b_lo,
+            )  # fmt: skip
+            if rs == 1:
+                f = np.uint8(1)
+                break
+            if rs == 2:
+                f = np.uint8(2)
+        flags[t] = f
