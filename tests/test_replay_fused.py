@@ -310,7 +310,7 @@ class RefTick(ControlTick):
 
     def lag_starts(self, t: float) -> np.ndarray | None:
         """(m, n, 6) where each vehicle is when the setpoint of the tick at ``t`` takes
-        effect, if its uplink lag is L for every setpoint (L in :data:`OTHER_LAGS`, the
+        effect, if its uplink lag is L for every setpoint (L in :attr:`other_lags`, the
         estimated one aside): its newest sample replayed to t + L·Δt under the
         references sent, each applied L steps late. None in lockstep (the lag is known)."""
         if self.lockstep:
@@ -322,7 +322,7 @@ class RefTick(ControlTick):
         est = self.lag.lag
         hold = self.holding()
         out = []
-        for L in OTHER_LAGS:
+        for L in self.other_lags:
             if np.all(est == L):
                 continue
             lag = np.full(self.n, L, dtype=np.intp)

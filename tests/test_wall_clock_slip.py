@@ -18,8 +18,9 @@ from gcs.core.climbrate import (
     climb_gain,
     robust_climb,
     steady_offsets,
+    wall_clock_slip,
 )
-from gcs.core.controller import FormationController
+from gcs.core.controller import MAX_CLIMB_RATE_SLACK, FormationController
 from gcs.core.history import History
 from gcs.core.metrics import ViolationCounter
 from gcs.core.model import discretise, step
@@ -90,6 +91,33 @@ def test_with_the_paper_limits_and_the_services_slip_the_robust_climb_set_is_nev
     d_des = rng.normal(0, 100, n)
     _, _, fb = robust_climb(zdot, d_des, PAPER, disc, DT, WALL_CLOCK_SLIP, 1.0)
     assert not fb.any()
+
+
+@pytest.mark.parametrize("dt", [0.005, 0.01, 0.02, 0.05])
+def test_the_services_slip_is_a_time_and_its_climb_set_is_never_empty_at_any_rate(dt):
+    """The service covers 0.2 s of slip at any mission rate (not 20 steps: at 50 Hz
+    that was 0.4 s, beyond the 15.2 steps the climb-rate form covers there, and nearly
+    every vertical channel fell back to the on-time projection), and the robust climb set of
+    that slip is never empty with the paper's limits."""
+    from gcs.service.tick import controller_options, other_lags
+
+    slip = wall_clock_slip(dt, MAX_CLIMB_RATE_SLACK)
+    assert slip == min(round(0.2 / dt), MAX_CLIMB_RATE_SLACK)
+    assert controller_options(False, None, dt)["timing_slack"] == slip
+    assert controller_options(True, None, dt) == {}
+    lags = other_lags(slip)
+    assert lags[0] == 0 and lags[-1] == slip and list(lags) == sorted(set(lags))
+    n = 2000
+    rng = np.random.default_rng(11)
+    disc = discretise(10.0, 0.3, 0.3, dt, n)
+    zdot = rng.uniform(-30, 30, n)
+    d_des = rng.normal(0, 100, n)
+    _, _, fb = robust_climb(zdot, d_des, PAPER, disc, dt, slip, 1.0)
+    assert not fb.any()
+    if dt == 0.02:  # the old 20 steps at 50 Hz: empty but near the climb-rate limits
+        _, _, fb20 = robust_climb(zdot, d_des, PAPER, disc, dt, 20, 1.0)
+        assert fb20.mean() > 0.9
+        assert other_lags(slip) == (0, 2, 4, 6, 8, 10)
 
 
 def test_the_climb_rate_replay_is_what_the_vehicle_flies():

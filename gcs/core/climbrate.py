@@ -43,14 +43,31 @@ import numpy as np
 from gcs.core.model import discretise
 from gcs.core.projection import rate_band
 
+WALL_CLOCK_SLIP_S = 0.2
+"""Seconds of timing slip the service's wall-clock setpoints are made feasible for.
+Measured on 2 cores at load 5–9 (docs/benchmarks.md, issue 9), at the paper's Δt 0.01: in
+the wall-clock demo setpoints in force up to 14 steps after their step; across processes,
+with the vehicle process integrating 63 % of its steps in catch-up bursts, from 16 steps
+early (the service's lag estimate too high) to 16 late. Offline it costs nothing
+measurable (the paper mission converges at 59.2 s instead of 58.1 s). A hold of any
+length is covered by the climb-rate form itself.
+
+A slip is a matter of time (a late tick, a vehicle catching up), not of steps: the number
+of steps is :func:`wall_clock_slip` of the mission's Δt. (Until 2026-12-16 it was 20 steps
+whatever the Δt: 0.4 s at 50 Hz, more than the climb-rate form can cover there, 15.2
+steps, so nearly every vehicle-step's vertical channel fell back to the on-time
+projection, and twice the horizontal starts of 100 Hz.)"""
+
 WALL_CLOCK_SLIP = 20
-"""Steps (0.2 s) of timing slip the service's wall-clock setpoints are made feasible for.
-Measured on 2 cores at load 5–9 (docs/benchmarks.md, issue 9): in the wall-clock demo
-setpoints in force up to 14 steps after their step; across processes, with the vehicle
-process integrating 63 % of its steps in catch-up bursts, from 16 steps early (the
-service's lag estimate too high) to 16 late. Offline it costs nothing measurable (the
-paper mission converges at 59.2 s instead of 58.1 s). A hold of any length is covered by
-the climb-rate form itself."""
+"""Steps of :data:`WALL_CLOCK_SLIP_S` at the paper's Δt 0.01 (``wall_clock_slip(0.01)``)."""
+
+
+def wall_clock_slip(dt: float, top: int | None = None) -> int:
+    """Steps of :data:`WALL_CLOCK_SLIP_S` at step ``dt`` (rounded, at least 1; at most
+    ``top``, the controller's largest slack, where given)."""
+    steps = max(1, round(WALL_CLOCK_SLIP_S / float(dt)))
+    return steps if top is None else min(steps, int(top))
+
 
 SLIP_TOL = 0.01
 """Relative tolerance on the climb-acceleration limits when bounding how far ż can have
@@ -187,10 +204,12 @@ class SetpointForm:
 
 __all__ = [
     "WALL_CLOCK_SLIP",
+    "WALL_CLOCK_SLIP_S",
     "SetpointForm",
     "climb_gain",
     "climb_step_matrices",
     "robust_climb",
     "steady_offsets",
     "vertical_maps",
+    "wall_clock_slip",
 ]

@@ -33,8 +33,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from gcs.core.climbrate import WALL_CLOCK_SLIP, SetpointForm
-from gcs.core.controller import FormationController, Links
+from gcs.core.climbrate import WALL_CLOCK_SLIP, SetpointForm, wall_clock_slip
+from gcs.core.controller import MAX_CLIMB_RATE_SLACK, FormationController, Links
 from gcs.core.graph import has_spanning_tree
 from gcs.core.predict import (
     FollowLog,
@@ -61,20 +61,31 @@ CONTROLLER_OPTIONS = {
 """How the service builds its controller on the wall clock: hold-safe climb-rate setpoints
 and hold-safe horizontal velocity setpoints (every limit kept however long one is held,
 |v_c| inside the speed band so the autopilot's and the last guard's clamps never change
-it) whose every limit also holds when they take effect up to WALL_CLOCK_SLIP steps early
-or late (tangential projection; gcs.core.robust, gcs.core.climbrate, gcs.core.holdsafe).
+it) whose every limit also holds when they take effect up to WALL_CLOCK_SLIP_S (0.2 s)
+early or late (``timing_slack`` here is its 20 steps at Δt 0.01; :func:`controller_options`
+gives the steps of the mission's Δt) (tangential projection; gcs.core.robust,
+gcs.core.climbrate, gcs.core.holdsafe).
 ``simulate(sc, **CONTROLLER_OPTIONS)`` flies the same law offline. In lockstep a setpoint
 takes effect exactly at the step it is for, so the service flies the plain law there
 (:func:`controller_options`), the offline simulator's default."""
 
 
-def controller_options(lockstep: bool, timing_robust: bool | None = None) -> dict:
+def controller_options(
+    lockstep: bool, timing_robust: bool | None = None, dt: float | None = None
+) -> dict:
     """The controller options of a service run: :data:`CONTROLLER_OPTIONS` on the wall
     clock, the plain law in lockstep; ``timing_robust`` True or False says so explicitly
     (lockstep over lossy links: a lost setpoint leaves the previous one in force a second
-    step, which is the robust set's held case)."""
+    step, which is the robust set's held case). ``dt``: the mission's step; the slack is
+    then :func:`gcs.core.climbrate.wall_clock_slip` of it (0.2 s in steps; 20 at 0.01 s,
+    10 at 0.02 s), else the Δt 0.01 value."""
     robust = (not lockstep) if timing_robust is None else timing_robust
-    return dict(CONTROLLER_OPTIONS) if robust else {}
+    if not robust:
+        return {}
+    opts = dict(CONTROLLER_OPTIONS)
+    if dt is not None:
+        opts["timing_slack"] = wall_clock_slip(dt, MAX_CLIMB_RATE_SLACK)
+    return opts
 
 
 SINCE_EVER = -1e300
@@ -84,13 +95,26 @@ OFFBOARD_LOSS_T = 0.5
 """s: the vehicles' offboard-loss timeout (PX4 COM_OF_LOSS_T's default; the simulated
 vehicles' too): a vehicle that receives no setpoint for longer fails safe to HOLD."""
 
-OTHER_LAGS = (0, 4, 8, 12, 16, WALL_CLOCK_SLIP)
-"""Wall clock: uplink lags (steps) other than the estimated one that every setpoint is made
-feasible for too (:meth:`ControlTick.lag_starts`). Under load the lag a vehicle shows
-flips by up to the estimator's range (11 steps estimated against 3 seen in the demo at
-0.16x real time); the robust set's own slip keeps the vehicle on the predicted path, but
-with another lag every earlier setpoint took effect differently too and the vehicle is
-off that path: up to 1.5 m/s slower in a 5 g turn, 9 % over the heading-rate limit."""
+OTHER_LAG_FRACTIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+"""Wall clock: uplink lags other than the estimated one that every setpoint is made
+feasible for too (:meth:`ControlTick.lag_starts`), as fractions of the slip
+(:func:`other_lags`). Under load the lag a vehicle shows flips by up to the estimator's
+range (11 steps estimated against 3 seen in the demo at 0.16x real time); the robust set's
+own slip keeps the vehicle on the predicted path, but with another lag every earlier
+setpoint took effect differently too and the vehicle is off that path: up to 1.5 m/s
+slower in a 5 g turn, 9 % over the heading-rate limit."""
+
+
+def other_lags(slip: int) -> tuple[int, ...]:
+    """The lags (steps) of :data:`OTHER_LAG_FRACTIONS` for a slip of ``slip`` steps,
+    distinct, ascending: (0, 4, 8, 12, 16, 20) for 20 steps (Δt 0.01), (0, 2, …, 10) for
+    10 (Δt 0.02)."""
+    return tuple(sorted({round(f * slip) for f in OTHER_LAG_FRACTIONS}))
+
+
+OTHER_LAGS = other_lags(WALL_CLOCK_SLIP)
+""":func:`other_lags` at Δt 0.01 (the paper's step); a tick uses its mission's
+(:attr:`ControlTick.other_lags`)."""
 
 
 class KnownLag:
@@ -195,7 +219,11 @@ class ControlTick:
         # lockstep replays from a sample `horizon` (+ lost ones) steps old to `lead` ahead
         reach = lockstep_lead + lockstep_horizon + 50 if lockstep else 0
         horizon_steps = max(100, reach)
-        robust = controller_options(lockstep, timing_robust)
+        robust = controller_options(lockstep, timing_robust, dt)
+        self.slip = wall_clock_slip(dt, MAX_CLIMB_RATE_SLACK)
+        """Steps of wall-clock timing slip covered (0.2 s: WALL_CLOCK_SLIP_S)."""
+        self.other_lags = other_lags(self.slip)
+        """The lag starts' uplink lags (steps) on the wall clock (:func:`other_lags`)."""
         self.form = SetpointForm(bool(robust.get("climb_rate")), ap.tau_z, ap.tau_zdot, dt, n)
         """How references go on the wire and into the replay history (altitude setpoints,
         or hold-safe climb-rate ones on the wall clock: gcs.core.climbrate)."""
@@ -207,7 +235,7 @@ class ControlTick:
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
         # uplink lag is known, not estimated (an estimate can flip on float32 telemetry)
         self.lag: KnownLag | LagEstimator = (
-            KnownLag(n, lockstep_lead) if lockstep else LagEstimator(n, WALL_CLOCK_SLIP)
+            KnownLag(n, lockstep_lead) if lockstep else LagEstimator(n, self.slip)
         )
         self.at = np.full((n, 6), np.nan)
         """The predicted states (n, 6) the newest references were computed at (their
@@ -264,7 +292,7 @@ class ControlTick:
             self.mode,
             self.projection,
             self.tau0,
-            **controller_options(self.lockstep, self.timing_robust),
+            **controller_options(self.lockstep, self.timing_robust, self.scenario.dt),
         )
         dt = self.scenario.dt
         m = int(np.ceil(self.ctl.delays.max_delay / dt - 1e-9)) + 2
@@ -290,7 +318,7 @@ class ControlTick:
             self.mode,
             self.projection,
             0.0,
-            **controller_options(self.lockstep, self.timing_robust),
+            **controller_options(self.lockstep, self.timing_robust, sc.dt),
         )
         self._links_cache.clear()
         self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})
@@ -410,7 +438,7 @@ class ControlTick:
 
     def lag_starts(self, t: float) -> np.ndarray | None:
         """(m, n, 6) where each vehicle is when the setpoint of the tick at ``t`` takes
-        effect, if its uplink lag is L for every setpoint (L in :data:`OTHER_LAGS`, the
+        effect, if its uplink lag is L for every setpoint (L in :attr:`other_lags`, the
         estimated one aside): its newest sample replayed to t + L·Δt under the
         references sent, each applied L steps late. None in lockstep (the lag is known)."""
         if self.lockstep:
@@ -427,7 +455,7 @@ class ControlTick:
     def _replays(self, t_cmd: float | None, t: float | None) -> tuple:
         """The prediction to ``t_cmd`` under the estimated lags (None: none) and the lag
         starts of the tick at ``t`` (None: none; also when every vehicle's estimated lag
-        is each of OTHER_LAGS), from one :func:`gcs.core.predict.replay_many`."""
+        is each of :attr:`other_lags`), from one :func:`gcs.core.predict.replay_many`."""
         newest = self.tracks.latest_state()
         t_s = self.tracks.latest_time
         steady = self.form.steady(newest)
@@ -439,7 +467,7 @@ class ControlTick:
             lags.append(est)
         if t is not None:
             dt = self.scenario.dt
-            for L in OTHER_LAGS:
+            for L in self.other_lags:
                 if np.all(est == L):
                     continue
                 targets.append(t + L * dt)
