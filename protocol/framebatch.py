@@ -159,7 +159,7 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
 
 def pack(datagrams: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One padded uint8 buffer of ``datagrams`` and each one's (start, end) offsets."""
-    lens = np.fromiter((len(x) for x in datagrams), dtype=np.int64, count=len(datagrams))
+    lens = np.fromiter(map(len, datagrams), dtype=np.int64, count=len(datagrams))
     ends = np.cumsum(lens)
     starts = ends - lens
     buf = np.frombuffer(b"".join(datagrams) + bytes(_PAD), dtype=np.uint8)

@@ -27,8 +27,11 @@ import contextlib
 import socket
 import struct
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import partial
+from itertools import repeat
+from typing import NamedTuple
 
 from protocol.clock import Clock, WallClock
 
@@ -56,13 +59,21 @@ def parse_host_port(text: str, *, default_host: str = "127.0.0.1") -> Address:
     return (host or default_host, p)
 
 
-@dataclass(frozen=True, slots=True)
-class Datagram:
-    """One received datagram: which inbox source it came in on, its bytes and sender."""
+class Datagram(NamedTuple):
+    """One received datagram: which inbox source it came in on, its bytes and sender.
+
+    A named tuple rather than a frozen dataclass: one is made per datagram (50,000 a
+    second for 1000 vehicles at 50 Hz), and a tuple is built in C (:data:`_make_datagram`)
+    where a frozen dataclass's ``__init__`` costs about 1 µs; immutable all the same, and
+    ``zip(*batch)`` splits a batch into its fields without a Python loop."""
 
     source: int
     data: bytes
     addr: Address
+
+
+_make_datagram = partial(tuple.__new__, Datagram)
+"""``_make_datagram((source, data, addr))``: a :class:`Datagram` without a Python frame."""
 
 
 @dataclass(slots=True)
@@ -100,7 +111,7 @@ class Inbox:
         if limit < 1:
             raise ValueError("limit must be >= 1")
         self.limit = limit
-        self._queues: dict[int, deque[Datagram]] = {}
+        self._queues: dict[int, list[Datagram]] = {}
         self._ready: deque[int] = deque()
         self._event = asyncio.Event()
         self.dropped = 0
@@ -117,7 +128,7 @@ class Inbox:
         """Queue ``item``; False (and counted in ``dropped``) if its source's queue is full."""
         q = self._queues.get(item.source)
         if q is None:
-            q = self._queues[item.source] = deque()
+            q = self._queues[item.source] = []
         if len(q) >= self._limits.get(item.source, self.limit):
             self.dropped += 1
             return False
@@ -126,6 +137,24 @@ class Inbox:
         q.append(item)
         self._event.set()
         return True
+
+    def put_many(self, source: int, datas: Sequence[bytes], addrs: Sequence[Address]) -> int:
+        """Queue datagrams ``datas[k]`` from ``addrs[k]`` of ``source``, in order, as
+        :meth:`put` one by one would: those past the source's limit are dropped (counted
+        in ``dropped``). Returns how many were queued."""
+        q = self._queues.get(source)
+        if q is None:
+            q = self._queues[source] = []
+        room = max(0, self._limits.get(source, self.limit) - len(q))
+        k = min(room, len(datas))
+        self.dropped += len(datas) - k
+        if not k:
+            return 0
+        if not q:
+            self._ready.append(source)
+        q.extend(map(_make_datagram, zip(repeat(source, k), datas[:k], addrs[:k], strict=False)))
+        self._event.set()
+        return k
 
     def pending(self) -> int:
         """Datagrams waiting."""
@@ -138,8 +167,9 @@ class Inbox:
         while ready and len(out) < max_items:
             src = ready.popleft()
             q = self._queues[src]
-            for _ in range(min(per_source, len(q), max_items - len(out))):
-                out.append(q.popleft())
+            m = min(per_source, len(q), max_items - len(out))
+            out += q[:m]
+            del q[:m]
             if q:
                 ready.append(src)
         if not ready:
@@ -275,40 +305,71 @@ class UdpEndpoint:
 
     # -- receiving ------------------------------------------------------------------
     def _readable(self) -> None:
+        # one wake-up reads up to read_budget datagrams and hands them over together
+        # (:meth:`_received_many`): the per-datagram Python is the read and two appends
         sock = self._sock
         st = self.stats
-        for _ in range(self.read_budget):
-            try:
-                if self._ovfl:
-                    data, anc, _flags, addr = sock.recvmsg(65536, _CMSG_SPACE)
+        datas: list[bytes] = []
+        addrs: list[Address] = []
+        keep_data, keep_addr = datas.append, addrs.append
+        if self._ovfl:
+            recvmsg, space = sock.recvmsg, _CMSG_SPACE
+            for _ in range(self.read_budget):
+                try:
+                    data, anc, _flags, addr = recvmsg(65536, space)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    st.rx_errors += 1  # e.g. an ICMP error reported on the socket
+                    continue
+                if anc:
                     for level, kind, cdata in anc:
                         if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(cdata) >= 4:
                             st.rx_overflow = struct.unpack("I", cdata[:4])[0]
-                else:
-                    data, addr = sock.recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                st.rx_errors += 1  # e.g. an ICMP error reported on the socket
-                continue
-            self._received(data, (addr[0], addr[1]))
+                keep_data(data)
+                keep_addr(addr)
+        else:
+            recvfrom = sock.recvfrom
+            for _ in range(self.read_budget):
+                try:
+                    data, addr = recvfrom(65536)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    st.rx_errors += 1
+                    continue
+                keep_data(data)
+                keep_addr(addr)
+        if datas:
+            if sock.family != socket.AF_INET:  # (host, port) only, as on IPv4
+                addrs = [(a[0], a[1]) for a in addrs]
+            self._received_many(datas, addrs)
 
     def _received(self, data: bytes, addr: Address) -> None:
+        self._received_many([data], [addr])
+
+    def _received_many(self, datas: list[bytes], addrs: list[Address]) -> None:
+        """Datagrams of one wake-up, in arrival order: counted, their senders learnt as
+        peers (first seen first), rate-limited, queued. One reading of the clock for
+        them all (they were read within microseconds of each other)."""
         st = self.stats
-        st.rx_datagrams += 1
-        st.rx_bytes += len(data)
+        k = len(datas)
+        st.rx_datagrams += k
+        st.rx_bytes += sum(map(len, datas))
         now = self.clock.now()
         if self.learn_peers:
-            self._add_peer(addr, now)
+            for a in dict.fromkeys(addrs):
+                self._add_peer(a, now)
         if self.rx_rate is not None:
             self._tokens = min(self.rx_burst, self._tokens + (now - self._tokens_at) * self.rx_rate)
             self._tokens_at = now
-            if self._tokens < 1.0:
-                st.rx_dropped += 1
-                return
-            self._tokens -= 1.0
-        if not self.inbox.put(Datagram(self.source, data, addr)):
-            st.rx_dropped += 1
+            take = min(k, max(0, int(self._tokens)))
+            self._tokens -= take
+            if take < k:
+                st.rx_dropped += k - take
+                datas, addrs = datas[:take], addrs[:take]
+        if datas:
+            st.rx_dropped += len(datas) - self.inbox.put_many(self.source, datas, addrs)
 
     async def recv(self) -> Datagram:
         """The next datagram of this endpoint's inbox (bound the wait with ``asyncio.timeout``)."""
@@ -371,11 +432,24 @@ class UdpEndpoint:
         self._sendto(data, addr)
 
     def send_many(self, datagrams: Iterable[bytes | memoryview]) -> None:
-        """Send each datagram to every destination."""
+        """Send each datagram to every destination (what :meth:`send` does for each, with
+        the destinations looked up once and the counters added up once)."""
         dests = self.destinations()
+        sendto = self._sock.sendto
+        st = self.stats
+        sent = sent_bytes = errors = 0
         for d in datagrams:
             for addr in dests:
-                self._sendto(d, addr)
+                try:
+                    sendto(d, addr)
+                except OSError:  # includes a full send buffer: UDP may lose a datagram
+                    errors += 1
+                    continue
+                sent += 1
+                sent_bytes += len(d)
+        st.tx_datagrams += sent
+        st.tx_bytes += sent_bytes
+        st.tx_errors += errors
 
     def _sendto(self, data: bytes | memoryview, addr: Address) -> None:
         st = self.stats

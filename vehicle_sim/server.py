@@ -300,6 +300,11 @@ class SitlServer:
     # -- tasks ---------------------------------------------------------------------------
     def _send(self, out: StepOutput) -> None:
         eps = self.endpoints
+        if self.shared and eps:
+            # one socket for the fleet: every datagram to its destinations in one call
+            # (the same datagrams in the same order as one send() each)
+            eps[0].send_many(d for _, d in out.datagrams())
+            return
         for k, d in out.datagrams():
             eps[k].send(d)
 

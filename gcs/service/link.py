@@ -179,6 +179,7 @@ class VehicleLink:
         # the vehicle's UDP address: a udpout link's target, else whoever first sends the
         # vehicle's frames
         self._peer: tuple | None = getattr(endpoint, "target", None)
+        table.note_peer(self.row, self._peer)
         self.shared = False
         """The endpoint carries other vehicles too (one UDP port for the fleet,
         :class:`gcs.service.fleet_links.SharedPort`): send to :attr:`peer` only."""
@@ -199,6 +200,7 @@ class VehicleLink:
         if addr != self._peer:
             self._peer = addr
             self.table.peer_changes += 1
+            self.table.note_peer(self.row, addr)
 
     # -- the state kept in the fleet's table (row ``self.row``) -----------------------
     samples = _get("samples", int)

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from itertools import repeat
 
 import numpy as np
 
@@ -139,41 +140,73 @@ class BatchReceiver:
         ]
         self.fast_datagrams = 0
         self.slow_datagrams = 0
+        # the vehicle (row) a datagram is for, by inbox source and first system id: a
+        # shared port's by system id, a vehicle's own endpoint only for its own system id;
+        # -1: none. Column 256 stands for "not a MAVLink 2 datagram" (always -1).
+        rows_of = np.full((len(self.ports), 257), -1, dtype=np.int64)
+        for src, (port, owner) in enumerate(zip(self.ports, self.owners, strict=True)):
+            if port is not None:
+                for sysid, lk in port.by_sysid.items():
+                    rows_of[src, sysid] = lk.row
+            elif owner is not None:
+                rows_of[src, owner.expected_sysid] = owner.row
+        self._rows_of = rows_of
+        self._fast_row = np.array([*self.fast, False], dtype=bool)  # [-1]: no vehicle
+
+    def _classify(self, batch, packed) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, fast) of ``batch`` (D,): the vehicle each datagram is for (-1: none)
+        and whether it is a fast-path candidate (a fast link, from its locked address)."""
+        sources, _, addrs = zip(*batch, strict=True)
+        buf, starts, ends = packed
+        d = len(batch)
+        mav2 = (ends - starts >= 12) & (buf[starts] == 0xFD)
+        col = np.where(mav2, buf[starts + 5], 256)
+        rows = self._rows_of[np.fromiter(sources, dtype=np.int64, count=d), col]
+        tab = self.table
+        ids, of_row = tab.peer_ids, tab.peer_id
+        aid = np.fromiter(map(ids.get, addrs, repeat(-1)), dtype=np.int64, count=d)
+        fast = self._fast_row[rows] & (aid == of_row[rows])
+        return rows, fast
 
     def receive(self, batch: Sequence[Datagram]) -> None:
         """Process ``batch`` (datagrams in arrival order)."""
+        if not batch:
+            return
+        packed = fb.pack([dg.data for dg in batch])
+        rows, fast = self._classify(batch, packed)
+        if fast.all():  # the usual batch: every datagram a vehicle's own, from its address
+            self._flush(list(batch), rows.tolist(), packed)
+            return
         pending: list[Datagram] = []
-        rows: list[int] = []
+        prow: list[int] = []
         mine: set[int] = set()
-        ports, owners, fast, handlers = self.ports, self.owners, self.fast, self.handlers
-        for dg in batch:
-            d = dg.data
-            lk = None
-            if len(d) >= 12 and d[0] == 0xFD:
-                port = ports[dg.source]
-                if port is not None:
-                    lk = port.by_sysid.get(d[5])
-                else:
-                    lk = owners[dg.source]
-                    if lk is not None and d[5] != lk.expected_sysid:
-                        lk = None
-            if lk is not None and fast[lk.row] and dg.addr == lk.peer:
+        handlers = self.handlers
+        row_l, fast_l = rows.tolist(), fast.tolist()
+        version = self.table.peer_changes
+        for k, dg in enumerate(batch):
+            if version != self.table.peer_changes:
+                # a per-frame datagram moved an address lock: the rest is looked at anew
+                version = self.table.peer_changes
+                r2, f2 = self._classify(batch[k:], fb.pack([g.data for g in batch[k:]]))
+                row_l[k:], fast_l[k:] = r2.tolist(), f2.tolist()
+            row = row_l[k]
+            if fast_l[k]:
                 pending.append(dg)
-                rows.append(lk.row)
-                mine.add(lk.row)
+                prow.append(row)
+                mine.add(row)
                 continue
-            if pending and (lk is None or lk.row in mine):
-                self._flush(pending, rows)
-                pending, rows, mine = [], [], set()
+            if pending and (row < 0 or row in mine):
+                self._flush(pending, prow)
+                pending, prow, mine = [], [], set()
             self.slow_datagrams += 1
             handlers[dg.source](dg)
         if pending:
-            self._flush(pending, rows)
+            self._flush(pending, prow)
 
-    def _flush(self, pending: list[Datagram], row_list: list[int]) -> None:
+    def _flush(self, pending: list[Datagram], row_list: list[int], packed=None) -> None:
         tab = self.table
         rows = np.array(row_list, dtype=np.int64)
-        buf, starts, ends = fb.pack([dg.data for dg in pending])
+        buf, starts, ends = packed if packed is not None else fb.pack([dg.data for dg in pending])
         w = fb.walk(buf, starts, ends)
         frow = rows[w.dg]
         other = w.sysid != self.sysids[frow]

@@ -57,8 +57,19 @@ class LinkTable:
         self.peer_changes = 0
         """Bumped whenever a link's address (:attr:`VehicleLink.peer`) changes: the send
         path's grouping of vehicles by address is cached on it."""
+        self.peer_ids: dict = {}
+        """Every address a link has been locked onto, as a small integer."""
+        self.peer_id = np.full(n + 1, -2, dtype=np.int64)
+        """(n + 1,) each link's address as its :attr:`peer_ids` number, -2 while it has
+        none; the last entry (row -1: no link) is always -2 (:meth:`note_peer`)."""
         self.counters = np.zeros((n, len(FAST_COUNTERS)), dtype=np.int64)
         """What the batched path decoded, per row and :data:`FAST_COUNTERS` field."""
+
+    def note_peer(self, row: int, addr) -> None:
+        """Link ``row``'s address is now ``addr`` (None: none): kept in :attr:`peer_id`
+        so that the batched path checks every datagram's sender in one comparison."""
+        ids = self.peer_ids
+        self.peer_id[row] = -2 if addr is None else ids.setdefault(addr, len(ids))
 
     def placeable(self, rows: np.ndarray) -> np.ndarray:
         """(k,) rows with a home and a clock offset (their samples can be mapped)."""
