@@ -17,7 +17,15 @@ through
 
 The two runs alternate ``--repeats`` times; the best of each is reported as µs per
 datagram and as the share of one core that N vehicles at 50 Hz cost
-(``core_share_at_50hz``). Both runs must accept the same number of samples.
+(``core_share_at_50hz``). Both runs must accept the same number of samples. Times are
+this process's CPU time (``time.process_time``: another process's load does not inflate
+it the way it does wall time).
+
+``socket`` (also reported): the step before either, the same datagrams sent over loopback
+to a :class:`protocol.udp.UdpEndpoint` (one per 250 vehicles, as the service's shared
+ports) and taken from its :class:`protocol.udp.Inbox` in the service's batches
+(``Inbox.get_nowait(2048, 512)``): the CPU time of the reads and the queue only (the
+sending is timed apart and left out).
 """
 
 from __future__ import annotations
@@ -160,7 +168,7 @@ def run(n: int, steps: list[list[Datagram]], batch: int, batched: bool) -> tuple
     fleet = Fleet(n, clock)
     flat = [dg for step in steps for dg in step]
     per_step = len(steps[0])
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for s in range(0, len(flat), batch):
         clock.t = 100.0 + 0.02 * (s // per_step + 1)
         chunk = flat[s : s + batch]
@@ -169,8 +177,59 @@ def run(n: int, steps: list[list[Datagram]], batch: int, batched: bool) -> tuple
         else:
             for dg in chunk:
                 fleet.ports[dg.source].dispatch(dg)
-    took = time.perf_counter() - t0
+    took = time.process_time() - t0
     return took / len(flat), int(fleet.table.samples.sum())
+
+
+def socket_run(n: int, steps: list[list[Datagram]]) -> tuple[float, int]:
+    """CPU s per datagram of reading ``steps`` from loopback sockets into an inbox and
+    draining it (module docstring, ``socket``), and how many datagrams came through."""
+    import asyncio
+    import socket
+
+    from protocol.udp import Inbox, UdpEndpoint
+
+    async def go() -> tuple[float, int]:
+        inbox = Inbox(4096)
+        ports = (n + CHUNK - 1) // CHUNK
+        eps = [
+            await UdpEndpoint.open(
+                bind=("127.0.0.1", 0),
+                inbox=inbox,
+                source=c,
+                buffer_bytes=8 << 20,
+                read_budget=1024,
+            )
+            for c in range(ports)
+        ]
+        for c in range(ports):
+            inbox.set_limit(c, 64 * CHUNK)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 8 << 20)
+        dest = [ep.local_address for ep in eps]
+        spent = 0.0
+        got = 0
+        try:
+            for row in steps:
+                for dg in row:
+                    tx.sendto(dg.data, dest[dg.source])
+                t0 = time.process_time()
+                for ep in eps:
+                    ep._readable()
+                while True:
+                    b = inbox.get_nowait(2048, 512)
+                    if not b:
+                        break
+                    got += len(b)
+                spent += time.process_time() - t0
+        finally:
+            tx.close()
+            for ep in eps:
+                ep.close()
+        return spent, got
+
+    spent, got = asyncio.run(go())
+    return spent / max(got, 1), got
 
 
 def main() -> int:
@@ -199,6 +258,9 @@ def main() -> int:
         for name, us in best.items():
             r[name] = {"us_per_datagram": 1e6 * us, "core_share_at_50hz": us * n * 50}
             print(f"{n:>5} {name:>9} {1e6 * us:>11.1f} {100 * us * n * 50:>18.0f}% {got[name]:>8}")
+        sock = min(socket_run(n, steps)[0] for _ in range(args.repeats))
+        r["socket"] = {"us_per_datagram": 1e6 * sock, "core_share_at_50hz": sock * n * 50}
+        print(f"{n:>5} {'socket':>9} {1e6 * sock:>11.1f} {100 * sock * n * 50:>18.0f}%")
         r["speedup"] = best["per_frame"] / best["batched"]
         print(f"{n:>5} speed-up {r['speedup']:.1f}x (1-minute load {r['load'][0]:.1f})")
         out.append(r)

@@ -169,19 +169,38 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
     # are the full pipeline's; this only tells its share apart)
     robust = _Timed(controller_mod.project_robust)
     controller_mod.project_robust = robust
+    # this process's CPU time from takeover on: the flight's cost per step slot, the
+    # receive path and everything between ticks included (the connect phase apart)
+    flight_cpu: list[float] = []
+    start_flight = svc.rec.start_flight
+
+    import cProfile
+
+    # the flight only (the connect phase is another load): CPU time, other load aside
+    prof = cProfile.Profile(time.process_time) if profile else None
+
+    def started() -> None:
+        flight_cpu[:] = [cpu_seconds(), time.perf_counter()]
+        start_flight()
+        if prof is not None:
+            prof.enable()
+
+    svc.rec.start_flight = started
+    hold_all = svc.hold_all
+
+    async def holding(timeout: float = 1.5) -> None:
+        if len(flight_cpu) == 2:  # the flight ends here (the HOLD after it not counted)
+            if prof is not None:
+                prof.disable()
+                prof.dump_stats(profile)
+            flight_cpu[:] = [cpu_seconds() - flight_cpu[0], time.perf_counter() - flight_cpu[1]]
+        await hold_all(timeout)
+
+    svc.hold_all = holding
     try:
         cpu0 = cpu_seconds()
         wall0 = time.perf_counter()
-        if profile:
-            import cProfile
-
-            prof = cProfile.Profile(time.process_time)  # CPU time: other load aside
-            try:
-                res = prof.runcall(asyncio.run, svc.run())
-            finally:
-                prof.dump_stats(profile)
-        else:
-            res = asyncio.run(svc.run())
+        res = asyncio.run(svc.run())
         cpu = cpu_seconds() - cpu0
         wall = time.perf_counter() - wall0
     finally:
@@ -204,6 +223,12 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         "samples_hz": samples / wall,  # connect phase included: reads low
         "flown_s": flown,
         "cpu": cpu / wall,
+        # CPU ms of this process per 20 ms step slot from takeover to the end of the
+        # flight (ticks, receive, send, everything; the HOLD after it not counted)
+        "flight_cpu_ms_per_step": 1e3 * flight_cpu[0] / (flight_cpu[1] / DT)
+        if flight_cpu
+        else None,
+        "flight_cpu": flight_cpu[0] / flight_cpu[1] if flight_cpu else None,
         "formation_m": res.summary()["formation_error_m"],
         "telemetry_rejected": ex["telemetry_rejected"],
         "robust_p50_ms": float(1e3 * np.percentile(rob, 50)) if rob.size else None,
@@ -358,7 +383,7 @@ def main() -> int:
     ap.add_argument("--base-port", type=int, default=30000)
     ap.add_argument("--json", metavar="FILE", help="write the figures as a JSON list")
     ap.add_argument("--no-baseline", action="store_true", help="measure ours only")
-    ap.add_argument("--profile", metavar="PREFIX", help="cProfile ours to PREFIX-N.prof")
+    ap.add_argument("--profile", metavar="PREFIX", help="cProfile ours in flight to PREFIX-N.prof")
     args = ap.parse_args()
     print(
         f"{'N':>5} {'who':>9} {'ticks':>6} {'skipped':>8} {'p50 ms':>7} {'p99 ms':>7} "
@@ -390,7 +415,9 @@ def main() -> int:
                 f"{n:>5}   robust projection p50 {r['robust_p50_ms']:.2f} p99 "
                 f"{r['robust_p99_ms']:.2f} ms; the rest of the tick p50 "
                 f"{r['tick_wo_robust_p50_ms']:.2f} p99 {r['tick_wo_robust_p99_ms']:.2f} ms; "
-                f"datagrams batched {r['rx_batched']}, per frame {r['rx_per_frame']}",
+                f"datagrams batched {r['rx_batched']}, per frame {r['rx_per_frame']}; "
+                f"in flight {r['flight_cpu_ms_per_step']:.2f} CPU ms per 20 ms step "
+                f"({100 * r['flight_cpu']:.0f} % of a core)",
                 flush=True,
             )
         for who, x in rows:

@@ -96,10 +96,11 @@ def run(n: int, ticks: int, warm: int) -> dict:
     cpu0 = time.process_time()
     try:
         for k in range(warm + ticks):
+            # the previous step's samples: the model's own prediction (a self-consistent
+            # plant; the fleet's work, not the service's: not timed)
+            sample = tick.predict(t)
             p0 = time.perf_counter()
             w0 = CLOCK()
-            # the previous step's samples: the model's own prediction (a self-consistent plant)
-            sample = tick.predict(t)
             tracks.add_many(rows, np.full(n, t), sample)
             rec.sample_many(rows, np.full(n, t), sample, tick.t0, np.full(n, t))
             health.arrived_many(rows, t)

@@ -5,8 +5,14 @@
   and the message generator all use it; nothing else in the project computes the CRC.
 * :func:`mcrf4xx_rows` checksums many frames held as the rows of a uint8 matrix at once,
   which is what :class:`protocol.codec.BatchEncoder` needs: a few rows go through
-  :func:`mcrf4xx` one by one, more through a numpy column loop whose byte table is
-  derived from :func:`mcrf4xx` (a test checks the two agree on random rows).
+  :func:`mcrf4xx` one by one, more through :func:`crc_rows` (a test checks the two agree
+  on random rows).
+* :func:`crc_rows` feeds the register two bytes per numpy step through a 65,536-entry
+  table derived from :func:`mcrf4xx`, every row at once (the batched receive path,
+  :mod:`protocol.framebatch`, and the encoder): rows of different lengths run in one
+  pass because the CRC is linear: each row is right-aligned behind zero bytes (which
+  leave a zero register unchanged), checksummed from register 0, and the effect of the
+  0xFFFF seed over the row's own length added back from a table.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.generator import mavcrc
 
-__all__ = ["mcrf4xx", "mcrf4xx_rows"]
+__all__ = ["MAX_CRC_LEN", "crc_rows", "mcrf4xx", "mcrf4xx_rows"]
 
 
 def _x25crc_slow(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
@@ -29,10 +35,53 @@ def _x25crc_slow(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int
 mcrf4xx: Callable[..., int] = mavcrc.mcrf4xx or _x25crc_slow
 """``mcrf4xx(data, crc=0xFFFF) -> int``: the CRC of ``data``, continuing from ``crc``."""
 
-_SMALL_ROWS = 24  # up to this many rows, one C call per row beats the numpy column loop
+_SMALL_ROWS = 24  # up to this many rows, one C call per row beats the numpy passes
+_FEW_LENGTHS = 4  # up to this many distinct row lengths, one slice copy each
 
 # crc' = (crc >> 8) ^ _TABLE[(crc ^ byte) & 0xFF]: one byte through the CRC from seed 0.
 _TABLE = np.array([mcrf4xx(bytes((b,)), 0) for b in range(256)], dtype=np.uint32)
+
+
+def _table16() -> np.ndarray:
+    # two zero bytes through register x: feeding bytes (b0, b1) into register r is
+    # feeding zeros into r ^ (b0 | b1 << 8) (the CRC is linear and 16 bits wide)
+    x = np.arange(65536, dtype=np.uint32)
+    r = (x >> 8) ^ _TABLE[x & 0xFF]
+    r = (r >> 8) ^ _TABLE[r & 0xFF]
+    return r.astype(np.uint16)
+
+
+_T16 = _table16()
+MAX_CRC_LEN = 1 + 9 + 255 + 1
+"""Longest byte run :func:`crc_rows` takes: a MAVLink 2 frame's checksummed bytes (header
+after the marker, the largest payload, CRC_EXTRA)."""
+# the register that 0xFFFF becomes after k zero bytes (the seed's share of a k-byte CRC)
+_SEED = np.zeros(MAX_CRC_LEN + 1, dtype=np.uint16)
+_r = 0xFFFF
+for _k in range(MAX_CRC_LEN + 1):
+    _SEED[_k] = _r
+    _r = (_r >> 8) ^ int(_TABLE[_r & 0xFF])
+del _r, _k
+
+
+def crc_rows(rows: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """CRC-16/MCRF4XX (seed 0xFFFF) of each row's last ``length[i]`` bytes.
+
+    Args:
+        rows: (n, W) uint8, W even; row i holds its ``length[i]`` bytes right-aligned,
+            every byte before them zero.
+        length: (n,) bytes per row (<= W and <= :data:`MAX_CRC_LEN`).
+
+    Returns:
+        (n,) uint16 checksums, as :data:`mcrf4xx` computes them.
+    """
+    n, w = rows.shape
+    words = np.ascontiguousarray(rows).view("<u2")
+    r = np.zeros(n, dtype=np.uint16)
+    t = _T16
+    for j in range(w // 2):
+        r = t[r ^ words[:, j]]
+    return r ^ _SEED[length]
 
 
 def mcrf4xx_rows(data: np.ndarray, stop: np.ndarray, extra: int, start: int = 1) -> np.ndarray:
@@ -59,6 +108,33 @@ def mcrf4xx_rows(data: np.ndarray, stop: np.ndarray, extra: int, start: int = 1)
             dtype=np.uint32,
         )
     stops = np.asarray(stop, dtype=np.int64)
+    length = stops - start + 1  # the row's bytes, then CRC_EXTRA
+    if int(length.max()) > MAX_CRC_LEN:
+        return _column_loop(data, stops, extra, start)
+    # right-align each row's bytes behind zeros in an even width (crc_rows)
+    width = int(length.max())
+    width += width & 1
+    rows = np.zeros((n, width), dtype=np.uint8)
+    ends = np.unique(stops)
+    if ends.size <= _FEW_LENGTHS:  # the usual batch: frames of one or a few lengths
+        for e in ends.tolist():
+            at = slice(None) if ends.size == 1 else stops == e
+            rows[at, width - 1 - (e - start) : width - 1] = data[at, start:e]
+    else:
+        col = np.arange(width - 1)
+        src = stops[:, None] - (width - 1) + col[None, :]
+        got = np.ascontiguousarray(data).reshape(-1)[
+            np.maximum(src, 0) + (np.arange(n) * w)[:, None]
+        ]
+        got[src < start] = 0
+        rows[:, : width - 1] = got
+    rows[:, width - 1] = extra
+    return crc_rows(rows, length).astype(np.uint32)
+
+
+def _column_loop(data: np.ndarray, stops: np.ndarray, extra: int, start: int) -> np.ndarray:
+    """:func:`mcrf4xx_rows` one column at a time (rows longer than :data:`MAX_CRC_LEN`)."""
+    n = data.shape[0]
     crc = np.full(n, 0xFFFF, dtype=np.uint32)
     t = _TABLE
     always = int(stops.min())

@@ -16,12 +16,10 @@ drained batch of datagrams here as one byte string and gets back arrays:
   dropping extension bytes this dialect does not know, as :class:`protocol.codec.Decoder`
   does frame by frame.
 
-The CRC (:func:`crc_rows`) is CRC-16/MCRF4XX fed two bytes per numpy step through a
-65,536-entry table derived from :data:`protocol.crc.mcrf4xx` (a test checks it against
-pymavlink's on random frames). Rows of different lengths run in one pass: the CRC is
-linear, so each row is right-aligned behind zero bytes (which leave a zero register
-unchanged), checksummed from register 0, and the effect of the 0xFFFF seed over the
-row's own length added back from a table.
+The CRC (:func:`crc_rows`, from :mod:`protocol.crc`) is CRC-16/MCRF4XX fed two bytes per
+numpy step through a 65,536-entry table derived from :data:`protocol.crc.mcrf4xx` (a test
+checks it against pymavlink's on random frames), rows of different lengths right-aligned
+in one pass.
 """
 
 from __future__ import annotations
@@ -31,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as _dialect
 
-from protocol.crc import mcrf4xx
+from protocol.crc import crc_rows
 
 __all__ = ["FrameWalk", "crc_extras", "crc_ok", "crc_rows", "payload_rows", "walk"]
 
@@ -39,49 +37,6 @@ _STX_V2 = 0xFD
 _HDR = 10
 _PAD = _HDR + 255 + 2 + 16
 """Zero bytes appended to a batch so that any header or payload read stays in bounds."""
-
-# one byte through the register from 0: r' = (r >> 8) ^ T8[(r ^ b) & 0xFF]
-_T8 = np.array([mcrf4xx(bytes((b,)), 0) for b in range(256)], dtype=np.uint32)
-
-
-def _table16() -> np.ndarray:
-    # two zero bytes through register x: feeding bytes (b0, b1) into register r is
-    # feeding zeros into r ^ (b0 | b1 << 8) (the CRC is linear and 16 bits wide)
-    x = np.arange(65536, dtype=np.uint32)
-    r = (x >> 8) ^ _T8[x & 0xFF]
-    r = (r >> 8) ^ _T8[r & 0xFF]
-    return r.astype(np.uint16)
-
-
-_T16 = _table16()
-_MAX_CRC_LEN = 1 + 9 + 255 + 1
-# the register that 0xFFFF becomes after k zero bytes (the seed's share of a k-byte CRC)
-_SEED = np.zeros(_MAX_CRC_LEN + 1, dtype=np.uint16)
-_r = 0xFFFF
-for _k in range(_MAX_CRC_LEN + 1):
-    _SEED[_k] = _r
-    _r = (_r >> 8) ^ int(_T8[_r & 0xFF])
-del _r, _k
-
-
-def crc_rows(rows: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """CRC-16/MCRF4XX (seed 0xFFFF) of each row's last ``length[i]`` bytes.
-
-    Args:
-        rows: (n, W) uint8, W even; row i holds its ``length[i]`` bytes right-aligned,
-            every byte before them zero.
-        length: (n,) bytes per row (<= W).
-
-    Returns:
-        (n,) uint16 checksums, as :data:`protocol.crc.mcrf4xx` computes them.
-    """
-    n, w = rows.shape
-    words = np.ascontiguousarray(rows).view("<u2")
-    r = np.zeros(n, dtype=np.uint16)
-    t = _T16
-    for j in range(w // 2):
-        r = t[r ^ words[:, j]]
-    return r ^ _SEED[length]
 
 
 @dataclass(frozen=True, slots=True)

@@ -37,3 +37,25 @@ def test_batched_crc_agrees_with_the_scalar_crc_on_random_rows(n, start):
             for i in range(n)
         ]
         assert got.tolist() == want
+
+
+@pytest.mark.parametrize("lengths", [1, 2, crc._FEW_LENGTHS, crc._FEW_LENGTHS + 1])
+@pytest.mark.parametrize("start", [0, 1])
+def test_batched_crc_of_rows_of_a_few_lengths_agrees_with_the_scalar_crc(lengths, start):
+    # a batch of one message type is rows of one or a few lengths (MAVLink 2 trims a
+    # payload's trailing zeros): those take slice copies, more lengths a gather
+    rng = np.random.default_rng(lengths * 10 + start)
+    for width in (start + 1, 13, 51, 280):
+        n = 200
+        data = rng.integers(0, 256, (n, width), dtype=np.uint8)
+        if width > 20:
+            data[:, width // 2 :] = 0  # zero tails, as a truncated payload has
+        stop = rng.choice(rng.integers(start, width + 1, lengths), n)
+        extra = int(rng.integers(0, 256))
+        got = crc.mcrf4xx_rows(data, stop, extra, start=start)
+        want = [
+            crc.mcrf4xx(bytes((extra,)), crc.mcrf4xx(data[i, start : stop[i]].tobytes()))
+            for i in range(n)
+        ]
+        assert got.dtype == np.uint32 and got.tolist() == want
+        assert got.tolist() == crc._column_loop(data, stop, extra, start).tolist()

@@ -199,3 +199,42 @@ def test_results_do_not_depend_on_the_metrics_block():
     assert a.violations.counts == b.violations.counts
     with pytest.raises(ValueError, match="block must be at least 1"):
         simulate(sc, block=0)
+
+
+def _pairs_ref(vc, prev, nxt, dt):
+    """ViolationCounter.update_pairs as it was written first (np.mod's wrap)."""
+    lim = vc.limits
+    v0, v1 = prev[:, 3:5], nxt[:, 3:5]
+    s0 = np.hypot(v0[:, 0], v0[:, 1])
+    s1 = np.hypot(v1[:, 0], v1[:, 1])
+    vc._check("speed", s1, lim.v_min, lim.v_max)
+    vc._check("climb_rate", nxt[:, 5], lim.zdot_min, lim.zdot_max)
+    vc._check("accel", (s1 - s0) / dt, lim.a_min, lim.a_max)
+    omega = wrap(np.arctan2(v1[:, 1], v1[:, 0]) - np.arctan2(v0[:, 1], v0[:, 0])) / dt
+    moving = (s0 > vc.min_speed_for_heading) & (s1 > vc.min_speed_for_heading)
+    vc._check("heading_rate", np.where(moving, omega, 0.0), lim.omega_min, lim.omega_max)
+    vc._check("climb_accel", (nxt[:, 5] - prev[:, 5]) / dt, lim.zddot_min, lim.zddot_max)
+    a_abs = np.hypot(*(v1 - v0).T) / dt
+    a_lim = max(abs(lim.a_min), abs(lim.a_max))
+    vc.total_accel_over += int(np.count_nonzero(a_abs > a_lim * (1 + vc.tol)))
+
+
+@pytest.mark.parametrize("scale", [0.001, 0.05, 3.0])
+def test_violation_pairs_match_the_first_form_bit_for_bit(scale):
+    sc = load_mission(ROOT / "missions" / "paper-section4.yaml")
+    rng = np.random.default_rng(int(scale * 1000))
+    view, _ = _blocks(rng, 2, 3000, scale)
+    prev, nxt = np.ascontiguousarray(view[0]), np.ascontiguousarray(view[1])
+    dt = rng.choice([sc.dt, 2 * sc.dt, 0.0137], prev.shape[0])
+    if scale == 3.0:  # hostile: non-finite values, still vehicles, reversed courses
+        prev[::97, 3] = np.nan
+        nxt[::89, 4] = np.inf
+        prev[::53, 3:5] = 0.0
+        nxt[::41, 3:5] = -prev[::41, 3:5]
+    got, want = ViolationCounter(sc.limits, sc.dt), ViolationCounter(sc.limits, sc.dt)
+    with np.errstate(all="ignore"):
+        got.update_pairs(prev, nxt, dt)
+        _pairs_ref(want, prev, nxt, dt)
+    assert got.counts == want.counts
+    assert got.worst == want.worst  # the worst exceedances to the last bit
+    assert got.total_accel_over == want.total_accel_over

@@ -404,3 +404,68 @@ def test_a_resumed_tick_gives_the_controller_its_reads_in_mission_time():
     ages = tick.ctl.row_ages(seen["tau"])
     assert seen["tau"] == pytest.approx(tau0 + t)  # lockstep: no uplink lead
     np.testing.assert_allclose(seen["s"], seen["tau"] - ages, rtol=0, atol=1e-12)
+
+
+def _general_read(tracks: TrackStore, who, at):
+    """The read without its past-the-newest shortcut (the reference it must equal)."""
+    return tracks._read_any(np.asarray(who), np.asarray(at, dtype=float))
+
+
+@pytest.mark.timeout(60)
+def test_a_track_read_past_every_newest_sample_is_the_general_read_bit_for_bit():
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        n = int(rng.integers(1, 40))
+        tr = TrackStore(n, depth=int(rng.integers(2, 9)))
+        for _ in range(int(rng.integers(0, 12))):
+            rows = rng.choice(n, int(rng.integers(1, n + 1)), replace=False)
+            t = rng.uniform(0, 5, rows.size).round(2)  # late and duplicate ones too
+            s = rng.normal(0, 50, (rows.size, 6))
+            if trial % 5 == 0:  # hostile states: NaN, inf, huge
+                s[rng.random(s.shape) < 0.1] = rng.choice([np.nan, np.inf, -np.inf, 3.4e38])
+            tr.add_many(rows, t, s)
+        if trial % 7 == 0:
+            tr.reset(int(rng.integers(n)))
+        who = rng.integers(0, n, int(rng.integers(1, 3 * n)))
+        newest = tr.latest_time[who]
+        at = np.where(np.isfinite(newest), newest, 0.0) + rng.choice([0.0, 0.01, 3.0], who.size)
+        with np.errstate(all="ignore"):  # inf · 0 in the hostile states, on both paths
+            got, used = tr.read(who, at)
+            want, want_used = _general_read(tr, who, at)
+            back = at - rng.uniform(0, 6, who.size)
+            got_back, want_back = tr.read(who, back)[0], _general_read(tr, who, back)[0]
+        np.testing.assert_array_equal(got, want)  # NaN where NaN, same bits elsewhere
+        np.testing.assert_array_equal(used, want_used)
+        # and a read that is not past every newest sample still takes the general path
+        np.testing.assert_array_equal(got_back, want_back)
+
+
+@pytest.mark.timeout(60)
+def test_adding_many_samples_at_once_is_adding_them_one_by_one():
+    rng = np.random.default_rng(11)
+    for trial in range(150):
+        n = int(rng.integers(1, 80))
+        depth = int(rng.integers(2, 9))
+        many, one = TrackStore(n, depth), TrackStore(n, depth)
+        t_now = np.zeros(n)
+        for _ in range(int(rng.integers(1, 25))):
+            k = int(rng.integers(1, n + 1))
+            kind = trial % 3
+            if kind == 0:  # a few runs of consecutive vehicles (a fleet's batch), shuffled
+                start = int(rng.integers(0, n - k + 1))
+                rows = rng.permutation(np.arange(start, start + k))
+            elif kind == 1:  # any distinct vehicles (many runs)
+                rows = rng.choice(n, k, replace=False)
+            else:  # everyone
+                rows = np.arange(n)
+            t_now[rows] += rng.choice([0.02, 0.04, 0.0, -0.02], rows.size, p=[0.7, 0.1, 0.1, 0.1])
+            t = t_now[rows].copy()
+            s = rng.normal(0, 30, (rows.size, 6))
+            s[rng.random(s.shape) < 0.02] = np.nan  # hostile values travel as they are
+            many.add_many(rows, t, s)
+            for j in range(rows.size):
+                one.add(int(rows[j]), float(t[j]), s[j])
+        np.testing.assert_array_equal(many.times, one.times)
+        np.testing.assert_array_equal(many.states, one.states)
+        np.testing.assert_array_equal(many.count, one.count)
+        assert (many.late, many.duplicates) == (one.late, one.duplicates)

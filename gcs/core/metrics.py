@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.core.projection import TWO_PI, wrap
+from gcs.core.projection import TWO_PI
 
 LIMIT_NAMES = ("speed", "accel", "heading_rate", "climb_rate", "climb_accel")
 PAIRWISE_MAX_N = 400
@@ -140,7 +140,9 @@ class ViolationCounter:
         self._check("speed", s1, lim.v_min, lim.v_max)
         self._check("climb_rate", nxt[:, 5], lim.zdot_min, lim.zdot_max)
         self._check("accel", (s1 - s0) / dt, lim.a_min, lim.a_max)
-        omega = wrap(np.arctan2(v1[:, 1], v1[:, 0]) - np.arctan2(v0[:, 1], v0[:, 0])) / dt
+        # wrap(...) in place with the same bits (_wrap_course_diff), without np.mod
+        omega = _wrap_course_diff(np.arctan2(v1[:, 1], v1[:, 0]) - np.arctan2(v0[:, 1], v0[:, 0]))
+        omega /= dt
         moving = (s0 > self.min_speed_for_heading) & (s1 > self.min_speed_for_heading)
         self._check("heading_rate", np.where(moving, omega, 0.0), lim.omega_min, lim.omega_max)
         self._check("climb_accel", (nxt[:, 5] - prev[:, 5]) / dt, lim.zddot_min, lim.zddot_max)

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+_MAX_BLOCKS = 32
+"""Most runs of consecutive vehicles :meth:`TrackStore.add_many` shifts as flat blocks."""
+
 
 class TrackStore:
     """Per-vehicle sorted sample buffers, newest at the right.
@@ -75,13 +78,35 @@ class TrackStore:
         newer = t > self.times[rows, -1]
         r = rows[newer]
         if r.size:
-            self.times[r, :-1] = self.times[r, 1:]
-            self.states[r, :-1] = self.states[r, 1:]
+            self._shift(r)
             self.times[r, -1] = t[newer]
             self.states[r, -1] = states[newer]
             self.count[r] = np.minimum(self.count[r] + 1, self.depth)
         for k in np.flatnonzero(~newer).tolist():  # late or duplicate: rare
             self.add(int(rows[k]), float(t[k]), states[k])
+
+    def _shift(self, r: np.ndarray) -> None:
+        """Move the samples of the distinct vehicles ``r`` one slot left (the oldest
+        goes; the newest slot is then written). Vehicles with consecutive indices are
+        one block of memory: a block's samples shift as one flat move, which also moves
+        each vehicle's oldest into the previous one's newest slot, about to be
+        overwritten (a few blocks: the usual batch of a fleet's datagrams). Many blocks
+        take the gather and scatter of every vehicle's buffer instead."""
+        times, states = self.times, self.states
+        rs = np.sort(r)
+        cut = np.flatnonzero(np.diff(rs) != 1)
+        if cut.size >= _MAX_BLOCKS or not (times.flags.c_contiguous and states.flags.c_contiguous):
+            times[r, :-1] = times[r, 1:]
+            states[r, :-1] = states[r, 1:]
+            return
+        ft, fs = times.reshape(-1), states.reshape(-1)  # views
+        d, k = self.depth, states.shape[2]
+        w = d * k
+        a = np.r_[rs[0], rs[cut + 1]].tolist()
+        b = (np.r_[rs[cut], rs[-1]] + 1).tolist()
+        for lo, hi in zip(a, b, strict=True):
+            ft[lo * d : hi * d - 1] = ft[lo * d + 1 : hi * d]
+            fs[lo * w : hi * w - k] = fs[lo * w + k : hi * w]
 
     def reset(self, i: int) -> None:
         """Forget vehicle i's samples (e.g. after its clock restarted)."""
@@ -124,12 +149,32 @@ class TrackStore:
             k[back] = (at[back, None] >= self.times[who[back]]).sum(axis=1)
         return k
 
+    def _read_past_newest(
+        self, who: np.ndarray, at: np.ndarray, t1: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`read` where every ``at`` is at or past the vehicle's newest sample time
+        ``t1`` (the usual read at the present): constant-velocity extrapolation from the
+        newest sample, with the same operations (and so bits) as the general case."""
+        out = self.states[who, -1]  # a copy (fancy indexing)
+        none = self.count[who] == 0
+        out[:, :3] += (at - np.where(none, at, t1))[:, None] * out[:, 3:]
+        if none.any():
+            out[none] = np.nan
+        return out, t1
+
     def read(self, who: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (E, 6) of vehicles ``who`` (E,) at times ``at`` (E,) and, per row, the
         time (E,) of the newest sample the read used (≤ at unless it extrapolated back).
 
         Vehicles without any sample give NaN states.
         """
+        newest_t = self.times[who, -1]
+        if not self.unordered and (at >= newest_t).all():
+            return self._read_past_newest(who, at, newest_t)
+        return self._read_any(who, at)
+
+    def _read_any(self, who: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`read` at any times (the general case)."""
         k = self._count(who, at)  # samples at or before `at` (−inf counts)
         newest = k == self.depth
         i1 = np.minimum(k, self.depth - 1)

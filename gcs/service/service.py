@@ -59,6 +59,7 @@ import numpy as np
 
 from fcbase.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.core.controller import FormationController
+from gcs.core.kernels import select as select_kernels
 from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
@@ -479,6 +480,7 @@ class FormationService:
                     )
                 )
             await self.clock.sleep(0.05)
+        self._warm_kernels()
         phi = self.pacer.measure_phase()
         # take control: stream setpoints that keep every vehicle on its course, switch
         # them all to OFFBOARD, and start the mission once the whole fleet follows
@@ -541,6 +543,46 @@ class FormationService:
                     nxt - self.t0 + self.tau0,
                 )
             t = nxt
+
+    def _warm_kernels(self) -> None:
+        """Before engaging: one control step of the mission on a throwaway copy of the
+        tick (the fleet flying straight from the mission's initial state), so that the
+        compiled kernels of a numba backend are loaded now, not in the first real tick:
+        loading them took 1.4 s there at 1000 vehicles (numba's cache, its typing
+        context), longer than the vehicles' offboard-loss timeout, and every vehicle
+        failed safe at once. Nothing of it is kept; numpy backends need no warm-up."""
+        sc = self.scenario
+        if select_kernels(None, sc.n).jit is None:
+            return
+        w0 = self.rec.perf_counter()
+        n, dt = sc.n, sc.dt
+        tracks = TrackStore(n)
+        opt = self.opt
+        tick = ControlTick(
+            sc,
+            tracks,
+            [],
+            mode=opt.mode,
+            projection=opt.projection,
+            lockstep=opt.lockstep,
+            lockstep_lead=opt.lockstep_lead,
+            lockstep_horizon=opt.lockstep_horizon,
+            inject_delays=opt.inject_delays,
+            guard_speed_band=opt.guard_speed_band,
+            timing_robust=opt.timing_robust,
+        )
+        rows = np.arange(n)
+        state = np.asarray(sc.initial_state, dtype=float).copy()
+        t = 0.0
+        for _ in range(3):
+            tracks.add_many(rows, np.full(n, t), state)
+            state[:, :3] += state[:, 3:] * dt
+            t += dt
+        tick.engaged[:] = True
+        tick.hold(t)
+        tick.take_over(t, opt.start_mission_time)
+        tick.step(t + dt, np.ones(n, dtype=bool))
+        log.info("control kernels loaded in %.2f s", self.rec.perf_counter() - w0)
 
     def _wait_expired(self, t: float, late: np.ndarray) -> None:
         """A lockstep wait for the tick at ``t`` expired without the ``late`` vehicles."""
