@@ -504,6 +504,57 @@ def test_inbox_bounds_each_source_and_drains_round_robin():
     asyncio.run(run())
 
 
+def test_inbox_put_many_is_put_one_by_one():
+    rng = random.Random(3)
+    for _ in range(200):
+        limit = rng.randint(1, 6)
+        one, many = Inbox(limit=limit), Inbox(limit=limit)
+        for ib in (one, many):
+            ib.set_limit(2, limit + 3)
+        for _ in range(rng.randint(1, 8)):
+            src = rng.randint(0, 2)
+            k = rng.randint(0, 9)
+            datas = [bytes([rng.randint(0, 255)]) for _ in range(k)]
+            addrs = [("h", rng.randint(1, 3)) for _ in range(k)]
+            got = [one.put(Datagram(src, d, a)) for d, a in zip(datas, addrs, strict=True)]
+            assert many.put_many(src, datas, addrs) == sum(got)  # the first ones fit
+            assert got == sorted(got, reverse=True)
+            if rng.random() < 0.3:
+                m, per = rng.randint(1, 10), rng.randint(1, 4)
+                assert one.get_nowait(m, per) == many.get_nowait(m, per)
+            assert (one.dropped, one.pending()) == (many.dropped, many.pending())
+        assert one.get_nowait(100, 100) == many.get_nowait(100, 100)
+        assert all(isinstance(d, Datagram) for d in many.get_nowait(100, 100))
+
+
+def test_an_endpoint_reads_a_burst_in_order_learns_its_peers_and_rate_limits_it():
+    async def run():
+        sink = await UdpEndpoint.open(bind=("127.0.0.1", 0), rx_rate=1e-9, rx_burst=5.0)
+        txs = [await UdpEndpoint.open(bind=("127.0.0.1", 0)) for _ in range(2)]
+        try:
+            for k in range(8):  # a burst of 8 from two senders, read in one wake-up
+                txs[k % 2].send_to(bytes([k]), sink.local_address)
+            await asyncio.sleep(0.05)
+            sink._readable()
+            got = sink.inbox.get_nowait(100, 100)
+            # the token bucket (5 tokens, no refill to speak of) lets the first 5 through
+            assert [d.data for d in got] == [bytes([k]) for k in range(5)]
+            assert [d.addr for d in got] == [txs[k % 2].local_address for k in range(5)]
+            st = sink.stats
+            assert (st.rx_datagrams, st.rx_bytes, st.rx_dropped) == (8, 8, 3)
+            assert sink.peers() == [txs[0].local_address, txs[1].local_address]
+            # sent from one endpoint in one call, counted once each
+            txs[0].target = sink.local_address
+            txs[0]._dests_valid_until = -math.inf
+            txs[0].send_many([b"a", b"bc"])
+            assert (txs[0].stats.tx_datagrams, txs[0].stats.tx_bytes) == (6, 7)
+        finally:
+            for ep in (sink, *txs):
+                ep.close()
+
+    asyncio.run(run())
+
+
 def test_udp_endpoint_target_peers_and_reply_path():
     async def run():
         sink = await UdpEndpoint.open(bind=("127.0.0.1", 0))
