@@ -469,3 +469,34 @@ def test_adding_many_samples_at_once_is_adding_them_one_by_one():
         np.testing.assert_array_equal(many.states, one.states)
         np.testing.assert_array_equal(many.count, one.count)
         assert (many.late, many.duplicates) == (one.late, one.duplicates)
+
+
+@pytest.mark.timeout(180)  # numba compiles its kernels once per checkout (cache=True)
+def test_warming_the_compiled_kernels_up_leaves_the_service_as_it_was(monkeypatch):
+    # before engaging, a numba backend's kernels are loaded by one step on a throwaway
+    # tick (the first real tick took 1.4 s at 1000 vehicles, past the offboard-loss
+    # timeout); the service's own tracks, tick and record must not see it
+    pytest.importorskip("numba")
+    import gcs.service.service as service_mod
+    from gcs.core import kernels
+
+    sc = section4()
+    svc = FormationService(sc, ServiceOptions(), SimClock(sc.dt))
+    calls = []
+
+    def numba_backend(name=None, n=None):
+        calls.append(n)
+        return kernels.select("numba", n)
+
+    monkeypatch.setattr(service_mod, "select_kernels", numba_backend)
+    svc._warm_kernels()
+    assert calls == [sc.n]
+    assert not np.isfinite(svc.tracks.times).any() and svc.tracks.count.sum() == 0
+    assert svc.ctl is None and svc.t0 is None and not svc.engaged.any()
+    assert svc.rec.events == [] and svc.rec.ticks == 0
+    assert not np.isfinite(svc.tick.sent.times).any()
+    # a numpy backend needs no warm-up: nothing is run
+    monkeypatch.setattr(
+        service_mod, "select_kernels", lambda name=None, n=None: kernels.select("numpy")
+    )
+    svc._warm_kernels()

@@ -578,10 +578,14 @@ class FormationService:
             tracks.add_many(rows, np.full(n, t), state)
             state[:, :3] += state[:, 3:] * dt
             t += dt
-        tick.engaged[:] = True
-        tick.hold(t)
-        tick.take_over(t, opt.start_mission_time)
-        tick.step(t + dt, np.ones(n, dtype=bool))
+        try:
+            tick.engaged[:] = True
+            tick.hold(t)
+            tick.take_over(t, opt.start_mission_time)
+            tick.step(t + dt, np.ones(n, dtype=bool))
+        except Exception as err:  # a warm-up only: the flight does not depend on it
+            log.warning("control kernels not warmed up (%s); the first tick loads them", err)
+            return
         log.info("control kernels loaded in %.2f s", self.rec.perf_counter() - w0)
 
     def _wait_expired(self, t: float, late: np.ndarray) -> None:
