@@ -423,6 +423,8 @@ def test_a_track_read_past_every_newest_sample_is_the_general_read_bit_for_bit()
             s = rng.normal(0, 50, (rows.size, 6))
             if trial % 5 == 0:  # hostile states: NaN, inf, huge
                 s[rng.random(s.shape) < 0.1] = rng.choice([np.nan, np.inf, -np.inf, 3.4e38])
+            if trial % 10 == 5:  # a NaN time too (the rows are then not known sorted)
+                t[0] = np.nan
             tr.add_many(rows, t, s)
         if trial % 7 == 0:
             tr.reset(int(rng.integers(n)))
