@@ -1,16 +1,28 @@
 """The fused replays (gcs.core.predict.replay_many and the lookups it shares with
-predict_path and LagEstimator.update; issue 12) compute exactly what the per-call code did:
-the reference below is the implementation they replaced, kept verbatim (one full replay of
-the fleet per lag, every history lookup per vehicle), and the service tick's old sequence
-(predict, then one replay per lag in lag_starts). Results must be equal to the bit (the
-same IEEE operations through the same numpy paths; sign of zero and NaN included), on
+predict_path and LagEstimator.update; issue 12) compute what the per-call code did: the
+reference below is the implementation they replaced, kept verbatim (one full replay of
+the fleet per lag, every history lookup per vehicle, x @ Φ₁ and r @ Γ₁ through BLAS), and
+the service tick's old sequence (predict, then one replay per lag in lag_starts), on
 hostile inputs: vehicles without samples or with NaN tracks, off-grid and stale sample
 times, gaps and NaNs in the history of references sent, vehicles held or failed safe
-(FollowLog), a different lag per vehicle, mixed airframes, fleets of one."""
+(FollowLog), a different lag per vehicle, mixed airframes, fleets of one.
+
+Two comparisons:
+
+* the numpy backend and the numba kernels (gcs.core.kernels.replay) of the new code: equal
+  to the bit (the same IEEE operations in the same order; sign of zero and NaN included);
+* the new code against the old: within :data:`TOL` (relative, at least 1 m or m/s of
+  scale). The new code steps the model element-wise by the nonzeros of Φ₁ and Γ₁
+  (gcs.core.predict.StepMap) where the old went through BLAS gemm, whose fused
+  multiply-adds round differently: measured at most 1.1·10⁻¹⁴ over these cases' up to
+  40 steps, ~50 ulp of 1. NaN exactly where the old code had NaN (gemm spread a NaN
+  through zero coefficients into every component of a step: StepMap.spread_nan).
+"""
 
 import numpy as np
 import pytest
 
+from gcs.core import kernels as kern
 from gcs.core import predict as fused
 from gcs.core.predict import FollowLog, LagEstimator, Predictor, RefsHistory, read_ahead
 from gcs.core.tracks import TrackStore
@@ -369,6 +381,27 @@ class RefTick(ControlTick):
 
 
 # --- hostile inputs -----------------------------------------------------------------------
+TOL = 1e-13
+"""Relative difference allowed between the new code and the old (see the module doc)."""
+
+
+def close(new, old) -> bool:
+    """``new`` within :data:`TOL` of ``old`` (relative, scale at least 1), NaN exactly
+    where ``old`` is; other dtypes equal."""
+    a, b = np.asarray(new), np.asarray(old)
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.dtype != np.float64:
+        return bool(np.array_equal(a, b))
+    na = np.isnan(a)
+    if not np.array_equal(na, np.isnan(b)):
+        return False
+    a, b = a[~na], b[~na]
+    if (np.isinf(a) | np.isinf(b)).any():
+        return bool(np.array_equal(a, b))
+    return bool((np.abs(a - b) <= TOL * np.maximum(np.abs(b), 1.0)).all())
+
+
 def same(a, b) -> bool:
     """Equal to the bit (NaN payloads and signed zeros included)."""
     a, b = np.asarray(a), np.asarray(b)
@@ -380,11 +413,12 @@ def same(a, b) -> bool:
 
 
 def predictor(rng, n, climb_rate, mixed):
+    """(numpy, numba) predictors of one fleet."""
     if mixed:  # every vehicle its own airframe
         tv, tz, tzd = rng.uniform(0.5, 3, n), rng.uniform(0.3, 2, n), rng.uniform(0.2, 1, n)
     else:
         tv, tz, tzd = 1.2, 0.8, 0.5
-    return Predictor(tv, tz, tzd, DT, n, 40, climb_rate)
+    return tuple(Predictor(tv, tz, tzd, DT, n, 40, climb_rate, kernels=k) for k in KERNELS)
 
 
 def history(rng, n, t_now, depth=64, gaps=True, nans=True, offgrid=False):
@@ -447,22 +481,24 @@ def holds(rng, n):
 def case(seed, n):
     rng = np.random.default_rng(seed)
     t_now = 100.0 + 0.02 * int(rng.integers(0, 50))
-    p = predictor(rng, n, bool(rng.random() < 0.6), bool(rng.random() < 0.3))
+    p, pj = predictor(rng, n, bool(rng.random() < 0.6), bool(rng.random() < 0.3))
     h = history(rng, n, t_now, offgrid=bool(rng.random() < 0.3))
     state, t_s = samples(rng, n, t_now)
     fb = rng.normal(0, 5, (n, 3))
     follows = follow_log(rng, n, t_now) if rng.random() < 0.5 else rng.random(n) < 0.8
     hold = holds(rng, n) if rng.random() < 0.8 else None
-    return rng, t_now, p, h, state, t_s, fb, follows, hold
+    return rng, t_now, (p, pj), h, state, t_s, fb, follows, hold
 
 
 SIZES = [1, 2, 7, 40]
+KERNELS = ("numpy", "numba" if kern.select("auto").jit is not None else "numpy")
+"""The backends compared (numba when it imports: the ``test`` extra has it)."""
 
 
 @pytest.mark.parametrize("n", SIZES)
 def test_replay_many_is_the_replays_one_by_one(n):
     for seed in range(30):
-        rng, t_now, p, h, state, t_s, fb, follows, hold = case(seed, n)
+        rng, t_now, (p, pj), h, state, t_s, fb, follows, hold = case(seed, n)
         est = rng.integers(0, 21, n)
         if rng.random() < 0.3:
             est[:] = est[0]  # one lag for the whole fleet
@@ -478,28 +514,35 @@ def test_replay_many_is_the_replays_one_by_one(n):
             ]
         )
         got = fused.replay_many(p, state, t_s, targets, h, fb, follows, lags, hold)
-        assert same(got, want), seed
+        assert close(got, want), seed
+        jit = fused.replay_many(pj, state, t_s, targets, h, fb, follows, lags, hold)
+        assert same(jit, got), seed
         one = fused.replay(p, state, t_s, targets[0], h, fb, follows, lags[0], hold)
-        assert same(one, want[0]), seed
+        assert same(one, got[0]), seed
+        one = fused.replay(pj, state, t_s, targets[0], h, fb, follows, lags[0], hold)
+        assert same(one, got[0]), seed
 
 
 @pytest.mark.parametrize("n", SIZES)
 def test_predict_path_is_the_previous_one(n):
     for seed in range(30):
-        rng, _, p, h, state, t_s, fb, follows, hold = case(seed, n)
+        rng, _, (p, pj), h, state, t_s, fb, follows, hold = case(seed, n)
         lag = rng.integers(0, 21, n) if rng.random() < 0.7 else None
-        for steps in (0, 1, 2, 7):
+        for steps in (0, 1, 2, 7, 30):
             want = ref_predict_path(p, state, t_s, steps, h, fb, follows, lag, hold)
             got = fused.predict_path(p, state, t_s, steps, h, fb, follows, lag, hold)
-            assert same(got, want), (seed, steps)
+            assert close(got, want), (seed, steps)
+            jit = fused.predict_path(pj, state, t_s, steps, h, fb, follows, lag, hold)
+            assert same(jit, got), (seed, steps)
 
 
 @pytest.mark.parametrize("n", SIZES)
 def test_lag_estimator_update_is_the_previous_one(n):
     for seed in range(20):
-        rng, t_now, p, h, _, _, fb, _, _ = case(seed, n)
+        rng, t_now, (p, pj), h, _, _, fb, _, _ = case(seed, n)
         for max_lag in (0, 3, 20):
             new, ref = LagEstimator(n, max_lag), RefLagEstimator(n, max_lag)
+            jit = LagEstimator(n, max_lag)
             for k in range(4):
                 prev = rng.normal(0, 20, (n, 6))
                 prev[rng.random(n) < 0.05] = np.nan
@@ -512,28 +555,32 @@ def test_lag_estimator_update_is_the_previous_one(n):
                 args = (p, prev, t_prev, cur, h, fb, mask)
                 new.update(*args)
                 ref.update(*args)
-                assert same(new.score, ref.score), (seed, max_lag, k)
+                jit.update(pj, *args[1:])
+                assert close(new.score, ref.score), (seed, max_lag, k)
                 assert same(new.lag, ref.lag)
+                assert same(jit.score, new.score) and same(jit.seen, new.seen)
 
 
-def _fly(tick, ref, rng, n, ticks, lockstep):
-    """Both ticks through the same hostile flight; compare everything they produce."""
+def _fly(tick, jit, ref, rng, n, ticks, lockstep):
+    """Three ticks through the same hostile flight (the new code with numpy and with its
+    numba kernels, the old code): compare everything they produce."""
     true_lag = rng.integers(0, 7, n)  # a different uplink lag per vehicle
-    tracks_new, tracks_ref = tick.tracks, ref.tracks
+    all_ticks = (tick, jit, ref)
     t = 100.0
     x = tick.scenario.initial_state.astype(float).copy()
     rows = np.arange(n)
     for _ in range(30):  # keeping course before takeover
         x[:, :3] += x[:, 3:] * DT
-        for tr in (tracks_new, tracks_ref):
-            tr.add_many(rows[1:], np.full(n - 1, t), x[1:])  # vehicle 0 never reports
+        for tk in all_ticks:
+            tk.tracks.add_many(rows[1:], np.full(n - 1, t), x[1:])  # vehicle 0 never reports
         t += DT
-    for tk in (tick, ref):
+    for tk in all_ticks:
         tk.engaged[:] = True
         tk.hold(t)
         tk.take_over(t, 0.0)
     p = ref.predictor
     phi1, gam1 = p.step
+    worst = 0.0
     for k in range(ticks):
         # the plant: every vehicle flies the references sent, `true_lag` steps late
         r = ref_at(ref.sent, np.full(n, t) - true_lag * DT, np.zeros((n, 3)))
@@ -543,40 +590,49 @@ def _fly(tick, ref, rng, n, ticks, lockstep):
         sample = x.copy()
         if k % 17 == 5:
             sample[3] = np.nan  # a NaN track
-        for tr in (tracks_new, tracks_ref):
-            tr.add_many(rows[keep], np.full(int(keep.sum()), t), sample[keep])
+        for tk in all_ticks:
+            tk.tracks.add_many(rows[keep], np.full(int(keep.sum()), t), sample[keep])
         t += DT
         send = np.ones(n, dtype=bool)
         if 10 <= k < 40:
             send[2] = False  # vehicle 2 gets no setpoint: it fails safe to HOLD
-        for tk in (tick, ref):
+        for tk in all_ticks:
             tk.offboard_timeouts(t)
             if k == 25:
                 tk.note_modes(t, np.arange(n) != 4)  # vehicle 4 leaves OFFBOARD
             if k in (50, 55):
                 tk.engage_accepted(2 if k == 50 else 4, t)  # and both re-engage
-        assert same(tick.follow.on, ref.follow.on) and same(tick.follow.off, ref.follow.off)
+        for tk in (jit, ref):
+            assert same(tick.follow.on, tk.follow.on) and same(tick.follow.off, tk.follow.off)
         alive = np.ones(n, dtype=bool)
-        a = tick.step(t, alive)
-        b = ref.step(t, alive)
-        assert same(a, b), k
-        assert same(tick.lag.lag, ref.lag.lag), k
+        a, aj, b = (tk.step(t, alive) for tk in all_ticks)
+        assert close(a, b), k
+        assert same(aj, a), k
+        worst = max(worst, float(np.nanmax(np.abs(a - b), initial=0.0)))
+        assert same(tick.lag.lag, ref.lag.lag) and same(jit.lag.lag, tick.lag.lag), k
         if not lockstep:
-            assert same(tick.lag.score, ref.lag.score), k
-        assert same(tick.at, ref.at), k
+            assert close(tick.lag.score, ref.lag.score), k
+            assert same(jit.lag.score, tick.lag.score), k
+        assert close(tick.at, ref.at) and same(jit.at, tick.at), k
         lead = int(np.median(ref.lag.lag)) * DT
         s1, st1 = tick.predict_with_starts(t + lead, t)
+        sj, stj = jit.predict_with_starts(t + lead, t)
         s2, st2 = ref.predict_with_starts(t + lead, t)
-        assert same(s1, s2) and (st1 is None) == (st2 is None), k
-        assert st1 is None or same(st1, st2), k
+        assert close(s1, s2) and (st1 is None) == (st2 is None), k
+        assert same(sj, s1) and (stj is None) == (st1 is None), k
+        assert st1 is None or (close(st1, st2) and same(stj, st1)), k
         e = tick.ctl.edges
         at = t + lead - rng.uniform(0, 0.1, e.rows)
-        assert same(tick.read_tracks(e.src, at, t + lead), ref.read_tracks(e.src, at, t + lead))
+        got = tick.read_tracks(e.src, at, t + lead)
+        assert close(got, ref.read_tracks(e.src, at, t + lead))
+        assert same(jit.read_tracks(e.src, at, t + lead), got)
         home = np.zeros(n)
         ga, oka = tick.guarded(t, a, home, send)
+        gj, okj = jit.guarded(t, aj, home, send)
         gb, okb = ref.guarded(t, b, home, send)
-        assert same(ga, gb) and same(oka, okb), k
-    return true_lag
+        assert close(ga, gb) and same(oka, okb), k
+        assert same(gj, ga) and same(okj, oka), k
+    return true_lag, worst
 
 
 @pytest.mark.timeout(240)
@@ -585,11 +641,13 @@ def test_the_tick_commands_predicts_and_estimates_what_it_did(lockstep):
     n = 9
     sc = synthetic(n, "ring", duration=60.0, dt=DT)
     kw = {"lockstep": lockstep, "lockstep_lead": 2} if lockstep else {}
-    tick = ControlTick(sc, TrackStore(n), [], **kw)
+    tick = ControlTick(sc, TrackStore(n), [], kernels="numpy", **kw)
+    jit = ControlTick(sc, TrackStore(n), [], kernels=KERNELS[1], **kw)
     ref = RefTick(sc, RefTracks(n), [], **kw)
     rng = np.random.default_rng(3)
-    _fly(tick, ref, rng, n, 90, lockstep)
-    assert tick.offboard_lost == ref.offboard_lost >= 1
+    _, worst = _fly(tick, jit, ref, rng, n, 90, lockstep)
+    assert tick.offboard_lost == jit.offboard_lost == ref.offboard_lost >= 1
+    assert worst < 1e-9  # m/s, m: the commands moved by rounding only
     if not lockstep:  # the estimator saw different lags
         assert np.unique(ref.lag.lag).size > 1
 

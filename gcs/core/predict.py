@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from gcs.core.climbrate import climb_step_matrices
+from gcs.core.kernels import Kernels, select
 from gcs.core.model import discretise
 
 
@@ -23,7 +24,10 @@ class Predictor:
 
     ``climb_rate``: the references' third component is the offset d = z_c − z that the
     autopilot re-applies from its own altitude every step (a climb-rate setpoint,
-    :mod:`gcs.core.climbrate`) instead of a held z_c.
+    :mod:`gcs.core.climbrate`) instead of a held z_c. ``kernels``: the backend of the
+    replays (:mod:`gcs.core.kernels`; default :func:`gcs.core.kernels.select` for n
+    vehicles): the numpy code or its numba kernels (:mod:`gcs.core.kernels.replay`),
+    the same values either way.
     """
 
     def __init__(
@@ -35,6 +39,7 @@ class Predictor:
         n: int,
         max_steps: int = 25,
         climb_rate: bool = False,
+        kernels: str | Kernels | None = None,
     ) -> None:
         self.dt = dt
         self.n = n
@@ -67,6 +72,96 @@ class Predictor:
         # has the same constants, else per vehicle ((n, 6, 6), (n, 3, 6))
         one = bool((phi[1] == phi[1][:1]).all() and (gam[1] == gam[1][:1]).all())
         self.step = (phi[1][0], gam[1][0]) if one and n else (phi[1], gam[1])
+        self.map = StepMap(*self.step)
+        """The one-step map by its nonzeros: what the replays compute with."""
+        self.kernels = kernels if isinstance(kernels, Kernels) else select(kernels, n)
+        self.jit = None
+        """:mod:`gcs.core.kernels.replay` when the backend is numba, else None."""
+        if self.kernels.jit is not None:
+            from gcs.core.kernels import replay as jit
+
+            self.jit = jit
+
+
+_BIDX = np.array([3, 4, 5, 3, 4, 2])
+"""The state component each component's second term reads (x, y: their velocity; z: v_z;
+v_z: z; v_x, v_y: themselves, with a zero coefficient)."""
+_JIDX = np.array([0, 1, 2, 0, 1, 2])
+"""The reference each state component is driven by (v_xc, v_yc, z_c or the offset d)."""
+
+
+class StepMap:
+    """One Eq. 5 step, ``x⁺ = x Φ₁ + r Γ₁`` (row vectors), by the nonzeros of Φ₁ and Γ₁,
+    evaluated element-wise (:meth:`advance`): component c of x⁺ is
+    ``(x_c·A_c + x_{b(c)}·B_c) + r_{j(c)}·G_c`` (b = :data:`_BIDX`, j = :data:`_JIDX`).
+    Each vehicle's x and y follow their own first-order velocity lag, z a second-order
+    lag (with climb-rate references z is driven by z + d): no other entry of Φ₁ or Γ₁ is
+    nonzero (checked). ``A``, ``B``, ``G`` (1, 6) for one airframe, else (n, 6).
+
+    Why not ``x @ Φ₁`` (gemm): BLAS fuses multiply-adds in an order of its own kernel's,
+    which compiled code cannot reproduce; these products and sums are the same IEEE
+    operations in numpy and in :mod:`gcs.core.kernels.replay`, and fewer (12 products
+    instead of 36 per row).
+    """
+
+    def __init__(self, phi1: np.ndarray, gam1: np.ndarray) -> None:
+        P = phi1 if phi1.ndim == 3 else phi1[None]
+        Gm = gam1 if gam1.ndim == 3 else gam1[None]
+        c = np.arange(6)
+        self.A = np.ascontiguousarray(P[:, c, c])
+        B = P[:, _BIDX, c].copy()
+        B[:, 3:5] = 0.0  # v_x, v_y: their own lag only (A)
+        self.B = np.ascontiguousarray(B)
+        self.G = np.ascontiguousarray(Gm[:, _JIDX, c])
+        on = np.eye(6, dtype=bool)
+        on[[3, 4, 5, 2], [0, 1, 2, 5]] = True
+        gon = np.zeros((3, 6), dtype=bool)
+        gon[_JIDX, c] = True
+        if P.shape[0] and ((P[:, ~on] != 0).any() or (Gm[:, ~gon] != 0).any()):
+            raise ValueError("the one-step map is not Eq. 5's (nonzeros off its pattern)")
+
+    def advance(self, x: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
+        """x Φ₁ (…, n, 6) into ``out`` (``tmp``: work array of the same shape)."""
+        np.multiply(x, self.A, out=out)
+        np.take(x, _BIDX, axis=-1, out=tmp, mode="clip")
+        tmp *= self.B
+        out += tmp
+        return out
+
+    @staticmethod
+    def spread_nan(x: np.ndarray) -> None:
+        """Rows of x (…, 6) with a component not finite made NaN, in place, as x Φ₁ + r Γ₁
+        through gemm made them (0·NaN = NaN in every column): a NaN reference or state
+        component leaves no component of the step finite. (gemm kept an infinite
+        component infinite in the columns it has a nonzero coefficient in; here it is NaN.)
+        Whether a row is finite is decided by its sum (any order: only an overflowing
+        sum of finite components would tell otherwise)."""
+        if math.isfinite(x.sum()):
+            return
+        bad = ~np.isfinite(x.sum(axis=-1))
+        if bad.any():
+            x[bad] = np.nan
+
+    def drive(self, refs: np.ndarray) -> np.ndarray:
+        """r Γ₁ (…, n, 6) of references (…, n, 3)."""
+        return np.take(refs, _JIDX, axis=-1) * self.G
+
+    def hold_delta(self, x, ref, hold_z, cs, climb_rate: bool) -> np.ndarray:
+        """What a vehicle at x (…, n, 6) flies in its own HOLD minus the references ``ref``
+        (…, n, 3) it ignores there (…, n, 3): the v_c that turns its velocity by the angle
+        whose cos and sin are ``cs`` (n,) in one step (v + (R v − v)/gain, its speed kept:
+        a loiter), and its HOLD's altitude ``hold_z`` (n,) (an offset from z with
+        climb-rate references; NaN differences count 0, infinite ones the largest
+        float). Its drive (:meth:`drive`) is added to the step's."""
+        gain = self.G[:, 3]
+        c, s_ = cs
+        vx, vy = x[..., 3], x[..., 4]
+        out = np.empty(ref.shape)
+        out[..., 0] = (vx + ((c * vx - s_ * vy) - vx) / gain) - ref[..., 0]
+        out[..., 1] = (vy + ((s_ * vx + c * vy) - vy) / gain) - ref[..., 1]
+        want = hold_z - x[..., 2] if climb_rate else hold_z
+        out[..., 2] = np.nan_to_num(want - ref[..., 2])
+        return out
 
 
 def steady_refs(state: np.ndarray, tau_z, tau_zdot) -> np.ndarray:
@@ -172,30 +267,6 @@ def _held(own: np.ndarray, hold: np.ndarray | None) -> np.ndarray | None:
     return held if held.any() else None
 
 
-def _hold_step(predictor, nxt, x, held, hold, ref) -> None:
-    """Correct one step x → nxt (n, 6), in place, where the vehicle ``held`` (n,): it
-    flew its own HOLD instead of the references ``ref`` (n, 3) (vertical: an offset from
-    its altitude with climb-rate references, else z_c). ``hold`` (n, 2): the altitude
-    it holds (z_c) and its turn rate (rad/s, a loiter: its velocity turns at that rate,
-    its speed kept)."""
-    if not held.any():
-        return
-    hold_z, omega = hold[:, 0], np.nan_to_num(hold[:, 1])
-    gam1 = predictor.step[1]
-    g = gam1 if gam1.ndim == 3 else gam1[None]  # (n or 1, 3, 6)
-    want_z = hold_z - x[:, 2] if predictor.climb_rate else hold_z
-    dz = np.where(held, np.nan_to_num(want_z - ref[:, 2]), 0.0)
-    # v_c that turns v by ω·Δt in one step: v + (R v − v)/gain
-    gain = g[:, 0, 3]
-    c, s_ = np.cos(omega * predictor.dt), np.sin(omega * predictor.dt)
-    vx, vy = x[:, 3], x[:, 4]
-    vcx = vx + (c * vx - s_ * vy - vx) / gain
-    vcy = vy + (s_ * vx + c * vy - vy) / gain
-    dx = np.where(held, vcx - ref[:, 0], 0.0)
-    dy = np.where(held, vcy - ref[:, 1], 0.0)
-    nxt += dx[:, None] * g[:, 0] + dy[:, None] * g[:, 1] + dz[:, None] * g[:, 2]
-
-
 def replay(
     predictor: Predictor,
     state: np.ndarray,
@@ -219,9 +290,8 @@ def replay(
     its velocity and climb rate).
 
     x_m = x_0 Φ^m + Σ_q r_q Γ Φ^{m−1−q}, evaluated as m one-step updates
-    x ← x Φ₁ + r Γ₁ for all vehicles at once (each vehicle stops at its own m): the
-    same sum, without gathering an (n, m, 3, 6) block of matrices per call (4.7 against
-    2.6 ms at n = 1000, m = 22; one shared Φ₁ for a fleet of one airframe).
+    x ← x Φ₁ + r Γ₁ (:class:`StepMap`, element-wise) for all vehicles at once (each
+    vehicle stops at its own m).
     """
     return replay_many(
         predictor, state, t_state, [t_target], history, fallback, follows, [lag], hold
@@ -269,24 +339,43 @@ class LagEstimator:
         t_ref = g_t[:, None] - lags[None, :] * dt  # (G, L)
         kq, known = _index(history.times, np.where(np.isfinite(t_ref), t_ref, 0.0))
         src = _Sources(kq, known, ginv, None)
-        nl = lags.size
         buf = _scratch(predictor)
-        win = _Window(history, fallback, predictor.step[1], [src], nl >= 2, [src][: nl == 1], buf)
-        table = win.gemm if nl >= 2 else win.loop
-        phi1 = predictor.step[0]  # shared (6, 6) or per vehicle
-        free = prev @ phi1 if phi1.ndim == 2 else np.matmul(prev[:, None, :], phi1)[:, 0]
-        if src.uniform:  # lag-major (L, n), a velocity component at a time
-            # the same element-wise operations; the sum over the three components in
-            # the order numpy's reduction of a length-3 axis adds them, (e₀ + e₁) + e₂
-            err = None
-            for c in range(3, 6):
-                e = np.abs((free[None, :, c] + table[src.src, :, c]) - new[None, :, c])
-                err = e if err is None else err + e
+        win = _Window(history, fallback, [src], buf)
+        sm = predictor.map
+        jit = predictor.jit
+        if jit is not None:  # the same operations, one pass (kernels.replay.lag_scores)
+            score = np.array(self.score, dtype=float)
+            src_n = src.src if not src.uniform else np.zeros((1, 1), dtype=np.intp)
+            src_u = src.src if src.uniform else np.zeros(1, dtype=np.intp)
+            jit.lag_scores(
+                np.ascontiguousarray(prev, dtype=float),
+                np.ascontiguousarray(new, dtype=float),
+                win.hist, win.fallback, sm.A, sm.B, sm.G, src_u, np.ascontiguousarray(src_n),
+                src.uniform, float(self.memory), np.ascontiguousarray(mask), score,
+            )  # fmt: skip
+            self.score = score
+            self.seen += mask
+            return
+        # the velocity components of prev Φ₁ (StepMap.advance's operations)
+        free = prev[:, 3:] * sm.A[:, 3:] + prev[:, _BIDX[3:]] * sm.B[:, 3:]
+        table = win.drive(sm)
+        if src.uniform:  # lag-major (L, n): rows of the drive table
+            drive = table[src.src][:, :, 3:]
+            new_v = new[None, :, 3:]
+            free = free[None]
+        else:  # (n, L, 3)
+            drive = table[src.src, np.arange(prev.shape[0])[:, None]][:, :, 3:]
+            new_v = new[:, None, 3:]
+            free = free[:, None]
+        # Σ_c |pred_c − new_c|, c = v_x, v_y, v_z in turn
+        err = np.abs((free[..., 0] + drive[..., 0]) - new_v[..., 0])
+        err = err + np.abs((free[..., 1] + drive[..., 1]) - new_v[..., 1])
+        err = err + np.abs((free[..., 2] + drive[..., 2]) - new_v[..., 2])
+        if src.uniform:
             err = err.T
-        else:
-            table = table[:, :, 3:]
-            drive = table[src.src, np.arange(prev.shape[0])[:, None]]  # (n, L, 3)
-            err = np.abs(free[:, None, 3:] + drive - new[:, None, 3:]).sum(axis=2)
+        whole = np.isfinite(prev.sum(axis=1))  # (StepMap.spread_nan)
+        if not whole.all():
+            err = np.where(whole[:, None], err, np.nan)
         m = self.memory
         upd = m * self.score + (1 - m) * err
         self.score = np.where(mask[:, None], upd, self.score)
@@ -334,26 +423,32 @@ def predict_path(
         g_t0 = g_t0 - g_lag * dt
     kq, kn = _index(history.times, g_t0[:, None] + q)
     src = _Sources(kq, kn, ginv, np.broadcast_to(use, (n, steps)))
-    win = _Window(
-        history,
-        fallback,
-        predictor.step[1],
-        [src],
-        steps >= 2,
-        [src][: steps == 1],
-        _scratch(predictor),
-    )
-    table = win.gemm if steps >= 2 else win.loop  # each step's references' input
-    phi1 = predictor.step[0]  # shared (6, 6) or per vehicle (n, 6, 6)
+    buf = _scratch(predictor)
+    win = _Window(history, fallback, [src], buf)
+    sm = predictor.map
+    cs = _turns(predictor, hold) if held is not None else None
+    if predictor.jit is not None:  # the same operations, one pass (kernels.replay)
+        _run_jit(
+            predictor, x, win, [src], np.full((1, n), steps, dtype=np.intp), held, hold, cs,
+            np.empty((1, n, 6)), path,
+        )  # fmt: skip
+        return path
+    table = win.drive(sm)  # each history row's (and the fallback's) drive, r Γ₁
+    nxt = np.empty((n, 6))
+    tmp = np.empty((n, 6))
     for k in range(steps):
-        nxt = x @ phi1 if phi1.ndim == 2 else np.matmul(x[:, None, :], phi1)[:, 0]
-        nxt += _take(table, src.src, k, src.uniform)
-        if held is not None:
-            _hold_step(
-                predictor, nxt, x, held[:, k], hold, _take(win.refs, src.src, k, src.uniform)
-            )
-        x = nxt
-        path[:, k + 1] = x
+        sm.advance(x, nxt, tmp)
+        d = _take(table, src.src, k, src.uniform)
+        if held is not None and held[:, k].any():
+            ref = _take(win.refs, src.src, k, src.uniform)
+            dh = sm.drive(sm.hold_delta(x, ref, hold[:, 0], cs, predictor.climb_rate))
+            nxt += d
+            nxt = np.where(held[:, k, None], nxt + dh, nxt)
+        else:
+            nxt += d
+        sm.spread_nan(nxt)
+        path[:, k + 1] = nxt
+        x, nxt = nxt, x
     return path
 
 
@@ -405,22 +500,21 @@ def read_ahead(tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndar
 # -- the fused replays ------------------------------------------------------------------
 # What the functions above and below compute, restated so that one tick's replays (the
 # prediction and every lag start) run as one loop over stacked rows, and every lookup of
-# the history is made once per distinct (sample time, lag) instead of once per vehicle.
-# Results are bit-identical to the per-call formulation (tests/test_replay_fused.py): the
-# same IEEE operations on the same operands, in the same order, through the same numpy
-# code paths. What that takes:
+# the history is made once per distinct (sample time, lag) instead of once per vehicle:
 #
 # * a query time depends on the vehicle only through its sample time and its lag, so
 #   vehicles sharing both (a whole fleet, usually) share its history index;
-# * ``refs @ Γ₁`` of a stack of (Q, 3) blocks, Q ≥ 2, goes through BLAS gemm, whose rows
-#   do not depend on the other rows of the call: the product of the history window (all
-#   the rows any query reads, and the fallback) is computed once and gathered. A block of
-#   one row (Q = 1) goes through numpy's own loop instead (another sum than gemm's fused
-#   one): those replays gather from the window multiplied the same way;
-# * ``x @ Φ₁`` likewise: the stacked rows (m·n, 6) in one gemm give each row the bits of
-#   its own (n, 6) call when n ≥ 2 (n = 1 is a vector product: computed row by row);
-# * the HOLD correction is element-wise (its cos/sin evaluated once on the same (n,)
-#   operand as each call did).
+# * each step is :class:`StepMap`'s element-wise products and sums, the drive r Γ₁ of
+#   every row of the history window (the rows any query reads, and the fallback) computed
+#   once and gathered; a HOLD step adds the drive of what the HOLD flies minus the
+#   references (:meth:`StepMap.hold_delta`).
+#
+# The replays, element-wise: with numba (Predictor.jit) one compiled pass over replays,
+# vehicles and steps does the same IEEE operations in the same order
+# (gcs.core.kernels.replay), so both backends give the same bits
+# (tests/test_replay_fused.py). The previous formulation (x @ Φ₁ and r @ Γ₁ through BLAS
+# gemm, whose fused multiply-adds compiled code cannot reproduce) gave results that differ
+# from these in the last bits (docs/benchmarks.md, "The tick's prediction compiled").
 
 
 class _Scratch:
@@ -445,14 +539,6 @@ def _scratch(predictor) -> _Scratch:
     if got is None:
         got = predictor._scratch = _Scratch()
     return got
-
-
-def _gemm_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a (M, k) @ b (k, c) through gemm for every M (one row alone would take the vector
-    path: it is computed beside a copy of itself)."""
-    if a.shape[0] == 1:
-        return (np.concatenate([a, a]) @ b)[:1]
-    return a @ b
 
 
 def _unique_times(t0: np.ndarray):
@@ -525,15 +611,13 @@ class _Sources:
 
 
 class _Window:
-    """The history rows the queries read (``lo`` .. ``lo + W − 1``) and the fallback, as
-    references (W + 1, n, 3) and as their drive (W + 1, n, 6) the way gemm (``gemm``)
-    multiplies them by Γ₁, and numpy's own loop (``loop``, only the rows that the
-    ``loop_sources`` read: the replays of one step)."""
+    """The history rows the queries read (``lo`` .. ``lo + W − 1``: ``hist``, a view) and
+    the fallback (``fb``, row W of the sources); :attr:`refs` both as one table
+    (W + 1, n, 3), :meth:`drive` its r Γ₁ (the numpy path's; the kernels read ``hist``
+    and ``fb`` as they are)."""
 
-    def __init__(
-        self, history, fallback, gam1, sources, need_gemm, loop_sources=(), scratch=None
-    ) -> None:
-        buf = scratch if scratch is not None else _Scratch()
+    def __init__(self, history, fallback, sources, scratch=None) -> None:
+        self._buf = scratch if scratch is not None else _Scratch()
         ks = [s.kq[s.known] for s in sources]
         ks = np.concatenate(ks) if ks else np.zeros(0, dtype=np.intp)
         n = fallback.shape[0]
@@ -547,50 +631,28 @@ class _Window:
         self.fb = win.shape[0]
         for s in sources:
             s.resolve(lo, self.fb)
-        w1 = win.shape[0] + 1
-        fallback = np.ascontiguousarray(fallback, dtype=float)
-        self._win, self._fallback, self._buf, self._refs = win, fallback, buf, None
-        self.gemm = self.loop = None
-        if need_gemm:
-            if gam1.ndim == 2:
-                if n == 1 or w1 == 1:  # too few rows for gemm alone
-                    self.gemm = _gemm_rows(self.refs.reshape(-1, 3), gam1).reshape(w1, n, 6)
-                else:  # row by row the same as one call on the window and the fallback
-                    self.gemm = buf.get("win_gemm", (w1, n, 6))
-                    np.matmul(win.reshape(-1, 3), gam1, out=self.gemm[:-1].reshape(-1, 6))
-                    np.matmul(fallback, gam1, out=self.gemm[-1])
-            else:  # per vehicle: (W+1, 3) @ (3, 6) each, as (Q, 3) blocks are
-                per = np.ascontiguousarray(self.refs.transpose(1, 0, 2))
-                if w1 == 1:
-                    per = np.concatenate([per, per], axis=1)
-                d = np.matmul(per, gam1)[:, :w1]
-                self.gemm = np.ascontiguousarray(d.transpose(1, 0, 2))
-        if loop_sources:
-            used = np.zeros(w1, dtype=bool)
-            for s in loop_sources:
-                used[s.src] = True
-            rows = np.flatnonzero(used)
-            self.loop = buf.get("win_loop", (w1, n, 6))
-            sub = np.empty((rows.size, n, 3))  # (r, n, 3): those rows' references
-            hist = rows < self.fb
-            sub[hist] = win[rows[hist]]
-            sub[~hist] = fallback
-            if gam1.ndim == 2:
-                got = np.matmul(sub.reshape(-1, 1, 3), gam1).reshape(rows.size, n, 6)
-            else:
-                got = np.matmul(sub[:, :, None, :], gam1)[:, :, 0]
-            self.loop[rows] = got
+        self.hist = win if win.flags.c_contiguous else np.ascontiguousarray(win)
+        self.fallback = np.ascontiguousarray(fallback, dtype=float)
+        self._refs = None
 
     @property
     def refs(self) -> np.ndarray:
         """(W + 1, n, 3): the window's references, then the fallback."""
         if self._refs is None:
-            win = self._win
-            refs = self._buf.get("win_refs", (win.shape[0] + 1, *win.shape[1:]))
+            win = self.hist
+            refs = self._buf.get("win_refs", (win.shape[0] + 1, *self.fallback.shape))
             refs[:-1] = win
-            refs[-1] = self._fallback
+            refs[-1] = self.fallback
             self._refs = refs
         return self._refs
+
+    def drive(self, sm: StepMap) -> np.ndarray:
+        """(W + 1, n, 6) r Γ₁ of :attr:`refs`."""
+        refs = self.refs
+        out = self._buf.get("win_drive", (*refs.shape[:2], 6))
+        np.take(refs, _JIDX, axis=-1, out=out, mode="clip")
+        out *= sm.G
+        return out
 
 
 def _take(table: np.ndarray, src: np.ndarray, k: int, uniform: bool) -> np.ndarray:
@@ -601,22 +663,100 @@ def _take(table: np.ndarray, src: np.ndarray, k: int, uniform: bool) -> np.ndarr
     return table[s, np.arange(table.shape[1])]
 
 
-def _hold_block(predictor, nxt, x, held, hold, ref, cs) -> None:
-    """:func:`_hold_step` on a stack (a, n, 6) of replays of the same vehicles; ``cs``:
-    cos and sin of each vehicle's turn over one step, as _hold_step evaluates them."""
-    hold_z = hold[:, 0]
-    gam1 = predictor.step[1]
-    g = gam1 if gam1.ndim == 3 else gam1[None]  # (n or 1, 3, 6)
-    want_z = hold_z - x[:, :, 2] if predictor.climb_rate else hold_z
-    dz = np.where(held, np.nan_to_num(want_z - ref[:, :, 2]), 0.0)
-    gain = g[:, 0, 3]
-    c, s_ = cs
-    vx, vy = x[:, :, 3], x[:, :, 4]
-    vcx = vx + (c * vx - s_ * vy - vx) / gain
-    vcy = vy + (s_ * vx + c * vy - vy) / gain
-    dx = np.where(held, vcx - ref[:, :, 0], 0.0)
-    dy = np.where(held, vcy - ref[:, :, 1], 0.0)
-    nxt += dx[..., None] * g[:, 0] + dy[..., None] * g[:, 1] + dz[..., None] * g[:, 2]
+def _turns(predictor, hold) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin (n,) of each vehicle's HOLD turn over one step."""
+    w = np.nan_to_num(hold[:, 1]) * predictor.dt
+    return np.cos(w), np.sin(w)
+
+
+def _run_jit(predictor, x0, win, srcs, m, held, hold, cs, out, path) -> None:
+    """:func:`gcs.core.kernels.replay.replay_rows` of replays whose sources are ``srcs``
+    (J; None: no step), ``m`` (J, n) steps each, into ``out`` (J, n, 6) (and ``path``)."""
+    n = x0.shape[0]
+    J = len(srcs)
+    q = max([s.src.shape[-1] for s in srcs if s is not None], default=0)
+    kind = np.full(J, -1, dtype=np.intp)
+    src_u = np.zeros((J, max(q, 1)), dtype=np.intp)
+    per = [s for s in srcs if s is not None and not s.uniform]
+    src_n = np.zeros((max(len(per), 1), n if per else 1, max(q, 1)), dtype=np.intp)
+    k = 0
+    for j, s in enumerate(srcs):
+        if s is None:
+            continue
+        if s.uniform:
+            src_u[j, : s.src.shape[0]] = s.src
+        else:
+            src_n[k, :, : s.src.shape[1]] = s.src
+            kind[j] = k
+            k += 1
+    sm = predictor.map
+    if held is None:
+        held_a, cos_t, sin_t, hold_z = _NO_HOLD, _NONE, _NONE, _NONE
+    else:
+        held_a = np.ascontiguousarray(held)
+        cos_t, sin_t = cs
+        hold_z = np.ascontiguousarray(hold[:, 0], dtype=float)
+    predictor.jit.replay_rows(
+        np.ascontiguousarray(x0, dtype=float), win.hist, win.fallback, sm.A, sm.B, sm.G,
+        src_u, src_n, kind, m, held_a, cos_t, sin_t, hold_z, predictor.climb_rate, out, path,
+    )  # fmt: skip
+
+
+_NO_HOLD = np.zeros((0, 0), dtype=bool)
+_NONE = np.zeros(0)
+_NO_PATH = np.zeros((0, 1, 6))
+
+
+def _replay_stack(predictor, x0, win, srcs, steps, m_ok, held, hold, cs, res, buf) -> None:
+    """The replays of :func:`replay_many` with numpy: one loop over the stacked rows of the
+    replays still running (longest first; each vehicle stops at its own step count
+    ``m_ok`` (J, n)), each replay's end state into ``res`` (J, n, 6)."""
+    J, n = m_ok.shape
+    sm = predictor.map
+    table = win.drive(sm)
+    order = np.argsort(-steps, kind="stable")
+    st_sorted = steps[order]
+    m_sorted = m_ok[order]
+    ss = [srcs[j] for j in order]
+    # replays in which some vehicle stops before the last step (the others run on)
+    ragged = (m_sorted != st_sorted[:, None]).any(axis=1)
+    su = None
+    live = [s for s in ss if s is not None]
+    if all(s.uniform for s in live):
+        su = np.zeros((J, int(st_sorted[0]) if J else 0), dtype=np.intp)
+        for jj, s in enumerate(ss):
+            if s is not None:
+                su[jj, : s.src.shape[0]] = s.src
+    cur = buf.get("stack_a", (J, n, 6))
+    cur[:] = x0
+    nxt = buf.get("stack_b", (J, n, 6))
+    tmp = buf.get("stack_t", (J, n, 6))
+    a_prev = J
+    for k in range(int(st_sorted[0]) if J else 0):
+        a = int((st_sorted > k).sum())
+        for jj in range(a, a_prev):  # replays done after step k − 1
+            res[order[jj]] = cur[jj]
+        a_prev = a
+        sm.advance(cur[:a], nxt[:a], tmp[:a])
+        dh = None
+        if held is not None and held[:, k].any():
+            ref = np.stack([_take(win.refs, s.src, k, s.uniform) for s in ss[:a]])
+            dh = sm.drive(sm.hold_delta(cur[:a], ref, hold[:, 0], cs, predictor.climb_rate))
+        if su is not None:  # every replay reads one row per step: one gather
+            nxt[:a] += table[su[:a, k]]
+        else:
+            for jj in range(a):
+                s = ss[jj]
+                nxt[jj] += _take(table, s.src, k, s.uniform)
+        if dh is not None:
+            nxt[:a] = np.where(held[:, k, None], nxt[:a] + dh, nxt[:a])
+        sm.spread_nan(nxt[:a])
+        if ragged[:a].any():
+            live = k < m_sorted[:a]
+            nxt[:a] = np.where(live[..., None], nxt[:a], cur[:a])
+        cur, nxt = nxt, cur
+    for jj in range(a_prev):
+        res[order[jj]] = cur[jj]
 
 
 def replay_many(
@@ -641,17 +781,15 @@ def replay_many(
     fol = np.ones(n, dtype=bool) if log is not None else np.asarray(follows, dtype=bool)
     lags = [None] * J if lags is None else list(lags)
     x0 = np.array(state, dtype=float)
-    ok = np.empty((J, n), dtype=bool)
-    m_ok = np.empty((J, n), dtype=np.intp)
-    for j, tt in enumerate(targets):
-        m = np.rint((tt - t_state) / dt)
-        m = np.where(np.isfinite(m), m, 0).astype(np.intp)
-        ok[j] = (m >= 0) & (m <= predictor.max_steps)
-        m_ok[j] = np.where(ok[j], m, 0)
+    m = np.rint((np.asarray(targets, dtype=float)[:, None] - t_state) / dt)  # (J, n)
+    m = np.where(np.isfinite(m), m, 0).astype(np.intp)
+    ok = (m >= 0) & (m <= predictor.max_steps)
+    m_ok = np.where(ok, m, 0)
     steps = m_ok.max(axis=1, initial=0) if n else np.zeros(J, dtype=np.intp)
     res = np.empty((J, n, 6))
-    res[:] = x0
     q_max = int(steps.max(initial=0))
+    if not q_max or predictor.jit is None:
+        res[:] = x0
     if q_max:
         t0 = np.where(np.isfinite(t_state), t_state, 0.0)
         qdt = np.arange(q_max) * dt
@@ -660,13 +798,9 @@ def replay_many(
             own = log.at(t0[:, None] + qdt)
             held = _held(own, hold)
             if held is not None:
-                cs = (
-                    np.cos(np.nan_to_num(hold[:, 1]) * predictor.dt),
-                    np.sin(np.nan_to_num(hold[:, 1]) * predictor.dt),
-                )
+                cs = _turns(predictor, hold)
         fol_all = bool(fol.all())
         use_all = fol[:, None] if own is None else fol[:, None] & own  # (n, Q) or (n, 1)
-        order = np.argsort(-steps, kind="stable")
         base = _unique_times(t0)
         srcs: list[_Sources | None] = [None] * J
         for j in range(J):
@@ -683,47 +817,16 @@ def replay_many(
             )
             srcs[j] = _Sources(kq, known, ginv, use)
         live_srcs = [s for s in srcs if s is not None]
-        ones = [srcs[j] for j in range(J) if steps[j] == 1]
         buf = _scratch(predictor)
-        win = _Window(
-            history, fallback, predictor.step[1], live_srcs, bool((steps >= 2).any()), ones, buf
-        )
-        phi1 = predictor.step[0]
-        st_sorted = steps[order]
-        m_sorted = m_ok[order]
-        # replays in which some vehicle stops before the last step (the others run on)
-        ragged = (m_sorted != st_sorted[:, None]).any(axis=1)
-        cur = buf.get("stack_a", (J, n, 6))
-        cur[:] = x0
-        nxt = buf.get("stack_b", (J, n, 6))
-        flat_c, flat_n = cur.reshape(-1, 6), nxt.reshape(-1, 6)
-        a_prev = J
-        for k in range(q_max):
-            a = int((st_sorted > k).sum())
-            for jj in range(a, a_prev):  # replays done after step k − 1
-                res[order[jj]] = cur[jj]
-            a_prev = a
-            if phi1.ndim == 3:
-                nxt[:a] = np.matmul(cur[:a, :, None, :], phi1)[:, :, 0]
-            elif n == 1:
-                for jj in range(a):
-                    nxt[jj] = cur[jj] @ phi1
-            else:
-                np.matmul(flat_c[: a * n], phi1, out=flat_n[: a * n])
-            tables = [win.gemm if st_sorted[jj] >= 2 else win.loop for jj in range(a)]
-            ss = [srcs[order[jj]] for jj in range(a)]
-            for jj in range(a):
-                nxt[jj] += _take(tables[jj], ss[jj].src, k, ss[jj].uniform)
-            if held is not None and held[:, k].any():
-                ref = np.stack([_take(win.refs, s.src, k, s.uniform) for s in ss])
-                _hold_block(predictor, nxt[:a], cur[:a], held[:, k], hold, ref, cs)
-            if ragged[:a].any():
-                live = k < m_sorted[:a]
-                nxt[:a] = np.where(live[..., None], nxt[:a], cur[:a])
-            cur, nxt = nxt, cur
-            flat_c, flat_n = flat_n, flat_c
-        for jj in range(a_prev):
-            res[order[jj]] = cur[jj]
+        win = _Window(history, fallback, live_srcs, buf)
+        if predictor.jit is not None:  # the same operations, one pass (kernels.replay)
+            # (vehicles that do not follow need no steps: they are set below)
+            _run_jit(
+                predictor, x0, win, srcs, np.where(fol, m_ok, 0), held, hold, cs, res,
+                _NO_PATH,
+            )  # fmt: skip
+        else:
+            _replay_stack(predictor, x0, win, srcs, steps, m_ok, held, hold, cs, res, buf)
     # a vehicle that ignores our setpoints keeps its velocity; so does one whose horizon
     # is out of range
     for j, tt in enumerate(targets):

@@ -36,6 +36,7 @@ import numpy as np
 from gcs.core.climbrate import WALL_CLOCK_SLIP, SetpointForm, wall_clock_slip
 from gcs.core.controller import MAX_CLIMB_RATE_SLACK, FormationController, Links
 from gcs.core.graph import has_spanning_tree
+from gcs.core.kernels import Kernels
 from gcs.core.predict import (
     FollowLog,
     LagEstimator,
@@ -202,6 +203,7 @@ class ControlTick:
         rejoin_after: float = 1.0,
         timing_robust: bool | None = None,
         offboard_loss: float = OFFBOARD_LOSS_T,
+        kernels: str | Kernels | None = None,
     ) -> None:
         n = scenario.n
         self.n = n
@@ -228,8 +230,17 @@ class ControlTick:
         """How references go on the wire and into the replay history (altitude setpoints,
         or hold-safe climb-rate ones on the wall clock: gcs.core.climbrate)."""
         self.predictor = Predictor(
-            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n, horizon_steps, self.form.climb_rate
+            ap.tau_v,
+            ap.tau_z,
+            ap.tau_zdot,
+            dt,
+            n,
+            horizon_steps,
+            self.form.climb_rate,
+            kernels,
         )
+        """The replays' model (``kernels``: their backend, :mod:`gcs.core.kernels`; numba
+        from 256 vehicles under ``auto``, the same values either way)."""
         self.sent = RefsHistory(n, depth=max(128, horizon_steps + lockstep_lead + 10))
         """The references sent, per step: what the vehicles fly between samples."""
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the

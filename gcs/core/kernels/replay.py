@@ -1,0 +1,136 @@
+"""The tick's prediction compiled with numba: the replays of :mod:`gcs.core.predict`.
+
+Two kernels, each one pass over vehicles and steps with the state in registers, of what
+the numpy code in :mod:`gcs.core.predict` ("the replays, element-wise") computes with
+whole-array calls per step:
+
+* :func:`replay_rows`: :func:`gcs.core.predict.replay_many` and
+  :func:`gcs.core.predict.predict_path` (every replay of a tick, each vehicle stopping at
+  its own step count; the HOLD steps of vehicles that left OFFBOARD);
+* :func:`lag_scores`: :meth:`gcs.core.predict.LagEstimator.update`'s error per candidate
+  lag and the score update.
+
+The same IEEE operations in the same order as the numpy code (only ×, +, −, ÷ and abs; the
+cos and sin of a loiter's turn are evaluated by numpy and passed in; no fused multiply-add:
+numba does not contract without ``fastmath``), so the results are equal to the bit
+(``tests/test_replay_fused.py``). One step of the Eq. 5 model per state component c is
+``(x_c·A_c + x_{b(c)}·B_c) + r_{j(c)}·G_c`` with b = (3, 4, 5, 3, 4, 2) and
+j = (0, 1, 2, 0, 1, 2): the nonzeros of Φ₁ and Γ₁ (:class:`gcs.core.predict.StepMap`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+
+_JIT = {"cache": True, "nogil": True}
+_BIG = 1.7976931348623157e308
+"""The largest float (np.nan_to_num's image of +inf)."""
+
+@numba.njit(**_JIT)
+def replay_rows(
+    x0, hist, fb, A, B, G, src_u, src_n, kind, m, held, cos_t, sin_t, hold_z, climb, out, path
+):
+    """Replays j = 0..J−1 of the fleet from ``x0`` (n, 6): out[j, i] is vehicle i after
+    m[j, i] steps. Step k of replay j reads the references of row s = src_u[j, k] when
+    kind[j] < 0, else src_n[kind[j], i, k]: ``hist[s, i]`` ((W, n, 3), the history
+    window) for s < W, the fallback ``fb[i]`` (n, 3) for s = W. ``A``, ``B``, ``G``
+    (1 or n, 6): the step's coefficients.
+    ``held`` (n, Qh) bool (Qh = 0: none): vehicle i flew its own HOLD in its step k
+    (velocity turned by (cos_t, sin_t)[i] (n,), altitude ``hold_z`` (n,), an offset from z
+    when ``climb``). ``path`` (n, Q + 1, 6) or empty: every state of replay 0 on the way.
+    """
+    n = x0.shape[0]
+    J = m.shape[0]
+    w = hist.shape[0]
+    shared = A.shape[0] == 1
+    qh = held.shape[1]
+    keep = path.shape[0] > 0
+    for j in range(J):
+        kj = kind[j]
+        for i in range(n):
+            v = 0 if shared else i
+            a0, a1, a2, a3, a4, a5 = A[v, 0], A[v, 1], A[v, 2], A[v, 3], A[v, 4], A[v, 5]
+            b0, b1, b2, b3, b4, b5 = B[v, 0], B[v, 1], B[v, 2], B[v, 3], B[v, 4], B[v, 5]
+            g0, g1, g2, g3, g4, g5 = G[v, 0], G[v, 1], G[v, 2], G[v, 3], G[v, 4], G[v, 5]
+            x0_, x1, x2, x3, x4, x5 = x0[i, 0], x0[i, 1], x0[i, 2], x0[i, 3], x0[i, 4], x0[i, 5]
+            if keep and j == 0:
+                path[i, 0, 0], path[i, 0, 1], path[i, 0, 2] = x0_, x1, x2
+                path[i, 0, 3], path[i, 0, 4], path[i, 0, 5] = x3, x4, x5
+            for k in range(m[j, i]):
+                s = src_u[j, k] if kj < 0 else src_n[kj, i, k]
+                if s < w:
+                    r0, r1, r2 = hist[s, i, 0], hist[s, i, 1], hist[s, i, 2]
+                else:
+                    r0, r1, r2 = fb[i, 0], fb[i, 1], fb[i, 2]
+                n0 = (x0_ * a0 + x3 * b0) + r0 * g0
+                n1 = (x1 * a1 + x4 * b1) + r1 * g1
+                n2 = (x2 * a2 + x5 * b2) + r2 * g2
+                n3 = (x3 * a3 + x3 * b3) + r0 * g3
+                n4 = (x4 * a4 + x4 * b4) + r1 * g4
+                n5 = (x5 * a5 + x2 * b5) + r2 * g5
+                if k < qh and held[i, k]:  # its own HOLD: what it flies minus r, driven
+                    c_ = cos_t[i]
+                    s_ = sin_t[i]
+                    d0 = (x3 + ((c_ * x3 - s_ * x4) - x3) / g3) - r0
+                    d1 = (x4 + ((s_ * x3 + c_ * x4) - x4) / g3) - r1
+                    want = hold_z[i] - x2 if climb else hold_z[i]
+                    d2 = want - r2
+                    if math.isnan(d2):  # np.nan_to_num
+                        d2 = 0.0
+                    elif d2 == math.inf:
+                        d2 = _BIG
+                    elif d2 == -math.inf:
+                        d2 = -_BIG
+                    n0 = n0 + d0 * g0
+                    n1 = n1 + d1 * g1
+                    n2 = n2 + d2 * g2
+                    n3 = n3 + d0 * g3
+                    n4 = n4 + d1 * g4
+                    n5 = n5 + d2 * g5
+                if not math.isfinite(n0 + n1 + n2 + n3 + n4 + n5):  # StepMap.spread_nan
+                    n0 = n1 = n2 = n3 = n4 = n5 = math.nan
+                x0_, x1, x2, x3, x4, x5 = n0, n1, n2, n3, n4, n5
+                if keep and j == 0:
+                    path[i, k + 1, 0], path[i, k + 1, 1], path[i, k + 1, 2] = x0_, x1, x2
+                    path[i, k + 1, 3], path[i, k + 1, 4], path[i, k + 1, 5] = x3, x4, x5
+            out[j, i, 0], out[j, i, 1], out[j, i, 2] = x0_, x1, x2
+            out[j, i, 3], out[j, i, 4], out[j, i, 5] = x3, x4, x5
+
+
+@numba.njit(**_JIT)
+def lag_scores(prev, new, hist, fb, A, B, G, src_u, src_n, uniform, memory, mask, score):
+    """:meth:`gcs.core.predict.LagEstimator.update`'s score, in place: for every vehicle
+    in ``mask`` (n,) and candidate lag l, the step prev (n, 6) → new (n, 6) predicted
+    under the references of row s = src_u[l] (``uniform``) or src_n[i, l] (as
+    :func:`replay_rows`: ``hist`` (W, n, 3), then the fallback ``fb`` (n, 3)),
+    its velocity error Σ_c |pred_c − new_c| (c = 3, 4, 5 in turn) folded into score (n, L)
+    as m·score + (1 − m)·err."""
+    n = prev.shape[0]
+    L = score.shape[1]
+    w = hist.shape[0]
+    shared = A.shape[0] == 1
+    keep = 1.0 - memory
+    for i in range(n):
+        if not mask[i]:
+            continue
+        v = 0 if shared else i
+        whole = math.isfinite(
+            prev[i, 0] + prev[i, 1] + prev[i, 2] + prev[i, 3] + prev[i, 4] + prev[i, 5]
+        )
+        f3 = prev[i, 3] * A[v, 3] + prev[i, 3] * B[v, 3]
+        f4 = prev[i, 4] * A[v, 4] + prev[i, 4] * B[v, 4]
+        f5 = prev[i, 5] * A[v, 5] + prev[i, 2] * B[v, 5]
+        for ll in range(L):
+            s = src_u[ll] if uniform else src_n[i, ll]
+            if s < w:
+                r0, r1, r2 = hist[s, i, 0], hist[s, i, 1], hist[s, i, 2]
+            else:
+                r0, r1, r2 = fb[i, 0], fb[i, 1], fb[i, 2]
+            err = abs((f3 + r0 * G[v, 3]) - new[i, 3])
+            err = err + abs((f4 + r1 * G[v, 4]) - new[i, 4])
+            err = err + abs((f5 + r2 * G[v, 5]) - new[i, 5])
+            if not whole:  # StepMap.spread_nan
+                err = math.nan
+            score[i, ll] = memory * score[i, ll] + keep * err
