@@ -561,6 +561,36 @@ def test_lag_estimator_update_is_the_previous_one(n):
                 assert same(jit.score, new.score) and same(jit.seen, new.seen)
 
 
+@pytest.mark.parametrize("n", SIZES)
+def test_reads_ahead_are_the_same_with_the_kernels(n):
+    """read_ahead past the newest samples (kernels.replay.path_reads): the numpy code's
+    values to the bit, on the path's points, between them, past its end, far past it
+    (at = +inf), paths of one point, vehicles without samples."""
+    if KERNELS[1] == "numpy":
+        pytest.skip("numba does not import")
+    jit = Predictor(1.2, 0.8, 0.5, DT, n, 40, kernels="numba").jit
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        tr = TrackStore(n, depth=16)
+        t = 10.0
+        for _ in range(12):
+            rows = np.flatnonzero(rng.random(n) < 0.8)
+            tr.add_many(rows, np.full(rows.size, t), rng.normal(0, 9, (rows.size, 6)))
+            t += DT
+        steps = int(rng.integers(0, 6))
+        path = rng.normal(0, 9, (n, steps + 1, 6))
+        path[rng.random(n) < 0.1] = np.nan
+        e = 5 * n
+        who = rng.integers(0, n, e)
+        at = t - rng.uniform(-0.3, 0.3, e)
+        at[::7] = t + rng.integers(0, steps + 3, at[::7].size) * DT  # on the points
+        at[::11] = np.inf
+        at[::13] = np.nan
+        want = read_ahead(tr, path, DT, who, at)
+        got = read_ahead(tr, path, DT, who, at, jit)
+        assert same(got, want), seed
+
+
 def _fly(tick, jit, ref, rng, n, ticks, lockstep):
     """Three ticks through the same hostile flight (the new code with numpy and with its
     numba kernels, the old code): compare everything they produce."""

@@ -452,7 +452,9 @@ def predict_path(
     return path
 
 
-def read_ahead(tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndarray) -> np.ndarray:
+def read_ahead(
+    tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndarray, jit=None
+) -> np.ndarray:
     """States (E, 6) of vehicles ``who`` at times ``at``: the received samples where
     ``at`` lies within them (:meth:`gcs.core.tracks.TrackStore.read`), the predicted
     ``path`` (:func:`predict_path` from each vehicle's newest sample) past the newest
@@ -463,7 +465,9 @@ def read_ahead(tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndar
     on the downlink, τ_ij stays the mission's). A constant-velocity extrapolation over
     0.7 s misses metres in a turn; the service knows every reference j was sent, so j's
     own model predicts it as exactly as the service predicts each vehicle's own state.
-    Between two path points the read is cubic Hermite, as between samples.
+    Between two path points the read is cubic Hermite, as between samples. ``jit``:
+    :mod:`gcs.core.kernels.replay` (a :class:`Predictor`'s ``jit``) for the compiled
+    reads past the newest samples, the same values; None: numpy.
     """
     t_n = tracks.latest_time[who]
     past = np.isfinite(t_n) & (at > t_n)
@@ -475,6 +479,11 @@ def read_ahead(tracks, path: np.ndarray, dt: float, who: np.ndarray, at: np.ndar
         out[within] = tracks.read(who[within], at[within])[0]
     w = who[past]
     rel = (at[past] - t_n[past]) / dt
+    if jit is not None:  # the same operations, one pass (kernels.replay.path_reads)
+        jit.path_reads(
+            np.ascontiguousarray(path), float(dt), w, rel, out, np.flatnonzero(past)
+        )
+        return out
     steps = path.shape[1] - 1
     q0 = np.clip(np.floor(rel).astype(np.intp), 0, max(steps - 1, 0))
     a = path[w, q0]

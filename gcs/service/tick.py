@@ -525,7 +525,7 @@ class ControlTick:
             self.lag.lag,
             self.holding(),
         )
-        return read_ahead(self.tracks, path, dt, who, at)
+        return read_ahead(self.tracks, path, dt, who, at, self.predictor.jit)
 
     def observe_lag(self) -> None:
         """Feed every vehicle's newest step (two consecutive samples) to the lag estimator."""

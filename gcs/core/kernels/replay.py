@@ -134,3 +134,45 @@ def lag_scores(prev, new, hist, fb, A, B, G, src_u, src_n, uniform, memory, mask
             if not whole:  # StepMap.spread_nan
                 err = math.nan
             score[i, ll] = memory * score[i, ll] + keep * err
+
+
+_IMIN = -9223372036854775808
+"""What numpy's float → intp cast gives for NaN and out-of-range values (x86)."""
+
+
+@numba.njit(**_JIT)
+def path_reads(path, dt, w, rel, out, rows):
+    """:func:`gcs.core.predict.read_ahead` past the newest samples: out[rows[r]] (6,) is
+    vehicle w[r]'s predicted ``path`` (n, Q + 1, 6) read at ``rel[r]`` steps past its
+    first point, cubic Hermite between two points, at constant velocity past the last."""
+    steps = path.shape[1] - 1
+    hi = max(steps - 1, 0)
+    for r in range(w.shape[0]):
+        v = w[r]
+        x = rel[r]
+        f = math.floor(x)
+        q = int(f) if -9.223372036854775808e18 <= f < 9.223372036854775808e18 else _IMIN
+        q0 = min(max(q, 0), hi)
+        th = x - q0
+        beyond = th > 1.0
+        th_c = th if th < 1.0 or math.isnan(th) else 1.0
+        th2 = th_c * th_c
+        h01 = th2 * (3.0 - 2.0 * th_c)
+        h11 = th2 * (th_c - 1.0) * dt
+        h10 = h11 + (th_c - th2) * dt
+        o = rows[r]
+        for c in range(3):
+            ap = path[v, q0, c]
+            av = path[v, q0, c + 3]
+            if steps == 0:
+                bp = ap + dt * av
+                bv = av
+            else:
+                bp = path[v, q0 + 1, c]
+                bv = path[v, q0 + 1, c + 3]
+            pos = ((ap + h01 * (bp - ap)) + h10 * av) + h11 * bv
+            vel = av + th_c * (bv - av)
+            if beyond:
+                pos = pos + (th - 1.0) * dt * vel
+            out[o, c] = pos
+            out[o, c + 3] = vel
