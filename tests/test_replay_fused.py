@@ -586,7 +586,8 @@ def test_reads_ahead_are_the_same_with_the_kernels(n):
         at[::7] = t + rng.integers(0, steps + 3, at[::7].size) * DT  # on the points
         at[::11] = np.inf
         at[::13] = np.nan
-        want = read_ahead(tr, path, DT, who, at)
+        with np.errstate(invalid="ignore"):  # floor(inf) cast to an index
+            want = read_ahead(tr, path, DT, who, at)
         got = read_ahead(tr, path, DT, who, at, jit)
         assert same(got, want), seed
 

@@ -7,8 +7,10 @@ Two backends compute the same numbers (bit for bit, ``tests/test_kernels.py``):
 * ``numba``: :mod:`gcs.core.kernels.jit`, the same operations compiled into one loop per
   stage (delayed reads; row values and consensus sums; tangential and vertical projection;
   inversion; the timing-robust projection's pre-test, :mod:`gcs.core.robust`, and its
-  hold-safe search, :mod:`gcs.core.kernels.held`). Needs the optional ``fast`` extra
-  (``pip install '.[fast]'``).
+  hold-safe search, :mod:`gcs.core.kernels.held`), and :mod:`gcs.core.kernels.replay`
+  (the service tick's replays of :mod:`gcs.core.predict`, which a
+  :class:`gcs.core.predict.Predictor` imports when its backend is numba). Needs the
+  optional ``fast`` extra (``pip install '.[fast]'``).
 
 The choice: ``select(name, n)`` with ``name`` one of :data:`NAMES`; ``None`` reads the
 environment variable :data:`ENV` (``GCS_KERNELS``). ``auto`` (also when it is unset) uses
