@@ -53,7 +53,7 @@ def fly(path: str, duration: float | None, lockstep: bool) -> dict:
     tick.engaged[:] = True
     tick.hold(t)
     tick.take_over(t, 0.0)
-    steps = int(round(sc.duration / dt))
+    steps = round(sc.duration / dt)
     ef = np.empty(steps)
     sent = np.empty((steps, n, 3))
     alive = np.ones(n, dtype=bool)

@@ -119,9 +119,44 @@ class StepMap:
         gon[_JIDX, c] = True
         if P.shape[0] and ((P[:, ~on] != 0).any() or (Gm[:, ~gon] != 0).any()):
             raise ValueError("the one-step map is not Eq. 5's (nonzeros off its pattern)")
+        self._tile: dict = {}
+
+    def _tiles(self, rows: int, width: int):
+        """The coefficients and gather indices for ``rows`` contiguous rows of ``width``
+        (6: states, A, B, b; 3: references, G, j), as flat arrays: numpy's element-wise
+        loops then run over one long contiguous axis instead of an axis of 6 (3× faster
+        at 1400 rows). Cached per size."""
+        key = (rows, width)
+        got = self._tile.get(key)
+        if got is None:
+            if len(self._tile) > 64:
+                self._tile.clear()
+            k = rows // self.A.shape[0]
+            if width == 6:
+                got = (
+                    np.tile(self.A, (k, 1)).ravel(),
+                    np.tile(self.B, (k, 1)).ravel(),
+                    (np.arange(rows)[:, None] * 6 + _BIDX).ravel(),
+                )
+            else:
+                got = (
+                    np.tile(self.G, (k, 1)).ravel(),
+                    (np.arange(rows)[:, None] * 3 + _JIDX).ravel(),
+                )
+            self._tile[key] = got
+        return got
 
     def advance(self, x: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
-        """x Φ₁ (…, n, 6) into ``out`` (``tmp``: work array of the same shape)."""
+        """x Φ₁ (…, n, 6) into ``out`` (``tmp``: work array of the same shape):
+        ``x·A + x_b·B`` per component."""
+        if x.flags.c_contiguous and out.flags.c_contiguous and tmp.flags.c_contiguous:
+            A, B, idx = self._tiles(x.size // 6, 6)
+            xf, of, tf = x.reshape(-1), out.reshape(-1), tmp.reshape(-1)
+            np.multiply(xf, A, out=of)
+            np.take(xf, idx, out=tf, mode="clip")
+            tf *= B
+            of += tf
+            return out
         np.multiply(x, self.A, out=out)
         np.take(x, _BIDX, axis=-1, out=tmp, mode="clip")
         tmp *= self.B
@@ -142,9 +177,19 @@ class StepMap:
         if bad.any():
             x[bad] = np.nan
 
-    def drive(self, refs: np.ndarray) -> np.ndarray:
-        """r Γ₁ (…, n, 6) of references (…, n, 3)."""
-        return np.take(refs, _JIDX, axis=-1) * self.G
+    def drive(self, refs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """r Γ₁ (…, n, 6) of references (…, n, 3): ``r_j·G`` per component (into ``out``)."""
+        if out is None:
+            out = np.empty((*refs.shape[:-1], 6))
+        if refs.flags.c_contiguous and out.flags.c_contiguous:
+            G, jdx = self._tiles(refs.size // 3, 3)
+            of = out.reshape(-1)
+            np.take(refs.reshape(-1), jdx, out=of, mode="clip")
+            of *= G
+            return out
+        np.take(refs, _JIDX, axis=-1, out=out, mode="clip")
+        out *= self.G
+        return out
 
     def hold_delta(self, x, ref, hold_z, cs, climb_rate: bool) -> np.ndarray:
         """What a vehicle at x (…, n, 6) flies in its own HOLD minus the references ``ref``
@@ -480,9 +525,7 @@ def read_ahead(
     w = who[past]
     rel = (at[past] - t_n[past]) / dt
     if jit is not None:  # the same operations, one pass (kernels.replay.path_reads)
-        jit.path_reads(
-            np.ascontiguousarray(path), float(dt), w, rel, out, np.flatnonzero(past)
-        )
+        jit.path_reads(np.ascontiguousarray(path), float(dt), w, rel, out, np.flatnonzero(past))
         return out
     steps = path.shape[1] - 1
     q0 = np.clip(np.floor(rel).astype(np.intp), 0, max(steps - 1, 0))
@@ -658,10 +701,7 @@ class _Window:
     def drive(self, sm: StepMap) -> np.ndarray:
         """(W + 1, n, 6) r Γ₁ of :attr:`refs`."""
         refs = self.refs
-        out = self._buf.get("win_drive", (*refs.shape[:2], 6))
-        np.take(refs, _JIDX, axis=-1, out=out, mode="clip")
-        out *= sm.G
-        return out
+        return sm.drive(refs, self._buf.get("win_drive", (*refs.shape[:2], 6)))
 
 
 def _take(table: np.ndarray, src: np.ndarray, k: int, uniform: bool) -> np.ndarray:

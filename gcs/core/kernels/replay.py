@@ -28,6 +28,7 @@ _JIT = {"cache": True, "nogil": True}
 _BIG = 1.7976931348623157e308
 """The largest float (np.nan_to_num's image of +inf)."""
 
+
 @numba.njit(**_JIT)
 def replay_rows(
     x0, hist, fb, A, B, G, src_u, src_n, kind, m, held, cos_t, sin_t, hold_z, climb, out, path
