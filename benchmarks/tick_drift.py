@@ -11,8 +11,10 @@ lockstep form, altitude setpoints and the plain law, else the wall-clock one, cl
 setpoints and the timing-robust projection) computes the references from the tracks,
 and the plant flies them one Eq. 5 step later (the tick's own one-step map, so the
 replays' model is exact and the prediction sees no model error), sampled on the grid
-into the tracks. Saved: the final state, the per-step formation error
-(:func:`gcs.core.metrics.formation_error`) and the references sent. Uses only what the
+into the tracks (``--downlink K``: each sample arrives K steps late, so every tick
+replays K steps to the present and reads neighbours past their newest samples). Saved:
+the final state, the per-step formation error (:func:`gcs.core.metrics.formation_error`)
+and the references sent. Uses only what the
 service's tick offers, so it runs on older trees too (``PYTHONPATH`` to pick one).
 """
 
@@ -32,7 +34,7 @@ if str(ROOT) not in sys.path and not os.environ.get("PYTHONPATH"):
     sys.path.insert(0, str(ROOT))
 
 
-def fly(path: str, duration: float | None, lockstep: bool) -> dict:
+def fly(path: str, duration: float | None, lockstep: bool, downlink: int = 0) -> dict:
     from gcs.core.metrics import formation_error
     from gcs.core.tracks import TrackStore
     from gcs.mission import load_mission
@@ -58,6 +60,7 @@ def fly(path: str, duration: float | None, lockstep: bool) -> dict:
     sent = np.empty((steps, n, 3))
     alive = np.ones(n, dtype=bool)
     home = np.zeros(n)
+    queue: list = []
     c0 = time.process_time()
     for k in range(steps):
         refs = tick.step(t, alive)
@@ -66,7 +69,10 @@ def fly(path: str, duration: float | None, lockstep: bool) -> dict:
         r = tick.sent.refs[-1]  # what the vehicles fly over t → t + Δt (replay form)
         x = (x @ phi1 + r @ gam1) if phi1.ndim == 2 else np.einsum("ni,nij->nj", x, phi1)
         t += dt
-        tracks.add_many(rows, np.full(n, t), x)
+        queue.append((t, x))
+        if len(queue) > downlink:  # the sample taken `downlink` steps ago arrives
+            ts, xs = queue.pop(0)
+            tracks.add_many(rows, np.full(n, ts), xs)
         tau = t - tick.t0 + tick.tau0
         off = sc.formations[sc.phase_at(tau).formation]
         ef[k] = formation_error(x[None, :, :3], off)[0]
@@ -106,6 +112,7 @@ def main() -> int:
     ap.add_argument("mission", nargs="?")
     ap.add_argument("--duration", type=float)
     ap.add_argument("--lockstep", action="store_true")
+    ap.add_argument("--downlink", type=int, default=0, metavar="STEPS")
     ap.add_argument("--out")
     ap.add_argument("--compare", nargs=2, metavar="NPZ")
     args = ap.parse_args()
@@ -114,7 +121,7 @@ def main() -> int:
         return 0
     if not args.mission or not args.out:
         ap.error("a mission and --out, or --compare A B")
-    np.savez(args.out, **fly(args.mission, args.duration, args.lockstep))
+    np.savez(args.out, **fly(args.mission, args.duration, args.lockstep, args.downlink))
     return 0
 
 
