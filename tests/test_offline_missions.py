@@ -287,8 +287,12 @@ def test_pure_core_imports_only_numpy_and_the_standard_library():
     pure = sorted((ROOT / "gcs" / "core").rglob("*.py"))
     # the optional compiled kernels import numba, and the backend choice reads GCS_KERNELS
     # (docs/architecture.md, "The pure core and its optional kernels")
-    extra = {"jit.py", "held.py", "replay.py"}
-    extra = {**dict.fromkeys(extra, {"numba"}), "__init__.py": {"os"}}
+    extra = {
+        "jit.py": {"numba"},
+        "held.py": {"numba"},
+        "replay.py": {"numba"},
+        "__init__.py": {"os"},
+    }
     for path in pure:
         rel = path.relative_to(ROOT / "gcs" / "core")
         also = extra.get(path.name, set()) if rel.parts[0] == "kernels" else set()

@@ -451,11 +451,11 @@ def predict_path(
     q = np.arange(steps) * dt
     use = np.ones((n, 1), dtype=bool)
     held = None
-    if isinstance(follows, FollowLog):
+    if isinstance(follows, FollowLog) and not _all_follow(follows, t0):
         own = follows.at(t0[:, None] + q)
         held = _held(own, hold)
         use = own
-    else:
+    elif not isinstance(follows, FollowLog):
         use = np.asarray(follows, dtype=bool)[:, None] & use
     path = np.empty((n, steps + 1, 6))
     x = np.where(known[:, None], state, np.nan)  # (n, 6)

@@ -536,7 +536,9 @@ class ControlTick:
         # arithmetic on them, which would only make NaNs and RuntimeWarnings)
         both = np.isfinite(t_new) & np.isfinite(t_prev)
         step = np.where(both, t_new, 0.0) - np.where(both, t_prev, 0.0)
-        fresh = both & (t_new > self._lag_last) & np.isclose(step, dt) & self.engaged
+        # np.isclose(step, dt) for finite steps, without its per-call cost (0.05 ms)
+        near = np.abs(step - dt) <= 1e-8 + 1e-5 * abs(dt)
+        fresh = both & (t_new > self._lag_last) & near & self.engaged
         # a step the vehicle flew its own HOLD in says nothing about its lag
         if both.any():
             log = self._sync_follow(float(t_new[both].max()))
