@@ -36,6 +36,7 @@ import numpy as np
 from gcs.core.climbrate import WALL_CLOCK_SLIP, SetpointForm, wall_clock_slip
 from gcs.core.controller import MAX_CLIMB_RATE_SLACK, FormationController, Links
 from gcs.core.graph import has_spanning_tree
+from gcs.core.kernels import Kernels
 from gcs.core.predict import (
     FollowLog,
     LagEstimator,
@@ -202,6 +203,7 @@ class ControlTick:
         rejoin_after: float = 1.0,
         timing_robust: bool | None = None,
         offboard_loss: float = OFFBOARD_LOSS_T,
+        kernels: str | Kernels | None = None,
     ) -> None:
         n = scenario.n
         self.n = n
@@ -228,8 +230,17 @@ class ControlTick:
         """How references go on the wire and into the replay history (altitude setpoints,
         or hold-safe climb-rate ones on the wall clock: gcs.core.climbrate)."""
         self.predictor = Predictor(
-            ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n, horizon_steps, self.form.climb_rate
+            ap.tau_v,
+            ap.tau_z,
+            ap.tau_zdot,
+            dt,
+            n,
+            horizon_steps,
+            self.form.climb_rate,
+            kernels,
         )
+        """The replays' model (``kernels``: their backend, :mod:`gcs.core.kernels`; numba
+        from 256 vehicles under ``auto``, the same values either way)."""
         self.sent = RefsHistory(n, depth=max(128, horizon_steps + lockstep_lead + 10))
         """The references sent, per step: what the vehicles fly between samples."""
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
@@ -514,7 +525,7 @@ class ControlTick:
             self.lag.lag,
             self.holding(),
         )
-        return read_ahead(self.tracks, path, dt, who, at)
+        return read_ahead(self.tracks, path, dt, who, at, self.predictor.jit)
 
     def observe_lag(self) -> None:
         """Feed every vehicle's newest step (two consecutive samples) to the lag estimator."""
@@ -525,7 +536,9 @@ class ControlTick:
         # arithmetic on them, which would only make NaNs and RuntimeWarnings)
         both = np.isfinite(t_new) & np.isfinite(t_prev)
         step = np.where(both, t_new, 0.0) - np.where(both, t_prev, 0.0)
-        fresh = both & (t_new > self._lag_last) & np.isclose(step, dt) & self.engaged
+        # np.isclose(step, dt) for finite steps, without its per-call cost (0.05 ms)
+        near = np.abs(step - dt) <= 1e-8 + 1e-5 * abs(dt)
+        fresh = both & (t_new > self._lag_last) & near & self.engaged
         # a step the vehicle flew its own HOLD in says nothing about its lag
         if both.any():
             log = self._sync_follow(float(t_new[both].max()))
