@@ -31,7 +31,7 @@ from fcbase.errors import ConfigError, LinkTimeoutError
 from gcs.core.timesync import OffsetEstimator
 from gcs.service import dialect as dialects
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
-from gcs.service.plausibility import GateBounds
+from gcs.service.plausibility import REJECT_KINDS, GateBounds
 from gcs.service.rxbatch import BatchReceiver, OnSamples
 from gcs.service.rxtable import DIALECTS, LinkTable
 from protocol.clock import Clock
@@ -562,11 +562,17 @@ class FleetLinks:
 
     def rejected_totals(self) -> dict[str, int]:
         """Refused telemetry of all links by kind (per link: ``links[k]["rejected"]``)."""
-        out: dict[str, int] = {}
-        for lk in self.links:
-            for kind, c in lk.rejected.items():
-                out[kind] = out.get(kind, 0) + c
-        return out
+        if not self.links or self.table is None:
+            return {}
+        # the sums of the table's columns, keyed in the order a walk over the links met
+        # them: by the first link with that kind refused, then in kind order (issue 12)
+        c = self.table.gate.counts[:, 1:]  # row k: links[k] (every link has its row)
+        has = c > 0
+        tot = c.sum(axis=0)
+        kinds = np.flatnonzero(has.any(axis=0))
+        first = has.argmax(axis=0)[kinds]
+        kinds = kinds[np.lexsort((kinds, first))]
+        return {REJECT_KINDS[k]: int(tot[k]) for k in kinds.tolist()}
 
     # -- setpoints out -----------------------------------------------------------------
     def send_setpoints(
@@ -621,8 +627,9 @@ class FleetLinks:
         if copters is not None:
             if climb_up is None:
                 raise ValueError("ArduCopter setpoints need the climb rates (climb_up)")
-            row = {i: j for j, i in enumerate(idx.tolist())}
-            up = np.asarray(climb_up)[[row[i] for i in copters.tolist()]]
+            # the copters' rows of ``climb_up``: where they are in ``idx`` (a subset of
+            # the distinct indices ``idx``, in its order)
+            up = np.asarray(climb_up)[np.flatnonzero(np.isin(idx, copters))]
             seq = (enc.seq + np.arange(copters.size)) & 0xFF
             enc.seq = enc.seq + copters.size
             batch = self._sp_encoder.encode(

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import heapq
 import math
 from collections.abc import Callable
 
@@ -80,7 +79,9 @@ class TickPacer:
         self._gave_up = np.zeros(n, dtype=bool)  # lockstep: waited out, until it sends
         self._arrived = np.full(n, -np.inf)  # newest sample time received, per vehicle
         self.buffering = lockstep and horizon > 0 and hold
-        self._held: list[tuple[float, int, int, np.ndarray]] = []
+        self._held: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        """Held samples: (times, arrival numbers, vehicles, states) per arrival batch."""
+        self._held_first = math.inf  # the earliest held time
         self._held_seq = 0
         self._ticking = False
         self._followed_at = -math.inf
@@ -102,7 +103,12 @@ class TickPacer:
             # lockstep with a delayed downlink: a sample is used from tick t + horizon on,
             # never earlier, whenever it happened to arrive (a jitter buffer of the bound)
             self._held_seq += 1
-            heapq.heappush(self._held, (t, self._held_seq, i, state))
+            self._hold(
+                np.array([t], dtype=float),
+                np.array([self._held_seq], dtype=np.int64),
+                np.array([i], dtype=np.int64),
+                np.asarray(state, dtype=float)[None],
+            )
         else:
             self.ingest(i, t, state)
 
@@ -112,8 +118,19 @@ class TickPacer:
         if not rows.size:
             return
         if self.buffering:
-            for k in range(rows.size):
-                self.sample(int(rows[k]), float(t[k]), states[k])
+            # :meth:`sample` for each, as masks (Python's max() there skips a NaN: fmax)
+            self._newest_sample = max(self._newest_sample, float(np.fmax.reduce(t)))
+            self._arrived[rows] = np.fmax(self._arrived[rows], t)
+            self._sample_event.set()
+            self._gave_up[rows] = False
+            seq = self._held_seq + 1 + np.arange(rows.size, dtype=np.int64)
+            self._held_seq += rows.size
+            self._hold(
+                np.asarray(t, dtype=float).copy(),
+                seq,
+                np.asarray(rows, dtype=np.int64).copy(),
+                np.asarray(states, dtype=float).copy(),
+            )
             return
         self._newest_sample = max(self._newest_sample, float(t.max()))
         self._arrived[rows] = np.maximum(self._arrived[rows], t)
@@ -122,12 +139,53 @@ class TickPacer:
         assert self.ingest_many is not None
         self.ingest_many(rows, t, states)
 
+    def _hold(self, t: np.ndarray, seq: np.ndarray, rows: np.ndarray, states: np.ndarray):
+        """Keep samples (arrays of one arrival batch) until their tick releases them."""
+        self._held.append((t, seq, rows, states))
+        self._held_first = min(self._held_first, float(np.fmin.reduce(t)))
+
+    @property
+    def held(self) -> int:
+        """Samples held back (lockstep's jitter buffer)."""
+        return sum(c[0].size for c in self._held)
+
     def release(self, upto: float) -> None:
-        """Lockstep: hand the held samples taken at or before ``upto`` to the tracks."""
-        held = self._held
-        while held and held[0][0] <= upto + 1e-9:
-            t, _, i, state = heapq.heappop(held)
-            self.ingest(i, t, state)
+        """Lockstep: hand the held samples taken at or before ``upto`` to the tracks, in
+        (time, arrival) order; with ``ingest_many`` in runs of distinct vehicles, greedy
+        in that order (one run per step of the fleet), which is ingesting them one by
+        one (issue 12: no Python per sample). Times are finite (the plausibility gate
+        refuses others); a NaN time would be held for ever."""
+        lim = upto + 1e-9
+        if not self._held or not self._held_first <= lim:
+            return
+        chunks = self._held
+        if len(chunks) == 1:
+            t, seq, rows, states = chunks[0]
+        else:
+            t, seq, rows, states = (np.concatenate([c[j] for c in chunks]) for j in range(4))
+        due = t <= lim
+        keep = ~due
+        self._held = [(t[keep], seq[keep], rows[keep], states[keep])] if keep.any() else []
+        self._held_first = float(np.fmin.reduce(t[keep])) if keep.any() else math.inf
+        order = np.flatnonzero(due)
+        order = order[np.lexsort((seq[order], t[order]))]
+        t, rows, states = t[order], rows[order], states[order]
+        if self.ingest_many is None:
+            for k in range(rows.size):
+                self.ingest(int(rows[k]), float(t[k]), states[k])
+            return
+        # a run ends before the first vehicle it has already (prev: the position of that
+        # vehicle's previous sample in the order, or -1)
+        by = np.argsort(rows, kind="stable")
+        prev = np.full(rows.size, -1, dtype=np.int64)
+        same = rows[by[1:]] == rows[by[:-1]]
+        prev[by[1:][same]] = by[:-1][same]
+        a = 0
+        while a < rows.size:
+            again = np.flatnonzero(prev[a + 1 :] >= a)
+            b = rows.size if not again.size else a + 1 + int(again[0])
+            self.ingest_many(rows[a:b], t[a:b], states[a:b])
+            a = b
 
     def release_before_ticking(self, now: float) -> None:
         """Before the first tick: samples held ``horizon`` steps reach the tracks (so the

@@ -265,6 +265,8 @@ class FormationService:
         self.mqtt = None
         """The :class:`gcs.service.mqtt.MqttBridge` while it runs (``options.mqtt``)."""
         self._engaging: dict[int, asyncio.Task] = {}
+        self._engage_busy = np.zeros(n, dtype=bool)
+        """(n,) vehicles whose newest engage task (:attr:`_engaging`) has not ended."""
         self._speed_warned = False
         self.pacer = TickPacer(
             clock,
@@ -452,17 +454,37 @@ class FormationService:
             self.rec.offboard_losses += lost
         if self.held or not (opt.reengage or self.t0 is None):
             return
-        for i in idx[~self.engaged[idx]].tolist():
-            busy = i in self._engaging and not self._engaging[i].done()
-            if not busy:
-                assert self._tg is not None
-                self._engaging[i] = self._tg.create_task(self._engage(i), name=f"engage-{i}")
+        # a mask over the fleet, not a check per vehicle: Python runs only for the
+        # vehicles whose engage command is due now (issue 12: while engaging, or after a
+        # failsafe, the check per vehicle cost ~850 calls a tick at 1000 vehicles)
+        due = send & ~self.engaged & ~self._engage_busy
+        if not due.any():
+            return
+        assert self._tg is not None
+        for i in np.flatnonzero(due).tolist():
+            self._engage_busy[i] = True  # before create_task: an eager task may end in it
+            task = self._tg.create_task(self._engage(i), name=f"engage-{i}")
+            self._engaging[i] = task
+            task.add_done_callback(self._engage_ended)
+
+    def _engage_ended(self, task: asyncio.Task) -> None:
+        """A task of :meth:`_engage` ended: covers one cancelled before it ran (its
+        ``finally`` never did)."""
+        i = int(task.get_name().removeprefix("engage-"))
+        if self._engaging.get(i) is task:
+            self._engage_busy[i] = False
 
     async def _engage(self, i: int) -> None:
         """Ask vehicle i for OFFBOARD; once it accepts, it flies the setpoints from then on
         (the tick's prediction follows it from its ACK's arrival)."""
-        if await self.fleet.engage(i) and not self.held:
-            self.tick.engage_accepted(i, self.clock.now())
+        try:
+            if await self.fleet.engage(i) and not self.held:
+                self.tick.engage_accepted(i, self.clock.now())
+        finally:
+            # in the same step of the loop as the task becomes done: the mask is
+            # ``not task.done()`` of the newest task of each vehicle at every instant
+            if self._engaging.get(i) is asyncio.current_task():
+                self._engage_busy[i] = False
 
     async def _fly(self) -> None:
         opt = self.opt
@@ -637,27 +659,8 @@ class FormationService:
         times = self.tracks.latest_time
         states = self.tracks.latest_state()
         links = self.links
-        vehicles = []
-        for i, vid in enumerate(sc.vehicle_ids):
-            heard = bool(math.isfinite(times[i]))
-            x = states[i]
-            lk = links[i] if i < len(links) else None
-            vehicles.append(
-                VehicleHealth(
-                    sysid=vid,
-                    alive=bool(alive[i]),
-                    sample_time_s=float(times[i]),
-                    position_m=tuple(float(v) for v in x[:3]) if heard else None,
-                    velocity_mps=tuple(float(v) for v in x[3:]) if heard else None,
-                    link_age_s=float(now - times[i]),
-                    loss_fraction=0.0
-                    if lk is None
-                    else lk.lost / max(1, lk.unique_frames + lk.lost),
-                    rejected=0 if lk is None else sum(lk.rejected.values()),
-                    reboots=0 if lk is None else len(lk.reboot_times),
-                    mode=None if lk is None or lk.status.mode is None else lk.status.mode.name,
-                )
-            )
+        cols = self._vehicle_columns(now, alive, times, states, links)
+        vehicles = tuple(VehicleHealth(*v) for v in zip(*cols, strict=True))
         edges = []
         leader, targets = None, ()
         if ctl is not None and tau is not None:
@@ -668,9 +671,14 @@ class FormationService:
             e = ctl.edges
             ages = ctl.row_ages(tau)
             w = ctl.links(tau).weights[:, 0]
-            for r in np.nonzero((w > 0) & ~e.is_self)[0]:
-                src, dst = int(e.src[r]), int(e.dst[r])
-                edges.append(EdgeDelay(sc.vehicle_ids[src], sc.vehicle_ids[dst], float(ages[r])))
+            r = np.flatnonzero((w > 0) & ~e.is_self)
+            ids = np.asarray(sc.vehicle_ids)
+            edges = [
+                EdgeDelay(*x)
+                for x in zip(
+                    ids[e.src[r]].tolist(), ids[e.dst[r]].tolist(), ages[r].tolist(), strict=True
+                )
+            ]
         return ServiceStatus(
             now_s=now,
             mission=sc.name,
@@ -678,7 +686,7 @@ class FormationService:
             mission_time_s=tau,
             phase_index=sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
             topology=ctl.topology_at(tau) if ctl is not None and tau is not None else None,
-            vehicles=tuple(vehicles),
+            vehicles=vehicles,
             metrics=self.rec.latest(),
             edges=tuple(edges),
             telemetry_rejected=tuple(self.rejected_totals().items()),
@@ -692,6 +700,40 @@ class FormationService:
             events=tuple(dict(e) for e in self.rec.events[-EVENTS_KEPT:]),
             events_total=len(self.rec.events),
             offboard_losses=self.rec.offboard_losses,
+        )
+
+    def _vehicle_columns(self, now, alive, times, states, links) -> tuple:
+        """The fields of every vehicle's :class:`VehicleHealth`, in their order, as (n,)
+        lists (from the fleet's arrays, no per-vehicle arithmetic; issue 12)."""
+        n = self.n
+        heard = np.isfinite(times)
+        pos = states[:, :3].tolist()
+        vel = states[:, 3:].tolist()
+        hd = heard.tolist()
+        position = [tuple(p) if h else None for p, h in zip(pos, hd, strict=True)]
+        velocity = [tuple(v) if h else None for v, h in zip(vel, hd, strict=True)]
+        table = self.fleet.table
+        if len(links) == n and table is not None:
+            # VehicleLink.lost, unique_frames and rejected, read from the table for all
+            sq = table.seq
+            lost = np.where(sq.has, np.maximum(0, sq.newest - sq.first + 1 - sq.unique), 0)
+            loss = (lost / np.maximum(1, sq.unique + lost)).tolist()
+            rejected = table.gate.counts[:, 1:].sum(axis=1).tolist()
+            reboots = [len(lk.reboot_times) for lk in links]
+            modes = [None if lk.status.mode is None else lk.status.mode.name for lk in links]
+        else:
+            loss, rejected, reboots, modes = [0.0] * n, [0] * n, [0] * n, [None] * n
+        return (
+            list(self.scenario.vehicle_ids),
+            alive.astype(bool).tolist(),
+            times.astype(float).tolist(),
+            position,
+            velocity,
+            (now - times).tolist(),
+            loss,
+            rejected,
+            reboots,
+            modes,
         )
 
     async def operator_hold(self) -> None:
