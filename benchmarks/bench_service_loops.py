@@ -38,6 +38,7 @@ from test_service_loops import (  # noqa: E402
     OldPacer,
     ScriptedFleet,
     _linked_service,
+    _scenario,
     old_engage,
     old_send_refs,
     old_vehicles,
@@ -67,7 +68,7 @@ def send_refs(n: int, reps: int, old: bool) -> float:
     """_send_refs while engaging: 15 % engaged, the rest with an engage task pending."""
 
     async def main() -> float:
-        sc = synthetic(n, seed=0)
+        sc = _scenario(n, 0)
         svc = FormationService(sc, ServiceOptions(), SimClock(sc.dt))
         fleet = ScriptedFleet(n, 0)
         fleet.home[:] = 0.0

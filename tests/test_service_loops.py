@@ -163,6 +163,15 @@ class OldPacer(TickPacer):
             self.ingest(i, t, state)
 
 
+def _scenario(n: int, seed: int):
+    """A synthetic ring fleet, 250 vehicles per link (MAVLink system ids are 1..255 per
+    link), as ``benchmarks/bench_service.py`` flies it."""
+    sc = synthetic(n, seed=seed)
+    sysids = tuple(k % 250 + 1 for k in range(n))
+    urls = tuple(f"udpin://127.0.0.1:{14540 + k // 250}" for k in range(n))
+    return dataclasses.replace(sc, vehicle_sysids=sysids, vehicle_links=urls)
+
+
 # --- a scripted fleet: the same answers to both services -----------------------------------
 class ScriptedFleet:
     """What _send_refs asks of FleetLinks, scripted: homes (NaN where unknown), the modes
@@ -209,7 +218,7 @@ class ScriptedFleet:
 
 
 def _service(n: int, seed: int, old: bool) -> tuple[FormationService, ScriptedFleet]:
-    sc = synthetic(n, seed=seed)
+    sc = _scenario(n, seed)
     svc = FormationService(sc, ServiceOptions(link_timeout=0.5), SimClock(sc.dt))
     fleet = ScriptedFleet(n, seed)
     svc.fleet = fleet
@@ -307,7 +316,7 @@ def _linked_service(n: int, seed: int) -> FormationService:
     heard, NaN states, losses, refusals, reboots, modes."""
     from gcs.service.link import Px4Mode
 
-    sc = synthetic(n, seed=seed)
+    sc = _scenario(n, seed)
     clock = SimClock(sc.dt)
     svc = FormationService(sc, ServiceOptions(), clock)
     rng = np.random.default_rng(seed)
@@ -344,7 +353,7 @@ def _linked_service(n: int, seed: int) -> FormationService:
     return svc
 
 
-@pytest.mark.parametrize(("n", "seed"), [(2, 0), (9, 1), (120, 2)])
+@pytest.mark.parametrize(("n", "seed"), [(2, 0), (9, 1), (120, 2), (600, 3)])
 def test_the_status_from_the_fleet_arrays_is_the_status_vehicle_by_vehicle(n, seed):
     svc = _linked_service(n, seed)
     for flying in (False, True):
@@ -359,7 +368,7 @@ def test_the_status_from_the_fleet_arrays_is_the_status_vehicle_by_vehicle(n, se
         assert st.telemetry_rejected == tuple(old_rejected_totals(svc.fleet).items())
         assert svc.rejected_totals() == old_rejected_totals(svc.fleet)
     # before the links exist (connecting): the same defaults
-    bare = FormationService(synthetic(n, seed=seed), ServiceOptions(), SimClock(DT))
+    bare = FormationService(_scenario(n, seed), ServiceOptions(), SimClock(DT))
     vehicles, _ = old_vehicles(bare)
     assert list(bare.status().vehicles) == list(vehicles)
 
