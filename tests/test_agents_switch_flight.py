@@ -23,7 +23,13 @@ from gcs.agent.mission_msg import body_tag
 from gcs.service.mqtt import MqttSettings
 from gcs.service.upload import upload
 
-DURATION = 8.0
+DURATION = 12.0
+MIN_WINDOW = 3.0
+"""Mission s (6 s of wall time at half speed) the agents have at least to acknowledge: on a
+2-core machine running other suites beside this one, six agents compiling the new mission
+at once took longer than the 1.8 s window measured from the delays and the supervisor's
+own validation (the switch was then cancelled for all, as it should be, and the test
+failed: it asserts the switch applied, not how tight the window can be)."""
 SPEED = 0.5
 
 
@@ -64,6 +70,7 @@ def test_the_agents_switch_missions_in_flight_at_one_mission_time(tmp_path):
             run_dir=tmp_path / "agents",
             connect_timeout=60.0,
             progress=False,
+            switch_min_window=MIN_WINDOW,
         )
         res = asyncio.run(flight())
     sup = held[0]

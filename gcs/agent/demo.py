@@ -86,6 +86,9 @@ class AgentsDemoOptions:
     """The supervisor signs its switches and cancels with this Ed25519 private key (PEM),"""
     supervisor_keys: Path | None = None
     """... and the agents take only those signed by a public key in this directory."""
+    switch_min_window: float = 1.0
+    """Mission seconds the agents are given at least to acknowledge a switch
+    (:attr:`gcs.agent.supervisor.SupervisorOptions.switch_min_window`)."""
 
 
 def commands(mission: Path, sc: Scenario, opt: AgentsDemoOptions) -> dict[str, list[str]]:
@@ -183,6 +186,7 @@ async def fly_agents(
             requested_speed=opt.speed,
             resume=False,  # its agents are new: a message left by an earlier run is not theirs
             supervisor_key=key,
+            switch_min_window=opt.switch_min_window,
         ),
         clock,
         unix,
