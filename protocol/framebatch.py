@@ -31,7 +31,17 @@ from pymavlink.dialects.v20 import common as _dialect
 
 from protocol.crc import crc_rows
 
-__all__ = ["FrameWalk", "crc_extras", "crc_ok", "crc_rows", "payload_rows", "walk"]
+__all__ = [
+    "Demux",
+    "FrameWalk",
+    "crc_extras",
+    "crc_ok",
+    "crc_rows",
+    "demux",
+    "pack",
+    "payload_rows",
+    "walk",
+]
 
 _STX_V2 = 0xFD
 _HDR = 10
@@ -170,3 +180,72 @@ def payload_rows(
     raw = buf[(start + _HDR)[:, None] + col[None, :]]
     raw[col[None, :] >= plen[:, None]] = 0
     return np.ascontiguousarray(raw).view(dtype).reshape(-1)
+
+
+@dataclass(frozen=True, slots=True)
+class Demux:
+    """A batch with its packed datagrams cut into one part per system (:func:`demux`).
+
+    Entries are in batch order; a packed datagram's parts follow each other in the order
+    of their system's first frame in it, each part its system's frames in their order.
+    """
+
+    buf: np.ndarray
+    """The entries' bytes, padded as :func:`pack` pads."""
+    starts: np.ndarray
+    ends: np.ndarray
+    parent: np.ndarray
+    """(E,) index of the entry's datagram in the batch."""
+    part: np.ndarray
+    """(E,) bool: the entry is one system's frames of a packed datagram."""
+    sysid: np.ndarray
+    """(E,) a part's system id (-1 for a datagram taken whole)."""
+    frames: np.ndarray
+    """(E,) frames in a part (0 for a datagram taken whole)."""
+
+
+def demux(
+    buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, w: FrameWalk, packed: np.ndarray
+) -> Demux:
+    """Cut each datagram ``packed[d]`` (an ``ok`` one of :func:`walk` ``w``) into one part
+    per system id among its frames, in numpy; the other datagrams stay whole. The result's
+    buffer holds every entry in batch order (a vehicle's frames keep their order)."""
+    whole = np.flatnonzero(~packed)
+    fm = packed[w.dg]
+    fdg, fsys, fst = w.dg[fm], w.sysid[fm], w.start[fm]
+    flen = _HDR + 2 + w.plen[fm]
+    key = fdg * 256 + fsys
+    uniq, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # parts by their first frame: batch order
+    rank = np.empty(order.size, dtype=np.int64)
+    rank[order] = np.arange(order.size)
+    fpart = rank[inv.reshape(-1)]
+    p_key = uniq[order]
+    # segments: a whole datagram, or a frame of a part; sorted by entry, then offset
+    e_parent = np.concatenate([whole, p_key // 256])
+    e_sub = np.concatenate([np.full(whole.size, -1, dtype=np.int64), np.arange(order.size)])
+    s_entry_parent = np.concatenate([whole, fdg])
+    s_entry_sub = np.concatenate([np.full(whole.size, -1, dtype=np.int64), fpart])
+    s_start = np.concatenate([starts[whole], fst])
+    s_len = np.concatenate([(ends - starts)[whole], flen])
+    s_order = np.lexsort((s_start, s_entry_sub, s_entry_parent))
+    s_start, s_len = s_start[s_order], s_len[s_order]
+    s_key = s_entry_parent[s_order] * (order.size + 1) + s_entry_sub[s_order] + 1
+    e_order = np.lexsort((e_sub, e_parent))
+    e_parent, e_sub = e_parent[e_order], e_sub[e_order]
+    e_key = e_parent * (order.size + 1) + e_sub + 1
+    # each segment's entry (segments of an entry are contiguous, entries in e_key order)
+    s_ent = np.searchsorted(e_key, s_key)
+    new_end = np.cumsum(s_len)
+    new_start = new_end - s_len
+    total = int(new_end[-1]) if new_end.size else 0
+    gather = np.repeat(s_start - new_start, s_len) + np.arange(total)
+    out = np.concatenate([buf[gather], np.zeros(_PAD, dtype=np.uint8)])
+    n_e = e_key.size
+    e_len = np.bincount(s_ent, weights=s_len, minlength=n_e).astype(np.int64)
+    e_end = np.cumsum(e_len)
+    part = e_sub >= 0
+    at = np.maximum(e_sub, 0)  # a whole datagram's entry reads a dummy, then -1 / 0
+    sysid = np.where(part, np.r_[p_key % 256, -1][at], -1)
+    frames = np.where(part, np.r_[np.bincount(fpart, minlength=order.size), 0][at], 0)
+    return Demux(out, e_end - e_len, e_end, e_parent, part, sysid, frames)

@@ -9,6 +9,7 @@ order, and the same counters, on random honest and hostile batches.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -23,7 +24,7 @@ from gcs.service.rxbatch import BatchReceiver
 from gcs.service.rxtable import LinkTable
 from gcs.service.seqloss import SeqLoss
 from protocol import framebatch as fb
-from protocol.codec import BatchEncoder, Decoder, Encoder
+from protocol.codec import BatchEncoder, Decoder, Encoder, frame_spans
 from protocol.crc import mcrf4xx
 from protocol.geo import LocalFrame
 from protocol.messages import (
@@ -544,3 +545,163 @@ def test_mixed_batches_keep_each_vehicles_order(seed):
     assert b.rx.slow_datagrams == sum(len(bt) for bt, _ in batches) - plain
     assert all(lk.status.home_enu is not None for lk in b.links)
     assert sum(s[0] for s in b.figures()[0]) > 0
+
+
+# --- packed datagrams: a fleet's frames, several vehicles a datagram ------------------
+
+
+def _pack_batch(batch, limit, once_per_vehicle):
+    """``batch``'s datagrams from ADDR joined, in order, into datagrams of at most
+    ``limit`` bytes (a longer one alone); ``once_per_vehicle``: a vehicle's second
+    datagram starts a new one (each vehicle's part is then exactly its datagram)."""
+    out, cur, who = [], [], set()
+
+    def close():
+        if cur:
+            out.append(Datagram(0, b"".join(cur), ADDR))
+            cur.clear()
+            who.clear()
+
+    for dg in batch:
+        if dg.addr != ADDR:
+            close()
+            out.append(dg)
+            continue
+        sysid = dg.data[5] if len(dg.data) > 5 else -1
+        if sum(map(len, cur)) + len(dg.data) > limit or (once_per_vehicle and sysid in who):
+            close()
+        cur.append(dg.data)
+        who.add(sysid)
+    close()
+    return out
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([300, 1400]))
+def test_a_packed_fleet_gives_the_samples_and_counters_of_an_unpacked_one(seed, limit):
+    """Each vehicle's datagrams of a step, several vehicles a datagram: the service gets
+    the same samples and counters as from one datagram each (batched path both)."""
+    n = 5
+    ca, cb = _Clock(), _Clock()
+    a, b = _Fleet(n, ca, batched=True), _Fleet(n, cb, batched=True)
+    a.rx.fast_datagrams = b.rx.fast_datagrams = 0
+    for batch, dt in _batches(seed, n, hostile=False):
+        ca.t += dt
+        cb.t += dt
+        a.receive(batch)
+        b.receive(_pack_batch(batch, limit, once_per_vehicle=True))
+        assert a.figures() == b.figures()
+    assert b.rx.packed_datagrams > 0
+    assert b.rx.fast_datagrams == a.rx.fast_datagrams > 0  # the parts took the fast path
+    assert sum(s[0] for s in b.figures()[0]) > 0
+
+
+def _hostile_packed(batch, rng, n, turn):
+    """A packed batch with garbage between frames, cut trailing frames, frames of a
+    system not in the fleet and a fleet vehicle's system id from another address (each
+    fault in turn: ``turn``, an iterator over the run)."""
+    out = []
+    for dg in _pack_batch(batch, 1400, once_per_vehicle=False):
+        d = dg.data
+        fault = next(turn) % 6
+        if fault == 0 and len(d) > 40:  # garbage between two frames
+            i = 12 + d[1]
+            d = d[:i] + bytes(rng.integers(0, 256, int(rng.integers(1, 9)), dtype=np.uint8)) + d[i:]
+        elif fault == 1:  # the trailing frame cut short
+            d = d[: len(d) - int(rng.integers(1, 10))]
+        elif fault == 2:  # a system not in the fleet, packed among the vehicles
+            spoof = Encoder(200 + int(rng.integers(3)), 1).encode(LocalPositionNed(time_boot_ms=1))
+            d = spoof + d + spoof
+        elif fault == 3:  # a vehicle's system id packed in from another address
+            k = int(rng.integers(n))
+            spoof = Encoder(k + 1, 1).encode(LocalPositionNed(time_boot_ms=107_500, x=99.0))
+            out.append(Datagram(0, d[: 12 + d[1]] + spoof, OTHER))
+        elif fault == 4:  # a frame with a bad CRC among good ones
+            i = min(len(d) - 1, 11)
+            d = d[:i] + bytes([d[i] ^ 0x5A]) + d[i + 1 :]
+        out.append(Datagram(dg.source, d, dg.addr))
+    return out
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.booleans())
+def test_hostile_packed_datagrams_are_counted_as_the_per_frame_path_counts_them(seed, hostile):
+    n = 5
+    rng = np.random.default_rng(seed ^ 0x5EED)
+    ca, cb = _Clock(), _Clock()
+    a, b = _Fleet(n, ca, batched=False), _Fleet(n, cb, batched=True)
+    cut = 0
+    turn = itertools.count(int(rng.integers(6)))
+    for batch, dt in _batches(seed, n, hostile):
+        packed = _hostile_packed(batch, rng, n, turn)
+        cut += sum(map(_several_whole_systems, packed))
+        ca.t += dt
+        cb.t += dt
+        a.receive(packed)
+        b.receive(packed)
+        assert a.figures() == b.figures()
+    assert b.rx.packed_datagrams == cut  # those made of whole frames were cut in numpy
+    assert cut > 0 or hostile
+    assert b.port.junk > 0 and b.port.foreign > 0
+
+
+def _several_whole_systems(dg):
+    """The datagram is whole unsigned MAVLink 2 frames (no junk) of several systems."""
+    spans, junk = frame_spans(dg.data)
+    whole = not junk and all(
+        dg.data[sp.start] == 0xFD and not dg.data[sp.start + 2] for sp in spans
+    )
+    return whole and len({sp.sysid for sp in spans}) > 1
+
+
+def test_packed_faults_each_counted():
+    """One of each: a foreign system's frames inside a packed datagram are counted per
+    frame and dropped (the vehicles' frames in it still count), a cut trailing frame is
+    junk, a fleet system id from another address is refused by its link."""
+    clock = _Clock()
+    f = _Fleet(3, clock, batched=True)
+    enc = [Encoder(k + 1, 1) for k in range(3)]
+
+    def pos(k, ms):
+        return enc[k].encode(LocalPositionNed(time_boot_ms=ms, x=float(k)))
+
+    spoof = Encoder(77, 1).encode(LocalPositionNed(time_boot_ms=1))
+    before = [lk.samples for lk in f.links]
+    f.receive([Datagram(0, pos(0, 107_020) + spoof + pos(1, 107_020) + spoof, ADDR)])
+    assert f.port.foreign == 2 and f.port.foreign_by_sysid == {77: 2}
+    assert [lk.samples - s for lk, s in zip(f.links, before, strict=True)] == [1, 1, 0]
+    assert f.rx.packed_datagrams == 1
+    f.receive([Datagram(0, pos(0, 107_040) + pos(2, 107_040)[:-3], ADDR)])
+    assert f.port.junk == 1
+    assert [lk.samples for lk in f.links] == [2, 1, 0]  # the whole frame before it counts
+    f.receive([Datagram(0, pos(0, 107_060) + pos(1, 107_060), OTHER)])
+    assert f.links[0].rejected["peer"] == 1 and f.links[1].rejected["peer"] == 1
+    assert [lk.samples for lk in f.links] == [2, 1, 0]
+
+
+def test_demux_cuts_packed_datagrams_into_their_systems_frames():
+    enc = {s: Encoder(s, 1) for s in (1, 2, 3)}
+    fr = {s: [enc[s].encode(Attitude(time_boot_ms=j)) for j in range(3)] for s in enc}
+    dgs = [
+        fr[1][0] + fr[2][0] + fr[1][1] + fr[3][0],  # packed
+        fr[2][1],  # whole
+        fr[3][1] + fr[3][2],  # one system: whole
+        fr[2][2] + fr[1][2],  # packed
+    ]
+    buf, starts, ends = fb.pack(dgs)
+    w = fb.walk(buf, starts, ends)
+    m = fb.demux(buf, starts, ends, w, np.array([True, False, False, True]))
+    got = [bytes(m.buf[s:e]) for s, e in zip(m.starts, m.ends, strict=True)]
+    assert got == [
+        fr[1][0] + fr[1][1],
+        fr[2][0],
+        fr[3][0],
+        fr[2][1],
+        fr[3][1] + fr[3][2],
+        fr[2][2],
+        fr[1][2],
+    ]
+    assert m.parent.tolist() == [0, 0, 0, 1, 2, 3, 3]
+    assert m.sysid.tolist() == [1, 2, 3, -1, -1, 2, 1]
+    assert m.frames.tolist() == [2, 1, 1, 0, 0, 1, 1]
+    assert not m.buf[m.ends[-1] :].any()  # padded for the next walk

@@ -23,6 +23,15 @@
   from another address goes per frame at once, after the fast ones before it (a
   HEARTBEAT there may move the address lock).
 
+A shared port's **packed** datagram (whole frames of several systems, a fleet that packs
+its vehicles' frames into few datagrams: ``vehicle_sim --pack``) is first cut, in numpy,
+into one part per system id (:func:`protocol.framebatch.demux`): each part is what
+:meth:`gcs.service.fleet_links.SharedPort.dispatch` hands that system's link (its frames,
+with the datagram's source and address), and takes the fast or slow path as a datagram
+of its own would; the frames of a system not in the fleet are counted in the port's
+``foreign`` and dropped. A packed datagram with anything else in it (garbage, a cut
+frame, a signature, MAVLink 1) goes whole to the per-frame path, which counts its junk.
+
 The two paths share each link's state (:class:`gcs.service.rxtable.LinkTable`), and give
 the same accepted samples and counters (tests/test_rxbatch.py runs both on random and
 hostile batches). Links with MAVLink signing, a tlog or a lockstep stamp hook
@@ -37,6 +46,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from itertools import repeat
 
 import numpy as np
@@ -99,6 +109,35 @@ def _rounds(rows: np.ndarray, slow: np.ndarray) -> np.ndarray:
     return out
 
 
+MAX_FRAMES = 128
+"""Frames a datagram may hold and still take the batched path (a packed 1400-byte
+datagram holds at most 116 frames)."""
+
+
+@dataclass(frozen=True, slots=True)
+class _View:
+    """A batch's entries: its datagrams, packed ones cut into per-system parts."""
+
+    batch: Sequence[Datagram]
+    parent: np.ndarray
+    """(E,) each entry's datagram in ``batch``."""
+    part: np.ndarray | None
+    """(E,) the entry is a part of a packed datagram (None: no datagram was cut)."""
+    buf: np.ndarray
+    starts: np.ndarray
+    ends: np.ndarray
+    src: np.ndarray
+    """(E,) inbox source of each entry."""
+
+    def datagram(self, k: int) -> Datagram:
+        """Entry ``k`` as a datagram (a part: its frames, with its datagram's source and
+        address; what :meth:`gcs.service.fleet_links.SharedPort.dispatch` hands a link)."""
+        dg = self.batch[int(self.parent[k])]
+        if self.part is None or not self.part[k]:
+            return dg
+        return Datagram(dg.source, self.buf[self.starts[k] : self.ends[k]].tobytes(), dg.addr)
+
+
 class BatchReceiver:
     """The fast path of ``links`` (fleet order; ``links[k].row == k`` in ``table``).
 
@@ -152,77 +191,126 @@ class BatchReceiver:
                 rows_of[src, owner.expected_sysid] = owner.row
         self._rows_of = rows_of
         self._fast_row = np.array([*self.fast, False], dtype=bool)  # [-1]: no vehicle
+        self._is_port = np.array([p is not None for p in self.ports], dtype=bool)
+        self._any_port = bool(self._is_port.any())
+        self.packed_datagrams = 0
+        """Datagrams of several systems' whole frames cut apart here (packed fleets)."""
 
-    def _classify(self, batch, packed) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, fast) of ``batch`` (D,): the vehicle each datagram is for (-1: none)
-        and whether it is a fast-path candidate (a fast link, from its locked address)."""
-        sources, _, addrs = zip(*batch, strict=True)
-        buf, starts, ends = packed
+    def _view(self, batch: Sequence[Datagram]) -> tuple[_View, fb.FrameWalk | None]:
+        """The entries of ``batch``: its datagrams, each packed one of a shared port cut
+        into one part per system id (:func:`protocol.framebatch.demux`), and the walk of
+        the entries when it is still theirs (nothing was cut)."""
+        buf, starts, ends = fb.pack([dg.data for dg in batch])
         d = len(batch)
+        src = np.fromiter((dg.source for dg in batch), dtype=np.int64, count=d)
+        view = _View(batch, np.arange(d), None, buf, starts, ends, src)
+        if not self._any_port:
+            return view, None
+        w = fb.walk(buf, starts, ends, max_frames=MAX_FRAMES)
+        # a packed datagram: whole frames of several systems (or of one that is not the
+        # first frame's), on a shared port
+        first = buf[starts + 5].astype(np.int64)
+        packed = np.zeros(d, dtype=bool)
+        packed[w.dg[w.sysid != first[w.dg]]] = True
+        packed &= w.ok & self._is_port[src]
+        if not packed.any():
+            return view, w
+        self.packed_datagrams += int(packed.sum())
+        m = fb.demux(buf, starts, ends, w, packed)
+        esrc = src[m.parent]
+        erow = self._rows_of[esrc, np.where(m.part, m.sysid, 256)]
+        foreign = m.part & (erow < 0)
+        if foreign.any():  # frames of a system not in the fleet: counted and dropped
+            for k in np.flatnonzero(foreign).tolist():
+                self.ports[int(esrc[k])]._foreign(int(m.sysid[k]), int(m.frames[k]))
+            keep = ~foreign
+            m = fb.Demux(
+                m.buf,
+                m.starts[keep],
+                m.ends[keep],
+                m.parent[keep],
+                m.part[keep],
+                m.sysid[keep],
+                m.frames[keep],
+            )
+            esrc = esrc[keep]
+        return _View(batch, m.parent, m.part, m.buf, m.starts, m.ends, esrc), None
+
+    def _classify(self, v: _View, lo: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, fast) of entries ``lo:`` of ``v``: the vehicle each is for (-1: none)
+        and whether it is a fast-path candidate (a fast link, from its locked address)."""
+        buf, starts, ends = v.buf, v.starts[lo:], v.ends[lo:]
         mav2 = (ends - starts >= 12) & (buf[starts] == 0xFD)
         col = np.where(mav2, buf[starts + 5], 256)
-        rows = self._rows_of[np.fromiter(sources, dtype=np.int64, count=d), col]
+        rows = self._rows_of[v.src[lo:], col]
         tab = self.table
         ids, of_row = tab.peer_ids, tab.peer_id
-        aid = np.fromiter(map(ids.get, addrs, repeat(-1)), dtype=np.int64, count=d)
-        fast = self._fast_row[rows] & (aid == of_row[rows])
+        addrs = (dg.addr for dg in v.batch)
+        aid = np.fromiter(map(ids.get, addrs, repeat(-1)), dtype=np.int64, count=len(v.batch))
+        fast = self._fast_row[rows] & (aid[v.parent[lo:]] == of_row[rows])
         return rows, fast
 
     def receive(self, batch: Sequence[Datagram]) -> None:
         """Process ``batch`` (datagrams in arrival order)."""
         if not batch:
             return
-        packed = fb.pack([dg.data for dg in batch])
-        rows, fast = self._classify(batch, packed)
+        v, w = self._view(batch)
+        rows, fast = self._classify(v)
+        n_e = v.starts.size
         if fast.all():  # the usual batch: every datagram a vehicle's own, from its address
-            self._flush(list(batch), rows.tolist(), packed)
+            if n_e:
+                self._flush(v, np.arange(n_e), rows, w)
             return
-        pending: list[Datagram] = []
-        prow: list[int] = []
+        pending: list[int] = []
         mine: set[int] = set()
         handlers = self.handlers
         row_l, fast_l = rows.tolist(), fast.tolist()
         version = self.table.peer_changes
-        for k, dg in enumerate(batch):
+        for k in range(n_e):
             if version != self.table.peer_changes:
                 # a per-frame datagram moved an address lock: the rest is looked at anew
                 version = self.table.peer_changes
-                r2, f2 = self._classify(batch[k:], fb.pack([g.data for g in batch[k:]]))
+                r2, f2 = self._classify(v, k)
                 row_l[k:], fast_l[k:] = r2.tolist(), f2.tolist()
             row = row_l[k]
             if fast_l[k]:
-                pending.append(dg)
-                prow.append(row)
+                pending.append(k)
                 mine.add(row)
                 continue
             if pending and (row < 0 or row in mine):
-                self._flush(pending, prow)
-                pending, prow, mine = [], [], set()
+                sel = np.array(pending)
+                self._flush(v, sel, np.array(row_l)[sel])
+                pending, mine = [], set()
             self.slow_datagrams += 1
+            dg = v.datagram(k)
             handlers[dg.source](dg)
         if pending:
-            self._flush(pending, prow)
+            sel = np.array(pending)
+            self._flush(v, sel, np.array(row_l)[sel])
 
-    def _flush(self, pending: list[Datagram], row_list: list[int], packed=None) -> None:
+    def _flush(self, v: _View, sel: np.ndarray, rows: np.ndarray, w=None) -> None:
+        """Entries ``sel`` of ``v`` (fast-path candidates, vehicles ``rows``); ``w``: their
+        walk if already made."""
         tab = self.table
-        rows = np.array(row_list, dtype=np.int64)
-        buf, starts, ends = packed if packed is not None else fb.pack([dg.data for dg in pending])
-        w = fb.walk(buf, starts, ends)
+        buf, starts, ends = v.buf, v.starts[sel], v.ends[sel]
+        if w is None:
+            w = fb.walk(buf, starts, ends, max_frames=MAX_FRAMES)
         frow = rows[w.dg]
         other = w.sysid != self.sysids[frow]
         # a shared port's datagram that is not whole frames of its first system may carry
         # frames of any vehicle: the datagrams before it go first, then it, then the rest
         mixed = ~w.ok
         mixed[w.dg[other]] = True
-        mixed &= np.array([self.ports[dg.source] is not None for dg in pending])
+        mixed &= self._is_port[v.src[sel]]
         if mixed.any():
             k = int(np.argmax(mixed))
             if k:
-                self._flush(pending[:k], row_list[:k])
+                self._flush(v, sel[:k], rows[:k])
             self.slow_datagrams += 1
-            self.handlers[pending[k].source](pending[k])
-            if k + 1 < len(pending):
-                self._flush(pending[k + 1 :], row_list[k + 1 :])
+            dg = v.datagram(int(sel[k]))
+            self.handlers[dg.source](dg)
+            if k + 1 < sel.size:
+                self._flush(v, sel[k + 1 :], rows[k + 1 :])
             return
         now = self.clock.now()
         n = tab.n
@@ -265,11 +353,11 @@ class BatchReceiver:
                 if rec is not None:
                     mine = fround[lpn] == j
                     prow, prec = frow[lpn][mine], rec[mine]
-                    for sel in _passes(prow):
-                        self._positions(prow[sel], prec[sel], now)
+                    for one in _passes(prow):
+                        self._positions(prow[one], prec[one], now)
             for k in np.flatnonzero(slow & (rounds == j)).tolist():
                 self.slow_datagrams += 1
-                dg = pending[k]
+                dg = v.datagram(int(sel[k]))
                 self.handlers[dg.source](dg)
 
     def _positions(self, rows: np.ndarray, rec: np.ndarray, now: float) -> None:
