@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from network_helpers import MISSIONS, free_port_block, near_formation, section4
 
 from fcbase.errors import ConfigError
@@ -27,7 +29,7 @@ from protocol.messages import CommandLong, Heartbeat, HomePosition, LocalPositio
 from protocol.udp import Inbox
 from vehicle_sim.cli import link_subset
 from vehicle_sim.engine import FleetConfig, SitlEngine
-from vehicle_sim.server import SitlServer
+from vehicle_sim.server import SitlServer, pack_spans
 
 GOOD = (MISSIONS / "paper-section4.yaml").read_text(encoding="utf-8")
 LIMITS = section4().limits
@@ -332,6 +334,76 @@ def test_vehicle_sim_one_socket_answers_by_target_system():
     asyncio.run(main())
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(1, 700), max_size=40), st.integers(280, 1400))
+def test_pack_spans_cut_whole_datagrams_in_order_under_the_bound(sizes, limit):
+    off = np.r_[0, np.cumsum(sizes)].astype(np.int64)
+    spans = pack_spans(off, limit)
+    want, start, size = [], 0, 0  # greedy, one datagram at a time
+    for k, n in enumerate(sizes):
+        if size and size + n > limit:
+            want.append((start, int(off[k])))
+            start, size = int(off[k]), 0
+        size += n
+    if sizes:
+        want.append((start, int(off[-1])))
+    assert spans == want
+    assert all(b - a <= limit or np.isin([a, b], off).all() for a, b in spans)
+
+
+@pytest.mark.timeout(60)
+def test_vehicle_sim_packs_the_fleets_frames_and_pymavlink_reads_them():
+    """--pack: datagrams of several vehicles' frames, none over the bound, each vehicle's
+    datagram whole; pymavlink's own parser reads every frame of them."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    port = free_port_block(1)
+    sc = section4()
+
+    async def main():
+        clock = SimClock(sc.dt, speed=1.0)
+        gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        gcs.bind(("127.0.0.1", port))
+        gcs.setblocking(False)
+        server = SitlServer(
+            SitlEngine(FleetConfig.from_scenario(sc), clock),
+            target=("127.0.0.1", port),
+            shared=True,
+            pack_bytes=300,
+        )
+        task = asyncio.create_task(server.run())
+        got: list[bytes] = []
+        try:
+            async with asyncio.timeout(20):
+                while len(got) < 150:
+                    try:
+                        got.append(gcs.recv(65536))
+                    except BlockingIOError:
+                        await asyncio.sleep(0.01)
+        finally:
+            server.stop()
+            await task
+            gcs.close()
+        return got
+
+    got = asyncio.run(main())
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    several = 0
+    for data in got:
+        ours = Decoder().decode(data)
+        theirs = parser.parse_buffer(data) or []
+        assert ours and all(m.get_type() != "BAD_DATA" for m in theirs)
+        assert [(m.get_msgId(), m.get_srcSystem(), m.get_seq()) for m in theirs] == [
+            (m.msg_id, m.src_system, m.packet_seq) for m in ours
+        ]
+        systems = {m.src_system for m in ours}
+        assert len(data) <= 300 or len(systems) == 1  # a longer one: one vehicle's, alone
+        several += len(systems) > 1
+    assert several > len(got) // 2  # most datagrams carry several vehicles
+    assert parser.total_receive_errors == 0
+
+
 # --- a whole flight on one port ------------------------------------------------------------
 
 
@@ -381,6 +453,46 @@ def test_a_fleet_on_one_port_flies_and_a_stranger_is_counted_not_flown():
     assert set(shared["foreign_by_sysid"]) == {42}
     assert all(lk["position_samples"] > 100 for lk in ex["links"])
     assert ex["telemetry_rejected"] == {}
+    assert res.summary()["formation_error_m"] < 0.5 * res.formation_error.max()
+
+
+@pytest.mark.timeout(120)
+def test_a_packed_fleet_flies_on_one_port():
+    """vehicle_sim --pack against the service over loopback: the packed datagrams are cut
+    by system id on the batched path, every vehicle flies, nothing is refused."""
+    sc = with_overrides(near_formation(section4()), duration=6.0)
+    port = free_port_block(1)
+
+    async def main():
+        clock = SimClock(sc.dt, speed=2.0)
+        server = SitlServer(
+            SitlEngine(FleetConfig.from_scenario(sc), clock),
+            target=("127.0.0.1", port),
+            shared=True,
+            pack_bytes=1400,
+        )
+        svc = FormationService(
+            sc,
+            ServiceOptions(vehicles=(f"udpin://127.0.0.1:{port}",), connect_timeout=30),
+            clock,
+        )
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(server.run())
+            try:
+                res = await svc.run()
+            finally:
+                server.stop()
+        return res, svc.fleet.rx, server.endpoints
+
+    res, rx, _ = asyncio.run(main())
+    ex = res.extra
+    shared = ex["shared_ports"][0]
+    assert shared["foreign_frames"] == 0 and shared["junk_datagrams"] == 0
+    assert all(lk["position_samples"] > 100 for lk in ex["links"])
+    assert ex["telemetry_rejected"] == {}
+    # the fleet's 6 vehicles in few datagrams: cut apart in numpy, mostly on the fast path
+    assert rx.packed_datagrams > 100
+    assert rx.fast_datagrams > 3 * rx.slow_datagrams
     assert res.summary()["formation_error_m"] < 0.5 * res.formation_error.max()
 
 

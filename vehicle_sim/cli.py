@@ -6,6 +6,7 @@ Examples::
     python -m vehicle_sim --mission missions/paper-section4.yaml --speed 10
     python -m vehicle_sim --count 1 --listen 14580                     # MAVSDK udpout://…:14580
     python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550  # the fleet on one port
+    python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550 --pack  # packed
     python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key
 """
 
@@ -28,7 +29,7 @@ from protocol.udp import parse_host_port
 from vehicle_sim.ardupilot import parse_autopilots
 from vehicle_sim.engine import PX4_DEFAULT_HOME, FleetConfig, SitlEngine
 from vehicle_sim.profiles import PROFILES
-from vehicle_sim.server import SitlServer
+from vehicle_sim.server import DEFAULT_PACK_BYTES, SitlServer
 from vehicle_sim.telemetry import DEFAULT_RATES_HZ
 
 __all__ = ["build_parser", "main"]
@@ -70,6 +71,7 @@ EPILOG = """examples:
   python -m vehicle_sim --mission missions/paper-section4.yaml --speed 3
   python -m vehicle_sim --count 1 --listen 14580              # for MAVSDK udpout://:14580
   python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550   # one port, whole fleet
+  python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550 --pack   # packed
   python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key"""
 """The examples at the end of --help."""
 
@@ -112,6 +114,17 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="vehicle k binds [HOST:]PORT+k-1 and answers its peers; udpin://HOST:PORT: "
         "the whole fleet on that one port",
+    )
+    p.add_argument(
+        "--pack",
+        type=int,
+        nargs="?",
+        const=DEFAULT_PACK_BYTES,
+        default=None,
+        metavar="BYTES",
+        help="with the fleet on one port (udpout:// or udpin://): send each step's frames "
+        "of the whole fleet in as few datagrams as fit BYTES (default "
+        f"{DEFAULT_PACK_BYTES}) instead of one datagram per vehicle (docs/sitl.md)",
     )
     p.add_argument(
         "--link",
@@ -384,6 +397,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             bind_host=args.bind,
             lockstep_timeout=args.lockstep_timeout,
             shared=shared,
+            pack_bytes=args.pack,
         )
     except (FormationError, ValueError, OSError) as e:
         print(f"vehicle_sim: error: {e}", file=sys.stderr)

@@ -14,6 +14,14 @@ Addressing (PX4 SITL style), vehicle index i (sysid i + 1 by default):
   names, to every vehicle when it names none (HEARTBEAT, TIMESYNC) or 0; frames for a
   system not in the fleet are counted (``foreign``) and dropped.
 
+* packed (``pack_bytes``, ``--pack``; one port for the fleet only): each step's frames of
+  the whole fleet go out in as few datagrams as fit ``pack_bytes`` (default 1400, under
+  a 1500-byte MTU), each vehicle's datagram whole and in order, instead of one
+  ``sendto`` per vehicle (:func:`pack_spans`). MAVLink over UDP allows several frames a
+  datagram: every MAVLink parser reads a datagram as a byte stream (pymavlink,
+  MAVSDK, QGroundControl, the service's shared port). It saves the kernel's
+  per-datagram cost, most of what a large fleet spends.
+
 Either way the vehicle also sends to its peers: a sender becomes a peer only once one
 of its datagrams held a valid MAVLink frame (CRC, and signature when signing is on; one
 garbage byte earns nothing), at most ``max_peers`` per vehicle, and it is forgotten
@@ -44,14 +52,39 @@ import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from protocol.clock import WallClock
 from protocol.codec import frame_spans, target_offset
 from protocol.udp import Address, Inbox, UdpEndpoint
 from vehicle_sim.engine import SitlEngine, StepOutput
 
-__all__ = ["ServerStats", "SitlServer"]
+__all__ = ["DEFAULT_PACK_BYTES", "ServerStats", "SitlServer", "pack_spans"]
 
 log = logging.getLogger("vehicle_sim")
+
+
+DEFAULT_PACK_BYTES = 1400
+"""Payload bound of a packed datagram (bytes): 1500-byte Ethernet MTU less IP/UDP
+headers (28), with room for tunnels and VPN overhead."""
+MIN_PACK_BYTES = 280
+"""The smallest bound accepted: one MAVLink 2 frame of any message (12 + 255 + 13)."""
+
+
+def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
+    """(start, end) byte ranges that cut datagrams ``offsets`` (k + 1 offsets of k
+    datagrams laid end to end) into packed datagrams of at most ``limit`` bytes, each
+    datagram whole and in order (one alone when it is longer than ``limit``)."""
+    off = np.asarray(offsets, dtype=np.int64)
+    last = off.size - 1
+    out: list[tuple[int, int]] = []
+    i = 0
+    while i < last:
+        j = int(np.searchsorted(off, off[i] + limit, side="right")) - 1
+        j = min(max(j, i + 1), last)
+        out.append((int(off[i]), int(off[j])))
+        i = j
+    return out
 
 
 def _ensure_fd_limit(needed: int) -> None:
@@ -149,6 +182,8 @@ class SitlServer:
         lockstep_timeout: in lockstep, the longest wait (wall s) for a step's setpoints.
         shared: one socket for the whole fleet (see the module docstring); its queue, rate
             limit and burst are those of a vehicle times the fleet size.
+        pack_bytes: with ``shared``, pack each step's datagrams into datagrams of at most
+            this many bytes (None: one datagram per vehicle and message burst).
     """
 
     def __init__(
@@ -168,7 +203,17 @@ class SitlServer:
         rx_slice: float = 0.005,
         lockstep_timeout: float = 5.0,
         shared: bool = False,
+        pack_bytes: int | None = None,
     ) -> None:
+        if pack_bytes is not None:
+            if not shared:
+                raise ValueError(
+                    "packing needs the fleet on one port (--target udpout://HOST:PORT or "
+                    "--listen udpin://HOST:PORT)"
+                )
+            if not MIN_PACK_BYTES <= pack_bytes <= 65507:
+                raise ValueError(f"pack size must be {MIN_PACK_BYTES}..65507 bytes")
+        self.pack_bytes = pack_bytes
         if target is not None and listen is not None:
             raise ValueError("give target or listen, not both")
         if target is None and listen is None:
@@ -303,10 +348,32 @@ class SitlServer:
         if self.shared and eps:
             # one socket for the fleet: every datagram to its destinations in one call
             # (the same datagrams in the same order as one send() each)
+            if self.pack_bytes is not None:
+                eps[0].send_many(self._packed(out))
+                return
             eps[0].send_many(d for _, d in out.datagrams())
             return
         for k, d in out.datagrams():
             eps[k].send(d)
+
+    def _packed(self, out: StepOutput) -> list[memoryview | bytes]:
+        """A step's datagrams packed (:func:`pack_spans`): the telemetry, then the events
+        (replies, in order) joined up to the same bound."""
+        limit = self.pack_bytes
+        assert limit is not None
+        mv = memoryview(out.data)
+        dgs: list[memoryview | bytes] = [mv[a:b] for a, b in pack_spans(out.offsets, limit)]
+        cur: list[bytes] = []
+        size = 0
+        for _, d in out.events:
+            if cur and size + len(d) > limit:
+                dgs.append(b"".join(cur))
+                cur, size = [], 0
+            cur.append(d)
+            size += len(d)
+        if cur:
+            dgs.append(b"".join(cur))
+        return dgs
 
     async def _physics(self) -> None:
         eng = self.engine
