@@ -21,6 +21,12 @@ datagram and as the share of one core that N vehicles at 50 Hz cost
 this process's CPU time (``time.process_time``: another process's load does not inflate
 it the way it does wall time).
 
+``--pack BYTES``: each step's datagrams of a port packed into datagrams of at most BYTES
+(what ``vehicle_sim --pack`` sends: each vehicle's datagram whole, several vehicles a
+datagram); the figures are then also given per vehicle and step
+(``us_per_vehicle_step``, the same as ``us_per_datagram`` unpacked), which compares the
+two.
+
 ``socket`` (also reported): the step before either, the same datagrams sent over loopback
 to a :class:`protocol.udp.UdpEndpoint` (one per 250 vehicles, as the service's shared
 ports) and taken from its :class:`protocol.udp.Inbox` in the service's batches
@@ -163,6 +169,23 @@ def datagrams(n: int, steps: int) -> list[list[Datagram]]:
     return out
 
 
+def packed(steps: list[list[Datagram]], limit: int) -> list[list[Datagram]]:
+    """``steps`` with each step's datagrams of a port packed as vehicle_sim --pack packs
+    them (:func:`vehicle_sim.server.pack_spans`)."""
+    from vehicle_sim.server import pack_spans
+
+    out = []
+    for row in steps:
+        new = []
+        for src in sorted({dg.source for dg in row}):
+            mine = [dg.data for dg in row if dg.source == src]
+            data = b"".join(mine)
+            off = np.r_[0, np.cumsum([len(d) for d in mine])]
+            new += [Datagram(src, data[a:b], ADDR) for a, b in pack_spans(off, limit)]
+        out.append(new)
+    return out
+
+
 def run(n: int, steps: list[list[Datagram]], batch: int, batched: bool) -> tuple[float, int]:
     clock = _Clock()
     fleet = Fleet(n, clock)
@@ -239,12 +262,16 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--pack", type=int, metavar="BYTES", help="pack each step (module doc)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     out = []
     print(f"{'N':>5} {'path':>9} {'us/datagram':>11} {'core share at 50 Hz':>19} {'samples':>8}")
     for n in args.sizes:
         steps = datagrams(n, args.steps)
+        if args.pack:
+            steps = packed(steps, args.pack)
+        per_vs = sum(map(len, steps)) / (len(steps) * n)  # datagrams per vehicle-step
         best = {"per_frame": np.inf, "batched": np.inf}
         got = {}
         for _ in range(args.repeats):
@@ -254,13 +281,24 @@ def main() -> int:
                 got[name] = samples
         if got["per_frame"] != got["batched"]:
             raise SystemExit(f"the paths accepted different samples: {got}")
-        r = {"n": n, "batch": args.batch, "samples": got["batched"], "load": os.getloadavg()}
+        r = {
+            "n": n,
+            "batch": args.batch,
+            "pack": args.pack,
+            "samples": got["batched"],
+            "load": os.getloadavg(),
+        }
         for name, us in best.items():
-            r[name] = {"us_per_datagram": 1e6 * us, "core_share_at_50hz": us * n * 50}
-            print(f"{n:>5} {name:>9} {1e6 * us:>11.1f} {100 * us * n * 50:>18.0f}% {got[name]:>8}")
-        sock = min(socket_run(n, steps)[0] for _ in range(args.repeats))
-        r["socket"] = {"us_per_datagram": 1e6 * sock, "core_share_at_50hz": sock * n * 50}
-        print(f"{n:>5} {'socket':>9} {1e6 * sock:>11.1f} {100 * sock * n * 50:>18.0f}%")
+            vs = us * per_vs  # per vehicle and step
+            r[name] = {
+                "us_per_datagram": 1e6 * us,
+                "us_per_vehicle_step": 1e6 * vs,
+                "core_share_at_50hz": vs * n * 50,
+            }
+            print(f"{n:>5} {name:>9} {1e6 * us:>11.1f} {100 * vs * n * 50:>18.0f}% {got[name]:>8}")
+        sock = min(socket_run(n, steps)[0] for _ in range(args.repeats)) * per_vs
+        r["socket"] = {"us_per_vehicle_step": 1e6 * sock, "core_share_at_50hz": sock * n * 50}
+        print(f"{n:>5} {'socket':>9} {1e6 * sock / per_vs:>11.1f} {100 * sock * n * 50:>18.0f}%")
         r["speedup"] = best["per_frame"] / best["batched"]
         print(f"{n:>5} speed-up {r['speedup']:.1f}x (1-minute load {r['load'][0]:.1f})")
         out.append(r)

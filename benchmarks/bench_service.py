@@ -92,9 +92,10 @@ def chunks(n: int) -> list[range]:
     return [range(s, min(n, s + CHUNK)) for s in range(0, n, CHUNK)]
 
 
-def start_fleet(n: int, base: int) -> list[subprocess.Popen]:
+def start_fleet(n: int, base: int, pack: bool = True) -> list[subprocess.Popen]:
     """One ``vehicle_sim`` process per chunk of 250, each on one port (``--target
-    udpout://``). The processes build the synthetic fleet in code (this script's
+    udpout://``, with ``pack`` ``--pack``: each step's frames in datagrams of up to 1400
+    bytes). The processes build the synthetic fleet in code (this script's
     ``--fleet-worker``) rather than from a mission file: loading a 100-vehicle synthetic
     mission took 222 s here (its safety checks), the fleet itself well under a second."""
     procs = []
@@ -109,6 +110,7 @@ def start_fleet(n: int, base: int) -> list[subprocess.Popen]:
                     str(rows.start),
                     str(rows.stop),
                     f"udpout://127.0.0.1:{base + c}",
+                    "pack" if pack else "no-pack",
                 ],
                 cwd=ROOT,
                 stdout=subprocess.DEVNULL,
@@ -118,9 +120,10 @@ def start_fleet(n: int, base: int) -> list[subprocess.Popen]:
     return procs
 
 
-def fleet_worker(n: int, start: int, stop: int, url: str) -> int:
+def fleet_worker(n: int, start: int, stop: int, url: str, pack: bool = True) -> int:
     """Fly rows [start, stop) of the synthetic n-vehicle fleet as ``python -m vehicle_sim
-    --target URL --rate LOCAL_POSITION_NED=50`` does (the same engine, server and run)."""
+    --target URL --rate LOCAL_POSITION_NED=50 [--pack]`` does (the same engine, server
+    and run)."""
     import logging
 
     from protocol.clock import SimClock
@@ -137,13 +140,72 @@ def fleet_worker(n: int, start: int, stop: int, url: str) -> int:
         initial_state=sc.initial_state[rows],
         formations={k: v[rows] for k, v in sc.formations.items()},
     )
-    args = build_parser().parse_args(["--target", url])
+    args = build_parser().parse_args(["--target", url, *(["--pack"] if pack else [])])
     target, listen, shared = endpoints_from_args(args)
     cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0})
     engine = SitlEngine(cfg, SimClock(cfg.dt, speed=1.0))
-    server = SitlServer(engine, target=target, listen=listen, shared=shared)
+    server = SitlServer(engine, target=target, listen=listen, shared=shared, pack_bytes=args.pack)
     asyncio.run(serve(engine, server))
     return 0
+
+
+def proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of process ``pid`` so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def fleet_cpu(procs) -> float:
+    return sum(proc_cpu(p.pid) for p in procs)
+
+
+def fleet_only(n: int, seconds: float, base: int, pack: bool, warmup: float = 4.0) -> dict:
+    """The fleet's own cost: ``n`` vehicles (``start_fleet``) streaming to ports this
+    process binds and drains (no service, so no setpoints to receive), their CPU time
+    over ``seconds`` after ``warmup`` s, per 20 ms step and per 250 vehicles."""
+    import select
+
+    socks = []
+    for c in range(len(chunks(n))):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        s.bind(("127.0.0.1", base + c))
+        s.setblocking(False)
+        socks.append(s)
+    procs = start_fleet(n, base, pack)
+    got = [0, 0]  # datagrams, bytes in the window
+
+    def drain(until: float, count: bool) -> None:
+        while (left := until - time.perf_counter()) > 0:
+            ready, _, _ = select.select(socks, [], [], min(left, 0.05))
+            for s in ready:
+                with contextlib.suppress(BlockingIOError):
+                    while True:
+                        d = s.recv(65536)
+                        if count:
+                            got[0] += 1
+                            got[1] += len(d)
+
+    try:
+        drain(time.perf_counter() + warmup, False)
+        cpu0, w0 = fleet_cpu(procs), time.perf_counter()
+        drain(w0 + seconds, True)
+        cpu, wall = fleet_cpu(procs) - cpu0, time.perf_counter() - w0
+    finally:
+        stop_fleet(procs)
+        for s in socks:
+            s.close()
+    steps = wall / DT
+    return {
+        "n": n,
+        "pack": pack,
+        "fleet_cpu_ms_per_step": 1e3 * cpu / steps,
+        "fleet_cpu_ms_per_step_per_250": 1e3 * cpu / steps / (n / CHUNK),
+        "fleet_cores": cpu / wall,
+        "datagrams_per_step": got[0] / steps,
+        "bytes_per_datagram": got[1] / max(got[0], 1),
+        "load": os.getloadavg(),
+    }
 
 
 def stop_fleet(procs) -> None:
@@ -157,13 +219,13 @@ def stop_fleet(procs) -> None:
             p.wait()
 
 
-def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
+def ours(n: int, seconds: float, base: int, profile: str | None, pack: bool = True) -> dict:
     sc = synthetic(n, "ring", duration=seconds, dt=DT)
     parts = chunks(n)
     sysids = tuple(k + 1 for rows in parts for k in range(len(rows)))
     urls = tuple(f"udpin://127.0.0.1:{base + c}" for c, rows in enumerate(parts) for _ in rows)
     sc = replace(sc, vehicle_sysids=sysids, vehicle_links=urls)
-    procs = start_fleet(n, base)
+    procs = start_fleet(n, base, pack)
     svc = FormationService(sc, ServiceOptions(telemetry_hz=50, connect_timeout=90), WallClock())
     # the timing-robust projection's own wall time per call (it still runs: the figures
     # are the full pipeline's; this only tells its share apart)
@@ -172,6 +234,7 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
     # this process's CPU time from takeover on: the flight's cost per step slot, the
     # receive path and everything between ticks included (the connect phase apart)
     flight_cpu: list[float] = []
+    fleet_flight: list[float] = []  # the fleet processes' CPU over the same window
     start_flight = svc.rec.start_flight
 
     import cProfile
@@ -181,6 +244,7 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
 
     def started() -> None:
         flight_cpu[:] = [cpu_seconds(), time.perf_counter()]
+        fleet_flight[:] = [fleet_cpu(procs)]
         start_flight()
         if prof is not None:
             prof.enable()
@@ -194,6 +258,7 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
                 prof.disable()
                 prof.dump_stats(profile)
             flight_cpu[:] = [cpu_seconds() - flight_cpu[0], time.perf_counter() - flight_cpu[1]]
+            fleet_flight[:] = [fleet_cpu(procs) - fleet_flight[0]]
         await hold_all(timeout)
 
     svc.hold_all = holding
@@ -229,6 +294,11 @@ def ours(n: int, seconds: float, base: int, profile: str | None) -> dict:
         if flight_cpu
         else None,
         "flight_cpu": flight_cpu[0] / flight_cpu[1] if flight_cpu else None,
+        "pack": pack,
+        # the fleet processes' CPU ms per 20 ms step in the same window (all of them)
+        "fleet_cpu_ms_per_step": 1e3 * fleet_flight[0] / (flight_cpu[1] / DT)
+        if flight_cpu and fleet_flight
+        else None,
         "formation_m": res.summary()["formation_error_m"],
         "telemetry_rejected": ex["telemetry_rejected"],
         "robust_p50_ms": float(1e3 * np.percentile(rob, 50)) if rob.size else None,
@@ -365,8 +435,8 @@ async def _baseline_loop(n: int, seconds: float, base: int) -> dict:
     }
 
 
-def baseline(n: int, seconds: float, base: int) -> dict:
-    procs = start_fleet(n, base)
+def baseline(n: int, seconds: float, base: int, pack: bool = True) -> dict:
+    procs = start_fleet(n, base, pack)
     try:
         return asyncio.run(_baseline_loop(n, seconds, base))
     finally:
@@ -375,8 +445,8 @@ def baseline(n: int, seconds: float, base: int) -> dict:
 
 def main() -> int:
     if sys.argv[1:2] == ["--fleet-worker"]:
-        n, start, stop, url = sys.argv[2:6]
-        return fleet_worker(int(n), int(start), int(stop), url)
+        n, start, stop, url, pack = sys.argv[2:7]
+        return fleet_worker(int(n), int(start), int(stop), url, pack == "pack")
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 600, 1000])
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -384,7 +454,41 @@ def main() -> int:
     ap.add_argument("--json", metavar="FILE", help="write the figures as a JSON list")
     ap.add_argument("--no-baseline", action="store_true", help="measure ours only")
     ap.add_argument("--profile", metavar="PREFIX", help="cProfile ours in flight to PREFIX-N.prof")
+    ap.add_argument(
+        "--pack",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the fleet processes pack each step's frames into datagrams of up to 1400 "
+        "bytes (vehicle_sim --pack; default on; --no-pack: one datagram per vehicle)",
+    )
+    ap.add_argument(
+        "--fleet-only",
+        action="store_true",
+        help="measure the fleet processes only (streaming to sockets this process drains, "
+        "no service): their CPU per step, with and without --pack",
+    )
     args = ap.parse_args()
+    if args.fleet_only:
+        print(
+            f"{'N':>5} {'pack':>5} {'fleet CPU ms/step':>17} {'per 250':>8} {'cores':>6} "
+            f"{'datagrams/step':>14} {'bytes/dgram':>11} {'load':>5}",
+            flush=True,
+        )
+        out = []
+        for n in args.sizes:
+            for pack in (False, True):
+                r = fleet_only(n, args.seconds, args.base_port, pack)
+                out.append(r)
+                print(
+                    f"{n:>5} {'yes' if pack else 'no':>5} {r['fleet_cpu_ms_per_step']:>17.2f} "
+                    f"{r['fleet_cpu_ms_per_step_per_250']:>8.2f} {r['fleet_cores']:>6.2f} "
+                    f"{r['datagrams_per_step']:>14.1f} {r['bytes_per_datagram']:>11.0f} "
+                    f"{r['load'][0]:>5.2f}",
+                    flush=True,
+                )
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=1))
+        return 0
     print(
         f"{'N':>5} {'who':>9} {'ticks':>6} {'skipped':>8} {'p50 ms':>7} {'p99 ms':>7} "
         f"{'rx dropped':>10} {'samples/s/veh':>13} {'CPU':>5}",
@@ -398,6 +502,7 @@ def main() -> int:
                 args.seconds,
                 args.base_port,
                 f"{args.profile}-{n}.prof" if args.profile else None,
+                args.pack,
             )
         except LinkTimeoutError as err:  # the fleet never came up (e.g. a loaded machine)
             # the vehicle lists counted, so the reason is not cut off behind them
@@ -407,7 +512,7 @@ def main() -> int:
             continue
         rows = [("ours", r)]
         if not args.no_baseline:
-            r["baseline_pymavlink"] = baseline(n, args.seconds, args.base_port + 50)
+            r["baseline_pymavlink"] = baseline(n, args.seconds, args.base_port + 50, args.pack)
             rows.append(("pymavlink", r["baseline_pymavlink"]))
         r["load"] = os.getloadavg()
         if r["robust_p50_ms"] is not None:
@@ -417,7 +522,9 @@ def main() -> int:
                 f"{r['tick_wo_robust_p50_ms']:.2f} p99 {r['tick_wo_robust_p99_ms']:.2f} ms; "
                 f"datagrams batched {r['rx_batched']}, per frame {r['rx_per_frame']}; "
                 f"in flight {r['flight_cpu_ms_per_step']:.2f} CPU ms per 20 ms step "
-                f"({100 * r['flight_cpu']:.0f} % of a core)",
+                f"({100 * r['flight_cpu']:.0f} % of a core); the fleet "
+                f"{r['fleet_cpu_ms_per_step']:.2f} CPU ms per step "
+                f"({'packed' if r['pack'] else 'unpacked'})",
                 flush=True,
             )
         for who, x in rows:

@@ -705,3 +705,31 @@ def test_demux_cuts_packed_datagrams_into_their_systems_frames():
     assert m.sysid.tolist() == [1, 2, 3, -1, -1, 2, 1]
     assert m.frames.tolist() == [2, 1, 1, 0, 0, 1, 1]
     assert not m.buf[m.ends[-1] :].any()  # padded for the next walk
+
+
+def test_a_packed_datagram_of_signed_frames_is_verified_per_frame():
+    """Signing on: a packed datagram of signed frames is not cut in numpy; the shared
+    port splits it and each link checks its own frames' signatures (vehicle 2's key is
+    wrong: refused and counted, vehicle 1's sample accepted)."""
+    import time as _time
+
+    from protocol.signing import Signer, SigningKey, Verifier
+
+    key = SigningKey.from_passphrase("formation test key")
+    wrong = SigningKey.from_passphrase("not the formation key")
+    clock = _Clock()
+    f = _Fleet(2, clock, batched=True)
+    for lk in f.links:
+        lk.decoder = Decoder(signing=Verifier(key, clock_unix=_time.time))
+    rx = BatchReceiver(f.links, f.table, [f.port.dispatch], [f.port], [None], clock, f._many)
+    frames = [
+        Encoder(k + 1, 1, signer=Signer(kk, 0, clock_unix=_time.time)).encode(
+            LocalPositionNed(time_boot_ms=107_020, x=1.0)
+        )
+        for k, kk in enumerate((key, wrong))
+    ]
+    rx.receive([Datagram(0, frames[0] + frames[1], ADDR)])
+    assert (rx.packed_datagrams, rx.fast_datagrams, rx.slow_datagrams) == (0, 0, 1)
+    assert [g[0] for g in f.got] == [0]  # only the frame that verified
+    assert f.links[0].decoder.counters.messages == 1
+    assert f.links[1].decoder.counters.messages == 0
