@@ -272,18 +272,20 @@ def main() -> int:
         if args.pack:
             steps = packed(steps, args.pack)
         per_vs = sum(map(len, steps)) / (len(steps) * n)  # datagrams per vehicle-step
+        # a batch of the same vehicle-steps as unpacked (the clock moves per batch)
+        batch = max(1, round(args.batch * per_vs))
         best = {"per_frame": np.inf, "batched": np.inf}
         got = {}
         for _ in range(args.repeats):
             for name in ("per_frame", "batched"):
-                us, samples = run(n, steps, args.batch, name == "batched")
+                us, samples = run(n, steps, batch, name == "batched")
                 best[name] = min(best[name], us)
                 got[name] = samples
         if got["per_frame"] != got["batched"]:
             raise SystemExit(f"the paths accepted different samples: {got}")
         r = {
             "n": n,
-            "batch": args.batch,
+            "batch": batch,
             "pack": args.pack,
             "samples": got["batched"],
             "load": os.getloadavg(),

@@ -11,6 +11,20 @@ socket to one UDP port of the service (``--target udpout://127.0.0.1:PORT``; the
 takes each port with ``udpin://``, demultiplexing by system id; N > 250 runs over
 ceil(N / 250) such links, mapped like a mission's ``fleet.links``).
 
+``--pack`` (the default; ``--no-pack`` to turn it off): the fleet processes run with
+``vehicle_sim --pack``, each step's frames of a process's fleet in datagrams of up to
+1400 bytes rather than one datagram per vehicle. It is on by default because the
+benchmark measures the service, and on this 2-core machine the unpacked fleet's
+``sendto`` per vehicle took most of a core at 1000 vehicles before the service got any;
+packing is what a fleet behind one radio or router may do, and every MAVLink parser
+(the pymavlink baseline's ``parse_buffer`` included) reads it. ``fleet_cpu_ms_per_step``
+(per size): the fleet processes' CPU per 20 ms step over the flight.
+
+``--fleet-only``: no service; the fleet processes stream to ports this script drains,
+once unpacked and once packed per size, and their CPU time per 20 ms step (total and per
+250 vehicles), datagrams per step and bytes per datagram are printed (the fleet's
+sending cost alone: nothing to receive).
+
 * **ours**: :class:`gcs.service.service.FormationService` in this process on the wall
   clock, 50 Hz control tick, the full pipeline (decode, plausibility gate, tracks, lag
   estimation, model replay, consensus, projection, inversion, the last guard, one batched

@@ -24,6 +24,7 @@ in one pass.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,7 +123,7 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
     )
 
 
-def pack(datagrams: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pack(datagrams: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One padded uint8 buffer of ``datagrams`` and each one's (start, end) offsets."""
     lens = np.fromiter(map(len, datagrams), dtype=np.int64, count=len(datagrams))
     ends = np.cumsum(lens)

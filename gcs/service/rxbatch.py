@@ -119,6 +119,8 @@ class _View:
     """A batch's entries: its datagrams, packed ones cut into per-system parts."""
 
     batch: Sequence[Datagram]
+    addrs: tuple
+    """The batch's datagrams' addresses."""
     parent: np.ndarray
     """(E,) each entry's datagram in ``batch``."""
     part: np.ndarray | None
@@ -200,10 +202,11 @@ class BatchReceiver:
         """The entries of ``batch``: its datagrams, each packed one of a shared port cut
         into one part per system id (:func:`protocol.framebatch.demux`), and the walk of
         the entries when it is still theirs (nothing was cut)."""
-        buf, starts, ends = fb.pack([dg.data for dg in batch])
+        sources, datas, addrs = zip(*batch, strict=True)
+        buf, starts, ends = fb.pack(datas)
         d = len(batch)
-        src = np.fromiter((dg.source for dg in batch), dtype=np.int64, count=d)
-        view = _View(batch, np.arange(d), None, buf, starts, ends, src)
+        src = np.fromiter(sources, dtype=np.int64, count=d)
+        view = _View(batch, addrs, np.arange(d), None, buf, starts, ends, src)
         if not self._any_port:
             return view, None
         w = fb.walk(buf, starts, ends, max_frames=MAX_FRAMES)
@@ -234,7 +237,7 @@ class BatchReceiver:
                 m.frames[keep],
             )
             esrc = esrc[keep]
-        return _View(batch, m.parent, m.part, m.buf, m.starts, m.ends, esrc), None
+        return _View(batch, addrs, m.parent, m.part, m.buf, m.starts, m.ends, esrc), None
 
     def _classify(self, v: _View, lo: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(rows, fast) of entries ``lo:`` of ``v``: the vehicle each is for (-1: none)
@@ -245,8 +248,7 @@ class BatchReceiver:
         rows = self._rows_of[v.src[lo:], col]
         tab = self.table
         ids, of_row = tab.peer_ids, tab.peer_id
-        addrs = (dg.addr for dg in v.batch)
-        aid = np.fromiter(map(ids.get, addrs, repeat(-1)), dtype=np.int64, count=len(v.batch))
+        aid = np.fromiter(map(ids.get, v.addrs, repeat(-1)), dtype=np.int64, count=len(v.addrs))
         fast = self._fast_row[rows] & (aid[v.parent[lo:]] == of_row[rows])
         return rows, fast
 
