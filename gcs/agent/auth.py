@@ -21,10 +21,8 @@ import os
 import tempfile
 from pathlib import Path
 
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
-
 from fcbase.errors import ConfigError
+from gcs.service.signed import load_public_key
 
 log = logging.getLogger("gcs.agent")
 
@@ -45,14 +43,7 @@ def load_agent_keys(directory: str | os.PathLike[str]) -> dict[int, tuple[bytes,
                 f"--agent-keys: {f.name} is not named by a vehicle id: name each agent's "
                 "public key <vehicle id>.pub (1..255)"
             )
-        try:
-            key = serialization.load_pem_public_key(f.read_bytes())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"cannot load the public key {f}: {exc}") from None
-        if not isinstance(key, Ed25519PublicKey):
-            raise ConfigError(f"{f} is not an Ed25519 public key")
-        raw = key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
-        keys[int(f.stem)] = (*keys.get(int(f.stem), ()), raw)
+        keys[int(f.stem)] = (*keys.get(int(f.stem), ()), load_public_key(f))
     if not keys:
         raise ConfigError(f"--agent-keys {d}: no <vehicle id>.pub or .pem public key in it")
     return keys

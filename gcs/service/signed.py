@@ -65,20 +65,24 @@ def load_private_key(path: str | os.PathLike[str]) -> Ed25519PrivateKey:
     return key
 
 
+def load_public_key(f: Path) -> bytes:
+    """The raw Ed25519 public key of one PEM file (a ConfigError naming the file if it
+    cannot be read or is no Ed25519 public key)."""
+    try:
+        key = serialization.load_pem_public_key(f.read_bytes())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"cannot load the public key {f}: {exc}") from None
+    if not isinstance(key, Ed25519PublicKey):
+        raise ConfigError(f"{f} is not an Ed25519 public key")
+    return _raw(key)
+
+
 def load_public_keys(directory: str | os.PathLike[str]) -> tuple[bytes, ...]:
     """The raw operator public keys of every ``*.pub`` / ``*.pem`` (PEM) file in a directory."""
     d = Path(directory)
     if not d.is_dir():
         raise ConfigError(f"--upload-keys {d}: not a directory")
-    keys = []
-    for f in sorted([*d.glob("*.pub"), *d.glob("*.pem")]):
-        try:
-            key = serialization.load_pem_public_key(f.read_bytes())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"cannot load the public key {f}: {exc}") from None
-        if not isinstance(key, Ed25519PublicKey):
-            raise ConfigError(f"{f} is not an Ed25519 public key")
-        keys.append(_raw(key))
+    keys = [load_public_key(f) for f in sorted([*d.glob("*.pub"), *d.glob("*.pem")])]
     if not keys:
         raise ConfigError(f"--upload-keys {d}: no *.pub or *.pem public key in it")
     return tuple(keys)
