@@ -37,6 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import gcs.core.controller as controller_mod  # noqa: E402
+from gcs.core.kernels import SERVICE_MIN_VEHICLES  # noqa: E402
+from gcs.core.kernels import select as select_kernels  # noqa: E402
 from gcs.core.tracks import TrackStore  # noqa: E402
 from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.service.fleet_links import px4_setpoint_fields  # noqa: E402
@@ -71,7 +73,9 @@ def run(n: int, ticks: int, warm: int) -> dict:
     sc = synthetic(n, "ring", duration=3600.0, dt=DT)
     tracks = TrackStore(n)
     rec = Recorder(sc.limits, DT, n, 0.1)
-    tick = ControlTick(sc, tracks, rec.events)
+    # the service's backend choice (numba from SERVICE_MIN_VEHICLES unless GCS_KERNELS says)
+    kern = select_kernels(None, n, auto_min=SERVICE_MIN_VEHICLES)
+    tick = ControlTick(sc, tracks, rec.events, kernels=kern)
     health = LinkHealth(n, 2.0, 1.0)
     enc = BatchEncoder(SetPositionTargetLocalNed)
     rows = np.arange(n)
@@ -157,6 +161,7 @@ def run(n: int, ticks: int, warm: int) -> dict:
     out["wall_tick_p50_ms"] = float(1e3 * np.median(wall))  # intake included
     out["wall_tick_p99_ms"] = float(1e3 * np.percentile(wall, 99))
     out["robust_fallbacks"] = tick.ctl.robust_fallbacks if tick.ctl else 0
+    out["kernels"] = kern.name
     out["load"] = os.getloadavg()
     return out
 

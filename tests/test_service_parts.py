@@ -484,21 +484,44 @@ def test_warming_the_compiled_kernels_up_leaves_the_service_as_it_was(monkeypatc
 
     sc = section4()
     svc = FormationService(sc, ServiceOptions(), SimClock(sc.dt))
-    calls = []
+    built = []
+    real = service_mod.ControlTick
 
-    def numba_backend(name=None, n=None):
-        calls.append(n)
-        return kernels.select("numba", n)
+    def spy(*a, **kw):
+        built.append(kw.get("kernels"))
+        return real(*a, **kw)
 
-    monkeypatch.setattr(service_mod, "select_kernels", numba_backend)
+    monkeypatch.setattr(service_mod, "ControlTick", spy)
+    svc.kernels = kernels.select("numba", sc.n)
     svc._warm_kernels()
-    assert calls == [sc.n]
+    assert built == [svc.kernels]  # one throwaway tick, on the service's backend
     assert not np.isfinite(svc.tracks.times).any() and svc.tracks.count.sum() == 0
     assert svc.ctl is None and svc.t0 is None and not svc.engaged.any()
     assert svc.rec.events == [] and svc.rec.ticks == 0
     assert not np.isfinite(svc.tick.sent.times).any()
     # a numpy backend needs no warm-up: nothing is run
-    monkeypatch.setattr(
-        service_mod, "select_kernels", lambda name=None, n=None: kernels.select("numpy")
-    )
+    svc.kernels = kernels.select("numpy")
     svc._warm_kernels()
+    assert built == [kernels.select("numba", sc.n)]
+
+
+def test_the_service_picks_numba_from_fewer_vehicles_than_an_offline_run(monkeypatch):
+    # a daemon pays numba's start-up once, before engaging: auto picks it from
+    # SERVICE_MIN_VEHICLES for the service, from AUTO_MIN_VEHICLES elsewhere; the tick's
+    # controller and replays run on the service's choice
+    pytest.importorskip("numba")
+    from gcs.core import kernels
+    from gcs.mission.synthetic import synthetic
+
+    monkeypatch.delenv(kernels.ENV, raising=False)
+    assert kernels.SERVICE_MIN_VEHICLES < kernels.AUTO_MIN_VEHICLES
+    n = kernels.SERVICE_MIN_VEHICLES
+    assert kernels.select(None, n).name == "numpy"
+    sc = synthetic(n, "ring", duration=10.0, dt=0.02)
+    svc = FormationService(sc, ServiceOptions(), SimClock(sc.dt))
+    assert svc.kernels.name == "numba" and svc.tick.kernels is svc.kernels
+    assert svc.tick.predictor.kernels.name == "numba"
+    small = FormationService(section4(), ServiceOptions(), SimClock(0.01))
+    assert small.kernels.name == "numpy"  # 6 vehicles: no numba start-up
+    monkeypatch.setenv(kernels.ENV, "numpy")  # the variable still decides
+    assert FormationService(sc, ServiceOptions(), SimClock(sc.dt)).kernels.name == "numpy"

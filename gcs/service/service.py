@@ -59,6 +59,7 @@ import numpy as np
 
 from fcbase.errors import ConfigError, FormationError, LinkTimeoutError
 from gcs.core.controller import FormationController
+from gcs.core.kernels import SERVICE_MIN_VEHICLES
 from gcs.core.kernels import select as select_kernels
 from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Projection, Scenario
@@ -242,6 +243,10 @@ class FormationService:
         self._stop = asyncio.Event()
         self.stopped_by: str | None = None
         """Why the flight ended early (a signal's name, "cancelled"), None if it did not."""
+        self.kernels = select_kernels(None, n, auto_min=SERVICE_MIN_VEHICLES)
+        """The control step's backend (:mod:`gcs.core.kernels`): ``GCS_KERNELS``, else
+        numba from :data:`gcs.core.kernels.SERVICE_MIN_VEHICLES` vehicles (the service
+        pays numba's start-up once, before engaging), numpy below."""
         self.rec = Recorder(scenario.limits, scenario.dt, n, options.record_every)
         """The flight's series, counters and events (:meth:`result` builds the record)."""
         self.tick = ControlTick(
@@ -258,6 +263,7 @@ class FormationService:
             lost_after=self.health.lost_after,
             rejoin_after=self.health.rejoin_after,
             timing_robust=options.timing_robust,
+            kernels=self.kernels,
         )
         """The control law over the tracks: prediction, controller, last guard (no I/O)."""
         self._metrics_stride = max(1, round(options.metrics_every / scenario.dt))
@@ -574,7 +580,7 @@ class FormationService:
         context), longer than the vehicles' offboard-loss timeout, and every vehicle
         failed safe at once. Nothing of it is kept; numpy backends need no warm-up."""
         sc = self.scenario
-        if select_kernels(None, sc.n).jit is None:
+        if self.kernels.jit is None:
             return
         w0 = self.rec.perf_counter()
         n, dt = sc.n, sc.dt
@@ -592,6 +598,7 @@ class FormationService:
             inject_delays=opt.inject_delays,
             guard_speed_band=opt.guard_speed_band,
             timing_robust=opt.timing_robust,
+            kernels=self.kernels,
         )
         rows = np.arange(n)
         state = np.asarray(sc.initial_state, dtype=float).copy()

@@ -241,6 +241,8 @@ class ControlTick:
         )
         """The replays' model (``kernels``: their backend, :mod:`gcs.core.kernels`; numba
         from 256 vehicles under ``auto``, the same values either way)."""
+        self.kernels = kernels
+        """The backend of the replays and of every controller this tick builds."""
         self.sent = RefsHistory(n, depth=max(128, horizon_steps + lockstep_lead + 10))
         """The references sent, per step: what the vehicles fly between samples."""
         # lockstep: a setpoint takes effect exactly at the step it is stamped for, so the
@@ -304,6 +306,7 @@ class ControlTick:
             self.projection,
             self.tau0,
             **controller_options(self.lockstep, self.timing_robust, self.scenario.dt),
+            kernels=self.kernels,
         )
         dt = self.scenario.dt
         m = int(np.ceil(self.ctl.delays.max_delay / dt - 1e-9)) + 2
@@ -330,6 +333,7 @@ class ControlTick:
             self.projection,
             0.0,
             **controller_options(self.lockstep, self.timing_robust, sc.dt),
+            kernels=self.kernels,
         )
         self._links_cache.clear()
         self.events.append({"t": t - self.t_first, "event": "mission", "mission": sc.name})

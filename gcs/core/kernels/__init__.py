@@ -44,6 +44,11 @@ ENV = "GCS_KERNELS"
 NAMES = ("auto", "numpy", "numba")
 AUTO_MIN_VEHICLES = 256
 """Smallest fleet for which ``auto`` picks numba (see the module doc)."""
+SERVICE_MIN_VEHICLES = 64
+"""The formation service's threshold (``select(..., auto_min=)``): a daemon pays numba's
+start-up once, before it engages (it warms the kernels up then), and its wall-clock tick
+gains from far fewer vehicles than an offline run (bench_tick at 200 vehicles: 5.0 ms CPU a
+tick with numba against 7.7 with numpy, p99 9.4 against 19.7; docs/benchmarks.md)."""
 
 
 @dataclass(frozen=True)
@@ -63,17 +68,20 @@ class Kernels:
 _resolved: dict[str, Kernels] = {}
 
 
-def select(name: str | None = None, n: int | None = None) -> Kernels:
+def select(
+    name: str | None = None, n: int | None = None, auto_min: int = AUTO_MIN_VEHICLES
+) -> Kernels:
     """The backend for ``name`` and a fleet of ``n`` vehicles (None: any size; see the
-    module doc); resolved once per name and process."""
+    module doc; ``auto`` picks numba from ``auto_min`` vehicles); resolved once per name
+    and process."""
     source = "argument"
     if name is None:
         name = os.environ.get(ENV, "").strip().lower() or "auto"
         source = ENV
     if name not in NAMES:
         raise ValueError(f"{source}: kernels must be one of {', '.join(NAMES)}, got {name!r}")
-    if name == "auto" and n is not None and n < AUTO_MIN_VEHICLES:
-        return Kernels("numpy", None, f"auto: {n} < {AUTO_MIN_VEHICLES} vehicles")
+    if name == "auto" and n is not None and n < auto_min:
+        return Kernels("numpy", None, f"auto: {n} < {auto_min} vehicles")
     got = _resolved.get(name)
     if got is None:
         got = _resolved[name] = _resolve(name, source)
