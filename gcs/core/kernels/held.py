@@ -49,6 +49,21 @@ def _side(value, limit, margin):
 
 
 @numba.njit(**_JIT)
+def _turn_bounds(w_min, w_max, dt):
+    """The heading-rate limits as turns of one step, (b_hi, b_lo), whether a turn can be
+    tested against them by cross products (``cross_ok``: both within (−π, π) and around
+    0), and their cosines and sines for that test (c_hi, s_hi, c_lo, s_lo)."""
+    b_hi = w_max * dt
+    b_lo = w_min * dt
+    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
+    c_hi = math.cos(b_hi) if cross_ok else 1.0
+    s_hi = math.sin(b_hi) if cross_ok else 0.0
+    c_lo = math.cos(b_lo) if cross_ok else 1.0
+    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    return b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo
+
+
+@numba.njit(**_JIT)
 def _acc_sides(qr, qi, aq, dr, di, D, inv, qd, tv, a_min, a_max, tol):
     """:func:`held_candidate`'s test of the held path's tangential acceleration from one
     start (|d| = D > 0, inv = 1/D, qd = Re(conj(q)·d)): the sides (as :func:`_side`) of
@@ -143,13 +158,7 @@ def held_candidate(
     acceleration. The flag does not depend on the order (each start's test is its own,
     and any start breaking for sure makes it 1)."""
     S = q_re.shape[1]
-    b_hi = w_max * dt
-    b_lo = w_min * dt
-    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
-    c_hi = math.cos(b_hi) if cross_ok else 1.0
-    s_hi = math.sin(b_hi) if cross_ok else 0.0
-    c_lo = math.cos(b_lo) if cross_ok else 1.0
-    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
     avc = math.sqrt(vr * vr + vi * vi)
     undecided = False
     for jj in range(count):
@@ -377,13 +386,7 @@ def held_search(
     last candidate (updated)."""
     K = vc_re.shape[0]
     S = q_re.shape[1]
-    b_hi = w_max * dt
-    b_lo = w_min * dt
-    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
-    c_hi = math.cos(b_hi) if cross_ok else 1.0
-    s_hi = math.sin(b_hi) if cross_ok else 0.0
-    c_lo = math.cos(b_lo) if cross_ok else 1.0
-    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    _, _, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
     none = np.zeros(S, dtype=np.uint8)
     clear = np.empty(S, dtype=np.uint8)
     for r in range(rows.shape[0]):
@@ -445,13 +448,7 @@ def step_scan(
     :func:`held_candidate` (:func:`_step_side`) alone: the back-off bisection's question
     (:func:`gcs.core.robust._back_off` with ``hold`` 1)."""
     S = q_re.shape[1]
-    b_hi = w_max * dt
-    b_lo = w_min * dt
-    cross_ok = 0.0 <= b_hi < math.pi and -math.pi < b_lo <= 0.0
-    c_hi = math.cos(b_hi) if cross_ok else 1.0
-    s_hi = math.sin(b_hi) if cross_ok else 0.0
-    c_lo = math.cos(b_lo) if cross_ok else 1.0
-    s_lo = math.sin(b_lo) if cross_ok else 0.0
+    b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
     for t in range(cols.shape[0]):
         col = cols[t]
         f = np.uint8(0)
