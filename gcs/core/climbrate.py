@@ -58,15 +58,16 @@ whatever the Δt: 0.4 s at 50 Hz, more than the climb-rate form can cover there,
 steps, so nearly every vehicle-step's vertical channel fell back to the on-time
 projection, and twice the horizontal starts of 100 Hz.)"""
 
-WALL_CLOCK_SLIP = 20
-"""Steps of :data:`WALL_CLOCK_SLIP_S` at the paper's Δt 0.01 (``wall_clock_slip(0.01)``)."""
-
 
 def wall_clock_slip(dt: float, top: int | None = None) -> int:
     """Steps of :data:`WALL_CLOCK_SLIP_S` at step ``dt`` (rounded, at least 1; at most
     ``top``, the controller's largest slack, where given)."""
     steps = max(1, round(WALL_CLOCK_SLIP_S / float(dt)))
     return steps if top is None else min(steps, int(top))
+
+
+WALL_CLOCK_SLIP = wall_clock_slip(0.01)
+"""Steps of :data:`WALL_CLOCK_SLIP_S` at the paper's Δt 0.01: 20."""
 
 
 SLIP_TOL = 0.01
