@@ -286,3 +286,24 @@ def wait_port(port: int, timeout: float = 20.0) -> bool:
                 return True
         time.sleep(0.1)
     return False
+
+
+async def fly_and_upload(sc, text: str, opt, new_text: str, at_s: float, held: list, acks: list):
+    """Fly ``sc`` with its agents (:func:`gcs.agent.demo.fly_agents`) while an operator
+    uploads ``new_text`` (``gcs upload``'s client) once the supervisor's mission time
+    passes ``at_s``: the flight's result; the supervisor is appended to ``held`` and the
+    upload's ack to ``acks``."""
+    from gcs.agent.demo import fly_agents
+    from gcs.service.upload import upload
+
+    async def operator():
+        # polled: the supervisor has no event for "mission time at_s passed"
+        while not held or (held[0].mission_time() or 0.0) < at_s:  # noqa: ASYNC110
+            await asyncio.sleep(0.1)
+        acks.append(await upload(new_text.encode(), settings=opt.mqtt, timeout=60.0))
+
+    task = asyncio.create_task(operator())
+    try:
+        return await fly_agents(sc, text, opt, held.append)
+    finally:
+        task.cancel()

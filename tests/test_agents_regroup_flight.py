@@ -22,14 +22,13 @@ import asyncio
 
 import numpy as np
 import pytest
-from agent_helpers import Processes, fleet_name, near_formation_text, start_broker
+from agent_helpers import Processes, fleet_name, fly_and_upload, near_formation_text, start_broker
 from network_helpers import MISSIONS, free_port_block
 
-from gcs.agent.demo import AgentsDemoOptions, fly_agents
+from gcs.agent.demo import AgentsDemoOptions
 from gcs.agent.mission_msg import body_tag
 from gcs.mission import load_mission_text
 from gcs.service.mqtt import MqttSettings
-from gcs.service.upload import upload
 
 DT = 0.1
 AFTER = 40.0
@@ -93,19 +92,6 @@ def test_a_switch_to_another_graph_is_flown_and_the_formation_converges_to_the_n
     held = []
     acks = []
 
-    async def flight():
-        async def operator():
-            # polled: the supervisor has no event for "mission time 4 s passed"
-            while not held or (held[0].mission_time() or 0.0) < 4.0:  # noqa: ASYNC110
-                await asyncio.sleep(0.1)
-            acks.append(await upload(new_text.encode(), settings=opt.mqtt, timeout=60.0))
-
-        task = asyncio.create_task(operator())
-        try:
-            return await fly_agents(sc, text, opt, held.append)
-        finally:
-            task.cancel()
-
     key_file, keys = _supervisor_key(tmp_path)
     with Processes(tmp_path) as procs:
         start_broker(port, tmp_path, procs)
@@ -120,7 +106,7 @@ def test_a_switch_to_another_graph_is_flown_and_the_formation_converges_to_the_n
             supervisor_key=key_file,
             supervisor_keys=keys,
         )
-        res = asyncio.run(flight())
+        res = asyncio.run(fly_and_upload(sc, text, opt, new_text, 4.0, held, acks))
     sup = held[0]
     switches = res.extra["switches"]
     agents = res.extra["agents"]

@@ -15,13 +15,12 @@ import asyncio
 
 import numpy as np
 import pytest
-from agent_helpers import Processes, fleet_name, start_broker
+from agent_helpers import Processes, fleet_name, fly_and_upload, start_broker
 from network_helpers import MISSIONS, free_port_block
 
-from gcs.agent.demo import AgentsDemoOptions, fly_agents, with_dt
+from gcs.agent.demo import AgentsDemoOptions, with_dt
 from gcs.agent.mission_msg import body_tag
 from gcs.service.mqtt import MqttSettings
-from gcs.service.upload import upload
 
 DURATION = 12.0
 MIN_WINDOW = 3.0
@@ -47,19 +46,6 @@ def test_the_agents_switch_missions_in_flight_at_one_mission_time(tmp_path):
     held = []
     acks = []
 
-    async def flight():
-        async def operator():
-            # polled: the supervisor has no event for "mission time 2 s passed"
-            while not held or (held[0].mission_time() or 0.0) < 2.0:  # noqa: ASYNC110
-                await asyncio.sleep(0.1)
-            acks.append(await upload(new_text.encode(), settings=opt.mqtt, timeout=60.0))
-
-        task = asyncio.create_task(operator())
-        try:
-            return await fly_agents(sc, text, opt, held.append)
-        finally:
-            task.cancel()
-
     with Processes(tmp_path) as procs:
         start_broker(port, tmp_path, procs)
         opt = AgentsDemoOptions(
@@ -72,7 +58,7 @@ def test_the_agents_switch_missions_in_flight_at_one_mission_time(tmp_path):
             progress=False,
             switch_min_window=MIN_WINDOW,
         )
-        res = asyncio.run(flight())
+        res = asyncio.run(fly_and_upload(sc, text, opt, new_text, 2.0, held, acks))
     sup = held[0]
     switches = res.extra["switches"]
     print(f"acks: {acks}\nswitches: {switches}")
