@@ -525,3 +525,17 @@ def test_the_service_picks_numba_from_fewer_vehicles_than_an_offline_run(monkeyp
     assert small.kernels.name == "numpy"  # 6 vehicles: no numba start-up
     monkeypatch.setenv(kernels.ENV, "numpy")  # the variable still decides
     assert FormationService(sc, ServiceOptions(), SimClock(sc.dt)).kernels.name == "numpy"
+
+
+def test_a_never_heard_vehicle_reads_nan_at_any_time_without_a_warning():
+    """An agent reads a never-heard in-neighbour at its newest time, −inf: the row is NaN
+    (its edges are cut), quietly, and the heard rows beside it keep their values."""
+    tracks = TrackStore(3, 8)
+    tracks.add(0, 1.0, np.ones(6))
+    tracks.add(0, 2.0, np.ones(6))
+    who = np.array([0, 1])
+    for at, heard in [(1.5, [1.0] * 6), (3.0, [2, 2, 2, 1, 1, 1])]:
+        for never in (-np.inf, np.inf, np.nan, 1.5):
+            states, used = tracks.read(who, np.array([at, never]))
+            assert np.array_equal(states[0], heard)
+            assert np.isnan(states[1]).all() and used[1] == -np.inf

@@ -157,6 +157,8 @@ class TrackStore:
         newest sample, with the same operations (and so bits) as the general case."""
         out = self.states[who, -1]  # a copy (fancy indexing)
         none = self.count[who] == 0
+        if none.any():  # never-heard vehicles read NaN at any time, ±inf included, quietly
+            at = np.where(none, 0.0, at)
         out[:, :3] += (at - np.where(none, at, t1))[:, None] * out[:, 3:]
         if none.any():
             out[none] = np.nan
@@ -186,6 +188,8 @@ class TrackStore:
         before = (k == 0) | ~np.isfinite(t0)  # `at` precedes the oldest sample
         # extrapolation anchor: newest sample when past it, oldest when before it
         none = self.count[who] == 0
+        if none.any():  # never-heard vehicles read NaN at any time, ±inf included, quietly
+            at = np.where(none, 0.0, at)
         anchor_t = np.where(none, at, np.where(newest | before, t1, t0))
         anchor_s = np.where((newest | before)[:, None], s1, s0)
         out = anchor_s.copy()
