@@ -304,6 +304,14 @@ def test_without_supervisor_keys_replayed_and_stale_messages_are_still_refused()
         agent.links.close()
 
 
+def _attest(key, text: str, t0_unix: float, sent: float = WIRE + 49.5) -> bytes:
+    """The supervisor's attestation that ``text`` with mission time 0 at ``t0_unix`` is
+    in force as of ``sent`` (the agents' clock reads WIRE + 50 s)."""
+    from gcs.agent.in_force import InForce
+
+    return InForce(body_sha256(text), body_tag(text), t0_unix, sent).encode(key)
+
+
 def _supervised(raw: bytes, **kw):
     """An agent with the supervisor's key that has not heard mission time 0 yet."""
     sc = load_mission_text(TEXT, "paper.yaml")
@@ -350,6 +358,8 @@ def test_with_supervisor_keys_the_mission_time_comes_only_from_a_signed_message(
         assert b'"t0_unix": 1700000040.0' in signed_start
         agent._start_message(signed_start.replace(b"1700000040.0", b"1700000045.0"))  # altered
         assert agent.start_refused == 3 and agent.start_local is None
+        attested = _attest(key, TEXT, WIRE + 40.0)
+        agent._in_force_message(attested)  # the supervisor says it is in force now
         agent._mission_message(good)
         assert agent.start_local == pytest.approx(40.0)
         assert agent.status()["mission_error"] is None
@@ -368,6 +378,7 @@ def test_with_supervisor_keys_the_mission_time_comes_only_from_a_signed_message(
         assert agent.tick.mission_time(45.02) == pytest.approx(5.02)
         twin = _supervised(raw)[1]
         try:
+            twin._in_force_message(attested)
             twin._mission_message(good)
             _fly(twin, sc, 45.0)
             np.testing.assert_array_equal(twin.tick.step(45.01, alive), before)
@@ -388,6 +399,7 @@ def test_with_supervisor_keys_a_signed_start_message_sets_the_mission_time():
     _, agent = _supervised(raw)
     try:
         tag = body_tag(TEXT)
+        agent._in_force_message(_attest(key, TEXT, WIRE + 42.0))
         # python -m gcs.agent.start --supervisor-key FILE
         agent._start_message(start_payload(TEXT, WIRE + 42.0, key, WIRE + 39.0))
         assert agent.start_local == pytest.approx(42.0) and agent.start_refused == 0

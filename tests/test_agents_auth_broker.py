@@ -84,6 +84,14 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
         )
         for v in sc.vehicle_ids
     }
+    newcomer = FormationAgent(
+        sc,
+        AgentOptions(vehicle=1, mqtt=settings, supervisor_keys=(sup_raw,)),
+        clock,
+        clock.unix,
+        tag=body_tag(TEXT),
+        text=TEXT,
+    )
     sup = AgentSupervisor(
         sc,
         SupervisorOptions(
@@ -137,7 +145,8 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
                 t0 = clock.unix() - 5.0
                 sup.flown = MissionMessage(sc.name, TEXT, t0, sup._issue())
                 sup.t0 = sup.t_first = sup.timebase.to_local(t0)
-                tasks += [asyncio.create_task(sup._broker()), asyncio.create_task(sup._switcher())]
+                supervising = asyncio.create_task(sup._broker())
+                tasks += [supervising, asyncio.create_task(sup._switcher())]
                 await _until(
                     lambda: all(a.start_local is not None for a in agents.values()),
                     "every agent took the supervisor's mission time",
@@ -157,6 +166,34 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
                     20.0,
                 )
                 assert {v: a.start_local for v, a in agents.items()} == kept
+                # the supervisor down, a signed mission message of an earlier flight retained
+                # again: an agent new to the flight does not take it, and says why
+                supervising.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await supervising
+                earlier = MissionMessage(sc.name, TEXT, t0 - 600.0, t0 - 603.0).encode(sup_key)
+                await c.publish(mission_topic, earlier, qos=1, retain=True)
+                # (vehicle 1 again, as if restarted on another computer without its state)
+                joining = asyncio.create_task(newcomer._broker())
+                tasks.append(joining)
+                await _until(
+                    lambda: newcomer.start_waiting is not None, "the new agent held it", 20.0
+                )
+                assert newcomer.start_local is None
+                assert "not the one the supervisor attests in force" in newcomer.start_waiting
+                # the supervisor back: it retains its own again, and the new agent takes it
+                tasks.append(asyncio.create_task(sup._broker()))
+                await _until(
+                    lambda: newcomer.start_local is not None, "the new agent took it", 20.0
+                )
+                assert math.isclose(
+                    newcomer.timebase.to_wire(newcomer.start_local), t0, abs_tol=1e-3
+                )
+                assert {v: a.start_local for v, a in agents.items()} == kept
+                joining.cancel()  # its session took over agent 1's (one client id): end it
+                with contextlib.suppress(asyncio.CancelledError):
+                    await joining
+                await _until(lambda: agents[1].broker_up, "agent 1 reconnected", 20.0)
                 # in flight: a switch, the forger's refusals in agent 3's name, a replay
                 await c.subscribe(switch_topic(fleet), qos=1)
                 listening = asyncio.create_task(forger_session(c))
@@ -173,9 +210,13 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
                 assert {v: ack["ok"] for v, ack in sw.acks.items()} == dict.fromkeys(
                     sc.vehicle_ids, True
                 )
+                replays = {v: a.mission_gate.refused["replay"] for v, a in agents.items()}
                 await c.publish(switch_topic(fleet), captured[0], qos=1)  # replayed
                 await _until(
-                    lambda: all(a.mission_gate.refused["replay"] == 1 for a in agents.values()),
+                    lambda: all(
+                        a.mission_gate.refused["replay"] == replays[v] + 1
+                        for v, a in agents.items()
+                    ),
                     "every agent refused the replayed switch",
                     20.0,
                 )
@@ -192,7 +233,7 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
         try:
             asyncio.run(asyncio.wait_for(main(), 80.0))
         finally:
-            for a in agents.values():
+            for a in (*agents.values(), newcomer):
                 a.links.close()
     # the marks the agents took are on disk for their restart
     for v in sc.vehicle_ids:

@@ -41,6 +41,7 @@ import numpy as np
 from fcbase.errors import ConfigError, LinkTimeoutError
 from fcbase.yamlsource import read_source
 from gcs.agent.auth import ReplayMarks
+from gcs.agent.in_force import IN_FORCE_MAX_AGE, InForceGate, in_force_topic
 from gcs.agent.law import AgentTick
 from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
@@ -104,6 +105,10 @@ class AgentOptions:
     :func:`~gcs.agent.mission_msg.check_start`)."""
     agent_key: object = None
     """The agent's own Ed25519 private key: its switch acks are signed with it."""
+    in_force_max_age: float = IN_FORCE_MAX_AGE
+    """With ``supervisor_keys``: a retained mission or start message sets mission time 0
+    only with the supervisor's attestation that it is in force, at most this old
+    (:mod:`gcs.agent.in_force`)."""
     replay_state: str | None = None
     """State file of the newest ``sent_unix`` taken per stream of the supervisor
     (:class:`gcs.agent.auth.ReplayMarks`): kept across restarts; None: in memory only."""
@@ -270,6 +275,17 @@ class FormationAgent:
         """The check of the supervisor's mission messages against ``text``, the mission
         this agent flies (None: the file ``scenario.source``)."""
         self.switch_gate = SwitchGate(self.mission_gate, options.supervisor_keys)
+        self.in_force = InForceGate(
+            options.vehicle, options.supervisor_keys, options.in_force_max_age
+        )
+        """The supervisor's attestations of the mission time in force (with keys)."""
+        self._offered: dict | None = None
+        """The retained mission time 0 taken, waiting for its attestation."""
+        self.start_waiting: str | None = None
+        """Why a retained mission time 0 is not taken yet (None: not waiting for one)."""
+        self.validation_s: float | None = None
+        """Seconds (of its clock) the last mission validation took: at start (set by the
+        CLI) or a switch's; the supervisor sizes its ack window from these."""
         """Who sent a switch or cancel, and when (signature, freshness, replay)."""
         self.pending: _PendingSwitch | None = None
         """A switch acknowledged, to apply at its mission time unless cancelled."""
@@ -332,6 +348,8 @@ class FormationAgent:
                     if self.start_local is None:
                         await client.subscribe(start_topic(s.fleet), qos=1)
                         await client.subscribe(mission_topic(s.fleet), qos=1)
+                        if self.in_force.required:
+                            await client.subscribe(in_force_topic(s.fleet), qos=1)
                     await client.subscribe(switch_topic(s.fleet), qos=1)
                     self.broker_up = True
                     backoff = 0.5
@@ -354,6 +372,7 @@ class FormationAgent:
         start = start_topic(self.opt.mqtt.fleet)
         mission = mission_topic(self.opt.mqtt.fleet)
         switch = switch_topic(self.opt.mqtt.fleet)
+        in_force = in_force_topic(self.opt.mqtt.fleet)
         async for message in client.messages:
             topic = str(message.topic)
             payload = message.payload
@@ -364,6 +383,9 @@ class FormationAgent:
                 continue
             if topic == mission:
                 self._mission_message(bytes(payload))
+                continue
+            if topic == in_force:
+                self._in_force_message(bytes(payload))
                 continue
             if topic == switch:
                 # parsed off the listener: the neighbours' states keep flowing meanwhile
@@ -387,9 +409,7 @@ class FormationAgent:
             self.start_error = f"{err.kind}: {err}"
             log.warning("agent %d: refused a start message (%s)", self.opt.vehicle, err)
             return
-        if self.start_local is None:
-            self.start_local = self.timebase.to_local(t0)
-            log.info("agent %d: mission time 0 at UNIX %.3f", self.opt.vehicle, t0)
+        self._offer({"t0_unix": t0, "tag": self.tag, "what": "start message"})
 
     def _mission_message(self, payload: bytes) -> None:
         """The supervisor's retained mission message: applied only if it is the mission
@@ -401,14 +421,40 @@ class FormationAgent:
             msg = self.mission_gate.check(payload)
         except MissionRefusedError:
             return
-        if self.start_local is None:
-            self.start_local = self.timebase.to_local(msg.t0_unix)
-            log.info(
-                "agent %d: the supervisor's mission %s, mission time 0 at %.3f",
-                self.opt.vehicle,
-                msg.name,
-                msg.t0_unix,
-            )
+        what = f"the supervisor's mission {msg.name}"
+        self._offer({"t0_unix": msg.t0_unix, "sha256": msg.sha256, "what": what})
+
+    def _in_force_message(self, payload: bytes) -> None:
+        """The supervisor's retained attestation of the mission time in force
+        (:mod:`gcs.agent.in_force`): it may let a retained message taken wait no longer."""
+        if not payload or self.start_local is not None:
+            return  # cleared, or mission time 0 taken already: nothing to decide
+        try:
+            self.in_force.check(payload)
+        except MissionRefusedError:
+            return
+        if self._offered is not None:
+            self._offer(self._offered)
+
+    def _offer(self, offer: dict) -> None:
+        """A retained mission time 0 that passed its checks: taken if none is yet and
+        (with ``supervisor_keys``) the supervisor attests it in force now, else held until
+        an attestation comes, and why said (``start_waiting``, logged once per reason)."""
+        if self.start_local is not None:
+            return
+        t0 = offer["t0_unix"]
+        now = self.timebase.to_wire(self.clock.now())
+        why = self.in_force.why_not(now, t0, sha256=offer.get("sha256"), tag=offer.get("tag"))
+        if why is not None:
+            self._offered = offer
+            if why != self.start_waiting:
+                log.warning("agent %d: %s not taken: %s", self.opt.vehicle, offer["what"], why)
+            self.start_waiting = why
+            return
+        self._offered = None
+        self.start_waiting = None
+        self.start_local = self.timebase.to_local(t0)
+        log.info("agent %d: %s, mission time 0 at %.3f", self.opt.vehicle, offer["what"], t0)
 
     async def _answer_switch(self, client: aiomqtt.Client, payload: bytes) -> None:
         ack = await self.switch_message(payload)
@@ -444,7 +490,11 @@ class FormationAgent:
             return None
         try:
             check_switch(self.mission_gate, msg)
-            pending = await asyncio.to_thread(self._prepare, msg)
+            began = self.clock.now()
+            try:
+                pending = await asyncio.to_thread(self._prepare, msg)
+            finally:
+                self.validation_s = self.clock.now() - began
         except MissionRefusedError as err:
             return self._ack(msg.switch_id, f"{err.kind}: {err}")
         err = None
@@ -619,6 +669,9 @@ class FormationAgent:
             "mission_refused": dict(self.mission_gate.refused),
             "start_refused": self.start_refused,
             "start_error": self.start_error,
+            "start_waiting": self.start_waiting,
+            "in_force_refused": dict(self.in_force.refused),
+            "validation_s": self.validation_s,
             "mission_error": self.mission_gate.last_error,
             "switch_pending": None if self.pending is None else self.pending.msg.switch_id,
             "switches": list(self.switches),

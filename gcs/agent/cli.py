@@ -85,6 +85,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "atomically, so a restarted agent refuses replays of what it already took "
         "(one file per agent; with --supervisor-keys)",
     )
+    p.add_argument(
+        "--in-force-max-age",
+        type=float,
+        default=None,
+        metavar="S",
+        help="with --supervisor-keys: take a retained mission time 0 only while the "
+        "supervisor's signed attestation that it is in force is at most S old (default 6: "
+        "three of its 2 s refreshes; docs/agents.md)",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="mission seconds to fly")
     p.add_argument("--forever", action="store_true", help="fly until SIGINT/SIGTERM")
     p.add_argument(
@@ -121,12 +130,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def cmd_agent(args, mqtt_settings) -> int:
     from fcbase.yamlsource import read_source
     from gcs.agent.agent import AgentOptions, FormationAgent, agent_clock
+    from gcs.agent.in_force import IN_FORCE_MAX_AGE
     from gcs.agent.mission_msg import body_tag
     from gcs.mission.compile import load_mission_text
     from gcs.service.signed import load_private_key, load_public_keys
 
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise SystemExit("--speed must be a finite number > 0")
+    max_age = IN_FORCE_MAX_AGE if args.in_force_max_age is None else args.in_force_max_age
+    if not (math.isfinite(max_age) and max_age > 0):
+        raise SystemExit("--in-force-max-age must be a finite number > 0")
+    clock, unix = agent_clock(args.speed)
+    began = clock.now()
     text = read_source(args.mission)
     sc = load_mission_text(text, args.mission)
+    validation_s = clock.now() - began  # the supervisor sizes its switch windows from it
     opt = AgentOptions(
         vehicle=args.vehicle,
         mqtt=mqtt_settings,
@@ -143,18 +161,17 @@ def cmd_agent(args, mqtt_settings) -> int:
         supervisor_keys=load_public_keys(args.supervisor_keys) if args.supervisor_keys else (),
         agent_key=load_private_key(args.agent_key) if args.agent_key else None,
         replay_state=args.replay_state,
+        in_force_max_age=max_age,
     )
     if opt.supervisor_keys and opt.replay_state is None:
         log.warning(
             "--supervisor-keys without --replay-state: a restarted agent does not know what "
             "it took, a signed message of the last 10 s could be replayed to it once"
         )
-    if not (math.isfinite(args.speed) and args.speed > 0):
-        raise SystemExit("--speed must be a finite number > 0")
-    clock, unix = agent_clock(args.speed)
     # the tag of the text without an operator's signature line: the same for an agent
     # given the signed file and one given the unsigned one (gcs.agent.mission_msg)
     agent = FormationAgent(sc, opt, clock, unix, tag=body_tag(text), text=text)
+    agent.validation_s = validation_s
 
     async def main() -> None:
         import signal

@@ -55,6 +55,7 @@ import numpy as np
 from fcbase.errors import ConfigError
 from fcbase.yamlsource import read_source
 from gcs.agent.agent import TimeBase
+from gcs.agent.in_force import IN_FORCE_EVERY, in_force_topic, publish_in_force
 from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
     SWITCH_MAX_AGE,
@@ -133,6 +134,9 @@ class SupervisorOptions:
     """The agents' raw Ed25519 public keys by vehicle id (``--agent-keys DIR``,
     :func:`gcs.agent.auth.load_agent_keys`): if any, a switch ack is taken only when signed
     by its vehicle's key, fresh and newer than that agent's last (else ignored, counted)."""
+    in_force_every: float = IN_FORCE_EVERY
+    """With ``supervisor_key``: attest the mission time in force this often (s;
+    :mod:`gcs.agent.in_force`), so agents new to the flight take only the one in force."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
@@ -277,6 +281,10 @@ class AgentSupervisor:
         self._prev_tag: int | None = None
         """The mission tag flown before the last switch (states still in flight carry it)."""
         self._ack_newest: dict[int, float] = {}
+        self._announced: bytes | None = None
+        """The retained mission message last published (another one heard: published again)."""
+        self._attested = -math.inf
+        """``sent_unix`` of the newest in-force attestation (strictly increasing)."""
         """``sent_unix`` of the newest signed ack taken per agent (with ``agent_keys``)."""
         key = options.supervisor_key
         self._own_keys: tuple[bytes, ...] = () if key is None else (_raw_public(key),)
@@ -533,12 +541,7 @@ class AgentSupervisor:
 
     async def _wake_or(self, t: float) -> None:
         """Until the switch is woken (an ack) or the supervisor's clock reads ``t``."""
-        waiter = asyncio.ensure_future(self._switch_wake.wait())
-        sleeper = asyncio.ensure_future(self.clock.sleep_until(t))
-        try:
-            await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            await end_tasks([waiter, sleeper])
+        await self._event_or(self._switch_wake, t)
 
     def _apply_switch(self, sw: _Switch) -> None:
         """At the switch time: the record goes on with the new mission (mission time 0
@@ -666,6 +669,9 @@ class AgentSupervisor:
         return None
 
     def _retained_mission(self, data: bytes) -> str | None:
+        if self.flown is not None and self._announced is not None and data != self._announced:
+            # not what it published (an old one retained again, or cleared): again
+            self._publish.set()
         if not data:
             return None
         try:
@@ -789,14 +795,36 @@ class AgentSupervisor:
             backoff = min(2 * backoff, 5.0)
 
     async def _announce(self, client: aiomqtt.Client) -> None:
+        """The retained mission message (at connect and on every change, and again when
+        another is heard on its topic) and, with a key, the in-force attestation of it
+        (with each and every ``in_force_every`` s)."""
         topic = agents_mission_topic(self.fleet)
+        key = self.opt.supervisor_key
+        publish = True
         while True:
-            if self.flown is not None:
+            flown = self.flown
+            if flown is not None and publish:
+                data = flown.encode(key)
                 async with asyncio.timeout(5.0):
-                    data = self.flown.encode(self.opt.supervisor_key)
                     await client.publish(topic, data, qos=1, retain=True)
-            await self._publish.wait()
+                self._announced = data
+            if flown is not None and key is not None:
+                self._attested = max(self.timebase.to_wire(self.clock.now()), self._attested + 1e-6)
+                what = (flown.sha256, flown.tag, flown.t0_unix)
+                await publish_in_force(client, self.fleet, key, what, self._attested)
+            until = self.clock.now() + self.opt.in_force_every
+            publish = await self._event_or(self._publish, until)
             self._publish.clear()
+
+    async def _event_or(self, event: asyncio.Event, t: float) -> bool:
+        """Until ``event`` is set (True) or the supervisor's clock reads ``t`` (False)."""
+        waiter = asyncio.ensure_future(event.wait())
+        sleeper = asyncio.ensure_future(self.clock.sleep_until(t))
+        try:
+            await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            await end_tasks([waiter, sleeper])
+        return event.is_set()
 
     async def _uploads_ready(self) -> None:
         """Say once when uploads are taken (the bridge's child session is subscribed)."""
@@ -891,6 +919,7 @@ class AgentSupervisor:
             async with s.client(f"supervisor-clear-{random.randrange(1 << 30)}", timeout=2.0) as c:
                 async with asyncio.timeout(2.0):
                     await c.publish(agents_mission_topic(s.fleet), b"", qos=1, retain=True)
+                    await c.publish(in_force_topic(s.fleet), b"", qos=1, retain=True)
 
     async def run(self) -> RunResult | None:
         """Supervise until the mission is flown or :meth:`request_stop`; the record (None
