@@ -89,6 +89,30 @@ def test_an_agent_acknowledges_a_good_switch_and_a_cancel_withdraws_it():
         agent.links.close()
 
 
+def test_an_agent_reports_how_long_it_took_to_validate_the_last_mission():
+    """The supervisor sizes its ack window from this (``validation_s``): measured on the
+    agent's clock around the compile, here a fake 0.7 s delay on an injected clock."""
+    _, clock, agent = _agent()
+    try:
+        assert agent.status()["validation_s"] is None  # the CLI sets the start's
+        prepare = agent._prepare
+
+        def slow(msg):
+            clock.t += 0.7
+            return prepare(msg)
+
+        agent._prepare = slow
+        assert _answer(agent, _switch(sid="s1").encode())["ok"] is True
+        assert agent.status()["validation_s"] == pytest.approx(0.7)
+        clock.t += 0.3
+        assert _answer(agent, _cancel("s1").encode()) is None
+        agent._prepare = prepare
+        assert _answer(agent, _switch(text=TEXT + "\nbroken: [", sid="s2").encode())["ok"] is False
+        assert agent.status()["validation_s"] == 0.0  # a refused one counts too
+    finally:
+        agent.links.close()
+
+
 @pytest.mark.parametrize(
     ("message", "kind"),
     [

@@ -135,6 +135,36 @@ def test_the_windows_follow_the_delays_measured_from_the_agents_states():
     )
 
 
+def test_the_window_holds_the_validation_time_the_agents_report():
+    """Six agents on two busy cores compile slower than the supervisor's worker: the
+    window holds a high quantile of what they report (``validation_s``), with margin;
+    what is not a time (a forged status) is ignored, and no report widens it past a cap."""
+    from gcs.agent.supervisor import MAX_AGENT_VALIDATION
+
+    sc, _clock, sup, _ = _flying()
+    sup.by_id[3].delay.add(0.05)
+    base = sup.opt.switch_delay_factor * 0.05
+    assert sup.switch_windows(0.2)[0] == pytest.approx(max(1.0, base + 0.2))
+    for vid, v in zip(sc.vehicle_ids, (0.3, 0.4, 0.5, 0.6, 0.7, 1.4), strict=True):
+        sup.agent_status[vid] = {"status": "online", "validation_s": v}
+    assert sup.agents_validation() == 1.4  # the 0.9 quantile of six: the slowest
+    window, lead = sup.switch_windows(0.2)
+    assert window == pytest.approx(base + sup.opt.switch_agent_check_factor * 1.4)
+    assert lead == pytest.approx(2 * window + 2 * sc.dt)
+    # the supervisor's own validation counts when it is the longer
+    assert sup.switch_windows(4.0)[0] == pytest.approx(base + 4.0)
+    # hostile or missing values: ignored; a huge one capped
+    for vid, v in zip(sc.vehicle_ids, (float("nan"), -5.0, "9", True, None, 0.5), strict=True):
+        sup.agent_status[vid] = {"status": "online", "validation_s": v}
+    assert sup.agents_validation() == 0.5
+    sup.agent_status[2] = {"validation_s": 1e9}
+    assert sup.agents_validation() == MAX_AGENT_VALIDATION
+    sup.agent_status[2] = {"validation_s": float("inf")}
+    assert sup.agents_validation() == MAX_AGENT_VALIDATION
+    sup.agent_status.clear()
+    assert sup.agents_validation() == 0.0
+
+
 def test_every_agent_acknowledges_and_the_record_switches_at_the_mission_time():
     async def main():
         sc, clock, sup, sent = _flying()

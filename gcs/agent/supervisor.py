@@ -93,6 +93,9 @@ log = logging.getLogger("gcs.supervisor")
 
 MAX_STATUS_BYTES = 64 * 1024
 """Largest agent status taken (one with every refusal kind and 255 edges is ~20 KiB)."""
+MAX_AGENT_VALIDATION = 30.0
+"""Longest validation time (s) taken from an agent's status (not signed: a forged one
+can widen the switch windows only this far)."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,12 @@ class SupervisorOptions:
     """... plus this many times the time the supervisor took to validate the upload (an
     agent compiles the same text before it acknowledges; the supervisor's validation
     worker runs at lowered priority, so it is the slower of the two)."""
+    switch_agent_check_factor: float = 2.0
+    """... or, if longer, this many times the ``switch_agent_quantile`` of the validation
+    times the agents report (``validation_s`` in their statuses: the mission's at start, a
+    switch's since), so a loaded host whose agents compile slower than the supervisor
+    still acknowledges in time."""
+    switch_agent_quantile: float = 0.9
     supervisor_key: object = field(default=None, repr=False)
     """The supervisor's Ed25519 private key (``--supervisor-key FILE``): every switch,
     cancel and retained mission message is signed with it (agents with
@@ -346,17 +355,35 @@ class AgentSupervisor:
         two control steps). The window is ``switch_delay_factor`` times the largest mean
         one-way delay measured from the agents' state stamps plus ``switch_check_factor``
         times ``check`` (s, the upload's validation here), at least
-        ``switch_min_window``; with ``regroup`` (the switch changes some agent's
-        in-neighbours) plus ``lost_after``, the longest an agent waits for a new
-        in-neighbour's first state before it declares it stale and acknowledges."""
+        ``switch_min_window``; the check term is the longer of that and
+        ``switch_agent_check_factor`` times the agents' own (:meth:`agents_validation`);
+        with ``regroup`` (the switch changes some agent's in-neighbours) plus
+        ``lost_after``, the longest an agent waits for a new in-neighbour's first state
+        before it declares it stale and acknowledges."""
         means = [v.delay.total / v.delay.count for v in self.by_id.values() if v.delay.count]
         one_way = max([0.0, *means])
+        checks = max(
+            self.opt.switch_check_factor * check,
+            self.opt.switch_agent_check_factor * self.agents_validation(),
+        )
         window = max(
-            self.opt.switch_min_window,
-            self.opt.switch_delay_factor * one_way + self.opt.switch_check_factor * check,
+            self.opt.switch_min_window, self.opt.switch_delay_factor * one_way + checks
         ) + (self.opt.lost_after if regroup else 0.0)
         assert self._sc is not None
         return window, 2 * window + 2 * self._sc.dt
+
+    def agents_validation(self) -> float:
+        """The ``switch_agent_quantile`` (an observed value at or above it) of the
+        validation times (s) the mission's agents last reported, each finite, >= 0 and at
+        most :data:`MAX_AGENT_VALIDATION` (larger: that); 0 if none reported one."""
+        got = []
+        for vid in self.by_id:
+            v = self.agent_status.get(vid, {}).get("validation_s")
+            if isinstance(v, int | float) and not isinstance(v, bool) and v >= 0:
+                got.append(min(float(v), MAX_AGENT_VALIDATION))  # NaN fails v >= 0
+        if not got:
+            return 0.0
+        return float(np.quantile(got, self.opt.switch_agent_quantile, method="higher"))
 
     def request_switch(self, sc: Scenario, text: str) -> _Switch:
         """Publish a switch of the agents to ``sc`` (the supervisor's broker task sends
@@ -409,6 +436,7 @@ class AgentSupervisor:
                 "apply_at_s": apply_at,
                 "ack_window_s": window,
                 "validation_s": check,
+                "agents_validation_s": self.agents_validation(),
                 "lead_s": apply_at - tau,
                 "in_neighbours": {str(v): list(c) for v, c in changes.items()},
                 "outcome": "pending",
