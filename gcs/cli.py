@@ -294,11 +294,13 @@ def _demo_agents(args) -> int:
         run_dir=out,
         companions=http_companions(args, out),
         progress=not args.no_progress,
+        signed=not args.unsigned,
     )
     print(
         f"flying {sc.name}: {sc.n} SITL vehicles, one gcs agent each (dt {dt:g} s, the "
         f"mission's delays injected), broker {args.mqtt} fleet {args.fleet}, supervisor "
-        f"here; wall clock at {speed:g}x (logs: {out / 'logs'})"
+        f"here; wall clock at {speed:g}x (logs: {out / 'logs'}); "
+        + ("unsigned" if args.unsigned else f"signed, keys in {out / 'keys'}")
     )
     held: list = []
 
@@ -1173,6 +1175,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="demo-agents",
         metavar="NAME",
         help="--agents: fleet name in the topics formation/NAME/... (default demo-agents)",
+    )
+    d.add_argument(
+        "--unsigned",
+        action="store_true",
+        help="--agents: fly without keys (the broker's ACL alone guards the agents' topics); "
+        "by default the demo makes the supervisor's and every agent's Ed25519 key in "
+        "OUT/keys and signs every message and ack (docs/security.md)",
     )
     add_http_args(d)
     d.set_defaults(func=cmd_demo)

@@ -16,6 +16,12 @@ their neighbours (measured: states reached the supervisor 10 s late, and vehicle
 into their offboard-loss failsafe). One loop per agent, as on real companion computers,
 does not have that problem.
 
+The demo flies the authenticated configuration unless told not to (``signed``): it makes an
+Ed25519 key for the supervisor and one per agent in ``run_dir/keys`` (private keys 0600),
+signs every supervisor message (switches, cancels, the retained mission message and its
+in-force attestation) and every agent's ack, and gives each agent a replay state file
+there (:func:`demo_keys`): the command lines in the log show how to run it that way.
+
 The paper's mission is flown at Δt = 0.05 s by default (:func:`with_dt`): six agents at
 its 100 Hz need ~5 ms a tick each, 3 cores (docs/agents.md).
 """
@@ -35,6 +41,7 @@ from pathlib import Path
 
 from fcbase.errors import ConfigError
 from gcs.agent.agent import agent_clock
+from gcs.agent.auth import load_agent_keys
 from gcs.agent.supervisor import AgentSupervisor, SupervisorOptions
 from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Scenario
@@ -86,13 +93,78 @@ class AgentsDemoOptions:
     """The supervisor signs its switches and cancels with this Ed25519 private key (PEM),"""
     supervisor_keys: Path | None = None
     """... and the agents take only those signed by a public key in this directory."""
+    signed: bool = True
+    """Make the supervisor's and every agent's Ed25519 keys in ``run_dir/keys`` and fly
+    the authenticated path (:func:`demo_keys`), unless ``supervisor_key`` is given (then
+    only that, as given). Off: unsigned, the broker's ACL alone (docs/security.md)."""
     switch_min_window: float = 1.0
     """Mission seconds the agents are given at least to acknowledge a switch
     (:attr:`gcs.agent.supervisor.SupervisorOptions.switch_min_window`)."""
 
 
-def commands(mission: Path, sc: Scenario, opt: AgentsDemoOptions) -> dict[str, list[str]]:
-    """The fleet's and every agent's command line, by name."""
+@dataclass(frozen=True)
+class DemoKeys:
+    """Where :func:`demo_keys` put the demo's keys and the agents' replay state."""
+
+    supervisor_key: Path
+    supervisor_keys: Path
+    agent_keys: Path
+    agent_key: dict[int, Path]
+    replay_state: dict[int, Path]
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, 0o600)  # an older file of another mode: only its owner reads it now
+
+
+def demo_keys(directory: Path, vehicle_ids) -> DemoKeys:
+    """New Ed25519 keys in ``directory``: ``supervisor.key`` (0600) with its public key in
+    ``supervisor-keys/supervisor.pub`` (the agents' ``--supervisor-keys``), and per agent
+    ``agent<ID>.key`` (0600) with ``agent-keys/<ID>.pub`` (the supervisor's
+    ``--agent-keys``); ``agent<ID>.replay.json`` is each agent's ``--replay-state``, removed
+    here: the demo's agents are new, and marks of an earlier run (perhaps on another
+    ``--speed`` time base) are not theirs."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    def pair(private: Path, public: Path) -> None:
+        key = Ed25519PrivateKey.generate()
+        pem = serialization.PrivateFormat.PKCS8
+        _write_private(
+            private,
+            key.private_bytes(serialization.Encoding.PEM, pem, serialization.NoEncryption()),
+        )
+        public.write_bytes(
+            key.public_key().public_bytes(
+                serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+            )
+        )
+
+    d = Path(directory)
+    sup_keys, agent_keys = d / "supervisor-keys", d / "agent-keys"
+    for sub in (d, sup_keys, agent_keys):
+        sub.mkdir(parents=True, exist_ok=True)
+        os.chmod(sub, 0o700)
+    for stale in agent_keys.glob("*.pub"):
+        stale.unlink()  # a vehicle of an earlier run's mission is not one of this fleet
+    pair(d / "supervisor.key", sup_keys / "supervisor.pub")
+    keys = DemoKeys(d / "supervisor.key", sup_keys, agent_keys, {}, {})
+    for vid in vehicle_ids:
+        keys.agent_key[vid] = d / f"agent{vid}.key"
+        pair(keys.agent_key[vid], agent_keys / f"{vid}.pub")
+        keys.replay_state[vid] = d / f"agent{vid}.replay.json"
+        keys.replay_state[vid].unlink(missing_ok=True)
+    return keys
+
+
+def commands(
+    mission: Path, sc: Scenario, opt: AgentsDemoOptions, keys: DemoKeys | None = None
+) -> dict[str, list[str]]:
+    """The fleet's and every agent's command line, by name (``keys``: the demo's own,
+    :func:`demo_keys`)."""
     speed = ["--speed", repr(opt.speed)]
     s = opt.mqtt
     url = f"{'mqtts' if s.tls else 'mqtt'}://{s.host}:{s.port}"
@@ -114,7 +186,11 @@ def commands(mission: Path, sc: Scenario, opt: AgentsDemoOptions) -> dict[str, l
             cmd.append("--inject-delays")
         if opt.duration is not None:
             cmd += ["--duration", repr(opt.duration)]
-        if opt.supervisor_keys is not None:
+        if keys is not None:
+            cmd += ["--supervisor-keys", str(keys.supervisor_keys)]
+            cmd += ["--agent-key", str(keys.agent_key[vid])]
+            cmd += ["--replay-state", str(keys.replay_state[vid])]
+        elif opt.supervisor_keys is not None:
             cmd += ["--supervisor-keys", str(opt.supervisor_keys)]
         out[f"agent{vid}"] = cmd
     return out
@@ -173,7 +249,15 @@ async def fly_agents(
     mission = run / "agents-mission.yaml"
     mission.write_text(text)
     clock, unix = agent_clock(opt.speed)
-    key = None if opt.supervisor_key is None else load_private_key(opt.supervisor_key)
+    keys = None
+    if opt.supervisor_key is not None:
+        key, agent_keys = load_private_key(opt.supervisor_key), {}
+    elif opt.signed:
+        keys = demo_keys(run / "keys", sc.vehicle_ids)
+        key, agent_keys = load_private_key(keys.supervisor_key), load_agent_keys(keys.agent_keys)
+        log.info("signed: the demo's keys and the agents' replay state in %s", run / "keys")
+    else:
+        key, agent_keys = None, {}
     sup = AgentSupervisor(
         sc,
         SupervisorOptions(
@@ -186,6 +270,7 @@ async def fly_agents(
             requested_speed=opt.speed,
             resume=False,  # its agents are new: a message left by an earlier run is not theirs
             supervisor_key=key,
+            agent_keys=agent_keys,
             switch_min_window=opt.switch_min_window,
         ),
         clock,
@@ -197,7 +282,7 @@ async def fly_agents(
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
     procs = {}
     try:
-        for name, cmd in commands(mission, sc, opt).items():
+        for name, cmd in commands(mission, sc, opt, keys).items():
             fd = os.open(logs / f"{name}.log", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
             try:
                 procs[name] = await asyncio.create_subprocess_exec(
