@@ -8,6 +8,7 @@ what the earlier one accepted, so compiling cannot fail on a file that got this 
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 
@@ -207,7 +208,8 @@ def load_mission_text(
     if issues:
         raise MissionError(issues)
     sc = compile_mission(spec, source)
-    issues = safety_issues(spec, doc, sc, allow_disconnected=allow_disconnected)
+    digest = hashlib.sha256(text.encode()).hexdigest()  # of what was compiled: never a claim
+    issues = safety_issues(spec, doc, sc, allow_disconnected=allow_disconnected, text_sha256=digest)
     if flying is not None:
         issues = doc.by_line([*issues, *in_flight_issues(spec, doc, sc, flying)])
     if issues:

@@ -14,11 +14,21 @@ names ``file:line: key.path`` of the value to edit, like the other mission error
   check_scenario`, the one ``gcs check`` prints: the periodic-switching view where it
   applies, else the union graph's uniform-delay margin) is not *unstable* (unless
   ``safety.allow_beyond_margin``).
+
+That verdict is the costly part (O(n³) per channel, ~5 s of CPU at 100 vehicles), and
+every agent of a fleet validates the same text, several in one process
+(``benchmarks/bench_agents.py`` runs 25 per process). :data:`verdicts` keeps it per
+process by the SHA-256 of the exact text compiled (computed here from the text, never
+taken from a message that claims one), so the check still runs on whatever text arrives,
+signed or not: only the same bytes again reuse the verdict of the same bytes.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +56,71 @@ class FlightConstraints:
     @staticmethod
     def of(sc: Scenario) -> FlightConstraints:
         return FlightConstraints(tuple(sc.vehicle_ids), sc.dt, sc.profile, sc.autopilot, sc.limits)
+
+
+@dataclass(frozen=True)
+class MarginVerdict:
+    """What :meth:`_Safety.margin` reads of :func:`check_scenario` (``critical_scale=False``)."""
+
+    unstable: bool
+    max_delay: float
+    ratio: float
+    margin: float
+
+
+class VerdictCache:
+    """The margin verdict per mission text SHA-256, the newest ``size`` of them, shared by
+    the threads of one process: a verdict being computed is waited for, not computed
+    again (25 agents of a process validating one switch at once do it once)."""
+
+    def __init__(self, size: int = 16) -> None:
+        self.size = size
+        self._lock = threading.Lock()
+        self._done: OrderedDict[str, MarginVerdict] = OrderedDict()
+        self._busy: dict[str, threading.Lock] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: str, compute: Callable[[], MarginVerdict]) -> MarginVerdict:
+        with self._lock:
+            if key in self._done:
+                self._done.move_to_end(key)
+                self.hits += 1
+                return self._done[key]
+            busy = self._busy.setdefault(key, threading.Lock())
+        with busy:
+            with self._lock:
+                if key in self._done:  # computed by another thread meanwhile
+                    self.hits += 1
+                    return self._done[key]
+                self.misses += 1
+            try:
+                value = compute()
+            finally:
+                with self._lock:
+                    self._busy.pop(key, None)
+            with self._lock:
+                self._done[key] = value
+                while len(self._done) > self.size:
+                    self._done.popitem(last=False)
+        return value
+
+    def clear(self) -> None:
+        with self._lock:
+            self._done.clear()
+            self.hits = self.misses = 0
+
+
+verdicts = VerdictCache()
+"""This process's margin verdicts by mission text SHA-256 (:func:`safety_issues`)."""
+
+
+def _margin_verdict(sc: Scenario) -> MarginVerdict:
+    rep = check_scenario(sc, critical_scale=False)  # the verdict, not the margin
+    # the verdict `gcs check` prints (switching view first); a cycle with no spanning
+    # tree is unstable too, but that has its own error (spanning_trees)
+    unstable = any(p.verdict == "unstable" and p.union_has_tree for p in rep.phases)
+    return MarginVerdict(unstable, rep.max_delay, rep.ratio, rep.margin)
 
 
 def _phase_paths(spec: MissionSpec) -> list[KeyPath]:
@@ -232,13 +307,16 @@ class _Safety:
                     "--allow-disconnected flies it anyway, for experiments",
                 )
 
-    def margin(self) -> None:
+    def margin(self, text_sha256: str | None = None) -> None:
+        """``text_sha256``: of the text ``sc`` was compiled from (:data:`verdicts` keeps
+        its verdict; None: computed, not kept)."""
         if self.spec.safety.allow_beyond_margin:
             return
-        rep = check_scenario(self.sc, critical_scale=False)  # the verdict, not the margin
-        # the verdict `gcs check` prints (switching view first); a cycle with no spanning
-        # tree is unstable too, but that has its own error (spanning_trees)
-        if not any(p.verdict == "unstable" and p.union_has_tree for p in rep.phases):
+        if text_sha256 is None:
+            rep = _margin_verdict(self.sc)
+        else:
+            rep = verdicts.get(text_sha256, lambda: _margin_verdict(self.sc))
+        if not rep.unstable:
             return
         delays = self.spec.delays
         processes = [(("delays", "self"), delays.self)] + [
@@ -259,15 +337,22 @@ class _Safety:
 
 
 def safety_issues(
-    spec: MissionSpec, doc: Document, sc: Scenario, *, allow_disconnected: bool = False
+    spec: MissionSpec,
+    doc: Document,
+    sc: Scenario,
+    *,
+    allow_disconnected: bool = False,
+    text_sha256: str | None = None,
 ) -> list[str]:
-    """Every semantic safety problem of a compiled mission, in line order."""
+    """Every semantic safety problem of a compiled mission, in line order;
+    ``text_sha256``: the SHA-256 (hex) of the text ``spec`` and ``sc`` come from, computed
+    by the caller from that text, so the margin verdict of the same text is reused."""
     checker = _Safety(spec, doc, sc, [])
     checker.altitudes()
     checker.speeds()
     checker.geofence()
     checker.graphs(allow_disconnected)
-    checker.margin()
+    checker.margin(text_sha256)
     return doc.by_line(checker.issues)
 
 
