@@ -13,6 +13,7 @@ printed; convergence itself is asserted over 60 s of mission in test_agents_flig
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import time
 
@@ -86,6 +87,11 @@ def test_the_agents_demo_flies_the_paper_mission_supervised(tmp_path):
         assert st is not None and st["mission_error"] is None, (vid, st)
         assert st["ticks"] > 0 and st["mission_tag"] == f"{sup.flown.tag:08x}", (vid, st)
         assert all(e["count"] > 0 for e in st["edges"]), (vid, st["edges"])
+        # signed by default: the mission time taken from the signed, attested message
+        assert st["mission_refused"] == {} and st["in_force_refused"] == {}, (vid, st)
+        assert st["start_waiting"] is None and st["validation_s"] > 0, (vid, st)
+        marks = json.loads((tmp_path / "agents" / "keys" / f"agent{vid}.replay.json").read_text())
+        assert set(marks["fleets"][opt.mqtt.fleet]) == {"mission"}, marks
     # at load average 20 the series had 17 points over 6.6 s (states reach the supervisor
     # in bursts), and the error grew 586 -> 867 m: what holds is a record of the flight
     assert res.times[-1] > 0.5 * DURATION and len(res.times) >= 10, res.extra["states_rejected"]
