@@ -28,7 +28,11 @@ MIN_WINDOW = 3.0
 2-core machine running other suites beside this one, six agents compiling the new mission
 at once took longer than the 1.8 s window measured from the delays and the supervisor's
 own validation (the switch was then cancelled for all, as it should be, and the test
-failed: it asserts the switch applied, not how tight the window can be)."""
+failed: it asserts the switch applied, not how tight the window can be). The window now
+also holds twice what the agents report of their own compile (``validation_s``); one run
+at load 6.3-6.9 applied the switch with the default 1 s floor (agents' 0.10 s), but one
+run does not show that the agents' figure at start covers six compiles in flight, so the
+floor stays."""
 SPEED = 0.5
 
 
@@ -72,6 +76,11 @@ def test_the_agents_switch_missions_in_flight_at_one_mission_time(tmp_path):
     assert ack["effective_at_s"] == pytest.approx(sw["apply_at_s"])
     assert sw["acks"] == {str(v): True for v in sc.vehicle_ids}
     assert sw["lead_s"] >= 2 * sw["ack_window_s"]
+    # the window holds what the agents reported of their own compile (on two busy cores
+    # six agents compiling at once took longer than the supervisor's worker: a window of
+    # the delays and the supervisor's validation alone, 1.8 s, was missed)
+    assert sw["agents_validation_s"] > 0
+    assert sw["ack_window_s"] >= 2 * sw["agents_validation_s"], sw
     for vid, st in res.extra["agents"].items():
         assert st is not None and st["mission_error"] is None, (vid, st)
         assert st["mission_tag"] == f"{body_tag(new_text):08x}", (vid, st)
