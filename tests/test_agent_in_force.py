@@ -346,3 +346,27 @@ def test_the_start_tool_attests_until_the_mission_is_flown_then_clears_it():
     gate = InForceGate(4, (raw,))
     gate.check(atts[-1])
     assert gate.why_not(WIRE + 15.0, WIRE + 10.0, tag=TAG) is None
+
+
+def test_gcs_agent_measures_its_start_validation_and_checks_the_max_age(tmp_path, monkeypatch):
+    from gcs.agent import agent as agent_module
+    from gcs.cli import main
+
+    mission = tmp_path / "m.yaml"
+    mission.write_text(TEXT)
+    seen = []
+
+    async def run(self):
+        seen.append(self)
+        self.links.close()
+
+    monkeypatch.setattr(agent_module.FormationAgent, "run", run)
+    argv = ["agent", "--mission", str(mission), "--vehicle", "2", "--mqtt", "mqtt://127.0.0.1"]
+    assert main([*argv, "--in-force-max-age", "9"]) == 0
+    (agent,) = seen
+    assert agent.validation_s > 0 and agent.status()["validation_s"] == agent.validation_s
+    assert agent.in_force.max_age == 9.0
+    assert main(argv) == 0 and seen[1].in_force.max_age == IN_FORCE_MAX_AGE
+    for bad in ("nan", "0", "-1", "inf"):
+        with pytest.raises(SystemExit, match="--in-force-max-age"):
+            main([*argv, "--in-force-max-age", bad])
