@@ -25,6 +25,9 @@ the operator's signature when the agent was given keys (``unsigned``, ``bad_sign
 that the mission is the one it flies (``other_mission``: same body, byte for byte). A
 refusal is counted by kind, logged with what to do, and kept in the agent's status
 (``mission_error``); nothing else changes.
+
+With ``--supervisor-keys`` an agent with no mission time yet then also waits for the
+supervisor's attestation that this mission time is in force (:mod:`gcs.agent.in_force`).
 """
 
 from __future__ import annotations

@@ -13,6 +13,10 @@ no MAVLink socket at all, only its MQTT sessions (and the live view's HTTP port)
   ``formation/<fleet>/agents/mission`` (:mod:`gcs.agent.mission_msg`): every agent, also
   one (re)started later, applies it at the same mission time; an agent that flies another
   mission refuses it with a clear error, and the supervisor logs that from its status;
+  with ``supervisor_key`` it also attests, signed and retained, every ``in_force_every``
+  s and on every change, which mission time is in force (:mod:`gcs.agent.in_force`: an
+  agent new to the flight takes a retained one only so), and publishes its own message
+  again when it hears another on that topic;
 * gathers the agents' published states (checked as an agent checks its neighbours': topic,
   format, id, mission tag, the service's plausibility gate) into the service's
   :class:`gcs.service.recorder.Recorder`: the formation, velocity and altitude error
