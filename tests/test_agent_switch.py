@@ -89,6 +89,30 @@ def test_an_agent_acknowledges_a_good_switch_and_a_cancel_withdraws_it():
         agent.links.close()
 
 
+def test_an_agent_reports_how_long_it_took_to_validate_the_last_mission():
+    """The supervisor sizes its ack window from this (``validation_s``): measured on the
+    agent's clock around the compile, here a fake 0.7 s delay on an injected clock."""
+    _, clock, agent = _agent()
+    try:
+        assert agent.status()["validation_s"] is None  # the CLI sets the start's
+        prepare = agent._prepare
+
+        def slow(msg):
+            clock.t += 0.7
+            return prepare(msg)
+
+        agent._prepare = slow
+        assert _answer(agent, _switch(sid="s1").encode())["ok"] is True
+        assert agent.status()["validation_s"] == pytest.approx(0.7)
+        clock.t += 0.3
+        assert _answer(agent, _cancel("s1").encode()) is None
+        agent._prepare = prepare
+        assert _answer(agent, _switch(text=TEXT + "\nbroken: [", sid="s2").encode())["ok"] is False
+        assert agent.status()["validation_s"] == 0.0  # a refused one counts too
+    finally:
+        agent.links.close()
+
+
 @pytest.mark.parametrize(
     ("message", "kind"),
     [
@@ -304,6 +328,14 @@ def test_without_supervisor_keys_replayed_and_stale_messages_are_still_refused()
         agent.links.close()
 
 
+def _attest(key, text: str, t0_unix: float, sent: float = WIRE + 49.5) -> bytes:
+    """The supervisor's attestation that ``text`` with mission time 0 at ``t0_unix`` is
+    in force as of ``sent`` (the agents' clock reads WIRE + 50 s)."""
+    from gcs.agent.in_force import InForce
+
+    return InForce(body_sha256(text), body_tag(text), t0_unix, sent).encode(key)
+
+
 def _supervised(raw: bytes, **kw):
     """An agent with the supervisor's key that has not heard mission time 0 yet."""
     sc = load_mission_text(TEXT, "paper.yaml")
@@ -350,6 +382,8 @@ def test_with_supervisor_keys_the_mission_time_comes_only_from_a_signed_message(
         assert b'"t0_unix": 1700000040.0' in signed_start
         agent._start_message(signed_start.replace(b"1700000040.0", b"1700000045.0"))  # altered
         assert agent.start_refused == 3 and agent.start_local is None
+        attested = _attest(key, TEXT, WIRE + 40.0)
+        agent._in_force_message(attested)  # the supervisor says it is in force now
         agent._mission_message(good)
         assert agent.start_local == pytest.approx(40.0)
         assert agent.status()["mission_error"] is None
@@ -368,6 +402,7 @@ def test_with_supervisor_keys_the_mission_time_comes_only_from_a_signed_message(
         assert agent.tick.mission_time(45.02) == pytest.approx(5.02)
         twin = _supervised(raw)[1]
         try:
+            twin._in_force_message(attested)
             twin._mission_message(good)
             _fly(twin, sc, 45.0)
             np.testing.assert_array_equal(twin.tick.step(45.01, alive), before)
@@ -388,6 +423,7 @@ def test_with_supervisor_keys_a_signed_start_message_sets_the_mission_time():
     _, agent = _supervised(raw)
     try:
         tag = body_tag(TEXT)
+        agent._in_force_message(_attest(key, TEXT, WIRE + 42.0))
         # python -m gcs.agent.start --supervisor-key FILE
         agent._start_message(start_payload(TEXT, WIRE + 42.0, key, WIRE + 39.0))
         assert agent.start_local == pytest.approx(42.0) and agent.start_refused == 0

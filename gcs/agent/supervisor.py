@@ -13,6 +13,10 @@ no MAVLink socket at all, only its MQTT sessions (and the live view's HTTP port)
   ``formation/<fleet>/agents/mission`` (:mod:`gcs.agent.mission_msg`): every agent, also
   one (re)started later, applies it at the same mission time; an agent that flies another
   mission refuses it with a clear error, and the supervisor logs that from its status;
+  with ``supervisor_key`` it also attests, signed and retained, every ``in_force_every``
+  s and on every change, which mission time is in force (:mod:`gcs.agent.in_force`: an
+  agent new to the flight takes a retained one only so), and publishes its own message
+  again when it hears another on that topic;
 * gathers the agents' published states (checked as an agent checks its neighbours': topic,
   format, id, mission tag, the service's plausibility gate) into the service's
   :class:`gcs.service.recorder.Recorder`: the formation, velocity and altitude error
@@ -55,6 +59,7 @@ import numpy as np
 from fcbase.errors import ConfigError
 from fcbase.yamlsource import read_source
 from gcs.agent.agent import TimeBase
+from gcs.agent.in_force import IN_FORCE_EVERY, in_force_topic, publish_in_force
 from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
     SWITCH_MAX_AGE,
@@ -92,6 +97,9 @@ log = logging.getLogger("gcs.supervisor")
 
 MAX_STATUS_BYTES = 64 * 1024
 """Largest agent status taken (one with every refusal kind and 255 edges is ~20 KiB)."""
+MAX_AGENT_VALIDATION = 30.0
+"""Longest validation time (s) taken from an agent's status (not signed: a forged one
+can widen the switch windows only this far)."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +132,12 @@ class SupervisorOptions:
     """... plus this many times the time the supervisor took to validate the upload (an
     agent compiles the same text before it acknowledges; the supervisor's validation
     worker runs at lowered priority, so it is the slower of the two)."""
+    switch_agent_check_factor: float = 2.0
+    """... or, if longer, this many times the ``switch_agent_quantile`` of the validation
+    times the agents report (``validation_s`` in their statuses: the mission's at start, a
+    switch's since), so a loaded host whose agents compile slower than the supervisor
+    still acknowledges in time."""
+    switch_agent_quantile: float = 0.9
     supervisor_key: object = field(default=None, repr=False)
     """The supervisor's Ed25519 private key (``--supervisor-key FILE``): every switch,
     cancel and retained mission message is signed with it (agents with
@@ -133,6 +147,9 @@ class SupervisorOptions:
     """The agents' raw Ed25519 public keys by vehicle id (``--agent-keys DIR``,
     :func:`gcs.agent.auth.load_agent_keys`): if any, a switch ack is taken only when signed
     by its vehicle's key, fresh and newer than that agent's last (else ignored, counted)."""
+    in_force_every: float = IN_FORCE_EVERY
+    """With ``supervisor_key``: attest the mission time in force this often (s;
+    :mod:`gcs.agent.in_force`), so agents new to the flight take only the one in force."""
     resume: bool = True
     """The broker holds this mission, not yet flown to its end, retained: keep its mission
     time 0 (a restarted supervisor; the agents fly on). Off: always a new start (the demo,
@@ -277,6 +294,10 @@ class AgentSupervisor:
         self._prev_tag: int | None = None
         """The mission tag flown before the last switch (states still in flight carry it)."""
         self._ack_newest: dict[int, float] = {}
+        self._announced: bytes | None = None
+        """The retained mission message last published (another one heard: published again)."""
+        self._attested = -math.inf
+        """``sent_unix`` of the newest in-force attestation (strictly increasing)."""
         """``sent_unix`` of the newest signed ack taken per agent (with ``agent_keys``)."""
         key = options.supervisor_key
         self._own_keys: tuple[bytes, ...] = () if key is None else (_raw_public(key),)
@@ -338,17 +359,35 @@ class AgentSupervisor:
         two control steps). The window is ``switch_delay_factor`` times the largest mean
         one-way delay measured from the agents' state stamps plus ``switch_check_factor``
         times ``check`` (s, the upload's validation here), at least
-        ``switch_min_window``; with ``regroup`` (the switch changes some agent's
-        in-neighbours) plus ``lost_after``, the longest an agent waits for a new
-        in-neighbour's first state before it declares it stale and acknowledges."""
+        ``switch_min_window``; the check term is the longer of that and
+        ``switch_agent_check_factor`` times the agents' own (:meth:`agents_validation`);
+        with ``regroup`` (the switch changes some agent's in-neighbours) plus
+        ``lost_after``, the longest an agent waits for a new in-neighbour's first state
+        before it declares it stale and acknowledges."""
         means = [v.delay.total / v.delay.count for v in self.by_id.values() if v.delay.count]
         one_way = max([0.0, *means])
+        checks = max(
+            self.opt.switch_check_factor * check,
+            self.opt.switch_agent_check_factor * self.agents_validation(),
+        )
         window = max(
-            self.opt.switch_min_window,
-            self.opt.switch_delay_factor * one_way + self.opt.switch_check_factor * check,
+            self.opt.switch_min_window, self.opt.switch_delay_factor * one_way + checks
         ) + (self.opt.lost_after if regroup else 0.0)
         assert self._sc is not None
         return window, 2 * window + 2 * self._sc.dt
+
+    def agents_validation(self) -> float:
+        """The ``switch_agent_quantile`` (an observed value at or above it) of the
+        validation times (s) the mission's agents last reported, each finite, >= 0 and at
+        most :data:`MAX_AGENT_VALIDATION` (larger: that); 0 if none reported one."""
+        got = []
+        for vid in self.by_id:
+            v = self.agent_status.get(vid, {}).get("validation_s")
+            if isinstance(v, int | float) and not isinstance(v, bool) and v >= 0:
+                got.append(min(float(v), MAX_AGENT_VALIDATION))  # NaN fails v >= 0
+        if not got:
+            return 0.0
+        return float(np.quantile(got, self.opt.switch_agent_quantile, method="higher"))
 
     def request_switch(self, sc: Scenario, text: str) -> _Switch:
         """Publish a switch of the agents to ``sc`` (the supervisor's broker task sends
@@ -401,6 +440,7 @@ class AgentSupervisor:
                 "apply_at_s": apply_at,
                 "ack_window_s": window,
                 "validation_s": check,
+                "agents_validation_s": self.agents_validation(),
                 "lead_s": apply_at - tau,
                 "in_neighbours": {str(v): list(c) for v, c in changes.items()},
                 "outcome": "pending",
@@ -533,12 +573,7 @@ class AgentSupervisor:
 
     async def _wake_or(self, t: float) -> None:
         """Until the switch is woken (an ack) or the supervisor's clock reads ``t``."""
-        waiter = asyncio.ensure_future(self._switch_wake.wait())
-        sleeper = asyncio.ensure_future(self.clock.sleep_until(t))
-        try:
-            await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            await end_tasks([waiter, sleeper])
+        await self._event_or(self._switch_wake, t)
 
     def _apply_switch(self, sw: _Switch) -> None:
         """At the switch time: the record goes on with the new mission (mission time 0
@@ -666,6 +701,9 @@ class AgentSupervisor:
         return None
 
     def _retained_mission(self, data: bytes) -> str | None:
+        if self.flown is not None and self._announced is not None and data != self._announced:
+            # not what it published (an old one retained again, or cleared): again
+            self._publish.set()
         if not data:
             return None
         try:
@@ -789,14 +827,36 @@ class AgentSupervisor:
             backoff = min(2 * backoff, 5.0)
 
     async def _announce(self, client: aiomqtt.Client) -> None:
+        """The retained mission message (at connect and on every change, and again when
+        another is heard on its topic) and, with a key, the in-force attestation of it
+        (with each and every ``in_force_every`` s)."""
         topic = agents_mission_topic(self.fleet)
+        key = self.opt.supervisor_key
+        publish = True
         while True:
-            if self.flown is not None:
+            flown = self.flown
+            if flown is not None and publish:
+                data = flown.encode(key)
                 async with asyncio.timeout(5.0):
-                    data = self.flown.encode(self.opt.supervisor_key)
                     await client.publish(topic, data, qos=1, retain=True)
-            await self._publish.wait()
+                self._announced = data
+            if flown is not None and key is not None:
+                self._attested = max(self.timebase.to_wire(self.clock.now()), self._attested + 1e-6)
+                what = (flown.sha256, flown.tag, flown.t0_unix)
+                await publish_in_force(client, self.fleet, key, what, self._attested)
+            until = self.clock.now() + self.opt.in_force_every
+            publish = await self._event_or(self._publish, until)
             self._publish.clear()
+
+    async def _event_or(self, event: asyncio.Event, t: float) -> bool:
+        """Until ``event`` is set (True) or the supervisor's clock reads ``t`` (False)."""
+        waiter = asyncio.ensure_future(event.wait())
+        sleeper = asyncio.ensure_future(self.clock.sleep_until(t))
+        try:
+            await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            await end_tasks([waiter, sleeper])
+        return event.is_set()
 
     async def _uploads_ready(self) -> None:
         """Say once when uploads are taken (the bridge's child session is subscribed)."""
@@ -891,6 +951,7 @@ class AgentSupervisor:
             async with s.client(f"supervisor-clear-{random.randrange(1 << 30)}", timeout=2.0) as c:
                 async with asyncio.timeout(2.0):
                     await c.publish(agents_mission_topic(s.fleet), b"", qos=1, retain=True)
+                    await c.publish(in_force_topic(s.fleet), b"", qos=1, retain=True)
 
     async def run(self) -> RunResult | None:
         """Supervise until the mission is flown or :meth:`request_stop`; the record (None
