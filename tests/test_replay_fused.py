@@ -592,6 +592,56 @@ def test_reads_ahead_are_the_same_with_the_kernels(n):
         assert same(got, want), seed
 
 
+@pytest.mark.parametrize("depth", [4, 8, 16])
+def test_track_reads_are_the_stores_reads(depth):
+    """kernels.replay.track_reads (read_ahead's reads of the samples with the kernels):
+    TrackStore.read's values to the bit, between samples, on them, before the oldest, past
+    the newest, at NaN and ±inf; vehicles with no sample or one; late and duplicate
+    samples; a store that once held a NaN time (every column counted); depths at, below
+    and above the newest columns compared first (TAIL)."""
+    if KERNELS[1] == "numpy":
+        pytest.skip("numba does not import")
+    jit = Predictor(1.2, 0.8, 0.5, DT, 4, 40, kernels="numba").jit
+    n = 60
+    for seed in range(12):
+        rng = np.random.default_rng(900 + seed)
+        tr = TrackStore(n, depth=depth)
+        t = 10.0
+        for _ in range(int(rng.integers(1, 2 * depth))):
+            rows = np.flatnonzero(rng.random(n) < 0.7)
+            rows = rows[rows >= 2]  # vehicle 0 never reports, vehicle 1 once (below)
+            tr.add_many(
+                rows,
+                t + rng.uniform(-0.5, 0.5) * DT * (rows % 3 == 0),
+                rng.normal(0, 9, (rows.size, 6)),
+            )
+            t += DT
+        tr.add(1, t - 0.05, rng.normal(0, 9, 6))
+        for i in rng.integers(2, n, 5):  # late (inserted in order) and duplicate samples
+            tr.add(int(i), float(t - rng.uniform(0, 0.3)), rng.normal(0, 9, 6))
+            tr.add(int(i), float(tr.times[i, -1]), rng.normal(0, 9, 6))
+        if seed % 3 == 2:
+            tr.add(3, np.nan, rng.normal(0, 9, 6))
+            for k in range(1, TrackStore.TAIL + 2):  # later samples go in before the NaN
+                tr.add(3, t + k * DT, rng.normal(0, 9, 6))
+            assert tr.unordered
+        e = 8 * n
+        who = rng.integers(0, n, e)
+        at = t - rng.uniform(-0.2, 0.1 + 0.03 * depth, e)
+        on = rng.random(e) < 0.2  # exactly on a stored time
+        at[on] = tr.times[who[on], rng.integers(0, depth, on.sum())]
+        at[::17] = np.nan
+        at[::19] = np.inf
+        at[::23] = -np.inf
+        with np.errstate(invalid="ignore"):
+            want = tr.read(who, at)[0]
+        got = np.full((e, 6), 7.0)
+        rows = np.flatnonzero(rng.random(e) < 0.9)
+        jit.track_reads(tr.times, tr.states, tr.count, tr.unordered, tr.TAIL, who, at, rows, got)
+        assert same(got[rows], want[rows]), seed
+        assert np.all(got[np.setdiff1d(np.arange(e), rows)] == 7.0)  # the other rows untouched
+
+
 def _fly(tick, jit, ref, rng, n, ticks, lockstep):
     """Three ticks through the same hostile flight (the new code with numpy and with its
     numba kernels, the old code): compare everything they produce."""

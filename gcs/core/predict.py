@@ -512,15 +512,24 @@ def read_ahead(
     own model predicts it as exactly as the service predicts each vehicle's own state.
     Between two path points the read is cubic Hermite, as between samples. ``jit``:
     :mod:`gcs.core.kernels.replay` (a :class:`Predictor`'s ``jit``) for the compiled
-    reads past the newest samples, the same values; None: numpy.
+    reads (of the samples and past the newest ones), the same values; None: numpy.
     """
     t_n = tracks.latest_time[who]
     past = np.isfinite(t_n) & (at > t_n)
-    if not past.any():
+    if not past.any() and jit is None:
         return tracks.read(who, at)[0]
     out = np.empty((who.shape[0], 6))
     within = ~past
-    if within.any():  # the reads are row by row: the rows past the newest sample need none
+    if jit is not None:  # the same values, one pass (kernels.replay.track_reads)
+        rows = np.flatnonzero(within)
+        if rows.size:
+            jit.track_reads(
+                tracks.times, tracks.states, tracks.count, tracks.unordered, tracks.TAIL,
+                who, np.asarray(at, dtype=float), rows, out,
+            )  # fmt: skip
+        if rows.size == who.shape[0]:
+            return out
+    elif within.any():  # the reads are row by row: the rows past the newest sample need none
         out[within] = tracks.read(who[within], at[within])[0]
     w = who[past]
     rel = (at[past] - t_n[past]) / dt

@@ -177,3 +177,57 @@ def path_reads(path, dt, w, rel, out, rows):
                 pos = pos + (th - 1.0) * dt * vel
             out[o, c] = pos
             out[o, c + 3] = vel
+
+
+@numba.njit(**_JIT)
+def track_reads(times, states, count, unordered, tail, who, at, rows, out):
+    """:meth:`gcs.core.tracks.TrackStore.read` of the rows ``rows`` of (``who``, ``at``)
+    (E,), into out[rows[r]] (6,): ``times`` (n, depth), ``states`` (n, depth, 6),
+    ``count`` (n,) and ``unordered`` the store's, ``tail`` its ``TAIL``. As
+    :meth:`TrackStore._read_any` (its extrapolation past the newest sample is
+    :meth:`TrackStore._read_past_newest`'s, the same bits): how many stored times are
+    ≤ ``at`` (the newest ``tail`` compared first when the row is sorted), then cubic
+    Hermite between the bracketing samples, straight-line flight before the oldest and
+    past the newest; NaN for a vehicle without samples. The same operations in the same
+    order as numpy's (the neighbour reads of the tick at n = 1000: 1667 rows, 0.8 ms in
+    numpy)."""
+    d = times.shape[1]
+    for r in range(rows.shape[0]):
+        o = rows[r]
+        v = who[o]
+        t = at[o]
+        k = 0
+        if unordered or d <= tail or not t >= times[v, d - tail]:
+            for c in range(d):
+                k += t >= times[v, c]
+        else:
+            k = d - tail
+            for c in range(d - tail, d):
+                k += t >= times[v, c]
+        i1 = min(k, d - 1)
+        i0 = max(i1 - 1, 0)
+        t0 = times[v, i0]
+        t1 = times[v, i1]
+        if count[v] == 0:
+            for c in range(6):
+                out[o, c] = math.nan
+            continue
+        if not 0 < k < d or not math.isfinite(t0):
+            # past the newest or before the oldest: straight from the newest / oldest
+            for c in range(3):
+                out[o, c] = states[v, i1, c] + (t - t1) * states[v, i1, c + 3]
+                out[o, c + 3] = states[v, i1, c + 3]
+            continue
+        h = t1 - t0
+        th = (t - t0) / h
+        th2 = th * th
+        h01 = th2 * (3.0 - 2.0 * th)
+        h11 = th2 * (th - 1.0) * h
+        h10 = h11 + (th - th2) * h
+        for c in range(3):
+            ap = states[v, i0, c]
+            av = states[v, i0, c + 3]
+            bp = states[v, i1, c]
+            bv = states[v, i1, c + 3]
+            out[o, c] = ((ap + h01 * (bp - ap)) + h10 * av) + h11 * bv
+            out[o, c + 3] = av + th * (bv - av)
