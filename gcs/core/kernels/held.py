@@ -249,14 +249,25 @@ def _clear(
     where every test keeps its limit by more than its margin along the paths that need
     neither an angle (the heading test by cross products) nor the cubic root (the
     acceleration by its bound max(0, min(K, |d|))), 2 where only that bound fails (the
-    acceleration is then tested alone, :func:`_acc_sides`), else 0 (tested in full).
-    Each value is computed by :func:`held_candidate`'s operations, so a start it clears
-    gives 0 there too; without branches, so the loop vectorises. Returns how many are 1."""
+    acceleration is then tested alone, :func:`_clear_acc`), else 0 (tested in full).
+    Returns how many are 1 and how many 2. Without branches, so the loop vectorises.
+
+    The first step's tests are :func:`held_candidate`'s operations; the held path's
+    (speed minimum, acceleration, heading rate) are the same inequalities multiplied
+    out (by τ_v, |q| and |p|², the speed minimum squared), so that a start costs one
+    division and two square roots instead of eight and four (at n = 1000 this pass is
+    most of the hold-safe search). Their values then differ from held_candidate's by a
+    few ulps, so they keep twice its margins, widened by the limits' own scale (far above
+    any rounding, :data:`gcs.core.holdsafe.HELD_TOL`): a start cleared here passes
+    held_candidate's test too."""
     S = q_re.shape[0]
     avc = math.sqrt(vr * vr + vi * vi)
     g = 1.0 - et
     gr = g * vr
     gi = g * vi
+    tol2 = 2.0 * tol
+    a_scale = tv * (abs(a_max) + abs(a_min))
+    w_scale = abs(w_max) + abs(w_min)
     n = 0
     n2 = 0
     for j in range(S):
@@ -269,13 +280,15 @@ def _clear(
         ms = tol * (aq + D + avc + 1.0)
         ok = D > 0.0
         inv = 1.0 / (D if ok else 1.0)
-        ok &= avc - max(v_max, aq) < -ms
+        ok &= avc - max(v_max, aq) < -2.0 * ms
         qd = qr * dr + qi * di
         sm = -qd * inv * inv
         smc = min(max(sm, 0.0), 1.0)
         pr = qr + smc * dr
         pi = qi + smc * di
-        far = min(v_min, aq) - math.sqrt(pr * pr + pi * pi) < -ms
+        # min(v_min, |q|) − |p| < −2·ms, squared
+        base = min(v_min, aq) + 2.0 * ms
+        far = (base < 0.0) | (base * base < pr * pr + pi * pi)
         ok &= (sm < -tol * (1.0 + aq * inv)) | far
         # the first step
         er = et * qr + gr
@@ -295,24 +308,25 @@ def _clear(
         mz = tol * aq * s1
         clear = (zx > mz) & (zy * c_hi - zx * s_hi < -mz) & (zx * s_lo - zy * c_lo < -mz)
         ok &= (cross_ok & clear) | ~((aq > min_speed) & (s1 > min_speed))
-        # held: the acceleration (the root only where the bound can reach a_max)
-        c = qd * inv
-        K = c + D
-        ma = tol * (aq + D + 1.0) / tv
-        a0 = qd / (aq if aq > 0 else 1.0)
-        a0 = a0 if aq > 0 else 0.0
-        gate = max(0.0, min(K, D)) / tv - a_max < -ma
-        acc = gate & (max(a0, 0.0) / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
-        # heading rate at s*
+        # held: the acceleration in units of τ_v·a (a(0) = q·d/|q| times |q|), by the
+        # simple bound max(0, min(K, |d|)) (the root only where it can reach a_max)
+        K = qd * inv + D
+        ma = tol2 * (aq + D + 1.0 + a_scale)
+        a_hi = tv * a_max - ma
+        a_lo = tv * a_min + ma
+        aqs = aq if aq > 0 else 1.0
+        gate = max(0.0, min(K, D)) < a_hi
+        acc = gate & (max(qd, 0.0) < a_hi * aqs) & (min(qd, 0.0) > a_lo * aqs)
+        # heading rate at s*, times τ_v·|p|²
         cross = qr * vi - qi * vr
         ss = min(max(1.0 - avc * inv, 0.0), 1.0)
         pr = qr + ss * dr
         pi = qi + ss * di
         r2 = pr * pr + pi * pi
-        r2s = r2 if r2 > 0 else 1.0
-        ws = cross * (1.0 - ss) / (tv * r2s)
-        mw = tol * (abs(ws) + aq * avc / (tv * r2s))
-        ok &= (r2 > 0) & (max(ws, 0.0) - w_max < -mw) & (w_min - min(ws, 0.0) < -mw)
+        T = tv * r2
+        W = cross * (1.0 - ss)
+        mw = tol2 * (abs(W) + aq * avc + T * w_scale)
+        ok &= (r2 > 0) & (max(W, 0.0) - w_max * T < -mw) & (w_min * T - min(W, 0.0) < -mw)
         full = ok & acc
         out[j] = np.uint8(full) + np.uint8(2) * np.uint8(ok & ~acc)
         n += np.int64(full)
@@ -332,8 +346,11 @@ def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
     x* = |h|·y*, y*³ + 2y* = κ = K/|h|: increasing in y*, so any y ≥ y* bounds it.
     Newton from y₀ = min(κ/2, √|κ|) (≥ y*) stays above y* (the cubic is convex there);
     after :data:`ROOT_STEPS` steps y is raised by 1e-9 relative and kept only where the
-    cubic is positive there by far more than its rounding. Branch-free: vectorises."""
+    cubic is positive there by far more than its rounding. The limits are compared in
+    units of τ_v·a, with :func:`_clear`'s margins. Branch-free: vectorises."""
     S = q_re.shape[0]
+    ma0 = 2.0 * tol
+    a_scale = tv * (abs(a_max) + abs(a_min))
     n = 0
     for j in range(S):
         qr = q_re[j]
@@ -346,9 +363,10 @@ def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
         qd = qr * dr + qi * di
         c = qd * inv
         K = c + D
-        ma = tol * (aq + D + 1.0) / tv
-        a0 = qd / (aq if aq > 0 else 1.0)
-        a0 = a0 if aq > 0 else 0.0
+        ma = ma0 * (aq + D + 1.0 + a_scale)
+        a_hi = tv * a_max - ma
+        a_lo = tv * a_min + ma
+        aqs = aq if aq > 0 else 1.0
         hh = abs((dr * qi - di * qr) * inv)
         kap = K / (hh if hh > 0.0 else 1.0)
         y = min(0.5 * kap, math.sqrt(abs(kap)))
@@ -360,9 +378,9 @@ def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
         res = y2 * y + 2.0 * y - kap
         above = (hh > 0.0) & (K > 0.0) & (res > 1e-12 * (abs(y2 * y) + 2.0 * abs(y) + abs(kap)))
         top = hh * y2 * math.sqrt(y2 + 1.0) * (1.0 + 1e-12)
-        top = top if top > a0 else a0
         top = top if top > 0.0 else 0.0
-        acc = above & (D > 0.0) & (top / tv - a_max < -ma) & (a_min - min(a0, 0.0) / tv < -ma)
+        acc = above & (D > 0.0) & (top < a_hi)
+        acc &= (max(qd, 0.0) < a_hi * aqs) & (min(qd, 0.0) > a_lo * aqs)
         yes = acc & (out[j] == 2)
         out[j] = np.uint8(1) if yes else out[j]
         n += np.int64(yes)
