@@ -160,6 +160,55 @@ def test_the_branch_free_pass_clears_most_starts_of_the_service_cases():
     assert by_root > 0  # the root's bound clears starts the simple bound cannot
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_a_start_the_passes_clear_passes_the_full_test(seed):
+    """_clear and _clear_acc test the held path multiplied out, with wider margins: on
+    random starts around the reference and limits drawn so that every bound (the speed
+    band, the held path's minimum speed, its acceleration at the start and at its
+    maximum, its heading rate) is sometimes just kept and sometimes just broken, a
+    start they clear is one held_candidate alone keeps (flag 0), and both answers
+    occur for each pass."""
+    rng = np.random.default_rng(40 + seed)
+    S, trials = 32, 300
+    b_hi, b_lo = 1.2 * DT, -1.3 * DT
+    cleared = [0, 0]
+    kept = 0
+    for _ in range(trials):
+        vc = complex(*rng.normal(0, 20, 2))
+        scale = rng.choice([0.5, 3.0, 15.0])
+        q = vc + scale * (rng.normal(0, 1, S) + 1j * rng.normal(0, 1, S))
+        qr, qi = np.ascontiguousarray(q.real), np.ascontiguousarray(q.imag)
+        qa = np.abs(q)
+        tv = float(rng.choice([0.5, 1.5, 6.0]))
+        e = float(np.exp(-DT / tv))
+        # the bounds near what these starts show: each test binds for some of them
+        a_typ = float(np.median(np.abs(q - vc))) / tv
+        v_min = float(rng.uniform(0.0, 1.0) * np.median(qa))
+        v_max = float(max(abs(vc), qa.max()) * rng.uniform(0.9, 1.5))
+        a_min = -float(a_typ * rng.uniform(0.3, 3.0))
+        a_max = float(a_typ * rng.uniform(0.3, 3.0))
+        w_min = -float(rng.uniform(0.05, 3.0))
+        w_max = float(rng.uniform(0.05, 3.0))
+        args = (vc.real, vc.imag, tv, v_min, v_max, a_min, a_max, w_min, w_max,
+                holdsafe.HELD_TOL)  # fmt: skip
+        out = np.empty(S, dtype=np.uint8)
+        held._clear(qr, qi, qa, *args, e, DT, robust.MIN_SPEED_FOR_HEADING, True, np.cos(b_hi),
+                    np.sin(b_hi), np.cos(b_lo), np.sin(b_lo), out)  # fmt: skip
+        first = out.copy()
+        held._clear_acc(qr, qi, qa, *args[:3], a_min, a_max, holdsafe.HELD_TOL, out)
+        assert np.all((out == first) | ((first == 2) & (out == 1)))
+        rows = [x[None] for x in (qr, qi, qa)]
+        none = np.zeros(S, dtype=np.uint8)
+        for j in range(S):
+            flag, _ = held.held_candidate(*rows, 0, *args, True, e, DT,
+                                          robust.MIN_SPEED_FOR_HEADING, j, 1, none)  # fmt: skip
+            kept += flag == 0
+            if out[j] == 1:
+                assert flag == 0, (seed, j)
+                cleared[int(first[j] == 2)] += 1
+    assert 0 < cleared[0] < kept and cleared[1] > 0, (cleared, kept)
+
+
 @pytest.mark.parametrize("seed", range(12))
 def test_the_first_step_scan_is_never_wrong_when_it_decides(seed):
     """step_scan (the back-off bisection's question with hold 1): its sure answers agree
