@@ -192,6 +192,47 @@ def _conj_product(a: np.ndarray, b: np.ndarray, ref_bytes: int) -> np.ndarray:
     return np.multiply(a, b.conj())
 
 
+_TO_COMPLEX = np.array([1.0, 1.0j])
+
+
+def _velocities_matmul(starts: np.ndarray) -> np.ndarray:
+    """The starts' horizontal velocities (S, n) complex, as the plain code computes them."""
+    return starts[..., 3:5] @ _TO_COMPLEX
+
+
+def _velocities_direct(starts: np.ndarray) -> np.ndarray:
+    """:func:`_velocities_matmul` without the product where every component is finite:
+    (v_x + 0.0) + (v_y + 0.0)·j (adding 0.0 makes a −0.0 +0.0, as the product's sums
+    do); the product itself otherwise (its NaN and infinite parts depend on the array's
+    shape). A third of the product's cost at n = 1000 (0.23 ms of the tick)."""
+    out = np.empty(starts.shape[:-1], dtype=complex)
+    np.add(starts[..., 3], 0.0, out=out.real)
+    np.add(starts[..., 4], 0.0, out=out.imag)
+    if not np.isfinite(out).all():
+        return _velocities_matmul(starts)
+    return out
+
+
+def _direct_is_exact() -> bool:
+    """Whether this numpy's product gives :func:`_velocities_direct`'s bits (a probe on
+    every pair of signed zeros, subnormal, small and large components, in arrays of
+    several sizes)."""
+    vals = np.array([0.0, -0.0, 1.5, -2.5, 5e-324, -3e-310, 1e-300, 1e308, -1e308])
+    x, y = (a.ravel() for a in np.meshgrid(vals, vals))
+    for n in (1, 3, 64):
+        st = np.zeros((x.size, n, 6))
+        st[..., 3] = x[:, None]
+        st[..., 4] = y[:, None]
+        want = _velocities_matmul(st)
+        got = _velocities_direct(st)
+        if got.shape != want.shape or got.tobytes() != want.tobytes():
+            return False
+    return True
+
+
+_velocities = _velocities_direct if _direct_is_exact() else _velocities_matmul
+
+
 SPEED_TOL = 1e-12
 """Relative margin of the compiled pre-test on the speed and acceleration bounds (of the
 speeds and the speed change a step may make): its speeds (sqrt of the sum of squares)
@@ -385,7 +426,7 @@ def robust_horizontal(
     (``kernels.jit.robust_scan``), with the same results."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])  # (S, n)
+    sv = _velocities(starts)  # (S, n)
     tr = _Transitions(sv, disc.e, lim, dt, hold, kernels.jit)
     return _horizontal(tr, w_des, disc, kernels.jit)
 
@@ -558,7 +599,7 @@ def robust_horizontal_held(
     plain search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    sv = _velocities(starts)
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
     tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
