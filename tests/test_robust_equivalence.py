@@ -284,6 +284,29 @@ def test_non_finite_velocities_give_the_same_result(backend):
         assert np.array_equal(a, b, equal_nan=True)
 
 
+def test_the_starts_velocities_are_the_products_bits():
+    """The starts' complex velocities (robust._velocities, without the product when this
+    numpy's product gives the same bits, robust._direct_is_exact) are the product
+    starts[..., 3:5] @ [1, 1j] to the bit: random fleets of several sizes with signed
+    zeros, subnormal and huge components, and with infinite and NaN ones (the product's
+    NaN + NaN·j)."""
+    rng = np.random.default_rng(12)
+    specials = np.array([0.0, -0.0, 5e-324, -3e-310, 1e308, -1e308, np.inf, -np.inf, np.nan])
+    for shape in ((1, 1, 6), (3, 5, 6), (26, 7, 6), (46, 1000, 6)):
+        for finite in (True, False):
+            st = rng.normal(0, 20, shape)
+            pick = specials[:6] if finite else specials
+            for c in (3, 4):
+                where = rng.random(shape[:2]) < 0.2
+                st[..., c][where] = rng.choice(pick, where.sum())
+            with np.errstate(invalid="ignore"):
+                want = st[..., 3:5] @ np.array([1.0, 1.0j])
+                got = robust._velocities(st)
+                assert got.tobytes() == want.tobytes(), (shape, finite)
+                if robust._direct_is_exact():
+                    assert robust._velocities_direct(st).tobytes() == want.tobytes()
+
+
 def test_the_compiled_pre_test_selects_few_starts(monkeypatch):
     """What makes the numba backend fast: of a service tick's starts, numpy evaluates only
     those the scan selects (here under 5 % of them; every one of them, unselected, would be
@@ -316,26 +339,3 @@ def test_a_fleet_large_enough_for_numpy_to_elide_its_products(backend):
     starts, w_des, disc, hold = fleet_case(rng, n, PAPER, 1, 1)
     _, same, _ = assert_same(starts, w_des, PAPER, disc, hold, backend)
     assert (~same).sum() > 100  # many vehicles were projected, some over several rounds
-
-
-def test_the_starts_velocities_are_the_products_bits():
-    """The starts' complex velocities (robust._velocities, without the product when this
-    numpy's product gives the same bits, robust._direct_is_exact) are the product
-    starts[..., 3:5] @ [1, 1j] to the bit: random fleets of several sizes with signed
-    zeros, subnormal and huge components, and with infinite and NaN ones (the product's
-    NaN + NaN·j)."""
-    rng = np.random.default_rng(12)
-    specials = np.array([0.0, -0.0, 5e-324, -3e-310, 1e308, -1e308, np.inf, -np.inf, np.nan])
-    for shape in ((1, 1, 6), (3, 5, 6), (26, 7, 6), (46, 1000, 6)):
-        for finite in (True, False):
-            st = rng.normal(0, 20, shape)
-            pick = specials[:6] if finite else specials
-            for c in (3, 4):
-                where = rng.random(shape[:2]) < 0.2
-                st[..., c][where] = rng.choice(pick, where.sum())
-            with np.errstate(invalid="ignore"):
-                want = st[..., 3:5] @ np.array([1.0, 1.0j])
-                got = robust._velocities(st)
-                assert got.tobytes() == want.tobytes(), (shape, finite)
-                if robust._direct_is_exact():
-                    assert robust._velocities_direct(st).tobytes() == want.tobytes()
