@@ -29,6 +29,9 @@ _ROWS_AXIS0 = (
     "engaged",
     "hold_z",
     "last_sent",
+    "offboard_loss",
+    "guided_timeout",
+    "_stopped_for",
     "follow.on",
     "follow.off",
     "lag.score",
@@ -86,7 +89,6 @@ def regroup_tick(old: AgentTick, sc: Scenario, tracks: TrackStore, rows) -> Agen
         inject_delays=old.inject_delays,
         guard_speed_band=old.guard_speed_band,
         timing_robust=old.timing_robust,
-        offboard_loss=old.offboard_loss,
         slip_steps=old.slip_steps,
     )
     dst, src = _rows(rows)

@@ -474,6 +474,12 @@ class FleetLinks:
         assert self.table is not None
         return self.table.dialect == DIALECTS.index(Dialect.PX4)
 
+    def guided_timeout_applies(self) -> np.ndarray:
+        """(n,) the vehicles that stop in GUIDED on a gap in the setpoints (ArduCopter's
+        GUID_TIMEOUT), as their last HEARTBEATs say."""
+        assert self.table is not None
+        return self.table.dialect == DIALECTS.index(Dialect.ARDUCOPTER)
+
     def heartbeat_times(self) -> np.ndarray:
         """(n,) when each vehicle's last autopilot HEARTBEAT arrived (service clock, s;
         −inf before one), as :meth:`offboard_mask`'s modes were read from it."""

@@ -54,6 +54,7 @@ from protocol.messages import (
     HomePosition,
     LocalPositionNed,
     Message,
+    ParamValue,
     Statustext,
     Timesync,
 )
@@ -188,6 +189,9 @@ class VehicleLink:
         self.reboot_times: list[float] = []
         self.resyncs = 0
         self._told: set[str] = set()
+        self.on_param: Callable[[int, ParamValue], None] | None = None
+        """Called with (index, message) for every PARAM_VALUE from the vehicle's
+        autopilot (the service reads its failsafe timeouts: gcs.service.failsafe_params)."""
 
     @property
     def peer(self) -> tuple | None:
@@ -372,6 +376,9 @@ class VehicleLink:
                 self.unmatched_acks += 1
             elif msg.result != MavResult.IN_PROGRESS:
                 fut.set_result(msg)
+        elif isinstance(msg, ParamValue):
+            if msg.src_component == AUTOPILOT_COMPID and self.on_param is not None:
+                self.on_param(self.index, msg)
         elif isinstance(msg, Statustext):
             text = msg.text if isinstance(msg.text, str) else str(msg.text)
             st.texts.append(text)

@@ -5,7 +5,7 @@
 * **fast**: a datagram of one known vehicle, from the address its link is locked onto,
   made of whole unsigned MAVLink 2 frames of that vehicle's system id, none of them a
   message the link acts on one by one (HEARTBEAT, HOME_POSITION, TIMESYNC, COMMAND_ACK,
-  STATUSTEXT) and every LOCAL_POSITION_NED from the autopilot component. All fast
+  STATUSTEXT, PARAM_VALUE) and every LOCAL_POSITION_NED from the autopilot component. All fast
   datagrams of a batch are framed (:func:`protocol.framebatch.walk`), CRC-checked
   (a bad frame is counted in ``bad_crc`` and dropped, an unknown message id in
   ``unknown_msgid``), counted for sequence-number loss (:class:`gcs.service.seqloss.SeqLoss`),
@@ -60,6 +60,7 @@ from protocol.messages import (
     Heartbeat,
     HomePosition,
     LocalPositionNed,
+    ParamValue,
     Statustext,
     Timesync,
 )
@@ -67,7 +68,9 @@ from protocol.udp import Datagram
 
 log = logging.getLogger("gcs.link")
 
-SLOW_IDS = np.array([m.msg_id for m in (Heartbeat, HomePosition, Timesync, CommandAck, Statustext)])
+SLOW_IDS = np.array(
+    [m.msg_id for m in (Heartbeat, HomePosition, Timesync, CommandAck, Statustext, ParamValue)]
+)
 """Messages a link acts on one by one (the rest of the fast set it only counts)."""
 LPN_ID = LocalPositionNed.msg_id
 LPN_DTYPE = BatchEncoder(LocalPositionNed).dtype

@@ -64,6 +64,7 @@ from gcs.core.kernels import select as select_kernels
 from gcs.core.result import RunResult
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
+from gcs.service.failsafe_params import FailsafeTimeouts, link_dialect
 from gcs.service.fleet_links import FleetLinks, parse_url
 from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
@@ -266,6 +267,13 @@ class FormationService:
             kernels=self.kernels,
         )
         """The control law over the tracks: prediction, controller, last guard (no I/O)."""
+        self.timeouts = FailsafeTimeouts(
+            n, link_dialect(self.fleet.links), self._timeouts_changed, scenario.vehicle_ids
+        )
+        """Every vehicle's own COM_OF_LOSS_T / GUID_TIMEOUT, read before takeover and
+        whenever a PARAM_VALUE of it arrives (gcs.service.failsafe_params)."""
+        for lk in self.fleet.links:
+            lk.on_param = self.timeouts.accept
         self._metrics_stride = max(1, round(options.metrics_every / scenario.dt))
         self._tg: asyncio.TaskGroup | None = None
         self.mqtt = None
@@ -393,6 +401,24 @@ class FormationService:
         if self.opt.follow_vehicle_time:
             self.pacer.follow()
 
+    def _timeouts_changed(self, ft: FailsafeTimeouts) -> None:
+        self.tick.set_failsafe_timeouts(ft.offboard_loss, ft.guided_timeout)
+
+    def _setpoint_timeouts(self, t: float) -> int:
+        """Before a tick at step time ``t``: the vehicles whose setpoint-loss timeout ran
+        out (PX4: failed safe to HOLD; ArduCopter: stopped in GUIDED), as the tick
+        predicts them; returns the PX4 failsafes found."""
+        fleet = self.fleet
+        lost = self.tick.offboard_timeouts(t, fleet.offboard_loss_applies())
+        stops = self.tick.guided_timeouts(t, fleet.guided_timeout_applies())
+        if stops and self.t0 is not None and not self.held:
+            log.warning(
+                "%d ArduCopter vehicles got no setpoint for more than their GUID_TIMEOUT: "
+                "stopped (in GUIDED); predicted so",
+                stops,
+            )
+        return lost
+
     def ready(self) -> np.ndarray:
         now = self.clock.now()
         self.pacer.release_before_ticking(now)
@@ -405,14 +431,13 @@ class FormationService:
         alive = self.health.update(self.clock.now())
         # vehicles that got no setpoint for longer than their offboard-loss timeout (a
         # stall) have failed safe, whatever their last HEARTBEAT says: predicted holding
-        lost = self.tick.offboard_timeouts(t, self.fleet.offboard_loss_applies())
+        lost = self._setpoint_timeouts(t)
         if lost and not self.held:
             self.rec.offboard_losses += lost
             log.warning(
-                "%d vehicles got no setpoint for more than %g s: failed safe (HOLD); "
-                "re-engaging from where they hold",
+                "%d vehicles got no setpoint for more than their COM_OF_LOSS_T: failed "
+                "safe (HOLD); re-engaging from where they hold",
                 lost,
-                self.tick.offboard_loss,
             )
         refs = self.tick.step(t, alive, None if pending is None else pending.scenario)
         if pending is not None:
@@ -509,6 +534,12 @@ class FormationService:
                 )
             await self.clock.sleep(0.05)
         self._warm_kernels()
+        # every vehicle's own setpoint-loss timeout, asked while it is engaged (bounded:
+        # the defaults stay for the vehicles that do not answer)
+        assert self._tg is not None
+        fetch = self._tg.create_task(
+            self.timeouts.fetch(self.fleet.links, self.clock), name="failsafe-params"
+        )
         phi = self.pacer.measure_phase()
         # take control: stream setpoints that keep every vehicle on its course, switch
         # them all to OFFBOARD, and start the mission once the whole fleet follows
@@ -529,12 +560,13 @@ class FormationService:
                     # makes the takeover (and so the whole flight) repeatable
                     g = LOCKSTEP_TAKEOVER_GRID
                     settle_until = math.ceil(settle_until / g - 1e-9) * g
-            self.tick.offboard_timeouts(t, self.fleet.offboard_loss_applies())
+            self._setpoint_timeouts(t)
             self.tick.observe_lag()
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))
             t = await self.pacer.next_tick(t + dt)
         log.info("uplink lag per vehicle (steps): %s", self.tick.lag.lag.tolist())
+        await fetch
         self.tick.take_over(t, opt.start_mission_time)
         self.files.keep_mission(sc.source)
         log.info(
@@ -972,6 +1004,8 @@ class FormationService:
                 "lockstep": self.opt.lockstep,
                 "lockstep_waits_expired": rec.lockstep_waits_expired,
                 "offboard_losses": rec.offboard_losses,
+                "guided_timeout_stops": self.tick.guided_stops,
+                "failsafe_timeouts": self.timeouts.as_dict(),
                 "timing_robust_fallbacks": self.tick.ctl.robust_fallbacks if self.tick.ctl else 0,
                 "late_samples": self.tracks.late,
                 "takeover_time_s": self.t_first,

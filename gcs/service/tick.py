@@ -93,8 +93,14 @@ SINCE_EVER = -1e300
 """A follow switch dated before any sample (a vehicle engaged by a direct write)."""
 
 OFFBOARD_LOSS_T = 0.5
-"""s: the vehicles' offboard-loss timeout (PX4 COM_OF_LOSS_T's default; the simulated
-vehicles' too): a vehicle that receives no setpoint for longer fails safe to HOLD."""
+"""s: the vehicles' offboard-loss timeout until a vehicle tells its own (PX4 COM_OF_LOSS_T;
+0.5 s is the simulated vehicles' default, PX4's own is 1.0 s since v1.13): a vehicle that
+receives no setpoint for longer fails safe to HOLD (:mod:`gcs.service.failsafe_params`
+reads every vehicle's value before takeover)."""
+
+GUIDED_TIMEOUT_T = 3.0
+"""s: ArduCopter's GUID_TIMEOUT default: a Copter that receives no setpoint for longer
+stops (velocity target zero) and stays in GUIDED."""
 
 OTHER_LAG_FRACTIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 """Wall clock: uplink lags other than the estimated one that every setpoint is made
@@ -202,7 +208,7 @@ class ControlTick:
         lost_after: float = 2.0,
         rejoin_after: float = 1.0,
         timing_robust: bool | None = None,
-        offboard_loss: float = OFFBOARD_LOSS_T,
+        offboard_loss: float | np.ndarray = OFFBOARD_LOSS_T,
         kernels: str | Kernels | None = None,
     ) -> None:
         n = scenario.n
@@ -262,7 +268,15 @@ class ControlTick:
         vehicle never switched before)."""
         self.follow = FollowLog(n)
         """When each vehicle flew the references sent (the replay's step-by-step mask)."""
-        self.offboard_loss = offboard_loss
+        self.offboard_loss = np.array(np.broadcast_to(offboard_loss, (n,)), dtype=float)
+        """(n,) s: each vehicle's offboard-loss timeout (PX4 COM_OF_LOSS_T, as the vehicle
+        told it: :meth:`set_failsafe_timeouts`)."""
+        self.guided_timeout = np.full(n, GUIDED_TIMEOUT_T)
+        """(n,) s: each vehicle's guided timeout (ArduCopter GUID_TIMEOUT), used by
+        :meth:`guided_timeouts` for the vehicles it applies to."""
+        self.guided_stops = 0
+        """Guided-timeout stops predicted (ArduCopter), so far."""
+        self._stopped_for = np.full(n, np.nan)
         self.hold_z = np.full(n, np.nan)
         """(n,) the altitude (m) each vehicle holds where it does not follow (its HOLD's
         z_c: its altitude when it left OFFBOARD); NaN: unknown (keeps its climb rate)."""
@@ -360,10 +374,10 @@ class ControlTick:
         send to them) have failed safe, whatever their last HEARTBEAT said: they fly
         their own HOLD from the step the timeout ran out (the last setpoint's arrival,
         ``lag`` steps after it went out, + the timeout). ``applies`` (n,): the vehicles
-        that have such a failsafe (PX4's COM_OF_LOSS_T; None: all). ArduPilot has none:
-        it stays in GUIDED (ArduCopter stops after GUID_TIMEOUT, 3 s by default, which the
-        prediction does not model; ArduPlane flies on), and a mode change it does make
-        shows in its HEARTBEAT (:meth:`note_modes`). Returns how many were found so."""
+        that have such a failsafe (PX4's COM_OF_LOSS_T, per vehicle; None: all). ArduPilot
+        has none: it stays in GUIDED (ArduCopter stops after GUID_TIMEOUT:
+        :meth:`guided_timeouts`; ArduPlane flies on), and a mode change it does make shows
+        in its HEARTBEAT (:meth:`note_modes`). Returns how many were found so."""
         self._sync_follow(t)
         sent = np.isfinite(self.last_sent)
         lost = self.follow.now & sent & (t - self.last_sent > self.offboard_loss + 1e-9)
@@ -387,6 +401,72 @@ class ControlTick:
             ids = [self.scenario.vehicle_ids[i] for i in np.flatnonzero(lost).tolist()]
             self.events.append({"t": tau, "event": "offboard-timeout", "vehicles": ids})
         return k
+
+    def set_failsafe_timeouts(
+        self, offboard_loss: np.ndarray | None = None, guided_timeout: np.ndarray | None = None
+    ) -> None:
+        """The vehicles' own timeouts (n,) s, as they told them
+        (:class:`gcs.service.failsafe_params.FailsafeTimeouts`): PX4 COM_OF_LOSS_T
+        (:attr:`offboard_loss`), ArduCopter GUID_TIMEOUT (:attr:`guided_timeout`)."""
+        if offboard_loss is not None:
+            self.offboard_loss[:] = offboard_loss
+        if guided_timeout is not None:
+            self.guided_timeout[:] = guided_timeout
+
+    def guided_timeouts(self, t: float, applies: np.ndarray) -> int:
+        """Before the tick at step time ``t``: the vehicles ``applies`` (n,) names
+        (ArduCopter) that got no setpoint for longer than their GUID_TIMEOUT
+        (:attr:`guided_timeout`) have stopped, and stay in GUIDED: ArduCopter's velocity
+        controller zeroes its velocity target, all three axes, when no update came for
+        the timeout (ModeGuided, "set velocity to zero ... if no updates received"), as
+        vehicle_sim.ardupilot does. From its first step more than the timeout after the
+        last setpoint's arrival (``lag`` steps after it went out) it flies v_c = 0 and a
+        zero climb rate until a new setpoint arrives: those references are written into
+        the history of references sent, which every replay (prediction, lag starts,
+        neighbour reads) reads, from the step they act at on. With altitude references
+        (lockstep) a zero climb rate is not one held z_c: the stop is replayed with the
+        altitude it would settle at, z + τ_ż·ż of the predicted state when it began.
+        Returns how many stops were found (each once per setpoint gap)."""
+        self._sync_follow(t)
+        sent = np.isfinite(self.last_sent)
+        due = sent & applies & self.follow.now & (self._stopped_for != self.last_sent)
+        if not due.any():
+            return 0
+        dt = self.scenario.dt
+        # the first step whose age exceeds the timeout (ArduCopter's `>`), in the send times
+        # the history is kept in (the vehicle applies each row `lag` steps after it)
+        steps = np.floor(self.guided_timeout / dt + 1e-9) + 1.0
+        t_g = np.where(due, self.last_sent + steps * dt, np.inf)
+        due &= t_g <= t + 1e-9
+        if not due.any():
+            return 0
+        for tg in np.unique(t_g[due]).tolist():
+            at = due & (t_g == tg)
+            stop = np.zeros((self.n, 3))
+            if not self.form.climb_rate:
+                x = self.predict(tg)
+                stop[:, 2] = x[:, 2] + np.asarray(self.scenario.autopilot.tau_zdot) * x[:, 5]
+            self._write_from(tg, at, stop)
+        self._stopped_for = np.where(due, self.last_sent, self._stopped_for)
+        k = int(due.sum())
+        self.guided_stops += k
+        tau = self.mission_time(t)
+        if tau is not None:
+            ids = [self.scenario.vehicle_ids[i] for i in np.flatnonzero(due).tolist()]
+            self.events.append({"t": tau, "event": "guided-timeout", "vehicles": ids})
+        return k
+
+    def _write_from(self, t: float, who: np.ndarray, refs: np.ndarray) -> None:
+        """The vehicles ``who`` (n,) fly ``refs`` (n, 3) (replay form) from the history row
+        of send time ``t`` on: a row of its own past the newest one (a gap in the ticks),
+        else the rows from ``t`` on (every step has one while the service ticks)."""
+        h = self.sent
+        if not np.isfinite(h.times[-1]) or h.times[-1] < t - 1e-9:
+            row = np.where(who[:, None], refs, h.refs[-1])
+            h.push(t, row)
+            return
+        later = h.times >= t - 1e-9
+        h.refs[np.ix_(later, who)] = refs[who]
 
     def note_modes(self, t: float, offboard: np.ndarray, heard_at: np.ndarray | None = None) -> int:
         """The modes (n,) of the vehicles' last HEARTBEATs, heard at ``heard_at`` (n,)
