@@ -21,8 +21,11 @@ from network_helpers import near_formation, section4
 from gcs.core.metrics import ViolationCounter
 from gcs.core.scenario import with_overrides
 from gcs.core.tracks import TrackStore
+from gcs.service.failsafe_params import FailsafeTimeouts
 from gcs.service.tick import ControlTick
+from protocol.dialect import Dialect
 from protocol.enums import MavResult
+from protocol.messages import ParamRequestRead
 from vehicle_sim.autopilot import Setpoint
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.modes import Mode, SpKind
@@ -41,13 +44,17 @@ def fly_with_stall(
     seed: int | None = 1,
     down: int = 2,
     up: int = 2,
+    setup=None,
+    watch=None,
 ):
     """Fly the paper's mission (started near its formation) with vehicle_sim's fleet and
     the service's tick, no ticks (no setpoints) between ``stall_from`` and
     ``stall_from + stall_for`` (s); telemetry reaches the tick ``down`` steps after it
     was taken, setpoints reach the vehicles ``up`` steps after they were sent. Returns
     (violations after the stall, failsafes, the times each vehicle was back in OFFBOARD,
-    the tick)."""
+    the tick). ``setup(engine, tick)``: called once both exist (per-vehicle parameters);
+    ``watch(k, t, tick, fleet)``: after every tick (at step k, step time t), before the
+    fleet steps."""
     base = section4() if seed is None else near_formation(section4(), seed=seed)
     sc = with_overrides(base, duration=until)
     n, dt = sc.n, sc.dt
@@ -55,6 +62,8 @@ def fly_with_stall(
     fleet, ap = eng.fleet, eng.autopilot
     tracks = TrackStore(n)
     tick = ControlTick(sc, tracks, [], lockstep=False)
+    if setup is not None:
+        setup(eng, tick)
     home_up = np.zeros(n)  # the fleet's ENU frame is the mission's (homes at z = 0)
     alive = np.ones(n, dtype=bool)
     seen_mode = fleet.mode.copy()  # the modes of the vehicles' last HEARTBEATs
@@ -115,6 +124,8 @@ def fly_with_stall(
                     taken = True
             else:
                 send(t, tick.step(t, alive))
+            if watch is not None:
+                watch(k, t, tick, fleet)
         for i, sp in uplink.pop(0) if len(uplink) > up else ():
             ap.apply_setpoint(i, sp)
         was_offboard = fleet.mode == Mode.OFFBOARD
@@ -165,3 +176,87 @@ def test_a_setpoint_gap_fails_safe_only_the_vehicles_with_an_offboard_loss_fails
     applies = np.arange(tick.n) % 2 == 0  # PX4 on even rows, ArduPilot on odd ones
     assert tick.offboard_timeouts(t, applies) == int(applies.sum())
     np.testing.assert_array_equal(tick.engaged, ~applies)
+
+
+def told_timeouts(loss_t: np.ndarray, tell: bool = True):
+    """A ``setup`` for :func:`fly_with_stall`: vehicle k's COM_OF_LOSS_T is ``loss_t[k]``
+    (s) in its autopilot, and (``tell``) the tick knows it as the service learns it: the
+    vehicle's own PARAM_VALUE answer to a PARAM_REQUEST_READ, through
+    :class:`gcs.service.failsafe_params.FailsafeTimeouts`."""
+
+    def setup(eng: SitlEngine, tick: ControlTick) -> None:
+        ft = FailsafeTimeouts(
+            tick.n,
+            lambda i: Dialect.PX4,
+            lambda f: tick.set_failsafe_timeouts(f.offboard_loss, f.guided_timeout),
+        )
+        s = eng.surface
+        for k, v in enumerate(loss_t.tolist()):
+            assert eng.fleet.params.set(k, "COM_OF_LOSS_T", v) is None
+            ask = ParamRequestRead(
+                target_system=int(s.sysids[k]),
+                target_component=1,
+                param_id="COM_OF_LOSS_T",
+                param_index=-1,
+            )
+            (answer,) = s.handle(k, ask)
+            if tell:
+                assert ft.accept(k, answer)
+
+    return setup
+
+
+def fly_mixed_loss_t(tell: bool):
+    """The paper's mission with COM_OF_LOSS_T 0.5 s on even rows and 1.5 s on odd ones
+    (a common PX4 setting is 1 s), a 1 s stall from 4 s; the tick told the values or not.
+    Returns (fly_with_stall's four, the 0.5 s rows, what the tick believed and how far its
+    prediction was off per vehicle at its first tick with fresh telemetry after the
+    stall)."""
+    n = section4().n
+    loss_t = np.where(np.arange(n) % 2 == 0, 0.5, 1.5)
+    stall_from, stall_for, dt = 4.0, 1.0, section4().dt
+    k_after = round((stall_from + stall_for) / dt) + 1  # the backlog drained: fresh samples
+    seen: dict = {}
+
+    def watch(k, t, tick, fleet):
+        if k == k_after:
+            seen["following"] = tick.follow.now.copy()
+            pred = tick.predict(t)
+            seen["pos_err"] = np.abs(pred[:, :3] - fleet.state[:, :3]).max(axis=1)
+            seen["vel_err"] = np.abs(pred[:, 3:] - fleet.state[:, 3:]).max(axis=1)
+
+    got = fly_with_stall(
+        stall_from, stall_for, 7.0 if tell else 5.2, None, 3, 3, told_timeouts(loss_t, tell), watch
+    )
+    return (*got, loss_t < 1.0, seen)
+
+
+def test_each_vehicle_fails_safe_after_its_own_com_of_loss_t():
+    """Vehicles with COM_OF_LOSS_T 0.5 s and 1.5 s in one fleet, a 1 s stall: only the
+    0.5 s ones fail safe; the tick, told every vehicle's value, predicts exactly those in
+    HOLD and the others flying their last setpoint on (to rounding), re-engages the ones
+    that left OFFBOARD, and no limit is exceeded after the stall. Not told (one 0.5 s
+    for the fleet, as before), it takes every vehicle for failed safe and predicts the
+    1.5 s ones in a HOLD they are not in: 0.7 to 1.2 m/s off at its first tick with fresh
+    telemetry (where the told tick is off by rounding)."""
+    after, failsafes, back, tick, short, seen = fly_mixed_loss_t(tell=True)
+    n = tick.n
+    np.testing.assert_array_equal(tick.offboard_loss, np.where(short, 0.5, 1.5))
+    assert failsafes == int(short.sum())
+    assert tick.offboard_lost == int(short.sum())
+    lost = [e for e in tick.events if e["event"] == "offboard-timeout"]
+    ids = np.array(tick.scenario.vehicle_ids)
+    assert [sorted(e["vehicles"]) for e in lost] == [sorted(ids[short].tolist())]
+    np.testing.assert_array_equal(seen["following"], ~short)
+    # flying on: the replay of the setpoints sent; in HOLD: the HOLD model (a loiter
+    # entered from the state the failsafe began at), within a metre per second
+    assert seen["pos_err"][~short].max() < 1e-6 and seen["vel_err"][~short].max() < 1e-6, seen
+    assert seen["pos_err"][short].max() < 0.05 and seen["vel_err"][short].max() < 1.0, seen
+    assert np.all(np.isfinite(back[short])) and np.all(np.isinf(back[~short]))
+    assert tick.engaged.all()
+    assert after.counts == dict.fromkeys(after.counts, 0), after.worst
+    _, failsafes0, _, tick0, _, seen0 = fly_mixed_loss_t(tell=False)
+    assert failsafes0 == int(short.sum()) and tick0.offboard_lost == n
+    (lost0,) = [e for e in tick0.events if e["event"] == "offboard-timeout"]
+    assert sorted(lost0["vehicles"]) == sorted(ids.tolist())
+    assert seen0["vel_err"][~short].min() > 0.5, seen0
