@@ -58,7 +58,9 @@ class TimeoutParam:
         v = float(msg.param_value)
         if not math.isfinite(v):
             return "not-finite"
-        if not self.low <= v <= self.high:
+        # the value crossed the wire as a float32: the bounds as float32 too (0.1 is
+        # 0.10000000149 there, and is in GUID_TIMEOUT's range)
+        if not float(np.float32(self.low)) <= v <= float(np.float32(self.high)):
             return "range"
         return None
 
