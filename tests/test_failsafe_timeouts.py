@@ -291,7 +291,9 @@ def test_a_vehicle_that_does_not_answer_keeps_the_default_and_takeover_is_not_he
 
     class Silent:
         expected_sysid = 9
-        sent: list = []
+
+        def __init__(self) -> None:
+            self.sent: list = []
 
         def send(self, msg) -> None:
             self.sent.append(msg)
@@ -308,12 +310,13 @@ def test_a_vehicle_that_does_not_answer_keeps_the_default_and_takeover_is_not_he
         t0 = clock.now()
         steps = asyncio.create_task(stepper())
         try:
-            missing = await asyncio.wait_for(ft.fetch([Silent()], clock, 0.25, 3), 10.0)
+            missing = await asyncio.wait_for(ft.fetch([silent], clock, 0.25, 3), 10.0)
         finally:
             steps.cancel()
         return missing, clock.now() - t0, ft
 
+    silent = Silent()
     missing, took, ft = asyncio.run(go())
     assert missing.tolist() == [0] and ft.offboard_loss[0] == 0.5 and not ft.known[0]
-    assert len(Silent.sent) == 4 and all(m.param_id == "COM_OF_LOSS_T" for m in Silent.sent)
+    assert len(silent.sent) == 4 and all(m.param_id == "COM_OF_LOSS_T" for m in silent.sent)
     assert 1.0 - 1e-9 <= took < 1.25  # 4 waits of 0.25 s (and the loop's turns to wake)
