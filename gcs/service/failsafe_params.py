@@ -224,6 +224,7 @@ async def _wait(event: asyncio.Event, clock, timeout: float) -> None:
         timer.cancel()
 
 
-def link_dialect(links: Sequence) -> Callable[[int], Dialect]:
-    """``dialect_of`` for :class:`FailsafeTimeouts` over the service's links."""
-    return lambda i: dialects.dialect(links[i].status)
+def link_dialect(fleet) -> Callable[[int], Dialect]:
+    """``dialect_of`` for :class:`FailsafeTimeouts` over the links of ``fleet``
+    (:class:`gcs.service.fleet_links.FleetLinks`; read at each call: they open later)."""
+    return lambda i: dialects.dialect(fleet.links[i].status)

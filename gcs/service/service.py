@@ -268,12 +268,10 @@ class FormationService:
         )
         """The control law over the tracks: prediction, controller, last guard (no I/O)."""
         self.timeouts = FailsafeTimeouts(
-            n, link_dialect(self.fleet.links), self._timeouts_changed, scenario.vehicle_ids
+            n, link_dialect(self.fleet), self._timeouts_changed, scenario.vehicle_ids
         )
         """Every vehicle's own COM_OF_LOSS_T / GUID_TIMEOUT, read before takeover and
         whenever a PARAM_VALUE of it arrives (gcs.service.failsafe_params)."""
-        for lk in self.fleet.links:
-            lk.on_param = self.timeouts.accept
         self._metrics_stride = max(1, round(options.metrics_every / scenario.dt))
         self._tg: asyncio.TaskGroup | None = None
         self.mqtt = None
@@ -911,6 +909,8 @@ class FormationService:
                 shared_clock=opt.lockstep,
                 on_samples=self._on_samples,
             )
+            for lk in self.fleet.links:
+                lk.on_param = self.timeouts.accept
             try:
                 async with asyncio.TaskGroup() as tg:
                     self._tg = tg
