@@ -94,7 +94,7 @@ SINCE_EVER = -1e300
 
 OFFBOARD_LOSS_T = 0.5
 """s: the vehicles' offboard-loss timeout until a vehicle tells its own (PX4 COM_OF_LOSS_T;
-0.5 s is the simulated vehicles' default, PX4's own is 1.0 s since v1.13): a vehicle that
+0.5 s is the simulated vehicles' default, PX4's own is 1.0 s in current releases): one that
 receives no setpoint for longer fails safe to HOLD (:mod:`gcs.service.failsafe_params`
 reads every vehicle's value before takeover)."""
 
