@@ -56,7 +56,10 @@ def control_step_times(sc, repeats: int, kernels=None) -> np.ndarray:
     machine the load lengthens the wall time of a step, much less its CPU time."""
     kw = {} if kernels is None else {"kernels": kernels}  # none: an older tree, numpy only
     ctl = FormationController(sc, **kw)
-    hist = History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt, **kw)
+    try:
+        hist = History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt, **kw)
+    except TypeError:  # the History after it stopped taking a backend
+        hist = History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt)
     state = np.array(sc.initial_state)
     row_class, src = ctl.edges.delay_class, ctl.edges.src
     times = np.empty((2, repeats))
@@ -65,12 +68,15 @@ def control_step_times(sc, repeats: int, kernels=None) -> np.ndarray:
         c0 = time.thread_time()
         t0 = time.perf_counter()
         tau = ctl.delays.at(t)
-        ages = tau.take(row_class)
-        if hasattr(hist, "read_classes"):
-            reads = hist.read_classes(tau, row_class, src)
-        else:  # the History before read_classes (to time older trees with this script)
-            reads = hist.read(ages, src)
-        ctl.command(t, state, reads, t - ages, ctl.links(t))
+        if hasattr(ctl, "command_from_history"):  # the simulator's own call
+            ctl.command_from_history(t, state, hist, tau, ctl.links(t))
+        else:  # older trees (to time them with this script)
+            ages = tau.take(row_class)
+            if hasattr(hist, "read_classes"):
+                reads = hist.read_classes(tau, row_class, src)
+            else:  # the History before read_classes
+                reads = hist.read(ages, src)
+            ctl.command(t, state, reads, t - ages, ctl.links(t))
         times[0, k] = time.perf_counter() - t0
         times[1, k] = time.thread_time() - c0
         hist.push(state)

@@ -18,6 +18,7 @@ import pytest
 
 pytest.importorskip("numba")
 
+from gcs.core import controller
 from gcs.core import kernels as kern
 from gcs.core.controller import FormationController
 from gcs.core.history import History
@@ -133,20 +134,73 @@ def test_vertical_kernel_is_the_numpy_projection():
     assert changed.any() and not changed.all()
 
 
-@pytest.mark.parametrize("kind", ["ring", "random"])
-def test_history_reads_are_the_same(kind):
-    sc = synthetic(300, kind, duration=1.0)
-    ctl = FormationController(sc, kernels=NUMPY)
+@pytest.mark.parametrize(
+    ("name", "mode", "table"),
+    [
+        ("random", None, True),  # the moving frame, one reference segment
+        ("ring", "paper", True),  # no frame
+        ("random", "basic", True),
+        ("reconfigure", None, True),  # two reference segments: the frame per class
+        ("random", None, False),  # more (class, vehicle) pairs than rows allow: per row
+    ],
+)
+def test_reads_from_the_history_are_the_same(name, mode, table, monkeypatch):
+    """command_from_history (numba: row values per delay class and vehicle, summed per
+    receiver) gives numpy's command on the rows read from the history, bit for bit,
+    at delays inside and beyond the history's horizon."""
+    if name == "reconfigure":
+        sc = load_mission(ROOT / "missions" / "paper-reconfigure.yaml")
+        sc = replace(sc, phases=(sc.phases[0], replace(sc.phases[1], start=4.0)))
+    else:
+        sc = synthetic(300, name, duration=1.0)
+    if not table:
+        monkeypatch.setattr(controller, "CLASS_TABLE_ROWS", 0)
+    a, b = (FormationController(sc, mode, kernels=k) for k in (NUMPY, NUMBA))
+    assert b._class_rows is table
+    h = History(sc.initial_state, sc.dt, a.delays.max_delay + 2 * sc.dt)
     rng = np.random.default_rng(5)
-    hs = [History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt, kernels=k)
-          for k in (NUMPY, NUMBA)]  # fmt: skip
+    e = a.edges
     for k in range(60):
-        state = sc.initial_state + rng.normal(size=sc.initial_state.shape)
-        for h in hs:
-            h.push(state)
-        tau = ctl.delays.at(k * sc.dt) * rng.uniform(0.0, 1.5)  # beyond the horizon too
-        a, b = (h.read_classes(tau, ctl.edges.delay_class, ctl.edges.src) for h in hs)
-        assert np.array_equal(a, b)
+        t = 4.0 + (k - 30) * 0.013  # both sides of the reference switch at 4 s
+        state = sc.initial_state + rng.normal(scale=[30, 30, 5, 15, 15, 3], size=(sc.n, 6))
+        h.push(state)
+        tau = a.delays.at(t) * (rng.uniform(0.0, 1.5) if k % 3 else 1.0)  # beyond too
+        reads = h.read_classes(tau, e.delay_class, e.src)
+        want = a.command(t, state, reads, t - tau.take(e.delay_class), a.links(t))
+        for c in (a, b):
+            got = c.command_from_history(t, state, h, tau, c.links(t))
+            for f in ("refs", "u_raw", "u", "projected_xy", "projected_z", "saturated"):
+                assert np.array_equal(getattr(got, f), getattr(want, f)), f
+    assert want.projected_xy.any()
+
+
+def test_the_inversion_kernel_flags_the_speed_band_as_numpy():
+    """The speed-band flag skips hypot away from the band's edges: |v_c| at, next to and
+    near v_min and v_max, zero, NaN, ±inf and huge values, for several bands."""
+    rng = np.random.default_rng(8)
+    edge = np.array([1.0, 1 + 1e-16, 1 - 1e-16, 1 + 1e-12, 1 - 1e-12, 1 + 1e-9, 1 - 1e-9,
+                     1 + 2e-9, 1 - 2e-9, 1.01, 0.99])  # fmt: skip
+    for v_min, v_max in [(10.0, 600.0), (0.0, 30.0), (1e-200, 1e200), (5.0, 5.0)]:
+        speeds = np.concatenate([
+            edge * v_min, edge * v_max, [0.0, 1e-300, 1e300, np.inf, -np.inf, np.nan],
+            rng.uniform(0.0, 2.0 * max(v_max, 1.0), 200),
+        ])  # fmt: skip
+        ang = rng.uniform(-np.pi, np.pi, speeds.shape[0])
+        ang[:6] = [0.0, np.pi / 2, np.pi, 0.3, -2.0, np.pi / 4]  # axis-aligned: exact |v|
+        n = speeds.shape[0]
+        state = np.zeros((n, 6))
+        with np.errstate(invalid="ignore"):
+            state[:, 3] = speeds * np.cos(ang)
+            state[:, 4] = speeds * np.sin(ang)
+        u = np.zeros((n, 3))
+        u[n // 2 :] = rng.normal(size=(n - n // 2, 3)) * 1e-3  # a + τ·u as well
+        tv, ratio, tz = np.full(n, 10.0), np.full(n, 1.0), np.full(n, 0.3)
+        refs = np.empty((n, 3))
+        outside = np.empty(n, dtype=bool)
+        NUMBA.jit.invert(u, state, tv, ratio, tz, v_min, v_max, refs, outside)
+        vc = np.hypot(refs[:, 0], refs[:, 1])
+        assert np.array_equal(outside, (vc < v_min) | (vc > v_max)), (v_min, v_max)
+        assert outside.any() and not outside.all()
 
 
 @pytest.mark.parametrize(

@@ -43,6 +43,7 @@ import numpy as np
 from gcs.core.consensus import consensus_command_t, coupling, reference_bias, row_values_t
 from gcs.core.delays import DelayBank
 from gcs.core.graph import EdgeSet
+from gcs.core.history import History
 from gcs.core.inversion import Inversion
 from gcs.core.kernels import Kernels, select
 from gcs.core.model import discretise
@@ -120,6 +121,11 @@ def saturate_reference(refs: np.ndarray, state: np.ndarray, lim) -> tuple[np.nda
     out[:, :2] = np.where(sat[:, None], scaled, vc)
     return out, sat
 
+
+CLASS_TABLE_ROWS = 4
+""":meth:`FormationController.command_from_history` computes the row values per (delay
+class, vehicle) when there are at most this many such pairs per read row (a table entry
+costs about a quarter of a row's gather and interpolation: it is a vectorised loop)."""
 
 MAX_CLIMB_RATE_SLACK = 25
 """Steps of timing slip the climb-rate form may be asked to cover (a quarter second; the
@@ -231,6 +237,13 @@ class FormationController:
         # formation offsets of each row's sender, per formation
         self._row_offsets = {k: v[self.edges.src] for k, v in sc.formations.items()}
         self._row_offsets_t = {k: np.ascontiguousarray(v.T) for k, v in self._row_offsets.items()}
+        # command_from_history with numba: row values per (delay class, vehicle)
+        self._offsets_t = {k: np.ascontiguousarray(v.T) for k, v in sc.formations.items()}
+        self._classes_used = np.zeros(len(sc.delay_classes), dtype=bool)
+        self._classes_used[self.edges.delay_class] = True
+        self._self_class = self.edges.delay_class[self.edges.starts]
+        self._class_table: np.ndarray | None = None
+        self._class_rows = int(self._classes_used.sum()) * n <= CLASS_TABLE_ROWS * self.edges.rows
         self.start_time = float(start_time)
         self.reference = self._reference()
         self._bias_cache: dict[int, np.ndarray] = {}
@@ -327,15 +340,7 @@ class FormationController:
         jit = self.kernels.jit
         if jit is not None:
             u_raw = self._consensus_jit(jit, t, state, reads, sample_times, links, phase)
-            u, pxy, pz, fb = self.project(state, u_raw, starts)
-            refs = np.empty((self.n, 3))
-            outside = np.empty(self.n, dtype=bool)
-            inv, lim = self.invert, self.limits
-            jit.invert(
-                u, state, inv.tau_v, inv.ratio, inv.tau_z, lim.v_min, lim.v_max, refs, outside
-            )
-            self._keep_refs(refs)
-            return Command(refs, u_raw, u, pxy, pz, fb, outside)
+            return self._finish_jit(jit, state, u_raw, starts)
         # component-major (3, E) rows: numpy runs along the row axis (consensus.py)
         offsets = self._row_offsets_t[phase.formation]
         offsets = offsets + ref.frame_t(sample_times) if self.use_frame else offsets.copy()
@@ -347,13 +352,66 @@ class FormationController:
             links.coupling,
             state[:, 3:],
             self.k3,
-            self._bias(t, sample_times),
+            self._bias(t, sample_times[self.edges.starts]),
         )
         u, pxy, pz, fb = self.project(state, u_raw, starts)
         refs = self.invert(u, state)
         self._keep_refs(refs)
         vc = np.hypot(refs[:, 0], refs[:, 1])
         outside = (vc < self.limits.v_min) | (vc > self.limits.v_max)
+        return Command(refs, u_raw, u, pxy, pz, fb, outside)
+
+    def command_from_history(
+        self, t: float, state: np.ndarray, hist: History, tau: np.ndarray, links: Links
+    ) -> Command:
+        """:meth:`command` with the delayed reads taken from ``hist`` at the delays ``tau``
+        (M,) s of the delay classes (``self.delays.at(t)``), as the offline simulator
+        makes them: row r reads vehicle ``edges.src[r]`` as of ``tau[edges.delay_class[r]]``
+        s before t. The same Command as ``command(t, state, hist.read_classes(tau,
+        delay_class, src), t - tau[delay_class], links)``, bit for bit.
+
+        With numba the row values are computed once per (delay class, vehicle) instead of
+        once per row, and summed per receiver from that table
+        (:mod:`gcs.core.kernels.fused`): no (E, 6) reads, ages or sample times.
+        """
+        jit = self.kernels.jit
+        e = self.edges
+        if jit is None or not self._class_rows:
+            reads = hist.read_classes(tau, e.delay_class, e.src)
+            return self.command(t, state, reads, t - tau.take(e.delay_class), links)
+        phase = self.scenario.phase_at(t)
+        tau = np.asarray(tau, dtype=float)
+        ring, wcls = hist.class_grid(tau)
+        times = t - tau  # each class's sample time, as t - ages gives it per row
+        frame_mode = 1 if self.use_frame else 0
+        fshift = self.reference.frame(times) if self.use_frame else np.zeros((tau.shape[0], 3))
+        Y = self._class_table
+        if Y is None or Y.shape[0] != tau.shape[0]:
+            Y = self._class_table = np.zeros((tau.shape[0], 3, self.n))
+        used = self._classes_used
+        if used.shape[0] != tau.shape[0]:
+            raise ValueError(f"{tau.shape[0]} delays for {used.shape[0]} delay classes")
+        jit.class_values(
+            hist.buf, ring, wcls, used, self._offsets_t[phase.formation], frame_mode, fshift,
+            float(self.k1), float(self.c), Y,
+        )  # fmt: skip
+        bias = self._bias(t, times.take(self._self_class))
+        bias = np.asarray(bias, dtype=float).reshape(-1, 3)
+        u = np.empty((self.n, 3))
+        jit.class_consensus(
+            Y, e.delay_class, e.src, e.starts, links.weights.reshape(-1), links.coupling,
+            state[:, 3:], float(self.k3), bias, u,
+        )  # fmt: skip
+        return self._finish_jit(jit, state, u, None)
+
+    def _finish_jit(self, jit, state, u_raw, starts) -> Command:
+        """Projection and inversion of the consensus command u_raw (n, 3), numba backend."""
+        u, pxy, pz, fb = self.project(state, u_raw, starts)
+        refs = np.empty((self.n, 3))
+        outside = np.empty(self.n, dtype=bool)
+        inv, lim = self.invert, self.limits
+        jit.invert(u, state, inv.tau_v, inv.ratio, inv.tau_z, lim.v_min, lim.v_max, refs, outside)
+        self._keep_refs(refs)
         return Command(refs, u_raw, u, pxy, pz, fb, outside)
 
     def _keep_refs(self, refs: np.ndarray) -> None:
@@ -374,7 +432,8 @@ class FormationController:
                 frame_mode, fvel = 1, ref.velocities[0]
             else:  # frame() and frame_t() compute the same values
                 frame_mode, frame = 2, ref.frame(times)
-        bias = np.asarray(self._bias(t, times), dtype=float).reshape(-1, 3)
+        bias = self._bias(t, times[self.edges.starts])
+        bias = np.asarray(bias, dtype=float).reshape(-1, 3)
         u = np.empty((self.n, 3))
         jit.consensus(
             np.asarray(reads, dtype=float),
@@ -395,13 +454,13 @@ class FormationController:
         )
         return u
 
-    def _bias(self, t: float, sample_times: np.ndarray) -> np.ndarray:
-        """β of the reference and the pinning at t (docs/paper.md S4): ξ_0 at self-read times."""
+    def _bias(self, t: float, self_s: np.ndarray) -> np.ndarray:
+        """β of the reference and the pinning at t (docs/paper.md S4): ξ_0 at the self
+        reads' sample times ``self_s`` (n,)."""
         ref = self.reference
         zeta = ref.velocity(t)
         if self.pin_mask is None:
             return self.k3 * zeta
-        self_s = sample_times[self.edges.starts]
         if self.use_frame:
             # ξ_0 − P0 is constant within a reference segment: cache it per segment
             seg = ref.segment(t)

@@ -16,8 +16,6 @@ import math
 
 import numpy as np
 
-from gcs.core.kernels import Kernels, select
-
 
 class History:
     """Ring buffer of the fleet's (n, 6) states x, y, z, v_x, v_y, v_z on the grid k·dt.
@@ -26,16 +24,13 @@ class History:
         initial: (n, 6) state at step 0.
         dt: grid spacing (s).
         horizon: the oldest age (s) that will be read; the buffer keeps enough rows.
-        kernels: the backend of :meth:`read_classes` (:mod:`gcs.core.kernels`; default
-            :func:`gcs.core.kernels.select`): the same values either way.
 
     Layout: component-major, (6, size + 1, n), so a read gathers (6, E) arrays whose
     long axis is the row axis; per-row interpolation weights then broadcast along the
     fast axis (about 3× faster than (E, 6) for thousands of rows). Row ``size``
     mirrors row 0, so the sample after any ring row r is at r + 1 with no second modulo.
-    With the numba backend the storage is vehicle-major, (size + 1, n, 6), and ``buf`` the
-    same component-major view of it: a compiled read of one row then touches two
-    48-byte records instead of twelve scattered values.
+    The compiled control step (:mod:`gcs.core.kernels.fused`) reads ``buf`` directly, with
+    :meth:`class_grid`: per delay class, contiguous (n,) samples of the whole fleet.
     """
 
     def __init__(
@@ -44,22 +39,13 @@ class History:
         dt: float,
         horizon: float,
         past: np.ndarray | None = None,
-        kernels: Kernels | None = None,
     ) -> None:
         initial = np.asarray(initial, dtype=float)
-        self.kernels = kernels or select(None, initial.shape[0])
         self.dt = float(dt)
         self.size = int(np.ceil(horizon / dt)) + 3
         self.n = initial.shape[0]
-        if self.kernels.jit is None:
-            self.buf = np.empty((6, self.size + 1, self.n))
-            self._flat = self.buf.reshape(6, -1)
-            self._rows = None
-        else:  # vehicle-major storage: a compiled read gathers 2 × 48 contiguous bytes
-            store = np.empty((self.size + 1, self.n, 6))
-            self.buf = store.transpose(2, 0, 1)  # the same (6, size + 1, n) view
-            self._rows = store.reshape(-1, 6)
-            self._flat = None
+        self.buf = np.empty((6, self.size + 1, self.n))
+        self._flat = self.buf.reshape(6, -1)
         self.k = 0
         self.max_age = (self.size - 3) * self.dt
         # initial function for t < 0: straight-line flight (rows k = -size+1 .. 0)
@@ -111,11 +97,23 @@ class History:
         The same values as ``read(ages[row_class], who)``; the grid position and the
         interpolation weights are computed once per class instead of once per row.
         """
+        ring, wcls = self.class_grid(ages)
+        w = wcls.take(row_class, axis=1)  # (4, E): θ, h01, h10, h11
+        i0 = ring.take(row_class)
+        i0 *= self.n
+        i0 += who
+        return self._gather(i0, w[0], w[1], w[2], w[3]).T
+
+    def class_grid(self, ages: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per delay class of ``ages`` (M,) s: the ring row k0 (M,) whose sample and the
+        next one (row k0 + 1 of :attr:`buf`) bracket the sample time, and the weights
+        (4, M) θ, h01, h10, h11 of :func:`hermite_weights` (the interpolation of
+        :meth:`read`: the same values)."""
         # a handful of classes: scalar arithmetic (the same IEEE operations as _grid and
         # hermite_weights, so the same values) beats a dozen numpy calls on tiny arrays
-        dt, max_age, k, size, n = self.dt, self.max_age, self.k, self.size, self.n
+        dt, max_age, k, size = self.dt, self.max_age, self.k, self.size
         weights = []
-        bases = []
+        rows = []
         for age in np.asarray(ages, dtype=float).tolist():
             steps = min(age, max_age) / dt
             back = math.ceil(steps)
@@ -123,17 +121,8 @@ class History:
             th2 = theta * theta
             h11 = (th2 * dt) * (theta - 1.0)
             weights.append((theta, th2 * (3.0 - 2.0 * theta), h11 + (theta - th2) * dt, h11))
-            bases.append(((k - back) % size) * n)
-        jit = self.kernels.jit
-        if jit is not None:  # one pass over the rows, the same operations (kernels.jit)
-            out = np.empty((len(who), 6))
-            wcls = np.array(weights).T.copy()
-            jit.read_rows(self._rows, n, np.array(bases, dtype=np.intp), wcls, row_class, who, out)
-            return out
-        w = np.array(weights).T.take(row_class, axis=1)  # (4, E): θ, h01, h10, h11
-        i0 = np.array(bases, dtype=np.intp).take(row_class)
-        i0 += who
-        return self._gather(i0, w[0], w[1], w[2], w[3]).T
+            rows.append((k - back) % size)
+        return np.array(rows, dtype=np.intp), np.array(weights).reshape(-1, 4).T.copy()
 
     def _grid(self, ages: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """θ and the flat index of vehicle 0 at grid row k0 for each age (docs in read)."""
@@ -147,12 +136,8 @@ class History:
         return theta, base
 
     def _gather(self, i0, theta, h01, h10, h11) -> np.ndarray:
-        if self._flat is None:  # vehicle-major storage (numba backend)
-            s0 = self._rows.take(i0, axis=0).T
-            s1 = self._rows.take(i0 + self.n, axis=0).T
-        else:
-            s0 = self._flat.take(i0, axis=1)
-            s1 = self._flat.take(i0 + self.n, axis=1)
+        s0 = self._flat.take(i0, axis=1)
+        s1 = self._flat.take(i0 + self.n, axis=1)
         return _hermite_apply(s0, s1, theta, h01, h10, h11)
 
 

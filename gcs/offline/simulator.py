@@ -103,7 +103,7 @@ def simulate(
     ap = plant_autopilot or sc.autopilot
     plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
     horizon = ctl.delays.max_delay + 2 * dt
-    hist = History(sc.initial_state, dt, horizon, past, kernels=ctl.kernels)
+    hist = History(sc.initial_state, dt, horizon, past)
     state = np.array(sc.initial_state, dtype=float)
     seen = state
     if wire is not None:
@@ -140,9 +140,7 @@ def simulate(
     e_z = np.empty(steps + 1)
     rec_t: list[float] = []
     rec_s: list[np.ndarray] = []
-    src = ctl.edges.src
     jit = ctl.kernels.jit
-    row_class = ctl.edges.delay_class
     stats = {"act_xy": 0, "act_z": 0, "backward": 0, "max_ref": 0.0, "sat": 0}
     fallbacks = 0
     fill = 0
@@ -178,10 +176,7 @@ def simulate(
         rec_s.append(seen.copy())
     for k in range(steps):
         t = k * dt
-        tau = ctl.delays.at(t)
-        ages = tau.take(row_class)
-        reads = hist.read_classes(tau, row_class, src)
-        cmd = ctl.command(t, seen, reads, t - ages, ctl.links(t))
+        cmd = ctl.command_from_history(t, seen, hist, ctl.delays.at(t), ctl.links(t))
         if wire is None:
             state = seen = step(state, cmd.refs, plant)
         else:

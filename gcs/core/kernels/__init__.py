@@ -5,9 +5,11 @@ Two backends compute the same numbers (bit for bit, ``tests/test_kernels.py``):
 * ``numpy``: the whole-array code of :mod:`gcs.core.history`, :mod:`gcs.core.consensus`,
   :mod:`gcs.core.projection` and :mod:`gcs.core.inversion`, the reference; always there.
 * ``numba``: :mod:`gcs.core.kernels.jit`, the same operations compiled into one loop per
-  stage (delayed reads; row values and consensus sums; tangential and vertical projection;
-  inversion; the timing-robust projection's pre-test, :mod:`gcs.core.robust`, and its
-  hold-safe search, :mod:`gcs.core.kernels.held`), and :mod:`gcs.core.kernels.replay`
+  stage (row values and consensus sums, and in the offline simulator the delayed reads
+  with them, per delay class and vehicle, :mod:`gcs.core.kernels.fused`; tangential and
+  vertical projection; inversion; the timing-robust projection's pre-test,
+  :mod:`gcs.core.robust`, and its hold-safe search, :mod:`gcs.core.kernels.held`), and
+  :mod:`gcs.core.kernels.replay`
   (the service tick's replays of :mod:`gcs.core.predict`, which a
   :class:`gcs.core.predict.Predictor` imports when its backend is numba). Needs the
   optional ``fast`` extra (``pip install '.[fast]'``).

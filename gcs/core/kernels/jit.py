@@ -54,34 +54,6 @@ def _min(a, b):
 
 
 @numba.njit(**_JIT)
-def read_rows(rows, n, base, wcls, row_class, who, out):
-    """:meth:`gcs.core.history.History.read_classes` (its ``_gather``): out (E, 6).
-
-    ``rows`` (M, 6) the history ring, vehicle-major (record ``k·n + i`` is vehicle i at
-    ring row k), ``base`` (C,) the record of vehicle 0 at each class's grid row, ``wcls``
-    (4, C) θ, h01, h10, h11 per class, ``row_class`` and ``who`` (E,) each row's class and
-    vehicle.
-    """
-    for r in range(who.shape[0]):
-        k = row_class[r]
-        a = base[k] + who[r]
-        b = a + n
-        th = wcls[0, k]
-        h01 = wcls[1, k]
-        h10 = wcls[2, k]
-        h11 = wcls[3, k]
-        for j in range(3):
-            p0 = rows[a, j]
-            v0 = rows[a, j + 3]
-            v1 = rows[b, j + 3]
-            pos = (rows[b, j] - p0) * h01 + p0
-            tan = h10 * v0
-            tan += h11 * v1
-            out[r, j] = pos + tan
-            out[r, j + 3] = (v1 - v0) * th + v0
-
-
-@numba.njit(**_JIT)
 def consensus(
     reads, row_off, frame_mode, fvel, times, frame, k1, c, starts, weights, coupling_d, vnow,
     k3, bias, u,
@@ -163,7 +135,6 @@ def tangential_step(
         wx = ux * gi + vx
         wy = uy * gi + vy
         speed = np.hypot(vx, vy)
-        rho = np.hypot(wx, wy)
         reach_lo = speed + a_min * dt
         reach_hi = speed + a_max * dt
         lo = _min(_max(v_min, reach_lo), reach_hi)
@@ -175,12 +146,17 @@ def tangential_step(
             and (qx * sin_hi - qy * cos_hi >= 0.0)
             and (qx * cos_mid - qy * sin_mid >= 0.0)
         )
-        if rho <= hi and rho >= lo and in_sector:
+        # |w| (a libm call) only where it is used: the band test inside the sector and
+        # the radial projection; outside the sector the boundary ray replaces it
+        rho = np.hypot(wx, wy) if in_sector else 0.0
+        if in_sector and rho <= hi and rho >= lo:
             out[i, 0] = ux
             out[i, 1] = uy
             changed[i] = False
             continue
         undefined = speed < eps
+        if undefined and not in_sector:
+            rho = np.hypot(wx, wy)
         sp = 1.0 if undefined else speed
         hx = vx / sp
         hy = vy / sp
@@ -232,15 +208,31 @@ def vertical_step(zdot, uz, zd_min, zd_max, zdd_min, zdd_max, A, B, dt, out, cha
 def invert(u, state, tv, ratio, tz, v_min, v_max, refs, outside):
     """:class:`gcs.core.inversion.Inversion` and the controller's speed-band flag:
     refs (n, 3) = (v_x + τ_v u_x, v_y + τ_v u_y, (z + (τ_z/τ_ż) ż) + τ_z u_z), outside (n,)
-    = |v_c| ∉ [v_min, v_max]. ``tv``, ``ratio``, ``tz`` (n,)."""
+    = |v_c| ∉ [v_min, v_max]. ``tv``, ``ratio``, ``tz`` (n,).
+
+    The flag needs |v_c| (``np.hypot``, libm) only near the band's edges: a² + b² more
+    than a relative 1e-9 inside (v_min², v_max²) puts hypot(a, b) (error < 1 ulp)
+    strictly inside [v_min, v_max], more than 1e-9 outside it strictly outside (a² + b²
+    errs by under 2 ulp; the bounds keep clear of overflow and underflow); NaN, ±inf
+    and the rest take hypot."""
+    lo2 = max(v_min * v_min * (1.0 + 1e-9), 1e-190) if v_min > 0 else -1.0
+    hi2 = v_max * v_max * (1.0 - 1e-9) if 0.0 < v_max < 1e150 else -1.0
+    below = v_min * v_min * (1.0 - 1e-9) if 1e-95 < v_min < 1e150 else -1.0
+    above = v_max * v_max * (1.0 + 1e-9) if 1e-95 < v_max < 1e150 else np.inf
     for i in range(u.shape[0]):
         a = state[i, 3] + tv[i] * u[i, 0]
         b = state[i, 4] + tv[i] * u[i, 1]
         refs[i, 0] = a
         refs[i, 1] = b
         refs[i, 2] = (state[i, 2] + ratio[i] * state[i, 5]) + tz[i] * u[i, 2]
-        vc = np.hypot(a, b)
-        outside[i] = vc < v_min or vc > v_max
+        s2 = a * a + b * b
+        if s2 > lo2 and s2 < hi2:
+            outside[i] = False
+        elif s2 < below or (s2 > above and s2 < np.inf):
+            outside[i] = True
+        else:
+            vc = np.hypot(a, b)
+            outside[i] = vc < v_min or vc > v_max
 
 
 @numba.njit(**_JIT)
@@ -581,4 +573,5 @@ def held_scan(
         flags[t] = 1 if broke else (2 if undecided else 0)
 
 
+from gcs.core.kernels.fused import class_consensus, class_values  # noqa: E402, F401
 from gcs.core.kernels.held import held_candidate, held_search, step_scan  # noqa: E402, F401
