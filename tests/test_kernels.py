@@ -160,18 +160,27 @@ def test_reads_from_the_history_are_the_same(name, mode, table, monkeypatch):
     h = History(sc.initial_state, sc.dt, a.delays.max_delay + 2 * sc.dt)
     rng = np.random.default_rng(5)
     e = a.edges
-    for k in range(60):
+    nan_steps = 0
+    for k in range(70):
         t = 4.0 + (k - 30) * 0.013  # both sides of the reference switch at 4 s
         state = sc.initial_state + rng.normal(scale=[30, 30, 5, 15, 15, 3], size=(sc.n, 6))
+        if k == 60:  # a non-finite state: every row summed (inf·0 is NaN), then read back
+            state[1, 0], state[2, 4] = np.inf, np.nan
         h.push(state)
         tau = a.delays.at(t) * (rng.uniform(0.0, 1.5) if k % 3 else 1.0)  # beyond too
-        reads = h.read_classes(tau, e.delay_class, e.src)
-        want = a.command(t, state, reads, t - tau.take(e.delay_class), a.links(t))
+        with np.errstate(invalid="ignore"):  # the non-finite steps
+            reads = h.read_classes(tau, e.delay_class, e.src)
+            want = a.command(t, state, reads, t - tau.take(e.delay_class), a.links(t))
         for c in (a, b):
-            got = c.command_from_history(t, state, h, tau, c.links(t))
-            for f in ("refs", "u_raw", "u", "projected_xy", "projected_z", "saturated"):
-                assert np.array_equal(getattr(got, f), getattr(want, f)), f
-    assert want.projected_xy.any()
+            with np.errstate(invalid="ignore"):
+                got = c.command_from_history(t, state, h, tau, c.links(t))
+            assert np.array_equal(got.u_raw, want.u_raw, equal_nan=True)
+            if k < 60:
+                for f in ("refs", "u", "projected_xy", "projected_z", "saturated"):
+                    assert np.array_equal(getattr(got, f), getattr(want, f)), f
+                assert not np.isnan(want.u_raw).any()
+        nan_steps += bool(np.isnan(want.u_raw).any())
+    assert want.projected_xy.any() and nan_steps > 0
 
 
 def test_the_inversion_kernel_flags_the_speed_band_as_numpy():

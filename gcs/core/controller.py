@@ -243,6 +243,11 @@ class FormationController:
         self._classes_used[self.edges.delay_class] = True
         self._self_class = self.edges.delay_class[self.edges.starts]
         self._class_table: np.ndarray | None = None
+        e = self.edges
+        self._row_index = e.delay_class * n + e.src
+        self._row_bounds = np.append(e.starts, e.rows).astype(np.intp)
+        self._self_index = self._row_index[e.starts]
+        self._live: dict[int, tuple] = {}
         self._class_rows = int(self._classes_used.sum()) * n <= CLASS_TABLE_ROWS * self.edges.rows
         self.start_time = float(start_time)
         self.reference = self._reference()
@@ -385,24 +390,46 @@ class FormationController:
         times = t - tau  # each class's sample time, as t - ages gives it per row
         frame_mode = 1 if self.use_frame else 0
         fshift = self.reference.frame(times) if self.use_frame else np.zeros((tau.shape[0], 3))
-        Y = self._class_table
-        if Y is None or Y.shape[0] != tau.shape[0]:
-            Y = self._class_table = np.zeros((tau.shape[0], 3, self.n))
+        C = tau.shape[0]
         used = self._classes_used
-        if used.shape[0] != tau.shape[0]:
-            raise ValueError(f"{tau.shape[0]} delays for {used.shape[0]} delay classes")
-        jit.class_values(
+        if used.shape[0] != C:
+            raise ValueError(f"{C} delays for {used.shape[0]} delay classes")
+        Y = self._class_table
+        if Y is None:
+            Y = self._class_table = np.zeros((3, C, self.n))
+        finite = jit.class_values(
             hist.buf, ring, wcls, used, self._offsets_t[phase.formation], frame_mode, fshift,
             float(self.k1), float(self.c), Y,
         )  # fmt: skip
         bias = self._bias(t, times.take(self._self_class))
         bias = np.asarray(bias, dtype=float).reshape(-1, 3)
+        # every row, or (all values finite: y·0 adds nothing) the links in force only
+        index, weights, bounds = self._live_rows(links) if finite else self._all_rows(links)
         u = np.empty((self.n, 3))
         jit.class_consensus(
-            Y, e.delay_class, e.src, e.starts, links.weights.reshape(-1), links.coupling,
+            Y.reshape(3, -1), index, weights, bounds, self._self_index, links.coupling,
             state[:, 3:], float(self.k3), bias, u,
         )  # fmt: skip
         return self._finish_jit(jit, state, u, None)
+
+    def _all_rows(self, links: Links) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every row's table entry (delay class · n + sender), weight and the receivers'
+        row bounds (n + 1,), for :func:`gcs.core.kernels.fused.class_consensus`."""
+        return self._row_index, links.weights.reshape(-1), self._row_bounds
+
+    def _live_rows(self, links: Links) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_all_rows` of the rows with a nonzero weight (a topology of a switching
+        cycle holds a third of the links), kept per Links object."""
+        got = self._live.get(id(links))
+        if got is None or got[0] is not links:
+            if len(self._live) >= 16:
+                self._live.clear()
+            w = links.weights.reshape(-1)
+            live = np.flatnonzero(w)
+            bounds = np.searchsorted(live, self._row_bounds).astype(np.intp)
+            got = (links, self._row_index.take(live), w.take(live), bounds)
+            self._live[id(links)] = got
+        return got[1], got[2], got[3]
 
     def _finish_jit(self, jit, state, u_raw, starts) -> Command:
         """Projection and inversion of the consensus command u_raw (n, 3), numba backend."""

@@ -23,13 +23,14 @@ not contract multiply-adds without ``fastmath``. The results are equal to the bi
 from __future__ import annotations
 
 import numba
+import numpy as np
 
 _JIT = {"cache": True, "nogil": True}
 
 
 @numba.njit(**_JIT)
 def class_values(buf, ring, wcls, used, offsets_t, frame_mode, fshift, k1, c, Y):
-    """y per delay class and vehicle: Y (C, 3, n).
+    """y per delay class and vehicle: Y (3, C, n); returns whether all of it is finite.
 
     ``buf`` (6, R, n) the history (x, y, z, v_x, v_y, v_z per ring row and vehicle);
     ``ring`` (C,) each class's grid row k0 (its samples are rows k0 and k0 + 1);
@@ -39,6 +40,7 @@ def class_values(buf, ring, wcls, used, offsets_t, frame_mode, fshift, k1, c, Y)
     the offsets when ``frame_mode`` is 1 (0: no frame, the offsets alone).
     """
     n = buf.shape[2]
+    finite = True
     for k in range(ring.shape[0]):
         if not used[k]:
             continue
@@ -53,8 +55,9 @@ def class_values(buf, ring, wcls, used, offsets_t, frame_mode, fshift, k1, c, Y)
             v0s = buf[j + 3, k0]
             v1s = buf[j + 3, k0 + 1]
             offs = offsets_t[j]
-            out = Y[k, j]
+            out = Y[j, k]
             fr = fshift[k, j]
+            ok = True
             if frame_mode == 0:
                 for v in range(n):
                     p0 = p0s[v]
@@ -65,7 +68,9 @@ def class_values(buf, ring, wcls, used, offsets_t, frame_mode, fshift, k1, c, Y)
                     tan += h11 * v1
                     y = k1 * (pos + tan)
                     y += c * ((v1 - v0) * th + v0)
-                    out[v] = y - offs[v] * k1
+                    y -= offs[v] * k1
+                    out[v] = y
+                    ok &= abs(y) < np.inf
             else:
                 for v in range(n):
                     p0 = p0s[v]
@@ -76,40 +81,48 @@ def class_values(buf, ring, wcls, used, offsets_t, frame_mode, fshift, k1, c, Y)
                     tan += h11 * v1
                     y = k1 * (pos + tan)
                     y += c * ((v1 - v0) * th + v0)
-                    out[v] = y - (offs[v] + fr) * k1
+                    y -= (offs[v] + fr) * k1
+                    out[v] = y
+                    ok &= abs(y) < np.inf
+            finite &= ok
+    return finite
 
 
 @numba.njit(**_JIT)
-def class_consensus(Y, row_class, who, starts, weights, coupling_d, vnow, k3, bias, u):
-    """:func:`gcs.core.kernels.jit.consensus` with the row values looked up in ``Y``
-    (C, 3, n) (:func:`class_values`): row r's is ``Y[row_class[r], :, who[r]]``. u (n, 3);
-    ``starts`` (n,), ``weights`` (E,), ``coupling_d`` (n, 3), ``vnow`` (n, 3), ``bias``
-    (1 or n, 3). Each receiver's sums run over its rows in order, from 0.0."""
-    n = starts.shape[0]
-    total = who.shape[0]
+def class_consensus(Y, index, weights, bounds, self_index, coupling_d, vnow, k3, bias, u):
+    """:func:`gcs.core.kernels.jit.consensus` with the row values looked up in the table
+    ``Y`` (3, M) (:func:`class_values`'s (3, C, n), flattened): u (n, 3).
+
+    Receiver i sums the rows p in ``bounds[i] … bounds[i + 1] − 1``: value
+    ``Y[:, index[p]]`` times ``weights[p]``, in order from 0.0; ``self_index`` (n,) its
+    self read's entry (the D_i term). The rows may be every row of the edge set or only
+    those with a nonzero weight: from 0.0, a sum never becomes −0.0, so adding y·0 = ±0
+    for a finite y leaves it unchanged, bit for bit. ``coupling_d`` (n, 3), ``vnow``
+    (n, 3), ``bias`` (1 or n, 3).
+    """
+    n = self_index.shape[0]
     one_bias = bias.shape[0] == 1
+    y0 = Y[0]
+    y1 = Y[1]
+    y2 = Y[2]
     for i in range(n):
-        r0 = starts[i]
-        r1 = starts[i + 1] if i + 1 < n else total
         a0 = 0.0
         a1 = 0.0
         a2 = 0.0
-        for r in range(r0, r1):
-            k = row_class[r]
-            v = who[r]
-            w = weights[r]
-            a0 += Y[k, 0, v] * w
-            a1 += Y[k, 1, v] * w
-            a2 += Y[k, 2, v] * w
-        k = row_class[r0]
-        v = who[r0]
+        for p in range(bounds[i], bounds[i + 1]):
+            q = index[p]
+            w = weights[p]
+            a0 += y0[q] * w
+            a1 += y1[q] * w
+            a2 += y2[q] * w
+        s = self_index[i]
         bi = 0 if one_bias else i
-        val = a0 - Y[k, 0, v] * coupling_d[i, 0]
+        val = a0 - y0[s] * coupling_d[i, 0]
         val -= k3 * vnow[i, 0]
         u[i, 0] = val + bias[bi, 0]
-        val = a1 - Y[k, 1, v] * coupling_d[i, 1]
+        val = a1 - y1[s] * coupling_d[i, 1]
         val -= k3 * vnow[i, 1]
         u[i, 1] = val + bias[bi, 1]
-        val = a2 - Y[k, 2, v] * coupling_d[i, 2]
+        val = a2 - y2[s] * coupling_d[i, 2]
         val -= k3 * vnow[i, 2]
         u[i, 2] = val + bias[bi, 2]
