@@ -115,6 +115,40 @@ def test_tangential_kernel_is_the_numpy_projection(g_scalar):
         assert changed.any() and not changed.all()
 
 
+def test_tangential_kernel_at_the_band_edges_is_the_numpy_projection():
+    """|w| within 1e-16 … 1e-2 (relative) of either end of its acceleration and speed
+    band, inside the sector: where the kernel keeps u without hypot, and where not."""
+    lim = _limits()
+    dt = 0.01
+    g = 0.01
+    rng = np.random.default_rng(11)
+    ctl = FormationController(synthetic(4, duration=0.1), kernels=NUMBA)
+    n = 4000
+    speed = np.concatenate([
+        rng.uniform(lim.v_min, lim.v_max, n // 2),
+        rng.choice([lim.v_min, lim.v_max], n // 4) * (1 + rng.choice([-1, 1], n // 4) * 1e-3),
+        rng.uniform(0.0, 2 * lim.v_max, n // 4),
+    ])  # fmt: skip
+    lo = np.minimum(np.maximum(lim.v_min, speed + lim.a_min * dt), speed + lim.a_max * dt)
+    hi = np.maximum(np.minimum(lim.v_max, speed + lim.a_max * dt), speed + lim.a_min * dt)
+    rel = rng.choice([0.0, 1e-16, -1e-16, 3e-15, -3e-15, 1e-12, -1e-12, 1e-9, -1e-9, 1e-2], n)
+    target = np.where(rng.random(n) < 0.5, lo, hi) * (1 + rel)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    turn = rng.uniform(-0.5, 0.5, n) * lim.omega_max * dt  # inside the sector
+    v = np.stack([np.cos(ang), np.sin(ang)], axis=1) * speed[:, None]
+    w = np.stack([np.cos(ang + turn), np.sin(ang + turn)], axis=1) * target[:, None]
+    u = (w - v) / g
+    want, want_changed = project_tangential(v, u, lim, g, dt)
+    out = np.empty((n, 2))
+    changed = np.empty(n, dtype=bool)
+    NUMBA.jit.tangential_step(
+        v, u, np.array([g]), True, lim.v_min, lim.v_max, lim.a_min, lim.a_max,
+        *ctl._wedge, 1e-9, dt, out, changed,
+    )  # fmt: skip
+    assert np.array_equal(out, want) and np.array_equal(changed, want_changed)
+    assert 0.2 < changed.mean() < 0.8
+
+
 def test_vertical_kernel_is_the_numpy_projection():
     lim = _limits()
     rng = np.random.default_rng(4)

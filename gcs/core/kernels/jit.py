@@ -125,6 +125,12 @@ def tangential_step(
     real and imaginary parts of the rays e^{iβ} and of e^{−iμ}
     (:func:`gcs.core.projection._wedge_rays`). The operations of
     :func:`gcs.core.projection._tangential_wedge`, in its order.
+
+    The libm calls (``np.hypot``: |v|, |w|) are made only where their bits matter. A
+    vehicle inside the sector whose |w| lies clearly inside the band of its |v| keeps
+    u: decided from sqrt(x² + y²), within 1e-12 relative (+1e-140) of hypot (which
+    it is to a few ulp), since the band's ends are monotone in |v| (rounding is);
+    NaN and overflow fail that test and take the exact path.
     """
     for i in range(v.shape[0]):
         gi = g[0] if g_scalar else g[i]
@@ -134,11 +140,6 @@ def tangential_step(
         uy = u[i, 1]
         wx = ux * gi + vx
         wy = uy * gi + vy
-        speed = np.hypot(vx, vy)
-        reach_lo = speed + a_min * dt
-        reach_hi = speed + a_max * dt
-        lo = _min(_max(v_min, reach_lo), reach_hi)
-        hi = _max(_min(v_max, reach_hi), reach_lo)
         qx = wx * vx + wy * vy
         qy = wy * vx - wx * vy
         in_sector = (
@@ -146,6 +147,24 @@ def tangential_step(
             and (qx * sin_hi - qy * cos_hi >= 0.0)
             and (qx * cos_mid - qy * sin_mid >= 0.0)
         )
+        if in_sector:
+            sa = math.sqrt(vx * vx + vy * vy)
+            ra = math.sqrt(wx * wx + wy * wy)
+            m = 1e-12 * (sa + ra) + 1e-140
+            s_hi = sa + m
+            s_lo = sa - m
+            lo_top = _min(_max(v_min, s_hi + a_min * dt), s_hi + a_max * dt)
+            hi_bottom = _max(_min(v_max, s_lo + a_max * dt), s_lo + a_min * dt)
+            if ra - m > lo_top and ra + m < hi_bottom:
+                out[i, 0] = ux
+                out[i, 1] = uy
+                changed[i] = False
+                continue
+        speed = np.hypot(vx, vy)
+        reach_lo = speed + a_min * dt
+        reach_hi = speed + a_max * dt
+        lo = _min(_max(v_min, reach_lo), reach_hi)
+        hi = _max(_min(v_max, reach_hi), reach_lo)
         # |w| (a libm call) only where it is used: the band test inside the sector and
         # the radial projection; outside the sector the boundary ray replaces it
         rho = np.hypot(wx, wy) if in_sector else 0.0
