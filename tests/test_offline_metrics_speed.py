@@ -19,6 +19,7 @@ from gcs.core.metrics import (
     ViolationCounter,
     altitude_error,
     formation_error,
+    max_hypot,
     velocity_error,
 )
 from gcs.core.projection import wrap
@@ -149,6 +150,36 @@ def test_velocity_and_altitude_errors_match_the_whole_array_form():
         assert np.array_equal(altitude_error(states[:, :, 2], alt, oz), want)
         want = np.abs(states[:, :, 2] - (np.asarray(3.0).reshape(-1, 1) + oz)).max(axis=1)
         assert np.array_equal(altitude_error(states[:, :, 2], 3.0, oz), want)
+
+
+def test_max_hypot_is_the_max_of_hypot():
+    """Near-ties (equal up to 1e-16 … 1e-12 relative, along other directions), NaN, ±inf,
+    overflowing squares, tiny values and zeros."""
+    rng = np.random.default_rng(12)
+    for trial in range(300):
+        n = int(rng.integers(1, 2000))
+        scale = rng.choice([1e-300, 1e-150, 1.0, 600.0, 1e150, 1e200])
+        r = rng.uniform(0.0, 1.0, n) * scale
+        top = int(np.argmax(r))
+        r[rng.integers(0, n, 5)] = r[top] * (1 - rng.choice([0.0, 1e-16, 3e-16, 1e-13, 1e-12], 5))
+        ang = rng.uniform(-np.pi, np.pi, n)
+        x, y = r * np.cos(ang), r * np.sin(ang)
+        if trial % 10 == 1:
+            x[rng.integers(0, n)] = rng.choice([np.nan, np.inf, -np.inf])
+        if trial % 10 == 2:
+            y[:] = 0.0
+        got, want = max_hypot(x, y), float(np.hypot(x, y).max())
+        assert got == want or (np.isnan(got) and np.isnan(want)), (trial, got, want)
+    assert max_hypot(np.zeros((3, 4)), np.zeros((3, 4))) == 0.0
+    # pairs whose hypot order is the reverse of their x² + y² order (a few ulp apart)
+    r = 50.0 * (1 + rng.integers(-3, 4, 400_000) * 2.0**-52)
+    ang = rng.uniform(-np.pi, np.pi, r.size)
+    x, y = r * np.cos(ang), r * np.sin(ang)
+    h, sq = np.hypot(x, y), x * x + y * y
+    flip = np.flatnonzero((h[:-1] > h[1:]) & (sq[:-1] < sq[1:]))
+    assert flip.size > 5
+    for k in flip:
+        assert max_hypot(x[k : k + 2], y[k : k + 2]) == h[k]
 
 
 def test_compiled_formation_bound_matches_numpy():

@@ -54,6 +54,25 @@ def formation_error(pos: np.ndarray, offsets: np.ndarray, jit=None) -> np.ndarra
     return np.sqrt(sq.max(axis=(1, 2)))
 
 
+def max_hypot(x: np.ndarray, y: np.ndarray) -> float:
+    """``float(np.hypot(x, y).max())`` for arrays of one shape (at least one element),
+    with hypot (a libm call per element) only where it can be the maximum.
+
+    x² + y² is within a few ulp of |(x, y)|² and hypot within 1 ulp of |(x, y)|, so an
+    element whose x² + y² is more than 1e-12 (relative) below the largest one has a
+    smaller hypot than that element: the maximum is among the others. NaN, ±inf, an
+    overflowing square and tiny values (below 1e-280, where squares lose precision) take
+    the whole-array form."""
+    with np.errstate(over="ignore", invalid="ignore"):  # such values take hypot below
+        sq = np.multiply(x, x)
+        sq += y * y
+    top = float(sq.max())
+    if not (1e-280 < top < np.inf):
+        return float(np.hypot(x, y).max())
+    near = sq >= top * (1.0 - 1e-12)
+    return float(np.hypot(x[near], y[near]).max())
+
+
 def velocity_error(vel: np.ndarray, zeta_ref: np.ndarray | None) -> np.ndarray:
     """e_v (T,) = max_i |ζ_i − ζ*| (m/s); with ``zeta_ref`` None the consensus spread
     max_i |ζ_i − mean ζ| (Eq. 8 has no reference velocity). ``zeta_ref`` (T, 3) or (3,)."""

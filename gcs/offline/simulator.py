@@ -19,6 +19,7 @@ from gcs.core.metrics import (
     ViolationCounter,
     altitude_error,
     formation_error,
+    max_hypot,
     velocity_error,
 )
 from gcs.core.model import discretise, step
@@ -163,7 +164,7 @@ def simulate(
             # component-major (m, n) planes: ref · v as the sum over the two axes adds it
             # (only the sign of a zero could differ, and < 0 does not see it)
             rx, ry = refs_c[0, :m], refs_c[1, :m]
-            stats["max_ref"] = max(stats["max_ref"], float(np.hypot(rx, ry).max()))
+            stats["max_ref"] = max(stats["max_ref"], max_hypot(rx, ry))
             dot = np.multiply(rx, blk_c[3, :m])
             dot += np.multiply(ry, blk_c[4, :m])
             stats["backward"] += int(np.count_nonzero(dot < 0))
