@@ -245,10 +245,10 @@ def invert(u, state, tv, ratio, tz, v_min, v_max, refs, outside):
         refs[i, 1] = b
         refs[i, 2] = (state[i, 2] + ratio[i] * state[i, 5]) + tz[i] * u[i, 2]
         s2 = a * a + b * b
-        if s2 > lo2 and s2 < hi2:
-            outside[i] = False
-        elif s2 < below or (s2 > above and s2 < np.inf):
-            outside[i] = True
+        inside = (s2 > lo2) & (s2 < hi2)  # & and |, not branches: in or out is random
+        out = (s2 < below) | ((s2 > above) & (s2 < np.inf))
+        if inside | out:
+            outside[i] = out
         else:
             vc = np.hypot(a, b)
             outside[i] = vc < v_min or vc > v_max
