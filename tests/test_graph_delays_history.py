@@ -3,11 +3,10 @@
 import math
 
 import numpy as np
-import pytest
 from scenarios import UNION_EDGES, paper_like
 
 from gcs.core.delays import DelayBank
-from gcs.core.graph import EdgeSet, has_spanning_tree, laplacian, laplacian_eigenvalues
+from gcs.core.graph import has_spanning_tree, laplacian, laplacian_eigenvalues
 from gcs.core.history import History
 from gcs.core.scenario import DelayClass
 
@@ -109,76 +108,3 @@ def test_per_class_reads_equal_per_row_reads_bit_for_bit():
         want = h.read(ages[row_class], who)
         got = h.read_classes(ages, row_class, who)
         assert np.array_equal(got, want)
-
-
-def _reference_build(n, links, self_class):
-    """EdgeSet.build as it was, one Python loop over receivers (the oracle)."""
-    items = sorted(
-        (links.items() if isinstance(links, dict) else (((s, d), c) for s, d, c in links)),
-        key=lambda kv: (kv[0][1], kv[0][0]),
-    )
-    src: list[int] = []
-    dst: list[int] = []
-    cls: list[int] = []
-    is_self: list[bool] = []
-    starts: list[int] = []
-    it = iter(items)
-    pending = next(it, None)
-    for i in range(n):
-        starts.append(len(src))
-        src.append(i)
-        dst.append(i)
-        cls.append(self_class)
-        is_self.append(True)
-        while pending is not None and pending[0][1] == i:
-            (s, d), c = pending
-            if s == d:
-                raise ValueError(f"self-loop ({s}, {d}) is not a link")
-            src.append(s)
-            dst.append(d)
-            cls.append(c)
-            is_self.append(False)
-            pending = next(it, None)
-    if pending is not None:
-        raise ValueError(f"link {pending[0]} names a vehicle outside 0..{n - 1}")
-    link_index = {
-        (s, d): r for r, (s, d, f) in enumerate(zip(src, dst, is_self, strict=True)) if not f
-    }
-    return EdgeSet(
-        n=n,
-        src=np.asarray(src, dtype=np.intp),
-        dst=np.asarray(dst, dtype=np.intp),
-        delay_class=np.asarray(cls, dtype=np.intp),
-        is_self=np.asarray(is_self, dtype=bool),
-        starts=np.asarray(starts, dtype=np.intp),
-        link_index=link_index,
-    )
-
-
-def test_edge_set_build_equals_the_loop_over_receivers():
-    """The whole-array build gives the rows, starts and link index of the Python loop it
-    replaced, for random link dicts and (src, dst, class) lists with repeated links, and
-    the same errors."""
-    rng = np.random.default_rng(4)
-    for trial in range(40):
-        n = int(rng.integers(1, 300))
-        m = int(rng.integers(0, 4 * n))
-        s, d = rng.integers(0, n, m), rng.integers(0, n, m)
-        keep = s != d
-        trip = [
-            (int(a), int(b), int(c))
-            for a, b, c in zip(s[keep], d[keep], rng.integers(0, 3, m)[keep], strict=True)
-        ]
-        links = trip if trial % 2 else {(a, b): c for a, b, c in trip}
-        got, want = EdgeSet.build(n, links, 5), _reference_build(n, links, 5)
-        for f in ("src", "dst", "delay_class", "is_self", "starts"):
-            a, b = getattr(got, f), getattr(want, f)
-            assert a.dtype == b.dtype and np.array_equal(a, b), f
-        assert got.n == want.n and got.link_index == want.link_index
-    for bad, n in [({(1, 1): 0}, 3), ({(0, 5): 0, (2, 2): 1}, 3), ({(0, -1): 0, (2, 2): 1}, 3),
-                   ({(0, 1): 0, (0, 7): 1}, 3)]:  # fmt: skip
-        with pytest.raises(ValueError) as e_new:
-            EdgeSet.build(n, bad, 0)
-        with pytest.raises(ValueError) as e_old:
-            _reference_build(n, bad, 0)
-        assert str(e_new.value) == str(e_old.value)

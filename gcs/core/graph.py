@@ -82,51 +82,45 @@ class EdgeSet:
         links: dict[tuple[int, int], int] | Sequence[tuple[int, int, int]],
         self_class: int,
     ) -> EdgeSet:
-        """Build from links ``{(src, dst): delay_class}`` (or (src, dst, class) triples).
-
-        Whole-array: one stable sort by (dst, src) and the rows placed by receiver
-        (a fleet of 10 000 with 36 665 links in ~30 ms instead of ~0.8 s of Python)."""
-        if isinstance(links, dict):
-            m = len(links)
-            s_in = np.fromiter((k[0] for k in links), dtype=np.intp, count=m)
-            d_in = np.fromiter((k[1] for k in links), dtype=np.intp, count=m)
-            c_in = np.fromiter(links.values(), dtype=np.intp, count=m)
-        else:
-            trip = np.asarray(list(links), dtype=np.intp).reshape(-1, 3)
-            s_in, d_in, c_in = trip[:, 0], trip[:, 1], trip[:, 2]
-        order = np.lexsort((s_in, d_in))  # stable: by dst, then src, then input order
-        s, d, c = s_in[order], d_in[order], c_in[order]
-        inside = (d >= 0) & (d < n)
-        if s.size and not inside[0]:  # sorted first: a negative dst
-            raise ValueError(f"link {(int(s[0]), int(d[0]))} names a vehicle outside 0..{n - 1}")
-        loops = np.flatnonzero((s == d) & inside)
-        if loops.size:
-            k = loops[0]
-            raise ValueError(f"self-loop ({int(s[k])}, {int(d[k])}) is not a link")
-        if not inside.all():
-            k = int(np.argmin(inside))
-            raise ValueError(f"link {(int(s[k]), int(d[k]))} names a vehicle outside 0..{n - 1}")
-        counts = np.bincount(d, minlength=n)
-        before = np.cumsum(counts) - counts  # links of the receivers before each
-        starts = (np.arange(n) + before).astype(np.intp)
-        rows = n + s.size
-        pos = starts[d] + 1 + (np.arange(s.size) - before[d])  # after the receiver's self row
-        src = np.empty(rows, dtype=np.intp)
-        dst = np.empty(rows, dtype=np.intp)
-        cls = np.empty(rows, dtype=np.intp)
-        is_self = np.zeros(rows, dtype=bool)
-        src[starts] = dst[starts] = np.arange(n)
-        cls[starts] = self_class
-        is_self[starts] = True
-        src[pos], dst[pos], cls[pos] = s, d, c
-        link_index = dict(zip(zip(s.tolist(), d.tolist(), strict=True), pos.tolist(), strict=True))
+        """Build from links ``{(src, dst): delay_class}`` (or (src, dst, class) triples)."""
+        items = sorted(
+            (links.items() if isinstance(links, dict) else (((s, d), c) for s, d, c in links)),
+            key=lambda kv: (kv[0][1], kv[0][0]),
+        )
+        src: list[int] = []
+        dst: list[int] = []
+        cls: list[int] = []
+        is_self: list[bool] = []
+        starts: list[int] = []
+        it = iter(items)
+        pending = next(it, None)
+        for i in range(n):
+            starts.append(len(src))
+            src.append(i)
+            dst.append(i)
+            cls.append(self_class)
+            is_self.append(True)
+            while pending is not None and pending[0][1] == i:
+                (s, d), c = pending
+                if s == d:
+                    raise ValueError(f"self-loop ({s}, {d}) is not a link")
+                src.append(s)
+                dst.append(d)
+                cls.append(c)
+                is_self.append(False)
+                pending = next(it, None)
+        if pending is not None:
+            raise ValueError(f"link {pending[0]} names a vehicle outside 0..{n - 1}")
+        link_index = {
+            (s, d): r for r, (s, d, f) in enumerate(zip(src, dst, is_self, strict=True)) if not f
+        }
         return EdgeSet(
             n=n,
-            src=src,
-            dst=dst,
-            delay_class=cls,
-            is_self=is_self,
-            starts=starts,
+            src=np.asarray(src, dtype=np.intp),
+            dst=np.asarray(dst, dtype=np.intp),
+            delay_class=np.asarray(cls, dtype=np.intp),
+            is_self=np.asarray(is_self, dtype=bool),
+            starts=np.asarray(starts, dtype=np.intp),
             link_index=link_index,
         )
 
