@@ -18,6 +18,7 @@ import pytest
 
 pytest.importorskip("numba")
 
+from gcs.core import controller
 from gcs.core import kernels as kern
 from gcs.core.controller import FormationController
 from gcs.core.history import History
@@ -114,6 +115,40 @@ def test_tangential_kernel_is_the_numpy_projection(g_scalar):
         assert changed.any() and not changed.all()
 
 
+def test_tangential_kernel_at_the_band_edges_is_the_numpy_projection():
+    """|w| within 1e-16 … 1e-2 (relative) of either end of its acceleration and speed
+    band, inside the sector: where the kernel keeps u without hypot, and where not."""
+    lim = _limits()
+    dt = 0.01
+    g = 0.01
+    rng = np.random.default_rng(11)
+    ctl = FormationController(synthetic(4, duration=0.1), kernels=NUMBA)
+    n = 4000
+    speed = np.concatenate([
+        rng.uniform(lim.v_min, lim.v_max, n // 2),
+        rng.choice([lim.v_min, lim.v_max], n // 4) * (1 + rng.choice([-1, 1], n // 4) * 1e-3),
+        rng.uniform(0.0, 2 * lim.v_max, n // 4),
+    ])  # fmt: skip
+    lo = np.minimum(np.maximum(lim.v_min, speed + lim.a_min * dt), speed + lim.a_max * dt)
+    hi = np.maximum(np.minimum(lim.v_max, speed + lim.a_max * dt), speed + lim.a_min * dt)
+    rel = rng.choice([0.0, 1e-16, -1e-16, 3e-15, -3e-15, 1e-12, -1e-12, 1e-9, -1e-9, 1e-2], n)
+    target = np.where(rng.random(n) < 0.5, lo, hi) * (1 + rel)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    turn = rng.uniform(-0.5, 0.5, n) * lim.omega_max * dt  # inside the sector
+    v = np.stack([np.cos(ang), np.sin(ang)], axis=1) * speed[:, None]
+    w = np.stack([np.cos(ang + turn), np.sin(ang + turn)], axis=1) * target[:, None]
+    u = (w - v) / g
+    want, want_changed = project_tangential(v, u, lim, g, dt)
+    out = np.empty((n, 2))
+    changed = np.empty(n, dtype=bool)
+    NUMBA.jit.tangential_step(
+        v, u, np.array([g]), True, lim.v_min, lim.v_max, lim.a_min, lim.a_max,
+        *ctl._wedge, 1e-9, dt, out, changed,
+    )  # fmt: skip
+    assert np.array_equal(out, want) and np.array_equal(changed, want_changed)
+    assert 0.2 < changed.mean() < 0.8
+
+
 def test_vertical_kernel_is_the_numpy_projection():
     lim = _limits()
     rng = np.random.default_rng(4)
@@ -133,20 +168,82 @@ def test_vertical_kernel_is_the_numpy_projection():
     assert changed.any() and not changed.all()
 
 
-@pytest.mark.parametrize("kind", ["ring", "random"])
-def test_history_reads_are_the_same(kind):
-    sc = synthetic(300, kind, duration=1.0)
-    ctl = FormationController(sc, kernels=NUMPY)
+@pytest.mark.parametrize(
+    ("name", "mode", "table"),
+    [
+        ("random", None, True),  # the moving frame, one reference segment
+        ("ring", "paper", True),  # no frame
+        ("random", "basic", True),
+        ("reconfigure", None, True),  # two reference segments: the frame per class
+        ("random", None, False),  # more (class, vehicle) pairs than rows allow: per row
+    ],
+)
+def test_reads_from_the_history_are_the_same(name, mode, table, monkeypatch):
+    """command_from_history (numba: row values per delay class and vehicle, summed per
+    receiver) gives numpy's command on the rows read from the history, bit for bit,
+    at delays inside and beyond the history's horizon."""
+    if name == "reconfigure":
+        sc = load_mission(ROOT / "missions" / "paper-reconfigure.yaml")
+        sc = replace(sc, phases=(sc.phases[0], replace(sc.phases[1], start=4.0)))
+    else:
+        sc = synthetic(300, name, duration=1.0)
+    if not table:
+        monkeypatch.setattr(controller, "CLASS_TABLE_ROWS", 0)
+    a, b = (FormationController(sc, mode, kernels=k) for k in (NUMPY, NUMBA))
+    assert b._class_rows is table
+    h = History(sc.initial_state, sc.dt, a.delays.max_delay + 2 * sc.dt)
     rng = np.random.default_rng(5)
-    hs = [History(sc.initial_state, sc.dt, ctl.delays.max_delay + 2 * sc.dt, kernels=k)
-          for k in (NUMPY, NUMBA)]  # fmt: skip
-    for k in range(60):
-        state = sc.initial_state + rng.normal(size=sc.initial_state.shape)
-        for h in hs:
-            h.push(state)
-        tau = ctl.delays.at(k * sc.dt) * rng.uniform(0.0, 1.5)  # beyond the horizon too
-        a, b = (h.read_classes(tau, ctl.edges.delay_class, ctl.edges.src) for h in hs)
-        assert np.array_equal(a, b)
+    e = a.edges
+    nan_steps = 0
+    for k in range(70):
+        t = 4.0 + (k - 30) * 0.013  # both sides of the reference switch at 4 s
+        state = sc.initial_state + rng.normal(scale=[30, 30, 5, 15, 15, 3], size=(sc.n, 6))
+        if k == 60:  # a non-finite state: every row summed (inf·0 is NaN), then read back
+            state[1, 0], state[2, 4] = np.inf, np.nan
+        h.push(state)
+        tau = a.delays.at(t) * (rng.uniform(0.0, 1.5) if k % 3 else 1.0)  # beyond too
+        with np.errstate(invalid="ignore"):  # the non-finite steps
+            reads = h.read_classes(tau, e.delay_class, e.src)
+            want = a.command(t, state, reads, t - tau.take(e.delay_class), a.links(t))
+        for c in (a, b):
+            with np.errstate(invalid="ignore"):
+                got = c.command_from_history(t, state, h, tau, c.links(t))
+            assert np.array_equal(got.u_raw, want.u_raw, equal_nan=True)
+            if k < 60:
+                for f in ("refs", "u", "projected_xy", "projected_z", "saturated"):
+                    assert np.array_equal(getattr(got, f), getattr(want, f)), f
+                assert not np.isnan(want.u_raw).any()
+        nan_steps += bool(np.isnan(want.u_raw).any())
+    assert want.projected_xy.any() and nan_steps > 0
+
+
+def test_the_inversion_kernel_flags_the_speed_band_as_numpy():
+    """The speed-band flag skips hypot away from the band's edges: |v_c| at, next to and
+    near v_min and v_max, zero, NaN, ±inf and huge values, for several bands."""
+    rng = np.random.default_rng(8)
+    edge = np.array([1.0, 1 + 1e-16, 1 - 1e-16, 1 + 1e-12, 1 - 1e-12, 1 + 1e-9, 1 - 1e-9,
+                     1 + 2e-9, 1 - 2e-9, 1.01, 0.99])  # fmt: skip
+    for v_min, v_max in [(10.0, 600.0), (0.0, 30.0), (1e-200, 1e200), (5.0, 5.0)]:
+        speeds = np.concatenate([
+            edge * v_min, edge * v_max, [0.0, 1e-300, 1e300, np.inf, -np.inf, np.nan],
+            rng.uniform(0.0, 2.0 * max(v_max, 1.0), 200),
+        ])  # fmt: skip
+        ang = rng.uniform(-np.pi, np.pi, speeds.shape[0])
+        ang[:6] = [0.0, np.pi / 2, np.pi, 0.3, -2.0, np.pi / 4]  # axis-aligned: exact |v|
+        n = speeds.shape[0]
+        state = np.zeros((n, 6))
+        with np.errstate(invalid="ignore"):
+            state[:, 3] = speeds * np.cos(ang)
+            state[:, 4] = speeds * np.sin(ang)
+        u = np.zeros((n, 3))
+        u[n // 2 :] = rng.normal(size=(n - n // 2, 3)) * 1e-3  # a + τ·u as well
+        tv, ratio, tz = np.full(n, 10.0), np.full(n, 1.0), np.full(n, 0.3)
+        refs = np.empty((n, 3))
+        outside = np.empty(n, dtype=bool)
+        NUMBA.jit.invert(u, state, tv, ratio, tz, v_min, v_max, refs, outside)
+        vc = np.hypot(refs[:, 0], refs[:, 1])
+        assert np.array_equal(outside, (vc < v_min) | (vc > v_max)), (v_min, v_max)
+        assert outside.any() and not outside.all()
 
 
 @pytest.mark.parametrize(

@@ -19,6 +19,7 @@ from gcs.core.metrics import (
     ViolationCounter,
     altitude_error,
     formation_error,
+    max_hypot,
     velocity_error,
 )
 from gcs.core.model import discretise, step
@@ -103,7 +104,7 @@ def simulate(
     ap = plant_autopilot or sc.autopilot
     plant = discretise(ap.tau_v, ap.tau_z, ap.tau_zdot, dt, n)
     horizon = ctl.delays.max_delay + 2 * dt
-    hist = History(sc.initial_state, dt, horizon, past, kernels=ctl.kernels)
+    hist = History(sc.initial_state, dt, horizon, past)
     state = np.array(sc.initial_state, dtype=float)
     seen = state
     if wire is not None:
@@ -140,9 +141,7 @@ def simulate(
     e_z = np.empty(steps + 1)
     rec_t: list[float] = []
     rec_s: list[np.ndarray] = []
-    src = ctl.edges.src
     jit = ctl.kernels.jit
-    row_class = ctl.edges.delay_class
     stats = {"act_xy": 0, "act_z": 0, "backward": 0, "max_ref": 0.0, "sat": 0}
     fallbacks = 0
     fill = 0
@@ -165,7 +164,7 @@ def simulate(
             # component-major (m, n) planes: ref · v as the sum over the two axes adds it
             # (only the sign of a zero could differ, and < 0 does not see it)
             rx, ry = refs_c[0, :m], refs_c[1, :m]
-            stats["max_ref"] = max(stats["max_ref"], float(np.hypot(rx, ry).max()))
+            stats["max_ref"] = max(stats["max_ref"], max_hypot(rx, ry))
             dot = np.multiply(rx, blk_c[3, :m])
             dot += np.multiply(ry, blk_c[4, :m])
             stats["backward"] += int(np.count_nonzero(dot < 0))
@@ -178,10 +177,7 @@ def simulate(
         rec_s.append(seen.copy())
     for k in range(steps):
         t = k * dt
-        tau = ctl.delays.at(t)
-        ages = tau.take(row_class)
-        reads = hist.read_classes(tau, row_class, src)
-        cmd = ctl.command(t, seen, reads, t - ages, ctl.links(t))
+        cmd = ctl.command_from_history(t, seen, hist, ctl.delays.at(t), ctl.links(t))
         if wire is None:
             state = seen = step(state, cmd.refs, plant)
         else:
