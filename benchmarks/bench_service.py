@@ -54,6 +54,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -106,12 +107,16 @@ def chunks(n: int) -> list[range]:
     return [range(s, min(n, s + CHUNK)) for s in range(0, n, CHUNK)]
 
 
-def start_fleet(n: int, base: int, pack: bool = True) -> list[subprocess.Popen]:
+def start_fleet(
+    n: int, base: int, pack: bool = True, profile: str | None = None
+) -> list[subprocess.Popen]:
     """One ``vehicle_sim`` process per chunk of 250, each on one port (``--target
     udpout://``, with ``pack`` ``--pack``: each step's frames in datagrams of up to 1400
     bytes). The processes build the synthetic fleet in code (this script's
     ``--fleet-worker``) rather than from a mission file: loading a 100-vehicle synthetic
-    mission took 222 s here (its safety checks), the fleet itself well under a second."""
+    mission took 222 s here (its safety checks), the fleet itself well under a second.
+    With ``profile``, process c writes a CPU-time cProfile of its run to
+    ``{profile}-{c}.prof`` when it stops."""
     procs = []
     for c, rows in enumerate(chunks(n)):
         procs.append(
@@ -125,6 +130,7 @@ def start_fleet(n: int, base: int, pack: bool = True) -> list[subprocess.Popen]:
                     str(rows.stop),
                     f"udpout://127.0.0.1:{base + c}",
                     "pack" if pack else "no-pack",
+                    *([f"{profile}-{c}.prof"] if profile else []),
                 ],
                 cwd=ROOT,
                 stdout=subprocess.DEVNULL,
@@ -134,10 +140,12 @@ def start_fleet(n: int, base: int, pack: bool = True) -> list[subprocess.Popen]:
     return procs
 
 
-def fleet_worker(n: int, start: int, stop: int, url: str, pack: bool = True) -> int:
+def fleet_worker(
+    n: int, start: int, stop: int, url: str, pack: bool = True, profile: str | None = None
+) -> int:
     """Fly rows [start, stop) of the synthetic n-vehicle fleet as ``python -m vehicle_sim
     --target URL --rate LOCAL_POSITION_NED=50 [--pack]`` does (the same engine, server
-    and run)."""
+    and run); with ``profile`` under cProfile (CPU time), written there on SIGTERM."""
     import logging
 
     from protocol.clock import SimClock
@@ -159,7 +167,18 @@ def fleet_worker(n: int, start: int, stop: int, url: str, pack: bool = True) -> 
     cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0})
     engine = SitlEngine(cfg, SimClock(cfg.dt, speed=1.0))
     server = SitlServer(engine, target=target, listen=listen, shared=shared, pack_bytes=args.pack)
-    asyncio.run(serve(engine, server))
+    if profile is None:
+        asyncio.run(serve(engine, server))
+        return 0
+    import cProfile
+
+    prof = cProfile.Profile(time.process_time)
+    prof.enable()
+    try:
+        asyncio.run(serve(engine, server))
+    finally:
+        prof.disable()
+        prof.dump_stats(profile)
     return 0
 
 
@@ -173,38 +192,166 @@ def fleet_cpu(procs) -> float:
     return sum(proc_cpu(p.pid) for p in procs)
 
 
-def fleet_only(n: int, seconds: float, base: int, pack: bool, warmup: float = 4.0) -> dict:
+def _setpoint_datagrams(enc, rows: int, stamp_ms: int, limit: int) -> list[bytes]:
+    """The service's setpoints for vehicles 1..rows of one link (velocity 8 m/s north,
+    altitude 60 m, as :func:`gcs.service.fleet_links.px4_setpoint_fields` lays them out),
+    frames back to back, cut where a frame begins past a multiple of ``limit`` bytes
+    (as :meth:`gcs.service.fleet_links.FleetLinks._send_packed` cuts them)."""
+    from gcs.service.fleet_links import px4_setpoint_fields
+
+    refs = np.zeros((rows, 3))
+    refs[:, 1] = 8.0
+    refs[:, 2] = 60.0
+    idx = np.arange(rows)
+    fields = px4_setpoint_fields(
+        stamp_ms * 1e-3, idx + 1, refs, idx, np.zeros(rows), None, climb_rate=False
+    )
+    batch = enc.encode(fields, system=255, component=190, seq=idx & 0xFF)
+    lens = batch.length.astype(np.int64)
+    cols = np.arange(batch.data.shape[1])
+    packed = batch.data[cols < lens[:, None]].tobytes()
+    ends = np.cumsum(lens)
+    starts = ends - lens
+    cut = np.flatnonzero(np.diff(starts // limit, prepend=-1))
+    bounds = np.r_[starts[cut], ends[-1]].tolist()
+    return [packed[x:y] for x, y in itertools.pairwise(bounds)]
+
+
+def _offboard_commands(rows: int) -> list[bytes]:
+    """One COMMAND_LONG DO_SET_MODE OFFBOARD frame for each of vehicles 1..rows."""
+    from protocol.codec import Encoder
+    from protocol.enums import MavCmd, MavModeFlag
+    from protocol.messages import CommandLong
+    from protocol.px4 import Px4Mode
+
+    enc = Encoder(255, 190)
+    main, sub = Px4Mode.OFFBOARD.value
+    return [
+        enc.encode(
+            CommandLong(
+                target_system=k + 1,
+                target_component=1,
+                command=int(MavCmd.DO_SET_MODE),
+                param1=float(MavModeFlag.CUSTOM_MODE_ENABLED),
+                param2=float(main),
+                param3=float(sub),
+            )
+        )
+        for k in range(rows)
+    ]
+
+
+def _offboard_count(datagrams: list[bytes]) -> int:
+    """Distinct (link, system) pairs whose newest HEARTBEAT in ``datagrams`` ((link,
+    bytes) pairs) says OFFBOARD."""
+    from protocol import framebatch as fb
+    from protocol.px4 import Px4Mode, custom_mode
+
+    if not datagrams:
+        return 0
+    buf, starts, ends = fb.pack([d for _, d in datagrams])
+    w = fb.walk(buf, starts, ends)
+    link = np.array([c for c, _ in datagrams])[w.dg]
+    hb = np.flatnonzero(w.msgid == 0)
+    mode = buf[w.start[hb, None] + 10 + np.arange(4)].astype(np.int64) @ (256 ** np.arange(4))
+    newest: dict[tuple[int, int], int] = {}
+    for lk, sid, m in zip(link[hb].tolist(), w.sysid[hb].tolist(), mode.tolist(), strict=True):
+        newest[(lk, sid)] = m
+    return sum(m == custom_mode(Px4Mode.OFFBOARD) for m in newest.values())
+
+
+def fleet_only(
+    n: int,
+    seconds: float,
+    base: int,
+    pack: bool,
+    warmup: float = 4.0,
+    feed: bool = False,
+    profile: str | None = None,
+) -> dict:
     """The fleet's own cost: ``n`` vehicles (``start_fleet``) streaming to ports this
-    process binds and drains (no service, so no setpoints to receive), their CPU time
-    over ``seconds`` after ``warmup`` s, per 20 ms step and per 250 vehicles."""
+    process binds and drains, their CPU time over ``seconds`` after ``warmup`` s, per
+    20 ms step and per 250 vehicles.
+
+    Without ``feed`` nothing is sent to the fleet (its sending side alone). With ``feed``
+    this process plays the service's part on the wire: from the fleet's first datagram on
+    it sends every vehicle a SET_POSITION_TARGET_LOCAL_NED every 20 ms, packed per link
+    as the service packs them (:data:`gcs.service.fleet_links.PACK_BYTES`), and one
+    COMMAND_LONG DO_SET_MODE OFFBOARD per vehicle 1 s into the warm-up; after the window
+    it reads the HEARTBEATs of 1.5 s and reports how many vehicles fly OFFBOARD (all of
+    them, if the setpoints were taken: PX4 leaves OFFBOARD when they stop)."""
     import select
 
+    from gcs.service.fleet_links import PACK_BYTES
+    from protocol.codec import BatchEncoder
+
+    parts = chunks(n)
     socks = []
-    for c in range(len(chunks(n))):
+    for c in range(len(parts)):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         s.bind(("127.0.0.1", base + c))
         s.setblocking(False)
         socks.append(s)
-    procs = start_fleet(n, base, pack)
+    procs = start_fleet(n, base, pack, profile)
     got = [0, 0]  # datagrams, bytes in the window
+    peer: list[tuple | None] = [None] * len(parts)
+    enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
+    sent = [0, 0]  # setpoint frames, datagrams sent in the window
+    keep: list[tuple[int, bytes]] = []
+    t_start = time.perf_counter()
+    commands = [_offboard_commands(len(r)) for r in parts] if feed else []
+    commanded = [False] * len(parts)
+    next_tick = [t_start]
 
-    def drain(until: float, count: bool) -> None:
+    def tick(count: bool) -> None:
+        now = time.perf_counter()
+        if now < next_tick[0]:
+            return
+        next_tick[0] += DT * (1 + math.floor((now - next_tick[0]) / DT))
+        stamp = int(1000 * (now - t_start)) & 0xFFFFFFFF
+        for c, rows in enumerate(parts):
+            if peer[c] is None:
+                continue
+            dgs = _setpoint_datagrams(enc, len(rows), stamp, PACK_BYTES)
+            for d in dgs:
+                with contextlib.suppress(OSError):
+                    socks[c].sendto(d, peer[c])
+            if count:
+                sent[0] += len(rows)
+                sent[1] += len(dgs)
+            if not commanded[c] and now - t_start > 1.0:
+                commanded[c] = True
+                for d in commands[c]:
+                    with contextlib.suppress(OSError):
+                        socks[c].sendto(d, peer[c])
+
+    def drain(until: float, count: bool, store: bool = False) -> None:
         while (left := until - time.perf_counter()) > 0:
-            ready, _, _ = select.select(socks, [], [], min(left, 0.05))
-            for s in ready:
+            wait = min(left, 0.05, max(0.0, next_tick[0] - time.perf_counter())) if feed else 0.05
+            ready, _, _ = select.select(socks, [], [], min(left, wait))
+            for c, s in enumerate(socks):
+                if s not in ready:
+                    continue
                 with contextlib.suppress(BlockingIOError):
                     while True:
-                        d = s.recv(65536)
+                        d, addr = s.recvfrom(65536)
+                        peer[c] = addr
                         if count:
                             got[0] += 1
                             got[1] += len(d)
+                        if store:
+                            keep.append((c, d))
+            if feed:
+                tick(count)
 
     try:
         drain(time.perf_counter() + warmup, False)
         cpu0, w0 = fleet_cpu(procs), time.perf_counter()
         drain(w0 + seconds, True)
         cpu, wall = fleet_cpu(procs) - cpu0, time.perf_counter() - w0
+        if feed:
+            drain(time.perf_counter() + 1.5, False, store=True)
     finally:
         stop_fleet(procs)
         for s in socks:
@@ -213,11 +360,15 @@ def fleet_only(n: int, seconds: float, base: int, pack: bool, warmup: float = 4.
     return {
         "n": n,
         "pack": pack,
+        "feed": feed,
         "fleet_cpu_ms_per_step": 1e3 * cpu / steps,
         "fleet_cpu_ms_per_step_per_250": 1e3 * cpu / steps / (n / CHUNK),
         "fleet_cores": cpu / wall,
         "datagrams_per_step": got[0] / steps,
         "bytes_per_datagram": got[1] / max(got[0], 1),
+        "setpoints_per_step": sent[0] / steps,
+        "setpoint_datagrams_per_step": sent[1] / steps,
+        "offboard": _offboard_count(keep) if feed else None,
         "load": os.getloadavg(),
     }
 
@@ -460,7 +611,8 @@ def baseline(n: int, seconds: float, base: int, pack: bool = True) -> dict:
 def main() -> int:
     if sys.argv[1:2] == ["--fleet-worker"]:
         n, start, stop, url, pack = sys.argv[2:7]
-        return fleet_worker(int(n), int(start), int(stop), url, pack == "pack")
+        prof = sys.argv[7] if len(sys.argv) > 7 else None
+        return fleet_worker(int(n), int(start), int(stop), url, pack == "pack", prof)
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 600, 1000])
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -481,22 +633,46 @@ def main() -> int:
         help="measure the fleet processes only (streaming to sockets this process drains, "
         "no service): their CPU per step, with and without --pack",
     )
+    ap.add_argument(
+        "--feed",
+        action="store_true",
+        help="with --fleet-only: send the fleet the service's traffic (every vehicle a "
+        "packed SET_POSITION_TARGET_LOCAL_NED every 20 ms, one DO_SET_MODE OFFBOARD), "
+        "packed fleet only",
+    )
+    ap.add_argument(
+        "--fleet-profile",
+        metavar="PREFIX",
+        help="with --fleet-only: cProfile (CPU time) each fleet process to PREFIX-N-pack-C.prof",
+    )
     args = ap.parse_args()
     if args.fleet_only:
         print(
-            f"{'N':>5} {'pack':>5} {'fleet CPU ms/step':>17} {'per 250':>8} {'cores':>6} "
-            f"{'datagrams/step':>14} {'bytes/dgram':>11} {'load':>5}",
+            f"{'N':>5} {'pack':>5} {'feed':>5} {'fleet CPU ms/step':>17} {'per 250':>8} "
+            f"{'cores':>6} {'datagrams/step':>14} {'bytes/dgram':>11} {'setpoints/step':>14} "
+            f"{'offboard':>8} {'load':>5}",
             flush=True,
         )
         out = []
         for n in args.sizes:
-            for pack in (False, True):
-                r = fleet_only(n, args.seconds, args.base_port, pack)
+            for pack in (True,) if args.feed else (False, True):
+                prof = args.fleet_profile
+                r = fleet_only(
+                    n,
+                    args.seconds,
+                    args.base_port,
+                    pack,
+                    feed=args.feed,
+                    profile=f"{prof}-{n}-{'pack' if pack else 'nopack'}" if prof else None,
+                )
                 out.append(r)
                 print(
-                    f"{n:>5} {'yes' if pack else 'no':>5} {r['fleet_cpu_ms_per_step']:>17.2f} "
+                    f"{n:>5} {'yes' if pack else 'no':>5} {'yes' if r['feed'] else 'no':>5} "
+                    f"{r['fleet_cpu_ms_per_step']:>17.2f} "
                     f"{r['fleet_cpu_ms_per_step_per_250']:>8.2f} {r['fleet_cores']:>6.2f} "
                     f"{r['datagrams_per_step']:>14.1f} {r['bytes_per_datagram']:>11.0f} "
+                    f"{r['setpoints_per_step']:>14.1f} "
+                    f"{r['offboard'] if r['offboard'] is not None else '':>8} "
                     f"{r['load'][0]:>5.2f}",
                     flush=True,
                 )

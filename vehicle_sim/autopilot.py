@@ -258,6 +258,19 @@ class Autopilot:
         if math.isfinite(sp.yaw) and f.mode[k] == Mode.OFFBOARD:
             f.yaw_target[k] = sp.yaw
 
+    def apply_setpoints(
+        self, idx: np.ndarray, kind: np.ndarray, pos: np.ndarray, vel: np.ndarray, yaw: np.ndarray
+    ) -> None:
+        """:meth:`apply_setpoint` for the distinct vehicles ``idx`` at once: ``kind`` (m,)
+        SpKind values, ``pos`` / ``vel`` (m, 3) ENU m and m/s, ``yaw`` (m,) NED rad or NaN."""
+        f = self.fleet
+        f.sp_kind[idx] = kind
+        f.sp_pos[idx] = pos
+        f.sp_vel[idx] = vel
+        f.sp_time[idx] = self.now()
+        turn = np.isfinite(yaw) & (f.mode[idx] == Mode.OFFBOARD)
+        f.yaw_target[idx[turn]] = yaw[turn]
+
     # -- step hooks ----------------------------------------------------------------------
     def before_step(self, t: float) -> None:
         """Failsafes and timers due at time t, applied before the step integrates."""

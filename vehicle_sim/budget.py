@@ -17,7 +17,6 @@ engine) so a stepped clock makes tests exact.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 
@@ -95,17 +94,16 @@ class RxBudget:
             raise ValueError("RxBudget.peer_expiry must be finite and > 0")
 
 
-class _Bucket:
-    __slots__ = ("bytes", "msgs", "t")
-
-    def __init__(self, msgs: float, nbytes: float, t: float) -> None:
-        self.msgs = msgs
-        self.bytes = nbytes
-        self.t = t
-
-
 class WorkBudget:
     """Token buckets of work per (vehicle, peer) and per vehicle (see the module docstring).
+
+    The buckets live in arrays (``(n, max_peers)`` peer slots, ``(n,)`` vehicle buckets)
+    so that :meth:`admit_frames` can charge one frame to each of many vehicles in one
+    numpy pass, with the same arithmetic, in the same order, as the scalar calls.
+    A vehicle's peers are kept least recently used first (by a use counter): an unknown
+    peer first expires those silent for ``peer_expiry`` s (bucket times only grow, so
+    these are a prefix of that order), then evicts the least recently used one if all
+    ``max_peers`` slots are taken.
 
     Args:
         n: number of vehicles.
@@ -115,70 +113,155 @@ class WorkBudget:
     def __init__(self, n: int, config: RxBudget | None = None) -> None:
         self.config = cfg = config if config is not None else RxBudget()
         self.n = n
-        self._peers: list[OrderedDict[Hashable, _Bucket]] = [OrderedDict() for _ in range(n)]
+        p = cfg.max_peers
+        self._slots: list[dict[Hashable, int]] = [{} for _ in range(n)]
+        """Per vehicle, each tracked peer's slot (column of the peer arrays)."""
+        self._p_msgs = np.zeros((n, p))
+        self._p_bytes = np.zeros((n, p))
+        self._p_t = np.zeros((n, p))
+        self._p_use = np.zeros((n, p), dtype=np.int64)
+        self._uses = 0
+        self._changes = 0
+        """Bumped whenever a vehicle's peers change (the :meth:`known` cache's version)."""
+        self._known: dict[Hashable, tuple[int, np.ndarray]] = {}
         f = cfg.vehicle_factor
-        self._vehicle = [
-            _Bucket(cfg.messages_burst * f, cfg.bytes_burst * f, 0.0) for _ in range(n)
-        ]
-        self._started = [False] * n
+        self._v_msgs = np.full(n, cfg.messages_burst * f)
+        self._v_bytes = np.full(n, cfg.bytes_burst * f)
+        self._v_t = np.zeros(n)
+        self._started = np.zeros(n, dtype=bool)
 
-    def _refill(self, b: _Bucket, now: float, factor: float) -> None:
+    def _slot(self, k: int, peer: Hashable, now: float) -> int:
+        """Peer ``peer``'s slot of vehicle k, refilled at ``now`` (a new one if unknown),
+        marked most recently used; vehicle k's own bucket refilled too."""
         cfg = self.config
-        dt = now - b.t
-        if dt > 0:
-            b.msgs = min(cfg.messages_burst * factor, b.msgs + dt * cfg.messages_per_s * factor)
-            b.bytes = min(cfg.bytes_burst * factor, b.bytes + dt * cfg.bytes_per_s * factor)
-        b.t = now
-
-    def _buckets(self, k: int, peer: Hashable, now: float) -> tuple[_Bucket, _Bucket]:
-        cfg = self.config
-        peers = self._peers[k]
-        b = peers.get(peer)
-        if b is None:
+        slots = self._slots[k]
+        j = slots.get(peer)
+        if j is None:
             cutoff = now - cfg.peer_expiry
-            while peers and next(iter(peers.values())).t < cutoff:
-                peers.popitem(last=False)
-            if len(peers) >= cfg.max_peers:
-                peers.popitem(last=False)
-            b = peers[peer] = _Bucket(cfg.messages_burst, cfg.bytes_burst, now)
+            for q, i in list(slots.items()):
+                if self._p_t.item(k, i) < cutoff:
+                    del slots[q]
+            if len(slots) >= cfg.max_peers:
+                oldest = min(slots, key=lambda q: self._p_use.item(k, slots[q]))
+                del slots[oldest]
+            j = min(set(range(cfg.max_peers)) - set(slots.values()))
+            slots[peer] = j
+            self._changes += 1
+            self._p_msgs[k, j] = cfg.messages_burst
+            self._p_bytes[k, j] = cfg.bytes_burst
+            self._p_t[k, j] = now
         else:
-            peers.move_to_end(peer)
-            self._refill(b, now, 1.0)
-        v = self._vehicle[k]
+            dt = now - self._p_t.item(k, j)
+            if dt > 0:
+                self._p_msgs[k, j] = min(
+                    cfg.messages_burst, self._p_msgs.item(k, j) + dt * cfg.messages_per_s
+                )
+                self._p_bytes[k, j] = min(
+                    cfg.bytes_burst, self._p_bytes.item(k, j) + dt * cfg.bytes_per_s
+                )
+            self._p_t[k, j] = now
+        self._uses += 1
+        self._p_use[k, j] = self._uses
         if not self._started[k]:
             self._started[k] = True
-            v.t = now
-        self._refill(v, now, cfg.vehicle_factor)
-        return b, v
+            self._v_t[k] = now
+        f = cfg.vehicle_factor
+        dt = now - self._v_t.item(k)
+        if dt > 0:
+            self._v_msgs[k] = min(
+                cfg.messages_burst * f, self._v_msgs.item(k) + dt * cfg.messages_per_s * f
+            )
+            self._v_bytes[k] = min(
+                cfg.bytes_burst * f, self._v_bytes.item(k) + dt * cfg.bytes_per_s * f
+            )
+        self._v_t[k] = now
+        return j
 
     def admit_bytes(self, k: int, peer: Hashable, nbytes: int, now: float) -> bool:
         """Charge ``nbytes`` received from ``peer``; False (nothing charged) if unaffordable."""
-        b, v = self._buckets(k, peer, now)
-        if b.bytes < nbytes or v.bytes < nbytes:
+        j = self._slot(k, peer, now)
+        if self._p_bytes.item(k, j) < nbytes or self._v_bytes.item(k) < nbytes:
             return False
-        b.bytes -= nbytes
-        v.bytes -= nbytes
+        self._p_bytes[k, j] -= nbytes
+        self._v_bytes[k] -= nbytes
         return True
 
     def admit_message(self, k: int, peer: Hashable, now: float) -> bool:
         """Charge one message handled; False if the peer's or the vehicle's budget is spent
         (messages or bytes: a reply that overdrew the byte bucket stops further work)."""
-        b, v = self._buckets(k, peer, now)
-        if b.msgs < 1.0 or v.msgs < 1.0 or b.bytes <= 0 or v.bytes <= 0:
+        j = self._slot(k, peer, now)
+        if (
+            self._p_msgs.item(k, j) < 1.0
+            or self._v_msgs.item(k) < 1.0
+            or self._p_bytes.item(k, j) <= 0
+            or self._v_bytes.item(k) <= 0
+        ):
             return False
-        b.msgs -= 1.0
-        v.msgs -= 1.0
+        self._p_msgs[k, j] -= 1.0
+        self._v_msgs[k] -= 1.0
         return True
 
     def charge_reply(self, k: int, peer: Hashable, nbytes: int, now: float) -> None:
         """Charge the bytes of replies generated for ``peer`` (may overdraw)."""
-        b, v = self._buckets(k, peer, now)
-        b.bytes -= nbytes
-        v.bytes -= nbytes
+        j = self._slot(k, peer, now)
+        self._p_bytes[k, j] -= nbytes
+        self._v_bytes[k] -= nbytes
 
     def peers(self, k: int) -> int:
         """Peers of vehicle k currently tracked."""
-        return len(self._peers[k])
+        return len(self._slots[k])
+
+    def known(self, ks: np.ndarray, peer: Hashable) -> np.ndarray:
+        """(m,) slot of ``peer`` for each vehicle ``ks``, -1 where it is not tracked."""
+        got = self._known.get(peer)
+        if (got is None or got[0] != self._changes) and 8 * ks.size < self.n:
+            slots = self._slots  # a few vehicles: look them up
+            return np.fromiter(
+                (slots[k].get(peer, -1) for k in ks.tolist()), dtype=np.int64, count=ks.size
+            )
+        if got is None or got[0] != self._changes:
+            slots = self._slots
+            col = np.fromiter((s.get(peer, -1) for s in slots), dtype=np.int64, count=self.n)
+            if len(self._known) >= 4 * self.config.max_peers:
+                self._known.clear()  # many senders (a flood): bounded, rebuilt on demand
+            got = self._known[peer] = (self._changes, col)
+        return got[1][ks]
+
+    def admit_frames(
+        self, ks: np.ndarray, slot: np.ndarray, nbytes: np.ndarray, now: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One datagram of ``nbytes[i]`` bytes holding one message, from one peer already
+        tracked (``slot``, :meth:`known`), for each of the distinct vehicles ``ks``: what
+        :meth:`admit_bytes` and then :meth:`admit_message` do for each, in one pass.
+        Returns (bytes admitted, message admitted) per vehicle; a message whose bytes
+        were refused is not admitted either."""
+        cfg = self.config
+        f = cfg.vehicle_factor
+        self._uses += 1  # each peer slot of ks now the most recently used of its vehicle
+        self._p_use[ks, slot] = self._uses
+        pm, pb, pt = self._p_msgs[ks, slot], self._p_bytes[ks, slot], self._p_t[ks, slot]
+        dt = now - pt
+        up = dt > 0
+        pm = np.where(up, np.minimum(cfg.messages_burst, pm + dt * cfg.messages_per_s), pm)
+        pb = np.where(up, np.minimum(cfg.bytes_burst, pb + dt * cfg.bytes_per_s), pb)
+        fresh = ~self._started[ks]
+        self._started[ks] = True
+        vt = np.where(fresh, now, self._v_t[ks])
+        vm, vb = self._v_msgs[ks], self._v_bytes[ks]
+        dt = now - vt
+        up = dt > 0
+        vm = np.where(up, np.minimum(cfg.messages_burst * f, vm + dt * cfg.messages_per_s * f), vm)
+        vb = np.where(up, np.minimum(cfg.bytes_burst * f, vb + dt * cfg.bytes_per_s * f), vb)
+        nb = nbytes.astype(float)
+        ok_b = ~((pb < nb) | (vb < nb))
+        pb = np.where(ok_b, pb - nb, pb)
+        vb = np.where(ok_b, vb - nb, vb)
+        ok_m = ok_b & ~((pm < 1.0) | (vm < 1.0) | (pb <= 0) | (vb <= 0))
+        pm = np.where(ok_m, pm - 1.0, pm)
+        vm = np.where(ok_m, vm - 1.0, vm)
+        self._p_msgs[ks, slot], self._p_bytes[ks, slot], self._p_t[ks, slot] = pm, pb, now
+        self._v_msgs[ks], self._v_bytes[ks], self._v_t[ks] = vm, vb, now
+        return ok_b, ok_m
 
 
 class Rejections:
@@ -190,6 +273,10 @@ class Rejections:
 
     def add(self, k: int, kind: str, count: int = 1) -> None:
         self.counts[k, self._col[kind]] += count
+
+    def add_each(self, ks: np.ndarray, kind: str) -> None:
+        """One ``kind`` for each of the distinct vehicles ``ks``."""
+        self.counts[ks, self._col[kind]] += 1
 
     def get(self, kind: str, k: int | None = None) -> int:
         """Count of ``kind`` for vehicle k, or for the fleet when k is None."""

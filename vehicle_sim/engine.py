@@ -32,8 +32,9 @@ import numpy as np
 
 from fcbase.errors import ConfigError
 from gcs.core.scenario import Scenario
+from protocol import framebatch as fb
 from protocol.clock import SimClock
-from protocol.codec import Decoder, Encoder
+from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.enums import MavCmd, MavSeverity
 from protocol.geo import LocalFrame
 from protocol.messages import CommandInt, Message, SetPositionTargetLocalNed, Statustext
@@ -77,6 +78,10 @@ _PLANE_REFERENCE_COMMANDS = (
     MavCmd.GUIDED_CHANGE_ALTITUDE,
 )
 _MAX_DATAGRAM = 1200
+_HDR_BYTES = 12  # a MAVLink 2 frame's header and CRC
+_SETPOINT_LOCAL = BatchEncoder(SetPositionTargetLocalNed)
+"""The SET_POSITION_TARGET_LOCAL_NED wire layout (``dtype``) and CRC_EXTRA, for
+:meth:`SitlEngine.receive_setpoints`."""
 _REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one vehicle
 
 
@@ -546,6 +551,71 @@ class SitlEngine:
         if budget is not None and frames:
             budget.charge_reply(k, peer, sum(len(f) for f in frames), now)
         return RxResult(tuple(out), len(msgs))
+
+    def receive_setpoints(
+        self, idx: np.ndarray, buf: np.ndarray, start: np.ndarray, plen: np.ndarray, peer: Hashable
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The distinct vehicles ``idx`` (m,) each received, from ``peer``, a datagram of
+        one whole unsigned MAVLink 2 frame with the SET_POSITION_TARGET_LOCAL_NED message id,
+        at ``buf[start[i]:]`` with payload length ``plen[i]`` (``buf`` padded as
+        :func:`protocol.framebatch.pack` pads). Takes in one numpy pass those that
+        :meth:`receive_from` would accept or drop without a word: a good CRC, a plain
+        setpoint (:meth:`MavlinkSurface.setpoints_local_ned`), a peer already in the
+        vehicle's work budget, nothing queued to send, no personality, no lockstep or
+        signing; with the same counters, budget charges and stored setpoints as
+        :meth:`receive_from` frame by frame.
+
+        Returns ``(taken, messages)`` (m,) bool: ``taken`` frames are done; the others
+        must go to :meth:`receive_from` (which refuses, answers or counts them as it
+        always does). ``messages``: a taken frame's message was decoded (what
+        :attr:`RxResult.messages` would count)."""
+        m = idx.shape[0]
+        no = np.zeros(m, dtype=bool)
+        if not m or self.lockstep is not None or self.signer is not None:
+            return no, no
+        size = _HDR_BYTES + plen
+        cand = np.ones(m, dtype=bool)
+        if self.personality is not None:
+            cand &= ~self.personality.on[idx]
+        if self._outbox:
+            box = self._outbox
+            cand &= np.fromiter((k not in box for k in idx.tolist()), dtype=bool, count=m)
+        budget = self.budget
+        slot = None
+        if budget is not None:
+            cand &= size <= budget.config.max_datagram
+            slot = budget.known(idx, peer)
+            cand &= slot >= 0
+        cand &= fb.crc_ok(buf, start, plen, np.full(m, _SETPOINT_LOCAL.crc_extra))
+        rec = fb.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
+        plain, kind, pos, vel, yaw = self.surface.setpoints_local_ned(idx, rec)
+        cand &= plain
+        take = np.flatnonzero(cand)
+        if not take.size:
+            return no, no
+        ks = idx[take]
+        if budget is not None:
+            assert slot is not None
+            ok_b, ok_m = budget.admit_frames(ks, slot[take], size[take], self.now())
+        else:
+            ok_b = ok_m = np.ones(take.size, dtype=bool)
+        if not ok_b.all():
+            self.rejections.add_each(ks[~ok_b], "budget_bytes")
+        decs = self.decoders
+        for k, nb in zip(ks[ok_b].tolist(), size[take][ok_b].tolist(), strict=True):
+            c = decs[k].counters
+            c.datagrams += 1
+            c.bytes += nb
+            c.messages += 1
+        if not ok_m.all():
+            self.rejections.add_each(ks[ok_b & ~ok_m], "budget_messages")
+        on = take[ok_m]
+        self.autopilot.apply_setpoints(idx[on], kind[on], pos[on], vel[on], yaw[on])
+        taken = no.copy()
+        taken[take] = True
+        messages = no.copy()
+        messages[take[ok_b]] = True
+        return taken, messages
 
     def rx_stats(self) -> dict[str, int]:
         """Fleet totals of refused and dropped input by kind: the receive counters

@@ -518,6 +518,50 @@ class MavlinkSurface:
         self.ap.apply_setpoint(k, Setpoint(kind, tuple(pos), tuple(vel), yaw))
         return []
 
+    def setpoints_local_ned(
+        self, idx: np.ndarray, rec: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The SET_POSITION_TARGET_LOCAL_NED payloads ``rec`` (m,) (a structured array in
+        the wire layout, :func:`protocol.framebatch.payload_rows`) for the distinct
+        vehicles ``idx``, checked at once as :meth:`_setpoint_local` checks one: returns
+        ``(plain, kind, pos, vel, yaw)``, ``plain`` (m,) True where the setpoint is in
+        LOCAL_NED, addressed to component 0 or 1 and would be accepted, its kind, ENU
+        position (m, 3) and velocity (m, 3) and yaw (NED rad or NaN) as
+        :meth:`_setpoint_local` would store them. Anything else (another frame, a
+        refusal, component) is not ``plain``: it takes :meth:`handle` one by one."""
+        mask = rec["type_mask"].astype(np.int64)
+        masks, inv = np.unique(mask, return_inverse=True)
+        kinds = [self._kind(int(m)) for m in masks.tolist()]
+        kind = np.array([0 if q is None else int(q) for q in kinds], dtype=np.int64)[inv]
+        yaw_on = np.array([yaw_used(int(m)) for m in masks.tolist()], dtype=bool)[inv]
+        x, y, z = (rec[c].astype(np.float64) for c in ("x", "y", "z"))
+        vx, vy, vz = (rec[c].astype(np.float64) for c in ("vx", "vy", "vz"))
+        uses_pos = (kind == SpKind.POSITION) | (kind == SpKind.POSITION_VELOCITY)
+        vel_alt = kind == SpKind.VELOCITY_ALTITUDE
+        uses_vel = (kind == SpKind.VELOCITY) | (kind == SpKind.POSITION_VELOCITY) | vel_alt
+        uses_vz = (kind == SpKind.VELOCITY) | (kind == SpKind.POSITION_VELOCITY)
+        fin = np.isfinite
+        ok = (kind != 0) & (rec["coordinate_frame"] == MavFrame.LOCAL_NED)
+        ok &= np.isin(rec["target_component"], (0, 1))
+        ok &= ~uses_pos | (fin(x) & fin(y) & fin(z))
+        ok &= ~uses_vel | (fin(vx) & fin(vy))
+        ok &= ~uses_vz | fin(vz)
+        ok &= ~vel_alt | fin(z)
+        home = self.fleet.home[idx]
+        n, e, d = (np.nan_to_num(a) for a in (x, y, z))
+        pos = np.stack([home[:, 0] + e, home[:, 1] + n, home[:, 2] - d], axis=1)
+        pos[:, 2] = np.where(vel_alt, home[:, 2] - z, pos[:, 2])
+        vn, ve, vd = (np.nan_to_num(a) for a in (vx, vy, vz))
+        vel = np.stack([ve, vn, -vd], axis=1)
+        a_pos, a_vel = np.abs(pos), np.abs(vel)
+        ok &= ~uses_pos | ((a_pos[:, 0] <= MAX_POSITION) & (a_pos[:, 1] <= MAX_POSITION))
+        ok &= ~(uses_pos | vel_alt) | (a_pos[:, 2] <= MAX_ALTITUDE)
+        ok &= ~uses_vel | ((a_vel[:, 0] <= MAX_SPEED) & (a_vel[:, 1] <= MAX_SPEED))
+        ok &= ~uses_vz | (a_vel[:, 2] <= MAX_SPEED)
+        yaw_in = rec["yaw"].astype(np.float64)
+        yaw = np.where(yaw_on & fin(yaw_in), yaw_in, np.nan)
+        return ok, kind, pos, vel, yaw
+
     def _setpoint_global(self, k: int, msg: Message) -> list[Reply]:  # noqa: PLR0911
         assert isinstance(msg, SetPositionTargetGlobalInt)
         kind = self._kind(msg.type_mask)

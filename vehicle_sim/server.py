@@ -49,14 +49,15 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol import framebatch as fb
 from protocol.clock import WallClock
-from protocol.codec import frame_spans, target_offset
-from protocol.udp import Address, Inbox, UdpEndpoint
+from protocol.codec import frame_spans, message_id, target_offset
+from protocol.udp import Address, Datagram, Inbox, UdpEndpoint
 from vehicle_sim.engine import SitlEngine, StepOutput
 
 __all__ = ["DEFAULT_PACK_BYTES", "ServerStats", "SitlServer", "pack_spans"]
@@ -69,6 +70,12 @@ DEFAULT_PACK_BYTES = 1400
 headers (28), with room for tunnels and VPN overhead."""
 MIN_PACK_BYTES = 280
 """The smallest bound accepted: one MAVLink 2 frame of any message (12 + 255 + 13)."""
+_HDR_BYTES = 12  # a MAVLink 2 frame's header and CRC
+_BROADCAST = -2  # a frame for every vehicle (target system 0, or a message without one)
+_SETPOINT_LOCAL_ID = message_id("SET_POSITION_TARGET_LOCAL_NED")
+_BATCH_BYTES = 512
+"""A shared port's batch of fewer bytes (a few frames) goes frame by frame: the numpy
+path's fixed cost is worth it from about ten frames on."""
 
 
 def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
@@ -184,6 +191,9 @@ class SitlServer:
             limit and burst are those of a vehicle times the fleet size.
         pack_bytes: with ``shared``, pack each step's datagrams into datagrams of at most
             this many bytes (None: one datagram per vehicle and message burst).
+        batched_rx: with ``shared``, take the setpoints of a batch of received datagrams
+            in one numpy pass (:meth:`_receive_shared`; False: frame by frame, the
+            reference the tests compare it with).
     """
 
     def __init__(
@@ -204,6 +214,7 @@ class SitlServer:
         lockstep_timeout: float = 5.0,
         shared: bool = False,
         pack_bytes: int | None = None,
+        batched_rx: bool = True,
     ) -> None:
         if pack_bytes is not None:
             if not shared:
@@ -232,6 +243,12 @@ class SitlServer:
         self.foreign = 0
         """Shared port: frames for a system id not in the fleet (dropped)."""
         self._index = {int(s): k for k, s in enumerate(engine.sysids)}
+        self._k_of = np.full(256, -1, dtype=np.int64)
+        """Shared port: each system id's vehicle (-1: not in the fleet, _BROADCAST for 0)."""
+        for sid, k in self._index.items():
+            self._k_of[sid] = k
+        self._k_of[0] = _BROADCAST
+        self.batched_rx = bool(batched_rx)
         self._everyone = list(range(engine.n))
         if max_peers < 1 or rx_batch < 1 or not rx_slice > 0 or not peer_timeout > 0:
             raise ValueError("max_peers, rx_batch, rx_slice and peer_timeout must be > 0")
@@ -441,31 +458,170 @@ class SitlServer:
             missing = eng.lockstep_missing()
 
     async def _receive(self) -> None:
-        eng = self.engine
-        eps = self.endpoints
-        wall = self.wall
         while True:
             try:
                 async with asyncio.timeout(1.0):
                     batch = await self.inbox.get(max_items=self.rx_batch, per_source=8)
             except TimeoutError:
                 continue  # nothing received for a second: fine, keep serving
-            deadline = wall.now() + self.rx_slice
-            for i, d in enumerate(batch):
-                for k, data in self._route(d.source, d.data):
-                    ep = eps[k]
-                    res = eng.receive_from(k, data, d.addr)
-                    # a valid frame makes (or keeps) its sender a peer; nothing else does
-                    known = ep.add_peer(d.addr) if res.messages else d.addr in ep.destinations()
-                    for reply in res.replies:
-                        ep.send(reply)
-                        if not known:
-                            ep.send_to(reply, d.addr)
-                if i % 8 == 7 and wall.now() > deadline:
-                    await asyncio.sleep(0)  # out of time: let the physics task run
-                    deadline = wall.now() + self.rx_slice
+            await self.handle_batch(batch)
             self._received.set()
             await asyncio.sleep(0)  # let the physics task keep its schedule
+
+    async def handle_batch(self, batch: Sequence[Datagram]) -> None:
+        """Receive and answer one batch of datagrams (the receive task's work per batch):
+        each datagram cut by :meth:`_route` and each part handed to its vehicle, at most
+        ``rx_slice`` wall seconds of work between two yields to the physics task. On a
+        shared port with ``batched_rx``, runs of packed datagrams take the numpy path
+        (:meth:`_receive_shared`), with the same effects."""
+        wall = self.wall
+        deadline = wall.now() + self.rx_slice
+        if self.shared and self.batched_rx and sum(len(d.data) for d in batch) >= _BATCH_BYTES:
+            await self._receive_shared(batch, deadline)
+            return
+        for i, d in enumerate(batch):
+            for k, data in self._route(d.source, d.data):
+                self._deliver(k, data, d.addr)
+            if i % 8 == 7 and wall.now() > deadline:
+                await asyncio.sleep(0)  # out of time: let the physics task run
+                deadline = wall.now() + self.rx_slice
+
+    def _deliver(self, k: int, data: bytes, addr: Address) -> None:
+        """Vehicle k's part ``data`` of a datagram from ``addr``: received, answered."""
+        ep = self.endpoints[k]
+        res = self.engine.receive_from(k, data, addr)
+        # a valid frame makes (or keeps) its sender a peer; nothing else does
+        known = ep.add_peer(addr) if res.messages else addr in ep.destinations()
+        for reply in res.replies:
+            ep.send(reply)
+            if not known:
+                ep.send_to(reply, addr)
+
+    async def _receive_shared(self, batch: Sequence[Datagram], deadline: float) -> None:
+        """A shared port's batch: what the per-frame loop does (:meth:`_route`, then each
+        part to its vehicle), with the setpoints of runs of packed datagrams taken in one
+        numpy pass (see :meth:`_run`)."""
+        wall = self.wall
+        datas = [d.data for d in batch]
+        buf, starts, ends = fb.pack(datas)
+        w = fb.walk(buf, starts, ends)
+        msgids, inv = np.unique(w.msgid, return_inverse=True)
+        offs = [target_offset(int(m)) for m in msgids.tolist()]
+        off = np.array([-1 if o is None else o for o in offs], dtype=np.int64)[inv.reshape(-1)]
+        has = (off >= 0) & (off < w.plen)
+        target = np.where(has, buf[w.start + 10 + np.maximum(off, 0)], 0)
+        k_of = self._k_of[target]
+        # a datagram of whole unsigned MAVLink 2 frames, none for every vehicle, may join a
+        # run; anything else goes through _route as a datagram of its own
+        run_ok = w.ok.copy()
+        run_ok[w.dg[k_of == _BROADCAST]] = False
+        run: list[int] = []
+        for i, ok in enumerate(run_ok.tolist()):
+            if ok:
+                run.append(i)
+                continue
+            if run:
+                deadline = await self._runs(batch, buf, starts, w, k_of, run, deadline)
+                run = []
+            d = batch[i]
+            for k, data in self._route(d.source, d.data):
+                self._deliver(k, data, d.addr)
+            if wall.now() > deadline:
+                await asyncio.sleep(0)  # out of time: let the physics task run
+                deadline = wall.now() + self.rx_slice
+        if run:
+            await self._runs(batch, buf, starts, w, k_of, run, deadline)
+
+    async def _runs(self, batch, buf, starts, w, k_of, run: list[int], deadline: float) -> float:
+        """:meth:`_run` for each piece of ``run`` (:meth:`_cut_runs`), yielding to the
+        physics task between pieces once ``deadline`` (wall s) has passed; the new one."""
+        for piece in self._cut_runs(w, k_of, run):
+            self._run(batch, buf, starts, w, k_of, piece)
+            if self.wall.now() > deadline:
+                await asyncio.sleep(0)
+                deadline = self.wall.now() + self.rx_slice
+        return deadline
+
+    def _cut_runs(self, w: fb.FrameWalk, k_of: np.ndarray, run: list[int]) -> list[list[int]]:
+        """``run`` cut before each datagram that holds a frame for a vehicle an earlier
+        datagram of the same piece had one for (a backlog of several steps' setpoints
+        makes pieces of one step each)."""
+        bounds = np.searchsorted(w.dg, np.array([*run, run[-1] + 1]), side="left").tolist()
+        seen = np.zeros(self.engine.n, dtype=bool)
+        pieces: list[list[int]] = [[]]
+        marked: list[np.ndarray] = []
+        for j, i in enumerate(run):
+            ks = k_of[bounds[j] : bounds[j + 1]]
+            ks = ks[ks >= 0]
+            if seen[ks].any():
+                for m in marked:
+                    seen[m] = False
+                marked = []
+                pieces.append([])
+            seen[ks] = True
+            marked.append(ks)
+            pieces[-1].append(i)
+        return [p for p in pieces if p]
+
+    def _run(
+        self,
+        batch: Sequence[Datagram],
+        buf: np.ndarray,
+        starts: np.ndarray,
+        w: fb.FrameWalk,
+        k_of: np.ndarray,
+        run: list[int],
+    ) -> None:
+        """Datagrams ``run`` of ``batch`` (walked whole by ``w``; ``k_of`` each frame's vehicle,
+        -1 for another system's): a vehicle with one SET_POSITION_TARGET_LOCAL_NED in the
+        whole run takes :meth:`SitlEngine.receive_setpoints`; every other frame (other
+        messages, vehicles with several frames, what that refuses) goes to its vehicle as
+        :meth:`_route` would cut it, datagram after datagram, each vehicle's frames in
+        their order. Frames for a system not in the fleet are counted and dropped."""
+        eng = self.engine
+        in_run = np.zeros(len(batch), dtype=bool)
+        in_run[run] = True
+        fr = np.flatnonzero(in_run[w.dg])
+        fk = k_of[fr]
+        self.foreign += int((fk < 0).sum())
+        fr, fk = fr[fk >= 0], fk[fk >= 0]
+        once = np.bincount(fk, minlength=eng.n)[fk] == 1
+        single = once & (w.msgid[fr] == _SETPOINT_LOCAL_ID)
+        taken = np.zeros(fr.size, dtype=bool)
+        told = np.zeros(len(batch), dtype=np.int64)  # decoded messages taken, per datagram
+        addrs = [batch[i].addr for i in run]
+        for addr in dict.fromkeys(addrs):
+            dgs = np.array([i for i in run if batch[i].addr == addr], dtype=np.int64)
+            sel = np.flatnonzero(single & np.isin(w.dg[fr], dgs))
+            if not sel.size:
+                continue
+            f = fr[sel]
+            took, msgs = eng.receive_setpoints(fk[sel], buf, w.start[f], w.plen[f], addr)
+            taken[sel] = took
+            np.add.at(told, w.dg[f[msgs]], 1)
+        rest = fr[~taken]
+        rest_k = fk[~taken]
+        rest_dg = w.dg[rest]
+        for i in run:
+            d = batch[i]
+            mine = np.flatnonzero(rest_dg == i)
+            if mine.size:
+                data = d.data
+                parts: dict[int, list[bytes]] = {}
+                for k, a, pl in zip(
+                    rest_k[mine].tolist(),
+                    (w.start[rest[mine]] - starts[i]).tolist(),
+                    w.plen[rest[mine]].tolist(),
+                    strict=True,
+                ):
+                    parts.setdefault(k, []).append(data[a : a + _HDR_BYTES + pl])
+                for k, frames in parts.items():
+                    self._deliver(k, b"".join(frames), d.addr)
+            if told[i]:
+                ep = self.endpoints[0]
+                for _ in range(int(told[i])):
+                    if ep.add_peer(d.addr):
+                        break  # the peer is in the table: further calls only refresh it
 
     def _route(self, source: int, data: bytes) -> list[tuple[int, bytes]]:
         """(vehicle, bytes) pairs a datagram of ``source`` is for: its own vehicle on a
