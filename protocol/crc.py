@@ -64,6 +64,23 @@ for _k in range(MAX_CRC_LEN + 1):
 del _r, _k
 
 
+def _zero_runs() -> np.ndarray:
+    # _ZERO[j, b]: register 0 fed byte b, then j zero bytes (the CRC from seed 0 is linear
+    # in the bytes, so a row's is the XOR of each byte's share at its distance from the end)
+    out = np.zeros((MAX_CRC_LEN + 1, 256), dtype=np.uint16)
+    r = _TABLE.copy()
+    for j in range(MAX_CRC_LEN + 1):
+        out[j] = r
+        r = (r >> 8) ^ _TABLE[r & 0xFF]
+    return out
+
+
+_ZERO = _zero_runs()
+_ZERO_BACK = np.ascontiguousarray(_ZERO[::-1]).reshape(-1)  # row W-1-i at offset i * 256
+_ZERO_ROWS = 1 << 16
+"""Batches of up to this many bytes take the one-gather form of :func:`crc_rows`."""
+
+
 def crc_rows(rows: np.ndarray, length: np.ndarray) -> np.ndarray:
     """CRC-16/MCRF4XX (seed 0xFFFF) of each row's last ``length[i]`` bytes.
 
@@ -74,8 +91,16 @@ def crc_rows(rows: np.ndarray, length: np.ndarray) -> np.ndarray:
 
     Returns:
         (n,) uint16 checksums, as :data:`mcrf4xx` computes them.
+
+    Up to :data:`_ZERO_ROWS` bytes in all (a step's frames of one stream), each byte's
+    share of the register is looked up in one gather (:data:`_ZERO`) and the shares
+    XORed along the row; larger batches feed two bytes per numpy step.
     """
     n, w = rows.shape
+    if rows.size <= _ZERO_ROWS and w <= _ZERO.shape[0]:
+        base = (_ZERO.shape[0] - w) * 256
+        at = np.arange(base, base + w * 256, 256, dtype=np.intp)[None, :] + rows
+        return np.bitwise_xor.reduce(_ZERO_BACK[at], axis=1) ^ _SEED[length]
     words = np.ascontiguousarray(rows).view("<u2")
     r = np.zeros(n, dtype=np.uint16)
     t = _T16

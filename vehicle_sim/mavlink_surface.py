@@ -122,6 +122,13 @@ _KIND = {
     SetpointKind.VELOCITY_ALTITUDE: SpKind.VELOCITY_ALTITUDE,
 }
 _USES_POS = {SpKind.POSITION, SpKind.POSITION_VELOCITY}
+# plain ints for the batched check (an enum member costs a lookup per use)
+_VELOCITY, _POSITION = int(SpKind.VELOCITY), int(SpKind.POSITION)
+_POSITION_VELOCITY, _VELOCITY_ALTITUDE = (
+    int(SpKind.POSITION_VELOCITY),
+    int(SpKind.VELOCITY_ALTITUDE),
+)
+_LOCAL_NED = int(MavFrame.LOCAL_NED)
 _USES_VEL = {SpKind.VELOCITY, SpKind.POSITION_VELOCITY, SpKind.VELOCITY_ALTITUDE}
 _GLOBAL_FRAMES = {
     MavFrame.GLOBAL,
@@ -529,37 +536,47 @@ class MavlinkSurface:
         position (m, 3) and velocity (m, 3) and yaw (NED rad or NaN) as
         :meth:`_setpoint_local` would store them. Anything else (another frame, a
         refusal, component) is not ``plain``: it takes :meth:`handle` one by one."""
-        mask = rec["type_mask"].astype(np.int64)
+        mask = rec["type_mask"]
         masks, inv = np.unique(mask, return_inverse=True)
         kinds = [self._kind(int(m)) for m in masks.tolist()]
         kind = np.array([0 if q is None else int(q) for q in kinds], dtype=np.int64)[inv]
         yaw_on = np.array([yaw_used(int(m)) for m in masks.tolist()], dtype=bool)[inv]
-        x, y, z = (rec[c].astype(np.float64) for c in ("x", "y", "z"))
-        vx, vy, vz = (rec[c].astype(np.float64) for c in ("vx", "vy", "vz"))
-        uses_pos = (kind == SpKind.POSITION) | (kind == SpKind.POSITION_VELOCITY)
-        vel_alt = kind == SpKind.VELOCITY_ALTITUDE
-        uses_vel = (kind == SpKind.VELOCITY) | (kind == SpKind.POSITION_VELOCITY) | vel_alt
-        uses_vz = (kind == SpKind.VELOCITY) | (kind == SpKind.POSITION_VELOCITY)
-        fin = np.isfinite
-        ok = (kind != 0) & (rec["coordinate_frame"] == MavFrame.LOCAL_NED)
-        ok &= np.isin(rec["target_component"], (0, 1))
-        ok &= ~uses_pos | (fin(x) & fin(y) & fin(z))
-        ok &= ~uses_vel | (fin(vx) & fin(vy))
-        ok &= ~uses_vz | fin(vz)
-        ok &= ~vel_alt | fin(z)
+        m = rec.shape[0]
+        # x, y, z, vx, vy, vz are six float32 in a row on the wire (offsets 4..27)
+        raw = rec.view(np.uint8).reshape(m, rec.dtype.itemsize)[:, 4:28]
+        v6 = np.ascontiguousarray(raw).view("<f4").astype(np.float64)
+        fin6 = np.isfinite(v6)
+        uses_pos = (kind == _POSITION) | (kind == _POSITION_VELOCITY)
+        vel_alt = kind == _VELOCITY_ALTITUDE
+        uses_vz = (kind == _VELOCITY) | (kind == _POSITION_VELOCITY)
+        uses_vel = uses_vz | vel_alt
+        ok = (kind != 0) & (rec["coordinate_frame"] == _LOCAL_NED) & (rec["target_component"] <= 1)
+        if not fin6.all():
+            fx, fy, fz, fvx, fvy, fvz = fin6.T
+            ok &= ~uses_pos | (fx & fy & fz)
+            ok &= ~uses_vel | (fvx & fvy)
+            ok &= ~uses_vz | fvz
+            ok &= ~vel_alt | fz
+            z = v6[:, 2].copy()
+            v6 = np.nan_to_num(v6)
+        else:
+            z = v6[:, 2]
         home = self.fleet.home[idx]
-        n, e, d = (np.nan_to_num(a) for a in (x, y, z))
-        pos = np.stack([home[:, 0] + e, home[:, 1] + n, home[:, 2] - d], axis=1)
-        pos[:, 2] = np.where(vel_alt, home[:, 2] - z, pos[:, 2])
-        vn, ve, vd = (np.nan_to_num(a) for a in (vx, vy, vz))
-        vel = np.stack([ve, vn, -vd], axis=1)
+        pos = np.empty((m, 3))
+        pos[:, 0] = home[:, 0] + v6[:, 1]
+        pos[:, 1] = home[:, 1] + v6[:, 0]
+        pos[:, 2] = np.where(vel_alt, home[:, 2] - z, home[:, 2] - v6[:, 2])
+        vel = np.empty((m, 3))
+        vel[:, 0] = v6[:, 4]
+        vel[:, 1] = v6[:, 3]
+        vel[:, 2] = -v6[:, 5]
         a_pos, a_vel = np.abs(pos), np.abs(vel)
         ok &= ~uses_pos | ((a_pos[:, 0] <= MAX_POSITION) & (a_pos[:, 1] <= MAX_POSITION))
         ok &= ~(uses_pos | vel_alt) | (a_pos[:, 2] <= MAX_ALTITUDE)
         ok &= ~uses_vel | ((a_vel[:, 0] <= MAX_SPEED) & (a_vel[:, 1] <= MAX_SPEED))
         ok &= ~uses_vz | (a_vel[:, 2] <= MAX_SPEED)
         yaw_in = rec["yaw"].astype(np.float64)
-        yaw = np.where(yaw_on & fin(yaw_in), yaw_in, np.nan)
+        yaw = np.where(yaw_on & np.isfinite(yaw_in), yaw_in, np.nan)
         return ok, kind, pos, vel, yaw
 
     def _setpoint_global(self, k: int, msg: Message) -> list[Reply]:  # noqa: PLR0911

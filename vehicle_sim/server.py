@@ -94,6 +94,43 @@ def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
     return out
 
 
+def _uniform_walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> fb.FrameWalk | None:
+    """:func:`protocol.framebatch.walk` of a batch whose datagrams are all whole unsigned
+    MAVLink 2 frames of one length (a service's packed setpoints), in a fixed number of
+    numpy steps; None when the batch is not like that (then walk it frame by frame)."""
+    first = int(starts[0])
+    size = _HDR_BYTES + int(buf[first + 1])
+    lens = ends - starts
+    count = lens // size
+    if (lens % size).any() or not count.all():
+        return None
+    total = int(count.sum())
+    dg = np.repeat(np.arange(starts.size), count)
+    before = np.cumsum(count) - count
+    start = starts[dg] + (np.arange(total) - before[dg]) * size
+    if not (
+        (buf[start] == 0xFD).all()
+        and (buf[start + 1] == size - _HDR_BYTES).all()
+        and not buf[start + 2].any()
+    ):
+        return None
+    msgid = (
+        buf[start + 7].astype(np.int64)
+        | (buf[start + 8].astype(np.int64) << 8)
+        | (buf[start + 9].astype(np.int64) << 16)
+    )
+    return fb.FrameWalk(
+        np.ones(starts.size, dtype=bool),
+        start,
+        dg,
+        np.full(total, size - _HDR_BYTES, dtype=np.int64),
+        buf[start + 4].astype(np.int64),
+        buf[start + 5].astype(np.int64),
+        buf[start + 6].astype(np.int64),
+        msgid,
+    )
+
+
 def _ensure_fd_limit(needed: int) -> None:
     """Raise the soft open-files limit towards ``needed`` (one socket per vehicle)."""
     try:
@@ -504,7 +541,9 @@ class SitlServer:
         wall = self.wall
         datas = [d.data for d in batch]
         buf, starts, ends = fb.pack(datas)
-        w = fb.walk(buf, starts, ends)
+        w = _uniform_walk(buf, starts, ends)
+        if w is None:
+            w = fb.walk(buf, starts, ends)
         msgids, inv = np.unique(w.msgid, return_inverse=True)
         offs = [target_offset(int(m)) for m in msgids.tolist()]
         off = np.array([-1 if o is None else o for o in offs], dtype=np.int64)[inv.reshape(-1)]
@@ -546,6 +585,10 @@ class SitlServer:
         """``run`` cut before each datagram that holds a frame for a vehicle an earlier
         datagram of the same piece had one for (a backlog of several steps' setpoints
         makes pieces of one step each)."""
+        lo, hi = np.searchsorted(w.dg, (run[0], run[-1] + 1)).tolist()
+        ks = k_of[lo:hi]
+        if not ks.size or np.bincount(ks[ks >= 0], minlength=1).max() <= 1:
+            return [run]  # no vehicle twice: one piece
         bounds = np.searchsorted(w.dg, np.array([*run, run[-1] + 1]), side="left").tolist()
         seen = np.zeros(self.engine.n, dtype=bool)
         pieces: list[list[int]] = [[]]
@@ -579,33 +622,38 @@ class SitlServer:
         :meth:`_route` would cut it, datagram after datagram, each vehicle's frames in
         their order. Frames for a system not in the fleet are counted and dropped."""
         eng = self.engine
-        in_run = np.zeros(len(batch), dtype=bool)
-        in_run[run] = True
-        fr = np.flatnonzero(in_run[w.dg])
-        fk = k_of[fr]
-        self.foreign += int((fk < 0).sum())
-        fr, fk = fr[fk >= 0], fk[fk >= 0]
+        lo, hi = np.searchsorted(w.dg, (run[0], run[-1] + 1)).tolist()  # run: consecutive
+        fr = np.arange(lo, hi)
+        fk = k_of[lo:hi]
+        mine = fk >= 0
+        if not mine.all():
+            self.foreign += int(fr.size - mine.sum())
+            fr, fk = fr[mine], fk[mine]
         once = np.bincount(fk, minlength=eng.n)[fk] == 1
         single = once & (w.msgid[fr] == _SETPOINT_LOCAL_ID)
         taken = np.zeros(fr.size, dtype=bool)
         told = np.zeros(len(batch), dtype=np.int64)  # decoded messages taken, per datagram
         addrs = [batch[i].addr for i in run]
         for addr in dict.fromkeys(addrs):
-            dgs = np.array([i for i in run if batch[i].addr == addr], dtype=np.int64)
-            sel = np.flatnonzero(single & np.isin(w.dg[fr], dgs))
+            if len(addrs) > 1 and addrs.count(addr) < len(addrs):
+                dgs = np.array([i for i in run if batch[i].addr == addr], dtype=np.int64)
+                sel = np.flatnonzero(single & np.isin(w.dg[fr], dgs))
+            else:
+                sel = np.flatnonzero(single)
             if not sel.size:
                 continue
             f = fr[sel]
             took, msgs = eng.receive_setpoints(fk[sel], buf, w.start[f], w.plen[f], addr)
             taken[sel] = took
-            np.add.at(told, w.dg[f[msgs]], 1)
+            told += np.bincount(w.dg[f[msgs]], minlength=len(batch))
         rest = fr[~taken]
         rest_k = fk[~taken]
-        rest_dg = w.dg[rest]
-        for i in run:
+        cuts = np.searchsorted(w.dg[rest], [*run, run[-1] + 1]).tolist() if rest.size else None
+        ep = self.endpoints[0]
+        for j, i in enumerate(run):
             d = batch[i]
-            mine = np.flatnonzero(rest_dg == i)
-            if mine.size:
+            if cuts is not None and cuts[j] < cuts[j + 1]:
+                mine = slice(cuts[j], cuts[j + 1])
                 data = d.data
                 parts: dict[int, list[bytes]] = {}
                 for k, a, pl in zip(
@@ -618,7 +666,6 @@ class SitlServer:
                 for k, frames in parts.items():
                     self._deliver(k, b"".join(frames), d.addr)
             if told[i]:
-                ep = self.endpoints[0]
                 for _ in range(int(told[i])):
                     if ep.add_peer(d.addr):
                         break  # the peer is in the table: further calls only refresh it
