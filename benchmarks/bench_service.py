@@ -192,6 +192,11 @@ def fleet_cpu(procs) -> float:
     return sum(proc_cpu(p.pid) for p in procs)
 
 
+_LPN_HEADER_TAIL = bytes((1, 32, 0, 0))
+"""A LOCAL_POSITION_NED frame's header ends so (component 1, message id 32 in three
+bytes): counted in the fleet's datagrams to tell the steps it ran."""
+
+
 def _setpoint_datagrams(enc, rows: int, stamp_ms: int, limit: int) -> list[bytes]:
     """The service's setpoints for vehicles 1..rows of one link (velocity 8 m/s north,
     altitude 60 m, as :func:`gcs.service.fleet_links.px4_setpoint_fields` lays them out),
@@ -270,8 +275,9 @@ def fleet_only(
     profile: str | None = None,
 ) -> dict:
     """The fleet's own cost: ``n`` vehicles (``start_fleet``) streaming to ports this
-    process binds and drains, their CPU time over ``seconds`` after ``warmup`` s, per
-    20 ms step and per 250 vehicles.
+    process binds and drains, their CPU time over ``seconds`` after ``warmup`` s from the
+    moment every process streams, per 20 ms step and per 250 vehicles, and per step the
+    fleet really ran (counted in its LOCAL_POSITION_NED frames).
 
     Without ``feed`` nothing is sent to the fleet (its sending side alone). With ``feed``
     this process plays the service's part on the wire: from the fleet's first datagram on
@@ -294,7 +300,7 @@ def fleet_only(
         s.setblocking(False)
         socks.append(s)
     procs = start_fleet(n, base, pack, profile)
-    got = [0, 0]  # datagrams, bytes in the window
+    got = [0, 0, 0]  # datagrams, bytes, LOCAL_POSITION_NED frames in the window
     peer: list[tuple | None] = [None] * len(parts)
     enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
     sent = [0, 0]  # setpoint frames, datagrams sent in the window
@@ -340,27 +346,38 @@ def fleet_only(
                         if count:
                             got[0] += 1
                             got[1] += len(d)
+                            got[2] += d.count(_LPN_HEADER_TAIL)
                         if store:
                             keep.append((c, d))
             if feed:
                 tick(count)
 
     try:
+        # every process streaming first (start-up takes seconds on a loaded machine)
+        up_by = time.perf_counter() + 120
+        while None in peer and time.perf_counter() < up_by:
+            drain(time.perf_counter() + 0.2, False)
         drain(time.perf_counter() + warmup, False)
         cpu0, w0 = fleet_cpu(procs), time.perf_counter()
         drain(w0 + seconds, True)
         cpu, wall = fleet_cpu(procs) - cpu0, time.perf_counter() - w0
         if feed:
-            drain(time.perf_counter() + 1.5, False, store=True)
+            drain(time.perf_counter() + 3.0, False, store=True)
     finally:
         stop_fleet(procs)
         for s in socks:
             s.close()
     steps = wall / DT
+    # the steps the fleet really ran (one LOCAL_POSITION_NED per vehicle and step): on a
+    # loaded machine a starved fleet runs behind real time, and its CPU per wall step
+    # understates what a step costs
+    sim_steps = max(got[2] / n, 1.0)
     return {
         "n": n,
         "pack": pack,
         "feed": feed,
+        "real_time": sim_steps / steps,
+        "fleet_cpu_ms_per_sim_step": 1e3 * cpu / sim_steps,
         "fleet_cpu_ms_per_step": 1e3 * cpu / steps,
         "fleet_cpu_ms_per_step_per_250": 1e3 * cpu / steps / (n / CHUNK),
         "fleet_cores": cpu / wall,
@@ -648,7 +665,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.fleet_only:
         print(
-            f"{'N':>5} {'pack':>5} {'feed':>5} {'fleet CPU ms/step':>17} {'per 250':>8} "
+            f"{'N':>5} {'pack':>5} {'feed':>5} {'fleet CPU ms/step':>17} {'per sim step':>12} "
+            f"{'real time':>9} {'per 250':>8} "
             f"{'cores':>6} {'datagrams/step':>14} {'bytes/dgram':>11} {'setpoints/step':>14} "
             f"{'offboard':>8} {'load':>5}",
             flush=True,
@@ -668,7 +686,8 @@ def main() -> int:
                 out.append(r)
                 print(
                     f"{n:>5} {'yes' if pack else 'no':>5} {'yes' if r['feed'] else 'no':>5} "
-                    f"{r['fleet_cpu_ms_per_step']:>17.2f} "
+                    f"{r['fleet_cpu_ms_per_step']:>17.2f} {r['fleet_cpu_ms_per_sim_step']:>12.2f} "
+                    f"{r['real_time']:>9.2f} "
                     f"{r['fleet_cpu_ms_per_step_per_250']:>8.2f} {r['fleet_cores']:>6.2f} "
                     f"{r['datagrams_per_step']:>14.1f} {r['bytes_per_datagram']:>11.0f} "
                     f"{r['setpoints_per_step']:>14.1f} "

@@ -48,6 +48,7 @@ slower, never different. Pacing at ``speed`` still applies as an upper bound.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -82,14 +83,14 @@ def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
     """(start, end) byte ranges that cut datagrams ``offsets`` (k + 1 offsets of k
     datagrams laid end to end) into packed datagrams of at most ``limit`` bytes, each
     datagram whole and in order (one alone when it is longer than ``limit``)."""
-    off = np.asarray(offsets, dtype=np.int64)
-    last = off.size - 1
+    off = np.asarray(offsets, dtype=np.int64).tolist()  # bisect on a list: no numpy call each
+    last = len(off) - 1
     out: list[tuple[int, int]] = []
     i = 0
     while i < last:
-        j = int(np.searchsorted(off, off[i] + limit, side="right")) - 1
+        j = bisect.bisect_right(off, off[i] + limit) - 1
         j = min(max(j, i + 1), last)
-        out.append((int(off[i]), int(off[j])))
+        out.append((off[i], off[j]))
         i = j
     return out
 

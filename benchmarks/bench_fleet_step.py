@@ -1,0 +1,110 @@
+"""CPU time of one SITL fleet process's 20 ms step at 50 Hz, in process and on the clock
+of this process alone (``time.process_time``), so that a loaded machine slows it down
+without changing what it measures.
+
+    .venv/bin/python benchmarks/bench_fleet_step.py --vehicles 250 --steps 400
+
+The fleet is the one ``bench_service.py`` flies (the synthetic ring, rows of 250 a
+process, 50 Hz physics and LOCAL_POSITION_NED, the default streams). Each step: the
+service's packed setpoints for every vehicle (as ``bench_service.py --fleet-only --feed``
+sends them) go through :meth:`vehicle_sim.server.SitlServer.handle_batch`, the fleet
+steps, and its telemetry is packed (``--pack 1400``) and sent to a loopback port nobody
+reads (the kernel drops what overflows; the ``sendto`` calls are paid all the same).
+Printed per part, the median and mean CPU ms per step, and the whole step, for the
+batched receive path and the per-frame one (``--per-frame`` only the latter, e.g. on a
+tree without the batched path). Not a timed test: figures only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import inspect
+import socket
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bench_service as bs  # noqa: E402
+
+from gcs.mission.synthetic import synthetic  # noqa: E402
+from gcs.service.fleet_links import PACK_BYTES  # noqa: E402
+from protocol.clock import SimClock  # noqa: E402
+from protocol.codec import BatchEncoder  # noqa: E402
+from protocol.udp import Datagram, UdpEndpoint  # noqa: E402
+from vehicle_sim.engine import FleetConfig, SitlEngine  # noqa: E402
+from vehicle_sim.server import SitlServer  # noqa: E402
+
+
+async def _measure(n: int, steps: int, batched: bool) -> dict[str, np.ndarray]:
+    sc = synthetic(n, "ring", duration=60.0, dt=bs.DT)
+    sc = replace(sc, vehicle_ids=tuple(range(1, n + 1)))
+    cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0})
+    eng = SitlEngine(cfg, SimClock(cfg.dt))
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    has_path = "batched_rx" in inspect.signature(SitlServer).parameters
+    kw = {"batched_rx": batched} if has_path else {}
+    srv = SitlServer(eng, target=sink.getsockname(), shared=True, pack_bytes=1400, **kw)  # type: ignore[arg-type]
+    ep = await UdpEndpoint.open(bind=("127.0.0.1", 0), target=sink.getsockname())
+    srv.endpoints = [ep] * n
+    enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
+    gcs = ("127.0.0.1", 14550)
+    parts: dict[str, list[float]] = {"receive": [], "step": [], "send": [], "total": []}
+    clock = time.process_time
+    for s in range(steps + 20):
+        batch = [
+            Datagram(0, d, gcs)
+            for d in bs._setpoint_datagrams(enc, n, s * round(1e3 * bs.DT), PACK_BYTES)
+        ]
+        t0 = clock()
+        if hasattr(srv, "handle_batch"):
+            await srv.handle_batch(batch)
+        else:  # a tree without it: the receive task's per-frame loop
+            for d in batch:
+                for k, data in srv._route(d.source, d.data):
+                    res = eng.receive_from(k, data, d.addr)
+                    if res.messages:
+                        ep.add_peer(d.addr)
+        t1 = clock()
+        out = eng.step()
+        t2 = clock()
+        srv._send(out)
+        t3 = clock()
+        if s >= 20:  # the first steps make the sender a peer frame by frame
+            parts["receive"].append(t1 - t0)
+            parts["step"].append(t2 - t1)
+            parts["send"].append(t3 - t2)
+            parts["total"].append(t3 - t0)
+    ep.close()
+    sink.close()
+    return {k: 1e3 * np.array(v) for k, v in parts.items()}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--vehicles", type=int, default=250, help="one process's fleet (<= 250)")
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--per-frame", action="store_true", help="only the per-frame receive path")
+    args = ap.parse_args()
+    print(f"{'receive path':>12} {'part':>8} {'median ms':>9} {'mean ms':>8}")
+    for batched in (False,) if args.per_frame else (False, True):
+        res = asyncio.run(_measure(args.vehicles, args.steps, batched))
+        for part, v in res.items():
+            print(
+                f"{'batched' if batched else 'per frame':>12} {part:>8} "
+                f"{np.median(v):>9.3f} {v.mean():>8.3f}",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
