@@ -35,6 +35,7 @@ from gcs.core.scenario import Scenario
 from protocol import framebatch as fb
 from protocol.clock import SimClock
 from protocol.codec import BatchEncoder, Decoder, Encoder
+from protocol.crc import crc_rows
 from protocol.enums import MavCmd, MavSeverity
 from protocol.geo import LocalFrame
 from protocol.messages import CommandInt, Message, SetPositionTargetLocalNed, Statustext
@@ -83,6 +84,22 @@ _SETPOINT_LOCAL = BatchEncoder(SetPositionTargetLocalNed)
 """The SET_POSITION_TARGET_LOCAL_NED wire layout (``dtype``) and CRC_EXTRA, for
 :meth:`SitlEngine.receive_setpoints`."""
 _REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one vehicle
+
+
+def _crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray) -> np.ndarray:
+    """(m,) the SET_POSITION_TARGET_LOCAL_NED frames at ``start`` carry the right CRC:
+    :func:`protocol.framebatch.crc_ok`, with one gather when they share one length."""
+    p = int(plen[0])
+    if not (plen == p).all():
+        return fb.crc_ok(buf, start, plen, np.full(start.size, _SETPOINT_LOCAL.crc_extra))
+    length = 9 + p + 1  # header after the marker, payload, CRC_EXTRA
+    width = length + (length & 1)
+    rows = np.zeros((start.size, width), dtype=np.uint8)
+    rows[:, width - length : width - 1] = buf[start[:, None] + np.arange(1, 10 + p)]
+    rows[:, width - 1] = _SETPOINT_LOCAL.crc_extra
+    crc = crc_rows(rows, np.full(start.size, length))
+    end = start + 10 + p
+    return crc == (buf[end].astype(np.uint16) | (buf[end + 1].astype(np.uint16) << 8))
 
 
 @dataclass(frozen=True)
@@ -586,7 +603,7 @@ class SitlEngine:
             cand &= size <= budget.config.max_datagram
             slot = budget.known(idx, peer)
             cand &= slot >= 0
-        cand &= fb.crc_ok(buf, start, plen, np.full(m, _SETPOINT_LOCAL.crc_extra))
+        cand &= _crc_ok(buf, start, plen)
         rec = fb.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
         plain, kind, pos, vel, yaw = self.surface.setpoints_local_ned(idx, rec)
         cand &= plain
