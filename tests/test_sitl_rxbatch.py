@@ -12,6 +12,7 @@ from collections import OrderedDict
 from collections.abc import Hashable
 
 import numpy as np
+import pytest
 
 from protocol.codec import Encoder
 from protocol.enums import MavCmd, MavFrame, MavModeFlag
@@ -419,3 +420,45 @@ def test_admit_frames_is_admit_bytes_then_admit_message_for_each_vehicle() -> No
             for b in (ref, new):
                 b.charge_reply(k, peer, 700, now)
                 b.admit_bytes(k, ("10.0.0.3", 1), 65, now)
+
+
+@pytest.mark.parametrize(
+    "mask",
+    [
+        SetpointKind.VELOCITY_ALTITUDE.heading_free_mask,
+        SetpointKind.VELOCITY.mask,  # yaw used
+        SetpointKind.POSITION.mask,
+        SetpointKind.POSITION_VELOCITY.heading_free_mask,
+        0x123,  # no kind: every one refused
+    ],
+)
+def test_one_type_mask_per_batch_with_bad_values_among_good(mask: int) -> None:
+    """A batch of one type_mask takes the check of that kind only; NaN, infinite and
+    implausible fields (used or not) among good setpoints go as frame by frame."""
+    bad = {
+        2: {"vx": math.nan},
+        3: {"vy": math.inf},
+        4: {"vz": -math.inf},
+        5: {"x": math.nan},
+        6: {"y": 2e6},
+        7: {"z": math.inf},
+        8: {"z": -2e4},
+        9: {"vx": 2e4},
+        10: {"yaw": math.nan},
+        11: {"vz": 3e4},
+    }
+
+    def step(s: int) -> list[list[tuple[bytes, tuple]]]:
+        msgs = [
+            _sp(
+                k,
+                t_ms=20 * s,
+                type_mask=mask,
+                **{"x": 5.0 * k, "y": -3.0, "yaw": 0.5, **bad.get(k, {})},
+            )
+            for k in range(1, N + 1)
+        ]
+        return [[(d, GCS) for d in _packed(_frames(msgs, seq0=s * N))]]
+
+    st = _fly([step(s) for s in range(4)], profile=MULTICOPTER)
+    assert len(set(map(tuple, st["sp_vel"]))) > 1 or mask == 0x123  # type: ignore[arg-type]

@@ -536,48 +536,84 @@ class MavlinkSurface:
         position (m, 3) and velocity (m, 3) and yaw (NED rad or NaN) as
         :meth:`_setpoint_local` would store them. Anything else (another frame, a
         refusal, component) is not ``plain``: it takes :meth:`handle` one by one."""
-        mask = rec["type_mask"]
-        masks, inv = np.unique(mask, return_inverse=True)
-        kinds = [self._kind(int(m)) for m in masks.tolist()]
-        kind = np.array([0 if q is None else int(q) for q in kinds], dtype=np.int64)[inv]
-        yaw_on = np.array([yaw_used(int(m)) for m in masks.tolist()], dtype=bool)[inv]
         m = rec.shape[0]
+        masks, inv = np.unique(rec["type_mask"], return_inverse=True)
+        kinds = [self._kind(int(q)) for q in masks.tolist()]
+        yaws = [yaw_used(int(q)) for q in masks.tolist()]
         # x, y, z, vx, vy, vz are six float32 in a row on the wire (offsets 4..27)
         raw = rec.view(np.uint8).reshape(m, rec.dtype.itemsize)[:, 4:28]
         v6 = np.ascontiguousarray(raw).view("<f4").astype(np.float64)
-        fin6 = np.isfinite(v6)
-        uses_pos = (kind == _POSITION) | (kind == _POSITION_VELOCITY)
-        vel_alt = kind == _VELOCITY_ALTITUDE
-        uses_vz = (kind == _VELOCITY) | (kind == _POSITION_VELOCITY)
-        uses_vel = uses_vz | vel_alt
-        ok = (kind != 0) & (rec["coordinate_frame"] == _LOCAL_NED) & (rec["target_component"] <= 1)
-        if not fin6.all():
-            fx, fy, fz, fvx, fvy, fvz = fin6.T
-            ok &= ~uses_pos | (fx & fy & fz)
-            ok &= ~uses_vel | (fvx & fvy)
-            ok &= ~uses_vz | fvz
-            ok &= ~vel_alt | fz
-            z = v6[:, 2].copy()
-            v6 = np.nan_to_num(v6)
+        ok = (rec["coordinate_frame"] == _LOCAL_NED) & (rec["target_component"] <= 1)
+        if masks.size == 1:  # one type_mask (a service's batch): the kind's checks only
+            q = kinds[0]
+            kind = np.full(m, 0 if q is None else int(q), dtype=np.int64)
+            yaw_on: np.ndarray | bool = yaws[0]
+            if q is None:
+                ok[:] = False
+            uses_pos = q in _USES_POS
+            vel_alt = q == SpKind.VELOCITY_ALTITUDE
+            uses_vz = q in (SpKind.VELOCITY, SpKind.POSITION_VELOCITY)
+            if not np.isfinite(v6).all():
+                fin = np.isfinite(v6)
+                if uses_pos:
+                    ok &= fin[:, 0] & fin[:, 1] & fin[:, 2]
+                if uses_vz or vel_alt:
+                    ok &= fin[:, 3] & fin[:, 4]
+                if uses_vz:
+                    ok &= fin[:, 5]
+                if vel_alt:
+                    ok &= fin[:, 2]
+                v6 = np.nan_to_num(v6)
+            pos, vel = self._enu(idx, v6)
+            if uses_pos:
+                ok &= (np.abs(pos[:, 0]) <= MAX_POSITION) & (np.abs(pos[:, 1]) <= MAX_POSITION)
+            if uses_pos or vel_alt:
+                ok &= np.abs(pos[:, 2]) <= MAX_ALTITUDE
+            if uses_vz or vel_alt:
+                ok &= (np.abs(vel[:, 0]) <= MAX_SPEED) & (np.abs(vel[:, 1]) <= MAX_SPEED)
+            if uses_vz:
+                ok &= np.abs(vel[:, 2]) <= MAX_SPEED
         else:
-            z = v6[:, 2]
+            kind = np.array([0 if q is None else int(q) for q in kinds], dtype=np.int64)[inv]
+            yaw_on = np.array(yaws, dtype=bool)[inv]
+            ok &= kind != 0
+            a_pos_ = (kind == _POSITION) | (kind == _POSITION_VELOCITY)
+            a_alt = kind == _VELOCITY_ALTITUDE
+            a_vz = (kind == _VELOCITY) | (kind == _POSITION_VELOCITY)
+            a_vel = a_vz | a_alt
+            fin = np.isfinite(v6)
+            ok &= ~a_pos_ | (fin[:, 0] & fin[:, 1] & fin[:, 2])
+            ok &= ~a_vel | (fin[:, 3] & fin[:, 4])
+            ok &= ~a_vz | fin[:, 5]
+            ok &= ~a_alt | fin[:, 2]
+            pos, vel = self._enu(idx, np.nan_to_num(v6))
+            ap, av = np.abs(pos), np.abs(vel)
+            ok &= ~a_pos_ | ((ap[:, 0] <= MAX_POSITION) & (ap[:, 1] <= MAX_POSITION))
+            ok &= ~(a_pos_ | a_alt) | (ap[:, 2] <= MAX_ALTITUDE)
+            ok &= ~a_vel | ((av[:, 0] <= MAX_SPEED) & (av[:, 1] <= MAX_SPEED))
+            ok &= ~a_vz | (av[:, 2] <= MAX_SPEED)
+        yaw_in = rec["yaw"].astype(np.float64)
+        if yaw_on is False:
+            yaw = np.full(m, np.nan)
+        else:
+            yaw = np.where(yaw_on & np.isfinite(yaw_in), yaw_in, np.nan)
+        return ok, kind, pos, vel, yaw
+
+    def _enu(self, idx: np.ndarray, v6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ENU position and velocity (m, 3) of LOCAL_NED setpoints ``v6`` (m, 6: x, y, z,
+        vx, vy, vz, NaN/inf already mapped as :func:`_nan_to_num` maps them) about the
+        vehicles' homes. z is ``home - z`` for every kind: a VELOCITY_ALTITUDE's z is an
+        altitude relative to home in LOCAL_NED (and finite whenever it is accepted)."""
         home = self.fleet.home[idx]
-        pos = np.empty((m, 3))
+        pos = np.empty((v6.shape[0], 3))
         pos[:, 0] = home[:, 0] + v6[:, 1]
         pos[:, 1] = home[:, 1] + v6[:, 0]
-        pos[:, 2] = np.where(vel_alt, home[:, 2] - z, home[:, 2] - v6[:, 2])
-        vel = np.empty((m, 3))
+        pos[:, 2] = home[:, 2] - v6[:, 2]
+        vel = np.empty((v6.shape[0], 3))
         vel[:, 0] = v6[:, 4]
         vel[:, 1] = v6[:, 3]
         vel[:, 2] = -v6[:, 5]
-        a_pos, a_vel = np.abs(pos), np.abs(vel)
-        ok &= ~uses_pos | ((a_pos[:, 0] <= MAX_POSITION) & (a_pos[:, 1] <= MAX_POSITION))
-        ok &= ~(uses_pos | vel_alt) | (a_pos[:, 2] <= MAX_ALTITUDE)
-        ok &= ~uses_vel | ((a_vel[:, 0] <= MAX_SPEED) & (a_vel[:, 1] <= MAX_SPEED))
-        ok &= ~uses_vz | (a_vel[:, 2] <= MAX_SPEED)
-        yaw_in = rec["yaw"].astype(np.float64)
-        yaw = np.where(yaw_on & np.isfinite(yaw_in), yaw_in, np.nan)
-        return ok, kind, pos, vel, yaw
+        return pos, vel
 
     def _setpoint_global(self, k: int, msg: Message) -> list[Reply]:  # noqa: PLR0911
         assert isinstance(msg, SetPositionTargetGlobalInt)
