@@ -17,6 +17,7 @@ engine) so a stepped clock makes tests exact.
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Hashable
 from dataclasses import dataclass
 
@@ -116,96 +117,96 @@ class WorkBudget:
         p = cfg.max_peers
         self._slots: list[dict[Hashable, int]] = [{} for _ in range(n)]
         """Per vehicle, each tracked peer's slot (column of the peer arrays)."""
-        self._p_msgs = np.zeros((n, p))
-        self._p_bytes = np.zeros((n, p))
-        self._p_t = np.zeros((n, p))
-        self._p_use = np.zeros((n, p), dtype=np.int64)
+        # the buckets: Python arrays (fast element access for the calls one frame at a
+        # time) and numpy views of the same memory (for admit_frames); peer slot (k, j)
+        # is element k * max_peers + j
+        self._pm, self._pb, self._pt = (array("d", bytes(8 * n * p)) for _ in range(3))
+        self._pu = array("q", bytes(8 * n * p))
+        self._p_msgs, self._p_bytes, self._p_t = (
+            np.frombuffer(a, dtype=np.float64).reshape(n, p) for a in (self._pm, self._pb, self._pt)
+        )
+        self._p_use = np.frombuffer(self._pu, dtype=np.int64).reshape(n, p)
         self._uses = 0
         self._changes = 0
         """Bumped whenever a vehicle's peers change (the :meth:`known` cache's version)."""
         self._known: dict[Hashable, tuple[int, np.ndarray]] = {}
         f = cfg.vehicle_factor
-        self._v_msgs = np.full(n, cfg.messages_burst * f)
-        self._v_bytes = np.full(n, cfg.bytes_burst * f)
-        self._v_t = np.zeros(n)
-        self._started = np.zeros(n, dtype=bool)
+        self._vm = array("d", [cfg.messages_burst * f] * n)
+        self._vb = array("d", [cfg.bytes_burst * f] * n)
+        self._vt = array("d", bytes(8 * n))
+        self._vs = array("b", bytes(n))
+        self._v_msgs, self._v_bytes, self._v_t = (
+            np.frombuffer(a, dtype=np.float64) for a in (self._vm, self._vb, self._vt)
+        )
+        self._started = np.frombuffer(self._vs, dtype=np.int8)
 
     def _slot(self, k: int, peer: Hashable, now: float) -> int:
-        """Peer ``peer``'s slot of vehicle k, refilled at ``now`` (a new one if unknown),
-        marked most recently used; vehicle k's own bucket refilled too."""
+        """Peer ``peer``'s slot (element) of vehicle k, refilled at ``now`` (a new one if
+        unknown), marked most recently used; vehicle k's own bucket refilled too."""
         cfg = self.config
         slots = self._slots[k]
         j = slots.get(peer)
+        base = k * cfg.max_peers
+        pm, pb, pt = self._pm, self._pb, self._pt
         if j is None:
             cutoff = now - cfg.peer_expiry
             for q, i in list(slots.items()):
-                if self._p_t.item(k, i) < cutoff:
+                if pt[base + i] < cutoff:
                     del slots[q]
             if len(slots) >= cfg.max_peers:
-                oldest = min(slots, key=lambda q: self._p_use.item(k, slots[q]))
+                oldest = min(slots, key=lambda q: self._pu[base + slots[q]])
                 del slots[oldest]
             j = min(set(range(cfg.max_peers)) - set(slots.values()))
             slots[peer] = j
             self._changes += 1
-            self._p_msgs[k, j] = cfg.messages_burst
-            self._p_bytes[k, j] = cfg.bytes_burst
-            self._p_t[k, j] = now
+            e = base + j
+            pm[e] = cfg.messages_burst
+            pb[e] = cfg.bytes_burst
+            pt[e] = now
         else:
-            dt = now - self._p_t.item(k, j)
+            e = base + j
+            dt = now - pt[e]
             if dt > 0:
-                self._p_msgs[k, j] = min(
-                    cfg.messages_burst, self._p_msgs.item(k, j) + dt * cfg.messages_per_s
-                )
-                self._p_bytes[k, j] = min(
-                    cfg.bytes_burst, self._p_bytes.item(k, j) + dt * cfg.bytes_per_s
-                )
-            self._p_t[k, j] = now
+                pm[e] = min(cfg.messages_burst, pm[e] + dt * cfg.messages_per_s)
+                pb[e] = min(cfg.bytes_burst, pb[e] + dt * cfg.bytes_per_s)
+            pt[e] = now
         self._uses += 1
-        self._p_use[k, j] = self._uses
-        if not self._started[k]:
-            self._started[k] = True
-            self._v_t[k] = now
+        self._pu[e] = self._uses
+        if not self._vs[k]:
+            self._vs[k] = 1
+            self._vt[k] = now
         f = cfg.vehicle_factor
-        dt = now - self._v_t.item(k)
+        dt = now - self._vt[k]
         if dt > 0:
-            self._v_msgs[k] = min(
-                cfg.messages_burst * f, self._v_msgs.item(k) + dt * cfg.messages_per_s * f
-            )
-            self._v_bytes[k] = min(
-                cfg.bytes_burst * f, self._v_bytes.item(k) + dt * cfg.bytes_per_s * f
-            )
-        self._v_t[k] = now
-        return j
+            self._vm[k] = min(cfg.messages_burst * f, self._vm[k] + dt * cfg.messages_per_s * f)
+            self._vb[k] = min(cfg.bytes_burst * f, self._vb[k] + dt * cfg.bytes_per_s * f)
+        self._vt[k] = now
+        return e
 
     def admit_bytes(self, k: int, peer: Hashable, nbytes: int, now: float) -> bool:
         """Charge ``nbytes`` received from ``peer``; False (nothing charged) if unaffordable."""
-        j = self._slot(k, peer, now)
-        if self._p_bytes.item(k, j) < nbytes or self._v_bytes.item(k) < nbytes:
+        e = self._slot(k, peer, now)
+        if self._pb[e] < nbytes or self._vb[k] < nbytes:
             return False
-        self._p_bytes[k, j] -= nbytes
-        self._v_bytes[k] -= nbytes
+        self._pb[e] -= nbytes
+        self._vb[k] -= nbytes
         return True
 
     def admit_message(self, k: int, peer: Hashable, now: float) -> bool:
         """Charge one message handled; False if the peer's or the vehicle's budget is spent
         (messages or bytes: a reply that overdrew the byte bucket stops further work)."""
-        j = self._slot(k, peer, now)
-        if (
-            self._p_msgs.item(k, j) < 1.0
-            or self._v_msgs.item(k) < 1.0
-            or self._p_bytes.item(k, j) <= 0
-            or self._v_bytes.item(k) <= 0
-        ):
+        e = self._slot(k, peer, now)
+        if self._pm[e] < 1.0 or self._vm[k] < 1.0 or self._pb[e] <= 0 or self._vb[k] <= 0:
             return False
-        self._p_msgs[k, j] -= 1.0
-        self._v_msgs[k] -= 1.0
+        self._pm[e] -= 1.0
+        self._vm[k] -= 1.0
         return True
 
     def charge_reply(self, k: int, peer: Hashable, nbytes: int, now: float) -> None:
         """Charge the bytes of replies generated for ``peer`` (may overdraw)."""
-        j = self._slot(k, peer, now)
-        self._p_bytes[k, j] -= nbytes
-        self._v_bytes[k] -= nbytes
+        e = self._slot(k, peer, now)
+        self._pb[e] -= nbytes
+        self._vb[k] -= nbytes
 
     def peers(self, k: int) -> int:
         """Peers of vehicle k currently tracked."""
@@ -244,8 +245,8 @@ class WorkBudget:
         up = dt > 0
         pm = np.where(up, np.minimum(cfg.messages_burst, pm + dt * cfg.messages_per_s), pm)
         pb = np.where(up, np.minimum(cfg.bytes_burst, pb + dt * cfg.bytes_per_s), pb)
-        fresh = ~self._started[ks]
-        self._started[ks] = True
+        fresh = self._started[ks] == 0
+        self._started[ks] = 1
         vt = np.where(fresh, now, self._v_t[ks])
         vm, vb = self._v_msgs[ks], self._v_bytes[ks]
         dt = now - vt
