@@ -22,8 +22,13 @@ packing is what a fleet behind one radio or router may do, and every MAVLink par
 
 ``--fleet-only``: no service; the fleet processes stream to ports this script drains,
 once unpacked and once packed per size, and their CPU time per 20 ms step (total and per
-250 vehicles), datagrams per step and bytes per datagram are printed (the fleet's
-sending cost alone: nothing to receive).
+250 vehicles), per step the fleet really ran (counted in its LOCAL_POSITION_NED frames;
+a starved fleet runs behind real time), datagrams per step and bytes per datagram are
+printed (the fleet's sending cost alone: nothing to receive). With ``--feed`` (packed
+only) this script plays the service's part on the wire: every vehicle a packed
+SET_POSITION_TARGET_LOCAL_NED every 20 ms and one DO_SET_MODE OFFBOARD, and it reports
+how many vehicles fly OFFBOARD at the end (they leave it when setpoints stop);
+``--fleet-profile PREFIX`` writes each fleet process's cProfile (CPU time).
 
 * **ours**: :class:`gcs.service.service.FormationService` in this process on the wall
   clock, 50 Hz control tick, the full pipeline (decode, plausibility gate, tracks, lag
