@@ -63,6 +63,8 @@ from gcs.agent.payload import AgentState, encode, mission_tag
 from gcs.agent.regroup import regroup_tick
 from gcs.agent.stamps import OwnStamps
 from gcs.agent.tasks import end_tasks
+from gcs.core.kernels import AGENT_MIN_VEHICLES
+from gcs.core.kernels import select as select_kernels
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
 from gcs.service.fleet_links import FleetLinks, parse_url
@@ -211,6 +213,10 @@ class FormationAgent:
         self._own_shift = 0.0
         self.health = LinkHealth(m, options.lost_after, options.rejoin_after)
         self.events: list = []
+        self.kernels = select_kernels(None, m, auto_min=AGENT_MIN_VEHICLES)
+        """The control step's backend (:mod:`gcs.core.kernels`): ``GCS_KERNELS``, else
+        numba whenever it imports (:data:`gcs.core.kernels.AGENT_MIN_VEHICLES`), loaded
+        before the link opens (:meth:`_warm_kernels`)."""
         self.tick = AgentTick(
             sc,
             self.tracks,
@@ -222,6 +228,7 @@ class FormationAgent:
             lost_after=options.lost_after,
             rejoin_after=options.rejoin_after,
             slip_steps=max(1, round(options.timing_slip / sc.dt)),
+            kernels=self.kernels,
         )
         self.table = NeighbourTable(
             options.mqtt.fleet,
@@ -747,6 +754,57 @@ class FormationAgent:
                 return
             t += dt
 
+    def _warm_kernels(self) -> None:
+        """Before the link opens: a few control steps of the neighbourhood on a throwaway
+        tick (every vehicle flying straight from the mission's initial state), so that the
+        compiled kernels of a numba backend are loaded now (0.3 s of CPU from numba's
+        cache), not in the first ticks of the flight, where the load held the control
+        loop for tens of ticks. Nothing of it is kept; numpy backends need no warm-up.
+        The service does the same (``FormationService._warm_kernels``)."""
+        if self.kernels.jit is None:
+            return
+        w0 = self.clock.now()
+        sc = self.local.scenario
+        n, dt = sc.n, sc.dt
+        tracks = TrackStore(n)
+        tick = AgentTick(
+            sc,
+            tracks,
+            [],
+            self.tick.reference,
+            mode=self.opt.mode,
+            projection=self.opt.projection,
+            inject_delays=self.opt.inject_delays,
+            slip_steps=self.tick.slip_steps,
+            kernels=self.kernels,
+        )
+        rows = np.arange(n)
+        alive = np.ones(n, dtype=bool)
+        state = np.asarray(sc.initial_state, dtype=float).copy()
+        t = 0.0
+        try:
+            for _ in range(3):
+                tracks.add_many(rows, np.full(n, t), state)
+                state[:, :3] += state[:, 3:] * dt
+                t += dt
+            tick.engaged[:] = True
+            tick.hold(t)
+            tick.take_over(t, 0.0)
+            for _ in range(3):
+                t += dt
+                tracks.add_many(rows, np.full(n, t - dt), tick.predict(t - dt))
+                refs = tick.step(t, alive)
+                tick.guarded(t, refs, np.zeros(n), alive)
+        except Exception as err:  # a warm-up only: the flight does not depend on it
+            log.warning("control kernels not warmed up (%s); the first tick loads them", err)
+            return
+        log.info(
+            "agent %d: control kernels (%s) loaded in %.2f s",
+            self.opt.vehicle,
+            self.kernels.name,
+            self.clock.now() - w0,
+        )
+
     def request_stop(self) -> None:
         self._stop.set()
 
@@ -754,6 +812,7 @@ class FormationAgent:
         """Connect, fly until the mission's end (or :meth:`request_stop`), command HOLD."""
         if self.opt.tick_offset < 0 or self.opt.tick_offset >= 1:
             raise ConfigError("tick_offset must be in [0, 1)")
+        self._warm_kernels()
         inbox = Inbox(4096)
         try:
             await self.links.open(

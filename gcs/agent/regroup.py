@@ -88,6 +88,7 @@ def regroup_tick(old: AgentTick, sc: Scenario, tracks: TrackStore, rows) -> Agen
         timing_robust=old.timing_robust,
         offboard_loss=old.offboard_loss,
         slip_steps=old.slip_steps,
+        kernels=old.kernels,
     )
     dst, src = _rows(rows)
     for path in _ROWS_AXIS0:

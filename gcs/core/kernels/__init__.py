@@ -49,6 +49,14 @@ SERVICE_MIN_VEHICLES = 64
 start-up once, before it engages (it warms the kernels up then), and its wall-clock tick
 gains from far fewer vehicles than an offline run (bench_tick at 200 vehicles: 5.0 ms CPU a
 tick with numba against 7.7 with numpy, p99 9.4 against 19.7; docs/benchmarks.md)."""
+AGENT_MIN_VEHICLES = 1
+"""A formation agent's threshold (:mod:`gcs.agent.agent`): numba for every neighbourhood.
+An agent is a daemon too, which loads its kernels before it engages, and it ticks at the
+mission's rate with a handful of rows, where the tick is Python's per-call overhead: at
+the paper's Δt 0.01 s its tick is 1.9 ms of CPU with numba against 3.4 with numpy
+(``benchmarks/bench_agent_tick.py``), 0.15 of a core saved per agent, for 0.6 s of CPU at
+start (numba's import and its cached code; 9 s the first time on an install, which
+compiles the cache; docs/benchmarks.md)."""
 
 
 @dataclass(frozen=True)
