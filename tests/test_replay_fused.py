@@ -713,3 +713,48 @@ def test_history_and_track_reads_are_the_previous_ones():
             got, want = tr.read(who, at), ref_read(tr, who, at)
             assert same(got[0], want[0]) and same(got[1], want[1]), (nan_time, k)
         assert tr.unordered == nan_time
+
+
+# --- the small-fleet shortcuts of the lookups (a formation agent's 2-6 rows) -------------
+def _groups_general(t0, lag):
+    """:func:`gcs.core.predict._groups` by np.unique and the (time, lag) key, as it was
+    before the shortcuts (one group per time when all times are equal aside)."""
+    ut, inv = np.unique(t0, return_inverse=True)
+    inv = inv.reshape(-1)
+    lag = np.asarray(lag)
+    lo = int(lag.min(initial=0))
+    span = int(lag.max(initial=0)) - lo + 1
+    uk, ginv = np.unique(inv * span + (lag - lo), return_inverse=True)
+    return ut[uk // span], (uk % span + lo).astype(lag.dtype), ginv.reshape(-1)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 16, 17, 40])
+def test_the_small_fleet_groups_are_np_uniques(n):
+    """_unique_times sorts up to SMALL_UNIQUE times in Python and _groups takes one lag
+    for all as the groups of the times: the same values, dtypes and inverses as np.unique
+    and the general (time, lag) key, for repeated, distinct, negative and zero times."""
+    rng = np.random.default_rng(n)
+    pool = np.array([0.0, -0.0, 100.0, 99.99, 99.98, -3.5, 1e9 + 0.01, 5e-324])
+    for _ in range(200):
+        t0 = rng.choice(pool, n) if rng.random() < 0.7 else np.round(rng.normal(100, 1, n), 2)
+        ut, inv = fused._unique_times(t0)
+        want_ut, want_inv = np.unique(t0, return_inverse=True)
+        if not (t0 == t0[0]).all():  # (all equal: one group, its first time; as before)
+            np.testing.assert_array_equal(ut, want_ut)
+            np.testing.assert_array_equal(inv, want_inv.reshape(-1))
+            assert ut.dtype == want_ut.dtype and inv.dtype == want_inv.dtype
+        np.testing.assert_array_equal(ut[inv], t0)
+        for lag in (
+            np.full(n, int(rng.integers(0, 21)), dtype=np.intp),
+            rng.integers(0, 4, n).astype(np.intp),
+        ):
+            g_t, g_lag, ginv = fused._groups(t0, lag)
+            w_t, w_lag, w_inv = _groups_general(t0, lag)
+            np.testing.assert_array_equal(g_t, w_t)
+            np.testing.assert_array_equal(g_lag, w_lag)
+            np.testing.assert_array_equal(ginv, w_inv)
+            assert g_lag.dtype == w_lag.dtype and ginv.dtype == w_inv.dtype
+    # not finite: np.unique's own order (NaN last)
+    t0 = np.array([np.nan, 1.0, -np.inf, 1.0])
+    ut, inv = fused._unique_times(t0)
+    np.testing.assert_array_equal(ut, np.unique(t0))

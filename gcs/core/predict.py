@@ -593,10 +593,23 @@ def _scratch(predictor) -> _Scratch:
     return got
 
 
+SMALL_UNIQUE = 16
+"""Up to this many sample times :func:`_unique_times` sorts them in Python: np.unique costs
+15 µs a call whatever the size, several calls a tick, which is most of a formation
+agent's replays (3 rows at Δt 0.01 s)."""
+
+
 def _unique_times(t0: np.ndarray):
-    """(distinct values (G,), inverse (n,)) of sample times: one group when all are equal."""
+    """(distinct values (G,), inverse (n,)) of sample times, as ``np.unique(t0,
+    return_inverse=True)``: one group when all are equal."""
     if t0.size and (t0 == t0[0]).all():
         return t0[:1], np.zeros(t0.shape[0], dtype=np.intp)
+    if t0.ndim == 1 and t0.shape[0] <= SMALL_UNIQUE and t0.dtype == np.float64:
+        vals = t0.tolist()
+        if all(map(math.isfinite, vals)):
+            ut = sorted(set(vals))
+            pos = {v: k for k, v in enumerate(ut)}
+            return np.array(ut), np.array([pos[v] for v in vals], dtype=np.intp)
     ut, inv = np.unique(t0, return_inverse=True)
     return ut, inv.reshape(-1)
 
@@ -610,8 +623,8 @@ def _groups(t0: np.ndarray, lag: np.ndarray | None, base=None):
     lag = np.asarray(lag)
     if lag.dtype.kind not in "iu":  # not whole steps: one group per vehicle
         return t0, lag, np.arange(t0.shape[0])
-    if ut.shape[0] == 1 and lag.size and (lag == lag[0]).all():
-        return ut, lag[:1], inv
+    if lag.size and (lag == lag[0]).all():  # one lag: the groups of the times
+        return ut, (lag[:1] if ut.shape[0] == 1 else np.full(ut.shape, lag[0])), inv
     lo = int(lag.min(initial=0))
     span = int(lag.max(initial=0)) - lo + 1
     key = inv * span + (lag - lo)
