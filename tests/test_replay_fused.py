@@ -758,3 +758,17 @@ def test_the_small_fleet_groups_are_np_uniques(n):
     t0 = np.array([np.nan, 1.0, -np.inf, 1.0])
     ut, inv = fused._unique_times(t0)
     np.testing.assert_array_equal(ut, np.unique(t0))
+
+
+def test_the_ticks_median_lag_is_np_medians():
+    """ControlTick's lead: median_lag is int(np.median(lag)) (odd and even fleets, ties,
+    a lag far from the others)."""
+    from gcs.service.tick import median_lag
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 4, 5, 6, 7, 64):
+        for _ in range(100):
+            lag = rng.integers(0, 21, n).astype(np.intp)
+            if rng.random() < 0.3:
+                lag[:] = lag[0]
+            assert median_lag(lag) == int(np.median(lag))

@@ -594,9 +594,9 @@ def _scratch(predictor) -> _Scratch:
 
 
 SMALL_UNIQUE = 16
-"""Up to this many sample times :func:`_unique_times` sorts them in Python: np.unique costs
-15 µs a call whatever the size, several calls a tick, which is most of a formation
-agent's replays (3 rows at Δt 0.01 s)."""
+"""Up to this many values :func:`_unique` sorts them in Python: np.unique costs 15 µs a
+call whatever the size, and the groups of sample times and lags (:func:`_groups`) called
+it ~10 times a tick, a large part of a formation agent's replays (3 rows at Δt 0.01 s)."""
 
 
 def _unique_times(t0: np.ndarray):
@@ -604,14 +604,20 @@ def _unique_times(t0: np.ndarray):
     return_inverse=True)``: one group when all are equal."""
     if t0.size and (t0 == t0[0]).all():
         return t0[:1], np.zeros(t0.shape[0], dtype=np.intp)
-    if t0.ndim == 1 and t0.shape[0] <= SMALL_UNIQUE and t0.dtype == np.float64:
-        vals = t0.tolist()
-        if all(map(math.isfinite, vals)):
-            ut = sorted(set(vals))
-            pos = {v: k for k, v in enumerate(ut)}
-            return np.array(ut), np.array([pos[v] for v in vals], dtype=np.intp)
-    ut, inv = np.unique(t0, return_inverse=True)
-    return ut, inv.reshape(-1)
+    return _unique(t0)
+
+
+def _unique(a: np.ndarray):
+    """``np.unique(a, return_inverse=True)`` of a 1-D array (the inverse 1-D), sorted in
+    Python for up to :data:`SMALL_UNIQUE` finite floats or integers."""
+    if a.ndim == 1 and a.shape[0] <= SMALL_UNIQUE and a.dtype.kind in "fiu":
+        vals = a.tolist()
+        if a.dtype.kind != "f" or all(map(math.isfinite, vals)):
+            u = sorted(set(vals))
+            pos = {v: k for k, v in enumerate(u)}
+            return np.array(u, dtype=a.dtype), np.array([pos[v] for v in vals], dtype=np.intp)
+    u, inv = np.unique(a, return_inverse=True)
+    return u, inv.reshape(-1)
 
 
 def _groups(t0: np.ndarray, lag: np.ndarray | None, base=None):
@@ -628,8 +634,8 @@ def _groups(t0: np.ndarray, lag: np.ndarray | None, base=None):
     lo = int(lag.min(initial=0))
     span = int(lag.max(initial=0)) - lo + 1
     key = inv * span + (lag - lo)
-    uk, ginv = np.unique(key, return_inverse=True)
-    return ut[uk // span], (uk % span + lo).astype(lag.dtype), ginv.reshape(-1)
+    uk, ginv = _unique(key)
+    return ut[uk // span], (uk % span + lo).astype(lag.dtype), ginv
 
 
 def _all_follow(log: FollowLog, t0: np.ndarray) -> bool:

@@ -118,6 +118,14 @@ OTHER_LAGS = other_lags(WALL_CLOCK_SLIP)
 (:attr:`ControlTick.other_lags`)."""
 
 
+def median_lag(lag: np.ndarray) -> int:
+    """``int(np.median(lag))`` of lags (n,) in whole steps, n ≥ 1, without its per-call
+    cost (20 µs): the middle one, or the two middle ones' float mean truncated."""
+    s = sorted(lag.tolist())
+    m = len(s) // 2
+    return int(s[m]) if len(s) % 2 else int((s[m - 1] + s[m]) / 2)
+
+
 class KnownLag:
     """Lockstep's uplink lag: ``lead`` steps for every vehicle, by construction."""
 
@@ -285,6 +293,7 @@ class ControlTick:
         self.topology: str | None = None
         self.topology_switches = 0
         self._links_cache: dict[tuple[str, bytes], Links] = {}
+        self._lags_of: dict[int, np.ndarray] = {}
 
     # -- timeline ----------------------------------------------------------------------
     def mission_time(self, t: float) -> float | None:
@@ -482,11 +491,12 @@ class ControlTick:
             lags.append(est)
         if t is not None:
             dt = self.scenario.dt
+            one = int(est[0]) if est.size and (est == est[0]).all() else None
             for L in self.other_lags:
-                if np.all(est == L):
+                if one == L:  # (every vehicle's estimated lag is L)
                     continue
                 targets.append(t + L * dt)
-                lags.append(np.full(self.n, L, dtype=np.intp))
+                lags.append(self._lag_arrays(L))
         if not targets:
             return None, None
         got = replay_many(
@@ -504,6 +514,14 @@ class ControlTick:
         state = got[0] if t_cmd is not None else None
         starts = got[k:] if t is not None and got.shape[0] > k else None
         return state, starts
+
+    def _lag_arrays(self, L: int) -> np.ndarray:
+        """(n,) lag L for every vehicle (read-only, kept: the lag starts' lags, every tick)."""
+        got = self._lags_of.get(L)
+        if got is None:
+            got = self._lags_of[L] = np.full(self.n, L, dtype=np.intp)
+            got.flags.writeable = False
+        return got
 
     def read_tracks(self, who: np.ndarray, at: np.ndarray, t_cmd: float) -> np.ndarray:
         """States (E, 6) of vehicles ``who`` at times ``at``: the samples, and past each
@@ -593,7 +611,7 @@ class ControlTick:
         self.observe_lag()
         # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
         # lag): command the state the vehicles will be in then
-        lead = int(np.median(self.lag.lag)) * self.scenario.dt
+        lead = median_lag(self.lag.lag) * self.scenario.dt
         if switch_to is not None:
             self.retarget(switch_to, t)
         ctl = self.ctl
