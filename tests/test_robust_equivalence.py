@@ -316,3 +316,55 @@ def test_a_fleet_large_enough_for_numpy_to_elide_its_products(backend):
     starts, w_des, disc, hold = fleet_case(rng, n, PAPER, 1, 1)
     _, same, _ = assert_same(starts, w_des, PAPER, disc, hold, backend)
     assert (~same).sum() > 100  # many vehicles were projected, some over several rounds
+
+
+def reference_timing_starts(state, prev_refs, disc, slack=1, extra=None):
+    """timing_starts before its one-airframe path (one matmul per drive and step), verbatim."""
+    phi_t, gam_t, inv_t = robust._maps(disc)
+    prev = np.asarray(prev_refs, dtype=float)
+    if prev.ndim == 2:
+        prev = prev[None]
+    m = 0 if extra is None else len(extra)
+    out = np.empty((1 + 2 * slack + m, *np.shape(state)), dtype=np.result_type(state, float))
+    out[0] = state
+    x = state
+    for j in range(slack):
+        x = robust._apply(x - robust._apply(prev[min(j, len(prev) - 1)], gam_t), inv_t)
+        out[1 + j] = x
+    x = state
+    forced = robust._apply(prev[0], gam_t)
+    for j in range(slack):
+        x = robust._apply(x, phi_t) + forced
+        out[1 + slack + j] = x
+    if m:
+        out[1 + 2 * slack :] = extra
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_timing_starts_are_the_plain_ones(seed):
+    """One airframe (the stacked drives, the steps written in place) and mixed ones (per
+    vehicle maps): the starts of the plain evaluation to the bit, for 1 to 60 vehicles,
+    slips of 1 to 20 steps, fewer previous references than steps, one (n, 3) previous
+    reference, extra starts, a work array, and NaN and infinite states."""
+    rng = np.random.default_rng(seed)
+    for n in (1, 2, 3, 6, 60):
+        for slack in (1, 2, 20):
+            mixed = rng.random() < 0.3
+            tau_v = rng.choice([3.0, 10.0, 20.0], n) if mixed else rng.choice([3.0, 10.0])
+            disc = discretise(tau_v, 0.3, 0.3, DT, n)
+            state = rng.normal(0, 60, (n, 6))
+            if rng.random() < 0.3:
+                state[rng.integers(0, n), rng.integers(0, 6)] = rng.choice([np.nan, np.inf])
+            m = int(rng.choice([1, max(1, slack // 2), slack]))
+            prev = rng.normal(0, 60, (m, n, 3))
+            if rng.random() < 0.2:
+                prev = prev[0]  # r_{k-1} alone
+            extra = rng.normal(0, 60, (3, n, 6)) if rng.random() < 0.5 else None
+            with np.errstate(invalid="ignore", over="ignore"):  # (the NaN and inf cases)
+                want = reference_timing_starts(state, prev, disc, slack, extra)
+                got = timing_starts(state, prev, disc, slack, extra)
+                work = np.full_like(want, 7.0)
+                again = timing_starts(state, prev, disc, slack, extra, work)
+            assert got.tobytes() == want.tobytes(), (n, slack, mixed)
+            assert again is work and work.tobytes() == want.tobytes()

@@ -85,14 +85,28 @@ def timing_starts(
         out = np.empty((1 + 2 * slack + m, *np.shape(state)), dtype=np.result_type(state, float))
     out[0] = state
     x = state
-    for j in range(slack):
-        x = _apply(x - _apply(prev[min(j, len(prev) - 1)], gam_t), inv_t)
-        out[1 + j] = x
-    x = state
-    forced = _apply(prev[0], gam_t)
-    for j in range(slack):
-        x = _apply(x, phi_t) + forced
-        out[1 + slack + j] = x
+    if phi_t.ndim == 2 and slack and out.dtype == np.float64 and state.dtype == np.float64:
+        # one airframe: the same products, with the drives r Γ of every previous step in
+        # one stacked matmul (each slice is the 2-D product, as BLAS computes it alone)
+        # and every step written in place (20 steps each way at Δt 0.01 s)
+        drive = prev[:slack] @ gam_t
+        last = len(drive) - 1
+        tmp = np.empty(np.shape(state))
+        for j in range(slack):
+            np.subtract(x, drive[min(j, last)], out=tmp)
+            x = np.matmul(tmp, inv_t, out=out[1 + j])
+        x = state
+        for j in range(slack):
+            x = np.add(np.matmul(x, phi_t, out=tmp), drive[0], out=out[1 + slack + j])
+    else:
+        for j in range(slack):
+            x = _apply(x - _apply(prev[min(j, len(prev) - 1)], gam_t), inv_t)
+            out[1 + j] = x
+        x = state
+        forced = _apply(prev[0], gam_t)
+        for j in range(slack):
+            x = _apply(x, phi_t) + forced
+            out[1 + slack + j] = x
     if m:
         out[1 + 2 * slack :] = extra
     return out
