@@ -897,8 +897,11 @@ def replay_many(
             _replay_stack(predictor, x0, win, srcs, steps, m_ok, held, hold, cs, res, buf)
     # a vehicle that ignores our setpoints keeps its velocity; so does one whose horizon
     # is out of range
+    bad_all = ~ok | ~fol  # (J, n); tested once: usually nothing is
+    if not bad_all.any():
+        return res
     for j, tt in enumerate(targets):
-        bad = ~ok[j] | ~fol
+        bad = bad_all[j]
         if bad.any():
             out = res[j]
             out[bad] = state[bad]
