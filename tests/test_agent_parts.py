@@ -287,3 +287,99 @@ def test_the_time_base_takes_the_unix_reading_between_the_closest_clock_readings
     clock = Preempted()
     base = TimeBase(clock, lambda: clock.t + 1.7e9)
     assert abs(base.offset - 1.7e9) < 1e-5
+
+
+def _kernels_a_flight_loads() -> None:
+    """Run in a fresh process by the test below: an agent's warm-up, then a flight of its
+    neighbourhood (its own vehicle the model under the setpoints, the neighbours' states
+    3 steps old); prints what the warm-up loaded and what the flight loaded after it."""
+    import json
+
+    import numba
+
+    from gcs.agent.agent import AgentOptions, FormationAgent
+    from gcs.core.kernels import held, jit, replay
+    from gcs.service.mqtt import MqttSettings
+
+    def loaded() -> dict[str, int]:
+        return {
+            f"{mod.__name__}.{name}": len(f.overloads)
+            for mod in (jit, held, replay)
+            for name, f in vars(mod).items()
+            if isinstance(f, numba.core.registry.CPUDispatcher)
+        }
+
+    sc = section4()
+    opt = AgentOptions(vehicle=2, mqtt=MqttSettings.from_url("mqtt://127.0.0.1:1", "t"))
+    agent = FormationAgent(sc, opt)
+    agent._warm_kernels()
+    tk, tracks = agent.tick, agent.tracks
+    kept = tk.t0 is not None or bool(np.isfinite(tk.sent.times).any() or tracks.count.any())
+    warm = loaded()
+    n, dt = agent.m, sc.dt
+    state = agent.local.scenario.initial_state.astype(float).copy()
+    past = []
+    t = 50.0
+    for k in range(250):
+        if tk.t0 is not None:
+            state[0] = tk.predict(t)[0]
+        else:
+            state[:, :3] += state[:, 3:] * dt
+        past.append((t, state.copy()))
+        ts, old = past[max(0, len(past) - 4)]
+        tracks.add(0, t, state[0])
+        for r in range(1, n):
+            tracks.add(r, ts, old[r])
+        t += dt
+        if tk.t0 is None:
+            tk.engaged[0] = True
+            tk.observe_lag()
+            tk.hold(t)
+            if k == 60:
+                tk.take_over(t, 0.0)
+            continue
+        alive = np.ones(n, dtype=bool)
+        refs = tk.step(t, alive)
+        send = np.zeros(n, dtype=bool)
+        send[0] = True
+        tk.guarded(t, refs, np.zeros(n), send)
+    after = loaded()
+    new = sorted(k for k, v in after.items() if v != warm[k])
+    print(json.dumps({"backend": agent.kernels.name, "kept": kept, "warm": warm, "new": new}))
+
+
+@pytest.mark.timeout(180)
+def test_an_agent_loads_its_kernels_before_it_flies():
+    """Agents fly numba whenever it imports (kernels.AGENT_MIN_VEHICLES) and load its
+    kernels before the link opens (FormationAgent._warm_kernels): in a fresh process, a
+    flight after the warm-up loads no kernel the warm-up had not (a load there held the
+    control loop for tens of ticks), and the warm-up keeps nothing in the agent's tick."""
+    import json
+    import subprocess
+    import sys
+
+    from agent_helpers import env
+
+    try:
+        from gcs.core import kernels
+
+        kernels.select("numba")
+    except ValueError:
+        pytest.skip("numba does not import")
+    e = env()
+    e.pop("GCS_KERNELS", None)
+    code = "import test_agent_parts as t; t._kernels_a_flight_loads()"
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        env=e,
+        capture_output=True,
+        text=True,
+        timeout=170,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    got = json.loads(done.stdout.strip().splitlines()[-1])
+    assert got["backend"] == "numba"
+    assert not got["kept"]
+    assert sum(got["warm"].values()) >= 5, got["warm"]
+    assert got["new"] == [], got["new"]
