@@ -772,3 +772,28 @@ def test_the_ticks_median_lag_is_np_medians():
             if rng.random() < 0.3:
                 lag[:] = lag[0]
             assert median_lag(lag) == int(np.median(lag))
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_replays_of_one_lag_each_looked_up_together_are_the_replays_alone(n):
+    """replay_many looks the history up once for all replays whose lag is one value for
+    every vehicle (the lag starts; _one_lag_lookups): each replay is, to the bit, the same
+    replay run alone (one lag, looked up by itself), with both backends, beside replays of
+    per-vehicle lags, of no lag and of lags in another integer type, on the hostile cases."""
+    for seed in range(30):
+        rng, t_now, (p, pj), h, state, t_s, fb, follows, hold = case(seed, n)
+        est = rng.integers(0, 21, n)
+        if rng.random() < 0.5:
+            est[:] = est[0]
+        t_cmd = t_now + int(rng.integers(0, 4)) * DT
+        targets = [t_cmd] + [t_now + L * DT for L in OTHER_LAGS]
+        lags = [est] + [np.full(n, L, dtype=np.intp) for L in OTHER_LAGS]
+        if rng.random() < 0.3:
+            lags[2] = None
+        if rng.random() < 0.3:
+            lags[3] = lags[3].astype(np.int32)
+        for pred in (p, pj):
+            got = fused.replay_many(pred, state, t_s, targets, h, fb, follows, lags, hold)
+            for j, (tt, lg) in enumerate(zip(targets, lags, strict=True)):
+                alone = fused.replay_many(pred, state, t_s, [tt], h, fb, follows, [lg], hold)
+                assert same(got[j], alone[0]), (seed, j)

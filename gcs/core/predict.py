@@ -827,6 +827,32 @@ def _replay_stack(predictor, x0, win, srcs, steps, m_ok, held, hold, cs, res, bu
         res[order[jj]] = cur[jj]
 
 
+def _one_lag(lag) -> bool:
+    """Whether a replay's lags (n,) are one whole number of steps for every vehicle."""
+    if lag is None:
+        return False
+    lag = np.asarray(lag)
+    return bool(lag.dtype.kind in "iu" and lag.size and (lag == lag[0]).all())
+
+
+def _one_lag_lookups(history, base, lags, steps, qdt, dt: float) -> dict:
+    """The history lookups (row, known) (G, steps[j]) of :func:`replay_many`'s replays j
+    whose lag is one value L_j for every vehicle (the lag starts), when there are several:
+    their query times t_g + q·Δt − L_j·Δt and lookups as one array, each replay's a view
+    of it. The same operations as one replay at a time (:func:`_groups` of one lag are
+    the groups of the times): the same values. {j: (row, known)}; empty when fewer than
+    two replays have one lag."""
+    js = [j for j in range(len(lags)) if steps[j] and _one_lag(lags[j])]
+    if len(js) < 2:
+        return {}
+    ut = base[0]
+    q = int(max(steps[j] for j in js))
+    g_lag = np.array([np.asarray(lags[j]).reshape(-1)[0] for j in js])
+    tq = (ut[None, :, None] + qdt[None, None, :q]) - (g_lag * dt)[:, None, None]
+    kq, known = _index(history.times, tq)
+    return {j: (kq[k, :, : int(steps[j])], known[k, :, : int(steps[j])]) for k, j in enumerate(js)}
+
+
 def replay_many(
     predictor: Predictor,
     state: np.ndarray,
@@ -871,15 +897,20 @@ def replay_many(
         use_all = fol[:, None] if own is None else fol[:, None] & own  # (n, Q) or (n, 1)
         base = _unique_times(t0)
         srcs: list[_Sources | None] = [None] * J
+        shared = _one_lag_lookups(history, base, lags, steps, qdt, dt)
         for j in range(J):
             sj = int(steps[j])
             if not sj:
                 continue
-            g_t0, g_lag, ginv = _groups(t0, lags[j], base)
-            tq = g_t0[:, None] + qdt[:sj]
-            if g_lag is not None:
-                tq = tq - (g_lag * dt)[:, None]
-            kq, known = _index(history.times, tq)
+            if j in shared:
+                kq, known = shared[j]
+                ginv = base[1]
+            else:
+                g_t0, g_lag, ginv = _groups(t0, lags[j], base)
+                tq = g_t0[:, None] + qdt[:sj]
+                if g_lag is not None:
+                    tq = tq - (g_lag * dt)[:, None]
+                kq, known = _index(history.times, tq)
             use = (
                 None if fol_all and own is None else use_all[:, :sj] if own is not None else use_all
             )
