@@ -90,6 +90,7 @@ def regroup_tick(old: AgentTick, sc: Scenario, tracks: TrackStore, rows) -> Agen
         guard_speed_band=old.guard_speed_band,
         timing_robust=old.timing_robust,
         slip_steps=old.slip_steps,
+        kernels=old.kernels,
     )
     dst, src = _rows(rows)
     for path in _ROWS_AXIS0:

@@ -602,12 +602,31 @@ def _scratch(predictor) -> _Scratch:
     return got
 
 
+SMALL_UNIQUE = 16
+"""Up to this many values :func:`_unique` sorts them in Python: np.unique costs 15 µs a
+call whatever the size, and the groups of sample times and lags (:func:`_groups`) called
+it ~10 times a tick, a large part of a formation agent's replays (3 rows at Δt 0.01 s)."""
+
+
 def _unique_times(t0: np.ndarray):
-    """(distinct values (G,), inverse (n,)) of sample times: one group when all are equal."""
+    """(distinct values (G,), inverse (n,)) of sample times, as ``np.unique(t0,
+    return_inverse=True)``: one group when all are equal."""
     if t0.size and (t0 == t0[0]).all():
         return t0[:1], np.zeros(t0.shape[0], dtype=np.intp)
-    ut, inv = np.unique(t0, return_inverse=True)
-    return ut, inv.reshape(-1)
+    return _unique(t0)
+
+
+def _unique(a: np.ndarray):
+    """``np.unique(a, return_inverse=True)`` of a 1-D array (the inverse 1-D), sorted in
+    Python for up to :data:`SMALL_UNIQUE` finite floats or integers."""
+    if a.ndim == 1 and a.shape[0] <= SMALL_UNIQUE and a.dtype.kind in "fiu":
+        vals = a.tolist()
+        if a.dtype.kind != "f" or all(map(math.isfinite, vals)):
+            u = sorted(set(vals))
+            pos = {v: k for k, v in enumerate(u)}
+            return np.array(u, dtype=a.dtype), np.array([pos[v] for v in vals], dtype=np.intp)
+    u, inv = np.unique(a, return_inverse=True)
+    return u, inv.reshape(-1)
 
 
 def _groups(t0: np.ndarray, lag: np.ndarray | None, base=None):
@@ -619,13 +638,13 @@ def _groups(t0: np.ndarray, lag: np.ndarray | None, base=None):
     lag = np.asarray(lag)
     if lag.dtype.kind not in "iu":  # not whole steps: one group per vehicle
         return t0, lag, np.arange(t0.shape[0])
-    if ut.shape[0] == 1 and lag.size and (lag == lag[0]).all():
-        return ut, lag[:1], inv
+    if lag.size and (lag == lag[0]).all():  # one lag: the groups of the times
+        return ut, (lag[:1] if ut.shape[0] == 1 else np.full(ut.shape, lag[0])), inv
     lo = int(lag.min(initial=0))
     span = int(lag.max(initial=0)) - lo + 1
     key = inv * span + (lag - lo)
-    uk, ginv = np.unique(key, return_inverse=True)
-    return ut[uk // span], (uk % span + lo).astype(lag.dtype), ginv.reshape(-1)
+    uk, ginv = _unique(key)
+    return ut[uk // span], (uk % span + lo).astype(lag.dtype), ginv
 
 
 def _all_follow(log: FollowLog, t0: np.ndarray) -> bool:
@@ -817,6 +836,32 @@ def _replay_stack(predictor, x0, win, srcs, steps, m_ok, held, hold, cs, res, bu
         res[order[jj]] = cur[jj]
 
 
+def _one_lag(lag) -> bool:
+    """Whether a replay's lags (n,) are one whole number of steps for every vehicle."""
+    if lag is None:
+        return False
+    lag = np.asarray(lag)
+    return bool(lag.dtype.kind in "iu" and lag.size and (lag == lag[0]).all())
+
+
+def _one_lag_lookups(history, base, lags, steps, qdt, dt: float) -> dict:
+    """The history lookups (row, known) (G, steps[j]) of :func:`replay_many`'s replays j
+    whose lag is one value L_j for every vehicle (the lag starts), when there are several:
+    their query times t_g + q·Δt − L_j·Δt and lookups as one array, each replay's a view
+    of it. The same operations as one replay at a time (:func:`_groups` of one lag are
+    the groups of the times): the same values. {j: (row, known)}; empty when fewer than
+    two replays have one lag."""
+    js = [j for j in range(len(lags)) if steps[j] and _one_lag(lags[j])]
+    if len(js) < 2:
+        return {}
+    ut = base[0]
+    q = int(max(steps[j] for j in js))
+    g_lag = np.array([np.asarray(lags[j]).reshape(-1)[0] for j in js])
+    tq = (ut[None, :, None] + qdt[None, None, :q]) - (g_lag * dt)[:, None, None]
+    kq, known = _index(history.times, tq)
+    return {j: (kq[k, :, : int(steps[j])], known[k, :, : int(steps[j])]) for k, j in enumerate(js)}
+
+
 def replay_many(
     predictor: Predictor,
     state: np.ndarray,
@@ -861,15 +906,20 @@ def replay_many(
         use_all = fol[:, None] if own is None else fol[:, None] & own  # (n, Q) or (n, 1)
         base = _unique_times(t0)
         srcs: list[_Sources | None] = [None] * J
+        shared = _one_lag_lookups(history, base, lags, steps, qdt, dt)
         for j in range(J):
             sj = int(steps[j])
             if not sj:
                 continue
-            g_t0, g_lag, ginv = _groups(t0, lags[j], base)
-            tq = g_t0[:, None] + qdt[:sj]
-            if g_lag is not None:
-                tq = tq - (g_lag * dt)[:, None]
-            kq, known = _index(history.times, tq)
+            if j in shared:
+                kq, known = shared[j]
+                ginv = base[1]
+            else:
+                g_t0, g_lag, ginv = _groups(t0, lags[j], base)
+                tq = g_t0[:, None] + qdt[:sj]
+                if g_lag is not None:
+                    tq = tq - (g_lag * dt)[:, None]
+                kq, known = _index(history.times, tq)
             use = (
                 None if fol_all and own is None else use_all[:, :sj] if own is not None else use_all
             )
@@ -887,8 +937,11 @@ def replay_many(
             _replay_stack(predictor, x0, win, srcs, steps, m_ok, held, hold, cs, res, buf)
     # a vehicle that ignores our setpoints keeps its velocity; so does one whose horizon
     # is out of range
+    bad_all = ~ok | ~fol  # (J, n); tested once: usually nothing is
+    if not bad_all.any():
+        return res
     for j, tt in enumerate(targets):
-        bad = ~ok[j] | ~fol
+        bad = bad_all[j]
         if bad.any():
             out = res[j]
             out[bad] = state[bad]
