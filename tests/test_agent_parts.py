@@ -383,3 +383,25 @@ def test_an_agent_loads_its_kernels_before_it_flies():
     assert not got["kept"]
     assert sum(got["warm"].values()) >= 5, got["warm"]
     assert got["new"] == [], got["new"]
+
+
+def test_an_agents_lead_and_lag_are_its_own_vehicles_uplink_lag():
+    """A vehicle that applies setpoints two steps late: the agent's every row carries lag 2
+    (the neighbours' rows have no uplink of the agent's), so its lead is 2 steps, not the
+    median over [2, 0, 0] of its neighbourhood."""
+    sc = section4()
+    nb = neighbourhood(sc, 1)
+    n, dt = nb.scenario.n, sc.dt
+    assert n >= 3
+    tracks = TrackStore(n)
+    tick = AgentTick(nb.scenario, tracks, [], fleet_reference(sc))
+    tick.engaged[:] = True
+    lag = tick.lag
+    lag.score[0] = 5.0
+    lag.score[0, 2] = 0.5
+    lag.seen[0] = 10
+    tick.observe_lag()  # no samples: nothing new scored, the rows still take row 0's lag
+    assert np.array_equal(lag.lag, np.full(n, 2))
+    from gcs.service.tick import median_lag
+
+    assert median_lag(lag.lag) * dt == pytest.approx(2 * dt)

@@ -113,8 +113,15 @@ class AgentTick(ControlTick):
             self._adapt()
 
     def observe_lag(self) -> None:
+        """The own vehicle's step scored as the service scores its fleet's; every row then
+        carries the own vehicle's lag, so the lead (the rows' median) and the lag starts
+        are the own vehicle's. The neighbours' rows are never replayed (they are read from
+        their own states), so what their lag would be means nothing here. (The lag is a
+        property computed from the scores: the scores are what is copied.)"""
         super().observe_lag()
-        self.lag.lag[1:] = self.lag.lag[0]
+        lag = self.lag
+        lag.score[1:] = lag.score[0]
+        lag.seen[1:] = lag.seen[0]
 
     def row_reads(self, t_cmd: float, tau_cmd: float) -> tuple[np.ndarray, np.ndarray]:
         ctl = self.ctl
