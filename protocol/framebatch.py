@@ -3,9 +3,11 @@
 The receive fast path of the formation service (:mod:`gcs.service.rxbatch`) hands a
 drained batch of datagrams here as one byte string and gets back arrays:
 
-* :func:`walk` follows every datagram's chain of MAVLink 2 headers in lockstep (one numpy
-  step per frame *position*, vectorised over the datagrams: a datagram of three frames
-  costs three steps for the whole batch). A datagram qualifies only if it is made of
+* :func:`walk` follows every datagram's chain of MAVLink 2 headers by pointer doubling
+  over the offsets that could start a frame (about log2 of the longest chain numpy
+  steps for the whole batch, however many frames a packed datagram holds;
+  :func:`walk_lockstep`, one step per frame *position*, is its reference and its way
+  for datagrams out of buffer order). A datagram qualifies only if it is made of
   whole unsigned MAVLink 2 frames end to end; anything else (garbage, a cut frame,
   MAVLink 1, a signature or unknown incompatibility flags) is reported not ``ok``, for
   the caller's per-frame :class:`protocol.codec.Decoder`, which counts its faults by
@@ -42,6 +44,7 @@ __all__ = [
     "pack",
     "payload_rows",
     "walk",
+    "walk_lockstep",
 ]
 
 _STX_V2 = 0xFD
@@ -76,7 +79,83 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
 
     ``buf`` must carry at least :data:`_PAD` zero bytes after the last datagram
     (:func:`pack`). A datagram of more than ``max_frames`` frames is reported not ``ok``.
+
+    Datagrams in buffer order that do not overlap (what :func:`pack` and :func:`demux`
+    make) are walked by pointer doubling, in about log2(``max_frames``) numpy steps
+    whatever their frame counts: every offset that could start a frame (0xFD, no
+    incompatibility flag) links to the offset its header says the next frame starts at,
+    the datagram's end or a dead end; squaring the links ``r`` times follows ``2**r``
+    frames, and marks the chains from the datagrams' starts. Others go to
+    :func:`walk_lockstep`, which gives the same result (a test compares the two and a
+    per-frame walk in Python on random hostile batches).
     """
+    starts = np.asarray(starts, dtype=np.int64)
+    ends = np.asarray(ends, dtype=np.int64)
+    d = starts.shape[0]
+    if d == 0:
+        return _headers(buf, np.zeros(0, dtype=bool), _EMPTY, _EMPTY)
+    if d > 1 and bool((starts[1:] < ends[:-1]).any()):
+        return walk_lockstep(buf, starts, ends, max_frames)
+    lens = ends - starts
+    lo, hi = int(starts[0]), int(ends[-1])
+    tot = int(lens.sum())
+    if 2 * tot < hi - lo:  # a few datagrams spread over a large buffer: only their bytes
+        at = np.repeat(starts - (np.cumsum(lens) - lens), lens) + np.arange(tot)
+        cand = at[(buf[at] == _STX_V2) & (buf[at + 2] == 0)]
+    else:
+        seg = buf[lo:hi] == _STX_V2
+        seg &= buf[lo + 2 : hi + 2] == 0
+        cand = np.flatnonzero(seg) + lo
+    cdg = np.searchsorted(starts, cand, side="right") - 1
+    inside = cand < ends[cdg]  # not in a gap between the datagrams
+    if not inside.all():
+        cand, cdg = cand[inside], cdg[inside]
+    c = cand.size
+    done, dead = c, c + 1
+    nxt = cand + (_HDR + 2) + buf[cand + 1]
+    end = ends[cdg]
+    # the next frame's offset is mostly the next candidate's (one 0xFD in ~256 payload
+    # bytes is a candidate that starts no frame): only the others are searched
+    j = np.arange(1, c + 1)
+    if c:
+        miss = np.flatnonzero(cand[np.minimum(j, c - 1)] != nxt)
+        j[miss] = np.minimum(np.searchsorted(cand, nxt[miss]), c - 1)
+    linked = (nxt < end) & (cand[np.minimum(j, max(c - 1, 0))] == nxt)
+    succ = np.empty(c + 2, dtype=np.int64)
+    succ[:c] = np.where(nxt == end, done, np.where(linked, j, dead))
+    succ[c:] = (done, dead)
+    levels = [succ]  # levels[r][x]: the node 2**r frames after x
+    jump = succ
+    while (1 << (len(levels) - 1)) <= max_frames and bool((jump[:c] < c).any()):
+        jump = jump[jump]
+        levels.append(jump)
+    # jump: 2**R frames on, where every chain has ended or 2**R > max_frames
+    s_at = np.minimum(np.searchsorted(cand, starts), max(c - 1, 0))
+    ok = (lens > 0) & (cand[s_at] == starts) if c else np.zeros(d, dtype=bool)
+    s_at = np.where(ok, s_at, dead)
+    ok &= jump[s_at] == done
+    on = np.zeros(c + 2, dtype=bool)
+    on[s_at[ok]] = True
+    for lv in levels[:-1]:  # after level r: every node 0 .. 2**(r+1) - 1 frames on
+        on[lv[on]] = True
+    frames = np.flatnonzero(on[:c])
+    fdg = cdg[frames]
+    many = np.bincount(fdg, minlength=d) > max_frames
+    if many.any():
+        ok &= ~many
+        frames, fdg = frames[ok[fdg]], fdg[ok[fdg]]
+    return _headers(buf, ok, cand[frames], fdg)
+
+
+_EMPTY = np.zeros(0, dtype=np.int64)
+
+
+def walk_lockstep(
+    buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int = 64
+) -> FrameWalk:
+    """:func:`walk` one frame position per numpy step, vectorised over the datagrams (a
+    datagram of k frames costs k steps): the reference :func:`walk` is tested against,
+    and its way for datagrams that are not in buffer order or overlap."""
     d = starts.shape[0]
     pos = starts.astype(np.int64)
     ends = ends.astype(np.int64)
@@ -105,7 +184,11 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
     keep = ok[dgs]
     start, dgs = start[keep], dgs[keep]
     order = np.argsort(start, kind="stable")
-    start, dgs = start[order], dgs[order]
+    return _headers(buf, ok, start[order], dgs[order])
+
+
+def _headers(buf: np.ndarray, ok: np.ndarray, start: np.ndarray, dgs: np.ndarray) -> FrameWalk:
+    """The :class:`FrameWalk` of frames ``start`` (datagrams ``dgs``): their header fields."""
     msgid = (
         buf[start + 7].astype(np.int64)
         | (buf[start + 8].astype(np.int64) << 8)
@@ -203,6 +286,82 @@ class Demux:
     """(E,) a part's system id (-1 for a datagram taken whole)."""
     frames: np.ndarray
     """(E,) frames in a part (0 for a datagram taken whole)."""
+    walk: FrameWalk | None = None
+    """The entries' :class:`FrameWalk` (what :func:`walk` of ``starts``, ``ends`` gives),
+    when :func:`demux` had it for free (every part one run of frames: no bytes moved)."""
+
+    def keep(self, sel: np.ndarray) -> Demux:
+        """The entries ``sel`` (a mask), in their order."""
+        w = self.walk
+        if w is not None:
+            fk = sel[w.dg]
+            new = np.cumsum(sel) - 1
+            w = FrameWalk(
+                w.ok[sel],
+                w.start[fk],
+                new[w.dg[fk]],
+                w.plen[fk],
+                w.seq[fk],
+                w.sysid[fk],
+                w.compid[fk],
+                w.msgid[fk],
+            )
+        return Demux(
+            self.buf,
+            self.starts[sel],
+            self.ends[sel],
+            self.parent[sel],
+            self.part[sel],
+            self.sysid[sel],
+            self.frames[sel],
+            w,
+        )
+
+
+def _runs(
+    starts: np.ndarray,
+    ends: np.ndarray,
+    w: FrameWalk,
+    packed: np.ndarray,
+    buf: np.ndarray,
+) -> Demux | None:
+    """:func:`demux` where each system's frames in a packed datagram follow each other
+    (what ``vehicle_sim --pack`` sends: each vehicle's datagram whole): every part is a
+    run of the batch buffer, nothing is copied and the walk carries over. None where a
+    system's frames are split by another's."""
+    fm = packed[w.dg]
+    fi = np.flatnonzero(fm)
+    key = w.dg[fi] * 256 + w.sysid[fi]
+    brk = np.ones(fi.size, dtype=bool)
+    brk[1:] = key[1:] != key[:-1]
+    first = np.flatnonzero(brk)  # runs of one (datagram, system): frames fi[first[r]:]
+    rkey = np.sort(key[first])
+    if rkey.size > 1 and bool((rkey[1:] == rkey[:-1]).any()):
+        return None  # a system's frames in two runs: its part must be gathered
+    last = np.empty_like(first)
+    last[:-1] = first[1:] - 1
+    if last.size:
+        last[-1] = fi.size - 1
+    fl, ll = fi[first], fi[last]
+    whole = np.flatnonzero(~packed)
+    r = first.size
+    e_parent = np.concatenate([whole, w.dg[fl]])
+    e_start = np.concatenate([starts[whole], w.start[fl]])
+    e_end = np.concatenate([ends[whole], w.start[ll] + (_HDR + 2) + w.plen[ll]])
+    e_sys = np.concatenate([np.full(whole.size, -1, dtype=np.int64), w.sysid[fl]])
+    e_frames = np.concatenate([np.zeros(whole.size, dtype=np.int64), last - first + 1])
+    order = np.lexsort((e_start, e_parent))
+    e_parent, e_start, e_end = e_parent[order], e_start[order], e_end[order]
+    e_sys, e_frames = e_sys[order], e_frames[order]
+    part = np.zeros(whole.size + r, dtype=bool)
+    part[whole.size :] = True
+    part = part[order]
+    # each frame's entry: the last one starting at or before it (entries are disjoint
+    # and in buffer order; an empty datagram holds no frame)
+    f_e = np.searchsorted(e_start, w.start, side="right") - 1
+    e_ok = np.where(part, True, w.ok[e_parent])
+    ew = FrameWalk(e_ok, w.start, f_e, w.plen, w.seq, w.sysid, w.compid, w.msgid)
+    return Demux(buf, e_start, e_end, e_parent, part, e_sys, e_frames, ew)
 
 
 def demux(
@@ -210,7 +369,17 @@ def demux(
 ) -> Demux:
     """Cut each datagram ``packed[d]`` (an ``ok`` one of :func:`walk` ``w``) into one part
     per system id among its frames, in numpy; the other datagrams stay whole. The result's
-    buffer holds every entry in batch order (a vehicle's frames keep their order)."""
+    buffer holds every entry in batch order (a vehicle's frames keep their order): the
+    batch's own buffer where every part is a run of its datagram's frames (:func:`_runs`),
+    else a new one."""
+    runs = _runs(starts, ends, w, packed, buf)
+    return runs if runs is not None else _demux_gather(buf, starts, ends, w, packed)
+
+
+def _demux_gather(
+    buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, w: FrameWalk, packed: np.ndarray
+) -> Demux:
+    """:func:`demux` into a new buffer: each part's frames gathered."""
     whole = np.flatnonzero(~packed)
     fm = packed[w.dg]
     fdg, fsys, fst = w.dg[fm], w.sysid[fm], w.start[fm]

@@ -331,6 +331,13 @@ class _Fleet:
                     lk._clock_last,
                     lk.peer,
                     lk.status.last_heartbeat,
+                    (lk.status.mode, lk.status.armed, lk.status.custom_mode, lk.status.autopilot),
+                    (lk.status.mav_type, lk.status.sysid),
+                    (
+                        int(self.table.dialect[lk.row]),
+                        bool(self.table.engaged[lk.row]),
+                        float(self.table.last_heartbeat[lk.row]),
+                    ),
                     lk.timesync.offset if lk.timesync.ready else None,
                     None if lk.status.home_enu is None else lk.status.home_enu.tolist(),
                     lk.resyncs,
@@ -368,8 +375,15 @@ def _batches(seed, n, hostile):
                 extra.append(GlobalPositionInt(time_boot_ms=int(boot[k]), lat=1, lon=2))
             if rng.integers(15) == 0:
                 extra.append(SysStatus())
-            if rng.integers(20) == 0:
-                extra.append(Heartbeat(type=2, autopilot=12, base_mode=129, custom_mode=6 << 16))
+            if rng.integers(8) == 0:  # PX4 or ArduPilot, armed or not, in some mode
+                extra.append(
+                    Heartbeat(
+                        type=2,
+                        autopilot=int(rng.choice([12, 3])),
+                        base_mode=int(rng.choice([1, 129])),
+                        custom_mode=int(rng.choice([6 << 16, 4, 3 << 16, 0])),
+                    )
+                )
             fault = int(rng.integers(20)) if hostile else 99
             if fault == 0:
                 lpn["x"] = float(rng.choice([np.nan, np.inf, 3.4e38]))
@@ -407,6 +421,8 @@ def _batches(seed, n, hostile):
             elif fault == 13 and batch:  # a replayed datagram
                 batch.append(batch[int(rng.integers(len(batch)))])
                 continue
+            elif fault == 15:  # a HEARTBEAT from another component (the camera's)
+                d += Encoder(k + 1, 100).encode(Heartbeat(type=30, custom_mode=4))
             elif fault == 14:  # a signed-looking frame (no verifier: skipped unverified)
                 f = enc[k].encode(Attitude(time_boot_ms=1))
                 d += f[:2] + b"\x01" + f[3:] + bytes(13)
@@ -437,15 +453,51 @@ def test_batched_path_sends_odd_datagrams_to_the_per_frame_path():
     e = Encoder(2, 1)
     f.rx.slow_datagrams = f.rx.fast_datagrams = 0
     good = e.encode(LocalPositionNed(time_boot_ms=107_020, x=1.0))
-    hb = e.encode(Heartbeat(type=2, autopilot=12))
-    f.receive([Datagram(0, good, ADDR), Datagram(0, good + hb, ADDR)])
-    # a HEARTBEAT in the vehicle's second datagram: only that one goes per frame
+    text = e.encode(Statustext(severity=6, text="hello"))
+    f.receive([Datagram(0, good, ADDR), Datagram(0, good + text, ADDR)])
+    # a STATUSTEXT in the vehicle's second datagram: only that one goes per frame
     assert (f.rx.fast_datagrams, f.rx.slow_datagrams) == (1, 1)
     f.receive([Datagram(0, e.encode(LocalPositionNed(time_boot_ms=107_040, x=1.1)), ADDR)])
     assert f.rx.fast_datagrams == 2
     assert [g[0] for g in f.got] == [1, 1, 1]  # a repeated time: the tracks drop it
     assert f.got[0][1:] == f.got[1][1:]  # the fast one first, then the slow one
     assert math.isclose(f.got[-1][1], 107.04 - f.links[1].timesync.offset)
+
+
+def test_heartbeats_take_the_batched_path_and_set_the_status_as_per_frame():
+    """A vehicle's HEARTBEATs beside its positions: decoded in the batch (no datagram
+    goes per frame), the link's status, mode, dialect and engaged flag as the per-frame
+    path sets them, the last one of a flush winning; another component's is ignored."""
+    ca, cb = _Clock(), _Clock()
+    a, b = _Fleet(2, ca, batched=False), _Fleet(2, cb, batched=True)
+    e = [Encoder(1, 1), Encoder(2, 1)]
+    b.rx.slow_datagrams = b.rx.fast_datagrams = 0
+
+    def dg(k, ms, **hb):
+        pos = e[k].encode(LocalPositionNed(time_boot_ms=ms, x=float(k)))
+        return Datagram(0, pos + e[k].encode(Heartbeat(type=2, **hb)), ADDR)
+
+    camera = Encoder(2, 100).encode(Heartbeat(type=30, autopilot=3, custom_mode=4))
+    batches = [
+        [dg(0, 107_020, autopilot=12, base_mode=129, custom_mode=6 << 16)],
+        [
+            dg(0, 107_040, autopilot=12, base_mode=1, custom_mode=3 << 16),
+            dg(1, 107_040, autopilot=3, base_mode=129, custom_mode=4),
+            dg(0, 107_060, autopilot=12, base_mode=129, custom_mode=6 << 16),
+            Datagram(0, camera, ADDR),
+        ],
+    ]
+    for batch in batches:
+        ca.t += 0.02
+        cb.t += 0.02
+        a.receive(batch)
+        b.receive(batch)
+        assert a.figures() == b.figures()
+    assert b.rx.slow_datagrams == 0 and b.rx.fast_datagrams == 5
+    st = [lk.status for lk in b.links]
+    assert [s.armed for s in st] == [True, True]
+    assert st[0].custom_mode == 6 << 16 and b.table.engaged.tolist() == [True, True]
+    assert st[1].autopilot == 3  # the camera's HEARTBEAT did not overwrite it
 
 
 def test_a_signing_link_keeps_the_per_frame_path():
@@ -507,15 +559,17 @@ def _mixed_batches(seed, n, links, heard):
                     int(rng.integers(len(batch) + 1)), Datagram(0, enc[k].encode(home), ADDR)
                 )
         batches.append((batch, float(rng.uniform(0.01, 0.05))))
-    # the fast path's share: datagrams of positions only (LOCAL_POSITION_NED, ATTITUDE)
-    # from a locked address (a vehicle's first datagram locks it, per frame)
+    # the fast path's share: datagrams of positions and heartbeats only
+    # (LOCAL_POSITION_NED, ATTITUDE, HEARTBEAT) from a locked address (a vehicle's first
+    # datagram locks it, per frame)
     heard = list(heard)
+    fast_ids = {LocalPositionNed.msg_id, Attitude.msg_id, Heartbeat.msg_id}
     plain = 0
     for batch, _ in batches:
         for dg in batch:
             k = dg.data[5] - 1
             ids = {m.msg_id for m in Decoder().decode(dg.data)}
-            plain += heard[k] and ids <= {LocalPositionNed.msg_id, Attitude.msg_id}
+            plain += heard[k] and ids <= fast_ids
             heard[k] = True
     return batches, plain
 
@@ -523,8 +577,8 @@ def _mixed_batches(seed, n, links, heard):
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_mixed_batches_keep_each_vehicles_order(seed):
-    """Slow datagrams (HEARTBEAT, HOME_POSITION, TIMESYNC, STATUSTEXT) among a vehicle's
-    positions in one batch: only they go per frame, and every sample is accepted, placed
+    """Slow datagrams (HOME_POSITION, TIMESYNC, STATUSTEXT) among a vehicle's positions
+    and HEARTBEATs in one batch: only they go per frame, and every sample is accepted, placed
     and stamped as the per-frame path does (samples before a vehicle's first home are
     not placeable; a TIMESYNC answer moves the clock of the samples after it)."""
     n = 6

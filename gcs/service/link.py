@@ -281,10 +281,17 @@ class VehicleLink:
                 continue
             if msg.src_component == AUTOPILOT_COMPID:
                 self._count_seq(msg.packet_seq)
-            try:
-                self._dispatch(msg, now)
-            except (ValueError, ArithmeticError) as err:  # never die of a frame's content
-                self._refuse("range", f"{type(msg).__name__}: {err}")
+            self.take(msg, now)
+
+    def take(self, msg: Message, now: float) -> None:
+        """Act on ``msg``, a message of the vehicle's system from its address, counted
+        and sequence-checked (:meth:`handle` per frame; the batched receive path,
+        :mod:`gcs.service.rxbatch`, for the HEARTBEATs it decodes). Never raises on its
+        content."""
+        try:
+            self._dispatch(msg, now)
+        except (ValueError, ArithmeticError) as err:  # never die of a frame's content
+            self._refuse("range", f"{type(msg).__name__}: {err}")
 
     def _from_peer(self, dg: Datagram, msgs: list[Message], now: float) -> bool:
         """Is ``dg`` from the vehicle's address? Locks onto the first address that sends

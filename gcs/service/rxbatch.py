@@ -4,14 +4,19 @@
 
 * **fast**: a datagram of one known vehicle, from the address its link is locked onto,
   made of whole unsigned MAVLink 2 frames of that vehicle's system id, none of them a
-  message the link acts on one by one (HEARTBEAT, HOME_POSITION, TIMESYNC, COMMAND_ACK,
+  message the link acts on one by one (HOME_POSITION, TIMESYNC, COMMAND_ACK,
   STATUSTEXT) and every LOCAL_POSITION_NED from the autopilot component. All fast
   datagrams of a batch are framed (:func:`protocol.framebatch.walk`), CRC-checked
   (a bad frame is counted in ``bad_crc`` and dropped, an unknown message id in
   ``unknown_msgid``), counted for sequence-number loss (:class:`gcs.service.seqloss.SeqLoss`),
   and their LOCAL_POSITION_NED payloads decoded into one structured array, mapped into
   the common frame and judged by the vectorised gate (:class:`gcs.service.gatebatch.GateArray`);
-  the accepted samples go to ``on_samples`` in one call per pass.
+  the accepted samples go to ``on_samples`` in one call per pass. The autopilot's
+  HEARTBEATs are decoded in the same pass and handed to their links
+  (:meth:`gcs.service.link.VehicleLink.take`): a HEARTBEAT from the locked address
+  changes only its vehicle's status (mode, armed, dialect), nothing the other frames
+  of the flush depend on, so it needs no per-frame decode of its datagram (1000
+  vehicles send 20 a step).
 * **slow**: everything else goes, in arrival order, to the per-frame path
   (:meth:`gcs.service.link.VehicleLink.handle`,
   :meth:`gcs.service.fleet_links.SharedPort.dispatch`),
@@ -67,10 +72,14 @@ from protocol.udp import Datagram
 
 log = logging.getLogger("gcs.link")
 
-SLOW_IDS = np.array([m.msg_id for m in (Heartbeat, HomePosition, Timesync, CommandAck, Statustext)])
-"""Messages a link acts on one by one (the rest of the fast set it only counts)."""
+SLOW_IDS = np.array([m.msg_id for m in (HomePosition, Timesync, CommandAck, Statustext)])
+"""Messages a link acts on one by one (HEARTBEAT and LOCAL_POSITION_NED are decoded
+here, the rest of the fast set it only counts)."""
 LPN_ID = LocalPositionNed.msg_id
 LPN_DTYPE = BatchEncoder(LocalPositionNed).dtype
+HB_ID = Heartbeat.msg_id
+HB_DTYPE = BatchEncoder(Heartbeat).dtype
+HB_FIELDS = tuple(f for f in HB_DTYPE.names if f in Heartbeat.__dataclass_fields__)
 AUTOPILOT = 1
 _PAST, _FUTURE = REJECT_KINDS.index("past") + 1, REJECT_KINDS.index("future") + 1
 _COL = {k: i for i, k in enumerate(FAST_COUNTERS)}
@@ -201,7 +210,8 @@ class BatchReceiver:
     def _view(self, batch: Sequence[Datagram]) -> tuple[_View, fb.FrameWalk | None]:
         """The entries of ``batch``: its datagrams, each packed one of a shared port cut
         into one part per system id (:func:`protocol.framebatch.demux`), and the walk of
-        the entries when it is still theirs (nothing was cut)."""
+        the entries when it is at hand (nothing was cut, or each part was a run of its
+        datagram's frames and the cut moved no bytes)."""
         sources, datas, addrs = zip(*batch, strict=True)
         buf, starts, ends = fb.pack(datas)
         d = len(batch)
@@ -227,17 +237,9 @@ class BatchReceiver:
             for k in np.flatnonzero(foreign).tolist():
                 self.ports[int(esrc[k])]._foreign(int(m.sysid[k]), int(m.frames[k]))
             keep = ~foreign
-            m = fb.Demux(
-                m.buf,
-                m.starts[keep],
-                m.ends[keep],
-                m.parent[keep],
-                m.part[keep],
-                m.sysid[keep],
-                m.frames[keep],
-            )
+            m = m.keep(keep)
             esrc = esrc[keep]
-        return _View(batch, addrs, m.parent, m.part, m.buf, m.starts, m.ends, esrc), None
+        return _View(batch, addrs, m.parent, m.part, m.buf, m.starts, m.ends, esrc), m.walk
 
     def _classify(self, v: _View, lo: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(rows, fast) of entries ``lo:`` of ``v``: the vehicle each is for (-1: none)
@@ -326,7 +328,7 @@ class BatchReceiver:
         # in rounds, so that each vehicle's slow datagrams fall between its fast ones
         keep = fast_dg[w.dg]
         start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
-        msgid, seq, compid = w.msgid[keep], w.seq[keep], w.compid[keep]
+        msgid, seq, compid, w_sys = w.msgid[keep], w.seq[keep], w.compid[keep], w.sysid[keep]
         frow = rows[dgi]
         rounds = _rounds(rows, slow)
         if fast_dg.any():
@@ -347,11 +349,28 @@ class BatchReceiver:
             ap = good & (compid == AUTOPILOT)
             lpn = good & (msgid == LPN_ID)
             rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
+            hb = np.flatnonzero(ap & (msgid == HB_ID))
+            hbs = (
+                fb.payload_rows(buf, start[hb], plen[hb], HB_DTYPE)[list(HB_FIELDS)].tolist()
+                if hb.size
+                else []
+            )
             fround = rounds[dgi]
         for j in range(int(rounds.max()) + 1):
             if fast_dg.any():
                 now_ap = ap & (fround == j)
                 tab.seq.count(frow[now_ap], seq[now_ap])
+                # a HEARTBEAT changes only its vehicle's status: in frame order, before or
+                # after that vehicle's positions of the round alike
+                for f, vals in zip(hb.tolist(), hbs, strict=True):
+                    if fround[f] == j:
+                        msg = Heartbeat(
+                            **dict(zip(HB_FIELDS, vals, strict=True)),
+                            src_system=int(w_sys[f]),
+                            src_component=AUTOPILOT,
+                            packet_seq=int(seq[f]),
+                        )
+                        self.links[int(frow[f])].take(msg, now)
                 if rec is not None:
                     mine = fround[lpn] == j
                     prow, prec = frow[lpn][mine], rec[mine]
