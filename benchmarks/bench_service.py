@@ -97,6 +97,28 @@ class _Timed:
             self.calls.append(time.perf_counter() - w0)
 
 
+class _CpuTimed:
+    """A method with this process's CPU time over its calls summed while ``on``."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+        self.on = False
+        self.cpu = 0.0
+        self.calls = 0
+        self.items = 0
+
+    def __call__(self, *a):
+        if not self.on:
+            return self.fn(*a)
+        c0 = time.process_time()
+        try:
+            return self.fn(*a)
+        finally:
+            self.cpu += time.process_time() - c0
+            self.calls += 1
+            self.items += len(a[0]) if a and hasattr(a[0], "__len__") else 0
+
+
 def cpu_seconds() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -260,14 +282,20 @@ def ours(n: int, seconds: float, base: int, profile: str | None, pack: bool = Tr
         flight_cpu[:] = [cpu_seconds(), time.perf_counter()]
         fleet_flight[:] = [fleet_cpu(procs)]
         start_flight()
+        tick_cpu.on = rx_cpu.on = True
         if prof is not None:
             prof.enable()
 
+    # the control tick's CPU and the receive path's (each drained batch) in flight: what
+    # the process spends outside the tick is the flight's CPU less the tick's
+    tick_cpu = svc._tick = _CpuTimed(svc._tick)
+    rx_cpu = svc._received = _CpuTimed(svc._received)
     svc.rec.start_flight = started
     hold_all = svc.hold_all
 
     async def holding(timeout: float = 1.5) -> None:
         if len(flight_cpu) == 2:  # the flight ends here (the HOLD after it not counted)
+            tick_cpu.on = rx_cpu.on = False
             if prof is not None:
                 prof.disable()
                 prof.dump_stats(profile)
@@ -309,6 +337,15 @@ def ours(n: int, seconds: float, base: int, profile: str | None, pack: bool = Tr
         else None,
         "flight_cpu": flight_cpu[0] / flight_cpu[1] if flight_cpu else None,
         "pack": pack,
+        # of that: the control ticks' CPU (per step slot, skipped ones included), the rest
+        # (receive, the loop, the periodic tasks), and the receive path alone
+        "tick_cpu_ms_per_step": 1e3 * tick_cpu.cpu / (flight_cpu[1] / DT) if flight_cpu else None,
+        "outside_tick_cpu_ms_per_step": 1e3 * (flight_cpu[0] - tick_cpu.cpu) / (flight_cpu[1] / DT)
+        if flight_cpu
+        else None,
+        "rx_cpu_ms_per_step": 1e3 * rx_cpu.cpu / (flight_cpu[1] / DT) if flight_cpu else None,
+        "rx_batches_per_step": rx_cpu.calls / (flight_cpu[1] / DT) if flight_cpu else None,
+        "rx_datagrams_per_batch": rx_cpu.items / max(rx_cpu.calls, 1),
         # the fleet processes' CPU ms per 20 ms step in the same window (all of them)
         "fleet_cpu_ms_per_step": 1e3 * fleet_flight[0] / (flight_cpu[1] / DT)
         if flight_cpu and fleet_flight
@@ -536,7 +573,11 @@ def main() -> int:
                 f"{r['tick_wo_robust_p50_ms']:.2f} p99 {r['tick_wo_robust_p99_ms']:.2f} ms; "
                 f"datagrams batched {r['rx_batched']}, per frame {r['rx_per_frame']}; "
                 f"in flight {r['flight_cpu_ms_per_step']:.2f} CPU ms per 20 ms step "
-                f"({100 * r['flight_cpu']:.0f} % of a core); the fleet "
+                f"({100 * r['flight_cpu']:.0f} % of a core: ticks "
+                f"{r['tick_cpu_ms_per_step']:.2f}, outside them "
+                f"{r['outside_tick_cpu_ms_per_step']:.2f}, of which receive "
+                f"{r['rx_cpu_ms_per_step']:.2f} in {r['rx_batches_per_step']:.1f} batches of "
+                f"{r['rx_datagrams_per_batch']:.1f} datagrams); the fleet "
                 f"{r['fleet_cpu_ms_per_step']:.2f} CPU ms per step "
                 f"({'packed' if r['pack'] else 'unpacked'})",
                 flush=True,

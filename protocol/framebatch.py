@@ -41,6 +41,7 @@ __all__ = [
     "crc_ok",
     "crc_rows",
     "demux",
+    "frame_walk",
     "pack",
     "payload_rows",
     "walk",
@@ -93,7 +94,7 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
     ends = np.asarray(ends, dtype=np.int64)
     d = starts.shape[0]
     if d == 0:
-        return _headers(buf, np.zeros(0, dtype=bool), _EMPTY, _EMPTY)
+        return frame_walk(buf, np.zeros(0, dtype=bool), _EMPTY, _EMPTY)
     if d > 1 and bool((starts[1:] < ends[:-1]).any()):
         return walk_lockstep(buf, starts, ends, max_frames)
     lens = ends - starts
@@ -144,7 +145,7 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
     if many.any():
         ok &= ~many
         frames, fdg = frames[ok[fdg]], fdg[ok[fdg]]
-    return _headers(buf, ok, cand[frames], fdg)
+    return frame_walk(buf, ok, cand[frames], fdg)
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
@@ -184,11 +185,12 @@ def walk_lockstep(
     keep = ok[dgs]
     start, dgs = start[keep], dgs[keep]
     order = np.argsort(start, kind="stable")
-    return _headers(buf, ok, start[order], dgs[order])
+    return frame_walk(buf, ok, start[order], dgs[order])
 
 
-def _headers(buf: np.ndarray, ok: np.ndarray, start: np.ndarray, dgs: np.ndarray) -> FrameWalk:
-    """The :class:`FrameWalk` of frames ``start`` (datagrams ``dgs``): their header fields."""
+def frame_walk(buf: np.ndarray, ok: np.ndarray, start: np.ndarray, dgs: np.ndarray) -> FrameWalk:
+    """The :class:`FrameWalk` of frames ``start`` (datagrams ``dgs``; ``ok`` per datagram):
+    their header fields read from ``buf``."""
     msgid = (
         buf[start + 7].astype(np.int64)
         | (buf[start + 8].astype(np.int64) << 8)

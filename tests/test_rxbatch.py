@@ -268,7 +268,7 @@ OTHER = ("10.0.0.2", 5000)
 class _Fleet:
     """Links of vehicles 1..n on one shared port, placed (home, clock offset)."""
 
-    def __init__(self, n, clock, batched, homed=None):
+    def __init__(self, n, clock, batched, homed=None, jit=None):
         self.table = LinkTable([B] * n)
         self.got: list[tuple[int, float, tuple]] = []
         self.links = [
@@ -288,7 +288,14 @@ class _Fleet:
         self.port = SharedPort(("udpin", "0.0.0.0", 1), _Endpoint(), self.links)
         self.rx = (
             BatchReceiver(
-                self.links, self.table, [self.port.dispatch], [self.port], [None], clock, self._many
+                self.links,
+                self.table,
+                [self.port.dispatch],
+                [self.port],
+                [None],
+                clock,
+                self._many,
+                jit,
             )
             if batched
             else None

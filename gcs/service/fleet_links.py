@@ -32,7 +32,7 @@ from gcs.core.timesync import OffsetEstimator
 from gcs.service import dialect as dialects
 from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from gcs.service.plausibility import REJECT_KINDS, GateBounds
-from gcs.service.rxbatch import BatchReceiver, OnSamples
+from gcs.service.rxbatch import BatchReceiver, OnSamples, compiled_kernels
 from gcs.service.rxtable import DIALECTS, LinkTable
 from protocol.clock import Clock
 from protocol.codec import BatchEncoder, Decoder, Encoder, frame_spans
@@ -340,13 +340,15 @@ class FleetLinks:
         tlog_path: Path | None = None,
         shared_clock: bool = False,
         on_samples: OnSamples | None = None,
+        rx_compiled: bool = False,
     ) -> None:
         """Open every endpoint into ``inbox`` and make its link (samples gated with the
         mission's ``limits``; callbacks as :class:`VehicleLink`'s). ``shared_clock``: the
         vehicles' clock is the service's (lockstep), so their TIMESYNC offset is zero.
         ``on_samples``: take received batches through the batched path
         (:class:`gcs.service.rxbatch.BatchReceiver`), whose accepted samples go there
-        (``on_sample`` still gets those of the per-frame path).
+        (``on_sample`` still gets those of the per-frame path); ``rx_compiled``: its byte
+        loops compiled (:func:`gcs.service.rxbatch.compiled_kernels`) where numba imports.
         What was opened before a failure is closed by :meth:`close`."""
         if tlog_path is not None:
             self.tlog = TlogWriter(tlog_path)
@@ -415,6 +417,7 @@ class FleetLinks:
                 owners,
                 self.clock,
                 on_samples,
+                compiled_kernels() if rx_compiled else None,
             )
         log.info(
             "links: %s",

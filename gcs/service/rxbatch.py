@@ -53,11 +53,13 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import repeat
+from types import ModuleType
 
 import numpy as np
 
 from gcs.service.plausibility import REJECT_KINDS
 from gcs.service.rxtable import FAST_COUNTERS, LinkTable
+from gcs.service.seqloss import SeqLoss
 from protocol import framebatch as fb
 from protocol.codec import BatchEncoder
 from protocol.messages import (
@@ -118,6 +120,17 @@ def _rounds(rows: np.ndarray, slow: np.ndarray) -> np.ndarray:
     return out
 
 
+def compiled_kernels() -> ModuleType | None:
+    """:mod:`gcs.service.rxjit` with its kernels compiled (or loaded from numba's cache),
+    for :class:`BatchReceiver` ``jit``; None where numba does not import."""
+    try:
+        from gcs.service import rxjit
+    except ImportError:  # numba not installed, or its llvmlite broken
+        return None
+    rxjit.warm()
+    return rxjit
+
+
 MAX_FRAMES = 128
 """Frames a datagram may hold and still take the batched path (a packed 1400-byte
 datagram holds at most 116 frames)."""
@@ -161,6 +174,8 @@ class BatchReceiver:
         owners: per inbox source, the link of a per-vehicle endpoint (None: shared).
         clock: the service clock.
         on_samples: where accepted samples go (:data:`OnSamples`).
+        jit: :mod:`gcs.service.rxjit` (:func:`compiled_kernels`) to run the frame walk,
+            the CRC and the sequence count compiled (the same results), or None: numpy.
     """
 
     def __init__(
@@ -172,8 +187,13 @@ class BatchReceiver:
         owners: Sequence,
         clock,
         on_samples: OnSamples,
+        jit: ModuleType | None = None,
     ) -> None:
         self.links = list(links)
+        self.jit = jit
+        self._walk = fb.walk if jit is None else jit.walk
+        self._crc_ok = fb.crc_ok if jit is None else jit.crc_ok
+        self._seq_count = SeqLoss.count if jit is None else jit.seq_count
         self.table = table
         self.handlers = list(handlers)
         self.ports = list(ports)
@@ -219,7 +239,7 @@ class BatchReceiver:
         view = _View(batch, addrs, np.arange(d), None, buf, starts, ends, src)
         if not self._any_port:
             return view, None
-        w = fb.walk(buf, starts, ends, max_frames=MAX_FRAMES)
+        w = self._walk(buf, starts, ends, MAX_FRAMES)
         # a packed datagram: whole frames of several systems (or of one that is not the
         # first frame's), on a shared port
         first = buf[starts + 5].astype(np.int64)
@@ -298,7 +318,7 @@ class BatchReceiver:
         tab = self.table
         buf, starts, ends = v.buf, v.starts[sel], v.ends[sel]
         if w is None:
-            w = fb.walk(buf, starts, ends, max_frames=MAX_FRAMES)
+            w = self._walk(buf, starts, ends, MAX_FRAMES)
         frow = rows[w.dg]
         other = w.sysid != self.sysids[frow]
         # a shared port's datagram that is not whole frames of its first system may carry
@@ -336,7 +356,7 @@ class BatchReceiver:
             extra = fb.crc_extras(msgid)
             known = extra >= 0
             good = known.copy()
-            good[known] = fb.crc_ok(buf, start[known], plen[known], extra[known])
+            good[known] = self._crc_ok(buf, start[known], plen[known], extra[known])
             cnt = tab.counters
             cnt[:, _COL["datagrams"]] += np.bincount(rows[fast_dg], minlength=n)
             cnt[:, _COL["bytes"]] += np.bincount(
@@ -359,7 +379,7 @@ class BatchReceiver:
         for j in range(int(rounds.max()) + 1):
             if fast_dg.any():
                 now_ap = ap & (fround == j)
-                tab.seq.count(frow[now_ap], seq[now_ap])
+                self._seq_count(tab.seq, frow[now_ap], seq[now_ap])
                 # a HEARTBEAT changes only its vehicle's status: in frame order, before or
                 # after that vehicle's positions of the round alike
                 for f, vals in zip(hb.tolist(), hbs, strict=True):

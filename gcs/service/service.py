@@ -878,6 +878,8 @@ class FormationService:
                 tlog_path=None if opt.run_dir is None else Path(opt.run_dir) / "flight.tlog",
                 shared_clock=opt.lockstep,
                 on_samples=self._on_samples,
+                # the receive path's byte loops compiled when the tick's kernels are
+                rx_compiled=self.kernels.name == "numba",
             )
             try:
                 async with asyncio.TaskGroup() as tg:
