@@ -217,20 +217,28 @@ def pack(datagrams: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return buf, starts, ends
 
 
-_EXTRA: dict[int, int] = {}
+def _extra_table() -> np.ndarray:
+    ids = [m for m in _dialect.mavlink_map if 0 <= m < 1 << 16]
+    tab = np.full(1 << 16, -1, dtype=np.int64)
+    tab[ids] = [int(_dialect.mavlink_map[m].crc_extra) for m in ids]
+    return tab
+
+
+_EXTRA = _extra_table()
+"""CRC_EXTRA by message id below 65,536 (-1: not in the dialect), one gather a batch."""
 
 
 def crc_extras(msgid: np.ndarray) -> np.ndarray:
     """(F,) CRC_EXTRA of each message id, -1 where this dialect does not know the id."""
-    uniq, inv = np.unique(msgid, return_inverse=True)
-    vals = []
-    for m in uniq.tolist():
-        e = _EXTRA.get(m)
-        if e is None:
-            cls = _dialect.mavlink_map.get(m)
-            e = _EXTRA[m] = -1 if cls is None else int(cls.crc_extra)
-        vals.append(e)
-    return np.asarray(vals, dtype=np.int64)[inv.reshape(-1)]
+    msgid = np.asarray(msgid, dtype=np.int64)
+    high = msgid >= _EXTRA.size
+    out = _EXTRA[np.where(high, 0, msgid)]
+    if high.any():  # a 24-bit id: looked up one by one
+        out[high] = [
+            -1 if (c := _dialect.mavlink_map.get(m)) is None else int(c.crc_extra)
+            for m in msgid[high].tolist()
+        ]
+    return out
 
 
 def crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray, extra: np.ndarray) -> np.ndarray:

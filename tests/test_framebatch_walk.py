@@ -150,3 +150,13 @@ def test_demux_carries_the_walk_of_its_entries(seed):
     k = m.keep(keep)
     if k.walk is not None:
         _same(k.walk, fb.walk(k.buf, k.starts, k.ends, 128))
+
+
+def test_crc_extras_are_the_dialects():
+    """Every id of the dialect, ids it does not know, 24-bit ids."""
+    from pymavlink.dialects.v20 import common
+
+    rng = np.random.default_rng(5)
+    ids = np.r_[list(common.mavlink_map), rng.integers(0, 1 << 24, 500), 0xFFFF, 0x10000]
+    want = [-1 if (c := common.mavlink_map.get(m)) is None else c.crc_extra for m in ids.tolist()]
+    assert fb.crc_extras(ids).tolist() == want

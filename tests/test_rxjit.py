@@ -38,6 +38,27 @@ def test_walk_and_crc_are_numpys(seed, max_frames):
         assert got.dtype == want.dtype and got.tolist() == want.tolist()
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_demux_is_numpys(seed):
+    rng = np.random.default_rng(seed)
+    dgs = _stream(rng)
+    buf, starts, ends = fb.pack(dgs)
+    w = fb.walk(buf, starts, ends, 128)
+    first = buf[starts + 5].astype(np.int64)
+    packed = np.zeros(len(dgs), dtype=bool)
+    packed[w.dg[w.sysid != first[w.dg]]] = True
+    packed &= w.ok & (rng.random(len(dgs)) < 0.9)
+    got, want = rxjit.demux(buf, starts, ends, w, packed), fb.demux(buf, starts, ends, w, packed)
+    assert (got.walk is None) == (want.walk is None)
+    assert got.buf is want.buf or got.buf.tolist() == want.buf.tolist()
+    for name in ("starts", "ends", "parent", "part", "sysid", "frames"):
+        x, y = getattr(got, name), getattr(want, name)
+        assert x.dtype == y.dtype and x.tolist() == y.tolist(), name
+    if got.walk is not None:
+        _same(got.walk, want.walk)
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_seq_count_is_numpys(seed):

@@ -175,7 +175,8 @@ class BatchReceiver:
         clock: the service clock.
         on_samples: where accepted samples go (:data:`OnSamples`).
         jit: :mod:`gcs.service.rxjit` (:func:`compiled_kernels`) to run the frame walk,
-            the CRC and the sequence count compiled (the same results), or None: numpy.
+            the cut of packed datagrams, the CRC and the sequence count compiled (the same
+            results), or None: numpy.
     """
 
     def __init__(
@@ -194,6 +195,7 @@ class BatchReceiver:
         self._walk = fb.walk if jit is None else jit.walk
         self._crc_ok = fb.crc_ok if jit is None else jit.crc_ok
         self._seq_count = SeqLoss.count if jit is None else jit.seq_count
+        self._demux = fb.demux if jit is None else jit.demux
         self.table = table
         self.handlers = list(handlers)
         self.ports = list(ports)
@@ -249,7 +251,7 @@ class BatchReceiver:
         if not packed.any():
             return view, w
         self.packed_datagrams += int(packed.sum())
-        m = fb.demux(buf, starts, ends, w, packed)
+        m = self._demux(buf, starts, ends, w, packed)
         esrc = src[m.parent]
         erow = self._rows_of[esrc, np.where(m.part, m.sysid, 256)]
         foreign = m.part & (erow < 0)
@@ -365,7 +367,7 @@ class BatchReceiver:
             cnt[:, _COL["messages"]] += np.bincount(frow[good], minlength=n)
             cnt[:, _COL["bad_crc"]] += np.bincount(frow[known & ~good], minlength=n)
             cnt[:, _COL["unknown_msgid"]] += np.bincount(frow[~known], minlength=n)
-            tab.peer_seen[np.unique(frow[good])] = now
+            tab.peer_seen[frow[good]] = now
             ap = good & (compid == AUTOPILOT)
             lpn = good & (msgid == LPN_ID)
             rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
@@ -413,11 +415,15 @@ class BatchReceiver:
         boot_ms = rec["time_boot_ms"]
         t = boot_ms.astype(np.float64) * 1e-3 - tab.offset[rows]
         h = tab.home_enu[rows]
-        f = {k: rec[k].astype(np.float64) for k in ("x", "y", "z", "vx", "vy", "vz")}
         # NED (north, east, down) about the home -> ENU (east, north, up) common frame
-        state = np.column_stack(
-            [h[:, 0] + f["y"], h[:, 1] + f["x"], h[:, 2] - f["z"], f["vy"], f["vx"], -f["vz"]]
-        )
+        # (float32 fields widened exactly before each operation)
+        state = np.empty((rows.size, 6))
+        np.add(h[:, 0], rec["y"], out=state[:, 0])
+        np.add(h[:, 1], rec["x"], out=state[:, 1])
+        np.subtract(h[:, 2], rec["z"], out=state[:, 2])
+        state[:, 3] = rec["vy"]
+        state[:, 4] = rec["vx"]
+        np.negative(rec["vz"], out=state[:, 5])
         code = tab.gate.check(rows, t, state, now)
         ok = code == 0
         if not ok.all():

@@ -10,6 +10,9 @@ gives, exactly (tests/test_rxjit.py compares them on random hostile batches):
   whatever the batch holds, and the service takes several small batches a step);
 * :func:`crc_ok` is :func:`protocol.framebatch.crc_ok` (a byte loop through the table of
   :func:`protocol.crc.mcrf4xx`);
+* :func:`demux` is :func:`protocol.framebatch.demux` where every system's frames in a
+  packed datagram are one run (what ``vehicle_sim --pack`` sends; else it is that
+  function);
 * :func:`seq_count` is :meth:`gcs.service.seqloss.SeqLoss.count` (its frame-by-frame
   rule, :meth:`~gcs.service.seqloss.SeqLoss.count_one`, in a loop over the frames).
 
@@ -85,6 +88,67 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
 
 
 @numba.njit(**_JIT)
+def _runs(starts, ends, ok, packed, fdg, fsys):  # pragma: no cover - compiled
+    d, f = starts.shape[0], fdg.shape[0]
+    e_parent = np.empty(d + f, dtype=np.int64)
+    e_first = np.empty(d + f, dtype=np.int64)  # a part's first frame (-1: taken whole)
+    e_frames = np.zeros(d + f, dtype=np.int64)
+    f_e = np.empty(f, dtype=np.int64)
+    seen = np.full(256, -1, dtype=np.int64)  # the datagram a system's last run was in
+    e, j = 0, 0
+    for i in range(d):
+        if not packed[i]:
+            e_parent[e] = i
+            e_first[e] = -1
+            while j < f and fdg[j] == i:
+                f_e[j] = e
+                j += 1
+            e += 1
+            continue
+        prev = -1
+        while j < f and fdg[j] == i:
+            s = fsys[j]
+            if s != prev:
+                if seen[s] == i:
+                    return False, e_parent[:0], e_first[:0], e_frames[:0], f_e
+                seen[s] = i
+                prev = s
+                e_parent[e] = i
+                e_first[e] = j
+                e += 1
+            e_frames[e - 1] += 1
+            f_e[j] = e - 1
+            j += 1
+    return True, e_parent[:e], e_first[:e], e_frames[:e], f_e
+
+
+def demux(buf, starts, ends, w, packed):
+    """:func:`protocol.framebatch.demux`, its usual case (each system's frames a run of
+    its datagram: no bytes moved) compiled."""
+    good, parent, first, frames, f_e = _runs(
+        np.asarray(starts, dtype=np.int64),
+        np.asarray(ends, dtype=np.int64),
+        w.ok,
+        packed,
+        w.dg,
+        w.sysid,
+    )
+    if not good:
+        return fb.demux(buf, starts, ends, w, packed)
+    part = first >= 0
+    at = np.maximum(first, 0)
+    last = at + frames - 1
+    e_start = np.where(part, w.start[at] if w.start.size else 0, starts[parent])
+    e_end = np.where(
+        part, (w.start[last] + (_HDR + 2) + w.plen[last]) if w.start.size else 0, ends[parent]
+    )
+    sysid = np.where(part, w.sysid[at] if w.start.size else 0, -1)
+    e_ok = part | w.ok[parent]
+    ew = fb.FrameWalk(e_ok, w.start, f_e, w.plen, w.seq, w.sysid, w.compid, w.msgid)
+    return fb.Demux(buf, e_start, e_end, parent, part, sysid, frames, ew)
+
+
+@numba.njit(**_JIT)
 def _crc_ok(buf, start, plen, extra, table):  # pragma: no cover - compiled
     f = start.shape[0]
     out = np.empty(f, dtype=np.bool_)
@@ -151,5 +215,6 @@ def warm() -> None:
     """Compile (or load from the cache) every kernel now, on a frame of each kind."""
     f = np.frombuffer(bytes([0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]) + bytes(300), np.uint8)
     w = walk(f, np.array([0]), np.array([12]))
+    demux(f, np.array([0]), np.array([12]), w, np.array([True]))
     crc_ok(f, w.start, w.plen, np.zeros(w.start.size, dtype=np.int64))
     seq_count(SeqLoss(1), np.array([0, 0]), np.array([1, 2]))
