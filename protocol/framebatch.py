@@ -35,6 +35,9 @@ from pymavlink.dialects.v20 import common as _dialect
 from protocol.crc import crc_rows
 
 __all__ = [
+    "EXTRA_HIGH",
+    "EXTRA_HIGH_IDS",
+    "EXTRA_LOW",
     "Demux",
     "FrameWalk",
     "crc_extras",
@@ -217,27 +220,31 @@ def pack(datagrams: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return buf, starts, ends
 
 
-def _extra_table() -> np.ndarray:
-    ids = [m for m in _dialect.mavlink_map if 0 <= m < 1 << 16]
+def _extra_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ids = sorted(_dialect.mavlink_map)
+    low = [m for m in ids if 0 <= m < 1 << 16]
+    high = [m for m in ids if m >= 1 << 16]
     tab = np.full(1 << 16, -1, dtype=np.int64)
-    tab[ids] = [int(_dialect.mavlink_map[m].crc_extra) for m in ids]
-    return tab
+    tab[low] = [int(_dialect.mavlink_map[m].crc_extra) for m in low]
+    extra = [int(_dialect.mavlink_map[m].crc_extra) for m in high]
+    return tab, np.array(high, dtype=np.int64), np.array(extra, dtype=np.int64)
 
 
-_EXTRA = _extra_table()
-"""CRC_EXTRA by message id below 65,536 (-1: not in the dialect), one gather a batch."""
+EXTRA_LOW, EXTRA_HIGH_IDS, EXTRA_HIGH = _extra_tables()
+"""CRC_EXTRA by message id below 65,536 (-1: not in the dialect), and the dialect's ids
+from 65,536 on (sorted) with theirs: :func:`crc_extras` in one gather a batch."""
 
 
 def crc_extras(msgid: np.ndarray) -> np.ndarray:
     """(F,) CRC_EXTRA of each message id, -1 where this dialect does not know the id."""
     msgid = np.asarray(msgid, dtype=np.int64)
-    high = msgid >= _EXTRA.size
-    out = _EXTRA[np.where(high, 0, msgid)]
-    if high.any():  # a 24-bit id: looked up one by one
-        out[high] = [
-            -1 if (c := _dialect.mavlink_map.get(m)) is None else int(c.crc_extra)
-            for m in msgid[high].tolist()
-        ]
+    high = msgid >= EXTRA_LOW.size
+    out = EXTRA_LOW[np.where(high, 0, msgid)]
+    if high.any():  # a 24-bit id
+        h = msgid[high]
+        at = np.minimum(np.searchsorted(EXTRA_HIGH_IDS, h), max(EXTRA_HIGH_IDS.size - 1, 0))
+        hit = EXTRA_HIGH_IDS[at] == h if EXTRA_HIGH_IDS.size else np.zeros(h.size, dtype=bool)
+        out[high] = np.where(hit, EXTRA_HIGH[at] if EXTRA_HIGH.size else -1, -1)
     return out
 
 

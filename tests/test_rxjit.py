@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 pytest.importorskip("numba")
 
 from test_framebatch_walk import _same, _stream
-from test_rxbatch import _batches, _Clock, _Fleet, _hostile_packed
+from test_rxbatch import _batches, _Clock, _Fleet, _hostile_packed, _mixed_batches
 
 from gcs.service import rxjit
 from gcs.service.seqloss import SeqLoss
@@ -23,7 +23,7 @@ from protocol import framebatch as fb
 
 @settings(max_examples=150, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.sampled_from([1, 3, 64, 128]))
-def test_walk_and_crc_are_numpys(seed, max_frames):
+def test_walk_and_counts_are_numpys(seed, max_frames):
     rng = np.random.default_rng(seed)
     dgs = _stream(rng)
     buf, starts, ends = fb.pack(dgs)
@@ -31,11 +31,30 @@ def test_walk_and_crc_are_numpys(seed, max_frames):
     for s, e in ((starts, ends), (starts[sel], ends[sel]), (starts[::-1], ends[::-1])):
         w = rxjit.walk(buf, s, e, max_frames)
         _same(w, fb.walk(buf, s, e, max_frames))
+        # the fast datagrams' counters and CRC verdicts (every datagram fast, one vehicle
+        # per datagram) against crc_extras, crc_ok and bincounts
+        rows = np.arange(s.size, dtype=np.int64)
+        slow = rng.random(s.size) < 0.2
+        cnt = np.zeros((s.size, 5), dtype=np.int64)
+        seen = np.full(s.size, -1.0)
+        keep, good = rxjit.count_frames(buf, e - s, slow, w, rows, cnt, np.arange(5), seen, 7.0)
+        assert keep.tolist() == (~slow[w.dg]).tolist()
         extra = fb.crc_extras(w.msgid)
-        known = extra >= 0
-        got = rxjit.crc_ok(buf, w.start[known], w.plen[known], extra[known])
-        want = fb.crc_ok(buf, w.start[known], w.plen[known], extra[known])
-        assert got.dtype == want.dtype and got.tolist() == want.tolist()
+        want = (extra >= 0) & keep
+        want[want] = fb.crc_ok(buf, w.start[want], w.plen[want], extra[want])
+        assert good.tolist() == want.tolist()
+        fr = w.dg
+        for col, x in enumerate(
+            [
+                np.bincount(rows[~slow], minlength=s.size),
+                np.bincount(rows[~slow], weights=(e - s)[~slow], minlength=s.size),
+                np.bincount(fr[good], minlength=s.size),
+                np.bincount(fr[keep & (extra >= 0) & ~good], minlength=s.size),
+                np.bincount(fr[keep & (extra < 0)], minlength=s.size),
+            ]
+        ):
+            assert cnt[:, col].tolist() == x.astype(np.int64).tolist(), col
+        assert (seen == 7.0).tolist() == (np.bincount(fr[good], minlength=s.size) > 0).tolist()
 
 
 @settings(max_examples=150, deadline=None)
@@ -100,3 +119,23 @@ def test_the_compiled_batched_path_counts_as_the_per_frame_path(seed, hostile):
             b.receive(part)
             assert a.figures() == b.figures()
     assert b.rx.fast_datagrams > 0 and b.rx.packed_datagrams > 0
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_the_compiled_batched_path_keeps_each_vehicles_order(seed):
+    """tests/test_rxbatch.py's mixed batches (homes, TIMESYNC answers, STATUSTEXTs among
+    a vehicle's positions and heartbeats) with the compiled loops."""
+    n = 6
+    homed = [k % 2 == 0 for k in range(n)]
+    ca, cb = _Clock(), _Clock()
+    a = _Fleet(n, ca, batched=False, homed=homed)
+    b = _Fleet(n, cb, batched=True, homed=homed, jit=rxjit)
+    batches, _ = _mixed_batches(seed, n, (a.links, b.links), homed)
+    for batch, dt in batches:
+        ca.t += dt
+        cb.t += dt
+        a.receive(batch)
+        b.receive(batch)
+        assert a.figures() == b.figures()
+    assert b.rx.fast_datagrams > 0 and b.rx.slow_datagrams > 0

@@ -85,6 +85,9 @@ HB_FIELDS = tuple(f for f in HB_DTYPE.names if f in Heartbeat.__dataclass_fields
 AUTOPILOT = 1
 _PAST, _FUTURE = REJECT_KINDS.index("past") + 1, REJECT_KINDS.index("future") + 1
 _COL = {k: i for i, k in enumerate(FAST_COUNTERS)}
+_COUNT_COLS = np.array(
+    [_COL[k] for k in ("datagrams", "bytes", "messages", "bad_crc", "unknown_msgid")]
+)
 
 OnSamples = Callable[[np.ndarray, np.ndarray, np.ndarray, float], None]
 """``on_samples(rows (k,), t (k,), states (k, 6), now)``: accepted samples of distinct
@@ -175,8 +178,9 @@ class BatchReceiver:
         clock: the service clock.
         on_samples: where accepted samples go (:data:`OnSamples`).
         jit: :mod:`gcs.service.rxjit` (:func:`compiled_kernels`) to run the frame walk,
-            the cut of packed datagrams, the CRC and the sequence count compiled (the same
-            results), or None: numpy.
+            the cut of packed datagrams, the sorting and counting of a flush's frames (the
+            CRC among it) and the sequence count compiled (the same results), or None:
+            numpy.
     """
 
     def __init__(
@@ -193,7 +197,6 @@ class BatchReceiver:
         self.links = list(links)
         self.jit = jit
         self._walk = fb.walk if jit is None else jit.walk
-        self._crc_ok = fb.crc_ok if jit is None else jit.crc_ok
         self._seq_count = SeqLoss.count if jit is None else jit.seq_count
         self._demux = fb.demux if jit is None else jit.demux
         self.table = table
@@ -321,13 +324,17 @@ class BatchReceiver:
         buf, starts, ends = v.buf, v.starts[sel], v.ends[sel]
         if w is None:
             w = self._walk(buf, starts, ends, MAX_FRAMES)
-        frow = rows[w.dg]
-        other = w.sysid != self.sysids[frow]
+        jit = self.jit
+        if jit is None:
+            frow = rows[w.dg]
+            other = w.sysid != self.sysids[frow]
+            other_dg = np.zeros(sel.size, dtype=bool)
+            other_dg[w.dg[other]] = True
+        else:
+            slow, other_dg = jit.sort_frames(w, rows, self.sysids, SLOW_IDS, LPN_ID, AUTOPILOT)
         # a shared port's datagram that is not whole frames of its first system may carry
         # frames of any vehicle: the datagrams before it go first, then it, then the rest
-        mixed = ~w.ok
-        mixed[w.dg[other]] = True
-        mixed &= self._is_port[v.src[sel]]
+        mixed = (~w.ok | other_dg) & self._is_port[v.src[sel]]
         if mixed.any():
             k = int(np.argmax(mixed))
             if k:
@@ -340,34 +347,43 @@ class BatchReceiver:
             return
         now = self.clock.now()
         n = tab.n
-        slow_id = (w.msgid[:, None] == SLOW_IDS).any(axis=1)  # np.isin costs ~50 us a call
-        odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
-        slow = ~w.ok
-        slow[w.dg[odd]] = True
+        if jit is None:
+            slow_id = (w.msgid[:, None] == SLOW_IDS).any(axis=1)  # np.isin: ~50 us a call
+            odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+            slow = ~w.ok
+            slow[w.dg[odd]] = True
         fast_dg = ~slow
         # what depends on the bytes only (framing, CRC, payloads, counters) for the whole
         # flush at once; what depends on a vehicle's state (sequence numbers, positions)
         # in rounds, so that each vehicle's slow datagrams fall between its fast ones
-        keep = fast_dg[w.dg]
+        any_fast = bool(fast_dg.any())
+        if jit is not None and any_fast:
+            keep, good = jit.count_frames(
+                buf, ends - starts, slow, w, rows, tab.counters, _COUNT_COLS, tab.peer_seen, now
+            )
+            good = good[keep]
+        else:
+            keep = fast_dg[w.dg]
         start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
         msgid, seq, compid, w_sys = w.msgid[keep], w.seq[keep], w.compid[keep], w.sysid[keep]
         frow = rows[dgi]
         rounds = _rounds(rows, slow)
-        if fast_dg.any():
+        if any_fast:
             self.fast_datagrams += int(fast_dg.sum())
-            extra = fb.crc_extras(msgid)
-            known = extra >= 0
-            good = known.copy()
-            good[known] = self._crc_ok(buf, start[known], plen[known], extra[known])
-            cnt = tab.counters
-            cnt[:, _COL["datagrams"]] += np.bincount(rows[fast_dg], minlength=n)
-            cnt[:, _COL["bytes"]] += np.bincount(
-                rows[fast_dg], weights=(ends - starts)[fast_dg], minlength=n
-            ).astype(np.int64)
-            cnt[:, _COL["messages"]] += np.bincount(frow[good], minlength=n)
-            cnt[:, _COL["bad_crc"]] += np.bincount(frow[known & ~good], minlength=n)
-            cnt[:, _COL["unknown_msgid"]] += np.bincount(frow[~known], minlength=n)
-            tab.peer_seen[frow[good]] = now
+            if jit is None:
+                extra = fb.crc_extras(msgid)
+                known = extra >= 0
+                good = known.copy()
+                good[known] = fb.crc_ok(buf, start[known], plen[known], extra[known])
+                cnt = tab.counters
+                cnt[:, _COL["datagrams"]] += np.bincount(rows[fast_dg], minlength=n)
+                cnt[:, _COL["bytes"]] += np.bincount(
+                    rows[fast_dg], weights=(ends - starts)[fast_dg], minlength=n
+                ).astype(np.int64)
+                cnt[:, _COL["messages"]] += np.bincount(frow[good], minlength=n)
+                cnt[:, _COL["bad_crc"]] += np.bincount(frow[known & ~good], minlength=n)
+                cnt[:, _COL["unknown_msgid"]] += np.bincount(frow[~known], minlength=n)
+                tab.peer_seen[frow[good]] = now
             ap = good & (compid == AUTOPILOT)
             lpn = good & (msgid == LPN_ID)
             rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
@@ -379,7 +395,7 @@ class BatchReceiver:
             )
             fround = rounds[dgi]
         for j in range(int(rounds.max()) + 1):
-            if fast_dg.any():
+            if any_fast:
                 now_ap = ap & (fround == j)
                 self._seq_count(tab.seq, frow[now_ap], seq[now_ap])
                 # a HEARTBEAT changes only its vehicle's status: in frame order, before or

@@ -8,11 +8,14 @@ gives, exactly (tests/test_rxjit.py compares them on random hostile batches):
 * :func:`walk` is :func:`protocol.framebatch.walk` (one loop over each datagram's
   headers instead of pointer doubling: a batch's numpy passes cost ~20 µs each
   whatever the batch holds, and the service takes several small batches a step);
-* :func:`crc_ok` is :func:`protocol.framebatch.crc_ok` (a byte loop through the table of
-  :func:`protocol.crc.mcrf4xx`);
 * :func:`demux` is :func:`protocol.framebatch.demux` where every system's frames in a
   packed datagram are one run (what ``vehicle_sim --pack`` sends; else it is that
   function);
+* :func:`sort_frames` and :func:`count_frames` are the per-flush numpy passes of
+  :meth:`gcs.service.rxbatch.BatchReceiver._flush` that sort datagrams into fast and
+  per-frame, then count the fast ones' datagrams, bytes, messages, bad CRCs and unknown
+  ids (the CRC of :func:`protocol.framebatch.crc_ok` as a byte loop through the table of
+  :func:`protocol.crc.mcrf4xx`);
 * :func:`seq_count` is :meth:`gcs.service.seqloss.SeqLoss.count` (its frame-by-frame
   rule, :meth:`~gcs.service.seqloss.SeqLoss.count_one`, in a loop over the frames).
 
@@ -149,29 +152,116 @@ def demux(buf, starts, ends, w, packed):
 
 
 @numba.njit(**_JIT)
-def _crc_ok(buf, start, plen, extra, table):  # pragma: no cover - compiled
-    f = start.shape[0]
-    out = np.empty(f, dtype=np.bool_)
+def _sort_frames(ok, dg, sysid, msgid, compid, rows, sysids, slow_ids, lpn_id, autopilot):
+    """(slow, other) per datagram: it goes per frame; a frame of another system is in it."""
+    slow = ~ok
+    other = np.zeros(ok.shape[0], dtype=np.bool_)
+    for k in range(dg.shape[0]):  # pragma: no cover - compiled
+        i = dg[k]
+        if sysid[k] != sysids[rows[i]]:
+            other[i] = True
+            slow[i] = True
+            continue
+        m = msgid[k]
+        for s in slow_ids:
+            if m == s:
+                slow[i] = True
+        if m == lpn_id and compid[k] != autopilot:
+            slow[i] = True
+    return slow, other
+
+
+def sort_frames(w, rows, sysids, slow_ids, lpn_id, autopilot):
+    """What :meth:`gcs.service.rxbatch.BatchReceiver._flush` finds per datagram of walk
+    ``w`` (vehicles ``rows``) in numpy: (slow, other) -- it goes per frame (not whole
+    frames, a frame of another system, a message acted on one by one, a position from
+    another component); it holds a frame of another system."""
+    return _sort_frames(
+        w.ok, w.dg, w.sysid, w.msgid, w.compid, rows, sysids, slow_ids, lpn_id, autopilot
+    )
+
+
+@numba.njit(**_JIT)
+def _count_frames(
+    buf,
+    lens,
+    slow,
+    dg,
+    start,
+    plen,
+    msgid,
+    rows,
+    low,
+    high_ids,
+    high,
+    table,
+    counters,
+    cols,
+    peer_seen,
+    now,
+):  # pragma: no cover - compiled
+    c_dg, c_bytes, c_msg, c_bad, c_unk = cols[0], cols[1], cols[2], cols[3], cols[4]
+    for i in range(slow.shape[0]):
+        if not slow[i]:
+            counters[rows[i], c_dg] += 1
+            counters[rows[i], c_bytes] += lens[i]
+    f = dg.shape[0]
+    keep = np.zeros(f, dtype=np.bool_)
+    good = np.zeros(f, dtype=np.bool_)
     for k in range(f):
+        i = dg[k]
+        if slow[i]:
+            continue
+        keep[k] = True
+        r = rows[i]
+        m = msgid[k]
+        e = -1
+        if m < low.shape[0]:
+            e = low[m]
+        elif high_ids.shape[0]:
+            at = min(np.searchsorted(high_ids, m), high_ids.shape[0] - 1)
+            if high_ids[at] == m:
+                e = high[at]
+        if e < 0:
+            counters[r, c_unk] += 1
+            continue
         s = start[k]
         end = s + _HDR + plen[k]
         crc = 0xFFFF
-        for i in range(s + 1, end):
-            crc = (crc >> 8) ^ table[(crc ^ np.int64(buf[i])) & 0xFF]
-        crc = (crc >> 8) ^ table[(crc ^ extra[k]) & 0xFF]
-        wire = np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)
-        out[k] = crc == wire
-    return out
+        for j in range(s + 1, end):
+            crc = (crc >> 8) ^ table[(crc ^ np.int64(buf[j])) & 0xFF]
+        crc = (crc >> 8) ^ table[(crc ^ e) & 0xFF]
+        if crc == (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+            good[k] = True
+            counters[r, c_msg] += 1
+            peer_seen[r] = now
+        else:
+            counters[r, c_bad] += 1
+    return keep, good
 
 
-def crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray, extra: np.ndarray) -> np.ndarray:
-    """:func:`protocol.framebatch.crc_ok`, compiled."""
-    return _crc_ok(
+def count_frames(buf, lens, slow, w, rows, counters, cols, peer_seen, now):
+    """The fast datagrams' (not ``slow``) part of ``_flush`` in numpy: their datagrams,
+    bytes, messages, bad CRCs and unknown ids counted into ``counters`` (columns
+    ``cols`` in that order), ``peer_seen`` of a vehicle with a good frame set to ``now``.
+    Returns per frame of ``w`` (keep: of a fast datagram; good: known id, right CRC)."""
+    return _count_frames(
         buf,
-        np.asarray(start, dtype=np.int64),
-        np.asarray(plen, dtype=np.int64),
-        np.asarray(extra, dtype=np.int64),
+        lens,
+        slow,
+        w.dg,
+        w.start,
+        w.plen,
+        w.msgid,
+        rows,
+        fb.EXTRA_LOW,
+        fb.EXTRA_HIGH_IDS,
+        fb.EXTRA_HIGH,
         _TABLE,
+        counters,
+        cols,
+        peer_seen,
+        now,
     )
 
 
@@ -216,5 +306,17 @@ def warm() -> None:
     f = np.frombuffer(bytes([0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]) + bytes(300), np.uint8)
     w = walk(f, np.array([0]), np.array([12]))
     demux(f, np.array([0]), np.array([12]), w, np.array([True]))
-    crc_ok(f, w.start, w.plen, np.zeros(w.start.size, dtype=np.int64))
     seq_count(SeqLoss(1), np.array([0, 0]), np.array([1, 2]))
+    rows = np.zeros(1, dtype=np.int64)
+    slow, _ = sort_frames(w, rows, np.ones(1, dtype=np.int64), np.array([1]), 32, 1)
+    count_frames(
+        f,
+        np.array([12]),
+        slow,
+        w,
+        rows,
+        np.zeros((1, 5), dtype=np.int64),
+        np.arange(5),
+        np.zeros(1),
+        0.0,
+    )
