@@ -27,6 +27,13 @@ datagram); the figures are then also given per vehicle and step
 (``us_per_vehicle_step``, the same as ``us_per_datagram`` unpacked), which compares the
 two.
 
+``compiled`` (where numba imports): the batched path with its byte loops compiled
+(:mod:`gcs.service.rxjit`), as the service runs it from 64 vehicles on.
+
+``--per-step K``: each step's datagrams arrive in K batches (the service drains its
+inbox as datagrams come in, so a step's traffic from several fleet processes comes in
+several batches; the batched path's cost per batch then shows).
+
 ``socket`` (also reported): the step before either, the same datagrams sent over loopback
 to a :class:`protocol.udp.UdpEndpoint` (one per 250 vehicles, as the service's shared
 ports) and taken from its :class:`protocol.udp.Inbox` in the service's batches
@@ -53,7 +60,7 @@ from gcs.core.tracks import TrackStore  # noqa: E402
 from gcs.service.fleet_links import SharedPort  # noqa: E402
 from gcs.service.link import LinkHealth, VehicleLink  # noqa: E402
 from gcs.service.plausibility import GateBounds  # noqa: E402
-from gcs.service.rxbatch import BatchReceiver  # noqa: E402
+from gcs.service.rxbatch import BatchReceiver, compiled_kernels  # noqa: E402
 from gcs.service.rxtable import LinkTable  # noqa: E402
 from protocol.codec import Encoder  # noqa: E402
 from protocol.geo import LocalFrame  # noqa: E402
@@ -93,7 +100,7 @@ class _Clock:
 class Fleet:
     """N links on shared ports, placed (home, clock offset 7 s), with their stores."""
 
-    def __init__(self, n: int, clock: _Clock) -> None:
+    def __init__(self, n: int, clock: _Clock, jit=None) -> None:
         self.table = LinkTable([BOUNDS] * n)
         self.tracks = TrackStore(n)
         self.health = LinkHealth(n, lost_after=2.0)
@@ -124,6 +131,7 @@ class Fleet:
             [None] * len(self.ports),
             clock,
             self._many,
+            jit,
         )
         self.clock = clock
         for lk in self.links:
@@ -186,22 +194,37 @@ def packed(steps: list[list[Datagram]], limit: int) -> list[list[Datagram]]:
     return out
 
 
-def run(n: int, steps: list[list[Datagram]], batch: int, batched: bool) -> tuple[float, int]:
+def run(
+    n: int,
+    steps: list[list[Datagram]],
+    batch: int,
+    batched: bool,
+    jit=None,
+    per_step: int | None = None,
+) -> tuple[float, int]:
+    """CPU s per datagram of ``steps`` through one path, and the samples accepted.
+    ``per_step``: each step's datagrams in that many batches (else batches of
+    ``batch``); ``jit``: the batched path's compiled loops (:mod:`gcs.service.rxjit`)."""
     clock = _Clock()
-    fleet = Fleet(n, clock)
-    flat = [dg for step in steps for dg in step]
-    per_step = len(steps[0])
+    fleet = Fleet(n, clock, jit)
+    if per_step:
+        chunks = []
+        for k, row in enumerate(steps):
+            m = -(-len(row) // per_step)
+            chunks += [(k, row[i : i + m]) for i in range(0, len(row), m)]
+    else:
+        flat = [dg for step in steps for dg in step]
+        chunks = [(s // len(steps[0]), flat[s : s + batch]) for s in range(0, len(flat), batch)]
     t0 = time.process_time()
-    for s in range(0, len(flat), batch):
-        clock.t = 100.0 + 0.02 * (s // per_step + 1)
-        chunk = flat[s : s + batch]
+    for k, chunk in chunks:
+        clock.t = 100.0 + 0.02 * (k + 1)
         if batched:
             fleet.rx.receive(chunk)
         else:
             for dg in chunk:
                 fleet.ports[dg.source].dispatch(dg)
     took = time.process_time() - t0
-    return took / len(flat), int(fleet.table.samples.sum())
+    return took / sum(map(len, steps)), int(fleet.table.samples.sum())
 
 
 def socket_run(n: int, steps: list[list[Datagram]]) -> tuple[float, int]:
@@ -263,10 +286,17 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--pack", type=int, metavar="BYTES", help="pack each step (module doc)")
+    ap.add_argument(
+        "--per-step", type=int, metavar="K", help="each step's datagrams in K batches (doc)"
+    )
     args = ap.parse_args()
+    jit = compiled_kernels()
     logging.basicConfig(level=logging.ERROR)
     out = []
-    print(f"{'N':>5} {'path':>9} {'us/datagram':>11} {'core share at 50 Hz':>19} {'samples':>8}")
+    print(
+        f"{'N':>5} {'path':>9} {'us/datagram':>11} {'core share at 50 Hz':>19} {'samples':>8}"
+        f" {'ms per step':>12}"
+    )
     for n in args.sizes:
         steps = datagrams(n, args.steps)
         if args.pack:
@@ -274,18 +304,27 @@ def main() -> int:
         per_vs = sum(map(len, steps)) / (len(steps) * n)  # datagrams per vehicle-step
         # a batch of the same vehicle-steps as unpacked (the clock moves per batch)
         batch = max(1, round(args.batch * per_vs))
-        best = {"per_frame": np.inf, "batched": np.inf}
+        names = ("per_frame", "batched") + (("compiled",) if jit is not None else ())
+        best = dict.fromkeys(names, np.inf)
         got = {}
         for _ in range(args.repeats):
-            for name in ("per_frame", "batched"):
-                us, samples = run(n, steps, batch, name == "batched")
+            for name in names:
+                us, samples = run(
+                    n,
+                    steps,
+                    batch,
+                    name != "per_frame",
+                    jit if name == "compiled" else None,
+                    args.per_step,
+                )
                 best[name] = min(best[name], us)
                 got[name] = samples
-        if got["per_frame"] != got["batched"]:
+        if len(set(got.values())) != 1:
             raise SystemExit(f"the paths accepted different samples: {got}")
         r = {
             "n": n,
             "batch": batch,
+            "per_step": args.per_step,
             "pack": args.pack,
             "samples": got["batched"],
             "load": os.getloadavg(),
@@ -296,8 +335,12 @@ def main() -> int:
                 "us_per_datagram": 1e6 * us,
                 "us_per_vehicle_step": 1e6 * vs,
                 "core_share_at_50hz": vs * n * 50,
+                "cpu_ms_per_step": 1e3 * vs * n,
             }
-            print(f"{n:>5} {name:>9} {1e6 * us:>11.1f} {100 * vs * n * 50:>18.0f}% {got[name]:>8}")
+            print(
+                f"{n:>5} {name:>9} {1e6 * us:>11.1f} {100 * vs * n * 50:>18.0f}% {got[name]:>8}"
+                f" {1e3 * vs * n:>12.2f}"
+            )
         sock = min(socket_run(n, steps)[0] for _ in range(args.repeats)) * per_vs
         r["socket"] = {"us_per_vehicle_step": 1e6 * sock, "core_share_at_50hz": sock * n * 50}
         print(f"{n:>5} {'socket':>9} {1e6 * sock / per_vs:>11.1f} {100 * sock * n * 50:>18.0f}%")

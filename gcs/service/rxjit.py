@@ -69,15 +69,19 @@ def _walk(buf, starts, ends, max_frames):  # pragma: no cover - compiled
             total += k
     start = np.empty(total, dtype=np.int64)
     dg = np.empty(total, dtype=np.int64)
+    head = np.empty((5, total), dtype=np.int64)  # plen, seq, sysid, compid, msgid
     j = 0
     for i in range(d):
         p = starts[i]
         for _ in range(count[i]):
             start[j] = p
             dg[j] = i
+            for c in range(4):
+                head[c, j] = buf[p + 1 + c + (c > 0) * 2]
+            head[4, j] = buf[p + 7] | (np.int64(buf[p + 8]) << 8) | (np.int64(buf[p + 9]) << 16)
             j += 1
             p += _HDR + 2 + np.int64(buf[p + 1])
-    return ok, start, dg
+    return ok, start, dg, head
 
 
 def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int = 64):
@@ -86,8 +90,8 @@ def walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, max_frames: int 
     ends = np.asarray(ends, dtype=np.int64)
     if starts.size > 1 and bool((starts[1:] < ends[:-1]).any()):
         return fb.walk(buf, starts, ends, max_frames)
-    ok, start, dg = _walk(buf, starts, ends, max_frames)
-    return fb.frame_walk(buf, ok, start, dg)
+    ok, start, dg, h = _walk(buf, starts, ends, max_frames)
+    return fb.FrameWalk(ok, start, dg, h[0], h[1], h[2], h[3], h[4])
 
 
 @numba.njit(**_JIT)
