@@ -139,3 +139,73 @@ def test_the_compiled_batched_path_keeps_each_vehicles_order(seed):
         b.receive(batch)
         assert a.figures() == b.figures()
     assert b.rx.fast_datagrams > 0 and b.rx.slow_datagrams > 0
+
+
+_GATE_STATE = [
+    "counts",
+    "accepted",
+    "reanchored",
+    "has_last",
+    "last_t",
+    "last_s",
+    "has_cand",
+    "cand_t",
+    "cand_s",
+    "chain",
+]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_gate_check_is_numpys(seed):
+    """Hostile sample streams (non-finite, out of range, far future or past, too fast,
+    teleports and re-anchoring, older than the last, values on the bounds): the same
+    verdicts and the same gate state as GateArray.check."""
+    from gcs.service.gatebatch import GateArray
+    from gcs.service.plausibility import GateBounds
+
+    rng = np.random.default_rng(seed)
+    n = 5
+    b = GateBounds(v_max=12.0, vz_max=3.0, reanchor_after=3)
+    a, j = GateArray([b] * n), GateArray([b] * n)
+    pos = rng.normal(0, 100, (n, 3))
+    t = np.zeros(n)
+    for step in range(60):
+        now = step * 0.02
+        rows = rng.choice(n, int(rng.integers(1, n + 1)), replace=False)
+        ts = np.empty(rows.size)
+        ss = np.empty((rows.size, 6))
+        for k, r in enumerate(rows):
+            t[r] += 0.02
+            pos[r] += rng.normal(0, 0.3, 3)
+            s = np.r_[pos[r], rng.normal(0, 3, 3)]
+            tt = t[r]
+            fault = rng.integers(11)
+            if fault == 0:
+                s[rng.integers(6)] = rng.choice([np.nan, np.inf, -np.inf])
+            elif fault == 1:
+                s[:3] += rng.normal(0, 500, 3)
+            elif fault == 2:
+                s[:3] = rng.choice([2e5, 3.4e38])
+            elif fault == 3:
+                tt = now + rng.choice([5.0, -50.0])
+            elif fault == 4:
+                s[3:] *= 100
+            elif fault == 5:
+                tt = t[r] - 0.04
+            elif fault == 6:  # on the velocity bound
+                s[3:] = (b.v_max + b.speed_margin, 0.0, b.vz_max + b.speed_margin)
+            elif fault == 7 and a.has_last[r]:  # on the reachability bound
+                dt = abs(tt - a.last_t[r])
+                s[:3] = a.last_s[r, :3] + (b.v_max * dt + b.position_margin, 0.0, 0.0)
+            ts[k], ss[k] = tt, s
+        got = rxjit.gate_check(j, rows, ts, ss, now)
+        want = a.check(rows, ts, ss, now)
+        assert got.tolist() == want.tolist()
+        for name in _GATE_STATE:
+            x, y = getattr(j, name), getattr(a, name)
+            assert np.array_equal(x, y, equal_nan=True), name
+        if rng.integers(20) == 0:
+            r = int(rng.integers(n))
+            a.reset(r)
+            j.reset(r)

@@ -57,6 +57,7 @@ from types import ModuleType
 
 import numpy as np
 
+from gcs.service.gatebatch import GateArray
 from gcs.service.plausibility import REJECT_KINDS
 from gcs.service.rxtable import FAST_COUNTERS, LinkTable
 from gcs.service.seqloss import SeqLoss
@@ -179,7 +180,7 @@ class BatchReceiver:
         on_samples: where accepted samples go (:data:`OnSamples`).
         jit: :mod:`gcs.service.rxjit` (:func:`compiled_kernels`) to run the frame walk,
             the cut of packed datagrams, the sorting and counting of a flush's frames (the
-            CRC among it) and the sequence count compiled (the same results), or None:
+            CRC among it), the sequence count and the gate compiled (the same results), or None:
             numpy.
     """
 
@@ -199,6 +200,7 @@ class BatchReceiver:
         self._walk = fb.walk if jit is None else jit.walk
         self._seq_count = SeqLoss.count if jit is None else jit.seq_count
         self._demux = fb.demux if jit is None else jit.demux
+        self._gate = GateArray.check if jit is None else jit.gate_check
         self.table = table
         self.handlers = list(handlers)
         self.ports = list(ports)
@@ -440,7 +442,7 @@ class BatchReceiver:
         state[:, 3] = rec["vy"]
         state[:, 4] = rec["vx"]
         np.negative(rec["vz"], out=state[:, 5])
-        code = tab.gate.check(rows, t, state, now)
+        code = self._gate(tab.gate, rows, t, state, now)
         ok = code == 0
         if not ok.all():
             bad = np.flatnonzero(~ok)

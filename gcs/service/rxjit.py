@@ -16,6 +16,8 @@ gives, exactly (tests/test_rxjit.py compares them on random hostile batches):
   per-frame, then count the fast ones' datagrams, bytes, messages, bad CRCs and unknown
   ids (the CRC of :func:`protocol.framebatch.crc_ok` as a byte loop through the table of
   :func:`protocol.crc.mcrf4xx`);
+* :func:`gate_check` is :meth:`gcs.service.gatebatch.GateArray.check` (the plausibility
+  gate's rules per sample in one loop);
 * :func:`seq_count` is :meth:`gcs.service.seqloss.SeqLoss.count` (its frame-by-frame
   rule, :meth:`~gcs.service.seqloss.SeqLoss.count_one`, in a loop over the frames).
 
@@ -29,6 +31,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from gcs.service.gatebatch import KIND_INDEX, GateArray
+from gcs.service.plausibility import GateBounds
 from gcs.service.seqloss import RING, TOO_LATE, SeqLoss
 from protocol import framebatch as fb
 from protocol.crc import mcrf4xx
@@ -305,6 +309,128 @@ def seq_count(sq: SeqLoss, rows: np.ndarray, seq: np.ndarray) -> None:
     )
 
 
+@numba.njit(**_JIT)
+def _reach(v_max, vz_max, pm, t0, s0, t, s):  # pragma: no cover - compiled
+    dt = np.abs(t - t0)
+    return (np.hypot(s[0] - s0[0], s[1] - s0[1]) <= v_max * dt + pm) and (
+        np.abs(s[2] - s0[2]) <= vz_max * dt + pm
+    )
+
+
+@numba.njit(**_JIT)
+def _gate(
+    rows,
+    t,
+    s,
+    now,
+    v_max,
+    vz_max,
+    speed_margin,
+    position_margin,
+    future_s,
+    past_s,
+    max_range,
+    reanchor_after,
+    counts,
+    accepted,
+    reanchored,
+    has_last,
+    last_t,
+    last_s,
+    has_cand,
+    cand_t,
+    cand_s,
+    chain,
+    codes,
+):  # pragma: no cover - compiled
+    non_finite, rng, future, past, velocity, teleport = codes
+    k = rows.shape[0]
+    code = np.zeros(k, dtype=np.int64)
+    for i in range(k):
+        r = rows[i]
+        ti = t[i]
+        x, y, z, vx, vy, vz = s[i, 0], s[i, 1], s[i, 2], s[i, 3], s[i, 4], s[i, 5]
+        finite = np.isfinite(ti)
+        for j in range(6):
+            finite = finite and np.isfinite(s[i, j])
+        age = now - ti
+        m = speed_margin[r]
+        c = 0
+        if not finite:
+            c = non_finite
+        elif np.sqrt(x * x + y * y + z * z) > max_range[r]:
+            c = rng
+        elif age < -future_s[r]:
+            c = future
+        elif age > past_s[r]:
+            c = past
+        elif np.hypot(vx, vy) > v_max[r] + m or np.abs(vz) > vz_max[r] + m:
+            c = velocity
+        pm = position_margin[r]
+        if (
+            c == 0
+            and has_last[r]
+            and not _reach(v_max[r], vz_max[r], pm, last_t[r], last_s[r], ti, s[i])
+        ):
+            near = has_cand[r] and _reach(v_max[r], vz_max[r], pm, cand_t[r], cand_s[r], ti, s[i])
+            chain[r] = chain[r] + 1 if near else 1
+            has_cand[r] = True
+            cand_t[r] = ti
+            cand_s[r, :] = s[i]
+            if chain[r] < reanchor_after[r]:
+                c = teleport
+            else:
+                reanchored[r] += 1
+        if c == 0:
+            chain[r] = 0
+            has_cand[r] = False
+            if not has_last[r] or ti > last_t[r]:
+                has_last[r] = True
+                last_t[r] = ti
+                last_s[r, :] = s[i]
+            accepted[r] += 1
+        else:
+            counts[r, c] += 1
+        code[i] = c
+    return code
+
+
+_GATE_CODES = np.array(
+    [KIND_INDEX[k] for k in ("non_finite", "range", "future", "past", "velocity", "teleport")]
+)
+
+
+def gate_check(g: GateArray, rows: np.ndarray, t: np.ndarray, s: np.ndarray, now: float):
+    """:meth:`gcs.service.gatebatch.GateArray.check` on ``g``, compiled: one loop over the
+    samples (of distinct rows) with the same rules in the same order and the same
+    arithmetic (``hypot`` is the C library's in both)."""
+    return _gate(
+        np.asarray(rows, dtype=np.int64),
+        np.asarray(t, dtype=np.float64),
+        np.ascontiguousarray(s, dtype=np.float64),
+        float(now),
+        g.v_max,
+        g.vz_max,
+        g.speed_margin,
+        g.position_margin,
+        g.future_s,
+        g.past_s,
+        g.max_range,
+        g.reanchor_after,
+        g.counts,
+        g.accepted,
+        g.reanchored,
+        g.has_last,
+        g.last_t,
+        g.last_s,
+        g.has_cand,
+        g.cand_t,
+        g.cand_s,
+        g.chain,
+        _GATE_CODES,
+    )
+
+
 def warm() -> None:
     """Compile (or load from the cache) every kernel now, on a frame of each kind."""
     f = np.frombuffer(bytes([0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]) + bytes(300), np.uint8)
@@ -312,6 +438,7 @@ def warm() -> None:
     demux(f, np.array([0]), np.array([12]), w, np.array([True]))
     seq_count(SeqLoss(1), np.array([0, 0]), np.array([1, 2]))
     rows = np.zeros(1, dtype=np.int64)
+    gate_check(GateArray([GateBounds(10.0, 3.0)]), rows, np.zeros(1), np.zeros((1, 6)), 0.0)
     slow, _ = sort_frames(w, rows, np.ones(1, dtype=np.int64), np.array([1]), 32, 1)
     count_frames(
         f,
