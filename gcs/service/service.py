@@ -73,9 +73,11 @@ from gcs.service.status import EVENTS_KEPT, EdgeDelay, ServiceStatus, VehicleHea
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
+from protocol.px4 import Px4Mode
 from protocol.udp import Inbox
 
 log = logging.getLogger("gcs.service")
+_MODE_NAMES = {m: m.name for m in Px4Mode}
 
 __all__ = [
     "CONTROLLER_OPTIONS",
@@ -727,7 +729,11 @@ class FormationService:
             loss = (lost / np.maximum(1, sq.unique + lost)).tolist()
             rejected = table.gate.counts[:, 1:].sum(axis=1).tolist()
             reboots = [len(lk.reboot_times) for lk in links]
-            modes = [None if lk.status.mode is None else lk.status.mode.name for lk in links]
+            # a mode's name from a dict: Enum.name is a descriptor call per vehicle
+            names = _MODE_NAMES
+            modes = [
+                None if (m := lk.status.mode) is None else names.get(m) or m.name for lk in links
+            ]
         else:
             loss, rejected, reboots, modes = [0.0] * n, [0] * n, [0] * n, [None] * n
         return (
