@@ -95,10 +95,11 @@ OnSamples = Callable[[np.ndarray, np.ndarray, np.ndarray, float], None]
 vehicles (service clock s, ENU common frame), arrived at ``now``."""
 
 
-def _passes(rows: np.ndarray) -> list[np.ndarray]:
-    """Index sets of ``rows`` such that set j holds each row's j-th occurrence."""
-    if rows.size and len(set(rows.tolist())) == rows.size:
-        return [np.arange(rows.size)]  # distinct rows (one sample a vehicle): one pass
+def _passes(rows: np.ndarray, n: int) -> list[np.ndarray] | None:
+    """Index sets of ``rows`` (each in ``0..n-1``) such that set j holds each row's j-th
+    occurrence; None where the rows are distinct (one set: all of them)."""
+    if rows.size and int(np.bincount(rows, minlength=n).max()) == 1:
+        return None  # distinct rows (one sample a vehicle): one pass
     order = np.argsort(rows, kind="stable")
     r = rows[order]
     firsts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
@@ -363,11 +364,16 @@ class BatchReceiver:
             keep, good = jit.count_frames(
                 buf, ends - starts, slow, w, rows, tab.counters, _COUNT_COLS, tab.peer_seen, now
             )
-            good = good[keep]
         else:
             keep = fast_dg[w.dg]
-        start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
-        msgid, seq, compid, w_sys = w.msgid[keep], w.seq[keep], w.compid[keep], w.sysid[keep]
+        if keep.all():  # the usual flush: every datagram fast
+            start, dgi, plen = w.start, w.dg, w.plen
+            msgid, seq, compid, w_sys = w.msgid, w.seq, w.compid, w.sysid
+        else:
+            start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
+            msgid, seq, compid, w_sys = w.msgid[keep], w.seq[keep], w.compid[keep], w.sysid[keep]
+            if jit is not None and any_fast:
+                good = good[keep]
         frow = rows[dgi]
         rounds = _rounds(rows, slow)
         if any_fast:
@@ -396,9 +402,10 @@ class BatchReceiver:
                 else []
             )
             fround = rounds[dgi]
-        for j in range(int(rounds.max()) + 1):
+        last = int(rounds.max())
+        for j in range(last + 1):
             if any_fast:
-                now_ap = ap & (fround == j)
+                now_ap = ap & (fround == j) if last else ap
                 self._seq_count(tab.seq, frow[now_ap], seq[now_ap])
                 # a HEARTBEAT changes only its vehicle's status: in frame order, before or
                 # after that vehicle's positions of the round alike
@@ -412,9 +419,14 @@ class BatchReceiver:
                         )
                         self.links[int(frow[f])].take(msg, now)
                 if rec is not None:
-                    mine = fround[lpn] == j
-                    prow, prec = frow[lpn][mine], rec[mine]
-                    for one in _passes(prow):
+                    prow, prec = frow[lpn], rec
+                    if last:
+                        mine = fround[lpn] == j
+                        prow, prec = prow[mine], prec[mine]
+                    passes = _passes(prow, n)
+                    if passes is None:  # one sample a vehicle: one pass, no copy
+                        self._positions(prow, prec, now)
+                    for one in passes or ():
                         self._positions(prow[one], prec[one], now)
             for k in np.flatnonzero(slow & (rounds == j)).tolist():
                 self.slow_datagrams += 1
