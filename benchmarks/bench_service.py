@@ -46,7 +46,12 @@ process's CPU share) and the same figures for ``baseline_pymavlink``. Ours also 
 :func:`gcs.core.robust.project_robust`, timed around each call while it runs as always)
 and ``tick_wo_robust_p50_ms`` / ``tick_wo_robust_p99_ms`` (each tick minus its
 projection: the rest of the pipeline), and ``rx_batched`` / ``rx_per_frame`` (datagrams
-the batched receive path took, and those it left to the per-frame path).
+the batched receive path took, and those it left to the per-frame path). From takeover to
+the end of the flight: ``flight_cpu_ms_per_step`` (this process's CPU per 20 ms step
+slot), of it ``tick_cpu_ms_per_step`` (the control ticks'),
+``outside_tick_cpu_ms_per_step`` (the rest: receive, the loop, the periodic tasks) and
+``rx_cpu_ms_per_step`` (the receive path alone), with ``rx_batches_per_step`` and
+``rx_datagrams_per_batch``.
 """
 
 from __future__ import annotations
