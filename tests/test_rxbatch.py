@@ -567,16 +567,17 @@ def _mixed_batches(seed, n, links, heard):
                 )
         batches.append((batch, float(rng.uniform(0.01, 0.05))))
     # the fast path's share: datagrams of positions and heartbeats only
-    # (LOCAL_POSITION_NED, ATTITUDE, HEARTBEAT) from a locked address (a vehicle's first
-    # datagram locks it, per frame)
+    # (LOCAL_POSITION_NED, ATTITUDE, HEARTBEAT), or of TIMESYNC answers without a position,
+    # from a locked address (a vehicle's first datagram locks it, per frame)
     heard = list(heard)
     fast_ids = {LocalPositionNed.msg_id, Attitude.msg_id, Heartbeat.msg_id}
+    answers = {Timesync.msg_id, Attitude.msg_id, Heartbeat.msg_id}  # no position with them
     plain = 0
     for batch, _ in batches:
         for dg in batch:
             k = dg.data[5] - 1
             ids = {m.msg_id for m in Decoder().decode(dg.data)}
-            plain += heard[k] and ids <= fast_ids
+            plain += heard[k] and (ids <= fast_ids or ids <= answers)
             heard[k] = True
     return batches, plain
 
@@ -584,8 +585,9 @@ def _mixed_batches(seed, n, links, heard):
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_mixed_batches_keep_each_vehicles_order(seed):
-    """Slow datagrams (HOME_POSITION, TIMESYNC, STATUSTEXT) among a vehicle's positions
-    and HEARTBEATs in one batch: only they go per frame, and every sample is accepted, placed
+    """Slow datagrams (HOME_POSITION, STATUSTEXT; TIMESYNC answers decoded in the batch
+    but taken at their turn) among a vehicle's positions and HEARTBEATs in one batch:
+    only they go per frame, and every sample is accepted, placed
     and stamped as the per-frame path does (samples before a vehicle's first home are
     not placeable; a TIMESYNC answer moves the clock of the samples after it)."""
     n = 6

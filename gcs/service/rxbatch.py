@@ -16,7 +16,10 @@
   (:meth:`gcs.service.link.VehicleLink.take`): a HEARTBEAT from the locked address
   changes only its vehicle's status (mode, armed, dialect), nothing the other frames
   of the flush depend on, so it needs no per-frame decode of its datagram (1000
-  vehicles send 20 a step).
+  vehicles send 20 a step). A datagram of TIMESYNC answers (no position, no other
+  message acted on one by one) is counted and decoded here too, and its answers handed
+  to the link at the datagram's turn among its vehicle's (below): an answer moves the
+  clock of the samples after it.
 * **slow**: everything else goes, in arrival order, to the per-frame path
   (:meth:`gcs.service.link.VehicleLink.handle`,
   :meth:`gcs.service.fleet_links.SharedPort.dispatch`),
@@ -83,6 +86,25 @@ LPN_DTYPE = BatchEncoder(LocalPositionNed).dtype
 HB_ID = Heartbeat.msg_id
 HB_DTYPE = BatchEncoder(Heartbeat).dtype
 HB_FIELDS = tuple(f for f in HB_DTYPE.names if f in Heartbeat.__dataclass_fields__)
+TS_ID = Timesync.msg_id
+TS_DTYPE = BatchEncoder(Timesync).dtype
+TS_FIELDS = tuple(f for f in TS_DTYPE.names if f in Timesync.__dataclass_fields__)
+_ACTED_APART = np.array([m.msg_id for m in (HomePosition, CommandAck, Statustext)] + [LPN_ID])
+"""What keeps a slow datagram on the per-frame path even with its TIMESYNC decoded here."""
+_NONE = np.zeros(0, dtype=np.int64)
+
+
+def _timesync_only(w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids) -> np.ndarray:
+    """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) that are slow only for
+    TIMESYNC frames: whole frames of their vehicle's system, none in ``_ACTED_APART``."""
+    apart_f = (w.msgid[:, None] == _ACTED_APART).any(axis=1) | (w.sysid != sysids[rows[w.dg]])
+    apart = ~w.ok
+    apart[w.dg[apart_f]] = True
+    ts = np.zeros(slow.size, dtype=bool)
+    ts[w.dg[w.msgid == TS_ID]] = True
+    return slow & ~apart & ts
+
+
 AUTOPILOT = 1
 _PAST, _FUTURE = REJECT_KINDS.index("past") + 1, REJECT_KINDS.index("future") + 1
 _COL = {k: i for i, k in enumerate(FAST_COUNTERS)}
@@ -355,14 +377,20 @@ class BatchReceiver:
             odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
             slow = ~w.ok
             slow[w.dg[odd]] = True
-        fast_dg = ~slow
+        # a datagram slow only for its TIMESYNC answers (whole frames of its vehicle, no
+        # other message acted on one by one, no position) is counted and decoded here; its
+        # answers go to the link at its turn among the vehicle's datagrams (a round trip
+        # every 2 s from each vehicle, all at once: 1000 per-frame datagrams)
+        semi = _timesync_only(w, slow, rows, self.sysids) if slow.any() else None
+        apart = slow if semi is None else slow & ~semi  # to the per-frame path
+        fast_dg = ~apart
         # what depends on the bytes only (framing, CRC, payloads, counters) for the whole
         # flush at once; what depends on a vehicle's state (sequence numbers, positions)
         # in rounds, so that each vehicle's slow datagrams fall between its fast ones
         any_fast = bool(fast_dg.any())
         if jit is not None and any_fast:
             keep, good = jit.count_frames(
-                buf, ends - starts, slow, w, rows, tab.counters, _COUNT_COLS, tab.peer_seen, now
+                buf, ends - starts, apart, w, rows, tab.counters, _COUNT_COLS, tab.peer_seen, now
             )
         else:
             keep = fast_dg[w.dg]
@@ -401,6 +429,12 @@ class BatchReceiver:
                 if hb.size
                 else []
             )
+            ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
+            tss = (
+                fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[list(TS_FIELDS)].tolist()
+                if ts.size
+                else []
+            )
             fround = rounds[dgi]
         last = int(rounds.max())
         for j in range(last + 1):
@@ -428,7 +462,16 @@ class BatchReceiver:
                         self._positions(prow, prec, now)
                     for one in passes or ():
                         self._positions(prow[one], prec[one], now)
-            for k in np.flatnonzero(slow & (rounds == j)).tolist():
+                for f, vals in zip(ts.tolist(), tss, strict=True):
+                    if fround[f] == j:  # its datagram's turn (after the round's fast ones)
+                        msg = Timesync(
+                            **dict(zip(TS_FIELDS, vals, strict=True)),
+                            src_system=int(w_sys[f]),
+                            src_component=int(compid[f]),
+                            packet_seq=int(seq[f]),
+                        )
+                        self.links[int(frow[f])].take(msg, now)
+            for k in np.flatnonzero(apart & (rounds == j)).tolist():
                 self.slow_datagrams += 1
                 dg = v.datagram(int(sel[k]))
                 self.handlers[dg.source](dg)
