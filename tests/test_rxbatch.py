@@ -507,6 +507,51 @@ def test_heartbeats_take_the_batched_path_and_set_the_status_as_per_frame():
     assert st[1].autopilot == 3  # the camera's HEARTBEAT did not overwrite it
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_a_repeated_home_beside_positions_keeps_the_batched_path(seed):
+    """A vehicle's 1 Hz HOME_POSITION in its step's datagram: the home its link has
+    takes the batched path (its flags cleared as per frame), a moved one, one from another
+    component, or any home of a vehicle whose home moves in the same flush goes per frame
+    and is refused or taken there; everything as the per-frame path has it."""
+    rng = np.random.default_rng(seed)
+    n = 4
+    ca, cb = _Clock(), _Clock()
+    a, b = _Fleet(n, ca, batched=False), _Fleet(n, cb, batched=True)
+    enc = [Encoder(k + 1, 1) for k in range(n)]
+    boot = np.full(n, 107_000)
+    plain = 0
+    for _ in range(8):
+        batch = []
+        for _ in range(int(rng.integers(1, 3 * n))):
+            k = int(rng.integers(n))
+            boot[k] += 20
+            frames = [enc[k].encode(LocalPositionNed(int(boot[k]), float(k), 0.0, -1.0))]
+            kind = int(rng.integers(6))
+            lat = 473900000 + k * 100
+            if kind < 3:  # the home it has
+                frames.append(enc[k].encode(HomePosition(latitude=lat, longitude=85400000)))
+            elif kind == 3:  # moved (refused: no reboot)
+                frames.append(enc[k].encode(HomePosition(latitude=lat + 50, longitude=85400000)))
+            elif kind == 4:  # from another component
+                frames.append(
+                    Encoder(k + 1, 42).encode(HomePosition(latitude=lat, longitude=85400000))
+                )
+            rng.shuffle(frames)
+            batch.append(Datagram(0, b"".join(frames), ADDR))
+        for la, lb in zip(a.links, b.links, strict=True):  # some want their home again
+            la.home_wanted = lb.home_wanted = bool(rng.integers(2))
+        ca.t += 0.02
+        cb.t += 0.02
+        before = b.rx.fast_datagrams
+        a.receive(batch)
+        b.receive(batch)
+        assert a.figures() == b.figures()
+        assert [lk.home_wanted for lk in a.links] == [lk.home_wanted for lk in b.links]
+        plain += b.rx.fast_datagrams - before
+    assert plain > 0  # repeated homes took the batched path
+
+
 def test_a_signing_link_keeps_the_per_frame_path():
     clock = _Clock()
     f = _Fleet(2, clock, batched=True)
@@ -597,15 +642,51 @@ def test_mixed_batches_keep_each_vehicles_order(seed):
     b = _Fleet(n, cb, batched=True, homed=homed)
     b.rx.fast_datagrams = b.rx.slow_datagrams = 0
     batches, plain = _mixed_batches(seed, n, (a.links, b.links), homed)
+    locked = list(homed)
     for batch, dt in batches:
+        # a repeated home (every home of its vehicle in the batch the one its link has at
+        # the batch's start, from a locked address) takes the batched path too
+        msgs = [Decoder().decode(dg.data) for dg in batch]
+        homes: dict[int, list] = {}
+        for ms in msgs:
+            for m in ms:
+                if isinstance(m, HomePosition):
+                    homes.setdefault(m.src_system - 1, []).append(m)
+        inert = {
+            k
+            for k, hs in homes.items()
+            if all(
+                h.src_component == 1
+                and a.links[k].status.home_lla
+                == (h.latitude * 1e-7, h.longitude * 1e-7, h.altitude * 1e-3)
+                for h in hs
+            )
+        }
+        for dg, ms in zip(batch, msgs, strict=True):
+            k = dg.data[5] - 1
+            if locked[k] and k in inert and {m.msg_id for m in ms} == {HomePosition.msg_id}:
+                plain += 1
+            locked[k] = True
         ca.t += dt
         cb.t += dt
         a.receive(batch)
         b.receive(batch)
         assert a.figures() == b.figures()
-    # every datagram of positions only took the batched path, the rest went per frame
-    assert b.rx.fast_datagrams == plain
-    assert b.rx.slow_datagrams == sum(len(bt) for bt, _ in batches) - plain
+    # every datagram of positions only took the batched path, and the repeated homes known
+    # as such at the batch's start (one repeated after a first home earlier in the same
+    # batch may too); the rest went per frame
+    total = sum(len(bt) for bt, _ in batches)
+    assert (
+        plain
+        <= b.rx.fast_datagrams
+        <= plain
+        + sum(
+            {m.msg_id for m in Decoder().decode(dg.data)} == {HomePosition.msg_id}
+            for bt, _ in batches
+            for dg in bt
+        )
+    )
+    assert b.rx.slow_datagrams == total - b.rx.fast_datagrams
     assert all(lk.status.home_enu is not None for lk in b.links)
     assert sum(s[0] for s in b.figures()[0]) > 0
 

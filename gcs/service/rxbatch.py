@@ -92,6 +92,11 @@ TS_FIELDS = tuple(f for f in TS_DTYPE.names if f in Timesync.__dataclass_fields_
 _ACTED_APART = np.array([m.msg_id for m in (HomePosition, CommandAck, Statustext)] + [LPN_ID])
 """What keeps a slow datagram on the per-frame path even with its TIMESYNC decoded here."""
 _NONE = np.zeros(0, dtype=np.int64)
+HOME_ID = HomePosition.msg_id
+HOME_DTYPE = BatchEncoder(HomePosition).dtype
+LLA = ("latitude", "longitude", "altitude")
+_APART_FROM_HOME = np.array([m.msg_id for m in (Timesync, CommandAck, Statustext)])
+"""What keeps a slow datagram on the per-frame path even with its homes inert."""
 
 
 def _timesync_only(w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids) -> np.ndarray:
@@ -377,6 +382,8 @@ class BatchReceiver:
             odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
             slow = ~w.ok
             slow[w.dg[odd]] = True
+        if slow.any():  # a repeated home in a vehicle's datagram: it needs no per-frame turn
+            slow = slow & ~self._inert_homes(buf, w, slow, rows)
         # a datagram slow only for its TIMESYNC answers (whole frames of its vehicle, no
         # other message acted on one by one, no position) is counted and decoded here; its
         # answers go to the link at its turn among the vehicle's datagrams (a round trip
@@ -429,6 +436,12 @@ class BatchReceiver:
                 if hb.size
                 else []
             )
+            homes = np.flatnonzero(good & (msgid == HOME_ID))  # inert ones (_inert_homes)
+            lla = (
+                fb.payload_rows(buf, start[homes], plen[homes], HOME_DTYPE)[list(LLA)].tolist()
+                if homes.size
+                else []
+            )
             ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
             tss = (
                 fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[list(TS_FIELDS)].tolist()
@@ -447,6 +460,17 @@ class BatchReceiver:
                     if fround[f] == j:
                         msg = Heartbeat(
                             **dict(zip(HB_FIELDS, vals, strict=True)),
+                            src_system=int(w_sys[f]),
+                            src_component=AUTOPILOT,
+                            packet_seq=int(seq[f]),
+                        )
+                        self.links[int(frow[f])].take(msg, now)
+                for f, (lat, lon, alt) in zip(homes.tolist(), lla, strict=True):
+                    if fround[f] == j:  # the home its link has: clears its flags only
+                        msg = HomePosition(
+                            latitude=lat,
+                            longitude=lon,
+                            altitude=alt,
                             src_system=int(w_sys[f]),
                             src_component=AUTOPILOT,
                             packet_seq=int(seq[f]),
@@ -475,6 +499,39 @@ class BatchReceiver:
                 self.slow_datagrams += 1
                 dg = v.datagram(int(sel[k]))
                 self.handlers[dg.source](dg)
+
+    def _inert_homes(
+        self, buf: np.ndarray, w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray
+    ) -> np.ndarray:
+        """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) slow only for
+        HOME_POSITIONs that repeat the home their link has (from the autopilot; a fleet
+        streams it at 1 Hz beside its positions): such a frame changes nothing but the
+        link's home flags, wherever it is taken among the vehicle's frames. A vehicle with
+        a home in the flush that differs (a new or moved one) keeps them all per frame."""
+        out = np.zeros(slow.size, dtype=bool)
+        hf = np.flatnonzero(w.msgid == HOME_ID)
+        if not hf.size:
+            return out
+        apart_f = (
+            (w.msgid[:, None] == _APART_FROM_HOME).any(axis=1)
+            | (w.sysid != self.sysids[rows[w.dg]])
+            | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+        )
+        apart = ~w.ok
+        apart[w.dg[apart_f]] = True
+        rec = fb.payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)[list(LLA)].tolist()
+        links = self.links
+        fdg = w.dg[hf].tolist()
+        moved: set[int] = set()
+        for d, (lat, lon, alt), c in zip(fdg, rec, w.compid[hf].tolist(), strict=True):
+            row = int(rows[d])
+            st = links[row].status
+            if c != AUTOPILOT or st.home_lla != (lat * 1e-7, lon * 1e-7, alt * 1e-3):
+                moved.add(row)
+        for d in fdg:
+            out[d] = int(rows[d]) not in moved
+        out &= slow & ~apart
+        return out
 
     def _positions(self, rows: np.ndarray, rec: np.ndarray, now: float) -> None:
         """LOCAL_POSITION_NED samples of distinct vehicles: what
