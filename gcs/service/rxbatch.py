@@ -89,14 +89,16 @@ HB_FIELDS = tuple(f for f in HB_DTYPE.names if f in Heartbeat.__dataclass_fields
 TS_ID = Timesync.msg_id
 TS_DTYPE = BatchEncoder(Timesync).dtype
 TS_FIELDS = tuple(f for f in TS_DTYPE.names if f in Timesync.__dataclass_fields__)
-_ACTED_APART = np.array([m.msg_id for m in (HomePosition, CommandAck, Statustext)] + [LPN_ID])
-"""What keeps a slow datagram on the per-frame path even with its TIMESYNC decoded here."""
+_ACTED_APART = np.r_[SLOW_IDS[SLOW_IDS != TS_ID], LPN_ID]
+"""What keeps a slow datagram on the per-frame path even with its TIMESYNC decoded here
+(every other message of :data:`SLOW_IDS`, and a position)."""
 _NONE = np.zeros(0, dtype=np.int64)
 HOME_ID = HomePosition.msg_id
 HOME_DTYPE = BatchEncoder(HomePosition).dtype
 LLA = ("latitude", "longitude", "altitude")
-_APART_FROM_HOME = np.array([m.msg_id for m in (Timesync, CommandAck, Statustext)])
-"""What keeps a slow datagram on the per-frame path even with its homes inert."""
+_APART_FROM_HOME = SLOW_IDS[SLOW_IDS != HOME_ID]
+"""What keeps a slow datagram on the per-frame path even with its homes inert (every
+other message of :data:`SLOW_IDS`)."""
 
 
 def _timesync_only(w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids) -> np.ndarray:
