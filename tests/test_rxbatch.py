@@ -268,7 +268,7 @@ OTHER = ("10.0.0.2", 5000)
 class _Fleet:
     """Links of vehicles 1..n on one shared port, placed (home, clock offset)."""
 
-    def __init__(self, n, clock, batched, homed=None):
+    def __init__(self, n, clock, batched, homed=None, jit=None):
         self.table = LinkTable([B] * n)
         self.got: list[tuple[int, float, tuple]] = []
         self.links = [
@@ -288,7 +288,14 @@ class _Fleet:
         self.port = SharedPort(("udpin", "0.0.0.0", 1), _Endpoint(), self.links)
         self.rx = (
             BatchReceiver(
-                self.links, self.table, [self.port.dispatch], [self.port], [None], clock, self._many
+                self.links,
+                self.table,
+                [self.port.dispatch],
+                [self.port],
+                [None],
+                clock,
+                self._many,
+                jit,
             )
             if batched
             else None
@@ -331,6 +338,13 @@ class _Fleet:
                     lk._clock_last,
                     lk.peer,
                     lk.status.last_heartbeat,
+                    (lk.status.mode, lk.status.armed, lk.status.custom_mode, lk.status.autopilot),
+                    (lk.status.mav_type, lk.status.sysid),
+                    (
+                        int(self.table.dialect[lk.row]),
+                        bool(self.table.engaged[lk.row]),
+                        float(self.table.last_heartbeat[lk.row]),
+                    ),
                     lk.timesync.offset if lk.timesync.ready else None,
                     None if lk.status.home_enu is None else lk.status.home_enu.tolist(),
                     lk.resyncs,
@@ -368,8 +382,15 @@ def _batches(seed, n, hostile):
                 extra.append(GlobalPositionInt(time_boot_ms=int(boot[k]), lat=1, lon=2))
             if rng.integers(15) == 0:
                 extra.append(SysStatus())
-            if rng.integers(20) == 0:
-                extra.append(Heartbeat(type=2, autopilot=12, base_mode=129, custom_mode=6 << 16))
+            if rng.integers(8) == 0:  # PX4 or ArduPilot, armed or not, in some mode
+                extra.append(
+                    Heartbeat(
+                        type=2,
+                        autopilot=int(rng.choice([12, 3])),
+                        base_mode=int(rng.choice([1, 129])),
+                        custom_mode=int(rng.choice([6 << 16, 4, 3 << 16, 0])),
+                    )
+                )
             fault = int(rng.integers(20)) if hostile else 99
             if fault == 0:
                 lpn["x"] = float(rng.choice([np.nan, np.inf, 3.4e38]))
@@ -407,6 +428,8 @@ def _batches(seed, n, hostile):
             elif fault == 13 and batch:  # a replayed datagram
                 batch.append(batch[int(rng.integers(len(batch)))])
                 continue
+            elif fault == 15:  # a HEARTBEAT from another component (the camera's)
+                d += Encoder(k + 1, 100).encode(Heartbeat(type=30, custom_mode=4))
             elif fault == 14:  # a signed-looking frame (no verifier: skipped unverified)
                 f = enc[k].encode(Attitude(time_boot_ms=1))
                 d += f[:2] + b"\x01" + f[3:] + bytes(13)
@@ -437,15 +460,96 @@ def test_batched_path_sends_odd_datagrams_to_the_per_frame_path():
     e = Encoder(2, 1)
     f.rx.slow_datagrams = f.rx.fast_datagrams = 0
     good = e.encode(LocalPositionNed(time_boot_ms=107_020, x=1.0))
-    hb = e.encode(Heartbeat(type=2, autopilot=12))
-    f.receive([Datagram(0, good, ADDR), Datagram(0, good + hb, ADDR)])
-    # a HEARTBEAT in the vehicle's second datagram: only that one goes per frame
+    text = e.encode(Statustext(severity=6, text="hello"))
+    f.receive([Datagram(0, good, ADDR), Datagram(0, good + text, ADDR)])
+    # a STATUSTEXT in the vehicle's second datagram: only that one goes per frame
     assert (f.rx.fast_datagrams, f.rx.slow_datagrams) == (1, 1)
     f.receive([Datagram(0, e.encode(LocalPositionNed(time_boot_ms=107_040, x=1.1)), ADDR)])
     assert f.rx.fast_datagrams == 2
     assert [g[0] for g in f.got] == [1, 1, 1]  # a repeated time: the tracks drop it
     assert f.got[0][1:] == f.got[1][1:]  # the fast one first, then the slow one
     assert math.isclose(f.got[-1][1], 107.04 - f.links[1].timesync.offset)
+
+
+def test_heartbeats_take_the_batched_path_and_set_the_status_as_per_frame():
+    """A vehicle's HEARTBEATs beside its positions: decoded in the batch (no datagram
+    goes per frame), the link's status, mode, dialect and engaged flag as the per-frame
+    path sets them, the last one of a flush winning; another component's is ignored."""
+    ca, cb = _Clock(), _Clock()
+    a, b = _Fleet(2, ca, batched=False), _Fleet(2, cb, batched=True)
+    e = [Encoder(1, 1), Encoder(2, 1)]
+    b.rx.slow_datagrams = b.rx.fast_datagrams = 0
+
+    def dg(k, ms, **hb):
+        pos = e[k].encode(LocalPositionNed(time_boot_ms=ms, x=float(k)))
+        return Datagram(0, pos + e[k].encode(Heartbeat(type=2, **hb)), ADDR)
+
+    camera = Encoder(2, 100).encode(Heartbeat(type=30, autopilot=3, custom_mode=4))
+    batches = [
+        [dg(0, 107_020, autopilot=12, base_mode=129, custom_mode=6 << 16)],
+        [
+            dg(0, 107_040, autopilot=12, base_mode=1, custom_mode=3 << 16),
+            dg(1, 107_040, autopilot=3, base_mode=129, custom_mode=4),
+            dg(0, 107_060, autopilot=12, base_mode=129, custom_mode=6 << 16),
+            Datagram(0, camera, ADDR),
+        ],
+    ]
+    for batch in batches:
+        ca.t += 0.02
+        cb.t += 0.02
+        a.receive(batch)
+        b.receive(batch)
+        assert a.figures() == b.figures()
+    assert b.rx.slow_datagrams == 0 and b.rx.fast_datagrams == 5
+    st = [lk.status for lk in b.links]
+    assert [s.armed for s in st] == [True, True]
+    assert st[0].custom_mode == 6 << 16 and b.table.engaged.tolist() == [True, True]
+    assert st[1].autopilot == 3  # the camera's HEARTBEAT did not overwrite it
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_a_repeated_home_beside_positions_keeps_the_batched_path(seed):
+    """A vehicle's 1 Hz HOME_POSITION in its step's datagram: the home its link has
+    takes the batched path (its flags cleared as per frame), a moved one, one from another
+    component, or any home of a vehicle whose home moves in the same flush goes per frame
+    and is refused or taken there; everything as the per-frame path has it."""
+    rng = np.random.default_rng(seed)
+    n = 4
+    ca, cb = _Clock(), _Clock()
+    a, b = _Fleet(n, ca, batched=False), _Fleet(n, cb, batched=True)
+    enc = [Encoder(k + 1, 1) for k in range(n)]
+    boot = np.full(n, 107_000)
+    plain = 0
+    for _ in range(8):
+        batch = []
+        for _ in range(int(rng.integers(1, 3 * n))):
+            k = int(rng.integers(n))
+            boot[k] += 20
+            frames = [enc[k].encode(LocalPositionNed(int(boot[k]), float(k), 0.0, -1.0))]
+            kind = int(rng.integers(6))
+            lat = 473900000 + k * 100
+            if kind < 3:  # the home it has
+                frames.append(enc[k].encode(HomePosition(latitude=lat, longitude=85400000)))
+            elif kind == 3:  # moved (refused: no reboot)
+                frames.append(enc[k].encode(HomePosition(latitude=lat + 50, longitude=85400000)))
+            elif kind == 4:  # from another component
+                frames.append(
+                    Encoder(k + 1, 42).encode(HomePosition(latitude=lat, longitude=85400000))
+                )
+            rng.shuffle(frames)
+            batch.append(Datagram(0, b"".join(frames), ADDR))
+        for la, lb in zip(a.links, b.links, strict=True):  # some want their home again
+            la.home_wanted = lb.home_wanted = bool(rng.integers(2))
+        ca.t += 0.02
+        cb.t += 0.02
+        before = b.rx.fast_datagrams
+        a.receive(batch)
+        b.receive(batch)
+        assert a.figures() == b.figures()
+        assert [lk.home_wanted for lk in a.links] == [lk.home_wanted for lk in b.links]
+        plain += b.rx.fast_datagrams - before
+    assert plain > 0  # repeated homes took the batched path
 
 
 def test_a_signing_link_keeps_the_per_frame_path():
@@ -507,15 +611,18 @@ def _mixed_batches(seed, n, links, heard):
                     int(rng.integers(len(batch) + 1)), Datagram(0, enc[k].encode(home), ADDR)
                 )
         batches.append((batch, float(rng.uniform(0.01, 0.05))))
-    # the fast path's share: datagrams of positions only (LOCAL_POSITION_NED, ATTITUDE)
+    # the fast path's share: datagrams of positions and heartbeats only
+    # (LOCAL_POSITION_NED, ATTITUDE, HEARTBEAT), or of TIMESYNC answers without a position,
     # from a locked address (a vehicle's first datagram locks it, per frame)
     heard = list(heard)
+    fast_ids = {LocalPositionNed.msg_id, Attitude.msg_id, Heartbeat.msg_id}
+    answers = {Timesync.msg_id, Attitude.msg_id, Heartbeat.msg_id}  # no position with them
     plain = 0
     for batch, _ in batches:
         for dg in batch:
             k = dg.data[5] - 1
             ids = {m.msg_id for m in Decoder().decode(dg.data)}
-            plain += heard[k] and ids <= {LocalPositionNed.msg_id, Attitude.msg_id}
+            plain += heard[k] and (ids <= fast_ids or ids <= answers)
             heard[k] = True
     return batches, plain
 
@@ -523,8 +630,9 @@ def _mixed_batches(seed, n, links, heard):
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_mixed_batches_keep_each_vehicles_order(seed):
-    """Slow datagrams (HEARTBEAT, HOME_POSITION, TIMESYNC, STATUSTEXT) among a vehicle's
-    positions in one batch: only they go per frame, and every sample is accepted, placed
+    """Slow datagrams (HOME_POSITION, STATUSTEXT; TIMESYNC answers decoded in the batch
+    but taken at their turn) among a vehicle's positions and HEARTBEATs in one batch:
+    only they go per frame, and every sample is accepted, placed
     and stamped as the per-frame path does (samples before a vehicle's first home are
     not placeable; a TIMESYNC answer moves the clock of the samples after it)."""
     n = 6
@@ -534,15 +642,51 @@ def test_mixed_batches_keep_each_vehicles_order(seed):
     b = _Fleet(n, cb, batched=True, homed=homed)
     b.rx.fast_datagrams = b.rx.slow_datagrams = 0
     batches, plain = _mixed_batches(seed, n, (a.links, b.links), homed)
+    locked = list(homed)
     for batch, dt in batches:
+        # a repeated home (every home of its vehicle in the batch the one its link has at
+        # the batch's start, from a locked address) takes the batched path too
+        msgs = [Decoder().decode(dg.data) for dg in batch]
+        homes: dict[int, list] = {}
+        for ms in msgs:
+            for m in ms:
+                if isinstance(m, HomePosition):
+                    homes.setdefault(m.src_system - 1, []).append(m)
+        inert = {
+            k
+            for k, hs in homes.items()
+            if all(
+                h.src_component == 1
+                and a.links[k].status.home_lla
+                == (h.latitude * 1e-7, h.longitude * 1e-7, h.altitude * 1e-3)
+                for h in hs
+            )
+        }
+        for dg, ms in zip(batch, msgs, strict=True):
+            k = dg.data[5] - 1
+            if locked[k] and k in inert and {m.msg_id for m in ms} == {HomePosition.msg_id}:
+                plain += 1
+            locked[k] = True
         ca.t += dt
         cb.t += dt
         a.receive(batch)
         b.receive(batch)
         assert a.figures() == b.figures()
-    # every datagram of positions only took the batched path, the rest went per frame
-    assert b.rx.fast_datagrams == plain
-    assert b.rx.slow_datagrams == sum(len(bt) for bt, _ in batches) - plain
+    # every datagram of positions only took the batched path, and the repeated homes known
+    # as such at the batch's start (one repeated after a first home earlier in the same
+    # batch may too); the rest went per frame
+    total = sum(len(bt) for bt, _ in batches)
+    assert (
+        plain
+        <= b.rx.fast_datagrams
+        <= plain
+        + sum(
+            {m.msg_id for m in Decoder().decode(dg.data)} == {HomePosition.msg_id}
+            for bt, _ in batches
+            for dg in bt
+        )
+    )
+    assert b.rx.slow_datagrams == total - b.rx.fast_datagrams
     assert all(lk.status.home_enu is not None for lk in b.links)
     assert sum(s[0] for s in b.figures()[0]) > 0
 

@@ -4,14 +4,22 @@
 
 * **fast**: a datagram of one known vehicle, from the address its link is locked onto,
   made of whole unsigned MAVLink 2 frames of that vehicle's system id, none of them a
-  message the link acts on one by one (HEARTBEAT, HOME_POSITION, TIMESYNC, COMMAND_ACK,
+  message the link acts on one by one (HOME_POSITION, TIMESYNC, COMMAND_ACK,
   STATUSTEXT, PARAM_VALUE) and every LOCAL_POSITION_NED from the autopilot component. All fast
   datagrams of a batch are framed (:func:`protocol.framebatch.walk`), CRC-checked
   (a bad frame is counted in ``bad_crc`` and dropped, an unknown message id in
   ``unknown_msgid``), counted for sequence-number loss (:class:`gcs.service.seqloss.SeqLoss`),
   and their LOCAL_POSITION_NED payloads decoded into one structured array, mapped into
   the common frame and judged by the vectorised gate (:class:`gcs.service.gatebatch.GateArray`);
-  the accepted samples go to ``on_samples`` in one call per pass.
+  the accepted samples go to ``on_samples`` in one call per pass. The autopilot's
+  HEARTBEATs are decoded in the same pass and handed to their links
+  (:meth:`gcs.service.link.VehicleLink.take`): a HEARTBEAT from the locked address
+  changes only its vehicle's status (mode, armed, dialect), nothing the other frames
+  of the flush depend on, so it needs no per-frame decode of its datagram (1000
+  vehicles send 20 a step). A datagram of TIMESYNC answers (no position, no other
+  message acted on one by one) is counted and decoded here too, and its answers handed
+  to the link at the datagram's turn among its vehicle's (below): an answer moves the
+  clock of the samples after it.
 * **slow**: everything else goes, in arrival order, to the per-frame path
   (:meth:`gcs.service.link.VehicleLink.handle`,
   :meth:`gcs.service.fleet_links.SharedPort.dispatch`),
@@ -48,11 +56,14 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import repeat
+from types import ModuleType
 
 import numpy as np
 
+from gcs.service.gatebatch import GateArray
 from gcs.service.plausibility import REJECT_KINDS
 from gcs.service.rxtable import FAST_COUNTERS, LinkTable
+from gcs.service.seqloss import SeqLoss
 from protocol import framebatch as fb
 from protocol.codec import BatchEncoder
 from protocol.messages import (
@@ -69,24 +80,58 @@ from protocol.udp import Datagram
 log = logging.getLogger("gcs.link")
 
 SLOW_IDS = np.array(
-    [m.msg_id for m in (Heartbeat, HomePosition, Timesync, CommandAck, Statustext, ParamValue)]
+    [m.msg_id for m in (HomePosition, Timesync, CommandAck, Statustext, ParamValue)]
 )
-"""Messages a link acts on one by one (the rest of the fast set it only counts)."""
+"""Messages a link acts on one by one (HEARTBEAT and LOCAL_POSITION_NED are decoded
+here, the rest of the fast set it only counts)."""
 LPN_ID = LocalPositionNed.msg_id
 LPN_DTYPE = BatchEncoder(LocalPositionNed).dtype
+HB_ID = Heartbeat.msg_id
+HB_DTYPE = BatchEncoder(Heartbeat).dtype
+HB_FIELDS = tuple(f for f in HB_DTYPE.names if f in Heartbeat.__dataclass_fields__)
+TS_ID = Timesync.msg_id
+TS_DTYPE = BatchEncoder(Timesync).dtype
+TS_FIELDS = tuple(f for f in TS_DTYPE.names if f in Timesync.__dataclass_fields__)
+_ACTED_APART = np.r_[SLOW_IDS[SLOW_IDS != TS_ID], LPN_ID]
+"""What keeps a slow datagram on the per-frame path even with its TIMESYNC decoded here
+(every other message of :data:`SLOW_IDS`, and a position)."""
+_NONE = np.zeros(0, dtype=np.int64)
+HOME_ID = HomePosition.msg_id
+HOME_DTYPE = BatchEncoder(HomePosition).dtype
+LLA = ("latitude", "longitude", "altitude")
+_APART_FROM_HOME = SLOW_IDS[SLOW_IDS != HOME_ID]
+"""What keeps a slow datagram on the per-frame path even with its homes inert (every
+other message of :data:`SLOW_IDS`)."""
+
+
+def _timesync_only(w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids) -> np.ndarray:
+    """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) that are slow only for
+    TIMESYNC frames: whole frames of their vehicle's system, none in ``_ACTED_APART``."""
+    apart_f = (w.msgid[:, None] == _ACTED_APART).any(axis=1) | (w.sysid != sysids[rows[w.dg]])
+    apart = ~w.ok
+    apart[w.dg[apart_f]] = True
+    ts = np.zeros(slow.size, dtype=bool)
+    ts[w.dg[w.msgid == TS_ID]] = True
+    return slow & ~apart & ts
+
+
 AUTOPILOT = 1
 _PAST, _FUTURE = REJECT_KINDS.index("past") + 1, REJECT_KINDS.index("future") + 1
 _COL = {k: i for i, k in enumerate(FAST_COUNTERS)}
+_COUNT_COLS = np.array(
+    [_COL[k] for k in ("datagrams", "bytes", "messages", "bad_crc", "unknown_msgid")]
+)
 
 OnSamples = Callable[[np.ndarray, np.ndarray, np.ndarray, float], None]
 """``on_samples(rows (k,), t (k,), states (k, 6), now)``: accepted samples of distinct
 vehicles (service clock s, ENU common frame), arrived at ``now``."""
 
 
-def _passes(rows: np.ndarray) -> list[np.ndarray]:
-    """Index sets of ``rows`` such that set j holds each row's j-th occurrence."""
-    if rows.size and len(set(rows.tolist())) == rows.size:
-        return [np.arange(rows.size)]  # distinct rows (one sample a vehicle): one pass
+def _passes(rows: np.ndarray, n: int) -> list[np.ndarray] | None:
+    """Index sets of ``rows`` (each in ``0..n-1``) such that set j holds each row's j-th
+    occurrence; None where the rows are distinct (one set: all of them)."""
+    if rows.size and int(np.bincount(rows, minlength=n).max()) == 1:
+        return None  # distinct rows (one sample a vehicle): one pass
     order = np.argsort(rows, kind="stable")
     r = rows[order]
     firsts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
@@ -110,6 +155,17 @@ def _rounds(rows: np.ndarray, slow: np.ndarray) -> np.ndarray:
     out = np.empty(rows.size, dtype=np.int64)
     out[order] = before - np.repeat(before[firsts], lens)
     return out
+
+
+def compiled_kernels() -> ModuleType | None:
+    """:mod:`gcs.service.rxjit` with its kernels compiled (or loaded from numba's cache),
+    for :class:`BatchReceiver` ``jit``; None where numba does not import."""
+    try:
+        from gcs.service import rxjit
+    except ImportError:  # numba not installed, or its llvmlite broken
+        return None
+    rxjit.warm()
+    return rxjit
 
 
 MAX_FRAMES = 128
@@ -155,6 +211,10 @@ class BatchReceiver:
         owners: per inbox source, the link of a per-vehicle endpoint (None: shared).
         clock: the service clock.
         on_samples: where accepted samples go (:data:`OnSamples`).
+        jit: :mod:`gcs.service.rxjit` (:func:`compiled_kernels`) to run the frame walk,
+            the cut of packed datagrams, the sorting and counting of a flush's frames (the
+            CRC among it), the sequence count and the gate compiled (the same results), or None:
+            numpy.
     """
 
     def __init__(
@@ -166,8 +226,14 @@ class BatchReceiver:
         owners: Sequence,
         clock,
         on_samples: OnSamples,
+        jit: ModuleType | None = None,
     ) -> None:
         self.links = list(links)
+        self.jit = jit
+        self._walk = fb.walk if jit is None else jit.walk
+        self._seq_count = SeqLoss.count if jit is None else jit.seq_count
+        self._demux = fb.demux if jit is None else jit.demux
+        self._gate = GateArray.check if jit is None else jit.gate_check
         self.table = table
         self.handlers = list(handlers)
         self.ports = list(ports)
@@ -204,7 +270,8 @@ class BatchReceiver:
     def _view(self, batch: Sequence[Datagram]) -> tuple[_View, fb.FrameWalk | None]:
         """The entries of ``batch``: its datagrams, each packed one of a shared port cut
         into one part per system id (:func:`protocol.framebatch.demux`), and the walk of
-        the entries when it is still theirs (nothing was cut)."""
+        the entries when it is at hand (nothing was cut, or each part was a run of its
+        datagram's frames and the cut moved no bytes)."""
         sources, datas, addrs = zip(*batch, strict=True)
         buf, starts, ends = fb.pack(datas)
         d = len(batch)
@@ -212,7 +279,7 @@ class BatchReceiver:
         view = _View(batch, addrs, np.arange(d), None, buf, starts, ends, src)
         if not self._any_port:
             return view, None
-        w = fb.walk(buf, starts, ends, max_frames=MAX_FRAMES)
+        w = self._walk(buf, starts, ends, MAX_FRAMES)
         # a packed datagram: whole frames of several systems (or of one that is not the
         # first frame's), on a shared port
         first = buf[starts + 5].astype(np.int64)
@@ -222,7 +289,7 @@ class BatchReceiver:
         if not packed.any():
             return view, w
         self.packed_datagrams += int(packed.sum())
-        m = fb.demux(buf, starts, ends, w, packed)
+        m = self._demux(buf, starts, ends, w, packed)
         esrc = src[m.parent]
         erow = self._rows_of[esrc, np.where(m.part, m.sysid, 256)]
         foreign = m.part & (erow < 0)
@@ -230,17 +297,9 @@ class BatchReceiver:
             for k in np.flatnonzero(foreign).tolist():
                 self.ports[int(esrc[k])]._foreign(int(m.sysid[k]), int(m.frames[k]))
             keep = ~foreign
-            m = fb.Demux(
-                m.buf,
-                m.starts[keep],
-                m.ends[keep],
-                m.parent[keep],
-                m.part[keep],
-                m.sysid[keep],
-                m.frames[keep],
-            )
+            m = m.keep(keep)
             esrc = esrc[keep]
-        return _View(batch, addrs, m.parent, m.part, m.buf, m.starts, m.ends, esrc), None
+        return _View(batch, addrs, m.parent, m.part, m.buf, m.starts, m.ends, esrc), m.walk
 
     def _classify(self, v: _View, lo: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(rows, fast) of entries ``lo:`` of ``v``: the vehicle each is for (-1: none)
@@ -299,14 +358,18 @@ class BatchReceiver:
         tab = self.table
         buf, starts, ends = v.buf, v.starts[sel], v.ends[sel]
         if w is None:
-            w = fb.walk(buf, starts, ends, max_frames=MAX_FRAMES)
-        frow = rows[w.dg]
-        other = w.sysid != self.sysids[frow]
+            w = self._walk(buf, starts, ends, MAX_FRAMES)
+        jit = self.jit
+        if jit is None:
+            frow = rows[w.dg]
+            other = w.sysid != self.sysids[frow]
+            other_dg = np.zeros(sel.size, dtype=bool)
+            other_dg[w.dg[other]] = True
+        else:
+            slow, other_dg = jit.sort_frames(w, rows, self.sysids, SLOW_IDS, LPN_ID, AUTOPILOT)
         # a shared port's datagram that is not whole frames of its first system may carry
         # frames of any vehicle: the datagrams before it go first, then it, then the rest
-        mixed = ~w.ok
-        mixed[w.dg[other]] = True
-        mixed &= self._is_port[v.src[sel]]
+        mixed = (~w.ok | other_dg) & self._is_port[v.src[sel]]
         if mixed.any():
             k = int(np.argmax(mixed))
             if k:
@@ -319,51 +382,161 @@ class BatchReceiver:
             return
         now = self.clock.now()
         n = tab.n
-        slow_id = (w.msgid[:, None] == SLOW_IDS).any(axis=1)  # np.isin costs ~50 us a call
-        odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
-        slow = ~w.ok
-        slow[w.dg[odd]] = True
-        fast_dg = ~slow
+        if jit is None:
+            slow_id = (w.msgid[:, None] == SLOW_IDS).any(axis=1)  # np.isin: ~50 us a call
+            odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+            slow = ~w.ok
+            slow[w.dg[odd]] = True
+        if slow.any():  # a repeated home in a vehicle's datagram: it needs no per-frame turn
+            slow = slow & ~self._inert_homes(buf, w, slow, rows)
+        # a datagram slow only for its TIMESYNC answers (whole frames of its vehicle, no
+        # other message acted on one by one, no position) is counted and decoded here; its
+        # answers go to the link at its turn among the vehicle's datagrams (a round trip
+        # every 2 s from each vehicle, all at once: 1000 per-frame datagrams)
+        semi = _timesync_only(w, slow, rows, self.sysids) if slow.any() else None
+        apart = slow if semi is None else slow & ~semi  # to the per-frame path
+        fast_dg = ~apart
         # what depends on the bytes only (framing, CRC, payloads, counters) for the whole
         # flush at once; what depends on a vehicle's state (sequence numbers, positions)
         # in rounds, so that each vehicle's slow datagrams fall between its fast ones
-        keep = fast_dg[w.dg]
-        start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
-        msgid, seq, compid = w.msgid[keep], w.seq[keep], w.compid[keep]
+        any_fast = bool(fast_dg.any())
+        if jit is not None and any_fast:
+            keep, good = jit.count_frames(
+                buf, ends - starts, apart, w, rows, tab.counters, _COUNT_COLS, tab.peer_seen, now
+            )
+        else:
+            keep = fast_dg[w.dg]
+        if keep.all():  # the usual flush: every datagram fast
+            start, dgi, plen = w.start, w.dg, w.plen
+            msgid, seq, compid, w_sys = w.msgid, w.seq, w.compid, w.sysid
+        else:
+            start, dgi, plen = w.start[keep], w.dg[keep], w.plen[keep]
+            msgid, seq, compid, w_sys = w.msgid[keep], w.seq[keep], w.compid[keep], w.sysid[keep]
+            if jit is not None and any_fast:
+                good = good[keep]
         frow = rows[dgi]
         rounds = _rounds(rows, slow)
-        if fast_dg.any():
+        if any_fast:
             self.fast_datagrams += int(fast_dg.sum())
-            extra = fb.crc_extras(msgid)
-            known = extra >= 0
-            good = known.copy()
-            good[known] = fb.crc_ok(buf, start[known], plen[known], extra[known])
-            cnt = tab.counters
-            cnt[:, _COL["datagrams"]] += np.bincount(rows[fast_dg], minlength=n)
-            cnt[:, _COL["bytes"]] += np.bincount(
-                rows[fast_dg], weights=(ends - starts)[fast_dg], minlength=n
-            ).astype(np.int64)
-            cnt[:, _COL["messages"]] += np.bincount(frow[good], minlength=n)
-            cnt[:, _COL["bad_crc"]] += np.bincount(frow[known & ~good], minlength=n)
-            cnt[:, _COL["unknown_msgid"]] += np.bincount(frow[~known], minlength=n)
-            tab.peer_seen[np.unique(frow[good])] = now
+            if jit is None:
+                extra = fb.crc_extras(msgid)
+                known = extra >= 0
+                good = known.copy()
+                good[known] = fb.crc_ok(buf, start[known], plen[known], extra[known])
+                cnt = tab.counters
+                cnt[:, _COL["datagrams"]] += np.bincount(rows[fast_dg], minlength=n)
+                cnt[:, _COL["bytes"]] += np.bincount(
+                    rows[fast_dg], weights=(ends - starts)[fast_dg], minlength=n
+                ).astype(np.int64)
+                cnt[:, _COL["messages"]] += np.bincount(frow[good], minlength=n)
+                cnt[:, _COL["bad_crc"]] += np.bincount(frow[known & ~good], minlength=n)
+                cnt[:, _COL["unknown_msgid"]] += np.bincount(frow[~known], minlength=n)
+                tab.peer_seen[frow[good]] = now
             ap = good & (compid == AUTOPILOT)
             lpn = good & (msgid == LPN_ID)
             rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
+            hb = np.flatnonzero(ap & (msgid == HB_ID))
+            hbs = (
+                fb.payload_rows(buf, start[hb], plen[hb], HB_DTYPE)[list(HB_FIELDS)].tolist()
+                if hb.size
+                else []
+            )
+            homes = np.flatnonzero(good & (msgid == HOME_ID))  # inert ones (_inert_homes)
+            lla = (
+                fb.payload_rows(buf, start[homes], plen[homes], HOME_DTYPE)[list(LLA)].tolist()
+                if homes.size
+                else []
+            )
+            ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
+            tss = (
+                fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[list(TS_FIELDS)].tolist()
+                if ts.size
+                else []
+            )
             fround = rounds[dgi]
-        for j in range(int(rounds.max()) + 1):
-            if fast_dg.any():
-                now_ap = ap & (fround == j)
-                tab.seq.count(frow[now_ap], seq[now_ap])
+        last = int(rounds.max())
+        for j in range(last + 1):
+            if any_fast:
+                now_ap = ap & (fround == j) if last else ap
+                self._seq_count(tab.seq, frow[now_ap], seq[now_ap])
+                # a HEARTBEAT changes only its vehicle's status: in frame order, before or
+                # after that vehicle's positions of the round alike
+                for f, vals in zip(hb.tolist(), hbs, strict=True):
+                    if fround[f] == j:
+                        msg = Heartbeat(
+                            **dict(zip(HB_FIELDS, vals, strict=True)),
+                            src_system=int(w_sys[f]),
+                            src_component=AUTOPILOT,
+                            packet_seq=int(seq[f]),
+                        )
+                        self.links[int(frow[f])].take(msg, now)
+                for f, (lat, lon, alt) in zip(homes.tolist(), lla, strict=True):
+                    if fround[f] == j:  # the home its link has: clears its flags only
+                        msg = HomePosition(
+                            latitude=lat,
+                            longitude=lon,
+                            altitude=alt,
+                            src_system=int(w_sys[f]),
+                            src_component=AUTOPILOT,
+                            packet_seq=int(seq[f]),
+                        )
+                        self.links[int(frow[f])].take(msg, now)
                 if rec is not None:
-                    mine = fround[lpn] == j
-                    prow, prec = frow[lpn][mine], rec[mine]
-                    for one in _passes(prow):
+                    prow, prec = frow[lpn], rec
+                    if last:
+                        mine = fround[lpn] == j
+                        prow, prec = prow[mine], prec[mine]
+                    passes = _passes(prow, n)
+                    if passes is None:  # one sample a vehicle: one pass, no copy
+                        self._positions(prow, prec, now)
+                    for one in passes or ():
                         self._positions(prow[one], prec[one], now)
-            for k in np.flatnonzero(slow & (rounds == j)).tolist():
+                for f, vals in zip(ts.tolist(), tss, strict=True):
+                    if fround[f] == j:  # its datagram's turn (after the round's fast ones)
+                        msg = Timesync(
+                            **dict(zip(TS_FIELDS, vals, strict=True)),
+                            src_system=int(w_sys[f]),
+                            src_component=int(compid[f]),
+                            packet_seq=int(seq[f]),
+                        )
+                        self.links[int(frow[f])].take(msg, now)
+            for k in np.flatnonzero(apart & (rounds == j)).tolist():
                 self.slow_datagrams += 1
                 dg = v.datagram(int(sel[k]))
                 self.handlers[dg.source](dg)
+
+    def _inert_homes(
+        self, buf: np.ndarray, w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray
+    ) -> np.ndarray:
+        """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) slow only for
+        HOME_POSITIONs that repeat the home their link has (from the autopilot; a fleet
+        streams it at 1 Hz beside its positions): such a frame changes nothing but the
+        link's home flags, wherever it is taken among the vehicle's frames. A vehicle with
+        a home in the flush that differs (a new or moved one) keeps them all per frame."""
+        out = np.zeros(slow.size, dtype=bool)
+        hf = np.flatnonzero(w.msgid == HOME_ID)
+        if not hf.size:
+            return out
+        apart_f = (
+            (w.msgid[:, None] == _APART_FROM_HOME).any(axis=1)
+            | (w.sysid != self.sysids[rows[w.dg]])
+            | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+        )
+        apart = ~w.ok
+        apart[w.dg[apart_f]] = True
+        rec = fb.payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)[list(LLA)].tolist()
+        links = self.links
+        fdg = w.dg[hf].tolist()
+        moved: set[int] = set()
+        for d, (lat, lon, alt), c in zip(fdg, rec, w.compid[hf].tolist(), strict=True):
+            row = int(rows[d])
+            st = links[row].status
+            if c != AUTOPILOT or st.home_lla != (lat * 1e-7, lon * 1e-7, alt * 1e-3):
+                moved.add(row)
+        for d in fdg:
+            out[d] = int(rows[d]) not in moved
+        out &= slow & ~apart
+        return out
 
     def _positions(self, rows: np.ndarray, rec: np.ndarray, now: float) -> None:
         """LOCAL_POSITION_NED samples of distinct vehicles: what
@@ -377,12 +550,16 @@ class BatchReceiver:
         boot_ms = rec["time_boot_ms"]
         t = boot_ms.astype(np.float64) * 1e-3 - tab.offset[rows]
         h = tab.home_enu[rows]
-        f = {k: rec[k].astype(np.float64) for k in ("x", "y", "z", "vx", "vy", "vz")}
         # NED (north, east, down) about the home -> ENU (east, north, up) common frame
-        state = np.column_stack(
-            [h[:, 0] + f["y"], h[:, 1] + f["x"], h[:, 2] - f["z"], f["vy"], f["vx"], -f["vz"]]
-        )
-        code = tab.gate.check(rows, t, state, now)
+        # (float32 fields widened exactly before each operation)
+        state = np.empty((rows.size, 6))
+        np.add(h[:, 0], rec["y"], out=state[:, 0])
+        np.add(h[:, 1], rec["x"], out=state[:, 1])
+        np.subtract(h[:, 2], rec["z"], out=state[:, 2])
+        state[:, 3] = rec["vy"]
+        state[:, 4] = rec["vx"]
+        np.negative(rec["vz"], out=state[:, 5])
+        code = self._gate(tab.gate, rows, t, state, now)
         ok = code == 0
         if not ok.all():
             bad = np.flatnonzero(~ok)
