@@ -91,10 +91,12 @@ def test_a_captured_retained_mission_of_an_earlier_flight_is_not_taken_by_a_new_
         agent._mission_message(current)  # the supervisor publishes its own again
         assert agent.start_local == pytest.approx(480.0)
         assert agent.start_waiting is None
-        # mission time taken: neither an old message nor another attestation changes it
+        # mission time taken: neither an old message nor an older attestation changes it
+        # (a newer one naming another: test_a_mission_superseded_...)
         agent._mission_message(old)
-        agent._in_force_message(_attest(key, WIRE + 40.0, NOW - 0.5))
+        agent._in_force_message(_attest(key, WIRE + 40.0, NOW - 2.0))
         assert agent.start_local == pytest.approx(480.0)
+        assert agent.in_force.refused["replay"] == 1 and agent.superseded is None
     finally:
         agent.links.close()
 

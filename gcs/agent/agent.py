@@ -41,7 +41,7 @@ import numpy as np
 from fcbase.errors import ConfigError, LinkTimeoutError
 from fcbase.yamlsource import read_source
 from gcs.agent.auth import ReplayMarks
-from gcs.agent.in_force import IN_FORCE_MAX_AGE, InForceGate, in_force_topic
+from gcs.agent.in_force import IN_FORCE_MAX_AGE, Flown, InForce, InForceGate, in_force_topic
 from gcs.agent.law import AgentTick
 from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
@@ -286,8 +286,19 @@ class FormationAgent:
             options.vehicle, options.supervisor_keys, options.in_force_max_age
         )
         """The supervisor's attestations of the mission time in force (with keys)."""
-        self._offered: dict | None = None
-        """The retained mission time 0 taken, waiting for its attestation."""
+        self._offers: dict[str, dict] = {}
+        """The newest retained mission time 0 that passed its checks, by kind (``mission``,
+        ``start``): waiting for its attestation, or kept in case the one flown is
+        superseded."""
+        self.flown: list[Flown] = []
+        """The missions flown on the time base, oldest first (each until the next one's
+        mission time 0): the retained one taken, then one per switch applied."""
+        if options.start_at is not None:
+            self.flown.append(Flown(self.mission_gate.own_sha, self.tag, options.start_at))
+        self.superseded: dict | None = None
+        """While the mission flown is superseded (:meth:`_supersede`) and no mission time
+        in force is taken yet: what and why (None otherwise)."""
+        self.supersessions = 0
         self.start_waiting: str | None = None
         """Why a retained mission time 0 is not taken yet (None: not waiting for one)."""
         self.validation_s: float | None = None
@@ -316,7 +327,7 @@ class FormationAgent:
         if not self.tracks.add(0, t, state) or t <= self._own_last:
             return
         self._own_last = t
-        holding = self._hold_since is not None
+        holding = self._hold_since is not None or self.superseded is not None
         msg = AgentState(
             self.opt.vehicle,
             self.tag,
@@ -352,7 +363,7 @@ class FormationAgent:
             try:
                 async with s.client(ident, will=will, keepalive=2, timeout=2.0) as client:
                     await self.table.subscribe_all(client)
-                    if self.start_local is None:
+                    if self.opt.start_at is None:  # also in flight: a mission superseded
                         await client.subscribe(start_topic(s.fleet), qos=1)
                         await client.subscribe(mission_topic(s.fleet), qos=1)
                         if self.in_force.required:
@@ -416,7 +427,7 @@ class FormationAgent:
             self.start_error = f"{err.kind}: {err}"
             log.warning("agent %d: refused a start message (%s)", self.opt.vehicle, err)
             return
-        self._offer({"t0_unix": t0, "tag": self.tag, "what": "start message"})
+        self._offer("start", {"t0_unix": t0, "tag": self.tag, "what": "start message"})
 
     def _mission_message(self, payload: bytes) -> None:
         """The supervisor's retained mission message: applied only if it is the mission
@@ -429,38 +440,92 @@ class FormationAgent:
         except MissionRefusedError:
             return
         what = f"the supervisor's mission {msg.name}"
-        self._offer({"t0_unix": msg.t0_unix, "sha256": msg.sha256, "what": what})
+        self._offer("mission", {"t0_unix": msg.t0_unix, "sha256": msg.sha256, "what": what})
 
     def _in_force_message(self, payload: bytes) -> None:
         """The supervisor's retained attestation of the mission time in force
-        (:mod:`gcs.agent.in_force`): it may let a retained message taken wait no longer."""
-        if not payload or self.start_local is not None:
-            return  # cleared, or mission time 0 taken already: nothing to decide
+        (:mod:`gcs.agent.in_force`): it may let a retained message wait no longer, or say
+        that the mission flown is superseded."""
+        if not payload or not self.in_force.required:
+            return  # cleared, or nothing to check it with (not subscribed then)
+        before = self.in_force.newest
         try:
-            self.in_force.check(payload)
+            att = self.in_force.check(payload)
         except MissionRefusedError:
             return
-        if self._offered is not None:
-            self._offer(self._offered)
+        if self.start_local is None:
+            for offer in list(self._offers.values()):
+                self._offer(None, offer)
+            return
+        p = self.pending
+        nxt = None
+        if p is not None and self.flown:
+            nxt = Flown(p.msg.sha256, p.msg.tag, self.flown[-1].t0_unix + p.msg.apply_at_s)
+        now = self.timebase.to_wire(self.clock.now())
+        why = self.in_force.supersedes(att, before, now, self.flown, nxt)
+        if why is not None:
+            self._supersede(att, why)
 
-    def _offer(self, offer: dict) -> None:
-        """A retained mission time 0 that passed its checks: taken if none is yet and
-        (with ``supervisor_keys``) the supervisor attests it in force now, else held until
-        an attestation comes, and why said (``start_waiting``, logged once per reason)."""
+    def _supersede(self, att: InForce, why: str) -> None:
+        """The mission flown is no longer in force (``att`` says another is): drop its
+        mission time and any switch pending, command the autopilot's HOLD (no setpoints
+        are sent meanwhile) unless the mission time in force is taken at once, and take
+        it as an agent new to the flight does: from a retained mission or start message
+        it attests, after OFFBOARD and ``settle_time`` again."""
+        now = self.clock.now()
+        tau = self.tick.mission_time(now)
+        log.error(
+            "agent %d: %s superseded: %s; holding, taking the mission time in force",
+            self.opt.vehicle,
+            self.fleet_scenario.name,
+            why,
+        )
+        self.supersessions += 1
+        self.superseded = {
+            "why": why,
+            "t_unix": self.timebase.to_wire(now),
+            "mission_time_s": tau,
+            "in_force": {"sha256": att.sha256, "t0_unix": att.t0_unix, "sent_unix": att.sent_unix},
+        }
+        self.events.append({"t": tau, "event": "superseded", "why": why})
+        if self.pending is not None:
+            self.pending = None
+            self.mission_gate.next_sha = None
+            self.table.drop_next()
+        self.start_local = None
+        self.tick.t0 = None  # no mission time: the control loop waits, as before a start
+        self._settle_until = math.inf
+        self._hold_since = None
+        self.hold_reason = None
+        self._hold_commanded = False
+        self.flown = []
+        for offer in list(self._offers.values()):
+            self._offer(None, offer)
+        if self.start_local is None and self._tg is not None:
+            self.tick.engaged[0] = False  # out of OFFBOARD: engaged anew before the takeover
+            self._tg.create_task(self.links.hold_all(), name="hold")
+
+    def _offer(self, kind: str | None, offer: dict) -> None:
+        """A retained mission time 0 that passed its checks (kept by ``kind``): taken if
+        none is yet and (with ``supervisor_keys``) the supervisor attests it in force now,
+        else held until an attestation comes, and why said (``start_waiting``, logged
+        once per reason)."""
+        if kind is not None:
+            self._offers[kind] = offer
         if self.start_local is not None:
             return
         t0 = offer["t0_unix"]
         now = self.timebase.to_wire(self.clock.now())
         why = self.in_force.why_not(now, t0, sha256=offer.get("sha256"), tag=offer.get("tag"))
         if why is not None:
-            self._offered = offer
             if why != self.start_waiting:
                 log.warning("agent %d: %s not taken: %s", self.opt.vehicle, offer["what"], why)
             self.start_waiting = why
             return
-        self._offered = None
         self.start_waiting = None
         self.start_local = self.timebase.to_local(t0)
+        self.flown = [Flown(offer.get("sha256"), self.tag, t0)]
+        self.superseded = None
         log.info("agent %d: %s, mission time 0 at %.3f", self.opt.vehicle, offer["what"], t0)
 
     async def _answer_switch(self, client: aiomqtt.Client, payload: bytes) -> None:
@@ -621,6 +686,9 @@ class FormationAgent:
         self.table.tags = (*self.table.tags[-1:], self.tag)
         self.mission_gate.own_sha = body_sha256(p.msg.text)
         self.mission_gate.next_sha = None
+        if self.flown:
+            t0 = self.flown[-1].t0_unix + p.msg.apply_at_s  # as the supervisor's
+            self.flown = [*self.flown[-7:], Flown(p.msg.sha256, p.msg.tag, t0)]
         self.switches.append(
             {"t": tau_old, "mission": p.scenario.name, "switch_id": p.msg.switch_id}
         )
@@ -658,8 +726,8 @@ class FormationAgent:
             "vehicle": self.opt.vehicle,
             "mission": self.fleet_scenario.name,
             "mission_tag": f"{self.tag:08x}",
-            "mode": self.mode,
-            "hold_reason": self.hold_reason,
+            "mode": "holding" if self.superseded is not None else self.mode,
+            "hold_reason": "superseded" if self.superseded is not None else self.hold_reason,
             "mission_time_s": tau,
             "t_unix": self.timebase.to_wire(now),
             "engaged": bool(self.tick.engaged[0]),
@@ -678,6 +746,8 @@ class FormationAgent:
             "start_error": self.start_error,
             "start_waiting": self.start_waiting,
             "in_force_refused": dict(self.in_force.refused),
+            "superseded": self.superseded,
+            "supersessions": self.supersessions,
             "validation_s": self.validation_s,
             "mission_error": self.mission_gate.last_error,
             "switch_pending": None if self.pending is None else self.pending.msg.switch_id,
@@ -692,6 +762,8 @@ class FormationAgent:
 
     # -- control ------------------------------------------------------------------------
     def _send(self, t: float, refs: np.ndarray, engage: bool = True) -> None:
+        if self.superseded is not None:
+            return  # the autopilot holds (_supersede) until the mission time in force
         home = self.links.home_up()
         hu = np.full(self.m, np.nan)
         hu[0] = home[0]

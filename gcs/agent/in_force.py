@@ -20,11 +20,21 @@ attestation (:class:`InForceGate`) that verifies, names the same ``sha256`` and
 Until then it waits, engaged but not flying, and says why (its status' ``start_waiting``):
 a supervisor that is down attests nothing, so a new agent does not start then, while
 agents that took their mission time already fly on.
+
+An agent that has its mission time goes on checking the attestations: one newer than
+every one it verified before, fresh, that names neither the mission it flies nor the one a
+switch it acknowledged is about to bring, nor (sent by the switch time) the one it flew
+before its last switch, says the mission it flies is *superseded*
+(:meth:`InForceGate.supersedes`): it was given a mission time that is no longer in force
+(an old message and attestation retained again by a forger, within ``max_age`` of a
+switch; or a switch it applied that the supervisor cancelled). The agent then holds and
+takes the mission time in force as an agent new to the flight does (docs/agents.md).
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import math
 from collections import Counter
@@ -58,6 +68,13 @@ _FIELDS = {
 }
 
 
+SWITCH_EDGE = 1e-3
+"""Seconds an attestation of the mission flown before a switch may be dated past the switch
+time and still be of that mission (the supervisor attests the old one only before the
+switch time, :meth:`gcs.agent.supervisor.AgentSupervisor._announce`; this covers rounding
+of its clock mapping)."""
+
+
 def in_force_topic(fleet: str) -> str:
     return f"formation/{fleet}/agents/in_force"
 
@@ -83,6 +100,24 @@ class InForce:
             },
             key,
         )
+
+
+@dataclass(frozen=True)
+class Flown:
+    """A mission an agent flies (or flew) from mission time 0 at ``t0_unix``: body
+    ``sha256`` (None: taken from a start message, known by its ``tag`` only)."""
+
+    sha256: str | None
+    tag: int
+    t0_unix: float
+
+    def named_by(self, att: InForce) -> bool:
+        same = att.sha256 == self.sha256 if self.sha256 is not None else att.tag == self.tag
+        return same and abs(att.t0_unix - self.t0_unix) <= 1e-6
+
+    def describe(self) -> str:
+        what = f"mission {self.sha256[:16]}…" if self.sha256 else f"mission tag {self.tag:08x}"
+        return f"{what} with mission time 0 at {self.t0_unix:.3f}"
 
 
 def decode_in_force(data: bytes) -> InForce:
@@ -146,6 +181,48 @@ class InForceGate:
         self.newest = att
         self.accepted += 1
         return att
+
+    def fresh(self, att: InForce, now_unix: float) -> bool:
+        """Whether ``att`` is at most ``max_age`` old at ``now_unix`` and not ahead by more
+        than ``SWITCH_MAX_AHEAD``."""
+        age = now_unix - att.sent_unix
+        return -SWITCH_MAX_AHEAD <= age <= self.max_age
+
+    def supersedes(
+        self,
+        att: InForce,
+        before: InForce | None,
+        now_unix: float,
+        flown: list[Flown],
+        pending: Flown | None = None,
+    ) -> str | None:
+        """Why the newest mission of ``flown`` (oldest first: the missions flown, each
+        until the next one's ``t0_unix``) is no longer in force, given ``att``, just
+        verified (:meth:`check`), and ``before``, the newest verified until then; None if
+        it still is, as far as ``att`` says. ``pending``: the mission of a switch
+        acknowledged and not applied yet.
+
+        Only an attestation newer than ``before`` and fresh decides (a replayed older one
+        was refused by :meth:`check`; a stale one may be a supervisor that has stopped).
+        It is consistent with ``flown`` when it names the mission flown now, the pending
+        switch's (the supervisor applied it a tick before this agent), or a mission flown
+        before a switch and was sent by that switch's time (a late attestation of it)."""
+        if not self.required or not flown:
+            return None
+        if before is not None and att.sent_unix <= before.sent_unix:
+            return None
+        if not self.fresh(att, now_unix):
+            return None
+        if flown[-1].named_by(att) or (pending is not None and pending.named_by(att)):
+            return None
+        for was, nxt in itertools.pairwise(flown):
+            if was.named_by(att) and att.sent_unix <= nxt.t0_unix + SWITCH_EDGE:
+                return None
+        return (
+            f"the supervisor attests mission {att.sha256[:16]}… with mission time 0 at "
+            f"{att.t0_unix:.3f} in force as of {att.sent_unix:.3f} (newer than every "
+            f"attestation verified before), not the {flown[-1].describe()} flown"
+        )
 
     def why_not(self, now_unix: float, t0_unix: float, *, sha256=None, tag=None) -> str | None:
         """None if the mission time 0 ``t0_unix`` of the mission ``sha256`` (a mission

@@ -840,13 +840,28 @@ class AgentSupervisor:
                 async with asyncio.timeout(5.0):
                     await client.publish(topic, data, qos=1, retain=True)
                 self._announced = data
-            if flown is not None and key is not None:
+            flown = self.flown  # a switch may have been applied during the publish above
+            if flown is not None and key is not None and not self._switch_due():
                 self._attested = max(self.timebase.to_wire(self.clock.now()), self._attested + 1e-6)
                 what = (flown.sha256, flown.tag, flown.t0_unix)
                 await publish_in_force(client, self.fleet, key, what, self._attested)
             until = self.clock.now() + self.opt.in_force_every
             publish = await self._event_or(self._publish, until)
             self._publish.clear()
+
+    def _switch_due(self) -> bool:
+        """Whether a switch every agent acknowledged has reached its time and is not applied
+        yet: the mission flown is then no longer the one in force, and is not attested
+        (an agent that switched takes an attestation of its old mission dated after the
+        switch time for a sign that the switch was cancelled, :mod:`gcs.agent.in_force`);
+        the switcher applies it at once, and the new one is attested then."""
+        sw = self.switching
+        return (
+            sw is not None
+            and sw.outcome is not None
+            and sw.outcome.done()
+            and self.clock.now() >= sw.at
+        )
 
     async def _event_or(self, event: asyncio.Event, t: float) -> bool:
         """Until ``event`` is set (True) or the supervisor's clock reads ``t`` (False)."""
