@@ -11,6 +11,7 @@ import asyncio
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 from network_helpers import MISSIONS
 
@@ -372,3 +373,292 @@ def test_gcs_agent_measures_its_start_validation_and_checks_the_max_age(tmp_path
     for bad in ("nan", "0", "-1", "inf"):
         with pytest.raises(SystemExit, match="--in-force-max-age"):
             main([*argv, "--in-force-max-age", bad])
+
+
+# -- a mission flown, superseded: a newer attestation names another ---------------------
+
+OTHER = (MISSIONS / "paper-reconfigure.yaml").read_text()
+
+
+def _fly(agent, t: float) -> None:
+    """Samples of the agent's own vehicle and its in-neighbours up to clock ``t``, then the
+    takeover there (what the control loop does once the vehicle is in OFFBOARD)."""
+    sc = agent.local.scenario
+    x = sc.initial_state
+    for k in range(5):
+        for i in range(agent.m):
+            s = x[i].copy()
+            s[:3] += s[3:] * (k - 4) * sc.dt
+            agent.tracks.add(i, t + (k - 4) * sc.dt, s)
+    agent.tick.engaged[0] = True
+    agent.tick.take_over(t, t - agent.start_local)
+
+
+class Group:
+    """The agent's task group, as far as a message handler uses it: the tasks' names."""
+
+    def __init__(self) -> None:
+        self.names: list[str] = []
+
+    def create_task(self, coro, name=None):
+        coro.close()
+        self.names.append(name)
+
+
+def _mission(t0: float, sent: float, key, text: str = TEXT) -> bytes:
+    return MissionMessage("m", text, WIRE + t0, WIRE + sent).encode(key)
+
+
+def test_a_mission_superseded_by_a_newer_attestation_is_dropped_and_the_one_in_force_taken():
+    """The gap a captured attestation leaves: an agent new to the flight, in the few
+    seconds an old attestation is fresh, takes the old flight's mission time (here of the
+    same mission). The supervisor's next attestation, newer, names the flight in force: the
+    agent drops the old one and takes that one, from its retained message, as soon as both
+    are there; replays of the old ones change nothing after."""
+    key, raw = _keypair()
+    _, clock, agent = _new_agent(raw)
+    try:
+        agent._tg = Group()
+        agent._in_force_message(_attest(key, WIRE + 470.0, NOW - 3.0))  # captured
+        agent._mission_message(_mission(470.0, 467.0, key))  # captured, retained again
+        assert agent.start_local == pytest.approx(470.0)
+        _fly(agent, 500.0)
+        assert np.isfinite(agent.tick.step(500.01, np.ones(agent.m, dtype=bool))).all()
+        # the supervisor retains its own message again: alone it proves nothing
+        agent._mission_message(_mission(480.0, 477.0, key))
+        assert agent.start_local == pytest.approx(470.0) and agent.superseded is None
+        # its refresh, newer than the captured attestation, names the flight in force
+        clock.t += 0.5
+        agent._in_force_message(_attest(key, WIRE + 480.0, NOW - 0.5))
+        assert agent.start_local == pytest.approx(480.0)  # taken at once: both are there
+        assert agent.tick.t0 is None  # the control loop takes over anew (OFFBOARD, settle)
+        st = agent.status()
+        assert st["supersessions"] == 1 and st["superseded"] is None
+        assert st["mission_time_s"] is None and st["mode"] != "holding"
+        assert [e["event"] for e in agent.events if e["event"] == "superseded"] == ["superseded"]
+        assert agent._tg.names == []  # no HOLD: the mission time in force is taken already
+        assert [f.t0_unix for f in agent.flown] == [WIRE + 480.0]
+        # the forger again: the captured attestation and message are older than those taken
+        agent._in_force_message(_attest(key, WIRE + 470.0, NOW - 3.0))
+        agent._mission_message(_mission(470.0, 467.0, key))
+        assert agent.in_force.refused["replay"] == 1
+        assert agent.mission_gate.refused["replay"] == 1
+        assert agent.start_local == pytest.approx(480.0) and agent.supersessions == 1
+    finally:
+        agent.links.close()
+
+
+def test_a_superseded_mission_the_agent_cannot_replace_is_held_and_says_why():
+    """The attack of the brief after a switch: the agent (started with the old file) took
+    the old mission from a captured message and attestation; the supervisor's attestation
+    of the switch's mission comes: the agent must not fly the old one alone. It commands
+    HOLD, sends no setpoint, says why in its status and log, and stays so: the switch's
+    mission is not its file's (``other_mission``), the old one is not in force."""
+    key, raw = _keypair()
+    _, clock, agent = _new_agent(raw)
+    try:
+        agent._tg = Group()
+        agent._in_force_message(_attest(key, WIRE + 470.0, NOW - 3.0))
+        agent._mission_message(_mission(470.0, 467.0, key))
+        _fly(agent, 500.0)
+
+        def sent(*a, **k):
+            raise AssertionError("a setpoint was sent while superseded")
+
+        agent.links.send_setpoints = sent
+        sha_b = body_sha256(OTHER)
+        agent._mission_message(_mission(495.0, 495.0, key, OTHER))  # the switch's mission
+        assert agent.mission_gate.refused["other_mission"] == 1
+        agent._in_force_message(_attest(key, WIRE + 495.0, NOW - 0.2, sha=sha_b))
+        assert agent.start_local is None and agent.tick.t0 is None
+        assert agent._tg.names == ["hold"] and not agent.tick.engaged[0]
+        st = agent.status()
+        assert st["mode"] == "holding" and st["hold_reason"] == "superseded"
+        assert st["superseded"]["in_force"] == {
+            "sha256": sha_b,
+            "t0_unix": WIRE + 495.0,
+            "sent_unix": NOW - 0.2,
+        }
+        assert "not the mission" in st["superseded"]["why"]
+        assert st["superseded"]["mission_time_s"] == pytest.approx(30.0)
+        assert "not the one the supervisor attests" in st["start_waiting"]
+        agent._send(500.02, np.zeros((agent.m, 3)))  # the control loop's: nothing goes out
+        # the captured ones again, or the old flight's message: nothing moves it back
+        agent._in_force_message(_attest(key, WIRE + 470.0, NOW - 3.0))
+        agent._mission_message(_mission(470.0, 467.0, key))
+        clock.t += 2.0
+        agent._in_force_message(_attest(key, WIRE + 495.0, NOW + 1.8, sha=sha_b))  # refresh
+        assert agent.start_local is None and agent.supersessions == 1
+        assert agent._tg.names == ["hold"]
+    finally:
+        agent.links.close()
+
+
+def _switch(key, text: str, at: float, sent: float):
+    from gcs.agent.mission_msg import SwitchMessage
+
+    return SwitchMessage("s1", "new", text, SHA, at, at - 2.0, WIRE + sent).encode(key)
+
+
+def _switched_agent(key, raw):
+    """An agent flying the paper mission from WIRE + 470 that acknowledged a switch to
+    OTHER at its mission time 40 s (time base WIRE + 510)."""
+    _, clock, agent = _new_agent(raw)
+    agent._tg = Group()
+    agent._in_force_message(_attest(key, WIRE + 470.0, NOW - 1.0))
+    agent._mission_message(_mission(470.0, 467.0, key))
+    _fly(agent, 500.0)
+    ack = asyncio.run(agent.switch_message(_switch(key, OTHER, 40.0, 500.5)))
+    assert json.loads(ack)["ok"] and agent.pending is not None
+    return clock, agent
+
+
+@pytest.mark.parametrize("order", ["in_force_first", "switch_first"])
+def test_a_legitimate_switchs_attestations_in_either_order_hold_no_agent(order):
+    """At the switch the supervisor attests the new mission (t0 at the switch time) at
+    once; an agent's first tick past it may come a little before or after, and its last
+    attestation of the old mission may still be on its way: no order holds the agent."""
+    key, raw = _keypair()
+    clock, agent = _switched_agent(key, raw)
+    sha_b = body_sha256(OTHER)
+    try:
+        clock.t = 510.0
+        late_old = _attest(key, WIRE + 470.0, WIRE + 509.9995)  # sent before the switch time
+        new = _attest(key, WIRE + 510.0, WIRE + 510.0005, sha=sha_b)
+        if order == "in_force_first":
+            agent._in_force_message(late_old)
+            agent._in_force_message(new)  # the supervisor switched a tick before this agent
+            assert agent.pending is not None
+            assert agent.switch_due(510.004)
+        else:
+            assert agent.switch_due(510.004)
+            agent._in_force_message(late_old)  # the old mission's last, heard after
+            agent._in_force_message(new)
+        assert agent.superseded is None and agent.supersessions == 0
+        assert agent.start_local == pytest.approx(510.0) and agent.tick.t0 is not None
+        assert [f.sha256 for f in agent.flown] == [SHA, sha_b]
+        # the retained message of the new mission and its refreshes: all its own
+        agent._mission_message(_mission(510.0, 510.0, key, OTHER))
+        clock.t = 512.0
+        agent._in_force_message(_attest(key, WIRE + 510.0, WIRE + 512.0, sha=sha_b))
+        assert agent.supersessions == 0 and agent._tg.names == []
+        # a replay of the old mission's last attestation, by now or later: nothing
+        agent._in_force_message(late_old)
+        assert agent.supersessions == 0 and agent.in_force.refused["replay"] == 1
+    finally:
+        agent.links.close()
+
+
+def test_an_agent_that_switched_alone_holds_when_the_old_mission_is_attested_after_it():
+    """A switch acknowledged, then cancelled, the cancel lost (the broker away for the
+    cancel window): the agent applies it alone. The supervisor goes on attesting the old
+    mission, now dated after the switch time: the agent holds instead of flying the new
+    mission alone, and does not go back to the old one (its file is the new one now)."""
+    key, raw = _keypair()
+    clock, agent = _switched_agent(key, raw)
+    try:
+        assert agent.switch_due(510.004)
+        clock.t = 511.0
+        agent._in_force_message(_attest(key, WIRE + 470.0, WIRE + 510.5))
+        assert agent.start_local is None and agent.superseded is not None
+        assert agent._tg.names == ["hold"] and agent.status()["hold_reason"] == "superseded"
+        agent._mission_message(_mission(470.0, 467.0, key))  # the old mission's, retained
+        assert agent.start_local is None
+        assert agent.mission_gate.last_error.startswith("other_mission")
+    finally:
+        agent.links.close()
+
+
+def test_what_does_not_supersede_a_mission_flown():
+    """A newer attestation that is stale, or dated too far ahead, decides nothing; one
+    that names the mission flown, or the pending switch's, is consistent; without
+    supervisor keys nothing is checked; a switch pending is dropped with the mission."""
+    key, raw = _keypair()
+    sha_b = body_sha256(OTHER)
+    clock, agent = _switched_agent(key, raw)
+    try:
+        clock.t = 508.0
+        agent._in_force_message(_attest(key, WIRE + 499.0, WIRE + 501.5))  # 6.5 s old
+        assert agent.supersessions == 0 and agent.in_force.newest.sent_unix == WIRE + 501.5
+        gate, cur, now = agent.in_force, agent.flown[-1], WIRE + 508.0
+        other = InForce(sha_b, TAG, WIRE + 499.0, now + 2.5)
+        assert gate.supersedes(other, None, now, [cur]) is None  # too far ahead
+        other = InForce(sha_b, TAG, WIRE + 499.0, now - 0.5)
+        assert gate.supersedes(other, None, now, [cur]) is not None
+        assert gate.supersedes(other, other, now, [cur]) is None  # not newer
+        assert gate.supersedes(other, None, now, []) is None  # nothing flown
+        own = InForce(SHA, TAG, WIRE + 470.0, now - 0.5)
+        assert gate.supersedes(own, None, now, [cur]) is None
+        # the switch pending is dropped with the mission superseded
+        agent._in_force_message(_attest(key, WIRE + 499.0, now - 0.5))
+        assert agent.supersessions == 1 and agent.pending is None
+        assert agent.status()["switch_pending"] is None
+        assert not agent.switch_due(510.004)
+    finally:
+        agent.links.close()
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Manual(500.0)
+    opt = AgentOptions(vehicle=4, mqtt=MqttSettings.from_url("mqtt://127.0.0.1", "f1"))
+    plain = FormationAgent(sc, opt, clock, lambda: clock.now() + WIRE, tag=TAG, text=TEXT)
+    try:
+        plain._mission_message(MissionMessage(sc.name, TEXT, WIRE + 470.0, WIRE + 467.0).encode())
+        plain._in_force_message(_attest(key, WIRE + 480.0, NOW - 0.5))
+        assert plain.start_local == pytest.approx(470.0) and plain.supersessions == 0
+    finally:
+        plain.links.close()
+
+
+def test_the_supervisor_attests_no_mission_between_a_switchs_time_and_its_application():
+    """The agents take an attestation of the mission flown before a switch, dated after
+    the switch time, for a switch cancelled: the supervisor therefore attests the old
+    mission only before the switch time, even when its refresh falls between that time
+    and the switcher's application, and the new one at once after."""
+    from gcs.agent.mission_msg import SwitchMessage
+    from gcs.agent.supervisor import _Switch
+
+    key, _ = _keypair()
+    sc = load_mission_text(TEXT, "paper.yaml")
+    other = load_mission_text(OTHER, "other.yaml")
+    clock = Virtual(480.0)
+    opt = SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f1"), supervisor_key=key)
+    sup = AgentSupervisor(sc, opt, clock, lambda: clock.now() + WIRE, text=TEXT)
+    sup.flown = MissionMessage(sc.name, TEXT, WIRE + 480.0, WIRE + 477.0)
+    sup.t0 = sup.t_first = 480.0
+    client = Client()
+
+    def attestations():
+        return [decode_in_force(d) for t, d, r in client.published if t == in_force_topic("f1")]
+
+    async def until(n: int) -> None:
+        for _ in range(500):
+            if len(attestations()) >= n:
+                return
+            await asyncio.sleep(0.002)
+
+    async def main():
+        task = asyncio.create_task(sup._announce(client))
+        try:
+            await until(1)
+            msg = SwitchMessage("s1", other.name, OTHER, SHA, 5.0, 3.0, WIRE + 481.0)
+            sw = _Switch(msg, other, OTHER, 483.0, 485.0, 2.0)
+            sw.outcome = asyncio.get_running_loop().create_future()
+            sw.outcome.set_result(sw.at)  # every agent acknowledged: it stands
+            sup.switching = sw
+            clock.t = 482.5  # a refresh before the switch time: the old mission
+            await until(2)
+            clock.t = 485.25  # the next refresh, past the switch time, not yet applied
+            await asyncio.sleep(0.1)
+            assert len(attestations()) == 2
+            sup._apply_switch(sw)  # the switcher, late
+            await until(3)
+        finally:
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+
+    asyncio.run(main())
+    atts = attestations()
+    assert [(a.sha256, a.t0_unix) for a in atts] == [(SHA, WIRE + 480.0)] * 2 + [
+        (body_sha256(OTHER), WIRE + 485.0)
+    ]
+    assert all(a.sent_unix < WIRE + 485.0 for a in atts[:2]) and atts[2].sent_unix >= WIRE + 485.0

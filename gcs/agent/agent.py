@@ -686,6 +686,7 @@ class FormationAgent:
         self.table.tags = (*self.table.tags[-1:], self.tag)
         self.mission_gate.own_sha = body_sha256(p.msg.text)
         self.mission_gate.next_sha = None
+        self._offers.clear()  # of the old mission: never to be taken again
         if self.flown:
             t0 = self.flown[-1].t0_unix + p.msg.apply_at_s  # as the supervisor's
             self.flown = [*self.flown[-7:], Flown(p.msg.sha256, p.msg.tag, t0)]
