@@ -5,7 +5,8 @@ message before the agents connect, then one signed with another key: no agent ta
 mission time; every agent takes the supervisor's signed one, the same. In flight the
 forger answers the supervisor's switch with refusals in agent 3's name (unsigned, and
 signed with its own key) and replays the switch: ignored and counted; the agents' signed
-acks carry the switch."""
+acks carry the switch, and its new mission's attestation, heard before the agents apply
+it, holds none of them."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from network_helpers import MISSIONS, free_port_block
 from gcs.agent.agent import AgentOptions, FormationAgent
 from gcs.agent.mission_msg import (
     MissionMessage,
+    body_sha256,
     body_tag,
     decode_switch,
     encode_ack,
@@ -221,6 +223,21 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
                     20.0,
                 )
                 assert all(a.pending.msg.switch_id == sw.msg.switch_id for a in agents.values())
+                # the switch time: the supervisor attests the new mission at once, before
+                # the agents apply it (they have no control loop here): no agent holds
+                new_sha = body_sha256(OTHER)
+                await _until(
+                    lambda: all(
+                        a.in_force.newest is not None and a.in_force.newest.sha256 == new_sha
+                        for a in agents.values()
+                    ),
+                    "every agent verified the attestation of the switch's mission",
+                    30.0,
+                )
+                assert all(
+                    a.supersessions == 0 and a.start_local is not None and a.pending is not None
+                    for a in agents.values()
+                )
             finally:
                 for t in tasks:
                     t.cancel()
@@ -238,3 +255,110 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
     # the marks the agents took are on disk for their restart
     for v in sc.vehicle_ids:
         assert '"switch"' in (tmp_path / f"agent{v}.replay.json").read_text()
+
+
+@pytest.mark.timeout(60)
+def test_an_agent_given_a_superseded_mission_holds_once_the_supervisor_attests_its_own(tmp_path):
+    """The few seconds after a switch over a real Mosquitto: a forger retains the old
+    mission's signed message and its last attestation (still fresh) before the
+    supervisor's next ones reach two agents new to the flight (deterministically: before
+    the supervisor's session is up). Agent 2, started with the old file, takes the old
+    mission; agent 3, with the switch's file, refuses it. Once the supervisor attests the
+    switch's mission, agent 2 holds (it cannot fly that one: its file is the old one) and
+    says why; agent 3 flies the mission in force. The forger's replays after that change
+    nothing."""
+    from gcs.agent.in_force import InForce, in_force_topic
+
+    port = free_port_block(1)
+    fleet = fleet_name()
+    settings = MqttSettings.from_url(f"mqtt://127.0.0.1:{port}", fleet)
+    sc = load_mission_text(TEXT, "paper.yaml")
+    other = load_mission_text(OTHER, "other.yaml")
+    sup_key, sup_raw = _keypair()
+    clock = WallClock()
+
+    def agent(vid: int, s, text: str) -> FormationAgent:
+        opt = AgentOptions(vehicle=vid, mqtt=settings, supervisor_keys=(sup_raw,))
+        return FormationAgent(s, opt, clock, clock.unix, tag=body_tag(text), text=text)
+
+    old_file, new_file = agent(2, sc, TEXT), agent(3, other, OTHER)
+    sup = AgentSupervisor(
+        other,
+        SupervisorOptions(settings, run_dir=tmp_path / "run", supervisor_key=sup_key),
+        clock,
+        clock.unix,
+        text=OTHER,
+    )
+
+    async def main() -> None:
+        now = clock.unix()
+        t0_old, t0_new = now - 40.0, now - 2.0  # the switch 2 s ago, at mission time 38 s
+        captured_msg = MissionMessage(sc.name, TEXT, t0_old, t0_old - 3.0).encode(sup_key)
+        captured_att = InForce(body_sha256(TEXT), body_tag(TEXT), t0_old, now - 2.5).encode(sup_key)
+        mission_topic = f"formation/{fleet}/agents/mission"
+        tasks = []
+        async with aiomqtt.Client("127.0.0.1", port) as c:
+
+            async def replay() -> None:
+                await c.publish(mission_topic, captured_msg, qos=1, retain=True)
+                await c.publish(in_force_topic(fleet), captured_att, qos=1, retain=True)
+
+            try:
+                await replay()
+                tasks += [asyncio.create_task(a._broker()) for a in (old_file, new_file)]
+                await _until(
+                    lambda: (
+                        old_file.start_local is not None
+                        and new_file.mission_gate.refused["other_mission"] >= 1
+                    ),
+                    "agent 2 took the old mission, agent 3 refused it",
+                    20.0,
+                )
+                assert new_file.start_local is None
+                # the supervisor's session: its retained mission and attestation at once
+                sup.flown = MissionMessage(other.name, OTHER, t0_new, sup._issue())
+                sup.t0 = sup.t_first = sup.timebase.to_local(t0_new)
+                tasks.append(asyncio.create_task(sup._broker()))
+                await _until(
+                    lambda: old_file.superseded is not None and new_file.start_local is not None,
+                    "agent 2 held the old mission, agent 3 took the one in force",
+                    20.0,
+                )
+                assert old_file.start_local is None and old_file.supersessions == 1
+                st = old_file.status()
+                assert st["mode"] == "holding" and st["hold_reason"] == "superseded"
+                assert st["superseded"]["in_force"]["sha256"] == body_sha256(OTHER)
+                assert "not the one the supervisor attests" in st["start_waiting"]
+                assert math.isclose(
+                    new_file.timebase.to_wire(new_file.start_local), t0_new, abs_tol=1e-3
+                )
+                # the forger again: the captured attestation is older than the one held
+                refused = old_file.in_force.refused["replay"]
+                await replay()
+                await _until(
+                    lambda: (
+                        old_file.in_force.refused["replay"] > refused
+                        and new_file.in_force.refused["replay"] >= 1
+                    ),
+                    "both refused the replayed attestation",
+                    20.0,
+                )
+                assert old_file.start_local is None and old_file.supersessions == 1
+                assert math.isclose(
+                    new_file.timebase.to_wire(new_file.start_local), t0_new, abs_tol=1e-3
+                )
+                assert new_file.supersessions == 0
+            finally:
+                for t in tasks:
+                    t.cancel()
+                for t in tasks:
+                    with contextlib.suppress(asyncio.CancelledError, Exception):
+                        await t
+
+    with Processes(tmp_path) as procs:
+        start_broker(port, tmp_path, procs)
+        try:
+            asyncio.run(asyncio.wait_for(main(), 50.0))
+        finally:
+            old_file.links.close()
+            new_file.links.close()
