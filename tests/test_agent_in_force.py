@@ -662,3 +662,49 @@ def test_the_supervisor_attests_no_mission_between_a_switchs_time_and_its_applic
         (body_sha256(OTHER), WIRE + 485.0)
     ]
     assert all(a.sent_unix < WIRE + 485.0 for a in atts[:2]) and atts[2].sent_unix >= WIRE + 485.0
+
+
+def test_the_supervisor_attests_anew_when_it_hears_another_attestation_not_its_echo():
+    """A captured attestation retained again is replaced at once (an agent it gave the
+    old mission time holds within a round trip, not a refresh); the supervisor's own
+    attestations coming back from the broker change nothing."""
+    key, _ = _keypair()
+    sc = load_mission_text(TEXT, "paper.yaml")
+    clock = Virtual(480.0)
+    opt = SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f1"), supervisor_key=key)
+    sup = AgentSupervisor(sc, opt, clock, lambda: clock.now() + WIRE, text=TEXT)
+    sup.flown = MissionMessage(sc.name, TEXT, WIRE + 480.0, WIRE + 477.0)
+    client = Client()
+    topic = in_force_topic("f1")
+
+    def published():
+        return [d for t, d, _ in client.published if t == topic]
+
+    async def until(n: int) -> None:
+        for _ in range(500):
+            if len(published()) >= n:
+                return
+            await asyncio.sleep(0.002)
+
+    async def main():
+        task = asyncio.create_task(sup._announce(client))
+        try:
+            await until(1)
+            for own in published():  # the echo
+                assert sup.receive(topic, own, clock.now()) is None
+            await asyncio.sleep(0.05)
+            assert len(published()) == 1
+            captured = _attest(key, WIRE + 40.0, WIRE + 30.0)
+            assert sup.receive(topic, captured, clock.now()) is None
+            await until(2)
+            assert len(published()) == 2
+            sup.receive(topic, b"", clock.now())  # cleared: attested again too
+            await until(3)
+            assert len(published()) == 3
+        finally:
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+
+    asyncio.run(main())
+    assert {decode_in_force(d).t0_unix for d in published()} == {WIRE + 480.0}

@@ -15,8 +15,10 @@ no MAVLink socket at all, only its MQTT sessions (and the live view's HTTP port)
   mission refuses it with a clear error, and the supervisor logs that from its status;
   with ``supervisor_key`` it also attests, signed and retained, every ``in_force_every``
   s and on every change, which mission time is in force (:mod:`gcs.agent.in_force`: an
-  agent new to the flight takes a retained one only so), and publishes its own message
-  again when it hears another on that topic;
+  agent new to the flight takes a retained one only so, and an agent flying one the
+  attestation no longer names holds), and publishes its own message, or attestation,
+  again when it hears another on its topic; it attests none between a switch's time and
+  its application;
 * gathers the agents' published states (checked as an agent checks its neighbours': topic,
   format, id, mission tag, the service's plausibility gate) into the service's
   :class:`gcs.service.recorder.Recorder`: the formation, velocity and altitude error
@@ -44,6 +46,7 @@ mission flown to its end, the retained mission message is cleared.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import logging
@@ -59,7 +62,7 @@ import numpy as np
 from fcbase.errors import ConfigError
 from fcbase.yamlsource import read_source
 from gcs.agent.agent import TimeBase
-from gcs.agent.in_force import IN_FORCE_EVERY, in_force_topic, publish_in_force
+from gcs.agent.in_force import IN_FORCE_EVERY, InForce, in_force_topic
 from gcs.agent.local import fleet_reference, neighbourhood, switched_reference
 from gcs.agent.mission_msg import (
     SWITCH_MAX_AGE,
@@ -298,6 +301,8 @@ class AgentSupervisor:
         """The retained mission message last published (another one heard: published again)."""
         self._attested = -math.inf
         """``sent_unix`` of the newest in-force attestation (strictly increasing)."""
+        self._attestations: collections.deque[bytes] = collections.deque(maxlen=8)
+        """The last attestations published: their echoes are not another's."""
         """``sent_unix`` of the newest signed ack taken per agent (with ``agent_keys``)."""
         key = options.supervisor_key
         self._own_keys: tuple[bytes, ...] = () if key is None else (_raw_public(key),)
@@ -639,6 +644,12 @@ class AgentSupervisor:
         parts = topic.split("/")
         if len(parts) == 4 and topic == agents_mission_topic(self.fleet):
             return self._retained_mission(data)
+        if len(parts) == 4 and topic == in_force_topic(self.fleet):
+            if self.flown is not None and data not in self._attestations:
+                # an old attestation retained again (or cleared): attest anew at once, so
+                # an agent it gave the old mission time holds within a round trip
+                self._publish.set()
+            return None
         vid = int(parts[3]) if len(parts) == 5 and parts[3].isdigit() else -1
         if (
             len(parts) != 5
@@ -808,6 +819,8 @@ class AgentSupervisor:
                     await client.subscribe(f"formation/{s.fleet}/agents/+/state", qos=0)
                     await client.subscribe(f"formation/{s.fleet}/agents/+/status", qos=1)
                     await client.subscribe(agents_mission_topic(s.fleet), qos=1)
+                    if self.opt.supervisor_key is not None:
+                        await client.subscribe(in_force_topic(s.fleet), qos=1)
                     await client.subscribe(f"formation/{s.fleet}/agents/+/switch_ack", qos=1)
                     backoff = 0.5
                     self._client = client
@@ -843,8 +856,10 @@ class AgentSupervisor:
             flown = self.flown  # a switch may have been applied during the publish above
             if flown is not None and key is not None and not self._switch_due():
                 self._attested = max(self.timebase.to_wire(self.clock.now()), self._attested + 1e-6)
-                what = (flown.sha256, flown.tag, flown.t0_unix)
-                await publish_in_force(client, self.fleet, key, what, self._attested)
+                data = InForce(flown.sha256, flown.tag, flown.t0_unix, self._attested).encode(key)
+                self._attestations.append(data)  # first: its echo may come before the ack
+                async with asyncio.timeout(5.0):
+                    await client.publish(in_force_topic(self.fleet), data, qos=1, retain=True)
             until = self.clock.now() + self.opt.in_force_every
             publish = await self._event_or(self._publish, until)
             self._publish.clear()
