@@ -90,6 +90,7 @@ def test_the_agents_demo_flies_the_paper_mission_supervised(tmp_path):
         # signed by default: the mission time taken from the signed, attested message
         assert st["mission_refused"] == {} and st["in_force_refused"] == {}, (vid, st)
         assert st["start_waiting"] is None and st["validation_s"] > 0, (vid, st)
+        assert st["supersessions"] == 0 and st["superseded"] is None, (vid, st)
         marks = json.loads((tmp_path / "agents" / "keys" / f"agent{vid}.replay.json").read_text())
         assert set(marks["fleets"][opt.mqtt.fleet]) == {"mission"}, marks
     # at load average 20 the series had 17 points over 6.6 s (states reach the supervisor

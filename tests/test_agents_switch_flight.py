@@ -84,6 +84,8 @@ def test_the_agents_switch_missions_in_flight_at_one_mission_time(tmp_path):
     for vid, st in res.extra["agents"].items():
         assert st is not None and st["mission_error"] is None, (vid, st)
         assert st["mission_tag"] == f"{body_tag(new_text):08x}", (vid, st)
+        # the switch's attestation, before or after its own tick: not a mission superseded
+        assert st["supersessions"] == 0 and st["hold_reason"] is None, (vid, st)
         (done,) = st["switches"]
         # its first tick at or after the switch time; late only by skipped ticks
         assert sw["apply_at_s"] - 1e-6 <= done["t"] < sw["apply_at_s"] + 2.0, (vid, done)
