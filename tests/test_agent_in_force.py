@@ -708,3 +708,94 @@ def test_the_supervisor_attests_anew_when_it_hears_another_attestation_not_its_e
 
     asyncio.run(main())
     assert {decode_in_force(d).t0_unix for d in published()} == {WIRE + 480.0}
+
+
+class Links:
+    """The own vehicle's link as the control loop uses it: ready, a home, its mode, what
+    was sent and asked for (the agent's ``links`` otherwise untouched)."""
+
+    def __init__(self, real) -> None:
+        self.real = real
+        self.offboard_now = True
+        self.sent: list[float] = []
+        self.asked: list[str] = []
+
+    def ready(self, fresh):
+        return np.array([True])
+
+    def home_up(self):
+        return np.array([0.0])
+
+    def offboard(self, i: int) -> bool:
+        return self.offboard_now
+
+    def send_setpoints(self, t, refs, idx, home, vertical, climb_rate) -> None:
+        self.sent.append(t)
+
+    async def engage(self, i: int) -> bool:
+        self.asked.append("engage")
+        return True
+
+    async def hold_all(self, timeout: float = 1.5) -> None:
+        self.asked.append("hold")
+
+    def close(self) -> None:
+        self.real.close()
+
+    def __getattr__(self, name):  # the rest (counters, TIMESYNC) as the real link's
+        return getattr(self.real, name)
+
+
+class Tasks:
+    """The agent's task group: runs what it is given to its first await (a fake link's
+    coroutines do not wait)."""
+
+    def create_task(self, coro, name=None):
+        with pytest.raises(StopIteration):
+            coro.send(None)
+
+
+def test_the_control_loop_of_a_superseded_agent_sends_nothing_then_flies_the_one_in_force():
+    """Through the control tick itself: flying a flight given by a forger, the agent is
+    superseded; with the mission in force not there yet it asks for HOLD and sends no
+    setpoint however many ticks pass; when the supervisor's message comes it engages
+    OFFBOARD again, waits ``settle_time`` and takes over at the mission time in force."""
+    key, raw = _keypair()
+    _, clock, agent = _new_agent(raw)
+    links = agent.links = Links(agent.links)
+    try:
+        agent._tg = Tasks()
+        agent._in_force_message(_attest(key, WIRE + 470.0, NOW - 3.0))
+        agent._mission_message(_mission(470.0, 467.0, key))
+        _fly(agent, 500.0)
+        dt = agent.local.scenario.dt
+        for i in range(agent.m):
+            agent.health.arrived(i, 500.0)
+        agent.broker_up = True
+        agent._tick(500.0 + dt)
+        assert agent.mode == "flying" and len(links.sent) == 1
+        clock.t = 500.1
+        agent._in_force_message(_attest(key, WIRE + 480.0, NOW))  # the flight in force
+        assert links.asked == ["hold"] and agent.superseded is not None
+        for k in range(2, 40):
+            clock.t = 500.0 + k * dt
+            agent._tick(clock.t)
+        assert len(links.sent) == 1 and agent.tick.t0 is None
+        assert agent.status()["mode"] == "holding"
+        # the supervisor's retained message: taken; OFFBOARD asked for again (the vehicle
+        # is in HOLD), the takeover settle_time after it is engaged
+        links.offboard_now = False
+        agent._mission_message(_mission(480.0, 477.0, key))
+        assert agent.start_local == pytest.approx(480.0) and agent.superseded is None
+        t = 500.0 + 40 * dt
+        agent._tick(t)
+        assert links.asked == ["hold", "engage"] and agent.tick.t0 is None
+        links.offboard_now = True
+        while agent.tick.t0 is None and t < 505.0:
+            t += dt
+            agent._tick(t)
+        assert t - (500.0 + 41 * dt) == pytest.approx(agent.opt.settle_time, abs=1.5 * dt)
+        assert agent.tick.mission_time(t) == pytest.approx(t - 480.0)
+        assert len(links.sent) > 1 and agent.status()["mode"] == "engaging"
+    finally:
+        links.close()
