@@ -76,7 +76,7 @@ async def _measure(n: int, steps: int, batched: bool) -> dict[str, np.ndarray]:
         t1 = clock()
         out = eng.step()
         t2 = clock()
-        srv._send(out)
+        srv.send_step(out)
         t3 = clock()
         if s >= 20:  # the first steps make the sender a peer frame by frame
             parts["receive"].append(t1 - t0)

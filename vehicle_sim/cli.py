@@ -7,6 +7,7 @@ Examples::
     python -m vehicle_sim --count 1 --listen 14580                     # MAVSDK udpout://…:14580
     python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550  # the fleet on one port
     python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550 --pack  # packed
+    python -m vehicle_sim --count 1000 --per-link 250 --target udpout://127.0.0.1:14550 --pack
     python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key
 """
 
@@ -72,6 +73,8 @@ EPILOG = """examples:
   python -m vehicle_sim --count 1 --listen 14580              # for MAVSDK udpout://:14580
   python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550   # one port, whole fleet
   python -m vehicle_sim --count 200 --target udpout://127.0.0.1:14550 --pack   # packed
+  python -m vehicle_sim --count 1000 --per-link 250 --pack \
+      --target udpout://127.0.0.1:14550        # four links, ports 14550..14553, one process
   python -m vehicle_sim --count 3 --signing-key ~/.config/formation/signing.key"""
 """The examples at the end of --help."""
 
@@ -125,6 +128,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="with the fleet on one port (udpout:// or udpin://): send each step's frames "
         "of the whole fleet in as few datagrams as fit BYTES (default "
         f"{DEFAULT_PACK_BYTES}) instead of one datagram per vehicle (docs/sitl.md)",
+    )
+    p.add_argument(
+        "--per-link",
+        type=int,
+        metavar="M",
+        help="with the fleet on one port (udpout:// or udpin://): M vehicles per MAVLink "
+        "link, link c on PORT+c with system ids 1..M of its own, all links in this one "
+        "process (a fleet above 254 vehicles; docs/sitl.md)",
     )
     p.add_argument(
         "--link",
@@ -239,6 +250,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "signing_state": state,
     }
     if args.mission:
+        if args.per_link is not None:
+            raise FormationError("--per-link is for --count fleets (a mission maps its links)")
         from gcs.mission import load_mission
 
         sc = load_mission(args.mission)
@@ -264,6 +277,13 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     if args.link is not None:
         raise FormationError("--link needs --mission")
     count = args.count if args.count is not None else 1
+    links: tuple[int, ...] = ()
+    if args.per_link is not None:
+        if not 1 <= args.per_link <= 254:
+            raise FormationError("--per-link must be 1..254 (MAVLink system ids per link)")
+        if not _shared(args):
+            raise FormationError("--per-link needs --target udpout://... or --listen udpin://...")
+        links = tuple(k // args.per_link for k in range(count))
     return FleetConfig(
         autopilots=_autopilots(args.autopilot, count) if args.autopilot else (),
         count=count,
@@ -275,7 +295,13 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         signing_key=key,
         signing_link_id=args.signing_link_id,
         signing_state=state,
+        links=links,
     )
+
+
+def _shared(args: argparse.Namespace) -> bool:
+    """Whether --target / --listen put the fleet on one port (udpout:// or udpin://)."""
+    return str(args.listen or args.target or "").startswith(("udpin://", "udpout://"))
 
 
 def link_subset(sc, name: str):

@@ -23,6 +23,7 @@ they must be comparable with the peer's.
 from __future__ import annotations
 
 import heapq
+import itertools
 import logging
 import os
 from collections.abc import Callable, Hashable, Iterator, Mapping
@@ -134,6 +135,11 @@ class FleetConfig:
     rx_budget: RxBudget | None = field(default_factory=RxBudget)
     autopilots: tuple[str, ...] = ()
     """Per vehicle ``px4`` or ``ardupilot`` (:mod:`vehicle_sim.ardupilot`); empty: all PX4."""
+    links: tuple[int, ...] = ()
+    """Per vehicle the MAVLink link it is on (0, 1, ...; each link's vehicles in one block,
+    in order): each link has its own system-id space (ids distinct within a link, 1..M by
+    default on a link of M) and its own port (:class:`vehicle_sim.server.SitlServer`);
+    empty: one link."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.count <= 10_000:
@@ -141,7 +147,15 @@ class FleetConfig:
         ids = self.ids
         if len(ids) != self.count:
             raise ConfigError("sysids must give one id per vehicle")
-        if self.sysids is not None and len(set(ids)) != self.count:
+        if self.links:
+            lk = np.asarray(self.links)
+            if lk.shape != (self.count,) or lk[0] != 0 or not np.isin(np.diff(lk), (0, 1)).all():
+                raise ConfigError(
+                    "links must give one link per vehicle, 0, 1, ... in blocks in order"
+                )
+            if any(len(set(ids[a:b])) != b - a for a, b in self.link_spans):
+                raise ConfigError("sysids must be distinct within each link")
+        elif self.sysids is not None and len(set(ids)) != self.count:
             raise ConfigError("sysids must be distinct")
         if not all(1 <= i <= 255 for i in ids):
             raise ConfigError("sysids must be 1..255 (MAVLink system ids)")
@@ -177,9 +191,24 @@ class FleetConfig:
 
     @property
     def ids(self) -> tuple[int, ...]:
-        """MAVLink system ids: ``sysids``, or 1..N (repeating 1..255 beyond 255 vehicles,
-        where MAVLink runs out of ids; each vehicle still has its own port)."""
-        return self.sysids or tuple(i % 255 + 1 for i in range(self.count))
+        """MAVLink system ids: ``sysids``, or 1..M on each link of M vehicles (``links``),
+        or 1..N (repeating 1..255 beyond 255 vehicles, where MAVLink runs out of ids;
+        each vehicle still has its own port)."""
+        if self.sysids:
+            return self.sysids
+        if self.links:
+            return tuple(k - a + 1 for a, b in self.link_spans for k in range(a, b))
+        return tuple(i % 255 + 1 for i in range(self.count))
+
+    @property
+    def link_spans(self) -> tuple[tuple[int, int], ...]:
+        """(start, stop) vehicle indices of each link, in link order (one span without
+        ``links``)."""
+        if not self.links:
+            return ((0, self.count),)
+        cuts = np.flatnonzero(np.diff(np.asarray(self.links))) + 1
+        bounds = [0, *cuts.tolist(), self.count]
+        return tuple(itertools.pairwise(bounds))
 
 
 @dataclass(frozen=True)
@@ -275,7 +304,7 @@ class SitlEngine:
         prof = config.profile
         self.profile = prof
         self.sysids = np.array(config.ids, dtype=np.int64)
-        if n > 255 and config.sysids is None:
+        if n > 255 and config.sysids is None and not config.links:
             log.warning("%d vehicles: MAVLink system ids repeat (1..255); use one port each", n)
         self.frame = LocalFrame(*config.origin)
         self.params = ParamTable(n, default_specs(prof), config.params)
@@ -369,6 +398,7 @@ class SitlEngine:
             rx_counts=self.counts,
             rates_hz=rates,
             signer=self.signer,
+            spans=config.link_spans,
         )
         self.surface = MavlinkSurface(
             sysids=self.sysids,

@@ -14,6 +14,14 @@ Addressing (PX4 SITL style), vehicle index i (sysid i + 1 by default):
   names, to every vehicle when it names none (HEARTBEAT, TIMESYNC) or 0; frames for a
   system not in the fleet are counted (``foreign``) and dropped.
 
+* several links in one process (an engine whose :attr:`FleetConfig.links` has L > 1
+  links, ``--per-link M``; one port for the fleet only): link c is a shared port of its
+  own on ``port + c`` (target or listen), with its own system-id space (the ids of the
+  link's vehicles), inbox source, peers and rate limit; its datagrams in and out are
+  those one process per link would receive and send, while the physics, telemetry and
+  the batched receive run once, vectorised over the whole fleet. It pays the per-step
+  fixed cost once for a fleet above 254 vehicles (docs/benchmarks.md).
+
 * packed (``pack_bytes``, ``--pack``; one port for the fleet only): each step's frames of
   the whole fleet go out in as few datagrams as fit ``pack_bytes`` (default 1400, under
   a 1500-byte MTU), each vehicle's datagram whole and in order, instead of one
@@ -273,21 +281,32 @@ class SitlServer:
         self.bind_host = bind_host
         self.wall = wall if wall is not None else engine.clock.wall
         self.shared = bool(shared)
-        n = engine.n if self.shared else 1
-        self.inbox = Inbox(queue_limit * n)
+        self.spans = engine.config.link_spans
+        """(start, stop) vehicle indices of each link (one span: one link)."""
+        if len(self.spans) > 1 and not self.shared:
+            raise ValueError(
+                "several links need the fleet on one port per link (--target udpout://HOST:PORT "
+                "or --listen udpin://HOST:PORT)"
+            )
+        per_link = max(b - a for a, b in self.spans) if self.shared else 1
+        self.inbox = Inbox(queue_limit * (engine.n if self.shared else 1))
         if rx_rate is not None:
-            rx_rate *= n
-        rx_burst *= n
+            rx_rate *= per_link
+        rx_burst *= per_link
         self.foreign = 0
-        """Shared port: frames for a system id not in the fleet (dropped)."""
-        self._index = {int(s): k for k, s in enumerate(engine.sysids)}
-        self._k_of = np.full(256, -1, dtype=np.int64)
-        """Shared port: each system id's vehicle (-1: not in the fleet, _BROADCAST for 0)."""
-        for sid, k in self._index.items():
-            self._k_of[sid] = k
-        self._k_of[0] = _BROADCAST
+        """Shared port: frames for a system id not on their link (dropped)."""
+        sids = engine.sysids.tolist()
+        self._index = [{int(sids[k]): k for k in range(a, b)} for a, b in self.spans]
+        """Shared port: per link (the datagram's source), each system id's vehicle."""
+        self._k_of = np.full((len(self.spans), 256), -1, dtype=np.int64)
+        """Shared port: per link, each system id's vehicle (-1: not on the link,
+        _BROADCAST for 0)."""
+        for c, index in enumerate(self._index):
+            for sid, k in index.items():
+                self._k_of[c, sid] = k
+        self._k_of[:, 0] = _BROADCAST
         self.batched_rx = bool(batched_rx)
-        self._everyone = list(range(engine.n))
+        self._everyone = [list(range(a, b)) for a, b in self.spans]
         if max_peers < 1 or rx_batch < 1 or not rx_slice > 0 or not peer_timeout > 0:
             raise ValueError("max_peers, rx_batch, rx_slice and peer_timeout must be > 0")
         self._rx = {
@@ -318,20 +337,26 @@ class SitlServer:
         _ensure_fd_limit(self.engine.n + 64)
         try:
             if self.shared:
-                ep = await UdpEndpoint.open(
-                    bind=self.listen if self.listen is not None else (self.bind_host, 0),
-                    target=self.target,
-                    inbox=self.inbox,
-                    source=0,
-                    clock=self.wall,
-                    buffer_bytes=4 << 20,
-                    read_budget=1024,
-                    **self._rx,
-                )
-                self.endpoints = [ep] * self.engine.n
+                for c, (a, b) in enumerate(self.spans):
+                    ep = await UdpEndpoint.open(
+                        bind=(self.listen[0], self.listen[1] + c)
+                        if self.listen is not None
+                        else (self.bind_host, 0),
+                        target=None
+                        if self.target is None
+                        else (self.target[0], self.target[1] + c),
+                        inbox=self.inbox,
+                        source=c,
+                        clock=self.wall,
+                        buffer_bytes=4 << 20,
+                        read_budget=1024,
+                        **self._rx,
+                    )
+                    self.endpoints.extend([ep] * (b - a))
                 log.info(
-                    "%d vehicles on one port, %s",
+                    "%d vehicles on %s, %s",
                     self.engine.n,
+                    "one port" if len(self.spans) == 1 else f"{len(self.spans)} links, a port each",
                     f"target {self.target[0]}:{self.target[1]}"
                     if self.target
                     else f"listen {self.listen[0]}:{self.listen[1]}",  # type: ignore[index]
@@ -398,29 +423,53 @@ class SitlServer:
         raise _StopError
 
     # -- tasks ---------------------------------------------------------------------------
-    def _send(self, out: StepOutput) -> None:
+    def send_step(self, out: StepOutput) -> None:
+        """Send what one step produced (:meth:`SitlEngine.step`), each datagram on its
+        vehicle's endpoint."""
         eps = self.endpoints
         if self.shared and eps:
-            # one socket for the fleet: every datagram to its destinations in one call
+            # one socket per link: each link's datagrams to its destinations in one call
             # (the same datagrams in the same order as one send() each)
-            if self.pack_bytes is not None:
-                eps[0].send_many(self._packed(out))
+            if len(self.spans) == 1:
+                self._send_link(0, out, 0, len(out.vehicles), out.events)
                 return
-            eps[0].send_many(d for _, d in out.datagrams())
+            cuts = np.searchsorted(out.vehicles, [a for a, _ in self.spans[1:]]).tolist()
+            lo = [0, *cuts]
+            hi = [*cuts, len(out.vehicles)]
+            for c, (a, b) in enumerate(self.spans):
+                events = tuple(e for e in out.events if a <= e[0] < b)
+                if lo[c] < hi[c] or events:
+                    self._send_link(c, out, lo[c], hi[c], events)
             return
         for k, d in out.datagrams():
             eps[k].send(d)
 
-    def _packed(self, out: StepOutput) -> list[memoryview | bytes]:
-        """A step's datagrams packed (:func:`pack_spans`): the telemetry, then the events
-        (replies, in order) joined up to the same bound."""
+    def _send_link(
+        self, c: int, out: StepOutput, lo: int, hi: int, events: Sequence[tuple[int, bytes]]
+    ) -> None:
+        """Link c's part of a step: telemetry datagrams ``lo:hi`` of ``out``, then
+        ``events``, packed or one by one."""
+        ep = self.endpoints[self.spans[c][0]]
+        mv = memoryview(out.data)
+        off = out.offsets[lo : hi + 1]
+        if self.pack_bytes is not None:
+            ep.send_many(self._packed(mv, off, events))
+            return
+        o = off.tolist()
+        ep.send_many([*(mv[o[j] : o[j + 1]] for j in range(len(o) - 1)), *(d for _, d in events)])
+
+    def _packed(
+        self, mv: memoryview, offsets: np.ndarray, events: Sequence[tuple[int, bytes]]
+    ) -> list[memoryview | bytes]:
+        """One link's datagrams of a step packed (:func:`pack_spans`): the telemetry
+        (``offsets`` into ``mv``), then the events (replies, in order) joined up to the
+        same bound."""
         limit = self.pack_bytes
         assert limit is not None
-        mv = memoryview(out.data)
-        dgs: list[memoryview | bytes] = [mv[a:b] for a, b in pack_spans(out.offsets, limit)]
+        dgs: list[memoryview | bytes] = [mv[a:b] for a, b in pack_spans(offsets, limit)]
         cur: list[bytes] = []
         size = 0
-        for _, d in out.events:
+        for _, d in events:
             if cur and size + len(d) > limit:
                 dgs.append(b"".join(cur))
                 cur, size = [], 0
@@ -455,7 +504,7 @@ class SitlServer:
             for _ in range(due):
                 if eng.lockstep is not None:
                     await self._await_setpoints()
-                self._send(eng.step())
+                self.send_step(eng.step())
                 if clock.step >= next_sync:
                     next_sync = clock.step + max(1, round(1.0 / clock.dt))
                     for i, ep in enumerate(self.endpoints):
@@ -550,7 +599,11 @@ class SitlServer:
         off = np.array([-1 if o is None else o for o in offs], dtype=np.int64)[inv.reshape(-1)]
         has = (off >= 0) & (off < w.plen)
         target = np.where(has, buf[w.start + 10 + np.maximum(off, 0)], 0)
-        k_of = self._k_of[target]
+        if len(self.spans) == 1:
+            k_of = self._k_of[0, target]
+        else:  # each frame's vehicle on the link its datagram came in on
+            link = np.fromiter((d.source for d in batch), dtype=np.int64, count=len(batch))
+            k_of = self._k_of[link[w.dg], target]
         # a datagram of whole unsigned MAVLink 2 frames, none for every vehicle, may join a
         # run; anything else goes through _route as a datagram of its own
         run_ok = w.ok.copy()
@@ -650,7 +703,6 @@ class SitlServer:
         rest = fr[~taken]
         rest_k = fk[~taken]
         cuts = np.searchsorted(w.dg[rest], [*run, run[-1] + 1]).tolist() if rest.size else None
-        ep = self.endpoints[0]
         for j, i in enumerate(run):
             d = batch[i]
             if cuts is not None and cuts[j] < cuts[j + 1]:
@@ -667,13 +719,15 @@ class SitlServer:
                 for k, frames in parts.items():
                     self._deliver(k, b"".join(frames), d.addr)
             if told[i]:
+                ep = self.endpoints[self.spans[d.source][0]]
                 for _ in range(int(told[i])):
                     if ep.add_peer(d.addr):
                         break  # the peer is in the table: further calls only refresh it
 
     def _route(self, source: int, data: bytes) -> list[tuple[int, bytes]]:
         """(vehicle, bytes) pairs a datagram of ``source`` is for: its own vehicle on a
-        port of its own; on a shared port, by each frame's target system."""
+        port of its own; on a shared port, by each frame's target system among the
+        vehicles of link ``source``."""
         if not self.shared:
             return [(source, data)]
         n = len(data)
@@ -681,20 +735,20 @@ class SitlServer:
             # one MAVLink 2 frame: read its target from the header and payload
             off = target_offset(data[7] | (data[8] << 8) | (data[9] << 16))
             target = data[10 + off] if off is not None and off < data[1] else 0
-            return self._to(target, data, 1)
+            return self._to(source, target, data, 1)
         spans, junk = frame_spans(data)
         if junk and not spans:
-            return [(k, data) for k in self._everyone]  # each vehicle counts it malformed
+            return [(k, data) for k in self._everyone[source]]  # each counts it malformed
         out: dict[int, list[bytes]] = {}
         for sp in spans:
-            for k, frame in self._to(sp.target, data[sp.start : sp.end], 1):
+            for k, frame in self._to(source, sp.target, data[sp.start : sp.end], 1):
                 out.setdefault(k, []).append(frame)
         return [(k, b"".join(frames)) for k, frames in out.items()]
 
-    def _to(self, target: int, data: bytes, frames: int) -> list[tuple[int, bytes]]:
+    def _to(self, link: int, target: int, data: bytes, frames: int) -> list[tuple[int, bytes]]:
         if target == 0:
-            return [(k, data) for k in self._everyone]
-        k = self._index.get(target)
+            return [(k, data) for k in self._everyone[link]]
+        k = self._index[link].get(target)
         if k is None:
             self.foreign += frames
             return []

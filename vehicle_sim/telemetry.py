@@ -19,7 +19,7 @@ is the same point through :class:`protocol.geo.LocalFrame` about the fleet origi
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,10 +82,14 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % _TWO_PI - np.pi
 
 
-def stream_phases(n: int, interval: int) -> np.ndarray:
-    """Per-vehicle phase for a stream: ~BATCH vehicles per group, groups evenly spaced."""
+def stream_phases(n: int, interval: int, spans: Sequence[tuple[int, int]] = ()) -> np.ndarray:
+    """Per-vehicle phase for a stream: ~BATCH vehicles per group, groups evenly spaced;
+    with ``spans`` ((start, stop) blocks covering 0..n, a fleet's links), each block
+    phased as a fleet of its own (as one process per link would)."""
     if interval <= 1:
         return np.zeros(n, dtype=np.int64)
+    if len(spans) > 1:
+        return np.concatenate([stream_phases(b - a, interval) for a, b in spans])
     groups = max(1, min(interval, -(-n // BATCH)))
     k = np.arange(n)
     return (k * groups // n) * (interval // groups)
@@ -101,6 +105,7 @@ class _Stream:
     interval: np.ndarray
     buckets: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
     valid: bool = False
+    spans: Sequence[tuple[int, int]] = ()
 
     def due(self, step: int) -> np.ndarray | None:
         if not self.valid:
@@ -109,7 +114,7 @@ class _Stream:
                 if iv <= 0:
                     continue
                 rows = np.flatnonzero(self.interval == iv)
-                res = stream_phases(len(self.interval), iv)[rows] % iv
+                res = stream_phases(len(self.interval), iv, self.spans)[rows] % iv
                 self.buckets[iv] = {int(r): rows[res == r] for r in np.unique(res).tolist()}
             self.valid = True
         if len(self.buckets) == 1:  # the usual case: one interval for the whole fleet
@@ -142,6 +147,8 @@ class Telemetry:
             errors_count1..4, and errors_comm is the sum of all m.
         rates_hz: stream rates overriding :data:`DEFAULT_RATES_HZ`.
         signer: sign every frame (MAVLink 2 signing); None: unsigned.
+        spans: (start, stop) vehicle blocks of the fleet's links: each phased as a fleet of
+            its own (:func:`stream_phases`).
     """
 
     def __init__(
@@ -156,6 +163,7 @@ class Telemetry:
         rx_counts: np.ndarray,
         rates_hz: dict[str, float] | None = None,
         signer: Signer | None = None,
+        spans: Sequence[tuple[int, int]] = (),
     ) -> None:
         self.fleet = fleet
         self.frame = frame
@@ -203,6 +211,7 @@ class Telemetry:
                 build,
                 iv,
                 np.full(n, iv, dtype=np.int64),
+                spans=spans,
             )
 
     def interval_for(self, hz: float) -> int:
