@@ -12,7 +12,11 @@ steps, and its telemetry is packed (``--pack 1400``) and sent to a loopback port
 reads (the kernel drops what overflows; the ``sendto`` calls are paid all the same).
 Printed per part, the median and mean CPU ms per step, and the whole step, for the
 batched receive path and the per-frame one (``--per-frame`` only the latter, e.g. on a
-tree without the batched path). Not a timed test: figures only.
+tree without the batched path). ``--vehicles`` above ``--per-link`` (250) runs the
+fleet over several links in the one process (``vehicle_sim --per-link``: link c its own
+endpoint and system ids 1..250, its setpoints arriving on it), the layout
+``bench_service.py`` uses above 250; compare with ``--vehicles 250`` times the links,
+one process per link. Not a timed test: figures only.
 """
 
 from __future__ import annotations
@@ -43,26 +47,30 @@ from vehicle_sim.engine import FleetConfig, SitlEngine  # noqa: E402
 from vehicle_sim.server import SitlServer  # noqa: E402
 
 
-async def _measure(n: int, steps: int, batched: bool) -> dict[str, np.ndarray]:
+async def _measure(n: int, steps: int, batched: bool, per_link: int = 250) -> dict[str, np.ndarray]:
     sc = synthetic(n, "ring", duration=60.0, dt=bs.DT)
-    sc = replace(sc, vehicle_ids=tuple(range(1, n + 1)))
-    cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0})
+    links = tuple(k // per_link for k in range(n)) if n > per_link else ()
+    sysids = tuple(k % per_link + 1 for k in range(n))
+    sc = replace(sc, vehicle_ids=tuple(range(1, n + 1)), vehicle_sysids=sysids)
+    cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0}, links=links)
+    spans = cfg.link_spans
     eng = SitlEngine(cfg, SimClock(cfg.dt))
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     has_path = "batched_rx" in inspect.signature(SitlServer).parameters
     kw = {"batched_rx": batched} if has_path else {}
     srv = SitlServer(eng, target=sink.getsockname(), shared=True, pack_bytes=1400, **kw)  # type: ignore[arg-type]
-    ep = await UdpEndpoint.open(bind=("127.0.0.1", 0), target=sink.getsockname())
-    srv.endpoints = [ep] * n
+    eps = [await UdpEndpoint.open(bind=("127.0.0.1", 0), target=sink.getsockname()) for _ in spans]
+    srv.endpoints = [eps[c] for c, (a, b) in enumerate(spans) for _ in range(a, b)]
     enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
     gcs = ("127.0.0.1", 14550)
     parts: dict[str, list[float]] = {"receive": [], "step": [], "send": [], "total": []}
     clock = time.process_time
     for s in range(steps + 20):
         batch = [
-            Datagram(0, d, gcs)
-            for d in bs._setpoint_datagrams(enc, n, s * round(1e3 * bs.DT), PACK_BYTES)
+            Datagram(c, d, gcs)
+            for c, (a, b) in enumerate(spans)
+            for d in bs._setpoint_datagrams(enc, b - a, s * round(1e3 * bs.DT), PACK_BYTES)
         ]
         t0 = clock()
         if hasattr(srv, "handle_batch"):
@@ -72,7 +80,7 @@ async def _measure(n: int, steps: int, batched: bool) -> dict[str, np.ndarray]:
                 for k, data in srv._route(d.source, d.data):
                     res = eng.receive_from(k, data, d.addr)
                     if res.messages:
-                        ep.add_peer(d.addr)
+                        srv.endpoints[k].add_peer(d.addr)
         t1 = clock()
         out = eng.step()
         t2 = clock()
@@ -83,20 +91,24 @@ async def _measure(n: int, steps: int, batched: bool) -> dict[str, np.ndarray]:
             parts["step"].append(t2 - t1)
             parts["send"].append(t3 - t2)
             parts["total"].append(t3 - t0)
-    ep.close()
+    for ep in eps:
+        ep.close()
     sink.close()
     return {k: 1e3 * np.array(v) for k, v in parts.items()}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--vehicles", type=int, default=250, help="one process's fleet (<= 250)")
+    ap.add_argument("--vehicles", type=int, default=250, help="one process's fleet")
+    ap.add_argument(
+        "--per-link", type=int, default=250, help="vehicles per link (system ids 1..M each)"
+    )
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--per-frame", action="store_true", help="only the per-frame receive path")
     args = ap.parse_args()
     print(f"{'receive path':>12} {'part':>8} {'median ms':>9} {'mean ms':>8}")
     for batched in (False,) if args.per_frame else (False, True):
-        res = asyncio.run(_measure(args.vehicles, args.steps, batched))
+        res = asyncio.run(_measure(args.vehicles, args.steps, batched, args.per_link))
         for part, v in res.items():
             print(
                 f"{'batched' if batched else 'per frame':>12} {part:>8} "

@@ -86,6 +86,10 @@ from protocol.clock import WallClock  # noqa: E402
 
 CHUNK = 250
 DT = 0.02
+LAYOUT = {"fleet_processes": False}
+"""``--fleet-processes`` (set once by :func:`main`): one ``vehicle_sim`` process per link
+of 250 (the layout before ``vehicle_sim --per-link``); by default one process serves
+every link, link c on port base + c (``--per-link 250``)."""
 
 
 class _Timed:
@@ -115,15 +119,16 @@ def chunks(n: int) -> list[range]:
 def start_fleet(
     n: int, base: int, pack: bool = True, profile: str | None = None
 ) -> list[subprocess.Popen]:
-    """One ``vehicle_sim`` process per chunk of 250, each on one port (``--target
-    udpout://``, with ``pack`` ``--pack``: each step's frames in datagrams of up to 1400
-    bytes). The processes build the synthetic fleet in code (this script's
-    ``--fleet-worker``) rather than from a mission file: loading a 100-vehicle synthetic
-    mission took 222 s here (its safety checks), the fleet itself well under a second.
-    With ``profile``, process c writes a CPU-time cProfile of its run to
-    ``{profile}-{c}.prof`` when it stops."""
+    """One ``vehicle_sim`` process for the fleet, link c of 250 on port base + c
+    (``--per-link 250``; with :data:`LAYOUT` ``fleet_processes`` one process per link),
+    each link on one port (``--target udpout://``, with ``pack`` ``--pack``: each step's
+    frames in datagrams of up to 1400 bytes). The processes build the synthetic fleet in
+    code (this script's ``--fleet-worker``) rather than from a mission file: loading a
+    100-vehicle synthetic mission took 222 s here (its safety checks), the fleet itself
+    well under a second. With ``profile``, process c writes a CPU-time cProfile of its
+    run to ``{profile}-{c}.prof`` when it stops."""
     procs = []
-    for c, rows in enumerate(chunks(n)):
+    for c, rows in enumerate(chunks(n) if LAYOUT["fleet_processes"] else [range(n)]):
         procs.append(
             subprocess.Popen(
                 [
@@ -164,12 +169,15 @@ def fleet_worker(
     sc = replace(
         sc,
         vehicle_ids=tuple(k + 1 for k in range(len(rows))),
+        vehicle_sysids=tuple(k % CHUNK + 1 for k in range(len(rows))),
         initial_state=sc.initial_state[rows],
         formations={k: v[rows] for k, v in sc.formations.items()},
     )
-    args = build_parser().parse_args(["--target", url, *(["--pack"] if pack else [])])
+    links = tuple(k // CHUNK for k in range(len(rows))) if len(rows) > CHUNK else ()
+    argv = ["--target", url, *(["--pack"] if pack else [])]
+    args = build_parser().parse_args([*argv, *(["--per-link", str(CHUNK)] if links else [])])
     target, listen, shared = endpoints_from_args(args)
-    cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0})
+    cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0}, links=links)
     engine = SitlEngine(cfg, SimClock(cfg.dt, speed=1.0))
     server = SitlServer(engine, target=target, listen=listen, shared=shared, pack_bytes=args.pack)
     if profile is None:
@@ -391,6 +399,7 @@ def fleet_only(
         "setpoints_per_step": sent[0] / steps,
         "setpoint_datagrams_per_step": sent[1] / steps,
         "offboard": _offboard_count(keep) if feed else None,
+        "fleet_processes": len(procs),
         "load": os.getloadavg(),
     }
 
@@ -667,7 +676,14 @@ def main() -> int:
         metavar="PREFIX",
         help="with --fleet-only: cProfile (CPU time) each fleet process to PREFIX-N-pack-C.prof",
     )
+    ap.add_argument(
+        "--fleet-processes",
+        action="store_true",
+        help="one vehicle_sim process per link of 250 vehicles (the old layout) instead of "
+        "one process serving every link (vehicle_sim --per-link 250)",
+    )
     args = ap.parse_args()
+    LAYOUT["fleet_processes"] = args.fleet_processes
     if args.fleet_only:
         print(
             f"{'N':>5} {'pack':>5} {'feed':>5} {'fleet CPU ms/step':>17} {'per sim step':>12} "
