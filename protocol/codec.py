@@ -45,6 +45,7 @@ What the codec guarantees, and what it leaves to its callers (tested by
 
 from __future__ import annotations
 
+import functools
 import operator
 import re
 import struct
@@ -192,6 +193,13 @@ def _wire_layout(cls: Any) -> list[tuple[str, int, str]]:
     for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
         out.append((name, int(count) if count else 1, code))
     return out
+
+
+@functools.cache
+def _field_layout(cls: Any) -> dict[str, tuple[int, str]]:
+    """field → (count, struct code) of :func:`_wire_layout`, once per message class (the
+    encoder asked for it on every frame: a regex over the struct format each time)."""
+    return {name: (count, code) for name, count, code in _wire_layout(cls)}
 
 
 def _decode_str(b: bytes) -> str:
@@ -454,7 +462,7 @@ def _pm_args(msg: Message) -> tuple[Any, list[Any]]:
     if cls is None:
         raise ProtocolError(f"cannot encode message id {msgid}: not in the dialect")
     values = msg.fields_dict()
-    layout = {name: (count, code) for name, count, code in _wire_layout(cls)}
+    layout = _field_layout(cls)
     args: list[Any] = []
     for name in cls.fieldnames:
         count, code = layout[name]
