@@ -92,9 +92,9 @@ from protocol.clock import WallClock  # noqa: E402
 CHUNK = 250
 DT = 0.02
 LAYOUT = {"fleet_processes": False}
-"""``--fleet-processes`` (set once by :func:`main`): one ``vehicle_sim`` process per link
-of 250 (the layout before ``vehicle_sim --per-link``); by default one process serves
-every link, link c on port base + c (``--per-link 250``)."""
+"""``--fleet-layout`` (set once by :func:`main`): ``processes``, one ``vehicle_sim``
+process per link of 250 (the layout before ``vehicle_sim --per-link``), or ``one``, one
+process serving every link, link c on port base + c (``--per-link 250``)."""
 
 
 class _Timed:
@@ -719,13 +719,24 @@ def main() -> int:
         help="with --fleet-only: cProfile (CPU time) each fleet process to PREFIX-N-pack-C.prof",
     )
     ap.add_argument(
+        "--fleet-layout",
+        choices=("auto", "processes", "one"),
+        default="auto",
+        help="processes: one vehicle_sim per link of 250 vehicles; one: one process serving "
+        "every link (vehicle_sim --per-link 250); auto (default): one with --fleet-only, "
+        "processes with the service (one process lost OFFBOARD at 1000 vehicles in most "
+        "runs here: it answers the 1000 engage commands one by one; docs/benchmarks.md)",
+    )
+    ap.add_argument(
         "--fleet-processes",
         action="store_true",
-        help="one vehicle_sim process per link of 250 vehicles (the old layout) instead of "
-        "one process serving every link (vehicle_sim --per-link 250)",
+        help="the same as --fleet-layout processes",
     )
     args = ap.parse_args()
-    LAYOUT["fleet_processes"] = args.fleet_processes
+    layout = "processes" if args.fleet_processes else args.fleet_layout
+    if layout == "auto":
+        layout = "one" if args.fleet_only else "processes"
+    LAYOUT["fleet_processes"] = layout == "processes"
     if args.fleet_only:
         print(
             f"{'N':>5} {'pack':>5} {'feed':>5} {'fleet CPU ms/step':>17} {'per sim step':>12} "
