@@ -7,10 +7,12 @@ topologies G1→G2→G3 every 0.5 s, the sinusoidal delays τ2/τ3) at Δt = 0.1
 from a start near the arrowhead (``near_formation_text``: ±5 m, every vehicle at ζ*)
 instead of Table 1's.
 
-* Δt: not the paper's 0.01 s: seven Python processes at 100 Hz do not fit on a shared
-  2-core machine; at 0.05 s, with other work holding the load at 8-10, the agents starved
-  (states 1 s apart, neighbours dropped out). Offline the law converges alike at 0.1 and
-  0.05 s (below).
+* Δt: not the paper's 0.01 s: seven Python processes at 100 Hz take ~1.8 of this 2-core
+  machine's cores, so they converge there only with nothing else running
+  (``benchmarks/bench_agents_paper.py --dt 0.01``: 0.003-0.006 m at 75 s, docs/benchmarks.md),
+  not beside the rest of the suite; at 0.05 s, with other work holding the load at 8-10,
+  the agents starved (states 1 s apart, neighbours dropped out). Offline the law
+  converges alike at 0.1 and 0.05 s (below).
 * The start: from Table 1 the formation error is 760 m at takeover and takes ~80 s of
   mission to fall below 0.05 m (plus minutes of start-up at the half speed this needed).
   From the near start the offline simulator with the service's controller options gives
