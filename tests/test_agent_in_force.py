@@ -242,13 +242,20 @@ class Client:
         self.published.append((topic, bytes(data), retain))
 
 
-def test_the_supervisor_attests_the_mission_in_force_refreshes_it_and_heals_the_retained():
-    key, raw = _keypair()
+def _flown_supervisor(key):
+    """The paper mission, a virtual clock at 480 s and a supervisor (fleet f1, signing with
+    ``key``) that flies it, its mission message sent at 477 s for 480 s (wire time)."""
     sc = load_mission_text(TEXT, "paper.yaml")
     clock = Virtual(480.0)
     opt = SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f1"), supervisor_key=key)
     sup = AgentSupervisor(sc, opt, clock, lambda: clock.now() + WIRE, text=TEXT)
     sup.flown = MissionMessage(sc.name, TEXT, WIRE + 480.0, WIRE + 477.0)
+    return sc, clock, sup
+
+
+def test_the_supervisor_attests_the_mission_in_force_refreshes_it_and_heals_the_retained():
+    key, raw = _keypair()
+    sc, clock, sup = _flown_supervisor(key)
     client = Client()
     topic = in_force_topic("f1")
 
@@ -302,7 +309,7 @@ def test_the_supervisor_attests_the_mission_in_force_refreshes_it_and_heals_the_
     assert gate.why_not(atts[-1].sent_unix + 1.0, WIRE + 40.0, sha256=SHA) is not None
     # without a key nothing is attested (agents without keys ask for nothing)
     plain = AgentSupervisor(
-        sc, replace(opt, supervisor_key=None), clock, lambda: clock.now() + WIRE, text=TEXT
+        sc, replace(sup.opt, supervisor_key=None), clock, lambda: clock.now() + WIRE, text=TEXT
     )
     plain.flown = sup.flown
     bare = Client()
@@ -617,12 +624,8 @@ def test_the_supervisor_attests_no_mission_between_a_switchs_time_and_its_applic
     from gcs.agent.supervisor import _Switch
 
     key, _ = _keypair()
-    sc = load_mission_text(TEXT, "paper.yaml")
+    _, clock, sup = _flown_supervisor(key)
     other = load_mission_text(OTHER, "other.yaml")
-    clock = Virtual(480.0)
-    opt = SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f1"), supervisor_key=key)
-    sup = AgentSupervisor(sc, opt, clock, lambda: clock.now() + WIRE, text=TEXT)
-    sup.flown = MissionMessage(sc.name, TEXT, WIRE + 480.0, WIRE + 477.0)
     sup.t0 = sup.t_first = 480.0
     client = Client()
 
@@ -669,11 +672,7 @@ def test_the_supervisor_attests_anew_when_it_hears_another_attestation_not_its_e
     old mission time holds within a round trip, not a refresh); the supervisor's own
     attestations coming back from the broker change nothing."""
     key, _ = _keypair()
-    sc = load_mission_text(TEXT, "paper.yaml")
-    clock = Virtual(480.0)
-    opt = SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f1"), supervisor_key=key)
-    sup = AgentSupervisor(sc, opt, clock, lambda: clock.now() + WIRE, text=TEXT)
-    sup.flown = MissionMessage(sc.name, TEXT, WIRE + 480.0, WIRE + 477.0)
+    _, clock, sup = _flown_supervisor(key)
     client = Client()
     topic = in_force_topic("f1")
 
