@@ -25,7 +25,7 @@ from vehicle_sim.budget import RxBudget, WorkBudget
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.modes import Mode
 from vehicle_sim.profiles import FIXED_WING, MULTICOPTER
-from vehicle_sim.server import SitlServer
+from vehicle_sim.server import SitlServer, pack_spans
 
 N = 12
 GCS = ("127.0.0.1", 14550)
@@ -103,15 +103,11 @@ def _frames(msgs: list, seq0: int = 0) -> list[bytes]:
 
 
 def _packed(frames: list[bytes], limit: int = 1100) -> list[bytes]:
-    """Frames back to back in datagrams of at most ``limit`` bytes (as the service packs)."""
-    out: list[bytes] = []
-    cur = b""
-    for f in frames:
-        if cur and len(cur) + len(f) > limit:
-            out.append(cur)
-            cur = b""
-        cur += f
-    return [*out, cur] if cur else out
+    """Frames back to back in datagrams of at most ``limit`` bytes (as the service packs;
+    cut by the fleet's own :func:`vehicle_sim.server.pack_spans`)."""
+    data = b"".join(frames)
+    offsets = np.cumsum([0, *map(len, frames)])
+    return [data[a:b] for a, b in pack_spans(offsets, limit)]
 
 
 def _state(eng: SitlEngine, srv: SitlServer, ep: FakeEndpoint) -> dict[str, object]:
