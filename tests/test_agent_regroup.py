@@ -270,39 +270,15 @@ def _sent() -> float:
     return _SENT[0]
 
 
-def test_an_agent_acknowledges_a_switch_to_new_neighbours_only_once_it_hears_them_and_flies_it():
-    sc, _clock, agent = _agent()
-    client = FakeClient()
-    msg = SwitchMessage("s1", "moved", MOVED, body_sha256(TEXT), 20.0, 18.0, _sent())
+def _run_subscribed(agent, client, body) -> None:
+    """Run the coroutine function ``body`` with ``agent``'s neighbour table subscribed on
+    ``client`` and kept so, then close the agent's links."""
 
     async def main():
         await agent.table.subscribe_all(client)
         keeper = asyncio.create_task(agent.table.keep_subscribed(client))
         try:
-            answer = asyncio.create_task(agent.switch_message(msg.encode()))
-            await _until(lambda: ("sub", state_topic("f1", 3)) in client.calls, "subscribed")
-            await asyncio.sleep(0.02)
-            assert not answer.done() and agent.pending is None  # not ready: no ack yet
-            stamp = WIRE + 50.0
-            data = encode(AgentState(3, body_tag(MOVED), 0, stamp, _sample(sc, 3, 50.0)))
-            agent.table.receive(state_topic("f1", 3), data, 50.0, stamp)
-            ack = json.loads(await asyncio.wait_for(answer, 5.0))
-            assert ack == {"switch_id": "s1", "vehicle": 1, "ok": True, "error": None}
-            assert agent.pending is not None
-            # the switch time: the rows are laid out anew, and the law runs on them
-            for k in range(20):
-                t = 59.0 + 0.05 * k
-                agent.tracks.add(0, t, _sample(sc, 1, t))
-                agent.tracks.add(2, t, _sample(sc, 6, t))
-            agent.tick.take_over(59.9, 19.9)
-            assert agent.switch_due(60.004)
-            assert agent.local.in_neighbours == (3, 6) and agent.m == 3
-            assert agent.tick.n == 3 and agent.tick.tracks is agent.tracks
-            assert agent.tracks.count.tolist() == [20, 1, 20]
-            alive = np.ones(3, dtype=bool)
-            assert np.isfinite(agent.tick.step(60.01, alive)).all()
-            assert [e["from"] for e in agent.status()["edges"]] == [3, 6]
-            await _until(lambda: ("unsub", state_topic("f1", 2)) in client.calls, "unsubscribed")
+            await body()
         finally:
             keeper.cancel()
 
@@ -310,6 +286,40 @@ def test_an_agent_acknowledges_a_switch_to_new_neighbours_only_once_it_hears_the
         asyncio.run(main())
     finally:
         agent.links.close()
+
+
+def test_an_agent_acknowledges_a_switch_to_new_neighbours_only_once_it_hears_them_and_flies_it():
+    sc, _clock, agent = _agent()
+    client = FakeClient()
+    msg = SwitchMessage("s1", "moved", MOVED, body_sha256(TEXT), 20.0, 18.0, _sent())
+
+    async def body():
+        answer = asyncio.create_task(agent.switch_message(msg.encode()))
+        await _until(lambda: ("sub", state_topic("f1", 3)) in client.calls, "subscribed")
+        await asyncio.sleep(0.02)
+        assert not answer.done() and agent.pending is None  # not ready: no ack yet
+        stamp = WIRE + 50.0
+        data = encode(AgentState(3, body_tag(MOVED), 0, stamp, _sample(sc, 3, 50.0)))
+        agent.table.receive(state_topic("f1", 3), data, 50.0, stamp)
+        ack = json.loads(await asyncio.wait_for(answer, 5.0))
+        assert ack == {"switch_id": "s1", "vehicle": 1, "ok": True, "error": None}
+        assert agent.pending is not None
+        # the switch time: the rows are laid out anew, and the law runs on them
+        for k in range(20):
+            t = 59.0 + 0.05 * k
+            agent.tracks.add(0, t, _sample(sc, 1, t))
+            agent.tracks.add(2, t, _sample(sc, 6, t))
+        agent.tick.take_over(59.9, 19.9)
+        assert agent.switch_due(60.004)
+        assert agent.local.in_neighbours == (3, 6) and agent.m == 3
+        assert agent.tick.n == 3 and agent.tick.tracks is agent.tracks
+        assert agent.tracks.count.tolist() == [20, 1, 20]
+        alive = np.ones(3, dtype=bool)
+        assert np.isfinite(agent.tick.step(60.01, alive)).all()
+        assert [e["from"] for e in agent.status()["edges"]] == [3, 6]
+        await _until(lambda: ("unsub", state_topic("f1", 2)) in client.calls, "unsubscribed")
+
+    _run_subscribed(agent, client, body)
 
 
 def test_a_cancel_while_an_agent_waits_for_new_neighbours_drops_their_subscription():
@@ -317,24 +327,16 @@ def test_a_cancel_while_an_agent_waits_for_new_neighbours_drops_their_subscripti
     client = FakeClient()
     msg = SwitchMessage("s2", "moved", MOVED, body_sha256(TEXT), 20.0, 18.0, _sent())
 
-    async def main():
-        await agent.table.subscribe_all(client)
-        keeper = asyncio.create_task(agent.table.keep_subscribed(client))
-        try:
-            answer = asyncio.create_task(agent.switch_message(msg.encode()))
-            await _until(lambda: ("sub", state_topic("f1", 3)) in client.calls, "subscribed")
-            assert await agent.switch_message(CancelMessage("s2", _sent()).encode()) is None
-            assert await asyncio.wait_for(answer, 5.0) is None  # decided: not answered
-            assert agent.pending is None and agent.table.next is None
-            await _until(lambda: ("unsub", state_topic("f1", 3)) in client.calls, "unsubscribed")
-            assert agent.local.in_neighbours == (2, 6)
-        finally:
-            keeper.cancel()
+    async def body():
+        answer = asyncio.create_task(agent.switch_message(msg.encode()))
+        await _until(lambda: ("sub", state_topic("f1", 3)) in client.calls, "subscribed")
+        assert await agent.switch_message(CancelMessage("s2", _sent()).encode()) is None
+        assert await asyncio.wait_for(answer, 5.0) is None  # decided: not answered
+        assert agent.pending is None and agent.table.next is None
+        await _until(lambda: ("unsub", state_topic("f1", 3)) in client.calls, "unsubscribed")
+        assert agent.local.in_neighbours == (2, 6)
 
-    try:
-        asyncio.run(main())
-    finally:
-        agent.links.close()
+    _run_subscribed(agent, client, body)
 
 
 def test_a_switch_whose_new_neighbours_set_was_dropped_still_lays_the_rows_out_at_its_time():
@@ -343,36 +345,28 @@ def test_a_switch_whose_new_neighbours_set_was_dropped_still_lays_the_rows_out_a
     msg = SwitchMessage("s3", "moved", MOVED, body_sha256(TEXT), 20.0, 18.0, _sent())
     topic3 = state_topic("f1", 3)
 
-    async def main():
-        await agent.table.subscribe_all(client)
-        keeper = asyncio.create_task(agent.table.keep_subscribed(client))
-        try:
-            answer = asyncio.create_task(agent.switch_message(msg.encode()))
-            await _until(lambda: ("sub", topic3) in client.calls, "subscribed")
-            stamp = WIRE + 50.0
-            data = encode(AgentState(3, body_tag(TEXT), 0, stamp, _sample(sc, 3, 50.0)))
-            agent.table.receive(topic3, data, 50.0, stamp)
-            assert json.loads(await asyncio.wait_for(answer, 5.0))["ok"] is True
-            agent.table.drop_next()  # e.g. taken by a later switch that then failed
-            await _until(lambda: ("unsub", topic3) in client.calls, "unsubscribed")
-            for k in range(20):
-                t = 59.0 + 0.05 * k
-                agent.tracks.add(0, t, _sample(sc, 1, t))
-                agent.tracks.add(2, t, _sample(sc, 6, t))
-            agent.tick.take_over(59.9, 19.9)
-            assert agent.switch_due(60.004)
-            # laid out all the same, 3 subscribed again and not heard yet: its edges cut
-            assert agent.local.in_neighbours == (3, 6) and agent.tick.n == 3
-            assert agent.tracks.count.tolist() == [20, 0, 20]
-            alive = agent.health.update(60.004)
-            assert not alive[1]
-            alive[0] = True
-            assert np.isfinite(agent.tick.step(60.01, alive)).all()
-            await _until(lambda: client.calls.count(("sub", topic3)) == 2, "subscribed again")
-        finally:
-            keeper.cancel()
+    async def body():
+        answer = asyncio.create_task(agent.switch_message(msg.encode()))
+        await _until(lambda: ("sub", topic3) in client.calls, "subscribed")
+        stamp = WIRE + 50.0
+        data = encode(AgentState(3, body_tag(TEXT), 0, stamp, _sample(sc, 3, 50.0)))
+        agent.table.receive(topic3, data, 50.0, stamp)
+        assert json.loads(await asyncio.wait_for(answer, 5.0))["ok"] is True
+        agent.table.drop_next()  # e.g. taken by a later switch that then failed
+        await _until(lambda: ("unsub", topic3) in client.calls, "unsubscribed")
+        for k in range(20):
+            t = 59.0 + 0.05 * k
+            agent.tracks.add(0, t, _sample(sc, 1, t))
+            agent.tracks.add(2, t, _sample(sc, 6, t))
+        agent.tick.take_over(59.9, 19.9)
+        assert agent.switch_due(60.004)
+        # laid out all the same, 3 subscribed again and not heard yet: its edges cut
+        assert agent.local.in_neighbours == (3, 6) and agent.tick.n == 3
+        assert agent.tracks.count.tolist() == [20, 0, 20]
+        alive = agent.health.update(60.004)
+        assert not alive[1]
+        alive[0] = True
+        assert np.isfinite(agent.tick.step(60.01, alive)).all()
+        await _until(lambda: client.calls.count(("sub", topic3)) == 2, "subscribed again")
 
-    try:
-        asyncio.run(main())
-    finally:
-        agent.links.close()
+    _run_subscribed(agent, client, body)
