@@ -58,6 +58,15 @@ async def _until(cond, what: str, limit: float) -> None:
 
 
 @pytest.mark.timeout(90)
+async def _stop(tasks) -> None:
+    """Cancel ``tasks`` and wait for each to end (whatever it ended with)."""
+    for t in tasks:
+        t.cancel()
+    for t in tasks:
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await t
+
+
 def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(tmp_path):
     port = free_port_block(1)
     fleet = fleet_name()
@@ -239,11 +248,7 @@ def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(t
                     for a in agents.values()
                 )
             finally:
-                for t in tasks:
-                    t.cancel()
-                for t in tasks:
-                    with contextlib.suppress(asyncio.CancelledError, Exception):
-                        await t
+                await _stop(tasks)
 
     with Processes(tmp_path) as procs:
         start_broker(port, tmp_path, procs)
@@ -349,11 +354,7 @@ def test_an_agent_given_a_superseded_mission_holds_once_the_supervisor_attests_i
                 )
                 assert new_file.supersessions == 0
             finally:
-                for t in tasks:
-                    t.cancel()
-                for t in tasks:
-                    with contextlib.suppress(asyncio.CancelledError, Exception):
-                        await t
+                await _stop(tasks)
 
     with Processes(tmp_path) as procs:
         start_broker(port, tmp_path, procs)
