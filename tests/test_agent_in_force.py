@@ -242,6 +242,14 @@ class Client:
         self.published.append((topic, bytes(data), retain))
 
 
+async def _until_published(client, topic: str, n: int) -> None:
+    """Until ``client`` published ``n`` messages on ``topic`` (at most about a second)."""
+    for _ in range(500):
+        if sum(t == topic for t, _, _ in client.published) >= n:
+            return
+        await asyncio.sleep(0.002)
+
+
 def _flown_supervisor(key):
     """The paper mission, a virtual clock at 480 s and a supervisor (fleet f1, signing with
     ``key``) that flies it, its mission message sent at 477 s for 480 s (wire time)."""
@@ -632,28 +640,22 @@ def test_the_supervisor_attests_no_mission_between_a_switchs_time_and_its_applic
     def attestations():
         return [decode_in_force(d) for t, d, r in client.published if t == in_force_topic("f1")]
 
-    async def until(n: int) -> None:
-        for _ in range(500):
-            if len(attestations()) >= n:
-                return
-            await asyncio.sleep(0.002)
-
     async def main():
         task = asyncio.create_task(sup._announce(client))
         try:
-            await until(1)
+            await _until_published(client, in_force_topic("f1"), 1)
             msg = SwitchMessage("s1", other.name, OTHER, SHA, 5.0, 3.0, WIRE + 481.0)
             sw = _Switch(msg, other, OTHER, 483.0, 485.0, 2.0)
             sw.outcome = asyncio.get_running_loop().create_future()
             sw.outcome.set_result(sw.at)  # every agent acknowledged: it stands
             sup.switching = sw
             clock.t = 482.5  # a refresh before the switch time: the old mission
-            await until(2)
+            await _until_published(client, in_force_topic("f1"), 2)
             clock.t = 485.25  # the next refresh, past the switch time, not yet applied
             await asyncio.sleep(0.1)
             assert len(attestations()) == 2
             sup._apply_switch(sw)  # the switcher, late
-            await until(3)
+            await _until_published(client, in_force_topic("f1"), 3)
         finally:
             task.cancel()
             with pytest.raises(asyncio.CancelledError):
@@ -679,26 +681,20 @@ def test_the_supervisor_attests_anew_when_it_hears_another_attestation_not_its_e
     def published():
         return [d for t, d, _ in client.published if t == topic]
 
-    async def until(n: int) -> None:
-        for _ in range(500):
-            if len(published()) >= n:
-                return
-            await asyncio.sleep(0.002)
-
     async def main():
         task = asyncio.create_task(sup._announce(client))
         try:
-            await until(1)
+            await _until_published(client, topic, 1)
             for own in published():  # the echo
                 assert sup.receive(topic, own, clock.now()) is None
             await asyncio.sleep(0.05)
             assert len(published()) == 1
             captured = _attest(key, WIRE + 40.0, WIRE + 30.0)
             assert sup.receive(topic, captured, clock.now()) is None
-            await until(2)
+            await _until_published(client, topic, 2)
             assert len(published()) == 2
             sup.receive(topic, b"", clock.now())  # cleared: attested again too
-            await until(3)
+            await _until_published(client, topic, 3)
             assert len(published()) == 3
         finally:
             task.cancel()
