@@ -252,22 +252,7 @@ class FormationService:
         pays numba's start-up once, before engaging), numpy below."""
         self.rec = Recorder(scenario.limits, scenario.dt, n, options.record_every)
         """The flight's series, counters and events (:meth:`result` builds the record)."""
-        self.tick = ControlTick(
-            scenario,
-            self.tracks,
-            self.rec.events,
-            mode=options.mode,
-            projection=options.projection,
-            lockstep=options.lockstep,
-            lockstep_lead=options.lockstep_lead,
-            lockstep_horizon=options.lockstep_horizon,
-            inject_delays=options.inject_delays,
-            guard_speed_band=options.guard_speed_band,
-            lost_after=self.health.lost_after,
-            rejoin_after=self.health.rejoin_after,
-            timing_robust=options.timing_robust,
-            kernels=self.kernels,
-        )
+        self.tick = self._control_tick(scenario, self.tracks, self.rec.events)
         """The control law over the tracks: prediction, controller, last guard (no I/O)."""
         self.timeouts = FailsafeTimeouts(
             n, link_dialect(self.fleet), self._timeouts_changed, scenario.vehicle_ids
@@ -604,6 +589,28 @@ class FormationService:
                 )
             t = nxt
 
+    def _control_tick(self, sc: Scenario, tracks: TrackStore, events: list) -> ControlTick:
+        """Mission ``sc``'s control law over ``tracks`` with this service's options (the
+        flight's tick, and the warm-up's throwaway one: the same law, so the same
+        kernels)."""
+        opt = self.opt
+        return ControlTick(
+            sc,
+            tracks,
+            events,
+            mode=opt.mode,
+            projection=opt.projection,
+            lockstep=opt.lockstep,
+            lockstep_lead=opt.lockstep_lead,
+            lockstep_horizon=opt.lockstep_horizon,
+            inject_delays=opt.inject_delays,
+            guard_speed_band=opt.guard_speed_band,
+            lost_after=self.health.lost_after,
+            rejoin_after=self.health.rejoin_after,
+            timing_robust=opt.timing_robust,
+            kernels=self.kernels,
+        )
+
     def _warm_kernels(self) -> None:
         """Before engaging: one control step of the mission on a throwaway copy of the
         tick (the fleet flying straight from the mission's initial state), so that the
@@ -618,20 +625,7 @@ class FormationService:
         n, dt = sc.n, sc.dt
         tracks = TrackStore(n)
         opt = self.opt
-        tick = ControlTick(
-            sc,
-            tracks,
-            [],
-            mode=opt.mode,
-            projection=opt.projection,
-            lockstep=opt.lockstep,
-            lockstep_lead=opt.lockstep_lead,
-            lockstep_horizon=opt.lockstep_horizon,
-            inject_delays=opt.inject_delays,
-            guard_speed_band=opt.guard_speed_band,
-            timing_robust=opt.timing_robust,
-            kernels=self.kernels,
-        )
+        tick = self._control_tick(sc, tracks, [])
         rows = np.arange(n)
         state = np.asarray(sc.initial_state, dtype=float).copy()
         t = 0.0
