@@ -222,19 +222,7 @@ class FormationAgent:
         """The control step's backend (:mod:`gcs.core.kernels`): ``GCS_KERNELS``, else
         numba whenever it imports (:data:`gcs.core.kernels.AGENT_MIN_VEHICLES`), loaded
         before the link opens (:meth:`_warm_kernels`)."""
-        self.tick = AgentTick(
-            sc,
-            self.tracks,
-            self.events,
-            fleet_reference(scenario),
-            mode=options.mode,
-            projection=options.projection,
-            inject_delays=options.inject_delays,
-            lost_after=options.lost_after,
-            rejoin_after=options.rejoin_after,
-            slip_steps=max(1, round(options.timing_slip / sc.dt)),
-            kernels=self.kernels,
-        )
+        self.tick = self._new_tick(sc, self.tracks, self.events, fleet_reference(scenario))
         self.table = NeighbourTable(
             options.mqtt.fleet,
             options.vehicle,
@@ -880,6 +868,25 @@ class FormationAgent:
                 return
             t += dt
 
+    def _new_tick(self, sc, tracks: TrackStore, events: list, reference) -> AgentTick:
+        """The law of neighbourhood ``sc`` over ``tracks`` with this agent's options (the
+        flight's tick, and the warm-up's throwaway one: the same law, so the same
+        kernels)."""
+        opt = self.opt
+        return AgentTick(
+            sc,
+            tracks,
+            events,
+            reference,
+            mode=opt.mode,
+            projection=opt.projection,
+            inject_delays=opt.inject_delays,
+            lost_after=opt.lost_after,
+            rejoin_after=opt.rejoin_after,
+            slip_steps=max(1, round(opt.timing_slip / sc.dt)),
+            kernels=self.kernels,
+        )
+
     def _warm_kernels(self) -> None:
         """Before the link opens: a few control steps of the neighbourhood on a throwaway
         tick (every vehicle flying straight from the mission's initial state), so that the
@@ -893,17 +900,7 @@ class FormationAgent:
         sc = self.local.scenario
         n, dt = sc.n, sc.dt
         tracks = TrackStore(n)
-        tick = AgentTick(
-            sc,
-            tracks,
-            [],
-            self.tick.reference,
-            mode=self.opt.mode,
-            projection=self.opt.projection,
-            inject_delays=self.opt.inject_delays,
-            slip_steps=self.tick.slip_steps,
-            kernels=self.kernels,
-        )
+        tick = self._new_tick(sc, tracks, [], self.tick.reference)
         rows = np.arange(n)
         alive = np.ones(n, dtype=bool)
         state = np.asarray(sc.initial_state, dtype=float).copy()
