@@ -5,5 +5,6 @@ The bottom of the layering (docs/architecture.md): it imports nothing of ours, s
 
 * :mod:`fcbase.errors`: :class:`FormationError` and its subclasses;
 * :mod:`fcbase.yamlsource`: YAML text -> plain values, with the line of every key path;
-* :mod:`fcbase.units`: quantities such as ``"5 g"`` or ``"97 kn"`` converted to SI.
+* :mod:`fcbase.units`: quantities such as ``"5 g"`` or ``"97 kn"`` converted to SI;
+* :mod:`fcbase.numba_cache`: numba's on-disk cache locked for processes compiling at once.
 """

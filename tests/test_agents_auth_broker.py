@@ -57,7 +57,6 @@ async def _until(cond, what: str, limit: float) -> None:
         await asyncio.sleep(0.02)
 
 
-@pytest.mark.timeout(90)
 async def _stop(tasks) -> None:
     """Cancel ``tasks`` and wait for each to end (whatever it ended with)."""
     for t in tasks:
@@ -67,6 +66,7 @@ async def _stop(tasks) -> None:
             await t
 
 
+@pytest.mark.timeout(90)
 def test_only_the_supervisors_signed_messages_and_the_agents_signed_acks_count(tmp_path):
     port = free_port_block(1)
     fleet = fleet_name()

@@ -31,12 +31,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from fcbase.numba_cache import lock_index_files
 from gcs.service.gatebatch import KIND_INDEX, GateArray
 from gcs.service.plausibility import GateBounds
 from gcs.service.seqloss import RING, TOO_LATE, SeqLoss
 from protocol import framebatch as fb
 from protocol.crc import mcrf4xx
 
+lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
 _STX_V2 = 0xFD
 _HDR = 10

@@ -25,6 +25,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from fcbase.numba_cache import lock_index_files
+
+lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
 
 

@@ -24,6 +24,9 @@ import math
 
 import numba
 
+from fcbase.numba_cache import lock_index_files
+
+lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
 _BIG = 1.7976931348623157e308
 """The largest float (np.nan_to_num's image of +inf)."""
