@@ -97,6 +97,35 @@ def test_a_hostile_param_value_is_refused_counted_and_the_value_in_use_stays():
     assert [c.tolist() for c in changed] == [[1.25]]
 
 
+def test_a_timeout_shorter_than_the_setpoint_interval_is_taken_and_explained(caplog):
+    """COM_OF_LOSS_T 0.01 s against a 0.02 s setpoint interval: in PX4's range, so it is
+    the value in use (the tick predicts the failsafe between setpoints), and the log says
+    why the vehicle will fail safe and what to raise: once per vehicle and value, not for
+    a value at or above the interval."""
+    p = TIMEOUT_PARAMS[Dialect.PX4]
+    ft = FailsafeTimeouts(2, lambda i: Dialect.PX4, ids=[7, 8], interval=0.02)
+
+    def told(i: int, v: float) -> bool:
+        msg = ParamValue(
+            param_id=p.name,
+            param_value=v,
+            param_type=MavParamType.REAL32,
+            param_count=1,
+            param_index=0,
+        )
+        return ft.accept(i, msg)
+
+    with caplog.at_level("WARNING", logger="gcs.service"):
+        assert told(0, 0.01) and told(0, 0.01) and told(1, 0.02) and told(1, 0.5)
+    warned = [r.getMessage() for r in caplog.records if "setpoint interval" in r.getMessage()]
+    assert len(warned) == 1, warned
+    assert "vehicle 7: COM_OF_LOSS_T = 0.01 s" in warned[0] and "0.02 s" in warned[0]
+    assert ft.offboard_loss.tolist() == [0.01, 0.5] and ft.known.all()
+    with caplog.at_level("WARNING", logger="gcs.service"):
+        assert told(0, 0.005)  # another short value: said again
+    assert sum("setpoint interval" in r.getMessage() for r in caplog.records) == 2
+
+
 def test_guid_timeout_is_checked_against_arducopters_range():
     """GUID_TIMEOUT: ArduCopter's @Range 0.1 5 s; PX4's name means nothing to a Copter."""
     link, ft, _ = _link_with_timeouts(Dialect.ARDUCOPTER)

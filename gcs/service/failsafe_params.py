@@ -87,7 +87,10 @@ class FailsafeTimeouts:
     ``dialect_of(i)``: vehicle i's dialect now (its last HEARTBEAT's;
     :func:`gcs.service.dialect.dialect` of its link's status). ``on_change``: called with
     this object after every accepted value (the service hands the arrays to its tick).
-    ``ids``: the vehicles' ids, for the log (default: their rows).
+    ``ids``: the vehicles' ids, for the log (default: their rows). ``interval``: the
+    service's setpoint interval (the mission's Δt), s: a valid timeout shorter than it
+    is taken (the tick predicts the failsafe it causes) and warned of, once per vehicle
+    and value, since such a vehicle fails safe between any two setpoints.
     """
 
     def __init__(
@@ -96,8 +99,10 @@ class FailsafeTimeouts:
         dialect_of: Callable[[int], Dialect],
         on_change: Callable[[FailsafeTimeouts], None] | None = None,
         ids: Sequence[int] | None = None,
+        interval: float | None = None,
     ) -> None:
         self.n = n
+        self.interval = interval
         self.ids = list(range(n)) if ids is None else list(ids)
         self.dialect_of = dialect_of
         self.on_change = on_change
@@ -142,6 +147,18 @@ class FailsafeTimeouts:
         arr = self._array(p)
         if self.known[i] and arr[i] != v:
             log.info("vehicle %d: %s now %g s (was %g s)", self.ids[i], p.name, v, arr[i])
+        if self.interval is not None and v < self.interval and (not self.known[i] or arr[i] != v):
+            log.warning(
+                "vehicle %d: %s = %g s is shorter than the service's setpoint interval "
+                "%g s: it fails safe between two setpoints (flown as it will: the tick "
+                "predicts its failsafe); raise %s above %g s on the vehicle",
+                self.ids[i],
+                p.name,
+                v,
+                self.interval,
+                p.name,
+                self.interval,
+            )
         arr[i] = v
         self.known[i] = True
         self.updates += 1

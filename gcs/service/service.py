@@ -255,7 +255,11 @@ class FormationService:
         self.tick = self._control_tick(scenario, self.tracks, self.rec.events)
         """The control law over the tracks: prediction, controller, last guard (no I/O)."""
         self.timeouts = FailsafeTimeouts(
-            n, link_dialect(self.fleet), self._timeouts_changed, scenario.vehicle_ids
+            n,
+            link_dialect(self.fleet),
+            self._timeouts_changed,
+            scenario.vehicle_ids,
+            interval=scenario.dt,
         )
         """Every vehicle's own COM_OF_LOSS_T / GUID_TIMEOUT, read before takeover and
         whenever a PARAM_VALUE of it arrives (gcs.service.failsafe_params)."""
