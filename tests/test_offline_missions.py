@@ -306,6 +306,8 @@ def test_pure_core_imports_only_numpy_and_the_standard_library():
                 if root == "gcs":
                     assert name.startswith("gcs.core"), f"{path.name}: {name}"
                 if root == "fcbase":  # the seeded delay generator shared with the emulator
-                    assert name == "fcbase.delays", f"{path.name}: {name}"
+                    # (and, in a compiling kernel module, the lock of numba's cache)
+                    ok = {"fcbase.delays"} | ({"fcbase.numba_cache"} if "numba" in also else set())
+                    assert name in ok, f"{path.name}: {name}"
                 banned = {"asyncio", "socket", "time", "io", "os", "pathlib"} - also
                 assert root not in banned, name
