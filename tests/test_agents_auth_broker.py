@@ -32,6 +32,7 @@ from gcs.agent.mission_msg import (
     switch_topic,
 )
 from gcs.agent.supervisor import AgentSupervisor, SupervisorOptions
+from gcs.agent.tasks import end_tasks
 from gcs.mission import load_mission_text
 from gcs.service.mqtt import MqttSettings
 from protocol.clock import WallClock
@@ -58,12 +59,12 @@ async def _until(cond, what: str, limit: float) -> None:
 
 
 async def _stop(tasks) -> None:
-    """Cancel ``tasks`` and wait for each to end (whatever it ended with)."""
-    for t in tasks:
-        t.cancel()
+    """Cancel ``tasks`` until each has ended (a broker session's subscribe can swallow
+    one cancellation, as the daemons' shutdown knows: gcs.agent.tasks.end_tasks)."""
+    await end_tasks(tasks)
     for t in tasks:
         with contextlib.suppress(asyncio.CancelledError, Exception):
-            await t
+            t.result()
 
 
 @pytest.mark.timeout(90)

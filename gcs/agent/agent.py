@@ -74,6 +74,7 @@ from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GUARD_KINDS
 from gcs.service.service import DEFAULT_ORIGIN
 from gcs.service.switching import check_fits
+from gcs.service.taskgroup import EndingTaskGroup
 from protocol.clock import Clock, ScaledClock, WallClock
 from protocol.udp import Inbox
 
@@ -360,7 +361,8 @@ class FormationAgent:
                     self.broker_up = True
                     backoff = 0.5
                     log.info("agent %d: broker %s:%d up", self.opt.vehicle, s.host, s.port)
-                    async with asyncio.TaskGroup() as tg:
+                    # (ends for sure: a publish can swallow the group's one cancellation)
+                    async with EndingTaskGroup() as tg:
                         tg.create_task(self._publish(client))
                         tg.create_task(self._status(client, status))
                         tg.create_task(self.table.keep_subscribed(client))

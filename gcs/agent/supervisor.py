@@ -91,6 +91,7 @@ from gcs.service.plausibility import GateBounds, TelemetryGate
 from gcs.service.recorder import Recorder
 from gcs.service.status import ServiceStatus, VehicleHealth
 from gcs.service.switching import check_fits
+from gcs.service.taskgroup import EndingTaskGroup
 from protocol.clock import Clock
 from protocol.codec import Encoder
 from protocol.messages import LocalPositionNed
@@ -826,7 +827,8 @@ class AgentSupervisor:
                     self._client = client
                     self._connected.set()
                     log.info("supervising fleet %s on %s:%d", s.fleet, s.host, s.port)
-                    async with asyncio.TaskGroup() as tg:
+                    # (ends for sure: a publish can swallow the group's one cancellation)
+                    async with EndingTaskGroup() as tg:
                         tg.create_task(self._announce(client), name="announce")
                         async for m in client.messages:
                             payload = m.payload if isinstance(m.payload, bytes) else b""

@@ -55,6 +55,7 @@ import aiomqtt
 
 from fcbase.errors import ConfigError
 from gcs.service.receiver import Connect, Upload, receiver_main
+from gcs.service.taskgroup import EndingTaskGroup
 
 log = logging.getLogger("gcs.mqtt")
 
@@ -362,7 +363,8 @@ class MqttBridge:
                     log.info(
                         "MQTT connected to %s:%d (fleet %s)", self.s.host, self.s.port, self.s.fleet
                     )
-                    async with asyncio.TaskGroup() as tg:
+                    # (ends for sure: a publish can swallow the group's one cancellation)
+                    async with EndingTaskGroup() as tg:
                         tg.create_task(self._publish_loop(client), name="mqtt-publish")
                         tg.create_task(self._receive_loop(client), name="mqtt-receive")
             except* (aiomqtt.MqttError, OSError, TimeoutError) as eg:
