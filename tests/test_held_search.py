@@ -44,6 +44,11 @@ def _case(seed):
     return sv, vc, disc.tau_v, disc.e, lim
 
 
+def _acc_work(S):
+    """_clear_acc's scratch, filled with NaN (what it holds before must not matter)."""
+    return np.full((held.ACC_WORK_ROWS, S), np.nan)
+
+
 def _band_bad(vc, e, lim):
     avc = np.abs(vc)
     g = 1.0 - e
@@ -145,7 +150,7 @@ def test_the_branch_free_pass_clears_most_starts_of_the_service_cases():
             if left:  # the acceleration bound at an upper bound of the root
                 before = out.copy()
                 held._clear_acc(rows[0][i], rows[1][i], rows[2][i], *args[:3], lim.a_min,
-                                lim.a_max, holdsafe.HELD_TOL, out)  # fmt: skip
+                                lim.a_max, holdsafe.HELD_TOL, out, _acc_work(S))  # fmt: skip
                 assert np.all((out == before) | ((before == 2) & (out == 1)))
                 by_root += int(((before == 2) & (out == 1)).sum())
             cleared += int((out == 1).sum())
@@ -195,7 +200,8 @@ def test_a_start_the_passes_clear_passes_the_full_test(seed):
         held._clear(qr, qi, qa, *args, e, DT, robust.MIN_SPEED_FOR_HEADING, True, np.cos(b_hi),
                     np.sin(b_hi), np.cos(b_lo), np.sin(b_lo), out)  # fmt: skip
         first = out.copy()
-        held._clear_acc(qr, qi, qa, *args[:3], a_min, a_max, holdsafe.HELD_TOL, out)
+        held._clear_acc(qr, qi, qa, *args[:3], a_min, a_max, holdsafe.HELD_TOL, out,
+                        _acc_work(S))  # fmt: skip
         assert np.all((out == first) | ((first == 2) & (out == 1)))
         rows = [x[None] for x in (qr, qi, qa)]
         none = np.zeros(S, dtype=np.uint8)

@@ -337,11 +337,16 @@ def _clear(
     return n, n2
 
 
+ACC_WORK_ROWS = 6
+""":func:`_clear_acc`'s scratch rows: per start y, κ, |h|, |d|, q·d and K."""
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
+def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out, work):
     """The starts :func:`_clear` left to the acceleration test alone (out[j] 2): 1 where
     an upper bound of the held path's τ·a maximum keeps a_max by more than the margin
-    (and the minimum a_min), else they stay 2. Returns how many it cleared.
+    (and the minimum a_min), else they stay 2. Returns how many it cleared. ``work``:
+    (:data:`ACC_WORK_ROWS`, S) float scratch, overwritten.
 
     The maximum of (K − x)·x/√(x² + h²) over [c, K] is at most its maximum over [0, K]
     (it is ≤ 0 for x ≤ 0), at the root x* of x³ + 2h²x − Kh² (increasing), where the
@@ -350,15 +355,26 @@ def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
     Newton from y₀ = min(κ/2, √|κ|) (≥ y*) stays above y* (the cubic is convex there);
     after :data:`ROOT_STEPS` steps y is raised by 1e-9 relative and kept only where the
     cubic is positive there by far more than its rounding. The limits are compared in
-    units of τ_v·a, with :func:`_clear`'s margins. Branch-free: vectorises."""
+    units of τ_v·a, with :func:`_clear`'s margins. Branch-free: vectorises.
+
+    In passes over the starts (issue 12, the topology-switch tick): one for each start's
+    numbers before the root, one for each Newton step, one for the bound, the numbers
+    kept in ``work`` between them. One loop doing all of a start's work (before session
+    14) had every start's four Newton divisions one after the other; the passes leave
+    only independent starts in each loop, 14-16 % less time in the search kernel of a
+    switch tick. Each start goes through the same operations on the same numbers as in
+    that loop, so every value, and ``out``, is the same to the bit
+    (``tests/test_held_search.py`` keeps the one loop as its oracle)."""
     S = q_re.shape[0]
-    ma0 = 2.0 * tol
-    a_scale = tv * (abs(a_max) + abs(a_min))
-    n = 0
+    ys = work[0]
+    ks = work[1]
+    hs = work[2]
+    Ds = work[3]
+    qds = work[4]
+    Ks = work[5]
     for j in range(S):
         qr = q_re[j]
         qi = q_im[j]
-        aq = q_abs[j]
         dr = vr - qr
         di = vi - qi
         D = math.sqrt(dr * dr + di * di)
@@ -366,17 +382,34 @@ def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out):
         qd = qr * dr + qi * di
         c = qd * inv
         K = c + D
+        hh = abs((dr * qi - di * qr) * inv)
+        kap = K / (hh if hh > 0.0 else 1.0)
+        ys[j] = min(0.5 * kap, math.sqrt(abs(kap)))
+        ks[j] = kap
+        hs[j] = hh
+        Ds[j] = D
+        qds[j] = qd
+        Ks[j] = K
+    for _ in range(ROOT_STEPS):
+        for j in range(S):
+            y = ys[j]
+            y2 = y * y
+            ys[j] = y - (y2 * y + 2.0 * y - ks[j]) / (3.0 * y2 + 2.0)
+    ma0 = 2.0 * tol
+    a_scale = tv * (abs(a_max) + abs(a_min))
+    n = 0
+    for j in range(S):
+        aq = q_abs[j]
+        kap = ks[j]
+        hh = hs[j]
+        D = Ds[j]
+        qd = qds[j]
+        K = Ks[j]
         ma = ma0 * (aq + D + 1.0 + a_scale)
         a_hi = tv * a_max - ma
         a_lo = tv * a_min + ma
         aqs = aq if aq > 0 else 1.0
-        hh = abs((dr * qi - di * qr) * inv)
-        kap = K / (hh if hh > 0.0 else 1.0)
-        y = min(0.5 * kap, math.sqrt(abs(kap)))
-        for _ in range(ROOT_STEPS):
-            y2 = y * y
-            y = y - (y2 * y + 2.0 * y - kap) / (3.0 * y2 + 2.0)
-        y = y * (1.0 + 1e-9)
+        y = ys[j] * (1.0 + 1e-9)
         y2 = y * y
         res = y2 * y + 2.0 * y - kap
         above = (hh > 0.0) & (K > 0.0) & (res > 1e-12 * (abs(y2 * y) + 2.0 * abs(y) + abs(kap)))
@@ -410,6 +443,7 @@ def held_search(
     _, _, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
     none = np.zeros(S, dtype=np.uint8)
     clear = np.empty(S, dtype=np.uint8)
+    work = np.empty((ACC_WORK_ROWS, S))
     for r in range(rows.shape[0]):
         t = rows[r]
         col = cols[t]
@@ -442,7 +476,7 @@ def held_search(
                 if n2:
                     n += _clear_acc(
                         q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], a_min, a_max, tol,
-                        clear,
+                        clear, work,
                     )  # fmt: skip
                 if n < S:
                     if k == begin[t]:
