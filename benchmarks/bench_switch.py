@@ -1,0 +1,159 @@
+"""The robust projection's tail at n vehicles, tick by tick, on fixed inputs (issue 12).
+
+    .venv/bin/python benchmarks/bench_switch.py --capture ticks.pkl [--n 1000] [--ticks 200]
+    .venv/bin/python benchmarks/bench_switch.py --replay ticks.pkl [--repeats 3] [--tree DIR]
+
+``--capture`` flies :mod:`benchmarks.bench_tick`'s loop (the synthetic ring fleet, the
+service's options, ``--warm`` ticks first) and pickles every measured tick's
+:func:`gcs.core.robust.project_robust` call, inputs and outputs (about 1 MB a tick at
+n = 1000). ``--replay`` calls each again, in ``--repeats`` passes over the ticks in order
+after an untimed one (a shared ``work`` dict, as the controller keeps it), and prints, in
+CPU ms of each tick's best pass: the projection's p50 / p99 / max, the
+hold-safe search kernel's (``jit.held_search``, timed around its calls), the numpy
+around that search (``_held_search_jit`` less the kernel), and the worst ticks with their
+candidate counts (points the kernel evaluated, and how many of them were feasible). It
+also counts the ticks whose outputs differ from the captured ones in any bit: a faster
+projection must give 0. ``--tree DIR`` imports ``gcs`` from another source tree (e.g. a
+checkout of the previous commit), so that two implementations replay the same inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CLOCK = time.process_time
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    return a == b
+
+
+def capture(path: str, n: int, ticks: int, warm: int) -> None:
+    sys.path.append(str(ROOT))  # for bench_tick; gcs from the tree main() put first
+    import gcs.core.controller as controller_mod
+    from benchmarks import bench_tick
+
+    calls: list = []
+    real = controller_mod.project_robust
+
+    def spy(*a, **kw):
+        keep = {k: v for k, v in kw.items() if k not in ("kernels", "work")}
+        args = (copy.deepcopy(a), copy.deepcopy(keep))
+        out = real(*a, **kw)
+        calls.append((*args, copy.deepcopy(out)))
+        return out
+
+    controller_mod.project_robust = spy
+    try:
+        bench_tick.run(n, ticks, warm)
+    finally:
+        controller_mod.project_robust = real
+    with open(path, "wb") as f:
+        pickle.dump({"n": n, "calls": calls[-ticks:]}, f)
+    print(f"captured {len(calls[-ticks:])} ticks at n = {n} into {path}")
+
+
+def replay(path: str, repeats: int) -> None:
+    from gcs.core import robust
+    from gcs.core.kernels import SERVICE_MIN_VEHICLES, select
+    from gcs.core.kernels import jit as jit_mod
+
+    with open(path, "rb") as f:
+        data = pickle.load(f)
+    n, calls = data["n"], data["calls"]
+    kern = select(None, n, auto_min=SERVICE_MIN_VEHICLES)
+    acc = {"kernel": 0.0, "search": 0.0, "cand": 0, "feas": 0}
+    real_search, real_jit = jit_mod.held_search, robust._held_search_jit
+
+    def search(*a):
+        t0 = CLOCK()
+        real_search(*a)
+        acc["kernel"] += CLOCK() - t0
+        rows, begin, stop, status = a[18], a[19], a[21], a[22]
+        acc["cand"] += int((stop[rows] - begin[rows] + (status[rows] != 0)).sum())
+        acc["feas"] += int((stop[rows] - begin[rows]).sum())
+
+    def around(*a, **kw):
+        t0 = CLOCK()
+        try:
+            return real_jit(*a, **kw)
+        finally:
+            acc["search"] += CLOCK() - t0
+
+    jit_mod.held_search, robust._held_search_jit = search, around
+    work: dict = {}
+    # an untimed pass first: every kernel loaded (the first back-off bisection of a
+    # process loads its compiled code, ~5 ms), and every output checked
+    differ = 0
+    for a, kw, out in calls:
+        got = robust.project_robust(*a, **kw, kernels=kern, work=work)
+        differ += not _same(got, out)
+    rows = [None] * len(calls)
+    for _ in range(repeats):  # passes over the ticks in order, as the service runs them
+        for i, (a, kw, _) in enumerate(calls):
+            acc.update(kernel=0.0, search=0.0, cand=0, feas=0)
+            t0 = CLOCK()
+            robust.project_robust(*a, **kw, kernels=kern, work=work)
+            t = CLOCK() - t0
+            if rows[i] is None or t < rows[i][0]:
+                rows[i] = (
+                    t,
+                    acc["kernel"],
+                    acc["search"] - acc["kernel"],
+                    acc["cand"],
+                    acc["feas"],
+                )
+    x = np.array(rows)
+    ms = x[:, :3] * 1e3
+    print(f"gcs from {Path(robust.__file__).resolve().parents[2]}")
+    print(f"n = {n}, {len(calls)} ticks, best of {repeats}; CPU ms; load {os.getloadavg()[0]:.1f}")
+    print(f"{'':>22} {'p50':>7} {'p99':>7} {'max':>7}")
+    for j, name in enumerate(("robust projection", "search kernel", "numpy around it")):
+        col = ms[:, j]
+        print(f"{name:>22} {np.median(col):7.2f} {np.percentile(col, 99):7.2f} {col.max():7.2f}")
+    print(f"ticks whose outputs differ from the captured ones: {differ}")
+    head = ("worst tick", "robust", "kernel", "numpy", "points", "feasible")
+    print(" ".join(f"{h:>10}" for h in head))
+    for i in np.argsort(-ms[:, 0])[:6]:
+        vals = (f"{ms[i, 0]:.2f}", f"{ms[i, 1]:.2f}", f"{ms[i, 2]:.2f}", int(x[i, 3]), int(x[i, 4]))
+        print(f"{i:>10} " + " ".join(f"{v:>10}" for v in vals))
+
+
+def main() -> int:
+    import logging
+
+    logging.basicConfig(level=logging.ERROR)
+    ap = argparse.ArgumentParser()
+    mode = ap.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--capture", metavar="FILE", help="fly bench_tick's loop, pickle its calls")
+    mode.add_argument("--replay", metavar="FILE", help="replay a capture, time each tick")
+    ap.add_argument("--n", type=int, default=1000, help="vehicles (--capture)")
+    ap.add_argument("--ticks", type=int, default=200, help="measured ticks (--capture)")
+    ap.add_argument("--warm", type=int, default=10, help="ticks before them (--capture)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed passes (--replay)")
+    ap.add_argument("--tree", metavar="DIR", help="import gcs from this source tree")
+    args = ap.parse_args()
+    sys.path.insert(0, str(Path(args.tree).resolve()) if args.tree else str(ROOT))
+    if args.capture:
+        capture(args.capture, args.n, args.ticks, args.warm)
+    else:
+        replay(args.replay, args.repeats)
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    raise SystemExit(main())
