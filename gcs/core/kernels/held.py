@@ -360,11 +360,12 @@ def _clear_acc(q_re, q_im, q_abs, vr, vi, tv, a_min, a_max, tol, out, work):
     In passes over the starts (issue 12, the topology-switch tick): one for each start's
     numbers before the root, one for each Newton step, one for the bound, the numbers
     kept in ``work`` between them. One loop doing all of a start's work (before session
-    14) had every start's four Newton divisions one after the other; the passes leave
-    only independent starts in each loop, 14-16 % less time in the search kernel of a
-    switch tick. Each start goes through the same operations on the same numbers as in
-    that loop, so every value, and ``out``, is the same to the bit
-    (``tests/test_held_search.py`` keeps the one loop as its oracle)."""
+    14) ran its Newton steps one after the other inside each start; with a pass per step
+    each loop's starts are independent of one another, and the search kernel took 14-16 %
+    less CPU time on a switch tick's points (docs/benchmarks.md). Each start goes through
+    the same operations on the same numbers as in that loop, so every value, and ``out``,
+    is the same to the bit (``tests/test_held_passes.py`` keeps the one loop as its
+    oracle)."""
     S = q_re.shape[0]
     ys = work[0]
     ks = work[1]
