@@ -1,0 +1,199 @@
+"""The fleet's bytes and states pinned: a fleet fed the service's packed setpoints (and a
+few commands) for a hundred-odd steps sends, datagram for datagram, what the code sent
+before the send-side work of session 14 (vectorised telemetry encode and packing), and
+its states follow the same trajectory, bit for bit.
+
+The digests were recorded from the tree before that work (commit d7bf7fb, numpy 2.4,
+x86-64). They hash every datagram each link's endpoint was asked to send, in order, and
+the fleet's state, setpoints, sequence numbers and counters after every step; a change
+of any byte or bit of any of them changes the digest. Should a numpy or libm upgrade
+change the last bit of a transcendental function, re-record the digests from the tree
+of that commit with the new library (``python tests/test_sitl_step_bytes.py``), never
+from the changed code.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import itertools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gcs.mission.synthetic import synthetic
+from gcs.service.fleet_links import px4_setpoint_fields
+from protocol.codec import BatchEncoder, Encoder
+from protocol.enums import MavCmd, MavModeFlag
+from protocol.messages import CommandLong
+from protocol.px4 import Px4Mode
+from protocol.udp import Datagram
+from vehicle_sim.engine import FleetConfig, SitlEngine
+from vehicle_sim.profiles import MULTICOPTER
+from vehicle_sim.server import SitlServer
+
+GCS = ("127.0.0.1", 14550)
+DT = 0.02
+
+
+class _Ep:
+    """The part of :class:`protocol.udp.UdpEndpoint` the server uses, logging sends."""
+
+    def __init__(self) -> None:
+        self.peers: dict[tuple[str, int], int] = {}
+        self.sent: list[bytes] = []
+
+    def add_peer(self, addr: tuple[str, int]) -> bool:
+        self.peers[addr] = 1
+        return True
+
+    def destinations(self) -> tuple[tuple[str, int], ...]:
+        return tuple(self.peers)
+
+    def send(self, data: bytes) -> None:
+        self.sent.append(bytes(data))
+
+    def send_to(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.sent.append(b"to" + bytes(data))
+
+    def send_many(self, datagrams) -> None:
+        for d in datagrams:
+            self.send(d)
+
+
+def _setpoints(enc: BatchEncoder, rows: int, step: int, link: int) -> list[bytes]:
+    """The service's packed setpoints for vehicles 1..rows of one link (as
+    ``bench_service.py`` sends them), the velocity turning with the step and the link."""
+    refs = np.zeros((rows, 3))
+    ang = 0.05 * step + 0.3 * link + 0.01 * np.arange(rows)
+    refs[:, 0] = 6.0 * np.cos(ang)
+    refs[:, 1] = 6.0 * np.sin(ang)
+    refs[:, 2] = 60.0 + (np.arange(rows) % 7)
+    idx = np.arange(rows)
+    fields = px4_setpoint_fields(step * DT, idx + 1, refs, idx, 0.02 * idx, None, climb_rate=False)
+    batch = enc.encode(fields, system=255, component=190, seq=(idx + step) & 0xFF)
+    lens = batch.length.astype(np.int64)
+    cols = np.arange(batch.data.shape[1])
+    packed = batch.data[cols < lens[:, None]].tobytes()
+    ends = np.cumsum(lens)
+    starts = ends - lens
+    cut = np.flatnonzero(np.diff(starts // 1400, prepend=-1))
+    bounds = [*starts[cut].tolist(), int(ends[-1])]
+    return [packed[a:b] for a, b in itertools.pairwise(bounds)]
+
+
+def _command(target: int, command: MavCmd, *params: float) -> CommandLong:
+    p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+    return CommandLong(
+        target_system=target,
+        target_component=1,
+        command=int(command),
+        param1=p[0],
+        param2=p[1],
+        param3=p[2],
+        param4=p[3],
+        param5=p[4],
+        param6=p[5],
+        param7=p[6],
+        confirmation=0,
+    )
+
+
+def _commands(step: int, rows: int) -> list[CommandLong]:
+    """Commands some steps carry: OFFBOARD for every vehicle, stream rates changed for a
+    few (so the streams run several intervals at once)."""
+    main, _ = Px4Mode.OFFBOARD.value
+    mode = (float(MavModeFlag.CUSTOM_MODE_ENABLED), float(main))
+    if step == 1:
+        return [_command(s, MavCmd.DO_SET_MODE, *mode) for s in range(1, rows + 1)]
+    if step == 4:
+        return [
+            _command(3, MavCmd.SET_MESSAGE_INTERVAL, 33, 100_000.0),  # GLOBAL_POSITION_INT
+            _command(7, MavCmd.SET_MESSAGE_INTERVAL, 30, -1.0),  # ATTITUDE off
+            _command(11, MavCmd.SET_MESSAGE_INTERVAL, 0, 60_000.0),  # HEARTBEAT
+            _command(12, MavCmd.SET_MESSAGE_INTERVAL, 74, 40_000.0),  # VFR_HUD on
+        ]
+    if step == 60:
+        return [_command(7, MavCmd.SET_MESSAGE_INTERVAL, 30, 0.0)]  # ATTITUDE back
+    return []
+
+
+def _fly(eng: SitlEngine, srv: SitlServer, eps: list[_Ep], spans, steps: int) -> str:
+    enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
+    cmd = Encoder(255, 190)
+    h = hashlib.sha256()
+    f = eng.fleet
+    for s in range(steps):
+        batch = []
+        for c, (a, b) in enumerate(spans):
+            batch += [Datagram(c, d, GCS) for d in _setpoints(enc, b - a, s, c)]
+            batch += [Datagram(c, cmd.encode(m), GCS) for m in _commands(s, b - a)]
+        asyncio.run(srv.handle_batch(batch))
+        srv.send_step(eng.step())
+        for ep in eps:
+            h.update(len(ep.sent).to_bytes(4, "little"))
+            for d in ep.sent:
+                h.update(len(d).to_bytes(4, "little") + d)
+            ep.sent.clear()
+        for arr in (f.state, f.yaw, f.mode, f.sp_pos, f.sp_vel, f.sp_time, eng.seq, eng.counts):
+            h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+def _links_fleet(n: int, per_link: int, pack: int | None) -> str:
+    """The fleet of ``bench_fleet_step.py`` (the synthetic ring, links of ``per_link``),
+    every stream on, 110 steps (past the 1 Hz streams' interval of 50)."""
+    sc = synthetic(n, "ring", duration=60.0, dt=DT)
+    links = tuple(k // per_link for k in range(n))
+    sc = replace(
+        sc,
+        vehicle_ids=tuple(range(1, n + 1)),
+        vehicle_sysids=tuple(k % per_link + 1 for k in range(n)),
+    )
+    rates = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE_QUATERNION": 10.0, "VFR_HUD": 5.0}
+    cfg = FleetConfig.from_scenario(sc, rates_hz=rates, links=links)
+    eng = SitlEngine(cfg)
+    srv = SitlServer(eng, target=("127.0.0.1", 9), shared=True, pack_bytes=pack)
+    eps = [_Ep() for _ in cfg.link_spans]
+    srv.endpoints = [eps[c] for c, (a, b) in enumerate(cfg.link_spans) for _ in range(a, b)]  # type: ignore[misc]
+    return _fly(eng, srv, eps, cfg.link_spans, 110)
+
+
+def _landed_multicopters() -> str:
+    """Multicopters landed at their homes, one link, one datagram per vehicle (unpacked)."""
+    cfg = FleetConfig(count=70, profile=MULTICOPTER, dt=DT)
+    eng = SitlEngine(cfg)
+    srv = SitlServer(eng, target=("127.0.0.1", 9), shared=True)
+    ep = _Ep()
+    srv.endpoints = [ep] * 70  # type: ignore[list-item]
+    return _fly(eng, srv, [ep], cfg.link_spans, 60)
+
+
+RECORDED = {
+    "links-300-packed": "f4986d71faf25a1479027a091d3e388610c05a092572e5254e2881c170be638c",
+    "links-300-unpacked": "83696146e933204b6dc2d539448e5c29f3c05e623b9b6d1dcd2fbcac4e935cd9",
+    "one-link-200-packed": "2737a2e0639f78ec43724ba8a16e45cc61d1eaaabe9e12de73541143721e0879",
+    "multicopters-landed": "68426ac1554bcb7d07dd078107a4ed8568506d7a1d2b27ab24a406b6e89b20aa",
+}
+
+
+def _digest(case: str) -> str:
+    if case == "links-300-packed":
+        return _links_fleet(300, 150, 1400)
+    if case == "links-300-unpacked":
+        return _links_fleet(300, 150, None)
+    if case == "one-link-200-packed":
+        return _links_fleet(200, 200, 1400)
+    return _landed_multicopters()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("case", sorted(RECORDED))
+def test_the_fleet_sends_and_flies_as_before(case: str) -> None:
+    assert _digest(case) == RECORDED[case]
+
+
+if __name__ == "__main__":  # re-record (only from the tree the digests pin)
+    for case in sorted(RECORDED):
+        print(f'    "{case}": "{_digest(case)}",')
