@@ -16,7 +16,9 @@ tree without the batched path). ``--vehicles`` above ``--per-link`` (250) runs t
 fleet over several links in the one process (``vehicle_sim --per-link``: link c its own
 endpoint and system ids 1..250, its setpoints arriving on it), the layout
 ``bench_service.py`` uses above 250; compare with ``--vehicles 250`` times the links,
-one process per link. Not a timed test: figures only.
+one process per link. ``--kernels numpy`` encodes the telemetry stream by stream with
+numpy, ``numba`` with :mod:`protocol.encodejit` (the same bytes). Not a timed test:
+figures only.
 """
 
 from __future__ import annotations
@@ -47,14 +49,17 @@ from vehicle_sim.engine import FleetConfig, SitlEngine  # noqa: E402
 from vehicle_sim.server import SitlServer  # noqa: E402
 
 
-async def _measure(n: int, steps: int, batched: bool, per_link: int = 250) -> dict[str, np.ndarray]:
+async def _measure(
+    n: int, steps: int, batched: bool, per_link: int = 250, kernels: str | None = None
+) -> dict[str, np.ndarray]:
     sc = synthetic(n, "ring", duration=60.0, dt=bs.DT)
     links = tuple(k // per_link for k in range(n)) if n > per_link else ()
     sysids = tuple(k % per_link + 1 for k in range(n))
     sc = replace(sc, vehicle_ids=tuple(range(1, n + 1)), vehicle_sysids=sysids)
     cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0}, links=links)
     spans = cfg.link_spans
-    eng = SitlEngine(cfg, SimClock(cfg.dt))
+    has_kernels = "kernels" in inspect.signature(SitlEngine).parameters
+    eng = SitlEngine(cfg, SimClock(cfg.dt), **({"kernels": kernels} if has_kernels else {}))
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     has_path = "batched_rx" in inspect.signature(SitlServer).parameters
@@ -105,10 +110,17 @@ def main() -> int:
     )
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--per-frame", action="store_true", help="only the per-frame receive path")
+    ap.add_argument("--batched-only", action="store_true", help="only the batched receive path")
+    ap.add_argument(
+        "--kernels",
+        choices=("auto", "numpy", "numba"),
+        help="the fleet's telemetry encode (SitlEngine kernels; default: GCS_KERNELS or auto)",
+    )
     args = ap.parse_args()
     print(f"{'receive path':>12} {'part':>8} {'median ms':>9} {'mean ms':>8}")
-    for batched in (False,) if args.per_frame else (False, True):
-        res = asyncio.run(_measure(args.vehicles, args.steps, batched, args.per_link))
+    paths = (False,) if args.per_frame else (True,) if args.batched_only else (False, True)
+    for batched in paths:
+        res = asyncio.run(_measure(args.vehicles, args.steps, batched, args.per_link, args.kernels))
         for part, v in res.items():
             print(
                 f"{'batched' if batched else 'per frame':>12} {part:>8} "

@@ -616,6 +616,17 @@ class BatchEncoder:
         self.width = _HDR_V2 + self.size + 2
         self._id_bytes = (msgid & 0xFF, (msgid >> 8) & 0xFF, (msgid >> 16) & 0xFF)
 
+    def payloads(self, values: Mapping[str, Any], n: int) -> np.ndarray:
+        """(n, size) uint8: the n payloads in wire order, untruncated (the fields as
+        :meth:`encode` takes them; :mod:`protocol.encodejit` frames them)."""
+        rec = np.zeros(n, dtype=self.dtype)
+        for name, v in values.items():
+            try:
+                rec[name] = v
+            except (ValueError, TypeError, OverflowError, KeyError) as e:
+                raise ProtocolError(f"cannot encode {self.name}.{name}: {e}") from e
+        return rec.view(np.uint8).reshape(n, self.size)
+
     def encode(
         self,
         values: Mapping[str, Any],
@@ -639,13 +650,7 @@ class BatchEncoder:
                     break
             else:
                 n = 1
-        rec = np.zeros(n, dtype=self.dtype)
-        for name, v in values.items():
-            try:
-                rec[name] = v
-            except (ValueError, TypeError, OverflowError, KeyError) as e:
-                raise ProtocolError(f"cannot encode {self.name}.{name}: {e}") from e
-        payload = rec.view(np.uint8).reshape(n, self.size)
+        payload = self.payloads(values, n)
         size = self.size
         nz = payload != 0
         last = size - np.argmax(nz[:, ::-1], axis=1)

@@ -141,7 +141,7 @@ def _fly(eng: SitlEngine, srv: SitlServer, eps: list[_Ep], spans, steps: int) ->
     return h.hexdigest()
 
 
-def _links_fleet(n: int, per_link: int, pack: int | None) -> str:
+def _links_fleet(n: int, per_link: int, pack: int | None, kernels: str) -> str:
     """The fleet of ``bench_fleet_step.py`` (the synthetic ring, links of ``per_link``),
     every stream on, 110 steps (past the 1 Hz streams' interval of 50)."""
     sc = synthetic(n, "ring", duration=60.0, dt=DT)
@@ -153,17 +153,18 @@ def _links_fleet(n: int, per_link: int, pack: int | None) -> str:
     )
     rates = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE_QUATERNION": 10.0, "VFR_HUD": 5.0}
     cfg = FleetConfig.from_scenario(sc, rates_hz=rates, links=links)
-    eng = SitlEngine(cfg)
+    eng = SitlEngine(cfg, kernels=kernels)
+    assert (eng.telemetry.encode_jit is None) == (kernels == "numpy")
     srv = SitlServer(eng, target=("127.0.0.1", 9), shared=True, pack_bytes=pack)
     eps = [_Ep() for _ in cfg.link_spans]
     srv.endpoints = [eps[c] for c, (a, b) in enumerate(cfg.link_spans) for _ in range(a, b)]  # type: ignore[misc]
     return _fly(eng, srv, eps, cfg.link_spans, 110)
 
 
-def _landed_multicopters() -> str:
+def _landed_multicopters(kernels: str) -> str:
     """Multicopters landed at their homes, one link, one datagram per vehicle (unpacked)."""
     cfg = FleetConfig(count=70, profile=MULTICOPTER, dt=DT)
-    eng = SitlEngine(cfg)
+    eng = SitlEngine(cfg, kernels=kernels)
     srv = SitlServer(eng, target=("127.0.0.1", 9), shared=True)
     ep = _Ep()
     srv.endpoints = [ep] * 70  # type: ignore[list-item]
@@ -178,20 +179,24 @@ RECORDED = {
 }
 
 
-def _digest(case: str) -> str:
+def _digest(case: str, kernels: str = "numpy") -> str:
     if case == "links-300-packed":
-        return _links_fleet(300, 150, 1400)
+        return _links_fleet(300, 150, 1400, kernels)
     if case == "links-300-unpacked":
-        return _links_fleet(300, 150, None)
+        return _links_fleet(300, 150, None, kernels)
     if case == "one-link-200-packed":
-        return _links_fleet(200, 200, 1400)
-    return _landed_multicopters()
+        return _links_fleet(200, 200, 1400, kernels)
+    return _landed_multicopters(kernels)
 
 
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("case", sorted(RECORDED))
-def test_the_fleet_sends_and_flies_as_before(case: str) -> None:
-    assert _digest(case) == RECORDED[case]
+@pytest.mark.parametrize("kernels", ["numpy", "numba"])
+def test_the_fleet_sends_and_flies_as_before(case: str, kernels: str) -> None:
+    """numpy: the telemetry encoded stream by stream; numba: by protocol.encodejit."""
+    if kernels == "numba":
+        pytest.importorskip("numba")
+    assert _digest(case, kernels) == RECORDED[case]
 
 
 if __name__ == "__main__":  # re-record (only from the tree the digests pin)

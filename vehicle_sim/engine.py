@@ -28,10 +28,12 @@ import logging
 import os
 from collections.abc import Callable, Hashable, Iterator, Mapping
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
 from fcbase.errors import ConfigError
+from gcs.core.kernels import select
 from gcs.core.scenario import Scenario
 from protocol import framebatch as fb
 from protocol.clock import SimClock
@@ -53,6 +55,7 @@ from vehicle_sim.profiles import Profile, profile_for_scenario
 from vehicle_sim.telemetry import Telemetry
 
 __all__ = [
+    "JIT_MIN_VEHICLES",
     "PX4_DEFAULT_HOME",
     "FleetConfig",
     "Lockstep",
@@ -85,6 +88,23 @@ _SETPOINT_LOCAL = BatchEncoder(SetPositionTargetLocalNed)
 """The SET_POSITION_TARGET_LOCAL_NED wire layout (``dtype``) and CRC_EXTRA, for
 :meth:`SitlEngine.receive_setpoints`."""
 _REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one vehicle
+
+
+JIT_MIN_VEHICLES = 64
+"""Smallest fleet whose telemetry ``auto`` encodes with numba (:mod:`protocol.encodejit`):
+numba's start-up (~1 s) pays off within a minute from here (a 1000-vehicle step gains
+~2 ms, docs/benchmarks.md), and the small fleets of the tests and demos start as fast as
+before."""
+
+
+def _encode_jit(name: str | None, n: int) -> ModuleType | None:
+    """:mod:`protocol.encodejit`, warmed, when the kernels chosen are numba; else None."""
+    if select(name, n, auto_min=JIT_MIN_VEHICLES).name != "numba":
+        return None
+    from protocol import encodejit
+
+    encodejit.warm()
+    return encodejit
 
 
 def _crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray) -> np.ndarray:
@@ -285,6 +305,10 @@ class SitlEngine:
             clock by default); only used when signing is on.
         lockstep: couple the steps to the service's setpoints (see :class:`Lockstep`);
             whoever drives :meth:`step` waits while :meth:`lockstep_missing` is non-empty.
+        kernels: ``numpy``, ``numba`` or ``auto`` (None: ``GCS_KERNELS``, as
+            :func:`gcs.core.kernels.select`; ``auto`` picks numba from
+            :data:`JIT_MIN_VEHICLES`): with numba the telemetry's frames are built and joined
+            by :mod:`protocol.encodejit`, the same bytes for less CPU.
     """
 
     def __init__(
@@ -294,6 +318,7 @@ class SitlEngine:
         *,
         unix_time: Callable[[], float] | None = None,
         lockstep: bool = False,
+        kernels: str | None = None,
     ) -> None:
         self.config = config
         n = config.count
@@ -399,6 +424,7 @@ class SitlEngine:
             rates_hz=rates,
             signer=self.signer,
             spans=config.link_spans,
+            encode_jit=_encode_jit(kernels, n) if self.signer is None else None,
         )
         self.surface = MavlinkSurface(
             sysids=self.sysids,

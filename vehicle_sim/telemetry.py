@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
@@ -149,6 +150,9 @@ class Telemetry:
         signer: sign every frame (MAVLink 2 signing); None: unsigned.
         spans: (start, stop) vehicle blocks of the fleet's links: each phased as a fleet of
             its own (:func:`stream_phases`).
+        encode_jit: :mod:`protocol.encodejit` to frame and join a step's streams in one
+            compiled loop (the same bytes); None: numpy (:class:`BatchEncoder` per stream,
+            then :func:`concat_rows`). Ignored when signing.
     """
 
     def __init__(
@@ -164,8 +168,10 @@ class Telemetry:
         rates_hz: dict[str, float] | None = None,
         signer: Signer | None = None,
         spans: Sequence[tuple[int, int]] = (),
+        encode_jit: ModuleType | None = None,
     ) -> None:
         self.fleet = fleet
+        self.encode_jit = encode_jit if signer is None else None
         self.frame = frame
         self.sysids = np.asarray(sysids, dtype=np.int64)
         self.mav_type = mav_type
@@ -256,6 +262,16 @@ class Telemetry:
 
         ``seq`` (n,) uint8 is each vehicle's next MAVLink sequence number; it is advanced.
         """
+        jit = self.encode_jit
+        if jit is not None:
+            batches = []
+            for s in self.streams.values():
+                idx = s.due(step)
+                if idx is not None:
+                    enc = s.encoder
+                    pay = enc.payloads(s.build(idx), len(idx))
+                    batches.append((idx, pay, s.msgid, enc.crc_extra))
+            return jit.frames_by_sender(self.n, batches, seq, self.sysids, 1)
         parts: list[tuple[np.ndarray, PacketBatch]] = []
         for s in self.streams.values():
             idx = s.due(step)
