@@ -25,7 +25,7 @@ import numpy as np
 from fcbase.numba_cache import lock_index_files
 from protocol.crc import mcrf4xx
 
-__all__ = ["frames_by_sender", "warm"]
+__all__ = ["crc_ok", "frames_by_sender", "warm"]
 
 lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
@@ -127,9 +127,34 @@ def frames_by_sender(
     return senders, out.tobytes(), offsets
 
 
+@numba.njit(**_JIT)
+def _crc_ok(buf, start, plen, extra, table):  # pragma: no cover - compiled
+    m = start.shape[0]
+    ok = np.empty(m, dtype=np.bool_)
+    for j in range(m):
+        p = start[j]
+        end = p + 10 + plen[j]
+        crc = 0xFFFF
+        for i in range(p + 1, end):
+            crc = (crc >> 8) ^ table[(crc ^ buf[i]) & 0xFF]
+        crc = (crc >> 8) ^ table[(crc ^ extra) & 0xFF]
+        ok[j] = crc == (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8))
+    return ok
+
+
+def crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray, extra: int) -> np.ndarray:
+    """(m,) the MAVLink 2 frames at ``buf[start[i]:]`` (payload length ``plen[i]``, all
+    of one message, whose CRC_EXTRA is ``extra``) carry the right checksum: what
+    :func:`protocol.framebatch.crc_ok` says of them, in one loop."""
+    return _crc_ok(
+        buf, np.asarray(start, dtype=np.int64), np.asarray(plen, dtype=np.int64), extra, _TABLE
+    )
+
+
 def warm() -> None:
     """Compile (or load from numba's cache) the kernel for the arguments the fleet passes."""
     seq = np.zeros(2, dtype=np.uint8)
     frames_by_sender(
         2, [(np.array([1]), np.ones((1, 3), dtype=np.uint8), 0, 50)], seq, np.ones(2, np.int64), 1
     )
+    crc_ok(np.zeros(16, dtype=np.uint8), np.zeros(1, np.int64), np.ones(1, np.int64), 0)

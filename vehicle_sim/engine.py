@@ -408,6 +408,7 @@ class SitlEngine:
             self.fleet.mode[k] = Mode.POSCTL
             self.fleet.guidance[k] = Guidance.CRUISE
             self.fleet.target_vel[k] = state[k, 3:6]
+        self._jit = _encode_jit(kernels, n) if self.signer is None else None
         rates = dict(config.rates_hz)
         if "HEARTBEAT" not in rates and self.clock.speed < 1.0:
             # Slow motion: keep heartbeats at >= 1 Hz of wall time, or MAVSDK (3 s
@@ -424,7 +425,7 @@ class SitlEngine:
             rates_hz=rates,
             signer=self.signer,
             spans=config.link_spans,
-            encode_jit=_encode_jit(kernels, n) if self.signer is None else None,
+            encode_jit=self._jit,
         )
         self.surface = MavlinkSurface(
             sysids=self.sysids,
@@ -659,7 +660,11 @@ class SitlEngine:
             cand &= size <= budget.config.max_datagram
             slot = budget.known(idx, peer)
             cand &= slot >= 0
-        cand &= _crc_ok(buf, start, plen)
+        jit = self._jit
+        if jit is not None:
+            cand &= jit.crc_ok(buf, start, plen, _SETPOINT_LOCAL.crc_extra)
+        else:
+            cand &= _crc_ok(buf, start, plen)
         rec = fb.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
         plain, kind, pos, vel, yaw = self.surface.setpoints_local_ned(idx, rec)
         cand &= plain
@@ -805,14 +810,7 @@ class SitlEngine:
 
     # -- helpers -------------------------------------------------------------------------
     def _mission_state(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:
-        ex = self.executor
-        msgs = [ex.current_message(k) for k in idx.tolist()]
-        return (
-            np.array([m.seq for m in msgs]),
-            np.array([m.total for m in msgs]),
-            np.array([m.mission_state for m in msgs]),
-            np.array([m.mission_mode for m in msgs]),
-        )
+        return self.executor.current_arrays(idx)
 
     def _param_changed(self, name: str, k: int, value: float) -> None:
         if name.startswith("SIM_TAU"):

@@ -103,11 +103,14 @@ class MissionStore:
 
     def __init__(self, n: int) -> None:
         self.items: list[tuple[MissionItemInt, ...]] = [() for _ in range(n)]
+        self.total = np.zeros(n, dtype=np.int64)
+        """(n,) ``len(items[k])``, for the vectorised MISSION_CURRENT."""
         self.current = np.zeros(n, dtype=np.int64)
         self.complete = np.zeros(n, dtype=bool)
 
     def set(self, k: int, items: tuple[MissionItemInt, ...]) -> None:
         self.items[k] = items
+        self.total[k] = len(items)
         self.current[k] = next((i for i, it in enumerate(items) if it.current), 0)
         self.complete[k] = False
 
@@ -371,6 +374,23 @@ class MissionExecutor:
             int(self.state(k)),
             1 if self.fleet.mode[k] == Mode.MISSION else 0,
         )
+
+    def current_arrays(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(seq, total, mission_state, mission_mode) (m,) of vehicles ``idx``: the fields of
+        :meth:`current_message` for each, in arrays (the MISSION_CURRENT stream)."""
+        st = self.store
+        total = st.total[idx]
+        flying = self.fleet.mode[idx] == Mode.MISSION
+        state = np.where(
+            total == 0,
+            int(MissionState.NO_MISSION),
+            np.where(
+                st.complete[idx],
+                int(MissionState.COMPLETE),
+                np.where(flying, int(MissionState.ACTIVE), int(MissionState.NOT_STARTED)),
+            ),
+        )
+        return st.current[idx], total, state, flying.astype(np.int64)
 
     def position(self, k: int, it: MissionItemInt) -> np.ndarray:
         """ENU target of a global item; 0/0 lat/lon or NaN altitude mean "where I am"."""

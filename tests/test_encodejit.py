@@ -1,0 +1,115 @@
+"""protocol.encodejit gives what its numpy twins give, exactly: the frames of several
+batches joined per sender (BatchEncoder.encode of each, then concat_rows, with the
+sequence numbers advanced batch after batch), and the CRC check of received frames
+(protocol.framebatch.crc_ok), on random batches; and the vectorised MISSION_CURRENT
+fields are those of the per-vehicle message."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocol import framebatch as fb
+from protocol.codec import BatchEncoder, concat_rows
+from protocol.messages import MissionItemInt
+from vehicle_sim.engine import FleetConfig, SitlEngine
+from vehicle_sim.modes import Mode
+from vehicle_sim.profiles import MULTICOPTER
+
+ej = pytest.importorskip("protocol.encodejit")
+
+_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HEARTBEAT", "GPS_RAW_INT", "ATTITUDE")
+
+
+def _batches(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, BatchEncoder, dict]]:
+    out = []
+    for name in rng.choice(_TYPES, size=rng.integers(0, 6)):
+        enc = BatchEncoder(str(name))
+        rows = np.sort(rng.choice(n, size=rng.integers(0, n + 1), replace=False))
+        m = len(rows)
+        rec = np.zeros(m, dtype=enc.dtype)
+        raw = rec.view(np.uint8).reshape(m, enc.size)
+        raw[:] = rng.integers(0, 256, raw.shape)
+        # trailing zeros of every length, and all-zero payloads (one byte kept)
+        cut = rng.integers(0, enc.size + 1, m)
+        raw[np.arange(enc.size)[None, :] >= cut[:, None]] = 0
+        out.append((rows, enc, {f: rec[f] for f in enc.dtype.names}))
+    return out
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("seed", range(40))
+def test_frames_by_sender_is_encode_then_concat_rows(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 90))
+    sysid = rng.integers(1, 256, n).astype(np.int64)
+    seq0 = rng.integers(0, 256, n).astype(np.uint8)  # wraps past 255
+    batches = _batches(rng, n)
+    seq = seq0.copy()
+    parts = []
+    for rows, enc, values in batches:
+        sq = seq[rows]
+        seq[rows] = sq + 1
+        parts.append((rows, enc.encode(values, system=sysid[rows], component=1, seq=sq)))
+    want = concat_rows(parts, n)
+    seq_jit = seq0.copy()
+    got = ej.frames_by_sender(
+        n,
+        [(r, e.payloads(v, len(r)), e.msgid, e.crc_extra) for r, e, v in batches],
+        seq_jit,
+        sysid,
+        1,
+    )
+    assert got[1] == want[1]
+    assert got[0].tolist() == want[0].tolist()
+    assert got[2].tolist() == want[2].tolist()
+    assert seq_jit.tolist() == seq.tolist()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("seed", range(20))
+def test_crc_ok_is_framebatch_crc_ok(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
+    m = int(rng.integers(1, 300))
+    rec = np.zeros(m, dtype=enc.dtype)
+    raw = rec.view(np.uint8).reshape(m, enc.size)
+    raw[:] = rng.integers(0, 256, raw.shape)
+    raw[np.arange(enc.size)[None, :] >= rng.integers(0, enc.size + 1, m)[:, None]] = 0
+    b = enc.encode({f: rec[f] for f in enc.dtype.names}, system=255, component=190, seq=0, n=m)
+    frames = [b.frame(i) for i in range(m)]
+    buf, starts, _ = fb.pack(frames)
+    buf = buf.copy()
+    hit = rng.random(m) < 0.3  # a byte flipped anywhere in a third of the frames
+    for i in np.flatnonzero(hit).tolist():
+        buf[starts[i] + 1 + rng.integers(0, len(frames[i]) - 1)] ^= 1 + rng.integers(0, 255)
+    plen = buf[starts + 1].astype(np.int64)
+    plen = np.where(hit, b.length - 12, plen)  # the length as the walk read it before
+    want = fb.crc_ok(buf, starts, plen, np.full(m, enc.crc_extra))
+    got = ej.crc_ok(buf, starts, plen, enc.crc_extra)
+    assert got.tolist() == want.tolist()
+    assert want[~hit].all() and not want[hit].all()
+
+
+@pytest.mark.timeout(60)
+def test_mission_current_arrays_are_the_message_fields() -> None:
+    eng = SitlEngine(FleetConfig(count=8, profile=MULTICOPTER), kernels="numpy")
+    ex = eng.executor
+    it = MissionItemInt(
+        target_system=1, target_component=1, seq=0, frame=6, command=16, current=0,
+        autocontinue=1, param1=0, param2=0, param3=0, param4=0, x=0, y=0, z=10.0,
+        mission_type=0,
+    )  # fmt: skip
+    for k in (1, 2, 3, 4):
+        ex.store.set(k, (it, it, it))
+    ex.store.current[2] = 2
+    ex.store.complete[3] = True
+    eng.fleet.mode[[4, 5]] = Mode.MISSION
+    idx = np.array([7, 0, 1, 2, 3, 4, 5])
+    want = [ex.current_message(k) for k in idx.tolist()]
+    seq, total, state, mode = ex.current_arrays(idx)
+    assert seq.tolist() == [m.seq for m in want]
+    assert total.tolist() == [m.total for m in want]
+    assert state.tolist() == [m.mission_state for m in want]
+    assert mode.tolist() == [m.mission_mode for m in want]
+    assert len(set(state.tolist())) == 4  # none, not started, complete, active
