@@ -3,13 +3,15 @@ few commands) for a hundred-odd steps sends, datagram for datagram, what the cod
 before the send-side work of session 14 (vectorised telemetry encode and packing), and
 its states follow the same trajectory, bit for bit.
 
-The digests were recorded from the tree before that work (commit d7bf7fb, numpy 2.4,
-x86-64). They hash every datagram each link's endpoint was asked to send, in order, and
-the fleet's state, setpoints, sequence numbers and counters after every step; a change
-of any byte or bit of any of them changes the digest. Should a numpy or libm upgrade
-change the last bit of a transcendental function, re-record the digests from the tree
-of that commit with the new library (``python tests/test_sitl_step_bytes.py``), never
-from the changed code.
+The digests were recorded from the tree before that work (commit f0d2c32, numpy 2.4,
+x86-64, with this file and ``SitlEngine``'s ``kernels`` argument, which that tree does
+not have, dropped). They hash every datagram each link's endpoint was asked to send, in
+order, and after every step the fleet's state, setpoints, sequence numbers, receive
+counters, refusals, the endpoints' peers and each vehicle's budget peers; a change of any
+byte or bit of any of them changes the digest. Should a numpy or libm upgrade change the
+last bit of a transcendental function, re-record the digests from that commit's tree
+with the new library (``python tests/test_sitl_step_bytes.py`` there), never from the
+changed code.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from protocol.enums import MavCmd, MavModeFlag
 from protocol.messages import CommandLong
 from protocol.px4 import Px4Mode
 from protocol.udp import Datagram
+from vehicle_sim.budget import RxBudget
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.profiles import MULTICOPTER
 from vehicle_sim.server import SitlServer
@@ -119,7 +122,11 @@ def _commands(step: int, rows: int) -> list[CommandLong]:
     return []
 
 
-def _fly(eng: SitlEngine, srv: SitlServer, eps: list[_Ep], spans, steps: int) -> str:
+def _fly(
+    eng: SitlEngine, srv: SitlServer, eps: list[_Ep], spans, steps: int, own: bool = False
+) -> str:
+    """``own``: each link's traffic from a sender of its own (as the service's one port
+    per link sends it), else all from one."""
     enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
     cmd = Encoder(255, 190)
     h = hashlib.sha256()
@@ -127,8 +134,9 @@ def _fly(eng: SitlEngine, srv: SitlServer, eps: list[_Ep], spans, steps: int) ->
     for s in range(steps):
         batch = []
         for c, (a, b) in enumerate(spans):
-            batch += [Datagram(c, d, GCS) for d in _setpoints(enc, b - a, s, c)]
-            batch += [Datagram(c, cmd.encode(m), GCS) for m in _commands(s, b - a)]
+            src = (GCS[0], GCS[1] + c) if own else GCS
+            batch += [Datagram(c, d, src) for d in _setpoints(enc, b - a, s, c)]
+            batch += [Datagram(c, cmd.encode(m), src) for m in _commands(s, b - a)]
         asyncio.run(srv.handle_batch(batch))
         srv.send_step(eng.step())
         for ep in eps:
@@ -136,12 +144,28 @@ def _fly(eng: SitlEngine, srv: SitlServer, eps: list[_Ep], spans, steps: int) ->
             for d in ep.sent:
                 h.update(len(d).to_bytes(4, "little") + d)
             ep.sent.clear()
-        for arr in (f.state, f.yaw, f.mode, f.sp_pos, f.sp_vel, f.sp_time, eng.seq, eng.counts):
+        rej = eng.rejections.counts
+        for arr in (
+            f.state,
+            f.yaw,
+            f.mode,
+            f.sp_pos,
+            f.sp_vel,
+            f.sp_time,
+            eng.seq,
+            eng.counts,
+            rej,
+        ):
             h.update(np.ascontiguousarray(arr).tobytes())
+        h.update(repr([sorted(ep.peers) for ep in eps]).encode())
+        if eng.budget is not None:
+            h.update(bytes(min(eng.budget.peers(k), 255) for k in range(eng.n)))
     return h.hexdigest()
 
 
-def _links_fleet(n: int, per_link: int, pack: int | None, kernels: str) -> str:
+def _links_fleet(n: int, per_link: int, pack: int | None, kernels: str, own: bool = False) -> str:
+    """``own``: each link's traffic from its own sender, under a byte budget that refuses
+    some of it (so which sender each frame is charged to shows)."""
     """The fleet of ``bench_fleet_step.py`` (the synthetic ring, links of ``per_link``),
     every stream on, 110 steps (past the 1 Hz streams' interval of 50)."""
     sc = synthetic(n, "ring", duration=60.0, dt=DT)
@@ -152,13 +176,18 @@ def _links_fleet(n: int, per_link: int, pack: int | None, kernels: str) -> str:
         vehicle_sysids=tuple(k % per_link + 1 for k in range(n)),
     )
     rates = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE_QUATERNION": 10.0, "VFR_HUD": 5.0}
-    cfg = FleetConfig.from_scenario(sc, rates_hz=rates, links=links)
+    budget = (
+        RxBudget(bytes_per_s=2_000.0, bytes_burst=1_400.0, max_datagram=1_400)
+        if own
+        else RxBudget()
+    )
+    cfg = FleetConfig.from_scenario(sc, rates_hz=rates, links=links, rx_budget=budget)
     eng = SitlEngine(cfg, kernels=kernels)
     assert (eng.telemetry.encode_jit is None) == (kernels == "numpy")
     srv = SitlServer(eng, target=("127.0.0.1", 9), shared=True, pack_bytes=pack)
     eps = [_Ep() for _ in cfg.link_spans]
     srv.endpoints = [eps[c] for c, (a, b) in enumerate(cfg.link_spans) for _ in range(a, b)]  # type: ignore[misc]
-    return _fly(eng, srv, eps, cfg.link_spans, 110)
+    return _fly(eng, srv, eps, cfg.link_spans, 110, own)
 
 
 def _landed_multicopters(kernels: str) -> str:
@@ -172,10 +201,11 @@ def _landed_multicopters(kernels: str) -> str:
 
 
 RECORDED = {
-    "links-300-packed": "f4986d71faf25a1479027a091d3e388610c05a092572e5254e2881c170be638c",
-    "links-300-unpacked": "83696146e933204b6dc2d539448e5c29f3c05e623b9b6d1dcd2fbcac4e935cd9",
-    "one-link-200-packed": "2737a2e0639f78ec43724ba8a16e45cc61d1eaaabe9e12de73541143721e0879",
-    "multicopters-landed": "68426ac1554bcb7d07dd078107a4ed8568506d7a1d2b27ab24a406b6e89b20aa",
+    "links-300-packed": "6ede666096d0de858efc5a405470ebd38980dbbab1059358437b551497d6aaff",
+    "links-300-own-senders": "c1da3fb3d8421b0a7a9c30a24ca36eece4365eabe01c7afe827cf536c62ab545",
+    "links-300-unpacked": "7f755b0cafc4f9bea95f009ea16abc7b2e1cd569b69bd9032fc1279704f6c913",
+    "one-link-200-packed": "89a256cd9b2a42fe9a293dc030ac7266e023fae5c912ce5308cb354aa3ffb920",
+    "multicopters-landed": "5f4d8f04f77e96f689ec7b18702ecf1a6d3ae032c89ddf2e4e0221348d0efda7",
 }
 
 
@@ -184,6 +214,8 @@ def _digest(case: str, kernels: str = "numpy") -> str:
         return _links_fleet(300, 150, 1400, kernels)
     if case == "links-300-unpacked":
         return _links_fleet(300, 150, None, kernels)
+    if case == "links-300-own-senders":
+        return _links_fleet(300, 150, 1400, kernels, own=True)
     if case == "one-link-200-packed":
         return _links_fleet(200, 200, 1400, kernels)
     return _landed_multicopters(kernels)

@@ -229,17 +229,30 @@ class WorkBudget:
         return got[1][ks]
 
     def admit_frames(
-        self, ks: np.ndarray, slot: np.ndarray, nbytes: np.ndarray, now: float
+        self,
+        ks: np.ndarray,
+        slot: np.ndarray,
+        nbytes: np.ndarray,
+        now: float,
+        order: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """One datagram of ``nbytes[i]`` bytes holding one message, from one peer already
         tracked (``slot``, :meth:`known`), for each of the distinct vehicles ``ks``: what
         :meth:`admit_bytes` and then :meth:`admit_message` do for each, in one pass.
         Returns (bytes admitted, message admitted) per vehicle; a message whose bytes
-        were refused is not admitted either."""
+        were refused is not admitted either. ``order`` (m,): the frames are those of
+        several calls, frame i of the ``order[i]``-th (any increasing numbering), and the
+        peer slots are marked used as those calls one after the other would mark them."""
         cfg = self.config
         f = cfg.vehicle_factor
-        self._uses += 1  # each peer slot of ks now the most recently used of its vehicle
-        self._p_use[ks, slot] = self._uses
+        # each peer slot of ks now the most recently used of its vehicle
+        if order is None:
+            self._uses += 1
+            self._p_use[ks, slot] = self._uses
+        else:
+            calls, rank = np.unique(order, return_inverse=True)
+            self._p_use[ks, slot] = self._uses + 1 + rank.reshape(-1)
+            self._uses += calls.size
         pm, pb, pt = self._p_msgs[ks, slot], self._p_bytes[ks, slot], self._p_t[ks, slot]
         dt = now - pt
         up = dt > 0

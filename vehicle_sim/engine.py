@@ -627,7 +627,13 @@ class SitlEngine:
         return RxResult(tuple(out), len(msgs))
 
     def receive_setpoints(
-        self, idx: np.ndarray, buf: np.ndarray, start: np.ndarray, plen: np.ndarray, peer: Hashable
+        self,
+        idx: np.ndarray,
+        buf: np.ndarray,
+        start: np.ndarray,
+        plen: np.ndarray,
+        peer: Hashable,
+        group: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The distinct vehicles ``idx`` (m,) each received, from ``peer``, a datagram of
         one whole unsigned MAVLink 2 frame with the SET_POSITION_TARGET_LOCAL_NED message id,
@@ -642,7 +648,11 @@ class SitlEngine:
         Returns ``(taken, messages)`` (m,) bool: ``taken`` frames are done; the others
         must go to :meth:`receive_from` (which refuses, answers or counts them as it
         always does). ``messages``: a taken frame's message was decoded (what
-        :attr:`RxResult.messages` would count)."""
+        :attr:`RxResult.messages` would count).
+
+        With ``group`` (m,), the frames came from several senders: frame i from
+        ``peer[group[i]]`` (``peer`` a sequence); the same as one call per sender in the
+        order of ``peer``, each with that sender's frames."""
         m = idx.shape[0]
         no = np.zeros(m, dtype=bool)
         if not m or self.lockstep is not None or self.signer is not None:
@@ -658,7 +668,14 @@ class SitlEngine:
         slot = None
         if budget is not None:
             cand &= size <= budget.config.max_datagram
-            slot = budget.known(idx, peer)
+            if group is None:
+                slot = budget.known(idx, peer)
+            else:
+                slot = np.empty(m, dtype=np.int64)
+                for g, p in enumerate(peer):  # type: ignore[arg-type]
+                    at = group == g
+                    if at.any():
+                        slot[at] = budget.known(idx[at], p)
             cand &= slot >= 0
         jit = self._jit
         if jit is not None:
@@ -674,7 +691,8 @@ class SitlEngine:
         ks = idx[take]
         if budget is not None:
             assert slot is not None
-            ok_b, ok_m = budget.admit_frames(ks, slot[take], size[take], self.now())
+            order = None if group is None else group[take]
+            ok_b, ok_m = budget.admit_frames(ks, slot[take], size[take], self.now(), order)
         else:
             ok_b = ok_m = np.ones(take.size, dtype=bool)
         if not ok_b.all():

@@ -688,16 +688,19 @@ class SitlServer:
         taken = np.zeros(fr.size, dtype=bool)
         told = np.zeros(len(batch), dtype=np.int64)  # decoded messages taken, per datagram
         addrs = [batch[i].addr for i in run]
-        for addr in dict.fromkeys(addrs):
-            if len(addrs) > 1 and addrs.count(addr) < len(addrs):
-                dgs = np.array([i for i in run if batch[i].addr == addr], dtype=np.int64)
-                sel = np.flatnonzero(single & np.isin(w.dg[fr], dgs))
-            else:
-                sel = np.flatnonzero(single)
-            if not sel.size:
-                continue
+        peers = list(dict.fromkeys(addrs))
+        sel = np.flatnonzero(single)
+        if sel.size:
             f = fr[sel]
-            took, msgs = eng.receive_setpoints(fk[sel], buf, w.start[f], w.plen[f], addr)
+            if len(peers) == 1:
+                took, msgs = eng.receive_setpoints(fk[sel], buf, w.start[f], w.plen[f], peers[0])
+            else:  # several senders (a link each): one pass, each frame charged to its own
+                of = {a: g for g, a in enumerate(peers)}
+                group = np.zeros(len(batch), dtype=np.int64)
+                group[run] = [of[a] for a in addrs]
+                took, msgs = eng.receive_setpoints(
+                    fk[sel], buf, w.start[f], w.plen[f], peers, group[w.dg[f]]
+                )
             taken[sel] = took
             told += np.bincount(w.dg[f[msgs]], minlength=len(batch))
         rest = fr[~taken]
