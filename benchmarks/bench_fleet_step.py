@@ -50,7 +50,12 @@ from vehicle_sim.server import SitlServer  # noqa: E402
 
 
 async def _measure(
-    n: int, steps: int, batched: bool, per_link: int = 250, kernels: str | None = None
+    n: int,
+    steps: int,
+    batched: bool,
+    per_link: int = 250,
+    kernels: str | None = None,
+    senders: str = "one",
 ) -> dict[str, np.ndarray]:
     sc = synthetic(n, "ring", duration=60.0, dt=bs.DT)
     links = tuple(k // per_link for k in range(n)) if n > per_link else ()
@@ -73,7 +78,7 @@ async def _measure(
     clock = time.process_time
     for s in range(steps + 20):
         batch = [
-            Datagram(c, d, gcs)
+            Datagram(c, d, gcs if senders == "one" else (gcs[0], gcs[1] + c))
             for c, (a, b) in enumerate(spans)
             for d in bs._setpoint_datagrams(enc, b - a, s * round(1e3 * bs.DT), PACK_BYTES)
         ]
@@ -112,6 +117,13 @@ def main() -> int:
     ap.add_argument("--per-frame", action="store_true", help="only the per-frame receive path")
     ap.add_argument("--batched-only", action="store_true", help="only the batched receive path")
     ap.add_argument(
+        "--senders",
+        choices=("one", "per-link"),
+        default="one",
+        help="the setpoints of every link from one address, or each link's from its own "
+        "(as the service sends them, one port per link)",
+    )
+    ap.add_argument(
         "--kernels",
         choices=("auto", "numpy", "numba"),
         help="the fleet's telemetry encode (SitlEngine kernels; default: GCS_KERNELS or auto)",
@@ -120,7 +132,9 @@ def main() -> int:
     print(f"{'receive path':>12} {'part':>8} {'median ms':>9} {'mean ms':>8}")
     paths = (False,) if args.per_frame else (True,) if args.batched_only else (False, True)
     for batched in paths:
-        res = asyncio.run(_measure(args.vehicles, args.steps, batched, args.per_link, args.kernels))
+        res = asyncio.run(
+            _measure(args.vehicles, args.steps, batched, args.per_link, args.kernels, args.senders)
+        )
         for part, v in res.items():
             print(
                 f"{'batched' if batched else 'per frame':>12} {part:>8} "

@@ -25,12 +25,48 @@ import numpy as np
 from fcbase.numba_cache import lock_index_files
 from protocol.crc import mcrf4xx
 
-__all__ = ["crc_ok", "frames_by_sender", "warm"]
+__all__ = ["crc_ok", "frames_by_sender", "payload_rows", "warm"]
 
 lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
 _TABLE = np.array([mcrf4xx(bytes((b,)), 0) for b in range(256)], dtype=np.int64)
 """One byte through the CRC register from seed 0 (``crc' = crc >> 8 ^ T[(crc ^ b) & 0xFF]``)."""
+
+
+@numba.njit(**_JIT)
+def _checksums(out, at, plen, extra, table):  # pragma: no cover - compiled
+    """Each frame's CRC (bytes 1 .. header + payload, then its CRC_EXTRA) written after it:
+    four frames at a time through their common length (four independent registers keep
+    the CPU busy where one waits on each table lookup), then each one's rest."""
+    nf = at.shape[0]
+    f = 0
+    while f + 4 <= nf:
+        q0, q1, q2, q3 = at[f], at[f + 1], at[f + 2], at[f + 3]
+        n0, n1, n2, n3 = 10 + plen[f], 10 + plen[f + 1], 10 + plen[f + 2], 10 + plen[f + 3]
+        common = min(n0, n1, n2, n3)
+        c0 = c1 = c2 = c3 = 0xFFFF
+        for i in range(1, common):
+            c0 = (c0 >> 8) ^ table[(c0 ^ out[q0 + i]) & 0xFF]
+            c1 = (c1 >> 8) ^ table[(c1 ^ out[q1 + i]) & 0xFF]
+            c2 = (c2 >> 8) ^ table[(c2 ^ out[q2 + i]) & 0xFF]
+            c3 = (c3 >> 8) ^ table[(c3 ^ out[q3 + i]) & 0xFF]
+        for j, c_common in enumerate((c0, c1, c2, c3)):
+            c = c_common
+            q, e = at[f + j], 10 + plen[f + j]
+            for i in range(common, e):
+                c = (c >> 8) ^ table[(c ^ out[q + i]) & 0xFF]
+            c = (c >> 8) ^ table[(c ^ extra[f + j]) & 0xFF]
+            out[q + e] = c & 0xFF
+            out[q + e + 1] = c >> 8
+        f += 4
+    for g in range(f, nf):
+        q, e = at[g], 10 + plen[g]
+        c = 0xFFFF
+        for i in range(1, e):
+            c = (c >> 8) ^ table[(c ^ out[q + i]) & 0xFF]
+        c = (c >> 8) ^ table[(c ^ extra[g]) & 0xFF]
+        out[q + e] = c & 0xFF
+        out[q + e + 1] = c >> 8
 
 
 @numba.njit(**_JIT)
@@ -56,6 +92,8 @@ def _join(  # pragma: no cover - compiled
         at[senders[j]] = offsets[j]
         offsets[j + 1] = offsets[j] + nbytes[senders[j]]
     out = np.empty(offsets[-1], dtype=np.uint8)
+    at_frame = np.empty(nf, dtype=np.int64)
+    ex = np.empty(nf, dtype=np.int64)
     for s in range(first.shape[0] - 1):
         w = size[s]
         mid = msgid[s]
@@ -77,13 +115,10 @@ def _join(  # pragma: no cover - compiled
             p0 = pay_first[s] + (f - first[s]) * w
             for i in range(m):
                 out[q + 10 + i] = pay[p0 + i]
-            crc = 0xFFFF
-            for i in range(1, 10 + m):
-                crc = (crc >> 8) ^ table[(crc ^ out[q + i]) & 0xFF]
-            crc = (crc >> 8) ^ table[(crc ^ extra[s]) & 0xFF]
-            out[q + 10 + m] = crc & 0xFF
-            out[q + 11 + m] = crc >> 8
+            at_frame[f] = q
+            ex[f] = extra[s]
             at[k] = q + 12 + m
+    _checksums(out, at_frame, plen, ex, table)
     return senders, out, offsets
 
 
@@ -151,10 +186,35 @@ def crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray, extra: int) -> 
     )
 
 
+@numba.njit(**_JIT)
+def _payload_rows(buf, start, plen, size):  # pragma: no cover - compiled
+    m = start.shape[0]
+    out = np.zeros((m, size), dtype=np.uint8)
+    for j in range(m):
+        p = start[j] + 10
+        for i in range(min(plen[j], size)):
+            out[j, i] = buf[p + i]
+    return out
+
+
+def payload_rows(
+    buf: np.ndarray, start: np.ndarray, plen: np.ndarray, dtype: np.dtype
+) -> np.ndarray:
+    """:func:`protocol.framebatch.payload_rows` in one loop: the payloads of the MAVLink 2
+    frames at ``buf[start[i]:]`` as a structured array of ``dtype``, short payloads
+    zero-extended, bytes beyond ``dtype`` dropped."""
+    raw = _payload_rows(
+        buf, np.asarray(start, dtype=np.int64), np.asarray(plen, dtype=np.int64), dtype.itemsize
+    )
+    return raw.view(dtype).reshape(-1)
+
+
 def warm() -> None:
     """Compile (or load from numba's cache) the kernel for the arguments the fleet passes."""
     seq = np.zeros(2, dtype=np.uint8)
     frames_by_sender(
         2, [(np.array([1]), np.ones((1, 3), dtype=np.uint8), 0, 50)], seq, np.ones(2, np.int64), 1
     )
-    crc_ok(np.zeros(16, dtype=np.uint8), np.zeros(1, np.int64), np.ones(1, np.int64), 0)
+    buf, one = np.zeros(16, dtype=np.uint8), np.ones(1, np.int64)
+    crc_ok(buf, np.zeros(1, np.int64), one, 0)
+    payload_rows(buf, np.zeros(1, np.int64), one, np.dtype([("a", "<u2")]))

@@ -68,7 +68,7 @@ def test_frames_by_sender_is_encode_then_concat_rows(seed: int) -> None:
 
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("seed", range(20))
-def test_crc_ok_is_framebatch_crc_ok(seed: int) -> None:
+def test_crc_ok_and_payload_rows_are_framebatch_s(seed: int) -> None:
     rng = np.random.default_rng(seed)
     enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
     m = int(rng.integers(1, 300))
@@ -89,6 +89,12 @@ def test_crc_ok_is_framebatch_crc_ok(seed: int) -> None:
     got = ej.crc_ok(buf, starts, plen, enc.crc_extra)
     assert got.tolist() == want.tolist()
     assert want[~hit].all() and not want[hit].all()
+    # payloads: short ones zero-extended, longer ones (extensions) cut to the dtype
+    for dt in (enc.dtype, BatchEncoder("HEARTBEAT").dtype, BatchEncoder("GPS_RAW_INT").dtype):
+        want_rows = fb.payload_rows(buf, starts, plen, dt)
+        got_rows = ej.payload_rows(buf, starts, plen, dt)
+        assert got_rows.dtype == want_rows.dtype
+        assert got_rows.tobytes() == want_rows.tobytes()
 
 
 @pytest.mark.timeout(60)

@@ -680,9 +680,10 @@ class SitlEngine:
         jit = self._jit
         if jit is not None:
             cand &= jit.crc_ok(buf, start, plen, _SETPOINT_LOCAL.crc_extra)
+            rec = jit.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
         else:
             cand &= _crc_ok(buf, start, plen)
-        rec = fb.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
+            rec = fb.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
         plain, kind, pos, vel, yaw = self.surface.setpoints_local_ned(idx, rec)
         cand &= plain
         take = np.flatnonzero(cand)
