@@ -7,11 +7,11 @@ The digests were recorded from the tree before that work (commit f0d2c32, numpy 
 x86-64, with this file and ``SitlEngine``'s ``kernels`` argument, which that tree does
 not have, dropped). They hash every datagram each link's endpoint was asked to send, in
 order, and after every step the fleet's state, setpoints, sequence numbers, receive
-counters, refusals, the endpoints' peers and each vehicle's budget peers; a change of any
-byte or bit of any of them changes the digest. Should a numpy or libm upgrade change the
-last bit of a transcendental function, re-record the digests from that commit's tree
-with the new library (``python tests/test_sitl_step_bytes.py`` there), never from the
-changed code.
+counters, refusals, the endpoints' peers and each vehicle's budget peers, and at the end
+every vehicle's decoder counters; a change of any byte or bit of any of them changes the
+digest. Should a numpy or libm upgrade change the last bit of a transcendental function,
+re-record the digests from that commit's tree with the new library (``python
+tests/test_sitl_step_bytes.py`` there), never from the changed code.
 """
 
 from __future__ import annotations
@@ -160,6 +160,7 @@ def _fly(
         h.update(repr([sorted(ep.peers) for ep in eps]).encode())
         if eng.budget is not None:
             h.update(bytes(min(eng.budget.peers(k), 255) for k in range(eng.n)))
+    h.update(repr([d.counters.as_dict() for d in eng.decoders]).encode())  # the totals
     return h.hexdigest()
 
 
@@ -201,11 +202,11 @@ def _landed_multicopters(kernels: str) -> str:
 
 
 RECORDED = {
-    "links-300-packed": "6ede666096d0de858efc5a405470ebd38980dbbab1059358437b551497d6aaff",
-    "links-300-own-senders": "c1da3fb3d8421b0a7a9c30a24ca36eece4365eabe01c7afe827cf536c62ab545",
-    "links-300-unpacked": "7f755b0cafc4f9bea95f009ea16abc7b2e1cd569b69bd9032fc1279704f6c913",
-    "one-link-200-packed": "89a256cd9b2a42fe9a293dc030ac7266e023fae5c912ce5308cb354aa3ffb920",
-    "multicopters-landed": "5f4d8f04f77e96f689ec7b18702ecf1a6d3ae032c89ddf2e4e0221348d0efda7",
+    "links-300-packed": "5003fad00254b1d75a6783a83aa1fb3346373835d1a91344442297420eab6554",
+    "links-300-own-senders": "af64850f22deab75e0b45a7f7c98da238ef82b71cbb370e51d98b7884cf331a6",
+    "links-300-unpacked": "0689faaf3e7db86402e0c31a7621958d1eb178c9e70c20c675470327c5a5b3b5",
+    "one-link-200-packed": "3a72c6ebd65f652a150b5a7568d1da855feeb671dc24a3cb0f35f69b761b9817",
+    "multicopters-landed": "5d1b1b72e4b70e3a8aea359e4e191dd28c61cffb051adec64319e5aa9cacdf25",
 }
 
 

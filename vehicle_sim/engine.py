@@ -353,7 +353,7 @@ class SitlEngine:
             # One verifier per vehicle (its own replay state and counters); all follow
             # the fleet's signing time, as the spec asks of an accepted timestamp.
             self.verifiers = [Verifier(key, signer=self.signer, state=st) for _ in range(n)]
-            self.decoders = [Decoder(signing=v) for v in self.verifiers]
+            self._decoders = [Decoder(signing=v) for v in self.verifiers]
             log.info(
                 "MAVLink 2 signing on: key %s, link id %d, state %s; unsigned and replayed "
                 "frames are rejected",
@@ -362,7 +362,11 @@ class SitlEngine:
                 st.path if st is not None else "not persisted",
             )
         else:
-            self.decoders = [Decoder() for _ in range(n)]
+            self._decoders = [Decoder() for _ in range(n)]
+        self._rx_taken = np.zeros((n, 2), dtype=np.int64)
+        """Per vehicle the frames (each a datagram of one message) and bytes the batched
+        path took (:meth:`receive_setpoints`) that its decoder's counters do not hold yet
+        (:attr:`decoders` adds them in when read)."""
         # re-addressed per vehicle; sequence numbers in self.seq
         self._encoder = Encoder(1, 1, signer=self.signer)
         self._handler_errors = np.zeros(n, dtype=np.int64)
@@ -583,7 +587,7 @@ class SitlEngine:
             if not budget.admit_bytes(k, peer, size, now):
                 rej.add(k, "budget_bytes")
                 return RxResult((), 0)
-        dec = self.decoders[k]
+        dec = self._decoders[k]
         c = dec.counters
         try:
             msgs = dec.decode(datagram)
@@ -698,12 +702,9 @@ class SitlEngine:
             ok_b = ok_m = np.ones(take.size, dtype=bool)
         if not ok_b.all():
             self.rejections.add_each(ks[~ok_b], "budget_bytes")
-        decs = self.decoders
-        for k, nb in zip(ks[ok_b].tolist(), size[take][ok_b].tolist(), strict=True):
-            c = decs[k].counters
-            c.datagrams += 1
-            c.bytes += nb
-            c.messages += 1
+        got = ks[ok_b]  # distinct vehicles: one datagram, one message each
+        self._rx_taken[got, 0] += 1
+        self._rx_taken[got, 1] += size[take][ok_b]
         if not ok_m.all():
             self.rejections.add_each(ks[ok_b & ~ok_m], "budget_messages")
         on = take[ok_m]
@@ -713,6 +714,22 @@ class SitlEngine:
         messages = no.copy()
         messages[take[ok_b]] = True
         return taken, messages
+
+    @property
+    def decoders(self) -> list[Decoder]:
+        """Each vehicle's MAVLink decoder; its counters count what the batched path took
+        as well (added in here, so that path needs no Python per vehicle)."""
+        taken = self._rx_taken
+        ks = np.flatnonzero(taken[:, 0])
+        if ks.size:
+            decs = self._decoders
+            for k, frames, nb in zip(ks.tolist(), *taken[ks].T.tolist(), strict=True):
+                c = decs[k].counters
+                c.datagrams += frames
+                c.bytes += nb
+                c.messages += frames
+            taken[ks] = 0
+        return self._decoders
 
     def rx_stats(self) -> dict[str, int]:
         """Fleet totals of refused and dropped input by kind: the receive counters
