@@ -210,11 +210,13 @@ def payload_rows(
 
 
 def warm() -> None:
-    """Compile (or load from numba's cache) the kernel for the arguments the fleet passes."""
+    """Compile (or load from numba's cache) the kernels for the arguments the fleet passes."""
     seq = np.zeros(2, dtype=np.uint8)
     frames_by_sender(
         2, [(np.array([1]), np.ones((1, 3), dtype=np.uint8), 0, 50)], seq, np.ones(2, np.int64), 1
     )
-    buf, one = np.zeros(16, dtype=np.uint8), np.ones(1, np.int64)
+    # the receive path's buffer is read-only (protocol.framebatch.pack: np.frombuffer),
+    # which numba compiles for apart
+    buf, one = np.frombuffer(bytes(16), dtype=np.uint8), np.ones(1, np.int64)
     crc_ok(buf, np.zeros(1, np.int64), one, 0)
     payload_rows(buf, np.zeros(1, np.int64), one, np.dtype([("a", "<u2")]))

@@ -706,6 +706,7 @@ class SitlServer:
         rest = fr[~taken]
         rest_k = fk[~taken]
         cuts = np.searchsorted(w.dg[rest], [*run, run[-1] + 1]).tolist() if rest.size else None
+        peered: set[tuple[int, Address]] = set()
         for j, i in enumerate(run):
             d = batch[i]
             if cuts is not None and cuts[j] < cuts[j + 1]:
@@ -721,11 +722,14 @@ class SitlServer:
                     parts.setdefault(k, []).append(data[a : a + _HDR_BYTES + pl])
                 for k, frames in parts.items():
                     self._deliver(k, b"".join(frames), d.addr)
-            if told[i]:
+            if told[i] and (d.source, d.addr) not in peered:
                 ep = self.endpoints[self.spans[d.source][0]]
                 for _ in range(int(told[i])):
                     if ep.add_peer(d.addr):
-                        break  # the peer is in the table: further calls only refresh it
+                        # the peer is in the table: further calls (for this datagram or
+                        # the run's later ones) would only refresh it, microseconds later
+                        peered.add((d.source, d.addr))
+                        break
 
     def _route(self, source: int, data: bytes) -> list[tuple[int, bytes]]:
         """(vehicle, bytes) pairs a datagram of ``source`` is for: its own vehicle on a
