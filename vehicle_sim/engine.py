@@ -92,9 +92,10 @@ _REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one 
 
 JIT_MIN_VEHICLES = 64
 """Smallest fleet whose telemetry ``auto`` encodes with numba (:mod:`protocol.encodejit`):
-numba's start-up (~1 s) pays off within a minute from here (a 1000-vehicle step gains
-~2 ms, docs/benchmarks.md), and the small fleets of the tests and demos start as fast as
-before."""
+numba's start-up (~0.6 s of CPU with its cache, 4 s the first time, which compiles) pays
+off within a minute from here (a 1000-vehicle step gains 1.5-3.5 ms, docs/benchmarks.md,
+"Fleet step at 1000 vehicles (session 14)"), and the small fleets of the tests and demos
+start as fast as before."""
 
 
 def _encode_jit(name: str | None, n: int) -> ModuleType | None:
