@@ -19,13 +19,23 @@ file, as :mod:`gcs.service.rxjit`.
 
 from __future__ import annotations
 
+import itertools
+
 import numba
 import numpy as np
 
 from fcbase.numba_cache import lock_index_files
+from protocol import framebatch as fb
 from protocol.crc import mcrf4xx
 
-__all__ = ["crc_ok", "frames_by_sender", "payload_rows", "warm"]
+__all__ = [
+    "crc_ok",
+    "frames_by_sender",
+    "pack_spans",
+    "payload_rows",
+    "uniform_walk",
+    "warm",
+]
 
 lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
@@ -209,6 +219,81 @@ def payload_rows(
     return raw.view(dtype).reshape(-1)
 
 
+@numba.njit(**_JIT)
+def _pack_cuts(off, limit):  # pragma: no cover - compiled
+    last = off.shape[0] - 1
+    cuts = np.empty(last + 1, dtype=np.int64)
+    cuts[0] = 0
+    c = 0
+    i = 0
+    while i < last:
+        j = i + 1  # one datagram alone when it is longer than the limit
+        while j < last and off[j + 1] <= off[i] + limit:
+            j += 1
+        c += 1
+        cuts[c] = j
+        i = j
+    return cuts[: c + 1]
+
+
+def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
+    """:func:`vehicle_sim.server.pack_spans` (greedy: each packed datagram as many whole
+    datagrams as fit ``limit`` bytes) in one loop: (start, end) byte ranges."""
+    off = np.asarray(offsets, dtype=np.int64)
+    if off.shape[0] < 2:
+        return []
+    ends = off[_pack_cuts(off, limit)].tolist()
+    return list(itertools.pairwise(ends))
+
+
+@numba.njit(**_JIT)
+def _uniform_walk(buf, starts, ends):  # pragma: no cover - compiled
+    d = starts.shape[0]
+    size = 12 + np.int64(buf[starts[0] + 1])
+    total = 0
+    for i in range(d):
+        n = ends[i] - starts[i]
+        if n <= 0 or n % size:
+            return np.zeros((6, 0), dtype=np.int64), False
+        total += n // size
+    out = np.empty((6, total), dtype=np.int64)  # start, dg, seq, sysid, compid, msgid
+    f = 0
+    for i in range(d):
+        for p in range(starts[i], ends[i], size):
+            if buf[p] != 0xFD or buf[p + 1] != size - 12 or buf[p + 2] != 0:
+                return out[:, :0], False
+            out[0, f] = p
+            out[1, f] = i
+            out[2, f] = buf[p + 4]
+            out[3, f] = buf[p + 5]
+            out[4, f] = buf[p + 6]
+            out[5, f] = (
+                np.int64(buf[p + 7]) | (np.int64(buf[p + 8]) << 8) | (np.int64(buf[p + 9]) << 16)
+            )
+            f += 1
+    return out, True
+
+
+def uniform_walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> fb.FrameWalk | None:
+    """:func:`vehicle_sim.server._uniform_walk` in one loop: the walk of a batch whose
+    datagrams are all whole unsigned MAVLink 2 frames of the first frame's length (a
+    service's packed setpoints), else None."""
+    out, ok = _uniform_walk(buf, starts, ends)
+    if not ok:
+        return None
+    size = 12 + int(buf[int(starts[0]) + 1])
+    return fb.FrameWalk(
+        np.ones(starts.shape[0], dtype=bool),
+        out[0],
+        out[1],
+        np.full(out.shape[1], size - 12, dtype=np.int64),
+        out[2],
+        out[3],
+        out[4],
+        out[5],
+    )
+
+
 def warm() -> None:
     """Compile (or load from numba's cache) the kernels for the arguments the fleet passes."""
     seq = np.zeros(2, dtype=np.uint8)
@@ -220,3 +305,5 @@ def warm() -> None:
     buf, one = np.frombuffer(bytes(16), dtype=np.uint8), np.ones(1, np.int64)
     crc_ok(buf, np.zeros(1, np.int64), one, 0)
     payload_rows(buf, np.zeros(1, np.int64), one, np.dtype([("a", "<u2")]))
+    pack_spans(np.arange(3, dtype=np.int64), 2)
+    uniform_walk(buf, np.zeros(1, np.int64), np.ones(1, np.int64))

@@ -15,6 +15,7 @@ from protocol.messages import MissionItemInt
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.modes import Mode
 from vehicle_sim.profiles import MULTICOPTER
+from vehicle_sim.server import _uniform_walk, pack_spans
 
 ej = pytest.importorskip("protocol.encodejit")
 
@@ -119,3 +120,54 @@ def test_mission_current_arrays_are_the_message_fields() -> None:
     assert state.tolist() == [m.mission_state for m in want]
     assert mode.tolist() == [m.mission_mode for m in want]
     assert len(set(state.tolist())) == 4  # none, not started, complete, active
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("seed", range(30))
+def test_pack_spans_is_the_servers(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(1, 700, rng.integers(0, 200))  # some alone above the limit
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    limit = int(rng.choice([280, 600, 1400]))
+    assert ej.pack_spans(offsets, limit) == pack_spans(offsets, limit)
+    assert ej.pack_spans(offsets[3:9], limit) == pack_spans(offsets[3:9], limit)  # a slice
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("seed", range(30))
+def test_uniform_walk_is_the_servers(seed: int) -> None:
+    """Packed setpoints walked as the server's numpy walk does; a batch that is not all
+    whole frames of one length (another length, a cut frame, a bad marker or flags, an
+    empty datagram) is refused by both."""
+    rng = np.random.default_rng(seed)
+    enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
+    m = int(rng.integers(1, 120))
+    rec = np.zeros(m, dtype=enc.dtype)
+    rec.view(np.uint8).reshape(m, enc.size)[:] = rng.integers(1, 256, (m, enc.size))
+    b = enc.encode({f: rec[f] for f in enc.dtype.names}, system=255, component=190, seq=7, n=m)
+    frames = [b.frame(i) for i in range(m)]
+    cut = np.sort(
+        rng.choice(np.arange(1, m), size=min(m - 1, int(rng.integers(0, 9))), replace=False)
+    )
+    datas = [b"".join(frames[a:z]) for a, z in zip([0, *cut], [*cut, m], strict=True)]
+    spoil = int(rng.integers(0, 6))
+    if spoil == 1:
+        datas[-1] = datas[-1][:-1]
+    elif spoil == 2:
+        d = bytearray(datas[0])
+        d[0] = 0xFE
+        datas[0] = bytes(d)
+    elif spoil == 3:
+        d = bytearray(datas[-1])
+        d[-len(frames[0]) + 2] = 1  # incompatibility flags of the last frame
+        datas[-1] = bytes(d)
+    elif spoil == 4:
+        datas.append(b"")
+    buf, starts, ends = fb.pack(datas)
+    want = _uniform_walk(buf, starts, ends)
+    got = ej.uniform_walk(buf, starts, ends)
+    assert (got is None) == (want is None)
+    assert (want is None) == (spoil in (1, 2, 3, 4))
+    if want is not None:
+        for name in ("ok", "start", "dg", "plen", "seq", "sysid", "compid", "msgid"):
+            assert getattr(got, name).tolist() == getattr(want, name).tolist(), name

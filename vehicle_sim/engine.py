@@ -717,6 +717,12 @@ class SitlEngine:
         return taken, messages
 
     @property
+    def encode_jit(self) -> ModuleType | None:
+        """:mod:`protocol.encodejit` when this fleet's kernels are numba (``kernels``), else
+        None: for the server's packing of what :meth:`step` sends."""
+        return self._jit
+
+    @property
     def decoders(self) -> list[Decoder]:
         """Each vehicle's MAVLink decoder; its counters count what the batched path took
         as well (added in here, so that path needs no Python per vehicle)."""

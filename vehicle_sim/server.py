@@ -466,7 +466,9 @@ class SitlServer:
         same bound."""
         limit = self.pack_bytes
         assert limit is not None
-        dgs: list[memoryview | bytes] = [mv[a:b] for a, b in pack_spans(offsets, limit)]
+        jit = self.engine.encode_jit
+        spans = jit.pack_spans(offsets, limit) if jit is not None else pack_spans(offsets, limit)
+        dgs: list[memoryview | bytes] = [mv[a:b] for a, b in spans]
         cur: list[bytes] = []
         size = 0
         for _, d in events:
@@ -591,7 +593,8 @@ class SitlServer:
         wall = self.wall
         datas = [d.data for d in batch]
         buf, starts, ends = fb.pack(datas)
-        w = _uniform_walk(buf, starts, ends)
+        jit = self.engine.encode_jit
+        w = (jit.uniform_walk if jit is not None else _uniform_walk)(buf, starts, ends)
         if w is None:
             w = fb.walk(buf, starts, ends)
         msgids, inv = np.unique(w.msgid, return_inverse=True)
