@@ -12,6 +12,7 @@ import pytest
 from protocol import framebatch as fb
 from protocol.codec import BatchEncoder, concat_rows
 from protocol.messages import MissionItemInt
+from vehicle_sim.budget import RxBudget, WorkBudget
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.modes import Mode
 from vehicle_sim.profiles import MULTICOPTER
@@ -171,3 +172,38 @@ def test_uniform_walk_is_the_servers(seed: int) -> None:
     if want is not None:
         for name in ("ok", "start", "dg", "plen", "seq", "sysid", "compid", "msgid"):
             assert getattr(got, name).tolist() == getattr(want, name).tolist(), name
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("seed", range(20))
+def test_admit_frames_compiled_is_the_numpy_one(seed: int) -> None:
+    """Two budgets driven alike, one charging in numpy and one through vehicle_sim.rxjit:
+    the same answers and the same buckets, bit for bit, through refusals and refills."""
+    rxjit = pytest.importorskip("vehicle_sim.rxjit")
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 60))
+    cfg = RxBudget(
+        messages_per_s=float(rng.uniform(5, 500)),
+        messages_burst=float(rng.uniform(1, 50)),
+        bytes_per_s=float(rng.uniform(100, 30_000)),
+        bytes_burst=float(rng.uniform(8192, 20_000)),
+        vehicle_factor=float(rng.uniform(1, 3)),
+    )
+    ref, fast = WorkBudget(n, cfg), WorkBudget(n, cfg)
+    fast.jit = rxjit
+    now = 0.0
+    for _ in range(40):
+        now += float(rng.choice([0.0, 1e-3, 0.02, 0.3]))
+        ks = np.sort(rng.choice(n, size=int(rng.integers(1, n + 1)), replace=False))
+        peer = ("10.0.0.1", int(rng.integers(1, 4)))
+        for b in (ref, fast):  # each vehicle learns the peer through the scalar path
+            for k in ks.tolist():
+                b.admit_bytes(k, peer, 0, now)
+        slot = ref.known(ks, peer)
+        assert slot.tolist() == fast.known(ks, peer).tolist()
+        nbytes = rng.integers(12, 9000, ks.size)
+        want = ref.admit_frames(ks, slot, nbytes, now)
+        got = fast.admit_frames(ks, slot, nbytes, now)
+        assert [g.tolist() for g in got] == [w.tolist() for w in want]
+        for a, b in zip(ref.bucket_arrays(), fast.bucket_arrays(), strict=True):
+            assert a.tobytes() == b.tobytes()

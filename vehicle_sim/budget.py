@@ -20,6 +20,7 @@ import math
 from array import array
 from collections.abc import Hashable
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -139,6 +140,23 @@ class WorkBudget:
             np.frombuffer(a, dtype=np.float64) for a in (self._vm, self._vb, self._vt)
         )
         self._started = np.frombuffer(self._vs, dtype=np.int8)
+        self.jit: ModuleType | None = None
+        """:mod:`vehicle_sim.rxjit` to charge :meth:`admit_frames` in one compiled loop (the
+        same arithmetic, the same bits); None: numpy."""
+
+    def bucket_arrays(self) -> tuple[np.ndarray, ...]:
+        """The buckets' arrays, written in place: peer slots' messages, bytes and time
+        (n, max_peers), whether each vehicle's own bucket started (n,) int8, and its
+        messages, bytes and time (n,)."""
+        return (
+            self._p_msgs,
+            self._p_bytes,
+            self._p_t,
+            self._started,
+            self._v_msgs,
+            self._v_bytes,
+            self._v_t,
+        )
 
     def _slot(self, k: int, peer: Hashable, now: float) -> int:
         """Peer ``peer``'s slot (element) of vehicle k, refilled at ``now`` (a new one if
@@ -253,6 +271,8 @@ class WorkBudget:
             calls, rank = np.unique(order, return_inverse=True)
             self._p_use[ks, slot] = self._uses + 1 + rank.reshape(-1)
             self._uses += calls.size
+        if self.jit is not None:
+            return self.jit.admit_frames(self, ks, slot, nbytes, now)
         pm, pb, pt = self._p_msgs[ks, slot], self._p_bytes[ks, slot], self._p_t[ks, slot]
         dt = now - pt
         up = dt > 0

@@ -414,6 +414,11 @@ class SitlEngine:
             self.fleet.guidance[k] = Guidance.CRUISE
             self.fleet.target_vel[k] = state[k, 3:6]
         self._jit = _encode_jit(kernels, n) if self.signer is None else None
+        if self._jit is not None and self.budget is not None:
+            from vehicle_sim import rxjit
+
+            rxjit.warm()
+            self.budget.jit = rxjit
         rates = dict(config.rates_hz)
         if "HEARTBEAT" not in rates and self.clock.speed < 1.0:
             # Slow motion: keep heartbeats at >= 1 Hz of wall time, or MAVSDK (3 s
