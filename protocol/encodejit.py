@@ -1,17 +1,23 @@
-"""The batch encoder's byte work compiled with numba (optional): frames of several message
-types for many senders, joined into one datagram per sender, in one loop.
+"""A SITL fleet's byte work compiled with numba (optional), each function exactly its
+numpy twin (``tests/test_encodejit.py`` compares them on random batches, spoilt ones
+included; ``tests/test_sitl_step_bytes.py`` pins a fleet's bytes with both):
 
-:func:`frames_by_sender` gives exactly what :meth:`protocol.codec.BatchEncoder.encode`
-(unsigned) of each batch followed by :func:`protocol.codec.concat_rows` of them gives,
-with each sender's sequence numbers advanced as encoding the batches one after the other
-does (``tests/test_sitl_step_bytes.py`` pins the bytes with both; tests/test_encodejit.py
-compares them on random batches). The payloads themselves (field values cast into the
-wire layout) are still laid out by numpy (:meth:`BatchEncoder.payloads`), so no float is
-computed here: only bytes are moved and checksummed.
+* :func:`frames_by_sender`: frames of several message types for many senders, joined into
+  one datagram per sender, in one loop: what :meth:`protocol.codec.BatchEncoder.encode`
+  (unsigned) of each batch followed by :func:`protocol.codec.concat_rows` of them gives,
+  each sender's sequence numbers advanced as encoding the batches one after the other
+  does. The payloads themselves (field values cast into the wire layout) are still laid
+  out by numpy (:meth:`BatchEncoder.payloads`), so no float is computed here: only bytes
+  are moved and checksummed;
+* :func:`pack_spans`: :func:`vehicle_sim.server.pack_spans` (a link's datagrams packed);
+* on the batched receive path, :func:`uniform_walk` (the server's walk of packed
+  setpoints), :func:`crc_ok` (:func:`protocol.framebatch.crc_ok` for frames of one
+  message) and :func:`payload_rows` (:func:`protocol.framebatch.payload_rows`).
 
 Why: a SITL fleet step encodes a few streams for every vehicle, and the numpy passes
 (truncation, header, CRC by gathers, the join by masks) cost ~20 numpy calls a stream
-and most of a 1000-vehicle step (docs/benchmarks.md, session 14).
+and most of a 1000-vehicle step; the receive path's passes are a fixed cost per batch
+(docs/benchmarks.md, "Fleet step at 1000 vehicles (session 14)").
 
 Importing this module imports numba; ``cache=True`` keeps the compiled code next to this
 file, as :mod:`gcs.service.rxjit`.
