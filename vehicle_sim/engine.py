@@ -28,10 +28,12 @@ import logging
 import os
 from collections.abc import Callable, Hashable, Iterator, Mapping
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
 from fcbase.errors import ConfigError
+from gcs.core.kernels import select
 from gcs.core.scenario import Scenario
 from protocol import framebatch as fb
 from protocol.clock import SimClock
@@ -53,6 +55,7 @@ from vehicle_sim.profiles import Profile, profile_for_scenario
 from vehicle_sim.telemetry import Telemetry
 
 __all__ = [
+    "JIT_MIN_VEHICLES",
     "PX4_DEFAULT_HOME",
     "FleetConfig",
     "Lockstep",
@@ -85,6 +88,24 @@ _SETPOINT_LOCAL = BatchEncoder(SetPositionTargetLocalNed)
 """The SET_POSITION_TARGET_LOCAL_NED wire layout (``dtype``) and CRC_EXTRA, for
 :meth:`SitlEngine.receive_setpoints`."""
 _REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one vehicle
+
+
+JIT_MIN_VEHICLES = 64
+"""Smallest fleet whose telemetry ``auto`` encodes with numba (:mod:`protocol.encodejit`):
+numba's start-up (~0.6 s of CPU with its cache, 4 s the first time, which compiles) pays
+off within a minute from here (a 1000-vehicle step gains 1.5-3.5 ms, docs/benchmarks.md,
+"Fleet step at 1000 vehicles (session 14)"), and the small fleets of the tests and demos
+start as fast as before."""
+
+
+def _encode_jit(name: str | None, n: int) -> ModuleType | None:
+    """:mod:`protocol.encodejit`, warmed, when the kernels chosen are numba; else None."""
+    if select(name, n, auto_min=JIT_MIN_VEHICLES).name != "numba":
+        return None
+    from protocol import encodejit
+
+    encodejit.warm()
+    return encodejit
 
 
 def _crc_ok(buf: np.ndarray, start: np.ndarray, plen: np.ndarray) -> np.ndarray:
@@ -285,6 +306,10 @@ class SitlEngine:
             clock by default); only used when signing is on.
         lockstep: couple the steps to the service's setpoints (see :class:`Lockstep`);
             whoever drives :meth:`step` waits while :meth:`lockstep_missing` is non-empty.
+        kernels: ``numpy``, ``numba`` or ``auto`` (None: ``GCS_KERNELS``, as
+            :func:`gcs.core.kernels.select`; ``auto`` picks numba from
+            :data:`JIT_MIN_VEHICLES`): with numba the telemetry's frames are built and joined
+            by :mod:`protocol.encodejit`, the same bytes for less CPU.
     """
 
     def __init__(
@@ -294,6 +319,7 @@ class SitlEngine:
         *,
         unix_time: Callable[[], float] | None = None,
         lockstep: bool = False,
+        kernels: str | None = None,
     ) -> None:
         self.config = config
         n = config.count
@@ -328,7 +354,7 @@ class SitlEngine:
             # One verifier per vehicle (its own replay state and counters); all follow
             # the fleet's signing time, as the spec asks of an accepted timestamp.
             self.verifiers = [Verifier(key, signer=self.signer, state=st) for _ in range(n)]
-            self.decoders = [Decoder(signing=v) for v in self.verifiers]
+            self._decoders = [Decoder(signing=v) for v in self.verifiers]
             log.info(
                 "MAVLink 2 signing on: key %s, link id %d, state %s; unsigned and replayed "
                 "frames are rejected",
@@ -337,7 +363,11 @@ class SitlEngine:
                 st.path if st is not None else "not persisted",
             )
         else:
-            self.decoders = [Decoder() for _ in range(n)]
+            self._decoders = [Decoder() for _ in range(n)]
+        self._rx_taken = np.zeros((n, 2), dtype=np.int64)
+        """Per vehicle the frames (each a datagram of one message) and bytes the batched
+        path took (:meth:`receive_setpoints`) that its decoder's counters do not hold yet
+        (:attr:`decoders` adds them in when read)."""
         # re-addressed per vehicle; sequence numbers in self.seq
         self._encoder = Encoder(1, 1, signer=self.signer)
         self._handler_errors = np.zeros(n, dtype=np.int64)
@@ -383,6 +413,12 @@ class SitlEngine:
             self.fleet.mode[k] = Mode.POSCTL
             self.fleet.guidance[k] = Guidance.CRUISE
             self.fleet.target_vel[k] = state[k, 3:6]
+        self._jit = _encode_jit(kernels, n) if self.signer is None else None
+        if self._jit is not None and self.budget is not None:
+            from vehicle_sim import rxjit
+
+            rxjit.warm()
+            self.budget.jit = rxjit
         rates = dict(config.rates_hz)
         if "HEARTBEAT" not in rates and self.clock.speed < 1.0:
             # Slow motion: keep heartbeats at >= 1 Hz of wall time, or MAVSDK (3 s
@@ -399,6 +435,7 @@ class SitlEngine:
             rates_hz=rates,
             signer=self.signer,
             spans=config.link_spans,
+            encode_jit=self._jit,
         )
         self.surface = MavlinkSurface(
             sysids=self.sysids,
@@ -556,7 +593,7 @@ class SitlEngine:
             if not budget.admit_bytes(k, peer, size, now):
                 rej.add(k, "budget_bytes")
                 return RxResult((), 0)
-        dec = self.decoders[k]
+        dec = self._decoders[k]
         c = dec.counters
         try:
             msgs = dec.decode(datagram)
@@ -600,7 +637,13 @@ class SitlEngine:
         return RxResult(tuple(out), len(msgs))
 
     def receive_setpoints(
-        self, idx: np.ndarray, buf: np.ndarray, start: np.ndarray, plen: np.ndarray, peer: Hashable
+        self,
+        idx: np.ndarray,
+        buf: np.ndarray,
+        start: np.ndarray,
+        plen: np.ndarray,
+        peer: Hashable,
+        group: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The distinct vehicles ``idx`` (m,) each received, from ``peer``, a datagram of
         one whole unsigned MAVLink 2 frame with the SET_POSITION_TARGET_LOCAL_NED message id,
@@ -615,7 +658,11 @@ class SitlEngine:
         Returns ``(taken, messages)`` (m,) bool: ``taken`` frames are done; the others
         must go to :meth:`receive_from` (which refuses, answers or counts them as it
         always does). ``messages``: a taken frame's message was decoded (what
-        :attr:`RxResult.messages` would count)."""
+        :attr:`RxResult.messages` would count).
+
+        With ``group`` (m,), the frames came from several senders: frame i from
+        ``peer[group[i]]`` (``peer`` a sequence); the same as one call per sender in the
+        order of ``peer``, each with that sender's frames."""
         m = idx.shape[0]
         no = np.zeros(m, dtype=bool)
         if not m or self.lockstep is not None or self.signer is not None:
@@ -631,10 +678,22 @@ class SitlEngine:
         slot = None
         if budget is not None:
             cand &= size <= budget.config.max_datagram
-            slot = budget.known(idx, peer)
+            if group is None:
+                slot = budget.known(idx, peer)
+            else:
+                slot = np.empty(m, dtype=np.int64)
+                for g, p in enumerate(peer):  # type: ignore[arg-type]
+                    at = group == g
+                    if at.any():
+                        slot[at] = budget.known(idx[at], p)
             cand &= slot >= 0
-        cand &= _crc_ok(buf, start, plen)
-        rec = fb.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
+        jit = self._jit
+        if jit is not None:
+            cand &= jit.crc_ok(buf, start, plen, _SETPOINT_LOCAL.crc_extra)
+            rec = jit.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
+        else:
+            cand &= _crc_ok(buf, start, plen)
+            rec = fb.payload_rows(buf, start, plen, _SETPOINT_LOCAL.dtype)
         plain, kind, pos, vel, yaw = self.surface.setpoints_local_ned(idx, rec)
         cand &= plain
         take = np.flatnonzero(cand)
@@ -643,17 +702,15 @@ class SitlEngine:
         ks = idx[take]
         if budget is not None:
             assert slot is not None
-            ok_b, ok_m = budget.admit_frames(ks, slot[take], size[take], self.now())
+            order = None if group is None else group[take]
+            ok_b, ok_m = budget.admit_frames(ks, slot[take], size[take], self.now(), order)
         else:
             ok_b = ok_m = np.ones(take.size, dtype=bool)
         if not ok_b.all():
             self.rejections.add_each(ks[~ok_b], "budget_bytes")
-        decs = self.decoders
-        for k, nb in zip(ks[ok_b].tolist(), size[take][ok_b].tolist(), strict=True):
-            c = decs[k].counters
-            c.datagrams += 1
-            c.bytes += nb
-            c.messages += 1
+        got = ks[ok_b]  # distinct vehicles: one datagram, one message each
+        self._rx_taken[got, 0] += 1
+        self._rx_taken[got, 1] += size[take][ok_b]
         if not ok_m.all():
             self.rejections.add_each(ks[ok_b & ~ok_m], "budget_messages")
         on = take[ok_m]
@@ -663,6 +720,28 @@ class SitlEngine:
         messages = no.copy()
         messages[take[ok_b]] = True
         return taken, messages
+
+    @property
+    def encode_jit(self) -> ModuleType | None:
+        """:mod:`protocol.encodejit` when this fleet's kernels are numba (``kernels``), else
+        None: for the server's packing of what :meth:`step` sends."""
+        return self._jit
+
+    @property
+    def decoders(self) -> list[Decoder]:
+        """Each vehicle's MAVLink decoder; its counters count what the batched path took
+        as well (added in here, so that path needs no Python per vehicle)."""
+        taken = self._rx_taken
+        ks = np.flatnonzero(taken[:, 0])
+        if ks.size:
+            decs = self._decoders
+            for k, frames, nb in zip(ks.tolist(), *taken[ks].T.tolist(), strict=True):
+                c = decs[k].counters
+                c.datagrams += frames
+                c.bytes += nb
+                c.messages += frames
+            taken[ks] = 0
+        return self._decoders
 
     def rx_stats(self) -> dict[str, int]:
         """Fleet totals of refused and dropped input by kind: the receive counters
@@ -779,14 +858,7 @@ class SitlEngine:
 
     # -- helpers -------------------------------------------------------------------------
     def _mission_state(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:
-        ex = self.executor
-        msgs = [ex.current_message(k) for k in idx.tolist()]
-        return (
-            np.array([m.seq for m in msgs]),
-            np.array([m.total for m in msgs]),
-            np.array([m.mission_state for m in msgs]),
-            np.array([m.mission_mode for m in msgs]),
-        )
+        return self.executor.current_arrays(idx)
 
     def _param_changed(self, name: str, k: int, value: float) -> None:
         if name.startswith("SIM_TAU"):

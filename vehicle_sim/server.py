@@ -466,7 +466,9 @@ class SitlServer:
         same bound."""
         limit = self.pack_bytes
         assert limit is not None
-        dgs: list[memoryview | bytes] = [mv[a:b] for a, b in pack_spans(offsets, limit)]
+        jit = self.engine.encode_jit
+        spans = jit.pack_spans(offsets, limit) if jit is not None else pack_spans(offsets, limit)
+        dgs: list[memoryview | bytes] = [mv[a:b] for a, b in spans]
         cur: list[bytes] = []
         size = 0
         for _, d in events:
@@ -591,7 +593,8 @@ class SitlServer:
         wall = self.wall
         datas = [d.data for d in batch]
         buf, starts, ends = fb.pack(datas)
-        w = _uniform_walk(buf, starts, ends)
+        jit = self.engine.encode_jit
+        w = (jit.uniform_walk if jit is not None else _uniform_walk)(buf, starts, ends)
         if w is None:
             w = fb.walk(buf, starts, ends)
         msgids, inv = np.unique(w.msgid, return_inverse=True)
@@ -688,21 +691,25 @@ class SitlServer:
         taken = np.zeros(fr.size, dtype=bool)
         told = np.zeros(len(batch), dtype=np.int64)  # decoded messages taken, per datagram
         addrs = [batch[i].addr for i in run]
-        for addr in dict.fromkeys(addrs):
-            if len(addrs) > 1 and addrs.count(addr) < len(addrs):
-                dgs = np.array([i for i in run if batch[i].addr == addr], dtype=np.int64)
-                sel = np.flatnonzero(single & np.isin(w.dg[fr], dgs))
-            else:
-                sel = np.flatnonzero(single)
-            if not sel.size:
-                continue
+        peers = list(dict.fromkeys(addrs))
+        sel = np.flatnonzero(single)
+        if sel.size:
             f = fr[sel]
-            took, msgs = eng.receive_setpoints(fk[sel], buf, w.start[f], w.plen[f], addr)
+            if len(peers) == 1:
+                took, msgs = eng.receive_setpoints(fk[sel], buf, w.start[f], w.plen[f], peers[0])
+            else:  # several senders (a link each): one pass, each frame charged to its own
+                of = {a: g for g, a in enumerate(peers)}
+                group = np.zeros(len(batch), dtype=np.int64)
+                group[run] = [of[a] for a in addrs]
+                took, msgs = eng.receive_setpoints(
+                    fk[sel], buf, w.start[f], w.plen[f], peers, group[w.dg[f]]
+                )
             taken[sel] = took
             told += np.bincount(w.dg[f[msgs]], minlength=len(batch))
         rest = fr[~taken]
         rest_k = fk[~taken]
         cuts = np.searchsorted(w.dg[rest], [*run, run[-1] + 1]).tolist() if rest.size else None
+        peered: set[tuple[int, Address]] = set()
         for j, i in enumerate(run):
             d = batch[i]
             if cuts is not None and cuts[j] < cuts[j + 1]:
@@ -718,11 +725,14 @@ class SitlServer:
                     parts.setdefault(k, []).append(data[a : a + _HDR_BYTES + pl])
                 for k, frames in parts.items():
                     self._deliver(k, b"".join(frames), d.addr)
-            if told[i]:
+            if told[i] and (d.source, d.addr) not in peered:
                 ep = self.endpoints[self.spans[d.source][0]]
                 for _ in range(int(told[i])):
                     if ep.add_peer(d.addr):
-                        break  # the peer is in the table: further calls only refresh it
+                        # the peer is in the table: further calls (for this datagram or
+                        # the run's later ones) would only refresh it, microseconds later
+                        peered.add((d.source, d.addr))
+                        break
 
     def _route(self, source: int, data: bytes) -> list[tuple[int, bytes]]:
         """(vehicle, bytes) pairs a datagram of ``source`` is for: its own vehicle on a
