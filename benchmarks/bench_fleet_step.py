@@ -17,6 +17,15 @@ fleet over several links in the one process (``vehicle_sim --per-link``: link c 
 endpoint and system ids 1..250, its setpoints arriving on it), the layout
 ``bench_service.py`` uses above 250; compare with ``--vehicles 250`` times the links,
 one process per link. Not a timed test: figures only.
+
+``--burst`` measures instead what a service's engage burst costs the process: after 20
+steps of setpoints, every vehicle's SET_MESSAGE_INTERVAL (LOCAL_POSITION_NED), REQUEST_MESSAGE
+(HOME_POSITION), PARAM_REQUEST_READ (COM_OF_LOSS_T) and DO_SET_MODE OFFBOARD, with each
+link's HEARTBEAT and TIMESYNC and one step's setpoints, go through the receive task's
+inbox and :meth:`vehicle_sim.server.SitlServer.handle_batch` in its batches (``rx_batch``
+64, 8 a link in turn); printed are the CPU and wall ms of the whole burst, the
+datagrams the fleet sent back, and how many vehicles are in OFFBOARD after it
+(``--repeats`` fresh fleets each, the minimum and median).
 """
 
 from __future__ import annotations
@@ -41,9 +50,20 @@ import bench_service as bs  # noqa: E402
 from gcs.mission.synthetic import synthetic  # noqa: E402
 from gcs.service.fleet_links import PACK_BYTES  # noqa: E402
 from protocol.clock import SimClock  # noqa: E402
-from protocol.codec import BatchEncoder  # noqa: E402
-from protocol.udp import Datagram, UdpEndpoint  # noqa: E402
+from protocol.codec import BatchEncoder, Encoder  # noqa: E402
+from protocol.enums import MavCmd  # noqa: E402
+from protocol.messages import (  # noqa: E402
+    CommandLong,
+    Heartbeat,
+    HomePosition,
+    LocalPositionNed,
+    ParamRequestRead,
+    Timesync,
+)
+from protocol.px4 import Px4Mode  # noqa: E402
+from protocol.udp import Datagram, Inbox, UdpEndpoint  # noqa: E402
 from vehicle_sim.engine import FleetConfig, SitlEngine  # noqa: E402
+from vehicle_sim.modes import Mode  # noqa: E402
 from vehicle_sim.server import SitlServer  # noqa: E402
 
 
@@ -97,6 +117,86 @@ async def _measure(n: int, steps: int, batched: bool, per_link: int = 250) -> di
     return {k: 1e3 * np.array(v) for k, v in parts.items()}
 
 
+def _engage_burst(m: int) -> list[bytes]:
+    """One link's engage burst for system ids 1..m, as the service sends it (one frame a
+    datagram, unused command params NaN)."""
+    enc = Encoder(255, 190)
+    nan = float("nan")
+
+    def cmd(sysid: int, command: int, *p: float) -> bytes:
+        q = (list(p) + [nan] * 7)[:7]
+        params = {f"param{i + 1}": v for i, v in enumerate(q)}
+        return enc.encode(
+            CommandLong(target_system=sysid, target_component=1, command=int(command), **params)
+        )
+
+    out = [
+        enc.encode(Heartbeat(type=6, autopilot=8, system_status=4)),
+        enc.encode(Timesync(tc1=0, ts1=1)),
+    ]
+    for s in range(1, m + 1):
+        out.append(cmd(s, MavCmd.SET_MESSAGE_INTERVAL, LocalPositionNed.msg_id, 2e4))
+        out.append(cmd(s, MavCmd.REQUEST_MESSAGE, HomePosition.msg_id))
+        out.append(
+            enc.encode(
+                ParamRequestRead(
+                    target_system=s, target_component=1, param_id="COM_OF_LOSS_T", param_index=-1
+                )
+            )
+        )
+    off = Px4Mode.OFFBOARD
+    out += [cmd(s, MavCmd.DO_SET_MODE, 129, off.main, off.sub) for s in range(1, m + 1)]
+    return out
+
+
+async def _burst(n: int, batched: bool, per_link: int = 250) -> dict[str, float]:
+    """CPU and wall ms of one engage burst through a fresh fleet's receive path."""
+    sc = synthetic(n, "ring", duration=60.0, dt=bs.DT)
+    links = tuple(k // per_link for k in range(n)) if n > per_link else ()
+    sysids = tuple(k % per_link + 1 for k in range(n))
+    sc = replace(sc, vehicle_ids=tuple(range(1, n + 1)), vehicle_sysids=sysids)
+    cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0}, links=links)
+    spans = cfg.link_spans
+    eng = SitlEngine(cfg, SimClock(cfg.dt))
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    srv = SitlServer(
+        eng, target=sink.getsockname(), shared=True, pack_bytes=1400, batched_rx=batched
+    )
+    eps = [await UdpEndpoint.open(bind=("127.0.0.1", 0), target=sink.getsockname()) for _ in spans]
+    srv.endpoints = [eps[c] for c, (a, b) in enumerate(spans) for _ in range(a, b)]
+    enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
+    gcs = ("127.0.0.1", 14550)
+
+    def setpoints(s: int) -> list[Datagram]:
+        return [
+            Datagram(c, d, gcs)
+            for c, (a, b) in enumerate(spans)
+            for d in bs._setpoint_datagrams(enc, b - a, s * round(1e3 * bs.DT), PACK_BYTES)
+        ]
+
+    for s in range(20):  # the sender becomes every vehicle's peer
+        await srv.handle_batch(setpoints(s))
+        srv.send_step(eng.step())
+    inbox = Inbox(10**6)
+    for c, (a, b) in enumerate(spans):
+        for d in _engage_burst(b - a):
+            inbox.put(Datagram(c, d, gcs))
+    for d in setpoints(20):
+        inbox.put(d)
+    sent0 = sum(ep.stats.tx_datagrams for ep in eps)
+    c0, w0 = time.process_time(), time.perf_counter()
+    while batch := inbox.get_nowait(max_items=srv.rx_batch, per_source=8):
+        await srv.handle_batch(batch)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    sent = sum(ep.stats.tx_datagrams for ep in eps) - sent0
+    offboard = int((eng.fleet.mode == Mode.OFFBOARD).sum())
+    for ep in eps:
+        ep.close()
+    sink.close()
+    return {"cpu_ms": 1e3 * cpu, "wall_ms": 1e3 * wall, "sent": sent, "offboard": offboard}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--vehicles", type=int, default=250, help="one process's fleet")
@@ -105,7 +205,28 @@ def main() -> int:
     )
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--per-frame", action="store_true", help="only the per-frame receive path")
+    ap.add_argument("--burst", action="store_true", help="measure the engage burst instead")
+    ap.add_argument("--repeats", type=int, default=3, help="with --burst: fresh fleets each")
     args = ap.parse_args()
+    if args.burst:
+        print(
+            f"{'receive path':>12} {'vehicles':>8} {'CPU ms min':>10} {'median':>7} "
+            f"{'wall ms min':>11} {'replies':>7} {'in OFFBOARD':>11}"
+        )
+        for batched in (False,) if args.per_frame else (False, True):
+            runs = [
+                asyncio.run(_burst(args.vehicles, batched, args.per_link))
+                for _ in range(args.repeats)
+            ]
+            cpu = [r["cpu_ms"] for r in runs]
+            print(
+                f"{'batched' if batched else 'per frame':>12} {args.vehicles:>8} "
+                f"{min(cpu):>10.1f} {np.median(cpu):>7.1f} "
+                f"{min(r['wall_ms'] for r in runs):>11.1f} {runs[-1]['sent']:>7.0f} "
+                f"{min(r['offboard'] for r in runs):>11}",
+                flush=True,
+            )
+        return 0
     print(f"{'receive path':>12} {'part':>8} {'median ms':>9} {'mean ms':>8}")
     for batched in (False,) if args.per_frame else (False, True):
         res = asyncio.run(_measure(args.vehicles, args.steps, batched, args.per_link))

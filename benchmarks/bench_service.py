@@ -26,8 +26,10 @@ once unpacked and once packed per size, and their CPU time per 20 ms step (total
 a starved fleet runs behind real time), datagrams per step and bytes per datagram are
 printed (the fleet's sending cost alone: nothing to receive). With ``--feed`` (packed
 only) this script plays the service's part on the wire: every vehicle a packed
-SET_POSITION_TARGET_LOCAL_NED every 20 ms and one DO_SET_MODE OFFBOARD, and it reports
-how many vehicles fly OFFBOARD at the end (they leave it when setpoints stop);
+SET_POSITION_TARGET_LOCAL_NED every 20 ms and the engage burst (one DO_SET_MODE OFFBOARD
+and one PARAM_REQUEST_READ COM_OF_LOSS_T a vehicle, once), and it reports how many
+vehicles fly OFFBOARD at the end (they leave it when setpoints stop), the COMMAND_ACKs and
+PARAM_VALUEs that came back and the wall ms from the burst to the last of them;
 ``--fleet-profile PREFIX`` writes each fleet process's cProfile (CPU time).
 
 * **ours**: :class:`gcs.service.service.FormationService` in this process on the wall
@@ -235,6 +237,9 @@ def fleet_cpu(procs) -> float:
 _LPN_HEADER_TAIL = bytes((1, 32, 0, 0))
 """A LOCAL_POSITION_NED frame's header ends so (component 1, message id 32 in three
 bytes): counted in the fleet's datagrams to tell the steps it ran."""
+_ANSWER_TAILS = (bytes((1, 77, 0, 0)), bytes((1, 22, 0, 0)))
+"""The same for COMMAND_ACK and PARAM_VALUE: the answers to the engage burst (``--feed``;
+a payload holding those four bytes would count too, rarely)."""
 
 
 def _setpoint_datagrams(enc, rows: int, stamp_ms: int, limit: int) -> list[bytes]:
@@ -263,27 +268,41 @@ def _setpoint_datagrams(enc, rows: int, stamp_ms: int, limit: int) -> list[bytes
 
 
 def _offboard_commands(rows: int) -> list[bytes]:
-    """One COMMAND_LONG DO_SET_MODE OFFBOARD frame for each of vehicles 1..rows."""
+    """The engage burst for each of vehicles 1..rows: COMMAND_LONG DO_SET_MODE OFFBOARD and
+    PARAM_REQUEST_READ COM_OF_LOSS_T (what the service sends every vehicle as it engages,
+    :meth:`gcs.service.failsafe_params.FailsafeTimeouts.fetch`), one frame a datagram."""
     from protocol.codec import Encoder
     from protocol.enums import MavCmd, MavModeFlag
-    from protocol.messages import CommandLong
+    from protocol.messages import CommandLong, ParamRequestRead
     from protocol.px4 import Px4Mode
 
     enc = Encoder(255, 190)
     main, sub = Px4Mode.OFFBOARD.value
-    return [
-        enc.encode(
-            CommandLong(
-                target_system=k + 1,
-                target_component=1,
-                command=int(MavCmd.DO_SET_MODE),
-                param1=float(MavModeFlag.CUSTOM_MODE_ENABLED),
-                param2=float(main),
-                param3=float(sub),
+    out = []
+    for k in range(rows):
+        out.append(
+            enc.encode(
+                CommandLong(
+                    target_system=k + 1,
+                    target_component=1,
+                    command=int(MavCmd.DO_SET_MODE),
+                    param1=float(MavModeFlag.CUSTOM_MODE_ENABLED),
+                    param2=float(main),
+                    param3=float(sub),
+                )
             )
         )
-        for k in range(rows)
-    ]
+        out.append(
+            enc.encode(
+                ParamRequestRead(
+                    target_system=k + 1,
+                    target_component=1,
+                    param_id="COM_OF_LOSS_T",
+                    param_index=-1,
+                )
+            )
+        )
+    return out
 
 
 def _offboard_count(datagrams: list[bytes]) -> int:
@@ -322,8 +341,8 @@ def fleet_only(
     Without ``feed`` nothing is sent to the fleet (its sending side alone). With ``feed``
     this process plays the service's part on the wire: from the fleet's first datagram on
     it sends every vehicle a SET_POSITION_TARGET_LOCAL_NED every 20 ms, packed per link
-    as the service packs them (:data:`gcs.service.fleet_links.PACK_BYTES`), and one
-    COMMAND_LONG DO_SET_MODE OFFBOARD per vehicle 1 s into the warm-up; after the window
+    as the service packs them (:data:`gcs.service.fleet_links.PACK_BYTES`), and the engage
+    burst (:func:`_offboard_commands`) 1 s into the warm-up; after the window
     it reads the HEARTBEATs of 1.5 s and reports how many vehicles fly OFFBOARD (all of
     them, if the setpoints were taken: PX4 leaves OFFBOARD when they stop)."""
     import select
@@ -348,6 +367,7 @@ def fleet_only(
     t_start = time.perf_counter()
     commands = [_offboard_commands(len(r)) for r in parts] if feed else []
     commanded = [False] * len(parts)
+    answers = [0, 0, math.inf, 0.0]  # ACKs, PARAM_VALUEs, burst sent at, last answer at
     next_tick = [t_start]
 
     def tick(count: bool) -> None:
@@ -368,6 +388,7 @@ def fleet_only(
                 sent[1] += len(dgs)
             if not commanded[c] and now - t_start > 1.0:
                 commanded[c] = True
+                answers[2] = min(answers[2], now)
                 for d in commands[c]:
                     with contextlib.suppress(OSError):
                         socks[c].sendto(d, peer[c])
@@ -389,6 +410,12 @@ def fleet_only(
                             got[2] += d.count(_LPN_HEADER_TAIL)
                         if store:
                             keep.append((c, d))
+                        if feed:
+                            acks, values = (d.count(t) for t in _ANSWER_TAILS)
+                            if acks or values:
+                                answers[0] += acks
+                                answers[1] += values
+                                answers[3] = time.perf_counter()
             if feed:
                 tick(count)
 
@@ -426,6 +453,11 @@ def fleet_only(
         "setpoints_per_step": sent[0] / steps,
         "setpoint_datagrams_per_step": sent[1] / steps,
         "offboard": _offboard_count(keep) if feed else None,
+        # the engage burst's answers (every vehicle one COMMAND_ACK and one PARAM_VALUE)
+        # and the wall ms from sending it to the last of them
+        "acks": answers[0] if feed else None,
+        "param_values": answers[1] if feed else None,
+        "burst_answered_ms": 1e3 * (answers[3] - answers[2]) if feed and answers[0] else None,
         "fleet_processes": len(procs),
         "load": os.getloadavg(),
     }
@@ -710,8 +742,8 @@ def main() -> int:
         "--feed",
         action="store_true",
         help="with --fleet-only: send the fleet the service's traffic (every vehicle a "
-        "packed SET_POSITION_TARGET_LOCAL_NED every 20 ms, one DO_SET_MODE OFFBOARD), "
-        "packed fleet only",
+        "packed SET_POSITION_TARGET_LOCAL_NED every 20 ms, one DO_SET_MODE OFFBOARD and one "
+        "PARAM_REQUEST_READ), packed fleet only",
     )
     ap.add_argument(
         "--fleet-profile",
@@ -742,7 +774,7 @@ def main() -> int:
             f"{'N':>5} {'pack':>5} {'feed':>5} {'fleet CPU ms/step':>17} {'per sim step':>12} "
             f"{'real time':>9} {'per 250':>8} "
             f"{'cores':>6} {'datagrams/step':>14} {'bytes/dgram':>11} {'setpoints/step':>14} "
-            f"{'offboard':>8} {'load':>5}",
+            f"{'offboard':>8} {'acks':>5} {'params':>6} {'answered ms':>11} {'load':>5}",
             flush=True,
         )
         out = []
@@ -766,6 +798,9 @@ def main() -> int:
                     f"{r['datagrams_per_step']:>14.1f} {r['bytes_per_datagram']:>11.0f} "
                     f"{r['setpoints_per_step']:>14.1f} "
                     f"{r['offboard'] if r['offboard'] is not None else '':>8} "
+                    f"{r['acks'] if r['acks'] is not None else '':>5} "
+                    f"{r['param_values'] if r['param_values'] is not None else '':>6} "
+                    f"{r['burst_answered_ms'] or 0:>11.0f} "
                     f"{r['load'][0]:>5.2f}",
                     flush=True,
                 )

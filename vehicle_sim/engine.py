@@ -39,7 +39,18 @@ from protocol.codec import BatchEncoder, Decoder, Encoder
 from protocol.crc import crc_rows
 from protocol.enums import MavCmd, MavSeverity
 from protocol.geo import LocalFrame
-from protocol.messages import CommandInt, Message, SetPositionTargetLocalNed, Statustext
+from protocol.messages import (
+    CommandAck,
+    CommandInt,
+    CommandLong,
+    Heartbeat,
+    Message,
+    ParamRequestRead,
+    ParamValue,
+    SetPositionTargetLocalNed,
+    Statustext,
+    Timesync,
+)
 from protocol.signing import Signer, SigningKey, SigningState, Verifier
 from vehicle_sim.ardupilot import ArduPilotPersonality, parse_autopilots
 from vehicle_sim.autopilot import Autopilot
@@ -84,6 +95,17 @@ _HDR_BYTES = 12  # a MAVLink 2 frame's header and CRC
 _SETPOINT_LOCAL = BatchEncoder(SetPositionTargetLocalNed)
 """The SET_POSITION_TARGET_LOCAL_NED wire layout (``dtype``) and CRC_EXTRA, for
 :meth:`SitlEngine.receive_setpoints`."""
+BATCHED_MSGIDS = np.array(
+    sorted(m.msg_id for m in (Heartbeat, ParamRequestRead, CommandLong, Timesync)), dtype=np.int64
+)
+"""Message ids :meth:`SitlEngine.receive_frames` takes for many vehicles at once: what a
+service sends every vehicle when it connects and engages (COMMAND_LONG: stream rates,
+requested messages, DO_SET_MODE OFFBOARD; PARAM_REQUEST_READ: its failsafe timeouts) and
+what it broadcasts to a whole link (HEARTBEAT, TIMESYNC)."""
+_REPLY_ENCODERS = {m: BatchEncoder(m) for m in (CommandAck, ParamValue, Timesync)}
+"""The replies :meth:`SitlEngine.receive_frames` encodes for many vehicles at once (each
+vehicle's frame the bytes :class:`protocol.codec.Encoder` makes of it)."""
+_F32_MAX = float(np.finfo(np.float32).max)
 _REPORT_EVERY = 2.0  # s of sim time between two receive-counter reports of one vehicle
 
 
@@ -340,6 +362,7 @@ class SitlEngine:
             self.decoders = [Decoder() for _ in range(n)]
         # re-addressed per vehicle; sequence numbers in self.seq
         self._encoder = Encoder(1, 1, signer=self.signer)
+        self._scratch = Decoder()  # receive_frames' decode (its counters unused)
         self._handler_errors = np.zeros(n, dtype=np.int64)
         self.rejections = Rejections(n)
         self.budget = WorkBudget(n, config.rx_budget) if config.rx_budget is not None else None
@@ -512,16 +535,20 @@ class SitlEngine:
             self.seq[k] = seq
             return []
 
-    def _answer(self, k: int, m: Message) -> list[bytes]:
-        """The encoded replies of vehicle k to one message; never raises."""
+    def _replies(self, k: int, m: Message) -> list[Reply]:
+        """The replies of vehicle k to one message (its refusal if handling raised); never
+        raises."""
         try:
-            replies = self.surface.handle(k, m)
+            return self.surface.handle(k, m)
         except Exception:  # a bad message must never take the vehicle down
             self._handler_errors[k] += 1
             self.rejections.add(k, "handler_error")
             self._log_error(k, "error handling", m)
-            replies = self.surface.refusal(k, m)
-        return self._encode_or_refuse(k, replies, m)
+            return self.surface.refusal(k, m)
+
+    def _answer(self, k: int, m: Message) -> list[bytes]:
+        """The encoded replies of vehicle k to one message; never raises."""
+        return self._encode_or_refuse(k, self._replies(k, m), m)
 
     # -- receive -------------------------------------------------------------------------
     def receive(self, k: int, datagram: bytes, peer: Hashable = None) -> list[bytes]:
@@ -663,6 +690,157 @@ class SitlEngine:
         messages = no.copy()
         messages[take[ok_b]] = True
         return taken, messages
+
+    def receive_frames(
+        self, idx: np.ndarray, buf: np.ndarray, start: np.ndarray, plen: np.ndarray, peer: Hashable
+    ) -> tuple[np.ndarray, list[RxResult]]:
+        """The distinct vehicles ``idx`` (m,) each received, from ``peer``, a datagram of
+        one whole unsigned MAVLink 2 frame, at ``buf[start[i]:]`` with payload length
+        ``plen[i]`` (frames may be shared: a broadcast is one frame for a whole link).
+        Takes those of :data:`BATCHED_MSGIDS` that :meth:`receive_from` would take in its
+        plain way (a good CRC, a peer already in the vehicle's work budget, nothing queued
+        to send, no personality, no signing) with the work of many vehicles done once: the
+        CRCs and the budget in one numpy pass, each distinct frame decoded once, the
+        single COMMAND_ACK / PARAM_VALUE / TIMESYNC replies encoded in one pass per type.
+        Each vehicle's handling (:meth:`MavlinkSurface.handle`), counters, refusals, budget
+        charges, sequence numbers and reply bytes are those :meth:`receive_from` gives it
+        for the same frame.
+
+        Returns ``(taken, results)``: ``taken`` (m,) bool, the frames done; ``results``
+        the :class:`RxResult` of each taken frame, in order (the others must go to
+        :meth:`receive_from`)."""
+        m = idx.shape[0]
+        no = np.zeros(m, dtype=bool)
+        if not m or self.signer is not None:
+            return no, []
+        size = _HDR_BYTES + plen
+        msgid = (
+            buf[start + 7].astype(np.int64)
+            | (buf[start + 8].astype(np.int64) << 8)
+            | (buf[start + 9].astype(np.int64) << 16)
+        )
+        cand = np.isin(msgid, BATCHED_MSGIDS) & (buf[start + 2] == 0)
+        if self.personality is not None:
+            cand &= ~self.personality.on[idx]
+        if self._outbox:
+            box = self._outbox
+            cand &= np.fromiter((k not in box for k in idx.tolist()), dtype=bool, count=m)
+        budget = self.budget
+        slot = None
+        if budget is not None:
+            cand &= size <= budget.config.max_datagram
+            slot = budget.known(idx, peer)
+            cand &= slot >= 0
+        if not cand.any():
+            return no, []
+        sel = np.flatnonzero(cand)
+        cand[sel] = fb.crc_ok(buf, start[sel], plen[sel], fb.crc_extras(msgid[sel]))
+        # each distinct frame decoded once (what the vehicle's own decoder would make of it)
+        msgs: dict[int, Message | None] = {}
+        take = np.flatnonzero(cand)
+        starts = start[take].tolist()
+        for s0, nb in zip(starts, size[take].tolist(), strict=True):
+            if s0 not in msgs:
+                got = self._scratch.decode(buf[s0 : s0 + nb].tobytes())
+                msgs[s0] = got[0] if len(got) == 1 else None
+        good = np.fromiter((msgs[s0] is not None for s0 in starts), dtype=bool, count=take.size)
+        take, starts = take[good], [s0 for s0, g in zip(starts, good.tolist(), strict=True) if g]
+        if not take.size:
+            return no, []
+        ks = idx[take]
+        now = self.now()
+        if budget is not None:
+            assert slot is not None
+            ok_b, ok_m = budget.admit_frames(ks, slot[take], size[take], now)
+        else:
+            ok_b = ok_m = np.ones(take.size, dtype=bool)
+        rej = self.rejections
+        if not ok_b.all():
+            rej.add_each(ks[~ok_b], "budget_bytes")
+        if not ok_m.all():
+            rej.add_each(ks[ok_b & ~ok_m], "budget_messages")
+        decs = self.decoders
+        counts = self.counts
+        errors = self._handler_errors
+        box = self._outbox
+        ks_l = ks.tolist()
+        # per vehicle: (replies, the message, queued messages); None: nothing handled
+        answers: list[tuple[list[Reply], Message, list[Reply]] | None] = [None] * take.size
+        for j, (k, nb, b, a) in enumerate(
+            zip(ks_l, size[take].tolist(), ok_b.tolist(), ok_m.tolist(), strict=True)
+        ):
+            if not b:
+                continue
+            c = decs[k].counters
+            c.datagrams += 1
+            c.bytes += nb
+            c.messages += 1
+            if not a:
+                continue
+            msg = msgs[starts[j]]
+            assert msg is not None
+            rs = self._replies(k, msg)
+            counts[k, Counter.MALFORMED] = c.malformed + errors[k]
+            answers[j] = (rs, msg, box.pop(k, None) or [])
+        frames = self._encode_many(ks_l, answers)
+        results = []
+        for j, k in enumerate(ks_l):
+            fr = frames[j]
+            if fr and budget is not None:
+                budget.charge_reply(k, peer, sum(len(f) for f in fr), now)
+            results.append(RxResult(tuple(self._group(fr)) if fr else (), 1 if ok_b[j] else 0))
+        taken = no.copy()
+        taken[take] = True
+        return taken, results
+
+    def _encode_many(
+        self, ks: list[int], answers: list[tuple[list[Reply], Message, list[Reply]] | None]
+    ) -> list[list[bytes]]:
+        """Frames of each vehicle ``ks[j]``'s ``answers[j]`` (its replies to a message,
+        the message, what it queued meanwhile), as :meth:`_receive` encodes them: a COMMAND_ACK,
+        PARAM_VALUE or TIMESYNC (then frames already encoded, such as the message a
+        REQUEST_MESSAGE asked for) in one numpy pass per type (:data:`_REPLY_ENCODERS`),
+        anything else as :meth:`_encode_or_refuse` does."""
+        out: list[list[bytes]] = [[] for _ in ks]
+        alone: dict[type, list[int]] = {}
+        for j, ans in enumerate(answers):
+            if ans is None:
+                continue
+            rs, msg, pending = ans
+            if (
+                rs
+                and not pending
+                and type(rs[0]) in _REPLY_ENCODERS
+                and all(isinstance(r, bytes) for r in rs[1:])
+            ):
+                alone.setdefault(type(rs[0]), []).append(j)
+                continue
+            out[j] = self._encode_or_refuse(ks[j], rs, msg)
+            for r in pending:
+                out[j].extend(self._encode_or_refuse(ks[j], [r], None))
+        for cls, js in alone.items():
+            enc = _REPLY_ENCODERS[cls]
+            rows = np.array([ks[j] for j in js], dtype=np.int64)
+            msgs = [answers[j][0][0] for j in js]  # type: ignore[index]
+            values = {f: [getattr(r, f) for r in msgs] for f in enc.field_names}
+            seq = self.seq[rows]
+            try:
+                for f in enc.field_names:  # numpy makes inf of what struct refuses to pack
+                    if enc.dtype[f].kind == "f":
+                        v = np.asarray(values[f], dtype=np.float64)
+                        if (np.abs(v[np.isfinite(v)]) > _F32_MAX).any():
+                            raise OverflowError(f)
+                batch = enc.encode(values, system=self.sysids[rows], component=1, seq=seq)
+            except Exception:  # a value one frame cannot carry: each on its own
+                for j in js:
+                    rs, msg, _ = answers[j]  # type: ignore[misc]
+                    out[j] = self._encode_or_refuse(ks[j], rs, msg)
+                continue
+            self.seq[rows] = seq + 1
+            data, length = batch.data, batch.length.tolist()
+            for i, j in enumerate(js):
+                out[j] = [data[i, : length[i]].tobytes(), *answers[j][0][1:]]  # type: ignore[index,list-item]
+        return out
 
     def rx_stats(self) -> dict[str, int]:
         """Fleet totals of refused and dropped input by kind: the receive counters

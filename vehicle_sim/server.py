@@ -38,7 +38,11 @@ after ``peer_timeout`` (10 s) of silence.
 The receive task handles at most ``rx_batch`` datagrams, or ``rx_slice`` wall seconds
 of work, before it yields to the physics task, so a flood can delay replies but not the
 physics step or the telemetry streams; the engine's per-peer work budget
-(:class:`vehicle_sim.budget.WorkBudget`) bounds what each sender costs.
+(:class:`vehicle_sim.budget.WorkBudget`) bounds what each sender costs. Before each step
+(out of lockstep) the physics task lets the receive task take what already waits in the
+inbox, at most ``rx_drain`` wall seconds (:meth:`SitlServer._drain_inbox`), so a fleet
+running behind applies a setpoint in the step it arrived for even behind a burst of
+commands, and a flood still cannot hold the step back for longer than that.
 
 One :class:`asyncio.TaskGroup` runs two named tasks: ``sitl-physics`` steps the engine
 at its fixed dt, paced by the :class:`protocol.clock.SimClock` (``speed`` × wall time,
@@ -67,7 +71,7 @@ from protocol import framebatch as fb
 from protocol.clock import WallClock
 from protocol.codec import frame_spans, message_id, target_offset
 from protocol.udp import Address, Datagram, Inbox, UdpEndpoint
-from vehicle_sim.engine import SitlEngine, StepOutput
+from vehicle_sim.engine import BATCHED_MSGIDS, RxResult, SitlEngine, StepOutput
 
 __all__ = ["DEFAULT_PACK_BYTES", "ServerStats", "SitlServer", "pack_spans"]
 
@@ -82,6 +86,7 @@ MIN_PACK_BYTES = 280
 _HDR_BYTES = 12  # a MAVLink 2 frame's header and CRC
 _BROADCAST = -2  # a frame for every vehicle (target system 0, or a message without one)
 _SETPOINT_LOCAL_ID = message_id("SET_POSITION_TARGET_LOCAL_NED")
+_BATCHED = frozenset(BATCHED_MSGIDS.tolist())
 _BATCH_BYTES = 512
 """A shared port's batch of fewer bytes (a few frames) goes frame by frame: the numpy
 path's fixed cost is worth it from about ten frames on."""
@@ -233,13 +238,17 @@ class SitlServer:
         rx_batch: datagrams handled per receive-loop iteration before yielding.
         rx_slice: wall seconds of receive work per iteration before yielding.
         lockstep_timeout: in lockstep, the longest wait (wall s) for a step's setpoints.
+        rx_drain: out of lockstep, the longest a step waits (wall s) for the receive task
+            to take the datagrams already received (:meth:`_drain_inbox`).
         shared: one socket for the whole fleet (see the module docstring); its queue, rate
             limit and burst are those of a vehicle times the fleet size.
         pack_bytes: with ``shared``, pack each step's datagrams into datagrams of at most
             this many bytes (None: one datagram per vehicle and message burst).
         batched_rx: with ``shared``, take the setpoints of a batch of received datagrams
-            in one numpy pass (:meth:`_receive_shared`; False: frame by frame, the
-            reference the tests compare it with).
+            in one numpy pass (:meth:`_receive_shared`), and its commands, parameter reads,
+            HEARTBEATs and TIMESYNCs for many vehicles at once
+            (:meth:`SitlEngine.receive_frames`); False: frame by frame, the reference the
+            tests compare it with.
     """
 
     def __init__(
@@ -258,6 +267,7 @@ class SitlServer:
         rx_batch: int = 64,
         rx_slice: float = 0.005,
         lockstep_timeout: float = 5.0,
+        rx_drain: float = 0.01,
         shared: bool = False,
         pack_bytes: int | None = None,
         batched_rx: bool = True,
@@ -327,6 +337,9 @@ class SitlServer:
         if not lockstep_timeout > 0:
             raise ValueError("lockstep_timeout must be > 0 s")
         self.lockstep_timeout = float(lockstep_timeout)
+        if not rx_drain >= 0:
+            raise ValueError("rx_drain must be >= 0 s")
+        self.rx_drain = float(rx_drain)
         self._received = asyncio.Event()  # set by the receive task after every batch
 
     # -- lifecycle -----------------------------------------------------------------------
@@ -504,12 +517,36 @@ class SitlServer:
             for _ in range(due):
                 if eng.lockstep is not None:
                     await self._await_setpoints()
+                else:
+                    await self._drain_inbox()
                 self.send_step(eng.step())
                 if clock.step >= next_sync:
                     next_sync = clock.step + max(1, round(1.0 / clock.dt))
                     for i, ep in enumerate(self.endpoints):
                         eng.set_dropped(i, ep.stats.rx_lost)
                 await asyncio.sleep(0)  # serve the receive task between catch-up steps
+
+    async def _drain_inbox(self) -> int:
+        """Before a step: give the receive task turns while datagrams already received wait
+        in the inbox, at most ``rx_drain`` wall seconds; returns the turns given.
+
+        The receive task takes one batch (``rx_batch`` datagrams) a turn, and a fleet
+        behind its schedule runs its steps back to back with a turn between two: a burst
+        queued ahead of the setpoints (a service's engage commands for 1000 vehicles, 2000
+        datagrams) then held the setpoints back for 30 steps of sim time, past PX4's
+        0.5 s offboard-loss timeout, and the vehicles failed safe although every setpoint
+        had arrived in time (docs/benchmarks.md, "One fleet process for 1000 vehicles
+        through the engage burst"). Draining first applies what arrived before the step
+        in the step it arrived for; the bound keeps a flood from stopping the physics."""
+        inbox = self.inbox
+        if not inbox.pending():
+            return 0
+        deadline = self.wall.now() + self.rx_drain
+        turns = 0
+        while inbox.pending() and self.wall.now() < deadline:
+            await asyncio.sleep(0)
+            turns += 1
+        return turns
 
     async def _await_setpoints(self) -> None:
         """Lockstep: wait until every coupled vehicle has its setpoint for the coming step,
@@ -560,23 +597,73 @@ class SitlServer:
         each datagram cut by :meth:`_route` and each part handed to its vehicle, at most
         ``rx_slice`` wall seconds of work between two yields to the physics task. On a
         shared port with ``batched_rx``, runs of packed datagrams take the numpy path
-        (:meth:`_receive_shared`), with the same effects."""
+        (:meth:`_receive_shared`) and lone frames for a whole link :meth:`_broadcast`,
+        with the same effects."""
         wall = self.wall
         deadline = wall.now() + self.rx_slice
         if self.shared and self.batched_rx and sum(len(d.data) for d in batch) >= _BATCH_BYTES:
             await self._receive_shared(batch, deadline)
             return
         for i, d in enumerate(batch):
-            for k, data in self._route(d.source, d.data):
-                self._deliver(k, data, d.addr)
+            self._datagram(d)
             if i % 8 == 7 and wall.now() > deadline:
                 await asyncio.sleep(0)  # out of time: let the physics task run
                 deadline = wall.now() + self.rx_slice
 
+    def _datagram(self, d: Datagram) -> None:
+        """One datagram to its vehicles (:meth:`_route`), received and answered; on a
+        shared port with ``batched_rx``, a lone frame for the whole link (HEARTBEAT,
+        TIMESYNC, a command to system 0) of :data:`vehicle_sim.engine.BATCHED_MSGIDS`
+        taken for all its vehicles at once (:meth:`_broadcast`), with the same effects."""
+        data = d.data
+        n = len(data)
+        if (
+            self.batched_rx
+            and self.shared
+            and n >= 12
+            and data[0] == 0xFD
+            and data[2] == 0
+            and n == 12 + data[1]
+            and len(self._everyone[d.source]) > 1
+        ):
+            mid = data[7] | (data[8] << 8) | (data[9] << 16)
+            if mid in _BATCHED:
+                off = target_offset(mid)
+                if off is None or off >= data[1] or data[10 + off] == 0:
+                    self._broadcast(d)
+                    return
+        for k, part in self._route(d.source, data):
+            self._deliver(k, part, d.addr)
+
+    def _broadcast(self, d: Datagram) -> None:
+        """A datagram of one frame for every vehicle of its link (see :meth:`_datagram`):
+        :meth:`SitlEngine.receive_frames` for them all, :meth:`_deliver` for what that
+        leaves; answered vehicle after vehicle, as :meth:`_route` orders them."""
+        ks = self._everyone[d.source]
+        buf, starts, _ = fb.pack([d.data])
+        m = len(ks)
+        taken, results = self.engine.receive_frames(
+            np.array(ks, dtype=np.int64),
+            buf,
+            np.full(m, int(starts[0]), dtype=np.int64),
+            np.full(m, d.data[1], dtype=np.int64),
+            d.addr,
+        )
+        got = iter(results)
+        for k, t in zip(ks, taken.tolist(), strict=True):
+            if t:
+                self._reply(k, next(got), d.addr)
+            else:
+                self._deliver(k, d.data, d.addr)
+
     def _deliver(self, k: int, data: bytes, addr: Address) -> None:
         """Vehicle k's part ``data`` of a datagram from ``addr``: received, answered."""
+        self._reply(k, self.engine.receive_from(k, data, addr), addr)
+
+    def _reply(self, k: int, res: RxResult, addr: Address) -> None:
+        """What vehicle k's part of a datagram from ``addr`` produced (``res``): its
+        sender made (or kept) a peer, the replies sent."""
         ep = self.endpoints[k]
-        res = self.engine.receive_from(k, data, addr)
         # a valid frame makes (or keeps) its sender a peer; nothing else does
         known = ep.add_peer(addr) if res.messages else addr in ep.destinations()
         for reply in res.replies:
@@ -616,9 +703,7 @@ class SitlServer:
             if run:
                 deadline = await self._runs(batch, buf, starts, w, k_of, run, deadline)
                 run = []
-            d = batch[i]
-            for k, data in self._route(d.source, d.data):
-                self._deliver(k, data, d.addr)
+            self._datagram(batch[i])
             if wall.now() > deadline:
                 await asyncio.sleep(0)  # out of time: let the physics task run
                 deadline = wall.now() + self.rx_slice
@@ -638,25 +723,31 @@ class SitlServer:
     def _cut_runs(self, w: fb.FrameWalk, k_of: np.ndarray, run: list[int]) -> list[list[int]]:
         """``run`` cut before each datagram that holds a frame for a vehicle an earlier
         datagram of the same piece had one for (a backlog of several steps' setpoints
-        makes pieces of one step each)."""
+        makes pieces of one step each), unless that frame and all the vehicle's earlier
+        ones in the piece are of :data:`vehicle_sim.engine.BATCHED_MSGIDS` (a vehicle's
+        commands one after the other: :meth:`_run` takes them in turn)."""
         lo, hi = np.searchsorted(w.dg, (run[0], run[-1] + 1)).tolist()
         ks = k_of[lo:hi]
         if not ks.size or np.bincount(ks[ks >= 0], minlength=1).max() <= 1:
             return [run]  # no vehicle twice: one piece
-        bounds = np.searchsorted(w.dg, np.array([*run, run[-1] + 1]), side="left").tolist()
-        seen = np.zeros(self.engine.n, dtype=bool)
+        lone = np.isin(w.msgid[lo:hi], BATCHED_MSGIDS)
+        bounds = (np.searchsorted(w.dg, np.array([*run, run[-1] + 1]), side="left") - lo).tolist()
+        seen = np.zeros(self.engine.n, dtype=bool)  # a frame in the piece
+        other = np.zeros(self.engine.n, dtype=bool)  # a frame of another kind in the piece
         pieces: list[list[int]] = [[]]
         marked: list[np.ndarray] = []
         for j, i in enumerate(run):
-            ks = k_of[bounds[j] : bounds[j + 1]]
-            ks = ks[ks >= 0]
-            if seen[ks].any():
+            sl = slice(bounds[j], bounds[j + 1])
+            mine = ks[sl] >= 0
+            kc = ks[sl][mine & lone[sl]]
+            ko = ks[sl][mine & ~lone[sl]]
+            if seen[ko].any() or other[kc].any():
                 for m in marked:
-                    seen[m] = False
+                    seen[m] = other[m] = False
                 marked = []
                 pieces.append([])
-            seen[ks] = True
-            marked.append(ks)
+            seen[kc] = seen[ko] = other[ko] = True
+            marked += [kc, ko]
             pieces[-1].append(i)
         return [p for p in pieces if p]
 
@@ -671,7 +762,10 @@ class SitlServer:
     ) -> None:
         """Datagrams ``run`` of ``batch`` (walked whole by ``w``; ``k_of`` each frame's vehicle,
         -1 for another system's): a vehicle with one SET_POSITION_TARGET_LOCAL_NED in the
-        whole run takes :meth:`SitlEngine.receive_setpoints`; every other frame (other
+        whole run takes :meth:`SitlEngine.receive_setpoints`, one with one frame of
+        :data:`vehicle_sim.engine.BATCHED_MSGIDS` (a command, a parameter read)
+        :meth:`SitlEngine.receive_frames`, answered in the order of the frames; every
+        other frame (other
         messages, vehicles with several frames, what that refuses) goes to its vehicle as
         :meth:`_route` would cut it, datagram after datagram, each vehicle's frames in
         their order. Frames for a system not in the fleet are counted and dropped."""
@@ -685,11 +779,15 @@ class SitlServer:
             fr, fk = fr[mine], fk[mine]
         once = np.bincount(fk, minlength=eng.n)[fk] == 1
         single = once & (w.msgid[fr] == _SETPOINT_LOCAL_ID)
+        lone = self._lone_frames(w, fr, fk, len(batch))
         taken = np.zeros(fr.size, dtype=bool)
+        done: dict[int, RxResult] = {}  # frame -> what receive_frames made of it
         told = np.zeros(len(batch), dtype=np.int64)  # decoded messages taken, per datagram
         addrs = [batch[i].addr for i in run]
+        several = len(addrs) > 1 and len(set(addrs)) > 1
+        self._take_frames(batch, buf, w, fr, fk, lone, run, several, done)
         for addr in dict.fromkeys(addrs):
-            if len(addrs) > 1 and addrs.count(addr) < len(addrs):
+            if several:
                 dgs = np.array([i for i in run if batch[i].addr == addr], dtype=np.int64)
                 sel = np.flatnonzero(single & np.isin(w.dg[fr], dgs))
             else:
@@ -708,21 +806,85 @@ class SitlServer:
             if cuts is not None and cuts[j] < cuts[j + 1]:
                 mine = slice(cuts[j], cuts[j + 1])
                 data = d.data
-                parts: dict[int, list[bytes]] = {}
-                for k, a, pl in zip(
+                parts: dict[int, list[bytes] | RxResult] = {}
+                for k, f, a, pl in zip(
                     rest_k[mine].tolist(),
+                    rest[mine].tolist(),
                     (w.start[rest[mine]] - starts[i]).tolist(),
                     w.plen[rest[mine]].tolist(),
                     strict=True,
                 ):
-                    parts.setdefault(k, []).append(data[a : a + _HDR_BYTES + pl])
-                for k, frames in parts.items():
-                    self._deliver(k, b"".join(frames), d.addr)
+                    res = done.get(f)
+                    if res is not None:  # taken by receive_frames: answered in its turn
+                        parts[k] = res
+                    else:
+                        parts.setdefault(k, []).append(data[a : a + _HDR_BYTES + pl])  # type: ignore[union-attr]
+                for k, part in parts.items():
+                    if isinstance(part, RxResult):
+                        self._reply(k, part, d.addr)
+                    else:
+                        self._deliver(k, b"".join(part), d.addr)
             if told[i]:
                 ep = self.endpoints[self.spans[d.source][0]]
                 for _ in range(int(told[i])):
                     if ep.add_peer(d.addr):
                         break  # the peer is in the table: further calls only refresh it
+
+    @staticmethod
+    def _lone_frames(w: fb.FrameWalk, fr: np.ndarray, fk: np.ndarray, dgs: int) -> np.ndarray:
+        """(F,) the frames ``fr`` (of vehicles ``fk``) :meth:`_take_frames` may take: of
+        :data:`vehicle_sim.engine.BATCHED_MSGIDS`, of a vehicle with no frame of another
+        kind among ``fr`` and none other in the same datagram (each its own datagram to
+        the vehicle, as :meth:`_route` cuts it)."""
+        cmd = np.isin(w.msgid[fr], BATCHED_MSGIDS)
+        if not cmd.any():
+            return cmd
+        n = int(fk.max()) + 1
+        other = np.bincount(fk[~cmd], minlength=n)[fk] > 0
+        _, inv, cnt = np.unique(fk * dgs + w.dg[fr], return_inverse=True, return_counts=True)
+        return cmd & ~other & (cnt[inv.reshape(-1)] == 1)
+
+    def _take_frames(
+        self,
+        batch: Sequence[Datagram],
+        buf: np.ndarray,
+        w: fb.FrameWalk,
+        fr: np.ndarray,
+        fk: np.ndarray,
+        lone: np.ndarray,
+        run: list[int],
+        several: bool,
+        done: dict[int, RxResult],
+    ) -> None:
+        """:meth:`SitlEngine.receive_frames` for the ``lone`` frames of ``fr``: in turns, the
+        first such frame of each vehicle, then the second, ..., per sender; a vehicle whose
+        frame it leaves has that and its later frames go frame by frame (so each vehicle's
+        frames are still handled in their order). What it made of each frame goes to
+        ``done``."""
+        sel = np.flatnonzero(lone)
+        if not sel.size:
+            return
+        ks = fk[sel]
+        order = np.argsort(ks, kind="stable")
+        first = np.r_[True, ks[order][1:] != ks[order][:-1]]
+        group_start = np.maximum.accumulate(np.where(first, np.arange(order.size), 0))
+        turn = np.empty(sel.size, dtype=np.int64)
+        turn[order] = np.arange(order.size) - group_start  # the vehicle's n-th such frame
+        left = np.zeros(self.engine.n, dtype=bool)  # vehicles whose frame was not taken
+        eng = self.engine
+        for t in range(int(turn.max()) + 1):
+            now = sel[turn == t]
+            if t:
+                now = now[~left[fk[now]]]
+            addrs = [batch[i].addr for i in w.dg[fr[now]].tolist()] if several else None
+            for addr in dict.fromkeys(addrs) if addrs else (batch[run[0]].addr,):
+                part = now if addrs is None else now[[a == addr for a in addrs]]
+                if not part.size:
+                    continue
+                f = fr[part]
+                took, results = eng.receive_frames(fk[part], buf, w.start[f], w.plen[f], addr)
+                done.update(zip(f[took].tolist(), results, strict=True))
+                left[fk[part[~took]]] = True
 
     def _route(self, source: int, data: bytes) -> list[tuple[int, bytes]]:
         """(vehicle, bytes) pairs a datagram of ``source`` is for: its own vehicle on a
