@@ -4,12 +4,13 @@ pymavlink service doing the transport part of the same job, in the same run.
     .venv/bin/python benchmarks/bench_service.py --sizes 300 600 1000 --seconds 10 \
         --json service.json
 
-For each fleet size N, ``vehicle_sim`` subprocesses (up to 250 vehicles each: MAVLink
-system ids are 1..254 per link) fly a synthetic ring fleet in real time with a 50 Hz
-physics step and 50 Hz LOCAL_POSITION_NED, each process sending its whole fleet from one
-socket to one UDP port of the service (``--target udpout://127.0.0.1:PORT``; the service
-takes each port with ``udpin://``, demultiplexing by system id; N > 250 runs over
-ceil(N / 250) such links, mapped like a mission's ``fleet.links``).
+For each fleet size N, a ``vehicle_sim`` subprocess flies a synthetic ring fleet in real
+time with a 50 Hz physics step and 50 Hz LOCAL_POSITION_NED, links of up to 250 vehicles
+(MAVLink system ids are 1..254 per link), each link's fleet sent from one socket to one
+UDP port of the service (``--target udpout://127.0.0.1:PORT``; the service takes each
+port with ``udpin://``, demultiplexing by system id; N > 250 runs over ceil(N / 250) such
+links, mapped like a mission's ``fleet.links``): one process for all the links
+(``vehicle_sim --per-link 250``), or with ``--fleet-layout processes`` one per link.
 
 ``--pack`` (the default; ``--no-pack`` to turn it off): the fleet processes run with
 ``vehicle_sim --pack``, each step's frames of a process's fleet in datagrams of up to
@@ -755,9 +756,9 @@ def main() -> int:
         choices=("auto", "processes", "one"),
         default="auto",
         help="processes: one vehicle_sim per link of 250 vehicles; one: one process serving "
-        "every link (vehicle_sim --per-link 250); auto (default): one with --fleet-only, "
-        "processes with the service (one process lost OFFBOARD at 1000 vehicles in most "
-        "runs here: it answers the 1000 engage commands one by one; docs/benchmarks.md)",
+        "every link (vehicle_sim --per-link 250); auto (default): one (with the service "
+        "too since it takes the engage burst batched; before, one process lost OFFBOARD "
+        "at 1000 vehicles in most runs here; docs/benchmarks.md)",
     )
     ap.add_argument(
         "--fleet-processes",
@@ -767,7 +768,7 @@ def main() -> int:
     args = ap.parse_args()
     layout = "processes" if args.fleet_processes else args.fleet_layout
     if layout == "auto":
-        layout = "one" if args.fleet_only else "processes"
+        layout = "one"
     LAYOUT["fleet_processes"] = layout == "processes"
     if args.fleet_only:
         print(
