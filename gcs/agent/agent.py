@@ -918,6 +918,7 @@ class FormationAgent:
                 tracks.add_many(rows, np.full(n, t - dt), tick.predict(t - dt))
                 refs = tick.step(t, alive)
                 tick.guarded(t, refs, np.zeros(n), alive)
+            tick.ctl.warm_kernels()  # what a step reaches only on some ticks (the back-off)
         except Exception as err:  # a warm-up only: the flight does not depend on it
             log.warning("control kernels not warmed up (%s); the first tick loads them", err)
             return

@@ -55,7 +55,7 @@ from gcs.core.projection import (
     wedge_rays,
 )
 from gcs.core.reference import ReferenceTrajectory
-from gcs.core.robust import project_robust
+from gcs.core.robust import project_robust, warm_back_off
 from gcs.core.scenario import Mode, Projection, Scenario
 
 _NO_VEL = np.zeros(3)
@@ -541,6 +541,15 @@ class FormationController:
         else:
             out[:, 2], pz = project_vertical(state[:, 5], u[:, 2], lim, self.z_A, self.z_B, self.dt)
         return out, pxy, pz, fb
+
+    def warm_kernels(self) -> None:
+        """Load the compiled kernels that this law calls only on some steps, which a
+        warm-up step need not reach: with ``timing_robust``, the back-off bisection
+        (:func:`gcs.core.robust.warm_back_off`). A daemon's kernel warm-up calls it after
+        its throwaway steps; nothing of this controller changes."""
+        if self.timing_robust:
+            hold = 1 if self.hold_safe else self.timing_slack + 1
+            warm_back_off(self.limits, self.dt, hold, self.kernels)
 
     def _project_robust(self, state: np.ndarray, u: np.ndarray, starts=None):
         """The timing-robust tangential projection (:mod:`gcs.core.robust`)."""

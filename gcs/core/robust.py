@@ -584,6 +584,19 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     return out, ok
 
 
+def warm_back_off(lim, dt: float, hold: int, kernels: Kernels) -> None:
+    """Load the compiled kernels of :func:`_back_off` now (numba's cache), on one vehicle
+    keeping course: a step of the flight reaches the back-off only where the shrinking
+    rounds fail, so a warm-up flight need not, and the process's first back-off then paid
+    ~5.5 ms to load ``step_scan`` (docs/benchmarks.md). The arrays are built by the same
+    code as in flight, so the kernels take the same signatures. Nothing is kept."""
+    if kernels.jit is None:
+        return
+    v = 0.5 * (float(lim.v_min) + float(lim.v_max))
+    sv = np.full((3, 1), complex(v, 0.0))
+    _back_off(sv, sv[0].copy(), sv[0].copy(), np.array([0.5]), lim, dt, hold, kernels.jit)
+
+
 HELD_ROUNDS = 4
 HELD_POINTS = 7
 """:func:`robust_horizontal_held` searches the segment in HELD_ROUNDS rounds of HELD_POINTS
@@ -843,4 +856,5 @@ __all__ = [
     "robust_horizontal_held",
     "robust_vertical",
     "timing_starts",
+    "warm_back_off",
 ]

@@ -638,6 +638,7 @@ class FormationService:
             tick.hold(t)
             tick.take_over(t, opt.start_mission_time)
             tick.step(t + dt, np.ones(n, dtype=bool))
+            tick.ctl.warm_kernels()  # what a step reaches only on some ticks (the back-off)
         except Exception as err:  # a warm-up only: the flight does not depend on it
             log.warning("control kernels not warmed up (%s); the first tick loads them", err)
             return
