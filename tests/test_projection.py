@@ -252,3 +252,81 @@ def test_wedge_projection_is_the_angle_projection_up_to_rounding():
         w_ref, ok_ref = _project_angles(vz, wz, lo, hi, a_lo, a_hi, 1e-9)
         assert np.array_equal(ok_fast, ok_ref)
         np.testing.assert_allclose(w_fast, w_ref, rtol=1e-13, atol=1e-12)
+
+
+def _angles_whole(vz, wz, lo, hi, ang_lo, ang_hi, eps=1e-9):
+    """The by-angles projection as it was, every point computed (the oracle of the
+    subset path: the same bits)."""
+    two_pi = 2.0 * math.pi
+    speed = np.abs(vz)
+    rho = np.abs(wz)
+    free_heading = np.asarray(ang_hi - ang_lo) >= two_pi
+    delta = np.angle(wz * vz.conj())
+    ok = (rho <= hi) & (rho >= lo)
+    ok &= free_heading | ((delta <= ang_hi) & (delta >= ang_lo))
+    if ok.all():
+        return wz, ok
+    d_hi = np.mod(delta - ang_hi, two_pi)
+    d_lo = np.mod(ang_lo - delta, two_pi)
+    inside = free_heading | ((delta >= ang_lo) & (delta <= ang_hi))
+    beta = np.where(inside, delta, np.where(d_hi <= d_lo, ang_hi, ang_lo))
+    undefined = speed < eps
+    beta = np.where(undefined, 0.0, beta)
+    base = np.where(undefined, np.where(rho > 0, wz, 1.0), vz)
+    base = base / np.abs(base)
+    radial = rho * np.cos(delta - beta)
+    radial = np.where(undefined, rho, radial)
+    r_new = np.minimum(np.maximum(radial, lo), hi)
+    return np.where(ok, wz, r_new * base * np.exp(1j * beta)), ok
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 64, 1000, 20000])
+def test_the_angle_projection_computes_the_points_outside_alone_with_the_same_bits(n, monkeypatch):
+    """_project_angles moves only the points outside the rectangle, computed alone (below
+    SUBSET_BYTES; the whole arrays above it): every value is the whole-array one, to the
+    bit, with array and scalar bounds, free headings, speeds at rest and at the heading
+    threshold, w = 0, w = v, non-finite values, few and most points outside."""
+    from gcs.core import projection
+    from gcs.core.projection import SUBSET_BYTES, _project_angles
+
+    sizes = []
+    real = projection._outside
+
+    def spy(vz, wz, *a):
+        sizes.append((wz.size, vz.size))
+        return real(vz, wz, *a)
+
+    monkeypatch.setattr(projection, "_outside", spy)
+    rng = np.random.default_rng(n)
+    for trial in range(12):
+        speed = rng.uniform(0, 80, n)
+        pick = rng.integers(0, 8, n)
+        speed = np.select([pick == 0, pick == 1], [0.0, 1e-9 * (1 + rng.normal(0, 1e-3, n))], speed)
+        vz = speed * np.exp(1j * rng.uniform(-4, 4, n))
+        spread = [0.01, 0.3, 30.0][trial % 3]
+        wz = vz + spread * rng.normal(0, 1, n) * np.exp(1j * rng.uniform(-4, 4, n))
+        pick = rng.integers(0, 12, n)
+        wz = np.select([pick == 0, pick == 1, pick == 2], [0.0 * vz, vz, -vz], wz)
+        if trial % 4 == 3:
+            wz[rng.integers(0, n)] = complex(np.nan, 1.0)
+            vz[rng.integers(0, n)] = complex(np.inf, 0.0)
+        lo = np.maximum(speed - rng.uniform(0, 5, n), 0.0)
+        hi = speed + rng.uniform(0, 5, n)
+        if trial % 2:
+            a_lo, a_hi = -rng.uniform(0, 0.5, n), rng.uniform(0, 0.5, n)
+            a_hi[pick == 3] = a_lo[pick == 3] + 7.0  # free heading
+        else:
+            a_lo, a_hi = -0.2, 0.3
+            lo, hi = float(lo[0]), float(hi[0])
+        with np.errstate(all="ignore"):
+            want = _angles_whole(vz, wz, lo, hi, a_lo, a_hi)
+            got = _project_angles(vz, wz, lo, hi, a_lo, a_hi)
+        for a, b in zip(want, got, strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            assert a.tobytes() == b.tobytes()
+        outside = int((~got[1]).sum())
+        if outside:  # computed for the points outside alone, or (large) for all
+            size = n if 16 * n >= SUBSET_BYTES else outside
+            assert sizes.pop() == (size, size)
+        assert outside > 0 or n < 8
+    assert not sizes

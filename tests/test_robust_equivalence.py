@@ -319,8 +319,13 @@ def test_the_compiled_pre_test_selects_few_starts(monkeypatch):
     scan = numba.jit.robust_scan
 
     def spy(*a):
-        scan(*a)
-        seen.append((a[-1].size, int(np.count_nonzero(a[-1]))))
+        got = scan(*a)
+        flags = a[-1]
+        # what it returns is np.nonzero of the flags it wrote, in that order
+        for x, y in zip(got, np.nonzero(flags), strict=True):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        seen.append((flags.size, int(np.count_nonzero(flags))))
+        return got
 
     monkeypatch.setattr(numba.jit, "robust_scan", spy)
     assert_same(starts, w_des, PAPER, disc, hold, numba)

@@ -245,9 +245,18 @@ def _tangential_wedge(v, u, lim, g, dt: float, ang_lo: float, ang_hi: float, eps
     return u_new, changed
 
 
+SUBSET_BYTES = 256 * 1024
+"""Below this many bytes of ``wz`` :func:`_project_angles` moves only the points outside
+the rectangle, computing them alone; from it on, numpy's temporary elision (see
+``gcs.core.robust.ELIDE_BYTES``) makes the whole-array products depend on the array's
+size, so every point is computed as before."""
+
+
 def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
-    """The general :func:`project_polar`, by angles (any bounds)."""
-    speed = np.abs(vz)
+    """The general :func:`project_polar`, by angles (any bounds). The points outside are
+    computed element by element by the same operations whether or not the points inside
+    are computed with them (the same bits, on contiguous arrays below
+    :data:`SUBSET_BYTES`), so only they are, where the arrays allow it."""
     rho = np.abs(wz)
     free_heading = np.asarray(ang_hi - ang_lo) >= TWO_PI
     delta = np.angle(wz * vz.conj())
@@ -255,6 +264,29 @@ def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
     ok &= free_heading | ((delta <= ang_hi) & (delta >= ang_lo))
     if ok.all():
         return wz, ok
+    parts = (vz, lo, hi, ang_lo, ang_hi, free_heading)
+    if (
+        wz.ndim == 1
+        and wz.dtype == np.complex128
+        and wz.nbytes < SUBSET_BYTES
+        and all(np.ndim(x) == 0 or np.shape(x) == wz.shape for x in parts)
+    ):
+        bad = np.flatnonzero(~ok)
+        vz, lo, hi, ang_lo, ang_hi, free_heading = (x if np.ndim(x) == 0 else x[bad] for x in parts)
+        w_new = wz.copy()
+        w_new[bad] = _outside(
+            vz, wz[bad], rho[bad], delta[bad], lo, hi, ang_lo, ang_hi, free_heading, eps
+        )
+        return w_new, ok
+    return np.where(
+        ok, wz, _outside(vz, wz, rho, delta, lo, hi, ang_lo, ang_hi, free_heading, eps)
+    ), ok
+
+
+def _outside(vz, wz, rho, delta, lo, hi, ang_lo, ang_hi, free_heading, eps: float):
+    """:func:`_project_angles`'s nearest point of the rectangle to each w (``rho`` =
+    |w|, ``delta`` = arg(w·v̄) given), element by element."""
+    speed = np.abs(vz)
     d_hi = np.mod(delta - ang_hi, TWO_PI)  # angular distance to each boundary ray
     d_lo = np.mod(ang_lo - delta, TWO_PI)
     inside = free_heading | ((delta >= ang_lo) & (delta <= ang_hi))
@@ -266,8 +298,7 @@ def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
     radial = rho * np.cos(delta - beta)
     radial = np.where(undefined, rho, radial)
     r_new = np.minimum(np.maximum(radial, lo), hi)
-    w_new = np.where(ok, wz, r_new * base * np.exp(1j * beta))
-    return w_new, ok
+    return r_new * base * np.exp(1j * beta)
 
 
 def project_paper(

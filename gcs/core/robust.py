@@ -367,7 +367,7 @@ class _Transitions:
         heading = self.pre_hi is not None and self.pre_lo is not None
         c_hi, s_hi = self.pre_hi if heading else (1.0, 0.0)
         c_lo, s_lo = self.pre_lo if heading else (1.0, 0.0)
-        self.jit.robust_scan(
+        j_idx, r_idx = self.jit.robust_scan(
             re, im, e, np.ascontiguousarray(forced.real), np.ascontiguousarray(forced.imag),
             hold, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
             float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, SPEED_TOL, heading, c_hi, s_hi,
@@ -375,7 +375,6 @@ class _Transitions:
             flags,
         )  # fmt: skip
         out = [np.full(k, -np.inf) for _ in range(4)]
-        j_idx, r_idx = np.nonzero(flags)
         if not r_idx.size:
             return tuple(out)
         cols = idx[r_idx]

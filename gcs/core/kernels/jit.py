@@ -360,23 +360,40 @@ def robust_scan(
                 xa = x1
                 ya = y1
                 sa = s1
-    # pass 3: per vehicle and bound, the starts near its approximate worst
-    for i in range(k):
-        t_row = 0.0
-        for j in range(S):
-            t_row = _max(t_row, tl[j, i])
-        for j in range(S):
-            flags[j, i] = force[j, i]
+    # pass 3: per vehicle and bound, the starts near its approximate worst: the maxima
+    # over the starts first (each in the starts' order), then the flags, both with the
+    # vehicles innermost, as the arrays lie (a vehicle at a time strode through them)
+    t_row = np.zeros(k)
+    top = np.full((4, k), -np.inf)
+    for j in range(S):
+        for i in range(k):
+            t_row[i] = _max(t_row[i], tl[j, i])
         for b in range(4):
-            tb = t_row if b < 2 else heading_tol
-            top = -np.inf
-            for j in range(S):
-                top = _max(top, ex[b, j, i])
-            for j in range(S):
-                x = ex[b, j, i]
+            for i in range(k):
+                top[b, i] = _max(top[b, i], ex[b, j, i])
+    count = 0
+    for j in range(S):
+        for i in range(k):
+            f = force[j, i]
+            for b in range(4):
+                tb = t_row[i] if b < 2 else heading_tol
                 t = tl[j, i] if b < 2 else heading_tol
-                if not (x <= -t) and not (x < top - 2.0 * tb):
-                    flags[j, i] |= np.uint8(1 << b)
+                x = ex[b, j, i]
+                if not (x <= -t) and not (x < top[b, i] - 2.0 * tb):
+                    f |= np.uint8(1 << b)
+            flags[j, i] = f
+            count += f != 0
+    # np.nonzero(flags), in its order
+    j_idx = np.empty(count, dtype=np.int64)
+    r_idx = np.empty(count, dtype=np.int64)
+    c = 0
+    for j in range(S):
+        for i in range(k):
+            if flags[j, i] != 0:
+                j_idx[c] = j
+                r_idx[c] = i
+                c += 1
+    return j_idx, r_idx
 
 
 @numba.njit(**_JIT)
