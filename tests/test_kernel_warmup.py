@@ -2,8 +2,9 @@
 ``FormationAgent._warm_kernels``) loads every compiled kernel its flight can call, also
 those a step reaches only on some ticks: after it, a projection that backs off (the
 shrinking rounds fail for some vehicles, :func:`gcs.core.robust._back_off`) loads no new
-machine code. Before the warm-up called ``FormationController.warm_kernels`` the first
-back-off of a flight loaded ``step_scan`` (~5.5 ms at 1000 vehicles, docs/benchmarks.md).
+machine code, nor does the exact evaluation of flagged starts (``jit.excess_max``). Before
+the warm-up called ``FormationController.warm_kernels`` the first back-off of a flight
+loaded ``step_scan`` (~5.5 ms at 1000 vehicles, docs/benchmarks.md).
 
 Checked in a fresh process (numba loads a kernel's signature once per process, so another
 test's calls would hide a missing one), by the signatures each dispatcher holds: no
@@ -111,20 +112,21 @@ def _back_offs_load(who: str) -> None:
     )
 
 
-@pytest.mark.timeout(240)  # numba compiles its kernels once per checkout (cache=True)
-@pytest.mark.parametrize("who", ["service", "agent"])
-def test_after_the_warm_up_a_back_off_loads_no_kernel(who):
-    try:
-        from gcs.core import kernels
+def _rare_paths_load() -> None:
+    """Run in a fresh process: what gcs.core.robust.warm_rare_paths alone loads."""
+    from test_robust_equivalence import PAPER
 
-        kernels.select("numba")
-    except ValueError:
-        pytest.skip("numba does not import")
+    from gcs.core import kernels, robust
+
+    robust.warm_rare_paths(PAPER, 0.02, 1, kernels.select("numba"))
+    print(json.dumps(sorted(k for k, v in _loaded().items() if v)))
+
+
+def _fresh(code: str) -> str:
     from agent_helpers import env
 
     e = env()
     e.pop("GCS_KERNELS", None)
-    code = f"import test_kernel_warmup as t; t._back_offs_load({who!r})"
     done = subprocess.run(
         [sys.executable, "-c", code],
         env=e,
@@ -134,7 +136,34 @@ def test_after_the_warm_up_a_back_off_loads_no_kernel(who):
         check=False,
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    got = json.loads(done.stdout.strip().splitlines()[-1])
+    return done.stdout.strip().splitlines()[-1]
+
+
+@pytest.mark.timeout(240)
+def test_the_rare_paths_warm_up_loads_the_back_off_and_the_exact_maxima():
+    """Whatever the warm-up flight reaches, warm_rare_paths itself loads the back-off's
+    scan and the exact evaluation of flagged starts (one vehicle, v_c beyond the band)."""
+    try:
+        from gcs.core import kernels
+
+        kernels.select("numba")
+    except ValueError:
+        pytest.skip("numba does not import")
+    got = json.loads(_fresh("import test_kernel_warmup as t; t._rare_paths_load()"))
+    for name in ("held.step_scan", "jit.robust_scan", "jit.excess_max"):
+        assert f"gcs.core.kernels.{name}" in got, got
+
+
+@pytest.mark.timeout(240)  # numba compiles its kernels once per checkout (cache=True)
+@pytest.mark.parametrize("who", ["service", "agent"])
+def test_after_the_warm_up_a_back_off_loads_no_kernel(who):
+    try:
+        from gcs.core import kernels
+
+        kernels.select("numba")
+    except ValueError:
+        pytest.skip("numba does not import")
+    got = json.loads(_fresh(f"import test_kernel_warmup as t; t._back_offs_load({who!r})"))
     assert got["backend"] == "numba"
     assert got["hold_safe"]  # the daemons fly the hold-safe law: step_scan's back-off
     assert got["back_offs"] > 0  # the cases do reach the back-off

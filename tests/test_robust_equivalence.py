@@ -396,3 +396,57 @@ def test_the_timing_starts_are_the_plain_ones(seed):
                 again = timing_starts(state, prev, disc, slack, extra, work)
             assert got.tobytes() == want.tobytes(), (n, slack, mixed)
             assert again is work and work.tobytes() == want.tobytes()
+
+
+def _excess_max_numpy(sp, d, r_idx, k, lim, dt):
+    """What _Transitions._excess_jit computed with numpy from the flagged starts' speeds
+    and turns before jit.excess_max (the oracle)."""
+    s0, s1 = sp[:-1], sp[1:]
+    lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+    moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
+    out = [np.full(k, -np.inf) for _ in range(4)]
+    pair = (
+        (s1 - hi).max(axis=0),
+        (lo - s1).max(axis=0),
+        np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0),
+        np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0),
+    )
+    for o, p in zip(out, pair, strict=True):
+        np.maximum.at(o, r_idx, p)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_excess_maxima_are_numpys(seed):
+    """jit.excess_max gives every vehicle's worst excesses as the numpy it replaced: the
+    same values (a zero's sign and a NaN's payload aside, which no caller sees: they test
+    > 0), on speeds at rest, at the heading threshold, at and beyond the band's edges,
+    infinite and NaN, turns of ±π and NaN, vehicles with many, one or no flagged starts."""
+    pytest.importorskip("numba")
+    jit = kern.select("numba").jit
+    rng = np.random.default_rng(seed)
+    lim = PAPER if seed % 3 == 0 else random_limits(rng)
+    hold = int(rng.choice([1, 2, 3]))
+    k = int(rng.choice([1, 5, 40]))
+    m = int(rng.integers(1, 4 * k + 2))
+    r_idx = np.sort(rng.integers(0, k, m))
+    sp = rng.uniform(0.0, 1.3 * lim.v_max, (hold + 1, m))
+    pick = rng.integers(0, 12, sp.shape)
+    special = [0.0, MIN_SPEED_FOR_HEADING, lim.v_min, lim.v_max, np.inf, np.nan]
+    for j, v in enumerate(special):
+        sp[pick == j] = v
+    d = rng.uniform(-0.2, 0.2, (hold, m)) * rng.choice([0.01, 1.0, 10.0])
+    pick = rng.integers(0, 12, d.shape)
+    d[pick == 0], d[pick == 1], d[pick == 2] = math.pi, -math.pi, np.nan
+    with np.errstate(invalid="ignore"):  # inf − inf: NaN, as in flight
+        want = _excess_max_numpy(sp, d, r_idx, k, lim, DT)
+    got = np.empty((4, k))
+    jit.excess_max(
+        sp, d, r_idx, float(lim.v_min), float(lim.v_max), float(lim.a_min * DT),
+        float(lim.a_max * DT), MIN_SPEED_FOR_HEADING, float(lim.omega_max * DT),
+        float(lim.omega_min * DT), got,
+    )  # fmt: skip
+    for w, g in zip(want, got, strict=True):
+        assert np.array_equal(np.isnan(w), np.isnan(g))
+        assert np.array_equal(w, g, equal_nan=True)
+        assert np.array_equal(w > 0, g > 0)

@@ -55,7 +55,7 @@ from gcs.core.projection import (
     wedge_rays,
 )
 from gcs.core.reference import ReferenceTrajectory
-from gcs.core.robust import project_robust, warm_back_off
+from gcs.core.robust import project_robust, warm_rare_paths
 from gcs.core.scenario import Mode, Projection, Scenario
 
 _NO_VEL = np.zeros(3)
@@ -544,12 +544,13 @@ class FormationController:
 
     def warm_kernels(self) -> None:
         """Load the compiled kernels that this law calls only on some steps, which a
-        warm-up step need not reach: with ``timing_robust``, the back-off bisection
-        (:func:`gcs.core.robust.warm_back_off`). A daemon's kernel warm-up calls it after
-        its throwaway steps; nothing of this controller changes."""
+        warm-up step need not reach: with ``timing_robust``, the back-off bisection and
+        the exact evaluation of flagged starts (:func:`gcs.core.robust.warm_rare_paths`).
+        A daemon's kernel warm-up calls it after its throwaway steps; nothing of this
+        controller changes."""
         if self.timing_robust:
             hold = 1 if self.hold_safe else self.timing_slack + 1
-            warm_back_off(self.limits, self.dt, hold, self.kernels)
+            warm_rare_paths(self.limits, self.dt, hold, self.kernels)
 
     def _project_robust(self, state: np.ndarray, u: np.ndarray, starts=None):
         """The timing-robust tangential projection (:mod:`gcs.core.robust`)."""

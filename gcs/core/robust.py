@@ -374,9 +374,8 @@ class _Transitions:
             c_lo, s_lo, float(lim.omega_max * dt), float(lim.omega_min * dt), HEADING_TOL,
             flags,
         )  # fmt: skip
-        out = [np.full(k, -np.inf) for _ in range(4)]
         if not r_idx.size:
-            return tuple(out)
+            return tuple(np.full(k, -np.inf) for _ in range(4))
         cols = idx[r_idx]
         seq = np.empty((hold + 1, r_idx.size), dtype=complex)
         seq[0] = sv[j_idx, cols]
@@ -388,19 +387,16 @@ class _Transitions:
         sp = np.empty((hold + 1, r_idx.size))
         sp[0] = self.s0[j_idx, cols]
         np.abs(end, out=sp[1:])
-        s0, s1 = sp[:-1], sp[1:]
-        lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
-        moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
         d = np.angle(_conj_product(end, start, 16 * hold * sv.shape[0] * n_all))
-        pair = (
-            (s1 - hi).max(axis=0),
-            (lo - s1).max(axis=0),
-            np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0),
-            np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0),
-        )
-        for o, p in zip(out, pair, strict=True):
-            np.maximum.at(o, r_idx, p)
-        return tuple(out)
+        # the rate bands, the excesses and their maxima per vehicle (what numpy did in
+        # some 25 calls, the same values: jit.excess_max)
+        out = np.empty((4, k))
+        self.jit.excess_max(
+            sp, d, r_idx, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+            float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, float(lim.omega_max * dt),
+            float(lim.omega_min * dt), out,
+        )  # fmt: skip
+        return out[0], out[1], out[2], out[3]
 
     @staticmethod
     def _worst(z, cand, k: int, bound: float, above: bool) -> np.ndarray:
@@ -583,17 +579,22 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     return out, ok
 
 
-def warm_back_off(lim, dt: float, hold: int, kernels: Kernels) -> None:
-    """Load the compiled kernels of :func:`_back_off` now (numba's cache), on one vehicle
-    keeping course: a step of the flight reaches the back-off only where the shrinking
-    rounds fail, so a warm-up flight need not, and the process's first back-off then paid
-    ~5.5 ms to load ``step_scan`` (docs/benchmarks.md). The arrays are built by the same
-    code as in flight, so the kernels take the same signatures. Nothing is kept."""
+def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
+    """Load now (numba's cache) the compiled kernels of the paths a step takes only for
+    some vehicles, on one vehicle: the back-off bisection (:func:`_back_off`, reached only
+    where the shrinking rounds fail; the process's first one paid ~5.5 ms to load
+    ``step_scan``, docs/benchmarks.md) and the exact evaluation of the starts the scan
+    flags (``excess_max``, for a v_c beyond the speed band). The arrays are built by the
+    same code as in flight, so the kernels take the same signatures. Nothing is kept."""
     if kernels.jit is None:
         return
     v = 0.5 * (float(lim.v_min) + float(lim.v_max))
     sv = np.full((3, 1), complex(v, 0.0))
-    _back_off(sv, sv[0].copy(), sv[0].copy(), np.array([0.5]), lim, dt, hold, kernels.jit)
+    e = np.array([0.5])
+    _back_off(sv, sv[0].copy(), sv[0].copy(), e, lim, dt, hold, kernels.jit)
+    tr = _Transitions(sv, e, lim, dt, hold, kernels.jit)
+    with np.errstate(all="ignore"):  # limits with an infinite band: NaN, flagged too
+        tr.excess(None, np.array([complex(2.0 * float(lim.v_max) + 1.0, 0.0)]))
 
 
 HELD_ROUNDS = 4
@@ -855,5 +856,5 @@ __all__ = [
     "robust_horizontal_held",
     "robust_vertical",
     "timing_starts",
-    "warm_back_off",
+    "warm_rare_paths",
 ]

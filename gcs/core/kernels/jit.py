@@ -397,6 +397,41 @@ def robust_scan(
 
 
 @numba.njit(**_JIT)
+def excess_max(sp, d, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out):
+    """The worst excesses of :meth:`gcs.core.robust._Transitions._excess_jit` from the
+    flagged starts' exact speeds and turns: out (4, k) (speed above, below, heading
+    above, below), each vehicle's maximum over its flagged starts' transitions, −inf
+    where it has none. ``sp`` (hold + 1, m) the speeds along each flagged start's held
+    steps and ``d`` (hold, m) its turns (numpy's ``np.abs`` and ``np.angle``: not
+    reproducible here), ``r_idx`` (m,) each start's vehicle; ``a_*_dt`` the acceleration
+    limits times Δt and ``b_*`` the heading limits times Δt, as numpy multiplies them.
+
+    The numpy it replaces, to the bit: :func:`gcs.core.projection.rate_band` of the
+    start speeds, ``s1 − hi``, ``lo − s1``, ``np.where(moving, d − b_hi, −inf)`` and
+    ``b_lo − d``, the max over the held steps and ``np.maximum.at`` into −inf: only −, +
+    and NaN-propagating max/min (a maximum does not depend on the order, but for the sign
+    of a zero and which NaN, which no caller sees: they test ``> 0``)."""
+    hold, m = d.shape
+    for b in range(4):
+        for r in range(out.shape[1]):
+            out[b, r] = -np.inf
+    for h in range(hold):
+        for c in range(m):
+            r = r_idx[c]
+            s0 = sp[h, c]
+            s1 = sp[h + 1, c]
+            reach_lo = s0 + a_min_dt
+            reach_hi = s0 + a_max_dt
+            lo = _min(_max(v_min, reach_lo), reach_hi)
+            hi = _max(_min(v_max, reach_hi), reach_lo)
+            out[0, r] = _max(out[0, r], s1 - hi)
+            out[1, r] = _max(out[1, r], lo - s1)
+            if s0 > min_speed and s1 > min_speed:
+                out[2, r] = _max(out[2, r], d[h, c] - b_hi)
+                out[3, r] = _max(out[3, r], b_lo - d[h, c])
+
+
+@numba.njit(**_JIT)
 def formation_bound(pos, off, out):
     """:func:`gcs.core.metrics.formation_error`'s bound for n > 400: out (T,).
 
