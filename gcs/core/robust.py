@@ -284,7 +284,7 @@ class _Transitions:
         self.dt = dt
         self.hold = hold
         self.s0 = np.abs(sv)
-        self.band0 = rate_band(self.s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        self._band0: tuple[np.ndarray, np.ndarray] | None = None
         b_hi = lim.omega_max * dt
         b_lo = lim.omega_min * dt
         # the pre-test is a superset of "angle above b_hi" for 0 ≤ b_hi < π, of "below
@@ -295,6 +295,15 @@ class _Transitions:
         if jit is not None:
             self._sv_re = np.ascontiguousarray(sv.real)
             self._sv_im = np.ascontiguousarray(sv.imag)
+
+    @property
+    def band0(self) -> tuple[np.ndarray, np.ndarray]:
+        """The starts' rate bands (S, n) (lo, hi), computed on first use: the compiled
+        pre-test's path never needs them for every start."""
+        if self._band0 is None:
+            lim = self.lim
+            self._band0 = rate_band(self.s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, self.dt)
+        return self._band0
 
     def excess(self, rows: np.ndarray | None, vc: np.ndarray):
         """Worst excess of every bound over the transitions of vehicles ``rows`` (index
@@ -701,6 +710,8 @@ class _HeldSearch:
         self.e = tr.e
         self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
+        self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
+        self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)
 
     def run(self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None):
         """For candidates v_c (K, m) of the vehicles ``cols`` (m,) (only the ``rows`` of
@@ -711,12 +722,17 @@ class _HeldSearch:
         search does."""
         lim, e = self.lim, self.e
         K, m = vc.shape
+        if cols is not self._cols:
+            self._cols = cols
+            self._per = (
+                1.0 - e[cols],
+                np.ascontiguousarray(self.tau_v[cols], dtype=float),
+                np.ascontiguousarray(e[cols], dtype=float),
+            )
+        g, tau, e_c = self._per
         avc = np.abs(vc)
-        g = 1.0 - e[cols]
         band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
         re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
-        tau = np.ascontiguousarray(self.tau_v[cols], dtype=float)
-        e_c = np.ascontiguousarray(e[cols], dtype=float)
         begin = np.zeros(m, dtype=np.int64)
         stop = np.full(m, K, dtype=np.int64)
         status = np.zeros(m, dtype=np.uint8)
@@ -763,9 +779,10 @@ def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
         lo = np.zeros(len(idx))
         width = np.ones(len(idx))
         frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        ekv, den = ek * vv, 1.0 - ek  # the same in every round
         for _ in range(HELD_ROUNDS):
             pts = lo + frac * width  # (K, m)
-            run = hs.run(((vv + pts * seg) - ek * vv) / (1.0 - ek), idx)
+            run = hs.run(((vv + pts * seg) - ekv) / den, idx)
             lo = lo + run * width / (HELD_POINTS + 1.0)
             width = width / (HELD_POINTS + 1.0)
         w[idx] = vv + lo * seg
