@@ -150,7 +150,7 @@ def test_the_rare_paths_warm_up_loads_the_back_off_and_the_exact_maxima():
     except ValueError:
         pytest.skip("numba does not import")
     got = json.loads(_fresh("import test_kernel_warmup as t; t._rare_paths_load()"))
-    for name in ("held.step_scan", "jit.robust_scan", "jit.excess_max"):
+    for name in ("held.step_scan", "jit.robust_scan", "jit.excess_max", "jit.tighten"):
         assert f"gcs.core.kernels.{name}" in got, got
 
 

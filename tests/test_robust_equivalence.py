@@ -450,3 +450,41 @@ def test_the_compiled_excess_maxima_are_numpys(seed):
         assert np.array_equal(np.isnan(w), np.isnan(g))
         assert np.array_equal(w, g, equal_nan=True)
         assert np.array_equal(w > 0, g > 0)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_compiled_round_update_is_numpys(seed):
+    """jit.tighten moves the violated bounds of a shrinking round as the numpy it
+    replaced (gcs.core.robust._horizontal without numba): the same values, with excesses
+    positive, zero, negative, infinite and NaN, bounds that cross, one or many vehicles."""
+    pytest.importorskip("numba")
+    jit = kern.select("numba").jit
+    rng = np.random.default_rng(seed)
+    n = int(rng.choice([1, 7, 300]))
+    k = int(rng.integers(1, n + 1))
+    rows = np.sort(rng.choice(n, k, replace=False))
+    excess = rng.normal(0, 1, (4, k)) * rng.choice([1e-9, 1.0, 30.0])
+    pick = rng.integers(0, 10, excess.shape)
+    excess[pick == 0], excess[pick == 1], excess[pick == 2] = 0.0, np.inf, np.nan
+    over, under, h_over, h_under = excess
+    bad = (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+    at = np.flatnonzero(bad)
+    sel = rows[at]
+    rho = rng.uniform(0, 300, at.size)
+    ang = rng.uniform(-0.1, 0.1, at.size)
+    scale = np.maximum(rng.uniform(0, 300, n), 1.0)
+    bounds = [rng.uniform(0, 300, n), rng.uniform(0, 300, n)]
+    bounds += [rng.uniform(-0.05, 0.0, n), rng.uniform(0.0, 0.05, n)]
+    lo, hi, a_lo, a_hi = (b.copy() for b in bounds)
+    with np.errstate(invalid="ignore"):
+        o, u, ho, hu = over[at], under[at], h_over[at], h_under[at]
+        tiny = 1e-12 * scale[sel]
+        hi[sel] = np.where(o > 0, np.minimum(hi[sel], rho - o - tiny), hi[sel])
+        lo[sel] = np.where(u > 0, np.maximum(lo[sel], rho + u + tiny), lo[sel])
+        a_hi[sel] = np.where(ho > 0, np.minimum(a_hi[sel], ang - ho - 1e-13), a_hi[sel])
+        a_lo[sel] = np.where(hu > 0, np.maximum(a_lo[sel], ang + hu + 1e-13), a_lo[sel])
+    got = [b.copy() for b in bounds]
+    jit.tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, *got)
+    for want, g in zip((lo, hi, a_lo, a_hi), got, strict=True):
+        assert np.array_equal(want, g, equal_nan=True)
+    assert at.size or k < 3

@@ -261,10 +261,11 @@ def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
     free_heading = np.asarray(ang_hi - ang_lo) >= TWO_PI
     delta = np.angle(wz * vz.conj())
     ok = (rho <= hi) & (rho >= lo)
-    ok &= free_heading | ((delta <= ang_hi) & (delta >= ang_lo))
+    inside = free_heading | ((delta <= ang_hi) & (delta >= ang_lo))
+    ok &= inside
     if ok.all():
         return wz, ok
-    parts = (vz, lo, hi, ang_lo, ang_hi, free_heading)
+    parts = (vz, lo, hi, ang_lo, ang_hi, inside)
     if (
         wz.ndim == 1
         and wz.dtype == np.complex128
@@ -272,31 +273,34 @@ def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
         and all(np.ndim(x) == 0 or np.shape(x) == wz.shape for x in parts)
     ):
         bad = np.flatnonzero(~ok)
-        vz, lo, hi, ang_lo, ang_hi, free_heading = (x if np.ndim(x) == 0 else x[bad] for x in parts)
+        vz, lo, hi, ang_lo, ang_hi, inside = (x if np.ndim(x) == 0 else x[bad] for x in parts)
         w_new = wz.copy()
         w_new[bad] = _outside(
-            vz, wz[bad], rho[bad], delta[bad], lo, hi, ang_lo, ang_hi, free_heading, eps
+            vz, wz[bad], rho[bad], delta[bad], lo, hi, ang_lo, ang_hi, inside, eps
         )
         return w_new, ok
-    return np.where(
-        ok, wz, _outside(vz, wz, rho, delta, lo, hi, ang_lo, ang_hi, free_heading, eps)
-    ), ok
+    return np.where(ok, wz, _outside(vz, wz, rho, delta, lo, hi, ang_lo, ang_hi, inside, eps)), ok
 
 
-def _outside(vz, wz, rho, delta, lo, hi, ang_lo, ang_hi, free_heading, eps: float):
+def _outside(vz, wz, rho, delta, lo, hi, ang_lo, ang_hi, inside, eps: float):
     """:func:`_project_angles`'s nearest point of the rectangle to each w (``rho`` =
-    |w|, ``delta`` = arg(w·v̄) given), element by element."""
-    speed = np.abs(vz)
+    |w|, ``delta`` = arg(w·v̄), ``inside``: δ inside the sector, given), element by
+    element. Where no velocity is below ``eps`` (the usual case) the branches for an
+    undefined heading are left out: ``np.where`` of an all-false mask is its other
+    operand, bit for bit."""
     d_hi = np.mod(delta - ang_hi, TWO_PI)  # angular distance to each boundary ray
     d_lo = np.mod(ang_lo - delta, TWO_PI)
-    inside = free_heading | ((delta >= ang_lo) & (delta <= ang_hi))
     beta = np.where(inside, delta, np.where(d_hi <= d_lo, ang_hi, ang_lo))
-    undefined = speed < eps  # no heading: keep w's own direction (or +x at rest)
-    beta = np.where(undefined, 0.0, beta)
-    base = np.where(undefined, np.where(rho > 0, wz, 1.0), vz)
-    base = base / np.abs(base)
-    radial = rho * np.cos(delta - beta)
-    radial = np.where(undefined, rho, radial)
+    undefined = np.abs(vz) < eps  # no heading: keep w's own direction (or +x at rest)
+    if undefined.any():
+        beta = np.where(undefined, 0.0, beta)
+        base = np.where(undefined, np.where(rho > 0, wz, 1.0), vz)
+        base = base / np.abs(base)
+        radial = rho * np.cos(delta - beta)
+        radial = np.where(undefined, rho, radial)
+    else:
+        base = vz / np.abs(vz)
+        radial = rho * np.cos(delta - beta)
     r_new = np.minimum(np.maximum(radial, lo), hi)
     return r_new * base * np.exp(1j * beta)
 

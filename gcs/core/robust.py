@@ -475,16 +475,22 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
         if not bad.any():
             break
         # tighten each violated bound to where the on-time point is now, minus the excess
-        sel = np.flatnonzero(bad) if rows is None else rows[bad]
-        over, under, h_over, h_under = over[bad], under[bad], h_over[bad], h_under[bad]
-        wb = w_r[bad]
-        tiny = 1e-12 * scale[sel]
+        at = np.flatnonzero(bad)
+        sel = at if rows is None else rows[at]
+        wb = w_r[at]
         rho = np.abs(wb)
         ang = np.angle(_conj_product(wb, vk[sel], 16 * vk.size))
-        hi[sel] = np.where(over > 0, np.minimum(hi[sel], rho - over - tiny), hi[sel])
-        lo[sel] = np.where(under > 0, np.maximum(lo[sel], rho + under + tiny), lo[sel])
-        a_hi[sel] = np.where(h_over > 0, np.minimum(a_hi[sel], ang - h_over - 1e-13), a_hi[sel])
-        a_lo[sel] = np.where(h_under > 0, np.maximum(a_lo[sel], ang + h_under + 1e-13), a_lo[sel])
+        if jit is not None:  # the same updates, compiled (jit.tighten)
+            jit.tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo, a_hi)
+        else:
+            over, under, h_over, h_under = over[at], under[at], h_over[at], h_under[at]
+            tiny = 1e-12 * scale[sel]
+            hi[sel] = np.where(over > 0, np.minimum(hi[sel], rho - over - tiny), hi[sel])
+            lo[sel] = np.where(under > 0, np.maximum(lo[sel], rho + under + tiny), lo[sel])
+            a_hi[sel] = np.where(h_over > 0, np.minimum(a_hi[sel], ang - h_over - 1e-13), a_hi[sel])
+            a_lo[sel] = np.where(
+                h_under > 0, np.maximum(a_lo[sel], ang + h_under + 1e-13), a_lo[sel]
+            )
         # an empty robust set: that vehicle falls back to the on-time rectangle
         crossed = (lo > hi) | (a_lo > a_hi)
         if crossed.any():
@@ -592,9 +598,10 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     """Load now (numba's cache) the compiled kernels of the paths a step takes only for
     some vehicles, on one vehicle: the back-off bisection (:func:`_back_off`, reached only
     where the shrinking rounds fail; the process's first one paid ~5.5 ms to load
-    ``step_scan``, docs/benchmarks.md) and the exact evaluation of the starts the scan
-    flags (``excess_max``, for a v_c beyond the speed band). The arrays are built by the
-    same code as in flight, so the kernels take the same signatures. Nothing is kept."""
+    ``step_scan``, docs/benchmarks.md), the exact evaluation of the starts the scan
+    flags (``excess_max``, for a v_c beyond the speed band) and a shrinking round's
+    update (``tighten``). The arrays are built as in flight, so the kernels take the same
+    signatures (``tests/test_kernel_warmup.py``). Nothing is kept."""
     if kernels.jit is None:
         return
     v = 0.5 * (float(lim.v_min) + float(lim.v_max))
@@ -604,6 +611,12 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     tr = _Transitions(sv, e, lim, dt, hold, kernels.jit)
     with np.errstate(all="ignore"):  # limits with an infinite band: NaN, flagged too
         tr.excess(None, np.array([complex(2.0 * float(lim.v_max) + 1.0, 0.0)]))
+    # a shrinking round's update, on arrays of the types _horizontal passes (one index,
+    # float vectors): a violated speed bound moved
+    at = np.zeros(1, dtype=np.int64)
+    one = np.ones(1)
+    bounds = [np.full(1, v) for _ in range(4)]
+    kernels.jit.tighten(at, at, one, -one, -one, -one, one * v, 0.0 * one, one, *bounds)
 
 
 HELD_ROUNDS = 4

@@ -432,6 +432,30 @@ def excess_max(sp, d, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, 
 
 
 @numba.njit(**_JIT)
+def tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo, a_hi):
+    """One shrinking round of :func:`gcs.core.robust._horizontal`: each violated bound of
+    the vehicles ``sel`` (m,) moved to where the on-time point is now, minus the excess.
+    ``at`` (m,) the vehicles' places in the round's excesses ``over`` … ``h_under`` (k,);
+    ``rho``, ``ang`` (m,) the point's |w| and turn (numpy's abs and angle); ``scale``,
+    ``lo``, ``hi``, ``a_lo``, ``a_hi`` (n,), the bounds updated in place.
+
+    The numpy it replaces, to the bit (``np.where(over > 0, np.minimum(hi, ρ − over −
+    1e-12·scale), hi)`` and the three others): only −, +, × and NaN-propagating min/max
+    (of a zero's sign aside, as :func:`_min` and :func:`_max`)."""
+    for c in range(sel.shape[0]):
+        i = sel[c]
+        b = at[c]
+        if over[b] > 0:
+            hi[i] = _min(hi[i], rho[c] - over[b] - 1e-12 * scale[i])
+        if under[b] > 0:
+            lo[i] = _max(lo[i], rho[c] + under[b] + 1e-12 * scale[i])
+        if h_over[b] > 0:
+            a_hi[i] = _min(a_hi[i], ang[c] - h_over[b] - 1e-13)
+        if h_under[b] > 0:
+            a_lo[i] = _max(a_lo[i], ang[c] + h_under[b] + 1e-13)
+
+
+@numba.njit(**_JIT)
 def formation_bound(pos, off, out):
     """:func:`gcs.core.metrics.formation_error`'s bound for n > 400: out (T,).
 
