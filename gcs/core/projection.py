@@ -273,6 +273,8 @@ def _project_angles(vz, wz, lo, hi, ang_lo, ang_hi, eps: float = 1e-9):
         and all(np.ndim(x) == 0 or np.shape(x) == wz.shape for x in parts)
     ):
         bad = np.flatnonzero(~ok)
+        if bad.size == wz.size:  # every point outside (a shrinking round's usual case)
+            return _outside(vz, wz, rho, delta, lo, hi, ang_lo, ang_hi, inside, eps), ok
         vz, lo, hi, ang_lo, ang_hi, inside = (x if np.ndim(x) == 0 else x[bad] for x in parts)
         w_new = wz.copy()
         w_new[bad] = _outside(
