@@ -488,3 +488,34 @@ def test_the_compiled_round_update_is_numpys(seed):
     for want, g in zip((lo, hi, a_lo, a_hi), got, strict=True):
         assert np.array_equal(want, g, equal_nan=True)
     assert at.size or k < 3
+
+
+def test_the_compiled_start_velocities_are_the_products_bits():
+    """robust._start_velocities with numba: the velocities _velocities gives, bit for bit
+    (signed zeros, subnormal and large components), and their parts in both layouts;
+    non-finite components and arrays the kernel does not take give numpy's, no parts."""
+    pytest.importorskip("numba")
+    jit = kern.select("numba").jit
+    vals = np.array([0.0, -0.0, 1.5, -2.5, 5e-324, -3e-310, 1e-300, 1e308, -1e308])
+    x, y = (a.ravel() for a in np.meshgrid(vals, vals))
+    for n in (1, 3, 64):
+        st = np.zeros((x.size, n, 6))
+        st[..., 3] = x[:, None]
+        st[..., 4] = y[:, None]
+        want = robust._velocities(st)
+        got, parts = robust._start_velocities(st, jit)
+        assert got.tobytes() == want.tobytes()
+        if robust._velocities is robust._velocities_direct:
+            re, im, re_t, im_t = parts
+            assert re.tobytes() == np.ascontiguousarray(want.real).tobytes()
+            assert im.tobytes() == np.ascontiguousarray(want.imag).tobytes()
+            assert re_t.tobytes() == np.ascontiguousarray(want.real.T).tobytes()
+            assert im_t.tobytes() == np.ascontiguousarray(want.imag.T).tobytes()
+        bad = st.copy()
+        bad[0, 0, 4] = np.nan
+        got, parts = robust._start_velocities(bad, jit)
+        assert parts is None
+        assert got.tobytes() == robust._velocities_matmul(bad).tobytes()
+        strided = np.concatenate([st, st], axis=2)[..., :6]
+        got, parts = robust._start_velocities(strided, jit)
+        assert parts is None and got.tobytes() == want.tobytes()

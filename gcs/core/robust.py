@@ -247,6 +247,28 @@ def _direct_is_exact() -> bool:
 _velocities = _velocities_direct if _direct_is_exact() else _velocities_matmul
 
 
+def _start_velocities(starts: np.ndarray, jit):
+    """(sv (S, n) complex, parts): :func:`_velocities` of the starts and, with the
+    compiled kernels, their real and imaginary parts (S, n) and (n, S) (what
+    :class:`_Transitions` and the compiled scans take), all in one compiled pass
+    (``jit.start_velocities``, the same bits as :func:`_velocities_direct`) where that
+    applies: the direct sum exact on this numpy, a C-contiguous float array, every
+    component finite. ``parts`` is None otherwise (numpy computes them then)."""
+    if (
+        jit is None
+        or _velocities is not _velocities_direct
+        or starts.dtype != np.float64
+        or not starts.flags.c_contiguous
+    ):
+        return _velocities(starts), None
+    S, n = starts.shape[:2]
+    sv = np.empty((S, n), dtype=complex)
+    parts = (np.empty((S, n)), np.empty((S, n)), np.empty((n, S)), np.empty((n, S)))
+    if not jit.start_velocities(starts, sv, *parts):
+        return _velocities_matmul(starts), None
+    return sv, parts
+
+
 SPEED_TOL = 1e-12
 """Relative margin of the compiled pre-test on the speed and acceleration bounds (of the
 speeds and the speed change a step may make): its speeds (sqrt of the sum of squares)
@@ -276,7 +298,9 @@ class _Transitions:
     excess, and nothing for vehicles not asked for.
     """
 
-    def __init__(self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int, jit=None) -> None:
+    def __init__(
+        self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int, jit=None, parts=None
+    ) -> None:
         self.sv = sv
         self.e = e
         self.jit = jit
@@ -292,7 +316,11 @@ class _Transitions:
         self.pre_hi = (math.cos(b_hi), math.sin(b_hi)) if 0.0 <= b_hi < math.pi else None
         self.pre_lo = (math.cos(b_lo), math.sin(b_lo)) if -math.pi < b_lo <= 0.0 else None
         self._e_c = np.ascontiguousarray(e, dtype=float)
-        if jit is not None:
+        self._sv_t: tuple[np.ndarray, np.ndarray] | None = None  # (n, S) parts, if given
+        if jit is not None and parts is not None:  # from _start_velocities
+            self._sv_re, self._sv_im = parts[0], parts[1]
+            self._sv_t = (parts[2], parts[3])
+        elif jit is not None:
             self._sv_re = np.ascontiguousarray(sv.real)
             self._sv_im = np.ascontiguousarray(sv.imag)
 
@@ -444,8 +472,8 @@ def robust_horizontal(
     (``kernels.jit.robust_scan``), with the same results."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    sv = _velocities(starts)  # (S, n)
-    tr = _Transitions(sv, disc.e, lim, dt, hold, kernels.jit)
+    sv, parts = _start_velocities(starts, kernels.jit)  # (S, n)
+    tr = _Transitions(sv, disc.e, lim, dt, hold, kernels.jit, parts)
     return _horizontal(tr, w_des, disc, kernels.jit)
 
 
@@ -648,10 +676,10 @@ def robust_horizontal_held(
     plain search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    sv = _velocities(starts)
+    sv, parts = _start_velocities(starts, kernels.jit)
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
-    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit, parts)
     w, _, fallback = _horizontal(tr, w_des, disc, kernels.jit)
     w = w.copy()  # it may be w_des itself
     if kernels.jit is not None:
@@ -721,7 +749,10 @@ class _HeldSearch:
     def __init__(self, jit, tr, sv, tau_v, lim, dt: float) -> None:
         self.jit, self.tr, self.sv, self.tau_v, self.lim, self.dt = jit, tr, sv, tau_v, lim, dt
         self.e = tr.e
-        self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+        if tr._sv_t is not None:
+            self.q = [*tr._sv_t, np.ascontiguousarray(tr.s0.T)]
+        else:
+            self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
         self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
         self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)

@@ -456,6 +456,29 @@ def tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo
 
 
 @numba.njit(**_JIT)
+def start_velocities(starts, sv, re, im, re_t, im_t):
+    """The starts' horizontal velocities of :func:`gcs.core.robust._velocities_direct`,
+    (v_x + 0.0) + (v_y + 0.0)·j into ``sv`` (S, n) complex, their parts into ``re``,
+    ``im`` (S, n) and ``re_t``, ``im_t`` (n, S) (the layouts the compiled scans take), in
+    one pass over ``starts`` (S, n, 6). Returns whether every part is finite (else numpy's
+    product gives the velocities: its NaN and infinite parts depend on the shape)."""
+    S, n = sv.shape
+    finite = True
+    for j in range(S):
+        for i in range(n):
+            x = starts[j, i, 3] + 0.0
+            y = starts[j, i, 4] + 0.0
+            sv[j, i] = complex(x, y)
+            re[j, i] = x
+            im[j, i] = y
+            re_t[i, j] = x
+            im_t[i, j] = y
+            if not (math.isfinite(x) and math.isfinite(y)):
+                finite = False
+    return finite
+
+
+@numba.njit(**_JIT)
 def formation_bound(pos, off, out):
     """:func:`gcs.core.metrics.formation_error`'s bound for n > 400: out (T,).
 
