@@ -285,3 +285,33 @@ def test_the_compiled_scan_with_the_first_step_is_never_wrong_when_it_decides(se
                   robust.MIN_SPEED_FOR_HEADING)  # fmt: skip
     assert np.all(want[flags == 1]) and not np.any(want[flags == 0])
     assert (flags == 2).sum() <= 0.1 * n
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_band_split_is_numpys(seed):
+    """jit.band_split, what _HeldSearch.run hands the compiled search: the candidates'
+    parts and band test as numpy computes them (speeds at, inside and outside the band,
+    NaN, infinite; 1 − e of either sign and 0)."""
+    pytest.importorskip("numba")
+    jit = robust.select("numba").jit
+    rng = np.random.default_rng(seed)
+    K, m = int(rng.integers(1, 8)), int(rng.integers(1, 50))
+    vc = rng.normal(0, 300, (K, m)) + 1j * rng.normal(0, 300, (K, m))
+    pick = rng.integers(0, 10, vc.shape)
+    vc[pick == 0] = complex(np.nan, 1.0)
+    vc[pick == 1] = complex(np.inf, 0.0)
+    vc[pick == 2] = PAPER_V_MAX
+    avc = np.abs(vc)
+    g = rng.choice([-0.5, 0.0, 0.3, 1.0], m)
+    with np.errstate(invalid="ignore"):  # 0·inf: NaN, as in flight
+        want = (g * (avc - PAPER_V_MAX) > 0) | (g * (10.0 - avc) > 0)
+    re, im = np.empty(vc.shape), np.empty(vc.shape)
+    got = np.empty(vc.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        jit.band_split(vc, avc, g, 10.0, PAPER_V_MAX, re, im, got)
+    assert np.array_equal(got, want)
+    assert re.tobytes() == np.ascontiguousarray(vc.real).tobytes()
+    assert im.tobytes() == np.ascontiguousarray(vc.imag).tobytes()
+
+
+PAPER_V_MAX = 600.0

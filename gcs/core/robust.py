@@ -775,8 +775,14 @@ class _HeldSearch:
             )
         g, tau, e_c = self._per
         avc = np.abs(vc)
-        band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
-        re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
+        if vc.dtype == np.complex128 and vc.flags.c_contiguous:  # one compiled pass
+            re, im = np.empty(vc.shape), np.empty(vc.shape)
+            band_bad = np.empty(vc.shape, dtype=bool)
+            v_min, v_max = float(lim.v_min), float(lim.v_max)
+            self.jit.band_split(vc, avc, g, v_min, v_max, re, im, band_bad)
+        else:
+            band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
+            re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
         begin = np.zeros(m, dtype=np.int64)
         stop = np.full(m, K, dtype=np.int64)
         status = np.zeros(m, dtype=np.uint8)

@@ -479,6 +479,23 @@ def start_velocities(starts, sv, re, im, re_t, im_t):
 
 
 @numba.njit(**_JIT)
+def band_split(vc, avc, g, v_min, v_max, re, im, band_bad):
+    """The candidates of the compiled hold-safe search (:class:`gcs.core.robust._HeldSearch`)
+    as it takes them: v_c (K, m) complex split into ``re``, ``im`` (K, m), and whether
+    each |v_c| (``avc``, numpy's abs) leaves the speed band, ``band_bad`` (K, m) bool:
+    g·(|v_c| − v_max) > 0 or g·(v_min − |v_c|) > 0 with g (m,) = 1 − e, the numpy it
+    replaces, the same operations."""
+    K, m = vc.shape
+    for k in range(K):
+        for c in range(m):
+            z = vc[k, c]
+            re[k, c] = z.real
+            im[k, c] = z.imag
+            a = avc[k, c]
+            band_bad[k, c] = g[c] * (a - v_max) > 0 or g[c] * (v_min - a) > 0
+
+
+@numba.njit(**_JIT)
 def formation_bound(pos, off, out):
     """:func:`gcs.core.metrics.formation_error`'s bound for n > 400: out (T,).
 
