@@ -24,7 +24,13 @@ numpy bits libm does not give), with margins far above rounding; the results are
 margins, the hold-safe search's candidates it can (:func:`gcs.core.holdsafe.held_breaks`),
 numpy the others (``tests/test_hold_safe_equivalence.py``); the hold-safe search itself,
 one compiled search per vehicle on the same tests, is :mod:`gcs.core.kernels.held`
-(re-exported here: ``held_search``, ``held_candidate``, ``step_scan``).
+(re-exported here: ``held_search``, ``held_candidate``, ``step_scan``). Around numpy's
+complex abs and angle, which stay numpy's, the timing-robust projection's other steps are
+reproductions again: the starts' velocities (:func:`start_velocities`), the flagged
+starts' worst excesses (:func:`excess_max`), a shrinking round's bound updates
+(:func:`tighten`) and the search's candidates (:func:`band_split`), each with its numpy
+kept as oracle in ``tests/test_robust_equivalence.py`` or
+``tests/test_hold_safe_equivalence.py``.
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
