@@ -91,6 +91,7 @@ def run(n: int, ticks: int, warm: int) -> dict:
     tick.engaged[:] = True
     tick.hold(t)
     tick.take_over(t, 0.0)
+    tick.ctl.warm_kernels()  # what the service's warm-up loads besides a step (the back-off)
     rec.start_flight()
     timed = _Timed(controller_mod.project_robust)
     controller_mod.project_robust = timed
