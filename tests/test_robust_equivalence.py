@@ -319,8 +319,13 @@ def test_the_compiled_pre_test_selects_few_starts(monkeypatch):
     scan = numba.jit.robust_scan
 
     def spy(*a):
-        scan(*a)
-        seen.append((a[-1].size, int(np.count_nonzero(a[-1]))))
+        got = scan(*a)
+        flags = a[-1]
+        # what it returns is np.nonzero of the flags it wrote, in that order
+        for x, y in zip(got, np.nonzero(flags), strict=True):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        seen.append((flags.size, int(np.count_nonzero(flags))))
+        return got
 
     monkeypatch.setattr(numba.jit, "robust_scan", spy)
     assert_same(starts, w_des, PAPER, disc, hold, numba)
@@ -391,3 +396,126 @@ def test_the_timing_starts_are_the_plain_ones(seed):
                 again = timing_starts(state, prev, disc, slack, extra, work)
             assert got.tobytes() == want.tobytes(), (n, slack, mixed)
             assert again is work and work.tobytes() == want.tobytes()
+
+
+def _excess_max_numpy(sp, d, r_idx, k, lim, dt):
+    """What _Transitions._excess_jit computed with numpy from the flagged starts' speeds
+    and turns before jit.excess_max (the oracle)."""
+    s0, s1 = sp[:-1], sp[1:]
+    lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+    moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
+    out = [np.full(k, -np.inf) for _ in range(4)]
+    pair = (
+        (s1 - hi).max(axis=0),
+        (lo - s1).max(axis=0),
+        np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0),
+        np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0),
+    )
+    for o, p in zip(out, pair, strict=True):
+        np.maximum.at(o, r_idx, p)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_excess_maxima_are_numpys(seed):
+    """jit.excess_max gives every vehicle's worst excesses as the numpy it replaced: the
+    same values (a zero's sign and a NaN's payload aside, which no caller sees: they test
+    > 0), on speeds at rest, at the heading threshold, at and beyond the band's edges,
+    infinite and NaN, turns of ±π and NaN, vehicles with many, one or no flagged starts."""
+    pytest.importorskip("numba")
+    jit = kern.select("numba").jit
+    rng = np.random.default_rng(seed)
+    lim = PAPER if seed % 3 == 0 else random_limits(rng)
+    hold = int(rng.choice([1, 2, 3]))
+    k = int(rng.choice([1, 5, 40]))
+    m = int(rng.integers(1, 4 * k + 2))
+    r_idx = np.sort(rng.integers(0, k, m))
+    sp = rng.uniform(0.0, 1.3 * lim.v_max, (hold + 1, m))
+    pick = rng.integers(0, 12, sp.shape)
+    special = [0.0, MIN_SPEED_FOR_HEADING, lim.v_min, lim.v_max, np.inf, np.nan]
+    for j, v in enumerate(special):
+        sp[pick == j] = v
+    d = rng.uniform(-0.2, 0.2, (hold, m)) * rng.choice([0.01, 1.0, 10.0])
+    pick = rng.integers(0, 12, d.shape)
+    d[pick == 0], d[pick == 1], d[pick == 2] = math.pi, -math.pi, np.nan
+    with np.errstate(invalid="ignore"):  # inf − inf: NaN, as in flight
+        want = _excess_max_numpy(sp, d, r_idx, k, lim, DT)
+    got = np.empty((4, k))
+    jit.excess_max(
+        sp, d, r_idx, float(lim.v_min), float(lim.v_max), float(lim.a_min * DT),
+        float(lim.a_max * DT), MIN_SPEED_FOR_HEADING, float(lim.omega_max * DT),
+        float(lim.omega_min * DT), got,
+    )  # fmt: skip
+    for w, g in zip(want, got, strict=True):
+        assert np.array_equal(np.isnan(w), np.isnan(g))
+        assert np.array_equal(w, g, equal_nan=True)
+        assert np.array_equal(w > 0, g > 0)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_compiled_round_update_is_numpys(seed):
+    """jit.tighten moves the violated bounds of a shrinking round as the numpy it
+    replaced (gcs.core.robust._horizontal without numba): the same values, with excesses
+    positive, zero, negative, infinite and NaN, bounds that cross, one or many vehicles."""
+    pytest.importorskip("numba")
+    jit = kern.select("numba").jit
+    rng = np.random.default_rng(seed)
+    n = int(rng.choice([1, 7, 300]))
+    k = int(rng.integers(1, n + 1))
+    rows = np.sort(rng.choice(n, k, replace=False))
+    excess = rng.normal(0, 1, (4, k)) * rng.choice([1e-9, 1.0, 30.0])
+    pick = rng.integers(0, 10, excess.shape)
+    excess[pick == 0], excess[pick == 1], excess[pick == 2] = 0.0, np.inf, np.nan
+    over, under, h_over, h_under = excess
+    bad = (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
+    at = np.flatnonzero(bad)
+    sel = rows[at]
+    rho = rng.uniform(0, 300, at.size)
+    ang = rng.uniform(-0.1, 0.1, at.size)
+    scale = np.maximum(rng.uniform(0, 300, n), 1.0)
+    bounds = [rng.uniform(0, 300, n), rng.uniform(0, 300, n)]
+    bounds += [rng.uniform(-0.05, 0.0, n), rng.uniform(0.0, 0.05, n)]
+    lo, hi, a_lo, a_hi = (b.copy() for b in bounds)
+    with np.errstate(invalid="ignore"):
+        o, u, ho, hu = over[at], under[at], h_over[at], h_under[at]
+        tiny = 1e-12 * scale[sel]
+        hi[sel] = np.where(o > 0, np.minimum(hi[sel], rho - o - tiny), hi[sel])
+        lo[sel] = np.where(u > 0, np.maximum(lo[sel], rho + u + tiny), lo[sel])
+        a_hi[sel] = np.where(ho > 0, np.minimum(a_hi[sel], ang - ho - 1e-13), a_hi[sel])
+        a_lo[sel] = np.where(hu > 0, np.maximum(a_lo[sel], ang + hu + 1e-13), a_lo[sel])
+    got = [b.copy() for b in bounds]
+    jit.tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, *got)
+    for want, g in zip((lo, hi, a_lo, a_hi), got, strict=True):
+        assert np.array_equal(want, g, equal_nan=True)
+    assert at.size or k < 3
+
+
+def test_the_compiled_start_velocities_are_the_products_bits():
+    """robust._start_velocities with numba: the velocities _velocities gives, bit for bit
+    (signed zeros, subnormal and large components), and their parts in both layouts;
+    non-finite components and arrays the kernel does not take give numpy's, no parts."""
+    pytest.importorskip("numba")
+    jit = kern.select("numba").jit
+    vals = np.array([0.0, -0.0, 1.5, -2.5, 5e-324, -3e-310, 1e-300, 1e308, -1e308])
+    x, y = (a.ravel() for a in np.meshgrid(vals, vals))
+    for n in (1, 3, 64):
+        st = np.zeros((x.size, n, 6))
+        st[..., 3] = x[:, None]
+        st[..., 4] = y[:, None]
+        want = robust._velocities(st)
+        got, parts = robust._start_velocities(st, jit)
+        assert got.tobytes() == want.tobytes()
+        if robust._velocities is robust._velocities_direct:
+            re, im, re_t, im_t = parts
+            assert re.tobytes() == np.ascontiguousarray(want.real).tobytes()
+            assert im.tobytes() == np.ascontiguousarray(want.imag).tobytes()
+            assert re_t.tobytes() == np.ascontiguousarray(want.real.T).tobytes()
+            assert im_t.tobytes() == np.ascontiguousarray(want.imag.T).tobytes()
+        bad = st.copy()
+        bad[0, 0, 4] = np.nan
+        got, parts = robust._start_velocities(bad, jit)
+        assert parts is None
+        assert got.tobytes() == robust._velocities_matmul(bad).tobytes()
+        strided = np.concatenate([st, st], axis=2)[..., :6]
+        got, parts = robust._start_velocities(strided, jit)
+        assert parts is None and got.tobytes() == want.tobytes()

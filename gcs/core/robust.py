@@ -247,6 +247,28 @@ def _direct_is_exact() -> bool:
 _velocities = _velocities_direct if _direct_is_exact() else _velocities_matmul
 
 
+def _start_velocities(starts: np.ndarray, jit):
+    """(sv (S, n) complex, parts): :func:`_velocities` of the starts and, with the
+    compiled kernels, their real and imaginary parts (S, n) and (n, S) (what
+    :class:`_Transitions` and the compiled scans take), all in one compiled pass
+    (``jit.start_velocities``, the same bits as :func:`_velocities_direct`) where that
+    applies: the direct sum exact on this numpy, a C-contiguous float array, every
+    component finite. ``parts`` is None otherwise (numpy computes them then)."""
+    if (
+        jit is None
+        or _velocities is not _velocities_direct
+        or starts.dtype != np.float64
+        or not starts.flags.c_contiguous
+    ):
+        return _velocities(starts), None
+    S, n = starts.shape[:2]
+    sv = np.empty((S, n), dtype=complex)
+    parts = (np.empty((S, n)), np.empty((S, n)), np.empty((n, S)), np.empty((n, S)))
+    if not jit.start_velocities(starts, sv, *parts):
+        return _velocities_matmul(starts), None
+    return sv, parts
+
+
 SPEED_TOL = 1e-12
 """Relative margin of the compiled pre-test on the speed and acceleration bounds (of the
 speeds and the speed change a step may make): its speeds (sqrt of the sum of squares)
@@ -276,7 +298,9 @@ class _Transitions:
     excess, and nothing for vehicles not asked for.
     """
 
-    def __init__(self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int, jit=None) -> None:
+    def __init__(
+        self, sv: np.ndarray, e: np.ndarray, lim, dt: float, hold: int, jit=None, parts=None
+    ) -> None:
         self.sv = sv
         self.e = e
         self.jit = jit
@@ -284,7 +308,7 @@ class _Transitions:
         self.dt = dt
         self.hold = hold
         self.s0 = np.abs(sv)
-        self.band0 = rate_band(self.s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        self._band0: tuple[np.ndarray, np.ndarray] | None = None
         b_hi = lim.omega_max * dt
         b_lo = lim.omega_min * dt
         # the pre-test is a superset of "angle above b_hi" for 0 ≤ b_hi < π, of "below
@@ -292,9 +316,22 @@ class _Transitions:
         self.pre_hi = (math.cos(b_hi), math.sin(b_hi)) if 0.0 <= b_hi < math.pi else None
         self.pre_lo = (math.cos(b_lo), math.sin(b_lo)) if -math.pi < b_lo <= 0.0 else None
         self._e_c = np.ascontiguousarray(e, dtype=float)
-        if jit is not None:
+        self._sv_t: tuple[np.ndarray, np.ndarray] | None = None  # (n, S) parts, if given
+        if jit is not None and parts is not None:  # from _start_velocities
+            self._sv_re, self._sv_im = parts[0], parts[1]
+            self._sv_t = (parts[2], parts[3])
+        elif jit is not None:
             self._sv_re = np.ascontiguousarray(sv.real)
             self._sv_im = np.ascontiguousarray(sv.imag)
+
+    @property
+    def band0(self) -> tuple[np.ndarray, np.ndarray]:
+        """The starts' rate bands (S, n) (lo, hi), computed on first use: the compiled
+        pre-test's path never needs them for every start."""
+        if self._band0 is None:
+            lim = self.lim
+            self._band0 = rate_band(self.s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, self.dt)
+        return self._band0
 
     def excess(self, rows: np.ndarray | None, vc: np.ndarray):
         """Worst excess of every bound over the transitions of vehicles ``rows`` (index
@@ -367,17 +404,15 @@ class _Transitions:
         heading = self.pre_hi is not None and self.pre_lo is not None
         c_hi, s_hi = self.pre_hi if heading else (1.0, 0.0)
         c_lo, s_lo = self.pre_lo if heading else (1.0, 0.0)
-        self.jit.robust_scan(
+        j_idx, r_idx = self.jit.robust_scan(
             re, im, e, np.ascontiguousarray(forced.real), np.ascontiguousarray(forced.imag),
             hold, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
             float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, SPEED_TOL, heading, c_hi, s_hi,
             c_lo, s_lo, float(lim.omega_max * dt), float(lim.omega_min * dt), HEADING_TOL,
             flags,
         )  # fmt: skip
-        out = [np.full(k, -np.inf) for _ in range(4)]
-        j_idx, r_idx = np.nonzero(flags)
         if not r_idx.size:
-            return tuple(out)
+            return tuple(np.full(k, -np.inf) for _ in range(4))
         cols = idx[r_idx]
         seq = np.empty((hold + 1, r_idx.size), dtype=complex)
         seq[0] = sv[j_idx, cols]
@@ -389,19 +424,16 @@ class _Transitions:
         sp = np.empty((hold + 1, r_idx.size))
         sp[0] = self.s0[j_idx, cols]
         np.abs(end, out=sp[1:])
-        s0, s1 = sp[:-1], sp[1:]
-        lo, hi = rate_band(s0, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
-        moving = (s0 > MIN_SPEED_FOR_HEADING) & (s1 > MIN_SPEED_FOR_HEADING)
         d = np.angle(_conj_product(end, start, 16 * hold * sv.shape[0] * n_all))
-        pair = (
-            (s1 - hi).max(axis=0),
-            (lo - s1).max(axis=0),
-            np.where(moving, d - lim.omega_max * dt, -np.inf).max(axis=0),
-            np.where(moving, lim.omega_min * dt - d, -np.inf).max(axis=0),
-        )
-        for o, p in zip(out, pair, strict=True):
-            np.maximum.at(o, r_idx, p)
-        return tuple(out)
+        # the rate bands, the excesses and their maxima per vehicle (what numpy did in
+        # some 25 calls, the same values: jit.excess_max)
+        out = np.empty((4, k))
+        self.jit.excess_max(
+            sp, d, r_idx, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+            float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, float(lim.omega_max * dt),
+            float(lim.omega_min * dt), out,
+        )  # fmt: skip
+        return out[0], out[1], out[2], out[3]
 
     @staticmethod
     def _worst(z, cand, k: int, bound: float, above: bool) -> np.ndarray:
@@ -440,8 +472,8 @@ def robust_horizontal(
     (``kernels.jit.robust_scan``), with the same results."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    sv = _velocities(starts)  # (S, n)
-    tr = _Transitions(sv, disc.e, lim, dt, hold, kernels.jit)
+    sv, parts = _start_velocities(starts, kernels.jit)  # (S, n)
+    tr = _Transitions(sv, disc.e, lim, dt, hold, kernels.jit, parts)
     return _horizontal(tr, w_des, disc, kernels.jit)
 
 
@@ -471,16 +503,22 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
         if not bad.any():
             break
         # tighten each violated bound to where the on-time point is now, minus the excess
-        sel = np.flatnonzero(bad) if rows is None else rows[bad]
-        over, under, h_over, h_under = over[bad], under[bad], h_over[bad], h_under[bad]
-        wb = w_r[bad]
-        tiny = 1e-12 * scale[sel]
+        at = np.flatnonzero(bad)
+        sel = at if rows is None else rows[at]
+        wb = w_r[at]
         rho = np.abs(wb)
         ang = np.angle(_conj_product(wb, vk[sel], 16 * vk.size))
-        hi[sel] = np.where(over > 0, np.minimum(hi[sel], rho - over - tiny), hi[sel])
-        lo[sel] = np.where(under > 0, np.maximum(lo[sel], rho + under + tiny), lo[sel])
-        a_hi[sel] = np.where(h_over > 0, np.minimum(a_hi[sel], ang - h_over - 1e-13), a_hi[sel])
-        a_lo[sel] = np.where(h_under > 0, np.maximum(a_lo[sel], ang + h_under + 1e-13), a_lo[sel])
+        if jit is not None:  # the same updates, compiled (jit.tighten)
+            jit.tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo, a_hi)
+        else:
+            over, under, h_over, h_under = over[at], under[at], h_over[at], h_under[at]
+            tiny = 1e-12 * scale[sel]
+            hi[sel] = np.where(over > 0, np.minimum(hi[sel], rho - over - tiny), hi[sel])
+            lo[sel] = np.where(under > 0, np.maximum(lo[sel], rho + under + tiny), lo[sel])
+            a_hi[sel] = np.where(h_over > 0, np.minimum(a_hi[sel], ang - h_over - 1e-13), a_hi[sel])
+            a_lo[sel] = np.where(
+                h_under > 0, np.maximum(a_lo[sel], ang + h_under + 1e-13), a_lo[sel]
+            )
         # an empty robust set: that vehicle falls back to the on-time rectangle
         crossed = (lo > hi) | (a_lo > a_hi)
         if crossed.any():
@@ -584,6 +622,31 @@ def _back_off(sv, vk, w_on, e, lim, dt: float, hold: int, jit=None):
     return out, ok
 
 
+def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
+    """Load now (numba's cache) the compiled kernels of the paths a step takes only for
+    some vehicles, on one vehicle: the back-off bisection (:func:`_back_off`, reached only
+    where the shrinking rounds fail; the process's first one paid ~5.5 ms to load
+    ``step_scan``, docs/benchmarks.md), the exact evaluation of the starts the scan
+    flags (``excess_max``, for a v_c beyond the speed band) and a shrinking round's
+    update (``tighten``). The arrays are built as in flight, so the kernels take the same
+    signatures (``tests/test_kernel_warmup.py``). Nothing is kept."""
+    if kernels.jit is None:
+        return
+    v = 0.5 * (float(lim.v_min) + float(lim.v_max))
+    sv = np.full((3, 1), complex(v, 0.0))
+    e = np.array([0.5])
+    _back_off(sv, sv[0].copy(), sv[0].copy(), e, lim, dt, hold, kernels.jit)
+    tr = _Transitions(sv, e, lim, dt, hold, kernels.jit)
+    with np.errstate(all="ignore"):  # limits with an infinite band: NaN, flagged too
+        tr.excess(None, np.array([complex(2.0 * float(lim.v_max) + 1.0, 0.0)]))
+    # a shrinking round's update, on arrays of the types _horizontal passes (one index,
+    # float vectors): a violated speed bound moved
+    at = np.zeros(1, dtype=np.int64)
+    one = np.ones(1)
+    bounds = [np.full(1, v) for _ in range(4)]
+    kernels.jit.tighten(at, at, one, -one, -one, -one, one * v, 0.0 * one, one, *bounds)
+
+
 HELD_ROUNDS = 4
 HELD_POINTS = 7
 """:func:`robust_horizontal_held` searches the segment in HELD_ROUNDS rounds of HELD_POINTS
@@ -613,10 +676,10 @@ def robust_horizontal_held(
     plain search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
-    sv = _velocities(starts)
+    sv, parts = _start_velocities(starts, kernels.jit)
     vk = sv[0]
     e, tau_v = disc.e, disc.tau_v
-    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit, parts)
     w, _, fallback = _horizontal(tr, w_des, disc, kernels.jit)
     w = w.copy()  # it may be w_des itself
     if kernels.jit is not None:
@@ -686,8 +749,13 @@ class _HeldSearch:
     def __init__(self, jit, tr, sv, tau_v, lim, dt: float) -> None:
         self.jit, self.tr, self.sv, self.tau_v, self.lim, self.dt = jit, tr, sv, tau_v, lim, dt
         self.e = tr.e
-        self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
+        if tr._sv_t is not None:
+            self.q = [*tr._sv_t, np.ascontiguousarray(tr.s0.T)]
+        else:
+            self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
+        self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
+        self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)
 
     def run(self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None):
         """For candidates v_c (K, m) of the vehicles ``cols`` (m,) (only the ``rows`` of
@@ -698,12 +766,23 @@ class _HeldSearch:
         search does."""
         lim, e = self.lim, self.e
         K, m = vc.shape
+        if cols is not self._cols:
+            self._cols = cols
+            self._per = (
+                1.0 - e[cols],
+                np.ascontiguousarray(self.tau_v[cols], dtype=float),
+                np.ascontiguousarray(e[cols], dtype=float),
+            )
+        g, tau, e_c = self._per
         avc = np.abs(vc)
-        g = 1.0 - e[cols]
-        band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
-        re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
-        tau = np.ascontiguousarray(self.tau_v[cols], dtype=float)
-        e_c = np.ascontiguousarray(e[cols], dtype=float)
+        if vc.dtype == np.complex128 and vc.flags.c_contiguous:  # one compiled pass
+            re, im = np.empty(vc.shape), np.empty(vc.shape)
+            band_bad = np.empty(vc.shape, dtype=bool)
+            v_min, v_max = float(lim.v_min), float(lim.v_max)
+            self.jit.band_split(vc, avc, g, v_min, v_max, re, im, band_bad)
+        else:
+            band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
+            re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
         begin = np.zeros(m, dtype=np.int64)
         stop = np.full(m, K, dtype=np.int64)
         status = np.zeros(m, dtype=np.uint8)
@@ -750,9 +829,10 @@ def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
         lo = np.zeros(len(idx))
         width = np.ones(len(idx))
         frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
+        ekv, den = ek * vv, 1.0 - ek  # the same in every round
         for _ in range(HELD_ROUNDS):
             pts = lo + frac * width  # (K, m)
-            run = hs.run(((vv + pts * seg) - ek * vv) / (1.0 - ek), idx)
+            run = hs.run(((vv + pts * seg) - ekv) / den, idx)
             lo = lo + run * width / (HELD_POINTS + 1.0)
             width = width / (HELD_POINTS + 1.0)
         w[idx] = vv + lo * seg
@@ -843,4 +923,5 @@ __all__ = [
     "robust_horizontal_held",
     "robust_vertical",
     "timing_starts",
+    "warm_rare_paths",
 ]

@@ -24,7 +24,13 @@ numpy bits libm does not give), with margins far above rounding; the results are
 margins, the hold-safe search's candidates it can (:func:`gcs.core.holdsafe.held_breaks`),
 numpy the others (``tests/test_hold_safe_equivalence.py``); the hold-safe search itself,
 one compiled search per vehicle on the same tests, is :mod:`gcs.core.kernels.held`
-(re-exported here: ``held_search``, ``held_candidate``, ``step_scan``).
+(re-exported here: ``held_search``, ``held_candidate``, ``step_scan``). Around numpy's
+complex abs and angle, which stay numpy's, the timing-robust projection's other steps are
+reproductions again: the starts' velocities (:func:`start_velocities`), the flagged
+starts' worst excesses (:func:`excess_max`), a shrinking round's bound updates
+(:func:`tighten`) and the search's candidates (:func:`band_split`), each with its numpy
+kept as oracle in ``tests/test_robust_equivalence.py`` or
+``tests/test_hold_safe_equivalence.py``.
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
@@ -360,23 +366,139 @@ def robust_scan(
                 xa = x1
                 ya = y1
                 sa = s1
-    # pass 3: per vehicle and bound, the starts near its approximate worst
-    for i in range(k):
-        t_row = 0.0
-        for j in range(S):
-            t_row = _max(t_row, tl[j, i])
-        for j in range(S):
-            flags[j, i] = force[j, i]
+    # pass 3: per vehicle and bound, the starts near its approximate worst: the maxima
+    # over the starts first (each in the starts' order), then the flags, both with the
+    # vehicles innermost, as the arrays lie (a vehicle at a time strode through them)
+    t_row = np.zeros(k)
+    top = np.full((4, k), -np.inf)
+    for j in range(S):
+        for i in range(k):
+            t_row[i] = _max(t_row[i], tl[j, i])
         for b in range(4):
-            tb = t_row if b < 2 else heading_tol
-            top = -np.inf
-            for j in range(S):
-                top = _max(top, ex[b, j, i])
-            for j in range(S):
-                x = ex[b, j, i]
+            for i in range(k):
+                top[b, i] = _max(top[b, i], ex[b, j, i])
+    count = 0
+    for j in range(S):
+        for i in range(k):
+            f = force[j, i]
+            for b in range(4):
+                tb = t_row[i] if b < 2 else heading_tol
                 t = tl[j, i] if b < 2 else heading_tol
-                if not (x <= -t) and not (x < top - 2.0 * tb):
-                    flags[j, i] |= np.uint8(1 << b)
+                x = ex[b, j, i]
+                if not (x <= -t) and not (x < top[b, i] - 2.0 * tb):
+                    f |= np.uint8(1 << b)
+            flags[j, i] = f
+            count += f != 0
+    # np.nonzero(flags), in its order
+    j_idx = np.empty(count, dtype=np.int64)
+    r_idx = np.empty(count, dtype=np.int64)
+    c = 0
+    for j in range(S):
+        for i in range(k):
+            if flags[j, i] != 0:
+                j_idx[c] = j
+                r_idx[c] = i
+                c += 1
+    return j_idx, r_idx
+
+
+@numba.njit(**_JIT)
+def excess_max(sp, d, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out):
+    """The worst excesses of :meth:`gcs.core.robust._Transitions._excess_jit` from the
+    flagged starts' exact speeds and turns: out (4, k) (speed above, below, heading
+    above, below), each vehicle's maximum over its flagged starts' transitions, −inf
+    where it has none. ``sp`` (hold + 1, m) the speeds along each flagged start's held
+    steps and ``d`` (hold, m) its turns (numpy's ``np.abs`` and ``np.angle``: not
+    reproducible here), ``r_idx`` (m,) each start's vehicle; ``a_*_dt`` the acceleration
+    limits times Δt and ``b_*`` the heading limits times Δt, as numpy multiplies them.
+
+    The numpy it replaces, to the bit: :func:`gcs.core.projection.rate_band` of the
+    start speeds, ``s1 − hi``, ``lo − s1``, ``np.where(moving, d − b_hi, −inf)`` and
+    ``b_lo − d``, the max over the held steps and ``np.maximum.at`` into −inf: only −, +
+    and NaN-propagating max/min (a maximum does not depend on the order, but for the sign
+    of a zero and which NaN, which no caller sees: they test ``> 0``)."""
+    hold, m = d.shape
+    for b in range(4):
+        for r in range(out.shape[1]):
+            out[b, r] = -np.inf
+    for h in range(hold):
+        for c in range(m):
+            r = r_idx[c]
+            s0 = sp[h, c]
+            s1 = sp[h + 1, c]
+            reach_lo = s0 + a_min_dt
+            reach_hi = s0 + a_max_dt
+            lo = _min(_max(v_min, reach_lo), reach_hi)
+            hi = _max(_min(v_max, reach_hi), reach_lo)
+            out[0, r] = _max(out[0, r], s1 - hi)
+            out[1, r] = _max(out[1, r], lo - s1)
+            if s0 > min_speed and s1 > min_speed:
+                out[2, r] = _max(out[2, r], d[h, c] - b_hi)
+                out[3, r] = _max(out[3, r], b_lo - d[h, c])
+
+
+@numba.njit(**_JIT)
+def tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo, a_hi):
+    """One shrinking round of :func:`gcs.core.robust._horizontal`: each violated bound of
+    the vehicles ``sel`` (m,) moved to where the on-time point is now, minus the excess.
+    ``at`` (m,) the vehicles' places in the round's excesses ``over`` … ``h_under`` (k,);
+    ``rho``, ``ang`` (m,) the point's |w| and turn (numpy's abs and angle); ``scale``,
+    ``lo``, ``hi``, ``a_lo``, ``a_hi`` (n,), the bounds updated in place.
+
+    The numpy it replaces, to the bit (``np.where(over > 0, np.minimum(hi, ρ − over −
+    1e-12·scale), hi)`` and the three others): only −, +, × and NaN-propagating min/max
+    (of a zero's sign aside, as :func:`_min` and :func:`_max`)."""
+    for c in range(sel.shape[0]):
+        i = sel[c]
+        b = at[c]
+        if over[b] > 0:
+            hi[i] = _min(hi[i], rho[c] - over[b] - 1e-12 * scale[i])
+        if under[b] > 0:
+            lo[i] = _max(lo[i], rho[c] + under[b] + 1e-12 * scale[i])
+        if h_over[b] > 0:
+            a_hi[i] = _min(a_hi[i], ang[c] - h_over[b] - 1e-13)
+        if h_under[b] > 0:
+            a_lo[i] = _max(a_lo[i], ang[c] + h_under[b] + 1e-13)
+
+
+@numba.njit(**_JIT)
+def start_velocities(starts, sv, re, im, re_t, im_t):
+    """The starts' horizontal velocities of :func:`gcs.core.robust._velocities_direct`,
+    (v_x + 0.0) + (v_y + 0.0)·j into ``sv`` (S, n) complex, their parts into ``re``,
+    ``im`` (S, n) and ``re_t``, ``im_t`` (n, S) (the layouts the compiled scans take), in
+    one pass over ``starts`` (S, n, 6). Returns whether every part is finite (else numpy's
+    product gives the velocities: its NaN and infinite parts depend on the shape)."""
+    S, n = sv.shape
+    finite = True
+    for j in range(S):
+        for i in range(n):
+            x = starts[j, i, 3] + 0.0
+            y = starts[j, i, 4] + 0.0
+            sv[j, i] = complex(x, y)
+            re[j, i] = x
+            im[j, i] = y
+            re_t[i, j] = x
+            im_t[i, j] = y
+            if not (math.isfinite(x) and math.isfinite(y)):
+                finite = False
+    return finite
+
+
+@numba.njit(**_JIT)
+def band_split(vc, avc, g, v_min, v_max, re, im, band_bad):
+    """The candidates of the compiled hold-safe search (:class:`gcs.core.robust._HeldSearch`)
+    as it takes them: v_c (K, m) complex split into ``re``, ``im`` (K, m), and whether
+    each |v_c| (``avc``, numpy's abs) leaves the speed band, ``band_bad`` (K, m) bool:
+    g·(|v_c| − v_max) > 0 or g·(v_min − |v_c|) > 0 with g (m,) = 1 − e, the numpy it
+    replaces, the same operations."""
+    K, m = vc.shape
+    for k in range(K):
+        for c in range(m):
+            z = vc[k, c]
+            re[k, c] = z.real
+            im[k, c] = z.imag
+            a = avc[k, c]
+            band_bad[k, c] = g[c] * (a - v_max) > 0 or g[c] * (v_min - a) > 0
 
 
 @numba.njit(**_JIT)
