@@ -21,13 +21,14 @@ import pytest
 
 from gcs.core.tracks import TrackStore
 from gcs.mission.synthetic import synthetic
+from gcs.service import service as service_mod
 from gcs.service.link import VehicleLink
 from gcs.service.pacing import TickPacer
 from gcs.service.plausibility import REJECT_KINDS, GateBounds
 from gcs.service.recorder import Recorder
 from gcs.service.rxtable import LinkTable
 from gcs.service.service import FormationService, ServiceOptions
-from gcs.service.status import EdgeDelay, VehicleHealth
+from gcs.service.status import EVENTS_KEPT, EdgeDelay, ServiceStatus, VehicleHealth
 from protocol.clock import SimClock
 
 pytestmark = pytest.mark.timeout(120)
@@ -481,3 +482,404 @@ def test_the_copters_climb_rates_are_picked_by_mask_as_by_the_dict():
         row = {i: j for j, i in enumerate(idx.tolist())}  # the old lookup
         want = np.asarray(climb_up)[[row[i] for i in copters.tolist()]]
         assert np.array_equal(got[0]["vz"], -want) and want.size > 0
+
+
+# --- session 14: the snapshot's vehicles as columns, and its readers --------------------
+def old_frame(st, events, counters):
+    """gcs.web.frames.frame, verbatim (over VehicleHealth objects)."""
+    from collections import Counter
+
+    from gcs.web.frames import (
+        MAX_EDGES,
+        MAX_EVENTS,
+        MAX_LINK_ROWS,
+        MAX_VEHICLES,
+        STALE_AGE_S,
+        _r,
+        _stride,
+    )
+
+    """The page's view of ``st`` (see the module docstring). ``events``: the newest
+    operator events (:class:`EventLog`); ``counters``: refused input by kind beyond the
+    snapshot's own (uploads)."""
+    vs = st.vehicles
+    n = len(vs)
+    step = _stride(n, MAX_VEHICLES)
+    shown = range(0, n, step)
+    targets = st.targets_m
+    nan3 = (math.nan, math.nan, math.nan)
+    rows = np.array(
+        [
+            (*(vs[i].position_m or nan3), *(vs[i].velocity_mps or nan3)[:2],
+             *(targets[i] if i < len(targets) else nan3))
+            for i in shown
+        ],
+        dtype=float,
+    ).reshape(-1, 8).round(2)  # fmt: skip
+    vehicles = [
+        [
+            vs[i].sysid,
+            int(vs[i].alive),
+            vs[i].mode or "",
+            *(x if math.isfinite(x) else None for x in row),
+        ]
+        for i, row in zip(shown, rows.tolist(), strict=True)
+    ]
+    age = {v.sysid: v.link_age_s for v in vs}
+    # one pass, then set lookups (stale() is asked ~30 times per vehicle at 1000 vehicles)
+    fresh = {v.sysid for v in vs if v.alive and v.link_age_s <= STALE_AGE_S}
+
+    def stale(sysid: int) -> bool:
+        return sysid not in fresh
+
+    sent = {vs[i].sysid for i in shown}
+    inner = [e for e in st.edges if e.src in sent and e.dst in sent]
+    edges = []
+    for e in inner[:: _stride(len(inner), MAX_EDGES)][:MAX_EDGES]:
+        # what the receiver's law sees: the emulated τ_ij, or older telemetry (as MQTT)
+        delay = max(e.delay_s, 0.0, age.get(e.src, 0.0))
+        edges.append([e.src, e.dst, _r(1e3 * delay, 1), int(stale(e.src))])
+    heard = [v for v in vs if math.isfinite(v.link_age_s)]
+    heard.sort(key=lambda v: (not stale(v.sysid), -v.link_age_s))  # stale, then oldest first
+    links = [
+        [
+            v.sysid,
+            _r(1e3 * max(0.0, v.link_age_s), 1),
+            _r(100 * v.loss_fraction, 2),
+            v.rejected,
+            v.reboots,
+            int(stale(v.sysid)),
+        ]
+        for v in heard[:MAX_LINK_ROWS]
+    ]
+    m = st.metrics
+    refused = dict(st.telemetry_rejected)
+    refused["setpoints_guarded"] = st.setpoints_guarded
+    refused.update(counters)
+    return {
+        "now_s": _r(st.now_s, 3),
+        "mission": st.mission,
+        "flying": st.flying,
+        "mission_time_s": _r(st.mission_time_s, 2),
+        "phase_index": st.phase_index,
+        "topology": st.topology,
+        "hold": st.operator_hold,
+        "stopped_by": st.stopped_by,
+        "n": n,
+        "stride": step,
+        "vehicles": vehicles,
+        "leader": None if st.leader_m is None else [_r(x) for x in st.leader_m],
+        "edges": edges,
+        "edges_total": len(st.edges),
+        "links": links,
+        "stale_links": sum(stale(v.sysid) for v in vs),
+        "online": sum(v.alive for v in vs),
+        "modes": dict(Counter(v.mode or "unknown" for v in vs)),
+        "metrics": None
+        if m is None
+        else [
+            _r(m.t_s, 3),
+            _r(m.formation_error_m, 4),
+            _r(m.velocity_error_mps, 4),
+            _r(m.altitude_error_m, 4),
+        ],
+        "refused": refused,
+        "control_ticks": st.control_ticks,
+        "skipped_ticks": st.skipped_ticks,
+        "offboard_losses": st.offboard_losses,
+        "events": events[-MAX_EVENTS:],
+    }
+
+
+def old_mqtt_state(self) -> dict:
+    st = self.svc.status()
+    return {
+        "status": "online",
+        "mission": st.mission,
+        "phase": "flying" if st.flying else "connecting",
+        "phase_index": st.phase_index,
+        "topology": st.topology,
+        "vehicles": [v.sysid for v in st.vehicles],
+        "vehicles_online": [v.sysid for v in st.vehicles if v.alive],  # the old property
+        "mission_time_s": st.mission_time_s,
+    }
+
+
+def old_mqtt_telemetry(self) -> list[tuple[int, dict]]:
+    out = []
+    for v in self.svc.status().vehicles:
+        if not v.heard:
+            continue
+        p, vel = v.position_m, v.velocity_mps
+        out.append(
+            (
+                v.sysid,
+                {
+                    "t_s": v.sample_time_s,
+                    "sysid": v.sysid,
+                    "position_m": [round(x, 3) for x in p],
+                    "velocity_mps": [round(x, 3) for x in vel],
+                    "heading_deg": round(math.degrees(math.atan2(vel[1], vel[0])), 2),
+                    "speed_mps": round(math.hypot(vel[0], vel[1]), 3),
+                    # never negative: see docs/service.md, "Clocks"
+                    "link_age_s": round(max(0.0, v.link_age_s), 4),
+                },
+            )
+        )
+    return out
+
+
+def old_mqtt_metrics(self) -> dict | None:
+    st = self.svc.status()
+    m = st.metrics
+    if m is None:
+        return None
+    links = [
+        {
+            "sysid": v.sysid,
+            "age_s": round(max(0.0, v.link_age_s), 4),
+            "loss_fraction": round(v.loss_fraction, 4),
+            "rejected": v.rejected,
+            "reboots": v.reboots,
+        }
+        for v in st.vehicles
+        if math.isfinite(v.link_age_s)
+    ]
+    link_age = {lk["sysid"]: lk["age_s"] for lk in links}
+    # what the receiver's law sees: the emulated τ_ij, or older telemetry
+    edges = [
+        {
+            "from": e.src,
+            "to": e.dst,
+            "delay_s": round(max(e.delay_s, link_age.get(e.src, 0)), 4),
+        }
+        for e in st.edges
+    ]
+    return {
+        "t_s": m.t_s,
+        "formation_error_m": m.formation_error_m,
+        "velocity_error_mps": m.velocity_error_mps,
+        "altitude_error_m": m.altitude_error_m,
+        "topology": st.topology,
+        "links": links,
+        "edges": edges,
+        "telemetry_rejected": dict(st.telemetry_rejected),
+        "setpoints_guarded": st.setpoints_guarded,
+    }
+
+
+def _odd_status(n: int, seed: int) -> ServiceStatus:
+    """A snapshot from objects (as the agents' supervisor gives one) with what the
+    service's never has: repeated system ids, ages at the stale bound, NaN and negative
+    ages, positions without velocities' NaNs, more targets than vehicles."""
+    rng = np.random.default_rng(seed)
+    vehicles = []
+    for k in range(n):
+        heard = rng.random() < 0.8
+        age = float(rng.choice([0.5, 0.04, -0.01, math.nan, math.inf, 0.9, 0.0, -0.0]))
+        vehicles.append(
+            VehicleHealth(
+                sysid=int(rng.integers(1, max(2, n // 2))),  # repeats
+                alive=bool(rng.random() < 0.7),
+                sample_time_s=float(rng.normal()) if heard else -math.inf,
+                position_m=tuple(rng.normal(0, 500, 3).tolist()) if heard else None,
+                velocity_mps=(float(rng.normal()), math.nan, 1.0) if heard else None,
+                link_age_s=age,
+                loss_fraction=float(rng.random()),
+                rejected=int(rng.integers(0, 4)),
+                reboots=int(rng.integers(0, 2)),
+                mode=[None, "OFFBOARD", "HOLD"][k % 3],
+            )
+        )
+    return ServiceStatus(
+        now_s=5.0,
+        mission="odd",
+        flying=True,
+        mission_time_s=4.0,
+        phase_index=0,
+        topology="ring",
+        vehicles=tuple(vehicles),
+        metrics=None,
+        edges=tuple(EdgeDelay(1 + k % 5, 1 + (k + 1) % 5, 0.01 * k) for k in range(3 * n)),
+        telemetry_rejected=(),
+        setpoints_guarded=0,
+        control_ticks=1,
+        skipped_ticks=0,
+        stopped_by=None,
+        targets_m=tuple((float(k), 0.0, 1.0) for k in range(n + 3)),
+    )
+
+
+def _statuses(n: int, seed: int) -> list[ServiceStatus]:
+    svc = _linked_service(n, seed)
+    out = [svc.status()]
+    svc.tick.take_over(svc.clock.now() - 0.1, 0.0)
+    svc.rec.metrics(svc.tracks, svc.scenario, svc.ctl, 0.0, 0.0, 0.0)
+    out.append(svc.status())
+    out.append(FormationService(_scenario(n, seed), ServiceOptions(), SimClock(DT)).status())
+    out.append(_odd_status(n, seed))
+    return out
+
+
+@pytest.mark.parametrize(("n", "seed"), [(2, 4), (3, 0), (9, 1), (120, 2), (1000, 3)])
+def test_the_live_views_frame_from_columns_is_the_frame_from_objects(n, seed):
+    from gcs.web.frames import frame
+
+    for st in _statuses(n, seed):
+        events = [{"t": 1.0, "kind": "x"}] * 50
+        old = old_frame(st, events, {"uploads_refused_http": 2})
+        new = frame(st, events, {"uploads_refused_http": 2})
+        assert _same(new, old)  # key by key, types included (JSON: 1 is not true)
+        assert new["links"] or not np.isfinite(st.vehicles.link_age_s).any()
+
+
+@pytest.mark.parametrize(("n", "seed"), [(2, 0), (9, 1), (120, 2), (1000, 3)])
+def test_the_mqtt_topics_from_columns_are_the_topics_from_objects(n, seed):
+    from gcs.service.mqtt import MqttBridge
+
+    for st in _statuses(n, seed)[:3]:  # the service's (positions exactly where heard)
+        bridge = types.SimpleNamespace(svc=types.SimpleNamespace(status=lambda st=st: st))
+        assert _same(MqttBridge.state(bridge), old_mqtt_state(bridge))
+        assert _same(MqttBridge.telemetry(bridge), old_mqtt_telemetry(bridge))
+        assert _same(MqttBridge.metrics(bridge), old_mqtt_metrics(bridge))
+    odd = _odd_status(n, seed)
+    bridge = types.SimpleNamespace(svc=types.SimpleNamespace(status=lambda: odd))
+    assert _same(MqttBridge.state(bridge), old_mqtt_state(bridge))
+
+
+def test_the_snapshots_vehicles_are_built_only_when_read_and_keep_their_instant():
+    from gcs.service.status import FleetHealth
+
+    n = 50
+    svc = _linked_service(n, 5)
+    st = svc.status()
+    vs = st.vehicles
+    assert isinstance(vs, FleetHealth) and len(vs) == n
+    assert all(v is None for v in vs._built)  # nothing built for a count
+    assert st.vehicles_online == [v.sysid for v in old_vehicles(svc)[0] if v.alive]
+    assert sum(v is not None for v in vs._built) == 0
+    ref = old_vehicles(svc)[0]
+    # the tracks move on after the snapshot: what it says stays what it was then
+    svc.tracks.add_many(np.arange(n), np.full(n, 9.0), np.ones((n, 6)))
+    svc.clock.advance(50)
+    assert _same(vs[-1], ref[-1]) and _same(vs[3], ref[3])
+    assert sum(v is not None for v in vs._built) == 2
+    assert vs[3] is vs[3]  # built once
+    assert _same(list(vs[2:9:3]), list(ref[2:9:3])) and vs[5:2] == ()
+    assert _same(list(vs), list(ref))
+    # equality as a tuple's (NaN fields: equal only as the same objects)
+    assert vs == tuple(vs) and FleetHealth.of(ref) == tuple(ref) and FleetHealth.of(ref) != vs
+    assert hash(FleetHealth.of(ref[:1])) == hash(tuple(ref[:1]))
+    with pytest.raises(IndexError):
+        vs[n]
+    with pytest.raises(IndexError):
+        vs[-n - 1]
+    with pytest.raises(ValueError):
+        vs.alive[0] = False  # read-only columns
+    assert not FleetHealth.of(()) and st.vehicles.sysid.tolist() == list(svc.scenario.vehicle_ids)
+
+
+def old_status(self) -> ServiceStatus:
+    """FormationService.status of session 13, verbatim (its VehicleHealth objects all
+    built at once). A frozen snapshot of the service now (mission, health, errors, counters): the
+    one interface of the MQTT bridge and of the demo's progress line."""
+    now = self.clock.now()
+    sc = self.scenario
+    ctl = self.ctl
+    tau = self.mission_time()
+    alive = self.health.peek(now)  # read only: the ticks apply the hysteresis
+    times = self.tracks.latest_time
+    states = self.tracks.latest_state()
+    links = self.links
+    cols = old_vehicle_columns(self, now, alive, times, states, links)
+    vehicles = tuple(VehicleHealth(*v) for v in zip(*cols, strict=True))
+    edges = []
+    leader, targets = None, ()
+    if ctl is not None and tau is not None:
+        xi0 = ctl.reference.leader(np.array([tau]))[0]
+        leader = (float(xi0[0]), float(xi0[1]), float(xi0[2]))
+        tg = xi0 + sc.formations[sc.phase_at(tau).formation]
+        targets = tuple(map(tuple, tg.tolist()))
+        e = ctl.edges
+        ages = ctl.row_ages(tau)
+        w = ctl.links(tau).weights[:, 0]
+        r = np.flatnonzero((w > 0) & ~e.is_self)
+        ids = np.asarray(sc.vehicle_ids)
+        edges = [
+            EdgeDelay(*x)
+            for x in zip(
+                ids[e.src[r]].tolist(), ids[e.dst[r]].tolist(), ages[r].tolist(), strict=True
+            )
+        ]
+    return ServiceStatus(
+        now_s=now,
+        mission=sc.name,
+        flying=self.t0 is not None,
+        mission_time_s=tau,
+        phase_index=sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
+        topology=ctl.topology_at(tau) if ctl is not None and tau is not None else None,
+        vehicles=vehicles,
+        metrics=self.rec.latest(),
+        edges=tuple(edges),
+        telemetry_rejected=tuple(self.rejected_totals().items()),
+        setpoints_guarded=self.guard.total(),
+        control_ticks=self.rec.ticks,
+        skipped_ticks=self.rec.skipped_ticks,
+        stopped_by=self.stopped_by,
+        operator_hold=self.held,
+        leader_m=leader,
+        targets_m=targets,
+        events=tuple(dict(e) for e in self.rec.events[-EVENTS_KEPT:]),
+        events_total=len(self.rec.events),
+        offboard_losses=self.rec.offboard_losses,
+    )
+
+
+def old_vehicle_columns(self, now, alive, times, states, links) -> tuple:
+    """The fields of every vehicle's :class:`VehicleHealth`, in their order, as (n,)
+    lists (from the fleet's arrays, no per-vehicle arithmetic; issue 12)."""
+    n = self.n
+    heard = np.isfinite(times)
+    pos = states[:, :3].tolist()
+    vel = states[:, 3:].tolist()
+    hd = heard.tolist()
+    position = [tuple(p) if h else None for p, h in zip(pos, hd, strict=True)]
+    velocity = [tuple(v) if h else None for v, h in zip(vel, hd, strict=True)]
+    table = self.fleet.table
+    if len(links) == n and table is not None:
+        # VehicleLink.lost, unique_frames and rejected, read from the table for all
+        sq = table.seq
+        lost = np.where(sq.has, np.maximum(0, sq.newest - sq.first + 1 - sq.unique), 0)
+        loss = (lost / np.maximum(1, sq.unique + lost)).tolist()
+        rejected = table.gate.counts[:, 1:].sum(axis=1).tolist()
+        reboots = [len(lk.reboot_times) for lk in links]
+        # a mode's name from a dict: Enum.name is a descriptor call per vehicle
+        names = service_mod._MODE_NAMES
+        modes = [None if (m := lk.status.mode) is None else names.get(m) or m.name for lk in links]
+    else:
+        loss, rejected, reboots, modes = [0.0] * n, [0] * n, [0] * n, [None] * n
+    return (
+        list(self.scenario.vehicle_ids),
+        alive.astype(bool).tolist(),
+        times.astype(float).tolist(),
+        position,
+        velocity,
+        (now - times).tolist(),
+        loss,
+        rejected,
+        reboots,
+        modes,
+    )
+
+
+@pytest.mark.parametrize(("n", "seed"), [(2, 0), (9, 1), (120, 2), (600, 3)])
+def test_the_snapshot_of_columns_is_the_snapshot_of_session_13(n, seed):
+    svc = _linked_service(n, seed)
+    for flying in (False, True):
+        if flying:
+            svc.tick.take_over(svc.clock.now() - 0.1, 0.0)
+        new, old = svc.status(), old_status(svc)
+        assert _same(list(new.vehicles), list(old.vehicles))
+        for f in dataclasses.fields(ServiceStatus):
+            if f.name != "vehicles":
+                assert _same(getattr(new, f.name), getattr(old, f.name)), f.name

@@ -1,5 +1,7 @@
 """Telemetry tracks (irregular samples read at any time) and TIMESYNC offset estimation."""
 
+from collections import deque
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -101,3 +103,126 @@ def test_the_offset_does_not_jump_when_its_best_exchange_leaves_the_window():
     # a less queued exchange than any in the window takes over
     est.add(10.0, 10.0 + 0.001 + true_offset + 0.040, 10.0 + 0.002)
     assert est.offset == pytest.approx(true_offset + 0.040, abs=1e-12)
+
+
+# --- session 14: the estimator's window bounds kept per sample (the old one, verbatim) ---
+class OldOffsetEstimator:
+    """gcs.core.timesync.OffsetEstimator before session 14, verbatim."""
+
+    def __init__(self, window: int = 16, jump_margin: float = 0.05) -> None:
+        self._samples: deque[tuple[float, float]] = deque(maxlen=window)  # (rtt, offset)
+        self.jump_margin = jump_margin
+        self.jumps = 0
+        """Exchanges that showed the vehicle's clock had jumped (the window restarted)."""
+        self._est: float | None = None
+
+    def add(self, sent: float, remote: float, received: float) -> None:
+        """One exchange: our send time, the vehicle's time, our receive time (s).
+
+        Each exchange bounds the true offset to ``offset ± rtt/2``. When the new bound
+        and the current estimate's cannot both hold (they are further apart than the two
+        half round trips plus ``jump_margin``, which covers a remote clock that ticks in
+        steps), the vehicle's clock has jumped (a simulator that lost time under load, a
+        reboot): the older exchanges describe a clock that no longer exists and are
+        dropped, instead of holding a wrong offset for up to ``window`` exchanges.
+        """
+        rtt = received - sent
+        if rtt < 0:
+            return
+        offset = remote - 0.5 * (sent + received)
+        if self._samples:
+            best_rtt, best = min(self._samples)
+            if abs(offset - best) > 0.5 * (rtt + best_rtt) + self.jump_margin:
+                self._samples.clear()
+                self.jumps += 1
+        better = not self._samples or rtt < min(self._samples)[0]
+        self._samples.append((rtt, offset))
+        if better or self._est is None:
+            self._est = offset
+            return
+        lo = max(o - 0.5 * r for r, o in self._samples)
+        hi = min(o + 0.5 * r for r, o in self._samples)
+        if lo <= hi:  # keep the estimate while every exchange admits it
+            self._est = min(max(self._est, lo), hi)
+        else:  # the bounds disagree (a drifting clock): the least queued exchange
+            self._est = min(self._samples)[1]
+
+    @property
+    def ready(self) -> bool:
+        return bool(self._samples)
+
+    @property
+    def offset(self) -> float:
+        if not self._samples or self._est is None:
+            raise LookupError("no TIMESYNC exchange yet")
+        return self._est
+
+    @property
+    def rtt(self) -> float:
+        if not self._samples:
+            raise LookupError("no TIMESYNC exchange yet")
+        return min(self._samples)[0]
+
+    def to_local(self, remote_time: float) -> float:
+        """A vehicle time stamp expressed on the local clock."""
+        return remote_time - self.offset
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self._est = None
+
+
+def _exchanges(rng, k: int) -> list[tuple[float, float, float]]:
+    """TIMESYNC exchanges (sent, remote, received) of one link: queueing that varies,
+    ties of round trips and offsets, signed zeros, clock jumps, negative round trips and
+    non-finite times."""
+    out = []
+    off = float(rng.normal(0, 100))
+    t = 0.0
+    for _ in range(k):
+        t += float(rng.choice([0.2, 2.0]))
+        u = rng.random()
+        if u < 0.05:
+            off += float(rng.choice([-17.5, 0.3, 40.0]))  # a jump, a reboot
+        rtt = float(rng.choice([0.0, -0.0, 0.004, 0.004, 0.01, 0.05, 0.1])) + (
+            0.0 if rng.random() < 0.5 else float(rng.exponential(0.02))
+        )
+        sent, received = t, t + rtt
+        remote = off + 0.5 * (sent + received) + float(rng.choice([0.0, 0.0, 0.001, -0.002]))
+        if u > 0.97:
+            received = sent - 0.01  # a negative round trip: ignored
+        elif u > 0.95:
+            remote = float(rng.choice([np.nan, np.inf, -np.inf]))
+        elif u > 0.93:
+            sent = np.nan
+        out.append((sent, remote, received))
+    return out
+
+
+def _view(e) -> tuple:
+    def get(name):
+        try:
+            return getattr(e, name)
+        except LookupError:
+            return "none"
+
+    return (e.ready, get("offset"), get("rtt"), e.jumps, list(e._samples))
+
+
+def _same_view(a, b) -> bool:
+    return repr(a) == repr(b)  # NaN, signed zeros and types alike
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_estimator_with_bounds_per_sample_is_the_one_of_the_window_scans(seed):
+    rng = np.random.default_rng(seed)
+    window = int(rng.choice([1, 2, 3, 16]))
+    new, old = OffsetEstimator(window), OldOffsetEstimator(window)
+    for k, (sent, remote, received) in enumerate(_exchanges(rng, 300)):
+        new.add(sent, remote, received)
+        old.add(sent, remote, received)
+        assert _same_view(_view(new), _view(old)), k
+        if rng.random() < 0.02:
+            new.reset()
+            old.reset()
+    assert old.jumps > 0 or window == 1

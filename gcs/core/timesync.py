@@ -16,6 +16,7 @@ consecutive samples mapped through two offsets gave rates over near-zero interva
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 
@@ -24,10 +25,36 @@ class OffsetEstimator:
 
     def __init__(self, window: int = 16, jump_margin: float = 0.05) -> None:
         self._samples: deque[tuple[float, float]] = deque(maxlen=window)  # (rtt, offset)
+        # each sample's bounds on the offset, offset ∓ rtt/2, in the samples' order: the
+        # window's bounds are then one max and one min in C (a TIMESYNC round answers
+        # from every vehicle at once: 1000 estimators in one receive at 1000 vehicles)
+        self._lo: deque[float] = deque(maxlen=window)
+        self._hi: deque[float] = deque(maxlen=window)
+        self._best: tuple[float, float] | None = None
+        """min(_samples) while every sample is finite (None: compute it)."""
+        self._odd = False
+        """A non-finite sample is in the window: min() is then order-dependent, taken
+        over the window each time as before."""
         self.jump_margin = jump_margin
         self.jumps = 0
         """Exchanges that showed the vehicle's clock had jumped (the window restarted)."""
         self._est: float | None = None
+
+    def _min(self) -> tuple[float, float]:
+        """min(self._samples) (not empty)."""
+        if self._best is None:
+            best = min(self._samples)
+            if self._odd:
+                return best
+            self._best = best
+        return self._best
+
+    def _clear(self) -> None:
+        self._samples.clear()
+        self._lo.clear()
+        self._hi.clear()
+        self._best = None
+        self._odd = False
 
     def add(self, sent: float, remote: float, received: float) -> None:
         """One exchange: our send time, the vehicle's time, our receive time (s).
@@ -43,22 +70,34 @@ class OffsetEstimator:
         if rtt < 0:
             return
         offset = remote - 0.5 * (sent + received)
-        if self._samples:
-            best_rtt, best = min(self._samples)
+        samples = self._samples
+        if samples:
+            best_rtt, best = self._min()
             if abs(offset - best) > 0.5 * (rtt + best_rtt) + self.jump_margin:
-                self._samples.clear()
+                self._clear()
                 self.jumps += 1
-        better = not self._samples or rtt < min(self._samples)[0]
-        self._samples.append((rtt, offset))
+        better = not samples or rtt < self._min()[0]
+        new = (rtt, offset)
+        full = len(samples) == samples.maxlen
+        if full and self._best is not None and samples[0] == self._best:
+            self._best = None  # the least queued one leaves the window: found again
+        samples.append(new)
+        self._lo.append(offset - 0.5 * rtt)
+        self._hi.append(offset + 0.5 * rtt)
+        if not (math.isfinite(rtt) and math.isfinite(offset)):
+            self._odd = True
+            self._best = None
+        elif self._best is not None and new < self._best:
+            self._best = new
         if better or self._est is None:
             self._est = offset
             return
-        lo = max(o - 0.5 * r for r, o in self._samples)
-        hi = min(o + 0.5 * r for r, o in self._samples)
+        lo = max(self._lo)
+        hi = min(self._hi)
         if lo <= hi:  # keep the estimate while every exchange admits it
             self._est = min(max(self._est, lo), hi)
         else:  # the bounds disagree (a drifting clock): the least queued exchange
-            self._est = min(self._samples)[1]
+            self._est = self._min()[1]
 
     @property
     def ready(self) -> bool:
@@ -74,12 +113,12 @@ class OffsetEstimator:
     def rtt(self) -> float:
         if not self._samples:
             raise LookupError("no TIMESYNC exchange yet")
-        return min(self._samples)[0]
+        return self._min()[0]
 
     def to_local(self, remote_time: float) -> float:
         """A vehicle time stamp expressed on the local clock."""
         return remote_time - self.offset
 
     def reset(self) -> None:
-        self._samples.clear()
+        self._clear()
         self._est = None

@@ -367,13 +367,7 @@ class VehicleLink:
                 return
             self._home(msg)
         elif isinstance(msg, Timesync):
-            if msg.tc1 != 0:
-                sent = self._ts_pending.pop(msg.ts1, None)
-                if sent is not None:
-                    try:
-                        self._timesync_answer(sent, msg.tc1 * 1e-9, now)
-                    finally:
-                        self.publish_placement()
+            self._timesync(msg.tc1, msg.ts1, now)
         elif isinstance(msg, CommandAck):
             # the ACK's source is the command's target: that triple names the command
             fut = self._acks.get((msg.command, msg.src_system, msg.src_component))
@@ -391,6 +385,24 @@ class VehicleLink:
             st.texts.append(text)
             del st.texts[:-20]
             log.info("vehicle %d says: %s", self.expected_sysid, text)
+
+    def take_timesync(self, tc1: int, ts1: int, now: float) -> None:
+        """:meth:`take` of a TIMESYNC(tc1, ts1) from the vehicle's autopilot system,
+        without the message object (the batched path: a round of answers from every
+        vehicle at once)."""
+        try:
+            self._timesync(tc1, ts1, now)
+        except (ValueError, ArithmeticError) as err:  # never die of a frame's content
+            self._refuse("range", f"Timesync: {err}")
+
+    def _timesync(self, tc1: int, ts1: int, now: float) -> None:
+        if tc1 != 0:
+            sent = self._ts_pending.pop(ts1, None)
+            if sent is not None:
+                try:
+                    self._timesync_answer(sent, tc1 * 1e-9, now)
+                finally:
+                    self.publish_placement()
 
     def _home(self, msg: HomePosition) -> None:
         st = self.status

@@ -52,6 +52,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlparse
 
 import aiomqtt
+import numpy as np
 
 from fcbase.errors import ConfigError
 from gcs.service.receiver import Connect, Upload, receiver_main
@@ -429,29 +430,35 @@ class MqttBridge:
             "phase": "flying" if st.flying else "connecting",
             "phase_index": st.phase_index,
             "topology": st.topology,
-            "vehicles": [v.sysid for v in st.vehicles],
+            "vehicles": st.vehicles.sysid.tolist(),
             "vehicles_online": st.vehicles_online,
             "mission_time_s": st.mission_time_s,
         }
 
     def telemetry(self) -> list[tuple[int, dict]]:
+        vs = self.svc.status().vehicles  # columns: no object per vehicle (issue 12)
+        heard = np.flatnonzero(np.isfinite(vs.sample_time_s))
         out = []
-        for v in self.svc.status().vehicles:
-            if not v.heard:
-                continue
-            p, vel = v.position_m, v.velocity_mps
+        for sysid, t, p, vel, age in zip(
+            vs.sysid[heard].tolist(),
+            vs.sample_time_s[heard].tolist(),
+            vs.position_m[heard].tolist(),
+            vs.velocity_mps[heard].tolist(),
+            vs.link_age_s[heard].tolist(),
+            strict=True,
+        ):
             out.append(
                 (
-                    v.sysid,
+                    sysid,
                     {
-                        "t_s": v.sample_time_s,
-                        "sysid": v.sysid,
+                        "t_s": t,
+                        "sysid": sysid,
                         "position_m": [round(x, 3) for x in p],
                         "velocity_mps": [round(x, 3) for x in vel],
                         "heading_deg": round(math.degrees(math.atan2(vel[1], vel[0])), 2),
                         "speed_mps": round(math.hypot(vel[0], vel[1]), 3),
                         # never negative: see docs/service.md, "Clocks"
-                        "link_age_s": round(max(0.0, v.link_age_s), 4),
+                        "link_age_s": round(max(0.0, age), 4),
                     },
                 )
             )
@@ -462,16 +469,24 @@ class MqttBridge:
         m = st.metrics
         if m is None:
             return None
+        vs = st.vehicles
+        k = np.flatnonzero(np.isfinite(vs.link_age_s))
         links = [
             {
-                "sysid": v.sysid,
-                "age_s": round(max(0.0, v.link_age_s), 4),
-                "loss_fraction": round(v.loss_fraction, 4),
-                "rejected": v.rejected,
-                "reboots": v.reboots,
+                "sysid": sysid,
+                "age_s": round(max(0.0, age), 4),
+                "loss_fraction": round(loss, 4),
+                "rejected": rejected,
+                "reboots": reboots,
             }
-            for v in st.vehicles
-            if math.isfinite(v.link_age_s)
+            for sysid, age, loss, rejected, reboots in zip(
+                vs.sysid[k].tolist(),
+                vs.link_age_s[k].tolist(),
+                vs.loss_fraction[k].tolist(),
+                vs.rejected[k].tolist(),
+                vs.reboots[k].tolist(),
+                strict=True,
+            )
         ]
         link_age = {lk["sysid"]: lk["age_s"] for lk in links}
         # what the receiver's law sees: the emulated τ_ij, or older telemetry

@@ -91,7 +91,8 @@ HB_DTYPE = BatchEncoder(Heartbeat).dtype
 HB_FIELDS = tuple(f for f in HB_DTYPE.names if f in Heartbeat.__dataclass_fields__)
 TS_ID = Timesync.msg_id
 TS_DTYPE = BatchEncoder(Timesync).dtype
-TS_FIELDS = tuple(f for f in TS_DTYPE.names if f in Timesync.__dataclass_fields__)
+TS_FIELDS = ["tc1", "ts1"]
+"""What a TIMESYNC answer carries for :meth:`VehicleLink.take_timesync`, in its order."""
 _ACTED_APART = np.r_[SLOW_IDS[SLOW_IDS != TS_ID], LPN_ID]
 """What keeps a slow datagram on the per-frame path even with its TIMESYNC decoded here
 (every other message of :data:`SLOW_IDS`, and a position)."""
@@ -449,7 +450,7 @@ class BatchReceiver:
             )
             ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
             tss = (
-                fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[list(TS_FIELDS)].tolist()
+                fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[TS_FIELDS].tolist()
                 if ts.size
                 else []
             )
@@ -491,15 +492,9 @@ class BatchReceiver:
                         self._positions(prow, prec, now)
                     for one in passes or ():
                         self._positions(prow[one], prec[one], now)
-                for f, vals in zip(ts.tolist(), tss, strict=True):
+                for f, (tc1, ts1) in zip(ts.tolist(), tss, strict=True):
                     if fround[f] == j:  # its datagram's turn (after the round's fast ones)
-                        msg = Timesync(
-                            **dict(zip(TS_FIELDS, vals, strict=True)),
-                            src_system=int(w_sys[f]),
-                            src_component=int(compid[f]),
-                            packet_seq=int(seq[f]),
-                        )
-                        self.links[int(frow[f])].take(msg, now)
+                        self.links[int(frow[f])].take_timesync(tc1, ts1, now)
             for k in np.flatnonzero(apart & (rounds == j)).tolist():
                 self.slow_datagrams += 1
                 dg = v.datagram(int(sel[k]))

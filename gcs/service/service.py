@@ -70,7 +70,7 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
-from gcs.service.status import EVENTS_KEPT, EdgeDelay, ServiceStatus, VehicleHealth
+from gcs.service.status import EVENTS_KEPT, EdgeDelay, FleetHealth, ServiceStatus
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
@@ -692,8 +692,7 @@ class FormationService:
         times = self.tracks.latest_time
         states = self.tracks.latest_state()
         links = self.links
-        cols = self._vehicle_columns(now, alive, times, states, links)
-        vehicles = tuple(VehicleHealth(*v) for v in zip(*cols, strict=True))
+        vehicles = FleetHealth(*self._vehicle_columns(now, alive, times, states, links))
         edges = []
         leader, targets = None, ()
         if ctl is not None and tau is not None:
@@ -736,22 +735,17 @@ class FormationService:
         )
 
     def _vehicle_columns(self, now, alive, times, states, links) -> tuple:
-        """The fields of every vehicle's :class:`VehicleHealth`, in their order, as (n,)
-        lists (from the fleet's arrays, no per-vehicle arithmetic; issue 12)."""
+        """The columns of :class:`FleetHealth` (every vehicle's :class:`VehicleHealth`
+        fields), from the fleet's arrays: no per-vehicle arithmetic, and no object per
+        vehicle unless one is read (issue 12)."""
         n = self.n
-        heard = np.isfinite(times)
-        pos = states[:, :3].tolist()
-        vel = states[:, 3:].tolist()
-        hd = heard.tolist()
-        position = [tuple(p) if h else None for p, h in zip(pos, hd, strict=True)]
-        velocity = [tuple(v) if h else None for v, h in zip(vel, hd, strict=True)]
         table = self.fleet.table
         if len(links) == n and table is not None:
             # VehicleLink.lost, unique_frames and rejected, read from the table for all
             sq = table.seq
             lost = np.where(sq.has, np.maximum(0, sq.newest - sq.first + 1 - sq.unique), 0)
-            loss = (lost / np.maximum(1, sq.unique + lost)).tolist()
-            rejected = table.gate.counts[:, 1:].sum(axis=1).tolist()
+            loss = lost / np.maximum(1, sq.unique + lost)
+            rejected = table.gate.counts[:, 1:].sum(axis=1)
             reboots = [len(lk.reboot_times) for lk in links]
             # a mode's name from a dict: Enum.name is a descriptor call per vehicle
             names = _MODE_NAMES
@@ -759,14 +753,16 @@ class FormationService:
                 None if (m := lk.status.mode) is None else names.get(m) or m.name for lk in links
             ]
         else:
-            loss, rejected, reboots, modes = [0.0] * n, [0] * n, [0] * n, [None] * n
+            loss, rejected, reboots, modes = np.zeros(n), np.zeros(n, int), [0] * n, [None] * n
+        heard = np.isfinite(times)[:, None]
         return (
-            list(self.scenario.vehicle_ids),
-            alive.astype(bool).tolist(),
-            times.astype(float).tolist(),
-            position,
-            velocity,
-            (now - times).tolist(),
+            self.scenario.vehicle_ids,
+            alive,
+            times,
+            heard[:, 0],
+            np.where(heard, states[:, :3], np.nan),
+            np.where(heard, states[:, 3:], np.nan),
+            now - times,
             loss,
             rejected,
             reboots,

@@ -12,7 +12,10 @@ common frame.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 from gcs.service.recorder import MetricSample
 
@@ -46,6 +49,155 @@ class VehicleHealth:
         return math.isfinite(self.sample_time_s)
 
 
+class FleetHealth(Sequence):
+    """Every vehicle's :class:`VehicleHealth`, fleet order, kept as (n,) columns: an
+    object is built only for the vehicles someone reads one by one (issue 12: building
+    all 1000 cost 3-4 ms a snapshot, several snapshots a second for the live view and
+    MQTT, which mostly want counts and columns). Indexing, iteration and equality are a
+    tuple's; the columns are read-only copies taken at the snapshot's instant.
+
+    Columns: ``sysid`` (n,) int, ``alive`` (n,) bool, ``sample_time_s`` (n,) s,
+    ``has_state`` (n,) bool, ``position_m`` and ``velocity_mps`` (n, 3) ENU (NaN where the
+    object's field is None: the service's objects have both where ``has_state``, neither
+    elsewhere), ``link_age_s`` (n,) s, ``loss_fraction`` (n,), ``rejected`` and
+    ``reboots`` (n,) int, ``mode`` (n,) tuple of str or None.
+    """
+
+    __slots__ = (
+        "_built",
+        "_lists",
+        "alive",
+        "has_state",
+        "link_age_s",
+        "loss_fraction",
+        "mode",
+        "position_m",
+        "reboots",
+        "rejected",
+        "sample_time_s",
+        "sysid",
+        "velocity_mps",
+    )
+
+    def __init__(
+        self,
+        sysid,
+        alive,
+        sample_time_s,
+        has_state,
+        position_m,
+        velocity_mps,
+        link_age_s,
+        loss_fraction,
+        rejected,
+        reboots,
+        mode,
+    ) -> None:
+        def col(x, dtype, shape) -> np.ndarray:
+            a = np.array(x, dtype=dtype).reshape(shape)  # a copy: the snapshot's own
+            a.flags.writeable = False
+            return a
+
+        n = len(sysid)
+        self.sysid = col(sysid, np.int64, (n,))
+        self.alive = col(alive, bool, (n,))
+        self.sample_time_s = col(sample_time_s, float, (n,))
+        self.has_state = col(has_state, bool, (n,))
+        self.position_m = col(position_m, float, (n, 3))
+        self.velocity_mps = col(velocity_mps, float, (n, 3))
+        self.link_age_s = col(link_age_s, float, (n,))
+        self.loss_fraction = col(loss_fraction, float, (n,))
+        self.rejected = col(rejected, np.int64, (n,))
+        self.reboots = col(reboots, np.int64, (n,))
+        self.mode = tuple(mode)
+        if len(self.mode) != n:
+            raise ValueError(f"{len(self.mode)} modes for {n} vehicles")
+        self._built: list[VehicleHealth | None] = [None] * n
+        self._lists: tuple | None = None
+
+    @classmethod
+    def of(cls, vehicles: Sequence[VehicleHealth]) -> FleetHealth:
+        """The columns of given objects (which it then hands out as they are)."""
+        if isinstance(vehicles, FleetHealth):
+            return vehicles
+        vs = tuple(vehicles)
+        nan3 = (math.nan, math.nan, math.nan)
+        out = cls(
+            [v.sysid for v in vs],
+            [v.alive for v in vs],
+            [v.sample_time_s for v in vs],
+            [v.position_m is not None for v in vs],
+            [v.position_m or nan3 for v in vs],
+            [v.velocity_mps or nan3 for v in vs],
+            [v.link_age_s for v in vs],
+            [v.loss_fraction for v in vs],
+            [v.rejected for v in vs],
+            [v.reboots for v in vs],
+            [v.mode for v in vs],
+        )
+        out._built = list(vs)
+        return out
+
+    def __len__(self) -> int:
+        return len(self._built)
+
+    def _item(self, i: int) -> VehicleHealth:
+        v = self._built[i]
+        if v is None:
+            if self._lists is None:  # one conversion of every column to Python numbers
+                self._lists = (
+                    self.sysid.tolist(),
+                    self.alive.tolist(),
+                    self.sample_time_s.tolist(),
+                    self.has_state.tolist(),
+                    self.position_m.tolist(),
+                    self.velocity_mps.tolist(),
+                    self.link_age_s.tolist(),
+                    self.loss_fraction.tolist(),
+                    self.rejected.tolist(),
+                    self.reboots.tolist(),
+                )
+            sy, al, ts, hs, pos, vel, age, loss, rej, reb = self._lists
+            has = hs[i]
+            v = VehicleHealth(
+                sy[i],
+                al[i],
+                ts[i],
+                tuple(pos[i]) if has else None,
+                tuple(vel[i]) if has else None,
+                age[i],
+                loss[i],
+                rej[i],
+                reb[i],
+                self.mode[i],
+            )
+            self._built[i] = v
+        return v
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return tuple(self._item(k) for k in range(*i.indices(len(self))))
+        n = len(self)
+        k = i.__index__()
+        if not -n <= k < n:
+            raise IndexError("vehicle index out of range")
+        return self._item(k % n if k < 0 else k)
+
+    def __iter__(self):
+        return (self._item(k) for k in range(len(self)))
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, (FleetHealth, tuple)):
+            return tuple(self) == tuple(other)
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(tuple(self))
+
+    def __repr__(self) -> str:
+        return f"FleetHealth({len(self)} vehicles)"
+
+
 @dataclass(frozen=True)
 class EdgeDelay:
     """A live link of the network: ``dst``'s law reads ``src`` (sysids) ``delay_s`` old
@@ -67,7 +219,9 @@ class ServiceStatus:
     mission_time_s: float | None
     phase_index: int | None
     topology: str | None
-    vehicles: tuple[VehicleHealth, ...]
+    vehicles: FleetHealth
+    """Every vehicle, fleet order (given a tuple of :class:`VehicleHealth`, its columns
+    are taken from them)."""
     metrics: MetricSample | None
     """The newest point of the formation/velocity/altitude error series."""
     edges: tuple[EdgeDelay, ...]
@@ -93,6 +247,10 @@ class ServiceStatus:
     offboard_losses: int = 0
     """Vehicles that left OFFBOARD during the mission without an operator's HOLD."""
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.vehicles, FleetHealth):
+            object.__setattr__(self, "vehicles", FleetHealth.of(self.vehicles))
+
     @property
     def overruns(self) -> int:
         """The former name of :attr:`skipped_ticks`."""
@@ -101,4 +259,5 @@ class ServiceStatus:
     @property
     def vehicles_online(self) -> list[int]:
         """Sysids of the vehicles in their neighbours' sets."""
-        return [v.sysid for v in self.vehicles if v.alive]
+        vs = self.vehicles
+        return vs.sysid[vs.alive].tolist()

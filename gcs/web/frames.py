@@ -55,56 +55,62 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
     """The page's view of ``st`` (see the module docstring). ``events``: the newest
     operator events (:class:`EventLog`); ``counters``: refused input by kind beyond the
     snapshot's own (uploads)."""
-    vs = st.vehicles
+    vs = st.vehicles  # columns (FleetHealth): objects only for the rows sent
     n = len(vs)
     step = _stride(n, MAX_VEHICLES)
-    shown = range(0, n, step)
+    shown = np.arange(0, n, step)
     targets = st.targets_m
-    nan3 = (math.nan, math.nan, math.nan)
-    rows = np.array(
-        [
-            (*(vs[i].position_m or nan3), *(vs[i].velocity_mps or nan3)[:2],
-             *(targets[i] if i < len(targets) else nan3))
-            for i in shown
-        ],
-        dtype=float,
-    ).reshape(-1, 8).round(2)  # fmt: skip
+    tg = np.full((n, 3), math.nan)
+    if k := min(len(targets), n):
+        tg[:k] = np.asarray(targets[:k], dtype=float)
+    rows = np.concatenate(
+        [vs.position_m[shown], vs.velocity_mps[shown, :2], tg[shown]], axis=1
+    ).round(2)
+    modes_shown = [vs.mode[i] or "" for i in shown.tolist()]
     vehicles = [
-        [
-            vs[i].sysid,
-            int(vs[i].alive),
-            vs[i].mode or "",
-            *(x if math.isfinite(x) else None for x in row),
-        ]
-        for i, row in zip(shown, rows.tolist(), strict=True)
+        [sysid, alive, mode, *(x if math.isfinite(x) else None for x in row)]
+        for sysid, alive, mode, row in zip(
+            vs.sysid[shown].tolist(),
+            vs.alive[shown].astype(int).tolist(),
+            modes_shown,
+            rows.tolist(),
+            strict=True,
+        )
     ]
-    age = {v.sysid: v.link_age_s for v in vs}
-    # one pass, then set lookups (stale() is asked ~30 times per vehicle at 1000 vehicles)
-    fresh = {v.sysid for v in vs if v.alive and v.link_age_s <= STALE_AGE_S}
+    sysids = vs.sysid.tolist()
+    ages = vs.link_age_s
+    age = dict(zip(sysids, ages.tolist(), strict=True))
+    # by system id, as the edges name them: a vehicle is stale if no vehicle of its id is
+    # fresh (in its neighbours' sets, with a young enough sample)
+    fresh = set(vs.sysid[vs.alive & (ages <= STALE_AGE_S)].tolist())
+    stale_v = ~np.isin(vs.sysid, np.fromiter(fresh, dtype=np.int64, count=len(fresh)))
 
     def stale(sysid: int) -> bool:
         return sysid not in fresh
 
-    sent = {vs[i].sysid for i in shown}
+    sent = set(vs.sysid[shown].tolist())
     inner = [e for e in st.edges if e.src in sent and e.dst in sent]
     edges = []
     for e in inner[:: _stride(len(inner), MAX_EDGES)][:MAX_EDGES]:
         # what the receiver's law sees: the emulated τ_ij, or older telemetry (as MQTT)
         delay = max(e.delay_s, 0.0, age.get(e.src, 0.0))
         edges.append([e.src, e.dst, _r(1e3 * delay, 1), int(stale(e.src))])
-    heard = [v for v in vs if math.isfinite(v.link_age_s)]
-    heard.sort(key=lambda v: (not stale(v.sysid), -v.link_age_s))  # stale, then oldest first
-    links = [
-        [
-            v.sysid,
-            _r(1e3 * max(0.0, v.link_age_s), 1),
-            _r(100 * v.loss_fraction, 2),
-            v.rejected,
-            v.reboots,
-            int(stale(v.sysid)),
-        ]
-        for v in heard[:MAX_LINK_ROWS]
-    ]
+    heard = np.flatnonzero(np.isfinite(ages))
+    # stale first, then the oldest first (a stable sort, as of the objects before)
+    heard = heard[np.lexsort((-ages[heard], ~stale_v[heard]))]
+    links = []
+    for i in heard[:MAX_LINK_ROWS].tolist():
+        v = vs[i]
+        links.append(
+            [
+                v.sysid,
+                _r(1e3 * max(0.0, v.link_age_s), 1),
+                _r(100 * v.loss_fraction, 2),
+                v.rejected,
+                v.reboots,
+                int(stale_v[i]),
+            ]
+        )
     m = st.metrics
     refused = dict(st.telemetry_rejected)
     refused["setpoints_guarded"] = st.setpoints_guarded
@@ -125,9 +131,9 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
         "edges": edges,
         "edges_total": len(st.edges),
         "links": links,
-        "stale_links": sum(stale(v.sysid) for v in vs),
-        "online": sum(v.alive for v in vs),
-        "modes": dict(Counter(v.mode or "unknown" for v in vs)),
+        "stale_links": int(stale_v.sum()),
+        "online": int(vs.alive.sum()),
+        "modes": dict(Counter(m or "unknown" for m in vs.mode)),
         "metrics": None
         if m is None
         else [_r(m.t_s, 3), _r(m.formation_error_m, 4), _r(m.velocity_error_mps, 4),
