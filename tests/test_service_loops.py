@@ -673,6 +673,7 @@ def _odd_status(n: int, seed: int) -> ServiceStatus:
     service's never has: repeated system ids, ages at the stale bound, NaN and negative
     ages, positions without velocities' NaNs, more targets than vehicles."""
     rng = np.random.default_rng(seed)
+    modes = [None, "OFFBOARD", "HOLD"] + (["", "unknown"] if seed % 2 else [])
     vehicles = []
     for k in range(n):
         heard = rng.random() < 0.8
@@ -688,7 +689,7 @@ def _odd_status(n: int, seed: int) -> ServiceStatus:
                 loss_fraction=float(rng.random()),
                 rejected=int(rng.integers(0, 4)),
                 reboots=int(rng.integers(0, 2)),
-                mode=[None, "OFFBOARD", "HOLD"][k % 3],
+                mode=modes[k % len(modes)],
             )
         )
     return ServiceStatus(
@@ -883,3 +884,17 @@ def test_the_snapshot_of_columns_is_the_snapshot_of_session_13(n, seed):
         for f in dataclasses.fields(ServiceStatus):
             if f.name != "vehicles":
                 assert _same(getattr(new, f.name), getattr(old, f.name)), f.name
+
+
+def test_the_mode_counts_in_c_are_the_counts_of_the_names():
+    from collections import Counter
+    from itertools import product
+
+    from gcs.web.frames import _mode_counts
+
+    names = [None, "", "unknown", "HOLD", "OFFBOARD"]
+    for k in range(4):
+        for modes in product(names, repeat=k):
+            want = dict(Counter(m or "unknown" for m in modes))
+            got = _mode_counts(modes)
+            assert got == want and list(got) == list(want), modes

@@ -79,6 +79,7 @@ from protocol.udp import Inbox
 
 log = logging.getLogger("gcs.service")
 _MODE_NAMES = {m: m.name for m in Px4Mode}
+_MODE_NAMES_BY_ID = {id(m): m.name for m in Px4Mode}  # members live as long as the class
 
 __all__ = [
     "CONTROLLER_OPTIONS",
@@ -747,10 +748,12 @@ class FormationService:
             loss = lost / np.maximum(1, sq.unique + lost)
             rejected = table.gate.counts[:, 1:].sum(axis=1)
             reboots = [len(lk.reboot_times) for lk in links]
-            # a mode's name from a dict: Enum.name is a descriptor call per vehicle
-            names = _MODE_NAMES
+            # a mode's name from a dict by the member's id: Enum.name is a descriptor call
+            # per vehicle, an Enum's hash another
+            names = _MODE_NAMES_BY_ID
             modes = [
-                None if (m := lk.status.mode) is None else names.get(m) or m.name for lk in links
+                None if (m := lk.status.mode) is None else names.get(id(m)) or m.name
+                for lk in links
             ]
         else:
             loss, rejected, reboots, modes = np.zeros(n), np.zeros(n, int), [0] * n, [None] * n

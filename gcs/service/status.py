@@ -66,6 +66,7 @@ class FleetHealth(Sequence):
     __slots__ = (
         "_built",
         "_lists",
+        "_reads",
         "alive",
         "has_state",
         "link_age_s",
@@ -114,6 +115,7 @@ class FleetHealth(Sequence):
             raise ValueError(f"{len(self.mode)} modes for {n} vehicles")
         self._built: list[VehicleHealth | None] = [None] * n
         self._lists: tuple | None = None
+        self._reads = 0
 
     @classmethod
     def of(cls, vehicles: Sequence[VehicleHealth]) -> FleetHealth:
@@ -144,35 +146,60 @@ class FleetHealth(Sequence):
     def _item(self, i: int) -> VehicleHealth:
         v = self._built[i]
         if v is None:
-            if self._lists is None:  # one conversion of every column to Python numbers
-                self._lists = (
-                    self.sysid.tolist(),
-                    self.alive.tolist(),
-                    self.sample_time_s.tolist(),
-                    self.has_state.tolist(),
-                    self.position_m.tolist(),
-                    self.velocity_mps.tolist(),
-                    self.link_age_s.tolist(),
-                    self.loss_fraction.tolist(),
-                    self.rejected.tolist(),
-                    self.reboots.tolist(),
-                )
-            sy, al, ts, hs, pos, vel, age, loss, rej, reb = self._lists
-            has = hs[i]
-            v = VehicleHealth(
-                sy[i],
-                al[i],
-                ts[i],
-                tuple(pos[i]) if has else None,
-                tuple(vel[i]) if has else None,
-                age[i],
-                loss[i],
-                rej[i],
-                reb[i],
-                self.mode[i],
-            )
+            v = self._from_lists(i) if self._lists is not None else self._from_row(i)
             self._built[i] = v
         return v
+
+    BULK_AFTER = 64
+    """Objects built from single rows before every column is converted to Python numbers
+    at once (what a full iteration wants; a few rows want only their own)."""
+
+    def _from_row(self, i: int) -> VehicleHealth:
+        self._reads = reads = self._reads + 1
+        if reads > self.BULK_AFTER:
+            return self._from_lists(i)
+        has = self.has_state.item(i)
+        return VehicleHealth(
+            self.sysid.item(i),
+            self.alive.item(i),
+            self.sample_time_s.item(i),
+            tuple(self.position_m[i].tolist()) if has else None,
+            tuple(self.velocity_mps[i].tolist()) if has else None,
+            self.link_age_s.item(i),
+            self.loss_fraction.item(i),
+            self.rejected.item(i),
+            self.reboots.item(i),
+            self.mode[i],
+        )
+
+    def _from_lists(self, i: int) -> VehicleHealth:
+        if self._lists is None:  # one conversion of every column to Python numbers
+            self._lists = (
+                self.sysid.tolist(),
+                self.alive.tolist(),
+                self.sample_time_s.tolist(),
+                self.has_state.tolist(),
+                self.position_m.tolist(),
+                self.velocity_mps.tolist(),
+                self.link_age_s.tolist(),
+                self.loss_fraction.tolist(),
+                self.rejected.tolist(),
+                self.reboots.tolist(),
+            )
+        sy, al, ts, hs, pos, vel, age, loss, rej, reb = self._lists
+        has = hs[i]
+        return VehicleHealth(
+            sy[i],
+            al[i],
+            ts[i],
+            tuple(pos[i]) if has else None,
+            tuple(vel[i]) if has else None,
+            age[i],
+            loss[i],
+            rej[i],
+            reb[i],
+            self.mode[i],
+        )
 
     def __getitem__(self, i):
         if isinstance(i, slice):

@@ -51,6 +51,16 @@ def _stride(n: int, cap: int) -> int:
     return max(1, math.ceil(n / cap))
 
 
+def _mode_counts(modes: tuple) -> dict[str, int]:
+    """``dict(Counter(m or "unknown" for m in modes))``, counted in C: None renamed after
+    counting (in the order of first appearance, as before) unless another falsy mode or a
+    mode named "unknown" would merge with it."""
+    c = Counter(modes)
+    if not all(k is None or k for k in c) or (None in c and "unknown" in c):
+        return dict(Counter(m or "unknown" for m in modes))
+    return {("unknown" if k is None else k): v for k, v in c.items()}
+
+
 def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> dict:
     """The page's view of ``st`` (see the module docstring). ``events``: the newest
     operator events (:class:`EventLog`); ``counters``: refused input by kind beyond the
@@ -66,14 +76,16 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
     rows = np.concatenate(
         [vs.position_m[shown], vs.velocity_mps[shown, :2], tg[shown]], axis=1
     ).round(2)
+    cells = rows.astype(object)  # Python floats, None where not finite
+    cells[~np.isfinite(rows)] = None
     modes_shown = [vs.mode[i] or "" for i in shown.tolist()]
     vehicles = [
-        [sysid, alive, mode, *(x if math.isfinite(x) else None for x in row)]
+        [sysid, alive, mode, *row]
         for sysid, alive, mode, row in zip(
             vs.sysid[shown].tolist(),
             vs.alive[shown].astype(int).tolist(),
             modes_shown,
-            rows.tolist(),
+            cells.tolist(),
             strict=True,
         )
     ]
@@ -133,7 +145,7 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
         "links": links,
         "stale_links": int(stale_v.sum()),
         "online": int(vs.alive.sum()),
-        "modes": dict(Counter(m or "unknown" for m in vs.mode)),
+        "modes": _mode_counts(vs.mode),
         "metrics": None
         if m is None
         else [_r(m.t_s, 3), _r(m.formation_error_m, 4), _r(m.velocity_error_mps, 4),
