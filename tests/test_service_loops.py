@@ -898,3 +898,106 @@ def test_the_mode_counts_in_c_are_the_counts_of_the_names():
             want = dict(Counter(m or "unknown" for m in modes))
             got = _mode_counts(modes)
             assert got == want and list(got) == list(want), modes
+
+
+def old_timesync_answer(self, sent: float, remote: float, now: float) -> None:
+    """VehicleLink._timesync_answer before session 14, verbatim."""
+    if not math.isfinite(remote) or now < sent:
+        return
+    if getattr(self.timesync, "fixed", False):
+        # one clock by construction (lockstep): nothing to estimate or re-synchronise;
+        # a raw offset only says how far the followed clock lagged the fleet then
+        self.timesync.add(sent, remote, now)
+        return
+    offset = remote - 0.5 * (sent + now)
+    est = self.timesync.offset if self.timesync.ready else None
+    last = self._clock_last
+    evidence = (
+        self._clock_run >= self.reboot.evidence_samples
+        and last is not None
+        and self.reboot.fits(last[0], last[1], offset)
+    )
+    verdict = self.reboot.exchange(offset, est, evidence)
+    if verdict == "ok":
+        self.timesync.add(sent, remote, now)
+    elif verdict == "outlier":
+        self.resync_wanted = True  # confirm or refute it quickly
+        self._refuse("timesync", f"offset {offset:.3f} s against {est:.3f} s")
+    else:
+        self._resynchronise(sent, remote, now, offset - (est or 0.0), verdict == "reboot")
+
+
+def _clock_view(lk, resets) -> tuple:
+    ts = lk.timesync
+    return repr(
+        (
+            ts.ready,
+            ts.offset if ts.ready else None,
+            ts.jumps,
+            list(ts._samples),
+            lk.resync_wanted,
+            dict(lk.rejected),
+            lk.reboot_times,
+            lk.resyncs,
+            lk.home_open,
+            lk.home_wanted,
+            lk.reboot._pending,
+            lk.reboot.reboots,
+            lk._clock_run,
+            lk._clock_last,
+            lk._last_good_t,
+            resets,
+        )
+    )
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_timesync_verdict_reads_the_evidence_only_where_it_counts(seed):
+    """The answer's verdict with the position stream's evidence read only for a jump is
+    the verdict that read it for every answer: in line, outliers, reboots (backwards
+    jumps confirmed by a second answer and by the stream), forward jumps, NaN send times
+    (a NaN estimate after), infinite answers."""
+    sc = _scenario(2, seed)
+    clock = SimClock(DT)
+    bounds = GateBounds.from_limits(sc.limits)
+    rng = np.random.default_rng(seed)
+    pair = []
+    for _ in range(2):
+        table = LinkTable([bounds])
+        resets: list = []
+        lk = VehicleLink(
+            0, 1, None, None, None, clock, None, None, None, table=table, row=0,
+            on_reset=lambda i, t, resets=resets: resets.append((i, t)),
+        )  # fmt: skip
+        pair.append((lk, resets))
+    (new, rn), (old, ro) = pair
+    off = 100.0
+    verdicts = set()
+    for k in range(400):
+        now = 10.0 + 0.2 * k
+        run = int(rng.integers(0, 6))
+        w = rng.random()  # the stream's newest refused sample: none, the true clock's, any
+        last = (
+            None if w < 0.3 else (now + off - 0.05 if w < 0.7 else float(rng.normal(now, 50)), now)
+        )
+        for lk in (new, old):
+            lk._clock_run = run
+            lk._clock_last = last
+            lk._last_good_t = now - 0.1
+        u = rng.random()
+        if u < 0.03:
+            off += float(
+                rng.choice([-17.5, -40.0, -1.5, 1.2, 0.4, 30.0])
+            )  # reboots, wrong estimates
+        rtt = float(rng.choice([0.004, 0.01, 0.06]))
+        sent = now - rtt
+        remote = off + now - 0.5 * rtt + float(rng.choice([0.0, 0.002, 0.0, 3.0]))
+        if u > 0.98:
+            sent = math.nan
+        elif u > 0.96:
+            remote = math.inf
+        new._timesync_answer(sent, remote, now)
+        old_timesync_answer(old, sent, remote, now)
+        assert _clock_view(new, rn) == _clock_view(old, ro), k
+        verdicts.add((len(old.reboot_times), old.resyncs, old.reboot._pending is not None))
+    assert old.reboot_times and old.resyncs and len(verdicts) > 3  # the branches were taken

@@ -440,13 +440,22 @@ class VehicleLink:
             return
         offset = remote - 0.5 * (sent + now)
         est = self.timesync.offset if self.timesync.ready else None
-        last = self._clock_last
-        evidence = (
-            self._clock_run >= self.reboot.evidence_samples
-            and last is not None
-            and self.reboot.fits(last[0], last[1], offset)
-        )
-        verdict = self.reboot.exchange(offset, est, evidence)
+        rb = self.reboot
+        # the position stream's evidence counts only for a jump (RebootDetector.exchange):
+        # the usual answer, in line with the estimate, does not read it (a TIMESYNC round
+        # answers from every vehicle at once)
+        evidence = False
+        settled = (
+            est is None or not math.isfinite(offset) or abs(offset - est) <= rb.bounds.reboot_jump_s
+        )  # exchange's verdict then does not depend on the evidence
+        if not settled:
+            last = self._clock_last
+            evidence = (
+                self._clock_run >= rb.evidence_samples
+                and last is not None
+                and rb.fits(last[0], last[1], offset)
+            )
+        verdict = rb.exchange(offset, est, evidence)
         if verdict == "ok":
             self.timesync.add(sent, remote, now)
         elif verdict == "outlier":
