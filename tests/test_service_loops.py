@@ -779,6 +779,24 @@ def test_the_snapshots_vehicles_are_built_only_when_read_and_keep_their_instant(
         vs.alive[0] = False  # read-only columns
     assert not FleetHealth.of(()) and st.vehicles.sysid.tolist() == list(svc.scenario.vehicle_ids)
 
+    # the edges likewise: none built for a count, the objects of the loop before when read
+    from gcs.service.status import EdgeDelays
+
+    svc.tick.take_over(svc.clock.now() - 0.1, 0.0)
+    st = svc.status()
+    es = st.edges
+    _, ref_edges = old_vehicles(svc)
+    assert isinstance(es, EdgeDelays) and len(es) == len(ref_edges) > 0
+    assert all(e is None for e in es._built)
+    assert list(es) == list(ref_edges) and es == tuple(ref_edges) and es[-1] == ref_edges[-1]
+    assert all(type(a.src) is type(b.src) is int for a, b in zip(es, ref_edges, strict=True))
+    assert es[1:3] == tuple(ref_edges[1:3]) and EdgeDelays.of(ref_edges) == es
+    assert hash(es) == hash(tuple(ref_edges)) and EdgeDelays.of(()) == ()
+    with pytest.raises(IndexError):
+        es[len(es)]
+    with pytest.raises(ValueError):
+        EdgeDelays([1, 2], [3], [0.0, 0.1])
+
 
 def old_status(self) -> ServiceStatus:
     """FormationService.status of session 13, verbatim (its VehicleHealth objects all

@@ -490,13 +490,12 @@ class MqttBridge:
         ]
         link_age = {lk["sysid"]: lk["age_s"] for lk in links}
         # what the receiver's law sees: the emulated τ_ij, or older telemetry
+        es = st.edges
         edges = [
-            {
-                "from": e.src,
-                "to": e.dst,
-                "delay_s": round(max(e.delay_s, link_age.get(e.src, 0)), 4),
-            }
-            for e in st.edges
+            {"from": src, "to": dst, "delay_s": round(max(delay, link_age.get(src, 0)), 4)}
+            for src, dst, delay in zip(
+                es.src.tolist(), es.dst.tolist(), es.delay_s.tolist(), strict=True
+            )
         ]
         return {
             "t_s": m.t_s,

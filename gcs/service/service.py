@@ -70,7 +70,7 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
-from gcs.service.status import EVENTS_KEPT, EdgeDelay, FleetHealth, ServiceStatus
+from gcs.service.status import EVENTS_KEPT, EdgeDelays, FleetHealth, ServiceStatus
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
@@ -694,7 +694,7 @@ class FormationService:
         states = self.tracks.latest_state()
         links = self.links
         vehicles = FleetHealth(*self._vehicle_columns(now, alive, times, states, links))
-        edges = []
+        edges: EdgeDelays | tuple = ()
         leader, targets = None, ()
         if ctl is not None and tau is not None:
             xi0 = ctl.reference.leader(np.array([tau]))[0]
@@ -706,12 +706,7 @@ class FormationService:
             w = ctl.links(tau).weights[:, 0]
             r = np.flatnonzero((w > 0) & ~e.is_self)
             ids = np.asarray(sc.vehicle_ids)
-            edges = [
-                EdgeDelay(*x)
-                for x in zip(
-                    ids[e.src[r]].tolist(), ids[e.dst[r]].tolist(), ages[r].tolist(), strict=True
-                )
-            ]
+            edges = EdgeDelays(ids[e.src[r]], ids[e.dst[r]], ages[r])
         return ServiceStatus(
             now_s=now,
             mission=sc.name,
@@ -721,7 +716,7 @@ class FormationService:
             topology=ctl.topology_at(tau) if ctl is not None and tau is not None else None,
             vehicles=vehicles,
             metrics=self.rec.latest(),
-            edges=tuple(edges),
+            edges=edges,
             telemetry_rejected=tuple(self.rejected_totals().items()),
             setpoints_guarded=self.guard.total(),
             control_ticks=self.rec.ticks,

@@ -235,6 +235,74 @@ class EdgeDelay:
     delay_s: float
 
 
+class EdgeDelays(Sequence):
+    """The live links as columns ``src``, ``dst`` (sysids, (E,) int) and ``delay_s``
+    ((E,) s), read-only copies; an :class:`EdgeDelay` is built only where one is read
+    (a dense topology at 1000 vehicles has thousands). Indexing, iteration and equality
+    are a tuple's."""
+
+    __slots__ = ("_built", "_lists", "delay_s", "dst", "src")
+
+    def __init__(self, src, dst, delay_s) -> None:
+        def col(x, dtype) -> np.ndarray:
+            a = np.array(x, dtype=dtype).reshape(-1)
+            a.flags.writeable = False
+            return a
+
+        self.src = col(src, np.int64)
+        self.dst = col(dst, np.int64)
+        self.delay_s = col(delay_s, float)
+        if not self.src.size == self.dst.size == self.delay_s.size:
+            raise ValueError("edge columns of different lengths")
+        self._built: list[EdgeDelay | None] = [None] * self.src.size
+        self._lists: tuple | None = None
+
+    @classmethod
+    def of(cls, edges: Sequence[EdgeDelay]) -> EdgeDelays:
+        """The columns of given objects (which it then hands out as they are)."""
+        if isinstance(edges, EdgeDelays):
+            return edges
+        es = tuple(edges)
+        out = cls([e.src for e in es], [e.dst for e in es], [e.delay_s for e in es])
+        out._built = list(es)
+        return out
+
+    def __len__(self) -> int:
+        return len(self._built)
+
+    def _item(self, i: int) -> EdgeDelay:
+        e = self._built[i]
+        if e is None:
+            if self._lists is None:
+                self._lists = (self.src.tolist(), self.dst.tolist(), self.delay_s.tolist())
+            s, d, t = self._lists
+            e = self._built[i] = EdgeDelay(s[i], d[i], t[i])
+        return e
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return tuple(self._item(k) for k in range(*i.indices(len(self))))
+        n = len(self)
+        k = i.__index__()
+        if not -n <= k < n:
+            raise IndexError("edge index out of range")
+        return self._item(k % n if k < 0 else k)
+
+    def __iter__(self):
+        return (self._item(k) for k in range(len(self)))
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, (EdgeDelays, tuple)):
+            return tuple(self) == tuple(other)
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(tuple(self))
+
+    def __repr__(self) -> str:
+        return f"EdgeDelays({len(self)} links)"
+
+
 @dataclass(frozen=True)
 class ServiceStatus:
     """The service at service time ``now_s``."""
@@ -251,7 +319,8 @@ class ServiceStatus:
     are taken from them)."""
     metrics: MetricSample | None
     """The newest point of the formation/velocity/altitude error series."""
-    edges: tuple[EdgeDelay, ...]
+    edges: EdgeDelays
+    """The live links (given a tuple of :class:`EdgeDelay`, its columns are taken)."""
     telemetry_rejected: tuple[tuple[str, int], ...]
     """Refused telemetry by kind, all links."""
     setpoints_guarded: int
@@ -277,6 +346,8 @@ class ServiceStatus:
     def __post_init__(self) -> None:
         if not isinstance(self.vehicles, FleetHealth):
             object.__setattr__(self, "vehicles", FleetHealth.of(self.vehicles))
+        if not isinstance(self.edges, EdgeDelays):
+            object.__setattr__(self, "edges", EdgeDelays.of(self.edges))
 
     @property
     def overruns(self) -> int:

@@ -100,10 +100,12 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
     def stale(sysid: int) -> bool:
         return sysid not in fresh
 
-    sent = set(vs.sysid[shown].tolist())
-    inner = [e for e in st.edges if e.src in sent and e.dst in sent]
+    es = st.edges  # columns (EdgeDelays): objects only for the edges sent
+    sent = vs.sysid[shown]
+    inner = np.flatnonzero(np.isin(es.src, sent) & np.isin(es.dst, sent))
     edges = []
-    for e in inner[:: _stride(len(inner), MAX_EDGES)][:MAX_EDGES]:
+    for k in inner[:: _stride(inner.size, MAX_EDGES)][:MAX_EDGES].tolist():
+        e = es[k]
         # what the receiver's law sees: the emulated τ_ij, or older telemetry (as MQTT)
         delay = max(e.delay_s, 0.0, age.get(e.src, 0.0))
         edges.append([e.src, e.dst, _r(1e3 * delay, 1), int(stale(e.src))])
