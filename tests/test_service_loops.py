@@ -1019,3 +1019,56 @@ def test_the_timesync_verdict_reads_the_evidence_only_where_it_counts(seed):
         assert _clock_view(new, rn) == _clock_view(old, ro), k
         verdicts.add((len(old.reboot_times), old.resyncs, old.reboot._pending is not None))
     assert old.reboot_times and old.resyncs and len(verdicts) > 3  # the branches were taken
+
+
+def test_a_refused_positions_warning_is_logged_once_per_link_and_kind_as_before(caplog):
+    """The batched path calls a link's once-per-kind warning only for a link not yet told
+    of that kind (the table's mirror): the same warnings, in the same order, as calling it
+    for every refused sample (under a stall every sample can be refused for its time)."""
+    import logging
+
+    from test_rxbatch import ADDR, _Clock, _Fleet
+
+    from protocol.codec import Encoder
+    from protocol.messages import LocalPositionNed
+    from protocol.udp import Datagram
+
+    n = 30
+    rng = np.random.default_rng(7)
+    enc = [Encoder(k + 1, 1) for k in range(n)]
+    batches = []
+    boot = np.full(n, 107_000)
+    for _ in range(6):
+        batch = []
+        for k in rng.permutation(n).tolist():
+            boot[k] += 20
+            shift = int(rng.choice([0, 0, -60_000, 60_000]))  # fine, far past, far future
+            x = float(rng.choice([1.0, 1.0, math.nan]))  # and non-finite
+            m = LocalPositionNed(int(boot[k]) + shift, x, 2.0, -3.0, 0.5, 0.0, 0.0)
+            batch.append(Datagram(0, enc[k].encode(m), ADDR))
+        batches.append(batch)
+    runs = []
+    for every in (False, True):
+        clock = _Clock()
+        fleet = _Fleet(n, clock, batched=True)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="gcs.link"):
+            for batch in batches:
+                if every:  # the call for every refused sample, as before the mirror
+                    fleet.table.told[:] = False
+                clock.t += 0.02
+                fleet.receive(batch)
+        told = [sorted(lk._told) for lk in fleet.links]
+        runs.append(([r.getMessage() for r in caplog.records], told, fleet.figures()))
+        if not every:
+            from gcs.service.plausibility import REJECT_KINDS
+
+            mirror = [
+                sorted(REJECT_KINDS[j] for j in np.flatnonzero(row)) for row in fleet.table.told
+            ]
+            assert mirror == told  # the table says what each link was told
+    (logs, told, figs), (logs_every, told_every, figs_every) = runs
+    assert logs == logs_every and told == told_every and repr(figs) == repr(figs_every)
+    assert sum("refused past position" in m for m in logs) >= n // 2  # the kinds occurred
+    assert any("refused future position" in m for m in logs)
+    assert len(logs) == len(set(logs))  # once per link and kind

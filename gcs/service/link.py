@@ -36,6 +36,7 @@ from gcs.service import dialect as dialects
 from gcs.service.dialect import ReferenceAcks
 from gcs.service.gatebatch import GateRow
 from gcs.service.plausibility import (
+    REJECT_KINDS,
     GateBounds,
     RebootDetector,
     StreamWatchdog,
@@ -63,6 +64,7 @@ from protocol.tlog import TlogWriter
 from protocol.udp import Datagram, UdpEndpoint
 
 log = logging.getLogger("gcs.link")
+_KIND_COLUMN = {k: j for j, k in enumerate(REJECT_KINDS)}
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
@@ -258,10 +260,18 @@ class VehicleLink:
         """Refused input of this link by kind (see ``plausibility.REJECT_KINDS``)."""
         return dict(self.gate.counts)
 
+    def _tell(self, kind: str) -> None:
+        """A refusal of ``kind`` is being logged, once for the link (mirrored in the
+        table's ``told`` for the batched path)."""
+        self._told.add(kind)
+        j = _KIND_COLUMN.get(kind)
+        if j is not None:
+            self.table.told[self.row, j] = True
+
     def _refuse(self, kind: str, detail: str = "") -> None:
         self.gate.refuse(kind)
         if kind not in self._told:  # once per link and kind; the counter says the rest
-            self._told.add(kind)
+            self._tell(kind)
             log.warning(
                 "vehicle %d: refused %s input%s (counted; further ones silently)",
                 self.expected_sysid,
@@ -525,7 +535,7 @@ class VehicleLink:
     def warn_refused(self, kind: str, time_boot_ms: int, t: float, now: float) -> None:
         """Log a refused position sample, once per link and kind (the counter says the rest)."""
         if kind not in self._told:
-            self._told.add(kind)
+            self._tell(kind)
             log.warning(
                 "vehicle %d: refused %s position (time_boot_ms %d -> t %.3f s at %.3f s; "
                 "counted, further ones silently)",

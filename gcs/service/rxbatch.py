@@ -564,7 +564,9 @@ class BatchReceiver:
             tab.clock_run[rc] += 1
             tab.clock_last_boot[rc] = boot_ms[clock].astype(np.float64) * 1e-3
             tab.clock_last_at[rc] = now
-            for k in bad.tolist():
+            # the once-per-kind warning: a call only for a link not yet told of that kind
+            # (under a stall every vehicle's every sample can be refused for its time)
+            for k in bad[~tab.told[rows[bad], code[bad] - 1]].tolist():
                 kind = REJECT_KINDS[int(code[k]) - 1]
                 self.links[int(rows[k])].warn_refused(kind, int(boot_ms[k]), float(t[k]), now)
             rows, t, state = rows[ok], t[ok], state[ok]

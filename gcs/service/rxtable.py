@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from gcs.service.gatebatch import GateArray
-from gcs.service.plausibility import GateBounds
+from gcs.service.plausibility import REJECT_KINDS, GateBounds
 from gcs.service.seqloss import SeqLoss
 from protocol.dialect import Dialect
 
@@ -62,6 +62,9 @@ class LinkTable:
         self.peer_id = np.full(n + 1, -2, dtype=np.int64)
         """(n + 1,) each link's address as its :attr:`peer_ids` number, -2 while it has
         none; the last entry (row -1: no link) is always -2 (:meth:`note_peer`)."""
+        self.told = np.zeros((n, len(REJECT_KINDS)), dtype=bool)
+        """(n, kinds) a refusal of that kind (``REJECT_KINDS`` order) was logged for the
+        link (its once-per-kind warning): the batched path then skips the link's call."""
         self.counters = np.zeros((n, len(FAST_COUNTERS)), dtype=np.int64)
         """What the batched path decoded, per row and :data:`FAST_COUNTERS` field."""
 

@@ -65,7 +65,7 @@ def frame(st: ServiceStatus, events: list[dict], counters: dict[str, int]) -> di
     """The page's view of ``st`` (see the module docstring). ``events``: the newest
     operator events (:class:`EventLog`); ``counters``: refused input by kind beyond the
     snapshot's own (uploads)."""
-    vs = st.vehicles  # columns (FleetHealth): objects only for the rows sent
+    vs = st.vehicles  # columns (FleetHealth): objects only for the link rows below
     n = len(vs)
     step = _stride(n, MAX_VEHICLES)
     shown = np.arange(0, n, step)
