@@ -36,6 +36,7 @@ from gcs.service import dialect as dialects
 from gcs.service.dialect import ReferenceAcks
 from gcs.service.gatebatch import GateRow
 from gcs.service.plausibility import (
+    REJECT_KINDS,
     GateBounds,
     RebootDetector,
     StreamWatchdog,
@@ -63,6 +64,7 @@ from protocol.tlog import TlogWriter
 from protocol.udp import Datagram, UdpEndpoint
 
 log = logging.getLogger("gcs.link")
+_KIND_COLUMN = {k: j for j, k in enumerate(REJECT_KINDS)}
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
@@ -258,10 +260,18 @@ class VehicleLink:
         """Refused input of this link by kind (see ``plausibility.REJECT_KINDS``)."""
         return dict(self.gate.counts)
 
+    def _tell(self, kind: str) -> None:
+        """A refusal of ``kind`` is being logged, once for the link (mirrored in the
+        table's ``told`` for the batched path)."""
+        self._told.add(kind)
+        j = _KIND_COLUMN.get(kind)
+        if j is not None:
+            self.table.told[self.row, j] = True
+
     def _refuse(self, kind: str, detail: str = "") -> None:
         self.gate.refuse(kind)
         if kind not in self._told:  # once per link and kind; the counter says the rest
-            self._told.add(kind)
+            self._tell(kind)
             log.warning(
                 "vehicle %d: refused %s input%s (counted; further ones silently)",
                 self.expected_sysid,
@@ -367,13 +377,7 @@ class VehicleLink:
                 return
             self._home(msg)
         elif isinstance(msg, Timesync):
-            if msg.tc1 != 0:
-                sent = self._ts_pending.pop(msg.ts1, None)
-                if sent is not None:
-                    try:
-                        self._timesync_answer(sent, msg.tc1 * 1e-9, now)
-                    finally:
-                        self.publish_placement()
+            self._timesync(msg.tc1, msg.ts1, now)
         elif isinstance(msg, CommandAck):
             # the ACK's source is the command's target: that triple names the command
             fut = self._acks.get((msg.command, msg.src_system, msg.src_component))
@@ -391,6 +395,24 @@ class VehicleLink:
             st.texts.append(text)
             del st.texts[:-20]
             log.info("vehicle %d says: %s", self.expected_sysid, text)
+
+    def take_timesync(self, tc1: int, ts1: int, now: float) -> None:
+        """:meth:`take` of a TIMESYNC(tc1, ts1) from the vehicle's autopilot system,
+        without the message object (the batched path: a round of answers from every
+        vehicle at once)."""
+        try:
+            self._timesync(tc1, ts1, now)
+        except (ValueError, ArithmeticError) as err:  # never die of a frame's content
+            self._refuse("range", f"Timesync: {err}")
+
+    def _timesync(self, tc1: int, ts1: int, now: float) -> None:
+        if tc1 != 0:
+            sent = self._ts_pending.pop(ts1, None)
+            if sent is not None:
+                try:
+                    self._timesync_answer(sent, tc1 * 1e-9, now)
+                finally:
+                    self.publish_placement()
 
     def _home(self, msg: HomePosition) -> None:
         st = self.status
@@ -428,13 +450,22 @@ class VehicleLink:
             return
         offset = remote - 0.5 * (sent + now)
         est = self.timesync.offset if self.timesync.ready else None
-        last = self._clock_last
-        evidence = (
-            self._clock_run >= self.reboot.evidence_samples
-            and last is not None
-            and self.reboot.fits(last[0], last[1], offset)
-        )
-        verdict = self.reboot.exchange(offset, est, evidence)
+        rb = self.reboot
+        # the position stream's evidence counts only for a jump (RebootDetector.exchange):
+        # the usual answer, in line with the estimate, does not read it (a TIMESYNC round
+        # answers from every vehicle at once)
+        evidence = False
+        settled = (
+            est is None or not math.isfinite(offset) or abs(offset - est) <= rb.bounds.reboot_jump_s
+        )  # exchange's verdict then does not depend on the evidence
+        if not settled:
+            last = self._clock_last
+            evidence = (
+                self._clock_run >= rb.evidence_samples
+                and last is not None
+                and rb.fits(last[0], last[1], offset)
+            )
+        verdict = rb.exchange(offset, est, evidence)
         if verdict == "ok":
             self.timesync.add(sent, remote, now)
         elif verdict == "outlier":
@@ -504,7 +535,7 @@ class VehicleLink:
     def warn_refused(self, kind: str, time_boot_ms: int, t: float, now: float) -> None:
         """Log a refused position sample, once per link and kind (the counter says the rest)."""
         if kind not in self._told:
-            self._told.add(kind)
+            self._tell(kind)
             log.warning(
                 "vehicle %d: refused %s position (time_boot_ms %d -> t %.3f s at %.3f s; "
                 "counted, further ones silently)",

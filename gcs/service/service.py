@@ -70,7 +70,7 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
-from gcs.service.status import EVENTS_KEPT, EdgeDelay, ServiceStatus, VehicleHealth
+from gcs.service.status import EVENTS_KEPT, EdgeDelays, FleetHealth, ServiceStatus
 from gcs.service.switching import MissionSwitch
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
@@ -79,6 +79,7 @@ from protocol.udp import Inbox
 
 log = logging.getLogger("gcs.service")
 _MODE_NAMES = {m: m.name for m in Px4Mode}
+_MODE_NAMES_BY_ID = {id(m): m.name for m in Px4Mode}  # members live as long as the class
 
 __all__ = [
     "CONTROLLER_OPTIONS",
@@ -697,9 +698,8 @@ class FormationService:
         times = self.tracks.latest_time
         states = self.tracks.latest_state()
         links = self.links
-        cols = self._vehicle_columns(now, alive, times, states, links)
-        vehicles = tuple(VehicleHealth(*v) for v in zip(*cols, strict=True))
-        edges = []
+        vehicles = FleetHealth(*self._vehicle_columns(now, alive, times, states, links))
+        edges: EdgeDelays | tuple = ()
         leader, targets = None, ()
         if ctl is not None and tau is not None:
             xi0 = ctl.reference.leader(np.array([tau]))[0]
@@ -711,12 +711,7 @@ class FormationService:
             w = ctl.links(tau).weights[:, 0]
             r = np.flatnonzero((w > 0) & ~e.is_self)
             ids = np.asarray(sc.vehicle_ids)
-            edges = [
-                EdgeDelay(*x)
-                for x in zip(
-                    ids[e.src[r]].tolist(), ids[e.dst[r]].tolist(), ages[r].tolist(), strict=True
-                )
-            ]
+            edges = EdgeDelays(ids[e.src[r]], ids[e.dst[r]], ages[r])
         return ServiceStatus(
             now_s=now,
             mission=sc.name,
@@ -726,7 +721,7 @@ class FormationService:
             topology=ctl.topology_at(tau) if ctl is not None and tau is not None else None,
             vehicles=vehicles,
             metrics=self.rec.latest(),
-            edges=tuple(edges),
+            edges=edges,
             telemetry_rejected=tuple(self.rejected_totals().items()),
             setpoints_guarded=self.guard.total(),
             control_ticks=self.rec.ticks,
@@ -741,37 +736,36 @@ class FormationService:
         )
 
     def _vehicle_columns(self, now, alive, times, states, links) -> tuple:
-        """The fields of every vehicle's :class:`VehicleHealth`, in their order, as (n,)
-        lists (from the fleet's arrays, no per-vehicle arithmetic; issue 12)."""
+        """The columns of :class:`FleetHealth` (every vehicle's :class:`VehicleHealth`
+        fields), from the fleet's arrays: no per-vehicle arithmetic, and no object per
+        vehicle unless one is read (issue 12)."""
         n = self.n
-        heard = np.isfinite(times)
-        pos = states[:, :3].tolist()
-        vel = states[:, 3:].tolist()
-        hd = heard.tolist()
-        position = [tuple(p) if h else None for p, h in zip(pos, hd, strict=True)]
-        velocity = [tuple(v) if h else None for v, h in zip(vel, hd, strict=True)]
         table = self.fleet.table
         if len(links) == n and table is not None:
             # VehicleLink.lost, unique_frames and rejected, read from the table for all
             sq = table.seq
             lost = np.where(sq.has, np.maximum(0, sq.newest - sq.first + 1 - sq.unique), 0)
-            loss = (lost / np.maximum(1, sq.unique + lost)).tolist()
-            rejected = table.gate.counts[:, 1:].sum(axis=1).tolist()
+            loss = lost / np.maximum(1, sq.unique + lost)
+            rejected = table.gate.counts[:, 1:].sum(axis=1)
             reboots = [len(lk.reboot_times) for lk in links]
-            # a mode's name from a dict: Enum.name is a descriptor call per vehicle
-            names = _MODE_NAMES
+            # a mode's name from a dict by the member's id: Enum.name is a descriptor call
+            # per vehicle, an Enum's hash another
+            names = _MODE_NAMES_BY_ID
             modes = [
-                None if (m := lk.status.mode) is None else names.get(m) or m.name for lk in links
+                None if (m := lk.status.mode) is None else names.get(id(m)) or m.name
+                for lk in links
             ]
         else:
-            loss, rejected, reboots, modes = [0.0] * n, [0] * n, [0] * n, [None] * n
+            loss, rejected, reboots, modes = np.zeros(n), np.zeros(n, int), [0] * n, [None] * n
+        heard = np.isfinite(times)[:, None]
         return (
-            list(self.scenario.vehicle_ids),
-            alive.astype(bool).tolist(),
-            times.astype(float).tolist(),
-            position,
-            velocity,
-            (now - times).tolist(),
+            self.scenario.vehicle_ids,
+            alive,
+            times,
+            heard[:, 0],
+            np.where(heard, states[:, :3], np.nan),
+            np.where(heard, states[:, 3:], np.nan),
+            now - times,
             loss,
             rejected,
             reboots,
