@@ -118,3 +118,48 @@ def test_a_cancelled_body_is_still_cancelled_after_the_group():
         assert t.cancelled()
 
     asyncio.run(main())
+
+
+class _SwallowingClient:
+    """An MQTT client whose publish loses the first cancellation it is given."""
+
+    def __init__(self) -> None:
+        self.swallowed = False
+        self.inside = asyncio.Event()
+
+    async def publish(self, *args, **kwargs) -> None:
+        self.inside.set()
+        try:
+            await asyncio.sleep(0.005)
+        except asyncio.CancelledError:
+            if self.swallowed:
+                raise
+            self.swallowed = True
+
+
+def test_the_attesting_loop_ends_on_a_cancellation_its_publish_swallowed():
+    """`python -m gcs.agent.start --supervisor-key` attests until its end time: a Ctrl-C
+    (one cancellation) that a publish swallowed must still end it, not 60 s later."""
+    import time
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from gcs.agent.in_force import attest
+    from protocol.clock import WallClock
+
+    async def main():
+        client = _SwallowingClient()
+        what = ("ab" * 32, 7, time.time())
+        task = asyncio.ensure_future(
+            attest(
+                client, "f", Ed25519PrivateKey.generate(), what, WallClock(), time.time,
+                until=time.time() + 60.0, every=0.5,
+            )
+        )  # fmt: skip
+        await client.inside.wait()  # in its first publish
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await asyncio.wait_for(task, 10.0)
+        assert client.swallowed  # the publish lost it; the loop saw it was asked
+
+    asyncio.run(main())

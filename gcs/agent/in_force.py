@@ -49,6 +49,7 @@ from gcs.agent.mission_msg import (
     check_sealed,
 )
 from gcs.service.signed import unsigned_body
+from gcs.service.taskgroup import raise_lost_cancellation
 
 log = logging.getLogger("gcs.agent")
 
@@ -271,6 +272,7 @@ async def attest(client, fleet: str, key, what, clock, wire_now, until: float, e
     every = IN_FORCE_EVERY if every is None else every
     last = -math.inf
     while (now := float(wire_now())) <= until:
+        raise_lost_cancellation()  # Ctrl-C must end it, also when a publish swallowed it
         last = max(now, last + 1e-6)
         await publish_in_force(client, fleet, key, what, last)
         await clock.sleep(every)

@@ -14,7 +14,8 @@ announcing task still publishing every 2 s after the cancellation
 :class:`EndingTaskGroup` is that task group, and once its body has left by an exception
 it cancels again, every ``every`` seconds, each of its tasks that has not ended, as
 :func:`gcs.agent.tasks.end_tasks` and ``FormationService._end_tasks`` do for a daemon's
-top-level tasks (``tests/test_taskgroup.py``).
+top-level tasks (``tests/test_taskgroup.py``). A publishing loop outside a group calls
+:func:`raise_lost_cancellation` at its top instead.
 """
 
 from __future__ import annotations
@@ -23,7 +24,17 @@ import asyncio
 from collections.abc import Coroutine
 from typing import Any
 
-__all__ = ["EndingTaskGroup"]
+__all__ = ["EndingTaskGroup", "raise_lost_cancellation"]
+
+
+def raise_lost_cancellation() -> None:
+    """Raise :class:`asyncio.CancelledError` if the current task was asked to cancel and
+    still runs: an await swallowed the cancellation (gh-86296). For the top of a loop that
+    publishes and is not in a task group (nowhere inside an ``asyncio.timeout`` block or a
+    cleanup, where a pending cancellation is expected)."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
 
 
 class EndingTaskGroup:
