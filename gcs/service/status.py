@@ -49,7 +49,46 @@ class VehicleHealth:
         return math.isfinite(self.sample_time_s)
 
 
-class FleetHealth(Sequence):
+class _BuiltOnRead(Sequence):
+    """A tuple of frozen objects held as columns, each object built when first read
+    (``_item``; ``_built`` keeps it): indexing, iteration, equality and hashing are a
+    tuple's. ``_ROW`` and ``_ROWS`` name an element and the elements (errors, repr)."""
+
+    __slots__ = ("_built", "_lists")
+    _ROW = "row"
+    _ROWS = "rows"
+
+    def __len__(self) -> int:
+        return len(self._built)
+
+    def _item(self, i: int):
+        raise NotImplementedError
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return tuple(self._item(k) for k in range(*i.indices(len(self))))
+        n = len(self)
+        k = i.__index__()
+        if not -n <= k < n:
+            raise IndexError(f"{self._ROW} index out of range")
+        return self._item(k % n if k < 0 else k)
+
+    def __iter__(self):
+        return (self._item(k) for k in range(len(self)))
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, (type(self), tuple)):
+            return tuple(self) == tuple(other)
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(tuple(self))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({len(self)} {self._ROWS})"
+
+
+class FleetHealth(_BuiltOnRead):
     """Every vehicle's :class:`VehicleHealth`, fleet order, kept as (n,) columns: an
     object is built only for the vehicles someone reads one by one (issue 12: building
     all 1000 cost 3-4 ms a snapshot, several snapshots a second for the live view and
@@ -64,8 +103,6 @@ class FleetHealth(Sequence):
     """
 
     __slots__ = (
-        "_built",
-        "_lists",
         "_reads",
         "alive",
         "has_state",
@@ -79,6 +116,8 @@ class FleetHealth(Sequence):
         "sysid",
         "velocity_mps",
     )
+    _ROW = "vehicle"
+    _ROWS = "vehicles"
 
     def __init__(
         self,
@@ -140,9 +179,6 @@ class FleetHealth(Sequence):
         out._built = list(vs)
         return out
 
-    def __len__(self) -> int:
-        return len(self._built)
-
     def _item(self, i: int) -> VehicleHealth:
         v = self._built[i]
         if v is None:
@@ -201,29 +237,6 @@ class FleetHealth(Sequence):
             self.mode[i],
         )
 
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return tuple(self._item(k) for k in range(*i.indices(len(self))))
-        n = len(self)
-        k = i.__index__()
-        if not -n <= k < n:
-            raise IndexError("vehicle index out of range")
-        return self._item(k % n if k < 0 else k)
-
-    def __iter__(self):
-        return (self._item(k) for k in range(len(self)))
-
-    def __eq__(self, other) -> bool:
-        if isinstance(other, (FleetHealth, tuple)):
-            return tuple(self) == tuple(other)
-        return NotImplemented
-
-    def __hash__(self) -> int:
-        return hash(tuple(self))
-
-    def __repr__(self) -> str:
-        return f"FleetHealth({len(self)} vehicles)"
-
 
 @dataclass(frozen=True)
 class EdgeDelay:
@@ -235,13 +248,15 @@ class EdgeDelay:
     delay_s: float
 
 
-class EdgeDelays(Sequence):
+class EdgeDelays(_BuiltOnRead):
     """The live links as columns ``src``, ``dst`` (sysids, (E,) int) and ``delay_s``
     ((E,) s), read-only copies; an :class:`EdgeDelay` is built only where one is read
     (a dense topology at 1000 vehicles has thousands). Indexing, iteration and equality
     are a tuple's."""
 
-    __slots__ = ("_built", "_lists", "delay_s", "dst", "src")
+    __slots__ = ("delay_s", "dst", "src")
+    _ROW = "edge"
+    _ROWS = "links"
 
     def __init__(self, src, dst, delay_s) -> None:
         def col(x, dtype) -> np.ndarray:
@@ -267,9 +282,6 @@ class EdgeDelays(Sequence):
         out._built = list(es)
         return out
 
-    def __len__(self) -> int:
-        return len(self._built)
-
     def _item(self, i: int) -> EdgeDelay:
         e = self._built[i]
         if e is None:
@@ -278,29 +290,6 @@ class EdgeDelays(Sequence):
             s, d, t = self._lists
             e = self._built[i] = EdgeDelay(s[i], d[i], t[i])
         return e
-
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return tuple(self._item(k) for k in range(*i.indices(len(self))))
-        n = len(self)
-        k = i.__index__()
-        if not -n <= k < n:
-            raise IndexError("edge index out of range")
-        return self._item(k % n if k < 0 else k)
-
-    def __iter__(self):
-        return (self._item(k) for k in range(len(self)))
-
-    def __eq__(self, other) -> bool:
-        if isinstance(other, (EdgeDelays, tuple)):
-            return tuple(self) == tuple(other)
-        return NotImplemented
-
-    def __hash__(self) -> int:
-        return hash(tuple(self))
-
-    def __repr__(self) -> str:
-        return f"EdgeDelays({len(self)} links)"
 
 
 @dataclass(frozen=True)
