@@ -663,6 +663,21 @@ class SitlEngine:
             budget.charge_reply(k, peer, sum(len(f) for f in frames), now)
         return RxResult(tuple(out), len(msgs))
 
+    def _plain_way(self, idx: np.ndarray, size: np.ndarray, cand: np.ndarray) -> np.ndarray:
+        """``cand`` (m,), narrowed to the vehicles ``idx`` whose datagram of ``size`` bytes
+        :meth:`receive_from` would take its plain way on (the batched paths' common
+        conditions): no personality on, nothing queued to send, within the work budget's
+        datagram size. Whether the sender is a known peer is the caller's (one or several)."""
+        m = idx.shape[0]
+        if self.personality is not None:
+            cand &= ~self.personality.on[idx]
+        if self._outbox:
+            box = self._outbox
+            cand &= np.fromiter((k not in box for k in idx.tolist()), dtype=bool, count=m)
+        if self.budget is not None:
+            cand &= size <= self.budget.config.max_datagram
+        return cand
+
     def receive_setpoints(
         self,
         idx: np.ndarray,
@@ -695,16 +710,10 @@ class SitlEngine:
         if not m or self.lockstep is not None or self.signer is not None:
             return no, no
         size = _HDR_BYTES + plen
-        cand = np.ones(m, dtype=bool)
-        if self.personality is not None:
-            cand &= ~self.personality.on[idx]
-        if self._outbox:
-            box = self._outbox
-            cand &= np.fromiter((k not in box for k in idx.tolist()), dtype=bool, count=m)
+        cand = self._plain_way(idx, size, np.ones(m, dtype=bool))
         budget = self.budget
         slot = None
         if budget is not None:
-            cand &= size <= budget.config.max_datagram
             if group is None:
                 slot = budget.known(idx, peer)
             else:
@@ -798,16 +807,10 @@ class SitlEngine:
             | (buf[start + 8].astype(np.int64) << 8)
             | (buf[start + 9].astype(np.int64) << 16)
         )
-        cand = np.isin(msgid, BATCHED_MSGIDS) & (buf[start + 2] == 0)
-        if self.personality is not None:
-            cand &= ~self.personality.on[idx]
-        if self._outbox:
-            box = self._outbox
-            cand &= np.fromiter((k not in box for k in idx.tolist()), dtype=bool, count=m)
+        cand = self._plain_way(idx, size, np.isin(msgid, BATCHED_MSGIDS) & (buf[start + 2] == 0))
         budget = self.budget
         slot = None
         if budget is not None:
-            cand &= size <= budget.config.max_datagram
             slot = budget.known(idx, peer)
             cand &= slot >= 0
         if not cand.any():
