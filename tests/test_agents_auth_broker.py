@@ -32,9 +32,9 @@ from gcs.agent.mission_msg import (
     switch_topic,
 )
 from gcs.agent.supervisor import AgentSupervisor, SupervisorOptions
-from gcs.agent.tasks import end_tasks
 from gcs.mission import load_mission_text
 from gcs.service.mqtt import MqttSettings
+from gcs.service.taskgroup import end_tasks
 from protocol.clock import WallClock
 
 TEXT = (MISSIONS / "paper-section4.yaml").read_text()
@@ -60,7 +60,7 @@ async def _until(cond, what: str, limit: float) -> None:
 
 async def _stop(tasks) -> None:
     """Cancel ``tasks`` until each has ended (a broker session's subscribe can swallow
-    one cancellation, as the daemons' shutdown knows: gcs.agent.tasks.end_tasks)."""
+    one cancellation, as the daemons' shutdown knows: gcs.service.taskgroup.end_tasks)."""
     await end_tasks(tasks)
     for t in tasks:
         with contextlib.suppress(asyncio.CancelledError, Exception):

@@ -63,7 +63,6 @@ from gcs.agent.neighbours import NeighbourTable, state_topic, status_topic
 from gcs.agent.payload import AgentState, encode, mission_tag
 from gcs.agent.regroup import regroup_tick
 from gcs.agent.stamps import OwnStamps
-from gcs.agent.tasks import end_tasks
 from gcs.core.kernels import AGENT_MIN_VEHICLES
 from gcs.core.kernels import select as select_kernels
 from gcs.core.scenario import Mode, Projection, Scenario
@@ -74,7 +73,7 @@ from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GUARD_KINDS
 from gcs.service.service import DEFAULT_ORIGIN
 from gcs.service.switching import check_fits
-from gcs.service.taskgroup import EndingTaskGroup
+from gcs.service.taskgroup import EndingTaskGroup, end_tasks
 from protocol.clock import Clock, ScaledClock, WallClock
 from protocol.udp import Inbox
 

@@ -80,7 +80,6 @@ from gcs.agent.mission_msg import (
 from gcs.agent.mission_msg import mission_topic as agents_mission_topic
 from gcs.agent.neighbours import EdgeDelay
 from gcs.agent.payload import PayloadError, decode
-from gcs.agent.tasks import end_tasks
 from gcs.core.result import RunResult
 from gcs.core.scenario import Scenario
 from gcs.core.tracks import TrackStore
@@ -91,7 +90,7 @@ from gcs.service.plausibility import GateBounds, TelemetryGate
 from gcs.service.recorder import Recorder
 from gcs.service.status import ServiceStatus, VehicleHealth
 from gcs.service.switching import check_fits
-from gcs.service.taskgroup import EndingTaskGroup
+from gcs.service.taskgroup import EndingTaskGroup, end_tasks
 from protocol.clock import Clock
 from protocol.codec import Encoder
 from protocol.messages import LocalPositionNed

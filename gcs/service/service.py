@@ -72,6 +72,7 @@ from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
 from gcs.service.status import EVENTS_KEPT, EdgeDelays, FleetHealth, ServiceStatus
 from gcs.service.switching import MissionSwitch
+from gcs.service.taskgroup import end_tasks
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
 from protocol.clock import Clock, SimClock, WallClock
 from protocol.px4 import Px4Mode
@@ -864,29 +865,6 @@ class FormationService:
         (:meth:`gcs.service.fleet_links.FleetLinks.hold_all`)."""
         await self.fleet.hold_all(timeout)
 
-    @staticmethod
-    async def _end_tasks(tasks, grace: float = 1.0) -> None:
-        """Cancel ``tasks`` and wait until every one has ended.
-
-        A task that ignores one cancellation (Python 3.11's ``asyncio.wait_for`` can
-        swallow one when its inner future completes at the same moment, CPython
-        gh-86296; aiomqtt's publish runs in one) is cancelled again every 0.1 s, so a
-        shutdown never waits on a single lost cancellation; after ``grace`` seconds the
-        stragglers are named in the log.
-        """
-        loop = asyncio.get_running_loop()
-        pending = {t for t in tasks if not t.done()}
-        deadline = loop.time() + grace
-        warned = False
-        while pending:
-            for t in pending:
-                t.cancel()
-            _, pending = await asyncio.wait(pending, timeout=0.1)
-            if pending and not warned and loop.time() > deadline:
-                warned = True
-                names = ", ".join(sorted(t.get_name() for t in pending))
-                log.warning("still waiting for task(s) %s to end", names)
-
     async def run(self) -> RunResult:
         """Connect, fly the mission, command HOLD, and return the flight's record.
 
@@ -947,7 +925,7 @@ class FormationService:
                         log.warning(
                             "stopping (%s) %s: commanding HOLD", self.stopped_by, self.when()
                         )
-                    await self._end_tasks([fly, stop, *background, *self._engaging.values()])
+                    await end_tasks([fly, stop, *background, *self._engaging.values()], grace=1.0)
             except asyncio.CancelledError:
                 if self.stopped_by is None:
                     self.stopped_by = "cancelled"

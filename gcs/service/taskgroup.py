@@ -13,18 +13,42 @@ announcing task still publishing every 2 s after the cancellation
 
 :class:`EndingTaskGroup` is that task group, and once its body has left by an exception
 it cancels again, every ``every`` seconds, each of its tasks that has not ended, as
-:func:`gcs.agent.tasks.end_tasks` and ``FormationService._end_tasks`` do for a daemon's
-top-level tasks (``tests/test_taskgroup.py``). A publishing loop outside a group calls
+:func:`end_tasks` does for a daemon's top-level tasks (the service's, the agents', the
+supervisor's) (``tests/test_taskgroup.py``). A publishing loop outside a group calls
 :func:`raise_lost_cancellation` at its top instead.
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Coroutine
+import logging
+from collections.abc import Coroutine, Iterable
 from typing import Any
 
-__all__ = ["EndingTaskGroup", "raise_lost_cancellation"]
+__all__ = ["EndingTaskGroup", "end_tasks", "raise_lost_cancellation"]
+
+log = logging.getLogger("gcs.service")
+
+
+async def end_tasks(tasks: Iterable[asyncio.Task], grace: float | None = None) -> None:
+    """Cancel ``tasks`` and wait until every one has ended.
+
+    A task that swallowed one cancellation (above) is cancelled again every 0.1 s, so a
+    shutdown never waits on a single lost cancellation: an agent stopped by SIGTERM was
+    seen hanging in its task group's exit forever, its event loop idle. With ``grace``,
+    the tasks still running after that many seconds are named in the log (once).
+    """
+    loop = asyncio.get_running_loop()
+    pending = {t for t in tasks if not t.done()}
+    deadline = None if grace is None else loop.time() + grace
+    while pending:
+        for t in pending:
+            t.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.1)
+        if pending and deadline is not None and loop.time() > deadline:
+            deadline = None
+            names = ", ".join(sorted(t.get_name() for t in pending))
+            log.warning("still waiting for task(s) %s to end", names)
 
 
 def raise_lost_cancellation() -> None:
