@@ -59,6 +59,16 @@ class Processes:
     def log(self, name: str) -> str:
         return (self.logs / f"{name}.log").read_text(errors="replace")
 
+    def tails(self, lines: int = 4) -> str:
+        """The last ``lines`` lines of every child's log, and whether it still runs: what a
+        failed wait shows besides the statuses."""
+        out = []
+        for name, p in self.procs.items():
+            state = "running" if p.poll() is None else f"exited {p.returncode}"
+            tail = self.log(name).splitlines()[-lines:]
+            out.append(f"--- {name} ({state})\n" + "\n".join(tail))
+        return "\n".join(out)
+
     def __enter__(self) -> Processes:
         return self
 
@@ -164,6 +174,16 @@ class Observer:
 
     def close(self) -> None:
         self._stop.set()
+
+    def modes(self) -> dict[int, tuple]:
+        """Per vehicle id, what its last status said of where it is: (mode, why a start is
+        not taken yet, mission time); the vehicles not heard from are absent. A failed wait
+        says this instead of the whole status dicts, which pytest's repr cuts short."""
+        with self.lock:
+            return {
+                vid: (s.get("mode"), s.get("start_waiting"), s.get("mission_time_s"))
+                for vid, s in sorted(self.status.items())
+            }
 
     def formation_error(self, back: float = 0.3) -> float:
         """The formation error (m) of the newest common instant (``back`` s before the

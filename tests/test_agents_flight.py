@@ -127,10 +127,10 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
                 mqtt = f"mqtt://127.0.0.1:{listen + i}"
                 extra = ("--forever", "--lost-after", "2")
                 procs.start(f"agent{k}", _agent(mission, k, base, fleet, mqtt, *extra))
-            assert wait_for(lambda: _all(obs, sc, "engaging"), 60), obs.status
+            assert wait_for(lambda: _all(obs, sc, "engaging"), 60), (obs.modes(), procs.tails())
             t0 = time.time() + 1.0
             publish_start(fleet, t0, tag)
-            assert wait_for(lambda: _took_over(obs, sc), 30), obs.status
+            assert wait_for(lambda: _took_over(obs, sc), 30), (obs.modes(), procs.tails())
             while time.time() < t0 + FLY:
                 time.sleep(1.0)
                 errors.append((time.time() - t0, obs.formation_error()))
@@ -204,9 +204,9 @@ def test_a_restarted_agent_rejoins_and_a_lost_broker_makes_every_agent_hold(tmp_
         procs.start("fleet", fleet_cmd(mission, base))
         for k in sc.vehicle_ids:
             procs.start(f"agent{k}", _agent(mission, k, base, fleet, mqtt, "--forever"))
-        assert wait_for(lambda: _all(obs, sc, "engaging"), 60), obs.status
+        assert wait_for(lambda: _all(obs, sc, "engaging"), 60), (obs.modes(), procs.tails())
         publish_start(fleet, time.time() + 1.0, tag, port=port)
-        assert wait_for(lambda: _took_over(obs, sc), 30), obs.status
+        assert wait_for(lambda: _took_over(obs, sc), 30), (obs.modes(), procs.tails())
 
         # vehicle 4 hears 3 (G3) and 5 (G1): 3 killed drops out of its law ...
         procs.stop("agent3", signal.SIGKILL)

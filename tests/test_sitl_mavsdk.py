@@ -52,6 +52,19 @@ async def first(
     raise AssertionError("subscription ended")
 
 
+async def _track(gen: AsyncIterator, eng, seconds: float) -> np.ndarray:
+    """(k, 3) sim time at arrival, north and east (m) of every position MAVSDK reports over
+    ``seconds`` of sim time (bounded wait)."""
+    rows = []
+    end = eng.now() + seconds
+    async with contextlib.aclosing(gen) as g, asyncio.timeout(10.0 + 4.0 * seconds / SPEED):
+        async for pv in g:
+            rows.append((eng.now(), pv.position.north_m, pv.position.east_m))
+            if rows[-1][0] >= end:
+                break
+    return np.array(rows)
+
+
 async def _flight() -> dict[str, Any]:
     port = free_port_block(1)
     cfg = FleetConfig(count=1, profile=MULTICOPTER, params=PARAMS)
@@ -89,11 +102,9 @@ async def _flight() -> dict[str, Any]:
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
             await eng.clock.sleep(3.0)  # let the velocity loop settle (τ_v = 0.5 s)
             pv1 = await first(tel.subscribe_position_velocity_ned())
-            t1 = eng.now()
-            await eng.clock.sleep(6.0)
+            track = await _track(tel.subscribe_position_velocity_ned(), eng, 6.0)
             pv2 = await first(tel.subscribe_position_velocity_ned())
-            t2 = eng.now()
-            facts["leg"] = (pv1, pv2, t2 - t1)
+            facts["leg"] = (pv1, pv2, track)
 
             # Change altitude in offboard (position+velocity mask 0x9C0 is the harness's,
             # here MAVSDK's set_position_ned, 0x9F8): climb to 6 m at the current spot.
@@ -176,16 +187,20 @@ def test_mavsdk_takes_off_to_the_takeoff_altitude(flight):
 
 @SHARED_FIXTURE
 def test_mavsdk_offboard_velocity_leg_moves_as_commanded(flight):
-    pv1, pv2, dt = flight["leg"]
+    pv1, pv2, track = flight["leg"]
     for pv in (pv1, pv2):
         assert pv.velocity.north_m_s == pytest.approx(2.0, abs=0.05)
         assert pv.velocity.east_m_s == pytest.approx(1.0, abs=0.05)
         assert pv.velocity.down_m_s == pytest.approx(0.0, abs=0.05)
-    dn = pv2.position.north_m - pv1.position.north_m
-    de = pv2.position.east_m - pv1.position.east_m
-    # 6 s of sim time at (2, 1) m/s; the tolerance covers telemetry age at SPEED x.
-    assert dn == pytest.approx(2.0 * dt, abs=0.6)
-    assert de == pytest.approx(1.0 * dt, abs=0.3)
+    # 6 s of sim time at (2, 1) m/s. The ground speed is the slope of the reported
+    # positions against their arrival times, fitted over every report: a report's age
+    # (a few tens of ms of wall time, x SPEED in sim time, more on a loaded machine)
+    # shifts a single difference of two positions by up to a metre, a fit hardly at all.
+    t, north, east = track.T
+    assert len(t) >= 10 and t[-1] - t[0] >= 5.5, track
+    assert np.polyfit(t, north, 1)[0] == pytest.approx(2.0, abs=0.1)
+    assert np.polyfit(t, east, 1)[0] == pytest.approx(1.0, abs=0.05)
+    assert north[-1] - north[0] == pytest.approx(2.0 * (t[-1] - t[0]), abs=1.5)
     assert pv2.position.down_m == pytest.approx(-2.5, abs=0.15)  # altitude held
 
 
