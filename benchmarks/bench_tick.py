@@ -78,6 +78,11 @@ def run(n: int, ticks: int, warm: int) -> dict:
     tick = ControlTick(sc, tracks, rec.events, kernels=kern)
     health = LinkHealth(n, 2.0, 1.0)
     enc = BatchEncoder(SetPositionTargetLocalNed)
+    if kern.jit is not None:  # as the service's warm-up sets (FleetLinks.compile_setpoints)
+        from protocol import encodejit
+
+        encodejit.warm()
+        enc.jit = encodejit
     rows = np.arange(n)
     sysids = np.arange(1, n + 1)
     state = sc.initial_state.astype(float).copy()

@@ -584,6 +584,9 @@ class BatchEncoder:
         msg: the message type (typed class) or its MAVLink name.
         signer: sign every frame (:class:`protocol.signing.Signer`, a vectorised
             post-pass); None: unsigned. The ``signer`` attribute may be set later.
+        jit: :mod:`protocol.encodejit` to frame the rows with its compiled
+            :func:`~protocol.encodejit.frame_rows` (the same bytes; the ``jit``
+            attribute may be set later); None: numpy.
 
     Field values are arrays of shape (n,) (or (n, k) for array fields; scalars
     broadcast), in MAVLink units; missing fields are zero. Out-of-range integers in
@@ -592,8 +595,9 @@ class BatchEncoder:
     shape, an unknown field) raises :class:`fcbase.errors.ProtocolError`.
     """
 
-    def __init__(self, msg: type[Message] | str, *, signer: Signer | None = None) -> None:
+    def __init__(self, msg: type[Message] | str, *, signer: Signer | None = None, jit=None) -> None:
         self.signer = signer
+        self.jit = jit
         msgid = message_id(msg) if isinstance(msg, str) else msg.msg_id  # type: ignore[attr-defined]
         cls = _MAP[msgid]
         self.msgid = msgid
@@ -651,6 +655,16 @@ class BatchEncoder:
             else:
                 n = 1
         payload = self.payloads(values, n)
+        if self.jit is not None:
+            # the header's integers cast into uint8 as the numpy path's column writes do
+            hdr = np.empty((n, 3), dtype=np.uint8)
+            hdr[:, 0] = seq
+            hdr[:, 1] = system
+            hdr[:, 2] = component
+            buf, length = self.jit.frame_rows(payload, hdr, self.msgid, self.crc_extra, self.width)
+            if self.signer is not None:
+                return PacketBatch(*self.signer.sign_rows(buf, length, channels))
+            return PacketBatch(buf, length)
         size = self.size
         nz = payload != 0
         last = size - np.argmax(nz[:, ::-1], axis=1)

@@ -9,6 +9,9 @@ included; ``tests/test_sitl_step_bytes.py`` pins a fleet's bytes with both):
   does. The payloads themselves (field values cast into the wire layout) are still laid
   out by numpy (:meth:`BatchEncoder.payloads`), so no float is computed here: only bytes
   are moved and checksummed;
+* :func:`frame_rows`: :meth:`protocol.codec.BatchEncoder.encode`'s frames (the formation
+  service's setpoints: a ``BatchEncoder`` whose ``jit`` is this module), the same
+  (n, W) buffer and lengths in one loop instead of ~15 numpy calls;
 * :func:`pack_spans`: :func:`vehicle_sim.server.pack_spans` (a link's datagrams packed);
 * on the batched receive path, :func:`uniform_walk` (the server's walk of packed
   setpoints), :func:`crc_ok` (:func:`protocol.framebatch.crc_ok` for frames of one
@@ -36,6 +39,7 @@ from protocol.crc import mcrf4xx
 
 __all__ = [
     "crc_ok",
+    "frame_rows",
     "frames_by_sender",
     "pack_spans",
     "payload_rows",
@@ -179,6 +183,69 @@ def frames_by_sender(
 
 
 @numba.njit(**_JIT)
+def _frame_rows(payload, hdr, msgid, extra, table, buf, length):  # pragma: no cover - compiled
+    n, size = payload.shape
+    for f in range(n):
+        m = size
+        while m > 1 and payload[f, m - 1] == 0:  # MAVLink 2 truncation, one byte kept
+            m -= 1
+        buf[f, 0] = 0xFD
+        buf[f, 1] = m
+        buf[f, 4] = hdr[f, 0]
+        buf[f, 5] = hdr[f, 1]
+        buf[f, 6] = hdr[f, 2]
+        buf[f, 7] = msgid & 0xFF
+        buf[f, 8] = (msgid >> 8) & 0xFF
+        buf[f, 9] = (msgid >> 16) & 0xFF
+        for i in range(size):
+            buf[f, 10 + i] = payload[f, i]
+    # the checksums four frames at a time (four independent registers: see _checksums)
+    f = 0
+    while f + 4 <= n:
+        e0, e1, e2, e3 = 10 + buf[f, 1], 10 + buf[f + 1, 1], 10 + buf[f + 2, 1], 10 + buf[f + 3, 1]
+        common = min(e0, e1, e2, e3)
+        c0 = c1 = c2 = c3 = 0xFFFF
+        for i in range(1, common):
+            c0 = (c0 >> 8) ^ table[(c0 ^ buf[f, i]) & 0xFF]
+            c1 = (c1 >> 8) ^ table[(c1 ^ buf[f + 1, i]) & 0xFF]
+            c2 = (c2 >> 8) ^ table[(c2 ^ buf[f + 2, i]) & 0xFF]
+            c3 = (c3 >> 8) ^ table[(c3 ^ buf[f + 3, i]) & 0xFF]
+        for j, c_common in enumerate((c0, c1, c2, c3)):
+            _crc_tail(buf, f + j, common, c_common, extra, table, length)
+        f += 4
+    for g in range(f, n):
+        _crc_tail(buf, g, 1, 0xFFFF, extra, table, length)
+
+
+@numba.njit(**_JIT)
+def _crc_tail(buf, f, i0, c, extra, table, length):  # pragma: no cover - compiled
+    """Frame f's checksum from byte i0 on (register ``c`` so far), then CRC_EXTRA, written
+    after the payload; its length."""
+    e = 10 + buf[f, 1]
+    for i in range(i0, e):
+        c = (c >> 8) ^ table[(c ^ buf[f, i]) & 0xFF]
+    c = (c >> 8) ^ table[(c ^ extra) & 0xFF]
+    buf[f, e] = c & 0xFF
+    buf[f, e + 1] = c >> 8
+    length[f] = e + 2
+
+
+def frame_rows(payload: np.ndarray, hdr: np.ndarray, msgid: int, extra: int, width: int):
+    """The unsigned MAVLink 2 frames of :meth:`protocol.codec.BatchEncoder.encode`, in one
+    loop: ``payload`` (n, size) uint8 (:meth:`~protocol.codec.BatchEncoder.payloads`),
+    ``hdr`` (n, 3) uint8 sequence number, system and component id per frame, ``width``
+    the encoder's row width. Returns ``(buf, length)``: (n, width) uint8 frames, zero
+    past each frame's end, and (n,) int64 frame lengths, the encoder's numpy bytes."""
+    n = payload.shape[0]
+    buf = np.zeros((n, width), dtype=np.uint8)
+    length = np.empty(n, dtype=np.int64)
+    _frame_rows(
+        np.ascontiguousarray(payload), np.ascontiguousarray(hdr), msgid, extra, _TABLE, buf, length
+    )
+    return buf, length
+
+
+@numba.njit(**_JIT)
 def _crc_ok(buf, start, plen, extra, table):  # pragma: no cover - compiled
     m = start.shape[0]
     ok = np.empty(m, dtype=np.bool_)
@@ -303,6 +370,7 @@ def uniform_walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> fb.Fr
 def warm() -> None:
     """Compile (or load from numba's cache) the kernels for the arguments the fleet passes."""
     seq = np.zeros(2, dtype=np.uint8)
+    frame_rows(np.ones((5, 3), dtype=np.uint8), np.ones((5, 3), dtype=np.uint8), 84, 143, 15)
     frames_by_sender(
         2, [(np.array([1]), np.ones((1, 3), dtype=np.uint8), 0, 50)], seq, np.ones(2, np.int64), 1
     )

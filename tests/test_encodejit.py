@@ -207,3 +207,32 @@ def test_admit_frames_compiled_is_the_numpy_one(seed: int) -> None:
         assert [g.tolist() for g in got] == [w.tolist() for w in want]
         for a, b in zip(ref.bucket_arrays(), fast.bucket_arrays(), strict=True):
             assert a.tobytes() == b.tobytes()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("seed", range(20))
+def test_batch_encoder_compiled_frames_are_the_numpy_ones(seed: int) -> None:
+    """BatchEncoder with ``jit`` (encodejit.frame_rows, the service's setpoints) gives the
+    numpy path's buffer and lengths, to the byte: random payloads with trailing zeros of
+    every length (all-zero ones keep one byte), sequence numbers past 255 (they wrap as
+    numpy's column writes wrap them), batch sizes around the kernel's four-frame groups."""
+    rng = np.random.default_rng(seed)
+    for name in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT", *_TYPES):
+        plain, compiled = BatchEncoder(name), BatchEncoder(name, jit=ej)
+        n = int(rng.choice([0, 1, 3, 4, 5, 7, 8, 9, int(rng.integers(10, 300))]))
+        rec = np.zeros(n, dtype=plain.dtype)
+        raw = rec.view(np.uint8).reshape(n, plain.size)
+        raw[:] = rng.integers(0, 256, raw.shape)
+        cut = rng.integers(0, plain.size + 1, n)
+        raw[np.arange(plain.size)[None, :] >= cut[:, None]] = 0
+        values = {f: rec[f] for f in plain.dtype.names}
+        kw = {
+            "system": rng.integers(0, 256, n),
+            "component": int(rng.integers(0, 256)),
+            "seq": rng.integers(0, 1000, n),
+            "n": n,
+        }
+        want, got = plain.encode(values, **kw), compiled.encode(values, **kw)
+        assert got.data.dtype == want.data.dtype and got.length.dtype == want.length.dtype
+        np.testing.assert_array_equal(got.data, want.data)
+        np.testing.assert_array_equal(got.length, want.length)

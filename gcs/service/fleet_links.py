@@ -322,6 +322,19 @@ class FleetLinks:
         self._sysids = np.array(self.sysids)
 
     # -- set-up ------------------------------------------------------------------------
+    def compile_setpoints(self) -> bool:
+        """Frame the setpoint and command batches with :mod:`protocol.encodejit` (its
+        kernels loaded now; the same bytes as numpy, for a tenth of the CPU at 1000
+        vehicles) where numba imports. Returns whether they are."""
+        try:
+            from protocol import encodejit
+        except ImportError:  # numba not installed, or its llvmlite broken
+            return False
+        encodejit.warm()
+        self._sp_encoder.jit = encodejit
+        self._cmd_encoder.jit = encodejit
+        return True
+
     def _decoder(self) -> Decoder:
         if self._key is None:
             return Decoder()

@@ -628,6 +628,7 @@ class FormationService:
         if self.kernels.jit is None:
             return
         w0 = self.rec.perf_counter()
+        self.fleet.compile_setpoints()  # the setpoints' framing too (the same bytes)
         n, dt = sc.n, sc.dt
         tracks = TrackStore(n)
         opt = self.opt
