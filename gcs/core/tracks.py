@@ -16,6 +16,18 @@ _MAX_BLOCKS = 32
 """Most runs of consecutive vehicles :meth:`TrackStore.add_many` shifts as flat blocks."""
 
 
+def is_every_row(rows: np.ndarray, n: int) -> bool:
+    """Whether distinct vehicle indices ``rows`` are 0, 1, …, n − 1 in order."""
+    return (
+        rows.ndim == 1
+        and rows.shape[0] == n
+        and bool(n)
+        and rows[0] == 0
+        and rows[-1] == n - 1
+        and bool((rows[1:] > rows[:-1]).all())
+    )
+
+
 class TrackStore:
     """Per-vehicle sorted sample buffers, newest at the right.
 
@@ -75,7 +87,16 @@ class TrackStore:
         states (k, 6): as :meth:`add` one by one, with the usual case (each newer than
         the vehicle's newest) in one vectorised shift."""
         rows = np.asarray(rows, dtype=np.intp)
-        newer = t > self.times[rows, -1]
+        if is_every_row(rows, self.n):  # every vehicle, in order (a fleet's step): whole columns
+            newer = t > self.times[:, -1]
+            if newer.all():
+                self._shift_all()
+                self.times[:, -1] = t
+                self.states[:, -1] = states
+                np.minimum(self.count + 1, self.depth, out=self.count)
+                return
+        else:
+            newer = t > self.times[rows, -1]
         r = rows[newer]
         if r.size:
             self._shift(r)
@@ -84,6 +105,17 @@ class TrackStore:
             self.count[r] = np.minimum(self.count[r] + 1, self.depth)
         for k in np.flatnonzero(~newer).tolist():  # late or duplicate: rare
             self.add(int(rows[k]), float(t[k]), states[k])
+
+    def _shift_all(self) -> None:
+        """:meth:`_shift` of every vehicle: the buffers as one flat move each."""
+        times, states = self.times, self.states
+        if not (times.flags.c_contiguous and states.flags.c_contiguous):
+            self._shift(np.arange(self.n))
+            return
+        ft, fs = times.reshape(-1), states.reshape(-1)
+        k = states.shape[2]
+        ft[:-1] = ft[1:]
+        fs[:-k] = fs[k:]
 
     def _shift(self, r: np.ndarray) -> None:
         """Move the samples of the distinct vehicles ``r`` one slot left (the oldest

@@ -746,7 +746,9 @@ class LinkHealth:
         self._streak[since > self.gap] = np.nan  # a pause ends the steady run
         stale = since >= self.lost_after
         lost = self.alive & stale
-        steady = np.nan_to_num(now - self._streak, nan=-1.0)
+        steady = now - self._streak
+        if not math.isfinite(steady.sum()):  # (np.nan_to_num's per-call cost only then)
+            steady = np.nan_to_num(steady, nan=-1.0)
         join = ~self.alive & ~stale & ~np.isnan(self._streak)
         join &= (steady >= self.rejoin_after) | ~self._ever
         self.alive[lost] = False

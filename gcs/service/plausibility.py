@@ -342,10 +342,18 @@ def guard_setpoints(
         of :data:`GUARD_KINDS` an (n,) bool mask of the rows changed for that reason.
         Rows that pass are returned bit for bit unchanged.
     """
+    out, sendable, hit = _guard(refs, state, home_up, last_ok, b)
+    n = out.shape[0]
+    flags = {k: hit[k] if k in hit else np.zeros(n, dtype=bool) for k in GUARD_KINDS}
+    return out, sendable, flags
+
+
+def _guard(refs, state, home_up, last_ok, b: SetpointBounds):
+    """:func:`guard_setpoints` with ``flags`` holding only the kinds some row was changed
+    for (the others' masks would be all False)."""
     refs = np.asarray(refs, dtype=float)
     out = refs.copy()
-    n = refs.shape[0]
-    flags = {k: np.zeros(n, dtype=bool) for k in GUARD_KINDS}
+    flags: dict[str, np.ndarray] = {}
     bad = ~np.isfinite(refs).all(axis=1)
     if bad.any():
         flags["non_finite"] = bad
@@ -409,9 +417,11 @@ class SetpointGuard:
     ) -> tuple[np.ndarray, np.ndarray]:
         """References (n, 3) safe to send and the (n,) mask of rows that may be sent, for
         the rows ``send`` (n,) that were going out."""
-        out, ok, flags = guard_setpoints(refs, state, home_up, self.last_ok, self.bounds)
+        out, ok, flags = _guard(refs, state, home_up, self.last_ok, self.bounds)
         ok = ok & send
         for c, kind in enumerate(GUARD_KINDS):
+            if kind not in flags:  # (no row changed for it)
+                continue
             hit = flags[kind] & send
             if not hit.any():
                 continue
@@ -428,7 +438,10 @@ class SetpointGuard:
                         "replaced by a feasible one" if ok[i] else "nothing sent",
                     )
         self.unsent += send & ~ok
-        self.last_ok[ok] = out[ok]
+        if ok.all():
+            self.last_ok[:] = out
+        else:
+            self.last_ok[ok] = out[ok]
         return out, ok
 
     def total(self) -> int:

@@ -21,6 +21,7 @@ import numpy as np
 
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
 from gcs.core.result import RunResult
+from gcs.core.tracks import is_every_row
 from gcs.service.dialect import dialect
 
 STALL_WARNING = 0.25
@@ -209,6 +210,9 @@ class Recorder:
     ) -> None:
         """:meth:`sample` for the distinct vehicles ``rows`` (k,) at once."""
         own = t if own is None else own
+        if is_every_row(rows, self.n):  # every vehicle in order: whole arrays, no gathers
+            self._sample_all(t, states, t0, own)
+            return
         prev_t = self._last_t[rows]
         if t0 is not None:
             pair = (prev_t >= t0) & (t > prev_t) & (own > self._last_own[rows])
@@ -222,6 +226,27 @@ class Recorder:
         self._last_t[r] = t[newer]
         self._last_s[r] = states[newer]
         self._last_own[r] = own[newer]
+
+    def _sample_all(self, t, states, t0, own) -> None:
+        """:meth:`sample_many` of rows 0 … n − 1: the same arrays, by slices."""
+        prev_t = self._last_t
+        if t0 is not None:
+            pair = (prev_t >= t0) & (t > prev_t) & (own > self._last_own)
+            if pair.all():
+                self._pairs.append((self._last_s.copy(), np.array(states), own - self._last_own))
+            elif pair.any():
+                self._pairs.append(
+                    (self._last_s[pair], states[pair].copy(), own[pair] - self._last_own[pair])
+                )
+        newer = np.isnan(prev_t) | (t > prev_t)
+        if newer.all():
+            self._last_t[:] = t
+            self._last_s[:] = states
+            self._last_own[:] = own
+            return
+        self._last_t[newer] = t[newer]
+        self._last_s[newer] = states[newer]
+        self._last_own[newer] = own[newer]
 
     def forget(self, i: int) -> None:
         """Vehicle i's samples so far no longer pair with the next (its clock was reset)."""

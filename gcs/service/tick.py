@@ -307,6 +307,8 @@ class ControlTick:
         self.topology: str | None = None
         self.topology_switches = 0
         self._links_cache: dict[tuple[str, bytes], Links] = {}
+        self._pre: tuple | None = None
+        """Within :meth:`step`: :meth:`_newest` of the step (its replays' common inputs)."""
         self._lags_of: dict[int, np.ndarray] = {}
 
     # -- timeline ----------------------------------------------------------------------
@@ -553,17 +555,33 @@ class ControlTick:
         """(:meth:`predict` at ``t_cmd``, :meth:`lag_starts` at ``t``) in one pass: the
         replays stacked (:func:`gcs.core.predict.replay_many`), the same numbers as the
         two calls in turn. ``t`` None: no lag starts (None)."""
+        fl = self.follow
+        on, off = fl.on, fl.off
         self._sync_follow(t_cmd)
-        return self._replays(t_cmd, None if self.lockstep else t)
+        # a step's common inputs hold unless the sync switched someone (their HOLD)
+        pre = self._pre if fl.on is on and fl.off is off else None
+        return self._replays(t_cmd, None if self.lockstep else t, pre)
 
-    def _replays(self, t_cmd: float | None, t: float | None) -> tuple:
+    def _newest(self, est: np.ndarray | None = None) -> tuple:
+        """What every replay from the newest samples reads, as one step computes it once:
+        (estimated lags (n,), newest states (n, 6), their steady references (n, 3), the
+        HOLD's altitude and turn rate (n, 2): :meth:`holding`). ``est``: the lags if
+        known."""
+        newest = self.tracks.latest_state()
+        return (
+            self.lag.lag if est is None else est,
+            newest,
+            self.form.steady(newest),
+            self.holding(),
+        )
+
+    def _replays(self, t_cmd: float | None, t: float | None, pre: tuple | None = None) -> tuple:
         """The prediction to ``t_cmd`` under the estimated lags (None: none) and the lag
         starts of the tick at ``t`` (None: none; also when every vehicle's estimated lag
-        is each of :attr:`other_lags`), from one :func:`gcs.core.predict.replay_many`."""
-        newest = self.tracks.latest_state()
+        is each of :attr:`other_lags`), from one :func:`gcs.core.predict.replay_many`.
+        ``pre``: :meth:`_newest` as it is now, if known."""
+        est, newest, steady, hold = self._newest() if pre is None else pre
         t_s = self.tracks.latest_time
-        steady = self.form.steady(newest)
-        est = self.lag.lag
         targets: list[float] = []
         lags: list[np.ndarray] = []
         if t_cmd is not None:
@@ -588,7 +606,7 @@ class ControlTick:
             steady,
             self.follow,
             lags,
-            self.holding(),
+            hold,
         )
         k = 1 if t_cmd is not None else 0
         state = got[0] if t_cmd is not None else None
@@ -614,8 +632,8 @@ class ControlTick:
         dt = self.scenario.dt
         reach = int(np.ceil((t_cmd - float(t_n[fin].min())) / dt - 1e-9)) + 1
         steps = min(max(reach, 1), self.predictor.max_steps)
-        newest = self.tracks.latest_state()
-        steady = self.form.steady(newest)
+        pre = self._pre
+        est, newest, steady, hold = self._newest() if pre is None else pre
         path = predict_path(
             self.predictor,
             newest,
@@ -624,8 +642,8 @@ class ControlTick:
             self.sent,
             steady,
             self.follow,
-            self.lag.lag,
-            self.holding(),
+            est,
+            hold,
         )
         return read_ahead(self.tracks, path, dt, who, at, self.predictor.jit)
 
@@ -689,9 +707,10 @@ class ControlTick:
         this tick on. Needs :meth:`take_over` first."""
         assert self.ctl is not None and self.t0 is not None
         self.observe_lag()
+        est = self.lag.lag  # (unchanged for the rest of the step)
         # a setpoint sent now takes effect `lead` steps later (the fleet's typical uplink
         # lag): command the state the vehicles will be in then
-        lead = median_lag(self.lag.lag) * self.scenario.dt
+        lead = median_lag(est) * self.scenario.dt
         if switch_to is not None:
             self.retarget(switch_to, t)
         ctl = self.ctl
@@ -706,8 +725,13 @@ class ControlTick:
             log.debug("topology switch: %s -> %s at mission time %.2f s", self.topology, topo, tau)
             self.topology = topo
             self.topology_switches += 1
-        reads, s = self.row_reads(t_cmd, tau_cmd)
-        state, starts = self.predict_with_starts(t_cmd, t if ctl.timing_robust else None)
+        # the replays' common inputs, once for the neighbour reads and the prediction
+        self._pre = self._newest(est)
+        try:
+            reads, s = self.row_reads(t_cmd, tau_cmd)
+            state, starts = self.predict_with_starts(t_cmd, t if ctl.timing_robust else None)
+        finally:
+            self._pre = None
         # the reads' sample times in mission time, as tau_cmd is: the reference frame and
         # its segment boundaries are functions of mission time (s - t0 alone is tau0 behind)
         cmd = ctl.command(
@@ -728,7 +752,9 @@ class ControlTick:
         e = ctl.edges
         ages = ctl.row_ages(tau_cmd) if self.inject_delays else np.zeros(e.rows)
         s = t_cmd - ages
-        return np.nan_to_num(self.read_tracks(e.src, s, t_cmd)), s
+        rows = self.read_tracks(e.src, s, t_cmd)
+        # np.nan_to_num(rows) (a fresh array), without its per-call cost where all are finite
+        return (rows if np.isfinite(rows.sum()) else np.nan_to_num(rows)), s
 
     def guarded(self, t: float, refs: np.ndarray, home_up: np.ndarray, send: np.ndarray):
         """The last guard: ``refs`` (n, 3) made safe to send to the vehicles ``send`` (n,)
