@@ -20,6 +20,7 @@ import logging
 import numpy as np
 import pytest
 
+from gcs.core.kernels import select as select_kernels
 from gcs.core.tracks import TrackStore, is_every_row
 from gcs.mission.synthetic import synthetic
 from gcs.service.link import LinkHealth
@@ -212,3 +213,42 @@ def test_guard_check_is_the_previous_one(seed: int) -> None:
         assert same(fast.counts, ref.counts) and same(fast.unsent, ref.unsent)
         assert same(fast.last_ok, ref.last_ok)
     assert fast._told == set(told) and fast.counts.sum() > 0
+
+
+class _NumpyCtl:
+    """A controller's reference and mode with the numpy backend."""
+
+    def __init__(self, ctl) -> None:
+        self.reference, self.mode = ctl.reference, ctl.mode
+        self.kernels = select_kernels("numpy")
+
+
+@pytest.mark.timeout(300)
+def test_metrics_with_compiled_reads_are_the_numpy_ones() -> None:
+    """Recorder.metrics with a numba controller (the compiled track reads and formation
+    bound) records the numpy series to the bit; 500 vehicles (the bound's regime), a
+    few samples lost every step (reads between two samples)."""
+    pytest.importorskip("numba")
+    n = 500
+    _, tick = _fly(ControlTick, "numba", n, 6, 3)
+    assert tick.ctl.kernels.jit is not None
+    rng = np.random.default_rng(3)
+    sc = tick.scenario
+    fast, ref = Recorder(sc.limits, DT, n, 0.1), Recorder(sc.limits, DT, n, 0.1)
+    tracks = tick.tracks
+    t = float(np.nanmax(np.where(np.isfinite(tracks.latest_time), tracks.latest_time, np.nan)))
+    rows = np.arange(n)
+    for _ in range(8):
+        t += DT
+        some = rows[rng.random(n) < 0.9]
+        st = tick.predict(t)[some] + rng.normal(0.0, 0.05, (some.size, 6))
+        tracks.add_many(some, np.full(some.size, t), st)
+        for rec in (fast, ref):
+            rec.sample_many(some, np.full(some.size, t), st, tick.t0, np.full(some.size, t))
+        fast.metrics(tracks, sc, tick.ctl, tick.t0, tick.tau0, tick.t_first)
+        ref.metrics(tracks, sc, _NumpyCtl(tick.ctl), tick.t0, tick.tau0, tick.t_first)
+    assert len(fast._t) > 3
+    for name in ("_t", "_ef", "_ev", "_ez", "_rec_t"):
+        assert same(getattr(fast, name), getattr(ref, name)), name
+    assert same(np.stack(fast._rec_s), np.stack(ref._rec_s))
+    assert fast.viol.counts == ref.viol.counts and fast.viol.worst == ref.viol.worst

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
+from gcs.core.predict import read_ahead
 from gcs.core.result import RunResult
 from gcs.core.tracks import is_every_row
 from gcs.service.dialect import dialect
@@ -31,6 +32,9 @@ default offboard-loss timeout."""
 
 AGE_DEPTH = 1024
 """Sample ages kept per link for the record's age percentiles (the newest ones)."""
+
+_NO_PATH = np.zeros((0, 1, 6))
+"""No predicted path: :meth:`Recorder.metrics` reads within the samples only."""
 
 
 class Arrivals:
@@ -295,13 +299,22 @@ class Recorder:
             return
         tau_e = t_eval - t0 + tau0  # mission time, for the mission's references
         flight = t_eval - t_first  # the series' time axis
-        st, _ = tracks.read(np.arange(self.n), np.full(self.n, t_eval))
+        kern = getattr(ctl, "kernels", None)  # the controller's backend (none: numpy)
+        jit = kern.jit if kern is not None else None
+        every = np.arange(self.n)
+        if jit is not None:  # the same reads compiled (gcs.core.kernels.replay.track_reads)
+            from gcs.core.kernels import replay
+
+            # (every read at or before the vehicle's newest sample: no path past it needed)
+            st = read_ahead(tracks, _NO_PATH, 1.0, every, np.full(self.n, t_eval), replay)
+        else:
+            st, _ = tracks.read(every, np.full(self.n, t_eval))
         phase = scenario.phase_at(tau_e)
         r = scenario.formations[phase.formation]
         ref = ctl.reference
         if not self._t or flight > self._t[-1]:
             self._t.append(flight)
-            self._ef.append(float(formation_error(st[None, :, :3], r)[0]))
+            self._ef.append(float(formation_error(st[None, :, :3], r, jit)[0]))
             zeta = None if ctl.mode == "basic" else ref.velocity(tau_e)
             self._ev.append(float(velocity_error(st[None, :, 3:], zeta)[0]))
             self._ez.append(float(altitude_error(st[None, :, 2], ref.altitude(tau_e), r[:, 2])[0]))
