@@ -20,7 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcs.core.metrics import ViolationCounter, altitude_error, formation_error, velocity_error
+from gcs.core.predict import read_ahead
 from gcs.core.result import RunResult
+from gcs.core.tracks import is_every_row
 from gcs.service.dialect import dialect
 
 STALL_WARNING = 0.25
@@ -30,6 +32,9 @@ default offboard-loss timeout."""
 
 AGE_DEPTH = 1024
 """Sample ages kept per link for the record's age percentiles (the newest ones)."""
+
+_NO_PATH = np.zeros((0, 1, 6))
+"""No predicted path: :meth:`Recorder.metrics` reads within the samples only."""
 
 
 class Arrivals:
@@ -209,6 +214,9 @@ class Recorder:
     ) -> None:
         """:meth:`sample` for the distinct vehicles ``rows`` (k,) at once."""
         own = t if own is None else own
+        if is_every_row(rows, self.n):  # every vehicle in order: whole arrays, no gathers
+            self._sample_all(t, states, t0, own)
+            return
         prev_t = self._last_t[rows]
         if t0 is not None:
             pair = (prev_t >= t0) & (t > prev_t) & (own > self._last_own[rows])
@@ -222,6 +230,27 @@ class Recorder:
         self._last_t[r] = t[newer]
         self._last_s[r] = states[newer]
         self._last_own[r] = own[newer]
+
+    def _sample_all(self, t, states, t0, own) -> None:
+        """:meth:`sample_many` of rows 0 … n − 1: the same arrays, by slices."""
+        prev_t = self._last_t
+        if t0 is not None:
+            pair = (prev_t >= t0) & (t > prev_t) & (own > self._last_own)
+            if pair.all():
+                self._pairs.append((self._last_s.copy(), np.array(states), own - self._last_own))
+            elif pair.any():
+                self._pairs.append(
+                    (self._last_s[pair], states[pair].copy(), own[pair] - self._last_own[pair])
+                )
+        newer = np.isnan(prev_t) | (t > prev_t)
+        if newer.all():
+            self._last_t[:] = t
+            self._last_s[:] = states
+            self._last_own[:] = own
+            return
+        self._last_t[newer] = t[newer]
+        self._last_s[newer] = states[newer]
+        self._last_own[newer] = own[newer]
 
     def forget(self, i: int) -> None:
         """Vehicle i's samples so far no longer pair with the next (its clock was reset)."""
@@ -270,13 +299,22 @@ class Recorder:
             return
         tau_e = t_eval - t0 + tau0  # mission time, for the mission's references
         flight = t_eval - t_first  # the series' time axis
-        st, _ = tracks.read(np.arange(self.n), np.full(self.n, t_eval))
+        kern = getattr(ctl, "kernels", None)  # the controller's backend (none: numpy)
+        jit = kern.jit if kern is not None else None
+        every = np.arange(self.n)
+        if jit is not None:  # the same reads compiled (gcs.core.kernels.replay.track_reads)
+            from gcs.core.kernels import replay
+
+            # (every read at or before the vehicle's newest sample: no path past it needed)
+            st = read_ahead(tracks, _NO_PATH, 1.0, every, np.full(self.n, t_eval), replay)
+        else:
+            st, _ = tracks.read(every, np.full(self.n, t_eval))
         phase = scenario.phase_at(tau_e)
         r = scenario.formations[phase.formation]
         ref = ctl.reference
         if not self._t or flight > self._t[-1]:
             self._t.append(flight)
-            self._ef.append(float(formation_error(st[None, :, :3], r)[0]))
+            self._ef.append(float(formation_error(st[None, :, :3], r, jit)[0]))
             zeta = None if ctl.mode == "basic" else ref.velocity(tau_e)
             self._ev.append(float(velocity_error(st[None, :, 3:], zeta)[0]))
             self._ez.append(float(altitude_error(st[None, :, 2], ref.altitude(tau_e), r[:, 2])[0]))
