@@ -378,6 +378,22 @@ class LagEstimator:
         if not mask.any():
             return
         dt = predictor.dt
+        jit = predictor.jit
+        sm = predictor.map
+        if jit is not None:  # the lookups in the kernel too (kernels.replay.lag_direct)
+            score = np.array(self.score, dtype=float)
+            rows = _scratch(predictor).get("lag_rows", (score.shape[1],), np.intp)
+            if jit.lag_direct(
+                np.ascontiguousarray(prev, dtype=float),
+                np.ascontiguousarray(t_prev, dtype=float),
+                np.ascontiguousarray(new, dtype=float),
+                history.times, history.refs, np.ascontiguousarray(fallback, dtype=float),
+                sm.A, sm.B, sm.G, float(dt), float(self.memory), np.ascontiguousarray(mask),
+                score, rows,
+            ):  # fmt: skip
+                self.score = score
+                self.seen += mask
+                return
         lags = np.arange(self.max_lag + 1)
         # every vehicle with the same previous sample time reads the same history rows
         g_t, _, ginv = _groups(t_prev, None)
@@ -386,8 +402,6 @@ class LagEstimator:
         src = _Sources(kq, known, ginv, None)
         buf = _scratch(predictor)
         win = _Window(history, fallback, [src], buf)
-        sm = predictor.map
-        jit = predictor.jit
         if jit is not None:  # the same operations, one pass (kernels.replay.lag_scores)
             score = np.array(self.score, dtype=float)
             src_n = src.src if not src.uniform else np.zeros((1, 1), dtype=np.intp)
@@ -444,6 +458,12 @@ def predict_path(
     or the history is too short, ``lag`` steps of uplink lag). Vehicles without a sample
     (``t_state`` not finite) give NaN. ``follows``: an (n,) mask or a :class:`FollowLog`
     and ``hold`` as :func:`replay`)."""
+    if predictor.jit is not None:  # the lookups in the kernel too (kernels.replay)
+        got = _direct(
+            predictor, state, t_state, None, history, fallback, follows, [lag], hold, steps
+        )
+        if got is not None:
+            return got
     dt = predictor.dt
     n = state.shape[0]
     known = np.isfinite(t_state)
@@ -862,6 +882,78 @@ def _one_lag_lookups(history, base, lags, steps, qdt, dt: float) -> dict:
     return {j: (kq[k, :, : int(steps[j])], known[k, :, : int(steps[j])]) for k, j in enumerate(js)}
 
 
+_NO_HOLD2 = np.zeros((0, 2))
+_NO_OUT = np.zeros((0, 0, 6))
+
+
+def _lag_table(lags, J: int, n: int, buf) -> np.ndarray | None:
+    """(J, n) whole-step lags of the replays (0 for None: the same query times), or None
+    when one is not whole steps per vehicle (the general path's groups then)."""
+    out = buf.get("lags", (J, n), np.intp)
+    for j, lg in enumerate(lags):
+        if lg is None:
+            out[j] = 0
+            continue
+        a = np.asarray(lg)
+        if a.dtype.kind not in "iu" or a.shape != (n,):
+            return None
+        out[j] = a
+    return out
+
+
+def _direct(predictor, state, t_state, targets, history, fallback, follows, lags, hold, steps=-1):
+    """:func:`replay_many` (``targets``; ``steps`` < 0) or :func:`predict_path` (``steps``
+    ≥ 0; ``lags`` [its lag]) by one kernel that also makes the history lookups and follow
+    masks (:func:`gcs.core.kernels.replay.replays_direct`): the same operations as the
+    kernels after the numpy lookups, the same values. None when it does not apply (lags
+    not whole steps, a history whose times are not sorted): the caller's path then."""
+    n = state.shape[0]
+    J = 1 if steps >= 0 else len(targets)
+    buf = _scratch(predictor)
+    lags = [None] * J if lags is None else lags
+    if len(lags) != J:
+        return None
+    lag_a = _lag_table(lags, J, n, buf)
+    if lag_a is None:
+        return None
+    if isinstance(follows, FollowLog):
+        mode, on, off = 1, follows.on, follows.off
+        fol = buf.get("fol_all", (n,), bool)
+        fol[:] = True
+    else:
+        mode, on, off = 0, _NONE, _NONE
+        fol = np.ascontiguousarray(np.broadcast_to(np.asarray(follows, dtype=bool), (n,)))
+    if steps >= 0:
+        tg = np.zeros(1)  # (one replay: its step count is ``steps``)
+        out = _NO_OUT
+        path = np.empty((n, steps + 1, 6))
+        q = steps
+    else:
+        tg = np.asarray(targets, dtype=float).reshape(-1)
+        out = np.empty((J, n, 6))
+        path = _NO_PATH
+        q = predictor.max_steps
+    hz = _NO_HOLD2 if hold is None else np.ascontiguousarray(hold, dtype=float)
+    rows = buf.get("rows", (J, max(q, 1)), np.intp)
+    sm = predictor.map
+    args = (
+        np.ascontiguousarray(state, dtype=float), np.ascontiguousarray(t_state, dtype=float),
+        tg, lag_a, history.times, history.refs, np.ascontiguousarray(fallback, dtype=float),
+        np.ascontiguousarray(on, dtype=float), np.ascontiguousarray(off, dtype=float), mode,
+        fol, hz,
+    )  # fmt: skip
+    tail = (
+        bool(predictor.climb_rate), sm.A, sm.B, sm.G, float(predictor.dt),
+        int(predictor.max_steps), int(steps), out, path, rows,
+    )  # fmt: skip
+    got = predictor.jit.replays_direct(*args, _NONE, _NONE, *tail)
+    if got == 1:  # a HOLD step: its turn's cos and sin (numpy's, as the general path)
+        got = predictor.jit.replays_direct(*args, *_turns(predictor, hz), *tail)
+    if got != 0:
+        return None
+    return path if steps >= 0 else out
+
+
 def replay_many(
     predictor: Predictor,
     state: np.ndarray,
@@ -877,6 +969,10 @@ def replay_many(
     ``replay(..., targets[j], ..., lags[j], hold)`` (``lags``: a sequence of J (n,) lag
     arrays or None entries, or None), to the last bit, in one loop over the stacked
     replays (see the comment above)."""
+    if predictor.jit is not None:  # the lookups in the kernel too (kernels.replay)
+        got = _direct(predictor, state, t_state, targets, history, fallback, follows, lags, hold)
+        if got is not None:
+            return got
     dt = predictor.dt
     n = state.shape[0]
     J = len(targets)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 
 from fcbase.numba_cache import lock_index_files
 
@@ -234,3 +235,242 @@ def track_reads(times, states, count, unordered, tail, who, at, rows, out):
             bv = states[v, i1, c + 3]
             out[o, c] = ((ap + h01 * (bp - ap)) + h10 * av) + h11 * bv
             out[o, c + 3] = av + th * (bv - av)
+
+
+# -- the replays with their history lookups ------------------------------------------------
+# replay_rows and lag_scores read sources that numpy glue computed first (groups of sample
+# times and lags, np.searchsorted of every query time, the window of history rows, the
+# follow masks: ~30 numpy calls a tick at n = 1000, 0.3 ms, more than the kernels' own
+# arithmetic). The kernels below compute each source where they read it, with the same
+# operations: a query time's row is the count of history times ≤ it + 1e-9, less one
+# (np.searchsorted side="right" of a sorted array), found once per distinct (sample time,
+# lag) and walked forward along the steps; the follow mask is FollowLog.at's comparisons.
+# They refuse (status 2) a history whose times are not sorted or hold a NaN, where
+# np.searchsorted's result is its own; the caller then takes the general path.
+
+
+@numba.njit(**_JIT)
+def _sorted_times(times):
+    """Whether ``times`` is non-decreasing and NaN-free (np.searchsorted's domain)."""
+    for c in range(times.shape[0]):
+        if math.isnan(times[c]):
+            return False
+        if c and times[c] < times[c - 1]:
+            return False
+    return True
+
+
+@numba.njit(**_JIT)
+def _count_le(times, v, lo):
+    """How many of the sorted ``times`` are ≤ v, knowing at least ``lo`` are."""
+    d = times.shape[0]
+    hi = d
+    if lo < d and times[lo] > v:
+        return lo
+    while lo < hi:  # invariant: times[:lo] ≤ v, times[hi:] > v
+        mid = (lo + hi) // 2
+        if times[mid] <= v:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@numba.njit(**_JIT)
+def _rows_of(times, t0, lf, dt, lag_first, q, rows):
+    """rows[k] (k < q): the history row read by step k of a replay from sample time t0
+    with lag lf·Δt already multiplied (``lf``), or −1 (no such row: the fallback), as
+    :func:`gcs.core.predict._index` gives it for the query time (t0 + kΔt) − lf
+    (``lag_first``: (t0 − lf) + kΔt, :func:`gcs.core.predict.predict_path`'s order)."""
+    c = 0
+    for k in range(q):
+        tq = ((t0 - lf) + float(k) * dt) if lag_first else ((t0 + float(k) * dt) - lf)
+        c = _count_le(times, tq + 1e-9, c)
+        kk = max(c - 1, 0)
+        rows[k] = kk if c - 1 >= 0 and math.isfinite(times[kk]) else -1
+
+
+@numba.njit(**_JIT)
+def replays_direct(
+    x0, t_state, targets, lags, times, refs, fb, on, off, log_mode, fol, hold, cos_t, sin_t,
+    climb, A, B, G, dt, max_steps, path_steps, out, path, rows,
+):  # fmt: skip
+    """:func:`gcs.core.predict.replay_many` (``path_steps`` < 0) or
+    :func:`gcs.core.predict.predict_path` (``path_steps`` ≥ 0 steps into ``path`` (n,
+    path_steps + 1, 6)) with the history lookups and follow masks computed here (see the
+    comment above), the steps :func:`replay_rows`'s. ``x0`` (n, 6) and ``t_state`` (n,)
+    the samples; ``targets`` (J,) s; ``lags`` (J, n) steps (0 for none: the same query
+    times); ``times`` (d,), ``refs`` (d, n, 3) the history of references sent, ``fb``
+    (n, 3) the fallback; ``log_mode`` 1: a FollowLog (``on``, ``off`` (n,)), 0: the mask
+    ``fol`` (n,); ``hold`` (n, 2) or (0, 2) (none); ``cos_t``, ``sin_t`` (n,) the HOLD's
+    turn per step, or empty if not computed; ``rows`` (J, max_steps + 1) work. Returns 0
+    (done), 1 (a HOLD step needs ``cos_t``, ``sin_t``: call again with them) or 2 (the
+    history's times are not sorted: nothing done)."""
+    if not _sorted_times(times):
+        return 2
+    n = x0.shape[0]
+    J = targets.shape[0]
+    shared = A.shape[0] == 1
+    keep = path_steps >= 0
+    has_hold = hold.shape[0] > 0
+    have_cs = cos_t.shape[0] > 0
+    # replay_many's step counts: rint((target − t_s)/Δt), those out of [0, max_steps] none
+    q_max = 0
+    if keep:
+        q_max = path_steps
+    else:
+        for j in range(J):
+            for i in range(n):
+                mf = np.rint((targets[j] - t_state[i]) / dt)
+                if math.isfinite(mf) and 0.0 <= mf <= max_steps:
+                    q_max = max(q_max, int(mf))
+    # vehicle by vehicle, every replay of one in turn (its history entries stay in cache);
+    # each replay's lookups kept while the sample time and lag repeat
+    key_t = np.full(J, math.nan)
+    key_l = np.full(J, math.nan)
+    for i in range(n):
+        ts = t_state[i]
+        fin = math.isfinite(ts)
+        t0 = ts if fin else 0.0
+        now = False
+        always = fol[i]  # (a mask: it follows at every step or none)
+        if log_mode:
+            now = on[i] > off[i] and on[i] < math.inf
+            # FollowLog.at is True at every t0 + kΔt ≥ t0 (gcs.core.predict._all_follow)
+            always = now and t0 + 1e-9 >= on[i]
+        held_z = has_hold and log_mode == 1 and math.isfinite(hold[i, 0])
+        for j in range(J):
+            if keep:
+                m = path_steps
+                ok = True
+            else:
+                mf = np.rint((targets[j] - ts) / dt)
+                if not math.isfinite(mf):  # (a vehicle without a sample: no step)
+                    mf = 0.0
+                ok = 0.0 <= mf <= max_steps
+                m = int(mf) if ok and fol[i] else 0
+            if not ok or (not keep and not fol[i]):
+                # a vehicle that ignores the setpoints, or out of range: it keeps its velocity
+                dd = targets[j] - ts if fin else 0.0
+                for c in range(3):
+                    out[j, i, c] = x0[i, c] + dd * x0[i, c + 3]
+                    out[j, i, c + 3] = x0[i, c + 3]
+                continue
+            lf = float(lags[j, i]) * dt
+            rj = rows[j]
+            if m and not (t0 == key_t[j] and lf == key_l[j]):
+                _rows_of(times, t0, lf, dt, keep, q_max, rj)
+                key_t[j], key_l[j] = t0, lf
+            v = 0 if shared else i
+            a0, a1, a2, a3, a4, a5 = A[v, 0], A[v, 1], A[v, 2], A[v, 3], A[v, 4], A[v, 5]
+            b0, b1, b2, b3, b4, b5 = B[v, 0], B[v, 1], B[v, 2], B[v, 3], B[v, 4], B[v, 5]
+            g0, g1, g2, g3, g4, g5 = G[v, 0], G[v, 1], G[v, 2], G[v, 3], G[v, 4], G[v, 5]
+            if keep and not fin:  # no sample: NaN (predict_path)
+                x0_ = x1 = x2 = x3 = x4 = x5 = math.nan
+            else:
+                x0_, x1, x2, x3, x4, x5 = x0[i, 0], x0[i, 1], x0[i, 2], x0[i, 3], x0[i, 4], x0[i, 5]
+            if keep:
+                path[i, 0, 0], path[i, 0, 1], path[i, 0, 2] = x0_, x1, x2
+                path[i, 0, 3], path[i, 0, 4], path[i, 0, 5] = x3, x4, x5
+            for k in range(m):
+                if always:
+                    own = True
+                elif log_mode:  # FollowLog.at(t0 + kΔt)
+                    tk = t0 + float(k) * dt
+                    in_now = tk + 1e-9 >= on[i]
+                    before_off = tk + 1e-9 < off[i]
+                    own = (in_now or before_off) if now else (in_now and before_off)
+                else:
+                    own = False
+                s = rj[k]
+                if s >= 0 and own:
+                    r0, r1, r2 = refs[s, i, 0], refs[s, i, 1], refs[s, i, 2]
+                else:
+                    r0, r1, r2 = fb[i, 0], fb[i, 1], fb[i, 2]
+                n0 = (x0_ * a0 + x3 * b0) + r0 * g0
+                n1 = (x1 * a1 + x4 * b1) + r1 * g1
+                n2 = (x2 * a2 + x5 * b2) + r2 * g2
+                n3 = (x3 * a3 + x3 * b3) + r0 * g3
+                n4 = (x4 * a4 + x4 * b4) + r1 * g4
+                n5 = (x5 * a5 + x2 * b5) + r2 * g5
+                if held_z and not own:  # its own HOLD: what it flies minus r, driven
+                    if not have_cs:
+                        return 1
+                    c_ = cos_t[i]
+                    s_ = sin_t[i]
+                    d0 = (x3 + ((c_ * x3 - s_ * x4) - x3) / g3) - r0
+                    d1 = (x4 + ((s_ * x3 + c_ * x4) - x4) / g3) - r1
+                    want = hold[i, 0] - x2 if climb else hold[i, 0]
+                    d2 = want - r2
+                    if math.isnan(d2):  # np.nan_to_num
+                        d2 = 0.0
+                    elif d2 == math.inf:
+                        d2 = _BIG
+                    elif d2 == -math.inf:
+                        d2 = -_BIG
+                    n0 = n0 + d0 * g0
+                    n1 = n1 + d1 * g1
+                    n2 = n2 + d2 * g2
+                    n3 = n3 + d0 * g3
+                    n4 = n4 + d1 * g4
+                    n5 = n5 + d2 * g5
+                if not math.isfinite(n0 + n1 + n2 + n3 + n4 + n5):  # StepMap.spread_nan
+                    n0 = n1 = n2 = n3 = n4 = n5 = math.nan
+                x0_, x1, x2, x3, x4, x5 = n0, n1, n2, n3, n4, n5
+                if keep:
+                    path[i, k + 1, 0], path[i, k + 1, 1], path[i, k + 1, 2] = x0_, x1, x2
+                    path[i, k + 1, 3], path[i, k + 1, 4], path[i, k + 1, 5] = x3, x4, x5
+            if not keep:
+                out[j, i, 0], out[j, i, 1], out[j, i, 2] = x0_, x1, x2
+                out[j, i, 3], out[j, i, 4], out[j, i, 5] = x3, x4, x5
+    return 0
+
+
+@numba.njit(**_JIT)
+def lag_direct(prev, t_prev, new, times, refs, fb, A, B, G, dt, memory, mask, score, rows):
+    """:func:`lag_scores` with the sources computed here: candidate lag l of vehicle i
+    reads the history row of the query time t_prev[i] − l·Δt (0 where that is not finite)
+    as :meth:`gcs.core.predict.LagEstimator.update` looks it up, else the fallback.
+    ``rows`` (L,) work. Returns False (nothing done) when the history's times are not
+    sorted."""
+    if not _sorted_times(times):
+        return False
+    n = prev.shape[0]
+    L = score.shape[1]
+    shared = A.shape[0] == 1
+    keep = 1.0 - memory
+    key = math.nan
+    for i in range(n):
+        if not mask[i]:
+            continue
+        tp = t_prev[i]
+        if tp != key:  # (NaN: always)
+            key = tp
+            for ll in range(L):
+                tr = tp - float(ll) * dt
+                if not math.isfinite(tr):
+                    tr = 0.0
+                # the query times fall with the lag: a fresh search each
+                c = _count_le(times, tr + 1e-9, 0)
+                kk = max(c - 1, 0)
+                rows[ll] = kk if c - 1 >= 0 and math.isfinite(times[kk]) else -1
+        v = 0 if shared else i
+        whole = math.isfinite(
+            prev[i, 0] + prev[i, 1] + prev[i, 2] + prev[i, 3] + prev[i, 4] + prev[i, 5]
+        )
+        f3 = prev[i, 3] * A[v, 3] + prev[i, 3] * B[v, 3]
+        f4 = prev[i, 4] * A[v, 4] + prev[i, 4] * B[v, 4]
+        f5 = prev[i, 5] * A[v, 5] + prev[i, 2] * B[v, 5]
+        for ll in range(L):
+            s = rows[ll]
+            if s >= 0:
+                r0, r1, r2 = refs[s, i, 0], refs[s, i, 1], refs[s, i, 2]
+            else:
+                r0, r1, r2 = fb[i, 0], fb[i, 1], fb[i, 2]
+            err = abs((f3 + r0 * G[v, 3]) - new[i, 3])
+            err = err + abs((f4 + r1 * G[v, 4]) - new[i, 4])
+            err = err + abs((f5 + r2 * G[v, 5]) - new[i, 5])
+            if not whole:  # StepMap.spread_nan
+                err = math.nan
+            score[i, ll] = memory * score[i, ll] + keep * err
+    return True
