@@ -407,6 +407,9 @@ class SetpointGuard:
         self.unsent = np.zeros(n, dtype=np.int64)
         self._warn = warn
         self._told: set[tuple[int, str]] = set()
+        self.jit = None
+        """:mod:`gcs.service.guardjit` (numba kernels): its test first, numpy's guard only
+        where a row changes (the same result); None: numpy's always."""
 
     def retarget(self, scenario, **bounds_kw) -> None:
         """Guard the limits of a new mission (same fleet) from now on."""
@@ -417,7 +420,7 @@ class SetpointGuard:
     ) -> tuple[np.ndarray, np.ndarray]:
         """References (n, 3) safe to send and the (n,) mask of rows that may be sent, for
         the rows ``send`` (n,) that were going out."""
-        out, ok, flags = _guard(refs, state, home_up, self.last_ok, self.bounds)
+        out, ok, flags = self._guard(refs, state, home_up)
         ok = ok & send
         for c, kind in enumerate(GUARD_KINDS):
             if kind not in flags:  # (no row changed for it)
@@ -443,6 +446,23 @@ class SetpointGuard:
         else:
             self.last_ok[ok] = out[ok]
         return out, ok
+
+    def _guard(self, refs, state, home_up):
+        """:func:`_guard` of this guard's bounds and memory, its compiled test first
+        (:attr:`jit`): where no row changes, the references as they are."""
+        b = self.bounds
+        if self.jit is not None:
+            refs = np.asarray(refs, dtype=float)
+            sendable = np.empty(refs.shape[0], dtype=bool)
+            if not self.jit.guard_scan(
+                np.ascontiguousarray(refs), np.ascontiguousarray(state, dtype=float),
+                np.ascontiguousarray(home_up, dtype=float), bool(b.speed_band),
+                b.v_min * (1 - b.tol), b.v_max * (1 + b.tol), float(b.alt_min),
+                float(b.alt_max), b.zdot_min * b.climb_horizon - b.climb_margin,
+                b.zdot_max * b.climb_horizon + b.climb_margin, sendable,
+            ):  # fmt: skip
+                return refs.copy(), sendable, {}
+        return _guard(refs, state, home_up, self.last_ok, b)
 
     def total(self) -> int:
         """Setpoints not sent as computed, all vehicles and kinds."""

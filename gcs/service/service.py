@@ -644,7 +644,9 @@ class FormationService:
             tick.engaged[:] = True
             tick.hold(t)
             tick.take_over(t, opt.start_mission_time)
-            tick.step(t + dt, np.ones(n, dtype=bool))
+            refs = tick.step(t + dt, np.ones(n, dtype=bool))
+            # the last guard's compiled test and reads (every tick's, after the step)
+            tick.guarded(t + dt, refs, np.zeros(n), np.ones(n, dtype=bool))
             tick.ctl.warm_kernels()  # what a step reaches only on some ticks (the back-off)
         except Exception as err:  # a warm-up only: the flight does not depend on it
             log.warning("control kernels not warmed up (%s); the first tick loads them", err)

@@ -48,7 +48,7 @@ from gcs.core.predict import (
     steady_refs,
 )
 from gcs.core.scenario import Mode, Projection, Scenario
-from gcs.core.tracks import TrackStore
+from gcs.core.tracks import TrackStore, is_every_row
 from gcs.service.plausibility import SetpointGuard
 
 log = logging.getLogger("gcs.service")
@@ -294,6 +294,11 @@ class ControlTick:
         self.offboard_lost = 0
         """Vehicles found out of OFFBOARD while believed following (failsafes), so far."""
         self.guard = SetpointGuard(scenario, log, speed_band=guard_speed_band)
+        if self.predictor.jit is not None:  # numba: the guard's test compiled too
+            from gcs.service import guardjit
+
+            self.guard.jit = guardjit
+        self._every = np.arange(n)
         self.watch = NeighbourWatch(n, lost_after, rejoin_after, events)
         self.ctl: FormationController | None = None
         self.t0: float | None = None
@@ -761,15 +766,33 @@ class ControlTick:
         whose home heights are ``home_up`` (n,, m): (refs, ok), ok (n,) False where a row
         must not go out (:meth:`gcs.service.plausibility.SetpointGuard.check`); the history
         of references sent then holds what went out (:meth:`record_flown`)."""
-        now_state, _ = self.tracks.read(np.arange(self.n), np.full(self.n, t))
+        now_state = self.read_now(t)
         out, ok = self.guard.check(refs, now_state, home_up, send)
         self.record_flown(t, self.form.history(out, self.at), send & ok)
         return out, ok
+
+    def read_now(self, t: float) -> np.ndarray:
+        """Every vehicle's state (n, 6) as the tracks have it at step time ``t``
+        (:meth:`gcs.core.tracks.TrackStore.read`; with numba its compiled twin,
+        :func:`gcs.core.kernels.replay.track_reads`, the same bits)."""
+        tr = self.tracks
+        jit = self.predictor.jit
+        if jit is None:
+            return tr.read(self._every, np.full(self.n, t))[0]
+        out = np.empty((self.n, 6))
+        every = self._every
+        jit.track_reads(
+            tr.times, tr.states, tr.count, tr.unordered, tr.TAIL, every, np.full(self.n, t),
+            every, out,
+        )  # fmt: skip
+        return out
 
     def wire(self, refs: np.ndarray, idx: np.ndarray, home_up: np.ndarray):
         """(setpoint kind, vertical fields) of the rows ``idx`` of ``refs`` on the wire:
         an altitude (``z``) or, on the wall clock, a hold-safe climb rate (``vz``)
         relative to the state they were computed at (:class:`SetpointForm`)."""
+        if is_every_row(idx, self.n):  # (no gathers: the same values)
+            return self.form.climb_rate, self.form.wire(refs, self.at, home_up)
         return self.form.climb_rate, self.form.wire(refs[idx], self.at[idx], home_up[idx])
 
     def record_flown(self, t: float, refs: np.ndarray, went: np.ndarray) -> None:
