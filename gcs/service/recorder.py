@@ -322,11 +322,42 @@ class Recorder:
                 self._rec_t.append(flight)
                 self._rec_s.append(st.copy())
         if self._pairs:
-            prev = np.concatenate([p[0] for p in self._pairs])
-            nxt = np.concatenate([p[1] for p in self._pairs])
-            dt = np.concatenate([p[2] for p in self._pairs])
+            # with numba, pairs proven to keep every limit change no count (no numpy pass)
+            over = -1 if jit is None else self._pairs_quiet()
+            if over >= 0:
+                self.viol.total_accel_over += over
+            else:
+                prev = np.concatenate([p[0] for p in self._pairs])
+                nxt = np.concatenate([p[1] for p in self._pairs])
+                dt = np.concatenate([p[2] for p in self._pairs])
+                self.viol.update_pairs(prev, nxt, dt)
             self._pairs.clear()
-            self.viol.update_pairs(prev, nxt, dt)
+
+    def _pairs_quiet(self) -> int:
+        """If every pair kept since the last point provably keeps every limit, so that
+        :meth:`gcs.core.metrics.ViolationCounter.update_pairs` would change no count or
+        worst value, how many of them it would count in ``total_accel_over``; else −1
+        (:func:`gcs.core.kernels.pairs.pairs_quiet`)."""
+        from gcs.core.kernels import pairs
+
+        v = self.viol
+        lim = v.limits
+        bounds = (
+            float(lim.v_min), float(lim.v_max), float(lim.a_min), float(lim.a_max),
+            float(lim.omega_min), float(lim.omega_max), float(lim.zdot_min),
+            float(lim.zdot_max), float(lim.zddot_min), float(lim.zddot_max),
+            float(v.min_speed_for_heading),
+            max(abs(lim.a_min), abs(lim.a_max)) * (1 + v.tol),  # (update_pairs's bound)
+        )  # fmt: skip
+        total = 0
+        for p0, p1, dt in self._pairs:
+            a0 = np.ascontiguousarray(p0, dtype=float)
+            a1 = np.ascontiguousarray(p1, dtype=float)
+            got = pairs.pairs_quiet(a0, a1, np.ascontiguousarray(dt, dtype=float), *bounds)
+            if got < 0:
+                return -1
+            total += got
+        return total
 
     def latest(self) -> MetricSample | None:
         """The newest point of the series, or None before the first."""
