@@ -314,20 +314,11 @@ def replays_direct(
     keep = path_steps >= 0
     has_hold = hold.shape[0] > 0
     have_cs = cos_t.shape[0] > 0
-    # replay_many's step counts: rint((target − t_s)/Δt), those out of [0, max_steps] none
-    q_max = 0
-    if keep:
-        q_max = path_steps
-    else:
-        for j in range(J):
-            for i in range(n):
-                mf = np.rint((targets[j] - t_state[i]) / dt)
-                if math.isfinite(mf) and 0.0 <= mf <= max_steps:
-                    q_max = max(q_max, int(mf))
     # vehicle by vehicle, every replay of one in turn (its history entries stay in cache);
     # each replay's lookups kept while the sample time and lag repeat
     key_t = np.full(J, math.nan)
     key_l = np.full(J, math.nan)
+    key_q = np.zeros(J, dtype=np.intp)  # how many steps' rows are known
     for i in range(n):
         ts = t_state[i]
         fin = math.isfinite(ts)
@@ -358,9 +349,9 @@ def replays_direct(
                 continue
             lf = float(lags[j, i]) * dt
             rj = rows[j]
-            if m and not (t0 == key_t[j] and lf == key_l[j]):
-                _rows_of(times, t0, lf, dt, keep, q_max, rj)
-                key_t[j], key_l[j] = t0, lf
+            if m and not (t0 == key_t[j] and lf == key_l[j] and m <= key_q[j]):
+                _rows_of(times, t0, lf, dt, keep, m, rj)
+                key_t[j], key_l[j], key_q[j] = t0, lf, m
             v = 0 if shared else i
             a0, a1, a2, a3, a4, a5 = A[v, 0], A[v, 1], A[v, 2], A[v, 3], A[v, 4], A[v, 5]
             b0, b1, b2, b3, b4, b5 = B[v, 0], B[v, 1], B[v, 2], B[v, 3], B[v, 4], B[v, 5]
@@ -372,6 +363,23 @@ def replays_direct(
             if keep:
                 path[i, 0, 0], path[i, 0, 1], path[i, 0, 2] = x0_, x1, x2
                 path[i, 0, 3], path[i, 0, 4], path[i, 0, 5] = x3, x4, x5
+            if always and not keep:  # (the usual replay: one loop without the HOLD's tests)
+                for k in range(m):
+                    s = rj[k]
+                    if s >= 0:
+                        r0, r1, r2 = refs[s, i, 0], refs[s, i, 1], refs[s, i, 2]
+                    else:
+                        r0, r1, r2 = fb[i, 0], fb[i, 1], fb[i, 2]
+                    n0 = (x0_ * a0 + x3 * b0) + r0 * g0
+                    n1 = (x1 * a1 + x4 * b1) + r1 * g1
+                    n2 = (x2 * a2 + x5 * b2) + r2 * g2
+                    n3 = (x3 * a3 + x3 * b3) + r0 * g3
+                    n4 = (x4 * a4 + x4 * b4) + r1 * g4
+                    n5 = (x5 * a5 + x2 * b5) + r2 * g5
+                    if not math.isfinite(n0 + n1 + n2 + n3 + n4 + n5):  # StepMap.spread_nan
+                        n0 = n1 = n2 = n3 = n4 = n5 = math.nan
+                    x0_, x1, x2, x3, x4, x5 = n0, n1, n2, n3, n4, n5
+                m = 0  # (done)
             for k in range(m):
                 if always:
                     own = True
