@@ -534,6 +534,13 @@ def read_ahead(
     :mod:`gcs.core.kernels.replay` (a :class:`Predictor`'s ``jit``) for the compiled
     reads (of the samples and past the newest ones), the same values; None: numpy.
     """
+    if jit is not None:  # the same values, one pass (kernels.replay.reads_ahead)
+        out = np.empty((who.shape[0], 6))
+        jit.reads_ahead(
+            tracks.times, tracks.states, tracks.count, tracks.unordered, tracks.TAIL,
+            np.ascontiguousarray(path), float(dt), who, np.asarray(at, dtype=float), out,
+        )  # fmt: skip
+        return out
     t_n = tracks.latest_time[who]
     past = np.isfinite(t_n) & (at > t_n)
     if not past.any() and jit is None:

@@ -657,6 +657,17 @@ class ControlTick:
         dt = self.scenario.dt
         T = self.tracks.times
         t_new, t_prev = T[:, -1], T[:, -2]
+        jit = self.predictor.jit
+        if jit is not None:  # the same masks, two compiled passes (kernels.replay)
+            fresh = np.empty(self.n, dtype=bool)
+            some, top = jit.lag_fresh(
+                T, self._lag_last, self.engaged, float(dt), 1e-8 + 1e-5 * abs(dt), fresh
+            )
+            log = self._sync_follow(float(top)) if some else self.follow
+            if not jit.lag_followed(T, log.on, log.off, fresh, self._lag_last):
+                return
+            self._update_lag(fresh)
+            return
         # a vehicle with fewer than two samples has no step yet (its times are -inf: no
         # arithmetic on them, which would only make NaNs and RuntimeWarnings)
         both = np.isfinite(t_new) & np.isfinite(t_prev)
@@ -671,10 +682,20 @@ class ControlTick:
         self._lag_last = np.where(np.isfinite(t_new), t_new, self._lag_last)
         if not fresh.any():
             return
+        self._update_lag(fresh)
+
+    def _update_lag(self, fresh: np.ndarray) -> None:
+        """Teach the lag estimator the newest step of the vehicles ``fresh`` (n,)."""
         prev = self.tracks.states[:, -2]
         steady = self.form.steady(prev)
         self.lag.update(
-            self.predictor, prev, t_prev, self.tracks.states[:, -1], self.sent, steady, fresh
+            self.predictor,
+            prev,
+            self.tracks.times[:, -2],
+            self.tracks.states[:, -1],
+            self.sent,
+            steady,
+            fresh,
         )
 
     def hold(self, t: float) -> np.ndarray:

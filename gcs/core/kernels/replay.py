@@ -150,37 +150,40 @@ def path_reads(path, dt, w, rel, out, rows):
     """:func:`gcs.core.predict.read_ahead` past the newest samples: out[rows[r]] (6,) is
     vehicle w[r]'s predicted ``path`` (n, Q + 1, 6) read at ``rel[r]`` steps past its
     first point, cubic Hermite between two points, at constant velocity past the last."""
+    for r in range(w.shape[0]):
+        _path_read(path, dt, w[r], rel[r], out, rows[r])
+
+
+@numba.njit(**_JIT)
+def _path_read(path, dt, v, x, out, o):
+    """One row of :func:`path_reads`: vehicle v at ``x`` steps, into out[o]."""
     steps = path.shape[1] - 1
     hi = max(steps - 1, 0)
-    for r in range(w.shape[0]):
-        v = w[r]
-        x = rel[r]
-        f = math.floor(x)
-        q = int(f) if -9.223372036854775808e18 <= f < 9.223372036854775808e18 else _IMIN
-        q0 = min(max(q, 0), hi)
-        th = x - q0
-        beyond = th > 1.0
-        th_c = th if th < 1.0 or math.isnan(th) else 1.0
-        th2 = th_c * th_c
-        h01 = th2 * (3.0 - 2.0 * th_c)
-        h11 = th2 * (th_c - 1.0) * dt
-        h10 = h11 + (th_c - th2) * dt
-        o = rows[r]
-        for c in range(3):
-            ap = path[v, q0, c]
-            av = path[v, q0, c + 3]
-            if steps == 0:
-                bp = ap + dt * av
-                bv = av
-            else:
-                bp = path[v, q0 + 1, c]
-                bv = path[v, q0 + 1, c + 3]
-            pos = ((ap + h01 * (bp - ap)) + h10 * av) + h11 * bv
-            vel = av + th_c * (bv - av)
-            if beyond:
-                pos = pos + (th - 1.0) * dt * vel
-            out[o, c] = pos
-            out[o, c + 3] = vel
+    f = math.floor(x)
+    q = int(f) if -9.223372036854775808e18 <= f < 9.223372036854775808e18 else _IMIN
+    q0 = min(max(q, 0), hi)
+    th = x - q0
+    beyond = th > 1.0
+    th_c = th if th < 1.0 or math.isnan(th) else 1.0
+    th2 = th_c * th_c
+    h01 = th2 * (3.0 - 2.0 * th_c)
+    h11 = th2 * (th_c - 1.0) * dt
+    h10 = h11 + (th_c - th2) * dt
+    for c in range(3):
+        ap = path[v, q0, c]
+        av = path[v, q0, c + 3]
+        if steps == 0:
+            bp = ap + dt * av
+            bv = av
+        else:
+            bp = path[v, q0 + 1, c]
+            bv = path[v, q0 + 1, c + 3]
+        pos = ((ap + h01 * (bp - ap)) + h10 * av) + h11 * bv
+        vel = av + th_c * (bv - av)
+        if beyond:
+            pos = pos + (th - 1.0) * dt * vel
+        out[o, c] = pos
+        out[o, c + 3] = vel
 
 
 @numba.njit(**_JIT)
@@ -195,46 +198,68 @@ def track_reads(times, states, count, unordered, tail, who, at, rows, out):
     past the newest; NaN for a vehicle without samples. The same operations in the same
     order as numpy's (the neighbour reads of the tick at n = 1000: 1667 rows, 0.8 ms in
     numpy)."""
-    d = times.shape[1]
     for r in range(rows.shape[0]):
         o = rows[r]
-        v = who[o]
-        t = at[o]
-        k = 0
-        if unordered or d <= tail or not t >= times[v, d - tail]:
-            for c in range(d):
-                k += t >= times[v, c]
-        else:
-            k = d - tail
-            for c in range(d - tail, d):
-                k += t >= times[v, c]
-        i1 = min(k, d - 1)
-        i0 = max(i1 - 1, 0)
-        t0 = times[v, i0]
-        t1 = times[v, i1]
-        if count[v] == 0:
-            for c in range(6):
-                out[o, c] = math.nan
-            continue
-        if not 0 < k < d or not math.isfinite(t0):
-            # past the newest or before the oldest: straight from the newest / oldest
-            for c in range(3):
-                out[o, c] = states[v, i1, c] + (t - t1) * states[v, i1, c + 3]
-                out[o, c + 3] = states[v, i1, c + 3]
-            continue
-        h = t1 - t0
-        th = (t - t0) / h
-        th2 = th * th
-        h01 = th2 * (3.0 - 2.0 * th)
-        h11 = th2 * (th - 1.0) * h
-        h10 = h11 + (th - th2) * h
+        _track_read(times, states, count, unordered, tail, who[o], at[o], out, o)
+
+
+@numba.njit(**_JIT)
+def _track_read(times, states, count, unordered, tail, v, t, out, o):
+    """One row of :func:`track_reads`: vehicle v at time t, into out[o]."""
+    d = times.shape[1]
+    k = 0
+    if unordered or d <= tail or not t >= times[v, d - tail]:
+        for c in range(d):
+            k += t >= times[v, c]
+    else:
+        k = d - tail
+        for c in range(d - tail, d):
+            k += t >= times[v, c]
+    i1 = min(k, d - 1)
+    i0 = max(i1 - 1, 0)
+    t0 = times[v, i0]
+    t1 = times[v, i1]
+    if count[v] == 0:
+        for c in range(6):
+            out[o, c] = math.nan
+        return
+    if not 0 < k < d or not math.isfinite(t0):
+        # past the newest or before the oldest: straight from the newest / oldest
         for c in range(3):
-            ap = states[v, i0, c]
-            av = states[v, i0, c + 3]
-            bp = states[v, i1, c]
-            bv = states[v, i1, c + 3]
-            out[o, c] = ((ap + h01 * (bp - ap)) + h10 * av) + h11 * bv
-            out[o, c + 3] = av + th * (bv - av)
+            out[o, c] = states[v, i1, c] + (t - t1) * states[v, i1, c + 3]
+            out[o, c + 3] = states[v, i1, c + 3]
+        return
+    h = t1 - t0
+    th = (t - t0) / h
+    th2 = th * th
+    h01 = th2 * (3.0 - 2.0 * th)
+    h11 = th2 * (th - 1.0) * h
+    h10 = h11 + (th - th2) * h
+    for c in range(3):
+        ap = states[v, i0, c]
+        av = states[v, i0, c + 3]
+        bp = states[v, i1, c]
+        bv = states[v, i1, c + 3]
+        out[o, c] = ((ap + h01 * (bp - ap)) + h10 * av) + h11 * bv
+        out[o, c + 3] = av + th * (bv - av)
+
+
+@numba.njit(**_JIT)
+def reads_ahead(times, states, count, unordered, tail, path, dt, who, at, out):
+    """:func:`gcs.core.predict.read_ahead` in one pass: row r of (``who``, ``at``) (E,)
+    reads vehicle who[r]'s predicted ``path`` (as :func:`path_reads`, at (at − t_n)/Δt
+    steps) where ``at`` is past its newest sample time t_n (finite), else its samples
+    (as :func:`track_reads`); the same operations, without the masks, index lists and
+    gathers that split the rows between the two kernels."""
+    d = times.shape[1]
+    for r in range(who.shape[0]):
+        v = who[r]
+        tn = times[v, d - 1]
+        t = at[r]
+        if math.isfinite(tn) and t > tn:
+            _path_read(path, dt, v, (t - tn) / dt, out, r)
+        else:
+            _track_read(times, states, count, unordered, tail, v, t, out, r)
 
 
 # -- the replays with their history lookups ------------------------------------------------
@@ -482,3 +507,51 @@ def lag_direct(prev, t_prev, new, times, refs, fb, A, B, G, dt, memory, mask, sc
                 err = math.nan
             score[i, ll] = memory * score[i, ll] + keep * err
     return True
+
+
+@numba.njit(**_JIT)
+def lag_fresh(times, lag_last, engaged, dt, near_tol, fresh):
+    """The first half of :meth:`gcs.service.tick.ControlTick.observe_lag`'s masks: into
+    ``fresh`` (n,), the vehicles whose two newest sample times (``times`` (n, d), d ≥ 2)
+    are both finite, one step ``dt`` apart (within ``near_tol``), the newest later than
+    ``lag_last`` (n,), and ``engaged`` (n,). Returns (whether any vehicle has two finite
+    newest times, the latest of their newest times)."""
+    d = times.shape[1]
+    some = False
+    top = -math.inf
+    for i in range(times.shape[0]):
+        t_new = times[i, d - 1]
+        t_prev = times[i, d - 2]
+        both = math.isfinite(t_new) and math.isfinite(t_prev)
+        fresh[i] = False
+        if not both:
+            continue
+        if not some or t_new > top:
+            top = t_new
+        some = True
+        fresh[i] = t_new > lag_last[i] and abs((t_new - t_prev) - dt) <= near_tol and engaged[i]
+    return some, top
+
+
+@numba.njit(**_JIT)
+def lag_followed(times, on, off, fresh, lag_last):
+    """The second half: ``fresh`` (n,) kept where the vehicle followed the references in
+    its step from the previous sample (:meth:`gcs.core.predict.FollowLog.at` of ``on``,
+    ``off`` (n,)), and ``lag_last`` (n,) set to every finite newest time, in place.
+    Returns whether any vehicle stays fresh."""
+    d = times.shape[1]
+    some = False
+    for i in range(times.shape[0]):
+        t_new = times[i, d - 1]
+        if fresh[i]:
+            t = times[i, d - 2]
+            in_now = t + 1e-9 >= on[i]
+            before_off = t + 1e-9 < off[i]
+            if on[i] > off[i] and on[i] < math.inf:
+                fresh[i] = in_now or before_off
+            else:
+                fresh[i] = in_now and before_off
+            some = some or fresh[i]
+        if math.isfinite(t_new):
+            lag_last[i] = t_new
+    return some

@@ -1,0 +1,125 @@
+"""The step's glue compiled or done in place (issue 12) gives what the numpy glue gave:
+
+* :meth:`ControlTick.observe_lag` with numba (kernels.replay.lag_fresh, lag_followed):
+  the numpy backend's lag scores, seen counts, newest times and follow log, through
+  vehicles with one sample or none, NaN and off-step times, late samples, disengaged and
+  re-engaged vehicles;
+* :meth:`FormationController._keep_refs` shifting its memory in place: the np.stack of the
+  newest references before the kept ones, every step;
+* :func:`gcs.core.predict.read_ahead` with numba in one pass (kernels.replay.reads_ahead):
+  the numpy reads, rows past the newest sample and within the samples mixed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from gcs.core.controller import FormationController
+from gcs.core.predict import Predictor, read_ahead
+from gcs.core.tracks import TrackStore
+from gcs.mission.synthetic import synthetic
+from gcs.service.tick import ControlTick
+
+DT = 0.02
+
+
+def same(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.dtype == np.float64:
+        return bool(np.array_equal(a.view(np.uint64), b.view(np.uint64)))
+    return bool(np.array_equal(a, b))
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("seed", range(4))
+def test_observe_lag_with_numba_is_numpys(seed):
+    rng = np.random.default_rng(seed)
+    n = 40
+    sc = synthetic(n, "ring", duration=60.0, dt=DT)
+    ticks = [ControlTick(sc, TrackStore(n), [], kernels=k) for k in ("numpy", "numba")]
+    assert ticks[0].predictor.jit is None and ticks[1].predictor.jit is not None
+    t = 50.0
+    engaged = rng.random(n) < 0.9
+    for tk in ticks:
+        tk.engaged[:] = engaged
+    for k in range(60):
+        rows = np.flatnonzero(rng.random(n) < 0.85)
+        rows = rows[rows > 1]  # vehicle 0 never heard, vehicle 1 once (below)
+        tt = np.full(rows.size, t)
+        off = rng.random(rows.size) < 0.1  # off the step grid
+        tt[off] += rng.uniform(-0.4, 0.4, off.sum()) * DT
+        st = rng.normal(0, 5, (rows.size, 6))
+        refs = rng.normal(0, 5, (n, 3))
+        for tk in ticks:
+            tk.tracks.add_many(rows, tt, st)
+            if k == 3:
+                tk.tracks.add(1, t, st[0])
+            if k % 11 == 7:  # a late sample (inserted in order)
+                tk.tracks.add(int(rows[0]), t - 1.5 * DT, st[0])
+            if k == 20:
+                tk.note_modes(t, np.arange(n) % 7 != 3)  # some leave OFFBOARD
+            if k == 30:
+                tk.engage_accepted(3, t)
+            if k == 35:
+                tk.engaged[10] = False  # a direct write: the next sync dates it
+            tk.sent.push(t, refs)
+        t += DT
+        for tk in ticks:
+            tk.observe_lag()
+        a, b = ticks
+        assert same(a._lag_last, b._lag_last), k
+        assert same(a.lag.score, b.lag.score) and same(a.lag.seen, b.lag.seen), k
+        assert same(a.follow.on, b.follow.on) and same(a.follow.off, b.follow.off), k
+    assert a.lag.seen.sum() > 0
+
+
+@pytest.mark.timeout(60)
+def test_the_kept_references_are_the_stacked_ones():
+    n = 12
+    sc = synthetic(n, "ring", duration=60.0, dt=DT)
+    ctl = FormationController(
+        sc, timing_robust=True, timing_slack=4, climb_rate=True, kernels="numpy"
+    )
+    rng = np.random.default_rng(1)
+    want = None
+    for k in range(12):
+        refs = rng.normal(0, 5, (n, 3))
+        ctl._keep_refs(refs)
+        keep = [] if want is None else list(want)
+        want = np.stack([refs, *keep][:4])
+        assert same(ctl._last_refs, want), k
+        refs[:] = np.nan  # the caller's array is not kept
+        assert same(ctl._last_refs, want), k
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("seed", range(6))
+def test_reads_ahead_in_one_pass_are_numpys(seed):
+    rng = np.random.default_rng(seed)
+    n = 30
+    jit = Predictor(1.2, 0.8, 0.5, DT, n, 40, kernels="numba").jit
+    tr = TrackStore(n, depth=16)
+    t = 10.0
+    for _ in range(14):
+        rows = np.flatnonzero(rng.random(n) < 0.8)
+        rows = rows[rows > 0]
+        tr.add_many(rows, np.full(rows.size, t), rng.normal(0, 9, (rows.size, 6)))
+        t += DT
+    if seed % 2:
+        tr.add(4, np.nan, rng.normal(0, 9, 6))
+    steps = int(rng.integers(0, 5))
+    path = rng.normal(0, 9, (n, steps + 1, 6))
+    e = 8 * n
+    who = rng.integers(0, n, e)
+    at = t - rng.uniform(-0.2, 0.4, e)
+    at[::9] = np.inf
+    at[::13] = np.nan
+    with np.errstate(invalid="ignore"):
+        want = read_ahead(tr, path, DT, who, at)
+    got = read_ahead(tr, path, DT, who, at, jit)
+    assert same(got, want)
