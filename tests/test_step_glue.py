@@ -123,3 +123,48 @@ def test_reads_ahead_in_one_pass_are_numpys(seed):
         want = read_ahead(tr, path, DT, who, at)
     got = read_ahead(tr, path, DT, who, at, jit)
     assert same(got, want)
+
+
+def test_the_median_lag_of_a_large_fleet_is_np_medians():
+    from gcs.service.tick import SMALL_MEDIAN, median_lag
+
+    rng = np.random.default_rng(4)
+    for n in (SMALL_MEDIAN + 1, SMALL_MEDIAN + 2, 999, 1000):
+        for _ in range(200):
+            lag = rng.integers(0, int(rng.integers(1, 22)), n)
+            if rng.random() < 0.2:
+                lag[:] = lag[0]
+            assert median_lag(lag) == int(np.median(lag))
+    lag = np.full(1000, -1)  # (not whole non-negative steps: sorted)
+    lag[::3] = 4
+    assert median_lag(lag) == int(np.median(lag))
+
+
+@pytest.mark.timeout(120)
+def test_holding_with_numba_is_numpys():
+    """HOLD altitudes and turn rates, vehicles loitering (both newest samples in their
+    HOLD), leaving it, never in it; numba's one pass (and numpy's turn rates where some
+    vehicle loiters) against the numpy backend's."""
+    rng = np.random.default_rng(8)
+    n = 50
+    sc = synthetic(n, "ring", duration=60.0, dt=DT)
+    ticks = [ControlTick(sc, TrackStore(n), [], kernels=k) for k in ("numpy", "numba")]
+    t = 20.0
+    for tk in ticks:
+        tk.engaged[:] = True
+        tk._sync_follow(t)
+    loiter = 0
+    for k in range(40):
+        rows = np.flatnonzero(rng.random(n) < 0.9)
+        st = rng.normal(0, 5, (rows.size, 6))
+        for tk in ticks:
+            tk.tracks.add_many(rows, np.full(rows.size, t), st)
+            if k == 5:
+                tk.note_modes(t, np.arange(n) % 5 != 1)  # a fifth leave OFFBOARD
+            if k == 25:
+                tk.engage_accepted(6, t)
+        t += DT
+        a, b = (tk.holding().copy() for tk in ticks)
+        assert same(a, b), k
+        loiter += int(np.any(a[:, 1] != 0.0))
+    assert loiter > 10

@@ -124,9 +124,21 @@ OTHER_LAGS = other_lags(WALL_CLOCK_SLIP)
 (:attr:`ControlTick.other_lags`)."""
 
 
+SMALL_MEDIAN = 64
+"""Up to this many lags :func:`median_lag` sorts them in Python (beyond, it counts)."""
+
+
 def median_lag(lag: np.ndarray) -> int:
     """``int(np.median(lag))`` of lags (n,) in whole steps, n ≥ 1, without its per-call
     cost (20 µs): the middle one, or the two middle ones' float mean truncated."""
+    if lag.shape[0] > SMALL_MEDIAN and lag.dtype.kind == "i" and int(lag.min()) >= 0:
+        # whole non-negative steps: the k-th smallest from the counts, no sort
+        c = np.cumsum(np.bincount(lag))
+        m = lag.shape[0] // 2
+        hi = int(np.searchsorted(c, m, side="right"))
+        if lag.shape[0] % 2:
+            return hi
+        return int((int(np.searchsorted(c, m - 1, side="right")) + hi) / 2)
     s = sorted(lag.tolist())
     m = len(s) // 2
     return int(s[m]) if len(s) % 2 else int((s[m - 1] + s[m]) / 2)
@@ -373,6 +385,9 @@ class ControlTick:
         """:attr:`follow` after any direct write of :attr:`engaged` (dated ``t``, or since
         ever for a vehicle never switched before)."""
         log = self.follow
+        jit = self.predictor.jit
+        if jit is not None and not jit.follow_changed(log.on, log.off, self.engaged):
+            return log  # (nothing to date: the same log, one pass)
         now = log.now
         up = self.engaged & ~now
         if up.any():
@@ -524,9 +539,13 @@ class ControlTick:
         newest samples show if both were taken in its HOLD (a loiter turns steadily),
         else 0 (:func:`gcs.core.predict.replay` ``hold``)."""
         out = self._hold
+        T, S = self.tracks.times, self.tracks.states
+        jit = self.predictor.jit
+        log = self.follow
+        if jit is not None and not jit.hold_prep(T, self.hold_z, log.on, log.off, out):
+            return out  # (no vehicle turns in its HOLD: the same values, one pass)
         out[:, 0] = self.hold_z
         out[:, 1] = 0.0
-        T, S = self.tracks.times, self.tracks.states
         t_new, t_prev = T[:, -1], T[:, -2]
         both = np.isfinite(t_new) & np.isfinite(t_prev) & (t_new > t_prev)
         log = self.follow

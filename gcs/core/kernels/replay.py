@@ -555,3 +555,35 @@ def lag_followed(times, on, off, fresh, lag_last):
         if math.isfinite(t_new):
             lag_last[i] = t_new
     return some
+
+
+@numba.njit(**_JIT)
+def follow_changed(on, off, engaged):
+    """Whether some vehicle's ``engaged`` (n,) flag differs from what the follow log
+    (``on``, ``off`` (n,), :class:`gcs.core.predict.FollowLog`) says it does now."""
+    for i in range(on.shape[0]):
+        now = on[i] > off[i] and on[i] < math.inf
+        if engaged[i] != now:
+            return True
+    return False
+
+
+@numba.njit(**_JIT)
+def hold_prep(times, hold_z, on, off, out):
+    """:meth:`gcs.service.tick.ControlTick.holding` but the turn rates: out (n, 2) the
+    HOLD's altitudes ``hold_z`` (n,) and turn rates 0. Returns whether some vehicle's two
+    newest samples (``times`` (n, d)) were both taken in its HOLD (its turn rate is then
+    numpy's to compute)."""
+    d = times.shape[1]
+    some = False
+    for i in range(times.shape[0]):
+        out[i, 0] = hold_z[i]
+        out[i, 1] = 0.0
+        t_new = times[i, d - 1]
+        t_prev = times[i, d - 2]
+        if not (math.isfinite(t_new) and math.isfinite(t_prev) and t_new > t_prev):
+            continue
+        now = on[i] > off[i] and on[i] < math.inf
+        if math.isfinite(off[i]) and not now and t_prev >= off[i]:
+            some = True
+    return some
