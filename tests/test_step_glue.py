@@ -168,3 +168,35 @@ def test_holding_with_numba_is_numpys():
         assert same(a, b), k
         loiter += int(np.any(a[:, 1] != 0.0))
     assert loiter > 10
+
+
+def _record_flown_before(tick, t, refs, went):
+    """ControlTick.record_flown before the every-row shortcut."""
+    tick.last_sent = np.where(went, t, tick.last_sent)
+    h = tick.sent
+    if h.times[-1] == t:
+        prev = h.refs[-2] if np.isfinite(h.times[-2]) else h.refs[-1]
+        h.refs[-1] = np.where(went[:, None], refs, prev)
+    else:
+        prev = h.refs[-1] if np.isfinite(h.times[-1]) else refs
+        h.push(t, np.where(went[:, None], refs, prev))
+
+
+def test_record_flown_is_the_previous_one():
+    rng = np.random.default_rng(6)
+    n = 20
+    sc = synthetic(n, "ring", duration=60.0, dt=DT)
+    a, b = (ControlTick(sc, TrackStore(n), [], kernels="numpy") for _ in range(2))
+    t = 5.0
+    for k in range(40):
+        refs = rng.normal(0, 5, (n, 3))
+        refs[rng.random(n) < 0.05] = np.nan
+        went = np.ones(n, dtype=bool) if k % 3 else rng.random(n) < 0.7
+        if k % 4 == 1:  # the step's own entry first (then corrected)
+            for tk in (a, b):
+                tk.sent.push(t, rng.normal(0, 5, (n, 3)) if tk is a else a.sent.refs[-1])
+        a.record_flown(t, refs, went)
+        _record_flown_before(b, t, refs, went)
+        assert same(a.last_sent, b.last_sent), k
+        assert same(a.sent.times, b.sent.times) and same(a.sent.refs, b.sent.refs), k
+        t += DT

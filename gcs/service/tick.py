@@ -843,11 +843,20 @@ class ControlTick:
         output: every speed reference the guard scaled was otherwise a prediction error
         growing over the replay horizon (10x the paper's delays: 80 steps, and
         acceleration exceedances)."""
-        self.last_sent = np.where(went, t, self.last_sent)
+        every = bool(went.all())  # (every row went: the same values without the selects)
+        if every:
+            self.last_sent = np.full(self.n, t)
+        else:
+            self.last_sent = np.where(went, t, self.last_sent)
         h = self.sent
         if h.times[-1] == t:
+            if every:
+                h.refs[-1] = refs
+                return
             prev = h.refs[-2] if np.isfinite(h.times[-2]) else h.refs[-1]
             h.refs[-1] = np.where(went[:, None], refs, prev)
+        elif every:
+            h.push(t, refs)
         else:
             prev = h.refs[-1] if np.isfinite(h.times[-1]) else refs
             h.push(t, np.where(went[:, None], refs, prev))
