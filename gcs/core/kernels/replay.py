@@ -355,6 +355,10 @@ def replays_direct(
             # FollowLog.at is True at every t0 + kΔt ≥ t0 (gcs.core.predict._all_follow)
             always = now and t0 + 1e-9 >= on[i]
         held_z = has_hold and log_mode == 1 and math.isfinite(hold[i, 0])
+        v = 0 if shared else i
+        a0, a1, a2, a3, a4, a5 = A[v, 0], A[v, 1], A[v, 2], A[v, 3], A[v, 4], A[v, 5]
+        b0, b1, b2, b3, b4, b5 = B[v, 0], B[v, 1], B[v, 2], B[v, 3], B[v, 4], B[v, 5]
+        g0, g1, g2, g3, g4, g5 = G[v, 0], G[v, 1], G[v, 2], G[v, 3], G[v, 4], G[v, 5]
         for j in range(J):
             if keep:
                 m = path_steps
@@ -373,14 +377,9 @@ def replays_direct(
                     out[j, i, c + 3] = x0[i, c + 3]
                 continue
             lf = float(lags[j, i]) * dt
-            rj = rows[j]
             if m and not (t0 == key_t[j] and lf == key_l[j] and m <= key_q[j]):
-                _rows_of(times, t0, lf, dt, keep, m, rj)
+                _rows_of(times, t0, lf, dt, keep, m, rows[j])
                 key_t[j], key_l[j], key_q[j] = t0, lf, m
-            v = 0 if shared else i
-            a0, a1, a2, a3, a4, a5 = A[v, 0], A[v, 1], A[v, 2], A[v, 3], A[v, 4], A[v, 5]
-            b0, b1, b2, b3, b4, b5 = B[v, 0], B[v, 1], B[v, 2], B[v, 3], B[v, 4], B[v, 5]
-            g0, g1, g2, g3, g4, g5 = G[v, 0], G[v, 1], G[v, 2], G[v, 3], G[v, 4], G[v, 5]
             if keep and not fin:  # no sample: NaN (predict_path)
                 x0_ = x1 = x2 = x3 = x4 = x5 = math.nan
             else:
@@ -388,9 +387,9 @@ def replays_direct(
             if keep:
                 path[i, 0, 0], path[i, 0, 1], path[i, 0, 2] = x0_, x1, x2
                 path[i, 0, 3], path[i, 0, 4], path[i, 0, 5] = x3, x4, x5
-            if always and not keep:  # (the usual replay: one loop without the HOLD's tests)
+            if always:  # (the usual replay: one loop without the HOLD's tests)
                 for k in range(m):
-                    s = rj[k]
+                    s = rows[j, k]
                     if s >= 0:
                         r0, r1, r2 = refs[s, i, 0], refs[s, i, 1], refs[s, i, 2]
                     else:
@@ -404,6 +403,9 @@ def replays_direct(
                     if not math.isfinite(n0 + n1 + n2 + n3 + n4 + n5):  # StepMap.spread_nan
                         n0 = n1 = n2 = n3 = n4 = n5 = math.nan
                     x0_, x1, x2, x3, x4, x5 = n0, n1, n2, n3, n4, n5
+                    if keep:
+                        path[i, k + 1, 0], path[i, k + 1, 1], path[i, k + 1, 2] = n0, n1, n2
+                        path[i, k + 1, 3], path[i, k + 1, 4], path[i, k + 1, 5] = n3, n4, n5
                 m = 0  # (done)
             for k in range(m):
                 if always:
@@ -415,7 +417,7 @@ def replays_direct(
                     own = (in_now or before_off) if now else (in_now and before_off)
                 else:
                     own = False
-                s = rj[k]
+                s = rows[j, k]
                 if s >= 0 and own:
                     r0, r1, r2 = refs[s, i, 0], refs[s, i, 1], refs[s, i, 2]
                 else:
