@@ -4,8 +4,8 @@
   the numpy backend's lag scores, seen counts, newest times and follow log, through
   vehicles with one sample or none, NaN and off-step times, late samples, disengaged and
   re-engaged vehicles;
-* :meth:`FormationController._keep_refs` shifting its memory in place: the np.stack of the
-  newest references before the kept ones, every step;
+* :meth:`FormationController._keep_refs`: the np.stack of the newest references before the
+  kept ones, every step (the caller's array not kept);
 * :func:`gcs.core.predict.read_ahead` with numba in one pass (kernels.replay.reads_ahead):
   the numpy reads, rows past the newest sample and within the samples mixed.
 """

@@ -445,12 +445,6 @@ class FormationController:
         """With ``timing_robust``, remember the references of the last steps."""
         if self.timing_robust:
             old = self._last_refs
-            if old is not None and old.shape == (self.timing_slack, *refs.shape):
-                # full: shifted in place (np.stack's values, without a fresh array a step)
-                for q in range(old.shape[0] - 1, 0, -1):  # (no overlap: no temporary)
-                    old[q] = old[q - 1]
-                old[0] = refs
-                return
             keep = [] if old is None or old.shape[1:] != refs.shape else list(old)
             self._last_refs = np.stack([refs, *keep][: self.timing_slack])
 
