@@ -200,3 +200,69 @@ def test_record_flown_is_the_previous_one():
         assert same(a.last_sent, b.last_sent), k
         assert same(a.sent.times, b.sent.times) and same(a.sent.refs, b.sent.refs), k
         t += DT
+
+
+def _bench_flight(kernels: str, n: int, ticks: int):
+    """benchmarks/bench_tick.py's flight (the model's prediction as the plant, the
+    service's wall-clock options, metrics every second tick): every tick's guarded
+    references and mask, predictions, lag scores and history, and the recorder's record."""
+    from gcs.service.link import LinkHealth
+    from gcs.service.recorder import Recorder
+
+    sc = synthetic(n, "ring", duration=3600.0, dt=DT)
+    tracks = TrackStore(n)
+    rec = Recorder(sc.limits, DT, n, 0.1)
+    tick = ControlTick(sc, tracks, rec.events, kernels=kernels)
+    health = LinkHealth(n, 2.0, 1.0)
+    rows = np.arange(n)
+    state = sc.initial_state.astype(float).copy()
+    t = 100.0
+    for _ in range(60):
+        state[:, :3] += state[:, 3:] * DT
+        tracks.add_many(rows, np.full(n, t), state)
+        health.arrived_many(rows, t)
+        t += DT
+    tick.engaged[:] = True
+    tick.hold(t)
+    tick.take_over(t, 0.0)
+    rec.start_flight()
+    home_up = np.zeros(n)
+    out = []
+    for k in range(ticks):
+        sample = tick.predict(t)
+        tracks.add_many(rows, np.full(n, t), sample)
+        rec.sample_many(rows, np.full(n, t), sample, tick.t0, np.full(n, t))
+        health.arrived_many(rows, t)
+        t += DT
+        alive = health.update(t)
+        refs = tick.step(t, alive)
+        refs, ok = tick.guarded(t, refs, home_up, alive)
+        if k % 2 == 0:
+            rec.metrics(tracks, tick.scenario, tick.ctl, tick.t0, tick.tau0, tick.t_first)
+        out.append((refs.copy(), ok.copy(), tick.at.copy(), tick.lag.score.copy()))
+    record = (rec._t, rec._ef, rec._ev, rec._ez, rec.viol.counts, rec.viol.worst)
+    return out, record, rec.viol.total_accel_over, tick.sent.refs.copy(), rec.events
+
+
+@pytest.mark.timeout(300)
+def test_the_bench_flight_with_numba_is_numpys(monkeypatch):
+    from gcs.service.recorder import Recorder
+
+    answers = []
+    real = Recorder._pairs_quiet
+
+    def spy(self):
+        answers.append(real(self))
+        return answers[-1]
+
+    monkeypatch.setattr(Recorder, "_pairs_quiet", spy)
+    n = 300
+    a, ra, oa, ha, ea = _bench_flight("numba", n, 60)
+    assert any(x > 0 for x in answers)  # the pairs' proof answered, with counts
+    b, rb, ob, hb, eb = _bench_flight("numpy", n, 60)
+    for k, (x, y) in enumerate(zip(a, b, strict=True)):
+        for u, v in zip(x, y, strict=True):
+            assert same(u, v), k
+    assert ra == rb and oa == ob and ea == eb
+    assert same(ha, hb)
+    assert oa > 0
