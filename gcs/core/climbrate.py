@@ -104,7 +104,14 @@ def climb_step_matrices(phi_t: np.ndarray, gam_t: np.ndarray) -> tuple[np.ndarra
 
 
 def robust_climb(
-    zdot: np.ndarray, d_des: np.ndarray, lim, disc, dt: float, slip: int, clamp_gain=None
+    zdot: np.ndarray,
+    d_des: np.ndarray,
+    lim,
+    disc,
+    dt: float,
+    slip: int,
+    clamp_gain=None,
+    jit=None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The offset d (n,) nearest ``d_des`` that keeps ż and z̈ within the limits from every
     start ż ± ``slip`` steps of climb acceleration, on its first step and every held one.
@@ -118,10 +125,16 @@ def robust_climb(
         clamp_gain: τ_z/τ_ż (n,) of the autopilot's setpoint clamp |d| ≤ gain·|ż|_max;
             None: no clamp constraint.
 
+        jit: the compiled kernels (``gcs.core.kernels``, None: numpy): one pass
+            (``jit.robust_climb``), the same operations element by element, the same
+            bits (``tests/test_climbrate.py``).
+
     Returns:
         (d, changed, fallback) (n,): ``fallback`` where the robust set is empty (the
         on-time interval is used: the law flies as without the option there).
     """
+    if jit is not None and _climb_jit_applies(zdot, d_des, lim, disc, clamp_gain):
+        return _robust_climb_jit(jit, zdot, d_des, lim, disc, dt, slip, clamp_gain)
     b, p = vertical_maps(disc)
     lo_all = np.full(zdot.shape, -np.inf)
     hi_all = np.full(zdot.shape, np.inf)
@@ -150,6 +163,60 @@ def robust_climb(
         hi_all = np.where(empty, on[1], hi_all)
     out = np.minimum(np.maximum(d_des, lo_all), hi_all)
     return out, out != d_des, empty
+
+
+_CLIMB_LIMITS = ("zdot_min", "zdot_max", "zddot_min", "zddot_max")
+
+
+def _climb_jit_applies(zdot, d_des, lim, disc, clamp_gain) -> bool:
+    """Whether ``jit.robust_climb`` computes what numpy does with these arguments: float64
+    arrays (n,), limits that are Python numbers (numpy would compute a float32 limit's
+    products in float32), the vertical maps (n, 2, 2) and a clamp gain that is a number
+    or a float64 array () or (n,)."""
+    n = np.shape(zdot)[0] if np.ndim(zdot) == 1 else -1
+    phi = disc.phi
+    return (
+        isinstance(zdot, np.ndarray)
+        and isinstance(d_des, np.ndarray)
+        and zdot.dtype == np.float64
+        and d_des.dtype == np.float64
+        and d_des.shape == (n,)
+        and isinstance(phi, np.ndarray)
+        and phi.dtype == np.float64
+        and phi.shape == (n, 2, 2)
+        and all(isinstance(getattr(lim, k), int | float) for k in _CLIMB_LIMITS)
+        and (
+            clamp_gain is None
+            or isinstance(clamp_gain, int | float)
+            or (
+                isinstance(clamp_gain, np.ndarray)
+                and clamp_gain.dtype == np.float64
+                and clamp_gain.shape in ((), (n,))
+            )
+        )
+    )
+
+
+def _robust_climb_jit(jit, zdot, d_des, lim, disc, dt: float, slip: int, clamp_gain):
+    """:func:`robust_climb` in one compiled pass; its scalars computed as numpy's code
+    computes them (Python floats, the same products in the same order)."""
+    n = zdot.shape[0]
+    reach_up = slip * abs(lim.zddot_max) * (1 + SLIP_TOL) * dt
+    reach_dn = slip * abs(lim.zddot_min) * (1 + SLIP_TOL) * dt
+    if clamp_gain is None:
+        clamp = np.empty(0)
+    else:
+        clamp = np.ascontiguousarray(np.reshape(np.asarray(clamp_gain, dtype=float), -1))
+    out = np.empty(n)
+    changed = np.empty(n, dtype=bool)
+    empty = np.empty(n, dtype=bool)
+    jit.robust_climb(
+        zdot, d_des, disc.phi, clamp, float(lim.zdot_min), float(lim.zdot_max),
+        float(lim.zddot_min * dt), float(lim.zddot_max * dt), float(reach_dn),
+        float(reach_up), float(lim.zdot_min * (1 + SLIP_TOL)),
+        float(lim.zdot_max * (1 + SLIP_TOL)), out, changed, empty,
+    )  # fmt: skip
+    return out, changed, empty
 
 
 class SetpointForm:

@@ -51,7 +51,7 @@ import numpy as np
 from gcs.core.climbrate import robust_climb
 from gcs.core.holdsafe import HELD_TOL, held_breaks
 from gcs.core.kernels import Kernels, select
-from gcs.core.projection import project_polar, rate_band
+from gcs.core.projection import TWO_PI, project_polar, rate_band
 
 MIN_SPEED_FOR_HEADING = 0.1
 """m/s: below this, heading (and heading rate) is undefined, as in the metrics."""
@@ -490,6 +490,28 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
     on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
     scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+    bounds = (lo, hi, a_lo, a_hi)
+    on = (on_lo, on_hi, on_alo, on_ahi)
+    if _rounds_apply(tr, w_des, e, jit):
+        w = _Rounds(tr, w_des, e, speed, jit).run(bounds, on, fallback, scale)
+    else:
+        w = _rounds_numpy(tr, w_des, e, bounds, on, fallback, scale, jit)
+    if fallback.any():
+        idx = np.flatnonzero(fallback)
+        w_on, _ = _point(vk, w_des, on_lo, on_hi, on_alo, on_ahi, e, idx)
+        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold, jit)
+        w[idx] = w_bo
+        fallback[idx] = ~ok
+    return w, w == w_des, fallback
+
+
+def _rounds_numpy(tr, w_des, e, bounds, on, fallback, scale, jit):
+    """:func:`_horizontal`'s shrinking rounds as numpy computes them (every backend but
+    :class:`_Rounds`'s case): the points w (n,) complex; ``fallback`` (n,) set in place
+    where a vehicle's bounds crossed or the rounds did not converge."""
+    vk = tr.sv[0]
+    lo, hi, a_lo, a_hi = bounds
+    on_lo, on_hi, on_alo, on_ahi = on
     w = np.empty(vk.shape, dtype=complex)
     rows = None  # all vehicles in the first round, then those still violating
     for _ in range(ROUNDS):
@@ -535,13 +557,155 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
         w[rows] = w_r
         over, under, h_over, h_under = tr.excess(rows, vc)
         fallback[rows] |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
-    if fallback.any():
-        idx = np.flatnonzero(fallback)
-        w_on, _ = _point(vk, w_des, on_lo, on_hi, on_alo, on_ahi, e, idx)
-        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold, jit)
-        w[idx] = w_bo
-        fallback[idx] = ~ok
-    return w, w == w_des, fallback
+    return w
+
+
+def _rounds_apply(tr, w_des, e, jit) -> bool:
+    """Whether :class:`_Rounds` computes the shrinking rounds: with the compiled kernels,
+    on arrays of the types it takes, for a fleet small enough that numpy computes every
+    element of its products alike whatever the array's size (below :data:`ELIDE_BYTES`,
+    as :func:`_point` and :func:`gcs.core.projection._project_angles` assume)."""
+    sv = tr.sv
+    return (
+        jit is not None
+        and 16 * sv.shape[1] < ELIDE_BYTES
+        and sv.dtype == np.complex128
+        and sv.flags.c_contiguous
+        and w_des.dtype == np.complex128
+        and w_des.shape == sv.shape[1:]
+        and w_des.flags.c_contiguous
+        and isinstance(e, np.ndarray)
+        and e.dtype == np.float64
+        and e.shape == w_des.shape
+    )
+
+
+class _Rounds:
+    """:func:`_rounds_numpy` with the compiled kernels, the same points bit for bit: each
+    round's real arithmetic (the rectangle tests and boundary angles of the on-time points,
+    the gathers, the pre-test scan, the worst excesses, the bound updates and the
+    fallbacks) in five compiled calls on the round's vehicles, and numpy's complex abs,
+    angle, products, exp and cos (whose bits numba does not give) on the few elements that
+    need them. What does not change between rounds is computed once for every vehicle:
+    |w_des|, arg(w_des·v̄_k), v̂_k, e·v_k, 1 − e and w_des's (1 − e)·v_c (a point inside
+    its rectangle is w_des itself). Each element takes the operations it took in
+    :func:`_point` and :meth:`_Transitions.excess` (numpy computes an element of these
+    products the same in any contiguous array below :data:`ELIDE_BYTES`), so the values
+    are theirs; only fewer numpy calls are made (a round on 2–20 vehicles was ~0.15 ms of
+    them, docs/benchmarks.md)."""
+
+    def __init__(self, tr, w_des: np.ndarray, e: np.ndarray, speed: np.ndarray, jit) -> None:
+        self.tr, self.w_des, self.e, self.speed, self.jit = tr, w_des, e, speed, jit
+        vk = self.vk = tr.sv[0]
+        n = vk.size
+        # what _project_angles computes of w_des for every vehicle, in every round
+        self.rho = np.abs(w_des)
+        self.delta = np.angle(w_des * vk.conj())
+        self.one_e = 1.0 - e
+        self.ekv = e * vk
+        self.forced_des = self.one_e * ((w_des - self.ekv) / self.one_e)
+        self.undef = speed < _EPS
+        self._base: np.ndarray | None = None
+        self.w = np.empty(n, dtype=complex)
+        self.forced = np.empty(n, dtype=complex)
+        self.bad = np.empty(n, dtype=np.int64)
+        self.beta = np.empty(n)
+        self.arg = np.empty(n)
+        self.r_new = np.empty(n)
+        self.base_b = np.empty(n, dtype=complex)
+        self.ekv_b = np.empty(n, dtype=complex)
+        self.g_b = np.empty(n)
+        lim, dt = tr.lim, tr.dt
+        heading = tr.pre_hi is not None and tr.pre_lo is not None
+        c_hi, s_hi = tr.pre_hi if heading else (1.0, 0.0)
+        c_lo, s_lo = tr.pre_lo if heading else (1.0, 0.0)
+        v_min, v_max = float(lim.v_min), float(lim.v_max)
+        a_lo_dt, a_hi_dt = float(lim.a_min * dt), float(lim.a_max * dt)
+        b_hi, b_lo = float(lim.omega_max * dt), float(lim.omega_min * dt)
+        self.scan_args = (
+            tr.sv, tr._sv_re, tr._sv_im, tr.s0, tr._e_c, tr.hold, v_min, v_max, a_lo_dt,
+            a_hi_dt, MIN_SPEED_FOR_HEADING, SPEED_TOL, heading, c_hi, s_hi, c_lo, s_lo,
+            b_hi, b_lo, HEADING_TOL,
+        )  # fmt: skip
+        self.worst_args = (v_min, v_max, a_lo_dt, a_hi_dt, MIN_SPEED_FOR_HEADING, b_hi, b_lo)
+        self.ref = 16 * tr.hold * tr.sv.shape[0] * n  # _excess_jit's product size
+
+    @property
+    def base(self) -> np.ndarray:
+        """v̂_k (n,) as :func:`gcs.core.projection._outside` computes it (w_des's own
+        direction, or +x, where the heading is undefined), on first use."""
+        if self._base is None:
+            if self.undef.any():
+                b = np.where(self.undef, np.where(self.rho > 0, self.w_des, 1.0), self.vk)
+                self._base = b / np.abs(b)
+            else:
+                self._base = self.vk / self.speed
+        return self._base
+
+    def evaluate(self, rows: np.ndarray, lo, hi, a_lo, a_hi):
+        """One round's points for the vehicles ``rows`` and their worst excesses: (at,
+        sel, w_sel, vk_sel, out) of :func:`gcs.core.kernels.jit.round_worst` (no vehicle
+        violating: ``at`` empty)."""
+        jit, hold = self.jit, self.tr.hold
+        nb = jit.round_point(
+            rows, self.w_des, self.forced_des, self.rho, self.delta, lo, hi, a_lo, a_hi,
+            self.undef, TWO_PI, self.w, self.forced, self.bad, self.beta, self.arg,
+        )  # fmt: skip
+        if nb:
+            cos_arg = np.cos(self.arg[:nb])
+            jit.round_radial(
+                rows, self.bad, cos_arg, self.rho, lo, hi, self.undef, self.base, self.ekv,
+                self.one_e, self.r_new, self.base_b, self.ekv_b, self.g_b,
+            )  # fmt: skip
+            g = self.g_b[:nb]
+            w_b = self.r_new[:nb] * self.base_b[:nb] * np.exp(1j * self.beta[:nb])
+            f_b = g * ((w_b - self.ekv_b[:nb]) / g)
+        else:
+            w_b = f_b = _NO_POINTS
+        _, r_idx, start, speed, e_p, f_p = jit.round_scan(
+            rows, self.bad, w_b, f_b, self.w, self.forced, *self.scan_args
+        )
+        out = np.empty((4, rows.size))
+        m = r_idx.size
+        # the flagged starts' transitions, as _Transitions._excess_jit evaluates them
+        seq = np.empty((hold + 1, m), dtype=complex)
+        seq[0] = start
+        for j in range(1, hold + 1):
+            np.add(e_p * seq[j - 1], f_p, out=seq[j])
+        begin, end = seq[:-1], seq[1:]
+        sp = np.empty((hold + 1, m))
+        sp[0] = speed
+        np.abs(end, out=sp[1:])
+        d = np.angle(_conj_product(end, begin, self.ref))
+        got = jit.round_worst(sp, d, r_idx, rows, self.w, self.vk, *self.worst_args, out)
+        return (*got, out)
+
+    def run(self, bounds, on, fallback: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """The rounds: the points w (n,) complex; ``bounds`` (lo, hi, a_lo, a_hi) moved
+        and ``fallback`` set in place, as :func:`_rounds_numpy` does."""
+        lo, hi, a_lo, a_hi = bounds
+        rows = np.arange(self.vk.size)
+        n_vk = 16 * self.vk.size
+        for r in range(ROUNDS):
+            at, sel, w_sel, vk_sel, out = self.evaluate(rows, lo, hi, a_lo, a_hi)
+            if not at.size:
+                break
+            rho = np.abs(w_sel)
+            ang = np.angle(_conj_product(w_sel, vk_sel, n_vk))
+            rows = self.jit.round_bounds(
+                sel, at, out, rho, ang, scale, lo, hi, a_lo, a_hi, *on, fallback, r == 0
+            )
+            if not rows.size:
+                break
+        else:  # not converged in ROUNDS: those vehicles fall back too
+            at, sel, _, _, _ = self.evaluate(rows, lo, hi, a_lo, a_hi)
+            fallback[sel] = True
+        return self.w
+
+
+_EPS = 1e-9
+""":func:`gcs.core.projection.project_polar`'s default eps (m/s): below it, no heading."""
+_NO_POINTS = np.empty(0, dtype=complex)
 
 
 def _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows):
@@ -627,9 +791,12 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     some vehicles, on one vehicle: the back-off bisection (:func:`_back_off`, reached only
     where the shrinking rounds fail; the process's first one paid ~5.5 ms to load
     ``step_scan``, docs/benchmarks.md), the exact evaluation of the starts the scan
-    flags (``excess_max``, for a v_c beyond the speed band) and a shrinking round's
-    update (``tighten``). The arrays are built as in flight, so the kernels take the same
-    signatures (``tests/test_kernel_warmup.py``). Nothing is kept."""
+    flags (``excess_max``, for a v_c beyond the speed band; also for some vehicles only,
+    as the back-off evaluates them), a shrinking round's update (``tighten``) and a
+    whole shrinking round of :class:`_Rounds` (every one of its kernels: a point beyond
+    the speed band, from starts that do not all allow it). The arrays are built as in
+    flight, so the kernels take the same signatures (``tests/test_kernel_warmup.py``,
+    ``tests/test_rounds_jit.py``). Nothing is kept."""
     if kernels.jit is None:
         return
     v = 0.5 * (float(lim.v_min) + float(lim.v_max))
@@ -637,14 +804,27 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     e = np.array([0.5])
     _back_off(sv, sv[0].copy(), sv[0].copy(), e, lim, dt, hold, kernels.jit)
     tr = _Transitions(sv, e, lim, dt, hold, kernels.jit)
+    far = np.array([complex(2.0 * float(lim.v_max) + 1.0, 0.0)])
     with np.errstate(all="ignore"):  # limits with an infinite band: NaN, flagged too
-        tr.excess(None, np.array([complex(2.0 * float(lim.v_max) + 1.0, 0.0)]))
+        tr.excess(None, far)
+        # two rows: numpy gathers them into Fortran-ordered parts, as for any subset
+        tr.excess(np.zeros(2, dtype=np.int64), np.repeat(far, 2))
+        # a shrinking round whose bounds move: starts 10 % slower and faster than v_k
+        spread = _Transitions(sv * np.array([[1.0], [0.9], [1.1]]), e, lim, dt, hold, kernels.jit)
+        _horizontal(spread, far, _OnlyE(e), kernels.jit)
     # a shrinking round's update, on arrays of the types _horizontal passes (one index,
     # float vectors): a violated speed bound moved
     at = np.zeros(1, dtype=np.int64)
     one = np.ones(1)
     bounds = [np.full(1, v) for _ in range(4)]
     kernels.jit.tighten(at, at, one, -one, -one, -one, one * v, 0.0 * one, one, *bounds)
+
+
+class _OnlyE:
+    """What :func:`_horizontal` reads of a discretisation: ``e``."""
+
+    def __init__(self, e: np.ndarray) -> None:
+        self.e = e
 
 
 HELD_ROUNDS = 4
@@ -882,6 +1062,8 @@ def project_robust(
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
+    if kernels is None:
+        kernels = select(None, n)
     if prev_refs is None or np.shape(prev_refs)[-2:] != (n, 3):
         prev_refs = np.column_stack([state[:, 3], state[:, 4], state[:, 2] + r * state[:, 5]])
     extra = None
@@ -909,7 +1091,7 @@ def project_robust(
     base = state[:, 2] + r * state[:, 5]
     if climb_rate:
         d_des = r * state[:, 5] + tau_z * u[:, 2]
-        d, pz, fb_z = robust_climb(state[:, 5], d_des, lim, disc, dt, slack, r)
+        d, pz, fb_z = robust_climb(state[:, 5], d_des, lim, disc, dt, slack, r, kernels.jit)
         out[:, 2] = np.where(pz, (d - r * state[:, 5]) / tau_z, u[:, 2])
         return out, ~ok, pz, fb_xy | fb_z
     zc, pz, fb_z = robust_vertical(starts, base + tau_z * u[:, 2], lim, disc, dt, hold)

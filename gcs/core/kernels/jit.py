@@ -462,6 +462,263 @@ def tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo
 
 
 @numba.njit(**_JIT)
+def remainder(a, b):
+    """np.remainder (np.mod) of two floats, as numpy's loop computes it (npy_remainder):
+    fmod (exact), moved by b where its sign is not b's, and a zero result given b's sign
+    (a NaN stays NaN; b = 0 gives fmod's NaN)."""
+    mod = np.fmod(a, b)
+    if b == 0.0:
+        return mod
+    if mod != 0.0:
+        if (b < 0.0) != (mod < 0.0):
+            mod += b
+    else:
+        mod = math.copysign(0.0, b)
+    return mod
+
+
+@numba.njit(**_JIT)
+def round_point(
+    rows, w_des, forced_des, rho, delta, lo, hi, a_lo, a_hi, undef, two_pi, w, forced, bad,
+    beta, arg,
+):  # fmt: skip
+    """The real arithmetic of a shrinking round's on-time points
+    (:func:`gcs.core.robust._rounds_jit`: :func:`gcs.core.projection._project_angles` for
+    the vehicles ``rows`` (k,), from their |w_des| ``rho`` and arg(w_des·v̄_k) ``delta``
+    (n,), numpy's, computed once): which points lie outside the rectangle [lo, hi] ×
+    [a_lo, a_hi] (their places in ``rows`` into ``bad``; returns how many), the boundary
+    angle β of each (``beta``, 0 where the heading is undefined, ``undef``) and δ − β
+    (``arg``, whose cos numpy takes). A point inside is w_des itself: ``w`` and
+    ``forced`` (n,) get w_des and (1 − e)·v_c of it (``forced_des``) there.
+
+    The numpy it replaces, element by element: ``ang_hi − ang_lo ≥ 2π``, the sector and
+    band tests, ``np.mod`` (:func:`remainder`) of δ − ang_hi and ang_lo − δ, the
+    ``np.where`` choices of β."""
+    nb = 0
+    for c in range(rows.shape[0]):
+        i = rows[c]
+        r = rho[i]
+        d = delta[i]
+        al = a_lo[i]
+        ah = a_hi[i]
+        inside = (ah - al >= two_pi) or (d <= ah and d >= al)
+        if r <= hi[i] and r >= lo[i] and inside:
+            w[i] = w_des[i]
+            forced[i] = forced_des[i]
+            continue
+        b = d
+        if not inside:  # the nearer boundary ray
+            b = ah if remainder(d - ah, two_pi) <= remainder(al - d, two_pi) else al
+        if undef[i]:
+            b = 0.0
+        bad[nb] = c
+        beta[nb] = b
+        arg[nb] = d - b
+        nb += 1
+    return nb
+
+
+@numba.njit(**_JIT)
+def round_radial(
+    rows, bad, cos_arg, rho, lo, hi, undef, base, ekv, one_e, r_new, base_b, ekv_b, g_b
+):
+    """After :func:`round_point` and numpy's cos of its ``arg``: the radius of each point
+    outside, ``r_new`` = clip(|w|·cos(δ − β), lo, hi) (|w| itself where the heading is
+    undefined), and its vehicle's v̂ (``base``), e·v_k (``ekv``) and 1 − e (``one_e``)
+    gathered into ``base_b``, ``ekv_b``, ``g_b`` (the numpy products that follow take
+    them). The numpy it replaces: ``rho * cos``, ``np.where(undefined, rho, radial)``,
+    ``np.minimum(np.maximum(radial, lo), hi)`` (NaN-propagating, as :func:`_min`,
+    :func:`_max`)."""
+    for t in range(cos_arg.shape[0]):
+        i = rows[bad[t]]
+        radial = rho[i] if undef[i] else rho[i] * cos_arg[t]
+        r_new[t] = _min(_max(radial, lo[i]), hi[i])
+        base_b[t] = base[i]
+        ekv_b[t] = ekv[i]
+        g_b[t] = one_e[i]
+
+
+@numba.njit(**_JIT)
+def round_scan(
+    rows, bad, w_b, f_b, w, forced, sv, sv_re, sv_im, s0, e, hold, v_min, v_max, a_min_dt,
+    a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol,
+):  # fmt: skip
+    """A shrinking round's points into place, then :func:`robust_scan` of the vehicles
+    ``rows`` (k,): the new points ``w_b`` and their (1 − e)·v_c ``f_b`` (numpy's) of the
+    vehicles ``rows[bad]`` written into ``w``, ``forced`` (n,); the scan's inputs gathered
+    from the fleet's (S, n) ``sv_re``, ``sv_im`` and ``e`` (n,); and of each flagged start
+    (j, r) its velocity ``sv[j, rows[r]]``, speed ``s0[j, rows[r]]``, e and (1 − e)·v_c,
+    which numpy evaluates exactly. Returns (j_idx, r_idx, start, speed, e, forced) of the
+    flagged starts, in ``np.nonzero``'s order."""
+    for t in range(w_b.shape[0]):
+        i = rows[bad[t]]
+        w[i] = w_b[t]
+        forced[i] = f_b[t]
+    S = sv_re.shape[0]
+    k = rows.shape[0]
+    re = np.empty((S, k))
+    im = np.empty((S, k))
+    ek = np.empty(k)
+    f_re = np.empty(k)
+    f_im = np.empty(k)
+    for c in range(k):
+        i = rows[c]
+        ek[c] = e[i]
+        f_re[c] = forced[i].real
+        f_im[c] = forced[i].imag
+    for j in range(S):
+        for c in range(k):
+            re[j, c] = sv_re[j, rows[c]]
+            im[j, c] = sv_im[j, rows[c]]
+    flags = np.empty((S, k), dtype=np.uint8)
+    j_idx, r_idx = robust_scan(
+        re, im, ek, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+        heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+    )  # fmt: skip
+    m = r_idx.shape[0]
+    start = np.empty(m, dtype=np.complex128)
+    speed = np.empty(m)
+    e_p = np.empty(m)
+    f_p = np.empty(m, dtype=np.complex128)
+    for c in range(m):
+        i = rows[r_idx[c]]
+        j = j_idx[c]
+        start[c] = sv[j, i]
+        speed[c] = s0[j, i]
+        e_p[c] = e[i]
+        f_p[c] = forced[i]
+    return j_idx, r_idx, start, speed, e_p, f_p
+
+
+@numba.njit(**_JIT)
+def round_worst(
+    sp, d, r_idx, rows, w, vk, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out
+):
+    """After numpy's exact speeds ``sp`` (hold + 1, m) and turns ``d`` (hold, m) of the
+    flagged starts: each vehicle's worst excesses into ``out`` (4, k), as
+    :func:`excess_max`, and the vehicles with one above 0 (NaN is not): returns (at, sel,
+    w_sel, vk_sel), their places in ``rows``, the vehicles, and their points and v_k
+    (gathered for numpy's abs and angle of the bound update). The numpy it replaces:
+    ``(over > 0) | (under > 0) | …``, ``np.flatnonzero``, ``rows[at]`` and the gathers."""
+    excess_max(sp, d, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out)
+    k = out.shape[1]
+    count = 0
+    for c in range(k):
+        if out[0, c] > 0 or out[1, c] > 0 or out[2, c] > 0 or out[3, c] > 0:
+            count += 1
+    at = np.empty(count, dtype=np.int64)
+    sel = np.empty(count, dtype=np.int64)
+    w_sel = np.empty(count, dtype=np.complex128)
+    vk_sel = np.empty(count, dtype=np.complex128)
+    t = 0
+    for c in range(k):
+        if out[0, c] > 0 or out[1, c] > 0 or out[2, c] > 0 or out[3, c] > 0:
+            i = rows[c]
+            at[t] = c
+            sel[t] = i
+            w_sel[t] = w[i]
+            vk_sel[t] = vk[i]
+            t += 1
+    return at, sel, w_sel, vk_sel
+
+
+@numba.njit(**_JIT)
+def round_bounds(
+    sel, at, out, rho, ang, scale, lo, hi, a_lo, a_hi, on_lo, on_hi, on_alo, on_ahi,
+    fallback, check_all,
+):  # fmt: skip
+    """The end of a shrinking round: :func:`tighten` of the vehicles ``sel``, then those
+    whose bounds crossed (lo > hi or a_lo > a_hi; every vehicle if ``check_all``, else
+    ``sel``, the only ones whose bounds moved) fall back: ``fallback`` set, their bounds
+    the on-time ones again. Returns the vehicles of ``sel`` that did not fall back (the
+    next round's). The numpy it replaces: ``crossed``, ``fallback |= crossed``, the four
+    ``np.where(fallback, on_*, *)`` (a vehicle that fell back earlier already has its
+    on-time bounds) and ``sel[~fallback[sel]]``."""
+    tighten(sel, at, out[0], out[1], out[2], out[3], rho, ang, scale, lo, hi, a_lo, a_hi)
+    n_check = lo.shape[0] if check_all else sel.shape[0]
+    for c in range(n_check):
+        i = c if check_all else sel[c]
+        if lo[i] > hi[i] or a_lo[i] > a_hi[i]:
+            fallback[i] = True
+            lo[i] = on_lo[i]
+            hi[i] = on_hi[i]
+            a_lo[i] = on_alo[i]
+            a_hi[i] = on_ahi[i]
+    count = 0
+    for c in range(sel.shape[0]):
+        if not fallback[sel[c]]:
+            count += 1
+    nxt = np.empty(count, dtype=np.int64)
+    t = 0
+    for c in range(sel.shape[0]):
+        if not fallback[sel[c]]:
+            nxt[t] = sel[c]
+            t += 1
+    return nxt
+
+
+@numba.njit(**_JIT)
+def _band(x, x_min, x_max, r_min_dt, r_max_dt):
+    """:func:`gcs.core.projection.rate_band` of one value (``r_*_dt`` the rate limits
+    times Δt, as numpy multiplies them): (lo, hi)."""
+    reach_lo = x + r_min_dt
+    reach_hi = x + r_max_dt
+    return _min(_max(x_min, reach_lo), reach_hi), _max(_min(x_max, reach_hi), reach_lo)
+
+
+@numba.njit(**_JIT)
+def robust_climb(
+    zdot, d_des, phi, clamp, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt, reach_dn, reach_up,
+    s_min, s_max, out, changed, empty,
+):  # fmt: skip
+    """:func:`gcs.core.climbrate.robust_climb` for every vehicle in one pass: the offsets
+    ``out`` (n,), ``changed`` and ``empty`` (n,) bool. ``phi`` (n, 2, 2) the vertical
+    transitions (−P₁₀ and P₁₁ of each); ``clamp`` (1 or n,) the setpoint clamp's gain
+    (empty: none); ``zdd_*_dt`` the climb-acceleration limits times Δt, ``reach_*`` how
+    far ż moves in the slip, ``s_*`` the climb-rate limits widened by the slip tolerance
+    (numpy's scalars, as it computes them).
+
+    The numpy it replaces, element by element in its order: the slipped starts' clips,
+    three :func:`_band` s, (lo − p·s)/b, the running NaN-propagating max and min
+    (:func:`_max`, :func:`_min`: like np.maximum and np.minimum they give their second
+    operand of two equal zeros), the held-forever and clamp bounds, the empty test and the
+    clip of ``d_des``."""
+    n = zdot.shape[0]
+    nc = clamp.shape[0]
+    for i in range(n):
+        z = zdot[i]
+        bi = -phi[i, 1, 0]
+        pi = phi[i, 1, 1]
+        s_lo = _min(_max(z - reach_dn, s_min), z)
+        s_hi = _max(_min(z + reach_up, s_max), z)
+        lo1, hi1 = _band(z, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt)
+        on_lo = (lo1 - pi * z) / bi
+        on_hi = (hi1 - pi * z) / bi
+        lo_all = _max(-np.inf, on_lo)
+        hi_all = _min(np.inf, on_hi)
+        lo1, hi1 = _band(s_lo, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt)
+        lo_all = _max(lo_all, (lo1 - pi * s_lo) / bi)
+        hi_all = _min(hi_all, (hi1 - pi * s_lo) / bi)
+        lo1, hi1 = _band(s_hi, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt)
+        lo_all = _max(lo_all, (lo1 - pi * s_hi) / bi)
+        hi_all = _min(hi_all, (hi1 - pi * s_hi) / bi)
+        lo_all = _max(lo_all, zdot_min * (1.0 - pi) / bi)
+        hi_all = _min(hi_all, zdot_max * (1.0 - pi) / bi)
+        if nc:
+            c = clamp[i if nc > 1 else 0]
+            lo_all = _max(lo_all, c * zdot_min)
+            hi_all = _min(hi_all, c * zdot_max)
+        e = lo_all > hi_all
+        if e:
+            lo_all = on_lo
+            hi_all = on_hi
+        o = _min(_max(d_des[i], lo_all), hi_all)
+        out[i] = o
+        changed[i] = o != d_des[i]
+        empty[i] = e
+
+
+@numba.njit(**_JIT)
 def start_velocities(starts, sv, re, im, re_t, im_t):
     """The starts' horizontal velocities of :func:`gcs.core.robust._velocities_direct`,
     (v_x + 0.0) + (v_y + 0.0)·j into ``sv`` (S, n) complex, their parts into ``re``,

@@ -1,0 +1,297 @@
+"""The shrinking rounds with the compiled kernels (``gcs.core.robust._Rounds``, session 15)
+compute what the numpy rounds (``_rounds_numpy``, with and without the compiled pre-test)
+compute, to the bit: the points, the bounds they leave and the fallbacks, on the service's
+options and on random and hostile fleets, with tiny active sets (one or two vehicles
+still violating after the first round), rounds that do not converge, crossed bounds,
+undefined headings and non-finite inputs. Also the compiled climb-rate interval
+(``jit.robust_climb``) against ``gcs.core.climbrate.robust_climb``'s numpy, its
+``remainder`` against ``np.mod``, the whole projection with both backends, and the
+warm-up loading every kernel of a round."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from test_robust_equivalence import DT, PAPER, fleet_case, random_limits
+
+from gcs.core import climbrate, robust
+from gcs.core import kernels as kern
+from gcs.core.model import discretise
+from gcs.core.scenario import Limits
+
+try:
+    NUMBA = kern.select("numba")
+except ValueError:  # numba is optional: nothing to compare then
+    NUMBA = None
+needs_numba = pytest.mark.skipif(NUMBA is None, reason="numba does not import")
+
+
+def _bits(a) -> tuple:
+    a = np.asarray(a)
+    return a.dtype.str, a.shape, a.tobytes()
+
+
+def _rounds(starts, w_des, lim, disc, hold, jit, fast: bool):
+    """One backend's rounds on these starts: (w, fallback, lo, hi, a_lo, a_hi) after them
+    (before the back-off), and the vehicles evaluated in each round."""
+    sv, parts = robust._start_velocities(starts, jit)
+    tr = robust._Transitions(sv, disc.e, lim, DT, hold, jit, parts)
+    vk = sv[0]
+    speed = np.abs(vk)
+    lo, hi = robust.rate_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, DT)
+    a_lo = np.full(speed.shape, lim.omega_min * DT)
+    a_hi = np.full(speed.shape, lim.omega_max * DT)
+    on = (lo.copy(), hi.copy(), a_lo.copy(), a_hi.copy())
+    bounds = (lo, hi, a_lo, a_hi)
+    fallback = np.zeros(speed.shape, dtype=bool)
+    scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+    sizes: list[int] = []
+    if fast:
+        assert robust._rounds_apply(tr, w_des, disc.e, jit)
+        rounds = robust._Rounds(tr, w_des, disc.e, speed, jit)
+        real = rounds.evaluate
+
+        def spy(rows, *a):
+            sizes.append(rows.size)
+            return real(rows, *a)
+
+        rounds.evaluate = spy
+        w = rounds.run(bounds, on, fallback, scale)
+        # _Rounds moves the bounds in place; the numpy rounds' last np.where copies are
+        # the ones _horizontal goes on with, which are the on-time ones where it fell back
+        out = (w, fallback, *bounds)
+    else:
+        w = robust._rounds_numpy(tr, w_des, disc.e, bounds, on, fallback, scale, jit)
+        out = (w, fallback)
+    return out, sizes
+
+
+def _assert_rounds_same(starts, w_des, lim, disc, hold):
+    """The compiled rounds against the numpy rounds with the compiled pre-test and
+    without it: the same points and fallbacks, bit for bit (and the whole horizontal
+    projection, back-off included). Returns the round sizes of the compiled ones."""
+    with np.errstate(all="ignore"):
+        (w, fb, *_), sizes = _rounds(starts, w_des, lim, disc, hold, NUMBA.jit, True)
+        (w_old, fb_old), _ = _rounds(starts, w_des, lim, disc, hold, NUMBA.jit, False)
+        (w_np, fb_np), _ = _rounds(starts, w_des, lim, disc, hold, None, False)
+        for a, b, c in ((w, w_old, w_np), (fb, fb_old, fb_np)):
+            assert _bits(a) == _bits(b) == _bits(c)
+        got = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold, NUMBA)
+        want = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold, kern.select("numpy"))
+        for a, b in zip(got, want, strict=True):
+            assert _bits(a) == _bits(b)
+    return sizes
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(8))
+def test_the_service_options_give_the_same_rounds(seed):
+    """What a wall-clock tick passes (hold-safe: ``hold`` 1; plain robust: slack + 1),
+    paper limits, 20 steps of slip and 5 extra starts."""
+    rng = np.random.default_rng(seed)
+    for n in (1, 2, 7, 40):
+        starts, w_des, disc, hold = fleet_case(rng, n, PAPER, 20, 5)
+        _assert_rounds_same(starts, w_des, PAPER, disc, 1)
+        _assert_rounds_same(starts, w_des, PAPER, disc, hold)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(30))
+def test_random_and_hostile_fleets_give_the_same_rounds(seed):
+    rng = np.random.default_rng(5000 + seed)
+    lim = PAPER if seed % 3 == 0 else random_limits(rng)
+    slack = int(rng.choice([1, 2, 5, 20]))
+    extra = int(rng.choice([0, 1, 5]))
+    n = int(rng.choice([1, 3, 30, 200]))
+    starts, w_des, disc, hold = fleet_case(rng, n, lim, slack, extra, hostile=seed % 2 == 1)
+    _assert_rounds_same(starts, w_des, lim, disc, int(rng.choice([1, hold])))
+
+
+@needs_numba
+def test_the_cases_reach_tiny_rounds_fallbacks_and_unconverged_rounds():
+    """Equality above proves something: later rounds on one or two vehicles, rounds that
+    reach ROUNDS without converging, bounds that cross (fallback) all occur."""
+    rng = np.random.default_rng(17)
+    tiny = long = crossed = 0
+    for seed in range(40):
+        lim = PAPER if seed % 3 == 0 else random_limits(rng)
+        starts, w_des, disc, _ = fleet_case(rng, 30, lim, 20, 5, hostile=seed % 2 == 1)
+        sizes = _assert_rounds_same(starts, w_des, lim, disc, 1)
+        tiny += any(0 < s <= 2 for s in sizes[1:])
+        long += len(sizes) == robust.ROUNDS + 1
+        with np.errstate(all="ignore"):
+            (_, fb, *_), _ = _rounds(starts, w_des, lim, disc, 1, NUMBA.jit, True)
+        crossed += int(fb.any())
+    assert tiny > 0 and long > 0 and crossed > 0, (tiny, long, crossed)
+
+
+@needs_numba
+def test_undefined_headings_and_non_finite_inputs_give_the_same_rounds():
+    """Vehicles at rest (no heading: the point keeps w_des's direction), a w_des of 0,
+    NaN and infinite velocities and commands."""
+    rng = np.random.default_rng(23)
+    starts, w_des, disc, _ = fleet_case(rng, 16, PAPER, 5, 2, hostile=True)
+    starts[:, 0, 3:5] = 0.0  # at rest in every start
+    starts[0, 1, 3:5] = 1e-12  # below eps on time only
+    w_des[2] = 0.0
+    starts[:, 3, 3] = np.nan
+    starts[:, 4, 4] = np.inf
+    starts[3:, 5, 3] = -np.inf
+    w_des[6] = complex(np.nan, 1.0)
+    w_des[7] = complex(np.inf, 0.0)
+    sizes = _assert_rounds_same(starts, w_des, PAPER, disc, 1)
+    assert len(sizes) > 1
+    _assert_rounds_same(starts, w_des, PAPER, disc, 3)
+
+
+@needs_numba
+def test_wide_heading_bounds_give_the_same_rounds():
+    """ω·Δt ≥ π (the plain heading test) and a free heading band (≥ 2π)."""
+    rng = np.random.default_rng(3)
+    for w in (400.0, 700.0):
+        lim = Limits(10, 600, -5 * 9.81, 5 * 9.81, -w, w, -30, 30, -5, 5)
+        starts, w_des, disc, hold = fleet_case(rng, 20, lim, 5, 2)
+        _assert_rounds_same(starts, w_des, lim, disc, hold)
+
+
+@needs_numba
+def test_limits_with_empty_on_time_bands_give_the_same_rounds():
+    """Limits no mission validates (ω_min > ω_max, a_min > a_max, v_min > v_max): the
+    on-time rectangle is empty for some vehicles from the start, so they fall back in the
+    first round whether or not their point broke a limit."""
+    rng = np.random.default_rng(29)
+    cases = [
+        Limits(10, 600, -50, 50, 0.2, 0.1, -30, 30, -5, 5),
+        Limits(10, 600, 30, -30, -1, 1, -30, 30, -5, 5),
+        Limits(300, 200, -50, 50, -1, 1, -30, 30, -5, 5),
+    ]
+    for lim in cases:
+        starts, w_des, disc, _ = fleet_case(rng, 12, lim, 5, 2)
+        _assert_rounds_same(starts, w_des, lim, disc, 1)
+    # slow vehicles (no heading test below 0.1 m/s) among fast ones: an empty heading band
+    # breaks no limit of theirs, yet they fall back in the first round
+    lim = Limits(0, 600, -50, 50, 0.2, 0.1, -30, 30, -5, 5)
+    starts, w_des, disc, _ = fleet_case(rng, 12, lim, 5, 2)
+    starts[:, :6, 3:5] = 0.03
+    w_des[:6] = complex(0.03, 0.03)
+    with np.errstate(all="ignore"):
+        (_, fb, *_), _ = _rounds(starts, w_des, lim, disc, 1, NUMBA.jit, True)
+    assert fb[:6].all()
+    _assert_rounds_same(starts, w_des, lim, disc, 1)
+
+
+@needs_numba
+def test_remainder_is_numpys_mod():
+    """jit.remainder against np.mod: signs, zeros, multiples of the divisor, huge, tiny
+    and non-finite values, and random angles against 2π."""
+    jit = NUMBA.jit
+    tau = 2 * math.pi
+    special = [0.0, -0.0, 1e-300, -1e-300, 5e-324, math.pi, -math.pi, tau, -tau, 2 * tau]
+    special += [1e300, -1e300, np.inf, -np.inf, np.nan, 3.0, -3.0]
+    rng = np.random.default_rng(1)
+    xs = np.concatenate([special, rng.normal(0, 10, 2000), rng.uniform(-7, 7, 2000)])
+    for b in (2 * math.pi, -2 * math.pi, 3.0, 1e-300, np.inf, 0.0):
+        with np.errstate(all="ignore"):
+            want = np.mod(xs, b)
+        got = np.array([jit.remainder(float(x), float(b)) for x in xs])
+        assert _bits(got) == _bits(want), b
+
+
+def _climb_case(rng, n, hostile):
+    tau_z = rng.uniform(0.1, 1.0, n) if hostile else 0.3
+    disc = discretise(3.0, tau_z, 0.3, DT, n)
+    zdot = rng.uniform(-40, 40, n)
+    d_des = rng.normal(0, 10, n)
+    if hostile:
+        pick = rng.integers(0, 6, n)
+        zdot = np.select([pick == 0, pick == 1, pick == 2], [0.0, -0.0, 30.0], zdot)
+        d_des = np.select([pick == 3, pick == 4], [0.0, -0.0], d_des)
+    return zdot, d_des, disc
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_climb_interval_is_numpys(seed):
+    rng = np.random.default_rng(seed)
+    lim = PAPER if seed % 3 == 0 else random_limits(rng)
+    if seed % 4 == 1:  # a band narrower than a step of slip moves z̈: empty robust sets
+        lim = Limits(10, 600, -50, 50, -1, 1, -30, 30, -0.5, 0.5)
+    n = int(rng.choice([1, 5, 300]))
+    zdot, d_des, disc = _climb_case(rng, n, seed % 2 == 1)
+    slip = int(rng.choice([1, 10, 20]))
+    for clamp in (None, 1.0, rng.uniform(0.5, 2.0, n)):
+        want = climbrate.robust_climb(zdot, d_des, lim, disc, DT, slip, clamp)
+        got = climbrate.robust_climb(zdot, d_des, lim, disc, DT, slip, clamp, NUMBA.jit)
+        for a, b in zip(want, got, strict=True):
+            assert _bits(a) == _bits(b)
+    assert climbrate._climb_jit_applies(zdot, d_des, lim, disc, None)
+
+
+@needs_numba
+def test_the_compiled_climb_interval_with_non_finite_inputs_and_strided_rates():
+    """NaN and infinite climb rates and offsets, and ż a column of the state (strided)."""
+    rng = np.random.default_rng(4)
+    state = rng.normal(0, 20, (9, 6))
+    state[0, 5] = np.nan
+    state[1, 5] = np.inf
+    state[2, 5] = -np.inf
+    d_des = rng.normal(0, 5, 9)
+    d_des[3] = np.nan
+    d_des[4] = -np.inf
+    disc = discretise(3.0, 0.3, 0.3, DT, 9)
+    with np.errstate(all="ignore"):
+        want = climbrate.robust_climb(state[:, 5], d_des, PAPER, disc, DT, 20, 1.0)
+        got = climbrate.robust_climb(state[:, 5], d_des, PAPER, disc, DT, 20, 1.0, NUMBA.jit)
+    for a, b in zip(want, got, strict=True):
+        assert _bits(a) == _bits(b)
+
+
+def test_the_climb_kernel_is_not_used_where_numpy_would_compute_otherwise():
+    """float32 limits or gains (numpy computes their products in float32): numpy's path."""
+    disc = discretise(3.0, 0.3, 0.3, DT, 3)
+    z = np.zeros(3)
+    lim32 = Limits(10, 600, -50, 50, -1, 1, np.float32(-30), 30, -5, 5)
+    assert not climbrate._climb_jit_applies(z, z, lim32, disc, None)
+    assert not climbrate._climb_jit_applies(z, z, PAPER, disc, np.ones(3, dtype=np.float32))
+    assert not climbrate._climb_jit_applies(z, z.astype(np.float32), PAPER, disc, None)
+    assert climbrate._climb_jit_applies(z, z, PAPER, disc, np.ones(3))
+
+
+@needs_numba
+@pytest.mark.parametrize("hold_safe", [False, True])
+def test_project_robust_is_the_same_with_both_backends(hold_safe):
+    """End to end with the service's options (climb-rate form, 20 steps of slip, extra
+    starts): numba's setpoints are numpy's, bit for bit."""
+    rng = np.random.default_rng(11)
+    for n in (3, 24, 120):
+        starts, _, disc, _ = fleet_case(rng, n, PAPER, 20, 5)
+        state = starts[0]
+        prev = rng.normal(0, 1, (20, n, 3)) + state[None, :, 3:6]
+        u = rng.normal(0, 30, (n, 3))
+        args = (state, u, prev, PAPER, disc, 0.3, 0.3, DT)
+        kw = {"slack": 20, "climb_rate": True, "extra_starts": starts[41:], "hold_safe": hold_safe}
+        got = robust.project_robust(*args, **kw, kernels=NUMBA, work={})
+        want = robust.project_robust(*args, **kw, kernels=kern.select("numpy"))
+        for a, b in zip(got, want, strict=True):
+            assert _bits(a) == _bits(b)
+
+
+def _round_kernels_loaded() -> None:
+    """Run in a fresh process: which of a round's kernels warm_rare_paths alone loads."""
+    from gcs.core.kernels import jit
+
+    robust.warm_rare_paths(PAPER, 0.02, 1, kern.select("numba"))
+    names = ("round_point", "round_radial", "round_scan", "round_worst", "round_bounds")
+    print(json.dumps({k: bool(getattr(jit, k).signatures) for k in names}))
+
+
+@needs_numba
+@pytest.mark.timeout(240)
+def test_the_rare_paths_warm_up_loads_every_kernel_of_a_round():
+    from test_kernel_warmup import _fresh
+
+    got = json.loads(_fresh("import test_rounds_jit as t; t._round_kernels_loaded()"))
+    assert all(got.values()), got
