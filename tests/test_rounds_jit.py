@@ -295,3 +295,73 @@ def test_the_rare_paths_warm_up_loads_every_kernel_of_a_round():
 
     got = json.loads(_fresh("import test_rounds_jit as t; t._round_kernels_loaded()"))
     assert all(got.values()), got
+
+
+def _scan_inputs(rng, S, k, hostile):
+    """robust_scan's arguments for random starts and references (with ``hostile``: at
+    rest, at the heading threshold, half turns, NaN and infinite parts, limits with empty
+    or infinite bands, the heading pre-test off)."""
+    speed = rng.uniform(0, 300, (S, k))
+    hdg = rng.uniform(-math.pi, math.pi, (S, k))
+    re, im = speed * np.cos(hdg), speed * np.sin(hdg)
+    e = rng.uniform(0.3, 0.999, k)
+    vc = rng.normal(0, 200, k) + 1j * rng.normal(0, 200, k)
+    f = (1.0 - e) * vc
+    lim = [10.0, 600.0, -49.0 * 0.01, 49.0 * 0.01]
+    heading = True
+    w_lo, w_hi = -math.pi / 2 * 0.01, math.pi / 2 * 0.01
+    if hostile:
+        pick = rng.integers(0, 8, (S, k))
+        re = np.where(pick == 0, 0.0, re)
+        im = np.where(pick == 0, 0.0, im)
+        re = np.where(pick == 1, 0.1 * (1 + rng.normal(0, 1e-9, (S, k))), re)
+        im = np.where(pick == 1, 0.0, im)
+        re = np.where(pick == 2, np.nan, re)
+        im = np.where(pick == 3, np.inf, im)
+        half = rng.integers(0, k, max(1, k // 4))  # the reference opposite the start
+        with np.errstate(all="ignore"):
+            f[half] = -(1.0 + e[half]) * (re[0, half] + 1j * im[0, half]) * rng.uniform(1, 3)
+        lim = [float(x) for x in rng.choice([0.0, 10.0, 300.0, np.inf], 2)] + lim[2:]
+        lim[2] = float(rng.choice([-0.49, -np.inf, 0.2]))
+        heading = bool(rng.integers(0, 2))
+        w_lo, w_hi = -rng.uniform(0, 0.05), rng.uniform(0, 0.05)
+    c_hi, s_hi, c_lo, s_lo = math.cos(w_hi), math.sin(w_hi), math.cos(w_lo), math.sin(w_lo)
+    parts = [np.ascontiguousarray(x) for x in (re, im, e, f.real, f.imag)]
+    tols = (robust.MIN_SPEED_FOR_HEADING, robust.SPEED_TOL)
+    angles = (c_hi, s_hi, c_lo, s_lo, w_hi, w_lo, robust.HEADING_TOL)
+    return (*parts, 1, *lim, *tols, heading, *angles)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(24))
+def test_the_one_step_scan_flags_what_the_general_scan_flags(seed):
+    """robust_scan with ``hold`` 1 (its one-step passes) against the general passes with
+    ``hold`` 1: the same flags and flagged starts, on easy and hostile inputs."""
+    rng = np.random.default_rng(900 + seed)
+    jit = NUMBA.jit
+    for S, k in ((1, 1), (3, 2), (26, 50), (26, 400)):
+        args = _scan_inputs(rng, S, k, hostile=seed % 2 == 1)
+        got_f = np.empty((S, k), dtype=np.uint8)
+        want_f = np.empty((S, k), dtype=np.uint8)
+        with np.errstate(all="ignore"):
+            got = jit.robust_scan(*args, got_f)
+            want = jit.scan_general(*args, want_f)
+        assert _bits(got_f) == _bits(want_f)
+        for a, b in zip(got, want, strict=True):
+            assert _bits(a) == _bits(b)
+
+
+@needs_numba
+def test_the_scan_cases_flag_starts_of_every_kind():
+    """The inputs above flag speed and heading bounds, and force starts (NaN, half turns),
+    so equal flags prove something."""
+    rng = np.random.default_rng(3)
+    seen = np.zeros(16, dtype=bool)
+    for seed in range(12):
+        args = _scan_inputs(rng, 26, 400, hostile=seed % 2 == 1)
+        flags = np.empty((26, 400), dtype=np.uint8)
+        with np.errstate(all="ignore"):
+            NUMBA.jit.robust_scan(*args, flags)
+        seen[np.unique(flags)] = True
+    for bit in (1, 2, 4, 8):
+        assert any(seen[v] for v in range(16) if v & bit), bit

@@ -288,6 +288,24 @@ def robust_scan(
     by about π (either side of atan2's cut) selects its start. NaN selects. The
     inner loops run over the vehicles, branch-free where it matters, so they vectorise.
     """
+    if hold == 1:
+        return _scan_one(
+            sv_re, sv_im, e, f_re, f_im, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+            heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+        )  # fmt: skip
+    return scan_general(
+        sv_re, sv_im, e, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+        heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+    )  # fmt: skip
+
+
+@numba.njit(**_JIT)
+def scan_general(
+    sv_re, sv_im, e, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+    heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+):  # fmt: skip
+    """:func:`robust_scan` for any ``hold``, as it was written first (its oracle for
+    ``hold`` 1, ``tests/test_rounds_jit.py``)."""
     S, k = sv_re.shape
     slow = min_speed * (1.0 - 1e-9)
     da = abs(a_min_dt) + abs(a_max_dt) + 1.0
@@ -399,6 +417,151 @@ def robust_scan(
                 j_idx[c] = j
                 r_idx[c] = i
                 c += 1
+    return j_idx, r_idx
+
+
+@numba.njit(**_JIT)
+def _scan_one(
+    sv_re, sv_im, e, f_re, f_im, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+    heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+):  # fmt: skip
+    """:func:`robust_scan` for ``hold`` 1 (the hold-safe projection's rounds), the same
+    flags in half the time: a start has one transition, so the first pass computes each
+    start's values straight into the arrays the last pass reads, the vehicles' maxima as
+    it goes (no value stored is NaN: the maxima are those of :func:`_max`), and marks
+    the starts whose turn may exceed a bound (bit 16); the angles of those only; then
+    the flags of every start with the vehicles innermost, branch-free (a start with no
+    turn to test has the heading bits of an excess of −inf, one value per vehicle), and
+    the marked starts' heading bits after."""
+    S, k = sv_re.shape
+    slow = min_speed * (1.0 - 1e-9)
+    da = abs(a_min_dt) + abs(a_max_dt) + 1.0
+    nohead = not heading
+    ex0 = np.empty((S, k))
+    ex1 = np.empty((S, k))
+    tl = np.empty((S, k))
+    t_row = np.zeros(k)
+    top0 = np.full(k, -np.inf)
+    top1 = np.full(k, -np.inf)
+    n_turn = 0
+    for j in range(S):
+        for i in range(k):
+            xa = sv_re[j, i]
+            ya = sv_im[j, i]
+            sa = math.sqrt(xa * xa + ya * ya)
+            x1 = e[i] * xa + f_re[i]
+            y1 = e[i] * ya + f_im[i]
+            s1 = math.sqrt(x1 * x1 + y1 * y1)
+            reach_lo = sa + a_min_dt
+            reach_hi = sa + a_max_dt
+            lo = min(max(v_min, reach_lo), reach_hi)
+            hi = max(min(v_max, reach_hi), reach_lo)
+            tol = margin * (sa + s1 + da)
+            over = s1 - hi
+            under = lo - s1
+            nan = math.isnan(over) | math.isnan(under) | math.isnan(tol)
+            tol = tol if tol > 0.0 else 0.0
+            over = over if over > -np.inf else -np.inf
+            under = under if under > -np.inf else -np.inf
+            moving = (not (sa <= slow)) & (not (s1 <= slow))
+            zx = x1 * xa + y1 * ya
+            zy = y1 * xa - x1 * ya
+            thr = -heading_tol * (sa * s1)
+            up = (not (zy * c_hi - zx * s_hi <= thr)) | nohead
+            down = (not (zx * s_lo - zy * c_lo <= thr)) | nohead
+            ex0[j, i] = over
+            ex1[j, i] = under
+            tl[j, i] = tol
+            t_row[i] = tol if tol > t_row[i] else t_row[i]
+            top0[i] = over if over > top0[i] else top0[i]
+            top1[i] = under if under > top1[i] else top1[i]
+            turn = moving & (up | down)
+            flags[j, i] = (np.uint8(3) * np.uint8(nan)) | (np.uint8(16) * np.uint8(turn))
+            n_turn += np.int64(turn)
+    jt = np.empty(n_turn, dtype=np.int64)
+    it = np.empty(n_turn, dtype=np.int64)
+    h2 = np.empty(n_turn)
+    h3 = np.empty(n_turn)
+    top2 = np.full(k, -np.inf)
+    top3 = np.full(k, -np.inf)
+    p = 0
+    if n_turn:
+        for j in range(S):
+            for i in range(k):
+                if flags[j, i] < 16:
+                    continue
+                xa = sv_re[j, i]
+                ya = sv_im[j, i]
+                sa = math.sqrt(xa * xa + ya * ya)
+                x1 = e[i] * xa + f_re[i]
+                y1 = e[i] * ya + f_im[i]
+                s1 = math.sqrt(x1 * x1 + y1 * y1)
+                x2 = -np.inf
+                x3 = -np.inf
+                zx = x1 * xa + y1 * ya
+                zy = y1 * xa - x1 * ya
+                thr = -heading_tol * (sa * s1)
+                up = not (zy * c_hi - zx * s_hi <= thr) or not heading
+                down = not (zx * s_lo - zy * c_lo <= thr) or not heading
+                d = math.atan2(zy, zx)
+                if math.isnan(d) or (zx < 0.0 and not (abs(zy) > -thr)):
+                    flags[j, i] |= np.uint8(4 * up) | np.uint8(8 * down)
+                else:
+                    if up and d - b_hi > x2:
+                        x2 = d - b_hi
+                    if down and b_lo - d > x3:
+                        x3 = b_lo - d
+                jt[p] = j
+                it[p] = i
+                h2[p] = x2
+                h3[p] = x3
+                top2[i] = x2 if x2 > top2[i] else top2[i]
+                top3[i] = x3 if x3 > top3[i] else top3[i]
+                p += 1
+    # the heading bits of a start with no turn to test (its excess −inf), per vehicle
+    two_h = 2.0 * heading_tol
+    rest = np.empty(k, dtype=np.uint8)
+    tb = np.empty(k)
+    for i in range(k):
+        x = -np.inf
+        b4 = not (x <= -heading_tol) and not (x < top2[i] - two_h)
+        b8 = not (x <= -heading_tol) and not (x < top3[i] - two_h)
+        rest[i] = np.uint8(4) * np.uint8(b4) | np.uint8(8) * np.uint8(b8)
+        tb[i] = 2.0 * t_row[i]
+    count = 0
+    for j in range(S):
+        for i in range(k):
+            fl = flags[j, i]
+            t = tl[j, i]
+            x = ex0[j, i]
+            y = ex1[j, i]
+            s1 = (not (x <= -t)) & (not (x < top0[i] - tb[i]))
+            s2 = (not (y <= -t)) & (not (y < top1[i] - tb[i]))
+            f = (fl & np.uint8(15)) | np.uint8(s1) | (np.uint8(2) * np.uint8(s2))
+            f |= rest[i] * np.uint8(fl < 16)
+            flags[j, i] = f
+            count += np.int64(f != 0)
+    for p in range(n_turn):
+        j = jt[p]
+        i = it[p]
+        f = flags[j, i]
+        was = f != 0
+        x2 = h2[p]
+        x3 = h3[p]
+        f |= np.uint8(4) * np.uint8(not (x2 <= -heading_tol) and not (x2 < top2[i] - two_h))
+        f |= np.uint8(8) * np.uint8(not (x3 <= -heading_tol) and not (x3 < top3[i] - two_h))
+        flags[j, i] = f
+        count += np.int64((f != 0) and not was)
+    j_idx = np.empty(count, dtype=np.int64)
+    r_idx = np.empty(count, dtype=np.int64)
+    c = 0
+    if count:
+        for j in range(S):
+            for i in range(k):
+                if flags[j, i] != 0:
+                    j_idx[c] = j
+                    r_idx[c] = i
+                    c += 1
     return j_idx, r_idx
 
 
