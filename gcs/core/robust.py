@@ -606,6 +606,7 @@ class _Rounds:
         self.forced_des = self.one_e * ((w_des - self.ekv) / self.one_e)
         self.undef = speed < _EPS
         self._base: np.ndarray | None = None
+        self.every = np.arange(n)  # the first round's vehicles
         self.w = np.empty(n, dtype=complex)
         self.forced = np.empty(n, dtype=complex)
         self.bad = np.empty(n, dtype=np.int64)
@@ -662,8 +663,9 @@ class _Rounds:
             f_b = g * ((w_b - self.ekv_b[:nb]) / g)
         else:
             w_b = f_b = _NO_POINTS
+        whole = rows is self.every
         _, r_idx, start, speed, e_p, f_p = jit.round_scan(
-            rows, self.bad, w_b, f_b, self.w, self.forced, *self.scan_args
+            rows, whole, self.bad, w_b, f_b, self.w, self.forced, *self.scan_args
         )
         out = np.empty((4, rows.size))
         m = r_idx.size
@@ -684,7 +686,7 @@ class _Rounds:
         """The rounds: the points w (n,) complex; ``bounds`` (lo, hi, a_lo, a_hi) moved
         and ``fallback`` set in place, as :func:`_rounds_numpy` does."""
         lo, hi, a_lo, a_hi = bounds
-        rows = np.arange(self.vk.size)
+        rows = self.every
         n_vk = 16 * self.vk.size
         for r in range(ROUNDS):
             at, sel, w_sel, vk_sel, out = self.evaluate(rows, lo, hi, a_lo, a_hi)

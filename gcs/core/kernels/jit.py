@@ -421,137 +421,144 @@ def scan_general(
 
 
 @numba.njit(**_JIT)
+def _one_step(xa, ya, e, f_re, f_im, v_min, v_max, a_min_dt, a_max_dt, margin, da):
+    """One start's transition for :func:`_scan_one`: (x1, y1, |start|, |end|, speed
+    excess above, below, their margin), the operations of :func:`scan_general`."""
+    sa = math.sqrt(xa * xa + ya * ya)
+    x1 = e * xa + f_re
+    y1 = e * ya + f_im
+    s1 = math.sqrt(x1 * x1 + y1 * y1)
+    reach_lo = sa + a_min_dt
+    reach_hi = sa + a_max_dt
+    lo = min(max(v_min, reach_lo), reach_hi)
+    hi = max(min(v_max, reach_hi), reach_lo)
+    tol = margin * (sa + s1 + da)
+    return x1, y1, sa, s1, s1 - hi, lo - s1, tol
+
+
+@numba.njit(**_JIT)
 def _scan_one(
     sv_re, sv_im, e, f_re, f_im, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
     heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
 ):  # fmt: skip
     """:func:`robust_scan` for ``hold`` 1 (the hold-safe projection's rounds), the same
-    flags in half the time: a start has one transition, so the first pass computes each
-    start's values straight into the arrays the last pass reads, the vehicles' maxima as
-    it goes (no value stored is NaN: the maxima are those of :func:`_max`), and marks
-    the starts whose turn may exceed a bound (bit 16); the angles of those only; then
-    the flags of every start with the vehicles innermost, branch-free (a start with no
-    turn to test has the heading bits of an excess of −inf, one value per vehicle), and
-    the marked starts' heading bits after."""
+    flags with a fraction of its memory traffic: a start has one transition, so one pass
+    computes each start's speed excesses, margin, NaN and turn tests, keeps the
+    vehicles' maxima as it goes (no value kept is NaN: the maxima are those of
+    :func:`_max`) and marks in ``flags`` the few starts a flag can concern (bit 32: an
+    excess above minus its margin, which a speed bit needs, every other start's speed bits
+    being 0; bit 16: a turn the cross products cannot rule out). Then, for the marked
+    starts only, the same values again, the turns' angles and the flags (a start with no
+    turn to test has the heading bits of an excess of −inf: 0 unless the tolerance is
+    not finite, then each such start takes them)."""
     S, k = sv_re.shape
     slow = min_speed * (1.0 - 1e-9)
     da = abs(a_min_dt) + abs(a_max_dt) + 1.0
     nohead = not heading
-    ex0 = np.empty((S, k))
-    ex1 = np.empty((S, k))
-    tl = np.empty((S, k))
     t_row = np.zeros(k)
-    top0 = np.full(k, -np.inf)
-    top1 = np.full(k, -np.inf)
-    n_turn = 0
+    top = np.full((4, k), -np.inf)
+    n_mark = 0
     for j in range(S):
         for i in range(k):
             xa = sv_re[j, i]
             ya = sv_im[j, i]
-            sa = math.sqrt(xa * xa + ya * ya)
-            x1 = e[i] * xa + f_re[i]
-            y1 = e[i] * ya + f_im[i]
-            s1 = math.sqrt(x1 * x1 + y1 * y1)
-            reach_lo = sa + a_min_dt
-            reach_hi = sa + a_max_dt
-            lo = min(max(v_min, reach_lo), reach_hi)
-            hi = max(min(v_max, reach_hi), reach_lo)
-            tol = margin * (sa + s1 + da)
-            over = s1 - hi
-            under = lo - s1
+            x1, y1, sa, s1, over, under, tol = _one_step(
+                xa, ya, e[i], f_re[i], f_im[i], v_min, v_max, a_min_dt, a_max_dt, margin, da
+            )
             nan = math.isnan(over) | math.isnan(under) | math.isnan(tol)
             tol = tol if tol > 0.0 else 0.0
             over = over if over > -np.inf else -np.inf
             under = under if under > -np.inf else -np.inf
+            t_row[i] = tol if tol > t_row[i] else t_row[i]
+            top[0, i] = over if over > top[0, i] else top[0, i]
+            top[1, i] = under if under > top[1, i] else top[1, i]
             moving = (not (sa <= slow)) & (not (s1 <= slow))
             zx = x1 * xa + y1 * ya
             zy = y1 * xa - x1 * ya
             thr = -heading_tol * (sa * s1)
             up = (not (zy * c_hi - zx * s_hi <= thr)) | nohead
             down = (not (zx * s_lo - zy * c_lo <= thr)) | nohead
-            ex0[j, i] = over
-            ex1[j, i] = under
-            tl[j, i] = tol
-            t_row[i] = tol if tol > t_row[i] else t_row[i]
-            top0[i] = over if over > top0[i] else top0[i]
-            top1[i] = under if under > top1[i] else top1[i]
             turn = moving & (up | down)
-            flags[j, i] = (np.uint8(3) * np.uint8(nan)) | (np.uint8(16) * np.uint8(turn))
-            n_turn += np.int64(turn)
-    jt = np.empty(n_turn, dtype=np.int64)
-    it = np.empty(n_turn, dtype=np.int64)
-    h2 = np.empty(n_turn)
-    h3 = np.empty(n_turn)
-    top2 = np.full(k, -np.inf)
-    top3 = np.full(k, -np.inf)
+            near = (not (over <= -tol)) | (not (under <= -tol))
+            f = np.uint8(3) * np.uint8(nan) | np.uint8(16) * np.uint8(turn)
+            flags[j, i] = f | np.uint8(32) * np.uint8(near)
+            n_mark += np.int64(turn | near)
+    marked = np.empty(n_mark, dtype=np.int64)
     p = 0
-    if n_turn:
+    if n_mark:
         for j in range(S):
             for i in range(k):
-                if flags[j, i] < 16:
-                    continue
-                xa = sv_re[j, i]
-                ya = sv_im[j, i]
-                sa = math.sqrt(xa * xa + ya * ya)
-                x1 = e[i] * xa + f_re[i]
-                y1 = e[i] * ya + f_im[i]
-                s1 = math.sqrt(x1 * x1 + y1 * y1)
-                x2 = -np.inf
-                x3 = -np.inf
-                zx = x1 * xa + y1 * ya
-                zy = y1 * xa - x1 * ya
-                thr = -heading_tol * (sa * s1)
-                up = not (zy * c_hi - zx * s_hi <= thr) or not heading
-                down = not (zx * s_lo - zy * c_lo <= thr) or not heading
-                d = math.atan2(zy, zx)
-                if math.isnan(d) or (zx < 0.0 and not (abs(zy) > -thr)):
-                    flags[j, i] |= np.uint8(4 * up) | np.uint8(8 * down)
-                else:
-                    if up and d - b_hi > x2:
-                        x2 = d - b_hi
-                    if down and b_lo - d > x3:
-                        x3 = b_lo - d
-                jt[p] = j
-                it[p] = i
-                h2[p] = x2
-                h3[p] = x3
-                top2[i] = x2 if x2 > top2[i] else top2[i]
-                top3[i] = x3 if x3 > top3[i] else top3[i]
-                p += 1
-    # the heading bits of a start with no turn to test (its excess −inf), per vehicle
+                if flags[j, i] >= 16:
+                    marked[p] = j * k + i
+                    p += 1
+    # the turns the cross products could not rule out: their angles
+    h_ex = np.full((n_mark, 2), -np.inf)
+    for p in range(n_mark):
+        j = marked[p] // k
+        i = marked[p] - j * k
+        if not flags[j, i] & np.uint8(16):
+            continue
+        xa = sv_re[j, i]
+        ya = sv_im[j, i]
+        x1, y1, sa, s1, _, _, _ = _one_step(
+            xa, ya, e[i], f_re[i], f_im[i], v_min, v_max, a_min_dt, a_max_dt, margin, da
+        )
+        zx = x1 * xa + y1 * ya
+        zy = y1 * xa - x1 * ya
+        thr = -heading_tol * (sa * s1)
+        up = not (zy * c_hi - zx * s_hi <= thr) or not heading
+        down = not (zx * s_lo - zy * c_lo <= thr) or not heading
+        d = math.atan2(zy, zx)
+        if math.isnan(d) or (zx < 0.0 and not (abs(zy) > -thr)):
+            # NaN, or a half turn: numpy's angle may be +π or −π; the start is selected,
+            # and kept out of the others' maximum
+            flags[j, i] |= np.uint8(4 * up) | np.uint8(8 * down)
+        else:
+            if up and d - b_hi > h_ex[p, 0]:
+                h_ex[p, 0] = d - b_hi
+            if down and b_lo - d > h_ex[p, 1]:
+                h_ex[p, 1] = b_lo - d
+        top[2, i] = _max(top[2, i], h_ex[p, 0])
+        top[3, i] = _max(top[3, i], h_ex[p, 1])
+    # the flags of the marked starts: speed bits from their excesses again, heading bits
+    # of the turns from their angles
     two_h = 2.0 * heading_tol
-    rest = np.empty(k, dtype=np.uint8)
-    tb = np.empty(k)
+    for p in range(n_mark):
+        j = marked[p] // k
+        i = marked[p] - j * k
+        f = flags[j, i]
+        if f & np.uint8(32):
+            _, _, _, _, over, under, tol = _one_step(
+                sv_re[j, i], sv_im[j, i], e[i], f_re[i], f_im[i], v_min, v_max, a_min_dt,
+                a_max_dt, margin, da,
+            )  # fmt: skip
+            tol = tol if tol > 0.0 else 0.0
+            tb = 2.0 * t_row[i]
+            b1 = (not (over <= -tol)) and not (over < top[0, i] - tb)
+            b2 = (not (under <= -tol)) and not (under < top[1, i] - tb)
+            f |= np.uint8(b1) | (np.uint8(2) * np.uint8(b2))
+        if f & np.uint8(16):
+            x2 = h_ex[p, 0]
+            x3 = h_ex[p, 1]
+            b4 = not (x2 <= -heading_tol) and not (x2 < top[2, i] - two_h)
+            b8 = not (x3 <= -heading_tol) and not (x3 < top[3, i] - two_h)
+            f |= np.uint8(4 * b4) | np.uint8(8 * b8)
+        flags[j, i] = f
+    x = -np.inf
     for i in range(k):
-        x = -np.inf
-        b4 = not (x <= -heading_tol) and not (x < top2[i] - two_h)
-        b8 = not (x <= -heading_tol) and not (x < top3[i] - two_h)
-        rest[i] = np.uint8(4) * np.uint8(b4) | np.uint8(8) * np.uint8(b8)
-        tb[i] = 2.0 * t_row[i]
+        b4 = not (x <= -heading_tol) and not (x < top[2, i] - two_h)
+        b8 = not (x <= -heading_tol) and not (x < top[3, i] - two_h)
+        if b4 or b8:  # a start with no turn to test (bit 16 clear) takes them
+            rest = np.uint8(4 * b4) | np.uint8(8 * b8)
+            for j in range(S):
+                if not flags[j, i] & np.uint8(16):
+                    flags[j, i] |= rest
     count = 0
     for j in range(S):
         for i in range(k):
-            fl = flags[j, i]
-            t = tl[j, i]
-            x = ex0[j, i]
-            y = ex1[j, i]
-            s1 = (not (x <= -t)) & (not (x < top0[i] - tb[i]))
-            s2 = (not (y <= -t)) & (not (y < top1[i] - tb[i]))
-            f = (fl & np.uint8(15)) | np.uint8(s1) | (np.uint8(2) * np.uint8(s2))
-            f |= rest[i] * np.uint8(fl < 16)
+            f = flags[j, i] & np.uint8(15)
             flags[j, i] = f
             count += np.int64(f != 0)
-    for p in range(n_turn):
-        j = jt[p]
-        i = it[p]
-        f = flags[j, i]
-        was = f != 0
-        x2 = h2[p]
-        x3 = h3[p]
-        f |= np.uint8(4) * np.uint8(not (x2 <= -heading_tol) and not (x2 < top2[i] - two_h))
-        f |= np.uint8(8) * np.uint8(not (x3 <= -heading_tol) and not (x3 < top3[i] - two_h))
-        flags[j, i] = f
-        count += np.int64((f != 0) and not was)
     j_idx = np.empty(count, dtype=np.int64)
     r_idx = np.empty(count, dtype=np.int64)
     c = 0
@@ -703,36 +710,41 @@ def round_radial(
 
 @numba.njit(**_JIT)
 def round_scan(
-    rows, bad, w_b, f_b, w, forced, sv, sv_re, sv_im, s0, e, hold, v_min, v_max, a_min_dt,
-    a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol,
+    rows, whole, bad, w_b, f_b, w, forced, sv, sv_re, sv_im, s0, e, hold, v_min, v_max,
+    a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo,
+    heading_tol,
 ):  # fmt: skip
     """A shrinking round's points into place, then :func:`robust_scan` of the vehicles
     ``rows`` (k,): the new points ``w_b`` and their (1 − e)·v_c ``f_b`` (numpy's) of the
     vehicles ``rows[bad]`` written into ``w``, ``forced`` (n,); the scan's inputs gathered
     from the fleet's (S, n) ``sv_re``, ``sv_im`` and ``e`` (n,); and of each flagged start
     (j, r) its velocity ``sv[j, rows[r]]``, speed ``s0[j, rows[r]]``, e and (1 − e)·v_c,
-    which numpy evaluates exactly. Returns (j_idx, r_idx, start, speed, e, forced) of the
-    flagged starts, in ``np.nonzero``'s order."""
+    which numpy evaluates exactly (``whole``: ``rows`` is every vehicle in order, and the
+    scan reads the fleet's arrays without gathering them). Returns (j_idx, r_idx, start,
+    speed, e, forced) of the flagged starts, in ``np.nonzero``'s order."""
     for t in range(w_b.shape[0]):
         i = rows[bad[t]]
         w[i] = w_b[t]
         forced[i] = f_b[t]
     S = sv_re.shape[0]
     k = rows.shape[0]
-    re = np.empty((S, k))
-    im = np.empty((S, k))
-    ek = np.empty(k)
     f_re = np.empty(k)
     f_im = np.empty(k)
     for c in range(k):
-        i = rows[c]
-        ek[c] = e[i]
-        f_re[c] = forced[i].real
-        f_im[c] = forced[i].imag
-    for j in range(S):
+        f_re[c] = forced[rows[c]].real
+        f_im[c] = forced[rows[c]].imag
+    if whole:  # rows is every vehicle in order (a first round): the fleet's own arrays
+        re, im, ek = sv_re, sv_im, e
+    else:
+        re = np.empty((S, k))
+        im = np.empty((S, k))
+        ek = np.empty(k)
         for c in range(k):
-            re[j, c] = sv_re[j, rows[c]]
-            im[j, c] = sv_im[j, rows[c]]
+            ek[c] = e[rows[c]]
+        for j in range(S):
+            for c in range(k):
+                re[j, c] = sv_re[j, rows[c]]
+                im[j, c] = sv_im[j, rows[c]]
     flags = np.empty((S, k), dtype=np.uint8)
     j_idx, r_idx = robust_scan(
         re, im, ek, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
