@@ -667,19 +667,25 @@ class _Rounds:
         _, r_idx, start, speed, e_p, f_p = jit.round_scan(
             rows, whole, self.bad, w_b, f_b, self.w, self.forced, *self.scan_args
         )
-        out = np.empty((4, rows.size))
         m = r_idx.size
+        if not m:  # no start can break a limit: no vehicle violates (-inf excesses)
+            return _NO_ROWS, _NO_ROWS, None, None, None
         # the flagged starts' transitions, as _Transitions._excess_jit evaluates them
-        seq = np.empty((hold + 1, m), dtype=complex)
-        seq[0] = start
-        for j in range(1, hold + 1):
-            np.add(e_p * seq[j - 1], f_p, out=seq[j])
-        begin, end = seq[:-1], seq[1:]
-        sp = np.empty((hold + 1, m))
-        sp[0] = speed
-        np.abs(end, out=sp[1:])
-        d = np.angle(_conj_product(end, begin, self.ref))
-        got = jit.round_worst(sp, d, r_idx, rows, self.w, self.vk, *self.worst_args, out)
+        if hold == 1:
+            end = np.add(e_p * start, f_p)
+            s_end = np.abs(end).reshape(1, m)
+            z = _conj_product(end, start, self.ref)
+            d = np.arctan2(z.imag, z.real).reshape(1, m)  # np.angle(z)
+        else:
+            seq = np.empty((hold + 1, m), dtype=complex)
+            seq[0] = start
+            for j in range(1, hold + 1):
+                np.add(e_p * seq[j - 1], f_p, out=seq[j])
+            begin, ends = seq[:-1], seq[1:]
+            s_end = np.abs(ends)
+            d = np.angle(_conj_product(ends, begin, self.ref))
+        out = np.empty((4, rows.size))
+        got = jit.round_worst(speed, s_end, d, r_idx, rows, self.w, self.vk, *self.worst_args, out)
         return (*got, out)
 
     def run(self, bounds, on, fallback: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -693,7 +699,8 @@ class _Rounds:
             if not at.size:
                 break
             rho = np.abs(w_sel)
-            ang = np.angle(_conj_product(w_sel, vk_sel, n_vk))
+            z = _conj_product(w_sel, vk_sel, n_vk)
+            ang = np.arctan2(z.imag, z.real)  # np.angle(z)
             rows = self.jit.round_bounds(
                 sel, at, out, rho, ang, scale, lo, hi, a_lo, a_hi, *on, fallback, r == 0
             )
@@ -708,6 +715,7 @@ class _Rounds:
 _EPS = 1e-9
 """:func:`gcs.core.projection.project_polar`'s default eps (m/s): below it, no heading."""
 _NO_POINTS = np.empty(0, dtype=complex)
+_NO_ROWS = np.empty(0, dtype=np.int64)
 
 
 def _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows):

@@ -767,16 +767,35 @@ def round_scan(
 
 @numba.njit(**_JIT)
 def round_worst(
-    sp, d, r_idx, rows, w, vk, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out
-):
-    """After numpy's exact speeds ``sp`` (hold + 1, m) and turns ``d`` (hold, m) of the
-    flagged starts: each vehicle's worst excesses into ``out`` (4, k), as
-    :func:`excess_max`, and the vehicles with one above 0 (NaN is not): returns (at, sel,
-    w_sel, vk_sel), their places in ``rows``, the vehicles, and their points and v_k
-    (gathered for numpy's abs and angle of the bound update). The numpy it replaces:
+    speed, s_end, d, r_idx, rows, w, vk, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi,
+    b_lo, out,
+):  # fmt: skip
+    """After numpy's exact speeds and turns of the flagged starts (``speed`` (m,) at each
+    start, ``s_end`` (hold, m) after each held step, ``d`` (hold, m) each step's turn):
+    each vehicle's worst excesses into ``out`` (4, k), as :func:`excess_max` computes them
+    from ``sp`` = [speed; s_end], and the vehicles with one above 0 (NaN is not): returns
+    (at, sel, w_sel, vk_sel), their places in ``rows``, the vehicles, and their points and
+    v_k (gathered for numpy's abs and angle of the bound update). The numpy it replaces:
     ``(over > 0) | (under > 0) | …``, ``np.flatnonzero``, ``rows[at]`` and the gathers."""
-    excess_max(sp, d, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out)
+    hold, m = d.shape
     k = out.shape[1]
+    for b in range(4):
+        for r in range(k):
+            out[b, r] = -np.inf
+    for h in range(hold):
+        for c in range(m):
+            r = r_idx[c]
+            s0 = speed[c] if h == 0 else s_end[h - 1, c]
+            s1 = s_end[h, c]
+            reach_lo = s0 + a_min_dt
+            reach_hi = s0 + a_max_dt
+            lo = _min(_max(v_min, reach_lo), reach_hi)
+            hi = _max(_min(v_max, reach_hi), reach_lo)
+            out[0, r] = _max(out[0, r], s1 - hi)
+            out[1, r] = _max(out[1, r], lo - s1)
+            if s0 > min_speed and s1 > min_speed:
+                out[2, r] = _max(out[2, r], d[h, c] - b_hi)
+                out[3, r] = _max(out[3, r], b_lo - d[h, c])
     count = 0
     for c in range(k):
         if out[0, c] > 0 or out[1, c] > 0 or out[2, c] > 0 or out[3, c] > 0:
