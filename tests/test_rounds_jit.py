@@ -52,6 +52,10 @@ def _rounds(starts, w_des, lim, disc, hold, jit, fast: bool):
     if fast:
         assert robust._rounds_apply(tr, w_des, disc.e, jit)
         rounds = robust._Rounds(tr, w_des, disc.e, speed, jit)
+        got_b, got_on, got_scale = rounds.bounds()  # the compiled set-up: numpy's bits
+        for a, b in zip((*got_b, *got_on, got_scale), (*bounds, *on, scale), strict=True):
+            assert _bits(a) == _bits(b)
+        bounds, on, scale = got_b, got_on, got_scale
         real = rounds.evaluate
 
         def spy(rows, *a):
@@ -365,3 +369,19 @@ def test_the_scan_cases_flag_starts_of_every_kind():
         seen[np.unique(flags)] = True
     for bit in (1, 2, 4, 8):
         assert any(seen[v] for v in range(16) if v & bit), bit
+
+
+@needs_numba
+def test_float32_limits_take_the_numpy_rounds():
+    """A float32 limit (numpy computes its products in float32): the numpy rounds, with
+    the same results as the numpy backend."""
+    rng = np.random.default_rng(8)
+    lim = Limits(10, 600, np.float32(-49.0), 49.0, -1.5, 1.5, -30, 30, -5, 5)
+    starts, w_des, disc, _ = fleet_case(rng, 10, lim, 5, 2)
+    sv, parts = robust._start_velocities(starts, NUMBA.jit)
+    tr = robust._Transitions(sv, disc.e, lim, DT, 1, NUMBA.jit, parts)
+    assert not robust._rounds_apply(tr, w_des, disc.e, NUMBA.jit)
+    got = robust.robust_horizontal(starts, w_des, lim, disc, DT, 1, NUMBA)
+    want = robust.robust_horizontal(starts, w_des, lim, disc, DT, 1, kern.select("numpy"))
+    for a, b in zip(got, want, strict=True):
+        assert _bits(a) == _bits(b)

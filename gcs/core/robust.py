@@ -483,19 +483,19 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
     vk = sv[0]
     e = disc.e
     speed = np.abs(vk)
-    lo, hi = rate_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
-    on_lo, on_hi = lo.copy(), hi.copy()
-    a_lo = np.full(speed.shape, lim.omega_min * dt)
-    a_hi = np.full(speed.shape, lim.omega_max * dt)
-    on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
-    scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
-    bounds = (lo, hi, a_lo, a_hi)
-    on = (on_lo, on_hi, on_alo, on_ahi)
     if _rounds_apply(tr, w_des, e, jit):
-        w = _Rounds(tr, w_des, e, speed, jit).run(bounds, on, fallback, scale)
+        rounds = _Rounds(tr, w_des, e, speed, jit)
+        bounds, on, scale = rounds.bounds()
+        w = rounds.run(bounds, on, fallback, scale)
     else:
-        w = _rounds_numpy(tr, w_des, e, bounds, on, fallback, scale, jit)
+        lo, hi = rate_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        a_lo = np.full(speed.shape, lim.omega_min * dt)
+        a_hi = np.full(speed.shape, lim.omega_max * dt)
+        on = (lo.copy(), hi.copy(), a_lo.copy(), a_hi.copy())
+        scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+        w = _rounds_numpy(tr, w_des, e, (lo, hi, a_lo, a_hi), on, fallback, scale, jit)
+    on_lo, on_hi, on_alo, on_ahi = on
     if fallback.any():
         idx = np.flatnonzero(fallback)
         w_on, _ = _point(vk, w_des, on_lo, on_hi, on_alo, on_ahi, e, idx)
@@ -564,7 +564,9 @@ def _rounds_apply(tr, w_des, e, jit) -> bool:
     """Whether :class:`_Rounds` computes the shrinking rounds: with the compiled kernels,
     on arrays of the types it takes, for a fleet small enough that numpy computes every
     element of its products alike whatever the array's size (below :data:`ELIDE_BYTES`,
-    as :func:`_point` and :func:`gcs.core.projection._project_angles` assume)."""
+    as :func:`_point` and :func:`gcs.core.projection._project_angles` assume), with
+    limits and Δt that are Python numbers (numpy would compute a float32 limit's products
+    in float32)."""
     sv = tr.sv
     return (
         jit is not None
@@ -577,7 +579,12 @@ def _rounds_apply(tr, w_des, e, jit) -> bool:
         and isinstance(e, np.ndarray)
         and e.dtype == np.float64
         and e.shape == w_des.shape
+        and isinstance(tr.dt, int | float)
+        and all(isinstance(getattr(tr.lim, k), int | float) for k in _HORIZONTAL_LIMITS)
     )
+
+
+_HORIZONTAL_LIMITS = ("v_min", "v_max", "a_min", "a_max", "omega_min", "omega_max")
 
 
 class _Rounds:
@@ -630,6 +637,19 @@ class _Rounds:
         )  # fmt: skip
         self.worst_args = (v_min, v_max, a_lo_dt, a_hi_dt, MIN_SPEED_FOR_HEADING, b_hi, b_lo)
         self.ref = 16 * tr.hold * tr.sv.shape[0] * n  # _excess_jit's product size
+
+    def bounds(self):
+        """The rounds' starting bounds, the on-time ones and the scale of their margins,
+        as :func:`_horizontal`'s numpy computes them (``jit.round_setup``): ((lo, hi,
+        a_lo, a_hi), (the same, on time), scale), (n,) each."""
+        tr, dt = self.tr, self.tr.dt
+        lim = tr.lim
+        rows = np.empty((9, self.vk.size))
+        self.jit.round_setup(
+            self.speed, self.rho, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+            float(lim.a_max * dt), float(lim.omega_min * dt), float(lim.omega_max * dt), rows,
+        )  # fmt: skip
+        return (rows[0], rows[1], rows[2], rows[3]), (rows[4], rows[5], rows[6], rows[7]), rows[8]
 
     @property
     def base(self) -> np.ndarray:

@@ -632,6 +632,28 @@ def tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo
 
 
 @numba.njit(**_JIT)
+def round_setup(speed, rho, v_min, v_max, a_min_dt, a_max_dt, w_min_dt, w_max_dt, out):
+    """The starting bounds of :func:`gcs.core.robust._horizontal`'s rounds in one pass:
+    ``out`` (9, n) rows lo, hi (:func:`_band` of the speeds, the rate band of
+    :func:`gcs.core.projection.rate_band`), a_lo, a_hi (the heading limits times Δt),
+    the same four again (the on-time rectangle), and the margins' scale
+    max(max(|v_k|, |w_des|), 1) (``speed``, ``rho``: numpy's abs). The numpy it replaces:
+    rate_band, ``np.full``, the copies and ``np.maximum`` (NaN-propagating, as
+    :func:`_max`)."""
+    for i in range(speed.shape[0]):
+        lo, hi = _band(speed[i], v_min, v_max, a_min_dt, a_max_dt)
+        out[0, i] = lo
+        out[1, i] = hi
+        out[2, i] = w_min_dt
+        out[3, i] = w_max_dt
+        out[4, i] = lo
+        out[5, i] = hi
+        out[6, i] = w_min_dt
+        out[7, i] = w_max_dt
+        out[8, i] = _max(_max(speed[i], rho[i]), 1.0)
+
+
+@numba.njit(**_JIT)
 def remainder(a, b):
     """np.remainder (np.mod) of two floats, as numpy's loop computes it (npy_remainder):
     fmod (exact), moved by b where its sign is not b's, and a zero result given b's sign
