@@ -73,16 +73,30 @@ def _rounds(starts, w_des, lim, disc, hold, jit, fast: bool):
     return out, sizes
 
 
+def _fused(starts, w_des, lim, disc, hold):
+    """The rounds in one compiled call (robust._rounds_fused): (w, fallback, on-time
+    bounds)."""
+    sv, parts = robust._start_velocities(starts, NUMBA.jit)
+    tr = robust._Transitions(sv, disc.e, lim, DT, hold, NUMBA.jit, parts)
+    fallback = np.zeros(sv.shape[1], dtype=bool)
+    w, on = robust._rounds_fused(tr, w_des, disc.e, np.abs(sv[0]), fallback, NUMBA.jit)
+    return w, fallback, on
+
+
 def _assert_rounds_same(starts, w_des, lim, disc, hold):
-    """The compiled rounds against the numpy rounds with the compiled pre-test and
-    without it: the same points and fallbacks, bit for bit (and the whole horizontal
-    projection, back-off included). Returns the round sizes of the compiled ones."""
+    """The compiled rounds (numpy's complex arithmetic kept, and in one compiled call with
+    it reproduced) against the numpy rounds with the compiled pre-test and without it: the
+    same points and fallbacks, bit for bit (and the whole horizontal projection, back-off
+    included). Returns the round sizes of the compiled ones."""
     with np.errstate(all="ignore"):
         (w, fb, *_), sizes = _rounds(starts, w_des, lim, disc, hold, NUMBA.jit, True)
         (w_old, fb_old), _ = _rounds(starts, w_des, lim, disc, hold, NUMBA.jit, False)
         (w_np, fb_np), _ = _rounds(starts, w_des, lim, disc, hold, None, False)
         for a, b, c in ((w, w_old, w_np), (fb, fb_old, fb_np)):
             assert _bits(a) == _bits(b) == _bits(c)
+        if robust._complex_ops_exact(NUMBA.jit):
+            w_f, fb_f, _ = _fused(starts, w_des, lim, disc, hold)
+            assert _bits(w_f) == _bits(w) and _bits(fb_f) == _bits(fb)
         got = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold, NUMBA)
         want = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold, kern.select("numpy"))
         for a, b in zip(got, want, strict=True):
@@ -288,7 +302,10 @@ def _round_kernels_loaded() -> None:
     from gcs.core.kernels import jit
 
     robust.warm_rare_paths(PAPER, 0.02, 1, kern.select("numba"))
-    names = ("round_point", "round_radial", "round_scan", "round_worst", "round_bounds")
+    names = ["round_setup", "round_point", "round_radial", "round_scan", "round_worst"]
+    names += ["round_bounds", "complex_ops"]
+    if robust._complex_ops_exact(jit):  # the rounds in one call too
+        names.append("rounds_run")
     print(json.dumps({k: bool(getattr(jit, k).signatures) for k in names}))
 
 
@@ -385,3 +402,35 @@ def test_float32_limits_take_the_numpy_rounds():
     want = robust.robust_horizontal(starts, w_des, lim, disc, DT, 1, kern.select("numpy"))
     for a, b in zip(got, want, strict=True):
         assert _bits(a) == _bits(b)
+
+
+@needs_numba
+def test_the_complex_reproductions_are_numpys_here():
+    """On this machine (the one whose figures docs/benchmarks.md gives) the probe finds
+    the compiled complex multiply, abs, division, exp, cos and atan2 numpy's, so the tests
+    above compare the one-call rounds too; and the probe would see a difference: a
+    product without its fused multiply-add differs from numpy's."""
+    assert robust._complex_ops_exact(NUMBA.jit)
+    rng = np.random.default_rng(2)
+    a = rng.normal(0, 10, 1000) + 1j * rng.normal(0, 10, 1000)
+    b = rng.normal(0, 10, 1000) + 1j * rng.normal(0, 10, 1000)
+    plain = a.real * b.real - a.imag * b.imag
+    assert not np.array_equal(plain, (a * b).real)  # so the probe's test has teeth
+    out = np.empty(a.size, dtype=complex)
+    NUMBA.jit.complex_ops(0, a, b, np.zeros(a.size), out)
+    assert _bits(out) == _bits(a * b)
+
+
+@needs_numba
+def test_a_nan_point_leaves_the_rounds_to_numpy():
+    """A NaN point (garbage in): the one-call rounds give the rounds with numpy's complex
+    arithmetic, whose NaNs are numpy's (the probe allows any NaN for a NaN)."""
+    rng = np.random.default_rng(31)
+    starts, w_des, disc, _ = fleet_case(rng, 6, PAPER, 5, 2)
+    w_des[1] = complex(np.nan, 0.0)
+    w_des[2] = complex(1e308, 1e308)  # overflows in the products
+    with np.errstate(all="ignore"):
+        w_f, fb_f, _ = _fused(starts, w_des, PAPER, disc, 1)
+        (w, fb, *_), _ = _rounds(starts, w_des, PAPER, disc, 1, NUMBA.jit, True)
+    assert np.isnan(w_f).any()
+    assert _bits(w_f) == _bits(w) and _bits(fb_f) == _bits(fb)

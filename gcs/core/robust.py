@@ -484,7 +484,9 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
     e = disc.e
     speed = np.abs(vk)
     fallback = np.zeros(speed.shape, dtype=bool)
-    if _rounds_apply(tr, w_des, e, jit):
+    if _rounds_apply(tr, w_des, e, jit) and _complex_ops_exact(jit):
+        w, on = _rounds_fused(tr, w_des, e, speed, fallback, jit)
+    elif _rounds_apply(tr, w_des, e, jit):
         rounds = _Rounds(tr, w_des, e, speed, jit)
         bounds, on, scale = rounds.bounds()
         w = rounds.run(bounds, on, fallback, scale)
@@ -732,6 +734,114 @@ class _Rounds:
         return self.w
 
 
+def _rounds_fused(tr, w_des, e, speed, fallback, jit):
+    """:class:`_Rounds` in one compiled call (``jit.rounds_run``, numpy's complex
+    arithmetic reproduced: only where :func:`_complex_ops_exact` says it is numpy's to the
+    bit): the points w (n,) and the on-time bounds (lo, hi, a_lo, a_hi); ``fallback`` set
+    in place."""
+    lim, dt, n = tr.lim, tr.dt, w_des.size
+    rows = np.empty((9, n))
+    jit.round_setup(
+        speed, np.abs(w_des), float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+        float(lim.a_max * dt), float(lim.omega_min * dt), float(lim.omega_max * dt), rows,
+    )  # fmt: skip
+    heading = tr.pre_hi is not None and tr.pre_lo is not None
+    c_hi, s_hi = tr.pre_hi if heading else (1.0, 0.0)
+    c_lo, s_lo = tr.pre_lo if heading else (1.0, 0.0)
+    ref = 16 * tr.hold * tr.sv.shape[0] * n  # _excess_jit's product size
+    w = np.empty(n, dtype=complex)
+    args = (heading, c_hi, s_hi, c_lo, s_lo, _SWAPS and ref >= ELIDE_BYTES)
+    with np.errstate(all="ignore"):
+        jit.rounds_run(*_fused_args(tr, w_des, speed, rows, fallback, w, args))
+    if np.isnan(w).any():  # a NaN point: which NaN is numpy's to say (the probe's leeway)
+        fallback[:] = False
+        rounds = _Rounds(tr, w_des, e, speed, jit)
+        bounds, on, scale = rounds.bounds()
+        return rounds.run(bounds, on, fallback, scale), on
+    return w, (rows[4], rows[5], rows[6], rows[7])
+
+
+def _fused_args(tr, w_des, speed, rows, fallback, w, args) -> tuple:
+    """``jit.rounds_run``'s arguments (``args``: the heading pre-test's and the swap)."""
+    lim, dt = tr.lim, tr.dt
+    heading, c_hi, s_hi, c_lo, s_lo, swaps = args
+    return (
+        w_des, tr.sv, tr._sv_re, tr._sv_im, tr.s0, tr._e_c, speed, tr.hold, ROUNDS, rows,
+        fallback, w, TWO_PI, _EPS, swaps, float(lim.v_min), float(lim.v_max),
+        float(lim.a_min * dt), float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, SPEED_TOL,
+        heading, c_hi, s_hi, c_lo, s_lo, float(lim.omega_max * dt),
+        float(lim.omega_min * dt), HEADING_TOL,
+    )  # fmt: skip
+
+
+_EXACT: dict[int, bool] = {}
+
+
+def _complex_ops_exact(jit) -> bool:
+    """Whether the compiled reproductions of numpy's complex multiply, abs, division by a
+    real, exp(1j·x), and of cos and atan2 (``jit.cmul``, ``cabs``, ``cdiv``, ``cexp_i``,
+    libm's) give this numpy's bits: a probe, once per process, on random values of every
+    magnitude and on signed zeros, subnormals, huge, infinite and NaN parts, in arrays of
+    several sizes below the elision threshold (the sizes :func:`_rounds_fused` computes
+    on). numpy's SIMD loops differ between CPUs and versions (its multiply fuses one
+    product of each part on AVX2, its abs is max·sqrt(1 + r²), not libm's hypot); where
+    any bit differs, :class:`_Rounds` keeps them numpy's."""
+    got = _EXACT.get(id(jit))
+    if got is None:
+        with np.errstate(all="ignore"):
+            got = _EXACT[id(jit)] = _probe_complex_ops(jit)
+    return got
+
+
+def _probe_complex_ops(jit) -> bool:
+    rng = np.random.default_rng(12)
+    special = [0.0, -0.0, 1.0, -1.0, 0.5, 3.0, 1e-310, -1e-310, 1e-300, 1e300, -1e300]
+    special = np.array([*special, np.inf, -np.inf, np.nan])
+    sx, sy = (g.ravel() for g in np.meshgrid(special, special))
+    for size in (1, 3, 17, 1000):
+        for _ in range(4):
+            mag = 10.0 ** rng.uniform(-8, 8, (4, size))
+            a = rng.normal(0, 1, size) * mag[0] + 1j * rng.normal(0, 1, size) * mag[1]
+            b = rng.normal(0, 1, size) * mag[2] + 1j * rng.normal(0, 1, size) * mag[3]
+            c = rng.uniform(-7, 7, size)
+            if not _ops_same(jit, a, b, c):
+                return False
+    for lo in range(0, sx.size, 64):  # every pair of special parts, 64 at a time
+        a = sx[lo : lo + 64] + 1j * sy[lo : lo + 64]
+        b = a[::-1].copy()
+        c = np.resize(special, a.size)
+        if not _ops_same(jit, a, b, c):
+            return False
+    return True
+
+
+def _ops_same(jit, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+    """The probe's comparison of each reproduction with numpy's, as the rounds call it."""
+    a, b, c = (np.ascontiguousarray(x) for x in (a, b, c))
+    want = (
+        a * b,
+        a * b.conj(),
+        np.abs(a),
+        a / np.ascontiguousarray(b.real),
+        np.exp(1j * c),
+        np.cos(c),
+        np.angle(a),
+        c * a,
+    )
+    out = np.empty(a.size, dtype=complex)
+    for kind, ref_c in enumerate(want):
+        jit.complex_ops(kind, a, b, c, out)
+        cplx = ref_c.dtype == complex
+        got = out.view(float) if cplx else np.ascontiguousarray(out.real)
+        ref = ref_c.view(float) if cplx else ref_c
+        # the same bits, or NaN on both sides (which NaN, numpy's SIMD and libm differ:
+        # _rounds_fused leaves such results to numpy)
+        same = (got.view(np.uint64) == ref.view(np.uint64)) | (np.isnan(got) & np.isnan(ref))
+        if not same.all():
+            return False
+    return True
+
+
 _EPS = 1e-9
 """:func:`gcs.core.projection.project_polar`'s default eps (m/s): below it, no heading."""
 _NO_POINTS = np.empty(0, dtype=complex)
@@ -823,8 +933,9 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     ``step_scan``, docs/benchmarks.md), the exact evaluation of the starts the scan
     flags (``excess_max``, for a v_c beyond the speed band; also for some vehicles only,
     as the back-off evaluates them), a shrinking round's update (``tighten``) and a
-    whole shrinking round of :class:`_Rounds` (every one of its kernels: a point beyond
-    the speed band, from starts that do not all allow it). The arrays are built as in
+    whole shrinking round, in one call (:func:`_rounds_fused`) and in :class:`_Rounds`'s
+    steps (every one of its kernels): a point beyond the speed band, from starts that do
+    not all allow it. The arrays are built as in
     flight, so the kernels take the same signatures (``tests/test_kernel_warmup.py``,
     ``tests/test_rounds_jit.py``). Nothing is kept."""
     if kernels.jit is None:
@@ -842,6 +953,11 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
         # a shrinking round whose bounds move: starts 10 % slower and faster than v_k
         spread = _Transitions(sv * np.array([[1.0], [0.9], [1.1]]), e, lim, dt, hold, kernels.jit)
         _horizontal(spread, far, _OnlyE(e), kernels.jit)
+        # and with numpy's complex arithmetic (a NaN point's rounds, or all of them where
+        # the probe found the reproductions not numpy's)
+        rounds = _Rounds(spread, far, e, np.abs(spread.sv[0]), kernels.jit)
+        bounds, on, scale = rounds.bounds()
+        rounds.run(bounds, on, np.zeros(1, dtype=bool), scale)
     # a shrinking round's update, on arrays of the types _horizontal passes (one index,
     # float vectors): a violated speed bound moved
     at = np.zeros(1, dtype=np.int64)

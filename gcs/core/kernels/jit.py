@@ -43,11 +43,15 @@ import math
 
 import numba
 import numpy as np
+from numba.core.extending import intrinsic
 
 from fcbase.numba_cache import lock_index_files
 
 lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
+_IEEE = {**_JIT, "error_model": "numpy"}
+"""For the reproductions of numpy's complex arithmetic: a division by zero gives IEEE's
+inf or NaN, as numpy's does, instead of raising."""
 
 
 @numba.njit(**_JIT)
@@ -932,6 +936,306 @@ def robust_climb(
         out[i] = o
         changed[i] = o != d_des[i]
         empty[i] = e
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a·b + c rounded once (LLVM's fma: the FMA instruction, or libm's fma)."""
+    sig = numba.types.float64(numba.types.float64, numba.types.float64, numba.types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+@numba.njit(**_IEEE)
+def cmul(ar, ai, br, bi):
+    """numpy's complex multiply of contiguous arrays below its temporary elision (AVX2
+    and later: one product of each part fused, ``simd_cmul``): (a·b).real, .imag, with a
+    the first operand. :func:`gcs.core.robust._complex_ops_exact` checks it."""
+    return fma(ar, br, -(ai * bi)), fma(ar, bi, ai * br)
+
+
+@numba.njit(**_IEEE)
+def cabs(re, im):
+    """numpy's complex abs (``simd_cabsolute``): infinite if a part is, NaN if a part is
+    NaN, else max·sqrt(1 + (min/max)²) with the square fused."""
+    r = abs(re)
+    m = abs(im)
+    if math.isinf(r) or math.isinf(m):
+        return np.inf
+    if math.isnan(r) or math.isnan(m):
+        return np.nan
+    larger = r if r > m else m
+    smaller = m if m < r else r
+    ratio = smaller / larger if larger != 0.0 else 0.0
+    return math.sqrt(fma(ratio, ratio, 1.0)) * larger
+
+
+@numba.njit(**_IEEE)
+def cdiv(ar, ai, br, bi):
+    """numpy's complex division (Smith's, as its loop computes it)."""
+    abr = abs(br)
+    abi = abs(bi)
+    if abr >= abi:
+        if abr == 0 and abi == 0:
+            return ar / abr, ai / abr
+        rat = bi / br
+        scl = 1.0 / (br + bi * rat)
+        return (ar + ai * rat) * scl, (ai - ar * rat) * scl
+    rat = br / bi
+    scl = 1.0 / (bi + br * rat)
+    return (ar * rat + ai) * scl, (ai * rat - ar) * scl
+
+
+@numba.njit(**_IEEE)
+def cexp_i(b):
+    """np.exp(1j * b) of a float b: numpy's product 1j·b (:func:`cmul` of (0, 1) and
+    (b, 0)), then the complex exp."""
+    re, im = cmul(0.0, 1.0, b, 0.0)
+    z = np.exp(complex(re, im))
+    return z.real, z.imag
+
+
+@numba.njit(**_IEEE)
+def complex_ops(kind, a, b, c, out):
+    """The reproductions above on arrays, for the probe that checks them against numpy:
+    kind 0 a·b, 1 a·conj(b), 2 |a|, 3 a/b.real, 4 exp(1j·c), 5 cos(c), 6 atan2(a.imag,
+    a.real), 7 (c + 0j)·a; ``out`` complex (n,) (real results in its real part)."""
+    for i in range(out.shape[0]):
+        x = a[i]
+        y = b[i]
+        if kind == 0:
+            re, im = cmul(x.real, x.imag, y.real, y.imag)
+        elif kind == 1:
+            re, im = cmul(x.real, x.imag, y.real, -y.imag)
+        elif kind == 2:
+            re, im = cabs(x.real, x.imag), 0.0
+        elif kind == 3:
+            re, im = cdiv(x.real, x.imag, y.real, 0.0)
+        elif kind == 4:
+            re, im = cexp_i(c[i])
+        elif kind == 5:
+            re, im = math.cos(c[i]), 0.0
+        elif kind == 6:
+            re, im = math.atan2(x.imag, x.real), 0.0
+        else:
+            re, im = cmul(c[i], 0.0, x.real, x.imag)
+        out[i] = complex(re, im)
+
+
+@numba.njit(**_JIT)
+def _violates(out, c):
+    """Whether column ``c`` of worst excesses (4, k) has one above 0 (NaN is not)."""
+    return out[0, c] > 0 or out[1, c] > 0 or out[2, c] > 0 or out[3, c] > 0
+
+
+@numba.njit(**_IEEE)
+def rounds_run(
+    w_des, sv, sv_re, sv_im, s0, e, speed, hold, rounds, bounds, fallback, w, two_pi, eps,
+    swaps, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo,
+    s_lo, b_hi, b_lo, heading_tol,
+):  # fmt: skip
+    """The whole of :class:`gcs.core.robust._Rounds`'s shrinking rounds in one call, with
+    numpy's complex abs, products, division, exp and angle reproduced (:func:`cmul`,
+    :func:`cabs`, :func:`cdiv`, :func:`cexp_i`, libm's cos and atan2; used only where
+    :func:`gcs.core.robust._complex_ops_exact` found them numpy's to the bit): the points
+    into ``w`` (n,) complex, ``bounds`` (9, n) (lo, hi, a_lo, a_hi, their on-time values,
+    the margins' scale, :func:`round_setup`) moved and ``fallback`` set in place. Each
+    element takes the operations it takes in :class:`gcs.core.robust._Rounds` (its
+    numpy on arrays below the elision threshold; ``swaps``: the flagged starts' product
+    end·conj(start) is computed as conj(start)·end, as numpy does on the fleet-sized
+    array :func:`gcs.core.robust._conj_product` stands for)."""
+    n = w_des.shape[0]
+    S = sv_re.shape[0]
+    lo, hi, a_lo, a_hi = bounds[0], bounds[1], bounds[2], bounds[3]
+    scale = bounds[8]
+    rho = np.empty(n)
+    delta = np.empty(n)
+    one_e = np.empty(n)
+    ekv = np.empty(n, dtype=np.complex128)
+    forced_des = np.empty(n, dtype=np.complex128)
+    base = np.empty(n, dtype=np.complex128)
+    forced = np.empty(n, dtype=np.complex128)
+    undef_any = False
+    for i in range(n):
+        vr = sv_re[0, i]
+        vi = sv_im[0, i]
+        wr = w_des[i].real
+        wi = w_des[i].imag
+        rho[i] = cabs(wr, wi)
+        zr, zi = cmul(wr, wi, vr, -vi)
+        delta[i] = math.atan2(zi, zr)
+        g = 1.0 - e[i]
+        one_e[i] = g
+        kr, ki = cmul(e[i], 0.0, vr, vi)
+        ekv[i] = complex(kr, ki)
+        qr, qi = cdiv(wr - kr, wi - ki, g, 0.0)
+        fr, fi = cmul(g, 0.0, qr, qi)
+        forced_des[i] = complex(fr, fi)
+        undef_any = undef_any or speed[i] < eps
+    for i in range(n):
+        if undef_any and speed[i] < eps:
+            if rho[i] > 0:
+                br, bi = w_des[i].real, w_des[i].imag
+            else:
+                br, bi = 1.0, 0.0
+        else:
+            br, bi = sv_re[0, i], sv_im[0, i]
+        den = cabs(br, bi) if undef_any else speed[i]
+        xr, xi = cdiv(br, bi, den, 0.0)
+        base[i] = complex(xr, xi)
+    rows = np.arange(n)
+    out = np.empty((4, n))
+    flags = np.empty((S, n), dtype=np.uint8)
+    ek = np.empty(n)
+    f_re = np.empty(n)
+    f_im = np.empty(n)
+    for r in range(rounds + 1):
+        k = rows.shape[0]
+        # the on-time points (round_point, round_radial and numpy's products)
+        for c in range(k):
+            i = rows[c]
+            d = delta[i]
+            al = a_lo[i]
+            ah = a_hi[i]
+            inside = (ah - al >= two_pi) or (d <= ah and d >= al)
+            if rho[i] <= hi[i] and rho[i] >= lo[i] and inside:
+                w[i] = w_des[i]
+                forced[i] = forced_des[i]
+                continue
+            b = d
+            if not inside:
+                b = ah if remainder(d - ah, two_pi) <= remainder(al - d, two_pi) else al
+            und = speed[i] < eps
+            if und:
+                b = 0.0
+            cos_arg = math.cos(d - b)
+            radial = rho[i] if und else rho[i] * cos_arg
+            r_new = _min(_max(radial, lo[i]), hi[i])
+            pr, pi = cmul(r_new, 0.0, base[i].real, base[i].imag)
+            xr, xi = cexp_i(b)
+            wr, wi = cmul(pr, pi, xr, xi)
+            g = one_e[i]
+            qr, qi = cdiv(wr - ekv[i].real, wi - ekv[i].imag, g, 0.0)
+            fr, fi = cmul(g, 0.0, qr, qi)
+            w[i] = complex(wr, wi)
+            forced[i] = complex(fr, fi)
+        # the pre-test scan (the first round on the fleet's own arrays)
+        for c in range(k):
+            f_re[c] = forced[rows[c]].real
+            f_im[c] = forced[rows[c]].imag
+            ek[c] = e[rows[c]]
+        if r == 0:
+            j_idx, r_idx = robust_scan(
+                sv_re, sv_im, e, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt,
+                min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol,
+                flags,
+            )  # fmt: skip
+        else:
+            re = np.empty((S, k))
+            im = np.empty((S, k))
+            for j in range(S):
+                for c in range(k):
+                    re[j, c] = sv_re[j, rows[c]]
+                    im[j, c] = sv_im[j, rows[c]]
+            j_idx, r_idx = robust_scan(
+                re, im, ek[:k], f_re[:k], f_im[:k], hold, v_min, v_max,
+                a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi,
+                b_lo, heading_tol, flags[:, :k],
+            )  # fmt: skip
+        m = r_idx.shape[0]
+        # the flagged starts' transitions, exactly (as _Rounds.evaluate's numpy)
+        sp = np.empty((hold + 1, m))
+        dd = np.empty((hold, m))
+        for c in range(m):
+            i = rows[r_idx[c]]
+            sr = sv[j_idx[c], i].real
+            si = sv[j_idx[c], i].imag
+            sp[0, c] = s0[j_idx[c], i]
+            for h in range(hold):
+                er, ei = cmul(e[i], 0.0, sr, si)
+                er = er + forced[i].real
+                ei = ei + forced[i].imag
+                sp[h + 1, c] = cabs(er, ei)
+                if swaps:
+                    zr, zi = cmul(sr, -si, er, ei)
+                else:
+                    zr, zi = cmul(er, ei, sr, -si)
+                dd[h, c] = math.atan2(zi, zr)
+                sr = er
+                si = ei
+        for bb in range(4):
+            for c in range(k):
+                out[bb, c] = -np.inf
+        for h in range(hold):
+            for c in range(m):
+                q = r_idx[c]
+                s_a = sp[h, c]
+                s_b = sp[h + 1, c]
+                reach_lo = s_a + a_min_dt
+                reach_hi = s_a + a_max_dt
+                lo_b = _min(_max(v_min, reach_lo), reach_hi)
+                hi_b = _max(_min(v_max, reach_hi), reach_lo)
+                out[0, q] = _max(out[0, q], s_b - hi_b)
+                out[1, q] = _max(out[1, q], lo_b - s_b)
+                if s_a > min_speed and s_b > min_speed:
+                    out[2, q] = _max(out[2, q], dd[h, c] - b_hi)
+                    out[3, q] = _max(out[3, q], b_lo - dd[h, c])
+        count = 0
+        for c in range(k):
+            if _violates(out, c):
+                count += 1
+        if count == 0:
+            break
+        if r == rounds:  # not converged in ROUNDS: those vehicles fall back too
+            for c in range(k):
+                if _violates(out, c):
+                    fallback[rows[c]] = True
+            break
+        # tighten each violated bound (tighten), then the crossed ones fall back
+        for c in range(k):
+            if not (_violates(out, c)):
+                continue
+            i = rows[c]
+            wr = w[i].real
+            wi = w[i].imag
+            rho_b = cabs(wr, wi)
+            zr, zi = cmul(wr, wi, sv_re[0, i], -sv_im[0, i])
+            ang = math.atan2(zi, zr)
+            if out[0, c] > 0:
+                hi[i] = _min(hi[i], rho_b - out[0, c] - 1e-12 * scale[i])
+            if out[1, c] > 0:
+                lo[i] = _max(lo[i], rho_b + out[1, c] + 1e-12 * scale[i])
+            if out[2, c] > 0:
+                a_hi[i] = _min(a_hi[i], ang - out[2, c] - 1e-13)
+            if out[3, c] > 0:
+                a_lo[i] = _max(a_lo[i], ang + out[3, c] + 1e-13)
+        n_check = n if r == 0 else k
+        for c in range(n_check):
+            i = c if r == 0 else rows[c]
+            if r > 0 and not (_violates(out, c)):
+                continue
+            if lo[i] > hi[i] or a_lo[i] > a_hi[i]:
+                fallback[i] = True
+                lo[i] = bounds[4, i]
+                hi[i] = bounds[5, i]
+                a_lo[i] = bounds[6, i]
+                a_hi[i] = bounds[7, i]
+        nxt = 0
+        for c in range(k):
+            if _violates(out, c) and not fallback[rows[c]]:
+                nxt += 1
+        new_rows = np.empty(nxt, dtype=np.int64)
+        t = 0
+        for c in range(k):
+            if _violates(out, c) and not fallback[rows[c]]:
+                new_rows[t] = rows[c]
+                t += 1
+        rows = new_rows
+        if nxt == 0:
+            break
 
 
 @numba.njit(**_JIT)
