@@ -27,7 +27,7 @@ import contextlib
 import socket
 import struct
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from itertools import repeat
@@ -116,6 +116,9 @@ class Inbox:
         self._event = asyncio.Event()
         self.dropped = 0
         self._limits: dict[int, int] = {}
+        self._looked: dict[int, int] = {}
+        """Per source, how many datagrams at the head of its queue :meth:`pull` has
+        looked at and left (it looks at each datagram once)."""
 
     def set_limit(self, source: int, limit: int) -> None:
         """Hold up to ``limit`` datagrams of ``source`` instead of :attr:`limit` (a port
@@ -172,7 +175,48 @@ class Inbox:
             del q[:m]
             if q:
                 ready.append(src)
+            looked = self._looked
+            if looked and src in looked:
+                looked[src] = max(0, looked[src] - m)
         if not ready:
+            self._event.clear()
+        return out
+
+    def pull(self, choose: Callable[[list[Datagram]], Sequence[bool]]) -> list[Datagram]:
+        """Take out of the queues, from wherever they wait, the datagrams ``choose``
+        picks, and return them; the others keep their places and order.
+
+        ``choose`` is called once, with every waiting datagram no earlier ``pull`` has
+        looked at (each source's in arrival order, the sources in the order they first
+        queued), and returns a flag for each; the picked come back in that order. A
+        datagram looked at and left is not shown again (so ``choose`` must decide by the
+        datagram alone), which keeps repeated pulls over a long backlog at the cost of
+        what arrived since the last one."""
+        looked = self._looked
+        fresh: list[Datagram] = []
+        spans: list[tuple[int, int, int]] = []  # (source, first new, its offset in fresh)
+        for src, q in self._queues.items():
+            a = looked.get(src, 0)
+            if a < len(q):
+                spans.append((src, a, len(fresh)))
+                fresh += q[a:]
+        if not fresh:
+            return []
+        flags = list(choose(fresh))
+        if len(flags) != len(fresh):
+            raise ValueError("choose must give one flag per datagram")
+        out: list[Datagram] = []
+        for j, (src, a, at) in enumerate(spans):
+            q = self._queues[src]
+            end = spans[j + 1][2] if j + 1 < len(spans) else len(fresh)
+            mine = flags[at:end]
+            if any(mine):
+                out += [d for d, f in zip(q[a:], mine, strict=True) if f]
+                q[a:] = [d for d, f in zip(q[a:], mine, strict=True) if not f]
+                if not q:
+                    self._ready.remove(src)
+            looked[src] = len(q)
+        if not self._ready:
             self._event.clear()
         return out
 

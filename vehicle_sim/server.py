@@ -44,6 +44,35 @@ inbox, at most ``rx_drain`` wall seconds (:meth:`SitlServer._drain_inbox`), so a
 running behind applies a setpoint in the step it arrived for even behind a burst of
 commands, and a flood still cannot hold the step back for longer than that.
 
+Setpoints first under a backlog (``rx_reorder``, on by default; out of lockstep, PX4
+vehicles, no signing): when more than one receive batch waits in the inbox, the receive
+task first takes every waiting datagram made only of setpoints
+(SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT, :func:`setpoint_datagrams`), wherever it
+waits, and then the rest in its order (:meth:`SitlServer._setpoints_first`). A fleet
+starved of CPU then keeps its setpoint streams fresh behind a burst of commands instead
+of failing safe (or refusing OFFBOARD) for setpoints that all arrived in time. The rule,
+and why a PX4 would accept it:
+
+* a setpoint only ever moves *ahead* of commands, parameter requests, heartbeats queued
+  before it, never behind anything: every setpoint that preceded a DO_SET_MODE OFFBOARD
+  on the wire is applied before it, so the command sees the stream that preceded it (and
+  perhaps a newer setpoint: PX4's MAVLink receiver publishes a setpoint the moment it
+  reads it, while a command waits in the commander's queue and is judged against the
+  newest setpoint when its turn comes, so a setpoint read while a command waits counts
+  for it there too);
+* setpoints keep their wire order among themselves and every one is checked, counted and
+  charged to its sender's work budget as before (the newest of a vehicle wins, as in
+  order: a setpoint is state, not an event); the rest keeps its order too;
+* what can differ from wire order is only what depends on the mode at the moment a
+  setpoint is stored: this simulator takes a setpoint's yaw only in OFFBOARD, so a
+  setpoint moved ahead of its vehicle's DO_SET_MODE OFFBOARD gives its yaw with the next
+  one (a step later); and, a work budget running out, it is the commands queued ahead
+  that are refused rather than the setpoints;
+* not for ArduPilot vehicles (ArduPilot takes a setpoint only in GUIDED and handles its
+  messages in order: moving one ahead of the mode change would refuse it), not with
+  signing (a signed stream's timestamps must rise in order: the commands moved behind
+  would be refused as replays), not in lockstep (its results stay those of wire order).
+
 One :class:`asyncio.TaskGroup` runs two named tasks: ``sitl-physics`` steps the engine
 at its fixed dt, paced by the :class:`protocol.clock.SimClock` (``speed`` × wall time,
 or free-running), and sends what each step produces; ``sitl-rx`` drains the shared
@@ -73,7 +102,7 @@ from protocol.codec import frame_spans, message_id, target_offset
 from protocol.udp import Address, Datagram, Inbox, UdpEndpoint
 from vehicle_sim.engine import BATCHED_MSGIDS, RxResult, SitlEngine, StepOutput
 
-__all__ = ["DEFAULT_PACK_BYTES", "ServerStats", "SitlServer", "pack_spans"]
+__all__ = ["DEFAULT_PACK_BYTES", "ServerStats", "SitlServer", "pack_spans", "setpoint_datagrams"]
 
 log = logging.getLogger("vehicle_sim")
 
@@ -86,6 +115,13 @@ MIN_PACK_BYTES = 280
 _HDR_BYTES = 12  # a MAVLink 2 frame's header and CRC
 _BROADCAST = -2  # a frame for every vehicle (target system 0, or a message without one)
 _SETPOINT_LOCAL_ID = message_id("SET_POSITION_TARGET_LOCAL_NED")
+_SETPOINT_IDS = np.array(
+    sorted(
+        message_id(m) for m in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT")
+    ),
+    dtype=np.int64,
+)
+"""The offboard setpoints the receive task may take ahead of a backlog (``rx_reorder``)."""
 _BATCHED = frozenset(BATCHED_MSGIDS.tolist())
 _BATCH_BYTES = 512
 """A shared port's batch of fewer bytes (a few frames) goes frame by frame: the numpy
@@ -106,6 +142,24 @@ def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
         out.append((off[i], off[j]))
         i = j
     return out
+
+
+def setpoint_datagrams(datas: list[bytes]) -> list[bool]:
+    """Per datagram of ``datas``, whether it is made only of whole unsigned MAVLink 2
+    frames of offboard setpoints (:data:`_SETPOINT_IDS`; several packed: the service's
+    way), read from their headers in a few numpy passes over the packed batch
+    (:func:`protocol.framebatch.walk`). Nothing is verified but the framing: the CRC, the
+    target, the budget are the receive path's, as for any datagram."""
+    if not datas:
+        return []
+    buf, starts, ends = fb.pack(datas)
+    w = fb.walk(buf, starts, ends)
+    other = np.bincount(w.dg[~np.isin(w.msgid, _SETPOINT_IDS)], minlength=len(datas)) > 0
+    return (w.ok & ~other).tolist()
+
+
+def _setpoints_among(batch: list[Datagram]) -> list[bool]:
+    return setpoint_datagrams([d.data for d in batch])
 
 
 def _uniform_walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> fb.FrameWalk | None:
@@ -214,6 +268,8 @@ class ServerStats:
     floods (``transport_dropped``) and refused would-be peers (``peers_refused``)."""
     lockstep_timeouts: int = 0
     lockstep_late: int = 0
+    setpoints_first: int = 0
+    """Setpoint datagrams the receive task took ahead of a backlog (``rx_reorder``)."""
 
     @property
     def real_time_factor(self) -> float:
@@ -249,6 +305,9 @@ class SitlServer:
             HEARTBEATs and TIMESYNCs for many vehicles at once
             (:meth:`SitlEngine.receive_frames`); False: frame by frame, the reference the
             tests compare it with.
+        rx_reorder: under a backlog of more than ``rx_batch`` datagrams, take the
+            waiting setpoints before the commands queued ahead of them (see the module
+            docstring; only out of lockstep, without signing, for an all-PX4 fleet).
     """
 
     def __init__(
@@ -271,6 +330,7 @@ class SitlServer:
         shared: bool = False,
         pack_bytes: int | None = None,
         batched_rx: bool = True,
+        rx_reorder: bool = True,
     ) -> None:
         if pack_bytes is not None:
             if not shared:
@@ -341,6 +401,12 @@ class SitlServer:
             raise ValueError("rx_drain must be >= 0 s")
         self.rx_drain = float(rx_drain)
         self._received = asyncio.Event()  # set by the receive task after every batch
+        self.rx_reorder = bool(rx_reorder) and (
+            engine.lockstep is None and engine.personality is None and engine.signer is None
+        )
+        """Setpoints first under a backlog: asked for, and the fleet one it applies to."""
+        self.setpoints_first = 0
+        """Setpoint datagrams taken ahead of a backlog (:meth:`_setpoints_first`)."""
 
     # -- lifecycle -----------------------------------------------------------------------
     async def open(self) -> None:
@@ -585,6 +651,8 @@ class SitlServer:
 
     async def _receive(self) -> None:
         while True:
+            if self.rx_reorder and self.inbox.pending() > self.rx_batch:
+                await self._setpoints_first()
             try:
                 async with asyncio.timeout(1.0):
                     batch = await self.inbox.get(max_items=self.rx_batch, per_source=8)
@@ -593,6 +661,23 @@ class SitlServer:
             await self.handle_batch(batch)
             self._received.set()
             await asyncio.sleep(0)  # let the physics task keep its schedule
+
+    async def _setpoints_first(self) -> int:
+        """A backlog waits (more than one batch): take the setpoint datagrams among what
+        waits (:func:`setpoint_datagrams`; :meth:`protocol.udp.Inbox.pull`, each datagram
+        looked at once however long the backlog lasts) and handle them now, in their
+        order, ahead of the rest (the rule: the module docstring); returns how many."""
+        taken = self.inbox.pull(_setpoints_among)
+        if taken:
+            if not self.setpoints_first:
+                log.info(
+                    "receive backlog of %d datagrams: setpoints taken ahead of the commands "
+                    "queued before them",
+                    self.inbox.pending() + len(taken),
+                )
+            self.setpoints_first += len(taken)
+            await self.handle_batch(taken)
+        return len(taken)
 
     async def handle_batch(self, batch: Sequence[Datagram]) -> None:
         """Receive and answer one batch of datagrams (the receive task's work per batch):
@@ -945,4 +1030,5 @@ class SitlServer:
             },
             lockstep_timeouts=0 if self.engine.lockstep is None else self.engine.lockstep.timeouts,
             lockstep_late=0 if self.engine.lockstep is None else self.engine.lockstep.late,
+            setpoints_first=self.setpoints_first,
         )
