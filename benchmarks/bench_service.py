@@ -31,7 +31,12 @@ SET_POSITION_TARGET_LOCAL_NED every 20 ms and the engage burst (one DO_SET_MODE 
 and one PARAM_REQUEST_READ COM_OF_LOSS_T a vehicle, once), and it reports how many
 vehicles fly OFFBOARD at the end (they leave it when setpoints stop), the COMMAND_ACKs and
 PARAM_VALUEs that came back and the wall ms from the burst to the last of them;
-``--fleet-profile PREFIX`` writes each fleet process's cProfile (CPU time).
+``--fleet-profile PREFIX`` writes each fleet process's cProfile (CPU time);
+``--fleet-log PREFIX`` keeps each fleet process's log (``PREFIX-N-C.log``) and counts the
+vehicles' failsafes ("offboard signal lost") and OFFBOARD refusals ("Offboard denied") in
+it, and the setpoint datagrams the fleet took ahead of a receive backlog; ``--no-rx-reorder``
+runs the fleet with ``SitlServer(rx_reorder=False)`` (setpoints in wire order behind a
+backlog, as before session 15).
 
 * **ours**: :class:`gcs.service.service.FormationService` in this process on the wall
   clock, 50 Hz control tick, the full pipeline (decode, plausibility gate, tracks, lag
@@ -147,7 +152,12 @@ def chunks(n: int) -> list[range]:
 
 
 def start_fleet(
-    n: int, base: int, pack: bool = True, profile: str | None = None
+    n: int,
+    base: int,
+    pack: bool = True,
+    profile: str | None = None,
+    log: str | None = None,
+    reorder: bool = True,
 ) -> list[subprocess.Popen]:
     """One ``vehicle_sim`` process for the fleet, link c of 250 on port base + c
     (``--per-link 250``; with :data:`LAYOUT` ``fleet_processes`` one process per link),
@@ -156,7 +166,8 @@ def start_fleet(
     code (this script's ``--fleet-worker``) rather than from a mission file: loading a
     100-vehicle synthetic mission took 222 s here (its safety checks), the fleet itself
     well under a second. With ``profile``, process c writes a CPU-time cProfile of its
-    run to ``{profile}-{c}.prof`` when it stops."""
+    run to ``{profile}-{c}.prof`` when it stops; with ``log``, its stderr (the fleet's log)
+    goes to ``{log}-{c}.log``; ``reorder`` False: ``SitlServer(rx_reorder=False)``."""
     procs = []
     for c, rows in enumerate(chunks(n) if LAYOUT["fleet_processes"] else [range(n)]):
         procs.append(
@@ -171,21 +182,31 @@ def start_fleet(
                     f"udpout://127.0.0.1:{base + c}",
                     "pack" if pack else "no-pack",
                     *([f"{profile}-{c}.prof"] if profile else []),
+                    *([] if reorder else ["--no-rx-reorder"]),
                 ],
                 cwd=ROOT,
                 stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
+                stderr=open(f"{log}-{c}.log", "w") if log else subprocess.DEVNULL,  # noqa: SIM115
             )
         )
     return procs
 
 
 def fleet_worker(
-    n: int, start: int, stop: int, url: str, pack: bool = True, profile: str | None = None
+    n: int,
+    start: int,
+    stop: int,
+    url: str,
+    pack: bool = True,
+    profile: str | None = None,
+    reorder: bool = True,
 ) -> int:
     """Fly rows [start, stop) of the synthetic n-vehicle fleet as ``python -m vehicle_sim
     --target URL --rate LOCAL_POSITION_NED=50 [--pack]`` does (the same engine, server
-    and run); with ``profile`` under cProfile (CPU time), written there on SIGTERM."""
+    and run); with ``profile`` under cProfile (CPU time), written there on SIGTERM;
+    ``reorder`` False: the server with ``rx_reorder=False`` (a tree before session 15 has
+    no such argument: it is passed only then). At the end the server's count of setpoint
+    datagrams taken ahead of a backlog goes to stderr (:data:`_FIRST_LINE`)."""
     import logging
 
     from protocol.clock import SimClock
@@ -209,9 +230,21 @@ def fleet_worker(
     target, listen, shared = endpoints_from_args(args)
     cfg = FleetConfig.from_scenario(sc, rates_hz={"LOCAL_POSITION_NED": 50.0}, links=links)
     engine = SitlEngine(cfg, SimClock(cfg.dt, speed=1.0))
-    server = SitlServer(engine, target=target, listen=listen, shared=shared, pack_bytes=args.pack)
+    server = SitlServer(
+        engine,
+        target=target,
+        listen=listen,
+        shared=shared,
+        pack_bytes=args.pack,
+        **({} if reorder else {"rx_reorder": False}),
+    )
+
+    def first() -> None:
+        print(_FIRST_LINE, getattr(server, "setpoints_first", 0), file=sys.stderr, flush=True)
+
     if profile is None:
         asyncio.run(serve(engine, server))
+        first()
         return 0
     import cProfile
 
@@ -222,7 +255,25 @@ def fleet_worker(
     finally:
         prof.disable()
         prof.dump_stats(profile)
+    first()
     return 0
+
+
+_FIRST_LINE = "bench: setpoint datagrams taken first"
+"""How a fleet worker reports, on stderr as it ends, the setpoint datagrams its server
+took ahead of a receive backlog (``SitlServer.setpoints_first``; 0 on a tree without)."""
+
+
+def fleet_log_counts(log: str, procs: int) -> dict:
+    """Failsafes, OFFBOARD refusals and setpoints taken first in the fleet logs
+    ``{log}-{c}.log`` (:func:`start_fleet`)."""
+    text = "".join(Path(f"{log}-{c}.log").read_text() for c in range(procs))
+    first = [int(m) for m in re.findall(rf"^{_FIRST_LINE} (\d+)$", text, flags=re.M)]
+    return {
+        "failsafes": text.count("Failsafe: offboard signal lost"),
+        "denied": text.count("Offboard denied"),
+        "setpoints_first": sum(first) if first else None,
+    }
 
 
 def proc_cpu(pid: int) -> float:
@@ -333,6 +384,8 @@ def fleet_only(
     warmup: float = 4.0,
     feed: bool = False,
     profile: str | None = None,
+    log: str | None = None,
+    reorder: bool = True,
 ) -> dict:
     """The fleet's own cost: ``n`` vehicles (``start_fleet``) streaming to ports this
     process binds and drains, their CPU time over ``seconds`` after ``warmup`` s from the
@@ -345,7 +398,8 @@ def fleet_only(
     as the service packs them (:data:`gcs.service.fleet_links.PACK_BYTES`), and the engage
     burst (:func:`_offboard_commands`) 1 s into the warm-up; after the window
     it reads the HEARTBEATs of 1.5 s and reports how many vehicles fly OFFBOARD (all of
-    them, if the setpoints were taken: PX4 leaves OFFBOARD when they stop)."""
+    them, if the setpoints were taken: PX4 leaves OFFBOARD when they stop). ``log``,
+    ``reorder``: :func:`start_fleet`'s (with ``log``, :func:`fleet_log_counts` too)."""
     import select
 
     from gcs.service.fleet_links import PACK_BYTES
@@ -359,7 +413,7 @@ def fleet_only(
         s.bind(("127.0.0.1", base + c))
         s.setblocking(False)
         socks.append(s)
-    procs = start_fleet(n, base, pack, profile)
+    procs = start_fleet(n, base, pack, profile, log, reorder)
     got = [0, 0, 0]  # datagrams, bytes, LOCAL_POSITION_NED frames in the window
     peer: list[tuple | None] = [None] * len(parts)
     enc = BatchEncoder("SET_POSITION_TARGET_LOCAL_NED")
@@ -460,6 +514,8 @@ def fleet_only(
         "param_values": answers[1] if feed else None,
         "burst_answered_ms": 1e3 * (answers[3] - answers[2]) if feed and answers[0] else None,
         "fleet_processes": len(procs),
+        "rx_reorder": reorder,
+        **(fleet_log_counts(log, len(procs)) if log else {}),
         "load": os.getloadavg(),
     }
 
@@ -717,8 +773,10 @@ def baseline(n: int, seconds: float, base: int, pack: bool = True) -> dict:
 def main() -> int:
     if sys.argv[1:2] == ["--fleet-worker"]:
         n, start, stop, url, pack = sys.argv[2:7]
-        prof = sys.argv[7] if len(sys.argv) > 7 else None
-        return fleet_worker(int(n), int(start), int(stop), url, pack == "pack", prof)
+        rest = sys.argv[7:]
+        prof = next((a for a in rest if not a.startswith("--")), None)
+        reorder = "--no-rx-reorder" not in rest
+        return fleet_worker(int(n), int(start), int(stop), url, pack == "pack", prof, reorder)
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 600, 1000])
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -750,6 +808,18 @@ def main() -> int:
         "--fleet-profile",
         metavar="PREFIX",
         help="with --fleet-only: cProfile (CPU time) each fleet process to PREFIX-N-pack-C.prof",
+    )
+    ap.add_argument(
+        "--fleet-log",
+        metavar="PREFIX",
+        help="with --fleet-only: keep each fleet process's log in PREFIX-N-C.log and count "
+        "its failsafes, OFFBOARD refusals and setpoints taken ahead of a backlog",
+    )
+    ap.add_argument(
+        "--no-rx-reorder",
+        action="store_true",
+        help="with --fleet-only: the fleet takes its setpoints in wire order behind a "
+        "receive backlog (SitlServer(rx_reorder=False), as before session 15)",
     )
     ap.add_argument(
         "--fleet-layout",
@@ -789,6 +859,8 @@ def main() -> int:
                     pack,
                     feed=args.feed,
                     profile=f"{prof}-{n}-{'pack' if pack else 'nopack'}" if prof else None,
+                    log=f"{args.fleet_log}-{n}" if args.fleet_log else None,
+                    reorder=not args.no_rx_reorder,
                 )
                 out.append(r)
                 print(
@@ -805,6 +877,13 @@ def main() -> int:
                     f"{r['load'][0]:>5.2f}",
                     flush=True,
                 )
+                if "failsafes" in r:
+                    print(
+                        f"      fleet log: {r['failsafes']} failsafes, {r['denied']} OFFBOARD "
+                        f"denied, {r['setpoints_first']} setpoint datagrams taken first "
+                        f"(rx_reorder {'on' if r['rx_reorder'] else 'off'})",
+                        flush=True,
+                    )
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=1))
         return 0
