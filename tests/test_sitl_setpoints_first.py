@@ -364,17 +364,22 @@ def test_the_reordering_is_off_in_lockstep_with_signing_and_for_ardupilot() -> N
     assert not SitlServer(SitlEngine(apm), shared=True).rx_reorder
 
 
-def test_setpoint_datagrams_reads_only_whole_unsigned_setpoint_datagrams() -> None:
+@pytest.mark.parametrize("kernels", ["numpy", "numba"])
+def test_setpoint_datagrams_reads_only_whole_unsigned_setpoint_datagrams(kernels: str) -> None:
+    jit = None
+    if kernels == "numba":
+        from protocol import encodejit as jit
     enc = Encoder(255, 190)
     sp = [enc.encode(_sp(s)) for s in (1, 2, 3)]
     read = _reads(enc, 1)[0].data
     signed = bytearray(sp[0])
     signed[2] = 1  # the signed flag without a signature: not whole frames
-    got = setpoint_datagrams(
-        [b"".join(sp), sp[0], read, sp[0] + read, sp[0][:-1], bytes(signed), b"", b"\xfd"]
-    )
-    assert got == [True, True, False, False, False, False, False, False]
-    assert setpoint_datagrams([]) == []
+    cases = [b"".join(sp), sp[0], read, sp[0] + read, sp[0][:-1], bytes(signed), b"", b"\xfd"]
+    assert setpoint_datagrams(cases, jit) == [True, True, False, False, False, False, False, False]
+    # a batch of the service's setpoints only (frames of one length: the uniform walk)
+    assert setpoint_datagrams([b"".join(sp), sp[1], sp[2] + sp[0]], jit) == [True] * 3
+    assert setpoint_datagrams([sp[0], sp[0][:-1]], jit) == [True, False]
+    assert setpoint_datagrams([], jit) == []
 
 
 def test_inbox_pull_takes_what_it_picks_and_looks_at_each_datagram_once() -> None:

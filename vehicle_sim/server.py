@@ -93,6 +93,7 @@ import bisect
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
@@ -144,22 +145,24 @@ def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
     return out
 
 
-def setpoint_datagrams(datas: list[bytes]) -> list[bool]:
+def setpoint_datagrams(datas: list[bytes], jit: ModuleType | None = None) -> list[bool]:
     """Per datagram of ``datas``, whether it is made only of whole unsigned MAVLink 2
     frames of offboard setpoints (:data:`_SETPOINT_IDS`; several packed: the service's
-    way), read from their headers in a few numpy passes over the packed batch
-    (:func:`protocol.framebatch.walk`). Nothing is verified but the framing: the CRC, the
-    target, the budget are the receive path's, as for any datagram."""
+    way), read from their headers in a few numpy passes over the packed batch: the walk
+    of frames of one length (:func:`_uniform_walk`, or ``jit``'s, :mod:`protocol.encodejit`),
+    what a batch of the service's setpoints is, else :func:`protocol.framebatch.walk`.
+    Nothing is verified but the framing: the CRC, the target, the budget are the receive
+    path's, as for any datagram."""
     if not datas:
         return []
     buf, starts, ends = fb.pack(datas)
-    w = fb.walk(buf, starts, ends)
-    other = np.bincount(w.dg[~np.isin(w.msgid, _SETPOINT_IDS)], minlength=len(datas)) > 0
-    return (w.ok & ~other).tolist()
-
-
-def _setpoints_among(batch: list[Datagram]) -> list[bool]:
-    return setpoint_datagrams([d.data for d in batch])
+    w = (jit.uniform_walk if jit is not None else _uniform_walk)(buf, starts, ends)
+    if w is None:
+        w = fb.walk(buf, starts, ends)
+    setpoint = (w.msgid == _SETPOINT_IDS[0]) | (w.msgid == _SETPOINT_IDS[1])
+    keep = w.ok.copy()
+    keep[w.dg[~setpoint]] = False
+    return keep.tolist()
 
 
 def _uniform_walk(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> fb.FrameWalk | None:
@@ -667,7 +670,8 @@ class SitlServer:
         waits (:func:`setpoint_datagrams`; :meth:`protocol.udp.Inbox.pull`, each datagram
         looked at once however long the backlog lasts) and handle them now, in their
         order, ahead of the rest (the rule: the module docstring); returns how many."""
-        taken = self.inbox.pull(_setpoints_among)
+        jit = self.engine.encode_jit
+        taken = self.inbox.pull(lambda ds: setpoint_datagrams([d.data for d in ds], jit))
         if taken:
             if not self.setpoints_first:
                 log.info(
