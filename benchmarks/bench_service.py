@@ -206,7 +206,8 @@ def fleet_worker(
     and run); with ``profile`` under cProfile (CPU time), written there on SIGTERM;
     ``reorder`` False: the server with ``rx_reorder=False`` (a tree before session 15 has
     no such argument: it is passed only then). At the end the server's count of setpoint
-    datagrams taken ahead of a backlog goes to stderr (:data:`_FIRST_LINE`)."""
+    datagrams taken ahead of a backlog goes to stderr (:data:`_FIRST_LINE`), and what its
+    transport dropped (:data:`_DROPPED_LINE`)."""
     import logging
 
     from protocol.clock import SimClock
@@ -241,6 +242,8 @@ def fleet_worker(
 
     def first() -> None:
         print(_FIRST_LINE, getattr(server, "setpoints_first", 0), file=sys.stderr, flush=True)
+        lost = server.stats().rejected["transport_dropped"]
+        print(_DROPPED_LINE, lost, file=sys.stderr, flush=True)
 
     if profile is None:
         asyncio.run(serve(engine, server))
@@ -264,15 +267,22 @@ _FIRST_LINE = "bench: setpoint datagrams taken first"
 took ahead of a receive backlog (``SitlServer.setpoints_first``; 0 on a tree without)."""
 
 
+_DROPPED_LINE = "bench: datagrams the transport dropped"
+"""The same for what the fleet's sockets lost (the inbox full, the rate limit, the kernel's
+buffer overflowing: ``ServerStats.rejected["transport_dropped"]``)."""
+
+
 def fleet_log_counts(log: str, procs: int) -> dict:
-    """Failsafes, OFFBOARD refusals and setpoints taken first in the fleet logs
+    """Failsafes, OFFBOARD refusals, setpoints taken first and transport drops in the fleet logs
     ``{log}-{c}.log`` (:func:`start_fleet`)."""
     text = "".join(Path(f"{log}-{c}.log").read_text() for c in range(procs))
     first = [int(m) for m in re.findall(rf"^{_FIRST_LINE} (\d+)$", text, flags=re.M)]
+    lost = [int(m) for m in re.findall(rf"^{_DROPPED_LINE} (\d+)$", text, flags=re.M)]
     return {
         "failsafes": text.count("Failsafe: offboard signal lost"),
         "denied": text.count("Offboard denied"),
         "setpoints_first": sum(first) if first else None,
+        "transport_dropped": sum(lost) if lost else None,
     }
 
 
@@ -881,7 +891,8 @@ def main() -> int:
                     print(
                         f"      fleet log: {r['failsafes']} failsafes, {r['denied']} OFFBOARD "
                         f"denied, {r['setpoints_first']} setpoint datagrams taken first "
-                        f"(rx_reorder {'on' if r['rx_reorder'] else 'off'})",
+                        f"(rx_reorder {'on' if r['rx_reorder'] else 'off'}), "
+                        f"{r['transport_dropped']} dropped by the transport",
                         flush=True,
                     )
         if args.json:
