@@ -408,3 +408,44 @@ def test_inbox_pull_takes_what_it_picks_and_looks_at_each_datagram_once() -> Non
     box.put(Datagram(0, b"\x01", GCS))
     with pytest.raises(ValueError, match="one flag per datagram"):
         box.pull(lambda ds: [])
+
+
+def test_setpoints_first_within_a_step_change_nothing_but_the_order_of_work() -> None:
+    """The whole engage burst and the step's setpoints queued (a backlog), all taken
+    before the next step: with the setpoints first, every vehicle ends as in wire order
+    (the same bytes sent, modes, setpoints, counters, budget, sequence numbers), since
+    nothing a setpoint stores moves with the mode here (no yaw) and no step comes between:
+    what the reordering changes is only when a setpoint counts, never what it does."""
+    runs = []
+    for reorder in (False, True):
+        eng, srv, eps = _fleet(reorder)
+        encs = [Encoder(255, 190) for _ in range(L)]
+        for s in range(5):
+            asyncio.run(srv.handle_batch(_setpoints(encs, s)))
+            srv.send_step(eng.step())
+        for d in _burst(encs, 5):
+            assert srv.inbox.put(d)
+        _turns(srv, 200)
+        assert srv.inbox.pending() == 0
+        assert (srv.setpoints_first > 0) is reorder
+        srv.send_step(eng.step())
+        f = eng.fleet
+        runs.append(
+            {
+                "sent": [ep.sent for ep in eps],
+                "ep_peers": [list(ep.peers) for ep in eps],
+                "mode": f.mode.tolist(),
+                "sp": [f.sp_kind.tolist(), f.sp_pos.tolist(), f.sp_vel.tolist()],
+                "sp_time": f.sp_time.tolist(),
+                "yaw_target": f.yaw_target.tolist(),
+                "state": f.state.tolist(),
+                "counts": eng.counts.tolist(),
+                "rejections": eng.rejections.counts.tolist(),
+                "decoders": [d.counters.as_dict() for d in eng.decoders],
+                "budget": [eng.budget.peers(k) for k in range(eng.n)] if eng.budget else None,
+                "seq": eng.seq.tolist(),
+            }
+        )
+    for key in runs[0]:
+        assert runs[1][key] == runs[0][key], key
+    assert set(runs[1]["mode"]) == {Mode.OFFBOARD}

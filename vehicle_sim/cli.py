@@ -403,6 +403,8 @@ async def serve(
     )
     refused = {k: v for k, v in st.rejected.items() if v}
     log.info("refused/dropped input: %s", refused or "none")
+    if st.setpoints_first:
+        log.info("%d setpoint datagrams taken ahead of a receive backlog", st.setpoints_first)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
