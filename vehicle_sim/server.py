@@ -608,7 +608,10 @@ class SitlServer:
         0.5 s offboard-loss timeout, and the vehicles failed safe although every setpoint
         had arrived in time (docs/benchmarks.md, "One fleet process for 1000 vehicles
         through the engage burst"). Draining first applies what arrived before the step
-        in the step it arrived for; the bound keeps a flood from stopping the physics."""
+        in the step it arrived for; the bound keeps a flood from stopping the physics.
+        With ``rx_reorder`` the first of those turns takes the waiting setpoints ahead of
+        the rest (:meth:`_setpoints_first`), so a drain cut short by its bound has still
+        applied them (docs/benchmarks.md, "Setpoints first behind a backlog")."""
         inbox = self.inbox
         if not inbox.pending():
             return 0
