@@ -9,7 +9,8 @@ service's options, ``--warm`` ticks first) and pickles every measured tick's
 n = 1000). ``--replay`` calls each again, in ``--repeats`` passes over the ticks in order
 after an untimed one (a shared ``work`` dict, as the controller keeps it), and prints, in
 CPU ms of each tick's best pass: the projection's p50 / p99 / max, the
-hold-safe search kernel's (``jit.held_search``, timed around its calls), the numpy
+hold-safe search kernel's (``jit.held_search_pruned``, or ``jit.held_search`` in a tree
+without it, timed around its calls), the numpy
 around that search (``_held_search_jit`` less the kernel), and the worst ticks with their
 candidate counts (points the kernel evaluated, and how many of them were feasible). It
 also counts the ticks whose outputs differ from the captured ones in any bit: a faster
@@ -76,7 +77,8 @@ def replay(path: str, repeats: int) -> None:
     n, calls = data["n"], data["calls"]
     kern = select(None, n, auto_min=SERVICE_MIN_VEHICLES)
     acc = {"kernel": 0.0, "search": 0.0, "cand": 0, "feas": 0}
-    real_search, real_jit = jit_mod.held_search, robust._held_search_jit
+    name = "held_search_pruned" if hasattr(jit_mod, "held_search_pruned") else "held_search"
+    real_search, real_jit = getattr(jit_mod, name), robust._held_search_jit
 
     def search(*a):
         t0 = CLOCK()
@@ -93,7 +95,8 @@ def replay(path: str, repeats: int) -> None:
         finally:
             acc["search"] += CLOCK() - t0
 
-    jit_mod.held_search, robust._held_search_jit = search, around
+    setattr(jit_mod, name, search)
+    robust._held_search_jit = around
     work: dict = {}
     # an untimed pass first: every kernel loaded (the first back-off bisection of a
     # process loads its compiled code, ~5 ms), and every output checked

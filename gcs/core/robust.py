@@ -742,9 +742,10 @@ def _exact_bad(tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
 
 
 class _HeldSearch:
-    """The compiled search (``jit.held_search``) for one fleet: the starts' real and
-    imaginary parts and speeds (n, S) (a vehicle's starts side by side), and per vehicle
-    the start that broke its last candidate."""
+    """The compiled search (``jit.held_search_pruned``: ``jit.held_search`` with a sure
+    group test over each vehicle's starts first) for one fleet: the starts' real and
+    imaginary parts and speeds (n, S) (a vehicle's starts side by side), per vehicle the
+    start that broke its last candidate and the disc that bounds its starts."""
 
     def __init__(self, jit, tr, sv, tau_v, lim, dt: float) -> None:
         self.jit, self.tr, self.sv, self.tau_v, self.lim, self.dt = jit, tr, sv, tau_v, lim, dt
@@ -754,6 +755,11 @@ class _HeldSearch:
         else:
             self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
+        # per vehicle the disc bounding its starts (jit.held_search_pruned fills it on
+        # first use), and the search's counts (group-cleared candidates, start tests)
+        self.centre = np.full(sv.shape[1], -1, dtype=np.int64)
+        self.rho = np.empty(sv.shape[1])
+        self.stats = np.zeros(2, dtype=np.int64)
         self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
         self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)
 
@@ -789,11 +795,11 @@ class _HeldSearch:
         rows = np.arange(m) if rows is None else rows
         q_re, q_im, q_abs = self.q
         while rows.size:
-            self.jit.held_search(
+            self.jit.held_search_pruned(
                 q_re, q_im, q_abs, cols, re, im, band_bad, tau, e_c, float(lim.v_min),
                 float(lim.v_max), float(lim.a_min), float(lim.a_max), float(lim.omega_min),
                 float(lim.omega_max), HELD_TOL, float(self.dt), MIN_SPEED_FOR_HEADING, rows,
-                begin, self.hint, stop, status,
+                begin, self.hint, stop, status, self.centre, self.rho, self.stats,
             )  # fmt: skip
             pend = rows[status[rows] == 2]
             if not pend.size:

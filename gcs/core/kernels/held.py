@@ -526,3 +526,270 @@ def step_scan(
             if rs == 2:
                 f = np.uint8(2)
         flags[t] = f
+
+
+GROUP_MARGIN = 3.0
+""":func:`_group_clear` keeps its limits by this many times :data:`gcs.core.holdsafe.HELD_TOL`'s
+margins (:func:`held_candidate` keeps one): one for held_candidate's own test, one for
+the few ulps by which its computed values differ from the exact ones, one for this
+test's own rounding (each far above any rounding)."""
+
+
+@numba.njit(**_JIT)
+def _group_disc(q_re, q_im, col, centre, rho):
+    """One vehicle's starts ``q[col]`` (S,) bounded by a disc in the velocity plane: its
+    centre the start nearest their mean (``centre[col]``, an index), its radius ρ ≥ every
+    start's distance from it (``rho[col]``, raised by 1e-9 relative over the computed
+    distances; +inf when a start is not finite, so that no group test clears)."""
+    S = q_re.shape[1]
+    mr = 0.0
+    mi = 0.0
+    for j in range(S):
+        mr += q_re[col, j]
+        mi += q_im[col, j]
+    mr /= S
+    mi /= S
+    best = 0
+    bd = math.inf
+    finite = True
+    for j in range(S):
+        x = (q_re[col, j] - mr) ** 2 + (q_im[col, j] - mi) ** 2
+        finite &= math.isfinite(q_re[col, j]) and math.isfinite(q_im[col, j])
+        if x < bd:
+            bd = x
+            best = j
+    cr = q_re[col, best]
+    ci = q_im[col, best]
+    r = 0.0
+    for j in range(S):
+        x = math.sqrt((q_re[col, j] - cr) ** 2 + (q_im[col, j] - ci) ** 2)
+        r = max(r, x)
+    centre[col] = best
+    rho[col] = r * (1.0 + 1e-9) if finite else math.inf
+
+
+@numba.njit(**_JIT)
+def _group_clear(  # noqa: PLR0911 (each test a sure exit)
+    cr, ci, ca, rho, vr, vi, tv, et, v_min, v_max, a_min, a_max, w_min, w_max, tol, dt,
+    min_speed, cross_ok, b_hi, b_lo,
+):  # fmt: skip
+    """Whether every start q in the disc |q − c| ≤ ρ (c = cr + i·ci, |c| = ``ca``,
+    numpy's) certainly passes :func:`held_candidate`'s test (with ``step``) for the
+    reference v = (vr, vi): True only for sure, from the centre's numbers and bounds of
+    how far each test's value can move over the disc; False is "not known" (the caller
+    then tests the starts one by one). A vehicle's starts lie in its disc
+    (:func:`_group_disc`), so a True clears a candidate in the cost of about one start.
+
+    Every value of a start q below is exact (real numbers); held_candidate computes each
+    within a few ulps of its magnitudes, far below its margins (HELD_TOL = 1e-9 relative),
+    and every test here keeps :data:`GROUP_MARGIN` times those margins, taken at upper
+    bounds of their scales over the disc (|q| ≤ A = |c| + ρ, |d| ≤ |d_c| + ρ with d = v − q,
+    |v| = V). Bounds over the disc, for every q in it (d_c = v − c, P the distance from 0
+    to the segment [c, v], so that the distance pm(q) from 0 to [q, v] is ≥ Pm = P − ρ, each
+    point q + s·d being within (1 − s)·ρ of c + s·d_c):
+
+    * |d| ≥ |d_c| − ρ > 0 (no start at v), |q| ≥ |c| − ρ > 0, pm(q) ≥ Pm > 0;
+    * speed: |v| < max(v_max, |c| − ρ) and pm(q) > min(v_min, A) (the held path's speed
+      above max(v_max, |q|) or below min(v_min, |q|));
+    * the first step e = e_t·q + g·v (g = 1 − e_t): |e| within ρ of |e_c| (e_t ≤ 1), and
+      f(q) = |e| − |q| has gradient e_t·ê − q̂, where |ê − q̂| ≤ 2|e − q|/|e| and
+      e − q = g·d + (g − (1 − e_t))·q (g rounded), sharpened to 2|e − q|/(|e| + |q|)
+      (Dunkl–Williams): |∇f| ≤ L₃ = g + 2(g·|d| + 1e-15·A)/(|e| + |q|),
+      so f(q) ≤ f(c) + L₃ρ and ≥ f(c) − L₃ρ; the step's band hi ≥ min(v_max, |q| + a_max·Δt)
+      and lo ≤ max(v_min, |q| + a_min·Δt), so |e| − hi ≤ max(|e| − v_max, f − a_max·Δt) and
+      lo − |e| ≤ max(v_min − |e|, a_min·Δt − f); |q| and |e| both above min_speed;
+    * its turn θ(q) = arg(e/q) = arg(e_t + g·v/q): |∇θ| ≤ g·|v|/(|e|·|q|) = L₅ (the
+      argument's gradient is 1/|·|, that of v/q has norm |v|/|q|²), θ(c) by atan2; with
+      θ within (b_lo, b_hi) ⊂ (−π, π) either held_candidate's cross products clear it or its
+      atan2 keeps the bounds by its margin;
+    * the held path's acceleration maximum M(q) = max_s φ(s, q), φ = τ·a = (1 − s)·p̂·d,
+      p = (1 − s)·q + s·v: ∂φ/∂q along a unit u is (1 − s)(−p̂·u + (1 − s)·d⊥·u/|p|)
+      with |d⊥| = |cross(p, d)|/|p| = |cross(q, v)|/|p|, so |∇φ| ≤ 1 + C/Pm² = L₆ with
+      C = |cross(c, v)| + ρ|v| ≥ |cross(q, v)|, and the maximum of L₆-Lipschitz functions is
+      L₆-Lipschitz: M(q) ≤ U(c) + L₆ρ, U(c) ≥ M(c) the bound of :func:`_clear`
+      (max(0, min(K, |d|))) or, tighter, of :func:`_clear_acc` (the cubic's root from
+      above); the minimum a(0) = q̂·d ≥ max(−|d|, a_c(0) − (1 + |v|/|q|)·ρ) (∇(q̂·v) has
+      norm ≤ |v|/|q|);
+    * the heading rate's magnitude Ω(q) = max_s |cross(q, v)|(1 − s)/(τ|p|²):
+      |∇| ≤ (|v|/pm² + 2C/pm³)/τ = L₈ (cross(u, v) ≤ |v|, ∂|p|² = 2(1 − s)·p·u), Ω(c) the
+      value at s* (its maximiser) raised by 1e-10 relative for its rounding; kept below
+      min(ω_max, −ω_min).
+
+    The tests computed here round too: each is kept by a further margin of the same size,
+    millions of times what its rounding can be. NaN fails every comparison: False."""
+    if not (rho < math.inf and tv > 0.0 and 0.0 < et <= 1.0 and cross_ok):
+        return False
+    M = GROUP_MARGIN * tol
+    V = math.sqrt(vr * vr + vi * vi)
+    dr = vr - cr
+    di = vi - ci
+    Dc = math.sqrt(dr * dr + di * di)
+    A = ca + rho
+    Am = ca - rho
+    Dm = Dc + rho
+    if not (Am > 0.0 and Dc - rho > M * (Dc + 1.0)):
+        return False
+    ms = M * (A + Dm + V + 1.0)
+    if not (max(v_max, Am) - ms > V):
+        return False
+    # the speed minimum
+    inv = 1.0 / Dc
+    qd = cr * dr + ci * di
+    sm = min(max(-qd * inv * inv, 0.0), 1.0)
+    pr = cr + sm * dr
+    pi = ci + sm * di
+    Pm = math.sqrt(pr * pr + pi * pi) - 1e-12 * (ca + Dc) - rho
+    if not (Pm > 0.0 and Pm > min(v_min, A) + ms):
+        return False
+    # the first step: its speed band and min_speed
+    g = 1.0 - et
+    er = et * cr + g * vr
+    ei = et * ci + g * vi
+    s1 = math.sqrt(er * er + ei * ei)
+    s1m = s1 - rho
+    if not (s1m > 0.0):
+        return False
+    f = s1 - ca
+    L3 = g + 2.0 * (g * Dm + 1e-15 * A) / (s1m + Am)
+    mv = M * (A + s1 + rho + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+    ok = s1 + rho - v_max < -mv
+    ok &= f + L3 * rho - a_max * dt < -mv
+    ok &= v_min - s1m < -mv
+    ok &= a_min * dt - f + L3 * rho < -mv
+    ok &= Am > min_speed + M * (A + 1.0)
+    ok &= s1m > min_speed + M * (s1 + rho + 1.0)
+    if not ok:
+        return False
+    # its turn
+    zx = er * cr + ei * ci
+    zy = ei * cr - er * ci
+    th = math.atan2(zy, zx)
+    L5 = g * V / (Am * s1m)
+    if not (th + L5 * rho < b_hi - M and th - L5 * rho > b_lo + M):
+        return False
+    # the held path's acceleration
+    if not (a_max > 0.0 and a_min < 0.0):
+        return False
+    ma = M * (A + Dm + 1.0)
+    cross = cr * vi - ci * vr
+    C = abs(cross) + rho * V + 1e-12 * ca * V
+    P2 = Pm * Pm
+    K = qd * inv + Dc
+    U = max(0.0, min(K, Dc))
+    hh = abs((dr * ci - di * cr) * inv)
+    if hh > 0.0 and K > 0.0:  # the cubic's root from above, as _clear_acc
+        kap = K / hh
+        y = min(0.5 * kap, math.sqrt(abs(kap)))
+        for _ in range(ROOT_STEPS):
+            y2 = y * y
+            y = y - (y2 * y + 2.0 * y - kap) / (3.0 * y2 + 2.0)
+        y = y * (1.0 + 1e-9)
+        y2 = y * y
+        res = y2 * y + 2.0 * y - kap
+        if res > 1e-12 * (abs(y2 * y) + 2.0 * abs(y) + abs(kap)):
+            top = hh * y2 * math.sqrt(y2 + 1.0) * (1.0 + 1e-12)
+            U = min(U, max(top, 0.0))
+    U += 1e-12 * (ca + Dc + U)
+    if not (U + (1.0 + C / P2) * rho < tv * a_max - ma):
+        return False
+    a0 = qd / ca - 1e-12 * (ca + Dc) - (1.0 + V / Am) * rho
+    if not (min(max(a0, -Dm), 0.0) > tv * a_min + ma):
+        return False
+    # the held path's heading rate
+    wl = min(w_max, -w_min)
+    ss = min(max(1.0 - V * inv, 0.0), 1.0)
+    pr = cr + ss * dr
+    pi = ci + ss * di
+    r2 = pr * pr + pi * pi
+    if not (r2 > 0.0 and wl > 0.0):
+        return False
+    om = abs(cross) * (1.0 - ss) / (tv * r2) * (1.0 + 1e-10) + 1e-12 * ca * V / (tv * P2)
+    L8 = (V / P2 + 2.0 * C / (P2 * Pm)) / tv
+    mw = M * (wl + A * V / (tv * P2))
+    return om + L8 * rho < wl - mw
+
+
+@numba.njit(**_JIT)
+def held_search_pruned(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
+    w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status, centre, rho, stats,
+):  # fmt: skip
+    """:func:`held_search` (the same arguments, and the same stop, status and hints) with
+    a group test first: a candidate whose every start :func:`_group_clear` clears at once
+    (the vehicle's disc ``centre``/``rho`` (n,), filled on first use where ``centre`` is
+    −1, :func:`_group_disc`) is feasible for sure, without a start's own test. Only a sure
+    answer is taken (a start it clears passes held_candidate's test), and a candidate's
+    flag does not depend on which starts are tested, so the results are held_search's.
+    Within a call a vehicle stops trying the group test at its first failure (its later
+    points are nearer the end of the feasible run, where one start's margin is small).
+    ``stats`` (2,) int64, added to: candidates cleared by the group test, starts given to
+    the per-start passes (:func:`_clear`)."""
+    K = vc_re.shape[0]
+    S = q_re.shape[1]
+    b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
+    none = np.zeros(S, dtype=np.uint8)
+    clear = np.empty(S, dtype=np.uint8)
+    work = np.empty((ACC_WORK_ROWS, S))
+    for r in range(rows.shape[0]):
+        t = rows[r]
+        col = cols[t]
+        st = np.uint8(0)
+        k = begin[t]
+        group = True
+        while k < K:
+            if band_bad[k, t]:
+                st = np.uint8(1)
+                break
+            vr = vc_re[k, t]
+            vi = vc_im[k, t]
+            if group:
+                if centre[col] < 0:
+                    _group_disc(q_re, q_im, col, centre, rho)
+                jc = centre[col]
+                if _group_clear(
+                    q_re[col, jc], q_im[col, jc], q_abs[col, jc], rho[col], vr, vi, tau[t],
+                    e[t], v_min, v_max, a_min, a_max, w_min, w_max, tol, dt, min_speed,
+                    cross_ok, b_hi, b_lo,
+                ):  # fmt: skip
+                    stats[0] += 1
+                    k += 1
+                    continue
+                group = False
+            first = hint[col]
+            flag = np.uint8(0)
+            j = first
+            if k == begin[t]:
+                flag, j = held_candidate(
+                    q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
+                    w_min, w_max, tol, True, e[t], dt, min_speed, first, 1, none,
+                )  # fmt: skip
+            if flag != 1:
+                stats[1] += S
+                n, n2 = _clear(
+                    q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], v_min, v_max, a_min,
+                    a_max, w_min, w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo,
+                    s_lo, clear,
+                )  # fmt: skip
+                if n2:
+                    n += _clear_acc(
+                        q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], a_min, a_max, tol,
+                        clear, work,
+                    )  # fmt: skip
+                if n < S:
+                    if k == begin[t]:
+                        clear[first] = 1
+                    f2, j = held_candidate(
+                        q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
+                        w_min, w_max, tol, True, e[t], dt, min_speed, first, S, clear,
+                    )  # fmt: skip
+                    flag = f2 if f2 == 1 or flag == 0 else flag
+            if flag == 1:
+                hint[col] = j
+                st = np.uint8(1)
+                break
+            if flag == 2:
+                st = np.uint8(2)
+                break
+            k += 1
+        stop[t] = k
+        status[t] = st
