@@ -19,6 +19,13 @@ over the vehicle's starts (:func:`_clear`, vectorised) clears those that keep ev
 by more than the margins without an angle or a cube root, a second (:func:`_clear_acc`)
 those whose only open test is the held path's acceleration, by an upper bound from the
 cubic's root approached from above; only the rest take the full test.
+
+Before those, :func:`held_search_pruned` (what the service runs) tries a group test: a
+vehicle's starts lie in a small disc of the velocity plane (:func:`_group_disc`, once per
+tick), and :func:`_group_clear` bounds how far each test's value can move over it
+(Lipschitz bounds in q, with margins far above rounding), so that a candidate whose every
+start keeps every limit for sure is cleared at the cost of about one start (on a switch
+tick at n = 1000 it spares 41 % of the start tests; docs/benchmarks.md, session 15).
 """
 
 from __future__ import annotations
