@@ -12,7 +12,9 @@ CPU ms of each tick's best pass: the projection's p50 / p99 / max, the
 hold-safe search kernel's (``jit.held_search_pruned``, or ``jit.held_search`` in a tree
 without it, timed around its calls), the numpy
 around that search (``_held_search_jit`` less the kernel), and the worst ticks with their
-candidate counts (points the kernel evaluated, and how many of them were feasible). It
+candidate counts (points the kernel evaluated, and how many of them were feasible) and,
+with ``held_search_pruned``, the starts its per-start passes tested (0 for a tree without
+it). It
 also counts the ticks whose outputs differ from the captured ones in any bit: a faster
 projection must give 0. ``--tree DIR`` imports ``gcs`` from another source tree (e.g. a
 checkout of the previous commit), so that two implementations replay the same inputs.
@@ -76,14 +78,16 @@ def replay(path: str, repeats: int) -> None:
         data = pickle.load(f)
     n, calls = data["n"], data["calls"]
     kern = select(None, n, auto_min=SERVICE_MIN_VEHICLES)
-    acc = {"kernel": 0.0, "search": 0.0, "cand": 0, "feas": 0}
+    acc = {"kernel": 0.0, "search": 0.0, "cand": 0, "feas": 0, "tests": 0}
     name = "held_search_pruned" if hasattr(jit_mod, "held_search_pruned") else "held_search"
     real_search, real_jit = getattr(jit_mod, name), robust._held_search_jit
 
     def search(*a):
+        before = int(a[25][1]) if len(a) > 25 else 0  # the pruned search's start tests
         t0 = CLOCK()
         real_search(*a)
         acc["kernel"] += CLOCK() - t0
+        acc["tests"] += int(a[25][1]) - before if len(a) > 25 else 0
         rows, begin, stop, status = a[18], a[19], a[21], a[22]
         acc["cand"] += int((stop[rows] - begin[rows] + (status[rows] != 0)).sum())
         acc["feas"] += int((stop[rows] - begin[rows]).sum())
@@ -107,7 +111,7 @@ def replay(path: str, repeats: int) -> None:
     rows = [None] * len(calls)
     for _ in range(repeats):  # passes over the ticks in order, as the service runs them
         for i, (a, kw, _) in enumerate(calls):
-            acc.update(kernel=0.0, search=0.0, cand=0, feas=0)
+            acc.update(kernel=0.0, search=0.0, cand=0, feas=0, tests=0)
             t0 = CLOCK()
             robust.project_robust(*a, **kw, kernels=kern, work=work)
             t = CLOCK() - t0
@@ -118,6 +122,7 @@ def replay(path: str, repeats: int) -> None:
                     acc["search"] - acc["kernel"],
                     acc["cand"],
                     acc["feas"],
+                    acc["tests"],
                 )
     x = np.array(rows)
     ms = x[:, :3] * 1e3
@@ -128,10 +133,10 @@ def replay(path: str, repeats: int) -> None:
         col = ms[:, j]
         print(f"{name:>22} {np.median(col):7.2f} {np.percentile(col, 99):7.2f} {col.max():7.2f}")
     print(f"ticks whose outputs differ from the captured ones: {differ}")
-    head = ("worst tick", "robust", "kernel", "numpy", "points", "feasible")
+    head = ("worst tick", "robust", "kernel", "numpy", "points", "feasible", "tests")
     print(" ".join(f"{h:>10}" for h in head))
     for i in np.argsort(-ms[:, 0])[:6]:
-        vals = (f"{ms[i, 0]:.2f}", f"{ms[i, 1]:.2f}", f"{ms[i, 2]:.2f}", int(x[i, 3]), int(x[i, 4]))
+        vals = (f"{ms[i, 0]:.2f}", f"{ms[i, 1]:.2f}", f"{ms[i, 2]:.2f}", *map(int, x[i, 3:6]))
         print(f"{i:>10} " + " ".join(f"{v:>10}" for v in vals))
 
 
