@@ -37,9 +37,13 @@ Each round evaluates only the vehicles still violating a bound, a heading angle 
 a cross-product test cannot rule out an excess, and with the numba kernels a compiled scan
 selects the few starts numpy must evaluate; the results are those of evaluating every
 transition every round, to the bit (``tests/test_robust_equivalence.py`` keeps that
-implementation as its reference; figures in docs/benchmarks.md). The hold-safe search
-(:func:`robust_horizontal_held`) runs, with numba, as one compiled search per vehicle
-(:mod:`gcs.core.kernels.held`), with the same results.
+implementation as its reference; figures in docs/benchmarks.md). With numba the
+shrinking rounds run in one compiled call with numpy's complex arithmetic reproduced
+where a probe finds it numpy's to the bit (:func:`_rounds_fused`), else in five compiled
+calls a round around numpy's (:class:`_Rounds`); ``tests/test_rounds_jit.py`` keeps the
+numpy rounds as their oracle. The hold-safe search (:func:`robust_horizontal_held`) runs,
+with numba, as one compiled search per vehicle (:mod:`gcs.core.kernels.held`), with the
+same results.
 """
 
 from __future__ import annotations

@@ -31,7 +31,17 @@ reproductions again: the starts' velocities (:func:`start_velocities`), the flag
 starts' worst excesses (:func:`excess_max`), a shrinking round's bound updates
 (:func:`tighten`) and the search's candidates (:func:`band_split`), each with its numpy
 kept as oracle in ``tests/test_robust_equivalence.py`` or
-``tests/test_hold_safe_equivalence.py``.
+``tests/test_hold_safe_equivalence.py``; so are a shrinking round's steps
+(:func:`round_point` … :func:`round_bounds`, ``tests/test_rounds_jit.py``).
+
+The exception to the first two rules: :func:`rounds_run`, the shrinking rounds in one
+call, reproduces numpy's complex arithmetic itself, as numpy's AVX2 loops compute it
+(:func:`cmul` with one product of each part fused by an explicit :func:`fma`,
+:func:`cabs`, :func:`cdiv`, :func:`cexp_i`; cos and atan2 are libm's on both sides). That
+is numpy's choice of code, not IEEE's, so it is used only where a probe
+(:func:`gcs.core.robust._complex_ops_exact`, through :func:`complex_ops`) finds these
+numpy's to the bit on this machine; elsewhere the rounds' complex arithmetic stays numpy's.
+The reproductions divide by zero as IEEE does (``error_model="numpy"``).
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
