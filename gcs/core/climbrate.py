@@ -33,7 +33,8 @@ autopilot's own setpoint clamp (SIM_CLAMP_SP: |z_c − z| ≤ (τ_z/τ_ż)·|ż|
 vehicle flies exactly the d it was sent.
 
 On time the vehicle then flies exactly the z_c = z_k + d the law computed: in lockstep or
-offline nothing changes. Pure numpy.
+offline nothing changes. Pure numpy (one compiled pass of the same operations where the
+caller passes the numba kernels).
 """
 
 from __future__ import annotations
@@ -127,7 +128,7 @@ def robust_climb(
 
         jit: the compiled kernels (``gcs.core.kernels``, None: numpy): one pass
             (``jit.robust_climb``), the same operations element by element, the same
-            bits (``tests/test_climbrate.py``).
+            bits (``tests/test_rounds_jit.py``).
 
     Returns:
         (d, changed, fallback) (n,): ``fallback`` where the robust set is empty (the
