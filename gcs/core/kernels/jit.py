@@ -458,8 +458,9 @@ def _scan_one(
 ):  # fmt: skip
     """:func:`robust_scan` for ``hold`` 1 (the hold-safe projection's rounds), the same
     flags with a fraction of its memory traffic: a start has one transition, so one pass
-    computes each start's speed excesses, margin, NaN and turn tests, keeps the
-    vehicles' maxima as it goes (no value kept is NaN: the maxima are those of
+    (two loops a start row: the values, then the tests on them, each with few arrays, so
+    they vectorise) computes each start's speed excesses, margin, NaN and turn tests,
+    keeps the vehicles' maxima as it goes (no value kept is NaN: the maxima are those of
     :func:`_max`) and marks in ``flags`` the few starts a flag can concern (bit 32: an
     excess above minus its margin, which a speed bit needs, every other start's speed bits
     being 0; bit 16: a turn the cross products cannot rule out). Then, for the marked
@@ -473,20 +474,28 @@ def _scan_one(
     t_row = np.zeros(k)
     top = np.full((4, k), -np.inf)
     n_mark = 0
+    top0 = np.full(k, -np.inf)
+    top1 = np.full(k, -np.inf)
+    ov = np.empty(k)
+    un = np.empty(k)
+    tl = np.empty(k)
+    fl = np.empty(k, dtype=np.uint8)
     for j in range(S):
         for i in range(k):
             xa = sv_re[j, i]
             ya = sv_im[j, i]
-            x1, y1, sa, s1, over, under, tol = _one_step(
-                xa, ya, e[i], f_re[i], f_im[i], v_min, v_max, a_min_dt, a_max_dt, margin, da
-            )
+            sa = math.sqrt(xa * xa + ya * ya)
+            x1 = e[i] * xa + f_re[i]
+            y1 = e[i] * ya + f_im[i]
+            s1 = math.sqrt(x1 * x1 + y1 * y1)
+            reach_lo = sa + a_min_dt
+            reach_hi = sa + a_max_dt
+            lo = min(max(v_min, reach_lo), reach_hi)
+            hi = max(min(v_max, reach_hi), reach_lo)
+            tol = margin * (sa + s1 + da)
+            over = s1 - hi
+            under = lo - s1
             nan = math.isnan(over) | math.isnan(under) | math.isnan(tol)
-            tol = tol if tol > 0.0 else 0.0
-            over = over if over > -np.inf else -np.inf
-            under = under if under > -np.inf else -np.inf
-            t_row[i] = tol if tol > t_row[i] else t_row[i]
-            top[0, i] = over if over > top[0, i] else top[0, i]
-            top[1, i] = under if under > top[1, i] else top[1, i]
             moving = (not (sa <= slow)) & (not (s1 <= slow))
             zx = x1 * xa + y1 * ya
             zy = y1 * xa - x1 * ya
@@ -494,10 +503,27 @@ def _scan_one(
             up = (not (zy * c_hi - zx * s_hi <= thr)) | nohead
             down = (not (zx * s_lo - zy * c_lo <= thr)) | nohead
             turn = moving & (up | down)
+            ov[i] = over
+            un[i] = under
+            tl[i] = tol
+            fl[i] = np.uint8(3) * np.uint8(nan) | np.uint8(16) * np.uint8(turn)
+        for i in range(k):
+            tol = tl[i]
+            over = ov[i]
+            under = un[i]
+            tol = tol if tol > 0.0 else 0.0
+            over = over if over > -np.inf else -np.inf
+            under = under if under > -np.inf else -np.inf
+            t_row[i] = tol if tol > t_row[i] else t_row[i]
+            top0[i] = over if over > top0[i] else top0[i]
+            top1[i] = under if under > top1[i] else top1[i]
             near = (not (over <= -tol)) | (not (under <= -tol))
-            f = np.uint8(3) * np.uint8(nan) | np.uint8(16) * np.uint8(turn)
+            f = fl[i]
             flags[j, i] = f | np.uint8(32) * np.uint8(near)
-            n_mark += np.int64(turn | near)
+            n_mark += np.int64((f >= 16) | near)
+    for i in range(k):
+        top[0, i] = top0[i]
+        top[1, i] = top1[i]
     marked = np.empty(n_mark, dtype=np.int64)
     p = 0
     if n_mark:
