@@ -37,9 +37,13 @@ Each round evaluates only the vehicles still violating a bound, a heading angle 
 a cross-product test cannot rule out an excess, and with the numba kernels a compiled scan
 selects the few starts numpy must evaluate; the results are those of evaluating every
 transition every round, to the bit (``tests/test_robust_equivalence.py`` keeps that
-implementation as its reference; figures in docs/benchmarks.md). The hold-safe search
-(:func:`robust_horizontal_held`) runs, with numba, as one compiled search per vehicle
-(:mod:`gcs.core.kernels.held`), with the same results.
+implementation as its reference; figures in docs/benchmarks.md). With numba the
+shrinking rounds run in one compiled call with numpy's complex arithmetic reproduced
+where a probe finds it numpy's to the bit (:func:`_rounds_fused`), else in five compiled
+calls a round around numpy's (:class:`_Rounds`); ``tests/test_rounds_jit.py`` keeps the
+numpy rounds as their oracle. The hold-safe search (:func:`robust_horizontal_held`) runs,
+with numba, as one compiled search per vehicle (:mod:`gcs.core.kernels.held`), with the
+same results.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ import numpy as np
 from gcs.core.climbrate import robust_climb
 from gcs.core.holdsafe import HELD_TOL, held_breaks
 from gcs.core.kernels import Kernels, select
-from gcs.core.projection import project_polar, rate_band
+from gcs.core.projection import TWO_PI, project_polar, rate_band
 
 MIN_SPEED_FOR_HEADING = 0.1
 """m/s: below this, heading (and heading rate) is undefined, as in the metrics."""
@@ -483,13 +487,37 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
     vk = sv[0]
     e = disc.e
     speed = np.abs(vk)
-    lo, hi = rate_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
-    on_lo, on_hi = lo.copy(), hi.copy()
-    a_lo = np.full(speed.shape, lim.omega_min * dt)
-    a_hi = np.full(speed.shape, lim.omega_max * dt)
-    on_alo, on_ahi = a_lo.copy(), a_hi.copy()
     fallback = np.zeros(speed.shape, dtype=bool)
-    scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+    if _rounds_apply(tr, w_des, e, jit) and _complex_ops_exact(jit):
+        w, on = _rounds_fused(tr, w_des, e, speed, fallback, jit)
+    elif _rounds_apply(tr, w_des, e, jit):
+        rounds = _Rounds(tr, w_des, e, speed, jit)
+        bounds, on, scale = rounds.bounds()
+        w = rounds.run(bounds, on, fallback, scale)
+    else:
+        lo, hi = rate_band(speed, lim.v_min, lim.v_max, lim.a_min, lim.a_max, dt)
+        a_lo = np.full(speed.shape, lim.omega_min * dt)
+        a_hi = np.full(speed.shape, lim.omega_max * dt)
+        on = (lo.copy(), hi.copy(), a_lo.copy(), a_hi.copy())
+        scale = np.maximum(np.maximum(speed, np.abs(w_des)), 1.0)
+        w = _rounds_numpy(tr, w_des, e, (lo, hi, a_lo, a_hi), on, fallback, scale, jit)
+    on_lo, on_hi, on_alo, on_ahi = on
+    if fallback.any():
+        idx = np.flatnonzero(fallback)
+        w_on, _ = _point(vk, w_des, on_lo, on_hi, on_alo, on_ahi, e, idx)
+        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold, jit)
+        w[idx] = w_bo
+        fallback[idx] = ~ok
+    return w, w == w_des, fallback
+
+
+def _rounds_numpy(tr, w_des, e, bounds, on, fallback, scale, jit):
+    """:func:`_horizontal`'s shrinking rounds as numpy computes them (every backend but
+    :class:`_Rounds`'s case): the points w (n,) complex; ``fallback`` (n,) set in place
+    where a vehicle's bounds crossed or the rounds did not converge."""
+    vk = tr.sv[0]
+    lo, hi, a_lo, a_hi = bounds
+    on_lo, on_hi, on_alo, on_ahi = on
     w = np.empty(vk.shape, dtype=complex)
     rows = None  # all vehicles in the first round, then those still violating
     for _ in range(ROUNDS):
@@ -535,13 +563,293 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
         w[rows] = w_r
         over, under, h_over, h_under = tr.excess(rows, vc)
         fallback[rows] |= (over > 0) | (under > 0) | (h_over > 0) | (h_under > 0)
-    if fallback.any():
-        idx = np.flatnonzero(fallback)
-        w_on, _ = _point(vk, w_des, on_lo, on_hi, on_alo, on_ahi, e, idx)
-        w_bo, ok = _back_off(sv[:, idx], vk[idx], w_on, e[idx], lim, dt, hold, jit)
-        w[idx] = w_bo
-        fallback[idx] = ~ok
-    return w, w == w_des, fallback
+    return w
+
+
+def _rounds_apply(tr, w_des, e, jit) -> bool:
+    """Whether :class:`_Rounds` computes the shrinking rounds: with the compiled kernels,
+    on arrays of the types it takes, for a fleet small enough that numpy computes every
+    element of its products alike whatever the array's size (below :data:`ELIDE_BYTES`,
+    as :func:`_point` and :func:`gcs.core.projection._project_angles` assume), with
+    limits and Δt that are Python numbers (numpy would compute a float32 limit's products
+    in float32)."""
+    sv = tr.sv
+    return (
+        jit is not None
+        and 16 * sv.shape[1] < ELIDE_BYTES
+        and sv.dtype == np.complex128
+        and sv.flags.c_contiguous
+        and w_des.dtype == np.complex128
+        and w_des.shape == sv.shape[1:]
+        and w_des.flags.c_contiguous
+        and isinstance(e, np.ndarray)
+        and e.dtype == np.float64
+        and e.shape == w_des.shape
+        and isinstance(tr.dt, int | float)
+        and all(isinstance(getattr(tr.lim, k), int | float) for k in _HORIZONTAL_LIMITS)
+    )
+
+
+_HORIZONTAL_LIMITS = ("v_min", "v_max", "a_min", "a_max", "omega_min", "omega_max")
+
+
+class _Rounds:
+    """:func:`_rounds_numpy` with the compiled kernels, the same points bit for bit: each
+    round's real arithmetic (the rectangle tests and boundary angles of the on-time points,
+    the gathers, the pre-test scan, the worst excesses, the bound updates and the
+    fallbacks) in five compiled calls on the round's vehicles, and numpy's complex abs,
+    angle, products, exp and cos (whose bits numba does not give) on the few elements that
+    need them. What does not change between rounds is computed once for every vehicle:
+    |w_des|, arg(w_des·v̄_k), v̂_k, e·v_k, 1 − e and w_des's (1 − e)·v_c (a point inside
+    its rectangle is w_des itself). Each element takes the operations it took in
+    :func:`_point` and :meth:`_Transitions.excess` (numpy computes an element of these
+    products the same in any contiguous array below :data:`ELIDE_BYTES`), so the values
+    are theirs; only fewer numpy calls are made (a round on 2–20 vehicles was ~0.15 ms of
+    them, docs/benchmarks.md)."""
+
+    def __init__(self, tr, w_des: np.ndarray, e: np.ndarray, speed: np.ndarray, jit) -> None:
+        self.tr, self.w_des, self.e, self.speed, self.jit = tr, w_des, e, speed, jit
+        vk = self.vk = tr.sv[0]
+        n = vk.size
+        # what _project_angles computes of w_des for every vehicle, in every round
+        self.rho = np.abs(w_des)
+        self.delta = np.angle(w_des * vk.conj())
+        self.one_e = 1.0 - e
+        self.ekv = e * vk
+        self.forced_des = self.one_e * ((w_des - self.ekv) / self.one_e)
+        self.undef = speed < _EPS
+        self._base: np.ndarray | None = None
+        self.every = np.arange(n)  # the first round's vehicles
+        self.w = np.empty(n, dtype=complex)
+        self.forced = np.empty(n, dtype=complex)
+        self.bad = np.empty(n, dtype=np.int64)
+        self.beta = np.empty(n)
+        self.arg = np.empty(n)
+        self.r_new = np.empty(n)
+        self.base_b = np.empty(n, dtype=complex)
+        self.ekv_b = np.empty(n, dtype=complex)
+        self.g_b = np.empty(n)
+        lim, dt = tr.lim, tr.dt
+        heading = tr.pre_hi is not None and tr.pre_lo is not None
+        c_hi, s_hi = tr.pre_hi if heading else (1.0, 0.0)
+        c_lo, s_lo = tr.pre_lo if heading else (1.0, 0.0)
+        v_min, v_max = float(lim.v_min), float(lim.v_max)
+        a_lo_dt, a_hi_dt = float(lim.a_min * dt), float(lim.a_max * dt)
+        b_hi, b_lo = float(lim.omega_max * dt), float(lim.omega_min * dt)
+        self.scan_args = (
+            tr.sv, tr._sv_re, tr._sv_im, tr.s0, tr._e_c, tr.hold, v_min, v_max, a_lo_dt,
+            a_hi_dt, MIN_SPEED_FOR_HEADING, SPEED_TOL, heading, c_hi, s_hi, c_lo, s_lo,
+            b_hi, b_lo, HEADING_TOL,
+        )  # fmt: skip
+        self.worst_args = (v_min, v_max, a_lo_dt, a_hi_dt, MIN_SPEED_FOR_HEADING, b_hi, b_lo)
+        self.ref = 16 * tr.hold * tr.sv.shape[0] * n  # _excess_jit's product size
+
+    def bounds(self):
+        """The rounds' starting bounds, the on-time ones and the scale of their margins,
+        as :func:`_horizontal`'s numpy computes them (``jit.round_setup``): ((lo, hi,
+        a_lo, a_hi), (the same, on time), scale), (n,) each."""
+        tr, dt = self.tr, self.tr.dt
+        lim = tr.lim
+        rows = np.empty((9, self.vk.size))
+        self.jit.round_setup(
+            self.speed, self.rho, float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+            float(lim.a_max * dt), float(lim.omega_min * dt), float(lim.omega_max * dt), rows,
+        )  # fmt: skip
+        return (rows[0], rows[1], rows[2], rows[3]), (rows[4], rows[5], rows[6], rows[7]), rows[8]
+
+    @property
+    def base(self) -> np.ndarray:
+        """v̂_k (n,) as :func:`gcs.core.projection._outside` computes it (w_des's own
+        direction, or +x, where the heading is undefined), on first use."""
+        if self._base is None:
+            if self.undef.any():
+                b = np.where(self.undef, np.where(self.rho > 0, self.w_des, 1.0), self.vk)
+                self._base = b / np.abs(b)
+            else:
+                self._base = self.vk / self.speed
+        return self._base
+
+    def evaluate(self, rows: np.ndarray, lo, hi, a_lo, a_hi):
+        """One round's points for the vehicles ``rows`` and their worst excesses: (at,
+        sel, w_sel, vk_sel, out) of :func:`gcs.core.kernels.jit.round_worst` (no vehicle
+        violating: ``at`` empty)."""
+        jit, hold = self.jit, self.tr.hold
+        nb = jit.round_point(
+            rows, self.w_des, self.forced_des, self.rho, self.delta, lo, hi, a_lo, a_hi,
+            self.undef, TWO_PI, self.w, self.forced, self.bad, self.beta, self.arg,
+        )  # fmt: skip
+        if nb:
+            cos_arg = np.cos(self.arg[:nb])
+            jit.round_radial(
+                rows, self.bad, cos_arg, self.rho, lo, hi, self.undef, self.base, self.ekv,
+                self.one_e, self.r_new, self.base_b, self.ekv_b, self.g_b,
+            )  # fmt: skip
+            g = self.g_b[:nb]
+            w_b = self.r_new[:nb] * self.base_b[:nb] * np.exp(1j * self.beta[:nb])
+            f_b = g * ((w_b - self.ekv_b[:nb]) / g)
+        else:
+            w_b = f_b = _NO_POINTS
+        whole = rows is self.every
+        _, r_idx, start, speed, e_p, f_p = jit.round_scan(
+            rows, whole, self.bad, w_b, f_b, self.w, self.forced, *self.scan_args
+        )
+        m = r_idx.size
+        if not m:  # no start can break a limit: no vehicle violates (-inf excesses)
+            return _NO_ROWS, _NO_ROWS, None, None, None
+        # the flagged starts' transitions, as _Transitions._excess_jit evaluates them
+        if hold == 1:
+            end = np.add(e_p * start, f_p)
+            s_end = np.abs(end).reshape(1, m)
+            z = _conj_product(end, start, self.ref)
+            d = np.arctan2(z.imag, z.real).reshape(1, m)  # np.angle(z)
+        else:
+            seq = np.empty((hold + 1, m), dtype=complex)
+            seq[0] = start
+            for j in range(1, hold + 1):
+                np.add(e_p * seq[j - 1], f_p, out=seq[j])
+            begin, ends = seq[:-1], seq[1:]
+            s_end = np.abs(ends)
+            d = np.angle(_conj_product(ends, begin, self.ref))
+        out = np.empty((4, rows.size))
+        got = jit.round_worst(speed, s_end, d, r_idx, rows, self.w, self.vk, *self.worst_args, out)
+        return (*got, out)
+
+    def run(self, bounds, on, fallback: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """The rounds: the points w (n,) complex; ``bounds`` (lo, hi, a_lo, a_hi) moved
+        and ``fallback`` set in place, as :func:`_rounds_numpy` does."""
+        lo, hi, a_lo, a_hi = bounds
+        rows = self.every
+        n_vk = 16 * self.vk.size
+        for r in range(ROUNDS):
+            at, sel, w_sel, vk_sel, out = self.evaluate(rows, lo, hi, a_lo, a_hi)
+            if not at.size:
+                break
+            rho = np.abs(w_sel)
+            z = _conj_product(w_sel, vk_sel, n_vk)
+            ang = np.arctan2(z.imag, z.real)  # np.angle(z)
+            rows = self.jit.round_bounds(
+                sel, at, out, rho, ang, scale, lo, hi, a_lo, a_hi, *on, fallback, r == 0
+            )
+            if not rows.size:
+                break
+        else:  # not converged in ROUNDS: those vehicles fall back too
+            at, sel, _, _, _ = self.evaluate(rows, lo, hi, a_lo, a_hi)
+            fallback[sel] = True
+        return self.w
+
+
+def _rounds_fused(tr, w_des, e, speed, fallback, jit):
+    """:class:`_Rounds` in one compiled call (``jit.rounds_run``, numpy's complex
+    arithmetic reproduced: only where :func:`_complex_ops_exact` says it is numpy's to the
+    bit): the points w (n,) and the on-time bounds (lo, hi, a_lo, a_hi); ``fallback`` set
+    in place."""
+    lim, dt, n = tr.lim, tr.dt, w_des.size
+    rows = np.empty((9, n))
+    jit.round_setup(
+        speed, np.abs(w_des), float(lim.v_min), float(lim.v_max), float(lim.a_min * dt),
+        float(lim.a_max * dt), float(lim.omega_min * dt), float(lim.omega_max * dt), rows,
+    )  # fmt: skip
+    heading = tr.pre_hi is not None and tr.pre_lo is not None
+    c_hi, s_hi = tr.pre_hi if heading else (1.0, 0.0)
+    c_lo, s_lo = tr.pre_lo if heading else (1.0, 0.0)
+    ref = 16 * tr.hold * tr.sv.shape[0] * n  # _excess_jit's product size
+    w = np.empty(n, dtype=complex)
+    args = (heading, c_hi, s_hi, c_lo, s_lo, _SWAPS and ref >= ELIDE_BYTES)
+    with np.errstate(all="ignore"):
+        jit.rounds_run(*_fused_args(tr, w_des, speed, rows, fallback, w, args))
+    if np.isnan(w).any():  # a NaN point: which NaN is numpy's to say (the probe's leeway)
+        fallback[:] = False
+        rounds = _Rounds(tr, w_des, e, speed, jit)
+        bounds, on, scale = rounds.bounds()
+        return rounds.run(bounds, on, fallback, scale), on
+    return w, (rows[4], rows[5], rows[6], rows[7])
+
+
+def _fused_args(tr, w_des, speed, rows, fallback, w, args) -> tuple:
+    """``jit.rounds_run``'s arguments (``args``: the heading pre-test's and the swap)."""
+    lim, dt = tr.lim, tr.dt
+    heading, c_hi, s_hi, c_lo, s_lo, swaps = args
+    return (
+        w_des, tr.sv, tr._sv_re, tr._sv_im, tr.s0, tr._e_c, speed, tr.hold, ROUNDS, rows,
+        fallback, w, TWO_PI, _EPS, swaps, float(lim.v_min), float(lim.v_max),
+        float(lim.a_min * dt), float(lim.a_max * dt), MIN_SPEED_FOR_HEADING, SPEED_TOL,
+        heading, c_hi, s_hi, c_lo, s_lo, float(lim.omega_max * dt),
+        float(lim.omega_min * dt), HEADING_TOL,
+    )  # fmt: skip
+
+
+_EXACT: dict[int, bool] = {}
+
+
+def _complex_ops_exact(jit) -> bool:
+    """Whether the compiled reproductions of numpy's complex multiply, abs, division by a
+    real, exp(1j·x), and of cos and atan2 (``jit.cmul``, ``cabs``, ``cdiv``, ``cexp_i``,
+    libm's) give this numpy's bits: a probe, once per process, on random values of every
+    magnitude and on signed zeros, subnormals, huge, infinite and NaN parts, in arrays of
+    several sizes below the elision threshold (the sizes :func:`_rounds_fused` computes
+    on). numpy's SIMD loops differ between CPUs and versions (its multiply fuses one
+    product of each part on AVX2, its abs is max·sqrt(1 + r²), not libm's hypot); where
+    any bit differs, :class:`_Rounds` keeps them numpy's."""
+    got = _EXACT.get(id(jit))
+    if got is None:
+        with np.errstate(all="ignore"):
+            got = _EXACT[id(jit)] = _probe_complex_ops(jit)
+    return got
+
+
+def _probe_complex_ops(jit) -> bool:
+    rng = np.random.default_rng(12)
+    special = [0.0, -0.0, 1.0, -1.0, 0.5, 3.0, 1e-310, -1e-310, 1e-300, 1e300, -1e300]
+    special = np.array([*special, np.inf, -np.inf, np.nan])
+    sx, sy = (g.ravel() for g in np.meshgrid(special, special))
+    for size in (1, 3, 17, 1000):
+        for _ in range(4):
+            mag = 10.0 ** rng.uniform(-8, 8, (4, size))
+            a = rng.normal(0, 1, size) * mag[0] + 1j * rng.normal(0, 1, size) * mag[1]
+            b = rng.normal(0, 1, size) * mag[2] + 1j * rng.normal(0, 1, size) * mag[3]
+            c = rng.uniform(-7, 7, size)
+            if not _ops_same(jit, a, b, c):
+                return False
+    for lo in range(0, sx.size, 64):  # every pair of special parts, 64 at a time
+        a = sx[lo : lo + 64] + 1j * sy[lo : lo + 64]
+        b = a[::-1].copy()
+        c = np.resize(special, a.size)
+        if not _ops_same(jit, a, b, c):
+            return False
+    return True
+
+
+def _ops_same(jit, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+    """The probe's comparison of each reproduction with numpy's, as the rounds call it."""
+    a, b, c = (np.ascontiguousarray(x) for x in (a, b, c))
+    want = (
+        a * b,
+        a * b.conj(),
+        np.abs(a),
+        a / np.ascontiguousarray(b.real),
+        np.exp(1j * c),
+        np.cos(c),
+        np.angle(a),
+        c * a,
+    )
+    out = np.empty(a.size, dtype=complex)
+    for kind, ref_c in enumerate(want):
+        jit.complex_ops(kind, a, b, c, out)
+        cplx = ref_c.dtype == complex
+        got = out.view(float) if cplx else np.ascontiguousarray(out.real)
+        ref = ref_c.view(float) if cplx else ref_c
+        # the same bits, or NaN on both sides (which NaN, numpy's SIMD and libm differ:
+        # _rounds_fused leaves such results to numpy)
+        same = (got.view(np.uint64) == ref.view(np.uint64)) | (np.isnan(got) & np.isnan(ref))
+        if not same.all():
+            return False
+    return True
+
+
+_EPS = 1e-9
+""":func:`gcs.core.projection.project_polar`'s default eps (m/s): below it, no heading."""
+_NO_POINTS = np.empty(0, dtype=complex)
+_NO_ROWS = np.empty(0, dtype=np.int64)
 
 
 def _point(vk, w_des, lo, hi, a_lo, a_hi, e, rows):
@@ -627,9 +935,13 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     some vehicles, on one vehicle: the back-off bisection (:func:`_back_off`, reached only
     where the shrinking rounds fail; the process's first one paid ~5.5 ms to load
     ``step_scan``, docs/benchmarks.md), the exact evaluation of the starts the scan
-    flags (``excess_max``, for a v_c beyond the speed band) and a shrinking round's
-    update (``tighten``). The arrays are built as in flight, so the kernels take the same
-    signatures (``tests/test_kernel_warmup.py``). Nothing is kept."""
+    flags (``excess_max``, for a v_c beyond the speed band; also for some vehicles only,
+    as the back-off evaluates them), a shrinking round's update (``tighten``) and a
+    whole shrinking round, in one call (:func:`_rounds_fused`) and in :class:`_Rounds`'s
+    steps (every one of its kernels): a point beyond the speed band, from starts that do
+    not all allow it. The arrays are built as in
+    flight, so the kernels take the same signatures (``tests/test_kernel_warmup.py``,
+    ``tests/test_rounds_jit.py``). Nothing is kept."""
     if kernels.jit is None:
         return
     v = 0.5 * (float(lim.v_min) + float(lim.v_max))
@@ -637,14 +949,32 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     e = np.array([0.5])
     _back_off(sv, sv[0].copy(), sv[0].copy(), e, lim, dt, hold, kernels.jit)
     tr = _Transitions(sv, e, lim, dt, hold, kernels.jit)
+    far = np.array([complex(2.0 * float(lim.v_max) + 1.0, 0.0)])
     with np.errstate(all="ignore"):  # limits with an infinite band: NaN, flagged too
-        tr.excess(None, np.array([complex(2.0 * float(lim.v_max) + 1.0, 0.0)]))
+        tr.excess(None, far)
+        # two rows: numpy gathers them into Fortran-ordered parts, as for any subset
+        tr.excess(np.zeros(2, dtype=np.int64), np.repeat(far, 2))
+        # a shrinking round whose bounds move: starts 10 % slower and faster than v_k
+        spread = _Transitions(sv * np.array([[1.0], [0.9], [1.1]]), e, lim, dt, hold, kernels.jit)
+        _horizontal(spread, far, _OnlyE(e), kernels.jit)
+        # and with numpy's complex arithmetic (a NaN point's rounds, or all of them where
+        # the probe found the reproductions not numpy's)
+        rounds = _Rounds(spread, far, e, np.abs(spread.sv[0]), kernels.jit)
+        bounds, on, scale = rounds.bounds()
+        rounds.run(bounds, on, np.zeros(1, dtype=bool), scale)
     # a shrinking round's update, on arrays of the types _horizontal passes (one index,
     # float vectors): a violated speed bound moved
     at = np.zeros(1, dtype=np.int64)
     one = np.ones(1)
     bounds = [np.full(1, v) for _ in range(4)]
     kernels.jit.tighten(at, at, one, -one, -one, -one, one * v, 0.0 * one, one, *bounds)
+
+
+class _OnlyE:
+    """What :func:`_horizontal` reads of a discretisation: ``e``."""
+
+    def __init__(self, e: np.ndarray) -> None:
+        self.e = e
 
 
 HELD_ROUNDS = 4
@@ -742,9 +1072,10 @@ def _exact_bad(tr, sv, ii, vc, tau_v, e, lim, dt: float) -> np.ndarray:
 
 
 class _HeldSearch:
-    """The compiled search (``jit.held_search``) for one fleet: the starts' real and
-    imaginary parts and speeds (n, S) (a vehicle's starts side by side), and per vehicle
-    the start that broke its last candidate."""
+    """The compiled search (``jit.held_search_pruned``: ``jit.held_search`` with a sure
+    group test over each vehicle's starts first) for one fleet: the starts' real and
+    imaginary parts and speeds (n, S) (a vehicle's starts side by side), per vehicle the
+    start that broke its last candidate and the disc that bounds its starts."""
 
     def __init__(self, jit, tr, sv, tau_v, lim, dt: float) -> None:
         self.jit, self.tr, self.sv, self.tau_v, self.lim, self.dt = jit, tr, sv, tau_v, lim, dt
@@ -754,6 +1085,11 @@ class _HeldSearch:
         else:
             self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
+        # per vehicle the disc bounding its starts (jit.held_search_pruned fills it on
+        # first use), and the search's counts (group-cleared candidates, start tests)
+        self.centre = np.full(sv.shape[1], -1, dtype=np.int64)
+        self.rho = np.empty(sv.shape[1])
+        self.stats = np.zeros(2, dtype=np.int64)
         self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
         self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)
 
@@ -789,11 +1125,11 @@ class _HeldSearch:
         rows = np.arange(m) if rows is None else rows
         q_re, q_im, q_abs = self.q
         while rows.size:
-            self.jit.held_search(
+            self.jit.held_search_pruned(
                 q_re, q_im, q_abs, cols, re, im, band_bad, tau, e_c, float(lim.v_min),
                 float(lim.v_max), float(lim.a_min), float(lim.a_max), float(lim.omega_min),
                 float(lim.omega_max), HELD_TOL, float(self.dt), MIN_SPEED_FOR_HEADING, rows,
-                begin, self.hint, stop, status,
+                begin, self.hint, stop, status, self.centre, self.rho, self.stats,
             )  # fmt: skip
             pend = rows[status[rows] == 2]
             if not pend.size:
@@ -882,6 +1218,8 @@ def project_robust(
     """
     r = tau_z / tau_zdot
     n = state.shape[0]
+    if kernels is None:
+        kernels = select(None, n)
     if prev_refs is None or np.shape(prev_refs)[-2:] != (n, 3):
         prev_refs = np.column_stack([state[:, 3], state[:, 4], state[:, 2] + r * state[:, 5]])
     extra = None
@@ -909,7 +1247,7 @@ def project_robust(
     base = state[:, 2] + r * state[:, 5]
     if climb_rate:
         d_des = r * state[:, 5] + tau_z * u[:, 2]
-        d, pz, fb_z = robust_climb(state[:, 5], d_des, lim, disc, dt, slack, r)
+        d, pz, fb_z = robust_climb(state[:, 5], d_des, lim, disc, dt, slack, r, kernels.jit)
         out[:, 2] = np.where(pz, (d - r * state[:, 5]) / tau_z, u[:, 2])
         return out, ~ok, pz, fb_xy | fb_z
     zc, pz, fb_z = robust_vertical(starts, base + tau_z * u[:, 2], lim, disc, dt, hold)
