@@ -60,6 +60,14 @@ slot), of it ``tick_cpu_ms_per_step`` (the control ticks'),
 ``outside_tick_cpu_ms_per_step`` (the rest: receive, the loop, the periodic tasks) and
 ``rx_cpu_ms_per_step`` (the receive path alone), with ``rx_batches_per_step`` and
 ``rx_datagrams_per_batch``.
+
+``--sample PREFIX``: a sampling CPU profile of ours in flight, written to
+``PREFIX-N.txt`` (the functions by CPU ms per 20 ms step, inclusive and their own, and
+the stacks collapsed, each frame with its line: ``f@line;g@line count``). A SIGPROF
+timer (process CPU time, every ``--sample-ms``; the kernel's tick, 4 ms here, at the
+finest) records the Python stack it interrupts; unlike cProfile it does not
+weigh each Python call with the profiler's own cost (which inflated the per-message
+Python paths several times over), and a numpy or compiled call counts in its caller.
 """
 
 from __future__ import annotations
@@ -73,6 +81,7 @@ import math
 import os
 import re
 import resource
+import signal
 import socket
 import struct
 import subprocess
@@ -135,6 +144,64 @@ class _CpuTimed:
             self.cpu += time.process_time() - c0
             self.calls += 1
             self.items += len(a[0]) if a and hasattr(a[0], "__len__") else 0
+
+
+class _Sampler:
+    """A sampling CPU profiler: every ``interval`` s of this process's CPU time (SIGPROF),
+    the Python stack the signal interrupts is counted."""
+
+    def __init__(self, interval: float = 0.0005) -> None:
+        self.interval = interval
+        self.stacks: dict[tuple, int] = {}
+        self.cpu0 = 0.0
+        self.cpu = 0.0
+
+    def _hit(self, signum, frame) -> None:
+        codes = []
+        while frame is not None:
+            codes.append((frame.f_code, frame.f_lineno))
+            frame = frame.f_back
+        key = tuple(codes)
+        self.stacks[key] = self.stacks.get(key, 0) + 1
+
+    def start(self) -> None:
+        signal.signal(signal.SIGPROF, self._hit)
+        self.cpu0 = time.process_time()
+        signal.setitimer(signal.ITIMER_PROF, self.interval, self.interval)
+
+    def stop(self) -> None:
+        signal.setitimer(signal.ITIMER_PROF, 0.0, 0.0)
+        self.cpu = time.process_time() - self.cpu0
+
+    def report(self, path: str, steps: float) -> None:
+        """Write the profile: ms of CPU per step, by function, and the collapsed stacks."""
+
+        def name(c) -> str:
+            f = c.co_filename
+            f = f[len(str(ROOT)) + 1 :] if f.startswith(str(ROOT)) else Path(f).name
+            return f"{f}:{c.co_firstlineno}({c.co_name})"
+
+        total = max(sum(self.stacks.values()), 1)
+        ms = 1e3 * self.cpu / total / steps  # CPU ms per step that one sample stands for
+        incl: dict[str, int] = {}
+        own: dict[str, int] = {}
+        collapsed: dict[str, int] = {}
+        for codes, k in self.stacks.items():
+            names = [name(c) for c, _ in reversed(codes)]
+            for nm in set(names):
+                incl[nm] = incl.get(nm, 0) + k
+            own[names[-1]] = own.get(names[-1], 0) + k
+            key = ";".join(f"{name(c)}@{line}" for c, line in reversed(codes))
+            collapsed[key] = collapsed.get(key, 0) + k
+        lines = [
+            f"# {total} samples, {1e3 * self.cpu:.0f} CPU ms over {steps:.0f} steps "
+            f"({1e3 * self.cpu / steps:.2f} ms a step); columns: ms a step inclusive, own",
+        ]
+        for nm, k in sorted(incl.items(), key=lambda kv: -kv[1])[:150]:
+            lines.append(f"{k * ms:8.3f} {own.get(nm, 0) * ms:8.3f}  {nm}")
+        lines.append("# collapsed stacks")
+        lines += [f"{key} {k}" for key, k in sorted(collapsed.items(), key=lambda kv: -kv[1])]
+        Path(path).write_text("\n".join(lines) + "\n")
 
 
 def cpu_seconds() -> float:
@@ -475,7 +542,15 @@ def stop_fleet(procs) -> None:
             p.wait()
 
 
-def ours(n: int, seconds: float, base: int, profile: str | None, pack: bool = True) -> dict:
+def ours(
+    n: int,
+    seconds: float,
+    base: int,
+    profile: str | None,
+    pack: bool = True,
+    sample: str | None = None,
+    sample_ms: float = 0.5,
+) -> dict:
     sc = synthetic(n, "ring", duration=seconds, dt=DT)
     parts = chunks(n)
     sysids = tuple(k + 1 for rows in parts for k in range(len(rows)))
@@ -497,6 +572,7 @@ def ours(n: int, seconds: float, base: int, profile: str | None, pack: bool = Tr
 
     # the flight only (the connect phase is another load): CPU time, other load aside
     prof = cProfile.Profile(time.process_time) if profile else None
+    sampler = _Sampler(1e-3 * sample_ms) if sample else None
 
     def started() -> None:
         flight_cpu[:] = [cpu_seconds(), time.perf_counter()]
@@ -505,6 +581,8 @@ def ours(n: int, seconds: float, base: int, profile: str | None, pack: bool = Tr
         tick_cpu.on = rx_cpu.on = True
         if prof is not None:
             prof.enable()
+        if sampler is not None:
+            sampler.start()
 
     # the control tick's CPU and the receive path's (each drained batch) in flight: what
     # the process spends outside the tick is the flight's CPU less the tick's
@@ -519,7 +597,11 @@ def ours(n: int, seconds: float, base: int, profile: str | None, pack: bool = Tr
             if prof is not None:
                 prof.disable()
                 prof.dump_stats(profile)
+            if sampler is not None:
+                sampler.stop()
             flight_cpu[:] = [cpu_seconds() - flight_cpu[0], time.perf_counter() - flight_cpu[1]]
+            if sampler is not None:
+                sampler.report(sample, flight_cpu[1] / DT)
             fleet_flight[:] = [fleet_cpu(procs) - fleet_flight[0]]
         await hold_all(timeout)
 
@@ -727,6 +809,12 @@ def main() -> int:
     ap.add_argument("--no-baseline", action="store_true", help="measure ours only")
     ap.add_argument("--profile", metavar="PREFIX", help="cProfile ours in flight to PREFIX-N.prof")
     ap.add_argument(
+        "--sample",
+        metavar="PREFIX",
+        help="a sampling CPU profile of ours in flight to PREFIX-N.txt (SIGPROF)",
+    )
+    ap.add_argument("--sample-ms", type=float, default=0.5, help="--sample's interval, CPU ms")
+    ap.add_argument(
         "--pack",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -822,6 +910,8 @@ def main() -> int:
                 args.base_port,
                 f"{args.profile}-{n}.prof" if args.profile else None,
                 args.pack,
+                f"{args.sample}-{n}.txt" if args.sample else None,
+                args.sample_ms,
             )
         except LinkTimeoutError as err:  # the fleet never came up (e.g. a loaded machine)
             # the vehicle lists counted, so the reason is not cut off behind them

@@ -42,7 +42,7 @@ from gcs.service.plausibility import (
     StreamWatchdog,
     home_plausible,
 )
-from gcs.service.rxtable import DIALECTS, FAST_COUNTERS, LinkTable
+from gcs.service.rxtable import ARMED_FLAG, DIALECTS, FAST_COUNTERS, LinkTable
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
 from protocol.dialect import PLANE_COMMANDS
@@ -68,7 +68,6 @@ _KIND_COLUMN = {k: j for j, k in enumerate(REJECT_KINDS)}
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
-ARMED_FLAG = 128
 AUTOPILOT_COMPID = 1
 PEER_RELOCK_S = 3.0
 """A link locked onto its vehicle's address moves to a new one only after the old one was
@@ -186,7 +185,7 @@ class VehicleLink:
         self.shared = False
         """The endpoint carries other vehicles too (one UDP port for the fleet,
         :class:`gcs.service.fleet_links.SharedPort`): send to :attr:`peer` only."""
-        self.home_open = False  # a new home is accepted (after a reboot)
+        self.home_open = False
         self.home_wanted = False
         self.reboot_times: list[float] = []
         self.resyncs = 0
@@ -218,6 +217,8 @@ class VehicleLink:
     _peer_seen = _get("peer_seen")
     home_wanted = _get("home_wanted", bool)
     """HOME_POSITION to be requested again (after a reboot)."""
+    home_open = _get("home_open", bool)
+    """A new home is accepted (after a reboot)."""
     resync_wanted = _get("resync_wanted", bool)
     """TIMESYNC at the fast rate until the clock agrees."""
     _clock_run = _get("clock_run", int)
@@ -357,15 +358,19 @@ class VehicleLink:
         if isinstance(msg, Heartbeat):
             if msg.src_component != 1:
                 return
+            tab, row = self.table, self.row
+            tab.hb_last[row] = -1  # not known to be the status until applied in full
             st.sysid = msg.src_system
             st.last_heartbeat = now
             st.mode = decode_custom_mode(msg.custom_mode)
             st.autopilot, st.mav_type, st.custom_mode = msg.autopilot, msg.type, msg.custom_mode
             st.armed = bool(msg.base_mode & ARMED_FLAG)
             # for the tick's vectorised dialect split and engage check (FleetLinks)
-            self.table.dialect[self.row] = DIALECTS.index(dialects.dialect(st))
-            self.table.engaged[self.row] = dialects.engaged(st)
-            self.table.last_heartbeat[self.row] = now
+            tab.dialect[row] = DIALECTS.index(dialects.dialect(st))
+            tab.engaged[row] = dialects.engaged(st)
+            tab.last_heartbeat[row] = now
+            # the same fields again change nothing but the time (rxbatch's repeats)
+            tab.hb_last[row] = (st.sysid, st.autopilot, st.mav_type, st.custom_mode, st.armed)
         elif isinstance(msg, LocalPositionNed):
             if msg.src_component != AUTOPILOT_COMPID:
                 self._refuse("compid", f"position from component {msg.src_component}")
@@ -430,6 +435,7 @@ class VehicleLink:
             return
         st.home_lla = lla
         st.home_enu = enu
+        self.table.home_lla[self.row] = lla  # the batched path's repeated-home check
         self.publish_placement()
         self.home_open = self.home_wanted = False
         log.info(

@@ -62,7 +62,7 @@ import numpy as np
 
 from gcs.service.gatebatch import GateArray
 from gcs.service.plausibility import REJECT_KINDS
-from gcs.service.rxtable import FAST_COUNTERS, LinkTable
+from gcs.service.rxtable import ARMED_FLAG, FAST_COUNTERS, HB_KEY, LinkTable
 from gcs.service.seqloss import SeqLoss
 from protocol import framebatch as fb
 from protocol.codec import BatchEncoder
@@ -437,17 +437,19 @@ class BatchReceiver:
             lpn = good & (msgid == LPN_ID)
             rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
             hb = np.flatnonzero(ap & (msgid == HB_ID))
-            hbs = (
-                fb.payload_rows(buf, start[hb], plen[hb], HB_DTYPE)[list(HB_FIELDS)].tolist()
-                if hb.size
-                else []
-            )
+            if hb.size:
+                hrec = fb.payload_rows(buf, start[hb], plen[hb], HB_DTYPE)
+                # what _dispatch would leave in the status (LinkTable.hb_last's columns)
+                hkey = np.empty((hb.size, len(HB_KEY)), dtype=np.int64)
+                hkey[:, 0] = w_sys[hb]
+                hkey[:, 1] = hrec["autopilot"]
+                hkey[:, 2] = hrec["type"]
+                hkey[:, 3] = hrec["custom_mode"]
+                hkey[:, 4] = (hrec["base_mode"] & ARMED_FLAG) != 0
+                hrow, hround = frow[hb], rounds[dgi[hb]]
             homes = np.flatnonzero(good & (msgid == HOME_ID))  # inert ones (_inert_homes)
-            lla = (
-                fb.payload_rows(buf, start[homes], plen[homes], HOME_DTYPE)[list(LLA)].tolist()
-                if homes.size
-                else []
-            )
+            if homes.size:
+                home_row, home_round = frow[homes], rounds[dgi[homes]]
             ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
             tss = (
                 fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[TS_FIELDS].tolist()
@@ -462,26 +464,12 @@ class BatchReceiver:
                 self._seq_count(tab.seq, frow[now_ap], seq[now_ap])
                 # a HEARTBEAT changes only its vehicle's status: in frame order, before or
                 # after that vehicle's positions of the round alike
-                for f, vals in zip(hb.tolist(), hbs, strict=True):
-                    if fround[f] == j:
-                        msg = Heartbeat(
-                            **dict(zip(HB_FIELDS, vals, strict=True)),
-                            src_system=int(w_sys[f]),
-                            src_component=AUTOPILOT,
-                            packet_seq=int(seq[f]),
-                        )
-                        self.links[int(frow[f])].take(msg, now)
-                for f, (lat, lon, alt) in zip(homes.tolist(), lla, strict=True):
-                    if fround[f] == j:  # the home its link has: clears its flags only
-                        msg = HomePosition(
-                            latitude=lat,
-                            longitude=lon,
-                            altitude=alt,
-                            src_system=int(w_sys[f]),
-                            src_component=AUTOPILOT,
-                            packet_seq=int(seq[f]),
-                        )
-                        self.links[int(frow[f])].take(msg, now)
+                if hb.size:
+                    self._heartbeats(hb, hrec, hkey, hrow, hround == j, w_sys, seq, now)
+                if homes.size:  # the home its link has: clears its flags only
+                    r = home_row[home_round == j] if last else home_row
+                    tab.home_open[r] = False
+                    tab.home_wanted[r] = False
                 if rec is not None:
                     prow, prec = frow[lpn], rec
                     if last:
@@ -499,6 +487,38 @@ class BatchReceiver:
                 self.slow_datagrams += 1
                 dg = v.datagram(int(sel[k]))
                 self.handlers[dg.source](dg)
+
+    def _heartbeats(self, hb, hrec, hkey, hrow, now_j, w_sys, seq, now: float) -> None:
+        """The HEARTBEATs ``hb`` (frames; their payloads ``hrec``, status fields ``hkey``,
+        vehicles ``hrow``) of this round (``now_j``), each as
+        :meth:`gcs.service.link.VehicleLink.take` would. One that repeats what its link's
+        last HEARTBEAT left in the status (:attr:`LinkTable.hb_last`), of a vehicle with
+        only such repeats in the round, changes nothing but the time of the last
+        HEARTBEAT: those in arrays; the rest (a new mode, arming, the first one) by the
+        link, in frame order."""
+        tab = self.table
+        same = (hkey == tab.hb_last[hrow]).all(axis=1)
+        changed = np.zeros(tab.n, dtype=bool)
+        changed[hrow[now_j & ~same]] = True
+        quiet = now_j & ~changed[hrow]
+        if quiet.any():
+            r = hrow[quiet]
+            tab.last_heartbeat[r] = now
+            links = self.links
+            for i in r.tolist():  # the status object's copy of the time
+                links[i].status.last_heartbeat = now
+        full = now_j & changed[hrow]
+        if full.any():
+            fs = np.flatnonzero(full)
+            vals = hrec[list(HB_FIELDS)][fs].tolist()
+            for k, f, v in zip(fs.tolist(), hb[fs].tolist(), vals, strict=True):
+                msg = Heartbeat(
+                    **dict(zip(HB_FIELDS, v, strict=True)),
+                    src_system=int(w_sys[f]),
+                    src_component=AUTOPILOT,
+                    packet_seq=int(seq[f]),
+                )
+                self.links[int(hrow[k])].take(msg, now)
 
     def _inert_homes(
         self, buf: np.ndarray, w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray
@@ -519,17 +539,19 @@ class BatchReceiver:
         )
         apart = ~w.ok
         apart[w.dg[apart_f]] = True
-        rec = fb.payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)[list(LLA)].tolist()
-        links = self.links
-        fdg = w.dg[hf].tolist()
-        moved: set[int] = set()
-        for d, (lat, lon, alt), c in zip(fdg, rec, w.compid[hf].tolist(), strict=True):
-            row = int(rows[d])
-            st = links[row].status
-            if c != AUTOPILOT or st.home_lla != (lat * 1e-7, lon * 1e-7, alt * 1e-3):
-                moved.add(row)
-        for d in fdg:
-            out[d] = int(rows[d]) not in moved
+        rec = fb.payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)
+        hrow = rows[w.dg[hf]]
+        # the link's status.home_lla, as its table row keeps it (NaN: none yet)
+        known = self.table.home_lla[hrow]
+        moved_f = (
+            (w.compid[hf] != AUTOPILOT)
+            | (rec["latitude"] * 1e-7 != known[:, 0])
+            | (rec["longitude"] * 1e-7 != known[:, 1])
+            | (rec["altitude"] * 1e-3 != known[:, 2])
+        )
+        moved = np.zeros(self.table.n, dtype=bool)
+        moved[hrow[moved_f]] = True
+        out[w.dg[hf]] = ~moved[hrow]
         out &= slow & ~apart
         return out
 

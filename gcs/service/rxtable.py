@@ -20,6 +20,12 @@ from protocol.dialect import Dialect
 DIALECTS = tuple(Dialect)
 """Dialect codes of :attr:`LinkTable.dialect` (index into this tuple)."""
 
+ARMED_FLAG = 128
+"""MAV_MODE_FLAG_SAFETY_ARMED in a HEARTBEAT's ``base_mode``."""
+
+HB_KEY = ("sysid", "autopilot", "type", "custom_mode", "armed")
+"""The columns of :attr:`LinkTable.hb_last`."""
+
 FAST_COUNTERS = ("datagrams", "bytes", "messages", "bad_crc", "unknown_msgid")
 """:class:`protocol.codec.DecodeCounters` fields the batched path counts (per row)."""
 
@@ -54,6 +60,17 @@ class LinkTable:
         """... and when that HEARTBEAT arrived (service clock, s)."""
         self.home_wanted = np.zeros(n, dtype=bool)
         """HOME_POSITION to be requested again (after a reboot)."""
+        self.home_open = np.zeros(n, dtype=bool)
+        """A new home is accepted (after a reboot)."""
+        self.home_lla = np.full((n, 3), np.nan)
+        """Each link's home as received (latitude, longitude degrees, altitude m: the
+        link's ``status.home_lla``), NaN until known: the batched path tells a repeated
+        HOME_POSITION from a new one in one comparison."""
+        self.hb_last = np.full((n, len(HB_KEY)), -1, dtype=np.int64)
+        """(n, :data:`HB_KEY`) what the link's last HEARTBEAT applied in full left in its
+        status (system id, autopilot, type, custom mode, armed); -1 while none was (or
+        while one is being applied): a HEARTBEAT that repeats it changes nothing but the
+        time of the last one (the batched path's repeated HEARTBEATs)."""
         self.peer_changes = 0
         """Bumped whenever a link's address (:attr:`VehicleLink.peer`) changes: the send
         path's grouping of vehicles by address is cached on it."""
