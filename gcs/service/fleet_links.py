@@ -279,6 +279,10 @@ class FleetLinks:
         self._groups: tuple[int, np.ndarray, list] | None = None
         self._attention: list[asyncio.Event] | None = None
         self._watch_busy: np.ndarray | None = None
+        self._peer_groups: tuple | None = None
+        self._solo: tuple[list, list[VehicleLink]] | None = None
+        self._ts_due: np.ndarray | None = None
+        """When each link's next TIMESYNC request is due (service clock, s; by row)."""
         """The batched receive path (:mod:`gcs.service.rxbatch`), when ``open`` was given
         ``on_samples``; None: every datagram takes the per-frame path."""
         self.clock = clock
@@ -698,44 +702,82 @@ class FleetLinks:
             mavlink_version=3,
         )
         while True:
-            for link in self.links:
-                if not link.shared:
-                    link.send(hb)
-            for port in self.ports:  # once per vehicle address, not once per vehicle
+            for link in self._solo_links():
+                link.send(hb)
+            for port, groups in self._port_groups()[0]:  # once per vehicle address
                 frame = self.encoder.encode(hb)
-                for addr in port.addresses():
+                for addr, _behind in groups:
                     port.send_to(frame, addr, self.tlog, self.unix_time)
             await self.clock.sleep(1.0)
 
+    def _solo_links(self) -> list[VehicleLink]:
+        """The links on an endpoint of their own (not shared), in fleet order (a link is
+        made shared once, when its port is opened)."""
+        if self._solo is None or self._solo[0] is not self.links:
+            self._solo = (self.links, [lk for lk in self.links if not lk.shared])
+        return self._solo[1]
+
+    def _port_groups(self) -> tuple[list[tuple[SharedPort, list]], list, np.ndarray]:
+        """The shared ports' vehicles by address, as :meth:`SharedPort.addresses` has them
+        (vehicles not heard yet: none), recomputed only after an address changed (the
+        table's ``peer_changes``): per port its (address, links) groups; every group
+        flat, in that order, as (port, address, links); and each link's group (by row;
+        -1: none)."""
+        assert self.table is not None
+        version = self.table.peer_changes
+        if self._peer_groups is None or self._peer_groups[0] != version:
+            per_port, flat = [], []
+            key = np.full(len(self.links), -1, dtype=np.int64)
+            for port in self.ports:
+                groups = list(port.addresses().items())
+                per_port.append((port, groups))
+                for addr, behind in groups:
+                    key[[lk.row for lk in behind]] = len(flat)
+                    flat.append((port, addr, behind))
+            self._peer_groups = (version, per_port, flat, key)
+        return self._peer_groups[1], self._peer_groups[2], self._peer_groups[3]
+
     async def timesync(self) -> None:
         """TIMESYNC every 2 s per link; every 0.2 s on a link not (or no longer) in sync."""
-        due = [-math.inf] * len(self.links)
-
-        def wanted(link: VehicleLink, now: float) -> bool:
-            k = link.index
-            return now >= due[k] or (link.resync_wanted and now >= due[k] - 1.8)
-
-        def schedule(link: VehicleLink, now: float) -> None:
-            fast = not link.timesync.ready or link.resync_wanted
-            due[link.index] = now + (0.2 if fast else 2.0)
-
         while True:
-            now = self.clock.now()
-            for link in self.links:
-                if not link.shared and wanted(link, now):
-                    link.send_timesync()
-                    schedule(link, now)
-            for port in self.ports:
-                # one request per vehicle address; every vehicle behind it answers
-                for addr, behind in port.addresses().items():
-                    if any(wanted(lk, now) for lk in behind):
-                        ts1 = int(now * 1e9)
-                        for lk in behind:
-                            lk.expect_timesync(ts1, now)
-                            schedule(lk, now)
-                        frame = self.encoder.encode(Timesync(tc1=0, ts1=ts1))
-                        port.send_to(frame, addr, self.tlog, self.unix_time)
+            self.timesync_round(self.clock.now())
             await self.clock.sleep(0.2)
+
+    def timesync_round(self, now: float) -> None:
+        """One wake-up of :meth:`timesync` at ``now``: a request to every link due (a
+        link of its own) or to every address with a vehicle due behind it (a shared
+        port: one request, every vehicle behind it answers), in fleet order. Due: 2 s
+        after the last request, 0.2 s while not (or no longer) in sync; found for the
+        whole fleet in one pass over the table."""
+        assert self.table is not None
+        due = self._ts_due
+        if due is None:
+            due = self._ts_due = np.full(len(self.links), -math.inf)
+        # as the link-by-link rule: now >= due or (resync wanted and now >= due - 1.8)
+        wanted = (now >= due) | (self.table.resync_wanted & (now >= due - 1.8))
+        if not wanted.any():
+            return
+
+        def schedule(link: VehicleLink) -> None:
+            fast = not link.timesync.ready or link.resync_wanted
+            due[link.row] = now + (0.2 if fast else 2.0)
+
+        for link in self._solo_links():
+            if wanted[link.row]:
+                link.send_timesync()
+                schedule(link)
+        if not self.ports:
+            return
+        _, flat, key = self._port_groups()
+        # the groups with a vehicle due, in their order (a group's links share one port)
+        for g in np.unique(key[wanted & (key >= 0)]).tolist():
+            port, addr, behind = flat[g]
+            ts1 = int(now * 1e9)
+            for lk in behind:
+                lk.expect_timesync(ts1, now)
+                schedule(lk)
+            frame = self.encoder.encode(Timesync(tc1=0, ts1=ts1))
+            port.send_to(frame, addr, self.tlog, self.unix_time)
 
     async def acquire(self, link: VehicleLink, hz: float, link_timeout: float) -> None:
         """Ask a vehicle for its position stream at ``hz`` and for its home; then keep
