@@ -105,14 +105,24 @@ _APART_FROM_HOME = SLOW_IDS[SLOW_IDS != HOME_ID]
 other message of :data:`SLOW_IDS`)."""
 
 
-def _timesync_only(w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids) -> np.ndarray:
+def _slow_frames(w: fb.FrameWalk, slow: np.ndarray) -> np.ndarray:
+    """The frames of walk ``w`` in its ``slow`` datagrams (a few of a flush: what the
+    checks of such datagrams need look at)."""
+    return np.flatnonzero(slow[w.dg])
+
+
+def _timesync_only(
+    w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids, sf: np.ndarray
+) -> np.ndarray:
     """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) that are slow only for
-    TIMESYNC frames: whole frames of their vehicle's system, none in ``_ACTED_APART``."""
-    apart_f = (w.msgid[:, None] == _ACTED_APART).any(axis=1) | (w.sysid != sysids[rows[w.dg]])
+    TIMESYNC frames: whole frames of their vehicle's system, none in ``_ACTED_APART``
+    (``sf``: the frames of the slow datagrams, :func:`_slow_frames`)."""
+    msgid, dg = w.msgid[sf], w.dg[sf]
+    apart_f = (msgid[:, None] == _ACTED_APART).any(axis=1) | (w.sysid[sf] != sysids[rows[dg]])
     apart = ~w.ok
-    apart[w.dg[apart_f]] = True
+    apart[dg[apart_f]] = True
     ts = np.zeros(slow.size, dtype=bool)
-    ts[w.dg[w.msgid == TS_ID]] = True
+    ts[dg[msgid == TS_ID]] = True
     return slow & ~apart & ts
 
 
@@ -235,6 +245,7 @@ class BatchReceiver:
         self._seq_count = SeqLoss.count if jit is None else jit.seq_count
         self._demux = fb.demux if jit is None else jit.demux
         self._gate = GateArray.check if jit is None else jit.gate_check
+        self._payload_rows = fb.payload_rows if jit is None else jit.payload_rows
         self.table = table
         self.handlers = list(handlers)
         self.ports = list(ports)
@@ -388,13 +399,20 @@ class BatchReceiver:
             odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
             slow = ~w.ok
             slow[w.dg[odd]] = True
+        semi = None
         if slow.any():  # a repeated home in a vehicle's datagram: it needs no per-frame turn
-            slow = slow & ~self._inert_homes(buf, w, slow, rows)
-        # a datagram slow only for its TIMESYNC answers (whole frames of its vehicle, no
-        # other message acted on one by one, no position) is counted and decoded here; its
-        # answers go to the link at its turn among the vehicle's datagrams (a round trip
-        # every 2 s from each vehicle, all at once: 1000 per-frame datagrams)
-        semi = _timesync_only(w, slow, rows, self.sysids) if slow.any() else None
+            sf = _slow_frames(w, slow)
+            inert = self._inert_homes(buf, w, slow, rows, sf)
+            if inert.any():
+                slow = slow & ~inert
+                sf = _slow_frames(w, slow)
+            # a datagram slow only for its TIMESYNC answers (whole frames of its vehicle,
+            # no other message acted on one by one, no position) is counted and decoded
+            # here; its answers go to the link at its turn among the vehicle's datagrams
+            # (a round trip every 2 s from each vehicle, all at once: 1000 per-frame
+            # datagrams)
+            if slow.any():
+                semi = _timesync_only(w, slow, rows, self.sysids, sf)
         apart = slow if semi is None else slow & ~semi  # to the per-frame path
         fast_dg = ~apart
         # what depends on the bytes only (framing, CRC, payloads, counters) for the whole
@@ -435,10 +453,10 @@ class BatchReceiver:
                 tab.peer_seen[frow[good]] = now
             ap = good & (compid == AUTOPILOT)
             lpn = good & (msgid == LPN_ID)
-            rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
+            rec = self._payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
             hb = np.flatnonzero(ap & (msgid == HB_ID))
             if hb.size:
-                hrec = fb.payload_rows(buf, start[hb], plen[hb], HB_DTYPE)
+                hrec = self._payload_rows(buf, start[hb], plen[hb], HB_DTYPE)
                 # what _dispatch would leave in the status (LinkTable.hb_last's columns)
                 hkey = np.empty((hb.size, len(HB_KEY)), dtype=np.int64)
                 hkey[:, 0] = w_sys[hb]
@@ -452,7 +470,7 @@ class BatchReceiver:
                 home_row, home_round = frow[homes], rounds[dgi[homes]]
             ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
             tss = (
-                fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[TS_FIELDS].tolist()
+                self._payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[TS_FIELDS].tolist()
                 if ts.size
                 else []
             )
@@ -521,7 +539,7 @@ class BatchReceiver:
                 self.links[int(hrow[k])].take(msg, now)
 
     def _inert_homes(
-        self, buf: np.ndarray, w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray
+        self, buf: np.ndarray, w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sf
     ) -> np.ndarray:
         """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) slow only for
         HOME_POSITIONs that repeat the home their link has (from the autopilot; a fleet
@@ -532,14 +550,16 @@ class BatchReceiver:
         hf = np.flatnonzero(w.msgid == HOME_ID)
         if not hf.size:
             return out
+        # what else keeps a slow datagram (frames ``sf``) per frame
+        msgid, dg = w.msgid[sf], w.dg[sf]
         apart_f = (
-            (w.msgid[:, None] == _APART_FROM_HOME).any(axis=1)
-            | (w.sysid != self.sysids[rows[w.dg]])
-            | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+            (msgid[:, None] == _APART_FROM_HOME).any(axis=1)
+            | (w.sysid[sf] != self.sysids[rows[dg]])
+            | ((msgid == LPN_ID) & (w.compid[sf] != AUTOPILOT))
         )
         apart = ~w.ok
-        apart[w.dg[apart_f]] = True
-        rec = fb.payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)
+        apart[dg[apart_f]] = True
+        rec = self._payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)
         hrow = rows[w.dg[hf]]
         # the link's status.home_lla, as its table row keeps it (NaN: none yet)
         known = self.table.home_lla[hrow]

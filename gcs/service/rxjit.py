@@ -14,12 +14,14 @@ gives, exactly (tests/test_rxjit.py compares them on random hostile batches):
 * :func:`sort_frames` and :func:`count_frames` are the per-flush numpy passes of
   :meth:`gcs.service.rxbatch.BatchReceiver._flush` that sort datagrams into fast and
   per-frame, then count the fast ones' datagrams, bytes, messages, bad CRCs and unknown
-  ids (the CRC of :func:`protocol.framebatch.crc_ok` as a byte loop through the table of
-  :func:`protocol.crc.mcrf4xx`);
+  ids (the CRC of :func:`protocol.framebatch.crc_ok` as a loop through the tables of
+  :func:`protocol.crc.mcrf4xx`, four bytes a step);
 * :func:`gate_check` is :meth:`gcs.service.gatebatch.GateArray.check` (the plausibility
   gate's rules per sample in one loop);
 * :func:`seq_count` is :meth:`gcs.service.seqloss.SeqLoss.count` (its frame-by-frame
-  rule, :meth:`~gcs.service.seqloss.SeqLoss.count_one`, in a loop over the frames).
+  rule, :meth:`~gcs.service.seqloss.SeqLoss.count_one`, in a loop over the frames);
+* :func:`payload_rows` is :func:`protocol.framebatch.payload_rows` (a copy loop instead
+  of a gather of every payload byte and a mask).
 
 Importing this module imports numba (:func:`gcs.service.rxbatch.compiled_kernels` loads it
 where numba is there, and :func:`warm` compiles or loads the kernels before traffic).
@@ -45,6 +47,21 @@ _HDR = 10
 _TABLE = np.array([mcrf4xx(bytes((b,)), 0) for b in range(256)], dtype=np.int64)
 """One byte through the CRC register from seed 0 (``crc' = crc >> 8 ^ T[(crc ^ b) & 0xFF]``)."""
 _EMPTY = np.iinfo(np.int64).min
+
+
+def _slice_tables(t0: np.ndarray) -> np.ndarray:
+    """(4, 256) the CRC tables for four bytes a step (slicing by 4): row k is one byte
+    followed by k zero bytes through the register from 0, so that four bytes b0..b3
+    move it as ``x = crc ^ (b0 | b1 << 8)``, ``crc' = T3[x & 0xFF] ^ T2[x >> 8] ^
+    T1[b2] ^ T0[b3]`` (the register is 16 bits: it touches the first two bytes only)."""
+    out = np.empty((4, 256), dtype=np.int64)
+    out[0] = t0
+    for k in range(1, 4):
+        out[k] = (out[k - 1] >> 8) ^ t0[out[k - 1] & 0xFF]
+    return out
+
+
+_SLICES = _slice_tables(_TABLE)
 
 
 @numba.njit(**_JIT)
@@ -238,9 +255,20 @@ def _count_frames(
         s = start[k]
         end = s + _HDR + plen[k]
         crc = 0xFFFF
-        for j in range(s + 1, end):
-            crc = (crc >> 8) ^ table[(crc ^ np.int64(buf[j])) & 0xFF]
-        crc = (crc >> 8) ^ table[(crc ^ e) & 0xFF]
+        j = s + 1
+        while j + 4 <= end:  # four bytes a step (slicing by 4, _slice_tables)
+            x = crc ^ (np.int64(buf[j]) | (np.int64(buf[j + 1]) << 8))
+            crc = (
+                table[3, x & 0xFF]
+                ^ table[2, x >> 8]
+                ^ table[1, np.int64(buf[j + 2])]
+                ^ table[0, np.int64(buf[j + 3])]
+            )
+            j += 4
+        while j < end:
+            crc = (crc >> 8) ^ table[0, (crc ^ np.int64(buf[j])) & 0xFF]
+            j += 1
+        crc = (crc >> 8) ^ table[0, (crc ^ e) & 0xFF]
         if crc == (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
             good[k] = True
             counters[r, c_msg] += 1
@@ -267,12 +295,33 @@ def count_frames(buf, lens, slow, w, rows, counters, cols, peer_seen, now):
         fb.EXTRA_LOW,
         fb.EXTRA_HIGH_IDS,
         fb.EXTRA_HIGH,
-        _TABLE,
+        _SLICES,
         counters,
         cols,
         peer_seen,
         now,
     )
+
+
+@numba.njit(**_JIT)
+def _payload_bytes(buf, start, plen, size):  # pragma: no cover - compiled
+    f = start.shape[0]
+    out = np.zeros((f, size), dtype=np.uint8)
+    for i in range(f):
+        s = start[i] + _HDR
+        for j in range(min(plen[i], size)):
+            out[i, j] = buf[s + j]
+    return out
+
+
+def payload_rows(buf, start, plen, dtype: np.dtype) -> np.ndarray:
+    """:func:`protocol.framebatch.payload_rows`, compiled: the payloads of frames
+    ``start`` as a structured array of ``dtype``, short payloads zero-extended, extension
+    bytes beyond ``dtype`` dropped."""
+    raw = _payload_bytes(
+        buf, np.asarray(start, dtype=np.int64), np.asarray(plen, dtype=np.int64), dtype.itemsize
+    )
+    return raw.view(dtype).reshape(-1)
 
 
 @numba.njit(**_JIT)
@@ -439,6 +488,7 @@ def warm() -> None:
     w = walk(f, np.array([0]), np.array([12]))
     demux(f, np.array([0]), np.array([12]), w, np.array([True]))
     seq_count(SeqLoss(1), np.array([0, 0]), np.array([1, 2]))
+    payload_rows(f, w.start, w.plen, np.dtype([("a", "<u4"), ("b", "u1")]))
     rows = np.zeros(1, dtype=np.int64)
     gate_check(GateArray([GateBounds(10.0, 3.0)]), rows, np.zeros(1), np.zeros((1, 6)), 0.0)
     slow, _ = sort_frames(w, rows, np.ones(1, dtype=np.int64), np.array([1]), 32, 1)
