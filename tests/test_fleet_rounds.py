@@ -192,3 +192,33 @@ def test_an_address_change_regroups_the_next_round():
     clock.t += 0.2  # neither in sync: both due again at the fast rate
     fleet.timesync_round(clock.t)
     assert [addr for _, addr, _ in log[1:]] == [("10.0.0.1", 1), ("10.0.0.9", 1)]
+
+
+def test_the_telemetry_round_does_not_log_a_warning_per_vehicle(caplog):
+    """Every vehicle's telemetry is in flight at once: the MQTT client's "pending publish
+    calls" warning threshold is above the fleet size (it logged once per publish past 10:
+    a line per vehicle each telemetry period)."""
+    import asyncio
+    import logging
+
+    from gcs.mission.synthetic import synthetic
+    from gcs.service.mqtt import MqttBridge, MqttSettings
+    from gcs.service.service import FormationService, ServiceOptions
+    from protocol.clock import SimClock
+
+    n = 40
+    svc = FormationService(synthetic(n, seed=0), ServiceOptions(), SimClock(0.02))
+
+    async def check() -> None:
+        client = MqttBridge(MqttSettings("127.0.0.1", 1883, "rounds"), svc)._client()
+        assert client.pending_calls_threshold >= n + 16
+        # what aiomqtt checks per publish: no warning with a whole fleet's publishes pending
+        client._pending_publishes.update(dict.fromkeys(range(n)))
+        with (
+            caplog.at_level(logging.WARNING),
+            client._pending_call(n + 1, None, client._pending_publishes),
+        ):
+            pass
+
+    asyncio.run(check())
+    assert not [r for r in caplog.records if "pending publish" in r.getMessage()]

@@ -335,13 +335,19 @@ class MqttBridge:
         will = aiomqtt.Will(
             f"{s.prefix}/state", json.dumps({"status": "offline"}), qos=1, retain=True
         )
-        return s.client(
+        client = s.client(
             f"formation-service-{s.fleet}-{self.rng.randrange(1 << 30)}",
             will=will,
             timeout=5.0,
             keepalive=10,
             max_queued_incoming_messages=64,
         )
+        # every vehicle's telemetry goes out at once (a topic each, all in flight): past
+        # its threshold (10) aiomqtt logs a "pending publish calls" warning per publish,
+        # a line per vehicle every telemetry period for a fleet above 10 (issue 12)
+        n = len(self.svc.scenario.vehicle_ids)
+        client.pending_calls_threshold = max(client.pending_calls_threshold, n + 16)
+        return client
 
     async def run(self) -> None:
         receiver = self.receiver = UploadReceiver(self.s, self._offer, asyncio.get_running_loop())
