@@ -99,7 +99,6 @@ _ACTED_APART = np.r_[SLOW_IDS[SLOW_IDS != TS_ID], LPN_ID]
 _NONE = np.zeros(0, dtype=np.int64)
 HOME_ID = HomePosition.msg_id
 HOME_DTYPE = BatchEncoder(HomePosition).dtype
-LLA = ("latitude", "longitude", "altitude")
 _APART_FROM_HOME = SLOW_IDS[SLOW_IDS != HOME_ID]
 """What keeps a slow datagram on the per-frame path even with its homes inert (every
 other message of :data:`SLOW_IDS`)."""
