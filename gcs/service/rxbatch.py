@@ -16,7 +16,10 @@
   (:meth:`gcs.service.link.VehicleLink.take`): a HEARTBEAT from the locked address
   changes only its vehicle's status (mode, armed, dialect), nothing the other frames
   of the flush depend on, so it needs no per-frame decode of its datagram (1000
-  vehicles send 20 a step). A datagram of TIMESYNC answers (no position, no other
+  vehicles send 20 a step). One that repeats what its link's last HEARTBEAT left in
+  the status (nearly all of them) only sets the time of the last one, in arrays
+  (:attr:`gcs.service.rxtable.LinkTable.hb_last`); a repeated HOME_POSITION only clears
+  its link's home flags, in arrays too. A datagram of TIMESYNC answers (no position, no other
   message acted on one by one) is counted and decoded here too, and its answers handed
   to the link at the datagram's turn among its vehicle's (below): an answer moves the
   clock of the samples after it.
