@@ -14,7 +14,9 @@ MISSION_CURRENT at 1 Hz, each vehicle at its own phase; every vehicle's TIMESYNC
 to the service's request in the same step, in datagrams of their own before the step's
 telemetry, as the fleet replies between steps) go, packed per link into datagrams of up
 to 1400 bytes, through :meth:`FormationService._received` (the batched receive path, the
-service's intake: health, recorder arrivals, tracks), ``--per-step`` batches a step.
+service's intake: health, recorder arrivals, tracks), ``--per-step`` batches a step
+(``--steps-per-batch K``: K steps in one batch, a service that drains its inbox every
+K steps; the mean and the percentiles are then over every step, the empty ones too).
 Every 0.2 s of steps the TIMESYNC round (:meth:`FleetLinks.timesync`'s work) runs, every
 1 s the GCS heartbeat round. No datagram goes through a socket (the reads are
 ``protocol.udp``'s, measured by ``bench_rx.py``'s ``socket`` row).
@@ -50,6 +52,12 @@ def main() -> None:
     ap.add_argument("--n", type=int, nargs="+", default=[1000])
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--per-step", type=int, default=1, help="batches a step's datagrams come in")
+    ap.add_argument(
+        "--steps-per-batch",
+        type=int,
+        default=1,
+        help="K: K steps' datagrams in one batch, every K-th step (a service behind)",
+    )
     ap.add_argument("--pack", type=int, default=1400, help="packed datagram bytes at most")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1])
@@ -68,7 +76,9 @@ def main() -> None:
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in args.n:
         for _ in range(args.repeats):
-            r = asyncio.run(run(n, args.steps, args.per_step, args.pack, args.sample))
+            r = asyncio.run(
+                run(n, args.steps, args.per_step, args.pack, args.sample, args.steps_per_batch)
+            )
             print(
                 f"| {n} | {r['rx_mean']:.3f} | {r['rx_p50']:.3f} | {r['rx_max']:.2f} | "
                 f"{r['ts_mean']:.3f} | {r['hb_mean']:.3f} | {r['total']:.3f} | {r['samples']} |"
@@ -158,7 +168,9 @@ def _datagrams(frames, n: int, pack: int, addr):
     return out
 
 
-async def run(n: int, steps: int, per_step: int, pack: int, sample: str | None = None) -> dict:
+async def run(
+    n: int, steps: int, per_step: int, pack: int, sample: str | None = None, behind: int = 1
+) -> dict:
     import numpy as np
 
     from gcs.mission.synthetic import synthetic
@@ -211,6 +223,7 @@ async def run(n: int, steps: int, per_step: int, pack: int, sample: str | None =
         enc_ts = [Encoder(k % CHUNK + 1, 1) for k in range(n)]
         hb_round = fleet.heartbeats()
         answers = None
+        dgs: list = []
         sampler = None
         if sample:
             sys.path.insert(1, HERE)
@@ -236,14 +249,19 @@ async def run(n: int, steps: int, per_step: int, pack: int, sample: str | None =
                 await _one_pass(hb_round)
                 hb_cpu += time.process_time() - c0
             # the answers first, in datagrams of their own (the fleet replies between steps)
-            dgs = _datagrams(answers, n, pack, addr) if answers is not None else []
+            if answers is not None:
+                dgs += _datagrams(answers, n, pack, addr)
             dgs += _datagrams(frames[step], n, pack, addr)
             answers = None
+            if (step + 1) % behind:  # a service behind: this step's come with the next's
+                rx.append(0.0)
+                continue
             m = -(-len(dgs) // per_step)
             c0 = time.process_time()
             for i in range(0, len(dgs), m):
                 svc._received(dgs[i : i + m])
             rx.append(time.process_time() - c0)
+            dgs = []
         hb_round.close()
         if sampler is not None:
             sampler.stop()
