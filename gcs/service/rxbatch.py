@@ -16,7 +16,10 @@
   (:meth:`gcs.service.link.VehicleLink.take`): a HEARTBEAT from the locked address
   changes only its vehicle's status (mode, armed, dialect), nothing the other frames
   of the flush depend on, so it needs no per-frame decode of its datagram (1000
-  vehicles send 20 a step). A datagram of TIMESYNC answers (no position, no other
+  vehicles send 20 a step). One that repeats what its link's last HEARTBEAT left in
+  the status (nearly all of them) only sets the time of the last one, in arrays
+  (:attr:`gcs.service.rxtable.LinkTable.hb_last`); a repeated HOME_POSITION only clears
+  its link's home flags, in arrays too. A datagram of TIMESYNC answers (no position, no other
   message acted on one by one) is counted and decoded here too, and its answers handed
   to the link at the datagram's turn among its vehicle's (below): an answer moves the
   clock of the samples after it.
@@ -62,7 +65,7 @@ import numpy as np
 
 from gcs.service.gatebatch import GateArray
 from gcs.service.plausibility import REJECT_KINDS
-from gcs.service.rxtable import FAST_COUNTERS, LinkTable
+from gcs.service.rxtable import ARMED_FLAG, FAST_COUNTERS, HB_KEY, LinkTable
 from gcs.service.seqloss import SeqLoss
 from protocol import framebatch as fb
 from protocol.codec import BatchEncoder
@@ -99,20 +102,29 @@ _ACTED_APART = np.r_[SLOW_IDS[SLOW_IDS != TS_ID], LPN_ID]
 _NONE = np.zeros(0, dtype=np.int64)
 HOME_ID = HomePosition.msg_id
 HOME_DTYPE = BatchEncoder(HomePosition).dtype
-LLA = ("latitude", "longitude", "altitude")
 _APART_FROM_HOME = SLOW_IDS[SLOW_IDS != HOME_ID]
 """What keeps a slow datagram on the per-frame path even with its homes inert (every
 other message of :data:`SLOW_IDS`)."""
 
 
-def _timesync_only(w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids) -> np.ndarray:
+def _slow_frames(w: fb.FrameWalk, slow: np.ndarray) -> np.ndarray:
+    """The frames of walk ``w`` in its ``slow`` datagrams (a few of a flush: what the
+    checks of such datagrams need look at)."""
+    return np.flatnonzero(slow[w.dg])
+
+
+def _timesync_only(
+    w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sysids, sf: np.ndarray
+) -> np.ndarray:
     """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) that are slow only for
-    TIMESYNC frames: whole frames of their vehicle's system, none in ``_ACTED_APART``."""
-    apart_f = (w.msgid[:, None] == _ACTED_APART).any(axis=1) | (w.sysid != sysids[rows[w.dg]])
+    TIMESYNC frames: whole frames of their vehicle's system, none in ``_ACTED_APART``
+    (``sf``: the frames of the slow datagrams, :func:`_slow_frames`)."""
+    msgid, dg = w.msgid[sf], w.dg[sf]
+    apart_f = (msgid[:, None] == _ACTED_APART).any(axis=1) | (w.sysid[sf] != sysids[rows[dg]])
     apart = ~w.ok
-    apart[w.dg[apart_f]] = True
+    apart[dg[apart_f]] = True
     ts = np.zeros(slow.size, dtype=bool)
-    ts[w.dg[w.msgid == TS_ID]] = True
+    ts[dg[msgid == TS_ID]] = True
     return slow & ~apart & ts
 
 
@@ -235,6 +247,7 @@ class BatchReceiver:
         self._seq_count = SeqLoss.count if jit is None else jit.seq_count
         self._demux = fb.demux if jit is None else jit.demux
         self._gate = GateArray.check if jit is None else jit.gate_check
+        self._payload_rows = fb.payload_rows if jit is None else jit.payload_rows
         self.table = table
         self.handlers = list(handlers)
         self.ports = list(ports)
@@ -388,13 +401,20 @@ class BatchReceiver:
             odd = other | slow_id | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
             slow = ~w.ok
             slow[w.dg[odd]] = True
+        semi = None
         if slow.any():  # a repeated home in a vehicle's datagram: it needs no per-frame turn
-            slow = slow & ~self._inert_homes(buf, w, slow, rows)
-        # a datagram slow only for its TIMESYNC answers (whole frames of its vehicle, no
-        # other message acted on one by one, no position) is counted and decoded here; its
-        # answers go to the link at its turn among the vehicle's datagrams (a round trip
-        # every 2 s from each vehicle, all at once: 1000 per-frame datagrams)
-        semi = _timesync_only(w, slow, rows, self.sysids) if slow.any() else None
+            sf = _slow_frames(w, slow)
+            inert = self._inert_homes(buf, w, slow, rows, sf)
+            if inert.any():
+                slow = slow & ~inert
+                sf = _slow_frames(w, slow)
+            # a datagram slow only for its TIMESYNC answers (whole frames of its vehicle,
+            # no other message acted on one by one, no position) is counted and decoded
+            # here; its answers go to the link at its turn among the vehicle's datagrams
+            # (a round trip every 2 s from each vehicle, all at once: 1000 per-frame
+            # datagrams)
+            if slow.any():
+                semi = _timesync_only(w, slow, rows, self.sysids, sf)
         apart = slow if semi is None else slow & ~semi  # to the per-frame path
         fast_dg = ~apart
         # what depends on the bytes only (framing, CRC, payloads, counters) for the whole
@@ -435,22 +455,24 @@ class BatchReceiver:
                 tab.peer_seen[frow[good]] = now
             ap = good & (compid == AUTOPILOT)
             lpn = good & (msgid == LPN_ID)
-            rec = fb.payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
+            rec = self._payload_rows(buf, start[lpn], plen[lpn], LPN_DTYPE) if lpn.any() else None
             hb = np.flatnonzero(ap & (msgid == HB_ID))
-            hbs = (
-                fb.payload_rows(buf, start[hb], plen[hb], HB_DTYPE)[list(HB_FIELDS)].tolist()
-                if hb.size
-                else []
-            )
+            if hb.size:
+                hrec = self._payload_rows(buf, start[hb], plen[hb], HB_DTYPE)
+                # what _dispatch would leave in the status (LinkTable.hb_last's columns)
+                hkey = np.empty((hb.size, len(HB_KEY)), dtype=np.int64)
+                hkey[:, 0] = w_sys[hb]
+                hkey[:, 1] = hrec["autopilot"]
+                hkey[:, 2] = hrec["type"]
+                hkey[:, 3] = hrec["custom_mode"]
+                hkey[:, 4] = (hrec["base_mode"] & ARMED_FLAG) != 0
+                hrow, hround = frow[hb], rounds[dgi[hb]]
             homes = np.flatnonzero(good & (msgid == HOME_ID))  # inert ones (_inert_homes)
-            lla = (
-                fb.payload_rows(buf, start[homes], plen[homes], HOME_DTYPE)[list(LLA)].tolist()
-                if homes.size
-                else []
-            )
+            if homes.size:
+                home_row, home_round = frow[homes], rounds[dgi[homes]]
             ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
             tss = (
-                fb.payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[TS_FIELDS].tolist()
+                self._payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[TS_FIELDS].tolist()
                 if ts.size
                 else []
             )
@@ -462,26 +484,12 @@ class BatchReceiver:
                 self._seq_count(tab.seq, frow[now_ap], seq[now_ap])
                 # a HEARTBEAT changes only its vehicle's status: in frame order, before or
                 # after that vehicle's positions of the round alike
-                for f, vals in zip(hb.tolist(), hbs, strict=True):
-                    if fround[f] == j:
-                        msg = Heartbeat(
-                            **dict(zip(HB_FIELDS, vals, strict=True)),
-                            src_system=int(w_sys[f]),
-                            src_component=AUTOPILOT,
-                            packet_seq=int(seq[f]),
-                        )
-                        self.links[int(frow[f])].take(msg, now)
-                for f, (lat, lon, alt) in zip(homes.tolist(), lla, strict=True):
-                    if fround[f] == j:  # the home its link has: clears its flags only
-                        msg = HomePosition(
-                            latitude=lat,
-                            longitude=lon,
-                            altitude=alt,
-                            src_system=int(w_sys[f]),
-                            src_component=AUTOPILOT,
-                            packet_seq=int(seq[f]),
-                        )
-                        self.links[int(frow[f])].take(msg, now)
+                if hb.size:
+                    self._heartbeats(hb, hrec, hkey, hrow, hround == j, w_sys, seq, now)
+                if homes.size:  # the home its link has: clears its flags only
+                    r = home_row[home_round == j] if last else home_row
+                    tab.home_open[r] = False
+                    tab.home_wanted[r] = False
                 if rec is not None:
                     prow, prec = frow[lpn], rec
                     if last:
@@ -500,8 +508,40 @@ class BatchReceiver:
                 dg = v.datagram(int(sel[k]))
                 self.handlers[dg.source](dg)
 
+    def _heartbeats(self, hb, hrec, hkey, hrow, now_j, w_sys, seq, now: float) -> None:
+        """The HEARTBEATs ``hb`` (frames; their payloads ``hrec``, status fields ``hkey``,
+        vehicles ``hrow``) of this round (``now_j``), each as
+        :meth:`gcs.service.link.VehicleLink.take` would. One that repeats what its link's
+        last HEARTBEAT left in the status (:attr:`LinkTable.hb_last`), of a vehicle with
+        only such repeats in the round, changes nothing but the time of the last
+        HEARTBEAT: those in arrays; the rest (a new mode, arming, the first one) by the
+        link, in frame order."""
+        tab = self.table
+        same = (hkey == tab.hb_last[hrow]).all(axis=1)
+        changed = np.zeros(tab.n, dtype=bool)
+        changed[hrow[now_j & ~same]] = True
+        quiet = now_j & ~changed[hrow]
+        if quiet.any():
+            r = hrow[quiet]
+            tab.last_heartbeat[r] = now
+            links = self.links
+            for i in r.tolist():  # the status object's copy of the time
+                links[i].status.last_heartbeat = now
+        full = now_j & changed[hrow]
+        if full.any():
+            fs = np.flatnonzero(full)
+            vals = hrec[list(HB_FIELDS)][fs].tolist()
+            for k, f, v in zip(fs.tolist(), hb[fs].tolist(), vals, strict=True):
+                msg = Heartbeat(
+                    **dict(zip(HB_FIELDS, v, strict=True)),
+                    src_system=int(w_sys[f]),
+                    src_component=AUTOPILOT,
+                    packet_seq=int(seq[f]),
+                )
+                self.links[int(hrow[k])].take(msg, now)
+
     def _inert_homes(
-        self, buf: np.ndarray, w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray
+        self, buf: np.ndarray, w: fb.FrameWalk, slow: np.ndarray, rows: np.ndarray, sf
     ) -> np.ndarray:
         """(D,) the slow datagrams of walk ``w`` (vehicles ``rows``) slow only for
         HOME_POSITIONs that repeat the home their link has (from the autopilot; a fleet
@@ -512,24 +552,28 @@ class BatchReceiver:
         hf = np.flatnonzero(w.msgid == HOME_ID)
         if not hf.size:
             return out
+        # what else keeps a slow datagram (frames ``sf``) per frame
+        msgid, dg = w.msgid[sf], w.dg[sf]
         apart_f = (
-            (w.msgid[:, None] == _APART_FROM_HOME).any(axis=1)
-            | (w.sysid != self.sysids[rows[w.dg]])
-            | ((w.msgid == LPN_ID) & (w.compid != AUTOPILOT))
+            (msgid[:, None] == _APART_FROM_HOME).any(axis=1)
+            | (w.sysid[sf] != self.sysids[rows[dg]])
+            | ((msgid == LPN_ID) & (w.compid[sf] != AUTOPILOT))
         )
         apart = ~w.ok
-        apart[w.dg[apart_f]] = True
-        rec = fb.payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)[list(LLA)].tolist()
-        links = self.links
-        fdg = w.dg[hf].tolist()
-        moved: set[int] = set()
-        for d, (lat, lon, alt), c in zip(fdg, rec, w.compid[hf].tolist(), strict=True):
-            row = int(rows[d])
-            st = links[row].status
-            if c != AUTOPILOT or st.home_lla != (lat * 1e-7, lon * 1e-7, alt * 1e-3):
-                moved.add(row)
-        for d in fdg:
-            out[d] = int(rows[d]) not in moved
+        apart[dg[apart_f]] = True
+        rec = self._payload_rows(buf, w.start[hf], w.plen[hf], HOME_DTYPE)
+        hrow = rows[w.dg[hf]]
+        # the link's status.home_lla, as its table row keeps it (NaN: none yet)
+        known = self.table.home_lla[hrow]
+        moved_f = (
+            (w.compid[hf] != AUTOPILOT)
+            | (rec["latitude"] * 1e-7 != known[:, 0])
+            | (rec["longitude"] * 1e-7 != known[:, 1])
+            | (rec["altitude"] * 1e-3 != known[:, 2])
+        )
+        moved = np.zeros(self.table.n, dtype=bool)
+        moved[hrow[moved_f]] = True
+        out[w.dg[hf]] = ~moved[hrow]
         out &= slow & ~apart
         return out
 
