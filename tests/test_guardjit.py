@@ -1,4 +1,4 @@
-"""The last guard's compiled test (gcs.service.guardjit.guard_scan, issue 12) changes
+"""The last guard's compiled test (gcs.service.guardjit.guard_quiet, issue 12) changes
 nothing: a SetpointGuard that asks it first gives numpy's guard to the bit (references,
 the sendable mask, counts per kind, warnings, last references), on ticks where nothing
 changes (its shortcut) and on ticks with each kind of change, rows at the bounds' edges
@@ -67,12 +67,12 @@ def test_the_guard_with_its_compiled_test_is_numpys(kind):
     fast.jit = guardjit
     ref = SetpointGuard(sc, logging.getLogger("test"))
     calls = []
-    scan = guardjit.guard_scan
+    quiet = guardjit.guard_quiet
 
-    class Spy:
+    class Spy:  # the compiled module, its answers recorded
         @staticmethod
-        def guard_scan(*a):
-            calls.append(scan(*a))
+        def guard_quiet(*a):
+            calls.append(quiet(*a))
             return calls[-1]
 
     fast.jit = Spy
@@ -86,9 +86,9 @@ def test_the_guard_with_its_compiled_test_is_numpys(kind):
         assert same(fast.counts, ref.counts) and same(fast.unsent, ref.unsent), seed
         assert same(fast.last_ok, ref.last_ok) and fast._told == ref._told, seed
     if kind in (None, "edge"):  # nothing changed: the shortcut every tick
-        assert calls == [False] * 25 and ref.counts.sum() == 0
+        assert calls == [True] * 25 and ref.counts.sum() == 0
     else:
-        assert all(calls) and ref.counts.sum() > 0
+        assert not any(calls) and ref.counts.sum() > 0
 
 
 @pytest.mark.timeout(120)

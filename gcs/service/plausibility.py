@@ -420,7 +420,11 @@ class SetpointGuard:
     ) -> tuple[np.ndarray, np.ndarray]:
         """References (n, 3) safe to send and the (n,) mask of rows that may be sent, for
         the rows ``send`` (n,) that were going out."""
-        out, ok, flags = self._guard(refs, state, home_up)
+        if self.jit is not None:  # no row changes: the bookkeeping in the same pass
+            got = self._quiet(refs, state, home_up, send)
+            if got is not None:
+                return got
+        out, ok, flags = _guard(refs, state, home_up, self.last_ok, self.bounds)
         ok = ok & send
         for c, kind in enumerate(GUARD_KINDS):
             if kind not in flags:  # (no row changed for it)
@@ -447,22 +451,23 @@ class SetpointGuard:
             self.last_ok[ok] = out[ok]
         return out, ok
 
-    def _guard(self, refs, state, home_up):
-        """:func:`_guard` of this guard's bounds and memory, its compiled test first
-        (:attr:`jit`): where no row changes, the references as they are."""
+    def _quiet(self, refs, state, home_up, send):
+        """:meth:`check` by :func:`gcs.service.guardjit.guard_quiet` (:attr:`jit`) when no
+        row changes: (the references as they are, the rows that go); None otherwise
+        (nothing counted or kept yet: numpy's guard then)."""
         b = self.bounds
-        if self.jit is not None:
-            refs = np.asarray(refs, dtype=float)
-            sendable = np.empty(refs.shape[0], dtype=bool)
-            if not self.jit.guard_scan(
-                np.ascontiguousarray(refs), np.ascontiguousarray(state, dtype=float),
-                np.ascontiguousarray(home_up, dtype=float), bool(b.speed_band),
-                b.v_min * (1 - b.tol), b.v_max * (1 + b.tol), float(b.alt_min),
-                float(b.alt_max), b.zdot_min * b.climb_horizon - b.climb_margin,
-                b.zdot_max * b.climb_horizon + b.climb_margin, sendable,
-            ):  # fmt: skip
-                return refs.copy(), sendable, {}
-        return _guard(refs, state, home_up, self.last_ok, b)
+        refs = np.asarray(refs, dtype=float)
+        ok = np.empty(refs.shape[0], dtype=bool)
+        if not self.jit.guard_quiet(
+            np.ascontiguousarray(refs), np.ascontiguousarray(state, dtype=float),
+            np.ascontiguousarray(home_up, dtype=float), bool(b.speed_band),
+            b.v_min * (1 - b.tol), b.v_max * (1 + b.tol), float(b.alt_min),
+            float(b.alt_max), b.zdot_min * b.climb_horizon - b.climb_margin,
+            b.zdot_max * b.climb_horizon + b.climb_margin,
+            np.ascontiguousarray(send, dtype=bool), ok, self.unsent, self.last_ok,
+        ):  # fmt: skip
+            return None
+        return refs.copy(), ok
 
     def total(self) -> int:
         """Setpoints not sent as computed, all vehicles and kinds."""
