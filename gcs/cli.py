@@ -136,6 +136,7 @@ def _mqtt_settings(args, *, serve: bool = False):
             "max_upload_bytes": args.max_upload_bytes,
             "upload_timeout": args.upload_timeout,
             "allow_disconnected": args.allow_disconnected,
+            "telemetry": args.mqtt_telemetry,
         }
         if args.upload_keys:
             from gcs.service.signed import load_public_keys
@@ -921,6 +922,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--upload-keys",
         metavar="DIR",
         help="accept only uploads signed by an Ed25519 public key (*.pub, PEM) in DIR",
+    )
+    sv.add_argument(
+        "--mqtt-telemetry",
+        choices=("auto", "vehicle", "fleet", "both"),
+        default="auto",
+        help="telemetry as a message per vehicle (formation/FLEET/telemetry/SYSID), one "
+        "message for the fleet (formation/FLEET/telemetry), or both; auto: per vehicle up "
+        "to 100 vehicles, one message above (docs/mqtt.md)",
     )
     _add_allow_disconnected(sv)
     sv.add_argument(

@@ -195,9 +195,10 @@ def test_an_address_change_regroups_the_next_round():
 
 
 def test_the_telemetry_round_does_not_log_a_warning_per_vehicle(caplog):
-    """Every vehicle's telemetry is in flight at once: the MQTT client's "pending publish
-    calls" warning threshold is above the fleet size (it logged once per publish past 10:
-    a line per vehicle each telemetry period)."""
+    """Per-vehicle telemetry is in flight TELEMETRY_IN_FLIGHT at a time: the MQTT client's
+    "pending publish calls" warning threshold is above that (it logged once per publish
+    past 10: a line per vehicle each telemetry period). tests/test_mqtt_telemetry.py
+    publishes real rounds."""
     import asyncio
     import logging
 

@@ -611,6 +611,10 @@ def old_mqtt_telemetry(self) -> list[tuple[int, dict]]:
         if not v.heard:
             continue
         p, vel = v.position_m, v.velocity_mps
+        # (session 15: a heard vehicle whose state is not finite is left out; its NaN
+        # made json.dumps raise and ended the bridge's session, tests/test_mqtt_telemetry.py)
+        if not (np.isfinite(p).all() and np.isfinite(vel).all()):
+            continue
         out.append(
             (
                 v.sysid,

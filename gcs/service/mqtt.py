@@ -11,6 +11,9 @@ docs/mqtt.md):
   ``mission_time_s``.
 * ``P/telemetry/<sysid>`` (out, QoS 0, 5 Hz): ``t_s``, ``sysid``, ``position_m`` and
   ``velocity_mps`` (ENU), ``heading_deg``, ``speed_mps``, ``link_age_s``.
+* ``P/telemetry`` (out, QoS 0, 5 Hz): ``{"vehicles": [...]}``, every vehicle's
+  ``P/telemetry/<sysid>`` object in one message: the layout of fleets above
+  :data:`FLEET_TELEMETRY_ABOVE` vehicles (``MqttSettings.telemetry``).
 * ``P/metrics`` (out, QoS 0, 2 Hz): ``t_s``, ``formation_error_m``,
   ``velocity_error_mps``, ``altitude_error_m``, ``topology``, ``links`` (per vehicle
   ``sysid``, ``age_s``, ``loss_fraction``, ``rejected``, ``reboots``), ``edges``
@@ -19,7 +22,7 @@ docs/mqtt.md):
 MQTT is optional and never on the flight's critical path: the bridge runs beside the
 control loop, every broker wait is bounded, and a lost broker is reconnected with
 jittered exponential backoff (0.5 s doubling to 30 s). Policy while the broker is away:
-telemetry and metrics are *dropped*, not queued (counted in ``dropped``); the retained
+telemetry and metrics are *dropped*, not queued; the retained
 state is re-published on every reconnect, so a dashboard sees the present, not a backlog.
 
 An upload is acknowledged only once validated; an invalid one changes nothing. It is
@@ -117,6 +120,23 @@ def resolve_password(
     return env.get(PASSWORD_ENV) or None
 
 
+TELEMETRY_LAYOUTS = ("auto", "vehicle", "fleet", "both")
+"""How telemetry goes out: a message per vehicle on ``P/telemetry/<sysid>``, one message
+for the whole fleet on ``P/telemetry``, both, or ``auto``: per vehicle up to
+:data:`FLEET_TELEMETRY_ABOVE` vehicles, for the fleet above."""
+
+FLEET_TELEMETRY_ABOVE = 100
+"""Vehicles above which ``auto`` telemetry is one fleet message. A publish costs the
+daemon ~90 µs of CPU in aiomqtt and paho (``benchmarks/bench_mqtt_telemetry.py``): 1000
+vehicles at 5 Hz a message each take almost half a core from the control loop, the fleet
+message ~5 % (building the objects and the JSON)."""
+
+TELEMETRY_IN_FLIGHT = 64
+"""Per-vehicle telemetry publishes in flight at once. All at once cost 1.4x the CPU at 1000:
+aiomqtt looks a new publish's id up in, and counts, every pending call (a scan of them
+all each), which is quadratic in the publishes in flight."""
+
+
 @dataclass(frozen=True)
 class MqttSettings:
     host: str
@@ -131,6 +151,8 @@ class MqttSettings:
     key_file: str | None = None
     telemetry_hz: float = 5.0
     metrics_hz: float = 2.0
+    telemetry: str = "auto"
+    """:data:`TELEMETRY_LAYOUTS`: per vehicle, one fleet message, both, or by fleet size."""
     max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES
     upload_timeout: float = DEFAULT_UPLOAD_TIMEOUT
     allow_disconnected: bool = False
@@ -148,6 +170,20 @@ class MqttSettings:
             raise ConfigError("a TLS client certificate needs both --mqtt-cert and --mqtt-key")
         if self.cert_file is not None and not self.tls:
             raise ConfigError("a TLS client certificate needs TLS: use an mqtts:// URL")
+        if self.telemetry not in TELEMETRY_LAYOUTS:
+            raise ConfigError(
+                f"MQTT telemetry layout {self.telemetry!r} is not one of "
+                + ", ".join(TELEMETRY_LAYOUTS)
+            )
+        if not (math.isfinite(self.telemetry_hz) and self.telemetry_hz > 0):
+            raise ConfigError(f"MQTT telemetry rate {self.telemetry_hz} Hz is not positive")
+
+    def telemetry_topics(self, n: int) -> tuple[bool, bool]:
+        """(per vehicle, fleet message) for a fleet of ``n`` vehicles."""
+        layout = self.telemetry
+        if layout == "auto":
+            layout = "vehicle" if n <= FLEET_TELEMETRY_ABOVE else "fleet"
+        return layout in ("vehicle", "both"), layout in ("fleet", "both")
 
     @property
     def prefix(self) -> str:
@@ -306,7 +342,8 @@ class MqttBridge:
         self.rng = random.Random(seed)
         self._connected = False
         self.connects = 0
-        self.dropped = 0
+        self.unencodable = 0
+        self._unencodable_seen: set[str] = set()
         self.published = 0
         self.acks: list[dict] = []
         self.intake = MissionIntake.from_settings(service, settings, via="MQTT")
@@ -342,11 +379,13 @@ class MqttBridge:
             keepalive=10,
             max_queued_incoming_messages=64,
         )
-        # every vehicle's telemetry goes out at once (a topic each, all in flight): past
-        # its threshold (10) aiomqtt logs a "pending publish calls" warning per publish,
-        # a line per vehicle every telemetry period for a fleet above 10 (issue 12)
+        # per-vehicle telemetry goes out TELEMETRY_IN_FLIGHT at a time: past its threshold
+        # (10) aiomqtt logs a "pending publish calls" warning per publish, a line per
+        # vehicle every telemetry period (issue 12)
         n = len(self.svc.scenario.vehicle_ids)
-        client.pending_calls_threshold = max(client.pending_calls_threshold, n + 16)
+        client.pending_calls_threshold = max(
+            client.pending_calls_threshold, min(n, TELEMETRY_IN_FLIGHT) + 16
+        )
         return client
 
     async def run(self) -> None:
@@ -367,8 +406,20 @@ class MqttBridge:
                     self._connected = True
                     self.connects += 1
                     backoff = 0.5
+                    per_vehicle, fleet = self.s.telemetry_topics(
+                        n := len(self.svc.scenario.vehicle_ids)
+                    )
                     log.info(
-                        "MQTT connected to %s:%d (fleet %s)", self.s.host, self.s.port, self.s.fleet
+                        "MQTT connected to %s:%d (fleet %s; telemetry of %d vehicles %s)",
+                        self.s.host,
+                        self.s.port,
+                        self.s.fleet,
+                        n,
+                        " and ".join(
+                            w
+                            for w, on in (("per vehicle", per_vehicle), ("in one message", fleet))
+                            if on
+                        ),
                     )
                     # (ends for sure: a publish can swallow the group's one cancellation)
                     async with EndingTaskGroup() as tg:
@@ -401,13 +452,7 @@ class MqttBridge:
                 await self._pub(client, f"{self.s.prefix}/state", self.state(), qos=1, retain=True)
                 next_s = now + 1.0
             if now >= next_t:
-                # one message per vehicle, all in flight together: sequential waits for
-                # the broker's confirmations cost a loop turn each, which under a sped-up
-                # clock on a busy loop is more than the telemetry period
-                async with asyncio.TaskGroup() as tg:
-                    for sysid, msg in self.telemetry():
-                        topic = f"{self.s.prefix}/telemetry/{sysid}"
-                        tg.create_task(self._pub(client, topic, msg), name=f"mqtt-tele-{sysid}")
+                await self.publish_telemetry(client)
                 # keep the average rate through a slow publish; over 1 s behind (a
                 # stalled broker), continue from now instead of publishing a backlog
                 next_t = next_t + tele_dt if next_t + tele_dt > now - 1.0 else now
@@ -419,14 +464,45 @@ class MqttBridge:
             await clock.sleep_until(min(next_t, next_m, next_s))
             await asyncio.sleep(0)  # always yield, whatever the clock's sleep did
 
+    async def publish_telemetry(self, client) -> None:
+        """One telemetry round in the layout of :meth:`MqttSettings.telemetry_topics`.
+
+        Per vehicle, :data:`TELEMETRY_IN_FLIGHT` messages in flight together: sequential
+        waits for the broker's confirmations cost a loop turn each, which under a sped-up
+        clock on a busy loop is more than the telemetry period, and all at once cost
+        aiomqtt a scan of every pending call per publish."""
+        per_vehicle, fleet = self.s.telemetry_topics(len(self.svc.scenario.vehicle_ids))
+        rows = self.telemetry()
+        if fleet:
+            doc = {"vehicles": [msg for _, msg in rows]}
+            await self._pub(client, f"{self.s.prefix}/telemetry", doc)
+        if not per_vehicle:
+            return
+        for i in range(0, len(rows), TELEMETRY_IN_FLIGHT):
+            async with asyncio.TaskGroup() as tg:
+                for sysid, msg in rows[i : i + TELEMETRY_IN_FLIGHT]:
+                    topic = f"{self.s.prefix}/telemetry/{sysid}"
+                    tg.create_task(self._pub(client, topic, msg), name=f"mqtt-tele-{sysid}")
+
     async def _pub(
         self, client, topic: str, payload: dict, qos: int = 0, retain: bool = False
     ) -> None:
-        """Publish one message, bounded by 5 wall seconds (a broker is not simulated)."""
+        """Publish one message, bounded by 5 wall seconds (a broker is not simulated). A
+        payload with a value JSON cannot hold (NaN, infinity) is not published: counted in
+        ``unencodable`` and logged once per topic kind, so that one odd value never ends
+        the bridge's session (the readers leave out vehicles whose numbers are not
+        finite; this is the last line)."""
+        try:
+            text = json.dumps(payload, allow_nan=False)
+        except ValueError:
+            self.unencodable += 1
+            kind = "telemetry" if "/telemetry" in topic else topic.rsplit("/", 1)[-1]
+            if kind not in self._unencodable_seen:
+                self._unencodable_seen.add(kind)
+                log.warning("MQTT %s not published: a value is not finite (%s)", kind, topic)
+            return
         async with asyncio.timeout(5.0):
-            await client.publish(
-                topic, json.dumps(payload, allow_nan=False), qos=qos, retain=retain
-            )
+            await client.publish(topic, text, qos=qos, retain=retain)
         _raise_if_cancelled()
         self.published += 1
 
@@ -445,7 +521,11 @@ class MqttBridge:
 
     def telemetry(self) -> list[tuple[int, dict]]:
         vs = self.svc.status().vehicles  # columns: no object per vehicle (issue 12)
-        heard = np.flatnonzero(np.isfinite(vs.sample_time_s))
+        # heard, with every number finite (JSON has no NaN; a vehicle whose state is not
+        # known is left out, as one never heard)
+        known = np.isfinite(vs.sample_time_s) & np.isfinite(vs.position_m).all(axis=1)
+        known &= np.isfinite(vs.velocity_mps).all(axis=1)
+        heard = np.flatnonzero(known)
         out = []
         for sysid, t, p, vel, age in zip(
             vs.sysid[heard].tolist(),
