@@ -11,7 +11,9 @@ Two backends compute the same numbers (bit for bit, ``tests/test_kernels.py``):
   :mod:`gcs.core.robust`, and its hold-safe search, :mod:`gcs.core.kernels.held`), and
   :mod:`gcs.core.kernels.replay`
   (the service tick's replays of :mod:`gcs.core.predict`, which a
-  :class:`gcs.core.predict.Predictor` imports when its backend is numba). Needs the
+  :class:`gcs.core.predict.Predictor` imports when its backend is numba) and
+  :mod:`gcs.core.kernels.pairs` (the proof that a metrics point's sample pairs keep every
+  limit, :class:`gcs.service.recorder.Recorder`). Needs the
   optional ``fast`` extra (``pip install '.[fast]'``).
 
 The choice: ``select(name, n)`` with ``name`` one of :data:`NAMES`; ``None`` reads the

@@ -1,6 +1,6 @@
 """The tick's prediction compiled with numba: the replays of :mod:`gcs.core.predict`.
 
-Two kernels, each one pass over vehicles and steps with the state in registers, of what
+Kernels, each one pass over vehicles and steps with the state in registers, of what
 the numpy code in :mod:`gcs.core.predict` ("the replays, element-wise") computes with
 whole-array calls per step:
 
@@ -8,7 +8,19 @@ whole-array calls per step:
   :func:`gcs.core.predict.predict_path` (every replay of a tick, each vehicle stopping at
   its own step count; the HOLD steps of vehicles that left OFFBOARD);
 * :func:`lag_scores`: :meth:`gcs.core.predict.LagEstimator.update`'s error per candidate
-  lag and the score update.
+  lag and the score update;
+* :func:`replays_direct` and :func:`lag_direct`: the same with the history lookups and
+  follow masks that numpy glue computed for the two (what the functions above take as
+  sources) made in the kernel; the tick's path (:func:`gcs.core.predict.replay_many`,
+  :func:`gcs.core.predict.predict_path`, :meth:`~gcs.core.predict.LagEstimator.update`
+  with numba), the two above where these refuse (a history not sorted) and in the tests
+  (``tests/test_replay_direct.py``).
+
+And the reads and masks around them in a service tick: :func:`track_reads`,
+:func:`path_reads` and both in one pass (:func:`reads_ahead`,
+:func:`gcs.core.predict.read_ahead`); :func:`lag_fresh`, :func:`lag_followed`,
+:func:`hold_prep` and :func:`follow_changed` (:class:`gcs.service.tick.ControlTick`'s
+lag observation, HOLD inputs and follow sync; ``tests/test_step_glue.py``).
 
 The same IEEE operations in the same order as the numpy code (only ×, +, −, ÷ and abs; the
 cos and sin of a loiter's turn are evaluated by numpy and passed in; no fused multiply-add:
