@@ -716,6 +716,184 @@ def _group_clear(  # noqa: PLR0911 (each test a sure exit)
     return om + L8 * rho < wl - mw
 
 
+BALL_EDGES = (0.0, 0.0625, 0.125, 0.25, 0.5, 1.0)
+BALL_PARTS = len(BALL_EDGES) - 1
+""":func:`_ball_clear`'s parts of the held path (in s): its Lipschitz constants are taken
+on each part from the path's distance from 0 there, and the largest kept."""
+
+BALL_POINTS = 1
+""":func:`held_search_pruned` tries the ball test (:func:`_ball_clear`) after a point the
+per-start passes found feasible, over the vehicle's next points up to the first outside
+the speed band, when there are at least this many of them."""
+
+
+@numba.njit(**_JIT)
+def _ball_clear(  # noqa: PLR0911 (each test a sure exit)
+    qr, qi, aq, vr, vi, R, tv, et, v_min, v_max, a_min, a_max, w_min, w_max, tol, dt,
+    min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo,
+):  # fmt: skip
+    """Whether the start q = (qr, qi) (|q| = ``aq``, numpy's) certainly passes
+    :func:`held_candidate`'s test (with ``step``) for every reference v' in the ball
+    |v' − v| ≤ R around v = (vr, vi): True only for sure, False is "not known". The
+    transpose of :func:`_group_clear` (one start, a ball of references): in a round after
+    the first, a vehicle's points are ~0.2–1.3 m/s apart while its starts spread over
+    ~10 m/s after a switch, so one start's tests move far less over the round's next
+    points than over the starts' disc (docs/benchmarks.md, session 15).
+
+    Bounds over the ball, for every v' in it (exact values; d = v − q, D = |d|,
+    V = |v|, C = |cross(q, v)| + |q|·R ≥ |cross(q, v')|, pm the distance from 0 to the
+    segment [q, v], which moves by at most R when v does (the segment's end moves by
+    |v' − v|), so that the path [q, v'] stays at least Pm = pm − R from 0):
+
+    * |v' − q| ≥ D − R > 0 and |v'| ≤ V + R: the held path's speed above
+      max(v_max, |q|) and below min(v_min, |q|) as :func:`_group_clear`;
+    * the first step e' = e_t·q + g·v' (g = 1 − e_t, as held_candidate rounds it) is
+      within g·R of e, so |e'| within g·R of |e| (the band's limits depend on |q| only),
+      and z' = conj(q)·e' (held_candidate's zx + i·zy) within |q|·g·R of z: each of
+      the cross-product tests (zx > m, and the two rotated by the turn bounds, unit
+      coefficient vectors) moves by at most |q|·g·R, so where they hold at v with that
+      to spare held_candidate clears the turn without an angle;
+    * the acceleration φ(s, v) = (1 − s)·p̂·d (p = q + s·d): along a unit u in v,
+      ∂φ = (1 − s)(p̂·u + s·d⊥·u/|p|) with |d⊥| = |cross(p, d)|/|p| = |cross(q, v)|/|p|,
+      so |∇_v φ| ≤ 1 + s(1 − s)·C/Pm² ≤ 1 + C/(4·Pm²) = L_a, and the maximum over s of
+      L_a-Lipschitz functions is L_a-Lipschitz: M(v') ≤ U + L_a·R, U ≥ M(v) the bound
+      of :func:`_clear_acc` (the cubic's root from above) or max(0, min(K, |d|));
+      held_candidate's computed maximum is a value of the path (≤ M, within rounding);
+      a(0) = q̂·d moves by at most R;
+    * the heading rate Ω(v) = max_s |cross(q, v)|(1 − s)/(τ|p|²), at s* = 1 − |v|/|d|
+      (with t = 1 − s, t/|v − t·d|² has derivative ∝ |v|² − t²|d|²: s* maximises it,
+      and held_candidate's value, at its computed s*, is ≤ Ω within rounding): for a
+      fixed s, ∂|cross(q, v)| ≤ |q| and ∂|p|² = 2s·p·u, so
+      |∇_v| ≤ (1 − s)(|q|/|p|² + 2s·C/|p|³)/τ ≤ (|q|/Pm² + C/(2·Pm³))/τ = L_w, and
+      Ω(v') ≤ Ω(v)·(1 + 1e-10) + L_w·R, kept below min(ω_max, −ω_min).
+
+    Each test keeps :data:`GROUP_MARGIN` times held_candidate's margins, taken at upper
+    bounds of their scales over the ball, as :func:`_group_clear` argues (held_candidate's
+    own margin, its values' few ulps, this test's rounding). NaN fails every comparison:
+    False."""
+    if not (R >= 0.0 and math.inf > R and tv > 0.0 and 0.0 < et <= 1.0 and cross_ok):
+        return False
+    if not (a_max > 0.0 and a_min < 0.0 and aq > 0.0):
+        return False
+    M = GROUP_MARGIN * tol
+    V = math.sqrt(vr * vr + vi * vi)
+    Vx = V + R
+    dr = vr - qr
+    di = vi - qi
+    D = math.sqrt(dr * dr + di * di)
+    Dx = D + R
+    if not (M * (Dx + 1.0) < D - R):
+        return False
+    ms = M * (aq + Dx + Vx + 1.0)
+    if not (max(v_max, aq) - ms > Vx):
+        return False
+    # the path's distance from 0 over parts of it: P_i ≤ |p(s, v')| for s in part i
+    inv = 1.0 / D
+    qd = qr * dr + qi * di
+    sq = -qd * inv * inv
+    cross = qr * vi - qi * vr
+    C = abs(cross) + aq * R + 1e-12 * aq * V
+    Pm = math.inf
+    La = 0.0
+    Lw = 0.0
+    for part in range(BALL_PARTS):
+        sa = BALL_EDGES[part]
+        sb = BALL_EDGES[part + 1]
+        sm = min(max(sq, sa), sb)
+        pr = qr + sm * dr
+        pi = qi + sm * di
+        P = math.sqrt(pr * pr + pi * pi) - 1e-12 * (aq + D) - sb * R
+        if not (P > 0.0):
+            return False
+        Pm = min(Pm, P)
+        P2 = P * P
+        La = max(La, (1.0 - sa) * (1.0 + sb * C / P2))
+        Lw = max(Lw, (1.0 - sa) * (aq / P2 + 2.0 * sb * C / (P2 * P)))
+    if not (Pm > min(v_min, aq) + ms):
+        return False
+    # the first step: its speed band, min_speed and turn
+    g = 1.0 - et
+    gR = g * R
+    er = et * qr + g * vr
+    ei = et * qi + g * vi
+    s1 = math.sqrt(er * er + ei * ei)
+    s1x = s1 + gR + 1e-12 * (s1 + aq + V)
+    s1m = s1 - gR - 1e-12 * (s1 + aq + V)
+    lo = min(max(v_min, aq + a_min * dt), aq + a_max * dt)
+    hi = max(min(v_max, aq + a_max * dt), aq + a_min * dt)
+    mv = M * (aq + s1x + abs(a_min * dt) + abs(a_max * dt) + 1.0)
+    if not (s1x - hi < -mv and lo - s1m < -mv):
+        return False
+    m_s = M * (aq + 1.0)
+    m_e = M * (s1x + 1.0)
+    if not (abs(aq - min_speed) > m_s):
+        return False
+    above = s1m > min_speed + m_e
+    if not (above or s1x < min_speed - m_e):
+        return False
+    if aq > min_speed and above:
+        zx = er * qr + ei * qi
+        zy = ei * qr - er * qi
+        mz = M * aq * s1x + aq * gR + 1e-12 * aq * (s1 + aq + V)
+        if not (zx > mz and zy * c_hi - zx * s_hi < -mz and zx * s_lo - zy * c_lo < -mz):
+            return False
+    # the held path's acceleration
+    ma = M * (aq + Dx + 1.0)
+    P2 = Pm * Pm
+    K = qd * inv + D
+    U = max(0.0, min(K, D))
+    hh = abs((dr * qi - di * qr) * inv)
+    if hh > 0.0 and K > 0.0:  # the cubic's root from above, as _clear_acc
+        kap = K / hh
+        y = min(0.5 * kap, math.sqrt(abs(kap)))
+        for _ in range(ROOT_STEPS):
+            y2 = y * y
+            y = y - (y2 * y + 2.0 * y - kap) / (3.0 * y2 + 2.0)
+        y = y * (1.0 + 1e-9)
+        y2 = y * y
+        res = y2 * y + 2.0 * y - kap
+        if res > 1e-12 * (abs(y2 * y) + 2.0 * abs(y) + abs(kap)):
+            top = hh * y2 * math.sqrt(y2 + 1.0) * (1.0 + 1e-12)
+            U = min(U, max(top, 0.0))
+    U += 1e-12 * (aq + D + U)
+    if not (U + La * R < tv * a_max - ma):
+        return False
+    a0 = qd / aq - 1e-12 * (aq + D) - R
+    if not (min(max(a0, -Dx), 0.0) > tv * a_min + ma):
+        return False
+    # the held path's heading rate
+    wl = min(w_max, -w_min)
+    ss = min(max(1.0 - V * inv, 0.0), 1.0)
+    pr = qr + ss * dr
+    pi = qi + ss * di
+    r2 = pr * pr + pi * pi
+    if not (r2 > 0.0 and wl > 0.0):
+        return False
+    om = abs(cross) * (1.0 - ss) / (tv * r2) * (1.0 + 1e-10) + 1e-12 * aq * V / (tv * P2)
+    mw = M * (wl + aq * Vx / (tv * P2))
+    return om + Lw / tv * R < wl - mw
+
+
+@numba.njit(**_JIT)
+def _ball_all(
+    q_re, q_im, q_abs, col, vr, vi, R, tv, et, v_min, v_max, a_min, a_max, w_min, w_max,
+    tol, dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo, first,
+):  # fmt: skip
+    """Whether :func:`_ball_clear` clears every start of vehicle ``col`` (from ``first``
+    on, wrapping: the start that broke its last candidate first, the likeliest to fail)."""
+    S = q_re.shape[1]
+    for jj in range(S):
+        j = first + jj
+        if j >= S:
+            j -= S
+        if not _ball_clear(
+            q_re[col, j], q_im[col, j], q_abs[col, j], vr, vi, R, tv, et, v_min, v_max,
+            a_min, a_max, w_min, w_max, tol, dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo,
+        ):  # fmt: skip
+            return False
+    return True
+
+
 @numba.njit(**_JIT)
 def held_search_pruned(
     q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
@@ -743,6 +921,7 @@ def held_search_pruned(
         st = np.uint8(0)
         k = begin[t]
         group = True
+        ball = True
         while k < K:
             if band_bad[k, t]:
                 st = np.uint8(1)
@@ -797,6 +976,25 @@ def held_search_pruned(
             if flag == 2:
                 st = np.uint8(2)
                 break
+            if ball:  # the next points inside the band, within R of this feasible one
+                ke = k
+                while ke + 1 < K and not band_bad[ke + 1, t]:
+                    ke += 1
+                if ke - k >= BALL_POINTS:
+                    R = 0.0
+                    for kk in range(k + 1, ke + 1):
+                        xr = vc_re[kk, t] - vr
+                        xi = vc_im[kk, t] - vi
+                        R = max(R, math.sqrt(xr * xr + xi * xi))
+                    if _ball_all(
+                        q_re, q_im, q_abs, col, vr, vi, R * (1.0 + 1e-9), tau[t], e[t], v_min,
+                        v_max, a_min, a_max, w_min, w_max, tol, dt, min_speed, cross_ok, c_hi,
+                        s_hi, c_lo, s_lo, hint[col],
+                    ):  # fmt: skip
+                        stats[0] += ke - k
+                        k = ke + 1
+                        continue
+                    ball = False
             k += 1
         stop[t] = k
         status[t] = st
