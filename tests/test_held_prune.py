@@ -207,3 +207,78 @@ def test_the_group_test_refuses_what_it_cannot_know():
     centre, rho = np.full(1, -1, np.int64), np.empty(1)
     held._group_disc(q_re, q_re.copy(), 0, centre, rho)
     assert rho[0] == math.inf
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_starts_along_lines_in_a_cleared_disc_pass_the_full_test(seed):
+    """Starts as after a topology switch (the previous references jumped): three arms
+    from the current velocity, the history, the late-slip starts and the extra lags,
+    each ten points along a line up to ~12 m/s long with a little spread across it, the
+    disc as :func:`held._group_disc` bounds them (centre the start nearest their mean);
+    references near the limits as above, and across the centre with the held path's
+    heading rate near its limit. Wherever the group test clears, held_candidate
+    finds every start feasible for sure; both answers occur."""
+    rng = np.random.default_rng(9300 + seed)
+    lim = PAPER if seed % 2 == 0 else random_limits(rng)
+    yes = no = 0
+    for _ in range(400):
+        tv = float(rng.choice([0.5, 3.0, 10.0]))
+        et = math.exp(-DT / tv)
+        speed = rng.uniform(max(lim.v_min, 1.0), min(lim.v_max, 200.0))
+        q0 = speed * np.exp(1j * rng.uniform(-math.pi, math.pi))
+        scale = float(rng.choice([0.05, 0.3, 1.0]))
+        arms = []
+        for _arm in range(3):
+            length = scale * rng.uniform(0.5, 12.0)
+            u = np.exp(1j * rng.uniform(-math.pi, math.pi))
+            t = np.linspace(0.1, 1.0, 10) ** rng.uniform(0.8, 1.2)
+            arms.append(q0 + length * t * u + scale * rng.normal(0, 0.05, 10) * 1j * u)
+        q = np.concatenate([[q0], *arms])
+        q = q[np.abs(q) > 0]
+        qr, qi = np.ascontiguousarray(q.real)[None], np.ascontiguousarray(q.imag)[None]
+        centre, rho = np.full(1, -1, np.int64), np.empty(1)
+        held._group_disc(qr, qi, 0, centre, rho)
+        c = q[centre[0]]
+        reach = rng.uniform(0.0, 1.3) * abs(lim.a_max) * DT / (1.0 - et)
+        turn = rng.uniform(-math.pi, math.pi)
+        mode = rng.uniform()
+        if mode < 0.4:
+            reach = rng.uniform(0.9, 1.1) * abs(lim.a_max) * DT / (1.0 - et)
+            turn = rng.normal(0.0, 0.3) + math.pi * rng.integers(0, 2)
+        elif mode < 0.7:  # across c: the held path's heading rate |c|·r/(τ|c|²) near its limit
+            wl = max(min(lim.omega_max, -lim.omega_min), 1e-3)
+            reach = rng.uniform(0.7, 1.1) * wl * tv * abs(c)
+            turn = math.pi / 2 * (2 * rng.integers(0, 2) - 1) + rng.normal(0.0, 0.2)
+        vc = c + reach * np.exp(1j * turn) * c / abs(c)
+        if not _group(c, rho[0], vc, tv, et, lim):
+            no += 1
+            continue
+        yes += 1
+        assert _full_flag(q, vc, tv, et, lim) == 0
+    assert yes > 30 and no > 30
+
+
+@pytest.mark.parametrize("S", [1, 3, 4, 5, 9, 33])
+def test_the_padded_passes_decide_as_unpadded(S, monkeypatch):
+    """held_search_pruned runs the per-start passes over a vehicle's starts padded to a
+    multiple of held.PASS_LANES with copies of its first start: with a number of starts
+    that leaves 0 to 3 pads (and the 26-start fleets above, 2), the same stop, status and
+    hints as held_search on every captured call, cut to the first S starts (repeated to
+    33)."""
+    calls = _captured_calls(3, monkeypatch)
+    for before, _, _, _ in calls:
+        a = [x.copy() if isinstance(x, np.ndarray) else x for x in before[:23]]
+        idx = np.arange(S) % a[0].shape[1]
+        for i in range(3):
+            a[i] = np.ascontiguousarray(a[i][:, idx])
+        a[20] = a[20] % S
+        b = [x.copy() if isinstance(x, np.ndarray) else x for x in a]
+        held.held_search(*a)
+        n = b[0].shape[0]
+        stats = np.zeros(2, dtype=np.int64)
+        held.held_search_pruned(*b, np.full(n, -1, np.int64), np.empty(n), stats)
+        rows = a[18]
+        assert np.array_equal(a[21][rows], b[21][rows])
+        assert np.array_equal(a[22][rows], b[22][rows])
+        assert np.array_equal(a[20], b[20])
+        assert stats[1] > 0

@@ -25,7 +25,8 @@ vehicle's starts lie in a small disc of the velocity plane (:func:`_group_disc`,
 tick), and :func:`_group_clear` bounds how far each test's value can move over it
 (Lipschitz bounds in q, with margins far above rounding), so that a candidate whose every
 start keeps every limit for sure is cleared at the cost of about one start (on a switch
-tick at n = 1000 it spares 41 % of the start tests; docs/benchmarks.md, session 15).
+tick at n = 1000 it spares 41 % of the start tests; docs/benchmarks.md, session 15), and
+runs the per-start passes over each vehicle's starts padded to whole vectors.
 """
 
 from __future__ import annotations
@@ -716,6 +717,26 @@ def _group_clear(  # noqa: PLR0911 (each test a sure exit)
     return om + L8 * rho < wl - mw
 
 
+PASS_LANES = 4
+""":func:`held_search_pruned` runs the per-start passes over a vehicle's starts padded to a
+multiple of this many (AVX2's four doubles) with copies of its first start: the service's
+26 starts leave two to the vectorised loops' scalar remainder, which costs about as much
+as the vector body's six (docs/benchmarks.md, session 15)."""
+
+
+@numba.njit(**_JIT)
+def _pad_starts(q_re, q_im, q_abs, col, pad_re, pad_im, pad_abs):
+    """Vehicle ``col``'s starts (S,) into the padded copies (SP,) (SP ≥ S), the rest copies
+    of its first start. A start's tests are its own, so a pass decides start j < S as it
+    would unpadded, and a copy as the first start: it clears all SP exactly when all S."""
+    S = q_re.shape[1]
+    for j in range(pad_re.shape[0]):
+        jj = j if j < S else 0
+        pad_re[j] = q_re[col, jj]
+        pad_im[j] = q_im[col, jj]
+        pad_abs[j] = q_abs[col, jj]
+
+
 @numba.njit(**_JIT)
 def held_search_pruned(
     q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
@@ -730,13 +751,21 @@ def held_search_pruned(
     Within a call a vehicle stops trying the group test at its first failure (its later
     points are nearer the end of the feasible run, where one start's margin is small).
     ``stats`` (2,) int64, added to: candidates cleared by the group test, starts given to
-    the per-start passes (:func:`_clear`)."""
+    the per-start passes (:func:`_clear`). The passes run over the vehicle's starts padded
+    to a multiple of :data:`PASS_LANES` (:func:`_pad_starts`, copied once per vehicle): the
+    same flags for its S starts, 5–7 % less time on the switch ticks (docs/benchmarks.md,
+    session 15, "after the switch")."""
     K = vc_re.shape[0]
     S = q_re.shape[1]
     b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
     none = np.zeros(S, dtype=np.uint8)
-    clear = np.empty(S, dtype=np.uint8)
-    work = np.empty((ACC_WORK_ROWS, S))
+    SP = -(-S // PASS_LANES) * PASS_LANES
+    clear = np.empty(SP, dtype=np.uint8)
+    work = np.empty((ACC_WORK_ROWS, SP))
+    pad_re = np.empty(SP)
+    pad_im = np.empty(SP)
+    pad_abs = np.empty(SP)
+    padded = -1  # the vehicle whose starts the padded copies hold
     for r in range(rows.shape[0]):
         t = rows[r]
         col = cols[t]
@@ -772,17 +801,18 @@ def held_search_pruned(
                 )  # fmt: skip
             if flag != 1:
                 stats[1] += S
+                if padded != col:
+                    _pad_starts(q_re, q_im, q_abs, col, pad_re, pad_im, pad_abs)
+                    padded = col
                 n, n2 = _clear(
-                    q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], v_min, v_max, a_min,
-                    a_max, w_min, w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo,
-                    s_lo, clear,
+                    pad_re, pad_im, pad_abs, vr, vi, tau[t], v_min, v_max, a_min, a_max, w_min,
+                    w_max, tol, e[t], dt, min_speed, cross_ok, c_hi, s_hi, c_lo, s_lo, clear,
                 )  # fmt: skip
                 if n2:
                     n += _clear_acc(
-                        q_re[col], q_im[col], q_abs[col], vr, vi, tau[t], a_min, a_max, tol,
-                        clear, work,
-                    )  # fmt: skip
-                if n < S:
+                        pad_re, pad_im, pad_abs, vr, vi, tau[t], a_min, a_max, tol, clear, work
+                    )
+                if n < SP:
                     if k == begin[t]:
                         clear[first] = 1
                     f2, j = held_candidate(
