@@ -31,7 +31,17 @@ reproductions again: the starts' velocities (:func:`start_velocities`), the flag
 starts' worst excesses (:func:`excess_max`), a shrinking round's bound updates
 (:func:`tighten`) and the search's candidates (:func:`band_split`), each with its numpy
 kept as oracle in ``tests/test_robust_equivalence.py`` or
-``tests/test_hold_safe_equivalence.py``.
+``tests/test_hold_safe_equivalence.py``; so are a shrinking round's steps
+(:func:`round_point` … :func:`round_bounds`, ``tests/test_rounds_jit.py``).
+
+The exception to the first two rules: :func:`rounds_run`, the shrinking rounds in one
+call, reproduces numpy's complex arithmetic itself, as numpy's AVX2 loops compute it
+(:func:`cmul` with one product of each part fused by an explicit :func:`fma`,
+:func:`cabs`, :func:`cdiv`, :func:`cexp_i`; cos and atan2 are libm's on both sides). That
+is numpy's choice of code, not IEEE's, so it is used only where a probe
+(:func:`gcs.core.robust._complex_ops_exact`, through :func:`complex_ops`) finds these
+numpy's to the bit on this machine; elsewhere the rounds' complex arithmetic stays numpy's.
+The reproductions divide by zero as IEEE does (``error_model="numpy"``).
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
 back to a user cache directory when that is not writable), so only the first process on a
@@ -44,11 +54,15 @@ import math
 
 import numba
 import numpy as np
+from numba.core.extending import intrinsic
 
 from fcbase.numba_cache import lock_index_files
 
 lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
+_IEEE = {**_JIT, "error_model": "numpy"}
+"""For the reproductions of numpy's complex arithmetic: a division by zero gives IEEE's
+inf or NaN, as numpy's does, instead of raising."""
 
 
 @numba.njit(**_JIT)
@@ -289,6 +303,24 @@ def robust_scan(
     by about π (either side of atan2's cut) selects its start. NaN selects. The
     inner loops run over the vehicles, branch-free where it matters, so they vectorise.
     """
+    if hold == 1:
+        return _scan_one(
+            sv_re, sv_im, e, f_re, f_im, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+            heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+        )  # fmt: skip
+    return scan_general(
+        sv_re, sv_im, e, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+        heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+    )  # fmt: skip
+
+
+@numba.njit(**_JIT)
+def scan_general(
+    sv_re, sv_im, e, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+    heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+):  # fmt: skip
+    """:func:`robust_scan` for any ``hold``, as it was written first (its oracle for
+    ``hold`` 1, ``tests/test_rounds_jit.py``)."""
     S, k = sv_re.shape
     slow = min_speed * (1.0 - 1e-9)
     da = abs(a_min_dt) + abs(a_max_dt) + 1.0
@@ -404,6 +436,184 @@ def robust_scan(
 
 
 @numba.njit(**_JIT)
+def _one_step(xa, ya, e, f_re, f_im, v_min, v_max, a_min_dt, a_max_dt, margin, da):
+    """One start's transition for :func:`_scan_one`: (x1, y1, |start|, |end|, speed
+    excess above, below, their margin), the operations of :func:`scan_general`."""
+    sa = math.sqrt(xa * xa + ya * ya)
+    x1 = e * xa + f_re
+    y1 = e * ya + f_im
+    s1 = math.sqrt(x1 * x1 + y1 * y1)
+    reach_lo = sa + a_min_dt
+    reach_hi = sa + a_max_dt
+    lo = min(max(v_min, reach_lo), reach_hi)
+    hi = max(min(v_max, reach_hi), reach_lo)
+    tol = margin * (sa + s1 + da)
+    return x1, y1, sa, s1, s1 - hi, lo - s1, tol
+
+
+@numba.njit(**_JIT)
+def _scan_one(
+    sv_re, sv_im, e, f_re, f_im, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+    heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+):  # fmt: skip
+    """:func:`robust_scan` for ``hold`` 1 (the hold-safe projection's rounds), the same
+    flags with a fraction of its memory traffic: a start has one transition, so one pass
+    (two loops a start row: the values, then the tests on them, each with few arrays, so
+    they vectorise) computes each start's speed excesses, margin, NaN and turn tests,
+    keeps the vehicles' maxima as it goes (no value kept is NaN: the maxima are those of
+    :func:`_max`) and marks in ``flags`` the few starts a flag can concern (bit 32: an
+    excess above minus its margin, which a speed bit needs, every other start's speed bits
+    being 0; bit 16: a turn the cross products cannot rule out). Then, for the marked
+    starts only, the same values again, the turns' angles and the flags (a start with no
+    turn to test has the heading bits of an excess of −inf: 0 unless the tolerance is
+    not finite, then each such start takes them)."""
+    S, k = sv_re.shape
+    slow = min_speed * (1.0 - 1e-9)
+    da = abs(a_min_dt) + abs(a_max_dt) + 1.0
+    nohead = not heading
+    t_row = np.zeros(k)
+    top = np.full((4, k), -np.inf)
+    n_mark = 0
+    top0 = np.full(k, -np.inf)
+    top1 = np.full(k, -np.inf)
+    ov = np.empty(k)
+    un = np.empty(k)
+    tl = np.empty(k)
+    fl = np.empty(k, dtype=np.uint8)
+    for j in range(S):
+        for i in range(k):
+            xa = sv_re[j, i]
+            ya = sv_im[j, i]
+            sa = math.sqrt(xa * xa + ya * ya)
+            x1 = e[i] * xa + f_re[i]
+            y1 = e[i] * ya + f_im[i]
+            s1 = math.sqrt(x1 * x1 + y1 * y1)
+            reach_lo = sa + a_min_dt
+            reach_hi = sa + a_max_dt
+            lo = min(max(v_min, reach_lo), reach_hi)
+            hi = max(min(v_max, reach_hi), reach_lo)
+            tol = margin * (sa + s1 + da)
+            over = s1 - hi
+            under = lo - s1
+            nan = math.isnan(over) | math.isnan(under) | math.isnan(tol)
+            moving = (not (sa <= slow)) & (not (s1 <= slow))
+            zx = x1 * xa + y1 * ya
+            zy = y1 * xa - x1 * ya
+            thr = -heading_tol * (sa * s1)
+            up = (not (zy * c_hi - zx * s_hi <= thr)) | nohead
+            down = (not (zx * s_lo - zy * c_lo <= thr)) | nohead
+            turn = moving & (up | down)
+            ov[i] = over
+            un[i] = under
+            tl[i] = tol
+            fl[i] = np.uint8(3) * np.uint8(nan) | np.uint8(16) * np.uint8(turn)
+        for i in range(k):
+            tol = tl[i]
+            over = ov[i]
+            under = un[i]
+            tol = tol if tol > 0.0 else 0.0
+            over = over if over > -np.inf else -np.inf
+            under = under if under > -np.inf else -np.inf
+            t_row[i] = tol if tol > t_row[i] else t_row[i]
+            top0[i] = over if over > top0[i] else top0[i]
+            top1[i] = under if under > top1[i] else top1[i]
+            near = (not (over <= -tol)) | (not (under <= -tol))
+            f = fl[i]
+            flags[j, i] = f | np.uint8(32) * np.uint8(near)
+            n_mark += np.int64((f >= 16) | near)
+    for i in range(k):
+        top[0, i] = top0[i]
+        top[1, i] = top1[i]
+    marked = np.empty(n_mark, dtype=np.int64)
+    p = 0
+    if n_mark:
+        for j in range(S):
+            for i in range(k):
+                if flags[j, i] >= 16:
+                    marked[p] = j * k + i
+                    p += 1
+    # the turns the cross products could not rule out: their angles
+    h_ex = np.full((n_mark, 2), -np.inf)
+    for p in range(n_mark):
+        j = marked[p] // k
+        i = marked[p] - j * k
+        if not flags[j, i] & np.uint8(16):
+            continue
+        xa = sv_re[j, i]
+        ya = sv_im[j, i]
+        x1, y1, sa, s1, _, _, _ = _one_step(
+            xa, ya, e[i], f_re[i], f_im[i], v_min, v_max, a_min_dt, a_max_dt, margin, da
+        )
+        zx = x1 * xa + y1 * ya
+        zy = y1 * xa - x1 * ya
+        thr = -heading_tol * (sa * s1)
+        up = not (zy * c_hi - zx * s_hi <= thr) or not heading
+        down = not (zx * s_lo - zy * c_lo <= thr) or not heading
+        d = math.atan2(zy, zx)
+        if math.isnan(d) or (zx < 0.0 and not (abs(zy) > -thr)):
+            # NaN, or a half turn: numpy's angle may be +π or −π; the start is selected,
+            # and kept out of the others' maximum
+            flags[j, i] |= np.uint8(4 * up) | np.uint8(8 * down)
+        else:
+            if up and d - b_hi > h_ex[p, 0]:
+                h_ex[p, 0] = d - b_hi
+            if down and b_lo - d > h_ex[p, 1]:
+                h_ex[p, 1] = b_lo - d
+        top[2, i] = _max(top[2, i], h_ex[p, 0])
+        top[3, i] = _max(top[3, i], h_ex[p, 1])
+    # the flags of the marked starts: speed bits from their excesses again, heading bits
+    # of the turns from their angles
+    two_h = 2.0 * heading_tol
+    for p in range(n_mark):
+        j = marked[p] // k
+        i = marked[p] - j * k
+        f = flags[j, i]
+        if f & np.uint8(32):
+            _, _, _, _, over, under, tol = _one_step(
+                sv_re[j, i], sv_im[j, i], e[i], f_re[i], f_im[i], v_min, v_max, a_min_dt,
+                a_max_dt, margin, da,
+            )  # fmt: skip
+            tol = tol if tol > 0.0 else 0.0
+            tb = 2.0 * t_row[i]
+            b1 = (not (over <= -tol)) and not (over < top[0, i] - tb)
+            b2 = (not (under <= -tol)) and not (under < top[1, i] - tb)
+            f |= np.uint8(b1) | (np.uint8(2) * np.uint8(b2))
+        if f & np.uint8(16):
+            x2 = h_ex[p, 0]
+            x3 = h_ex[p, 1]
+            b4 = not (x2 <= -heading_tol) and not (x2 < top[2, i] - two_h)
+            b8 = not (x3 <= -heading_tol) and not (x3 < top[3, i] - two_h)
+            f |= np.uint8(4 * b4) | np.uint8(8 * b8)
+        flags[j, i] = f
+    x = -np.inf
+    for i in range(k):
+        b4 = not (x <= -heading_tol) and not (x < top[2, i] - two_h)
+        b8 = not (x <= -heading_tol) and not (x < top[3, i] - two_h)
+        if b4 or b8:  # a start with no turn to test (bit 16 clear) takes them
+            rest = np.uint8(4 * b4) | np.uint8(8 * b8)
+            for j in range(S):
+                if not flags[j, i] & np.uint8(16):
+                    flags[j, i] |= rest
+    count = 0
+    for j in range(S):
+        for i in range(k):
+            f = flags[j, i] & np.uint8(15)
+            flags[j, i] = f
+            count += np.int64(f != 0)
+    j_idx = np.empty(count, dtype=np.int64)
+    r_idx = np.empty(count, dtype=np.int64)
+    c = 0
+    if count:
+        for j in range(S):
+            for i in range(k):
+                if flags[j, i] != 0:
+                    j_idx[c] = j
+                    r_idx[c] = i
+                    c += 1
+    return j_idx, r_idx
+
+
+@numba.njit(**_JIT)
 def excess_max(sp, d, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out):
     """The worst excesses of :meth:`gcs.core.robust._Transitions._excess_jit` from the
     flagged starts' exact speeds and turns: out (4, k) (speed above, below, heading
@@ -460,6 +670,609 @@ def tighten(sel, at, over, under, h_over, h_under, rho, ang, scale, lo, hi, a_lo
             a_hi[i] = _min(a_hi[i], ang[c] - h_over[b] - 1e-13)
         if h_under[b] > 0:
             a_lo[i] = _max(a_lo[i], ang[c] + h_under[b] + 1e-13)
+
+
+@numba.njit(**_JIT)
+def round_setup(speed, rho, v_min, v_max, a_min_dt, a_max_dt, w_min_dt, w_max_dt, out):
+    """The starting bounds of :func:`gcs.core.robust._horizontal`'s rounds in one pass:
+    ``out`` (9, n) rows lo, hi (:func:`_band` of the speeds, the rate band of
+    :func:`gcs.core.projection.rate_band`), a_lo, a_hi (the heading limits times Δt),
+    the same four again (the on-time rectangle), and the margins' scale
+    max(max(|v_k|, |w_des|), 1) (``speed``, ``rho``: numpy's abs). The numpy it replaces:
+    rate_band, ``np.full``, the copies and ``np.maximum`` (NaN-propagating, as
+    :func:`_max`)."""
+    for i in range(speed.shape[0]):
+        lo, hi = _band(speed[i], v_min, v_max, a_min_dt, a_max_dt)
+        out[0, i] = lo
+        out[1, i] = hi
+        out[2, i] = w_min_dt
+        out[3, i] = w_max_dt
+        out[4, i] = lo
+        out[5, i] = hi
+        out[6, i] = w_min_dt
+        out[7, i] = w_max_dt
+        out[8, i] = _max(_max(speed[i], rho[i]), 1.0)
+
+
+@numba.njit(**_JIT)
+def remainder(a, b):
+    """np.remainder (np.mod) of two floats, as numpy's loop computes it (npy_remainder):
+    fmod (exact), moved by b where its sign is not b's, and a zero result given b's sign
+    (a NaN stays NaN; b = 0 gives fmod's NaN)."""
+    mod = np.fmod(a, b)
+    if b == 0.0:
+        return mod
+    if mod != 0.0:
+        if (b < 0.0) != (mod < 0.0):
+            mod += b
+    else:
+        mod = math.copysign(0.0, b)
+    return mod
+
+
+@numba.njit(**_JIT)
+def round_point(
+    rows, w_des, forced_des, rho, delta, lo, hi, a_lo, a_hi, undef, two_pi, w, forced, bad,
+    beta, arg,
+):  # fmt: skip
+    """The real arithmetic of a shrinking round's on-time points
+    (:func:`gcs.core.robust._rounds_jit`: :func:`gcs.core.projection._project_angles` for
+    the vehicles ``rows`` (k,), from their |w_des| ``rho`` and arg(w_des·v̄_k) ``delta``
+    (n,), numpy's, computed once): which points lie outside the rectangle [lo, hi] ×
+    [a_lo, a_hi] (their places in ``rows`` into ``bad``; returns how many), the boundary
+    angle β of each (``beta``, 0 where the heading is undefined, ``undef``) and δ − β
+    (``arg``, whose cos numpy takes). A point inside is w_des itself: ``w`` and
+    ``forced`` (n,) get w_des and (1 − e)·v_c of it (``forced_des``) there.
+
+    The numpy it replaces, element by element: ``ang_hi − ang_lo ≥ 2π``, the sector and
+    band tests, ``np.mod`` (:func:`remainder`) of δ − ang_hi and ang_lo − δ, the
+    ``np.where`` choices of β."""
+    nb = 0
+    for c in range(rows.shape[0]):
+        i = rows[c]
+        r = rho[i]
+        d = delta[i]
+        al = a_lo[i]
+        ah = a_hi[i]
+        inside = (ah - al >= two_pi) or (d <= ah and d >= al)
+        if r <= hi[i] and r >= lo[i] and inside:
+            w[i] = w_des[i]
+            forced[i] = forced_des[i]
+            continue
+        b = d
+        if not inside:  # the nearer boundary ray
+            b = ah if remainder(d - ah, two_pi) <= remainder(al - d, two_pi) else al
+        if undef[i]:
+            b = 0.0
+        bad[nb] = c
+        beta[nb] = b
+        arg[nb] = d - b
+        nb += 1
+    return nb
+
+
+@numba.njit(**_JIT)
+def round_radial(
+    rows, bad, cos_arg, rho, lo, hi, undef, base, ekv, one_e, r_new, base_b, ekv_b, g_b
+):
+    """After :func:`round_point` and numpy's cos of its ``arg``: the radius of each point
+    outside, ``r_new`` = clip(|w|·cos(δ − β), lo, hi) (|w| itself where the heading is
+    undefined), and its vehicle's v̂ (``base``), e·v_k (``ekv``) and 1 − e (``one_e``)
+    gathered into ``base_b``, ``ekv_b``, ``g_b`` (the numpy products that follow take
+    them). The numpy it replaces: ``rho * cos``, ``np.where(undefined, rho, radial)``,
+    ``np.minimum(np.maximum(radial, lo), hi)`` (NaN-propagating, as :func:`_min`,
+    :func:`_max`)."""
+    for t in range(cos_arg.shape[0]):
+        i = rows[bad[t]]
+        radial = rho[i] if undef[i] else rho[i] * cos_arg[t]
+        r_new[t] = _min(_max(radial, lo[i]), hi[i])
+        base_b[t] = base[i]
+        ekv_b[t] = ekv[i]
+        g_b[t] = one_e[i]
+
+
+@numba.njit(**_JIT)
+def round_scan(
+    rows, whole, bad, w_b, f_b, w, forced, sv, sv_re, sv_im, s0, e, hold, v_min, v_max,
+    a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo,
+    heading_tol,
+):  # fmt: skip
+    """A shrinking round's points into place, then :func:`robust_scan` of the vehicles
+    ``rows`` (k,): the new points ``w_b`` and their (1 − e)·v_c ``f_b`` (numpy's) of the
+    vehicles ``rows[bad]`` written into ``w``, ``forced`` (n,); the scan's inputs gathered
+    from the fleet's (S, n) ``sv_re``, ``sv_im`` and ``e`` (n,); and of each flagged start
+    (j, r) its velocity ``sv[j, rows[r]]``, speed ``s0[j, rows[r]]``, e and (1 − e)·v_c,
+    which numpy evaluates exactly (``whole``: ``rows`` is every vehicle in order, and the
+    scan reads the fleet's arrays without gathering them). Returns (j_idx, r_idx, start,
+    speed, e, forced) of the flagged starts, in ``np.nonzero``'s order."""
+    for t in range(w_b.shape[0]):
+        i = rows[bad[t]]
+        w[i] = w_b[t]
+        forced[i] = f_b[t]
+    S = sv_re.shape[0]
+    k = rows.shape[0]
+    f_re = np.empty(k)
+    f_im = np.empty(k)
+    for c in range(k):
+        f_re[c] = forced[rows[c]].real
+        f_im[c] = forced[rows[c]].imag
+    if whole:  # rows is every vehicle in order (a first round): the fleet's own arrays
+        re, im, ek = sv_re, sv_im, e
+    else:
+        re = np.empty((S, k))
+        im = np.empty((S, k))
+        ek = np.empty(k)
+        for c in range(k):
+            ek[c] = e[rows[c]]
+        for j in range(S):
+            for c in range(k):
+                re[j, c] = sv_re[j, rows[c]]
+                im[j, c] = sv_im[j, rows[c]]
+    flags = np.empty((S, k), dtype=np.uint8)
+    j_idx, r_idx = robust_scan(
+        re, im, ek, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin,
+        heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol, flags,
+    )  # fmt: skip
+    m = r_idx.shape[0]
+    start = np.empty(m, dtype=np.complex128)
+    speed = np.empty(m)
+    e_p = np.empty(m)
+    f_p = np.empty(m, dtype=np.complex128)
+    for c in range(m):
+        i = rows[r_idx[c]]
+        j = j_idx[c]
+        start[c] = sv[j, i]
+        speed[c] = s0[j, i]
+        e_p[c] = e[i]
+        f_p[c] = forced[i]
+    return j_idx, r_idx, start, speed, e_p, f_p
+
+
+@numba.njit(**_JIT)
+def round_worst(
+    speed, s_end, d, r_idx, rows, w, vk, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi,
+    b_lo, out,
+):  # fmt: skip
+    """After numpy's exact speeds and turns of the flagged starts (``speed`` (m,) at each
+    start, ``s_end`` (hold, m) after each held step, ``d`` (hold, m) each step's turn):
+    each vehicle's worst excesses into ``out`` (4, k), as :func:`excess_max` computes them
+    from ``sp`` = [speed; s_end], and the vehicles with one above 0 (NaN is not): returns
+    (at, sel, w_sel, vk_sel), their places in ``rows``, the vehicles, and their points and
+    v_k (gathered for numpy's abs and angle of the bound update). The numpy it replaces:
+    ``(over > 0) | (under > 0) | …``, ``np.flatnonzero``, ``rows[at]`` and the gathers."""
+    hold, m = d.shape
+    k = out.shape[1]
+    for b in range(4):
+        for r in range(k):
+            out[b, r] = -np.inf
+    for h in range(hold):
+        for c in range(m):
+            r = r_idx[c]
+            s0 = speed[c] if h == 0 else s_end[h - 1, c]
+            s1 = s_end[h, c]
+            reach_lo = s0 + a_min_dt
+            reach_hi = s0 + a_max_dt
+            lo = _min(_max(v_min, reach_lo), reach_hi)
+            hi = _max(_min(v_max, reach_hi), reach_lo)
+            out[0, r] = _max(out[0, r], s1 - hi)
+            out[1, r] = _max(out[1, r], lo - s1)
+            if s0 > min_speed and s1 > min_speed:
+                out[2, r] = _max(out[2, r], d[h, c] - b_hi)
+                out[3, r] = _max(out[3, r], b_lo - d[h, c])
+    count = 0
+    for c in range(k):
+        if out[0, c] > 0 or out[1, c] > 0 or out[2, c] > 0 or out[3, c] > 0:
+            count += 1
+    at = np.empty(count, dtype=np.int64)
+    sel = np.empty(count, dtype=np.int64)
+    w_sel = np.empty(count, dtype=np.complex128)
+    vk_sel = np.empty(count, dtype=np.complex128)
+    t = 0
+    for c in range(k):
+        if out[0, c] > 0 or out[1, c] > 0 or out[2, c] > 0 or out[3, c] > 0:
+            i = rows[c]
+            at[t] = c
+            sel[t] = i
+            w_sel[t] = w[i]
+            vk_sel[t] = vk[i]
+            t += 1
+    return at, sel, w_sel, vk_sel
+
+
+@numba.njit(**_JIT)
+def round_bounds(
+    sel, at, out, rho, ang, scale, lo, hi, a_lo, a_hi, on_lo, on_hi, on_alo, on_ahi,
+    fallback, check_all,
+):  # fmt: skip
+    """The end of a shrinking round: :func:`tighten` of the vehicles ``sel``, then those
+    whose bounds crossed (lo > hi or a_lo > a_hi; every vehicle if ``check_all``, else
+    ``sel``, the only ones whose bounds moved) fall back: ``fallback`` set, their bounds
+    the on-time ones again. Returns the vehicles of ``sel`` that did not fall back (the
+    next round's). The numpy it replaces: ``crossed``, ``fallback |= crossed``, the four
+    ``np.where(fallback, on_*, *)`` (a vehicle that fell back earlier already has its
+    on-time bounds) and ``sel[~fallback[sel]]``."""
+    tighten(sel, at, out[0], out[1], out[2], out[3], rho, ang, scale, lo, hi, a_lo, a_hi)
+    n_check = lo.shape[0] if check_all else sel.shape[0]
+    for c in range(n_check):
+        i = c if check_all else sel[c]
+        if lo[i] > hi[i] or a_lo[i] > a_hi[i]:
+            fallback[i] = True
+            lo[i] = on_lo[i]
+            hi[i] = on_hi[i]
+            a_lo[i] = on_alo[i]
+            a_hi[i] = on_ahi[i]
+    count = 0
+    for c in range(sel.shape[0]):
+        if not fallback[sel[c]]:
+            count += 1
+    nxt = np.empty(count, dtype=np.int64)
+    t = 0
+    for c in range(sel.shape[0]):
+        if not fallback[sel[c]]:
+            nxt[t] = sel[c]
+            t += 1
+    return nxt
+
+
+@numba.njit(**_JIT)
+def _band(x, x_min, x_max, r_min_dt, r_max_dt):
+    """:func:`gcs.core.projection.rate_band` of one value (``r_*_dt`` the rate limits
+    times Δt, as numpy multiplies them): (lo, hi)."""
+    reach_lo = x + r_min_dt
+    reach_hi = x + r_max_dt
+    return _min(_max(x_min, reach_lo), reach_hi), _max(_min(x_max, reach_hi), reach_lo)
+
+
+@numba.njit(**_JIT)
+def robust_climb(
+    zdot, d_des, phi, clamp, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt, reach_dn, reach_up,
+    s_min, s_max, out, changed, empty,
+):  # fmt: skip
+    """:func:`gcs.core.climbrate.robust_climb` for every vehicle in one pass: the offsets
+    ``out`` (n,), ``changed`` and ``empty`` (n,) bool. ``phi`` (n, 2, 2) the vertical
+    transitions (−P₁₀ and P₁₁ of each); ``clamp`` (1 or n,) the setpoint clamp's gain
+    (empty: none); ``zdd_*_dt`` the climb-acceleration limits times Δt, ``reach_*`` how
+    far ż moves in the slip, ``s_*`` the climb-rate limits widened by the slip tolerance
+    (numpy's scalars, as it computes them).
+
+    The numpy it replaces, element by element in its order: the slipped starts' clips,
+    three :func:`_band` s, (lo − p·s)/b, the running NaN-propagating max and min
+    (:func:`_max`, :func:`_min`: like np.maximum and np.minimum they give their second
+    operand of two equal zeros), the held-forever and clamp bounds, the empty test and the
+    clip of ``d_des``."""
+    n = zdot.shape[0]
+    nc = clamp.shape[0]
+    for i in range(n):
+        z = zdot[i]
+        bi = -phi[i, 1, 0]
+        pi = phi[i, 1, 1]
+        s_lo = _min(_max(z - reach_dn, s_min), z)
+        s_hi = _max(_min(z + reach_up, s_max), z)
+        lo1, hi1 = _band(z, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt)
+        on_lo = (lo1 - pi * z) / bi
+        on_hi = (hi1 - pi * z) / bi
+        lo_all = _max(-np.inf, on_lo)
+        hi_all = _min(np.inf, on_hi)
+        lo1, hi1 = _band(s_lo, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt)
+        lo_all = _max(lo_all, (lo1 - pi * s_lo) / bi)
+        hi_all = _min(hi_all, (hi1 - pi * s_lo) / bi)
+        lo1, hi1 = _band(s_hi, zdot_min, zdot_max, zdd_min_dt, zdd_max_dt)
+        lo_all = _max(lo_all, (lo1 - pi * s_hi) / bi)
+        hi_all = _min(hi_all, (hi1 - pi * s_hi) / bi)
+        lo_all = _max(lo_all, zdot_min * (1.0 - pi) / bi)
+        hi_all = _min(hi_all, zdot_max * (1.0 - pi) / bi)
+        if nc:
+            c = clamp[i if nc > 1 else 0]
+            lo_all = _max(lo_all, c * zdot_min)
+            hi_all = _min(hi_all, c * zdot_max)
+        e = lo_all > hi_all
+        if e:
+            lo_all = on_lo
+            hi_all = on_hi
+        o = _min(_max(d_des[i], lo_all), hi_all)
+        out[i] = o
+        changed[i] = o != d_des[i]
+        empty[i] = e
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a·b + c rounded once (LLVM's fma: the FMA instruction, or libm's fma)."""
+    sig = numba.types.float64(numba.types.float64, numba.types.float64, numba.types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+@numba.njit(**_IEEE)
+def cmul(ar, ai, br, bi):
+    """numpy's complex multiply of contiguous arrays below its temporary elision (AVX2
+    and later: one product of each part fused, ``simd_cmul``): (a·b).real, .imag, with a
+    the first operand. :func:`gcs.core.robust._complex_ops_exact` checks it."""
+    return fma(ar, br, -(ai * bi)), fma(ar, bi, ai * br)
+
+
+@numba.njit(**_IEEE)
+def cabs(re, im):
+    """numpy's complex abs (``simd_cabsolute``): infinite if a part is, NaN if a part is
+    NaN, else max·sqrt(1 + (min/max)²) with the square fused."""
+    r = abs(re)
+    m = abs(im)
+    if math.isinf(r) or math.isinf(m):
+        return np.inf
+    if math.isnan(r) or math.isnan(m):
+        return np.nan
+    larger = r if r > m else m
+    smaller = m if m < r else r
+    ratio = smaller / larger if larger != 0.0 else 0.0
+    return math.sqrt(fma(ratio, ratio, 1.0)) * larger
+
+
+@numba.njit(**_IEEE)
+def cdiv(ar, ai, br, bi):
+    """numpy's complex division (Smith's, as its loop computes it)."""
+    abr = abs(br)
+    abi = abs(bi)
+    if abr >= abi:
+        if abr == 0 and abi == 0:
+            return ar / abr, ai / abr
+        rat = bi / br
+        scl = 1.0 / (br + bi * rat)
+        return (ar + ai * rat) * scl, (ai - ar * rat) * scl
+    rat = br / bi
+    scl = 1.0 / (bi + br * rat)
+    return (ar * rat + ai) * scl, (ai * rat - ar) * scl
+
+
+@numba.njit(**_IEEE)
+def cexp_i(b):
+    """np.exp(1j * b) of a float b: numpy's product 1j·b (:func:`cmul` of (0, 1) and
+    (b, 0)), then the complex exp."""
+    re, im = cmul(0.0, 1.0, b, 0.0)
+    z = np.exp(complex(re, im))
+    return z.real, z.imag
+
+
+@numba.njit(**_IEEE)
+def complex_ops(kind, a, b, c, out):
+    """The reproductions above on arrays, for the probe that checks them against numpy:
+    kind 0 a·b, 1 a·conj(b), 2 |a|, 3 a/b.real, 4 exp(1j·c), 5 cos(c), 6 atan2(a.imag,
+    a.real), 7 (c + 0j)·a; ``out`` complex (n,) (real results in its real part)."""
+    for i in range(out.shape[0]):
+        x = a[i]
+        y = b[i]
+        if kind == 0:
+            re, im = cmul(x.real, x.imag, y.real, y.imag)
+        elif kind == 1:
+            re, im = cmul(x.real, x.imag, y.real, -y.imag)
+        elif kind == 2:
+            re, im = cabs(x.real, x.imag), 0.0
+        elif kind == 3:
+            re, im = cdiv(x.real, x.imag, y.real, 0.0)
+        elif kind == 4:
+            re, im = cexp_i(c[i])
+        elif kind == 5:
+            re, im = math.cos(c[i]), 0.0
+        elif kind == 6:
+            re, im = math.atan2(x.imag, x.real), 0.0
+        else:
+            re, im = cmul(c[i], 0.0, x.real, x.imag)
+        out[i] = complex(re, im)
+
+
+@numba.njit(**_JIT)
+def _violates(out, c):
+    """Whether column ``c`` of worst excesses (4, k) has one above 0 (NaN is not)."""
+    return out[0, c] > 0 or out[1, c] > 0 or out[2, c] > 0 or out[3, c] > 0
+
+
+@numba.njit(**_IEEE)
+def rounds_run(
+    w_des, sv, sv_re, sv_im, s0, e, speed, hold, rounds, bounds, fallback, w, two_pi, eps,
+    swaps, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo,
+    s_lo, b_hi, b_lo, heading_tol,
+):  # fmt: skip
+    """The whole of :class:`gcs.core.robust._Rounds`'s shrinking rounds in one call, with
+    numpy's complex abs, products, division, exp and angle reproduced (:func:`cmul`,
+    :func:`cabs`, :func:`cdiv`, :func:`cexp_i`, libm's cos and atan2; used only where
+    :func:`gcs.core.robust._complex_ops_exact` found them numpy's to the bit): the points
+    into ``w`` (n,) complex, ``bounds`` (9, n) (lo, hi, a_lo, a_hi, their on-time values,
+    the margins' scale, :func:`round_setup`) moved and ``fallback`` set in place. Each
+    element takes the operations it takes in :class:`gcs.core.robust._Rounds` (its
+    numpy on arrays below the elision threshold; ``swaps``: the flagged starts' product
+    end·conj(start) is computed as conj(start)·end, as numpy does on the fleet-sized
+    array :func:`gcs.core.robust._conj_product` stands for)."""
+    n = w_des.shape[0]
+    S = sv_re.shape[0]
+    lo, hi, a_lo, a_hi = bounds[0], bounds[1], bounds[2], bounds[3]
+    scale = bounds[8]
+    rho = np.empty(n)
+    delta = np.empty(n)
+    one_e = np.empty(n)
+    ekv = np.empty(n, dtype=np.complex128)
+    forced_des = np.empty(n, dtype=np.complex128)
+    base = np.empty(n, dtype=np.complex128)
+    forced = np.empty(n, dtype=np.complex128)
+    undef_any = False
+    for i in range(n):
+        vr = sv_re[0, i]
+        vi = sv_im[0, i]
+        wr = w_des[i].real
+        wi = w_des[i].imag
+        rho[i] = cabs(wr, wi)
+        zr, zi = cmul(wr, wi, vr, -vi)
+        delta[i] = math.atan2(zi, zr)
+        g = 1.0 - e[i]
+        one_e[i] = g
+        kr, ki = cmul(e[i], 0.0, vr, vi)
+        ekv[i] = complex(kr, ki)
+        qr, qi = cdiv(wr - kr, wi - ki, g, 0.0)
+        fr, fi = cmul(g, 0.0, qr, qi)
+        forced_des[i] = complex(fr, fi)
+        undef_any = undef_any or speed[i] < eps
+    for i in range(n):
+        if undef_any and speed[i] < eps:
+            if rho[i] > 0:
+                br, bi = w_des[i].real, w_des[i].imag
+            else:
+                br, bi = 1.0, 0.0
+        else:
+            br, bi = sv_re[0, i], sv_im[0, i]
+        den = cabs(br, bi) if undef_any else speed[i]
+        xr, xi = cdiv(br, bi, den, 0.0)
+        base[i] = complex(xr, xi)
+    rows = np.arange(n)
+    out = np.empty((4, n))
+    flags = np.empty((S, n), dtype=np.uint8)
+    ek = np.empty(n)
+    f_re = np.empty(n)
+    f_im = np.empty(n)
+    for r in range(rounds + 1):
+        k = rows.shape[0]
+        # the on-time points (round_point, round_radial and numpy's products)
+        for c in range(k):
+            i = rows[c]
+            d = delta[i]
+            al = a_lo[i]
+            ah = a_hi[i]
+            inside = (ah - al >= two_pi) or (d <= ah and d >= al)
+            if rho[i] <= hi[i] and rho[i] >= lo[i] and inside:
+                w[i] = w_des[i]
+                forced[i] = forced_des[i]
+                continue
+            b = d
+            if not inside:
+                b = ah if remainder(d - ah, two_pi) <= remainder(al - d, two_pi) else al
+            und = speed[i] < eps
+            if und:
+                b = 0.0
+            cos_arg = math.cos(d - b)
+            radial = rho[i] if und else rho[i] * cos_arg
+            r_new = _min(_max(radial, lo[i]), hi[i])
+            pr, pi = cmul(r_new, 0.0, base[i].real, base[i].imag)
+            xr, xi = cexp_i(b)
+            wr, wi = cmul(pr, pi, xr, xi)
+            g = one_e[i]
+            qr, qi = cdiv(wr - ekv[i].real, wi - ekv[i].imag, g, 0.0)
+            fr, fi = cmul(g, 0.0, qr, qi)
+            w[i] = complex(wr, wi)
+            forced[i] = complex(fr, fi)
+        # the pre-test scan (the first round on the fleet's own arrays)
+        for c in range(k):
+            f_re[c] = forced[rows[c]].real
+            f_im[c] = forced[rows[c]].imag
+            ek[c] = e[rows[c]]
+        if r == 0:
+            j_idx, r_idx = robust_scan(
+                sv_re, sv_im, e, f_re, f_im, hold, v_min, v_max, a_min_dt, a_max_dt,
+                min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi, b_lo, heading_tol,
+                flags,
+            )  # fmt: skip
+        else:
+            re = np.empty((S, k))
+            im = np.empty((S, k))
+            for j in range(S):
+                for c in range(k):
+                    re[j, c] = sv_re[j, rows[c]]
+                    im[j, c] = sv_im[j, rows[c]]
+            j_idx, r_idx = robust_scan(
+                re, im, ek[:k], f_re[:k], f_im[:k], hold, v_min, v_max,
+                a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo, s_lo, b_hi,
+                b_lo, heading_tol, flags[:, :k],
+            )  # fmt: skip
+        m = r_idx.shape[0]
+        # the flagged starts' transitions, exactly (as _Rounds.evaluate's numpy)
+        sp = np.empty((hold + 1, m))
+        dd = np.empty((hold, m))
+        for c in range(m):
+            i = rows[r_idx[c]]
+            sr = sv[j_idx[c], i].real
+            si = sv[j_idx[c], i].imag
+            sp[0, c] = s0[j_idx[c], i]
+            for h in range(hold):
+                er, ei = cmul(e[i], 0.0, sr, si)
+                er = er + forced[i].real
+                ei = ei + forced[i].imag
+                sp[h + 1, c] = cabs(er, ei)
+                if swaps:
+                    zr, zi = cmul(sr, -si, er, ei)
+                else:
+                    zr, zi = cmul(er, ei, sr, -si)
+                dd[h, c] = math.atan2(zi, zr)
+                sr = er
+                si = ei
+        for bb in range(4):
+            for c in range(k):
+                out[bb, c] = -np.inf
+        for h in range(hold):
+            for c in range(m):
+                q = r_idx[c]
+                s_a = sp[h, c]
+                s_b = sp[h + 1, c]
+                reach_lo = s_a + a_min_dt
+                reach_hi = s_a + a_max_dt
+                lo_b = _min(_max(v_min, reach_lo), reach_hi)
+                hi_b = _max(_min(v_max, reach_hi), reach_lo)
+                out[0, q] = _max(out[0, q], s_b - hi_b)
+                out[1, q] = _max(out[1, q], lo_b - s_b)
+                if s_a > min_speed and s_b > min_speed:
+                    out[2, q] = _max(out[2, q], dd[h, c] - b_hi)
+                    out[3, q] = _max(out[3, q], b_lo - dd[h, c])
+        count = 0
+        for c in range(k):
+            if _violates(out, c):
+                count += 1
+        if count == 0:
+            break
+        if r == rounds:  # not converged in ROUNDS: those vehicles fall back too
+            for c in range(k):
+                if _violates(out, c):
+                    fallback[rows[c]] = True
+            break
+        # tighten each violated bound (tighten), then the crossed ones fall back
+        for c in range(k):
+            if not (_violates(out, c)):
+                continue
+            i = rows[c]
+            wr = w[i].real
+            wi = w[i].imag
+            rho_b = cabs(wr, wi)
+            zr, zi = cmul(wr, wi, sv_re[0, i], -sv_im[0, i])
+            ang = math.atan2(zi, zr)
+            if out[0, c] > 0:
+                hi[i] = _min(hi[i], rho_b - out[0, c] - 1e-12 * scale[i])
+            if out[1, c] > 0:
+                lo[i] = _max(lo[i], rho_b + out[1, c] + 1e-12 * scale[i])
+            if out[2, c] > 0:
+                a_hi[i] = _min(a_hi[i], ang - out[2, c] - 1e-13)
+            if out[3, c] > 0:
+                a_lo[i] = _max(a_lo[i], ang + out[3, c] + 1e-13)
+        n_check = n if r == 0 else k
+        for c in range(n_check):
+            i = c if r == 0 else rows[c]
+            if r > 0 and not (_violates(out, c)):
+                continue
+            if lo[i] > hi[i] or a_lo[i] > a_hi[i]:
+                fallback[i] = True
+                lo[i] = bounds[4, i]
+                hi[i] = bounds[5, i]
+                a_lo[i] = bounds[6, i]
+                a_hi[i] = bounds[7, i]
+        nxt = 0
+        for c in range(k):
+            if _violates(out, c) and not fallback[rows[c]]:
+                nxt += 1
+        new_rows = np.empty(nxt, dtype=np.int64)
+        t = 0
+        for c in range(k):
+            if _violates(out, c) and not fallback[rows[c]]:
+                new_rows[t] = rows[c]
+                t += 1
+        rows = new_rows
+        if nxt == 0:
+            break
 
 
 @numba.njit(**_JIT)
