@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_switch.py --capture ticks.pkl [--n 1000] [--ticks 200]
     .venv/bin/python benchmarks/bench_switch.py --replay ticks.pkl [--repeats 3] [--tree DIR]
+    .venv/bin/python benchmarks/bench_switch.py --replay ticks.pkl --kernel-ticks 14-19 40 100
 
 ``--capture`` flies :mod:`benchmarks.bench_tick`'s loop (the synthetic ring fleet, the
 service's options, ``--warm`` ticks first) and pickles every measured tick's
@@ -18,6 +19,13 @@ it). It
 also counts the ticks whose outputs differ from the captured ones in any bit: a faster
 projection must give 0. ``--tree DIR`` imports ``gcs`` from another source tree (e.g. a
 checkout of the previous commit), so that two implementations replay the same inputs.
+
+``--kernel-ticks`` (after the replay) times the search kernel alone on the calls it made
+in the untimed pass on those ticks (indices into the capture; ``A-B`` a range): each
+tick's calls in order from copies of their inputs, the group test's discs computed
+afresh, as in the service, ``--repeats`` times; it prints each tick's median and best CPU
+ms and its start tests. Run it with ``--tree`` for each tree in turn to compare kernels on
+the same calls without the rest of the projection's noise.
 """
 
 from __future__ import annotations
@@ -69,7 +77,7 @@ def capture(path: str, n: int, ticks: int, warm: int) -> None:
     print(f"captured {len(calls[-ticks:])} ticks at n = {n} into {path}")
 
 
-def replay(path: str, repeats: int) -> None:
+def replay(path: str, repeats: int, kernel_ticks: set[int] = frozenset()) -> None:
     from gcs.core import robust
     from gcs.core.kernels import SERVICE_MIN_VEHICLES, select
     from gcs.core.kernels import jit as jit_mod
@@ -80,6 +88,7 @@ def replay(path: str, repeats: int) -> None:
     kern = select(None, n, auto_min=SERVICE_MIN_VEHICLES)
     acc = {"kernel": 0.0, "search": 0.0, "cand": 0, "feas": 0, "tests": 0}
     name = "held_search_pruned" if hasattr(jit_mod, "held_search_pruned") else "held_search"
+    pruned = name == "held_search_pruned"
     real_search, real_jit = getattr(jit_mod, name), robust._held_search_jit
 
     def search(*a):
@@ -99,15 +108,25 @@ def replay(path: str, repeats: int) -> None:
         finally:
             acc["search"] += CLOCK() - t0
 
-    setattr(jit_mod, name, search)
+    kept: dict[int, list] = {}  # the kernel's inputs on kernel_ticks, from the untimed pass
+    tick = [-1]
+
+    def search_keep(*a):
+        if tick[0] in kernel_ticks:
+            kept.setdefault(tick[0], []).append([_copy(x) for x in a[:23]])
+        search(*a)
+
+    setattr(jit_mod, name, search_keep)
     robust._held_search_jit = around
     work: dict = {}
     # an untimed pass first: every kernel loaded (the first back-off bisection of a
     # process loads its compiled code, ~5 ms), and every output checked
     differ = 0
-    for a, kw, out in calls:
+    for i, (a, kw, out) in enumerate(calls):
+        tick[0] = i
         got = robust.project_robust(*a, **kw, kernels=kern, work=work)
         differ += not _same(got, out)
+    tick[0] = -1
     rows = [None] * len(calls)
     for _ in range(repeats):  # passes over the ticks in order, as the service runs them
         for i, (a, kw, _) in enumerate(calls):
@@ -138,6 +157,41 @@ def replay(path: str, repeats: int) -> None:
     for i in np.argsort(-ms[:, 0])[:6]:
         vals = (f"{ms[i, 0]:.2f}", f"{ms[i, 1]:.2f}", f"{ms[i, 2]:.2f}", *map(int, x[i, 3:6]))
         print(f"{i:>10} " + " ".join(f"{v:>10}" for v in vals))
+    if kept:
+        _time_kernel(real_search, pruned, kept, repeats)
+
+
+def _copy(x):
+    return x.copy() if isinstance(x, np.ndarray) else x
+
+
+def _time_kernel(kernel, pruned: bool, kept: dict, repeats: int) -> None:
+    """The search kernel alone on each kept tick's calls (in order, from copies of their
+    inputs; the pruned kernel's discs and counts fresh for the tick), ``repeats`` times."""
+    print(f"the search kernel alone, {repeats} runs a tick (CPU ms):")
+    print(f"{'tick':>6} {'median':>8} {'best':>8} {'calls':>6} {'tests':>8}")
+    for i in sorted(kept):
+        times, tests = [], 0
+        for _ in range(repeats):
+            n = kept[i][0][0].shape[0]
+            state = (np.full(n, -1, np.int64), np.empty(n), np.zeros(2, np.int64))
+            t = 0.0
+            for a in kept[i]:
+                b = [_copy(x) for x in a]
+                t0 = CLOCK()
+                kernel(*b, *state) if pruned else kernel(*b)
+                t += CLOCK() - t0
+            times.append(t * 1e3)
+            tests = int(state[2][1])
+        print(f"{i:>6} {np.median(times):8.2f} {min(times):8.2f} {len(kept[i]):>6} {tests:>8}")
+
+
+def _ticks(spec: list[str]) -> set[int]:
+    out: set[int] = set()
+    for part in spec:
+        lo, _, hi = part.partition("-")
+        out.update(range(int(lo), int(hi or lo) + 1))
+    return out
 
 
 def main() -> int:
@@ -153,12 +207,15 @@ def main() -> int:
     ap.add_argument("--warm", type=int, default=10, help="ticks before them (--capture)")
     ap.add_argument("--repeats", type=int, default=3, help="timed passes (--replay)")
     ap.add_argument("--tree", metavar="DIR", help="import gcs from this source tree")
+    ap.add_argument(
+        "--kernel-ticks", nargs="*", default=[], metavar="T", help="then time the kernel alone"
+    )
     args = ap.parse_args()
     sys.path.insert(0, str(Path(args.tree).resolve()) if args.tree else str(ROOT))
     if args.capture:
         capture(args.capture, args.n, args.ticks, args.warm)
     else:
-        replay(args.replay, args.repeats)
+        replay(args.replay, args.repeats, _ticks(args.kernel_ticks))
     return 0
 
 

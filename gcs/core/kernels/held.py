@@ -753,7 +753,7 @@ def held_search_pruned(
     ``stats`` (2,) int64, added to: candidates cleared by the group test, starts given to
     the per-start passes (:func:`_clear`). The passes run over the vehicle's starts padded
     to a multiple of :data:`PASS_LANES` (:func:`_pad_starts`, copied once per vehicle): the
-    same flags for its S starts, 5–7 % less time on the switch ticks (docs/benchmarks.md,
+    same flags for its S starts, 4–10 % less time on the switch ticks (docs/benchmarks.md,
     session 15, "after the switch")."""
     K = vc_re.shape[0]
     S = q_re.shape[1]
