@@ -367,6 +367,12 @@ class MqttBridge:
             self.uploads["busy"] += 1
             log.warning("mission upload dropped: %d uploads already wait", UPLOAD_QUEUE)
 
+    def _fleet_size(self) -> int:
+        """The mission's vehicles; 0 before there is a mission (a supervisor waiting for
+        its first upload)."""
+        sc = getattr(self.svc, "scenario", None)
+        return 0 if sc is None else len(sc.vehicle_ids)
+
     def _client(self) -> aiomqtt.Client:
         s = self.s
         will = aiomqtt.Will(
@@ -382,7 +388,7 @@ class MqttBridge:
         # per-vehicle telemetry goes out TELEMETRY_IN_FLIGHT at a time: past its threshold
         # (10) aiomqtt logs a "pending publish calls" warning per publish, a line per
         # vehicle every telemetry period (issue 12)
-        n = len(self.svc.scenario.vehicle_ids)
+        n = self._fleet_size()
         client.pending_calls_threshold = max(
             client.pending_calls_threshold, min(n, TELEMETRY_IN_FLIGHT) + 16
         )
@@ -406,9 +412,7 @@ class MqttBridge:
                     self._connected = True
                     self.connects += 1
                     backoff = 0.5
-                    per_vehicle, fleet = self.s.telemetry_topics(
-                        n := len(self.svc.scenario.vehicle_ids)
-                    )
+                    per_vehicle, fleet = self.s.telemetry_topics(n := self._fleet_size())
                     log.info(
                         "MQTT connected to %s:%d (fleet %s; telemetry of %d vehicles %s)",
                         self.s.host,
@@ -471,8 +475,8 @@ class MqttBridge:
         waits for the broker's confirmations cost a loop turn each, which under a sped-up
         clock on a busy loop is more than the telemetry period, and all at once cost
         aiomqtt a scan of every pending call per publish."""
-        per_vehicle, fleet = self.s.telemetry_topics(len(self.svc.scenario.vehicle_ids))
         rows = self.telemetry()
+        per_vehicle, fleet = self.s.telemetry_topics(self._fleet_size() or len(rows))
         if fleet:
             doc = {"vehicles": [msg for _, msg in rows]}
             await self._pub(client, f"{self.s.prefix}/telemetry", doc)
