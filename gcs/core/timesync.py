@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from collections import deque
 
+import numpy as np
+
 
 class OffsetEstimator:
     """Offset (vehicle clock − local clock, s) and round trip of one vehicle link."""
@@ -122,3 +124,175 @@ class OffsetEstimator:
     def reset(self) -> None:
         self._clear()
         self._est = None
+
+
+class OffsetBank:
+    """The :class:`OffsetEstimator` state of ``n`` links as arrays (row k: link k's), so
+    that a TIMESYNC round's answers (every vehicle's in one receive) are taken in one
+    numpy pass (:meth:`add_many`); :meth:`row` is one row as an estimator object, for the
+    rare answers taken one by one. Both give what :class:`OffsetEstimator` gives, to the
+    bit: each row's window is a ring of ``window`` (rtt, offset) samples, oldest at
+    ``head``, ``count`` of them valid.
+    """
+
+    def __init__(self, n: int, window: int = 16, jump_margin: float = 0.05) -> None:
+        self.n = n
+        self.window = window
+        self.rtt = np.zeros((n, window))
+        """(n, window) the samples' round trips (s), ring order."""
+        self.off = np.zeros((n, window))
+        """(n, window) the samples' offsets (vehicle − local clock, s), ring order."""
+        self.head = np.zeros(n, dtype=np.int64)
+        self.count = np.zeros(n, dtype=np.int64)
+        self.est = np.full(n, np.nan)
+        """(n,) the estimate (s); meaningful where ``count`` > 0."""
+        self.odd = np.zeros(n, dtype=bool)
+        """(n,) a non-finite sample is in the window (min() is then order-dependent:
+        such a row is taken one by one, as the estimator object would)."""
+        self.jumps = np.zeros(n, dtype=np.int64)
+        self.jump_margin = np.full(n, float(jump_margin))
+
+    def row(self, k: int) -> BankRow:
+        return BankRow(self, k)
+
+    def _window(self, k: int) -> list[tuple[float, float]]:
+        """Row ``k``'s samples, oldest first, as (rtt, offset) tuples."""
+        h, c, w = int(self.head[k]), int(self.count[k]), self.window
+        idx = [(h + i) % w for i in range(c)]
+        return list(zip(self.rtt[k, idx].tolist(), self.off[k, idx].tolist(), strict=True))
+
+    def add_many(
+        self, rows: np.ndarray, sent: np.ndarray, remote: np.ndarray, received: np.ndarray
+    ) -> None:
+        """:meth:`OffsetEstimator.add` of one exchange for each of ``rows`` (distinct),
+        times as there (s; (k,) each). Rows with a non-finite sample (in the window or
+        this one) or a negative round trip go one by one."""
+        rows = np.asarray(rows, dtype=np.int64)
+        rtt = received - sent
+        offset = remote - 0.5 * (sent + received)
+        vec = ~self.odd[rows] & np.isfinite(rtt) & np.isfinite(offset) & (rtt >= 0)
+        for i in np.flatnonzero(~vec).tolist():
+            self.row(int(rows[i])).add(float(sent[i]), float(remote[i]), float(received[i]))
+        if not vec.all():
+            rows, rtt, offset = rows[vec], rtt[vec], offset[vec]
+        if not rows.size:
+            return
+        w = self.window
+        head, cnt = self.head[rows], self.count[rows]
+        slot = np.arange(w)
+        valid = (slot[None, :] - head[:, None]) % w < cnt[:, None]
+        r_rtt, r_off = self.rtt[rows], self.off[rows]
+        b_rtt, b_off = _lexmin(r_rtt, r_off, valid)
+        some = cnt > 0
+        jump = some & (np.abs(offset - b_off) > 0.5 * (rtt + b_rtt) + self.jump_margin[rows])
+        if jump.any():
+            cnt = np.where(jump, 0, cnt)
+            head = np.where(jump, 0, head)
+            valid[jump] = False
+            self.jumps[rows[jump]] += 1
+        better = (cnt == 0) | (rtt < b_rtt)
+        full = cnt == w
+        at = np.where(full, head, (head + cnt) % w)
+        k = np.arange(rows.size)
+        r_rtt[k, at] = rtt
+        r_off[k, at] = offset
+        valid[k, at] = True
+        self.rtt[rows, at] = rtt
+        self.off[rows, at] = offset
+        self.head[rows] = np.where(full, (head + 1) % w, head)
+        self.count[rows] = np.where(full, cnt, cnt + 1)
+        est = np.where(better, offset, self.est[rows])
+        keep = ~better
+        if keep.any():
+            kv = valid[keep]
+            ko, kr = r_off[keep], r_rtt[keep]
+            lo = np.where(kv, ko - 0.5 * kr, -np.inf).max(axis=1)
+            hi = np.where(kv, ko + 0.5 * kr, np.inf).min(axis=1)
+            agree = lo <= hi
+            e = est[keep]
+            # min(max(est, lo), hi) as Python takes it: the second only where it wins
+            e = np.where(lo > e, lo, e)
+            e = np.where(hi < e, hi, e)
+            e = np.where(agree, e, _lexmin(kr, ko, kv)[1])
+            est[keep] = e
+        self.est[rows] = est
+
+
+def _lexmin(rtt: np.ndarray, off: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, min() of the valid (rtt, offset) pairs as tuples: the least round trip,
+    the least offset among those (inf, inf where none is valid)."""
+    m = np.where(valid, rtt, np.inf).min(axis=1)
+    at = valid & (rtt == m[:, None])
+    return m, np.where(at, off, np.inf).min(axis=1)
+
+
+class BankRow:
+    """One row of an :class:`OffsetBank` with :class:`OffsetEstimator`'s interface: each
+    exchange taken by the estimator's own code (on the row's window loaded into one), so
+    that the one-by-one path is the estimator's."""
+
+    def __init__(self, bank: OffsetBank, k: int) -> None:
+        self.bank = bank
+        self.k = k
+
+    @property
+    def jump_margin(self) -> float:
+        return float(self.bank.jump_margin[self.k])
+
+    @jump_margin.setter
+    def jump_margin(self, value: float) -> None:
+        self.bank.jump_margin[self.k] = value
+
+    @property
+    def jumps(self) -> int:
+        return int(self.bank.jumps[self.k])
+
+    @property
+    def _samples(self) -> deque[tuple[float, float]]:
+        return deque(self.bank._window(self.k), maxlen=self.bank.window)
+
+    def add(self, sent: float, remote: float, received: float) -> None:
+        b, k = self.bank, self.k
+        e = OffsetEstimator(b.window, float(b.jump_margin[k]))
+        for s in b._window(k):
+            e._samples.append(s)
+            e._lo.append(s[1] - 0.5 * s[0])
+            e._hi.append(s[1] + 0.5 * s[0])
+        e._odd = bool(b.odd[k])
+        e.jumps = int(b.jumps[k])
+        e._est = float(b.est[k]) if b.count[k] else None
+        e.add(sent, remote, received)
+        c = len(e._samples)
+        b.head[k] = 0
+        b.count[k] = c
+        b.rtt[k, :c] = [s[0] for s in e._samples]
+        b.off[k, :c] = [s[1] for s in e._samples]
+        b.odd[k] = e._odd
+        b.jumps[k] = e.jumps
+        b.est[k] = math.nan if e._est is None else e._est
+
+    @property
+    def ready(self) -> bool:
+        return bool(self.bank.count[self.k])
+
+    @property
+    def offset(self) -> float:
+        if not self.bank.count[self.k]:
+            raise LookupError("no TIMESYNC exchange yet")
+        return float(self.bank.est[self.k])
+
+    @property
+    def rtt(self) -> float:
+        if not self.bank.count[self.k]:
+            raise LookupError("no TIMESYNC exchange yet")
+        return min(self.bank._window(self.k))[0]
+
+    def to_local(self, remote_time: float) -> float:
+        """A vehicle time stamp expressed on the local clock."""
+        return remote_time - self.offset
+
+    def reset(self) -> None:
+        b, k = self.bank, self.k
+        b.count[k] = b.head[k] = 0
+        b.odd[k] = False
+        b.est[k] = math.nan

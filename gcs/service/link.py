@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fcbase.errors import LinkTimeoutError
-from gcs.core.timesync import OffsetEstimator
+from gcs.core.timesync import BankRow, OffsetEstimator
 from gcs.service import dialect as dialects
 from gcs.service.dialect import ReferenceAcks
 from gcs.service.gatebatch import GateRow
@@ -42,7 +42,13 @@ from gcs.service.plausibility import (
     StreamWatchdog,
     home_plausible,
 )
-from gcs.service.rxtable import ARMED_FLAG, DIALECTS, FAST_COUNTERS, LinkTable
+from gcs.service.rxtable import (
+    ARMED_FLAG,
+    DIALECTS,
+    FAST_COUNTERS,
+    LinkTable,
+    RowRebootDetector,
+)
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
 from protocol.dialect import PLANE_COMMANDS
@@ -161,18 +167,17 @@ class VehicleLink:
         self.unix_time = unix_time
         self.decoder = decoder if decoder is not None else Decoder()
         self.status = VehicleStatus()
-        self.timesync = OffsetEstimator()
+        self._estimator: OffsetEstimator | BankRow = table.timesync.row(self.row)
         self._acks: dict[tuple[int, int, int], asyncio.Future[CommandAck]] = {}
         self._busy: dict[tuple[int, int, int], asyncio.Lock] = {}
         self.unmatched_acks = 0
         self.reference_acks = ReferenceAcks()
         """ACKs of the ArduPlane reference commands (sent without waiting for them)."""
         """COMMAND_ACKs for no command outstanding under their (command, sysid, compid)."""
-        self._ts_pending: dict[int, float] = {}
         self.other_sysid = 0
         # loss estimate from the vehicle's 8-bit sequence numbers: table.seq
         self.gate = GateRow(table.gate, self.row)
-        self.reboot = RebootDetector(b)
+        self.reboot = RowRebootDetector(b, table, self.row)
         self.watchdog = StreamWatchdog()
         self.on_reset = on_reset
         # lockstep across processes: every position stamp (service clock) before it is
@@ -193,6 +198,46 @@ class VehicleLink:
         self.on_param: Callable[[int, ParamValue], None] | None = None
         """Called with (index, message) for every PARAM_VALUE from the vehicle's
         autopilot (the service reads its failsafe timeouts: gcs.service.failsafe_params)."""
+
+    @property
+    def timesync(self) -> OffsetEstimator | BankRow:
+        """The clock offset estimator: the table's row (:attr:`LinkTable.timesync`)
+        unless replaced (a lockstep fleet's fixed offset)."""
+        return self._estimator
+
+    @timesync.setter
+    def timesync(self, est: OffsetEstimator | BankRow) -> None:
+        self._estimator = est
+        self._note_banked()
+
+    @property
+    def reboot(self) -> RebootDetector:
+        """The reboot detector: the table's row (:class:`RowRebootDetector`) unless
+        replaced."""
+        return self._reboot
+
+    @reboot.setter
+    def reboot(self, det: RebootDetector) -> None:
+        self._reboot = det
+        self._note_banked()
+
+    def _note_banked(self) -> None:
+        """Whether this link's TIMESYNC answers can be taken in arrays: its estimator
+        and detector are its rows of the table (:attr:`LinkTable.ts_banked`)."""
+        ts, rb, tab = self._estimator, getattr(self, "_reboot", None), self.table
+        self.table.ts_banked[self.row] = (
+            isinstance(ts, BankRow)
+            and ts.bank is tab.timesync
+            and ts.k == self.row
+            and isinstance(rb, RowRebootDetector)
+            and rb.table is tab
+            and rb.row == self.row
+        )
+
+    @property
+    def _ts_pending(self) -> dict[int, float]:
+        """The TIMESYNC requests awaited, {ts1: sent} (a copy of the table's row)."""
+        return self.table.pending_timesync(self.row)
 
     @property
     def peer(self) -> tuple | None:
@@ -412,7 +457,7 @@ class VehicleLink:
 
     def _timesync(self, tc1: int, ts1: int, now: float) -> None:
         if tc1 != 0:
-            sent = self._ts_pending.pop(ts1, None)
+            sent = self.table.pop_timesync(self.row, ts1)
             if sent is not None:
                 try:
                     self._timesync_answer(sent, tc1 * 1e-9, now)
@@ -591,10 +636,7 @@ class VehicleLink:
         """A TIMESYNC request ``ts1`` went to this vehicle at ``now`` (service clock): its
         answer is awaited (on a shared port one request goes to every vehicle behind an
         address, and each answers it)."""
-        self._ts_pending[ts1] = now
-        if len(self._ts_pending) > 32:
-            for k in sorted(self._ts_pending)[:-16]:
-                del self._ts_pending[k]
+        self.table.expect_timesync(self.row, ts1, now)
 
     async def command(
         self,

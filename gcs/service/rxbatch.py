@@ -94,8 +94,6 @@ HB_DTYPE = BatchEncoder(Heartbeat).dtype
 HB_FIELDS = tuple(f for f in HB_DTYPE.names if f in Heartbeat.__dataclass_fields__)
 TS_ID = Timesync.msg_id
 TS_DTYPE = BatchEncoder(Timesync).dtype
-TS_FIELDS = ["tc1", "ts1"]
-"""What a TIMESYNC answer carries for :meth:`VehicleLink.take_timesync`, in its order."""
 _ACTED_APART = np.r_[SLOW_IDS[SLOW_IDS != TS_ID], LPN_ID]
 """What keeps a slow datagram on the per-frame path even with its TIMESYNC decoded here
 (every other message of :data:`SLOW_IDS`, and a position)."""
@@ -264,6 +262,8 @@ class BatchReceiver:
         ]
         self.fast_datagrams = 0
         self.slow_datagrams = 0
+        self.timesync_batched = 0
+        """TIMESYNC answers taken in arrays (:meth:`_timesyncs`), not by their link."""
         # the vehicle (row) a datagram is for, by inbox source and first system id: a
         # shared port's by system id, a vehicle's own endpoint only for its own system id;
         # -1: none. Column 256 stands for "not a MAVLink 2 datagram" (always -1).
@@ -471,11 +471,11 @@ class BatchReceiver:
             if homes.size:
                 home_row, home_round = frow[homes], rounds[dgi[homes]]
             ts = np.flatnonzero(good & (msgid == TS_ID)) if semi is not None else _NONE
-            tss = (
-                self._payload_rows(buf, start[ts], plen[ts], TS_DTYPE)[TS_FIELDS].tolist()
-                if ts.size
-                else []
-            )
+            if ts.size:
+                trec = self._payload_rows(buf, start[ts], plen[ts], TS_DTYPE)
+                ts_tc1 = trec["tc1"].astype(np.int64)
+                ts_ts1 = trec["ts1"].astype(np.int64)
+                ts_row, ts_round = frow[ts], rounds[dgi[ts]]
             fround = rounds[dgi]
         last = int(rounds.max())
         for j in range(last + 1):
@@ -500,13 +500,63 @@ class BatchReceiver:
                         self._positions(prow, prec, now)
                     for one in passes or ():
                         self._positions(prow[one], prec[one], now)
-                for f, (tc1, ts1) in zip(ts.tolist(), tss, strict=True):
-                    if fround[f] == j:  # its datagram's turn (after the round's fast ones)
-                        self.links[int(frow[f])].take_timesync(tc1, ts1, now)
+                if ts.size:  # their datagrams' turn (after the round's fast ones)
+                    if last:
+                        mine = ts_round == j
+                        self._timesyncs(ts_row[mine], ts_tc1[mine], ts_ts1[mine], now)
+                    else:
+                        self._timesyncs(ts_row, ts_tc1, ts_ts1, now)
             for k in np.flatnonzero(apart & (rounds == j)).tolist():
                 self.slow_datagrams += 1
                 dg = v.datagram(int(sel[k]))
                 self.handlers[dg.source](dg)
+
+    def _timesyncs(self, rows: np.ndarray, tc1: np.ndarray, ts1: np.ndarray, now: float) -> None:
+        """TIMESYNC answers (tc1, ts1: ns) from the autopilot systems of vehicles ``rows``
+        (frame order), each as :meth:`gcs.service.link.VehicleLink.take_timesync` would.
+        The usual answer (to a request its link awaits, in line with the link's estimate:
+        the reboot detector's verdict is "ok" whatever the position stream says) feeds the
+        table's estimators in one pass (:meth:`gcs.core.timesync.OffsetBank.add_many`);
+        the rest (a link's first answer, an outlier, a jump, a non-finite offset, a
+        vehicle with several answers here, a link whose estimator is not the table's) by
+        the link, in frame order. An answer to no awaited request changes nothing."""
+        tab = self.table
+        if not rows.size:
+            return
+        bank = tab.timesync
+        answer = tc1 != 0
+        many = np.bincount(rows, minlength=tab.n)[rows] > 1
+        hit = tab.ts_open[rows] & (tab.ts_key[rows] == ts1[:, None])
+        awaited = hit.any(axis=1)
+        slot = hit.argmax(axis=1)
+        sent = tab.ts_sent[rows, slot]
+        remote = tc1 * 1e-9
+        offset = remote - 0.5 * (sent + now)
+        with np.errstate(invalid="ignore"):
+            fast = (
+                answer
+                & ~many
+                & awaited
+                & tab.ts_banked[rows]
+                & (bank.count[rows] > 0)
+                & ~bank.odd[rows]
+                & np.isfinite(remote)
+                & (now >= sent)
+                & np.isfinite(offset)
+                & (np.abs(offset - bank.est[rows]) <= tab.reboot_jump[rows])
+            )
+        self.timesync_batched += int(fast.sum())
+        if fast.any():
+            r, k = rows[fast], slot[fast]
+            tab.ts_open[r, k] = False
+            tab.reboot_pending[r] = np.nan  # RebootDetector.exchange's "ok"
+            bank.add_many(r, sent[fast], remote[fast], np.full(r.size, now))
+            tab.offset[r] = bank.est[r]  # publish_placement (the home is unchanged)
+        slow = answer & ~fast & (awaited | many)
+        if slow.any():
+            links = self.links
+            for i in np.flatnonzero(slow).tolist():
+                links[int(rows[i])].take_timesync(int(tc1[i]), int(ts1[i]), now)
 
     def _heartbeats(self, hb, hrec, hkey, hrow, now_j, w_sys, seq, now: float) -> None:
         """The HEARTBEATs ``hb`` (frames; their payloads ``hrec``, status fields ``hkey``,
