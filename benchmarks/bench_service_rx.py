@@ -22,7 +22,8 @@ Every 0.2 s of steps the TIMESYNC round (:meth:`FleetLinks.timesync`'s work) run
 ``protocol.udp``'s, measured by ``bench_rx.py``'s ``socket`` row).
 
 Printed: CPU ms per step (``time.process_time``, this process only) of the receive path
-(mean over the steps, the TIMESYNC rounds' answers included; p50 and the worst step),
+(mean over the steps, the TIMESYNC rounds' answers included; p50 and the worst step; the
+mean and the worst of the steps whose batch carries every vehicle's TIMESYNC answer),
 of the TIMESYNC and heartbeat rounds (mean per step), and their sum; the samples the
 tracks took (both trees must agree). ``--root`` imports the service from another
 checkout (the code before a change: the same script measures both).
@@ -70,10 +71,10 @@ def main() -> None:
     logging.basicConfig(level=logging.ERROR)
     print(f"code from: {root.name}; load average before: {os.getloadavg()}")
     print(
-        "| N | receive mean | p50 | worst step | TIMESYNC round | heartbeat round | total | "
-        "samples |"
+        "| N | receive mean | p50 | worst step | answers' step mean | max | TIMESYNC round | "
+        "heartbeat round | total | samples |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in args.n:
         for _ in range(args.repeats):
             r = asyncio.run(
@@ -81,7 +82,8 @@ def main() -> None:
             )
             print(
                 f"| {n} | {r['rx_mean']:.3f} | {r['rx_p50']:.3f} | {r['rx_max']:.2f} | "
-                f"{r['ts_mean']:.3f} | {r['hb_mean']:.3f} | {r['total']:.3f} | {r['samples']} |"
+                f"{r['burst_mean']:.2f} | {r['burst_max']:.2f} | {r['ts_mean']:.3f} | "
+                f"{r['hb_mean']:.3f} | {r['total']:.3f} | {r['samples']} |"
                 f" (worst steps {r['worst_steps']}; p10/50/90/95/99 "
                 f"{', '.join(f'{x:.2f}' for x in r['rx_pct'])})",
                 flush=True,
@@ -223,6 +225,7 @@ async def run(
         enc_ts = [Encoder(k % CHUNK + 1, 1) for k in range(n)]
         hb_round = fleet.heartbeats()
         answers = None
+        burst: list[int] = []  # the steps whose batch carried every vehicle's answer
         dgs: list = []
         sampler = None
         if sample:
@@ -251,6 +254,7 @@ async def run(
             # the answers first, in datagrams of their own (the fleet replies between steps)
             if answers is not None:
                 dgs += _datagrams(answers, n, pack, addr)
+                burst.append(step + (-(step + 1) % behind))  # the step its batch goes in
             dgs += _datagrams(frames[step], n, pack, addr)
             answers = None
             if (step + 1) % behind:  # a service behind: this step's come with the next's
@@ -270,11 +274,14 @@ async def run(
         fleet.close()
         sink.close()
     rx_ms = 1e3 * np.array(rx[10:])
+    burst_ms = 1e3 * np.array([rx[k] for k in burst if 10 <= k < len(rx)] or [np.nan])
     return {
         "rx_mean": float(rx_ms.mean()),
         "rx_p50": float(np.median(rx_ms)),
         "rx_max": float(rx_ms.max()),
         "rx_pct": [float(np.percentile(rx_ms, q)) for q in (10, 50, 90, 95, 99)],
+        "burst_mean": float(burst_ms.mean()),
+        "burst_max": float(burst_ms.max()),
         "ts_mean": 1e3 * ts_cpu / steps,
         "hb_mean": 1e3 * hb_cpu / steps,
         "total": float(rx_ms.mean()) + 1e3 * (ts_cpu + hb_cpu) / steps,

@@ -282,6 +282,7 @@ class FleetLinks:
         self._peer_groups: tuple | None = None
         self._solo: tuple[list, list[VehicleLink]] | None = None
         self._ts_due: np.ndarray | None = None
+        self._group_rows_cache: tuple[int, list] | None = None
         """When each link's next TIMESYNC request is due (service clock, s; by row)."""
         """The batched receive path (:mod:`gcs.service.rxbatch`), when ``open`` was given
         ``on_samples``; None: every datagram takes the per-frame path."""
@@ -782,15 +783,41 @@ class FleetLinks:
         if not self.ports:
             return
         _, flat, key = self._port_groups()
-        # the groups with a vehicle due, in their order (a group's links share one port)
+        rows_of = self._group_rows()
+        tab = self.table
+        # the groups with a vehicle due, in their order (a group's links share one port);
+        # each group's links awaited and scheduled in arrays (schedule's rule)
         for g in np.unique(key[wanted & (key >= 0)]).tolist():
             port, addr, behind = flat[g]
             ts1 = int(now * 1e9)
-            for lk in behind:
-                lk.expect_timesync(ts1, now)
-                schedule(lk)
+            rows = rows_of[g]
+            if rows is None:  # a link twice behind one address: one by one
+                for lk in behind:
+                    lk.expect_timesync(ts1, now)
+                    schedule(lk)
+            else:
+                tab.expect_timesync_many(rows, ts1, now)
+                ready = tab.timesync.count[rows] > 0
+                odd = ~tab.ts_banked[rows]
+                for i in np.flatnonzero(odd).tolist():  # an estimator not the table's
+                    ready[i] = self.links[int(rows[i])].timesync.ready
+                fast = ~ready | tab.resync_wanted[rows]
+                due[rows] = now + np.where(fast, 0.2, 2.0)
             frame = self.encoder.encode(Timesync(tc1=0, ts1=ts1))
             port.send_to(frame, addr, self.tlog, self.unix_time)
+
+    def _group_rows(self) -> list[np.ndarray | None]:
+        """Per group of :meth:`_port_groups` (its flat order), its links' rows (None if a
+        link is in it twice), recomputed with the groups."""
+        version = self.table.peer_changes if self.table is not None else -1
+        cached = self._group_rows_cache
+        if cached is None or cached[0] != version:
+            out: list[np.ndarray | None] = []
+            for _, _, behind in self._port_groups()[1]:
+                rows = np.array([lk.row for lk in behind], dtype=np.int64)
+                out.append(rows if np.unique(rows).size == rows.size else None)
+            cached = self._group_rows_cache = (version, out)
+        return cached[1]
 
     async def acquire(self, link: VehicleLink, hz: float, link_timeout: float) -> None:
         """Ask a vehicle for its position stream at ``hz`` and for its home; then keep
