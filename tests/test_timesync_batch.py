@@ -41,12 +41,24 @@ def _est_view(e) -> str:
     )
 
 
+def _kernel(compiled: bool):
+    if not compiled:
+        return None
+    jit = compiled_kernels()
+    if jit is None:
+        pytest.skip("numba is not importable here")
+    return jit.offsets_add
+
+
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("seed", range(10))
-def test_the_bank_is_the_estimator_to_the_bit(seed):
-    """Exchanges for random subsets of rows, in one pass (``add_many``) or one by one
-    (``row(k).add``), against one :class:`OffsetEstimator` per row: queueing jitter,
-    ties, clock steps (the window restarts), drift (the bounds disagree), negative round
-    trips, non-finite times (the window turns order-dependent), resets."""
+def test_the_bank_is_the_estimator_to_the_bit(seed, compiled):
+    """Exchanges for random subsets of rows, in one pass (``add_many``, numpy or
+    compiled) or one by one (``row(k).add``), against one :class:`OffsetEstimator` per
+    row: queueing jitter, ties, clock steps (the window restarts), drift (the bounds
+    disagree), negative round trips, non-finite times (the window turns
+    order-dependent), resets."""
+    kernel = _kernel(compiled)
     rng = np.random.default_rng(seed)
     n, w = 7, int(rng.choice([4, 16]))
     bank = OffsetBank(n, window=w)
@@ -75,7 +87,7 @@ def test_the_bank_is_the_estimator_to_the_bit(seed):
             remote.append(rem)
             recv.append(r)
         if rng.random() < 0.5:
-            bank.add_many(rows, np.array(sent), np.array(remote), np.array(recv))
+            bank.add_many(rows, np.array(sent), np.array(remote), np.array(recv), kernel)
             kinds.add("many")
         else:
             for k, s, rem, r in zip(rows.tolist(), sent, remote, recv, strict=True):

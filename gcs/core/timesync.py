@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
@@ -162,11 +163,18 @@ class OffsetBank:
         return list(zip(self.rtt[k, idx].tolist(), self.off[k, idx].tolist(), strict=True))
 
     def add_many(
-        self, rows: np.ndarray, sent: np.ndarray, remote: np.ndarray, received: np.ndarray
+        self,
+        rows: np.ndarray,
+        sent: np.ndarray,
+        remote: np.ndarray,
+        received: np.ndarray,
+        kernel: Callable[..., None] | None = None,
     ) -> None:
         """:meth:`OffsetEstimator.add` of one exchange for each of ``rows`` (distinct),
         times as there (s; (k,) each). Rows with a non-finite sample (in the window or
-        this one) or a negative round trip go one by one."""
+        this one) or a negative round trip go one by one. ``kernel``: a compiled twin of
+        :meth:`_add_finite` (same arguments after ``self``: the arrays, then ``rows``,
+        ``rtt``, ``offset``), e.g. :func:`gcs.service.rxjit.offsets_add`."""
         rows = np.asarray(rows, dtype=np.int64)
         rtt = received - sent
         offset = remote - 0.5 * (sent + received)
@@ -177,6 +185,19 @@ class OffsetBank:
             rows, rtt, offset = rows[vec], rtt[vec], offset[vec]
         if not rows.size:
             return
+        if kernel is not None:
+            kernel(*self.arrays(), rows, rtt, offset)
+        else:
+            self._add_finite(rows, rtt, offset)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The state a compiled :meth:`_add_finite` updates in place: rtt, off, head,
+        count, est, jumps, jump_margin."""
+        return self.rtt, self.off, self.head, self.count, self.est, self.jumps, self.jump_margin
+
+    def _add_finite(self, rows: np.ndarray, rtt: np.ndarray, offset: np.ndarray) -> None:
+        """:meth:`add_many`'s numpy pass: finite exchanges (round trip ``rtt`` ≥ 0 and
+        ``offset``, s) of distinct rows whose windows hold only finite samples."""
         w = self.window
         head, cnt = self.head[rows], self.count[rows]
         slot = np.arange(w)

@@ -550,7 +550,8 @@ class BatchReceiver:
             r, k = rows[fast], slot[fast]
             tab.ts_open[r, k] = False
             tab.reboot_pending[r] = np.nan  # RebootDetector.exchange's "ok"
-            bank.add_many(r, sent[fast], remote[fast], np.full(r.size, now))
+            kernel = None if self.jit is None else self.jit.offsets_add
+            bank.add_many(r, sent[fast], remote[fast], np.full(r.size, now), kernel)
             tab.offset[r] = bank.est[r]  # publish_placement (the home is unchanged)
         slow = answer & ~fast & (awaited | many)
         if slow.any():

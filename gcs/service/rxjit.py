@@ -21,7 +21,10 @@ gives, exactly (tests/test_rxjit.py compares them on random hostile batches):
 * :func:`seq_count` is :meth:`gcs.service.seqloss.SeqLoss.count` (its frame-by-frame
   rule, :meth:`~gcs.service.seqloss.SeqLoss.count_one`, in a loop over the frames);
 * :func:`payload_rows` is :func:`protocol.framebatch.payload_rows` (a copy loop instead
-  of a gather of every payload byte and a mask).
+  of a gather of every payload byte and a mask);
+* :func:`offsets_add` is :meth:`gcs.core.timesync.OffsetBank._add_finite` (a TIMESYNC
+  round's in-line answers into the link table's estimators, a loop over each window
+  instead of a dozen (k, window) passes).
 
 Importing this module imports numba (:func:`gcs.service.rxbatch.compiled_kernels` loads it
 where numba is there, and :func:`warm` compiles or loads the kernels before traffic).
@@ -34,6 +37,7 @@ import numba
 import numpy as np
 
 from fcbase.numba_cache import lock_index_files
+from gcs.core.timesync import OffsetBank
 from gcs.service.gatebatch import KIND_INDEX, GateArray
 from gcs.service.plausibility import GateBounds
 from gcs.service.seqloss import RING, TOO_LATE, SeqLoss
@@ -482,6 +486,69 @@ def gate_check(g: GateArray, rows: np.ndarray, t: np.ndarray, s: np.ndarray, now
     )
 
 
+@numba.njit(**_JIT)
+def offsets_add(
+    rtt_a, off_a, head_a, count_a, est_a, jumps_a, margin_a, rows, rtt, offset
+) -> None:  # pragma: no cover - compiled
+    """:meth:`gcs.core.timesync.OffsetBank._add_finite` (``OffsetBank.arrays()`` then
+    its arguments): per row, the window's least (rtt, offset) pair, the clock-jump
+    restart, the ring append and the estimate's hysteresis, in one loop."""
+    w = rtt_a.shape[1]
+    for i in range(rows.size):
+        r = rows[i]
+        h = head_a[r]
+        c = count_a[r]
+        br = np.inf
+        bo = np.inf
+        for k in range(c):
+            j = (h + k) % w
+            a = rtt_a[r, j]
+            o = off_a[r, j]
+            if a < br or (a == br and o < bo):
+                br = a
+                bo = o
+        x = rtt[i]
+        y = offset[i]
+        if c > 0 and abs(y - bo) > 0.5 * (x + br) + margin_a[r]:
+            c = 0
+            h = 0
+            jumps_a[r] += 1
+        better = c == 0 or x < br
+        if c == w:
+            j = h
+            h = (h + 1) % w
+        else:
+            j = (h + c) % w
+            c += 1
+        rtt_a[r, j] = x
+        off_a[r, j] = y
+        head_a[r] = h
+        count_a[r] = c
+        if better:
+            est_a[r] = y
+            continue
+        lo = -np.inf
+        hi = np.inf
+        br = np.inf
+        bo = np.inf
+        for k in range(c):
+            j = (h + k) % w
+            a = rtt_a[r, j]
+            o = off_a[r, j]
+            lo = max(lo, o - 0.5 * a)
+            hi = min(hi, o + 0.5 * a)
+            if a < br or (a == br and o < bo):
+                br = a
+                bo = o
+        if lo <= hi:
+            e = est_a[r]
+            e = max(e, lo)
+            e = min(e, hi)
+            est_a[r] = e
+        else:
+            est_a[r] = bo
+
+
 def warm() -> None:
     """Compile (or load from the cache) every kernel now, on a frame of each kind."""
     f = np.frombuffer(bytes([0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]) + bytes(300), np.uint8)
@@ -490,6 +557,8 @@ def warm() -> None:
     seq_count(SeqLoss(1), np.array([0, 0]), np.array([1, 2]))
     payload_rows(f, w.start, w.plen, np.dtype([("a", "<u4"), ("b", "u1")]))
     rows = np.zeros(1, dtype=np.int64)
+    bank = OffsetBank(1)
+    offsets_add(*bank.arrays(), rows, np.zeros(1), np.zeros(1))
     gate_check(GateArray([GateBounds(10.0, 3.0)]), rows, np.zeros(1), np.zeros((1, 6)), 0.0)
     slow, _ = sort_frames(w, rows, np.ones(1, dtype=np.int64), np.array([1]), 32, 1)
     count_frames(
