@@ -241,12 +241,17 @@ async def run(
                 _timesync_round(fleet, clock.t)
                 ts_cpu += time.process_time() - c0
                 ts1 = int(clock.t * 1e9)
-                due = [lk for lk in fleet.links if ts1 in lk._ts_pending]
+                tab = fleet.table
+                if hasattr(tab, "ts_open"):  # the awaited requests in the table (session 15)
+                    due = np.flatnonzero((tab.ts_open & (tab.ts_key == ts1)).any(axis=1))
+                    due = due.tolist()
+                else:
+                    due = [lk.row for lk in fleet.links if ts1 in lk._ts_pending]
                 if due:  # every vehicle asked answers in its next step's datagram
                     tc1 = int((clock.t + 0.002 + OFFSET) * 1e9)
                     answers = [[] for _ in range(n)]
-                    for lk in due:
-                        answers[lk.row] = [enc_ts[lk.row].encode(Timesync(tc1=tc1, ts1=ts1))]
+                    for k in due:
+                        answers[k] = [enc_ts[k].encode(Timesync(tc1=tc1, ts1=ts1))]
             if step % 50 == 0:  # the GCS heartbeat every second
                 c0 = time.process_time()
                 await _one_pass(hb_round)
