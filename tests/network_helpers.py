@@ -6,10 +6,10 @@ import asyncio
 import copy
 import functools
 import math
-import socket
 from dataclasses import replace
 
 import numpy as np
+import ports
 
 from gcs.core.scenario import Scenario
 from gcs.demo import DemoOptions, fly
@@ -19,28 +19,9 @@ MISSIONS = __import__("pathlib").Path(__file__).resolve().parents[1] / "missions
 
 
 def free_port_block(count: int) -> int:
-    """A base port with ``count`` consecutive free UDP ports (best effort)."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + count > 65000:
-            continue
-        ok = True
-        socks = []
-        try:
-            for k in range(count):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("0.0.0.0", base + k))
-        except OSError:
-            ok = False
-        finally:
-            for t in socks:
-                t.close()
-        if ok:
-            return base
-    raise RuntimeError("no free port block")
+    """A base port with ``count`` consecutive free UDP ports (tests/ports.py: from this
+    worker's own range, below the kernel's ephemeral ports)."""
+    return ports.free_port_block(count)
 
 
 @functools.cache

@@ -11,13 +11,13 @@ import asyncio
 import contextlib
 import math
 import os
-import random
 import socket
 import sys
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
+import ports
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol.clock import SimClock
@@ -29,24 +29,10 @@ GCS_SYS, GCS_COMP = 245, 190
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def free_port_block(n: int = 1, *, attempts: int = 200) -> int:
-    """A base port P such that P .. P+n-1 are all free on 127.0.0.1 (UDP) right now."""
-    rng = random.Random()
-    for _ in range(attempts):
-        base = rng.randrange(20000, 60000 - n)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free port block")
+def free_port_block(n: int = 1) -> int:
+    """A base port P such that P .. P+n-1 are all free (UDP) right now (tests/ports.py:
+    from this worker's own range, below the kernel's ephemeral ports)."""
+    return ports.free_port_block(n)
 
 
 @contextlib.asynccontextmanager

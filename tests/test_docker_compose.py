@@ -35,6 +35,7 @@ import tomllib
 import warnings
 from pathlib import Path
 
+import ports
 import pytest
 import yaml
 
@@ -554,24 +555,9 @@ def test_mosquitto_conf_starts_a_broker_that_passes_its_healthcheck(compose, tmp
 
 # ------------------------------------------------------------------ the stack on loopback
 def free_port_block(count: int) -> int:
-    """A base port with ``count`` consecutive UDP and TCP ports free on every interface."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("0.0.0.0", 0))
-            base = s.getsockname()[1]
-        if base + count > 65000:
-            continue
-        try:
-            with contextlib.ExitStack() as stack:
-                for k in range(count):
-                    for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
-                        stack.enter_context(socket.socket(socket.AF_INET, kind)).bind(
-                            ("0.0.0.0", base + k)
-                        )
-        except OSError:
-            continue
-        return base
-    raise RuntimeError("no free port block")
+    """A base port with ``count`` consecutive UDP and TCP ports free on every interface
+    (tests/ports.py)."""
+    return ports.free_port_block(count, tcp=True)
 
 
 def localize(argv: list[str], hosts: set[str], ports: dict[int, int], paths: dict[str, Path]):
