@@ -22,6 +22,7 @@ import time
 import uuid
 from pathlib import Path
 
+import ports
 import pytest
 
 from fcbase.errors import ConfigError
@@ -44,9 +45,7 @@ pytestmark = pytest.mark.skipif(
 
 
 def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return ports.free_port_block(1, tcp=True)  # (tests/ports.py: no race with port 0)
 
 
 def wait_port(port: int, proc: subprocess.Popen, log: Path) -> None:

@@ -11,6 +11,7 @@ import time
 import uuid
 
 import aiomqtt
+import ports
 import pytest
 from network_helpers import MISSIONS, near_formation, run, section4
 
@@ -149,9 +150,7 @@ def test_uploads_acks_telemetry_and_metrics_in_flight(broker):
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return ports.free_port_block(1, tcp=True)  # (tests/ports.py: no race with port 0)
 
 
 CONVERGED_BY = 50.0

@@ -10,11 +10,11 @@ for) is minutes, not seconds. Every process a test starts is killed in its ``fin
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import time
 import uuid
 
+import ports
 import pytest
 from network_helpers import free_port_block
 from process_helpers import (
@@ -80,9 +80,7 @@ def test_serve_with_the_live_view_and_a_page_open_stops_on_sigterm(tmp_path):
 
     base = free_port_block(6)
     run_dir = tmp_path / "run"
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = ports.free_port_block(1, tcp=True)  # (tests/ports.py: no race with port 0)
     svc = serve(base, run_dir, "--http", f"127.0.0.1:{port}")
     stream = None
     try:

@@ -14,13 +14,13 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
 import urllib.request
 from pathlib import Path
 
+import ports
 import pytest
 from network_helpers import MISSIONS, free_port_block
 
@@ -44,9 +44,7 @@ pytestmark = [
 
 
 def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return ports.free_port_block(1, tcp=True)  # (tests/ports.py: no race with port 0)
 
 
 def wait_http(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
