@@ -46,6 +46,23 @@ _BIG = 1.7976931348623157e308
 
 
 @numba.njit(**_JIT)
+def _hold_drive(x2, x3, x4, r0, r1, r2, c_, s_, g3, want):
+    """A vehicle's own HOLD within a replay step: what it flies (its velocity (x3, x4)
+    turned by (c_, s_), the altitude ``want``) minus the reference r, as the drive the
+    step adds (times G); the altitude's part as np.nan_to_num makes it."""
+    d0 = (x3 + ((c_ * x3 - s_ * x4) - x3) / g3) - r0
+    d1 = (x4 + ((s_ * x3 + c_ * x4) - x4) / g3) - r1
+    d2 = want - r2
+    if math.isnan(d2):  # np.nan_to_num
+        d2 = 0.0
+    elif d2 == math.inf:
+        d2 = _BIG
+    elif d2 == -math.inf:
+        d2 = -_BIG
+    return d0, d1, d2
+
+
+@numba.njit(**_JIT)
 def replay_rows(
     x0, hist, fb, A, B, G, src_u, src_n, kind, m, held, cos_t, sin_t, hold_z, climb, out, path
 ):
@@ -88,18 +105,8 @@ def replay_rows(
                 n4 = (x4 * a4 + x4 * b4) + r1 * g4
                 n5 = (x5 * a5 + x2 * b5) + r2 * g5
                 if k < qh and held[i, k]:  # its own HOLD: what it flies minus r, driven
-                    c_ = cos_t[i]
-                    s_ = sin_t[i]
-                    d0 = (x3 + ((c_ * x3 - s_ * x4) - x3) / g3) - r0
-                    d1 = (x4 + ((s_ * x3 + c_ * x4) - x4) / g3) - r1
                     want = hold_z[i] - x2 if climb else hold_z[i]
-                    d2 = want - r2
-                    if math.isnan(d2):  # np.nan_to_num
-                        d2 = 0.0
-                    elif d2 == math.inf:
-                        d2 = _BIG
-                    elif d2 == -math.inf:
-                        d2 = -_BIG
+                    d0, d1, d2 = _hold_drive(x2, x3, x4, r0, r1, r2, cos_t[i], sin_t[i], g3, want)
                     n0 = n0 + d0 * g0
                     n1 = n1 + d1 * g1
                     n2 = n2 + d2 * g2
@@ -443,18 +450,8 @@ def replays_direct(
                 if held_z and not own:  # its own HOLD: what it flies minus r, driven
                     if not have_cs:
                         return 1
-                    c_ = cos_t[i]
-                    s_ = sin_t[i]
-                    d0 = (x3 + ((c_ * x3 - s_ * x4) - x3) / g3) - r0
-                    d1 = (x4 + ((s_ * x3 + c_ * x4) - x4) / g3) - r1
                     want = hold[i, 0] - x2 if climb else hold[i, 0]
-                    d2 = want - r2
-                    if math.isnan(d2):  # np.nan_to_num
-                        d2 = 0.0
-                    elif d2 == math.inf:
-                        d2 = _BIG
-                    elif d2 == -math.inf:
-                        d2 = -_BIG
+                    d0, d1, d2 = _hold_drive(x2, x3, x4, r0, r1, r2, cos_t[i], sin_t[i], g3, want)
                     n0 = n0 + d0 * g0
                     n1 = n1 + d1 * g1
                     n2 = n2 + d2 * g2
