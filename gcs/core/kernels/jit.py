@@ -1203,23 +1203,9 @@ def rounds_run(
                 dd[h, c] = math.atan2(zi, zr)
                 sr = er
                 si = ei
-        for bb in range(4):
-            for c in range(k):
-                out[bb, c] = -np.inf
-        for h in range(hold):
-            for c in range(m):
-                q = r_idx[c]
-                s_a = sp[h, c]
-                s_b = sp[h + 1, c]
-                reach_lo = s_a + a_min_dt
-                reach_hi = s_a + a_max_dt
-                lo_b = _min(_max(v_min, reach_lo), reach_hi)
-                hi_b = _max(_min(v_max, reach_hi), reach_lo)
-                out[0, q] = _max(out[0, q], s_b - hi_b)
-                out[1, q] = _max(out[1, q], lo_b - s_b)
-                if s_a > min_speed and s_b > min_speed:
-                    out[2, q] = _max(out[2, q], dd[h, c] - b_hi)
-                    out[3, q] = _max(out[3, q], b_lo - dd[h, c])
+        excess_max(
+            sp, dd, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out[:, :k]
+        )
         count = 0
         for c in range(k):
             if _violates(out, c):
