@@ -68,6 +68,11 @@ def main() -> None:
     args = ap.parse_args()
     root = args.root.resolve()
     sys.path.insert(0, str(root))
+    # the link-by-link TIMESYNC round of a tree without FleetLinks.timesync_round, loaded
+    # now (with the root's gcs), not inside a timed round
+    sys.path.insert(1, str(Path(HERE).parent / "tests"))
+    import test_fleet_rounds  # noqa: F401
+
     logging.basicConfig(level=logging.ERROR)
     print(f"code from: {root.name}; load average before: {os.getloadavg()}")
     print(
@@ -297,37 +302,17 @@ async def run(
 
 def _timesync_round(fleet, now: float) -> None:
     """One wake-up of FleetLinks.timesync: its round where the code has one (session
-    15), else the link-by-link body it had before (verbatim)."""
+    15), else the link-by-link body it had before (verbatim: this checkout's
+    tests/test_fleet_rounds.py keeps it as its oracle)."""
     if hasattr(fleet, "timesync_round"):
         fleet.timesync_round(now)
         return
     import math
 
-    from protocol.messages import Timesync
+    from test_fleet_rounds import old_timesync_round  # (imported by main, before timing)
 
     due = fleet.__dict__.setdefault("_bench_due", [-math.inf] * len(fleet.links))
-
-    def wanted(link, now: float) -> bool:
-        k = link.index
-        return now >= due[k] or (link.resync_wanted and now >= due[k] - 1.8)
-
-    def schedule(link, now: float) -> None:
-        fast = not link.timesync.ready or link.resync_wanted
-        due[link.index] = now + (0.2 if fast else 2.0)
-
-    for link in fleet.links:
-        if not link.shared and wanted(link, now):
-            link.send_timesync()
-            schedule(link, now)
-    for port in fleet.ports:
-        for addr, behind in port.addresses().items():
-            if any(wanted(lk, now) for lk in behind):
-                ts1 = int(now * 1e9)
-                for lk in behind:
-                    lk.expect_timesync(ts1, now)
-                    schedule(lk, now)
-                frame = fleet.encoder.encode(Timesync(tc1=0, ts1=ts1))
-                port.send_to(frame, addr, fleet.tlog, fleet.unix_time)
+    old_timesync_round(fleet, due, now)
 
 
 async def _one_pass(coro) -> None:
