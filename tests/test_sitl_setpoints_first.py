@@ -449,3 +449,15 @@ def test_setpoints_first_within_a_step_change_nothing_but_the_order_of_work() ->
     for key in runs[0]:
         assert runs[1][key] == runs[0][key], key
     assert set(runs[1]["mode"]) == {Mode.OFFBOARD}
+
+
+def test_the_command_line_turns_the_reordering_off() -> None:
+    """``python -m vehicle_sim --no-rx-reorder``: setpoints in wire order behind a backlog
+    (the server the CLI builds, not a second copy of its arguments)."""
+    from vehicle_sim.cli import build_parser, config_from_args, server_from_args
+
+    common = ["--count", "3", "--target", "udpout://127.0.0.1:14550"]
+    for extra, on in (([], True), (["--no-rx-reorder"], False)):
+        args = build_parser().parse_args(common + extra)
+        engine = SitlEngine(config_from_args(args))
+        assert server_from_args(args, engine).rx_reorder is on

@@ -130,6 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
         f"{DEFAULT_PACK_BYTES}) instead of one datagram per vehicle (docs/sitl.md)",
     )
     p.add_argument(
+        "--no-rx-reorder",
+        dest="rx_reorder",
+        action="store_false",
+        help="behind a receive backlog, take datagrams in wire order instead of the "
+        "waiting setpoints first (docs/sitl.md)",
+    )
+    p.add_argument(
         "--per-link",
         type=int,
         metavar="M",
@@ -407,6 +414,21 @@ async def serve(
         log.info("%d setpoint datagrams taken ahead of a receive backlog", st.setpoints_first)
 
 
+def server_from_args(args: argparse.Namespace, engine: SitlEngine) -> SitlServer:
+    """The fleet's server as parsed arguments ask (sockets open when it starts)."""
+    target, listen, shared = endpoints_from_args(args)
+    return SitlServer(
+        engine,
+        target=target,
+        listen=listen,
+        bind_host=args.bind,
+        lockstep_timeout=args.lockstep_timeout,
+        shared=shared,
+        pack_bytes=args.pack,
+        rx_reorder=args.rx_reorder,
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
@@ -416,17 +438,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         cfg = config_from_args(args)
-        target, listen, shared = endpoints_from_args(args)
         engine = SitlEngine(cfg, SimClock(cfg.dt, speed=args.speed), lockstep=args.lockstep)
-        server = SitlServer(
-            engine,
-            target=target,
-            listen=listen,
-            bind_host=args.bind,
-            lockstep_timeout=args.lockstep_timeout,
-            shared=shared,
-            pack_bytes=args.pack,
-        )
+        server = server_from_args(args, engine)
     except (FormationError, ValueError, OSError) as e:
         print(f"vehicle_sim: error: {e}", file=sys.stderr)
         return 2
