@@ -21,6 +21,7 @@ from gcs.core import climbrate, robust
 from gcs.core import kernels as kern
 from gcs.core.model import discretise
 from gcs.core.scenario import Limits
+from tests.platform_math import numpy_atan2_is_libm
 
 try:
     NUMBA = kern.select("numba")
@@ -406,19 +407,50 @@ def test_float32_limits_take_the_numpy_rounds():
 
 @needs_numba
 def test_the_complex_reproductions_are_numpys_here():
-    """On this machine (the one whose figures docs/benchmarks.md gives) the probe finds
-    the compiled complex multiply, abs, division, exp, cos and atan2 numpy's, so the tests
-    above compare the one-call rounds too; and the probe would see a difference: a
-    product without its fused multiply-add differs from numpy's."""
-    assert robust._complex_ops_exact(NUMBA.jit)
+    """The compiled complex multiply, abs, division, exp and cos are numpy's to the bit on
+    this machine, and atan2 where numpy's arctan2 is libm's (not on a CPU with AVX-512,
+    whose arctan2 numpy computes in SIMD code of its own: ``tests/platform_math.py``); the
+    probe says so, and so the one-call rounds run exactly where they are numpy's. And the
+    probe would see a difference: a product without its fused multiply-add differs from
+    numpy's."""
     rng = np.random.default_rng(2)
-    a = rng.normal(0, 10, 1000) + 1j * rng.normal(0, 10, 1000)
+    a = rng.normal(0, 10, 1000) * 10.0 ** rng.uniform(-5, 5, 1000)
+    a = a + 1j * rng.normal(0, 10, 1000)
     b = rng.normal(0, 10, 1000) + 1j * rng.normal(0, 10, 1000)
+    c = rng.uniform(-7, 7, 1000)
+    want = [a * b, a * b.conj(), np.abs(a), a / b.real, np.exp(1j * c), np.cos(c), np.angle(a)]
+    out = np.empty(a.size, dtype=complex)
+    for kind, ref in enumerate(want):
+        NUMBA.jit.complex_ops(kind, a, b, c, out)
+        got = out if ref.dtype == complex else np.ascontiguousarray(out.real)
+        assert (_bits(got) == _bits(ref)) == (kind != 6 or numpy_atan2_is_libm()), kind
+    assert robust._complex_ops_exact(NUMBA.jit) == numpy_atan2_is_libm()
     plain = a.real * b.real - a.imag * b.imag
     assert not np.array_equal(plain, (a * b).real)  # so the probe's test has teeth
-    out = np.empty(a.size, dtype=complex)
-    NUMBA.jit.complex_ops(0, a, b, np.zeros(a.size), out)
-    assert _bits(out) == _bits(a * b)
+
+
+@needs_numba
+@pytest.mark.skipif(numpy_atan2_is_libm(), reason="the tests above run the one-call rounds here")
+@pytest.mark.timeout(600)
+def test_the_one_call_rounds_are_numpys_where_numpys_arctan2_is_libms():
+    """On a machine whose numpy takes AVX-512 arctan2 the one-call rounds are off (above),
+    so the tests above do not compare them: this runs those tests again in a process whose
+    numpy takes libm's (``NPY_DISABLE_CPU_FEATURES=X86_V4``, as on an AVX2 machine), where
+    the probe holds and they do."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NPY_DISABLE_CPU_FEATURES="X86_V4")
+    env.pop("PYTEST_XDIST_WORKER", None)
+    ask = "complex_reproductions or service_options or hostile_fleets"
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0",
+         __file__, "-k", ask],
+        env=env, capture_output=True, text=True, timeout=540, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    assert " passed" in run.stdout and "skipped" not in run.stdout.splitlines()[-1]
 
 
 @needs_numba

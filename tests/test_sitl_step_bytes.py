@@ -9,9 +9,11 @@ not have, dropped). They hash every datagram each link's endpoint was asked to s
 order, and after every step the fleet's state, setpoints, sequence numbers, receive
 counters, refusals, the endpoints' peers and each vehicle's budget peers, and at the end
 every vehicle's decoder counters; a change of any byte or bit of any of them changes the
-digest. Should a numpy or libm upgrade change the last bit of a transcendental function,
-re-record the digests from that commit's tree with the new library (``python
-tests/test_sitl_step_bytes.py`` there), never from the changed code.
+digest. numpy's arctan2 differs between kinds of x86-64 machine (``tests/platform_math.py``),
+so the digests are kept per kind. Should a numpy or libm upgrade, or another kind of
+machine, change the last bit of a transcendental function, re-record the digests from that
+commit's tree with the new library (``python tests/test_sitl_step_bytes.py`` there, with
+this file's ``kernels`` argument dropped), never from the changed code.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from protocol.enums import MavCmd, MavModeFlag
 from protocol.messages import CommandLong
 from protocol.px4 import Px4Mode
 from protocol.udp import Datagram
+from tests.platform_math import platform
 from vehicle_sim.budget import RxBudget
 from vehicle_sim.engine import FleetConfig, SitlEngine
 from vehicle_sim.profiles import MULTICOPTER
@@ -202,12 +205,25 @@ def _landed_multicopters(kernels: str) -> str:
 
 
 RECORDED = {
-    "links-300-packed": "5003fad00254b1d75a6783a83aa1fb3346373835d1a91344442297420eab6554",
-    "links-300-own-senders": "af64850f22deab75e0b45a7f7c98da238ef82b71cbb370e51d98b7884cf331a6",
-    "links-300-unpacked": "0689faaf3e7db86402e0c31a7621958d1eb178c9e70c20c675470327c5a5b3b5",
-    "one-link-200-packed": "3a72c6ebd65f652a150b5a7568d1da855feeb671dc24a3cb0f35f69b761b9817",
-    "multicopters-landed": "5d1b1b72e4b70e3a8aea359e4e191dd28c61cffb051adec64319e5aa9cacdf25",
+    # numpy's arctan2 is libm's (AVX2 and older x86-64; the digests as first recorded)
+    "libm-atan2": {
+        "links-300-packed": "5003fad00254b1d75a6783a83aa1fb3346373835d1a91344442297420eab6554",
+        "links-300-own-senders": "af64850f22deab75e0b45a7f7c98da238ef82b71cbb370e51d98b7884cf331a6",
+        "links-300-unpacked": "0689faaf3e7db86402e0c31a7621958d1eb178c9e70c20c675470327c5a5b3b5",
+        "one-link-200-packed": "3a72c6ebd65f652a150b5a7568d1da855feeb671dc24a3cb0f35f69b761b9817",
+        "multicopters-landed": "5d1b1b72e4b70e3a8aea359e4e191dd28c61cffb051adec64319e5aa9cacdf25",
+    },
+    # numpy's AVX-512 arctan2 (x86-64-v4 CPUs): recorded from f0d2c32's tree on such a
+    # machine (session 16); the landed multicopters take no arctan2 that differs
+    "avx512-atan2": {
+        "links-300-packed": "7a4c9e210aa652c2190a962c02d15d5ba2098efa4cd1614023c2b82068d48c81",
+        "links-300-own-senders": "0d2b7cab6a1a511fe0eb0bc4f5dfb50d04b207dfd6a222ac1afc2b929579b263",
+        "links-300-unpacked": "d4d4114122f6db633837b401f0fdd1d193ae69f859f109dd8529dbe53224ae4d",
+        "one-link-200-packed": "e847ffa1b7f850f79fcd2980d50ff776e3e44d5933c17fc63aa6aa29f00d4d69",
+        "multicopters-landed": "5d1b1b72e4b70e3a8aea359e4e191dd28c61cffb051adec64319e5aa9cacdf25",
+    },
 }
+CASES = sorted(RECORDED["libm-atan2"])
 
 
 def _digest(case: str, kernels: str = "numpy") -> str:
@@ -223,15 +239,22 @@ def _digest(case: str, kernels: str = "numpy") -> str:
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("case", sorted(RECORDED))
+@pytest.mark.parametrize("case", CASES)
 @pytest.mark.parametrize("kernels", ["numpy", "numba"])
 def test_the_fleet_sends_and_flies_as_before(case: str, kernels: str) -> None:
     """numpy: the telemetry encoded stream by stream; numba: by protocol.encodejit."""
     if kernels == "numba":
         pytest.importorskip("numba")
-    assert _digest(case, kernels) == RECORDED[case]
+    assert _digest(case, kernels) == RECORDED[platform()][case]
+
+
+def test_each_kind_of_machine_pins_every_case() -> None:
+    assert all(sorted(d) == CASES for d in RECORDED.values())
+    assert platform() in RECORDED
 
 
 if __name__ == "__main__":  # re-record (only from the tree the digests pin)
-    for case in sorted(RECORDED):
-        print(f'    "{case}": "{_digest(case)}",')
+    print(f'    "{platform()}": {{')
+    for case in CASES:
+        print(f'        "{case}": "{_digest(case)}",')
+    print("    },")
