@@ -15,6 +15,14 @@ import numpy as np
 _MAX_BLOCKS = 32
 """Most runs of consecutive vehicles :meth:`TrackStore.add_many` shifts as flat blocks."""
 
+_SLACK = 4096
+"""Fleet steps a :class:`TrackStore`'s window slides along its buffers between two
+compactions (each a move of every sample, what every fleet step once was): 4096 × 7
+doubles (229 kB) past the buffers, a compaction every 41 s at 100 Hz."""
+
+_K = 6
+"""Components of a stored state (ξ, ζ)."""
+
 
 def is_every_row(rows: np.ndarray, n: int) -> bool:
     """Whether distinct vehicle indices ``rows`` are 0, 1, …, n − 1 in order."""
@@ -32,14 +40,30 @@ class TrackStore:
     """Per-vehicle sorted sample buffers, newest at the right.
 
     Arrays: ``times`` (n, depth) with −inf where no sample was stored yet, ``states``
-    (n, depth, 6) ξ, ζ in the common frame (m, m/s).
+    (n, depth, 6) ξ, ζ in the common frame (m, m/s); both C-contiguous.
+
+    They are windows onto two flat buffers ``slack`` cells (of a time, of a state) longer
+    than they are. A step of the whole fleet (:meth:`add_many` of every vehicle, each
+    newer than its newest) moves every vehicle's samples one slot left, which in the
+    flat layout is the move of the whole window by one cell: the window slides instead
+    of its contents moving, and only every ``slack`` fleet steps are the buffers moved
+    back to their start (a compaction). Read the arrays through ``times`` / ``states``
+    each time: an array taken before a fleet step no longer shows the store (its memory
+    is the next window's, shifted by a cell) and is made read-only then, so a write
+    through it raises instead of landing in the wrong slots.
     """
 
-    def __init__(self, n: int, depth: int = 64) -> None:
+    def __init__(self, n: int, depth: int = 64, slack: int = _SLACK) -> None:
         self.n = n
         self.depth = depth
-        self.times = np.full((n, depth), -np.inf)
-        self.states = np.zeros((n, depth, 6))
+        self._span = n * depth
+        self._slack = max(int(slack), 1)
+        self._tbuf = np.full(self._span + self._slack, -np.inf)
+        self._sbuf = np.zeros((self._span + self._slack) * _K)
+        self._at = 0  # the window's first cell in the flat buffers
+        self._times = self._tbuf[: self._span].reshape(n, depth)
+        self._states = self._sbuf[: self._span * _K].reshape(n, depth, _K)
+        self.compactions = 0
         self.count = np.zeros(n, dtype=np.intp)
         self.late = 0  # samples that arrived after a newer one (inserted in order)
         self.unordered = False
@@ -48,23 +72,33 @@ class TrackStore:
         self.duplicates = 0  # samples with a time already stored (dropped)
 
     @property
+    def times(self) -> np.ndarray:
+        """Every vehicle's sample times (n, depth), sorted, oldest first; −inf: none."""
+        return self._times
+
+    @property
+    def states(self) -> np.ndarray:
+        """Every vehicle's samples (n, depth, 6) in the order of :attr:`times`."""
+        return self._states
+
+    @property
     def latest_time(self) -> np.ndarray:
         """Time of every vehicle's newest sample (n,); −inf if none."""
-        return self.times[:, -1]
+        return self._times[:, -1]
 
     def latest_state(self) -> np.ndarray:
-        return self.states[:, -1]
+        return self._states[:, -1]
 
     def add(self, i: int, t: float, state: np.ndarray) -> bool:
         """Store vehicle i's (6,) state at time t. Returns False for a duplicate time."""
-        times = self.times[i]
+        times = self._times[i]
         if np.isnan(t):
             self.unordered = True
         if t > times[-1]:
             times[:-1] = times[1:]
-            self.states[i, :-1] = self.states[i, 1:]
+            self._states[i, :-1] = self._states[i, 1:]
             times[-1] = t
-            self.states[i, -1] = state
+            self._states[i, -1] = state
         else:
             pos = int(np.searchsorted(times, t))
             if pos < self.depth and times[pos] == t:
@@ -76,9 +110,9 @@ class TrackStore:
             self.late += 1
             # shift the older part left by one and insert at pos − 1
             times[: pos - 1] = times[1:pos]
-            self.states[i, : pos - 1] = self.states[i, 1:pos]
+            self._states[i, : pos - 1] = self._states[i, 1:pos]
             times[pos - 1] = t
-            self.states[i, pos - 1] = state
+            self._states[i, pos - 1] = state
         self.count[i] = min(self.count[i] + 1, self.depth)
         return True
 
@@ -88,34 +122,41 @@ class TrackStore:
         the vehicle's newest) in one vectorised shift."""
         rows = np.asarray(rows, dtype=np.intp)
         if is_every_row(rows, self.n):  # every vehicle, in order (a fleet's step): whole columns
-            newer = t > self.times[:, -1]
+            newer = t > self._times[:, -1]
             if newer.all():
                 self._shift_all()
-                self.times[:, -1] = t
-                self.states[:, -1] = states
+                self._times[:, -1] = t
+                self._states[:, -1] = states
                 np.minimum(self.count + 1, self.depth, out=self.count)
                 return
         else:
-            newer = t > self.times[rows, -1]
+            newer = t > self._times[rows, -1]
         r = rows[newer]
         if r.size:
             self._shift(r)
-            self.times[r, -1] = t[newer]
-            self.states[r, -1] = states[newer]
+            self._times[r, -1] = t[newer]
+            self._states[r, -1] = states[newer]
             self.count[r] = np.minimum(self.count[r] + 1, self.depth)
         for k in np.flatnonzero(~newer).tolist():  # late or duplicate: rare
             self.add(int(rows[k]), float(t[k]), states[k])
 
     def _shift_all(self) -> None:
-        """:meth:`_shift` of every vehicle: the buffers as one flat move each."""
-        times, states = self.times, self.states
-        if not (times.flags.c_contiguous and states.flags.c_contiguous):
-            self._shift(np.arange(self.n))
-            return
-        ft, fs = times.reshape(-1), states.reshape(-1)
-        k = states.shape[2]
-        ft[:-1] = ft[1:]
-        fs[:-k] = fs[k:]
+        """:meth:`_shift` of every vehicle: the window one cell on along the flat buffers
+        (each vehicle's oldest slot becomes the previous one's newest, about to be
+        overwritten; the last one's newest is the cell past the old window), or, at the
+        buffers' end, the window's contents moved to their start one cell on."""
+        span, at = self._span, self._at + 1
+        old_t, old_s = self._times, self._states
+        if at + span > self._tbuf.shape[0]:  # the slack is used up: compact
+            self._tbuf[: span - 1] = self._tbuf[at : at + span - 1]
+            self._sbuf[: (span - 1) * _K] = self._sbuf[at * _K : (at + span - 1) * _K]
+            at = 0
+            self.compactions += 1
+        self._at = at
+        self._times = self._tbuf[at : at + span].reshape(self.n, self.depth)
+        self._states = self._sbuf[at * _K : (at + span) * _K].reshape(self.n, self.depth, _K)
+        old_t.flags.writeable = False
+        old_s.flags.writeable = False
 
     def _shift(self, r: np.ndarray) -> None:
         """Move the samples of the distinct vehicles ``r`` one slot left (the oldest
@@ -124,10 +165,10 @@ class TrackStore:
         each vehicle's oldest into the previous one's newest slot, about to be
         overwritten (a few blocks: the usual batch of a fleet's datagrams). Many blocks
         take the gather and scatter of every vehicle's buffer instead."""
-        times, states = self.times, self.states
+        times, states = self._times, self._states
         rs = np.sort(r)
         cut = np.flatnonzero(np.diff(rs) != 1)
-        if cut.size >= _MAX_BLOCKS or not (times.flags.c_contiguous and states.flags.c_contiguous):
+        if cut.size >= _MAX_BLOCKS:
             times[r, :-1] = times[r, 1:]
             states[r, :-1] = states[r, 1:]
             return
@@ -142,7 +183,7 @@ class TrackStore:
 
     def reset(self, i: int) -> None:
         """Forget vehicle i's samples (e.g. after its clock restarted)."""
-        self.times[i] = -np.inf
+        self._times[i] = -np.inf
         self.count[i] = 0
 
     def drop_after(self, i: int, t: float) -> int:
@@ -151,16 +192,16 @@ class TrackStore:
         After a vehicle's clock restarted, samples taken before it keep their (then
         valid) times and the history the delayed reads need; any stamped through the
         stale offset since are dropped."""
-        times = self.times[i]
+        times = self._times[i]
         keep = times <= t
         dropped = int((~keep & np.isfinite(times)).sum())
         if dropped == 0:
             return 0
         k = int(keep.sum())
-        self.times[i, self.depth - k :] = times[keep]
-        self.states[i, self.depth - k :] = self.states[i][keep]
-        self.times[i, : self.depth - k] = -np.inf
-        self.count[i] = int(np.isfinite(self.times[i]).sum())
+        self._times[i, self.depth - k :] = times[keep]
+        self._states[i, self.depth - k :] = self._states[i][keep]
+        self._times[i, : self.depth - k] = -np.inf
+        self.count[i] = int(np.isfinite(self._times[i]).sum())
         return dropped
 
     TAIL = 8
@@ -173,12 +214,12 @@ class TrackStore:
         every column (all rows, if a NaN time was ever stored)."""
         d = self.depth
         if self.unordered or d <= self.TAIL:
-            return (at[:, None] >= self.times[who]).sum(axis=1)
-        tail = self.times[who, d - self.TAIL :]
+            return (at[:, None] >= self._times[who]).sum(axis=1)
+        tail = self._times[who, d - self.TAIL :]
         k = (at[:, None] >= tail).sum(axis=1) + (d - self.TAIL)
         back = ~(at >= tail[:, 0])
         if back.any():
-            k[back] = (at[back, None] >= self.times[who[back]]).sum(axis=1)
+            k[back] = (at[back, None] >= self._times[who[back]]).sum(axis=1)
         return k
 
     def _read_past_newest(
@@ -187,7 +228,7 @@ class TrackStore:
         """:meth:`read` where every ``at`` is at or past the vehicle's newest sample time
         ``t1`` (the usual read at the present): constant-velocity extrapolation from the
         newest sample, with the same operations (and so bits) as the general case."""
-        out = self.states[who, -1]  # a copy (fancy indexing)
+        out = self._states[who, -1]  # a copy (fancy indexing)
         none = self.count[who] == 0
         if none.any():  # never-heard vehicles read NaN at any time, ±inf included, quietly
             at = np.where(none, 0.0, at)
@@ -202,7 +243,7 @@ class TrackStore:
 
         Vehicles without any sample give NaN states.
         """
-        newest_t = self.times[who, -1]
+        newest_t = self._times[who, -1]
         if not self.unordered and (at >= newest_t).all():
             return self._read_past_newest(who, at, newest_t)
         return self._read_any(who, at)
@@ -213,10 +254,10 @@ class TrackStore:
         newest = k == self.depth
         i1 = np.minimum(k, self.depth - 1)
         i0 = np.maximum(i1 - 1, 0)
-        t0 = self.times[who, i0]
-        t1 = self.times[who, i1]
-        s0 = self.states[who, i0]
-        s1 = self.states[who, i1]
+        t0 = self._times[who, i0]
+        t1 = self._times[who, i1]
+        s0 = self._states[who, i0]
+        s1 = self._states[who, i1]
         before = (k == 0) | ~np.isfinite(t0)  # `at` precedes the oldest sample
         # extrapolation anchor: newest sample when past it, oldest when before it
         none = self.count[who] == 0
