@@ -16,6 +16,9 @@ moved every sample each fleet step gave (tests/tracks_oracle.py's
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 import pytest
 from tracks_oracle import OldTrackStore
@@ -182,6 +185,33 @@ def test_an_array_taken_before_a_fleet_step_is_read_only_after_it() -> None:
     tracks.add(1, 9.5, np.zeros(6))
     tracks.reset(1)
     assert tracks.times is same_t and same_t.flags.writeable
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_store_slides_on_its_own_buffers(how: str) -> None:
+    rng = np.random.default_rng(3)
+    n = 5
+    new, old = TrackStore(n, 4, slack=3), OldTrackStore(n, 4)
+    rows = np.arange(n)
+
+    def step(k: int) -> None:
+        st = rng.normal(0, 9, (n, 6))
+        for s in (new, old):
+            s.add_many(rows, np.full(n, 1.0 + k), st)
+
+    for k in range(5):
+        step(k)
+    dup = copy.deepcopy if how == "deepcopy" else lambda s: pickle.loads(pickle.dumps(s))
+    new, old, was = dup(new), dup(old), new
+    frozen = was.times.copy()
+    for s in (new, old):  # writes into the copy's window before it slides
+        s.add(2, 4.5, np.ones(6))
+        s.reset(3)
+    for k in range(5, 14):  # through compactions of the copy
+        step(k)
+        assert_same_store(new, old, k)
+    assert new.compactions >= 3 and np.array_equal(was.times, frozen)  # the original kept
 
 
 def _fly(store, kernels: str, n: int, ticks: int, seed: int):

@@ -61,8 +61,7 @@ class TrackStore:
         self._tbuf = np.full(self._span + self._slack, -np.inf)
         self._sbuf = np.zeros((self._span + self._slack) * _K)
         self._at = 0  # the window's first cell in the flat buffers
-        self._times = self._tbuf[: self._span].reshape(n, depth)
-        self._states = self._sbuf[: self._span * _K].reshape(n, depth, _K)
+        self._window()
         self.compactions = 0
         self.count = np.zeros(n, dtype=np.intp)
         self.late = 0  # samples that arrived after a newer one (inserted in order)
@@ -70,6 +69,21 @@ class TrackStore:
         """Whether a NaN time was ever stored (the rows are then not known to be sorted:
         :meth:`read` counts every column)."""
         self.duplicates = 0  # samples with a time already stored (dropped)
+
+    def _window(self) -> None:
+        """``times`` and ``states``: the views of the buffers from cell ``_at`` on."""
+        at, span = self._at, self._span
+        self._times = self._tbuf[at : at + span].reshape(self.n, self.depth)
+        self._states = self._sbuf[at * _K : (at + span) * _K].reshape(self.n, self.depth, _K)
+
+    def __getstate__(self) -> dict:
+        # the views are rebuilt on the copied buffers (a deep copy or a pickle of a view
+        # is an array of its own, which the next slide would not see)
+        return {k: v for k, v in self.__dict__.items() if k not in ("_times", "_states")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._window()
 
     @property
     def times(self) -> np.ndarray:
@@ -153,8 +167,7 @@ class TrackStore:
             at = 0
             self.compactions += 1
         self._at = at
-        self._times = self._tbuf[at : at + span].reshape(self.n, self.depth)
-        self._states = self._sbuf[at * _K : (at + span) * _K].reshape(self.n, self.depth, _K)
+        self._window()
         old_t.flags.writeable = False
         old_s.flags.writeable = False
 
