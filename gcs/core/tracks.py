@@ -49,8 +49,10 @@ class TrackStore:
     of its contents moving, and only every ``slack`` fleet steps are the buffers moved
     back to their start (a compaction). Read the arrays through ``times`` / ``states``
     each time: an array taken before a fleet step no longer shows the store (its memory
-    is the next window's, shifted by a cell) and is made read-only then, so a write
-    through it raises instead of landing in the wrong slots.
+    is the next window's, shifted by a cell). ``times`` and ``states`` as they were are
+    made read-only then, so a write through a kept one raises instead of landing in the
+    wrong slots (a view cut from one earlier, such as :attr:`latest_time`, keeps its
+    flags: take those per use too).
     """
 
     def __init__(self, n: int, depth: int = 64, slack: int = _SLACK) -> None:
