@@ -1,6 +1,8 @@
 """Telemetry rounds over the real broker in each layout (gcs.service.mqtt): a message per
-vehicle, one for the fleet, both, and ``auto`` by fleet size; what a subscriber gets is
-what :meth:`MqttBridge.telemetry` says, and a large per-vehicle round logs no warning."""
+vehicle, one for the fleet (columns), both, and ``auto`` by fleet size; what a subscriber
+gets is what :meth:`MqttBridge.telemetry` says and what the service's state holds, the
+fleet message's columns the per-vehicle messages' values, and a large per-vehicle round
+logs no warning."""
 
 from __future__ import annotations
 
@@ -51,6 +53,38 @@ async def _round(settings: MqttSettings, svc) -> tuple[dict, list[tuple[str, dic
     return dict(bridge.telemetry()), got
 
 
+KEYS = ("t_s", "sysid", "position_m", "velocity_mps", "heading_deg", "speed_mps", "link_age_s")
+
+
+def _columns(rows: list[dict]) -> dict:
+    """The fleet message of these per-vehicle messages: a column per key."""
+    return {k: [m[k] for m in rows] for k in KEYS}
+
+
+def _check_against_state(doc: dict, svc) -> None:
+    """A fleet message read as arrays holds the service's state of the heard vehicles
+    with finite states, rounded as documented (docs/mqtt.md)."""
+    vs = svc.status().vehicles
+    ok = np.isfinite(vs.sample_time_s) & np.isfinite(vs.position_m).all(axis=1)
+    ok &= np.isfinite(vs.velocity_mps).all(axis=1)
+    assert list(doc) == list(KEYS)
+    np.testing.assert_array_equal(np.asarray(doc["sysid"]), vs.sysid[ok])
+    pos = np.asarray(doc["position_m"])
+    vel = np.asarray(doc["velocity_mps"])
+    assert pos.shape == vel.shape == (ok.sum(), 3)
+    np.testing.assert_allclose(pos, vs.position_m[ok], rtol=0, atol=5e-4 + 1e-9)
+    np.testing.assert_allclose(vel, vs.velocity_mps[ok], rtol=0, atol=5e-4 + 1e-9)
+    np.testing.assert_allclose(np.asarray(doc["t_s"]), vs.sample_time_s[ok], rtol=0, atol=5e-7)
+    v = vs.velocity_mps[ok]
+    heading = np.degrees(np.arctan2(v[:, 1], v[:, 0]))
+    np.testing.assert_allclose(np.asarray(doc["heading_deg"]), heading, rtol=0, atol=5e-3 + 1e-9)
+    speed = np.hypot(v[:, 0], v[:, 1])
+    np.testing.assert_allclose(np.asarray(doc["speed_mps"]), speed, rtol=0, atol=5e-4 + 1e-9)
+    age = np.asarray(doc["link_age_s"])
+    assert (age >= 0).all()
+    np.testing.assert_allclose(age, np.maximum(vs.link_age_s[ok], 0), rtol=0, atol=5e-5 + 1e-9)
+
+
 def _settings(layout: str) -> MqttSettings:
     return MqttSettings("127.0.0.1", 1883, "tele" + uuid.uuid4().hex[:8], telemetry=layout)
 
@@ -58,7 +92,8 @@ def _settings(layout: str) -> MqttSettings:
 @pytest.mark.parametrize(("layout", "n"), [("vehicle", 7), ("fleet", 7), ("both", 7)])
 def test_each_layout_publishes_what_the_bridge_says(layout, n):
     s = _settings(layout)
-    want, got = asyncio.run(_round(s, _service(n)))
+    svc = _service(n)
+    want, got = asyncio.run(_round(s, svc))
     assert len(want) == n
     per = {t: m for t, m in got if t != f"{s.prefix}/telemetry"}
     fleet = [m for t, m in got if t == f"{s.prefix}/telemetry"]
@@ -68,7 +103,8 @@ def test_each_layout_publishes_what_the_bridge_says(layout, n):
         assert per == {}
     if layout in ("fleet", "both"):
         assert len(fleet) == 1
-        assert fleet[0] == {"vehicles": list(want.values())}
+        assert fleet[0] == _columns(want.values())
+        _check_against_state(fleet[0], svc)
     else:
         assert fleet == []
 
@@ -78,9 +114,58 @@ def test_auto_is_per_vehicle_for_small_fleets_and_one_message_above(caplog):
     assert _settings("auto").telemetry_topics(FLEET_TELEMETRY_ABOVE + 1) == (False, True)
     n = FLEET_TELEMETRY_ABOVE + 20
     s = _settings("auto")
-    want, got = asyncio.run(_round(s, _service(n)))
+    svc = _service(n)
+    want, got = asyncio.run(_round(s, svc))
     assert [t for t, _ in got] == [f"{s.prefix}/telemetry"]
-    assert got[0][1]["vehicles"] == list(want.values()) and len(want) == n
+    assert got[0][1] == _columns(want.values()) and len(want) == n
+    _check_against_state(got[0][1], svc)
+
+
+def _halfway_service(n: int, seed: int) -> FormationService:
+    """``n`` vehicles (250 a link, as tests/test_service_loops.py's fleets) whose states
+    have numbers on rounding halves, where numpy's own rounding differs from Python's."""
+    from test_service_loops import _scenario
+    from test_telemetry_json import _halfway
+
+    rng = np.random.default_rng(seed)
+    svc = FormationService(_scenario(n, seed), ServiceOptions(), SimClock(0.02))
+    state = np.column_stack(
+        [
+            _halfway(rng, 3 * n, 3, 500).reshape(n, 3),
+            _halfway(rng, 3 * n, 3, 8).reshape(n, 3),
+        ]
+    )
+    svc.tracks.add_many(np.arange(n), _halfway(rng, n, 6, 100) + 100, state)
+    return svc
+
+
+def test_the_fleet_message_is_the_vehicles_messages_value_for_value():
+    """Both layouts through the broker: the fleet message's rows are the per-vehicle
+    messages, in the same JSON text, and hold the service's state."""
+    n = 250  # (one link: a sysid per vehicle, so a topic per vehicle)
+    svc = _halfway_service(n, 3)
+    s = _settings("both")
+    want, got = asyncio.run(_round(s, svc))
+    per = {int(t.rsplit("/", 1)[-1]): m for t, m in got if t != f"{s.prefix}/telemetry"}
+    (fleet,) = [m for t, m in got if t == f"{s.prefix}/telemetry"]
+    assert len(per) == n and per == want
+    rows = [per[k] for k in fleet["sysid"]]
+    for k in KEYS:
+        assert json.dumps(fleet[k]) == json.dumps([m[k] for m in rows]), k
+    _check_against_state(fleet, svc)
+
+
+def test_a_thousand_vehicles_arrive_in_one_message_that_numpy_reads():
+    n = 1000
+    svc = _halfway_service(n, 4)
+    s = _settings("auto")
+    _, got = asyncio.run(_round(s, svc))
+    assert [t for t, _ in got] == [f"{s.prefix}/telemetry"]
+    doc = got[0][1]
+    assert np.asarray(doc["position_m"]).shape == (n, 3)
+    # (the per-vehicle objects in fleet order: sysids repeat across links)
+    assert doc == _columns([m for _, m in MqttBridge(s, svc).telemetry()])
+    _check_against_state(doc, svc)
 
 
 def test_a_large_per_vehicle_round_arrives_whole_without_a_warning(caplog):
@@ -119,7 +204,8 @@ def test_a_state_that_is_not_finite_leaves_its_vehicle_out_and_ends_nothing(capl
     sent = {int(t.rsplit("/", 1)[-1]) for t, _ in got if t != f"{s.prefix}/telemetry"}
     assert sent == set(want) and not sent & set(np.asarray(vs.sysid)[nan_heard].tolist())
     fleet = [m for t, m in got if t == f"{s.prefix}/telemetry"]
-    assert fleet == [{"vehicles": list(want.values())}]
+    assert fleet == [_columns(want.values())]
+    _check_against_state(fleet[0], svc)
 
     bridge = MqttBridge(s, svc)
 

@@ -11,8 +11,10 @@ docs/mqtt.md):
   ``mission_time_s``.
 * ``P/telemetry/<sysid>`` (out, QoS 0, 5 Hz): ``t_s``, ``sysid``, ``position_m`` and
   ``velocity_mps`` (ENU), ``heading_deg``, ``speed_mps``, ``link_age_s``.
-* ``P/telemetry`` (out, QoS 0, 5 Hz): ``{"vehicles": [...]}``, every vehicle's
-  ``P/telemetry/<sysid>`` object in one message: the layout of fleets above
+* ``P/telemetry`` (out, QoS 0, 5 Hz): the same for every vehicle in one message, as
+  columns: ``{"t_s": [...], "sysid": [...], "position_m": [[x, y, z], ...], ...}``, row
+  ``i`` of each the ``i``-th vehicle's value, built in numpy
+  (:mod:`gcs.service.telemetry_json`): the layout of fleets above
   :data:`FLEET_TELEMETRY_ABOVE` vehicles (``MqttSettings.telemetry``).
 * ``P/metrics`` (out, QoS 0, 2 Hz): ``t_s``, ``formation_error_m``,
   ``velocity_error_mps``, ``altitude_error_m``, ``topology``, ``links`` (per vehicle
@@ -60,6 +62,7 @@ import numpy as np
 from fcbase.errors import ConfigError
 from gcs.service.receiver import Connect, Upload, receiver_main
 from gcs.service.taskgroup import EndingTaskGroup
+from gcs.service.telemetry_json import TelemetryColumns, telemetry_columns
 
 log = logging.getLogger("gcs.mqtt")
 
@@ -475,13 +478,13 @@ class MqttBridge:
         waits for the broker's confirmations cost a loop turn each, which under a sped-up
         clock on a busy loop is more than the telemetry period, and all at once cost
         aiomqtt a scan of every pending call per publish."""
-        rows = self.telemetry()
-        per_vehicle, fleet = self.s.telemetry_topics(self._fleet_size() or len(rows))
+        cols = self.telemetry_columns()
+        per_vehicle, fleet = self.s.telemetry_topics(self._fleet_size() or len(cols))
         if fleet:
-            doc = {"vehicles": [msg for _, msg in rows]}
-            await self._pub(client, f"{self.s.prefix}/telemetry", doc)
+            await self._pub(client, f"{self.s.prefix}/telemetry", cols)
         if not per_vehicle:
             return
+        rows = cols.rows()
         for i in range(0, len(rows), TELEMETRY_IN_FLIGHT):
             async with asyncio.TaskGroup() as tg:
                 for sysid, msg in rows[i : i + TELEMETRY_IN_FLIGHT]:
@@ -489,15 +492,24 @@ class MqttBridge:
                     tg.create_task(self._pub(client, topic, msg), name=f"mqtt-tele-{sysid}")
 
     async def _pub(
-        self, client, topic: str, payload: dict, qos: int = 0, retain: bool = False
+        self,
+        client,
+        topic: str,
+        payload: dict | TelemetryColumns,
+        qos: int = 0,
+        retain: bool = False,
     ) -> None:
         """Publish one message, bounded by 5 wall seconds (a broker is not simulated). A
         payload with a value JSON cannot hold (NaN, infinity) is not published: counted in
         ``unencodable`` and logged once per topic kind, so that one odd value never ends
         the bridge's session (the readers leave out vehicles whose numbers are not
-        finite; this is the last line)."""
+        finite; this is the last line). Columns are written as the fleet message
+        (:meth:`TelemetryColumns.fleet_json`)."""
         try:
-            text = json.dumps(payload, allow_nan=False)
+            if isinstance(payload, TelemetryColumns):
+                text = payload.fleet_json()
+            else:
+                text = json.dumps(payload, allow_nan=False)
         except ValueError:
             self.unencodable += 1
             kind = "telemetry" if "/telemetry" in topic else topic.rsplit("/", 1)[-1]
@@ -523,38 +535,17 @@ class MqttBridge:
             "mission_time_s": st.mission_time_s,
         }
 
+    def telemetry_columns(self) -> TelemetryColumns:
+        """The round's telemetry as columns (issue 12: no object per vehicle for the
+        fleet message), rounded as the messages carry it."""
+        vs = self.svc.status().vehicles
+        return telemetry_columns(
+            vs.sysid, vs.sample_time_s, vs.position_m, vs.velocity_mps, vs.link_age_s
+        )
+
     def telemetry(self) -> list[tuple[int, dict]]:
-        vs = self.svc.status().vehicles  # columns: no object per vehicle (issue 12)
-        # heard, with every number finite (JSON has no NaN; a vehicle whose state is not
-        # known is left out, as one never heard)
-        known = np.isfinite(vs.sample_time_s) & np.isfinite(vs.position_m).all(axis=1)
-        known &= np.isfinite(vs.velocity_mps).all(axis=1)
-        heard = np.flatnonzero(known)
-        out = []
-        for sysid, t, p, vel, age in zip(
-            vs.sysid[heard].tolist(),
-            vs.sample_time_s[heard].tolist(),
-            vs.position_m[heard].tolist(),
-            vs.velocity_mps[heard].tolist(),
-            vs.link_age_s[heard].tolist(),
-            strict=True,
-        ):
-            out.append(
-                (
-                    sysid,
-                    {
-                        "t_s": t,
-                        "sysid": sysid,
-                        "position_m": [round(x, 3) for x in p],
-                        "velocity_mps": [round(x, 3) for x in vel],
-                        "heading_deg": round(math.degrees(math.atan2(vel[1], vel[0])), 2),
-                        "speed_mps": round(math.hypot(vel[0], vel[1]), 3),
-                        # never negative: see docs/service.md, "Clocks"
-                        "link_age_s": round(max(0.0, age), 4),
-                    },
-                )
-            )
-        return out
+        """``(sysid, P/telemetry/<sysid> object)`` of every vehicle in the round."""
+        return self.telemetry_columns().rows()
 
     def metrics(self) -> dict | None:
         st = self.svc.status()

@@ -1,0 +1,290 @@
+"""Telemetry as columns, and its JSON text built in numpy (issue 12: 1000 vehicles).
+
+No I/O: :func:`telemetry_columns` turns the service's vehicle columns into the rounded
+telemetry columns, :meth:`TelemetryColumns.rows` into the per-vehicle message objects and
+:meth:`TelemetryColumns.fleet_json` into the text of the fleet message
+(``docs/mqtt.md``). Both carry the same numbers, bit for bit.
+
+Two things of the Python path are kept exactly while no Python runs per vehicle:
+
+* **Rounding.** ``round(x, n)`` is Python's correctly rounded decimal rounding; numpy's
+  ``rint(x * 10**n) / 10**n`` differs from it where ``x * 10**n`` (rounded to a double)
+  falls on the other side of a half than the exact product, or lands on one.
+  :func:`round_like_python` takes numpy's result where the product is further from a
+  half than its rounding error can reach (then both give the same integer ``R`` and the
+  same double ``R / 10**n``) and Python's ``round`` for the rest, a handful of values in
+  10**12 draws. A value computed by numpy that may differ from Python's own by a few ulp
+  (``arctan2``, ``hypot``) is doubted with that slack, and its doubted elements are
+  recomputed the Python way (``exact``).
+* **Text.** ``repr`` of a double ``R / 10**n`` whose ``|R| < 10**15`` is that decimal with
+  its trailing zeros cut (a decimal of at most 15 significant digits survives the round
+  trip through a double, so no shorter one maps to the same double), written in fixed
+  notation from 1e-4 up: :func:`json_lists` writes those digits from the integers in
+  arrays. A column with a value outside that range (rare: a position beyond 10**12 m, a
+  time under 0.1 ms) is written by ``json.dumps`` instead; a value JSON cannot hold
+  (NaN, infinity) raises ``ValueError`` as ``json.dumps(..., allow_nan=False)`` does.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+T_DIGITS = 6
+"""``t_s`` to the microsecond (far below what the clock offset estimate resolves)."""
+POSITION_DIGITS = 3
+VELOCITY_DIGITS = 3
+HEADING_DIGITS = 2
+SPEED_DIGITS = 3
+AGE_DIGITS = 4
+
+SLACK_ULPS = 64
+"""Ulps (of the scaled value) by which numpy's ``arctan2``/``hypot`` may differ from
+Python's ``math`` and still be rounded by numpy; ``tests/test_telemetry_json.py`` checks
+that the two differ by at most a quarter of it."""
+
+_FIXED_MAX = 10**15
+
+
+def round_like_python(
+    v: np.ndarray,
+    ndigits: int,
+    exact: Callable[[np.ndarray], list[float]] | None = None,
+    slack_ulps: float = 2.0,
+) -> np.ndarray:
+    """``round(x, ndigits)`` of Python for every element, bit for bit (float64, any shape).
+
+    ``v`` holds the values to round; where they may differ from the Python path's own by
+    up to ``slack_ulps`` ulp, ``exact(flat_indices)`` gives the Python path's values of
+    those (flat) elements, which are then rounded by ``round``. The default slack covers
+    the multiplication's own rounding (half an ulp) and the subtraction of the floor.
+    """
+    v = np.asarray(v, dtype=np.float64)
+    s = 10.0**ndigits
+    with np.errstate(invalid="ignore", over="ignore"):
+        y = v * s
+        ay = np.abs(y)
+        near_half = np.abs(y - np.floor(y) - 0.5) <= slack_ulps * np.spacing(np.maximum(ay, 1.0))
+        doubt = near_half | ~(ay < 2.0**50)  # (NaN and infinity too)
+        out = np.rint(y) / s
+    idx = np.flatnonzero(doubt)
+    if idx.size:
+        src = v.ravel()[idx].tolist() if exact is None else exact(idx)
+        flat = out.reshape(-1)
+        for i, x in zip(idx.tolist(), src, strict=True):
+            flat[i] = round(x, ndigits)
+    return out
+
+
+def json_lists(columns: Sequence[tuple[np.ndarray, int | None]]) -> list[str]:
+    """The JSON text of each ``(array, ndigits)``: a list (shape (n,)) or a list of lists
+    (shape (n, k)), every value written as ``json.dumps`` writes it, ``,`` between values.
+
+    A float array holds doubles already rounded to ``ndigits`` (:func:`round_like_python`):
+    each is ``R / 10**ndigits`` for an integer ``R``; ``ndigits`` None: an integer array.
+    A column with a value outside the fixed-notation range is written by ``json.dumps``;
+    ``ValueError`` for a NaN or an infinity. (Each column is written on its own: in one
+    pass of all of them the arrays outgrow the caches and it costs twice as much.)
+    """
+    return [_json_list(np.asarray(arr), nd) for arr, nd in columns]
+
+
+def _json_list(arr: np.ndarray, nd: int | None) -> str:
+    if arr.size == 0:
+        return json.dumps(arr.tolist())
+    v = arr.astype(np.float64).ravel()
+    if nd is None:
+        a = np.abs(v)
+        ok = bool((a < _FIXED_MAX).all())
+    else:
+        if not np.isfinite(v).all():
+            raise ValueError("Out of range float values are not JSON compliant")
+        nd = max(nd, 1)  # (a float has a decimal: "3.0")
+        # R itself: |v| * 10**nd is within an ulp of the integer R (|R| < 2**51)
+        with np.errstate(over="ignore"):
+            a = np.rint(np.abs(v) * 10.0**nd)
+        # fixed notation as repr writes it: from 1e-4 up, at most 15 significant digits
+        ok = bool(((a < _FIXED_MAX) & ((a == 0) | (a >= 10.0 ** max(0, nd - 4)))).all())
+    if not ok:
+        return json.dumps(arr.tolist(), separators=(",", ":"), allow_nan=False)
+    n = arr.shape[0]
+    k = 1 if arr.ndim == 1 else arr.shape[1]
+    first = np.zeros((n, k), dtype=bool)
+    last = np.zeros((n, k), dtype=bool)
+    first[:, 0] = last[:, -1] = arr.ndim == 2
+    body = _fixed_fields(a, np.signbit(v), first.ravel(), last.ravel(), nd or 0)
+    # (the last value's ',' left out)
+    return "[" + body[:-1] + "]"
+
+
+def _fixed_fields(
+    a: np.ndarray, neg: np.ndarray, first: np.ndarray, last: np.ndarray, d: int
+) -> str:
+    """The text of values ``|v| * 10**d = a`` (m,), integers below 10**15 (as floats), with
+    their signs ``neg``, each followed by ``,``: ``[`` before a ``first`` of its row, ``]``
+    after a ``last``; with ``d`` 0, integers (no ``.``).
+
+    The digits are worked out one row per place, so that every numpy operation runs
+    along all the values at once (along a row of a few elements, numpy costs ~10 times
+    as much), then written into a field per value whose unused characters are dropped.
+    """
+    m = a.size
+    af = a.reshape(1, m)
+    int_w = max(1, len(str(int(af.max()) // 10**d)))
+    places = d + int_w
+    # q[p] = floor(a / 10**p), p = 0..places: a correctly rounded quotient of an integer
+    # below 10**15 by 10**p never reaches the next integer (the gap, at least 10**-p,
+    # exceeds half its ulp), so floor gives it exactly
+    pw = 10.0 ** np.arange(places + 1).reshape(-1, 1)
+    q = np.floor(af / pw)
+    digits = q[:-1] - 10.0 * q[1:]  # (places, m): the digit at each place, 10**-d first
+    # one field per value, a row of (m, w): '[' '-' int digits ['.' decimals] ']' ','
+    w = 2 + int_w + (1 + d if d else 0) + 2
+    chars = np.empty((m, w), dtype=np.uint8)
+    keep = np.empty((m, w), dtype=bool)
+    chars[:, 0] = ord("[")
+    keep[:, 0] = first
+    chars[:, 1] = ord("-")
+    keep[:, 1] = neg
+    # integer digits, most significant first: the units digit always, the others where
+    # the value reaches them
+    ints = slice(places - 1, d - 1 if d else None, -1)
+    chars[:, 2 : 2 + int_w] = (digits[ints] + ord("0")).T
+    keep[:, 2 : 2 + int_w] = (q[ints] > 0).T
+    keep[:, 1 + int_w] = True
+    j = 2 + int_w
+    if d:
+        chars[:, j] = ord(".")
+        keep[:, j] = True
+        chars[:, j + 1 : j + 1 + d] = (digits[d - 1 :: -1] + ord("0")).T
+        # a decimal where it or one after it is not 0; the first always
+        keep[:, j + 1 : j + 1 + d] = ((q[d:0:-1] * pw[d:0:-1]) != af).T
+        keep[:, j + 1] = True
+        j += 1 + d
+    chars[:, j] = ord("]")
+    keep[:, j] = last
+    chars[:, j + 1] = ord(",")
+    keep[:, j + 1] = True
+    return chars[keep].tobytes().decode("ascii")
+
+
+@dataclass(frozen=True)
+class TelemetryColumns:
+    """The telemetry of the heard vehicles with finite states, fleet order, rounded as
+    the messages carry it. Shapes: ``sysid`` (n,) int; ``t_s``, ``heading_deg``,
+    ``speed_mps``, ``link_age_s`` (n,); ``position_m``, ``velocity_mps`` (n, 3) ENU."""
+
+    sysid: np.ndarray
+    t_s: np.ndarray
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    heading_deg: np.ndarray
+    speed_mps: np.ndarray
+    link_age_s: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.sysid.shape[0])
+
+    def rows(self) -> list[tuple[int, dict]]:
+        """``(sysid, the P/telemetry/<sysid> object)`` per vehicle."""
+        return [
+            (
+                sysid,
+                {
+                    "t_s": t,
+                    "sysid": sysid,
+                    "position_m": p,
+                    "velocity_mps": vel,
+                    "heading_deg": h,
+                    "speed_mps": sp,
+                    "link_age_s": age,
+                },
+            )
+            for sysid, t, p, vel, h, sp, age in zip(
+                self.sysid.tolist(),
+                self.t_s.tolist(),
+                self.position_m.tolist(),
+                self.velocity_mps.tolist(),
+                self.heading_deg.tolist(),
+                self.speed_mps.tolist(),
+                self.link_age_s.tolist(),
+                strict=True,
+            )
+        ]
+
+    def fleet(self) -> dict:
+        """The fleet message as an object (what ``json.loads`` of :meth:`fleet_json` gives)."""
+        return {
+            "t_s": self.t_s.tolist(),
+            "sysid": self.sysid.tolist(),
+            "position_m": self.position_m.tolist(),
+            "velocity_mps": self.velocity_mps.tolist(),
+            "heading_deg": self.heading_deg.tolist(),
+            "speed_mps": self.speed_mps.tolist(),
+            "link_age_s": self.link_age_s.tolist(),
+        }
+
+    def fleet_json(self) -> str:
+        """The text of the fleet message ``P/telemetry``: an object of columns, row ``i``
+        of every column the ``i``-th vehicle's (docs/mqtt.md). ``ValueError`` if a value
+        is not finite."""
+        keys = ("t_s", "sysid", "position_m", "velocity_mps", "heading_deg", "speed_mps")
+        texts = json_lists(
+            [
+                (self.t_s, T_DIGITS),
+                (self.sysid, None),
+                (self.position_m, POSITION_DIGITS),
+                (self.velocity_mps, VELOCITY_DIGITS),
+                (self.heading_deg, HEADING_DIGITS),
+                (self.speed_mps, SPEED_DIGITS),
+                (self.link_age_s, AGE_DIGITS),
+            ]
+        )
+        parts = zip((*keys, "link_age_s"), texts, strict=True)
+        return "{" + ",".join(f'"{key}":{text}' for key, text in parts) + "}"
+
+
+def telemetry_columns(
+    sysid: np.ndarray,
+    sample_time_s: np.ndarray,
+    position_m: np.ndarray,
+    velocity_mps: np.ndarray,
+    link_age_s: np.ndarray,
+) -> TelemetryColumns:
+    """The telemetry of a fleet's vehicles (shapes (n,), (n,), (n, 3), (n, 3), (n,); ENU,
+    metres, m/s, service seconds): the heard ones whose numbers are all finite (JSON has
+    no NaN; a vehicle whose state is not known is left out, as one never heard)."""
+    known = np.isfinite(sample_time_s) & np.isfinite(position_m).all(axis=1)
+    known &= np.isfinite(velocity_mps).all(axis=1)
+    k = np.flatnonzero(known)
+    vel = np.asarray(velocity_mps, dtype=np.float64)[k]
+    vx, vy = vel[:, 0], vel[:, 1]
+    age = np.asarray(link_age_s, dtype=np.float64)[k]
+
+    def heading_exact(i: np.ndarray) -> list[float]:
+        return [
+            math.degrees(math.atan2(y, x))
+            for x, y in zip(vx[i].tolist(), vy[i].tolist(), strict=True)
+        ]
+
+    def speed_exact(i: np.ndarray) -> list[float]:
+        return [math.hypot(x, y) for x, y in zip(vx[i].tolist(), vy[i].tolist(), strict=True)]
+
+    with np.errstate(over="ignore"):  # (an infinite speed is refused by the JSON)
+        heading = np.degrees(np.arctan2(vy, vx))
+        speed = np.hypot(vx, vy)
+    return TelemetryColumns(
+        sysid=np.asarray(sysid)[k],
+        t_s=round_like_python(np.asarray(sample_time_s, dtype=np.float64)[k], T_DIGITS),
+        position_m=round_like_python(np.asarray(position_m, dtype=np.float64)[k], POSITION_DIGITS),
+        velocity_mps=round_like_python(vel, VELOCITY_DIGITS),
+        heading_deg=round_like_python(heading, HEADING_DIGITS, heading_exact, SLACK_ULPS),
+        speed_mps=round_like_python(speed, SPEED_DIGITS, speed_exact, SLACK_ULPS),
+        # never negative (docs/service.md, "Clocks"); max(0.0, age) of Python, -0.0 and
+        # NaN giving 0.0 too
+        link_age_s=round_like_python(np.where(age > 0.0, age, 0.0), AGE_DIGITS),
+    )
