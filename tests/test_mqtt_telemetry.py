@@ -16,7 +16,12 @@ import numpy as np
 import pytest
 
 from gcs.mission.synthetic import synthetic
-from gcs.service.mqtt import FLEET_TELEMETRY_ABOVE, MqttBridge, MqttSettings
+from gcs.service.mqtt import (
+    FLEET_TELEMETRY_ABOVE,
+    MqttBridge,
+    MqttSettings,
+    compiled_text_writer,
+)
 from gcs.service.service import FormationService, ServiceOptions
 from protocol.clock import SimClock
 
@@ -33,9 +38,15 @@ def _service(n: int) -> FormationService:
     return svc
 
 
-async def _round(settings: MqttSettings, svc) -> tuple[dict, list[tuple[str, dict]]]:
-    """One telemetry round published by a bridge; every message a subscriber got."""
+async def _round(
+    settings: MqttSettings, svc, *, compiled: bool = False
+) -> tuple[dict, list[tuple[str, dict]]]:
+    """One telemetry round published by a bridge (its fleet message's numbers written by
+    numpy, or ``compiled`` by :mod:`gcs.service.textjit` as ``run()`` loads it where
+    numba imports); every message a subscriber got."""
     bridge = MqttBridge(settings, svc)
+    if compiled:
+        bridge.text_writer = compiled_text_writer()
     got: list[tuple[str, dict]] = []
     prefix = settings.prefix
     async with aiomqtt.Client("127.0.0.1", 1883) as sub:
@@ -139,13 +150,15 @@ def _halfway_service(n: int, seed: int) -> FormationService:
     return svc
 
 
-def test_the_fleet_message_is_the_vehicles_messages_value_for_value():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_the_fleet_message_is_the_vehicles_messages_value_for_value(compiled):
     """Both layouts through the broker: the fleet message's rows are the per-vehicle
-    messages, in the same JSON text, and hold the service's state."""
+    messages, in the same JSON text, and hold the service's state; numbers written by
+    numpy or by the compiled writer."""
     n = 250  # (one link: a sysid per vehicle, so a topic per vehicle)
     svc = _halfway_service(n, 3)
     s = _settings("both")
-    want, got = asyncio.run(_round(s, svc))
+    want, got = asyncio.run(_round(s, svc, compiled=compiled))
     per = {int(t.rsplit("/", 1)[-1]): m for t, m in got if t != f"{s.prefix}/telemetry"}
     (fleet,) = [m for t, m in got if t == f"{s.prefix}/telemetry"]
     assert len(per) == n and per == want
@@ -159,7 +172,7 @@ def test_a_thousand_vehicles_arrive_in_one_message_that_numpy_reads():
     n = 1000
     svc = _halfway_service(n, 4)
     s = _settings("auto")
-    _, got = asyncio.run(_round(s, svc))
+    _, got = asyncio.run(_round(s, svc, compiled=True))
     assert [t for t, _ in got] == [f"{s.prefix}/telemetry"]
     doc = got[0][1]
     assert np.asarray(doc["position_m"]).shape == (n, 3)
@@ -220,3 +233,25 @@ def test_a_state_that_is_not_finite_leaves_its_vehicle_out_and_ends_nothing(capl
     assert bridge.unencodable == 4 and bridge.published == 0
     said = [r.getMessage() for r in caplog.records if "not finite" in r.getMessage()]
     assert len(said) == 2  # once per kind: telemetry, metrics
+
+
+def test_the_telemetrys_read_is_the_status_vehicles_columns(tmp_path):
+    """The bridge reads ``kinematics()`` (not the whole ``status()``): the same five
+    columns as the status's vehicles, for the service (links in a hostile state) and for
+    the agents' supervisor, whose status is built another way."""
+    from test_service_loops import _linked_service
+    from test_supervisor_parts import _supervisor
+
+    svc = _linked_service(120, 0)
+    sc, clock, sup = _supervisor(tmp_path)
+    x0 = np.array(sc.initial_state)
+    sup.tracks.add(0, 99.5, x0[0])
+    sup.tracks.add(2, 99.75, x0[2] + 0.1)
+    clock.set(101.0)
+    for owner in (svc, sup):
+        k, vs = owner.kinematics(), owner.status().vehicles
+        for col in ("sysid", "sample_time_s", "position_m", "velocity_mps", "link_age_s"):
+            np.testing.assert_array_equal(getattr(k, col), getattr(vs, col), err_msg=col)
+    heard = np.isfinite(sup.kinematics().position_m).all(axis=1).tolist()
+    assert heard == [i in (0, 2) for i in range(sc.n)]
+    np.testing.assert_allclose(sup.kinematics().link_age_s[[0, 2]], [1.5, 1.25])

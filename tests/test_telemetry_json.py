@@ -22,9 +22,23 @@ from gcs.service.telemetry_json import (
 pytestmark = pytest.mark.timeout(120)
 
 
-def old_telemetry(sysid, sample_time_s, position_m, velocity_mps, link_age_s):
+def _writers():
+    """numpy's writer (None) and, where numba imports, its compiled twin."""
+    try:
+        from gcs.service import textjit
+    except ImportError:
+        return [None]
+    textjit.warm()
+    return [None, textjit.fixed_text]
+
+
+WRITERS = _writers()
+
+
+def old_telemetry(sysid, sample_time_s, position_m, velocity_mps, link_age_s, t_digits=6):
     """``MqttBridge.telemetry`` before session 16 (a dict per vehicle from Python floats),
-    with ``t_s`` rounded to the microsecond as both layouts now carry it: the oracle."""
+    with ``t_s`` rounded to the microsecond as both layouts now carry it: the oracle
+    (``t_digits`` None: ``t_s`` unrounded, as it was; benchmarks/bench_mqtt_telemetry.py)."""
     known = np.isfinite(sample_time_s) & np.isfinite(position_m).all(axis=1)
     known &= np.isfinite(velocity_mps).all(axis=1)
     heard = np.flatnonzero(known)
@@ -41,7 +55,7 @@ def old_telemetry(sysid, sample_time_s, position_m, velocity_mps, link_age_s):
             (
                 sid,
                 {
-                    "t_s": round(t, 6),
+                    "t_s": t if t_digits is None else round(t, t_digits),
                     "sysid": sid,
                     "position_m": [round(x, 3) for x in p],
                     "velocity_mps": [round(x, 3) for x in vel],
@@ -146,8 +160,9 @@ def _states(rng, n: int):
     return sysid, t, pos, vel, age
 
 
+@pytest.mark.parametrize("writer", WRITERS)
 @pytest.mark.parametrize("seed", range(6))
-def test_columns_carry_the_old_messages_bit_for_bit(seed):
+def test_columns_carry_the_old_messages_bit_for_bit(seed, writer):
     cols_in = _states(np.random.default_rng(seed), 3000)
     cols = telemetry_columns(*cols_in)
     want = old_telemetry(*cols_in)
@@ -155,15 +170,17 @@ def test_columns_carry_the_old_messages_bit_for_bit(seed):
     got = cols.rows()
     # the JSON text is the same: every double (-0.0 too) and every key in order
     assert json.dumps(got) == json.dumps(want)
-    assert json.loads(cols.fleet_json()) == cols.fleet()
-    fleet = json.loads(cols.fleet_json())
+    text = cols.fleet_json(writer)
+    assert json.loads(text) == cols.fleet()
+    fleet = json.loads(text)
     for key in want[0][1]:
         assert json.dumps(fleet[key]) == json.dumps([m[key] for _, m in want]), key
     # the rows of each column are one vehicle's: numpy reads it as arrays
     assert np.asarray(fleet["position_m"]).shape == (len(want), 3)
 
 
-def test_fleet_text_is_the_json_of_its_values():
+@pytest.mark.parametrize("writer", WRITERS)
+def test_fleet_text_is_the_json_of_its_values(writer):
     rng = np.random.default_rng(9)
     for nd in (0, 1, 2, 3, 4, 6):
         x = round_like_python(
@@ -178,20 +195,30 @@ def test_fleet_text_is_the_json_of_its_values():
             nd,
         )
         ints = rng.integers(-(10**6), 10**6, 900)
-        for arr, d in ((x, nd), (x[:2997].reshape(-1, 3), nd), (ints, None), (x[:1], nd)):
-            (text,) = json_lists([(arr, d)])
+        cases = (
+            (x, nd),
+            (x[:2997].reshape(-1, 3), nd),
+            (x[:50].reshape(-1, 1), nd),
+            (x[:3000].reshape(-1, 2), nd),
+            (ints, None),
+            (ints.reshape(-1, 3), None),
+            (x[:1], nd),
+        )
+        for arr, d in cases:
+            (text,) = json_lists([(arr, d)], writer)
             assert text == json.dumps(arr.tolist(), separators=(",", ":")), (nd, d)
     # out of fixed notation: below 1e-4 (repr "5e-05"), beyond 15 digits: json.dumps's
     # text, still
     for arr, d in (([5e-05, 1.0], 6), ([1e12, 0.5], 4), ([2e16], 0), ([], 3)):
-        (text,) = json_lists([(np.asarray(arr), d)])
+        (text,) = json_lists([(np.asarray(arr), d)], writer)
         assert text == json.dumps(list(arr), separators=(",", ":"))
     for bad in (np.nan, np.inf, -np.inf):
         with pytest.raises(ValueError):
-            json_lists([(np.array([1.0, bad]), 3)])
+            json_lists([(np.array([1.0, bad]), 3)], writer)
 
 
-def test_a_value_that_is_not_finite_makes_the_fleet_text_refuse():
+@pytest.mark.parametrize("writer", WRITERS)
+def test_a_value_that_is_not_finite_makes_the_fleet_text_refuse(writer):
     cols = telemetry_columns(
         np.array([1, 2]),
         np.array([1.0, 2.0]),
@@ -201,6 +228,6 @@ def test_a_value_that_is_not_finite_makes_the_fleet_text_refuse():
     )
     assert isinstance(cols, TelemetryColumns) and len(cols) == 2
     with pytest.raises(ValueError):
-        cols.fleet_json()
+        cols.fleet_json(writer)
     with pytest.raises(ValueError):
         json.dumps(cols.rows(), allow_nan=False)  # as the per-vehicle message does

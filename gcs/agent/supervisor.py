@@ -88,7 +88,7 @@ from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GateBounds, TelemetryGate
 from gcs.service.recorder import Recorder
-from gcs.service.status import ServiceStatus, VehicleHealth
+from gcs.service.status import FleetKinematics, ServiceStatus, VehicleHealth
 from gcs.service.switching import check_fits
 from gcs.service.taskgroup import EndingTaskGroup, end_tasks
 from protocol.clock import Clock
@@ -739,6 +739,16 @@ class AgentSupervisor:
         self._tlog.write_frame(frame, stamp)
 
     # -- the faces the MQTT bridge and the live view read ---------------------------------
+    def kinematics(self) -> FleetKinematics:
+        """Every agent's newest reported state now (:meth:`FormationService.kinematics`);
+        no vehicles before there is a mission."""
+        sc = self._sc
+        if sc is None:
+            return FleetKinematics.of(self.clock.now(), (), np.zeros(0), np.zeros((0, 6)))
+        return FleetKinematics.of(
+            self.clock.now(), sc.vehicle_ids, self.tracks.latest_time, self.tracks.latest_state()
+        )
+
     def status(self) -> ServiceStatus:
         now = self.clock.now()
         sc = self._sc

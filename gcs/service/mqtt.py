@@ -253,6 +253,17 @@ class MqttSettings:
         return self.connection().client(identifier, **kw)
 
 
+def compiled_text_writer():
+    """:func:`gcs.service.textjit.fixed_text`, compiled or loaded from numba's cache now;
+    None where numba does not import."""
+    try:
+        from gcs.service import textjit
+    except ImportError:  # numba not installed, or its llvmlite broken
+        return None
+    textjit.warm()
+    return textjit.fixed_text
+
+
 class UploadReceiver:
     """The daemon's subscription to ``P/mission/upload``: its own MQTT session, in a child
     process (``spawn``), with a thread of the daemon reading what the child sends.
@@ -355,6 +366,9 @@ class MqttBridge:
         ``not_utf8``, ``unsigned``, ``bad_signature``, ``invalid``, ``fleet``)."""
         self.validator = self.intake.validator
         self.receiver: UploadReceiver | None = None
+        self.text_writer = None
+        """:func:`gcs.service.textjit.fixed_text` once :meth:`run` has loaded it (numba),
+        else None: the fleet message's numbers written by numpy (the same text)."""
         self._queue: asyncio.Queue[Upload] = asyncio.Queue(maxsize=UPLOAD_QUEUE)
 
     @property
@@ -402,6 +416,7 @@ class MqttBridge:
         receiver.start()
         try:
             await asyncio.to_thread(self.validator.start)
+            self.text_writer = await asyncio.to_thread(compiled_text_writer)
             await self._run()
         finally:
             self.validator.close()
@@ -507,7 +522,7 @@ class MqttBridge:
         (:meth:`TelemetryColumns.fleet_json`)."""
         try:
             if isinstance(payload, TelemetryColumns):
-                text = payload.fleet_json()
+                text = payload.fleet_json(self.text_writer)
             else:
                 text = json.dumps(payload, allow_nan=False)
         except ValueError:
@@ -538,7 +553,7 @@ class MqttBridge:
     def telemetry_columns(self) -> TelemetryColumns:
         """The round's telemetry as columns (issue 12: no object per vehicle for the
         fleet message), rounded as the messages carry it."""
-        vs = self.svc.status().vehicles
+        vs = self.svc.kinematics()
         return telemetry_columns(
             vs.sysid, vs.sample_time_s, vs.position_m, vs.velocity_mps, vs.link_age_s
         )

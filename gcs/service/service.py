@@ -70,7 +70,7 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
-from gcs.service.status import EVENTS_KEPT, EdgeDelays, FleetHealth, ServiceStatus
+from gcs.service.status import EVENTS_KEPT, EdgeDelays, FleetHealth, FleetKinematics, ServiceStatus
 from gcs.service.switching import MissionSwitch
 from gcs.service.taskgroup import end_tasks
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
@@ -737,6 +737,16 @@ class FormationService:
             events=tuple(dict(e) for e in self.rec.events[-EVENTS_KEPT:]),
             events_total=len(self.rec.events),
             offboard_losses=self.rec.offboard_losses,
+        )
+
+    def kinematics(self) -> FleetKinematics:
+        """Every vehicle's newest tracked state now (the telemetry's read: the columns of
+        :meth:`status`'s vehicles it needs, without the rest)."""
+        return FleetKinematics.of(
+            self.clock.now(),
+            self.scenario.vehicle_ids,
+            self.tracks.latest_time,
+            self.tracks.latest_state(),
         )
 
     def _vehicle_columns(self, now, alive, times, states, links) -> tuple:

@@ -293,6 +293,37 @@ class EdgeDelays(_BuiltOnRead):
 
 
 @dataclass(frozen=True)
+class FleetKinematics:
+    """Every vehicle's newest tracked state, fleet order: what the telemetry reads, five
+    columns of :class:`FleetHealth` without the rest of a :class:`ServiceStatus` (which
+    costs ~1 ms at 1000 vehicles: links, edges, targets). ``sysid`` (n,) int;
+    ``sample_time_s`` (n,) s, not finite for a vehicle never heard; ``position_m`` and
+    ``velocity_mps`` (n, 3) ENU, NaN where never heard; ``link_age_s`` (n,) s."""
+
+    sysid: np.ndarray
+    sample_time_s: np.ndarray
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    link_age_s: np.ndarray
+
+    @staticmethod
+    def of(
+        now: float, ids: Sequence[int], times: np.ndarray, states: np.ndarray
+    ) -> FleetKinematics:
+        """From a track store's newest times (n,) and states (n, 6) at service time ``now``,
+        as :meth:`FormationService.status` reads them."""
+        times = np.asarray(times, dtype=float)
+        heard = np.isfinite(times)[:, None]
+        return FleetKinematics(
+            np.asarray(ids, dtype=int),
+            times,
+            np.where(heard, states[:, :3], np.nan),
+            np.where(heard, states[:, 3:], np.nan),
+            now - times,
+        )
+
+
+@dataclass(frozen=True)
 class ServiceStatus:
     """The service at service time ``now_s``."""
 

@@ -80,7 +80,14 @@ def round_like_python(
     return out
 
 
-def json_lists(columns: Sequence[tuple[np.ndarray, int | None]]) -> list[str]:
+Writer = Callable[[np.ndarray, int, int, bool], "str | None"]
+"""What writes a column's values (:func:`numpy_text`, or its compiled twin
+:func:`gcs.service.textjit.fixed_text`)."""
+
+
+def json_lists(
+    columns: Sequence[tuple[np.ndarray, int | None]], writer: Writer | None = None
+) -> list[str]:
     """The JSON text of each ``(array, ndigits)``: a list (shape (n,)) or a list of lists
     (shape (n, k)), every value written as ``json.dumps`` writes it, ``,`` between values.
 
@@ -89,34 +96,48 @@ def json_lists(columns: Sequence[tuple[np.ndarray, int | None]]) -> list[str]:
     A column with a value outside the fixed-notation range is written by ``json.dumps``;
     ``ValueError`` for a NaN or an infinity. (Each column is written on its own: in one
     pass of all of them the arrays outgrow the caches and it costs twice as much.)
+    ``writer``: :func:`gcs.service.textjit.fixed_text` where numba is loaded (the same
+    text), else :func:`numpy_text`.
     """
-    return [_json_list(np.asarray(arr), nd) for arr, nd in columns]
+    w = numpy_text if writer is None else writer
+    out = []
+    for arr, nd in columns:
+        arr = np.asarray(arr)  # noqa: PLW2901
+        text = None
+        if arr.size:
+            # (a float has a decimal: "3.0"; an integer is exact as a double below 2**53)
+            d = 0 if nd is None else max(nd, 1)
+            text = w(
+                arr.astype(np.float64).ravel(), arr.shape[1] if arr.ndim == 2 else 0, d, nd is None
+            )
+        if text is None:
+            text = json.dumps(arr.tolist(), separators=(",", ":"), allow_nan=False)
+        out.append(text)
+    return out
 
 
-def _json_list(arr: np.ndarray, nd: int | None) -> str:
-    if arr.size == 0:
-        return json.dumps(arr.tolist())
-    v = arr.astype(np.float64).ravel()
-    if nd is None:
+def numpy_text(v: np.ndarray, k: int, d: int, integer: bool) -> str | None:
+    """The JSON list of the values ``v`` (m,), ``k`` a row (0: a flat list), each
+    ``R / 10**d`` (or, ``integer``, an integer as a double); None if one is outside
+    fixed notation (below 1e-4 or 15 significant digits: ``json.dumps`` writes it
+    then); ``ValueError`` for a NaN or an infinity."""
+    if integer:
         a = np.abs(v)
         ok = bool((a < _FIXED_MAX).all())
     else:
         if not np.isfinite(v).all():
             raise ValueError("Out of range float values are not JSON compliant")
-        nd = max(nd, 1)  # (a float has a decimal: "3.0")
-        # R itself: |v| * 10**nd is within an ulp of the integer R (|R| < 2**51)
+        # R itself: |v| * 10**d is within an ulp of the integer R (|R| < 2**51)
         with np.errstate(over="ignore"):
-            a = np.rint(np.abs(v) * 10.0**nd)
+            a = np.rint(np.abs(v) * 10.0**d)
         # fixed notation as repr writes it: from 1e-4 up, at most 15 significant digits
-        ok = bool(((a < _FIXED_MAX) & ((a == 0) | (a >= 10.0 ** max(0, nd - 4)))).all())
+        ok = bool(((a < _FIXED_MAX) & ((a == 0) | (a >= 10.0 ** max(0, d - 4)))).all())
     if not ok:
-        return json.dumps(arr.tolist(), separators=(",", ":"), allow_nan=False)
-    n = arr.shape[0]
-    k = 1 if arr.ndim == 1 else arr.shape[1]
-    first = np.zeros((n, k), dtype=bool)
-    last = np.zeros((n, k), dtype=bool)
-    first[:, 0] = last[:, -1] = arr.ndim == 2
-    body = _fixed_fields(a, np.signbit(v), first.ravel(), last.ravel(), nd or 0)
+        return None
+    rows = np.zeros((v.size // max(k, 1), max(k, 1), 2), dtype=bool)
+    if k:
+        rows[:, 0, 0] = rows[:, -1, 1] = True
+    body = _fixed_fields(a, np.signbit(v), rows[:, :, 0].ravel(), rows[:, :, 1].ravel(), d)
     # (the last value's ',' left out)
     return "[" + body[:-1] + "]"
 
@@ -228,10 +249,10 @@ class TelemetryColumns:
             "link_age_s": self.link_age_s.tolist(),
         }
 
-    def fleet_json(self) -> str:
+    def fleet_json(self, writer: Writer | None = None) -> str:
         """The text of the fleet message ``P/telemetry``: an object of columns, row ``i``
         of every column the ``i``-th vehicle's (docs/mqtt.md). ``ValueError`` if a value
-        is not finite."""
+        is not finite. ``writer``: as :func:`json_lists`'s."""
         keys = ("t_s", "sysid", "position_m", "velocity_mps", "heading_deg", "speed_mps")
         texts = json_lists(
             [
@@ -242,7 +263,8 @@ class TelemetryColumns:
                 (self.heading_deg, HEADING_DIGITS),
                 (self.speed_mps, SPEED_DIGITS),
                 (self.link_age_s, AGE_DIGITS),
-            ]
+            ],
+            writer,
         )
         parts = zip((*keys, "link_age_s"), texts, strict=True)
         return "{" + ",".join(f'"{key}":{text}' for key, text in parts) + "}"
