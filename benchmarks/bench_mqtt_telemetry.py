@@ -23,7 +23,8 @@ Each round includes building the messages from the service's status
 a share of one core at the default 5 Hz; the load average printed beside it.
 
 A second table takes the publish loop's other work on the same service apart, without
-the broker: ``status()``, the state (1 Hz) and metrics (2 Hz) objects and their JSON, the
+the broker: ``status()``, the state (1 Hz) and metrics (2 Hz) objects and their JSON
+(metrics of a status given a metric sample and a ring's edges, as in flight), the
 telemetry columns and their text, and the session-15 objects and their JSON (CPU ms a
 call, median and worst of ``--rounds``).
 """
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import json
 import os
 import statistics
@@ -43,10 +45,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
+import numpy as np  # noqa: E402
 from test_service_loops import _linked_service  # noqa: E402
 from test_telemetry_json import old_telemetry  # noqa: E402
 
 from gcs.service.mqtt import MqttBridge, MqttSettings, compiled_text_writer  # noqa: E402
+from gcs.service.recorder import MetricSample  # noqa: E402
+from gcs.service.status import EdgeDelays  # noqa: E402
 
 HZ = 5.0
 LAYOUTS = (
@@ -96,15 +101,36 @@ async def _measure(n: int, layout: str, rounds: int) -> list[float]:
     return out[1:]  # the first round warms the client
 
 
+class _Flying:
+    """The service, its status given a metric sample and an edge per link of a ring
+    (what a flying service's has; ``_linked_service`` has not taken off), so that
+    ``metrics()`` builds its per-link and per-edge objects."""
+
+    def __init__(self, svc) -> None:
+        self._svc = svc
+        self.scenario = svc.scenario
+        self.clock = svc.clock
+
+    def kinematics(self):
+        return self._svc.kinematics()
+
+    def status(self):
+        st = self._svc.status()
+        ids = np.asarray(self.scenario.vehicle_ids)
+        edges = EdgeDelays(ids, np.roll(ids, 1), np.full(ids.size, 0.1))
+        return dataclasses.replace(st, metrics=MetricSample(1.0, 0.5, 0.1, 0.2), edges=edges)
+
+
 def _parts(n: int, rounds: int) -> list[tuple[str, list[float]]]:
-    svc = _linked_service(n, 0)
+    svc = _Flying(_linked_service(n, 0))
     bridge = MqttBridge(MqttSettings("127.0.0.1", 1883, "bench"), svc)
     cols = bridge.telemetry_columns()
     writer = compiled_text_writer()
     old = _old_doc(bridge)
     state, metrics = bridge.state(), bridge.metrics()
     parts = [
-        ("status()", svc.status),
+        ("status()", svc._svc.status),
+        ("kinematics()", svc.kinematics),
         ("state() + JSON (1 Hz)", lambda: json.dumps(bridge.state())),
         ("  of it JSON", lambda: json.dumps(state)),
         ("metrics() + JSON (2 Hz)", lambda: json.dumps(bridge.metrics())),

@@ -231,3 +231,19 @@ def test_a_value_that_is_not_finite_makes_the_fleet_text_refuse(writer):
         cols.fleet_json(writer)
     with pytest.raises(ValueError):
         json.dumps(cols.rows(), allow_nan=False)  # as the per-vehicle message does
+
+
+def test_the_documented_example_is_what_the_bridge_writes():
+    """docs/mqtt.md's fleet message example, from the states it shows."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "mqtt.md").read_text()
+    block = text.split("```json\n", 1)[1].split("```", 1)[0]
+    cols = telemetry_columns(
+        np.array([1, 2]),
+        np.array([12.25, 12.2500031]),
+        np.array([[10.5, -3.25, 30.0], [12.0, -3.0, 30.0006]]),
+        np.array([[1.2, 0.0, 0.0], [1.2, 0.05, -0.1]]),
+        np.array([0.02, 0.02149]),
+    )
+    assert cols.fleet_json() == "".join(line.strip() for line in block.splitlines())
