@@ -61,23 +61,31 @@ def round_like_python(
     ``v`` holds the values to round; where they may differ from the Python path's own by
     up to ``slack_ulps`` ulp, ``exact(flat_indices)`` gives the Python path's values of
     those (flat) elements, which are then rounded by ``round``. The default slack covers
-    the multiplication's own rounding (half an ulp) and the subtraction of the floor.
+    the multiplication's own rounding (half an ulp).
     """
     v = np.asarray(v, dtype=np.float64)
-    s = 10.0**ndigits
-    with np.errstate(invalid="ignore", over="ignore"):
-        y = v * s
-        ay = np.abs(y)
-        near_half = np.abs(y - np.floor(y) - 0.5) <= slack_ulps * np.spacing(np.maximum(ay, 1.0))
-        doubt = near_half | ~(ay < 2.0**50)  # (NaN and infinity too)
-        out = np.rint(y) / s
-    idx = np.flatnonzero(doubt)
+    out, idx = _round_flat(v.ravel(), 10.0**ndigits, slack_ulps)
     if idx.size:
         src = v.ravel()[idx].tolist() if exact is None else exact(idx)
-        flat = out.reshape(-1)
         for i, x in zip(idx.tolist(), src, strict=True):
-            flat[i] = round(x, ndigits)
-    return out
+            out[i] = round(x, ndigits)
+    return out.reshape(v.shape)
+
+
+def _round_flat(v: np.ndarray, s, slack_ulps: float) -> tuple[np.ndarray, np.ndarray]:
+    """numpy's ``rint(v * s) / s`` of a flat ``v`` (``s`` = 10**ndigits, a scalar or one
+    per element) and the indices where it may not be Python's ``round``: where ``v * s``
+    is within ``slack_ulps`` ulp (of at least 1) of a half, or not below 2**50."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        y = v * s
+        r = np.rint(y)
+        ay = np.abs(y)
+        # |y - r| is exact (the two are within a factor of 2, or r is 0), and so is
+        # 0.5 minus it where it is near 0.5; (ay + 1) * 2**-52 bounds an ulp of max(ay, 1)
+        doubt = 0.5 - np.abs(y - r) <= (ay + 1.0) * (slack_ulps * 2.0**-52)
+        doubt |= ~(ay < 2.0**50)  # (NaN and infinity too)
+        out = r / s
+    return out, np.flatnonzero(doubt)
 
 
 Writer = Callable[[np.ndarray, int, int, bool], "str | None"]
@@ -299,14 +307,40 @@ def telemetry_columns(
     with np.errstate(over="ignore"):  # (an infinite speed is refused by the JSON)
         heading = np.degrees(np.arctan2(vy, vx))
         speed = np.hypot(vx, vy)
-    return TelemetryColumns(
-        sysid=np.asarray(sysid)[k],
-        t_s=round_like_python(np.asarray(sample_time_s, dtype=np.float64)[k], T_DIGITS),
-        position_m=round_like_python(np.asarray(position_m, dtype=np.float64)[k], POSITION_DIGITS),
-        velocity_mps=round_like_python(vel, VELOCITY_DIGITS),
-        heading_deg=round_like_python(heading, HEADING_DIGITS, heading_exact, SLACK_ULPS),
-        speed_mps=round_like_python(speed, SPEED_DIGITS, speed_exact, SLACK_ULPS),
+    # every column rounded in one pass (numpy's cost per call is most of the cost at a
+    # thousand values), the doubted few by Python with their column's digits and values
+    n = k.size
+    parts = (
+        (np.asarray(sample_time_s, dtype=np.float64)[k], T_DIGITS, None),
+        (np.asarray(position_m, dtype=np.float64)[k].ravel(), POSITION_DIGITS, None),
+        (vel.ravel(), VELOCITY_DIGITS, None),
+        (heading, HEADING_DIGITS, heading_exact),
+        (speed, SPEED_DIGITS, speed_exact),
         # never negative (docs/service.md, "Clocks"); max(0.0, age) of Python, -0.0 and
         # NaN giving 0.0 too
-        link_age_s=round_like_python(np.where(age > 0.0, age, 0.0), AGE_DIGITS),
+        (np.where(age > 0.0, age, 0.0), AGE_DIGITS, None),
+    )
+    v = np.concatenate([p[0] for p in parts])
+    scale = np.repeat([10.0 ** p[1] for p in parts], [p[0].size for p in parts])
+    out, doubt = _round_flat(v, scale, SLACK_ULPS)
+    cols = []
+    start = 0
+    for values, nd, exact in parts:
+        col = out[start : start + values.size]
+        mine = doubt[(doubt >= start) & (doubt < start + values.size)] - start
+        if mine.size:
+            src = values[mine].tolist() if exact is None else exact(mine)
+            for i, x in zip(mine.tolist(), src, strict=True):
+                col[i] = round(x, nd)
+        cols.append(col)
+        start += values.size
+    t, pos, vel_r, head, sp, age_r = cols
+    return TelemetryColumns(
+        sysid=np.asarray(sysid)[k],
+        t_s=t,
+        position_m=pos.reshape(n, 3),
+        velocity_mps=vel_r.reshape(n, 3),
+        heading_deg=head,
+        speed_mps=sp,
+        link_age_s=age_r,
     )
