@@ -90,6 +90,7 @@ def test_rounding_is_pythons_bit_for_bit(ndigits):
             _halfway(rng, n, ndigits, 1e4),
             _halfway(rng, n, ndigits, 1.0),
             rng.normal(0, 300, n),
+            rng.uniform(0, 1e7, n),  # (a monotonic clock after months: t_s)
             rng.uniform(-1e-3, 1e-3, n),
             # exact ties (dyadic halves: 0.0625 to 3 places, ...) and numbers that are
             # too large to have those decimals

@@ -132,7 +132,7 @@ FLEET_TELEMETRY_ABOVE = 100
 """Vehicles above which ``auto`` telemetry is one fleet message. A publish costs the
 daemon ~90 µs of CPU in aiomqtt and paho (``benchmarks/bench_mqtt_telemetry.py``): 1000
 vehicles at 5 Hz a message each take almost half a core from the control loop, the fleet
-message ~5 % (building the objects and the JSON)."""
+message (columns built in numpy, session 16) under 2 % on a shared core."""
 
 TELEMETRY_IN_FLIGHT = 64
 """Per-vehicle telemetry publishes in flight at once. All at once cost 1.4x the CPU at 1000:

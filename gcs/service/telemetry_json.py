@@ -72,10 +72,11 @@ def round_like_python(
     return out.reshape(v.shape)
 
 
-def _round_flat(v: np.ndarray, s, slack_ulps: float) -> tuple[np.ndarray, np.ndarray]:
-    """numpy's ``rint(v * s) / s`` of a flat ``v`` (``s`` = 10**ndigits, a scalar or one
-    per element) and the indices where it may not be Python's ``round``: where ``v * s``
-    is within ``slack_ulps`` ulp (of at least 1) of a half, or not below 2**50."""
+def _round_flat(v: np.ndarray, s, slack_ulps) -> tuple[np.ndarray, np.ndarray]:
+    """numpy's ``rint(v * s) / s`` of a flat ``v`` (``s`` = 10**ndigits and the slack,
+    each a scalar or one per element) and the indices where it may not be Python's
+    ``round``: where ``v * s`` is within ``slack_ulps`` ulp (of at least 1) of a half, or
+    not below 2**50."""
     with np.errstate(invalid="ignore", over="ignore"):
         y = v * s
         r = np.rint(y)
@@ -321,8 +322,11 @@ def telemetry_columns(
         (np.where(age > 0.0, age, 0.0), AGE_DIGITS, None),
     )
     v = np.concatenate([p[0] for p in parts])
-    scale = np.repeat([10.0 ** p[1] for p in parts], [p[0].size for p in parts])
-    out, doubt = _round_flat(v, scale, SLACK_ULPS)
+    sizes = [p[0].size for p in parts]
+    scale = np.repeat([10.0 ** p[1] for p in parts], sizes)
+    # the default slack for values that are Python's own, SLACK_ULPS for numpy's
+    slack = np.repeat([2.0 if p[2] is None else SLACK_ULPS for p in parts], sizes)
+    out, doubt = _round_flat(v, scale, slack)
     cols = []
     start = 0
     for values, nd, exact in parts:
