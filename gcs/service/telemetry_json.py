@@ -10,19 +10,21 @@ Two things of the Python path are kept exactly while no Python runs per vehicle:
 * **Rounding.** ``round(x, n)`` is Python's correctly rounded decimal rounding; numpy's
   ``rint(x * 10**n) / 10**n`` differs from it where ``x * 10**n`` (rounded to a double)
   falls on the other side of a half than the exact product, or lands on one.
-  :func:`round_like_python` takes numpy's result where the product is further from a
-  half than its rounding error can reach (then both give the same integer ``R`` and the
-  same double ``R / 10**n``) and Python's ``round`` for the rest, a handful of values in
-  10**12 draws. A value computed by numpy that may differ from Python's own by a few ulp
-  (``arctan2``, ``hypot``) is doubted with that slack, and its doubted elements are
-  recomputed the Python way (``exact``).
+  :func:`round_like_python` takes numpy's result where the product is further from a half
+  than its rounding error can reach (then both give the same integer ``R`` and the same
+  double ``R / 10**n``) and Python's ``round`` for the rest (about 1 in 10**8 positions;
+  up to ~1 % of the ``t_s`` after months of a monotonic clock, whose microseconds then
+  near a double's resolution). A value computed by numpy that may differ from Python's own
+  by a few ulp (``arctan2``, ``hypot``) is doubted with that slack, and its doubted
+  elements are recomputed the Python way (``exact``).
 * **Text.** ``repr`` of a double ``R / 10**n`` whose ``|R| < 10**15`` is that decimal with
   its trailing zeros cut (a decimal of at most 15 significant digits survives the round
   trip through a double, so no shorter one maps to the same double), written in fixed
-  notation from 1e-4 up: :func:`json_lists` writes those digits from the integers in
-  arrays. A column with a value outside that range (rare: a position beyond 10**12 m, a
-  time under 0.1 ms) is written by ``json.dumps`` instead; a value JSON cannot hold
-  (NaN, infinity) raises ``ValueError`` as ``json.dumps(..., allow_nan=False)`` does.
+  notation from 1e-4 up: :func:`json_lists` writes those digits from the integers, in
+  numpy (:func:`numpy_text`) or in its compiled twin (:mod:`gcs.service.textjit`). A
+  column with a value outside that range (rare: a position beyond 10**12 m, a time under
+  0.1 ms) is written by ``json.dumps`` instead; a value JSON cannot hold (NaN, infinity)
+  raises ``ValueError`` as ``json.dumps(..., allow_nan=False)`` does.
 """
 
 from __future__ import annotations
