@@ -57,9 +57,9 @@ from pathlib import Path
 from urllib.parse import unquote, urlparse
 
 import aiomqtt
-import numpy as np
 
 from fcbase.errors import ConfigError
+from gcs.service.metrics_json import MetricsMessage, metrics_message
 from gcs.service.receiver import Connect, Upload, receiver_main
 from gcs.service.taskgroup import EndingTaskGroup
 from gcs.service.telemetry_json import TelemetryColumns, telemetry_columns
@@ -479,7 +479,7 @@ class MqttBridge:
                 # stalled broker), continue from now instead of publishing a backlog
                 next_t = next_t + tele_dt if next_t + tele_dt > now - 1.0 else now
             if now >= next_m:
-                m = self.metrics()
+                m = self.metrics_message()
                 if m is not None:
                     await self._pub(client, f"{self.s.prefix}/metrics", m)
                 next_m = next_m + metr_dt if next_m + metr_dt > now - 1.0 else now
@@ -510,7 +510,7 @@ class MqttBridge:
         self,
         client,
         topic: str,
-        payload: dict | TelemetryColumns,
+        payload: dict | TelemetryColumns | MetricsMessage,
         qos: int = 0,
         retain: bool = False,
     ) -> None:
@@ -519,10 +519,13 @@ class MqttBridge:
         ``unencodable`` and logged once per topic kind, so that one odd value never ends
         the bridge's session (the readers leave out vehicles whose numbers are not
         finite; this is the last line). Columns are written as the fleet message
-        (:meth:`TelemetryColumns.fleet_json`)."""
+        (:meth:`TelemetryColumns.fleet_json`), metrics by :meth:`MetricsMessage.json`
+        (the text ``json.dumps`` would write of their object)."""
         try:
             if isinstance(payload, TelemetryColumns):
                 text = payload.fleet_json(self.text_writer)
+            elif isinstance(payload, MetricsMessage):
+                text = payload.json(self.text_writer)
             else:
                 text = json.dumps(payload, allow_nan=False)
         except ValueError:
@@ -562,50 +565,40 @@ class MqttBridge:
         """``(sysid, P/telemetry/<sysid> object)`` of every vehicle in the round."""
         return self.telemetry_columns().rows()
 
-    def metrics(self) -> dict | None:
+    def metrics_message(self) -> MetricsMessage | None:
+        """``P/metrics`` as columns (issue 12: no object per link or edge), None before
+        the first metric sample; its text is :meth:`MetricsMessage.json`."""
         st = self.svc.status()
         m = st.metrics
         if m is None:
             return None
-        vs = st.vehicles
-        k = np.flatnonzero(np.isfinite(vs.link_age_s))
-        links = [
+        vs, es = st.vehicles, st.edges
+        return metrics_message(
             {
-                "sysid": sysid,
-                "age_s": round(max(0.0, age), 4),
-                "loss_fraction": round(loss, 4),
-                "rejected": rejected,
-                "reboots": reboots,
-            }
-            for sysid, age, loss, rejected, reboots in zip(
-                vs.sysid[k].tolist(),
-                vs.link_age_s[k].tolist(),
-                vs.loss_fraction[k].tolist(),
-                vs.rejected[k].tolist(),
-                vs.reboots[k].tolist(),
-                strict=True,
-            )
-        ]
-        link_age = {lk["sysid"]: lk["age_s"] for lk in links}
-        # what the receiver's law sees: the emulated τ_ij, or older telemetry
-        es = st.edges
-        edges = [
-            {"from": src, "to": dst, "delay_s": round(max(delay, link_age.get(src, 0)), 4)}
-            for src, dst, delay in zip(
-                es.src.tolist(), es.dst.tolist(), es.delay_s.tolist(), strict=True
-            )
-        ]
-        return {
-            "t_s": m.t_s,
-            "formation_error_m": m.formation_error_m,
-            "velocity_error_mps": m.velocity_error_mps,
-            "altitude_error_m": m.altitude_error_m,
-            "topology": st.topology,
-            "links": links,
-            "edges": edges,
-            "telemetry_rejected": dict(st.telemetry_rejected),
-            "setpoints_guarded": st.setpoints_guarded,
-        }
+                "t_s": m.t_s,
+                "formation_error_m": m.formation_error_m,
+                "velocity_error_mps": m.velocity_error_mps,
+                "altitude_error_m": m.altitude_error_m,
+                "topology": st.topology,
+            },
+            vs.sysid,
+            vs.link_age_s,
+            vs.loss_fraction,
+            vs.rejected,
+            vs.reboots,
+            es.src,
+            es.dst,
+            es.delay_s,
+            {
+                "telemetry_rejected": dict(st.telemetry_rejected),
+                "setpoints_guarded": st.setpoints_guarded,
+            },
+        )
+
+    def metrics(self) -> dict | None:
+        """The ``P/metrics`` object (what ``json.loads`` of the published text gives)."""
+        msg = self.metrics_message()
+        return None if msg is None else msg.as_dict()
 
     # -- incoming --------------------------------------------------------------------
     async def _receive_loop(self, client: aiomqtt.Client) -> None:
