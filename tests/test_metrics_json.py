@@ -154,15 +154,32 @@ def _hostile_status(seed: int, n: int, e: int, *, metrics=True) -> ServiceStatus
     )
 
 
+def old_state(st: ServiceStatus) -> dict:
+    """``MqttBridge.state`` before session 16 (of the whole status): the oracle."""
+    return {
+        "status": "online",
+        "mission": st.mission,
+        "phase": "flying" if st.flying else "connecting",
+        "phase_index": st.phase_index,
+        "topology": st.topology,
+        "vehicles": st.vehicles.sysid.tolist(),
+        "vehicles_online": st.vehicles_online,
+        "mission_time_s": st.mission_time_s,
+    }
+
+
 class _Svc:
-    """What the bridge reads of a service (its :meth:`status`)."""
+    """What the bridge reads of a service, from one status."""
 
     def __init__(self, st: ServiceStatus) -> None:
         self.st = st
         self.scenario = None
 
-    def status(self) -> ServiceStatus:
-        return self.st
+    def link_report(self):
+        return self.st.link_report()
+
+    def flight_state(self):
+        return self.st.flight_state()
 
 
 def _bridge(st: ServiceStatus, writer=None) -> MqttBridge:
@@ -258,6 +275,50 @@ def _with_loss(vs: FleetHealth, loss) -> FleetHealth:
         vs.reboots,
         vs.mode,
     )
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_state_is_the_old_states_text(seed):
+    st = _hostile_status(seed, [1000, 0, 1, 37][seed], 3)
+    assert json.dumps(_bridge(st).state()) == json.dumps(old_state(st))
+
+
+def _assert_same(a, b) -> None:
+    """Two reports field for field (arrays value for value and of the same dtype kind)."""
+    for f in a.__dataclass_fields__:
+        x, y = getattr(a, f), getattr(b, f)
+        if isinstance(x, np.ndarray):
+            assert x.dtype.kind == y.dtype.kind, f
+            np.testing.assert_array_equal(x, y, err_msg=f)
+        elif isinstance(x, EdgeDelays):
+            for c in ("src", "dst", "delay_s"):
+                np.testing.assert_array_equal(getattr(x, c), getattr(y, c), err_msg=c)
+        else:
+            assert x == y, f
+
+
+def test_the_light_reads_are_the_statuss_fields(tmp_path):
+    """``link_report()`` and ``flight_state()`` of the service (links in a hostile
+    state) and of the agents' supervisor (before and with a mission) are what their full
+    ``status()`` says; the bridge's texts of them the old texts."""
+    from test_service_loops import _linked_service
+    from test_supervisor_parts import _supervisor
+
+    svc = _linked_service(120, 0)
+    sc, clock, sup = _supervisor(tmp_path)
+    x0 = np.array(sc.initial_state)
+    sup.tracks.add(0, 99.5, x0[0])
+    sup.tracks.add(2, 99.75, x0[2] + 0.1)
+    clock.set(101.0)
+    sup.by_id[sc.vehicle_ids[2]].gate.counts["range"] = 5
+    assert svc.status().vehicles.rejected.any() and svc.status().vehicles.reboots.any()
+    for owner in (svc, sup):
+        st = owner.status()
+        _assert_same(owner.link_report(), st.link_report())
+        _assert_same(owner.flight_state(), st.flight_state())
+        b = MqttBridge(MqttSettings("127.0.0.1", 1883, "light"), owner)
+        assert json.dumps(b.state()) == json.dumps(old_state(st))
+    assert sup.link_report().rejected.tolist() == [0, 0, 5] + [0] * (sc.n - 3)
 
 
 def test_no_metric_sample_no_message():

@@ -13,6 +13,7 @@ Each flight is compared with the same flight without the attack (same mission, s
 ports scheme, same speed); every setpoint the vehicles received is checked."""
 
 import asyncio
+import json
 import socket
 from dataclasses import replace
 
@@ -138,11 +139,26 @@ async def _attack(engine, svc, clock, seen):
         # what the MQTT bridge would publish on P/metrics now (no broker needed)
         from uuid import uuid4
 
-        from gcs.service.mqtt import MqttBridge, MqttSettings
+        from gcs.service.mqtt import MqttBridge, MqttSettings, compiled_text_writer
 
         url = "mqtt://127.0.0.1:1883"
         bridge = MqttBridge(MqttSettings.from_url(url, fleet=f"spoof-{uuid4().hex}"), svc)
         seen["metrics"] = bridge.metrics()
+        # in flight (edges, link ages, refusals): the texts the bridge publishes are the
+        # old ones of the whole status, at one instant (the wall clock held for it)
+        from test_metrics_json import old_metrics, old_state
+
+        t = svc.clock.now()
+        svc.clock.now = lambda: t
+        try:
+            st = svc.status()
+            seen["texts"] = [
+                (bridge.metrics_message().json(w), json.dumps(old_metrics(st), allow_nan=False))
+                for w in (None, compiled_text_writer())
+            ] + [(json.dumps(bridge.state()), json.dumps(old_state(st)))]
+            seen["edges"] = len(st.edges)
+        finally:
+            del svc.clock.now
     finally:
         third.close()
 
@@ -207,6 +223,9 @@ def test_spoofed_telemetry_is_refused_and_the_honest_fleet_keeps_its_formation(b
     assert all(v == 0 for k, v in guard.items() if k != "speed"), guard
     assert all(v == 0 for k, v in guard_b.items() if k != "speed"), guard_b
     assert guard["speed"] <= guard_b["speed"] + sc.n, (guard, guard_b)
+    assert seen["edges"] > 0
+    for new, old in seen["texts"]:
+        assert new == old
     m = seen["metrics"]
     assert m["telemetry_rejected"]["peer"] > 0
     assert m["setpoints_guarded"] <= res.summary()["setpoints_guarded"]

@@ -88,7 +88,14 @@ from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GateBounds, TelemetryGate
 from gcs.service.recorder import Recorder
-from gcs.service.status import FleetKinematics, ServiceStatus, VehicleHealth
+from gcs.service.status import (
+    EdgeDelays,
+    FleetKinematics,
+    FlightState,
+    LinkReport,
+    ServiceStatus,
+    VehicleHealth,
+)
 from gcs.service.switching import check_fits
 from gcs.service.taskgroup import EndingTaskGroup, end_tasks
 from protocol.clock import Clock
@@ -747,6 +754,48 @@ class AgentSupervisor:
             return FleetKinematics.of(self.clock.now(), (), np.zeros(0), np.zeros((0, 6)))
         return FleetKinematics.of(
             self.clock.now(), sc.vehicle_ids, self.tracks.latest_time, self.tracks.latest_state()
+        )
+
+    def link_report(self) -> LinkReport:
+        """What the metrics message reads (:meth:`FormationService.link_report`): the
+        agents' link ages and refused telemetry; no loss, reboots or edges are known here."""
+        now = self.clock.now()
+        sc = self._sc
+        ids = () if sc is None else sc.vehicle_ids
+        n = len(ids)
+        times = np.zeros(0) if sc is None else np.asarray(self.tracks.latest_time, dtype=float)
+        return LinkReport(
+            metrics=None if sc is None else self.rec.latest(),
+            topology=None,
+            sysid=np.asarray(ids, dtype=np.int64),
+            link_age_s=now - times,
+            loss_fraction=np.zeros(n),
+            rejected=np.array(
+                [sum(self.by_id[vid].gate.counts.values()) for vid in ids], dtype=np.int64
+            ),
+            reboots=np.zeros(n, dtype=np.int64),
+            edges=EdgeDelays((), (), ()),
+            telemetry_rejected=tuple(self.rejected_totals().items()),
+            setpoints_guarded=0,
+        )
+
+    def flight_state(self) -> FlightState:
+        """What the retained state message reads (:meth:`FormationService.flight_state`)."""
+        now = self.clock.now()
+        sc = self._sc
+        tau = self.mission_time()
+        if sc is None:
+            return FlightState(
+                "", tau is not None, tau, None, None, np.zeros(0, np.int64), np.zeros(0, bool)
+            )
+        return FlightState(
+            mission=sc.name,
+            flying=tau is not None,
+            mission_time_s=tau,
+            phase_index=sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
+            topology=None,
+            sysid=np.asarray(sc.vehicle_ids, dtype=np.int64),
+            alive=np.asarray(self.health.peek(now), dtype=bool),
         )
 
     def status(self) -> ServiceStatus:

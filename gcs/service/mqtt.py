@@ -541,14 +541,16 @@ class MqttBridge:
         self.published += 1
 
     def state(self) -> dict:
-        st = self.svc.status()
+        """The retained ``P/state`` object, from the service's :meth:`flight_state` (not
+        all of its ``status()``: issue 12)."""
+        st = self.svc.flight_state()
         return {
             "status": "online",
             "mission": st.mission,
             "phase": "flying" if st.flying else "connecting",
             "phase_index": st.phase_index,
             "topology": st.topology,
-            "vehicles": st.vehicles.sysid.tolist(),
+            "vehicles": st.sysid.tolist(),
             "vehicles_online": st.vehicles_online,
             "mission_time_s": st.mission_time_s,
         }
@@ -566,13 +568,14 @@ class MqttBridge:
         return self.telemetry_columns().rows()
 
     def metrics_message(self) -> MetricsMessage | None:
-        """``P/metrics`` as columns (issue 12: no object per link or edge), None before
-        the first metric sample; its text is :meth:`MetricsMessage.json`."""
-        st = self.svc.status()
+        """``P/metrics`` as columns (issue 12: no object per link or edge), from the
+        service's ``link_report()`` (not all of its ``status()``), None before the first
+        metric sample; its text is :meth:`MetricsMessage.json`."""
+        st = self.svc.link_report()
         m = st.metrics
         if m is None:
             return None
-        vs, es = st.vehicles, st.edges
+        es = st.edges
         return metrics_message(
             {
                 "t_s": m.t_s,
@@ -581,11 +584,11 @@ class MqttBridge:
                 "altitude_error_m": m.altitude_error_m,
                 "topology": st.topology,
             },
-            vs.sysid,
-            vs.link_age_s,
-            vs.loss_fraction,
-            vs.rejected,
-            vs.reboots,
+            st.sysid,
+            st.link_age_s,
+            st.loss_fraction,
+            st.rejected,
+            st.reboots,
             es.src,
             es.dst,
             es.delay_s,

@@ -70,7 +70,15 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
-from gcs.service.status import EVENTS_KEPT, EdgeDelays, FleetHealth, FleetKinematics, ServiceStatus
+from gcs.service.status import (
+    EVENTS_KEPT,
+    EdgeDelays,
+    FleetHealth,
+    FleetKinematics,
+    FlightState,
+    LinkReport,
+    ServiceStatus,
+)
 from gcs.service.switching import MissionSwitch
 from gcs.service.taskgroup import end_tasks
 from gcs.service.tick import CONTROLLER_OPTIONS, ControlTick, controller_options
@@ -703,26 +711,20 @@ class FormationService:
         states = self.tracks.latest_state()
         links = self.links
         vehicles = FleetHealth(*self._vehicle_columns(now, alive, times, states, links))
-        edges: EdgeDelays | tuple = ()
+        edges = self._edge_delays(tau)
         leader, targets = None, ()
         if ctl is not None and tau is not None:
             xi0 = ctl.reference.leader(np.array([tau]))[0]
             leader = (float(xi0[0]), float(xi0[1]), float(xi0[2]))
             tg = xi0 + sc.formations[sc.phase_at(tau).formation]
             targets = tuple(map(tuple, tg.tolist()))
-            e = ctl.edges
-            ages = ctl.row_ages(tau)
-            w = ctl.links(tau).weights[:, 0]
-            r = np.flatnonzero((w > 0) & ~e.is_self)
-            ids = np.asarray(sc.vehicle_ids)
-            edges = EdgeDelays(ids[e.src[r]], ids[e.dst[r]], ages[r])
         return ServiceStatus(
             now_s=now,
             mission=sc.name,
             flying=self.t0 is not None,
             mission_time_s=tau,
             phase_index=sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
-            topology=ctl.topology_at(tau) if ctl is not None and tau is not None else None,
+            topology=self._topology(tau),
             vehicles=vehicles,
             metrics=self.rec.latest(),
             edges=edges,
@@ -737,6 +739,57 @@ class FormationService:
             events=tuple(dict(e) for e in self.rec.events[-EVENTS_KEPT:]),
             events_total=len(self.rec.events),
             offboard_losses=self.rec.offboard_losses,
+        )
+
+    def _edge_delays(self, tau: float | None) -> EdgeDelays:
+        """The live links at mission time ``tau`` and their injected delays (none before
+        takeover)."""
+        ctl = self.ctl
+        if ctl is None or tau is None:
+            return EdgeDelays((), (), ())
+        e = ctl.edges
+        ages = ctl.row_ages(tau)
+        w = ctl.links(tau).weights[:, 0]
+        r = np.flatnonzero((w > 0) & ~e.is_self)
+        ids = np.asarray(self.scenario.vehicle_ids)
+        return EdgeDelays(ids[e.src[r]], ids[e.dst[r]], ages[r])
+
+    def _topology(self, tau: float | None) -> str | None:
+        ctl = self.ctl
+        return ctl.topology_at(tau) if ctl is not None and tau is not None else None
+
+    def link_report(self) -> LinkReport:
+        """What the metrics message reads now: :meth:`status`'s link columns, edges and
+        counters, without its modes, targets and events (issue 12)."""
+        now = self.clock.now()
+        tau = self.mission_time()
+        loss, rejected, reboots = self._link_counts(self.links)
+        return LinkReport(
+            metrics=self.rec.latest(),
+            topology=self._topology(tau),
+            sysid=np.asarray(self.scenario.vehicle_ids, dtype=np.int64),
+            link_age_s=now - np.asarray(self.tracks.latest_time, dtype=float),
+            loss_fraction=np.asarray(loss, dtype=float),
+            rejected=np.asarray(rejected, dtype=np.int64),
+            reboots=np.asarray(reboots, dtype=np.int64),
+            edges=self._edge_delays(tau),
+            telemetry_rejected=tuple(self.rejected_totals().items()),
+            setpoints_guarded=self.guard.total(),
+        )
+
+    def flight_state(self) -> FlightState:
+        """What the retained state message reads now (:meth:`status`'s fields of it)."""
+        now = self.clock.now()
+        sc = self.scenario
+        tau = self.mission_time()
+        return FlightState(
+            mission=sc.name,
+            flying=self.t0 is not None,
+            mission_time_s=tau,
+            phase_index=sc.phases.index(sc.phase_at(tau)) if tau is not None else None,
+            topology=self._topology(tau),
+            sysid=np.asarray(sc.vehicle_ids, dtype=np.int64),
+            alive=np.asarray(self.health.peek(now), dtype=bool),
         )
 
     def kinematics(self) -> FleetKinematics:
@@ -754,14 +807,8 @@ class FormationService:
         fields), from the fleet's arrays: no per-vehicle arithmetic, and no object per
         vehicle unless one is read (issue 12)."""
         n = self.n
-        table = self.fleet.table
-        if len(links) == n and table is not None:
-            # VehicleLink.lost, unique_frames and rejected, read from the table for all
-            sq = table.seq
-            lost = np.where(sq.has, np.maximum(0, sq.newest - sq.first + 1 - sq.unique), 0)
-            loss = lost / np.maximum(1, sq.unique + lost)
-            rejected = table.gate.counts[:, 1:].sum(axis=1)
-            reboots = [len(lk.reboot_times) for lk in links]
+        loss, rejected, reboots = self._link_counts(links)
+        if len(links) == n and self.fleet.table is not None:
             # a mode's name from a dict by the member's id: Enum.name is a descriptor call
             # per vehicle, an Enum's hash another
             names = _MODE_NAMES_BY_ID
@@ -770,7 +817,7 @@ class FormationService:
                 for lk in links
             ]
         else:
-            loss, rejected, reboots, modes = np.zeros(n), np.zeros(n, int), [0] * n, [None] * n
+            modes = [None] * n
         heard = np.isfinite(times)[:, None]
         return (
             self.scenario.vehicle_ids,
@@ -785,6 +832,20 @@ class FormationService:
             reboots,
             modes,
         )
+
+    def _link_counts(self, links) -> tuple:
+        """Every vehicle's loss fraction, refused telemetry and reboots ((n,) each)."""
+        n = self.n
+        table = self.fleet.table
+        if len(links) == n and table is not None:
+            # VehicleLink.lost, unique_frames and rejected, read from the table for all
+            sq = table.seq
+            lost = np.where(sq.has, np.maximum(0, sq.newest - sq.first + 1 - sq.unique), 0)
+            loss = lost / np.maximum(1, sq.unique + lost)
+            rejected = table.gate.counts[:, 1:].sum(axis=1)
+            reboots = [len(lk.reboot_times) for lk in links]
+            return loss, rejected, reboots
+        return np.zeros(n), np.zeros(n, int), [0] * n
 
     async def operator_hold(self) -> None:
         """HOLD every vehicle on an operator's request (bounded, :meth:`hold_all`); the

@@ -324,6 +324,44 @@ class FleetKinematics:
 
 
 @dataclass(frozen=True)
+class LinkReport:
+    """What the metrics message reads (``P/metrics``): the columns of
+    :class:`ServiceStatus` it needs, without the rest (its per-link modes, the targets,
+    the events; issue 12). ``sysid``, ``link_age_s`` (s), ``loss_fraction``,
+    ``rejected``, ``reboots``: (n,) as :class:`FleetHealth`'s, fleet order."""
+
+    metrics: MetricSample | None
+    topology: str | None
+    sysid: np.ndarray
+    link_age_s: np.ndarray
+    loss_fraction: np.ndarray
+    rejected: np.ndarray
+    reboots: np.ndarray
+    edges: EdgeDelays
+    telemetry_rejected: tuple[tuple[str, int], ...]
+    setpoints_guarded: int
+
+
+@dataclass(frozen=True)
+class FlightState:
+    """What the retained state message reads (``P/state``): :class:`ServiceStatus`'s
+    fields of it, ``sysid`` and ``alive`` (n,) fleet order."""
+
+    mission: str
+    flying: bool
+    mission_time_s: float | None
+    phase_index: int | None
+    topology: str | None
+    sysid: np.ndarray
+    alive: np.ndarray
+
+    @property
+    def vehicles_online(self) -> list[int]:
+        """Sysids of the vehicles in their neighbours' sets."""
+        return self.sysid[self.alive].tolist()
+
+
+@dataclass(frozen=True)
 class ServiceStatus:
     """The service at service time ``now_s``."""
 
@@ -379,3 +417,32 @@ class ServiceStatus:
         """Sysids of the vehicles in their neighbours' sets."""
         vs = self.vehicles
         return vs.sysid[vs.alive].tolist()
+
+    def link_report(self) -> LinkReport:
+        """Its :class:`LinkReport` (what a service's own ``link_report()`` gives)."""
+        vs = self.vehicles
+        return LinkReport(
+            self.metrics,
+            self.topology,
+            vs.sysid,
+            vs.link_age_s,
+            vs.loss_fraction,
+            vs.rejected,
+            vs.reboots,
+            self.edges,
+            self.telemetry_rejected,
+            self.setpoints_guarded,
+        )
+
+    def flight_state(self) -> FlightState:
+        """Its :class:`FlightState` (what a service's own ``flight_state()`` gives)."""
+        vs = self.vehicles
+        return FlightState(
+            self.mission,
+            self.flying,
+            self.mission_time_s,
+            self.phase_index,
+            self.topology,
+            vs.sysid,
+            vs.alive,
+        )
