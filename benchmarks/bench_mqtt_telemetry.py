@@ -23,10 +23,14 @@ Each round includes building the messages from the service's status
 a share of one core at the default 5 Hz; the load average printed beside it.
 
 A second table takes the publish loop's other work on the same service apart, without
-the broker: ``status()``, the state (1 Hz) and metrics (2 Hz) objects and their JSON
-(metrics of a status given a metric sample and a ring's edges, as in flight), the
-telemetry columns and their text, and the session-15 objects and their JSON (CPU ms a
-call, median and worst of ``--rounds``).
+the broker: ``status()`` and the lighter reads of the bridge (``kinematics()``,
+``link_report()``, ``flight_state()``), the state (1 Hz) and metrics (2 Hz) messages and
+their text as the bridge builds them (session 16: metrics as columns,
+:mod:`gcs.service.metrics_json`) and as they were built before (``s15``, the objects of
+the whole ``status()`` and ``json.dumps``, ``tests/test_metrics_json.py``'s oracles;
+metrics given a metric sample and a ring's edges, as in flight), the telemetry columns
+and their text, and the session-15 objects and their JSON (CPU ms a call, median and
+worst of ``--rounds``).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 import numpy as np  # noqa: E402
+from test_metrics_json import old_metrics, old_state  # noqa: E402
 from test_service_loops import _linked_service  # noqa: E402
 from test_telemetry_json import old_telemetry  # noqa: E402
 
@@ -114,11 +119,19 @@ class _Flying:
     def kinematics(self):
         return self._svc.kinematics()
 
-    def status(self):
-        st = self._svc.status()
+    def _flying(self, report):
         ids = np.asarray(self.scenario.vehicle_ids)
         edges = EdgeDelays(ids, np.roll(ids, 1), np.full(ids.size, 0.1))
-        return dataclasses.replace(st, metrics=MetricSample(1.0, 0.5, 0.1, 0.2), edges=edges)
+        return dataclasses.replace(report, metrics=MetricSample(1.0, 0.5, 0.1, 0.2), edges=edges)
+
+    def status(self):
+        return self._flying(self._svc.status())
+
+    def link_report(self):
+        return self._flying(self._svc.link_report())
+
+    def flight_state(self):
+        return self._svc.flight_state()
 
 
 def _parts(n: int, rounds: int) -> list[tuple[str, list[float]]]:
@@ -127,14 +140,22 @@ def _parts(n: int, rounds: int) -> list[tuple[str, list[float]]]:
     cols = bridge.telemetry_columns()
     writer = compiled_text_writer()
     old = _old_doc(bridge)
-    state, metrics = bridge.state(), bridge.metrics()
+    state, metrics = old_state(svc.status()), old_metrics(svc.status())
+    msg = bridge.metrics_message()
+    assert msg.json(writer) == json.dumps(metrics, allow_nan=False)
     parts = [
         ("status()", svc._svc.status),
         ("kinematics()", svc.kinematics),
+        ("link_report() (s16)", svc._svc.link_report),
+        ("flight_state() (s16)", svc._svc.flight_state),
         ("state() + JSON (1 Hz)", lambda: json.dumps(bridge.state())),
+        ("state, s15 + JSON", lambda: json.dumps(old_state(svc.status()))),
         ("  of it JSON", lambda: json.dumps(state)),
-        ("metrics() + JSON (2 Hz)", lambda: json.dumps(bridge.metrics())),
-        ("  of it JSON", lambda: json.dumps(metrics)),
+        ("metrics + text (2 Hz)", lambda: bridge.metrics_message().json(writer)),
+        ("  its text, compiled", lambda: msg.json(writer)),
+        ("  its text, numpy", msg.json),
+        ("metrics, s15 + JSON", lambda: json.dumps(old_metrics(svc.status()), allow_nan=False)),
+        ("  of it JSON", lambda: json.dumps(metrics, allow_nan=False)),
         ("telemetry columns (s16)", bridge.telemetry_columns),
         ("  their text, compiled", lambda: cols.fleet_json(writer)),
         ("  their text, numpy", cols.fleet_json),

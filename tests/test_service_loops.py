@@ -742,13 +742,31 @@ def test_the_live_views_frame_from_columns_is_the_frame_from_objects(n, seed):
 def test_the_mqtt_topics_from_columns_are_the_topics_from_objects(n, seed):
     from gcs.service.mqtt import MqttBridge
 
+    def bridge_of(st):
+        """The bridge's methods over a service whose every read is of ``st``."""
+        from gcs.service.status import FleetKinematics
+
+        vs = st.vehicles
+        k = FleetKinematics(
+            vs.sysid, vs.sample_time_s, vs.position_m, vs.velocity_mps, vs.link_age_s
+        )
+        svc = types.SimpleNamespace(
+            status=lambda: st,
+            kinematics=lambda: k,
+            link_report=st.link_report,
+            flight_state=st.flight_state,
+        )
+        bridge = types.SimpleNamespace(svc=svc)
+        bridge.metrics_message = lambda: MqttBridge.metrics_message(bridge)
+        bridge.telemetry_columns = lambda: MqttBridge.telemetry_columns(bridge)
+        return bridge
+
     for st in _statuses(n, seed)[:3]:  # the service's (positions exactly where heard)
-        bridge = types.SimpleNamespace(svc=types.SimpleNamespace(status=lambda st=st: st))
+        bridge = bridge_of(st)
         assert _same(MqttBridge.state(bridge), old_mqtt_state(bridge))
         assert _same(MqttBridge.telemetry(bridge), old_mqtt_telemetry(bridge))
         assert _same(MqttBridge.metrics(bridge), old_mqtt_metrics(bridge))
-    odd = _odd_status(n, seed)
-    bridge = types.SimpleNamespace(svc=types.SimpleNamespace(status=lambda: odd))
+    bridge = bridge_of(_odd_status(n, seed))
     assert _same(MqttBridge.state(bridge), old_mqtt_state(bridge))
 
 
