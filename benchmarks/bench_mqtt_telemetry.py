@@ -54,7 +54,12 @@ from test_metrics_json import old_metrics, old_state  # noqa: E402
 from test_service_loops import _linked_service  # noqa: E402
 from test_telemetry_json import old_telemetry  # noqa: E402
 
-from gcs.service.mqtt import MqttBridge, MqttSettings, compiled_text_writer  # noqa: E402
+from gcs.service.mqtt import (  # noqa: E402
+    MqttBridge,
+    MqttSettings,
+    compiled_objects_writer,
+    compiled_text_writer,
+)
 from gcs.service.recorder import MetricSample  # noqa: E402
 from gcs.service.status import EdgeDelays  # noqa: E402
 
@@ -141,8 +146,9 @@ def _parts(n: int, rounds: int) -> list[tuple[str, list[float]]]:
     writer = compiled_text_writer()
     old = _old_doc(bridge)
     state, metrics = old_state(svc.status()), old_metrics(svc.status())
+    objects = compiled_objects_writer()
     msg = bridge.metrics_message()
-    assert msg.json(writer) == json.dumps(metrics, allow_nan=False)
+    assert msg.json(writer, objects) == json.dumps(metrics, allow_nan=False)
     parts = [
         ("status()", svc._svc.status),
         ("kinematics()", svc.kinematics),
@@ -151,8 +157,9 @@ def _parts(n: int, rounds: int) -> list[tuple[str, list[float]]]:
         ("state() + JSON (1 Hz)", lambda: json.dumps(bridge.state())),
         ("state, s15 + JSON", lambda: json.dumps(old_state(svc.status()))),
         ("  of it JSON", lambda: json.dumps(state)),
-        ("metrics + text (2 Hz)", lambda: bridge.metrics_message().json(writer)),
-        ("  its text, compiled", lambda: msg.json(writer)),
+        ("metrics + text (2 Hz)", lambda: bridge.metrics_message().json(writer, objects)),
+        ("  its text, compiled", lambda: msg.json(writer, objects)),
+        ("  its text, numbers only", lambda: msg.json(writer)),
         ("  its text, numpy", msg.json),
         ("metrics, s15 + JSON", lambda: json.dumps(old_metrics(svc.status()), allow_nan=False)),
         ("  of it JSON", lambda: json.dumps(metrics, allow_nan=False)),

@@ -21,12 +21,19 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def _writers():
+    """(numbers' writer, objects' writer): numpy's, and where numba imports the compiled
+    numbers alone and the compiled objects (over the compiled numbers where it falls
+    back)."""
     try:
         from gcs.service import textjit
     except ImportError:
-        return [None]
+        return [(None, None)]
     textjit.warm()
-    return [None, textjit.fixed_text]
+    return [(None, None), (textjit.fixed_text, None), (textjit.fixed_text, textjit.objects_text)]
+
+
+def _wid(w) -> str:
+    return {0: "numpy", 1: "compiled", 2: "objects"}[sum(x is not None for x in w)]
 
 
 WRITERS = _writers()
@@ -86,10 +93,12 @@ def _halfway(rng, n: int, digits: int, scale: float) -> np.ndarray:
     return v * rng.choice([1.0, -1.0], n)
 
 
-def _hostile_status(seed: int, n: int, e: int, *, metrics=True) -> ServiceStatus:
+def _hostile_status(seed: int, n: int, e: int, *, metrics=True, tame=False) -> ServiceStatus:
+    """A status of ``n`` links and ``e`` edges; ``tame``: no value outside fixed
+    notation (no 1e300 or 3e-5 age, no count from 10**15)."""
     rng = np.random.default_rng(seed)
     sysid = rng.integers(1, 256, n) if seed % 3 == 0 else np.arange(1, n + 1)
-    if seed % 5 == 1:
+    if seed % 5 == 1 and not tame:
         sysid = rng.integers(-(2**40), 2**62, n)  # (huge, negative, repeated never)
     age = np.concatenate(
         [
@@ -103,15 +112,16 @@ def _hostile_status(seed: int, n: int, e: int, *, metrics=True) -> ServiceStatus
     age[(odd >= 0.05) & (odd < 0.08)] = np.inf
     age[(odd >= 0.08) & (odd < 0.1)] = -np.inf
     age[(odd >= 0.1) & (odd < 0.12)] = -0.0
-    age[(odd >= 0.12) & (odd < 0.13)] = 1e300
-    age[(odd >= 0.13) & (odd < 0.14)] = 3e-5
+    if not tame:
+        age[(odd >= 0.12) & (odd < 0.13)] = 1e300
+        age[(odd >= 0.13) & (odd < 0.14)] = 3e-5
     loss = rng.random(n)
     loss[: n // 3] = _halfway(rng, n // 3, 4, 1.0)
     loss[rng.random(n) < 0.05] = -0.0
     loss[rng.random(n) < 0.02] = 0.0
     rejected = rng.integers(0, 10, n)
     reboots = rng.integers(0, 3, n)
-    huge = rng.random(n) < 0.02
+    huge = rng.random(n) < (0.0 if tame else 0.02)
     rejected[huge] = rng.integers(10**15, 2**63 - 1, int(huge.sum()))
     # edges: sources among the links (some of NaN age), others no vehicle's
     pool = np.concatenate([sysid, rng.integers(1000, 2000, 8)]) if n else np.arange(5)
@@ -182,9 +192,9 @@ class _Svc:
         return self.st.flight_state()
 
 
-def _bridge(st: ServiceStatus, writer=None) -> MqttBridge:
+def _bridge(st: ServiceStatus, writer=(None, None)) -> MqttBridge:
     b = MqttBridge(MqttSettings("127.0.0.1", 1883, "metricsjson"), _Svc(st))
-    b.text_writer = writer
+    b.text_writer, b.objects_writer = writer
     return b
 
 
@@ -212,19 +222,35 @@ def _finite_links(st: ServiceStatus) -> ServiceStatus:
     )
 
 
-@pytest.mark.parametrize("writer", WRITERS, ids=lambda w: "numpy" if w is None else "compiled")
+@pytest.mark.parametrize("writer", WRITERS, ids=_wid)
 @pytest.mark.parametrize("seed", range(8))
 def test_the_text_is_json_dumps_of_the_old_objects_byte_for_byte(seed, writer):
     n, e = [(1000, 3000), (0, 0), (1, 1), (0, 5), (1000, 0), (300, 1000), (2, 7), (999, 999)][seed]
-    st = _hostile_status(seed, n, e)
-    want = json.dumps(old_metrics(st), allow_nan=False)
-    msg = _bridge(st).metrics_message()
-    assert msg.json(writer) == want
-    assert msg.as_dict() == old_metrics(st)
-    assert _bridge(st).metrics() == json.loads(want)
+    for tame in (False, True):
+        st = _hostile_status(seed, n, e, tame=tame)
+        want = json.dumps(old_metrics(st), allow_nan=False)
+        msg = _bridge(st).metrics_message()
+        assert msg.json(*writer) == want
+        assert msg.as_dict() == old_metrics(st)
+        assert _bridge(st).metrics() == json.loads(want)
 
 
-@pytest.mark.parametrize("writer", WRITERS, ids=lambda w: "numpy" if w is None else "compiled")
+def test_the_compiled_objects_write_a_tame_fleet_and_refuse_what_is_out_of_range():
+    """The compiled pass writes the lists itself where every value is in fixed notation
+    (else the columns' path would hide it), and gives up (None) on a 1e300 age or a
+    count of 10**15, which the columns' path writes instead."""
+    textjit = pytest.importorskip("gcs.service.textjit")
+    for tame in (True, False):
+        msg = _bridge(_hostile_status(0, 1000, 3000, tame=tame)).metrics_message()
+        cols = [(msg.sysid, None), (msg.age_s, 4), (msg.loss_fraction, 4)]
+        cols += [(msg.rejected, None), (msg.reboots, None)]
+        got = textjit.objects_text(("sysid", "age_s", "loss_fraction", "rejected", "reboots"), cols)
+        assert (got is None) is not tame
+        if tame:
+            assert got == json.dumps(msg.as_dict()["links"])
+
+
+@pytest.mark.parametrize("writer", WRITERS, ids=_wid)
 def test_the_awkward_cases_are_in_the_fleets_above(writer):
     """The hostile fleets hold what the test names (else it would pass without them)."""
     st = _hostile_status(0, 1000, 3000)
@@ -237,10 +263,10 @@ def test_the_awkward_cases_are_in_the_fleets_above(writer):
     assert any(math.copysign(1.0, d) < 0 for d in delays if d == 0)  # -0.0
     assert max(lk["rejected"] for lk in doc["links"]) >= 10**15
     assert len({lk["sysid"] for lk in doc["links"]}) < len(doc["links"])  # repeated sysids
-    assert _bridge(st).metrics_message().json(writer) == json.dumps(doc, allow_nan=False)
+    assert _bridge(st).metrics_message().json(*writer) == json.dumps(doc, allow_nan=False)
 
 
-@pytest.mark.parametrize("writer", WRITERS, ids=lambda w: "numpy" if w is None else "compiled")
+@pytest.mark.parametrize("writer", WRITERS, ids=_wid)
 @pytest.mark.parametrize("where", ["loss", "delay", "error"])
 def test_a_value_that_is_not_finite_raises_as_json_dumps_does(where, writer):
     st = _hostile_status(1, 50, 60)
@@ -258,7 +284,7 @@ def test_a_value_that_is_not_finite_raises_as_json_dumps_does(where, writer):
     with pytest.raises(ValueError):
         json.dumps(old_metrics(st), allow_nan=False)
     with pytest.raises(ValueError):
-        _bridge(st).metrics_message().json(writer)
+        _bridge(st).metrics_message().json(*writer)
 
 
 def _with_loss(vs: FleetHealth, loss) -> FleetHealth:
@@ -335,7 +361,7 @@ def test_an_unencodable_message_is_counted_not_published():
 
     st = _finite_links(_hostile_status(3, 20, 20))
     st = st.__class__(**{**st.__dict__, "metrics": MetricSample(1.0, np.inf, 0.0, 0.0)})
-    b = _bridge(st)
+    b = _bridge(st, WRITERS[-1])
 
     class _Client:
         def __init__(self) -> None:
@@ -348,7 +374,7 @@ def test_an_unencodable_message_is_counted_not_published():
     asyncio.run(b._pub(client, "formation/x/metrics", b.metrics_message()))
     assert b.unencodable == 1 and client.sent == []
     st2 = _finite_links(_hostile_status(3, 20, 20))
-    b2 = _bridge(st2)
+    b2 = _bridge(st2, WRITERS[-1])
     asyncio.run(b2._pub(client, "formation/x/metrics", b2.metrics_message()))
     assert client.sent == [json.dumps(old_metrics(st2), allow_nan=False)]
 

@@ -139,7 +139,12 @@ async def _attack(engine, svc, clock, seen):
         # what the MQTT bridge would publish on P/metrics now (no broker needed)
         from uuid import uuid4
 
-        from gcs.service.mqtt import MqttBridge, MqttSettings, compiled_text_writer
+        from gcs.service.mqtt import (
+            MqttBridge,
+            MqttSettings,
+            compiled_objects_writer,
+            compiled_text_writer,
+        )
 
         url = "mqtt://127.0.0.1:1883"
         bridge = MqttBridge(MqttSettings.from_url(url, fleet=f"spoof-{uuid4().hex}"), svc)
@@ -152,9 +157,10 @@ async def _attack(engine, svc, clock, seen):
         svc.clock.now = lambda: t
         try:
             st = svc.status()
+            fixed, objects = compiled_text_writer(), compiled_objects_writer()
             seen["texts"] = [
-                (bridge.metrics_message().json(w), json.dumps(old_metrics(st), allow_nan=False))
-                for w in (None, compiled_text_writer())
+                (bridge.metrics_message().json(*w), json.dumps(old_metrics(st), allow_nan=False))
+                for w in ((None, None), (fixed, None), (fixed, objects))
             ] + [(json.dumps(bridge.state()), json.dumps(old_state(st)))]
             seen["edges"] = len(st.edges)
         finally:

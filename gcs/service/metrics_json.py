@@ -5,14 +5,16 @@ as the per-object path did (:func:`gcs.service.telemetry_json.round_like_python`
 for bit Python's ``round``); :meth:`MetricsMessage.json` writes the text that
 ``json.dumps(metrics.as_dict(), allow_nan=False)`` would: the same schema and the same
 bytes (default separators ``", "`` and ``": "``, an object per link and per edge), without
-a Python object per link. The numbers of each column are written once by the fleet
-telemetry's writer (:func:`gcs.service.telemetry_json.json_lists`), split into their
-texts and laid into the objects' fixed text by list slices.
+a Python object per link: in one compiled pass where numba is loaded
+(:func:`gcs.service.textjit.objects_text`), else the numbers of each column written once
+by the fleet telemetry's writer (:func:`gcs.service.telemetry_json.json_lists`), split
+into their texts and laid into the objects' fixed text by list slices.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +23,10 @@ from gcs.service.telemetry_json import AGE_DIGITS, Writer, json_lists, round_lik
 
 LINK_KEYS = ("sysid", "age_s", "loss_fraction", "rejected", "reboots")
 EDGE_KEYS = ("from", "to", "delay_s")
+ObjectsWriter = Callable[
+    [tuple[str, ...], list[tuple[np.ndarray, "int | None"]], "np.ndarray | None"], "str | None"
+]
+"""What writes a list of objects in one pass (:func:`gcs.service.textjit.objects_text`)."""
 LOSS_DIGITS = 4
 DELAY_DIGITS = 4
 
@@ -88,42 +94,38 @@ class MetricsMessage:
         ]
         return {**self.head, "links": links, "edges": edges, **self.tail}
 
-    def json(self, writer: Writer | None = None) -> str:
+    def json(self, writer: Writer | None = None, objects: ObjectsWriter | None = None) -> str:
         """``json.dumps(self.as_dict(), allow_nan=False)``, the same bytes; ``ValueError``
-        if a value is not finite. ``writer``: as :func:`json_lists`'s."""
+        if a value is not finite. ``writer``: as :func:`json_lists`'s; ``objects``:
+        :func:`gcs.service.textjit.objects_text` where numba is loaded (the lists of
+        objects in one compiled pass; the same text), else the numbers of each column are
+        written by ``writer`` and laid into the objects' text (:func:`objects_json`)."""
         head = json.dumps(self.head, allow_nan=False)
         tail = json.dumps(self.tail, allow_nan=False)
-        links = _tokens(
-            json_lists(
-                [
-                    (self.sysid, None),
-                    (self.age_s, AGE_DIGITS),
-                    (self.loss_fraction, LOSS_DIGITS),
-                    (self.rejected, None),
-                    (self.reboots, None),
-                ],
-                writer,
-            )
-        )
-        edges = _tokens(json_lists([(self.src, None), (self.dst, None)], writer))
-        delay = self.delay_s
-        ints = np.flatnonzero(self.delay_int)
-        if ints.size:
-            # the integer 0's places written as 0.0, their text replaced
-            delay = np.where(self.delay_int, 0.0, delay)
-        (delays,) = _tokens(json_lists([(delay, DELAY_DIGITS)], writer))
-        for i in ints.tolist():
-            delays[i] = "0"
-        edges.append(delays)
-        return (
-            head[:-1]
-            + ', "links": '
-            + objects_json(LINK_KEYS, links)
-            + ', "edges": '
-            + objects_json(EDGE_KEYS, edges)
-            + ", "
-            + tail[1:]
-        )
+        link_cols = [
+            (self.sysid, None),
+            (self.age_s, AGE_DIGITS),
+            (self.loss_fraction, LOSS_DIGITS),
+            (self.rejected, None),
+            (self.reboots, None),
+        ]
+        # the integer 0's places written as 0.0, then as an integer
+        delay = np.where(self.delay_int, 0.0, self.delay_s)
+        edge_cols = [(self.src, None), (self.dst, None), (delay, DELAY_DIGITS)]
+        links = edges = None
+        if objects is not None:
+            links = objects(LINK_KEYS, link_cols, None)
+            as_int = np.zeros((3, delay.size), dtype=bool)
+            as_int[2] = self.delay_int
+            edges = objects(EDGE_KEYS, edge_cols, as_int)
+        if links is None:
+            links = objects_json(LINK_KEYS, _tokens(json_lists(link_cols, writer)))
+        if edges is None:
+            values = _tokens(json_lists(edge_cols, writer))
+            for i in np.flatnonzero(self.delay_int).tolist():
+                values[2][i] = "0"
+            edges = objects_json(EDGE_KEYS, values)
+        return head[:-1] + ', "links": ' + links + ', "edges": ' + edges + ", " + tail[1:]
 
 
 def metrics_message(

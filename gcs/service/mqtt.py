@@ -264,6 +264,17 @@ def compiled_text_writer():
     return textjit.fixed_text
 
 
+def compiled_objects_writer():
+    """:func:`gcs.service.textjit.objects_text` (the metrics message's lists of objects),
+    compiled or loaded now; None where numba does not import."""
+    try:
+        from gcs.service import textjit
+    except ImportError:  # numba not installed, or its llvmlite broken
+        return None
+    textjit.warm()
+    return textjit.objects_text
+
+
 class UploadReceiver:
     """The daemon's subscription to ``P/mission/upload``: its own MQTT session, in a child
     process (``spawn``), with a thread of the daemon reading what the child sends.
@@ -369,6 +380,8 @@ class MqttBridge:
         self.text_writer = None
         """:func:`gcs.service.textjit.fixed_text` once :meth:`run` has loaded it (numba),
         else None: the fleet message's numbers written by numpy (the same text)."""
+        self.objects_writer = None
+        """:func:`gcs.service.textjit.objects_text` likewise, for the metrics message."""
         self._queue: asyncio.Queue[Upload] = asyncio.Queue(maxsize=UPLOAD_QUEUE)
 
     @property
@@ -417,6 +430,7 @@ class MqttBridge:
         try:
             await asyncio.to_thread(self.validator.start)
             self.text_writer = await asyncio.to_thread(compiled_text_writer)
+            self.objects_writer = await asyncio.to_thread(compiled_objects_writer)
             await self._run()
         finally:
             self.validator.close()
@@ -525,7 +539,7 @@ class MqttBridge:
             if isinstance(payload, TelemetryColumns):
                 text = payload.fleet_json(self.text_writer)
             elif isinstance(payload, MetricsMessage):
-                text = payload.json(self.text_writer)
+                text = payload.json(self.text_writer, self.objects_writer)
             else:
                 text = json.dumps(payload, allow_nan=False)
         except ValueError:
