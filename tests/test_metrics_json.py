@@ -338,7 +338,17 @@ def test_the_light_reads_are_the_statuss_fields(tmp_path):
     clock.set(101.0)
     sup.by_id[sc.vehicle_ids[2]].gate.counts["range"] = 5
     assert svc.status().vehicles.rejected.any() and svc.status().vehicles.reboots.any()
-    for owner in (svc, sup):
+    from test_supervisor_parts import AgentSupervisor, Manual, SupervisorOptions
+
+    waiting = AgentSupervisor(  # no mission yet: no vehicles, no metrics
+        None,
+        SupervisorOptions(MqttSettings.from_url("mqtt://127.0.0.1", "f2"), run_dir=tmp_path),
+        Manual(100.0),
+        lambda: 1.7e9,
+        text=None,
+    )
+    assert waiting.link_report().metrics is None and not waiting.flight_state().sysid.size
+    for owner in (svc, sup, waiting):
         st = owner.status()
         _assert_same(owner.link_report(), st.link_report())
         _assert_same(owner.flight_state(), st.flight_state())
