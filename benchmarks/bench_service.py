@@ -209,6 +209,174 @@ class _Sampler:
         Path(path).write_text("\n".join(lines) + "\n")
 
 
+class _Tracer:
+    """Every control tick in flight, one row: what its wall time (the service's own
+    ``rec.tick_took`` measure, ``rec_wall_ms``) is made of. Around the tick: this
+    thread's CPU time (``time.thread_time``), its wait on a run queue while runnable
+    (``/proc/thread-self/schedstat``'s second field: preemption by another process or
+    the kernel), the cyclic GC's passes in it (``gc.callbacks``: ms and the oldest
+    generation), page faults and context switches (``getrusage(RUSAGE_THREAD)``),
+    whether the tick switched topology (``ControlTick.topology_switches``) and how many
+    ticks since the last switch, the robust projection's wall ms, and since the previous
+    tick what the receive path took (batches, datagrams, CPU ms) and how late the tick
+    woke (ms after its ``tick_offset`` on the service clock). The probes add ~10 µs to
+    the tick they time (two reads of each), inside the service's measure."""
+
+    FIELDS = (
+        "tick",
+        "rec_wall_ms",
+        "wall_ms",
+        "cpu_ms",
+        "runq_ms",
+        "gc_ms",
+        "gc_cpu_ms",
+        "gc_gen",
+        "minflt",
+        "majflt",
+        "nivcsw",
+        "nvcsw",
+        "switch",
+        "since_switch",
+        "robust_ms",
+        "rx_batches",
+        "rx_datagrams",
+        "rx_cpu_ms",
+        "wake_late_ms",
+    )
+
+    def __init__(self, fn, svc, rx, robust) -> None:
+        import gc
+
+        self.fn = fn
+        self.svc = svc
+        self.rx = rx
+        self.robust = robust
+        self.on = False
+        self.rows: list[tuple] = []
+        self._sched = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+        self._in_tick = False
+        self._gc_t0 = (0.0, 0.0)
+        self._gc_ms = [0.0, 0.0]  # wall, CPU
+        self._gc_gen = -1
+        self.gc_outside = [0, 0.0]  # GC passes between ticks in flight, and their ms
+        self.gc_passes = [0, 0, 0]  # GC passes in flight by generation (in ticks or not)
+        self._rx_prev = (0, 0, 0.0)
+        self._since = 0
+        gc.callbacks.append(self._gc)
+
+    def _gc(self, phase: str, info: dict) -> None:
+        if not self.on:
+            return
+        if phase == "start":
+            self._gc_t0 = (time.perf_counter(), time.thread_time())
+            return
+        ms = 1e3 * (time.perf_counter() - self._gc_t0[0])
+        self.gc_passes[info["generation"]] += 1
+        if self._in_tick:
+            self._gc_ms[0] += ms
+            self._gc_ms[1] += 1e3 * (time.thread_time() - self._gc_t0[1])
+            self._gc_gen = max(self._gc_gen, info["generation"])
+        else:
+            self.gc_outside[0] += 1
+            self.gc_outside[1] += ms
+
+    def _runq(self) -> int:
+        return int(os.pread(self._sched, 100, 0).split()[1])
+
+    def __call__(self, t):
+        if not self.on:
+            return self.fn(t)
+        svc = self.svc
+        late = svc.clock.now() - (t + svc.pacer.tick_offset * svc.scenario.dt)
+        rx = (self.rx.calls, self.rx.items, self.rx.cpu)
+        sw0 = svc.tick.topology_switches
+        nrob = len(self.robust.calls)
+        self._gc_ms, self._gc_gen = [0.0, 0.0], -1
+        self._in_tick = True
+        ru0 = resource.getrusage(resource.RUSAGE_THREAD)
+        q0 = self._runq()
+        c0 = time.thread_time()
+        w0 = time.perf_counter()
+        try:
+            return self.fn(t)
+        finally:
+            w1 = time.perf_counter()
+            c1 = time.thread_time()
+            q1 = self._runq()
+            ru1 = resource.getrusage(resource.RUSAGE_THREAD)
+            self._in_tick = False
+            switched = svc.tick.topology_switches != sw0
+            self._since = 0 if switched else self._since + 1
+            p = self._rx_prev
+            self._rx_prev = rx
+            self.rows.append(
+                (
+                    len(self.rows),
+                    1e3 * (w1 - w0),
+                    1e3 * (c1 - c0),
+                    1e-6 * (q1 - q0),
+                    *self._gc_ms,
+                    self._gc_gen,
+                    ru1.ru_minflt - ru0.ru_minflt,
+                    ru1.ru_majflt - ru0.ru_majflt,
+                    ru1.ru_nivcsw - ru0.ru_nivcsw,
+                    ru1.ru_nvcsw - ru0.ru_nvcsw,
+                    int(switched),
+                    self._since,
+                    1e3 * sum(self.robust.calls[nrob:]),
+                    rx[0] - p[0],
+                    rx[1] - p[1],
+                    1e3 * (rx[2] - p[2]),
+                    1e3 * late,
+                )
+            )
+
+    def report(self, path: str, rec_wall: list[float]) -> dict:
+        """Write the rows to ``path`` (CSV) with the service's own wall time per tick
+        (``rec_wall``: ``rec.tick_seconds``, one per row) and return a summary: the
+        p50/p99 of each column's wall and CPU, and what the ticks above the wall p99 had."""
+        import csv
+        import gc
+
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self._gc)
+        os.close(self._sched)
+        walls = rec_wall[len(rec_wall) - len(self.rows) :]
+        rows = [(r[0], 1e3 * w, *r[1:]) for r, w in zip(self.rows, walls, strict=True)]
+        with open(path, "w", newline="") as f:
+            out = csv.writer(f)
+            out.writerow(self.FIELDS)
+            out.writerows(rows)
+        if not rows:
+            return {}
+        a = np.array(rows, dtype=float)
+        col = {k: a[:, j] for j, k in enumerate(self.FIELDS)}
+        wall = col["rec_wall_ms"]
+        tail = wall >= np.percentile(wall, 99)
+        return {
+            "ticks": len(rows),
+            "wall_p50_p99": [float(np.percentile(wall, q)) for q in (50, 99)],
+            "cpu_p50_p99": [float(np.percentile(col["cpu_ms"], q)) for q in (50, 99)],
+            "off_cpu_p50_p99": [
+                float(np.percentile(col["wall_ms"] - col["cpu_ms"], q)) for q in (50, 99)
+            ],
+            "runq_ms_total": float(col["runq_ms"].sum()),
+            "ticks_preempted": int((col["nivcsw"] > 0).sum()),
+            "gc_ticks": int((col["gc_gen"] >= 0).sum()),
+            "gc_ms_total": float(col["gc_ms"].sum()),
+            "gc_outside": list(self.gc_outside),
+            "gc_passes_by_generation": list(self.gc_passes),
+            "gc_tracked_objects_at_end": len(gc.get_objects()),
+            "gc_frozen_at_end": gc.get_freeze_count(),
+            "switch_ticks": int(col["switch"].sum()),
+            "minflt_p50_p99": [float(np.percentile(col["minflt"], q)) for q in (50, 99)],
+            "tail": {
+                k: [float(v) for v in col[k][tail]]
+                for k in ("rec_wall_ms", "cpu_ms", "runq_ms", "gc_ms", "since_switch", "minflt")
+            },
+        }
+
+
 def cpu_seconds() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -616,6 +784,7 @@ def ours(
     pack: bool = True,
     sample: str | None = None,
     sample_ms: float = 0.5,
+    trace: str | None = None,
 ) -> dict:
     sc = synthetic(n, "ring", duration=seconds, dt=DT)
     parts = chunks(n)
@@ -645,6 +814,8 @@ def ours(
         fleet_flight[:] = [fleet_cpu(procs)]
         start_flight()
         tick_cpu.on = rx_cpu.on = True
+        if tracer is not None:
+            tracer.on = True
         if prof is not None:
             prof.enable()
         if sampler is not None:
@@ -654,12 +825,18 @@ def ours(
     # the process spends outside the tick is the flight's CPU less the tick's
     tick_cpu = svc._tick = _CpuTimed(svc._tick)
     rx_cpu = svc._received = _CpuTimed(svc._received)
+    # --trace: every tick's wall, CPU, run-queue wait, GC, faults, switch flag (a CSV)
+    tracer = _Tracer(svc._tick, svc, rx_cpu, robust) if trace else None
+    if tracer is not None:
+        svc._tick = tracer
     svc.rec.start_flight = started
     hold_all = svc.hold_all
 
     async def holding(timeout: float = 1.5) -> None:
         if len(flight_cpu) == 2:  # the flight ends here (the HOLD after it not counted)
             tick_cpu.on = rx_cpu.on = False
+            if tracer is not None:
+                tracer.on = False
             if prof is not None:
                 prof.disable()
                 prof.dump_stats(profile)
@@ -682,6 +859,7 @@ def ours(
         controller_mod.project_robust = robust.fn
         stop_fleet(procs)
     ex = res.extra
+    traced = tracer.report(trace, svc.rec.tick_seconds) if tracer is not None else None
     took = np.array(svc.rec.tick_seconds)
     rob = np.array(robust.calls[-took.size :]) if took.size else np.zeros(0)
     rest = took - rob if rob.size == took.size and took.size else None
@@ -728,6 +906,8 @@ def ours(
         "setpoints_guarded": res.summary().get("setpoints_guarded"),
         "rx_batched": ex["rx_batched"],
         "rx_per_frame": ex["rx_per_frame"],
+        "topology_switches": ex["topology_switches"],
+        **({"trace": traced} if traced is not None else {}),
     }
 
 
@@ -883,6 +1063,12 @@ def main() -> int:
     )
     ap.add_argument("--sample-ms", type=float, default=0.5, help="--sample's interval, CPU ms")
     ap.add_argument(
+        "--trace",
+        metavar="PREFIX",
+        help="every tick of ours in flight to PREFIX-N.csv: wall, thread CPU, run-queue "
+        "wait, GC, page faults, context switches, topology-switch flag, receive between",
+    )
+    ap.add_argument(
         "--pack",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -1002,6 +1188,7 @@ def main() -> int:
                 args.pack,
                 f"{args.sample}-{n}.txt" if args.sample else None,
                 args.sample_ms,
+                f"{args.trace}-{n}.csv" if args.trace else None,
             )
         except LinkTimeoutError as err:  # the fleet never came up (e.g. a loaded machine)
             # the vehicle lists counted, so the reason is not cut off behind them
@@ -1028,6 +1215,18 @@ def main() -> int:
                 f"{r['rx_datagrams_per_batch']:.1f} datagrams); the fleet "
                 f"{r['fleet_cpu_ms_per_step']:.2f} CPU ms per step "
                 f"({'packed' if r['pack'] else 'unpacked'})",
+                flush=True,
+            )
+        if r.get("trace"):
+            tr = r["trace"]
+            print(
+                f"{n:>5}   trace: wall p50/p99 {tr['wall_p50_p99'][0]:.2f}/"
+                f"{tr['wall_p50_p99'][1]:.2f} ms, thread CPU {tr['cpu_p50_p99'][0]:.2f}/"
+                f"{tr['cpu_p50_p99'][1]:.2f}, off CPU {tr['off_cpu_p50_p99'][0]:.2f}/"
+                f"{tr['off_cpu_p50_p99'][1]:.2f}; run queue {tr['runq_ms_total']:.1f} ms in "
+                f"{tr['ticks_preempted']} preempted ticks; GC in {tr['gc_ticks']} ticks "
+                f"({tr['gc_ms_total']:.1f} ms), passes by generation "
+                f"{tr['gc_passes_by_generation']}; {tr['switch_ticks']} switch ticks",
                 flush=True,
             )
         for who, x in rows:

@@ -66,6 +66,7 @@ from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
 from gcs.service.failsafe_params import FailsafeTimeouts, link_dialect
 from gcs.service.fleet_links import FleetLinks, parse_url
+from gcs.service.gcpolicy import FlightGc
 from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
@@ -175,6 +176,10 @@ class ServiceOptions:
     companions: tuple = ()
     """(name, factory) pairs: ``factory(service)`` is a coroutine run as task ``name`` in
     the service's task group and cancelled when it stops (e.g. :mod:`gcs.web`)."""
+    gc_between_ticks: bool = True
+    """From the kernel warm-up to the end of the flight, the garbage collector's passes
+    run between control ticks, never inside one, and the start-up state is frozen out of
+    them (:class:`gcs.service.gcpolicy.FlightGc`); off: CPython's automatic collection."""
     timing_robust: bool | None = None
     """Setpoints feasible also one step early or late or held two steps
     (:data:`CONTROLLER_OPTIONS`); None: on the wall clock, not in lockstep. ``gcs demo``
@@ -297,6 +302,8 @@ class FormationService:
         self.files = RunFiles(options.run_dir, self.unix_time)
         """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
+        self.gc = FlightGc(options.gc_between_ticks)
+        """The garbage collector's policy in flight (:mod:`gcs.service.gcpolicy`)."""
         self.held = False
         """An operator's HOLD is in force: no vehicle is (re-)engaged until resumed."""
 
@@ -509,9 +516,10 @@ class FormationService:
                 self._engage_busy[i] = False
 
     async def _fly(self) -> None:
+        """Wait for the fleet, load the kernels, engage it and fly the mission, with the
+        garbage collector's passes between ticks from the warm-up on (:attr:`gc`)."""
         opt = self.opt
         sc = self.scenario
-        dt = sc.dt
         deadline = self.clock.now() + opt.connect_timeout
         while not self.ready().all():
             if self.clock.now() > deadline:
@@ -525,6 +533,18 @@ class FormationService:
                 )
             await self.clock.sleep(0.05)
         self._warm_kernels()
+        self.gc.start()
+        try:
+            await self._engage_and_fly(deadline)
+        finally:
+            self.gc.stop()
+
+    async def _engage_and_fly(self, deadline: float) -> None:
+        """Engage every vehicle (course-keeping setpoints until the whole fleet is in
+        OFFBOARD, by ``deadline`` on the service clock), take over and fly the mission."""
+        opt = self.opt
+        sc = self.scenario
+        dt = sc.dt
         # every vehicle's own setpoint-loss timeout, asked while it is engaged (bounded:
         # the defaults stay for the vehicles that do not answer)
         assert self._tg is not None
@@ -555,6 +575,7 @@ class FormationService:
             self.tick.observe_lag()
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))
+            self.gc.between_ticks()
             t = await self.pacer.next_tick(t + dt)
         log.info("uplink lag per vehicle (steps): %s", self.tick.lag.lag.tolist())
         await fetch
@@ -582,6 +603,8 @@ class FormationService:
                     self.scenario.name, t - self.t0 + self.tau0, t - self.t_first
                 )
                 self._check_speed(t)
+            # the collector's pass, if one is due, now that the setpoints are out
+            self.gc.between_ticks()
             nxt = await self.pacer.next_tick(t + dt)
             gap = nxt - t
             if self.rec.tick_gap(gap, round((nxt - t) / dt) - 1):
