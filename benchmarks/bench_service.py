@@ -73,6 +73,18 @@ timer (process CPU time, every ``--sample-ms``; the kernel's tick, 4 ms here, at
 finest) records the Python stack it interrupts; unlike cProfile it does not
 weigh each Python call with the profiler's own cost (which inflated the per-message
 Python paths several times over), and a numpy or compiled call counts in its caller.
+
+``--trace PREFIX``: every control tick of ours in flight, one row of ``PREFIX-N.csv``
+(:class:`_Tracer`): the service's own wall time of the tick (``rec_wall_ms``, what
+``tick_p99_ms`` is the percentile of), the wall and this thread's CPU time around it, its
+wait on the run queue while runnable (``/proc/thread-self/schedstat``: preempted by another
+process or the kernel), the garbage collector's passes in it (wall and CPU ms, the oldest
+generation), page faults and context switches, whether it switched topology and how many
+ticks since the last switch, the robust projection's ms, and since the tick before what
+the receive path took and how late the tick woke; the JSON gets a summary (``trace``).
+The probes cost ~10 µs a tick, inside the measure. ``--gc-between-ticks`` /
+``--no-gc-between-ticks``: the service's ``gc_between_ticks`` option
+(:mod:`gcs.service.gcpolicy`; without either, the service's default).
 """
 
 from __future__ import annotations
@@ -785,6 +797,7 @@ def ours(
     sample: str | None = None,
     sample_ms: float = 0.5,
     trace: str | None = None,
+    gc_between_ticks: bool | None = None,
 ) -> dict:
     sc = synthetic(n, "ring", duration=seconds, dt=DT)
     parts = chunks(n)
@@ -792,7 +805,11 @@ def ours(
     urls = tuple(f"udpin://127.0.0.1:{base + c}" for c, rows in enumerate(parts) for _ in rows)
     sc = replace(sc, vehicle_sysids=sysids, vehicle_links=urls)
     procs = start_fleet(n, base, pack)
-    svc = FormationService(sc, ServiceOptions(telemetry_hz=50, connect_timeout=90), WallClock())
+    # gc_between_ticks only when asked (a tree before session 16 has no such option)
+    gc_opt = {} if gc_between_ticks is None else {"gc_between_ticks": gc_between_ticks}
+    svc = FormationService(
+        sc, ServiceOptions(telemetry_hz=50, connect_timeout=90, **gc_opt), WallClock()
+    )
     # the timing-robust projection's own wall time per call (it still runs: the figures
     # are the full pipeline's; this only tells its share apart)
     robust = _Timed(controller_mod.project_robust)
@@ -907,6 +924,10 @@ def ours(
         "rx_batched": ex["rx_batched"],
         "rx_per_frame": ex["rx_per_frame"],
         "topology_switches": ex["topology_switches"],
+        # the collector's passes the service ran between ticks (a tree before session 16:
+        # none, CPython's automatic passes)
+        "gc_between_ticks": getattr(svc.opt, "gc_between_ticks", None),
+        "gc_passes_between_ticks": list(svc.gc.passes) if hasattr(svc, "gc") else None,
         **({"trace": traced} if traced is not None else {}),
     }
 
@@ -1063,6 +1084,13 @@ def main() -> int:
     )
     ap.add_argument("--sample-ms", type=float, default=0.5, help="--sample's interval, CPU ms")
     ap.add_argument(
+        "--gc-between-ticks",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="ServiceOptions.gc_between_ticks (the collector's passes between ticks; "
+        "default: the service's own default)",
+    )
+    ap.add_argument(
         "--trace",
         metavar="PREFIX",
         help="every tick of ours in flight to PREFIX-N.csv: wall, thread CPU, run-queue "
@@ -1189,6 +1217,7 @@ def main() -> int:
                 f"{args.sample}-{n}.txt" if args.sample else None,
                 args.sample_ms,
                 f"{args.trace}-{n}.csv" if args.trace else None,
+                args.gc_between_ticks,
             )
         except LinkTimeoutError as err:  # the fleet never came up (e.g. a loaded machine)
             # the vehicle lists counted, so the reason is not cut off behind them
