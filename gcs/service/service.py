@@ -6,11 +6,13 @@ testable without sockets (docs/architecture.md walks one setpoint through them):
 :class:`~gcs.service.pacing.TickPacer` (when a tick runs),
 :class:`~gcs.service.tick.ControlTick` (prediction, controller, last guard),
 :class:`~gcs.service.recorder.Recorder` (series, metrics, the RunResult),
-:class:`~gcs.service.persistence.RunFiles` (mission and progress for a restart) and
-:class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight). The service
-owns one asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat,
-the TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position;
-woken by the stream watcher when a stream stops), and the control task;
+:class:`~gcs.service.persistence.RunFiles` (mission and progress for a restart),
+:class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight) and
+:class:`~gcs.service.gcpolicy.FlightGc` (the garbage collector's passes between ticks,
+not in one). The service owns one asyncio TaskGroup: a receive task (every link's
+datagrams), the GCS heartbeat, the TIMESYNC exchanges, one acquisition task per vehicle
+(stream rates, home position; woken by the stream watcher when a stream stops), and the
+control task;
 :meth:`FormationService.status` is its read-only face (the MQTT bridge, the demo).
 Each control tick (Δt of the mission) it
 
