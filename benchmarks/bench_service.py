@@ -272,12 +272,21 @@ class _Tracer:
         self._gc_gen = -1
         self.gc_outside = [0, 0.0]  # GC passes between ticks in flight, and their ms
         self.gc_passes = [0, 0, 0]  # GC passes in flight by generation (in ticks or not)
+        self.gc_before = [0, 0, 0]  # the same before takeover, and the longest (wall ms)
+        self.gc_before_max_ms = 0.0
         self._rx_prev = (0, 0, 0.0)
         self._since = 0
         gc.callbacks.append(self._gc)
 
     def _gc(self, phase: str, info: dict) -> None:
         if not self.on:
+            # before takeover (connect, warm-up, engage): the passes and the longest
+            if phase == "start":
+                self._gc_t0 = (time.perf_counter(), time.thread_time())
+            elif not self.rows:
+                ms = 1e3 * (time.perf_counter() - self._gc_t0[0])
+                self.gc_before[info["generation"]] += 1
+                self.gc_before_max_ms = max(self.gc_before_max_ms, ms)
             return
         if phase == "start":
             self._gc_t0 = (time.perf_counter(), time.thread_time())
@@ -378,6 +387,8 @@ class _Tracer:
             "gc_ms_total": float(col["gc_ms"].sum()),
             "gc_outside": list(self.gc_outside),
             "gc_passes_by_generation": list(self.gc_passes),
+            "gc_before_takeover": list(self.gc_before),
+            "gc_before_takeover_max_ms": self.gc_before_max_ms,
             "gc_tracked_objects_at_end": len(gc.get_objects()),
             "gc_frozen_at_end": gc.get_freeze_count(),
             "switch_ticks": int(col["switch"].sum()),
@@ -875,6 +886,12 @@ def ours(
     finally:
         controller_mod.project_robust = robust.fn
         stop_fleet(procs)
+        if tracer is not None:  # also when the fleet never engaged (no flight to trace)
+            print(
+                f"{n:>5}   trace: before takeover {tracer.gc_before} collector passes by "
+                f"generation, the longest {tracer.gc_before_max_ms:.0f} ms",
+                flush=True,
+            )
     ex = res.extra
     traced = tracer.report(trace, svc.rec.tick_seconds) if tracer is not None else None
     took = np.array(svc.rec.tick_seconds)
@@ -1255,7 +1272,9 @@ def main() -> int:
                 f"{tr['off_cpu_p50_p99'][1]:.2f}; run queue {tr['runq_ms_total']:.1f} ms in "
                 f"{tr['ticks_preempted']} preempted ticks; GC in {tr['gc_ticks']} ticks "
                 f"({tr['gc_ms_total']:.1f} ms), passes by generation "
-                f"{tr['gc_passes_by_generation']}; {tr['switch_ticks']} switch ticks",
+                f"{tr['gc_passes_by_generation']}; {tr['switch_ticks']} switch ticks; "
+                f"before takeover {tr['gc_before_takeover']} passes, the longest "
+                f"{tr['gc_before_takeover_max_ms']:.0f} ms",
                 flush=True,
             )
         for who, x in rows:
