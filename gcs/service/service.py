@@ -6,11 +6,13 @@ testable without sockets (docs/architecture.md walks one setpoint through them):
 :class:`~gcs.service.pacing.TickPacer` (when a tick runs),
 :class:`~gcs.service.tick.ControlTick` (prediction, controller, last guard),
 :class:`~gcs.service.recorder.Recorder` (series, metrics, the RunResult),
-:class:`~gcs.service.persistence.RunFiles` (mission and progress for a restart) and
-:class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight). The service
-owns one asyncio TaskGroup: a receive task (every link's datagrams), the GCS heartbeat,
-the TIMESYNC exchanges, one acquisition task per vehicle (stream rates, home position;
-woken by the stream watcher when a stream stops), and the control task;
+:class:`~gcs.service.persistence.RunFiles` (mission and progress for a restart),
+:class:`~gcs.service.switching.MissionSwitch` (missions replaced in flight) and
+:class:`~gcs.service.gcpolicy.FlightGc` (the garbage collector's passes between ticks,
+not in one). The service owns one asyncio TaskGroup: a receive task (every link's
+datagrams), the GCS heartbeat, the TIMESYNC exchanges, one acquisition task per vehicle
+(stream rates, home position; woken by the stream watcher when a stream stops), and the
+control task;
 :meth:`FormationService.status` is its read-only face (the MQTT bridge, the demo).
 Each control tick (Δt of the mission) it
 
@@ -66,6 +68,7 @@ from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
 from gcs.service.failsafe_params import FailsafeTimeouts, link_dialect
 from gcs.service.fleet_links import FleetLinks, parse_url
+from gcs.service.gcpolicy import FlightGc
 from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
@@ -183,6 +186,10 @@ class ServiceOptions:
     companions: tuple = ()
     """(name, factory) pairs: ``factory(service)`` is a coroutine run as task ``name`` in
     the service's task group and cancelled when it stops (e.g. :mod:`gcs.web`)."""
+    gc_between_ticks: bool = True
+    """From the kernel warm-up to the end of the flight, the garbage collector's passes
+    run between control ticks, never inside one, and the start-up state is frozen out of
+    them (:class:`gcs.service.gcpolicy.FlightGc`); off: CPython's automatic collection."""
     timing_robust: bool | None = None
     """Setpoints feasible also one step early or late or held two steps
     (:data:`CONTROLLER_OPTIONS`); None: on the wall clock, not in lockstep. ``gcs demo``
@@ -305,6 +312,8 @@ class FormationService:
         self.files = RunFiles(options.run_dir, self.unix_time)
         """The run directory's mission and progress (for ``gcs serve --resume``)."""
         self._next_persist = -math.inf
+        self.gc = FlightGc(options.gc_between_ticks)
+        """The garbage collector's policy in flight (:mod:`gcs.service.gcpolicy`)."""
         self.held = False
         """An operator's HOLD is in force: no vehicle is (re-)engaged until resumed."""
 
@@ -517,9 +526,10 @@ class FormationService:
                 self._engage_busy[i] = False
 
     async def _fly(self) -> None:
+        """Wait for the fleet, load the kernels, engage it and fly the mission, with the
+        garbage collector's passes between ticks from the warm-up on (:attr:`gc`)."""
         opt = self.opt
         sc = self.scenario
-        dt = sc.dt
         deadline = self.clock.now() + opt.connect_timeout
         while not self.ready().all():
             if self.clock.now() > deadline:
@@ -533,6 +543,18 @@ class FormationService:
                 )
             await self.clock.sleep(0.05)
         self._warm_kernels()
+        self.gc.start()
+        try:
+            await self._engage_and_fly(deadline)
+        finally:
+            self.gc.stop()
+
+    async def _engage_and_fly(self, deadline: float) -> None:
+        """Engage every vehicle (course-keeping setpoints until the whole fleet is in
+        OFFBOARD, by ``deadline`` on the service clock), take over and fly the mission."""
+        opt = self.opt
+        sc = self.scenario
+        dt = sc.dt
         # every vehicle's own setpoint-loss timeout, asked while it is engaged (bounded:
         # the defaults stay for the vehicles that do not answer)
         assert self._tg is not None
@@ -563,6 +585,7 @@ class FormationService:
             self.tick.observe_lag()
             refs = self.tick.hold(t)
             self._send_refs(t, refs, np.ones(self.n, dtype=bool))
+            self.gc.between_ticks()
             t = await self.pacer.next_tick(t + dt)
         log.info("uplink lag per vehicle (steps): %s", self.tick.lag.lag.tolist())
         await fetch
@@ -590,6 +613,8 @@ class FormationService:
                     self.scenario.name, t - self.t0 + self.tau0, t - self.t_first
                 )
                 self._check_speed(t)
+            # the collector's pass, if one is due, now that the setpoints are out
+            self.gc.between_ticks()
             nxt = await self.pacer.next_tick(t + dt)
             gap = nxt - t
             if self.rec.tick_gap(gap, round((nxt - t) / dt) - 1):
