@@ -202,24 +202,7 @@ def _finite_links(st: ServiceStatus) -> ServiceStatus:
     """The status with every non-finite loss made finite (the message is encodable)."""
     vs = st.vehicles
     loss = np.nan_to_num(np.array(vs.loss_fraction), nan=0.25, posinf=0.5, neginf=-0.5)
-    return st.__class__(
-        **{
-            **st.__dict__,
-            "vehicles": FleetHealth(
-                vs.sysid,
-                vs.alive,
-                vs.sample_time_s,
-                vs.has_state,
-                vs.position_m,
-                vs.velocity_mps,
-                vs.link_age_s,
-                loss,
-                vs.rejected,
-                vs.reboots,
-                vs.mode,
-            ),
-        }
-    )
+    return st.__class__(**{**st.__dict__, "vehicles": _with_loss(vs, loss)})
 
 
 @pytest.mark.parametrize("writer", WRITERS, ids=_wid)
