@@ -1,9 +1,11 @@
-"""The garbage collector in flight (gcs.service.gcpolicy): its passes run between control
-ticks, never inside one; the start-up state is frozen out of them; the collector is as it
-was once the flight ends (also when the flight fails or the process had turned it off)."""
+"""The garbage collector in flight (gcs.service.gcpolicy, in the service's and the agent's
+control loops): its passes run between control ticks, never inside one; the start-up state
+is frozen out of them; the collector is as it was once the flight ends (also when the
+flight fails or the process had turned it off)."""
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import weakref
 from dataclasses import replace
@@ -160,6 +162,80 @@ def test_a_flight_collects_between_its_ticks_and_restores_the_collector(collecto
     if between_ticks:
         assert seen["in_tick"] == 0 and seen["left"] == 0 and seen["auto_in_tick"] == 0
         assert seen["frozen"] > frozen0
+    else:
+        assert seen["in_tick"] >= seen["ticks"] and seen["auto_in_tick"] == seen["ticks"]
+        assert seen["frozen"] == frozen0
+    assert gc.isenabled() and gc.get_freeze_count() == frozen0
+
+
+class _Instant:
+    """A clock whose sleeps return at once, at the time asked for (the agent's loop without
+    waiting on the wall)."""
+
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+    async def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+        await asyncio.sleep(0)
+
+    async def sleep(self, duration: float) -> None:
+        await self.sleep_until(self.t + duration)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("between_ticks", [True, False])
+def test_an_agents_control_loop_collects_between_its_ticks(collector, between_ticks):
+    """The per-vehicle agent's control loop (FormationAgent._control) takes the same
+    policy as the service: with ``gc_between_ticks`` no pass starts inside a tick and each
+    tick's cycles are gone by the next one; off, CPython's passes start inside the ticks.
+    Either way the collector is on again once the loop ends."""
+    from gcs.agent.agent import AgentOptions, FormationAgent
+    from gcs.service.mqtt import MqttSettings
+
+    gc.enable()
+    frozen0 = gc.get_freeze_count()
+    opt = AgentOptions(
+        vehicle=2,
+        mqtt=MqttSettings.from_url("mqtt://127.0.0.1:1", "t"),
+        connect_timeout=1e9,
+        gc_between_ticks=between_ticks,
+    )
+    agent = FormationAgent(section4(), opt, _Instant(50.0))
+    seen = {"ticks": 0, "in_tick": 0, "left": 0, "auto_in_tick": 0, "frozen": 0}
+    inside = [False]
+    prev: list[weakref.ref] = []
+
+    def on_gc(phase, info):
+        if phase == "start" and inside[0]:
+            seen["in_tick"] += 1
+
+    def traced(t):  # the loop's policy is under test, not the law: a tick that leaves cycles
+        seen["ticks"] += 1
+        seen["left"] += sum(r() is not None for r in prev)
+        seen["auto_in_tick"] += gc.isenabled()
+        seen["frozen"] = max(seen["frozen"], gc.get_freeze_count())
+        inside[0] = True
+        try:
+            prev[:] = [_cycles(3 * gc.get_threshold()[0])]
+        finally:
+            inside[0] = False
+        if seen["ticks"] == 80:
+            agent.request_stop()
+
+    agent._tick = traced
+    gc.callbacks.append(on_gc)
+    try:
+        asyncio.run(asyncio.wait_for(agent._control(), 60))
+    finally:
+        gc.callbacks.remove(on_gc)
+    assert seen["ticks"] == 80
+    if between_ticks:
+        assert seen["in_tick"] == 0 and seen["left"] == 0 and seen["auto_in_tick"] == 0
+        assert seen["frozen"] > frozen0 and sum(agent.gc.passes) == seen["ticks"]
     else:
         assert seen["in_tick"] >= seen["ticks"] and seen["auto_in_tick"] == seen["ticks"]
         assert seen["frozen"] == frozen0

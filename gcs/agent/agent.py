@@ -68,6 +68,7 @@ from gcs.core.kernels import select as select_kernels
 from gcs.core.scenario import Mode, Projection, Scenario
 from gcs.core.tracks import TrackStore
 from gcs.service.fleet_links import FleetLinks, parse_url
+from gcs.service.gcpolicy import FlightGc
 from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GUARD_KINDS
@@ -133,6 +134,13 @@ class AgentOptions:
     """Seconds a setpoint may take effect early or late, or be held, and still keep every
     limit (the timing-robust projection, :mod:`gcs.core.robust`; in steps: at most the
     service's ``WALL_CLOCK_SLIP``)."""
+    gc_between_ticks: bool = True
+    """The garbage collector's passes between control ticks, not inside one, from the
+    first tick to the end of the flight (:class:`gcs.service.gcpolicy.FlightGc`, as the
+    service's ``ServiceOptions.gc_between_ticks``); off: CPython's automatic collection.
+    One policy per process: of several agents in one process the first one's loop runs
+    the passes (between its ticks, so never inside another's: the ticks are
+    synchronous)."""
 
 
 SCALED_EPOCH = 1.7e9
@@ -198,6 +206,8 @@ class FormationAgent:
     ) -> None:
         self.opt = options
         self.clock = clock = clock if clock is not None else WallClock()
+        self.gc = FlightGc(options.gc_between_ticks)
+        """The collector's policy in flight (``AgentOptions.gc_between_ticks``)."""
         if unix is None:
             unix = clock.unix if hasattr(clock, "unix") else WallClock().unix
         self.unix = unix
@@ -843,6 +853,13 @@ class FormationAgent:
             self._tg.create_task(self.links.hold_all(), name="hold")
 
     async def _control(self) -> None:
+        self.gc.start()  # after the kernel warm-up (run()): its garbage is frozen with it
+        try:
+            await self._control_loop()
+        finally:
+            self.gc.stop()
+
+    async def _control_loop(self) -> None:
         dt = self.local.scenario.dt
         opt = self.opt
         deadline = self.clock.now() + opt.connect_timeout
@@ -859,6 +876,7 @@ class FormationAgent:
                     f"vehicle {opt.vehicle} not ready after {opt.connect_timeout} s"
                 )
             self._tick(t)
+            self.gc.between_ticks()  # the tick's setpoint is out: the pass it would have had
             tau = self.tick.mission_time(t)
             sc = self.local.scenario  # a switch in flight changes it
             duration = sc.duration if opt.duration is None else opt.duration
