@@ -409,6 +409,28 @@ def chunks(n: int) -> list[range]:
     return [range(s, min(n, s + CHUNK)) for s in range(0, n, CHUNK)]
 
 
+def free_base(span: int = 100, tries: int = 50) -> int:
+    """A first port of ``span`` consecutive UDP ports on 127.0.0.1 that none is bound to
+    now (each bound once and released): two benchmark runs at once, or a test suite,
+    would otherwise share a fixed default and read each other's datagrams."""
+    rng = np.random.default_rng()
+    for _ in range(tries):
+        base = int(rng.integers(20000, 60000 - span))
+        socks = []
+        try:
+            for port in range(base, base + span):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {span} consecutive free UDP ports found in {tries} tries")
+
+
 def start_fleet(
     n: int,
     base: int,
@@ -1090,7 +1112,13 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 600, 1000])
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--base-port", type=int, default=30000)
+    ap.add_argument(
+        "--base-port",
+        type=int,
+        default=None,
+        help="the first of the UDP ports used (ours from it, the baseline's from it + 50); "
+        "default: a range of 100 free ones found by binding them",
+    )
     ap.add_argument("--json", metavar="FILE", help="write the figures as a JSON list")
     ap.add_argument("--no-baseline", action="store_true", help="measure ours only")
     ap.add_argument("--profile", metavar="PREFIX", help="cProfile ours in flight to PREFIX-N.prof")
@@ -1165,6 +1193,8 @@ def main() -> int:
         help="the same as --fleet-layout processes",
     )
     args = ap.parse_args()
+    if args.base_port is None:
+        args.base_port = free_base()
     layout = "processes" if args.fleet_processes else args.fleet_layout
     if layout == "auto":
         layout = "one"
