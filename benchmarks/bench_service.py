@@ -111,6 +111,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # ports.py: the tests' free port blocks
+
+from ports import free_port_block  # noqa: E402
 
 import gcs.core.controller as controller_mod  # noqa: E402
 from fcbase.errors import LinkTimeoutError  # noqa: E402
@@ -407,28 +410,6 @@ def cpu_seconds() -> float:
 
 def chunks(n: int) -> list[range]:
     return [range(s, min(n, s + CHUNK)) for s in range(0, n, CHUNK)]
-
-
-def free_base(span: int = 100, tries: int = 50) -> int:
-    """A first port of ``span`` consecutive UDP ports on 127.0.0.1 that none is bound to
-    now (each bound once and released): two benchmark runs at once, or a test suite,
-    would otherwise share a fixed default and read each other's datagrams."""
-    rng = np.random.default_rng()
-    for _ in range(tries):
-        base = int(rng.integers(20000, 60000 - span))
-        socks = []
-        try:
-            for port in range(base, base + span):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no {span} consecutive free UDP ports found in {tries} tries")
 
 
 def start_fleet(
@@ -1117,7 +1098,7 @@ def main() -> int:
         type=int,
         default=None,
         help="the first of the UDP ports used (ours from it, the baseline's from it + 50); "
-        "default: a range of 100 free ones found by binding them",
+        "default: a block of 100 free ones below the ephemeral range (tests/ports.py)",
     )
     ap.add_argument("--json", metavar="FILE", help="write the figures as a JSON list")
     ap.add_argument("--no-baseline", action="store_true", help="measure ours only")
@@ -1194,7 +1175,7 @@ def main() -> int:
     )
     args = ap.parse_args()
     if args.base_port is None:
-        args.base_port = free_base()
+        args.base_port = free_port_block(100)
     layout = "processes" if args.fleet_processes else args.fleet_layout
     if layout == "auto":
         layout = "one"

@@ -42,8 +42,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # ports.py: the tests' free port blocks
 
 import numpy as np  # noqa: E402
+from ports import free_port_block  # noqa: E402
 
 from gcs.mission import load_mission  # noqa: E402
 from protocol.clock import SimClock, WallClock  # noqa: E402
@@ -70,28 +72,6 @@ def fleet(n: int, scenario: str) -> FleetConfig:
 def _cpu_seconds() -> float:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
-
-
-def _free_base(n: int) -> int:
-    """A base port with n free consecutive UDP ports on 127.0.0.1."""
-    import random
-
-    rng = random.Random()
-    for _ in range(500):
-        base = rng.randrange(20000, 60000 - n)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
 
 
 def sink_main(base: int, n: int) -> int:
@@ -162,7 +142,7 @@ async def _run(n: int, scenario: str, speed: float, seconds: float, base: int) -
 
 
 def measure(n: int, scenario: str, seconds: float) -> dict[str, float]:
-    base = _free_base(n)
+    base = free_port_block(n)
     sink = subprocess.Popen(
         [sys.executable, __file__, "--sink", str(base), str(n)],
         stdout=subprocess.PIPE,
