@@ -13,6 +13,8 @@ included; ``tests/test_sitl_step_bytes.py`` pins a fleet's bytes with both):
   service's setpoints: a ``BatchEncoder`` whose ``jit`` is this module), the same
   (n, W) buffer and lengths in one loop instead of ~15 numpy calls;
 * :func:`pack_spans`: :func:`vehicle_sim.server.pack_spans` (a link's datagrams packed);
+* :func:`pack_groups`: :func:`gcs.service.fleet_links.pack_plan` (the service's
+  setpoints packed per address group: the frames copied once, no gathers or masks);
 * on the batched receive path, :func:`uniform_walk` (the server's walk of packed
   setpoints), :func:`crc_ok` (:func:`protocol.framebatch.crc_ok` for frames of one
   message) and :func:`payload_rows` (:func:`protocol.framebatch.payload_rows`).
@@ -41,6 +43,7 @@ __all__ = [
     "crc_ok",
     "frame_rows",
     "frames_by_sender",
+    "pack_groups",
     "pack_spans",
     "payload_rows",
     "uniform_walk",
@@ -320,6 +323,73 @@ def pack_spans(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
 
 
 @numba.njit(**_JIT)
+def _pack_groups(data, length, key, limit):  # pragma: no cover - compiled
+    m = key.shape[0]
+    g_n = 0
+    for j in range(m):
+        g_n = max(g_n, key[j] + 1)
+    size = np.zeros(g_n, dtype=np.int64)
+    cuts = np.zeros(g_n, dtype=np.int64)
+    block = np.full(g_n, -1, dtype=np.int64)
+    for j in range(m):  # each group's bytes and datagrams, its frames in frame order
+        g = key[j]
+        if g < 0:
+            continue
+        b = size[g] // limit
+        if b != block[g]:
+            block[g] = b
+            cuts[g] += 1
+        size[g] += length[j]
+    base = np.zeros(g_n + 1, dtype=np.int64)
+    first = np.zeros(g_n + 1, dtype=np.int64)
+    for g in range(g_n):
+        base[g + 1] = base[g] + size[g]
+        first[g + 1] = first[g] + cuts[g]
+    total, d = base[g_n], first[g_n]
+    buf = np.empty(total, dtype=np.uint8)
+    starts = np.empty(d, dtype=np.int64)
+    group = np.empty(d, dtype=np.int64)
+    fill = base[:g_n].copy()
+    slot = first[:g_n].copy()
+    block[:] = -1
+    for j in range(m):
+        g = key[j]
+        if g < 0:
+            continue
+        at = fill[g]
+        b = (at - base[g]) // limit
+        if b != block[g]:
+            block[g] = b
+            starts[slot[g]] = at
+            group[slot[g]] = g
+            slot[g] += 1
+        n = length[j]
+        buf[at : at + n] = data[j, :n]
+        fill[g] = at + n
+    ends = np.empty(d, dtype=np.int64)
+    for k in range(d - 1):
+        ends[k] = starts[k + 1]
+    if d:
+        ends[d - 1] = total
+    return buf, starts, ends, group
+
+
+def pack_groups(data: np.ndarray, length: np.ndarray, key: np.ndarray, limit: int) -> tuple:
+    """:func:`gcs.service.fleet_links.pack_plan` in one loop: the frames of ``data``
+    (m, W) uint8 (lengths ``length`` (m,)) with a group ``key`` (m,) (-1: none) back to
+    back, the groups in ascending key order, each group's frames in frame order; a
+    datagram starts at each frame that begins past a multiple of ``limit`` bytes counted
+    from its group's first byte. Returns (bytes, datagram starts, ends, groups) as lists."""
+    buf, starts, ends, group = _pack_groups(
+        np.ascontiguousarray(data),
+        np.asarray(length, dtype=np.int64),
+        np.asarray(key, dtype=np.int64),
+        int(limit),
+    )
+    return buf.tobytes(), starts.tolist(), ends.tolist(), group.tolist()
+
+
+@numba.njit(**_JIT)
 def _uniform_walk(buf, starts, ends):  # pragma: no cover - compiled
     d = starts.shape[0]
     size = 12 + np.int64(buf[starts[0] + 1])
@@ -380,4 +450,5 @@ def warm() -> None:
     crc_ok(buf, np.zeros(1, np.int64), one, 0)
     payload_rows(buf, np.zeros(1, np.int64), one, np.dtype([("a", "<u2")]))
     pack_spans(np.arange(3, dtype=np.int64), 2)
+    pack_groups(np.ones((2, 3), dtype=np.uint8), np.ones(2, np.int64), np.zeros(2, np.int64), 2)
     uniform_walk(buf, np.zeros(1, np.int64), np.ones(1, np.int64))

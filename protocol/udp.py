@@ -475,6 +475,24 @@ class UdpEndpoint:
         """Send ``data`` to ``addr`` only."""
         self._sendto(data, addr)
 
+    def send_spans(self, data: bytes, starts, ends, addr: Address) -> None:
+        """Send ``data[starts[k]:ends[k]]`` to ``addr`` for each k, in order (what
+        :meth:`send_to` does for each, with the counters added up once)."""
+        sendto = self._sock.sendto
+        sent = sent_bytes = errors = 0
+        for x, y in zip(starts, ends, strict=True):
+            try:
+                sendto(data[x:y], addr)
+            except OSError:  # includes a full send buffer: UDP may lose a datagram
+                errors += 1
+                continue
+            sent += 1
+            sent_bytes += y - x
+        st = self.stats
+        st.tx_datagrams += sent
+        st.tx_bytes += sent_bytes
+        st.tx_errors += errors
+
     def send_many(self, datagrams: Iterable[bytes | memoryview]) -> None:
         """Send each datagram to every destination (what :meth:`send` does for each, with
         the destinations looked up once and the counters added up once)."""

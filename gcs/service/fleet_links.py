@@ -20,7 +20,6 @@ no clock but the injected one.
 from __future__ import annotations
 
 import asyncio
-import itertools
 import logging
 import math
 from pathlib import Path
@@ -230,6 +229,38 @@ def px4_setpoint_fields(stamp_s, sysids, refs, idx, home_up, vertical, climb_rat
         "vy": refs[idx, 0],
         **(vertical if vertical is not None else {"z": home_up[idx] - refs[idx, 2]}),
     }
+
+
+def pack_plan(data: np.ndarray, length: np.ndarray, key: np.ndarray, jit=None) -> tuple:
+    """How the frames of a batch (``data`` (m, W) uint8, ``length`` (m,)) go out packed,
+    for every address group at once: frame j belongs to group ``key[j]`` (-1: none, left
+    out). Returns (the frames back to back as bytes, the groups in ascending key order and
+    each group's frames in frame order; each datagram's start and end offset in them; its
+    group), as lists: a datagram starts at each frame of a group that begins past a
+    multiple of :data:`PACK_BYTES` counted from the group's first byte (so it stays under
+    PACK_BYTES plus one frame). No Python per group or per frame; ``jit``:
+    :mod:`protocol.encodejit`, whose :func:`~protocol.encodejit.pack_groups` does it in
+    one compiled loop (the same bytes and cuts)."""
+    if jit is not None:
+        return jit.pack_groups(data, length, key, PACK_BYTES)
+    have = np.flatnonzero(key >= 0)
+    if not have.size:
+        return b"", [], [], []
+    order = have[np.argsort(key[have], kind="stable")]
+    ks = key[order]
+    ln = length[order].astype(np.int64)
+    packed = data[order][np.arange(data.shape[1]) < ln[:, None]].tobytes()
+    ends = np.cumsum(ln)
+    starts = ends - ln
+    first = np.empty(ks.size, dtype=bool)
+    first[0] = True
+    np.not_equal(ks[1:], ks[:-1], out=first[1:])
+    # each frame's offset in its own group's bytes, in blocks of PACK_BYTES
+    block = (starts - starts[first][np.cumsum(first) - 1]) // PACK_BYTES
+    cut = first.copy()
+    cut[1:] |= block[1:] != block[:-1]
+    at = starts[cut]
+    return packed, at.tolist(), [*at[1:].tolist(), int(ends[-1])], ks[cut].tolist()
 
 
 class FleetLinks:
@@ -557,25 +588,18 @@ class FleetLinks:
 
     def _send_packed(self, batch, key: np.ndarray, dests: list) -> None:
         """The frames j with an address group (``key[j] >= 0``), packed per group into
-        datagrams of about :data:`PACK_BYTES` at most, each group's in frame order."""
-        data, lens = batch.data, batch.length.astype(np.int64)
-        cols = np.arange(data.shape[1])
-        have = np.flatnonzero(key >= 0)
-        order = have[np.argsort(key[have], kind="stable")]
-        ks = key[order]
-        firsts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        for a, b in zip(firsts.tolist(), np.r_[firsts[1:], ks.size].tolist(), strict=True):
-            sel = order[a:b]
-            ln = lens[sel]
-            packed = data[sel][cols < ln[:, None]].tobytes()  # the frames back to back
-            ends = np.cumsum(ln)
-            starts = ends - ln
-            # a datagram starts at each frame that begins past a multiple of PACK_BYTES
-            cut = np.flatnonzero(np.diff(starts // PACK_BYTES, prepend=-1))
-            bounds = np.r_[starts[cut], ends[-1]].tolist()
-            ep, addr = dests[int(ks[a])]
-            for x, y in itertools.pairwise(bounds):
-                ep.send_to(packed[x:y], addr)
+        datagrams of about :data:`PACK_BYTES` at most, each group's in frame order, the
+        groups in key order (:func:`pack_plan`: one pass for every group)."""
+        packed, starts, ends, group = pack_plan(batch.data, batch.length, key, self._sp_encoder.jit)
+        a, m = 0, len(group)
+        while a < m:  # one run of datagrams per address group
+            g = group[a]
+            b = a + 1
+            while b < m and group[b] == g:
+                b += 1
+            ep, addr = dests[g]
+            ep.send_spans(packed, starts[a:b], ends[a:b], addr)
+            a = b
 
     def signing_problem(self, i: int) -> str | None:
         """Why vehicle i's frames are refused by signing (e.g. a wrong key), or None."""
