@@ -277,11 +277,21 @@ class FollowLog:
     def __init__(self, n: int) -> None:
         self.on = np.full(n, np.inf)
         self.off = np.full(n, -np.inf)
+        self._now: tuple | None = None
 
     @property
     def now(self) -> np.ndarray:
-        """(n,) vehicles following the references now (their last switch was in)."""
-        return (self.on > self.off) & (self.on < np.inf)
+        """(n,) vehicles following the references now (their last switch was in);
+        read-only, kept until ``on`` or ``off`` is replaced (they are replaced, never
+        written in place: a tick asks for it five to seven times between switches)."""
+        on, off = self.on, self.off
+        got = self._now
+        if got is not None and got[0] is on and got[1] is off:
+            return got[2]
+        now = (on > off) & (on < np.inf)
+        now.flags.writeable = False
+        self._now = (on, off, now)
+        return now
 
     def engage(self, who: np.ndarray, t: float | np.ndarray) -> None:
         """Vehicles ``who`` (n,) follow the references from step time ``t`` on."""

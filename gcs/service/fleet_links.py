@@ -542,6 +542,8 @@ class FleetLinks:
         """:func:`gcs.service.dialect.split` from the links' table (no per-vehicle call)."""
         assert self.table is not None
         by = self.table.dialect[idx]
+        if not by.any():  # (every vehicle PX4, the first dialect: the same dict)
+            return {DIALECTS[0]: idx.copy()} if idx.size else {}
         return {d: idx[by == j] for j, d in enumerate(DIALECTS) if (by == j).any()}
 
     def _send_rows(self, batch, rows: np.ndarray) -> None:

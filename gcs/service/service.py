@@ -482,13 +482,13 @@ class FormationService:
         # left OFFBOARD during the mission is a failsafe; the tick dates every switch so
         # that its prediction knows which setpoints each vehicle flew (docs/service.md)
         offboard = self.fleet.offboard_mask()
-        mine = np.zeros(self.n, dtype=bool)
-        mine[idx] = True
         heard = self.fleet.heartbeat_times()
-        keep = self.engaged.copy()
-        lost = self.tick.note_modes(
-            t, np.where(mine, offboard, keep), np.where(mine, heard, -np.inf)
-        )
+        if idx.size < self.n:  # (sent to every vehicle: the selects give these themselves)
+            mine = np.zeros(self.n, dtype=bool)
+            mine[idx] = True
+            offboard = np.where(mine, offboard, self.engaged)
+            heard = np.where(mine, heard, -np.inf)
+        lost = self.tick.note_modes(t, offboard, heard)
         if self.t0 is not None and not self.held:
             self.rec.offboard_losses += lost
         if self.held or not (opt.reengage or self.t0 is None):

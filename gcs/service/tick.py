@@ -517,8 +517,9 @@ class ControlTick:
         if left.any():
             z = self.tracks.read(np.arange(self.n), np.where(left, when, t))[0][:, 2]
             self.hold_z[left] = z[left]
-        log.disengage(left, when)
-        log.engage(came, when)
+            log.disengage(left, when)
+        if came.any():  # (disengage and engage change nothing for no vehicle)
+            log.engage(came, when)
         self.engaged[:] = log.now
         k = int(left.sum())
         self.offboard_lost += k
