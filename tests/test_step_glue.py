@@ -79,19 +79,23 @@ def test_observe_lag_with_numba_is_numpys(seed):
 
 
 @pytest.mark.timeout(60)
-def test_the_kept_references_are_the_stacked_ones():
+@pytest.mark.parametrize("slack", [1, 2, 4, 20])
+def test_the_kept_references_are_the_stacked_ones(slack):
+    """Every step, across the buffer's front several times (session 17: a view of a
+    buffer twice as deep, not a stack a step), and after the fleet's shape changes."""
     n = 12
     sc = synthetic(n, "ring", duration=60.0, dt=DT)
     ctl = FormationController(
-        sc, timing_robust=True, timing_slack=4, climb_rate=True, kernels="numpy"
+        sc, timing_robust=True, timing_slack=slack, climb_rate=True, kernels="numpy"
     )
     rng = np.random.default_rng(1)
     want = None
-    for k in range(12):
-        refs = rng.normal(0, 5, (n, 3))
+    for k in range(6 * slack + 7):
+        rows = n if k != 3 * slack + 2 else n - 1  # one step of another shape: anew
+        refs = rng.normal(0, 5, (rows, 3))
         ctl._keep_refs(refs)
-        keep = [] if want is None else list(want)
-        want = np.stack([refs, *keep][:4])
+        keep = [] if want is None or want.shape[1:] != refs.shape else list(want)
+        want = np.stack([refs, *keep][:slack])
         assert same(ctl._last_refs, want), k
         refs[:] = np.nan  # the caller's array is not kept
         assert same(ctl._last_refs, want), k

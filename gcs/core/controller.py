@@ -224,7 +224,10 @@ class FormationController:
         self.timing_slack = int(timing_slack)
         self.hold_safe = bool(hold_safe) and self.timing_robust
         self._last_refs: np.ndarray | None = None
-        """(m, n, 3) the references of the last m ≤ timing_slack steps, newest first."""
+        """(m, n, 3) the references of the last m ≤ timing_slack steps, newest first (a
+        view of :attr:`_refs_ring`, rewritten by the next steps: read, not kept)."""
+        self._refs_ring: np.ndarray | None = None
+        self._refs_at = 0
         self.robust_fallbacks = 0
         """Vehicle-steps where the timing-robust set was empty (on-time limits still kept)."""
         self._robust_work: dict = {}
@@ -442,11 +445,27 @@ class FormationController:
         return Command(refs, u_raw, u, pxy, pz, fb, outside)
 
     def _keep_refs(self, refs: np.ndarray) -> None:
-        """With ``timing_robust``, remember the references of the last steps."""
-        if self.timing_robust:
-            old = self._last_refs
-            keep = [] if old is None or old.shape[1:] != refs.shape else list(old)
-            self._last_refs = np.stack([refs, *keep][: self.timing_slack])
+        """With ``timing_robust``, remember the references of the last steps: the newest
+        before the kept ones, at most ``timing_slack`` (what ``np.stack`` of them gives),
+        as a view of a buffer twice as deep that the newest is written in front of (the
+        kept ones move to its back once every ``timing_slack`` steps, not all of them every
+        step: 20 steps of (n, 3) at Δt 0.01 s)."""
+        if not self.timing_robust:
+            return
+        k = self.timing_slack
+        old = self._last_refs
+        ring = self._refs_ring
+        if old is None or old.shape[1:] != refs.shape or ring is None:
+            ring = self._refs_ring = np.empty((2 * k, *refs.shape))
+            at, m = 2 * k - 1, 1
+        else:
+            at, m = self._refs_at - 1, min(old.shape[0] + 1, k)
+            if at < 0:  # the front is reached: the kept ones to the back
+                ring[2 * k - m + 1 :] = ring[: m - 1]
+                at = 2 * k - m
+        ring[at] = refs
+        self._refs_at = at
+        self._last_refs = ring[at : at + m]
 
     def _consensus_jit(self, jit, t, state, reads, sample_times, links, phase) -> np.ndarray:
         """u (n, 3) of :func:`row_values_t` + :func:`consensus_command_t` in one compiled
