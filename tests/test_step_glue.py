@@ -6,6 +6,7 @@
   re-engaged vehicles;
 * :meth:`FormationController._keep_refs`: the np.stack of the newest references before the
   kept ones, every step (the caller's array not kept);
+* :attr:`gcs.core.predict.FollowLog.now` kept between switches: the mask computed afresh;
 * :func:`gcs.core.predict.read_ahead` with numba in one pass (kernels.replay.reads_ahead):
   the numpy reads, rows past the newest sample and within the samples mixed.
 """
@@ -18,7 +19,7 @@ import pytest
 pytest.importorskip("numba")
 
 from gcs.core.controller import FormationController
-from gcs.core.predict import Predictor, read_ahead
+from gcs.core.predict import FollowLog, Predictor, read_ahead
 from gcs.core.tracks import TrackStore
 from gcs.mission.synthetic import synthetic
 from gcs.service.tick import ControlTick
@@ -270,3 +271,26 @@ def test_the_bench_flight_with_numba_is_numpys(monkeypatch):
     assert ra == rb and oa == ob and ea == eb
     assert same(ha, hb)
     assert oa > 0
+
+
+@pytest.mark.timeout(60)
+def test_the_kept_follow_mask_is_the_one_computed_afresh():
+    """FollowLog.now (kept until ``on`` or ``off`` is replaced, session 17) against its
+    formula after random engages and disengages, masks with no vehicle among them, and
+    read-only (a caller writing into it would change the next caller's mask)."""
+    n = 30
+    log = FollowLog(n)
+    rng = np.random.default_rng(7)
+    t = 0.0
+    for k in range(200):
+        t += 0.02
+        who = rng.random(n) < (0.0 if k % 4 == 0 else 0.3)
+        if rng.random() < 0.5:
+            log.engage(who, t)
+        else:
+            log.disengage(who, t - 0.01 * rng.integers(0, 3))
+        want = (log.on > log.off) & (log.on < np.inf)
+        got = log.now
+        assert np.array_equal(got, want), k
+        assert log.now is got  # (kept)
+        assert not got.flags.writeable
