@@ -6,6 +6,7 @@
   re-engaged vehicles;
 * :meth:`FormationController._keep_refs`: the np.stack of the newest references before the
   kept ones, every step (the caller's array not kept);
+* :attr:`gcs.core.predict.FollowLog.now` kept between switches: the mask computed afresh;
 * :func:`gcs.core.predict.read_ahead` with numba in one pass (kernels.replay.reads_ahead):
   the numpy reads, rows past the newest sample and within the samples mixed.
 """
@@ -18,7 +19,7 @@ import pytest
 pytest.importorskip("numba")
 
 from gcs.core.controller import FormationController
-from gcs.core.predict import Predictor, read_ahead
+from gcs.core.predict import FollowLog, Predictor, read_ahead
 from gcs.core.tracks import TrackStore
 from gcs.mission.synthetic import synthetic
 from gcs.service.tick import ControlTick
@@ -79,19 +80,23 @@ def test_observe_lag_with_numba_is_numpys(seed):
 
 
 @pytest.mark.timeout(60)
-def test_the_kept_references_are_the_stacked_ones():
+@pytest.mark.parametrize("slack", [1, 2, 4, 20])
+def test_the_kept_references_are_the_stacked_ones(slack):
+    """Every step, across the buffer's front several times (session 17: a view of a
+    buffer twice as deep, not a stack a step), and after the fleet's shape changes."""
     n = 12
     sc = synthetic(n, "ring", duration=60.0, dt=DT)
     ctl = FormationController(
-        sc, timing_robust=True, timing_slack=4, climb_rate=True, kernels="numpy"
+        sc, timing_robust=True, timing_slack=slack, climb_rate=True, kernels="numpy"
     )
     rng = np.random.default_rng(1)
     want = None
-    for k in range(12):
-        refs = rng.normal(0, 5, (n, 3))
+    for k in range(6 * slack + 7):
+        rows = n if k != 3 * slack + 2 else n - 1  # one step of another shape: anew
+        refs = rng.normal(0, 5, (rows, 3))
         ctl._keep_refs(refs)
-        keep = [] if want is None else list(want)
-        want = np.stack([refs, *keep][:4])
+        keep = [] if want is None or want.shape[1:] != refs.shape else list(want)
+        want = np.stack([refs, *keep][:slack])
         assert same(ctl._last_refs, want), k
         refs[:] = np.nan  # the caller's array is not kept
         assert same(ctl._last_refs, want), k
@@ -266,3 +271,26 @@ def test_the_bench_flight_with_numba_is_numpys(monkeypatch):
     assert ra == rb and oa == ob and ea == eb
     assert same(ha, hb)
     assert oa > 0
+
+
+@pytest.mark.timeout(60)
+def test_the_kept_follow_mask_is_the_one_computed_afresh():
+    """FollowLog.now (kept until ``on`` or ``off`` is replaced, session 17) against its
+    formula after random engages and disengages, masks with no vehicle among them, and
+    read-only (a caller writing into it would change the next caller's mask)."""
+    n = 30
+    log = FollowLog(n)
+    rng = np.random.default_rng(7)
+    t = 0.0
+    for k in range(200):
+        t += 0.02
+        who = rng.random(n) < (0.0 if k % 4 == 0 else 0.3)
+        if rng.random() < 0.5:
+            log.engage(who, t)
+        else:
+            log.disengage(who, t - 0.01 * rng.integers(0, 3))
+        want = (log.on > log.off) & (log.on < np.inf)
+        got = log.now
+        assert np.array_equal(got, want), k
+        assert log.now is got  # (kept)
+        assert not got.flags.writeable
