@@ -539,3 +539,38 @@ def test_a_never_heard_vehicle_reads_nan_at_any_time_without_a_warning():
             states, used = tracks.read(who, np.array([at, never]))
             assert np.array_equal(states[0], heard)
             assert np.isnan(states[1]).all() and used[1] == -np.inf
+
+
+def test_the_neighbour_watch_logs_a_fleet_lost_at_once_in_one_line(caplog):
+    """A link's whole fleet lost in one tick (or a starved service's): one line per kind
+    of change that counts and lists them, not a line per vehicle; every vehicle is still
+    in the events. A few at once keep a line each."""
+    from dataclasses import replace
+
+    from gcs.mission.synthetic import synthetic
+    from gcs.service.tick import LOG_EACH_UP_TO, LOG_LISTED
+
+    sc = replace(synthetic(60, "ring"), duration=1.0)
+    events: list = []
+    watch = NeighbourWatch(sc.n, 2.0, 1.0, events)
+    alive = np.ones(sc.n, dtype=bool)
+    watch.update(sc, 0.0, alive)
+    alive[5:55] = False  # 50 lost
+    with caplog.at_level(logging.WARNING, logger="gcs.service"):
+        watch.update(sc, 3.0, alive)
+    lines = [r.getMessage() for r in caplog.records if "topology switch" in r.getMessage()]
+    assert lines == [
+        "topology switch: 50 vehicles lost (no telemetry for 2 s) at mission time 3.00 s: "
+        + ", ".join(str(v) for v in sc.vehicle_ids[5 : 5 + LOG_LISTED])
+        + f" and {50 - LOG_LISTED} more (each one in the run's events)"
+    ]
+    assert [e["vehicle"] for e in events] == list(sc.vehicle_ids[5:55])
+    assert not any(e["alive"] for e in events)
+    caplog.clear()
+    alive[5 : 5 + LOG_EACH_UP_TO] = True  # a few back, one line each
+    with caplog.at_level(logging.WARNING, logger="gcs.service"):
+        watch.update(sc, 4.0, alive)
+    lines = [r.getMessage() for r in caplog.records if "topology switch" in r.getMessage()]
+    assert len(lines) == LOG_EACH_UP_TO
+    assert all("rejoined (after 1 s of steady telemetry)" in x for x in lines)
+    assert [e["vehicle"] for e in events[50:]] == list(sc.vehicle_ids[5 : 5 + LOG_EACH_UP_TO])

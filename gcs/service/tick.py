@@ -154,6 +154,13 @@ class KnownLag:
         """Nothing to learn (same signature as :meth:`LagEstimator.update`)."""
 
 
+LOG_EACH_UP_TO = 8
+"""Up to this many vehicles lost (or rejoined) at one tick get a log line each; more
+(a link's whole fleet, a starved service) get one line that lists the first
+:data:`LOG_LISTED` (the run's events keep every one)."""
+LOG_LISTED = 20
+
+
 class NeighbourWatch:
     """Notices link-health changes of the fleet (vehicles lost or rejoined) and warns
     when the union of the live graphs loses its directed spanning tree; each is logged
@@ -172,21 +179,36 @@ class NeighbourWatch:
         self._alive_prev = alive.copy()
         if prev is None or np.array_equal(prev, alive):
             return
-        for i in np.nonzero(prev != alive)[0]:
+        changed = np.nonzero(prev != alive)[0]
+        ids = sc.vehicle_ids
+        self.events.extend(
+            {"t": tau, "event": "link", "vehicle": ids[i], "alive": bool(alive[i])}
+            for i in changed
+        )
+        for came in (False, True):
+            rows = changed[alive[changed] == came]
             what = (
                 f"rejoined (after {self.rejoin_after:g} s of steady telemetry)"
-                if alive[i]
+                if came
                 else f"lost (no telemetry for {self.lost_after:g} s)"
             )
-            log.warning(
-                "topology switch: vehicle %d %s at mission time %.2f s",
-                sc.vehicle_ids[i],
-                what,
-                tau,
-            )
-            self.events.append(
-                {"t": tau, "event": "link", "vehicle": sc.vehicle_ids[i], "alive": bool(alive[i])}
-            )
+            if len(rows) <= LOG_EACH_UP_TO:
+                for i in rows:
+                    log.warning(
+                        "topology switch: vehicle %d %s at mission time %.2f s", ids[i], what, tau
+                    )
+            else:  # a whole link's fleet at once: one line, not hundreds in one tick
+                shown = ", ".join(str(ids[i]) for i in rows[:LOG_LISTED])
+                more = f" and {len(rows) - LOG_LISTED} more" if len(rows) > LOG_LISTED else ""
+                log.warning(
+                    "topology switch: %d vehicles %s at mission time %.2f s: %s%s "
+                    "(each one in the run's events)",
+                    len(rows),
+                    what,
+                    tau,
+                    shown,
+                    more,
+                )
         seq = sc.phase_at(tau).switching.sequence
         edges = {
             e for name in seq for e in sc.topologies[name].edges if alive[e[0]] and alive[e[1]]
