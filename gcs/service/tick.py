@@ -182,8 +182,7 @@ class NeighbourWatch:
         changed = np.nonzero(prev != alive)[0]
         ids = sc.vehicle_ids
         self.events.extend(
-            {"t": tau, "event": "link", "vehicle": ids[i], "alive": bool(alive[i])}
-            for i in changed
+            {"t": tau, "event": "link", "vehicle": ids[i], "alive": bool(alive[i])} for i in changed
         )
         for came in (False, True):
             rows = changed[alive[changed] == came]
