@@ -27,6 +27,14 @@ tick), and :func:`_group_clear` bounds how far each test's value can move over i
 start keeps every limit for sure is cleared at the cost of about one start (on a switch
 tick at n = 1000 it spares 41 % of the start tests; docs/benchmarks.md, session 15), and
 runs the per-start passes over each vehicle's starts padded to whole vectors.
+
+After a topology switch the group test clears little in the search's last rounds (its
+disc of starts is wide, and the points are near the feasible run's end): there
+:func:`held_search_pruned` first tries a segment certificate, the transpose of the
+group test: over a disc of references holding a vehicle's whole run of in-band points
+(the round's points lie on one segment), each start's held-path tests bounded by
+Lipschitz bounds in v (:func:`_segment_pass`, branch-free over the starts); where every
+start keeps them, the run is feasible without a test of each point.
 """
 
 from __future__ import annotations
@@ -737,24 +745,227 @@ def _pad_starts(q_re, q_im, q_abs, col, pad_re, pad_im, pad_abs):
         pad_abs[j] = q_abs[col, jj]
 
 
+SEGMENT_MIN = 3
+""":func:`held_search_pruned` tries the segment certificate (:func:`_segment_pass`) on a
+vehicle's run of in-band points when it has at least this many (fewer: the per-point tests
+cost about what the certificate does)..."""
+
+SEGMENT_SPAN = 32.0
+"""... and when the disc holding them has a radius below 1/SEGMENT_SPAN of its centre's
+speed: on the service's switch ticks the search's first two rounds (runs ~600 and ~60 m/s
+long at ~580 m/s) it clears in 1 % and 6 % of the vehicles, its last two (~8 and ~1 m/s)
+in 42–45 %."""
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _dist0(pr, pi, dr, di):
+    """The distance from 0 to the segment p + s·d, s ∈ [0, 1] (computed)."""
+    dd = dr * dr + di * di
+    s = -(pr * dr + pi * di) / (dd if dd > 0.0 else 1.0)
+    s = min(max(s, 0.0), 1.0)
+    xr = pr + s * dr
+    xi = pi + s * di
+    return math.sqrt(xr * xr + xi * xi)
+
+
+@numba.njit(**_JIT)
+def _run_delta(vc_re, vc_im, t, k0, k1):
+    """How far the points vc[k0 … k1, t] lie from the segment between the first and the
+    last of them, at most (raised for its rounding; +inf where one is not finite): numpy
+    computes the points from one straight segment, so they are off it by a few ulps of
+    their division by 1 − e."""
+    ar = vc_re[k0, t]
+    ai = vc_im[k0, t]
+    dr = vc_re[k1, t] - ar
+    di = vc_im[k1, t] - ai
+    worst = 0.0
+    for k in range(k0 + 1, k1):
+        x = _dist0(ar - vc_re[k, t], ai - vc_im[k, t], dr, di)
+        if not x <= worst:  # NaN too: then no disc holds the points
+            worst = x if math.isfinite(x) else math.inf
+    scale = abs(ar) + abs(ai) + abs(vc_re[k1, t]) + abs(vc_im[k1, t])
+    return worst * (1.0 + 1e-6) + 1e-12 * scale
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _newton(y, kap):
+    """One Newton step towards the root of y³ + 2y − κ (from above it stays above)."""
+    y2 = y * y
+    return y - (y2 * y + 2.0 * y - kap) / (3.0 * y2 + 2.0)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _acc_top(qr, qi, aq, dr, di):
+    """(U, |d|, q·d, 1/|d|): an upper bound U of the held path's τ·a maximum from q under
+    the reference q + d (max(0, min(K, |d|)), tightened by the cubic's root from above
+    where that is sure, as :func:`_group_clear`), raised for its rounding."""
+    D = math.sqrt(dr * dr + di * di)
+    inv = 1.0 / (D if D > 0.0 else 1.0)
+    qd = qr * dr + qi * di
+    K = qd * inv + D
+    U = max(0.0, min(K, D))
+    hh = abs((dr * qi - di * qr) * inv)
+    kap = K / (hh if hh > 0.0 else 1.0)
+    y = min(0.5 * kap, math.sqrt(abs(kap)))
+    # ROOT_STEPS (4) Newton steps, unrolled: a loop here would keep the caller's loop
+    # over the starts from vectorising
+    y = _newton(_newton(_newton(_newton(y, kap), kap), kap), kap)
+    y = y * (1.0 + 1e-9)
+    y2 = y * y
+    res = y2 * y + 2.0 * y - kap
+    sure = (hh > 0.0) & (K > 0.0) & (res > 1e-12 * (abs(y2 * y) + 2.0 * abs(y) + abs(kap)))
+    top = max(hh * y2 * math.sqrt(y2 + 1.0) * (1.0 + 1e-12), 0.0)
+    U = min(U, top) if sure else U  # a select: the loop stays branch-free
+    return U + 1e-12 * (aq + D + U), D, qd, inv
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _segment_pass(
+    q_re, q_im, q_abs, mr, mi, R, Vx, tv, et, v_min, v_max, a_min, a_max, w_min, w_max,
+    tol, dt,
+):  # fmt: skip
+    """How many of one vehicle's starts (``q_*`` (S,) contiguous) certainly keep every
+    limit, in the first step and held forever (the plain search's exact test, less the
+    |v_c| band, which the caller has), for every reference v in the disc |v − m| ≤ R
+    (m = (mr, mi)) whose speed is ≤ ``Vx``: a run of a round's points inside it is then
+    feasible at once, without a test of each point (:func:`held_search_pruned`; finite
+    m, R and Vx). Branch-free: vectorises.
+
+    The held path's tests are :func:`held_candidate`'s with :data:`GROUP_MARGIN` times
+    its margins (taken at upper bounds of their scales over the disc), bounded over the
+    disc from their values at m by how far they can move (|v − m| ≤ R, |d| ≤ |m − q| + R):
+
+    * the speed maximum max(|q|, |v|) by ``Vx``, below v_max;
+    * the path from q to v lies within s·R ≤ R of the path to m (p(s) = q + s(v − q)), so
+      its distance from 0 is ≥ Pm = dist(0, [q, m]) − R: the speed minimum keeps
+      min(v_min, |q|) by that, and Pm bounds the constants below;
+    * a(0) = q̂·v − |q| (τ·a at s = 0; the acceleration's minimum along the path is
+      a(0) or 0) within R of its value at m;
+    * the acceleration maximum M(v) = max_s φ(s, v), φ = τ·a = (1 − s)·p̂·d: ∂φ/∂v along a
+      unit u is (1 − s)(p̂·u + s·d⊥·u/|p|), |d⊥| = |cross(q, v)|/|p|, so |∇_v φ| ≤
+      (1 − s)(1 + s·C/Pm²) ≤ 1 + C/(4Pm²) = L (C = |cross(q, m)| + |q|·R ≥ |cross(q, v)|):
+      M(v) ≤ U(m) + L·R, U the upper bound of :func:`_acc_top`;
+    * the heading rate's magnitude Ω(v) = max_s |cross(q, v)|(1 − s)/(τ|p_v(s)|²) ≤
+      C·max_s (1 − s)/|p_v(s)|²/τ, and |p_v(s)| ≥ |p_m(s)| − s·R ≥ |p_m(s)|·Pm/P0
+      (P0 = Pm + R ≤ |p_m(s)|), so Ω(v) ≤ C·F(m)·(P0/Pm)²/τ with F(m) = max_s (1 −
+      s)/|p_m(s)|² = (1 − s*)/|p_m(s*)|², s* = clip(1 − |m|/|m − q|, 0, 1) (the only
+      stationary point), kept below min(ω_max, −ω_min).
+
+    The first step (to e = e_t·q + (1 − e_t)·v, the path's point after Δt) then keeps its
+    limits too, so it is not tested: its speed change is the integral of the path's
+    acceleration over Δt, inside ((a_min + m_a/τ)·Δt, (a_max − m_a/τ)·Δt) (m_a the
+    acceleration's margin), and its speed inside (min(v_min, |q|), v_max) by the held
+    speed bounds, so inside the rate band [lo, hi] of :func:`gcs.core.projection.rate_band`
+    for a start below v_max (hi ≥ min(v_max, |q| + a_max·Δt) there; a start above v_max
+    must return at a_min, which the held path need not: not cleared); its turn is the
+    integral of the heading rate, of magnitude below ω_l·Δt·(1 − m) < π (e_t =
+    exp(−Δt/τ), the model's). Each by a margin (m_a·Δt/τ, m·ω_l·Δt) kept above 1e-13 of
+    the step's speeds and 1e-12 rad, a hundred times and more the few ulps by which
+    numpy's first-step test rounds (else nothing clears).
+
+    NaN fails every comparison (a start with a NaN part is not counted)."""
+    S = q_re.shape[0]
+    M = GROUP_MARGIN * tol
+    wl = min(w_max, -w_min)
+    # the first step's turn by the heading rate's margin, well above its rounding
+    odd = (a_max > 0.0) & (a_min < 0.0) & (wl > 0.0) & (tv > 0.0) & (et > 0.0) & (et < 1.0)
+    odd &= (wl * dt < 1.0) & (M * wl * dt > 1e-12 * (1.0 + wl * dt))
+    step = abs(a_min * dt) + abs(a_max * dt)
+    Vm = math.sqrt(mr * mr + mi * mi)
+    n = 0
+    for j in range(S):
+        qr = q_re[j]
+        qi = q_im[j]
+        aq = q_abs[j]
+        ok = odd & (qr - qr == 0.0) & (qi - qi == 0.0) & (aq - aq == 0.0) & (aq < v_max)
+        dr = mr - qr
+        di = mi - qi
+        U, Dm, qd, inv = _acc_top(qr, qi, aq, dr, di)
+        Dx = Dm + R
+        ms = M * (aq + Dx + Vx + 1.0)
+        ok &= Vx < v_max - ms
+        # the held paths' distance from 0 (the path to m's, as _dist0 with 1/|d| known)
+        sm = min(max(-qd * inv * inv, 0.0), 1.0)
+        pr = qr + sm * dr
+        pi = qi + sm * di
+        Pm = math.sqrt(pr * pr + pi * pi) - R - 1e-12 * (aq + Vx)
+        ok &= (Pm > 0.0) & (Pm > min(v_min, aq) + ms)
+        # the acceleration's margin, over Δt, well above the first step's rounding
+        ma = M * (aq + Dx + 1.0)
+        ok &= ma * dt > 1e-13 * tv * (aq + Vx + step)
+        # the held path's acceleration at s = 0 (τ units): q·d/|q| − R > tv·a_min + ma,
+        # times |q| > 0
+        a0 = qd - (R + 1e-12 * (aq + Dx)) * aq
+        ok &= (aq > 0.0) & (a0 > (tv * a_min + ma) * aq) & (tv * a_min + ma < 0.0)
+        # its maximum: U + (1 + C/(4Pm²))·R < tv·a_max − ma, times 4Pm² > 0
+        cross = abs(qr * mi - qi * mr)
+        C = cross + aq * R + 1e-12 * aq * Vx
+        P2 = Pm * Pm
+        ok &= (U + R - (tv * a_max - ma)) * (4.0 * P2) + C * R < 0.0
+        # the heading rate: C·F(m)·(P0/Pm)²/τ < wl − mw, F(m) = (1 − s*)/|p(s*)|² at
+        # s* = clip(1 − |m|/|d|), times τ·Pm²·|p(s*)|² > 0
+        ss = min(max(1.0 - Vm * inv, 0.0), 1.0)
+        pr = qr + ss * dr
+        pi = qi + ss * di
+        r2 = pr * pr + pi * pi
+        P0 = Pm + R
+        left = C * (1.0 - ss) * (1.0 + 1e-10) * (P0 * P0)
+        right = (wl * tv * P2 - M * (wl * tv * P2 + aq * Vx)) * r2
+        ok &= (r2 > 0.0) & (left < right)
+        n += np.int64(ok)
+    return n
+
+
+@numba.njit(**_JIT)
+def _run_disc(vc_re, vc_im, t, k0, k1):
+    """(m_re, m_im, R, Vx) of the points vc[k0 … k1, t] (k1 > k0): the disc about the
+    middle of the segment between the first and the last, of radius half its length plus
+    how far any point lies off it (:func:`_run_delta`), holds every point, and Vx bounds
+    their speeds (|v| is convex: the ends' largest, plus that distance)."""
+    ar = vc_re[k0, t]
+    ai = vc_im[k0, t]
+    br = vc_re[k1, t]
+    bi = vc_im[k1, t]
+    delta = _run_delta(vc_re, vc_im, t, k0, k1)
+    R = 0.5 * math.sqrt((br - ar) ** 2 + (bi - ai) ** 2) * (1.0 + 1e-12) + delta
+    Vx = max(math.sqrt(ar * ar + ai * ai), math.sqrt(br * br + bi * bi)) + delta
+    return 0.5 * (ar + br), 0.5 * (ai + bi), R, Vx
+
+
 @numba.njit(**_JIT)
 def held_search_pruned(
     q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
     w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status, centre, rho, stats,
 ):  # fmt: skip
-    """:func:`held_search` (the same arguments, and the same stop, status and hints) with
-    a group test first: a candidate whose every start :func:`_group_clear` clears at once
-    (the vehicle's disc ``centre``/``rho`` (n,), filled on first use where ``centre`` is
-    −1, :func:`_group_disc`) is feasible for sure, without a start's own test. Only a sure
+    """:func:`held_search` (the same arguments, and the same stop, status and hints but
+    for the case below) with a segment certificate and a group test first: a candidate
+    whose every start :func:`_group_clear` clears at once (the vehicle's disc
+    ``centre``/``rho`` (n,), filled on first use where ``centre`` is −1,
+    :func:`_group_disc`) is feasible for sure, without a start's own test. Only a sure
     answer is taken (a start it clears passes held_candidate's test), and a candidate's
     flag does not depend on which starts are tested, so the results are held_search's.
     Within a call a vehicle stops trying the group test at its first failure (its later
     points are nearer the end of the feasible run, where one start's margin is small).
-    ``stats`` (2,) int64, added to: candidates cleared by the group test, starts given to
-    the per-start passes (:func:`_clear`). The passes run over the vehicle's starts padded
-    to a multiple of :data:`PASS_LANES` (:func:`_pad_starts`, copied once per vehicle): the
-    same flags for its S starts, 4–10 % less time on the switch ticks (docs/benchmarks.md,
-    session 15, "after the switch")."""
+    ``stats`` (2,) or (5,) int64, added to: candidates cleared by the group test, starts
+    given to the per-start passes (:func:`_clear`); with five, also the segment
+    certificates tried, those whose first start passed, and the points they cleared. The
+    passes run over the vehicle's starts padded to a multiple of :data:`PASS_LANES`
+    (:func:`_pad_starts`, copied once per vehicle): the same flags for its S starts, 4–10 %
+    less time on the switch ticks (docs/benchmarks.md, session 15, "after the switch").
+
+    Before a vehicle's points, the segment certificate (:func:`_segment_pass`): where its
+    run of in-band points from ``begin`` has :data:`SEGMENT_MIN` or more, a disc holding
+    them all (:func:`_run_disc`) is tested for the start that broke its last candidate
+    alone, then for all of them; where every start keeps every limit over the disc, the
+    whole run is feasible and the search goes on at its end (the band stops it there).
+    Its held-path tests keep three times held_candidate's margins, and the first step,
+    which it does not test, follows from them with margins of 3e-9·Δt/τ_v of the speeds
+    (6e-12 in the service), not held_candidate's 1e-9: so it may clear a point that
+    held_search leaves undecided (status 2, its first step within 1e-9 of a band) and
+    that the exact evaluation the caller then makes finds feasible (the search resumes
+    after it): the caller's runs are held_search's in every case
+    (``tests/test_held_segment.py``; on the service's switch ticks it clears ~40 % of
+    rounds 3–4's points, docs/benchmarks.md, session 17)."""
     K = vc_re.shape[0]
     S = q_re.shape[1]
     b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
@@ -772,6 +983,37 @@ def held_search_pruned(
         st = np.uint8(0)
         k = begin[t]
         group = True
+        kb = k  # the vehicle's run of in-band points from k
+        while kb < K and not band_bad[kb, t]:
+            kb += 1
+        if kb - k >= SEGMENT_MIN:
+            mr, mi, R, Vx = _run_disc(vc_re, vc_im, t, k, kb - 1)
+            h = hint[col]
+            if stats.shape[0] > 2:
+                stats[2] += 1
+            # only a short run (a round's last points: one as long as its speed over
+            # SEGMENT_SPAN seldom clears) and the start that broke the vehicle's last
+            # candidate first (alone), then all
+            short = math.sqrt(mr * mr + mi * mi) > R * SEGMENT_SPAN
+            if short and math.isfinite(mr + mi + R + Vx) and _segment_pass(
+                q_re[col, h : h + 1], q_im[col, h : h + 1], q_abs[col, h : h + 1], mr, mi, R,
+                Vx, tau[t], e[t], v_min, v_max, a_min, a_max, w_min, w_max, tol, dt,
+            ):  # fmt: skip
+                if padded != col:
+                    _pad_starts(q_re, q_im, q_abs, col, pad_re, pad_im, pad_abs)
+                    padded = col
+                if stats.shape[0] > 2:
+                    stats[3] += 1
+                if (
+                    _segment_pass(
+                        pad_re, pad_im, pad_abs, mr, mi, R, Vx, tau[t], e[t], v_min, v_max,
+                        a_min, a_max, w_min, w_max, tol, dt,
+                    )
+                    == SP
+                ):  # fmt: skip
+                    if stats.shape[0] > 2:
+                        stats[4] += kb - k
+                    k = kb  # every point before kb feasible
         while k < K:
             if band_bad[k, t]:
                 st = np.uint8(1)
