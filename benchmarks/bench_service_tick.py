@@ -20,7 +20,9 @@ the timing-robust projection included), ``robust_ms`` (the projection alone),
 ``send_refs_ms`` (:meth:`FormationService._send_refs`: the last guard, the wire form, the
 encode and the sends, the mode bookkeeping), of it ``send_setpoints_ms``
 (:meth:`FleetLinks.send_setpoints`), ``metrics_ms`` (the recorder's metrics, every
-``metrics_every``), ``other_ms`` (the rest of ``_tick``: health, setpoint timeouts),
+``metrics_every``: ``FormationService._record``, after the tick and not in ``tick_ms``,
+as in the service's loop), ``other_ms`` (the rest of ``_tick``: health, setpoint
+timeouts),
 ``wo_robust_ms`` (the tick without the projection); and the Python calls (``py_calls``)
 and C calls (``c_calls``: numpy functions and methods, builtins) one tick makes, counted
 with :func:`sys.setprofile` on ticks not timed.
@@ -191,6 +193,7 @@ async def run(n: int, ticks: int, warm: int, base_port: int) -> dict:
                 svc._tick(t)
                 w1 = CLOCK()
                 p1 = time.perf_counter()
+                svc._record()  # after the tick, as in the service's loop (not in tick_ms)
                 if count:
                     sys.setprofile(None)
                     calls["py_calls"].append(counted["call"])
@@ -204,7 +207,7 @@ async def run(n: int, ticks: int, warm: int, base_port: int) -> dict:
                     stages["send_refs"].append(send_refs.spent)
                     stages["send_setpoints"].append(send_sp.spent)
                     stages["metrics"].append(metrics.spent)
-                    stages["other"].append(whole - step.spent - send_refs.spent - metrics.spent)
+                    stages["other"].append(whole - step.spent - send_refs.spent)
                 _drain(routers)
         finally:
             controller_mod.project_robust = robust.fn

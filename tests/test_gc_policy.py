@@ -240,3 +240,40 @@ def test_an_agents_control_loop_collects_between_its_ticks(collector, between_ti
         assert seen["in_tick"] >= seen["ticks"] and seen["auto_in_tick"] == seen["ticks"]
         assert seen["frozen"] == frozen0
     assert gc.isenabled() and gc.get_freeze_count() == frozen0
+
+
+@pytest.mark.timeout(240)
+def test_the_metric_point_comes_after_the_ticks_time_is_taken():
+    """The recorder's metric point (every ``metrics_every``) runs once the tick's
+    setpoints are out and its time taken (``FormationService._record``), as the
+    collector's passes do: no vehicle waits on it, and the tick's measure is the control
+    law's. It reads what the tick left: nothing runs between the two."""
+    sc = replace(section4(), duration=2.0)
+    order: list[str] = []
+    stride = []
+
+    async def probe(engine, svc, clock):
+        stride.append(svc._metrics_stride)
+        tick, took, metrics = svc._tick, svc.rec.tick_took, svc.rec.metrics
+
+        def traced_tick(t):
+            order.append("tick")
+            tick(t)
+
+        def traced_took(dt):
+            order.append("took")
+            took(dt)
+
+        def traced_metrics(*a, **k):
+            order.append("metrics")
+            return metrics(*a, **k)
+
+        svc._tick, svc.rec.tick_took, svc.rec.metrics = traced_tick, traced_took, traced_metrics
+
+    res, _ = run(sc, probe, emulate=False)
+    flight = "".join(x[0] for x in order[order.index("took") - 1 :])  # from the first flown tick
+    ticks = flight.count("t") // 2  # "t" of both tick and took
+    assert res.extra["control_ticks"] == ticks > 50
+    # every flown tick: its tick, its time taken, then (every stride-th) its metric point
+    assert stride[0] > 1
+    assert flight == "".join("tt" + "m" * (k % stride[0] == 0) for k in range(ticks))

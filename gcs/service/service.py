@@ -433,8 +433,8 @@ class FormationService:
         return self.fleet.ready(self.health.fresh(now))
 
     def _tick(self, t: float) -> None:
-        """One control tick at step time ``t``: the law's references out, a metric point
-        every ``metrics_every``."""
+        """One control tick at step time ``t``: the law's references out (the metric point
+        is :meth:`_record`'s, once they are)."""
         pending = self.switch.take()
         alive = self.health.update(self.clock.now())
         # vehicles that got no setpoint for longer than their offboard-loss timeout (a
@@ -451,6 +451,13 @@ class FormationService:
         if pending is not None:
             self._switched(t, pending.scenario, pending.text)
         self._send_refs(t, refs, alive)
+
+    def _record(self) -> None:
+        """After a tick: a metric point every ``metrics_every`` (formation error, limits,
+        the link report). Run once the tick's setpoints are out and its time taken, as the
+        collector's passes are: no vehicle waits for it (0.5-0.6 ms of CPU at 1000
+        vehicles, every other tick by default). It reads what the tick left, with nothing
+        run between, so its values are those it had inside the tick."""
         tk = self.tick
         if self.rec.ticks % self._metrics_stride == 0:
             self.rec.metrics(self.tracks, tk.scenario, tk.ctl, tk.t0, tk.tau0, tk.t_first)
@@ -607,6 +614,7 @@ class FormationService:
             w0 = self.rec.perf_counter()
             self._tick(t)
             self.rec.tick_took(self.rec.perf_counter() - w0)
+            self._record()
             if t >= self._next_persist:
                 self._next_persist = t + 1.0
                 self.files.keep_progress(
