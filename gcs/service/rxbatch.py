@@ -632,6 +632,15 @@ class BatchReceiver:
         """LOCAL_POSITION_NED samples of distinct vehicles: what
         :meth:`gcs.service.link.VehicleLink._position` does, for all at once."""
         tab = self.table
+        if self.jit is not None:  # the same in one compiled loop (rxjit.positions)
+            rows, t, state, b_rows, b_code, b_boot, b_t = self.jit.positions(
+                tab, rows, rec, now, _PAST, _FUTURE
+            )
+            if b_rows.size:
+                self._refused(b_rows, b_code, b_boot, b_t, now)
+            if rows.size:
+                self.on_samples(rows, t, state, now)
+            return
         place = tab.placeable(rows)
         if not place.all():  # not yet placeable in the common frame or on the clock
             rows, rec = rows[place], rec[place]
@@ -659,11 +668,7 @@ class BatchReceiver:
             tab.clock_run[rc] += 1
             tab.clock_last_boot[rc] = boot_ms[clock].astype(np.float64) * 1e-3
             tab.clock_last_at[rc] = now
-            # the once-per-kind warning: a call only for a link not yet told of that kind
-            # (under a stall every vehicle's every sample can be refused for its time)
-            for k in bad[~tab.told[rows[bad], code[bad] - 1]].tolist():
-                kind = REJECT_KINDS[int(code[k]) - 1]
-                self.links[int(rows[k])].warn_refused(kind, int(boot_ms[k]), float(t[k]), now)
+            self._refused(rows[bad], code[bad], boot_ms[bad], t[bad], now)
             rows, t, state = rows[ok], t[ok], state[ok]
         tab.resync_wanted[rows] = False
         tab.clock_run[rows] = 0
@@ -674,3 +679,11 @@ class BatchReceiver:
         tab.samples[rows] += 1
         if rows.size:
             self.on_samples(rows, t, state, now)
+
+    def _refused(self, rows, code, boot_ms, t, now: float) -> None:
+        """The once-per-kind warning of refused samples (vehicles ``rows``, verdict codes
+        ``code``): a call only for a link not yet told of that kind (under a stall every
+        vehicle's every sample can be refused for its time)."""
+        for k in np.flatnonzero(~self.table.told[rows, code - 1]).tolist():
+            kind = REJECT_KINDS[int(code[k]) - 1]
+            self.links[int(rows[k])].warn_refused(kind, int(boot_ms[k]), float(t[k]), now)

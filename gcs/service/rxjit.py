@@ -22,6 +22,9 @@ gives, exactly (tests/test_rxjit.py compares them on random hostile batches):
   rule, :meth:`~gcs.service.seqloss.SeqLoss.count_one`, in a loop over the frames);
 * :func:`payload_rows` is :func:`protocol.framebatch.payload_rows` (a copy loop instead
   of a gather of every payload byte and a mask);
+* :func:`positions` is :meth:`gcs.service.rxbatch.BatchReceiver._positions`'s numpy
+  lines (the samples placed, mapped into the common frame, gated and counted into the
+  link table in one loop, not some 25 numpy calls a pass; tests/test_rxpositions.py);
 * :func:`offsets_add` is :meth:`gcs.core.timesync.OffsetBank._add_finite` (a TIMESYNC
   round's in-line answers into the link table's estimators, a loop over each window
   instead of a dozen (k, window) passes).
@@ -40,9 +43,12 @@ from fcbase.numba_cache import lock_index_files
 from gcs.core.timesync import OffsetBank
 from gcs.service.gatebatch import KIND_INDEX, GateArray
 from gcs.service.plausibility import GateBounds
+from gcs.service.rxtable import LinkTable
 from gcs.service.seqloss import RING, TOO_LATE, SeqLoss
 from protocol import framebatch as fb
+from protocol.codec import BatchEncoder
 from protocol.crc import mcrf4xx
+from protocol.messages import LocalPositionNed
 
 lock_index_files()  # before the first compile: numba's cache is unlocked (fcbase.numba_cache)
 _JIT = {"cache": True, "nogil": True}
@@ -51,6 +57,7 @@ _HDR = 10
 _TABLE = np.array([mcrf4xx(bytes((b,)), 0) for b in range(256)], dtype=np.int64)
 """One byte through the CRC register from seed 0 (``crc' = crc >> 8 ^ T[(crc ^ b) & 0xFF]``)."""
 _EMPTY = np.iinfo(np.int64).min
+_LPN_DTYPE = BatchEncoder(LocalPositionNed).dtype
 
 
 def _slice_tables(t0: np.ndarray) -> np.ndarray:
@@ -549,6 +556,181 @@ def offsets_add(
             est_a[r] = bo
 
 
+@numba.njit(**_JIT)
+def _positions(
+    rows,
+    boot_ms,
+    px,
+    py,
+    pz,
+    pvx,
+    pvy,
+    pvz,
+    now,
+    home_enu,
+    offset,
+    resync_wanted,
+    clock_run,
+    clock_last_boot,
+    clock_last_at,
+    last_position_rx,
+    last_good_t,
+    samples,
+    v_max,
+    vz_max,
+    speed_margin,
+    position_margin,
+    future_s,
+    past_s,
+    max_range,
+    reanchor_after,
+    counts,
+    accepted,
+    reanchored,
+    has_last,
+    last_t,
+    last_s,
+    has_cand,
+    cand_t,
+    cand_s,
+    chain,
+    codes,
+    past,
+    future,
+):  # pragma: no cover - compiled
+    k = rows.shape[0]
+    pr = np.empty(k, dtype=np.int64)  # the placeable samples, in order
+    pt = np.empty(k)
+    ps = np.empty((k, 6))
+    pb = np.empty(k, dtype=np.int64)
+    m = 0
+    for i in range(k):
+        r = rows[i]
+        off = offset[r]
+        if not (np.isfinite(home_enu[r, 0]) and np.isfinite(off)):
+            continue
+        pr[m] = r
+        pb[m] = boot_ms[i]
+        pt[m] = np.float64(boot_ms[i]) * 1e-3 - off
+        # NED (north, east, down) about the home -> ENU (east, north, up), the float32
+        # fields widened exactly before each operation (as rxbatch's numpy lines)
+        ps[m, 0] = home_enu[r, 0] + np.float64(py[i])
+        ps[m, 1] = home_enu[r, 1] + np.float64(px[i])
+        ps[m, 2] = home_enu[r, 2] - np.float64(pz[i])
+        ps[m, 3] = np.float64(pvy[i])
+        ps[m, 4] = np.float64(pvx[i])
+        ps[m, 5] = -np.float64(pvz[i])
+        m += 1
+    pr, pt, ps, pb = pr[:m], pt[:m], ps[:m], pb[:m]
+    code = _gate(
+        pr,
+        pt,
+        ps,
+        now,
+        v_max,
+        vz_max,
+        speed_margin,
+        position_margin,
+        future_s,
+        past_s,
+        max_range,
+        reanchor_after,
+        counts,
+        accepted,
+        reanchored,
+        has_last,
+        last_t,
+        last_s,
+        has_cand,
+        cand_t,
+        cand_s,
+        chain,
+        codes,
+    )
+    n_ok = 0
+    for i in range(m):
+        if code[i] == 0:
+            n_ok += 1
+    ok_i = np.empty(n_ok, dtype=np.int64)
+    bad_i = np.empty(m - n_ok, dtype=np.int64)
+    a, b = 0, 0
+    for i in range(m):
+        r = pr[i]
+        c = code[i]
+        if c == 0:
+            ok_i[a] = i
+            a += 1
+            resync_wanted[r] = False
+            clock_run[r] = 0
+            clock_last_boot[r] = np.nan
+            clock_last_at[r] = np.nan
+            last_position_rx[r] = now
+            g = last_good_t[r]
+            last_good_t[r] = g if (g >= pt[i] or np.isnan(g)) else pt[i]  # np.maximum
+            samples[r] += 1
+            continue
+        bad_i[b] = i
+        b += 1
+        if c in (past, future):  # a clock that disagrees: check it at once
+            resync_wanted[r] = True
+            clock_run[r] += 1
+            clock_last_boot[r] = np.float64(pb[i]) * 1e-3
+            clock_last_at[r] = now
+    return pr[ok_i], pt[ok_i], ps[ok_i], pr[bad_i], code[bad_i], pb[bad_i], pt[bad_i]
+
+
+def positions(tab, rows: np.ndarray, rec: np.ndarray, now: float, past: int, future: int):
+    """:meth:`gcs.service.rxbatch.BatchReceiver._positions` up to its warnings and its
+    ``on_samples`` call, in one loop: LOCAL_POSITION_NED payloads ``rec`` of the distinct
+    vehicles ``rows`` not yet placeable dropped, the rest mapped into the common frame,
+    judged by the gate (:func:`gate_check`'s loop) and counted into the link table
+    ``tab`` (:class:`gcs.service.rxtable.LinkTable`). Returns (rows, t, states) of the
+    accepted samples and (rows, codes, time_boot_ms, t) of the refused ones, each in the
+    order of ``rows``."""
+    g = tab.gate
+    return _positions(
+        np.asarray(rows, dtype=np.int64),
+        rec["time_boot_ms"],
+        rec["x"],
+        rec["y"],
+        rec["z"],
+        rec["vx"],
+        rec["vy"],
+        rec["vz"],
+        float(now),
+        tab.home_enu,
+        tab.offset,
+        tab.resync_wanted,
+        tab.clock_run,
+        tab.clock_last_boot,
+        tab.clock_last_at,
+        tab.last_position_rx,
+        tab.last_good_t,
+        tab.samples,
+        g.v_max,
+        g.vz_max,
+        g.speed_margin,
+        g.position_margin,
+        g.future_s,
+        g.past_s,
+        g.max_range,
+        g.reanchor_after,
+        g.counts,
+        g.accepted,
+        g.reanchored,
+        g.has_last,
+        g.last_t,
+        g.last_s,
+        g.has_cand,
+        g.cand_t,
+        g.cand_s,
+        g.chain,
+        _GATE_CODES,
+        past,
+        future,
+    )
+
+
 def warm() -> None:
     """Compile (or load from the cache) every kernel now, on a frame of each kind."""
     f = np.frombuffer(bytes([0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]) + bytes(300), np.uint8)
@@ -572,3 +754,8 @@ def warm() -> None:
         np.zeros(1),
         0.0,
     )
+    tab = LinkTable([GateBounds(10.0, 3.0)])
+    tab.home_enu[:] = 0.0
+    tab.offset[:] = 0.0
+    lpn = payload_rows(f, w.start, w.plen, _LPN_DTYPE)
+    positions(tab, rows, lpn, 0.0, 1, 2)
