@@ -4,7 +4,8 @@ moved every sample each fleet step gave (tests/tracks_oracle.py's
 
 * the same arrays (``times``, ``states``, ``count``, the newest column and the counters)
   and the same :meth:`TrackStore.read` results after every operation of a random stream:
-  fleet steps in order (the window slides), fleet steps with late, duplicate and NaN
+  fleet steps in order (the window slides), fleet steps in parts with no read between
+  them (the deferred shifts), fleet steps with late, duplicate and NaN
   times, batches of some vehicles, single samples (in order, late, duplicate, older than
   every one kept, NaN), resets and ``drop_after``, through many compactions (small
   ``slack``), also of the compiled reads (:func:`gcs.core.kernels.replay.track_reads`);
@@ -104,7 +105,24 @@ def _stream(seed: int, jit) -> int:
     top = np.full(n, 10.0)  # every vehicle's newest time in order
     for step in range(300):
         op = rng.random()
-        if op < 0.55:  # a fleet step: every vehicle, in order, newer (the window slides)
+        if op < 0.25:  # a fleet step in parts (several batches a step), with no read
+            # between them (the store defers their shifts): sometimes a part missing (a
+            # silent vehicle), sometimes some vehicles' next sample before the rest
+            order = rng.permutation(n)
+            cuts = np.sort(rng.choice(np.arange(1, n + 1), int(rng.integers(1, 4))))
+            parts = np.split(order, cuts)
+            if rng.random() < 0.3 and len(parts) > 1:
+                parts = parts[:-1]
+            if rng.random() < 0.3:
+                parts.append(order[: int(rng.integers(1, n + 1))])
+            for rows in parts:
+                if not rows.size:
+                    continue
+                top[rows] = top[rows] + DT
+                st = rng.normal(0, 9, (rows.size, 6))
+                new.add_many(rows, top[rows].copy(), st)
+                old.add_many(rows, top[rows].copy(), st)
+        elif op < 0.55:  # a fleet step: every vehicle, in order, newer (the window slides)
             top = top + DT
             st = rng.normal(0, 9, (n, 6))
             new.add_many(np.arange(n), top, st)

@@ -53,9 +53,18 @@ class TrackStore:
     made read-only then, so a write through a kept one raises instead of landing in the
     wrong slots (a view cut from one earlier, such as :attr:`latest_time`, keeps its
     flags: take those per use too).
+
+    A fleet's step often comes in several :meth:`add_many` calls (a service drains its
+    sockets as datagrams come, a few batches a step), each a part of the fleet: each
+    would move its vehicles' samples (the whole store, 3.6 MB at 1000 vehicles, a step).
+    With ``defer`` (the default) a sample newer than its vehicle's newest waits in a
+    column of its own until every vehicle has one (then the window slides, as for a
+    whole step at once) or anything reads or writes the store otherwise (then the
+    waiting ones are shifted in, as :meth:`add_many` would have done at once): the
+    store reads the same, bit for bit (tests/test_tracks_window.py).
     """
 
-    def __init__(self, n: int, depth: int = 64, slack: int = _SLACK) -> None:
+    def __init__(self, n: int, depth: int = 64, slack: int = _SLACK, defer: bool = True) -> None:
         self.n = n
         self.depth = depth
         self._span = n * depth
@@ -71,17 +80,53 @@ class TrackStore:
         """Whether a NaN time was ever stored (the rows are then not known to be sorted:
         :meth:`read` counts every column)."""
         self.duplicates = 0  # samples with a time already stored (dropped)
+        self.defer = defer
+        self._pend = np.zeros(n, dtype=bool)
+        """Vehicles whose newest sample waits in ``_pend_t`` / ``_pend_s``."""
+        self._pend_t = np.full(n, -np.inf)
+        self._pend_s = np.zeros((n, _K))
+        self._npend = 0
 
     def _window(self) -> None:
         """``times`` and ``states``: the views of the buffers from cell ``_at`` on."""
         at, span = self._at, self._span
-        self._times = self._tbuf[at : at + span].reshape(self.n, self.depth)
-        self._states = self._sbuf[at * _K : (at + span) * _K].reshape(self.n, self.depth, _K)
+        self._wt = self._tbuf[at : at + span].reshape(self.n, self.depth)
+        self._ws = self._sbuf[at * _K : (at + span) * _K].reshape(self.n, self.depth, _K)
+
+    @property
+    def _times(self) -> np.ndarray:
+        """The window's times with the waiting samples in (every use but add_many's)."""
+        if self._npend:
+            self._settle()
+        return self._wt
+
+    @property
+    def _states(self) -> np.ndarray:
+        if self._npend:
+            self._settle()
+        return self._ws
+
+    def _settle(self) -> None:
+        """The waiting samples into the window: the slide of a whole fleet step, or the
+        shift of the waiting vehicles (what :meth:`add_many` did at once before)."""
+        if self._npend == self.n:
+            self._shift_all()
+            self._wt[:, -1] = self._pend_t
+            self._ws[:, -1] = self._pend_s
+        else:
+            r = np.flatnonzero(self._pend)
+            self._shift(r)
+            self._wt[r, -1] = self._pend_t[r]
+            self._ws[r, -1] = self._pend_s[r]
+        self._pend[:] = False
+        self._npend = 0
 
     def __getstate__(self) -> dict:
         # the views are rebuilt on the copied buffers (a deep copy or a pickle of a view
         # is an array of its own, which the next slide would not see)
-        return {k: v for k, v in self.__dict__.items() if k not in ("_times", "_states")}
+        if self._npend:
+            self._settle()
+        return {k: v for k, v in self.__dict__.items() if k not in ("_wt", "_ws")}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -137,24 +182,45 @@ class TrackStore:
         states (k, 6): as :meth:`add` one by one, with the usual case (each newer than
         the vehicle's newest) in one vectorised shift."""
         rows = np.asarray(rows, dtype=np.intp)
+        if self.defer and self._wait(rows, t, states):
+            return
         if is_every_row(rows, self.n):  # every vehicle, in order (a fleet's step): whole columns
-            newer = t > self._times[:, -1]
+            newer = t > self._wt[:, -1]
             if newer.all():
                 self._shift_all()
-                self._times[:, -1] = t
-                self._states[:, -1] = states
+                self._wt[:, -1] = t
+                self._ws[:, -1] = states
                 np.minimum(self.count + 1, self.depth, out=self.count)
                 return
         else:
-            newer = t > self._times[rows, -1]
+            newer = t > self._wt[rows, -1]
         r = rows[newer]
         if r.size:
             self._shift(r)
-            self._times[r, -1] = t[newer]
-            self._states[r, -1] = states[newer]
+            self._wt[r, -1] = t[newer]
+            self._ws[r, -1] = states[newer]
             self.count[r] = np.minimum(self.count[r] + 1, self.depth)
         for k in np.flatnonzero(~newer).tolist():  # late or duplicate: rare
             self.add(int(rows[k]), float(t[k]), states[k])
+
+    def _wait(self, rows: np.ndarray, t: np.ndarray, states: np.ndarray) -> bool:
+        """:meth:`add_many`'s usual case deferred: every sample newer than its vehicle's
+        newest, none of a vehicle already waiting; False (nothing done) otherwise."""
+        if not rows.size:
+            return True
+        pend = self._pend
+        if self._npend and pend[rows].any():  # a second sample of a vehicle
+            self._settle()
+        if not (t > self._wt[rows, -1]).all():  # late, duplicate or NaN: as before
+            return False
+        pend[rows] = True
+        self._pend_t[rows] = t
+        self._pend_s[rows] = states
+        self.count[rows] = np.minimum(self.count[rows] + 1, self.depth)
+        self._npend += rows.size
+        if self._npend == self.n:  # the fleet's step is complete: the window slides
+            self._settle()
+        return True
 
     def _shift_all(self) -> None:
         """:meth:`_shift` of every vehicle: the window one cell on along the flat buffers
@@ -162,7 +228,7 @@ class TrackStore:
         overwritten; the last one's newest is the cell past the old window), or, at the
         buffers' end, the window's contents moved to their start one cell on."""
         span, at = self._span, self._at + 1
-        old_t, old_s = self._times, self._states
+        old_t, old_s = self._wt, self._ws
         if at + span > self._tbuf.shape[0]:  # the slack is used up: compact
             self._tbuf[: span - 1] = self._tbuf[at : at + span - 1]
             self._sbuf[: (span - 1) * _K] = self._sbuf[at * _K : (at + span - 1) * _K]
@@ -180,7 +246,7 @@ class TrackStore:
         each vehicle's oldest into the previous one's newest slot, about to be
         overwritten (a few blocks: the usual batch of a fleet's datagrams). Many blocks
         take the gather and scatter of every vehicle's buffer instead."""
-        times, states = self._times, self._states
+        times, states = self._wt, self._ws
         rs = np.sort(r)
         cut = np.flatnonzero(np.diff(rs) != 1)
         if cut.size >= _MAX_BLOCKS:
