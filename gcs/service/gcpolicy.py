@@ -7,7 +7,8 @@ costs a fraction of a millisecond, an older one more; a full pass traverses ever
 object, ~136,000 once a 1000-vehicle service has started (numba's dispatchers, the
 mission, the links), which took 85–92 ms of CPU here: four control ticks.
 
-:class:`FlightGc`, from the kernel warm-up before engaging to the end of the flight:
+:class:`FlightGc`, from the fleet's readiness (after the kernel warm-up) to the end of
+the flight:
 
 * collects once and freezes what is alive then (``gc.freeze``): no later pass traverses
   the service's start-up state;

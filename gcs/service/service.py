@@ -73,6 +73,7 @@ from gcs.service.link import LinkHealth, VehicleLink
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
+from gcs.service.rxbatch import compiled_kernels
 from gcs.service.status import (
     EVENTS_KEPT,
     EdgeDelays,
@@ -187,7 +188,7 @@ class ServiceOptions:
     """(name, factory) pairs: ``factory(service)`` is a coroutine run as task ``name`` in
     the service's task group and cancelled when it stops (e.g. :mod:`gcs.web`)."""
     gc_between_ticks: bool = True
-    """From the kernel warm-up to the end of the flight, the garbage collector's passes
+    """From the fleet's readiness to the end of the flight, the garbage collector's passes
     run between control ticks, never inside one, and the start-up state is frozen out of
     them (:class:`gcs.service.gcpolicy.FlightGc`); off: CPython's automatic collection."""
     timing_robust: bool | None = None
@@ -526,8 +527,9 @@ class FormationService:
                 self._engage_busy[i] = False
 
     async def _fly(self) -> None:
-        """Wait for the fleet, load the kernels, engage it and fly the mission, with the
-        garbage collector's passes between ticks from the warm-up on (:attr:`gc`)."""
+        """Wait for the fleet, engage it and fly the mission (the kernels were loaded before
+        the links opened), with the garbage collector's passes between ticks from the
+        fleet's readiness on (:attr:`gc`)."""
         opt = self.opt
         sc = self.scenario
         deadline = self.clock.now() + opt.connect_timeout
@@ -542,7 +544,6 @@ class FormationService:
                     )
                 )
             await self.clock.sleep(0.05)
-        self._warm_kernels()
         self.gc.start()
         try:
             await self._engage_and_fly(deadline)
@@ -651,16 +652,19 @@ class FormationService:
         )
 
     def _warm_kernels(self) -> None:
-        """Before engaging: one control step of the mission on a throwaway copy of the
-        tick (the fleet flying straight from the mission's initial state), so that the
-        compiled kernels of a numba backend are loaded now, not in the first real tick:
-        loading them took 1.4 s there at 1000 vehicles (numba's cache, its typing
+        """Before the links open: one control step of the mission on a throwaway copy of
+        the tick (the fleet flying straight from the mission's initial state), so that
+        the compiled kernels of a numba backend are loaded now, not in the first real
+        tick: loading them took 1.4 s there at 1000 vehicles (numba's cache, its typing
         context), longer than the vehicles' offboard-loss timeout, and every vehicle
-        failed safe at once. Nothing of it is kept; numpy backends need no warm-up."""
+        failed safe at once. The receive path's and the setpoints' kernels too. Not with
+        the sockets open: nothing reads them meanwhile (a stale cache compiles for tens
+        of seconds). Nothing of it is kept; numpy backends need no warm-up."""
         sc = self.scenario
         if self.kernels.jit is None:
             return
         w0 = self.rec.perf_counter()
+        compiled_kernels()  # the receive path's (FleetLinks.open takes them, loaded)
         self.fleet.compile_setpoints()  # the setpoints' framing too (the same bytes)
         n, dt = sc.n, sc.dt
         tracks = TrackStore(n)
@@ -973,6 +977,11 @@ class FormationService:
         so far; a cancellation propagates (the record is then in :meth:`result`).
         """
         opt = self.opt
+        # before the sockets open: loading (or, with a stale cache, compiling) the
+        # kernels takes seconds of one synchronous call, while the fleet's telemetry
+        # piles up in the socket buffers unread, past them (dropped) and past the
+        # position watchdogs' timeouts (issue 12: the first flight of a process)
+        self._warm_kernels()
         inbox = self._inbox = Inbox(4096)
         try:
             await self.fleet.open(
