@@ -70,3 +70,75 @@ def test_the_service_loads_its_kernels_before_its_sockets_open(monkeypatch):
     first_socket = events.index("socket")
     for name in ("tick", "rx", "setpoints"):
         assert name in events[:first_socket], events
+
+
+def _rx_kernels_a_flight_loads() -> None:
+    """In this (fresh) process: the receive path's kernels after :func:`rxjit.warm`, then
+    after honest, hostile, packed and mixed batches through the compiled batched path;
+    prints the signatures the batches added (JSON)."""
+    import itertools
+    import json
+
+    import numba
+    import numpy as np
+    from test_rxbatch import _batches, _Clock, _Fleet, _hostile_packed, _mixed_batches
+
+    from gcs.service import rxjit
+
+    def loaded() -> dict[str, set[str]]:
+        return {
+            k: set(map(str, f.signatures))
+            for k, f in vars(rxjit).items()
+            if isinstance(f, numba.core.registry.CPUDispatcher)
+        }
+
+    rxjit.warm()
+    warm = loaded()
+    n = 5
+    for seed, hostile in ((1, False), (2, True), (3, True)):
+        clock = _Clock()
+        f = _Fleet(n, clock, batched=True, jit=rxjit)
+        rng = np.random.default_rng(seed)
+        turn = itertools.count()
+        for batch, dt in _batches(seed, n, hostile):
+            for part in (batch, _hostile_packed(batch, rng, n, turn)):
+                clock.t += dt
+                f.receive(part)
+    homed = [k % 2 == 0 for k in range(n)]
+    clock = _Clock()
+    f = _Fleet(n, clock, batched=True, homed=homed, jit=rxjit)
+    batches, _ = _mixed_batches(4, n, (f.links,), homed)
+    for batch, dt in batches:
+        clock.t += dt
+        f.receive(batch)
+    after = loaded()
+    new = {k: sorted(v - warm.get(k, set())) for k, v in after.items()}
+    print(json.dumps({"kernels": len(after), "new": {k: v for k, v in new.items() if v}}))
+
+
+@pytest.mark.timeout(300)
+def test_the_receive_paths_warm_up_loads_every_kernel_a_flight_calls():
+    """After :func:`gcs.service.rxjit.warm` the batched path loads no machine code of its
+    own (a kernel warmed on other array layouts than a flight's is compiled, or loaded
+    from the cache, at the first batch: with the sockets open). In a fresh process: numba
+    loads a signature once per process, another test's calls would hide a missing one."""
+    import json
+    import subprocess
+    import sys
+
+    from agent_helpers import env
+
+    pytest.importorskip("numba")
+    code = "import test_warm_before_open as t; t._rx_kernels_a_flight_loads()"
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=280,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    got = json.loads(done.stdout.strip().splitlines()[-1])
+    assert got["kernels"] >= 9
+    assert got["new"] == {}, got["new"]

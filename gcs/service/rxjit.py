@@ -732,8 +732,17 @@ def positions(tab, rows: np.ndarray, rec: np.ndarray, now: float, past: int, fut
 
 
 def warm() -> None:
-    """Compile (or load from the cache) every kernel now, on a frame of each kind."""
-    f = np.frombuffer(bytes([0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]) + bytes(300), np.uint8)
+    """Compile (or load from the cache) every kernel now, on a frame of each kind, in
+    every signature a flight calls: the buffer of a batch read-only (the received bytes)
+    or writable (a packed datagram's parts moved, :func:`protocol.framebatch.demux`), a
+    batch's positions one (contiguous fields) or several (strided ones)
+    (tests/test_warm_before_open.py)."""
+    raw = bytes([0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]) + bytes(300)
+    for f in (np.frombuffer(raw, np.uint8), np.frombuffer(bytearray(raw), np.uint8)):
+        _warm(f)
+
+
+def _warm(f: np.ndarray) -> None:
     w = walk(f, np.array([0]), np.array([12]))
     demux(f, np.array([0]), np.array([12]), w, np.array([True]))
     seq_count(SeqLoss(1), np.array([0, 0]), np.array([1, 2]))
@@ -754,8 +763,9 @@ def warm() -> None:
         np.zeros(1),
         0.0,
     )
-    tab = LinkTable([GateBounds(10.0, 3.0)])
-    tab.home_enu[:] = 0.0
-    tab.offset[:] = 0.0
-    lpn = payload_rows(f, w.start, w.plen, _LPN_DTYPE)
-    positions(tab, rows, lpn, 0.0, 1, 2)
+    for k in (1, 2):
+        tab = LinkTable([GateBounds(10.0, 3.0)] * k)
+        tab.home_enu[:] = 0.0
+        tab.offset[:] = 0.0
+        lpn = payload_rows(f, np.repeat(w.start, k), np.repeat(w.plen, k), _LPN_DTYPE)
+        positions(tab, np.arange(k), lpn, 0.0, 1, 2)
