@@ -224,8 +224,8 @@ class BatchReceiver:
         on_samples: where accepted samples go (:data:`OnSamples`).
         jit: :mod:`gcs.service.rxjit` (:func:`compiled_kernels`) to run the frame walk,
             the cut of packed datagrams, the sorting and counting of a flush's frames (the
-            CRC among it), the sequence count and the gate compiled (the same results), or None:
-            numpy.
+            CRC among it), the sequence count and the positions' placement, gate and
+            counts compiled (the same results), or None: numpy.
     """
 
     def __init__(
