@@ -909,7 +909,8 @@ def ours(
         "skipped": ex["skipped_ticks"],
         "tick_p50_ms": 1e3 * (ex["tick_latency_p50_s"] or 0),
         "tick_p99_ms": 1e3 * (ex["tick_latency_p99_s"] or 0),
-        "rx_dropped": ex["inbox_dropped"] + ex["rx_lost"],
+        # rx_lost: the endpoints' queue drops (the inbox's, counted there too) + overflow
+        "rx_dropped": ex["rx_lost"],
         "samples_hz": samples / wall,  # connect phase included: reads low
         "flown_s": flown,
         "cpu": cpu / wall,
