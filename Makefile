@@ -59,13 +59,19 @@ measure:
 # `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
 # tests (43 tests, 6:07 quiet, 2 workers). CI (.ci/run) runs both,
 # so every test runs on every change. PYTEST_WORKERS=0 runs in one process.
+# Both first compile every numba kernel into its on-disk cache, one process per core
+# (tools/compile_kernels.py; a few seconds when the cache is warm), so that on a fresh
+# clone the workers and the daemons the tests start load the kernels instead of each
+# compiling them inside a test's time bound.
 PYTEST_WORKERS ?= auto
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
+	$(BIN)/python tools/compile_kernels.py
 	$(BIN)/python -m pytest -q -m "not slow" -n $(PYTEST_WORKERS)
 
 test-slow: $(VENV)/.installed-test
+	$(BIN)/python tools/compile_kernels.py
 	$(BIN)/python -m pytest -q -m slow -n $(PYTEST_WORKERS)
 
 test-all: test test-slow

@@ -312,7 +312,7 @@ def _kernels_a_flight_loads() -> None:
     sc = section4()
     opt = AgentOptions(vehicle=2, mqtt=MqttSettings.from_url("mqtt://127.0.0.1:1", "t"))
     agent = FormationAgent(sc, opt)
-    agent._warm_kernels()
+    agent.warm_kernels()
     tk, tracks = agent.tick, agent.tracks
     kept = tk.t0 is not None or bool(np.isfinite(tk.sent.times).any() or tracks.count.any())
     warm = loaded()
@@ -351,7 +351,7 @@ def _kernels_a_flight_loads() -> None:
 @pytest.mark.timeout(180)
 def test_an_agent_loads_its_kernels_before_it_flies():
     """Agents fly numba whenever it imports (kernels.AGENT_MIN_VEHICLES) and load its
-    kernels before the link opens (FormationAgent._warm_kernels): in a fresh process, a
+    kernels before the link opens (FormationAgent.warm_kernels): in a fresh process, a
     flight after the warm-up loads no kernel the warm-up had not (a load there held the
     control loop for tens of ticks), and the warm-up keeps nothing in the agent's tick."""
     import json

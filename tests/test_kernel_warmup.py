@@ -1,5 +1,5 @@
-"""A daemon's kernel warm-up (``FormationService._warm_kernels``,
-``FormationAgent._warm_kernels``) loads every compiled kernel its flight can call, also
+"""A daemon's kernel warm-up (``FormationService.warm_kernels``,
+``FormationAgent.warm_kernels``) loads every compiled kernel its flight can call, also
 those a step reaches only on some ticks: after it, a projection that backs off (the
 shrinking rounds fail for some vehicles, :func:`gcs.core.robust._back_off`) loads no new
 machine code, nor does the exact evaluation of flagged starts (``jit.excess_max``). Before
@@ -64,7 +64,7 @@ def _warmed_up(who: str):
 
     controller_mod.FormationController.warm_kernels = spy
     try:
-        daemon._warm_kernels()
+        daemon.warm_kernels()
     finally:
         controller_mod.FormationController.warm_kernels = real
     assert len(built) == 1, built

@@ -493,7 +493,7 @@ def test_warming_the_compiled_kernels_up_leaves_the_service_as_it_was(monkeypatc
 
     monkeypatch.setattr(service_mod, "ControlTick", spy)
     svc.kernels = kernels.select("numba", sc.n)
-    svc._warm_kernels()
+    svc.warm_kernels()
     assert built == [svc.kernels]  # one throwaway tick, on the service's backend
     assert not np.isfinite(svc.tracks.times).any() and svc.tracks.count.sum() == 0
     assert svc.ctl is None and svc.t0 is None and not svc.engaged.any()
@@ -501,7 +501,7 @@ def test_warming_the_compiled_kernels_up_leaves_the_service_as_it_was(monkeypatc
     assert not np.isfinite(svc.tick.sent.times).any()
     # a numpy backend needs no warm-up: nothing is run
     svc.kernels = kernels.select("numpy")
-    svc._warm_kernels()
+    svc.warm_kernels()
     assert built == [kernels.select("numba", sc.n)]
 
 

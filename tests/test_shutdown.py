@@ -61,8 +61,11 @@ def test_serve_with_mqtt_stops_on_sigterm_while_connecting(tmp_path):
     svc = serve(base, run_dir, "--mqtt", "mqtt://127.0.0.1:1883", "--fleet", uuid.uuid4().hex)
     try:
         wait_for((run_dir / "flight.tlog").exists, 30, "started", svc)
-        time.sleep(2.0)  # connected and publishing
-        took, out, err = stop(svc, signal.SIGTERM)
+        # the bridge connects after it has loaded its compiled text writers (seconds
+        # under load, more on a cold numba cache): wait for it, not for a fixed time
+        seen = wait_line(svc, "MQTT connected", 60)
+        time.sleep(1.0)  # publishing
+        took, out, err = stop(svc, signal.SIGTERM, seen)
     finally:
         kill(svc)
     assert "MQTT connected" in err
@@ -114,8 +117,10 @@ def test_serve_with_the_broker_gone_stops_on_sigint(tmp_path):
     svc = serve(base, run_dir, "--mqtt", url, "--fleet", uuid.uuid4().hex)
     try:
         wait_for((run_dir / "flight.tlog").exists, 30, "started", svc)
-        time.sleep(2.0)  # at least one failed connect and a backoff sleep
-        took, out, err = stop(svc, signal.SIGINT)
+        # one failed connect, logged as the backoff sleep begins (0.25-0.75 s): the
+        # signal comes in that sleep or the next attempt
+        seen = wait_line(svc, "MQTT link down", 60)
+        took, out, err = stop(svc, signal.SIGINT, seen)
     finally:
         kill(svc)
     assert "MQTT link down" in err

@@ -221,7 +221,7 @@ class FormationAgent:
         self.kernels = select_kernels(None, m, auto_min=AGENT_MIN_VEHICLES)
         """The control step's backend (:mod:`gcs.core.kernels`): ``GCS_KERNELS``, else
         numba whenever it imports (:data:`gcs.core.kernels.AGENT_MIN_VEHICLES`), loaded
-        before the link opens (:meth:`_warm_kernels`)."""
+        before the link opens (:meth:`warm_kernels`)."""
         self.tick = self._new_tick(sc, self.tracks, self.events, fleet_reference(scenario))
         self.table = NeighbourTable(
             options.mqtt.fleet,
@@ -888,13 +888,13 @@ class FormationAgent:
             kernels=self.kernels,
         )
 
-    def _warm_kernels(self) -> None:
+    def warm_kernels(self) -> None:
         """Before the link opens: a few control steps of the neighbourhood on a throwaway
         tick (every vehicle flying straight from the mission's initial state), so that the
         compiled kernels of a numba backend are loaded now (0.3 s of CPU from numba's
         cache), not in the first ticks of the flight, where the load held the control
         loop for tens of ticks. Nothing of it is kept; numpy backends need no warm-up.
-        The service does the same (``FormationService._warm_kernels``)."""
+        The service does the same (``FormationService.warm_kernels``)."""
         if self.kernels.jit is None:
             return
         w0 = self.clock.now()
@@ -937,7 +937,7 @@ class FormationAgent:
         """Connect, fly until the mission's end (or :meth:`request_stop`), command HOLD."""
         if self.opt.tick_offset < 0 or self.opt.tick_offset >= 1:
             raise ConfigError("tick_offset must be in [0, 1)")
-        self._warm_kernels()
+        self.warm_kernels()
         inbox = Inbox(4096)
         try:
             await self.links.open(

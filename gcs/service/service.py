@@ -542,7 +542,7 @@ class FormationService:
                     )
                 )
             await self.clock.sleep(0.05)
-        self._warm_kernels()
+        self.warm_kernels()
         self.gc.start()
         try:
             await self._engage_and_fly(deadline)
@@ -650,7 +650,7 @@ class FormationService:
             kernels=self.kernels,
         )
 
-    def _warm_kernels(self) -> None:
+    def warm_kernels(self) -> None:
         """Before engaging: one control step of the mission on a throwaway copy of the
         tick (the fleet flying straight from the mission's initial state), so that the
         compiled kernels of a numba backend are loaded now, not in the first real tick:
