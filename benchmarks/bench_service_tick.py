@@ -147,7 +147,7 @@ async def run(n: int, ticks: int, warm: int, base_port: int) -> dict:
             svc.health.arrived_many(every, t)
             clock.advance()
             t = clock.now()
-        svc._warm_kernels()
+        svc.warm_kernels()
         tick.engaged[:] = True
         tick.observe_lag()
         svc._send_refs(t, tick.hold(t), np.ones(n, dtype=bool))

@@ -659,7 +659,7 @@ class FormationService:
             kernels=self.kernels,
         )
 
-    def _warm_kernels(self) -> None:
+    def warm_kernels(self) -> None:
         """Before the links open: one control step of the mission on a throwaway copy of
         the tick (the fleet flying straight from the mission's initial state), so that
         the compiled kernels of a numba backend are loaded now, not in the first real
@@ -989,7 +989,7 @@ class FormationService:
         # kernels takes seconds of one synchronous call, while the fleet's telemetry
         # piles up in the socket buffers unread, past them (dropped) and past the
         # position watchdogs' timeouts (issue 12: the first flight of a process)
-        self._warm_kernels()
+        self.warm_kernels()
         inbox = self._inbox = Inbox(4096)
         try:
             await self.fleet.open(
