@@ -474,7 +474,7 @@ def test_adding_many_samples_at_once_is_adding_them_one_by_one():
 
 
 @pytest.mark.timeout(180)  # numba compiles its kernels once per checkout (cache=True)
-def test_warming_the_compiled_kernels_up_leaves_the_service_as_it_was(monkeypatch):
+def test_warming_the_compiled_kernels_up_leaves_the_service_as_it_was(monkeypatch, caplog):
     # before engaging, a numba backend's kernels are loaded by one step on a throwaway
     # tick (the first real tick took 1.4 s at 1000 vehicles, past the offboard-loss
     # timeout); the service's own tracks, tick and record must not see it
@@ -493,8 +493,13 @@ def test_warming_the_compiled_kernels_up_leaves_the_service_as_it_was(monkeypatc
 
     monkeypatch.setattr(service_mod, "ControlTick", spy)
     svc.kernels = kernels.select("numba", sc.n)
-    svc.warm_kernels()
+    with caplog.at_level(logging.INFO, logger="gcs.service"):
+        svc.warm_kernels()
     assert built == [svc.kernels]  # one throwaway tick, on the service's backend
+    # a first run's minutes of compiling are announced before they start, not silent
+    said = [r.getMessage() for r in caplog.records]
+    assert said[0] == service_mod.KERNELS_LOADING and "2 minutes" in said[0]
+    assert said[-1].startswith("control kernels loaded in")
     assert not np.isfinite(svc.tracks.times).any() and svc.tracks.count.sum() == 0
     assert svc.ctl is None and svc.t0 is None and not svc.engaged.any()
     assert svc.rec.events == [] and svc.rec.ticks == 0

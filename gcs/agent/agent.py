@@ -72,7 +72,7 @@ from gcs.service.gcpolicy import FlightGc
 from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
 from gcs.service.plausibility import GUARD_KINDS
-from gcs.service.service import DEFAULT_ORIGIN
+from gcs.service.service import DEFAULT_ORIGIN, KERNELS_LOADING
 from gcs.service.switching import check_fits
 from gcs.service.taskgroup import EndingTaskGroup, end_tasks
 from protocol.clock import Clock, ScaledClock, WallClock
@@ -916,6 +916,7 @@ class FormationAgent:
         if self.kernels.jit is None:
             return
         w0 = self.clock.now()
+        log.info("agent %d: %s", self.opt.vehicle, KERNELS_LOADING)
         sc = self.local.scenario
         n, dt = sc.n, sc.dt
         tracks = TrackStore(n)

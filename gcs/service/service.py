@@ -108,6 +108,16 @@ DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """The common frame's origin (PX4 SITL's default home), lat°, lon°, alt m."""
 
 
+KERNELS_LOADING = (
+    "loading the compiled control kernels (numba): about a second from numba's cache; "
+    "the first run after an install or an upgrade compiles them first, about 2 minutes "
+    "of CPU, before any link opens"
+)
+"""What a daemon logs before its kernel warm-up, so that a first run's silent minutes
+(measured: 110 CPU s for the service's warm-up on an empty cache, 2-core machine,
+2026-12-17) are not taken for a hang."""
+
+
 @dataclass(frozen=True)
 class ServiceOptions:
     """How the service connects and flies. Times in seconds on the service clock."""
@@ -672,6 +682,7 @@ class FormationService:
         if self.kernels.jit is None:
             return
         w0 = self.rec.perf_counter()
+        log.info(KERNELS_LOADING)
         compiled_kernels()  # the receive path's (FleetLinks.open takes them, loaded)
         self.fleet.compile_setpoints()  # the setpoints' framing too (the same bytes)
         n, dt = sc.n, sc.dt
