@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 pytest.importorskip("numba")
 
 from test_rxbatch import _Clock, _Fleet
+from test_rxjit import _GATE_STATE as _GATE
 
 from gcs.service import rxjit
 from gcs.service.rxbatch import LPN_DTYPE
@@ -29,18 +30,6 @@ _TABLE = [
     "last_good_t",
     "samples",
     "told",
-]
-_GATE = [
-    "counts",
-    "accepted",
-    "reanchored",
-    "has_last",
-    "last_t",
-    "last_s",
-    "has_cand",
-    "cand_t",
-    "cand_s",
-    "chain",
 ]
 
 
