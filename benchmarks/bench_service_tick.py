@@ -44,6 +44,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))  # bench_tick's Timed
+
+from bench_tick import Timed  # noqa: E402
 
 import gcs.core.controller as controller_mod  # noqa: E402
 from gcs.mission.synthetic import synthetic  # noqa: E402
@@ -57,21 +60,6 @@ from protocol.udp import Inbox  # noqa: E402
 DT = 0.02
 CHUNK = 250
 CLOCK = time.thread_time
-
-
-class _Timed:
-    """A callable with its CPU time summed into ``spent``."""
-
-    def __init__(self, fn) -> None:
-        self.fn = fn
-        self.spent = 0.0
-
-    def __call__(self, *a, **kw):
-        w0 = CLOCK()
-        try:
-            return self.fn(*a, **kw)
-        finally:
-            self.spent += CLOCK() - w0
 
 
 def _heartbeat(sysid: int) -> bytes:
@@ -156,12 +144,12 @@ async def run(n: int, ticks: int, warm: int, base_port: int) -> dict:
         svc.rec.start_flight()
         _drain(routers)
 
-        robust = _Timed(controller_mod.project_robust)
+        robust = Timed(controller_mod.project_robust, CLOCK)
         controller_mod.project_robust = robust
-        step = tick.step = _Timed(tick.step)
-        send_refs = svc._send_refs = _Timed(svc._send_refs)
-        send_sp = fleet.send_setpoints = _Timed(fleet.send_setpoints)
-        metrics = svc.rec.metrics = _Timed(svc.rec.metrics)
+        step = tick.step = Timed(tick.step, CLOCK)
+        send_refs = svc._send_refs = Timed(svc._send_refs, CLOCK)
+        send_sp = fleet.send_setpoints = Timed(fleet.send_setpoints, CLOCK)
+        metrics = svc.rec.metrics = Timed(svc.rec.metrics, CLOCK)
         parts = (robust, step, send_refs, send_sp, metrics)
         names = ("tick", "step", "robust", "send_refs", "send_setpoints", "metrics", "other")
         stages: dict[str, list[float]] = {k: [] for k in names}

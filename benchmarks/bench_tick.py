@@ -54,19 +54,21 @@ CLOCK = time.process_time
 (wall time grows with the load), CPU time only by what it shares (caches, memory)."""
 
 
-class _Timed:
-    """project_robust with its CPU time summed into ``spent``."""
+class Timed:
+    """A callable (here project_robust) with its CPU time by ``clock`` summed into
+    ``spent``."""
 
-    def __init__(self, fn) -> None:
+    def __init__(self, fn, clock=CLOCK) -> None:
         self.fn = fn
+        self.clock = clock
         self.spent = 0.0
 
     def __call__(self, *a, **kw):
-        w0 = CLOCK()
+        w0 = self.clock()
         try:
             return self.fn(*a, **kw)
         finally:
-            self.spent += CLOCK() - w0
+            self.spent += self.clock() - w0
 
 
 def run(n: int, ticks: int, warm: int) -> dict:
@@ -98,7 +100,7 @@ def run(n: int, ticks: int, warm: int) -> dict:
     tick.take_over(t, 0.0)
     tick.ctl.warm_kernels()  # what the service's warm-up loads besides a step (the back-off)
     rec.start_flight()
-    timed = _Timed(controller_mod.project_robust)
+    timed = Timed(controller_mod.project_robust)
     controller_mod.project_robust = timed
     stages = {k: [] for k in ("robust", "step", "guard", "encode", "metrics", "intake", "health")}
     home_up = np.zeros(n)

@@ -202,6 +202,14 @@ def test_the_certificate_clears_runs_on_switch_ticks(monkeypatch):
     assert cleared > 40
 
 
+def _assert_run_feasible(run, q, tv, et, lim, what) -> None:
+    """Every one of 33 points along a cleared run (its first to its last) passes the exact
+    evaluation."""
+    line = run[0] + np.linspace(0.0, 1.0, 33) * (run[-1] - run[0])
+    feasible = _exact_feasible(q, line, tv, et, lim)
+    assert feasible.all(), (what, np.flatnonzero(~feasible))
+
+
 def _edge_run(q, mid, w, tv, et, lim):
     """The longest run (3 points along w about ``mid``, up to 40 m/s) the certificate
     clears, by bisection on its length (None where even a 1e-9 m/s run is refused)."""
@@ -240,9 +248,7 @@ def test_the_longest_cleared_run_is_feasible(seed):
         if got is None:
             continue
         edges += 1
-        line = got[0] + np.linspace(0.0, 1.0, 33) * (got[-1] - got[0])
-        feasible = _exact_feasible(q, line, tv, et, lim)
-        assert feasible.all(), (mode, np.flatnonzero(~feasible))
+        _assert_run_feasible(got, q, tv, et, lim, mode)
     assert edges > 150
 
 
@@ -288,7 +294,5 @@ def test_each_bound_alone_holds_at_the_edge(bound):
         if got is None:
             continue
         edges += 1
-        line = got[0] + np.linspace(0.0, 1.0, 33) * (got[-1] - got[0])
-        feasible = _exact_feasible(q, line, tv, et, lim)
-        assert feasible.all(), (bound, np.flatnonzero(~feasible))
+        _assert_run_feasible(got, q, tv, et, lim, bound)
     assert edges > 100
