@@ -64,13 +64,15 @@ def closed_tcp_port() -> int:
         return s.getsockname()[1]
 
 
-def start(*args: str) -> subprocess.Popen:
+def start(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """``python *args`` from the checkout; ``env``: variables set on top of this one's."""
     return subprocess.Popen(
         [sys.executable, *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        env=None if env is None else {**os.environ, **env},
     )
 
 
@@ -139,7 +141,9 @@ def fleet(base: int, *extra: str) -> subprocess.Popen:
     )
 
 
-def serve(base: int, run_dir: Path, *extra: str) -> subprocess.Popen:
+def serve(
+    base: int, run_dir: Path, *extra: str, env: dict[str, str] | None = None
+) -> subprocess.Popen:
     return start(
         "-m",
         "gcs",
@@ -154,6 +158,7 @@ def serve(base: int, run_dir: Path, *extra: str) -> subprocess.Popen:
         "--run-dir",
         str(run_dir),
         *extra,
+        env=env,
     )
 
 

@@ -9,6 +9,7 @@ for) is minutes, not seconds. Every process a test starts is killed in its ``fin
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import time
@@ -28,6 +29,7 @@ from process_helpers import (
     serve,
     start,
     stop,
+    unchecked_mission,
     wait_flying,
     wait_for,
     wait_line,
@@ -52,6 +54,52 @@ def test_serve_stops_on_sigterm_while_connecting_and_writes_its_run(tmp_path):
     assert svc.returncode == 143, err[-3000:]
     assert "stopped by SIGTERM before takeover" in out
     assert_run_written(run_dir, "SIGTERM")
+
+
+def test_serve_stops_on_sigterm_while_a_first_run_compiles_its_kernels(tmp_path):
+    """A first run after an install compiles numba's kernels for minutes before any link
+    opens (an empty cache here, the numba kernels asked for): the signal is answered
+    during the compile, not after it (gcs.service.offloop)."""
+    base = free_port_block(6)
+    run_dir = tmp_path / "run"
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache"), "GCS_KERNELS": "numba"}
+    svc = serve(base, run_dir, env=env)
+    try:
+        seen = wait_line(svc, "loading the compiled control kernels", 120)
+        time.sleep(1.0)  # into the compile: a cold warm-up takes a minute or more
+        took, out, err = stop(svc, signal.SIGTERM, seen)
+    finally:
+        kill(svc)
+    assert took < EXIT_BOUND, err[-3000:]
+    assert svc.returncode == 143, err[-3000:]
+    # stopped during the warm-up, which had not ended (else this proves nothing)
+    assert "stopping (SIGTERM) during the kernel warm-up: no link opened" in err, err[-3000:]
+    assert "control kernels loaded in" not in err, err[-3000:]
+    assert "stopped by SIGTERM before takeover" in out
+    details = json.loads((run_dir / "details.json").read_text())
+    assert details["stopped_by"] == "SIGTERM" and details["links"] == []  # none opened
+    assert not (run_dir / "flight.tlog").exists()
+
+
+@pytest.mark.skipif(not broker_up(), reason="needs the MQTT broker on 127.0.0.1:1883")
+def test_an_agent_stops_on_sigterm_while_a_first_run_compiles_its_kernels(tmp_path):
+    """The formation agent likewise (its warm-up runs before its link opens)."""
+    port = free_port_block(1)
+    agent = start(
+        "-m", "gcs", "agent", "--mission", str(unchecked_mission()), "--vehicle", "1",
+        "--mavlink", f"udpin://127.0.0.1:{port}", "--mqtt", "mqtt://127.0.0.1:1883",
+        "--fleet", uuid.uuid4().hex,
+        env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")},
+    )  # fmt: skip
+    try:
+        seen = wait_line(agent, "loading the compiled control kernels", 120)
+        time.sleep(1.0)
+        took, _, err = stop(agent, signal.SIGTERM, seen)
+    finally:
+        kill(agent)
+    assert took < EXIT_BOUND, err[-3000:]
+    assert "agent 1: stopped during the kernel warm-up" in err, err[-3000:]
+    assert "control kernels (numba) loaded in" not in err, err[-3000:]
 
 
 @pytest.mark.skipif(not broker_up(), reason="needs the MQTT broker on 127.0.0.1:1883")

@@ -72,6 +72,58 @@ def test_the_service_loads_its_kernels_before_its_sockets_open(monkeypatch):
         assert name in events[:first_socket], events
 
 
+@pytest.mark.timeout(120)
+def test_a_stop_during_the_warm_up_ends_the_run_at_once_with_no_socket_opened(monkeypatch):
+    """A first run's warm-up compiles for minutes: the run answers a stop request made
+    meanwhile without waiting for it (gcs.service.offloop), and opens no socket."""
+    import threading
+    import time
+
+    from network_helpers import free_port_block, section4
+
+    from gcs.service.service import FormationService, ServiceOptions
+    from protocol import udp
+    from protocol.clock import WallClock
+
+    release, entered = threading.Event(), threading.Event()
+
+    def compiling(self):
+        entered.set()
+        release.wait(60)
+
+    monkeypatch.setattr(FormationService, "warm_kernels", compiling)
+    opened = []
+    real_open = udp.UdpEndpoint.open.__func__
+
+    async def spy_open(cls, *a, **kw):
+        opened.append(a)
+        return await real_open(cls, *a, **kw)
+
+    monkeypatch.setattr(udp.UdpEndpoint, "open", classmethod(spy_open))
+    sc = section4()
+    port = free_port_block(1)
+    sc = replace(sc, vehicle_links=tuple(f"udpin://127.0.0.1:{port}" for _ in range(sc.n)))
+    svc = FormationService(sc, ServiceOptions(connect_timeout=0.5), WallClock())
+
+    async def main():
+        run = asyncio.create_task(svc.run())
+        await asyncio.to_thread(entered.wait, 30)
+        t0 = time.monotonic()
+        svc.request_stop("SIGTERM")
+        result = await asyncio.wait_for(run, 30)
+        return result, time.monotonic() - t0
+
+    try:
+        result, took = asyncio.run(main())
+    finally:
+        release.set()
+    assert took < 10.0
+    assert opened == []
+    assert svc.stopped_by == "SIGTERM"
+    assert result.extra["stopped_by"] == "SIGTERM" and result.extra["control_ticks"] == 0
+    assert result.extra["links"] == []
+
+
 def _rx_kernels_a_flight_loads() -> None:
     """In this (fresh) process: the receive path's kernels after :func:`rxjit.warm`, then
     after honest, hostile, packed and mixed batches through the compiled batched path;

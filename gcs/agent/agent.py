@@ -71,6 +71,7 @@ from gcs.service.fleet_links import FleetLinks, parse_url
 from gcs.service.gcpolicy import FlightGc
 from gcs.service.link import LinkHealth
 from gcs.service.mqtt import MqttSettings
+from gcs.service.offloop import run_unless_stopped
 from gcs.service.plausibility import GUARD_KINDS
 from gcs.service.service import DEFAULT_ORIGIN, KERNELS_LOADING
 from gcs.service.switching import check_fits
@@ -956,7 +957,12 @@ class FormationAgent:
         """Connect, fly until the mission's end (or :meth:`request_stop`), command HOLD."""
         if self.opt.tick_offset < 0 or self.opt.tick_offset >= 1:
             raise ConfigError("tick_offset must be in [0, 1)")
-        self.warm_kernels()
+        # in a thread: a first run's compile takes minutes, and a stop request (SIGINT,
+        # SIGTERM) is answered meanwhile (gcs.service.offloop)
+        warmed = await run_unless_stopped(self.warm_kernels, self._stop, "kernel-warm-up")
+        if not warmed or self._stop.is_set():
+            log.warning("agent %d: stopped during the kernel warm-up", self.opt.vehicle)
+            return
         inbox = Inbox(4096)
         try:
             await self.links.open(

@@ -70,6 +70,7 @@ from gcs.service.failsafe_params import FailsafeTimeouts, link_dialect
 from gcs.service.fleet_links import FleetLinks, parse_url
 from gcs.service.gcpolicy import FlightGc
 from gcs.service.link import LinkHealth, VehicleLink
+from gcs.service.offloop import run_unless_stopped
 from gcs.service.pacing import LOCKSTEP_TAKEOVER_GRID, TickPacer
 from gcs.service.persistence import RunFiles
 from gcs.service.recorder import Recorder
@@ -999,8 +1000,13 @@ class FormationService:
         # before the sockets open: loading (or, with a stale cache, compiling) the
         # kernels takes seconds of one synchronous call, while the fleet's telemetry
         # piles up in the socket buffers unread, past them (dropped) and past the
-        # position watchdogs' timeouts (issue 12: the first flight of a process)
-        self.warm_kernels()
+        # position watchdogs' timeouts (issue 12: the first flight of a process). In a
+        # thread, so that a stop request (SIGINT, SIGTERM) is answered meanwhile: a first
+        # run's compile takes minutes (gcs.service.offloop)
+        warmed = await run_unless_stopped(self.warm_kernels, self._stop, "kernel-warm-up")
+        if not warmed or self._stop.is_set():
+            log.warning("stopping (%s) during the kernel warm-up: no link opened", self.stopped_by)
+            return self.result()
         inbox = self._inbox = Inbox(4096)
         try:
             await self.fleet.open(
@@ -1087,7 +1093,10 @@ class FormationService:
             ctl.mode if ctl else (self.opt.mode or sc.mode),
             ctl.projection if ctl else "tangential",
             {
-                "links": [s.as_dict(lk) for s, lk in zip(rec.stats, self.links, strict=True)],
+                # none before the links open (a run stopped during its kernel warm-up)
+                "links": [s.as_dict(lk) for s, lk in zip(rec.stats, self.links, strict=True)]
+                if self.links
+                else [],
                 "events": rec.events,
                 "control_ticks": rec.ticks,
                 "tick_latency_p50_s": rec.tick_latency(50),
