@@ -57,12 +57,28 @@ def test_tangential_output_satisfies_every_limit(vx, vy, ux, uy, lim, g):
     assert admissible(v, out[0], lim, g, tol=1e-7)
 
 
+frac = st.floats(0.001, 0.999)
+
+
 @settings(max_examples=300, deadline=None)
-@given(comp, comp, acc, acc, limits)
-def test_tangential_feasible_input_is_returned_unchanged(vx, vy, ux, uy, lim):
-    v = np.array([vx, vy])
-    u = np.array([ux, uy])
-    assume(np.hypot(vx, vy) > 1e-3)
+@given(frac, st.floats(-math.pi, math.pi), frac, frac, limits, comp, comp, acc, acc)
+def test_tangential_feasible_input_is_returned_unchanged(
+    f_speed, heading, f_rho, f_turn, lim, vx, vy, ux, uy
+):
+    # half the examples drawn inside the admissible set by construction (a speed inside
+    # the band, a turn inside the heading-rate bounds): drawn at random, commands of
+    # ±400 m/s² are inside it so rarely that Hypothesis's filter health check failed
+    if f_rho < 0.5:
+        speed = lim.v_min + f_speed * (lim.v_max - lim.v_min)
+        v = speed * np.array([math.cos(heading), math.sin(heading)])
+        lo, hi = band(speed, lim)
+        assume(hi - lo > 1e-6)
+        rho = lo + (2.0 * f_rho) * (hi - lo)
+        turn = heading + (lim.omega_min + f_turn * (lim.omega_max - lim.omega_min)) * DT
+        u = (rho * np.array([math.cos(turn), math.sin(turn)]) - v) / DT
+    else:  # and the other half at random, as before
+        v, u = np.array([vx, vy]), np.array([ux, uy])
+        assume(np.hypot(vx, vy) > 1e-3)
     assume(admissible(v, u, lim, DT, tol=-1e-9))  # strictly inside
     out, changed = project_tangential(v[None], u[None], lim, DT, DT)
     assert out[0].tolist() == u.tolist()
