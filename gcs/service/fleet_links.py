@@ -33,6 +33,7 @@ from gcs.service.link import GCS_COMPID, GCS_SYSID, VehicleLink
 from gcs.service.plausibility import REJECT_KINDS, GateBounds
 from gcs.service.rxbatch import BatchReceiver, OnSamples, compiled_kernels
 from gcs.service.rxtable import DIALECTS, LinkTable
+from gcs.service.vehicle_texts import VehicleTexts
 from protocol.clock import Clock
 from protocol.codec import BatchEncoder, Decoder, Encoder, frame_spans
 from protocol.dialect import Dialect, plane_reference_fields
@@ -321,6 +322,8 @@ class FleetLinks:
         self.unix_time = unix_time
         self.frame = LocalFrame(*origin)
         self.links: list[VehicleLink] = []
+        self.texts = VehicleTexts()
+        """The fleet's STATUSTEXTs into the log (every link's; grouped across vehicles)."""
         self.endpoints: list[UdpEndpoint] = []
         self.tlog: TlogWriter | None = None
         self.signer = None
@@ -442,6 +445,7 @@ class FleetLinks:
                     on_stamp=on_stamp,
                     table=table,
                     row=k,
+                    texts=self.texts,
                 )
             if shared:
                 inbox.set_limit(src, max(inbox.limit, SHARED_QUEUE_PER_VEHICLE * len(members)))
@@ -732,7 +736,8 @@ class FleetLinks:
 
     # -- exchanges (tasks) -------------------------------------------------------------
     async def heartbeats(self) -> None:
-        """The GCS heartbeat on every link, once a second."""
+        """The GCS heartbeat on every link, once a second (and the vehicles' grouped
+        STATUSTEXT lines, :meth:`gcs.service.vehicle_texts.VehicleTexts.flush`)."""
         hb = Heartbeat(
             type=MavType.GCS,
             autopilot=MavAutopilot.INVALID,
@@ -742,6 +747,7 @@ class FleetLinks:
             mavlink_version=3,
         )
         while True:
+            self.texts.flush(self.clock.now())  # the vehicles' grouped texts (once a second)
             for link in self._solo_links():
                 link.send(hb)
             for port, groups in self._port_groups()[0]:  # once per vehicle address

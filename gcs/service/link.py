@@ -49,6 +49,7 @@ from gcs.service.rxtable import (
     LinkTable,
     RowRebootDetector,
 )
+from gcs.service.vehicle_texts import VehicleTexts
 from protocol.clock import Clock
 from protocol.codec import Decoder, Encoder
 from protocol.dialect import PLANE_COMMANDS
@@ -131,6 +132,8 @@ class VehicleLink:
         table, row: the fleet's :class:`gcs.service.rxtable.LinkTable` and this link's
             row in it (default: a table of its own); the batched receive path
             (:mod:`gcs.service.rxbatch`) works on the same rows.
+        texts: the fleet's :class:`gcs.service.vehicle_texts.VehicleTexts` (default: one
+            of its own), which logs the vehicles' STATUSTEXTs.
     """
 
     def __init__(
@@ -150,6 +153,7 @@ class VehicleLink:
         on_stamp: Callable[[float], None] | None = None,
         table: LinkTable | None = None,
         row: int | None = None,
+        texts: VehicleTexts | None = None,
     ) -> None:
         b = bounds if bounds is not None else GateBounds(v_max=150.0, vz_max=50.0)
         if table is None:
@@ -167,6 +171,8 @@ class VehicleLink:
         self.unix_time = unix_time
         self.decoder = decoder if decoder is not None else Decoder()
         self.status = VehicleStatus()
+        self.texts = texts if texts is not None else VehicleTexts()
+        """Where the vehicle's STATUSTEXTs go (the fleet's, shared by its links)."""
         self._estimator: OffsetEstimator | BankRow = table.timesync.row(self.row)
         self._acks: dict[tuple[int, int, int], asyncio.Future[CommandAck]] = {}
         self._busy: dict[tuple[int, int, int], asyncio.Lock] = {}
@@ -442,9 +448,9 @@ class VehicleLink:
                 self.on_param(self.index, msg)
         elif isinstance(msg, Statustext):
             text = msg.text if isinstance(msg.text, str) else str(msg.text)
-            st.texts.append(text)
+            # sanitised, rate-limited and grouped with the fleet's (gcs.service.vehicle_texts)
+            st.texts.append(self.texts.take(self.expected_sysid, msg.severity, text, now))
             del st.texts[:-20]
-            log.info("vehicle %d says: %s", self.expected_sysid, text)
 
     def take_timesync(self, tc1: int, ts1: int, now: float) -> None:
         """:meth:`take` of a TIMESYNC(tc1, ts1) from the vehicle's autopilot system,

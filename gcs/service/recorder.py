@@ -125,6 +125,11 @@ class LinkStats:
             "rejected": link.rejected,
             "stream_rerequests": link.watchdog.requests,
             "reboots": len(link.reboot_times),
+            # STATUSTEXTs received, and those beyond the log's rate (gcs.service.vehicle_texts)
+            "statustext": {
+                "received": link.texts.received.get(link.expected_sysid, 0),
+                "not_logged": link.texts.unlogged.get(link.expected_sysid, 0),
+            },
         }
 
 
