@@ -48,24 +48,24 @@ def test_a_flooding_vehicle_logs_its_burst_then_its_rate_and_the_rest_is_counted
     texts = VehicleTexts()
     t = 100.0
     for k in range(1000):  # 1000 texts in one second, each different
-        texts.take(7, 6, f"spam {k}", t + k * 1e-3)
+        texts.take(0, 7, 6, f"spam {k}", t + k * 1e-3)
     said = [r for r in _lines(caplog) if "says" in r.getMessage()]
     assert len(said) == BURST
-    assert texts.received[7] == 1000 and texts.unlogged[7] == 1000 - BURST
+    assert texts.received[0] == 1000 and texts.unlogged[0] == 1000 - BURST
     # the rate after the burst: one more line every REFILL_S
     caplog.clear()
     for k in range(20):  # 20 texts 0.5 s apart: 9.5 s, 4.75 REFILL_S
-        texts.take(7, 6, f"later {k}", t + 1.0 + k * REFILL_S / 4)
+        texts.take(0, 7, 6, f"later {k}", t + 1.0 + k * REFILL_S / 4)
     texts.flush(t + 1.0 + 3 * SUMMARY_S)
     said = [r for r in _lines(caplog) if "says" in r.getMessage()]
     assert len(said) in (4, 5, 6)
-    assert texts.unlogged[7] == 1000 - BURST + 20 - len(said)
+    assert texts.unlogged[0] == 1000 - BURST + 20 - len(said)
     # what was not logged is said once a SUMMARY_S at most, one line for the vehicles,
     # and the counts add up
     summary = [r for r in _lines(caplog) if "not logged" in r.getMessage()]
     assert 1 <= len(summary) <= 2 and all(r.levelno == logging.WARNING for r in summary)
     counted = [int(re.search(r"vehicle 7: (\d+)", r.getMessage()).group(1)) for r in summary]
-    assert sum(counted) == texts.unlogged[7]
+    assert sum(counted) == texts.unlogged[0]
     caplog.clear()
     texts.flush(t + 10 * SUMMARY_S)  # nothing new beyond the rate: nothing said
     assert not _lines(caplog)
@@ -77,7 +77,7 @@ def test_a_fleet_saying_the_same_is_one_line_then_one_line_naming_the_others(cap
     texts = VehicleTexts()
     t = 50.0
     for sysid in range(1, 255):
-        texts.take(sysid, 4, "Failsafe: offboard signal lost", t + sysid * 1e-4)
+        texts.take(sysid - 1, sysid, 4, "Failsafe: offboard signal lost", t + sysid * 1e-4)
     first = _lines(caplog)
     assert len(first) == 1 and first[0].levelno == logging.WARNING
     assert first[0].getMessage() == "vehicle 1 says: Failsafe: offboard signal lost"
@@ -95,7 +95,7 @@ def test_a_fleet_saying_the_same_is_one_line_then_one_line_naming_the_others(cap
     assert sum(texts.received.values()) == 254 and not texts.unlogged
     # after the window the same text is news again
     caplog.clear()
-    texts.take(3, 4, "Failsafe: offboard signal lost", t + 5.0)
+    texts.take(2, 3, 4, "Failsafe: offboard signal lost", t + 5.0)
     assert [r.getMessage() for r in _lines(caplog)] == [
         "vehicle 3 says: Failsafe: offboard signal lost"
     ]
@@ -116,7 +116,7 @@ def test_a_fleet_saying_the_same_is_one_line_then_one_line_naming_the_others(cap
 )
 def test_the_severity_picks_the_level(caplog, severity, level, prefix):
     caplog.set_level(logging.DEBUG, LOGGER)
-    VehicleTexts().take(9, severity, "hello", 1.0)
+    VehicleTexts().take(0, 9, severity, "hello", 1.0)
     (rec,) = _lines(caplog)
     assert rec.levelno == level and rec.getMessage() == f"vehicle 9 says: {prefix}hello"
 
@@ -126,12 +126,45 @@ def test_hostile_texts_through_a_links_decode_path_are_escaped_limited_and_count
     caplog.set_level(logging.DEBUG, LOGGER)
     b = LinkBench(sysid=4)
     forged = "x\n2026-12-17 11:00:00 ERROR gcs.service: forged\x1b[2J"
-    for _ in range(200):  # a flood of one datagram
+    for _ in range(200):  # a flood of one text, four to a datagram
         b.link.handle(b.datagram(*[Statustext(severity=2, text=forged[:50])] * 4))
-    said = [r for r in _lines(caplog) if "says" in r.getMessage()]
-    assert len(said) == 1  # the same text: logged once, the rest grouped or beyond the rate
-    assert "\n" not in said[0].getMessage() and "\x1b" not in said[0].getMessage()
-    assert "x\\n2026-12-17 11:00:00 ERROR gcs.service: forged\\x1b[2J"[:50] in said[0].getMessage()
-    assert b.link.texts.received[4] == 800
-    assert b.link.texts.unlogged[4] == 800 - BURST
+    for k in range(100):  # and of different ones
+        b.link.handle(b.datagram(Statustext(severity=2, text=f"{forged[:40]} {k}")))
+    b.link.texts.flush(b.clock.now() + GROUP_S)
+    msgs = [r.getMessage() for r in _lines(caplog)]
+    assert all("\n" not in m and "\x1b" not in m for m in msgs)
+    said = [m for m in msgs if " says: " in m]
+    assert len(said) == BURST  # the same text once, then the burst's other four
+    assert said[0] == "vehicle 4 says: " + printable(forged[:50])
+    assert f"vehicle 4 said it 799 more times within 1 s: {printable(forged[:50])}" in msgs
+    assert b.link.texts.received[0] == 900
+    assert b.link.texts.unlogged[0] == 100 - (BURST - 1)
     assert len(b.link.status.texts) == 20 and all("\n" not in s for s in b.link.status.texts)
+
+
+@pytest.mark.timeout(30)
+def test_a_fleet_over_several_links_is_named_by_its_mission_ids(caplog):
+    """Four links of three vehicles each repeat system ids 1-3: the log names the
+    mission's vehicle ids (1-12), and the rate limit is each vehicle's own."""
+    caplog.set_level(logging.DEBUG, LOGGER)
+    texts = VehicleTexts(names=tuple(range(101, 113)))
+    for index in range(12):
+        texts.take(index, index % 3 + 1, 6, "armed", 5.0)
+    for k in range(BURST + 3):  # vehicle 105 (system id 2 of the second link)
+        texts.take(4, 2, 6, f"again {k}", 6.0)
+    texts.take(4, 2, 6, "again 0", 6.5)  # a repeat, in the window's line
+    texts.flush(5.0 + GROUP_S + SUMMARY_S)
+    msgs = [r.getMessage() for r in _lines(caplog)]
+    assert msgs[0] == "vehicle 101 says: armed"
+    assert (
+        "11 more vehicles said the same within 1 s (vehicles 102, 103, 104, 105, 106, 107, "
+        "108, 109 and 3 more): armed"
+    ) in msgs
+    assert "vehicle 105 said it 1 more times within 1 s: again 0" in msgs
+    # its "armed" went into vehicle 101's line, so its burst is whole: five lines, the
+    # other three texts counted
+    assert [m for m in msgs if m.startswith("vehicle 105 says")] == [
+        f"vehicle 105 says: again {k}" for k in range(BURST)
+    ]
+    assert msgs[-1].endswith("): vehicle 105: 3")
+    assert texts.unlogged == {4: 3}

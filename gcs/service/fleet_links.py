@@ -322,7 +322,7 @@ class FleetLinks:
         self.unix_time = unix_time
         self.frame = LocalFrame(*origin)
         self.links: list[VehicleLink] = []
-        self.texts = VehicleTexts()
+        self.texts = VehicleTexts(self.vehicle_ids)
         """The fleet's STATUSTEXTs into the log (every link's; grouped across vehicles)."""
         self.endpoints: list[UdpEndpoint] = []
         self.tlog: TlogWriter | None = None

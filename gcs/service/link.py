@@ -449,7 +449,9 @@ class VehicleLink:
         elif isinstance(msg, Statustext):
             text = msg.text if isinstance(msg.text, str) else str(msg.text)
             # sanitised, rate-limited and grouped with the fleet's (gcs.service.vehicle_texts)
-            st.texts.append(self.texts.take(self.expected_sysid, msg.severity, text, now))
+            st.texts.append(
+                self.texts.take(self.index, self.expected_sysid, msg.severity, text, now)
+            )
             del st.texts[:-20]
 
     def take_timesync(self, tc1: int, ts1: int, now: float) -> None:

@@ -127,8 +127,8 @@ class LinkStats:
             "reboots": len(link.reboot_times),
             # STATUSTEXTs received, and those beyond the log's rate (gcs.service.vehicle_texts)
             "statustext": {
-                "received": link.texts.received.get(link.expected_sysid, 0),
-                "not_logged": link.texts.unlogged.get(link.expected_sysid, 0),
+                "received": link.texts.received.get(link.index, 0),
+                "not_logged": link.texts.unlogged.get(link.index, 0),
             },
         }
 

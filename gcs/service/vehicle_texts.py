@@ -13,9 +13,10 @@ A vehicle's text is whatever bytes it sent, and every one used to become a log l
 * **a fleet saying the same**: at 1000 vehicles an event of the whole fleet (every vehicle
   reporting "offboard signal lost" at an engage) was 1000 lines logged one frame at a time
   on the receive path. The first vehicle's text is logged at once; the same text (and
-  severity) from other vehicles within :data:`GROUP_S` seconds is logged as one line
-  naming them, at the next :meth:`VehicleTexts.flush` (the GCS heartbeat loop's, once a
-  second).
+  severity) from other vehicles, or again from the same one, within :data:`GROUP_S`
+  seconds is logged as one line naming them and counting the repeats, at the next
+  :meth:`VehicleTexts.flush` (the GCS heartbeat loop's, once a second). So the log takes
+  at most two lines per line a vehicle's rate allows.
 
 A text's MAV_SEVERITY picks the log level (0-3 error, 4 warning, 5-6 info, 7 debug; out of
 range: info, with the number said). Each vehicle's last texts are kept (sanitised) in its
@@ -80,52 +81,72 @@ class _Budget:
     at: float = -math.inf
     unlogged: int = 0
     """Texts beyond the rate since the last summary line."""
+    name: int = 0
+    """How the log names the vehicle."""
 
 
 @dataclass
 class _Group:
+    """A text logged at ``opened`` by vehicle ``first``; what the window added to it."""
+
     opened: float
     level: int
     line: str
-    others: list[int] = field(default_factory=list)
+    first: int
+    others: set[int] = field(default_factory=set)
+    """The other vehicles that said it."""
+    texts: int = 0
+    """Times it was said after the first (the first vehicle's repeats included)."""
 
 
 class VehicleTexts:
     """Where a fleet's links hand their STATUSTEXT messages (one per fleet: the grouping
-    spans the vehicles). ``received`` and ``unlogged``: totals per sysid."""
+    spans the vehicles). ``names``: the vehicles' ids in the mission, by link index (a
+    fleet over several links repeats system ids: 1-250 on each of four links at 1000
+    vehicles); None: a vehicle is named by the system id its link gives. ``received``
+    and ``unlogged``: totals per link index."""
 
-    def __init__(self) -> None:
+    def __init__(self, names: tuple[int, ...] | None = None) -> None:
+        self.names = names
         self._budget: dict[int, _Budget] = {}
         self._groups: dict[tuple[int, str], _Group] = {}
         self._summary_at = -math.inf
         self.received: dict[int, int] = {}
         self.unlogged: dict[int, int] = {}
 
-    def take(self, sysid: int, severity: int, text: str, now: float) -> str:
-        """Vehicle ``sysid``'s text at ``now`` (service clock, s): logged, grouped or
-        counted; returns it sanitised (what the link status keeps)."""
+    def name(self, index: int, sysid: int) -> int:
+        """How the log names link ``index``'s vehicle (system id ``sysid``)."""
+        return sysid if self.names is None else self.names[index]
+
+    def take(self, index: int, sysid: int, severity: int, text: str, now: float) -> str:
+        """Link ``index``'s vehicle's (system id ``sysid``) text at ``now`` (service
+        clock, s): logged, grouped or counted; returns it sanitised (what the link status
+        keeps)."""
         self.flush(now)
         clean = printable(text)
-        self.received[sysid] = self.received.get(sysid, 0) + 1
-        b = self._budget.get(sysid)
-        if b is None:
-            b = self._budget[sysid] = _Budget(at=now)
-        b.tokens = min(float(BURST), b.tokens + max(0.0, now - b.at) / REFILL_S)
-        b.at = now
-        if b.tokens < 1.0:
-            b.unlogged += 1
-            self.unlogged[sysid] = self.unlogged.get(sysid, 0) + 1
-            return clean
-        b.tokens -= 1.0
+        self.received[index] = self.received.get(index, 0) + 1
+        vid = self.name(index, sysid)
         level = _LEVELS.get(int(severity), logging.INFO)
         said = clean if int(severity) in _LEVELS else f"(severity {int(severity)}) {clean}"
         key = (level, said)
         group = self._groups.get(key)
-        if group is not None:
-            group.others.append(sysid)
+        if group is not None:  # said within the window: in the window's line
+            group.texts += 1
+            if vid != group.first:
+                group.others.add(vid)
             return clean
-        self._groups[key] = _Group(now, level, said)
-        log.log(level, "vehicle %d says: %s", sysid, said)
+        b = self._budget.get(index)  # a line now: within the vehicle's rate
+        if b is None:
+            b = self._budget[index] = _Budget(at=now, name=vid)
+        b.tokens = min(float(BURST), b.tokens + max(0.0, now - b.at) / REFILL_S)
+        b.at = now
+        if b.tokens < 1.0:
+            b.unlogged += 1
+            self.unlogged[index] = self.unlogged.get(index, 0) + 1
+            return clean
+        b.tokens -= 1.0
+        self._groups[key] = _Group(now, level, said, vid)
+        log.log(level, "vehicle %d says: %s", vid, said)
         return clean
 
     def flush(self, now: float) -> None:
@@ -135,18 +156,30 @@ class VehicleTexts:
             for key in [k for k, g in self._groups.items() if now - g.opened >= GROUP_S]:
                 g = self._groups.pop(key)
                 if g.others:
+                    times = f", {g.texts} times in all" if g.texts > len(g.others) else ""
                     log.log(
                         g.level,
-                        "%d more vehicles said the same within %.0f s (%s): %s",
+                        "%d more vehicles said the same within %.0f s (%s%s): %s",
                         len(g.others),
                         GROUP_S,
                         _listed(g.others),
+                        times,
+                        g.line,
+                    )
+                elif g.texts:
+                    log.log(
+                        g.level,
+                        "vehicle %d said it %d more times within %.0f s: %s",
+                        g.first,
+                        g.texts,
+                        GROUP_S,
                         g.line,
                     )
         if now - self._summary_at >= SUMMARY_S:
-            over = {s: b.unlogged for s, b in self._budget.items() if b.unlogged}
+            over = {i: b.unlogged for i, b in self._budget.items() if b.unlogged}
             if over:
-                most = sorted(over.items(), key=lambda sk: (-sk[1], sk[0]))
+                named = [(self._budget[i].name, k) for i, k in over.items()]
+                most = sorted(named, key=lambda sk: (-sk[1], sk[0]))
                 said = ", ".join(f"vehicle {s}: {k}" for s, k in most[:LIST_UP_TO])
                 if len(most) > LIST_UP_TO:
                     rest = most[LIST_UP_TO:]
@@ -158,13 +191,13 @@ class VehicleTexts:
                     REFILL_S,
                     said,
                 )
-                for s in over:
-                    self._budget[s].unlogged = 0
+                for i in over:
+                    self._budget[i].unlogged = 0
             self._summary_at = now
 
 
-def _listed(sysids: list[int]) -> str:
-    ids = sorted(set(sysids))
+def _listed(vids: set[int]) -> str:
+    ids = sorted(vids)
     head = ", ".join(str(s) for s in ids[:LIST_UP_TO])
     more = len(ids) - LIST_UP_TO
     return f"vehicles {head}" + (f" and {more} more" if more > 0 else "")
