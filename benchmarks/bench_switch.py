@@ -10,8 +10,9 @@ service's options, ``--warm`` ticks first) and pickles every measured tick's
 n = 1000). ``--replay`` calls each again, in ``--repeats`` passes over the ticks in order
 after an untimed one (a shared ``work`` dict, as the controller keeps it), and prints, in
 CPU ms of each tick's best pass: the projection's p50 / p99 / max, the
-hold-safe search kernel's (``jit.held_search_pruned``, or ``jit.held_search`` in a tree
-without it, timed around its calls), the numpy
+hold-safe search kernels' (``jit.held_search_pruned``, or ``jit.held_search`` in a tree
+without it, and ``jit.held_search_top`` where the tree has it, timed around their calls),
+the numpy
 around that search (``_held_search_jit`` less the kernel), and the worst ticks with their
 candidate counts (points the kernel evaluated, and how many of them were feasible) and,
 with ``held_search_pruned``, the starts its per-start passes tested (0 for a tree without
@@ -89,17 +90,25 @@ def replay(path: str, repeats: int, kernel_ticks: set[int] = frozenset()) -> Non
     acc = {"kernel": 0.0, "search": 0.0, "cand": 0, "feas": 0, "tests": 0}
     name = "held_search_pruned" if hasattr(jit_mod, "held_search_pruned") else "held_search"
     pruned = name == "held_search_pruned"
-    real_search, real_jit = getattr(jit_mod, name), robust._held_search_jit
+    real_jit = robust._held_search_jit
+    # the search kernels of the tree: held_search_top (since session 18) runs the rounds
+    names = [name] + (["held_search_top"] if hasattr(jit_mod, "held_search_top") else [])
+    reals = {k: getattr(jit_mod, k) for k in names}
 
-    def search(*a):
+    def search(kind, *a):
         before = int(a[25][1]) if len(a) > 25 else 0  # the pruned search's start tests
         t0 = CLOCK()
-        real_search(*a)
+        reals[kind](*a)
         acc["kernel"] += CLOCK() - t0
         acc["tests"] += int(a[25][1]) - before if len(a) > 25 else 0
         rows, begin, stop, status = a[18], a[19], a[21], a[22]
-        acc["cand"] += int((stop[rows] - begin[rows] + (status[rows] != 0)).sum())
-        acc["feas"] += int((stop[rows] - begin[rows]).sum())
+        st = status[rows]
+        if kind == "held_search_top":  # up to the first feasible point, which ends a row
+            acc["cand"] += int((stop[rows] - begin[rows] + (st != 1)).sum())
+            acc["feas"] += int((st == 0).sum())
+        else:  # up to the first point that is not feasible
+            acc["cand"] += int((stop[rows] - begin[rows] + (st != 0)).sum())
+            acc["feas"] += int((stop[rows] - begin[rows]).sum())
 
     def around(*a, **kw):
         t0 = CLOCK()
@@ -111,12 +120,16 @@ def replay(path: str, repeats: int, kernel_ticks: set[int] = frozenset()) -> Non
     kept: dict[int, list] = {}  # the kernel's inputs on kernel_ticks, from the untimed pass
     tick = [-1]
 
-    def search_keep(*a):
-        if tick[0] in kernel_ticks:
-            kept.setdefault(tick[0], []).append([_copy(x) for x in a[:23]])
-        search(*a)
+    def keeping(kind):
+        def search_keep(*a):
+            if tick[0] in kernel_ticks:
+                kept.setdefault(tick[0], []).append((kind, [_copy(x) for x in a[:23]]))
+            search(kind, *a)
 
-    setattr(jit_mod, name, search_keep)
+        return search_keep
+
+    for k in names:
+        setattr(jit_mod, k, keeping(k))
     robust._held_search_jit = around
     work: dict = {}
     # an untimed pass first: every kernel loaded (the first back-off bisection of a
@@ -158,28 +171,28 @@ def replay(path: str, repeats: int, kernel_ticks: set[int] = frozenset()) -> Non
         vals = (f"{ms[i, 0]:.2f}", f"{ms[i, 1]:.2f}", f"{ms[i, 2]:.2f}", *map(int, x[i, 3:6]))
         print(f"{i:>10} " + " ".join(f"{v:>10}" for v in vals))
     if kept:
-        _time_kernel(real_search, pruned, kept, repeats)
+        _time_kernel(reals, pruned, kept, repeats)
 
 
 def _copy(x):
     return x.copy() if isinstance(x, np.ndarray) else x
 
 
-def _time_kernel(kernel, pruned: bool, kept: dict, repeats: int) -> None:
-    """The search kernel alone on each kept tick's calls (in order, from copies of their
-    inputs; the pruned kernel's discs and counts fresh for the tick), ``repeats`` times."""
+def _time_kernel(kernels: dict, pruned: bool, kept: dict, repeats: int) -> None:
+    """The search kernels alone on each kept tick's calls (in order, from copies of their
+    inputs; the pruned kernels' discs and counts fresh for the tick), ``repeats`` times."""
     print(f"the search kernel alone, {repeats} runs a tick (CPU ms):")
     print(f"{'tick':>6} {'median':>8} {'best':>8} {'calls':>6} {'tests':>8}")
     for i in sorted(kept):
         times, tests = [], 0
         for _ in range(repeats):
-            n = kept[i][0][0].shape[0]
+            n = kept[i][0][1][0].shape[0]
             state = (np.full(n, -1, np.int64), np.empty(n), np.zeros(2, np.int64))
             t = 0.0
-            for a in kept[i]:
+            for kind, a in kept[i]:
                 b = [_copy(x) for x in a]
                 t0 = CLOCK()
-                kernel(*b, *state) if pruned else kernel(*b)
+                kernels[kind](*b, *state) if pruned else kernels[kind](*b)
                 t += CLOCK() - t0
             times.append(t * 1e3)
             tests = int(state[2][1])

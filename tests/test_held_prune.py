@@ -53,43 +53,103 @@ def _switch_tick(seed):
     return starts, w_des, lim, disc
 
 
+KERNELS = {"pruned": "held_search_pruned", "top": "held_search_top"}
+
+
 def _captured_calls(seed, monkeypatch):
-    """Every held_search_pruned call of one robust_horizontal_held, as (arguments before
-    the call, stop, status, hint after it), and the fleet's discs and counts."""
+    """Every held_search_pruned and held_search_top call of one robust_horizontal_held,
+    as (which kernel, arguments before the call, stop, status, hint after it), and the
+    fleet's discs and counts."""
     starts, w_des, lim, disc = _switch_tick(seed)
     calls = []
-    real = jit.held_search_pruned
 
-    def spy(*a):
-        before = [x.copy() if isinstance(x, np.ndarray) else x for x in a]
-        real(*a)
-        calls.append((before, a[21].copy(), a[22].copy(), a[20].copy()))
+    def spy(kind):
+        real = getattr(jit, KERNELS[kind])
 
-    monkeypatch.setattr(jit, "held_search_pruned", spy)
+        def call(*a):
+            before = [x.copy() if isinstance(x, np.ndarray) else x for x in a]
+            real(*a)
+            calls.append((kind, before, a[21].copy(), a[22].copy(), a[20].copy()))
+
+        return call
+
+    for kind, name in KERNELS.items():
+        monkeypatch.setattr(jit, name, spy(kind))
     kern = select("numba")
     robust.robust_horizontal_held(starts, w_des, lim, disc, DT, kern)
     monkeypatch.undo()
     return calls
 
 
+def _ascending(calls):
+    """The captured calls as held_search_pruned calls, (arguments, stop, status, hint):
+    a top-down call's points turned lowest first (the order of the search before session
+    18, whose runs of in-band points the segment certificate clears) with held_search's
+    stop, status and hint on them."""
+    out = []
+    for kind, before, *after in calls:
+        if kind == "pruned":
+            out.append((before, *after))
+            continue
+        up = list(before)
+        for i in (4, 5, 6):
+            up[i] = np.ascontiguousarray(up[i][::-1])
+        a = [x.copy() if isinstance(x, np.ndarray) else x for x in up[:23]]
+        held.held_search(*a)
+        out.append((up, a[21], a[22], a[20]))
+    return out
+
+
+def _top_by_points(a):
+    """held_search_top's answer (stop, status) for the rows of its arguments ``a``, each
+    point decided alone by held_candidate over every start: points outside the band or
+    breaking a limit passed over, the first that keeps every limit (0) or that it cannot
+    decide (2) ends the row (status 1, stop K: none does)."""
+    q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e = a[:9]
+    lims, rows, begin = a[9:18], a[18], a[19]
+    K, S = vc_re.shape[0], q_re.shape[1]
+    stop, status = a[21].copy(), a[22].copy()
+    for t in rows:
+        k, st = begin[t], 1
+        while k < K:
+            if not band_bad[k, t]:
+                flag, _ = held.held_candidate(
+                    q_re, q_im, q_abs, cols[t], vc_re[k, t], vc_im[k, t], tau[t], *lims[:7],
+                    True, e[t], *lims[7:], 0, S, np.zeros(S, np.uint8),
+                )  # fmt: skip
+                if flag != 1:
+                    st = flag
+                    break
+            k += 1
+        stop[t], status[t] = k, st
+    return stop, status
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_the_pruned_search_is_the_search(seed, monkeypatch):
     """On every captured call, held_search (no group test) gives the same stop, status
-    and hints as the pruned search did, and the group test cleared some candidates."""
+    and hints as the pruned search did, the top-down search the stops and statuses of
+    its points decided one by one, and the group test cleared some candidates."""
     calls = _captured_calls(seed, monkeypatch)
-    assert len(calls) >= 3
+    assert {k for k, *_ in calls} == {"pruned", "top"} and len(calls) >= 3
     cleared = 0
-    for before, stop, status, hint in calls:
+    for kind, before, stop, status, hint in calls:
         a = [x.copy() if isinstance(x, np.ndarray) else x for x in before[:23]]
-        held.held_search(*a)
-        assert np.array_equal(a[21][a[18]], stop[a[18]])
-        assert np.array_equal(a[22][a[18]], status[a[18]])
-        assert np.array_equal(a[20], hint)
+        rows = a[18]
+        if kind == "pruned":
+            held.held_search(*a)
+            assert np.array_equal(a[21][rows], stop[rows])
+            assert np.array_equal(a[22][rows], status[rows])
+            assert np.array_equal(a[20], hint)
+        else:
+            want_stop, want_status = _top_by_points(a)
+            assert np.array_equal(want_stop[rows], stop[rows])
+            assert np.array_equal(want_status[rows], status[rows])
         n = before[0].shape[0]
         stats = np.zeros(2, dtype=np.int64)
         b = [x.copy() if isinstance(x, np.ndarray) else x for x in before[:23]]
-        held.held_search_pruned(*b, np.full(n, -1, np.int64), np.empty(n), stats)
-        assert np.array_equal(b[21][b[18]], stop[b[18]])
+        getattr(held, KERNELS[kind])(*b, np.full(n, -1, np.int64), np.empty(n), stats)
+        assert np.array_equal(b[21][rows], stop[rows])
         cleared += stats[0]
     assert cleared > 0
 
@@ -98,13 +158,14 @@ def _prune_counts(calls):
     """(start tests with the group test, start tests without it, candidates cleared)."""
     got = np.zeros(2, dtype=np.int64)
     without = np.zeros(2, dtype=np.int64)
-    for before, stop, _, _ in calls:
+    for kind, before, stop, _, _ in calls:
         n = before[0].shape[0]
+        kernel = getattr(held, KERNELS[kind])
         a = [x.copy() if isinstance(x, np.ndarray) else x for x in before[:23]]
-        held.held_search_pruned(*a, np.full(n, -1, np.int64), np.empty(n), got)
+        kernel(*a, np.full(n, -1, np.int64), np.empty(n), got)
         b = [x.copy() if isinstance(x, np.ndarray) else x for x in before[:23]]
         # a disc of infinite radius clears nothing: the per-start search alone
-        held.held_search_pruned(*b, np.zeros(n, np.int64), np.full(n, np.inf), without)
+        kernel(*b, np.zeros(n, np.int64), np.full(n, np.inf), without)
         assert np.array_equal(a[21], b[21]) and np.array_equal(a[22], b[22])
         assert np.array_equal(a[21][a[18]], stop[a[18]])
     return got[1], without[1], got[0]
@@ -112,14 +173,16 @@ def _prune_counts(calls):
 
 def test_the_group_test_prunes_start_tests(monkeypatch):
     """On switch-like ticks the group test clears candidates and the starts given to the
-    per-start passes fall by a quarter or more (about 40 % here, as on bench_tick's switch
-    tick: a regression that turns it off fails here)."""
+    per-start passes fall (by ~40 % with the search's rounds lowest first, as on
+    bench_tick's switch tick before session 18; by ~18 % since its rounds run highest
+    first and test far fewer points, most near the end of the feasible run: a regression
+    that turns it off fails here)."""
     tested = untested = cleared = 0
     for seed in (1, 2, 4, 5):
         a, b, c = _prune_counts(_captured_calls(seed, monkeypatch))
         tested, untested, cleared = tested + a, untested + b, cleared + c
-    assert cleared > 1000
-    assert tested <= 0.75 * untested
+    assert cleared > 300
+    assert tested <= 0.9 * untested
 
 
 def _full_flag(q, vc, tv, et, lim, tol=holdsafe.HELD_TOL):
@@ -265,7 +328,8 @@ def test_the_padded_passes_decide_as_unpadded(S, monkeypatch):
     that leaves 0 to 3 pads (and the 26-start fleets above, 2), the same stop, status and
     hints as held_search on every captured call, cut to the first S starts (repeated to
     33)."""
-    calls = _captured_calls(3, monkeypatch)
+    calls = _ascending(_captured_calls(3, monkeypatch))
+    tests = 0
     for before, _, _, _ in calls:
         a = [x.copy() if isinstance(x, np.ndarray) else x for x in before[:23]]
         idx = np.arange(S) % a[0].shape[1]
@@ -281,4 +345,5 @@ def test_the_padded_passes_decide_as_unpadded(S, monkeypatch):
         assert np.array_equal(a[21][rows], b[21][rows])
         assert np.array_equal(a[22][rows], b[22][rows])
         assert np.array_equal(a[20], b[20])
-        assert stats[1] > 0
+        tests += stats[1]
+    assert tests > 0

@@ -1,9 +1,16 @@
 """The cheaper hold-safe search (gcs.core.robust.robust_horizontal_held with
-gcs.core.holdsafe.held_breaks, issue 12) computes exactly what the plain one did: the
-reference below is the implementation it replaced (every start's closed-form extremes
-for every candidate point, keeping course evaluated for every vehicle), kept verbatim.
-Results must be equal to the bit, on the service's options and on random and hostile
-states and limits, with the numpy backend and (where numba imports) the compiled one."""
+gcs.core.holdsafe.held_breaks, issue 12) computes exactly what the plain one does: the
+reference below evaluates every start's closed-form extremes for every candidate point
+and keeping course for every vehicle. Results must be equal to the bit, on the service's
+options and on random and hostile states and limits, with the numpy backend and (where
+numba imports) the compiled one.
+
+The search's order changed in session 18 (the band's grid point first, then each round's
+highest feasible point instead of its longest run from the bottom: ``reference_held``);
+the implementation before it is kept verbatim (``reference_held_before``), and the two
+give the same points wherever a vehicle's feasible grid points are the ones up to some J,
+and otherwise a point that keeps every limit further along the segment
+(``test_the_search_order_changes_only_gapped_segments``)."""
 
 import math
 from dataclasses import replace
@@ -25,12 +32,12 @@ def backend(request):
     return request.param
 
 
-# --- the previous implementation, verbatim (slow reference) -----------------------------
+# --- the implementation before session 18, verbatim (slow reference) ---------------------
 HELD_ROUNDS = 4
 HELD_POINTS = 7
 
 
-def reference_held(starts, w_des, lim, disc, dt, kernels):
+def reference_held_before(starts, w_des, lim, disc, dt, kernels):
     w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
     w = w.copy()  # it may be w_des itself
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
@@ -72,6 +79,60 @@ def reference_held(starts, w_des, lim, disc, dt, kernels):
         w[idx] = np.where(ok, vk[idx] + lo * seg, w[idx])
         fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all
+    return w, w == w_des, fallback
+
+
+# --- the search since session 18, every point evaluated (slow reference) ------------------
+GRID = (HELD_POINTS + 1) ** HELD_ROUNDS
+
+
+def reference_held(starts, w_des, lim, disc, dt, kernels):
+    """As reference_held_before, but the search: the band's grid point j
+    (robust._band_seed) where point j is feasible and point j + 1 not, else HELD_ROUNDS
+    rounds each moving lo to the highest feasible of its HELD_POINTS points (lo where
+    none is)."""
+    w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
+    w = w.copy()
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    e, tau_v = disc.e, disc.tau_v
+    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+
+    def feasible(w, idx):
+        shape = w.shape
+        k = int(np.prod(shape[:-1], dtype=int))
+        ii = np.tile(idx, k)
+        vc = (w.reshape(-1) - e[ii] * vk[ii]) / (1.0 - e[ii])
+        bad = np.zeros(len(ii), dtype=bool)
+        for x in (*tr.excess(ii, vc), *held_excess(sv[:, ii], vc, tau_v[ii], e[ii], lim, dt)):
+            bad |= x > 0
+        return ~bad.reshape(shape)
+
+    every = np.arange(len(vk))
+    both = feasible(np.stack([w, vk]), every)
+    good, keep = both[0], both[1]
+    idx = np.flatnonzero(~good)
+    fallback[idx] = ~keep[idx]
+    idx = idx[keep[idx]]
+    vv = vk[idx]
+    seg = w[idx] - vv
+    lo = np.zeros(len(idx))
+    j = robust._band_seed(vv, seg, e[idx] * vv, 1.0 - e[idx], lim)
+    for i in range(len(idx)):
+        if j[i] >= 0:
+            g = feasible(vv[i] + np.array([[j[i]], [j[i] + 1.0]]) / GRID * seg[i], idx[i : i + 1])
+            if g[0, 0] and not g[1, 0]:
+                lo[i] = j[i] / GRID
+                continue
+        width = 1.0
+        for _ in range(HELD_ROUNDS):
+            pts = lo[i] + np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0) * width
+            g = feasible(vv[i] + pts * seg[i], idx[i : i + 1])[:, 0]
+            top = np.flatnonzero(g)
+            lo[i] = lo[i] + (top[-1] + 1 if top.size else 0) * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
+    w[idx] = vv + lo * seg
+    fallback[good] = False
     return w, w == w_des, fallback
 
 
@@ -315,3 +376,50 @@ def test_the_compiled_band_split_is_numpys(seed):
 
 
 PAPER_V_MAX = 600.0
+
+
+def _grid_feasible(starts, w_des, lim, disc, kernels):
+    """Per searching vehicle (its index, the plain test's feasible mask over the grid
+    points 0 … GRID − 1 of its segment from v_k to the step-by-step point)."""
+    w = robust_horizontal(starts, w_des, lim, disc, DT, 1, kernels)[0]
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk, e, tau_v = sv[0], disc.e, disc.tau_v
+    tr = _Transitions(sv, e, lim, DT, 1, kernels.jit)
+    out = {}
+    for i in range(len(vk)):
+        pts = vk[i] + np.arange(GRID + 1) / GRID * (w[i] - vk[i])
+        vc = (pts - e[i] * vk[i]) / (1.0 - e[i])
+        ii = np.full(vc.size, i)
+        bad = np.zeros(vc.size, dtype=bool)
+        for x in (*tr.excess(ii, vc), *held_excess(sv[:, ii], vc, tau_v[ii], e[ii], lim, DT)):
+            bad |= x > 0
+        if bad[-1] and not bad[0]:  # w not hold-safe, keeping course is: it searches
+            out[i] = ~bad[:GRID]
+    return out
+
+
+def test_the_search_order_changes_only_gapped_segments():
+    """The search since session 18 against the one before, on service-like fleets: the
+    same point for every vehicle whose feasible grid points are 0 … J (the search then
+    finds J either way); a different one only where the feasible points have a gap, and
+    then a feasible grid point further along. Both kinds occur (else this proves little)."""
+    kernels = robust.select("numpy")
+    same = gapped = 0
+    for seed in (2, 5, 8):
+        rng = np.random.default_rng(seed)
+        starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5)
+        new = reference_held(starts, w_des, PAPER, disc, DT, kernels)[0]
+        old = reference_held_before(starts, w_des, PAPER, disc, DT, kernels)[0]
+        step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, kernels)[0]
+        vk = starts[0, :, 3] + 1j * starts[0, :, 4]
+        for i, g in _grid_feasible(starts, w_des, PAPER, disc, kernels).items():
+            at_new = round(float(((new[i] - vk[i]) / (step[i] - vk[i])).real) * GRID)
+            at_old = round(float(((old[i] - vk[i]) / (step[i] - vk[i])).real) * GRID)
+            assert g[at_new] and g[at_old]
+            if g.all() or np.flatnonzero(~g)[0] > np.flatnonzero(g)[-1]:  # 0 … J
+                assert new[i] == old[i]
+                same += 1
+            elif new[i] != old[i]:
+                assert at_new > at_old
+                gapped += 1
+    assert same > 10 and gapped > 0

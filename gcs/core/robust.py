@@ -43,7 +43,9 @@ where a probe finds it numpy's to the bit (:func:`_rounds_fused`), else in five 
 calls a round around numpy's (:class:`_Rounds`); ``tests/test_rounds_jit.py`` keeps the
 numpy rounds as their oracle. The hold-safe search (:func:`robust_horizontal_held`) runs,
 with numba, as one compiled search per vehicle (:mod:`gcs.core.kernels.held`), with the
-same results.
+same results; it tries first the grid point where the segment leaves the speed band (what
+stops ~60 % of the searching vehicles after a topology switch) and then runs its
+rounds from the top.
 """
 
 from __future__ import annotations
@@ -982,7 +984,89 @@ HELD_POINTS = 7
 """:func:`robust_horizontal_held` searches the segment in HELD_ROUNDS rounds of HELD_POINTS
 points each, evaluated in one vectorised call: the segment to 8⁻⁴ = 2.4e-4 of its length
 (at most ~1 m/s of Δv a step, so at most ~0.03 m/s² of the command given away) for 4
-calls where a bisection needs 12."""
+calls where a bisection needs 12. Each round moves to its highest feasible point
+(:func:`_segment_search`; the compiled test evaluates them from the top, so that a round
+costs one feasible point's test and those above it, which mostly break at the start tried
+first or lie outside the speed band)."""
+
+HELD_GRID = (HELD_POINTS + 1) ** HELD_ROUNDS
+"""The search's points are the fractions j / HELD_GRID (j = 1 … HELD_GRID − 1) of the
+segment; its result is one of them (or 0, keeping course), the same float whichever way
+it is reached (sums of powers of 1/8, exact)."""
+
+
+def _band_seed(vv: np.ndarray, seg: np.ndarray, ekv: np.ndarray, den: np.ndarray, lim):
+    """Where the search's segment leaves the speed band, as a grid index: (m,) float,
+    j = ⌊t·HELD_GRID⌋ for the first fraction t at which |v_c| reaches v_max (leaving the
+    disc) or v_min (entering the hole at 0) along v_c(t) = v_k + t·seg/(1 − e)
+    (``ekv`` = e·v_k, ``den`` = 1 − e), where 0 ≤ j ≤ HELD_GRID − 2; −1 elsewhere (no
+    such t below 1, or not finite).
+
+    A guess, not a test: :func:`robust_horizontal_held` takes j only where the exact test
+    finds point j feasible and point j + 1 not. After a topology switch ~60 % of the
+    searching vehicles run into v_max before any other limit (|v_c| = |v_k + Δw/(1 − e)|,
+    ~500 m/s beyond v_k for a step at the acceleration limit with τ_v = 10 s, Δt 0.02 s),
+    and between switches most brake into v_min (the held path from v_k runs along v_c's
+    line, so its distance from 0 reaches v_min where v_c does): docs/benchmarks.md,
+    session 18."""
+    with np.errstate(all="ignore"):
+        c0 = (vv - ekv) / den  # v_c keeping course
+        s = seg / den
+        a = s.real * s.real + s.imag * s.imag
+        b = c0.real * s.real + c0.imag * s.imag
+        r2 = c0.real * c0.real + c0.imag * c0.imag
+        # the larger root of |c0 + t·s|² = v_max² (c ≤ 0 inside the band), the smaller
+        # of |c0 + t·s|² = v_min² (c > 0, both positive where b < 0), cancellation-free
+        c = r2 - float(lim.v_max) ** 2
+        root = np.sqrt(b * b - a * c)
+        t_max = np.where(b < 0, (root - b) / a, -c / (b + root))
+        c = r2 - float(lim.v_min) ** 2
+        root = np.sqrt(b * b - a * c)
+        t_min = np.where((b < 0) & (root >= 0), c / (root - b), np.inf)  # NaN root: a miss
+        j = np.floor(np.minimum(t_max, t_min) * HELD_GRID)
+    return np.where((j >= 0) & (j <= HELD_GRID - 2), j, -1.0)
+
+
+def _segment_search(vv, seg, ekv, den, lim, runs) -> tuple[np.ndarray, int]:
+    """The search of :func:`robust_horizontal_held` along the segments v_k + t·seg, t in
+    [0, 1], of the m vehicles that search (keeping course, t = 0, known to keep every
+    limit): (lo (m,), the fraction t found; how many took the band's seed).
+    ``runs(pts, sub)``: for the fractions ``pts`` (K, k) of the vehicles ``sub`` (k,)
+    (indices into m), how many of each vehicle's points in order keep every limit before
+    the first that does not, (k,) int (the numpy and compiled tests, one answer).
+
+    First the band's grid point j (:func:`_band_seed`): where point j keeps every limit
+    and point j + 1 does not, t = j / HELD_GRID. Then, for the others, HELD_ROUNDS
+    rounds of HELD_POINTS points from 0, each keeping the longest run of feasible points.
+    Where a vehicle's feasible points along the grid are the ones up to some J (on every
+    tick of the captured benchmark mission: docs/benchmarks.md, session 18), both give
+    t = J / HELD_GRID, the same float. Where they are not (a point j after a gap of
+    infeasible ones), the seed may take a point further along than the rounds would:
+    that point keeps every limit from every start however long it is held (the same
+    exact test), so the result is as safe, only another point of the segment."""
+    m = len(vv)
+    lo = np.zeros(m)
+    j = _band_seed(vv, seg, ekv, den, lim)
+    at = np.flatnonzero(j >= 0)
+    rest = np.arange(m)
+    hits = 0
+    if at.size:
+        pts = np.stack([j[at] + 1.0, j[at]]) / HELD_GRID  # highest first, as every round's
+        hit = runs(pts, at) == 1
+        lo[at[hit]] = pts[1, hit]
+        rest = np.delete(rest, at[hit])
+        hits = int(np.count_nonzero(hit))
+    if rest.size:
+        lo_r = np.zeros(rest.size)
+        width = np.ones(rest.size)
+        frac = np.arange(HELD_POINTS, 0, -1)[:, None] / (HELD_POINTS + 1.0)
+        for _ in range(HELD_ROUNDS):
+            pts = lo_r + frac * width  # (K, k), the highest first
+            # the highest feasible point of the round (lo itself where none is)
+            lo_r = lo_r + runs(pts, rest) * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
+        lo[rest] = lo_r
+    return lo, hits
 
 
 def robust_horizontal_held(
@@ -991,19 +1075,29 @@ def robust_horizontal_held(
     """:func:`robust_horizontal` for references that may be held for any time: the
     first step from every start step by step (``hold`` 1), then, where the reference
     held forever from some start breaks a limit or |v_c| leaves [v_min, v_max]
-    (:func:`gcs.core.holdsafe.held_excess`), the point furthest along the segment from
-    the keep-course point w = v_k (v_c = v_k) to that w up to which every searched point
-    keeps both. Returns (w', unchanged (n,), fallback (n,)): fallback where even keeping
-    course breaks a limit (w' is then the step-by-step result).
+    (:func:`gcs.core.holdsafe.held_excess`), a point of the segment from the keep-course
+    point w = v_k (v_c = v_k) to that w, on a grid of HELD_GRID points, that keeps both
+    (:func:`_segment_search`: the last grid point before the segment leaves the speed
+    band, where it keeps them and the next does not; else a search of HELD_ROUNDS
+    rounds, each moving to its highest point that keeps them). Returns (w', unchanged
+    (n,), fallback (n,)): fallback where even keeping course breaks a limit (w' is then
+    the step-by-step result).
+
+    Which grid point: the one at which the vehicle's feasible grid points end, where they
+    are the ones up to some J (as the search from the bottom before session 18 found;
+    every vehicle of 300 ticks of the benchmark mission at n = 1000); where they have
+    gaps, another feasible one further along. Every point returned is tested by the
+    exact test, so it keeps every limit from every start however long it is held.
 
     Cost (issue 12): the held check runs only for candidates whose first step keeps the
     limits, and costs only where bounds cannot rule a start out (:func:`held_breaks`);
-    keeping course is evaluated only for the vehicles that search, with the first
-    round's points. With numba the search is compiled per vehicle
-    (:func:`_held_search_jit`, :mod:`gcs.core.kernels.held`): each vehicle's points in
-    order up to the first that is not feasible (only the run before it counts), decided
-    for sure where the kernel can and by numpy where it cannot. The results are the
-    plain search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it)."""
+    keeping course is evaluated only for the vehicles that search. With numba the search
+    is compiled per vehicle (:func:`_held_search_jit`, :mod:`gcs.core.kernels.held`):
+    each round's points from the highest down to the first that is feasible, decided for
+    sure where the kernel can and by numpy where it cannot. The results are the plain
+    search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it). After a
+    topology switch ~60 % of the searching vehicles take the band's point, for one
+    call of two points (docs/benchmarks.md, session 18)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
     sv, parts = _start_velocities(starts, kernels.jit)
@@ -1035,24 +1129,19 @@ def robust_horizontal_held(
     good = feasible(w[None], np.arange(len(vk)))[0]
     idx = np.flatnonzero(~good)
     if len(idx):
-        seg = w[idx] - vk[idx]
-        lo = np.zeros(len(idx))
-        width = np.ones(len(idx))
-        frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
-        ok = None
-        for _ in range(HELD_ROUNDS):
-            pts = lo + frac * width  # (K, m)
-            if ok is None:  # keeping course (only where w is not robust) with the first round
-                g = feasible(np.concatenate([vk[idx][None], vk[idx] + pts * seg]), idx)
-                ok, g = g[0], g[1:]
-            else:
-                g = feasible(vk[idx] + pts * seg, idx)
-            # the longest run of feasible points from lo: lo stays feasible
-            run = np.cumprod(g, axis=0).sum(axis=0)
-            lo = lo + run * width / (HELD_POINTS + 1.0)
-            width = width / (HELD_POINTS + 1.0)
-        w[idx] = np.where(ok, vk[idx] + lo * seg, w[idx])
+        ok = feasible(vk[idx][None], idx)[0]  # keeping course
         fallback[idx] = ~ok
+        idx = idx[ok]
+    if len(idx):
+        vv = vk[idx]
+        seg = w[idx] - vv
+
+        def runs(pts, sub):
+            g = feasible(vv[sub] + pts * seg[sub], idx[sub])
+            return np.where(g.any(axis=0), len(g) - np.argmax(g, axis=0), 0)
+
+        lo, _ = _segment_search(vv, seg, e[idx] * vv, 1.0 - e[idx], lim, runs)
+        w[idx] = vv + lo * seg
     fallback[good] = False  # the step-by-step fallback point is then robust after all
     return w, w == w_des, fallback
 
@@ -1093,13 +1182,16 @@ class _HeldSearch:
         self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
         self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)
 
-    def run(self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None):
+    def run(
+        self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None, top: bool = False
+    ):
         """For candidates v_c (K, m) of the vehicles ``cols`` (m,) (only the ``rows`` of
         them; None: all): how many of each vehicle's points, in order, keep every limit
         (the first step from every start and held forever, |v_c| inside the speed band)
-        before the first that does not, (m,) int (K: all of them). The compiled scan
-        decides what it can for sure; numpy decides the rest exactly, as the plain
-        search does."""
+        before the first that does not, (m,) int (K: all of them). ``top``: instead K
+        less how many come before the first that keeps every limit (0 where none does;
+        ``jit.held_search_top``). The compiled scan decides what it can for sure; numpy
+        decides the rest exactly, as the plain search does."""
         lim, e = self.lim, self.e
         K, m = vc.shape
         if cols is not self._cols:
@@ -1124,8 +1216,9 @@ class _HeldSearch:
         status = np.zeros(m, dtype=np.uint8)
         rows = np.arange(m) if rows is None else rows
         q_re, q_im, q_abs = self.q
+        kernel = self.jit.held_search_top if top else self.jit.held_search_pruned
         while rows.size:
-            self.jit.held_search_pruned(
+            kernel(
                 q_re, q_im, q_abs, cols, re, im, band_bad, tau, e_c, float(lim.v_min),
                 float(lim.v_max), float(lim.a_min), float(lim.a_max), float(lim.omega_min),
                 float(lim.omega_max), HELD_TOL, float(self.dt), MIN_SPEED_FOR_HEADING, rows,
@@ -1138,17 +1231,20 @@ class _HeldSearch:
             bad = _exact_bad(
                 self.tr, self.sv, cols[pend], vc[at, pend], self.tau_v, e, lim, self.dt
             )
-            rows = pend[~bad]  # feasible after all: the search goes on after it
-            begin[rows] = at[~bad] + 1
-        return stop
+            # the search goes on after it where it is feasible after all (top: where not)
+            go = bad if top else ~bad
+            rows = pend[go]
+            begin[rows] = at[go] + 1
+        return K - stop if top else stop
 
 
 def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
     """:func:`robust_horizontal_held`'s search with the compiled kernels: the same points
-    (computed by numpy, as the plain search does), each vehicle's evaluated in order until
-    the first that is not feasible (only the run of feasible points before it counts),
-    and only for the vehicles whose keep-course point is feasible (the others keep ``w``
-    whatever the search finds). The results are the plain search's to the bit."""
+    (computed by numpy, as the plain search does), each round's evaluated from the highest
+    until the first that is feasible (``jit.held_search_top``: only the highest feasible
+    point counts), and only for the vehicles whose keep-course point is feasible (the
+    others keep ``w`` whatever the search finds). The results are the plain search's to
+    the bit."""
     vk, e = sv[0], tr.e
     hs = _HeldSearch(jit, tr, sv, tau_v, lim, dt)
     every = np.arange(len(vk))
@@ -1162,15 +1258,16 @@ def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
     if len(idx):
         ek, vv = e[idx], vk[idx]
         seg = w[idx] - vv
-        lo = np.zeros(len(idx))
-        width = np.ones(len(idx))
-        frac = np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0)
-        ekv, den = ek * vv, 1.0 - ek  # the same in every round
-        for _ in range(HELD_ROUNDS):
-            pts = lo + frac * width  # (K, m)
-            run = hs.run(((vv + pts * seg) - ekv) / den, idx)
-            lo = lo + run * width / (HELD_POINTS + 1.0)
-            width = width / (HELD_POINTS + 1.0)
+        ekv, den = ek * vv, 1.0 - ek
+        last: list = [None]  # the rounds' vehicles and their arrays, gathered once
+
+        def runs(pts, sub):
+            if last[0] is None or last[0][0] is not sub:
+                last[0] = (sub, vv[sub], seg[sub], ekv[sub], den[sub], idx[sub])
+            _, v, sg, ev, dn, cols = last[0]
+            return hs.run(((v + pts * sg) - ev) / dn, cols, top=True)
+
+        lo, _ = _segment_search(vv, seg, ekv, den, lim, runs)
         w[idx] = vv + lo * seg
     fallback[good] = False  # the step-by-step fallback point is then robust after all
     return w, w == w_des, fallback

@@ -35,6 +35,14 @@ group test: over a disc of references holding a vehicle's whole run of in-band p
 (the round's points lie on one segment), each start's held-path tests bounded by
 Lipschitz bounds in v (:func:`_segment_pass`, branch-free over the starts); where every
 start keeps them, the run is feasible without a test of each point.
+
+Since session 18 :func:`gcs.core.robust.robust_horizontal_held` runs its rounds through
+:func:`held_search_top`: a round's points from the highest down to the first feasible one,
+each trying the start that broke the vehicle's last candidate first. Beyond the end of
+the feasible run a point usually breaks from that start or lies outside the speed band,
+so a round costs about one feasible point's tests where the search from the bottom paid
+for every feasible point of the run (the segment certificate, which clears such runs,
+is then off the service's path; :func:`held_search_pruned` keeps it for its callers).
 """
 
 from __future__ import annotations
@@ -966,6 +974,43 @@ def held_search_pruned(
     after it): the caller's runs are held_search's in every case
     (``tests/test_held_segment.py``; on the service's switch ticks it clears ~40 % of
     rounds 3–4's points, docs/benchmarks.md, session 17)."""
+    _search_pruned(
+        q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
+        w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status, centre, rho, stats,
+        False,
+    )  # fmt: skip
+
+
+@numba.njit(**_JIT)
+def held_search_top(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
+    w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status, centre, rho, stats,
+):  # fmt: skip
+    """:func:`held_search_pruned` the other way round: each vehicle's points from
+    ``begin`` in order up to the first that keeps every limit for sure (status 0, or 1
+    where none does: ``stop`` is then K) or that it cannot decide (status 2, as there).
+    A point outside the speed band, or one that breaks a limit, is passed over; every
+    point tries the start that broke the vehicle's last candidate first (a point past the
+    end of the feasible run usually breaks from it, at the cost of one start). No segment
+    certificate (the first feasible point ends the call). The caller gives a round's points
+    highest first, so that ``stop`` counts those above its highest feasible one: where a
+    vehicle's feasible points are the ones up to some J, the run :func:`held_search_pruned`
+    finds from the lowest, for one feasible test instead of a test of each
+    (:func:`gcs.core.robust._segment_search`)."""
+    _search_pruned(
+        q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
+        w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status, centre, rho, stats,
+        True,
+    )  # fmt: skip
+
+
+@numba.njit(**_JIT)
+def _search_pruned(
+    q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
+    w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status, centre, rho, stats,
+    top,
+):  # fmt: skip
+    """:func:`held_search_pruned` (``top`` False) and :func:`held_search_top` (True)."""
     K = vc_re.shape[0]
     S = q_re.shape[1]
     b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
@@ -984,7 +1029,7 @@ def held_search_pruned(
         k = begin[t]
         group = True
         kb = k  # the vehicle's run of in-band points from k
-        while kb < K and not band_bad[kb, t]:
+        while kb < K and not band_bad[kb, t] and not top:
             kb += 1
         if kb - k >= SEGMENT_MIN:
             mr, mi, R, Vx = _run_disc(vc_re, vc_im, t, k, kb - 1)
@@ -1014,8 +1059,13 @@ def held_search_pruned(
                     if stats.shape[0] > 2:
                         stats[4] += kb - k
                     k = kb  # every point before kb feasible
+        if top:
+            st = np.uint8(1)  # until a feasible point is found
         while k < K:
             if band_bad[k, t]:
+                if top:
+                    k += 1
+                    continue
                 st = np.uint8(1)
                 break
             vr = vc_re[k, t]
@@ -1030,13 +1080,17 @@ def held_search_pruned(
                     cross_ok, b_hi, b_lo,
                 ):  # fmt: skip
                     stats[0] += 1
+                    if top:
+                        st = np.uint8(0)
+                        break
                     k += 1
                     continue
                 group = False
             first = hint[col]
             flag = np.uint8(0)
             j = first
-            if k == begin[t]:
+            alone = top or k == begin[t]  # the hint's start alone first
+            if alone:
                 flag, j = held_candidate(
                     q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
                     w_min, w_max, tol, True, e[t], dt, min_speed, first, 1, none,
@@ -1055,7 +1109,7 @@ def held_search_pruned(
                         pad_re, pad_im, pad_abs, vr, vi, tau[t], a_min, a_max, tol, clear, work
                     )
                 if n < SP:
-                    if k == begin[t]:
+                    if alone:
                         clear[first] = 1
                     f2, j = held_candidate(
                         q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
@@ -1064,10 +1118,16 @@ def held_search_pruned(
                     flag = f2 if f2 == 1 or flag == 0 else flag
             if flag == 1:
                 hint[col] = j
+                if top:
+                    k += 1
+                    continue
                 st = np.uint8(1)
                 break
             if flag == 2:
                 st = np.uint8(2)
+                break
+            if top:
+                st = np.uint8(0)
                 break
             k += 1
         stop[t] = k

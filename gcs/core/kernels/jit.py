@@ -1522,5 +1522,6 @@ from gcs.core.kernels.held import (  # noqa: E402, F401
     held_candidate,
     held_search,
     held_search_pruned,
+    held_search_top,
     step_scan,
 )
