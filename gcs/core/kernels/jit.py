@@ -24,8 +24,8 @@ numpy bits libm does not give), with margins far above rounding; the results are
 margins, the hold-safe search's candidates it can (:func:`gcs.core.holdsafe.held_breaks`),
 numpy the others (``tests/test_hold_safe_equivalence.py``); the hold-safe search itself,
 one compiled search per vehicle on the same tests, is :mod:`gcs.core.kernels.held`
-(re-exported here: ``held_search``, ``held_search_pruned``, ``held_candidate``,
-``step_scan``). Around numpy's
+(re-exported here: ``held_search``, ``held_search_pruned``, ``held_search_top``,
+``held_candidate``, ``step_scan``). Around numpy's
 complex abs and angle, which stay numpy's, the timing-robust projection's other steps are
 reproductions again: the starts' velocities (:func:`start_velocities`), the flagged
 starts' worst excesses (:func:`excess_max`), a shrinking round's bound updates
