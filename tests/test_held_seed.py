@@ -156,3 +156,39 @@ def test_the_seed_is_taken_on_switch_like_ticks_with_one_answer(seed, monkeypatc
     m, hits = seen[0]
     assert seen[0] == seen[1]
     assert m > 50 and hits > 0, seen
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_undecided_points_are_resolved_exactly_in_both_orders(seed, monkeypatch):
+    """With the compiled tests' margin raised from 1e-9 to 1e-3 most points are left
+    undecided (status 2) and numpy decides them exactly, in the rounds from the top as in
+    the calls from the bottom: the setpoints are still the plain search's to the bit, and
+    both kernels did leave points to numpy."""
+    from test_hold_safe_equivalence import reference_held
+    from test_robust_equivalence import fleet_case
+
+    kern = _numba()
+    from gcs.core.kernels import jit
+
+    undecided = {"held_search_pruned": 0, "held_search_top": 0}
+
+    def spy(name):
+        real = getattr(jit, name)
+
+        def call(*a):
+            real(*a)
+            undecided[name] += int((a[22][a[18]] == 2).sum())
+
+        return call
+
+    for name in undecided:
+        monkeypatch.setattr(jit, name, spy(name))
+    monkeypatch.setattr(robust, "HELD_TOL", 1e-3)
+    rng = np.random.default_rng(300 + seed)
+    for _ in range(2):
+        starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5)
+        want = reference_held(starts, w_des, PAPER, disc, DT, kern)
+        got = robust.robust_horizontal_held(starts, w_des, PAPER, disc, DT, kern)
+        for a, b in zip(want, got, strict=True):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert undecided["held_search_pruned"] > 0 and undecided["held_search_top"] > 0, undecided
