@@ -60,7 +60,11 @@ def test_the_search_finds_the_end_of_a_feasible_run_and_only_feasible_points(see
             monkeypatch.setattr(robust, "_band_seed", lambda *a, j=j: j)
             calls = []
             vv = np.zeros(m, dtype=complex)
-            lo, hits = _segment_search(vv, vv + 1, vv, np.ones(m), PAPER, _table_runs(table, calls))
+            runs = _table_runs(table, calls)
+            lo, ok, hits = _segment_search(
+                vv, vv + 1, vv, np.ones(m), PAPER, runs, lambda sub, t=table: t[sub, 0]
+            )
+            assert ok.all()
             at = lo * G
             assert np.array_equal(at, np.round(at))
             assert table[np.arange(m), at.astype(int)].all()
@@ -139,9 +143,9 @@ def test_the_seed_is_taken_on_switch_like_ticks_with_one_answer(seed, monkeypatc
     real = robust._segment_search
 
     def spy(*a):
-        lo, hits = real(*a)
+        lo, ok, hits = real(*a)
         seen.append((len(lo), hits))
-        return lo, hits
+        return lo, ok, hits
 
     monkeypatch.setattr(robust, "_segment_search", spy)
     outs = [
@@ -158,8 +162,7 @@ def test_the_seed_is_taken_on_switch_like_ticks_with_one_answer(seed, monkeypatc
     assert m > 50 and hits > 0, seen
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_undecided_points_are_resolved_exactly_in_both_orders(seed, monkeypatch):
+def test_undecided_points_are_resolved_exactly_in_both_orders(monkeypatch):
     """With the compiled tests' margin raised from 1e-9 to 1e-3 most points are left
     undecided (status 2) and numpy decides them exactly, in the rounds from the top as in
     the calls from the bottom: the setpoints are still the plain search's to the bit, and
@@ -184,8 +187,8 @@ def test_undecided_points_are_resolved_exactly_in_both_orders(seed, monkeypatch)
     for name in undecided:
         monkeypatch.setattr(jit, name, spy(name))
     monkeypatch.setattr(robust, "HELD_TOL", 1e-3)
-    rng = np.random.default_rng(300 + seed)
-    for _ in range(2):
+    rng = np.random.default_rng(300)
+    for _ in range(6):
         starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5)
         want = reference_held(starts, w_des, PAPER, disc, DT, kern)
         got = robust.robust_horizontal_held(starts, w_des, PAPER, disc, DT, kern)

@@ -21,6 +21,7 @@ from test_robust_equivalence import PAPER, _backends, fleet_case, random_limits
 
 from gcs.core import holdsafe, robust
 from gcs.core.holdsafe import held_breaks, held_excess, held_extremes
+from gcs.core.model import discretise
 from gcs.core.robust import _Transitions, robust_horizontal
 from gcs.core.scenario import Limits
 
@@ -90,7 +91,8 @@ def reference_held(starts, w_des, lim, disc, dt, kernels):
     """As reference_held_before, but the search: the band's grid point j
     (robust._band_seed) where point j is feasible and point j + 1 not, else HELD_ROUNDS
     rounds each moving lo to the highest feasible of its HELD_POINTS points (lo where
-    none is)."""
+    none is); keeping course only where that finds nothing (lo 0): the fallback where
+    it breaks a limit too."""
     w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
     w = w.copy()
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
@@ -112,8 +114,6 @@ def reference_held(starts, w_des, lim, disc, dt, kernels):
     both = feasible(np.stack([w, vk]), every)
     good, keep = both[0], both[1]
     idx = np.flatnonzero(~good)
-    fallback[idx] = ~keep[idx]
-    idx = idx[keep[idx]]
     vv = vk[idx]
     seg = w[idx] - vv
     lo = np.zeros(len(idx))
@@ -131,7 +131,9 @@ def reference_held(starts, w_des, lim, disc, dt, kernels):
             top = np.flatnonzero(g)
             lo[i] = lo[i] + (top[-1] + 1 if top.size else 0) * width / (HELD_POINTS + 1.0)
             width = width / (HELD_POINTS + 1.0)
-    w[idx] = vv + lo * seg
+    ok = (lo > 0) | keep[idx]
+    w[idx] = np.where(ok, vv + lo * seg, w[idx])
+    fallback[idx] = ~ok
     fallback[good] = False
     return w, w == w_des, fallback
 
@@ -393,29 +395,41 @@ def _grid_feasible(starts, w_des, lim, disc, kernels):
         bad = np.zeros(vc.size, dtype=bool)
         for x in (*tr.excess(ii, vc), *held_excess(sv[:, ii], vc, tau_v[ii], e[ii], lim, DT)):
             bad |= x > 0
-        if bad[-1] and not bad[0]:  # w not hold-safe, keeping course is: it searches
+        if bad[-1]:  # w not hold-safe: it searches
             out[i] = ~bad[:GRID]
     return out
 
 
 def test_the_search_order_changes_only_gapped_segments():
-    """The search since session 18 against the one before, on service-like fleets: the
-    same point for every vehicle whose feasible grid points are 0 … J (the search then
-    finds J either way); a different one only where the feasible points have a gap, and
-    then a feasible grid point further along. Both kinds occur (else this proves little)."""
+    """The search since session 18 against the one before, on service-like fleets (and
+    hostile ones, where keeping course can break a limit): the same point for every
+    vehicle whose feasible grid points are 0 … J (the search then finds J either way); a
+    different one only where the feasible points have a gap, and then a feasible grid
+    point further along; where keeping course breaks a limit, a feasible grid point if
+    there is one (the search before fell back to the step-by-step point), else the same
+    fallback. The first two kinds occur (else this proves little)."""
     kernels = robust.select("numpy")
     same = gapped = 0
-    for seed in (2, 5, 8):
+    for seed, hostile in ((2, False), (5, False), (8, False), (3, True), (7, True)):
         rng = np.random.default_rng(seed)
-        starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5)
-        new = reference_held(starts, w_des, PAPER, disc, DT, kernels)[0]
-        old = reference_held_before(starts, w_des, PAPER, disc, DT, kernels)[0]
+        starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5, hostile=hostile)
+        new, _, fb_new = reference_held(starts, w_des, PAPER, disc, DT, kernels)
+        old, _, fb_old = reference_held_before(starts, w_des, PAPER, disc, DT, kernels)
         step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, kernels)[0]
         vk = starts[0, :, 3] + 1j * starts[0, :, 4]
+        with np.errstate(all="ignore"):
+            frac = ((new - vk) / (step - vk)).real, ((old - vk) / (step - vk)).real
         for i, g in _grid_feasible(starts, w_des, PAPER, disc, kernels).items():
-            at_new = round(float(((new[i] - vk[i]) / (step[i] - vk[i])).real) * GRID)
-            at_old = round(float(((old[i] - vk[i]) / (step[i] - vk[i])).real) * GRID)
-            assert g[at_new] and g[at_old]
+            if not g[0]:  # keeping course breaks a limit
+                assert fb_old[i] and old[i] == step[i]
+                assert fb_new[i] == (not g.any())
+                if g.any():
+                    assert g[round(float(frac[0][i]) * GRID)]
+                else:
+                    assert new[i] == step[i]
+                continue
+            at_new, at_old = (round(float(f[i]) * GRID) for f in frac)
+            assert g[at_new] and g[at_old] and not fb_new[i] and not fb_old[i]
             if g.all() or np.flatnonzero(~g)[0] > np.flatnonzero(g)[-1]:  # 0 … J
                 assert new[i] == old[i]
                 same += 1
@@ -423,3 +437,50 @@ def test_the_search_order_changes_only_gapped_segments():
                 assert at_new > at_old
                 gapped += 1
     assert same > 10 and gapped > 0
+
+
+def keep_course_case(rng, n):
+    """(starts (3, n, 6), w_des, disc): τ_v 1 s, two off-time starts up to ±30 % and tens
+    of degrees off the velocity, commands up to a few steps of a_max: keeping course
+    breaks a limit from an off-time start for ~15 % of the vehicles, and for a third of
+    those some point of the segment keeps them all."""
+    disc = discretise(1.0, 0.3, 0.3, DT, n)
+    v = rng.uniform(30, 200, n) * np.exp(1j * rng.uniform(-math.pi, math.pi, n))
+    q = np.stack(
+        [
+            v,
+            v * rng.uniform(0.7, 1.3, n) * np.exp(1j * rng.normal(0, 0.5, n)),
+            v * np.exp(1j * rng.normal(0, 0.3, n)),
+        ]
+    )
+    starts = np.zeros((3, n, 6))
+    starts[..., 2] = 100.0
+    starts[..., 3], starts[..., 4] = q.real, q.imag
+    w_des = v + disc.g * rng.normal(0, 2 * PAPER.a_max, n) * np.exp(1j * rng.uniform(-4, 4, n))
+    return starts, w_des, disc
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_vehicle_whose_keeping_course_breaks_takes_a_feasible_point(seed, backend):
+    """Where keeping course breaks a limit from some start, the search may still find a
+    grid point of the segment that keeps every limit, and returns it (not a fallback;
+    before session 18 the vehicle fell back to its step-by-step point, which is not
+    hold-safe); where no grid point does, the fallback. The plain reference's results to
+    the bit, both kinds present."""
+    rng = np.random.default_rng(900 + seed)
+    starts, w_des, disc = keep_course_case(rng, 200)
+    assert_same(starts, w_des, PAPER, disc, backend)
+    w, _, fb = robust.robust_horizontal_held(starts, w_des, PAPER, disc, DT, backend)
+    step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, backend)[0]
+    vk = starts[0, :, 3] + 1j * starts[0, :, 4]
+    taken = fell = 0
+    for i, g in _grid_feasible(starts, w_des, PAPER, disc, robust.select("numpy")).items():
+        if g[0]:
+            continue
+        if not fb[i]:
+            assert g[round(float(((w[i] - vk[i]) / (step[i] - vk[i])).real) * GRID)]
+            taken += 1
+        else:  # none found (the grid search can miss a short feasible stretch)
+            assert w[i] == step[i]
+            fell += 1
+    assert taken > 0 and fell > 0

@@ -1027,13 +1027,16 @@ def _band_seed(vv: np.ndarray, seg: np.ndarray, ekv: np.ndarray, den: np.ndarray
     return np.where((j >= 0) & (j <= HELD_GRID - 2), j, -1.0)
 
 
-def _segment_search(vv, seg, ekv, den, lim, runs) -> tuple[np.ndarray, int]:
+def _segment_search(vv, seg, ekv, den, lim, runs, keep) -> tuple[np.ndarray, np.ndarray, int]:
     """The search of :func:`robust_horizontal_held` along the segments v_k + t·seg, t in
-    [0, 1], of the m vehicles that search (keeping course, t = 0, known to keep every
-    limit): (lo (m,), the fraction t found; how many took the band's seed).
+    [0, 1], of the m vehicles that search: (lo (m,), the fraction t found; ok (m,),
+    whether that point keeps every limit; how many took the band's seed). Keeping course
+    (t = 0) is tested only where nothing further along is found: elsewhere the point found
+    keeps every limit whether or not keeping course does.
     ``runs(pts, sub)``: for the fractions ``pts`` (K, k) of the vehicles ``sub`` (k,)
     (indices into m), how many of each vehicle's points in order keep every limit before
-    the first that does not, (k,) int (the numpy and compiled tests, one answer).
+    the first that does not, (k,) int (the numpy and compiled tests, one answer);
+    ``keep(sub)``: whether keeping course keeps every limit, (k,) bool.
 
     First the band's grid point j (:func:`_band_seed`): where point j keeps every limit
     and point j + 1 does not, t = j / HELD_GRID. Then, for the others, HELD_ROUNDS
@@ -1043,7 +1046,11 @@ def _segment_search(vv, seg, ekv, den, lim, runs) -> tuple[np.ndarray, int]:
     t = J / HELD_GRID, the same float. Where they are not (a point j after a gap of
     infeasible ones), the seed may take a point further along than the rounds would:
     that point keeps every limit from every start however long it is held (the same
-    exact test), so the result is as safe, only another point of the segment."""
+    exact test), so the result is as safe, only another point of the segment. Keeping
+    course last: before session 18 it was tested first for every vehicle (0.25 ms of a
+    switch tick at n = 1000), and a vehicle whose keeping course broke a limit fell back
+    to its step-by-step point even where a point of the segment kept them all; it now
+    takes that point (none did on the captured ticks)."""
     m = len(vv)
     lo = np.zeros(m)
     j = _band_seed(vv, seg, ekv, den, lim)
@@ -1066,7 +1073,11 @@ def _segment_search(vv, seg, ekv, den, lim, runs) -> tuple[np.ndarray, int]:
             lo_r = lo_r + runs(pts, rest) * width / (HELD_POINTS + 1.0)
             width = width / (HELD_POINTS + 1.0)
         lo[rest] = lo_r
-    return lo, hits
+    ok = np.ones(m, dtype=bool)
+    zero = np.flatnonzero(lo == 0)
+    if zero.size:  # nothing further along: keeping course, or the fallback
+        ok[zero] = keep(zero)
+    return lo, ok, hits
 
 
 def robust_horizontal_held(
@@ -1080,24 +1091,26 @@ def robust_horizontal_held(
     (:func:`_segment_search`: the last grid point before the segment leaves the speed
     band, where it keeps them and the next does not; else a search of HELD_ROUNDS
     rounds, each moving to its highest point that keeps them). Returns (w', unchanged
-    (n,), fallback (n,)): fallback where even keeping course breaks a limit (w' is then
-    the step-by-step result).
+    (n,), fallback (n,)): fallback where neither a grid point of the segment nor keeping
+    course keeps them (w' is then the step-by-step result).
 
     Which grid point: the one at which the vehicle's feasible grid points end, where they
     are the ones up to some J (as the search from the bottom before session 18 found;
     every vehicle of 300 ticks of the benchmark mission at n = 1000); where they have
-    gaps, another feasible one further along. Every point returned is tested by the
-    exact test, so it keeps every limit from every start however long it is held.
+    gaps, another feasible one further along; where keeping course breaks a limit, a
+    feasible grid point if there is one (before session 18 such a vehicle fell back).
+    Every point returned is tested by the exact test, so it keeps every limit from every
+    start however long it is held.
 
     Cost (issue 12): the held check runs only for candidates whose first step keeps the
     limits, and costs only where bounds cannot rule a start out (:func:`held_breaks`);
-    keeping course is evaluated only for the vehicles that search. With numba the search
-    is compiled per vehicle (:func:`_held_search_jit`, :mod:`gcs.core.kernels.held`):
-    each round's points from the highest down to the first that is feasible, decided for
-    sure where the kernel can and by numpy where it cannot. The results are the plain
-    search's to the bit (``tests/test_hold_safe_equivalence.py`` keeps it). After a
-    topology switch ~60 % of the searching vehicles take the band's point, for one
-    call of two points (docs/benchmarks.md, session 18)."""
+    keeping course is evaluated only where the search finds nothing further along. With
+    numba the search is compiled per vehicle (:func:`_held_search_jit`,
+    :mod:`gcs.core.kernels.held`): each round's points from the highest down to the first
+    that is feasible, decided for sure where the kernel can and by numpy where it cannot.
+    The results are the plain search's to the bit (``tests/test_hold_safe_equivalence.py``
+    keeps it). After a topology switch ~60 % of the searching vehicles take the band's
+    point, for one call of two points (docs/benchmarks.md, session 18)."""
     if kernels is None:
         kernels = select(None, w_des.shape[0])
     sv, parts = _start_velocities(starts, kernels.jit)
@@ -1129,10 +1142,6 @@ def robust_horizontal_held(
     good = feasible(w[None], np.arange(len(vk)))[0]
     idx = np.flatnonzero(~good)
     if len(idx):
-        ok = feasible(vk[idx][None], idx)[0]  # keeping course
-        fallback[idx] = ~ok
-        idx = idx[ok]
-    if len(idx):
         vv = vk[idx]
         seg = w[idx] - vv
 
@@ -1140,8 +1149,12 @@ def robust_horizontal_held(
             g = feasible(vv[sub] + pts * seg[sub], idx[sub])
             return np.where(g.any(axis=0), len(g) - np.argmax(g, axis=0), 0)
 
-        lo, _ = _segment_search(vv, seg, e[idx] * vv, 1.0 - e[idx], lim, runs)
-        w[idx] = vv + lo * seg
+        def keep(sub):
+            return feasible(vv[sub][None], idx[sub])[0]
+
+        lo, ok, _ = _segment_search(vv, seg, e[idx] * vv, 1.0 - e[idx], lim, runs, keep)
+        w[idx] = np.where(ok, vv + lo * seg, w[idx])
+        fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all
     return w, w == w_des, fallback
 
@@ -1242,19 +1255,13 @@ def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
     """:func:`robust_horizontal_held`'s search with the compiled kernels: the same points
     (computed by numpy, as the plain search does), each round's evaluated from the highest
     until the first that is feasible (``jit.held_search_top``: only the highest feasible
-    point counts), and only for the vehicles whose keep-course point is feasible (the
-    others keep ``w`` whatever the search finds). The results are the plain search's to
-    the bit."""
+    point counts), keeping course only where none is. The results are the plain search's
+    to the bit."""
     vk, e = sv[0], tr.e
     hs = _HeldSearch(jit, tr, sv, tau_v, lim, dt)
     every = np.arange(len(vk))
     good = hs.run(((w - e * vk) / (1.0 - e))[None], every) > 0
     idx = np.flatnonzero(~good)
-    if len(idx):
-        ek, vv = e[idx], vk[idx]
-        ok = hs.run(((vv - ek * vv) / (1.0 - ek))[None], idx) > 0
-        fallback[idx] = ~ok
-        idx = idx[ok]
     if len(idx):
         ek, vv = e[idx], vk[idx]
         seg = w[idx] - vv
@@ -1267,8 +1274,13 @@ def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
             _, v, sg, ev, dn, cols = last[0]
             return hs.run(((v + pts * sg) - ev) / dn, cols, top=True)
 
-        lo, _ = _segment_search(vv, seg, ekv, den, lim, runs)
-        w[idx] = vv + lo * seg
+        def keep(sub):
+            v, ev = vv[sub], ek[sub]
+            return hs.run(((v - ev * v) / (1.0 - ev))[None], idx[sub]) > 0
+
+        lo, ok, _ = _segment_search(vv, seg, ekv, den, lim, runs, keep)
+        w[idx] = np.where(ok, vv + lo * seg, w[idx])
+        fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all
     return w, w == w_des, fallback
 
