@@ -1034,23 +1034,25 @@ def _segment_search(vv, seg, ekv, den, lim, runs, keep) -> tuple[np.ndarray, np.
     (t = 0) is tested only where nothing further along is found: elsewhere the point found
     keeps every limit whether or not keeping course does.
     ``runs(pts, sub)``: for the fractions ``pts`` (K, k) of the vehicles ``sub`` (k,)
-    (indices into m), how many of each vehicle's points in order keep every limit before
-    the first that does not, (k,) int (the numpy and compiled tests, one answer);
+    (indices into m), given highest first, K less the number of each vehicle's points
+    before its first that keeps every limit (0 where none does), (k,) int: the rank from
+    the bottom of its highest feasible point (the numpy and compiled tests, one answer);
     ``keep(sub)``: whether keeping course keeps every limit, (k,) bool.
 
     First the band's grid point j (:func:`_band_seed`): where point j keeps every limit
     and point j + 1 does not, t = j / HELD_GRID. Then, for the others, HELD_ROUNDS
-    rounds of HELD_POINTS points from 0, each keeping the longest run of feasible points.
+    rounds of HELD_POINTS points from 0, each moving to its highest feasible point.
     Where a vehicle's feasible points along the grid are the ones up to some J (on every
-    tick of the captured benchmark mission: docs/benchmarks.md, session 18), both give
-    t = J / HELD_GRID, the same float. Where they are not (a point j after a gap of
-    infeasible ones), the seed may take a point further along than the rounds would:
-    that point keeps every limit from every start however long it is held (the same
-    exact test), so the result is as safe, only another point of the segment. Keeping
-    course last: before session 18 it was tested first for every vehicle (0.25 ms of a
-    switch tick at n = 1000), and a vehicle whose keeping course broke a limit fell back
-    to its step-by-step point even where a point of the segment kept them all; it now
-    takes that point (none did on the captured ticks)."""
+    tick of the captured benchmark mission: docs/benchmarks.md, session 18), the seed,
+    the rounds and the search before session 18 (each round's longest run of feasible
+    points from the bottom) all give t = J / HELD_GRID, the same float. Where they are
+    not (a feasible point after a gap of infeasible ones), this search may take a point
+    further along than that one would: it keeps every limit from every start however
+    long it is held (the same exact test), so the result is as safe, only another point
+    of the segment. Keeping course last: before session 18 it was tested first for every
+    vehicle (0.25 ms of a switch tick at n = 1000), and a vehicle whose keeping course
+    broke a limit fell back to its step-by-step point even where a point of the segment
+    kept them all; it now takes that point (none did on the captured ticks)."""
     m = len(vv)
     lo = np.zeros(m)
     j = _band_seed(vv, seg, ekv, den, lim)
