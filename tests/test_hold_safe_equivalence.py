@@ -1,9 +1,16 @@
 """The cheaper hold-safe search (gcs.core.robust.robust_horizontal_held with
-gcs.core.holdsafe.held_breaks, issue 12) computes exactly what the plain one did: the
-reference below is the implementation it replaced (every start's closed-form extremes
-for every candidate point, keeping course evaluated for every vehicle), kept verbatim.
-Results must be equal to the bit, on the service's options and on random and hostile
-states and limits, with the numpy backend and (where numba imports) the compiled one."""
+gcs.core.holdsafe.held_breaks, issue 12) computes exactly what the plain one does: the
+reference below evaluates every start's closed-form extremes for every candidate point
+and keeping course for every vehicle. Results must be equal to the bit, on the service's
+options and on random and hostile states and limits, with the numpy backend and (where
+numba imports) the compiled one.
+
+The search's order changed in session 18 (the band's grid point first, then each round's
+highest feasible point instead of its longest run from the bottom: ``reference_held``);
+the implementation before it is kept verbatim (``reference_held_before``), and the two
+give the same points wherever a vehicle's feasible grid points are the ones up to some J,
+and otherwise a point that keeps every limit further along the segment
+(``test_the_search_order_changes_only_gapped_segments``)."""
 
 import math
 from dataclasses import replace
@@ -14,6 +21,7 @@ from test_robust_equivalence import PAPER, _backends, fleet_case, random_limits
 
 from gcs.core import holdsafe, robust
 from gcs.core.holdsafe import held_breaks, held_excess, held_extremes
+from gcs.core.model import discretise
 from gcs.core.robust import _Transitions, robust_horizontal
 from gcs.core.scenario import Limits
 
@@ -25,12 +33,12 @@ def backend(request):
     return request.param
 
 
-# --- the previous implementation, verbatim (slow reference) -----------------------------
+# --- the implementation before session 18, verbatim (slow reference) ---------------------
 HELD_ROUNDS = 4
 HELD_POINTS = 7
 
 
-def reference_held(starts, w_des, lim, disc, dt, kernels):
+def reference_held_before(starts, w_des, lim, disc, dt, kernels):
     w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
     w = w.copy()  # it may be w_des itself
     sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
@@ -72,6 +80,61 @@ def reference_held(starts, w_des, lim, disc, dt, kernels):
         w[idx] = np.where(ok, vk[idx] + lo * seg, w[idx])
         fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all
+    return w, w == w_des, fallback
+
+
+# --- the search since session 18, every point evaluated (slow reference) ------------------
+GRID = (HELD_POINTS + 1) ** HELD_ROUNDS
+
+
+def reference_held(starts, w_des, lim, disc, dt, kernels):
+    """As reference_held_before, but the search: the band's grid point j
+    (robust._band_seed) where point j is feasible and point j + 1 not, else HELD_ROUNDS
+    rounds each moving lo to the highest feasible of its HELD_POINTS points (lo where
+    none is); keeping course only where that finds nothing (lo 0): the fallback where
+    it breaks a limit too."""
+    w, _, fallback = robust_horizontal(starts, w_des, lim, disc, dt, 1, kernels)
+    w = w.copy()
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk = sv[0]
+    e, tau_v = disc.e, disc.tau_v
+    tr = _Transitions(sv, e, lim, dt, 1, kernels.jit)
+
+    def feasible(w, idx):
+        shape = w.shape
+        k = int(np.prod(shape[:-1], dtype=int))
+        ii = np.tile(idx, k)
+        vc = (w.reshape(-1) - e[ii] * vk[ii]) / (1.0 - e[ii])
+        bad = np.zeros(len(ii), dtype=bool)
+        for x in (*tr.excess(ii, vc), *held_excess(sv[:, ii], vc, tau_v[ii], e[ii], lim, dt)):
+            bad |= x > 0
+        return ~bad.reshape(shape)
+
+    every = np.arange(len(vk))
+    both = feasible(np.stack([w, vk]), every)
+    good, keep = both[0], both[1]
+    idx = np.flatnonzero(~good)
+    vv = vk[idx]
+    seg = w[idx] - vv
+    lo = np.zeros(len(idx))
+    j = robust._band_seed(vv, seg, e[idx] * vv, 1.0 - e[idx], lim)
+    for i in range(len(idx)):
+        if j[i] >= 0:
+            g = feasible(vv[i] + np.array([[j[i]], [j[i] + 1.0]]) / GRID * seg[i], idx[i : i + 1])
+            if g[0, 0] and not g[1, 0]:
+                lo[i] = j[i] / GRID
+                continue
+        width = 1.0
+        for _ in range(HELD_ROUNDS):
+            pts = lo[i] + np.arange(1, HELD_POINTS + 1)[:, None] / (HELD_POINTS + 1.0) * width
+            g = feasible(vv[i] + pts * seg[i], idx[i : i + 1])[:, 0]
+            top = np.flatnonzero(g)
+            lo[i] = lo[i] + (top[-1] + 1 if top.size else 0) * width / (HELD_POINTS + 1.0)
+            width = width / (HELD_POINTS + 1.0)
+    ok = (lo > 0) | keep[idx]
+    w[idx] = np.where(ok, vv + lo * seg, w[idx])
+    fallback[idx] = ~ok
+    fallback[good] = False
     return w, w == w_des, fallback
 
 
@@ -315,3 +378,109 @@ def test_the_compiled_band_split_is_numpys(seed):
 
 
 PAPER_V_MAX = 600.0
+
+
+def _grid_feasible(starts, w_des, lim, disc, kernels):
+    """Per searching vehicle (its index, the plain test's feasible mask over the grid
+    points 0 … GRID − 1 of its segment from v_k to the step-by-step point)."""
+    w = robust_horizontal(starts, w_des, lim, disc, DT, 1, kernels)[0]
+    sv = starts[..., 3:5] @ np.array([1.0, 1.0j])
+    vk, e, tau_v = sv[0], disc.e, disc.tau_v
+    tr = _Transitions(sv, e, lim, DT, 1, kernels.jit)
+    out = {}
+    for i in range(len(vk)):
+        pts = vk[i] + np.arange(GRID + 1) / GRID * (w[i] - vk[i])
+        vc = (pts - e[i] * vk[i]) / (1.0 - e[i])
+        ii = np.full(vc.size, i)
+        bad = np.zeros(vc.size, dtype=bool)
+        for x in (*tr.excess(ii, vc), *held_excess(sv[:, ii], vc, tau_v[ii], e[ii], lim, DT)):
+            bad |= x > 0
+        if bad[-1]:  # w not hold-safe: it searches
+            out[i] = ~bad[:GRID]
+    return out
+
+
+def test_the_search_order_changes_only_gapped_segments():
+    """The search since session 18 against the one before, on service-like fleets (and
+    hostile ones, where keeping course can break a limit): the same point for every
+    vehicle whose feasible grid points are 0 … J (the search then finds J either way); a
+    different one only where the feasible points have a gap, and then a feasible grid
+    point further along; where keeping course breaks a limit, a feasible grid point if
+    there is one (the search before fell back to the step-by-step point), else the same
+    fallback. The first two kinds occur (else this proves little)."""
+    kernels = robust.select("numpy")
+    same = gapped = 0
+    for seed, hostile in ((2, False), (5, False), (8, False), (3, True), (7, True)):
+        rng = np.random.default_rng(seed)
+        starts, w_des, disc, _ = fleet_case(rng, 40, PAPER, 20, 5, hostile=hostile)
+        new, _, fb_new = reference_held(starts, w_des, PAPER, disc, DT, kernels)
+        old, _, fb_old = reference_held_before(starts, w_des, PAPER, disc, DT, kernels)
+        step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, kernels)[0]
+        vk = starts[0, :, 3] + 1j * starts[0, :, 4]
+        with np.errstate(all="ignore"):
+            frac = ((new - vk) / (step - vk)).real, ((old - vk) / (step - vk)).real
+        for i, g in _grid_feasible(starts, w_des, PAPER, disc, kernels).items():
+            if not g[0]:  # keeping course breaks a limit
+                assert fb_old[i] and old[i] == step[i]
+                assert fb_new[i] == (not g.any())
+                if g.any():
+                    assert g[round(float(frac[0][i]) * GRID)]
+                else:
+                    assert new[i] == step[i]
+                continue
+            at_new, at_old = (round(float(f[i]) * GRID) for f in frac)
+            assert g[at_new] and g[at_old] and not fb_new[i] and not fb_old[i]
+            if g.all() or np.flatnonzero(~g)[0] > np.flatnonzero(g)[-1]:  # 0 … J
+                assert new[i] == old[i]
+                same += 1
+            elif new[i] != old[i]:
+                assert at_new > at_old
+                gapped += 1
+    assert same > 10 and gapped > 0
+
+
+def keep_course_case(rng, n):
+    """(starts (3, n, 6), w_des, disc): τ_v 1 s, two off-time starts up to ±30 % and tens
+    of degrees off the velocity, commands up to a few steps of a_max: keeping course
+    breaks a limit from an off-time start for ~15 % of the vehicles, and for a third of
+    those some point of the segment keeps them all."""
+    disc = discretise(1.0, 0.3, 0.3, DT, n)
+    v = rng.uniform(30, 200, n) * np.exp(1j * rng.uniform(-math.pi, math.pi, n))
+    q = np.stack(
+        [
+            v,
+            v * rng.uniform(0.7, 1.3, n) * np.exp(1j * rng.normal(0, 0.5, n)),
+            v * np.exp(1j * rng.normal(0, 0.3, n)),
+        ]
+    )
+    starts = np.zeros((3, n, 6))
+    starts[..., 2] = 100.0
+    starts[..., 3], starts[..., 4] = q.real, q.imag
+    w_des = v + disc.g * rng.normal(0, 2 * PAPER.a_max, n) * np.exp(1j * rng.uniform(-4, 4, n))
+    return starts, w_des, disc
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_vehicle_whose_keeping_course_breaks_takes_a_feasible_point(seed, backend):
+    """Where keeping course breaks a limit from some start, the search may still find a
+    grid point of the segment that keeps every limit, and returns it (not a fallback;
+    before session 18 the vehicle fell back to its step-by-step point, which is not
+    hold-safe); where no grid point does, the fallback. The plain reference's results to
+    the bit, both kinds present."""
+    rng = np.random.default_rng(900 + seed)
+    starts, w_des, disc = keep_course_case(rng, 200)
+    assert_same(starts, w_des, PAPER, disc, backend)
+    w, _, fb = robust.robust_horizontal_held(starts, w_des, PAPER, disc, DT, backend)
+    step = robust_horizontal(starts, w_des, PAPER, disc, DT, 1, backend)[0]
+    vk = starts[0, :, 3] + 1j * starts[0, :, 4]
+    taken = fell = 0
+    for i, g in _grid_feasible(starts, w_des, PAPER, disc, robust.select("numpy")).items():
+        if g[0]:
+            continue
+        if not fb[i]:
+            assert g[round(float(((w[i] - vk[i]) / (step[i] - vk[i])).real) * GRID)]
+            taken += 1
+        else:  # none found (the grid search can miss a short feasible stretch)
+            assert w[i] == step[i]
+            fell += 1
+    assert taken > 0 and fell > 0
