@@ -142,7 +142,8 @@ def _fresh(code: str) -> str:
 @pytest.mark.timeout(240)
 def test_the_rare_paths_warm_up_loads_the_back_off_and_the_exact_maxima():
     """Whatever the warm-up flight reaches, warm_rare_paths itself loads the back-off's
-    scan and the exact evaluation of flagged starts (one vehicle, v_c beyond the band)."""
+    scan and the exact evaluation of flagged starts (one vehicle, v_c beyond the band),
+    and the hold-safe search's kernels (two vehicles commanded beyond their first step)."""
     try:
         from gcs.core import kernels
 
@@ -150,7 +151,14 @@ def test_the_rare_paths_warm_up_loads_the_back_off_and_the_exact_maxima():
     except ValueError:
         pytest.skip("numba does not import")
     got = json.loads(_fresh("import test_kernel_warmup as t; t._rare_paths_load()"))
-    for name in ("held.step_scan", "jit.robust_scan", "jit.excess_max", "jit.tighten"):
+    for name in (
+        "held.step_scan",
+        "jit.robust_scan",
+        "jit.excess_max",
+        "jit.tighten",
+        "held.held_search_pruned",
+        "held.held_search_top",
+    ):
         assert f"gcs.core.kernels.{name}" in got, got
 
 

@@ -57,6 +57,7 @@ import numpy as np
 from gcs.core.climbrate import robust_climb
 from gcs.core.holdsafe import HELD_TOL, held_breaks
 from gcs.core.kernels import Kernels, select
+from gcs.core.model import discretise
 from gcs.core.projection import TWO_PI, project_polar, rate_band
 
 MIN_SPEED_FOR_HEADING = 0.1
@@ -941,7 +942,9 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     as the back-off evaluates them), a shrinking round's update (``tighten``) and a
     whole shrinking round, in one call (:func:`_rounds_fused`) and in :class:`_Rounds`'s
     steps (every one of its kernels): a point beyond the speed band, from starts that do
-    not all allow it. The arrays are built as in
+    not all allow it; and the hold-safe search's kernels (``held_search_pruned``,
+    ``held_search_top``), which a warm-up flight reaches only if one of its vehicles turns
+    or accelerates hard. The arrays are built as in
     flight, so the kernels take the same signatures (``tests/test_kernel_warmup.py``,
     ``tests/test_rounds_jit.py``). Nothing is kept."""
     if kernels.jit is None:
@@ -970,6 +973,18 @@ def warm_rare_paths(lim, dt: float, hold: int, kernels: Kernels) -> None:
     one = np.ones(1)
     bounds = [np.full(1, v) for _ in range(4)]
     kernels.jit.tighten(at, at, one, -one, -one, -one, one * v, 0.0 * one, one, *bounds)
+    # the hold-safe search (robust_horizontal_held), which a step reaches only where a
+    # vehicle's step-by-step point is not hold-safe: two vehicles at v commanded beyond
+    # their first step's acceleration and heading rate (a step's Δw asks for a v_c some
+    # 1/(1 − e) times larger, far past the speed band, so both search), on starts (3, 2, 6)
+    # laid out as timing_starts lays them out in flight
+    disc = discretise(10.0, 1.0, 1.0, dt, 2)
+    starts = np.zeros((3, 2, 6))
+    starts[:, :, 3] = v
+    a = max(abs(float(lim.a_max)), 1.0) * dt
+    w_des = np.array([complex(v + 5.0 * a, 0.0), v * complex(math.cos(1.0), math.sin(1.0))])
+    with np.errstate(all="ignore"):
+        robust_horizontal_held(starts, w_des, lim, disc, dt, kernels)
 
 
 class _OnlyE:
