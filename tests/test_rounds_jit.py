@@ -74,13 +74,16 @@ def _rounds(starts, w_des, lim, disc, hold, jit, fast: bool):
     return out, sizes
 
 
-def _fused(starts, w_des, lim, disc, hold):
-    """The rounds in one compiled call (robust._rounds_fused): (w, fallback, on-time
+def _fused(starts, w_des, lim, disc, hold, numpy_angles=False):
+    """The rounds in one compiled call (robust._rounds_fused; ``numpy_angles``: the
+    compiled generator that leaves the angles to numpy's arctan2): (w, fallback, on-time
     bounds)."""
     sv, parts = robust._start_velocities(starts, NUMBA.jit)
     tr = robust._Transitions(sv, disc.e, lim, DT, hold, NUMBA.jit, parts)
     fallback = np.zeros(sv.shape[1], dtype=bool)
-    w, on = robust._rounds_fused(tr, w_des, disc.e, np.abs(sv[0]), fallback, NUMBA.jit)
+    w, on = robust._rounds_fused(
+        tr, w_des, disc.e, np.abs(sv[0]), fallback, NUMBA.jit, numpy_angles
+    )
     return w, fallback, on
 
 
@@ -97,6 +100,9 @@ def _assert_rounds_same(starts, w_des, lim, disc, hold):
             assert _bits(a) == _bits(b) == _bits(c)
         if robust._complex_ops_exact(NUMBA.jit):
             w_f, fb_f, _ = _fused(starts, w_des, lim, disc, hold)
+            assert _bits(w_f) == _bits(w) and _bits(fb_f) == _bits(fb)
+        if robust._complex_ops_exact(NUMBA.jit, angles=False):
+            w_f, fb_f, _ = _fused(starts, w_des, lim, disc, hold, numpy_angles=True)
             assert _bits(w_f) == _bits(w) and _bits(fb_f) == _bits(fb)
         got = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold, NUMBA)
         want = robust.robust_horizontal(starts, w_des, lim, disc, DT, hold, kern.select("numpy"))
@@ -307,6 +313,8 @@ def _round_kernels_loaded() -> None:
     names += ["round_bounds", "complex_ops"]
     if robust._complex_ops_exact(jit):  # the rounds in one call too
         names.append("rounds_run")
+    elif robust._complex_ops_exact(jit, angles=False):  # with numpy's angles
+        names.append("rounds_steps")
     print(json.dumps({k: bool(getattr(jit, k).signatures) for k in names}))
 
 
@@ -425,6 +433,7 @@ def test_the_complex_reproductions_are_numpys_here():
         got = out if ref.dtype == complex else np.ascontiguousarray(out.real)
         assert (_bits(got) == _bits(ref)) == (kind != 6 or numpy_atan2_is_libm()), kind
     assert robust._complex_ops_exact(NUMBA.jit) == numpy_atan2_is_libm()
+    assert robust._complex_ops_exact(NUMBA.jit, angles=False)  # on either kind of machine
     plain = a.real * b.real - a.imag * b.imag
     assert not np.array_equal(plain, (a * b).real)  # so the probe's test has teeth
 
@@ -462,7 +471,28 @@ def test_a_nan_point_leaves_the_rounds_to_numpy():
     w_des[1] = complex(np.nan, 0.0)
     w_des[2] = complex(1e308, 1e308)  # overflows in the products
     with np.errstate(all="ignore"):
-        w_f, fb_f, _ = _fused(starts, w_des, PAPER, disc, 1)
         (w, fb, *_), _ = _rounds(starts, w_des, PAPER, disc, 1, NUMBA.jit, True)
-    assert np.isnan(w_f).any()
-    assert _bits(w_f) == _bits(w) and _bits(fb_f) == _bits(fb)
+        for numpy_angles in (False, True):
+            w_f, fb_f, _ = _fused(starts, w_des, PAPER, disc, 1, numpy_angles)
+            assert np.isnan(w_f).any()
+            assert _bits(w_f) == _bits(w) and _bits(fb_f) == _bits(fb)
+
+
+@needs_numba
+def test_the_generator_rounds_take_numpys_angles():
+    """The rounds as a generator (``jit.rounds_steps``) with the angles numpy's arctan2
+    gives, against :class:`robust._Rounds`, on the service's options: the same bits. Where
+    numpy's arctan2 is not libm's (AVX-512) the same generator taking libm's angles itself
+    (``jit.rounds_run``) gives other points for some fleets, so the batches of angles it
+    hands out are the ones that decide (and a batch given wrong would be seen)."""
+    rng = np.random.default_rng(41)
+    differ = 0
+    for _ in range(12):
+        starts, w_des, disc, _ = fleet_case(rng, 200, PAPER, 20, 5)
+        with np.errstate(all="ignore"):
+            (w, fb, *_), _ = _rounds(starts, w_des, PAPER, disc, 1, NUMBA.jit, True)
+            w_g, fb_g, _ = _fused(starts, w_des, PAPER, disc, 1, numpy_angles=True)
+            w_l, _, _ = _fused(starts, w_des, PAPER, disc, 1, numpy_angles=False)
+        assert _bits(w_g) == _bits(w) and _bits(fb_g) == _bits(fb)
+        differ += _bits(w_l) != _bits(w)
+    assert (differ > 0) == (not numpy_atan2_is_libm()), differ

@@ -491,9 +491,12 @@ def _horizontal(tr, w_des: np.ndarray, disc, jit):
     e = disc.e
     speed = np.abs(vk)
     fallback = np.zeros(speed.shape, dtype=bool)
-    if _rounds_apply(tr, w_des, e, jit) and _complex_ops_exact(jit):
+    apply = _rounds_apply(tr, w_des, e, jit)
+    if apply and _complex_ops_exact(jit):
         w, on = _rounds_fused(tr, w_des, e, speed, fallback, jit)
-    elif _rounds_apply(tr, w_des, e, jit):
+    elif apply and _complex_ops_exact(jit, angles=False):
+        w, on = _rounds_fused(tr, w_des, e, speed, fallback, jit, numpy_angles=True)
+    elif apply:
         rounds = _Rounds(tr, w_des, e, speed, jit)
         bounds, on, scale = rounds.bounds()
         w = rounds.run(bounds, on, fallback, scale)
@@ -741,11 +744,16 @@ class _Rounds:
         return self.w
 
 
-def _rounds_fused(tr, w_des, e, speed, fallback, jit):
+def _rounds_fused(tr, w_des, e, speed, fallback, jit, numpy_angles: bool = False):
     """:class:`_Rounds` in one compiled call (``jit.rounds_run``, numpy's complex
     arithmetic reproduced: only where :func:`_complex_ops_exact` says it is numpy's to the
     bit): the points w (n,) and the on-time bounds (lo, hi, a_lo, a_hi); ``fallback`` set
-    in place."""
+    in place. ``numpy_angles``: the same rounds where only numpy's arctan2 is not
+    reproduced (AVX-512, ``_complex_ops_exact(jit, angles=False)``): one compiled
+    generator (``jit.rounds_steps``) that stops where the rounds need angles (once for
+    every vehicle, then twice a round) for numpy to take them, instead of
+    :class:`_Rounds`'s five compiled calls and some fifteen numpy calls a round (~40 µs a
+    round, 8 rounds after a topology switch; docs/benchmarks.md, session 18)."""
     lim, dt, n = tr.lim, tr.dt, w_des.size
     rows = np.empty((9, n))
     jit.round_setup(
@@ -759,7 +767,15 @@ def _rounds_fused(tr, w_des, e, speed, fallback, jit):
     w = np.empty(n, dtype=complex)
     args = (heading, c_hi, s_hi, c_lo, s_lo, _SWAPS and ref >= ELIDE_BYTES)
     with np.errstate(all="ignore"):
-        jit.rounds_run(*_fused_args(tr, w_des, speed, rows, fallback, w, args))
+        fused = _fused_args(tr, w_des, speed, rows, fallback, w, args)
+        if numpy_angles:
+            size = max(n, tr.hold * tr.sv.shape[0] * n)
+            z, d = np.empty(size, dtype=complex), np.empty(size)
+            for count in jit.rounds_steps(*fused, z, d, False):
+                part = z[:count]
+                np.arctan2(part.imag, part.real, out=d[:count])  # np.angle's bits
+        else:
+            jit.rounds_run(*fused)
     if np.isnan(w).any():  # a NaN point: which NaN is numpy's to say (the probe's leeway)
         fallback[:] = False
         rounds = _Rounds(tr, w_des, e, speed, jit)
@@ -781,10 +797,10 @@ def _fused_args(tr, w_des, speed, rows, fallback, w, args) -> tuple:
     )  # fmt: skip
 
 
-_EXACT: dict[int, bool] = {}
+_EXACT: dict[tuple[int, bool], bool] = {}
 
 
-def _complex_ops_exact(jit) -> bool:
+def _complex_ops_exact(jit, angles: bool = True) -> bool:
     """Whether the compiled reproductions of numpy's complex multiply, abs, division by a
     real, exp(1j·x), and of cos and atan2 (``jit.cmul``, ``cabs``, ``cdiv``, ``cexp_i``,
     libm's) give this numpy's bits: a probe, once per process, on random values of every
@@ -792,15 +808,17 @@ def _complex_ops_exact(jit) -> bool:
     several sizes below the elision threshold (the sizes :func:`_rounds_fused` computes
     on). numpy's SIMD loops differ between CPUs and versions (its multiply fuses one
     product of each part on AVX2, its abs is max·sqrt(1 + r²), not libm's hypot); where
-    any bit differs, :class:`_Rounds` keeps them numpy's."""
-    got = _EXACT.get(id(jit))
+    any bit differs, :class:`_Rounds` keeps them numpy's. ``angles`` False: all but
+    atan2 (np.angle), which :func:`_rounds_fused` can leave to numpy."""
+    key = (id(jit), angles)
+    got = _EXACT.get(key)
     if got is None:
         with np.errstate(all="ignore"):
-            got = _EXACT[id(jit)] = _probe_complex_ops(jit)
+            got = _EXACT[key] = _probe_complex_ops(jit, angles)
     return got
 
 
-def _probe_complex_ops(jit) -> bool:
+def _probe_complex_ops(jit, angles: bool = True) -> bool:
     rng = np.random.default_rng(12)
     special = [0.0, -0.0, 1.0, -1.0, 0.5, 3.0, 1e-310, -1e-310, 1e-300, 1e300, -1e300]
     special = np.array([*special, np.inf, -np.inf, np.nan])
@@ -811,19 +829,20 @@ def _probe_complex_ops(jit) -> bool:
             a = rng.normal(0, 1, size) * mag[0] + 1j * rng.normal(0, 1, size) * mag[1]
             b = rng.normal(0, 1, size) * mag[2] + 1j * rng.normal(0, 1, size) * mag[3]
             c = rng.uniform(-7, 7, size)
-            if not _ops_same(jit, a, b, c):
+            if not _ops_same(jit, a, b, c, angles):
                 return False
     for lo in range(0, sx.size, 64):  # every pair of special parts, 64 at a time
         a = sx[lo : lo + 64] + 1j * sy[lo : lo + 64]
         b = a[::-1].copy()
         c = np.resize(special, a.size)
-        if not _ops_same(jit, a, b, c):
+        if not _ops_same(jit, a, b, c, angles):
             return False
     return True
 
 
-def _ops_same(jit, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
-    """The probe's comparison of each reproduction with numpy's, as the rounds call it."""
+def _ops_same(jit, a: np.ndarray, b: np.ndarray, c: np.ndarray, angles: bool = True) -> bool:
+    """The probe's comparison of each reproduction with numpy's, as the rounds call it
+    (``angles`` False: but for np.angle)."""
     a, b, c = (np.ascontiguousarray(x) for x in (a, b, c))
     want = (
         a * b,
@@ -837,6 +856,8 @@ def _ops_same(jit, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
     )
     out = np.empty(a.size, dtype=complex)
     for kind, ref_c in enumerate(want):
+        if kind == 6 and not angles:
+            continue
         jit.complex_ops(kind, a, b, c, out)
         cplx = ref_c.dtype == complex
         got = out.view(float) if cplx else np.ascontiguousarray(out.real)

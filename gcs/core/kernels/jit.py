@@ -40,7 +40,9 @@ call, reproduces numpy's complex arithmetic itself, as numpy's AVX2 loops comput
 :func:`cabs`, :func:`cdiv`, :func:`cexp_i`; cos and atan2 are libm's on both sides). That
 is numpy's choice of code, not IEEE's, so it is used only where a probe
 (:func:`gcs.core.robust._complex_ops_exact`, through :func:`complex_ops`) finds these
-numpy's to the bit on this machine; elsewhere the rounds' complex arithmetic stays numpy's.
+numpy's to the bit on this machine; where all but atan2 are (numpy's arctan2 is SVML's on
+AVX-512), the same rounds run as a generator (:func:`rounds_steps`) that hands each batch
+of angles to numpy's arctan2; elsewhere the rounds' complex arithmetic stays numpy's.
 The reproductions divide by zero as IEEE does (``error_model="numpy"``).
 
 ``cache=True`` keeps the compiled code next to this file (``__pycache__``; numba falls
@@ -1083,7 +1085,45 @@ def rounds_run(
     element takes the operations it takes in :class:`gcs.core.robust._Rounds` (its
     numpy on arrays below the elision threshold; ``swaps``: the flagged starts' product
     end·conj(start) is computed as conj(start)·end, as numpy does on the fleet-sized
-    array :func:`gcs.core.robust._conj_product` stands for)."""
+    array :func:`gcs.core.robust._conj_product` stands for). :func:`rounds_steps` with
+    its angles taken by libm's atan2 here, in the same call."""
+    n = w_des.shape[0]
+    size = max(n, hold * sv_re.shape[0] * n)
+    z = np.empty(size, dtype=np.complex128)
+    d = np.empty(size)
+    for _ in rounds_steps(
+        w_des, sv, sv_re, sv_im, s0, e, speed, hold, rounds, bounds, fallback, w, two_pi,
+        eps, swaps, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi,
+        c_lo, s_lo, b_hi, b_lo, heading_tol, z, d, True,
+    ):  # fmt: skip
+        pass
+
+
+@numba.njit(**_IEEE)
+def _angles(z, d, count):
+    """np.angle of ``z[:count]`` into ``d``, by libm's atan2 (numpy's where the probe
+    says so)."""
+    for p in range(count):
+        d[p] = math.atan2(z[p].imag, z[p].real)
+
+
+@numba.njit(**_IEEE)
+def rounds_steps(
+    w_des, sv, sv_re, sv_im, s0, e, speed, hold, rounds, bounds, fallback, w, two_pi, eps,
+    swaps, v_min, v_max, a_min_dt, a_max_dt, min_speed, margin, heading, c_hi, s_hi, c_lo,
+    s_lo, b_hi, b_lo, heading_tol, z, d, own_angles,
+):  # fmt: skip
+    """:func:`rounds_run`'s rounds as a generator that leaves each batch of angles to
+    its caller (where numpy's arctan2 is not libm's: AVX-512 machines,
+    ``tests/platform_math.py``, the rest of the probe holding): at each point where the
+    rounds need angles it writes the complex values into ``z`` and yields how many; the
+    caller writes ``np.angle`` of ``z[:count]`` into ``d`` and resumes it. Three batches:
+    arg(w_des·v̄_k) of every vehicle, once; each round's flagged starts' turns
+    (``hold`` × m, held step by held step); each round's violating points' arg(w·v̄_k).
+    ``z`` and ``d`` hold at least max(n, hold·S·n) values. ``own_angles``: take them by
+    libm's atan2 here and yield nothing (:func:`rounds_run`). numpy's arctan2 of an
+    element does not depend on where in an array it lies (its SIMD loop loads a partial
+    vector padded), so the values are the ones :class:`gcs.core.robust._Rounds` gets."""
     n = w_des.shape[0]
     S = sv_re.shape[0]
     lo, hi, a_lo, a_hi = bounds[0], bounds[1], bounds[2], bounds[3]
@@ -1103,7 +1143,7 @@ def rounds_run(
         wi = w_des[i].imag
         rho[i] = cabs(wr, wi)
         zr, zi = cmul(wr, wi, vr, -vi)
-        delta[i] = math.atan2(zi, zr)
+        z[i] = complex(zr, zi)
         g = 1.0 - e[i]
         one_e[i] = g
         kr, ki = cmul(e[i], 0.0, vr, vi)
@@ -1112,6 +1152,12 @@ def rounds_run(
         fr, fi = cmul(g, 0.0, qr, qi)
         forced_des[i] = complex(fr, fi)
         undef_any = undef_any or speed[i] < eps
+    if own_angles:
+        _angles(z, d, n)
+    else:
+        yield n
+    for i in range(n):
+        delta[i] = d[i]
     for i in range(n):
         if undef_any and speed[i] < eps:
             if rho[i] > 0:
@@ -1134,21 +1180,21 @@ def rounds_run(
         # the on-time points (round_point, round_radial and numpy's products)
         for c in range(k):
             i = rows[c]
-            d = delta[i]
+            dl = delta[i]
             al = a_lo[i]
             ah = a_hi[i]
-            inside = (ah - al >= two_pi) or (d <= ah and d >= al)
+            inside = (ah - al >= two_pi) or (dl <= ah and dl >= al)
             if rho[i] <= hi[i] and rho[i] >= lo[i] and inside:
                 w[i] = w_des[i]
                 forced[i] = forced_des[i]
                 continue
-            b = d
+            b = dl
             if not inside:
-                b = ah if remainder(d - ah, two_pi) <= remainder(al - d, two_pi) else al
+                b = ah if remainder(dl - ah, two_pi) <= remainder(al - dl, two_pi) else al
             und = speed[i] < eps
             if und:
                 b = 0.0
-            cos_arg = math.cos(d - b)
+            cos_arg = math.cos(dl - b)
             radial = rho[i] if und else rho[i] * cos_arg
             r_new = _min(_max(radial, lo[i]), hi[i])
             pr, pi = cmul(r_new, 0.0, base[i].real, base[i].imag)
@@ -1183,7 +1229,8 @@ def rounds_run(
                 b_lo, heading_tol, flags[:, :k],
             )  # fmt: skip
         m = r_idx.shape[0]
-        # the flagged starts' transitions, exactly (as _Rounds.evaluate's numpy)
+        # the flagged starts' transitions, exactly (as _Rounds.evaluate's numpy): speeds,
+        # and the turns' products, held step h of start c at z[h·m + c]
         sp = np.empty((hold + 1, m))
         dd = np.empty((hold, m))
         for c in range(m):
@@ -1200,9 +1247,17 @@ def rounds_run(
                     zr, zi = cmul(sr, -si, er, ei)
                 else:
                     zr, zi = cmul(er, ei, sr, -si)
-                dd[h, c] = math.atan2(zi, zr)
+                z[h * m + c] = complex(zr, zi)
                 sr = er
                 si = ei
+        if m:
+            if own_angles:
+                _angles(z, d, hold * m)
+            else:
+                yield hold * m
+        for h in range(hold):
+            for c in range(m):
+                dd[h, c] = d[h * m + c]
         excess_max(
             sp, dd, r_idx, v_min, v_max, a_min_dt, a_max_dt, min_speed, b_hi, b_lo, out[:, :k]
         )
@@ -1217,16 +1272,28 @@ def rounds_run(
                 if _violates(out, c):
                     fallback[rows[c]] = True
             break
-        # tighten each violated bound (tighten), then the crossed ones fall back
+        # tighten each violated bound (tighten), then the crossed ones fall back: the
+        # points' arg(w·v̄_k) first, the t-th violating vehicle's at z[t]
+        t = 0
         for c in range(k):
             if not (_violates(out, c)):
                 continue
             i = rows[c]
-            wr = w[i].real
-            wi = w[i].imag
-            rho_b = cabs(wr, wi)
-            zr, zi = cmul(wr, wi, sv_re[0, i], -sv_im[0, i])
-            ang = math.atan2(zi, zr)
+            zr, zi = cmul(w[i].real, w[i].imag, sv_re[0, i], -sv_im[0, i])
+            z[t] = complex(zr, zi)
+            t += 1
+        if own_angles:
+            _angles(z, d, count)
+        else:
+            yield count
+        t = 0
+        for c in range(k):
+            if not (_violates(out, c)):
+                continue
+            i = rows[c]
+            rho_b = cabs(w[i].real, w[i].imag)
+            ang = d[t]
+            t += 1
             if out[0, c] > 0:
                 hi[i] = _min(hi[i], rho_b - out[0, c] - 1e-12 * scale[i])
             if out[1, c] > 0:
