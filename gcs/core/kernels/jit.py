@@ -526,19 +526,23 @@ def _scan_one(
     for i in range(k):
         top[0, i] = top0[i]
         top[1, i] = top1[i]
-    marked = np.empty(n_mark, dtype=np.int64)
+    # the marked starts' rows and vehicles (not one index: its division by k cost ~5 ns
+    # a mark in the two passes below, ~6,000 marks in a first round after a switch)
+    mj = np.empty(n_mark, dtype=np.int64)
+    mi = np.empty(n_mark, dtype=np.int64)
     p = 0
     if n_mark:
         for j in range(S):
             for i in range(k):
                 if flags[j, i] >= 16:
-                    marked[p] = j * k + i
+                    mj[p] = j
+                    mi[p] = i
                     p += 1
     # the turns the cross products could not rule out: their angles
     h_ex = np.full((n_mark, 2), -np.inf)
     for p in range(n_mark):
-        j = marked[p] // k
-        i = marked[p] - j * k
+        j = mj[p]
+        i = mi[p]
         if not flags[j, i] & np.uint8(16):
             continue
         xa = sv_re[j, i]
@@ -567,8 +571,8 @@ def _scan_one(
     # of the turns from their angles
     two_h = 2.0 * heading_tol
     for p in range(n_mark):
-        j = marked[p] // k
-        i = marked[p] - j * k
+        j = mj[p]
+        i = mi[p]
         f = flags[j, i]
         if f & np.uint8(32):
             _, _, _, _, over, under, tol = _one_step(
