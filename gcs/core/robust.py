@@ -1225,10 +1225,16 @@ class _HeldSearch:
         else:
             self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
-        # per vehicle the disc bounding its starts (jit.held_search_pruned fills it on
-        # first use), and the search's counts (group-cleared candidates, start tests)
+        # per vehicle the disc bounding its starts, and the search's counts
+        # (group-cleared candidates, start tests). The discs of every vehicle at once
+        # (jit.group_discs, the same bits; the test of w reaches nearly every vehicle's
+        # group test, and the kernel's own, one vehicle at a time on first use, cost
+        # ~0.1 ms a tick at n = 1000): the kernel fills a disc only where centre is −1
         self.centre = np.full(sv.shape[1], -1, dtype=np.int64)
         self.rho = np.empty(sv.shape[1])
+        re, im = tr._sv_re, tr._sv_im
+        if re.dtype == im.dtype == np.float64 and re.flags.c_contiguous and im.flags.c_contiguous:
+            jit.group_discs(re, im, self.centre, self.rho)
         self.stats = np.zeros(2, dtype=np.int64)
         self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
         self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)

@@ -593,6 +593,50 @@ def _group_disc(q_re, q_im, col, centre, rho):
 
 
 @numba.njit(**_JIT)
+def group_discs(sv_re, sv_im, centre, rho):
+    """:func:`_group_disc` of every vehicle at once, from its starts laid out (S, n)
+    (``sv_re``, ``sv_im``, the vehicles innermost, so that each pass runs over them in
+    vector lanes): the same operations in the same order for each vehicle, so the same
+    ``centre`` and ``rho`` (n,) to the bit. The hold-safe search fills them before its
+    first call (:class:`gcs.core.robust._HeldSearch`): one vehicle at a time over its 26
+    starts they cost ~0.1 ms of every tick at n = 1000 (the test of w reaches every
+    vehicle's group test), ~15 µs so (docs/benchmarks.md, session 18)."""
+    S, n = sv_re.shape
+    mr = np.zeros(n)
+    mi = np.zeros(n)
+    for j in range(S):
+        for i in range(n):
+            mr[i] += sv_re[j, i]
+            mi[i] += sv_im[j, i]
+    for i in range(n):
+        mr[i] /= S
+        mi[i] /= S
+    best = np.zeros(n, dtype=np.int64)
+    bd = np.full(n, math.inf)
+    finite = np.ones(n, dtype=np.bool_)
+    for j in range(S):
+        for i in range(n):
+            x = (sv_re[j, i] - mr[i]) ** 2 + (sv_im[j, i] - mi[i]) ** 2
+            finite[i] &= math.isfinite(sv_re[j, i]) and math.isfinite(sv_im[j, i])
+            if x < bd[i]:
+                bd[i] = x
+                best[i] = j
+    cr = np.empty(n)
+    ci = np.empty(n)
+    for i in range(n):
+        cr[i] = sv_re[best[i], i]
+        ci[i] = sv_im[best[i], i]
+    r = np.zeros(n)
+    for j in range(S):
+        for i in range(n):
+            x = math.sqrt((sv_re[j, i] - cr[i]) ** 2 + (sv_im[j, i] - ci[i]) ** 2)
+            r[i] = max(r[i], x)
+    for i in range(n):
+        centre[i] = best[i]
+        rho[i] = r[i] * (1.0 + 1e-9) if finite[i] else math.inf
+
+
+@numba.njit(**_JIT)
 def _group_clear(  # noqa: PLR0911 (each test a sure exit)
     cr, ci, ca, rho, vr, vi, tv, et, v_min, v_max, a_min, a_max, w_min, w_max, tol, dt,
     min_speed, cross_ok, b_hi, b_lo,

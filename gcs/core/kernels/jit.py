@@ -1590,6 +1590,7 @@ def held_scan(
 
 from gcs.core.kernels.fused import class_consensus, class_values  # noqa: E402, F401
 from gcs.core.kernels.held import (  # noqa: E402, F401
+    group_discs,
     held_candidate,
     held_search,
     held_search_pruned,
