@@ -1063,7 +1063,35 @@ def _band_seed(vv: np.ndarray, seg: np.ndarray, ekv: np.ndarray, den: np.ndarray
     return np.where((j >= 0) & (j <= HELD_GRID - 2), j, -1.0)
 
 
-def _segment_search(vv, seg, ekv, den, lim, runs, keep) -> tuple[np.ndarray, np.ndarray, int]:
+def _band_seed_jit(jit):
+    """:func:`_band_seed` compiled (``jit.band_seed``, one pass instead of some 25 numpy
+    calls) where the probe finds its complex division numpy's, with arrays of the types
+    it takes; else None (numpy's then)."""
+    if not _complex_ops_exact(jit, angles=False):
+        return None
+
+    def seed(vv, seg, ekv, den, lim):
+        arrays = (vv, seg, ekv)
+        if not (
+            all(a.dtype == np.complex128 for a in arrays)
+            and den.dtype == np.float64
+            and isinstance(lim.v_max, int | float)
+            and isinstance(lim.v_min, int | float)
+        ):
+            return _band_seed(vv, seg, ekv, den, lim)
+        out = np.empty(vv.shape)
+        jit.band_seed(
+            vv, seg, ekv, den, float(lim.v_max) ** 2, float(lim.v_min) ** 2,
+            float(HELD_GRID), out,
+        )  # fmt: skip
+        return out
+
+    return seed
+
+
+def _segment_search(
+    vv, seg, ekv, den, lim, runs, keep, seed=None
+) -> tuple[np.ndarray, np.ndarray, int]:
     """The search of :func:`robust_horizontal_held` along the segments v_k + t·seg, t in
     [0, 1], of the m vehicles that search: (lo (m,), the fraction t found; ok (m,),
     whether that point keeps every limit; how many took the band's seed). Keeping course
@@ -1073,7 +1101,9 @@ def _segment_search(vv, seg, ekv, den, lim, runs, keep) -> tuple[np.ndarray, np.
     (indices into m), given highest first, K less the number of each vehicle's points
     before its first that keeps every limit (0 where none does), (k,) int: the rank from
     the bottom of its highest feasible point (the numpy and compiled tests, one answer);
-    ``keep(sub)``: whether keeping course keeps every limit, (k,) bool.
+    ``keep(sub)``: whether keeping course keeps every limit, (k,) bool. ``seed``: what
+    computes :func:`_band_seed` (None: it; the compiled path passes
+    :func:`_band_seed_jit`'s, the same bits).
 
     First the band's grid point j (:func:`_band_seed`): where point j keeps every limit
     and point j + 1 does not, t = j / HELD_GRID. Then, for the others, HELD_ROUNDS
@@ -1091,7 +1121,7 @@ def _segment_search(vv, seg, ekv, den, lim, runs, keep) -> tuple[np.ndarray, np.
     kept them all; it now takes that point (none did on the captured ticks)."""
     m = len(vv)
     lo = np.zeros(m)
-    j = _band_seed(vv, seg, ekv, den, lim)
+    j = (_band_seed if seed is None else seed)(vv, seg, ekv, den, lim)
     at = np.flatnonzero(j >= 0)
     rest = np.arange(m)
     hits = 0
@@ -1322,7 +1352,7 @@ def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
             v, ev = vv[sub], ek[sub]
             return hs.run(((v - ev * v) / (1.0 - ev))[None], idx[sub]) > 0
 
-        lo, ok, _ = _segment_search(vv, seg, ekv, den, lim, runs, keep)
+        lo, ok, _ = _segment_search(vv, seg, ekv, den, lim, runs, keep, _band_seed_jit(jit))
         w[idx] = np.where(ok, vv + lo * seg, w[idx])
         fallback[idx] = ~ok
     fallback[good] = False  # the step-by-step fallback point is then robust after all

@@ -1332,6 +1332,32 @@ def rounds_steps(
             break
 
 
+@numba.njit(**_IEEE)
+def band_seed(vv, seg, ekv, den, v_max2, v_min2, grid, out):
+    """:func:`gcs.core.robust._band_seed` into ``out`` (m,), the same bits where the probe
+    finds :func:`cdiv` numpy's complex division by a real (``_complex_ops_exact(jit,
+    angles=False)``): c0 = (v_k − e·v_k)/(1 − e) and s = seg/(1 − e) by :func:`cdiv`,
+    then numpy's real operations element by element (``v_max2``, ``v_min2`` the squared
+    limits as Python squares them, ``grid`` HELD_GRID); np.where's two branches as an if,
+    np.minimum as :func:`_min`, np.floor, NaN and infinities as IEEE gives them (some 25
+    numpy calls, ~50 µs a tick at n = 1000 for ~50–500 searching vehicles)."""
+    for t in range(vv.shape[0]):
+        g = den[t]
+        c0r, c0i = cdiv(vv[t].real - ekv[t].real, vv[t].imag - ekv[t].imag, g, 0.0)
+        sr, si = cdiv(seg[t].real, seg[t].imag, g, 0.0)
+        a = sr * sr + si * si
+        b = c0r * sr + c0i * si
+        r2 = c0r * c0r + c0i * c0i
+        c = r2 - v_max2
+        root = np.sqrt(b * b - a * c)
+        t_max = (root - b) / a if b < 0 else -c / (b + root)
+        c = r2 - v_min2
+        root = np.sqrt(b * b - a * c)
+        t_min = c / (root - b) if (b < 0) and (root >= 0) else np.inf
+        j = np.floor(_min(t_max, t_min) * grid)
+        out[t] = j if (j >= 0) and (j <= grid - 2) else -1.0
+
+
 @numba.njit(**_JIT)
 def start_velocities(starts, sv, re, im, re_t, im_t):
     """The starts' horizontal velocities of :func:`gcs.core.robust._velocities_direct`,
