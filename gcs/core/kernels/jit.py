@@ -1366,7 +1366,10 @@ def start_velocities(starts, sv, re, im, re_t, im_t):
     one pass over ``starts`` (S, n, 6). Returns whether every part is finite (else numpy's
     product gives the velocities: its NaN and infinite parts depend on the shape)."""
     S, n = sv.shape
-    finite = True
+    # the transposed parts in a second pass, a vehicle's starts at a time, and the finite
+    # test as a sum (x − x is 0 for a finite x, NaN else), so that the first pass runs
+    # in vector lanes (~25 % less time at n = 1000, 26 starts; session 18)
+    bad = 0.0
     for j in range(S):
         for i in range(n):
             x = starts[j, i, 3] + 0.0
@@ -1374,11 +1377,12 @@ def start_velocities(starts, sv, re, im, re_t, im_t):
             sv[j, i] = complex(x, y)
             re[j, i] = x
             im[j, i] = y
-            re_t[i, j] = x
-            im_t[i, j] = y
-            if not (math.isfinite(x) and math.isfinite(y)):
-                finite = False
-    return finite
+            bad += (x - x) + (y - y)
+    for i in range(n):
+        for j in range(S):
+            re_t[i, j] = re[j, i]
+            im_t[i, j] = im[j, i]
+    return bad == 0.0
 
 
 @numba.njit(**_JIT)
