@@ -1,9 +1,8 @@
 """The hold-safe search's discs of every vehicle at once (``jit.group_discs``, session
 18) against the kernel's own, one vehicle at a time (``held._group_disc``): the same
 centre and radius to the bit, on random, clustered and hostile starts (ties, identical
-starts, one start, NaN and infinite parts), with the probe starts it also gives (the
-ends of the starts' spread) as numpy finds them; and the search filling them that way
-gives the lazily filled discs and the same results."""
+starts, one start, NaN and infinite parts), and the search filling them that way gives
+the lazily filled discs and the same results."""
 
 from __future__ import annotations
 
@@ -54,49 +53,25 @@ def _one_at_a_time(re, im):
     return centre, rho
 
 
-def _ends(re, im, centre):
-    """The probe starts as numpy finds them: the first start farthest from the centre
-    (the kernel's distances), then the first farthest from it (squared distances); 0
-    where every distance is NaN."""
-    n = re.shape[1]
-    cols = np.arange(n)
-
-    def first_max(d):
-        d = np.where(np.isnan(d), -np.inf, d)
-        top = d.max(axis=0)
-        out = np.argmax(d == top, axis=0)
-        return np.where(np.isfinite(top) | (top == np.inf), out, 0)
-
-    cr, ci = re[centre, cols], im[centre, cols]
-    far = first_max(np.sqrt((re - cr) ** 2 + (im - ci) ** 2))
-    fr, fi = re[far, cols], im[far, cols]
-    other = first_max((re - fr) ** 2 + (im - fi) ** 2)
-    return np.stack([far, other])
-
-
 @pytest.mark.parametrize("seed", range(12))
 def test_the_discs_at_once_are_the_kernels_own(seed):
     rng = np.random.default_rng(700 + seed)
-    seen_inf = seen_centre = seen_zero = seen_ends = False
+    seen_inf = seen_centre = seen_zero = False
     for S, n in ((1, 5), (2, 40), (26, 1000), (47, 300)):
         re, im = _starts(rng, S, n, hostile=seed % 2 == 1)
         centre = np.full(n, -1, dtype=np.int64)
         rho = np.empty(n)
-        ends = np.full((2, n), -1, dtype=np.int64)
         with np.errstate(all="ignore"):
-            NUMBA.jit.group_discs(re, im, centre, rho, ends)
+            NUMBA.jit.group_discs(re, im, centre, rho)
             want_c, want_r = _one_at_a_time(re, im)
-            want_e = _ends(re, im, want_c)
         assert np.array_equal(centre, want_c)
         assert rho.tobytes() == want_r.tobytes()
-        assert np.array_equal(ends, want_e)
-        seen_ends |= bool((ends[0] != ends[1]).any())
         seen_inf |= bool(np.isinf(rho).any())
         seen_centre |= bool((centre > 0).any())
         seen_zero |= bool((rho == 0).any())
     # the cases reach centres other than the first start, and (hostile) radii of 0
     # (every start the same) and infinite ones (a start not finite)
-    assert seen_centre and seen_ends
+    assert seen_centre
     assert (seen_inf and seen_zero) == (seed % 2 == 1)
 
 

@@ -1254,8 +1254,6 @@ class _HeldSearch:
             self.q = [*tr._sv_t, np.ascontiguousarray(tr.s0.T)]
         else:
             self.q = [np.ascontiguousarray(x.T) for x in (tr._sv_re, tr._sv_im, tr.s0)]
-        # per vehicle the start that broke its last candidate (then, below, the two
-        # probe starts jit.held_search_top tries next)
         self.hint = np.zeros(sv.shape[1], dtype=np.int64)
         # per vehicle the disc bounding its starts, and the search's counts
         # (group-cleared candidates, start tests). The discs of every vehicle at once
@@ -1266,10 +1264,7 @@ class _HeldSearch:
         self.rho = np.empty(sv.shape[1])
         re, im = tr._sv_re, tr._sv_im
         if re.dtype == im.dtype == np.float64 and re.flags.c_contiguous and im.flags.c_contiguous:
-            n = sv.shape[1]
-            self.hint = np.zeros(3 * n, dtype=np.int64)
-            ends = self.hint[n:].reshape(2, n)
-            jit.group_discs(re, im, self.centre, self.rho, ends)
+            jit.group_discs(re, im, self.centre, self.rho)
         self.stats = np.zeros(2, dtype=np.int64)
         self._cols: np.ndarray | None = None  # the vehicles of the last call, and their
         self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)

@@ -593,19 +593,14 @@ def _group_disc(q_re, q_im, col, centre, rho):
 
 
 @numba.njit(**_JIT)
-def group_discs(sv_re, sv_im, centre, rho, ends):
+def group_discs(sv_re, sv_im, centre, rho):
     """:func:`_group_disc` of every vehicle at once, from its starts laid out (S, n)
     (``sv_re``, ``sv_im``, the vehicles innermost, so that each pass runs over them in
     vector lanes): the same operations in the same order for each vehicle, so the same
     ``centre`` and ``rho`` (n,) to the bit. The hold-safe search fills them before its
     first call (:class:`gcs.core.robust._HeldSearch`): one vehicle at a time over its 26
     starts they cost ~0.1 ms of every tick at n = 1000 (the test of w reaches every
-    vehicle's group test), ~45 µs so (docs/benchmarks.md, session 18). Also each
-    vehicle's probe starts into ``ends`` (2, n): the start farthest from the centre and
-    the one farthest from that (the ends of its starts' widest spread; a NaN distance
-    takes none, 0 then), which :func:`held_search_top` tries after its hint: after a
-    topology switch the points above a vehicle's feasible run mostly break from the
-    oldest early start or the latest-lagged one, the ends of the spread."""
+    vehicle's group test), ~15 µs so (docs/benchmarks.md, session 18)."""
     S, n = sv_re.shape
     mr = np.zeros(n)
     mi = np.zeros(n)
@@ -632,32 +627,13 @@ def group_discs(sv_re, sv_im, centre, rho, ends):
         cr[i] = sv_re[best[i], i]
         ci[i] = sv_im[best[i], i]
     r = np.zeros(n)
-    far = np.zeros(n, dtype=np.int64)
-    fd = np.full(n, -1.0)
     for j in range(S):
         for i in range(n):
             x = math.sqrt((sv_re[j, i] - cr[i]) ** 2 + (sv_im[j, i] - ci[i]) ** 2)
             r[i] = max(r[i], x)
-            take = x > fd[i]
-            fd[i] = x if take else fd[i]
-            far[i] = j if take else far[i]
     for i in range(n):
         centre[i] = best[i]
         rho[i] = r[i] * (1.0 + 1e-9) if finite[i] else math.inf
-        cr[i] = sv_re[far[i], i]
-        ci[i] = sv_im[far[i], i]
-        fd[i] = -1.0
-    # the probe starts: the start farthest from the centre, and the one farthest from it
-    other = np.zeros(n, dtype=np.int64)
-    for j in range(S):
-        for i in range(n):
-            x = (sv_re[j, i] - cr[i]) ** 2 + (sv_im[j, i] - ci[i]) ** 2
-            take = x > fd[i]
-            fd[i] = x if take else fd[i]
-            other[i] = j if take else other[i]
-    for i in range(n):
-        ends[0, i] = far[i]
-        ends[1, i] = other[i]
 
 
 @numba.njit(**_JIT)
@@ -1064,13 +1040,7 @@ def held_search_top(
     highest first, so that ``stop`` counts those above its highest feasible one: where a
     vehicle's feasible points are the ones up to some J, the run :func:`held_search_pruned`
     finds from the lowest, for one feasible test instead of a test of each
-    (:func:`gcs.core.robust._segment_search`). ``hint`` (n,) or (3n,): with 3n, its
-    second and third n hold two probe starts per vehicle (:func:`group_discs`' ends),
-    each tried alone after the hint's start and before the per-start passes (a point
-    breaking at neither the hint nor a probe pays the passes as before; a probe's own
-    answer counts as the hint's does, so the stops and statuses do not depend on them).
-    After a topology switch the hint alone missed ~200 breaking points a round at
-    n = 1000, each a full per-start pass (docs/benchmarks.md, session 18)."""
+    (:func:`gcs.core.robust._segment_search`)."""
     _search_pruned(
         q_re, q_im, q_abs, cols, vc_re, vc_im, band_bad, tau, e, v_min, v_max, a_min, a_max,
         w_min, w_max, tol, dt, min_speed, rows, begin, hint, stop, status, centre, rho, stats,
@@ -1087,10 +1057,6 @@ def _search_pruned(
     """:func:`held_search_pruned` (``top`` False) and :func:`held_search_top` (True)."""
     K = vc_re.shape[0]
     S = q_re.shape[1]
-    nq = q_re.shape[0]
-    # two probe starts per vehicle after the hint's n, where the hint array has them
-    # (held_search_top's doc)
-    probes = top and hint.shape[0] >= 3 * nq
     b_hi, b_lo, cross_ok, c_hi, s_hi, c_lo, s_lo = _turn_bounds(w_min, w_max, dt)
     none = np.zeros(S, dtype=np.uint8)
     SP = -(-S // PASS_LANES) * PASS_LANES
@@ -1168,31 +1134,11 @@ def _search_pruned(
             flag = np.uint8(0)
             j = first
             alone = top or k == begin[t]  # the hint's start alone first
-            second = -1
-            third = -1
             if alone:
                 flag, j = held_candidate(
                     q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
                     w_min, w_max, tol, True, e[t], dt, min_speed, first, 1, none,
                 )  # fmt: skip
-                if probes and flag != 1:  # then the vehicle's two probe starts, alone
-                    for pp in range(2):
-                        p = hint[(1 + pp) * nq + col]
-                        if p in (first, second) or not 0 <= p < S:
-                            continue
-                        f1, j1 = held_candidate(
-                            q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min,
-                            a_max, w_min, w_max, tol, True, e[t], dt, min_speed, p, 1, none,
-                        )  # fmt: skip
-                        if pp == 0:
-                            second = p
-                        else:
-                            third = p
-                        if f1 == 1:
-                            flag, j = f1, j1
-                            break
-                        if f1 == 2:
-                            flag = f1
             if flag != 1:
                 stats[1] += S
                 if padded != col:
@@ -1209,10 +1155,6 @@ def _search_pruned(
                 if n < SP:
                     if alone:
                         clear[first] = 1
-                    if second >= 0:
-                        clear[second] = 1
-                    if third >= 0:
-                        clear[third] = 1
                     f2, j = held_candidate(
                         q_re, q_im, q_abs, col, vr, vi, tau[t], v_min, v_max, a_min, a_max,
                         w_min, w_max, tol, True, e[t], dt, min_speed, first, S, clear,
