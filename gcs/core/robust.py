@@ -1270,7 +1270,12 @@ class _HeldSearch:
         self._per: tuple = ()  # 1 − e, τ_v and e (the search's rounds share them)
 
     def run(
-        self, vc: np.ndarray, cols: np.ndarray, rows: np.ndarray | None = None, top: bool = False
+        self,
+        vc: np.ndarray,
+        cols: np.ndarray,
+        rows: np.ndarray | None = None,
+        top: bool = False,
+        parts: tuple | None = None,
     ):
         """For candidates v_c (K, m) of the vehicles ``cols`` (m,) (only the ``rows`` of
         them; None: all): how many of each vehicle's points, in order, keep every limit
@@ -1278,7 +1283,9 @@ class _HeldSearch:
         before the first that does not, (m,) int (K: all of them). ``top``: instead K
         less how many come before the first that keeps every limit (0 where none does;
         ``jit.held_search_top``). The compiled scan decides what it can for sure; numpy
-        decides the rest exactly, as the plain search does."""
+        decides the rest exactly, as the plain search does. ``parts``: v_c's real and
+        imaginary parts and band test (K, m), as this computes them, if the caller has
+        them (``jit.held_points``)."""
         lim, e = self.lim, self.e
         K, m = vc.shape
         if cols is not self._cols:
@@ -1289,13 +1296,16 @@ class _HeldSearch:
                 np.ascontiguousarray(e[cols], dtype=float),
             )
         g, tau, e_c = self._per
-        avc = np.abs(vc)
-        if vc.dtype == np.complex128 and vc.flags.c_contiguous:  # one compiled pass
+        if parts is not None:
+            re, im, band_bad = parts
+        elif vc.dtype == np.complex128 and vc.flags.c_contiguous:  # one compiled pass
+            avc = np.abs(vc)
             re, im = np.empty(vc.shape), np.empty(vc.shape)
             band_bad = np.empty(vc.shape, dtype=bool)
             v_min, v_max = float(lim.v_min), float(lim.v_max)
             self.jit.band_split(vc, avc, g, v_min, v_max, re, im, band_bad)
         else:
+            avc = np.abs(vc)
             band_bad = (g * (avc - lim.v_max) > 0) | (g * (lim.v_min - avc) > 0)
             re, im = np.ascontiguousarray(vc.real), np.ascontiguousarray(vc.imag)
         begin = np.zeros(m, dtype=np.int64)
@@ -1325,6 +1335,19 @@ class _HeldSearch:
         return K - stop if top else stop
 
 
+def _held_points_apply(jit, vv, seg, lim) -> bool:
+    """Whether ``jit.held_points`` computes the search's candidates: numpy's complex
+    products and division reproduced on this machine (the probe), complex128 segments,
+    limits that are Python numbers (numpy would compute a float32 limit's band test in
+    float32)."""
+    return (
+        vv.dtype == np.complex128
+        and seg.dtype == np.complex128
+        and all(isinstance(getattr(lim, k), int | float) for k in ("v_min", "v_max"))
+        and _complex_ops_exact(jit, angles=False)
+    )
+
+
 def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
     """:func:`robust_horizontal_held`'s search with the compiled kernels: the same points
     (computed by numpy, as the plain search does), each round's evaluated from the highest
@@ -1342,10 +1365,20 @@ def _held_search_jit(jit, tr, sv, w, fallback, w_des, tau_v, lim, dt: float):
         ekv, den = ek * vv, 1.0 - ek
         last: list = [None]  # the rounds' vehicles and their arrays, gathered once
 
+        fused = _held_points_apply(jit, vv, seg, lim)
+
         def runs(pts, sub):
             if last[0] is None or last[0][0] is not sub:
                 last[0] = (sub, vv[sub], seg[sub], ekv[sub], den[sub], idx[sub])
             _, v, sg, ev, dn, cols = last[0]
+            if fused and pts.dtype == np.float64 and pts.flags.c_contiguous:
+                # the candidates and their band test in one compiled pass, the same bits
+                vc = np.empty(pts.shape, dtype=complex)
+                parts = (np.empty(pts.shape), np.empty(pts.shape), np.empty(pts.shape, bool))
+                jit.held_points(
+                    pts, v, sg, ev, dn, dn, float(lim.v_min), float(lim.v_max), vc, *parts
+                )
+                return hs.run(vc, cols, top=True, parts=parts)
             return hs.run(((v + pts * sg) - ev) / dn, cols, top=True)
 
         def keep(sub):

@@ -1402,6 +1402,31 @@ def band_split(vc, avc, g, v_min, v_max, re, im, band_bad):
             band_bad[k, c] = g[c] * (a - v_max) > 0 or g[c] * (v_min - a) > 0
 
 
+@numba.njit(**_IEEE)
+def held_points(pts, v, sg, ev, dn, g, v_min, v_max, vc, re, im, band_bad):
+    """The hold-safe search's candidates of one round (:func:`gcs.core.robust.
+    _held_search_jit`'s ``runs``) and what :func:`band_split` makes of them, in one pass:
+    vc (K, m) = ((v + pts·sg) − ev)/dn for the fractions ``pts`` (K, m) of the vehicles'
+    segments (v, sg, ev (m,) complex: v_k, the segment, e·v_k; dn, g (m,) 1 − e), its
+    parts ``re``, ``im`` and ``band_bad`` (|v_c| by :func:`cabs`). numpy's operations
+    reproduced (the real fraction times the segment as :func:`cmul` of (pts, 0), the
+    division by a real as :func:`cdiv`), used only where the probe finds them numpy's
+    (``_complex_ops_exact(jit, angles=False)``): some six numpy calls and a compiled one
+    a round (~15 µs at ~200 searching vehicles)."""
+    K, m = pts.shape
+    for k in range(K):
+        for c in range(m):
+            xr, xi = cmul(pts[k, c], 0.0, sg[c].real, sg[c].imag)
+            yr = (v[c].real + xr) - ev[c].real
+            yi = (v[c].imag + xi) - ev[c].imag
+            zr, zi = cdiv(yr, yi, dn[c], 0.0)
+            vc[k, c] = complex(zr, zi)
+            re[k, c] = zr
+            im[k, c] = zi
+            a = cabs(zr, zi)
+            band_bad[k, c] = g[c] * (a - v_max) > 0 or g[c] * (v_min - a) > 0
+
+
 @numba.njit(**_JIT)
 def formation_bound(pos, off, out):
     """:func:`gcs.core.metrics.formation_error`'s bound for n > 400: out (T,).
