@@ -12,7 +12,7 @@ import pytest
 
 
 @pytest.mark.timeout(240)
-def test_the_rare_paths_warm_up_loads_the_new_kernels():
+def test_the_rare_paths_warm_up_loads_the_hold_safe_paths_kernels():
     try:
         from gcs.core import kernels
 
