@@ -1,12 +1,17 @@
-"""Collection order of the slow tests: the longest time bound first.
+"""Collection order of the slow tests: the longest first.
 
 pytest-xdist hands tests to its workers in collection order (``--dist loadgroup``,
-pyproject.toml), so a long test collected last keeps one worker busy after the other has
-run out of work: in `make test-slow` (41 tests on 2 workers) that tail was minutes. A
-test's ``@pytest.mark.timeout(N)`` says how long it may take, so the tests that declare
-the longest bounds (the network flights, MAVProxy, the MQTT flights) start first and the
-short ones fill in at the end. The sort is stable: tests of one bound keep their file
-order, so a module's tests (and its module-scoped fixtures) stay together.
+pyproject.toml), so a long test collected last keeps one worker busy after the others have
+run out of work: in `make test-slow` (41 tests on 2 workers) that tail was minutes. The
+slow tests are therefore sorted by how long they take, longest first, and the short ones
+fill in at the end. How long a test takes is its wall time measured quiet on this
+project's 2-core machine (``slow_durations.json``, next to this file: test id -> seconds;
+re-measure with ``--durations=0``); a test not listed there sorts by its
+``@pytest.mark.timeout(N)`` bound, as all did before. The bound alone was a poor guess: the
+network-lockstep tests of ``test_service_network.py`` declare 600 s and take 4-34 s, so
+they started first and the agents' 92 s flight over the broker started a third of the way
+in, where on 4 workers it set the run's end. The sort is stable: tests of one duration keep
+their file order, so a module's tests (and its module-scoped fixtures) stay together.
 
 A test that runs into its bound is ended by pytest-timeout's ``thread`` method with
 ``os._exit``; in a pytest-xdist worker the stacks it prints go nowhere (the worker's
@@ -18,8 +23,10 @@ the run's real stderr: the stacks of every thread of a hung test reach the log.
 from __future__ import annotations
 
 import faulthandler
+import json
 import os
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -39,13 +46,23 @@ def _bound(item: pytest.Item, default: float) -> float:
     return float(value)
 
 
+SLOW_DURATIONS = Path(__file__).with_name("slow_durations.json")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Only the slow tests are sorted (`make test-slow`: 41 tests of 20 s to 10 min). The
-    800 short tests of `make test` balance over the workers on their own, and sorted they
+    """Only the slow tests are sorted (`make test-slow`: 45 tests of 1 s to 1.5 min). The
+    2,000 short tests of `make test` balance over the workers on their own, and sorted they
     put the cross-process wall-clock flight (240 s bound) beside the heaviest CPU tests at
     the start: it failed so once at load 5-9 (exceedances), where it passes in file order."""
     default = float(config.getini("timeout") or 0)
-    items.sort(key=lambda item: -_bound(item, default) if item.get_closest_marker("slow") else 0)
+    measured = json.loads(SLOW_DURATIONS.read_text()) if SLOW_DURATIONS.exists() else {}
+
+    def key(item: pytest.Item) -> float:
+        if not item.get_closest_marker("slow"):
+            return 0.0
+        return -float(measured.get(item.nodeid, _bound(item, default)))
+
+    items.sort(key=key)
 
 
 _DUMP_BEFORE_BOUND_S = 3.0

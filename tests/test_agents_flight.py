@@ -20,8 +20,9 @@ instead of Table 1's.
   at 50 / 60 s at Δt = 0.05; the slow mode is the speed loop, τ_v = 10 s). The agents
   converge more slowly than that on a loaded machine (their measured delays are 0.2-0.3 s
   there, not the paper's ≤ 0.08 s: 0.09 m at 50 s, 0.037 m at 60 s at load 11), so the test
-  flies 75 s of mission (about 1 min 45 s of wall time) and the claim holds with a margin:
-  the agents converge to < 0.05 m with the paper's delays on the real path.
+  flies up to 75 s of mission and the claim holds with a margin: the agents converge to
+  < 0.05 m with the paper's delays on the real path. The flight ends as soon as that has
+  happened (the median of the last 5 samples below 0.05 m), not at 75 s.
 
 Wall-clock assertions hold under load: the formation error is read from the agents' own
 time-stamped states (the median of the last samples, so one stalled sample does not decide);
@@ -108,6 +109,24 @@ def _held(log_text: str) -> bool:
     return "all neighbours lost" in log_text
 
 
+CONVERGED_M = 0.05
+"""The formation error the convergence test asserts the agents reach within ``FLY``."""
+
+
+def _last(errors: list[tuple[float, float]]) -> float:
+    """The formation error at the end of ``errors``: the median of its last 5 samples (1 s
+    apart), so that one stalled sample does not decide."""
+    return statistics.median(e for _, e in errors[-5:])
+
+
+def _converged(errors: list[tuple[float, float]]) -> bool:
+    """What the convergence test asserts has happened: 5 samples at least, and the last 5
+    below ``CONVERGED_M``. The flight ends there instead of flying out its ``FLY`` s (quiet,
+    the agents are below 5 cm at ~45 s of mission; at load 11, 60 s), and a fleet that has
+    not converged by ``FLY`` fails as before."""
+    return len(errors) >= 5 and _last(errors) < CONVERGED_M
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path):
@@ -131,7 +150,7 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
             t0 = time.time() + 1.0
             publish_start(fleet, t0, tag)
             assert wait_for(lambda: _took_over(obs, sc), 30), (obs.modes(), procs.tails())
-            while time.time() < t0 + FLY:
+            while time.time() < t0 + FLY and not _converged(errors):
                 time.sleep(1.0)
                 errors.append((time.time() - t0, obs.formation_error()))
             status = dict(obs.status)
@@ -149,7 +168,7 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
     print("agents that lost a neighbour:", lost, "held:", starved, "load", os.getloadavg())
     print("own clocks:", {v: st.get("own_clock") for v, st in status.items()})
     first = errors[0][1]
-    last = statistics.median(e for _, e in errors[-5:])
+    last = _last(errors)
     assert first > 1.0, errors  # the fleet started off its formation ...
     if starved:
         # Every neighbour silent for 2 s on loopback is a process starved of CPU (other
@@ -159,7 +178,7 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
         # links left (measured: agent 4 lost neighbour 3 for 3 s at 69 s, 0.011 m at 75 s).
         pytest.skip(
             f"agents {starved} lost all their neighbours (CPU starvation, load "
-            f"{os.getloadavg()[0]:.1f}): formation error {last:.3f} m after {FLY:.0f} s"
+            f"{os.getloadavg()[0]:.1f}): formation error {last:.3f} m after {errors[-1][0]:.0f} s"
         )
     held_mean = {
         tuple(int(v) for v in r["key"].strip("()").split(",")): r["delay_mean_s"]
@@ -187,7 +206,7 @@ def test_six_agents_converge_over_the_real_broker_with_the_paper_delays(tmp_path
             # processes; a clock mapped wrong by more shows in every message, the fastest too)
             assert e["min_s"] < bound[(j, vid)] + 0.25, (vid, e)
     clocks = {v: (st["own_clock"], st["overruns"]) for v, st in status.items()}
-    assert last < 0.05, (errors, clocks)  # ... and the agents brought it to < 5 cm
+    assert last < CONVERGED_M, (errors, clocks)  # ... and the agents brought it to < 5 cm
 
 
 @pytest.mark.slow
