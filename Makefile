@@ -51,16 +51,18 @@ measure:
 	python3 benchmarks/measure_readme.py --fresh-clone
 
 # lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
-# `make test`: ruff, the layer contracts and every test not marked slow (2,165 tests) on one
-# pytest-xdist worker more than there are cores (`--dist loadgroup` from pyproject: tests
-# sharing a module-scoped fixture on one worker). `make test-slow`: the long network
-# flights, MQTT, agents, MAVProxy, browser and daemon tests (45 tests), on two workers per
-# core, longest first (tests/conftest.py, tests/slow_durations.json; --no-loadscope-reorder
-# keeps that order): half of their time is the agents and the MQTT daemons flying in real
-# time, waiting on the clock and the broker, so two workers left the cores idle (716 s of
-# test time, 387 s of CPU). CI (.ci/run) runs both, so every test runs on every change.
-# Measured on this project's 2-core machine (docs/benchmarks.md, "The test suite",
-# session 18): TEST_TIMES_HERE. PYTEST_WORKERS=N sets both counts; 0 runs in one process.
+# `make test`: ruff, the layer contracts and every test not marked slow (2,165 tests);
+# `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
+# tests (45 tests). CI (.ci/run) runs both, so every test runs on every change. Both run
+# on two pytest-xdist workers per core (`--dist loadgroup` from pyproject: tests sharing a
+# module-scoped fixture on one worker): much of the tests' time is daemons and agents
+# flying in real time, waiting on the clock, the sockets and the broker, so one worker per
+# core left the cores idle (the slow set: 716 s of test time, 387 s of CPU on 2 workers).
+# The slow tests go longest first (tests/conftest.py, tests/slow_durations.json;
+# --no-loadscope-reorder keeps that order). Measured on this project's 2-core machine
+# (docs/benchmarks.md, "The test suite", session 18), quiet: `make test`'s pytest 2:44
+# (3:38 on 3 workers, 4:57 on 2 before), `make test-slow`'s 3:48 (5:59 on 2 before).
+# PYTEST_WORKERS=N sets the count; PYTEST_WORKERS=0 runs in one process.
 # Both first compile every numba kernel into its on-disk cache, one process per core
 # (tools/compile_kernels.py; a few seconds when the cache is warm), so that on a fresh
 # clone the workers and the daemons the tests start load the kernels instead of each
@@ -68,12 +70,7 @@ measure:
 # PYTHONDONTWRITEBYTECODE is cleared for the tests: where it is set (this machine, many
 # container images) every worker compiled and assertion-rewrote the 216 test modules again
 # (9.4 CPU s of collection per worker, 3.1 s with the bytecode cached).
-CORES := $(shell nproc 2>/dev/null || echo 2)
-ifdef PYTEST_WORKERS
-SLOW_WORKERS ?= $(PYTEST_WORKERS)
-endif
-PYTEST_WORKERS ?= $(shell echo $$(($(CORES) + 1)))
-SLOW_WORKERS ?= $(shell echo $$((2 * $(CORES))))
+PYTEST_WORKERS ?= $(shell echo $$((2 * $$(nproc 2>/dev/null || echo 1))))
 test test-slow: export PYTHONDONTWRITEBYTECODE :=
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
@@ -83,7 +80,7 @@ test: $(VENV)/.installed-test
 
 test-slow: $(VENV)/.installed-test
 	$(BIN)/python tools/compile_kernels.py
-	$(BIN)/python -m pytest -q -m slow -n $(SLOW_WORKERS) --no-loadscope-reorder
+	$(BIN)/python -m pytest -q -m slow -n $(PYTEST_WORKERS) --no-loadscope-reorder
 
 test-all: test test-slow
 
