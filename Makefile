@@ -62,7 +62,7 @@ measure:
 # --no-loadscope-reorder keeps that order). Measured on this project's 2-core machine
 # (docs/benchmarks.md, "The test suite", session 18), quiet: `make test`'s pytest 2:44
 # (3:38 on 3 workers, 4:57 on 2 before), `make test-slow`'s 3:48 (5:59 on 2 before); on a
-# fresh clone 3:12 and 4:24 at load 2-9, 5:54 and 6:01 with both cores pinned (busy 2).
+# fresh clone 3:12-3:21 and 3:34-4:24 at load 2-9, 5:54 and 6:01 with both cores pinned.
 # PYTEST_WORKERS=N sets the count; PYTEST_WORKERS=0 runs in one process.
 # Both first compile every numba kernel into its on-disk cache, one process per core
 # (tools/compile_kernels.py; a few seconds when the cache is warm), so that on a fresh
