@@ -51,19 +51,28 @@ measure:
 	python3 benchmarks/measure_readme.py --fresh-clone
 
 # lint-imports: the layer, purity and cycle contracts of pyproject.toml (docs/architecture.md)
-# `make test`: ruff, the layer contracts and every test not marked slow, one pytest worker
-# per core (pytest-xdist, `--dist loadgroup` from pyproject: slow tests longest time bound
-# first, tests sharing a module-scoped fixture on one worker; tests/conftest.py). Measured on
-# this 2-core machine at e71f768: 867 tests in 5:01 quiet, 8:18-8:35 with both cores pinned
-# by shared/tools/busy 2 (docs/benchmarks.md, "The test suite").
+# `make test`: ruff, the layer contracts and every test not marked slow (2,165 tests);
 # `make test-slow`: the long network flights, MQTT, agents, MAVProxy, browser and daemon
-# tests (43 tests, 6:07 quiet, 2 workers). CI (.ci/run) runs both,
-# so every test runs on every change. PYTEST_WORKERS=0 runs in one process.
+# tests (45 tests). CI (.ci/run) runs both, so every test runs on every change. Both run
+# on two pytest-xdist workers per core (`--dist loadgroup` from pyproject: tests sharing a
+# module-scoped fixture on one worker): much of the tests' time is daemons and agents
+# flying in real time, waiting on the clock, the sockets and the broker, so one worker per
+# core left the cores idle (the slow set: 716 s of test time, 387 s of CPU on 2 workers).
+# The slow tests go longest first (tests/conftest.py, tests/slow_durations.json;
+# --no-loadscope-reorder keeps that order). Measured on this project's 2-core machine
+# (docs/benchmarks.md, "The test suite", session 18), quiet: `make test`'s pytest 2:44
+# (3:38 on 3 workers, 4:57 on 2 before), `make test-slow`'s 3:48 (5:59 on 2 before); on a
+# fresh clone 3:12-3:21 and 3:34-4:24 at load 2-9, 5:54 and 6:01 with both cores pinned.
+# PYTEST_WORKERS=N sets the count; PYTEST_WORKERS=0 runs in one process.
 # Both first compile every numba kernel into its on-disk cache, one process per core
 # (tools/compile_kernels.py; a few seconds when the cache is warm), so that on a fresh
 # clone the workers and the daemons the tests start load the kernels instead of each
 # compiling them inside a test's time bound.
-PYTEST_WORKERS ?= auto
+# PYTHONDONTWRITEBYTECODE is cleared for the tests: where it is set (this machine, many
+# container images) every worker compiled and assertion-rewrote the 216 test modules again
+# (9.4 CPU s of collection per worker, 3.1 s with the bytecode cached).
+PYTEST_WORKERS ?= $(shell echo $$((2 * $$(nproc 2>/dev/null || echo 1))))
+test test-slow: export PYTHONDONTWRITEBYTECODE :=
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
@@ -72,7 +81,7 @@ test: $(VENV)/.installed-test
 
 test-slow: $(VENV)/.installed-test
 	$(BIN)/python tools/compile_kernels.py
-	$(BIN)/python -m pytest -q -m slow -n $(PYTEST_WORKERS)
+	$(BIN)/python -m pytest -q -m slow -n $(PYTEST_WORKERS) --no-loadscope-reorder
 
 test-all: test test-slow
 
