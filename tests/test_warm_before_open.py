@@ -19,15 +19,36 @@ import pytest
 from fcbase.errors import LinkTimeoutError
 
 
-@pytest.mark.timeout(120)
-def test_the_service_loads_its_kernels_before_its_sockets_open(monkeypatch):
+def _count_opens(monkeypatch, seen: list) -> None:
+    """Every UdpEndpoint.open call appends "socket" to ``seen`` (then opens as always)."""
+    from protocol import udp
+
+    real_open = udp.UdpEndpoint.open.__func__
+
+    async def opened(cls, *a, **kw):
+        seen.append("socket")
+        return await real_open(cls, *a, **kw)
+
+    monkeypatch.setattr(udp.UdpEndpoint, "open", classmethod(opened))
+
+
+def _service_nobody_answers():
+    """The paper's mission with every vehicle on one loopback port nobody sends from."""
     from network_helpers import free_port_block, section4
 
+    from gcs.service.service import FormationService, ServiceOptions
+    from protocol.clock import WallClock
+
+    sc = section4()
+    port = free_port_block(1)
+    sc = replace(sc, vehicle_links=tuple(f"udpin://127.0.0.1:{port}" for _ in range(sc.n)))
+    return FormationService(sc, ServiceOptions(connect_timeout=0.5), WallClock())
+
+
+@pytest.mark.timeout(120)
+def test_the_service_loads_its_kernels_before_its_sockets_open(monkeypatch):
     from gcs.core import kernels
     from gcs.service import service as service_mod
-    from gcs.service.service import FormationService, ServiceOptions
-    from protocol import udp
-    from protocol.clock import WallClock
 
     try:
         numba_kernels = kernels.select("numba")
@@ -48,19 +69,9 @@ def test_the_service_loads_its_kernels_before_its_sockets_open(monkeypatch):
     monkeypatch.setattr(rxjit, "warm", spy("rx", rxjit.warm))
     monkeypatch.setattr(encodejit, "warm", spy("setpoints", encodejit.warm))
     monkeypatch.setattr(service_mod, "ControlTick", spy("tick", service_mod.ControlTick))
-    real_open = udp.UdpEndpoint.open.__func__
-
-    async def opened(cls, *a, **kw):
-        events.append("socket")
-        return await real_open(cls, *a, **kw)
-
-    monkeypatch.setattr(udp.UdpEndpoint, "open", classmethod(opened))
-
-    sc = section4()
-    port = free_port_block(1)
-    sc = replace(sc, vehicle_links=tuple(f"udpin://127.0.0.1:{port}" for _ in range(sc.n)))
-    svc = FormationService(sc, ServiceOptions(connect_timeout=0.5), WallClock())
-    svc.kernels = kernels.select("numba", sc.n)
+    _count_opens(monkeypatch, events)
+    svc = _service_nobody_answers()
+    svc.kernels = kernels.select("numba", svc.scenario.n)
     assert svc.kernels.name == numba_kernels.name
     events.clear()  # the service's own tick, built above, is not a warm-up
 
@@ -79,11 +90,7 @@ def test_a_stop_during_the_warm_up_ends_the_run_at_once_with_no_socket_opened(mo
     import threading
     import time
 
-    from network_helpers import free_port_block, section4
-
-    from gcs.service.service import FormationService, ServiceOptions
-    from protocol import udp
-    from protocol.clock import WallClock
+    from gcs.service.service import FormationService
 
     release, entered = threading.Event(), threading.Event()
 
@@ -92,18 +99,9 @@ def test_a_stop_during_the_warm_up_ends_the_run_at_once_with_no_socket_opened(mo
         release.wait(60)
 
     monkeypatch.setattr(FormationService, "warm_kernels", compiling)
-    opened = []
-    real_open = udp.UdpEndpoint.open.__func__
-
-    async def spy_open(cls, *a, **kw):
-        opened.append(a)
-        return await real_open(cls, *a, **kw)
-
-    monkeypatch.setattr(udp.UdpEndpoint, "open", classmethod(spy_open))
-    sc = section4()
-    port = free_port_block(1)
-    sc = replace(sc, vehicle_links=tuple(f"udpin://127.0.0.1:{port}" for _ in range(sc.n)))
-    svc = FormationService(sc, ServiceOptions(connect_timeout=0.5), WallClock())
+    opened: list[str] = []
+    _count_opens(monkeypatch, opened)
+    svc = _service_nobody_answers()
 
     async def main():
         run = asyncio.create_task(svc.run())
