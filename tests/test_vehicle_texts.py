@@ -168,3 +168,23 @@ def test_a_fleet_over_several_links_is_named_by_its_mission_ids(caplog):
     ]
     assert msgs[-1].endswith("): vehicle 105: 3")
     assert texts.unlogged == {4: 3}
+
+
+@pytest.mark.timeout(30)
+def test_windows_close_in_the_order_they_opened_and_only_when_older_than_the_window(caplog):
+    caplog.set_level(logging.DEBUG, LOGGER)
+    texts = VehicleTexts()
+    for k, t in enumerate((10.0, 10.4, 10.8)):  # three windows, each said again by another
+        texts.take(0, 1, 6, f"text {k}", t)
+        texts.take(1, 2, 6, f"text {k}", t + 0.1)
+    caplog.clear()
+    texts.flush(10.0 + GROUP_S + 0.5)  # the first two have closed, the third has not
+    assert [r.getMessage() for r in _lines(caplog)] == [
+        "1 more vehicles said the same within 1 s (vehicles 2): text 0",
+        "1 more vehicles said the same within 1 s (vehicles 2): text 1",
+    ]
+    caplog.clear()
+    texts.flush(10.8 + GROUP_S)
+    assert [r.getMessage() for r in _lines(caplog)] == [
+        "1 more vehicles said the same within 1 s (vehicles 2): text 2"
+    ]

@@ -152,29 +152,35 @@ class VehicleTexts:
     def flush(self, now: float) -> None:
         """The grouped lines of windows older than GROUP_S, and every SUMMARY_S the counts
         of texts not logged (a call at any rate: the GCS heartbeat's once a second)."""
-        if self._groups:
-            for key in [k for k, g in self._groups.items() if now - g.opened >= GROUP_S]:
-                g = self._groups.pop(key)
-                if g.others:
-                    times = f", {g.texts} times in all" if g.texts > len(g.others) else ""
-                    log.log(
-                        g.level,
-                        "%d more vehicles said the same within %.0f s (%s%s): %s",
-                        len(g.others),
-                        GROUP_S,
-                        _listed(g.others),
-                        times,
-                        g.line,
-                    )
-                elif g.texts:
-                    log.log(
-                        g.level,
-                        "vehicle %d said it %d more times within %.0f s: %s",
-                        g.first,
-                        g.texts,
-                        GROUP_S,
-                        g.line,
-                    )
+        # windows in the order they opened (a key leaves the dict when its window closes,
+        # so insertion order is opening order on the monotonic service clock): only the
+        # closed ones at the front are visited, not every open window on every text
+        groups = self._groups
+        while groups:
+            key = next(iter(groups))
+            if now - groups[key].opened < GROUP_S:
+                break
+            g = groups.pop(key)
+            if g.others:
+                times = f", {g.texts} times in all" if g.texts > len(g.others) else ""
+                log.log(
+                    g.level,
+                    "%d more vehicles said the same within %.0f s (%s%s): %s",
+                    len(g.others),
+                    GROUP_S,
+                    _listed(g.others),
+                    times,
+                    g.line,
+                )
+            elif g.texts:
+                log.log(
+                    g.level,
+                    "vehicle %d said it %d more times within %.0f s: %s",
+                    g.first,
+                    g.texts,
+                    GROUP_S,
+                    g.line,
+                )
         if now - self._summary_at >= SUMMARY_S:
             over = {i: b.unlogged for i, b in self._budget.items() if b.unlogged}
             if over:
