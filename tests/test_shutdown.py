@@ -17,6 +17,7 @@ import uuid
 
 import ports
 import pytest
+from agent_helpers import agent_cmd
 from network_helpers import free_port_block
 from process_helpers import (
     assert_run_written,
@@ -85,12 +86,8 @@ def test_serve_stops_on_sigterm_while_a_first_run_compiles_its_kernels(tmp_path)
 def test_an_agent_stops_on_sigterm_while_a_first_run_compiles_its_kernels(tmp_path):
     """The formation agent likewise (its warm-up runs before its link opens)."""
     port = free_port_block(1)
-    agent = start(
-        "-m", "gcs", "agent", "--mission", str(unchecked_mission()), "--vehicle", "1",
-        "--mavlink", f"udpin://127.0.0.1:{port}", "--mqtt", "mqtt://127.0.0.1:1883",
-        "--fleet", uuid.uuid4().hex,
-        env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")},
-    )  # fmt: skip
+    cmd = agent_cmd(unchecked_mission(), 1, port, uuid.uuid4().hex)  # [python, -m, gcs, ...]
+    agent = start(*cmd[1:], env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
     try:
         seen = wait_line(agent, "loading the compiled control kernels", 120)
         time.sleep(1.0)
