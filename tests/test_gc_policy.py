@@ -100,16 +100,24 @@ def test_a_process_without_the_collector_keeps_it_off(collector):
     assert ref() is None
 
 
-def test_a_disabled_policy_and_a_second_one_change_nothing(collector):
+def test_a_disabled_policy_and_a_second_one_change_nothing(collector, monkeypatch):
     gc.enable()
     off = FlightGc(enabled=False)
     off.start()
     assert not off.active and gc.isenabled()
     first, second = FlightGc(), FlightGc()
     first.start()
-    frozen = gc.get_freeze_count()
+    # the second start's calls into the collector, seen directly: the permanent
+    # generation's count also falls whenever another thread of the process (pytest-xdist's
+    # channel, a daemon thread) frees a frozen object, so comparing counts failed once
+    # (301334 against 301360) with nothing called
+    called: list[str] = []
+    for name in ("collect", "freeze", "unfreeze", "disable", "enable", "set_threshold"):
+        real = getattr(gc, name)
+        monkeypatch.setattr(gc, name, lambda *a, _n=name, _f=real: called.append(_n) or _f(*a))
     second.start()  # one policy at a time: the process's collector is one
-    assert not second.active and gc.get_freeze_count() == frozen
+    monkeypatch.undo()
+    assert not second.active and called == []
     second.stop()
     assert not gc.isenabled()  # the first still holds it
     first.stop()
